@@ -1,0 +1,158 @@
+"""Result types of the numerical core (SI units throughout)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class DesignStatus(StrEnum):
+    """How a design run ended. Values go over the wire: never rename them."""
+
+    CONVERGED = "converged"
+    MAX_ITERATIONS = "max_iterations"
+    TIME_LIMIT = "time_limit"
+    SUBPROBLEM_INACCURATE = "subproblem_inaccurate"
+    SUBPROBLEM_FAILED = "subproblem_failed"
+
+
+_MESSAGES = {
+    DesignStatus.CONVERGED: "The design converged",
+    DesignStatus.MAX_ITERATIONS: "The iteration limit was reached before convergence",
+    DesignStatus.TIME_LIMIT: "The time limit was reached; the best design found so far is returned",
+    DesignStatus.SUBPROBLEM_INACCURATE: "A convex subproblem was solved only inaccurately",
+    DesignStatus.SUBPROBLEM_FAILED: "A convex subproblem could not be solved",
+}
+
+
+def status_message(status: DesignStatus, detail: str = "") -> str:
+    base = _MESSAGES[status]
+    return f"{base}: {detail}." if detail else f"{base}."
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Contact:
+    """A link closer to an obstacle than the tentacle radius (capsule overlap).
+
+    link is the 1-based link position from the insertion point; clearance [m] is the
+    surface-to-surface distance (negative = penetration).
+    """
+
+    obstacle: int  # 0-based index into the problem's obstacles
+    link: int
+    clearance: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Shape:
+    """An equilibrium of the chain at one insertion step.
+
+    joint_angles (N,) [rad] position-indexed; points (N+1, 2) [m] joint positions from the
+    insertion point to the tip. stable: Hessian positive definite; min_hessian_eigenvalue
+    [N m/rad]; snap_through: the tracked equilibrium lost stability on the way to this step
+    and the chain jumped. min_clearance [m] to any obstacle (inf without obstacles).
+    """
+
+    step: int
+    joint_angles: FloatArray
+    points: FloatArray
+    stable: bool
+    min_hessian_eigenvalue: float
+    snap_through: bool
+    min_clearance: float = float("inf")
+    contacts: tuple[Contact, ...] = ()
+    residual_norm: float = 0.0  # [N m] |grad U| at the returned shape (solver accuracy)
+
+    @property
+    def centres(self) -> FloatArray:
+        return 0.5 * (self.points[:-1] + self.points[1:])
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Metrics:
+    """The paper's Table I errors (DESIGN.md §4) [m], x-only and 2-D, and the residual.
+
+    residual_norm [N m] is ||lambda|| of the paper objective at the desired shapes;
+    residual_relative [-] is that divided by the reference joint stiffness k.
+    """
+
+    tip_rms_x: float
+    shape_rms_x: float
+    final_tip_x: float
+    tip_rms: float
+    shape_rms: float
+    final_tip: float
+    residual_norm: float
+    residual_relative: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class IterationRecord:
+    """One SCP iteration: merit before, predicted and actual decrease, trust radius [-]."""
+
+    start: int
+    phase: str
+    iteration: int
+    merit: float
+    predicted_decrease: float
+    actual_decrease: float
+    trust_radius: float
+    accepted: bool
+    subproblem_status: str
+    time_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Candidate:
+    """A (magnetisation, fields) pair with its predicted shapes and scores."""
+
+    label: str
+    magnetization: FloatArray  # (n, 2) [A m^2], body frame, row 0 = segment 1 (tip)
+    fields: FloatArray  # (n, 2) [T], row k-1 applied at step k
+    shapes: tuple[Shape, ...]
+    metrics: Metrics
+    score: float  # what selection ranks by (lower is better) [m]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DesignResult:
+    """Outcome of one design run, in the spirit of scipy's OptimizeResult.
+
+    Not converging is a status, not an exception. magnetization (n, 2) [A m^2] in each
+    segment's body frame, segment 1 = tip; fields (n, 2) [T], row k-1 applied at step k;
+    shapes the *predicted* equilibria along the insertion (forward simulation).
+    """
+
+    status: DesignStatus
+    message: str
+    magnetization: FloatArray
+    fields: FloatArray
+    shapes: tuple[Shape, ...]
+    desired_joint_angles: FloatArray
+    desired_points: FloatArray
+    metrics: Metrics
+    baseline: Candidate | None
+    warnings: tuple[str, ...]
+    iterations: int
+    n_starts: int
+    solve_time_s: float
+    history: tuple[IterationRecord, ...] = ()
+    selected: str = ""  # label of the winning candidate
+    optimized_on: str = "rigid_link"
+    candidates: tuple[Candidate, ...] = field(default=(), repr=False)
+
+    @property
+    def success(self) -> bool:
+        return self.status is DesignStatus.CONVERGED
+
+    @property
+    def shape_error_reduction(self) -> float | None:
+        """1 - shape_rms_x / baseline shape_rms_x, or None without a baseline."""
+        if self.baseline is None or self.baseline.metrics.shape_rms_x <= 0:
+            return None
+        return 1.0 - self.metrics.shape_rms_x / self.baseline.metrics.shape_rms_x
