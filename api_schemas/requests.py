@@ -1,0 +1,348 @@
+"""Request bodies: the design problem of DESIGN.md §6 and the forward simulation.
+
+All quantities are SI and every field name carries its unit. Defaults are the paper's
+tentacle (PAPER.md §IV): four 14 mm segments of radius 1 mm, each 7 mm Ecoflex 00-30 and
+7 mm magnetic silicone (remanence 107 mT), gravity (0, -9.81) m/s^2, insertion along -y.
+Bounds reject what cannot be a physical soft magnetic tentacle (a radius of 1 km, a field of
+100 T) before any solver runs; the service may apply tighter limits from its settings.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import Discriminator, Field, Tag, model_validator
+
+from ._base import FieldComponent, MomentComponent, Point, RequestModel
+
+MAX_SEGMENTS = 64  # segments per tentacle (the dense per-step algebra stops being interactive)
+MAX_LINKS_PER_SEGMENT = 16
+MAX_LINKS = 512  # n_segments * links_per_segment
+MAX_OBSTACLES = 256
+MAX_PATH_POINTS = 10_000
+
+
+# --------------------------------------------------------------------------- path
+class PointsPath(RequestModel):
+    """The desired path as a polyline from the insertion point, in the insertion frame [m].
+
+    It is resampled into the desired rigid-link chain: joints on the path, consecutive joints
+    one link length apart (chords).
+    """
+
+    points_m: Annotated[
+        list[Point],
+        Field(
+            min_length=2,
+            max_length=MAX_PATH_POINTS,
+            description="Polyline vertices [m], starting at the insertion point (0, 0)",
+        ),
+    ]
+
+
+class AnglesPath(RequestModel):
+    """The desired chain given directly as relative joint angles [rad], position-indexed
+    from the insertion point (joint 1 at the introducer), counter-clockwise positive."""
+
+    joint_angles_rad: Annotated[
+        list[Annotated[float, Field(ge=-math.pi, le=math.pi)]],
+        Field(
+            min_length=1,
+            max_length=MAX_SEGMENTS * MAX_LINKS_PER_SEGMENT,
+            description="Desired joint angles q_1..q_N [rad], N = n_segments * links_per_segment",
+        ),
+    ]
+
+
+def _path_kind(value: Any) -> str | None:
+    """Pick the path variant by the key present, so an error names one variant, not both."""
+    if isinstance(value, dict):
+        if "points_m" in value:
+            return "points"
+        if "joint_angles_rad" in value:
+            return "angles"
+        return None
+    if isinstance(value, PointsPath):
+        return "points"
+    if isinstance(value, AnglesPath):
+        return "angles"
+    return None
+
+
+PathSpec = Annotated[
+    Annotated[PointsPath, Tag("points")] | Annotated[AnglesPath, Tag("angles")],
+    Discriminator(
+        _path_kind,
+        custom_error_type="path_kind",
+        custom_error_message="path needs exactly one of 'points_m' or 'joint_angles_rad'",
+    ),
+]
+
+
+# ---------------------------------------------------------------------- obstacles
+class Obstacle(RequestModel):
+    """A circular obstacle in the plane; clearances include the tentacle radius."""
+
+    center_m: Point = Field(description="Centre in the insertion frame [m]")
+    radius_m: Annotated[float, Field(gt=0.0, le=1.0, description="Radius [m]")]
+
+
+# ----------------------------------------------------------------------- tentacle
+class PlainMaterial(RequestModel):
+    """A non-magnetic silicone (default Ecoflex 00-30)."""
+
+    young_modulus_pa: Annotated[
+        float, Field(ge=100.0, le=1e12, description="Young modulus E [Pa]")
+    ] = 69e3
+    density_kg_per_m3: Annotated[
+        float, Field(ge=1.0, le=25_000.0, description="Density rho [kg/m^3]")
+    ] = 1070.0
+
+
+class MagneticMaterial(RequestModel):
+    """A magnetically doped silicone (default: the paper's, remanence 107 mT)."""
+
+    young_modulus_pa: Annotated[
+        float, Field(ge=100.0, le=1e12, description="Young modulus E [Pa]")
+    ] = 80e3
+    density_kg_per_m3: Annotated[
+        float, Field(ge=1.0, le=25_000.0, description="Density rho [kg/m^3]")
+    ] = 1400.0
+    remanence_t: Annotated[
+        float, Field(gt=0.0, le=2.0, description="Remanent flux density Br [T]")
+    ] = 0.107
+
+
+class TentacleSpec(RequestModel):
+    """Geometry and materials; defaults are the paper's tentacle.
+
+    Each segment of ``segment_length_m`` is ``magnetic_length_m`` of magnetic silicone and the
+    rest plain silicone, the magnetic part towards the tip when ``magnetic_distal``.
+    """
+
+    n_segments: Annotated[
+        int | None,
+        Field(
+            ge=1,
+            le=MAX_SEGMENTS,
+            description="Number of segments n; null: as many as the path's length allows",
+        ),
+    ] = None
+    segment_length_m: Annotated[
+        float, Field(ge=1e-4, le=0.5, description="Segment length dl [m]")
+    ] = 0.014
+    radius_m: Annotated[float, Field(ge=1e-5, le=0.05, description="Outer radius r [m]")] = 0.001
+    links_per_segment: Annotated[
+        int,
+        Field(
+            ge=1,
+            le=MAX_LINKS_PER_SEGMENT,
+            description="Rigid links per segment in the model [-] (1 = the paper's model)",
+        ),
+    ] = 1
+    magnetic_length_m: Annotated[
+        float,
+        Field(gt=0.0, le=0.5, description="Magnetic part of each segment l_mag [m]"),
+    ] = 0.007
+    magnetic_distal: bool = Field(
+        default=True, description="Magnetic part at the distal (tip) end of each segment"
+    )
+    plain: PlainMaterial = PlainMaterial()
+    magnetic: MagneticMaterial = MagneticMaterial()
+    stiffness_rule: Literal["paper", "consistent"] = Field(
+        default="paper",
+        description=(
+            "Joint springs: 'paper' k = E I / l per joint; 'consistent' the rod's compliance "
+            "between neighbouring link midpoints (converges to the elastica)"
+        ),
+    )
+
+    @model_validator(mode="after")
+    def _check_lengths(self) -> TentacleSpec:
+        if self.magnetic_length_m > self.segment_length_m:
+            raise ValueError("magnetic_length_m must not exceed segment_length_m")
+        if (
+            self.n_segments is not None
+            and self.n_segments * self.links_per_segment > MAX_LINKS
+        ):
+            raise ValueError(
+                f"n_segments * links_per_segment must not exceed {MAX_LINKS}"
+            )
+        return self
+
+
+class EnvironmentSpec(RequestModel):
+    """Gravity and insertion direction, both in the world (insertion) frame."""
+
+    gravity_m_per_s2: tuple[
+        Annotated[float, Field(ge=-1000.0, le=1000.0)],
+        Annotated[float, Field(ge=-1000.0, le=1000.0)],
+    ] = Field(default=(0.0, -9.81), description="Gravity g [m/s^2]; (0, 0) if out of plane")
+    insertion_direction: tuple[
+        Annotated[float, Field(ge=-1.0, le=1.0)],
+        Annotated[float, Field(ge=-1.0, le=1.0)],
+    ] = Field(default=(0.0, -1.0), description="Unit insertion direction e_ins [-]")
+
+    @model_validator(mode="after")
+    def _check_unit(self) -> EnvironmentSpec:
+        norm = math.hypot(*self.insertion_direction)
+        if abs(norm - 1.0) > 1e-6:
+            raise ValueError(f"insertion_direction must be a unit vector (norm {norm:.6g})")
+        return self
+
+
+# ------------------------------------------------------------------ magnetisation
+class OptimizeMagnetization(RequestModel):
+    """Optimise the magnetisation of every segment (|mu_s| = C, the fabrication constraint)."""
+
+    mode: Literal["optimize"] = "optimize"
+
+
+class AxialMagnetization(RequestModel):
+    """The conventional tip-driven catheter: every segment magnetised along its axis."""
+
+    mode: Literal["axial"] = "axial"
+
+
+class FixedMagnetization(RequestModel):
+    """A given magnetisation; only the fields are optimised (or simulated)."""
+
+    mode: Literal["fixed"] = "fixed"
+    vectors_a_m2: Annotated[
+        list[tuple[MomentComponent, MomentComponent]],
+        Field(
+            min_length=1,
+            max_length=MAX_SEGMENTS,
+            description=(
+                "mu_s per segment [A m^2] in the segment's body frame, segment 1 (tip) first"
+            ),
+        ),
+    ]
+
+
+Magnetization = Annotated[
+    OptimizeMagnetization | AxialMagnetization | FixedMagnetization,
+    Field(discriminator="mode"),
+]
+GivenMagnetization = Annotated[
+    AxialMagnetization | FixedMagnetization, Field(discriminator="mode")
+]
+
+
+# ------------------------------------------------------------------ actuation, solver
+class ActuationSpec(RequestModel):
+    """What the field generator can do."""
+
+    max_field_t: Annotated[
+        float, Field(gt=0.0, le=1.0, description="Bound on |B(k)| at every step [T]")
+    ] = 0.02
+    max_field_change_t: Annotated[
+        float | None,
+        Field(gt=0.0, le=2.0, description="Bound on |B(k) - B(k-1)| [T]; null: unbounded"),
+    ] = None
+
+
+class SolverSpec(RequestModel):
+    """SCP settings. The server may cap starts, iterations and the time limit."""
+
+    starts: Annotated[int, Field(ge=1, le=64, description="Number of starts [-]")] = 4
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1, description="Seed of the starts [-]")] = 0
+    max_iterations: Annotated[
+        int, Field(ge=1, le=10_000, description="SCP iterations per start [-]")
+    ] = 200
+    time_limit_s: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            le=3600.0,
+            description="Wall-clock budget of the whole design [s]; capped by the server",
+        ),
+    ] = 20.0
+    backend: Literal["clarabel", "osqp"] = Field(
+        default="clarabel", description="Convex solver of the subproblems"
+    )
+
+
+class DesignRequest(RequestModel):
+    """``POST /v1/designs``: a desired path and everything else the design needs.
+
+    The body is a pure description of the problem, so the same body (after defaults are
+    filled in) always denotes the same design: the service answers a repeat from its store.
+    """
+
+    path: PathSpec
+    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = []
+    tentacle: TentacleSpec = TentacleSpec()
+    environment: EnvironmentSpec = EnvironmentSpec()
+    magnetization: Magnetization = OptimizeMagnetization()
+    actuation: ActuationSpec = ActuationSpec()
+    solver: SolverSpec = SolverSpec()
+    compare_baseline: bool = Field(
+        default=True, description="Also design the tip-driven catheter (axial magnets)"
+    )
+    validate_rod: bool = Field(
+        default=False,
+        alias="validate",
+        description=(
+            "Reserved: check the design against a Cosserat-rod model. Accepted; the response "
+            "carries a warning while the rod model is not available"
+        ),
+    )
+
+    @model_validator(mode="after")
+    def _check_consistency(self) -> DesignRequest:
+        n = self.tentacle.n_segments
+        if (
+            isinstance(self.magnetization, FixedMagnetization)
+            and n is not None
+            and len(self.magnetization.vectors_a_m2) != n
+        ):
+            raise ValueError(
+                "magnetization.vectors_a_m2 needs one vector per segment "
+                f"({len(self.magnetization.vectors_a_m2)} given, n_segments = {n})"
+            )
+        return self
+
+
+class SimulationRequest(RequestModel):
+    """``POST /v1/simulations``: the forward problem only.
+
+    Given the magnetisation and one field per insertion step, predict the equilibrium shapes
+    along the insertion (with stability, snap-through and clearances). With a ``path`` the
+    response also compares them with the desired shapes (DESIGN.md §4).
+    """
+
+    magnetization: GivenMagnetization
+    fields_t: Annotated[
+        list[tuple[FieldComponent, FieldComponent]],
+        Field(
+            min_length=1,
+            max_length=MAX_SEGMENTS,
+            description="B(k) [T] in the world frame, one per step k = 1..n (this fixes n)",
+        ),
+    ]
+    tentacle: TentacleSpec = TentacleSpec()
+    environment: EnvironmentSpec = EnvironmentSpec()
+    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = []
+    path: PathSpec | None = None
+
+    @model_validator(mode="after")
+    def _check_counts(self) -> SimulationRequest:
+        n = len(self.fields_t)
+        if self.tentacle.n_segments is not None and self.tentacle.n_segments != n:
+            raise ValueError(
+                f"tentacle.n_segments = {self.tentacle.n_segments} but {n} fields were given "
+                "(one per insertion step)"
+            )
+        if self.tentacle.links_per_segment * n > MAX_LINKS:
+            raise ValueError(f"n_segments * links_per_segment must not exceed {MAX_LINKS}")
+        if (
+            isinstance(self.magnetization, FixedMagnetization)
+            and len(self.magnetization.vectors_a_m2) != n
+        ):
+            raise ValueError(
+                "magnetization.vectors_a_m2 needs one vector per segment "
+                f"({len(self.magnetization.vectors_a_m2)} given, {n} fields)"
+            )
+        return self

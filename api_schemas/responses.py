@@ -1,0 +1,260 @@
+"""Response bodies: the design result of DESIGN.md §6, simulations, listings, health.
+
+SI units; every number is finite, and a quantity without a finite value is ``null``.
+Segment 1 is the tip; shapes are position-indexed from the insertion point (joint 1 at the
+introducer), one per insertion step k = 1..n.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from ._base import ResponseModel
+
+Vector = tuple[float, float]
+
+DesignStatus = Literal[
+    "converged", "max_iterations", "time_limit", "subproblem_inaccurate", "subproblem_failed"
+]
+"""How a design run ended; mirrors ``solvers.DesignStatus`` (a contract test checks it)."""
+
+
+class SegmentMagnetization(ResponseModel):
+    """The magnetisation of one segment, what a fabricator needs."""
+
+    segment: int = Field(description="Segment s, 1 = tip")
+    vector_a_m2: Vector = Field(description="mu_s in the segment's body frame [A m^2]")
+    angle_rad: float = Field(
+        description="Angle of mu_s from the segment's distal axis [rad] (0 = towards the tip)"
+    )
+
+
+class StepField(ResponseModel):
+    """The homogeneous field applied at one insertion step."""
+
+    step: int = Field(description="Insertion step k, 1-based")
+    vector_t: Vector = Field(description="B(k) in the world frame [T]")
+
+
+class Contact(ResponseModel):
+    """A link closer to an obstacle than the tentacle radius."""
+
+    obstacle: int = Field(description="Index into the request's obstacles, 0-based")
+    link: int = Field(description="Link position from the insertion point, 1-based")
+    clearance_m: float = Field(description="Surface-to-surface distance [m] (< 0: overlap)")
+
+
+class PredictedShape(ResponseModel):
+    """The equilibrium the tentacle actually reaches at one insertion step."""
+
+    step: int = Field(description="Insertion step k, 1-based")
+    joint_angles_rad: list[float] = Field(
+        description="Relative joint angles [rad], position-indexed from the insertion point"
+    )
+    points_m: list[Vector] = Field(
+        description="Joint positions [m] from the insertion point to the tip (every link end)"
+    )
+    stable: bool = Field(description="Hessian of the energy positive definite")
+    min_hessian_eigenvalue: float | None = Field(
+        description="Smallest Hessian eigenvalue [N m/rad]: the stability margin"
+    )
+    snap_through: bool = Field(
+        description="The tracked equilibrium lost stability on the way to this step"
+    )
+    min_clearance_m: float | None = Field(
+        default=None,
+        description="Smallest clearance to any obstacle [m]; null without obstacles",
+    )
+    contacts: list[Contact] = Field(default_factory=list)
+    residual_norm_n_m: float | None = Field(
+        default=None, description="|grad U| at the returned shape [N m] (solver accuracy)"
+    )
+
+
+class DesiredShape(ResponseModel):
+    """The desired rigid-link chain at the final step (earlier steps are its prefixes)."""
+
+    joint_angles_rad: list[float] = Field(description="q^d_1..q^d_N [rad]")
+    points_m: list[Vector] = Field(description="Desired joint positions [m]")
+
+
+class ShapeMetrics(ResponseModel):
+    """The paper's Table I errors, predicted vs desired (DESIGN.md §4), x-only and 2-D [m]."""
+
+    tip_rms_x_m: float | None = Field(description="RMS over steps of the tip's x error [m]")
+    shape_rms_x_m: float | None = Field(description="RMS over steps and link centres, x [m]")
+    final_tip_x_m: float | None = Field(description="|x error| of the tip at the last step [m]")
+    tip_rms_m: float | None = Field(description="As tip_rms_x_m with 2-D distances [m]")
+    shape_rms_m: float | None = Field(description="As shape_rms_x_m with 2-D distances [m]")
+    final_tip_m: float | None = Field(description="As final_tip_x_m with 2-D distance [m]")
+    residual_norm_n_m: float | None = Field(
+        description="||lambda|| of the paper's objective at the desired shapes [N m]"
+    )
+    residual_relative: float | None = Field(
+        default=None, description="residual_norm_n_m / reference joint stiffness [-]"
+    )
+
+
+class Baseline(ResponseModel):
+    """The tip-driven catheter (axial magnetisation, fields optimised) on the same path."""
+
+    magnetization: list[SegmentMagnetization] = Field(default_factory=list)
+    fields: list[StepField]
+    shapes: list[PredictedShape]
+    metrics: ShapeMetrics
+    shape_error_reduction: float | None = Field(
+        description="1 - shape_rms_x_m / baseline shape_rms_x_m [-]; null if undefined"
+    )
+
+
+class IterationEntry(ResponseModel):
+    """One SCP iteration (merit and decreases are in the solver's scaled units [-])."""
+
+    start: int
+    phase: str
+    iteration: int
+    merit: float | None
+    predicted_decrease: float | None
+    actual_decrease: float | None
+    trust_radius: float | None
+    accepted: bool
+    subproblem_status: str
+    time_s: float | None = Field(description="Time since the run began [s]")
+
+
+class CandidateSummary(ResponseModel):
+    """One candidate design that the selection compared (one per start, plus baselines)."""
+
+    label: str
+    score_m: float | None = Field(description="What the selection ranks by, lower is better [m]")
+    shape_rms_x_m: float | None = None
+    status: str | None = Field(default=None, description="How this start ended, if known")
+
+
+class EffectiveSolver(ResponseModel):
+    """The solver settings actually used, after the server's caps."""
+
+    starts: int
+    seed: int
+    max_iterations: int
+    time_limit_s: float
+    backend: str
+
+
+class Diagnostics(ResponseModel):
+    """How the solve went."""
+
+    iterations: int = Field(description="SCP iterations over all starts [-]")
+    solve_time_s: float | None = Field(description="Wall-clock time of the design [s]")
+    starts: int = Field(description="Number of starts run [-]")
+    history: list[IterationEntry] = Field(default_factory=list)
+    selected: str = Field(default="", description="Label of the winning candidate")
+    optimized_on: str = Field(default="rigid_link", description="Model the design optimised")
+    candidates: list[CandidateSummary] = Field(default_factory=list)
+    solver: EffectiveSolver | None = None
+
+
+class DesignResponse(ResponseModel):
+    """``201`` from ``POST /v1/designs`` and ``200`` from ``GET /v1/designs/{id}``.
+
+    A run that did not converge is still a result: ``status`` says how it ended.
+    """
+
+    id: str = Field(description="Design id (time-sortable hex)")
+    created_at: datetime = Field(description="When the design was stored (UTC)")
+    status: DesignStatus
+    message: str = Field(description="One sentence for humans; never parse it")
+    magnetization: list[SegmentMagnetization]
+    fields: list[StepField]
+    shapes: list[PredictedShape] = Field(description="Predicted equilibria, one per step")
+    desired: DesiredShape
+    metrics: ShapeMetrics
+    baseline: Baseline | None = None
+    warnings: list[str] = Field(default_factory=list)
+    diagnostics: Diagnostics
+    request_sha256: str = Field(
+        default="", description="sha256 of the request's canonical JSON (the cache key)"
+    )
+
+
+class DesignSummary(ResponseModel):
+    """One entry of the design listing; the full result is at ``href``."""
+
+    id: str
+    created_at: datetime
+    status: DesignStatus
+    message: str = ""
+    n_segments: int
+    shape_rms_x_m: float | None = None
+    href: str = Field(description="Path of the full result")
+
+
+class DesignList(ResponseModel):
+    """``GET /v1/designs``: newest first; pass ``next_cursor`` as ``cursor`` for more."""
+
+    items: list[DesignSummary]
+    next_cursor: str | None = Field(description="Opaque cursor of the next page; null at the end")
+
+
+class SimulationResponse(ResponseModel):
+    """``POST /v1/simulations``: the predicted insertion for given inputs."""
+
+    magnetization: list[SegmentMagnetization]
+    fields: list[StepField]
+    shapes: list[PredictedShape]
+    desired: DesiredShape | None = Field(default=None, description="With a path only")
+    metrics: ShapeMetrics | None = Field(default=None, description="With a path only")
+    warnings: list[str] = Field(default_factory=list)
+
+
+class ScenarioSummary(ResponseModel):
+    """A built-in scenario; ``GET href`` returns it as a ready ``DesignRequest``."""
+
+    name: str
+    title: str = ""
+    description: str = ""
+    n_segments: int | None = None
+    n_obstacles: int = 0
+    href: str
+
+
+class Health(ResponseModel):
+    """``GET /healthz``: the process is alive."""
+
+    status: Literal["ok"] = "ok"
+
+
+class Readiness(ResponseModel):
+    """``GET /readyz``: the store answers and the worker pool takes work."""
+
+    status: Literal["ready", "not_ready"]
+    store: Literal["ok", "unavailable"]
+    workers: int = Field(description="Size of the process pool [-]")
+    busy: int = Field(description="Solves running [-]")
+    queued: int = Field(description="Solves waiting for a worker [-]")
+    capacity: int = Field(description="Solves that may run or wait at once [-]")
+
+
+class FieldError(ResponseModel):
+    """One offending input: where it is and what is wrong with it."""
+
+    loc: list[str | int] = Field(description="Path to the value, e.g. ['body', 'path', 'points_m', 3]")
+    msg: str
+    type: str = Field(description="Machine-readable error kind, e.g. 'greater_than'")
+
+
+class Problem(ResponseModel):
+    """RFC 9457 problem document, the body of every non-2xx response
+    (``application/problem+json``)."""
+
+    type: str = Field(default="about:blank", description="URI identifying the problem kind")
+    title: str = Field(description="Short summary of the problem kind")
+    status: int = Field(description="HTTP status code")
+    detail: str | None = Field(default=None, description="This occurrence, for humans")
+    instance: str | None = Field(default=None, description="Path of the request")
+    errors: Annotated[
+        list[FieldError] | None, Field(description="Validation errors, one per offending field")
+    ] = None
