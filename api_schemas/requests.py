@@ -162,13 +162,8 @@ class TentacleSpec(RequestModel):
     def _check_lengths(self) -> TentacleSpec:
         if self.magnetic_length_m > self.segment_length_m:
             raise ValueError("magnetic_length_m must not exceed segment_length_m")
-        if (
-            self.n_segments is not None
-            and self.n_segments * self.links_per_segment > MAX_LINKS
-        ):
-            raise ValueError(
-                f"n_segments * links_per_segment must not exceed {MAX_LINKS}"
-            )
+        if self.n_segments is not None and self.n_segments * self.links_per_segment > MAX_LINKS:
+            raise ValueError(f"n_segments * links_per_segment must not exceed {MAX_LINKS}")
         return self
 
 
@@ -225,9 +220,7 @@ Magnetization = Annotated[
     OptimizeMagnetization | AxialMagnetization | FixedMagnetization,
     Field(discriminator="mode"),
 ]
-GivenMagnetization = Annotated[
-    AxialMagnetization | FixedMagnetization, Field(discriminator="mode")
-]
+GivenMagnetization = Annotated[AxialMagnetization | FixedMagnetization, Field(discriminator="mode")]
 
 
 # ------------------------------------------------------------------ actuation, solver
@@ -272,7 +265,9 @@ class DesignRequest(RequestModel):
     """
 
     path: PathSpec
-    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = []
+    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = Field(
+        default_factory=list
+    )
     tentacle: TentacleSpec = TentacleSpec()
     environment: EnvironmentSpec = EnvironmentSpec()
     magnetization: Magnetization = OptimizeMagnetization()
@@ -324,7 +319,9 @@ class SimulationRequest(RequestModel):
     ]
     tentacle: TentacleSpec = TentacleSpec()
     environment: EnvironmentSpec = EnvironmentSpec()
-    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = []
+    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = Field(
+        default_factory=list
+    )
     path: PathSpec | None = None
 
     @model_validator(mode="after")

@@ -241,7 +241,9 @@ class Readiness(ResponseModel):
 class FieldError(ResponseModel):
     """One offending input: where it is and what is wrong with it."""
 
-    loc: list[str | int] = Field(description="Path to the value, e.g. ['body', 'path', 'points_m', 3]")
+    loc: list[str | int] = Field(
+        description="Path to the value, e.g. ['body', 'path', 'points_m', 3]"
+    )
     msg: str
     type: str = Field(description="Machine-readable error kind, e.g. 'greater_than'")
 
