@@ -1,0 +1,144 @@
+"""The asyncio client: :class:`AsyncDesignClient`, the same methods as DesignClient."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from types import TracebackType
+from typing import Any, TypeVar
+
+import httpx
+
+from api_schemas import (
+    DesignList,
+    DesignRequest,
+    DesignResponse,
+    ScenarioSummary,
+    SimulationResponse,
+)
+
+from . import _base
+from ._base import DEFAULT_MAX_RETRIES, DEFAULT_TIMEOUT, DesignRequestLike, SimulationRequestLike
+
+__all__ = ["AsyncDesignClient"]
+
+_log = logging.getLogger("client")
+T = TypeVar("T")
+TimeoutLike = float | httpx.Timeout | None
+
+
+class AsyncDesignClient:
+    """Asyncio client of the design service (the same methods as DesignClient).
+
+    Parameters
+    ----------
+    base_url : str
+        Where the service runs, e.g. ``"http://127.0.0.1:8000"`` (``/v1`` is added).
+    timeout : float or httpx.Timeout
+        Per-request timeout [s]; default ``httpx.Timeout(120, connect=5)``: a solve is slow,
+        a connect is not. Every method also takes ``timeout=`` for one call (``None``
+        there means the client's; ``httpx.Timeout(None)`` waits forever).
+    max_retries : int
+        Retries after the first attempt on connect failures and on 408/429/502/503/504,
+        with backoff ``min(0.5 * 2**attempt, 8)`` s less up to 25 % jitter, or the
+        service's ``Retry-After`` when it is at most 60 s.
+    http_client : httpx.AsyncClient, optional
+        A client to send through (one over ``httpx.ASGITransport(app=app)``, one with
+        proxies or certificates). It is not closed by :meth:`aclose`.
+
+    Every method returns the contract's model (``api_schemas``) and raises a
+    :class:`~client.errors.DesignError`; requests are models or plain mappings.
+    Use it as an async context manager, or call :meth:`aclose`.
+    """
+
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
+        max_retries: int = DEFAULT_MAX_RETRIES,
+        http_client: httpx.AsyncClient | None = None,
+    ) -> None:
+        self.base_url = _base.normalize_base_url(base_url)
+        self.timeout = timeout
+        self.retry = _base.RetryPolicy(max_retries=max_retries)
+        self._owns_http = http_client is None
+        self._http = (
+            http_client if http_client is not None else httpx.AsyncClient(timeout=timeout)
+        )
+
+    # ------------------------------------------------------------------ operations
+    async def design(self, request: DesignRequestLike, *, timeout: TimeoutLike = None
+               ) -> DesignResponse:
+        """``POST /v1/designs``: solve a design problem (a run that does not converge is
+        still a result; ``status`` says how it ended)."""
+        return await self._send(_base.design_call(request), timeout)
+
+    async def get_design(self, design_id: str, *, timeout: TimeoutLike = None
+                         ) -> DesignResponse:
+        """``GET /v1/designs/{id}``: a stored design. Raises NotFoundError for unknown ids."""
+        return await self._send(_base.get_design_call(design_id), timeout)
+
+    async def list_designs(self, *, limit: int | None = None, cursor: str | None = None,
+                     timeout: TimeoutLike = None) -> DesignList:
+        """``GET /v1/designs``: one page of stored designs, newest first; pass the page's
+        ``next_cursor`` as ``cursor`` for the next one."""
+        return await self._send(_base.list_designs_call(limit, cursor), timeout)
+
+    async def simulate(self, request: SimulationRequestLike, *, timeout: TimeoutLike = None
+                 ) -> SimulationResponse:
+        """``POST /v1/simulations``: the predicted insertion for a given magnetisation and
+        fields (with a ``path``, compared with it)."""
+        return await self._send(_base.simulate_call(request), timeout)
+
+    async def scenarios(self, *, timeout: TimeoutLike = None) -> list[ScenarioSummary]:
+        """``GET /v1/scenarios``: the built-in scenarios."""
+        return await self._send(_base.scenarios_call(), timeout)
+
+    async def scenario(self, name: str, *, timeout: TimeoutLike = None) -> DesignRequest:
+        """``GET /v1/scenarios/{name}``: a built-in scenario as a ready request."""
+        return await self._send(_base.scenario_call(name), timeout)
+
+    # ------------------------------------------------------------------ plumbing
+    async def _send(self, call: _base.Call[T], timeout: TimeoutLike) -> T:
+        request = self._http.build_request(
+            call.method, _base.make_url(self.base_url, call.path), json=call.json,
+            params=call.params, headers=_base.default_headers(),
+            timeout=self.timeout if timeout is None else timeout,
+        )
+        attempt = 0
+        while True:
+            try:
+                response = await self._http.send(request)
+            except httpx.TransportError as exc:
+                delay = self.retry.delay_after_error(exc, attempt)
+                if delay is None:
+                    raise _base.connection_error(exc) from exc
+                reason: Any = type(exc).__name__
+            else:
+                if response.is_success:
+                    return call.parse(response)
+                delay = self.retry.delay_after_response(response, attempt)
+                if delay is None:
+                    raise _base.status_error(response)
+                reason = response.status_code
+                await response.aclose()
+            _log.info("%s %s: %s, retry %d in %.2f s", call.method, call.path, reason,
+                      attempt + 1, delay)
+            await asyncio.sleep(delay)
+            attempt += 1
+
+    async def aclose(self) -> None:
+        """Close the connection pool (not an injected ``http_client``)."""
+        if self._owns_http:
+            await self._http.aclose()
+
+    async def __aenter__(self) -> AsyncDesignClient:
+        return self
+
+    async def __aexit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        await self.aclose()
+
+    def __repr__(self) -> str:
+        return f"AsyncDesignClient({self.base_url!r})"

@@ -1,0 +1,76 @@
+"""Shared fixtures. Keep this small: only fixtures that several test folders need."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import pytest
+
+
+def _chain(joint_angles: list[float], link_m: float = 0.014) -> list[list[float]]:
+    """Joint positions [m] of a chain inserted along (0, -1) (DESIGN.md §1)."""
+    points, theta = [[0.0, 0.0]], 0.0
+    for q in joint_angles:
+        theta += q
+        x, y = points[-1]
+        points.append([x + link_m * math.sin(theta), y - link_m * math.cos(theta)])
+    return points
+
+
+@pytest.fixture
+def design_result_json() -> dict[str, Any]:
+    """A four-step design result shaped like DESIGN.md §6 (made-up numbers, SI units).
+
+    The shape-forming design has no contact; the tip-driven baseline touches obstacle 0 with
+    its tip at step 4. For client and plot tests that need no solver.
+    """
+    desired = [0.10, -0.15, 0.20, -0.10]
+    angles = [0.3, -1.2, 2.0, 0.5]
+
+    def shapes(gain: float, contact_step: int | None) -> list[dict[str, Any]]:
+        return [
+            {
+                "step": k,
+                "joint_angles_rad": [gain * q for q in desired[:k]],
+                "points_m": _chain([gain * q for q in desired[:k]]),
+                "stable": True,
+                "min_hessian_eigenvalue": 1e-4,
+                "snap_through": False,
+                "min_clearance_m": -1e-4 if k == contact_step else 1e-3,
+                "contacts": (
+                    [{"obstacle": 0, "link": k, "clearance_m": -1e-4}] if k == contact_step else []
+                ),
+            }
+            for k in range(1, 5)
+        ]
+
+    fields = [{"step": k, "vector_t": [0.01 * math.cos(k), 0.01 * math.sin(k)]}
+              for k in range(1, 5)]
+    metrics = {"tip_rms_x_m": 1e-4, "shape_rms_x_m": 2e-4, "final_tip_x_m": 5e-5,
+               "tip_rms_m": 1e-4, "shape_rms_m": 2e-4, "final_tip_m": 6e-5,
+               "residual_norm_n_m": 1e-6}
+    return {
+        "id": "0190a1b2c3d4",
+        "created_at": "2025-01-01T00:00:00Z",
+        "status": "converged",
+        "message": "The design converged.",
+        "magnetization": [
+            {"segment": s, "vector_a_m2": [1.87e-3 * math.cos(a), 1.87e-3 * math.sin(a)],
+             "angle_rad": a}
+            for s, a in enumerate(angles, start=1)
+        ],
+        "fields": fields,
+        "shapes": shapes(1.02, None),
+        "desired": {"joint_angles_rad": desired, "points_m": _chain(desired)},
+        "metrics": metrics,
+        "baseline": {
+            "magnetization": [],
+            "fields": fields,
+            "shapes": shapes(0.5, 4),
+            "metrics": {**metrics, "shape_rms_x_m": 1e-3},
+            "shape_error_reduction": 0.8,
+        },
+        "warnings": ["joint 3 bends 16 degrees at step 4 (rigid-link validity ~15 degrees)"],
+        "diagnostics": {"iterations": 3, "solve_time_s": 0.5, "starts": 1, "history": []},
+    }
