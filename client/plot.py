@@ -30,7 +30,7 @@ _FORMATS = {".png": "png", ".svg": "svg"}
 def _require_matplotlib() -> None:
     try:
         import matplotlib  # noqa: F401
-    except ImportError as exc:  # pragma: no cover - exercised by a subprocess test
+    except ImportError as exc:  # pragma: no cover - covered in a subprocess
         raise ImportError(
             "client.plot needs matplotlib, an optional extra: "
             "pip install 'magnetic-tentacle-design[plot]'"
