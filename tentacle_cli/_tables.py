@@ -1,0 +1,133 @@
+"""Human-readable summaries of results (mm and mT for display; the data stay SI)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from api_schemas import (
+    DesignResponse,
+    PredictedShape,
+    ScenarioSummary,
+    ShapeMetrics,
+    SimulationResponse,
+    StepField,
+)
+
+MM = 1e3  # [mm/m]
+MT = 1e3  # [mT/T]
+
+# (label, metrics attribute): the paper's Table I rows, then their 2-D forms (DESIGN.md §4).
+TABLE_I = (
+    ("tip RMS, x", "tip_rms_x_m"),
+    ("full-shape RMS, x", "shape_rms_x_m"),
+    ("final tip, x", "final_tip_x_m"),
+    ("tip RMS, 2-D", "tip_rms_m"),
+    ("full-shape RMS, 2-D", "shape_rms_m"),
+    ("final tip, 2-D", "final_tip_m"),
+)
+
+
+def _mm(value: float | None) -> str:
+    return "-" if value is None else f"{value * MM:.3f}"
+
+
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.0f} %"
+
+
+def improvement(ours: float | None, baseline: float | None) -> float | None:
+    """``1 - ours / baseline`` [-] (positive: ours is better), ``None`` if undefined."""
+    if ours is None or baseline is None or baseline <= 0:
+        return None
+    return 1.0 - ours / baseline
+
+
+def _max_field_mt(fields: Sequence[StepField]) -> float:
+    return max((math.hypot(*f.vector_t) for f in fields), default=0.0) * MT
+
+
+def _events(shapes: Sequence[PredictedShape]) -> str:
+    contacts = sorted({s.step for s in shapes if s.contacts})
+    snaps = [s.step for s in shapes if s.snap_through]
+    unstable = [s.step for s in shapes if not s.stable]
+    parts = [
+        f"contacts at steps {', '.join(map(str, contacts))}" if contacts else "no contact",
+        f"snap-through at steps {', '.join(map(str, snaps))}" if snaps else "no snap-through",
+    ]
+    if unstable:
+        parts.append(f"unstable at steps {', '.join(map(str, unstable))}")
+    return ", ".join(parts)
+
+
+def metrics_table(ours: ShapeMetrics, baseline: ShapeMetrics | None) -> list[str]:
+    """Table I rows [mm]: shape-forming next to tip-driven, with the improvement."""
+    if baseline is None:
+        lines = [f"  {'error vs desired':<24}{'predicted':>12}"]
+        lines += [f"  {label + ' [mm]':<24}{_mm(getattr(ours, key)):>12}" for label, key in TABLE_I]
+        return lines
+    lines = [f"  {'error vs desired':<24}{'shape-forming':>15}{'tip-driven':>12}"
+             f"{'improvement':>13}"]
+    for label, key in TABLE_I:
+        a, b = getattr(ours, key), getattr(baseline, key)
+        lines.append(f"  {label + ' [mm]':<24}{_mm(a):>15}{_mm(b):>12}"
+                     f"{_percent(improvement(a, b)):>13}")
+    return lines
+
+
+def design_table(result: DesignResponse, name: str | None = None) -> str:
+    """The summary ``tentacle design`` prints: status, Table I, baseline, warnings."""
+    what = f"scenario {name}" if name else "design"
+    diag = result.diagnostics
+    time_s = f", {diag.solve_time_s:.1f} s" if diag.solve_time_s is not None else ""
+    lines = [
+        f"{what} {result.id}: {result.status}. {result.message}",
+        f"  {diag.iterations} SCP iterations over {diag.starts} start(s){time_s}; "
+        f"selected {diag.selected or '-'}",
+        "",
+        *metrics_table(result.metrics, result.baseline.metrics if result.baseline else None),
+        "",
+        f"  shape-forming: max |B| {_max_field_mt(result.fields):.1f} mT, "
+        f"{_events(result.shapes)}",
+    ]
+    if result.baseline is not None:
+        lines.append(f"  tip-driven:    max |B| {_max_field_mt(result.baseline.fields):.1f} mT, "
+                     f"{_events(result.baseline.shapes)}")
+        lines.append(f"  full-shape error {_percent(result.baseline.shape_error_reduction)} "
+                     "lower than the tip-driven catheter")
+    lines += _warnings(result.warnings)
+    return "\n".join(lines)
+
+
+def _warnings(warnings: Sequence[str]) -> list[str]:
+    if not warnings:
+        return []
+    return ["", "warnings:", *(f"  - {w}" for w in warnings)]
+
+
+def simulation_table(result: SimulationResponse) -> str:
+    """Step by step: field, tip, stability, snap-through, clearance (mm, mT)."""
+    fields = {f.step: f for f in result.fields}
+    lines = [f"  {'step':>4} {'|B| [mT]':>9} {'tip x [mm]':>11} {'tip y [mm]':>11} "
+             f"{'stable':>7} {'snap':>5} {'clearance [mm]':>15} {'contacts':>9}"]
+    for shape in result.shapes:
+        field = fields.get(shape.step)
+        b = f"{math.hypot(*field.vector_t) * MT:.2f}" if field else "-"
+        x, y = shape.points_m[-1]
+        lines.append(
+            f"  {shape.step:>4} {b:>9} {x * MM:>11.3f} {y * MM:>11.3f} "
+            f"{'yes' if shape.stable else 'NO':>7} {'YES' if shape.snap_through else 'no':>5} "
+            f"{_mm(shape.min_clearance_m):>15} {len(shape.contacts):>9}"
+        )
+    if result.metrics is not None:
+        lines += ["", *metrics_table(result.metrics, None)]
+    lines += _warnings(result.warnings)
+    return "\n".join(lines)
+
+
+def scenarios_table(scenarios: Sequence[ScenarioSummary]) -> str:
+    lines = [f"{'name':<8}{'segments':>9}{'obstacles':>10}  title"]
+    for s in scenarios:
+        n = "-" if s.n_segments is None else str(s.n_segments)
+        lines.append(f"{s.name:<8}{n:>9}{s.n_obstacles:>10}  {s.title or s.description}")
+    return "\n".join(lines)

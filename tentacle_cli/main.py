@@ -1,0 +1,286 @@
+"""The ``tentacle`` command line: serve the design service, design, simulate, list scenarios.
+
+Exit codes: 0 success (a design that did not converge is still a result: read its status),
+1 the service or the solver rejected the problem or failed (the problem's detail is
+printed), 2 unusable input (bad arguments, unreadable or invalid JSON file), 3 the service
+could not be reached or timed out.
+
+Everything on the wire and in files is SI; the printed tables show mm and mT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+import client
+from api_schemas import DesignResponse, SimulationResponse
+
+from ._progress import Progress
+from ._tables import design_table, scenarios_table, simulation_table
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_UNREACHABLE = 0, 1, 2, 3
+
+
+class CommandError(Exception):
+    """A failure to report on stderr and exit with ``exit_code`` (no traceback)."""
+
+    def __init__(self, message: str, exit_code: int = EXIT_FAILED) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+# ------------------------------------------------------------------------- parser
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tentacle",
+        description="Design magnetisation and field sequences for magnetic soft continuum "
+        "robots (SI units in files and on the wire; tables in mm and mT).",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    serve = commands.add_parser("serve", help="run the design service (HTTP, JSON)")
+    serve.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    serve.add_argument("--db", type=Path, default=None, metavar="PATH",
+                       help="SQLite file of stored designs")
+    serve.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                       help="solver processes (default: CPU count)")
+
+    where = argparse.ArgumentParser(add_help=False)
+    where.add_argument("--url", default=os.environ.get("TENTACLE_URL", DEFAULT_URL),
+                       help=f"the service (default $TENTACLE_URL or {DEFAULT_URL})")
+    where.add_argument("--local", action="store_true",
+                       help="run in this process instead of asking a service")
+    where.add_argument("--timeout", type=_positive_float, default=None, metavar="S",
+                       help="seconds to wait for the service's answer (default 120)")
+    where.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+
+    outputs = argparse.ArgumentParser(add_help=False)
+    outputs.add_argument("--out", type=Path, metavar="FILE.json", help="write the result JSON")
+    outputs.add_argument("--plot", type=Path, metavar="FIG.png|FIG.svg",
+                         help="draw the insertion (needs matplotlib: the [plot] extra)")
+
+    design = commands.add_parser(
+        "design", parents=[where, outputs], help="design magnetisation and fields for a path",
+        description="Solve a design problem (a DesignRequest JSON file, or a built-in "
+        "scenario) and print its Table I errors next to the tip-driven baseline.",
+    )
+    source = design.add_mutually_exclusive_group(required=True)
+    source.add_argument("file", nargs="?", type=Path, metavar="FILE.json",
+                        help="the request (DESIGN.md §6); '-' reads stdin")
+    source.add_argument("--scenario", metavar="NAME", help="a built-in scenario (A, B, ...)")
+    tuning = design.add_argument_group("solver overrides (merged into the request)")
+    tuning.add_argument("--starts", type=_positive_int, help="number of starts")
+    tuning.add_argument("--seed", type=int, help="seed of the starts")
+    tuning.add_argument("--max-iterations", type=_positive_int, help="SCP iterations per start")
+    tuning.add_argument("--time-limit", type=_positive_float, metavar="S",
+                        help="wall-clock budget of the design [s]")
+    tuning.add_argument("--no-baseline", action="store_true",
+                        help="skip the tip-driven comparison")
+
+    simulate = commands.add_parser(
+        "simulate", parents=[where, outputs], help="predict the insertion for given inputs",
+        description="Forward simulation of a SimulationRequest JSON file: the shape, "
+        "stability and clearance at every step.",
+    )
+    simulate.add_argument("file", type=Path, metavar="FILE.json",
+                          help="the request; '-' reads stdin")
+
+    scenarios = commands.add_parser("scenarios", parents=[where], help="list built-in scenarios")
+    scenarios.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    return parser
+
+
+# ------------------------------------------------------------------------ backends
+
+
+class Remote:
+    """Ask a running service through :class:`client.DesignClient`."""
+
+    def __init__(self, url: str, timeout_s: float | None) -> None:
+        timeout = (client.DEFAULT_TIMEOUT if timeout_s is None
+                   else httpx.Timeout(timeout_s, connect=client.DEFAULT_TIMEOUT.connect))
+        self.api = client.DesignClient(url, timeout=timeout)
+        self.where = url
+
+    def design(self, body: dict[str, Any]) -> DesignResponse:
+        return self.api.design(body)
+
+    def simulate(self, body: dict[str, Any]) -> SimulationResponse:
+        return self.api.simulate(body)
+
+    def scenarios(self) -> list[Any]:
+        return self.api.scenarios()
+
+    def scenario(self, name: str) -> dict[str, Any]:
+        return self.api.scenario(name).model_dump(mode="json")
+
+    def close(self) -> None:
+        self.api.close()
+
+
+def _backend(args: argparse.Namespace) -> Any:
+    if args.local:
+        from ._local import Local  # imports the numerical core: only when asked
+
+        return Local()
+    return Remote(args.url, args.timeout)
+
+
+# ------------------------------------------------------------------------ commands
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        text = sys.stdin.read() if str(path) == "-" else path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise CommandError(f"cannot read {path}: {exc.strerror or exc}", EXIT_USAGE) from exc
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CommandError(f"{path} is not JSON: {exc}", EXIT_USAGE) from exc
+    if not isinstance(data, dict):
+        raise CommandError(f"{path} must hold a JSON object, not {type(data).__name__}",
+                           EXIT_USAGE)
+    return data
+
+
+def _apply_overrides(body: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+    solver = dict(body.get("solver") or {})
+    for option, key in (("starts", "starts"), ("seed", "seed"),
+                        ("max_iterations", "max_iterations"), ("time_limit", "time_limit_s")):
+        value = getattr(args, option)
+        if value is not None:
+            solver[key] = value
+    body = {**body, "solver": solver} if solver else dict(body)
+    if args.no_baseline:
+        body["compare_baseline"] = False
+    return body
+
+
+def _write_outputs(result: Any, args: argparse.Namespace, request: dict[str, Any]) -> None:
+    if args.out is not None:
+        args.out.write_text(result.model_dump_json(indent=2) + "\n", encoding="utf-8")
+        print(f"result written to {args.out}")
+    if args.plot is not None:
+        from client import plot
+
+        title = f"Scenario {args.scenario}" if getattr(args, "scenario", None) else None
+        try:
+            plot.insertion(result, args.plot, request=request, title=title)
+        except ValueError as exc:
+            raise CommandError(str(exc), EXIT_USAGE) from exc
+        print(f"figure written to {args.plot}")
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    backend = _backend(args)
+    try:
+        if args.scenario is not None:
+            body = backend.scenario(args.scenario)
+            what = f"designing scenario {args.scenario}"
+        else:
+            body = _read_json(args.file)
+            what = f"designing {args.file}"
+        body = _apply_overrides(body, args)
+        where = "in this process" if args.local else f"at {backend.where}"
+        with Progress(f"{what} {where}", enabled=not args.quiet):
+            result = backend.design(body)
+    finally:
+        backend.close()
+    print(design_table(result, args.scenario))
+    _write_outputs(result, args, body)
+    return EXIT_OK
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    backend = _backend(args)
+    try:
+        body = _read_json(args.file)
+        with Progress(f"simulating {args.file}", enabled=not args.quiet):
+            result = backend.simulate(body)
+    finally:
+        backend.close()
+    print(simulation_table(result))
+    _write_outputs(result, args, body)
+    return EXIT_OK
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    backend = _backend(args)
+    try:
+        items = backend.scenarios()
+    finally:
+        backend.close()
+    if args.json:
+        print(json.dumps([s.model_dump(mode="json") for s in items], indent=2))
+    else:
+        print(scenarios_table(items))
+    return EXIT_OK
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from service import serve  # the service's own entry point: settings, pool, uvicorn
+
+    options = {"host": args.host, "port": args.port, "db_path": args.db, "workers": args.workers}
+    serve(**{key: value for key, value in options.items() if value is not None})
+    return EXIT_OK
+
+
+COMMANDS = {"serve": cmd_serve, "design": cmd_design, "simulate": cmd_simulate,
+            "scenarios": cmd_scenarios}
+
+
+def _describe(error: client.DesignError) -> tuple[str, int]:
+    if isinstance(error, client.APIConnectionError):
+        hint = ("" if isinstance(error, client.APITimeoutError) else
+                "\nis the service running? start it with `tentacle serve`, or use --local")
+        return f"{error}{hint}", EXIT_UNREACHABLE
+    return str(error), EXIT_FAILED
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit code (the console script exits with it)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except CommandError as exc:
+        print(f"tentacle: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except client.DesignError as exc:
+        message, code = _describe(exc)
+        print(f"tentacle: error: {message}", file=sys.stderr)
+        return code
+    except KeyboardInterrupt:
+        print("tentacle: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
