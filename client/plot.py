@@ -154,7 +154,12 @@ def _draw_panel(
     desired: Mapping[str, Any] | None,
     obstacles: list[tuple[tuple[float, float], float]],
     title: str,
-) -> None:
+    field_scale: float,
+) -> list[Any]:
+    """Draw one insertion into ``ax``; returns legend handles that have no artist in it.
+
+    ``field_scale`` [mm/T] turns a field into an arrow length, the same in every panel.
+    """
     from matplotlib import colormaps
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
@@ -164,8 +169,6 @@ def _draw_panel(
     colours = colormaps["viridis"]([0.85 * i / max(n_steps - 1, 1) for i in range(n_steps)])
     links_per_segment = _links_per_segment(shapes)
     final = shapes[-1]
-    link_length = math.dist(final["points_m"][0], final["points_m"][1])
-    arrow_length = 0.5 * link_length * links_per_segment * _MM  # [mm] on the figure
     extra_handles: list[Any] = []
 
     for (cx, cy), radius in obstacles:
@@ -186,7 +189,6 @@ def _draw_panel(
             bounds.add(x, y)
 
     field_by_step = {int(f["step"]): f["vector_t"] for f in fields}
-    b_max = max((math.hypot(*b) for b in field_by_step.values()), default=0.0)
     contact_x: list[float] = []
     contact_y: list[float] = []
     for index, (shape, colour) in enumerate(zip(shapes, colours, strict=True)):
@@ -195,8 +197,6 @@ def _draw_panel(
         ys = [p[1] * _MM for p in shape["points_m"]]
         field = field_by_step.get(step)
         label = f"step {step}"
-        if field is not None:
-            label += f": |B| = {math.hypot(*field) * _MT:.1f} mT"
         if shape.get("snap_through"):
             label += " (snap-through)"
         # Follow-the-leader shapes overlap: later (longer) steps go underneath, wider.
@@ -204,11 +204,13 @@ def _draw_panel(
                 markersize=3, label=label, gid=f"shape-step-{step}", zorder=5 - index / n_steps)
         for x, y in zip(xs, ys, strict=True):
             bounds.add(x, y)
-        # The field of this step, at its tip, scaled so that the strongest is arrow_length.
-        if field is not None and b_max > 0:
-            scale = arrow_length / b_max
-            _arrow(ax, (xs[-1], ys[-1]), (field[0] * scale, field[1] * scale), colour,
-                   f"field-step-{step}", bounds)
+        # The field of this step, at its tip, with its magnitude at the arrow head.
+        if field is not None and field_scale > 0:
+            dx, dy = field[0] * field_scale, field[1] * field_scale
+            _arrow(ax, (xs[-1], ys[-1]), (dx, dy), colour, f"field-step-{step}", bounds)
+            ax.annotate(f"{math.hypot(*field) * _MT:.1f} mT", (xs[-1] + dx, ys[-1] + dy),
+                        xytext=(3, 3), textcoords="offset points", fontsize="x-small",
+                        color=colour, gid=f"field-label-step-{step}", zorder=6)
         for contact in shape.get("contacts") or []:
             link = int(contact["link"])
             (xa, ya), (xb, yb) = shape["points_m"][link - 1], shape["points_m"][link]
@@ -217,15 +219,11 @@ def _draw_panel(
     if contact_x:
         ax.plot(contact_x, contact_y, "x", color="red", markersize=10, markeredgewidth=2.5,
                 label="contact", zorder=8)
-    if b_max > 0:
-        extra_handles.append(Line2D([], [], color="0.3", marker=r"$\rightarrow$",
-                                    linestyle="none", markersize=14,
-                                    label=f"field B(k) at the step's tip ({b_max * _MT:.1f} mT "
-                                    "= half a segment)"))
     if moments:
         mx, my, mu, mv = _segment_arrows(final, moments, links_per_segment)
+        length = 0.35 * _MM * math.dist(final["points_m"][0],
+                                        final["points_m"][links_per_segment])
         for s, (x, y, u, v) in enumerate(zip(mx, my, mu, mv, strict=True), start=1):
-            length = 0.7 * arrow_length
             _arrow(ax, (x * _MM - 0.5 * u * length, y * _MM - 0.5 * v * length),
                    (u * length, v * length), "tab:red", f"magnetization-segment-{s}", bounds,
                    width=2.0)
@@ -240,9 +238,7 @@ def _draw_panel(
     ax.set_ylabel("y [mm]")
     ax.set_aspect("equal", adjustable="box")
     ax.grid(True, linewidth=0.4, alpha=0.5)
-    handles, _ = ax.get_legend_handles_labels()
-    ax.legend(handles=handles + extra_handles, fontsize="x-small", ncols=2,
-              loc="upper center", bbox_to_anchor=(0.5, -0.1), frameon=False)
+    return extra_handles
 
 
 def _error_mm(metrics: Mapping[str, Any] | None) -> str:
@@ -323,7 +319,7 @@ def insertion(
         baseline = None
     has_baseline = baseline is not None
 
-    fig = Figure(figsize=(11.0, 6.0) if has_baseline else (6.5, 6.0), layout="constrained")
+    fig = Figure(layout="constrained")
     axes = fig.subplots(1, 2 if has_baseline else 1, sharex=True, sharey=True, squeeze=False)[0]
     panels = []
     if baseline is not None:
@@ -339,14 +335,37 @@ def insertion(
     panels.append((data, moments,
                    " — ".join(filter(None, ["Shape-forming" if has_baseline else "Predicted",
                                             _error_mm(data.get("metrics"))]))))
+    # One field scale for all panels: the strongest field is half a segment long.
+    b_max = max((math.hypot(*f["vector_t"]) for source, _, _ in panels
+                 for f in source.get("fields") or []), default=0.0)
+    first = min(data["shapes"], key=lambda s: s["step"])
+    segment_mm = _MM * math.dist(first["points_m"][0], first["points_m"][-1])
+    field_scale = 0.5 * segment_mm / b_max if b_max > 0 else 0.0
     bounds = _Bounds()
+    handles: dict[str, Any] = {}
     for ax, (source, panel_moments, panel_title) in zip(axes, panels, strict=True):
-        _draw_panel(ax, bounds, shapes=source["shapes"], fields=source.get("fields") or [],
-                    moments=panel_moments, desired=desired, obstacles=drawn_obstacles,
-                    title=panel_title)
+        extra = _draw_panel(ax, bounds, shapes=source["shapes"],
+                            fields=source.get("fields") or [], moments=panel_moments,
+                            desired=desired, obstacles=drawn_obstacles, title=panel_title,
+                            field_scale=field_scale)
+        for handle in [*ax.get_legend_handles_labels()[0], *extra]:
+            handles.setdefault(handle.get_label(), handle)
+    if field_scale > 0:
+        from matplotlib.lines import Line2D
+
+        handles["field"] = Line2D([], [], color="0.3", marker=r"$\rightarrow$",
+                                  linestyle="none", markersize=14,
+                                  label=f"field B(k) at the tip of step k ({b_max * _MT:.1f} mT "
+                                  "= half a segment)")
+    fig.legend(handles=list(handles.values()), loc="outside lower center", ncols=4,
+               fontsize="small", frameon=False)
     xlim, ylim = bounds.limits()
     axes[0].set_xlim(*xlim)  # the axes are shared: one call sets every panel
     axes[0].set_ylim(*ylim)
+    # Size the figure to the data: equal aspect, panels no wider than they need to be.
+    height = 6.5
+    panel_width = max(2.8, (xlim[1] - xlim[0]) / (ylim[1] - ylim[0]) * (height - 2.2)) + 1.0
+    fig.set_size_inches(max(len(axes) * panel_width, 7.0), height)
     if title is None and baseline is not None:
         reduction = baseline.get("shape_error_reduction")
         if reduction is not None:

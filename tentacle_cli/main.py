@@ -23,21 +23,11 @@ import httpx
 import client
 from api_schemas import DesignResponse, SimulationResponse
 
+from ._errors import EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE, CommandError
 from ._progress import Progress
 from ._tables import design_table, scenarios_table, simulation_table
 
 DEFAULT_URL = "http://127.0.0.1:8000"
-
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_UNREACHABLE = 0, 1, 2, 3
-
-
-class CommandError(Exception):
-    """A failure to report on stderr and exit with ``exit_code`` (no traceback)."""
-
-    def __init__(self, message: str, exit_code: int = EXIT_FAILED) -> None:
-        super().__init__(message)
-        self.exit_code = exit_code
-
 
 # ------------------------------------------------------------------------- parser
 

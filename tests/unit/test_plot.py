@@ -48,8 +48,14 @@ def test_side_by_side_panels_draw_one_shape_and_one_field_per_step(
     points_mm = 1e3 * np.asarray(design_result_json["shapes"][3]["points_m"])
     line4 = _step_lines(design_ax)[3]
     np.testing.assert_allclose(np.column_stack(line4.get_data()), points_mm, rtol=1e-12)
-    # The field legend gives |B| in mT: 10 mT for every made-up step.
-    assert "|B| = 10.0 mT" in line4.get_label()
+    # Each field arrow is labelled with |B| in mT: 10 mT for every made-up step.
+    labels = [t.get_text() for t in design_ax.texts if (t.get_gid() or "").startswith(
+        "field-label-step-")]
+    assert labels == ["10.0 mT"] * 4
+    # One legend for the figure, naming each step once.
+    (legend,) = fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert [t for t in texts if t.startswith("step ")] == [f"step {k}" for k in range(1, 5)]
     # Only the baseline touches an obstacle: one contact cross, on its tip link at step 4.
     (cross,) = [line for line in baseline_ax.get_lines() if line.get_label() == "contact"]
     tip_link = 1e3 * np.asarray(design_result_json["baseline"]["shapes"][3]["points_m"][3:5])

@@ -1,0 +1,111 @@
+"""In-process backend for ``--local``: the route's path without HTTP, store or worker pool.
+
+validate the JSON with the contract's request model -> ``service.convert`` (the only module
+that knows both sides) -> ``solvers`` -> ``service.convert`` back to the response model. The
+answer is the same model a service would send, so everything downstream (tables, ``--out``,
+``--plot``) is shared with the remote backend.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime
+from typing import Any
+
+import pydantic
+
+from api_schemas import (
+    MAX_SEGMENTS,
+    DesignRequest,
+    DesignResponse,
+    FieldError,
+    SimulationRequest,
+    SimulationResponse,
+)
+from service import convert
+from service.problems import ProblemException, clean_location
+from service.store import canonical_json, new_design_id, request_hash
+from solvers.design import design, simulate_design
+from solvers.errors import ProblemError
+from solvers.result import Metrics
+
+from ._errors import CommandError
+
+# No server, so no server caps: only the contract's own bounds apply.
+_NO_CAPS = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
+
+
+def _problem_message(status: int, title: str, detail: str | None,
+                     errors: list[FieldError] | None) -> str:
+    """The same text the client prints for a service's problem document."""
+    from client.errors import format_field_error
+
+    message = f"{status} {title}" + (f": {detail}" if detail else "")
+    return message + "".join(f"\n  - {format_field_error(e)}" for e in errors or [])
+
+
+def _validate(model: type[pydantic.BaseModel], body: dict[str, Any]) -> Any:
+    """``model`` of ``body`` as the service validates it: strict JSON mode, body locations."""
+    try:
+        return model.model_validate_json(json.dumps(body))
+    except pydantic.ValidationError as exc:
+        errors = [FieldError(loc=clean_location(["body", *e["loc"]]), msg=e["msg"],
+                             type=e["type"]) for e in exc.errors()]
+        raise CommandError(_problem_message(
+            422, "Invalid request", f"{len(errors)} invalid field(s)", errors)) from None
+
+
+def _refused(exc: ProblemException | ProblemError) -> CommandError:
+    if isinstance(exc, ProblemError):
+        exc = convert.invalid_problem(exc)
+    return CommandError(_problem_message(exc.status, exc.title, exc.detail, exc.errors))
+
+
+class Local:
+    """Run designs and simulations in this process (no service needed)."""
+
+    where = "in this process"
+
+    def design(self, body: dict[str, Any]) -> DesignResponse:
+        request: DesignRequest = _validate(DesignRequest, body)
+        try:
+            problem = convert.to_problem(request, max_segments=MAX_SEGMENTS)
+            options, effective, warnings = convert.to_options(request.solver, _NO_CAPS)
+            if request.validate_rod:
+                warnings.append(convert.ROD_VALIDATION_WARNING)
+            result = design(problem, options)
+        except (ProblemException, ProblemError) as exc:
+            raise _refused(exc) from None
+        created_at = datetime.now(UTC)
+        return convert.to_design_response(
+            result,
+            environment=problem.environment,
+            design_id=new_design_id(created_at.timestamp()),
+            created_at=created_at,
+            request_sha256=request_hash(canonical_json(request.model_dump(mode="json"))),
+            solver=effective,
+            extra_warnings=warnings,
+        )
+
+    def simulate(self, body: dict[str, Any]) -> SimulationResponse:
+        request: SimulationRequest = _validate(SimulationRequest, body)
+        try:
+            job = convert.to_simulation(request, max_segments=MAX_SEGMENTS)
+            shapes, metrics, warnings = simulate_design(
+                job.tentacle, job.environment, job.magnetization, job.fields, job.obstacles,
+                job.desired,
+            )
+        except (ProblemException, ProblemError) as exc:
+            raise _refused(exc) from None
+        return convert.to_simulation_response(
+            job, shapes, metrics if isinstance(metrics, Metrics) else None, list(warnings)
+        )
+
+    def scenarios(self) -> list[Any]:
+        raise NotImplementedError  # TODO(client): solvers.scenarios has not landed yet
+
+    def scenario(self, name: str) -> dict[str, Any]:
+        raise NotImplementedError  # TODO(client): solvers.scenarios has not landed yet
+
+    def close(self) -> None:
+        pass
