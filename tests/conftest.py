@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import math
+import socket
+import threading
+import time
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -74,3 +78,38 @@ def design_result_json() -> dict[str, Any]:
         "warnings": ["joint 3 bends 16 degrees at step 4 (rigid-link validity ~15 degrees)"],
         "diagnostics": {"iterations": 3, "solve_time_s": 0.5, "starts": 1, "history": []},
     }
+
+
+@pytest.fixture(scope="session")
+def live_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """The real service under uvicorn on a free loopback port; yields its base URL.
+
+    One solver process and a throw-away SQLite file; the socket is bound here (port 0) and
+    handed to uvicorn, so no other process can take the port in between.
+    """
+    import uvicorn
+
+    from service import Settings, create_app
+
+    settings = Settings(db_path=tmp_path_factory.mktemp("service") / "designs.sqlite3",
+                        workers=1, max_time_limit_s=60.0)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    config = uvicorn.Config(create_app(settings), log_level="warning", ws="none",
+                            lifespan="on", timeout_graceful_shutdown=5)
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 60.0
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("the service did not start")
+        time.sleep(0.05)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30.0)
+        sock.close()
