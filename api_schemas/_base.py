@@ -37,13 +37,17 @@ class ResponseModel(BaseModel):
 
 # A planar position in the insertion frame [m]; |x|, |y| <= 10 m keeps a unit mistake
 # (millimetres sent as metres) from passing as a plausible anatomy.
+# Pairs travel as two-element JSON arrays. They are lists, not tuples: strict validation of a
+# parsed JSON body (what FastAPI does) would reject a list where a tuple is declared.
 Coordinate = Annotated[float, Field(ge=-10.0, le=10.0)]
-Point = tuple[Coordinate, Coordinate]
+Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 
 # A planar field component [T]: 1 T is already far above what an actuator delivers
 # homogeneously over a workspace.
 FieldComponent = Annotated[float, Field(ge=-1.0, le=1.0)]
+FieldVector = Annotated[list[FieldComponent], Field(min_length=2, max_length=2)]
 
 # A magnetic moment component [A m^2]: the paper's segment carries 1.87e-3 A m^2; 1 A m^2 is
 # a large permanent magnet, not a doped silicone segment.
 MomentComponent = Annotated[float, Field(ge=-1.0, le=1.0)]
+MomentVector = Annotated[list[MomentComponent], Field(min_length=2, max_length=2)]

@@ -14,7 +14,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Discriminator, Field, Tag, model_validator
 
-from ._base import FieldComponent, MomentComponent, Point, RequestModel
+from ._base import FieldVector, MomentVector, Point, RequestModel
 
 MAX_SEGMENTS = 64  # segments per tentacle (the dense per-step algebra stops being interactive)
 MAX_LINKS_PER_SEGMENT = 16
@@ -170,14 +170,15 @@ class TentacleSpec(RequestModel):
 class EnvironmentSpec(RequestModel):
     """Gravity and insertion direction, both in the world (insertion) frame."""
 
-    gravity_m_per_s2: tuple[
-        Annotated[float, Field(ge=-1000.0, le=1000.0)],
-        Annotated[float, Field(ge=-1000.0, le=1000.0)],
-    ] = Field(default=(0.0, -9.81), description="Gravity g [m/s^2]; (0, 0) if out of plane")
-    insertion_direction: tuple[
-        Annotated[float, Field(ge=-1.0, le=1.0)],
-        Annotated[float, Field(ge=-1.0, le=1.0)],
-    ] = Field(default=(0.0, -1.0), description="Unit insertion direction e_ins [-]")
+    gravity_m_per_s2: Annotated[
+        list[Annotated[float, Field(ge=-1000.0, le=1000.0)]], Field(min_length=2, max_length=2)
+    ] = Field(
+        default_factory=lambda: [0.0, -9.81],
+        description="Gravity g [m/s^2]; [0, 0] if it acts out of the plane",
+    )
+    insertion_direction: Annotated[
+        list[Annotated[float, Field(ge=-1.0, le=1.0)]], Field(min_length=2, max_length=2)
+    ] = Field(default_factory=lambda: [0.0, -1.0], description="Unit insertion direction e_ins [-]")
 
     @model_validator(mode="after")
     def _check_unit(self) -> EnvironmentSpec:
@@ -205,7 +206,7 @@ class FixedMagnetization(RequestModel):
 
     mode: Literal["fixed"] = "fixed"
     vectors_a_m2: Annotated[
-        list[tuple[MomentComponent, MomentComponent]],
+        list[MomentVector],
         Field(
             min_length=1,
             max_length=MAX_SEGMENTS,
@@ -310,7 +311,7 @@ class SimulationRequest(RequestModel):
 
     magnetization: GivenMagnetization
     fields_t: Annotated[
-        list[tuple[FieldComponent, FieldComponent]],
+        list[FieldVector],
         Field(
             min_length=1,
             max_length=MAX_SEGMENTS,

@@ -129,7 +129,10 @@ class CandidateSummary(ResponseModel):
     """One candidate design that the selection compared (one per start, plus baselines)."""
 
     label: str
-    score_m: float | None = Field(description="What the selection ranks by, lower is better [m]")
+    score: float | None = Field(
+        description="Selection key, lower is better: count of unstable, snapping or touching "
+        "steps plus the full-shape RMS error [m]"
+    )
     shape_rms_x_m: float | None = None
     status: str | None = Field(default=None, description="How this start ended, if known")
 
@@ -186,7 +189,6 @@ class DesignSummary(ResponseModel):
     id: str
     created_at: datetime
     status: DesignStatus
-    message: str = ""
     n_segments: int
     shape_rms_x_m: float | None = None
     href: str = Field(description="Path of the full result")

@@ -1,0 +1,11 @@
+"""The REST service: a thin FastAPI adapter over ``solvers`` speaking ``api_schemas``.
+
+``create_app(settings)`` builds the ASGI app; ``run(host, port, db, workers)`` serves it
+with uvicorn (what ``tentacle serve`` calls).
+"""
+
+from service.app import create_app
+from service.server import cli_serve, run
+from service.settings import Settings
+
+__all__ = ["Settings", "cli_serve", "create_app", "run"]

@@ -1,0 +1,487 @@
+"""The one module that knows both the wire contract (api_schemas) and the numerical core.
+
+``to_*`` functions turn validated request models into solvers' types (SI, float64 arrays),
+and solvers' results into response models. Non-finite numbers never reach the wire: a
+quantity without a finite value (the clearance with no obstacles is ``inf`` in solvers)
+becomes ``null``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import datetime
+
+import numpy as np
+
+from api_schemas import (
+    AnglesPath,
+    AxialMagnetization,
+    Baseline,
+    CandidateSummary,
+    Contact,
+    DesignRequest,
+    DesignResponse,
+    DesiredShape,
+    Diagnostics,
+    EffectiveSolver,
+    EnvironmentSpec,
+    FieldError,
+    FixedMagnetization,
+    IterationEntry,
+    Obstacle,
+    PathSpec,
+    PredictedShape,
+    SegmentMagnetization,
+    ShapeMetrics,
+    SimulationRequest,
+    SimulationResponse,
+    SolverSpec,
+    StepField,
+    TentacleSpec,
+)
+from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
+from solvers import scenarios
+from solvers.design import DesignOptions, DesignProblem
+from solvers.errors import ProblemError
+from solvers.model import (
+    Environment,
+    FloatArray,
+    Material,
+    StiffnessRule,
+    Tentacle,
+    axial_magnetization,
+    magnetization_angles,
+)
+from solvers.path import DesiredPath, desired_from_angles, desired_from_points
+from solvers.path import Obstacle as SolverObstacle
+from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
+from solvers.subproblem import Backend
+
+ROD_VALIDATION_WARNING = (
+    "validate: a rod-model validation is not available yet; the design was optimised and "
+    "checked on the rigid-link model only"
+)
+
+
+# ----------------------------------------------------------------------------- errors
+def invalid_problem(exc: ProblemError) -> ProblemException:
+    """A solvers ProblemError as a 422 problem document, located in the request body."""
+    loc: list[str | int] = ["body", *exc.location]
+    return ProblemException(
+        422,
+        type=INVALID_PROBLEM,
+        title="Invalid design problem",
+        detail=str(exc),
+        errors=[FieldError(loc=loc, msg=str(exc), type="invalid_problem")],
+    )
+
+
+def solver_failed(message: str) -> ProblemException:
+    """A crashed convex solver as a 422: deterministic for this input, so not worth a retry,
+    and the user can act on it (another ``solver.backend``, a gentler path)."""
+    return ProblemException(
+        422,
+        type=SOLVER_FAILED,
+        title="The solver failed on this problem",
+        detail=f"{message} (try solver.backend 'osqp' or 'clarabel', or another seed)",
+    )
+
+
+def _limit(loc: Sequence[str | int], msg: str) -> ProblemException:
+    return ProblemException(
+        422,
+        type=LIMIT_EXCEEDED,
+        title="Server limit exceeded",
+        detail=msg,
+        errors=[FieldError(loc=["body", *loc], msg=msg, type="limit_exceeded")],
+    )
+
+
+# ----------------------------------------------------------------------------- inputs
+def to_tentacle(spec: TentacleSpec, n_segments: int | None = None) -> Tentacle:
+    """The solvers Tentacle of a spec; ``n_segments`` overrides the spec's (1 if neither is
+    given: the path sets the real count later)."""
+    n = n_segments if n_segments is not None else (spec.n_segments or 1)
+    return Tentacle(
+        n_segments=n,
+        segment_length=spec.segment_length_m,
+        radius=spec.radius_m,
+        links_per_segment=spec.links_per_segment,
+        magnetic_length=spec.magnetic_length_m,
+        magnetic_distal=spec.magnetic_distal,
+        plain=Material(
+            young_modulus=spec.plain.young_modulus_pa, density=spec.plain.density_kg_per_m3
+        ),
+        magnetic=Material(
+            young_modulus=spec.magnetic.young_modulus_pa,
+            density=spec.magnetic.density_kg_per_m3,
+        ),
+        remanence=spec.magnetic.remanence_t,
+        stiffness_rule=StiffnessRule(spec.stiffness_rule),
+    )
+
+
+def to_environment(spec: EnvironmentSpec) -> Environment:
+    return Environment(
+        gravity=tuple(map(float, spec.gravity_m_per_s2)),  # type: ignore[arg-type]
+        insertion_direction=tuple(map(float, spec.insertion_direction)),  # type: ignore[arg-type]
+    )
+
+
+def to_obstacles(obstacles: Sequence[Obstacle]) -> tuple[SolverObstacle, ...]:
+    out = []
+    for i, o in enumerate(obstacles):
+        try:
+            out.append(SolverObstacle(center=(o.center_m[0], o.center_m[1]), radius=o.radius_m))
+        except ProblemError as exc:  # locate the offending obstacle, not just the list
+            raise ProblemError(str(exc), ("obstacles", i)) from exc
+    return tuple(out)
+
+
+def to_desired(
+    path: PathSpec, spec: TentacleSpec, environment: Environment, *, max_segments: int
+) -> tuple[DesiredPath, Tentacle]:
+    """The desired rigid-link chain and the tentacle with its segment count set.
+
+    ``n_segments`` comes from the spec when given, else from the path (points: as many
+    whole segments as its length holds; angles: their count / links_per_segment).
+    Raises ProblemError for a path the solvers reject, ProblemException when the resulting
+    count exceeds the server's ``max_segments``.
+    """
+    base = to_tentacle(spec)
+    if isinstance(path, AnglesPath):
+        desired, tentacle = desired_from_angles(
+            np.asarray(path.joint_angles_rad, dtype=np.float64), base, environment
+        )
+        if spec.n_segments is not None and spec.n_segments != tentacle.n_segments:
+            raise ProblemError(
+                f"{len(path.joint_angles_rad)} joint angles make {tentacle.n_segments} segments "
+                f"of {spec.links_per_segment} links, but n_segments = {spec.n_segments}",
+                ("tentacle", "n_segments"),
+            )
+    else:
+        desired, tentacle = desired_from_points(
+            np.asarray(path.points_m, dtype=np.float64),
+            base,
+            environment,
+            n_segments=spec.n_segments,
+        )
+    if tentacle.n_segments > max_segments:
+        raise _limit(
+            ("tentacle", "n_segments"),
+            f"the path makes {tentacle.n_segments} segments; this server allows at most "
+            f"{max_segments} (set tentacle.n_segments or shorten the path)",
+        )
+    return desired, tentacle
+
+
+def to_problem(request: DesignRequest, *, max_segments: int) -> DesignProblem:
+    """The solvers DesignProblem of a design request.
+
+    Raises ProblemException (422) for a problem the solvers reject or one over the server's
+    limits.
+    """
+    try:
+        return _to_problem(request, max_segments=max_segments)
+    except ProblemError as exc:
+        raise invalid_problem(exc) from None
+
+
+def _to_problem(request: DesignRequest, *, max_segments: int) -> DesignProblem:
+    environment = to_environment(request.environment)
+    desired, tentacle = to_desired(
+        request.path, request.tentacle, environment, max_segments=max_segments
+    )
+    fixed = None
+    if isinstance(request.magnetization, FixedMagnetization):
+        fixed = np.asarray(request.magnetization.vectors_a_m2, dtype=np.float64)
+    return DesignProblem(
+        tentacle=tentacle,
+        environment=environment,
+        desired=desired,
+        obstacles=to_obstacles(request.obstacles),
+        magnetization_mode=request.magnetization.mode,
+        fixed_magnetization=fixed,
+        max_field=request.actuation.max_field_t,
+        max_field_change=request.actuation.max_field_change_t,
+        compare_baseline=request.compare_baseline,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class SolverCaps:
+    """The server's caps on a request's solver settings."""
+
+    max_starts: int
+    max_iterations: int
+    max_time_limit_s: float  # [s]
+
+
+def to_options(
+    spec: SolverSpec, caps: SolverCaps
+) -> tuple[DesignOptions, EffectiveSolver, list[str]]:
+    """DesignOptions after the server's caps, the settings actually used, and a warning for
+    every value that was capped."""
+    warnings = []
+    starts = min(spec.starts, caps.max_starts)
+    iterations = min(spec.max_iterations, caps.max_iterations)
+    time_limit = min(spec.time_limit_s, caps.max_time_limit_s)
+    if starts < spec.starts:
+        warnings.append(f"solver.starts capped at {starts} by the server")
+    if iterations < spec.max_iterations:
+        warnings.append(f"solver.max_iterations capped at {iterations} by the server")
+    if time_limit < spec.time_limit_s:
+        warnings.append(f"solver.time_limit_s capped at {time_limit:g} s by the server")
+    options = DesignOptions(
+        starts=starts,
+        seed=spec.seed,
+        max_iterations=iterations,
+        time_limit_s=time_limit,
+        backend=Backend(spec.backend),
+    )
+    effective = EffectiveSolver(
+        starts=starts,
+        seed=spec.seed,
+        max_iterations=iterations,
+        time_limit_s=time_limit,
+        backend=spec.backend,
+    )
+    return options, effective, warnings
+
+
+@dataclass(frozen=True, slots=True)
+class SimulationJob:
+    """A forward simulation in solvers' types: what a worker process needs."""
+
+    tentacle: Tentacle
+    environment: Environment
+    magnetization: FloatArray  # (n, 2) [A m^2], body frame, row 0 = segment 1 (tip)
+    fields: FloatArray  # (n, 2) [T], row k-1 at step k
+    obstacles: tuple[SolverObstacle, ...]
+    desired: DesiredPath | None
+
+
+def to_simulation(request: SimulationRequest, *, max_segments: int) -> SimulationJob:
+    """Solvers inputs of a simulation request; raises ProblemException (422) like to_problem."""
+    try:
+        return _to_simulation(request, max_segments=max_segments)
+    except ProblemError as exc:
+        raise invalid_problem(exc) from None
+
+
+def _to_simulation(request: SimulationRequest, *, max_segments: int) -> SimulationJob:
+    n = len(request.fields_t)
+    if n > max_segments:
+        raise _limit(("fields_t",), f"at most {max_segments} steps on this server")
+    environment = to_environment(request.environment)
+    tentacle = to_tentacle(request.tentacle, n_segments=n)
+    desired = None
+    if request.path is not None:
+        spec = request.tentacle.model_copy(update={"n_segments": n})
+        desired, tentacle = to_desired(request.path, spec, environment, max_segments=max_segments)
+    if isinstance(request.magnetization, AxialMagnetization):
+        mu = axial_magnetization(tentacle, environment)
+    else:
+        mu = np.asarray(request.magnetization.vectors_a_m2, dtype=np.float64)
+    return SimulationJob(
+        tentacle=tentacle,
+        environment=environment,
+        magnetization=mu,
+        fields=np.asarray(request.fields_t, dtype=np.float64),
+        obstacles=to_obstacles(request.obstacles),
+        desired=desired,
+    )
+
+
+# ---------------------------------------------------------------------------- outputs
+def _finite(x: float | None) -> float | None:
+    """A float for the wire: None for None, inf and NaN (JSON has no infinity)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _vec(v: FloatArray) -> tuple[float, float]:
+    return (float(v[0]), float(v[1]))
+
+
+def to_magnetization(mu: FloatArray, environment: Environment) -> list[SegmentMagnetization]:
+    angles = magnetization_angles(mu, environment)
+    return [
+        SegmentMagnetization(segment=s + 1, vector_a_m2=_vec(mu[s]), angle_rad=float(angles[s]))
+        for s in range(len(mu))
+    ]
+
+
+def to_fields(fields: FloatArray) -> list[StepField]:
+    return [StepField(step=k + 1, vector_t=_vec(fields[k])) for k in range(len(fields))]
+
+
+def to_shape(shape: Shape) -> PredictedShape:
+    return PredictedShape(
+        step=shape.step,
+        joint_angles_rad=[float(q) for q in shape.joint_angles],
+        points_m=[_vec(p) for p in shape.points],
+        stable=bool(shape.stable),
+        min_hessian_eigenvalue=_finite(shape.min_hessian_eigenvalue),
+        snap_through=bool(shape.snap_through),
+        min_clearance_m=_finite(shape.min_clearance),
+        contacts=[
+            Contact(obstacle=c.obstacle, link=c.link, clearance_m=float(c.clearance))
+            for c in shape.contacts
+        ],
+        residual_norm_n_m=_finite(shape.residual_norm),
+    )
+
+
+def to_metrics(m: Metrics) -> ShapeMetrics:
+    return ShapeMetrics(
+        tip_rms_x_m=_finite(m.tip_rms_x),
+        shape_rms_x_m=_finite(m.shape_rms_x),
+        final_tip_x_m=_finite(m.final_tip_x),
+        tip_rms_m=_finite(m.tip_rms),
+        shape_rms_m=_finite(m.shape_rms),
+        final_tip_m=_finite(m.final_tip),
+        residual_norm_n_m=_finite(m.residual_norm),
+        residual_relative=_finite(m.residual_relative),
+    )
+
+
+def to_desired_shape(joint_angles: FloatArray, points: FloatArray) -> DesiredShape:
+    return DesiredShape(
+        joint_angles_rad=[float(q) for q in joint_angles], points_m=[_vec(p) for p in points]
+    )
+
+
+def _iteration(r: IterationRecord) -> IterationEntry:
+    return IterationEntry(
+        start=r.start,
+        phase=r.phase,
+        iteration=r.iteration,
+        merit=_finite(r.merit),
+        predicted_decrease=_finite(r.predicted_decrease),
+        actual_decrease=_finite(r.actual_decrease),
+        trust_radius=_finite(r.trust_radius),
+        accepted=bool(r.accepted),
+        subproblem_status=str(r.subproblem_status),
+        time_s=_finite(r.time_s),
+    )
+
+
+def _baseline(c: Candidate, reduction: float | None, environment: Environment) -> Baseline:
+    return Baseline(
+        magnetization=to_magnetization(c.magnetization, environment),
+        fields=to_fields(c.fields),
+        shapes=[to_shape(s) for s in c.shapes],
+        metrics=to_metrics(c.metrics),
+        shape_error_reduction=_finite(reduction),
+    )
+
+
+def to_design_response(
+    result: DesignResult,
+    *,
+    environment: Environment,
+    design_id: str,
+    created_at: datetime,
+    request_sha256: str,
+    solver: EffectiveSolver,
+    extra_warnings: Sequence[str] = (),
+) -> DesignResponse:
+    """The wire form of a design result (DESIGN.md §6)."""
+    return DesignResponse(
+        id=design_id,
+        created_at=created_at,
+        status=result.status.value,  # type: ignore[arg-type]
+        message=result.message,
+        magnetization=to_magnetization(result.magnetization, environment),
+        fields=to_fields(result.fields),
+        shapes=[to_shape(s) for s in result.shapes],
+        desired=to_desired_shape(result.desired_joint_angles, result.desired_points),
+        metrics=to_metrics(result.metrics),
+        baseline=(
+            _baseline(result.baseline, result.shape_error_reduction, environment)
+            if result.baseline is not None
+            else None
+        ),
+        warnings=[*extra_warnings, *result.warnings],
+        diagnostics=Diagnostics(
+            iterations=result.iterations,
+            solve_time_s=_finite(result.solve_time_s),
+            starts=result.n_starts,
+            history=[_iteration(r) for r in result.history],
+            selected=result.selected,
+            optimized_on=result.optimized_on,
+            candidates=[
+                CandidateSummary(
+                    label=c.label,
+                    score=_finite(c.score),
+                    shape_rms_x_m=_finite(c.metrics.shape_rms_x),
+                )
+                for c in result.candidates
+            ],
+            solver=solver,
+        ),
+        request_sha256=request_sha256,
+    )
+
+
+def to_simulation_response(
+    job: SimulationJob,
+    shapes: Sequence[Shape],
+    metrics: Metrics | None,
+    warnings: Sequence[str],
+) -> SimulationResponse:
+    return SimulationResponse(
+        magnetization=to_magnetization(job.magnetization, job.environment),
+        fields=to_fields(job.fields),
+        shapes=[to_shape(s) for s in shapes],
+        desired=(
+            to_desired_shape(job.desired.joint_angles, job.desired.points)
+            if job.desired is not None
+            else None
+        ),
+        metrics=to_metrics(metrics) if metrics is not None else None,
+        warnings=list(warnings),
+    )
+
+
+# -------------------------------------------------------------------------- scenarios
+_SCENARIO_METADATA = ("name", "title", "description")
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    """A built-in scenario: its design request and what a listing shows of it."""
+
+    request: DesignRequest
+    title: str
+    description: str
+    n_segments: int | None
+
+
+def scenario_names() -> list[str]:
+    """Names of the built-in scenarios, in the solvers' order."""
+    return list(scenarios.list_scenarios())
+
+
+def load_scenario(name: str) -> Scenario:
+    """A built-in scenario as a validated DesignRequest (its metadata keys set aside).
+
+    A scenario file that does not validate is a bug in the package, not user input: the
+    ValidationError propagates (500).
+    """
+    raw = dict(scenarios.load_scenario(name))
+    meta = {k: raw.pop(k) for k in _SCENARIO_METADATA if k in raw}
+    # JSON round trip: strict models take JSON arrays for tuples only in JSON mode
+    request = DesignRequest.model_validate_json(json.dumps(raw))
+    return Scenario(
+        request=request,
+        title=str(meta.get("title", meta.get("name", name))),
+        description=str(meta.get("description", "")),
+        n_segments=request.tentacle.n_segments,
+    )

@@ -1,0 +1,226 @@
+"""RFC 9457 problem documents for every non-2xx response, and the exception handlers.
+
+Every error body is ``application/problem+json`` with ``type``, ``title``, ``status``,
+``detail`` and ``instance``; validation errors (422) add ``errors``: one entry per
+offending field with its location (``["body", "tentacle", "radius_m"]``) and reason.
+Nothing ever answers with a traceback: an unexpected exception becomes a bare 500 problem
+and is logged on the server.
+
+Problem types (``type``) are URNs, stable across versions:
+
+==============================================  ======  =====================================
+type                                            status  when
+==============================================  ======  =====================================
+``urn:tentacle:problem:invalid-request``        422     the body or a parameter fails the schema
+``urn:tentacle:problem:invalid-problem``        422     valid JSON, but no physical problem
+                                                        (path shorter than a segment, ...)
+``urn:tentacle:problem:limit-exceeded``         422     over a server limit (n_segments, ...)
+``urn:tentacle:problem:body-too-large``         413     body over ``TENTACLE_MAX_BODY_BYTES``
+``urn:tentacle:problem:unsupported-media-type`` 415     body not ``application/json``
+``urn:tentacle:problem:saturated``              503     all workers busy and queue full
+                                                        (``Retry-After``)
+``urn:tentacle:problem:worker-lost``            503     the solve's process died or overran
+                                                        (``Retry-After``)
+``urn:tentacle:problem:solver-failed``          422     a convex solver crashed on this input
+``about:blank``                                 any     plain HTTP errors (404, 405, ...)
+==============================================  ======  =====================================
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Mapping, Sequence
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from api_schemas import FieldError, Problem
+from service.pool import Saturated, SolveOverrun, WorkerLost
+
+log = logging.getLogger(__name__)
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+
+INVALID_REQUEST = "urn:tentacle:problem:invalid-request"
+INVALID_PROBLEM = "urn:tentacle:problem:invalid-problem"
+LIMIT_EXCEEDED = "urn:tentacle:problem:limit-exceeded"
+BODY_TOO_LARGE = "urn:tentacle:problem:body-too-large"
+UNSUPPORTED_MEDIA_TYPE = "urn:tentacle:problem:unsupported-media-type"
+SATURATED = "urn:tentacle:problem:saturated"
+WORKER_LOST = "urn:tentacle:problem:worker-lost"
+SOLVER_FAILED = "urn:tentacle:problem:solver-failed"
+
+# Tags of the discriminated unions that pydantic puts into error locations; a user thinks of
+# ("path", "points_m", 3), not ("path", "points", "points_m", 3).
+_UNION_TAGS = {
+    "path": {"points", "angles"},
+    "magnetization": {"optimize", "axial", "fixed"},
+}
+
+
+class ProblemException(Exception):
+    """Raise anywhere in the service to answer with this problem document."""
+
+    def __init__(
+        self,
+        status: int,
+        *,
+        type: str = "about:blank",
+        title: str | None = None,
+        detail: str | None = None,
+        errors: Sequence[FieldError] | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
+        super().__init__(detail or title or str(status))
+        self.status = status
+        self.type = type
+        self.title = title or HTTPStatus(status).phrase
+        self.detail = detail
+        self.errors = list(errors) if errors is not None else None
+        self.headers = dict(headers or {})
+
+
+def clean_location(loc: Iterable[Any]) -> list[str | int]:
+    """An error location as the user wrote it: union tags dropped, ints kept as ints."""
+    out: list[str | int] = []
+    items = list(loc)
+    skip = False
+    for i, part in enumerate(items):
+        if skip:
+            skip = False
+            continue
+        out.append(part if isinstance(part, int) else str(part))
+        nxt = items[i + 1] if i + 1 < len(items) else None
+        if isinstance(part, str) and isinstance(nxt, str) and nxt in _UNION_TAGS.get(part, ()):
+            skip = True
+    return out
+
+
+def problem_response(
+    request: Request,
+    status: int,
+    *,
+    type: str = "about:blank",
+    title: str | None = None,
+    detail: str | None = None,
+    errors: Sequence[FieldError] | None = None,
+    headers: Mapping[str, str] | None = None,
+) -> JSONResponse:
+    body = Problem(
+        type=type,
+        title=title or HTTPStatus(status).phrase,
+        status=status,
+        detail=detail,
+        instance=request.url.path,
+        errors=list(errors) if errors is not None else None,
+    )
+    return JSONResponse(
+        status_code=status,
+        content=body.model_dump(mode="json", exclude_none=True),
+        media_type=PROBLEM_MEDIA_TYPE,
+        headers=dict(headers or {}),
+    )
+
+
+def _field_errors(raw: Iterable[Mapping[str, Any]]) -> list[FieldError]:
+    errors = []
+    for e in raw:
+        msg = str(e.get("msg", "invalid value"))
+        ctx = e.get("ctx") or {}
+        if e.get("type") == "json_invalid" and "error" in ctx:
+            msg = f"{msg}: {ctx['error']}"
+        errors.append(
+            FieldError(loc=clean_location(e.get("loc", ())), msg=msg, type=str(e.get("type")))
+        )
+    return errors
+
+
+async def _on_validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    errors = _field_errors(exc.errors())
+    first = errors[0] if errors else None
+    detail = (
+        f"{len(errors)} invalid field(s); first: {'.'.join(map(str, first.loc))}: {first.msg}"
+        if first
+        else "The request is invalid"
+    )
+    return problem_response(
+        request, 422, type=INVALID_REQUEST, title="Invalid request", detail=detail, errors=errors
+    )
+
+
+async def _on_http_exception(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    status = exc.status_code
+    type_ = {413: BODY_TOO_LARGE, 415: UNSUPPORTED_MEDIA_TYPE}.get(status, "about:blank")
+    phrase = HTTPStatus(status).phrase if status in HTTPStatus._value2member_map_ else "Error"
+    detail = exc.detail if isinstance(exc.detail, str) and exc.detail != phrase else None
+    return problem_response(
+        request, status, type=type_, title=phrase, detail=detail, headers=exc.headers
+    )
+
+
+async def _on_problem_exception(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ProblemException)
+    return problem_response(
+        request,
+        exc.status,
+        type=exc.type,
+        title=exc.title,
+        detail=exc.detail,
+        errors=exc.errors,
+        headers=exc.headers,
+    )
+
+
+async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+    # the traceback goes to the server log, never to the client
+    log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return problem_response(
+        request,
+        500,
+        title="Internal Server Error",
+        detail="An unexpected error occurred; it has been logged",
+    )
+
+
+def saturated(retry_after_s: int) -> ProblemException:
+    return ProblemException(
+        503,
+        type=SATURATED,
+        title="Service saturated",
+        detail="Every worker is busy and the queue is full; retry later",
+        headers={"Retry-After": str(retry_after_s)},
+    )
+
+
+def worker_lost(detail: str, retry_after_s: int) -> ProblemException:
+    return ProblemException(
+        503,
+        type=WORKER_LOST,
+        title="Solve interrupted",
+        detail=detail,
+        headers={"Retry-After": str(retry_after_s)},
+    )
+
+
+def register_handlers(app: FastAPI, *, retry_after_s: int) -> None:
+    """Install the handlers that turn every error into a problem document."""
+
+    async def _on_saturated(request: Request, _exc: Exception) -> JSONResponse:
+        return await _on_problem_exception(request, saturated(retry_after_s))
+
+    async def _on_worker_lost(request: Request, exc: Exception) -> JSONResponse:
+        detail = str(exc) if isinstance(exc, SolveOverrun) else "A worker process died"
+        return await _on_problem_exception(request, worker_lost(detail, retry_after_s))
+
+    app.add_exception_handler(RequestValidationError, _on_validation_error)
+    app.add_exception_handler(StarletteHTTPException, _on_http_exception)
+    app.add_exception_handler(ProblemException, _on_problem_exception)
+    app.add_exception_handler(Saturated, _on_saturated)
+    app.add_exception_handler(WorkerLost, _on_worker_lost)
+    app.add_exception_handler(Exception, _on_unexpected)

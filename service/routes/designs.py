@@ -1,0 +1,144 @@
+"""``/v1/designs``: solve a design problem, fetch a stored design, list the stored ones."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Response
+from starlette.concurrency import run_in_threadpool
+
+from api_schemas import DesignList, DesignRequest, DesignResponse, DesignSummary, FieldError
+from service.limits import check_limits, require_json
+from service.problems import INVALID_REQUEST, ProblemException
+from service.routes._docs import problem_responses
+from service.runtime import RuntimeDep
+from service.settings import SettingsDep
+from service.store import InvalidCursor, StoredDesign, canonical_json, request_hash
+
+router = APIRouter(prefix="/designs", tags=["designs"])
+
+CACHE_HEADER = "X-Design-Cache"
+
+_DESIGN_HEADERS = {
+    "Location": {
+        "description": "Path of the stored design",
+        "required": True,
+        "schema": {"type": "string"},
+    },
+    CACHE_HEADER: {
+        "description": "'miss': solved for this request; 'hit': the stored design of an "
+        "identical request (or of an identical one solving at the same time) was returned",
+        "required": True,
+        "schema": {"type": "string", "enum": ["hit", "miss"]},
+    },
+}
+
+
+def _design_path(design_id: str) -> str:
+    return f"/v1/designs/{design_id}"
+
+
+def _stored_response(stored: StoredDesign, *, status: int, cache: str | None) -> Response:
+    # served verbatim from the store: the body a client gets is the one that was stored
+    headers = {"Location": _design_path(stored.id)}
+    if cache is not None:
+        headers[CACHE_HEADER] = cache
+    return Response(
+        content=stored.response_json,
+        status_code=status,
+        media_type="application/json",
+        headers=headers,
+    )
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=DesignResponse,
+    dependencies=[Depends(require_json)],
+    responses={
+        201: {"description": "Solved and stored", "headers": _DESIGN_HEADERS},
+        200: {
+            "model": DesignResponse,
+            "description": "An identical request was already solved: its stored design",
+            "headers": _DESIGN_HEADERS,
+        },
+        **problem_responses(413, 415, 422, 503),
+    },
+)
+async def create_design(
+    body: DesignRequest, settings: SettingsDep, runtime: RuntimeDep
+) -> Response:
+    """Solve one design problem (DESIGN.md §6) and store the result.
+
+    The solve runs in the worker pool, never on the event loop, within ``solver.time_limit_s``
+    (capped by the server; the cap is reported in ``warnings``). A run that does not converge
+    is still a 201: ``status`` says how it ended (``time_limit``: the best design found in
+    time). The same body (canonical JSON, defaults filled in) returns the stored design with
+    200 and ``X-Design-Cache: hit`` instead of solving again. 503 with ``Retry-After`` when
+    every worker is busy and the queue is full.
+    """
+    check_limits(body, settings)
+    canonical = canonical_json(body.model_dump(mode="json"))
+    digest = request_hash(canonical)
+    stored = await run_in_threadpool(runtime.store.find_by_hash, digest)
+    if stored is not None:
+        return _stored_response(stored, status=200, cache="hit")
+    outcome = await runtime.design(body, canonical, digest)
+    if outcome.created:
+        return _stored_response(outcome.stored, status=201, cache="miss")
+    return _stored_response(outcome.stored, status=200, cache="hit")
+
+
+@router.get(
+    "/{design_id}",
+    response_model=DesignResponse,
+    responses=problem_responses(404),
+)
+async def get_design(design_id: str, runtime: RuntimeDep) -> Response:
+    """A stored design, exactly as it was returned when it was created."""
+    stored = await run_in_threadpool(runtime.store.get, design_id)
+    if stored is None:
+        raise ProblemException(404, detail=f"no design with id {design_id!r}")
+    return _stored_response(stored, status=200, cache=None)
+
+
+@router.get("", response_model=DesignList, responses=problem_responses(422))
+async def list_designs(
+    settings: SettingsDep,
+    runtime: RuntimeDep,
+    limit: Annotated[
+        int | None, Query(ge=1, le=100, description="Page size (server default if omitted)")
+    ] = None,
+    cursor: Annotated[
+        str | None,
+        Query(max_length=64, description="next_cursor of the previous page"),
+    ] = None,
+) -> DesignList:
+    """Stored designs, newest first, one page at a time (summaries; GET ``href`` for one)."""
+    try:
+        page = await run_in_threadpool(
+            runtime.store.list, limit=limit or settings.list_default_limit, cursor=cursor
+        )
+    except InvalidCursor as exc:
+        raise ProblemException(
+            422,
+            type=INVALID_REQUEST,
+            title="Invalid request",
+            detail=str(exc),
+            errors=[FieldError(loc=["query", "cursor"], msg=str(exc), type="invalid_cursor")],
+        ) from None
+    return DesignList(
+        items=[
+            DesignSummary(
+                id=s.id,
+                created_at=s.created_at,
+                status=s.status,  # type: ignore[arg-type]
+                n_segments=s.n_segments,
+                shape_rms_x_m=s.shape_rms_x_m,
+                href=_design_path(s.id),
+            )
+            for s in page.items
+        ],
+        next_cursor=page.next_cursor,
+    )

@@ -1,0 +1,159 @@
+"""The service's moving parts for one app: settings, store, worker pool, in-flight solves.
+
+Design requests are coalesced: identical bodies (same canonical JSON) arriving while the
+first is still solving wait for that one solve instead of starting another. A solve runs
+in its own task, detached from the request that started it, so a client that disconnects
+does not waste the work: the design is still stored and a retry finds it. A design is
+stored only after it has finished; a solve that fails or is cancelled (shutdown) stores
+nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Annotated
+
+from fastapi import Depends, Request
+from starlette.concurrency import run_in_threadpool
+
+from api_schemas import DesignRequest, SimulationRequest, SimulationResponse
+from service import _worker, convert
+from service.pool import WorkerPool
+from service.settings import Settings
+from service.store import DesignStore, StoredDesign, new_design_id
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class DesignOutcome:
+    stored: StoredDesign
+    created: bool  # solved and stored for this request (False: the store already had it)
+
+
+@dataclass
+class Runtime:
+    settings: Settings
+    store: DesignStore
+    pool: WorkerPool
+    _in_flight: dict[str, asyncio.Task[DesignOutcome]] = field(default_factory=dict)
+
+    @classmethod
+    def start(cls, settings: Settings) -> Runtime:
+        store = DesignStore(settings.db_path)
+        pool = WorkerPool(settings.workers, settings.max_queue, settings.start_method)
+        pool.start()
+        return cls(settings=settings, store=store, pool=pool)
+
+    async def stop(self) -> None:
+        """Cancel the solves in flight (nothing of theirs is stored), then stop the pool."""
+        tasks = list(self._in_flight.values())
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(BaseException):
+                await task
+        await run_in_threadpool(self.pool.shutdown)
+
+    @property
+    def caps(self) -> convert.SolverCaps:
+        s = self.settings
+        return convert.SolverCaps(
+            max_starts=s.max_starts,
+            max_iterations=s.max_iterations,
+            max_time_limit_s=s.max_time_limit_s,
+        )
+
+    # ------------------------------------------------------------------ designs
+    async def design(self, body: DesignRequest, canonical: str, digest: str) -> DesignOutcome:
+        """The stored design of this request, solving it if needed (coalesced by digest)."""
+        task = self._in_flight.get(digest)
+        if task is not None:
+            outcome = await asyncio.shield(task)
+            return DesignOutcome(stored=outcome.stored, created=False)
+        task = asyncio.create_task(self._solve_and_store(body, canonical, digest))
+        self._in_flight[digest] = task
+        task.add_done_callback(lambda t: self._finished(digest, t))
+        return await asyncio.shield(task)
+
+    def _finished(self, digest: str, task: asyncio.Task[DesignOutcome]) -> None:
+        self._in_flight.pop(digest, None)
+        if not task.cancelled() and task.exception() is not None:
+            # retrieved here so that a solve whose requests all went away is not reported as
+            # "exception never retrieved"; the requests that waited get it re-raised
+            log.debug("design solve failed: %r", task.exception())
+
+    async def _solve_and_store(
+        self, body: DesignRequest, canonical: str, digest: str
+    ) -> DesignOutcome:
+        problem = await run_in_threadpool(
+            convert.to_problem, body, max_segments=self.settings.max_segments
+        )
+        options, effective, warnings = convert.to_options(body.solver, self.caps)
+        if body.validate_rod:
+            # TODO(service): run the rod-model check once solvers offers one
+            warnings.append(convert.ROD_VALIDATION_WARNING)
+        result = await self.pool.run(
+            _worker.run_design,
+            problem,
+            options,
+            timeout_s=effective.time_limit_s + self.settings.solve_grace_s,
+        )
+        if isinstance(result, _worker.Refused):
+            raise convert.invalid_problem(result.error())
+        if isinstance(result, _worker.Crashed):
+            raise convert.solver_failed(result.message)
+        created_at = datetime.now(UTC)
+        design_id = new_design_id(created_at.timestamp())
+        response = await run_in_threadpool(
+            convert.to_design_response,
+            result,
+            environment=problem.environment,
+            design_id=design_id,
+            created_at=created_at,
+            request_sha256=digest,
+            solver=effective,
+            extra_warnings=warnings,
+        )
+        stored, inserted = await run_in_threadpool(
+            self.store.put,
+            design_id=design_id,
+            created_at=created_at,
+            request_json=canonical,
+            response_json=response.model_dump_json(),
+            status=response.status,
+            n_segments=len(response.magnetization),
+            shape_rms_x_m=response.metrics.shape_rms_x_m,
+        )
+        return DesignOutcome(stored=stored, created=inserted)
+
+    # -------------------------------------------------------------- simulations
+    async def simulate(self, body: SimulationRequest) -> SimulationResponse:
+        job = await run_in_threadpool(
+            convert.to_simulation, body, max_segments=self.settings.max_segments
+        )
+        out = await self.pool.run(
+            _worker.run_simulation,
+            job,
+            timeout_s=self.settings.max_time_limit_s + self.settings.solve_grace_s,
+        )
+        if isinstance(out, _worker.Refused):
+            raise convert.invalid_problem(out.error())
+        if isinstance(out, _worker.Crashed):
+            raise convert.solver_failed(out.message)
+        shapes, metrics, warnings = out
+        return await run_in_threadpool(
+            convert.to_simulation_response, job, shapes, metrics, warnings
+        )
+
+
+def get_runtime(request: Request) -> Runtime:
+    runtime: Runtime = request.app.state.runtime
+    return runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
