@@ -19,6 +19,7 @@ from api_schemas import (
     DesignRequest,
     DesignResponse,
     FieldError,
+    ScenarioSummary,
     SimulationRequest,
     SimulationResponse,
 )
@@ -101,11 +102,25 @@ class Local:
             job, shapes, metrics if isinstance(metrics, Metrics) else None, list(warnings)
         )
 
-    def scenarios(self) -> list[Any]:
-        raise NotImplementedError  # TODO(client): solvers.scenarios has not landed yet
+    def scenarios(self) -> list[ScenarioSummary]:
+        """What ``GET /v1/scenarios`` lists, from the package's scenario files."""
+        out = []
+        for name in convert.scenario_names():
+            scenario = convert.load_scenario(name)
+            out.append(ScenarioSummary(
+                name=name, title=scenario.title, description=scenario.description,
+                n_segments=scenario.n_segments, n_obstacles=len(scenario.request.obstacles),
+                href=f"/v1/scenarios/{name}",
+            ))
+        return out
 
     def scenario(self, name: str) -> dict[str, Any]:
-        raise NotImplementedError  # TODO(client): solvers.scenarios has not landed yet
+        """A built-in scenario as a request body (JSON-shaped, ready for overrides)."""
+        names = convert.scenario_names()
+        if name not in names:
+            raise CommandError(f"404 Not Found: no scenario named {name!r} "
+                               f"(built-in: {', '.join(names)})")
+        return convert.load_scenario(name).request.model_dump(mode="json")
 
     def close(self) -> None:
         pass

@@ -236,10 +236,10 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from service import serve  # the service's own entry point: settings, pool, uvicorn
+    from service import run  # the service's own entry point: settings, pool, uvicorn
 
-    options = {"host": args.host, "port": args.port, "db_path": args.db, "workers": args.workers}
-    serve(**{key: value for key, value in options.items() if value is not None})
+    # Options left out (None) fall back to TENTACLE_* variables and the Settings defaults.
+    run(host=args.host, port=args.port, db=args.db, workers=args.workers)
     return EXIT_OK
 
 
