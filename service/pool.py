@@ -46,6 +46,10 @@ def _warm_up() -> None:
     import solvers  # noqa: F401
 
 
+def _noop() -> None:
+    return None
+
+
 class WorkerPool:
     """A process pool with bounded admission.
 
@@ -67,9 +71,14 @@ class WorkerPool:
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
+        """Create the executor and start its processes in the background (not blocking)."""
         self._executor = ProcessPoolExecutor(
             max_workers=self.workers, mp_context=self._context, initializer=_warm_up
         )
+        # Processes are spawned on demand, one per submit that finds none idle: one no-op per
+        # worker starts them all now, so the first solves do not wait for a process start.
+        for _ in range(self.workers):
+            self._executor.submit(_noop)
 
     def shutdown(self) -> None:
         """Stop the pool: queued solves are cancelled, running ones are left to finish."""

@@ -153,14 +153,32 @@ async def _on_validation_error(request: Request, exc: Exception) -> JSONResponse
     )
 
 
+def _allowed_methods(request: Request) -> str | None:
+    """Every method some operation accepts at this path, from the OpenAPI document (Starlette
+    reports only the methods of the first route that matched the path)."""
+    from starlette.routing import compile_path
+
+    methods: set[str] = set()
+    for template, item in request.app.openapi().get("paths", {}).items():
+        regex, _, _ = compile_path(template)
+        if regex.match(request.url.path):
+            methods |= {m.upper() for m in item}
+    if "GET" in methods:
+        methods.add("HEAD")  # Starlette answers HEAD wherever it answers GET
+    return ", ".join(sorted(methods)) if methods else None
+
+
 async def _on_http_exception(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     status = exc.status_code
+    headers = dict(exc.headers or {})
+    if status == 405 and (allowed := _allowed_methods(request)):
+        headers["Allow"] = allowed
     type_ = {413: BODY_TOO_LARGE, 415: UNSUPPORTED_MEDIA_TYPE}.get(status, "about:blank")
     phrase = HTTPStatus(status).phrase if status in HTTPStatus._value2member_map_ else "Error"
     detail = exc.detail if isinstance(exc.detail, str) and exc.detail != phrase else None
     return problem_response(
-        request, status, type=type_, title=phrase, detail=detail, headers=exc.headers
+        request, status, type=type_, title=phrase, detail=detail, headers=headers
     )
 
 

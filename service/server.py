@@ -47,7 +47,7 @@ def run(
     )
 
 
-cli_serve = run
+cli_serve = serve = run  # the names the CLI and the issue use
 
 
 def main(argv: Sequence[str] | None = None) -> None:

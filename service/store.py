@@ -186,9 +186,11 @@ class DesignStore:
             db.execute("BEGIN IMMEDIATE")
             try:
                 cur = db.execute(
-                    "INSERT OR IGNORE INTO designs (id, created_at, request_hash, request_json, "
+                    # only a stored twin of this request is skipped; any other constraint
+                    # (OR IGNORE would swallow NOT NULL too) fails the transaction
+                    "INSERT INTO designs (id, created_at, request_hash, request_json, "
                     "response_json, status, n_segments, shape_rms_x_m) "
-                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT(request_hash) DO NOTHING",
                     (
                         design_id,
                         created_at.astimezone(UTC).isoformat(),

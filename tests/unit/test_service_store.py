@@ -1,0 +1,153 @@
+"""The SQLite store of designs: idempotency key, pagination, durability, transactions."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import pytest
+
+from service.store import (
+    DesignStore,
+    InvalidCursor,
+    canonical_json,
+    decode_cursor,
+    encode_cursor,
+    new_design_id,
+    request_hash,
+)
+
+T0 = datetime(2026, 1, 1, tzinfo=UTC)
+
+
+def _put(store: DesignStore, i: int, request: str | None = None) -> tuple[str, bool]:
+    design_id = new_design_id((T0 + timedelta(seconds=i)).timestamp())
+    stored, inserted = store.put(
+        design_id=design_id,
+        created_at=T0 + timedelta(seconds=i),
+        request_json=request or canonical_json({"i": i}),
+        response_json=f'{{"id": "{design_id}"}}',
+        status="converged",
+        n_segments=4,
+        shape_rms_x_m=1e-4 * i,
+    )
+    return stored.id, inserted
+
+
+def test_canonical_json_sorts_keys_and_drops_whitespace() -> None:
+    assert canonical_json({"b": 1, "a": [1.5, None]}) == '{"a":[1.5,null],"b":1}'
+    assert request_hash(canonical_json({"a": 1})) == request_hash('{"a":1}')
+    with pytest.raises(ValueError):
+        canonical_json({"x": float("nan")})
+
+
+def test_ids_sort_by_creation_time_and_are_unique() -> None:
+    ids = [new_design_id(1_700_000_000 + i) for i in range(5)]
+    assert ids == sorted(ids) and len(set(ids)) == 5
+    assert len(ids[0]) == 32 and int(ids[0], 16) >= 0
+    assert new_design_id(1.0) != new_design_id(1.0)  # same millisecond, random tail
+
+
+def test_put_get_and_find_by_request_hash(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    design_id, inserted = _put(store, 1)
+    assert inserted
+    got = store.get(design_id)
+    assert got is not None and got.id == design_id and got.created_at == T0 + timedelta(seconds=1)
+    assert got.response_json == f'{{"id": "{design_id}"}}'
+    found = store.find_by_hash(request_hash(canonical_json({"i": 1})))
+    assert found is not None and found.id == design_id
+    assert store.get("0" * 32) is None
+    assert store.find_by_hash("f" * 64) is None
+    assert store.request_of(design_id) == {"i": 1}
+
+
+def test_second_put_of_the_same_request_returns_the_first(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    first, inserted = _put(store, 1, request='{"same":1}')
+    second, inserted_again = _put(store, 2, request='{"same":1}')
+    assert inserted and not inserted_again and second == first
+    assert store.count() == 1
+
+
+def test_listing_is_newest_first_with_a_cursor(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    ids = [_put(store, i)[0] for i in range(7)]
+    page = store.list(limit=3)
+    assert [s.id for s in page.items] == ids[::-1][:3] and page.next_cursor
+    seen = [s.id for s in page.items]
+    while page.next_cursor:
+        page = store.list(limit=3, cursor=page.next_cursor)
+        seen += [s.id for s in page.items]
+    assert seen == ids[::-1]
+    # an exactly full last page has no next cursor
+    assert store.list(limit=7).next_cursor is None
+
+
+def test_new_designs_do_not_shift_a_listing_in_progress(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    ids = [_put(store, i)[0] for i in range(4)]
+    page = store.list(limit=2)
+    _put(store, 99)
+    rest = store.list(limit=10, cursor=page.next_cursor)
+    assert [s.id for s in rest.items] == ids[::-1][2:]
+
+
+@pytest.mark.parametrize("cursor", ["", "x", "!!!", encode_cursor(5)[:-1] + "~", "dDEy"])
+def test_foreign_cursors_are_rejected(tmp_path: Path, cursor: str) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    with pytest.raises(InvalidCursor):
+        store.list(limit=1, cursor=cursor)
+
+
+def test_cursor_round_trip() -> None:
+    assert decode_cursor(encode_cursor(12345)) == 12345
+
+
+def test_designs_survive_reopening_and_the_file_is_in_wal_mode(tmp_path: Path) -> None:
+    path = tmp_path / "sub" / "d.sqlite3"
+    design_id, _ = _put(DesignStore(path), 1)
+    reopened = DesignStore(path)
+    assert reopened.get(design_id) is not None
+    with sqlite3.connect(path) as db:
+        assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_a_failing_write_leaves_nothing_behind(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    with pytest.raises(sqlite3.Error):
+        store.put(
+            design_id="a" * 32, created_at=T0, request_json="{}",
+            response_json=None,  # type: ignore[arg-type]  # NOT NULL violated mid-transaction
+            status="converged", n_segments=1, shape_rms_x_m=None,
+        )
+    assert store.count() == 0 and store.ping()
+
+
+def test_concurrent_writers_lose_nothing(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    errors: list[BaseException] = []
+
+    def write(i: int) -> None:
+        try:
+            _put(store, i)
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=write, args=(i,)) for i in range(40)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and store.count() == 40
+
+
+def test_ping_reports_an_unusable_database(tmp_path: Path) -> None:
+    path = tmp_path / "d.sqlite3"
+    store = DesignStore(path)
+    assert store.ping()
+    path.unlink()
+    path.mkdir()  # a directory where the file was: sqlite cannot open it
+    assert not store.ping()
