@@ -59,7 +59,7 @@ def sleeps(monkeypatch: pytest.MonkeyPatch) -> list[float]:
 
 
 def test_model_request_is_sent_in_full_with_discriminators_and_wire_aliases() -> None:
-    request = DesignRequest(path=PointsPath(points_m=[(0.0, 0.0), (0.0, -0.056)]),
+    request = DesignRequest(path=PointsPath(points_m=[[0.0, 0.0], [0.0, -0.056]]),
                             magnetization=AxialMagnetization())
     body = _base.encode_body(request)
     assert body["magnetization"] == {"mode": "axial"}  # exclude_unset would drop the tag
