@@ -5,6 +5,8 @@ from __future__ import annotations
 import email.utils
 import json
 import random
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -366,3 +368,16 @@ async def test_async_client_maps_errors_like_the_sync_one(sleeps: list[float]) -
         with pytest.raises(client.APIConnectionError):
             await api.list_designs()
     assert len(sleeps) == 1
+
+
+def test_client_imports_neither_the_numerics_nor_the_service() -> None:
+    """The client installs without the numerical stack: importing it (and client.plot, whose
+    matplotlib import is lazy) must not pull solvers, service, numpy or the web framework."""
+    code = (
+        "import sys, client, client.plot\n"
+        "banned = ('solvers', 'service', 'numpy', 'scipy', 'cvxpy', 'fastapi', 'matplotlib')\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & set(banned)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
