@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
-from functools import cached_property
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -101,9 +101,7 @@ class Tentacle:
     magnetic_length: float = 0.007  # [m]
     magnetic_distal: bool = True
     plain: Material = field(default_factory=lambda: Material(young_modulus=69e3, density=1070.0))
-    magnetic: Material = field(
-        default_factory=lambda: Material(young_modulus=80e3, density=1400.0)
-    )
+    magnetic: Material = field(default_factory=lambda: Material(young_modulus=80e3, density=1400.0))
     remanence: float = 0.107  # [T]
     stiffness_rule: StiffnessRule = StiffnessRule.PAPER
 
@@ -145,9 +143,9 @@ class Tentacle:
         """k = E_hom I / dl [N m / rad]: the paper's joint spring, used to scale residuals."""
         return self.homogenised_young_modulus * self.second_moment / self.segment_length
 
-    @cached_property
+    @property
     def links(self) -> LinkTable:
-        return LinkTable.build(self)
+        return _link_table(self)
 
 
 def validate_tentacle(t: Tentacle) -> None:
@@ -161,7 +159,9 @@ def validate_tentacle(t: Tentacle) -> None:
             (*loc, "n_segments"),
         )
     if not isinstance(t.links_per_segment, int) or not 1 <= t.links_per_segment <= 16:
-        raise ProblemError("links_per_segment must be an integer in 1..16", (*loc, "links_per_segment"))
+        raise ProblemError(
+            "links_per_segment must be an integer in 1..16", (*loc, "links_per_segment")
+        )
     for name in ("segment_length", "radius", "remanence"):
         v = getattr(t, name)
         if not (math.isfinite(v) and v > 0):
@@ -171,16 +171,22 @@ def validate_tentacle(t: Tentacle) -> None:
             "magnetic_length must lie in [0, segment_length]", (*loc, "magnetic_length")
         )
     if t.magnetic_length == 0:
-        raise ProblemError("magnetic_length must be positive: a segment without magnet cannot be steered",
-                           (*loc, "magnetic_length"))
+        raise ProblemError(
+            "magnetic_length must be positive: a segment without magnet cannot be steered",
+            (*loc, "magnetic_length"),
+        )
     for part in ("plain", "magnetic"):
         mat = getattr(t, part)
         for name in ("young_modulus", "density"):
             v = getattr(mat, name)
             if not (math.isfinite(v) and v > 0):
-                raise ProblemError(f"{part}.{name} must be a positive finite number", (*loc, part, name))
+                raise ProblemError(
+                    f"{part}.{name} must be a positive finite number", (*loc, part, name)
+                )
     if t.n_links > 512:
-        raise ProblemError("n_segments * links_per_segment must not exceed 512", (*loc, "links_per_segment"))
+        raise ProblemError(
+            "n_segments * links_per_segment must not exceed 512", (*loc, "links_per_segment")
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -220,6 +226,11 @@ class LinkTable:
         )
 
 
+@lru_cache(maxsize=64)
+def _link_table(t: Tentacle) -> LinkTable:
+    return LinkTable.build(t)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Environment:
     """gravity [m/s^2] (world frame) and unit insertion direction e_ins."""
@@ -231,9 +242,14 @@ class Environment:
         g = np.asarray(self.gravity, dtype=float)
         e = np.asarray(self.insertion_direction, dtype=float)
         if g.shape != (2,) or not np.all(np.isfinite(g)):
-            raise ProblemError("gravity must be two finite numbers", ("environment", "gravity_m_per_s2"))
+            raise ProblemError(
+                "gravity must be two finite numbers", ("environment", "gravity_m_per_s2")
+            )
         if float(np.linalg.norm(g)) > 1000.0:
-            raise ProblemError("gravity above 1000 m/s^2 is not a plausible load", ("environment", "gravity_m_per_s2"))
+            raise ProblemError(
+                "gravity above 1000 m/s^2 is not a plausible load",
+                ("environment", "gravity_m_per_s2"),
+            )
         if e.shape != (2,) or not np.all(np.isfinite(e)) or abs(np.linalg.norm(e) - 1.0) > 1e-6:
             raise ProblemError(
                 "insertion_direction must be a unit vector", ("environment", "insertion_direction")
@@ -262,9 +278,19 @@ class Kinematics:
     c: FloatArray
 
 
+def rotate(theta: FloatArray, v: FloatArray) -> FloatArray:
+    """R(theta_j) v_j for each row (v broadcast to (N, 2)), without forming matrices."""
+    c, s = np.cos(theta), np.sin(theta)
+    v = np.broadcast_to(v, (len(theta), 2))
+    out = np.empty((len(theta), 2))
+    out[:, 0] = c * v[:, 0] - s * v[:, 1]
+    out[:, 1] = s * v[:, 0] + c * v[:, 1]
+    return out
+
+
 def kinematics(q: FloatArray, link_length: float, e_ins: FloatArray) -> Kinematics:
     theta = np.cumsum(q)
-    d = _rot(theta) @ e_ins
+    d = rotate(theta, e_ins)
     p = np.vstack([np.zeros((1, 2)), np.cumsum(link_length * d, axis=0)])
     c = p[:-1] + 0.5 * link_length * d
     return Kinematics(theta=theta, d=d, p=p, c=c)
@@ -319,15 +345,13 @@ class StepModel:
 
     def world_moments(self, theta: FloatArray, mu: FloatArray) -> FloatArray:
         """mubar_j = f_j R(theta_j) mu_{segment(j)}, (N, 2) [A m^2]; mu is (n, 2) body frame."""
-        return self.fraction[:, None] * np.einsum("nij,nj->ni", _rot(theta), mu[self.segment])
+        return self.fraction[:, None] * rotate(theta, mu[self.segment])
 
     def energy(self, q: FloatArray, mu: FloatArray, B: FloatArray) -> float:
         """U(q) [J] at this step for magnetisation mu (n, 2) and field B (2,)."""
         k = self.kin(q)
         mb = self.world_moments(k.theta, mu)
-        return float(
-            0.5 * np.sum(self.stiffness * q**2) - np.sum(mb @ B) - np.sum(self.mass * (k.c @ self.g))
-        )
+        return float(0.5 * (self.stiffness @ (q * q)) - (mb @ B).sum() - self.mass @ (k.c @ self.g))
 
     def theta_gradient(self, k: Kinematics, mb: FloatArray, B: FloatArray) -> FloatArray:
         """G_l = dU_ext/dtheta_l = -(mubar_l x B) - w_l (d_l x g), (N,) [N m]."""
@@ -369,14 +393,15 @@ class StepModel:
         dr_dB  : (N, 2)     d lambda_i / d B      [N m per T]
         dh_dmu : (N, n, 2)  d h_l / d mu_s
         dh_dB  : (N, 2)     d h_l / d B
-        Notes: lambda_i = k_i q_i - sum_{l>=i} [f_l (R_l mu) x B + ...]; with a x b = perp(a).b
-        and perp(R a) = R perp(a):  d/dmu [(R mu) x B] = -R^T perp(B) ... derived below.
+        Notes: lambda_i = k_i q_i - sum_{l>=i} [f_l (R_l mu) x B + gravity], bilinear in
+        (mu, B); h_l = f_l (R_l mu) . B + gravity, likewise.
         """
         n = self.tentacle.n_segments
         k = self.kin(q)
         R = _rot(k.theta)  # (N, 2, 2)
         f = self.fraction
-        # torque t_l = f_l (R_l mu) x B = f_l (R_l mu) . (-perp(B)) ; d t_l / d mu = -f_l R_l^T perp(B)
+        # torque t_l = f_l (R_l mu) x B = -f_l (R_l mu) . perp(B),
+        # so d t_l / d mu = -f_l R_l^T perp(B)
         dt_dmu_l = -f[:, None] * np.einsum("nji,j->ni", R, perp(B))  # (N, 2)
         mb_unit = np.einsum("nij,nj->ni", R, mu[self.segment])  # R_l mu_seg (without f)
         dt_dB_l = f[:, None] * perp(mb_unit)  # t = perp(f R mu) . B

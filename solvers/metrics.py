@@ -1,0 +1,108 @@
+"""The paper's Table I errors (DESIGN.md §4), their 2-D forms, and the paper's residual.
+
+All errors are in metres. Desired and predicted shapes are compared link centre by link
+centre at every step (follow-the-leader: at step k the desired shape is the path's first
+k segments), x-only as in the paper and with full 2-D distances.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from .model import Environment, FloatArray, StepModel, Tentacle, kinematics
+from .path import DesiredPath
+from .result import Metrics, Shape
+
+
+def desired_shape_points(desired: DesiredPath, tentacle: Tentacle, step: int) -> FloatArray:
+    """Joint positions (kL+1, 2) [m] of the desired shape at step k."""
+    q = desired.at_step(step, tentacle.links_per_segment)
+    return desired.points[: len(q) + 1]
+
+
+def paper_residual(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    magnetization: FloatArray,
+    fields: FloatArray,
+) -> FloatArray:
+    """lambda of the paper: torque residuals of all steps at the desired shapes, stacked [N m]."""
+    L = tentacle.links_per_segment
+    parts = []
+    for step in range(1, tentacle.n_segments + 1):
+        sm = StepModel(tentacle, environment, step)
+        parts.append(sm.gradient(desired.at_step(step, L), magnetization, fields[step - 1]))
+    return np.concatenate(parts)
+
+
+def compute_metrics_from_centres(
+    predicted_centres: Sequence[FloatArray],
+    predicted_tips: Sequence[FloatArray],
+    desired_centres: Sequence[FloatArray],
+    desired_tips: Sequence[FloatArray],
+    residual_norm: float,
+    reference_stiffness: float,
+) -> Metrics:
+    """Table I errors from per-step centre and tip positions (any model, e.g. the rod's)."""
+    dc = np.concatenate([p - d for p, d in zip(predicted_centres, desired_centres, strict=True)])
+    dt = np.array([p - d for p, d in zip(predicted_tips, desired_tips, strict=True)])
+    return Metrics(
+        tip_rms_x=float(np.sqrt(np.mean(dt[:, 0] ** 2))),
+        shape_rms_x=float(np.sqrt(np.mean(dc[:, 0] ** 2))),
+        final_tip_x=float(abs(dt[-1, 0])),
+        tip_rms=float(np.sqrt(np.mean(np.sum(dt**2, axis=1)))),
+        shape_rms=float(np.sqrt(np.mean(np.sum(dc**2, axis=1)))),
+        final_tip=float(np.linalg.norm(dt[-1])),
+        residual_norm=float(residual_norm),
+        residual_relative=float(residual_norm / reference_stiffness),
+    )
+
+
+def compute_metrics(
+    shapes: Sequence[Shape], desired: DesiredPath, tentacle: Tentacle, residual_norm: float
+) -> Metrics:
+    """Table I errors of predicted rigid-link shapes against the desired ones [m]."""
+    pc, pt, dc, dt = [], [], [], []
+    for s in shapes:
+        d = desired_shape_points(desired, tentacle, s.step)
+        pc.append(s.centres)
+        pt.append(s.points[-1])
+        dc.append(0.5 * (d[:-1] + d[1:]))
+        dt.append(d[-1])
+    return compute_metrics_from_centres(pc, pt, dc, dt, residual_norm, tentacle.reference_stiffness)
+
+
+def shape_error_vector(
+    shapes: Sequence[Shape], desired: DesiredPath, tentacle: Tentacle
+) -> FloatArray:
+    """Stacked 2-D centre errors (predicted - desired) of all steps [m]; its RMS is shape_rms."""
+    out = []
+    for s in shapes:
+        d = desired_shape_points(desired, tentacle, s.step)
+        out.append((s.centres - 0.5 * (d[:-1] + d[1:])).ravel())
+    return np.concatenate(out)
+
+
+def validity_warnings(label: str, angles: FloatArray, limit_deg: float = 15.0) -> list[str]:
+    """Warn where |q| exceeds the rigid-link model's validity (the paper saw 15 degrees)."""
+    big = np.flatnonzero(np.abs(angles) > math.radians(limit_deg))
+    if not big.size:
+        return []
+    worst = float(np.degrees(np.max(np.abs(angles))))
+    joints = ", ".join(str(int(j) + 1) for j in big[:8])
+    return [
+        f"{label}: |q| exceeds {limit_deg:g} degrees at joint(s) {joints} (max {worst:.1f} deg); "
+        "the rigid-link model is less accurate there"
+    ]
+
+
+def centres_of(points: FloatArray) -> FloatArray:
+    return 0.5 * (points[:-1] + points[1:])
+
+
+def chain_points(q: FloatArray, tentacle: Tentacle, environment: Environment) -> FloatArray:
+    return kinematics(q, tentacle.link_length, environment.e_ins).p

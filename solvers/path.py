@@ -1,0 +1,219 @@
+"""Desired path -> desired rigid-link chain; circular obstacles and clearance (DESIGN.md §3).
+
+A path is a polyline in metres from the insertion point (the origin). The desired chain puts
+its joints on the path, consecutive joints one link length apart (chords), so the desired
+absolute angle of link j is the direction of chord j measured from ``e_ins``. With
+follow-the-leader insertion the desired shape at step k is the first ``k L`` links of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .errors import ProblemError
+from .model import MAX_SEGMENTS, Environment, FloatArray, Tentacle, cross2, kinematics
+from .result import Contact
+
+ORIGIN_TOLERANCE = 1e-6  # [m] a path must start this close to the insertion point
+VALIDITY_LIMIT_RAD = math.radians(15.0)  # the paper saw the rigid-link model fail beyond this
+MAX_PATH_POINTS = 10_000
+
+
+@dataclass(frozen=True, slots=True)
+class Obstacle:
+    """A circular obstacle: centre (2,) [m] in the insertion frame, radius [m]."""
+
+    center: tuple[float, float]
+    radius: float
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.center, dtype=float)
+        if c.shape != (2,) or not np.all(np.isfinite(c)):
+            raise ProblemError("obstacle centre must be two finite numbers", ("obstacles",))
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise ProblemError("obstacle radius must be positive and finite", ("obstacles",))
+
+
+@dataclass(frozen=True, slots=True)
+class DesiredPath:
+    """The desired final chain: joint_angles (N,) [rad] position-indexed, points (N+1, 2) [m]."""
+
+    joint_angles: FloatArray
+    points: FloatArray
+
+    def at_step(self, step: int, links_per_segment: int) -> FloatArray:
+        """Desired joint angles at insertion step k (follow-the-leader): the first k L."""
+        return self.joint_angles[: step * links_per_segment]
+
+
+def _as_points(points: object) -> FloatArray:
+    try:
+        P = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ProblemError("path points must be numbers", ("path", "points_m")) from exc
+    if P.ndim != 2 or P.shape[1] != 2:
+        raise ProblemError("path points must be a list of [x, y] pairs", ("path", "points_m"))
+    if len(P) < 2:
+        raise ProblemError("a path needs at least two points", ("path", "points_m"))
+    if len(P) > MAX_PATH_POINTS:
+        raise ProblemError(
+            f"a path may have at most {MAX_PATH_POINTS} points", ("path", "points_m")
+        )
+    bad = np.flatnonzero(~np.all(np.isfinite(P), axis=1))
+    if bad.size:
+        raise ProblemError("path points must be finite", ("path", "points_m", int(bad[0])))
+    if np.linalg.norm(P[0]) > ORIGIN_TOLERANCE:
+        raise ProblemError(
+            "the path must start at the insertion point (0, 0); "
+            f"it starts at ({P[0, 0]:.6g}, {P[0, 1]:.6g}) m",
+            ("path", "points_m", 0),
+        )
+    return P
+
+
+def chord_walk(P: FloatArray, h: float, max_chords: int) -> FloatArray:
+    """Joints on the polyline P, consecutive ones exactly h apart (Euclidean), from P[0].
+
+    Returns (m+1, 2) joint positions, m <= max_chords the number of whole chords that fit.
+    Each next joint is the first point of the polyline, beyond the current one, on the circle
+    of radius h around the current joint.
+    """
+    joints = [P[0].copy()]
+    seg, t = 0, 0.0  # current location on the polyline: P[seg] + t (P[seg+1] - P[seg])
+    while len(joints) <= max_chords:
+        c = joints[-1]
+        found = False
+        while seg < len(P) - 1:
+            a, b = P[seg], P[seg + 1]
+            d = b - a
+            dd = float(d @ d)
+            if dd == 0.0:
+                seg, t = seg + 1, 0.0
+                continue
+            # solve |a + s d - c| = h for the largest root s >= t (leaving the circle)
+            f = a - c
+            bq = float(f @ d)
+            cq = float(f @ f) - h * h
+            disc = bq * bq - dd * cq
+            if disc >= 0.0:
+                s = (-bq + math.sqrt(disc)) / dd
+                if t - 1e-12 <= s <= 1.0 + 1e-12:
+                    s = min(max(s, t), 1.0)
+                    joints.append(a + s * d)
+                    t = s
+                    found = True
+                    break
+            seg, t = seg + 1, 0.0
+        if not found:
+            break
+    return np.asarray(joints)
+
+
+def _angles_from_joints(J: FloatArray, e_ins: FloatArray) -> FloatArray:
+    d = np.diff(J, axis=0)
+    theta = np.arctan2(cross2(np.broadcast_to(e_ins, d.shape), d), d @ e_ins)
+    q = np.diff(theta, prepend=0.0)
+    return (q + np.pi) % (2 * np.pi) - np.pi  # relative angles in (-pi, pi]
+
+
+def desired_from_points(
+    points: object,
+    tentacle: Tentacle,
+    environment: Environment,
+    *,
+    n_segments: int | None = None,
+) -> tuple[DesiredPath, Tentacle]:
+    """Build the desired chain from a polyline [m] starting at the insertion point.
+
+    n_segments: number of segments to insert; None takes as many whole segments as the
+    path's length allows. Returns the desired chain and the tentacle with n_segments set.
+
+    Raises ProblemError: malformed or non-finite points, a path not starting at the origin,
+    shorter than one segment, or too short for the requested n_segments.
+    """
+    P = _as_points(points)
+    L = tentacle.links_per_segment
+    h = tentacle.link_length
+    limit = (n_segments if n_segments is not None else MAX_SEGMENTS) * L
+    J = chord_walk(P, h, limit)
+    m = len(J) - 1
+    n_fit = m // L
+    if n_fit < 1:
+        length = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
+        raise ProblemError(
+            f"the path ({length * 1e3:.3g} mm) is shorter than one segment "
+            f"({tentacle.segment_length * 1e3:.3g} mm)",
+            ("path", "points_m"),
+        )
+    if n_segments is not None and n_fit < n_segments:
+        raise ProblemError(
+            f"the path holds only {n_fit} segments of {tentacle.segment_length * 1e3:.3g} mm, "
+            f"{n_segments} were asked for",
+            ("tentacle", "n_segments"),
+        )
+    n = n_segments if n_segments is not None else n_fit
+    t = replace(tentacle, n_segments=n)
+    J = J[: n * L + 1]
+    q = _angles_from_joints(J, environment.e_ins)
+    return DesiredPath(joint_angles=q, points=kinematics(q, h, environment.e_ins).p), t
+
+
+def desired_from_angles(
+    joint_angles: object, tentacle: Tentacle, environment: Environment
+) -> tuple[DesiredPath, Tentacle]:
+    """Desired chain from relative joint angles [rad], position-indexed from the insertion point.
+
+    The count must be a multiple of links_per_segment; n_segments is set from it.
+    """
+    try:
+        q = np.asarray(joint_angles, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ProblemError("joint angles must be numbers", ("path", "joint_angles_rad")) from exc
+    if q.ndim != 1 or q.size == 0:
+        raise ProblemError("joint angles must be a non-empty list", ("path", "joint_angles_rad"))
+    bad = np.flatnonzero(~np.isfinite(q))
+    if bad.size:
+        raise ProblemError("joint angles must be finite", ("path", "joint_angles_rad", int(bad[0])))
+    if np.any(np.abs(q) > np.pi):
+        raise ProblemError("joint angles must lie in [-pi, pi]", ("path", "joint_angles_rad"))
+    L = tentacle.links_per_segment
+    if q.size % L:
+        raise ProblemError(
+            f"{q.size} joint angles do not make whole segments of {L} links",
+            ("path", "joint_angles_rad"),
+        )
+    n = q.size // L
+    if n > MAX_SEGMENTS:
+        raise ProblemError(f"at most {MAX_SEGMENTS} segments", ("path", "joint_angles_rad"))
+    t = replace(tentacle, n_segments=n)
+    return DesiredPath(joint_angles=q, points=kinematics(q, t.link_length, environment.e_ins).p), t
+
+
+def clearance(
+    points: FloatArray, radius: float, obstacles: tuple[Obstacle, ...] | list[Obstacle]
+) -> tuple[float, tuple[Contact, ...]]:
+    """Smallest surface distance [m] between the chain's links and the obstacles.
+
+    Each link is a capsule of the tentacle's radius around segment p_{j-1} p_j; the clearance
+    to a circle is dist(centre, segment) - radius - obstacle radius. Returns (min clearance,
+    contacts with clearance < 0), inf without obstacles. Contact.link is 1-based.
+    """
+    if not obstacles:
+        return math.inf, ()
+    C = np.array([o.center for o in obstacles], dtype=float)  # (O, 2)
+    R = np.array([o.radius for o in obstacles], dtype=float)
+    a, b = points[:-1], points[1:]  # (N, 2)
+    ab = b - a
+    L2 = np.maximum(np.einsum("ni,ni->n", ab, ab), 1e-300)
+    t = np.clip(np.einsum("oni,ni->on", C[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    dist = np.linalg.norm(C[:, None, :] - closest, axis=-1) - radius - R[:, None]  # (O, N)
+    o_idx, l_idx = np.nonzero(dist < 0.0)
+    contacts = tuple(
+        Contact(obstacle=int(o), link=int(j) + 1, clearance=float(dist[o, j]))
+        for o, j in zip(o_idx, l_idx, strict=True)
+    )
+    return float(dist.min()), contacts

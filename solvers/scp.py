@@ -1,0 +1,505 @@
+"""Sequential convex programming: linearise -> solve the convex subproblem -> accept/reject -> stop.
+
+Two residual models share the loop (and the compiled subproblem):
+
+* ``TorqueResidual``: the paper's objective, lambda(x) / k at the *desired* shapes (exactly
+  bilinear in (mu, B)), with the stability LMI at the desired shapes.
+* ``ReachedShapeResidual``: the shape actually reached: (centres of the forward-simulated
+  equilibria - desired centres) / link length, linearised through the implicit function
+  theorem ``dq*/dx = -H^{-1} d(grad U)/dx``, with the stability LMI at the reached shapes.
+
+The subproblem's step may leave the circle |mu_s| = C for its relaxation |mu_s| <= C (the
+tightening term pulls it back); every trial point is then projected exactly onto the circle
+and the true merit is evaluated there:
+    phi(x) = ||r(x)||^2 + w_s sum_k max(0, margin - lambda_min(H_k) / k)
+so the ratio test judges the projected point, and every iterate is feasible. When the loop
+stops the fields are polished with mu fixed (then the subproblem is exact: the residual and
+the Hessian are affine in B).
+A step is accepted when the ratio rho of actual to predicted decrease exceeds
+``accept_ratio``; the trust radius (||.||_inf, scaled units) grows by 2 when rho >
+``expand_ratio`` and the step reached the boundary, and shrinks by 4 when rho < ``shrink_ratio``.
+
+Stopping rules (documented in SCPOptions): merit below ``tol_merit`` (an exact, stable design);
+predicted decrease below ``tol_decrease * phi`` (a stationary point of the model);
+trust radius below ``min_radius``; the iteration limit; the deadline. The first three count
+as converged.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import SubproblemSolveError
+from .forward import simulate, step_equilibrium_sensitivity
+from .metrics import shape_error_vector
+from .model import Environment, FloatArray, StepModel, Tentacle
+from .path import DesiredPath, Obstacle
+from .result import IterationRecord, Shape
+from .subproblem import (
+    Backend,
+    SubproblemData,
+    SubproblemKey,
+    SubproblemSolution,
+    get_subproblem,
+)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SCPOptions:
+    """Parameters of the SCP loop (scaled units [-] unless stated).
+
+    stability_margin: required lambda_min(H_k) / k at every step (k = E I / dl).
+    stability_rank: size of the per-step LMI (the softest modes); exact for kL <= rank.
+    tol_merit: stop when phi <= tol_merit (torque phase: ||lambda|| / k <= 1e-10).
+    tol_decrease: stop when the predicted decrease <= tol_decrease * phi (+ 1e-26).
+    """
+
+    max_iterations: int = 60
+    initial_radius: float = 0.3
+    min_radius: float = 1e-8
+    max_radius: float = 2.0
+    accept_ratio: float = 0.05
+    shrink_ratio: float = 0.25
+    expand_ratio: float = 0.75
+    stability_margin: float = 0.05
+    stability_rank: int = 4
+    tol_merit: float = 1e-20
+    tol_decrease: float = 1e-10
+    backend: Backend = Backend.CLARABEL
+
+
+@dataclass(slots=True)
+class Evaluation:
+    """The residual model evaluated at x: r (m,), J (m, p), stability data per step."""
+
+    r: FloatArray
+    J: FloatArray
+    M0: list[FloatArray]
+    A: list[FloatArray]
+    lam_min: FloatArray  # (n,) smallest Hessian eigenvalue / k per step
+    shapes: tuple[Shape, ...] | None = None
+
+
+@dataclass(slots=True)
+class Context:
+    """Everything the residual models need, with the scaling of x."""
+
+    tentacle: Tentacle
+    environment: Environment
+    desired: DesiredPath
+    obstacles: tuple[Obstacle, ...]
+    max_field: float  # [T]
+    stability_rank: int
+    C: float = field(init=False)
+    k_ref: float = field(init=False)
+    steps: list[StepModel] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.C = self.tentacle.moment_magnitude
+        self.k_ref = self.tentacle.reference_stiffness
+        n = self.tentacle.n_segments
+        self.steps = [StepModel(self.tentacle, self.environment, k) for k in range(1, n + 1)]
+
+    @property
+    def n(self) -> int:
+        return self.tentacle.n_segments
+
+    def unpack(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Scaled x -> (mu (n, 2) [A m^2], B (n, 2) [T])."""
+        n = self.n
+        return self.C * x[: 2 * n].reshape(n, 2), self.max_field * x[2 * n :].reshape(n, 2)
+
+    def pack(self, mu: FloatArray, B: FloatArray) -> FloatArray:
+        return np.concatenate([(mu / self.C).ravel(), (B / self.max_field).ravel()])
+
+    def stability_data(
+        self, k: int, q: FloatArray, mu: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, FloatArray, float]:
+        """(V^T H V / k_ref, d vec(V^T H V)/dx / k_ref, lambda_min / k_ref) at step k (0-based)."""
+        sm = self.steps[k]
+        H = sm.hessian(q, mu, B)
+        w, V = np.linalg.eigh(H)
+        r = min(len(q), self.stability_rank)
+        V = V[:, :r]
+        W = np.cumsum(V, axis=0)  # (T V)_l: the theta-space image of the soft modes
+        _, _, dh_dmu, dh_dB = sm.design_jacobians(q, mu, B)
+        N, n = dh_dmu.shape[0], self.n
+        dh = np.zeros((N, 4 * n))
+        dh[:, : 2 * n] = dh_dmu.reshape(N, 2 * n) * self.C
+        dh[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = dh_dB * self.max_field
+        outer = (W[:, :, None] * W[:, None, :]).reshape(N, r * r)
+        A = outer.T @ dh / self.k_ref
+        M0 = np.diag(w[:r]) / self.k_ref
+        return M0, A, float(w[0] / self.k_ref)
+
+
+class TorqueResidual:
+    """The paper's lambda / k at the desired shapes, exactly bilinear in (mu, B)."""
+
+    def __init__(self, ctx: Context) -> None:
+        self.ctx = ctx
+        L = ctx.tentacle.links_per_segment
+        self.q_d = [ctx.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
+
+    def __call__(self, x: FloatArray) -> Evaluation:
+        ctx = self.ctx
+        mu, B = ctx.unpack(x)
+        n = ctx.n
+        rs, Js, M0s, As, lams = [], [], [], [], []
+        for k, sm in enumerate(ctx.steps):
+            q = self.q_d[k]
+            rs.append(sm.gradient(q, mu, B[k]) / ctx.k_ref)
+            dr_dmu, dr_dB, _, _ = sm.design_jacobians(q, mu, B[k])
+            N = len(q)
+            J = np.zeros((N, 4 * n))
+            J[:, : 2 * n] = dr_dmu.reshape(N, 2 * n) * (ctx.C / ctx.k_ref)
+            J[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = dr_dB * (ctx.max_field / ctx.k_ref)
+            Js.append(J)
+            M0, A, lam = ctx.stability_data(k, q, mu, B[k])
+            M0s.append(M0)
+            As.append(A)
+            lams.append(lam)
+        return Evaluation(np.concatenate(rs), np.vstack(Js), M0s, As, np.array(lams))
+
+
+class ReachedShapeResidual:
+    """(centres of the forward-simulated shapes - desired centres) / link length."""
+
+    def __init__(self, ctx: Context) -> None:
+        self.ctx = ctx
+
+    def __call__(self, x: FloatArray) -> Evaluation:
+        ctx = self.ctx
+        mu, B = ctx.unpack(x)
+        n = ctx.n
+        h = ctx.tentacle.link_length
+        shapes = simulate(ctx.tentacle, ctx.environment, mu, B, ctx.obstacles)
+        r = shape_error_vector(shapes, ctx.desired, ctx.tentacle) / h
+        Js, M0s, As, lams = [], [], [], []
+        for k, (sm, s) in enumerate(zip(ctx.steps, shapes, strict=True)):
+            q = s.joint_angles
+            N = len(q)
+            if s.min_hessian_eigenvalue > 0:
+                _, dq_dmu, dq_dB = step_equilibrium_sensitivity(sm, q, mu, B[k])
+            else:  # no implicit derivative at an unstable point: the ratio test will decide
+                dq_dmu, dq_dB = np.zeros((N, n, 2)), np.zeros((N, 2))
+            dq = np.zeros((N, 4 * n))
+            dq[:, : 2 * n] = dq_dmu.reshape(N, 2 * n) * ctx.C
+            dq[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = dq_dB * ctx.max_field
+            kin = sm.kin(q)
+            # d c_j / d q_i = perp(c_j - p_{i-1}) for i <= j
+            rel = kin.c[:, None, :] - kin.p[None, :-1, :]  # (j, i, 2)
+            dc = np.stack([-rel[..., 1], rel[..., 0]], axis=-1)
+            dc *= np.tril(np.ones((N, N)))[:, :, None]
+            dc_dq = dc.transpose(0, 2, 1).reshape(2 * N, N)  # rows (j, xy)
+            Js.append(dc_dq @ dq / h)
+            M0, A, lam = ctx.stability_data(k, q, mu, B[k])
+            M0s.append(M0)
+            As.append(A)
+            lams.append(lam)
+        return Evaluation(r, np.vstack(Js), M0s, As, np.array(lams), shapes)
+
+
+@dataclass(slots=True)
+class SCPOutcome:
+    x: FloatArray
+    evaluation: Evaluation
+    merit: float
+    converged: bool
+    reason: str
+    iterations: int
+    history: list[IterationRecord]
+    inaccurate: bool = False
+    failed: bool = False
+    timed_out: bool = False
+
+
+def project(x: FloatArray, n: int) -> FloatArray:
+    """Exact projection: |mu_s| = 1 (scaled) for every segment, |B_k| <= 1."""
+    y = x.copy()
+    mu = y[: 2 * n].reshape(n, 2)
+    nrm = np.linalg.norm(mu, axis=1)
+    ok = nrm > 1e-9
+    mu[ok] /= nrm[ok, None]
+    B = y[2 * n :].reshape(n, 2)
+    bn = np.linalg.norm(B, axis=1)
+    big = bn > 1.0
+    B[big] /= bn[big, None]
+    return y
+
+
+def merit(ev: Evaluation, margin: float, w_s: float) -> float:
+    return float(ev.r @ ev.r + w_s * np.sum(np.maximum(0.0, margin - ev.lam_min)))
+
+
+def _qr_data(J: FloatArray, r: FloatArray, p: int) -> tuple[FloatArray, FloatArray]:
+    if J.shape[0] < p:
+        J = np.vstack([J, np.zeros((p - J.shape[0], p))])
+        r = np.concatenate([r, np.zeros(p - len(r))])
+    Q, R = np.linalg.qr(J, mode="reduced")
+    return R, Q.T @ r
+
+
+def _feasible(ctx: Context, x: FloatArray, max_field_change: float | None) -> bool:
+    n = ctx.n
+    B = x[2 * n :].reshape(n, 2)
+    if np.any(np.linalg.norm(B, axis=1) > 1.0 + 1e-12):
+        return False
+    if max_field_change is not None and n > 1:
+        lim = max_field_change / ctx.max_field
+        if np.any(np.linalg.norm(np.diff(B, axis=0), axis=1) > lim * (1 + 1e-12)):
+            return False
+    return True
+
+
+def polish(
+    ctx: Context,
+    residual: TorqueResidual | ReachedShapeResidual,
+    x: FloatArray,
+    ev: Evaluation,
+    free_mu: FloatArray,
+    opts: SCPOptions,
+    w_s: float,
+    max_field_change: float | None,
+    deadline: float,
+    *,
+    start: int,
+    phase: str,
+    max_steps: int = 12,
+) -> tuple[FloatArray, Evaluation, float, int, list[IterationRecord]]:
+    """Gauss-Newton on the circle, the end-game after the SCP loop.
+
+    An interior-point solve resolves the subproblem to about 1e-9 of its data's scale, which
+    stalls the SCP once ||r||^2 is far below that. Where no inequality is active, the
+    constrained problem is locally the unconstrained least squares on the manifold
+    |mu_s| = C, so the minimum-norm Gauss-Newton step in the tangent coordinates
+    (the angles of the free moments, and the fields) converges quadratically to an exact
+    design. Each step is kept only if it lowers the merit and keeps every constraint
+    (|B| <= B_max, the field-change bound, the stability margin).
+    """
+    n = ctx.n
+    phi = merit(ev, opts.stability_margin, w_s)
+    recs: list[IterationRecord] = []
+    steps = 0
+    free_idx = np.flatnonzero(free_mu > 0)
+    for steps in range(1, max_steps + 1):
+        if phi <= opts.tol_merit or time.perf_counter() > deadline:
+            steps -= 1
+            break
+        t_it = time.perf_counter()
+        mu = x[: 2 * n].reshape(n, 2)
+        # tangent directions perp(mu_s) of the free moments, then all field components
+        T = np.zeros((4 * n, len(free_idx) + 2 * n))
+        for c, s in enumerate(free_idx):
+            T[2 * s : 2 * s + 2, c] = (-mu[s, 1], mu[s, 0])
+        T[2 * n :, len(free_idx) :] = np.eye(2 * n)
+        Jt = ev.J @ T
+        dz, *_ = np.linalg.lstsq(Jt, -ev.r, rcond=None)
+        predicted = float(ev.r @ ev.r - np.sum((ev.r + Jt @ dz) ** 2))
+        accepted = False
+        alpha = 1.0
+        for _ in range(6):
+            x_new = project(x + alpha * (T @ dz), n)
+            if _feasible(ctx, x_new, max_field_change):
+                ev_new = residual(x_new)
+                phi_new = merit(ev_new, opts.stability_margin, w_s)
+                if phi_new < phi and np.all(
+                    ev_new.lam_min >= min(opts.stability_margin, float(ev.lam_min.min()))
+                ):
+                    accepted = True
+                    break
+            alpha *= 0.25
+        recs.append(
+            IterationRecord(
+                start=start,
+                phase=phase,
+                iteration=steps,
+                merit=phi,
+                predicted_decrease=predicted,
+                actual_decrease=(phi - phi_new) if accepted else 0.0,
+                trust_radius=alpha,
+                accepted=accepted,
+                subproblem_status="gauss_newton",
+                time_s=time.perf_counter() - t_it,
+            )
+        )
+        if not accepted:
+            break
+        x, ev, phi = x_new, ev_new, phi_new
+    return x, ev, phi, steps, recs
+
+
+def run_scp(
+    ctx: Context,
+    residual: TorqueResidual | ReachedShapeResidual,
+    x0: FloatArray,
+    free_mu: FloatArray,
+    opts: SCPOptions,
+    *,
+    max_field_change: float | None,
+    deadline: float,
+    start: int = 0,
+    phase: str = "",
+    max_iterations: int | None = None,
+) -> SCPOutcome:
+    """Run the SCP loop from x0 (scaled). Never raises for non-convergence."""
+    n = ctx.n
+    key = SubproblemKey(
+        n_segments=n,
+        links_per_segment=ctx.tentacle.links_per_segment,
+        stability_rank=opts.stability_rank,
+        backend=opts.backend,
+        has_field_change=max_field_change is not None,
+    )
+    sub = get_subproblem(key)
+    delta = (max_field_change / ctx.max_field) if max_field_change is not None else 0.0
+    x = project(x0, n)
+    ev = residual(x)
+    phi = merit(ev, opts.stability_margin, sub.w_s)
+    radius = opts.initial_radius
+    history: list[IterationRecord] = []
+    it_max = opts.max_iterations if max_iterations is None else max_iterations
+    reason, converged, inaccurate, failed, timed_out = "iteration limit", False, False, False, False
+    it = 0
+    for it in range(1, it_max + 1):
+        t_it = time.perf_counter()
+        if phi <= opts.tol_merit:
+            reason, converged = "merit below tolerance", True
+            it -= 1
+            break
+        if time.perf_counter() > deadline:
+            reason, timed_out = "time limit", True
+            it -= 1
+            break
+        R, rt = _qr_data(ev.J, ev.r, sub.p)
+        const = float(ev.r @ ev.r - rt @ rt)
+        data = SubproblemData(
+            R=R,
+            rt=rt,
+            mu=x[: 2 * n].reshape(n, 2),
+            B=x[2 * n :].reshape(n, 2),
+            free_mu=free_mu,
+            M0=ev.M0,
+            A=ev.A,
+            radius=radius,
+            margin=opts.stability_margin,
+            field_change=delta,
+            scale=max(phi, 1e-6),
+        )
+        try:
+            sol = sub.solve(data)
+        except SubproblemSolveError as exc:
+            # a crash of the interior-point method on one subproblem is treated like an
+            # unusable step: a smaller trust region gives it better-conditioned data
+            sol = SubproblemSolution(
+                status=f"solver_error: {exc}",
+                d=np.zeros(sub.p),
+                model_value=math.nan,
+                zero_value=math.nan,
+            )
+        if sol.status not in ("optimal", "optimal_inaccurate"):
+            radius *= 0.25
+            history.append(
+                IterationRecord(
+                    start=start,
+                    phase=phase,
+                    iteration=it,
+                    merit=phi,
+                    predicted_decrease=0.0,
+                    actual_decrease=0.0,
+                    trust_radius=radius,
+                    accepted=False,
+                    subproblem_status=sol.status,
+                    time_s=time.perf_counter() - t_it,
+                )
+            )
+            if radius < opts.min_radius:
+                reason, failed = f"subproblem {sol.status}", True
+                break
+            continue
+        if sol.status == "optimal_inaccurate":
+            inaccurate = True
+        model_phi_d = sol.model_value + const
+        model_phi_0 = sol.zero_value + const
+        predicted = model_phi_0 - model_phi_d
+        if predicted <= opts.tol_decrease * phi + 1e-26:
+            history.append(
+                IterationRecord(
+                    start=start,
+                    phase=phase,
+                    iteration=it,
+                    merit=phi,
+                    predicted_decrease=predicted,
+                    actual_decrease=0.0,
+                    trust_radius=radius,
+                    accepted=False,
+                    subproblem_status=sol.status,
+                    time_s=time.perf_counter() - t_it,
+                )
+            )
+            reason, converged = "stationary: predicted decrease below tolerance", True
+            break
+        x_new = project(x + sol.d, n)
+        ev_new = residual(x_new)
+        phi_new = merit(ev_new, opts.stability_margin, sub.w_s)
+        actual = phi - phi_new
+        ratio = actual / predicted if predicted > 0 else -math.inf
+        accepted = bool(ratio > opts.accept_ratio and math.isfinite(phi_new))
+        step_inf = float(np.max(np.abs(sol.d)))
+        if ratio < opts.shrink_ratio:
+            radius = 0.25 * min(radius, max(step_inf, 1e-12))
+        elif ratio > opts.expand_ratio and step_inf >= 0.99 * radius:
+            radius = min(2.0 * radius, opts.max_radius)
+        history.append(
+            IterationRecord(
+                start=start,
+                phase=phase,
+                iteration=it,
+                merit=phi,
+                predicted_decrease=predicted,
+                actual_decrease=actual,
+                trust_radius=radius,
+                accepted=accepted,
+                subproblem_status=sol.status,
+                time_s=time.perf_counter() - t_it,
+            )
+        )
+        if accepted:
+            x, ev, phi = x_new, ev_new, phi_new
+        if radius < opts.min_radius:
+            reason, converged = "trust region collapsed", True
+            break
+    if not timed_out and not failed:
+        x, ev, phi, n_pol, recs = polish(
+            ctx,
+            residual,
+            x,
+            ev,
+            free_mu,
+            opts,
+            sub.w_s,
+            max_field_change,
+            deadline,
+            start=start,
+            phase=f"{phase}/polish",
+        )
+        history += recs
+        it += n_pol
+        if phi <= opts.tol_merit:
+            converged, reason = True, reason + "; polished to an exact design"
+    return SCPOutcome(
+        x=x,
+        evaluation=ev,
+        merit=phi,
+        converged=converged,
+        reason=reason,
+        iterations=it,
+        history=history,
+        inaccurate=inaccurate,
+        failed=failed,
+        timed_out=timed_out,
+    )

@@ -1,0 +1,245 @@
+"""The convex subproblem of one SCP iteration, compiled once per problem size (DPP).
+
+Unknowns are scaled [-]: ``mu_s / C`` and ``B_k / B_max`` stacked as
+``x = (mu_1, ..., mu_n, B_1, ..., B_n)`` (4n entries); ``d`` is the step.
+
+    minimize    ||rt + R d||_2^2 + w_t sum_s t_s + w_s sum_k sigma_k + w_d ||d||_2^2
+    subject to  ||d||_inf <= radius                               (trust region)
+                ||mu_s + d_mu_s||_2 <= 1                           (relaxed |mu_s| = C)
+                u_s . (mu_s + d_mu_s) >= c_s - t_s,  t_s >= 0      (pulls mu back to the circle)
+                ||B_k + d_B_k||_2 <= 1                             (|B(k)| <= B_max)
+                ||B_{k+1} + d_B_{k+1} - B_k - d_B_k||_2 <= delta  (optional field-change bound)
+                V_k^T (H_k + dH_k[d]) V_k + sigma_k I >= margin I  (linearised stability, per step)
+                d_mu_s = 0 for fixed segments                      (gauge / tip-driven baseline)
+
+``R, rt`` come from a QR factorisation of the linearised residual ``r + J d`` (so the
+objective has 4n rows whatever the residual's length, and one compiled problem serves both
+the torque-residual and the reached-shape phases); ``V_k`` holds the eigenvectors of the
+``r_k = min(kL, stability_rank)`` smallest eigenvalues of the step-k Hessian, so the LMI is
+exact for short chains and acts on the softest modes of long ones. The stability slack
+``sigma`` keeps every subproblem feasible.
+
+With the OSQP backend the subproblem must be a QP: the disks become regular polygons
+(circumscribed for the relaxed magnetisation, inscribed for the field bound, so |B| <= B_max
+still holds) and the LMI is replaced by its diagonal (each soft mode's Rayleigh quotient
+linearised), a necessary condition of the LMI.
+
+Every datum is a ``cp.Parameter``; products of data are formed in NumPy before assignment,
+so the problem is DPP and ``solve`` only assigns values and re-solves.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from enum import StrEnum
+from functools import lru_cache
+
+import cvxpy as cp
+import numpy as np
+
+from .errors import SubproblemSolveError
+from .model import FloatArray
+
+POLYGON_SIDES = 16
+
+
+class Backend(StrEnum):
+    CLARABEL = "clarabel"
+    OSQP = "osqp"
+
+
+@dataclass(frozen=True, slots=True)
+class SubproblemKey:
+    n_segments: int
+    links_per_segment: int
+    stability_rank: int
+    backend: Backend
+    has_field_change: bool
+
+
+@dataclass(slots=True)
+class SubproblemData:
+    """Numerical data of one iteration (scaled units)."""
+
+    R: FloatArray  # (p, p)
+    rt: FloatArray  # (p,)
+    mu: FloatArray  # (n, 2) current scaled magnetisation
+    B: FloatArray  # (n, 2) current scaled fields
+    free_mu: FloatArray  # (n,) 1 where mu_s may move, 0 where fixed
+    M0: list[FloatArray]  # per step (r_k, r_k): V^T H V / k_ref
+    A: list[FloatArray]  # per step (r_k * r_k, p): d vec(V^T H V) / d x / k_ref
+    radius: float
+    margin: float
+    field_change: float  # scaled bound on |B_{k+1} - B_k|
+    scale: float = 1.0  # the objective is divided by this (the current merit)
+
+
+@dataclass(slots=True)
+class SubproblemSolution:
+    status: str
+    d: FloatArray
+    model_value: float  # objective at d, without the constant the QR dropped
+    zero_value: float  # objective at d = 0
+
+
+class Subproblem:
+    """See the module docstring; build through `get_subproblem` so it is compiled once."""
+
+    def __init__(self, key: SubproblemKey) -> None:
+        self.key = key
+        n, L = key.n_segments, key.links_per_segment
+        p = 4 * n
+        self.p = p
+        self.ranks = [min(k * L, key.stability_rank) for k in range(1, n + 1)]
+        osqp = key.backend is Backend.OSQP
+
+        self.R = cp.Parameter((p, p), name="R")
+        self.rt = cp.Parameter(p, name="rt")
+        self.mu0 = cp.Parameter((n, 2), name="mu0")
+        self.U = cp.Parameter((n, 2), name="u")
+        self.c = cp.Parameter(n, name="c")
+        self.B0 = cp.Parameter((n, 2), name="B0")
+        self.free = cp.Parameter(n, nonneg=True, name="free_mu")
+        self.radius = cp.Parameter(nonneg=True, name="radius")
+        self.margin = cp.Parameter(name="margin")
+        self.delta = cp.Parameter(nonneg=True, name="field_change")
+        # the pull back to the circle, weighted relative to the current merit: it damps
+        # tangential magnetisation steps (which cut a chord into the disk) equally at every scale
+        self.w_t = 0.1
+        self.w_t_scaled = cp.Parameter(nonneg=True, name="w_t")
+        self.w_s = 1e1  # exact (L1) penalty on the stability slack, as in the SCP merit
+        self.w_d = 1e-8
+        # the objective is divided by the current merit so the solver's absolute tolerances
+        # mean the same near a zero-residual solution as far from it
+        self.w_s_scaled = cp.Parameter(nonneg=True, name="w_s")
+        self.w_d_scaled = cp.Parameter(nonneg=True, name="w_d")
+
+        d = cp.Variable(p, name="d")
+        t = cp.Variable(n, nonneg=True, name="t")
+        sigma = cp.Variable(n, nonneg=True, name="sigma")
+        self.d, self.t, self.sigma = d, t, sigma
+        dmu = cp.reshape(d[: 2 * n], (n, 2), order="C")
+        dB = cp.reshape(d[2 * n :], (n, 2), order="C")
+        mu_new = self.mu0 + dmu
+        B_new = self.B0 + dB
+
+        cons = [cp.norm(d, "inf") <= self.radius]
+        # fixed segments: their mu step is scaled by (1 - free) = 1 -> must vanish
+        fixed = 1.0 - self.free
+        cons.append(cp.multiply(cp.hstack([fixed, fixed]), cp.hstack([dmu[:, 0], dmu[:, 1]])) == 0)
+        cons.append(cp.sum(cp.multiply(self.U, dmu), axis=1) + self.c >= 1.0 - t)
+        if osqp:
+            ang = 2 * math.pi * np.arange(POLYGON_SIDES) / POLYGON_SIDES
+            F = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (m, 2) outward normals
+            cons.append(mu_new @ F.T <= 1.0)
+            cons.append(B_new @ F.T <= math.cos(math.pi / POLYGON_SIDES))
+        else:
+            cons.append(cp.norm(mu_new, 2, axis=1) <= 1.0)
+            cons.append(cp.norm(B_new, 2, axis=1) <= 1.0)
+        if key.has_field_change and n > 1:
+            dBk = B_new[1:] - B_new[:-1]
+            if osqp:
+                cons.append(dBk @ F.T <= self.delta * math.cos(math.pi / POLYGON_SIDES))
+            else:
+                cons.append(cp.norm(dBk, 2, axis=1) <= self.delta)
+
+        self.M0: list[cp.Parameter] = []
+        self.A: list[cp.Parameter] = []
+        for k, r in enumerate(self.ranks):
+            M0 = cp.Parameter((r, r), name=f"M0_{k}")
+            A = cp.Parameter((r * r, p), name=f"A_{k}")
+            self.M0.append(M0)
+            self.A.append(A)
+            dM = cp.reshape(A @ d, (r, r), order="C")
+            if osqp:
+                cons.append(cp.diag(M0) + cp.diag(dM) + sigma[k] >= self.margin)
+            else:
+                S = cp.Variable((r, r), symmetric=True, name=f"S_{k}")
+                cons.append(M0 + dM + (sigma[k] - self.margin) * np.eye(r) == S)
+                cons.append(S >> 0)
+
+        obj = (
+            cp.sum_squares(self.rt + self.R @ d)
+            + self.w_t_scaled * cp.sum(t)
+            + self.w_s_scaled * cp.sum(sigma)
+            + self.w_d_scaled * cp.sum_squares(d)
+        )
+        self.problem = cp.Problem(cp.Minimize(obj), cons)
+        if not self.problem.is_dcp(dpp=True):  # pragma: no cover - a construction bug
+            raise SubproblemSolveError("subproblem is not DPP")
+
+    def solve(self, data: SubproblemData) -> SubproblemSolution:
+        """Assign the data and re-solve. Raises SubproblemSolveError if the solver crashes."""
+        n = self.key.n_segments
+        sc = max(data.scale, 1e-30)
+        rs = 1.0 / math.sqrt(sc)
+        self.R.value = data.R * rs
+        self.rt.value = data.rt * rs
+        # capped: a slack weight far above the rest makes the interior-point iteration fail
+        self.w_s_scaled.value = min(self.w_s / sc, 1e4)
+        self.w_d_scaled.value = min(self.w_d / sc, 1e2)
+        self.mu0.value = data.mu
+        norms = np.linalg.norm(data.mu, axis=1, keepdims=True)
+        U = data.mu / np.maximum(norms, 1e-12)
+        self.U.value = U
+        self.c.value = np.sum(U * data.mu, axis=1)
+        self.B0.value = data.B
+        self.free.value = data.free_mu
+        self.radius.value = data.radius
+        self.margin.value = data.margin
+        self.delta.value = data.field_change
+        self.w_t_scaled.value = self.w_t
+        for k in range(n):
+            self.M0[k].value = data.M0[k]
+            self.A[k].value = data.A[k]
+        solver = cp.CLARABEL if self.key.backend is Backend.CLARABEL else cp.OSQP
+        kwargs: dict[str, object] = {
+            "tol_gap_abs": 1e-9,
+            "tol_gap_rel": 1e-9,
+            "tol_feas": 1e-9,
+            "max_iter": 200,
+        }
+        if self.key.backend is Backend.OSQP:
+            kwargs = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True}
+        try:
+            with warnings.catch_warnings():
+                # an inaccurate solve is reported through the status, not a warning
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=solver, enforce_dpp=True, **kwargs)
+        except cp.error.SolverError as exc:
+            raise SubproblemSolveError(f"{solver} failed: {exc}") from exc
+        status = str(self.problem.status)
+        if self.d.value is None:
+            return SubproblemSolution(
+                status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan
+            )
+        d = np.asarray(self.d.value, dtype=float)
+        return SubproblemSolution(
+            status=status,
+            d=d,
+            model_value=self._unscaled_value(d, data),
+            zero_value=self.zero_value(data),
+        )
+
+    def _unscaled_value(self, d: FloatArray, data: SubproblemData) -> float:
+        """The objective at the solution in the merit's own weights (for the ratio test)."""
+        sc = max(data.scale, 1e-30)
+        res = data.rt + data.R @ d
+        t = np.asarray(self.t.value, dtype=float)
+        sig = np.asarray(self.sigma.value, dtype=float)
+        return float(res @ res + self.w_t * sc * t.sum() + self.w_s * sig.sum() + self.w_d * d @ d)
+
+    def zero_value(self, data: SubproblemData) -> float:
+        """The subproblem objective at d = 0 (with the best t, sigma for it)."""
+        norms = np.linalg.norm(data.mu, axis=1)
+        t0 = np.maximum(0.0, 1.0 - norms)
+        sig0 = np.array([max(0.0, data.margin - float(np.linalg.eigvalsh(M)[0])) for M in data.M0])
+        return float(data.rt @ data.rt + self.w_t * data.scale * t0.sum() + self.w_s * sig0.sum())
+
+
+@lru_cache(maxsize=32)
+def get_subproblem(key: SubproblemKey) -> Subproblem:
+    """Compile once per key; later iterations, starts and designs of that size re-use it."""
+    return Subproblem(key)
