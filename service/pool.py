@@ -141,7 +141,10 @@ class WorkerPool:
             raise WorkerLost(str(exc)) from exc
 
         def _release(_: Future[T]) -> None:
-            loop.call_soon_threadsafe(self._release)
+            try:
+                loop.call_soon_threadsafe(self._release)
+            except RuntimeError:  # the loop is gone (app stopped): nobody else counts now
+                self._release()
 
         future.add_done_callback(_release)
         # Not awaited directly: asyncio.wait leaves the future alone when the awaiting request

@@ -1,0 +1,93 @@
+"""The bounded process pool: admission, overrun kill, dead workers, slot accounting.
+
+The calls run stdlib functions in real worker processes (time.sleep as a solve that takes
+long, os._exit as a worker that dies), so these test the pool itself, not a solver.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from service.pool import Saturated, SolveOverrun, WorkerLost, WorkerPool
+
+
+@pytest.fixture(scope="module")
+def pool() -> Iterator[WorkerPool]:
+    p = WorkerPool(workers=1, max_queue=1, start_method="spawn")
+    p.start()
+    yield p
+    p.shutdown()
+
+
+async def _idle(pool: WorkerPool, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while pool.in_flight and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    assert pool.in_flight == 0
+
+
+async def test_runs_a_call_in_another_process(pool: WorkerPool) -> None:
+    assert await pool.run(math.sqrt, 9.0) == 3.0
+    assert await pool.run(os.getpid) != os.getpid()
+    await _idle(pool)
+
+
+async def test_exceptions_of_the_call_are_reraised(pool: WorkerPool) -> None:
+    with pytest.raises(ValueError, match="math domain error"):
+        await pool.run(math.sqrt, -1.0)
+    await _idle(pool)
+
+
+async def test_full_pool_refuses_at_once_and_recovers(pool: WorkerPool) -> None:
+    assert pool.capacity == 2
+    running = [asyncio.create_task(pool.run(time.sleep, 0.5)) for _ in range(2)]
+    await asyncio.sleep(0.05)
+    assert pool.busy == 1 and pool.queued == 1
+    t0 = time.monotonic()
+    with pytest.raises(Saturated):
+        await pool.run(math.sqrt, 4.0)
+    assert time.monotonic() - t0 < 0.1  # refused, not queued
+    await asyncio.gather(*running)
+    await _idle(pool)
+    assert await pool.run(math.sqrt, 4.0) == 2.0
+
+
+async def test_slot_is_held_until_the_process_finishes_even_if_the_caller_leaves(
+    pool: WorkerPool,
+) -> None:
+    task = asyncio.create_task(pool.run(time.sleep, 0.6))
+    await asyncio.sleep(0.1)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert pool.in_flight == 1  # still running in its process: still counts
+    await _idle(pool)
+
+
+async def test_overrun_kills_the_worker_and_the_pool_recovers(pool: WorkerPool) -> None:
+    t0 = time.monotonic()
+    with pytest.raises(SolveOverrun):
+        await pool.run(time.sleep, 30.0, timeout_s=0.5)
+    assert time.monotonic() - t0 < 5.0
+    await _idle(pool)
+    assert pool.is_usable
+    assert await pool.run(math.sqrt, 16.0) == 4.0
+
+
+async def test_a_dying_worker_is_reported_and_replaced(pool: WorkerPool) -> None:
+    with pytest.raises(WorkerLost):
+        await pool.run(os._exit, 3)
+    await _idle(pool)
+    assert await pool.run(math.sqrt, 25.0) == 5.0
+    assert pool.is_usable
+
+
+def test_fork_is_refused() -> None:
+    with pytest.raises(ValueError, match="never 'fork'"):
+        WorkerPool(workers=1, max_queue=0, start_method="fork")
