@@ -60,7 +60,6 @@ from functools import lru_cache
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import NDArray
-from scipy.sparse.linalg import LinearOperator, eigsh
 
 from ._rod_dipole import DipoleTerm
 from .errors import ProblemError
@@ -70,7 +69,7 @@ from .result import Contact, Shape
 DEFAULT_ELEMENTS_PER_SEGMENT = 64  # shape error ~3 um on a strongly bent 4-segment design
 MAX_ELEMENTS_PER_SEGMENT = 1024
 MAX_ELEMENTS = 8192  # whole tentacle; above this a validation run stops being interactive
-_DENSE_EIG_LIMIT = 600  # dense eigvalsh below, Lanczos above
+_DENSE_EIG_LIMIT = 48  # dense eigvalsh below, Sturm-count multisection above
 
 
 # --------------------------------------------------------------------------- material mesh
@@ -537,32 +536,66 @@ class RodStepModel:
         it is the Rayleigh quotient int(EI v'^2 + h v^2) / int(EI v'^2) of the continuum.
         """
         H = self.hessian(q, mu, B)
-        K = np.diag(self.stiffness)  # bending Hessian in q
-        return float(sla.eigh(H, K, eigvals_only=True, subset_by_index=[0, 0])[0])
+        r = 1.0 / np.sqrt(self.stiffness)  # K = diag(k) in q: symmetric scaling K^-1/2 H K^-1/2
+        return float(np.linalg.eigvalsh(H * r[:, None] * r[None, :])[0])
 
 
 def _min_eig_q(H: _Hessian) -> float:
-    """lambda_min of T^T H_theta T without forming it when N is large (Lanczos)."""
+    """lambda_min [N m/rad] of the q-space Hessian T^T H_theta T.
+
+    Its spectrum clusters around the joint stiffnesses k_j (in q the Hessian is K plus a
+    small load term), which defeats Lanczos; so: dense eigvalsh up to _DENSE_EIG_LIMIT
+    elements, and above it bisection by Sturm counts on the equivalent tridiagonal pencil
+    (no dipole term), with a dense fallback.
+    """
     N = len(H.diag)
-    if N <= _DENSE_EIG_LIMIT:
-        return float(
-            sla.eigh(_congruence_T(H.full()), eigvals_only=True, subset_by_index=[0, 0])[0]
-        )
-    Hf = H.full() if H.dense is not None else None
+    if N <= _DENSE_EIG_LIMIT or H.dense is not None:
+        return float(np.linalg.eigvalsh(_congruence_T(H.full()))[0])
+    return _min_eig_pencil(H.diag, H.off)
 
-    def matvec(v: FloatArray) -> FloatArray:
-        x = np.cumsum(np.ravel(v))  # T v
-        if Hf is not None:
-            y = Hf @ x
-        else:
-            y = H.diag * x
-            y[:-1] += H.off * x[1:]
-            y[1:] += H.off * x[:-1]
-        return _suffix_sum(y)  # T^T y
 
-    op = LinearOperator((N, N), matvec=matvec, dtype=np.float64)
-    w = eigsh(op, k=1, which="SA", tol=1e-10, maxiter=20 * N, return_eigenvectors=False)
-    return float(w[0])
+def _min_eig_pencil(a: FloatArray, b: FloatArray, shifts: int = 255) -> float:
+    """Smallest eigenvalue of the pencil (A, M): A tridiagonal (a, b), M = D^T D.
+
+    T^T A T v = lambda v is A w = lambda (D^T D) w with w = T v (D = T^{-1}, the difference
+    matrix), and D^T D is tridiagonal (2 on the diagonal, 1 at the tip, -1 beside it). By
+    Sylvester's law of inertia the number of eigenvalues below sigma is the number of
+    negative pivots of the LDL^T factorisation of A - sigma D^T D: an O(N) recurrence,
+    evaluated here for `shifts` values of sigma at once (multisection).
+    """
+    N = len(a)
+    m = np.full(N, 2.0)
+    m[-1] = 1.0
+    # bracket: the smallest diagonal entry of T^T A T bounds lambda_min from above; below,
+    # lambda_min(A) / lambda_max(D^T D) (>= lambda_min(A) / 4) or lambda_min(A) * N^2 if < 0
+    Hq_diag = _suffix_sum(a + np.concatenate([2.0 * b, [0.0]]))  # (T^T A T)_ii
+    hi = float(Hq_diag.min())
+    gersh = float(
+        np.min(a - np.abs(np.concatenate([[0.0], b])) - np.abs(np.concatenate([b, [0.0]])))
+    )
+    lo = gersh / 4.0 if gersh > 0 else gersh * (N + 1) ** 2
+    lo = min(lo, hi - abs(hi) - 1e-300)
+
+    def count_below(sig: FloatArray) -> NDArray[np.int64]:
+        diag = a[:, None] - m[:, None] * sig[None, :]  # (N, S) diagonal of A - sigma M
+        off2 = (b[:, None] + sig[None, :]) ** 2  # its off-diagonal (M_{i-1,i} = -1), squared
+        d = diag[0].copy()
+        cnt = (d < 0).astype(np.int64)
+        for i in range(1, N):
+            d[d == 0.0] = 1e-300  # a zero pivot: sigma hit an eigenvalue of a leading block
+            d = diag[i] - off2[i - 1] / d
+            cnt += d < 0
+        return cnt
+
+    for _ in range(30):
+        if hi - lo <= 1e-13 * max(abs(hi), abs(lo)):
+            break
+        sig = np.linspace(lo, hi, shifts + 2)[1:-1]
+        below = count_below(sig)
+        k = int(np.searchsorted(below >= 1, True))  # first shift with an eigenvalue below
+        lo = float(sig[k - 1]) if k > 0 else lo
+        hi = float(sig[k]) if k < shifts else hi
+    return 0.5 * (lo + hi)
 
 
 # --------------------------------------------------------------------------- solver
@@ -577,9 +610,10 @@ class RodOptions:
     max_step [rad]: largest angle change one Newton step may make.
     max_predicted_step [rad]: largest angle change a field-ramp predictor may predict.
     corrector_tol [rad]: a corrected point this far from the prediction is another branch.
-    push_tol [rad]: the same for one push-out increment (zeroth-order predictor).
-    max_push_refinement: an element is pushed out in up to 2**max_push_refinement pieces
-        before a lost branch counts as a snap-through.
+    push_per_segment: push-out increments per segment (whole elements each, at least one).
+    push_tol [rad]: the corrector bound for one push-out increment (zeroth-order predictor).
+    max_push_refinement: an increment is halved up to max_push_refinement times before a
+        lost branch counts as a snap-through.
     min_ramp_step [-]: below this share of the ramp a lost branch counts as a snap-through.
     max_continuation_steps: cap on accepted + rejected continuation steps per insertion step.
     stability_tol [-]: stable means lambda_min(d^2U/dq^2) > stability_tol * k_ref.
@@ -591,8 +625,9 @@ class RodOptions:
     max_step: float = 0.5
     max_predicted_step: float = 0.15
     corrector_tol: float = 0.02
+    push_per_segment: int = 16
     push_tol: float = 0.05
-    max_push_refinement: int = 4
+    max_push_refinement: int = 6
     min_ramp_step: float = 1.0 / 1024.0
     max_continuation_steps: int = 20_000
     stability_tol: float = 1e-9
@@ -855,43 +890,50 @@ class _Insertion:
     def push(
         self, theta: FloatArray, length_from: float, length_to: float, B: FloatArray
     ) -> tuple[RodEquilibrium, bool]:
-        """Grow the outside length from length_from to length_to (one material element) under B.
+        """Grow the outside length from length_from to length_to [m] under the field B.
 
         The emerging material is straight along e_ins at the insertion point; the rest keeps
-        its absolute angles (it is carried distally). If the relaxed state is far from that
-        start, the element is pushed out in 2, 4, ... pieces; a jump that survives the finest
-        pieces is a lost branch: a snap-through. Returns (equilibrium, snapped).
+        its absolute angles (it is carried distally). The growth is adaptive: an increment
+        whose relaxed state lies further than push_tol from its start (or is not a minimum)
+        is halved, down to (length_to - length_from) / 2**max_push_refinement; a jump that
+        survives the finest increment is a lost branch, a snap-through, and the rod takes the
+        minimum that descent finds. Returns (equilibrium at length_to, snapped).
         """
         opts = self.opts
-        for level in range(opts.max_push_refinement + 1):
-            pieces = 2**level
-            th = theta
-            ok = True
-            eq = None
-            for i in range(1, pieces + 1):
-                ell = length_from + (length_to - length_from) * i / pieces
-                m = self.model(ell)
-                start = np.concatenate([np.zeros(m.n_elements - len(th)), th])
-                eq = self.solve(m, start, B)
-                if not (
-                    eq.converged
-                    and eq.positive_definite
-                    and float(np.max(np.abs(eq.theta - start))) <= opts.push_tol
-                ):
-                    ok = False
-                    break
-                th = eq.theta
-            if ok and eq is not None:
-                return eq, False
-            if self.count.exhausted:
-                break
-        # the branch is lost within the smallest piece: relax the whole push at once
-        m = self.model(length_to)
-        start = np.concatenate([np.zeros(m.n_elements - len(theta)), theta])
-        eq = self.solve(m, start, B)
-        if not eq.positive_definite:
-            eq = self._escape_saddle(m, eq, B)
-        return eq, True
+        span = length_to - length_from
+        min_piece = span / 2**opts.max_push_refinement
+        ell, piece = length_from, span
+        th = theta
+        snapped = False
+        eq: RodEquilibrium | None = None
+        while ell < length_to and not self.count.exhausted:
+            piece = min(piece, length_to - ell)
+            # land exactly on length_to (no sliver of an element left for the next push)
+            target = length_to if length_to - (ell + piece) < 1e-3 * min_piece else ell + piece
+            m = self.model(target)
+            start = np.concatenate([np.zeros(m.n_elements - len(th)), th])
+            trial = self.solve(m, start, B)
+            if (
+                trial.converged
+                and trial.positive_definite
+                and float(np.max(np.abs(trial.theta - start))) <= opts.push_tol
+            ):
+                eq, th, ell = trial, trial.theta, target
+                piece = 2.0 * piece
+                continue
+            if piece > min_piece * 1.0001:
+                piece *= 0.5
+                continue
+            # the tracked branch ended inside the finest increment: the rod jumps
+            snapped = True
+            if not trial.positive_definite:
+                trial = self._escape_saddle(m, trial, B)
+            eq, th, ell = trial, trial.theta, target
+            piece = span
+        if eq is None or ell < length_to:  # budget spent: relax once at the full length
+            m = self.model(length_to)
+            eq = self.solve(m, np.concatenate([np.zeros(m.n_elements - len(th)), th]), B)
+        return eq, snapped
 
     def ramp(
         self, m: RodStepModel, eq: RodEquilibrium, B_from: FloatArray, B_to: FloatArray
@@ -985,9 +1027,11 @@ def rod_insertion(
     for step in range(1, tentacle.n_segments + 1):
         snapped = False
         eq: RodEquilibrium | None = None
-        # push the segment out element by element under the previous field
-        for e in range((step - 1) * E, step * E):
-            eq, jumped = run.push(theta, float(mesh.node[e]), float(mesh.node[e + 1]), B_prev)
+        # push the segment out, a few elements at a time, under the previous field
+        chunk = max(1, E // max(1, opts.push_per_segment))  # elements per push increment
+        for e in range((step - 1) * E, step * E, chunk):
+            e_end = min(e + chunk, step * E)
+            eq, jumped = run.push(theta, float(mesh.node[e]), float(mesh.node[e_end]), B_prev)
             snapped |= jumped
             theta = eq.theta
         if eq is None:  # unreachable: E >= 2 elements per segment

@@ -474,6 +474,13 @@ def test_shapes_follow_the_conventions_of_forward_simulate() -> None:
         assert sh.stable and sh.min_hessian_eigenvalue > 0 and not sh.snap_through
         assert sh.residual_norm < 1e-12 * t.reference_stiffness
         assert sh.min_clearance == math.inf and sh.contacts == ()
+    # min_hessian_eigenvalue is lambda_min of d^2U/dq^2 (at the default size the solver
+    # gets it from Sturm counts on the banded pencil, not from a dense eigensolver)
+    dense_model = RodStepModel.at_step(t, env, 3)
+    big = rod_simulate(t, env, mu, fields)[-1]
+    H = dense_model.hessian(big.joint_angles, mu, fields[-1])
+    assert big.joint_angles.size > 100
+    np.testing.assert_allclose(big.min_hessian_eigenvalue, np.linalg.eigvalsh(H)[0], rtol=1e-10)
     # the equilibrium at the last step is stationary in the step model's own gradient
     model = RodStepModel.at_step(t, env, 3, elements_per_segment=E)
     assert (
