@@ -15,6 +15,7 @@ RETRY_AFTER_HEADER = {
 }
 
 _DESCRIPTIONS = {
+    400: "The body could not be read (not UTF-8 text)",
     404: "Not found",
     413: "Request body over the server's limit",
     415: "Body is not application/json",

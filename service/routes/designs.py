@@ -63,7 +63,7 @@ def _stored_response(stored: StoredDesign, *, status: int, cache: str | None) ->
             "description": "An identical request was already solved: its stored design",
             "headers": _DESIGN_HEADERS,
         },
-        **problem_responses(413, 415, 422, 503),
+        **problem_responses(400, 413, 415, 422, 503),
     },
 )
 async def create_design(

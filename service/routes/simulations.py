@@ -17,7 +17,7 @@ router = APIRouter(prefix="/simulations", tags=["simulations"])
     "",
     response_model=SimulationResponse,
     dependencies=[Depends(require_json)],
-    responses=problem_responses(413, 415, 422, 503),
+    responses=problem_responses(400, 413, 415, 422, 503),
 )
 async def simulate(
     body: SimulationRequest, settings: SettingsDep, runtime: RuntimeDep

@@ -1,0 +1,76 @@
+"""Schemathesis against the app's own OpenAPI document: every operation, generated inputs.
+
+Checks: no 5xx, every status code, content type, header and body as documented, and every
+error body an RFC 9457 problem document. Bounded for CI: few examples per operation, and a
+server that caps solves hard (one start, a few iterations, 1 s) and allows small problems
+only, so a generated design that happens to be valid is still quick.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, settings
+from schemathesis.python import asgi
+from schemathesis.specs.openapi.checks import positive_data_acceptance
+
+from api_schemas import Problem
+from service import Settings, create_app
+
+_DB = Path(tempfile.mkdtemp(prefix="tentacle-contract-")) / "designs.sqlite3"
+APP = create_app(
+    Settings(
+        db_path=_DB,
+        workers=2,
+        max_queue=32,
+        max_time_limit_s=1.0,
+        max_starts=1,
+        max_iterations=5,
+        max_segments=6,
+        solve_grace_s=20.0,
+    )
+)
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _stop_app() -> Iterator[None]:
+    """Schemathesis starts the app's lifespan on first use; stop it (the worker pool) after."""
+    yield
+    asgi.shutdown_lifespans()
+
+
+@schemathesis.check
+def problem_json_on_errors(ctx: schemathesis.CheckContext, response: schemathesis.Response,
+                           case: schemathesis.Case) -> bool | None:
+    """Every 4xx/5xx is application/problem+json with a consistent status."""
+    if response.status_code < 400:
+        return None
+    content_type = response.headers.get("content-type", [""])[0]
+    assert content_type == "application/problem+json", content_type
+    problem = Problem.model_validate_json(response.content)
+    assert problem.status == response.status_code
+    assert problem.title
+    assert "Traceback" not in response.text
+    return True
+
+
+@schema.parametrize()
+@settings(
+    max_examples=25,
+    deadline=None,
+    database=None,
+    suppress_health_check=list(HealthCheck),
+)
+def test_every_operation_conforms_to_its_documentation(case: schemathesis.Case) -> None:
+    # positive_data_acceptance is left out on purpose: a schema-valid request may still be an
+    # impossible problem (a path shorter than one segment, or one not starting at the
+    # insertion point), which JSON Schema cannot express and the service answers with 422
+    case.call_and_validate(
+        additional_checks=[problem_json_on_errors],
+        excluded_checks=[positive_data_acceptance],
+    )
