@@ -32,17 +32,6 @@ from api_schemas import (
 
 from . import errors
 
-__all__ = [
-    "DEFAULT_MAX_RETRIES",
-    "DEFAULT_TIMEOUT",
-    "RetryPolicy",
-    "connection_error",
-    "encode_body",
-    "parse_response",
-    "parse_retry_after",
-    "status_error",
-]
-
 DEFAULT_TIMEOUT: Final = httpx.Timeout(120.0, connect=5.0)
 """A solve is slow (read up to 120 s), a connect is not (5 s)."""
 
