@@ -281,8 +281,8 @@ class DesignRequest(RequestModel):
         default=False,
         alias="validate",
         description=(
-            "Reserved: check the design against a Cosserat-rod model. Accepted; the response "
-            "carries a warning while the rod model is not available"
+            "Also apply the design to a Kirchhoff-rod (elastica) model of the tentacle and "
+            "report how its shapes compare (response field 'validation')"
         ),
     )
 

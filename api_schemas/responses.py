@@ -160,6 +160,35 @@ class Diagnostics(ResponseModel):
     solver: EffectiveSolver | None = None
 
 
+class RodStep(ResponseModel):
+    """The continuum rod's equilibrium at one insertion step, for the same inputs."""
+
+    step: int
+    points_m: list[Vector] = Field(
+        description="Rod positions [m] at the arclengths of the rigid-link joints (comparable "
+        "point by point with the predicted shape)"
+    )
+    stable: bool
+    snap_through: bool
+    converged: bool = Field(description="The rod solver met its tolerance at this step")
+    min_clearance_m: float | None = Field(
+        default=None, description="Smallest clearance to any obstacle [m]; null without"
+    )
+
+
+class RodValidation(ResponseModel):
+    """``validate: true``: the design's magnetisation and fields applied to a Kirchhoff-rod
+    (elastica) model of the same tentacle, the reference the rigid-link model is judged by."""
+
+    model: Literal["rod"] = "rod"
+    elements_per_segment: int = Field(description="Rod elements per segment [-]")
+    steps: list[RodStep]
+    metrics: ShapeMetrics = Field(description="Rod shapes vs the desired path (Table I)")
+    deviation_rms_m: float | None = Field(
+        description="RMS distance between rod and rigid-link link centres over all steps [m]"
+    )
+
+
 class DesignResponse(ResponseModel):
     """``201`` from ``POST /v1/designs`` and ``200`` from ``GET /v1/designs/{id}``.
 
@@ -178,6 +207,9 @@ class DesignResponse(ResponseModel):
     baseline: Baseline | None = None
     warnings: list[str] = Field(default_factory=list)
     diagnostics: Diagnostics
+    validation: RodValidation | None = Field(
+        default=None, description="With validate: true, the rod model's verdict"
+    )
     request_sha256: str = Field(
         default="", description="sha256 of the request's canonical JSON (the cache key)"
     )

@@ -34,6 +34,8 @@ from api_schemas import (
     Obstacle,
     PathSpec,
     PredictedShape,
+    RodStep,
+    RodValidation,
     SegmentMagnetization,
     ShapeMetrics,
     SimulationRequest,
@@ -60,9 +62,19 @@ from solvers.path import Obstacle as SolverObstacle
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
 from solvers.subproblem import Backend
 
+# Kept for callers that do not run the rod check themselves (the CLI's --local mode); the
+# service answers validate: true with the check (DesignResponse.validation).
 ROD_VALIDATION_WARNING = (
-    "validate: a rod-model validation is not available yet; the design was optimised and "
-    "checked on the rigid-link model only"
+    "validate: the rod-model check was not run here; the design was checked on the "
+    "rigid-link model only"
+)
+
+
+# Kept for callers that do not run the rod check themselves (the CLI's --local mode); the
+# service answers validate: true with the check (DesignResponse.validation).
+ROD_VALIDATION_WARNING = (
+    "validate: the rod-model check was not run here; the design was checked on the "
+    "rigid-link model only"
 )
 
 
@@ -296,6 +308,23 @@ def _to_simulation(request: SimulationRequest, *, max_segments: int) -> Simulati
     )
 
 
+@dataclass(frozen=True, slots=True)
+class RodCheck:
+    """A design applied to the continuum rod, sampled at the rigid-link joints.
+
+    points: per step, rod positions (kL+1, 2) [m] at arclengths j dl/L, j = 0..kL;
+    metrics: Table I errors of the rod against the desired path [m];
+    deviation_rms: RMS distance of rod and rigid-link link centres over all steps [m].
+    """
+
+    elements_per_segment: int
+    shapes: tuple[Shape, ...]
+    converged: tuple[bool, ...]
+    points: tuple[FloatArray, ...]
+    metrics: Metrics
+    deviation_rms: float
+
+
 # ---------------------------------------------------------------------------- outputs
 def _finite(x: float | None) -> float | None:
     """A float for the wire: None for None, inf and NaN (JSON has no infinity)."""
@@ -391,8 +420,9 @@ def to_design_response(
     request_sha256: str,
     solver: EffectiveSolver,
     extra_warnings: Sequence[str] = (),
+    rod: RodCheck | None = None,
 ) -> DesignResponse:
-    """The wire form of a design result (DESIGN.md §6)."""
+    """The wire form of a design result (DESIGN.md §6), with the rod check if one was made."""
     return DesignResponse(
         id=design_id,
         created_at=created_at,
@@ -426,7 +456,27 @@ def to_design_response(
             ],
             solver=solver,
         ),
+        validation=to_rod_validation(rod) if rod is not None else None,
         request_sha256=request_sha256,
+    )
+
+
+def to_rod_validation(rod: RodCheck) -> RodValidation:
+    return RodValidation(
+        elements_per_segment=rod.elements_per_segment,
+        steps=[
+            RodStep(
+                step=shape.step,
+                points_m=[_vec(p) for p in points],
+                stable=bool(shape.stable),
+                snap_through=bool(shape.snap_through),
+                converged=bool(converged),
+                min_clearance_m=_finite(shape.min_clearance),
+            )
+            for shape, points, converged in zip(rod.shapes, rod.points, rod.converged, strict=True)
+        ],
+        metrics=to_metrics(rod.metrics),
+        deviation_rms_m=_finite(rod.deviation_rms),
     )
 
 

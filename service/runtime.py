@@ -94,30 +94,31 @@ class Runtime:
             convert.to_problem, body, max_segments=self.settings.max_segments
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
-        if body.validate_rod:
-            # TODO(service): run the rod-model check once solvers offers one
-            warnings.append(convert.ROD_VALIDATION_WARNING)
-        result = await self.pool.run(
+        run = await self.pool.run(
             _worker.run_design,
             problem,
             options,
+            body.validate_rod,
             timeout_s=effective.time_limit_s + self.settings.solve_grace_s,
         )
-        if isinstance(result, _worker.Refused):
-            raise convert.invalid_problem(result.error())
-        if isinstance(result, _worker.Crashed):
-            raise convert.solver_failed(result.message)
+        if isinstance(run, _worker.Refused):
+            raise convert.invalid_problem(run.error())
+        if isinstance(run, _worker.Crashed):
+            raise convert.solver_failed(run.message)
+        if run.rod_error is not None:
+            warnings.append(f"validate: the rod model could not be evaluated: {run.rod_error}")
         created_at = datetime.now(UTC)
         design_id = new_design_id(created_at.timestamp())
         response = await run_in_threadpool(
             convert.to_design_response,
-            result,
+            run.result,
             environment=problem.environment,
             design_id=design_id,
             created_at=created_at,
             request_sha256=digest,
             solver=effective,
             extra_warnings=warnings,
+            rod=run.rod,
         )
         stored, inserted = await run_in_threadpool(
             self.store.put,

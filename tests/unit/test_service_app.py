@@ -172,9 +172,23 @@ def test_server_caps_the_solver_settings_and_says_so(client: TestClient) -> None
     assert "starts capped at 2" in joined and "time_limit_s capped at 5" in joined
 
 
-def test_validate_flag_is_accepted_with_a_warning(client: TestClient) -> None:
-    design = client.post("/v1/designs", json=tiny(7, validate=True)).json()
-    assert any("rod-model validation" in w for w in design["warnings"])
+def test_validate_applies_the_design_to_the_rod_model(client: TestClient) -> None:
+    plain = DesignResponse.model_validate_json(
+        client.post("/v1/designs", json=tiny(7, tentacle={"n_segments": 3})).content)
+    assert plain.validation is None
+    r = client.post("/v1/designs", json=tiny(7, tentacle={"n_segments": 3}, validate=True))
+    assert r.status_code == 201, r.text  # a different request: solved again, not a hit
+    design = DesignResponse.model_validate_json(r.content)
+    rod = design.validation
+    assert rod is not None and rod.model == "rod" and rod.elements_per_segment >= 2
+    assert [s.step for s in rod.steps] == [1, 2, 3]
+    for rod_step, shape in zip(rod.steps, design.shapes, strict=True):
+        # sampled at the rigid-link joints: point for point comparable, same base point
+        assert len(rod_step.points_m) == len(shape.points_m)
+        assert rod_step.points_m[0] == (0.0, 0.0)
+    # a gently bent 42 mm tentacle: rod and rigid-link chain agree to well under a millimetre
+    assert rod.deviation_rms_m is not None and rod.deviation_rms_m < 1e-3
+    assert rod.metrics.shape_rms_m is not None
 
 
 def test_a_solve_that_hits_its_time_limit_is_a_201_with_status_time_limit(
