@@ -615,7 +615,9 @@ class RodOptions:
     max_push_refinement: an increment is halved up to max_push_refinement times before a
         lost branch counts as a snap-through.
     min_ramp_step [-]: below this share of the ramp a lost branch counts as a snap-through.
-    max_continuation_steps: cap on accepted + rejected continuation steps per insertion step.
+    max_continuation_steps: cap on accepted + rejected continuation steps per insertion step
+        (pooled over the run: n_segments times this in all); once spent, every remaining step
+        is relaxed once and reported as not converged.
     stability_tol [-]: stable means lambda_min(d^2U/dq^2) > stability_tol * k_ref.
     """
 
@@ -877,15 +879,9 @@ class _Insertion:
         """From an equilibrium that is not a minimum, descend along the softest mode."""
         _, v = eq.hessian.lowest()
         v = v / float(np.max(np.abs(v)))
-        best = None
-        for sign in (1.0, -1.0):  # deterministic: try both ways, keep the lower energy
-            trial = self.solve(m, eq.theta + sign * 0.05 * v, B)
-            if best is None or (trial.positive_definite, -trial.energy) > (
-                best.positive_definite,
-                -best.energy,
-            ):
-                best = trial
-        return best  # type: ignore[return-value]  (the loop runs twice)
+        # deterministic: try both ways, keep a minimum (positive definite) of lower energy
+        trials = [self.solve(m, eq.theta + sign * 0.05 * v, B) for sign in (1.0, -1.0)]
+        return max(trials, key=lambda tr: (tr.positive_definite, -tr.energy))
 
     def push(
         self, theta: FloatArray, length_from: float, length_to: float, B: FloatArray
@@ -987,6 +983,8 @@ class _Insertion:
                 eq = self._escape_saddle(m, eq, B_new)
             s += ds
             ds = 1.0
+        if s < 1.0:  # budget spent mid-ramp: at least relax at the final field (not converged)
+            eq = self.solve(m, eq.theta, np.asarray(B_to, dtype=np.float64))
         return eq, snapped
 
 
