@@ -80,11 +80,17 @@ class WorkerPool:
         for _ in range(self.workers):
             self._executor.submit(_noop)
 
-    def shutdown(self) -> None:
-        """Stop the pool: queued solves are cancelled, running ones are left to finish."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=True, cancel_futures=True)
-            self._executor = None
+    def shutdown(self, *, kill: bool = False) -> None:
+        """Stop the pool: queued calls are cancelled; running ones finish, or with ``kill``
+        their processes are killed (a stopping server stores nothing of them anyway, and
+        should not wait out a long solve)."""
+        executor, self._executor = self._executor, None
+        if executor is None:
+            return
+        if kill:
+            for process in list(getattr(executor, "_processes", {}).values()):
+                process.kill()
+        executor.shutdown(wait=True, cancel_futures=True)
 
     def _kill(self) -> None:
         """Kill every worker process and start a fresh pool.

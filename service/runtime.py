@@ -50,14 +50,15 @@ class Runtime:
         return cls(settings=settings, store=store, pool=pool)
 
     async def stop(self) -> None:
-        """Cancel the solves in flight (nothing of theirs is stored), then stop the pool."""
+        """Cancel the solves in flight (nothing of theirs is stored), then stop the pool,
+        killing its processes if solves were still running."""
         tasks = list(self._in_flight.values())
         for task in tasks:
             task.cancel()
         for task in tasks:
             with contextlib.suppress(BaseException):
                 await task
-        await run_in_threadpool(self.pool.shutdown)
+        await run_in_threadpool(lambda: self.pool.shutdown(kill=bool(tasks)))
 
     @property
     def caps(self) -> convert.SolverCaps:

@@ -91,3 +91,17 @@ async def test_a_dying_worker_is_reported_and_replaced(pool: WorkerPool) -> None
 def test_fork_is_refused() -> None:
     with pytest.raises(ValueError, match="never 'fork'"):
         WorkerPool(workers=1, max_queue=0, start_method="fork")
+
+
+async def test_shutdown_with_kill_does_not_wait_out_a_running_call() -> None:
+    p = WorkerPool(workers=1, max_queue=0)
+    p.start()
+    task = asyncio.create_task(p.run(time.sleep, 30.0))
+    while p.busy < 1:
+        await asyncio.sleep(0.02)
+    t0 = time.monotonic()
+    p.shutdown(kill=True)
+    assert time.monotonic() - t0 < 10.0
+    assert not p.is_usable
+    with pytest.raises(WorkerLost):
+        await task
