@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import multiprocessing
+import os
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -58,9 +59,18 @@ class WorkerPool:
     workers : number of solver processes.
     max_queue : solves that may wait for a free worker beyond the running ones.
     start_method : ``"spawn"`` or ``"forkserver"``.
+    blas_threads : BLAS/OpenMP threads per worker process (None: leave the environment as
+        is). One by default: the pool already uses every core, and several BLAS threads per
+        process on small matrices make each solve many times slower, not faster.
     """
 
-    def __init__(self, workers: int, max_queue: int, start_method: str = "spawn") -> None:
+    def __init__(
+        self,
+        workers: int,
+        max_queue: int,
+        start_method: str = "spawn",
+        blas_threads: int | None = 1,
+    ) -> None:
         if start_method not in ("spawn", "forkserver"):
             raise ValueError("start_method must be 'spawn' or 'forkserver' (never 'fork')")
         self.workers = workers
@@ -68,10 +78,17 @@ class WorkerPool:
         self._context = multiprocessing.get_context(start_method)
         self._executor: ProcessPoolExecutor | None = None
         self._in_flight = 0
+        self._blas_threads = blas_threads
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
         """Create the executor and start its processes in the background (not blocking)."""
+        if self._blas_threads is not None:
+            # read by the BLAS libraries when a new process loads them; this process has
+            # loaded its own already, so only the workers are affected (an explicit setting
+            # in the environment wins)
+            for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+                os.environ.setdefault(name, str(self._blas_threads))
         self._executor = ProcessPoolExecutor(
             max_workers=self.workers, mp_context=self._context, initializer=_warm_up
         )

@@ -35,6 +35,9 @@ async def _idle(pool: WorkerPool, timeout_s: float = 20.0) -> None:
 async def test_runs_a_call_in_another_process(pool: WorkerPool) -> None:
     assert await pool.run(math.sqrt, 9.0) == 3.0
     assert await pool.run(os.getpid) != os.getpid()
+    # workers get single-threaded BLAS unless the environment says otherwise
+    blas_threads = await pool.run(os.getenv, "OPENBLAS_NUM_THREADS")
+    assert blas_threads is not None and blas_threads == os.environ["OPENBLAS_NUM_THREADS"]
     await _idle(pool)
 
 
