@@ -22,6 +22,10 @@ class ProblemError(ValueError):
         super().__init__(message)
         self.location = tuple(location)
 
+    def __reduce__(self) -> tuple[type, tuple[str, tuple[str | int, ...]]]:
+        # keeps .location across process boundaries (the service solves in worker processes)
+        return (type(self), (str(self), self.location))
+
 
 class SubproblemSolveError(RuntimeError):
     """A convex subproblem solver crashed (not: returned a non-optimal status)."""
