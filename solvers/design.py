@@ -291,9 +291,12 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
     fixed_all = np.zeros(n)
     need_baseline = problem.compare_baseline or problem.magnetization_mode in ("optimize", "axial")
     if need_baseline:
+        # first, and fully polished: the guarantee that no returned design reaches a worse
+        # shape than the tip-driven catheter must survive a tight time limit
         baseline_run = _torque_stage(
             ctx, "tip-driven", axial, fixed_all, problem, options, deadline, 0
         )
+        baseline_run = _shape_stage(ctx, baseline_run, problem, options, deadline, 0)
     if problem.magnetization_mode == "optimize":
         free = np.ones(n)
         free[0] = 0.0  # gauge
@@ -319,10 +322,8 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
         _shape_stage(ctx, r, problem, options, deadline, i + 1) if i < n_polish else r
         for i, r in enumerate(runs)
     ]
-    if baseline_run is not None:
-        baseline_run = _shape_stage(ctx, baseline_run, problem, options, deadline, 0)
-        if problem.magnetization_mode in ("optimize", "axial"):
-            runs.append(baseline_run)
+    if baseline_run is not None and problem.magnetization_mode in ("optimize", "axial"):
+        runs.append(baseline_run)
 
     best = min(runs, key=lambda r: r.score)
     all_outcomes = [o for r in runs for o in r.outcomes]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from importlib import resources
 
-from ..errors import ProblemError
+from solvers.errors import ProblemError
 
 
 def list_scenarios() -> list[str]:
