@@ -25,17 +25,17 @@ OBSTACLE_RADIUS = 0.002  # [m]
 CLEARANCE = 0.0012  # [m] surface gap between desired chain and the threading obstacles
 
 SCENARIOS = {
-    "A": ("Scenario A", "S-bend between two pairs of obstacles; the tip-driven catheter "
-          "touches the second obstacle on its left (the paper's Figs. 2-3).", []),
+    "A": ("Scenario A", "A bend between obstacles; the tip-driven catheter touches the one "
+          "on the outside of the bend (the paper's Figs. 2-3).", []),
     "B": ("Scenario B", "An alternative arrangement of obstacles.", []),
     "C": ("Scenario C", "A path that changes direction mid-length.", []),
     "D": ("Scenario D", "A fourth arrangement of obstacles.", []),
 }
 ANGLES_DEG = {
-    "A": [8.0, -2.0, 10.0, 6.0],
+    "A": [10.0, -7.0, -12.0, -6.0],
     "B": [4.0, 9.0, -2.0, -8.0],
-    "C": [-10.0, -1.0, -4.0, 12.0],
-    "D": [-6.0, 3.0, 8.0, -4.0],
+    "C": [8.0, 6.0, -1.0, -6.0],
+    "D": [-9.0, 0.0, -10.0, 5.0],
 }
 
 
