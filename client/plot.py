@@ -210,7 +210,9 @@ def _draw_panel(
             _arrow(ax, (xs[-1], ys[-1]), (dx, dy), colour, f"field-step-{step}", bounds)
             ax.annotate(f"{math.hypot(*field) * _MT:.1f} mT", (xs[-1] + dx, ys[-1] + dy),
                         xytext=(3, 3), textcoords="offset points", fontsize="x-small",
-                        color=colour, gid=f"field-label-step-{step}", zorder=6)
+                        color=colour, gid=f"field-label-step-{step}", zorder=10,
+                        bbox={"boxstyle": "round,pad=0.1", "facecolor": "white",
+                              "edgecolor": "none", "alpha": 0.75})
         for contact in shape.get("contacts") or []:
             link = int(contact["link"])
             (xa, ya), (xb, yb) = shape["points_m"][link - 1], shape["points_m"][link]
@@ -277,7 +279,7 @@ def insertion(
         shape-forming design on the right, on the same axes limits (the paper's Figs. 2
         and 3).
     title : str, optional
-        Figure title.
+        Figure title; with a baseline, the full-shape error reduction is appended.
     dpi : int
         Resolution of a PNG [dots per inch].
 
@@ -366,10 +368,10 @@ def insertion(
     height = 6.5
     panel_width = max(2.8, (xlim[1] - xlim[0]) / (ylim[1] - ylim[0]) * (height - 2.2)) + 1.0
     fig.set_size_inches(max(len(axes) * panel_width, 7.0), height)
-    if title is None and baseline is not None:
-        reduction = baseline.get("shape_error_reduction")
-        if reduction is not None:
-            title = f"Full-shape error {100 * reduction:.0f} % lower than tip-driven"
+    reduction = baseline.get("shape_error_reduction") if baseline is not None else None
+    if reduction is not None:
+        sentence = f"full-shape error {100 * reduction:.0f} % lower than tip-driven"
+        title = f"{title}: {sentence}" if title else sentence[0].upper() + sentence[1:]
     if title:
         fig.suptitle(title)
     if save_as is not None:
