@@ -98,6 +98,16 @@ def test_design_file_against_the_service_writes_json_and_png(
         assert http.get(f"{live_server}/v1/designs/{result.id}").status_code == 200
 
 
+def test_design_scenario_against_the_service_fetches_it_and_applies_overrides(
+    live_server: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["design", "--scenario", "B", "--url", live_server, *QUICK, "--seed", "3"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("scenario B ")
+    assert "1 start(s)" in out  # --starts 1 replaced the scenario's own setting
+    assert re.search(r"shape-forming\s+tip-driven\s+improvement", out)
+
+
 def test_simulate_against_the_service_prints_every_step(
     live_server: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
