@@ -1,0 +1,120 @@
+"""The quasi-static insertion: equilibria, stability flags and snap-through."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from solvers import Environment, ProblemError, StepModel, Tentacle, simulate
+from solvers.forward import minimize_energy, ramp_field
+from solvers.model import axial_magnetization
+
+
+def _random_design(seed: int, n: int = 4, field: float = 0.008):
+    rng = np.random.default_rng(seed)
+    t = Tentacle(n_segments=n)
+    ang = rng.uniform(-math.pi, math.pi, n)
+    mu = t.moment_magnitude * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    return t, mu, rng.normal(size=(n, 2)) * field
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_forward_shapes_are_equilibria_and_flags_agree_with_the_hessian(seed: int) -> None:
+    t, mu, B = _random_design(seed)
+    env = Environment()
+    shapes = simulate(t, env, mu, B)
+    assert [s.step for s in shapes] == [1, 2, 3, 4]
+    for s in shapes:
+        sm = StepModel(t, env, s.step)
+        g = sm.gradient(s.joint_angles, mu, B[s.step - 1])
+        assert np.max(np.abs(g)) < 1e-9 * t.reference_stiffness
+        # an independent Hessian: central differences of the gradient
+        q, eps = s.joint_angles, 1e-6
+        H = np.array(
+            [
+                (
+                    sm.gradient(q + eps * e, mu, B[s.step - 1])
+                    - sm.gradient(q - eps * e, mu, B[s.step - 1])
+                )
+                / (2 * eps)
+                for e in np.eye(len(q))
+            ]
+        )
+        lam = np.linalg.eigvalsh(0.5 * (H + H.T))[0]
+        assert s.min_hessian_eigenvalue == pytest.approx(
+            lam, rel=1e-5, abs=1e-6 * t.reference_stiffness
+        )
+        assert s.stable == (lam > 0)
+        # a stable equilibrium is a local minimum: random small perturbations raise U
+        if s.stable:
+            U0 = sm.energy(q, mu, B[s.step - 1])
+            rng = np.random.default_rng(seed)
+            for _ in range(5):
+                dq = rng.normal(size=len(q)) * 1e-4
+                assert sm.energy(q + dq, mu, B[s.step - 1]) > U0
+
+
+def test_follow_the_leader_start_carries_earlier_joints_distally() -> None:
+    """With zero field changes the joints near the tip keep their material shape roughly."""
+    t = Tentacle(n_segments=3)
+    env = Environment(gravity=(0.0, 0.0))
+    mu = axial_magnetization(t, env)
+    B = np.tile([0.004, 0.0], (3, 1))
+    shapes = simulate(t, env, mu, B)
+    # in zero gravity, with axial magnets, the tip (segment 1) is always the most deflected
+    for s in shapes:
+        theta = np.cumsum(s.joint_angles)
+        assert theta[-1] == pytest.approx(theta.max())
+        assert s.points.shape == (s.step + 1, 2)
+
+
+def test_snap_through_is_detected_at_the_analytic_fold() -> None:
+    """One axial magnet, no gravity, a strong field rotated past the fold: it must snap.
+
+    Equilibria satisfy q / rho = sin(alpha - q) with rho = C |B| / k; the branch followed
+    from alpha = 3 ends at a fold where rho cos(alpha - q) = -1.
+    """
+    t = Tentacle(n_segments=1)
+    env = Environment(gravity=(0.0, 0.0))
+    sm = StepModel(t, env, 1)
+    mu = axial_magnetization(t, env)
+    mag = 0.01
+    rho = t.moment_magnitude * mag / t.reference_stiffness
+    delta = math.acos(-1.0 / rho)
+    alpha_fold = rho * math.sin(delta) + delta
+
+    def B(alpha: float) -> np.ndarray:
+        return mag * np.array([math.sin(alpha), -math.cos(alpha)])
+
+    alphas = np.arange(3.0, 7.0, 0.05)
+    eq = minimize_energy(sm, np.zeros(1), mu, B(alphas[0]))
+    snaps = []
+    for a, b in itertools.pairwise(alphas):
+        eq, snapped = ramp_field(sm, eq, mu, B(a), B(b))
+        if snapped:
+            snaps.append((a, b, float(eq.q[0])))
+    assert len(snaps) == 1
+    a, b, q_after = snaps[0]
+    # the chord between two field directions is slightly shorter than |B|: allow one step
+    assert a - 0.05 <= alpha_fold <= b + 0.05
+    assert abs(q_after) < 1.0  # it jumped to the other branch, near straight
+
+
+def test_smooth_field_changes_do_not_snap() -> None:
+    t, mu, B = _random_design(11, field=0.002)
+    shapes = simulate(t, Environment(), mu, B)
+    assert not any(s.snap_through for s in shapes)
+    assert all(s.stable for s in shapes)
+
+
+def test_wrong_shapes_and_non_finite_inputs_are_problem_errors() -> None:
+    t = Tentacle(n_segments=2)
+    env = Environment()
+    mu = axial_magnetization(t, env)
+    with pytest.raises(ProblemError):
+        simulate(t, env, mu, np.zeros((3, 2)))
+    with pytest.raises(ProblemError):
+        simulate(t, env, mu, np.array([[0.0, np.nan], [0.0, 0.0]]))
