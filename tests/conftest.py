@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
+# before numpy loads: threaded BLAS makes the small dense solves of this project 10-100x
+# slower on a shared 2-core machine
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import math
 import socket
 import threading
