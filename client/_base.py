@@ -235,11 +235,7 @@ def status_error(response: httpx.Response) -> errors.APIStatusError:
         errors.ServerError if status >= 500 else errors.APIStatusError
     )
     problem = read_problem(response)
-    message = f"{status} {problem.title}"
-    if problem.detail:
-        message += f": {problem.detail}"
-    message += "".join(f"\n  - {errors.format_field_error(e)}" for e in problem.errors or [])
-    return cls(message, response=response, problem=problem,
+    return cls(errors.format_problem(problem), response=response, problem=problem,
                retry_after_s=parse_retry_after(response.headers))
 
 

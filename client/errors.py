@@ -38,6 +38,7 @@ __all__ = [
     "RateLimitError",
     "ServerError",
     "format_field_error",
+    "format_problem",
 ]
 
 
@@ -77,6 +78,13 @@ def format_field_error(error: FieldError) -> str:
     """``"obstacles.0.radius_m: Input should be greater than 0"`` (the ``body`` root dropped)."""
     where = ".".join(str(part) for part in error.loc if part != "body")
     return f"{where}: {error.msg}" if where else error.msg
+
+
+def format_problem(problem: Problem) -> str:
+    """One line ``"422 Invalid request: detail"``, then one line per field error."""
+    message = f"{problem.status} {problem.title}" + (f": {problem.detail}" if problem.detail
+                                                     else "")
+    return message + "".join(f"\n  - {format_field_error(e)}" for e in problem.errors or [])
 
 
 class APIStatusError(DesignError):

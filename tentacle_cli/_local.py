@@ -19,10 +19,12 @@ from api_schemas import (
     DesignRequest,
     DesignResponse,
     FieldError,
+    Problem,
     ScenarioSummary,
     SimulationRequest,
     SimulationResponse,
 )
+from client.errors import format_problem
 from service import convert
 from service.problems import ProblemException, clean_location
 from service.store import canonical_json, new_design_id, request_hash
@@ -36,15 +38,6 @@ from ._errors import CommandError
 _NO_CAPS = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
 
 
-def _problem_message(status: int, title: str, detail: str | None,
-                     errors: list[FieldError] | None) -> str:
-    """The same text the client prints for a service's problem document."""
-    from client.errors import format_field_error
-
-    message = f"{status} {title}" + (f": {detail}" if detail else "")
-    return message + "".join(f"\n  - {format_field_error(e)}" for e in errors or [])
-
-
 def _validate(model: type[pydantic.BaseModel], body: dict[str, Any]) -> Any:
     """``model`` of ``body`` as the service validates it: strict JSON mode, body locations."""
     try:
@@ -52,14 +45,16 @@ def _validate(model: type[pydantic.BaseModel], body: dict[str, Any]) -> Any:
     except pydantic.ValidationError as exc:
         errors = [FieldError(loc=clean_location(["body", *e["loc"]]), msg=e["msg"],
                              type=e["type"]) for e in exc.errors()]
-        raise CommandError(_problem_message(
-            422, "Invalid request", f"{len(errors)} invalid field(s)", errors)) from None
+        raise CommandError(format_problem(Problem(
+            title="Invalid request", status=422, detail=f"{len(errors)} invalid field(s)",
+            errors=errors))) from None
 
 
 def _refused(exc: ProblemException | ProblemError) -> CommandError:
     if isinstance(exc, ProblemError):
         exc = convert.invalid_problem(exc)
-    return CommandError(_problem_message(exc.status, exc.title, exc.detail, exc.errors))
+    return CommandError(format_problem(Problem(title=exc.title, status=exc.status, type=exc.type,
+                                               detail=exc.detail, errors=exc.errors)))
 
 
 class Local:
