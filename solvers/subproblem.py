@@ -36,8 +36,10 @@ from dataclasses import dataclass
 from enum import StrEnum
 from functools import lru_cache
 
+import clarabel
 import cvxpy as cp
 import numpy as np
+import scipy.sparse as sp
 
 from .errors import SubproblemSolveError
 from .model import FloatArray
@@ -117,15 +119,17 @@ class Subproblem:
         self.w_d_scaled = cp.Parameter(nonneg=True, name="w_d")
 
         d = cp.Variable(p, name="d")
-        t = cp.Variable(n, nonneg=True, name="t")
-        sigma = cp.Variable(n, nonneg=True, name="sigma")
+        # plain variables with explicit sign constraints: cvxpy replaces variables that carry
+        # attributes, and their columns in the compiled data are needed after the solve
+        t = cp.Variable(n, name="t")
+        sigma = cp.Variable(n, name="sigma")
         self.d, self.t, self.sigma = d, t, sigma
         dmu = cp.reshape(d[: 2 * n], (n, 2), order="C")
         dB = cp.reshape(d[2 * n :], (n, 2), order="C")
         mu_new = self.mu0 + dmu
         B_new = self.B0 + dB
 
-        cons = [cp.norm(d, "inf") <= self.radius]
+        cons = [cp.norm(d, "inf") <= self.radius, t >= 0, sigma >= 0]
         # fixed segments: their mu step is scaled by (1 - free) = 1 -> must vanish
         fixed = 1.0 - self.free
         cons.append(cp.multiply(cp.hstack([fixed, fixed]), cp.hstack([dmu[:, 0], dmu[:, 1]])) == 0)
@@ -167,6 +171,8 @@ class Subproblem:
             + self.w_d_scaled * cp.sum_squares(d)
         )
         self.problem = cp.Problem(cp.Minimize(obj), cons)
+        self._cols: tuple[int, int, int] | None = None
+        self._cones: list[object] = []
         if not self.problem.is_dcp(dpp=True):  # pragma: no cover - a construction bug
             raise SubproblemSolveError("subproblem is not DPP")
 
@@ -194,41 +200,81 @@ class Subproblem:
         for k in range(n):
             self.M0[k].value = data.M0[k]
             self.A[k].value = data.A[k]
-        solver = cp.CLARABEL if self.key.backend is Backend.CLARABEL else cp.OSQP
-        kwargs: dict[str, object] = {
-            "tol_gap_abs": 1e-9,
-            "tol_gap_rel": 1e-9,
-            "tol_feas": 1e-9,
-            "max_iter": 200,
-        }
-        if self.key.backend is Backend.OSQP:
-            kwargs = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True}
+        if self.key.backend is Backend.CLARABEL:
+            status, d, t, sig = self._solve_clarabel()
+        else:
+            status, d, t, sig = self._solve_cvxpy_osqp()
+        if d is None:
+            return SubproblemSolution(
+                status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan
+            )
+        return SubproblemSolution(
+            status=status,
+            d=d,
+            model_value=self._unscaled_value(d, t, sig, data),
+            zero_value=self.zero_value(data),
+        )
+
+    def _solve_clarabel(self) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
+        """cvxpy applies the parameters to its compiled conic data; Clarabel's own API solves it.
+
+        At this size cvxpy's per-call layers cost about as much as the interior-point solve
+        itself (DESIGN.md, performance notes); ``get_problem_data`` re-uses the DPP
+        compilation and only evaluates the parameter-affine map.
+        """
+        try:
+            data, _chain, _inv = self.problem.get_problem_data(cp.CLARABEL, enforce_dpp=True)
+            if self._cols is None:
+                cols = data["param_prob"].var_id_to_col
+                self._cols = (cols[self.d.id], cols[self.t.id], cols[self.sigma.id])
+                self._cones = _clarabel_cones(data["dims"])
+            P = sp.triu(data["P"], format="csc")
+            A = sp.csc_matrix(data["A"])
+            solver = clarabel.DefaultSolver(
+                P, data["c"], A, data["b"], self._cones, _clarabel_settings()
+            )
+            sol = solver.solve()
+        except Exception as exc:  # Clarabel raises plain exceptions on numerical breakdown
+            raise SubproblemSolveError(f"CLARABEL failed: {exc}") from exc
+        status = _CLARABEL_STATUS.get(str(sol.status), f"clarabel: {sol.status}")
+        if status not in ("optimal", "optimal_inaccurate"):
+            return status, None, np.zeros(0), np.zeros(0)
+        x = np.asarray(sol.x, dtype=float)
+        n, p = self.key.n_segments, self.p
+        cd, ct, cs = self._cols
+        return status, x[cd : cd + p], x[ct : ct + n], x[cs : cs + n]
+
+    def _solve_cvxpy_osqp(self) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
         try:
             with warnings.catch_warnings():
                 # an inaccurate solve is reported through the status, not a warning
                 warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=solver, enforce_dpp=True, **kwargs)
+                self.problem.solve(
+                    solver=cp.OSQP,
+                    enforce_dpp=True,
+                    eps_abs=1e-9,
+                    eps_rel=1e-9,
+                    max_iter=20000,
+                    polishing=True,
+                )
         except cp.error.SolverError as exc:
-            raise SubproblemSolveError(f"{solver} failed: {exc}") from exc
+            raise SubproblemSolveError(f"OSQP failed: {exc}") from exc
         status = str(self.problem.status)
         if self.d.value is None:
-            return SubproblemSolution(
-                status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan
-            )
-        d = np.asarray(self.d.value, dtype=float)
-        return SubproblemSolution(
-            status=status,
-            d=d,
-            model_value=self._unscaled_value(d, data),
-            zero_value=self.zero_value(data),
+            return status, None, np.zeros(0), np.zeros(0)
+        return (
+            status,
+            np.asarray(self.d.value, dtype=float),
+            np.asarray(self.t.value, dtype=float),
+            np.asarray(self.sigma.value, dtype=float),
         )
 
-    def _unscaled_value(self, d: FloatArray, data: SubproblemData) -> float:
+    def _unscaled_value(
+        self, d: FloatArray, t: FloatArray, sig: FloatArray, data: SubproblemData
+    ) -> float:
         """The objective at the solution in the merit's own weights (for the ratio test)."""
         sc = max(data.scale, 1e-30)
         res = data.rt + data.R @ d
-        t = np.asarray(self.t.value, dtype=float)
-        sig = np.asarray(self.sigma.value, dtype=float)
         return float(res @ res + self.w_t * sc * t.sum() + self.w_s * sig.sum() + self.w_d * d @ d)
 
     def zero_value(self, data: SubproblemData) -> float:
@@ -237,6 +283,47 @@ class Subproblem:
         t0 = np.maximum(0.0, 1.0 - norms)
         sig0 = np.array([max(0.0, data.margin - float(np.linalg.eigvalsh(M)[0])) for M in data.M0])
         return float(data.rt @ data.rt + self.w_t * data.scale * t0.sum() + self.w_s * sig0.sum())
+
+
+_CLARABEL_STATUS = {
+    "Solved": "optimal",
+    "AlmostSolved": "optimal_inaccurate",
+    "PrimalInfeasible": "infeasible",
+    "AlmostPrimalInfeasible": "infeasible_inaccurate",
+    "DualInfeasible": "unbounded",
+    "AlmostDualInfeasible": "unbounded_inaccurate",
+    "MaxIterations": "max_iterations",
+    "MaxTime": "time_limit",
+    "NumericalError": "numerical_error",
+    "InsufficientProgress": "insufficient_progress",
+}
+
+
+def _clarabel_settings() -> clarabel.DefaultSettings:
+    st = clarabel.DefaultSettings()
+    st.verbose = False
+    st.max_iter = 200
+    st.tol_gap_abs = 1e-9
+    st.tol_gap_rel = 1e-9
+    st.tol_feas = 1e-9
+    return st
+
+
+def _clarabel_cones(dims: object) -> list[object]:
+    """cvxpy's ConeDims in Clarabel's cone order: zero, nonnegative, second-order, PSD.
+
+    Exponential and power cones never occur in this subproblem.
+    """
+    cones: list[object] = []
+    if dims.zero:
+        cones.append(clarabel.ZeroConeT(dims.zero))
+    if dims.nonneg:
+        cones.append(clarabel.NonnegativeConeT(dims.nonneg))
+    cones += [clarabel.SecondOrderConeT(k) for k in dims.soc]
+    cones += [clarabel.PSDTriangleConeT(k) for k in dims.psd]
+    if dims.exp or dims.p3d:  # pragma: no cover - construction bug
+        raise SubproblemSolveError("unexpected cone type in the subproblem")
+    return cones
 
 
 @lru_cache(maxsize=32)
