@@ -32,9 +32,15 @@ class Refused:
 
 @dataclass(frozen=True, slots=True)
 class Crashed:
-    """A convex solver crashed on this problem (SubproblemSolveError): its message."""
+    """The numerics failed on this problem: a convex solver crashed (SubproblemSolveError)
+    or a linear-algebra routine did not converge (LinAlgError). Deterministic for the input,
+    so it is the input's answer (422), not a server fault."""
 
     message: str
+
+
+# what the numerical core may raise on an input it cannot handle, besides ProblemError
+_NUMERICAL_FAILURES = (SubproblemSolveError, np.linalg.LinAlgError, FloatingPointError)
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,13 +108,13 @@ def run_design(
         result = design(problem, options)
     except ProblemError as exc:
         return Refused(str(exc), exc.location)
-    except SubproblemSolveError as exc:
-        return Crashed(str(exc))
+    except _NUMERICAL_FAILURES as exc:
+        return Crashed(f"{type(exc).__name__}: {exc}")
     if not validate:
         return DesignRun(result=result, rod=None, rod_error=None)
     try:
         return DesignRun(result=result, rod=rod_check(problem, result), rod_error=None)
-    except ProblemError as exc:
+    except (ProblemError, *_NUMERICAL_FAILURES) as exc:
         return DesignRun(result=result, rod=None, rod_error=str(exc))
 
 
@@ -127,6 +133,6 @@ def run_simulation(
         )
     except ProblemError as exc:
         return Refused(str(exc), exc.location)
-    except SubproblemSolveError as exc:
-        return Crashed(str(exc))
+    except _NUMERICAL_FAILURES as exc:
+        return Crashed(f"{type(exc).__name__}: {exc}")
     return shapes, metrics if isinstance(metrics, Metrics) else None, list(warnings)

@@ -17,6 +17,7 @@ from datetime import datetime
 import numpy as np
 
 from api_schemas import (
+    MAX_LINKS,
     AnglesPath,
     AxialMagnetization,
     Baseline,
@@ -92,13 +93,13 @@ def invalid_problem(exc: ProblemError) -> ProblemException:
 
 
 def solver_failed(message: str) -> ProblemException:
-    """A crashed convex solver as a 422: deterministic for this input, so not worth a retry,
-    and the user can act on it (another ``solver.backend``, a gentler path)."""
+    """A numerical failure as a 422: deterministic for this input, so not worth a retry,
+    and the user can act on it (another ``solver.backend`` or seed, a gentler problem)."""
     return ProblemException(
         422,
         type=SOLVER_FAILED,
-        title="The solver failed on this problem",
-        detail=f"{message} (try solver.backend 'osqp' or 'clarabel', or another seed)",
+        title="The numerical solver failed on this problem",
+        detail=f"{message} (try another solver.backend or seed, or less extreme parameters)",
     )
 
 
@@ -154,14 +155,19 @@ def to_obstacles(obstacles: Sequence[Obstacle]) -> tuple[SolverObstacle, ...]:
 
 
 def to_desired(
-    path: PathSpec, spec: TentacleSpec, environment: Environment, *, max_segments: int
+    path: PathSpec,
+    spec: TentacleSpec,
+    environment: Environment,
+    *,
+    max_segments: int,
+    max_links: int = MAX_LINKS,
 ) -> tuple[DesiredPath, Tentacle]:
     """The desired rigid-link chain and the tentacle with its segment count set.
 
     ``n_segments`` comes from the spec when given, else from the path (points: as many
     whole segments as its length holds; angles: their count / links_per_segment).
     Raises ProblemError for a path the solvers reject, ProblemException when the resulting
-    count exceeds the server's ``max_segments``.
+    count exceeds the server's ``max_segments`` or the links ``max_links``.
     """
     base = to_tentacle(spec)
     if isinstance(path, AnglesPath):
@@ -187,25 +193,33 @@ def to_desired(
             f"the path makes {tentacle.n_segments} segments; this server allows at most "
             f"{max_segments} (set tentacle.n_segments or shorten the path)",
         )
+    if tentacle.n_links > max_links:
+        raise _limit(
+            ("tentacle", "links_per_segment"),
+            f"{tentacle.n_segments} segments of {tentacle.links_per_segment} links make "
+            f"{tentacle.n_links} links; this server allows at most {max_links}",
+        )
     return desired, tentacle
 
 
-def to_problem(request: DesignRequest, *, max_segments: int) -> DesignProblem:
+def to_problem(
+    request: DesignRequest, *, max_segments: int, max_links: int = MAX_LINKS
+) -> DesignProblem:
     """The solvers DesignProblem of a design request.
 
     Raises ProblemException (422) for a problem the solvers reject or one over the server's
     limits.
     """
     try:
-        return _to_problem(request, max_segments=max_segments)
+        return _to_problem(request, max_segments=max_segments, max_links=max_links)
     except ProblemError as exc:
         raise invalid_problem(exc) from None
 
 
-def _to_problem(request: DesignRequest, *, max_segments: int) -> DesignProblem:
+def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) -> DesignProblem:
     environment = to_environment(request.environment)
     desired, tentacle = to_desired(
-        request.path, request.tentacle, environment, max_segments=max_segments
+        request.path, request.tentacle, environment, max_segments=max_segments, max_links=max_links
     )
     fixed = None
     if isinstance(request.magnetization, FixedMagnetization):
@@ -276,24 +290,32 @@ class SimulationJob:
     desired: DesiredPath | None
 
 
-def to_simulation(request: SimulationRequest, *, max_segments: int) -> SimulationJob:
+def to_simulation(
+    request: SimulationRequest, *, max_segments: int, max_links: int = MAX_LINKS
+) -> SimulationJob:
     """Solvers inputs of a simulation request; raises ProblemException (422) like to_problem."""
     try:
-        return _to_simulation(request, max_segments=max_segments)
+        return _to_simulation(request, max_segments=max_segments, max_links=max_links)
     except ProblemError as exc:
         raise invalid_problem(exc) from None
 
 
-def _to_simulation(request: SimulationRequest, *, max_segments: int) -> SimulationJob:
+def _to_simulation(
+    request: SimulationRequest, *, max_segments: int, max_links: int
+) -> SimulationJob:
     n = len(request.fields_t)
     if n > max_segments:
         raise _limit(("fields_t",), f"at most {max_segments} steps on this server")
+    if n * request.tentacle.links_per_segment > max_links:
+        raise _limit(("tentacle", "links_per_segment"), f"at most {max_links} links on this server")
     environment = to_environment(request.environment)
     tentacle = to_tentacle(request.tentacle, n_segments=n)
     desired = None
     if request.path is not None:
         spec = request.tentacle.model_copy(update={"n_segments": n})
-        desired, tentacle = to_desired(request.path, spec, environment, max_segments=max_segments)
+        desired, tentacle = to_desired(
+            request.path, spec, environment, max_segments=max_segments, max_links=max_links
+        )
     if isinstance(request.magnetization, AxialMagnetization):
         mu = axial_magnetization(tentacle, environment)
     else:

@@ -8,7 +8,14 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from api_schemas import AnglesPath, DesignRequest, FieldError, PathSpec, SimulationRequest
+from api_schemas import (
+    MAX_LINKS_PER_SEGMENT,
+    AnglesPath,
+    DesignRequest,
+    FieldError,
+    PathSpec,
+    SimulationRequest,
+)
 from service.problems import LIMIT_EXCEEDED, UNSUPPORTED_MEDIA_TYPE, ProblemException
 from service.settings import Settings
 
@@ -17,7 +24,7 @@ def _check_path(path: PathSpec | None, settings: Settings, errors: list[FieldErr
     if path is None:
         return
     if isinstance(path, AnglesPath):
-        limit = settings.max_segments * 16
+        limit = min(settings.max_segments * MAX_LINKS_PER_SEGMENT, settings.max_links)
         if len(path.joint_angles_rad) > limit:
             errors.append(
                 FieldError(
@@ -54,6 +61,15 @@ def check_limits(body: DesignRequest | SimulationRequest, settings: Settings) ->
             FieldError(
                 loc=["body", "tentacle", "n_segments"],
                 msg=f"at most {settings.max_segments} segments on this server",
+                type="limit_exceeded",
+            )
+        )
+    if n is not None and n * body.tentacle.links_per_segment > settings.max_links:
+        errors.append(
+            FieldError(
+                loc=["body", "tentacle", "links_per_segment"],
+                msg=f"at most {settings.max_links} links (n_segments * links_per_segment) "
+                "on this server",
                 type="limit_exceeded",
             )
         )

@@ -92,7 +92,10 @@ class Runtime:
         self, body: DesignRequest, canonical: str, digest: str
     ) -> DesignOutcome:
         problem = await run_in_threadpool(
-            convert.to_problem, body, max_segments=self.settings.max_segments
+            convert.to_problem,
+            body,
+            max_segments=self.settings.max_segments,
+            max_links=self.settings.max_links,
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
         run = await self.pool.run(
@@ -136,7 +139,10 @@ class Runtime:
     # -------------------------------------------------------------- simulations
     async def simulate(self, body: SimulationRequest) -> SimulationResponse:
         job = await run_in_threadpool(
-            convert.to_simulation, body, max_segments=self.settings.max_segments
+            convert.to_simulation,
+            body,
+            max_segments=self.settings.max_segments,
+            max_links=self.settings.max_links,
         )
         out = await self.pool.run(
             _worker.run_simulation,

@@ -19,6 +19,8 @@ Variables (``TENTACLE_`` + the field name in upper case) and defaults:
   worker is killed (503)
 - ``TENTACLE_MAX_BODY_BYTES`` = ``1048576``: request body limit [bytes] (413 above)
 - ``TENTACLE_MAX_SEGMENTS`` = ``64``: n_segments limit (at most the contract's 64)
+- ``TENTACLE_MAX_LINKS`` = ``512``: n_segments * links_per_segment limit (at most 512); the
+  cost of a solve grows with the number of links, not of segments
 - ``TENTACLE_MAX_OBSTACLES`` = ``256``: obstacles limit (at most 256)
 - ``TENTACLE_MAX_PATH_POINTS`` = ``10000``: path points limit (at most 10000)
 - ``TENTACLE_START_METHOD`` = ``spawn``: worker start method, ``spawn`` or ``forkserver``
@@ -35,7 +37,7 @@ from fastapi import Depends, Request
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from api_schemas import MAX_OBSTACLES, MAX_PATH_POINTS, MAX_SEGMENTS
+from api_schemas import MAX_LINKS, MAX_OBSTACLES, MAX_PATH_POINTS, MAX_SEGMENTS
 
 
 def _cpu_count() -> int:
@@ -59,6 +61,7 @@ class Settings(BaseSettings):
     solve_grace_s: Annotated[float, Field(gt=0)] = 60.0
     max_body_bytes: Annotated[int, Field(ge=1024)] = 1024 * 1024
     max_segments: Annotated[int, Field(ge=1, le=MAX_SEGMENTS)] = MAX_SEGMENTS
+    max_links: Annotated[int, Field(ge=1, le=MAX_LINKS)] = MAX_LINKS
     max_obstacles: Annotated[int, Field(ge=0, le=MAX_OBSTACLES)] = MAX_OBSTACLES
     max_path_points: Annotated[int, Field(ge=2, le=MAX_PATH_POINTS)] = MAX_PATH_POINTS
     start_method: Literal["spawn", "forkserver"] = "spawn"

@@ -30,7 +30,8 @@ APP = create_app(
         max_time_limit_s=1.0,
         max_starts=1,
         max_iterations=5,
-        max_segments=6,
+        max_segments=4,
+        max_links=16,
         solve_grace_s=20.0,
     )
 )

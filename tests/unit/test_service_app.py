@@ -73,6 +73,7 @@ def settings(tmp_path_factory: pytest.TempPathFactory) -> Settings:
         max_starts=2,
         max_iterations=50,
         max_obstacles=8,
+        max_links=64,
         max_body_bytes=64 * 1024,
     )
 
@@ -323,6 +324,16 @@ def test_server_limits_are_422_with_the_field(client: TestClient) -> None:
     p = assert_problem(client.post("/v1/designs", json=tiny(obstacles=obstacles)), 422,
                        "urn:tentacle:problem:limit-exceeded")
     assert p.errors and p.errors[0].loc == ["body", "obstacles"]
+    many_links = tiny(tentacle={"n_segments": 8, "links_per_segment": 16})
+    p = assert_problem(client.post("/v1/designs", json=many_links), 422,
+                       "urn:tentacle:problem:limit-exceeded")
+    assert p.errors and p.errors[0].loc == ["body", "tentacle", "links_per_segment"]
+    # the same limit when the path, not the request, sets the segment count (100 mm: 7)
+    derived = tiny(path={"points_m": [[0.0, 0.0], [0.0, -0.1]]},
+                   tentacle={"links_per_segment": 16})
+    p = assert_problem(client.post("/v1/designs", json=derived), 422,
+                       "urn:tentacle:problem:limit-exceeded")
+    assert p.errors and p.errors[0].loc == ["body", "tentacle", "links_per_segment"]
 
 
 def test_nothing_is_stored_for_a_refused_request(client: TestClient) -> None:
