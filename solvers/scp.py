@@ -36,7 +36,7 @@ import numpy as np
 from .errors import SubproblemSolveError
 from .forward import simulate, step_equilibrium_sensitivity
 from .metrics import shape_error_vector
-from .model import Environment, FloatArray, StepModel, Tentacle
+from .model import Environment, FloatArray, StepModel, Tentacle, hessian_from_curvature
 from .path import DesiredPath, Obstacle
 from .result import IterationRecord, Shape
 from .subproblem import (
@@ -121,13 +121,26 @@ class Context:
     ) -> tuple[FloatArray, FloatArray, float]:
         """(V^T H V / k_ref, d vec(V^T H V)/dx / k_ref, lambda_min / k_ref) at step k (0-based)."""
         sm = self.steps[k]
-        H = sm.hessian(q, mu, B)
-        w, V = np.linalg.eigh(H)
-        r = min(len(q), self.stability_rank)
-        V = V[:, :r]
-        W = np.cumsum(V, axis=0)  # (T V)_l: the theta-space image of the soft modes
+        kin = sm.kin(q)
+        mb = sm.world_moments(kin.theta, mu)
+        h = sm.theta_curvature(kin, mb, B)
         _, _, dh_dmu, dh_dB = sm.design_jacobians(q, mu, B)
-        N, n = dh_dmu.shape[0], self.n
+        return self.stability_from_curvature(k, h, dh_dmu, dh_dB)
+
+    def stability_from_curvature(
+        self, k: int, h: FloatArray, dh_dmu: FloatArray, dh_dB: FloatArray
+    ) -> tuple[FloatArray, FloatArray, float]:
+        """The LMI data from the theta-curvatures h (N,) and their design derivatives.
+
+        H = K + T^T diag(h) T, so V^T dH V = W^T diag(dh) W with W = T V: the reduced LMI's
+        Jacobian is a (r^2, N) matrix of mode products times dh/dx.
+        """
+        sm = self.steps[k]
+        H = hessian_from_curvature(sm.stiffness, h)
+        w, V = np.linalg.eigh(H)
+        r = min(len(h), self.stability_rank)
+        W = np.cumsum(V[:, :r], axis=0)  # (T V)_l: the theta-space image of the soft modes
+        N, n = len(h), self.n
         dh = np.zeros((N, 4 * n))
         dh[:, : 2 * n] = dh_dmu.reshape(N, 2 * n) * self.C
         dh[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = dh_dB * self.max_field
@@ -138,28 +151,48 @@ class Context:
 
 
 class TorqueResidual:
-    """The paper's lambda / k at the desired shapes, exactly bilinear in (mu, B)."""
+    """The paper's lambda / k at the desired shapes, exactly bilinear in (mu, B).
+
+    At a fixed shape every torque and theta-curvature is ``c + sum_s mu_s^T M_s B``, so the
+    tensors M (residual) and Nc (curvature) are extracted once from the model's Jacobians
+    (which are linear in B) and each evaluation is a few tensor contractions.
+    """
 
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
         L = ctx.tentacle.links_per_segment
-        self.q_d = [ctx.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
+        n = ctx.n
+        zero = np.zeros((n, 2))
+        self.steps = []
+        for k, sm in enumerate(ctx.steps):
+            q = ctx.desired.at_step(k + 1, L)
+            kin = sm.kin(q)
+            c = sm.gradient(q, zero, np.zeros(2))
+            h0 = sm.theta_curvature(kin, np.zeros((len(q), 2)), np.zeros(2))
+            jac = [sm.design_jacobians(q, zero, e) for e in np.eye(2)]
+            M = np.stack([j[0] for j in jac], axis=-1)  # (N, n, 2, 2): [i, s, a, b]
+            Nc = np.stack([j[2] for j in jac], axis=-1)
+            self.steps.append((c, h0, M, Nc))
 
     def __call__(self, x: FloatArray) -> Evaluation:
         ctx = self.ctx
         mu, B = ctx.unpack(x)
         n = ctx.n
         rs, Js, M0s, As, lams = [], [], [], [], []
-        for k, sm in enumerate(ctx.steps):
-            q = self.q_d[k]
-            rs.append(sm.gradient(q, mu, B[k]) / ctx.k_ref)
-            dr_dmu, dr_dB, _, _ = sm.design_jacobians(q, mu, B[k])
-            N = len(q)
+        for k, (c, h0, M, Nc) in enumerate(self.steps):
+            Bk = B[k]
+            dr_dmu = M @ Bk  # (N, n, 2)
+            dr_dB = np.einsum("isab,sa->ib", M, mu)
+            rs.append((c + np.einsum("isa,sa->i", dr_dmu, mu)) / ctx.k_ref)
+            N = len(c)
             J = np.zeros((N, 4 * n))
             J[:, : 2 * n] = dr_dmu.reshape(N, 2 * n) * (ctx.C / ctx.k_ref)
             J[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = dr_dB * (ctx.max_field / ctx.k_ref)
             Js.append(J)
-            M0, A, lam = ctx.stability_data(k, q, mu, B[k])
+            dh_dmu = Nc @ Bk
+            dh_dB = np.einsum("isab,sa->ib", Nc, mu)
+            h = h0 + np.einsum("isa,sa->i", dh_dmu, mu)
+            M0, A, lam = ctx.stability_from_curvature(k, h, dh_dmu, dh_dB)
             M0s.append(M0)
             As.append(A)
             lams.append(lam)
