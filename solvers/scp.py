@@ -68,7 +68,7 @@ class SCPOptions:
     stability_margin: float = 0.05
     stability_rank: int = 4
     tol_merit: float = 1e-20
-    tol_decrease: float = 1e-6
+    tol_decrease: float = 1e-4
     backend: Backend = Backend.CLARABEL
 
 

@@ -99,24 +99,26 @@ class Subproblem:
 
         self.R = cp.Parameter((p, p), name="R")
         self.rt = cp.Parameter(p, name="rt")
-        self.mu0 = cp.Parameter((n, 2), name="mu0")
-        self.U = cp.Parameter((n, 2), name="u")
+        # the state (mu, u, B) and the small data go in few, stacked parameters: cvxpy
+        # validates every assignment, and at n = 4 that cost is comparable to the solve
+        self.state = cp.Parameter((3 * n, 2), name="state")  # rows: mu, u = mu/|mu|, B
         self.c = cp.Parameter(n, name="c")
-        self.B0 = cp.Parameter((n, 2), name="B0")
         self.free = cp.Parameter(n, nonneg=True, name="free_mu")
-        self.radius = cp.Parameter(nonneg=True, name="radius")
-        self.margin = cp.Parameter(name="margin")
-        self.delta = cp.Parameter(nonneg=True, name="field_change")
+        # knobs: trust radius, field-change bound, stability margin, and the weights of the
+        # circle term, the stability slack and the step regulariser (all scaled, see solve)
+        self.knobs = cp.Parameter(6, nonneg=True, name="knobs")
+        self.radius, self.delta, self.margin = self.knobs[0], self.knobs[1], self.knobs[2]
+        self.w_t_scaled, self.w_s_scaled, self.w_d_scaled = (
+            self.knobs[3],
+            self.knobs[4],
+            self.knobs[5],
+        )
+        self.mu0, self.U, self.B0 = self.state[:n], self.state[n : 2 * n], self.state[2 * n :]
         # the pull back to the circle, weighted relative to the current merit: it damps
         # tangential magnetisation steps (which cut a chord into the disk) equally at every scale
         self.w_t = 0.1
-        self.w_t_scaled = cp.Parameter(nonneg=True, name="w_t")
         self.w_s = 1e1  # exact (L1) penalty on the stability slack, as in the SCP merit
         self.w_d = 1e-8
-        # the objective is divided by the current merit so the solver's absolute tolerances
-        # mean the same near a zero-residual solution as far from it
-        self.w_s_scaled = cp.Parameter(nonneg=True, name="w_s")
-        self.w_d_scaled = cp.Parameter(nonneg=True, name="w_d")
 
         d = cp.Variable(p, name="d")
         # plain variables with explicit sign constraints: cvxpy replaces variables that carry
@@ -149,14 +151,14 @@ class Subproblem:
             else:
                 cons.append(cp.norm(dBk, 2, axis=1) <= self.delta)
 
-        self.M0: list[cp.Parameter] = []
-        self.A: list[cp.Parameter] = []
+        # every step's reduced LMI, stacked: rows offs[k]:offs[k+1] hold step k's vec(.)
+        self.offs = np.concatenate([[0], np.cumsum([r * r for r in self.ranks])])
+        self.M0all = cp.Parameter(int(self.offs[-1]), name="M0")
+        self.Aall = cp.Parameter((int(self.offs[-1]), p), name="A")
         for k, r in enumerate(self.ranks):
-            M0 = cp.Parameter((r, r), name=f"M0_{k}")
-            A = cp.Parameter((r * r, p), name=f"A_{k}")
-            self.M0.append(M0)
-            self.A.append(A)
-            dM = cp.reshape(A @ d, (r, r), order="C")
+            lo, hi = int(self.offs[k]), int(self.offs[k + 1])
+            M0 = cp.reshape(self.M0all[lo:hi], (r, r), order="C")
+            dM = cp.reshape(self.Aall[lo:hi] @ d, (r, r), order="C")
             if osqp:
                 cons.append(cp.diag(M0) + cp.diag(dM) + sigma[k] >= self.margin)
             else:
@@ -178,28 +180,28 @@ class Subproblem:
 
     def solve(self, data: SubproblemData) -> SubproblemSolution:
         """Assign the data and re-solve. Raises SubproblemSolveError if the solver crashes."""
-        n = self.key.n_segments
         sc = max(data.scale, 1e-30)
         rs = 1.0 / math.sqrt(sc)
         self.R.value = data.R * rs
         self.rt.value = data.rt * rs
-        # capped: a slack weight far above the rest makes the interior-point iteration fail
-        self.w_s_scaled.value = min(self.w_s / sc, 1e4)
-        self.w_d_scaled.value = min(self.w_d / sc, 1e2)
-        self.mu0.value = data.mu
         norms = np.linalg.norm(data.mu, axis=1, keepdims=True)
         U = data.mu / np.maximum(norms, 1e-12)
-        self.U.value = U
+        self.state.value = np.vstack([data.mu, U, data.B])
         self.c.value = np.sum(U * data.mu, axis=1)
-        self.B0.value = data.B
         self.free.value = data.free_mu
-        self.radius.value = data.radius
-        self.margin.value = data.margin
-        self.delta.value = data.field_change
-        self.w_t_scaled.value = self.w_t
-        for k in range(n):
-            self.M0[k].value = data.M0[k]
-            self.A[k].value = data.A[k]
+        self.knobs.value = np.array(
+            [
+                data.radius,
+                data.field_change,
+                max(data.margin, 0.0),
+                self.w_t,
+                # capped: a slack weight far above the rest makes the interior-point method fail
+                min(self.w_s / sc, 1e4),
+                min(self.w_d / sc, 1e2),
+            ]
+        )
+        self.M0all.value = np.concatenate([M.ravel() for M in data.M0])
+        self.Aall.value = np.vstack(data.A)
         if self.key.backend is Backend.CLARABEL:
             status, d, t, sig = self._solve_clarabel()
         else:
