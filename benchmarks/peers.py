@@ -212,6 +212,7 @@ def main() -> None:
     ap.add_argument("--problems", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-slsqp-above", type=int, default=32)
+    ap.add_argument("--solvers", nargs="+", default=["SCP", "SLSQP", "IPOPT"])
     args = ap.parse_args()
     try:
         import casadi as ca
@@ -228,10 +229,12 @@ def main() -> None:
         results: dict[str, list[Outcome]] = {}
         for _ in range(args.problems):
             ctx, mu0, B0 = make_problem(rng, n)
-            outs = [run_scp_solver(ctx, mu0, B0)]
-            if n <= args.skip_slsqp_above:
+            outs = []
+            if "SCP" in args.solvers:
+                outs.append(run_scp_solver(ctx, mu0, B0))
+            if "SLSQP" in args.solvers and n <= args.skip_slsqp_above:
                 outs.append(run_slsqp(ctx, mu0, B0))
-            if ca is not None:
+            if ca is not None and "IPOPT" in args.solvers:
                 outs.append(run_ipopt(ctx, mu0, B0, ca))
             for o in outs:
                 results.setdefault(o.solver, []).append(o)
