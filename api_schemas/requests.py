@@ -4,7 +4,9 @@ All quantities are SI and every field name carries its unit. Defaults are the pa
 tentacle (PAPER.md §IV): four 14 mm segments of radius 1 mm, each 7 mm Ecoflex 00-30 and
 7 mm magnetic silicone (remanence 107 mT), gravity (0, -9.81) m/s^2, insertion along -y.
 Bounds reject what cannot be a physical soft magnetic tentacle (a radius of 1 km, a field of
-100 T) before any solver runs; the service may apply tighter limits from its settings.
+100 T) before any solver runs: radius 0.1-50 mm, segment 0.1-500 mm, Young modulus 1 kPa -
+1 TPa, density 100-25000 kg/m^3, remanence up to 2 T, gravity components up to 100 m/s^2
+(10 g), fields up to 1 T. The service may apply tighter limits from its settings.
 """
 
 from __future__ import annotations
@@ -93,10 +95,10 @@ class PlainMaterial(RequestModel):
     """A non-magnetic silicone (default Ecoflex 00-30)."""
 
     young_modulus_pa: Annotated[
-        float, Field(ge=100.0, le=1e12, description="Young modulus E [Pa]")
+        float, Field(ge=1e3, le=1e12, description="Young modulus E [Pa]")
     ] = 69e3
     density_kg_per_m3: Annotated[
-        float, Field(ge=1.0, le=25_000.0, description="Density rho [kg/m^3]")
+        float, Field(ge=100.0, le=25_000.0, description="Density rho [kg/m^3]")
     ] = 1070.0
 
 
@@ -104,10 +106,10 @@ class MagneticMaterial(RequestModel):
     """A magnetically doped silicone (default: the paper's, remanence 107 mT)."""
 
     young_modulus_pa: Annotated[
-        float, Field(ge=100.0, le=1e12, description="Young modulus E [Pa]")
+        float, Field(ge=1e3, le=1e12, description="Young modulus E [Pa]")
     ] = 80e3
     density_kg_per_m3: Annotated[
-        float, Field(ge=1.0, le=25_000.0, description="Density rho [kg/m^3]")
+        float, Field(ge=100.0, le=25_000.0, description="Density rho [kg/m^3]")
     ] = 1400.0
     remanence_t: Annotated[
         float, Field(gt=0.0, le=2.0, description="Remanent flux density Br [T]")
@@ -132,7 +134,7 @@ class TentacleSpec(RequestModel):
     segment_length_m: Annotated[
         float, Field(ge=1e-4, le=0.5, description="Segment length dl [m]")
     ] = 0.014
-    radius_m: Annotated[float, Field(ge=1e-5, le=0.05, description="Outer radius r [m]")] = 0.001
+    radius_m: Annotated[float, Field(ge=1e-4, le=0.05, description="Outer radius r [m]")] = 0.001
     links_per_segment: Annotated[
         int,
         Field(
@@ -171,7 +173,7 @@ class EnvironmentSpec(RequestModel):
     """Gravity and insertion direction, both in the world (insertion) frame."""
 
     gravity_m_per_s2: Annotated[
-        list[Annotated[float, Field(ge=-1000.0, le=1000.0)]], Field(min_length=2, max_length=2)
+        list[Annotated[float, Field(ge=-100.0, le=100.0)]], Field(min_length=2, max_length=2)
     ] = Field(
         default_factory=lambda: [0.0, -9.81],
         description="Gravity g [m/s^2]; [0, 0] if it acts out of the plane",

@@ -32,7 +32,7 @@ APP = create_app(
         max_iterations=5,
         max_segments=4,
         max_links=16,
-        solve_grace_s=20.0,
+        solve_grace_s=5.0,
     )
 )
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)

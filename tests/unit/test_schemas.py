@@ -119,6 +119,10 @@ def test_magnetization_is_discriminated_on_mode() -> None:
         ({"obstacles": [{"center_m": [0.0, 0.0], "radius_m": 0.001}] * 257}, ("obstacles",),
          "too_long"),
         ({"compare_baseline": "yes"}, ("compare_baseline",), "bool_type"),
+        ({"tentacle": {"plain": {"young_modulus_pa": 10.0}}},
+         ("tentacle", "plain", "young_modulus_pa"), "greater_than_equal"),
+        ({"environment": {"gravity_m_per_s2": [0.0, -981.0]}},
+         ("environment", "gravity_m_per_s2", 1), "greater_than_equal"),
     ],
 )
 def test_invalid_values_are_rejected_with_their_location(
