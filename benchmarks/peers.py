@@ -35,7 +35,7 @@ from scipy.optimize import minimize
 from solvers import Environment, Tentacle, desired_from_angles, simulate
 from solvers.design import least_squares_fields
 from solvers.metrics import compute_metrics, paper_residual
-from solvers.scp import Context, SCPOptions, TorqueResidual, run_scp
+from solvers.scp import Context, SCPOptions, TorqueResidual, auto_stability_rank, run_scp
 from solvers.subproblem import SubproblemKey, get_subproblem
 
 B_MAX = 0.02  # [T]
@@ -64,7 +64,7 @@ def make_problem(rng: np.random.Generator, n: int):
     env = Environment() if n <= 4 else Environment(gravity=(0.0, 0.0))
     desired, t = desired_from_angles(random_path(rng, n), Tentacle(n_segments=n), env)
     ctx = Context(tentacle=t, environment=env, desired=desired, obstacles=(), max_field=B_MAX,
-                  stability_rank=4)
+                  stability_rank=auto_stability_rank(n))
     ang = rng.uniform(-math.pi, math.pi, n)
     ang[0] = 0.0
     C = t.moment_magnitude
@@ -87,7 +87,8 @@ def run_scp_solver(ctx: Context, mu0: np.ndarray, B0: np.ndarray) -> Outcome:
     free = np.ones(ctx.n)
     free[0] = 0.0
     t0 = time.perf_counter()
-    out = run_scp(ctx, TorqueResidual(ctx), ctx.pack(mu0, B0), free, SCPOptions(),
+    opts = SCPOptions(stability_rank=ctx.stability_rank)
+    out = run_scp(ctx, TorqueResidual(ctx), ctx.pack(mu0, B0), free, opts,
                   max_field_change=None, deadline=t0 + 60.0)
     elapsed = time.perf_counter() - t0
     mu, B = ctx.unpack(out.x)
@@ -223,7 +224,8 @@ def main() -> None:
     for n in args.sizes:
         rng = np.random.default_rng(args.seed + n)
         t0 = time.perf_counter()
-        get_subproblem(SubproblemKey(n_segments=n, links_per_segment=1, stability_rank=4,
+        get_subproblem(SubproblemKey(n_segments=n, links_per_segment=1,
+                                     stability_rank=auto_stability_rank(n),
                                      backend=SCPOptions().backend, has_field_change=False))
         compile_s = time.perf_counter() - t0
         results: dict[str, list[Outcome]] = {}

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -37,6 +37,7 @@ from .scp import (
     SCPOptions,
     SCPOutcome,
     TorqueResidual,
+    auto_stability_rank,
     run_scp,
 )
 from .subproblem import Backend
@@ -116,7 +117,7 @@ class DesignOptions:
     time_limit_s: float = 20.0
     backend: Backend = Backend.CLARABEL
     stability_margin: float = 0.05
-    stability_rank: int = 4
+    stability_rank: int | None = None  # None: auto_stability_rank(n * links_per_segment)
     reached_shape_phase: bool = True
     polish_starts: int = 2
     scp: SCPOptions | None = field(default=None)
@@ -128,6 +129,12 @@ class DesignOptions:
             raise ProblemError("max_iterations must be positive", ("solver", "max_iterations"))
         if not (math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
             raise ProblemError("time_limit_s must be positive", ("solver", "time_limit_s"))
+
+    def resolved(self, n_links: int) -> DesignOptions:
+        """These options with the automatic choices made for a chain of n_links links."""
+        if self.stability_rank is not None:
+            return self
+        return replace(self, stability_rank=auto_stability_rank(n_links))
 
     def scp_options(self) -> SCPOptions:
         base = self.scp or SCPOptions()
@@ -272,7 +279,7 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
     Returns a DesignResult for every outcome of a well-posed problem (status says how it
     ended); raises ProblemError for an invalid one.
     """
-    options = options or DesignOptions()
+    options = (options or DesignOptions()).resolved(problem.tentacle.n_links)
     t0 = time.perf_counter()
     deadline = t0 + options.time_limit_s
     ctx = Context(

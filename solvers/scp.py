@@ -48,6 +48,17 @@ from .subproblem import (
 )
 
 
+def auto_stability_rank(n_links: int) -> int:
+    """Size of the per-step stability LMI when the caller does not choose one.
+
+    The full LMI (every mode of a step with up to 4 links) for short chains; for long chains
+    the 2 softest modes: Clarabel's cost grows steeply with the PSD blocks' size (at n = 32,
+    a rank-4 subproblem takes about 5x as long as a rank-2 one for the same progress), and
+    the softest modes are the ones that lose stability.
+    """
+    return 4 if n_links <= 8 else 2
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SCPOptions:
     """Parameters of the SCP loop (scaled units [-] unless stated).
