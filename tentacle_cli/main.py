@@ -257,6 +257,9 @@ def _describe(error: client.DesignError) -> tuple[str, int]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code (the console script exits with it)."""
+    # before numpy loads (it is imported lazily, by --local and serve): threaded BLAS makes
+    # the small dense solves of the design 10-100x slower on a busy 2-core machine
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
