@@ -93,7 +93,7 @@ async def create_design(
 @router.get(
     "/{design_id}",
     response_model=DesignResponse,
-    responses=problem_responses(404),
+    responses=problem_responses(404, 422),
 )
 async def get_design(design_id: str, runtime: RuntimeDep) -> Response:
     """A stored design, exactly as it was returned when it was created."""

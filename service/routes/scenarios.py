@@ -32,7 +32,7 @@ async def list_scenarios() -> list[ScenarioSummary]:
     return [await run_in_threadpool(_summary, name) for name in names]
 
 
-@router.get("/{name}", response_model=DesignRequest, responses=problem_responses(404))
+@router.get("/{name}", response_model=DesignRequest, responses=problem_responses(404, 422))
 async def get_scenario(name: str) -> DesignRequest:
     """One built-in scenario as a ready ``POST /v1/designs`` body."""
     if name not in await run_in_threadpool(convert.scenario_names):

@@ -408,6 +408,16 @@ def test_openapi_documents_problem_json_and_stable_operation_ids(client: TestCli
     for code in ("413", "415", "422", "503"):
         assert list(post[code]["content"]) == ["application/problem+json"]
     assert "Retry-After" in post["503"]["headers"]
+    # every documented error body is the Problem document, none FastAPI's default 422 body
+    assert "HTTPValidationError" not in doc["components"]["schemas"]
+    for item in doc["paths"].values():
+        for op in item.values():
+            for code, response in op["responses"].items():
+                if code.startswith(("4", "5")):
+                    (media,) = response["content"]
+                    assert media == "application/problem+json"
+                    assert response["content"][media]["schema"] == {
+                        "$ref": "#/components/schemas/Problem"}
     assert "X-Design-Cache" in post["201"]["headers"]
     assert client.get("/docs").status_code == 200
 
