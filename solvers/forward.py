@@ -32,9 +32,11 @@ from .result import Shape
 class ForwardOptions:
     """Tolerances of the forward solver; the defaults suit every problem in this project.
 
-    gradient_tol [-]: stop Newton when ||grad U||_inf <= gradient_tol * k.
+    gradient_tol [-]: stop Newton when ||grad U||_inf <= gradient_tol * (k + the largest
+        gravity and magnetic torques).
     max_newton: Newton iterations per equilibrium solve.
     max_predicted_step [rad]: largest joint-angle change a continuation step may predict.
+    max_ramp_solves: corrector solves allowed for one field ramp (bounds the work).
     corrector_tol [rad]: a corrected point this far from the prediction is another branch.
     min_ramp_step [-]: below this share of the ramp a lost branch counts as a snap-through.
     stability_tol [-]: stable means lambda_min(H) > stability_tol * k.
@@ -46,6 +48,7 @@ class ForwardOptions:
     corrector_tol: float = 0.02
     min_ramp_step: float = 1.0 / 1024.0
     stability_tol: float = 1e-9
+    max_ramp_solves: int = 2000
 
 
 DEFAULT_OPTIONS = ForwardOptions()
@@ -58,6 +61,15 @@ class Equilibrium:
     min_eigenvalue: float
     gradient_norm: float
     hessian: FloatArray
+
+
+def torque_scale(sm: StepModel, mu: FloatArray, B: FloatArray) -> float:
+    """Magnitude [N m] of the largest torques in the balance: spring, gravity, magnetic."""
+    grav = float(np.sum(sm.mass)) * float(np.linalg.norm(sm.g)) * sm.h * sm.n_links
+    mag = float(np.sum(sm.fraction * np.linalg.norm(mu[sm.segment], axis=1))) * float(
+        np.linalg.norm(B)
+    )
+    return sm.tentacle.reference_stiffness + grav + mag
 
 
 def _min_eig(H: FloatArray) -> float:
@@ -73,13 +85,17 @@ def minimize_energy(
 ) -> Equilibrium:
     """Local minimum of U reached by descent from q0 (modified Newton + Armijo line search)."""
     k_ref = sm.tentacle.reference_stiffness
-    tol = opts.gradient_tol * k_ref
+    # the attainable accuracy of a torque balance is set by its largest terms, which for a
+    # soft tentacle under strong loads can dwarf the spring k
+    tol = opts.gradient_tol * torque_scale(sm, mu, B)
     q = np.array(q0, dtype=float)
     U = sm.energy(q, mu, B)
     g, H = sm.gradient_and_hessian(q, mu, B)
     converged = False
     for _ in range(opts.max_newton):
         gn = float(np.max(np.abs(g)))
+        if not (np.isfinite(gn) and np.all(np.isfinite(H))):
+            break  # overflow: reported as not converged, never as an exception
         w, V = np.linalg.eigh(H)
         if gn <= tol and w[0] > opts.stability_tol * k_ref:
             converged = True
@@ -89,13 +105,15 @@ def minimize_energy(
         else:
             # shift the spectrum to positive definiteness; at a saddle (tiny gradient) follow
             # the negative-curvature direction, downhill, as a perturbed real tentacle would
-            shift = -w[0] + 1e-3 * k_ref
+            shift = -w[0] + max(1e-3 * k_ref, 1e-9 * float(np.max(np.abs(w))))
             p = -V @ ((V.T @ g) / (w + shift))
             if gn <= 1e3 * tol:
                 v = V[:, 0]
                 p = p + (0.1 if float(g @ v) <= 0 else -0.1) * v
         # cap the step: a Newton step of more than half a radian is not trusted as one
         pn = float(np.max(np.abs(p)))
+        if not np.isfinite(pn):
+            break
         if pn > 0.5:
             p *= 0.5 / pn
         if w[0] > 1e-8 * k_ref and pn < 1e-4:
@@ -126,7 +144,7 @@ def minimize_energy(
         gn = float(np.max(np.abs(g)))
         converged = gn <= tol and _min_eig(H) > opts.stability_tol * k_ref
     gn = float(np.max(np.abs(g)))
-    lam = _min_eig(H)
+    lam = _min_eig(H) if np.all(np.isfinite(H)) else -math.inf
     if not converged:
         converged = gn <= 1e3 * tol and lam > opts.stability_tol * k_ref
     return Equilibrium(q=q, converged=converged, min_eigenvalue=lam, gradient_norm=gn, hessian=H)
@@ -162,12 +180,19 @@ def ramp_field(
     s, ds = 0.0, 1.0
     snapped = False
     dq_dB = None
-    for _guard in range(20_000):  # bounded: at most ~1/min_ramp_step accepted steps per ramp
+    # bounded work: a ramp that needs more corrector solves than this is snapping through
+    # again and again (or the problem is numerically hopeless); it ends where it is
+    for _guard in range(opts.max_ramp_solves):
         if s >= 1.0:
             break
         ds = min(ds, 1.0 - s)
         _, dr_dB, _, _ = sm.design_jacobians(eq.q, mu, B_from + s * dB)
-        dq_dB = -np.linalg.solve(eq.hessian, dr_dB @ dB) if eq.min_eigenvalue > 0 else None
+        dq_dB = None
+        if eq.min_eigenvalue > 0:
+            try:
+                dq_dB = -np.linalg.solve(eq.hessian, dr_dB @ dB)
+            except np.linalg.LinAlgError:
+                dq_dB = None  # no predictor: the corrector starts from the last point
         if dq_dB is not None:
             tn = float(np.max(np.abs(dq_dB)))
             if tn * ds > opts.max_predicted_step:

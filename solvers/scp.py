@@ -27,6 +27,7 @@ as converged.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -227,10 +228,12 @@ class ReachedShapeResidual:
         for k, (sm, s) in enumerate(zip(ctx.steps, shapes, strict=True)):
             q = s.joint_angles
             N = len(q)
+            dq_dmu, dq_dB = np.zeros((N, n, 2)), np.zeros((N, 2))
             if s.min_hessian_eigenvalue > 0:
-                _, dq_dmu, dq_dB = step_equilibrium_sensitivity(sm, q, mu, B[k])
-            else:  # no implicit derivative at an unstable point: the ratio test will decide
-                dq_dmu, dq_dB = np.zeros((N, n, 2)), np.zeros((N, 2))
+                # no implicit derivative at an unstable or singular point: the ratio test
+                # then judges the step on the true insertion alone
+                with contextlib.suppress(np.linalg.LinAlgError):
+                    _, dq_dmu, dq_dB = step_equilibrium_sensitivity(sm, q, mu, B[k])
             dq = np.zeros((N, 4 * n))
             dq[:, : 2 * n] = dq_dmu.reshape(N, 2 * n) * ctx.C
             dq[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = dq_dB * ctx.max_field
