@@ -265,12 +265,17 @@ class SCPOutcome:
     timed_out: bool = False
 
 
-def project(x: FloatArray, n: int) -> FloatArray:
-    """Exact projection: |mu_s| = 1 (scaled) for every segment, |B_k| <= 1."""
+def project(x: FloatArray, n: int, free_mu: FloatArray | None = None) -> FloatArray:
+    """Exact projection: |mu_s| = 1 (scaled) for every free segment, |B_k| <= 1.
+
+    Fixed moments (free_mu = 0, e.g. a user's fixed magnetisation) keep their magnitude.
+    """
     y = x.copy()
     mu = y[: 2 * n].reshape(n, 2)
     nrm = np.linalg.norm(mu, axis=1)
     ok = nrm > 1e-9
+    if free_mu is not None:
+        ok &= free_mu > 0
     mu[ok] /= nrm[ok, None]
     B = y[2 * n :].reshape(n, 2)
     bn = np.linalg.norm(B, axis=1)
@@ -350,7 +355,7 @@ def polish(
         accepted = False
         alpha = 1.0
         for _ in range(6):
-            x_new = project(x + alpha * (T @ dz), n)
+            x_new = project(x + alpha * (T @ dz), n, free_mu)
             if _feasible(ctx, x_new, max_field_change):
                 ev_new = residual(x_new)
                 phi_new = merit(ev_new, opts.stability_margin, w_s)
@@ -404,7 +409,7 @@ def run_scp(
     )
     sub = get_subproblem(key)
     delta = (max_field_change / ctx.max_field) if max_field_change is not None else 0.0
-    x = project(x0, n)
+    x = project(x0, n, free_mu)
     ev = residual(x)
     phi = merit(ev, opts.stability_margin, sub.w_s)
     radius = opts.initial_radius
@@ -490,7 +495,7 @@ def run_scp(
             )
             reason, converged = "stationary: predicted decrease below tolerance", True
             break
-        x_new = project(x + sol.d, n)
+        x_new = project(x + sol.d, n, free_mu)
         ev_new = residual(x_new)
         phi_new = merit(ev_new, opts.stability_margin, sub.w_s)
         actual = phi - phi_new

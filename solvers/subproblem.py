@@ -186,8 +186,11 @@ class Subproblem:
         self.rt.value = data.rt * rs
         norms = np.linalg.norm(data.mu, axis=1, keepdims=True)
         U = data.mu / np.maximum(norms, 1e-12)
-        self.state.value = np.vstack([data.mu, U, data.B])
-        self.c.value = np.sum(U * data.mu, axis=1)
+        # a fixed moment does not move (d_mu = 0) and may have any magnitude: the disk and
+        # circle rows see its direction only, so they hold trivially and cost nothing
+        mu_rows = np.where(data.free_mu[:, None] > 0, data.mu, U)
+        self.state.value = np.vstack([mu_rows, U, data.B])
+        self.c.value = np.sum(U * mu_rows, axis=1)
         self.free.value = data.free_mu
         self.knobs.value = np.array(
             [
@@ -281,7 +284,7 @@ class Subproblem:
 
     def zero_value(self, data: SubproblemData) -> float:
         """The subproblem objective at d = 0 (with the best t, sigma for it)."""
-        norms = np.linalg.norm(data.mu, axis=1)
+        norms = np.where(data.free_mu > 0, np.linalg.norm(data.mu, axis=1), 1.0)
         t0 = np.maximum(0.0, 1.0 - norms)
         sig0 = np.array([max(0.0, data.margin - float(np.linalg.eigvalsh(M)[0])) for M in data.M0])
         return float(data.rt @ data.rt + self.w_t * data.scale * t0.sum() + self.w_s * sig0.sum())

@@ -214,3 +214,26 @@ def test_invalid_problems_raise_problem_error_with_location(kwargs, where) -> No
     with pytest.raises(ProblemError) as info:
         DesignProblem(tentacle=p.tentacle, environment=p.environment, desired=p.desired, **kwargs)
     assert info.value.location == where
+
+
+def test_fixed_magnetisation_keeps_its_magnitudes_and_only_fields_move() -> None:
+    p = _scenario_problem("B")
+    C = p.tentacle.moment_magnitude
+    rng = np.random.default_rng(7)
+    ang = rng.uniform(-np.pi, np.pi, 4)
+    mags = np.array([0.5, 0.8, 1.0, 0.3]) * C
+    fixed = mags[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    res = design(
+        DesignProblem(
+            tentacle=p.tentacle,
+            environment=p.environment,
+            desired=p.desired,
+            magnetization_mode="fixed",
+            fixed_magnetization=fixed,
+        ),
+        DesignOptions(starts=1),
+    )
+    np.testing.assert_allclose(res.magnetization, fixed, rtol=1e-12, atol=1e-15 * C)
+    again = simulate(p.tentacle, p.environment, fixed, res.fields)
+    for a, b in zip(res.shapes, again, strict=True):
+        np.testing.assert_allclose(a.points, b.points, atol=1e-12)
