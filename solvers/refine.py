@@ -523,12 +523,20 @@ class _Refiner:
         )
         self.w_s = get_subproblem(key).w_s  # the merit's stability weight, as run_scp's
 
-    def point(self, label: str, mu: FloatArray, B: FloatArray, *, exact: bool = False) -> _Point:
-        """A start, ranked: projected onto |mu_s| = C, |B| <= B_max as run_scp will, or
-        ``exact`` (the input design, judged as given even if it is off the circle)."""
+    def point(
+        self,
+        label: str,
+        mu: FloatArray,
+        B: FloatArray,
+        free: FloatArray | None = None,
+        *,
+        exact: bool = False,
+    ) -> _Point:
+        """A start, ranked: projected as run_scp will project it (|mu_s| = C for the free
+        moments ``free`` (n,), |B| <= B_max), or ``exact``: the input design as given."""
         x = self.ctx.pack(np.asarray(mu, dtype=np.float64), np.asarray(B, dtype=np.float64))
         if not exact:
-            x = project(x, self.ctx.n)
+            x = project(x, self.ctx.n, free)
         return _Point(label, x, self.objective(x))
 
     def objective(self, x: FloatArray) -> tuple[int, float]:
@@ -582,12 +590,14 @@ class _Refiner:
         )
 
 
-def _distinct_starts(refiner: _Refiner, given: _Point, others: list[Candidate]) -> list[_Point]:
+def _distinct_starts(
+    refiner: _Refiner, given: _Point, others: list[Candidate], free: FloatArray
+) -> list[_Point]:
     """The given design and the other candidates as rod-ranked starts, best first
     (duplicates, the same projected x, dropped)."""
     out = [given]
     for c in others:
-        p = refiner.point(c.label, c.magnetization, c.fields)
+        p = refiner.point(c.label, c.magnetization, c.fields, free)
         if not any(np.array_equal(p.x, s.x) for s in out):
             out.append(p)
     return sorted(out, key=lambda p: p.objective)
@@ -681,7 +691,7 @@ def refine_on_rod(
     given = refiner.point(result.selected or "design", mu0, B0, exact=True)
     # every rigid-link start is a start here too (their gauge is the same: mu_1 along e_ins)
     others = list(result.candidates) if problem.magnetization_mode == "optimize" else []
-    starts = _distinct_starts(refiner, given, others)
+    starts = _distinct_starts(refiner, given, others, free)
     refined = []
     for i, s in enumerate(starts[:refine_starts]):
         if i > 0 and time.perf_counter() > deadline:
@@ -694,7 +704,7 @@ def refine_on_rod(
     baseline = result.baseline
     base_refined: _Point | None = None
     if baseline is not None:
-        b0 = refiner.point(baseline.label, baseline.magnetization, baseline.fields)
+        b0 = refiner.point(baseline.label, baseline.magnetization, baseline.fields, np.zeros(n))
         b_best = b0
         if refine_baseline and time.perf_counter() < deadline:
             base_refined = refiner.refine(b0, np.zeros(n), max_iterations, deadline, len(refined))
@@ -709,7 +719,8 @@ def refine_on_rod(
     if any(o.timed_out for o in outcomes):
         status = DesignStatus.TIME_LIMIT
     rod_best, rod_given = refiner.rod(best), refiner.rod(given)
-    mu, B = refiner.ctx.unpack(best.x)
+    # the input design kept: its arrays as given (unpack(pack(.)) may differ by an ulp)
+    mu, B = refiner.ctx.unpack(best.x) if kept else (mu0, B0)
     # the rigid-link validity limit (15 degrees) says nothing about rod shapes: dropped
     rigid_only = set(validity_warnings("predicted final shape", rod_best.shapes[-1].joint_angles))
     warnings = [w for w in design_warnings(problem, mu, B, rod_best.shapes) if w not in rigid_only]

@@ -205,6 +205,31 @@ def test_refine_on_rod_never_returns_a_worse_design_on_the_rod(tip_weight: float
     assert rod_objective(problem, again.magnetization, again.fields, tip_weight) <= after
 
 
+def test_a_fixed_magnetisation_is_kept_and_only_the_fields_move() -> None:
+    ctx = two_segment_context()
+    C = ctx.C
+    mu = np.array([[0.0, -0.5 * C], [0.3 * C, -0.3 * C]])  # off the circle |mu| = C
+    problem = DesignProblem(
+        tentacle=ctx.tentacle,
+        environment=ENV,
+        desired=ctx.desired,
+        magnetization_mode="fixed",
+        fixed_magnetization=mu,
+        compare_baseline=False,
+    )
+    rigid = design(problem, DesignOptions(starts=1))
+    out = refine_on_rod(problem, rigid, max_iterations=5)
+    # unchanged up to the scaling round trip (mu / C * C) and the solver's zero rows
+    np.testing.assert_allclose(out.magnetization, rigid.magnetization, rtol=1e-12, atol=1e-12 * C)
+    np.testing.assert_allclose(
+        np.linalg.norm(out.magnetization, axis=1), [0.5 * C, 0.3 * C * 2**0.5]
+    )
+    assert out.optimized_on == "rod"
+    assert not np.array_equal(out.fields, rigid.fields)
+    before = evaluate_on_rod(problem, rigid.magnetization, rigid.fields).metrics.shape_rms
+    assert out.metrics.shape_rms < before
+
+
 def test_refined_shapes_keep_the_rigid_link_wire_layout() -> None:
     problem, rigid = two_segment_design()
     out = refine_on_rod(problem, rigid, max_iterations=3, refine_baseline=False)
