@@ -258,6 +258,13 @@ class SolverSpec(RequestModel):
     backend: Literal["clarabel", "osqp"] = Field(
         default="clarabel", description="Convex solver of the subproblems"
     )
+    refine_on_rod: bool = Field(
+        default=False,
+        description=(
+            "Finish by re-optimising the design on the continuum rod model: shapes and "
+            "metrics are then the rod's (diagnostics.predicted_by = 'rod'); slower"
+        ),
+    )
 
 
 class DesignRequest(RequestModel):

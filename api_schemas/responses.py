@@ -145,6 +145,7 @@ class EffectiveSolver(ResponseModel):
     max_iterations: int
     time_limit_s: float
     backend: str
+    refine_on_rod: bool = False
 
 
 class Diagnostics(ResponseModel):
@@ -156,6 +157,9 @@ class Diagnostics(ResponseModel):
     history: list[IterationEntry] = Field(default_factory=list)
     selected: str = Field(default="", description="Label of the winning candidate")
     optimized_on: str = Field(default="rigid_link", description="Model the design optimised")
+    predicted_by: str = Field(
+        default="rigid_link", description="Model that predicted shapes and metrics"
+    )
     candidates: list[CandidateSummary] = Field(default_factory=list)
     solver: EffectiveSolver | None = None
 

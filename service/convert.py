@@ -267,6 +267,7 @@ def to_options(
         max_iterations=iterations,
         time_limit_s=time_limit,
         backend=Backend(spec.backend),
+        refine_on_rod=spec.refine_on_rod,
     )
     effective = EffectiveSolver(
         starts=starts,
@@ -274,6 +275,7 @@ def to_options(
         max_iterations=iterations,
         time_limit_s=time_limit,
         backend=spec.backend,
+        refine_on_rod=spec.refine_on_rod,
     )
     return options, effective, warnings
 
@@ -468,6 +470,7 @@ def to_design_response(
             history=[_iteration(r) for r in result.history],
             selected=result.selected,
             optimized_on=result.optimized_on,
+            predicted_by=result.predicted_by,
             candidates=[
                 CandidateSummary(
                     label=c.label,

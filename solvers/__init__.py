@@ -18,6 +18,7 @@ from .model import (
     magnetization_angles,
 )
 from .path import DesiredPath, Obstacle, clearance, desired_from_angles, desired_from_points
+from .refine import RodEvaluation, RodReachedShapeResidual, evaluate_on_rod, refine_on_rod
 from .result import Candidate, Contact, DesignResult, DesignStatus, IterationRecord, Metrics, Shape
 from .scenarios import list_scenarios, load_scenario
 from .subproblem import Backend
@@ -38,6 +39,8 @@ __all__ = [
     "Metrics",
     "Obstacle",
     "ProblemError",
+    "RodEvaluation",
+    "RodReachedShapeResidual",
     "Shape",
     "StepModel",
     "StiffnessRule",
@@ -49,11 +52,13 @@ __all__ = [
     "design",
     "desired_from_angles",
     "desired_from_points",
+    "evaluate_on_rod",
     "least_squares_fields",
     "list_scenarios",
     "load_scenario",
     "magnetization_angles",
     "paper_residual",
+    "refine_on_rod",
     "simulate",
     "simulate_design",
 ]

@@ -120,6 +120,9 @@ class DesignOptions:
     stability_rank: int | None = None  # None: auto_stability_rank(n * links_per_segment)
     reached_shape_phase: bool = True
     polish_starts: int = 2
+    # finish with solvers.refine.refine_on_rod: the design re-optimised on the continuum rod,
+    # shapes and metrics then predicted by the rod model
+    refine_on_rod: bool = False
     scp: SCPOptions | None = field(default=None)
 
     def __post_init__(self) -> None:
@@ -355,7 +358,7 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
     )
     warnings = design_warnings(problem, best.mu, best.B, best.shapes)
     detail = f"selected {best.label}; " + "; ".join(o.reason for o in best.outcomes)
-    return DesignResult(
+    result = DesignResult(
         status=status,
         message=status_message(status, detail),
         magnetization=best.mu,
@@ -374,6 +377,17 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
         optimized_on="rigid_link",
         candidates=tuple(_candidate(ctx, r) for r in runs),
     )
+    if not options.refine_on_rod:
+        return result
+    from .refine import refine_on_rod  # refine builds on this module: a top import would cycle
+
+    remaining = deadline - time.perf_counter()
+    if remaining <= 0.0:
+        return replace(
+            result,
+            warnings=(*result.warnings, "no time left to refine the design on the rod model"),
+        )
+    return refine_on_rod(problem, result, replace(options, time_limit_s=remaining))
 
 
 def design_warnings(

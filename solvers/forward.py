@@ -22,8 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import ProblemError
-from .model import Environment, FloatArray, StepModel, Tentacle
+from .model import Environment, FloatArray, StepModel, Tentacle, check_design_inputs
 from .path import Obstacle, clearance
 from .result import Shape
 
@@ -236,16 +235,7 @@ def simulate(
     non-finite values.
     """
     n = tentacle.n_segments
-    mu = np.asarray(magnetization, dtype=np.float64)
-    Bs = np.asarray(fields, dtype=np.float64)
-    if mu.shape != (n, 2):
-        raise ProblemError(
-            f"magnetization must have shape ({n}, 2), got {mu.shape}", ("magnetization",)
-        )
-    if Bs.shape != (n, 2):
-        raise ProblemError(f"fields must have shape ({n}, 2), got {Bs.shape}", ("fields",))
-    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(Bs))):
-        raise ProblemError("magnetization and fields must be finite", ("fields",))
+    mu, Bs = check_design_inputs(tentacle, magnetization, fields)
     L = tentacle.links_per_segment
     k_ref = tentacle.reference_stiffness
     shapes: list[Shape] = []

@@ -427,6 +427,28 @@ def hessian_from_curvature(stiffness: FloatArray, h: FloatArray) -> FloatArray:
     return H
 
 
+def check_design_inputs(
+    tentacle: Tentacle, magnetization: object, fields: object
+) -> tuple[FloatArray, FloatArray]:
+    """(mu (n, 2) [A m^2], B (n, 2) [T]) as float64, or ProblemError saying what and where."""
+    if not isinstance(tentacle, Tentacle):
+        raise ProblemError("tentacle must be a solvers.model.Tentacle", ("tentacle",))
+    n = tentacle.n_segments
+    mu = np.asarray(magnetization, dtype=np.float64)
+    Bs = np.asarray(fields, dtype=np.float64)
+    if mu.shape != (n, 2):
+        raise ProblemError(
+            f"magnetization must have shape ({n}, 2), got {mu.shape}", ("magnetization",)
+        )
+    if Bs.shape != (n, 2):
+        raise ProblemError(f"fields must have shape ({n}, 2), got {Bs.shape}", ("fields",))
+    if not np.all(np.isfinite(mu)):
+        raise ProblemError("magnetization must be finite", ("magnetization",))
+    if not np.all(np.isfinite(Bs)):
+        raise ProblemError("fields must be finite", ("fields",))
+    return mu, Bs
+
+
 def axial_magnetization(tentacle: Tentacle, environment: Environment) -> FloatArray:
     """The tip-driven catheter: every mu_s = C e_ins, (n, 2) [A m^2]."""
     return np.tile(tentacle.moment_magnitude * environment.e_ins, (tentacle.n_segments, 1))

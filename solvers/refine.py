@@ -552,7 +552,7 @@ class _Refiner:
         self.residual.reject_bad_steps = start.objective[0] == 0
         out = run_scp(
             self.ctx,
-            self.residual,  # type: ignore[arg-type]  # run_scp is duck-typed on the residual
+            self.residual,
             start.x,
             free,
             self.scp,
@@ -754,6 +754,7 @@ def refine_on_rod(
         history=history,
         selected=best.label,
         optimized_on="rod" if kept else "rigid_link",
+        predicted_by="rod",
         candidates=(*cands, *((baseline,) if baseline is not None else ())),
     )
 

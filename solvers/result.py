@@ -143,7 +143,8 @@ class DesignResult:
     solve_time_s: float
     history: tuple[IterationRecord, ...] = ()
     selected: str = ""  # label of the winning candidate
-    optimized_on: str = "rigid_link"
+    optimized_on: str = "rigid_link"  # the model the design was optimised on
+    predicted_by: str = "rigid_link"  # the model that predicted `shapes` and `metrics`
     candidates: tuple[Candidate, ...] = field(default=(), repr=False)
 
     @property

@@ -63,7 +63,7 @@ from numpy.typing import NDArray
 
 from ._rod_dipole import DipoleTerm
 from .errors import ProblemError
-from .model import Environment, FloatArray, Tentacle, cross2
+from .model import Environment, FloatArray, Tentacle, check_design_inputs, cross2
 from .result import Contact, Shape
 
 DEFAULT_ELEMENTS_PER_SEGMENT = 64  # shape error ~3 um on a strongly bent 4-segment design
@@ -772,27 +772,6 @@ class _Counter:
         return self.steps >= self.cap
 
 
-def _validate_inputs(
-    tentacle: Tentacle, magnetization: FloatArray, fields: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    if not isinstance(tentacle, Tentacle):
-        raise ProblemError("tentacle must be a solvers.model.Tentacle", ("tentacle",))
-    n = tentacle.n_segments
-    mu = np.asarray(magnetization, dtype=np.float64)
-    Bs = np.asarray(fields, dtype=np.float64)
-    if mu.shape != (n, 2):
-        raise ProblemError(
-            f"magnetization must have shape ({n}, 2), got {mu.shape}", ("magnetization",)
-        )
-    if Bs.shape != (n, 2):
-        raise ProblemError(f"fields must have shape ({n}, 2), got {Bs.shape}", ("fields",))
-    if not np.all(np.isfinite(mu)):
-        raise ProblemError("magnetization must be finite", ("magnetization",))
-    if not np.all(np.isfinite(Bs)):
-        raise ProblemError("fields must be finite", ("fields",))
-    return mu, Bs
-
-
 def _obstacle_arrays(obstacles: object) -> tuple[FloatArray, FloatArray]:
     obs = tuple(obstacles)  # type: ignore[call-overload]
     C = np.zeros((len(obs), 2))
@@ -1007,7 +986,7 @@ def rod_insertion(
     """
     opts = options or DEFAULT_ROD_OPTIONS
     _check_elements(tentacle, elements_per_segment)
-    mu, Bs = _validate_inputs(tentacle, magnetization, fields)
+    mu, Bs = check_design_inputs(tentacle, magnetization, fields)
     if not isinstance(environment, Environment):
         raise ProblemError("environment must be a solvers.model.Environment", ("environment",))
     C, R = _obstacle_arrays(obstacles)

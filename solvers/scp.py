@@ -31,6 +31,7 @@ import contextlib
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -94,6 +95,12 @@ class Evaluation:
     A: list[FloatArray]
     lam_min: FloatArray  # (n,) smallest Hessian eigenvalue / k per step
     shapes: tuple[Shape, ...] | None = None
+
+
+class Residual(Protocol):
+    """Anything run_scp can linearise: scaled x (4n,) -> Evaluation."""
+
+    def __call__(self, x: FloatArray) -> Evaluation: ...
 
 
 @dataclass(slots=True)
@@ -310,7 +317,7 @@ def _feasible(ctx: Context, x: FloatArray, max_field_change: float | None) -> bo
 
 def polish(
     ctx: Context,
-    residual: TorqueResidual | ReachedShapeResidual,
+    residual: Residual,
     x: FloatArray,
     ev: Evaluation,
     free_mu: FloatArray,
@@ -385,9 +392,35 @@ def polish(
     return x, ev, phi, steps, recs
 
 
+def _record(
+    start: int,
+    phase: str,
+    it: int,
+    phi: float,
+    radius: float,
+    status: str,
+    t0: float,
+    predicted: float,
+    actual: float,
+    accepted: bool,
+) -> IterationRecord:
+    return IterationRecord(
+        start=start,
+        phase=phase,
+        iteration=it,
+        merit=phi,
+        predicted_decrease=predicted,
+        actual_decrease=actual,
+        trust_radius=radius,
+        accepted=accepted,
+        subproblem_status=status,
+        time_s=time.perf_counter() - t0,
+    )
+
+
 def run_scp(
     ctx: Context,
-    residual: TorqueResidual | ReachedShapeResidual,
+    residual: Residual,
     x0: FloatArray,
     free_mu: FloatArray,
     opts: SCPOptions,
@@ -419,6 +452,7 @@ def run_scp(
     it = 0
     for it in range(1, it_max + 1):
         t_it = time.perf_counter()
+
         if phi <= opts.tol_merit:
             reason, converged = "merit below tolerance", True
             it -= 1
@@ -456,18 +490,7 @@ def run_scp(
         if sol.status not in ("optimal", "optimal_inaccurate"):
             radius *= 0.25
             history.append(
-                IterationRecord(
-                    start=start,
-                    phase=phase,
-                    iteration=it,
-                    merit=phi,
-                    predicted_decrease=0.0,
-                    actual_decrease=0.0,
-                    trust_radius=radius,
-                    accepted=False,
-                    subproblem_status=sol.status,
-                    time_s=time.perf_counter() - t_it,
-                )
+                _record(start, phase, it, phi, radius, sol.status, t_it, 0.0, 0.0, False)
             )
             if radius < opts.min_radius:
                 reason, failed = f"subproblem {sol.status}", True
@@ -480,18 +503,7 @@ def run_scp(
         predicted = model_phi_0 - model_phi_d
         if predicted <= opts.tol_decrease * phi + 1e-26:
             history.append(
-                IterationRecord(
-                    start=start,
-                    phase=phase,
-                    iteration=it,
-                    merit=phi,
-                    predicted_decrease=predicted,
-                    actual_decrease=0.0,
-                    trust_radius=radius,
-                    accepted=False,
-                    subproblem_status=sol.status,
-                    time_s=time.perf_counter() - t_it,
-                )
+                _record(start, phase, it, phi, radius, sol.status, t_it, predicted, 0.0, False)
             )
             reason, converged = "stationary: predicted decrease below tolerance", True
             break
@@ -507,18 +519,7 @@ def run_scp(
         elif ratio > opts.expand_ratio and step_inf >= 0.99 * radius:
             radius = min(2.0 * radius, opts.max_radius)
         history.append(
-            IterationRecord(
-                start=start,
-                phase=phase,
-                iteration=it,
-                merit=phi,
-                predicted_decrease=predicted,
-                actual_decrease=actual,
-                trust_radius=radius,
-                accepted=accepted,
-                subproblem_status=sol.status,
-                time_s=time.perf_counter() - t_it,
-            )
+            _record(start, phase, it, phi, radius, sol.status, t_it, predicted, actual, accepted)
         )
         if accepted:
             x, ev, phi = x_new, ev_new, phi_new
