@@ -63,21 +63,6 @@ from solvers.path import Obstacle as SolverObstacle
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
 from solvers.subproblem import Backend
 
-# Kept for callers that do not run the rod check themselves (the CLI's --local mode); the
-# service answers validate: true with the check (DesignResponse.validation).
-ROD_VALIDATION_WARNING = (
-    "validate: the rod-model check was not run here; the design was checked on the "
-    "rigid-link model only"
-)
-
-
-# Kept for callers that do not run the rod check themselves (the CLI's --local mode); the
-# service answers validate: true with the check (DesignResponse.validation).
-ROD_VALIDATION_WARNING = (
-    "validate: the rod-model check was not run here; the design was checked on the "
-    "rigid-link model only"
-)
-
 
 # ----------------------------------------------------------------------------- errors
 def invalid_problem(exc: ProblemError) -> ProblemException:

@@ -26,6 +26,7 @@ from api_schemas import (
 )
 from client.errors import format_problem
 from service import convert
+from service._worker import rod_check
 from service.problems import ProblemException, clean_location
 from service.store import canonical_json, new_design_id, request_hash
 from solvers.design import design, simulate_design
@@ -67,9 +68,9 @@ class Local:
         try:
             problem = convert.to_problem(request, max_segments=MAX_SEGMENTS)
             options, effective, warnings = convert.to_options(request.solver, _NO_CAPS)
-            if request.validate_rod:
-                warnings.append(convert.ROD_VALIDATION_WARNING)
             result = design(problem, options)
+            # the same rod check the service makes for "validate": true
+            rod = rod_check(problem, result) if request.validate_rod else None
         except (ProblemException, ProblemError) as exc:
             raise _refused(exc) from None
         created_at = datetime.now(UTC)
@@ -81,6 +82,7 @@ class Local:
             request_sha256=request_hash(canonical_json(request.model_dump(mode="json"))),
             solver=effective,
             extra_warnings=warnings,
+            rod=rod,
         )
 
     def simulate(self, body: dict[str, Any]) -> SimulationResponse:
