@@ -154,11 +154,25 @@ class Subproblem:
         # every step's reduced LMI, stacked: rows offs[k]:offs[k+1] hold step k's vec(.)
         self.offs = np.concatenate([[0], np.cumsum([r * r for r in self.ranks])])
         self.M0all = cp.Parameter(int(self.offs[-1]), name="M0")
-        self.Aall = cp.Parameter((int(self.offs[-1]), p), name="A")
+        # Step k's Hessian depends only on the moments of the k segments outside (the first
+        # 2k entries of x) and on B_k: only those columns of its LMI Jacobian are stored.
+        # Dense full-width rows made Clarabel's KKT system dense: at n = 32 that was most
+        # of the solve time.
+        self.a_blocks: list[tuple[int, int, int, int, int]] = []
+        off = 0
+        for k, r in enumerate(self.ranks):
+            ncol = 2 * (k + 1)
+            mid, end = off + r * r * ncol, off + r * r * (ncol + 2)
+            self.a_blocks.append((off, mid, end, ncol, 2 * n + 2 * k))
+            off = end
+        self.Aflat = cp.Parameter(off, name="A")
         for k, r in enumerate(self.ranks):
             lo, hi = int(self.offs[k]), int(self.offs[k + 1])
             M0 = cp.reshape(self.M0all[lo:hi], (r, r), order="C")
-            dM = cp.reshape(self.Aall[lo:hi] @ d, (r, r), order="C")
+            a0, a1, a2, ncol, cb = self.a_blocks[k]
+            A_mu = cp.reshape(self.Aflat[a0:a1], (r * r, ncol), order="C")
+            A_B = cp.reshape(self.Aflat[a1:a2], (r * r, 2), order="C")
+            dM = cp.reshape(A_mu @ d[:ncol] + A_B @ d[cb : cb + 2], (r, r), order="C")
             if osqp:
                 cons.append(cp.diag(M0) + cp.diag(dM) + sigma[k] >= self.margin)
             else:
@@ -204,7 +218,7 @@ class Subproblem:
             ]
         )
         self.M0all.value = np.concatenate([M.ravel() for M in data.M0])
-        self.Aall.value = np.vstack(data.A)
+        self.Aflat.value = self._pack_lmi_jacobians(data.A)
         if self.key.backend is Backend.CLARABEL:
             status, d, t, sig = self._solve_clarabel()
         else:
@@ -219,6 +233,18 @@ class Subproblem:
             model_value=self._unscaled_value(d, t, sig, data),
             zero_value=self.zero_value(data),
         )
+
+    def _pack_lmi_jacobians(self, A: list[FloatArray]) -> FloatArray:
+        """The stored columns of each step's (r^2, 4n) LMI Jacobian, flattened."""
+        parts = []
+        for Ak, (_, _, _, ncol, cb) in zip(A, self.a_blocks, strict=True):
+            rest = np.abs(Ak[:, ncol:cb]).sum() + np.abs(Ak[:, cb + 2 :]).sum()
+            if rest > 1e-12 * (1.0 + np.abs(Ak).sum()):
+                # a residual model whose stability depends on segments not yet inserted, or
+                # on another step's field, is a bug, not data
+                raise SubproblemSolveError("stability Jacobian outside its step's columns")
+            parts += [Ak[:, :ncol].ravel(), Ak[:, cb : cb + 2].ravel()]
+        return np.concatenate(parts)
 
     def _solve_clarabel(self) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
         """cvxpy applies the parameters to its compiled conic data; Clarabel's own API solves it.
