@@ -334,9 +334,11 @@ def _clarabel_settings() -> clarabel.DefaultSettings:
     st = clarabel.DefaultSettings()
     st.verbose = False
     st.max_iter = 200
-    st.tol_gap_abs = 1e-9
-    st.tol_gap_rel = 1e-9
-    st.tol_feas = 1e-9
+    # the subproblem's objective is scaled to O(1) (see solve), so 1e-7 leaves the step
+    # accurate to far better than the trust region; exactness comes from the end-game
+    st.tol_gap_abs = 1e-7
+    st.tol_gap_rel = 1e-7
+    st.tol_feas = 1e-7
     return st
 
 
