@@ -198,3 +198,12 @@ def test_bad_environment_is_rejected() -> None:
         Environment(insertion_direction=(1.0, 1.0))
     with pytest.raises(ProblemError):
         Environment(gravity=(float("inf"), 0.0))
+
+
+def test_problem_error_keeps_its_location_across_processes() -> None:
+    import pickle
+
+    err = pickle.loads(pickle.dumps(ProblemError("bad radius", ("tentacle", "radius_m"))))
+    assert isinstance(err, ProblemError)
+    assert str(err) == "bad radius"
+    assert err.location == ("tentacle", "radius_m")
