@@ -30,7 +30,15 @@ from .forward import simulate
 from .metrics import compute_metrics, paper_residual, validity_warnings
 from .model import Environment, FloatArray, StepModel, Tentacle, axial_magnetization, cross2
 from .path import DesiredPath, Obstacle, clearance
-from .result import Candidate, DesignResult, DesignStatus, IterationRecord, Shape, status_message
+from .result import (
+    Candidate,
+    DesignResult,
+    DesignStatus,
+    IterationRecord,
+    Metrics,
+    Shape,
+    status_message,
+)
 from .scp import (
     Context,
     ReachedShapeResidual,
@@ -141,18 +149,13 @@ class DesignOptions:
 
     def scp_options(self) -> SCPOptions:
         base = self.scp or SCPOptions()
-        return SCPOptions(
+        return replace(
+            base,
             max_iterations=min(base.max_iterations, self.max_iterations),
-            initial_radius=base.initial_radius,
-            min_radius=base.min_radius,
-            max_radius=base.max_radius,
-            accept_ratio=base.accept_ratio,
-            shrink_ratio=base.shrink_ratio,
-            expand_ratio=base.expand_ratio,
             stability_margin=self.stability_margin,
-            stability_rank=self.stability_rank,
-            tol_merit=base.tol_merit,
-            tol_decrease=base.tol_decrease,
+            stability_rank=self.stability_rank
+            if self.stability_rank is not None
+            else base.stability_rank,
             backend=Backend(self.backend),
         )
 
@@ -449,7 +452,7 @@ def simulate_design(
     fields: FloatArray,
     obstacles: tuple[Obstacle, ...] = (),
     desired: DesiredPath | None = None,
-) -> tuple[tuple[Shape, ...], object, list[str]]:
+) -> tuple[tuple[Shape, ...], Metrics | None, list[str]]:
     """Forward only: shapes, metrics (when a desired path is given) and warnings."""
     shapes = simulate(tentacle, environment, magnetization, fields, obstacles)
     metrics = None

@@ -149,12 +149,6 @@ def minimize_energy(
     return Equilibrium(q=q, converged=converged, min_eigenvalue=lam, gradient_norm=gn, hessian=H)
 
 
-def _newton_corrector(
-    sm: StepModel, q0: FloatArray, mu: FloatArray, B: FloatArray, opts: ForwardOptions
-) -> Equilibrium:
-    return minimize_energy(sm, q0, mu, B, opts)
-
-
 def ramp_field(
     sm: StepModel,
     eq: Equilibrium,
@@ -199,7 +193,7 @@ def ramp_field(
                 ds = min(ds, 1.0 - s)
         q_pred = eq.q + (dq_dB * ds if dq_dB is not None else 0.0)
         B_new = B_from + (s + ds) * dB
-        trial = _newton_corrector(sm, q_pred, mu, B_new, opts)
+        trial = minimize_energy(sm, q_pred, mu, B_new, opts)
         same_branch = (
             trial.converged
             and trial.min_eigenvalue > opts.stability_tol * k_ref
@@ -279,7 +273,3 @@ def step_equilibrium_sensitivity(
     rhs = np.concatenate([dr_dmu.reshape(N, 2 * n), dr_dB], axis=1)
     sol = -np.linalg.solve(H, rhs)
     return H, sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
-
-
-def is_valid_angle(q: FloatArray, limit: float = math.radians(15.0)) -> bool:
-    return bool(np.all(np.abs(q) <= limit))

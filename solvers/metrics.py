@@ -12,8 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .model import Environment, FloatArray, StepModel, Tentacle, kinematics
-from .path import DesiredPath
+from .model import Environment, FloatArray, StepModel, Tentacle
+from .path import VALIDITY_LIMIT_RAD, DesiredPath
 from .result import Metrics, Shape
 
 
@@ -87,9 +87,12 @@ def shape_error_vector(
     return np.concatenate(out)
 
 
-def validity_warnings(label: str, angles: FloatArray, limit_deg: float = 15.0) -> list[str]:
+def validity_warnings(
+    label: str, angles: FloatArray, limit_rad: float = VALIDITY_LIMIT_RAD
+) -> list[str]:
     """Warn where |q| exceeds the rigid-link model's validity (the paper saw 15 degrees)."""
-    big = np.flatnonzero(np.abs(angles) > math.radians(limit_deg))
+    limit_deg = math.degrees(limit_rad)
+    big = np.flatnonzero(np.abs(angles) > limit_rad)
     if not big.size:
         return []
     worst = float(np.degrees(np.max(np.abs(angles))))
@@ -102,7 +105,3 @@ def validity_warnings(label: str, angles: FloatArray, limit_deg: float = 15.0) -
 
 def centres_of(points: FloatArray) -> FloatArray:
     return 0.5 * (points[:-1] + points[1:])
-
-
-def chain_points(q: FloatArray, tentacle: Tentacle, environment: Environment) -> FloatArray:
-    return kinematics(q, tentacle.link_length, environment.e_ins).p

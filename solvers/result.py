@@ -116,7 +116,10 @@ class Candidate:
     fields: FloatArray  # (n, 2) [T], row k-1 applied at step k
     shapes: tuple[Shape, ...]
     metrics: Metrics
-    score: float  # what selection ranks by (lower is better) [m]
+    # what selection ranks by, lower is better: the number of steps that are unstable, snap
+    # through or touch an obstacle, plus the 2-D full-shape RMS [m]; the count dominates
+    # (an RMS of a metre is no design), so this orders like the pair (count, RMS)
+    score: float
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -57,8 +57,8 @@ def test_forward_shapes_are_equilibria_and_flags_agree_with_the_hessian(seed: in
                 assert sm.energy(q + dq, mu, B[s.step - 1]) > U0
 
 
-def test_follow_the_leader_start_carries_earlier_joints_distally() -> None:
-    """With zero field changes the joints near the tip keep their material shape roughly."""
+def test_axial_magnets_in_a_lateral_field_bend_most_at_the_tip() -> None:
+    """Zero gravity, every magnet axial, one lateral field: the absolute angle grows to the tip."""
     t = Tentacle(n_segments=3)
     env = Environment(gravity=(0.0, 0.0))
     mu = axial_magnetization(t, env)
