@@ -23,6 +23,7 @@ MAX_LINKS_PER_SEGMENT = 16
 MAX_LINKS = 512  # n_segments * links_per_segment
 MAX_OBSTACLES = 256
 MAX_PATH_POINTS = 10_000
+MAX_WALL_POINTS = 1_000  # per wall: a segmented lumen boundary, resampled
 
 
 # --------------------------------------------------------------------------- path
@@ -88,6 +89,51 @@ class Obstacle(RequestModel):
 
     center_m: Point = Field(description="Centre in the insertion frame [m]")
     radius_m: Annotated[float, Field(gt=0.0, le=1.0, description="Radius [m]")]
+
+
+CircleObstacle = Obstacle
+
+
+class WallObstacle(RequestModel):
+    """A thin wall (a lumen boundary, say) as a polyline; the tentacle must stay on whichever
+    side it starts. Its clearance is the distance from the tentacle's axis to the nearest
+    wall segment minus the tentacle radius."""
+
+    polyline_m: Annotated[
+        list[Point],
+        Field(
+            min_length=2,
+            max_length=MAX_WALL_POINTS,
+            description="Wall vertices [m] in the insertion frame, at least two",
+        ),
+    ]
+
+
+def _obstacle_kind(value: Any) -> str | None:
+    """Pick the obstacle variant by the key present, so an error names one variant."""
+    if isinstance(value, dict):
+        if "polyline_m" in value:
+            return "wall"
+        if "center_m" in value or "radius_m" in value:
+            return "circle"
+        return None
+    if isinstance(value, WallObstacle):
+        return "wall"
+    if isinstance(value, Obstacle):
+        return "circle"
+    return None
+
+
+ObstacleSpec = Annotated[
+    Annotated[Obstacle, Tag("circle")] | Annotated[WallObstacle, Tag("wall")],
+    Discriminator(
+        _obstacle_kind,
+        custom_error_type="obstacle_kind",
+        custom_error_message=(
+            "an obstacle is a circle {'center_m', 'radius_m'} or a wall {'polyline_m'}"
+        ),
+    ),
+]
 
 
 # ----------------------------------------------------------------------- tentacle
@@ -275,9 +321,20 @@ class DesignRequest(RequestModel):
     """
 
     path: PathSpec
-    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = Field(
+    obstacles: Annotated[list[ObstacleSpec], Field(max_length=MAX_OBSTACLES)] = Field(
         default_factory=list
     )
+    min_clearance_m: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=0.05,
+            description=(
+                "Clearance every reached shape must keep to every obstacle [m], surface to "
+                "surface; less counts as a contact. A desired path closer than this is a 422"
+            ),
+        ),
+    ] = 0.0
     tentacle: TentacleSpec = TentacleSpec()
     environment: EnvironmentSpec = EnvironmentSpec()
     magnetization: Magnetization = OptimizeMagnetization()
@@ -329,7 +386,7 @@ class SimulationRequest(RequestModel):
     ]
     tentacle: TentacleSpec = TentacleSpec()
     environment: EnvironmentSpec = EnvironmentSpec()
-    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = Field(
+    obstacles: Annotated[list[ObstacleSpec], Field(max_length=MAX_OBSTACLES)] = Field(
         default_factory=list
     )
     path: PathSpec | None = None

@@ -105,9 +105,31 @@ class Baseline(ResponseModel):
     fields: list[StepField]
     shapes: list[PredictedShape]
     metrics: ShapeMetrics
+    assessment: Assessment | None = None
     shape_error_reduction: float | None = Field(
         description="1 - shape_rms_x_m / baseline shape_rms_x_m [-]; null if undefined"
     )
+
+
+class Assessment(ResponseModel):
+    """What the design is worth, judged on its reached shapes (``status`` only says how the
+    solver ended)."""
+
+    admissible: bool = Field(
+        description="Stable at every step, no snap-through, contact free and within the "
+        "field limit"
+    )
+    follows_path: bool = Field(description="Full-shape RMS error (2-D) <= 0.1 mm")
+    stable: bool = Field(description="Every reached shape is a stable equilibrium")
+    snap_free: bool = Field(default=True, description="No step snaps through")
+    contact_free: bool = Field(
+        description="Every reached shape keeps min_clearance_m from every obstacle"
+    )
+    within_field_limit: bool = Field(description="|B(k)| <= max_field_t at every step")
+    min_clearance_m: float | None = Field(
+        description="Least clearance to any obstacle over all steps [m]; null without obstacles"
+    )
+    summary: str = Field(description="One sentence a person can act on")
 
 
 class IterationEntry(ResponseModel):
@@ -208,6 +230,9 @@ class DesignResponse(ResponseModel):
     shapes: list[PredictedShape] = Field(description="Predicted equilibria, one per step")
     desired: DesiredShape
     metrics: ShapeMetrics
+    assessment: Assessment | None = Field(
+        default=None, description="What the design is worth (admissible, follows the path)"
+    )
     baseline: Baseline | None = None
     warnings: list[str] = Field(default_factory=list)
     diagnostics: Diagnostics

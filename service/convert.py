@@ -19,6 +19,7 @@ import numpy as np
 from api_schemas import (
     MAX_LINKS,
     AnglesPath,
+    Assessment,
     AxialMagnetization,
     Baseline,
     CandidateSummary,
@@ -44,6 +45,7 @@ from api_schemas import (
     SolverSpec,
     StepField,
     TentacleSpec,
+    WallObstacle,
 )
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
 from solvers import scenarios
@@ -58,8 +60,9 @@ from solvers.model import (
     axial_magnetization,
     magnetization_angles,
 )
-from solvers.path import DesiredPath, desired_from_angles, desired_from_points
+from solvers.path import DesiredPath, Wall, desired_from_angles, desired_from_points
 from solvers.path import Obstacle as SolverObstacle
+from solvers.result import Assessment as SolverAssessment
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
 from solvers.subproblem import Backend
 
@@ -129,11 +132,18 @@ def to_environment(spec: EnvironmentSpec) -> Environment:
     )
 
 
-def to_obstacles(obstacles: Sequence[Obstacle]) -> tuple[SolverObstacle, ...]:
-    out = []
+def to_obstacles(
+    obstacles: Sequence[Obstacle | WallObstacle],
+) -> tuple[SolverObstacle | Wall, ...]:
+    out: list[SolverObstacle | Wall] = []
     for i, o in enumerate(obstacles):
         try:
-            out.append(SolverObstacle(center=(o.center_m[0], o.center_m[1]), radius=o.radius_m))
+            if isinstance(o, WallObstacle):
+                out.append(Wall(points=np.asarray(o.polyline_m, dtype=np.float64)))
+            else:
+                out.append(
+                    SolverObstacle(center=(o.center_m[0], o.center_m[1]), radius=o.radius_m)
+                )
         except ProblemError as exc:  # locate the offending obstacle, not just the list
             raise ProblemError(str(exc), ("obstacles", i)) from exc
     return tuple(out)
@@ -219,6 +229,7 @@ def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) ->
         max_field=request.actuation.max_field_t,
         max_field_change=request.actuation.max_field_change_t,
         compare_baseline=request.compare_baseline,
+        min_clearance=request.min_clearance_m,
     )
 
 
@@ -273,7 +284,7 @@ class SimulationJob:
     environment: Environment
     magnetization: FloatArray  # (n, 2) [A m^2], body frame, row 0 = segment 1 (tip)
     fields: FloatArray  # (n, 2) [T], row k-1 at step k
-    obstacles: tuple[SolverObstacle, ...]
+    obstacles: tuple[SolverObstacle | Wall, ...]
     desired: DesiredPath | None
 
 
@@ -410,12 +421,28 @@ def _iteration(r: IterationRecord) -> IterationEntry:
     )
 
 
+def to_assessment(a: SolverAssessment | None) -> Assessment | None:
+    if a is None:
+        return None
+    return Assessment(
+        admissible=a.admissible,
+        follows_path=a.follows_path,
+        stable=a.stable,
+        snap_free=a.snap_free,
+        contact_free=a.contact_free,
+        within_field_limit=a.within_field_limit,
+        min_clearance_m=_finite(a.min_clearance),
+        summary=a.summary,
+    )
+
+
 def _baseline(c: Candidate, reduction: float | None, environment: Environment) -> Baseline:
     return Baseline(
         magnetization=to_magnetization(c.magnetization, environment),
         fields=to_fields(c.fields),
         shapes=[to_shape(s) for s in c.shapes],
         metrics=to_metrics(c.metrics),
+        assessment=to_assessment(c.assessment),
         shape_error_reduction=_finite(reduction),
     )
 
@@ -442,6 +469,7 @@ def to_design_response(
         shapes=[to_shape(s) for s in result.shapes],
         desired=to_desired_shape(result.desired_joint_angles, result.desired_points),
         metrics=to_metrics(result.metrics),
+        assessment=to_assessment(result.assessment),
         baseline=(
             _baseline(result.baseline, result.shape_error_reduction, environment)
             if result.baseline is not None

@@ -59,6 +59,7 @@ SOLVER_FAILED = "urn:tentacle:problem:solver-failed"
 _UNION_TAGS = {
     "path": {"points", "angles"},
     "magnetization": {"optimize", "axial", "fixed"},
+    "obstacles": {"circle", "wall"},  # follows the list index: obstacles.3.wall.polyline_m
 }
 
 
@@ -89,13 +90,16 @@ def clean_location(loc: Iterable[Any]) -> list[str | int]:
     out: list[str | int] = []
     items = list(loc)
     skip = False
+    key = ""  # the last field name: a tag may follow it directly or after a list index
     for i, part in enumerate(items):
         if skip:
             skip = False
             continue
         out.append(part if isinstance(part, int) else str(part))
+        if isinstance(part, str):
+            key = part
         nxt = items[i + 1] if i + 1 < len(items) else None
-        if isinstance(part, str) and isinstance(nxt, str) and nxt in _UNION_TAGS.get(part, ()):
+        if isinstance(nxt, str) and nxt in _UNION_TAGS.get(key, ()):
             skip = True
     return out
 

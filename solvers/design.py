@@ -25,11 +25,12 @@ from typing import Literal
 
 import numpy as np
 
+from .assessment import assess
 from .errors import ProblemError
 from .forward import simulate
 from .metrics import compute_metrics, paper_residual, validity_warnings
 from .model import Environment, FloatArray, StepModel, Tentacle, axial_magnetization, cross2
-from .path import DesiredPath, Obstacle, clearance
+from .path import DesiredPath, ObstacleLike, Wall, obstacle_clearances
 from .result import (
     Candidate,
     DesignResult,
@@ -65,12 +66,13 @@ class DesignProblem:
     tentacle: Tentacle
     environment: Environment
     desired: DesiredPath
-    obstacles: tuple[Obstacle, ...] = ()
+    obstacles: tuple[ObstacleLike, ...] = ()
     magnetization_mode: MagnetizationMode = "optimize"
     fixed_magnetization: FloatArray | None = None
     max_field: float = 0.02
     max_field_change: float | None = None
     compare_baseline: bool = True
+    min_clearance: float = 0.0  # [m] every reached shape must keep this from every obstacle
 
     def __post_init__(self) -> None:
         n, L = self.tentacle.n_segments, self.tentacle.links_per_segment
@@ -90,6 +92,12 @@ class DesignProblem:
             raise ProblemError(
                 "max_field_change must be positive", ("actuation", "max_field_change_t")
             )
+        if not (math.isfinite(self.min_clearance) and 0.0 <= self.min_clearance <= 1.0):
+            raise ProblemError(
+                f"min_clearance must be in [0, 1] m, got {self.min_clearance!r}",
+                ("min_clearance_m",),
+            )
+        check_path_clearance(self.desired, self.tentacle, self.obstacles, self.min_clearance)
         if self.magnetization_mode not in ("optimize", "axial", "fixed"):
             raise ProblemError(
                 f"unknown magnetization mode {self.magnetization_mode!r}", ("magnetization", "mode")
@@ -112,6 +120,31 @@ class DesignProblem:
                     f"a magnetic moment exceeds 10 x the segment's saturation moment {C:.3g} A m^2",
                     ("magnetization", "vectors_a_m2"),
                 )
+
+
+def check_path_clearance(
+    desired: DesiredPath,
+    tentacle: Tentacle,
+    obstacles: tuple[ObstacleLike, ...],
+    min_clearance: float,
+) -> None:
+    """Raise ProblemError if the desired chain itself comes closer than ``min_clearance`` [m]
+    to an obstacle: no design can then be both on the path and clear of it."""
+    if not obstacles:
+        return
+    dist = obstacle_clearances(desired.points, tentacle.radius, obstacles)
+    o, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    if dist[o, j] < min_clearance:
+        a, b = desired.points[j], desired.points[j + 1]
+        mid = 0.5 * (a + b)
+        kind = "wall" if isinstance(obstacles[o], Wall) else "circle"
+        raise ProblemError(
+            f"the desired path comes within {dist[o, j] * 1e3:.3f} mm of obstacle {o} ({kind}) "
+            f"near ({mid[0]:.4g}, {mid[1]:.4g}) m (link {j + 1}), closer than the required "
+            f"min_clearance_m = {min_clearance * 1e3:.3f} mm (the tentacle radius "
+            f"{tentacle.radius * 1e3:.3g} mm included): move the path or the obstacle",
+            ("obstacles", int(o)),
+        )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -226,7 +259,9 @@ def _torque_stage(
         phase="torque",
     )
     mu, B = ctx.unpack(out.x)
-    shapes = simulate(ctx.tentacle, ctx.environment, mu, B, ctx.obstacles)
+    shapes = simulate(
+        ctx.tentacle, ctx.environment, mu, B, ctx.obstacles, min_clearance=ctx.min_clearance
+    )
     return _Run(label, mu, B, shapes, [out], _score(ctx, shapes), free)
 
 
@@ -253,7 +288,9 @@ def _shape_stage(
         phase="reached_shape",
     )
     mu, B = ctx.unpack(out.x)
-    shapes = out.evaluation.shapes or simulate(ctx.tentacle, ctx.environment, mu, B, ctx.obstacles)
+    shapes = out.evaluation.shapes or simulate(
+        ctx.tentacle, ctx.environment, mu, B, ctx.obstacles, min_clearance=ctx.min_clearance
+    )
     score = _score(ctx, shapes)
     if score <= run.score:
         return _Run(run.label, mu, B, shapes, [*run.outcomes, out], score, run.free)
@@ -269,12 +306,21 @@ def _candidate(ctx: Context, run: _Run) -> Candidate:
     res = float(
         np.linalg.norm(paper_residual(ctx.tentacle, ctx.environment, ctx.desired, run.mu, run.B))
     )
+    metrics = compute_metrics(run.shapes, ctx.desired, ctx.tentacle, res)
     return Candidate(
         label=run.label,
         magnetization=run.mu,
         fields=run.B,
         shapes=run.shapes,
-        metrics=compute_metrics(run.shapes, ctx.desired, ctx.tentacle, res),
+        metrics=metrics,
+        assessment=assess(
+            run.shapes,
+            run.B,
+            metrics,
+            max_field=ctx.max_field,
+            min_clearance=ctx.min_clearance,
+            has_obstacles=bool(ctx.obstacles),
+        ),
         score=run.score[1] + run.score[0],
     )
 
@@ -295,6 +341,7 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
         obstacles=tuple(problem.obstacles),
         max_field=problem.max_field,
         stability_rank=options.stability_rank,
+        min_clearance=problem.min_clearance,
     )
     n = ctx.n
     rng = np.random.default_rng(options.seed)
@@ -379,6 +426,7 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
         selected=best.label,
         optimized_on="rigid_link",
         candidates=tuple(_candidate(ctx, r) for r in runs),
+        assessment=cand.assessment,
     )
     if not options.refine_on_rod:
         return result
@@ -401,13 +449,6 @@ def design_warnings(
     out = validity_warnings("desired path", problem.desired.joint_angles)
     if shapes:
         out += validity_warnings("predicted final shape", shapes[-1].joint_angles)
-    if problem.obstacles:
-        c, contacts = clearance(problem.desired.points, t.radius, problem.obstacles)
-        if contacts:
-            obs = sorted({ct.obstacle for ct in contacts})
-            out.append(
-                f"the desired path itself touches obstacle(s) {obs} (clearance {c * 1e3:.3f} mm)"
-            )
     out += list(shape_warnings(shapes))
     # a field more than 90 degrees from a magnet pushes it towards anti-parallel (destabilising)
     for s in shapes:
@@ -450,7 +491,7 @@ def simulate_design(
     environment: Environment,
     magnetization: FloatArray,
     fields: FloatArray,
-    obstacles: tuple[Obstacle, ...] = (),
+    obstacles: tuple[ObstacleLike, ...] = (),
     desired: DesiredPath | None = None,
 ) -> tuple[tuple[Shape, ...], Metrics | None, list[str]]:
     """Forward only: shapes, metrics (when a desired path is given) and warnings."""

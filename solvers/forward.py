@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .model import Environment, FloatArray, StepModel, Tentacle, check_design_inputs
-from .path import Obstacle, clearance
+from .path import ObstacleLike, clearance
 from .result import Shape
 
 
@@ -219,14 +219,16 @@ def simulate(
     environment: Environment,
     magnetization: FloatArray,
     fields: FloatArray,
-    obstacles: tuple[Obstacle, ...] | list[Obstacle] = (),
+    obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),
     opts: ForwardOptions = DEFAULT_OPTIONS,
+    *,
+    min_clearance: float = 0.0,
 ) -> tuple[Shape, ...]:
     """Predicted equilibrium shapes along the insertion, one per step k = 1..n.
 
     magnetization (n, 2) [A m^2], body frame, row 0 = segment 1 (tip); fields (n, 2) [T],
-    row k-1 applied at step k (world frame). Raises ProblemError on wrong shapes or
-    non-finite values.
+    row k-1 applied at step k (world frame). A link closer than ``min_clearance`` [m] to an
+    obstacle is a contact. Raises ProblemError on wrong shapes or non-finite values.
     """
     n = tentacle.n_segments
     mu, Bs = check_design_inputs(tentacle, magnetization, fields)
@@ -241,7 +243,7 @@ def simulate(
         eq = minimize_energy(sm, q0, mu, B_prev, opts)
         eq, snapped = ramp_field(sm, eq, mu, B_prev, Bs[step - 1], opts)
         kin = sm.kin(eq.q)
-        min_c, contacts = clearance(kin.p, tentacle.radius, tuple(obstacles))
+        min_c, contacts = clearance(kin.p, tentacle.radius, tuple(obstacles), min_clearance)
         shapes.append(
             Shape(
                 step=step,

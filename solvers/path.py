@@ -1,4 +1,4 @@
-"""Desired path -> desired rigid-link chain; circular obstacles and clearance (DESIGN.md §3).
+"""Desired path -> desired rigid-link chain; obstacles (circles, walls) and clearance.
 
 A path is a polyline in metres from the insertion point (the origin). The desired chain puts
 its joints on the path, consecutive joints one link length apart (chords), so the desired
@@ -35,6 +35,35 @@ class Obstacle:
             raise ProblemError("obstacle centre must be two finite numbers", ("obstacles",))
         if not (math.isfinite(self.radius) and self.radius > 0):
             raise ProblemError("obstacle radius must be positive and finite", ("obstacles",))
+
+
+Circle = Obstacle
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Wall:
+    """A thin wall: a polyline (m, 2) [m], m >= 2, e.g. a lumen boundary from segmentation.
+
+    Its clearance to the tentacle is the distance from the tentacle's axis to the nearest
+    wall segment minus the tentacle radius (the wall itself has no thickness).
+    """
+
+    points: FloatArray
+
+    def __post_init__(self) -> None:
+        try:
+            P = np.array(self.points, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ProblemError("wall points must be numbers", ("obstacles",)) from exc
+        if P.ndim != 2 or P.shape[1] != 2 or len(P) < 2:
+            raise ProblemError("a wall needs at least two [x, y] points", ("obstacles",))
+        if not np.all(np.isfinite(P)):
+            raise ProblemError("wall points must be finite", ("obstacles",))
+        P.setflags(write=False)
+        object.__setattr__(self, "points", P)
+
+
+ObstacleLike = Obstacle | Wall
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,26 +221,74 @@ def desired_from_angles(
     return DesiredPath(joint_angles=q, points=kinematics(q, t.link_length, environment.e_ins).p), t
 
 
-def clearance(
-    points: FloatArray, radius: float, obstacles: tuple[Obstacle, ...] | list[Obstacle]
-) -> tuple[float, tuple[Contact, ...]]:
-    """Smallest surface distance [m] between the chain's links and the obstacles.
+def _point_segment_distance(P: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """|P - closest point of segment ab|, broadcasting P (..., 2) against a, b (..., 2) [m]."""
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, axis=-1), 1e-300)
+    t = np.clip(np.sum((P - a) * ab, axis=-1) / L2, 0.0, 1.0)
+    return np.linalg.norm(P - (a + t[..., None] * ab), axis=-1)
 
-    Each link is a capsule of the tentacle's radius around segment p_{j-1} p_j; the clearance
-    to a circle is dist(centre, segment) - radius - obstacle radius. Returns (min clearance,
-    contacts with clearance < 0), inf without obstacles. Contact.link is 1-based.
+
+def segment_distances(a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray) -> FloatArray:
+    """Exact distance [m] between segments a_i b_i and c_j d_j for all pairs: (N, M).
+
+    Two planar segments either cross (distance 0) or are closest at an end point of one of
+    them, so the distance is 0 on a proper or touching intersection and otherwise the least
+    of the four end-point-to-segment distances.
+    """
+    A, Bp = a[:, None, :], b[:, None, :]
+    Cw, D = c[None, :, :], d[None, :, :]
+    dist = np.minimum(
+        np.minimum(_point_segment_distance(A, Cw, D), _point_segment_distance(Bp, Cw, D)),
+        np.minimum(_point_segment_distance(Cw, A, Bp), _point_segment_distance(D, A, Bp)),
+    )
+    # crossing test: c and d on opposite sides of ab, and a and b on opposite sides of cd
+    d1 = cross2(Bp - A, Cw - A)
+    d2 = cross2(Bp - A, D - A)
+    d3 = cross2(D - Cw, A - Cw)
+    d4 = cross2(D - Cw, Bp - Cw)
+    crossing = (d1 * d2 < 0.0) & (d3 * d4 < 0.0)
+    return np.where(crossing, 0.0, dist)
+
+
+def obstacle_clearances(
+    points: FloatArray, radius: float, obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike]
+) -> FloatArray:
+    """Surface clearance [m] of every link to every obstacle: (O, N), O obstacles, N links.
+
+    Each link is a capsule of the tentacle's ``radius`` around segment p_{j-1} p_j. To a
+    circle: dist(centre, segment) - radius - circle radius. To a wall: the least distance
+    between the segment and the wall's segments, minus radius.
+    """
+    a, b = points[:-1], points[1:]
+    out = np.empty((len(obstacles), len(a)))
+    for o, obs in enumerate(obstacles):
+        if isinstance(obs, Wall):
+            W = obs.points
+            out[o] = segment_distances(a, b, W[:-1], W[1:]).min(axis=1) - radius
+        else:
+            c = np.asarray(obs.center, dtype=float)
+            out[o] = _point_segment_distance(c[None, :], a, b) - radius - obs.radius
+    return out
+
+
+def clearance(
+    points: FloatArray,
+    radius: float,
+    obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike],
+    margin: float = 0.0,
+) -> tuple[float, tuple[Contact, ...]]:
+    """Smallest surface clearance [m] between the chain's links and the obstacles.
+
+    ``points`` (N+1, 2) [m] are the chain's joints; see ``obstacle_clearances`` for the
+    geometry. Returns (min clearance, contacts), where a contact is a link-obstacle pair
+    closer than ``margin`` [m] (the request's ``min_clearance_m``; 0: overlap), and the
+    clearance is inf without obstacles. Contact.link is 1-based, Contact.obstacle 0-based.
     """
     if not obstacles:
         return math.inf, ()
-    C = np.array([o.center for o in obstacles], dtype=float)  # (O, 2)
-    R = np.array([o.radius for o in obstacles], dtype=float)
-    a, b = points[:-1], points[1:]  # (N, 2)
-    ab = b - a
-    L2 = np.maximum(np.einsum("ni,ni->n", ab, ab), 1e-300)
-    t = np.clip(np.einsum("oni,ni->on", C[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
-    closest = a[None] + t[..., None] * ab[None]
-    dist = np.linalg.norm(C[:, None, :] - closest, axis=-1) - radius - R[:, None]  # (O, N)
-    o_idx, l_idx = np.nonzero(dist < 0.0)
+    dist = obstacle_clearances(points, radius, obstacles)
+    o_idx, l_idx = np.nonzero(dist < margin)
     contacts = tuple(
         Contact(obstacle=int(o), link=int(j) + 1, clearance=float(dist[o, j]))
         for o, j in zip(o_idx, l_idx, strict=True)

@@ -96,6 +96,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg as sla
 
+from .assessment import assess
 from .design import DesignOptions, DesignProblem, design_warnings
 from .errors import ProblemError
 from .metrics import (
@@ -106,6 +107,7 @@ from .metrics import (
     validity_warnings,
 )
 from .model import FloatArray, cross2
+from .path import ObstacleLike, clearance
 from .result import (
     Candidate,
     Contact,
@@ -120,7 +122,6 @@ from .rod import (
     RodOptions,
     RodSimulation,
     RodStepModel,
-    element_clearance,
     rod_insertion,
     rod_points_at,
 )
@@ -412,8 +413,6 @@ def evaluate_on_rod(
             ]
         )
     L, h = t.links_per_segment, t.link_length
-    C = np.array([o.center for o in problem.obstacles], dtype=np.float64).reshape(-1, 2)
-    R = np.array([o.radius for o in problem.obstacles], dtype=np.float64)
     shapes, centres, tips, d_centres, d_tips = [], [], [], [], []
     for s, margin in zip(simulation.shapes, margins, strict=True):
         k = s.step
@@ -423,7 +422,9 @@ def evaluate_on_rod(
         d = desired_shape_points(problem.desired, t, k)
         d_centres.append(centres_of(d))
         d_tips.append(d[-1])
-        min_c, contacts = _link_contacts(s, h, t.radius, C, R)
+        min_c, contacts = _link_contacts(
+            s, h, t.radius, problem.obstacles, problem.min_clearance
+        )
         shapes.append(
             Shape(
                 step=k,
@@ -450,10 +451,14 @@ def evaluate_on_rod(
 
 
 def _link_contacts(
-    shape: Shape, link_length: float, radius: float, C: FloatArray, R: FloatArray
+    shape: Shape,
+    link_length: float,
+    radius: float,
+    obstacles: tuple[ObstacleLike, ...],
+    margin: float,
 ) -> tuple[float, tuple[Contact, ...]]:
     """Rod element clearances [m], contacts reported on the rigid link holding the element."""
-    min_c, contacts = element_clearance(shape.points, radius, C, R)
+    min_c, contacts = clearance(shape.points, radius, obstacles, margin)
     if not contacts:
         return min_c, ()
     node = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(shape.points, axis=0), axis=1))])
@@ -756,6 +761,14 @@ def refine_on_rod(
         optimized_on="rod" if kept else "rigid_link",
         predicted_by="rod",
         candidates=(*cands, *((baseline,) if baseline is not None else ())),
+        assessment=assess(
+            rod_best.shapes,
+            B,
+            rod_best.metrics,
+            max_field=problem.max_field,
+            min_clearance=problem.min_clearance,
+            has_obstacles=bool(problem.obstacles),
+        ),
     )
 
 

@@ -92,6 +92,26 @@ class Metrics:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class Assessment:
+    """What a design is worth (``solvers.assessment.assess``), independent of the solver's status.
+
+    admissible: stable at every step, no snap-through, contact free (every shape at least
+    the required clearance from every obstacle) and within the field limit. follows_path:
+    full-shape RMS (2-D) <= 0.1 mm. min_clearance [m]: the least clearance over all steps
+    (inf without obstacles). summary: one sentence a person can act on.
+    """
+
+    admissible: bool
+    follows_path: bool
+    stable: bool
+    snap_free: bool
+    contact_free: bool
+    within_field_limit: bool
+    min_clearance: float
+    summary: str
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class IterationRecord:
     """One SCP iteration: merit before, predicted and actual decrease, trust radius [-]."""
 
@@ -116,6 +136,7 @@ class Candidate:
     fields: FloatArray  # (n, 2) [T], row k-1 applied at step k
     shapes: tuple[Shape, ...]
     metrics: Metrics
+    assessment: Assessment | None = None
     # what selection ranks by, lower is better: the number of steps that are unstable, snap
     # through or touch an obstacle, plus the 2-D full-shape RMS [m]; the count dominates
     # (an RMS of a metre is no design), so this orders like the pair (count, RMS)
@@ -149,6 +170,7 @@ class DesignResult:
     optimized_on: str = "rigid_link"  # the model the design was optimised on
     predicted_by: str = "rigid_link"  # the model that predicted `shapes` and `metrics`
     candidates: tuple[Candidate, ...] = field(default=(), repr=False)
+    assessment: Assessment | None = None
 
     @property
     def success(self) -> bool:

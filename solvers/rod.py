@@ -64,7 +64,8 @@ from numpy.typing import NDArray
 from ._rod_dipole import DipoleTerm
 from .errors import ProblemError
 from .model import Environment, FloatArray, Tentacle, check_design_inputs, cross2
-from .result import Contact, Shape
+from .path import Obstacle, ObstacleLike, Wall, clearance
+from .result import Shape
 
 DEFAULT_ELEMENTS_PER_SEGMENT = 64  # shape error ~3 um on a strongly bent 4-segment design
 MAX_ELEMENTS_PER_SEGMENT = 1024
@@ -772,49 +773,24 @@ class _Counter:
         return self.steps >= self.cap
 
 
-def _obstacle_arrays(obstacles: object) -> tuple[FloatArray, FloatArray]:
-    obs = tuple(obstacles)  # type: ignore[call-overload]
-    C = np.zeros((len(obs), 2))
-    R = np.zeros(len(obs))
-    for i, o in enumerate(obs):
+def _obstacles(obstacles: object) -> tuple[ObstacleLike, ...]:
+    """The obstacles as solvers.path types (walls as they are; anything with ``.center`` and
+    ``.radius`` as a circle), or ProblemError naming the offending one."""
+    out: list[ObstacleLike] = []
+    for i, o in enumerate(tuple(obstacles)):  # type: ignore[call-overload]
+        if isinstance(o, Wall | Obstacle):
+            out.append(o)
+            continue
         try:
             c = np.asarray(o.center, dtype=np.float64)
-            r = float(o.radius)
-        except (AttributeError, TypeError, ValueError) as exc:
+            out.append(Obstacle(center=(float(c[0]), float(c[1])), radius=float(o.radius)))
+        except ProblemError as exc:
+            raise ProblemError(str(exc), ("obstacles", i)) from exc
+        except (AttributeError, TypeError, ValueError, IndexError) as exc:
             raise ProblemError(
                 "an obstacle needs .center (2,) [m] and .radius [m]", ("obstacles", i)
             ) from exc
-        if c.shape != (2,) or not np.all(np.isfinite(c)) or not (math.isfinite(r) and r > 0):
-            raise ProblemError(
-                "obstacle centre must be finite (2,) and radius positive", ("obstacles", i)
-            )
-        C[i], R[i] = c, r
-    return C, R
-
-
-def element_clearance(
-    points: FloatArray, radius: float, centres: FloatArray, radii: FloatArray
-) -> tuple[float, tuple[Contact, ...]]:
-    """Capsule clearance [m] of every element to every circular obstacle.
-
-    Element j (1-based from the insertion point) is the capsule of the tentacle radius
-    around p_{j-1} p_j; its clearance to obstacle o is dist(centre_o, segment) - radius -
-    radius_o. Returns (smallest clearance, contacts with clearance < 0); inf without obstacles.
-    """
-    if len(radii) == 0:
-        return math.inf, ()
-    a, b = points[:-1], points[1:]
-    ab = b - a
-    L2 = np.maximum(np.einsum("ni,ni->n", ab, ab), 1e-300)
-    t = np.clip(np.einsum("oni,ni->on", centres[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
-    closest = a[None] + t[..., None] * ab[None]
-    dist = np.linalg.norm(centres[:, None, :] - closest, axis=-1) - radius - radii[:, None]
-    o_idx, l_idx = np.nonzero(dist < 0.0)
-    contacts = tuple(
-        Contact(obstacle=int(o), link=int(j) + 1, clearance=float(dist[o, j]))
-        for o, j in zip(o_idx, l_idx, strict=True)
-    )
-    return float(dist.min()), contacts
+    return tuple(out)
 
 
 class _Insertion:
@@ -989,7 +965,7 @@ def rod_insertion(
     mu, Bs = check_design_inputs(tentacle, magnetization, fields)
     if not isinstance(environment, Environment):
         raise ProblemError("environment must be a solvers.model.Environment", ("environment",))
-    C, R = _obstacle_arrays(obstacles)
+    obstacle_set = _obstacles(obstacles)
     if dipole_interaction and tentacle.magnetic_length >= tentacle.segment_length * (1 - 1e-12):
         # same check as RodStepModel, before any work is done
         RodStepModel(tentacle, environment, tentacle.segment_length, dipole_interaction=True)
@@ -1021,7 +997,7 @@ def rod_insertion(
         q = eq.q
         _, points = m.kinematics(theta)
         lam = _min_eig_q(eq.hessian)
-        min_c, contacts = element_clearance(points, tentacle.radius, C, R)
+        min_c, contacts = clearance(points, tentacle.radius, obstacle_set)
         shapes.append(
             Shape(
                 step=step,

@@ -39,7 +39,7 @@ from .errors import SubproblemSolveError
 from .forward import simulate, step_equilibrium_sensitivity
 from .metrics import shape_error_vector
 from .model import Environment, FloatArray, StepModel, Tentacle, hessian_from_curvature
-from .path import DesiredPath, Obstacle
+from .path import DesiredPath, ObstacleLike
 from .result import IterationRecord, Shape
 from .subproblem import (
     Backend,
@@ -110,9 +110,10 @@ class Context:
     tentacle: Tentacle
     environment: Environment
     desired: DesiredPath
-    obstacles: tuple[Obstacle, ...]
+    obstacles: tuple[ObstacleLike, ...]
     max_field: float  # [T]
     stability_rank: int
+    min_clearance: float = 0.0  # [m] a link closer than this to an obstacle is a contact
     C: float = field(init=False)
     k_ref: float = field(init=False)
     steps: list[StepModel] = field(init=False)
@@ -229,7 +230,9 @@ class ReachedShapeResidual:
         mu, B = ctx.unpack(x)
         n = ctx.n
         h = ctx.tentacle.link_length
-        shapes = simulate(ctx.tentacle, ctx.environment, mu, B, ctx.obstacles)
+        shapes = simulate(
+            ctx.tentacle, ctx.environment, mu, B, ctx.obstacles, min_clearance=ctx.min_clearance
+        )
         r = shape_error_vector(shapes, ctx.desired, ctx.tentacle) / h
         Js, M0s, As, lams = [], [], [], []
         for k, (sm, s) in enumerate(zip(ctx.steps, shapes, strict=True)):

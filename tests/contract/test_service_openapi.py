@@ -16,7 +16,10 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.python import asgi
-from schemathesis.specs.openapi.checks import positive_data_acceptance
+from schemathesis.specs.openapi.checks import (
+    negative_data_rejection,
+    positive_data_acceptance,
+)
 
 from api_schemas import Problem
 from service import Settings, create_app
@@ -71,7 +74,12 @@ def test_every_operation_conforms_to_its_documentation(case: schemathesis.Case) 
     # positive_data_acceptance is left out on purpose: a schema-valid request may still be an
     # impossible problem (a path shorter than one segment, or one not starting at the
     # insertion point), which JSON Schema cannot express and the service answers with 422
-    case.call_and_validate(
-        additional_checks=[problem_json_on_errors],
-        excluded_checks=[positive_data_acceptance],
+    response = case.call()
+    excluded = [positive_data_acceptance]
+    if response.status_code == 413:
+        # a body over the server's size limit is rejected before it is read, which is a
+        # rejection of negative data too (schemathesis does not count 413 as one)
+        excluded.append(negative_data_rejection)
+    case.validate_response(
+        response, additional_checks=[problem_json_on_errors], excluded_checks=excluded
     )

@@ -142,13 +142,38 @@ def test_identical_concurrent_posts_share_one_solve(client: TestClient) -> None:
 
 
 def test_design_with_obstacles_reports_clearances(client: TestClient) -> None:
-    body = tiny(4, obstacles=[{"center_m": [0.004, -0.020], "radius_m": 0.002},
-                              {"center_m": [-0.003, -0.010], "radius_m": 0.0005}])
+    # a circle beside the path and a wall along it, both clear of the desired chain
+    body = tiny(4, obstacles=[{"center_m": [0.0065, -0.020], "radius_m": 0.002},
+                              {"polyline_m": [[-0.003, -0.005], [-0.002, -0.030]]}])
     design = DesignResponse.model_validate_json(client.post("/v1/designs", json=body).content)
     for shape in design.shapes:
         assert shape.min_clearance_m is not None
         for c in shape.contacts:
             assert c.obstacle in (0, 1) and 1 <= c.link <= shape.step and c.clearance_m < 0
+    assert design.assessment is not None
+    assert design.assessment.contact_free == all(not s.contacts for s in design.shapes)
+    least = min(s.min_clearance_m for s in design.shapes if s.min_clearance_m is not None)
+    assert design.assessment.min_clearance_m == pytest.approx(least)
+
+
+def test_desired_path_through_an_obstacle_is_422_naming_it(client: TestClient) -> None:
+    body = tiny(4, obstacles=[{"center_m": [0.0065, -0.020], "radius_m": 0.002},
+                              {"center_m": [0.002, -0.021], "radius_m": 0.001}])
+    p = assert_problem(client.post("/v1/designs", json=body), 422,
+                       "urn:tentacle:problem:invalid-problem")
+    assert p.errors and p.errors[0].loc == ["body", "obstacles", 1]
+    assert "obstacle 1" in (p.detail or "")
+
+
+def test_path_closer_than_min_clearance_is_422(client: TestClient) -> None:
+    # 6.5 - 2 - 1 - (path x ~ 2.1 mm at y = -20 mm) leaves ~1.4 mm: fine at 1 mm, not at 2 mm
+    obstacle = [{"center_m": [0.0065, -0.020], "radius_m": 0.002}]
+    ok = client.post("/v1/designs", json=tiny(5, obstacles=obstacle, min_clearance_m=0.001))
+    assert ok.status_code == 201
+    p = assert_problem(
+        client.post("/v1/designs", json=tiny(5, obstacles=obstacle, min_clearance_m=0.002)),
+        422, "urn:tentacle:problem:invalid-problem")
+    assert "min_clearance_m" in (p.detail or "")
 
 
 def test_baseline_and_shape_error_reduction(client: TestClient) -> None:
