@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -325,12 +326,23 @@ def _candidate(ctx: Context, run: _Run) -> Candidate:
     )
 
 
-def design(problem: DesignProblem, options: DesignOptions | None = None) -> DesignResult:
+ProgressCallback = Callable[[float], None]
+
+
+def design(
+    problem: DesignProblem,
+    options: DesignOptions | None = None,
+    *,
+    progress: ProgressCallback | None = None,
+) -> DesignResult:
     """Design magnetisation and fields so the *reached* shapes follow the desired path.
 
+    ``progress``, if given, is called with the share of the work done [-], non-decreasing
+    in [0, 1] (1 once, when the result is ready); it must be cheap and must not raise.
     Returns a DesignResult for every outcome of a well-posed problem (status says how it
     ended); raises ProblemError for an invalid one.
     """
+    report = _Progress(progress)
     options = (options or DesignOptions()).resolved(problem.tentacle.n_links)
     t0 = time.perf_counter()
     deadline = t0 + options.time_limit_s
@@ -360,6 +372,7 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
     if problem.magnetization_mode == "optimize":
         free = np.ones(n)
         free[0] = 0.0  # gauge
+        report(0.1)
         for s in range(options.starts):
             if s > 0 and time.perf_counter() > deadline:
                 break
@@ -367,6 +380,7 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
             runs.append(
                 _torque_stage(ctx, f"start {s}", mu0, free, problem, options, deadline, s + 1)
             )
+            report(0.1 + 0.4 * (s + 1) / options.starts)
     elif problem.magnetization_mode == "fixed":
         mu_fixed = np.asarray(problem.fixed_magnetization, dtype=float)
         runs.append(
@@ -378,10 +392,13 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
     # polishes only the most promising torque-stage results, ranked by the shape they reach
     runs.sort(key=lambda r: r.score)
     n_polish = options.polish_starts
-    runs = [
-        _shape_stage(ctx, r, problem, options, deadline, i + 1) if i < n_polish else r
-        for i, r in enumerate(runs)
-    ]
+    polished = []
+    for i, r in enumerate(runs):
+        if i < n_polish:
+            r = _shape_stage(ctx, r, problem, options, deadline, i + 1)
+        polished.append(r)
+        report(0.5 + 0.45 * (i + 1) / max(1, len(runs)))
+    runs = polished
     if baseline_run is not None and problem.magnetization_mode in ("optimize", "axial"):
         runs.append(baseline_run)
 
@@ -429,6 +446,7 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
         assessment=cand.assessment,
     )
     if not options.refine_on_rod:
+        report(1.0)
         return result
     from .refine import refine_on_rod  # refine builds on this module: a top import would cycle
 
@@ -438,7 +456,23 @@ def design(problem: DesignProblem, options: DesignOptions | None = None) -> Desi
             result,
             warnings=(*result.warnings, "no time left to refine the design on the rod model"),
         )
-    return refine_on_rod(problem, result, replace(options, time_limit_s=remaining))
+    refined = refine_on_rod(problem, result, replace(options, time_limit_s=remaining))
+    report(1.0)
+    return refined
+
+
+class _Progress:
+    """Calls the caller's progress callback with a non-decreasing share in [0, 1]."""
+
+    def __init__(self, callback: ProgressCallback | None) -> None:
+        self.callback = callback
+        self.done = 0.0
+
+    def __call__(self, share: float) -> None:
+        if self.callback is None:
+            return
+        self.done = max(self.done, min(1.0, share))
+        self.callback(self.done)
 
 
 def design_warnings(
