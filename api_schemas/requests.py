@@ -46,14 +46,21 @@ class PointsPath(RequestModel):
 
 class AnglesPath(RequestModel):
     """The desired chain given directly as relative joint angles [rad], position-indexed
-    from the insertion point (joint 1 at the introducer), counter-clockwise positive."""
+    from the insertion point (joint 1 at the introducer), counter-clockwise positive.
+
+    Without ``tentacle.links_per_segment`` in the request there is one angle per segment
+    (the paper's convention), and the chain they describe is the path the model's finer
+    links follow; with it, there is one angle per link of that resolution."""
 
     joint_angles_rad: Annotated[
         list[Annotated[float, Field(ge=-math.pi, le=math.pi)]],
         Field(
             min_length=1,
             max_length=MAX_SEGMENTS * MAX_LINKS_PER_SEGMENT,
-            description="Desired joint angles q_1..q_N [rad], N = n_segments * links_per_segment",
+            description=(
+                "Desired joint angles [rad]: one per segment, or one per link when "
+                "tentacle.links_per_segment is given"
+            ),
         ),
     ]
 
@@ -186,9 +193,13 @@ class TentacleSpec(RequestModel):
         Field(
             ge=1,
             le=MAX_LINKS_PER_SEGMENT,
-            description="Rigid links per segment in the model [-] (1 = the paper's model)",
+            description=(
+                "Links per segment of the chain model [-]. The default 2 with the "
+                "'consistent' rule is the elastica at the resolution where designs hold on "
+                "a continuum rod; 1 with 'paper' is the paper's rigid-link model"
+            ),
         ),
-    ] = 1
+    ] = 2
     magnetic_length_m: Annotated[
         float,
         Field(gt=0.0, le=0.5, description="Magnetic part of each segment l_mag [m]"),
@@ -199,7 +210,7 @@ class TentacleSpec(RequestModel):
     plain: PlainMaterial = PlainMaterial()
     magnetic: MagneticMaterial = MagneticMaterial()
     stiffness_rule: Literal["paper", "consistent"] = Field(
-        default="paper",
+        default="consistent",
         description=(
             "Joint springs: 'paper' k = E I / l per joint; 'consistent' the rod's compliance "
             "between neighbouring link midpoints (converges to the elastica)"

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.convert import RodCheck, SimulationJob
-from solvers.design import DesignOptions, DesignProblem, design, simulate_design
+from service.convert import SimulationJob
+from solvers.design import design, simulate_design
 from solvers.errors import ProblemError, SubproblemSolveError
-from solvers.metrics import centres_of, compute_metrics_from_centres, desired_shape_points
+from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import DesignResult, Metrics, Shape
-from solvers.rod import rod_insertion, rod_points_at
+from solvers.rod import RodCheck, check_on_rod
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,47 +53,8 @@ class DesignRun:
 
 
 def rod_check(problem: DesignProblem, result: DesignResult) -> RodCheck:
-    """Apply the design's magnetisation and fields to the rod model (``solvers.rod``).
-
-    The rod is sampled at the rigid-link joints (arclength j dl/L) and link centres
-    ((j - 1/2) dl/L) of every step, so it compares with the desired path (Table I) and with
-    the rigid-link prediction point by point. Raises ProblemError if the rod rejects the
-    inputs.
-    """
-    t = problem.tentacle
-    sim = rod_insertion(
-        t, problem.environment, result.magnetization, result.fields, problem.obstacles
-    )
-    L, h = t.links_per_segment, t.link_length
-    joints, centres, tips, desired_centres, desired_tips, gaps = [], [], [], [], [], []
-    for rod_shape, rigid in zip(sim.shapes, result.shapes, strict=True):
-        k = rod_shape.step
-        at_joints = rod_points_at(rod_shape, t, h * np.arange(k * L + 1))
-        at_centres = rod_points_at(rod_shape, t, h * (np.arange(k * L) + 0.5))
-        desired = desired_shape_points(problem.desired, t, k)
-        joints.append(at_joints)
-        centres.append(at_centres)
-        tips.append(at_joints[-1])
-        desired_centres.append(centres_of(desired))
-        desired_tips.append(desired[-1])
-        gaps.append(at_centres - rigid.centres)
-    metrics = compute_metrics_from_centres(
-        centres,
-        tips,
-        desired_centres,
-        desired_tips,
-        result.metrics.residual_norm,
-        t.reference_stiffness,
-    )
-    gap = np.concatenate(gaps)
-    return RodCheck(
-        elements_per_segment=sim.elements_per_segment,
-        shapes=sim.shapes,
-        converged=tuple(bool(c) for c in sim.converged),
-        points=tuple(joints),
-        metrics=metrics,
-        deviation_rms=float(np.sqrt(np.mean(np.sum(gap**2, axis=1)))),
-    )
+    """The design applied to the rod model (``solvers.rod.check_on_rod``)."""
+    return check_on_rod(problem, result)
 
 
 def run_design(

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime
 
 import numpy as np
@@ -35,6 +35,7 @@ from api_schemas import (
     IterationEntry,
     Obstacle,
     PathSpec,
+    PointsPath,
     PredictedShape,
     RodStep,
     RodValidation,
@@ -49,7 +50,6 @@ from api_schemas import (
 )
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
 from solvers import scenarios
-from solvers.design import DesignOptions, DesignProblem
 from solvers.errors import ProblemError
 from solvers.model import (
     Environment,
@@ -62,8 +62,10 @@ from solvers.model import (
 )
 from solvers.path import DesiredPath, Wall, desired_from_angles, desired_from_points
 from solvers.path import Obstacle as SolverObstacle
+from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import Assessment as SolverAssessment
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
+from solvers.rod import RodCheck
 from solvers.subproblem import Backend
 
 
@@ -165,7 +167,24 @@ def to_desired(
     count exceeds the server's ``max_segments`` or the links ``max_links``.
     """
     base = to_tentacle(spec)
-    if isinstance(path, AnglesPath):
+    if isinstance(path, AnglesPath) and "links_per_segment" not in spec.model_fields_set:
+        # the paper's convention: one desired joint angle per segment. The chain they
+        # describe is the path, walked at the model's own resolution.
+        per_segment, coarse = desired_from_angles(
+            np.asarray(path.joint_angles_rad, dtype=np.float64),
+            replace(base, links_per_segment=1),
+            environment,
+        )
+        if spec.n_segments is not None and spec.n_segments != coarse.n_segments:
+            raise ProblemError(
+                f"{len(path.joint_angles_rad)} joint angles (one per segment) make "
+                f"{coarse.n_segments} segments, but n_segments = {spec.n_segments}",
+                ("tentacle", "n_segments"),
+            )
+        desired, tentacle = desired_from_points(
+            per_segment.points, base, environment, n_segments=coarse.n_segments
+        )
+    elif isinstance(path, AnglesPath):
         desired, tentacle = desired_from_angles(
             np.asarray(path.joint_angles_rad, dtype=np.float64), base, environment
         )
@@ -230,6 +249,11 @@ def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) ->
         max_field_change=request.actuation.max_field_change_t,
         compare_baseline=request.compare_baseline,
         min_clearance=request.min_clearance_m,
+        path=(
+            np.asarray(request.path.points_m, dtype=np.float64)
+            if isinstance(request.path, PointsPath)
+            else None
+        ),
     )
 
 
@@ -326,23 +350,6 @@ def _to_simulation(
         obstacles=to_obstacles(request.obstacles),
         desired=desired,
     )
-
-
-@dataclass(frozen=True, slots=True)
-class RodCheck:
-    """A design applied to the continuum rod, sampled at the rigid-link joints.
-
-    points: per step, rod positions (kL+1, 2) [m] at arclengths j dl/L, j = 0..kL;
-    metrics: Table I errors of the rod against the desired path [m];
-    deviation_rms: RMS distance of rod and rigid-link link centres over all steps [m].
-    """
-
-    elements_per_segment: int
-    shapes: tuple[Shape, ...]
-    converged: tuple[bool, ...]
-    points: tuple[FloatArray, ...]
-    metrics: Metrics
-    deviation_rms: float
 
 
 # ---------------------------------------------------------------------------- outputs

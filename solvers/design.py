@@ -1,19 +1,26 @@
 """What a caller asks for: ``design(problem, options) -> DesignResult``.
 
-Per start (deterministic from ``seed``):
-  1. an initial magnetisation (start 0: axial, the tip-driven catheter; others: random
-     directions) with the least-squares fields for it, clipped to |B| <= B_max;
-  2. the *torque phase*: SCP on the paper's residual at the desired shapes, with the
-     stability LMI at every step (so the desired shapes are stable equilibria, margin m);
-  3. the *reached-shape phase*: SCP on the error of the forward-simulated shapes (the shape
-     actually reached along the insertion), stability at the reached shapes.
-The tip-driven baseline (mu_s = C e_ins for all s, only the fields optimised, same phases)
-is itself a candidate, so a returned design never reaches a worse shape than the baseline.
-Candidates are ranked by the shape they reach: first by the number of steps that are
-unstable, snap through or touch an obstacle, then by the full-shape RMS error (2-D).
+1. The tip-driven least-squares design: every segment magnetised along its axis (the
+   conventional catheter, the paper's A*) and, per step, the field of least torque residual
+   at the desired shape within |B| <= B_max (exact: the residual is affine in B). It is
+   always a candidate, so no design is returned that reaches a worse shape than it.
+2. The torque phase, per start (deterministic from ``seed``; start 0 is axial, the others
+   random directions, each with its least-squares fields): SCP on the paper's torque
+   residual at the desired shapes, with the stability LMI at every step, so the desired
+   shapes become stable equilibria with a margin.
+3. Every torque-phase result is inserted (the full follow-the-leader continuation) and
+   judged by the shape it reaches. Once a candidate is admissible and reaches the desired
+   shapes to the forward solver's tolerance, the answer is known: nothing else is run.
+4. The reached-shape phase: SCP on the error of the shapes actually reached, for the best
+   ``reached_shape_starts`` candidates (and the tip-driven design, when it is reported as
+   the baseline), stopping as soon as one reaches the desired shapes.
 
-Gauge: rotating every mu_s and B(k) by one angle changes nothing (DESIGN.md §2), so mu_1 (the
-tip segment) is fixed along its distal axis; the other 3n - 2 unknowns are free.
+Candidates are ranked by admissibility first (the number of steps that are unstable, snap
+through or come closer to an obstacle than ``min_clearance``), then by the full-shape RMS
+error (2-D). The trust radius carries from one phase to the next.
+
+Gauge: rotating every mu_s and B(k) by one angle changes nothing, so mu_1 (the tip
+segment) is fixed along its distal axis; the other 3n - 2 unknowns are free.
 """
 
 from __future__ import annotations
@@ -22,191 +29,104 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Literal
 
 import numpy as np
 
 from .assessment import assess
 from .errors import ProblemError
-from .forward import simulate
+from .forward import insert
 from .metrics import compute_metrics, paper_residual, validity_warnings
-from .model import Environment, FloatArray, StepModel, Tentacle, axial_magnetization, cross2
-from .path import DesiredPath, ObstacleLike, Wall, obstacle_clearances
-from .result import (
-    Candidate,
-    DesignResult,
-    DesignStatus,
-    IterationRecord,
-    Metrics,
-    Shape,
-    status_message,
+from .model import Environment, FloatArray, StiffnessRule, Tentacle, axial_magnetization
+from .path import DesiredPath, ObstacleLike
+from .problem import (
+    ROD_RESOLUTION,
+    DesignOptions,
+    DesignProblem,
+    at_resolution,
+    design_warnings,
+    shape_warnings,
 )
-from .scp import (
-    Context,
-    ReachedShapeResidual,
-    SCPOptions,
-    SCPOutcome,
-    TorqueResidual,
-    auto_stability_rank,
-    run_scp,
-)
-from .subproblem import Backend
+from .residuals import Context, Evaluation, ReachedShapeResidual, TorqueResidual
+from .result import Candidate, DesignResult, DesignStatus, Metrics, Shape, status_message
+from .scp import SCPOutcome, SCPStatus, run_scp
 
-MagnetizationMode = Literal["optimize", "axial", "fixed"]
-MAX_FIELD_LIMIT = 1.0  # [T] beyond any electromagnetic navigation system
+EXACT_TOLERANCE = 1e-6  # [m] reached-shape RMS at which the design reaches the desired shapes
+# The torque phase only has to find the basin the reached-shape phase polishes: it stops
+# once a unit trust radius would win it less than this share of its merit.
+TORQUE_TOL_DECREASE = 1e-2
+REACHED_TOL_DECREASE = 1e-4
+ProgressCallback = Callable[[float], None]
+
+_STATUS = {
+    SCPStatus.CONVERGED: DesignStatus.CONVERGED,
+    SCPStatus.MAX_ITERATIONS: DesignStatus.MAX_ITERATIONS,
+    SCPStatus.STALLED: DesignStatus.MAX_ITERATIONS,
+    SCPStatus.TIME_LIMIT: DesignStatus.TIME_LIMIT,
+    SCPStatus.SUBPROBLEM_INACCURATE: DesignStatus.SUBPROBLEM_INACCURATE,
+    SCPStatus.SUBPROBLEM_FAILED: DesignStatus.SUBPROBLEM_FAILED,
+}
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class DesignProblem:
-    """A design problem in SI units.
+def disk_least_squares(A: FloatArray, r0: FloatArray, radius: float) -> FloatArray:
+    """argmin ||r0 + A B|| over |B| <= radius, B (2,): exact (a 2-D trust-region problem).
 
-    max_field [T] bounds |B(k)|; max_field_change [T] optionally bounds |B(k+1) - B(k)|.
-    fixed_magnetization (n, 2) [A m^2] body frame, used with magnetization_mode "fixed".
+    Inside the disk it is the least-squares solution; on its boundary
+    (A^T A + lam I) B = -A^T r0 with the lam >= 0 that puts B on the circle, found by
+    bisection on the secular equation in the eigenbasis of A^T A.
     """
+    G = A.T @ A
+    g = A.T @ r0
+    w, V = np.linalg.eigh(G)
+    gv = V.T @ g
+    if w[0] > 1e-14 * max(w[1], 1e-300):
+        B = -V @ (gv / w)
+        if float(np.linalg.norm(B)) <= radius:
+            return B
+    elif float(np.linalg.norm(gv)) == 0.0:
+        return np.zeros(2)
 
-    tentacle: Tentacle
-    environment: Environment
-    desired: DesiredPath
-    obstacles: tuple[ObstacleLike, ...] = ()
-    magnetization_mode: MagnetizationMode = "optimize"
-    fixed_magnetization: FloatArray | None = None
-    max_field: float = 0.02
-    max_field_change: float | None = None
-    compare_baseline: bool = True
-    min_clearance: float = 0.0  # [m] every reached shape must keep this from every obstacle
+    def norm_at(lam: float) -> float:
+        return float(np.linalg.norm(gv / (w + lam)))
 
-    def __post_init__(self) -> None:
-        n, L = self.tentacle.n_segments, self.tentacle.links_per_segment
-        if self.desired.joint_angles.shape != (n * L,):
-            raise ProblemError(
-                f"desired chain has {self.desired.joint_angles.size} links, the tentacle {n * L}",
-                ("path",),
-            )
-        if not (math.isfinite(self.max_field) and 0 < self.max_field <= MAX_FIELD_LIMIT):
-            raise ProblemError(
-                f"max_field must be in (0, {MAX_FIELD_LIMIT}] T, got {self.max_field!r}",
-                ("actuation", "max_field_t"),
-            )
-        if self.max_field_change is not None and not (
-            math.isfinite(self.max_field_change) and self.max_field_change > 0
-        ):
-            raise ProblemError(
-                "max_field_change must be positive", ("actuation", "max_field_change_t")
-            )
-        if not (math.isfinite(self.min_clearance) and 0.0 <= self.min_clearance <= 1.0):
-            raise ProblemError(
-                f"min_clearance must be in [0, 1] m, got {self.min_clearance!r}",
-                ("min_clearance_m",),
-            )
-        check_path_clearance(self.desired, self.tentacle, self.obstacles, self.min_clearance)
-        if self.magnetization_mode not in ("optimize", "axial", "fixed"):
-            raise ProblemError(
-                f"unknown magnetization mode {self.magnetization_mode!r}", ("magnetization", "mode")
-            )
-        if self.magnetization_mode == "fixed":
-            m = self.fixed_magnetization
-            if m is None:
-                raise ProblemError(
-                    "fixed magnetization needs vectors", ("magnetization", "vectors_a_m2")
-                )
-            m = np.asarray(m, dtype=float)
-            if m.shape != (n, 2) or not np.all(np.isfinite(m)):
-                raise ProblemError(
-                    f"fixed magnetization must be {n} finite [mx, my] pairs",
-                    ("magnetization", "vectors_a_m2"),
-                )
-            C = self.tentacle.moment_magnitude
-            if np.any(np.linalg.norm(m, axis=1) > 10 * C):
-                raise ProblemError(
-                    f"a magnetic moment exceeds 10 x the segment's saturation moment {C:.3g} A m^2",
-                    ("magnetization", "vectors_a_m2"),
-                )
-
-
-def check_path_clearance(
-    desired: DesiredPath,
-    tentacle: Tentacle,
-    obstacles: tuple[ObstacleLike, ...],
-    min_clearance: float,
-) -> None:
-    """Raise ProblemError if the desired chain itself comes closer than ``min_clearance`` [m]
-    to an obstacle: no design can then be both on the path and clear of it."""
-    if not obstacles:
-        return
-    dist = obstacle_clearances(desired.points, tentacle.radius, obstacles)
-    o, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
-    if dist[o, j] < min_clearance:
-        a, b = desired.points[j], desired.points[j + 1]
-        mid = 0.5 * (a + b)
-        kind = "wall" if isinstance(obstacles[o], Wall) else "circle"
-        raise ProblemError(
-            f"the desired path comes within {dist[o, j] * 1e3:.3f} mm of obstacle {o} ({kind}) "
-            f"near ({mid[0]:.4g}, {mid[1]:.4g}) m (link {j + 1}), closer than the required "
-            f"min_clearance_m = {min_clearance * 1e3:.3f} mm (the tentacle radius "
-            f"{tentacle.radius * 1e3:.3g} mm included): move the path or the obstacle",
-            ("obstacles", int(o)),
-        )
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class DesignOptions:
-    """starts: initial points (start 0 is axial); time_limit_s: wall-clock budget [s];
-    polish_starts: how many of the best torque-stage results get the reached-shape phase."""
-
-    starts: int = 4
-    seed: int = 0
-    max_iterations: int = 200
-    time_limit_s: float = 20.0
-    backend: Backend = Backend.CLARABEL
-    stability_margin: float = 0.05
-    stability_rank: int | None = None  # None: auto_stability_rank(n * links_per_segment)
-    reached_shape_phase: bool = True
-    polish_starts: int = 2
-    # finish with solvers.refine.refine_on_rod: the design re-optimised on the continuum rod,
-    # shapes and metrics then predicted by the rod model
-    refine_on_rod: bool = False
-    scp: SCPOptions | None = field(default=None)
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.starts <= 64:
-            raise ProblemError("starts must be in 1..64", ("solver", "starts"))
-        if self.max_iterations < 1:
-            raise ProblemError("max_iterations must be positive", ("solver", "max_iterations"))
-        if not (math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
-            raise ProblemError("time_limit_s must be positive", ("solver", "time_limit_s"))
-
-    def resolved(self, n_links: int) -> DesignOptions:
-        """These options with the automatic choices made for a chain of n_links links."""
-        if self.stability_rank is not None:
-            return self
-        return replace(self, stability_rank=auto_stability_rank(n_links))
-
-    def scp_options(self) -> SCPOptions:
-        base = self.scp or SCPOptions()
-        return replace(
-            base,
-            max_iterations=min(base.max_iterations, self.max_iterations),
-            stability_margin=self.stability_margin,
-            stability_rank=self.stability_rank
-            if self.stability_rank is not None
-            else base.stability_rank,
-            backend=Backend(self.backend),
-        )
+    lo = max(0.0, -w[0]) + 1e-300
+    hi = max(lo, 1.0)
+    while norm_at(hi) > radius:
+        hi *= 4.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if norm_at(mid) > radius:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-15 * hi:
+            break
+    B = -V @ (gv / (w + hi))
+    return B * (radius / max(float(np.linalg.norm(B)), 1e-300))
 
 
 def least_squares_fields(ctx: Context, mu: FloatArray, q_steps: list[FloatArray]) -> FloatArray:
     """Per step, the B (2,) [T] minimising ||lambda_k|| at shape q_k for magnetisation mu,
-    then shrunk onto |B| <= B_max (lambda_k is affine in B(k): exact least squares)."""
+    within |B| <= B_max (lambda_k is affine in B(k): an exact 2-D problem)."""
     out = np.zeros((ctx.n, 2))
-    for k, sm in enumerate(ctx.steps):
-        q = q_steps[k]
-        r0 = sm.gradient(q, mu, np.zeros(2))
-        _, dr_dB, _, _ = sm.design_jacobians(q, mu, np.zeros(2))
-        B, *_ = np.linalg.lstsq(dr_dB, -r0, rcond=None)
-        nb = float(np.linalg.norm(B))
-        if nb > ctx.max_field:
-            B *= ctx.max_field / nb
-        out[k] = B
+    for k, chain in enumerate(ctx.chains):
+        theta = np.cumsum(q_steps[k])
+        r0 = chain.torques(theta, mu, np.zeros(2))
+        _, dr_dB, _, _ = chain.design_jacobians(theta, mu, np.zeros(2))
+        out[k] = disk_least_squares(dr_dB, r0, ctx.max_field)
+    return out
+
+
+def limit_field_changes(B: FloatArray, max_change: float | None) -> FloatArray:
+    """Fields (n, 2) [T] moved, step by step, towards their predecessor until no change
+    exceeds ``max_change`` [T] (each stays in the disk: it moves along a chord of it)."""
+    if max_change is None:
+        return B
+    out = np.array(B, dtype=np.float64)
+    for k in range(1, len(out)):
+        step = out[k] - out[k - 1]
+        size = float(np.linalg.norm(step))
+        if size > max_change:
+            out[k] = out[k - 1] + step * (max_change / size)
     return out
 
 
@@ -218,247 +138,158 @@ def _random_magnetization(ctx: Context, rng: np.random.Generator) -> FloatArray:
     return ctx.C * np.stack([np.cos(base + ang), np.sin(base + ang)], axis=1)
 
 
-def _badness(shapes: tuple[Shape, ...]) -> int:
-    return sum((not s.stable) + s.snap_through + bool(s.contacts) for s in shapes)
+def bad_steps(shapes: tuple[Shape, ...]) -> int:
+    """Steps that are unstable, snap through or touch (closer than the required clearance)."""
+    return sum((not s.stable) or s.snap_through or bool(s.contacts) for s in shapes)
 
 
 @dataclass(slots=True)
 class _Run:
+    """One candidate as it goes through the phases."""
+
     label: str
-    mu: FloatArray
-    B: FloatArray
-    shapes: tuple[Shape, ...]
-    outcomes: list[SCPOutcome]
-    score: tuple[int, float]
+    start: int
+    x: FloatArray
     free: FloatArray
+    evaluation: Evaluation  # reached-shape model at x, confirmed (full insertion)
+    bad: int
+    rms: float  # [m] 2-D full-shape RMS
+    outcomes: list[SCPOutcome] = field(default_factory=list)
+
+    @property
+    def key(self) -> tuple[int, float]:
+        return (self.bad, self.rms)
+
+    @property
+    def shapes(self) -> tuple[Shape, ...]:
+        return self.evaluation.shapes or ()
+
+    @property
+    def exact(self) -> bool:
+        return self.bad == 0 and self.rms <= EXACT_TOLERANCE
 
 
-def _torque_stage(
-    ctx: Context,
-    label: str,
-    mu0: FloatArray,
-    free: FloatArray,
-    problem: DesignProblem,
-    options: DesignOptions,
-    deadline: float,
-    start: int,
-) -> _Run:
-    """Initial fields by least squares, then SCP on the paper residual with stability."""
-    opts = options.scp_options()
-    L = ctx.tentacle.links_per_segment
-    q_d = [ctx.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
-    B0 = least_squares_fields(ctx, mu0, q_d)
-    out = run_scp(
-        ctx,
-        TorqueResidual(ctx),
-        ctx.pack(mu0, B0),
-        free,
-        opts,
-        max_field_change=problem.max_field_change,
-        deadline=deadline,
-        start=start,
-        phase="torque",
-    )
-    mu, B = ctx.unpack(out.x)
-    shapes = simulate(
-        ctx.tentacle, ctx.environment, mu, B, ctx.obstacles, min_clearance=ctx.min_clearance
-    )
-    return _Run(label, mu, B, shapes, [out], _score(ctx, shapes), free)
+class _Design:
+    """The state of one design(): context, residual models, budget, candidates."""
 
+    def __init__(self, problem: DesignProblem, options: DesignOptions, t0: float) -> None:
+        self.problem, self.options, self.t0 = problem, options, t0
+        self.deadline = t0 + options.time_limit_s
+        self.ctx = Context(
+            tentacle=problem.tentacle,
+            environment=problem.environment,
+            desired=problem.desired,
+            obstacles=tuple(problem.obstacles),
+            max_field=problem.max_field,
+            stability_rank=options.stability_rank or 4,
+            min_clearance=problem.min_clearance,
+        )
+        self.torque = TorqueResidual(self.ctx)
+        self.reached = ReachedShapeResidual(self.ctx)
+        self.scp = options.scp_options()
+        n_centres = problem.tentacle.links_per_segment * self.ctx.n * (self.ctx.n + 1) // 2
+        # ||r||^2 of the reached-shape residual at an RMS of EXACT_TOLERANCE
+        self.reached_tol = EXACT_TOLERANCE**2 * n_centres / self.reached.norm**2
+        self.radius = self.scp.initial_radius
+        self.timed_out = False
 
-def _shape_stage(
-    ctx: Context,
-    run: _Run,
-    problem: DesignProblem,
-    options: DesignOptions,
-    deadline: float,
-    start: int,
-) -> _Run:
-    """SCP on the reached shapes from a torque-stage result; keeps whichever reaches better."""
-    if not options.reached_shape_phase or time.perf_counter() >= deadline:
+    def out_of_time(self) -> bool:
+        if time.perf_counter() > self.deadline:
+            self.timed_out = True
+        return self.timed_out
+
+    def judge(
+        self, label: str, start: int, x: FloatArray, free: FloatArray, ev: Evaluation | None = None
+    ) -> _Run:
+        """A candidate at x, judged by the full insertion."""
+        if ev is None or not ev.confirmed or ev.insertion is None:
+            ev = self.reached.confirm(self.reached.evaluate(x))
+        shapes = ev.shapes or ()
+        m = compute_metrics(shapes, self.ctx.desired, self.ctx.tentacle, 0.0)
+        return _Run(label, start, ev.x, free, ev, bad_steps(shapes), m.shape_rms)
+
+    def move(self, run: _Run) -> _Run:
+        """A candidate of another resolution judged on this one (x does not depend on it)."""
+        if run.evaluation.insertion is not None and run.evaluation.states is not None and (
+            run.evaluation.states[0].chain.tentacle == self.ctx.tentacle
+        ):
+            return run
+        moved = self.judge(run.label, run.start, run.x, run.free)
+        moved.outcomes = list(run.outcomes)
+        return moved
+
+    def reached_stop(self, ev: Evaluation) -> bool:
+        """The answer is known: admissible and on the desired shapes."""
+        if ev.insertion is None:
+            return False
+        shapes = ev.insertion.shapes
+        if bad_steps(shapes):
+            return False
+        m = compute_metrics(shapes, self.ctx.desired, self.ctx.tentacle, 0.0)
+        return m.shape_rms <= EXACT_TOLERANCE
+
+    def carry(self, outcome: SCPOutcome) -> None:
+        """The next phase starts from this phase's trust radius (kept within sane bounds:
+        a collapsed radius would cripple the next model, a huge one waste its first steps)."""
+        self.radius = float(np.clip(outcome.radius, 1e-2, self.scp.initial_radius))
+
+    def torque_phase(self, label: str, start: int, mu0: FloatArray, free: FloatArray) -> _Run:
+        ctx = self.ctx
+        L = ctx.tentacle.links_per_segment
+        q_d = [ctx.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
+        B0 = limit_field_changes(least_squares_fields(ctx, mu0, q_d), self.problem.max_field_change)
+        out = run_scp(
+            self.torque,
+            ctx.pack(mu0, B0),
+            free,
+            replace(self.scp, tol_decrease=TORQUE_TOL_DECREASE),
+            max_field_change=self.problem.max_field_change,
+            deadline=self.deadline,
+            start=start,
+            phase="torque",
+            radius=self.radius,
+            t0=self.t0,
+        )
+        self.carry(out)
+        run = self.judge(label, start, out.x, free)
+        run.outcomes.append(out)
         return run
-    out = run_scp(
-        ctx,
-        ReachedShapeResidual(ctx),
-        ctx.pack(run.mu, run.B),
-        run.free,
-        options.scp_options(),
-        max_field_change=problem.max_field_change,
-        deadline=deadline,
-        start=start,
-        phase="reached_shape",
-    )
-    mu, B = ctx.unpack(out.x)
-    shapes = out.evaluation.shapes or simulate(
-        ctx.tentacle, ctx.environment, mu, B, ctx.obstacles, min_clearance=ctx.min_clearance
-    )
-    score = _score(ctx, shapes)
-    if score <= run.score:
-        return _Run(run.label, mu, B, shapes, [*run.outcomes, out], score, run.free)
-    return _Run(run.label, run.mu, run.B, run.shapes, [*run.outcomes, out], run.score, run.free)
 
-
-def _score(ctx: Context, shapes: tuple[Shape, ...]) -> tuple[int, float]:
-    m = compute_metrics(shapes, ctx.desired, ctx.tentacle, 0.0)
-    return (_badness(shapes), m.shape_rms)
-
-
-def _candidate(ctx: Context, run: _Run) -> Candidate:
-    res = float(
-        np.linalg.norm(paper_residual(ctx.tentacle, ctx.environment, ctx.desired, run.mu, run.B))
-    )
-    metrics = compute_metrics(run.shapes, ctx.desired, ctx.tentacle, res)
-    return Candidate(
-        label=run.label,
-        magnetization=run.mu,
-        fields=run.B,
-        shapes=run.shapes,
-        metrics=metrics,
-        assessment=assess(
-            run.shapes,
-            run.B,
-            metrics,
-            max_field=ctx.max_field,
-            min_clearance=ctx.min_clearance,
-            has_obstacles=bool(ctx.obstacles),
-        ),
-        score=run.score[1] + run.score[0],
-    )
-
-
-ProgressCallback = Callable[[float], None]
-
-
-def design(
-    problem: DesignProblem,
-    options: DesignOptions | None = None,
-    *,
-    progress: ProgressCallback | None = None,
-) -> DesignResult:
-    """Design magnetisation and fields so the *reached* shapes follow the desired path.
-
-    ``progress``, if given, is called with the share of the work done [-], non-decreasing
-    in [0, 1] (1 once, when the result is ready); it must be cheap and must not raise.
-    Returns a DesignResult for every outcome of a well-posed problem (status says how it
-    ended); raises ProblemError for an invalid one.
-    """
-    report = _Progress(progress)
-    options = (options or DesignOptions()).resolved(problem.tentacle.n_links)
-    t0 = time.perf_counter()
-    deadline = t0 + options.time_limit_s
-    ctx = Context(
-        tentacle=problem.tentacle,
-        environment=problem.environment,
-        desired=problem.desired,
-        obstacles=tuple(problem.obstacles),
-        max_field=problem.max_field,
-        stability_rank=options.stability_rank,
-        min_clearance=problem.min_clearance,
-    )
-    n = ctx.n
-    rng = np.random.default_rng(options.seed)
-    runs: list[_Run] = []
-    baseline_run: _Run | None = None
-    axial = axial_magnetization(problem.tentacle, problem.environment)
-    fixed_all = np.zeros(n)
-    need_baseline = problem.compare_baseline or problem.magnetization_mode in ("optimize", "axial")
-    if need_baseline:
-        # first, and fully polished: the guarantee that no returned design reaches a worse
-        # shape than the tip-driven catheter must survive a tight time limit
-        baseline_run = _torque_stage(
-            ctx, "tip-driven", axial, fixed_all, problem, options, deadline, 0
+    def reached_phase(
+        self, run: _Run, *, keep_better: bool = True, obstacles: bool = True
+    ) -> _Run:
+        """The reached-shape phase from ``run``; the better of the two by key (or the new one
+        with ``keep_better=False``). ``obstacles=False`` ignores them (the catheter)."""
+        if not self.options.reached_shape_phase or run.exact or self.out_of_time():
+            return run
+        opts = replace(
+            self.scp,
+            tol_merit=self.reached_tol,
+            tol_decrease=REACHED_TOL_DECREASE,
+            clearance=obstacles,
         )
-        baseline_run = _shape_stage(ctx, baseline_run, problem, options, deadline, 0)
-    if problem.magnetization_mode == "optimize":
-        free = np.ones(n)
-        free[0] = 0.0  # gauge
-        report(0.1)
-        for s in range(options.starts):
-            if s > 0 and time.perf_counter() > deadline:
-                break
-            mu0 = axial if s == 0 else _random_magnetization(ctx, rng)
-            runs.append(
-                _torque_stage(ctx, f"start {s}", mu0, free, problem, options, deadline, s + 1)
-            )
-            report(0.1 + 0.4 * (s + 1) / options.starts)
-    elif problem.magnetization_mode == "fixed":
-        mu_fixed = np.asarray(problem.fixed_magnetization, dtype=float)
-        runs.append(
-            _torque_stage(
-                ctx, "fixed magnetization", mu_fixed, fixed_all, problem, options, deadline, 1
-            )
+        out = run_scp(
+            self.reached,
+            run.x,
+            run.free,
+            opts,
+            max_field_change=self.problem.max_field_change,
+            deadline=self.deadline,
+            start=run.start,
+            phase="reached_shape",
+            radius=self.radius,
+            stop=self.reached_stop,
+            t0=self.t0,
+            initial=run.evaluation,
         )
-    # the reached-shape phase is the expensive one (a forward insertion per iteration): it
-    # polishes only the most promising torque-stage results, ranked by the shape they reach
-    runs.sort(key=lambda r: r.score)
-    n_polish = options.polish_starts
-    polished = []
-    for i, r in enumerate(runs):
-        if i < n_polish:
-            r = _shape_stage(ctx, r, problem, options, deadline, i + 1)
-        polished.append(r)
-        report(0.5 + 0.45 * (i + 1) / max(1, len(runs)))
-    runs = polished
-    if baseline_run is not None and problem.magnetization_mode in ("optimize", "axial"):
-        runs.append(baseline_run)
-
-    best = min(runs, key=lambda r: r.score)
-    all_outcomes = [o for r in runs for o in r.outcomes]
-    if baseline_run is not None and not any(r is baseline_run for r in runs):
-        all_outcomes += baseline_run.outcomes
-    history = tuple(rec for o in all_outcomes for rec in o.history)
-    iterations = sum(o.iterations for o in all_outcomes)
-    timed_out = time.perf_counter() > deadline or any(o.timed_out for o in all_outcomes)
-    if timed_out:
-        status = DesignStatus.TIME_LIMIT
-    elif any(o.failed for o in best.outcomes):
-        status = DesignStatus.SUBPROBLEM_FAILED
-    elif all(o.converged for o in best.outcomes):
-        status = DesignStatus.CONVERGED
-    elif any(o.inaccurate for o in best.outcomes):
-        status = DesignStatus.SUBPROBLEM_INACCURATE
-    else:
-        status = DesignStatus.MAX_ITERATIONS
-    cand = _candidate(ctx, best)
-    base_cand = (
-        _candidate(ctx, baseline_run) if (baseline_run and problem.compare_baseline) else None
-    )
-    warnings = design_warnings(problem, best.mu, best.B, best.shapes)
-    detail = f"selected {best.label}; " + "; ".join(o.reason for o in best.outcomes)
-    result = DesignResult(
-        status=status,
-        message=status_message(status, detail),
-        magnetization=best.mu,
-        fields=best.B,
-        shapes=best.shapes,
-        desired_joint_angles=problem.desired.joint_angles,
-        desired_points=problem.desired.points,
-        metrics=cand.metrics,
-        baseline=base_cand,
-        warnings=tuple(warnings),
-        iterations=iterations,
-        n_starts=len([r for r in runs if r is not baseline_run]) or 1,
-        solve_time_s=time.perf_counter() - t0,
-        history=history,
-        selected=best.label,
-        optimized_on="rigid_link",
-        candidates=tuple(_candidate(ctx, r) for r in runs),
-        assessment=cand.assessment,
-    )
-    if not options.refine_on_rod:
-        report(1.0)
-        return result
-    from .refine import refine_on_rod  # refine builds on this module: a top import would cycle
-
-    remaining = deadline - time.perf_counter()
-    if remaining <= 0.0:
-        return replace(
-            result,
-            warnings=(*result.warnings, "no time left to refine the design on the rod model"),
-        )
-    refined = refine_on_rod(problem, result, replace(options, time_limit_s=remaining))
-    report(1.0)
-    return refined
+        self.carry(out)
+        new = self.judge(run.label, run.start, out.x, run.free, out.evaluation)
+        outcomes = [*run.outcomes, out]
+        if new.key <= run.key or not keep_better:
+            new.outcomes = outcomes
+            return new
+        run.outcomes = outcomes
+        return run
 
 
 class _Progress:
@@ -475,49 +306,202 @@ class _Progress:
         self.callback(self.done)
 
 
-def design_warnings(
-    problem: DesignProblem, mu: FloatArray, B: FloatArray, shapes: tuple[Shape, ...]
-) -> list[str]:
-    """Human-readable warnings about validity, safety and the path itself."""
-    t, env = problem.tentacle, problem.environment
-    out = validity_warnings("desired path", problem.desired.joint_angles)
-    if shapes:
-        out += validity_warnings("predicted final shape", shapes[-1].joint_angles)
-    out += list(shape_warnings(shapes))
-    # a field more than 90 degrees from a magnet pushes it towards anti-parallel (destabilising)
-    for s in shapes:
-        sm = StepModel(t, env, s.step)
-        k = sm.kin(s.joint_angles)
-        mb = sm.world_moments(k.theta, mu)
-        Bk = B[s.step - 1]
-        if np.linalg.norm(Bk) == 0:
-            continue
-        ang = np.degrees(np.abs(np.arctan2(cross2(mb, np.broadcast_to(Bk, mb.shape)), mb @ Bk)))
-        bad = np.flatnonzero((ang > 90.0) & (sm.fraction > 0))
-        if bad.size:
-            segs = sorted({int(sm.segment[j]) + 1 for j in bad})
-            out.append(
-                f"step {s.step}: the field is more than 90 degrees from the magnetisation of "
-                f"segment(s) {segs} (max {ang[bad].max():.0f} deg): held against its own torque"
-            )
+def design(
+    problem: DesignProblem,
+    options: DesignOptions | None = None,
+    *,
+    progress: ProgressCallback | None = None,
+) -> DesignResult:
+    """Design magnetisation and fields so the *reached* shapes follow the desired path.
+
+    ``progress``, if given, is called with the share of the work done [-], non-decreasing
+    in [0, 1] (1 once, when the result is ready); it must be cheap and must not raise.
+    Returns a DesignResult for every outcome of a well-posed problem (status says how it
+    ended); raises ProblemError for an invalid one.
+    """
+    report = _Progress(progress)
+    t0 = time.perf_counter()
+    options = (options or DesignOptions()).resolved(problem.tentacle.n_links)
+    L = problem.tentacle.links_per_segment
+    coarse_problem = at_resolution(problem, 1) if (options.cascade and L > 1) else problem
+    coarse = _Design(coarse_problem, options, t0)
+    job = coarse if coarse_problem is problem else _Design(problem, options, t0)
+    ctx = coarse.ctx
+    n = ctx.n
+    mode = problem.magnetization_mode
+    axial = axial_magnetization(problem.tentacle, problem.environment)
+    fixed_all = np.zeros(n)
+    q_d = [ctx.desired.at_step(k, 1 if coarse is not job else L) for k in range(1, n + 1)]
+
+    baseline: _Run | None = None
+    variants: list[_Run] = []  # every tip-driven design tried: all are candidates
+    if problem.compare_baseline or mode in ("optimize", "axial"):
+        B_ls = limit_field_changes(least_squares_fields(ctx, axial, q_d), problem.max_field_change)
+        baseline = job.judge("tip-driven", 0, ctx.pack(axial, B_ls), fixed_all)
+        variants.append(baseline)
+        if problem.compare_baseline or mode == "axial":
+            # the catheter the design is compared with gets the same treatment: its fields
+            # through the torque phase (stable desired shapes), then the reached-shape phase
+            variants.append(job.move(coarse.torque_phase("tip-driven", 0, axial, fixed_all)))
+            baseline = min(variants, key=lambda r: r.key)
+    report(0.05)
+
+    runs: list[_Run] = []
+    if mode == "optimize":
+        rng = np.random.default_rng(options.seed)
+        free = np.ones(n)
+        free[0] = 0.0  # the gauge
+        for s in range(options.starts):
+            if s > 0 and coarse.out_of_time():
+                break
+            mu0 = axial if s == 0 else _random_magnetization(ctx, rng)
+            run = coarse.torque_phase(f"start {s}", s + 1, mu0, free)
+            runs.append(job.move(run))
+            report(0.05 + 0.5 * (s + 1) / options.starts)
+            if runs[-1].exact:
+                break  # the answer is known
+    elif mode == "fixed":
+        mu_fixed = np.asarray(problem.fixed_magnetization, dtype=np.float64)
+        runs.append(job.move(coarse.torque_phase("fixed magnetization", 1, mu_fixed, fixed_all)))
+    report(0.55)
+    job.radius = coarse.radius
+
+    # the reached-shape phase is the expensive one: the most promising candidates only, and
+    # none once one of them reaches the desired shapes
+    runs.sort(key=lambda r: r.key)
+    for i in range(min(options.reached_shape_starts, len(runs))):
+        if any(r.exact for r in runs) or job.out_of_time():
             break
-    return out
+        runs[i] = job.reached_phase(runs[i])
+        report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
+        runs.sort(key=lambda r: r.key)
+
+    # the catheter it is compared with gets its fields optimised for the reached shape too
+    if (
+        baseline is not None
+        and (problem.compare_baseline or mode == "axial")
+        and not job.out_of_time()
+    ):
+        closest = min(variants, key=lambda r: (r.rms, r.bad))
+        variants.append(job.reached_phase(closest, keep_better=False, obstacles=False))
+    if variants:
+        # the catheter it is compared with: the tip-driven design of least error, contacts
+        # and all (the conventional catheter does touch); every variant competes as a
+        # candidate, ranked by admissibility first
+        baseline = min(variants, key=lambda r: (r.rms, r.bad))
+    report(0.9)
+
+    if options.refine_on_rod:
+        rod = _Design(at_resolution(problem, ROD_RESOLUTION, StiffnessRule.CONSISTENT), options, t0)
+        rod.radius = job.radius
+        runs = [rod.move(r) for r in sorted(runs, key=lambda r: r.key)[:1]]
+        if runs and not rod.out_of_time():
+            runs[0] = rod.reached_phase(runs[0])
+        if baseline is not None:
+            baseline = rod.move(baseline)
+            if problem.compare_baseline and not rod.out_of_time():
+                baseline = rod.reached_phase(baseline)
+            variants = [baseline]
+        job = rod
+
+    pool = list(runs)
+    if mode in ("optimize", "axial"):
+        pool += variants  # the guarantee: never worse than a tip-driven design
+    best = min(pool, key=lambda r: r.key)
+    result = _result(job, best, pool, baseline, runs, timed_out=coarse.timed_out or job.timed_out)
+    report(1.0)
+    return result
 
 
-def shape_warnings(shapes: tuple[Shape, ...]) -> list[str]:
-    out = []
-    for s in shapes:
-        if s.snap_through:
-            out.append(f"step {s.step}: the tentacle snaps through while the field ramps")
-        if not s.stable:
-            out.append(f"step {s.step}: the predicted shape is not a stable equilibrium")
-        if s.contacts:
-            obs = sorted({c.obstacle for c in s.contacts})
-            out.append(
-                f"step {s.step}: contact with obstacle(s) {obs} "
-                f"(clearance {s.min_clearance * 1e3:.3f} mm)"
-            )
-    return out
+def _candidate(job: _Design, run: _Run) -> Candidate:
+    ctx = job.ctx
+    mu, B = ctx.unpack(run.x)
+    res = float(np.linalg.norm(paper_residual(ctx.tentacle, ctx.environment, ctx.desired, mu, B)))
+    metrics = compute_metrics(run.shapes, ctx.desired, ctx.tentacle, res)
+    return Candidate(
+        label=run.label,
+        magnetization=mu,
+        fields=B,
+        shapes=run.shapes,
+        metrics=metrics,
+        assessment=assess(
+            run.shapes,
+            B,
+            metrics,
+            max_field=ctx.max_field,
+            min_clearance=ctx.min_clearance,
+            has_obstacles=bool(ctx.obstacles),
+        ),
+        bad_steps=run.bad,
+        score=run.rms,
+    )
+
+
+def _status(job: _Design, best: _Run) -> tuple[DesignStatus, str]:
+    if not best.outcomes:
+        # the closed-form tip-driven design: nothing iterative was needed for it
+        status = DesignStatus.TIME_LIMIT if job.timed_out else DesignStatus.CONVERGED
+        return status, f"selected {best.label} (the least-squares fields, in closed form)"
+    last = best.outcomes[-1]
+    status = _STATUS[last.status]
+    if job.timed_out:
+        # work the design meant to do (starts, phases) was cut short: the design as a whole
+        # ended by its time limit, however the selected candidate's own run ended
+        status = DesignStatus.TIME_LIMIT
+    phases = " then ".join(o.history[0].phase if o.history else "?" for o in best.outcomes)
+    return status, f"selected {best.label} after the {phases} phase ({last.reason})"
+
+
+def _result(
+    job: _Design,
+    best: _Run,
+    pool: list[_Run],
+    baseline: _Run | None,
+    runs: list[_Run],
+    *,
+    timed_out: bool,
+) -> DesignResult:
+    problem = job.problem
+    cand = _candidate(job, best)
+    base_cand = _candidate(job, baseline) if (baseline and problem.compare_baseline) else None
+    everything = [*runs, *([baseline] if baseline is not None else [])]
+    outcomes = [o for r in everything for o in r.outcomes]
+    history = tuple(sorted((rec for o in outcomes for rec in o.history), key=lambda r: r.time_s))
+    job.timed_out = timed_out
+    status, detail = _status(job, best)
+    warnings = design_warnings(problem, cand.shapes, stability_margin=job.options.stability_margin)
+    return DesignResult(
+        status=status,
+        message=status_message(status, detail),
+        magnetization=cand.magnetization,
+        fields=cand.fields,
+        shapes=cand.shapes,
+        desired_joint_angles=problem.desired.joint_angles,
+        desired_points=problem.desired.points,
+        metrics=cand.metrics,
+        baseline=base_cand,
+        warnings=tuple(warnings),
+        iterations=sum(o.iterations + o.endgame_steps for o in outcomes),
+        n_starts=len(runs) or 1,
+        solve_time_s=time.perf_counter() - job.t0,
+        history=history,
+        selected=best.label,
+        optimized_on=model_name(job.ctx.tentacle),
+        predicted_by=model_name(job.ctx.tentacle),
+        candidates=tuple(_candidate(job, r) for r in sorted(pool, key=lambda r: r.key)),
+        assessment=cand.assessment,
+    )
+
+
+def model_name(tentacle: Tentacle) -> str:
+    """"rigid_link" for the paper's one link per segment, "rod" at the rod's resolution,
+    else "chain(L=...)"."""
+    L = tentacle.links_per_segment
+    if L == 1:
+        return "rigid_link"
+    if L >= ROD_RESOLUTION and tentacle.stiffness_rule is StiffnessRule.CONSISTENT:
+        return "rod"
+    return f"chain(L={L})"
 
 
 def simulate_design(
@@ -527,9 +511,13 @@ def simulate_design(
     fields: FloatArray,
     obstacles: tuple[ObstacleLike, ...] = (),
     desired: DesiredPath | None = None,
+    *,
+    min_clearance: float = 0.0,
 ) -> tuple[tuple[Shape, ...], Metrics | None, list[str]]:
     """Forward only: shapes, metrics (when a desired path is given) and warnings."""
-    shapes = simulate(tentacle, environment, magnetization, fields, obstacles)
+    shapes = insert(
+        tentacle, environment, magnetization, fields, obstacles, min_clearance=min_clearance
+    ).shapes
     metrics = None
     if desired is not None:
         if desired.joint_angles.size != tentacle.n_links:
@@ -540,15 +528,19 @@ def simulate_design(
             np.linalg.norm(paper_residual(tentacle, environment, desired, magnetization, fields))
         )
         metrics = compute_metrics(shapes, desired, tentacle, res)
-    warnings = shape_warnings(shapes) + validity_warnings("final shape", shapes[-1].joint_angles)
+    warnings = shape_warnings(shapes)
+    if tentacle.links_per_segment == 1:
+        warnings += validity_warnings("final shape", shapes[-1].joint_angles)
     return shapes, metrics, warnings
 
 
 __all__ = [
+    "EXACT_TOLERANCE",
     "DesignOptions",
     "DesignProblem",
-    "IterationRecord",
+    "bad_steps",
     "design",
+    "disk_least_squares",
     "least_squares_fields",
     "simulate_design",
 ]

@@ -1,217 +1,416 @@
-"""Quasi-static follow-the-leader insertion: the equilibrium shapes actually reached (DESIGN.md §2).
+"""Quasi-static follow-the-leader insertion: the shapes actually reached, at any resolution.
 
-At step k the tentacle is pushed out by one segment: the state starts from
-``(0, ..., 0, q^(k-1))`` (L new straight links at the insertion point, the earlier joints
-moved L positions distally) under the previous field ``B(k-1)`` (``B(0) = 0``: the field is
-off before the first segment emerges), relaxes to the nearest energy minimum, and then the
-field ramps linearly from ``B(k-1)`` to ``B(k)`` while the equilibrium is tracked by
-predictor-corrector continuation. If the tracked branch ends (a fold: the Hessian becomes
-singular and no nearby equilibrium exists), the chain *snaps through* to another minimum;
-this is reported on the step's shape.
+One continuation engine for every chain (chain.py): the paper's one link per segment and
+the finely resolved rod alike.
 
-Energy minimisation is Newton's method on U(q) with a Hessian shifted to positive
-definiteness where needed, an Armijo backtracking line search on U, and a step along a
-negative-curvature direction when the iterate sits at a saddle. Tolerances are relative to
-the reference joint stiffness k = E I / dl, so they mean the same for any material.
+At step k the tentacle is pushed out by one segment under the previous field ``B(k-1)``
+(``B(0) = 0``: the field is off before the first segment emerges); then the field ramps
+linearly from ``B(k-1)`` to ``B(k)`` while the equilibrium is tracked by predictor-corrector
+continuation. The push-out:
+
+* one link per segment (the paper's model): the new link appears straight at the insertion
+  point, the earlier ones keep their absolute angles (carried one position distally), and
+  the chain relaxes to the nearest energy minimum;
+* several links per segment: the outside length grows a piece at a time (the emerging
+  material straight along e_ins), each piece relaxed from the last state; a piece after
+  which the links already outside lie further than ``push_tol`` from where they were is
+  halved, and a jump that survives the finest piece is a snap-through.
+
+During the ramp a corrector that lands further than ``corrector_tol`` from its prediction,
+or on a point that is not a minimum, halves the ramp step; below ``min_ramp_step`` the branch
+is lost and the chain *snaps through* to the minimum that descent finds. Snap-through is
+reported on the step's shape. The work is bounded: the solver never loops and never raises
+for a hard case (a step whose budget ran out is reported as not converged).
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
-from .model import Environment, FloatArray, StepModel, Tentacle, check_design_inputs
-from .path import ObstacleLike, clearance
+from . import _kernels
+from .chain import (
+    DEFAULT_NEWTON,
+    Chain,
+    Equilibrium,
+    NewtonOptions,
+    Tridiagonal,
+    minimize,
+)
+from .errors import ProblemError
+from .model import Environment, FloatArray, Tentacle, check_design_inputs, cross2
+from .path import ObstacleLike, as_obstacles, clearance
 from .result import Shape
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ForwardOptions:
-    """Tolerances of the forward solver; the defaults suit every problem in this project.
+    """Tolerances and caps of the insertion (defaults suit every problem in this project).
 
-    gradient_tol [-]: stop Newton when ||grad U||_inf <= gradient_tol * (k + the largest
-        gravity and magnetic torques).
-    max_newton: Newton iterations per equilibrium solve.
-    max_predicted_step [rad]: largest joint-angle change a continuation step may predict.
-    max_ramp_solves: corrector solves allowed for one field ramp (bounds the work).
+    newton: the equilibrium solver's tolerances (chain.NewtonOptions).
+    max_predicted_step [rad]: the largest angle change a ramp predictor may predict.
     corrector_tol [rad]: a corrected point this far from the prediction is another branch.
+    push_per_segment: push-out pieces per segment for chains of several links per segment.
+    push_tol [rad]: the corrector bound of one push-out piece.
+    max_push_refinement: a piece is halved up to this many times before a lost branch
+        counts as a snap-through.
     min_ramp_step [-]: below this share of the ramp a lost branch counts as a snap-through.
-    stability_tol [-]: stable means lambda_min(H) > stability_tol * k.
+    max_continuation_steps: cap on corrector solves per insertion step (pooled over the
+        insertion); once spent, every remaining step is relaxed once, not converged.
+    stability_tol [-]: stable means margin > stability_tol (margin: chain.Chain.stability).
     """
 
-    gradient_tol: float = 1e-11
-    max_newton: int = 60
+    newton: NewtonOptions = DEFAULT_NEWTON
     max_predicted_step: float = 0.15
     corrector_tol: float = 0.02
+    push_per_segment: int = 16
+    push_tol: float = 0.05
+    max_push_refinement: int = 6
     min_ramp_step: float = 1.0 / 1024.0
+    max_continuation_steps: int = 2000
     stability_tol: float = 1e-9
-    max_ramp_solves: int = 2000
 
 
 DEFAULT_OPTIONS = ForwardOptions()
 
 
 @dataclass(slots=True)
-class Equilibrium:
-    q: FloatArray
-    converged: bool
+class StepState:
+    """The reached equilibrium of one insertion step, what design sensitivities start from."""
+
+    chain: Chain
+    equilibrium: Equilibrium
+    field: FloatArray  # (2,) [T] B(k)
+    snapped: bool
+    margin: float
     min_eigenvalue: float
-    gradient_norm: float
-    hessian: FloatArray
 
 
-def torque_scale(sm: StepModel, mu: FloatArray, B: FloatArray) -> float:
-    """Magnitude [N m] of the largest torques in the balance: spring, gravity, magnetic."""
-    grav = float(np.sum(sm.mass)) * float(np.linalg.norm(sm.g)) * sm.h * sm.n_links
-    mag = float(np.sum(sm.fraction * np.linalg.norm(mu[sm.segment], axis=1))) * float(
-        np.linalg.norm(B)
-    )
-    return sm.tentacle.reference_stiffness + grav + mag
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Insertion:
+    """Outcome of ``insert``: one Shape and one StepState per step, with solver totals."""
+
+    shapes: tuple[Shape, ...]
+    states: tuple[StepState, ...] = field(repr=False)
+    newton_iterations: int
+    continuation_steps: int
+
+    @property
+    def converged(self) -> tuple[bool, ...]:
+        return tuple(s.converged for s in self.shapes)
+
+    @property
+    def success(self) -> bool:
+        return all(self.converged)
 
 
-def _min_eig(H: FloatArray) -> float:
-    return float(np.linalg.eigvalsh(H)[0])
+@lru_cache(maxsize=4096)
+def chain_at(tentacle: Tentacle, environment: Environment, length: float, dipole: bool) -> Chain:
+    """The chain with ``length`` [m] outside, built once: insertions revisit the same ones."""
+    return Chain(tentacle, environment, length, dipole_interaction=dipole)
 
 
-def minimize_energy(
-    sm: StepModel,
-    q0: FloatArray,
-    mu: FloatArray,
-    B: FloatArray,
-    opts: ForwardOptions = DEFAULT_OPTIONS,
-) -> Equilibrium:
-    """Local minimum of U reached by descent from q0 (modified Newton + Armijo line search)."""
-    k_ref = sm.tentacle.reference_stiffness
-    # the attainable accuracy of a torque balance is set by its largest terms, which for a
-    # soft tentacle under strong loads can dwarf the spring k
-    tol = opts.gradient_tol * torque_scale(sm, mu, B)
-    q = np.array(q0, dtype=float)
-    U = sm.energy(q, mu, B)
-    g, H = sm.gradient_and_hessian(q, mu, B)
-    converged = False
-    for _ in range(opts.max_newton):
-        gn = float(np.max(np.abs(g)))
-        if not (np.isfinite(gn) and np.all(np.isfinite(H))):
-            break  # overflow: reported as not converged, never as an exception
-        w, V = np.linalg.eigh(H)
-        if gn <= tol and w[0] > opts.stability_tol * k_ref:
-            converged = True
-            break
-        if w[0] > 1e-8 * k_ref:
-            p = -V @ ((V.T @ g) / w)
-        else:
-            # shift the spectrum to positive definiteness; at a saddle (tiny gradient) follow
-            # the negative-curvature direction, downhill, as a perturbed real tentacle would
-            shift = -w[0] + max(1e-3 * k_ref, 1e-9 * float(np.max(np.abs(w))))
-            p = -V @ ((V.T @ g) / (w + shift))
-            if gn <= 1e3 * tol:
-                v = V[:, 0]
-                p = p + (0.1 if float(g @ v) <= 0 else -0.1) * v
-        # cap the step: a Newton step of more than half a radian is not trusted as one
-        pn = float(np.max(np.abs(p)))
-        if not np.isfinite(pn):
-            break
-        if pn > 0.5:
-            p *= 0.5 / pn
-        if w[0] > 1e-8 * k_ref and pn < 1e-4:
-            # inside Newton's quadratic region energy differences drown in round-off: take
-            # the full step (the gradient, not U, is then the honest convergence measure)
-            q = q + p
-            U = sm.energy(q, mu, B)
-            g, H = sm.gradient_and_hessian(q, mu, B)
-            continue
-        slope = float(g @ p)
-        alpha = 1.0
-        accepted = False
-        for _ls in range(40):
-            q_try = q + alpha * p
-            U_try = sm.energy(q_try, mu, B)
-            if U_try <= U + 1e-4 * alpha * min(slope, 0.0) or (
-                gn <= 1e2 * tol and U_try <= U + 1e-14 * abs(U) + 1e-300
+class _Run:
+    """The continuation of one insertion: a chain per layout, the budget, the moments."""
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment,
+        mu: FloatArray,
+        opts: ForwardOptions,
+        dipole_interaction: bool,
+    ) -> None:
+        self.t, self.env, self.mu, self.opts = tentacle, environment, mu, opts
+        self.dipole = dipole_interaction
+        self.cap = opts.max_continuation_steps * tentacle.n_segments
+        self.steps = 0
+        self.newton = 0
+
+    @property
+    def exhausted(self) -> bool:
+        return self.steps >= self.cap
+
+    def chain(self, length: float) -> Chain:
+        return chain_at(self.t, self.env, length, self.dipole)
+
+    def solve(
+        self, chain: Chain, theta0: FloatArray, B: FloatArray, compiled: bool | None = None
+    ) -> Equilibrium:
+        eq = minimize(chain, theta0, self.mu, B, self.opts.newton, compiled=compiled)
+        self.steps += 1
+        self.newton += eq.iterations
+        return eq
+
+    def escape_saddle(self, chain: Chain, eq: Equilibrium, B: FloatArray) -> Equilibrium:
+        """From an equilibrium that is not a minimum, descend along the softest mode."""
+        _, v = eq.hessian.lowest()
+        v = v / float(np.max(np.abs(v)))
+        # deterministic: both ways, keep a minimum (positive definite) of lower energy
+        trials = [self.solve(chain, eq.theta + sign * 0.05 * v, B) for sign in (1.0, -1.0)]
+        return max(trials, key=lambda tr: (tr.positive_definite, -tr.energy))
+
+    def push(
+        self, theta: FloatArray, length_from: float, length_to: float, B: FloatArray
+    ) -> tuple[Chain, Equilibrium, bool]:
+        """Grow the outside length from length_from to length_to [m] under the field B."""
+        opts = self.opts
+        if self.t.links_per_segment == 1:
+            # the paper's rule: the whole segment appears straight, then the chain relaxes
+            chain = self.chain(length_to)
+            start = np.concatenate([np.zeros(chain.n_links - len(theta)), theta])
+            return chain, self.solve(chain, start, B), False
+        span = length_to - length_from
+        min_piece = span / 2**opts.max_push_refinement
+        ell, piece = length_from, span / max(1, opts.push_per_segment)
+        piece = max(piece, self.t.link_length)  # at least a whole link per piece
+        th = theta
+        snapped = False
+        eq: Equilibrium | None = None
+        chain: Chain | None = None
+        while ell < length_to and not self.exhausted:
+            piece = min(piece, length_to - ell)
+            # land exactly on length_to (no sliver of a link left for the next push)
+            target = length_to if length_to - (ell + piece) < 1e-3 * min_piece else ell + piece
+            chain = self.chain(target)
+            new = chain.n_links - len(th)
+            start = np.concatenate([np.zeros(new), th])
+            trial = self.solve(chain, start, B)
+            # the emerging links leave the introducer straight and swing to their place: the
+            # branch test is on the links that were already out (carried distally)
+            moved = (
+                float(np.max(np.abs(trial.theta[new:] - th))) if len(th) else 0.0
+            )
+            if trial.converged and trial.positive_definite and moved <= opts.push_tol:
+                eq, th, ell = trial, trial.theta, target
+                piece *= 2.0
+                continue
+            if piece > min_piece * 1.0001:
+                piece *= 0.5
+                continue
+            # the tracked branch ended inside the finest piece: the chain jumps
+            snapped = True
+            if not trial.positive_definite:
+                trial = self.escape_saddle(chain, trial, B)
+            eq, th, ell = trial, trial.theta, target
+            piece = span
+        if eq is None or chain is None or ell < length_to:  # budget spent: relax once
+            chain = self.chain(length_to)
+            eq = self.solve(chain, np.concatenate([np.zeros(chain.n_links - len(th)), th]), B)
+        return chain, eq, snapped
+
+    def ramp(
+        self,
+        chain: Chain,
+        eq: Equilibrium,
+        B_from: FloatArray,
+        B_to: FloatArray,
+        compiled: bool | None = None,
+    ) -> tuple[Equilibrium, bool]:
+        """Track the equilibrium while B moves linearly from B_from to B_to.
+
+        Predictor: the tangent dtheta/ds = -H^-1 d(dU/dtheta)/ds, capped at
+        max_predicted_step; corrector: energy descent from the prediction. Returns
+        (equilibrium at B_to, snapped).
+        """
+        opts = self.opts
+        dB = np.asarray(B_to, dtype=np.float64) - np.asarray(B_from, dtype=np.float64)
+        if not np.any(dB):
+            return eq, False
+        if not chain.dipole_interaction and compiled is not False:
+            return self._ramp_compiled(chain, eq, B_from, B_to)
+        b = chain.body_moments(self.mu)
+        d_alpha = b @ dB  # the loads are linear in B
+        d_beta = cross2(b, dB)
+        s, ds = 0.0, 1.0
+        snapped = False
+        while s < 1.0 and not self.exhausted:
+            ds = min(ds, 1.0 - s)
+            c, sn = np.cos(eq.theta), np.sin(eq.theta)
+            dg_ds = d_alpha * sn - d_beta * c  # d(dU/dtheta)/ds at fixed theta
+            tangent = eq.hessian.solve(-dg_ds) if eq.positive_definite else None
+            if tangent is not None:
+                tn = float(np.max(np.abs(tangent)))
+                if tn * ds > opts.max_predicted_step:
+                    ds = min(max(opts.max_predicted_step / tn, opts.min_ramp_step), 1.0 - s)
+                pred = eq.theta + ds * tangent
+            else:
+                pred = eq.theta
+            B_new = B_from + (s + ds) * dB
+            trial = self.solve(chain, pred, B_new, compiled)
+            if (
+                trial.converged
+                and trial.positive_definite
+                and float(np.max(np.abs(trial.theta - pred))) <= opts.corrector_tol
             ):
-                accepted = True
-                break
-            alpha *= 0.5
-        if not accepted:
-            # no decrease possible at double precision: we sit at the minimum's floor
-            break
-        q, U = q_try, U_try
-        g, H = sm.gradient_and_hessian(q, mu, B)
-    else:
-        gn = float(np.max(np.abs(g)))
-        converged = gn <= tol and _min_eig(H) > opts.stability_tol * k_ref
-    gn = float(np.max(np.abs(g)))
-    lam = _min_eig(H) if np.all(np.isfinite(H)) else -math.inf
-    if not converged:
-        converged = gn <= 1e3 * tol and lam > opts.stability_tol * k_ref
-    return Equilibrium(q=q, converged=converged, min_eigenvalue=lam, gradient_norm=gn, hessian=H)
+                eq, s = trial, s + ds
+                ds = min(2.0 * ds, 1.0)
+                continue
+            if ds > opts.min_ramp_step * 1.0001:
+                ds *= 0.5
+                continue
+            # the tracked branch ended inside the smallest ramp step: the chain jumps
+            snapped = True
+            eq = self.solve(chain, eq.theta, B_new, compiled)
+            if not eq.positive_definite:
+                eq = self.escape_saddle(chain, eq, B_new)
+            s += ds
+            ds = 1.0
+        if s < 1.0:  # budget spent mid-ramp: at least relax at the final field
+            eq = self.solve(chain, eq.theta, np.asarray(B_to, dtype=np.float64), compiled)
+        return eq, snapped
+
+
+    def _ramp_compiled(
+        self, chain: Chain, eq: Equilibrium, B_from: FloatArray, B_to: FloatArray
+    ) -> tuple[Equilibrium, bool]:
+        """The ramp of ``ramp`` in the compiled kernel (chain models without dipole terms)."""
+        opts = self.opts
+        mu = self.mu
+        mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
+        theta, hd, res = _kernels.ramp(
+            eq.theta,
+            eq.hessian.diag,
+            bool(eq.positive_definite),
+            chain.stiffness,
+            chain._bend_diag,
+            chain._bend_off,
+            chain.body_moments(mu),
+            chain.lever,
+            chain._g_along,
+            chain._g_across,
+            np.asarray(B_from, dtype=np.float64),
+            np.asarray(B_to, dtype=np.float64),
+            chain.k_ref + chain._grav_scale,
+            float(chain.fraction @ mu_norm[chain.segment]),
+            opts.newton.gradient_tol,
+            opts.newton.max_newton,
+            opts.newton.max_step,
+            opts.newton.step_tol,
+            opts.max_predicted_step,
+            opts.corrector_tol,
+            opts.min_ramp_step,
+            max(1, self.cap - self.steps),
+        )
+        self.steps += int(res[5])
+        self.newton += int(res[6])
+        out = Equilibrium(
+            theta=theta,
+            gradient_norm=float(res[1]),
+            converged=bool(res[2] > 0.5),
+            positive_definite=bool(res[3] > 0.5),
+            iterations=int(res[6]),
+            energy=float(res[0]),
+            hessian=Tridiagonal(hd, chain._bend_off),
+        )
+        return out, bool(res[4] > 0.5)
 
 
 def ramp_field(
-    sm: StepModel,
+    chain: Chain,
     eq: Equilibrium,
     mu: FloatArray,
     B_from: FloatArray,
     B_to: FloatArray,
     opts: ForwardOptions = DEFAULT_OPTIONS,
+    *,
+    compiled: bool | None = None,
 ) -> tuple[Equilibrium, bool]:
-    """Track the equilibrium while B moves linearly from B_from to B_to.
+    """Track ``eq`` while the field moves linearly from B_from to B_to [T] (the insertion's
+    ramp, on its own): returns (equilibrium at B_to, snapped). ``compiled=False`` runs the
+    NumPy reference of the compiled kernel."""
+    run = _Run(chain.tentacle, chain.environment, np.asarray(mu, dtype=np.float64), opts,
+               chain.dipole_interaction)
+    return run.ramp(chain, eq, np.asarray(B_from, float), np.asarray(B_to, float), compiled)
 
-    Predictor: the tangent dq/ds = -H^{-1} d(grad U)/dB (B_to - B_from); corrector: energy
-    descent from the prediction. A corrected point further than corrector_tol from the
-    prediction, or unstable, is rejected and the ramp step halved; when the step falls below
-    min_ramp_step the branch is lost: the chain snaps through to the minimum descent finds.
 
-    Returns (equilibrium at B_to, snapped).
+def make_shape(
+    step: int,
+    chain: Chain,
+    eq: Equilibrium,
+    mu: FloatArray,
+    B: FloatArray,
+    *,
+    snapped: bool,
+    obstacles: tuple[ObstacleLike, ...],
+    min_clearance: float,
+    stability_tol: float,
+) -> tuple[Shape, float, float]:
+    """The Shape of an equilibrium (with stability, clearance and residual), its margin and
+    the smallest joint-space Hessian eigenvalue."""
+    margin, lam = chain.stability(eq.hessian)
+    _, points = chain.kinematics(eq.theta)
+    min_c, contacts = clearance(points, chain.tentacle.radius, obstacles, min_clearance)
+    residual = float(np.linalg.norm(chain.torques(eq.theta, mu, B)))
+    shape = Shape(
+        step=step,
+        joint_angles=eq.q,
+        points=points,
+        stable=bool(margin > stability_tol),
+        min_hessian_eigenvalue=lam,
+        snap_through=snapped,
+        min_clearance=min_c,
+        contacts=contacts,
+        residual_norm=residual,
+        stability_margin=margin,
+        converged=bool(eq.converged),
+    )
+    return shape, margin, lam
+
+
+def insert(
+    tentacle: Tentacle,
+    environment: Environment,
+    magnetization: FloatArray,
+    fields: FloatArray,
+    obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),
+    opts: ForwardOptions = DEFAULT_OPTIONS,
+    *,
+    min_clearance: float = 0.0,
+    dipole_interaction: bool = False,
+) -> Insertion:
+    """The follow-the-leader insertion with everything the design solver needs.
+
+    magnetization (n, 2) [A m^2], body frame, row 0 = segment 1 (tip); fields (n, 2) [T],
+    row k-1 applied at step k (world frame). A link closer than ``min_clearance`` [m] to an
+    obstacle is a contact. Raises ProblemError on wrong shapes or non-finite values.
     """
-    dB = np.asarray(B_to, float) - np.asarray(B_from, float)
-    if not np.any(dB):
-        return eq, False
-    k_ref = sm.tentacle.reference_stiffness
-    s, ds = 0.0, 1.0
-    snapped = False
-    dq_dB = None
-    # bounded work: a ramp that needs more corrector solves than this is snapping through
-    # again and again (or the problem is numerically hopeless); it ends where it is
-    for _guard in range(opts.max_ramp_solves):
-        if s >= 1.0:
-            break
-        ds = min(ds, 1.0 - s)
-        _, dr_dB, _, _ = sm.design_jacobians(eq.q, mu, B_from + s * dB)
-        dq_dB = None
-        if eq.min_eigenvalue > 0:
-            try:
-                dq_dB = -np.linalg.solve(eq.hessian, dr_dB @ dB)
-            except np.linalg.LinAlgError:
-                dq_dB = None  # no predictor: the corrector starts from the last point
-        if dq_dB is not None:
-            tn = float(np.max(np.abs(dq_dB)))
-            if tn * ds > opts.max_predicted_step:
-                ds = max(opts.max_predicted_step / tn, opts.min_ramp_step)
-                ds = min(ds, 1.0 - s)
-        q_pred = eq.q + (dq_dB * ds if dq_dB is not None else 0.0)
-        B_new = B_from + (s + ds) * dB
-        trial = minimize_energy(sm, q_pred, mu, B_new, opts)
-        same_branch = (
-            trial.converged
-            and trial.min_eigenvalue > opts.stability_tol * k_ref
-            and float(np.max(np.abs(trial.q - q_pred))) <= opts.corrector_tol
+    mu, Bs = check_design_inputs(tentacle, magnetization, fields)
+    if not isinstance(environment, Environment):
+        raise ProblemError("environment must be a solvers.model.Environment", ("environment",))
+    obstacles = as_obstacles(obstacles)
+    run = _Run(tentacle, environment, mu, opts, dipole_interaction)
+    dl = tentacle.segment_length
+    shapes: list[Shape] = []
+    states: list[StepState] = []
+    theta = np.zeros(0)
+    B_prev = np.zeros(2)
+    for step in range(1, tentacle.n_segments + 1):
+        chain, eq, pushed_snap = run.push(theta, (step - 1) * dl, step * dl, B_prev)
+        eq, ramp_snap = run.ramp(chain, eq, B_prev, Bs[step - 1])
+        snapped = pushed_snap or ramp_snap
+        shape, margin, lam = make_shape(
+            step,
+            chain,
+            eq,
+            mu,
+            Bs[step - 1],
+            snapped=snapped,
+            obstacles=obstacles,
+            min_clearance=min_clearance,
+            stability_tol=opts.stability_tol,
         )
-        if same_branch:
-            eq, s = trial, s + ds
-            ds = min(2.0 * ds, 1.0)
-            continue
-        if ds > opts.min_ramp_step * 1.0001:
-            ds *= 0.5
-            continue
-        # the branch ended within the smallest ramp step: the chain jumps
-        snapped = True
-        eq = minimize_energy(sm, eq.q, mu, B_new, opts)
-        s += ds
-        ds = 1.0
-    return eq, snapped
+        shapes.append(shape)
+        states.append(StepState(chain, eq, Bs[step - 1].copy(), snapped, margin, lam))
+        theta, B_prev = eq.theta, Bs[step - 1]
+    return Insertion(
+        shapes=tuple(shapes),
+        states=tuple(states),
+        newton_iterations=run.newton,
+        continuation_steps=run.steps,
+    )
 
 
 def simulate(
@@ -223,55 +422,63 @@ def simulate(
     opts: ForwardOptions = DEFAULT_OPTIONS,
     *,
     min_clearance: float = 0.0,
+    dipole_interaction: bool = False,
 ) -> tuple[Shape, ...]:
-    """Predicted equilibrium shapes along the insertion, one per step k = 1..n.
+    """Predicted equilibrium shapes along the insertion, one per step k = 1..n (see insert).
 
-    magnetization (n, 2) [A m^2], body frame, row 0 = segment 1 (tip); fields (n, 2) [T],
-    row k-1 applied at step k (world frame). A link closer than ``min_clearance`` [m] to an
-    obstacle is a contact. Raises ProblemError on wrong shapes or non-finite values.
+    Each Shape: joint_angles (N,) [rad] position-indexed (N = k * links_per_segment);
+    points (N+1, 2) [m] from the insertion point to the tip; stable (the margin exceeds
+    ``opts.stability_tol``), min_hessian_eigenvalue [N m/rad], stability_margin [-];
+    snap_through; min_clearance [m] and contacts; residual_norm [N m] ||dU/dq||_2;
+    converged (the step's equilibrium met the solver's tolerance).
     """
-    n = tentacle.n_segments
-    mu, Bs = check_design_inputs(tentacle, magnetization, fields)
-    L = tentacle.links_per_segment
-    k_ref = tentacle.reference_stiffness
-    shapes: list[Shape] = []
-    q_prev = np.zeros(0)
-    B_prev = np.zeros(2)
-    for step in range(1, n + 1):
-        sm = StepModel(tentacle, environment, step)
-        q0 = np.concatenate([np.zeros(L), q_prev])
-        eq = minimize_energy(sm, q0, mu, B_prev, opts)
-        eq, snapped = ramp_field(sm, eq, mu, B_prev, Bs[step - 1], opts)
-        kin = sm.kin(eq.q)
-        min_c, contacts = clearance(kin.p, tentacle.radius, tuple(obstacles), min_clearance)
-        shapes.append(
-            Shape(
-                step=step,
-                joint_angles=eq.q,
-                points=kin.p,
-                stable=bool(eq.min_eigenvalue > opts.stability_tol * k_ref),
-                min_hessian_eigenvalue=eq.min_eigenvalue,
-                snap_through=snapped,
-                min_clearance=min_c,
-                contacts=contacts,
-                residual_norm=float(np.linalg.norm(sm.gradient(eq.q, mu, Bs[step - 1]))),
-            )
-        )
-        q_prev, B_prev = eq.q, Bs[step - 1]
-    return tuple(shapes)
+    return insert(
+        tentacle,
+        environment,
+        magnetization,
+        fields,
+        obstacles,
+        opts,
+        min_clearance=min_clearance,
+        dipole_interaction=dipole_interaction,
+    ).shapes
 
 
-def step_equilibrium_sensitivity(
-    sm: StepModel, q: FloatArray, mu: FloatArray, B: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Implicit derivatives of an equilibrium q*(mu, B) at a stable point.
+def equilibrium_sensitivity(
+    chain: Chain, eq: Equilibrium, mu: FloatArray, B: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """Implicit derivatives of a stable equilibrium theta*(mu, B).
 
-    From grad U(q*, mu, B) = 0:  dq*/dx = -H^{-1} d(grad U)/dx. Returns (H, dq_dmu (N, n, 2),
-    dq_dB (N, 2)).
+    From dU/dtheta (theta*, mu, B) = 0: dtheta*/dx = -H^-1 d(dU/dtheta)/dx. Returns
+    (dtheta_dmu (N, n, 2) [rad per A m^2], dtheta_dB (N, 2) [rad/T]), or None where the
+    Hessian is not positive definite (no implicit derivative there).
     """
-    H = sm.hessian(q, mu, B)
-    dr_dmu, dr_dB, _, _ = sm.design_jacobians(q, mu, B)
-    N, n = dr_dmu.shape[0], dr_dmu.shape[1]
-    rhs = np.concatenate([dr_dmu.reshape(N, 2 * n), dr_dB], axis=1)
-    sol = -np.linalg.solve(H, rhs)
-    return H, sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
+    n = chain.tentacle.n_segments
+    N = chain.n_links
+    dG_db, dG_dB, _, _ = chain.load_jacobians(eq.theta, mu, B)
+    # d(dU/dtheta_j)/d mu_s = f_j dG_db_j on the segment of link j: only the segments
+    # outside have columns
+    rhs = np.zeros((N, 2 * n + 2))
+    cols = 2 * chain.segment
+    f = chain.fraction
+    rows = np.arange(N)
+    rhs[rows, cols] = f * dG_db[:, 0]
+    rhs[rows, cols + 1] = f * dG_db[:, 1]
+    rhs[:, 2 * n :] = dG_dB
+    sol = eq.hessian.solve(-rhs)
+    if sol is None or not np.all(np.isfinite(sol)):
+        return None
+    return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
+
+
+__all__ = [
+    "DEFAULT_OPTIONS",
+    "ForwardOptions",
+    "Insertion",
+    "StepState",
+    "equilibrium_sensitivity",
+    "insert",
+    "make_shape",
+    "ramp_field",
+    "simulate",
+]

@@ -12,7 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .model import Environment, FloatArray, StepModel, Tentacle
+from .chain import StepModel
+from .model import Environment, FloatArray, Tentacle
 from .path import VALIDITY_LIMIT_RAD, DesiredPath
 from .result import Metrics, Shape
 

@@ -66,6 +66,27 @@ class Wall:
 ObstacleLike = Obstacle | Wall
 
 
+def as_obstacles(obstacles: object) -> tuple[ObstacleLike, ...]:
+    """The obstacles as this module's types (walls and circles as they are; anything with
+    ``.center`` and ``.radius`` as a circle), or ProblemError naming the offending one."""
+    out: list[ObstacleLike] = []
+    for i, o in enumerate(tuple(obstacles)):  # type: ignore[call-overload]
+        if isinstance(o, Wall | Obstacle):
+            out.append(o)
+            continue
+        try:
+            c = np.asarray(o.center, dtype=np.float64)
+            out.append(Obstacle(center=(float(c[0]), float(c[1])), radius=float(o.radius)))
+        except ProblemError as exc:
+            raise ProblemError(str(exc), ("obstacles", i)) from exc
+        except (AttributeError, TypeError, ValueError, IndexError) as exc:
+            raise ProblemError(
+                "an obstacle needs .center (2,) [m] and .radius [m], or is a Wall",
+                ("obstacles", i),
+            ) from exc
+    return tuple(out)
+
+
 @dataclass(frozen=True, slots=True)
 class DesiredPath:
     """The desired final chain: joint_angles (N,) [rad] position-indexed, points (N+1, 2) [m]."""
@@ -269,6 +290,92 @@ def obstacle_clearances(
         else:
             c = np.asarray(obs.center, dtype=float)
             out[o] = _point_segment_distance(c[None, :], a, b) - radius - obs.radius
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class NearestPair:
+    """The nearest point of a link to an obstacle, for linearising its clearance.
+
+    link: 0-based link index; t: position of the nearest point on the link's axis
+    (p_link + t (p_link+1 - p_link)); clearance [m]; normal (2,): the unit direction in which
+    moving the nearest point raises the clearance (d clearance = normal . dP).
+    """
+
+    obstacle: int
+    link: int
+    t: float
+    clearance: float
+    normal: FloatArray
+
+
+def _closest_on_segments(
+    a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray
+) -> tuple[float, float, FloatArray, FloatArray]:
+    """Closest points of segments ab and cd: (t on ab, distance, point on ab, point on cd)."""
+    best = (math.inf, 0.0, a, c)
+    for P, on_ab in ((a, True), (b, True), (c, False), (d, False)):
+        if on_ab:
+            u = d - c
+            s = float(np.clip((P - c) @ u / max(float(u @ u), 1e-300), 0.0, 1.0))
+            Q = c + s * u
+            dist = float(np.linalg.norm(P - Q))
+            t = 0.0 if P is a else 1.0
+            cand = (dist, t, P, Q)
+        else:
+            u = b - a
+            t = float(np.clip((P - a) @ u / max(float(u @ u), 1e-300), 0.0, 1.0))
+            Q = a + t * u
+            cand = (float(np.linalg.norm(P - Q)), t, Q, P)
+        if cand[0] < best[0]:
+            best = cand
+    dist, t, P, Q = best
+    return t, dist, P, Q
+
+
+def nearest_pairs(
+    points: FloatArray,
+    radius: float,
+    obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike],
+    count: int,
+) -> list[NearestPair]:
+    """Each obstacle's nearest link, for the ``count`` obstacles nearest the chain, with
+    what linearises their clearance.
+
+    For a circle the normal points from its centre to the nearest point of the link's axis.
+    For a wall it points from the wall's nearest point to the link's; where the link crosses
+    the wall (distance 0) it is the wall segment's normal on the insertion point's side (the
+    tentacle must stay on the side it starts).
+    """
+    if not obstacles or count <= 0:
+        return []
+    dist = obstacle_clearances(points, radius, obstacles)
+    worst = np.argmin(dist, axis=1)  # each obstacle's nearest link
+    order = np.argsort(dist[np.arange(len(obstacles)), worst])[:count]
+    out = []
+    for o in order:
+        o, j = int(o), int(worst[o])
+        a, b = points[j], points[j + 1]
+        obs = obstacles[o]
+        if isinstance(obs, Wall):
+            W = obs.points
+            seg = int(np.argmin(segment_distances(a[None], b[None], W[:-1], W[1:])[0]))
+            t, gap, P, Q = _closest_on_segments(a, b, W[seg], W[seg + 1])
+            if gap > 1e-12:
+                normal = (P - Q) / gap
+            else:
+                w = W[seg + 1] - W[seg]
+                normal = np.array([-w[1], w[0]]) / max(float(np.linalg.norm(w)), 1e-300)
+                if float(normal @ (points[0] - W[seg])) < 0:
+                    normal = -normal
+        else:
+            centre = np.asarray(obs.center, dtype=float)
+            ab = b - a
+            t = float(np.clip((centre - a) @ ab / max(float(ab @ ab), 1e-300), 0.0, 1.0))
+            P = a + t * ab
+            gap = float(np.linalg.norm(P - centre))
+            normal = (P - centre) / gap if gap > 1e-15 else np.array([1.0, 0.0])
+        out.append(NearestPair(int(o), int(j), t, float(dist[o, j]), normal))
     return out
 
 

@@ -53,9 +53,10 @@ class Shape:
     """An equilibrium of the chain at one insertion step.
 
     joint_angles (N,) [rad] position-indexed; points (N+1, 2) [m] joint positions from the
-    insertion point to the tip. stable: Hessian positive definite; min_hessian_eigenvalue
-    [N m/rad]; snap_through: the tracked equilibrium lost stability on the way to this step
-    and the chain jumped. min_clearance [m] to any obstacle (inf without obstacles).
+    insertion point to the tip. stable: Hessian positive definite (stability_margin [-] > 0);
+    min_hessian_eigenvalue [N m/rad]; snap_through: the tracked equilibrium lost stability on
+    the way to this step and the chain jumped. min_clearance [m] to any obstacle (inf
+    without obstacles).
     """
 
     step: int
@@ -67,6 +68,9 @@ class Shape:
     min_clearance: float = float("inf")
     contacts: tuple[Contact, ...] = ()
     residual_norm: float = 0.0  # [N m] |grad U| at the returned shape (solver accuracy)
+    # [-] least Rayleigh quotient v^T H v / v^T K v: 1 unloaded, 0 neutral, resolution-free
+    stability_margin: float = float("nan")
+    converged: bool = True  # the equilibrium solve met its tolerance
 
     @property
     def centres(self) -> FloatArray:
@@ -113,7 +117,14 @@ class Assessment:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class IterationRecord:
-    """One SCP iteration: merit before, predicted and actual decrease, trust radius [-]."""
+    """One SCP iteration (scaled units [-]).
+
+    start: the index of the start the run belongs to (0 for the tip-driven baseline, s + 1
+    for start s), in every phase; phase: "torque", "reached_shape" (with a "/endgame" suffix
+    for the Gauss-Newton end-game); merit before the iteration, predicted and actual
+    decrease; trust_radius after the iteration's update; step_length: 1 for an SCP step, the
+    line-search factor of an end-game step; time_s since the design began.
+    """
 
     start: int
     phase: str
@@ -125,6 +136,7 @@ class IterationRecord:
     accepted: bool
     subproblem_status: str
     time_s: float
+    step_length: float = 1.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -137,9 +149,10 @@ class Candidate:
     shapes: tuple[Shape, ...]
     metrics: Metrics
     assessment: Assessment | None = None
-    # what selection ranks by, lower is better: the number of steps that are unstable, snap
-    # through or touch an obstacle, plus the 2-D full-shape RMS [m]; the count dominates
-    # (an RMS of a metre is no design), so this orders like the pair (count, RMS)
+    # selection ranks by (bad_steps, score), lower is better: first the number of steps that
+    # are unstable, snap through or come closer to an obstacle than required, then the 2-D
+    # full-shape RMS error score [m]
+    bad_steps: int = 0
     score: float
 
 

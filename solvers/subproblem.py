@@ -1,31 +1,51 @@
-"""The convex subproblem of one SCP iteration, compiled once per problem size (DPP).
+"""The convex subproblem of one SCP iteration: built once per size in cvxpy (DPP), solved fast.
 
 Unknowns are scaled [-]: ``mu_s / C`` and ``B_k / B_max`` stacked as
 ``x = (mu_1, ..., mu_n, B_1, ..., B_n)`` (4n entries); ``d`` is the step.
 
-    minimize    ||rt + R d||_2^2 + w_t sum_s t_s + w_s sum_k sigma_k + w_d ||d||_2^2
+    minimize    ||t + R d||_2^2 + w_t sum_s t_s + w_s sum_k sigma_k + w_c sum xi + w_d ||d||^2
     subject to  ||d||_inf <= radius                               (trust region)
                 ||mu_s + d_mu_s||_2 <= 1                           (relaxed |mu_s| = C)
                 u_s . (mu_s + d_mu_s) >= c_s - t_s,  t_s >= 0      (pulls mu back to the circle)
                 ||B_k + d_B_k||_2 <= 1                             (|B(k)| <= B_max)
                 ||B_{k+1} + d_B_{k+1} - B_k - d_B_k||_2 <= delta  (optional field-change bound)
-                V_k^T (H_k + dH_k[d]) V_k + sigma_k I >= margin I  (linearised stability, per step)
+                S_k(d) = M0_k + A_k[d] + (sigma_k - margin) I >= 0  (linearised stability, per step)
+                0 <= sigma_k <= sigma_max_k                        (stability slack)
+                g_ki + G_ki d + xi_ki >= 0,  xi >= 0              (linearised clearance, per step)
                 d_mu_s = 0 for fixed segments                      (gauge / tip-driven baseline)
 
-``R, rt`` come from a QR factorisation of the linearised residual ``r + J d`` (so the
-objective has 4n rows whatever the residual's length, and one compiled problem serves both
-the torque-residual and the reached-shape phases); ``V_k`` holds the eigenvectors of the
-``r_k = min(kL, stability_rank)`` smallest eigenvalues of the step-k Hessian, so the LMI is
-exact for short chains and acts on the softest modes of long ones. The stability slack
-``sigma`` keeps every subproblem feasible.
+``R, t`` come from a QR factorisation of the linearised residual ``r + J d`` that keeps its
+structure: step k's residual depends on the moments and on B_k alone, so with the field
+columns eliminated first, step by step, R = [[R_B, S], [0, R_mu]] with R_B block diagonal
+(one upper-triangular 2x2 block per step) and R_mu upper triangular (``block_qr``). The
+Gauss-Newton Hessian R^T R is then an arrowhead, which the solver factorises at the cost of
+the moments' block alone; a dense R would make every interior-point iteration cubic in 4n.
+There are 4n rows whatever the residual's length, so one compiled problem serves every
+residual model.
+``M0_k = diag(lambda)`` holds the ``r_k`` softest generalised eigenvalues of the step-k
+Hessian against the joint stiffnesses and ``A_k`` the derivative of the Hessian projected on
+those modes, so the LMI is the linearised condition "margin <= lambda_min"; it is exact for
+a chain of at most ``r_k`` links and acts on the softest modes of longer ones. A 1x1 block is
+a linear inequality and a 2x2 block the second-order cone ``a + c >= ||(a - c, 2b)||``
+(exactly the PSD condition); larger blocks are PSD cones. ``sigma_max_k`` is the current
+violation of step k, so a step that is stable (in the linearisation) stays so and an
+unstable one may not get worse; the slack keeps every subproblem feasible (d = 0 is).
+The clearance rows are each step's nearest obstacles: the margin (c - min_clearance) / dl of
+the link nearest each, with its gradient (the reached shape's sensitivity included); their
+slack is an exact penalty, so a subproblem is always feasible yet never buys error with
+contact. The residual and stability models see the free moments' steps along the circle only
+(``tangential``): moving into the disk gains them nothing, so the relaxation's chord costs
+only the pull back to the circle (weight ``w_t`` relative to the merit), and projecting the
+step back onto the circle changes the merit at second order only.
 
-With the OSQP backend the subproblem must be a QP: the disks become regular polygons
-(circumscribed for the relaxed magnetisation, inscribed for the field bound, so |B| <= B_max
-still holds) and the LMI is replaced by its diagonal (each soft mode's Rayleigh quotient
-linearised), a necessary condition of the LMI.
-
-Every datum is a ``cp.Parameter``; products of data are formed in NumPy before assignment,
-so the problem is DPP and ``solve`` only assigns values and re-solves.
+Every datum is a ``cp.Parameter`` and the problem is DPP. cvxpy compiles it once per size;
+its compiled affine map from the parameters to Clarabel's data (P, q, A, b) is extracted
+then (``ParameterMap``), and each iteration only evaluates that map (three sparse
+mat-vecs) and updates the data of one persistent Clarabel solver, which keeps its symbolic
+factorisation. With the OSQP backend the subproblem must be a QP: the disks become regular
+polygons (circumscribed for the relaxed magnetisation, inscribed for the field bound, so
+|B| <= B_max still holds) and the LMI becomes its diagonal (each soft mode's Rayleigh
+quotient linearised), a necessary condition of it; cvxpy solves that through OSQP.
 """
 
 from __future__ import annotations
@@ -45,6 +65,7 @@ from .errors import SubproblemSolveError
 from .model import FloatArray
 
 POLYGON_SIDES = 16
+_DIRECT_SOLVER = "qdldl"
 
 
 class Backend(StrEnum):
@@ -52,29 +73,109 @@ class Backend(StrEnum):
     OSQP = "osqp"
 
 
+class Accuracy(StrEnum):
+    """How exactly the convex subproblem is solved: ``rough`` early in a run (the step only
+    has to be good enough for the ratio test), ``fine`` near convergence."""
+
+    ROUGH = "rough"
+    FINE = "fine"
+
+
+_TOLERANCE = {Accuracy.ROUGH: 1e-5, Accuracy.FINE: 1e-8}
+# a first-order method: an order of magnitude looser than the interior-point tolerances
+_OSQP_TOLERANCE = {Accuracy.ROUGH: 1e-4, Accuracy.FINE: 1e-7}
+
+
 @dataclass(frozen=True, slots=True)
 class SubproblemKey:
+    """What fixes the structure of a compiled subproblem.
+
+    ranks: per step, the size of its stability block (min(links outside, stability rank)).
+    """
+
     n_segments: int
-    links_per_segment: int
-    stability_rank: int
+    ranks: tuple[int, ...]
     backend: Backend
     has_field_change: bool
+    clearance_rows: int = 0
+
+
+@dataclass(slots=True)
+class LeastSquaresModel:
+    """||r + J d||^2 = ||tB + R_B d_B + S d_mu||^2 + ||tm + Rm d_mu||^2 + const (block_qr)."""
+
+    tB: FloatArray  # (2n,)
+    RB: FloatArray  # (n, 3) per step: R_B[2k, 2k], R_B[2k, 2k+1], R_B[2k+1, 2k+1]
+    S: FloatArray  # (2n, 2n)
+    tm: FloatArray  # (2n,)
+    Rm: FloatArray  # (2n, 2n) upper triangular
+
+    def residual(self, d: FloatArray) -> tuple[FloatArray, FloatArray]:
+        n = len(self.RB)
+        dmu, dB = d[: 2 * n], d[2 * n :].reshape(n, 2)
+        yB = self.tB + self.S @ dmu
+        yB[0::2] += self.RB[:, 0] * dB[:, 0] + self.RB[:, 1] * dB[:, 1]
+        yB[1::2] += self.RB[:, 2] * dB[:, 1]
+        return yB, self.tm + self.Rm @ dmu
+
+    def value(self, d: FloatArray) -> float:
+        yB, ym = self.residual(d)
+        return float(yB @ yB + ym @ ym)
+
+    def zero_value(self) -> float:
+        return float(self.tB @ self.tB + self.tm @ self.tm)
+
+
+def block_qr(
+    J: FloatArray, r: FloatArray, bounds: FloatArray, n: int
+) -> LeastSquaresModel:
+    """The structured QR of ``r + J d`` (see the module docstring).
+
+    J (m, 4n) with columns (mu_1..mu_n, B_1..B_n); the rows of step k are
+    ``bounds[k]:bounds[k+1]`` and have no entries in the other steps' field columns. The
+    steps' 2-column factorisations run as one batched QR (steps padded with zero rows).
+    """
+    p2 = 2 * n
+    sizes = np.diff(bounds).astype(np.int64)
+    m_max = max(int(sizes.max()), 2)
+    # per step: [J_B (2 columns) | J_mu (2n) | r], zero-padded to m_max rows
+    blocks = np.zeros((n, m_max, 3 + p2))
+    for k in range(n):
+        a, b = int(bounds[k]), int(bounds[k + 1])
+        blocks[k, : b - a, :2] = J[a:b, p2 + 2 * k : p2 + 2 * k + 2]
+        blocks[k, : b - a, 2 : 2 + p2] = J[a:b, :p2]
+        blocks[k, : b - a, 2 + p2] = r[a:b]
+    Q, R = np.linalg.qr(blocks[:, :, :2], mode="complete")  # (n, m, m), (n, m, 2)
+    rest = np.einsum("kji,kjc->kic", Q, blocks[:, :, 2:])  # Q^T [J_mu | r]
+    RB = np.stack([R[:, 0, 0], R[:, 0, 1], R[:, 1, 1]], axis=1)
+    # a step with a single row has no second pivot: its second rotated row is zero padding
+    S = rest[:, :2, :p2].reshape(p2, p2)
+    tB = rest[:, :2, p2].reshape(p2)
+    tail = rest[:, 2:, :]  # rows beyond the pivots: they see the moments only
+    Jr = np.vstack([tail[:, :, :p2].reshape(-1, p2), np.zeros((p2, p2))])
+    rr = np.concatenate([tail[:, :, p2].reshape(-1), np.zeros(p2)])
+    Q2, Rm = np.linalg.qr(Jr, mode="reduced")
+    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=Q2.T @ rr, Rm=Rm)
 
 
 @dataclass(slots=True)
 class SubproblemData:
     """Numerical data of one iteration (scaled units)."""
 
-    R: FloatArray  # (p, p)
-    rt: FloatArray  # (p,)
+    model: LeastSquaresModel
     mu: FloatArray  # (n, 2) current scaled magnetisation
     B: FloatArray  # (n, 2) current scaled fields
     free_mu: FloatArray  # (n,) 1 where mu_s may move, 0 where fixed
-    M0: list[FloatArray]  # per step (r_k, r_k): V^T H V / k_ref
-    A: list[FloatArray]  # per step (r_k * r_k, p): d vec(V^T H V) / d x / k_ref
+    M0: list[FloatArray]  # per step (r_k, r_k): diag of the softest generalised eigenvalues
+    A: list[FloatArray]  # per step (r_k * r_k, p): d vec(V^T H V) / d x, scaled by 1 / K
     radius: float
     margin: float
     field_change: float  # scaled bound on |B_{k+1} - B_k|
+    w_stability: float  # weight of the stability slack, in the merit's own units
+    w_circle: float  # weight of the pull back to the circle, in the merit's own units
+    G: list[FloatArray] | None = None  # per step (rows, 4n) clearance-margin gradients
+    g: list[FloatArray] | None = None  # per step (rows,) scaled clearance margins
+    w_clearance: float = 0.0  # weight of the clearance slack, in the merit's own units
     scale: float = 1.0  # the objective is divided by this (the current merit)
 
 
@@ -83,7 +184,113 @@ class SubproblemSolution:
     status: str
     d: FloatArray
     model_value: float  # objective at d, without the constant the QR dropped
-    zero_value: float  # objective at d = 0
+    zero_value: float  # objective at d = 0 (with the best t, sigma for it)
+
+
+def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray:
+    """M with every free moment's column pair projected on the circle's tangent there.
+
+    A model that could gain by shrinking a moment (moving into the disk) would predict
+    decreases the projection back onto the circle then takes away; with the moment columns
+    restricted to the tangent (u_perp u_perp^T), radial moves are worth nothing to the
+    residual and stability models, so the relaxation's chord costs only the small pull back
+    to the circle, and the model is exact to first order along the circle.
+    """
+    n = len(mu)
+    U = mu / np.maximum(np.linalg.norm(mu, axis=1, keepdims=True), 1e-12)
+    T = np.stack([-U[:, 1], U[:, 0]], axis=1) * (free_mu > 0)[:, None]  # (n, 2) tangents
+    out = M.copy()
+    pairs = M[:, : 2 * n].reshape(M.shape[0], n, 2)
+    along = np.einsum("isa,sa->is", pairs, T)  # the columns' tangential components
+    proj = along[:, :, None] * T[None, :, :]
+    fixed = free_mu <= 0
+    proj[:, fixed, :] = pairs[:, fixed, :]
+    out[:, : 2 * n] = proj.reshape(M.shape[0], 2 * n)
+    return out
+
+
+def stability_violation(M0: list[FloatArray], margin: float) -> FloatArray:
+    """max(0, margin - lambda_min(M0_k)) per step: the least sigma_k that d = 0 needs
+    (M0_k is diagonal: the soft modes' eigenvalues)."""
+    return np.array([max(0.0, margin - float(np.min(np.diag(M)))) for M in M0])
+
+
+class ParameterMap:
+    """cvxpy's compiled affine map from parameter values to Clarabel's (P, q, A, b).
+
+    Extracted once from ``Problem.get_problem_data``: the problem data is
+    ``reduced_mat @ [parameter values, 1]`` laid out on a fixed sparsity pattern, so each
+    iteration is three sparse mat-vecs and an index gather (no re-canonicalisation, no
+    parameter validation). The layout matches ``get_problem_data(cp.CLARABEL)`` exactly
+    (tests/unit/test_subproblem.py checks it).
+    """
+
+    def __init__(self, problem: cp.Problem) -> None:
+        data, _, _ = problem.get_problem_data(cp.CLARABEL, enforce_dpp=True)
+        pp = data["param_prob"]
+        self.n_var = int(pp.x.size)
+        self.n_param = int(pp.total_param_size)
+        self.columns = {
+            pid: (int(col), int(pp.param_id_to_size[pid]))
+            for pid, col in pp.param_id_to_col.items()
+            if pid != -1
+        }
+        self.const_col = int(pp.param_id_to_col[-1])
+        self.var_offset = dict(pp.var_id_to_col)
+        self.dims = data["dims"]
+
+        rA = pp.reduced_A
+        rA.cache()
+        self.RA = sp.csr_array(rA.reduced_mat)
+        ind, ptr, shape = rA.problem_data_index
+        self.m = int(shape[0])
+        # the positions of A's and b's entries in the mapped values, via a numbered pattern
+        pattern = sp.csc_array((np.arange(len(ind)) + 1.0, ind, ptr), shape=shape)
+        A_pat = sp.csc_array(pattern[:, : self.n_var])
+        A_pat.sort_indices()
+        self.A_gather = A_pat.data.astype(np.int64) - 1
+        self.A_indices, self.A_indptr = A_pat.indices.copy(), A_pat.indptr.copy()
+        b_pat = sp.csc_array(pattern[:, [self.n_var]])
+        self.b_rows = b_pat.indices.copy()
+        self.b_gather = b_pat.data.astype(np.int64) - 1
+
+        rP = pp.reduced_P
+        rP.cache()
+        self.RP = sp.csr_array(rP.reduced_mat)
+        indP, ptrP, shapeP = rP.problem_data_index
+        P_pat = sp.csc_array(sp.triu(sp.csc_array((np.arange(len(indP)) + 1.0, indP, ptrP),
+                                                  shape=shapeP)))
+        P_pat.sort_indices()
+        self.P_gather = P_pat.data.astype(np.int64) - 1
+        self.P_indices, self.P_indptr = P_pat.indices.copy(), P_pat.indptr.copy()
+        self.Q = sp.csr_array(pp.q)
+
+    def vector(self, values: dict[int, FloatArray]) -> FloatArray:
+        """The parameter vector of cvxpy's map: each value flattened column-major."""
+        pv = np.zeros(self.n_param + 1)
+        for pid, value in values.items():
+            col, size = self.columns[pid]
+            pv[col : col + size] = np.asarray(value, dtype=np.float64).ravel(order="F")
+        pv[self.const_col] = 1.0
+        return pv
+
+    def apply(self, pv: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(P data (upper triangle, CSC order), q, A data (CSC order), b) for Clarabel."""
+        flat_A = self.RA @ pv
+        A_data = -flat_A[self.A_gather]  # cvxpy's A x + b in K  ->  Clarabel's A x + s = b
+        b = np.zeros(self.m)
+        b[self.b_rows] = flat_A[self.b_gather]
+        P_data = (self.RP @ pv)[self.P_gather]
+        q = (self.Q @ pv)[: self.n_var]
+        return P_data, q, A_data, b
+
+    def matrices(
+        self, pv: FloatArray
+    ) -> tuple[sp.csc_matrix, FloatArray, sp.csc_matrix, FloatArray]:
+        P_data, q, A_data, b = self.apply(pv)
+        P = sp.csc_matrix((P_data, self.P_indices, self.P_indptr), shape=(self.n_var, self.n_var))
+        A = sp.csc_matrix((A_data, self.A_indices, self.A_indptr), shape=(self.m, self.n_var))
+        return P, q, A, b
 
 
 class Subproblem:
@@ -91,33 +298,43 @@ class Subproblem:
 
     def __init__(self, key: SubproblemKey) -> None:
         self.key = key
-        n, L = key.n_segments, key.links_per_segment
+        n = key.n_segments
         p = 4 * n
         self.p = p
-        self.ranks = [min(k * L, key.stability_rank) for k in range(1, n + 1)]
+        self.ranks = list(key.ranks)
+        # the largest |B| / B_max every iterate may have: the OSQP polygon's inscribed circle
+        self.field_bound = (
+            math.cos(math.pi / POLYGON_SIDES) if key.backend is Backend.OSQP else 1.0
+        )
+        if len(self.ranks) != n or min(self.ranks) < 1:
+            raise SubproblemSolveError("one stability block of size >= 1 per step is needed")
         osqp = key.backend is Backend.OSQP
 
-        self.R = cp.Parameter((p, p), name="R")
-        self.rt = cp.Parameter(p, name="rt")
-        # the state (mu, u, B) and the small data go in few, stacked parameters: cvxpy
-        # validates every assignment, and at n = 4 that cost is comparable to the solve
+        p2 = 2 * n
+        self.tB = cp.Parameter(p2, name="tB")
+        self.RB = cp.Parameter((n, 3), name="RB")
+        self.S = cp.Parameter((p2, p2), name="S")
+        self.tm = cp.Parameter(p2, name="tm")
+        iu = np.triu_indices(p2)
+        self._triu = iu
+        self.Rm = cp.Parameter(len(iu[0]), name="Rm")  # the upper triangle, row by row
+        # a constant selection makes the triangle's structural zeros visible to cvxpy
+        select = sp.csc_matrix(
+            (np.ones(len(iu[0])), (iu[0] * p2 + iu[1], np.arange(len(iu[0])))),
+            shape=(p2 * p2, len(iu[0])),
+        )
+        Rm_mat = cp.reshape(select @ self.Rm, (p2, p2), order="C")
+        # the state and the small data go in few, stacked parameters
         self.state = cp.Parameter((3 * n, 2), name="state")  # rows: mu, u = mu/|mu|, B
         self.c = cp.Parameter(n, name="c")
         self.free = cp.Parameter(n, nonneg=True, name="free_mu")
+        self.sigma_max = cp.Parameter(n, nonneg=True, name="sigma_max")
         # knobs: trust radius, field-change bound, stability margin, and the weights of the
         # circle term, the stability slack and the step regulariser (all scaled, see solve)
-        self.knobs = cp.Parameter(6, nonneg=True, name="knobs")
-        self.radius, self.delta, self.margin = self.knobs[0], self.knobs[1], self.knobs[2]
-        self.w_t_scaled, self.w_s_scaled, self.w_d_scaled = (
-            self.knobs[3],
-            self.knobs[4],
-            self.knobs[5],
-        )
-        self.mu0, self.U, self.B0 = self.state[:n], self.state[n : 2 * n], self.state[2 * n :]
-        # the pull back to the circle, weighted relative to the current merit: it damps
-        # tangential magnetisation steps (which cut a chord into the disk) equally at every scale
-        self.w_t = 0.1
-        self.w_s = 1e1  # exact (L1) penalty on the stability slack, as in the SCP merit
+        self.knobs = cp.Parameter(7, nonneg=True, name="knobs")
+        delta, margin = self.knobs[1], self.knobs[2]  # knobs[0] is the trust radius
+        w_t, w_s, w_d, w_c = self.knobs[3], self.knobs[4], self.knobs[5], self.knobs[6]
+        mu0, U, B0 = self.state[:n], self.state[n : 2 * n], self.state[2 * n :]
         self.w_d = 1e-8
 
         d = cp.Variable(p, name="d")
@@ -128,14 +345,13 @@ class Subproblem:
         self.d, self.t, self.sigma = d, t, sigma
         dmu = cp.reshape(d[: 2 * n], (n, 2), order="C")
         dB = cp.reshape(d[2 * n :], (n, 2), order="C")
-        mu_new = self.mu0 + dmu
-        B_new = self.B0 + dB
+        mu_new = mu0 + dmu
+        B_new = B0 + dB
 
-        cons = [cp.norm(d, "inf") <= self.radius, t >= 0, sigma >= 0]
-        # fixed segments: their mu step is scaled by (1 - free) = 1 -> must vanish
-        fixed = 1.0 - self.free
+        cons = [cp.norm(d, "inf") <= self.knobs[0], t >= 0, sigma >= 0, sigma <= self.sigma_max]
+        fixed = 1.0 - self.free  # a fixed segment's mu step is scaled by 1 and must vanish
         cons.append(cp.multiply(cp.hstack([fixed, fixed]), cp.hstack([dmu[:, 0], dmu[:, 1]])) == 0)
-        cons.append(cp.sum(cp.multiply(self.U, dmu), axis=1) + self.c >= 1.0 - t)
+        cons.append(cp.sum(cp.multiply(U, dmu), axis=1) + self.c >= 1.0 - t)
         if osqp:
             ang = 2 * math.pi * np.arange(POLYGON_SIDES) / POLYGON_SIDES
             F = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (m, 2) outward normals
@@ -147,17 +363,16 @@ class Subproblem:
         if key.has_field_change and n > 1:
             dBk = B_new[1:] - B_new[:-1]
             if osqp:
-                cons.append(dBk @ F.T <= self.delta * math.cos(math.pi / POLYGON_SIDES))
+                cons.append(dBk @ F.T <= delta * math.cos(math.pi / POLYGON_SIDES))
             else:
-                cons.append(cp.norm(dBk, 2, axis=1) <= self.delta)
+                cons.append(cp.norm(dBk, 2, axis=1) <= delta)
 
-        # every step's reduced LMI, stacked: rows offs[k]:offs[k+1] hold step k's vec(.)
+        # every step's reduced LMI, stacked: rows offs[k]:offs[k+1] hold step k's vec(M0)
         self.offs = np.concatenate([[0], np.cumsum([r * r for r in self.ranks])])
         self.M0all = cp.Parameter(int(self.offs[-1]), name="M0")
         # Step k's Hessian depends only on the moments of the k segments outside (the first
-        # 2k entries of x) and on B_k: only those columns of its LMI Jacobian are stored.
-        # Dense full-width rows made Clarabel's KKT system dense: at n = 32 that was most
-        # of the solve time.
+        # 2k entries of x) and on B_k: only those columns of its LMI Jacobian are stored
+        # (dense full-width rows would make Clarabel's KKT system dense).
         self.a_blocks: list[tuple[int, int, int, int, int]] = []
         off = 0
         for k, r in enumerate(self.ranks):
@@ -172,67 +387,144 @@ class Subproblem:
             a0, a1, a2, ncol, cb = self.a_blocks[k]
             A_mu = cp.reshape(self.Aflat[a0:a1], (r * r, ncol), order="C")
             A_B = cp.reshape(self.Aflat[a1:a2], (r * r, 2), order="C")
-            dM = cp.reshape(A_mu @ d[:ncol] + A_B @ d[cb : cb + 2], (r, r), order="C")
+            S = M0 + cp.reshape(A_mu @ d[:ncol] + A_B @ d[cb : cb + 2], (r, r), order="C")
+            shift = sigma[k] - margin
             if osqp:
-                cons.append(cp.diag(M0) + cp.diag(dM) + sigma[k] >= self.margin)
+                cons.append(cp.diag(S) + shift >= 0)
+            elif r == 1:
+                cons.append(S[0, 0] + shift >= 0)
+            elif r == 2:
+                a, c, b = S[0, 0] + shift, S[1, 1] + shift, 0.5 * (S[0, 1] + S[1, 0])
+                cons.append(cp.norm(cp.hstack([a - c, 2 * b]), 2) <= a + c)
             else:
-                S = cp.Variable((r, r), symmetric=True, name=f"S_{k}")
-                cons.append(M0 + dM + (sigma[k] - self.margin) * np.eye(r) == S)
-                cons.append(S >> 0)
+                Sv = cp.Variable((r, r), symmetric=True, name=f"S_{k}")
+                cons.append(S + shift * np.eye(r) == Sv)
+                cons.append(Sv >> 0)
 
+        dmu_flat, dBx, dBy = d[:p2], d[p2::2], d[p2 + 1 :: 2]
+        yB_even = (
+            cp.multiply(self.RB[:, 0], dBx) + cp.multiply(self.RB[:, 1], dBy)
+            + self.S[0::2, :] @ dmu_flat
+        )
+        yB_odd = cp.multiply(self.RB[:, 2], dBy) + self.S[1::2, :] @ dmu_flat
+        rows = key.clearance_rows
+        clearance_terms = []
+        if rows:
+            # step k's rows depend on the moments outside and on B_k only (as its LMI)
+            self.c_offs = []
+            off = 0
+            for k in range(n):
+                ncol = 2 * (k + 1)
+                self.c_offs.append((off, off + rows * ncol, off + rows * (ncol + 2), ncol,
+                                    2 * n + 2 * k))
+                off += rows * (ncol + 2)
+            self.Gflat = cp.Parameter(off, name="G")
+            self.gc = cp.Parameter(n * rows, name="g")
+            xi = cp.Variable(n * rows, name="xi")
+            self.xi = xi
+            cons.append(xi >= 0)
+            for k, (a0, a1, a2, ncol, cb) in enumerate(self.c_offs):
+                G_mu = cp.reshape(self.Gflat[a0:a1], (rows, ncol), order="C")
+                G_B = cp.reshape(self.Gflat[a1:a2], (rows, 2), order="C")
+                lo = k * rows
+                cons.append(
+                    self.gc[lo : lo + rows] + G_mu @ d[:ncol] + G_B @ d[cb : cb + 2]
+                    + xi[lo : lo + rows] >= 0
+                )
+            clearance_terms.append(w_c * cp.sum(xi))
         obj = (
-            cp.sum_squares(self.rt + self.R @ d)
-            + self.w_t_scaled * cp.sum(t)
-            + self.w_s_scaled * cp.sum(sigma)
-            + self.w_d_scaled * cp.sum_squares(d)
+            cp.sum_squares(self.tB[0::2] + yB_even)
+            + cp.sum_squares(self.tB[1::2] + yB_odd)
+            + cp.sum_squares(self.tm + Rm_mat @ dmu_flat)
+            + w_t * cp.sum(t)
+            + w_s * cp.sum(sigma)
+            + w_d * cp.sum_squares(d)
+            + sum(clearance_terms)
         )
         self.problem = cp.Problem(cp.Minimize(obj), cons)
-        self._cols: tuple[int, int, int] | None = None
-        self._cones: list[object] = []
         if not self.problem.is_dcp(dpp=True):  # pragma: no cover - a construction bug
             raise SubproblemSolveError("subproblem is not DPP")
+        self._params = {
+            "tB": self.tB,
+            "RB": self.RB,
+            "S": self.S,
+            "tm": self.tm,
+            "Rm": self.Rm,
+            "state": self.state,
+            "c": self.c,
+            "free": self.free,
+            "sigma_max": self.sigma_max,
+            "knobs": self.knobs,
+            "M0": self.M0all,
+            "A": self.Aflat,
+        }
+        if key.clearance_rows:
+            self._params["G"] = self.Gflat
+            self._params["g"] = self.gc
+        self._map: ParameterMap | None = None
+        self._solvers: dict[Accuracy, clarabel.DefaultSolver] = {}
+        if not osqp:
+            self._compile()
 
-    def solve(self, data: SubproblemData) -> SubproblemSolution:
-        """Assign the data and re-solve. Raises SubproblemSolveError if the solver crashes."""
+    # ------------------------------------------------------------------ compilation
+    def _compile(self) -> None:
+        """cvxpy's canonicalisation, once: every parameter needs a value of its shape."""
+        for param in self._params.values():
+            param.value = np.zeros(param.shape)
+        self._map = ParameterMap(self.problem)
+        offs = self._map.var_offset
+        self._cols = (offs[self.d.id], offs[self.t.id], offs[self.sigma.id])
+        self._xi_col = offs[self.xi.id] if self.key.clearance_rows else 0
+        self._cones = _clarabel_cones(self._map.dims)
+
+    # ------------------------------------------------------------------ data
+    def values(self, data: SubproblemData) -> dict[str, FloatArray]:
+        """The parameter values of one iteration (scaled, see the module docstring)."""
         sc = max(data.scale, 1e-30)
         rs = 1.0 / math.sqrt(sc)
-        self.R.value = data.R * rs
-        self.rt.value = data.rt * rs
         norms = np.linalg.norm(data.mu, axis=1, keepdims=True)
         U = data.mu / np.maximum(norms, 1e-12)
         # a fixed moment does not move (d_mu = 0) and may have any magnitude: the disk and
         # circle rows see its direction only, so they hold trivially and cost nothing
         mu_rows = np.where(data.free_mu[:, None] > 0, data.mu, U)
-        self.state.value = np.vstack([mu_rows, U, data.B])
-        self.c.value = np.sum(U * mu_rows, axis=1)
-        self.free.value = data.free_mu
-        self.knobs.value = np.array(
-            [
-                data.radius,
-                data.field_change,
-                max(data.margin, 0.0),
-                self.w_t,
-                # capped: a slack weight far above the rest makes the interior-point method fail
-                min(self.w_s / sc, 1e4),
-                min(self.w_d / sc, 1e2),
-            ]
-        )
-        self.M0all.value = np.concatenate([M.ravel() for M in data.M0])
-        self.Aflat.value = self._pack_lmi_jacobians(data.A)
-        if self.key.backend is Backend.CLARABEL:
-            status, d, t, sig = self._solve_clarabel()
-        else:
-            status, d, t, sig = self._solve_cvxpy_osqp()
-        if d is None:
-            return SubproblemSolution(
-                status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan
-            )
-        return SubproblemSolution(
-            status=status,
-            d=d,
-            model_value=self._unscaled_value(d, t, sig, data),
-            zero_value=self.zero_value(data),
-        )
+        m = data.model
+        values = {
+            "tB": m.tB * rs,
+            "RB": m.RB * rs,
+            "S": m.S * rs,
+            "tm": m.tm * rs,
+            "Rm": m.Rm[self._triu] * rs,
+            "state": np.vstack([mu_rows, U, data.B]),
+            "c": np.sum(U * mu_rows, axis=1),
+            "free": np.asarray(data.free_mu, dtype=np.float64),
+            "sigma_max": stability_violation(data.M0, data.margin) + 1e-12,
+            "knobs": np.array(
+                [
+                    data.radius,
+                    data.field_change,
+                    max(data.margin, 0.0),
+                    data.w_circle / sc,
+                    data.w_stability / sc,
+                    min(self.w_d / sc, 1e2),
+                    data.w_clearance / sc,
+                ]
+            ),
+            "M0": np.concatenate([M.ravel() for M in data.M0]),
+            "A": self._pack_lmi_jacobians(data.A),
+        }
+        if self.key.clearance_rows:
+            values["G"], values["g"] = self._pack_clearance(data)
+        return values
+
+    def _pack_clearance(self, data: SubproblemData) -> tuple[FloatArray, FloatArray]:
+        """Each step's clearance rows on its own columns (like the LMI), and their values."""
+        rows, n = self.key.clearance_rows, self.key.n_segments
+        G = data.G if data.G is not None else [np.zeros((rows, self.p))] * n
+        g = data.g if data.g is not None else [np.ones(rows)] * n
+        parts = []
+        for Gk, (_, _, _, ncol, cb) in zip(G, self.c_offs, strict=True):
+            parts += [Gk[:, :ncol].ravel(), Gk[:, cb : cb + 2].ravel()]
+        return np.concatenate(parts), np.concatenate(g)
 
     def _pack_lmi_jacobians(self, A: list[FloatArray]) -> FloatArray:
         """The stored columns of each step's (r^2, 4n) LMI Jacobian, flattened."""
@@ -246,36 +538,67 @@ class Subproblem:
             parts += [Ak[:, :ncol].ravel(), Ak[:, cb : cb + 2].ravel()]
         return np.concatenate(parts)
 
-    def _solve_clarabel(self) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
-        """cvxpy applies the parameters to its compiled conic data; Clarabel's own API solves it.
-
-        At this size cvxpy's per-call layers cost about as much as the interior-point solve
-        itself (DESIGN.md, performance notes); ``get_problem_data`` re-uses the DPP
-        compilation and only evaluates the parameter-affine map.
-        """
-        try:
-            data, _chain, _inv = self.problem.get_problem_data(cp.CLARABEL, enforce_dpp=True)
-            if self._cols is None:
-                cols = data["param_prob"].var_id_to_col
-                self._cols = (cols[self.d.id], cols[self.t.id], cols[self.sigma.id])
-                self._cones = _clarabel_cones(data["dims"])
-            P = sp.triu(data["P"], format="csc")
-            A = sp.csc_matrix(data["A"])
-            solver = clarabel.DefaultSolver(
-                P, data["c"], A, data["b"], self._cones, _clarabel_settings()
+    # ------------------------------------------------------------------ solve
+    def solve(
+        self, data: SubproblemData, accuracy: Accuracy = Accuracy.FINE
+    ) -> SubproblemSolution:
+        """Assign the data and re-solve. Raises SubproblemSolveError if the solver crashes."""
+        values = self.values(data)
+        if self.key.backend is Backend.CLARABEL:
+            status, d, t, sig = self._solve_clarabel(values, accuracy)
+        else:
+            status, d, t, sig = self._solve_cvxpy_osqp(values, accuracy)
+        if d is None:
+            return SubproblemSolution(
+                status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan
             )
+        return SubproblemSolution(
+            status=status,
+            d=d,
+            model_value=self._unscaled_value(d, t, sig, data),
+            zero_value=self.zero_value(data),
+        )
+
+    def _solve_clarabel(
+        self, values: dict[str, FloatArray], accuracy: Accuracy
+    ) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
+        pmap = self._map
+        if pmap is None:  # pragma: no cover - compiled in __init__
+            raise SubproblemSolveError("subproblem not compiled")
+        pv = pmap.vector({self._params[k].id: v for k, v in values.items()})
+        try:
+            solver = self._solvers.get(accuracy)
+            if solver is None:
+                P, q, A, b = pmap.matrices(pv)
+                solver = clarabel.DefaultSolver(
+                    P, q, A, b, self._cones, _clarabel_settings(_TOLERANCE[accuracy])
+                )
+                self._solvers[accuracy] = solver
+            else:
+                P_data, q, A_data, b = pmap.apply(pv)
+                solver.update(P=P_data, q=q, A=A_data, b=b)
             sol = solver.solve()
         except Exception as exc:  # Clarabel raises plain exceptions on numerical breakdown
+            self._solvers.pop(accuracy, None)  # a broken instance is not reused
             raise SubproblemSolveError(f"CLARABEL failed: {exc}") from exc
         status = _CLARABEL_STATUS.get(str(sol.status), f"clarabel: {sol.status}")
         if status not in ("optimal", "optimal_inaccurate"):
             return status, None, np.zeros(0), np.zeros(0)
-        x = np.asarray(sol.x, dtype=float)
+        x = np.asarray(sol.x, dtype=np.float64)
         n, p = self.key.n_segments, self.p
         cd, ct, cs = self._cols
+        self._xi = (
+            x[self._xi_col : self._xi_col + n * self.key.clearance_rows]
+            if self.key.clearance_rows
+            else np.zeros(0)
+        )
         return status, x[cd : cd + p], x[ct : ct + n], x[cs : cs + n]
 
-    def _solve_cvxpy_osqp(self) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
+    def _solve_cvxpy_osqp(
+        self, values: dict[str, FloatArray], accuracy: Accuracy
+    ) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
+        for name, value in values.items():
+            self._params[name].value = value
         try:
             with warnings.catch_warnings():
                 # an inaccurate solve is reported through the status, not a warning
@@ -283,37 +606,64 @@ class Subproblem:
                 self.problem.solve(
                     solver=cp.OSQP,
                     enforce_dpp=True,
-                    eps_abs=1e-9,
-                    eps_rel=1e-9,
-                    max_iter=20000,
+                    warm_start=False,
+                    eps_abs=_OSQP_TOLERANCE[accuracy],
+                    eps_rel=_OSQP_TOLERANCE[accuracy],
+                    max_iter=50_000,
                     polishing=True,
+                    adaptive_rho=True,
                 )
         except cp.error.SolverError as exc:
             raise SubproblemSolveError(f"OSQP failed: {exc}") from exc
         status = str(self.problem.status)
         if self.d.value is None:
             return status, None, np.zeros(0), np.zeros(0)
+        self._xi = (
+            np.asarray(self.xi.value, dtype=np.float64) if self.key.clearance_rows else np.zeros(0)
+        )
         return (
             status,
-            np.asarray(self.d.value, dtype=float),
-            np.asarray(self.t.value, dtype=float),
-            np.asarray(self.sigma.value, dtype=float),
+            np.asarray(self.d.value, dtype=np.float64),
+            np.asarray(self.t.value, dtype=np.float64),
+            np.asarray(self.sigma.value, dtype=np.float64),
         )
+
+    def solve_reference(self, data: SubproblemData) -> FloatArray | None:
+        """The same subproblem solved by cvxpy's own Clarabel path (for tests)."""
+        for name, value in self.values(data).items():
+            self._params[name].value = value
+        self.problem.solve(solver=cp.CLARABEL, enforce_dpp=True)
+        return None if self.d.value is None else np.asarray(self.d.value, dtype=np.float64)
 
     def _unscaled_value(
         self, d: FloatArray, t: FloatArray, sig: FloatArray, data: SubproblemData
     ) -> float:
-        """The objective at the solution in the merit's own weights (for the ratio test)."""
-        sc = max(data.scale, 1e-30)
-        res = data.rt + data.R @ d
-        return float(res @ res + self.w_t * sc * t.sum() + self.w_s * sig.sum() + self.w_d * d @ d)
+        """The objective at the solution in the merit's own units (for the ratio test)."""
+        xi = getattr(self, "_xi", np.zeros(0))
+        return float(
+            data.model.value(d)
+            + data.w_circle * t.sum()
+            + data.w_stability * sig.sum()
+            + data.w_clearance * float(np.sum(xi))
+            + self.w_d * d @ d
+        )
 
     def zero_value(self, data: SubproblemData) -> float:
         """The subproblem objective at d = 0 (with the best t, sigma for it)."""
         norms = np.where(data.free_mu > 0, np.linalg.norm(data.mu, axis=1), 1.0)
         t0 = np.maximum(0.0, 1.0 - norms)
-        sig0 = np.array([max(0.0, data.margin - float(np.linalg.eigvalsh(M)[0])) for M in data.M0])
-        return float(data.rt @ data.rt + self.w_t * data.scale * t0.sum() + self.w_s * sig0.sum())
+        sig0 = stability_violation(data.M0, data.margin)
+        xi0 = (
+            sum(float(np.sum(np.maximum(0.0, -gk))) for gk in data.g)
+            if (self.key.clearance_rows and data.g is not None)
+            else 0.0
+        )
+        return float(
+            data.model.zero_value()
+            + data.w_circle * t0.sum()
+            + data.w_stability * sig0.sum()
+            + data.w_clearance * xi0
+        )
 
 
 _CLARABEL_STATUS = {
@@ -330,23 +680,28 @@ _CLARABEL_STATUS = {
 }
 
 
-def _clarabel_settings() -> clarabel.DefaultSettings:
+def _clarabel_settings(tolerance: float) -> clarabel.DefaultSettings:
     st = clarabel.DefaultSettings()
     st.verbose = False
     st.max_iter = 200
-    # the subproblem's objective is scaled to O(1) (see solve), so 1e-7 leaves the step
-    # accurate to far better than the trust region; exactness comes from the end-game
-    st.tol_gap_abs = 1e-7
-    st.tol_gap_rel = 1e-7
-    st.tol_feas = 1e-7
+    # data updates need the problem exactly as given: no presolve, no dropped zeros
+    st.presolve_enable = False
+    # Clarabel keeps the equilibration of a solver's first data through its updates, which
+    # would make a solve depend on the designs the process solved before (measured: the
+    # same request, 1e-4 apart in its fields); the objective is scaled to O(1) anyway
+    st.equilibrate_enable = False
+    st.input_sparse_dropzeros = False
+    st.chordal_decomposition_enable = False
+    st.direct_solve_method = _DIRECT_SOLVER
+    # the objective is scaled to O(1) (see values), so these are relative to the merit
+    st.tol_gap_abs = tolerance
+    st.tol_gap_rel = tolerance
+    st.tol_feas = tolerance
     return st
 
 
 def _clarabel_cones(dims: object) -> list[object]:
-    """cvxpy's ConeDims in Clarabel's cone order: zero, nonnegative, second-order, PSD.
-
-    Exponential and power cones never occur in this subproblem.
-    """
+    """cvxpy's ConeDims in Clarabel's cone order: zero, nonnegative, second-order, PSD."""
     cones: list[object] = []
     if dims.zero:
         cones.append(clarabel.ZeroConeT(dims.zero))
@@ -359,7 +714,12 @@ def _clarabel_cones(dims: object) -> list[object]:
     return cones
 
 
-@lru_cache(maxsize=32)
+@lru_cache(maxsize=64)
 def get_subproblem(key: SubproblemKey) -> Subproblem:
     """Compile once per key; later iterations, starts and designs of that size re-use it."""
     return Subproblem(key)
+
+
+def ranks_for(n_segments: int, links_per_segment: int, stability_rank: int) -> tuple[int, ...]:
+    """Per step, the size of its stability block: min(links outside, stability_rank)."""
+    return tuple(min(k * links_per_segment, stability_rank) for k in range(1, n_segments + 1))

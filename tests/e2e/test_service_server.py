@@ -104,8 +104,11 @@ def test_health_answers_while_every_worker_is_busy(tmp_path: Path) -> None:
     db, log = tmp_path / "designs.sqlite3", tmp_path / "server.log"
     # a gravity-loaded arc with many starts: each solve runs into its 2 s time limit
     arc = [[0.15 - 0.15 * math.cos(s / 0.15), -0.15 * math.sin(s / 0.15)]
-           for s in (0.002 * i for i in range(51))]
-    slow = [{"path": {"points_m": arc}, "tentacle": {"n_segments": 6},
+           for s in (0.004 * i for i in range(51))]
+    # a field limit far below what the arc needs: no start reaches it, so none ends the
+    # design early, and 64 of them outlast the limit
+    slow = [{"path": {"points_m": arc}, "tentacle": {"n_segments": 12},
+             "actuation": {"max_field_t": 0.001},
              "solver": {"starts": 64, "max_iterations": 10_000, "seed": seed,
                         "time_limit_s": 2.0}} for seed in range(2)]
 

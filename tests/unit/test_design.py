@@ -240,12 +240,16 @@ def test_fixed_magnetisation_keeps_its_magnitudes_and_only_fields_move() -> None
 
 
 def test_refine_on_rod_option_returns_rod_predicted_shapes_that_hold() -> None:
-    from solvers import evaluate_on_rod
+    from solvers.model import StiffnessRule
+    from solvers.problem import ROD_RESOLUTION, at_resolution
 
     p = _scenario_problem("B")
     res = design(p, DesignOptions(starts=2, refine_on_rod=True, time_limit_s=120))
-    assert res.predicted_by == "rod"
-    assert res.metrics.shape_rms_x < 0.5e-3
-    # the reported shapes are what the rod model reaches with the returned design
-    rod = evaluate_on_rod(p, res.magnetization, res.fields)
-    assert rod.metrics.shape_rms_x == pytest.approx(res.metrics.shape_rms_x, rel=1e-6)
+    assert res.predicted_by == "rod" and res.optimized_on == "rod"
+    assert res.metrics.shape_rms < 0.25e-3  # the path is followed on the rod itself
+    # the reported shapes are what the rod reaches with the returned design
+    rod = at_resolution(p, ROD_RESOLUTION, StiffnessRule.CONSISTENT)
+    again = simulate(rod.tentacle, rod.environment, res.magnetization, res.fields)
+    for a, b in zip(res.shapes, again, strict=True):
+        assert a.joint_angles.shape == (a.step * ROD_RESOLUTION,)
+        np.testing.assert_allclose(a.points, b.points, atol=1e-12)

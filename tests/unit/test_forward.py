@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from solvers import Environment, ProblemError, StepModel, Tentacle, simulate
-from solvers.forward import minimize_energy, ramp_field
+from solvers import Environment, ProblemError, StepModel, StiffnessRule, Tentacle, simulate
+from solvers.chain import Chain, minimize
+from solvers.forward import insert, ramp_field
 from solvers.model import axial_magnetization
 
 
@@ -48,6 +49,10 @@ def test_forward_shapes_are_equilibria_and_flags_agree_with_the_hessian(seed: in
             lam, rel=1e-5, abs=1e-6 * t.reference_stiffness
         )
         assert s.stable == (lam > 0)
+        # the margin is the least Rayleigh quotient against the joint springs
+        K = np.diag(sm.stiffness)
+        margin = np.linalg.eigvalsh(np.linalg.solve(np.sqrt(K), np.linalg.solve(np.sqrt(K), H).T))
+        assert s.stability_margin == pytest.approx(margin[0], rel=1e-5, abs=1e-6)
         # a stable equilibrium is a local minimum: random small perturbations raise U
         if s.stable:
             U0 = sm.energy(q, mu, B[s.step - 1])
@@ -79,7 +84,7 @@ def test_snap_through_is_detected_at_the_analytic_fold() -> None:
     """
     t = Tentacle(n_segments=1)
     env = Environment(gravity=(0.0, 0.0))
-    sm = StepModel(t, env, 1)
+    chain = Chain.at_step(t, env, 1)
     mu = axial_magnetization(t, env)
     mag = 0.01
     rho = t.moment_magnitude * mag / t.reference_stiffness
@@ -90,10 +95,10 @@ def test_snap_through_is_detected_at_the_analytic_fold() -> None:
         return mag * np.array([math.sin(alpha), -math.cos(alpha)])
 
     alphas = np.arange(3.0, 7.0, 0.05)
-    eq = minimize_energy(sm, np.zeros(1), mu, B(alphas[0]))
+    eq = minimize(chain, np.zeros(1), mu, B(alphas[0]))
     snaps = []
     for a, b in itertools.pairwise(alphas):
-        eq, snapped = ramp_field(sm, eq, mu, B(a), B(b))
+        eq, snapped = ramp_field(chain, eq, mu, B(a), B(b))
         if snapped:
             snaps.append((a, b, float(eq.q[0])))
     assert len(snaps) == 1
@@ -118,3 +123,27 @@ def test_wrong_shapes_and_non_finite_inputs_are_problem_errors() -> None:
         simulate(t, env, mu, np.zeros((3, 2)))
     with pytest.raises(ProblemError):
         simulate(t, env, mu, np.array([[0.0, np.nan], [0.0, 0.0]]))
+
+
+def test_buckling_during_push_out_is_a_snap_through_on_a_fine_chain() -> None:
+    """A magnet held anti-parallel to a strong axial field buckles once the free length
+    exceeds the critical one (the elastica's pi^2 / 4 load): pushed out under that field, a
+    finely resolved chain reports the jump, and ends on the bent branch."""
+    mat_len = 0.014
+    t = Tentacle(n_segments=2, magnetic_length=mat_len, links_per_segment=8,
+                 stiffness_rule=StiffnessRule.CONSISTENT)
+    env = Environment(gravity=(0.0, 0.0))
+    mu = -axial_magnetization(t, env)  # pointing back into the introducer
+    # the load of a uniformly magnetised rod: m B / EI per length; critical at pi^2/(4 l^2)
+    EI = t.magnetic.young_modulus * t.second_moment
+    m_per_length = t.moment_magnitude / mat_len
+    for B_mag, buckles in ((0.25 * EI * math.pi**2 / (4 * (0.028**2) * m_per_length), False),
+                           (4.0 * EI * math.pi**2 / (4 * (0.014**2) * m_per_length), True)):
+        B = np.tile([0.0, -B_mag], (2, 1))
+        # a tiny lateral field breaks the symmetry so the buckled branch has a direction
+        B[:, 0] = 1e-6 * B_mag
+        ins = insert(t, env, mu, B)
+        assert any(s.snap_through for s in ins.shapes) is buckles
+        assert all(s.stable for s in ins.shapes)
+        tip_x = abs(ins.shapes[-1].points[-1][0])
+        assert bool(tip_x > 1e-3) == buckles

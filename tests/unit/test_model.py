@@ -9,6 +9,7 @@ import pytest
 from scipy.optimize import brentq, minimize
 
 from solvers import Environment, ProblemError, StepModel, StiffnessRule, Tentacle
+from solvers.chain import mesh_of
 from solvers.model import MU0, axial_magnetization, magnetization_angles
 
 
@@ -164,11 +165,15 @@ def test_paper_defaults() -> None:
     t = Tentacle()
     assert t.homogenised_young_modulus == pytest.approx(74.5e3)
     assert t.moment_magnitude == pytest.approx(1.87e-3, rel=2e-3)
-    assert t.links.mass.sum() == pytest.approx(1235 * math.pi * 1e-6 * 0.014 * 4)
-    assert t.links.fraction.sum() == pytest.approx(4.0)
-    # two links per segment: the distal one holds the whole magnet
+    mesh = mesh_of(t)
+    mass = (mesh.density * mesh.length).sum() * t.area
+    assert mass == pytest.approx(1235 * math.pi * 1e-6 * 0.014 * 4)
+    assert mesh.fraction.sum() == pytest.approx(4.0)
+    # two links per segment: the distal one holds the whole magnet, each is one material
     t2 = Tentacle(links_per_segment=2)
-    np.testing.assert_allclose(t2.links.fraction[:2], [1.0, 0.0])
+    m2 = mesh_of(t2)
+    np.testing.assert_allclose(m2.fraction[:2], [1.0, 0.0])
+    np.testing.assert_allclose(m2.young[:2], [80e3, 69e3])
 
 
 def test_axial_magnetisation_has_zero_angle() -> None:

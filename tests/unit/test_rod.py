@@ -18,20 +18,97 @@ import pytest
 from scipy.integrate import solve_bvp
 from scipy.optimize import brentq
 
-from solvers._rod_dipole import dipole_energy_direct
+from solvers._dipole import dipole_energy_direct
+from solvers.chain import Chain, StepModel, congruence_T, minimize, suffix_sum
 from solvers.errors import ProblemError
-from solvers.model import Environment, Material, StepModel, StiffnessRule, Tentacle
+from solvers.forward import ForwardOptions
+from solvers.model import Environment, Material, StiffnessRule, Tentacle
 from solvers.result import Shape
 from solvers.rod import (
     DEFAULT_ELEMENTS_PER_SEGMENT,
-    RodOptions,
-    RodStepModel,
+    points_at,
     rod_insertion,
-    rod_points_at,
     rod_simulate,
+    rod_tentacle,
 )
 
 NO_GRAVITY = Environment(gravity=(0.0, 0.0))
+
+
+class RodStepModel:
+    """The rod at one outside length, in joint coordinates: a thin view of the chain model
+    at rod resolution (the API these physics checks are written against)."""
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment,
+        length: float,
+        *,
+        elements_per_segment: int = DEFAULT_ELEMENTS_PER_SEGMENT,
+        dipole_interaction: bool = False,
+    ) -> None:
+        self.tentacle = tentacle
+        self.chain = Chain(
+            rod_tentacle(tentacle, elements_per_segment),
+            environment,
+            length,
+            dipole_interaction=dipole_interaction,
+        )
+        c = self.chain
+        self.n_elements, self.h, self.fraction, self.segment = c.n_links, c.h, c.fraction, c.segment
+        self.stiffness, self.length = c.stiffness, c.length
+
+    @staticmethod
+    def at_step(tentacle, environment, step, **kw) -> RodStepModel:
+        return RodStepModel(tentacle, environment, step * tentacle.segment_length, **kw)
+
+    def _eval(self, theta, mu, B):
+        alpha, beta = self.chain.loads(mu, B)
+        return self.chain.evaluate(theta, alpha, beta, self.chain.dipole(mu))
+
+    def theta_energy(self, theta, mu, B):
+        return self._eval(theta, mu, B)[0]
+
+    def theta_gradient(self, theta, mu, B):
+        return self._eval(theta, mu, B)[1]
+
+    def theta_hessian(self, theta, mu, B):
+        return self._eval(theta, mu, B)[2].full()
+
+    def energy(self, q, mu, B):
+        return self.theta_energy(np.cumsum(q), mu, B)
+
+    def gradient(self, q, mu, B):
+        return suffix_sum(self.theta_gradient(np.cumsum(q), mu, B))
+
+    def hessian(self, q, mu, B):
+        return congruence_T(self.theta_hessian(np.cumsum(q), mu, B))
+
+    def gradient_and_hessian(self, q, mu, B):
+        return self.gradient(q, mu, B), self.hessian(q, mu, B)
+
+    def kinematics(self, theta):
+        return self.chain.kinematics(theta)
+
+    def body_moments(self, mu):
+        return self.chain.body_moments(mu)
+
+    def design_jacobians(self, q, mu, B):
+        return self.chain.design_jacobians(np.cumsum(q), mu, B)
+
+    def minimize(self, q0, mu, B):
+        return minimize(self.chain, np.cumsum(q0), mu, B)
+
+    def stability_margin(self, q, mu, B):
+        return self.chain.stability(self._eval(np.cumsum(q), mu, B)[2])[0]
+
+    def min_hessian_eigenvalue(self, q, mu, B):
+        return self.chain.stability(self._eval(np.cumsum(q), mu, B)[2])[1]
+
+
+def rod_points_at(shape: Shape, tentacle: Tentacle, s: np.ndarray) -> np.ndarray:
+    return points_at(shape, tentacle.segment_length, s)
 
 
 def moments(tentacle: Tentacle, angles_deg: list[float], env: Environment) -> np.ndarray:
@@ -242,10 +319,6 @@ def test_design_jacobians_match_finite_differences() -> None:
     h_from_mu = np.einsum("jsi,si->j", dh_dmu, mu)
     h_from_B = dh_dB @ B
     np.testing.assert_allclose(h_from_mu, h_from_B, rtol=1e-12)
-    with pytest.raises(ProblemError):
-        RodStepModel.at_step(
-            t, env, 3, elements_per_segment=6, dipole_interaction=True
-        ).design_jacobians(q, mu, B)
 
 
 # ----------------------------------------------------------------- physics
@@ -472,7 +545,8 @@ def test_shapes_follow_the_conventions_of_forward_simulate() -> None:
         d = np.stack([np.sin(theta), -np.cos(theta)], -1)  # R(theta) (0, -1)
         np.testing.assert_allclose(np.diff(sh.points, axis=0), lengths[:, None] * d, atol=1e-15)
         assert sh.stable and sh.min_hessian_eigenvalue > 0 and not sh.snap_through
-        assert sh.residual_norm < 1e-12 * t.reference_stiffness
+        # the solver stops at 1e-11 of its torque scale
+        assert sh.residual_norm < 1e-10 * t.reference_stiffness
         assert sh.min_clearance == math.inf and sh.contacts == ()
     # min_hessian_eigenvalue is lambda_min of d^2U/dq^2 (at the default size the solver
     # gets it from Sturm counts on the banded pencil, not from a dense eigensolver)
@@ -589,7 +663,7 @@ def test_iteration_caps_return_a_flag_instead_of_looping() -> None:
     full = rod_insertion(t, env, mu, fields, elements_per_segment=8)
     assert full.success and full.continuation_steps > 10
     capped = rod_insertion(
-        t, env, mu, fields, elements_per_segment=8, options=RodOptions(max_continuation_steps=5)
+        t, env, mu, fields, elements_per_segment=8, options=ForwardOptions(max_continuation_steps=5)
     )
     assert not capped.success and len(capped.shapes) == 2
     assert capped.continuation_steps < full.continuation_steps
@@ -606,7 +680,7 @@ def test_dipole_interaction_is_a_small_correction_in_the_paper_design() -> None:
     shift = np.max(np.linalg.norm(dd[-1].points - plain[-1].points, axis=1))
     # mu0 C^2 / (4 pi (14 mm)^3) ~ 1e-7 N m against magnetic torques ~ C B ~ 5e-6 N m
     assert 1e-6 < shift < 2e-3, shift
-    assert dd[-1].stable and dd[-1].residual_norm < 1e-12 * t.reference_stiffness
+    assert dd[-1].stable and dd[-1].residual_norm < 1e-10 * t.reference_stiffness
 
 
 def test_default_discretisation_is_the_documented_one() -> None:

@@ -29,12 +29,13 @@ def _errors(body: dict[str, Any], model: type = DesignRequest) -> list[dict[str,
     return info.value.errors(include_url=False)
 
 
-def test_defaults_are_the_papers_tentacle_and_design_md_section_6() -> None:
+def test_defaults_are_the_papers_tentacle_on_the_rod_consistent_chain() -> None:
     r = DesignRequest.model_validate_json(json.dumps({"path": PATH}))
     t = r.tentacle
     assert t.n_segments is None  # from the path's length
     assert (t.segment_length_m, t.radius_m, t.magnetic_length_m) == (0.014, 0.001, 0.007)
-    assert t.links_per_segment == 1 and t.magnetic_distal and t.stiffness_rule == "paper"
+    # the model: the elastica at two links per segment (designs hold on the rod there)
+    assert t.links_per_segment == 2 and t.magnetic_distal and t.stiffness_rule == "consistent"
     assert (t.plain.young_modulus_pa, t.plain.density_kg_per_m3) == (69e3, 1070)
     assert (t.magnetic.young_modulus_pa, t.magnetic.density_kg_per_m3) == (80e3, 1400)
     assert t.magnetic.remanence_t == 0.107

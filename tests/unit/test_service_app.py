@@ -46,6 +46,8 @@ def slow(seed: int, time_limit_s: float, n_segments: int = 6) -> dict[str, Any]:
     return {
         "path": {"points_m": arc},
         "tentacle": {"n_segments": n_segments},
+        # far less field than the arc needs: no start reaches it, none ends the design early
+        "actuation": {"max_field_t": 0.001},
         "solver": {"starts": 64, "max_iterations": 10_000, "seed": seed,
                    "time_limit_s": time_limit_s},
     }
@@ -102,8 +104,9 @@ def test_design_is_solved_stored_and_served_again(client: TestClient) -> None:
     assert [s.step for s in design.shapes] == [1, 2]
     assert [m.segment for m in design.magnetization] == [1, 2]
     assert [f.step for f in design.fields] == [1, 2]
-    assert all(len(s.points_m) == s.step + 1 for s in design.shapes)
-    assert len(design.desired.joint_angles_rad) == 2
+    L = 2  # the default model's links per segment
+    assert all(len(s.points_m) == s.step * L + 1 for s in design.shapes)
+    assert len(design.desired.joint_angles_rad) == 2 * L
     assert all(s.min_clearance_m is None for s in design.shapes)  # no obstacles: null
     assert design.baseline is None  # compare_baseline false
     assert design.diagnostics.solver is not None and design.diagnostics.solver.starts == 1

@@ -45,7 +45,8 @@ def test_problem_takes_its_segment_count_from_the_path() -> None:
     problem = convert.to_problem(_request(), max_segments=64)
     assert problem.tentacle.n_segments == 4  # 56 mm of path, 14 mm segments
     assert problem.desired.joint_angles.dtype == np.float64
-    assert problem.desired.points.shape == (5, 2)
+    L = problem.tentacle.links_per_segment
+    assert problem.desired.points.shape == (4 * L + 1, 2)
     np.testing.assert_allclose(problem.desired.points[0], [0.0, 0.0])
     assert problem.magnetization_mode == "optimize" and problem.fixed_magnetization is None
     assert problem.max_field == 0.02 and problem.compare_baseline
@@ -134,4 +135,5 @@ def test_simulation_job_axial_magnetization_and_field_rows() -> None:
     assert job.tentacle.n_segments == 2 and job.fields.shape == (2, 2)
     np.testing.assert_allclose(job.magnetization,
                                [[0.0, -job.tentacle.moment_magnitude]] * 2)
-    assert job.desired is not None and job.desired.joint_angles.shape == (2,)
+    L = job.tentacle.links_per_segment
+    assert job.desired is not None and job.desired.joint_angles.shape == (2 * L,)

@@ -1,0 +1,451 @@
+"""Compiled kernels of the equilibrium solver: Newton on the chain's energy, and the field ramp.
+
+The forward insertion spends nearly all its time in many small Newton solves (a few links
+each, a few iterations each), where interpreted NumPy pays microseconds of call overhead per
+operation on arrays of a handful of numbers. These kernels do the same arithmetic as the
+documented model (chain.py) in one compiled loop (numba, cached on disk after the first
+compilation). Conventions are chain.py's: theta (N,) absolute angles, position-indexed;
+the energy U = 1/2 sum k_j q_j^2 - sum_j (alpha_j cos theta_j + beta_j sin theta_j); the
+theta-Hessian is tridiagonal with diagonal ``bend_diag + alpha cos + beta sin`` and
+off-diagonal ``bend_off``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Newton outcome flags, packed into the returned float array (numba returns one type)
+_OUT_U, _OUT_GN, _OUT_CONV, _OUT_PD, _OUT_IT = range(5)
+
+
+@njit(cache=True)
+def energy_gradient(theta, k, alpha, beta, g):  # pragma: no cover - compiled
+    """U [J]; fills g (N,) with dU/dtheta [N m]."""
+    N = theta.shape[0]
+    U = 0.0
+    prev = 0.0
+    for j in range(N):
+        q = theta[j] - prev
+        kq = k[j] * q
+        c = math.cos(theta[j])
+        s = math.sin(theta[j])
+        U += 0.5 * kq * q - (alpha[j] * c + beta[j] * s)
+        g[j] = alpha[j] * s - beta[j] * c + kq
+        if j > 0:
+            g[j - 1] -= kq
+        prev = theta[j]
+    return U
+
+
+@njit(cache=True)
+def hessian_diagonal(theta, alpha, beta, bend_diag, hd):  # pragma: no cover - compiled
+    for j in range(theta.shape[0]):
+        hd[j] = bend_diag[j] + alpha[j] * math.cos(theta[j]) + beta[j] * math.sin(theta[j])
+
+
+@njit(cache=True)
+def solve_tridiagonal(d, e, b, x, work_d, work_l):  # pragma: no cover - compiled
+    """x = H^-1 b for H = tridiag(e, d, e) by LDL^T; False if a pivot is not positive."""
+    N = d.shape[0]
+    work_d[0] = d[0]
+    if not work_d[0] > 0.0:
+        return False
+    for i in range(1, N):
+        work_l[i - 1] = e[i - 1] / work_d[i - 1]
+        work_d[i] = d[i] - work_l[i - 1] * e[i - 1]
+        if not work_d[i] > 0.0:
+            return False
+    x[0] = b[0]
+    for i in range(1, N):
+        x[i] = b[i] - work_l[i - 1] * x[i - 1]
+    x[N - 1] = x[N - 1] / work_d[N - 1]
+    for i in range(N - 2, -1, -1):
+        x[i] = x[i] / work_d[i] - work_l[i] * x[i + 1]
+    for i in range(N):  # noqa: SIM110  (numba compiles loops, not generator expressions)
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def lowest_mode(d, e):  # pragma: no cover - compiled
+    """Smallest eigenvalue and unit eigenvector of tridiag(e, d, e) (dense; rare path)."""
+    N = d.shape[0]
+    H = np.zeros((N, N))
+    for i in range(N):
+        H[i, i] = d[i]
+        if i + 1 < N:
+            H[i, i + 1] = e[i]
+            H[i + 1, i] = e[i]
+    w, V = np.linalg.eigh(H)
+    return w[0], V[:, 0].copy()
+
+
+@njit(cache=True)
+def joint_torque_norm(g):  # pragma: no cover - compiled
+    """||T^T g||_inf: the largest joint torque of a theta-gradient."""
+    acc = 0.0
+    best = 0.0
+    for j in range(g.shape[0] - 1, -1, -1):
+        acc += g[j]
+        if abs(acc) > best:
+            best = abs(acc)
+    return best
+
+
+@njit(cache=True)
+def newton(
+    theta0, k, bend_diag, bend_off, alpha, beta, tol, max_newton, max_step, step_tol
+):  # pragma: no cover - compiled
+    """Energy minimum by descent from theta0: modified Newton with Armijo backtracking.
+
+    Where the Hessian is not positive definite it is shifted past its lowest eigenvalue;
+    at a saddle (tiny gradient) the step follows the negative-curvature direction downhill.
+    Returns (theta, diag of the final Hessian, [U, ||torque||_inf, converged, positive
+    definite, iterations]).
+    """
+    N = theta0.shape[0]
+    theta = theta0.copy()
+    g = np.empty(N)
+    g_try = np.empty(N)
+    hd = np.empty(N)
+    p = np.empty(N)
+    th_try = np.empty(N)
+    wd = np.empty(N)
+    wl = np.empty(max(N - 1, 1))
+    shifted = np.empty(N)
+    scale = 0.0
+    for j in range(N):
+        scale += k[j]
+    scale /= N
+    U = energy_gradient(theta, k, alpha, beta, g)
+    hessian_diagonal(theta, alpha, beta, bend_diag, hd)
+    converged = False
+    pd = False
+    it = 0
+    for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
+        gn = joint_torque_norm(g)
+        if not (math.isfinite(gn) and math.isfinite(U)):
+            break
+        for j in range(N):
+            g_try[j] = -g[j]
+        pd = solve_tridiagonal(hd, bend_off, g_try, p, wd, wl)
+        if pd and gn <= tol:
+            converged = True
+            break
+        if not pd:
+            lam, v = lowest_mode(hd, bend_off)
+            for j in range(N):
+                shifted[j] = hd[j] - lam + 1e-3 * scale
+            ok = solve_tridiagonal(shifted, bend_off, g_try, p, wd, wl)
+            if not ok:
+                for j in range(N):
+                    p[j] = -g[j] / scale
+            if gn <= 1e3 * tol:
+                gv = 0.0
+                vmax = 0.0
+                for j in range(N):
+                    gv += g[j] * v[j]
+                    vmax = max(vmax, abs(v[j]))
+                sgn = 0.1 if gv <= 0.0 else -0.1
+                for j in range(N):
+                    p[j] += sgn * v[j] / vmax
+        pn = 0.0
+        for j in range(N):
+            pn = max(pn, abs(p[j]))
+        if not math.isfinite(pn):
+            break
+        if pn > max_step:
+            for j in range(N):
+                p[j] *= max_step / pn
+            pn = max_step
+        slope = 0.0
+        for j in range(N):
+            slope += g[j] * p[j]
+        step = 1.0
+        accepted = False
+        U_try = U
+        if pd and pn < 1e-4:
+            # inside Newton's quadratic region energy differences drown in round-off: take
+            # the full step when it lowers the torques (the honest convergence measure)
+            for j in range(N):
+                th_try[j] = theta[j] + p[j]
+            U_try = energy_gradient(th_try, k, alpha, beta, g_try)
+            if joint_torque_norm(g_try) < gn:
+                for j in range(N):
+                    theta[j] = th_try[j]
+                    g[j] = g_try[j]
+                U = U_try
+                hessian_diagonal(theta, alpha, beta, bend_diag, hd)
+                continue
+        for _ls in range(40):
+            for j in range(N):
+                th_try[j] = theta[j] + step * p[j]
+            U_try = energy_gradient(th_try, k, alpha, beta, g_try)
+            if U_try <= U + 1e-4 * step * min(slope, 0.0) or (
+                gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
+            ):
+                accepted = True
+                break
+            step *= 0.5
+        if not accepted:
+            break
+        for j in range(N):
+            theta[j] = th_try[j]
+            g[j] = g_try[j]
+        U = U_try
+        hessian_diagonal(theta, alpha, beta, bend_diag, hd)
+        if pd and pn * step <= step_tol:
+            for j in range(N):
+                g_try[j] = -g[j]
+            pd = solve_tridiagonal(hd, bend_off, g_try, p, wd, wl)
+            converged = pd
+            break
+    gn = joint_torque_norm(g)
+    if not converged:
+        for j in range(N):
+            g_try[j] = -g[j]
+        pd = solve_tridiagonal(hd, bend_off, g_try, p, wd, wl)
+        converged = pd and gn <= 1e3 * tol
+    out = np.empty(5)
+    out[_OUT_U] = U
+    out[_OUT_GN] = gn
+    out[_OUT_CONV] = 1.0 if converged else 0.0
+    out[_OUT_PD] = 1.0 if pd else 0.0
+    out[_OUT_IT] = it
+    return theta, hd, out
+
+
+@njit(cache=True)
+def _loads(b, lever, g_along, g_across, Bx, By, alpha, beta):  # pragma: no cover - compiled
+    for j in range(b.shape[0]):
+        alpha[j] = b[j, 0] * Bx + b[j, 1] * By + lever[j] * g_along
+        beta[j] = b[j, 0] * By - b[j, 1] * Bx + lever[j] * g_across
+
+
+@njit(cache=True)
+def ramp(
+    theta0,
+    hd0,
+    pd0,
+    k,
+    bend_diag,
+    bend_off,
+    b,
+    lever,
+    g_along,
+    g_across,
+    B_from,
+    B_to,
+    tol_base,
+    tol_per_tesla,
+    gradient_tol,
+    max_newton,
+    max_step,
+    step_tol,
+    max_predicted_step,
+    corrector_tol,
+    min_ramp_step,
+    budget,
+):  # pragma: no cover - compiled
+    """Track the equilibrium while B moves linearly from B_from to B_to (forward.py).
+
+    Predictor: the tangent dtheta/ds = -H^-1 d(dU/dtheta)/ds, capped at
+    max_predicted_step; corrector: Newton from the prediction, rejected (and the ramp step
+    halved) when it lands further than corrector_tol from the prediction or not on a
+    minimum; below min_ramp_step the branch is lost and the chain snaps through to the
+    minimum descent finds (escaping a saddle along its softest mode). ``budget`` caps the
+    corrector solves. The Newton tolerance at field B is
+    gradient_tol * (tol_base + tol_per_tesla |B|).
+
+    Returns (theta, Hessian diagonal, [U, ||torque||, converged, pd, snapped, solves,
+    Newton iterations, s reached]).
+    """
+    N = theta0.shape[0]
+    theta = theta0.copy()
+    hd = hd0.copy()
+    pd = pd0
+    dBx = B_to[0] - B_from[0]
+    dBy = B_to[1] - B_from[1]
+    alpha = np.empty(N)
+    beta = np.empty(N)
+    dgds = np.empty(N)
+    tangent = np.empty(N)
+    pred = np.empty(N)
+    wd = np.empty(N)
+    wl = np.empty(max(N - 1, 1))
+    d_alpha = np.empty(N)
+    d_beta = np.empty(N)
+    for j in range(N):
+        d_alpha[j] = b[j, 0] * dBx + b[j, 1] * dBy
+        d_beta[j] = b[j, 0] * dBy - b[j, 1] * dBx
+    s = 0.0
+    ds = 1.0
+    snapped = False
+    solves = 0
+    newton_its = 0
+    info = np.zeros(5)
+    info[_OUT_CONV] = 1.0
+    info[_OUT_PD] = 1.0 if pd0 else 0.0
+    if dBx == 0.0 and dBy == 0.0:
+        s = 1.0
+    while s < 1.0 and solves < budget:
+        ds = min(ds, 1.0 - s)
+        have_tangent = False
+        if pd:
+            for j in range(N):
+                dgds[j] = -(d_alpha[j] * math.sin(theta[j]) - d_beta[j] * math.cos(theta[j]))
+            have_tangent = solve_tridiagonal(hd, bend_off, dgds, tangent, wd, wl)
+        if have_tangent:
+            tn = 0.0
+            for j in range(N):
+                tn = max(tn, abs(tangent[j]))
+            if tn * ds > max_predicted_step:
+                ds = min(max(max_predicted_step / tn, min_ramp_step), 1.0 - s)
+            for j in range(N):
+                pred[j] = theta[j] + ds * tangent[j]
+        else:
+            for j in range(N):
+                pred[j] = theta[j]
+        Bx = B_from[0] + (s + ds) * dBx
+        By = B_from[1] + (s + ds) * dBy
+        _loads(b, lever, g_along, g_across, Bx, By, alpha, beta)
+        tol = gradient_tol * (tol_base + tol_per_tesla * math.hypot(Bx, By))
+        th_new, hd_new, out = newton(
+            pred, k, bend_diag, bend_off, alpha, beta, tol, max_newton, max_step, step_tol
+        )
+        solves += 1
+        newton_its += int(out[_OUT_IT])
+        dist = 0.0
+        for j in range(N):
+            dist = max(dist, abs(th_new[j] - pred[j]))
+        if out[_OUT_CONV] > 0.5 and out[_OUT_PD] > 0.5 and dist <= corrector_tol:
+            theta = th_new
+            hd = hd_new
+            pd = True
+            info = out
+            s += ds
+            ds = min(2.0 * ds, 1.0)
+            continue
+        if ds > min_ramp_step * 1.0001:
+            ds *= 0.5
+            continue
+        # the tracked branch ended inside the smallest ramp step: the chain jumps
+        snapped = True
+        th_new, hd_new, out = newton(
+            theta, k, bend_diag, bend_off, alpha, beta, tol, max_newton, max_step, step_tol
+        )
+        solves += 1
+        newton_its += int(out[_OUT_IT])
+        if out[_OUT_PD] < 0.5:
+            # from a saddle, descend both ways along the softest mode; keep a minimum of
+            # lower energy
+            _, v = lowest_mode(hd_new, bend_off)
+            vmax = 0.0
+            for j in range(N):
+                vmax = max(vmax, abs(v[j]))
+            best_U = math.inf
+            best_pd = False
+            for sgn in (1.0, -1.0):
+                for j in range(N):
+                    pred[j] = th_new[j] + sgn * 0.05 * v[j] / vmax
+                t2, h2, o2 = newton(
+                    pred, k, bend_diag, bend_off, alpha, beta, tol, max_newton, max_step, step_tol
+                )
+                solves += 1
+                newton_its += int(o2[_OUT_IT])
+                better = (o2[_OUT_PD] > 0.5 and not best_pd) or (
+                    (o2[_OUT_PD] > 0.5) == best_pd and o2[_OUT_U] < best_U
+                )
+                if better:
+                    best_U = o2[_OUT_U]
+                    best_pd = o2[_OUT_PD] > 0.5
+                    th_new, hd_new, out = t2, h2, o2
+        theta = th_new
+        hd = hd_new
+        pd = out[_OUT_PD] > 0.5
+        info = out
+        s += ds
+        ds = 1.0
+    if s < 1.0:
+        # budget spent mid-ramp: at least relax at the final field (not converged)
+        _loads(b, lever, g_along, g_across, B_to[0], B_to[1], alpha, beta)
+        tol = gradient_tol * (tol_base + tol_per_tesla * math.hypot(B_to[0], B_to[1]))
+        theta, hd, info = newton(
+            theta, k, bend_diag, bend_off, alpha, beta, tol, max_newton, max_step, step_tol
+        )
+        solves += 1
+        newton_its += int(info[_OUT_IT])
+        info[_OUT_CONV] = 0.0
+    res = np.empty(8)
+    res[0] = info[_OUT_U]
+    res[1] = info[_OUT_GN]
+    res[2] = info[_OUT_CONV]
+    res[3] = info[_OUT_PD]
+    res[4] = 1.0 if snapped else 0.0
+    res[5] = solves
+    res[6] = newton_its
+    res[7] = s
+    return theta, hd, res
+
+
+@njit(cache=True)
+def _count_below(a, b, m, c, sigma):  # pragma: no cover - compiled
+    """Eigenvalues of the pencil (A, M) below sigma: negative pivots of A - sigma M."""
+    N = a.shape[0]
+    d = a[0] - sigma * m[0]
+    count = 1 if d < 0.0 else 0
+    for i in range(1, N):
+        if d == 0.0:
+            d = 1e-300  # sigma hit an eigenvalue of a leading block
+        off = b[i - 1] - sigma * c[i - 1]
+        d = a[i] - sigma * m[i] - off * off / d
+        if d < 0.0:
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def pencil_min(a, b, m, c):  # pragma: no cover - compiled
+    """Smallest eigenvalue of the tridiagonal pencil A w = lambda M w (M positive definite).
+
+    A = tridiag(b, a, b), M = tridiag(c, m, c). Bisection on Sylvester's inertia count of
+    A - sigma M, between a Rayleigh quotient (above) and a Gershgorin bound (below), to
+    round-off.
+    """
+    N = a.shape[0]
+    hi = a[0] / m[0]
+    for i in range(1, N):
+        hi = min(hi, a[i] / m[i])
+    ga = math.inf
+    m_lo = math.inf
+    m_hi = 0.0
+    m_min = math.inf
+    for i in range(N):
+        rb = 0.0
+        rc = 0.0
+        if i > 0:
+            rb += abs(b[i - 1])
+            rc += abs(c[i - 1])
+        if i < N - 1:
+            rb += abs(b[i])
+            rc += abs(c[i])
+        ga = min(ga, a[i] - rb)
+        m_lo = min(m_lo, m[i] - rc)
+        m_hi = max(m_hi, m[i] + rc)
+        m_min = min(m_min, m[i])
+    m_lo = max(m_lo, m_min / (4.0 * (N + 1) ** 2))
+    lo = ga / m_hi if ga >= 0.0 else ga / m_lo
+    lo = min(lo, hi - abs(hi) - 1e-300)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if hi - lo <= 1e-14 * max(abs(hi), abs(lo), 1e-300) or mid in (lo, hi):
+            break
+        if _count_below(a, b, m, c, mid) >= 1:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)

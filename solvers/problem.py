@@ -1,0 +1,281 @@
+"""A design problem, the options of its solver, and the warnings a design carries.
+
+The problem is in SI units (DESIGN.md of the project docs): the tentacle, its environment,
+the desired chain (from the path), obstacles (circles and walls), the magnetisation mode and
+the actuator's limits. ``DesignOptions`` are the solver's settings; ``design_warnings`` the
+sentences a person can act on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+
+from .errors import ProblemError
+from .metrics import validity_warnings
+from .model import Environment, FloatArray, StiffnessRule, Tentacle
+from .path import DesiredPath, ObstacleLike, Wall, desired_from_points, obstacle_clearances
+from .result import Shape
+from .scp import SCPOptions, auto_stability_rank
+from .subproblem import Backend
+
+MagnetizationMode = Literal["optimize", "axial", "fixed"]
+MAX_FIELD_LIMIT = 1.0  # [T] beyond any electromagnetic navigation system
+ROD_RESOLUTION = 16  # links per segment of the rod a design is refined on (refine_on_rod)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DesignProblem:
+    """A design problem in SI units.
+
+    max_field [T] bounds |B(k)|; max_field_change [T] optionally bounds |B(k+1) - B(k)|.
+    fixed_magnetization (n, 2) [A m^2] body frame, used with magnetization_mode "fixed".
+    path (M, 2) [m]: the polyline the desired chain was walked on, if it came from one (the
+    design re-walks it at other resolutions; without it the desired chain's own joints are
+    the path).
+    """
+
+    tentacle: Tentacle
+    environment: Environment
+    desired: DesiredPath
+    obstacles: tuple[ObstacleLike, ...] = ()
+    magnetization_mode: MagnetizationMode = "optimize"
+    fixed_magnetization: FloatArray | None = None
+    max_field: float = 0.02
+    max_field_change: float | None = None
+    compare_baseline: bool = True
+    min_clearance: float = 0.0  # [m] every reached shape must keep this from every obstacle
+    path: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        n, L = self.tentacle.n_segments, self.tentacle.links_per_segment
+        if self.desired.joint_angles.shape != (n * L,):
+            raise ProblemError(
+                f"desired chain has {self.desired.joint_angles.size} links, the tentacle {n * L}",
+                ("path",),
+            )
+        if not (math.isfinite(self.max_field) and 0 < self.max_field <= MAX_FIELD_LIMIT):
+            raise ProblemError(
+                f"max_field must be in (0, {MAX_FIELD_LIMIT}] T, got {self.max_field!r}",
+                ("actuation", "max_field_t"),
+            )
+        if self.max_field_change is not None and not (
+            math.isfinite(self.max_field_change) and self.max_field_change > 0
+        ):
+            raise ProblemError(
+                "max_field_change must be positive", ("actuation", "max_field_change_t")
+            )
+        if not (math.isfinite(self.min_clearance) and 0.0 <= self.min_clearance <= 1.0):
+            raise ProblemError(
+                f"min_clearance must be in [0, 1] m, got {self.min_clearance!r}",
+                ("min_clearance_m",),
+            )
+        check_path_clearance(self.desired, self.tentacle, self.obstacles, self.min_clearance)
+        if self.magnetization_mode not in ("optimize", "axial", "fixed"):
+            raise ProblemError(
+                f"unknown magnetization mode {self.magnetization_mode!r}", ("magnetization", "mode")
+            )
+        if self.magnetization_mode == "fixed":
+            m = self.fixed_magnetization
+            if m is None:
+                raise ProblemError(
+                    "fixed magnetization needs vectors", ("magnetization", "vectors_a_m2")
+                )
+            m = np.asarray(m, dtype=float)
+            if m.shape != (n, 2) or not np.all(np.isfinite(m)):
+                raise ProblemError(
+                    f"fixed magnetization must be {n} finite [mx, my] pairs",
+                    ("magnetization", "vectors_a_m2"),
+                )
+            C = self.tentacle.moment_magnitude
+            norms = np.linalg.norm(m, axis=1)
+            if np.any(norms > 10 * C):
+                s = int(np.argmax(norms > 10 * C))
+                raise ProblemError(
+                    f"the moment of segment {s + 1} exceeds 10 x the segment's saturation "
+                    f"moment {C:.3g} A m^2",
+                    ("magnetization", "vectors_a_m2", s),
+                )
+            if np.any(norms < 1e-6 * C):
+                s = int(np.argmax(norms < 1e-6 * C))
+                raise ProblemError(
+                    f"the moment of segment {s + 1} is zero: a segment without magnetisation "
+                    f"cannot be steered (|mu| = C = {C:.3g} A m^2 for the given remanence)",
+                    ("magnetization", "vectors_a_m2", s),
+                )
+
+
+def at_resolution(
+    problem: DesignProblem, links_per_segment: int, rule: StiffnessRule | None = None
+) -> DesignProblem:
+    """The same problem on a chain of ``links_per_segment`` links per segment (and stiffness
+    rule), its desired chain re-walked along the path at that resolution."""
+    t = replace(
+        problem.tentacle,
+        links_per_segment=links_per_segment,
+        stiffness_rule=rule or problem.tentacle.stiffness_rule,
+    )
+    if t == problem.tentacle:
+        return problem
+    polyline = problem.path if problem.path is not None else problem.desired.points
+    desired, t = desired_from_points(
+        polyline, t, problem.environment, n_segments=problem.tentacle.n_segments
+    )
+    return replace(problem, tentacle=t, desired=desired)
+
+
+def check_path_clearance(
+    desired: DesiredPath,
+    tentacle: Tentacle,
+    obstacles: tuple[ObstacleLike, ...],
+    min_clearance: float,
+) -> None:
+    """Raise ProblemError if the desired chain itself comes closer than ``min_clearance`` [m]
+    to an obstacle: no design can then be both on the path and clear of it."""
+    if not obstacles:
+        return
+    dist = obstacle_clearances(desired.points, tentacle.radius, obstacles)
+    o, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    if dist[o, j] < min_clearance:
+        a, b = desired.points[j], desired.points[j + 1]
+        mid = 0.5 * (a + b)
+        kind = "wall" if isinstance(obstacles[o], Wall) else "circle"
+        raise ProblemError(
+            f"the desired path comes within {dist[o, j] * 1e3:.3f} mm of obstacle {o} ({kind}) "
+            f"near ({mid[0]:.4g}, {mid[1]:.4g}) m (link {j + 1}), closer than the required "
+            f"min_clearance_m = {min_clearance * 1e3:.3f} mm (the tentacle radius "
+            f"{tentacle.radius * 1e3:.3g} mm included): move the path or the obstacle",
+            ("obstacles", int(o)),
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DesignOptions:
+    """Settings of ``design`` (counts [-], times [s]).
+
+    starts: initial points of the torque phase (start 0 is the axial magnetisation, the
+        others random directions from ``seed``);
+    max_iterations: SCP iterations per start and phase (exactly; nothing caps it further);
+    time_limit_s: wall-clock budget of the whole design;
+    stability_margin: required margin of every desired and reached shape (chain.py);
+    stability_rank: size of the per-step stability LMI (None: automatic);
+    reached_shape_phase: optimise the shapes actually reached after the torque phase;
+    reached_shape_starts: how many of the best torque-phase results get that phase;
+    cascade: on a chain of several links per segment, run the torque phase's starts on one
+        link per segment (same stiffness rule) and move the candidates to the problem's own
+        resolution for judging and the reached-shape phase (a warm start of the fine model);
+    refine_on_rod: finish with a reached-shape phase on the rod (ROD_RESOLUTION links per
+        segment, consistent rule) and report the rod's shapes.
+    """
+
+    starts: int = 4
+    seed: int = 0
+    max_iterations: int = 60
+    time_limit_s: float = 20.0
+    backend: Backend = Backend.CLARABEL
+    stability_margin: float = 0.05
+    stability_rank: int | None = None
+    reached_shape_phase: bool = True
+    reached_shape_starts: int = 2
+    cascade: bool = False
+    refine_on_rod: bool = False
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.starts <= 64:
+            raise ProblemError("starts must be in 1..64", ("solver", "starts"))
+        if self.max_iterations < 1:
+            raise ProblemError("max_iterations must be positive", ("solver", "max_iterations"))
+        if not (math.isfinite(self.time_limit_s) and self.time_limit_s > 0):
+            raise ProblemError("time_limit_s must be positive", ("solver", "time_limit_s"))
+        if not (math.isfinite(self.stability_margin) and 0.0 <= self.stability_margin < 1.0):
+            raise ProblemError(
+                "stability_margin must be in [0, 1)", ("solver", "stability_margin")
+            )
+
+    def resolved(self, n_links: int) -> DesignOptions:
+        """These options with the automatic choices made for a chain of n_links links."""
+        if self.stability_rank is not None:
+            return self
+        return replace(self, stability_rank=auto_stability_rank(n_links))
+
+    def scp_options(self) -> SCPOptions:
+        return SCPOptions(
+            max_iterations=self.max_iterations,
+            stability_margin=self.stability_margin,
+            stability_rank=self.stability_rank or 4,
+            backend=Backend(self.backend),
+        )
+
+
+def design_warnings(
+    problem: DesignProblem,
+    shapes: tuple[Shape, ...],
+    *,
+    stability_margin: float,
+) -> list[str]:
+    """Warnings a person can act on: validity of the rigid-link model, the reached shapes.
+
+    Each names the step and what to do. A shape that is stable but below the design's
+    stability margin is named too: the design could not keep the margin there, and a
+    small disturbance (or a model error) may make the tentacle jump.
+    """
+    out = []
+    if problem.tentacle.links_per_segment == 1:
+        # the paper saw the one-link-per-segment model break down beyond 15 degrees
+        out += validity_warnings("desired path", problem.desired.joint_angles)
+        if shapes:
+            out += validity_warnings("predicted final shape", shapes[-1].joint_angles)
+    out += shape_warnings(shapes)
+    thin = [
+        s
+        for s in shapes
+        if s.stable and math.isfinite(s.stability_margin) and s.stability_margin < stability_margin
+    ]
+    if thin:
+        worst = min(thin, key=lambda s: s.stability_margin)
+        steps = ", ".join(str(s.step) for s in thin[:6])
+        out.append(
+            f"step(s) {steps}: stable, but with a stability margin below the design's "
+            f"{stability_margin:g} (least {worst.stability_margin:.3f} at step {worst.step}); a "
+            "disturbance there may make the tentacle jump: a stiffer tentacle, a stronger field "
+            "limit or a gentler path would hold it more firmly"
+        )
+    return out
+
+
+def shape_warnings(shapes: tuple[Shape, ...]) -> list[str]:
+    """One sentence per step that snaps through, is unstable, touches or did not converge."""
+    out = []
+    for s in shapes:
+        if s.snap_through:
+            out.append(f"step {s.step}: the tentacle snaps through on its way to this shape")
+        if not s.stable:
+            out.append(f"step {s.step}: the predicted shape is not a stable equilibrium")
+        if s.contacts:
+            obs = sorted({c.obstacle for c in s.contacts})
+            out.append(
+                f"step {s.step}: within the required clearance of obstacle(s) "
+                f"{', '.join(map(str, obs))} (clearance {s.min_clearance * 1e3:.3f} mm)"
+            )
+        if not s.converged:
+            out.append(
+                f"step {s.step}: the equilibrium solver did not meet its tolerance (residual "
+                f"{s.residual_norm:.2e} N m); the shape is approximate"
+            )
+    return out
+
+
+__all__ = [
+    "MAX_FIELD_LIMIT",
+    "ROD_RESOLUTION",
+    "DesignOptions",
+    "DesignProblem",
+    "MagnetizationMode",
+    "at_resolution",
+    "check_path_clearance",
+    "design_warnings",
+    "shape_warnings",
+]

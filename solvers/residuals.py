@@ -1,0 +1,482 @@
+"""The residual models the SCP loop linearises: the paper's torques and the reached shapes.
+
+Both work on the scaled design ``x = (mu_1 / C, ..., mu_n / C, B_1 / B_max, ..., B_n / B_max)``
+(4n entries, row-major pairs) and give an ``Evaluation``: the residual r, the stability
+margin of every step (the merit needs both), and, once ``linearize``d, the Jacobian J and the
+data of the linearised stability LMI of every step.
+
+* ``TorqueResidual``: the paper's objective, the joint torques of every step at the
+  *desired* shapes divided by the reference stiffness k (eq. 3 stacked), exactly bilinear in
+  (mu, B); the stability LMI at the desired shapes.
+* ``ReachedShapeResidual``: the shape actually reached, (centres of the equilibria found by
+  the follow-the-leader insertion - desired centres) / (dl sqrt(L)), linearised by the
+  implicit function theorem ``dtheta*/dx = -H^-1 d(dU/dtheta)/dx``; the stability LMI at the
+  reached shapes with its *total* derivative (the shape's own sensitivity included). A trial
+  point is evaluated cheaply, step by step, from the last accepted equilibria by an
+  implicit-function predictor and a Newton corrector; ``confirm`` runs the full insertion
+  (continuation, snap-through detection) on a point the loop wants to accept.
+
+Stability data: per step, the ``r`` softest generalised modes V of (H_q, K) (K = diag of the
+joint stiffnesses, V^T K V = I), so ``V^T H_q V = diag(lambda)`` and the LMI
+``V^T H_q(x + d) V >= margin I`` linearises to ``diag(lambda) + A d >= margin I`` with
+``A = d vec(V^T H_q V)/dx = (W (x) W)^T dh/dx`` (W = T V: H_q = K + T^T diag(h) T).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .chain import Chain, minimize
+from .forward import (
+    DEFAULT_OPTIONS,
+    ForwardOptions,
+    Insertion,
+    StepState,
+    equilibrium_sensitivity,
+    insert,
+    make_shape,
+)
+from .model import Environment, FloatArray, Tentacle, suffix_sum
+from .path import DesiredPath, ObstacleLike, nearest_pairs, obstacle_clearances
+from .result import Shape
+
+_PAD = 1e12  # diagonal of the padding in batched eigenproblems: far above any real mode
+
+
+@dataclass(slots=True)
+class Context:
+    """Everything the residual models need, with the scaling of x."""
+
+    tentacle: Tentacle
+    environment: Environment
+    desired: DesiredPath
+    obstacles: tuple[ObstacleLike, ...]
+    max_field: float  # [T]
+    stability_rank: int
+    min_clearance: float = 0.0  # [m] a link closer than this to an obstacle is a contact
+    forward: ForwardOptions = DEFAULT_OPTIONS
+    # linearised clearance constraints per step (the nearest obstacles), 0 without obstacles
+    clearance_rows: int = field(default=-1)
+    C: float = field(init=False)
+    k_ref: float = field(init=False)
+    chains: list[Chain] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.C = self.tentacle.moment_magnitude
+        self.k_ref = self.tentacle.reference_stiffness
+        n = self.tentacle.n_segments
+        self.chains = [Chain.at_step(self.tentacle, self.environment, k) for k in range(1, n + 1)]
+        if self.clearance_rows < 0:
+            self.clearance_rows = min(2, len(self.obstacles))
+
+    @property
+    def n(self) -> int:
+        return self.tentacle.n_segments
+
+    @property
+    def p(self) -> int:
+        return 4 * self.tentacle.n_segments
+
+    def unpack(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Scaled x -> (mu (n, 2) [A m^2], B (n, 2) [T])."""
+        n = self.n
+        return self.C * x[: 2 * n].reshape(n, 2), self.max_field * x[2 * n :].reshape(n, 2)
+
+    def pack(self, mu: FloatArray, B: FloatArray) -> FloatArray:
+        return np.concatenate([(mu / self.C).ravel(), (B / self.max_field).ravel()])
+
+    def ranks(self) -> list[int]:
+        return [min(c.n_links, self.stability_rank) for c in self.chains]
+
+    def insert(self, x: FloatArray) -> Insertion:
+        mu, B = self.unpack(x)
+        return insert(
+            self.tentacle,
+            self.environment,
+            mu,
+            B,
+            self.obstacles,
+            self.forward,
+            min_clearance=self.min_clearance,
+        )
+
+    def scaled_columns(self, k: int, d_dmu: FloatArray, d_dB: FloatArray) -> FloatArray:
+        """Derivatives w.r.t. (mu, B_k) [per A m^2, per T] as columns of scaled x: (rows, 4n)."""
+        rows = d_dmu.shape[0]
+        n = self.n
+        out = np.zeros((rows, 4 * n))
+        out[:, : 2 * n] = d_dmu.reshape(rows, 2 * n) * self.C
+        out[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = d_dB * self.max_field
+        return out
+
+
+@dataclass(slots=True)
+class Evaluation:
+    """A residual model at scaled x: r (m,), the margins (n,) [-] of every step, the
+    clearance violation, and after ``linearize`` the Jacobian J (m, 4n), the LMI data M0 (per
+    step (r_k, r_k)) and A (per step (r_k^2, 4n)) and the clearance rows G, g.
+    ``confirmed``: the values come from the full model (for the reached shapes: the full
+    insertion, with continuation), not a cheap prediction."""
+
+    x: FloatArray
+    r: FloatArray
+    margins: FloatArray
+    bounds: FloatArray  # (n+1,) the rows of step k are bounds[k]:bounds[k+1]
+    J: FloatArray | None = None
+    M0: list[FloatArray] | None = None
+    A: list[FloatArray] | None = None
+    # clearance: the violation sum_k sum_o max(0, min_clearance - c_ko) / dl [-] (the merit's
+    # term), and once linearised, per step (rows, 4n) gradients G and values g of the
+    # nearest obstacles' scaled clearance margins (c - min_clearance) / dl
+    clearance_violation: float = 0.0
+    G: list[FloatArray] | None = None
+    g: list[FloatArray] | None = None
+    confirmed: bool = True
+    insertion: Insertion | None = None
+    states: tuple[StepState, ...] | None = None
+    sensitivities: list[FloatArray] | None = None  # per step dtheta/dx (N_k, 4n)
+
+    @property
+    def shapes(self) -> tuple[Shape, ...] | None:
+        return self.insertion.shapes if self.insertion is not None else None
+
+    @property
+    def linearized(self) -> bool:
+        return self.J is not None
+
+
+def soft_modes(
+    stiffness: list[FloatArray], h: list[FloatArray], rank: int
+) -> list[tuple[FloatArray, FloatArray]]:
+    """Per step, the ``rank`` softest generalised modes of (K + T^T diag(h) T, K).
+
+    Returns (lambda (r,), V (N, r)) with V^T K V = I. All steps at once: the scaled
+    Hessians K^-1/2 H_q K^-1/2 are padded to one size with far-away modes and handed to one
+    batched symmetric eigensolver.
+    """
+    sizes = [len(k) for k in stiffness]
+    Nmax = max(sizes)
+    batch = np.zeros((len(sizes), Nmax, Nmax))
+    for i, (k, hk) in enumerate(zip(stiffness, h, strict=True)):
+        N = len(k)
+        s = suffix_sum(hk)
+        idx = np.arange(N)
+        Hq = s[np.maximum.outer(idx, idx)]
+        Hq[idx, idx] += k
+        r = 1.0 / np.sqrt(k)
+        batch[i, :N, :N] = Hq * r[:, None] * r[None, :]
+        pad = np.arange(N, Nmax)
+        batch[i, pad, pad] = _PAD
+    w, U = np.linalg.eigh(batch)
+    out = []
+    for i, (k, N) in enumerate(zip(stiffness, sizes, strict=True)):
+        r = min(rank, N)
+        V = U[i, :N, :r] / np.sqrt(k)[:, None]
+        out.append((w[i, :r].copy(), V))
+    return out
+
+
+def lmi_data(
+    modes: tuple[FloatArray, FloatArray], dh_dx: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """(M0 = diag(lambda), A = (W (x) W)^T dh/dx) of one step; dh_dx (N, 4n) scaled."""
+    w, V = modes
+    W = np.cumsum(V, axis=0)  # T V: the theta-space image of the soft modes
+    N, r = W.shape
+    outer = (W[:, :, None] * W[:, None, :]).reshape(N, r * r)
+    return np.diag(w), outer.T @ dh_dx
+
+
+class TorqueResidual:
+    """The paper's torques / k at the desired shapes, exactly bilinear in (mu, B).
+
+    At a fixed shape every joint torque and every load curvature is ``c + sum_s mu_s^T M_s B``:
+    the tensors are extracted once (the model's Jacobians are linear in B) and stacked over
+    all steps, so an evaluation is a few tensor contractions.
+    """
+
+    def __init__(self, ctx: Context) -> None:
+        self.ctx = ctx
+        L = ctx.tentacle.links_per_segment
+        n = ctx.n
+        zero = np.zeros((n, 2))
+        c, h0, M, Nc, step = [], [], [], [], []
+        for k, chain in enumerate(ctx.chains):
+            q = ctx.desired.at_step(k + 1, L)
+            theta = np.cumsum(q)
+            c.append(chain.torques(theta, zero, np.zeros(2)))
+            alpha, beta = chain.loads(zero, np.zeros(2))
+            h0.append(chain.load_curvature(theta, alpha, beta))
+            jac = [chain.design_jacobians(theta, zero, e) for e in np.eye(2)]
+            M.append(np.stack([j[0] for j in jac], axis=-1))  # (N, n, 2, 2): [i, s, a, b]
+            Nc.append(np.stack([j[2] for j in jac], axis=-1))
+            step.append(np.full(chain.n_links, k))
+        self.c = np.concatenate(c)
+        self.h0 = np.concatenate(h0)
+        self.M = np.concatenate(M)
+        self.Nc = np.concatenate(Nc)
+        self.step = np.concatenate(step)
+        self.bounds = np.concatenate([[0], np.cumsum([ch.n_links for ch in ctx.chains])])
+        self.stiffness = [ch.stiffness for ch in ctx.chains]
+
+    def _curvatures(self, mu: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
+        Br = B[self.step]  # (m, 2) the field of each row's step
+        dh_dmu = np.einsum("isab,ib->isa", self.Nc, Br)
+        return self.h0 + np.einsum("isa,sa->i", dh_dmu, mu), dh_dmu
+
+    def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:  # noqa: ARG002
+        ctx = self.ctx
+        mu, B = ctx.unpack(x)
+        Br = B[self.step]
+        r = (self.c + np.einsum("isab,sa,ib->i", self.M, mu, Br)) / ctx.k_ref
+        h, _ = self._curvatures(mu, B)
+        hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
+        modes = soft_modes(self.stiffness, hs, 1)
+        return Evaluation(
+            x=x, r=r, margins=np.array([m[0][0] for m in modes]), bounds=self.bounds
+        )
+
+    def confirm(self, ev: Evaluation) -> Evaluation:
+        return ev
+
+    def linearize(self, ev: Evaluation) -> Evaluation:
+        ctx = self.ctx
+        mu, B = ctx.unpack(ev.x)
+        n, m = ctx.n, len(self.c)
+        Br = B[self.step]
+        dr_dmu = np.einsum("isab,ib->isa", self.M, Br)
+        dr_dB = np.einsum("isab,sa->ib", self.M, mu)
+        J = np.zeros((m, 4 * n))
+        J[:, : 2 * n] = dr_dmu.reshape(m, 2 * n) * (ctx.C / ctx.k_ref)
+        cols = 2 * n + 2 * self.step
+        rows = np.arange(m)
+        J[rows, cols] = dr_dB[:, 0] * (ctx.max_field / ctx.k_ref)
+        J[rows, cols + 1] = dr_dB[:, 1] * (ctx.max_field / ctx.k_ref)
+        h, dh_dmu = self._curvatures(mu, B)
+        dh_dB = np.einsum("isab,sa->ib", self.Nc, mu)
+        M0s, As = [], []
+        hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
+        modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
+        for k, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:], strict=True)):
+            dh = ctx.scaled_columns(k, dh_dmu[a:b], dh_dB[a:b])
+            M0, A = lmi_data(modes[k], dh)
+            M0s.append(M0)
+            As.append(A)
+        # the desired shapes do not move: their clearance is no constraint of this phase
+        rows = ctx.clearance_rows
+        G = [np.zeros((rows, 4 * n)) for _ in range(n)]
+        g = [np.ones(rows) for _ in range(n)]
+        return replace(ev, J=J, M0=M0s, A=As, G=G, g=g)
+
+
+class ReachedShapeResidual:
+    """(centres of the reached shapes - desired centres) / (dl sqrt(L)), all steps stacked.
+
+    ``evaluate(x, near)``: with ``near`` (an accepted, linearised evaluation) the equilibria
+    are predicted from its states by the implicit-function tangent and corrected by Newton,
+    step by step; a step whose corrector fails or leaves its branch falls back to the full
+    insertion. ``confirm`` runs the full insertion where the values were predicted.
+    """
+
+    def __init__(self, ctx: Context) -> None:
+        self.ctx = ctx
+        t = ctx.tentacle
+        self.norm = t.segment_length * math.sqrt(t.links_per_segment)
+        L = t.links_per_segment
+        self.desired_centres = []
+        for k in range(1, ctx.n + 1):
+            pts = ctx.desired.points[: k * L + 1]
+            self.desired_centres.append(0.5 * (pts[:-1] + pts[1:]))
+        self.desired_flat = np.concatenate([c.ravel() for c in self.desired_centres])
+        self.bounds = np.concatenate([[0], np.cumsum([2 * len(c) for c in self.desired_centres])])
+        self.full_insertions = 0
+        self.predictions = 0
+
+    def _residual(self, centres: list[FloatArray]) -> FloatArray:
+        return (np.concatenate([c.ravel() for c in centres]) - self.desired_flat) / self.norm
+
+    def _violation(self, points: list[FloatArray]) -> float:
+        """sum over steps and obstacles of max(0, min_clearance - clearance) / dl."""
+        ctx = self.ctx
+        if not ctx.obstacles:
+            return 0.0
+        total = 0.0
+        for p in points:
+            c = obstacle_clearances(p, ctx.tentacle.radius, ctx.obstacles).min(axis=1)
+            total += float(np.sum(np.maximum(0.0, ctx.min_clearance - c)))
+        return total / ctx.tentacle.segment_length
+
+    def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:
+        if near is not None and near.states is not None and near.sensitivities is not None:
+            ev = self._predict(x, near)
+            if ev is not None:
+                return ev
+        return self._full(x)
+
+    def _full(self, x: FloatArray) -> Evaluation:
+        ins = self.ctx.insert(x)
+        self.full_insertions += 1
+        centres = [s.centres for s in ins.shapes]
+        margins = np.array([st.margin for st in ins.states])
+        return Evaluation(
+            x=x,
+            r=self._residual(centres),
+            margins=margins,
+            bounds=self.bounds,
+            clearance_violation=self._violation([s.points for s in ins.shapes]),
+            confirmed=True,
+            insertion=ins,
+            states=ins.states,
+        )
+
+    def _predict(self, x: FloatArray, near: Evaluation) -> Evaluation | None:
+        ctx = self.ctx
+        mu, B = ctx.unpack(x)
+        dx = x - near.x
+        opts = ctx.forward
+        centres, margins, points = [], [], []
+        states: list[StepState] = []
+        self.predictions += 1
+        for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
+            pred = st.equilibrium.theta + dth @ dx
+            if not np.all(np.isfinite(pred)):
+                return None
+            eq = minimize(st.chain, pred, mu, B[k], opts.newton)
+            if not (
+                eq.converged
+                and eq.positive_definite
+                and float(np.max(np.abs(eq.theta - pred))) <= opts.corrector_tol
+            ):
+                return None
+            margin, lam = st.chain.stability(eq.hessian)
+            states.append(StepState(st.chain, eq, B[k].copy(), False, margin, lam))
+            d, p = st.chain.kinematics(eq.theta)
+            centres.append(p[:-1] + 0.5 * st.chain.h[:, None] * d)
+            points.append(p)
+            margins.append(margin)
+        return Evaluation(
+            x=x,
+            r=self._residual(centres),
+            margins=np.array(margins),
+            bounds=self.bounds,
+            clearance_violation=self._violation(points),
+            confirmed=False,
+            states=tuple(states),
+        )
+
+    def confirm(self, ev: Evaluation) -> Evaluation:
+        return ev if ev.confirmed else self._full(ev.x)
+
+    def shapes_of(self, ev: Evaluation) -> tuple[Shape, ...]:
+        """The Shapes of a confirmed evaluation."""
+        if ev.insertion is None:
+            ev = self._full(ev.x)
+        return ev.insertion.shapes  # type: ignore[union-attr]
+
+    def linearize(self, ev: Evaluation) -> Evaluation:
+        ctx = self.ctx
+        ev = self.confirm(ev)
+        mu, B = ctx.unpack(ev.x)
+        Js, M0s, As, sens, dh_all, h_all = [], [], [], [], [], []
+        G_all: list[FloatArray] = []
+        g_all: list[FloatArray] = []
+        states = ev.states or ()
+        for k, st in enumerate(states):
+            chain, eq = st.chain, st.equilibrium
+            N = chain.n_links
+            s = equilibrium_sensitivity(chain, eq, mu, B[k]) if st.margin > 0 else None
+            # no implicit derivative at an unstable or singular point: the ratio test then
+            # judges steps on the true insertion alone
+            dth = np.zeros((N, ctx.p)) if s is None else ctx.scaled_columns(k, s[0], s[1])
+            sens.append(dth)
+            d, pts = chain.kinematics(eq.theta)
+            # c_j = sum_{i<j} h_i d_i + h_j/2 d_j:  dc_j/dtheta_i = h_i perp(d_i) (i < j),
+            # half of it for i = j
+            col = chain.h[:, None] * np.stack([-d[:, 1], d[:, 0]], -1)  # (N, 2)
+            Gk, gk = self._clearance_rows(pts, col, dth)
+            G_all.append(Gk)
+            g_all.append(gk)
+            tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+            dc = tri[:, :, None] * col[None, :, :]  # (j, i, xy)
+            dc_dth = dc.transpose(0, 2, 1).reshape(2 * N, N)
+            Js.append(dc_dth @ dth / self.norm)
+            # total derivative of the load curvature h_j(theta_j(x), x):
+            # dh_j/dtheta_j = -(alpha_j sin theta_j - beta_j cos theta_j) = -G_j
+            alpha, beta = chain.loads(mu, B[k])
+            c_, s_ = np.cos(eq.theta), np.sin(eq.theta)
+            h = alpha * c_ + beta * s_
+            G = alpha * s_ - beta * c_
+            _, _, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
+            dh_dmu = np.zeros((N, ctx.n, 2))
+            dh_dmu[np.arange(N), chain.segment] = chain.fraction[:, None] * dh_db
+            dh = ctx.scaled_columns(k, dh_dmu, dh_dB) - G[:, None] * dth
+            h_all.append(h)
+            dh_all.append(dh)
+        modes = soft_modes([st.chain.stiffness for st in states], h_all, ctx.stability_rank)
+        for k in range(len(states)):
+            M0, A = lmi_data(modes[k], dh_all[k])
+            M0s.append(M0)
+            As.append(A)
+        return replace(
+            ev, J=np.vstack(Js), M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all
+        )
+
+    def _clearance_rows(
+        self, points: FloatArray, col: FloatArray, dth: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Gradients (rows, 4n) and values (rows,) of the nearest obstacles' scaled margins.
+
+        The nearest point of link j is P = p_j + t (p_j+1 - p_j) (position-indexed joints
+        p_0 = 0); dp_i/dtheta_l = h_l perp(d_l) for l < i, and the clearance moves by
+        normal . dP (the nearest point's parameter t is stationary or at a bound).
+        """
+        ctx = self.ctx
+        rows = ctx.clearance_rows
+        G = np.zeros((rows, ctx.p))
+        g = np.ones(rows)
+        dl = ctx.tentacle.segment_length
+        for i, pair in enumerate(nearest_pairs(points, ctx.tentacle.radius, ctx.obstacles, rows)):
+            j = pair.link
+            # dP/dtheta_l = (sum over the joints' links before the point) of col_l
+            weight = np.zeros(len(col))
+            weight[:j] = 1.0
+            weight[j] = pair.t
+            dP_dth = (weight[:, None] * col).T  # (2, N)
+            G[i] = pair.normal @ dP_dth @ dth / dl
+            g[i] = (pair.clearance - ctx.min_clearance) / dl
+        return G, g
+
+
+def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:
+    """The Shapes of an evaluation's states (clearances included), for predicted ones too."""
+    if ev.insertion is not None:
+        return ev.insertion.shapes
+    mu, B = ctx.unpack(ev.x)
+    out = []
+    for k, st in enumerate(ev.states or ()):
+        shape, _, _ = make_shape(
+            k + 1,
+            st.chain,
+            st.equilibrium,
+            mu,
+            B[k],
+            snapped=st.snapped,
+            obstacles=ctx.obstacles,
+            min_clearance=ctx.min_clearance,
+            stability_tol=ctx.forward.stability_tol,
+        )
+        out.append(shape)
+    return tuple(out)
+
+
+__all__ = [
+    "Context",
+    "Evaluation",
+    "ReachedShapeResidual",
+    "TorqueResidual",
+    "lmi_data",
+    "soft_modes",
+]
