@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic_core import PydanticCustomError
 
 
 class RequestModel(BaseModel):
@@ -35,11 +37,60 @@ class ResponseModel(BaseModel):
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False, serialize_by_alias=True)
 
 
-# A planar position in the insertion frame [m]; |x|, |y| <= 10 m keeps a unit mistake
-# (millimetres sent as metres) from passing as a plausible anatomy.
+# ------------------------------------------------------------------------ lengths
+# Sending millimetres where metres are due is the most likely mistake a user makes, and
+# the generic "less than or equal to" error of a range check does not say so. Lengths are
+# therefore checked here, once per value or list, with one error that names the unit.
+WORKSPACE_M = 1.0  # [m] every position lies within |x|, |y| <= 1 m of the insertion point
+MAX_PATH_LENGTH_M = 2.0  # [m] no tentacle path is longer
+
+
+def not_metres(problem: str, value: float) -> PydanticCustomError:
+    """The one error of a length that is implausible in metres (type ``not_metres``)."""
+    message = (
+        f"lengths are in metres: {problem}; the numbers look like millimetres "
+        f"({value:.6g} mm = {value / 1000:.6g} m): divide every length by 1000"
+    )
+    # the message is the template: escape what str.format would read
+    return PydanticCustomError("not_metres", message.replace("{", "{{").replace("}", "}}"))
+
+
+def at_most_metres(limit_m: float) -> AfterValidator:
+    """Validator of one length [m]: above ``limit_m`` it is a ``not_metres`` error. Pair it
+    with ``Field(json_schema_extra={"maximum": limit_m})`` so the schema shows the bound."""
+
+    def check(value: float) -> float:
+        if value > limit_m:
+            raise not_metres(f"{value:.6g} m is more than the {limit_m:g} m allowed", value)
+        return value
+
+    return AfterValidator(check)
+
+
+def check_positions(points: Sequence[Sequence[float]], name: str, *, indexed: bool = True) -> None:
+    """Raise ``not_metres`` for the first coordinate of ``points`` [m] outside the workspace.
+
+    ``name`` says where (``points_m``); ``indexed`` adds the point's index to it (a list of
+    points rather than one).
+    """
+    for i, point in enumerate(points):
+        for axis, value in zip("xy", point, strict=False):
+            if abs(value) > WORKSPACE_M:
+                where = f"{name}[{i}]" if indexed else name
+                raise not_metres(
+                    f"{where} has {axis} = {value:.6g} m, outside |x|, |y| <= "
+                    f"{WORKSPACE_M:g} m around the insertion point",
+                    abs(value),
+                )
+
+
+# A planar position in the insertion frame [m], within the workspace (checked by the model
+# that holds it, with check_positions: one error for a list, not one per coordinate).
 # Pairs travel as two-element JSON arrays. They are lists, not tuples: strict validation of a
 # parsed JSON body (what FastAPI does) would reject a list where a tuple is declared.
-Coordinate = Annotated[float, Field(ge=-10.0, le=10.0)]
+Coordinate = Annotated[
+    float, Field(json_schema_extra={"minimum": -WORKSPACE_M, "maximum": WORKSPACE_M})
+]
 Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 
 # A planar field component [T]: 1 T is already far above what an actuator delivers

@@ -6,17 +6,29 @@ tentacle (PAPER.md §IV): four 14 mm segments of radius 1 mm, each 7 mm Ecoflex 
 Bounds reject what cannot be a physical soft magnetic tentacle (a radius of 1 km, a field of
 100 T) before any solver runs: radius 0.1-50 mm, segment 0.1-500 mm, Young modulus 1 kPa -
 1 TPa, density 100-25000 kg/m^3, remanence up to 2 T, gravity components up to 100 m/s^2
-(10 g), fields up to 1 T. The service may apply tighter limits from its settings.
+(10 g), fields up to 1 T. Positions lie within 1 m of the insertion point and a path is at
+most 2 m long: beyond these a length is taken for millimetres sent as metres, and the error
+says so (type ``not_metres``). The service may apply tighter limits from its settings.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import Discriminator, Field, Tag, model_validator
+from pydantic import Discriminator, Field, Tag, field_validator, model_validator
 
-from ._base import FieldVector, MomentVector, Point, RequestModel
+from ._base import (
+    MAX_PATH_LENGTH_M,
+    FieldVector,
+    MomentVector,
+    Point,
+    RequestModel,
+    at_most_metres,
+    check_positions,
+    not_metres,
+)
 
 MAX_SEGMENTS = 64  # segments per tentacle (the dense per-step algebra stops being interactive)
 MAX_LINKS_PER_SEGMENT = 16
@@ -39,9 +51,23 @@ class PointsPath(RequestModel):
         Field(
             min_length=2,
             max_length=MAX_PATH_POINTS,
-            description="Polyline vertices [m], starting at the insertion point (0, 0)",
+            description="Polyline vertices [m], starting at the insertion point (0, 0); "
+            "within 1 m of it and at most 2 m long in all",
         ),
     ]
+
+    @field_validator("points_m")
+    @classmethod
+    def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
+        check_positions(points, "points_m")
+        length = sum(math.dist(a, b) for a, b in itertools.pairwise(points))
+        if length > MAX_PATH_LENGTH_M:
+            raise not_metres(
+                f"the path is {length:.6g} m long, more than the {MAX_PATH_LENGTH_M:g} m a "
+                "tentacle's path may be",
+                length,
+            )
+        return points
 
 
 class AnglesPath(RequestModel):
@@ -88,7 +114,17 @@ class Obstacle(RequestModel):
     """A circular obstacle in the plane; clearances include the tentacle radius."""
 
     center_m: Point = Field(description="Centre in the insertion frame [m]")
-    radius_m: Annotated[float, Field(gt=0.0, le=1.0, description="Radius [m]")]
+    radius_m: Annotated[
+        float,
+        Field(gt=0.0, description="Radius [m]", json_schema_extra={"maximum": 1.0}),
+        at_most_metres(1.0),
+    ]
+
+    @field_validator("center_m")
+    @classmethod
+    def _check_metres(cls, center: list[float]) -> list[float]:
+        check_positions([center], "center_m", indexed=False)
+        return center
 
 
 CircleObstacle = Obstacle
@@ -107,6 +143,12 @@ class WallObstacle(RequestModel):
             description="Wall vertices [m] in the insertion frame, at least two",
         ),
     ]
+
+    @field_validator("polyline_m")
+    @classmethod
+    def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
+        check_positions(points, "polyline_m")
+        return points
 
 
 def _obstacle_kind(value: Any) -> str | None:
@@ -178,9 +220,15 @@ class TentacleSpec(RequestModel):
         ),
     ] = None
     segment_length_m: Annotated[
-        float, Field(ge=1e-4, le=0.5, description="Segment length dl [m]")
+        float,
+        Field(ge=1e-4, description="Segment length dl [m]", json_schema_extra={"maximum": 0.5}),
+        at_most_metres(0.5),
     ] = 0.014
-    radius_m: Annotated[float, Field(ge=1e-4, le=0.05, description="Outer radius r [m]")] = 0.001
+    radius_m: Annotated[
+        float,
+        Field(ge=1e-4, description="Outer radius r [m]", json_schema_extra={"maximum": 0.05}),
+        at_most_metres(0.05),
+    ] = 0.001
     links_per_segment: Annotated[
         int,
         Field(
@@ -191,7 +239,12 @@ class TentacleSpec(RequestModel):
     ] = 1
     magnetic_length_m: Annotated[
         float,
-        Field(gt=0.0, le=0.5, description="Magnetic part of each segment l_mag [m]"),
+        Field(
+            gt=0.0,
+            description="Magnetic part of each segment l_mag [m]",
+            json_schema_extra={"maximum": 0.5},
+        ),
+        at_most_metres(0.5),
     ] = 0.007
     magnetic_distal: bool = Field(
         default=True, description="Magnetic part at the distal (tip) end of each segment"
@@ -311,6 +364,14 @@ class SolverSpec(RequestModel):
             "metrics are then the rod's (diagnostics.predicted_by = 'rod'); slower"
         ),
     )
+    history: bool = Field(
+        default=False,
+        description=(
+            "Include the per-iteration log (diagnostics.history) in the response; it is "
+            "stored either way (GET /v1/designs/{id}?include=history). A display option: "
+            "it does not change the design, nor which stored design a request finds"
+        ),
+    )
 
 
 class DesignRequest(RequestModel):
@@ -328,12 +389,13 @@ class DesignRequest(RequestModel):
         float,
         Field(
             ge=0.0,
-            le=0.05,
             description=(
                 "Clearance every reached shape must keep to every obstacle [m], surface to "
                 "surface; less counts as a contact. A desired path closer than this is a 422"
             ),
+            json_schema_extra={"maximum": 0.05},
         ),
+        at_most_metres(0.05),
     ] = 0.0
     tentacle: TentacleSpec = TentacleSpec()
     environment: EnvironmentSpec = EnvironmentSpec()

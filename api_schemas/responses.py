@@ -176,7 +176,11 @@ class Diagnostics(ResponseModel):
     iterations: int = Field(description="SCP iterations over all starts [-]")
     solve_time_s: float | None = Field(description="Wall-clock time of the design [s]")
     starts: int = Field(description="Number of starts run [-]")
-    history: list[IterationEntry] = Field(default_factory=list)
+    history: list[IterationEntry] | None = Field(
+        default=None,
+        description="The per-iteration log, only when asked for (solver.history, or "
+        "?include=history); absent otherwise",
+    )
     selected: str = Field(default="", description="Label of the winning candidate")
     optimized_on: str = Field(default="rigid_link", description="Model the design optimised")
     predicted_by: str = Field(

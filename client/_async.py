@@ -74,10 +74,18 @@ class AsyncDesignClient:
         still a result; ``status`` says how it ended)."""
         return await self._send(_base.design_call(request), timeout)
 
-    async def get_design(self, design_id: str, *, timeout: TimeoutLike = None
-                         ) -> DesignResponse:
-        """``GET /v1/designs/{id}``: a stored design. Raises NotFoundError for unknown ids."""
-        return await self._send(_base.get_design_call(design_id), timeout)
+    async def get_design(self, design_id: str, *, include_history: bool = False,
+                         timeout: TimeoutLike = None) -> DesignResponse:
+        """``GET /v1/designs/{id}``: a stored design. Raises NotFoundError for unknown ids.
+
+        ``include_history``: with ``diagnostics.history``, the per-iteration log (left out
+        by default: it is most of a response's size)."""
+        return await self._send(_base.get_design_call(design_id, include_history), timeout)
+
+    async def get_design_request(self, design_id: str, *, timeout: TimeoutLike = None
+                                 ) -> DesignRequest:
+        """``GET /v1/designs/{id}/request``: the request a stored design answers."""
+        return await self._send(_base.get_design_request_call(design_id), timeout)
 
     async def list_designs(self, *, limit: int | None = None, cursor: str | None = None,
                      timeout: TimeoutLike = None) -> DesignList:

@@ -295,8 +295,14 @@ def design_call(request: DesignRequestLike) -> Call[DesignResponse]:
     return Call("POST", "/designs", _parser(DesignResponse), json=encode_body(request))
 
 
-def get_design_call(design_id: str) -> Call[DesignResponse]:
-    return Call("GET", make_path("/designs/{}", design_id), _parser(DesignResponse))
+def get_design_call(design_id: str, include_history: bool = False) -> Call[DesignResponse]:
+    params: dict[str, str | int] = {"include": "history"} if include_history else {}
+    return Call("GET", make_path("/designs/{}", design_id), _parser(DesignResponse),
+                params=params)
+
+
+def get_design_request_call(design_id: str) -> Call[DesignRequest]:
+    return Call("GET", make_path("/designs/{}/request", design_id), _parser(DesignRequest))
 
 
 def list_designs_call(limit: int | None, cursor: str | None) -> Call[DesignList]:

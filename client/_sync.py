@@ -72,9 +72,18 @@ class DesignClient:
         still a result; ``status`` says how it ended)."""
         return self._send(_base.design_call(request), timeout)
 
-    def get_design(self, design_id: str, *, timeout: TimeoutLike = None) -> DesignResponse:
-        """``GET /v1/designs/{id}``: a stored design. Raises NotFoundError for unknown ids."""
-        return self._send(_base.get_design_call(design_id), timeout)
+    def get_design(self, design_id: str, *, include_history: bool = False,
+                   timeout: TimeoutLike = None) -> DesignResponse:
+        """``GET /v1/designs/{id}``: a stored design. Raises NotFoundError for unknown ids.
+
+        ``include_history``: with ``diagnostics.history``, the per-iteration log (left out
+        by default: it is most of a response's size)."""
+        return self._send(_base.get_design_call(design_id, include_history), timeout)
+
+    def get_design_request(self, design_id: str, *, timeout: TimeoutLike = None
+                           ) -> DesignRequest:
+        """``GET /v1/designs/{id}/request``: the request a stored design answers."""
+        return self._send(_base.get_design_request_call(design_id), timeout)
 
     def list_designs(self, *, limit: int | None = None, cursor: str | None = None,
                      timeout: TimeoutLike = None) -> DesignList:

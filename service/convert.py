@@ -48,6 +48,7 @@ from api_schemas import (
     WallObstacle,
 )
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
+from service.store import canonical_json
 from solvers import scenarios
 from solvers.design import DesignOptions, DesignProblem
 from solvers.errors import ProblemError
@@ -60,7 +61,13 @@ from solvers.model import (
     axial_magnetization,
     magnetization_angles,
 )
-from solvers.path import DesiredPath, Wall, desired_from_angles, desired_from_points
+from solvers.path import (
+    DesiredPath,
+    SegmentLimitError,
+    Wall,
+    desired_from_angles,
+    desired_from_points,
+)
 from solvers.path import Obstacle as SolverObstacle
 from solvers.result import Assessment as SolverAssessment
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
@@ -99,6 +106,28 @@ def _limit(loc: Sequence[str | int], msg: str) -> ProblemException:
         detail=msg,
         errors=[FieldError(loc=["body", *loc], msg=msg, type="limit_exceeded")],
     )
+
+
+# ------------------------------------------------------------------------ requests
+# Request fields that say how to answer, not what to design: they are left out of the
+# canonical request, so they neither split the store's cache nor change request_sha256.
+_DISPLAY_ONLY = {"solver": {"history"}}
+
+
+def canonical_request(request: DesignRequest) -> str:
+    """The canonical JSON of a design request (defaults filled in, display options left
+    out): the text whose sha256 identifies the design in the store."""
+    return canonical_json(request.model_dump(mode="json", exclude=_DISPLAY_ONLY))
+
+
+def strip_history(response_json: str) -> str:
+    """A stored DesignResponse JSON without ``diagnostics.history``, the per-iteration log
+    that makes up most of a full response (DESIGN.md §7: it is sent only when asked for)."""
+    data = json.loads(response_json)
+    diagnostics = data.get("diagnostics")
+    if isinstance(diagnostics, dict):
+        diagnostics.pop("history", None)
+    return json.dumps(data, separators=(",", ":"), allow_nan=False)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -159,8 +188,9 @@ def to_desired(
 ) -> tuple[DesiredPath, Tentacle]:
     """The desired rigid-link chain and the tentacle with its segment count set.
 
-    ``n_segments`` comes from the spec when given, else from the path (points: as many
-    whole segments as its length holds; angles: their count / links_per_segment).
+    ``n_segments`` comes from the spec when given, else from the path (points: as many as
+    follow it to its end, see ``solvers.path.desired_from_points``; angles: their count /
+    links_per_segment). ``DesiredPath.notes`` tell what the user should hear about it.
     Raises ProblemError for a path the solvers reject, ProblemException when the resulting
     count exceeds the server's ``max_segments`` or the links ``max_links``.
     """
@@ -176,12 +206,16 @@ def to_desired(
                 ("tentacle", "n_segments"),
             )
     else:
-        desired, tentacle = desired_from_points(
-            np.asarray(path.points_m, dtype=np.float64),
-            base,
-            environment,
-            n_segments=spec.n_segments,
-        )
+        try:
+            desired, tentacle = desired_from_points(
+                np.asarray(path.points_m, dtype=np.float64),
+                base,
+                environment,
+                n_segments=spec.n_segments,
+                max_segments=max_segments,
+            )
+        except SegmentLimitError as exc:
+            raise _limit(exc.location, str(exc)) from None
     if tentacle.n_segments > max_segments:
         raise _limit(
             ("tentacle", "n_segments"),
@@ -219,18 +253,54 @@ def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) ->
     fixed = None
     if isinstance(request.magnetization, FixedMagnetization):
         fixed = np.asarray(request.magnetization.vectors_a_m2, dtype=np.float64)
-    return DesignProblem(
-        tentacle=tentacle,
-        environment=environment,
-        desired=desired,
-        obstacles=to_obstacles(request.obstacles),
-        magnetization_mode=request.magnetization.mode,
-        fixed_magnetization=fixed,
-        max_field=request.actuation.max_field_t,
-        max_field_change=request.actuation.max_field_change_t,
-        compare_baseline=request.compare_baseline,
-        min_clearance=request.min_clearance_m,
-    )
+        check_moments(fixed, tentacle)
+    try:
+        return DesignProblem(
+            tentacle=tentacle,
+            environment=environment,
+            desired=desired,
+            obstacles=to_obstacles(request.obstacles),
+            magnetization_mode=request.magnetization.mode,
+            fixed_magnetization=fixed,
+            max_field=request.actuation.max_field_t,
+            max_field_change=request.actuation.max_field_change_t,
+            compare_baseline=request.compare_baseline,
+            min_clearance=request.min_clearance_m,
+        )
+    except ProblemError as exc:
+        if desired.extension > 0.0 and exc.location[:1] == ("obstacles",):
+            # the desired chain runs on past the path's end; the user's path may be clear
+            raise ProblemError(
+                f"{exc} (the desired shape includes {desired.extension * 1e3:.1f} mm straight "
+                "on past the path's end, to make a whole last segment: set "
+                f"tentacle.n_segments = {tentacle.n_segments - 1} to stop short of the end "
+                "instead, or extend the path yourself)",
+                exc.location,
+            ) from exc
+        raise
+
+
+# A moment below this share of the segment's saturation moment C is no magnetisation at all:
+# its direction (what a fabricator needs) is noise, and the design "converges" to nothing.
+MIN_MOMENT_FRACTION = 1e-3  # [-]
+
+
+def check_moments(vectors: FloatArray, tentacle: Tentacle) -> None:
+    """Raise ProblemError naming the first segment whose given moment (n, 2) [A m^2] is zero
+    or below ``MIN_MOMENT_FRACTION`` of the segment's saturation moment."""
+    C = tentacle.moment_magnitude
+    norms = np.linalg.norm(vectors, axis=1)
+    weak = np.flatnonzero(norms < MIN_MOMENT_FRACTION * C)
+    if weak.size:
+        i = int(weak[0])
+        raise ProblemError(
+            f"magnetization.vectors_a_m2[{i}] (segment {i + 1}, 1 = tip) is "
+            f"{'zero' if norms[i] == 0.0 else f'{norms[i]:.3g} A m^2, nearly zero'}: a fixed "
+            f"magnetisation needs a moment of every segment, here of about {C:.3g} A m^2 "
+            "(the segment's saturation moment) in the direction it is magnetised; use "
+            '{"mode": "optimize"} to have it designed',
+            ("magnetization", "vectors_a_m2", i),
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -318,6 +388,7 @@ def _to_simulation(
         mu = axial_magnetization(tentacle, environment)
     else:
         mu = np.asarray(request.magnetization.vectors_a_m2, dtype=np.float64)
+        check_moments(mu, tentacle)
     return SimulationJob(
         tentacle=tentacle,
         environment=environment,
@@ -534,7 +605,7 @@ def to_simulation_response(
             else None
         ),
         metrics=to_metrics(metrics) if metrics is not None else None,
-        warnings=list(warnings),
+        warnings=[*(job.desired.notes if job.desired is not None else ()), *warnings],
     )
 
 

@@ -146,43 +146,82 @@ def _field_errors(raw: Iterable[Mapping[str, Any]]) -> list[FieldError]:
 async def _on_validation_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
     errors = _field_errors(exc.errors())
-    first = errors[0] if errors else None
-    detail = (
-        f"{len(errors)} invalid field(s); first: {'.'.join(map(str, first.loc))}: {first.msg}"
-        if first
-        else "The request is invalid"
-    )
+    if len(errors) == 1:
+        detail = f"{_dotted(errors[0].loc)}: {errors[0].msg}"
+    elif errors:
+        detail = f"{len(errors)} invalid fields; first: {_dotted(errors[0].loc)}: {errors[0].msg}"
+    else:
+        detail = "The request is invalid"
     return problem_response(
         request, 422, type=INVALID_REQUEST, title="Invalid request", detail=detail, errors=errors
     )
 
 
+def _dotted(loc: Sequence[str | int]) -> str:
+    """``["body", "path", "points_m"]`` as ``path.points_m`` (the body is implied)."""
+    parts = list(loc[1:]) if loc and loc[0] == "body" else list(loc)
+    return ".".join(map(str, parts)) or "body"
+
+
 def _allowed_methods(request: Request) -> str | None:
-    """Every method some operation accepts at this path, from the OpenAPI document (Starlette
-    reports only the methods of the first route that matched the path)."""
-    from starlette.routing import compile_path
+    """Every method some route accepts at this path (Starlette reports only the methods of
+    the first route that matched it), found by asking each route whether it would take the
+    request with another method; mounted static files answer GET and HEAD."""
+    from starlette.routing import Match, Mount
 
     methods: set[str] = set()
-    for template, item in request.app.openapi().get("paths", {}).items():
-        regex, _, _ = compile_path(template)
-        if regex.match(request.url.path):
-            methods |= {m.upper() for m in item}
+    for route in request.app.router.routes:
+        if isinstance(route, Mount):  # matches any method, then refuses all but GET/HEAD
+            if route.matches(request.scope)[0] is not Match.NONE:
+                methods |= {"GET", "HEAD"}
+            continue
+        for method in _METHODS:
+            if route.matches({**request.scope, "method": method})[0] is Match.FULL:
+                methods.add(method)
     if "GET" in methods:
         methods.add("HEAD")  # Starlette answers HEAD wherever it answers GET
     return ", ".join(sorted(methods)) if methods else None
+
+
+_METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
+
+
+# Where a person who hits a wrong path should look instead.
+_API_ROOTS = "/v1/designs, /v1/simulations, /v1/scenarios, /healthz, /readyz"
+
+
+def _default_detail(request: Request, status: int, allowed: str | None) -> str | None:
+    """A detail for the plain HTTP errors that Starlette raises without one."""
+    if status == 404:
+        return (
+            f"nothing at {request.url.path}; the API's resources are {_API_ROOTS} "
+            "(documented at /docs; the browser viewer is at /viewer)"
+        )
+    if status == 405:
+        where = f"{request.method} is not allowed on {request.url.path}"
+        return f"{where}; allowed: {allowed}" if allowed else where
+    return None
 
 
 async def _on_http_exception(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     status = exc.status_code
     headers = dict(exc.headers or {})
-    if status == 405 and (allowed := _allowed_methods(request)):
-        headers["Allow"] = allowed
+    allowed = None
+    if status == 405:
+        allowed = _allowed_methods(request) or headers.get("Allow")
+        if allowed:
+            headers["Allow"] = allowed
     type_ = {413: BODY_TOO_LARGE, 415: UNSUPPORTED_MEDIA_TYPE}.get(status, "about:blank")
     phrase = HTTPStatus(status).phrase if status in HTTPStatus._value2member_map_ else "Error"
     detail = exc.detail if isinstance(exc.detail, str) and exc.detail != phrase else None
     return problem_response(
-        request, status, type=type_, title=phrase, detail=detail, headers=headers
+        request,
+        status,
+        type=type_,
+        title=phrase,
+        detail=detail or _default_detail(request, status, allowed),
+        headers=headers,
     )
 
 

@@ -25,6 +25,7 @@ from service import _worker, convert
 from service.pool import WorkerPool
 from service.settings import Settings
 from service.store import DesignStore, StoredDesign, new_design_id
+from solvers.result import DesignStatus
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +99,7 @@ class Runtime:
             max_links=self.settings.max_links,
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
+        warnings = [*problem.desired.notes, *warnings]
         run = await self.pool.run(
             _worker.run_design,
             problem,
@@ -111,6 +113,13 @@ class Runtime:
             raise convert.solver_failed(run.message)
         if run.rod_error is not None:
             warnings.append(f"validate: the rod model could not be evaluated: {run.rod_error}")
+        # a run cut short by its time limit (under load, say) is not the request's answer
+        provisional = run.result.status is DesignStatus.TIME_LIMIT
+        if provisional:
+            warnings.append(
+                "the solve stopped at its time limit: this design is stored under its id, but "
+                "not as the answer to this request, so the same request is solved again"
+            )
         created_at = datetime.now(UTC)
         design_id = new_design_id(created_at.timestamp())
         response = await run_in_threadpool(
@@ -133,6 +142,7 @@ class Runtime:
             status=response.status,
             n_segments=len(response.magnetization),
             shape_rms_x_m=response.metrics.shape_rms_x_m,
+            provisional=provisional,
         )
         return DesignOutcome(stored=stored, created=inserted)
 

@@ -31,7 +31,8 @@ CREATE TABLE IF NOT EXISTS designs (
     seq           INTEGER PRIMARY KEY AUTOINCREMENT,  -- insertion order: the cursor
     id            TEXT    NOT NULL UNIQUE,
     created_at    TEXT    NOT NULL,                   -- ISO 8601, UTC
-    request_hash  TEXT    NOT NULL UNIQUE,            -- sha256 of request_json
+    request_hash  TEXT    NOT NULL UNIQUE,            -- sha256 of request_json; a
+                                                      -- provisional design: sha256/id
     request_json  TEXT    NOT NULL,                   -- canonical JSON of the request
     response_json TEXT    NOT NULL,                   -- DesignResponse as served
     status        TEXT    NOT NULL,
@@ -174,17 +175,28 @@ class DesignStore:
         status: str,
         n_segments: int,
         shape_rms_x_m: float | None,
+        provisional: bool = False,
     ) -> tuple[StoredDesign, bool]:
         """Store a finished design in one transaction.
 
         Returns the stored design and whether it was inserted now; if a design of the same
         request is already stored (another process solved it first), that one is returned
-        and nothing is written.
+        and nothing is written. A ``provisional`` design (one whose solve ran out of time) is
+        stored under its id but is not the request's answer: ``find_by_hash`` never returns
+        it, and a later design of the same request replaces it as the answer.
         """
         digest = request_hash(request_json)
+        key = f"{digest}/{design_id}" if provisional else digest
         with self._connect() as db:
             db.execute("BEGIN IMMEDIATE")
             try:
+                if not provisional:
+                    # a time-limited design stored as the answer before that was ruled out
+                    db.execute(
+                        "UPDATE designs SET request_hash = request_hash || '/' || id "
+                        "WHERE request_hash = ? AND status = 'time_limit'",
+                        (digest,),
+                    )
                 cur = db.execute(
                     # only a stored twin of this request is skipped; any other constraint
                     # (OR IGNORE would swallow NOT NULL too) fails the transaction
@@ -194,7 +206,7 @@ class DesignStore:
                     (
                         design_id,
                         created_at.astimezone(UTC).isoformat(),
-                        digest,
+                        key,
                         request_json,
                         response_json,
                         status,
@@ -204,7 +216,7 @@ class DesignStore:
                 )
                 inserted = cur.rowcount == 1
                 row = db.execute(
-                    f"SELECT {_COLUMNS} FROM designs WHERE request_hash = ?", (digest,)
+                    f"SELECT {_COLUMNS} FROM designs WHERE request_hash = ?", (key,)
                 ).fetchone()
                 db.execute("COMMIT")
             except BaseException:

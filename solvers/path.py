@@ -20,6 +20,11 @@ from .result import Contact
 ORIGIN_TOLERANCE = 1e-6  # [m] a path must start this close to the insertion point
 VALIDITY_LIMIT_RAD = math.radians(15.0)  # the paper saw the rigid-link model fail beyond this
 MAX_PATH_POINTS = 10_000
+# [-] fraction of a segment: this much of a path left over past the last whole segment (or
+# missing before the next) is taken as the path's end, not as a part to follow or to warn
+# about. Planning tools often overrun a target a little, and chords on a curve are shorter
+# than its arc; a tenth of a segment (1.4 mm by default) absorbs both.
+END_TOLERANCE = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,10 +73,18 @@ ObstacleLike = Obstacle | Wall
 
 @dataclass(frozen=True, slots=True)
 class DesiredPath:
-    """The desired final chain: joint_angles (N,) [rad] position-indexed, points (N+1, 2) [m]."""
+    """The desired final chain: joint_angles (N,) [rad] position-indexed, points (N+1, 2) [m].
+
+    notes: sentences for the user about how the path was turned into the chain (a part of
+    the path not followed, a straight extension past its end), to be reported as warnings;
+    extension [m]: how far the chain runs straight on past the path's end point (0: it ends
+    on the path).
+    """
 
     joint_angles: FloatArray
     points: FloatArray
+    notes: tuple[str, ...] = ()
+    extension: float = 0.0
 
     def at_step(self, step: int, links_per_segment: int) -> FloatArray:
         """Desired joint angles at insertion step k (follow-the-leader): the first k L."""
@@ -103,6 +116,11 @@ def _as_points(points: object) -> FloatArray:
     return P
 
 
+class SegmentLimitError(ProblemError):
+    """The path needs more segments than may be designed (a server limit, or a unit mistake:
+    a path in millimetres read as metres)."""
+
+
 def chord_walk(P: FloatArray, h: float, max_chords: int) -> FloatArray:
     """Joints on the polyline P, consecutive ones exactly h apart (Euclidean), from P[0].
 
@@ -110,7 +128,15 @@ def chord_walk(P: FloatArray, h: float, max_chords: int) -> FloatArray:
     Each next joint is the first point of the polyline, beyond the current one, on the circle
     of radius h around the current joint.
     """
+    return _walk(P, h, max_chords)[0]
+
+
+def _walk(P: FloatArray, h: float, max_chords: int) -> tuple[FloatArray, FloatArray]:
+    """``chord_walk`` that also returns the arclength [m] along P of every joint, (m+1,)."""
+    lengths = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    start_of = np.concatenate([[0.0], np.cumsum(lengths)])  # arclength of each vertex [m]
     joints = [P[0].copy()]
+    arclengths = [0.0]
     seg, t = 0, 0.0  # current location on the polyline: P[seg] + t (P[seg+1] - P[seg])
     while len(joints) <= max_chords:
         c = joints[-1]
@@ -132,13 +158,23 @@ def chord_walk(P: FloatArray, h: float, max_chords: int) -> FloatArray:
                 if t - 1e-12 <= s <= 1.0 + 1e-12:
                     s = min(max(s, t), 1.0)
                     joints.append(a + s * d)
+                    arclengths.append(float(start_of[seg] + s * lengths[seg]))
                     t = s
                     found = True
                     break
             seg, t = seg + 1, 0.0
         if not found:
             break
-    return np.asarray(joints)
+    return np.asarray(joints), np.asarray(arclengths)
+
+
+def _extended(P: FloatArray, length: float) -> FloatArray:
+    """P with one more vertex ``length`` [m] straight on from its end, along the direction
+    of its last segment of non-zero length."""
+    d = np.diff(P, axis=0)
+    norms = np.linalg.norm(d, axis=1)
+    last = int(np.flatnonzero(norms > 0.0)[-1])  # _as_points: the path has a length
+    return np.vstack([P, P[-1] + length * d[last] / norms[last]])
 
 
 def _angles_from_joints(J: FloatArray, e_ins: FloatArray) -> FloatArray:
@@ -148,46 +184,117 @@ def _angles_from_joints(J: FloatArray, e_ins: FloatArray) -> FloatArray:
     return (q + np.pi) % (2 * np.pi) - np.pi  # relative angles in (-pi, pi]
 
 
+def _mm(x: float) -> str:
+    return f"{x * 1e3:.1f} mm"
+
+
 def desired_from_points(
     points: object,
     tentacle: Tentacle,
     environment: Environment,
     *,
     n_segments: int | None = None,
+    max_segments: int = MAX_SEGMENTS,
 ) -> tuple[DesiredPath, Tentacle]:
     """Build the desired chain from a polyline [m] starting at the insertion point.
 
-    n_segments: number of segments to insert; None takes as many whole segments as the
-    path's length allows. Returns the desired chain and the tentacle with n_segments set.
+    The joints are put on the path one link length apart (``chord_walk``).
+
+    n_segments: number of segments to insert. None: as many as follow the path to its end,
+    the last one continuing straight on past the end, along the path's final direction,
+    when the path is not a whole number of segments long (``DesiredPath.extension`` says how
+    far, ``notes`` says so in words). Given and shorter than the path: the chain follows the
+    path's first ``n_segments`` segments, and ``notes`` says how much of the path is left
+    out. A remainder below ``END_TOLERANCE`` of a segment counts as the path's end.
+    max_segments: the most segments the automatic choice may take.
+    Returns the desired chain and the tentacle with n_segments set.
 
     Raises ProblemError: malformed or non-finite points, a path not starting at the origin,
-    shorter than one segment, or too short for the requested n_segments.
+    shorter than one segment, or too short for the requested n_segments;
+    SegmentLimitError: with n_segments None, a path that needs more than max_segments.
     """
     P = _as_points(points)
     L = tentacle.links_per_segment
     h = tentacle.link_length
-    limit = (n_segments if n_segments is not None else MAX_SEGMENTS) * L
-    J = chord_walk(P, h, limit)
+    dl = tentacle.segment_length
+    tol = END_TOLERANCE * dl
+    total = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))  # [m]
+    cap = max(n_segments or 0, max_segments)
+    J, s = _walk(P, h, cap * L)
     m = len(J) - 1
-    n_fit = m // L
-    if n_fit < 1:
-        length = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
-        raise ProblemError(
-            f"the path ({length * 1e3:.3g} mm) is shorter than one segment "
-            f"({tentacle.segment_length * 1e3:.3g} mm)",
+    n_whole = m // L
+    left = total - s[n_whole * L]  # path beyond the last whole segment [m]
+    too_long = m == cap * L and left > tol  # the walk stopped at cap, not at the end
+    if too_long and n_segments is None:
+        # chords are no longer than the arc they span: a lower bound on the count
+        raise SegmentLimitError(
+            f"the path is {total:.4g} m long and needs at least "
+            f"{math.ceil((total - tol) / dl)} segments of {_mm(dl)}; at most {max_segments} "
+            "can be designed (shorten the path, set tentacle.n_segments to follow only its "
+            "first part, use longer segments, or check the units: lengths are in metres)",
             ("path", "points_m"),
         )
-    if n_segments is not None and n_fit < n_segments:
+    n_follow = n_whole if left <= tol else n_whole + 1  # segments to the path's end
+    n = n_segments if n_segments is not None else n_follow
+    if n_follow < 1:  # a path no longer than END_TOLERANCE of a segment
         raise ProblemError(
-            f"the path holds only {n_fit} segments of {tentacle.segment_length * 1e3:.3g} mm, "
-            f"{n_segments} were asked for",
-            ("tentacle", "n_segments"),
+            f"the path ({_mm(total)}) is shorter than one segment ({_mm(dl)})", ("path", "points_m")
         )
-    n = n_segments if n_segments is not None else n_fit
+    notes: list[str] = []
+    extension = 0.0
+    if n * L <= m:
+        J = J[: n * L + 1]
+        unfollowed = total - s[n * L]
+        if unfollowed > tol:  # only with n_segments given: otherwise n covers the path
+            notes.append(
+                f"{n} segments follow the first {_mm(s[n * L])} of the {_mm(total)} path: "
+                f"its last {_mm(unfollowed)}, to the end point "
+                f"({P[-1, 0]:.4g}, {P[-1, 1]:.4g}) m, are not followed ("
+                + (
+                    f"following all of it needs more than {cap} segments)"
+                    if too_long
+                    else f"{n_follow} segments would follow it to its end)"
+                )
+            )
+    else:
+        # extend the path straight on: each missing chord advances at most h along it, the
+        # first one at most 2h (the last joint may lie up to h before the end)
+        J, s = _walk(_extended(P, (n * L - m + 1) * h), h, n * L)
+        extension = max(float(s[-1]) - total, 0.0)
+        if len(J) - 1 < n * L:  # the extension is long enough for every missing chord
+            raise RuntimeError("chord walk fell short on an extended path")
+        if extension > tol and (n_whole < 1 or n_segments is not None):
+            if n_whole < 1:
+                raise ProblemError(
+                    f"the path ({_mm(total)}) is shorter than one segment ({_mm(dl)})",
+                    ("path", "points_m"),
+                )
+            raise ProblemError(
+                f"the path ({_mm(total)}) holds only {n_whole} segment(s) of {_mm(dl)}, "
+                f"n_segments = {n_segments} were asked for (they would need "
+                f"{_mm(extension)} more path)",
+                ("tentacle", "n_segments"),
+            )
+        if extension > tol:
+            stop_short = (
+                f" (tentacle.n_segments = {n - 1} would stop {_mm(left)} short of the end "
+                "instead)"
+            )
+            notes.append(
+                f"the path is {_mm(total)} long, {total / dl:.2f} segments of {_mm(dl)}: "
+                f"{n} segments follow it to its end, and the desired shape of the last one "
+                f"continues {_mm(extension)} straight on past the end point, along the "
+                f"path's final direction{stop_short}"
+            )
     t = replace(tentacle, n_segments=n)
-    J = J[: n * L + 1]
     q = _angles_from_joints(J, environment.e_ins)
-    return DesiredPath(joint_angles=q, points=kinematics(q, h, environment.e_ins).p), t
+    desired = DesiredPath(
+        joint_angles=q,
+        points=kinematics(q, h, environment.e_ins).p,
+        notes=tuple(notes),
+        extension=extension,
+    )
+    return desired, t
 
 
 def desired_from_angles(

@@ -28,7 +28,7 @@ from client.errors import format_problem
 from service import convert
 from service._worker import rod_check
 from service.problems import ProblemException, clean_location
-from service.store import canonical_json, new_design_id, request_hash
+from service.store import new_design_id, request_hash
 from solvers.design import design, simulate_design
 from solvers.errors import ProblemError
 from solvers.result import Metrics
@@ -68,22 +68,28 @@ class Local:
         try:
             problem = convert.to_problem(request, max_segments=MAX_SEGMENTS)
             options, effective, warnings = convert.to_options(request.solver, _NO_CAPS)
+            warnings = [*problem.desired.notes, *warnings]
             result = design(problem, options)
             # the same rod check the service makes for "validate": true
             rod = rod_check(problem, result) if request.validate_rod else None
         except (ProblemException, ProblemError) as exc:
             raise _refused(exc) from None
         created_at = datetime.now(UTC)
-        return convert.to_design_response(
+        response = convert.to_design_response(
             result,
             environment=problem.environment,
             design_id=new_design_id(created_at.timestamp()),
             created_at=created_at,
-            request_sha256=request_hash(canonical_json(request.model_dump(mode="json"))),
+            request_sha256=request_hash(convert.canonical_request(request)),
             solver=effective,
             extra_warnings=warnings,
             rod=rod,
         )
+        if request.solver.history:
+            return response
+        # as the service answers: the per-iteration log only when asked for
+        diagnostics = response.diagnostics.model_copy(update={"history": None})
+        return response.model_copy(update={"diagnostics": diagnostics})
 
     def simulate(self, body: dict[str, Any]) -> SimulationResponse:
         request: SimulationRequest = _validate(SimulationRequest, body)

@@ -93,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wall-clock budget of the design [s]")
     tuning.add_argument("--no-baseline", action="store_true",
                         help="skip the tip-driven comparison")
+    tuning.add_argument("--history", action="store_true",
+                        help="include the per-iteration log (diagnostics.history) in --out")
 
     simulate = commands.add_parser(
         "simulate", parents=[where, outputs], help="predict the insertion for given inputs",
@@ -168,6 +170,8 @@ def _apply_overrides(body: dict[str, Any], args: argparse.Namespace) -> dict[str
         value = getattr(args, option)
         if value is not None:
             solver[key] = value
+    if args.history:
+        solver["history"] = True
     body = {**body, "solver": solver} if solver else dict(body)
     if args.no_baseline:
         body["compare_baseline"] = False

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+import json
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Response
 from starlette.concurrency import run_in_threadpool
 
 from api_schemas import DesignList, DesignRequest, DesignResponse, DesignSummary, FieldError
+from service import convert
 from service.limits import check_limits, require_json
 from service.problems import INVALID_REQUEST, ProblemException
 from service.routes._docs import problem_responses
 from service.runtime import RuntimeDep
 from service.settings import SettingsDep
-from service.store import InvalidCursor, StoredDesign, canonical_json, request_hash
+from service.store import InvalidCursor, StoredDesign, request_hash
 
 router = APIRouter(prefix="/designs", tags=["designs"])
 
@@ -38,13 +40,23 @@ def _design_path(design_id: str) -> str:
     return f"/v1/designs/{design_id}"
 
 
-def _stored_response(stored: StoredDesign, *, status: int, cache: str | None) -> Response:
-    # served verbatim from the store: the body a client gets is the one that was stored
+IncludeQuery = Annotated[
+    Literal["history"] | None,
+    Query(description="'history': include diagnostics.history, the per-iteration log"),
+]
+
+
+def _stored_response(
+    stored: StoredDesign, *, status: int, cache: str | None, include_history: bool
+) -> Response:
+    # served from the store as stored, less the iteration log unless it was asked for
     headers = {"Location": _design_path(stored.id)}
     if cache is not None:
         headers[CACHE_HEADER] = cache
     return Response(
-        content=stored.response_json,
+        content=(
+            stored.response_json if include_history else convert.strip_history(stored.response_json)
+        ),
         status_code=status,
         media_type="application/json",
         headers=headers,
@@ -75,19 +87,22 @@ async def create_design(
     (capped by the server; the cap is reported in ``warnings``). A run that does not converge
     is still a 201: ``status`` says how it ended (``time_limit``: the best design found in
     time). The same body (canonical JSON, defaults filled in) returns the stored design with
-    200 and ``X-Design-Cache: hit`` instead of solving again. 503 with ``Retry-After`` when
-    every worker is busy and the queue is full.
+    200 and ``X-Design-Cache: hit`` instead of solving again, except a ``time_limit`` design:
+    that one is stored under its id but never replayed, so the same body solves again.
+    ``diagnostics.history`` is included with ``solver.history: true``. 503 with
+    ``Retry-After`` when every worker is busy and the queue is full.
     """
     check_limits(body, settings)
-    canonical = canonical_json(body.model_dump(mode="json"))
+    canonical = convert.canonical_request(body)
     digest = request_hash(canonical)
+    history = body.solver.history
     stored = await run_in_threadpool(runtime.store.find_by_hash, digest)
-    if stored is not None:
-        return _stored_response(stored, status=200, cache="hit")
+    if stored is not None and stored.status != "time_limit":  # (stored before this rule)
+        return _stored_response(stored, status=200, cache="hit", include_history=history)
     outcome = await runtime.design(body, canonical, digest)
     if outcome.created:
-        return _stored_response(outcome.stored, status=201, cache="miss")
-    return _stored_response(outcome.stored, status=200, cache="hit")
+        return _stored_response(outcome.stored, status=201, cache="miss", include_history=history)
+    return _stored_response(outcome.stored, status=200, cache="hit", include_history=history)
 
 
 @router.get(
@@ -95,12 +110,30 @@ async def create_design(
     response_model=DesignResponse,
     responses=problem_responses(404, 422),
 )
-async def get_design(design_id: str, runtime: RuntimeDep) -> Response:
-    """A stored design, exactly as it was returned when it was created."""
+async def get_design(
+    design_id: str, runtime: RuntimeDep, include: IncludeQuery = None
+) -> Response:
+    """A stored design as it was returned when it was created; ``?include=history`` adds
+    ``diagnostics.history``, the per-iteration log."""
     stored = await run_in_threadpool(runtime.store.get, design_id)
     if stored is None:
         raise ProblemException(404, detail=f"no design with id {design_id!r}")
-    return _stored_response(stored, status=200, cache=None)
+    return _stored_response(
+        stored, status=200, cache=None, include_history=include == "history"
+    )
+
+
+@router.get(
+    "/{design_id}/request",
+    response_model=DesignRequest,
+    responses=problem_responses(404, 422),
+)
+async def get_design_request(design_id: str, runtime: RuntimeDep) -> Response:
+    """The request a stored design answers (defaults filled in), e.g. for its obstacles."""
+    request = await run_in_threadpool(runtime.store.request_of, design_id)
+    if request is None:
+        raise ProblemException(404, detail=f"no design with id {design_id!r}")
+    return Response(content=json.dumps(request), media_type="application/json")
 
 
 @router.get("", response_model=DesignList, responses=problem_responses(422))

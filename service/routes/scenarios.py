@@ -35,7 +35,14 @@ async def list_scenarios() -> list[ScenarioSummary]:
 @router.get("/{name}", response_model=DesignRequest, responses=problem_responses(404, 422))
 async def get_scenario(name: str) -> DesignRequest:
     """One built-in scenario as a ready ``POST /v1/designs`` body."""
-    if name not in await run_in_threadpool(convert.scenario_names):
-        raise ProblemException(404, detail=f"no scenario named {name!r}")
+    names = await run_in_threadpool(convert.scenario_names)
+    if name not in names:
+        similar = [n for n in names if n.lower() == name.lower()]
+        hint = f" (names are case-sensitive: did you mean {similar[0]!r}?)" if similar else ""
+        raise ProblemException(
+            404,
+            detail=f"no scenario named {name!r}; the built-in scenarios are "
+            f"{', '.join(names)}{hint}",
+        )
     scenario = await run_in_threadpool(convert.load_scenario, name)
     return scenario.request

@@ -132,6 +132,41 @@ def test_every_method_uses_its_route_and_parses_the_contract_model(
     assert seen[2][1].endswith("?limit=5&cursor=c1")
 
 
+def test_history_and_the_stored_request_are_asked_for_by_their_own_urls(
+    design_result_json: dict[str, Any],
+) -> None:
+    urls: list[str] = []
+    request_json = {"path": {"points_m": [[0.0, 0.0], [0.0, -0.056]]}}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        urls.append(request.url.raw_path.decode())
+        if request.url.path.endswith("/request"):
+            return httpx.Response(200, json=request_json)
+        return httpx.Response(200, json=design_result_json)
+
+    with _client(handler) as api:
+        assert api.get_design("abc").diagnostics.history == []  # the fixture's (empty) log
+        api.get_design("abc", include_history=True)
+        stored = api.get_design_request("abc")
+    assert urls == ["/v1/designs/abc", "/v1/designs/abc?include=history",
+                    "/v1/designs/abc/request"]
+    assert isinstance(stored, DesignRequest) and stored.tentacle.n_segments is None
+
+
+async def test_async_client_asks_for_history_the_same_way(
+    design_result_json: dict[str, Any],
+) -> None:
+    urls: list[str] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        urls.append(request.url.raw_path.decode())
+        return httpx.Response(200, json=design_result_json)
+
+    async with _async_client(handler) as api:
+        await api.get_design("abc", include_history=True)
+    assert urls == ["/v1/designs/abc?include=history"]
+
+
 def test_per_call_timeout_overrides_the_client_default() -> None:
     timeouts: list[dict[str, Any]] = []
 

@@ -17,17 +17,19 @@ from solvers import (
     desired_from_angles,
     desired_from_points,
 )
+from solvers.path import SegmentLimitError
 from solvers.result import Shape
 
 
 def test_circle_arc_path_gives_equal_joint_angles_on_the_arc() -> None:
     """Chords of length dl on a circle of radius R turn by 2 asin(dl / 2R) each."""
     R, dl = 0.08, 0.014
-    s = np.linspace(0, 0.07, 2000)
+    # 56.5 mm of arc: four chords take 56.1 mm of it, the rest is within END_TOLERANCE
+    s = np.linspace(0, 0.0565, 2000)
     # an arc starting at the origin tangent to (0, -1), bending towards +x
     pts = np.stack([R - R * np.cos(s / R), -R * np.sin(s / R)], axis=1)
     desired, t = desired_from_points(pts, Tentacle(), Environment())
-    assert t.n_segments == 4
+    assert t.n_segments == 4 and desired.notes == () and desired.extension == 0.0
     turn = 2 * math.asin(dl / (2 * R))
     # the polyline of 2000 points is itself an approximation of the arc at ~1e-6
     np.testing.assert_allclose(desired.joint_angles[1:], turn, rtol=1e-5)
@@ -52,6 +54,7 @@ def test_angles_round_trip_through_points() -> None:
         ([[0.001, 0], [0, -0.05]], ("path", "points_m", 0)),  # not at the insertion point
         ([[0, 0], [0, float("nan")]], ("path", "points_m", 1)),
         ([[0, 0]], ("path", "points_m")),
+        ([[0, 0], [0, 0], [0, 0]], ("path", "points_m")),  # no length, no direction
         ([[0, 0, 0], [1, 1, 1]], ("path", "points_m")),
     ],
 )
@@ -65,6 +68,67 @@ def test_too_many_segments_for_the_path_is_an_error() -> None:
     with pytest.raises(ProblemError) as info:
         desired_from_points([[0, 0], [0, -0.03]], Tentacle(), Environment(), n_segments=3)
     assert info.value.location == ("tentacle", "n_segments")
+
+
+def _line(length_m: float) -> list[list[float]]:
+    return [[0.0, 0.0], [0.0, -length_m]]
+
+
+def test_a_path_between_whole_segments_is_followed_to_its_end_and_extended_straight() -> None:
+    # 50 mm is 3.57 segments: four, the last 6 mm of the chain straight on past the end
+    desired, t = desired_from_points(_line(0.050), Tentacle(), Environment())
+    assert t.n_segments == 4
+    assert desired.extension == pytest.approx(0.006, abs=1e-12)
+    np.testing.assert_allclose(desired.points[-1], [0.0, -0.056], atol=1e-12)
+    (note,) = desired.notes
+    assert "50.0 mm" in note and "6.0 mm straight on" in note
+    assert "tentacle.n_segments = 3 would stop 8.0 mm short" in note
+
+
+def test_the_extension_continues_along_the_paths_final_direction() -> None:
+    # 28 mm down, then 8 mm towards +x: the third segment's joint lies on the +x ray
+    points = [[0.0, 0.0], [0.0, -0.028], [0.008, -0.028]]
+    desired, t = desired_from_points(points, Tentacle(), Environment())
+    assert t.n_segments == 3
+    tip = desired.points[-1]
+    assert tip[1] == pytest.approx(-0.028, abs=1e-12) and tip[0] == pytest.approx(0.014)
+    assert desired.extension == pytest.approx(0.006, abs=1e-12)
+
+
+def test_extension_with_several_links_per_segment() -> None:
+    desired, t = desired_from_points(_line(0.050), Tentacle(links_per_segment=2), Environment())
+    assert t.n_segments == 4 and len(desired.points) == 9
+    np.testing.assert_allclose(np.diff(desired.points[:, 1]), -0.007, atol=1e-12)
+
+
+def test_given_n_segments_shorter_than_the_path_say_how_much_is_not_followed() -> None:
+    desired, t = desired_from_points(_line(0.050), Tentacle(), Environment(), n_segments=3)
+    assert t.n_segments == 3 and desired.extension == 0.0
+    (note,) = desired.notes
+    assert note.startswith("3 segments follow the first 42.0 mm of the 50.0 mm path")
+    assert "last 8.0 mm" in note and "not followed" in note and "4 segments would" in note
+
+
+@pytest.mark.parametrize(("length_m", "n_segments"), [(0.057, None), (0.057, 4), (0.0559, 4),
+                                                       (0.0559, None), (0.0139, None)])
+def test_a_remainder_within_a_tenth_of_a_segment_is_the_paths_end(length_m, n_segments) -> None:
+    desired, t = desired_from_points(_line(length_m), Tentacle(), Environment(),
+                                     n_segments=n_segments)
+    assert t.n_segments == round(length_m / 0.014)
+    assert desired.notes == ()
+    assert desired.extension < 0.1 * 0.014
+
+
+def test_a_path_needing_more_segments_than_allowed_is_a_segment_limit_error() -> None:
+    with pytest.raises(SegmentLimitError) as info:
+        desired_from_points(_line(0.2), Tentacle(), Environment(), max_segments=10)
+    assert info.value.location == ("path", "points_m")
+    assert "at least 15 segments" in str(info.value) and "at most 10" in str(info.value)
+    assert "metres" in str(info.value)
+    # with n_segments given the same path is designed, and the rest reported
+    desired, t = desired_from_points(_line(0.2), Tentacle(), Environment(), n_segments=4,
+                                     max_segments=10)
+    assert t.n_segments == 4 and "more than 10 segments" in desired.notes[0]
 
 
 def test_clearance_of_a_capsule_to_a_circle() -> None:

@@ -96,7 +96,7 @@ def test_magnetization_is_discriminated_on_mode() -> None:
 @pytest.mark.parametrize(
     ("body", "loc", "kind"),
     [
-        ({"tentacle": {"radius_m": 1000.0}}, ("tentacle", "radius_m"), "less_than_equal"),
+        ({"tentacle": {"radius_m": 1000.0}}, ("tentacle", "radius_m"), "not_metres"),
         ({"actuation": {"max_field_t": 100.0}}, ("actuation", "max_field_t"), "less_than_equal"),
         ({"actuation": {"max_field_t": 0.0}}, ("actuation", "max_field_t"), "greater_than"),
         ({"tentacle": {"radius_m": "0.002"}}, ("tentacle", "radius_m"), "float_type"),
@@ -134,6 +134,45 @@ def test_invalid_values_are_rejected_with_their_location(
 ) -> None:
     errors = _errors({"path": PATH, **body})
     assert (loc, kind) in [(e["loc"], e["type"]) for e in errors]
+
+
+def test_a_path_in_millimetres_is_one_error_that_says_lengths_are_in_metres() -> None:
+    mm = {"points_m": [[0, 0], [2, -14], [3, -28], [4, -42], [4, -56], [5, -60]]}
+    (err,) = _errors({"path": mm})
+    assert err["type"] == "not_metres" and err["loc"] == ("path", "points", "points_m")
+    assert "lengths are in metres" in err["msg"] and "millimetres" in err["msg"]
+    assert "points_m[1] has x = 2 m" in err["msg"] and "(2 mm = 0.002 m)" in err["msg"]
+
+
+def test_a_path_longer_than_two_metres_is_not_metres() -> None:
+    # every point within the 1 m workspace, but 3.6 m of zig-zag in all
+    zigzag = {"points_m": [[0, 0], [0, -0.9], [0.9, -0.9], [0.9, 0.0], [0.0, 0.0]]}
+    (err,) = _errors({"path": zigzag})
+    assert err["type"] == "not_metres" and "3.6 m long" in err["msg"]
+    # just inside both limits: valid
+    DesignRequest.model_validate({"path": {"points_m": [[0, 0], [0, -1.0], [0.9, -1.0]]}})
+
+
+@pytest.mark.parametrize(
+    ("obstacle", "loc"),
+    [
+        ({"center_m": [5.0, -20.0], "radius_m": 0.002}, ("obstacles", 0, "circle", "center_m")),
+        ({"center_m": [0.005, -0.02], "radius_m": 2.0}, ("obstacles", 0, "circle", "radius_m")),
+        ({"polyline_m": [[0.003, 0.0], [3.0, -50.0]]}, ("obstacles", 0, "wall", "polyline_m")),
+    ],
+)
+def test_obstacles_in_millimetres_say_lengths_are_in_metres(obstacle, loc) -> None:
+    (err,) = _errors({"path": PATH, "obstacles": [obstacle]})
+    assert (err["loc"], err["type"]) == (loc, "not_metres")
+    assert err["msg"].startswith("lengths are in metres")
+
+
+def test_the_schema_still_shows_the_metre_bounds() -> None:
+    schema = DesignRequest.model_json_schema()
+    point = schema["$defs"]["PointsPath"]["properties"]["points_m"]["items"]["items"]
+    assert (point["minimum"], point["maximum"]) == (-1.0, 1.0)
+    tentacle = schema["$defs"]["TentacleSpec"]["properties"]
+    assert tentacle["radius_m"]["maximum"] == 0.05 and tentacle["radius_m"]["minimum"] == 1e-4
 
 
 def test_non_finite_numbers_are_rejected_even_in_json() -> None:

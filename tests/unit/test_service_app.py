@@ -317,7 +317,7 @@ def test_schema_violations_list_every_field(client: TestClient) -> None:
     locs = {tuple(e.loc): e.type for e in p.errors}
     assert locs == {
         ("body", "path", "points_m", 1, 1): "float_type",
-        ("body", "tentacle", "radius_m"): "less_than_equal",
+        ("body", "tentacle", "radius_m"): "not_metres",
         ("body", "tentacle", "raduis_m"): "extra_forbidden",
         ("body", "actuation", "max_field_t"): "less_than_equal",
     }

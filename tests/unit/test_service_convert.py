@@ -83,7 +83,9 @@ def test_segment_count_over_the_server_limit() -> None:
     with pytest.raises(ProblemException) as info:
         convert.to_problem(_request(), max_segments=3)
     assert info.value.type == LIMIT_EXCEEDED
-    assert info.value.errors and info.value.errors[0].loc == ["body", "tentacle", "n_segments"]
+    # the path's length asks for the segments: the error points at it, and says how many
+    assert info.value.errors and info.value.errors[0].loc == ["body", "path", "points_m"]
+    assert "needs at least 4 segments" in str(info.value.detail)
 
 
 def test_options_are_capped_with_a_warning_each() -> None:

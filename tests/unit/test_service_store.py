@@ -151,3 +151,36 @@ def test_ping_reports_an_unusable_database(tmp_path: Path) -> None:
     path.unlink()
     path.mkdir()  # a directory where the file was: sqlite cannot open it
     assert not store.ping()
+
+
+def _put_status(store: DesignStore, i: int, status: str, *, provisional: bool = False) -> str:
+    design_id = new_design_id((T0 + timedelta(seconds=i)).timestamp())
+    store.put(design_id=design_id, created_at=T0 + timedelta(seconds=i),
+              request_json=canonical_json({"same": True}), response_json="{}", status=status,
+              n_segments=4, shape_rms_x_m=None, provisional=provisional)
+    return design_id
+
+
+def test_a_provisional_design_is_stored_but_never_found_as_the_answer(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    digest = request_hash(canonical_json({"same": True}))
+    first = _put_status(store, 1, "time_limit", provisional=True)
+    second = _put_status(store, 2, "time_limit", provisional=True)
+    assert store.find_by_hash(digest) is None
+    assert {first, second} <= {d.id for d in store.list(limit=10).items}
+    assert store.request_of(first) == {"same": True}
+    final = _put_status(store, 3, "converged")
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == final
+
+
+def test_a_time_limited_answer_stored_before_the_rule_gives_way(tmp_path: Path) -> None:
+    store = DesignStore(tmp_path / "d.sqlite3")
+    digest = request_hash(canonical_json({"same": True}))
+    legacy = _put_status(store, 1, "time_limit")  # stored as the answer, as it used to be
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == legacy
+    final = _put_status(store, 2, "converged")
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == final
+    assert store.get(legacy) is not None  # its id still answers
