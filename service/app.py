@@ -16,11 +16,12 @@ from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
+from fastapi_offline import FastAPIOffline
 
 from service import convert
 from service.middleware import BodySizeLimit
 from service.problems import PROBLEM_MEDIA_TYPE, problem_response, register_handlers
-from service.routes import designs, health, scenarios, simulations
+from service.routes import designs, health, scenarios, simulations, viewer
 from service.runtime import Runtime
 from service.settings import Settings
 from solvers.errors import ProblemError
@@ -29,7 +30,8 @@ API_VERSION = "1.0.0"
 
 
 def _operation_id(route: APIRoute) -> str:
-    return f"{route.tags[0]}-{route.name}"
+    # every API route has a tag; pages outside the schema (/docs, /viewer) may not
+    return f"{route.tags[0] if route.tags else 'pages'}-{route.name}"
 
 
 def _problem_media_types(schema: dict[str, Any]) -> dict[str, Any]:
@@ -60,7 +62,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             await runtime.stop()
 
-    app = FastAPI(
+    # FastAPIOffline: /docs (Swagger UI) from assets shipped in that package, not from a CDN,
+    # so the interactive docs work on a machine without internet access. No /redoc: ReDoc
+    # still loads its logo from its CDN.
+    app = FastAPIOffline(
+        redoc_url=None,
         title="Magnetic tentacle design service",
         version=API_VERSION,
         summary="Design magnetisation and field sequences for soft magnetic continuum robots",
@@ -70,12 +76,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ),
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,
+        # no spec validation badge: it would send the document to an online validator
+        swagger_ui_parameters={"validatorUrl": None},
     )
     app.state.settings = settings
 
     for router in (designs.router, simulations.router, scenarios.router):
         app.include_router(router, prefix="/v1")
     app.include_router(health.router)
+    app.include_router(viewer.router)
 
     register_handlers(app, retry_after_s=settings.retry_after_s)
 

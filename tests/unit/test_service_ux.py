@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -279,3 +280,46 @@ def test_the_docs_say_how_history_and_caching_work(tmp_path: Path) -> None:
     assert "time_limit" in post and "solver.history" in post
     params = doc["paths"]["/v1/designs/{design_id}"]["get"]["parameters"]
     assert any(p["name"] == "include" for p in params)
+
+
+# ------------------------------------------------------------ pages, all offline
+def _references(html: str) -> list[str]:
+    return re.findall(r'(?:src|href)="([^"]*)"', html)
+
+
+@pytest.mark.parametrize("page", ["/docs", "/viewer"])
+def test_pages_load_only_from_this_service(client: TestClient, page: str) -> None:
+    r = client.get(page)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    references = _references(r.text)
+    assert references, "the page loads its script and styles"
+    for url in references:
+        if url.startswith("data:"):
+            continue
+        assert url.startswith("/"), url  # same origin: no CDN
+        asset = client.get(url)
+        assert asset.status_code == 200 and asset.content, url
+    assert "https://" not in r.text and "http://" not in r.text.replace(
+        'xmlns="http://www.w3.org/2000/svg"', "")
+
+
+def test_the_swagger_ui_is_the_packaged_one_without_the_online_validator(
+    client: TestClient,
+) -> None:
+    html = client.get("/docs").text
+    assert '"validatorUrl": null' in html
+    (script,) = [u for u in _references(html) if u.endswith("swagger-ui-bundle.js")]
+    assert "SwaggerUIBundle" in client.get(script).text
+    assert client.get("/redoc").status_code == 404  # ReDoc would fetch its logo from a CDN
+
+
+def test_the_viewer_carries_its_hooks_and_serves_only_its_own_files(
+    client: TestClient,
+) -> None:
+    html = client.get("/viewer").text
+    assert 'id="assessment"' in html
+    script = client.get("/viewer/viewer.js")
+    assert script.headers["content-type"].startswith("text/javascript")
+    assert '"data-step": shape.step' in script.text  # each step's shape carries data-step
+    problem_of(client.get("/viewer/../service/app.py"), 404)
+    problem_of(client.get("/viewer/secrets.txt"), 404)
