@@ -50,17 +50,41 @@ def _rotate(vector: Sequence[float], angle: float) -> tuple[float, float]:
     return c * vector[0] - s * vector[1], s * vector[0] + c * vector[1]
 
 
+Circle_ = tuple[tuple[float, float], float]  # centre [m], radius [m]
+Wall_ = list[tuple[float, float]]  # polyline vertices [m]
+
+
 def _obstacles(
     obstacles: Sequence[Any] | None, request: dict[str, Any] | None, result: dict[str, Any]
-) -> list[tuple[tuple[float, float], float]]:
-    """(centre [m], radius [m]) of every obstacle, from the first source that has them."""
+) -> tuple[list[Circle_], list[Wall_]]:
+    """The circles and the walls of the first source that has obstacles (SI units)."""
     for source in (obstacles, (request or {}).get("obstacles"), result.get("obstacles"),
                    (result.get("request") or {}).get("obstacles")):
         if source is not None:
-            items = [_as_dict(o, "an obstacle") for o in source]
-            return [((float(o["center_m"][0]), float(o["center_m"][1])), float(o["radius_m"]))
-                    for o in items]
-    return []
+            circles: list[Circle_] = []
+            walls: list[Wall_] = []
+            for item in (_as_dict(o, "an obstacle") for o in source):
+                if "polyline_m" in item:
+                    walls.append([(float(x), float(y)) for x, y in item["polyline_m"]])
+                else:
+                    circles.append(((float(item["center_m"][0]), float(item["center_m"][1])),
+                                    float(item["radius_m"])))
+            return circles, walls
+    return [], []
+
+
+def _verdict(assessment: Mapping[str, Any] | None) -> str:
+    """The assessment in a few words: what a figure's panel title says of the design."""
+    if not assessment:
+        return ""
+    if assessment.get("admissible"):
+        return "admissible, " + ("follows the path" if assessment.get("follows_path")
+                                 else "off the path")
+    failed = [text for key, text in (("stable", "unstable"), ("snap_free", "snaps through"),
+                                     ("contact_free", "touches an obstacle"),
+                                     ("within_field_limit", "field over the limit"))
+              if assessment.get(key) is False]
+    return "not admissible" + (f": {', '.join(failed)}" if failed else "")
 
 
 def _links_per_segment(shapes: Sequence[Mapping[str, Any]]) -> int:
@@ -152,7 +176,7 @@ def _draw_panel(
     fields: Sequence[Mapping[str, Any]],
     moments: Sequence[Sequence[float]] | None,
     desired: Mapping[str, Any] | None,
-    obstacles: list[tuple[tuple[float, float], float]],
+    obstacles: tuple[list[Circle_], list[Wall_]],
     title: str,
     field_scale: float,
 ) -> list[Any]:
@@ -160,24 +184,32 @@ def _draw_panel(
 
     ``field_scale`` [mm/T] turns a field into an arrow length, the same in every panel.
     """
-    from matplotlib import colormaps
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
 
     shapes = sorted(shapes, key=lambda s: s["step"])
     n_steps = len(shapes)
-    colours = colormaps["viridis"]([0.85 * i / max(n_steps - 1, 1) for i in range(n_steps)])
+    colours = _step_colours(n_steps)
     links_per_segment = _links_per_segment(shapes)
     final = shapes[-1]
     extra_handles: list[Any] = []
 
-    for (cx, cy), radius in obstacles:
+    circles, walls = obstacles
+    for (cx, cy), radius in circles:
         ax.add_patch(Circle((cx * _MM, cy * _MM), radius * _MM, facecolor="0.65",
                             edgecolor="0.35", zorder=1))
         bounds.add(cx * _MM, cy * _MM, pad=radius * _MM)
-    if obstacles:
+    if circles:
         extra_handles.append(Line2D([], [], marker="o", linestyle="none", color="0.65",
                                     markersize=9, label="obstacle (to scale)"))
+    for index, wall in enumerate(walls):
+        xs = [x * _MM for x, _ in wall]
+        ys = [y * _MM for _, y in wall]
+        # a wall has no thickness: a line, under the shapes
+        ax.plot(xs, ys, "-", color="0.3", linewidth=3, solid_capstyle="round", zorder=1,
+                gid=f"wall-{index}", label="wall")
+        for x, y in zip(xs, ys, strict=True):
+            bounds.add(x, y)
 
     if desired is not None and desired.get("points_m"):
         dx = [p[0] * _MM for p in desired["points_m"]]
@@ -243,10 +275,24 @@ def _draw_panel(
     return extra_handles
 
 
+def _step_colours(n_steps: int) -> Any:
+    """One colour per insertion step (viridis, its bright end left out), (n, 4) RGBA."""
+    from matplotlib import colormaps
+
+    return colormaps["viridis"]([0.85 * i / max(n_steps - 1, 1) for i in range(n_steps)])
+
+
 def _error_mm(metrics: Mapping[str, Any] | None) -> str:
     if not metrics or metrics.get("shape_rms_x_m") is None:
         return ""
     return f"full-shape RMS x {metrics['shape_rms_x_m'] * _MM:.2f} mm"
+
+
+def _panel_title(name: str, metrics: Mapping[str, Any] | None,
+                 assessment: Mapping[str, Any] | None) -> str:
+    first = " — ".join(filter(None, [name, _error_mm(metrics)]))
+    verdict = _verdict(assessment)
+    return f"{first}\n{verdict}" if verdict else first
 
 
 def insertion(
@@ -273,7 +319,8 @@ def insertion(
     request : api_schemas.DesignRequest or mapping, optional
         The request the result answers; its ``obstacles`` are drawn.
     obstacles : sequence, optional
-        Obstacles (``center_m`` [m], ``radius_m`` [m]) to draw instead of the request's.
+        Obstacles to draw instead of the request's: circles (``center_m`` [m],
+        ``radius_m`` [m]) and walls (``polyline_m`` [m]).
     show_baseline : bool
         With a ``baseline`` in the result, draw the tip-driven catheter on the left and the
         shape-forming design on the right, on the same axes limits (the paper's Figs. 2
@@ -290,7 +337,10 @@ def insertion(
         shape is a ``Line2D`` labelled ``"step k..."``; its field is an arrow at the tip,
         scaled so the strongest field is about half a segment long; the magnetisation is
         drawn at the segment centres of the final shape; contacts are red crosses; axes in
-        millimetres, equal aspect, obstacles to scale.
+        millimetres, equal aspect, circles to scale, walls as thick grey lines (``gid``
+        ``wall-i``). Each panel's title gives the full-shape error and, when the result
+        has one, the assessment in a few words (admissible, follows the path, or what
+        fails).
 
     Raises
     ------
@@ -331,12 +381,11 @@ def insertion(
             # The tip-driven catheter is magnetised along each segment's distal axis, e_ins.
             e_ins = _insertion_direction(min(baseline["shapes"], key=lambda s: s["step"]))
             base_moments = [e_ins] * len(moments)
-        panels.append((baseline, base_moments,
-                       " — ".join(filter(None, ["Tip-driven (baseline)",
-                                                _error_mm(baseline.get("metrics"))]))))
-    panels.append((data, moments,
-                   " — ".join(filter(None, ["Shape-forming" if has_baseline else "Predicted",
-                                            _error_mm(data.get("metrics"))]))))
+        panels.append((baseline, base_moments, _panel_title(
+            "Tip-driven (baseline)", baseline.get("metrics"), baseline.get("assessment"))))
+    panels.append((data, moments, _panel_title(
+        "Shape-forming" if has_baseline else "Predicted", data.get("metrics"),
+        data.get("assessment"))))
     # One field scale for all panels: the strongest field is half a segment long.
     b_max = max((math.hypot(*f["vector_t"]) for source, _, _ in panels
                  for f in source.get("fields") or []), default=0.0)
@@ -355,12 +404,18 @@ def insertion(
     if field_scale > 0:
         from matplotlib.lines import Line2D
 
-        handles["field"] = Line2D([], [], color="0.3", marker=r"$\rightarrow$",
-                                  linestyle="none", markersize=14,
-                                  label=f"field B(k) at the tip of step k ({b_max * _MT:.1f} mT "
-                                  "= half a segment)")
-    fig.legend(handles=list(handles.values()), loc="outside lower center", ncols=4,
-               fontsize="small", frameon=False)
+        # the arrows take their step's colour: so does their legend entry, one per step
+        label = f"field B(k) at the tip, colour of step k ({b_max * _MT:.1f} mT: half a segment)"
+        handles[label] = tuple(
+            Line2D([], [], color=colour, marker=r"$\rightarrow$", linestyle="none",
+                   markersize=12)
+            for colour in _step_colours(len(data["shapes"]))
+        )
+    from matplotlib.legend_handler import HandlerTuple
+
+    fig.legend(handles=list(handles.values()), labels=list(handles), loc="outside lower center",
+               ncols=3, fontsize="small", frameon=False,
+               handler_map={tuple: HandlerTuple(ndivide=None, pad=0.0)})
     xlim, ylim = bounds.limits()
     axes[0].set_xlim(*xlim)  # the axes are shared: one call sets every panel
     axes[0].set_ylim(*ylim)

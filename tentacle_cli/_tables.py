@@ -6,6 +6,7 @@ import math
 from collections.abc import Sequence
 
 from api_schemas import (
+    Assessment,
     DesignResponse,
     PredictedShape,
     ScenarioSummary,
@@ -75,8 +76,30 @@ def metrics_table(ours: ShapeMetrics, baseline: ShapeMetrics | None) -> list[str
     return lines
 
 
+# (wire name, how the flag reads when it holds): the assessment's flags (DESIGN.md §7)
+FLAGS = (
+    ("admissible", "admissible"),
+    ("follows_path", "follows the path"),
+    ("stable", "stable"),
+    ("snap_free", "no snap-through"),
+    ("contact_free", "contact-free"),
+    ("within_field_limit", "within the field limit"),
+)
+
+
+def assessment_lines(assessment: Assessment | None, label: str = "assessment") -> list[str]:
+    """The assessment's summary sentence, then its flags (yes/no) and least clearance [mm]."""
+    if assessment is None:
+        return []
+    flags = [f"{key} {'yes' if getattr(assessment, key) else 'NO'}" for key, _ in FLAGS]
+    clearance = ("" if assessment.min_clearance_m is None
+                 else f", least clearance {assessment.min_clearance_m * MM:.2f} mm")
+    return [f"  {label}: {assessment.summary}", f"    {', '.join(flags)}{clearance}"]
+
+
 def design_table(result: DesignResponse, name: str | None = None) -> str:
-    """The summary ``tentacle design`` prints: status, Table I, baseline, warnings."""
+    """The summary ``tentacle design`` prints: status, assessment, Table I, baseline,
+    warnings."""
     what = f"scenario {name}" if name else "design"
     diag = result.diagnostics
     time_s = f", {diag.solve_time_s:.1f} s" if diag.solve_time_s is not None else ""
@@ -84,6 +107,7 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
         f"{what} {result.id}: {result.status}. {result.message}",
         f"  {diag.iterations} SCP iterations over {diag.starts} start(s){time_s}; "
         f"selected {diag.selected or '-'}",
+        *assessment_lines(result.assessment),
         "",
         *metrics_table(result.metrics, result.baseline.metrics if result.baseline else None),
         "",
@@ -91,8 +115,11 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
         f"{_events(result.shapes)}",
     ]
     if result.baseline is not None:
+        verdict = result.baseline.assessment
+        admissible = ("" if verdict is None
+                      else f", {'admissible' if verdict.admissible else 'not admissible'}")
         lines.append(f"  tip-driven:    max |B| {_max_field_mt(result.baseline.fields):.1f} mT, "
-                     f"{_events(result.baseline.shapes)}")
+                     f"{_events(result.baseline.shapes)}{admissible}")
         lines.append(f"  full-shape error {_percent(result.baseline.shape_error_reduction)} "
                      "lower than the tip-driven catheter")
     if result.validation is not None:

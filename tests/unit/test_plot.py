@@ -116,6 +116,55 @@ def test_a_response_model_and_its_request_obstacles_draw_like_the_dict(
     assert len([p for p in ax.patches if isinstance(p, Circle)]) == 1
 
 
+def test_walls_are_drawn_as_lines_beside_the_circles(design_result_json: dict[str, Any]) -> None:
+    wall = {"polyline_m": [[-0.004, 0.0], [-0.004, -0.030], [-0.002, -0.060]]}
+    fig = plot.insertion(design_result_json, obstacles=[OBSTACLE, wall])
+    for ax in fig.axes[:2]:
+        (line,) = [ln for ln in ax.get_lines() if ln.get_gid() == "wall-0"]
+        np.testing.assert_allclose(np.column_stack(line.get_data()),
+                                   [[-4.0, 0.0], [-4.0, -30.0], [-2.0, -60.0]])  # mm
+        assert len([p for p in ax.patches if isinstance(p, Circle)]) == 1
+    (legend,) = fig.legends
+    assert "wall" in [t.get_text() for t in legend.get_texts()]
+    # walls given in the request draw the same
+    request = {"path": {"points_m": [[0, 0]]}, "obstacles": [wall]}
+    (ax,) = plot.insertion(design_result_json, request=request, show_baseline=False).axes
+    assert [ln.get_gid() for ln in ax.get_lines() if ln.get_label() == "wall"] == ["wall-0"]
+
+
+def test_the_field_legend_shows_the_colours_the_arrows_are_drawn_in(
+    design_result_json: dict[str, Any],
+) -> None:
+    from matplotlib.colors import to_rgba
+    from matplotlib.lines import Line2D
+
+    fig = plot.insertion(design_result_json, show_baseline=False)
+    (ax,) = fig.axes
+    step_colours = [to_rgba(line.get_color()) for line in _step_lines(ax)]
+    arrow_colours = [to_rgba(a.arrow_patch.get_edgecolor()) for a in _arrows(ax, "field-step-")]
+    assert arrow_colours == step_colours  # each field arrow in its step's colour
+    (legend,) = fig.legends
+    (label,) = [t.get_text() for t in legend.get_texts() if t.get_text().startswith("field")]
+    assert "colour of step k" in label
+    arrows_in_legend = [to_rgba(line.get_color()) for line in legend.findobj(Line2D)
+                        if line.get_marker() == r"$\rightarrow$"]
+    assert all(colour in arrows_in_legend for colour in step_colours)
+
+
+def test_panel_titles_say_what_the_assessment_says(design_result_json: dict[str, Any]) -> None:
+    good = {"admissible": True, "follows_path": True, "stable": True, "snap_free": True,
+            "contact_free": True, "within_field_limit": True, "min_clearance_m": 1e-3,
+            "summary": "Admissible and follows the path."}
+    touching = {**good, "admissible": False, "contact_free": False, "summary": "Not."}
+    result = {**design_result_json, "assessment": good,
+              "baseline": {**design_result_json["baseline"], "assessment": touching}}
+    baseline_ax, design_ax = plot.insertion(result).axes[:2]
+    assert design_ax.get_title().endswith("\nadmissible, follows the path")
+    assert baseline_ax.get_title().endswith("\nnot admissible: touches an obstacle")
+    # without an assessment (an older service) the titles keep to the error
+    assert "\n" not in plot.insertion(design_result_json).axes[1].get_title()
+
+
 def test_png_and_svg_files_are_written_and_the_svg_has_one_shape_per_step(
     design_result_json: dict[str, Any], tmp_path: Path
 ) -> None:
