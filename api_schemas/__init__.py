@@ -1,4 +1,4 @@
-"""The wire contract of the design service (DESIGN.md §6): pydantic models only.
+"""The wire contract of the design service (docs/wire-format.md): pydantic models only.
 
 Imports nothing but pydantic and the standard library, so the client installs without the
 numerical stack. The OpenAPI document is generated from these models.

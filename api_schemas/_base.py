@@ -1,4 +1,4 @@
-"""Base classes and shared field types of the wire contract (SI units, DESIGN.md §6)."""
+"""Base classes and shared field types of the wire contract (SI units, docs/wire-format.md)."""
 
 from __future__ import annotations
 

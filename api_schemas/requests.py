@@ -1,7 +1,7 @@
-"""Request bodies: the design problem of DESIGN.md §6 and the forward simulation.
+"""Request bodies: the design problem (docs/wire-format.md) and the forward simulation.
 
 All quantities are SI and every field name carries its unit. Defaults are the paper's
-tentacle (PAPER.md §IV): four 14 mm segments of radius 1 mm, each 7 mm Ecoflex 00-30 and
+tentacle (docs/model.md): four 14 mm segments of radius 1 mm, each 7 mm Ecoflex 00-30 and
 7 mm magnetic silicone (remanence 107 mT), gravity (0, -9.81) m/s^2, insertion along -y.
 Bounds reject what cannot be a physical soft magnetic tentacle (a radius of 1 km, a field of
 100 T) before any solver runs: radius 0.1-50 mm, segment 0.1-500 mm, Young modulus 1 kPa -
@@ -216,7 +216,8 @@ class TentacleSpec(RequestModel):
         Field(
             ge=1,
             le=MAX_SEGMENTS,
-            description="Number of segments n; null: as many as the path's length allows",
+            description="Number of segments n; null: as many as follow the path to its end "
+            "(the last one may continue straight on past it: a warning says by how much)",
         ),
     ] = None
     segment_length_m: Annotated[
@@ -434,7 +435,7 @@ class SimulationRequest(RequestModel):
 
     Given the magnetisation and one field per insertion step, predict the equilibrium shapes
     along the insertion (with stability, snap-through and clearances). With a ``path`` the
-    response also compares them with the desired shapes (DESIGN.md §4).
+    response also compares them with the desired shapes (docs/metrics.md).
     """
 
     magnetization: GivenMagnetization

@@ -1,4 +1,4 @@
-"""Response bodies: the design result of DESIGN.md §6, simulations, listings, health.
+"""Response bodies: the design result (docs/wire-format.md), simulations, listings, health.
 
 SI units; every number is finite, and a quantity without a finite value is ``null``.
 Segment 1 is the tip; shapes are position-indexed from the insertion point (joint 1 at the
@@ -82,7 +82,8 @@ class DesiredShape(ResponseModel):
 
 
 class ShapeMetrics(ResponseModel):
-    """The paper's Table I errors, predicted vs desired (DESIGN.md §4), x-only and 2-D [m]."""
+    """The paper's Table I errors, predicted vs desired, x-only and 2-D [m]
+    (docs/metrics.md)."""
 
     tip_rms_x_m: float | None = Field(description="RMS over steps of the tip's x error [m]")
     shape_rms_x_m: float | None = Field(description="RMS over steps and link centres, x [m]")

@@ -73,6 +73,12 @@ def _obstacles(
     return [], []
 
 
+def _path_end(request: Mapping[str, Any] | None) -> tuple[float, float] | None:
+    """The end point [m] of the request's path, if it is given as points."""
+    points = ((request or {}).get("path") or {}).get("points_m")
+    return (float(points[-1][0]), float(points[-1][1])) if points else None
+
+
 def _verdict(assessment: Mapping[str, Any] | None) -> str:
     """The assessment in a few words: what a figure's panel title says of the design."""
     if not assessment:
@@ -177,6 +183,7 @@ def _draw_panel(
     moments: Sequence[Sequence[float]] | None,
     desired: Mapping[str, Any] | None,
     obstacles: tuple[list[Circle_], list[Wall_]],
+    target: tuple[float, float] | None,
     title: str,
     field_scale: float,
 ) -> list[Any]:
@@ -215,9 +222,12 @@ def _draw_panel(
         dx = [p[0] * _MM for p in desired["points_m"]]
         dy = [p[1] * _MM for p in desired["points_m"]]
         ax.plot(dx, dy, "--", color="black", linewidth=1.2, label="desired path", zorder=3)
-        ax.plot(dx[-1], dy[-1], "o", markersize=11, markerfacecolor="none",
+        # the target is the requested path's end: the desired chain may run on past it to
+        # make a whole last segment (a warning of the result says by how much)
+        tx, ty = (target[0] * _MM, target[1] * _MM) if target is not None else (dx[-1], dy[-1])
+        ax.plot(tx, ty, "o", markersize=11, markerfacecolor="none",
                 markeredgecolor="tab:green", markeredgewidth=2, label="target", zorder=3)
-        for x, y in zip(dx, dy, strict=True):
+        for x, y in zip([*dx, tx], [*dy, ty], strict=True):
             bounds.add(x, y)
 
     field_by_step = {int(f["step"]): f["vector_t"] for f in fields}
@@ -310,14 +320,15 @@ def insertion(
     Parameters
     ----------
     result : api_schemas.DesignResponse or mapping
-        A design (or simulation) result shaped like DESIGN.md §6: ``shapes`` (one per
+        A design (or simulation) result shaped like docs/wire-format.md: ``shapes`` (one per
         step, ``points_m`` [m], ``contacts``), ``fields`` (``vector_t`` [T], world frame),
         ``magnetization`` (``vector_a_m2`` [A m^2], body frame, segment 1 = tip) and,
         when present, ``desired`` and ``baseline``.
     save_as : path, optional
         Write the figure there; the suffix picks the format (``.png`` or ``.svg``).
     request : api_schemas.DesignRequest or mapping, optional
-        The request the result answers; its ``obstacles`` are drawn.
+        The request the result answers; its ``obstacles`` are drawn, and the end of its
+        path is the target marked.
     obstacles : sequence, optional
         Obstacles to draw instead of the request's: circles (``center_m`` [m],
         ``radius_m`` [m]) and walls (``polyline_m`` [m]).
@@ -363,6 +374,7 @@ def insertion(
         if fmt is None:
             raise ValueError(f"save_as must end in .png or .svg, got {str(save_as)!r}")
     drawn_obstacles = _obstacles(obstacles, request_data, data)
+    target = _path_end(request_data)
     desired = data.get("desired")
     moments = [m["vector_a_m2"] for m in sorted(data.get("magnetization") or [],
                                                   key=lambda m: m["segment"])]
@@ -397,7 +409,8 @@ def insertion(
     for ax, (source, panel_moments, panel_title) in zip(axes, panels, strict=True):
         extra = _draw_panel(ax, bounds, shapes=source["shapes"],
                             fields=source.get("fields") or [], moments=panel_moments,
-                            desired=desired, obstacles=drawn_obstacles, title=panel_title,
+                            desired=desired, obstacles=drawn_obstacles, target=target,
+                            title=panel_title,
                             field_scale=field_scale)
         for handle in [*ax.get_legend_handles_labels()[0], *extra]:
             handles.setdefault(handle.get_label(), handle)

@@ -71,8 +71,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=API_VERSION,
         summary="Design magnetisation and field sequences for soft magnetic continuum robots",
         description=(
-            "SI units everywhere (field names carry the unit). Errors are RFC 9457 "
-            "`application/problem+json` documents. See DESIGN.md §6 for the wire format."
+            "SI units everywhere (field names carry the unit: metres, radians, tesla, A m^2). "
+            "Errors are RFC 9457 `application/problem+json` documents that name the field "
+            "and the fix. Segment 1 is the tip; joints and links are numbered from the "
+            "insertion point. The repository's documentation explains every field: "
+            "docs/wire-format.md (requests and responses, with units), docs/model.md "
+            "(frames, numbering, the magnetisation's body frame), docs/metrics.md (the "
+            "errors and the assessment) and docs/tutorial.md (from a planned path to a "
+            "figure). A browser viewer is at [/viewer](/viewer)."
         ),
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,

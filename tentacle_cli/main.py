@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     source = design.add_mutually_exclusive_group(required=True)
     source.add_argument("file", nargs="?", type=Path, metavar="FILE.json",
-                        help="the request (DESIGN.md §6); '-' reads stdin")
+                        help="the request (docs/wire-format.md); '-' reads stdin")
     source.add_argument("--scenario", metavar="NAME", help="a built-in scenario (A, B, ...)")
     tuning = design.add_argument_group("solver overrides (merged into the request)")
     tuning.add_argument("--starts", type=_positive_int, help="number of starts")

@@ -81,7 +81,7 @@ def _stored_response(
 async def create_design(
     body: DesignRequest, settings: SettingsDep, runtime: RuntimeDep
 ) -> Response:
-    """Solve one design problem (DESIGN.md §6) and store the result.
+    """Solve one design problem (docs/wire-format.md) and store the result.
 
     The solve runs in the worker pool, never on the event loop, within ``solver.time_limit_s``
     (capped by the server; the cap is reported in ``warnings``). A run that does not converge

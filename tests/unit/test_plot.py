@@ -165,6 +165,21 @@ def test_panel_titles_say_what_the_assessment_says(design_result_json: dict[str,
     assert "\n" not in plot.insertion(design_result_json).axes[1].get_title()
 
 
+def test_the_target_is_the_paths_end_not_the_extended_chains(
+    design_result_json: dict[str, Any],
+) -> None:
+    # a path ending 6 mm before the desired chain's tip (the chain was extended)
+    end = design_result_json["desired"]["points_m"][-1]
+    request = {"path": {"points_m": [[0.0, 0.0], [end[0], end[1] + 0.006]]}}
+    (ax,) = plot.insertion(design_result_json, request=request, show_baseline=False).axes
+    (target,) = [line for line in ax.get_lines() if line.get_label() == "target"]
+    np.testing.assert_allclose(np.column_stack(target.get_data())[0],
+                               [1e3 * end[0], 1e3 * end[1] + 6.0])
+    (ax,) = plot.insertion(design_result_json, show_baseline=False).axes  # no request
+    (target,) = [line for line in ax.get_lines() if line.get_label() == "target"]
+    np.testing.assert_allclose(np.column_stack(target.get_data())[0], np.multiply(1e3, end))
+
+
 def test_png_and_svg_files_are_written_and_the_svg_has_one_shape_per_step(
     design_result_json: dict[str, Any], tmp_path: Path
 ) -> None:

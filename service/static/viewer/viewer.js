@@ -336,7 +336,8 @@ function drawDesired() {
   if (desired && desired.length > 1) {
     el("polyline", { class: "desired-path",
                      points: desired.map((p) => `${p[0] * MM},${p[1] * MM}`).join(" ") }, g);
-    const end = desired[desired.length - 1];
+    // the target is the path's end: the desired chain may run on past it to a whole segment
+    const end = input && input.length > 1 ? input[input.length - 1] : desired[desired.length - 1];
     el("circle", { class: "target", cx: end[0] * MM, cy: end[1] * MM, r: 8 / pxPerMm() }, g);
   }
   el("rect", { class: "insertion", x: -3 / pxPerMm(), y: -3 / pxPerMm(), width: 6 / pxPerMm(),

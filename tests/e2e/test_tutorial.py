@@ -1,0 +1,42 @@
+"""docs/tutorial.md as a user runs it: every bash block, in order, in an empty directory,
+against the live service (the install and `tentacle serve` blocks are what the fixtures
+already did). The outputs the tutorial quotes must be what the commands print."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+TUTORIAL = Path(__file__).parents[2] / "docs" / "tutorial.md"
+DOCUMENTED_URL = "http://127.0.0.1:8000"
+
+
+def _blocks(kind: str) -> list[str]:
+    return re.findall(rf"```{kind}\n(.*?)```", TUTORIAL.read_text(encoding="utf-8"), re.S)
+
+
+def test_every_command_of_the_tutorial_works_and_prints_what_it_quotes(
+    live_server: str, tmp_path: Path
+) -> None:
+    setup = [b for b in _blocks("bash") if "pip install" in b or "tentacle serve" in b]
+    assert len(setup) == 2  # the install and the server: provided by the test session
+    script = "\n".join(["set -euo pipefail"] + [
+        b.replace(DOCUMENTED_URL, live_server) for b in _blocks("bash") if b not in setup])
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    env.pop("TENTACLE_URL", None)
+    run = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=600, check=False)
+    assert run.returncode == 0, run.stdout + run.stderr
+    # what the tutorial shows of the output, verbatim
+    for quoted in _blocks("text"):
+        for line in quoted.strip().splitlines():
+            assert line.strip() in run.stdout, line
+    for output in ("request.json", "design.json", "design-with-history.json",
+                   "stored-request.json", "result.json", "result-local.json", "figure.png",
+                   "design.png"):
+        assert (tmp_path / output).stat().st_size > 0, output
+    assert "\n201\n" in run.stdout
+    assert re.search(r"^\d+ iterations logged$", run.stdout, re.M)
