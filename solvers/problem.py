@@ -121,10 +121,16 @@ def at_resolution(
     if t == problem.tentacle:
         return problem
     polyline = problem.path if problem.path is not None else problem.desired.points
+    if problem.desired.extension > 0.0:
+        # the chain runs straight on past the path's end: that straight piece is path too
+        d = problem.desired.points
+        end = d[-1] if problem.path is None else problem.path[-1]
+        polyline = np.vstack([polyline, end + (d[-1] - d[-2]) / np.linalg.norm(d[-1] - d[-2])
+                              * problem.desired.extension * 1.000001])
     desired, t = desired_from_points(
         polyline, t, problem.environment, n_segments=problem.tentacle.n_segments
     )
-    return replace(problem, tentacle=t, desired=desired)
+    return replace(problem, tentacle=t, desired=replace(desired, notes=problem.desired.notes))
 
 
 def check_path_clearance(
