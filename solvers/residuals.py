@@ -216,22 +216,26 @@ class TorqueResidual:
             step.append(np.full(chain.n_links, k))
         self.c = np.concatenate(c)
         self.h0 = np.concatenate(h0)
-        self.M = np.concatenate(M)
-        self.Nc = np.concatenate(Nc)
+        # flattened (m, 2n, 2) so that every contraction is one batched matrix product
+        self.M = np.ascontiguousarray(np.concatenate(M).reshape(-1, 2 * n, 2))
+        self.Nc = np.ascontiguousarray(np.concatenate(Nc).reshape(-1, 2 * n, 2))
+        self.Mt = np.ascontiguousarray(self.M.transpose(0, 2, 1))
+        self.Nct = np.ascontiguousarray(self.Nc.transpose(0, 2, 1))
         self.step = np.concatenate(step)
         self.bounds = np.concatenate([[0], np.cumsum([ch.n_links for ch in ctx.chains])])
         self.stiffness = [ch.stiffness for ch in ctx.chains]
 
     def _curvatures(self, mu: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
         Br = B[self.step]  # (m, 2) the field of each row's step
-        dh_dmu = np.einsum("isab,ib->isa", self.Nc, Br)
-        return self.h0 + np.einsum("isa,sa->i", dh_dmu, mu), dh_dmu
+        dh_dmu = (self.Nc @ Br[:, :, None])[:, :, 0]  # (m, 2n)
+        return self.h0 + dh_dmu @ mu.ravel(), dh_dmu
 
     def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:  # noqa: ARG002
         ctx = self.ctx
         mu, B = ctx.unpack(x)
         Br = B[self.step]
-        r = (self.c + np.einsum("isab,sa,ib->i", self.M, mu, Br)) / ctx.k_ref
+        dr_dB = self.Mt @ mu.ravel()  # (m, 2): the residual is affine in each row's field
+        r = (self.c + np.einsum("ib,ib->i", dr_dB, Br)) / ctx.k_ref
         h, _ = self._curvatures(mu, B)
         hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
         modes = soft_modes(self.stiffness, hs, 1)
@@ -247,8 +251,8 @@ class TorqueResidual:
         mu, B = ctx.unpack(ev.x)
         n, m = ctx.n, len(self.c)
         Br = B[self.step]
-        dr_dmu = np.einsum("isab,ib->isa", self.M, Br)
-        dr_dB = np.einsum("isab,sa->ib", self.M, mu)
+        dr_dmu = (self.M @ Br[:, :, None])[:, :, 0]  # (m, 2n)
+        dr_dB = self.Mt @ mu.ravel()
         J = np.zeros((m, 4 * n))
         J[:, : 2 * n] = dr_dmu.reshape(m, 2 * n) * (ctx.C / ctx.k_ref)
         cols = 2 * n + 2 * self.step
@@ -256,7 +260,7 @@ class TorqueResidual:
         J[rows, cols] = dr_dB[:, 0] * (ctx.max_field / ctx.k_ref)
         J[rows, cols + 1] = dr_dB[:, 1] * (ctx.max_field / ctx.k_ref)
         h, dh_dmu = self._curvatures(mu, B)
-        dh_dB = np.einsum("isab,sa->ib", self.Nc, mu)
+        dh_dB = self.Nct @ mu.ravel()
         M0s, As = [], []
         hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
         modes = soft_modes(self.stiffness, hs, ctx.stability_rank)

@@ -185,6 +185,14 @@ def project(
     return y
 
 
+def _tangential_blocks(
+    blocks: list[FloatArray], mu: FloatArray, free_mu: FloatArray
+) -> list[FloatArray]:
+    """``tangential`` of every step's LMI Jacobian at once (one stacked call, then split)."""
+    sizes = np.cumsum([len(b) for b in blocks])[:-1]
+    return np.split(tangential(np.vstack(blocks), mu, free_mu), sizes)
+
+
 def _hold_fixed(d: FloatArray, free_mu: FloatArray) -> FloatArray:
     """The step with the fixed moments' entries exactly zero (the subproblem's equality
     holds them only to its tolerance, and a fixed moment is never re-normalised)."""
@@ -347,7 +355,7 @@ def run_scp(
             B=ev.x[2 * n :].reshape(n, 2),
             free_mu=free_mu,
             M0=ev.M0,
-            A=[tangential(A, mu_now, free_mu) for A in ev.A],
+            A=_tangential_blocks(ev.A, mu_now, free_mu),
             radius=radius,
             margin=margin,
             field_change=delta,

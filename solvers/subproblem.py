@@ -146,7 +146,7 @@ def block_qr(
         blocks[k, : b - a, 2 : 2 + p2] = J[a:b, :p2]
         blocks[k, : b - a, 2 + p2] = r[a:b]
     Q, R = np.linalg.qr(blocks[:, :, :2], mode="complete")  # (n, m, m), (n, m, 2)
-    rest = np.einsum("kji,kjc->kic", Q, blocks[:, :, 2:])  # Q^T [J_mu | r]
+    rest = np.matmul(Q.transpose(0, 2, 1), blocks[:, :, 2:])  # Q^T [J_mu | r]
     RB = np.stack([R[:, 0, 0], R[:, 0, 1], R[:, 1, 1]], axis=1)
     # a step with a single row has no second pivot: its second rotated row is zero padding
     S = rest[:, :2, :p2].reshape(p2, p2)
@@ -201,7 +201,7 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
     T = np.stack([-U[:, 1], U[:, 0]], axis=1) * (free_mu > 0)[:, None]  # (n, 2) tangents
     out = M.copy()
     pairs = M[:, : 2 * n].reshape(M.shape[0], n, 2)
-    along = np.einsum("isa,sa->is", pairs, T)  # the columns' tangential components
+    along = (pairs * T[None, :, :]).sum(axis=2)  # the columns' tangential components
     proj = along[:, :, None] * T[None, :, :]
     fixed = free_mu <= 0
     proj[:, fixed, :] = pairs[:, fixed, :]
