@@ -1,7 +1,7 @@
 """Cross-check of the continuum rod model (solvers/rod.py) against PyElastica.
 
-Not run in CI. Needs the optional extra (see /work/notes/rod_needs.md):
-``pip install pyelastica`` (pulls numba; the first run spends ~20 s compiling).
+Not run in CI. Needs the optional extra ``crosscheck`` (pyproject.toml):
+``pip install "pyelastica>=0.3.2"`` (pulls numba; the first run spends ~20 s compiling).
 
 The case: the paper's 4-segment tentacle (plain and magnetic halves, E 69/80 kPa, rho
 1070/1400 kg/m^3), four different magnetisations, one uniform field, the paper's gravity.
@@ -17,9 +17,14 @@ PyElastica is a dynamic Cosserat rod (it shears and stretches); we
 * ramp the field in over the first tenth of the run and let AnalyticalLinearDamper settle
   the rod to its static equilibrium.
 
-The rod model solves the same static problem directly (RodStepModel.minimize, full length,
-no insertion history: PyElastica has none) and the script reports the position difference
-along the rod, the tip difference, PyElastica's stretch and how far its run was from rest.
+The rod model solves the same static problem directly: solvers.chain.minimize on the chain
+at rod resolution (``Chain.at_step(rod_tentacle(t, E), env, n)``, ``--rod-elements`` E per
+segment, default solvers.rod.DEFAULT_ELEMENTS_PER_SEGMENT), full length, no insertion
+history (PyElastica has none); its positions at PyElastica's node arclengths come from
+solvers.rod.points_at. The script reports the position difference along the rod, the tip
+difference, PyElastica's stretch and how far its run was from rest, and how far the rod's
+follow-the-leader insertion (solvers.rod.rod_simulate, the field held at every step) ends
+from the direct solve.
 
 Run:  /work/venv/bin/python benchmarks/crosscheck_pyelastica.py [--elements-per-part 16]
 
@@ -38,9 +43,10 @@ import time
 
 import numpy as np
 
+from solvers.chain import Chain, minimize
 from solvers.model import Environment, Tentacle
 from solvers.result import Shape
-from solvers.rod import RodStepModel, rod_points_at, rod_simulate
+from solvers.rod import DEFAULT_ELEMENTS_PER_SEGMENT, points_at, rod_simulate, rod_tentacle
 
 
 def case() -> tuple[Tentacle, Environment, np.ndarray, np.ndarray]:
@@ -207,6 +213,12 @@ def main() -> int:
     ap.add_argument(
         "--damping", type=float, default=2.0, help="damping rate / first bending frequency"
     )
+    ap.add_argument(
+        "--rod-elements",
+        type=int,
+        default=DEFAULT_ELEMENTS_PER_SEGMENT,
+        help="elements per segment of our rod model",
+    )
     ap.add_argument("--verbose", action="store_true", help="print the tip every 10 %% of the run")
     ap.add_argument(
         "--native-clamp",
@@ -218,8 +230,8 @@ def main() -> int:
         import elastica  # noqa: F401
     except ImportError:
         print(
-            "PyElastica is not installed: `pip install pyelastica` (optional extra, see "
-            "notes/rod_needs.md). No cross-check was run."
+            'PyElastica is not installed: `pip install "pyelastica>=0.3.2"` (the optional '
+            "extra `crosscheck`). No cross-check was run."
         )
         return 2
     t, env, mu, B = case()
@@ -252,9 +264,10 @@ def main() -> int:
     )
     t_pe = time.perf_counter() - t0
     t0 = time.perf_counter()
-    model = RodStepModel.at_step(t, env, t.n_segments)
-    eq = model.minimize(np.zeros(model.n_elements), mu, B)
-    _, p = model.kinematics(eq.theta)
+    E = args.rod_elements
+    chain = Chain.at_step(rod_tentacle(t, E), env, t.n_segments)
+    eq = minimize(chain, np.zeros(chain.n_links), mu, B)
+    _, p = chain.kinematics(eq.theta)
     shape = Shape(
         step=t.n_segments,
         joint_angles=eq.q,
@@ -264,8 +277,9 @@ def main() -> int:
         snap_through=False,
     )
     t_rod = time.perf_counter() - t0
-    ours = rod_points_at(shape, t, np.clip(s_nodes, 0.0, t.n_segments * t.segment_length))
-    ff = rod_simulate(t, env, mu, np.tile(B, (t.n_segments, 1)))[-1]
+    L = t.n_segments * t.segment_length
+    ours = points_at(shape, t.segment_length, np.clip(s_nodes, 0.0, L))
+    ff = rod_simulate(t, env, mu, np.tile(B, (t.n_segments, 1)), elements_per_segment=E)[-1]
     ff_gap = float(np.max(np.linalg.norm(ff.points - p, axis=1)))
     d = np.linalg.norm(pos - ours, axis=1)
     print(
@@ -273,7 +287,7 @@ def main() -> int:
         f"rod model {1e3 * t_rod:.1f} ms"
     )
     print(
-        f"rod model: converged={eq.converged}, "
+        f"rod model ({E} elements/segment): converged={eq.converged}, "
         f"tip at ({1e3 * p[-1, 0]:.3f}, {1e3 * p[-1, 1]:.3f}) mm; "
         f"follow-the-leader insertion lands within {1e3 * ff_gap:.2e} mm of it"
     )
@@ -285,7 +299,7 @@ def main() -> int:
     print(
         f"difference: tip {1e3 * d[-1]:.4f} mm, max along the rod {1e3 * d.max():.4f} mm, "
         f"RMS {1e3 * np.sqrt(np.mean(d**2)):.4f} mm (tip deflection from straight "
-        f"{1e3 * np.linalg.norm(p[-1] - t.n_segments * t.segment_length * env.e_ins):.2f} mm)"
+        f"{1e3 * np.linalg.norm(p[-1] - L * env.e_ins):.2f} mm)"
     )
     return 0
 

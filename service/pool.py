@@ -43,8 +43,11 @@ class SolveOverrun(WorkerLost):
 
 
 def _warm_up() -> None:
-    """Import the numerical core in each new worker, so the first solve does not pay for it."""
-    import solvers  # noqa: F401
+    """Import the numerical core in each new worker and build the subproblems of the sizes
+    in use on this machine (solvers.subproblem.warm_up), so a solve pays for neither."""
+    from solvers.subproblem import warm_up
+
+    warm_up()
 
 
 def _noop() -> None:

@@ -50,11 +50,19 @@ quotient linearised), a necessary condition of it; cvxpy solves that through OSQ
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
+import logging
 import math
+import os
+import tempfile
+import time
 import warnings
 from dataclasses import dataclass
 from enum import StrEnum
 from functools import lru_cache
+from pathlib import Path
 
 import clarabel
 import cvxpy as cp
@@ -63,6 +71,8 @@ import scipy.sparse as sp
 
 from .errors import SubproblemSolveError
 from .model import FloatArray
+
+_log = logging.getLogger(__name__)
 
 POLYGON_SIDES = 16
 _DIRECT_SOLVER = "qdldl"
@@ -222,22 +232,40 @@ class ParameterMap:
     ``reduced_mat @ [parameter values, 1]`` laid out on a fixed sparsity pattern, so each
     iteration is three sparse mat-vecs and an index gather (no re-canonicalisation, no
     parameter validation). The layout matches ``get_problem_data(cp.CLARABEL)`` exactly
-    (tests/unit/test_subproblem.py checks it).
+    (tests/unit/test_subproblem.py checks it). Parameters and variables are known by name,
+    not by cvxpy's per-process ids, so a map can be stored on disk and loaded into another
+    process that builds the same problem (``save``/``load``).
     """
 
-    def __init__(self, problem: cp.Problem) -> None:
+    _ARRAYS = ("A_gather", "A_indices", "A_indptr", "b_rows", "b_gather",
+               "P_gather", "P_indices", "P_indptr")
+    _SPARSE = ("RA", "RP", "Q")
+
+    @classmethod
+    def compile(cls, problem: cp.Problem) -> ParameterMap:
+        """Canonicalise ``problem`` (every parameter must have a value) and extract its map."""
         data, _, _ = problem.get_problem_data(cp.CLARABEL, enforce_dpp=True)
         pp = data["param_prob"]
+        names = {prm.id: prm.name() for prm in problem.parameters()}
+        var_names = {var.id: var.name() for var in problem.variables()}
+        self = cls()
         self.n_var = int(pp.x.size)
         self.n_param = int(pp.total_param_size)
         self.columns = {
-            pid: (int(col), int(pp.param_id_to_size[pid]))
+            names[pid]: (int(col), int(pp.param_id_to_size[pid]))
             for pid, col in pp.param_id_to_col.items()
             if pid != -1
         }
         self.const_col = int(pp.param_id_to_col[-1])
-        self.var_offset = dict(pp.var_id_to_col)
-        self.dims = data["dims"]
+        # the problem's own variables (canonicalisation adds unnamed ones of its own)
+        self.var_offset = {
+            var_names[vid]: int(col) for vid, col in pp.var_id_to_col.items() if vid in var_names
+        }
+        dims = data["dims"]
+        if dims.exp or dims.p3d:  # pragma: no cover - construction bug
+            raise SubproblemSolveError("unexpected cone type in the subproblem")
+        self.cones = (int(dims.zero), int(dims.nonneg), tuple(map(int, dims.soc)),
+                      tuple(map(int, dims.psd)))
 
         rA = pp.reduced_A
         rA.cache()
@@ -264,12 +292,58 @@ class ParameterMap:
         self.P_gather = P_pat.data.astype(np.int64) - 1
         self.P_indices, self.P_indptr = P_pat.indices.copy(), P_pat.indptr.copy()
         self.Q = sp.csr_array(pp.q)
+        return self
 
-    def vector(self, values: dict[int, FloatArray]) -> FloatArray:
-        """The parameter vector of cvxpy's map: each value flattened column-major."""
+    def save(self, path: Path, label: dict[str, object] | None = None) -> None:
+        """Write the map as one ``.npz`` (no pickles), atomically: a reader sees all or none.
+        ``label`` (JSON) is stored with it, to say what it is without loading it."""
+        arrays: dict[str, np.ndarray] = {k: getattr(self, k) for k in self._ARRAYS}
+        for k in self._SPARSE:
+            mat = sp.csr_array(getattr(self, k))
+            arrays[f"{k}_data"], arrays[f"{k}_indices"] = mat.data, mat.indices
+            arrays[f"{k}_indptr"], arrays[f"{k}_shape"] = mat.indptr, np.array(mat.shape)
+        meta = {
+            "n_var": self.n_var, "n_param": self.n_param, "const_col": self.const_col,
+            "m": self.m, "columns": self.columns, "var_offset": self.var_offset,
+            "cones": self.cones, "label": label or {},
+        }
+        arrays["meta"] = np.array(json.dumps(meta))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: Path) -> ParameterMap:
+        """Read a map written by ``save``. Raises OSError/ValueError/KeyError if unreadable."""
+        self = cls()
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            for k in cls._ARRAYS:
+                setattr(self, k, z[k])
+            for k in cls._SPARSE:
+                shape = tuple(int(v) for v in z[f"{k}_shape"])
+                setattr(self, k, sp.csr_array(
+                    (z[f"{k}_data"], z[f"{k}_indices"], z[f"{k}_indptr"]), shape=shape))
+        self.n_var, self.n_param = int(meta["n_var"]), int(meta["n_param"])
+        self.const_col, self.m = int(meta["const_col"]), int(meta["m"])
+        self.columns = {k: (int(c), int(n)) for k, (c, n) in meta["columns"].items()}
+        self.var_offset = {k: int(v) for k, v in meta["var_offset"].items()}
+        zero, nonneg, soc, psd = meta["cones"]
+        self.cones = (int(zero), int(nonneg), tuple(soc), tuple(psd))
+        return self
+
+    def vector(self, values: dict[str, FloatArray]) -> FloatArray:
+        """The parameter vector of cvxpy's map (values by parameter name), column-major."""
         pv = np.zeros(self.n_param + 1)
-        for pid, value in values.items():
-            col, size = self.columns[pid]
+        for name, value in values.items():
+            col, size = self.columns[name]
             pv[col : col + size] = np.asarray(value, dtype=np.float64).ravel(order="F")
         pv[self.const_col] = 1.0
         return pv
@@ -468,14 +542,25 @@ class Subproblem:
 
     # ------------------------------------------------------------------ compilation
     def _compile(self) -> None:
-        """cvxpy's canonicalisation, once: every parameter needs a value of its shape."""
-        for param in self._params.values():
-            param.value = np.zeros(param.shape)
-        self._map = ParameterMap(self.problem)
-        offs = self._map.var_offset
-        self._cols = (offs[self.d.id], offs[self.t.id], offs[self.sigma.id])
-        self._xi_col = offs[self.xi.id] if self.key.clearance_rows else 0
-        self._cones = _clarabel_cones(self._map.dims)
+        """cvxpy's canonicalisation, once per size and machine: the map is kept on disk
+        (``cache_dir``), since canonicalising takes seconds at n = 32."""
+        path = _cache_path(self.key)
+        pmap = _load_map(path, self.problem) if path is not None else None
+        if pmap is None:
+            for param in self._params.values():  # canonicalisation needs values of each shape
+                param.value = np.zeros(param.shape)
+            pmap = ParameterMap.compile(self.problem)
+            if path is not None:
+                try:
+                    pmap.save(path, {"fingerprint": _fingerprint(), "key": _key_json(self.key)})
+                except OSError as exc:  # a read-only or full cache costs speed, not a design
+                    _log.info("subproblem cache not written (%s): %s", path, exc)
+        self._map = pmap
+        self._names = {k: prm.name() for k, prm in self._params.items()}
+        offs = pmap.var_offset
+        self._cols = (offs[self.d.name()], offs[self.t.name()], offs[self.sigma.name()])
+        self._xi_col = offs[self.xi.name()] if self.key.clearance_rows else 0
+        self._cones = _clarabel_cones(pmap.cones)
 
     # ------------------------------------------------------------------ data
     def values(self, data: SubproblemData) -> dict[str, FloatArray]:
@@ -565,7 +650,7 @@ class Subproblem:
         pmap = self._map
         if pmap is None:  # pragma: no cover - compiled in __init__
             raise SubproblemSolveError("subproblem not compiled")
-        pv = pmap.vector({self._params[k].id: v for k, v in values.items()})
+        pv = pmap.vector({self._names[k]: v for k, v in values.items()})
         try:
             solver = self._solvers.get(accuracy)
             if solver is None:
@@ -700,18 +785,143 @@ def _clarabel_settings(tolerance: float) -> clarabel.DefaultSettings:
     return st
 
 
-def _clarabel_cones(dims: object) -> list[object]:
-    """cvxpy's ConeDims in Clarabel's cone order: zero, nonnegative, second-order, PSD."""
+def _clarabel_cones(dims: tuple[int, int, tuple[int, ...], tuple[int, ...]]) -> list[object]:
+    """cvxpy's cone sizes (zero, nonnegative, second-order, PSD) as Clarabel's cones."""
+    zero, nonneg, soc, psd = dims
     cones: list[object] = []
-    if dims.zero:
-        cones.append(clarabel.ZeroConeT(dims.zero))
-    if dims.nonneg:
-        cones.append(clarabel.NonnegativeConeT(dims.nonneg))
-    cones += [clarabel.SecondOrderConeT(k) for k in dims.soc]
-    cones += [clarabel.PSDTriangleConeT(k) for k in dims.psd]
-    if dims.exp or dims.p3d:  # pragma: no cover - construction bug
-        raise SubproblemSolveError("unexpected cone type in the subproblem")
+    if zero:
+        cones.append(clarabel.ZeroConeT(zero))
+    if nonneg:
+        cones.append(clarabel.NonnegativeConeT(nonneg))
+    cones += [clarabel.SecondOrderConeT(k) for k in soc]
+    cones += [clarabel.PSDTriangleConeT(k) for k in psd]
     return cones
+
+
+# ---------------------------------------------------------------------- the disk cache
+def cache_dir() -> Path | None:
+    """Where compiled subproblem maps are kept: ``$TENTACLE_CACHE_DIR`` (``off`` disables
+    it), else ``$XDG_CACHE_HOME/tentacle`` or ``~/.cache/tentacle``; a ``subproblems/``
+    folder inside. Entries are named by a hash of the key, cvxpy's version and this
+    module's source, so an upgrade never loads a stale map."""
+    env = os.environ.get("TENTACLE_CACHE_DIR")
+    if env is not None and env.strip().lower() in ("off", "0", "none", ""):
+        return None
+    root = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME") or
+                                       Path.home() / ".cache") / "tentacle"
+    return root / "subproblems"
+
+
+@lru_cache(maxsize=1)
+def _fingerprint() -> str:
+    source = Path(__file__).read_bytes()
+    return hashlib.sha256(source + cp.__version__.encode()).hexdigest()[:16]
+
+
+def _cache_path(key: SubproblemKey) -> Path | None:
+    root = cache_dir()
+    if root is None:
+        return None
+    digest = hashlib.sha256(f"{_fingerprint()}|{key!r}".encode()).hexdigest()[:24]
+    return root / f"{key.n_segments:02d}-{digest}.npz"
+
+
+def _load_map(path: Path, problem: cp.Problem) -> ParameterMap | None:
+    """The stored map if it is there and fits ``problem`` (same parameters and sizes)."""
+    if not path.is_file():
+        return None
+    try:
+        pmap = ParameterMap.load(path)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        _log.info("subproblem cache entry %s unreadable, recompiling: %s", path, exc)
+        return None
+    sizes = {prm.name(): int(prm.size) for prm in problem.parameters()}
+    if {k: n for k, (_, n) in pmap.columns.items()} != sizes or not {
+        var.name() for var in problem.variables()
+    } <= pmap.var_offset.keys():
+        _log.info("subproblem cache entry %s does not fit, recompiling", path)
+        return None
+    with contextlib.suppress(OSError):
+        os.utime(path)  # most recently used first, for warm_up
+    return pmap
+
+
+def _key_json(key: SubproblemKey) -> dict[str, object]:
+    return {
+        "n_segments": key.n_segments,
+        "ranks": list(key.ranks),
+        "backend": str(key.backend),
+        "has_field_change": key.has_field_change,
+        "clearance_rows": key.clearance_rows,
+    }
+
+
+def _key_of_entry(path: Path) -> SubproblemKey | None:
+    """The key a cache entry was compiled for, or None if it is unreadable or stale (then
+    it is removed: nothing would ever load it again)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            label = json.loads(str(z["meta"])).get("label", {})
+        if label.get("fingerprint") != _fingerprint():
+            with contextlib.suppress(OSError):
+                path.unlink()
+            return None
+        k = label["key"]
+        key = SubproblemKey(
+            n_segments=int(k["n_segments"]),
+            ranks=tuple(int(r) for r in k["ranks"]),
+            backend=Backend(k["backend"]),
+            has_field_change=bool(k["has_field_change"]),
+            clearance_rows=int(k["clearance_rows"]),
+        )
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return key if _cache_path(key) == path else None
+
+
+def precompile(
+    n_segments: int, links_per_segment: int = 2, stability_rank: int = 2
+) -> list[SubproblemKey]:
+    """Compile (into the disk cache) every subproblem a design of this size can pose with
+    the Clarabel backend: 0, 1 or 2 clearance rows, with and without a field-change bound.
+    Returns the keys. Raises ValueError for sizes outside the model's range."""
+    from .model import MAX_LINKS, MAX_LINKS_PER_SEGMENT
+
+    if not (n_segments >= 1 and 1 <= links_per_segment <= MAX_LINKS_PER_SEGMENT
+            and n_segments * links_per_segment <= MAX_LINKS and stability_rank >= 1):
+        raise ValueError(
+            f"no such size: {n_segments} segments of {links_per_segment} links "
+            f"(at most {MAX_LINKS} links), stability rank {stability_rank}")
+    ranks = ranks_for(n_segments, links_per_segment, stability_rank)
+    keys = [
+        SubproblemKey(n_segments, ranks, Backend.CLARABEL, change, rows)
+        for rows in (0, 1, 2)
+        for change in (False, True)
+    ]
+    for key in keys:
+        get_subproblem(key)
+    return keys
+
+
+def warm_up(limit: int = 24, budget_s: float = 10.0) -> int:
+    """Build the subproblems of the sizes in use on this machine: those in the disk cache,
+    most recently used first, at most ``limit`` of them and for about ``budget_s`` seconds.
+    A worker calls this when it starts, so requests find their subproblems ready. Returns
+    how many were built."""
+    root = cache_dir()
+    if root is None or not root.is_dir():
+        return 0
+    t0 = time.perf_counter()
+    built = 0
+    entries = sorted(root.glob("*.npz"), key=lambda q: q.stat().st_mtime, reverse=True)
+    for entry in entries[:limit]:
+        key = _key_of_entry(entry)
+        if key is not None:
+            get_subproblem(key)
+            built += 1
+        if time.perf_counter() - t0 > budget_s:
+            break
+    return built
 
 
 @lru_cache(maxsize=64)

@@ -106,6 +106,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     scenarios = commands.add_parser("scenarios", parents=[where], help="list built-in scenarios")
     scenarios.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    precompile = commands.add_parser(
+        "precompile", help="compile the convex subproblems of some sizes, once per machine",
+        description="Compile the design's convex subproblems for these tentacle sizes into "
+        "the on-disk cache ($TENTACLE_CACHE_DIR, else ~/.cache/tentacle), so that no design "
+        "of these sizes compiles inside a request (seconds at 32 segments). Service workers "
+        "load what is cached when they start.",
+    )
+    precompile.add_argument("--segments", type=_positive_int, nargs="+", default=[4, 6, 8],
+                            metavar="N", help="numbers of segments (default: 4 6 8)")
+    precompile.add_argument("--links-per-segment", type=_positive_int, default=2, metavar="L",
+                            help="model resolution (default 2, the service's default)")
+    precompile.add_argument("--stability-rank", type=_positive_int, default=2, metavar="R",
+                            help="softest modes in the stability constraint (default 2)")
     return parser
 
 
@@ -247,8 +261,27 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_precompile(args: argparse.Namespace) -> int:
+    import time
+
+    from solvers import subproblem
+
+    where = subproblem.cache_dir()
+    if where is None:
+        raise CommandError("the subproblem cache is off (TENTACLE_CACHE_DIR=off)", EXIT_FAILED)
+    for n in args.segments:
+        t0 = time.perf_counter()
+        try:
+            keys = subproblem.precompile(n, args.links_per_segment, args.stability_rank)
+        except ValueError as exc:
+            raise CommandError(str(exc), EXIT_USAGE) from exc
+        print(f"{n:3d} segments: {len(keys)} subproblems in {time.perf_counter() - t0:.1f} s")
+    print(f"cached in {where}")
+    return EXIT_OK
+
+
 COMMANDS = {"serve": cmd_serve, "design": cmd_design, "simulate": cmd_simulate,
-            "scenarios": cmd_scenarios}
+            "scenarios": cmd_scenarios, "precompile": cmd_precompile}
 
 
 def _describe(error: client.DesignError) -> tuple[str, int]:

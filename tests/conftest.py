@@ -8,6 +8,16 @@ import os
 # slower on a shared 2-core machine
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import atexit
+import shutil
+import tempfile
+
+# compiled subproblems go to a cache of this run (shared by the services the tests start),
+# not into the user's home
+if "TENTACLE_CACHE_DIR" not in os.environ:
+    os.environ["TENTACLE_CACHE_DIR"] = tempfile.mkdtemp(prefix="tentacle-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["TENTACLE_CACHE_DIR"], True)
+
 import math
 import socket
 import threading

@@ -204,3 +204,29 @@ def test_serve_starts_the_service_with_the_given_port_and_database(tmp_path: Pat
             proc.kill()
             proc.wait()
     assert proc.returncode == 0
+
+
+def test_precompile_fills_the_cache_that_a_new_process_then_loads(tmp_path: Path) -> None:
+    env = {**os.environ, "TENTACLE_CACHE_DIR": str(tmp_path)}
+    run = subprocess.run([TENTACLE, "precompile", "--segments", "2", "3"], env=env,
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stderr
+    entries = sorted((tmp_path / "subproblems").glob("*.npz"))
+    assert len(entries) == 12  # 2 sizes x (0-2 clearance rows) x (with, without field bound)
+    # a worker starting afterwards builds them all from the cache, compiling none
+    probe = ("import solvers.subproblem as s\n"
+             "s.ParameterMap.compile = None\n"
+             "print(s.warm_up())\n")
+    loaded = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
+                            text=True, timeout=300, check=False)
+    assert loaded.returncode == 0, loaded.stderr
+    assert loaded.stdout.strip() == "12"
+
+
+def test_precompile_refuses_an_impossible_size(tmp_path: Path) -> None:
+    env = {**os.environ, "TENTACLE_CACHE_DIR": str(tmp_path)}
+    run = subprocess.run([TENTACLE, "precompile", "--segments", "4", "--links-per-segment",
+                          "2000"], env=env, capture_output=True, text=True, timeout=60,
+                         check=False)
+    assert run.returncode == 2
+    assert "links" in run.stderr and "Traceback" not in run.stderr

@@ -1,0 +1,144 @@
+"""The compiled subproblem: cvxpy's own path as the reference, and the on-disk map cache."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import solvers.subproblem as sub_module
+from solvers import Environment, Tentacle, desired_from_angles
+from solvers.residuals import Context, TorqueResidual
+from solvers.scp import SCPOptions, run_scp
+from solvers.subproblem import (
+    Accuracy,
+    Backend,
+    ParameterMap,
+    Subproblem,
+    SubproblemData,
+    SubproblemKey,
+    ranks_for,
+)
+
+
+def _captured_data(n: int = 3, obstacles: tuple = ()) -> tuple[SubproblemKey, SubproblemData]:
+    """The data of the first subproblem a real SCP run poses (a mildly bent chain)."""
+    t = Tentacle(n_segments=n, links_per_segment=1)
+    env = Environment(gravity=(1.0, -9.81))
+    d, t = desired_from_angles(np.radians([6.0, -4.0, 9.0, 3.0][:n]), t, env)
+    ctx = Context(tentacle=t, environment=env, desired=d, obstacles=obstacles,
+                  max_field=0.02, stability_rank=2)
+    residual = TorqueResidual(ctx)
+    seen: list[tuple[SubproblemKey, SubproblemData]] = []
+    real = Subproblem.solve
+
+    def spy(self, data, accuracy=Accuracy.FINE):
+        seen.append((self.key, data))
+        return real(self, data, accuracy)
+
+    rng = np.random.default_rng(3)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    x0 = np.concatenate([np.stack([np.cos(ang), np.sin(ang)], 1).ravel(),
+                         rng.normal(size=2 * n) * 0.3])
+    mp = pytest.MonkeyPatch()
+    mp.setattr(Subproblem, "solve", spy)
+    try:
+        run_scp(residual, x0, np.ones(n), SCPOptions(max_iterations=1), deadline=np.inf,
+                max_field_change=None)
+    finally:
+        mp.undo()
+    assert seen, "the SCP run posed no subproblem"
+    return seen[0]
+
+
+def test_parameter_map_reproduces_cvxpys_problem_data() -> None:
+    key, data = _captured_data()
+    subp = Subproblem(key)
+    values = subp.values(data)
+    for name, value in values.items():
+        subp._params[name].value = value
+    ref, _, _ = subp.problem.get_problem_data(cp.CLARABEL, enforce_dpp=True)
+    P, q, A, b = subp._map.matrices(subp._map.vector(
+        {subp._names[k]: v for k, v in values.items()}))
+    P_ref = sp.triu(sp.csc_matrix(ref["P"]))
+    assert abs(P - P_ref).max() < 1e-12
+    np.testing.assert_allclose(q, ref["c"], atol=1e-12)
+    # cvxpy's cone program is A x + s = b with s in the cones, as Clarabel's
+    assert abs(A - sp.csc_matrix(ref["A"])).max() < 1e-12
+    np.testing.assert_allclose(b, ref["b"], atol=1e-12)
+
+
+def test_our_clarabel_path_solves_what_cvxpy_would() -> None:
+    key, data = _captured_data()
+    subp = Subproblem(key)
+    ours = subp.solve(data, Accuracy.FINE)
+    reference = subp.solve_reference(data)
+    assert ours.status == "optimal" and reference is not None
+    # the minimiser need not be unique (step 1 has one link: one equation for two field
+    # components), its value is
+    ref_value = subp._unscaled_value(
+        reference, np.asarray(subp.t.value), np.asarray(subp.sigma.value), data)
+    assert ours.model_value == pytest.approx(ref_value, rel=1e-5, abs=1e-12)
+    assert ours.model_value < ours.zero_value
+    # a second solve on the same instance (data update, kept factorisation) agrees too
+    again = subp.solve(data, Accuracy.FINE)
+    np.testing.assert_allclose(again.d, ours.d, atol=1e-9)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("TENTACLE_CACHE_DIR", str(tmp_path))
+    sub_module.get_subproblem.cache_clear()
+    yield tmp_path / "subproblems"
+    sub_module.get_subproblem.cache_clear()
+
+
+def test_a_stored_map_is_loaded_by_a_new_problem_and_solves_identically(
+    cache, monkeypatch
+) -> None:
+    key, data = _captured_data()
+    first = Subproblem(key)
+    entries = list(cache.glob("*.npz"))
+    assert len(entries) == 1
+    d_first = first.solve(data).d
+
+    def no_compile(problem):
+        raise AssertionError("compiled although a stored map was there")
+
+    monkeypatch.setattr(ParameterMap, "compile", staticmethod(no_compile))
+    second = Subproblem(key)  # new cvxpy objects: other parameter ids, same names
+    np.testing.assert_array_equal(second.solve(data).d, d_first)
+
+
+def test_a_corrupt_entry_is_recompiled_and_overwritten(cache) -> None:
+    key, data = _captured_data()
+    Subproblem(key)
+    (entry,) = cache.glob("*.npz")
+    entry.write_bytes(b"not a map")
+    d = Subproblem(key).solve(data).d
+    assert np.all(np.isfinite(d))
+    assert ParameterMap.load(entry).n_var > 0  # rewritten whole
+
+
+def test_warm_up_builds_the_stored_sizes_and_drops_stale_entries(cache, monkeypatch) -> None:
+    keys = [SubproblemKey(n, ranks_for(n, 1, 2), Backend.CLARABEL, False) for n in (2, 3)]
+    for key in keys:
+        sub_module.get_subproblem(key)
+    assert len(list(cache.glob("*.npz"))) == 2
+    sub_module.get_subproblem.cache_clear()
+    assert sub_module.warm_up() == 2
+    assert sub_module.get_subproblem.cache_info().currsize == 2
+    # another version of the module: the entries can never be loaded again, so they go
+    sub_module.get_subproblem.cache_clear()
+    monkeypatch.setattr(sub_module, "_fingerprint", lambda: "another-version")
+    assert sub_module.warm_up() == 0
+    assert not list(cache.glob("*.npz"))
+
+
+def test_the_cache_can_be_switched_off(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("TENTACLE_CACHE_DIR", "off")
+    assert sub_module.cache_dir() is None
+    key, data = _captured_data(n=2)
+    assert np.all(np.isfinite(Subproblem(key).solve(data).d))
+    assert sub_module.warm_up() == 0
