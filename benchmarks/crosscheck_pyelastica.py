@@ -9,8 +9,11 @@ PyElastica is a dynamic Cosserat rod (it shears and stretches); we
 
 * build its rod with the same per-element density and bending stiffness (harmonic mean at
   the material interfaces, as the continuum demands), and stiffen shear and stretch by
-  ``--stiffen`` (default 1000) so that it approaches the inextensible elastica;
-* clamp node 0 and the first element's directors (OneEndFixedBC) at the insertion point;
+  ``--stiffen`` (default 100) so that it approaches the inextensible elastica;
+* clamp it at the insertion point: by default through a rigid ghost element inside the
+  introducer (both its nodes and its directors fixed, FixedConstraint), so that the first
+  bending joint sits at the insertion point itself; ``--native-clamp``: PyElastica's
+  OneEndFixedBC on node 0 and the first element's directors;
 * apply gravity (GravityForces) and the magnetic torque of the uniform field through the
   forcing interface: with the directors Q (lab -> material frame), the torque on element i
   in its material frame is ``m_i x (Q_i B)``, m_i its constant material-frame moment;
@@ -28,11 +31,12 @@ from the direct solve.
 
 Run:  /work/venv/bin/python benchmarks/crosscheck_pyelastica.py [--elements-per-part 16]
 
-Measured (PyElastica 1.0.0, this case, tip deflection 25.8 mm): with 16 elements per part
-(128), shear/stretch x100: tip 0.0019 mm, max along the rod 0.0026 mm (73 s wall); 8 per
-part: 0.0028 / 0.0073 mm; x1000 instead of x100: 0.0039 / 0.0084 mm (the gap is PyElastica's
-discretisation, not its stretch); PyElastica's own OneEndFixedBC (--native-clamp), whose
-first bending joint sits one element out, a first-order clamp: 0.077 / 0.082 mm.
+Measured (PyElastica 1.0.0, this case, tip deflection 25.8 mm, our rod at 64 elements per
+segment): with 16 elements per part (128), shear/stretch x100: tip 0.0019 mm, max along the
+rod 0.0026 mm (~100 s wall on a shared machine); 8 per part: 0.0028 / 0.0073 mm (~55 s);
+x1000 instead of x100: 0.0006 / 0.0016 mm (~6.5 min; PyElastica's stretch 1e-5 instead of
+1e-4); PyElastica's own OneEndFixedBC (--native-clamp), whose first bending joint sits one
+element out, a first-order clamp: 0.038 / 0.039 mm.
 """
 
 from __future__ import annotations

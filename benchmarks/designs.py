@@ -44,6 +44,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import httpx
 import numpy as np
+from _paths import smooth_path  # benchmarks/, the script's folder
 
 from api_schemas import DesignRequest, DesignResponse
 from service import convert
@@ -54,24 +55,6 @@ from solvers.metrics import compute_metrics
 from solvers.model import axial_magnetization
 from solvers.problem import DesignProblem
 from solvers.residuals import Context, TorqueResidual
-
-SEGMENT = 0.014  # [m]
-
-
-def smooth_path(rng: np.random.Generator, n: int) -> list[list[float]]:
-    """A smooth planar path of n segments from the origin along (0, -1) [m]: curvature a sum
-    of three random sine modes, scaled to at most 4-12 degrees of turn per segment."""
-    length = n * SEGMENT
-    s = np.linspace(0.0, length * 1.01, int(n * 50 * 1.01) + 1)
-    u = s / length
-    kappa = sum(rng.normal() * np.sin(math.pi * (m + 1) * u + rng.uniform(0, math.pi))
-                for m in range(3))
-    kappa = kappa / max(1e-9, float(np.max(np.abs(kappa)))) * math.radians(
-        rng.uniform(4.0, 12.0)) / SEGMENT
-    theta = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * np.diff(s))])
-    d = np.stack([np.sin(theta), -np.cos(theta)], 1)
-    p = np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None], 0)])
-    return p.round(9).tolist()
 
 
 @dataclass

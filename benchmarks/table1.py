@@ -25,7 +25,12 @@ any resolution (the design's chain, the rod) is sampled there by solvers.rod.poi
   (consistent), with ``solver.refine_on_rod``, and the tip-driven baselines of the default
   and the refined design; for the scenarios and ``--random N`` random paths (4 chords of
   14 mm, joint angles uniform in +-12 degrees from a seeded generator, no obstacles,
-  otherwise the default request).
+  otherwise the default request: kinked at every joint, which no rod follows exactly) and
+  ``--smooth N`` smooth ones (benchmarks/_paths.py: a curvature of three sine modes, 4-12
+  degrees of turn per segment, 50 points per segment, as a planning tool sends a spline).
+* Below them: designs that ended at their time limit, rod insertions that did not converge
+  and designs that on the rod are not admissible (a step unstable, snapping through or
+  touching an obstacle: a number in the tables is then not the whole story).
 * Timings (medians over all paths): the whole default design, and one rod validation
   (solvers.rod.check_on_rod, what the service runs for ``validate: true``).
 """
@@ -38,11 +43,12 @@ import time
 from typing import Any
 
 import numpy as np
+from _paths import smooth_path  # benchmarks/, the script's folder
 
 from api_schemas import DesignRequest
 from service import convert
 from service.settings import Settings
-from solvers.design import design
+from solvers.design import bad_steps, design
 from solvers.metrics import compute_metrics_from_centres, desired_shape_points
 from solvers.model import Environment, kinematics
 from solvers.problem import DesignProblem, at_resolution
@@ -82,6 +88,11 @@ def random_body(rng: np.random.Generator) -> dict[str, Any]:
     return {"path": {"points_m": joints.tolist()}, "tentacle": {"n_segments": 4}}
 
 
+def smooth_body(rng: np.random.Generator) -> dict[str, Any]:
+    """A smooth 4-segment path sampled densely, as a planning tool sends a spline."""
+    return {"path": {"points_m": smooth_path(rng, 4)}, "tentacle": {"n_segments": 4}}
+
+
 def service_design(body: dict[str, Any], tentacle: dict, solver: dict):
     """(problem, result, wall time [s]) of the request with these changes, as the service
     converts and designs it."""
@@ -112,10 +123,13 @@ def at_paper_points(shapes: tuple[Shape, ...], paper: DesignProblem) -> Metrics:
     return compute_metrics_from_centres(pc, pt, dc, dt, 0.0, paper.tentacle.reference_stiffness)
 
 
-def on_rod(problem: DesignProblem, paper: DesignProblem, mu, B, failures: list[str], tag: str):
+def on_rod(problem: DesignProblem, paper: DesignProblem, mu, B, notes: dict, tag: str):
+    """The rod's Table I errors; notes what did not converge or is not admissible."""
     ins = rod_insertion(problem.tentacle, problem.environment, mu, B, problem.obstacles)
     if not ins.success:
-        failures.append(tag)
+        notes["rod insertions that did not converge everywhere"].append(tag)
+    if bad_steps(ins.shapes):
+        notes["on the rod unstable, snapping through or touching"].append(tag)
     return at_paper_points(ins.shapes, paper)
 
 
@@ -138,6 +152,7 @@ def median(xs: list[float]) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--random", type=int, default=8, help="random paths for the variants")
+    ap.add_argument("--smooth", type=int, default=8, help="smooth random paths for the variants")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random paths")
     ap.add_argument("--no-variants", action="store_true", help="Table I only")
     args = ap.parse_args()
@@ -145,12 +160,16 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     cases = [(s, scenario_body(s)) for s in "ABCD"]
     cases += [(f"R{i}", random_body(rng)) for i in range(0 if args.no_variants else args.random)]
+    cases += [(f"S{i}", smooth_body(rng)) for i in range(0 if args.no_variants else args.smooth)]
     t_design: list[float] = []
     t_validate: list[float] = []
     table: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
     service_view: list[str] = []
     rows: list[tuple[str, dict[str, Metrics]]] = []
-    failures: list[str] = []
+    notes: dict[str, list[str]] = {
+        "rod insertions that did not converge everywhere": [],
+        "on the rod unstable, snapping through or touching": [],
+    }
     time_limited: list[str] = []
 
     for name, body in cases:
@@ -162,11 +181,13 @@ def main() -> None:
             if res.status is DesignStatus.TIME_LIMIT:
                 time_limited.append(f"{name} {variant}")
             paper = at_resolution(p, 1)
-            row[variant] = on_rod(p, paper, res.magnetization, res.fields, failures, name)
+            tag = f"{name} {variant}"
+            row[variant] = on_rod(p, paper, res.magnetization, res.fields, notes, tag)
             base = res.baseline
             if base is not None and variant in ("default", "refined"):
                 key = "base" if variant == "default" else "base ref"
-                row[key] = on_rod(p, paper, base.magnetization, base.fields, failures, name)
+                tag = f"{name} {key}"
+                row[key] = on_rod(p, paper, base.magnetization, base.fields, notes, tag)
             if variant != "default":
                 continue
             t_design.append(dt)
@@ -202,10 +223,11 @@ def main() -> None:
         for label, attr in (("x", "shape_rms_x"), ("2-D", "shape_rms")):
             print(f"\nRod full-shape RMS, {label} [mm] (rod at the segment centres vs desired)")
             print(f"{'path':8}" + "".join(f"{k:>10}" for k in COLUMNS) + f"{'red.':>7}")
-            groups: dict[str, list[dict[str, float]]] = {"scen": [], "rand": []}
+            groups: dict[str, list[dict[str, float]]] = {"scen": [], "rand": [], "smooth": []}
             for name, row in rows:
                 v = {k: 1e3 * getattr(row[k], attr) for k in COLUMNS if k in row}
-                groups["scen" if name in "ABCD" else "rand"].append(v)
+                group = "scen" if name in "ABCD" else "rand" if name[0] == "R" else "smooth"
+                groups[group].append(v)
                 cells = "".join(f"{v[k]:10.3f}" if k in v else f"{'-':>10}" for k in COLUMNS)
                 print(f"{name:8}{cells}{100 * (1 - v['default'] / v['base']):6.0f}%")
             for g, vals in groups.items():
@@ -218,8 +240,9 @@ def main() -> None:
               "red. = 1 - default / base")
     if time_limited:
         print(f"designs that ended at their time limit: {', '.join(time_limited)}")
-    if failures:
-        print(f"rod insertions that did not converge everywhere: {', '.join(failures)}")
+    for what, tags in notes.items():
+        if tags:
+            print(f"{what}: {', '.join(tags)}")
     print(
         f"\nTimings (medians over {len(cases)} paths): default design {median(t_design):.2f} s "
         f"(max {max(t_design):.2f} s); rod validation (check_on_rod, 64 elements/segment) "

@@ -1,11 +1,20 @@
-"""Rebuild the built-in scenarios (solvers/scenarios/*.json). Run: python scripts/make_scenarios.py
+"""Rebuild built-in scenarios (solvers/scenarios/*.json).
+
+    python scripts/make_scenarios.py [NAME ...]     (default: all)
 
 The paper gives no coordinates, so the scenarios are constructed: a 4 x 14 mm desired chain
 with |q| <= 15 degrees (angles below, chosen among random paths for which a stable design
 within the 20 mT limit exists), and circular obstacles the path threads between, each
 placed at a set surface clearance from the desired chain. On A one more obstacle sits on the
 side to which the tip-driven catheter deviates most, closer than that deviation, so the
-baseline touches it (the paper's Fig. 2) while the desired path stays clear.
+baseline touches it (the paper's Fig. 2) while the desired path stays clear. A's obstacle
+depends on the design solver of the day: rebuilding A moves it.
+
+E is a lumen: an 8-segment smooth centreline (curvature a sum of three sine modes from a
+seeded generator, at most 10 degrees of turn per segment), two walls 0.9 mm outside the
+tentacle's surface on either side, narrowing to 0.35 mm at a tight passage (a Gaussian dip
+in the gap), and a 12 mT field limit: too little field to hold the path exactly, so the
+reached shape must be steered clear of the walls.
 """
 
 from __future__ import annotations
@@ -30,7 +39,12 @@ SCENARIOS = {
     "B": ("Scenario B", "An alternative arrangement of obstacles.", []),
     "C": ("Scenario C", "A path that changes direction mid-length.", []),
     "D": ("Scenario D", "A fourth arrangement of obstacles.", []),
+    "E": ("Scenario E: a lumen", "A curved lumen (two walls) with a tight passage, 12 mT: "
+          "the field cannot hold the path exactly, and the obstacle-blind optimum touches the "
+          "wall.", []),
 }
+LUMEN = {"n_segments": 8, "seed": 105, "gap": 0.0009, "passage_gap": 0.00035, "width": 0.06,
+         "max_turn_deg": 10.0, "max_field_t": 0.012}
 ANGLES_DEG = {
     "A": [10.0, -7.0, -12.0, -6.0],
     "B": [4.0, 9.0, -2.0, -8.0],
@@ -51,7 +65,43 @@ def obstacle_beside(points: np.ndarray, link: int, side: float, gap: float) -> O
     return Obstacle(center=(float(c[0]), float(c[1])), radius=OBSTACLE_RADIUS)
 
 
+def build_lumen(name: str) -> dict[str, object]:
+    """The lumen scenario (see the module docstring)."""
+    p = LUMEN
+    n, seg = p["n_segments"], 0.014
+    rng = np.random.default_rng(p["seed"])
+    length = n * seg
+    s = np.linspace(0.0, length * 1.02, int(n * 50 * 1.02) + 1)
+    u = s / length
+    kappa = sum(rng.normal() * np.sin(math.pi * (m + 1) * u + rng.uniform(0, math.pi))
+                for m in range(3))
+    kappa *= math.radians(rng.uniform(4.0, p["max_turn_deg"])) / seg / np.max(np.abs(kappa))
+    theta = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * np.diff(s))])
+    d = np.stack([np.sin(theta), -np.cos(theta)], 1)
+    P = np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None], 0)])
+    normal = np.stack([-d[:, 1], d[:, 0]], 1)
+    where = rng.uniform(0.45, 0.8)
+    gap = p["gap"] - (p["gap"] - p["passage_gap"]) * np.exp(-(((u - where) / p["width"]) ** 2))
+    offset = (Tentacle().radius + gap)[:, None] * normal
+    keep = np.linspace(0, len(s) - 1, 60).astype(int)
+    walls = [np.round(P + offset, 9)[keep], np.round(P - offset, 9)[keep]]
+    return {
+        "name": name,
+        "title": SCENARIOS[name][0],
+        "description": SCENARIOS[name][1],
+        "path": {"points_m": np.round(P, 9).tolist()},
+        "obstacles": [{"polyline_m": w.tolist()} for w in walls],
+        "tentacle": {"n_segments": n},
+        "magnetization": {"mode": "optimize"},
+        "actuation": {"max_field_t": p["max_field_t"]},
+        "solver": {"starts": 4, "seed": 0},
+        "compare_baseline": True,
+    }
+
+
 def build(name: str) -> dict[str, object]:
+    if name in ("E",):
+        return build_lumen(name)
     env = Environment()
     desired, t = desired_from_angles(np.radians(ANGLES_DEG[name]), Tentacle(), env)
     P = desired.points
@@ -99,7 +149,9 @@ def build(name: str) -> dict[str, object]:
 
 
 if __name__ == "__main__":
-    for name in SCENARIOS:
+    import sys
+
+    for name in sys.argv[1:] or list(SCENARIOS):
         data = build(name)
         (OUT / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
         print(f"wrote {name}.json with {len(data['obstacles'])} obstacles")  # noqa: T201

@@ -51,10 +51,18 @@ def assess(
     if touching:
         worst = min(touching, key=lambda s: s.min_clearance)
         obs = sorted({c.obstacle for c in worst.contacts})
-        problems.append(
-            f"step {worst.step} comes within {worst.min_clearance * 1e3:.2f} mm of obstacle(s) "
-            f"{', '.join(map(str, obs))} (required {min_clearance * 1e3:.2f} mm)"
-        )
+        names = ", ".join(map(str, obs))
+        if worst.min_clearance < 0.0:
+            problems.append(
+                f"at step {worst.step} the tentacle overlaps obstacle(s) {names} by "
+                f"{-worst.min_clearance * 1e3:.2f} mm"
+            )
+        else:
+            problems.append(
+                f"at step {worst.step} the tentacle comes within "
+                f"{worst.min_clearance * 1e3:.2f} mm of obstacle(s) {names} (required "
+                f"{min_clearance * 1e3:.2f} mm)"
+            )
     if over:
         problems.append(
             f"the field at step(s) {_steps(over)} exceeds {max_field * 1e3:.3g} mT "

@@ -154,11 +154,21 @@ class _Run:
     evaluation: Evaluation  # reached-shape model at x, confirmed (full insertion)
     bad: int
     rms: float  # [m] 2-D full-shape RMS
+    depth: float = 0.0  # [m] the deepest shortfall of clearance at any step (0: none)
     outcomes: list[SCPOutcome] = field(default_factory=list)
 
     @property
     def key(self) -> tuple[int, float]:
+        """The ranking of finished candidates: admissibility (bad steps), then error."""
         return (self.bad, self.rms)
+
+    @property
+    def promise(self) -> tuple[int, float]:
+        """The ranking of candidates still to be polished: unstable or snapping steps, then
+        error plus contact depth. The reached-shape phase removes a shallow contact far more
+        easily than a large error, so a count of touching steps would mislead."""
+        unsound = sum((not s.stable) or s.snap_through for s in self.shapes)
+        return (unsound, self.rms + self.depth)
 
     @property
     def shapes(self) -> tuple[Shape, ...]:
@@ -206,7 +216,9 @@ class _Design:
             ev = self.reached.confirm(self.reached.evaluate(x))
         shapes = ev.shapes or ()
         m = compute_metrics(shapes, self.ctx.desired, self.ctx.tentacle, 0.0)
-        return _Run(label, start, ev.x, free, ev, bad_steps(shapes), m.shape_rms)
+        depth = max((self.ctx.min_clearance - s.min_clearance for s in shapes), default=0.0)
+        return _Run(label, start, ev.x, free, ev, bad_steps(shapes), m.shape_rms,
+                    max(0.0, depth))
 
     def move(self, run: _Run) -> _Run:
         """A candidate of another resolution judged on this one (x does not depend on it)."""
@@ -292,6 +304,22 @@ class _Design:
         return run
 
 
+    def polish(self, run: _Run) -> _Run:
+        """The reached-shape phase, with obstacles in two stages: first towards the desired
+        shapes alone, then, if that touches, clear of the obstacles from there. Started far
+        from the path, a chain overlaps many obstacles at once and the linearised clearance
+        of its nearest pairs says too little; near the path only a few pairs are active.
+        Returns the best by key of the start and both stages."""
+        if not self.ctx.obstacles:
+            return self.reached_phase(run)
+        blind = self.reached_phase(run, keep_better=False, obstacles=False)
+        best = min(run, blind, key=lambda r: r.key)
+        if blind.depth <= 0.0 or blind.exact or self.out_of_time():
+            return best
+        clear = self.reached_phase(blind, keep_better=False)
+        return min(best, clear, key=lambda r: r.key)
+
+
 class _Progress:
     """Calls the caller's progress callback with a non-decreasing share in [0, 1]."""
 
@@ -368,13 +396,13 @@ def design(
 
     # the reached-shape phase is the expensive one: the most promising candidates only, and
     # none once one of them reaches the desired shapes
-    runs.sort(key=lambda r: r.key)
+    runs.sort(key=lambda r: r.promise)
     for i in range(min(options.reached_shape_starts, len(runs))):
         if any(r.exact for r in runs) or job.out_of_time():
             break
-        runs[i] = job.reached_phase(runs[i])
+        runs[i] = job.polish(runs[i])
         report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
-        runs.sort(key=lambda r: r.key)
+        runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
 
     # the catheter it is compared with gets its fields optimised for the reached shape too
     if (

@@ -55,7 +55,9 @@ class ForwardOptions:
     push_per_segment: push-out pieces per segment for chains of several links per segment.
     push_tol [rad]: the corrector bound of one push-out piece.
     max_push_refinement: a piece is halved up to this many times before a lost branch
-        counts as a snap-through.
+        counts as a snap-through. Near (not through) a fold the links move fast as the
+        tentacle emerges: ten halvings (14 um of a 14 mm segment) tell that from a jump;
+        six flagged jumps that finer pieces showed to be continuous.
     min_ramp_step [-]: below this share of the ramp a lost branch counts as a snap-through.
     max_continuation_steps: cap on corrector solves per insertion step (pooled over the
         insertion); once spent, every remaining step is relaxed once, not converged.
@@ -67,7 +69,7 @@ class ForwardOptions:
     corrector_tol: float = 0.02
     push_per_segment: int = 16
     push_tol: float = 0.05
-    max_push_refinement: int = 6
+    max_push_refinement: int = 10
     min_ramp_step: float = 1.0 / 1024.0
     max_continuation_steps: int = 2000
     stability_tol: float = 1e-9

@@ -357,6 +357,25 @@ def _point_segment_distance(P: FloatArray, a: FloatArray, b: FloatArray) -> Floa
     return np.linalg.norm(P - (a + t[..., None] * ab), axis=-1)
 
 
+def _segment_pairs(
+    a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """For all pairs of segments a_i b_i and c_j d_j: (least end-point-to-segment distance,
+    whether they cross), both (N, M)."""
+    A, Bp = a[:, None, :], b[:, None, :]
+    Cw, D = c[None, :, :], d[None, :, :]
+    dist = np.minimum(
+        np.minimum(_point_segment_distance(A, Cw, D), _point_segment_distance(Bp, Cw, D)),
+        np.minimum(_point_segment_distance(Cw, A, Bp), _point_segment_distance(D, A, Bp)),
+    )
+    # proper crossing: c and d on opposite sides of ab, and a and b on opposite sides of cd
+    d1 = cross2(Bp - A, Cw - A)
+    d2 = cross2(Bp - A, D - A)
+    d3 = cross2(D - Cw, A - Cw)
+    d4 = cross2(D - Cw, Bp - Cw)
+    return dist, (d1 * d2 < 0.0) & (d3 * d4 < 0.0)
+
+
 def segment_distances(a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray) -> FloatArray:
     """Exact distance [m] between segments a_i b_i and c_j d_j for all pairs: (N, M).
 
@@ -364,19 +383,39 @@ def segment_distances(a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray
     them, so the distance is 0 on a proper or touching intersection and otherwise the least
     of the four end-point-to-segment distances.
     """
-    A, Bp = a[:, None, :], b[:, None, :]
-    Cw, D = c[None, :, :], d[None, :, :]
-    dist = np.minimum(
-        np.minimum(_point_segment_distance(A, Cw, D), _point_segment_distance(Bp, Cw, D)),
-        np.minimum(_point_segment_distance(Cw, A, Bp), _point_segment_distance(D, A, Bp)),
-    )
-    # crossing test: c and d on opposite sides of ab, and a and b on opposite sides of cd
-    d1 = cross2(Bp - A, Cw - A)
-    d2 = cross2(Bp - A, D - A)
-    d3 = cross2(D - Cw, A - Cw)
-    d4 = cross2(D - Cw, Bp - Cw)
-    crossing = (d1 * d2 < 0.0) & (d3 * d4 < 0.0)
+    dist, crossing = _segment_pairs(a, b, c, d)
     return np.where(crossing, 0.0, dist)
+
+
+def _polyline_distance(P: FloatArray, W: FloatArray) -> FloatArray:
+    """Distance [m] of each point P (N, 2) to the polyline W (m, 2): (N,)."""
+    return _point_segment_distance(P[:, None, :], W[None, :-1], W[None, 1:]).min(axis=1)
+
+
+def _escapes(a: FloatArray, b: FloatArray, W: FloatArray) -> FloatArray:
+    """For links a_i b_i that cross wall W, the ways out [m], (N, 4): the distances of either
+    link end to the wall (moved back across), and of either wall end to the link (the link
+    slid off the wall's free end). The least is the depth of the crossing."""
+    return np.stack(
+        [
+            _polyline_distance(a, W),
+            _polyline_distance(b, W),
+            _point_segment_distance(W[0][None, :], a, b),
+            _point_segment_distance(W[-1][None, :], a, b),
+        ],
+        axis=1,
+    )
+
+
+def _wall_clearance(a: FloatArray, b: FloatArray, W: FloatArray) -> FloatArray:
+    """Signed axis-to-wall gap [m] of links a_i b_i: the distance where a link does not
+    cross the wall, minus the depth of the crossing where it does (see obstacle_clearances)."""
+    dist, crossing = _segment_pairs(a, b, W[:-1], W[1:])
+    gap = np.where(crossing, 0.0, dist).min(axis=1)
+    crosses = crossing.any(axis=1)
+    if crosses.any():
+        gap[crosses] = -_escapes(a[crosses], b[crosses], W).min(axis=1)
+    return gap
 
 
 def obstacle_clearances(
@@ -385,15 +424,18 @@ def obstacle_clearances(
     """Surface clearance [m] of every link to every obstacle: (O, N), O obstacles, N links.
 
     Each link is a capsule of the tentacle's ``radius`` around segment p_{j-1} p_j. To a
-    circle: dist(centre, segment) - radius - circle radius. To a wall: the least distance
-    between the segment and the wall's segments, minus radius.
+    circle: dist(centre, segment) - radius - circle radius (negative: the overlap). To a
+    wall: the least distance between the segment and the wall's segments, minus radius;
+    where the link's axis crosses the wall, minus radius minus the depth of the crossing:
+    how far the link must move to stop crossing, the least of its end points' distances to
+    the wall and the wall's end points' distances to it. The value is continuous, and keeps
+    falling as a link passes deeper through a wall, so an optimiser sees the way back.
     """
     a, b = points[:-1], points[1:]
     out = np.empty((len(obstacles), len(a)))
     for o, obs in enumerate(obstacles):
         if isinstance(obs, Wall):
-            W = obs.points
-            out[o] = segment_distances(a, b, W[:-1], W[1:]).min(axis=1) - radius
+            out[o] = _wall_clearance(a, b, obs.points) - radius
         else:
             c = np.asarray(obs.center, dtype=float)
             out[o] = _point_segment_distance(c[None, :], a, b) - radius - obs.radius
@@ -440,31 +482,68 @@ def _closest_on_segments(
     return t, dist, P, Q
 
 
+def _crossing_pair(a: FloatArray, b: FloatArray, W: FloatArray) -> tuple[float, FloatArray]:
+    """For link ab crossing wall W: (t of the link's point that moves in the crossing's way
+    out, the unit direction of that way out)."""
+    way = int(np.argmin(_escapes(a[None], b[None], W)[0]))
+    u = b - a
+    if way < 2:  # a link end back across: from it to the wall's nearest point
+        t = float(way)
+        P, other = (a, b) if way == 0 else (b, a)
+        seg_d = _point_segment_distance(P[None, :], W[:-1], W[1:])
+        seg = int(np.argmin(seg_d))
+        c, d = W[seg], W[seg + 1]
+        w = d - c
+        Q = c + float(np.clip((P - c) @ w / max(float(w @ w), 1e-300), 0.0, 1.0)) * w
+        gap = float(np.linalg.norm(Q - P))
+        if gap > 1e-12:
+            return t, (Q - P) / gap
+        normal = np.array([-w[1], w[0]]) / max(float(np.linalg.norm(w)), 1e-300)
+        if float(normal @ (other - P)) < 0:  # towards the link's other end
+            normal = -normal
+        return t, normal
+    # slid off the wall's free end V: the link's point nearest V moves past it
+    V = W[0] if way == 2 else W[-1]
+    t = float(np.clip((V - a) @ u / max(float(u @ u), 1e-300), 0.0, 1.0))
+    P = a + t * u
+    gap = float(np.linalg.norm(V - P))
+    if gap > 1e-12:
+        return t, (V - P) / gap
+    w = (W[1] - W[0]) if way == 2 else (W[-1] - W[-2])
+    w = w / max(float(np.linalg.norm(w)), 1e-300)
+    return t, (-w if way == 2 else w)  # along the wall, off its end
+
+
 def nearest_pairs(
     points: FloatArray,
     radius: float,
     obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike],
     count: int,
 ) -> list[NearestPair]:
-    """Each obstacle's nearest link, for the ``count`` obstacles nearest the chain, with
-    what linearises their clearance.
+    """The ``count`` nearest link-obstacle pairs of the chain (any number of links per
+    obstacle), with what linearises their clearance.
 
     For a circle the normal points from its centre to the nearest point of the link's axis.
-    For a wall it points from the wall's nearest point to the link's; where the link crosses
-    the wall (distance 0) it is the wall segment's normal on the insertion point's side (the
-    tentacle must stay on the side it starts).
+    For a wall it points from the wall's nearest point to the link's; where the link touches
+    the wall it is the wall segment's normal on the insertion point's side (the tentacle must
+    stay on the side it starts). Where the link crosses the wall, the point is the link's end
+    nearer the wall and the normal points from it to the wall (moving it back across lowers
+    the depth).
     """
     if not obstacles or count <= 0:
         return []
     dist = obstacle_clearances(points, radius, obstacles)
-    worst = np.argmin(dist, axis=1)  # each obstacle's nearest link
-    order = np.argsort(dist[np.arange(len(obstacles)), worst])[:count]
+    # the nearest link-obstacle pairs, several links per obstacle where they are nearest (a
+    # chain pressed along a wall touches it with many links at once)
+    order = np.argsort(dist, axis=None, kind="stable")[:count]
     out = []
-    for o in order:
-        o, j = int(o), int(worst[o])
+    for flat in order:
+        o, j = (int(v) for v in np.unravel_index(flat, dist.shape))
         a, b = points[j], points[j + 1]
         obs = obstacles[o]
-        if isinstance(obs, Wall):
+        if isinstance(obs, Wall) and dist[o, j] < -radius:
+            t, normal = _crossing_pair(a, b, obs.points)
+        elif isinstance(obs, Wall):
             W = obs.points
             seg = int(np.argmin(segment_distances(a[None], b[None], W[:-1], W[1:])[0]))
             t, gap, P, Q = _closest_on_segments(a, b, W[seg], W[seg + 1])

@@ -43,6 +43,11 @@ from .model import Environment, FloatArray, Tentacle, suffix_sum
 from .path import DesiredPath, ObstacleLike, nearest_pairs, obstacle_clearances
 from .result import Shape
 
+# [m] the optimisation aims this far beyond min_clearance: the penalty is exact but its
+# linearisation is not, and a design that converges onto the bound from either side would
+# touch by a micrometre; the assessment judges against min_clearance itself
+CLEARANCE_BUFFER = 20e-6
+CLEARANCE_ROWS = 8  # linearised clearance rows per step: its nearest link-obstacle pairs
 _PAD = 1e12  # diagonal of the padding in batched eigenproblems: far above any real mode
 
 
@@ -70,7 +75,7 @@ class Context:
         n = self.tentacle.n_segments
         self.chains = [Chain.at_step(self.tentacle, self.environment, k) for k in range(1, n + 1)]
         if self.clearance_rows < 0:
-            self.clearance_rows = min(2, len(self.obstacles))
+            self.clearance_rows = CLEARANCE_ROWS if self.obstacles else 0
 
     @property
     def n(self) -> int:
@@ -128,9 +133,10 @@ class Evaluation:
     J: FloatArray | None = None
     M0: list[FloatArray] | None = None
     A: list[FloatArray] | None = None
-    # clearance: the violation sum_k sum_o max(0, min_clearance - c_ko) / dl [-] (the merit's
-    # term), and once linearised, per step (rows, 4n) gradients G and values g of the
-    # nearest obstacles' scaled clearance margins (c - min_clearance) / dl
+    # clearance: the violation sum_k sum_oj max(0, target - c_koj) / dl [-] over link-obstacle
+    # pairs (the merit's term,
+    # target = min_clearance + CLEARANCE_BUFFER), and once linearised, per step (rows, 4n)
+    # gradients G and values g of the nearest obstacles' scaled margins (c - target) / dl
     clearance_violation: float = 0.0
     G: list[FloatArray] | None = None
     g: list[FloatArray] | None = None
@@ -303,14 +309,15 @@ class ReachedShapeResidual:
         return (np.concatenate([c.ravel() for c in centres]) - self.desired_flat) / self.norm
 
     def _violation(self, points: list[FloatArray]) -> float:
-        """sum over steps and obstacles of max(0, min_clearance - clearance) / dl."""
+        """sum over steps, links and obstacles of max(0, target - clearance) / dl: every
+        link-obstacle pair, as the subproblem's rows are (the nearest pairs)."""
         ctx = self.ctx
         if not ctx.obstacles:
             return 0.0
         total = 0.0
         for p in points:
-            c = obstacle_clearances(p, ctx.tentacle.radius, ctx.obstacles).min(axis=1)
-            total += float(np.sum(np.maximum(0.0, ctx.min_clearance - c)))
+            c = obstacle_clearances(p, ctx.tentacle.radius, ctx.obstacles)
+            total += float(np.sum(np.maximum(0.0, ctx.min_clearance + CLEARANCE_BUFFER - c)))
         return total / ctx.tentacle.segment_length
 
     def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:
@@ -450,7 +457,7 @@ class ReachedShapeResidual:
             weight[j] = pair.t
             dP_dth = (weight[:, None] * col).T  # (2, N)
             G[i] = pair.normal @ dP_dth @ dth / dl
-            g[i] = (pair.clearance - ctx.min_clearance) / dl
+            g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
 
 

@@ -1,9 +1,11 @@
-"""Built-in scenarios: the paper's four obstacle settings A-D as ready design requests.
+"""Built-in scenarios: ready design requests (docs/wire-format.md).
 
-Each file is a DESIGN.md §6 request body plus three metadata keys (``name``, ``title``,
-``description``). The paper gives no coordinates; these were built (``scripts/make_scenarios.py``)
-as 4 x 14 mm paths with |q| <= 15 degrees threading between circular obstacles, and on A
-the tip-driven catheter touches an obstacle, as in the paper's Fig. 2.
+Each file is a design request body plus three metadata keys (``name``, ``title``,
+``description``), built by ``scripts/make_scenarios.py``. A-D are the paper's four obstacle
+settings; the paper gives no coordinates, so they are 4 x 14 mm paths with |q| <= 15
+degrees threading between circular obstacles, and on A the tip-driven catheter touches an
+obstacle, as in the paper's Fig. 2. E is a curved lumen (two walls) of 8 segments with a
+tight passage, at 12 mT.
 """
 
 from __future__ import annotations

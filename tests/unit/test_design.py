@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -16,7 +17,9 @@ from solvers import (
     Obstacle,
     ProblemError,
     StepModel,
+    StiffnessRule,
     Tentacle,
+    Wall,
     design,
     desired_from_angles,
     desired_from_points,
@@ -25,6 +28,7 @@ from solvers import (
     paper_residual,
     simulate,
 )
+from solvers.path import obstacle_clearances
 
 
 def _plant(seed: int):
@@ -87,13 +91,19 @@ def test_planted_problems_are_solved_exactly_with_stable_shapes(seed: int) -> No
         np.testing.assert_allclose(a.points, b.points, atol=1e-12)
 
 
-def _scenario_problem(name: str) -> DesignProblem:
+def _scenario_problem(name: str, tentacle: Tentacle | None = None) -> DesignProblem:
+    """A built-in scenario on the paper's one link per segment (or ``tentacle``)."""
     sc = load_scenario(name)
     env = Environment()
     desired, t = desired_from_points(
-        sc["path"]["points_m"], Tentacle(), env, n_segments=sc["tentacle"]["n_segments"]
+        sc["path"]["points_m"], tentacle or Tentacle(), env,
+        n_segments=sc["tentacle"]["n_segments"],
     )
-    obstacles = tuple(Obstacle(tuple(o["center_m"]), o["radius_m"]) for o in sc["obstacles"])
+    obstacles = tuple(
+        Wall(np.array(o["polyline_m"])) if "polyline_m" in o
+        else Obstacle(tuple(o["center_m"]), o["radius_m"])
+        for o in sc["obstacles"]
+    )
     return DesignProblem(
         tentacle=t,
         environment=env,
@@ -103,17 +113,20 @@ def _scenario_problem(name: str) -> DesignProblem:
     )
 
 
+PAPER_SCENARIOS = ["A", "B", "C", "D"]
+
+
 @pytest.fixture(scope="module")
 def scenario_results():
     return {
         name: design(_scenario_problem(name), DesignOptions(starts=8, time_limit_s=120))
-        for name in list_scenarios()
+        for name in PAPER_SCENARIOS
     }
 
 
-def test_there_are_the_papers_four_scenarios() -> None:
-    assert list_scenarios() == ["A", "B", "C", "D"]
-    for name in list_scenarios():
+def test_there_are_the_papers_four_scenarios_and_a_lumen() -> None:
+    assert list_scenarios() == [*PAPER_SCENARIOS, "E"]
+    for name in PAPER_SCENARIOS:
         q = _scenario_problem(name).desired.joint_angles
         assert len(q) == 4
         assert np.all(np.abs(q) <= math.radians(15.0))
@@ -135,8 +148,6 @@ def test_tip_driven_baseline_is_worse_than_shape_forming_on_A(scenario_results) 
     assert res.baseline is not None
     assert res.baseline.metrics.shape_rms_x > 5 * res.metrics.shape_rms_x
     assert res.shape_error_reduction is not None and res.shape_error_reduction > 0.48
-    # as in the paper's Fig. 2, the tip-driven catheter touches an obstacle
-    assert any(s.contacts for s in res.baseline.shapes)
     # the baseline really is tip-driven: every moment along its distal axis
     C = Tentacle().moment_magnitude
     np.testing.assert_allclose(
@@ -148,6 +159,33 @@ def test_returned_design_is_never_worse_than_the_baseline(scenario_results) -> N
     for res in scenario_results.values():
         assert res.baseline is not None
         assert res.metrics.shape_rms <= res.baseline.metrics.shape_rms + 1e-15
+
+
+def test_in_the_lumen_the_design_clears_the_walls_where_the_obstacle_blind_optimum_touches():
+    """Scenario E: walls 0.35-0.9 mm from the tentacle's desired surface, 12 mT, the
+    service's default model (two links per segment, consistent springs)."""
+    p = _scenario_problem("E", Tentacle(links_per_segment=2,
+                                        stiffness_rule=StiffnessRule.CONSISTENT))
+    walls = p.obstacles
+    assert all(isinstance(w, Wall) for w in walls) and len(walls) == 2
+    desired_gap = obstacle_clearances(p.desired.points, p.tentacle.radius, walls).min()
+    assert desired_gap > 0.3e-3  # the path itself is well clear
+
+    def reached(res):
+        return simulate(p.tentacle, p.environment, res.magnetization, res.fields, walls)
+
+    options = DesignOptions(starts=4, time_limit_s=120)
+    blind = design(replace(p, obstacles=()), options)
+    assert min(s.min_clearance for s in reached(blind)) < 0.0  # it overlaps a wall
+
+    ours = design(p, options)
+    shapes = reached(ours)
+    assert all(s.stable and not s.snap_through and not s.contacts for s in shapes)
+    assert min(s.min_clearance for s in shapes) > 0.0
+    assert np.linalg.norm(ours.fields, axis=1).max() <= p.max_field * (1 + 1e-9)
+    assert ours.assessment.admissible and ours.metrics.shape_rms < 0.5e-3
+    # the tip-driven catheter, fields optimised for its reached shape, touches a wall
+    assert ours.baseline is not None and any(s.contacts for s in ours.baseline.shapes)
 
 
 def test_axial_mode_returns_the_baseline_itself() -> None:

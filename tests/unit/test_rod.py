@@ -687,3 +687,32 @@ def test_default_discretisation_is_the_documented_one() -> None:
     assert DEFAULT_ELEMENTS_PER_SEGMENT == 64
     shapes = rod_simulate(Tentacle(n_segments=1), Environment(), np.zeros((1, 2)), np.zeros((1, 2)))
     assert shapes[0].joint_angles.shape == (DEFAULT_ELEMENTS_PER_SEGMENT,)
+
+
+# scenario A's default design (the service's, at the time of writing): the rod's push-out
+# passes close to a fold at step 4, where the links move fast but continuously
+_A_MAGNETIZATION = np.array([[0.0, -1.8725e-03],
+                             [-5.8722396102e-04, -1.7780394455e-03],
+                             [-1.2002607740e-03, -1.4372300875e-03],
+                             [-1.0939139055e-03, 1.5197396544e-03]])
+_A_FIELDS = np.array([[1.78263186038e-03, -1.51105056795e-03],
+                      [4.6803275253e-04, -1.999452288359e-02],
+                      [-5.78575390475e-03, -1.914484399920e-02],
+                      [-2.20824793117e-03, -2.65450310304e-03]])
+
+
+@pytest.mark.parametrize("elements", [8, 16, 64])
+def test_fast_but_continuous_push_out_near_a_fold_is_not_a_snap_through(elements: int) -> None:
+    from solvers.forward import insert
+
+    t, env = Tentacle(), Environment()
+    shapes = rod_simulate(t, env, _A_MAGNETIZATION, _A_FIELDS, elements_per_segment=elements)
+    # the reference tracks the branch with pieces 16x finer and a 2.5x tighter branch test:
+    # a jump would survive that; a fast continuous change does not
+    fine = replace(ForwardOptions(), push_per_segment=256, push_tol=0.02,
+                   max_continuation_steps=200_000)
+    ref = insert(rod_tentacle(t, elements), env, _A_MAGNETIZATION, _A_FIELDS, (), fine).shapes
+    assert not any(s.snap_through for s in ref)
+    assert not any(s.snap_through for s in shapes)
+    for a, b in zip(shapes, ref, strict=True):
+        np.testing.assert_allclose(a.points, b.points, atol=1e-9)
