@@ -16,7 +16,7 @@ segment centres (arclength (j - 1/2) dl) and the tip, against the desired chain 
 per segment (all desired chains have their joints on the same path polyline). A shape of
 any resolution (the design's chain, the rod) is sampled there by solvers.rod.points_at.
 
-* Table I (PAPER.md): rows tip RMS / full-shape RMS / final tip error, x axis, mm, for
+* Table I (the paper): rows tip RMS / full-shape RMS / final tip error, x axis, mm, for
   A-D and A* (the tip-driven baseline of the design of A). Per scenario Gd-G (the paper:
   FEA; here the continuum rod, solvers/rod.py, 64 elements per segment, applied to the
   design's magnetisation and fields) and Gd-Ga (the design's own chain model).
@@ -57,7 +57,7 @@ from solvers.rod import check_on_rod, points_at, rod_insertion
 from solvers.scenarios import load_scenario
 
 SCENARIOS = ("A*", "A", "B", "C", "D")
-# PAPER.md Table I [mm]: (Gd - G (FEA), Gd - Ga (rigid link)) x (tip, full shape, final tip)
+# the paper's Table I [mm]: (Gd - G (FEA), Gd - Ga (rigid link)) x (tip, full shape, final tip)
 PAPER = {
     "A*": ((2.0, 2.5, 2.7), (1.4, 1.97, 2.34)),
     "A": ((2.0, 1.3, 1.7), (0.14, 0.19, 0.04)),
@@ -208,7 +208,7 @@ def main() -> None:
             print(f"{name}: " + ", ".join(f"{k} {1e3 * row[k].shape_rms_x:.3f}" for k in COLUMNS
                                           if k in row) + " mm (rod, full shape, x)", flush=True)
 
-    print_table("PAPER.md Table I [mm] (Gd-G: FEA, Gd-Ga: rigid link)", PAPER)
+    print_table("the paper's Table I [mm] (Gd-G: FEA, Gd-Ga: rigid link)", PAPER)
     print_table(
         "This project, default design as the service makes it [mm] (Gd-G: rod model, 64 "
         "elements/segment; Gd-Ga: the design's own chain model; A*: its tip-driven baseline)",

@@ -124,7 +124,7 @@ def canonical_request(request: DesignRequest) -> str:
 
 def strip_history(response_json: str) -> str:
     """A stored DesignResponse JSON without ``diagnostics.history``, the per-iteration log
-    that makes up most of a full response (DESIGN.md §7: it is sent only when asked for)."""
+    that makes up most of a full response (docs/wire-format.md: it is sent only when asked for)."""
     data = json.loads(response_json)
     diagnostics = data.get("diagnostics")
     if isinstance(diagnostics, dict):
@@ -536,7 +536,7 @@ def to_design_response(
     extra_warnings: Sequence[str] = (),
     rod: RodCheck | None = None,
 ) -> DesignResponse:
-    """The wire form of a design result (DESIGN.md §6), with the rod check if one was made."""
+    """The wire form of a design result (docs/wire-format.md), with any rod check."""
     return DesignResponse(
         id=design_id,
         created_at=created_at,

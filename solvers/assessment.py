@@ -1,4 +1,4 @@
-"""What a design is worth, as opposed to how its solver ended (DESIGN.md §7).
+"""What a design is worth, as opposed to how its solver ended (docs/wire-format.md).
 
 A design is *admissible* when every reached shape is a stable equilibrium, no step snaps
 through, every shape keeps the required clearance to every obstacle and every field is

@@ -8,7 +8,7 @@ the midpoint discretisation of the planar inextensible Kirchhoff rod (the elasti
 second-order accurate in the link length; with many links per segment it *is* the rod the
 designs are judged on.
 
-Conventions (SI throughout; DESIGN.md §1-2 of the project's docs)
+Conventions (SI throughout; docs/model.md)
 -----------------------------------------------------------------
 * The insertion point is the origin; absolute link angles ``theta`` are counter-clockwise
   from the insertion direction ``e_ins``, link j points along ``d_j = R(theta_j) e_ins``.

@@ -1,4 +1,4 @@
-"""The paper's Table I errors (DESIGN.md §4), their 2-D forms, and the paper's residual.
+"""The paper's Table I errors (docs/metrics.md), their 2-D forms, and the paper's residual.
 
 All errors are in metres. Desired and predicted shapes are compared link centre by link
 centre at every step (follow-the-leader: at step k the desired shape is the path's first

@@ -1,4 +1,4 @@
-"""The tentacle, its materials and its environment (DESIGN.md §1-2 of the project docs).
+"""The tentacle, its materials and its environment (docs/model.md).
 
 Conventions (SI throughout)
 ---------------------------
@@ -53,7 +53,7 @@ def perp(a: FloatArray) -> FloatArray:
 class StiffnessRule(StrEnum):
     """How joint springs are assigned.
 
-    ``paper``: every joint has ``k = E I / l`` of the link distal to it (DESIGN.md §2, with
+    ``paper``: every joint has ``k = E I / l`` of the link distal to it (docs/model.md, with
     ``l = dl / L`` the link length): the paper's pseudo-rigid-body spring.
     ``consistent``: each joint carries the bending compliance of the rod between the link
     midpoints either side of it, ``1/k = l / (2 E_prox I) + l / (2 E_dist I)``; the clamp
@@ -75,7 +75,7 @@ class Material:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Tentacle:
-    """Geometry and materials of the tentacle; defaults are the paper's (PAPER.md §IV).
+    """Geometry and materials of the tentacle; defaults are the paper's (the paper, Section IV).
 
     Each segment of length ``segment_length`` [m] is ``magnetic_length`` [m] of magnetic
     silicone (remanence ``remanence`` [T]) and the rest plain silicone; the magnetic part is

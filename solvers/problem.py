@@ -1,6 +1,6 @@
 """A design problem, the options of its solver, and the warnings a design carries.
 
-The problem is in SI units (DESIGN.md of the project docs): the tentacle, its environment,
+The problem is in SI units (docs/model.md): the tentacle, its environment,
 the desired chain (from the path), obstacles (circles and walls), the magnetisation mode and
 the actuator's limits. ``DesignOptions`` are the solver's settings; ``design_warnings`` the
 sentences a person can act on.

@@ -79,7 +79,7 @@ class Shape:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Metrics:
-    """The paper's Table I errors (DESIGN.md §4) [m], x-only and 2-D, and the residual.
+    """The paper's Table I errors (docs/metrics.md) [m], x-only and 2-D, and the residual.
 
     residual_norm [N m] is ||lambda|| of the paper objective at the desired shapes;
     residual_relative [-] is that divided by the reference joint stiffness k.

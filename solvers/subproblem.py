@@ -92,8 +92,10 @@ class Accuracy(StrEnum):
 
 
 _TOLERANCE = {Accuracy.ROUGH: 1e-5, Accuracy.FINE: 1e-8}
-# a first-order method: an order of magnitude looser than the interior-point tolerances
-_OSQP_TOLERANCE = {Accuracy.ROUGH: 1e-4, Accuracy.FINE: 1e-7}
+# a first-order method: rough solves two orders looser than the interior point's (early
+# steps need a direction, not digits; tighter ones cost OSQP tens of thousands of
+# iterations on these ill-conditioned QPs), fine ones tight enough for an exact design
+_OSQP_TOLERANCE = {Accuracy.ROUGH: 1e-3, Accuracy.FINE: 1e-7}
 
 
 @dataclass(frozen=True, slots=True)
@@ -694,7 +696,7 @@ class Subproblem:
                     warm_start=False,
                     eps_abs=_OSQP_TOLERANCE[accuracy],
                     eps_rel=_OSQP_TOLERANCE[accuracy],
-                    max_iter=50_000,
+                    max_iter=20_000,
                     polishing=True,
                     adaptive_rho=True,
                 )

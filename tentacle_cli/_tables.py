@@ -18,7 +18,7 @@ from api_schemas import (
 MM = 1e3  # [mm/m]
 MT = 1e3  # [mT/T]
 
-# (label, metrics attribute): the paper's Table I rows, then their 2-D forms (DESIGN.md §4).
+# (label, metrics attribute): the paper's Table I rows, then their 2-D forms (docs/metrics.md).
 TABLE_I = (
     ("tip RMS, x", "tip_rms_x_m"),
     ("full-shape RMS, x", "shape_rms_x_m"),
@@ -76,7 +76,7 @@ def metrics_table(ours: ShapeMetrics, baseline: ShapeMetrics | None) -> list[str
     return lines
 
 
-# (wire name, how the flag reads when it holds): the assessment's flags (DESIGN.md §7)
+# (wire name, how the flag reads when it holds): the assessment's flags (docs/wire-format.md)
 FLAGS = (
     ("admissible", "admissible"),
     ("follows_path", "follows the path"),

@@ -29,7 +29,7 @@ import pytest
 
 
 def _chain(joint_angles: list[float], link_m: float = 0.014) -> list[list[float]]:
-    """Joint positions [m] of a chain inserted along (0, -1) (DESIGN.md §1)."""
+    """Joint positions [m] of a chain inserted along (0, -1) (docs/model.md)."""
     points, theta = [[0.0, 0.0]], 0.0
     for q in joint_angles:
         theta += q
@@ -40,7 +40,7 @@ def _chain(joint_angles: list[float], link_m: float = 0.014) -> list[list[float]
 
 @pytest.fixture
 def design_result_json() -> dict[str, Any]:
-    """A four-step design result shaped like DESIGN.md §6 (made-up numbers, SI units).
+    """A four-step design result shaped like docs/wire-format.md (made-up numbers, SI units).
 
     The shape-forming design has no contact; the tip-driven baseline touches obstacle 0 with
     its tip at step 4. For client and plot tests that need no solver.

@@ -1,4 +1,4 @@
-"""The seams of the wire contract: names fixed by DESIGN.md §6, the status values shared with
+"""The seams of the wire contract: names fixed by docs/wire-format.md, the status values shared with
 solvers, the import boundary of api_schemas, and the OpenAPI document as a snapshot."""
 
 from __future__ import annotations

@@ -222,6 +222,20 @@ def test_osqp_backend_solves_a_planted_problem() -> None:
     assert all(s.stable for s in res.shapes)
 
 
+@pytest.mark.parametrize("name", ["A", "B", "C", "D", "E"])
+def test_osqp_designs_the_built_in_scenarios_within_twice_clarabels_error(name: str) -> None:
+    """On the service's default model (two links per segment, consistent springs)."""
+    p = _scenario_problem(name, Tentacle(links_per_segment=2,
+                                         stiffness_rule=StiffnessRule.CONSISTENT))
+    starts = load_scenario(name)["solver"]["starts"]
+    by = {b: design(p, DesignOptions(starts=starts, backend=b, time_limit_s=120))
+          for b in ("clarabel", "osqp")}
+    for res in by.values():  # re-simulated: what the returned inputs really do
+        shapes = simulate(p.tentacle, p.environment, res.magnetization, res.fields, p.obstacles)
+        assert all(s.stable and not s.snap_through and not s.contacts for s in shapes)
+    assert by["osqp"].metrics.shape_rms <= 2.0 * by["clarabel"].metrics.shape_rms + 1e-6
+
+
 def test_field_change_bound_is_respected() -> None:
     p = _scenario_problem("C")
     lim = 0.002

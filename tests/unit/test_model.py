@@ -78,7 +78,7 @@ def test_design_jacobians_match_finite_differences(tentacle: Tentacle, step: int
 
 
 def test_energy_matches_an_independent_position_based_formula() -> None:
-    """U from explicit link positions and world moments, written here from DESIGN.md §2."""
+    """U from explicit link positions and world moments, written here from docs/model.md."""
     t = Tentacle(n_segments=3)
     env = Environment(gravity=(1.0, -9.81), insertion_direction=(math.sqrt(0.5), -math.sqrt(0.5)))
     rng = np.random.default_rng(3)

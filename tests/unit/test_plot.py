@@ -74,7 +74,7 @@ def test_field_arrows_point_along_each_steps_field(design_result_json: dict[str,
 
 
 def test_axial_moments_are_drawn_along_their_link_towards_the_tip() -> None:
-    """Link position j at step k holds segment k - j + 1; mu_s is body-frame (DESIGN.md §1-2).
+    """Link position j at step k holds segment k - j + 1; mu_s is body-frame (docs/model.md).
 
     An axial moment (along e_ins in the body frame) must therefore be drawn along its link's
     direction p_j - p_{j-1}, whatever the bend, and the arrows must sit at the link centres.
