@@ -11,9 +11,12 @@
 3. Every torque-phase result is inserted (the full follow-the-leader continuation) and
    judged by the shape it reaches. Once a candidate is admissible and reaches the desired
    shapes to the forward solver's tolerance, the answer is known: nothing else is run.
-4. The reached-shape phase: SCP on the error of the shapes actually reached, for the best
-   ``reached_shape_starts`` candidates (and the tip-driven design, when it is reported as
-   the baseline), stopping as soon as one reaches the desired shapes.
+4. The reached-shape phase: SCP on the error of the shapes actually reached, for the most
+   promising ``reached_shape_starts`` candidates (fewest unstable or snapping steps, then
+   error plus contact depth) and the tip-driven design, when it is reported as the
+   baseline; it stops as soon as one reaches the desired shapes. With obstacles it runs in
+   two stages: towards the desired shapes alone, then, if that touches, from there with the
+   clearance penalty (``_Design.polish``).
 
 Candidates are ranked by admissibility first (the number of steps that are unstable, snap
 through or come closer to an obstacle than ``min_clearance``), then by the full-shape RMS
