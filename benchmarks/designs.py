@@ -21,16 +21,17 @@ Needs ``pip install ".[bench]"`` (IPOPT through CasADi). What it does:
 
 Columns: median times and their ratio to IPOPT measured in the same run; the full-shape RMS
 (2-D) of what is reached; "adm&follows": admissible (stable, no snap-through, within the
-field limit) and within 0.1 mm; "as good": the design reaches a shape at least as good as
-the better of IPOPT's best of 4 (forward-simulated) and the tip-driven least-squares design
-(admissibility first, then RMS). The machine is shared: medians, and ratios within one run.
+field limit) and within 0.1 mm; "adm": admissible, the default design and IPOPT's best of
+4; "as good": the default design reaches a shape at least as good as the better of IPOPT's
+best of 4 and the tip-driven least-squares design (admissible steps first, then RMS). Every
+design, ours included, is judged by forward-simulating the inputs it returned. The machine
+is shared: medians, and ratios within one run.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import os
 import socket
 import statistics
@@ -187,7 +188,7 @@ def main() -> None:
             post(api, warm)  # the worker compiles this size's subproblems
             res = {k: [] for k in ("one", "default", "ip1", "ip4", "ok_one", "ok_def",
                                    "rms_one", "rms_def", "rms_ip", "rms_tip", "asgood",
-                                   "ip_follows")}
+                                   "ip_follows", "adm_def", "adm_ip")}
             for i, path in enumerate(paths[:-1]):
                 body = {"path": {"points_m": path}, "tentacle": {"n_segments": n},
                         "solver": {"seed": args.seed}}
@@ -205,9 +206,10 @@ def main() -> None:
                 mu_ax = axial_magnetization(problem.tentacle, problem.environment)
                 tip = judge(problem, mu_ax, starts(problem, 1)[0][1])
                 best_ip = min(judged, key=lambda j: j.key)
-                ours = Judged(d_def.metrics.shape_rms_m or math.inf,
-                              0 if d_def.assessment and d_def.assessment.admissible else 1,
-                              True)
+                # the returned inputs forward-simulated by the same judge as IPOPT's
+                ours = judge(problem,
+                             np.array([m.vector_a_m2 for m in d_def.magnetization]),
+                             np.array([f.vector_t for f in d_def.fields]))
                 reference = min([best_ip, tip], key=lambda j: j.key)
                 res["one"].append(t_one)
                 res["default"].append(t_def)
@@ -223,6 +225,8 @@ def main() -> None:
                 res["rms_tip"].append(tip.rms)
                 res["asgood"].append(ours.key <= (reference.key[0], reference.key[1] * 1.0001))
                 res["ip_follows"].append(best_ip.follows)
+                res["adm_def"].append(ours.key[0] == 0)
+                res["adm_ip"].append(best_ip.key[0] == 0)
                 print(f"n = {n} path {i}: POST {t_one * 1e3:.0f} / {t_def * 1e3:.0f} ms, "
                       f"IPOPT {times[0] * 1e3:.0f} / {sum(times) * 1e3:.0f} ms; RMS "
                       f"{d_def.metrics.shape_rms_m * 1e3:.3f} mm vs IPOPT "
@@ -233,7 +237,8 @@ def main() -> None:
     print()
     print(f"{'n':>3} {'1-start POST':>13} {'IPOPT 1':>9} {'ratio':>6} {'default POST':>13} "
           f"{'IPOPT x4':>9} {'ratio':>6} {'RMS 1-start':>12} {'RMS default':>12} "
-          f"{'IPOPT best4':>12} {'tip LS':>9} {'adm&follows 1/def/IPOPT':>24} {'as good':>8}")
+          f"{'IPOPT best4':>12} {'tip LS':>9} {'adm&follows 1/def/IPOPT':>24} "
+          f"{'adm def/IPOPT':>14} {'as good':>8}")
     for n, r in rows:
         print(f"{n:>3} {med(r['one']) * 1e3:>11.1f}ms {med(r['ip1']) * 1e3:>7.1f}ms "
               f"{med(r['one']) / med(r['ip1']):>6.2f} {med(r['default']) * 1e3:>11.1f}ms "
@@ -241,7 +246,8 @@ def main() -> None:
               f"{med(r['rms_one']) * 1e3:>10.3f}mm {med(r['rms_def']) * 1e3:>10.3f}mm "
               f"{med(r['rms_ip']) * 1e3:>10.3f}mm {med(r['rms_tip']) * 1e3:>7.3f}mm "
               f"{sum(r['ok_one']):>9}/{sum(r['ok_def'])}/{sum(r['ip_follows'])} of {len(r['one'])}"
-              f" {sum(r['asgood']):>5}/{len(r['one'])}")
+              f" {sum(r['adm_def']):>10}/{sum(r['adm_ip'])}"
+              f" {sum(r['asgood']):>6}/{len(r['one'])}")
 
 
 if __name__ == "__main__":
