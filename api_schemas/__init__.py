@@ -5,6 +5,18 @@ numerical stack. The OpenAPI document is generated from these models.
 """
 
 from ._base import RequestModel, ResponseModel
+from .jobs import (
+    MAX_GRID_KEYS,
+    MAX_GRID_VALUES,
+    MAX_SWEEP_PATHS,
+    Accepted,
+    Job,
+    JobState,
+    Sweep,
+    SweepBase,
+    SweepItem,
+    SweepRequest,
+)
 from .requests import (
     MAX_LINKS,
     MAX_LINKS_PER_SEGMENT,
@@ -60,11 +72,15 @@ from .responses import (
 )
 
 __all__ = [
+    "MAX_GRID_KEYS",
+    "MAX_GRID_VALUES",
     "MAX_LINKS",
     "MAX_LINKS_PER_SEGMENT",
     "MAX_OBSTACLES",
     "MAX_PATH_POINTS",
     "MAX_SEGMENTS",
+    "MAX_SWEEP_PATHS",
+    "Accepted",
     "ActuationSpec",
     "AnglesPath",
     "Assessment",
@@ -87,6 +103,8 @@ __all__ = [
     "GivenMagnetization",
     "Health",
     "IterationEntry",
+    "Job",
+    "JobState",
     "MagneticMaterial",
     "Magnetization",
     "Obstacle",
@@ -109,6 +127,10 @@ __all__ = [
     "SimulationResponse",
     "SolverSpec",
     "StepField",
+    "Sweep",
+    "SweepBase",
+    "SweepItem",
+    "SweepRequest",
     "TentacleSpec",
     "WallObstacle",
 ]

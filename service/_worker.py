@@ -7,6 +7,7 @@ ProblemError would arrive without its ``location``. So an invalid problem comes 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,15 +98,19 @@ def rod_check(problem: DesignProblem, result: DesignResult) -> RodCheck:
 
 
 def run_design(
-    problem: DesignProblem, options: DesignOptions, validate: bool = False
+    problem: DesignProblem,
+    options: DesignOptions,
+    validate: bool = False,
+    *,
+    progress: Callable[[float], None] | None = None,
 ) -> DesignRun | Refused | Crashed:
     """One design run (in a worker process); see ``solvers.design.design``.
 
     With ``validate`` the design is also applied to the rod model; a rod failure does not
-    fail the design, it comes back as ``rod_error``.
+    fail the design, it comes back as ``rod_error``. ``progress`` gets the share done [-].
     """
     try:
-        result = design(problem, options)
+        result = design(problem, options, progress=progress)
     except ProblemError as exc:
         return Refused(str(exc), exc.location)
     except _NUMERICAL_FAILURES as exc:

@@ -20,7 +20,7 @@ from fastapi.routing import APIRoute
 from service import convert
 from service.middleware import BodySizeLimit
 from service.problems import PROBLEM_MEDIA_TYPE, problem_response, register_handlers
-from service.routes import designs, health, scenarios, simulations
+from service.routes import designs, health, jobs, scenarios, simulations, sweeps
 from service.runtime import Runtime
 from service.settings import Settings
 from solvers.errors import ProblemError
@@ -73,7 +73,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
 
-    for router in (designs.router, simulations.router, scenarios.router):
+    for router in (designs.router, jobs.router, sweeps.router, simulations.router,
+                   scenarios.router):
         app.include_router(router, prefix="/v1")
     app.include_router(health.router)
 

@@ -10,14 +10,26 @@ with ``Retry-After``) instead of growing an unbounded backlog.
 The slot of a solve is released when its process finishes, not when the awaiting request
 goes away, so a client that disconnects cannot make the pool take more work than it has
 cores for.
+
+A call may report progress (``run(..., progress=callback)``: the function is called with a
+``progress=`` keyword that sends the share done through a queue to this process) and may be
+cancelled (``run(..., cancel=event)``). ``ProcessPoolExecutor`` cannot stop one running call:
+cancelling or stopping an overrun one kills every worker and starts a fresh pool, and the
+other calls that were in flight then fail with :class:`Interrupted`, which says that they
+did nothing wrong and may simply be submitted again.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import logging
 import multiprocessing
 import os
+import queue
+import threading
+import weakref
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -42,9 +54,41 @@ class SolveOverrun(WorkerLost):
     """A solve ran past its time limit plus the grace period and was killed."""
 
 
-def _warm_up() -> None:
+class Interrupted(WorkerLost):
+    """The call's worker was killed to stop *another* call (an overrun or a cancellation):
+    nothing is wrong with this one, and submitting it again is safe."""
+
+
+class Cancelled(Exception):
+    """The call was cancelled through its ``cancel`` event (its worker stopped, if running)."""
+
+
+ProgressCallback = Callable[[float], None]
+
+# In each worker process: the queue that carries progress reports to the service process,
+# set by the pool's initializer (a multiprocessing queue is handed over at process start).
+_progress_queue: Any = None
+_MIN_PROGRESS_STEP = 0.01  # [-] smaller increments are not worth a message
+
+
+def _warm_up(progress_queue: Any = None) -> None:
     """Import the numerical core in each new worker, so the first solve does not pay for it."""
+    global _progress_queue
+    _progress_queue = progress_queue
     import solvers  # noqa: F401
+
+
+def _with_progress(token: int, fn: Callable[..., T], *args: Any) -> T:
+    """Run ``fn(*args, progress=report)`` in a worker; ``report`` sends ``(token, share)``."""
+    last = -1.0
+
+    def report(share: float) -> None:
+        nonlocal last
+        if _progress_queue is not None and (share >= 1.0 or share - last >= _MIN_PROGRESS_STEP):
+            last = share
+            _progress_queue.put_nowait((token, float(share)))
+
+    return fn(*args, progress=report)
 
 
 def _noop() -> None:
@@ -79,6 +123,13 @@ class WorkerPool:
         self._executor: ProcessPoolExecutor | None = None
         self._in_flight = 0
         self._blas_threads = blas_threads
+        self._closed = False
+        # executors this pool killed on purpose: their other calls end Interrupted
+        self._sacrificed: weakref.WeakSet[ProcessPoolExecutor] = weakref.WeakSet()
+        self._tokens = itertools.count(1)
+        self._listeners: dict[int, ProgressCallback] = {}
+        self._progress_queue: Any = None
+        self._progress_stop: threading.Event | None = None
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -89,8 +140,13 @@ class WorkerPool:
             # in the environment wins)
             for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
                 os.environ.setdefault(name, str(self._blas_threads))
+        self._closed = False
+        self._start_progress_reader()
         self._executor = ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=self._context, initializer=_warm_up
+            max_workers=self.workers,
+            mp_context=self._context,
+            initializer=_warm_up,
+            initargs=(self._progress_queue,),
         )
         # Processes are spawned on demand, one per submit that finds none idle: one no-op per
         # worker starts them all now, so the first solves do not wait for a process start.
@@ -101,6 +157,7 @@ class WorkerPool:
         """Stop the pool: queued calls are cancelled; running ones finish, or with ``kill``
         their processes are killed (a stopping server stores nothing of them anyway, and
         should not wait out a long solve)."""
+        self._closed = True
         executor, self._executor = self._executor, None
         if executor is None:
             return
@@ -108,6 +165,7 @@ class WorkerPool:
             for process in list(getattr(executor, "_processes", {}).values()):
                 process.kill()
         executor.shutdown(wait=True, cancel_futures=True)
+        self._stop_progress_reader()
 
     def _kill(self) -> None:
         """Kill every worker process and start a fresh pool.
@@ -117,11 +175,43 @@ class WorkerPool:
         """
         executor, self._executor = self._executor, None
         if executor is not None:
+            self._sacrificed.add(executor)
             # _processes is private but stable since 3.2; Python 3.14 adds terminate_workers()
             for process in list(getattr(executor, "_processes", {}).values()):
                 process.kill()
             executor.shutdown(wait=False, cancel_futures=True)
+        # a process killed while writing to the progress queue may leave it corrupt: a new
+        # pool gets a new queue (and reports still buffered in the old one are dropped)
+        self._stop_progress_reader()
         self.start()
+
+    # ----------------------------------------------------------------- progress
+    def _start_progress_reader(self) -> None:
+        self._stop_progress_reader()
+        channel = self._context.Queue()
+        stop = threading.Event()
+        self._progress_queue, self._progress_stop = channel, stop
+        threading.Thread(
+            target=self._read_progress, args=(channel, stop), name="pool-progress", daemon=True
+        ).start()
+
+    def _stop_progress_reader(self) -> None:
+        if self._progress_stop is not None:
+            self._progress_stop.set()
+        self._progress_queue = self._progress_stop = None
+
+    def _read_progress(self, channel: Any, stop: threading.Event) -> None:
+        """Forward ``(token, share)`` reports to the listeners (a thread of this process)."""
+        while not stop.is_set():
+            try:
+                token, share = channel.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            except (EOFError, OSError, ValueError):  # the queue was torn down
+                return
+            listener = self._listeners.get(token)
+            if listener is not None:
+                listener(share)
 
     # ----------------------------------------------------------------- state
     @property
@@ -143,25 +233,66 @@ class WorkerPool:
         return max(0, self._in_flight - self.workers)
 
     # ----------------------------------------------------------------- work
-    async def run(self, fn: Callable[..., T], *args: Any, timeout_s: float | None = None) -> T:
+    async def run(
+        self,
+        fn: Callable[..., T],
+        *args: Any,
+        timeout_s: float | None = None,
+        progress: ProgressCallback | None = None,
+        cancel: asyncio.Event | None = None,
+    ) -> T:
         """Run ``fn(*args)`` in a worker process and await its result.
 
+        With ``progress``, ``fn`` is called as ``fn(*args, progress=report)`` and every share
+        it reports reaches ``progress`` on this event loop. Setting ``cancel`` stops the call
+        (Cancelled is raised); if it is already running, every worker is killed to stop it.
+
         Raises Saturated when the pool is full, SolveOverrun when the call takes longer than
-        ``timeout_s`` [s] (its worker is killed), WorkerLost when a worker dies; whatever
-        ``fn`` raises is re-raised here.
+        ``timeout_s`` [s] (its worker is killed), Interrupted when another call's overrun or
+        cancellation killed its worker, WorkerLost when a worker dies; whatever ``fn``
+        raises is re-raised here.
         """
+        if self._closed:
+            raise WorkerLost("the worker pool is shut down")
         if self._in_flight >= self.capacity:
             raise Saturated
         if not self.is_usable:
             self._kill()  # a broken pool (a worker died) is replaced, not reported forever
-        assert self._executor is not None
+        executor = self._executor
+        assert executor is not None
         loop = asyncio.get_running_loop()
+        token = next(self._tokens)
+        if progress is not None:
+            report = progress
+
+            def _forward(share: float) -> None:
+                with contextlib.suppress(RuntimeError):  # the loop is gone
+                    loop.call_soon_threadsafe(report, share)
+
+            self._listeners[token] = _forward
         self._in_flight += 1
         try:
-            future: Future[T] = self._executor.submit(fn, *args)
+            if progress is None:
+                future: Future[T] = executor.submit(fn, *args)
+            else:
+                future = executor.submit(_with_progress, token, fn, *args)
         except (BrokenProcessPool, RuntimeError) as exc:
             self._in_flight -= 1
+            self._listeners.pop(token, None)
             raise WorkerLost(str(exc)) from exc
+        try:
+            return await self._await(executor, future, loop, timeout_s, cancel)
+        finally:
+            self._listeners.pop(token, None)
+
+    async def _await(
+        self,
+        executor: ProcessPoolExecutor,
+        future: Future[T],
+        loop: asyncio.AbstractEventLoop,
+        timeout_s: float | None,
+        cancel: asyncio.Event | None,
+    ) -> T:
 
         def _release(_: Future[T]) -> None:
             try:
@@ -179,6 +310,11 @@ class WorkerPool:
             done, _ = await asyncio.wait({waiter}, timeout=_POLL_S)
             if done:
                 break
+            if cancel is not None and cancel.is_set():
+                if not future.cancel():  # already running (or handed to a process)
+                    log.info("a call was cancelled while running; restarting the workers")
+                    self._kill()
+                raise Cancelled
             if timeout_s is None:
                 continue
             if started_at is None and future.running():
@@ -187,9 +323,15 @@ class WorkerPool:
                 log.warning("a solve overran its limit (%.1f s); killing the workers", timeout_s)
                 self._kill()
                 raise SolveOverrun(f"the solve ran longer than {timeout_s:.3g} s and was stopped")
+        if cancel is not None and cancel.is_set():
+            raise Cancelled
         try:
             return waiter.result()
         except BrokenProcessPool as exc:
+            if executor in self._sacrificed:
+                raise Interrupted(
+                    "the workers were restarted to stop another solve; submit again"
+                ) from exc
             raise WorkerLost("a worker process died during the solve") from exc
 
     def _release(self) -> None:

@@ -6,6 +6,10 @@ in its own task, detached from the request that started it, so a client that dis
 does not waste the work: the design is still stored and a retry finds it. A design is
 stored only after it has finished; a solve that fails or is cancelled (shutdown) stores
 nothing.
+
+Solves run on an executor (``service.executors``: the local process pool, or a Dask
+cluster); asynchronous designs and sweeps are jobs (``service.jobs``), kept in the job store
+beside the designs (``service.sqlstore``).
 """
 
 from __future__ import annotations
@@ -22,8 +26,11 @@ from starlette.concurrency import run_in_threadpool
 
 from api_schemas import DesignRequest, SimulationRequest, SimulationResponse
 from service import _worker, convert
-from service.pool import WorkerPool
+from service.executors import Executor, open_executor
+from service.jobs import JobRunner
+from service.pool import Interrupted, ProgressCallback
 from service.settings import Settings
+from service.sqlstore import open_stores
 from service.store import DesignStore, StoredDesign, new_design_id
 
 log = logging.getLogger(__name__)
@@ -38,20 +45,27 @@ class DesignOutcome:
 @dataclass
 class Runtime:
     settings: Settings
-    store: DesignStore
-    pool: WorkerPool
+    store: DesignStore  # or sqlstore.SqlDesignStore: the same methods
+    pool: Executor
+    jobs: JobRunner = field(init=False)
     _in_flight: dict[str, asyncio.Task[DesignOutcome]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.jobs = JobRunner(self)
 
     @classmethod
     def start(cls, settings: Settings) -> Runtime:
-        store = DesignStore(settings.db_path)
-        pool = WorkerPool(settings.workers, settings.max_queue, settings.start_method)
+        store, job_store = open_stores(settings)
+        pool = open_executor(settings)
         pool.start()
-        return cls(settings=settings, store=store, pool=pool)
+        runtime = cls(settings=settings, store=store, pool=pool)  # type: ignore[arg-type]
+        runtime.jobs.open(job_store)
+        return runtime
 
     async def stop(self) -> None:
         """Cancel the solves in flight (nothing of theirs is stored), then stop the pool,
         killing its processes if solves were still running."""
+        await self.jobs.close()
         tasks = list(self._in_flight.values())
         for task in tasks:
             task.cancel()
@@ -76,7 +90,7 @@ class Runtime:
         if task is not None:
             outcome = await asyncio.shield(task)
             return DesignOutcome(stored=outcome.stored, created=False)
-        task = asyncio.create_task(self._solve_and_store(body, canonical, digest))
+        task = asyncio.create_task(self.solve_and_store(body, canonical, digest))
         self._in_flight[digest] = task
         task.add_done_callback(lambda t: self._finished(digest, t))
         return await asyncio.shield(task)
@@ -88,9 +102,19 @@ class Runtime:
             # "exception never retrieved"; the requests that waited get it re-raised
             log.debug("design solve failed: %r", task.exception())
 
-    async def _solve_and_store(
-        self, body: DesignRequest, canonical: str, digest: str
+    async def solve_and_store(
+        self,
+        body: DesignRequest,
+        canonical: str,
+        digest: str,
+        *,
+        progress: ProgressCallback | None = None,
+        cancel: asyncio.Event | None = None,
     ) -> DesignOutcome:
+        """Solve on the executor and store the design (not coalesced: see ``design``).
+
+        ``progress`` gets the share done; ``cancel`` stops the solve (pool.Cancelled).
+        """
         problem = await run_in_threadpool(
             convert.to_problem,
             body,
@@ -98,13 +122,21 @@ class Runtime:
             max_links=self.settings.max_links,
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
-        run = await self.pool.run(
-            _worker.run_design,
-            problem,
-            options,
-            body.validate_rod,
-            timeout_s=effective.time_limit_s + self.settings.solve_grace_s,
-        )
+        while True:
+            try:
+                run = await self.pool.run(
+                    _worker.run_design,
+                    problem,
+                    options,
+                    body.validate_rod,
+                    timeout_s=effective.time_limit_s + self.settings.solve_grace_s,
+                    progress=progress,
+                    cancel=cancel,
+                )
+                break
+            except Interrupted:
+                # its worker was killed to stop another solve: this one did nothing wrong
+                log.info("a solve was interrupted by another's stop; submitting it again")
         if isinstance(run, _worker.Refused):
             raise convert.invalid_problem(run.error())
         if isinstance(run, _worker.Crashed):

@@ -25,6 +25,14 @@ Variables (``TENTACLE_`` + the field name in upper case) and defaults:
 - ``TENTACLE_MAX_PATH_POINTS`` = ``10000``: path points limit (at most 10000)
 - ``TENTACLE_START_METHOD`` = ``spawn``: worker start method, ``spawn`` or ``forkserver``
 - ``TENTACLE_LIST_DEFAULT_LIMIT`` = ``20``: page size of ``GET /v1/designs``
+- ``TENTACLE_DATABASE_URL`` = unset: ``postgresql://user:password@host/db`` keeps designs,
+  jobs and sweeps in PostgreSQL (shared by several replicas; the ``[postgres]`` extra);
+  unset, they live in the SQLite file ``TENTACLE_DB_PATH``
+- ``TENTACLE_DASK_ADDRESS`` = unset: ``tcp://host:8786`` runs the solves on that Dask
+  cluster (the ``[dask]`` extra) instead of the local process pool
+- ``TENTACLE_MAX_SWEEP_ITEMS`` = ``1000``: designs one sweep may ask for (422 beyond)
+- ``TENTACLE_MAX_ACTIVE_JOBS`` = ``10000``: jobs (sweep items included) that may be queued or
+  running in one replica (503 beyond)
 """
 
 from __future__ import annotations
@@ -66,6 +74,10 @@ class Settings(BaseSettings):
     max_path_points: Annotated[int, Field(ge=2, le=MAX_PATH_POINTS)] = MAX_PATH_POINTS
     start_method: Literal["spawn", "forkserver"] = "spawn"
     list_default_limit: Annotated[int, Field(ge=1, le=100)] = 20
+    database_url: str | None = None
+    dask_address: str | None = None
+    max_sweep_items: Annotated[int, Field(ge=1)] = 1000
+    max_active_jobs: Annotated[int, Field(ge=1)] = 10_000
 
     @property
     def capacity(self) -> int:

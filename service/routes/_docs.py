@@ -17,6 +17,7 @@ RETRY_AFTER_HEADER = {
 _DESCRIPTIONS = {
     400: "The body could not be read (not UTF-8 text)",
     404: "Not found",
+    409: "Conflicts with the resource's state (a finished job cannot be cancelled)",
     413: "Request body over the server's limit",
     415: "Body is not application/json",
     422: "Invalid request, impossible problem, or over a server limit (errors lists the fields)",

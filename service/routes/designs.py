@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, Response
+from fastapi import APIRouter, Depends, Header, Query, Response
 from starlette.concurrency import run_in_threadpool
 
 from api_schemas import DesignList, DesignRequest, DesignResponse, DesignSummary, FieldError
 from service.limits import check_limits, require_json
 from service.problems import INVALID_REQUEST, ProblemException
 from service.routes._docs import problem_responses
+from service.routes.jobs import ACCEPTED_RESPONSE, PREFER_DESCRIPTION, accept_design, prefers_async
 from service.runtime import RuntimeDep
 from service.settings import SettingsDep
 from service.store import InvalidCursor, StoredDesign, canonical_json, request_hash
@@ -63,11 +64,15 @@ def _stored_response(stored: StoredDesign, *, status: int, cache: str | None) ->
             "description": "An identical request was already solved: its stored design",
             "headers": _DESIGN_HEADERS,
         },
+        **ACCEPTED_RESPONSE,
         **problem_responses(400, 413, 415, 422, 503),
     },
 )
 async def create_design(
-    body: DesignRequest, settings: SettingsDep, runtime: RuntimeDep
+    body: DesignRequest,
+    settings: SettingsDep,
+    runtime: RuntimeDep,
+    prefer: Annotated[str | None, Header(description=PREFER_DESCRIPTION)] = None,
 ) -> Response:
     """Solve one design problem (DESIGN.md §6) and store the result.
 
@@ -77,10 +82,15 @@ async def create_design(
     time). The same body (canonical JSON, defaults filled in) returns the stored design with
     200 and ``X-Design-Cache: hit`` instead of solving again. 503 with ``Retry-After`` when
     every worker is busy and the queue is full.
+
+    With ``Prefer: respond-async`` (RFC 7240) it answers 202 at once: the design runs as a
+    job (``Location: /v1/jobs/{id}``), stored as above when it succeeds.
     """
     check_limits(body, settings)
     canonical = canonical_json(body.model_dump(mode="json"))
     digest = request_hash(canonical)
+    if prefers_async(prefer):
+        return await accept_design(body, canonical, digest, runtime)
     stored = await run_in_threadpool(runtime.store.find_by_hash, digest)
     if stored is not None:
         return _stored_response(stored, status=200, cache="hit")
