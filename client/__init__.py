@@ -21,9 +21,13 @@ from .errors import (
     ConflictError,
     DesignError,
     InvalidProblemError,
+    JobCancelledError,
+    JobError,
+    JobFailedError,
     NotFoundError,
     RateLimitError,
     ServerError,
+    WaitTimeoutError,
 )
 
 __all__ = [
@@ -39,8 +43,12 @@ __all__ = [
     "DesignClient",
     "DesignError",
     "InvalidProblemError",
+    "JobCancelledError",
+    "JobError",
+    "JobFailedError",
     "NotFoundError",
     "RateLimitError",
     "RetryPolicy",
     "ServerError",
+    "WaitTimeoutError",
 ]

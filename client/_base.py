@@ -21,13 +21,17 @@ import httpx
 import pydantic
 
 from api_schemas import (
+    Accepted,
     DesignList,
     DesignRequest,
     DesignResponse,
+    Job,
     Problem,
     ScenarioSummary,
     SimulationRequest,
     SimulationResponse,
+    Sweep,
+    SweepRequest,
 )
 
 from . import errors
@@ -55,6 +59,7 @@ T = TypeVar("T")
 
 DesignRequestLike = DesignRequest | Mapping[str, Any]
 SimulationRequestLike = SimulationRequest | Mapping[str, Any]
+SweepRequestLike = SweepRequest | Mapping[str, Any]
 
 
 # --------------------------------------------------------------------------- requests
@@ -282,6 +287,10 @@ class Call(Generic[T]):
     parse: Callable[[httpx.Response], T]
     json: dict[str, Any] | None = None
     params: dict[str, str | int] = field(default_factory=dict)
+    headers: dict[str, str] = field(default_factory=dict)
+
+    def request_headers(self) -> dict[str, str]:
+        return {**default_headers(), **self.headers}
 
 
 def _parser(model: type[Model]) -> Callable[[httpx.Response], Model]:
@@ -318,3 +327,111 @@ def scenarios_call() -> Call[list[ScenarioSummary]]:
 
 def scenario_call(name: str) -> Call[DesignRequest]:
     return Call("GET", make_path("/scenarios/{}", name), _parser(DesignRequest))
+
+
+# --------------------------------------------------------------------------- jobs and sweeps
+
+JobLike = Accepted | Job | str
+"""A job to wait for: what ``submit`` returned, a polled Job, or the job's id."""
+
+
+def job_id_of(job: JobLike) -> str:
+    return job if isinstance(job, str) else job.id
+
+
+def submit_call(request: DesignRequestLike) -> Call[Accepted]:
+    """``POST /v1/designs`` with ``Prefer: respond-async``: 202 and the job (RFC 7240)."""
+    return Call("POST", "/designs", _parser(Accepted), json=encode_body(request),
+                headers={"Prefer": "respond-async"})
+
+
+def get_job_call(job_id: str) -> Call[Job]:
+    return Call("GET", make_path("/jobs/{}", job_id), _parser(Job))
+
+
+def cancel_job_call(job_id: str) -> Call[Job]:
+    return Call("DELETE", make_path("/jobs/{}", job_id), _parser(Job))
+
+
+def sweep_call(request: SweepRequestLike) -> Call[Accepted]:
+    return Call("POST", "/sweeps", _parser(Accepted), json=encode_body(request))
+
+
+def get_sweep_call(sweep_id: str) -> Call[Sweep]:
+    return Call("GET", make_path("/sweeps/{}", sweep_id), _parser(Sweep))
+
+
+def cancel_sweep_call(sweep_id: str) -> Call[Sweep]:
+    return Call("DELETE", make_path("/sweeps/{}", sweep_id), _parser(Sweep))
+
+
+def design_id_of(href: str) -> str:
+    """The design id at the end of a ``design_href`` (``/v1/designs/{id}``)."""
+    return href.rstrip("/").rsplit("/", 1)[-1]
+
+
+@dataclass
+class Waiter:
+    """The decisions of ``wait()`` / ``wait_sweep()``, without the I/O: what a polled state
+    means, whom to tell about progress, and how long to sleep before the next poll.
+
+    Polls start ``first_s`` apart and back off by ``factor`` up to ``max_s`` (a long solve
+    is not polled ten times a second); ``timeout_s`` (None: forever) bounds the whole wait.
+    """
+
+    href: str
+    progress: Callable[[float], None] | None = None
+    timeout_s: float | None = None
+    first_s: float = 0.2
+    factor: float = 1.5
+    max_s: float = 2.0
+    _polls: int = 0
+    _started: float = field(default_factory=time.monotonic)
+    _last_share: float = -1.0
+
+    def _report(self, share: float) -> None:
+        if self.progress is not None and share != self._last_share:
+            self._last_share = share
+            self.progress(share)
+
+    def job_done(self, job: Job) -> str | None:
+        """The design id once the job succeeded; None while it runs.
+
+        Raises JobFailedError (with the problem document) or JobCancelledError.
+        """
+        self._report(job.progress)
+        if job.state == "succeeded":
+            if job.design_href is None:
+                raise errors.JobFailedError(f"{self.href} succeeded without a design",
+                                            href=self.href, problem=None)
+            return design_id_of(job.design_href)
+        if job.state == "failed":
+            detail = errors.format_problem(job.problem) if job.problem else "no reason given"
+            raise errors.JobFailedError(f"{self.href} failed: {detail}", href=self.href,
+                                        problem=job.problem)
+        if job.state == "cancelled":
+            raise errors.JobCancelledError(f"{self.href} was cancelled", href=self.href)
+        return None
+
+    def sweep_done(self, sweep: Sweep) -> bool:
+        """True once every item has finished (items may have failed: see their state).
+
+        Raises JobCancelledError for a cancelled sweep.
+        """
+        self._report(sweep.progress)
+        if sweep.state == "cancelled":
+            raise errors.JobCancelledError(f"{self.href} was cancelled", href=self.href)
+        return sweep.state in ("succeeded", "failed")
+
+    def delay(self) -> float:
+        """Seconds to sleep before the next poll; raises WaitTimeoutError past the timeout."""
+        delay = min(self.first_s * self.factor**self._polls, self.max_s)
+        self._polls += 1
+        if self.timeout_s is not None:
+            left = self.timeout_s - (time.monotonic() - self._started)
+            if left <= 0:
+                raise errors.WaitTimeoutError(
+                    f"gave up waiting for {self.href} after {self.timeout_s:g} s; it goes on "
+                    "in the service", href=self.href)
+            delay = min(delay, left)
+        return delay

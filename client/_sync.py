@@ -4,21 +4,31 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from types import TracebackType
 from typing import Any, TypeVar
 
 import httpx
 
 from api_schemas import (
+    Accepted,
     DesignList,
     DesignRequest,
     DesignResponse,
+    Job,
     ScenarioSummary,
     SimulationResponse,
+    Sweep,
 )
 
 from . import _base
-from ._base import DEFAULT_MAX_RETRIES, DEFAULT_TIMEOUT, DesignRequestLike, SimulationRequestLike
+from ._base import (
+    DEFAULT_MAX_RETRIES,
+    DEFAULT_TIMEOUT,
+    DesignRequestLike,
+    SimulationRequestLike,
+    SweepRequestLike,
+)
 
 __all__ = ["DesignClient"]
 
@@ -96,11 +106,73 @@ class DesignClient:
         """``GET /v1/scenarios/{name}``: a built-in scenario as a ready request."""
         return self._send(_base.scenario_call(name), timeout)
 
+    # ------------------------------------------------------------------ jobs and sweeps
+    def submit(self, request: DesignRequestLike, *, timeout: TimeoutLike = None) -> Accepted:
+        """``POST /v1/designs`` with ``Prefer: respond-async``: start the design as a job and
+        return at once (``id``, ``state``, ``href``); :meth:`wait` for its result."""
+        return self._send(_base.submit_call(request), timeout)
+
+    def get_job(self, job_id: str, *, timeout: TimeoutLike = None) -> Job:
+        """``GET /v1/jobs/{id}``: a job's state and progress."""
+        return self._send(_base.get_job_call(job_id), timeout)
+
+    def cancel_job(self, job_id: str, *, timeout: TimeoutLike = None) -> Job:
+        """``DELETE /v1/jobs/{id}``: cancel a queued or running job (ConflictError if it has
+        finished already)."""
+        return self._send(_base.cancel_job_call(job_id), timeout)
+
+    def wait(self, job: _base.JobLike, *, progress: Callable[[float], None] | None = None,
+             timeout_s: float | None = None) -> DesignResponse:
+        """Poll a job until it ends; its design once it succeeded.
+
+        ``progress`` is called with the share done [-] whenever it changes. Raises
+        JobFailedError (``.problem`` says why), JobCancelledError, or WaitTimeoutError after
+        ``timeout_s`` [s] (the job goes on in the service).
+        """
+        job_id = _base.job_id_of(job)
+        waiter = _base.Waiter(_base.make_path("/v1/jobs/{}", job_id), progress, timeout_s)
+        while True:
+            design_id = waiter.job_done(self.get_job(job_id))
+            if design_id is not None:
+                return self.get_design(design_id)
+            time.sleep(waiter.delay())
+
+    def sweep(self, request: SweepRequestLike, *, timeout: TimeoutLike = None) -> Accepted:
+        """``POST /v1/sweeps``: start a sweep (one design per grid combination)."""
+        return self._send(_base.sweep_call(request), timeout)
+
+    def get_sweep(self, sweep_id: str, *, timeout: TimeoutLike = None) -> Sweep:
+        """``GET /v1/sweeps/{id}``: a sweep's state, progress and items so far."""
+        return self._send(_base.get_sweep_call(sweep_id), timeout)
+
+    def cancel_sweep(self, sweep_id: str, *, timeout: TimeoutLike = None) -> Sweep:
+        """``DELETE /v1/sweeps/{id}``: cancel the items not finished yet."""
+        return self._send(_base.cancel_sweep_call(sweep_id), timeout)
+
+    def wait_sweep(self, sweep: Accepted | Sweep | str, *,
+                   progress: Callable[[float], None] | None = None,
+                   on_update: Callable[[Sweep], None] | None = None,
+                   timeout_s: float | None = None) -> Sweep:
+        """Poll a sweep until every item has finished; the sweep with all its items.
+
+        ``progress`` gets the share done [-]; ``on_update`` every polled Sweep (items fill
+        in while it runs). Raises JobCancelledError or WaitTimeoutError.
+        """
+        sweep_id = sweep if isinstance(sweep, str) else sweep.id
+        waiter = _base.Waiter(_base.make_path("/v1/sweeps/{}", sweep_id), progress, timeout_s)
+        while True:
+            state = self.get_sweep(sweep_id)
+            if on_update is not None:
+                on_update(state)
+            if waiter.sweep_done(state):
+                return state
+            time.sleep(waiter.delay())
+
     # ------------------------------------------------------------------ plumbing
     def _send(self, call: _base.Call[T], timeout: TimeoutLike) -> T:
         request = self._http.build_request(
             call.method, _base.make_url(self.base_url, call.path), json=call.json,
-            params=call.params, headers=_base.default_headers(),
+            params=call.params, headers=call.request_headers(),
             timeout=self.timeout if timeout is None else timeout,
         )
         attempt = 0

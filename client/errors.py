@@ -6,6 +6,10 @@
     ├── APIConnectionError           the service could not be reached (__cause__: the httpx error)
     │   └── APITimeoutError          connect, read, write or pool timeout
     ├── APIResponseValidationError   a 2xx body that does not match the contract's model
+    ├── JobError                     an asynchronous design or sweep did not give a result
+    │   ├── JobFailedError           it failed (``.problem``: why)
+    │   ├── JobCancelledError        it was cancelled
+    │   └── WaitTimeoutError         ``wait()`` gave up (the job goes on in the service)
     └── APIStatusError               non-2xx answer, carrying the RFC 9457 problem document
         ├── BadRequestError          400
         ├── NotFoundError            404
@@ -34,9 +38,13 @@ __all__ = [
     "ConflictError",
     "DesignError",
     "InvalidProblemError",
+    "JobCancelledError",
+    "JobError",
+    "JobFailedError",
     "NotFoundError",
     "RateLimitError",
     "ServerError",
+    "WaitTimeoutError",
     "format_field_error",
     "format_problem",
 ]
@@ -155,3 +163,33 @@ class RateLimitError(APIStatusError):
 
 class ServerError(APIStatusError):
     """5xx: the service failed (500 is a bug; 503 means busy or starting, try later)."""
+
+
+class JobError(DesignError):
+    """An asynchronous design (``/v1/jobs/{id}``) or sweep did not give a result.
+
+    ``href`` is the job's (or sweep's) path: it can be polled again.
+    """
+
+    def __init__(self, message: str, *, href: str) -> None:
+        super().__init__(message)
+        self.href = href
+
+
+class JobFailedError(JobError):
+    """The job failed; ``problem`` is the service's RFC 9457 document saying why (a 422
+    for an invalid problem, a 503 ``worker-lost`` for a solve whose worker died twice)."""
+
+    def __init__(self, message: str, *, href: str, problem: Problem | None) -> None:
+        super().__init__(message, href=href)
+        self.problem = problem
+        self.detail = problem.detail if problem is not None else None
+        self.errors: list[FieldError] = list(problem.errors or []) if problem else []
+
+
+class JobCancelledError(JobError):
+    """The job was cancelled (``DELETE /v1/jobs/{id}``, by this client or another)."""
+
+
+class WaitTimeoutError(JobError):
+    """``wait(..., timeout_s=)`` ran out; the job goes on in the service (poll ``href``)."""

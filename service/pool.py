@@ -78,8 +78,13 @@ def _warm_up(progress_queue: Any = None) -> None:
     import solvers  # noqa: F401
 
 
-def _with_progress(token: int, fn: Callable[..., T], *args: Any) -> T:
-    """Run ``fn(*args, progress=report)`` in a worker; ``report`` sends ``(token, share)``."""
+def _tracked(token: int, with_progress: bool, fn: Callable[..., T], *args: Any) -> T:
+    """Run ``fn(*args)`` in a worker, telling the service when it starts (``(token, -1.0)``)
+    and, ``with_progress``, the share done (``(token, share)``) as ``progress=`` reports it."""
+    if _progress_queue is not None:
+        _progress_queue.put_nowait((token, -1.0))
+    if not with_progress:
+        return fn(*args)
     last = -1.0
 
     def report(share: float) -> None:
@@ -93,6 +98,12 @@ def _with_progress(token: int, fn: Callable[..., T], *args: Any) -> T:
 
 def _noop() -> None:
     return None
+
+
+def _discard(waiter: asyncio.Future[Any]) -> None:
+    """Nobody will await this call's outcome (it was stopped): retrieve it when it comes, so
+    that asyncio does not report an exception that was never retrieved."""
+    waiter.add_done_callback(lambda f: f.cancelled() or f.exception())
 
 
 class WorkerPool:
@@ -127,7 +138,10 @@ class WorkerPool:
         # executors this pool killed on purpose: their other calls end Interrupted
         self._sacrificed: weakref.WeakSet[ProcessPoolExecutor] = weakref.WeakSet()
         self._tokens = itertools.count(1)
-        self._listeners: dict[int, ProgressCallback] = {}
+        self._listeners: dict[int, Callable[[float], None]] = {}
+        self._started: set[int] = set()  # tokens of calls running in a process
+        self._kill_on_start: set[int] = set()  # cancelled while queued in a process's queue
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._progress_queue: Any = None
         self._progress_stop: threading.Event | None = None
 
@@ -209,9 +223,21 @@ class WorkerPool:
                 continue
             except (EOFError, OSError, ValueError):  # the queue was torn down
                 return
+            if share < 0:  # the call started in a process
+                if token in self._kill_on_start and self._loop is not None:
+                    self._kill_on_start.discard(token)
+                    with contextlib.suppress(RuntimeError):
+                        self._loop.call_soon_threadsafe(self._kill_cancelled)
+                    continue
+                self._started.add(token)
+                continue
             listener = self._listeners.get(token)
             if listener is not None:
                 listener(share)
+
+    def _kill_cancelled(self) -> None:
+        log.info("a cancelled call started; restarting the workers to stop it")
+        self._kill()
 
     # ----------------------------------------------------------------- state
     @property
@@ -261,6 +287,7 @@ class WorkerPool:
         executor = self._executor
         assert executor is not None
         loop = asyncio.get_running_loop()
+        self._loop = loop
         token = next(self._tokens)
         if progress is not None:
             report = progress
@@ -272,24 +299,23 @@ class WorkerPool:
             self._listeners[token] = _forward
         self._in_flight += 1
         try:
-            if progress is None:
-                future: Future[T] = executor.submit(fn, *args)
-            else:
-                future = executor.submit(_with_progress, token, fn, *args)
+            future: Future[T] = executor.submit(_tracked, token, progress is not None, fn, *args)
         except (BrokenProcessPool, RuntimeError) as exc:
             self._in_flight -= 1
             self._listeners.pop(token, None)
             raise WorkerLost(str(exc)) from exc
         try:
-            return await self._await(executor, future, loop, timeout_s, cancel)
+            return await self._await(executor, future, loop, token, timeout_s, cancel)
         finally:
             self._listeners.pop(token, None)
+            self._started.discard(token)
 
     async def _await(
         self,
         executor: ProcessPoolExecutor,
         future: Future[T],
         loop: asyncio.AbstractEventLoop,
+        token: int,
         timeout_s: float | None,
         cancel: asyncio.Event | None,
     ) -> T:
@@ -311,9 +337,14 @@ class WorkerPool:
             if done:
                 break
             if cancel is not None and cancel.is_set():
-                if not future.cancel():  # already running (or handed to a process)
+                if future.cancel():
+                    pass  # still in the executor's queue: it never runs
+                elif token in self._started:
                     log.info("a call was cancelled while running; restarting the workers")
                     self._kill()
+                else:  # in a process's queue, not started: stop it if it starts
+                    self._kill_on_start.add(token)
+                _discard(waiter)
                 raise Cancelled
             if timeout_s is None:
                 continue
@@ -322,12 +353,14 @@ class WorkerPool:
             if started_at is not None and loop.time() - started_at > timeout_s:
                 log.warning("a solve overran its limit (%.1f s); killing the workers", timeout_s)
                 self._kill()
+                _discard(waiter)
                 raise SolveOverrun(f"the solve ran longer than {timeout_s:.3g} s and was stopped")
         if cancel is not None and cancel.is_set():
             raise Cancelled
         try:
             return waiter.result()
-        except BrokenProcessPool as exc:
+        except (BrokenProcessPool, asyncio.CancelledError) as exc:
+            # cancelled: the pool was restarted while the call waited in its queue
             if executor in self._sacrificed:
                 raise Interrupted(
                     "the workers were restarted to stop another solve; submit again"

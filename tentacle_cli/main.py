@@ -21,10 +21,10 @@ from typing import Any
 import httpx
 
 import client
-from api_schemas import DesignResponse, SimulationResponse
+from api_schemas import DesignResponse, SimulationResponse, Sweep
 
 from ._errors import EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE, CommandError
-from ._progress import Progress
+from ._progress import Progress, ProgressBar
 from ._tables import design_table, scenarios_table, simulation_table
 
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -102,6 +102,18 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("file", type=Path, metavar="FILE.json",
                           help="the request; '-' reads stdin")
 
+    sweep = commands.add_parser(
+        "sweep", parents=[where], help="design many tentacles over a parameter grid",
+        description="Run a sweep (a SweepRequest JSON file: base request, grid of dotted "
+        "parameter paths, optional paths) on the service and rank its designs by error and "
+        "admissibility.",
+    )
+    sweep.add_argument("file", type=Path, metavar="GRID.json", help="the sweep; '-' reads stdin")
+    sweep.add_argument("--out", type=Path, metavar="FILE.csv",
+                       help="write the table (parameters, shape_rms_m, admissible) as CSV")
+    sweep.add_argument("--plot", type=Path, metavar="FIG.png|FIG.svg",
+                       help="draw the errors, best tentacle marked (needs matplotlib)")
+
     scenarios = commands.add_parser("scenarios", parents=[where], help="list built-in scenarios")
     scenarios.add_argument("--json", action="store_true", help="print JSON instead of a table")
     return parser
@@ -119,8 +131,16 @@ class Remote:
         self.api = client.DesignClient(url, timeout=timeout)
         self.where = url
 
-    def design(self, body: dict[str, Any]) -> DesignResponse:
-        return self.api.design(body)
+    def design(self, body: dict[str, Any], bar: ProgressBar | None = None) -> DesignResponse:
+        # a job, so a long solve outlives no HTTP timeout and its progress can be shown
+        job = self.api.submit(body)
+        return self.api.wait(job, progress=bar.update if bar is not None else None)
+
+    def sweep(self, body: dict[str, Any], bar: ProgressBar) -> Sweep:
+        accepted = self.api.sweep(body)
+        return self.api.wait_sweep(
+            accepted, on_update=lambda s: bar.update(s.progress, f"{s.done}/{s.total} items")
+        )
 
     def simulate(self, body: dict[str, Any]) -> SimulationResponse:
         return self.api.simulate(body)
@@ -199,9 +219,12 @@ def cmd_design(args: argparse.Namespace) -> int:
             body = _read_json(args.file)
             what = f"designing {args.file}"
         body = _apply_overrides(body, args)
-        where = "in this process" if args.local else f"at {backend.where}"
-        with Progress(f"{what} {where}", enabled=not args.quiet):
-            result = backend.design(body)
+        if args.local:
+            with Progress(f"{what} in this process", enabled=not args.quiet):
+                result = backend.design(body)
+        else:
+            with ProgressBar(f"{what} at {backend.where}", enabled=not args.quiet) as bar:
+                result = backend.design(body, bar)
     finally:
         backend.close()
     print(design_table(result, args.scenario))
@@ -219,6 +242,33 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         backend.close()
     print(simulation_table(result))
     _write_outputs(result, args, body)
+    return EXIT_OK
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from ._sweep import plot_sweep, sweep_table, write_csv
+
+    if args.local:
+        raise CommandError("sweep runs on a service (tentacle serve); --local is not "
+                           "supported", EXIT_USAGE)
+    body = _read_json(args.file)
+    backend = Remote(args.url, args.timeout)
+    try:
+        with ProgressBar(f"sweeping {args.file} at {backend.where}",
+                         enabled=not args.quiet) as bar:
+            result = backend.sweep(body, bar)
+    finally:
+        backend.close()
+    print(sweep_table(result))
+    if args.out is not None:
+        write_csv(result, args.out)
+        print(f"table written to {args.out}")
+    if args.plot is not None:
+        try:
+            plot_sweep(result, args.plot)
+        except ValueError as exc:
+            raise CommandError(str(exc), EXIT_FAILED) from exc
+        print(f"figure written to {args.plot}")
     return EXIT_OK
 
 
@@ -244,7 +294,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"serve": cmd_serve, "design": cmd_design, "simulate": cmd_simulate,
-            "scenarios": cmd_scenarios}
+            "sweep": cmd_sweep, "scenarios": cmd_scenarios}
 
 
 def _describe(error: client.DesignError) -> tuple[str, int]:

@@ -11,10 +11,18 @@ import math
 import os
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
-from service.pool import Saturated, SolveOverrun, WorkerLost, WorkerPool
+from service.pool import (
+    Cancelled,
+    Interrupted,
+    Saturated,
+    SolveOverrun,
+    WorkerLost,
+    WorkerPool,
+)
 
 
 @pytest.fixture(scope="module")
@@ -108,3 +116,60 @@ async def test_shutdown_with_kill_does_not_wait_out_a_running_call() -> None:
     assert not p.is_usable
     with pytest.raises(WorkerLost):
         await task
+
+
+def report_progress(shares: list[float], *, progress: Any) -> str:
+    """A call that reports the given shares (in a worker process)."""
+    for share in shares:
+        progress(share)
+        time.sleep(0.01)
+    return "done"
+
+
+async def test_progress_reports_reach_the_caller(pool: WorkerPool) -> None:
+    seen: list[float] = []
+    result = await pool.run(report_progress, [0.001, 0.25, 0.5, 1.0], progress=seen.append)
+    assert result == "done"
+    for _ in range(100):  # the last reports travel through a queue: let them arrive
+        if seen and seen[-1] == 1.0:
+            break
+        await asyncio.sleep(0.02)
+    assert seen == [0.001, 0.25, 0.5, 1.0]
+    await _idle(pool)
+
+
+async def test_cancelling_a_running_call_stops_it_and_interrupts_the_others() -> None:
+    p = WorkerPool(workers=2, max_queue=0)
+    p.start()
+    try:
+        cancel = asyncio.Event()
+        victim = asyncio.create_task(p.run(time.sleep, 30.0, cancel=cancel))
+        bystander = asyncio.create_task(p.run(time.sleep, 30.0))
+        while p.busy < 2:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.3)  # both running in their processes
+        t0 = time.monotonic()
+        cancel.set()
+        with pytest.raises(Cancelled):
+            await victim
+        # ProcessPoolExecutor cannot stop one process: the other call is told it may be
+        # submitted again, not that its worker died
+        with pytest.raises(Interrupted):
+            await bystander
+        assert time.monotonic() - t0 < 10.0
+        await _idle(p)
+        assert await p.run(math.sqrt, 36.0) == 6.0
+    finally:
+        p.shutdown(kill=True)
+
+
+async def test_cancelling_a_queued_call_leaves_the_running_one_alone(pool: WorkerPool) -> None:
+    running = asyncio.create_task(pool.run(time.sleep, 0.5))
+    cancel = asyncio.Event()
+    waiting = asyncio.create_task(pool.run(math.sqrt, 4.0, cancel=cancel))
+    await asyncio.sleep(0.1)
+    cancel.set()
+    with pytest.raises(Cancelled):
+        await waiting
+    assert await running is None
+    await _idle(pool)
