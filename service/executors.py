@@ -101,7 +101,8 @@ def run_on_dask_worker(token: str, fn: Callable[..., T], *args: Any, with_progre
 
     worker = get_worker()
     worker.log_event(
-        PROGRESS_TOPIC, {"token": token, "worker": worker.address, "pid": os.getpid()}
+        PROGRESS_TOPIC,
+        {"token": token, "kind": "start", "address": worker.address, "pid": os.getpid()},
     )
     if not with_progress:
         return fn(*args)
@@ -111,7 +112,9 @@ def run_on_dask_worker(token: str, fn: Callable[..., T], *args: Any, with_progre
         nonlocal last
         if share >= 1.0 or share - last >= _MIN_PROGRESS_STEP:
             last = share
-            worker.log_event(PROGRESS_TOPIC, {"token": token, "progress": float(share)})
+            worker.log_event(
+                PROGRESS_TOPIC, {"token": token, "kind": "progress", "share": float(share)}
+            )
 
     return fn(*args, progress=report)
 
@@ -127,11 +130,11 @@ class _Call:
         self.started = asyncio.Event()
 
     def on_event(self, msg: dict[str, Any]) -> None:  # on this event loop
-        if "worker" in msg:
-            self.worker = str(msg["worker"])
+        if msg.get("kind") == "start":
+            self.worker = str(msg["address"])
             self.started.set()
-        elif "progress" in msg and self.progress is not None:
-            self.progress(float(msg["progress"]))
+        elif msg.get("kind") == "progress" and self.progress is not None:
+            self.progress(float(msg["share"]))
 
 
 class DaskExecutor:
@@ -156,6 +159,7 @@ class DaskExecutor:
         self._in_flight = 0
         self._calls: dict[str, _Call] = {}
         self._lock = threading.Lock()
+        self._restarts: set[asyncio.Task[Any]] = set()
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -314,9 +318,15 @@ class DaskExecutor:
         raise value
 
     async def _stop(self, client: Any, future: Any, call: _Call) -> None:
-        """Cancel the task; if it runs, restart its worker process (the only way to stop it)."""
+        """Cancel the task; if it runs, restart its worker process (the only way to stop it).
+
+        The restart takes seconds (the nanny first asks the worker to close); it goes on in
+        the background, and the scheduler sends no task to that worker meanwhile.
+        """
         await asyncio.to_thread(client.cancel, future, force=True)
         if call.worker is not None:
-            await asyncio.to_thread(
+            restart = asyncio.create_task(asyncio.to_thread(
                 client.restart_workers, [call.worker], raise_for_error=False
-            )
+            ))
+            self._restarts.add(restart)
+            restart.add_done_callback(self._restarts.discard)

@@ -1,0 +1,125 @@
+"""The Dask executor against a real ``distributed.LocalCluster`` on the loopback: the same
+behaviour as the local pool (results, errors, progress, time limits, cancellation), and a
+service configured with ``TENTACLE_DASK_ADDRESS`` whose designs the cluster computes."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+distributed = pytest.importorskip("distributed")
+
+from fastapi.testclient import TestClient  # noqa: E402
+
+from api_schemas import DesignResponse, Job, Readiness  # noqa: E402
+from service import Settings, create_app  # noqa: E402
+from service.executors import PROGRESS_TOPIC, DaskExecutor  # noqa: E402
+from service.pool import Cancelled, SolveOverrun  # noqa: E402
+
+PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[Any]:
+    """One worker process with one thread (what the README asks of real workers)."""
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def observer(cluster: Any) -> Iterator[Any]:
+    """A client of our own, to ask the scheduler what ran where."""
+    with distributed.Client(cluster.scheduler_address, set_as_default=False) as c:
+        yield c
+
+
+def report(n: int, *, progress: Any) -> int:
+    for i in range(n):
+        progress((i + 1) / n)
+        time.sleep(0.3)  # events travel through the scheduler: give them time to arrive
+    return os.getpid()
+
+
+def worker_pids(observer: Any) -> set[int]:
+    return set(observer.run(os.getpid).values())
+
+
+async def test_results_errors_and_progress_are_the_local_pools(cluster: Any, observer: Any
+                                                               ) -> None:
+    executor = DaskExecutor(cluster.scheduler_address, max_queue=2)
+    executor.start()
+    try:
+        assert executor.is_usable and executor.workers == 1 and executor.capacity == 3
+        assert await executor.run(math.sqrt, 9.0) == 3.0
+        seen: list[float] = []
+        pid = await executor.run(report, 4, progress=seen.append)
+        assert pid in worker_pids(observer) and pid != os.getpid()
+        # reports that arrive after the result are of no use to anyone and may be dropped
+        assert seen and seen == sorted(seen) and set(seen) <= {0.25, 0.5, 0.75, 1.0}
+        assert 0.25 in seen and 0.5 in seen
+        with pytest.raises(ValueError, match="math domain error"):
+            await executor.run(math.sqrt, -1.0)
+    finally:
+        executor.shutdown()
+
+
+async def test_an_overrun_or_a_cancellation_restarts_the_worker_and_work_goes_on(
+    cluster: Any, observer: Any
+) -> None:
+    executor = DaskExecutor(cluster.scheduler_address, max_queue=2)
+    executor.start()
+    try:
+        before = worker_pids(observer)
+        t0 = time.monotonic()
+        with pytest.raises(SolveOverrun):
+            await executor.run(time.sleep, 60.0, timeout_s=1.0)
+        assert time.monotonic() - t0 < 10.0
+        assert await executor.run(math.sqrt, 16.0) == 4.0  # on the restarted worker
+        assert worker_pids(observer).isdisjoint(before)
+        cancel = asyncio.Event()
+        task = asyncio.create_task(executor.run(time.sleep, 60.0, cancel=cancel))
+        await asyncio.sleep(1.0)
+        cancel.set()
+        with pytest.raises(Cancelled):
+            await task
+        assert await executor.run(math.sqrt, 25.0) == 5.0
+        assert executor.in_flight == 0
+    finally:
+        executor.shutdown()
+
+
+def test_a_service_with_a_dask_address_designs_on_the_cluster(
+    cluster: Any, observer: Any, tmp_path: Path
+) -> None:
+    settings = Settings(db_path=tmp_path / "d.sqlite3", dask_address=cluster.scheduler_address)
+    body = {"path": {"points_m": PATH}, "tentacle": {"n_segments": 2},
+            "solver": {"starts": 1, "max_iterations": 10}, "compare_baseline": False}
+    with TestClient(create_app(settings)) as api:
+        ready = Readiness.model_validate_json(api.get("/readyz").content)
+        assert ready.workers == 1
+        created = api.post("/v1/designs", json=body)
+        assert created.status_code == 201, created.text
+        DesignResponse.model_validate_json(created.content)
+        accepted = api.post("/v1/designs", json={**body, "solver": {"starts": 1, "seed": 1}},
+                            headers={"Prefer": "respond-async"}).json()
+        deadline = time.monotonic() + 60
+        while (job := Job.model_validate(api.get(accepted["href"]).json())).state != "succeeded":
+            assert job.state in ("queued", "running") and time.monotonic() < deadline, job
+            time.sleep(0.1)
+        assert job.progress == 1.0
+    # the scheduler saw both designs start on its worker, in the worker's process
+    starts = [msg for _, msg in observer.get_events(PROGRESS_TOPIC) if msg["kind"] == "start"]
+    workers = set(observer.scheduler_info()["workers"])
+    pids = worker_pids(observer)
+    recent = starts[-2:]
+    assert len(recent) == 2
+    assert all(m["address"] in workers and m["pid"] in pids for m in recent), (recent, workers)
+    assert all(m["pid"] != os.getpid() for m in recent)
