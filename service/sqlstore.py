@@ -206,9 +206,10 @@ class SqlDesignStore:
                 shape_rms_x_m=shape_rms_x_m,
             )
             .on_conflict_do_nothing(index_elements=["request_hash"])
+            .returning(designs.c.id)  # a row back only if this insert wrote one
         )
         with self.engine.begin() as db:
-            inserted = db.execute(statement).rowcount == 1
+            inserted = db.execute(statement).first() is not None
             row = db.execute(
                 sa.select(designs).where(designs.c.request_hash == digest)
             ).one()
