@@ -100,7 +100,8 @@ def plot_sweep(sweep: Sweep, path: Path) -> None:
     top = best(sweep)
     labels = [", ".join(f"{k.rsplit('.', 1)[-1]}={_value(v)}" for k, v in i.parameters.items())
               for i in items]
-    errors_mm = [max(i.shape_rms_m * MM, 1e-6) for i in items]  # type: ignore[operator]
+    # an exact design (error ~1e-18 m) still gets a visible bar on the log axis
+    errors_mm = [max(i.shape_rms_m * MM, 1e-4) for i in items]  # type: ignore[operator]
     colours = ["tab:green" if i.admissible else "tab:gray" for i in items]
     fig, ax = plt.subplots(figsize=(8.0, max(2.5, 0.32 * len(items) + 1.2)))
     y = list(range(len(items)))[::-1]
@@ -111,7 +112,7 @@ def plot_sweep(sweep: Sweep, path: Path) -> None:
     if top is not None:
         k = items.index(top)
         ax.barh([y[k]], [errors_mm[k]], color="tab:green", edgecolor="black", linewidth=2)
-        ax.set_title(f"best admissible tentacle: {labels[k]} ({errors_mm[k]:.3g} mm)",
+        ax.set_title(f"best admissible tentacle: {labels[k]} ({_rms(top) * MM:.3g} mm)",
                      fontsize=10)
     else:
         ax.set_title("no admissible tentacle in this sweep", fontsize=10)
