@@ -167,8 +167,10 @@ class JobRunner:
         for task in tasks.values():
             with contextlib.suppress(BaseException):
                 await task
-        if self.store is not None and tasks:
-            await run_in_threadpool(release, self.store, list(tasks))
+        if self.store is not None:
+            if tasks:
+                await run_in_threadpool(release, self.store, list(tasks))
+            self.store.engine.dispose()  # the design store may share it: it is closing too
 
     @property
     def _store(self) -> JobStore:

@@ -71,10 +71,21 @@ _progress_queue: Any = None
 _MIN_PROGRESS_STEP = 0.01  # [-] smaller increments are not worth a message
 
 
+_WORKER_NICENESS = 5  # [-] added to each worker's niceness: see _warm_up
+
+
 def _warm_up(progress_queue: Any = None) -> None:
-    """Import the numerical core in each new worker, so the first solve does not pay for it."""
+    """Set up a new worker: lower its scheduling priority, import the numerical core (so the
+    first solve does not pay for it).
+
+    The workers keep every core busy while a sweep runs; a little lower priority lets the
+    service process (polls of jobs, storing results) take a core the moment it needs one,
+    so it stays responsive and keeps the workers fed, at no cost to throughput.
+    """
     global _progress_queue
     _progress_queue = progress_queue
+    with contextlib.suppress(OSError):
+        os.nice(_WORKER_NICENESS)
     import solvers  # noqa: F401
 
 

@@ -130,16 +130,19 @@ class Remote:
                    else httpx.Timeout(timeout_s, connect=client.DEFAULT_TIMEOUT.connect))
         self.api = client.DesignClient(url, timeout=timeout)
         self.where = url
+        self.timeout_s = timeout_s  # bounds a whole wait for a job, too
 
     def design(self, body: dict[str, Any], bar: ProgressBar | None = None) -> DesignResponse:
         # a job, so a long solve outlives no HTTP timeout and its progress can be shown
         job = self.api.submit(body)
-        return self.api.wait(job, progress=bar.update if bar is not None else None)
+        return self.api.wait(job, progress=bar.update if bar is not None else None,
+                             timeout_s=self.timeout_s)
 
     def sweep(self, body: dict[str, Any], bar: ProgressBar) -> Sweep:
         accepted = self.api.sweep(body)
         return self.api.wait_sweep(
-            accepted, on_update=lambda s: bar.update(s.progress, f"{s.done}/{s.total} items")
+            accepted, on_update=lambda s: bar.update(s.progress, f"{s.done}/{s.total} items"),
+            timeout_s=self.timeout_s,
         )
 
     def simulate(self, body: dict[str, Any]) -> SimulationResponse:
@@ -298,6 +301,8 @@ COMMANDS = {"serve": cmd_serve, "design": cmd_design, "simulate": cmd_simulate,
 
 
 def _describe(error: client.DesignError) -> tuple[str, int]:
+    if isinstance(error, client.WaitTimeoutError):
+        return str(error), EXIT_UNREACHABLE
     if isinstance(error, client.APIConnectionError):
         hint = ("" if isinstance(error, client.APITimeoutError) else
                 "\nis the service running? start it with `tentacle serve`, or use --local")
