@@ -1,10 +1,10 @@
 """``create_app()``: the FastAPI application, a thin adapter over ``solvers``.
 
 Routers per resource under ``/v1`` (designs, jobs, sweeps, simulations, scenarios) plus health
-checks at
-the root; exception handlers that turn every error into an RFC 9457 problem document; the
-body size limit; stable operation ids (``{tag}-{function}``); an OpenAPI document generated
-from ``api_schemas`` at ``/openapi.json`` with interactive docs at ``/docs``.
+checks at the root; exception handlers that turn every error into an RFC 9457 problem
+document; the body size limit; stable operation ids (``{tag}-{function}``); an OpenAPI
+document generated from ``api_schemas`` at ``/openapi.json`` with interactive docs at
+``/docs``.
 """
 
 from __future__ import annotations
