@@ -7,6 +7,7 @@ solvers in real worker processes.
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import time
@@ -37,9 +38,12 @@ def tiny(seed: int = 0, **extra: Any) -> dict[str, Any]:
 
 
 def slow(seed: int, time_limit_s: float) -> dict[str, Any]:
-    """Six segments and many starts on a long path: runs until its time limit."""
+    """A gravity-loaded arc, six segments, many starts: runs until its time limit."""
+    radius = 0.15
+    arc = [[radius - radius * math.cos(s / radius), -radius * math.sin(s / radius)]
+           for s in (0.002 * i for i in range(51))]
     body = tiny(seed)
-    body["path"] = {"points_m": [[0.0, -0.001 * i] for i in range(101)]}
+    body["path"] = {"points_m": arc}
     body["tentacle"] = {"n_segments": 6}
     body["solver"] = {"starts": 64, "max_iterations": 10_000, "seed": seed,
                       "time_limit_s": time_limit_s}
@@ -210,15 +214,19 @@ def test_paths_replace_the_base_path(api: TestClient) -> None:
 
 
 def test_partial_results_are_visible_while_the_sweep_runs(api: TestClient) -> None:
-    # whole objects are grid values too: item 0 solves quickly, item 1 runs into its 4 s limit
+    # whole objects are grid values too: one item solves quickly, the other runs into its
+    # 4 s limit (one worker: they run one after the other, in either order)
     fast = {"starts": 1, "max_iterations": 10, "seed": 12}
     request = {"base": slow(12, time_limit_s=4.0),
                "grid": {"solver": [fast, slow(12, time_limit_s=4.0)["solver"]]}}
     accepted = api.post("/v1/sweeps", json=request).json()
     partial = Sweep.model_validate(poll(api, accepted["href"], lambda s: s["done"] >= 1))
     assert partial.state == "running" and partial.done == 1
-    assert partial.items[0].state == "succeeded" and partial.items[0].design_href
-    assert partial.items[1].state in ("queued", "running")
+    finished = [i for i in partial.items if i.state == "succeeded"]
+    pending = [i for i in partial.items if i.state in ("queued", "running")]
+    assert len(finished) == len(pending) == 1
+    assert finished[0].design_href and finished[0].shape_rms_m is not None
+    assert pending[0].design_href is None
     assert 0.5 <= partial.progress < 1.0
     assert api.delete(accepted["href"]).json()["state"] == "cancelled"
 
