@@ -8,6 +8,7 @@ import random
 import subprocess
 import sys
 import time
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -52,8 +53,11 @@ def sleeps(monkeypatch: pytest.MonkeyPatch) -> list[float]:
     async def fake_async_sleep(seconds: float) -> None:
         waited.append(seconds)
 
-    monkeypatch.setattr(client._sync.time, "sleep", waited.append)
-    monkeypatch.setattr(client._async.asyncio, "sleep", fake_async_sleep)
+    # the clients' own references to the modules, not the modules: a server running in
+    # another thread of this process (the live_server fixture) keeps its real sleeps
+    monkeypatch.setattr(client._sync, "time", types.SimpleNamespace(sleep=waited.append))
+    monkeypatch.setattr(client._async, "asyncio",
+                        types.SimpleNamespace(sleep=fake_async_sleep))
     return waited
 
 

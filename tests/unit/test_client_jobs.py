@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import types
 from collections.abc import Iterator
 from typing import Any
 
@@ -57,7 +58,7 @@ def test_submit_sends_the_preference_and_wait_reports_progress_until_the_design(
          job("succeeded", 1.0, design_href="/v1/designs/0190a1b2c3d4")],
         design_result_json,
     )
-    monkeypatch.setattr("client._sync.time.sleep", lambda s: None)
+    monkeypatch.setattr("client._sync.time", types.SimpleNamespace(sleep=lambda s: None))
     shares: list[float] = []
     with DesignClient("http://svc", http_client=httpx.Client(transport=transport)) as api:
         accepted = api.submit({"path": {"points_m": [[0, 0], [0, -0.05]]}})
