@@ -84,10 +84,18 @@ class AsyncDesignClient:
         still a result; ``status`` says how it ended)."""
         return await self._send(_base.design_call(request), timeout)
 
-    async def get_design(self, design_id: str, *, timeout: TimeoutLike = None
-                         ) -> DesignResponse:
-        """``GET /v1/designs/{id}``: a stored design. Raises NotFoundError for unknown ids."""
-        return await self._send(_base.get_design_call(design_id), timeout)
+    async def get_design(self, design_id: str, *, include_history: bool = False,
+                         timeout: TimeoutLike = None) -> DesignResponse:
+        """``GET /v1/designs/{id}``: a stored design. Raises NotFoundError for unknown ids.
+
+        ``include_history``: with ``diagnostics.history``, the per-iteration log (left out
+        by default: it is most of a response's size)."""
+        return await self._send(_base.get_design_call(design_id, include_history), timeout)
+
+    async def get_design_request(self, design_id: str, *, timeout: TimeoutLike = None
+                                 ) -> DesignRequest:
+        """``GET /v1/designs/{id}/request``: the request a stored design answers."""
+        return await self._send(_base.get_design_request_call(design_id), timeout)
 
     async def list_designs(self, *, limit: int | None = None, cursor: str | None = None,
                      timeout: TimeoutLike = None) -> DesignList:
@@ -125,10 +133,13 @@ class AsyncDesignClient:
         return await self._send(_base.cancel_job_call(job_id), timeout)
 
     async def wait(self, job: _base.JobLike, *, progress: Callable[[float], None] | None = None,
-             timeout_s: float | None = None) -> DesignResponse:
+             timeout_s: float | None = None, include_history: bool = False
+             ) -> DesignResponse:
         """Poll a job until it ends; its design once it succeeded.
 
-        ``progress`` is called with the share done [-] whenever it changes. Raises
+        ``progress`` is called with the share done [-] whenever it changes;
+        ``include_history`` fetches the design with ``diagnostics.history`` (as
+        ``get_design``: a job's request has no say in it). Raises
         JobFailedError (``.problem`` says why), JobCancelledError, or WaitTimeoutError after
         ``timeout_s`` [s] (the job goes on in the service).
         """
@@ -137,7 +148,7 @@ class AsyncDesignClient:
         while True:
             design_id = waiter.job_done(await self.get_job(job_id))
             if design_id is not None:
-                return await self.get_design(design_id)
+                return await self.get_design(design_id, include_history=include_history)
             await asyncio.sleep(waiter.delay())
 
     async def sweep(self, request: SweepRequestLike, *, timeout: TimeoutLike = None) -> Accepted:

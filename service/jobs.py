@@ -7,6 +7,12 @@ design exactly as a synchronous ``POST /v1/designs`` does, and ends ``succeeded`
 design's id), ``failed`` (with an RFC 9457 problem document) or ``cancelled``. The task is
 detached from the request that created it: a client that disconnects loses nothing.
 
+The store's rules are the synchronous route's: requests are identified by
+``convert.canonical_request`` (display options such as ``solver.history`` left out; the
+design's ``GET`` adds the history when asked), a stored design makes a new job succeed at
+once unless it stopped at its time limit (that one is stored under its id, never replayed),
+and the design's warnings carry the path's notes (``Runtime.solve_and_store``).
+
 - **Progress**: the solver's progress callback reaches this process through the executor;
   a ticker writes the latest share of every running job to the store every ``_TICK_S``, so
   every replica serves it from the store.
@@ -37,7 +43,7 @@ from service import convert, sweeps
 from service.pool import Cancelled, Saturated, SolveOverrun, WorkerLost
 from service.problems import WORKER_LOST, ProblemException, saturated
 from service.sqlstore import JobRecord, JobStore, NewJob, SweepRecord, release
-from service.store import new_design_id, request_hash
+from service.store import StoredDesign, new_design_id, request_hash
 from solvers.errors import ProblemError
 
 if TYPE_CHECKING:
@@ -72,6 +78,13 @@ def _problem_json(job_id: str, exc: ProblemException) -> str:
 
 def _lost(detail: str) -> ProblemException:
     return ProblemException(503, type=WORKER_LOST, title="Solve interrupted", detail=detail)
+
+
+def _replayable(stored: StoredDesign | None) -> StoredDesign | None:
+    """The stored design if it may answer a new request for it: never one that stopped at
+    its time limit (``find_by_hash`` skips those stored as provisional; this also skips one
+    stored as the answer before that rule), as for a synchronous ``POST /v1/designs``."""
+    return stored if stored is not None and stored.status != "time_limit" else None
 
 
 def _quality(response_json: str) -> tuple[float | None, bool | None]:
@@ -185,7 +198,7 @@ class JobRunner:
 
     async def submit_design(self, body: DesignRequest, canonical: str, digest: str) -> JobRecord:
         """Accept one design as a job (already succeeded if the store has the design)."""
-        stored = await run_in_threadpool(self.runtime.store.find_by_hash, digest)
+        stored = _replayable(await run_in_threadpool(self.runtime.store.find_by_hash, digest))
         job_id = new_design_id()
         if stored is not None:
             rms, ok = _quality(stored.response_json)
@@ -203,7 +216,7 @@ class JobRunner:
         settings = self.runtime.settings
         entries = await run_in_threadpool(sweeps.expand, request, settings)
         found = await run_in_threadpool(
-            lambda: [self.runtime.store.find_by_hash(e.digest) for e in entries]
+            lambda: [_replayable(self.runtime.store.find_by_hash(e.digest)) for e in entries]
         )
         self._admit(sum(f is None for f in found))
         items: list[NewJob] = []

@@ -75,8 +75,9 @@ _WORKER_NICENESS = 5  # [-] added to each worker's niceness: see _warm_up
 
 
 def _warm_up(progress_queue: Any = None) -> None:
-    """Set up a new worker: lower its scheduling priority, import the numerical core (so the
-    first solve does not pay for it).
+    """Set up a new worker: lower its scheduling priority, import the numerical core and
+    build the subproblems of the sizes in use on this machine (solvers.subproblem.warm_up),
+    so the first solve pays for neither.
 
     The workers keep every core busy while a sweep runs; a little lower priority lets the
     service process (polls of jobs, storing results) take a core the moment it needs one,
@@ -86,7 +87,9 @@ def _warm_up(progress_queue: Any = None) -> None:
     _progress_queue = progress_queue
     with contextlib.suppress(OSError):
         os.nice(_WORKER_NICENESS)
-    import solvers  # noqa: F401
+    from solvers.subproblem import warm_up
+
+    warm_up()
 
 
 def _tracked(token: int, with_progress: bool, fn: Callable[..., T], *args: Any) -> T:

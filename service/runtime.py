@@ -32,6 +32,7 @@ from service.pool import Interrupted, ProgressCallback
 from service.settings import Settings
 from service.sqlstore import open_stores
 from service.store import DesignStore, StoredDesign, new_design_id
+from solvers.result import DesignStatus
 
 log = logging.getLogger(__name__)
 
@@ -122,6 +123,7 @@ class Runtime:
             max_links=self.settings.max_links,
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
+        warnings = [*problem.desired.notes, *warnings]
         while True:
             try:
                 run = await self.pool.run(
@@ -143,6 +145,13 @@ class Runtime:
             raise convert.solver_failed(run.message)
         if run.rod_error is not None:
             warnings.append(f"validate: the rod model could not be evaluated: {run.rod_error}")
+        # a run cut short by its time limit (under load, say) is not the request's answer
+        provisional = run.result.status is DesignStatus.TIME_LIMIT
+        if provisional:
+            warnings.append(
+                "the solve stopped at its time limit: this design is stored under its id, but "
+                "not as the answer to this request, so the same request is solved again"
+            )
         created_at = datetime.now(UTC)
         design_id = new_design_id(created_at.timestamp())
         response = await run_in_threadpool(
@@ -165,6 +174,7 @@ class Runtime:
             status=response.status,
             n_segments=len(response.magnetization),
             shape_rms_x_m=response.metrics.shape_rms_x_m,
+            provisional=provisional,
         )
         return DesignOutcome(stored=stored, created=inserted)
 

@@ -190,15 +190,23 @@ class SqlDesignStore:
         status: str,
         n_segments: int,
         shape_rms_x_m: float | None,
+        provisional: bool = False,
     ) -> tuple[StoredDesign, bool]:
-        """As ``DesignStore.put``: one transaction; a stored twin of the request wins."""
+        """As ``DesignStore.put``: one transaction; a stored twin of the request wins.
+
+        A ``provisional`` design (its solve ran out of time) is stored under its id, keyed
+        ``sha256/id``, so ``find_by_hash`` never returns it; a later design of the same
+        request becomes the answer (and a time-limited design stored as the answer before
+        that rule gives way to it).
+        """
         digest = request_hash(request_json)
+        key = f"{digest}/{design_id}" if provisional else digest
         statement = (
             _insert(self.engine, designs)
             .values(
                 id=design_id,
                 created_at=created_at.astimezone(UTC).isoformat(),
-                request_hash=digest,
+                request_hash=key,
                 request_json=request_json,
                 response_json=response_json,
                 status=status,
@@ -209,9 +217,15 @@ class SqlDesignStore:
             .returning(designs.c.id)  # a row back only if this insert wrote one
         )
         with self.engine.begin() as db:
+            if not provisional:
+                db.execute(
+                    sa.update(designs)
+                    .where(designs.c.request_hash == digest, designs.c.status == "time_limit")
+                    .values(request_hash=designs.c.request_hash + "/" + designs.c.id)
+                )
             inserted = db.execute(statement).first() is not None
             row = db.execute(
-                sa.select(designs).where(designs.c.request_hash == digest)
+                sa.select(designs).where(designs.c.request_hash == key)
             ).one()
         return _design(row), inserted
 

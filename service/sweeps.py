@@ -23,7 +23,7 @@ from service import convert
 from service.limits import check_limits
 from service.problems import INVALID_REQUEST, LIMIT_EXCEEDED, ProblemException, clean_location
 from service.settings import Settings
-from service.store import canonical_json, request_hash
+from service.store import request_hash
 
 _MAX_REPORTED = 20  # field errors listed in one 422
 
@@ -145,7 +145,8 @@ def expand(request: SweepRequest, settings: Settings) -> list[SweepEntry]:
                 if len(errors) >= _MAX_REPORTED:
                     break
                 continue
-            canonical = canonical_json(body.model_dump(mode="json"))
+            # as POST /v1/designs: display-only fields (solver.history) left out
+            canonical = convert.canonical_request(body)
             entries.append(SweepEntry(parameters, body, canonical, request_hash(canonical)))
         if len(errors) >= _MAX_REPORTED:
             break

@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     source = design.add_mutually_exclusive_group(required=True)
     source.add_argument("file", nargs="?", type=Path, metavar="FILE.json",
-                        help="the request (DESIGN.md §6); '-' reads stdin")
+                        help="the request (docs/wire-format.md); '-' reads stdin")
     source.add_argument("--scenario", metavar="NAME", help="a built-in scenario (A, B, ...)")
     tuning = design.add_argument_group("solver overrides (merged into the request)")
     tuning.add_argument("--starts", type=_positive_int, help="number of starts")
@@ -93,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="wall-clock budget of the design [s]")
     tuning.add_argument("--no-baseline", action="store_true",
                         help="skip the tip-driven comparison")
+    tuning.add_argument("--history", action="store_true",
+                        help="include the per-iteration log (diagnostics.history) in --out")
 
     simulate = commands.add_parser(
         "simulate", parents=[where, outputs], help="predict the insertion for given inputs",
@@ -116,6 +118,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     scenarios = commands.add_parser("scenarios", parents=[where], help="list built-in scenarios")
     scenarios.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    precompile = commands.add_parser(
+        "precompile", help="compile the convex subproblems of some sizes, once per machine",
+        description="Compile the design's convex subproblems for these tentacle sizes into "
+        "the on-disk cache ($TENTACLE_CACHE_DIR, else ~/.cache/tentacle), so that no design "
+        "of these sizes compiles inside a request (seconds at 32 segments). Service workers "
+        "load what is cached when they start.",
+    )
+    precompile.add_argument("--segments", type=_positive_int, nargs="+", default=[4, 6, 8],
+                            metavar="N", help="numbers of segments (default: 4 6 8)")
+    precompile.add_argument("--links-per-segment", type=_positive_int, default=2, metavar="L",
+                            help="model resolution (default 2, the service's default)")
+    precompile.add_argument("--stability-rank", type=_positive_int, default=2, metavar="R",
+                            help="softest modes in the stability constraint (default 2)")
     return parser
 
 
@@ -135,8 +151,10 @@ class Remote:
     def design(self, body: dict[str, Any], bar: ProgressBar | None = None) -> DesignResponse:
         # a job, so a long solve outlives no HTTP timeout and its progress can be shown
         job = self.api.submit(body)
+        # the iteration log is a display option: the job's design has it only when fetched so
+        history = bool((body.get("solver") or {}).get("history"))
         return self.api.wait(job, progress=bar.update if bar is not None else None,
-                             timeout_s=self.timeout_s)
+                             timeout_s=self.timeout_s, include_history=history)
 
     def sweep(self, body: dict[str, Any], bar: ProgressBar) -> Sweep:
         accepted = self.api.sweep(body)
@@ -191,6 +209,8 @@ def _apply_overrides(body: dict[str, Any], args: argparse.Namespace) -> dict[str
         value = getattr(args, option)
         if value is not None:
             solver[key] = value
+    if args.history:
+        solver["history"] = True
     body = {**body, "solver": solver} if solver else dict(body)
     if args.no_baseline:
         body["compare_baseline"] = False
@@ -296,8 +316,27 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_precompile(args: argparse.Namespace) -> int:
+    import time
+
+    from solvers import subproblem
+
+    where = subproblem.cache_dir()
+    if where is None:
+        raise CommandError("the subproblem cache is off (TENTACLE_CACHE_DIR=off)", EXIT_FAILED)
+    for n in args.segments:
+        t0 = time.perf_counter()
+        try:
+            keys = subproblem.precompile(n, args.links_per_segment, args.stability_rank)
+        except ValueError as exc:
+            raise CommandError(str(exc), EXIT_USAGE) from exc
+        print(f"{n:3d} segments: {len(keys)} subproblems in {time.perf_counter() - t0:.1f} s")
+    print(f"cached in {where}")
+    return EXIT_OK
+
+
 COMMANDS = {"serve": cmd_serve, "design": cmd_design, "simulate": cmd_simulate,
-            "sweep": cmd_sweep, "scenarios": cmd_scenarios}
+            "sweep": cmd_sweep, "scenarios": cmd_scenarios, "precompile": cmd_precompile}
 
 
 def _describe(error: client.DesignError) -> tuple[str, int]:

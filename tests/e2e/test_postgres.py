@@ -27,7 +27,7 @@ import httpx
 import pytest
 
 from service.sqlstore import JobStore, NewJob, SqlDesignStore, create_engine, create_tables
-from service.store import canonical_json, new_design_id
+from service.store import canonical_json, new_design_id, request_hash
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
 
@@ -109,6 +109,36 @@ def test_designs_are_stored_once_per_request_and_listed_newest_first(engine: Any
     rest = store.list(limit=3, cursor=page.next_cursor)
     assert [d.id for d in rest.items] == ids[::-1][3:] and rest.next_cursor is None
     assert store.get("missing") is None and store.count() == 5
+
+
+def test_time_limited_designs_are_stored_but_not_the_answer(engine: Any) -> None:
+    # the rules of service.store.DesignStore (tests/unit/test_service_store.py), in PostgreSQL
+    store = SqlDesignStore(engine)
+    request = canonical_json({"same": True})
+
+    def put(status: str, provisional: bool = False) -> str:
+        stored, inserted = store.put(
+            design_id=new_design_id(), created_at=datetime.now(UTC), request_json=request,
+            response_json="{}", status=status, n_segments=2, shape_rms_x_m=None,
+            provisional=provisional)
+        assert inserted
+        return stored.id
+
+    digest = request_hash(request)
+    provisional = [put("time_limit", provisional=True) for _ in range(2)]
+    assert store.find_by_hash(digest) is None
+    assert store.count() == 2 and store.request_of(provisional[0]) == {"same": True}
+    with engine.begin() as db:  # a time-limited answer stored before that rule
+        db.exec_driver_sql(
+            "UPDATE designs SET request_hash = %(digest)s WHERE id = %(id)s",
+            {"digest": digest, "id": provisional[0]},
+        )
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == provisional[0]
+    final = put("converged")
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == final
+    assert store.get(provisional[0]) is not None and store.count() == 3
 
 
 def test_job_states_change_by_compare_and_set(engine: Any) -> None:

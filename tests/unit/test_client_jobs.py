@@ -70,6 +70,19 @@ def test_submit_sends_the_preference_and_wait_reports_progress_until_the_design(
     assert shares == [0.0, 0.3, 1.0]  # each change once
 
 
+async def test_wait_fetches_the_design_with_its_history_only_when_asked(
+    design_result_json: dict[str, Any],
+) -> None:
+    done = job("succeeded", 1.0, design_href="/v1/designs/0190a1b2c3d4")
+    transport, seen = scripted([done, done], design_result_json)
+    async with AsyncDesignClient("http://svc",
+                                 http_client=httpx.AsyncClient(transport=transport)) as api:
+        await api.wait("j1")
+        assert seen[-1].url.path == "/v1/designs/0190a1b2c3d4" and not seen[-1].url.params
+        await api.wait("j1", include_history=True)
+        assert seen[-1].url.params["include"] == "history"
+
+
 async def test_a_failed_job_raises_with_its_problem_document() -> None:
     problem = {"type": "urn:tentacle:problem:worker-lost", "title": "Solve interrupted",
                "status": 503, "detail": "the worker process died during the solve (2 times)"}

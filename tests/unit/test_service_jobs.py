@@ -12,15 +12,17 @@ import os
 import signal
 import time
 from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
-from api_schemas import Accepted, DesignResponse, Job, Problem, Sweep
-from service import Settings, create_app
+from api_schemas import Accepted, DesignRequest, DesignResponse, Job, Problem, Sweep
+from service import Settings, convert, create_app
 from service.runtime import get_runtime
+from service.store import new_design_id, request_hash
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
 FINAL = ("succeeded", "failed", "cancelled")
@@ -119,6 +121,60 @@ def test_an_impossible_async_design_is_a_422_not_a_job(api: TestClient) -> None:
     assert response.status_code == 422
     assert response.headers["content-type"] == "application/problem+json"
     assert "shorter than one segment" in response.json()["detail"]
+
+
+def test_a_job_answers_as_a_synchronous_post_history_and_notes(api: TestClient) -> None:
+    # solver.history is a display option: not part of the stored request, so the job and a
+    # synchronous POST without it share one design; the log is sent only when asked for
+    body = tiny(15)
+    body["solver"] = {**body["solver"], "history": True}
+    accepted = submit(api, body)
+    job = Job.model_validate(poll(api, accepted.href, lambda j: j["state"] in FINAL))
+    assert job.state == "succeeded" and job.design_href is not None, job
+    plain = api.get(job.design_href).json()
+    assert "history" not in plain["diagnostics"]
+    logged = api.get(job.design_href, params={"include": "history"}).json()
+    assert len(logged["diagnostics"]["history"]) == logged["diagnostics"]["iterations"] >= 1
+    # two segments of a four-segment path: the path's note is a warning, as in the sync path
+    notes = [w for w in plain["warnings"] if "2 segments follow the first" in w]
+    assert len(notes) == 1, plain["warnings"]
+    again = api.post("/v1/designs", json=tiny(15))
+    assert again.status_code == 200 and again.headers["x-design-cache"] == "hit"
+    assert again.json()["id"] == plain["id"] and "history" not in again.json()["diagnostics"]
+    assert again.json()["warnings"] == plain["warnings"]
+    assert submit(api, tiny(15)).state == "succeeded"  # history or not: the same job
+
+
+def test_a_time_limited_design_is_not_replayed_to_jobs_or_sweeps(api: TestClient) -> None:
+    runtime = get_runtime(api)  # type: ignore[arg-type]
+    body = slow(16, time_limit_s=1.0)
+    first = Job.model_validate(poll(api, submit(api, body).href,
+                                    lambda j: j["state"] in FINAL))
+    assert first.state == "succeeded" and first.design_href is not None, first
+    design = api.get(first.design_href).json()
+    assert design["status"] == "time_limit"
+    assert any("stopped at its time limit" in w for w in design["warnings"])
+    # stored under its id, but not the answer: the same body is solved again
+    second = submit(api, body)
+    assert second.state in ("queued", "running")
+    sweep = api.post("/v1/sweeps", json={"base": body, "grid": {"solver.seed": [16]}}).json()
+    items = api.get(sweep["href"]).json()["items"]
+    assert [i["state"] in ("queued", "running") for i in items] == [True]
+    api.delete(sweep["href"])
+    again = Job.model_validate(poll(api, second.href, lambda j: j["state"] in FINAL))
+    assert again.state == "succeeded" and again.design_href not in (None, first.design_href)
+    # a time-limited design stored as the answer before that rule is not replayed either
+    legacy_body = tiny(17)
+    canonical = convert.canonical_request(DesignRequest.model_validate(legacy_body))
+    legacy, _ = runtime.store.put(
+        design_id=new_design_id(), created_at=datetime.now(UTC), request_json=canonical,
+        response_json=api.get(first.design_href).text, status="time_limit", n_segments=2,
+        shape_rms_x_m=None)
+    assert runtime.store.find_by_hash(request_hash(canonical)).id == legacy.id  # type: ignore[union-attr]
+    job = submit(api, legacy_body)
+    assert job.state in ("queued", "running")
+    done = Job.model_validate(poll(api, job.href, lambda j: j["state"] in FINAL))
+    assert done.state == "succeeded" and done.design_href != f"/v1/designs/{legacy.id}"
 
 
 def test_progress_is_reported_while_a_job_runs(api: TestClient) -> None:

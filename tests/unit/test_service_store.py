@@ -1,14 +1,18 @@
-"""The SQLite store of designs: idempotency key, pagination, durability, transactions."""
+"""The SQLite store of designs: idempotency key, pagination, durability, transactions (the
+rules of provisional designs also in the SQLAlchemy store of service.sqlstore)."""
 
 from __future__ import annotations
 
 import sqlite3
 import threading
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from service.sqlstore import SqlDesignStore, create_engine, create_tables
 from service.store import (
     DesignStore,
     InvalidCursor,
@@ -151,3 +155,50 @@ def test_ping_reports_an_unusable_database(tmp_path: Path) -> None:
     path.unlink()
     path.mkdir()  # a directory where the file was: sqlite cannot open it
     assert not store.ping()
+
+
+def _put_status(store: Any, i: int, status: str, *, provisional: bool = False) -> str:
+    design_id = new_design_id((T0 + timedelta(seconds=i)).timestamp())
+    store.put(design_id=design_id, created_at=T0 + timedelta(seconds=i),
+              request_json=canonical_json({"same": True}), response_json="{}", status=status,
+              n_segments=4, shape_rms_x_m=None, provisional=provisional)
+    return design_id
+
+
+@pytest.fixture(params=["sqlite3", "sqlalchemy"])
+def any_store(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Any]:
+    """The embedded store, and the SQLAlchemy one (PostgreSQL's, here on SQLite): the same
+    rules hold in both (tests/e2e/test_postgres.py runs them on PostgreSQL too)."""
+    path = tmp_path / "d.sqlite3"
+    if request.param == "sqlite3":
+        yield DesignStore(path)
+        return
+    engine = create_engine(f"sqlite:///{path}")
+    create_tables(engine, with_designs=True)
+    yield SqlDesignStore(engine)
+    engine.dispose()
+
+
+def test_a_provisional_design_is_stored_but_never_found_as_the_answer(any_store: Any) -> None:
+    store = any_store
+    digest = request_hash(canonical_json({"same": True}))
+    first = _put_status(store, 1, "time_limit", provisional=True)
+    second = _put_status(store, 2, "time_limit", provisional=True)
+    assert store.find_by_hash(digest) is None
+    assert {first, second} <= {d.id for d in store.list(limit=10).items}
+    assert store.request_of(first) == {"same": True}
+    final = _put_status(store, 3, "converged")
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == final
+
+
+def test_a_time_limited_answer_stored_before_the_rule_gives_way(any_store: Any) -> None:
+    store = any_store
+    digest = request_hash(canonical_json({"same": True}))
+    legacy = _put_status(store, 1, "time_limit")  # stored as the answer, as it used to be
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == legacy
+    final = _put_status(store, 2, "converged")
+    found = store.find_by_hash(digest)
+    assert found is not None and found.id == final
+    assert store.get(legacy) is not None  # its id still answers
