@@ -169,6 +169,10 @@ class DaskExecutor:
             self.address, set_as_default=False, timeout=self.connect_timeout_s
         )
         self._client.subscribe_topic(PROGRESS_TOPIC, self._on_event)
+        from service._dask_plugin import PLUGIN_NAME, WarmUp
+
+        # what the local pool's initializer does, on each worker (and each restarted one)
+        self._client.register_plugin(WarmUp(), name=PLUGIN_NAME)
         self.refresh()
 
     def refresh(self) -> None:

@@ -20,6 +20,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 from api_schemas import DesignResponse, Job, Readiness  # noqa: E402
 from service import Settings, create_app  # noqa: E402
+from service._dask_plugin import PLUGIN_NAME  # noqa: E402
 from service.executors import PROGRESS_TOPIC, DaskExecutor  # noqa: E402
 from service.pool import Cancelled, SolveOverrun  # noqa: E402
 
@@ -52,12 +53,22 @@ def worker_pids(observer: Any) -> set[int]:
     return set(observer.run(os.getpid).values())
 
 
+def _has_warm_up(dask_worker: Any) -> bool:
+    return PLUGIN_NAME in dask_worker.plugins
+
+
+def warmed_up(observer: Any) -> list[bool]:
+    """Per worker: whether it has the plugin that builds the cached subproblems."""
+    return list(observer.run(_has_warm_up).values())
+
+
 async def test_results_errors_and_progress_are_the_local_pools(cluster: Any, observer: Any
                                                                ) -> None:
     executor = DaskExecutor(cluster.scheduler_address, max_queue=2)
     executor.start()
     try:
         assert executor.is_usable and executor.workers == 1 and executor.capacity == 3
+        assert warmed_up(observer) == [True]  # as the local pool's initializer: warm_up()
         assert await executor.run(math.sqrt, 9.0) == 3.0
         seen: list[float] = []
         pid = await executor.run(report, 4, progress=seen.append)
@@ -84,6 +95,7 @@ async def test_an_overrun_or_a_cancellation_restarts_the_worker_and_work_goes_on
         assert time.monotonic() - t0 < 10.0
         assert await executor.run(math.sqrt, 16.0) == 4.0  # on the restarted worker
         assert worker_pids(observer).isdisjoint(before)
+        assert warmed_up(observer) == [True]  # a restarted worker is set up again
         cancel = asyncio.Event()
         task = asyncio.create_task(executor.run(time.sleep, 60.0, cancel=cancel))
         await asyncio.sleep(1.0)
