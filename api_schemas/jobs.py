@@ -11,7 +11,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Literal
 
-from pydantic import Field, JsonValue, StringConstraints, model_validator
+from pydantic import Field, JsonValue, StringConstraints, WithJsonSchema, model_validator
 
 from ._base import RequestModel, ResponseModel
 from .requests import DesignRequest, PathSpec
@@ -32,6 +32,13 @@ GridKey = Annotated[
         pattern=r"^[A-Za-z_][A-Za-z0-9_]*(\.([A-Za-z_][A-Za-z0-9_]*|[0-9]+))*$", max_length=200
     ),
 ]
+
+
+# One value of a grid key: any JSON value, documented inline as ``{}`` (what pydantic's
+# JsonValue component is) rather than by reference. Schemathesis's negative generation cannot
+# always negate a referenced "anything" inside the bundled request schema and fails to
+# generate ("Cannot generate an array with 1 demanded elements", about 1 run in 10).
+GridValue = Annotated[JsonValue, WithJsonSchema({})]
 
 
 class Accepted(ResponseModel):
@@ -80,7 +87,7 @@ class SweepRequest(RequestModel):
 
     base: SweepBase
     grid: Annotated[
-        dict[GridKey, Annotated[list[JsonValue], Field(min_length=1, max_length=MAX_GRID_VALUES)]],
+        dict[GridKey, Annotated[list[GridValue], Field(min_length=1, max_length=MAX_GRID_VALUES)]],
         Field(max_length=MAX_GRID_KEYS, description="Dotted parameter path -> values to try"),
     ] = Field(default_factory=dict)
     paths: Annotated[
