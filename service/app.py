@@ -1,9 +1,10 @@
 """``create_app()``: the FastAPI application, a thin adapter over ``solvers``.
 
-Routers per resource under ``/v1`` (designs, simulations, scenarios) plus health checks at
-the root; exception handlers that turn every error into an RFC 9457 problem document; the
-body size limit; stable operation ids (``{tag}-{function}``); an OpenAPI document generated
-from ``api_schemas`` at ``/openapi.json`` with interactive docs at ``/docs``.
+Routers per resource under ``/v1`` (designs, jobs, sweeps, simulations, scenarios) plus health
+checks at the root; exception handlers that turn every error into an RFC 9457 problem
+document; the body size limit; stable operation ids (``{tag}-{function}``); an OpenAPI
+document generated from ``api_schemas`` at ``/openapi.json`` with interactive docs at
+``/docs``.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from fastapi_offline import FastAPIOffline
 from service import convert
 from service.middleware import BodySizeLimit
 from service.problems import PROBLEM_MEDIA_TYPE, problem_response, register_handlers
-from service.routes import designs, health, scenarios, simulations, viewer
+from service.routes import designs, health, jobs, scenarios, simulations, sweeps, viewer
 from service.runtime import Runtime
 from service.settings import Settings
 from solvers.errors import ProblemError
@@ -87,7 +88,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
 
-    for router in (designs.router, simulations.router, scenarios.router):
+    for router in (designs.router, jobs.router, sweeps.router, simulations.router,
+                   scenarios.router):
         app.include_router(router, prefix="/v1")
     app.include_router(health.router)
     app.include_router(viewer.router)

@@ -187,7 +187,9 @@ _METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
 
 
 # Where a person who hits a wrong path should look instead.
-_API_ROOTS = "/v1/designs, /v1/simulations, /v1/scenarios, /healthz, /readyz"
+_API_ROOTS = (
+    "/v1/designs, /v1/jobs, /v1/sweeps, /v1/simulations, /v1/scenarios, /healthz, /readyz"
+)
 
 
 def _default_detail(request: Request, status: int, allowed: str | None) -> str | None:

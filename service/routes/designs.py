@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, Query, Response
+from fastapi import APIRouter, Depends, Header, Query, Response
 from starlette.concurrency import run_in_threadpool
 
 from api_schemas import DesignList, DesignRequest, DesignResponse, DesignSummary, FieldError
@@ -13,6 +13,7 @@ from service import convert
 from service.limits import check_limits, require_json
 from service.problems import INVALID_REQUEST, ProblemException
 from service.routes._docs import problem_responses
+from service.routes.jobs import ACCEPTED_RESPONSE, PREFER_DESCRIPTION, accept_design, prefers_async
 from service.runtime import RuntimeDep
 from service.settings import SettingsDep
 from service.store import InvalidCursor, StoredDesign, request_hash
@@ -75,11 +76,15 @@ def _stored_response(
             "description": "An identical request was already solved: its stored design",
             "headers": _DESIGN_HEADERS,
         },
+        **ACCEPTED_RESPONSE,
         **problem_responses(400, 413, 415, 422, 503),
     },
 )
 async def create_design(
-    body: DesignRequest, settings: SettingsDep, runtime: RuntimeDep
+    body: DesignRequest,
+    settings: SettingsDep,
+    runtime: RuntimeDep,
+    prefer: Annotated[str | None, Header(description=PREFER_DESCRIPTION)] = None,
 ) -> Response:
     """Solve one design problem (docs/wire-format.md) and store the result.
 
@@ -91,10 +96,16 @@ async def create_design(
     that one is stored under its id but never replayed, so the same body solves again.
     ``diagnostics.history`` is included with ``solver.history: true``. 503 with
     ``Retry-After`` when every worker is busy and the queue is full.
+
+    With ``Prefer: respond-async`` (RFC 7240) it answers 202 at once: the design runs as a
+    job (``Location: /v1/jobs/{id}``), stored as above when it succeeds (the same rules: a
+    stored answer completes the job at once, a ``time_limit`` one is solved again).
     """
     check_limits(body, settings)
     canonical = convert.canonical_request(body)
     digest = request_hash(canonical)
+    if prefers_async(prefer):
+        return await accept_design(body, canonical, digest, runtime)
     history = body.solver.history
     stored = await run_in_threadpool(runtime.store.find_by_hash, digest)
     if stored is not None and stored.status != "time_limit":  # (stored before this rule)

@@ -137,9 +137,16 @@ def test_simulation_warns_when_its_fields_cover_only_part_of_the_path(
 
 # ----------------------------------------------------------- 404 and 405 in words
 @pytest.mark.parametrize("path", ["/v1/nothing", "/v2/designs", "/v1/designs/" + "0" * 32,
-                                  "/v1/designs/" + "0" * 32 + "/request"])
+                                  "/v1/designs/" + "0" * 32 + "/request", "/v1/jobs",
+                                  "/v1/jobs/" + "0" * 32, "/v1/sweeps/" + "0" * 32])
 def test_every_404_has_a_detail(client: TestClient, path: str) -> None:
     problem_of(client.get(path), 404)
+
+
+def test_a_404_names_every_resource_root(client: TestClient) -> None:
+    p = problem_of(client.get("/v1/nothing"), 404)
+    for root in ("/v1/designs", "/v1/jobs", "/v1/sweeps", "/v1/simulations", "/v1/scenarios"):
+        assert root in str(p.detail), p.detail
 
 
 @pytest.mark.parametrize(("method", "path", "allowed"), [
@@ -149,6 +156,8 @@ def test_every_404_has_a_detail(client: TestClient, path: str) -> None:
     ("POST", "/healthz", {"GET", "HEAD"}),
     ("POST", "/docs", {"GET", "HEAD"}),
     ("POST", "/viewer", {"GET", "HEAD"}),
+    ("PUT", "/v1/jobs/abc", {"DELETE", "GET", "HEAD"}),
+    ("GET", "/v1/sweeps", {"POST"}),
 ])
 def test_every_405_has_a_detail_and_allow(client: TestClient, method: str, path: str,
                                           allowed: set[str]) -> None:
