@@ -28,6 +28,20 @@ def _sampled_distance(P: np.ndarray, Q: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(P[:, None, :] - Q[None, :, :], axis=-1)))
 
 
+def _sampled_crossing_depth(a, b, W) -> tuple[float, float]:
+    """How far link ab must move to stop crossing wall W, sampled: an end of it back across
+    the wall, or the link slid off an end of the wall. Returns (depth, sampling step)."""
+    wall_samples = np.concatenate([_samples(W[i], W[i + 1]) for i in range(len(W) - 1)])
+    link_samples = _samples(a, b)
+    depth = min(_sampled_distance(a[None], wall_samples),
+                _sampled_distance(b[None], wall_samples),
+                _sampled_distance(W[:1], link_samples),
+                _sampled_distance(W[-1:], link_samples))
+    h = max(max(np.linalg.norm(np.diff(W, axis=0), axis=1)),
+            np.linalg.norm(b - a)) / (SAMPLES - 1)
+    return depth, h
+
+
 def _crosses(a, b, c, d) -> bool:
     """Whether segments ab and cd cross in their interiors: a + s (b - a) = c + t (d - c)."""
     M = np.column_stack([b - a, c - d])
@@ -70,15 +84,7 @@ def test_link_to_wall_matches_sampled_distance_or_crossing_depth(a, b, data, m) 
     crossing = any(_crosses(a, b, W[i], W[i + 1]) for i in range(m - 1))
     event("crossing" if crossing else "apart")
     if crossing:
-        # how far the link must move to stop crossing: an end of it back across the wall,
-        # or the link slid off an end of the wall
-        link_samples = _samples(a, b)
-        depth = min(_sampled_distance(a[None], wall_samples),
-                    _sampled_distance(b[None], wall_samples),
-                    _sampled_distance(W[:1], link_samples),
-                    _sampled_distance(W[-1:], link_samples))
-        h = max(max(np.linalg.norm(np.diff(W, axis=0), axis=1)),
-                np.linalg.norm(b - a)) / (SAMPLES - 1)
+        depth, h = _sampled_crossing_depth(a, b, W)
         assert exact <= -RADIUS + 1e-12
         assert abs(exact - (-RADIUS - depth)) <= 0.5 * h + 1e-12
     else:
@@ -167,14 +173,7 @@ def test_crossing_links_get_the_depth_and_its_gradient(data, m, angle) -> None:
     pts = np.stack([a, b])
     wall = Wall(W)
     exact = obstacle_clearances(pts, RADIUS, [wall])[0, 0]
-    wall_samples = np.concatenate([_samples(W[i], W[i + 1]) for i in range(m - 1)])
-    link_samples = _samples(a, b)
-    depth = min(_sampled_distance(a[None], wall_samples),
-                _sampled_distance(b[None], wall_samples),
-                _sampled_distance(W[:1], link_samples),
-                _sampled_distance(W[-1:], link_samples))
-    h = max(max(np.linalg.norm(np.diff(W, axis=0), axis=1)),
-            np.linalg.norm(b - a)) / (SAMPLES - 1)
+    depth, h = _sampled_crossing_depth(a, b, W)
     assert abs(exact - (-RADIUS - depth)) <= 0.5 * h + 1e-12
     (pair,) = nearest_pairs(pts, RADIUS, [wall], 1)
     assume(depth > 1e-6)
