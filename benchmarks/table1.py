@@ -22,8 +22,11 @@ any resolution (the design's chain, the rod) is sampled there by solvers.rod.poi
   design's magnetisation and fields) and Gd-Ga (the design's own chain model).
 * Variants: the rod's full-shape RMS, x and 2-D, of the default design, designs with one
   link per segment and the paper's springs (the paper's model), with 4 links per segment
-  (consistent), with ``solver.refine_on_rod``, and the tip-driven baselines of the default
-  and the refined design; for the scenarios and ``--random N`` random paths (4 chords of
+  (consistent), with ``solver.refine_on_rod``, the tip-driven baselines of the default
+  and the refined design (fields optimised for the shape they reach: the strong catheter
+  the service compares with), and the plain tip-driven catheter "tip LS" (axial magnets,
+  per-step least-squares fields at the desired shapes: what a catheter without this tool
+  gets); for the scenarios and ``--random N`` random paths (4 chords of
   14 mm, joint angles uniform in +-12 degrees from a seeded generator, no obstacles,
   otherwise the default request: kinked at every joint, which no rod follows exactly) and
   ``--smooth N`` smooth ones (benchmarks/_paths.py: a curvature of three sine modes, 4-12
@@ -48,10 +51,11 @@ from _paths import smooth_path  # benchmarks/, the script's folder
 from api_schemas import DesignRequest
 from service import convert
 from service.settings import Settings
-from solvers.design import bad_steps, design
+from solvers.design import bad_steps, design, least_squares_fields, limit_field_changes
 from solvers.metrics import compute_metrics_from_centres, desired_shape_points
-from solvers.model import Environment, kinematics
+from solvers.model import Environment, axial_magnetization, kinematics
 from solvers.problem import DesignProblem, at_resolution
+from solvers.residuals import Context
 from solvers.result import DesignStatus, Metrics, Shape
 from solvers.rod import check_on_rod, points_at, rod_insertion
 from solvers.scenarios import load_scenario
@@ -72,7 +76,7 @@ VARIANTS = {  # name: request changes (tentacle, solver)
     "L4 cons": ({"links_per_segment": 4, "stiffness_rule": "consistent"}, {}),
     "refined": ({}, {"refine_on_rod": True}),
 }
-COLUMNS = ("default", "L1 paper", "L4 cons", "refined", "base", "base ref")
+COLUMNS = ("default", "L1 paper", "L4 cons", "refined", "base", "base ref", "tip LS")
 SETTINGS = Settings()
 CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
 
@@ -107,6 +111,19 @@ def service_design(body: dict[str, Any], tentacle: dict, solver: dict):
     t0 = time.perf_counter()
     result = design(problem, options)
     return problem, result, time.perf_counter() - t0
+
+
+def conventional_catheter(problem: DesignProblem) -> tuple[np.ndarray, np.ndarray]:
+    """The plain tip-driven catheter: axial magnets, each step's field the least-squares fit
+    of the torques at the desired shape (within the field limit and the field-change bound),
+    nothing optimised for the shape it reaches."""
+    ctx = Context(tentacle=problem.tentacle, environment=problem.environment,
+                  desired=problem.desired, obstacles=(), max_field=problem.max_field,
+                  stability_rank=2)
+    L = problem.tentacle.links_per_segment
+    q = [problem.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
+    mu = axial_magnetization(problem.tentacle, problem.environment)
+    return mu, limit_field_changes(least_squares_fields(ctx, mu, q), problem.max_field_change)
 
 
 def at_paper_points(shapes: tuple[Shape, ...], paper: DesignProblem) -> Metrics:
@@ -191,6 +208,7 @@ def main() -> None:
             if variant != "default":
                 continue
             t_design.append(dt)
+            row["tip LS"] = on_rod(p, paper, *conventional_catheter(p), notes, f"{name} tip LS")
             runs = []
             for _ in range(3):
                 t0 = time.perf_counter()
@@ -222,22 +240,26 @@ def main() -> None:
     if not args.no_variants:
         for label, attr in (("x", "shape_rms_x"), ("2-D", "shape_rms")):
             print(f"\nRod full-shape RMS, {label} [mm] (rod at the segment centres vs desired)")
-            print(f"{'path':8}" + "".join(f"{k:>10}" for k in COLUMNS) + f"{'red.':>7}")
+            print(f"{'path':8}" + "".join(f"{k:>10}" for k in COLUMNS) + f"{'red.':>7}"
+                  + f"{'red.LS':>7}")
             groups: dict[str, list[dict[str, float]]] = {"scen": [], "rand": [], "smooth": []}
             for name, row in rows:
                 v = {k: 1e3 * getattr(row[k], attr) for k in COLUMNS if k in row}
                 group = "scen" if name in "ABCD" else "rand" if name[0] == "R" else "smooth"
                 groups[group].append(v)
                 cells = "".join(f"{v[k]:10.3f}" if k in v else f"{'-':>10}" for k in COLUMNS)
-                print(f"{name:8}{cells}{100 * (1 - v['default'] / v['base']):6.0f}%")
+                print(f"{name:8}{cells}{100 * (1 - v['default'] / v['base']):6.0f}%"
+                      f"{100 * (1 - v['default'] / v['tip LS']):6.0f}%")
             for g, vals in groups.items():
                 if vals:
                     means = {k: float(np.mean([v[k] for v in vals if k in v])) for k in COLUMNS}
                     print(f"{'mean ' + g:8}" + "".join(f"{means[k]:10.3f}" for k in COLUMNS)
-                          + f"{100 * (1 - means['default'] / means['base']):6.0f}%")
+                          + f"{100 * (1 - means['default'] / means['base']):6.0f}%"
+                          + f"{100 * (1 - means['default'] / means['tip LS']):6.0f}%")
         print("default = the service's default request (L = 2, consistent springs); base = its "
               "tip-driven baseline; base ref = the baseline of the refine_on_rod design; "
-              "red. = 1 - default / base")
+              "tip LS = the plain tip-driven catheter (axial magnets, least-squares fields at "
+              "the desired shapes); red. = 1 - default / base; red.LS = 1 - default / tip LS")
     if time_limited:
         print(f"designs that ended at their time limit: {', '.join(time_limited)}")
     for what, tags in notes.items():
