@@ -45,7 +45,8 @@ mat-vecs) and updates the data of one persistent Clarabel solver, which keeps it
 factorisation. With the OSQP backend the subproblem must be a QP: the disks become regular
 polygons (circumscribed for the relaxed magnetisation, inscribed for the field bound, so
 |B| <= B_max still holds) and the LMI becomes its diagonal (each soft mode's Rayleigh
-quotient linearised), a necessary condition of it; cvxpy solves that through OSQP.
+quotient linearised), a necessary condition of it, compiled the same way for OSQP's
+(P, q, A, l, u) and solved by a fresh OSQP instance each time (see ``_solve_osqp``).
 """
 
 from __future__ import annotations
@@ -58,7 +59,6 @@ import math
 import os
 import tempfile
 import time
-import warnings
 from dataclasses import dataclass
 from enum import StrEnum
 from functools import lru_cache
@@ -67,6 +67,7 @@ from pathlib import Path
 import clarabel
 import cvxpy as cp
 import numpy as np
+import osqp
 import scipy.sparse as sp
 
 from .errors import SubproblemSolveError
@@ -94,8 +95,11 @@ class Accuracy(StrEnum):
 _TOLERANCE = {Accuracy.ROUGH: 1e-5, Accuracy.FINE: 1e-8}
 # a first-order method: rough solves two orders looser than the interior point's (early
 # steps need a direction, not digits; tighter ones cost OSQP tens of thousands of
-# iterations on these ill-conditioned QPs), fine ones tight enough for an exact design
+# iterations on these ill-conditioned QPs), fine ones tight enough for an exact design;
+# an iteration cap well short of convergence at 1e-7 (measured on scenarios A-E: 20k
+# iterations cost 10-20 s a design, 4k gives the same designs in a third of it)
 _OSQP_TOLERANCE = {Accuracy.ROUGH: 1e-3, Accuracy.FINE: 1e-7}
+_OSQP_MAX_ITER = 4_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -244,9 +248,10 @@ class ParameterMap:
     _SPARSE = ("RA", "RP", "Q")
 
     @classmethod
-    def compile(cls, problem: cp.Problem) -> ParameterMap:
-        """Canonicalise ``problem`` (every parameter must have a value) and extract its map."""
-        data, _, _ = problem.get_problem_data(cp.CLARABEL, enforce_dpp=True)
+    def compile(cls, problem: cp.Problem, solver: str = cp.CLARABEL) -> ParameterMap:
+        """Canonicalise ``problem`` (every parameter must have a value) for ``solver``
+        (Clarabel, or OSQP for the QP form) and extract its map."""
+        data, _, _ = problem.get_problem_data(solver, enforce_dpp=True)
         pp = data["param_prob"]
         names = {prm.id: prm.name() for prm in problem.parameters()}
         var_names = {var.id: var.name() for var in problem.variables()}
@@ -384,7 +389,7 @@ class Subproblem:
         )
         if len(self.ranks) != n or min(self.ranks) < 1:
             raise SubproblemSolveError("one stability block of size >= 1 per step is needed")
-        osqp = key.backend is Backend.OSQP
+        is_qp = key.backend is Backend.OSQP
 
         p2 = 2 * n
         self.tB = cp.Parameter(p2, name="tB")
@@ -428,7 +433,7 @@ class Subproblem:
         fixed = 1.0 - self.free  # a fixed segment's mu step is scaled by 1 and must vanish
         cons.append(cp.multiply(cp.hstack([fixed, fixed]), cp.hstack([dmu[:, 0], dmu[:, 1]])) == 0)
         cons.append(cp.sum(cp.multiply(U, dmu), axis=1) + self.c >= 1.0 - t)
-        if osqp:
+        if is_qp:
             ang = 2 * math.pi * np.arange(POLYGON_SIDES) / POLYGON_SIDES
             F = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (m, 2) outward normals
             cons.append(mu_new @ F.T <= 1.0)
@@ -438,7 +443,7 @@ class Subproblem:
             cons.append(cp.norm(B_new, 2, axis=1) <= 1.0)
         if key.has_field_change and n > 1:
             dBk = B_new[1:] - B_new[:-1]
-            if osqp:
+            if is_qp:
                 cons.append(dBk @ F.T <= delta * math.cos(math.pi / POLYGON_SIDES))
             else:
                 cons.append(cp.norm(dBk, 2, axis=1) <= delta)
@@ -465,7 +470,7 @@ class Subproblem:
             A_B = cp.reshape(self.Aflat[a1:a2], (r * r, 2), order="C")
             S = M0 + cp.reshape(A_mu @ d[:ncol] + A_B @ d[cb : cb + 2], (r, r), order="C")
             shift = sigma[k] - margin
-            if osqp:
+            if is_qp:
                 cons.append(cp.diag(S) + shift >= 0)
             elif r == 1:
                 cons.append(S[0, 0] + shift >= 0)
@@ -539,8 +544,7 @@ class Subproblem:
             self._params["g"] = self.gc
         self._map: ParameterMap | None = None
         self._solvers: dict[Accuracy, clarabel.DefaultSolver] = {}
-        if not osqp:
-            self._compile()
+        self._compile()
 
     # ------------------------------------------------------------------ compilation
     def _compile(self) -> None:
@@ -551,7 +555,8 @@ class Subproblem:
         if pmap is None:
             for param in self._params.values():  # canonicalisation needs values of each shape
                 param.value = np.zeros(param.shape)
-            pmap = ParameterMap.compile(self.problem)
+            solver = cp.OSQP if self.key.backend is Backend.OSQP else cp.CLARABEL
+            pmap = ParameterMap.compile(self.problem, solver)
             if path is not None:
                 try:
                     pmap.save(path, {"fingerprint": _fingerprint(), "key": _key_json(self.key)})
@@ -562,7 +567,13 @@ class Subproblem:
         offs = pmap.var_offset
         self._cols = (offs[self.d.name()], offs[self.t.name()], offs[self.sigma.name()])
         self._xi_col = offs[self.xi.name()] if self.key.clearance_rows else 0
-        self._cones = _clarabel_cones(pmap.cones)
+        if self.key.backend is Backend.OSQP:
+            zero, _, soc, psd = pmap.cones
+            if soc or psd:  # pragma: no cover - construction bug
+                raise SubproblemSolveError("the OSQP form of the subproblem has a cone")
+            self._n_eq = zero
+        else:
+            self._cones = _clarabel_cones(pmap.cones)
 
     # ------------------------------------------------------------------ data
     def values(self, data: SubproblemData) -> dict[str, FloatArray]:
@@ -634,7 +645,7 @@ class Subproblem:
         if self.key.backend is Backend.CLARABEL:
             status, d, t, sig = self._solve_clarabel(values, accuracy)
         else:
-            status, d, t, sig = self._solve_cvxpy_osqp(values, accuracy)
+            status, d, t, sig = self._solve_osqp(values, accuracy)
         if d is None:
             return SubproblemSolution(
                 status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan
@@ -681,39 +692,50 @@ class Subproblem:
         )
         return status, x[cd : cd + p], x[ct : ct + n], x[cs : cs + n]
 
-    def _solve_cvxpy_osqp(
+    def _solve_osqp(
         self, values: dict[str, FloatArray], accuracy: Accuracy
     ) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
-        for name, value in values.items():
-            self._params[name].value = value
+        """The QP form through OSQP's own API on cvxpy's compiled map, as for Clarabel.
+
+        A fresh OSQP instance per solve: OSQP keeps the scaling of its first data (and its
+        adapted rho) through data updates, which would make a solve depend on what the
+        process solved before; a set-up on this size costs less than a solve.
+        """
+        pmap = self._map
+        if pmap is None:  # pragma: no cover - compiled in __init__
+            raise SubproblemSolveError("subproblem not compiled")
+        pv = pmap.vector({self._names[k]: v for k, v in values.items()})
+        P, q, A, b = pmap.matrices(pv)
+        # cvxpy's rows: equalities (A x = b) first, then inequalities (A x <= b)
+        lower = np.full(pmap.m, -np.inf)
+        lower[: self._n_eq] = b[: self._n_eq]
+        tol = _OSQP_TOLERANCE[accuracy]
         try:
-            with warnings.catch_warnings():
-                # an inaccurate solve is reported through the status, not a warning
-                warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(
-                    solver=cp.OSQP,
-                    enforce_dpp=True,
-                    warm_start=False,
-                    eps_abs=_OSQP_TOLERANCE[accuracy],
-                    eps_rel=_OSQP_TOLERANCE[accuracy],
-                    max_iter=20_000,
-                    polishing=True,
-                    adaptive_rho=True,
-                )
-        except cp.error.SolverError as exc:
+            solver = osqp.OSQP()
+            solver.setup(P, q, A, lower, b, verbose=False, eps_abs=tol, eps_rel=tol,
+                         max_iter=_OSQP_MAX_ITER, polishing=True, adaptive_rho=True)
+            res = solver.solve(raise_error=False)
+        except Exception as exc:  # OSQP raises plain exceptions on bad data
             raise SubproblemSolveError(f"OSQP failed: {exc}") from exc
-        status = str(self.problem.status)
-        if self.d.value is None:
+        status = _OSQP_STATUS.get(int(res.info.status_val), f"osqp: {res.info.status}")
+        if status == "max_iterations" and max(res.info.prim_res, res.info.dual_res) <= (
+            _OSQP_TOLERANCE[Accuracy.ROUGH]
+        ):
+            # ADMM crawls on these ill-conditioned QPs near a solution: an iterate as good as a
+            # rough solve is an inexact step (the ratio test judges it on the true merit), and
+            # says so, so it never certifies stationarity alone
+            status = "optimal_inaccurate"
+        if status not in ("optimal", "optimal_inaccurate") or res.x is None:
             return status, None, np.zeros(0), np.zeros(0)
+        x = np.asarray(res.x, dtype=np.float64)
+        n, p = self.key.n_segments, self.p
+        cd, ct, cs = self._cols
         self._xi = (
-            np.asarray(self.xi.value, dtype=np.float64) if self.key.clearance_rows else np.zeros(0)
+            x[self._xi_col : self._xi_col + n * self.key.clearance_rows]
+            if self.key.clearance_rows
+            else np.zeros(0)
         )
-        return (
-            status,
-            np.asarray(self.d.value, dtype=np.float64),
-            np.asarray(self.t.value, dtype=np.float64),
-            np.asarray(self.sigma.value, dtype=np.float64),
-        )
+        return status, x[cd : cd + p], x[ct : ct + n], x[cs : cs + n]
 
     def solve_reference(self, data: SubproblemData) -> FloatArray | None:
         """The same subproblem solved by cvxpy's own Clarabel path (for tests)."""
@@ -752,6 +774,17 @@ class Subproblem:
             + data.w_clearance * xi0
         )
 
+
+_OSQP_STATUS = {  # OSQP's status values as cvxpy names them
+    int(osqp.SolverStatus.OSQP_SOLVED): "optimal",
+    int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE): "optimal_inaccurate",
+    int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE): "infeasible",
+    int(osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE): "infeasible_inaccurate",
+    int(osqp.SolverStatus.OSQP_DUAL_INFEASIBLE): "unbounded",
+    int(osqp.SolverStatus.OSQP_DUAL_INFEASIBLE_INACCURATE): "unbounded_inaccurate",
+    int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED): "max_iterations",
+    int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED): "time_limit",
+}
 
 _CLARABEL_STATUS = {
     "Solved": "optimal",

@@ -86,6 +86,33 @@ def test_our_clarabel_path_solves_what_cvxpy_would() -> None:
     np.testing.assert_allclose(again.d, ours.d, atol=1e-9)
 
 
+def test_our_osqp_path_solves_what_cvxpy_would() -> None:
+    """The QP form: cvxpy's own OSQP path is the reference (here solved by Clarabel, an
+    interior-point method, so that the reference does not share OSQP's inexactness)."""
+    key, data = _captured_data()
+    qp_key = SubproblemKey(key.n_segments, key.ranks, Backend.OSQP, key.has_field_change,
+                           key.clearance_rows)
+    subp = Subproblem(qp_key)
+    ours = subp.solve(data, Accuracy.FINE)
+    for name, value in subp.values(data).items():
+        subp._params[name].value = value
+    subp.problem.solve(solver=cp.CLARABEL)
+    assert ours.status in ("optimal", "optimal_inaccurate")
+    ref_value = subp._unscaled_value(np.asarray(subp.d.value), np.asarray(subp.t.value),
+                                     np.asarray(subp.sigma.value), data)
+    assert ours.model_value == pytest.approx(ref_value, rel=1e-3, abs=1e-9)
+    assert ours.model_value < ours.zero_value
+    # the polygon's field bound holds at the step (an inscribed polygon of the disk)
+    B_new = data.B + ours.d[2 * key.n_segments :].reshape(-1, 2)
+    assert np.all(np.linalg.norm(B_new, axis=1) <= 1.0 + 1e-6)
+    # a solve depends on its own data only: the same again after another problem's solve
+    other = SubproblemData(**{**{f: getattr(data, f) for f in data.__dataclass_fields__},
+                              "radius": 0.5 * data.radius})
+    subp.solve(other, Accuracy.FINE)
+    again = subp.solve(data, Accuracy.FINE)
+    np.testing.assert_array_equal(again.d, ours.d)
+
+
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
     monkeypatch.setenv("TENTACLE_CACHE_DIR", str(tmp_path))
