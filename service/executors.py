@@ -16,7 +16,7 @@ cancel=)``, and the same behaviour:
 The default is :class:`service.pool.WorkerPool`. With ``TENTACLE_DASK_ADDRESS`` set, solves
 go to :class:`DaskExecutor`: the scheduler places them on its workers (which must have this
 package installed: ``fn`` travels by reference). Dask cannot interrupt a running task, so
-stopping one restarts the worker process that runs it (its nanny starts a fresh one); run
+stopping one ends the worker process that runs it (its nanny starts a fresh one); run
 workers with one thread each (``dask worker ADDRESS --nthreads 1 --nworkers N``) so that
 this stops nothing else.
 """
@@ -137,6 +137,24 @@ class _Call:
             self.progress(float(msg["share"]))
 
 
+async def _exit_process() -> None:  # pragma: no cover - runs in a Dask worker, which it ends
+    # a coroutine: it runs on the worker's event loop, which a solve in the worker's thread
+    # does not block (and Dask runs only coroutines without waiting for a reply)
+    os._exit(70)
+
+
+def _end_worker_processes(client: Any, workers: list[str]) -> None:
+    """End these workers' processes at once; their nannies start fresh ones.
+
+    A worker process that exits unexpectedly is the nanny's plainest case: it starts a new
+    one. The scheduler's graceful ``restart_workers`` (ask the worker to close, wait, kill)
+    was measured to leave a nanny closed for good, with no worker, when a second restart
+    came soon after a first one; the cluster then hung every later call.
+    """
+    with contextlib.suppress(Exception):  # the worker may be gone already
+        client.run(_exit_process, workers=workers, wait=False)
+
+
 class DaskExecutor:
     """Solves on an existing Dask distributed cluster (``distributed`` is the ``[dask]`` extra).
 
@@ -191,7 +209,7 @@ class DaskExecutor:
         try:
             busy = [c.worker for c in calls.values() if c.worker is not None]
             if kill and busy:
-                client.restart_workers(sorted(set(busy)), raise_for_error=False)
+                _end_worker_processes(client, sorted(set(busy)))
         finally:
             client.close()
 
@@ -330,7 +348,7 @@ class DaskExecutor:
         await asyncio.to_thread(client.cancel, future, force=True)
         if call.worker is not None:
             restart = asyncio.create_task(asyncio.to_thread(
-                client.restart_workers, [call.worker], raise_for_error=False
+                _end_worker_processes, client, [call.worker]
             ))
             self._restarts.add(restart)
             restart.add_done_callback(self._restarts.discard)
