@@ -51,6 +51,25 @@ def _crosses(a, b, c, d) -> bool:
     return 1e-9 < s < 1 - 1e-9 and 1e-9 < t < 1 - 1e-9
 
 
+def _crosses_wall(a, b, W) -> bool:
+    """Whether segment ab crosses the polyline W: the interior of one of its segments, or
+    through an inner vertex whose neighbours lie on opposite sides of ab's line (at a vertex
+    with both neighbours on one side the wall only touches the link)."""
+    if any(_crosses(a, b, W[i], W[i + 1]) for i in range(len(W) - 1)):
+        return True
+    u = b - a
+    L2 = float(u @ u)
+    for i in range(1, len(W) - 1):
+        s = float((W[i] - a) @ u) / L2
+        off = abs(float(u[0] * (W[i] - a)[1] - u[1] * (W[i] - a)[0])) / np.sqrt(L2)
+        if not (1e-9 < s < 1 - 1e-9 and off < 1e-12):
+            continue
+        sides = [float(u[0] * (W[j] - a)[1] - u[1] * (W[j] - a)[0]) for j in (i - 1, i + 1)]
+        if sides[0] * sides[1] < 0.0:
+            return True
+    return False
+
+
 def _wall_points(data, count: int) -> np.ndarray:
     """A wall that turns by less than 90 degrees at each vertex, as a lumen boundary does
     (at a sharper spike the crossing depth counts only the wall's free ends as ways out)."""
@@ -81,7 +100,7 @@ def test_link_to_wall_matches_sampled_distance_or_crossing_depth(a, b, data, m) 
     W = _wall_points(data, m)
     exact = obstacle_clearances(np.stack([a, b]), RADIUS, [Wall(W)])[0, 0]
     wall_samples = np.concatenate([_samples(W[i], W[i + 1]) for i in range(m - 1)])
-    crossing = any(_crosses(a, b, W[i], W[i + 1]) for i in range(m - 1))
+    crossing = _crosses_wall(a, b, W)
     event("crossing" if crossing else "apart")
     if crossing:
         depth, h = _sampled_crossing_depth(a, b, W)
