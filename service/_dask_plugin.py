@@ -17,8 +17,10 @@ PLUGIN_NAME = "tentacle-warm-up"
 
 
 def _warm_up() -> int:
+    from solvers.forward import compile_kernels
     from solvers.subproblem import warm_up
 
+    compile_kernels()
     return warm_up()
 
 

@@ -72,12 +72,15 @@ _MIN_PROGRESS_STEP = 0.01  # [-] smaller increments are not worth a message
 
 
 _WORKER_NICENESS = 5  # [-] added to each worker's niceness: see _warm_up
+# [s] how long a call handed to a process may go without its start report before its overrun
+# clock starts anyway: more than a worker's set-up (compiling the kernels on a fresh install)
+_START_REPORT_WAIT_S = 120.0
 
 
 def _warm_up(progress_queue: Any = None) -> None:
-    """Set up a new worker: lower its scheduling priority, import the numerical core and
-    build the subproblems of the sizes in use on this machine (solvers.subproblem.warm_up),
-    so the first solve pays for neither.
+    """Set up a new worker: lower its scheduling priority, import the numerical core, compile
+    its kernels (solvers.forward.compile_kernels) and build the subproblems of the sizes in
+    use on this machine (solvers.subproblem.warm_up), so the first solve pays for none of it.
 
     The workers keep every core busy while a sweep runs; a little lower priority lets the
     service process (polls of jobs, storing results) take a core the moment it needs one,
@@ -87,8 +90,10 @@ def _warm_up(progress_queue: Any = None) -> None:
     _progress_queue = progress_queue
     with contextlib.suppress(OSError):
         os.nice(_WORKER_NICENESS)
+    from solvers.forward import compile_kernels
     from solvers.subproblem import warm_up
 
+    compile_kernels()
     warm_up()
 
 
@@ -346,6 +351,7 @@ class WorkerPool:
         # running, not while it waits in the queue.
         waiter = asyncio.wrap_future(future)
         started_at: float | None = None
+        handed_at: float | None = None
         while True:
             done, _ = await asyncio.wait({waiter}, timeout=_POLL_S)
             if done:
@@ -362,8 +368,16 @@ class WorkerPool:
                 raise Cancelled
             if timeout_s is None:
                 continue
-            if started_at is None and future.running():
-                started_at = loop.time()
+            if started_at is None:
+                # the clock starts when the call starts in its process (its report), not when
+                # the executor hands it to a process that may still be setting itself up
+                if token in self._started:
+                    started_at = loop.time()
+                elif future.running():
+                    handed_at = handed_at if handed_at is not None else loop.time()
+                    # a report lost with a torn-down queue must not leave a call unbounded
+                    if loop.time() - handed_at > _START_REPORT_WAIT_S:
+                        started_at = loop.time()
             if started_at is not None and loop.time() - started_at > timeout_s:
                 log.warning("a solve overran its limit (%.1f s); killing the workers", timeout_s)
                 self._kill()

@@ -35,7 +35,9 @@ APP = create_app(
         max_iterations=5,
         max_segments=4,
         max_links=16,
-        solve_grace_s=5.0,
+        # a generated design may be the first of its size: its subproblem compiles in the
+        # request (seconds on a slow machine), past the 1 s limit, and must not be killed
+        solve_grace_s=15.0,
     )
 )
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
