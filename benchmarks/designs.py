@@ -50,7 +50,12 @@ from _paths import smooth_path  # benchmarks/, the script's folder
 from api_schemas import DesignRequest, DesignResponse
 from service import convert
 from solvers.assessment import FOLLOW_TOLERANCE
-from solvers.design import _random_magnetization, bad_steps, least_squares_fields
+from solvers.design import (
+    _random_magnetization,
+    bad_steps,
+    least_squares_fields,
+    tip_driven_design,
+)
 from solvers.forward import simulate
 from solvers.metrics import compute_metrics
 from solvers.model import axial_magnetization
@@ -203,8 +208,7 @@ def main() -> None:
                     t, mu, B = ip.solve(mu0, B0)
                     times.append(t)
                     judged.append(judge(problem, mu, B))
-                mu_ax = axial_magnetization(problem.tentacle, problem.environment)
-                tip = judge(problem, mu_ax, starts(problem, 1)[0][1])
+                tip = judge(problem, *tip_driven_design(problem))
                 best_ip = min(judged, key=lambda j: j.key)
                 # the returned inputs forward-simulated by the same judge as IPOPT's
                 ours = judge(problem,

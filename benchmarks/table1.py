@@ -51,11 +51,10 @@ from _paths import smooth_path  # benchmarks/, the script's folder
 from api_schemas import DesignRequest
 from service import convert
 from service.settings import Settings
-from solvers.design import bad_steps, design, least_squares_fields, limit_field_changes
+from solvers.design import bad_steps, design, tip_driven_design
 from solvers.metrics import compute_metrics_from_centres, desired_shape_points
-from solvers.model import Environment, axial_magnetization, kinematics
+from solvers.model import Environment, kinematics
 from solvers.problem import DesignProblem, at_resolution
-from solvers.residuals import Context
 from solvers.result import DesignStatus, Metrics, Shape
 from solvers.rod import check_on_rod, points_at, rod_insertion
 from solvers.scenarios import load_scenario
@@ -111,19 +110,6 @@ def service_design(body: dict[str, Any], tentacle: dict, solver: dict):
     t0 = time.perf_counter()
     result = design(problem, options)
     return problem, result, time.perf_counter() - t0
-
-
-def conventional_catheter(problem: DesignProblem) -> tuple[np.ndarray, np.ndarray]:
-    """The plain tip-driven catheter: axial magnets, each step's field the least-squares fit
-    of the torques at the desired shape (within the field limit and the field-change bound),
-    nothing optimised for the shape it reaches."""
-    ctx = Context(tentacle=problem.tentacle, environment=problem.environment,
-                  desired=problem.desired, obstacles=(), max_field=problem.max_field,
-                  stability_rank=2)
-    L = problem.tentacle.links_per_segment
-    q = [problem.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
-    mu = axial_magnetization(problem.tentacle, problem.environment)
-    return mu, limit_field_changes(least_squares_fields(ctx, mu, q), problem.max_field_change)
 
 
 def at_paper_points(shapes: tuple[Shape, ...], paper: DesignProblem) -> Metrics:
@@ -208,7 +194,7 @@ def main() -> None:
             if variant != "default":
                 continue
             t_design.append(dt)
-            row["tip LS"] = on_rod(p, paper, *conventional_catheter(p), notes, f"{name} tip LS")
+            row["tip LS"] = on_rod(p, paper, *tip_driven_design(p), notes, f"{name} tip LS")
             runs = []
             for _ in range(3):
                 t0 = time.perf_counter()

@@ -73,26 +73,29 @@ _STATUS = {
 def disk_least_squares(A: FloatArray, r0: FloatArray, radius: float) -> FloatArray:
     """argmin ||r0 + A B|| over |B| <= radius, B (2,): exact (a 2-D trust-region problem).
 
-    Inside the disk it is the least-squares solution; on its boundary
-    (A^T A + lam I) B = -A^T r0 with the lam >= 0 that puts B on the circle, found by
-    bisection on the secular equation in the eigenbasis of A^T A.
+    Inside the disk it is the least-squares solution of least norm: a rank-deficient A (one
+    joint out, or moments all along one axis: one torque equation for two field components)
+    leaves a line of minimisers, and the shortest is the field a user would apply. Otherwise
+    it lies on the boundary, (A^T A + lam I) B = -A^T r0 with the lam > 0 that puts B on the
+    circle, found by bisection on the secular equation in the eigenbasis of A^T A.
     """
     G = A.T @ A
     g = A.T @ r0
     w, V = np.linalg.eigh(G)
     gv = V.T @ g
-    if w[0] > 1e-14 * max(w[1], 1e-300):
-        B = -V @ (gv / w)
-        if float(np.linalg.norm(B)) <= radius:
-            return B
-    elif float(np.linalg.norm(gv)) == 0.0:
-        return np.zeros(2)
+    # directions A does not see (numerically): A^T r0 has no component there but round-off,
+    # which a division by a vanishing eigenvalue would blow up to the whole disk
+    seen = w > 1e-12 * max(float(w[-1]), 1e-300)
+    gv = np.where(seen, gv, 0.0)
+    z = np.zeros(2)
+    z[seen] = -gv[seen] / w[seen]
+    if float(np.linalg.norm(z)) <= radius:
+        return V @ z
 
     def norm_at(lam: float) -> float:
         return float(np.linalg.norm(gv / (w + lam)))
 
-    lo = max(0.0, -w[0]) + 1e-300
-    hi = max(lo, 1.0)
+    lo, hi = 0.0, max(float(w[-1]), 1e-300)
     while norm_at(hi) > radius:
         hi *= 4.0
     for _ in range(200):
@@ -117,6 +120,20 @@ def least_squares_fields(ctx: Context, mu: FloatArray, q_steps: list[FloatArray]
         _, dr_dB, _, _ = chain.design_jacobians(theta, mu, np.zeros(2))
         out[k] = disk_least_squares(dr_dB, r0, ctx.max_field)
     return out
+
+
+def tip_driven_design(problem: DesignProblem) -> tuple[FloatArray, FloatArray]:
+    """The conventional catheter, nothing optimised for the shape it reaches: every segment
+    magnetised along its axis, each step's field the least-squares fit of the torques at the
+    desired shape (within the field limit and the field-change bound). Returns (mu (n, 2)
+    [A m^2] body frame, B (n, 2) [T]); the design starts its baseline from the same."""
+    ctx = Context(tentacle=problem.tentacle, environment=problem.environment,
+                  desired=problem.desired, obstacles=(), max_field=problem.max_field,
+                  stability_rank=2)
+    L = problem.tentacle.links_per_segment
+    q = [problem.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
+    mu = axial_magnetization(problem.tentacle, problem.environment)
+    return mu, limit_field_changes(least_squares_fields(ctx, mu, q), problem.max_field_change)
 
 
 def limit_field_changes(B: FloatArray, max_change: float | None) -> FloatArray:
@@ -574,4 +591,5 @@ __all__ = [
     "disk_least_squares",
     "least_squares_fields",
     "simulate_design",
+    "tip_driven_design",
 ]

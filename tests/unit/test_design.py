@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, minimize
 
 from solvers import (
     DesignOptions,
@@ -28,6 +28,7 @@ from solvers import (
     paper_residual,
     simulate,
 )
+from solvers.design import disk_least_squares, tip_driven_design
 from solvers.path import obstacle_clearances
 
 
@@ -234,6 +235,65 @@ def test_osqp_designs_the_built_in_scenarios_within_twice_clarabels_error(name: 
         shapes = simulate(p.tentacle, p.environment, res.magnetization, res.fields, p.obstacles)
         assert all(s.stable and not s.snap_through and not s.contacts for s in shapes)
     assert by["osqp"].metrics.shape_rms <= 2.0 * by["clarabel"].metrics.shape_rms + 1e-6
+
+
+@pytest.mark.parametrize("rank", [1, 2])
+def test_disk_least_squares_is_the_constrained_minimum_of_least_norm(rank: int) -> None:
+    """Against a dense polar grid of the disk; a rank-one A (one torque equation for two field
+    components) leaves a line of minimisers, of which the shortest is returned."""
+    rng = np.random.default_rng(rank)
+    r_grid = np.sqrt(np.linspace(0.0, 1.0, 400))
+    a_grid = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    grid = (r_grid[:, None, None] * np.stack([np.cos(a_grid), np.sin(a_grid)], -1)[None]
+            ).reshape(-1, 2)
+    for _ in range(20):
+        m = int(rng.integers(1, 4))
+        A = rng.normal(size=(m, 2)) if rank == 2 and m > 1 else np.outer(
+            rng.normal(size=m), rng.normal(size=2))
+        r0 = rng.normal(size=m) * rng.choice([0.1, 1.0, 10.0])
+        radius = float(rng.uniform(0.2, 2.0))
+        B = disk_least_squares(A, r0, radius)
+        assert np.linalg.norm(B) <= radius * (1 + 1e-9)
+        best = np.min(np.linalg.norm(r0 + (radius * grid) @ A.T, axis=1))
+        step = radius * 2 * np.pi / 720 + radius / 400
+        assert np.linalg.norm(r0 + A @ B) <= best + 1e-12
+        assert np.linalg.norm(r0 + A @ B) >= best - np.linalg.norm(A, 2) * step
+        if rank == 1 and np.linalg.norm(B) < radius * (1 - 1e-9):
+            null = np.array([-A[0, 1], A[0, 0]]) if np.any(A[0]) else np.array([-A[1, 1], A[1, 0]])
+            assert abs(B @ null) <= 1e-9 * np.linalg.norm(null) * max(np.linalg.norm(B), 1e-30)
+
+
+@pytest.mark.parametrize("name", ["A", "D"])
+def test_tip_driven_fields_are_the_least_squares_fit_at_the_desired_shapes(name: str) -> None:
+    """Axial magnets; no field within the limit gives a smaller torque residual at the desired
+    shapes (scipy's SLSQP from ours, from zero and from random fields cannot improve on it)."""
+    p = _scenario_problem(name, Tentacle(links_per_segment=2,
+                                         stiffness_rule=StiffnessRule.CONSISTENT))
+    mu, B = tip_driven_design(p)
+    C = p.tentacle.moment_magnitude
+    np.testing.assert_allclose(mu, np.tile(C * p.environment.e_ins, (p.tentacle.n_segments, 1)))
+    assert np.all(np.linalg.norm(B, axis=1) <= p.max_field * (1 + 1e-9))
+    k_ref = p.tentacle.reference_stiffness
+
+    def f(z: np.ndarray) -> float:
+        r = paper_residual(p.tentacle, p.environment, p.desired, mu,
+                           z.reshape(-1, 2) * p.max_field) / k_ref
+        return float(r @ r)
+
+    n = p.tentacle.n_segments
+    disk = {"type": "ineq", "fun": lambda z: 1.0 - np.sum(z.reshape(-1, 2) ** 2, axis=1)}
+    ours = f(B.ravel() / p.max_field)
+    rng = np.random.default_rng(0)
+    for z0 in (B.ravel() / p.max_field, np.zeros(2 * n), rng.uniform(-0.7, 0.7, 2 * n)):
+        best = minimize(f, z0, method="SLSQP", constraints=[disk],
+                        options={"ftol": 1e-14, "maxiter": 500})
+        assert ours <= best.fun * (1 + 1e-6) + 1e-12
+
+
+def test_tip_driven_fields_keep_the_field_change_bound() -> None:
+    p = replace(_scenario_problem("C"), max_field_change=0.002)
+    _, B = tip_driven_design(p)
+    assert np.linalg.norm(np.diff(B, axis=0), axis=1).max() <= 0.002 * (1 + 1e-9)
 
 
 def test_field_change_bound_is_respected() -> None:
