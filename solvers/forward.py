@@ -473,6 +473,17 @@ def equilibrium_sensitivity(
     return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
+
+def compile_kernels() -> None:
+    """Compile the equilibrium kernels (numba: Newton and the field ramp) with a tiny
+    insertion, so that a worker's first request does not pay for it (several seconds on a
+    fresh install; later processes load the compiled code from numba's on-disk cache)."""
+    tentacle = Tentacle(n_segments=1)
+    environment = Environment()
+    mu = np.array([[0.0, -tentacle.moment_magnitude]])
+    simulate(tentacle, environment, mu, np.array([[1e-3, 0.0]]))
+
+
 __all__ = [
     "DEFAULT_OPTIONS",
     "ForwardOptions",
@@ -485,14 +496,3 @@ __all__ = [
     "ramp_field",
     "simulate",
 ]
-
-
-def compile_kernels() -> None:
-    """Compile the equilibrium kernels (numba: Newton and the field ramp) with a tiny
-    insertion, so that a worker's first request does not pay for it (several seconds on a
-    fresh install; later processes load the compiled code from numba's on-disk cache)."""
-    tentacle = Tentacle(n_segments=1)
-    environment = Environment()
-    mu = np.array([[0.0, -tentacle.moment_magnitude]])
-    simulate(tentacle, environment, mu, np.array([[1e-3, 0.0]]))
-

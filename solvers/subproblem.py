@@ -682,15 +682,7 @@ class Subproblem:
         status = _CLARABEL_STATUS.get(str(sol.status), f"clarabel: {sol.status}")
         if status not in ("optimal", "optimal_inaccurate"):
             return status, None, np.zeros(0), np.zeros(0)
-        x = np.asarray(sol.x, dtype=np.float64)
-        n, p = self.key.n_segments, self.p
-        cd, ct, cs = self._cols
-        self._xi = (
-            x[self._xi_col : self._xi_col + n * self.key.clearance_rows]
-            if self.key.clearance_rows
-            else np.zeros(0)
-        )
-        return status, x[cd : cd + p], x[ct : ct + n], x[cs : cs + n]
+        return (status, *self._split(np.asarray(sol.x, dtype=np.float64)))
 
     def _solve_osqp(
         self, values: dict[str, FloatArray], accuracy: Accuracy
@@ -727,15 +719,15 @@ class Subproblem:
             status = "optimal_inaccurate"
         if status not in ("optimal", "optimal_inaccurate") or res.x is None:
             return status, None, np.zeros(0), np.zeros(0)
-        x = np.asarray(res.x, dtype=np.float64)
+        return (status, *self._split(np.asarray(res.x, dtype=np.float64)))
+
+    def _split(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(d, t, sigma) from a solver's variable vector; the clearance slacks go to _xi."""
         n, p = self.key.n_segments, self.p
         cd, ct, cs = self._cols
-        self._xi = (
-            x[self._xi_col : self._xi_col + n * self.key.clearance_rows]
-            if self.key.clearance_rows
-            else np.zeros(0)
-        )
-        return status, x[cd : cd + p], x[ct : ct + n], x[cs : cs + n]
+        rows = n * self.key.clearance_rows
+        self._xi = x[self._xi_col : self._xi_col + rows] if rows else np.zeros(0)
+        return x[cd : cd + p], x[ct : ct + n], x[cs : cs + n]
 
     def solve_reference(self, data: SubproblemData) -> FloatArray | None:
         """The same subproblem solved by cvxpy's own Clarabel path (for tests)."""

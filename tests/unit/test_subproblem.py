@@ -87,8 +87,8 @@ def test_our_clarabel_path_solves_what_cvxpy_would() -> None:
 
 
 def test_our_osqp_path_solves_what_cvxpy_would() -> None:
-    """The QP form: cvxpy's own OSQP path is the reference (here solved by Clarabel, an
-    interior-point method, so that the reference does not share OSQP's inexactness)."""
+    """The QP form through OSQP's own API against the same cvxpy problem solved by cvxpy
+    with Clarabel (an interior-point method, which does not share OSQP's inexactness)."""
     key, data = _captured_data()
     qp_key = SubproblemKey(key.n_segments, key.ranks, Backend.OSQP, key.has_field_change,
                            key.clearance_rows)
