@@ -9,8 +9,6 @@ the shapes; the sensitivity against central differences of whole insertions.
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,10 +27,24 @@ from solvers.robustness import (
     shape_jacobian,
 )
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-from _paths import smooth_path
-
 MAX_FIELD = 0.02  # [T]
+SEGMENT = 0.014  # [m]
+
+
+def smooth_path(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A smooth path of n segments from the origin along (0, -1) [m] (benchmarks/_paths.py's
+    recipe: curvature a sum of three random sine modes, 4-12 degrees of turn per segment)."""
+    length = n * SEGMENT
+    s = np.linspace(0.0, length * 1.01, int(n * 50 * 1.01) + 1)
+    u = s / length
+    kappa = sum(rng.normal() * np.sin(math.pi * (m + 1) * u + rng.uniform(0, math.pi))
+                for m in range(3))
+    kappa = kappa / max(1e-9, float(np.max(np.abs(kappa)))) * math.radians(
+        rng.uniform(4.0, 12.0)) / SEGMENT
+    theta = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * np.diff(s))])
+    d = np.stack([np.sin(theta), -np.cos(theta)], 1)
+    steps = 0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None]
+    return np.concatenate([[[0.0, 0.0]], np.cumsum(steps, 0)]).round(9)
 
 
 def _case(seed: int, n: int = 3, links: int = 1):
