@@ -386,6 +386,47 @@ class SolverSpec(RequestModel):
     )
 
 
+class RobustnessSpec(RequestModel):
+    """Fabrication and actuation tolerances (docs/robustness.md): the response's
+    ``robustness`` reports how the design's reached shapes spread over tentacles sampled
+    within them. Each is the half-width of a uniform distribution: per segment a remanence
+    factor 1 + u and a rotation of the magnetisation direction, one Young's modulus factor
+    for the whole tentacle, per step a field magnitude factor; drawn from ``seed``."""
+
+    remanence_rel: Annotated[
+        float,
+        Field(ge=0.0, le=0.5, description="Per-segment remanence tolerance |u| [-] (0.1: 10 %)"),
+    ] = 0.1
+    young_modulus_rel: Annotated[
+        float,
+        Field(ge=0.0, le=0.5, description="Young's modulus tolerance of the tentacle |u| [-]"),
+    ] = 0.2
+    magnetization_angle_rad: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=0.5,
+            description="Per-segment magnetisation direction tolerance |a| [rad] "
+            "(0.087 rad = 5 degrees)",
+        ),
+    ] = 0.087
+    field_rel: Annotated[
+        float,
+        Field(ge=0.0, le=0.5, description="Per-step field magnitude tolerance |u| [-]"),
+    ] = 0.0
+    samples: Annotated[
+        int, Field(ge=1, le=1024, description="Sampled tentacles, each a full insertion [-]")
+    ] = 64
+    seed: Annotated[
+        int, Field(ge=0, le=2**32 - 1, description="Seed of the draws: same seed, same report")
+    ] = 0
+    optimize: bool = Field(
+        default=False,
+        description="Design for the sampled tentacles instead of the nominal one (robust "
+        "design; not offered by this server yet: true is a 422)",
+    )
+
+
 class DesignRequest(RequestModel):
     """``POST /v1/designs``: a desired path and everything else the design needs.
 
@@ -424,6 +465,11 @@ class DesignRequest(RequestModel):
             "Also apply the design to a Kirchhoff-rod (elastica) model of the tentacle and "
             "report how its shapes compare (response field 'validation')"
         ),
+    )
+    robustness: RobustnessSpec | None = Field(
+        default=None,
+        description="Tolerances of fabrication and actuation; with them the response carries "
+        "the 'robustness' report of the returned design (absent: no report)",
     )
 
     @model_validator(mode="after")
@@ -464,6 +510,11 @@ class SimulationRequest(RequestModel):
         default_factory=list
     )
     path: PathSpec | None = None
+    robustness: RobustnessSpec | None = Field(
+        default=None,
+        description="Tolerances; with them the response carries the 'robustness' report "
+        "(errors against the path, or without one against the nominal shapes)",
+    )
 
     @model_validator(mode="after")
     def _check_counts(self) -> SimulationRequest:

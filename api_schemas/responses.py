@@ -220,6 +220,104 @@ class RodValidation(ResponseModel):
     )
 
 
+class ErrorSpread(ResponseModel):
+    """Distribution of an error over the sampled tentacles [m]."""
+
+    mean: float | None
+    p95: float | None = Field(description="95th percentile (linear interpolation) [m]")
+    max: float | None
+
+
+class RobustnessFailure(ResponseModel):
+    """The share of sampled tentacles whose shape at ``step`` is not admissible for ``cause``."""
+
+    step: int = Field(description="Insertion step k, 1-based")
+    cause: Literal["unstable", "snap_through", "contact", "field_limit"] = Field(
+        description="unstable: not a stable equilibrium; snap_through: jumps on the way; "
+        "contact: closer than min_clearance_m to an obstacle; field_limit: the commanded "
+        "field exceeds max_field_t (then in every sample)"
+    )
+    fraction: float = Field(description="Share of the samples [-]")
+
+
+class ToleranceSensitivity(ResponseModel):
+    """First-order effect of one tolerance on the reached shapes (docs/robustness.md)."""
+
+    shape_rms_m: float | None = Field(
+        description="RMS deviation of all link centres at all steps that this tolerance alone "
+        "causes at its requested value, to first order [m]"
+    )
+    shape_rms_m_per_unit: float | None = Field(
+        description="The same per unit of the tolerance [m per 1, or m per rad for the angle]: "
+        "defined at a zero tolerance too"
+    )
+    share: float | None = Field(
+        description="Share of the total first-order variance [-]; null if there is none"
+    )
+    parts_m_per_unit: list[float | None] = Field(
+        description="shape_rms_m_per_unit of each segment's parameter alone (segment 1 = tip "
+        "first), of each step's for field_rel, one entry for young_modulus_rel"
+    )
+
+
+class RobustnessSensitivity(ResponseModel):
+    """Which tolerance drives the spread: linearised at the nominal reached shapes."""
+
+    method: Literal["first_order"] = Field(
+        default="first_order",
+        description="Implicit derivatives of the nominal equilibria; uniform draws of "
+        "variance t^2/3",
+    )
+    remanence_rel: ToleranceSensitivity
+    young_modulus_rel: ToleranceSensitivity
+    magnetization_angle_rad: ToleranceSensitivity
+    field_rel: ToleranceSensitivity
+    shape_rms_m: float | None = Field(
+        description="All tolerances together, to first order [m]"
+    )
+
+
+class RobustnessTolerances(ResponseModel):
+    """The tolerances the report sampled (the request's)."""
+
+    remanence_rel: float
+    young_modulus_rel: float
+    magnetization_angle_rad: float
+    field_rel: float
+    samples: int
+    seed: int
+
+
+class RobustnessReport(ResponseModel):
+    """How the returned design's reached shapes spread over tentacles sampled within the
+    tolerances, each sample a full insertion judged as the design's assessment is."""
+
+    samples: int = Field(description="Sampled tentacles inserted [-]")
+    admissible_fraction: float = Field(description="Share of the samples admissible [-]")
+    admissible_fraction_interval: tuple[float, float] = Field(
+        description="95 % Wilson interval of admissible_fraction (its sampling error) [-]"
+    )
+    shape_rms_m: ErrorSpread = Field(
+        description="Full-shape RMS error (2-D, all steps and link centres) over the samples"
+    )
+    final_tip_m: ErrorSpread = Field(description="Final tip error (2-D) over the samples")
+    failures: list[RobustnessFailure] = Field(
+        default_factory=list, description="Per step and cause, ordered by step"
+    )
+    sensitivity: RobustnessSensitivity | None = Field(
+        default=None, description="null where a nominal shape is not a stable equilibrium"
+    )
+    reference: Literal["desired", "nominal"] = Field(
+        description="What the errors are measured against: the desired shapes, or (a "
+        "simulation without a path) the nominal reached shapes"
+    )
+    nominal_admissible: bool = Field(description="The nominal tentacle, judged alike")
+    nominal_shape_rms_m: float | None = Field(description="The nominal tentacle's error [m]")
+    tolerances: RobustnessTolerances
+    warnings: list[str] = Field(default_factory=list)
+    time_s: float | None = Field(default=None, description="Wall-clock time of the report [s]")
+
+
 class DesignResponse(ResponseModel):
     """``201`` from ``POST /v1/designs`` and ``200`` from ``GET /v1/designs/{id}``.
 
@@ -246,6 +344,10 @@ class DesignResponse(ResponseModel):
     )
     request_sha256: str = Field(
         default="", description="sha256 of the request's canonical JSON (the cache key)"
+    )
+    robustness: RobustnessReport | None = Field(
+        default=None, description="With robustness in the request: the spread over sampled "
+        "tentacles (docs/robustness.md)"
     )
 
 
@@ -276,6 +378,10 @@ class SimulationResponse(ResponseModel):
     desired: DesiredShape | None = Field(default=None, description="With a path only")
     metrics: ShapeMetrics | None = Field(default=None, description="With a path only")
     warnings: list[str] = Field(default_factory=list)
+    robustness: RobustnessReport | None = Field(
+        default=None, description="With robustness in the request: the spread over sampled "
+        "tentacles (docs/robustness.md)"
+    )
 
 
 class ScenarioSummary(ResponseModel):

@@ -8,7 +8,7 @@ ProblemError would arrive without its ``location``. So an invalid problem comes 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -17,6 +17,7 @@ from solvers.design import design, simulate_design
 from solvers.errors import ProblemError, SubproblemSolveError
 from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import DesignResult, Metrics, Shape
+from solvers.robustness import RobustnessReport, Tolerances, design_robustness, robustness_report
 from solvers.rod import RodCheck, check_on_rod
 
 
@@ -40,6 +41,10 @@ class Crashed:
     message: str
 
 
+# [s] budget of a simulation's robustness report (a simulation has no time limit of its own;
+# the pool's overrun limit, max_time_limit_s plus the grace, stays above it by default)
+SIMULATION_REPORT_BUDGET_S = 60.0
+
 # what the numerical core may raise on an input it cannot handle, besides ProblemError
 _NUMERICAL_FAILURES = (SubproblemSolveError, np.linalg.LinAlgError, FloatingPointError)
 
@@ -51,6 +56,8 @@ class DesignRun:
     result: DesignResult
     rod: RodCheck | None
     rod_error: str | None  # why the rod check could not be made
+    robustness: RobustnessReport | None = None
+    robustness_error: str | None = None  # why the robustness report could not be made
 
 
 def rod_check(problem: DesignProblem, result: DesignResult) -> RodCheck:
@@ -62,13 +69,17 @@ def run_design(
     problem: DesignProblem,
     options: DesignOptions,
     validate: bool = False,
+    tolerances: Tolerances | None = None,
     *,
     progress: Callable[[float], None] | None = None,
 ) -> DesignRun | Refused | Crashed:
     """One design run (in a worker process); see ``solvers.design.design``.
 
     With ``validate`` the design is also applied to the rod model; a rod failure does not
-    fail the design, it comes back as ``rod_error``. ``progress`` gets the share done [-].
+    fail the design, it comes back as ``rod_error``. With ``tolerances`` the robustness
+    report of the returned design is computed here too, within a budget of the design's own
+    time limit (a failure comes back as ``robustness_error``). ``progress`` gets the share
+    done [-].
     """
     try:
         result = design(problem, options, progress=progress)
@@ -76,18 +87,32 @@ def run_design(
         return Refused(str(exc), exc.location)
     except _NUMERICAL_FAILURES as exc:
         return Crashed(f"{type(exc).__name__}: {exc}")
-    if not validate:
-        return DesignRun(result=result, rod=None, rod_error=None)
-    try:
-        return DesignRun(result=result, rod=rod_check(problem, result), rod_error=None)
-    except (ProblemError, *_NUMERICAL_FAILURES) as exc:
-        return DesignRun(result=result, rod=None, rod_error=str(exc))
+    run = DesignRun(result=result, rod=None, rod_error=None)
+    if validate:
+        try:
+            run = replace(run, rod=rod_check(problem, result))
+        except (ProblemError, *_NUMERICAL_FAILURES) as exc:
+            run = replace(run, rod_error=str(exc))
+    if tolerances is not None:
+        try:
+            report = design_robustness(
+                problem, result, tolerances, time_limit_s=options.time_limit_s
+            )
+            run = replace(run, robustness=report)
+        except (ProblemError, *_NUMERICAL_FAILURES) as exc:
+            run = replace(run, robustness_error=str(exc))
+    return run
 
 
 def run_simulation(
     job: SimulationJob,
-) -> tuple[tuple[Shape, ...], Metrics | None, list[str]] | Refused | Crashed:
-    """The forward insertion (in a worker process): shapes, metrics with a path, warnings."""
+) -> (
+    tuple[tuple[Shape, ...], Metrics | None, list[str], RobustnessReport | None]
+    | Refused
+    | Crashed
+):
+    """The forward insertion (in a worker process): shapes, metrics with a path, warnings,
+    and with ``job.tolerances`` the robustness report."""
     try:
         shapes, metrics, warnings = simulate_design(
             job.tentacle,
@@ -97,8 +122,20 @@ def run_simulation(
             job.obstacles,
             job.desired,
         )
+        report = None
+        if job.tolerances is not None:
+            report = robustness_report(
+                job.tentacle,
+                job.environment,
+                job.magnetization,
+                job.fields,
+                job.tolerances,
+                obstacles=job.obstacles,
+                desired=job.desired,
+                time_limit_s=SIMULATION_REPORT_BUDGET_S,
+            )
     except ProblemError as exc:
         return Refused(str(exc), exc.location)
     except _NUMERICAL_FAILURES as exc:
         return Crashed(f"{type(exc).__name__}: {exc}")
-    return shapes, metrics if isinstance(metrics, Metrics) else None, list(warnings)
+    return shapes, metrics if isinstance(metrics, Metrics) else None, list(warnings), report

@@ -37,6 +37,11 @@ from api_schemas import (
     PathSpec,
     PointsPath,
     PredictedShape,
+    RobustnessFailure,
+    RobustnessReport,
+    RobustnessSensitivity,
+    RobustnessSpec,
+    RobustnessTolerances,
     RodStep,
     RodValidation,
     SegmentMagnetization,
@@ -46,8 +51,10 @@ from api_schemas import (
     SolverSpec,
     StepField,
     TentacleSpec,
+    ToleranceSensitivity,
     WallObstacle,
 )
+from api_schemas import ErrorSpread as WireSpread
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
 from service.store import canonical_json
 from solvers import scenarios
@@ -72,6 +79,8 @@ from solvers.path import Obstacle as SolverObstacle
 from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import Assessment as SolverAssessment
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
+from solvers.robustness import RobustnessReport as SolverRobustnessReport
+from solvers.robustness import Sensitivity, Spread, Tolerances
 from solvers.rod import RodCheck
 from solvers.subproblem import Backend
 
@@ -118,8 +127,12 @@ _DISPLAY_ONLY = {"solver": {"history"}}
 
 def canonical_request(request: DesignRequest) -> str:
     """The canonical JSON of a design request (defaults filled in, display options left
-    out): the text whose sha256 identifies the design in the store."""
-    return canonical_json(request.model_dump(mode="json", exclude=_DISPLAY_ONLY))
+    out): the text whose sha256 identifies the design in the store. A request without
+    ``robustness`` has the canonical form it had before the field existed."""
+    exclude: dict[str, object] = dict(_DISPLAY_ONLY)
+    if request.robustness is None:
+        exclude["robustness"] = True
+    return canonical_json(request.model_dump(mode="json", exclude=exclude))
 
 
 def strip_history(response_json: str) -> str:
@@ -370,6 +383,33 @@ def to_options(
     return options, effective, warnings
 
 
+def to_tolerances(spec: RobustnessSpec | None) -> Tolerances | None:
+    """The solvers Tolerances of a request's ``robustness`` block (None without one).
+
+    Raises ProblemException (422) for ``optimize: true``: robust design is not offered yet,
+    and a report of the nominal design under that name would mislead.
+    """
+    if spec is None:
+        return None
+    if spec.optimize:
+        raise invalid_problem(ProblemError(
+            "robustness.optimize = true (robust design) is not offered by this server yet; "
+            "send optimize: false to get the report of the nominal design's spread",
+            ("robustness", "optimize"),
+        ))
+    try:
+        return Tolerances(
+            remanence_rel=spec.remanence_rel,
+            young_modulus_rel=spec.young_modulus_rel,
+            magnetization_angle=spec.magnetization_angle_rad,
+            field_rel=spec.field_rel,
+            samples=spec.samples,
+            seed=spec.seed,
+        )
+    except ProblemError as exc:
+        raise invalid_problem(exc) from None
+
+
 @dataclass(frozen=True, slots=True)
 class SimulationJob:
     """A forward simulation in solvers' types: what a worker process needs."""
@@ -380,6 +420,7 @@ class SimulationJob:
     fields: FloatArray  # (n, 2) [T], row k-1 at step k
     obstacles: tuple[SolverObstacle | Wall, ...]
     desired: DesiredPath | None
+    tolerances: Tolerances | None = None  # with them, the robustness report is computed too
 
 
 def to_simulation(
@@ -420,6 +461,7 @@ def _to_simulation(
         fields=np.asarray(request.fields_t, dtype=np.float64),
         obstacles=to_obstacles(request.obstacles),
         desired=desired,
+        tolerances=to_tolerances(request.robustness),
     )
 
 
@@ -535,8 +577,10 @@ def to_design_response(
     solver: EffectiveSolver,
     extra_warnings: Sequence[str] = (),
     rod: RodCheck | None = None,
+    robustness: SolverRobustnessReport | None = None,
 ) -> DesignResponse:
-    """The wire form of a design result (docs/wire-format.md), with any rod check."""
+    """The wire form of a design result (docs/wire-format.md), with any rod check and
+    robustness report."""
     return DesignResponse(
         id=design_id,
         created_at=created_at,
@@ -574,6 +618,7 @@ def to_design_response(
         ),
         validation=to_rod_validation(rod) if rod is not None else None,
         request_sha256=request_sha256,
+        robustness=to_robustness(robustness) if robustness is not None else None,
     )
 
 
@@ -601,6 +646,7 @@ def to_simulation_response(
     shapes: Sequence[Shape],
     metrics: Metrics | None,
     warnings: Sequence[str],
+    robustness: SolverRobustnessReport | None = None,
 ) -> SimulationResponse:
     return SimulationResponse(
         magnetization=to_magnetization(job.magnetization, job.environment),
@@ -613,6 +659,61 @@ def to_simulation_response(
         ),
         metrics=to_metrics(metrics) if metrics is not None else None,
         warnings=[*(job.desired.notes if job.desired is not None else ()), *warnings],
+        robustness=to_robustness(robustness) if robustness is not None else None,
+    )
+
+
+def _spread(s: Spread) -> WireSpread:
+    return WireSpread(mean=_finite(s.mean), p95=_finite(s.p95), max=_finite(s.max))
+
+
+def _sensitivity(s: Sensitivity) -> ToleranceSensitivity:
+    return ToleranceSensitivity(
+        shape_rms_m=_finite(s.shape_rms),
+        shape_rms_m_per_unit=_finite(s.per_unit),
+        share=_finite(s.share),
+        parts_m_per_unit=[_finite(float(v)) for v in s.parts],
+    )
+
+
+def to_robustness(report: SolverRobustnessReport) -> RobustnessReport:
+    """The wire form of a robustness report (docs/robustness.md)."""
+    t = report.tolerances
+    sens = report.sensitivity
+    return RobustnessReport(
+        samples=report.samples,
+        admissible_fraction=report.admissible_fraction,
+        admissible_fraction_interval=report.admissible_interval,
+        shape_rms_m=_spread(report.shape_rms),
+        final_tip_m=_spread(report.final_tip),
+        failures=[
+            RobustnessFailure(step=f.step, cause=f.cause, fraction=f.fraction)
+            for f in report.failures
+        ],
+        sensitivity=(
+            RobustnessSensitivity(
+                remanence_rel=_sensitivity(sens["remanence_rel"]),
+                young_modulus_rel=_sensitivity(sens["young_modulus_rel"]),
+                magnetization_angle_rad=_sensitivity(sens["magnetization_angle"]),
+                field_rel=_sensitivity(sens["field_rel"]),
+                shape_rms_m=_finite(report.first_order_shape_rms),
+            )
+            if sens is not None
+            else None
+        ),
+        reference=report.reference,
+        nominal_admissible=report.nominal_admissible,
+        nominal_shape_rms_m=_finite(report.nominal_shape_rms),
+        tolerances=RobustnessTolerances(
+            remanence_rel=t.remanence_rel,
+            young_modulus_rel=t.young_modulus_rel,
+            magnetization_angle_rad=t.magnetization_angle,
+            field_rel=t.field_rel,
+            samples=t.samples,
+            seed=t.seed,
+        ),
+        warnings=list(report.warnings),
+        time_s=_finite(report.time_s),
     )
 
 

@@ -124,6 +124,9 @@ class Runtime:
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
         warnings = [*problem.desired.notes, *warnings]
+        tolerances = convert.to_tolerances(body.robustness)
+        # the robustness report has a budget of the design's own time limit after it
+        budget_s = effective.time_limit_s * (2 if tolerances is not None else 1)
         while True:
             try:
                 run = await self.pool.run(
@@ -131,7 +134,8 @@ class Runtime:
                     problem,
                     options,
                     body.validate_rod,
-                    timeout_s=effective.time_limit_s + self.settings.solve_grace_s,
+                    tolerances,
+                    timeout_s=budget_s + self.settings.solve_grace_s,
                     progress=progress,
                     cancel=cancel,
                 )
@@ -145,6 +149,8 @@ class Runtime:
             raise convert.solver_failed(run.message)
         if run.rod_error is not None:
             warnings.append(f"validate: the rod model could not be evaluated: {run.rod_error}")
+        if run.robustness_error is not None:
+            warnings.append(f"robustness: the report could not be made: {run.robustness_error}")
         # a run cut short by its time limit (under load, say) is not the request's answer
         provisional = run.result.status is DesignStatus.TIME_LIMIT
         if provisional:
@@ -164,6 +170,7 @@ class Runtime:
             solver=effective,
             extra_warnings=warnings,
             rod=run.rod,
+            robustness=run.robustness,
         )
         stored, inserted = await run_in_threadpool(
             self.store.put,
@@ -195,9 +202,9 @@ class Runtime:
             raise convert.invalid_problem(out.error())
         if isinstance(out, _worker.Crashed):
             raise convert.solver_failed(out.message)
-        shapes, metrics, warnings = out
+        shapes, metrics, warnings, report = out
         return await run_in_threadpool(
-            convert.to_simulation_response, job, shapes, metrics, warnings
+            convert.to_simulation_response, job, shapes, metrics, warnings, report
         )
 
 
