@@ -32,6 +32,7 @@ from service.store import new_design_id, request_hash
 from solvers.design import design, simulate_design
 from solvers.errors import ProblemError
 from solvers.result import Metrics
+from solvers.robustness import design_robustness, robustness_report
 
 from ._errors import CommandError
 
@@ -72,6 +73,9 @@ class Local:
             result = design(problem, options)
             # the same rod check the service makes for "validate": true
             rod = rod_check(problem, result) if request.validate_rod else None
+            tolerances = convert.to_tolerances(request.robustness)
+            report = (design_robustness(problem, result, tolerances)
+                      if tolerances is not None else None)
         except (ProblemException, ProblemError) as exc:
             raise _refused(exc) from None
         created_at = datetime.now(UTC)
@@ -84,6 +88,7 @@ class Local:
             solver=effective,
             extra_warnings=warnings,
             rod=rod,
+            robustness=report,
         )
         if request.solver.history:
             return response
@@ -99,10 +104,16 @@ class Local:
                 job.tentacle, job.environment, job.magnetization, job.fields, job.obstacles,
                 job.desired,
             )
+            report = (
+                robustness_report(job.tentacle, job.environment, job.magnetization, job.fields,
+                                  job.tolerances, obstacles=job.obstacles, desired=job.desired)
+                if job.tolerances is not None else None
+            )
         except (ProblemException, ProblemError) as exc:
             raise _refused(exc) from None
         return convert.to_simulation_response(
-            job, shapes, metrics if isinstance(metrics, Metrics) else None, list(warnings)
+            job, shapes, metrics if isinstance(metrics, Metrics) else None, list(warnings),
+            report,
         )
 
     def scenarios(self) -> list[ScenarioSummary]:

@@ -9,6 +9,7 @@ from api_schemas import (
     Assessment,
     DesignResponse,
     PredictedShape,
+    RobustnessReport,
     ScenarioSummary,
     ShapeMetrics,
     SimulationResponse,
@@ -122,6 +123,7 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
                      f"{_events(result.baseline.shapes)}{admissible}")
         lines.append(f"  full-shape error {_percent(result.baseline.shape_error_reduction)} "
                      "lower than the tip-driven catheter")
+    lines += robustness_lines(result.robustness)
     if result.validation is not None:
         v = result.validation
         dev = ("" if v.deviation_rms_m is None
@@ -130,6 +132,61 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
                      f"final tip x {v.metrics.final_tip_x_m * 1e3:.3f} mm{dev}")
     lines += _warnings(result.warnings)
     return "\n".join(lines)
+
+
+# (wire name, label, what its parts are per): the tolerances in the order a lab reads them
+_TOLERANCES = (
+    ("magnetization_angle_rad", "magnetisation angle", "segment"),
+    ("remanence_rel", "remanence", "segment"),
+    ("young_modulus_rel", "Young's modulus", None),
+    ("field_rel", "field magnitude", "step"),
+)
+
+
+def robustness_lines(report: RobustnessReport | None) -> list[str]:
+    """The spread over sampled tentacles (docs/robustness.md): tolerances, admissible share
+    with its 95 % interval, the error distribution [mm], the failing steps, and which
+    tolerance drives the spread (first order)."""
+    if report is None:
+        return []
+    t = report.tolerances
+    lo, hi = report.admissible_fraction_interval
+    admissible = round(report.admissible_fraction * report.samples)
+    against = "desired shapes" if report.reference == "desired" else "nominal shapes"
+    lines = [
+        "",
+        f"robustness: {report.samples} sampled tentacles (remanence +-{100 * t.remanence_rel:g} "
+        f"%, Young's modulus +-{100 * t.young_modulus_rel:g} %, magnetisation +-"
+        f"{math.degrees(t.magnetization_angle_rad):.1f} deg, field +-{100 * t.field_rel:g} %; "
+        f"seed {t.seed})",
+        f"  admissible {admissible} of {report.samples} ({_percent(report.admissible_fraction)}; "
+        f"95 % interval {_percent(lo)} - {_percent(hi)}); the nominal tentacle "
+        f"{'is' if report.nominal_admissible else 'is NOT'} admissible",
+        f"  {'error vs ' + against:<28}{'mean':>9}{'p95':>9}{'max':>9}{'nominal':>9}",
+        f"  {'full-shape RMS, 2-D [mm]':<28}{_mm(report.shape_rms_m.mean):>9}"
+        f"{_mm(report.shape_rms_m.p95):>9}{_mm(report.shape_rms_m.max):>9}"
+        f"{_mm(report.nominal_shape_rms_m):>9}",
+        f"  {'final tip, 2-D [mm]':<28}{_mm(report.final_tip_m.mean):>9}"
+        f"{_mm(report.final_tip_m.p95):>9}{_mm(report.final_tip_m.max):>9}",
+    ]
+    if report.failures:
+        causes = ", ".join(f"step {f.step} {f.cause.replace('_', '-')} {_percent(f.fraction)}"
+                           for f in report.failures)
+        lines.append(f"  failing: {causes}")
+    else:
+        lines.append("  failing: none of the samples")
+    sens = report.sensitivity
+    if sens is not None:
+        lines.append(f"  {'sensitivity (first order)':<28}{'RMS [mm]':>9}{'share':>9}"
+                     f"{'  most sensitive'}")
+        for key, label, per in _TOLERANCES:
+            s = getattr(sens, key)
+            worst = ""
+            parts = [v for v in s.parts_m_per_unit if v is not None]
+            if per is not None and parts and max(parts) > 0:
+                worst = f"  {per} {int(max(range(len(parts)), key=parts.__getitem__)) + 1}"
+            lines.append(f"  {label:<28}{_mm(s.shape_rms_m):>9}{_percent(s.share):>9}{worst}")
+    return lines
 
 
 def _warnings(warnings: Sequence[str]) -> list[str]:
@@ -154,6 +211,7 @@ def simulation_table(result: SimulationResponse) -> str:
         )
     if result.metrics is not None:
         lines += ["", *metrics_table(result.metrics, None)]
+    lines += robustness_lines(result.robustness)
     lines += _warnings(result.warnings)
     return "\n".join(lines)
 

@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="skip the tip-driven comparison")
     tuning.add_argument("--history", action="store_true",
                         help="include the per-iteration log (diagnostics.history) in --out")
+    tuning.add_argument("--robust", action="store_true",
+                        help="also report the spread over sampled tentacles (the request's "
+                        "robustness block, or the default tolerances: remanence +-10 %%, "
+                        "Young's modulus +-20 %%, magnetisation +-5 deg, 64 samples)")
 
     simulate = commands.add_parser(
         "simulate", parents=[where, outputs], help="predict the insertion for given inputs",
@@ -214,6 +218,8 @@ def _apply_overrides(body: dict[str, Any], args: argparse.Namespace) -> dict[str
     body = {**body, "solver": solver} if solver else dict(body)
     if args.no_baseline:
         body["compare_baseline"] = False
+    if args.robust and body.get("robustness") is None:
+        body["robustness"] = {}  # the contract's default tolerances
     return body
 
 

@@ -134,3 +134,27 @@ def test_a_simulation_reports_the_spread_around_its_nominal_shapes(client: TestC
     assert flat is not None
     assert flat.shape_rms_m.max == 0.0 and flat.admissible_fraction == 1.0
     assert client.post("/v1/simulations", json=sim).json()["robustness"] is None
+
+
+def test_the_cli_asks_for_the_default_tolerances_and_prints_the_report(
+    tmp_path: Any, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from tentacle_cli.main import main
+
+    request = tmp_path / "design.json"
+    request.write_text(json.dumps(body(6)))
+    out = tmp_path / "result.json"
+    assert main(["design", str(request), "--local", "--robust", "-q", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "robustness: 64 sampled tentacles (remanence +-10 %, Young's modulus +-20 %, " \
+           "magnetisation +-5.0 deg" in printed
+    saved = DesignResponse.model_validate_json(out.read_text())
+    assert saved.robustness is not None and saved.robustness.samples == 64
+    mean_mm = f"{saved.robustness.shape_rms_m.mean * 1e3:.3f}"  # type: ignore[operator]
+    assert any(line.strip().startswith("full-shape RMS, 2-D [mm]") and mean_mm in line
+               for line in printed.splitlines()[-12:])
+    # without the flag: no report
+    assert main(["design", str(request), "--local", "-q", "--out", str(out)]) == 0
+    assert DesignResponse.model_validate_json(out.read_text()).robustness is None
