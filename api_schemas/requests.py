@@ -422,8 +422,9 @@ class RobustnessSpec(RequestModel):
     ] = 0
     optimize: bool = Field(
         default=False,
-        description="Design for the sampled tentacles instead of the nominal one (robust "
-        "design; not offered by this server yet: true is a 422)",
+        description="Robust design: of the design's candidates, return the one best for the "
+        "sampled tentacles (nominal admissible, then the share of samples admissible, then "
+        "their p95 error) instead of the nominal optimum; metrics and assessment stay nominal",
     )
 
 

@@ -11,7 +11,11 @@ process as a worker runs them (``service.convert`` then ``solvers``):
 * the robustness report of the returned design at the issue's tolerances (remanence +-10 %,
   Young's modulus +-20 %, magnetisation angle +-5 degrees, ``--samples`` sampled tentacles,
   each a full insertion): its time, and its ratio to the design's, measured in the same run;
-* the report again from the same seed: "repro" says whether every number came out equal.
+* the report again from the same seed: "repro" says whether every number came out equal;
+* with ``--robust``: robust design (``robustness.optimize``: the design's candidates ranked
+  for the sampled tentacles, ``solvers.robustness.robust_selection``) on the same design,
+  and in a second table its sampled admissible share, its p95 and nominal error against the
+  nominal design's, and its time (design + selection) against the design's.
 
 Columns: admissible share of the samples (the nominal design's own verdict beside it), the
 full-shape RMS (2-D) of the nominal design and its mean / p95 / max over the samples [mm],
@@ -36,7 +40,12 @@ from api_schemas import DesignRequest
 from service import convert
 from solvers.design import design
 from solvers.forward import compile_kernels
-from solvers.robustness import RobustnessReport, Tolerances, design_robustness
+from solvers.robustness import (
+    RobustnessReport,
+    Tolerances,
+    design_robustness,
+    robust_selection,
+)
 
 CAPS = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=120.0)
 
@@ -72,6 +81,7 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0, help="seed of the paths and the draws")
     parser.add_argument("--no-scenarios", dest="scenarios", action="store_false")
+    parser.add_argument("--robust", action="store_true", help="also robust design")
     args = parser.parse_args()
     compile_kernels()
     tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
@@ -83,7 +93,7 @@ def main() -> int:
             f"  failures; top sensitivity")
     print(head)
     print("-" * len(head))
-    ratios, by_size = [], {}
+    ratios, by_size, robust_rows = [], {}, []
     for label, request in _cases(args):
         problem = convert.to_problem(request, max_segments=64)
         options, _, _ = convert.to_options(request.solver, CAPS)
@@ -113,6 +123,28 @@ def main() -> int:
             f"{rep.shape_rms.max * 1e3:>7.3f}  {fails or '-'}; {top}",
             flush=True,
         )
+        if args.robust:
+            t0 = time.perf_counter()
+            robust, rrep = robust_selection(problem, result, tol)
+            t_robust = t_design + time.perf_counter() - t0
+            robust_rows.append((label, rep, rrep, robust.selected != result.selected,
+                                result.metrics.shape_rms, robust.metrics.shape_rms,
+                                t_robust / t_design))
+    if robust_rows:
+        print(f"\nrobust design (selection among the design's candidates)\n"
+              f"{'case':<16}{'switched':>9}{'adm. nom->rob':>15}{'p95 nom->rob mm':>18}"
+              f"{'p95 ratio':>10}{'err ratio':>10}{'time x':>8}")
+        for label, rep, rrep, switched, e0, e1, tx in robust_rows:
+            print(f"{label:<16}{'yes' if switched else 'no':>9}"
+                  f"{100 * rep.admissible_fraction:>7.0f}->{100 * rrep.admissible_fraction:>3.0f}%"
+                  f"{rep.shape_rms.p95 * 1e3:>10.3f}->{rrep.shape_rms.p95 * 1e3:>6.3f}"
+                  f"{rrep.shape_rms.p95 / rep.shape_rms.p95:>10.2f}"
+                  f"{(e1 / e0 if e0 > 0 else float('nan')):>10.2f}{tx:>8.2f}")
+        meets = sum(r.admissible_fraction >= 0.95 and r.shape_rms.p95 <= 0.5 * n.shape_rms.p95
+                    and e1 <= 2 * e0 for _, n, r, _, e0, e1, _ in robust_rows)
+        print(f"  issue's targets (>= 95 % admissible, p95 <= half, error <= 2x) met in "
+              f"{meets} of {len(robust_rows)}; median time "
+              f"{statistics.median(r[-1] for r in robust_rows):.2f}x the design")
     print(f"\nmedian report/design time ratio: {statistics.median(ratios):.2f} "
           f"(max {max(ratios):.2f}) over {len(ratios)} cases")
     for n, r in sorted(by_size.items()):

@@ -17,7 +17,13 @@ from solvers.design import design, simulate_design
 from solvers.errors import ProblemError, SubproblemSolveError
 from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import DesignResult, Metrics, Shape
-from solvers.robustness import RobustnessReport, Tolerances, design_robustness, robustness_report
+from solvers.robustness import (
+    RobustnessReport,
+    Tolerances,
+    design_robustness,
+    robust_design,
+    robustness_report,
+)
 from solvers.rod import RodCheck, check_on_rod
 
 
@@ -78,22 +84,31 @@ def run_design(
     With ``validate`` the design is also applied to the rod model; a rod failure does not
     fail the design, it comes back as ``rod_error``. With ``tolerances`` the robustness
     report of the returned design is computed here too, within a budget of the design's own
-    time limit (a failure comes back as ``robustness_error``). ``progress`` gets the share
-    done [-].
+    time limit (a failure comes back as ``robustness_error``); with ``tolerances.optimize``
+    the design is ``solvers.robustness.robust_design``'s (its reports are part of the design,
+    and a failure there fails the run). ``progress`` gets the share done [-].
     """
+    report = None
     try:
-        result = design(problem, options, progress=progress)
+        if tolerances is not None and tolerances.optimize:
+            # robust design: the reports are part of the design, not an afterthought
+            result, report = robust_design(
+                problem, options, tolerances, progress=progress,
+                time_limit_s=options.time_limit_s,
+            )
+        else:
+            result = design(problem, options, progress=progress)
     except ProblemError as exc:
         return Refused(str(exc), exc.location)
     except _NUMERICAL_FAILURES as exc:
         return Crashed(f"{type(exc).__name__}: {exc}")
-    run = DesignRun(result=result, rod=None, rod_error=None)
+    run = DesignRun(result=result, rod=None, rod_error=None, robustness=report)
     if validate:
         try:
             run = replace(run, rod=rod_check(problem, result))
         except (ProblemError, *_NUMERICAL_FAILURES) as exc:
             run = replace(run, rod_error=str(exc))
-    if tolerances is not None:
+    if tolerances is not None and report is None:
         try:
             report = design_robustness(
                 problem, result, tolerances, time_limit_s=options.time_limit_s

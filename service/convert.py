@@ -384,19 +384,10 @@ def to_options(
 
 
 def to_tolerances(spec: RobustnessSpec | None) -> Tolerances | None:
-    """The solvers Tolerances of a request's ``robustness`` block (None without one).
-
-    Raises ProblemException (422) for ``optimize: true``: robust design is not offered yet,
-    and a report of the nominal design under that name would mislead.
-    """
+    """The solvers Tolerances of a request's ``robustness`` block (None without one); raises
+    ProblemException (422) for tolerances the solvers reject."""
     if spec is None:
         return None
-    if spec.optimize:
-        raise invalid_problem(ProblemError(
-            "robustness.optimize = true (robust design) is not offered by this server yet; "
-            "send optimize: false to get the report of the nominal design's spread",
-            ("robustness", "optimize"),
-        ))
     try:
         return Tolerances(
             remanence_rel=spec.remanence_rel,
@@ -405,6 +396,7 @@ def to_tolerances(spec: RobustnessSpec | None) -> Tolerances | None:
             field_rel=spec.field_rel,
             samples=spec.samples,
             seed=spec.seed,
+            optimize=spec.optimize,
         )
     except ProblemError as exc:
         raise invalid_problem(exc) from None

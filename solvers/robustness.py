@@ -53,7 +53,7 @@ import numpy as np
 
 from .assessment import FIELD_LIMIT_SLACK, assess
 from .chain import Chain
-from .design import model_name
+from .design import ProgressCallback, design, model_name
 from .errors import ProblemError
 from .forward import Insertion, equilibrium_sensitivity, insert
 from .metrics import compute_metrics_from_centres, desired_shape_points
@@ -66,8 +66,8 @@ from .model import (
     check_design_inputs,
 )
 from .path import DesiredPath, ObstacleLike
-from .problem import ROD_RESOLUTION, DesignProblem, at_resolution
-from .result import DesignResult, Metrics, Shape
+from .problem import ROD_RESOLUTION, DesignOptions, DesignProblem, at_resolution, design_warnings
+from .result import Candidate, DesignResult, Metrics, Shape
 
 MAX_SAMPLES = 4096
 MAX_RELATIVE_TOLERANCE = 0.9  # [-] a factor 1 + u must stay positive, with room to spare
@@ -84,7 +84,8 @@ class Tolerances:
     """Half-widths of the uniform distributions of a sampled tentacle (module docstring).
 
     remanence_rel [-], young_modulus_rel [-], field_rel [-]: relative, in [0, 0.9];
-    magnetization_angle [rad] in [0, pi/2]; samples [-] in 1..MAX_SAMPLES; seed [-] >= 0.
+    magnetization_angle [rad] in [0, pi/2]; samples [-] in 1..MAX_SAMPLES; seed [-] >= 0;
+    optimize: ``robust_design`` picks the design for the sampled tentacles.
     """
 
     remanence_rel: float = 0.1
@@ -93,6 +94,7 @@ class Tolerances:
     field_rel: float = 0.0
     samples: int = 64
     seed: int = 0
+    optimize: bool = False  # robust design (``robust_design``): select for the samples
 
     def __post_init__(self) -> None:
         loc = ("robustness",)
@@ -538,6 +540,43 @@ def robustness_report(
     )
 
 
+def _judged_problem(problem: DesignProblem, result: DesignResult) -> DesignProblem:
+    """The problem on the model that predicted the result's shapes (the rod when the design
+    was refined on it)."""
+    if not isinstance(problem, DesignProblem) or not isinstance(result, DesignResult):
+        raise ProblemError("a robustness report needs a DesignProblem and its DesignResult")
+    if result.predicted_by == model_name(problem.tentacle):
+        return problem
+    rod = at_resolution(problem, ROD_RESOLUTION, StiffnessRule.CONSISTENT)
+    if result.predicted_by != model_name(rod.tentacle):
+        raise ProblemError(
+            f"the design's shapes come from {result.predicted_by!r}, a model this problem "
+            "does not describe"
+        )
+    return rod
+
+
+def _report(
+    problem: DesignProblem,
+    magnetization: FloatArray,
+    fields: FloatArray,
+    tolerances: Tolerances,
+    time_limit_s: float,
+) -> RobustnessReport:
+    return robustness_report(
+        problem.tentacle,
+        problem.environment,
+        magnetization,
+        fields,
+        tolerances,
+        obstacles=tuple(problem.obstacles),
+        desired=problem.desired,
+        max_field=problem.max_field,
+        min_clearance=problem.min_clearance,
+        time_limit_s=time_limit_s,
+    )
+
+
 def design_robustness(
     problem: DesignProblem,
     result: DesignResult,
@@ -547,28 +586,107 @@ def design_robustness(
 ) -> RobustnessReport:
     """The report of a finished design (``design.design``'s result for ``problem``), on the
     model its shapes were predicted by (the rod when it was refined on the rod)."""
-    if not isinstance(problem, DesignProblem) or not isinstance(result, DesignResult):
-        raise ProblemError("design_robustness needs a DesignProblem and its DesignResult")
-    if result.predicted_by != model_name(problem.tentacle):
-        rod = at_resolution(problem, ROD_RESOLUTION, StiffnessRule.CONSISTENT)
-        if result.predicted_by != model_name(rod.tentacle):
-            raise ProblemError(
-                f"the design's shapes come from {result.predicted_by!r}, a model this problem "
-                "does not describe"
-            )
-        problem = rod
-    return robustness_report(
-        problem.tentacle,
-        problem.environment,
-        result.magnetization,
-        result.fields,
-        tolerances,
-        obstacles=tuple(problem.obstacles),
-        desired=problem.desired,
-        max_field=problem.max_field,
-        min_clearance=problem.min_clearance,
-        time_limit_s=time_limit_s,
+    judged = _judged_problem(problem, result)
+    return _report(judged, result.magnetization, result.fields, tolerances, time_limit_s)
+
+
+def robust_key(report: RobustnessReport) -> tuple[bool, float, float]:
+    """How robust selection ranks designs, lower is better: the nominal tentacle admissible
+    first, then the share of sampled tentacles admissible, then the p95 of their error (which
+    counts the nominal error too: it is measured against the desired shapes)."""
+    return (not report.nominal_admissible, -report.admissible_fraction, report.shape_rms.p95)
+
+
+def robust_selection(
+    problem: DesignProblem,
+    result: DesignResult,
+    tolerances: Tolerances,
+    *,
+    screen_samples: int = 16,
+    finalists: int = 2,
+    stability_margin: float = DesignOptions().stability_margin,
+    time_limit_s: float = math.inf,
+) -> tuple[DesignResult, RobustnessReport]:
+    """Robust design by selection: of the design's candidates (every start's result and the
+    tip-driven variants, ``DesignResult.candidates``), the one that is best for the sampled
+    tentacles (``robust_key``), with its report.
+
+    Every candidate is screened on the first ``screen_samples`` draws (common random
+    numbers: the same sampled tentacles for all), the best ``finalists`` get the full report,
+    and the best of those by ``robust_key`` is returned (the nominal selection on a tie).
+    The result is the design's, with the selected candidate's magnetisation, fields, shapes,
+    metrics and assessment, and a warning naming both choices. It does not optimise for
+    the samples: a design no candidate makes robust stays as robust as its best candidate.
+    """
+    t0 = time.perf_counter()
+    judged = _judged_problem(problem, result)
+    pool: list[Candidate] = []
+    for c in result.candidates:
+        if not any(np.array_equal(c.magnetization, o.magnetization)
+                   and np.array_equal(c.fields, o.fields) for o in pool):
+            pool.append(c)
+    chosen = next((c for c in pool if np.array_equal(c.magnetization, result.magnetization)
+                   and np.array_equal(c.fields, result.fields)), None)
+
+    def left() -> float:
+        return max(0.0, time_limit_s - (time.perf_counter() - t0))
+
+    if len(pool) <= 1 or chosen is None:
+        return result, _report(judged, result.magnetization, result.fields, tolerances,
+                               left())
+    screen = replace(tolerances, samples=min(screen_samples, tolerances.samples))
+    screened = [(robust_key(_report(judged, c.magnetization, c.fields, screen, left())), i)
+                for i, c in enumerate(pool)]
+    order = [i for _, i in sorted(screened)]
+    finals = order[:finalists]
+    nominal = pool.index(chosen)
+    if nominal not in finals:
+        finals.append(nominal)  # the nominal selection is always a finalist: ties go to it
+    full = {i: _report(judged, pool[i].magnetization, pool[i].fields, tolerances, left())
+            for i in finals}
+    best = min(finals, key=lambda i: (robust_key(full[i]), i != nominal))
+    report = full[best]
+    if best == nominal:
+        return result, report
+    c, before = pool[best], full[nominal]
+    note = (
+        f"robust design: selected {c.label} for the sampled tentacles ({_verdict(report)}) "
+        f"over {chosen.label}, the nominal optimum ({_verdict(before)}; nominal full-shape "
+        f"RMS {c.metrics.shape_rms * 1e3:.3f} mm against {chosen.metrics.shape_rms * 1e3:.3f} "
+        "mm)"
     )
+    warnings = design_warnings(judged, c.shapes, stability_margin=stability_margin)
+    robust = replace(
+        result,
+        magnetization=c.magnetization,
+        fields=c.fields,
+        shapes=c.shapes,
+        metrics=c.metrics,
+        assessment=c.assessment,
+        selected=c.label,
+        warnings=(note, *warnings),
+    )
+    return robust, report
+
+
+def _verdict(report: RobustnessReport) -> str:
+    return (f"{100 * report.admissible_fraction:.0f} % of {report.samples} admissible, p95 "
+            f"{report.shape_rms.p95 * 1e3:.3f} mm")
+
+
+def robust_design(
+    problem: DesignProblem,
+    options: DesignOptions,
+    tolerances: Tolerances,
+    *,
+    progress: ProgressCallback | None = None,
+    time_limit_s: float = math.inf,
+) -> tuple[DesignResult, RobustnessReport]:
+    """``design`` then ``robust_selection`` (the design's own candidates ranked by the
+    sampled tentacles); the reports get ``time_limit_s`` [s] after the design."""
+    result = design(problem, options, progress=progress)
+    return robust_selection(problem, result, tolerances, time_limit_s=time_limit_s,
+                            stability_margin=options.stability_margin)
 
 
 __all__ = [
@@ -584,6 +702,9 @@ __all__ = [
     "centre_jacobian",
     "design_robustness",
     "draw_perturbations",
+    "robust_design",
+    "robust_key",
+    "robust_selection",
     "robustness_report",
     "rotate_moments",
     "shape_jacobian",

@@ -32,7 +32,7 @@ from service.store import new_design_id, request_hash
 from solvers.design import design, simulate_design
 from solvers.errors import ProblemError
 from solvers.result import Metrics
-from solvers.robustness import design_robustness, robustness_report
+from solvers.robustness import design_robustness, robust_design, robustness_report
 
 from ._errors import CommandError
 
@@ -70,12 +70,16 @@ class Local:
             problem = convert.to_problem(request, max_segments=MAX_SEGMENTS)
             options, effective, warnings = convert.to_options(request.solver, _NO_CAPS)
             warnings = [*problem.desired.notes, *warnings]
-            result = design(problem, options)
+            tolerances = convert.to_tolerances(request.robustness)
+            report = None
+            if tolerances is not None and tolerances.optimize:
+                result, report = robust_design(problem, options, tolerances)
+            else:
+                result = design(problem, options)
             # the same rod check the service makes for "validate": true
             rod = rod_check(problem, result) if request.validate_rod else None
-            tolerances = convert.to_tolerances(request.robustness)
-            report = (design_robustness(problem, result, tolerances)
-                      if tolerances is not None else None)
+            if tolerances is not None and report is None:
+                report = design_robustness(problem, result, tolerances)
         except (ProblemException, ProblemError) as exc:
             raise _refused(exc) from None
         created_at = datetime.now(UTC)

@@ -99,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also report the spread over sampled tentacles (the request's "
                         "robustness block, or the default tolerances: remanence +-10 %%, "
                         "Young's modulus +-20 %%, magnetisation +-5 deg, 64 samples)")
+    tuning.add_argument("--robust-design", action="store_true",
+                        help="robust design: return the design's candidate that is best for "
+                        "the sampled tentacles (robustness.optimize; implies --robust)")
 
     simulate = commands.add_parser(
         "simulate", parents=[where, outputs], help="predict the insertion for given inputs",
@@ -218,8 +221,10 @@ def _apply_overrides(body: dict[str, Any], args: argparse.Namespace) -> dict[str
     body = {**body, "solver": solver} if solver else dict(body)
     if args.no_baseline:
         body["compare_baseline"] = False
-    if args.robust and body.get("robustness") is None:
+    if (args.robust or args.robust_design) and body.get("robustness") is None:
         body["robustness"] = {}  # the contract's default tolerances
+    if args.robust_design:
+        body["robustness"] = {**body["robustness"], "optimize": True}
     return body
 
 

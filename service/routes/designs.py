@@ -102,7 +102,6 @@ async def create_design(
     stored answer completes the job at once, a ``time_limit`` one is solved again).
     """
     check_limits(body, settings)
-    convert.to_tolerances(body.robustness)  # a 422 now, not from the job, for what it cannot do
     canonical = convert.canonical_request(body)
     digest = request_hash(canonical)
     if prefers_async(prefer):

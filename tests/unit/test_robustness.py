@@ -324,3 +324,67 @@ def test_a_spent_time_budget_stops_after_one_sample_and_says_so() -> None:
                             time_limit_s=0.0)
     assert rep.samples == 1 and len(rep.outcomes) == 1
     assert any("1 of 64 samples" in w for w in rep.warnings)
+
+
+def _result_with_candidates(seed: int, factors: list[float]):
+    """A DesignResult built by hand whose candidates are the tip-driven design with its
+    fields scaled by each factor (the first one is the selected design)."""
+    from solvers.metrics import compute_metrics
+    from solvers.result import Candidate, DesignResult, DesignStatus
+
+    t, env, desired, mu, B = _case(seed)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
+    cands = []
+    for i, f in enumerate(factors):
+        shapes = insert(t, env, mu, B * f).shapes
+        m = compute_metrics(shapes, desired, t, 0.0)
+        cands.append(Candidate(label=f"candidate {i}", magnetization=mu, fields=B * f,
+                               shapes=shapes, metrics=m,
+                               assessment=assess(shapes, B * f, m, max_field=MAX_FIELD),
+                               score=m.shape_rms))
+    c0 = cands[0]
+    result = DesignResult(
+        status=DesignStatus.CONVERGED, message="", magnetization=c0.magnetization,
+        fields=c0.fields, shapes=c0.shapes, desired_joint_angles=desired.joint_angles,
+        desired_points=desired.points, metrics=c0.metrics, baseline=None, warnings=(),
+        iterations=0, n_starts=1, solve_time_s=0.0, selected=c0.label,
+        candidates=tuple(cands), assessment=c0.assessment,
+    )
+    return problem, result
+
+
+def test_robust_selection_returns_the_candidate_best_for_the_sampled_tentacles() -> None:
+    from solvers.robustness import robust_key, robust_selection
+
+    factors = [1.0, 0.8, 0.6, 1.2]
+    problem, result = _result_with_candidates(1, factors)
+    tol = Tolerances(samples=32, seed=4)
+    # every candidate's full report, here: the selection must be their best by the key
+    keys = []
+    for c in result.candidates:
+        rep = robustness_report(problem.tentacle, problem.environment, c.magnetization,
+                                c.fields, tol, desired=problem.desired, max_field=MAX_FIELD)
+        keys.append(robust_key(rep))
+    best = min(range(len(keys)), key=keys.__getitem__)
+    assert best != 0  # the nominal selection is not the robust one here: a real choice
+    robust, report = robust_selection(problem, result, tol, finalists=len(factors))
+    assert robust.selected == f"candidate {best}"
+    np.testing.assert_array_equal(robust.fields, result.candidates[best].fields)
+    assert robust.metrics == result.candidates[best].metrics  # nominal metrics of the choice
+    assert robust_key(report) == keys[best]
+    assert "robust design: selected candidate" in robust.warnings[0]
+    # with screening (16 draws, two finalists) the report is still the choice's full one
+    screened, rep2 = robust_selection(problem, result, tol)
+    chosen = next(c for c in result.candidates if c.label == screened.selected)
+    again = robustness_report(problem.tentacle, problem.environment, chosen.magnetization,
+                              chosen.fields, tol, desired=problem.desired, max_field=MAX_FIELD)
+    assert rep2.shape_rms == again.shape_rms and rep2.samples == 32
+    assert robust_key(rep2) <= keys[0]  # never worse than the nominal selection
+
+
+def test_robust_selection_keeps_the_nominal_design_on_a_tie() -> None:
+    from solvers.robustness import robust_selection
+
+    problem, result = _result_with_candidates(0, [1.0, 1.0])
+    robust, _ = robust_selection(problem, result, Tolerances(samples=8))
+    assert robust is result

@@ -99,15 +99,19 @@ def test_without_tolerances_there_is_no_report_and_the_request_hash_is_unchanged
     assert with_report.json()["robustness"]["samples"] == 4
 
 
-@pytest.mark.parametrize("prefer", [None, "respond-async"])
-def test_robust_design_is_refused_at_once_with_its_location(
-    client: TestClient, prefer: str | None
+def test_robust_design_returns_a_candidate_of_the_design_with_its_report(
+    client: TestClient,
 ) -> None:
-    headers = {"Prefer": prefer} if prefer else {}
-    p = _problem(client.post("/v1/designs", json=body(3, robustness={"optimize": True}),
-                             headers=headers), 422)
-    assert p.errors and p.errors[0].loc == ["body", "robustness", "optimize"]
-    assert "optimize" in (p.detail or "")
+    r = client.post("/v1/designs", json=body(3, robustness={"optimize": True, "samples": 8}))
+    assert r.status_code == 201, r.text
+    design = DesignResponse.model_validate_json(r.content)
+    assert design.robustness is not None and design.robustness.samples == 8
+    labels = {c.label for c in design.diagnostics.candidates}
+    assert design.diagnostics.selected in labels
+    # the report is the returned design's: its nominal verdict is the design's assessment
+    assert design.robustness.nominal_admissible == design.assessment.admissible  # type: ignore[union-attr]
+    assert design.robustness.nominal_shape_rms_m == pytest.approx(
+        design.metrics.shape_rms_m, rel=1e-12)
 
 
 def test_an_angle_in_degrees_is_a_located_422(client: TestClient) -> None:
