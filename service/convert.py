@@ -127,12 +127,8 @@ _DISPLAY_ONLY = {"solver": {"history"}}
 
 def canonical_request(request: DesignRequest) -> str:
     """The canonical JSON of a design request (defaults filled in, display options left
-    out): the text whose sha256 identifies the design in the store. A request without
-    ``robustness`` has the canonical form it had before the field existed."""
-    exclude: dict[str, object] = dict(_DISPLAY_ONLY)
-    if request.robustness is None:
-        exclude["robustness"] = True
-    return canonical_json(request.model_dump(mode="json", exclude=exclude))
+    out): the text whose sha256 identifies the design in the store."""
+    return canonical_json(request.model_dump(mode="json", exclude=_DISPLAY_ONLY))
 
 
 def strip_history(response_json: str) -> str:

@@ -85,11 +85,10 @@ def test_a_design_with_tolerances_carries_the_report_reproducible_from_its_seed(
     assert got["robustness"] == r.json()["robustness"]
 
 
-def test_without_tolerances_there_is_no_report_and_the_request_hash_is_unchanged(
+def test_without_tolerances_there_is_no_report_and_tolerances_are_another_request(
     client: TestClient,
 ) -> None:
     plain = DesignRequest.model_validate(body(2))
-    assert "robustness" not in convert.canonical_request(plain)
     r = client.post("/v1/designs", json=body(2))
     assert r.status_code == 201 and r.json()["robustness"] is None
     asked = DesignRequest.model_validate(body(2, robustness={}))
