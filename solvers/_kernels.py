@@ -341,29 +341,12 @@ def ramp(
         solves += 1
         newton_its += int(out[_OUT_IT])
         if out[_OUT_PD] < 0.5:
-            # from a saddle, descend both ways along the softest mode; keep a minimum of
-            # lower energy
-            _, v = lowest_mode(hd_new, bend_off)
-            vmax = 0.0
-            for j in range(N):
-                vmax = max(vmax, abs(v[j]))
-            best_U = math.inf
-            best_pd = False
-            for sgn in (1.0, -1.0):
-                for j in range(N):
-                    pred[j] = th_new[j] + sgn * 0.05 * v[j] / vmax
-                t2, h2, o2 = newton(
-                    pred, k, bend_diag, bend_off, alpha, beta, tol, max_newton, max_step, step_tol
-                )
-                solves += 1
-                newton_its += int(o2[_OUT_IT])
-                better = (o2[_OUT_PD] > 0.5 and not best_pd) or (
-                    (o2[_OUT_PD] > 0.5) == best_pd and o2[_OUT_U] < best_U
-                )
-                if better:
-                    best_U = o2[_OUT_U]
-                    best_pd = o2[_OUT_PD] > 0.5
-                    th_new, hd_new, out = t2, h2, o2
+            th_new, hd_new, out, its = _escape(
+                th_new, hd_new, k, bend_diag, bend_off, alpha, beta, tol, max_newton,
+                max_step, step_tol,
+            )
+            solves += 2
+            newton_its += its
         theta = th_new
         hd = hd_new
         pd = out[_OUT_PD] > 0.5
@@ -449,3 +432,266 @@ def pencil_min(a, b, m, c):  # pragma: no cover - compiled
         else:
             lo = mid
     return 0.5 * (lo + hi)
+
+
+@njit(cache=True)
+def chain_layout(
+    ell, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent
+):  # pragma: no cover - compiled
+    """The chain with a length ``ell`` [m] outside, as chain.Chain builds it (position-indexed).
+
+    node, mlen, myoung, mdens, mfrac, mseg: the material mesh (chain.Mesh, tip first).
+    Returns (fraction, segment, stiffness, bend_diag, bend_off, lever / g, total mass): the
+    lever is per unit gravity (w_j = h_j (M_{>j} + m_j / 2), multiply by e_ins . g and
+    e_ins x g). A link emerged by less than 1e-6 of its length is left out, as in Chain.
+    """
+    M = mlen.shape[0]
+    h_min = mlen[0]
+    for i in range(M):
+        h_min = min(h_min, mlen[i])
+    x = ell + 1e-9 * h_min
+    n_full = -1
+    for i in range(M + 1):
+        if node[i] <= x:
+            n_full += 1
+    n_full = min(n_full, M)
+    rest = ell - node[n_full]
+    N = n_full + 1 if (n_full < M and rest > 1e-6 * mlen[n_full]) else n_full
+    h = np.empty(N)
+    young = np.empty(N)
+    mass = np.empty(N)
+    frac = np.empty(N)
+    seg = np.empty(N, dtype=np.int64)
+    for j in range(N):
+        m = N - 1 - j  # material link at position j
+        h[j] = mlen[m] if m < n_full else rest
+        young[j] = myoung[m]
+        seg[j] = mseg[m]
+        mass[j] = area * mdens[m] * h[j]
+        frac[j] = mfrac[m] * (h[j] / mlen[m])
+    k = np.empty(N)
+    if consistent:
+        for j in range(N):
+            c = h[j] / (2.0 * (young[j] * second_moment))
+            if j > 0:
+                c += h[j - 1] / (2.0 * (young[j - 1] * second_moment))
+            k[j] = 1.0 / c
+    else:
+        for j in range(N):
+            k[j] = young[j] * second_moment / h[j]
+    lever = np.empty(N)
+    distal = 0.0  # the mass beyond link j (suffix sum, tip first)
+    for j in range(N - 1, -1, -1):
+        distal += mass[j]
+        lever[j] = h[j] * (distal - 0.5 * mass[j])
+    bend_diag = k.copy()
+    for j in range(N - 1):
+        bend_diag[j] += k[j + 1]
+    bend_off = np.empty(max(N - 1, 0))
+    for j in range(N - 1):
+        bend_off[j] = -k[j + 1]
+    total = 0.0
+    for j in range(N):
+        total += mass[j]
+    return frac, seg, k, bend_diag, bend_off, lever, total
+
+
+@njit(cache=True)
+def _escape(
+    theta, hd, k, bend_diag, bend_off, alpha, beta, tol, max_newton, max_step, step_tol
+):  # pragma: no cover - compiled
+    """From an equilibrium that is not a minimum, descend both ways along the softest mode;
+    keep a minimum (positive definite) of lower energy (forward._Run.escape_saddle).
+    Returns (theta, hd, out, Newton iterations)."""
+    N = theta.shape[0]
+    _, v = lowest_mode(hd, bend_off)
+    vmax = 0.0
+    for j in range(N):
+        vmax = max(vmax, abs(v[j]))
+    start = np.empty(N)
+    best_U = math.inf
+    best_pd = False
+    th_best, hd_best, out_best = theta, hd, np.zeros(5)
+    its = 0
+    for sgn in (1.0, -1.0):
+        for j in range(N):
+            start[j] = theta[j] + sgn * 0.05 * v[j] / vmax
+        t2, h2, o2 = newton(start, k, bend_diag, bend_off, alpha, beta, tol, max_newton,
+                            max_step, step_tol)
+        its += int(o2[_OUT_IT])
+        better = (o2[_OUT_PD] > 0.5 and not best_pd) or (
+            (o2[_OUT_PD] > 0.5) == best_pd and o2[_OUT_U] < best_U
+        )
+        if better:
+            best_U = o2[_OUT_U]
+            best_pd = o2[_OUT_PD] > 0.5
+            th_best, hd_best, out_best = t2, h2, o2
+    return th_best, hd_best, out_best, its
+
+
+@njit(cache=True)
+def push(
+    theta0,
+    ell_from,
+    ell_to,
+    Bx,
+    By,
+    mu,
+    node,
+    mlen,
+    myoung,
+    mdens,
+    mfrac,
+    mseg,
+    area,
+    second_moment,
+    consistent,
+    g_along,
+    g_across,
+    g_norm,
+    k_ref,
+    gradient_tol,
+    max_newton,
+    max_step,
+    step_tol,
+    push_per_segment,
+    push_tol,
+    max_push_refinement,
+    link_length,
+    budget,
+):  # pragma: no cover - compiled
+    """Grow the outside length from ell_from to ell_to [m] under the field (Bx, By) [T]
+    (forward._Run.push, its reference): the emerging material leaves the introducer
+    straight, a piece at a time, each piece relaxed from the last state. A piece after
+    which the links already outside lie further than push_tol [rad] from where they were
+    (or land off a minimum) is halved; a jump that survives the finest piece
+    (span / 2**max_push_refinement) is a snap-through. ``budget`` caps the Newton solves;
+    once spent, the chain at ell_to is relaxed once and reported not converged.
+
+    mu (n, 2) [A m^2] body moments per segment; node ... mseg the material mesh
+    (chain.Mesh); g_along, g_across, g_norm [m/s^2] e_ins . g, e_ins x g, |g|.
+    Returns (theta at ell_to, Hessian diagonal, [U, ||torque||, converged, pd, snapped,
+    solves, Newton iterations]).
+    """
+    span = ell_to - ell_from
+    min_piece = span / 2.0**max_push_refinement
+    ell = ell_from
+    piece = max(span / max(1, push_per_segment), link_length)
+    th = theta0.copy()
+    snapped = False
+    solves = 0
+    newton_its = 0
+    have = False
+    hd = np.empty(0)
+    info = np.zeros(5)
+    B_abs = math.hypot(Bx, By)
+    mu_norm = np.empty(mu.shape[0])
+    for s in range(mu.shape[0]):
+        mu_norm[s] = math.hypot(mu[s, 0], mu[s, 1])
+    while ell < ell_to and solves < budget:
+        piece = min(piece, ell_to - ell)
+        target = ell_to if ell_to - (ell + piece) < 1e-3 * min_piece else ell + piece
+        frac, seg, k, bend_diag, bend_off, lever, total = chain_layout(
+            target, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent
+        )
+        N = k.shape[0]
+        alpha = np.empty(N)
+        beta = np.empty(N)
+        mag = 0.0
+        for j in range(N):
+            bx = frac[j] * mu[seg[j], 0]
+            by = frac[j] * mu[seg[j], 1]
+            alpha[j] = bx * Bx + by * By + lever[j] * g_along
+            beta[j] = bx * By - by * Bx + lever[j] * g_across
+            mag += frac[j] * mu_norm[seg[j]]
+        tol = gradient_tol * (k_ref + total * g_norm * target + mag * B_abs)
+        new = N - th.shape[0]
+        start = np.zeros(N)
+        for j in range(th.shape[0]):
+            start[new + j] = th[j]
+        t2, h2, o2 = newton(start, k, bend_diag, bend_off, alpha, beta, tol, max_newton,
+                            max_step, step_tol)
+        solves += 1
+        newton_its += int(o2[_OUT_IT])
+        moved = 0.0
+        for j in range(th.shape[0]):
+            moved = max(moved, abs(t2[new + j] - th[j]))
+        if o2[_OUT_CONV] > 0.5 and o2[_OUT_PD] > 0.5 and moved <= push_tol:
+            th, hd, info, ell, have = t2, h2, o2, target, True
+            piece *= 2.0
+            continue
+        if piece > min_piece * 1.0001:
+            piece *= 0.5
+            continue
+        # the tracked branch ended inside the finest piece: the chain jumps
+        snapped = True
+        if o2[_OUT_PD] < 0.5:
+            t2, h2, o2, its = _escape(t2, h2, k, bend_diag, bend_off, alpha, beta, tol,
+                                      max_newton, max_step, step_tol)
+            solves += 2
+            newton_its += its
+        th, hd, info, ell, have = t2, h2, o2, target, True
+        piece = span
+    if not have or ell < ell_to:
+        # budget spent: relax once at the full length, reported not converged
+        frac, seg, k, bend_diag, bend_off, lever, total = chain_layout(
+            ell_to, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent
+        )
+        N = k.shape[0]
+        alpha = np.empty(N)
+        beta = np.empty(N)
+        mag = 0.0
+        for j in range(N):
+            bx = frac[j] * mu[seg[j], 0]
+            by = frac[j] * mu[seg[j], 1]
+            alpha[j] = bx * Bx + by * By + lever[j] * g_along
+            beta[j] = bx * By - by * Bx + lever[j] * g_across
+            mag += frac[j] * mu_norm[seg[j]]
+        tol = gradient_tol * (k_ref + total * g_norm * ell_to + mag * B_abs)
+        start = np.zeros(N)
+        new = N - th.shape[0]
+        for j in range(th.shape[0]):
+            start[new + j] = th[j]
+        th, hd, info = newton(start, k, bend_diag, bend_off, alpha, beta, tol, max_newton,
+                              max_step, step_tol)
+        solves += 1
+        newton_its += int(info[_OUT_IT])
+        info[_OUT_CONV] = 0.0
+    res = np.empty(7)
+    res[0] = info[_OUT_U]
+    res[1] = info[_OUT_GN]
+    res[2] = info[_OUT_CONV]
+    res[3] = info[_OUT_PD]
+    res[4] = 1.0 if snapped else 0.0
+    res[5] = solves
+    res[6] = newton_its
+    return th, hd, res
+
+
+@njit(cache=True)
+def shape_summary(theta, k, b, lever, g_along, g_across, Bx, By, h, ex, ey):  # pragma: no cover
+    """Joint positions (N+1, 2) [m] (p_0 = 0, link j along R(theta_j) e_ins, e_ins = (ex, ey))
+    and the 2-norm of the joint torques dU/dq [N m] at field (Bx, By) [T] (chain.Chain's
+    kinematics and torques, in one compiled pass)."""
+    N = theta.shape[0]
+    p = np.zeros((N + 1, 2))
+    g = np.empty(N)
+    prev = 0.0
+    for j in range(N):
+        c = math.cos(theta[j])
+        s = math.sin(theta[j])
+        p[j + 1, 0] = p[j, 0] + h[j] * (c * ex - s * ey)
+        p[j + 1, 1] = p[j, 1] + h[j] * (s * ex + c * ey)
+        alpha = b[j, 0] * Bx + b[j, 1] * By + lever[j] * g_along
+        beta = b[j, 0] * By - b[j, 1] * Bx + lever[j] * g_across
+        kq = k[j] * (theta[j] - prev)
+        g[j] = alpha * s - beta * c + kq
+        if j > 0:
+            g[j - 1] -= kq
+        prev = theta[j]
+    acc = 0.0
+    total = 0.0
+    for j in range(N - 1, -1, -1):
+        acc += g[j]
+        total += acc * acc
+    return p, math.sqrt(total)

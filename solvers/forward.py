@@ -6,21 +6,27 @@ the finely resolved rod alike.
 At step k the tentacle is pushed out by one segment under the previous field ``B(k-1)``
 (``B(0) = 0``: the field is off before the first segment emerges); then the field ramps
 linearly from ``B(k-1)`` to ``B(k)`` while the equilibrium is tracked by predictor-corrector
-continuation. The push-out:
-
-* one link per segment (the paper's model): the new link appears straight at the insertion
-  point, the earlier ones keep their absolute angles (carried one position distally), and
-  the chain relaxes to the nearest energy minimum;
-* several links per segment: the outside length grows a piece at a time (the emerging
-  material straight along e_ins), each piece relaxed from the last state; a piece after
-  which the links already outside lie further than ``push_tol`` from where they were is
-  halved, and a jump that survives the finest piece is a snap-through.
+continuation. The push-out follows one rule at every resolution: the outside length grows a
+piece at a time (the emerging material straight along e_ins), each piece relaxed from the
+last state. The first piece is max(one link, the segment / ``push_per_segment``): with one
+link per segment (the paper's model) that is the paper's push, the whole segment appearing
+straight at the insertion point with the earlier links carried one position distally, then
+relaxed. A piece after which the links already outside lie further than ``push_tol`` from
+where they were, or that does not land on a minimum, is halved (a partly emerged link), and a
+jump that survives the finest piece is a snap-through: the tracked equilibrium lost its
+stability while the segment emerged (with one link per segment too: a magnet pushed out
+against a strong field, a chain pushed up against gravity).
 
 During the ramp a corrector that lands further than ``corrector_tol`` from its prediction,
 or on a point that is not a minimum, halves the ramp step; below ``min_ramp_step`` the branch
 is lost and the chain *snaps through* to the minimum that descent finds. Snap-through is
 reported on the step's shape. The work is bounded: the solver never loops and never raises
-for a hard case (a step whose budget ran out is reported as not converged).
+for a hard case (a step whose budget ran out is relaxed once and reported as not converged,
+``Shape.converged``).
+
+The push-out, the ramp and Newton run in compiled kernels (_kernels.py); the NumPy iteration
+here (``compiled=False``) is their reference, follows the same rules, reports the same flags,
+and solves the chains with dipole interaction (dense Hessians) that the kernels do not.
 """
 
 from __future__ import annotations
@@ -37,10 +43,18 @@ from .chain import (
     Equilibrium,
     NewtonOptions,
     Tridiagonal,
+    mesh_of,
     minimize,
 )
 from .errors import ProblemError
-from .model import Environment, FloatArray, Tentacle, check_design_inputs, cross2
+from .model import (
+    Environment,
+    FloatArray,
+    StiffnessRule,
+    Tentacle,
+    check_design_inputs,
+    cross2,
+)
 from .path import ObstacleLike, as_obstacles, clearance
 from .result import Shape
 
@@ -115,7 +129,13 @@ def chain_at(tentacle: Tentacle, environment: Environment, length: float, dipole
 
 
 class _Run:
-    """The continuation of one insertion: a chain per layout, the budget, the moments."""
+    """The continuation of one insertion: a chain per layout, the budget, the moments.
+
+    ``compiled`` None runs the push-out and the ramp in the compiled kernels (_kernels.push,
+    _kernels.ramp) unless the chain has a dipole term (a dense Hessian); False runs the NumPy
+    iteration here, which is the kernels' reference (tests/unit/test_kernels.py) and the
+    dipole chains' solver. Both follow the same rules and report the same flags.
+    """
 
     def __init__(
         self,
@@ -124,12 +144,18 @@ class _Run:
         mu: FloatArray,
         opts: ForwardOptions,
         dipole_interaction: bool,
+        compiled: bool | None = None,
     ) -> None:
-        self.t, self.env, self.mu, self.opts = tentacle, environment, mu, opts
+        self.t, self.env, self.opts = tentacle, environment, opts
+        self.mu = mu = np.ascontiguousarray(mu, dtype=np.float64)
         self.dipole = dipole_interaction
+        self.compiled = compiled is not False and not dipole_interaction
         self.cap = opts.max_continuation_steps * tentacle.n_segments
         self.steps = 0
         self.newton = 0
+        self.mesh = mesh_of(tentacle)
+        self.g_norm = float(np.linalg.norm(environment.g))
+        self.mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
 
     @property
     def exhausted(self) -> bool:
@@ -138,10 +164,8 @@ class _Run:
     def chain(self, length: float) -> Chain:
         return chain_at(self.t, self.env, length, self.dipole)
 
-    def solve(
-        self, chain: Chain, theta0: FloatArray, B: FloatArray, compiled: bool | None = None
-    ) -> Equilibrium:
-        eq = minimize(chain, theta0, self.mu, B, self.opts.newton, compiled=compiled)
+    def solve(self, chain: Chain, theta0: FloatArray, B: FloatArray) -> Equilibrium:
+        eq = minimize(chain, theta0, self.mu, B, self.opts.newton, compiled=self.compiled)
         self.steps += 1
         self.newton += eq.iterations
         return eq
@@ -157,13 +181,17 @@ class _Run:
     def push(
         self, theta: FloatArray, length_from: float, length_to: float, B: FloatArray
     ) -> tuple[Chain, Equilibrium, bool]:
-        """Grow the outside length from length_from to length_to [m] under the field B."""
+        """Grow the outside length from length_from to length_to [m] under the field B.
+
+        The same rule at every resolution: the first piece is max(one link, the segment /
+        push_per_segment), so with one link per segment it is the paper's push (the whole
+        segment straight, then relax), kept when the links already outside stay within
+        push_tol of where they were; otherwise the piece is halved (a partly emerged link)
+        until the branch is tracked or the finest piece shows a jump (a snap-through).
+        """
+        if self.compiled:
+            return self._push_compiled(theta, length_from, length_to, B)
         opts = self.opts
-        if self.t.links_per_segment == 1:
-            # the paper's rule: the whole segment appears straight, then the chain relaxes
-            chain = self.chain(length_to)
-            start = np.concatenate([np.zeros(chain.n_links - len(theta)), theta])
-            return chain, self.solve(chain, start, B), False
         span = length_to - length_from
         min_piece = span / 2**opts.max_push_refinement
         ell, piece = length_from, span / max(1, opts.push_per_segment)
@@ -198,10 +226,61 @@ class _Run:
                 trial = self.escape_saddle(chain, trial, B)
             eq, th, ell = trial, trial.theta, target
             piece = span
-        if eq is None or chain is None or ell < length_to:  # budget spent: relax once
+        if eq is None or chain is None or ell < length_to:
+            # budget spent: relax once at the full length, and say it did not converge
             chain = self.chain(length_to)
             eq = self.solve(chain, np.concatenate([np.zeros(chain.n_links - len(th)), th]), B)
+            eq.converged = False
         return chain, eq, snapped
+
+    def _push_compiled(
+        self, theta: FloatArray, length_from: float, length_to: float, B: FloatArray
+    ) -> tuple[Chain, Equilibrium, bool]:
+        """The push of ``push`` in the compiled kernel (chain models without dipole terms)."""
+        opts, t, mesh = self.opts, self.t, self.mesh
+        chain = self.chain(length_to)
+        th, hd, res = _kernels.push(
+            np.ascontiguousarray(theta, dtype=np.float64),
+            float(length_from),
+            float(length_to),
+            float(B[0]),
+            float(B[1]),
+            self.mu,
+            mesh.node,
+            mesh.length,
+            mesh.young,
+            mesh.density,
+            mesh.fraction,
+            mesh.segment,
+            t.area,
+            t.second_moment,
+            t.stiffness_rule is StiffnessRule.CONSISTENT,
+            chain._g_along,
+            chain._g_across,
+            self.g_norm,
+            chain.k_ref,
+            opts.newton.gradient_tol,
+            opts.newton.max_newton,
+            opts.newton.max_step,
+            opts.newton.step_tol,
+            opts.push_per_segment,
+            opts.push_tol,
+            opts.max_push_refinement,
+            t.link_length,
+            self.cap - self.steps,
+        )
+        self.steps += int(res[5])
+        self.newton += int(res[6])
+        eq = Equilibrium(
+            theta=th,
+            gradient_norm=float(res[1]),
+            converged=bool(res[2] > 0.5),
+            positive_definite=bool(res[3] > 0.5),
+            iterations=int(res[6]),
+            energy=float(res[0]),
+            hessian=Tridiagonal(hd, chain._bend_off),
+        )
+        return chain, eq, bool(res[4] > 0.5)
 
     def ramp(
         self,
@@ -209,19 +288,19 @@ class _Run:
         eq: Equilibrium,
         B_from: FloatArray,
         B_to: FloatArray,
-        compiled: bool | None = None,
     ) -> tuple[Equilibrium, bool]:
         """Track the equilibrium while B moves linearly from B_from to B_to.
 
         Predictor: the tangent dtheta/ds = -H^-1 d(dU/dtheta)/ds, capped at
         max_predicted_step; corrector: energy descent from the prediction. Returns
-        (equilibrium at B_to, snapped).
+        (equilibrium at B_to, snapped). Once the budget is spent the chain is relaxed once
+        at B_to and reported not converged.
         """
         opts = self.opts
         dB = np.asarray(B_to, dtype=np.float64) - np.asarray(B_from, dtype=np.float64)
         if not np.any(dB):
             return eq, False
-        if not chain.dipole_interaction and compiled is not False:
+        if self.compiled:
             return self._ramp_compiled(chain, eq, B_from, B_to)
         b = chain.body_moments(self.mu)
         d_alpha = b @ dB  # the loads are linear in B
@@ -241,7 +320,7 @@ class _Run:
             else:
                 pred = eq.theta
             B_new = B_from + (s + ds) * dB
-            trial = self.solve(chain, pred, B_new, compiled)
+            trial = self.solve(chain, pred, B_new)
             if (
                 trial.converged
                 and trial.positive_definite
@@ -255,15 +334,15 @@ class _Run:
                 continue
             # the tracked branch ended inside the smallest ramp step: the chain jumps
             snapped = True
-            eq = self.solve(chain, eq.theta, B_new, compiled)
+            eq = self.solve(chain, eq.theta, B_new)
             if not eq.positive_definite:
                 eq = self.escape_saddle(chain, eq, B_new)
             s += ds
             ds = 1.0
-        if s < 1.0:  # budget spent mid-ramp: at least relax at the final field
-            eq = self.solve(chain, eq.theta, np.asarray(B_to, dtype=np.float64), compiled)
+        if s < 1.0:  # budget spent mid-ramp: relax at the final field, not converged
+            eq = self.solve(chain, eq.theta, np.asarray(B_to, dtype=np.float64))
+            eq.converged = False
         return eq, snapped
-
 
     def _ramp_compiled(
         self, chain: Chain, eq: Equilibrium, B_from: FloatArray, B_to: FloatArray
@@ -271,7 +350,7 @@ class _Run:
         """The ramp of ``ramp`` in the compiled kernel (chain models without dipole terms)."""
         opts = self.opts
         mu = self.mu
-        mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
+        mu_norm = self.mu_norm
         theta, hd, res = _kernels.ramp(
             eq.theta,
             eq.hessian.diag,
@@ -294,7 +373,7 @@ class _Run:
             opts.max_predicted_step,
             opts.corrector_tol,
             opts.min_ramp_step,
-            max(1, self.cap - self.steps),
+            self.cap - self.steps,
         )
         self.steps += int(res[5])
         self.newton += int(res[6])
@@ -324,8 +403,8 @@ def ramp_field(
     ramp, on its own): returns (equilibrium at B_to, snapped). ``compiled=False`` runs the
     NumPy reference of the compiled kernel."""
     run = _Run(chain.tentacle, chain.environment, np.asarray(mu, dtype=np.float64), opts,
-               chain.dipole_interaction)
-    return run.ramp(chain, eq, np.asarray(B_from, float), np.asarray(B_to, float), compiled)
+               chain.dipole_interaction, compiled)
+    return run.ramp(chain, eq, np.asarray(B_from, float), np.asarray(B_to, float))
 
 
 def make_shape(
@@ -343,12 +422,21 @@ def make_shape(
     """The Shape of an equilibrium (with stability, clearance and residual), its margin and
     the smallest joint-space Hessian eigenvalue."""
     margin, lam = chain.stability(eq.hessian)
-    _, points = chain.kinematics(eq.theta)
+    if chain.dipole_interaction:
+        _, points = chain.kinematics(eq.theta)
+        residual = float(np.linalg.norm(chain.torques(eq.theta, mu, B)))
+    else:  # the same kinematics and torques in one compiled pass (most of a step's cost)
+        e = chain.e_ins
+        points, residual = _kernels.shape_summary(
+            eq.theta, chain.stiffness, chain.body_moments(mu), chain.lever, chain._g_along,
+            chain._g_across, float(B[0]), float(B[1]), chain.h, float(e[0]), float(e[1]),
+        )
     min_c, contacts = clearance(points, chain.tentacle.radius, obstacles, min_clearance)
-    residual = float(np.linalg.norm(chain.torques(eq.theta, mu, B)))
+    q = eq.theta.copy()
+    q[1:] -= eq.theta[:-1]
     shape = Shape(
         step=step,
-        joint_angles=eq.q,
+        joint_angles=q,
         points=points,
         stable=bool(margin > stability_tol),
         min_hessian_eigenvalue=lam,
@@ -372,18 +460,21 @@ def insert(
     *,
     min_clearance: float = 0.0,
     dipole_interaction: bool = False,
+    compiled: bool | None = None,
 ) -> Insertion:
     """The follow-the-leader insertion with everything the design solver needs.
 
     magnetization (n, 2) [A m^2], body frame, row 0 = segment 1 (tip); fields (n, 2) [T],
     row k-1 applied at step k (world frame). A link closer than ``min_clearance`` [m] to an
-    obstacle is a contact. Raises ProblemError on wrong shapes or non-finite values.
+    obstacle is a contact. ``compiled=False`` runs the NumPy reference of the compiled
+    kernels (push-out, ramp and Newton; see _Run). Raises ProblemError on wrong shapes or
+    non-finite values.
     """
     mu, Bs = check_design_inputs(tentacle, magnetization, fields)
     if not isinstance(environment, Environment):
         raise ProblemError("environment must be a solvers.model.Environment", ("environment",))
     obstacles = as_obstacles(obstacles)
-    run = _Run(tentacle, environment, mu, opts, dipole_interaction)
+    run = _Run(tentacle, environment, mu, opts, dipole_interaction, compiled)
     dl = tentacle.segment_length
     shapes: list[Shape] = []
     states: list[StepState] = []
