@@ -79,8 +79,8 @@ def main() -> None:
                 rates[name].setdefault(case, []).append(r)
     print(f"insertions/s, median of {args.rounds} rounds of {args.designs} random designs "
           f"(fields {args.field * 1e3:g} mT s.d.)")
-    head = f"{'n':>3} {'L':>2} {'this':>9}" + (f" {'other':>9} {'ratio':>6}" if args.against else "")
-    print(head)
+    head = f"{'n':>3} {'L':>2} {'this':>9}"
+    print(head + (f" {'other':>9} {'ratio':>6}" if args.against else ""))
     for n, L in CASES:
         key = f"{n},{L}"
         a = statistics.median(rates["this"][key])

@@ -17,8 +17,10 @@ import math
 import numpy as np
 from numba import njit
 
-# Newton outcome flags, packed into the returned float array (numba returns one type)
-_OUT_U, _OUT_GN, _OUT_CONV, _OUT_PD, _OUT_IT = range(5)
+# Newton outcome flags, packed into the returned float array (numba returns one type);
+# SADDLE: the descent had to leave an equilibrium that is not a minimum (a saddle, tiny
+# gradient), i.e. it started on (or met) a branch that has lost its stability
+_OUT_U, _OUT_GN, _OUT_CONV, _OUT_PD, _OUT_IT, _OUT_SADDLE = range(6)
 
 
 @njit(cache=True)
@@ -105,7 +107,7 @@ def newton(
     Where the Hessian is not positive definite it is shifted past its lowest eigenvalue;
     at a saddle (tiny gradient) the step follows the negative-curvature direction downhill.
     Returns (theta, diag of the final Hessian, [U, ||torque||_inf, converged, positive
-    definite, iterations]).
+    definite, iterations, left a saddle]).
     """
     N = theta0.shape[0]
     theta = theta0.copy()
@@ -125,6 +127,7 @@ def newton(
     hessian_diagonal(theta, alpha, beta, bend_diag, hd)
     converged = False
     pd = False
+    saddle = False
     it = 0
     for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
         gn = joint_torque_norm(g)
@@ -145,6 +148,7 @@ def newton(
                 for j in range(N):
                     p[j] = -g[j] / scale
             if gn <= 1e3 * tol:
+                saddle = True
                 gv = 0.0
                 vmax = 0.0
                 for j in range(N):
@@ -210,12 +214,13 @@ def newton(
             g_try[j] = -g[j]
         pd = solve_tridiagonal(hd, bend_off, g_try, p, wd, wl)
         converged = pd and gn <= 1e3 * tol
-    out = np.empty(5)
+    out = np.empty(6)
     out[_OUT_U] = U
     out[_OUT_GN] = gn
     out[_OUT_CONV] = 1.0 if converged else 0.0
     out[_OUT_PD] = 1.0 if pd else 0.0
     out[_OUT_IT] = it
+    out[_OUT_SADDLE] = 1.0 if saddle else 0.0
     return theta, hd, out
 
 
@@ -256,9 +261,11 @@ def ramp(
     Predictor: the tangent dtheta/ds = -H^-1 d(dU/dtheta)/ds, capped at
     max_predicted_step; corrector: Newton from the prediction, rejected (and the ramp step
     halved) when it lands further than corrector_tol from the prediction or not on a
-    minimum; below min_ramp_step the branch is lost and the chain snaps through to the
-    minimum descent finds (escaping a saddle along its softest mode). ``budget`` caps the
-    corrector solves. The Newton tolerance at field B is
+    minimum (or only after leaving a saddle: the predicted point is an equilibrium that
+    lost its stability, a bifurcation); below min_ramp_step the branch is lost and the
+    chain snaps through to the minimum descent finds (escaping a saddle along its softest
+    mode). ``budget`` caps the corrector solves; once spent, the chain is relaxed at B_to
+    and reported not converged. The Newton tolerance at field B is
     gradient_tol * (tol_base + tol_per_tesla |B|).
 
     Returns (theta, Hessian diagonal, [U, ||torque||, converged, pd, snapped, solves,
@@ -287,7 +294,7 @@ def ramp(
     snapped = False
     solves = 0
     newton_its = 0
-    info = np.zeros(5)
+    info = np.zeros(6)
     info[_OUT_CONV] = 1.0
     info[_OUT_PD] = 1.0 if pd0 else 0.0
     if dBx == 0.0 and dBy == 0.0:
@@ -322,7 +329,12 @@ def ramp(
         dist = 0.0
         for j in range(N):
             dist = max(dist, abs(th_new[j] - pred[j]))
-        if out[_OUT_CONV] > 0.5 and out[_OUT_PD] > 0.5 and dist <= corrector_tol:
+        if (
+            out[_OUT_CONV] > 0.5
+            and out[_OUT_PD] > 0.5
+            and out[_OUT_SADDLE] < 0.5
+            and dist <= corrector_tol
+        ):
             theta = th_new
             hd = hd_new
             pd = True
@@ -511,7 +523,7 @@ def _escape(
     start = np.empty(N)
     best_U = math.inf
     best_pd = False
-    th_best, hd_best, out_best = theta, hd, np.zeros(5)
+    th_best, hd_best, out_best = theta, hd, np.zeros(6)
     its = 0
     for sgn in (1.0, -1.0):
         for j in range(N):
@@ -563,8 +575,9 @@ def push(
     """Grow the outside length from ell_from to ell_to [m] under the field (Bx, By) [T]
     (forward._Run.push, its reference): the emerging material leaves the introducer
     straight, a piece at a time, each piece relaxed from the last state. A piece after
-    which the links already outside lie further than push_tol [rad] from where they were
-    (or land off a minimum) is halved; a jump that survives the finest piece
+    which the links already outside lie further than push_tol [rad] from where they were,
+    that lands off a minimum, or whose descent had to leave a saddle (the tracked branch
+    turned unstable: a bifurcation) is halved; a jump that survives the finest piece
     (span / 2**max_push_refinement) is a snap-through. ``budget`` caps the Newton solves;
     once spent, the chain at ell_to is relaxed once and reported not converged.
 
@@ -583,7 +596,7 @@ def push(
     newton_its = 0
     have = False
     hd = np.empty(0)
-    info = np.zeros(5)
+    info = np.zeros(6)
     B_abs = math.hypot(Bx, By)
     mu_norm = np.empty(mu.shape[0])
     for s in range(mu.shape[0]):
@@ -616,7 +629,12 @@ def push(
         moved = 0.0
         for j in range(th.shape[0]):
             moved = max(moved, abs(t2[new + j] - th[j]))
-        if o2[_OUT_CONV] > 0.5 and o2[_OUT_PD] > 0.5 and moved <= push_tol:
+        if (
+            o2[_OUT_CONV] > 0.5
+            and o2[_OUT_PD] > 0.5
+            and o2[_OUT_SADDLE] < 0.5
+            and moved <= push_tol
+        ):
             th, hd, info, ell, have = t2, h2, o2, target, True
             piece *= 2.0
             continue

@@ -593,6 +593,9 @@ class Equilibrium:
     iterations: int
     energy: float
     hessian: Tridiagonal
+    # the descent had to leave an equilibrium that is not a minimum (a saddle with a tiny
+    # gradient): where it started from a tracked branch, that branch lost its stability
+    escaped_saddle: bool = False
 
     @property
     def q(self) -> FloatArray:
@@ -657,12 +660,14 @@ def minimize(
             iterations=int(out[4]),
             energy=float(out[0]),
             hessian=Tridiagonal(hd, chain._bend_off),
+            escaped_saddle=bool(out[5] > 0.5),
         )
     theta = np.array(theta0, dtype=np.float64)
     U, g, H = chain.evaluate(theta, alpha, beta, dip)
     scale = float(np.mean(chain.stiffness))
     converged = False
     pd = False
+    saddle = False
     it = 0
     for it in range(1, opts.max_newton + 1):  # noqa: B007  (it is reported)
         gn = float(np.abs(np.cumsum(g[::-1])).max())  # the joint torques' largest
@@ -679,6 +684,7 @@ def minimize(
             if p is None:  # numerically indefinite after the shift: a plain gradient step
                 p = -g / scale
             if gn <= 1e3 * tol:
+                saddle = True
                 p = p + (0.1 if float(g @ v) <= 0.0 else -0.1) * v / float(np.max(np.abs(v)))
         pn = float(np.abs(p).max())
         if not math.isfinite(pn):
@@ -726,6 +732,7 @@ def minimize(
         iterations=it,
         energy=U,
         hessian=H,
+        escaped_saddle=saddle,
     )
 
 

@@ -12,17 +12,19 @@ last state. The first piece is max(one link, the segment / ``push_per_segment``)
 link per segment (the paper's model) that is the paper's push, the whole segment appearing
 straight at the insertion point with the earlier links carried one position distally, then
 relaxed. A piece after which the links already outside lie further than ``push_tol`` from
-where they were, or that does not land on a minimum, is halved (a partly emerged link), and a
-jump that survives the finest piece is a snap-through: the tracked equilibrium lost its
-stability while the segment emerged (with one link per segment too: a magnet pushed out
-against a strong field, a chain pushed up against gravity).
+where they were, that does not land on a minimum, or whose descent had to leave a saddle, is
+halved (a partly emerged link), and a piece that still fails at the finest size is a
+snap-through: the tracked equilibrium lost its stability while the segment emerged, at one
+link per segment as at many. It either ends at a fold (a jump), or turns unstable at a
+bifurcation (a magnet pushed out straight against an axial field: by symmetry the straight
+shape stays an equilibrium, an unstable one, which the descent has to leave).
 
 During the ramp a corrector that lands further than ``corrector_tol`` from its prediction,
-or on a point that is not a minimum, halves the ramp step; below ``min_ramp_step`` the branch
-is lost and the chain *snaps through* to the minimum that descent finds. Snap-through is
-reported on the step's shape. The work is bounded: the solver never loops and never raises
-for a hard case (a step whose budget ran out is relaxed once and reported as not converged,
-``Shape.converged``).
+on a point that is not a minimum, or only after leaving a saddle, halves the ramp step; below
+``min_ramp_step`` the branch is lost and the chain *snaps through* to the minimum that
+descent finds. Snap-through is reported on the step's shape. The work is bounded: the solver
+never loops and never raises for a hard case (a step whose budget ran out is relaxed once and
+reported as not converged, ``Shape.converged``).
 
 The push-out, the ramp and Newton run in compiled kernels (_kernels.py); the NumPy iteration
 here (``compiled=False``) is their reference, follows the same rules, reports the same flags,
@@ -213,7 +215,12 @@ class _Run:
             moved = (
                 float(np.max(np.abs(trial.theta[new:] - th))) if len(th) else 0.0
             )
-            if trial.converged and trial.positive_definite and moved <= opts.push_tol:
+            if (
+                trial.converged
+                and trial.positive_definite
+                and not trial.escaped_saddle
+                and moved <= opts.push_tol
+            ):
                 eq, th, ell = trial, trial.theta, target
                 piece *= 2.0
                 continue
@@ -324,6 +331,7 @@ class _Run:
             if (
                 trial.converged
                 and trial.positive_definite
+                and not trial.escaped_saddle
                 and float(np.max(np.abs(trial.theta - pred))) <= opts.corrector_tol
             ):
                 eq, s = trial, s + ds

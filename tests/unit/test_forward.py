@@ -147,3 +147,56 @@ def test_buckling_during_push_out_is_a_snap_through_on_a_fine_chain() -> None:
         assert all(s.stable for s in ins.shapes)
         tip_x = abs(ins.shapes[-1].points[-1][0])
         assert bool(tip_x > 1e-3) == buckles
+
+
+def _fd_hessian(sm: StepModel, q: np.ndarray, mu: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """d^2U/dq^2 by central differences of the step model's energy (no solver involved)."""
+    eps = 1e-4
+    N = len(q)
+    H = np.empty((N, N))
+    E = np.eye(N) * eps
+    for a in range(N):
+        for b in range(N):
+            H[a, b] = (
+                sm.energy(q + E[a] + E[b], mu, B) - sm.energy(q + E[a] - E[b], mu, B)
+                - sm.energy(q - E[a] + E[b], mu, B) + sm.energy(q - E[a] - E[b], mu, B)
+            ) / (4 * eps * eps)
+    return 0.5 * (H + H.T)
+
+
+@pytest.mark.parametrize("links", [1, 2])
+def test_push_out_that_loses_stability_is_a_snap_through_at_every_resolution(links: int) -> None:
+    """The tip's magnet along a strong axial field, the next segment's magnet against it, no
+    gravity. By symmetry the straight tentacle is an equilibrium at every emerged length. It
+    is stable with the tip alone out (step 1) and, for a field strong enough, unstable once
+    the second segment is fully out (both from the energy's finite-difference Hessian, no
+    solver): the straight branch that the push-out tracks loses its stability on the way
+    (a bifurcation), so step 2 must report a snap-through, at one link per segment as at
+    two, on the compiled path and its reference. Below that field the straight branch
+    stays stable and nothing snaps."""
+    t = Tentacle(n_segments=2, links_per_segment=links)
+    env = Environment(gravity=(0.0, 0.0))
+    C, k = t.moment_magnitude, t.reference_stiffness
+    mu = np.array([[0.0, -C], [0.0, C]])  # e_ins = (0, -1): segment 1 along it, 2 against
+    seen = set()
+    for x in (1.2, 1.5, 1.8, 2.2, 3.0):
+        B = np.tile([0.0, -x * k / C], (2, 1))
+        sm1, sm2 = StepModel(t, env, 1), StepModel(t, env, 2)
+        zero1, zero2 = np.zeros(sm1.n_links), np.zeros(sm2.n_links)
+        assert np.max(np.abs(sm1.gradient(zero1, mu, B[0]))) == 0.0  # straight: equilibrium
+        assert np.max(np.abs(sm2.gradient(zero2, mu, B[0]))) == 0.0
+        lam_start = np.linalg.eigvalsh(_fd_hessian(sm1, zero1, mu, B[0]))[0]
+        lam_end = np.linalg.eigvalsh(_fd_hessian(sm2, zero2, mu, B[0]))[0]
+        assert lam_start > 0.1 * k
+        assert abs(lam_end) > 0.005 * k  # clear of the critical field
+        loses = bool(lam_end < 0.0)
+        seen.add(loses)
+        for compiled in (None, False):
+            ins = insert(t, env, mu, B, compiled=compiled)
+            assert not ins.shapes[0].snap_through
+            assert ins.shapes[1].snap_through is loses
+            assert ins.success and all(s.stable for s in ins.shapes)
+            # where it snapped it left the straight branch; elsewhere it stayed on it
+            tip_x = abs(ins.shapes[1].points[-1][0])
+            assert (tip_x > 1e-3) if loses else (tip_x < 1e-9)
+    assert seen == {False, True}

@@ -102,3 +102,141 @@ def test_stability_margin_is_resolution_free_and_one_unloaded() -> None:
         assert margin == pytest.approx(1.0, rel=1e-12)
         # the joint-space eigenvalue of the unloaded chain is its softest spring
         assert lam == pytest.approx(np.linalg.eigvalsh(np.diag(chain.stiffness))[0], rel=1e-9)
+
+
+def _random_case(seed: int):
+    """A random tentacle, design and set of solver limits, tight enough that many steps do
+    not converge (few Newton iterations, a small continuation budget)."""
+    from solvers.chain import NewtonOptions
+    from solvers.forward import ForwardOptions
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 5))
+    L = int(rng.choice([1, 1, 2, 3]))
+    rule = StiffnessRule.CONSISTENT if rng.random() < 0.5 else StiffnessRule.PAPER
+    t = Tentacle(n_segments=n, links_per_segment=L, stiffness_rule=rule)
+    env = Environment(gravity=tuple(rng.normal(size=2) * 5.0))
+    ang = rng.uniform(-math.pi, math.pi, n)
+    mu = t.moment_magnitude * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    B = rng.normal(size=(n, 2)) * rng.choice([0.003, 0.01, 0.02])
+    opts = ForwardOptions(
+        newton=NewtonOptions(max_newton=int(rng.choice([3, 8, 60]))),
+        max_continuation_steps=int(rng.choice([1, 5, 2000])),
+    )
+    return t, env, mu, B, opts
+
+
+def test_compiled_and_reference_insertions_agree_on_random_cases_converged_or_not() -> None:
+    """The compiled push-out, ramp and Newton against their NumPy reference (compiled=False)
+    on random inputs, many of them cut short by the solver's limits: the same equilibria,
+    the same converged and snap-through flags, the same work. A shape said to be converged
+    is an equilibrium (its joint torques vanish, checked on the step's own model)."""
+    from solvers.chain import StepModel, torque_scale
+    from solvers.forward import insert
+
+    flags = []
+    for seed in range(40):
+        t, env, mu, B, opts = _random_case(seed)
+        fast = insert(t, env, mu, B, opts=opts)
+        slow = insert(t, env, mu, B, opts=opts, compiled=False)
+        assert fast.converged == slow.converged, seed
+        assert [s.snap_through for s in fast.shapes] == [s.snap_through for s in slow.shapes]
+        assert [s.stable for s in fast.shapes] == [s.stable for s in slow.shapes]
+        assert fast.continuation_steps == slow.continuation_steps
+        for a, b in zip(fast.shapes, slow.shapes, strict=True):
+            np.testing.assert_allclose(a.joint_angles, b.joint_angles, rtol=0, atol=1e-8)
+            if a.converged:
+                sm = StepModel(t, env, a.step)
+                tol = opts.newton.gradient_tol * torque_scale(sm, mu, B[a.step - 1])
+                g = sm.gradient(a.joint_angles, mu, B[a.step - 1])
+                assert np.max(np.abs(g)) <= 1e3 * tol, (seed, a.step)
+        flags.extend(fast.converged)
+    # the cases exercise both outcomes
+    assert 0 < sum(flags) < len(flags)
+    assert len(flags) - sum(flags) >= 10
+
+
+@pytest.mark.parametrize("compiled", [None, False])
+def test_an_insertion_out_of_budget_reports_its_remaining_steps_not_converged(compiled) -> None:
+    """Once the continuation budget is spent every remaining step is relaxed once and said
+    not converged, on the compiled path and on its NumPy reference alike."""
+    from solvers.forward import ForwardOptions, insert
+
+    t = Tentacle(n_segments=4)
+    env = Environment()
+    rng = np.random.default_rng(2)
+    mu, _ = _design(rng, t, 0.0)
+    B = rng.normal(size=(4, 2)) * 0.01
+    full = insert(t, env, mu, B, compiled=compiled)
+    assert full.success
+    cut = insert(t, env, mu, B, opts=ForwardOptions(max_continuation_steps=1), compiled=compiled)
+    # the budget (4 solves) is spent within the first steps
+    assert cut.continuation_steps < full.continuation_steps
+    assert not cut.shapes[-1].converged
+    assert not cut.success
+
+
+@pytest.mark.parametrize("compiled", [None, False])
+def test_a_ramp_cut_by_its_budget_is_not_converged(compiled) -> None:
+    """The fold ramp needs many corrector solves; with one allowed the ramp is relaxed at the
+    final field and must say it did not converge (the NumPy reference said converged)."""
+    from solvers.forward import ForwardOptions
+
+    t = Tentacle(n_segments=1)
+    env = Environment(gravity=(0.0, 0.0))
+    chain = Chain.at_step(t, env, 1)
+    mu = axial_magnetization(t, env)
+    B0 = 0.01 * np.array([math.sin(3.0), -math.cos(3.0)])
+    B1 = 0.01 * np.array([math.sin(4.0), -math.cos(4.0)])
+    eq = minimize(chain, np.zeros(1), mu, B0)
+    done, _ = ramp_field(chain, eq, mu, B0, B1, compiled=compiled)
+    assert done.converged
+    cut, _ = ramp_field(chain, eq, mu, B0, B1, ForwardOptions(max_continuation_steps=1),
+                        compiled=compiled)
+    assert not cut.converged
+
+
+def test_compiled_chain_layout_is_the_chains() -> None:
+    """The push-out kernel builds partly emerged chains itself: they must be chain.Chain's."""
+    from solvers._kernels import chain_layout
+    from solvers.chain import mesh_of
+
+    rng = np.random.default_rng(7)
+    env = Environment(gravity=(1.0, -9.81))
+    for t in (
+        Tentacle(n_segments=3),
+        Tentacle(n_segments=3, links_per_segment=2),
+        Tentacle(n_segments=2, links_per_segment=5, stiffness_rule=StiffnessRule.CONSISTENT,
+                 magnetic_distal=False),
+    ):
+        m = mesh_of(t)
+        total = t.n_segments * t.segment_length
+        lengths = [*rng.uniform(0.02 * t.link_length, total, 20), t.link_length, total,
+                   t.segment_length, t.segment_length + 1e-9 * t.link_length]
+        for ell in lengths:
+            ch = Chain(t, env, float(ell))
+            frac, seg, k, bd, bo, lever, mass = chain_layout(
+                float(ell), m.node, m.length, m.young, m.density, m.fraction, m.segment,
+                t.area, t.second_moment, t.stiffness_rule is StiffnessRule.CONSISTENT,
+            )
+            assert len(k) == ch.n_links
+            np.testing.assert_array_equal(seg, ch.segment)
+            for got, want in ((frac, ch.fraction), (k, ch.stiffness), (bd, ch._bend_diag),
+                              (bo, ch._bend_off), (lever, ch.lever)):
+                np.testing.assert_allclose(got, want, rtol=1e-13, atol=0)
+            assert mass == pytest.approx(float(np.sum(ch.mass)), rel=1e-13)
+
+
+def test_compiled_shape_summary_is_the_chains_kinematics_and_torques() -> None:
+    from solvers._kernels import shape_summary
+
+    rng = np.random.default_rng(5)
+    t = Tentacle(n_segments=3, links_per_segment=3)
+    env = Environment(gravity=(2.0, -9.81), insertion_direction=(0.6, -0.8))
+    ch = Chain.at_step(t, env, 3)
+    mu, B = _design(rng, t, 0.01)
+    theta = rng.normal(size=ch.n_links)
+    p, r = shape_summary(theta, ch.stiffness, ch.body_moments(mu), ch.lever, ch._g_along,
+                         ch._g_across, float(B[0]), float(B[1]), ch.h, *map(float, ch.e_ins))
+    np.testing.assert_allclose(p, ch.kinematics(theta)[1], rtol=0, atol=1e-15)
+    assert r == pytest.approx(float(np.linalg.norm(ch.torques(theta, mu, B))), rel=1e-12)
