@@ -30,15 +30,24 @@ def _design(rng: np.random.Generator, t: Tentacle, field: float):
     ],
 )
 @pytest.mark.parametrize("seed", range(4))
-def test_compiled_newton_equals_the_numpy_iteration(tentacle: Tentacle, step: int, seed: int):
+@pytest.mark.parametrize("max_newton", [2, 60])
+def test_compiled_newton_equals_the_numpy_iteration(
+    tentacle: Tentacle, step: int, seed: int, max_newton: int
+):
+    """Converged or cut short after two iterations, both report the same point and flags."""
+    from solvers.chain import NewtonOptions
+
     rng = np.random.default_rng(seed)
     env = Environment(gravity=(1.0, -9.81))
     chain = Chain.at_step(tentacle, env, step)
     mu, B = _design(rng, tentacle, 0.01)
     theta0 = rng.normal(size=chain.n_links) * 0.2
-    fast = minimize(chain, theta0, mu, B)
-    slow = minimize(chain, theta0, mu, B, compiled=False)
+    opts = NewtonOptions(max_newton=max_newton)
+    fast = minimize(chain, theta0, mu, B, opts)
+    slow = minimize(chain, theta0, mu, B, opts, compiled=False)
     assert fast.converged == slow.converged and fast.positive_definite == slow.positive_definite
+    assert fast.iterations == slow.iterations
+    assert fast.escaped_saddle == slow.escaped_saddle
     np.testing.assert_allclose(fast.theta, slow.theta, rtol=0, atol=1e-9)
     if fast.converged:
         # an equilibrium: the joint torques vanish to the solver's tolerance
