@@ -200,3 +200,66 @@ def test_push_out_that_loses_stability_is_a_snap_through_at_every_resolution(lin
             tip_x = abs(ins.shapes[1].points[-1][0])
             assert (tip_x > 1e-3) if loses else (tip_x < 1e-9)
     assert seen == {False, True}
+
+
+def _track_push_out(t: Tentacle, env: Environment, mu, B, theta0, increments: int):
+    """An independent continuation of segment 2's push-out: the emerged length in equal
+    increments, each equilibrium by scipy's BFGS on the chain's energy from the last one (the
+    emerging piece straight), and the smallest eigenvalue of a finite-difference Hessian
+    there. Returns [(largest change of the links already out, lambda_min / k_ref)]."""
+    from scipy.optimize import minimize as sp_minimize
+
+    dl = t.segment_length
+    th = np.asarray(theta0, dtype=float)
+    out = []
+    for ell in np.linspace(dl, 2 * dl, increments + 1)[1:]:
+        ch = Chain(t, env, float(ell))
+        alpha, beta = ch.loads(mu, B)
+
+        def f(x, ch=ch, alpha=alpha, beta=beta):
+            return ch.energy_gradient(x, alpha, beta)
+
+        new = ch.n_links - len(th)
+        r = sp_minimize(f, np.concatenate([np.zeros(new), th]), jac=True, method="BFGS",
+                        options={"gtol": 1e-13 * ch.k_ref, "maxiter": 5000})
+        eps = 1e-7
+        H = np.array([(f(r.x + eps * e)[1] - f(r.x - eps * e)[1]) / (2 * eps)
+                      for e in np.eye(len(r.x))])
+        lam = float(np.linalg.eigvalsh(0.5 * (H + H.T))[0]) / ch.k_ref
+        out.append((float(np.max(np.abs(r.x[new:] - th))), lam))
+        th = r.x
+    return out
+
+
+@pytest.mark.parametrize("links", [1, 2])
+def test_push_out_through_a_fold_is_a_snap_through_at_every_resolution(links: int) -> None:
+    """No symmetry this time: two oblique magnets in a fixed field (found by a random search),
+    no gravity. While segment 2 emerges, an independent continuation sees the tracked
+    minimum soften (its smallest Hessian eigenvalue falls towards zero) and then the chain
+    jump by radians within one small increment: a fold. The insertion must report a
+    snap-through at step 2 (the field does not change: it happens in the push-out), at one
+    link per segment as at two; with half the field the same continuation is smooth and
+    nothing snaps."""
+    t = Tentacle(n_segments=2, links_per_segment=links)
+    env = Environment(gravity=(0.0, 0.0))
+    C, k = t.moment_magnitude, t.reference_stiffness
+    ang = np.array([-0.43, 1.80])
+    mu = C * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    for scale, folds in ((1.0, True), (0.5, False)):
+        B = scale * np.array([-0.86, 0.26]) * k / C
+        Bs = np.array([B, B])
+        ref = insert(t, env, mu, Bs)
+        assert ref.shapes[0].stable and not ref.shapes[0].snap_through
+        track = _track_push_out(t, env, mu, B, ref.states[0].equilibrium.theta, 100)
+        jumps = [j for j, _ in track]
+        i = int(np.argmax(jumps))
+        lam = [v for _, v in track]
+        if folds:
+            assert jumps[i] > 0.5  # radians, within 1 % of the segment's length
+            assert min(lam[:i]) > 0.0 and lam[i - 1] < 0.25 * lam[0]  # a minimum that softens
+        else:
+            assert jumps[i] < 0.05 and min(lam) > 0.1
+        for compiled in (None, False):
+            ins = insert(t, env, mu, Bs, compiled=compiled)
+            assert ins.shapes[1].snap_through is folds
+            assert ins.success and all(s.stable for s in ins.shapes)
