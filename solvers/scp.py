@@ -331,7 +331,7 @@ def run_scp(
     accuracy = Accuracy.ROUGH
     status, reason = SCPStatus.MAX_ITERATIONS, "iteration limit"
     inaccurate_point = False
-    merits = [phi]
+    accepted_evs = [ev]  # the accepted points, for the no-progress rule
     it = 0
     while it < opts.max_iterations:
         if phi <= opts.tol_merit:
@@ -423,11 +423,9 @@ def run_scp(
             w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
             phi = merit(ev, margin, opts.stability_weight, w_c)
             inaccurate_point = sol.status == "optimal_inaccurate"
-            merits.append(phi)
-        if (
-            accepted
-            and len(merits) > window
-            and merits[-1] >= (1.0 - opts.tol_progress) * merits[-1 - window]
+            accepted_evs = [*accepted_evs[-window:], ev]
+        if accepted and len(accepted_evs) > window and _no_progress(
+            accepted_evs[0], ev, opts, w_c
         ):
             status = SCPStatus.CONVERGED
             reason = (
@@ -469,6 +467,14 @@ def run_scp(
         history=record.records,
         endgame_steps=n_end,
     )
+
+
+def _no_progress(old: Evaluation, new: Evaluation, opts: SCPOptions, w_c: float) -> bool:
+    """The merit fell by less than ``tol_progress`` of itself from ``old`` to ``new``, both
+    measured with the newest point's clearance weight: the weight follows ||r||, and merits
+    carrying different weights can seem to stall (or to progress) when the other cannot."""
+    margin, w = opts.stability_margin, opts.stability_weight
+    return merit(new, margin, w, w_c) >= (1.0 - opts.tol_progress) * merit(old, margin, w, w_c)
 
 
 def endgame(

@@ -603,7 +603,7 @@ class Subproblem:
                     max(data.margin, 0.0),
                     data.w_circle / sc,
                     data.w_stability / sc,
-                    min(self.w_d / sc, 1e2),
+                    self.regulariser_weight(sc) / sc,
                     data.w_clearance / sc,
                 ]
             ),
@@ -746,8 +746,14 @@ class Subproblem:
             + data.w_circle * t.sum()
             + data.w_stability * sig.sum()
             + data.w_clearance * float(np.sum(xi))
-            + self.w_d * d @ d
+            + self.regulariser_weight(max(data.scale, 1e-30)) * d @ d
         )
+
+    def regulariser_weight(self, scale: float) -> float:
+        """w_d in the merit's units: 1e-8, but at most 1e2 once divided by the objective's
+        scale (a tiny merit would otherwise make the regulariser dominate the model). The
+        subproblem and the value handed to the ratio test use this same weight."""
+        return min(self.w_d, 1e2 * scale)
 
     def zero_value(self, data: SubproblemData) -> float:
         """The subproblem objective at d = 0 (with the best t, sigma for it)."""

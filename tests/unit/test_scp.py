@@ -343,3 +343,52 @@ def test_slack_weight_in_the_ratio_is_the_weight_the_subproblem_used() -> None:
     ev = Evaluation(x=np.zeros(12), r=np.zeros(3), margins=np.array([0.0, 0.05, 0.1]),
                     bounds=np.array([0, 1, 2, 3]))
     assert merit(ev, 0.05, 2.0) == pytest.approx(2.0 * 0.05)
+
+
+# ----------------------------------------------------------------- model and merit agree
+class TradingClearance(Quadratic):
+    """A linear residual exact at x* and one clearance row per step that x* violates: the
+    penalised optimum trades error for clearance, so ||r|| *grows* along the accepted steps
+    while the violation falls (what a design near an obstacle does)."""
+
+    def __init__(self, ctx: Context, x_star: np.ndarray) -> None:
+        super().__init__(ctx, x_star)
+        n = ctx.n
+        rng = np.random.default_rng(11)
+        self.a = np.full(n, -0.05)  # [-] every step short of clearance at x*
+        self.b = np.zeros((n, 4 * n))
+        for k in range(n):
+            cols = [*range(2 * (k + 1)), 2 * n + 2 * k, 2 * n + 2 * k + 1]
+            self.b[k, cols] = rng.normal(size=len(cols))
+        self.b[:, : 2 * n] = 0.0  # through the fields only: the moments stay on the circle
+
+    def _g(self, x: np.ndarray) -> np.ndarray:
+        return self.a + self.b @ (x - self.x_star)
+
+    def evaluate(self, x: np.ndarray, near: Evaluation | None = None) -> Evaluation:
+        ev = super().evaluate(x, near)
+        return replace(ev, clearance_violation=float(np.sum(np.maximum(0.0, -self._g(x)))))
+
+    def linearize(self, ev: Evaluation) -> Evaluation:
+        ev = super().linearize(ev)
+        g = self._g(ev.x)
+        return replace(ev, G=[self.b[k : k + 1] for k in range(self.ctx.n)],
+                       g=[g[k : k + 1] for k in range(self.ctx.n)])
+
+
+def test_no_progress_is_judged_at_one_clearance_weight() -> None:
+    """The clearance weight follows ||r||, so along a run that trades error for clearance
+    the merits of successive accepted points carry different weights. Judged like that the
+    merit seems to stall (it grows with the weight) while at any one weight every step
+    lowers it; a run must not stop as converged with the clearance still short while the
+    exact penalty could remove it."""
+    ctx = replace(_ctx(1), clearance_rows=1)
+    xs = _x_star(ctx)
+    res = TradingClearance(ctx, xs)
+    opts = SCPOptions(initial_radius=0.01, max_iterations=60, endgame_steps=0)
+    out = run_scp(res, xs.copy(), np.ones(3), opts, max_field_change=None,
+                  deadline=time.perf_counter() + 30)
+    # before the weights were made equal, the run stopped on "no further progress" after
+    # three accepted steps with the clearance still short by 0.05 dl at every step
+    assert out.converged, out.reason
+    assert out.evaluation.clearance_violation < 1e-6, out.reason

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -169,3 +171,26 @@ def test_the_cache_can_be_switched_off(tmp_path, monkeypatch) -> None:
     key, data = _captured_data(n=2)
     assert np.all(np.isfinite(Subproblem(key).solve(data).d))
     assert sub_module.warm_up() == 0
+
+
+def test_model_value_carries_the_regulariser_weight_the_solver_used() -> None:
+    """At a tiny merit the step regulariser's weight is capped in the subproblem (its
+    objective is divided by the merit). The value handed to the ratio test must use the same
+    weight: d = 0 is feasible, so the solver's optimum can never be worse than it, and a
+    negative predicted decrease would read as stationarity (a converged that is not)."""
+    key, data = _captured_data()
+    subp = Subproblem(key)
+    f = 1e-6  # ||r|| ~ 1e-6: a merit of ~1e-12, well below the cap's knee
+    m = data.model
+    small = replace(
+        data,
+        model=replace(m, tB=m.tB * f, RB=m.RB * f, S=m.S * f, tm=m.tm * f, Rm=m.Rm * f),
+        w_circle=data.w_circle * f * f,
+        w_stability=data.w_stability * f * f,
+        scale=data.scale * f * f,
+    )
+    sol = subp.solve(small, Accuracy.FINE)
+    assert sol.status == "optimal"
+    assert float(np.max(np.abs(sol.d))) > 1e-3  # a real step, which the regulariser prices
+    predicted = sol.zero_value - sol.model_value
+    assert predicted >= -1e-6 * sol.zero_value
