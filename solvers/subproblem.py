@@ -161,17 +161,18 @@ def block_qr(
         blocks[k, : b - a, :2] = J[a:b, p2 + 2 * k : p2 + 2 * k + 2]
         blocks[k, : b - a, 2 : 2 + p2] = J[a:b, :p2]
         blocks[k, : b - a, 2 + p2] = r[a:b]
-    Q, R = np.linalg.qr(blocks[:, :, :2], mode="complete")  # (n, m, m), (n, m, 2)
-    rest = np.matmul(Q.transpose(0, 2, 1), blocks[:, :, 2:])  # Q^T [J_mu | r]
+    # the triangular factor of [J_B | J_mu | r] alone: its first two rows are the pivots
+    # [R_B | S | tB], the rest an orthogonal image of the rows beyond them (all the second
+    # stage needs); no Q is formed (at n = 32 forming it was most of the factorisation)
+    R = np.linalg.qr(blocks, mode="r")  # (n, min(m, 3 + 2n), 3 + 2n)
     RB = np.stack([R[:, 0, 0], R[:, 0, 1], R[:, 1, 1]], axis=1)
-    # a step with a single row has no second pivot: its second rotated row is zero padding
-    S = rest[:, :2, :p2].reshape(p2, p2)
-    tB = rest[:, :2, p2].reshape(p2)
-    tail = rest[:, 2:, :]  # rows beyond the pivots: they see the moments only
-    Jr = np.vstack([tail[:, :, :p2].reshape(-1, p2), np.zeros((p2, p2))])
-    rr = np.concatenate([tail[:, :, p2].reshape(-1), np.zeros(p2)])
-    Q2, Rm = np.linalg.qr(Jr, mode="reduced")
-    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=Q2.T @ rr, Rm=Rm)
+    # a step with a single row has no second pivot: its second row is zero
+    S = R[:, :2, 2 : 2 + p2].reshape(p2, p2)
+    tB = R[:, :2, 2 + p2].reshape(p2)
+    tail = R[:, 2:, 2:]  # rows beyond the pivots: they see the moments only
+    rest = np.vstack([tail.reshape(-1, p2 + 1), np.zeros((p2, p2 + 1))])
+    R2 = np.linalg.qr(rest, mode="r")
+    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=R2[:p2, :p2].copy())
 
 
 @dataclass(slots=True)

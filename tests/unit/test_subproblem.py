@@ -194,3 +194,26 @@ def test_model_value_carries_the_regulariser_weight_the_solver_used() -> None:
     assert float(np.max(np.abs(sol.d))) > 1e-3  # a real step, which the regulariser prices
     predicted = sol.zero_value - sol.model_value
     assert predicted >= -1e-6 * sol.zero_value
+
+
+@pytest.mark.parametrize("rows", [[1, 2, 3, 4], [2, 6, 12, 20], [1, 1, 9, 30]])
+def test_block_factorisation_is_the_least_squares_model_up_to_a_constant(rows) -> None:
+    """||r + J d||^2 - ||r + J d'||^2 from the structured factors equals the same computed
+    directly, for random data of the loop's structure (step k's rows free of the other
+    steps' field columns), tall and short steps alike."""
+    n = len(rows)
+    rng = np.random.default_rng(5)
+    bounds = np.concatenate([[0], np.cumsum(rows)])
+    J = rng.normal(size=(bounds[-1], 4 * n))
+    for k in range(n):
+        for j in range(n):
+            if j != k:
+                J[bounds[k] : bounds[k + 1], 2 * n + 2 * j : 2 * n + 2 * j + 2] = 0.0
+    r = rng.normal(size=bounds[-1])
+    model = sub_module.block_qr(J, r, bounds, n)
+    for _ in range(5):
+        d1, d2 = rng.normal(size=4 * n), rng.normal(size=4 * n)
+        direct = np.sum((r + J @ d1) ** 2) - np.sum((r + J @ d2) ** 2)
+        assert model.value(d1) - model.value(d2) == pytest.approx(direct, rel=1e-10, abs=1e-10)
+    # and d = 0 is the residual itself, less what no step can remove
+    assert model.zero_value() <= float(r @ r) + 1e-10
