@@ -38,6 +38,7 @@ import numpy as np
 from .assessment import assess
 from .errors import ProblemError
 from .forward import insert
+from .fullspace import FullSpaceResidual
 from .metrics import compute_metrics, paper_residual, validity_warnings
 from .model import Environment, FloatArray, StiffnessRule, Tentacle, axial_magnetization
 from .path import DesiredPath, ObstacleLike
@@ -51,7 +52,7 @@ from .problem import (
 )
 from .residuals import Context, Evaluation, ReachedShapeResidual, TorqueResidual
 from .result import Candidate, DesignResult, DesignStatus, Metrics, Shape, status_message
-from .scp import SCPOutcome, SCPStatus, run_scp
+from .scp import SCPOptions, SCPOutcome, SCPStatus, clearance_weight, merit, run_scp
 
 EXACT_TOLERANCE = 1e-6  # [m] reached-shape RMS at which the design reaches the desired shapes
 # The torque phase only has to find the basin the reached-shape phase polishes: it stops
@@ -216,6 +217,7 @@ class _Design:
         )
         self.torque = TorqueResidual(self.ctx)
         self.reached = ReachedShapeResidual(self.ctx)
+        self.full = FullSpaceResidual(self.ctx)
         self.scp = options.scp_options()
         n_centres = problem.tentacle.links_per_segment * self.ctx.n * (self.ctx.n + 1) // 2
         # ||r||^2 of the reached-shape residual at an RMS of EXACT_TOLERANCE
@@ -299,21 +301,9 @@ class _Design:
             tol_merit=self.reached_tol,
             tol_decrease=REACHED_TOL_DECREASE,
             clearance=obstacles,
+            secant=self.options.secant,
         )
-        out = run_scp(
-            self.reached,
-            run.x,
-            run.free,
-            opts,
-            max_field_change=self.problem.max_field_change,
-            deadline=self.deadline,
-            start=run.start,
-            phase="reached_shape",
-            radius=self.radius,
-            stop=self.reached_stop,
-            t0=self.t0,
-            initial=run.evaluation,
-        )
+        out = self.reached_run(run, opts)
         self.carry(out)
         new = self.judge(run.label, run.start, out.x, run.free, out.evaluation)
         outcomes = [*run.outcomes, out]
@@ -323,6 +313,52 @@ class _Design:
         run.outcomes = outcomes
         return run
 
+    def reached_run(self, run: _Run, opts: SCPOptions) -> SCPOutcome:
+        """One reached-shape SCP run from ``run``: in the full space (the default), its
+        result verified by one insertion, and continued by the nested method from the
+        inserted states where the insertion lands on another branch; or nested throughout."""
+        common = {
+            "max_field_change": self.problem.max_field_change,
+            "deadline": self.deadline,
+            "start": run.start,
+            "phase": "reached_shape",
+            "t0": self.t0,
+        }
+        if not self.options.full_space:
+            return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
+                           stop=self.reached_stop, initial=run.evaluation, **common)
+        out = run_scp(self.full, run.x, run.free, opts, radius=self.radius,
+                      stop=self.full_stop, initial=run.evaluation, **common)
+        ev, same = self.full.verify(out.evaluation)
+        if same or out.status is SCPStatus.TIME_LIMIT or self.out_of_time():
+            out.x, out.evaluation = ev.x, ev
+            w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
+            out.merit = merit(ev, opts.stability_margin, opts.stability_weight, w_c)
+            return out
+        # the insertion reaches another equilibrium than the one tracked: the nested method
+        # takes over from what is reached
+        nested = run_scp(self.reached, ev.x, run.free, opts, radius=out.radius,
+                         stop=self.reached_stop, initial=ev, **common)
+        nested.history = [*out.history, *nested.history]
+        nested.iterations += out.iterations
+        nested.endgame_steps += out.endgame_steps
+        nested.reason += " (after a full-space run whose insertion reached another branch)"
+        return nested
+
+    def full_stop(self, ev: Evaluation) -> bool:
+        """``reached_stop`` for tracked equilibria: verified by an insertion once the tracked
+        shapes are the desired ones, stable and clear."""
+        if ev.insertion is not None:
+            return self.reached_stop(ev)
+        if not (
+            np.all(np.isfinite(ev.r))
+            and float(ev.r @ ev.r) <= self.reached_tol
+            and float(ev.margins.min()) > self.ctx.forward.stability_tol
+            and ev.clearance_violation <= 0.0
+        ):
+            return False
+        verified, same = self.full.verify(ev)
+        return same and self.reached_stop(verified)
 
     def polish(self, run: _Run) -> _Run:
         """The reached-shape phase, with obstacles in two stages: first towards the desired

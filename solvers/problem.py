@@ -174,7 +174,12 @@ class DesignOptions:
         link per segment (same stiffness rule) and move the candidates to the problem's own
         resolution for judging and the reached-shape phase (a warm start of the fine model);
     refine_on_rod: finish with a reached-shape phase on the rod (ROD_RESOLUTION links per
-        segment, consistent rule) and report the rod's shapes.
+        segment, consistent rule) and report the rod's shapes;
+    full_space: the reached-shape phase iterates on (design, every step's equilibrium) and
+        inserts only to verify its result (solvers/fullspace.py); off, every accepted step is
+        an inserted one (the nested method);
+    secant: the reached-shape phase's model adds a secant estimate of the shape error's own
+        curvature to Gauss-Newton (scp.StructuredSecant).
     """
 
     starts: int = 4
@@ -188,6 +193,8 @@ class DesignOptions:
     reached_shape_starts: int = 2
     cascade: bool = False
     refine_on_rod: bool = False
+    full_space: bool = True
+    secant: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.starts <= 64:

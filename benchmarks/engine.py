@@ -1,0 +1,181 @@
+"""The engine alone: whole designs in-process, this checkout against another (a script).
+
+    python benchmarks/engine.py [--peer /work/main] [--sizes 4 6 8 16 32] [--per 3 3 3 1 1]
+                                [--passages 2]
+
+Every case is a request as the service receives it (``service.convert``: the request's
+problem and the options a worker gets, default solver settings), designed by
+``solvers.design.design`` in this process; with ``--peer DIR`` the same cases are designed,
+in the same run and interleaved case by case, by a child process whose PYTHONPATH is DIR
+(another checkout's engine). Every design is judged by the forward simulation of the inputs
+it returned (this checkout's ``simulate``, the same judge for both): the full-shape RMS
+(2-D), and admissibility (stable, no snap-through, clear of the obstacles by the required
+clearance, |B| <= B_max). Cases: smooth paths (benchmarks/_paths.py) of the given sizes,
+and ``--passages`` passage and lumen cases of n = 6 (benchmarks/passages.py's generators).
+Times are the design call only (the subproblems of each size are compiled by a warm-up
+design first); the machine is shared: medians, and ratios measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from typing import Any
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+from _paths import smooth_path  # benchmarks/, the script's folder
+
+from api_schemas import DesignRequest
+from service import convert
+
+
+def cases(sizes: list[int], per: list[int], passages: int) -> list[dict[str, Any]]:
+    out = []
+    for n, count in zip(sizes, per, strict=True):
+        rng = np.random.default_rng(7000 + n)
+        for i in range(count):
+            out.append({"name": f"smooth n={n} #{i}",
+                        "body": {"path": {"points_m": smooth_path(rng, n)},
+                                 "tentacle": {"n_segments": n}, "solver": {"seed": 0}}})
+    if passages:
+        import passages as pg  # benchmarks/passages.py
+
+        rng = np.random.default_rng(17)
+        for i in range(passages):
+            for kind in ("passage", "lumen"):
+                body, _ = pg.case(rng, kind, 6)
+                out.append({"name": f"{kind} n=6 #{i}", "body": body})
+    return out
+
+
+def solve(body: dict[str, Any]) -> dict[str, Any]:
+    """One design as a worker makes it; its inputs and time."""
+    from solvers.design import design
+
+    request = DesignRequest.model_validate(body)
+    caps = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
+    problem = convert.to_problem(request, max_segments=64)
+    options, _, _ = convert.to_options(request.solver, caps)
+    t0 = time.perf_counter()
+    result = design(problem, options)
+    elapsed = time.perf_counter() - t0
+    return {"time": elapsed, "mu": np.asarray(result.magnetization).tolist(),
+            "B": np.asarray(result.fields).tolist(), "status": str(result.status),
+            "iterations": result.iterations}
+
+
+def judge(body: dict[str, Any], mu: list, B: list) -> tuple[float, bool]:
+    from solvers.forward import simulate
+    from solvers.metrics import compute_metrics
+
+    problem = convert.to_problem(DesignRequest.model_validate(body), max_segments=64)
+    mu_a, B_a = np.asarray(mu), np.asarray(B)
+    shapes = simulate(problem.tentacle, problem.environment, mu_a, B_a, problem.obstacles)
+    rms = compute_metrics(shapes, problem.desired, problem.tentacle, 0.0).shape_rms
+    within = bool(np.all(np.linalg.norm(B_a, axis=1) <= problem.max_field * (1 + 1e-9)))
+    clear = min(s.min_clearance for s in shapes) >= problem.min_clearance
+    ok = within and clear and all(s.stable and not s.snap_through for s in shapes)
+    return rms, ok
+
+
+def child() -> None:
+    """Serve designs over stdin/stdout, one JSON line each (the peer's engine)."""
+    for line in sys.stdin:
+        body = json.loads(line)
+        print(json.dumps(solve(body)), flush=True)
+
+
+def warm(body: dict[str, Any]) -> dict[str, Any]:
+    return {**body, "solver": {"starts": 1, "seed": 99}, "compare_baseline": False}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--peer", default=None, help="another checkout whose engine to compare")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8, 16, 32])
+    ap.add_argument("--per", type=int, nargs="+", default=[3, 3, 3, 1, 1])
+    ap.add_argument("--passages", type=int, default=1)
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child()
+        return
+    todo = cases(args.sizes, args.per, args.passages)
+    peer = None
+    if args.peer:
+        env = {**os.environ, "PYTHONPATH": args.peer}
+        peer = subprocess.Popen([sys.executable, __file__, "--child"], env=env, text=True,
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+    def ask(body: dict[str, Any]) -> dict[str, Any]:
+        assert peer is not None and peer.stdin is not None and peer.stdout is not None
+        peer.stdin.write(json.dumps(body) + "\n")
+        peer.stdin.flush()
+        return json.loads(peer.stdout.readline())
+
+    warmed: set[int] = set()
+    rows = []
+    for c in todo:
+        n = c["body"]["tentacle"]["n_segments"]
+        key = (n, bool(c["body"].get("obstacles")))
+        if key not in warmed:
+            warmed.add(key)
+            solve(warm(c["body"]))
+            if peer:
+                ask(warm(c["body"]))
+        ours = solve(c["body"])
+        row = {"name": c["name"], "n": n, "ours": ours, "our_judge": judge(c["body"], ours["mu"],
+                                                                           ours["B"])}
+        if peer:
+            theirs = ask(c["body"])
+            row["peer"] = theirs
+            row["peer_judge"] = judge(c["body"], theirs["mu"], theirs["B"])
+        rows.append(row)
+        _print_row(row)
+    if peer and peer.stdin:
+        peer.stdin.close()
+        peer.wait(timeout=60)
+    _summary(rows, bool(peer))
+
+
+def _print_row(row: dict[str, Any]) -> None:
+    o, (orms, ook) = row["ours"], row["our_judge"]
+    text = (f"{row['name']:<18} ours {o['time']:7.3f} s  {orms * 1e3:7.3f} mm "
+            f"{'adm' if ook else 'NOT'} {o['status']:<14}")
+    if "peer" in row:
+        p, (prms, pok) = row["peer"], row["peer_judge"]
+        text += (f"| peer {p['time']:7.3f} s  {prms * 1e3:7.3f} mm {'adm' if pok else 'NOT'} "
+                 f"{p['status']:<14}| ratio {o['time'] / p['time']:5.2f}"
+                 f"  d_rms {(orms - prms) * 1e3:+.4f} mm")
+    print(text, flush=True)
+
+
+def _summary(rows: list[dict[str, Any]], with_peer: bool) -> None:
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        kind = r["name"].split(" #")[0]
+        groups.setdefault(kind, []).append(r)
+    print("\ncase                 | ours median [s] | peer median [s] | ratio (median of"
+          " per-case) | worse by > 0.01 mm | adm ours/peer")
+    for kind, rs in groups.items():
+        ot = statistics.median(r["ours"]["time"] for r in rs)
+        line = f"{kind:<20} | {ot:15.3f} |"
+        if with_peer:
+            pt = statistics.median(r["peer"]["time"] for r in rs)
+            ratio = statistics.median(r["ours"]["time"] / r["peer"]["time"] for r in rs)
+            worse = sum(r["our_judge"][0] > r["peer_judge"][0] + 1e-5 for r in rs)
+            adm = (f"{sum(r['our_judge'][1] for r in rs)}/{sum(r['peer_judge'][1] for r in rs)}"
+                   f" of {len(rs)}")
+            line += f" {pt:15.3f} | {ratio:27.2f} | {worse:18d} | {adm}"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()

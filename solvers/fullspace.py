@@ -1,0 +1,169 @@
+"""The reached-shape phase in the full space: the iterate carries every step's equilibrium.
+
+The nested reached-shape model (``residuals.ReachedShapeResidual``) makes every accepted
+point a *reached* one: before the loop accepts a step it inserts the design in full (push-out,
+field ramp by continuation, snap-through check). Here the iterate is the pair (x, q_1..q_n):
+the design and one equilibrium per step, tracked along the design's own path rather than
+along the insertion.
+
+* Linearisation (condensed): each step's equilibrium residual dU/dq(q_k, mu, B_k) = 0 is
+  smooth in q_k and bilinear in (mu, B_k); its linearisation dq_k = -H_k^-1 (g_k + G_k dx)
+  with g_k = 0 (the iterate's q_k is an equilibrium, see below) and H_k positive definite
+  (a stable iterate) eliminates every dq_k, so the subproblem is the (mu, B)-sized one the
+  loop already solves: the Gauss-Newton model of the centre error in (q, mu, B) together,
+  the stability LMI on the linearised Hessian (the shape's own sensitivity included), the
+  clearance rows, the trust region and the relaxed |mu| <= C. The per-step blocks couple
+  only through (mu, B); condensing them is what makes the subproblem small.
+* Trial points: each step's q_k is predicted by the same tangent and corrected by Newton
+  (a few links per step: cheap), which puts the equilibrium residual back to zero; the merit
+  (the reached-shape error, the exact stability and clearance penalties) is evaluated there.
+  A trial whose corrector fails, leaves its branch or lands on an unstable equilibrium is
+  rejected (its merit is infinite), never repaired by an insertion.
+* Acceptance needs no insertion: the corrected equilibria are exact equilibria of the
+  trial design, stable, on the branch the iterate was on.
+
+Whether the insertion reaches those equilibria (and not another branch, by a snap-through
+or a push-out that lands elsewhere) is decided once, at the end, by ``verify``: the exact
+forward insertion of the final design. Where it lands elsewhere, the caller continues with
+the nested method from the inserted states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from .chain import Equilibrium, minimize
+from .forward import ForwardOptions, StepState
+from .model import FloatArray
+from .residuals import Context, Evaluation, ReachedShapeResidual
+
+# [m] the tracked and the inserted centres agree to this: the same equilibrium (the
+# forward solver's Newton converges far below it; another branch is millimetres away)
+SAME_BRANCH_TOLERANCE = 1e-6
+TRACK_PIECES = (1, 2, 4, 8)  # a trial's step is followed in this many pieces, in turn
+
+
+class FullSpaceResidual(ReachedShapeResidual):
+    """The reached-shape residual of the full-space iterate (see the module docstring).
+
+    ``evaluate(x, near)`` tracks ``near``'s equilibria to x (tangent + Newton per step) and
+    never inserts: a trial that cannot be tracked gets an infinite residual. ``confirm`` is
+    the identity (acceptance needs no insertion); ``verify`` inserts.
+    """
+
+    def __init__(self, ctx: Context) -> None:
+        super().__init__(ctx)
+        self.rejected = 0  # trial points that could not be tracked
+        self._verified: tuple[bytes, Evaluation, bool] | None = None
+
+    def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:
+        if near is None or near.states is None or near.sensitivities is None:
+            return self._full(x)
+        ev = self._track(x, near)
+        if ev is not None:
+            return ev
+        self.rejected += 1
+        return Evaluation(
+            x=x,
+            r=np.full(len(self.desired_flat), np.inf),
+            margins=np.full(self.ctx.n, -np.inf),
+            bounds=self.bounds,
+            confirmed=False,
+        )
+
+    def confirm(self, ev: Evaluation) -> Evaluation:
+        return ev
+
+    def _track(self, x: FloatArray, near: Evaluation) -> Evaluation | None:
+        """Every step's equilibrium followed from ``near`` to x: the tangent predicts, Newton
+        corrects; a step the corrector cannot follow in one piece is followed in 2, 4, 8
+        (a continuation in the design, a few links per step: cheap). None where a step
+        cannot be followed (the trial is then rejected)."""
+        ctx = self.ctx
+        opts = ctx.forward
+        dx = x - near.x
+        centres, margins, points = [], [], []
+        states: list[StepState] = []
+        self.predictions += 1
+        for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
+            eq = None
+            for pieces in TRACK_PIECES:
+                eq = self._follow(st, dth, near.x, dx, k, pieces, opts)
+                if eq is not None:
+                    break
+            if eq is None:
+                return None
+            margin, lam = st.chain.stability(eq.hessian)
+            states.append(StepState(st.chain, eq, ctx.unpack(x)[1][k].copy(), False, margin, lam))
+            d, p = st.chain.kinematics(eq.theta)
+            centres.append(p[:-1] + 0.5 * st.chain.h[:, None] * d)
+            points.append(p)
+            margins.append(margin)
+        return Evaluation(
+            x=x,
+            r=self._residual(centres),
+            margins=np.array(margins),
+            bounds=self.bounds,
+            clearance_violation=self._violation(points),
+            confirmed=False,
+            states=tuple(states),
+        )
+
+    def _follow(
+        self,
+        st: StepState,
+        dth: FloatArray,
+        x0: FloatArray,
+        dx: FloatArray,
+        k: int,
+        pieces: int,
+        opts: ForwardOptions,
+    ) -> Equilibrium | None:
+        theta = st.equilibrium.theta
+        eq = None
+        for j in range(1, pieces + 1):
+            mu, B = self.ctx.unpack(x0 + (j / pieces) * dx)
+            pred = theta + dth @ (dx / pieces)
+            if not np.all(np.isfinite(pred)):
+                return None
+            eq = minimize(st.chain, pred, mu, B[k], opts.newton)
+            if not (
+                eq.converged
+                and eq.positive_definite
+                and float(np.max(np.abs(eq.theta - pred))) <= opts.corrector_tol
+            ):
+                return None
+            theta = eq.theta
+        return eq
+
+    def verify(self, ev: Evaluation) -> tuple[Evaluation, bool]:
+        """The exact insertion of ev's design, and whether it reaches ev's equilibria."""
+        if ev.insertion is not None:
+            return ev, True
+        key = ev.x.tobytes() + ev.r.tobytes()
+        if self._verified is not None and self._verified[0] == key:
+            return self._verified[1], self._verified[2]
+        full = self._full(ev.x)
+        same = bool(
+            len(full.r) == len(ev.r)
+            and np.all(np.isfinite(ev.r))
+            and float(np.max(np.abs(full.r - ev.r))) * self.norm <= SAME_BRANCH_TOLERANCE
+        )
+        if same and ev.linearized:
+            # the linearisation belongs to these equilibria: keep it on the inserted states
+            full = replace(
+                ev,
+                r=full.r,
+                margins=full.margins,
+                clearance_violation=full.clearance_violation,
+                confirmed=True,
+                insertion=full.insertion,
+                states=full.insertion.states if full.insertion is not None else ev.states,
+            )
+        self._verified = (key, full, same)
+        return full, same
+
+
+__all__ = ["SAME_BRANCH_TOLERANCE", "FullSpaceResidual"]

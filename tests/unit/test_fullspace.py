@@ -1,0 +1,145 @@
+"""The full-space reached-shape model: tracked equilibria against the insertion, its
+Jacobians against finite differences of the tracked equilibria, and designs whose claimed
+shapes an independent forward insertion reproduces."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from solvers import DesignOptions, DesignProblem, Environment, Tentacle, design
+from solvers import desired_from_angles
+from solvers.forward import simulate
+from solvers.fullspace import SAME_BRANCH_TOLERANCE, FullSpaceResidual
+from solvers.residuals import Context, ReachedShapeResidual
+
+
+def _ctx(links: int = 1, n: int = 3) -> Context:
+    t = Tentacle(n_segments=n, links_per_segment=links)
+    env = Environment(gravity=(1.0, -9.81))
+    q = np.radians([3.0, 5.0, -4.0, 2.0, 7.0, -1.0, 2.0, 4.0])[: n * links]
+    d, t = desired_from_angles(q, t, env)
+    return Context(
+        tentacle=t, environment=env, desired=d, obstacles=(), max_field=0.02, stability_rank=2
+    )
+
+
+def _design_point(seed: int, n: int = 3, field: float = 0.3) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    return np.concatenate([np.stack([np.cos(ang), np.sin(ang)], 1).ravel(),
+                           rng.normal(size=2 * n) * field])
+
+
+@pytest.mark.parametrize("links", [1, 2])
+def test_tracked_equilibria_are_the_inserted_ones_near_an_accepted_point(links: int) -> None:
+    """A trial point's tracked equilibria (tangent + Newton, no insertion) are the shapes
+    the full insertion of the trial design reaches, to the solver's tolerance."""
+    ctx = _ctx(links)
+    res = FullSpaceResidual(ctx)
+    x = _design_point(4)
+    ev = res.linearize(res.evaluate(x))
+    assert ev.insertion is not None  # the first point is inserted
+    step = np.random.default_rng(5).normal(size=12) * 3e-3
+    tracked = res.evaluate(x + step, near=ev)
+    assert tracked.insertion is None and not tracked.confirmed
+    assert res.confirm(tracked) is tracked  # acceptance inserts nothing
+    full = ReachedShapeResidual(ctx).evaluate(x + step)
+    np.testing.assert_allclose(tracked.r, full.r, atol=1e-10)
+    np.testing.assert_allclose(tracked.margins, full.margins, rtol=1e-9)
+    verified, same = res.verify(tracked)
+    assert same and verified.insertion is not None
+    np.testing.assert_allclose(verified.r, full.r, atol=1e-12)
+
+
+def test_a_step_too_long_for_the_tangent_is_followed_in_pieces() -> None:
+    """Where one predictor-corrector step loses the equilibrium, the continuation in pieces
+    follows it; the result is still the inserted equilibrium."""
+    ctx = _ctx(1)
+    res = FullSpaceResidual(ctx)
+    x = _design_point(3)
+    ev = res.linearize(res.evaluate(x))
+    step = np.random.default_rng(5).normal(size=12) * 0.15
+    one_piece = [res._follow(ev.states[k], ev.sensitivities[k], x, step, k, 1, ctx.forward)
+                 for k in range(3)]
+    tracked = res.evaluate(x + step, near=ev)
+    assert all(eq is None for eq in one_piece), "the test needs steps one piece cannot follow"
+    assert np.all(np.isfinite(tracked.r))
+    full = ReachedShapeResidual(ctx).evaluate(x + step)
+    np.testing.assert_allclose(tracked.r, full.r, atol=1e-9)
+
+
+def test_a_trial_that_cannot_be_followed_is_rejected_not_inserted() -> None:
+    ctx = _ctx(1)
+    res = FullSpaceResidual(ctx)
+    x = _design_point(4)
+    ev = res.linearize(res.evaluate(x))
+    before = res.full_insertions
+    step = np.random.default_rng(5).normal(size=12) * 0.3  # far beyond the tangent's reach
+    tracked = res.evaluate(x + step, near=ev)
+    assert not np.all(np.isfinite(tracked.r))  # an infinite merit: the ratio test rejects it
+    assert res.full_insertions == before
+    assert res.rejected == 1
+
+
+@pytest.mark.parametrize("links", [1, 2])
+def test_full_space_jacobian_is_the_derivative_of_the_tracked_equilibria(links: int) -> None:
+    """The condensed Jacobian (dq_k = -H_k^-1 G_k dx eliminated) against central
+    differences of the tracked residual (every trial tracked from the same point)."""
+    ctx = _ctx(links)
+    res = FullSpaceResidual(ctx)
+    x = _design_point(3, field=0.25)
+    ev = res.linearize(res.evaluate(x))
+    eps = 1e-6
+    cols = []
+    for e in np.eye(len(x)):
+        plus = res.evaluate(x + eps * e, near=ev).r
+        minus = res.evaluate(x - eps * e, near=ev).r
+        cols.append((plus - minus) / (2 * eps))
+    J = np.array(cols).T
+    np.testing.assert_allclose(ev.J, J, rtol=1e-5, atol=1e-6 * np.abs(J).max())
+    # and the clearance-free LMI's first entry moves as the tracked softest eigenvalue
+    dm = np.array([(res.evaluate(x + eps * e, near=ev).margins
+                    - res.evaluate(x - eps * e, near=ev).margins) / (2 * eps)
+                   for e in np.eye(len(x))]).T
+    lmi = np.array([A.reshape(M0.shape[0], M0.shape[0], -1)[0, 0]
+                    for M0, A in zip(ev.M0, ev.A, strict=True)])
+    np.testing.assert_allclose(lmi, dm, rtol=1e-5, atol=1e-6 * np.abs(dm).max())
+
+
+def test_verification_tells_another_branch_apart() -> None:
+    ctx = _ctx(1)
+    res = FullSpaceResidual(ctx)
+    x = _design_point(4)
+    ev = res.linearize(res.evaluate(x))
+    tracked = res.evaluate(x + 1e-3, near=ev)
+    # the same design claimed at equilibria 10 tolerances away: not what is reached
+    moved = replace(tracked, r=tracked.r + 10 * SAME_BRANCH_TOLERANCE / res.norm)
+    _, same = res.verify(moved)
+    assert not same
+
+
+def _path_problem(n: int, seed: int) -> DesignProblem:
+    rng = np.random.default_rng(seed)
+    q = np.radians(rng.uniform(-9.0, 9.0, n))
+    env = Environment()
+    desired, t = desired_from_angles(q, Tentacle(n_segments=n), env)
+    return DesignProblem(tentacle=t, environment=env, desired=desired)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_full_space_design_claims_the_shapes_an_insertion_reaches(seed: int) -> None:
+    """The design's shapes are those of an independent forward insertion of the inputs it
+    returned, and so is every candidate's."""
+    problem = _path_problem(5, seed)
+    res = design(problem, DesignOptions(starts=2, full_space=True))
+    again = simulate(problem.tentacle, problem.environment, res.magnetization, res.fields)
+    for a, b in zip(res.shapes, again, strict=True):
+        np.testing.assert_allclose(a.points, b.points, atol=1e-9)
+        assert a.stable == b.stable and a.snap_through == b.snap_through
+    for cand in res.candidates:
+        shapes = simulate(problem.tentacle, problem.environment, cand.magnetization,
+                          cand.fields)
+        np.testing.assert_allclose(cand.shapes[-1].points, shapes[-1].points, atol=1e-9)
