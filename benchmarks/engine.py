@@ -13,7 +13,9 @@ it returned (this checkout's ``simulate``, the same judge for both): the full-sh
 clearance, |B| <= B_max). Cases: smooth paths (benchmarks/_paths.py) of the given sizes,
 and ``--passages`` passage and lumen cases of n = 6 (benchmarks/passages.py's generators).
 Times are the design call only (the subproblems of each size are compiled by a warm-up
-design first); the machine is shared: medians, and ratios measured in the same run.
+design first), wall clock and CPU time of the process; the machine is shared (the wall
+clock of a loaded machine is several times the CPU time, and time limits act on the wall
+clock): medians, and CPU-time ratios measured in the same run.
 """
 
 from __future__ import annotations
@@ -55,18 +57,22 @@ def cases(sizes: list[int], per: list[int], passages: int) -> list[dict[str, Any
     return out
 
 
-def solve(body: dict[str, Any]) -> dict[str, Any]:
-    """One design as a worker makes it; its inputs and time."""
+def solve(body: dict[str, Any], overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One design as a worker makes it; its inputs, wall and CPU time."""
+    from dataclasses import replace
+
     from solvers.design import design
 
     request = DesignRequest.model_validate(body)
     caps = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
     problem = convert.to_problem(request, max_segments=64)
     options, _, _ = convert.to_options(request.solver, caps)
-    t0 = time.perf_counter()
+    if overrides:
+        options = replace(options, **overrides)
+    t0, c0 = time.perf_counter(), time.process_time()
     result = design(problem, options)
-    elapsed = time.perf_counter() - t0
-    return {"time": elapsed, "mu": np.asarray(result.magnetization).tolist(),
+    elapsed, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"time": elapsed, "cpu": cpu, "mu": np.asarray(result.magnetization).tolist(),
             "B": np.asarray(result.fields).tolist(), "status": str(result.status),
             "iterations": result.iterations}
 
@@ -102,6 +108,8 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8, 16, 32])
     ap.add_argument("--per", type=int, nargs="+", default=[3, 3, 3, 1, 1])
     ap.add_argument("--passages", type=int, default=1)
+    ap.add_argument("--nested", action="store_true",
+                    help="this checkout with the nested reached-shape phase (full_space off)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -130,7 +138,7 @@ def main() -> None:
             solve(warm(c["body"]))
             if peer:
                 ask(warm(c["body"]))
-        ours = solve(c["body"])
+        ours = solve(c["body"], {"full_space": False} if args.nested else None)
         row = {"name": c["name"], "n": n, "ours": ours, "our_judge": judge(c["body"], ours["mu"],
                                                                            ours["B"])}
         if peer:
@@ -147,13 +155,13 @@ def main() -> None:
 
 def _print_row(row: dict[str, Any]) -> None:
     o, (orms, ook) = row["ours"], row["our_judge"]
-    text = (f"{row['name']:<18} ours {o['time']:7.3f} s  {orms * 1e3:7.3f} mm "
-            f"{'adm' if ook else 'NOT'} {o['status']:<14}")
+    text = (f"{row['name']:<18} ours {o['time']:7.3f} s ({o['cpu']:6.3f} cpu) "
+            f"{orms * 1e3:8.4f} mm {'adm' if ook else 'NOT'} {o['status']:<14}")
     if "peer" in row:
         p, (prms, pok) = row["peer"], row["peer_judge"]
-        text += (f"| peer {p['time']:7.3f} s  {prms * 1e3:7.3f} mm {'adm' if pok else 'NOT'} "
-                 f"{p['status']:<14}| ratio {o['time'] / p['time']:5.2f}"
-                 f"  d_rms {(orms - prms) * 1e3:+.4f} mm")
+        text += (f"| peer {p['time']:7.3f} s ({p['cpu']:6.3f} cpu) {prms * 1e3:8.4f} mm "
+                 f"{'adm' if pok else 'NOT'} {p['status']:<14}| cpu ratio "
+                 f"{o['cpu'] / p['cpu']:5.2f}  d_rms {(orms - prms) * 1e3:+.4f} mm")
     print(text, flush=True)
 
 
@@ -162,18 +170,20 @@ def _summary(rows: list[dict[str, Any]], with_peer: bool) -> None:
     for r in rows:
         kind = r["name"].split(" #")[0]
         groups.setdefault(kind, []).append(r)
-    print("\ncase                 | ours median [s] | peer median [s] | ratio (median of"
-          " per-case) | worse by > 0.01 mm | adm ours/peer")
+    print("\ncase           | ours median wall / cpu [s] | peer median wall / cpu [s] |"
+          " cpu ratio (median) | worse by > 0.01 mm | adm ours/peer")
     for kind, rs in groups.items():
         ot = statistics.median(r["ours"]["time"] for r in rs)
-        line = f"{kind:<20} | {ot:15.3f} |"
+        oc = statistics.median(r["ours"]["cpu"] for r in rs)
+        line = f"{kind:<14} | {ot:12.3f} / {oc:11.3f} |"
         if with_peer:
             pt = statistics.median(r["peer"]["time"] for r in rs)
-            ratio = statistics.median(r["ours"]["time"] / r["peer"]["time"] for r in rs)
+            pc = statistics.median(r["peer"]["cpu"] for r in rs)
+            ratio = statistics.median(r["ours"]["cpu"] / r["peer"]["cpu"] for r in rs)
             worse = sum(r["our_judge"][0] > r["peer_judge"][0] + 1e-5 for r in rs)
             adm = (f"{sum(r['our_judge'][1] for r in rs)}/{sum(r['peer_judge'][1] for r in rs)}"
                    f" of {len(rs)}")
-            line += f" {pt:15.3f} | {ratio:27.2f} | {worse:18d} | {adm}"
+            line += f" {pt:12.3f} / {pc:11.3f} | {ratio:18.2f} | {worse:18d} | {adm}"
         print(line)
 
 

@@ -59,6 +59,9 @@ EXACT_TOLERANCE = 1e-6  # [m] reached-shape RMS at which the design reaches the 
 # once a unit trust radius would win it less than this share of its merit.
 TORQUE_TOL_DECREASE = 1e-2
 REACHED_TOL_DECREASE = 1e-4
+# the full-space phase checks by one insertion, every this many accepted points, that the
+# insertion still reaches the equilibria it tracks
+VERIFY_EVERY = 4
 ProgressCallback = Callable[[float], None]
 
 _STATUS = {
@@ -301,7 +304,6 @@ class _Design:
             tol_merit=self.reached_tol,
             tol_decrease=REACHED_TOL_DECREASE,
             clearance=obstacles,
-            secant=self.options.secant,
         )
         out = self.reached_run(run, opts)
         self.carry(out)
@@ -327,12 +329,16 @@ class _Design:
         if not self.options.full_space:
             return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
                            stop=self.reached_stop, initial=run.evaluation, **common)
+        watch = _BranchWatch(self)
         out = run_scp(self.full, run.x, run.free, opts, radius=self.radius,
-                      stop=self.full_stop, initial=run.evaluation, **common)
-        ev, same = self.full.verify(out.evaluation)
+                      stop=watch, initial=run.evaluation, **common)
+        if watch.elsewhere is not None:
+            ev, same = watch.elsewhere, False
+        else:
+            ev, same = self.full.verify(out.evaluation)
         if same or out.status is SCPStatus.TIME_LIMIT or self.out_of_time():
-            out.x, out.evaluation = ev.x, ev
             w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
+            out.x, out.evaluation = ev.x, ev
             out.merit = merit(ev, opts.stability_margin, opts.stability_weight, w_c)
             return out
         # the insertion reaches another equilibrium than the one tracked: the nested method
@@ -374,6 +380,34 @@ class _Design:
             return best
         clear = self.reached_phase(blind, keep_better=False)
         return min(best, clear, key=lambda r: r.key)
+
+
+class _BranchWatch:
+    """The full-space run's stop predicate: the answer is known (``full_stop``), or the
+    tracked equilibria are no longer what the insertion reaches. Every ``VERIFY_EVERY``
+    accepted points one insertion checks the branch, so a run that follows equilibria the
+    insertion never reaches (a push-out that lands elsewhere) stops early, and the nested
+    method continues from what is reached."""
+
+    def __init__(self, job: _Design) -> None:
+        self.job = job
+        self.accepted = 0
+        self.last: Evaluation | None = None
+        self.elsewhere: Evaluation | None = None
+
+    def __call__(self, ev: Evaluation) -> bool:
+        if self.job.full_stop(ev):
+            return True
+        if ev is self.last or ev.insertion is not None:
+            return False
+        self.last = ev
+        self.accepted += 1
+        if self.accepted % VERIFY_EVERY:
+            return False
+        inserted, same = self.job.full.verify(ev)
+        if not same:
+            self.elsewhere = inserted
+        return not same
 
 
 class _Progress:

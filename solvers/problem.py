@@ -177,9 +177,7 @@ class DesignOptions:
         segment, consistent rule) and report the rod's shapes;
     full_space: the reached-shape phase iterates on (design, every step's equilibrium) and
         inserts only to verify its result (solvers/fullspace.py); off, every accepted step is
-        an inserted one (the nested method);
-    secant: the reached-shape phase's model adds a secant estimate of the shape error's own
-        curvature to Gauss-Newton (scp.StructuredSecant).
+        an inserted one (the nested method).
     """
 
     starts: int = 4
@@ -194,7 +192,6 @@ class DesignOptions:
     cascade: bool = False
     refine_on_rod: bool = False
     full_space: bool = True
-    secant: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.starts <= 64:

@@ -108,8 +108,6 @@ class SCPOptions:
         share of it) over the last progress_window accepted steps: the run is crawling.
     clearance: penalise a shortfall of clearance to the obstacles (an exact penalty); off,
         the run ignores obstacles (the conventional catheter it is compared with).
-    secant: add to the Gauss-Newton model the positive part of a secant estimate of the
-        residual's own curvature (``StructuredSecant``), for residuals far from zero.
     """
 
     max_iterations: int = 60
@@ -130,7 +128,6 @@ class SCPOptions:
     progress_window: int = 3
     clearance: bool = True
     backend: Backend = Backend.CLARABEL
-    secant: bool = False
 
 
 class Residual(Protocol):
@@ -335,7 +332,6 @@ def run_scp(
     status, reason = SCPStatus.MAX_ITERATIONS, "iteration limit"
     inaccurate_point = False
     accepted_evs = [ev]  # the accepted points, for the no-progress rule
-    secant = StructuredSecant(n) if opts.secant else None
     it = 0
     while it < opts.max_iterations:
         if phi <= opts.tol_merit:
@@ -352,12 +348,9 @@ def run_scp(
         w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
         phi_w = merit(ev, margin, w, w_c)
         mu_now = ev.x[: 2 * n].reshape(n, 2)
-        J_model, r_model, b_model = ev.J, ev.r, ev.bounds
-        if secant is not None:
-            J_model, r_model, b_model = secant.augment(ev.J, ev.r, ev.bounds)
-        Jt = tangential(J_model, mu_now, free_mu)
+        Jt = tangential(ev.J, mu_now, free_mu)
         data = SubproblemData(
-            model=block_qr(Jt, r_model, b_model, n),
+            model=block_qr(Jt, ev.r, ev.bounds, n),
             mu=ev.x[: 2 * n].reshape(n, 2),
             B=ev.x[2 * n :].reshape(n, 2),
             free_mu=free_mu,
@@ -427,14 +420,9 @@ def run_scp(
             # a run whose moments move never grew, and the run crawled)
             radius = min(2.0 * radius, opts.max_radius)
         record(it, phi_w, radius, sol.status, predicted, phi_w - phi_new, accepted)
-        import os as _os
-        if _os.environ.get("SCPDEBUG"):
-            print(f"   dbg it {it} interior {interior} |d| {step_scaled:.3e} R {radius:.3e} minmargin {ev.margins.min():.4f} new {ev_new.margins.min():.4f} ratio {ratio:.2f} r2 {float(ev.r @ ev.r):.3e}")
         window = opts.progress_window
         if accepted:
-            ev_old, ev = ev, residual.linearize(ev_new)
-            if secant is not None:
-                secant.update(ev_old, ev)
+            ev = residual.linearize(ev_new)
             w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
             phi = merit(ev, margin, opts.stability_weight, w_c)
             inaccurate_point = sol.status == "optimal_inaccurate"
@@ -482,63 +470,6 @@ def run_scp(
         history=record.records,
         endgame_steps=n_end,
     )
-
-
-class StructuredSecant:
-    """A secant estimate of S = sum_i r_i Hess(r_i), the curvature Gauss-Newton leaves out.
-
-    The model of ||r(x + d)||^2 to second order is ||r + J d||^2 + d^T S d. Far from a zero
-    residual (a path the tentacle cannot follow exactly) S is what bends the valley the
-    Gauss-Newton steps crawl along. S is estimated from the accepted steps by the structured
-    secant condition S s = (J_+ - J)^T r_+ (Dennis, Gay and Welsch's, as in NL2SOL), one
-    symmetric rank-one update per step k of the residual: step k's rows depend on the
-    moments and on B_k only, so S = sum_k S_k with S_k on those 2n + 2 columns, and the
-    positive part of each S_k enters the model as extra rows of step k (zero residual), which
-    keeps the structure ``block_qr`` factorises.
-    """
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self.S = [np.zeros((2 * n + 2, 2 * n + 2)) for _ in range(n)]
-
-    def columns(self, k: int) -> FloatArray:
-        n = self.n
-        return np.r_[0 : 2 * n, 2 * n + 2 * k, 2 * n + 2 * k + 1]
-
-    def update(self, old: Evaluation, new: Evaluation) -> None:
-        if old.J is None or new.J is None or not np.all(np.isfinite(new.r)):
-            return
-        step = new.x - old.x
-        for k in range(self.n):
-            a, b = int(new.bounds[k]), int(new.bounds[k + 1])
-            c = self.columns(k)
-            s_k = step[c]
-            y_k = (new.J[a:b][:, c] - old.J[a:b][:, c]).T @ new.r[a:b]
-            S = self.S[k]
-            v = y_k - S @ s_k
-            den = float(v @ s_k)
-            if abs(den) > 1e-6 * float(np.linalg.norm(v) * np.linalg.norm(s_k)) and den:
-                self.S[k] = S + np.outer(v, v) / den
-
-    def augment(
-        self, J: FloatArray, r: FloatArray, bounds: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(J, r, bounds) with each step's rows followed by the rows of its S_k's positive
-        part: ||r' + J' d||^2 = ||r + J d||^2 + d^T S_+ d."""
-        n = self.n
-        Js, rs, sizes = [], [], []
-        for k in range(n):
-            a, b = int(bounds[k]), int(bounds[k + 1])
-            Js.append(J[a:b])
-            rs.append(r[a:b])
-            w, U = np.linalg.eigh(self.S[k])
-            keep = w > 1e-12 * max(float(np.abs(w).max()), 1e-300)
-            extra = np.zeros((int(keep.sum()), J.shape[1]))
-            extra[:, self.columns(k)] = (np.sqrt(w[keep])[:, None] * U[:, keep].T)
-            Js.append(extra)
-            rs.append(np.zeros(len(extra)))
-            sizes.append(b - a + len(extra))
-        return np.vstack(Js), np.concatenate(rs), np.concatenate([[0], np.cumsum(sizes)])
 
 
 def _no_progress(old: Evaluation, new: Evaluation, opts: SCPOptions, w_c: float) -> bool:

@@ -9,8 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from solvers import DesignOptions, DesignProblem, Environment, Tentacle, design
-from solvers import desired_from_angles
+from solvers import DesignOptions, DesignProblem, Environment, Tentacle, design, desired_from_angles
 from solvers.forward import simulate
 from solvers.fullspace import SAME_BRANCH_TOLERANCE, FullSpaceResidual
 from solvers.residuals import Context, ReachedShapeResidual
