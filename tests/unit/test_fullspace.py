@@ -142,3 +142,38 @@ def test_a_full_space_design_claims_the_shapes_an_insertion_reaches(seed: int) -
         shapes = simulate(problem.tentacle, problem.environment, cand.magnetization,
                           cand.fields)
         np.testing.assert_allclose(cand.shapes[-1].points, shapes[-1].points, atol=1e-9)
+
+
+def test_where_the_insertion_lands_elsewhere_the_nested_method_continues(monkeypatch) -> None:
+    """A branch check that fails hands the run to the nested method from the inserted
+    states; what is returned is still what an insertion of it reaches."""
+    import importlib
+
+    import solvers.fullspace as fullspace
+
+    design_module = importlib.import_module("solvers.design")
+    real_verify = fullspace.FullSpaceResidual.verify
+    real_run = design_module.run_scp
+    calls = {"verify": 0}
+    runs: list[tuple[str, np.ndarray]] = []
+
+    def first_elsewhere(self, ev):
+        inserted, same = real_verify(self, ev)
+        calls["verify"] += 1
+        return inserted, same and calls["verify"] > 1
+
+    def spy(residual, x0, *args, **kwargs):
+        runs.append((type(residual).__name__, np.array(x0)))
+        return real_run(residual, x0, *args, **kwargs)
+
+    monkeypatch.setattr(fullspace.FullSpaceResidual, "verify", first_elsewhere)
+    monkeypatch.setattr(design_module, "run_scp", spy)
+    problem = _path_problem(5, 0)
+    res = design(problem, DesignOptions(starts=1, full_space=True))
+    kinds = [kind for kind, _ in runs]
+    first_full = kinds.index("FullSpaceResidual")
+    # the run after the first full-space one is the nested continuation
+    assert kinds[first_full + 1] == "ReachedShapeResidual"
+    again = simulate(problem.tentacle, problem.environment, res.magnetization, res.fields)
+    for a, b in zip(res.shapes, again, strict=True):
+        np.testing.assert_allclose(a.points, b.points, atol=1e-9)
