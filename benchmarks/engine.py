@@ -108,6 +108,9 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8, 16, 32])
     ap.add_argument("--per", type=int, nargs="+", default=[3, 3, 3, 1, 1])
     ap.add_argument("--passages", type=int, default=1)
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help="solver.time_limit_s of every request [s] (default: the service's); a "
+                         "loaded machine's wall clock cuts designs its CPU time would finish")
     ap.add_argument("--nested", action="store_true",
                     help="this checkout with the nested reached-shape phase (full_space off)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -116,6 +119,9 @@ def main() -> None:
         child()
         return
     todo = cases(args.sizes, args.per, args.passages)
+    if args.time_limit is not None:
+        for c in todo:
+            c["body"]["solver"]["time_limit_s"] = args.time_limit
     peer = None
     if args.peer:
         env = {**os.environ, "PYTHONPATH": args.peer}

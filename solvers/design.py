@@ -62,6 +62,11 @@ REACHED_TOL_DECREASE = 1e-4
 # the full-space phase checks by one insertion, every this many accepted points, that the
 # insertion still reaches the equilibria it tracks
 VERIFY_EVERY = 4
+# the reached-shape phase runs in the full space up to this many links (DesignOptions.
+# full_space = None). Measured (benchmarks/engine.py, CPU time against the nested method, same
+# run): the same shapes and time at n = 4-8, shapes 0.004-0.02 mm closer at n = 16; at n = 32
+# 0.03-0.4 mm further in 2 of 3 paths and 10 % slower, so the nested method is kept there
+FULL_SPACE_MAX_LINKS = 16
 ProgressCallback = Callable[[float], None]
 
 _STATUS = {
@@ -221,6 +226,11 @@ class _Design:
         self.torque = TorqueResidual(self.ctx)
         self.reached = ReachedShapeResidual(self.ctx)
         self.full = FullSpaceResidual(self.ctx)
+        self.full_space = (
+            options.full_space
+            if options.full_space is not None
+            else problem.tentacle.n_links <= FULL_SPACE_MAX_LINKS
+        )
         self.scp = options.scp_options()
         n_centres = problem.tentacle.links_per_segment * self.ctx.n * (self.ctx.n + 1) // 2
         # ||r||^2 of the reached-shape residual at an RMS of EXACT_TOLERANCE
@@ -326,7 +336,7 @@ class _Design:
             "phase": "reached_shape",
             "t0": self.t0,
         }
-        if not self.options.full_space:
+        if not self.full_space:
             return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
                            stop=self.reached_stop, initial=run.evaluation, **common)
         watch = _BranchWatch(self)

@@ -176,8 +176,9 @@ class DesignOptions:
     refine_on_rod: finish with a reached-shape phase on the rod (ROD_RESOLUTION links per
         segment, consistent rule) and report the rod's shapes;
     full_space: the reached-shape phase iterates on (design, every step's equilibrium) and
-        inserts only to verify its result (solvers/fullspace.py); off, every accepted step is
-        an inserted one (the nested method).
+        inserts only to check the branch (solvers/fullspace.py); False: every accepted step
+        is an inserted one (the nested method); None: the full space up to
+        design.FULL_SPACE_MAX_LINKS links, nested beyond (where it was measured better).
     """
 
     starts: int = 4
@@ -191,7 +192,7 @@ class DesignOptions:
     reached_shape_starts: int = 2
     cascade: bool = False
     refine_on_rod: bool = False
-    full_space: bool = True
+    full_space: bool | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.starts <= 64:
