@@ -343,10 +343,17 @@ class _Design:
         out = run_scp(self.full, run.x, run.free, opts, radius=self.radius,
                       stop=watch, initial=run.evaluation, **common)
         if watch.elsewhere is not None:
+            # the watch ended the run: not an answer, whatever the loop's status says
             ev, same = watch.elsewhere, False
         else:
             ev, same = self.full.verify(out.evaluation)
-        if same or out.status is SCPStatus.TIME_LIMIT or self.out_of_time():
+        if not same and (out.status is SCPStatus.TIME_LIMIT or self.out_of_time()):
+            # no time to continue: what is returned is what the insertion reaches, and the
+            # run's own certificate (about the tracked equilibria) does not hold for it
+            out.status = SCPStatus.TIME_LIMIT
+            out.reason = "time limit; the insertion reaches another branch than the one tracked"
+            same = True
+        if same:
             w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
             out.x, out.evaluation = ev.x, ev
             out.merit = merit(ev, opts.stability_margin, opts.stability_weight, w_c)
