@@ -64,8 +64,9 @@ REACHED_TOL_DECREASE = 1e-4
 VERIFY_EVERY = 4
 # the reached-shape phase runs in the full space up to this many links (DesignOptions.
 # full_space = None). Measured (benchmarks/engine.py, CPU time against the nested method, same
-# run): the same shapes and time at n = 4-8, shapes 0.004-0.02 mm closer at n = 16; at n = 32
-# 0.03-0.4 mm further in 2 of 3 paths and 10 % slower, so the nested method is kept there
+# run; the service's chains have 2 links per segment): the same shapes and time at n = 4-8
+# (8-16 links); at n = 16 (32 links) shapes 0.004-0.02 mm closer but up to 1.5x the time; at
+# n = 32 (64 links) 0.03-0.4 mm further in 2 of 3 paths and 10 % slower
 FULL_SPACE_MAX_LINKS = 16
 ProgressCallback = Callable[[float], None]
 
