@@ -49,6 +49,7 @@ from .result import Shape
 CLEARANCE_BUFFER = 20e-6
 CLEARANCE_ROWS = 8  # linearised clearance rows per step: its nearest link-obstacle pairs
 _PAD = 1e12  # diagonal of the padding in batched eigenproblems: far above any real mode
+_EIG_BUCKET = 8  # batched eigenproblems are padded to a multiple of this size
 
 
 @dataclass(slots=True)
@@ -159,30 +160,35 @@ def soft_modes(
 ) -> list[tuple[FloatArray, FloatArray]]:
     """Per step, the ``rank`` softest generalised modes of (K + T^T diag(h) T, K).
 
-    Returns (lambda (r,), V (N, r)) with V^T K V = I. All steps at once: the scaled
-    Hessians K^-1/2 H_q K^-1/2 are padded to one size with far-away modes and handed to one
-    batched symmetric eigensolver.
+    Returns (lambda (r,), V (N, r)) with V^T K V = I. The scaled Hessians
+    K^-1/2 H_q K^-1/2 are padded with far-away modes to a few sizes (multiples of
+    ``_EIG_BUCKET``) and each size handed to one batched symmetric eigensolver: one batch
+    padded to the largest step would cost the longest chain's size cubed for every step
+    (at 64 links, 2.5 times the bucketed cost).
     """
     sizes = [len(k) for k in stiffness]
-    Nmax = max(sizes)
-    batch = np.zeros((len(sizes), Nmax, Nmax))
-    for i, (k, hk) in enumerate(zip(stiffness, h, strict=True)):
-        N = len(k)
-        s = suffix_sum(hk)
-        idx = np.arange(N)
-        Hq = s[np.maximum.outer(idx, idx)]
-        Hq[idx, idx] += k
-        r = 1.0 / np.sqrt(k)
-        batch[i, :N, :N] = Hq * r[:, None] * r[None, :]
-        pad = np.arange(N, Nmax)
-        batch[i, pad, pad] = _PAD
-    w, U = np.linalg.eigh(batch)
-    out = []
-    for i, (k, N) in enumerate(zip(stiffness, sizes, strict=True)):
-        r = min(rank, N)
-        V = U[i, :N, :r] / np.sqrt(k)[:, None]
-        out.append((w[i, :r].copy(), V))
-    return out
+    padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
+    out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
+    for P in sorted(set(padded)):
+        members = [i for i, p in enumerate(padded) if p == P]
+        batch = np.zeros((len(members), P, P))
+        for b, i in enumerate(members):
+            k, hk, N = stiffness[i], h[i], sizes[i]
+            s = suffix_sum(hk)
+            idx = np.arange(N)
+            Hq = s[np.maximum.outer(idx, idx)]
+            Hq[idx, idx] += k
+            r = 1.0 / np.sqrt(k)
+            batch[b, :N, :N] = Hq * r[:, None] * r[None, :]
+            pad = np.arange(N, P)
+            batch[b, pad, pad] = _PAD
+        w, U = np.linalg.eigh(batch)
+        for b, i in enumerate(members):
+            N = sizes[i]
+            r = min(rank, N)
+            V = U[b, :N, :r] / np.sqrt(stiffness[i])[:, None]
+            out[i] = (w[b, :r].copy(), V)
+    return out  # type: ignore[return-value]
 
 
 def lmi_data(

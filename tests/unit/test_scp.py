@@ -392,3 +392,27 @@ def test_no_progress_is_judged_at_one_clearance_weight() -> None:
     # three accepted steps with the clearance still short by 0.05 dl at every step
     assert out.converged, out.reason
     assert out.evaluation.clearance_violation < 1e-6, out.reason
+
+
+def test_soft_modes_are_the_softest_generalised_eigenpairs_at_every_size() -> None:
+    """Against scipy's generalised symmetric eigensolver on the dense pencil (H_q, K),
+    H_q = K + T^T diag(h) T, for steps of many sizes (several padding buckets at once)."""
+    from scipy.linalg import eigh
+
+    from solvers.residuals import soft_modes
+
+    rng = np.random.default_rng(2)
+    sizes = [1, 2, 3, 7, 8, 9, 16, 17, 30]
+    K = [rng.uniform(0.5, 1.5, N) * 1e-2 for N in sizes]
+    h = [rng.normal(size=N) * 2e-3 for N in sizes]
+    modes = soft_modes(K, h, 2)
+    for k, hk, (lam, V) in zip(K, h, modes, strict=True):
+        N = len(k)
+        T = np.tril(np.ones((N, N)))  # theta = T q
+        Hq = np.diag(k) + T.T @ np.diag(hk) @ T
+        w, _ = eigh(Hq, np.diag(k))
+        r = min(2, N)
+        np.testing.assert_allclose(lam, w[:r], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(V.T @ np.diag(k) @ V, np.eye(r), atol=1e-10)
+        np.testing.assert_allclose(Hq @ V, np.diag(k) @ V * lam[None, :],
+                                   atol=1e-10 * np.abs(Hq).max())
