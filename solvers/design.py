@@ -38,7 +38,7 @@ import numpy as np
 from .assessment import assess
 from .errors import ProblemError
 from .forward import insert
-from .fullspace import FullSpaceResidual
+from .fullspace import BranchWatch, FullSpaceResidual
 from .metrics import compute_metrics, paper_residual, validity_warnings
 from .model import Environment, FloatArray, StiffnessRule, Tentacle, axial_magnetization
 from .path import DesiredPath, ObstacleLike
@@ -340,7 +340,7 @@ class _Design:
         if not self.full_space:
             return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
                            stop=self.reached_stop, initial=run.evaluation, **common)
-        watch = _BranchWatch(self)
+        watch = BranchWatch(self.full, self.full_stop, VERIFY_EVERY)
         out = run_scp(self.full, run.x, run.free, opts, radius=self.radius,
                       stop=watch, initial=run.evaluation, **common)
         if watch.elsewhere is not None:
@@ -398,34 +398,6 @@ class _Design:
             return best
         clear = self.reached_phase(blind, keep_better=False)
         return min(best, clear, key=lambda r: r.key)
-
-
-class _BranchWatch:
-    """The full-space run's stop predicate: the answer is known (``full_stop``), or the
-    tracked equilibria are no longer what the insertion reaches. Every ``VERIFY_EVERY``
-    accepted points one insertion checks the branch, so a run that follows equilibria the
-    insertion never reaches (a push-out that lands elsewhere) stops early, and the nested
-    method continues from what is reached."""
-
-    def __init__(self, job: _Design) -> None:
-        self.job = job
-        self.accepted = 0
-        self.last: Evaluation | None = None
-        self.elsewhere: Evaluation | None = None
-
-    def __call__(self, ev: Evaluation) -> bool:
-        if self.job.full_stop(ev):
-            return True
-        if ev is self.last or ev.insertion is not None:
-            return False
-        self.last = ev
-        self.accepted += 1
-        if self.accepted % VERIFY_EVERY:
-            return False
-        inserted, same = self.job.full.verify(ev)
-        if not same:
-            self.elsewhere = inserted
-        return not same
 
 
 class _Progress:

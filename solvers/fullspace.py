@@ -30,6 +30,7 @@ the nested method from the inserted states.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -166,4 +167,34 @@ class FullSpaceResidual(ReachedShapeResidual):
         return full, same
 
 
-__all__ = ["SAME_BRANCH_TOLERANCE", "FullSpaceResidual"]
+class BranchWatch:
+    """A full-space run's stop predicate: ``done`` (the answer is known), or the tracked
+    equilibria are no longer what the insertion reaches. Every ``every`` accepted points one
+    insertion checks the branch, so a run that follows equilibria the insertion never
+    reaches (a push-out that lands elsewhere) stops early; ``elsewhere`` is then the
+    inserted evaluation, from which the caller continues."""
+
+    def __init__(
+        self, residual: FullSpaceResidual, done: Callable[[Evaluation], bool], every: int
+    ) -> None:
+        self.residual, self.done, self.every = residual, done, every
+        self.accepted = 0
+        self.last: Evaluation | None = None
+        self.elsewhere: Evaluation | None = None
+
+    def __call__(self, ev: Evaluation) -> bool:
+        if self.done(ev):
+            return True
+        if ev is self.last or ev.insertion is not None:
+            return False  # the loop asks again after a rejected trial: nothing new
+        self.last = ev
+        self.accepted += 1
+        if self.accepted % self.every:
+            return False
+        inserted, same = self.residual.verify(ev)
+        if not same:
+            self.elsewhere = inserted
+        return not same
+
+
+__all__ = ["SAME_BRANCH_TOLERANCE", "BranchWatch", "FullSpaceResidual"]
