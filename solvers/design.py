@@ -38,6 +38,7 @@ import numpy as np
 from .assessment import assess
 from .errors import ProblemError
 from .forward import insert
+from .fullspace import BranchWatch, FullSpaceResidual
 from .metrics import compute_metrics, paper_residual, validity_warnings
 from .model import Environment, FloatArray, StiffnessRule, Tentacle, axial_magnetization
 from .path import DesiredPath, ObstacleLike
@@ -51,13 +52,22 @@ from .problem import (
 )
 from .residuals import Context, Evaluation, ReachedShapeResidual, TorqueResidual
 from .result import Candidate, DesignResult, DesignStatus, Metrics, Shape, status_message
-from .scp import SCPOutcome, SCPStatus, run_scp
+from .scp import SCPOptions, SCPOutcome, SCPStatus, clearance_weight, merit, run_scp
 
 EXACT_TOLERANCE = 1e-6  # [m] reached-shape RMS at which the design reaches the desired shapes
 # The torque phase only has to find the basin the reached-shape phase polishes: it stops
 # once a unit trust radius would win it less than this share of its merit.
 TORQUE_TOL_DECREASE = 1e-2
 REACHED_TOL_DECREASE = 1e-4
+# the full-space phase checks by one insertion, every this many accepted points, that the
+# insertion still reaches the equilibria it tracks
+VERIFY_EVERY = 4
+# the reached-shape phase runs in the full space up to this many links (DesignOptions.
+# full_space = None). Measured (benchmarks/engine.py, CPU time against the nested method, same
+# run; the service's chains have 2 links per segment): the same shapes and time at n = 4-8
+# (8-16 links); at n = 16 (32 links) shapes 0.004-0.02 mm closer but up to 1.5x the time; at
+# n = 32 (64 links) 0.03-0.4 mm further in 2 of 3 paths and 10 % slower
+FULL_SPACE_MAX_LINKS = 16
 ProgressCallback = Callable[[float], None]
 
 _STATUS = {
@@ -216,6 +226,12 @@ class _Design:
         )
         self.torque = TorqueResidual(self.ctx)
         self.reached = ReachedShapeResidual(self.ctx)
+        self.full = FullSpaceResidual(self.ctx)
+        self.full_space = (
+            options.full_space
+            if options.full_space is not None
+            else problem.tentacle.n_links <= FULL_SPACE_MAX_LINKS
+        )
         self.scp = options.scp_options()
         n_centres = problem.tentacle.links_per_segment * self.ctx.n * (self.ctx.n + 1) // 2
         # ||r||^2 of the reached-shape residual at an RMS of EXACT_TOLERANCE
@@ -300,20 +316,7 @@ class _Design:
             tol_decrease=REACHED_TOL_DECREASE,
             clearance=obstacles,
         )
-        out = run_scp(
-            self.reached,
-            run.x,
-            run.free,
-            opts,
-            max_field_change=self.problem.max_field_change,
-            deadline=self.deadline,
-            start=run.start,
-            phase="reached_shape",
-            radius=self.radius,
-            stop=self.reached_stop,
-            t0=self.t0,
-            initial=run.evaluation,
-        )
+        out = self.reached_run(run, opts)
         self.carry(out)
         new = self.judge(run.label, run.start, out.x, run.free, out.evaluation)
         outcomes = [*run.outcomes, out]
@@ -323,6 +326,63 @@ class _Design:
         run.outcomes = outcomes
         return run
 
+    def reached_run(self, run: _Run, opts: SCPOptions) -> SCPOutcome:
+        """One reached-shape SCP run from ``run``: in the full space (the default), its
+        result verified by one insertion, and continued by the nested method from the
+        inserted states where the insertion lands on another branch; or nested throughout."""
+        common = {
+            "max_field_change": self.problem.max_field_change,
+            "deadline": self.deadline,
+            "start": run.start,
+            "phase": "reached_shape",
+            "t0": self.t0,
+        }
+        if not self.full_space:
+            return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
+                           stop=self.reached_stop, initial=run.evaluation, **common)
+        watch = BranchWatch(self.full, self.full_stop, VERIFY_EVERY)
+        out = run_scp(self.full, run.x, run.free, opts, radius=self.radius,
+                      stop=watch, initial=run.evaluation, **common)
+        if watch.elsewhere is not None:
+            # the watch ended the run: not an answer, whatever the loop's status says
+            ev, same = watch.elsewhere, False
+        else:
+            ev, same = self.full.verify(out.evaluation)
+        if not same and (out.status is SCPStatus.TIME_LIMIT or self.out_of_time()):
+            # no time to continue: what is returned is what the insertion reaches, and the
+            # run's own certificate (about the tracked equilibria) does not hold for it
+            out.status = SCPStatus.TIME_LIMIT
+            out.reason = "time limit; the insertion reaches another branch than the one tracked"
+            same = True
+        if same:
+            w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
+            out.x, out.evaluation = ev.x, ev
+            out.merit = merit(ev, opts.stability_margin, opts.stability_weight, w_c)
+            return out
+        # the insertion reaches another equilibrium than the one tracked: the nested method
+        # takes over from what is reached
+        nested = run_scp(self.reached, ev.x, run.free, opts, radius=out.radius,
+                         stop=self.reached_stop, initial=ev, **common)
+        nested.history = [*out.history, *nested.history]
+        nested.iterations += out.iterations
+        nested.endgame_steps += out.endgame_steps
+        nested.reason += " (after a full-space run whose insertion reached another branch)"
+        return nested
+
+    def full_stop(self, ev: Evaluation) -> bool:
+        """``reached_stop`` for tracked equilibria: verified by an insertion once the tracked
+        shapes are the desired ones, stable and clear."""
+        if ev.insertion is not None:
+            return self.reached_stop(ev)
+        if not (
+            np.all(np.isfinite(ev.r))
+            and float(ev.r @ ev.r) <= self.reached_tol
+            and float(ev.margins.min()) > self.ctx.forward.stability_tol
+            and ev.clearance_violation <= 0.0
+        ):
+            return False
+        verified, same = self.full.verify(ev)
+        return same and self.reached_stop(verified)
 
     def polish(self, run: _Run) -> _Run:
         """The reached-shape phase, with obstacles in two stages: first towards the desired

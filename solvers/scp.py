@@ -331,7 +331,7 @@ def run_scp(
     accuracy = Accuracy.ROUGH
     status, reason = SCPStatus.MAX_ITERATIONS, "iteration limit"
     inaccurate_point = False
-    merits = [phi]
+    accepted_evs = [ev]  # the accepted points, for the no-progress rule
     it = 0
     while it < opts.max_iterations:
         if phi <= opts.tol_merit:
@@ -414,7 +414,10 @@ def run_scp(
         step_inf = float(np.max(np.abs(x_new - ev.x)))
         if ratio < opts.shrink_ratio or not math.isfinite(ratio):
             radius = 0.25 * min(radius, max(step_inf, 1e-12))
-        elif ratio > opts.expand_ratio and step_inf >= 0.99 * radius:
+        elif ratio > opts.expand_ratio and not interior:
+            # the subproblem's step reached the trust boundary (the projected step is
+            # shorter wherever a moment moved along its circle: judged by it, the radius of
+            # a run whose moments move never grew, and the run crawled)
             radius = min(2.0 * radius, opts.max_radius)
         record(it, phi_w, radius, sol.status, predicted, phi_w - phi_new, accepted)
         window = opts.progress_window
@@ -423,11 +426,9 @@ def run_scp(
             w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
             phi = merit(ev, margin, opts.stability_weight, w_c)
             inaccurate_point = sol.status == "optimal_inaccurate"
-            merits.append(phi)
-        if (
-            accepted
-            and len(merits) > window
-            and merits[-1] >= (1.0 - opts.tol_progress) * merits[-1 - window]
+            accepted_evs = [*accepted_evs[-window:], ev]
+        if accepted and len(accepted_evs) > window and _no_progress(
+            accepted_evs[0], ev, opts, w_c
         ):
             status = SCPStatus.CONVERGED
             reason = (
@@ -469,6 +470,14 @@ def run_scp(
         history=record.records,
         endgame_steps=n_end,
     )
+
+
+def _no_progress(old: Evaluation, new: Evaluation, opts: SCPOptions, w_c: float) -> bool:
+    """The merit fell by less than ``tol_progress`` of itself from ``old`` to ``new``, both
+    measured with the newest point's clearance weight: the weight follows ||r||, and merits
+    carrying different weights can seem to stall (or to progress) when the other cannot."""
+    margin, w = opts.stability_margin, opts.stability_weight
+    return merit(new, margin, w, w_c) >= (1.0 - opts.tol_progress) * merit(old, margin, w, w_c)
 
 
 def endgame(
