@@ -1,27 +1,35 @@
 """The bounded process pool that runs every solve off the event loop.
 
-Solves are CPU-bound and may take seconds: they run in a ``ProcessPoolExecutor`` (so they
-use every core and a runaway one can be killed), started with ``spawn`` or ``forkserver``,
-never ``fork`` (forking a process that already runs threads, as uvicorn's does, can deadlock
-the child). Admission is bounded: at most ``workers + max_queue`` solves are running or
-waiting at once; one more is refused at once with :class:`Saturated` (the route answers 503
-with ``Retry-After``) instead of growing an unbounded backlog.
+Solves are CPU-bound and may take seconds: they run in worker processes (so they use every
+core and a runaway one can be killed), started with ``spawn`` or ``forkserver``, never
+``fork`` (forking a process that already runs threads, as uvicorn's does, can deadlock the
+child). Admission is bounded: at most ``workers + max_queue`` solves are running or waiting
+at once; one more is refused at once with :class:`Saturated` (the route answers 503 with
+``Retry-After``) instead of growing an unbounded backlog.
+
+Each worker is a slot of its own: a one-process ``ProcessPoolExecutor`` with its own
+progress queue, handed one call at a time by this pool (the calls beyond the free slots wait
+here, not in a process's queue). A call that is cancelled or overruns its limit is stopped
+by killing *its* process only; the slot is replaced by a fresh process and every other call
+in flight goes on untouched. (A shared ``ProcessPoolExecutor`` cannot stop one running call:
+killing its processes stopped every other solve too, and a killed writer could corrupt a
+shared progress queue.)
 
 The slot of a solve is released when its process finishes, not when the awaiting request
 goes away, so a client that disconnects cannot make the pool take more work than it has
-cores for.
+cores for. The overrun clock is the pool's, not the awaiting caller's: it starts when the
+call starts in its process (a report through the slot's queue) and stops a runaway call
+even if nobody awaits it any more.
 
 A call may report progress (``run(..., progress=callback)``: the function is called with a
-``progress=`` keyword that sends the share done through a queue to this process) and may be
-cancelled (``run(..., cancel=event)``). ``ProcessPoolExecutor`` cannot stop one running call:
-cancelling or stopping an overrun one kills every worker and starts a fresh pool, and the
-other calls that were in flight then fail with :class:`Interrupted`, which says that they
-did nothing wrong and may simply be submitted again.
+``progress=`` keyword that sends the share done through the slot's queue to this process)
+and may be cancelled (``run(..., cancel=event)``).
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import itertools
 import logging
@@ -29,15 +37,13 @@ import multiprocessing
 import os
 import queue
 import threading
-import weakref
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 T = TypeVar("T")
-
-_POLL_S = 0.25  # [s] how often a waiting solve checks for an overrun
 
 log = logging.getLogger(__name__)
 
@@ -51,12 +57,18 @@ class WorkerLost(Exception):
 
 
 class SolveOverrun(WorkerLost):
-    """A solve ran past its time limit plus the grace period and was killed."""
+    """A solve ran past its time limit plus the grace period and was killed.
+
+    The solver stops by itself at its time limit; running past it by the whole grace period
+    means one step of this request takes longer than that, which a new attempt repeats: the
+    service answers it as the request's outcome (422), never as a transient failure.
+    """
 
 
 class Interrupted(WorkerLost):
-    """The call's worker was killed to stop *another* call (an overrun or a cancellation):
-    nothing is wrong with this one, and submitting it again is safe."""
+    """The call's worker was stopped to stop *another* call: nothing is wrong with this one,
+    and submitting it again is safe. The local pool never does this (it stops only the
+    offending call's process); a Dask worker with several threads may."""
 
 
 class Cancelled(Exception):
@@ -66,7 +78,7 @@ class Cancelled(Exception):
 ProgressCallback = Callable[[float], None]
 
 # In each worker process: the queue that carries progress reports to the service process,
-# set by the pool's initializer (a multiprocessing queue is handed over at process start).
+# set by the slot's initializer (a multiprocessing queue is handed over at process start).
 _progress_queue: Any = None
 _MIN_PROGRESS_STEP = 0.01  # [-] smaller increments are not worth a message
 
@@ -119,14 +131,57 @@ def _noop() -> None:
     return None
 
 
-def _discard(waiter: asyncio.Future[Any]) -> None:
-    """Nobody will await this call's outcome (it was stopped): retrieve it when it comes, so
-    that asyncio does not report an exception that was never retrieved."""
-    waiter.add_done_callback(lambda f: f.cancelled() or f.exception())
+def _kill_processes(executor: ProcessPoolExecutor) -> None:
+    # _processes is private but stable since 3.2; Python 3.14 adds terminate_workers()
+    for process in list((getattr(executor, "_processes", None) or {}).values()):
+        with contextlib.suppress(Exception):
+            process.kill()
+
+
+@dataclass(eq=False)
+class _Call:
+    """One call of ``WorkerPool.run``: what to run, where it runs, how it ended."""
+
+    token: int
+    fn: Callable[..., Any]
+    args: tuple[Any, ...]
+    timeout_s: float | None
+    progress: ProgressCallback | None
+    outcome: asyncio.Future[Any]
+    slot: _Slot | None = None
+    started: bool = False
+    timer: asyncio.TimerHandle | None = None
+
+    def settle(self, *, result: Any = None, error: BaseException | None = None) -> bool:
+        """Give the call its outcome (once); False if it had one already."""
+        if self.timer is not None:
+            self.timer.cancel()
+            self.timer = None
+        if self.outcome.done():
+            return False
+        if error is not None:
+            self.outcome.set_exception(error)
+        else:
+            self.outcome.set_result(result)
+        # nobody may await a stopped call any more: retrieve its exception now, so that
+        # asyncio does not report one that was never retrieved
+        self.outcome.add_done_callback(lambda f: f.cancelled() or f.exception())
+        return True
+
+
+@dataclass(eq=False)
+class _Slot:
+    """One worker process (a one-process executor) and the queue of its reports."""
+
+    executor: ProcessPoolExecutor
+    reports: Any
+    stop: threading.Event = field(default_factory=threading.Event)
+    call: _Call | None = None
+    killed: bool = False
 
 
 class WorkerPool:
-    """A process pool with bounded admission.
+    """A process pool with bounded admission, whose calls can be stopped one by one.
 
     Parameters
     ----------
@@ -150,23 +205,19 @@ class WorkerPool:
         self.workers = workers
         self.capacity = workers + max_queue
         self._context = multiprocessing.get_context(start_method)
-        self._executor: ProcessPoolExecutor | None = None
-        self._in_flight = 0
         self._blas_threads = blas_threads
-        self._closed = False
-        # executors this pool killed on purpose: their other calls end Interrupted
-        self._sacrificed: weakref.WeakSet[ProcessPoolExecutor] = weakref.WeakSet()
+        self._closed = True
+        self._slots: list[_Slot] = []
+        self._waiting: collections.deque[_Call] = collections.deque()
+        self._calls: dict[int, _Call] = {}  # token -> call, admitted and not yet settled
+        self._in_flight = 0  # admitted calls whose process has not finished them
         self._tokens = itertools.count(1)
-        self._listeners: dict[int, Callable[[float], None]] = {}
-        self._started: set[int] = set()  # tokens of calls running in a process
-        self._kill_on_start: set[int] = set()  # cancelled while queued in a process's queue
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._progress_queue: Any = None
-        self._progress_stop: threading.Event | None = None
+        self.restarts = 0  # worker processes replaced (stopped or died), for monitoring
 
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> None:
-        """Create the executor and start its processes in the background (not blocking)."""
+        """Start the worker processes in the background (not blocking)."""
         if self._blas_threads is not None:
             # read by the BLAS libraries when a new process loads them; this process has
             # loaded its own already, so only the workers are affected (an explicit setting
@@ -174,67 +225,50 @@ class WorkerPool:
             for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
                 os.environ.setdefault(name, str(self._blas_threads))
         self._closed = False
-        self._start_progress_reader()
-        self._executor = ProcessPoolExecutor(
-            max_workers=self.workers,
-            mp_context=self._context,
-            initializer=_warm_up,
-            initargs=(self._progress_queue,),
+        self._slots = [self._new_slot() for _ in range(self.workers)]
+
+    def _new_slot(self) -> _Slot:
+        reports = self._context.Queue()
+        executor = ProcessPoolExecutor(
+            max_workers=1, mp_context=self._context, initializer=_warm_up,
+            initargs=(reports,),
         )
-        # Processes are spawned on demand, one per submit that finds none idle: one no-op per
-        # worker starts them all now, so the first solves do not wait for a process start.
-        for _ in range(self.workers):
-            self._executor.submit(_noop)
+        slot = _Slot(executor=executor, reports=reports)
+        threading.Thread(
+            target=self._read_reports, args=(slot,), name="pool-reports", daemon=True
+        ).start()
+        # the process is spawned on the first submit: a no-op starts it (and its warm-up) now,
+        # so the first call does not wait for a process start
+        executor.submit(_noop)
+        return slot
 
     def shutdown(self, *, kill: bool = False) -> None:
-        """Stop the pool: queued calls are cancelled; running ones finish, or with ``kill``
-        their processes are killed (a stopping server stores nothing of them anyway, and
-        should not wait out a long solve)."""
+        """Stop the pool: waiting calls fail; running ones finish, or with ``kill`` their
+        processes are killed (a stopping server stores nothing of them anyway, and should
+        not wait out a long solve). Their callers get WorkerLost."""
         self._closed = True
-        executor, self._executor = self._executor, None
-        if executor is None:
-            return
-        if kill:
-            for process in list(getattr(executor, "_processes", {}).values()):
-                process.kill()
-        executor.shutdown(wait=True, cancel_futures=True)
-        self._stop_progress_reader()
+        slots, self._slots = self._slots, []
+        for slot in slots:
+            if kill:
+                _kill_processes(slot.executor)
+        for slot in slots:
+            slot.executor.shutdown(wait=True, cancel_futures=True)
+            slot.stop.set()
+        waiting, self._waiting = list(self._waiting), collections.deque()
+        if waiting and self._loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is gone: nobody awaits them
+                self._loop.call_soon_threadsafe(self._fail_waiting, waiting)
 
-    def _kill(self) -> None:
-        """Kill every worker process and start a fresh pool.
+    def _fail_waiting(self, calls: list[_Call]) -> None:
+        for call in calls:
+            if call.settle(error=WorkerLost("the worker pool is shut down")):
+                self._in_flight -= 1
+            self._calls.pop(call.token, None)
 
-        ``ProcessPoolExecutor`` cannot stop one running task; killing its processes is the only
-        way to stop a runaway solve. The other solves in flight then fail with WorkerLost.
-        """
-        executor, self._executor = self._executor, None
-        if executor is not None:
-            self._sacrificed.add(executor)
-            # _processes is private but stable since 3.2; Python 3.14 adds terminate_workers()
-            for process in list(getattr(executor, "_processes", {}).values()):
-                process.kill()
-            executor.shutdown(wait=False, cancel_futures=True)
-        # a process killed while writing to the progress queue may leave it corrupt: a new
-        # pool gets a new queue (and reports still buffered in the old one are dropped)
-        self._stop_progress_reader()
-        self.start()
-
-    # ----------------------------------------------------------------- progress
-    def _start_progress_reader(self) -> None:
-        self._stop_progress_reader()
-        channel = self._context.Queue()
-        stop = threading.Event()
-        self._progress_queue, self._progress_stop = channel, stop
-        threading.Thread(
-            target=self._read_progress, args=(channel, stop), name="pool-progress", daemon=True
-        ).start()
-
-    def _stop_progress_reader(self) -> None:
-        if self._progress_stop is not None:
-            self._progress_stop.set()
-        self._progress_queue = self._progress_stop = None
-
-    def _read_progress(self, channel: Any, stop: threading.Event) -> None:
-        """Forward ``(token, share)`` reports to the listeners (a thread of this process)."""
+    # ----------------------------------------------------------------- reports
+    def _read_reports(self, slot: _Slot) -> None:
+        """Forward a slot's ``(token, share)`` reports to the event loop (a thread)."""
+        channel, stop = slot.reports, slot.stop
         while not stop.is_set():
             try:
                 token, share = channel.get(timeout=0.2)
@@ -242,28 +276,43 @@ class WorkerPool:
                 continue
             except (EOFError, OSError, ValueError):  # the queue was torn down
                 return
-            if share < 0:  # the call started in a process
-                if token in self._kill_on_start and self._loop is not None:
-                    self._kill_on_start.discard(token)
-                    with contextlib.suppress(RuntimeError):
-                        self._loop.call_soon_threadsafe(self._kill_cancelled)
-                    continue
-                self._started.add(token)
+            loop = self._loop
+            if loop is None:
                 continue
-            listener = self._listeners.get(token)
-            if listener is not None:
-                listener(share)
+            with contextlib.suppress(RuntimeError):  # the loop is gone
+                loop.call_soon_threadsafe(self._on_report, token, share)
 
-    def _kill_cancelled(self) -> None:
-        log.info("a cancelled call started; restarting the workers to stop it")
-        self._kill()
+    def _on_report(self, token: int, share: float) -> None:
+        call = self._calls.get(token)
+        if call is None:
+            return
+        if share < 0:  # the call started in its process: its overrun clock starts
+            self._start_clock(call)
+        elif call.progress is not None:
+            call.progress(share)
+
+    def _start_clock(self, call: _Call) -> None:
+        if call.started or call.outcome.done():
+            return
+        call.started = True
+        if call.timer is not None:
+            call.timer.cancel()
+            call.timer = None
+        if call.timeout_s is not None and self._loop is not None:
+            call.timer = self._loop.call_later(call.timeout_s, self._overran, call)
+
+    def _overran(self, call: _Call) -> None:
+        if call.outcome.done() or call.slot is None:
+            return
+        log.warning("a solve overran its limit (%.1f s); killing its worker", call.timeout_s)
+        self._stop(call, SolveOverrun(
+            f"the solve ran longer than {call.timeout_s:.3g} s and was stopped"))
 
     # ----------------------------------------------------------------- state
     @property
     def is_usable(self) -> bool:
-        """True while the pool accepts work (started, not broken)."""
-        ex = self._executor
-        return ex is not None and not getattr(ex, "_broken", False)
+        """True while the pool accepts work (started, not shut down)."""
+        return not self._closed and bool(self._slots)
 
     @property
     def in_flight(self) -> int:
@@ -276,6 +325,81 @@ class WorkerPool:
     @property
     def queued(self) -> int:
         return max(0, self._in_flight - self.workers)
+
+    # ----------------------------------------------------------------- dispatch
+    def _dispatch(self) -> None:
+        """Hand waiting calls to idle slots (on the event loop)."""
+        for index, slot in enumerate(self._slots):
+            if not self._waiting:
+                return
+            if slot.call is not None:
+                continue
+            if getattr(slot.executor, "_broken", False):  # its process died on its own
+                slot = self._replace(index)
+            self._submit(slot, self._waiting.popleft())
+
+    def _submit(self, slot: _Slot, call: _Call) -> None:
+        loop = self._loop
+        assert loop is not None
+        try:
+            future: Future[Any] = slot.executor.submit(
+                _tracked, call.token, call.progress is not None, call.fn, *call.args)
+        except (BrokenProcessPool, RuntimeError) as exc:
+            self._calls.pop(call.token, None)
+            if call.settle(error=WorkerLost(str(exc))):
+                self._in_flight -= 1
+            return
+        slot.call, call.slot = call, slot
+        if call.timeout_s is not None:
+            # a start report lost with a torn-down queue must not leave a call unbounded
+            call.timer = loop.call_later(_START_REPORT_WAIT_S, self._start_clock, call)
+
+        def _done(f: Future[Any]) -> None:  # on the executor's thread
+            with contextlib.suppress(RuntimeError):  # the loop is gone: nobody awaits it
+                loop.call_soon_threadsafe(self._finished, slot, call, f)
+
+        future.add_done_callback(_done)
+
+    def _finished(self, slot: _Slot, call: _Call, future: Future[Any]) -> None:
+        """A call's process is done with it (on the event loop)."""
+        self._calls.pop(call.token, None)
+        if slot.killed:  # stopped on purpose: settled and counted when it was stopped
+            return
+        slot.call = None
+        self._in_flight -= 1
+        if future.cancelled():
+            call.settle(error=WorkerLost("the worker pool is shut down"))
+        elif isinstance(future.exception(), BrokenProcessPool):
+            call.settle(error=WorkerLost("a worker process died during the solve"))
+            if not self._closed and slot in self._slots:
+                self._replace(self._slots.index(slot))
+        else:
+            exc = future.exception()
+            call.settle(result=None if exc is not None else future.result(), error=exc)
+        if not self._closed:
+            self._dispatch()
+
+    def _replace(self, index: int) -> _Slot:
+        old = self._slots[index]
+        old.killed = True
+        _kill_processes(old.executor)
+        old.executor.shutdown(wait=False, cancel_futures=True)
+        old.stop.set()  # a queue whose writer was killed may be corrupt: it is dropped
+        self._slots[index] = slot = self._new_slot()
+        self.restarts += 1
+        return slot
+
+    def _stop(self, call: _Call, error: BaseException) -> None:
+        """Stop one call: dropped if it waits, its own process killed if it runs."""
+        self._calls.pop(call.token, None)
+        if call in self._waiting:
+            self._waiting.remove(call)
+        elif call.slot is not None and call.slot in self._slots and not call.slot.killed:
+            self._replace(self._slots.index(call.slot))
+        if call.settle(error=error):
+            self._in_flight -= 1
+        if not self._closed:
+            self._dispatch()
 
     # ----------------------------------------------------------------- work
     async def run(
@@ -290,110 +414,36 @@ class WorkerPool:
 
         With ``progress``, ``fn`` is called as ``fn(*args, progress=report)`` and every share
         it reports reaches ``progress`` on this event loop. Setting ``cancel`` stops the call
-        (Cancelled is raised); if it is already running, every worker is killed to stop it.
+        (Cancelled is raised); if it is already running, its process is killed (and
+        replaced): no other call is affected.
 
         Raises Saturated when the pool is full, SolveOverrun when the call takes longer than
-        ``timeout_s`` [s] (its worker is killed), Interrupted when another call's overrun or
-        cancellation killed its worker, WorkerLost when a worker dies; whatever ``fn``
-        raises is re-raised here.
+        ``timeout_s`` [s] (its worker is killed), WorkerLost when its worker dies; whatever
+        ``fn`` raises is re-raised here.
         """
         if self._closed:
             raise WorkerLost("the worker pool is shut down")
         if self._in_flight >= self.capacity:
             raise Saturated
-        if not self.is_usable:
-            self._kill()  # a broken pool (a worker died) is replaced, not reported forever
-        executor = self._executor
-        assert executor is not None
         loop = asyncio.get_running_loop()
         self._loop = loop
-        token = next(self._tokens)
-        if progress is not None:
-            report = progress
-
-            def _forward(share: float) -> None:
-                with contextlib.suppress(RuntimeError):  # the loop is gone
-                    loop.call_soon_threadsafe(report, share)
-
-            self._listeners[token] = _forward
+        call = _Call(token=next(self._tokens), fn=fn, args=args, timeout_s=timeout_s,
+                     progress=progress, outcome=loop.create_future())
+        self._calls[call.token] = call
         self._in_flight += 1
+        self._waiting.append(call)
+        self._dispatch()
+        if cancel is None:
+            # shielded: a caller that goes away leaves the call to finish in its process
+            return await asyncio.shield(call.outcome)  # type: ignore[no-any-return]
+        cancelled = loop.create_task(cancel.wait())
         try:
-            future: Future[T] = executor.submit(_tracked, token, progress is not None, fn, *args)
-        except (BrokenProcessPool, RuntimeError) as exc:
-            self._in_flight -= 1
-            self._listeners.pop(token, None)
-            raise WorkerLost(str(exc)) from exc
-        try:
-            return await self._await(executor, future, loop, token, timeout_s, cancel)
+            await asyncio.wait({call.outcome, cancelled}, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            self._listeners.pop(token, None)
-            self._started.discard(token)
-
-    async def _await(
-        self,
-        executor: ProcessPoolExecutor,
-        future: Future[T],
-        loop: asyncio.AbstractEventLoop,
-        token: int,
-        timeout_s: float | None,
-        cancel: asyncio.Event | None,
-    ) -> T:
-
-        def _release(_: Future[T]) -> None:
-            try:
-                loop.call_soon_threadsafe(self._release)
-            except RuntimeError:  # the loop is gone (app stopped): nobody else counts now
-                self._release()
-
-        future.add_done_callback(_release)
-        # Not awaited directly: asyncio.wait leaves the future alone when the awaiting request
-        # is cancelled, and polling lets the overrun clock start only once the call is
-        # running, not while it waits in the queue.
-        waiter = asyncio.wrap_future(future)
-        started_at: float | None = None
-        handed_at: float | None = None
-        while True:
-            done, _ = await asyncio.wait({waiter}, timeout=_POLL_S)
-            if done:
-                break
-            if cancel is not None and cancel.is_set():
-                if future.cancel():
-                    pass  # still in the executor's queue: it never runs
-                elif token in self._started:
-                    log.info("a call was cancelled while running; restarting the workers")
-                    self._kill()
-                else:  # in a process's queue, not started: stop it if it starts
-                    self._kill_on_start.add(token)
-                _discard(waiter)
-                raise Cancelled
-            if timeout_s is None:
-                continue
-            if started_at is None:
-                # the clock starts when the call starts in its process (its report), not when
-                # the executor hands it to a process that may still be setting itself up
-                if token in self._started:
-                    started_at = loop.time()
-                elif future.running():
-                    handed_at = handed_at if handed_at is not None else loop.time()
-                    # a report lost with a torn-down queue must not leave a call unbounded
-                    if loop.time() - handed_at > _START_REPORT_WAIT_S:
-                        started_at = loop.time()
-            if started_at is not None and loop.time() - started_at > timeout_s:
-                log.warning("a solve overran its limit (%.1f s); killing the workers", timeout_s)
-                self._kill()
-                _discard(waiter)
-                raise SolveOverrun(f"the solve ran longer than {timeout_s:.3g} s and was stopped")
-        if cancel is not None and cancel.is_set():
+            cancelled.cancel()
+        if cancel.is_set():
+            if not call.outcome.done():
+                log.info("a call was cancelled; stopping its worker only")
+                self._stop(call, Cancelled())
             raise Cancelled
-        try:
-            return waiter.result()
-        except (BrokenProcessPool, asyncio.CancelledError) as exc:
-            # cancelled: the pool was restarted while the call waited in its queue
-            if executor in self._sacrificed:
-                raise Interrupted(
-                    "the workers were restarted to stop another solve; submit again"
-                ) from exc
-            raise WorkerLost("a worker process died during the solve") from exc
-
-    def _release(self) -> None:
-        self._in_flight -= 1
+        return call.outcome.result()  # type: ignore[no-any-return]

@@ -17,7 +17,6 @@ import pytest
 
 from service.pool import (
     Cancelled,
-    Interrupted,
     Saturated,
     SolveOverrun,
     WorkerLost,
@@ -138,25 +137,47 @@ async def test_progress_reports_reach_the_caller(pool: WorkerPool) -> None:
     await _idle(pool)
 
 
-async def test_cancelling_a_running_call_stops_it_and_interrupts_the_others() -> None:
+def sleep_then_pid(seconds: float, *, progress: Any) -> int:
+    """A call that says it started (a report of 0.5), takes ``seconds`` [s] and says which
+    process ran it."""
+    progress(0.5)
+    time.sleep(seconds)
+    return os.getpid()
+
+
+async def _until(flag: asyncio.Event) -> None:
+    await asyncio.wait_for(flag.wait(), timeout=60.0)
+
+
+@pytest.mark.parametrize("how", ["cancel", "overrun"])
+async def test_stopping_a_running_call_ends_only_its_own_process(how: str) -> None:
+    """A cancel or an overrun kills the offending call's worker and nothing else: the call
+    beside it finishes in its process and is not told it was interrupted (it used to be:
+    the whole pool was killed, and every other solve in flight had to start again)."""
     p = WorkerPool(workers=2, max_queue=0)
     p.start()
     try:
         cancel = asyncio.Event()
-        victim = asyncio.create_task(p.run(time.sleep, 30.0, cancel=cancel))
-        bystander = asyncio.create_task(p.run(time.sleep, 30.0))
-        while p.busy < 2:
-            await asyncio.sleep(0.02)
-        await asyncio.sleep(0.3)  # both running in their processes
+        bystander_started, victim_started = asyncio.Event(), asyncio.Event()
+        bystander = asyncio.create_task(p.run(
+            sleep_then_pid, 3.0, progress=lambda _: bystander_started.set()))
+        victim = asyncio.create_task(p.run(
+            sleep_then_pid, 30.0, progress=lambda _: victim_started.set(), cancel=cancel,
+            timeout_s=0.5 if how == "overrun" else None))
+        await _until(bystander_started)
+        await _until(victim_started)
         t0 = time.monotonic()
-        cancel.set()
-        with pytest.raises(Cancelled):
-            await victim
-        # ProcessPoolExecutor cannot stop one process: the other call is told it may be
-        # submitted again, not that its worker died
-        with pytest.raises(Interrupted):
-            await bystander
-        assert time.monotonic() - t0 < 10.0
+        if how == "cancel":
+            cancel.set()
+            with pytest.raises(Cancelled):
+                await victim
+        else:
+            with pytest.raises(SolveOverrun):
+                await victim
+        assert time.monotonic() - t0 < 5.0
+        assert not bystander.done()
+        pid = await bystander  # not Interrupted, not WorkerLost
+        assert isinstance(pid, int) and pid != os.getpid()
         await _idle(p)
         assert await p.run(math.sqrt, 36.0) == 6.0
     finally:
