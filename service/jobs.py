@@ -20,10 +20,15 @@ and the design's warnings carry the path's notes (``Runtime.solve_and_store``).
   it cannot later be marked succeeded), and the owner stops the solve (at once when the
   request reached the owner, at its next tick otherwise).
 - **Lost workers**: a job whose worker process died is run once more; a second loss fails it
-  with a ``worker-lost`` problem. An overrun (time limit plus grace) fails it at once.
-- **Lost replicas**: the owner stamps its active jobs every ``_HEARTBEAT_S``; a job without a
-  stamp for ``_ORPHAN_AFTER_S`` is adopted (queued again) by whichever replica notices. A
-  replica that stops hands its active jobs back so the next one adopts them at once.
+  with a ``worker-lost`` problem (503), as does a solve interrupted more often than
+  ``pool.MAX_RESUBMITS`` times. An overrun (time limit plus grace) fails it at once with a
+  ``solve-overrun`` problem (422): a new attempt would end the same way.
+- **Lost replicas**: the owner stamps the jobs it has a live task for every ``_HEARTBEAT_S``
+  (only those); a job without a stamp for ``_ORPHAN_AFTER_S`` is adopted (queued again) by
+  whichever replica notices, at most ``_MAX_ADOPTIONS`` times. A job whose end could not be
+  stored (``finish`` raised ``_FINISH_TRIES`` times: the database locked, say) loses its
+  task, so it goes stale and is adopted; an adopted job whose design is stored succeeds at
+  once. A replica that stops hands its active jobs back so the next one adopts them at once.
 """
 
 from __future__ import annotations
@@ -40,8 +45,8 @@ from starlette.concurrency import run_in_threadpool
 
 from api_schemas import DesignRequest, Job, Problem, Sweep, SweepItem, SweepRequest
 from service import convert, sweeps
-from service.pool import Cancelled, Saturated, SolveOverrun, WorkerLost
-from service.problems import WORKER_LOST, ProblemException, saturated
+from service.pool import Cancelled, Interrupted, Saturated, SolveOverrun, WorkerLost
+from service.problems import WORKER_LOST, ProblemException, saturated, solve_overrun
 from service.sqlstore import JobRecord, JobStore, NewJob, SweepRecord, release
 from service.store import StoredDesign, new_design_id, request_hash
 from solvers.errors import ProblemError
@@ -55,7 +60,14 @@ _TICK_S = 0.2  # [s] progress flush and cancellation check
 _HEARTBEAT_S = 5.0  # [s]
 _ORPHAN_AFTER_S = 30.0  # [s] without a heartbeat: the owner is gone
 _MAX_ATTEMPTS = 2  # a lost worker is retried once
+_MAX_ADOPTIONS = 5  # runs of a job (its attempts) after which it is not adopted again
+_FINISH_TRIES = 4  # tries to store a job's end before its row is left to be adopted
+_FINISH_BACKOFF_S = 0.5  # [s] before the second try, doubled after each
 _SATURATED_WAIT_S = 0.25  # [s] before trying a saturated executor again
+
+
+class _FinishFailed(Exception):
+    """A job's end could not be stored (``_finish`` gave up)."""
 
 
 def job_path(job_id: str) -> str:
@@ -277,6 +289,10 @@ class JobRunner:
                 await self._attempt(job_id, body, canonical, digest, cancel)
         except asyncio.CancelledError:
             raise  # the replica stops: close() hands the job back
+        except _FinishFailed:
+            # its row stays active; with no task of this replica left, no heartbeat stamps it
+            # any more, so it goes stale and is adopted (and its stored design ends it)
+            log.error("job %s: its end could not be stored; it will be adopted", job_id)
         except Exception:  # a bug: the job must still end, with a problem document
             log.exception("job %s failed unexpectedly", job_id)
             error = ProblemException(500, title="Internal Server Error",
@@ -289,10 +305,32 @@ class JobRunner:
             self._cancel.pop(job_id, None)
             self._progress.pop(job_id, None)
 
+    async def _finish(self, job_id: str, state: str, **values: Any) -> None:
+        """Store a job's end, trying again while the store refuses (a lock held, a database
+        briefly away); raises _FinishFailed if it never could."""
+        delay = _FINISH_BACKOFF_S
+        for attempt in range(_FINISH_TRIES):
+            try:
+                await run_in_threadpool(self._store.finish, job_id, state, **values)
+                return
+            except Exception as exc:
+                if attempt + 1 == _FINISH_TRIES:
+                    raise _FinishFailed(job_id) from exc
+                log.warning("job %s: storing its end failed (%s); trying again", job_id, exc)
+                await asyncio.sleep(delay)
+                delay *= 2
+
     async def _attempt(
         self, job_id: str, body: DesignRequest, canonical: str, digest: str,
         cancel: asyncio.Event,
     ) -> None:
+        # an adopted job may have been solved and stored by the replica that lost it
+        stored = _replayable(await run_in_threadpool(self.runtime.store.find_by_hash, digest))
+        if stored is not None:
+            rms, ok = _quality(stored.response_json)
+            await self._finish(job_id, "succeeded", design_id=stored.id, shape_rms_m=rms,
+                               admissible=ok)
+            return
         attempts = 1
         error: ProblemException | None = None
 
@@ -310,7 +348,9 @@ class JobRunner:
                 await asyncio.sleep(_SATURATED_WAIT_S)
                 continue
             except SolveOverrun as exc:
-                error = _lost(str(exc))
+                error = solve_overrun(str(exc))
+            except Interrupted:  # resubmitted MAX_RESUBMITS times already
+                error = _lost("the solve was interrupted too often to stop other solves")
             except WorkerLost as exc:
                 if attempts < _MAX_ATTEMPTS and not cancel.is_set():
                     log.warning("job %s lost its worker (%s); running it again", job_id, exc)
@@ -325,12 +365,11 @@ class JobRunner:
                 error = convert.invalid_problem(exc)
             break
         if error is not None:
-            await run_in_threadpool(self._store.finish, job_id, "failed",
-                                    problem_json=_problem_json(job_id, error))
+            await self._finish(job_id, "failed", problem_json=_problem_json(job_id, error))
             return
         rms, ok = _quality(outcome.stored.response_json)
-        await run_in_threadpool(self._store.finish, job_id, "succeeded",
-                                design_id=outcome.stored.id, shape_rms_m=rms, admissible=ok)
+        await self._finish(job_id, "succeeded", design_id=outcome.stored.id, shape_rms_m=rms,
+                           admissible=ok)
 
     # ----------------------------------------------------------------- ticker
     async def _tick_forever(self) -> None:
@@ -359,7 +398,9 @@ class JobRunner:
                 if job_id in self._cancel:
                     self._cancel[job_id].set()
         if beat:
-            await run_in_threadpool(store.heartbeat)
+            # only the jobs with a live task: one whose task ended without storing its end
+            # must go stale, to be adopted
+            await run_in_threadpool(store.heartbeat, list(self._tasks))
             for job in await run_in_threadpool(store.adopt_orphans, _ORPHAN_AFTER_S):
                 await self._adopt(job)
             refresh: Any = getattr(self.runtime.pool, "refresh", None)
@@ -367,6 +408,13 @@ class JobRunner:
                 await run_in_threadpool(refresh)
 
     async def _adopt(self, job: JobRecord) -> None:
+        if job.attempts >= _MAX_ADOPTIONS:  # it keeps losing its replica: stop trying
+            log.warning("job %s was run %d times without an end; failing it", job.id,
+                        job.attempts)
+            error = _lost(f"the job was run {job.attempts} times and lost its replica each "
+                          "time; it is not run again")
+            await self._finish(job.id, "failed", problem_json=_problem_json(job.id, error))
+            return
         log.info("adopting job %s of a replica that stopped", job.id)
         try:
             body = DesignRequest.model_validate_json(job.request_json)

@@ -71,6 +71,10 @@ class Interrupted(WorkerLost):
     offending call's process); a Dask worker with several threads may."""
 
 
+MAX_RESUBMITS = 2
+"""How many times a caller may submit an Interrupted call again before it reports it."""
+
+
 class Cancelled(Exception):
     """The call was cancelled through its ``cancel`` event (its worker stopped, if running)."""
 

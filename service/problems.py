@@ -19,8 +19,11 @@ type                                            status  when
 ``urn:tentacle:problem:unsupported-media-type`` 415     body not ``application/json``
 ``urn:tentacle:problem:saturated``              503     all workers busy and queue full
                                                         (``Retry-After``)
-``urn:tentacle:problem:worker-lost``            503     the solve's process died or overran
-                                                        (``Retry-After``)
+``urn:tentacle:problem:worker-lost``            503     the solve's process died, or was
+                                                        interrupted too often (``Retry-After``)
+``urn:tentacle:problem:solve-overrun``          422     the solve ran past its time limit plus
+                                                        the grace period: deterministic for
+                                                        the input, so not to be retried
 ``urn:tentacle:problem:solver-failed``          422     a convex solver crashed on this input
 ``about:blank``                                 any     plain HTTP errors (404, 405, ...)
 ==============================================  ======  =====================================
@@ -52,6 +55,7 @@ BODY_TOO_LARGE = "urn:tentacle:problem:body-too-large"
 UNSUPPORTED_MEDIA_TYPE = "urn:tentacle:problem:unsupported-media-type"
 SATURATED = "urn:tentacle:problem:saturated"
 WORKER_LOST = "urn:tentacle:problem:worker-lost"
+SOLVE_OVERRUN = "urn:tentacle:problem:solve-overrun"
 SOLVER_FAILED = "urn:tentacle:problem:solver-failed"
 
 # Tags of the discriminated unions that pydantic puts into error locations; a user thinks of
@@ -271,6 +275,24 @@ def worker_lost(detail: str, retry_after_s: int) -> ProblemException:
     )
 
 
+def solve_overrun(detail: str) -> ProblemException:
+    """A solve stopped past its time limit plus the grace period (``pool.SolveOverrun``).
+
+    The solver stops by itself at its time limit, so overrunning it by the whole grace means
+    one step of this request outlasts the grace: a new attempt would hold a worker as long
+    and end the same way. It is the request's answer (422, like ``solver-failed``), not a
+    "try later" (503, which clients retry).
+    """
+    return ProblemException(
+        422,
+        type=SOLVE_OVERRUN,
+        title="Solve overran its time limit",
+        detail=f"{detail}: the solver could not stop at its time limit on this request; "
+        "a smaller problem (fewer segments or links, fewer starts) or a shorter "
+        "solver.time_limit_s is needed, retrying the same request will not help",
+    )
+
+
 def register_handlers(app: FastAPI, *, retry_after_s: int) -> None:
     """Install the handlers that turn every error into a problem document."""
 
@@ -278,8 +300,10 @@ def register_handlers(app: FastAPI, *, retry_after_s: int) -> None:
         return await _on_problem_exception(request, saturated(retry_after_s))
 
     async def _on_worker_lost(request: Request, exc: Exception) -> JSONResponse:
-        detail = str(exc) if isinstance(exc, SolveOverrun) else "A worker process died"
-        return await _on_problem_exception(request, worker_lost(detail, retry_after_s))
+        if isinstance(exc, SolveOverrun):
+            return await _on_problem_exception(request, solve_overrun(str(exc)))
+        return await _on_problem_exception(request, worker_lost(str(exc) or "A worker "
+                                                                "process died", retry_after_s))
 
     app.add_exception_handler(RequestValidationError, _on_validation_error)
     app.add_exception_handler(StarletteHTTPException, _on_http_exception)

@@ -28,7 +28,7 @@ from api_schemas import DesignRequest, SimulationRequest, SimulationResponse
 from service import _worker, convert
 from service.executors import Executor, open_executor
 from service.jobs import JobRunner
-from service.pool import Interrupted, ProgressCallback
+from service.pool import MAX_RESUBMITS, Interrupted, ProgressCallback
 from service.settings import Settings
 from service.sqlstore import open_stores
 from service.store import DesignStore, StoredDesign, new_design_id
@@ -124,6 +124,7 @@ class Runtime:
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
         warnings = [*problem.desired.notes, *warnings]
+        resubmits = 0
         while True:
             try:
                 run = await self.pool.run(
@@ -137,7 +138,11 @@ class Runtime:
                 )
                 break
             except Interrupted:
-                # its worker was killed to stop another solve: this one did nothing wrong
+                # its worker was stopped to stop another solve: this one did nothing wrong,
+                # but a bounded number of times, so that it cannot go round for ever
+                if resubmits >= MAX_RESUBMITS:
+                    raise
+                resubmits += 1
                 log.info("a solve was interrupted by another's stop; submitting it again")
         if isinstance(run, _worker.Refused):
             raise convert.invalid_problem(run.error())

@@ -468,12 +468,18 @@ class JobStore:
             ).all()
         return {r.id for r in rows}
 
-    def heartbeat(self) -> None:
-        """This replica is alive: stamp the active jobs it owns."""
+    def heartbeat(self, job_ids: Iterable[str]) -> None:
+        """These jobs are alive (a task of this replica runs each): stamp them. Only those:
+        an active row of this replica with no task left (its end could not be stored) must
+        go stale, so that it is adopted and run again."""
+        ids = list(job_ids)
+        if not ids:
+            return
         with self.engine.begin() as db:
             db.execute(
                 sa.update(jobs)
-                .where(jobs.c.owner == self.owner, jobs.c.state.in_(ACTIVE_STATES))
+                .where(jobs.c.id.in_(ids), jobs.c.owner == self.owner,
+                       jobs.c.state.in_(ACTIVE_STATES))
                 .values(heartbeat=time.time())
             )
 
