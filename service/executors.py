@@ -16,9 +16,12 @@ cancel=)``, and the same behaviour:
 The default is :class:`service.pool.WorkerPool`. With ``TENTACLE_DASK_ADDRESS`` set, solves
 go to :class:`DaskExecutor`: the scheduler places them on its workers (which must have this
 package installed: ``fn`` travels by reference). Dask cannot interrupt a running task, so
-stopping one ends the worker process that runs it (its nanny starts a fresh one); run
-workers with one thread each (``dask worker ADDRESS --nthreads 1 --nworkers N``) so that
-this stops nothing else.
+stopping one ends the worker process that runs it (its nanny starts a fresh one), and only
+if that task still runs there: the worker checks it (``_exit_if_running``), so a task that
+ended meanwhile does not cost the next one on that worker its process. Run workers with one
+thread each (``dask worker ADDRESS --nthreads 1 --nworkers N``) so that this stops nothing
+else; a task that was running beside it on a worker with several threads is rescheduled
+by Dask, or lost (``WorkerLost``).
 """
 
 from __future__ import annotations
@@ -95,15 +98,28 @@ def open_executor(settings: Settings) -> Executor:
 # --------------------------------------------------------------------------- dask
 
 
+# In a Dask worker process: the tokens of this service's tasks running in it now
+_running_here: set[str] = set()
+
+
 def run_on_dask_worker(token: str, fn: Callable[..., T], *args: Any, with_progress: bool) -> T:
     """The task on a Dask worker: say where it runs, then run ``fn`` reporting progress."""
     from distributed import get_worker
 
     worker = get_worker()
-    worker.log_event(
-        PROGRESS_TOPIC,
-        {"token": token, "kind": "start", "address": worker.address, "pid": os.getpid()},
-    )
+    _running_here.add(token)
+    try:
+        worker.log_event(
+            PROGRESS_TOPIC,
+            {"token": token, "kind": "start", "address": worker.address, "pid": os.getpid()},
+        )
+        return _run_reporting(worker, token, fn, args, with_progress)
+    finally:
+        _running_here.discard(token)
+
+
+def _run_reporting(worker: Any, token: str, fn: Callable[..., T], args: tuple[Any, ...],
+                   with_progress: bool) -> T:
     if not with_progress:
         return fn(*args)
     last = -1.0
@@ -122,8 +138,9 @@ def run_on_dask_worker(token: str, fn: Callable[..., T], *args: Any, with_progre
 class _Call:
     """What this process knows of one task: where it runs, and who wants its progress."""
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, progress: ProgressCallback | None
-                 ) -> None:
+    def __init__(self, token: str, loop: asyncio.AbstractEventLoop,
+                 progress: ProgressCallback | None) -> None:
+        self.token = token
         self.loop = loop
         self.progress = progress
         self.worker: str | None = None
@@ -137,14 +154,20 @@ class _Call:
             self.progress(float(msg["share"]))
 
 
-async def _exit_process() -> None:  # pragma: no cover - runs in a Dask worker, which it ends
-    # a coroutine: it runs on the worker's event loop, which a solve in the worker's thread
-    # does not block (and Dask runs only coroutines without waiting for a reply)
-    os._exit(70)
+async def _exit_if_running(tokens: list[str]) -> bool:  # runs in a Dask worker
+    """End this worker process if one of these tasks still runs in it; False if none does.
+
+    A coroutine: it runs on the worker's event loop, which a solve in the worker's thread
+    does not block (and Dask runs coroutines without waiting for a reply).
+    """
+    if _running_here.isdisjoint(tokens):
+        return False  # it ended meanwhile: whatever runs here now is another call's
+    os._exit(70)  # pragma: no cover - ends the process that runs it
 
 
-def _end_worker_processes(client: Any, workers: list[str]) -> None:
-    """End these workers' processes at once; their nannies start fresh ones.
+def _end_worker_processes(client: Any, workers: list[str], tokens: list[str]) -> None:
+    """End these workers' processes at once if they still run one of these tasks; their
+    nannies start fresh ones.
 
     A worker process that exits unexpectedly is the nanny's plainest case: it starts a new
     one. The scheduler's graceful ``restart_workers`` (ask the worker to close, wait, kill)
@@ -152,7 +175,7 @@ def _end_worker_processes(client: Any, workers: list[str]) -> None:
     came soon after a first one; the cluster then hung every later call.
     """
     with contextlib.suppress(Exception):  # the worker may be gone already
-        client.run(_exit_process, workers=workers, wait=False)
+        client.run(_exit_if_running, tokens, workers=workers, wait=False)
 
 
 class DaskExecutor:
@@ -207,9 +230,9 @@ class DaskExecutor:
         with self._lock:
             calls = dict(self._calls)
         try:
-            busy = [c.worker for c in calls.values() if c.worker is not None]
+            busy = {t: c.worker for t, c in calls.items() if c.worker is not None}
             if kill and busy:
-                _end_worker_processes(client, sorted(set(busy)))
+                _end_worker_processes(client, sorted(set(busy.values())), list(busy))
         finally:
             client.close()
 
@@ -265,7 +288,7 @@ class DaskExecutor:
             raise Saturated
         loop = asyncio.get_running_loop()
         token = uuid.uuid4().hex
-        call = _Call(loop, progress)
+        call = _Call(token, loop, progress)
         with self._lock:
             self._calls[token] = call
         self._in_flight += 1
@@ -340,15 +363,16 @@ class DaskExecutor:
         raise value
 
     async def _stop(self, client: Any, future: Any, call: _Call) -> None:
-        """Cancel the task; if it runs, restart its worker process (the only way to stop it).
+        """Cancel the task; if it runs, end its worker process (the only way to stop it),
+        that worker only and only while the task still runs there.
 
-        The restart takes seconds (the nanny first asks the worker to close); it goes on in
-        the background, and the scheduler sends no task to that worker meanwhile.
+        The restart takes seconds; it goes on in the background, and the scheduler sends no
+        task to that worker meanwhile.
         """
         await asyncio.to_thread(client.cancel, future, force=True)
         if call.worker is not None:
             restart = asyncio.create_task(asyncio.to_thread(
-                _end_worker_processes, client, [call.worker]
+                _end_worker_processes, client, [call.worker], [call.token]
             ))
             self._restarts.add(restart)
             restart.add_done_callback(self._restarts.discard)

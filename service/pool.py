@@ -322,6 +322,11 @@ class WorkerPool:
     def in_flight(self) -> int:
         return self._in_flight
 
+    def worker_pids(self) -> list[int]:
+        """The process ids of the workers now (a slot not yet spawned has none)."""
+        return [pid for slot in self._slots
+                for pid in (getattr(slot.executor, "_processes", None) or {})]
+
     @property
     def busy(self) -> int:
         return min(self._in_flight, self.workers)

@@ -220,10 +220,10 @@ def test_a_killed_worker_is_retried_once_and_the_job_is_not_lost(api: TestClient
     runtime = get_runtime(api)  # type: ignore[arg-type]
     accepted = submit(api, slow(9, time_limit_s=3.0))
     poll(api, accepted.href, lambda j: j["state"] == "running" and j["progress"] > 0)
-    processes = list(runtime.pool._executor._processes.values())  # type: ignore[attr-defined]
-    assert processes
-    for process in processes:
-        os.kill(process.pid, signal.SIGKILL)
+    pids = runtime.pool.worker_pids()  # type: ignore[attr-defined]
+    assert pids
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)
     job = Job.model_validate(poll(api, accepted.href, lambda j: j["state"] in FINAL))
     assert job.state == "succeeded", job
     assert job.attempts == 2
