@@ -21,7 +21,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from api_schemas import DesignResponse, Job, Readiness  # noqa: E402
 from service import Settings, create_app  # noqa: E402
 from service._dask_plugin import PLUGIN_NAME  # noqa: E402
-from service.executors import PROGRESS_TOPIC, DaskExecutor  # noqa: E402
+from service.executors import PROGRESS_TOPIC, DaskExecutor, _exit_if_running  # noqa: E402
 from service.pool import Cancelled, SolveOverrun  # noqa: E402
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
@@ -135,3 +135,52 @@ def test_a_service_with_a_dask_address_designs_on_the_cluster(
     assert len(recent) == 2
     assert all(m["address"] in workers and m["pid"] in pids for m in recent), (recent, workers)
     assert all(m["pid"] != os.getpid() for m in recent)
+
+
+def test_a_worker_is_ended_only_while_the_stopped_task_still_runs_there(
+    cluster: Any, observer: Any
+) -> None:
+    """A stop that arrives after its task ended must not end the worker: the process may
+    already run another call's task."""
+    before = worker_pids(observer)
+    answers = observer.run(_exit_if_running, ["a-task-that-ended"])
+    assert list(answers.values()) == [False]
+    assert worker_pids(observer) == before
+
+
+def sleep_on(seconds: float, *, progress: Any) -> int:
+    progress(0.5)  # says it runs
+    time.sleep(seconds)
+    return os.getpid()
+
+
+async def test_stopping_one_task_leaves_the_task_on_the_other_worker_alone() -> None:
+    # its own dashboard port: the module's cluster holds the default one
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=":0") as two, \
+            distributed.Client(two.scheduler_address, set_as_default=False) as observer:
+        executor = DaskExecutor(two.scheduler_address, max_queue=0)
+        executor.start()
+        try:
+            before = worker_pids(observer)
+            assert len(before) == 2
+            running = (asyncio.Event(), asyncio.Event())
+            bystander = asyncio.create_task(executor.run(
+                sleep_on, 8.0, progress=lambda _: running[0].set()))
+            cancel = asyncio.Event()
+            victim = asyncio.create_task(executor.run(
+                sleep_on, 60.0, progress=lambda _: running[1].set(), cancel=cancel))
+            for started in running:  # one on each worker (one thread each)
+                await asyncio.wait_for(started.wait(), timeout=60.0)
+            cancel.set()
+            with pytest.raises(Cancelled):
+                await victim
+            pid = await bystander  # finished where it started: its worker was not ended
+            assert pid in before
+            deadline = time.monotonic() + 30.0
+            while not worker_pids(observer) - before:  # the victim's worker is a new one
+                assert time.monotonic() < deadline, "the victim's worker was not ended"
+                await asyncio.sleep(0.2)
+            assert pid in worker_pids(observer)
+        finally:
+            executor.shutdown()
