@@ -27,6 +27,7 @@ from .errors import (
     NotFoundError,
     RateLimitError,
     ServerError,
+    SolveOverrunError,
     WaitTimeoutError,
 )
 
@@ -50,5 +51,6 @@ __all__ = [
     "RateLimitError",
     "RetryPolicy",
     "ServerError",
+    "SolveOverrunError",
     "WaitTimeoutError",
 ]

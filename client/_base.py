@@ -54,6 +54,13 @@ _STATUS_ERRORS: Final[dict[int, type[errors.APIStatusError]]] = {
     429: errors.RateLimitError,
 }
 
+SOLVE_OVERRUN: Final = "urn:tentacle:problem:solve-overrun"
+"""Problem type of a solve stopped past its time limit and grace: the request's outcome."""
+
+_TYPE_ERRORS: Final[dict[str, type[errors.APIStatusError]]] = {
+    SOLVE_OVERRUN: errors.SolveOverrunError,
+}
+
 Model = TypeVar("Model", bound=pydantic.BaseModel)
 T = TypeVar("T")
 
@@ -148,8 +155,12 @@ class RetryPolicy:
 
     Retried: connect failures (refused, connect timeout) and the statuses that mean "not
     now" (408, 429, 502, 503, 504). Not retried: a read timeout (the solve would take as
-    long again), a 500 (a bug does not go away) and every 4xx that describes the request.
-    ``POST /v1/designs`` is a pure function of its body, so retrying it is safe.
+    long again), a 500 (a bug does not go away), every 4xx that describes the request
+    (the service's 422 ``solve-overrun`` among them: a solve that could not stop at its
+    time limit does the same again), and any answer whose problem ``type`` is in
+    ``final_types`` whatever its status (an overrun relayed as a 5xx by an older service
+    or a gateway). ``POST /v1/designs`` is a pure function of its body, so retrying it is
+    safe.
 
     The wait before retry ``attempt`` (0-based) is the service's ``Retry-After`` when it
     sends one of at most ``max_retry_after_s``, else ``min(base_s * 2**attempt, cap_s)``
@@ -162,6 +173,7 @@ class RetryPolicy:
     jitter: float = 0.25
     max_retry_after_s: float = 60.0
     statuses: frozenset[int] = frozenset({408, 429, 502, 503, 504})
+    final_types: frozenset[str] = frozenset({SOLVE_OVERRUN})
 
     def __post_init__(self) -> None:
         if self.max_retries < 0:
@@ -179,6 +191,8 @@ class RetryPolicy:
         """Seconds to wait before retrying after ``response``, or ``None`` to give up."""
         if attempt >= self.max_retries or response.status_code not in self.statuses:
             return None
+        if _problem_type(response) in self.final_types:
+            return None
         retry_after = parse_retry_after(response.headers)
         if retry_after is not None and retry_after <= self.max_retry_after_s:
             return retry_after
@@ -193,6 +207,18 @@ class RetryPolicy:
         if isinstance(error, httpx.ConnectError | httpx.ConnectTimeout):
             return self.backoff(attempt, rng)
         return None
+
+
+def _problem_type(response: httpx.Response) -> str | None:
+    """The ``type`` of a problem document body (its body must have been read), else None."""
+    if "json" not in response.headers.get("content-type", ""):
+        return None
+    try:
+        body = json.loads(response.content)
+    except ValueError:
+        return None
+    kind = body.get("type") if isinstance(body, dict) else None
+    return kind if isinstance(kind, str) else None
 
 
 # --------------------------------------------------------------------------- errors
@@ -236,10 +262,13 @@ def read_problem(response: httpx.Response) -> Problem:
 def status_error(response: httpx.Response) -> errors.APIStatusError:
     """The client exception for a non-2xx ``response`` (its body must have been read)."""
     status = response.status_code
+    problem = read_problem(response)
     cls = _STATUS_ERRORS.get(status) or (
         errors.ServerError if status >= 500 else errors.APIStatusError
     )
-    problem = read_problem(response)
+    by_type = _TYPE_ERRORS.get(problem.type or "")
+    if by_type is not None and issubclass(by_type, cls):
+        cls = by_type
     return cls(errors.format_problem(problem), response=response, problem=problem,
                retry_after_s=parse_retry_after(response.headers))
 

@@ -49,8 +49,9 @@ class DesignClient:
         a connect is not. Every method also takes ``timeout=`` for one call (``None``
         there means the client's; ``httpx.Timeout(None)`` waits forever).
     max_retries : int
-        Retries after the first attempt on connect failures and on 408/429/502/503/504,
-        with backoff ``min(0.5 * 2**attempt, 8)`` s less up to 25 % jitter, or the
+        Retries after the first attempt on connect failures and on 408/429/502/503/504
+        (never a ``solve-overrun``: the same request would overrun again), with backoff
+        ``min(0.5 * 2**attempt, 8)`` s less up to 25 % jitter, or the
         service's ``Retry-After`` when it is at most 60 s.
     http_client : httpx.Client, optional
         A client to send through (a ``fastapi.testclient.TestClient``, a client with

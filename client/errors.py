@@ -15,6 +15,7 @@
         ├── NotFoundError            404
         ├── ConflictError            409
         ├── InvalidProblemError      422  (field errors in ``.errors``)
+        │   └── SolveOverrunError    422  the solve could not stop at its time limit
         ├── RateLimitError           429
         └── ServerError              5xx
 
@@ -44,6 +45,7 @@ __all__ = [
     "NotFoundError",
     "RateLimitError",
     "ServerError",
+    "SolveOverrunError",
     "WaitTimeoutError",
     "format_field_error",
     "format_problem",
@@ -157,6 +159,17 @@ class InvalidProblemError(APIStatusError):
     """
 
 
+class SolveOverrunError(InvalidProblemError):
+    """422 ``urn:tentacle:problem:solve-overrun``: the solve ran past its time limit plus
+    the server's grace period and was stopped.
+
+    The solver stops by itself at ``solver.time_limit_s``; overrunning it by the whole grace
+    means one step of this request takes that long, so sending it again ends the same way
+    (the client never retries it). Make the problem smaller (segments, links per segment,
+    starts) or the time limit shorter.
+    """
+
+
 class RateLimitError(APIStatusError):
     """429: too many requests; ``retry_after_s`` says when to come back."""
 
@@ -178,7 +191,8 @@ class JobError(DesignError):
 
 class JobFailedError(JobError):
     """The job failed; ``problem`` is the service's RFC 9457 document saying why (a 422
-    for an invalid problem, a 503 ``worker-lost`` for a solve whose worker died twice)."""
+    for an invalid problem or a ``solve-overrun``, a 503 ``worker-lost`` for a solve whose
+    worker died twice or that was interrupted too often)."""
 
     def __init__(self, message: str, *, href: str, problem: Problem | None) -> None:
         super().__init__(message, href=href)

@@ -321,6 +321,35 @@ def test_503_with_retry_after_is_retried_after_the_advertised_wait(sleeps: list[
     assert len(calls) == 2 and sleeps == [7.0]
 
 
+@pytest.mark.parametrize("status", [422, 503])
+def test_a_solve_overrun_is_never_retried_and_says_what_to_change(
+    sleeps: list[float], status: int
+) -> None:
+    """The service answers an overrun 422 (not retried, as every 4xx); one relayed as a 503
+    (an older service, a gateway) is not retried either: its problem type says the request
+    would overrun again."""
+    overrun = _problem(status, "Solve overran its time limit",
+                       "the solve ran longer than 80 s and was stopped",
+                       type="urn:tentacle:problem:solve-overrun")
+    overrun.headers["Retry-After"] = "1"
+    handler, calls = _flaky([overrun] * 3, httpx.Response(200, json=[]))
+    expected = client.SolveOverrunError if status == 422 else client.ServerError
+    with _client(handler, max_retries=2) as api, pytest.raises(expected) as info:
+        api.scenarios()
+    assert len(calls) == 1 and sleeps == []
+    assert info.value.type == "urn:tentacle:problem:solve-overrun"
+    assert "80 s" in str(info.value)
+
+
+def test_a_503_of_another_type_is_still_retried(sleeps: list[float]) -> None:
+    lost = _problem(503, "Solve interrupted", "a worker process died",
+                    type="urn:tentacle:problem:worker-lost")
+    handler, calls = _flaky([lost], httpx.Response(200, json=[]))
+    with _client(handler) as api:
+        assert api.scenarios() == []
+    assert len(calls) == 2 and len(sleeps) == 1
+
+
 def test_429_gives_up_after_max_retries_and_reports_retry_after(sleeps: list[float]) -> None:
     limited = _problem(429, "Too many requests")
     limited.headers["Retry-After"] = "1"
