@@ -93,6 +93,10 @@ _WORKER_NICENESS = 5  # [-] added to each worker's niceness: see _warm_up
 _START_REPORT_WAIT_S = 120.0
 
 
+# imported once by the fork server (start method "forkserver"), inherited by every worker
+_FORKSERVER_PRELOAD = ("service._preload",)
+
+
 def _warm_up(progress_queue: Any = None) -> None:
     """Set up a new worker: lower its scheduling priority, import the numerical core, compile
     its kernels (solvers.forward.compile_kernels) and build the subproblems of the sizes in
@@ -228,6 +232,10 @@ class WorkerPool:
             # in the environment wins)
             for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
                 os.environ.setdefault(name, str(self._blas_threads))
+        if self._context.get_start_method() == "forkserver":
+            # a replacement worker (one per cancel or overrun) is then a fork of a server
+            # that has imported the numerical core already: no second of imports each time
+            self._context.set_forkserver_preload(list(_FORKSERVER_PRELOAD))
         self._closed = False
         self._slots = [self._new_slot() for _ in range(self.workers)]
 

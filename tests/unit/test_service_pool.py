@@ -149,12 +149,14 @@ async def _until(flag: asyncio.Event) -> None:
     await asyncio.wait_for(flag.wait(), timeout=60.0)
 
 
-@pytest.mark.parametrize("how", ["cancel", "overrun"])
-async def test_stopping_a_running_call_ends_only_its_own_process(how: str) -> None:
+@pytest.mark.parametrize(("how", "start_method"), [("cancel", "spawn"),
+                                                   ("overrun", "forkserver")])
+async def test_stopping_a_running_call_ends_only_its_own_process(how: str, start_method: str
+                                                                 ) -> None:
     """A cancel or an overrun kills the offending call's worker and nothing else: the call
     beside it finishes in its process and is not told it was interrupted (it used to be:
     the whole pool was killed, and every other solve in flight had to start again)."""
-    p = WorkerPool(workers=2, max_queue=0)
+    p = WorkerPool(workers=2, max_queue=0, start_method=start_method)
     p.start()
     try:
         cancel = asyncio.Event()
