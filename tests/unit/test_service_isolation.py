@@ -212,3 +212,22 @@ def test_a_job_whose_end_cannot_be_stored_is_adopted_and_ends(
     job = poll(api, href, timeout_s=20.0)
     assert job["state"] == "succeeded", job
     assert job["attempts"] == 2  # adopted once, and ended by the design it had stored
+
+
+def test_a_job_that_keeps_losing_its_replica_is_failed_not_adopted_again(
+    app_and_client: tuple[Any, TestClient], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Adoption is bounded: a job already run _MAX_ADOPTIONS times (its replica died each
+    time, say because of it) fails with a worker-lost problem instead of running again."""
+    app, api = app_and_client
+    engine = app.state.runtime.jobs.store.engine
+    gone = JobStore(engine, owner="replica-that-died")
+    gone.add_job(NewJob(id="unlucky", request_json='{"not": "run again"}'))
+    with engine.begin() as db:
+        db.execute(sa.update(jobs_table).where(jobs_table.c.id == "unlucky")
+                   .values(state="running", attempts=jobs._MAX_ADOPTIONS, heartbeat=0.0))
+    monkeypatch.setattr(jobs, "_HEARTBEAT_S", 0.2)
+    job = poll(api, "/v1/jobs/unlucky", timeout_s=20.0)
+    assert job["state"] == "failed" and job["attempts"] == jobs._MAX_ADOPTIONS
+    assert job["problem"]["type"] == "urn:tentacle:problem:worker-lost"
+    assert f"{jobs._MAX_ADOPTIONS} times" in job["problem"]["detail"]

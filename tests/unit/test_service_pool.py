@@ -196,3 +196,20 @@ async def test_cancelling_a_queued_call_leaves_the_running_one_alone(pool: Worke
         await waiting
     assert await running is None
     await _idle(pool)
+
+
+async def test_an_overrun_is_stopped_even_when_nobody_awaits_it(pool: WorkerPool) -> None:
+    """The overrun clock is the pool's: a caller that went away (a disconnected client's
+    solve, a stopped job) does not leave a runaway call holding its worker."""
+    assert await pool.run(math.sqrt, 1.0) == 1.0  # its worker is up
+    started = asyncio.Event()
+    caller = asyncio.create_task(pool.run(
+        sleep_then_pid, 30.0, progress=lambda _: started.set(), timeout_s=0.5))
+    await asyncio.wait_for(started.wait(), timeout=60.0)
+    caller.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await caller
+    t0 = time.monotonic()
+    await _idle(pool, timeout_s=15.0)  # the 30 s call was stopped at its limit
+    assert time.monotonic() - t0 < 15.0
+    assert await pool.run(math.sqrt, 49.0) == 7.0
