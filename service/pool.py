@@ -346,14 +346,17 @@ class WorkerPool:
     # ----------------------------------------------------------------- dispatch
     def _dispatch(self) -> None:
         """Hand waiting calls to idle slots (on the event loop)."""
-        for index, slot in enumerate(self._slots):
+        for index in range(len(self._slots)):
             if not self._waiting:
                 return
-            if slot.call is not None:
-                continue
-            if getattr(slot.executor, "_broken", False):  # its process died on its own
+            slot = self._slots[index]
+            # a process that died on its own, or one whose replacement could not start
+            if slot.killed or getattr(slot.executor, "_broken", False):
                 slot = self._replace(index)
-            self._submit(slot, self._waiting.popleft())
+                if slot.killed:
+                    continue
+            if slot.call is None:
+                self._submit(slot, self._waiting.popleft())
 
     def _submit(self, slot: _Slot, call: _Call) -> None:
         loop = self._loop
@@ -397,24 +400,32 @@ class WorkerPool:
             self._dispatch()
 
     def _replace(self, index: int) -> _Slot:
+        """Kill slot ``index``'s process and put a fresh one in its place."""
         old = self._slots[index]
         old.killed = True
         _kill_processes(old.executor)
         old.executor.shutdown(wait=False, cancel_futures=True)
         old.stop.set()  # a queue whose writer was killed may be corrupt: it is dropped
-        self._slots[index] = slot = self._new_slot()
+        try:
+            slot = self._new_slot()
+        except Exception:  # no new process now (out of processes or files, say)
+            log.exception("could not start a worker process; trying at the next call")
+            # the broken executor stays: the next dispatch finds it broken and tries again
+            return old
+        self._slots[index] = slot
         self.restarts += 1
         return slot
 
     def _stop(self, call: _Call, error: BaseException) -> None:
         """Stop one call: dropped if it waits, its own process killed if it runs."""
         self._calls.pop(call.token, None)
+        # settled first: whatever happens to its process next, its caller hears of it
+        if call.settle(error=error):
+            self._in_flight -= 1
         if call in self._waiting:
             self._waiting.remove(call)
         elif call.slot is not None and call.slot in self._slots and not call.slot.killed:
             self._replace(self._slots.index(call.slot))
-        if call.settle(error=error):
-            self._in_flight -= 1
         if not self._closed:
             self._dispatch()
 

@@ -288,8 +288,8 @@ def solve_overrun(detail: str) -> ProblemException:
         type=SOLVE_OVERRUN,
         title="Solve overran its time limit",
         detail=f"{detail}: the solver could not stop at its time limit on this request; "
-        "a smaller problem (fewer segments or links, fewer starts) or a shorter "
-        "solver.time_limit_s is needed, retrying the same request will not help",
+        "it needs a smaller problem (fewer segments, links or starts) or, for a design, a "
+        "shorter solver.time_limit_s: the same request would overrun again",
     )
 
 
