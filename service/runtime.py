@@ -116,6 +116,7 @@ class Runtime:
 
         ``progress`` gets the share done; ``cancel`` stops the solve (pool.Cancelled).
         """
+        resubmits = 0  # of an Interrupted solve: at most pool.MAX_RESUBMITS
         problem = await run_in_threadpool(
             convert.to_problem,
             body,
@@ -124,7 +125,6 @@ class Runtime:
         )
         options, effective, warnings = convert.to_options(body.solver, self.caps)
         warnings = [*problem.desired.notes, *warnings]
-        resubmits = 0
         while True:
             try:
                 run = await self.pool.run(
