@@ -27,8 +27,8 @@ and the design's warnings carry the path's notes (``Runtime.solve_and_store``).
   (only those); a job without a stamp for ``_ORPHAN_AFTER_S`` is adopted (queued again) by
   whichever replica notices, at most ``_MAX_ADOPTIONS`` times. A job whose end could not be
   stored (``finish`` raised ``_FINISH_TRIES`` times: the database locked, say) loses its
-  task, so it goes stale and is adopted; an adopted job whose design is stored succeeds at
-  once. A replica that stops hands its active jobs back so the next one adopts them at once.
+  task, so it goes stale and is adopted (the heartbeat stamps only jobs with a live task).
+  A replica that stops hands its active jobs back so the next one adopts them at once.
 """
 
 from __future__ import annotations
@@ -324,13 +324,6 @@ class JobRunner:
         self, job_id: str, body: DesignRequest, canonical: str, digest: str,
         cancel: asyncio.Event,
     ) -> None:
-        # an adopted job may have been solved and stored by the replica that lost it
-        stored = _replayable(await run_in_threadpool(self.runtime.store.find_by_hash, digest))
-        if stored is not None:
-            rms, ok = _quality(stored.response_json)
-            await self._finish(job_id, "succeeded", design_id=stored.id, shape_rms_m=rms,
-                               admissible=ok)
-            return
         attempts = 1
         error: ProblemException | None = None
 
@@ -398,8 +391,6 @@ class JobRunner:
                 if job_id in self._cancel:
                     self._cancel[job_id].set()
         if beat:
-            # only the jobs with a live task: one whose task ended without storing its end
-            # must go stale, to be adopted
             await run_in_threadpool(store.heartbeat, list(self._tasks))
             for job in await run_in_threadpool(store.adopt_orphans, _ORPHAN_AFTER_S):
                 await self._adopt(job)

@@ -211,7 +211,7 @@ def test_a_job_whose_end_cannot_be_stored_is_adopted_and_ends(
     locked.locked = False  # the lock is released: the row, left without a task, is adopted
     job = poll(api, href, timeout_s=20.0)
     assert job["state"] == "succeeded", job
-    assert job["attempts"] == 2  # adopted once, and ended by the design it had stored
+    assert job["attempts"] == 2  # adopted once, and run to its end
 
 
 def test_a_job_that_keeps_losing_its_replica_is_failed_not_adopted_again(
