@@ -20,9 +20,8 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from service import Settings, create_app, jobs
+from service.jobs import JobStore, NewJob
 from service.pool import MAX_RESUBMITS, Interrupted, SolveOverrun
-from service.sqlstore import JobStore, NewJob, create_engine, create_tables
-from service.sqlstore import jobs as jobs_table
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
 FINAL = ("succeeded", "failed", "cancelled")
@@ -145,23 +144,32 @@ def test_an_overrunning_job_fails_at_once_with_the_422(
 # --------------------------------------------------------------------------- heartbeat
 
 
-def test_the_heartbeat_stamps_only_the_jobs_it_is_given(tmp_path: Path) -> None:
-    engine = create_engine(f"sqlite:///{tmp_path / 'jobs.sqlite3'}")
-    create_tables(engine, with_designs=False)
-    store = JobStore(engine, owner="replica-a")
-    for job_id in ("live", "orphan"):
-        store.add_job(NewJob(id=job_id, request_json="{}"))
-        assert store.start(job_id)
-    with engine.begin() as db:
-        db.execute(sa.update(jobs_table).values(heartbeat=0.0))
-    store.heartbeat(["live"])
-    with engine.connect() as db:
-        beats = dict(db.execute(sa.select(jobs_table.c.id, jobs_table.c.heartbeat)).all())
-    assert beats["live"] > time.time() - 60 and beats["orphan"] == 0.0
-    # so the one without a task goes stale and is adopted; the live one is not
-    other = JobStore(engine, owner="replica-b")
-    assert [j.id for j in other.adopt_orphans(30.0)] == ["orphan"]
-    engine.dispose()
+def _jobs_table(engine: sa.Engine) -> sa.Table:
+    return sa.Table("jobs", sa.MetaData(), autoload_with=engine)
+
+
+def test_the_heartbeat_stamps_only_the_jobs_it_is_given(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(jobs, "_HEARTBEAT_S", 1e9)  # the app's runner beats once, at start
+    app = create_app(Settings(db_path=tmp_path / "designs.sqlite3", workers=1))
+    with TestClient(app):  # the tables, as the service creates them
+        time.sleep(1.0)  # past that first beat: the rows below are this test's alone
+        engine = app.state.runtime.jobs.store.engine
+        table = _jobs_table(engine)
+        store = JobStore(engine, owner="replica-a")  # not the app's runner: it never beats
+        for job_id in ("live", "orphan"):
+            store.add_job(NewJob(id=job_id, request_json="{}"))
+            assert store.start(job_id)
+        with engine.begin() as db:
+            db.execute(sa.update(table).values(heartbeat=0.0))
+        store.heartbeat(["live"])
+        with engine.connect() as db:
+            beats = dict(db.execute(sa.select(table.c.id, table.c.heartbeat)).all())
+        assert beats["live"] > time.time() - 60 and beats["orphan"] == 0.0
+        # the one without a task goes stale and is adopted; the live one is not
+        adopted = JobStore(engine, owner="replica-b").adopt_orphans(30.0)
+        assert [j.id for j in adopted] == ["orphan"]
 
 
 class _Locked:
@@ -224,7 +232,8 @@ def test_a_job_that_keeps_losing_its_replica_is_failed_not_adopted_again(
     gone = JobStore(engine, owner="replica-that-died")
     gone.add_job(NewJob(id="unlucky", request_json='{"not": "run again"}'))
     with engine.begin() as db:
-        db.execute(sa.update(jobs_table).where(jobs_table.c.id == "unlucky")
+        table = _jobs_table(engine)
+        db.execute(sa.update(table).where(table.c.id == "unlucky")
                    .values(state="running", attempts=jobs._MAX_ADOPTIONS, heartbeat=0.0))
     monkeypatch.setattr(jobs, "_HEARTBEAT_S", 0.2)
     job = poll(api, "/v1/jobs/unlucky", timeout_s=20.0)
