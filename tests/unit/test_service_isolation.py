@@ -151,10 +151,9 @@ def _jobs_table(engine: sa.Engine) -> sa.Table:
 def test_the_heartbeat_stamps_only_the_jobs_it_is_given(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(jobs, "_HEARTBEAT_S", 1e9)  # the app's runner beats once, at start
+    monkeypatch.setattr(jobs, "_ORPHAN_AFTER_S", 1e6)  # the app's runner adopts nothing
     app = create_app(Settings(db_path=tmp_path / "designs.sqlite3", workers=1))
     with TestClient(app):  # the tables, as the service creates them
-        time.sleep(1.0)  # past that first beat: the rows below are this test's alone
         engine = app.state.runtime.jobs.store.engine
         table = _jobs_table(engine)
         store = JobStore(engine, owner="replica-a")  # not the app's runner: it never beats
@@ -162,11 +161,11 @@ def test_the_heartbeat_stamps_only_the_jobs_it_is_given(
             store.add_job(NewJob(id=job_id, request_json="{}"))
             assert store.start(job_id)
         with engine.begin() as db:
-            db.execute(sa.update(table).values(heartbeat=0.0))
+            db.execute(sa.update(table).values(heartbeat=time.time() - 100.0))
         store.heartbeat(["live"])
         with engine.connect() as db:
             beats = dict(db.execute(sa.select(table.c.id, table.c.heartbeat)).all())
-        assert beats["live"] > time.time() - 60 and beats["orphan"] == 0.0
+        assert beats["live"] > time.time() - 10.0 > beats["orphan"]
         # the one without a task goes stale and is adopted; the live one is not
         adopted = JobStore(engine, owner="replica-b").adopt_orphans(30.0)
         assert [j.id for j in adopted] == ["orphan"]
