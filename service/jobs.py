@@ -291,7 +291,7 @@ class JobRunner:
             raise  # the replica stops: close() hands the job back
         except _FinishFailed:
             # its row stays active; with no task of this replica left, no heartbeat stamps it
-            # any more, so it goes stale and is adopted (and its stored design ends it)
+            # any more, so it goes stale and is adopted (and run again)
             log.error("job %s: its end could not be stored; it will be adopted", job_id)
         except Exception:  # a bug: the job must still end, with a problem document
             log.exception("job %s failed unexpectedly", job_id)
