@@ -28,7 +28,7 @@ from api_schemas import DesignRequest, SimulationRequest, SimulationResponse
 from service import _worker, convert
 from service.executors import Executor, open_executor
 from service.jobs import JobRunner
-from service.pool import Interrupted, ProgressCallback
+from service.pool import MAX_RESUBMITS, Interrupted, ProgressCallback
 from service.settings import Settings
 from service.sqlstore import open_stores
 from service.store import DesignStore, StoredDesign, new_design_id
@@ -116,6 +116,7 @@ class Runtime:
 
         ``progress`` gets the share done; ``cancel`` stops the solve (pool.Cancelled).
         """
+        resubmits = 0  # of an Interrupted solve: at most pool.MAX_RESUBMITS
         problem = await run_in_threadpool(
             convert.to_problem,
             body,
@@ -141,7 +142,11 @@ class Runtime:
                 )
                 break
             except Interrupted:
-                # its worker was killed to stop another solve: this one did nothing wrong
+                # its worker was stopped to stop another solve: this one did nothing wrong,
+                # but a bounded number of times, so that it cannot go round for ever
+                if resubmits >= MAX_RESUBMITS:
+                    raise
+                resubmits += 1
                 log.info("a solve was interrupted by another's stop; submitting it again")
         if isinstance(run, _worker.Refused):
             raise convert.invalid_problem(run.error())
