@@ -157,6 +157,25 @@ class Candidate:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class Certificate:
+    """What a convex relaxation proves about the paper's residual on a path (certificate.py).
+
+    lower_bound_n_m [N m]: no design (|mu_s| = C, |B(k)| <= B_max, the field-change bound)
+    has a smaller torque residual ||lambda|| on this path. verdict: "impossible" (the bound
+    exceeds tolerance_n_m: no exact design exists), "possible" (a design extracted from the
+    relaxation meets every constraint with a residual within tolerance_n_m) or "unknown".
+    design_residual_n_m [N m]: the real residual of that extracted design (nan if none).
+    """
+
+    lower_bound_n_m: float
+    verdict: str  # "impossible" | "possible" | "unknown"
+    design_residual_n_m: float
+    tolerance_n_m: float
+    solver_status: str
+    solve_time_s: float
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class DesignResult:
     """Outcome of one design run, in the spirit of scipy's OptimizeResult.
 
@@ -184,6 +203,7 @@ class DesignResult:
     predicted_by: str = "rigid_link"  # the model that predicted `shapes` and `metrics`
     candidates: tuple[Candidate, ...] = field(default=(), repr=False)
     assessment: Assessment | None = None
+    certificate: Certificate | None = None  # the relaxation's bound, when it was run
 
     @property
     def success(self) -> bool:

@@ -1,0 +1,283 @@
+"""A lower bound on the paper's torque residual: a semidefinite (Shor) relaxation.
+
+The paper's objective (docs/model.md, DESIGN.md section 3) is ``min ||lambda(mu, B)||_2``
+subject to ``|mu_s| = C`` and ``|B(k)| <= B_max`` (and, if given, ``|B(k) - B(k-1)| <=
+dB_max``), where ``lambda`` stacks the joint torques of every step at the desired shapes.
+Every row is affine in the products ``mu_s B(k)^T`` (``TorqueResidual``'s tensors):
+
+    lambda_i = c_i + sum_{s,a,b} M[i, (s,a), b] mu_{s,a} B_{k(i),b}        [N m]
+
+In scaled variables ``z = (u_1..u_n, v_1..v_n)``, ``u_s = mu_s / C``, ``v_k = B(k) / B_max``,
+lift ``X = [[1, z^T], [z, Z]]`` and keep only what is convex:
+
+    minimise    || c + C B_max <M_i, Y_{., k(i)}> ||_2      (Y = the u-v block of Z)
+    subject to  X >= 0 (PSD),  X_00 = 1,
+                tr Z_{u_s u_s} = 1                (|mu_s| = C: a quadratic *equality*)
+                tr Z_{v_k v_k} <= 1               (|B(k)| <= B_max)
+                tr(Z_{v_k v_k} + Z_{v_{k-1} v_{k-1}} - 2 Z_{v_k v_{k-1}}) <= (dB_max/B_max)^2
+                z_{u_1} = e_ins                    (the rotation gauge)
+
+Any feasible design gives ``X = [1; z][1; z]^T`` with the same objective, so the optimum is
+a lower bound on the residual of *every* design on this path (the gauge fix loses nothing:
+rotating every mu_s and B(k) by one angle changes no torque). Where the relaxation is
+tight, the leading eigenvector of X is a design; it is extracted (moments put on their
+circle, fields refitted by least squares per step) and its *real* residual evaluated with
+``paper_residual``, so a claim that an exact design exists is proven by exhibiting one.
+
+Verdicts: ``impossible`` (the bound exceeds the solver's accuracy: no design has zero
+residual), ``possible`` (an extracted design meets every constraint with ~zero residual) or
+``unknown``. The same extraction is offered as a start magnetisation (``relaxation_start``).
+
+Cost: one SDP of side 1 + 4n with n L (n + 1) / 2 affine rows in the objective; see
+docs/solver.md for measured times and the ``auto`` rule (``CERTIFICATE_AUTO_MAX_SEGMENTS``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from .design import least_squares_fields
+from .metrics import paper_residual
+from .problem import DesignProblem
+from .residuals import Context, TorqueResidual
+from .result import Certificate, FloatArray
+
+# relative accuracy [-] (of the path's natural torque scale) below which a bound or a
+# residual counts as zero: Clarabel's own tolerances are 1e-8; two orders of margin
+ZERO_TOLERANCE = 1e-6
+# the auto rule: the SDP's cost grows steeply with its side 1 + 4n (docs/solver.md)
+CERTIFICATE_AUTO_MAX_SEGMENTS = 8
+
+
+@dataclass(frozen=True, slots=True)
+class Relaxation:
+    """The solved relaxation: ``X`` (1 + 4n, 1 + 4n) in scaled units, its objective
+    ``value`` [-] (residual / k_ref), the torque ``scale`` [-] tolerances are taken from, the
+    cvxpy status and the solve time [s] (build and solve)."""
+
+    X: FloatArray
+    value: float
+    scale: float
+    status: str
+    time_s: float
+
+
+def _context(problem: DesignProblem) -> Context:
+    return Context(
+        tentacle=problem.tentacle,
+        environment=problem.environment,
+        desired=problem.desired,
+        obstacles=(),
+        max_field=problem.max_field,
+        stability_rank=1,
+    )
+
+
+def _affine_map(problem: DesignProblem) -> tuple[FloatArray, sp.csr_matrix, float]:
+    """(c [-], A, p): lambda / k_ref = c + A vec(X) (vec column-major, X of side p)."""
+    ctx = _context(problem)
+    torque = TorqueResidual(ctx)
+    n = ctx.n
+    p = 1 + 4 * n
+    m = len(torque.c)
+    gain = ctx.C * ctx.max_field / ctx.k_ref
+    rows, cols, vals = [], [], []
+    r_idx = 1 + np.arange(2 * n)  # u entries of z
+    for i in range(m):
+        k = int(torque.step[i])
+        Mi = torque.M[i]  # (2n, 2): [(s, a), b]
+        nz_r, nz_b = np.nonzero(Mi)
+        if not nz_r.size:
+            continue
+        v_idx = 1 + 2 * n + 2 * k + nz_b
+        rows.append(np.full(nz_r.size, i))
+        cols.append(r_idx[nz_r] + v_idx * p)
+        vals.append(gain * Mi[nz_r, nz_b])
+    A = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, p * p)
+    )
+    return torque.c / ctx.k_ref, A, p
+
+
+def torque_scale(problem: DesignProblem) -> float:
+    """The path's natural torque scale [-] (in units of k_ref): the larger of the torques
+    at zero field (gravity and bending at the desired shapes) and one moment in the full
+    field, C B_max / k_ref."""
+    ctx = _context(problem)
+    c = TorqueResidual(ctx).c / ctx.k_ref
+    return max(float(np.linalg.norm(c)), ctx.C * ctx.max_field / ctx.k_ref)
+
+
+def solve_relaxation(problem: DesignProblem, *, fix_gauge: bool = True) -> Relaxation:
+    """Solve the Shor relaxation of the paper's objective (module docstring) by Clarabel.
+
+    Raises ``SubproblemSolveError`` if Clarabel fails outright; an inaccurate solve is
+    returned with its status (the caller claims nothing from it)."""
+    from .errors import SubproblemSolveError
+
+    t0 = time.perf_counter()
+    n = problem.tentacle.n_segments
+    c, A, p = _affine_map(problem)
+    X = cp.Variable((p, p), PSD=True)
+    lam = c + A @ cp.vec(X, order="F")
+    u0, v0 = 1, 1 + 2 * n
+    cons = [X[0, 0] == 1]
+    for s in range(n):
+        a = u0 + 2 * s
+        cons.append(X[a, a] + X[a + 1, a + 1] == 1)
+    for k in range(n):
+        a = v0 + 2 * k
+        cons.append(X[a, a] + X[a + 1, a + 1] <= 1)
+    if problem.max_field_change is not None:
+        bound = (problem.max_field_change / problem.max_field) ** 2
+        for k in range(1, n):
+            a, b = v0 + 2 * k, v0 + 2 * (k - 1)
+            cons.append(
+                X[a, a] + X[a + 1, a + 1] + X[b, b] + X[b + 1, b + 1]
+                - 2 * (X[a, b] + X[a + 1, b + 1])
+                <= bound
+            )
+    if fix_gauge:
+        e = problem.environment.e_ins
+        cons += [X[0, u0] == e[0], X[0, u0 + 1] == e[1]]
+    prob = cp.Problem(cp.Minimize(cp.norm(lam, 2)), cons)
+    try:
+        prob.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as exc:
+        raise SubproblemSolveError(f"the certificate's relaxation failed: {exc}") from exc
+    Xv = X.value if X.value is not None else np.full((p, p), np.nan)
+    value = float(prob.value) if prob.value is not None else math.nan
+    return Relaxation(
+        X=np.asarray(Xv, dtype=np.float64),
+        value=value,
+        scale=torque_scale(problem),
+        status=str(prob.status),
+        time_s=time.perf_counter() - t0,
+    )
+
+
+def extract_design(problem: DesignProblem, X: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """A design from a relaxation's X: its leading eigenvector [1; z] (scaled so its first
+    entry is 1, or z = X[1:, 0] if that entry vanishes), each moment put on its circle
+    |mu_s| = C (axial where the relaxation leaves it at zero), each field into its disk.
+    Returns (mu (n, 2) [A m^2] body frame, B (n, 2) [T])."""
+    n = problem.tentacle.n_segments
+    C = problem.tentacle.moment_magnitude
+    w, V = np.linalg.eigh(0.5 * (X + X.T))
+    lead = V[:, -1] * math.sqrt(max(w[-1], 0.0))
+    z = lead[1:] / lead[0] if abs(lead[0]) > 1e-9 else X[1:, 0]
+    u = z[: 2 * n].reshape(n, 2)
+    v = z[2 * n :].reshape(n, 2)
+    norms = np.linalg.norm(u, axis=1)
+    axial = problem.environment.e_ins
+    u = np.where(norms[:, None] > 1e-9, u / np.maximum(norms, 1e-300)[:, None], axial)
+    v = v / np.maximum(1.0, np.linalg.norm(v, axis=1))[:, None]
+    return C * u, problem.max_field * v
+
+
+def _feasible(problem: DesignProblem, B: FloatArray) -> bool:
+    slack = 1.0 + 1e-9
+    if np.any(np.linalg.norm(B, axis=1) > problem.max_field * slack):
+        return False
+    if problem.max_field_change is not None and len(B) > 1:
+        return bool(np.all(np.linalg.norm(np.diff(B, axis=0), axis=1)
+                           <= problem.max_field_change * slack))
+    return True
+
+
+def best_extracted(
+    problem: DesignProblem, X: FloatArray
+) -> tuple[FloatArray, FloatArray, float]:
+    """The extracted design of least real residual among its own fields and the least-squares
+    refit for its moments (that refit ignores a field-change bound: then only if it meets it).
+    Returns (mu, B, ||lambda|| [N m])."""
+    mu, B = extract_design(problem, X)
+    ctx = _context(problem)
+    L = problem.tentacle.links_per_segment
+    q = [problem.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
+    options = [B, least_squares_fields(ctx, mu, q)]
+    best: tuple[FloatArray, FloatArray, float] | None = None
+    for Bc in options:
+        if not _feasible(problem, Bc):
+            continue
+        res = float(np.linalg.norm(paper_residual(
+            problem.tentacle, problem.environment, problem.desired, mu, Bc)))
+        if best is None or res < best[2]:
+            best = (mu, Bc, res)
+    if best is None:  # only the projected fields can violate nothing: unreachable in practice
+        best = (mu, B, math.inf)
+    return best
+
+
+def certify(problem: DesignProblem) -> Certificate:
+    """The certificate of a problem: lower bound [N m] on the paper's residual of any design,
+    and the verdict on an exact (zero-residual) design (module docstring)."""
+    relax = solve_relaxation(problem)
+    k_ref = problem.tentacle.reference_stiffness
+    tol = ZERO_TOLERANCE * relax.scale
+    accurate = relax.status == cp.OPTIMAL and math.isfinite(relax.value)
+    if not accurate:
+        return Certificate(
+            lower_bound_n_m=0.0,
+            verdict="unknown",
+            design_residual_n_m=math.nan,
+            tolerance_n_m=tol * k_ref,
+            solver_status=relax.status,
+            solve_time_s=relax.time_s,
+        )
+    # the interior-point objective is accurate to Clarabel's gap tolerances (1e-8 absolute
+    # and relative); take them off so the bound stays a bound
+    bound = max(0.0, relax.value - 1e-8 * (1.0 + abs(relax.value)))
+    _, _, res = best_extracted(problem, relax.X)
+    if bound > tol:
+        verdict = "impossible"
+    elif res <= tol * k_ref:
+        verdict = "possible"
+    else:
+        verdict = "unknown"
+    return Certificate(
+        lower_bound_n_m=bound * k_ref,
+        verdict=verdict,
+        design_residual_n_m=res,
+        tolerance_n_m=tol * k_ref,
+        solver_status=relax.status,
+        solve_time_s=relax.time_s,
+    )
+
+
+def relaxation_start(problem: DesignProblem) -> FloatArray:
+    """A start magnetisation (n, 2) [A m^2] body frame: the relaxation's extracted design
+    (mu_1 along the distal axis, the gauge)."""
+    relax = solve_relaxation(problem)
+    if not np.all(np.isfinite(relax.X)):
+        from .model import axial_magnetization
+
+        return axial_magnetization(problem.tentacle, problem.environment)
+    return best_extracted(problem, relax.X)[0]
+
+
+def should_certify(setting: bool | None, n_segments: int) -> bool:
+    """The ``certificate`` option: True/False as given, None (auto) for n <= the auto limit."""
+    if setting is None:
+        return n_segments <= CERTIFICATE_AUTO_MAX_SEGMENTS
+    return bool(setting)
+
+
+__all__ = [
+    "CERTIFICATE_AUTO_MAX_SEGMENTS",
+    "ZERO_TOLERANCE",
+    "Relaxation",
+    "best_extracted",
+    "certify",
+    "extract_design",
+    "relaxation_start",
+    "should_certify",
+    "solve_relaxation",
+    "torque_scale",
+]

@@ -1,0 +1,206 @@
+"""The relaxation's lower bound on the paper's residual (solvers/certificate.py).
+
+Independent truths: the residual of any design (paper_residual) can never be below the
+bound; a path built so that an exact design exists (the zero residual shown by that design
+itself) gets a bound of ~0 and never "impossible"; the lifted map at X = z z^T is the
+residual of z.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq, minimize
+
+from solvers.certificate import (
+    _affine_map,
+    certify,
+    relaxation_start,
+    should_certify,
+    solve_relaxation,
+)
+from solvers.chain import Chain
+from solvers.design import least_squares_fields
+from solvers.metrics import paper_residual
+from solvers.model import Environment, StiffnessRule, Tentacle
+from solvers.path import desired_from_angles
+from solvers.problem import DesignProblem
+from solvers.residuals import Context
+
+
+def _problem(angles, *, L=1, rule=StiffnessRule.PAPER, gravity=(0.0, -9.81), max_field=0.02,
+             max_field_change=None) -> DesignProblem:
+    n = len(angles)
+    t = Tentacle(n_segments=n, links_per_segment=L, stiffness_rule=rule)
+    env = Environment(gravity=tuple(gravity))
+    # one angle per segment, at the link resolution: the segment's angle at its first link
+    q = np.zeros(n * L)
+    q[::L] = angles
+    desired, t = desired_from_angles(q, t, env)
+    return DesignProblem(tentacle=t, environment=env, desired=desired, max_field=max_field,
+                         max_field_change=max_field_change)
+
+
+def _residual(problem: DesignProblem, mu, B) -> float:
+    return float(np.linalg.norm(paper_residual(problem.tentacle, problem.environment,
+                                               problem.desired, mu, B)))
+
+
+def _ctx(problem: DesignProblem) -> Context:
+    return Context(tentacle=problem.tentacle, environment=problem.environment,
+                   desired=problem.desired, obstacles=(), max_field=problem.max_field,
+                   stability_rank=1)
+
+
+def _best_of_starts(problem: DesignProblem, rng: np.random.Generator, starts: int) -> float:
+    """Least paper residual found by local minimisation over the magnetisation angles (the
+    fields are the exact per-step least-squares fit inside the disk), many starts."""
+    ctx = _ctx(problem)
+    n, L, C = ctx.n, problem.tentacle.links_per_segment, ctx.C
+    q = [problem.desired.at_step(k, L) for k in range(1, n + 1)]
+    e = problem.environment.e_ins
+    base = math.atan2(e[1], e[0])
+
+    def f(a):
+        ang = base + np.concatenate([[0.0], a])
+        mu = C * np.stack([np.cos(ang), np.sin(ang)], 1)
+        return _residual(problem, mu, least_squares_fields(ctx, mu, q))
+
+    best = math.inf
+    for _ in range(starts):
+        a0 = rng.uniform(-math.pi, math.pi, n - 1)
+        res = minimize(f, a0, method="Powell", options={"xtol": 1e-6, "ftol": 1e-12})
+        best = min(best, float(res.fun), f(a0))
+    return best
+
+
+def test_lifted_map_at_rank_one_equals_paper_residual():
+    rng = np.random.default_rng(3)
+    for L, rule in ((1, StiffnessRule.PAPER), (2, StiffnessRule.CONSISTENT)):
+        problem = _problem(rng.uniform(-0.2, 0.2, 4), L=L, rule=rule)
+        c, A, p = _affine_map(problem)
+        C, Bm = problem.tentacle.moment_magnitude, problem.max_field
+        mu = rng.normal(size=(4, 2))
+        mu *= C / np.linalg.norm(mu, axis=1, keepdims=True)
+        B = rng.uniform(-1, 1, size=(4, 2)) * Bm
+        z = np.concatenate([[1.0], (mu / C).ravel(), (B / Bm).ravel()])
+        lam = (c + A @ np.outer(z, z).ravel(order="F")) * problem.tentacle.reference_stiffness
+        ref = paper_residual(problem.tentacle, problem.environment, problem.desired, mu, B)
+        np.testing.assert_allclose(lam, ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+def test_bound_never_exceeds_the_best_residual_found_by_many_starts(n):
+    rng = np.random.default_rng(10 + n)
+    for L, rule in ((1, StiffnessRule.PAPER), (2, StiffnessRule.CONSISTENT)):
+        problem = _problem(rng.uniform(-0.25, 0.25, n), L=L, rule=rule)
+        cert = certify(problem)
+        assert cert.solver_status == "optimal"
+        best = _best_of_starts(problem, rng, starts=6)
+        assert cert.lower_bound_n_m <= best * (1 + 1e-7) + 1e-15, (n, L, cert, best)
+        # the extracted design is a design: its residual is no better than the bound either
+        assert cert.lower_bound_n_m <= cert.design_residual_n_m * (1 + 1e-7) + 1e-15
+
+
+def test_bound_respects_the_field_change_bound():
+    """A tighter actuator can only raise the bound, and it stays below a feasible design."""
+    rng = np.random.default_rng(5)
+    angles = rng.uniform(-0.25, 0.25, 4)
+    free = certify(_problem(angles))
+    tight = certify(_problem(angles, max_field_change=0.002))
+    assert tight.lower_bound_n_m >= free.lower_bound_n_m * (1 - 1e-6)
+    # constant fields meet any change bound: the best constant-field design for axial magnets
+    problem = _problem(angles, max_field_change=0.002)
+    mu = np.tile(problem.tentacle.moment_magnitude * problem.environment.e_ins, (4, 1))
+    best = min(
+        _residual(problem, mu, np.tile(b, (4, 1)))
+        for b in problem.max_field * rng.uniform(-0.7, 0.7, size=(200, 2))
+    )
+    assert tight.lower_bound_n_m <= best
+
+
+def _exact_three_segment_path(rng: np.random.Generator) -> tuple[DesignProblem, float]:
+    """n = 3, one link per segment: for a random magnetisation, q1, q2 are free (steps 1 and 2
+    have 1 and 2 equations, linear in the step's field) and q3 is a root of step 3's
+    consistency condition (3 equations in B(3)): a path on which an exact design exists.
+    Returns the problem and the residual of that design."""
+    t = Tentacle(n_segments=3, links_per_segment=1, stiffness_rule=StiffnessRule.PAPER)
+    env = Environment()
+    C = t.moment_magnitude
+    ang = rng.uniform(-1.0, 1.0, 3)
+    ang[0] = 0.0
+    base = math.atan2(env.e_ins[1], env.e_ins[0])
+    mu = C * np.stack([np.cos(base + ang), np.sin(base + ang)], 1)
+    chain = Chain.at_step(t, env, 3)
+    q12 = rng.uniform(-0.15, 0.15, 2)
+
+    def consistency(q3):
+        theta = np.cumsum(np.concatenate([q12, [q3]]))
+        r0 = chain.torques(theta, mu, np.zeros(2))
+        _, A, _, _ = chain.design_jacobians(theta, mu, np.zeros(2))
+        return float(np.cross(A[:, 0], A[:, 1]) @ r0)
+
+    grid = np.linspace(-0.6, 0.6, 121)
+    vals = [consistency(g) for g in grid]
+    i = next(i for i in range(len(grid) - 1) if vals[i] * vals[i + 1] < 0)
+    q3 = brentq(consistency, grid[i], grid[i + 1], xtol=1e-15)
+    desired, t = desired_from_angles(np.concatenate([q12, [q3]]), t, env)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=1.0)
+    ctx = _ctx(problem)
+    q = [desired.at_step(k, 1) for k in (1, 2, 3)]
+    B = least_squares_fields(ctx, mu, q)
+    return problem, _residual(problem, mu, B)
+
+
+def test_exact_design_exists_bound_is_zero_and_never_impossible():
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        problem, exact = _exact_three_segment_path(rng)
+        scale = problem.tentacle.reference_stiffness
+        assert exact < 1e-10 * scale  # the construction works: an exact design exists
+        cert = certify(problem)
+        assert cert.verdict != "impossible", cert
+        assert cert.lower_bound_n_m <= cert.tolerance_n_m
+
+
+def test_straight_path_without_gravity_is_proven_possible():
+    """No load at all: B = 0 is exact; the relaxation must find and exhibit such a design."""
+    problem = _problem(np.zeros(4), L=2, rule=StiffnessRule.CONSISTENT, gravity=(0.0, 0.0))
+    cert = certify(problem)
+    assert cert.verdict == "possible"
+    assert cert.design_residual_n_m <= cert.tolerance_n_m
+
+
+def test_overdetermined_curved_path_is_proven_impossible_and_the_claim_holds():
+    """n = 5 with two links per segment: 30 equations for 19 unknowns under 20 mT. The claim
+    'impossible' is checked against the best residual many starts find."""
+    rng = np.random.default_rng(11)
+    problem = _problem(rng.uniform(-0.25, 0.25, 5), L=2, rule=StiffnessRule.CONSISTENT)
+    cert = certify(problem)
+    assert cert.verdict == "impossible"
+    assert _best_of_starts(problem, rng, starts=4) > cert.tolerance_n_m
+
+
+def test_gauge_fix_does_not_change_the_bound():
+    rng = np.random.default_rng(2)
+    problem = _problem(rng.uniform(-0.25, 0.25, 4))
+    fixed = solve_relaxation(problem, fix_gauge=True)
+    free = solve_relaxation(problem, fix_gauge=False)
+    assert fixed.value == pytest.approx(free.value, rel=1e-5, abs=1e-9 * fixed.scale)
+
+
+def test_relaxation_start_is_a_valid_magnetisation():
+    rng = np.random.default_rng(4)
+    problem = _problem(rng.uniform(-0.25, 0.25, 4))
+    mu = relaxation_start(problem)
+    np.testing.assert_allclose(np.linalg.norm(mu, axis=1), problem.tentacle.moment_magnitude,
+                               rtol=1e-12)
+    np.testing.assert_allclose(mu[0] / np.linalg.norm(mu[0]), problem.environment.e_ins,
+                               atol=1e-6)
+
+
+def test_auto_rule():
+    assert should_certify(None, 4) and not should_certify(None, 32)
+    assert should_certify(True, 32) and not should_certify(False, 4)
