@@ -376,6 +376,15 @@ class SolverSpec(RequestModel):
             "metrics are then the rod's (diagnostics.predicted_by = 'rod'); slower"
         ),
     )
+    certificate: bool | Literal["auto"] = Field(
+        default="auto",
+        description=(
+            "Also solve a semidefinite relaxation of the paper's objective for a lower bound "
+            "on the torque residual any design can reach on this path "
+            "(diagnostics.certificate); 'auto': only for n_segments <= 8, where it costs "
+            "well under a second (its cost grows steeply: about 6 s at 16 segments)"
+        ),
+    )
     history: bool = Field(
         default=False,
         description=(

@@ -171,6 +171,31 @@ class EffectiveSolver(ResponseModel):
     refine_on_rod: bool = False
 
 
+class Certificate(ResponseModel):
+    """What a convex (semidefinite) relaxation of the paper's objective proves about this
+    path: a lower bound on the torque residual ||lambda|| (the torques of every step at the
+    desired shapes) that *any* design within the actuation limits can reach."""
+
+    lower_bound_n_m: float = Field(
+        description="No design (|mu_s| = C, |B(k)| <= max_field_t, the field-change bound) "
+        "has a smaller torque residual on this path [N m]"
+    )
+    verdict: Literal["impossible", "possible", "unknown"] = Field(
+        description="'impossible': the bound exceeds tolerance_n_m, so no design reproduces "
+        "the desired shapes exactly as equilibria; 'possible': a design extracted from the "
+        "relaxation meets every constraint with a residual within tolerance_n_m; "
+        "'unknown': neither is proven"
+    )
+    design_residual_n_m: float | None = Field(
+        description="Torque residual of the design extracted from the relaxation [N m]"
+    )
+    tolerance_n_m: float = Field(
+        description="What counts as zero residual: 1e-6 of the path's torque scale [N m]"
+    )
+    solver_status: str = Field(description="Status of the relaxation's solve (cvxpy)")
+    solve_time_s: float = Field(description="Time of the relaxation (build and solve) [s]")
+
+
 class Diagnostics(ResponseModel):
     """How the solve went."""
 
@@ -189,6 +214,11 @@ class Diagnostics(ResponseModel):
     )
     candidates: list[CandidateSummary] = Field(default_factory=list)
     solver: EffectiveSolver | None = None
+    certificate: Certificate | None = Field(
+        default=None,
+        description="The relaxation's lower bound on the torque residual (solver.certificate); "
+        "absent when it was not run",
+    )
 
 
 class RodStep(ResponseModel):

@@ -48,6 +48,7 @@ from api_schemas import (
     TentacleSpec,
     WallObstacle,
 )
+from api_schemas.responses import Certificate
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
 from service.store import canonical_json
 from solvers import scenarios
@@ -72,6 +73,7 @@ from solvers.path import Obstacle as SolverObstacle
 from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import Assessment as SolverAssessment
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
+from solvers.result import Certificate as SolverCertificate
 from solvers.rod import RodCheck
 from solvers.subproblem import Backend
 
@@ -358,6 +360,7 @@ def to_options(
         time_limit_s=time_limit,
         backend=Backend(spec.backend),
         refine_on_rod=spec.refine_on_rod,
+        certificate=None if spec.certificate == "auto" else bool(spec.certificate),
     )
     effective = EffectiveSolver(
         starts=starts,
@@ -571,9 +574,23 @@ def to_design_response(
                 for c in result.candidates
             ],
             solver=solver,
+            certificate=_certificate(result.certificate),
         ),
         validation=to_rod_validation(rod) if rod is not None else None,
         request_sha256=request_sha256,
+    )
+
+
+def _certificate(cert: SolverCertificate | None) -> Certificate | None:
+    if cert is None:
+        return None
+    return Certificate(
+        lower_bound_n_m=cert.lower_bound_n_m,
+        verdict=cert.verdict,  # type: ignore[arg-type]
+        design_residual_n_m=_finite(cert.design_residual_n_m),
+        tolerance_n_m=cert.tolerance_n_m,
+        solver_status=cert.solver_status,
+        solve_time_s=cert.solve_time_s,
     )
 
 

@@ -251,6 +251,17 @@ def certify(problem: DesignProblem) -> Certificate:
     )
 
 
+def certify_or_none(problem: DesignProblem) -> Certificate | None:
+    """``certify``, or None if the relaxation's solver fails outright (the design does not
+    depend on it, so a failed bound never fails a design)."""
+    from .errors import SubproblemSolveError
+
+    try:
+        return certify(problem)
+    except SubproblemSolveError:
+        return None
+
+
 def relaxation_start(problem: DesignProblem) -> FloatArray:
     """A start magnetisation (n, 2) [A m^2] body frame: the relaxation's extracted design
     (mu_1 along the distal axis, the gauge)."""
@@ -275,6 +286,7 @@ __all__ = [
     "Relaxation",
     "best_extracted",
     "certify",
+    "certify_or_none",
     "extract_design",
     "relaxation_start",
     "should_certify",

@@ -457,6 +457,14 @@ def design(
         pool += variants  # the guarantee: never worse than a tip-driven design
     best = min(pool, key=lambda r: r.key)
     result = _result(job, best, pool, baseline, runs, timed_out=coarse.timed_out or job.timed_out)
+    # --- certificate hook (solvers/certificate.py): a lower bound on the paper's residual of
+    # any design on this path; it neither changes nor delays the choice of the design above
+    from .certificate import certify_or_none, should_certify  # imports this module
+
+    if should_certify(options.certificate, n):
+        cert = certify_or_none(problem)
+        result = replace(result, certificate=cert, solve_time_s=time.perf_counter() - t0)
+    # --- end of the certificate hook
     report(1.0)
     return result
 

@@ -174,7 +174,9 @@ class DesignOptions:
         link per segment (same stiffness rule) and move the candidates to the problem's own
         resolution for judging and the reached-shape phase (a warm start of the fine model);
     refine_on_rod: finish with a reached-shape phase on the rod (ROD_RESOLUTION links per
-        segment, consistent rule) and report the rod's shapes.
+        segment, consistent rule) and report the rod's shapes;
+    certificate: also solve the semidefinite relaxation of the paper's objective for a lower
+        bound on any design's torque residual (certificate.py); None: automatic (small n).
     """
 
     starts: int = 4
@@ -188,6 +190,7 @@ class DesignOptions:
     reached_shape_starts: int = 2
     cascade: bool = False
     refine_on_rod: bool = False
+    certificate: bool | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.starts <= 64:

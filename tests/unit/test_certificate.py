@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from scipy.optimize import brentq, minimize
+from scipy.optimize import brentq, least_squares
 
 from solvers.certificate import (
     _affine_map,
@@ -27,7 +27,7 @@ from solvers.metrics import paper_residual
 from solvers.model import Environment, StiffnessRule, Tentacle
 from solvers.path import desired_from_angles
 from solvers.problem import DesignProblem
-from solvers.residuals import Context
+from solvers.residuals import Context, TorqueResidual
 
 
 def _problem(angles, *, L=1, rule=StiffnessRule.PAPER, gravity=(0.0, -9.81), max_field=0.02,
@@ -55,24 +55,30 @@ def _ctx(problem: DesignProblem) -> Context:
 
 
 def _best_of_starts(problem: DesignProblem, rng: np.random.Generator, starts: int) -> float:
-    """Least paper residual found by local minimisation over the magnetisation angles (the
-    fields are the exact per-step least-squares fit inside the disk), many starts."""
+    """Least paper residual found by local least squares (scipy) over the magnetisation
+    angles and the fields, B(k) = B_max w_k / sqrt(1 + |w_k|^2) (inside the disk), from many
+    random starts; judged by paper_residual."""
     ctx = _ctx(problem)
-    n, L, C = ctx.n, problem.tentacle.links_per_segment, ctx.C
-    q = [problem.desired.at_step(k, L) for k in range(1, n + 1)]
+    torque = TorqueResidual(ctx)
+    n, C, Bm = ctx.n, ctx.C, ctx.max_field
     e = problem.environment.e_ins
     base = math.atan2(e[1], e[0])
 
-    def f(a):
-        ang = base + np.concatenate([[0.0], a])
+    def design(x):
+        ang = base + np.concatenate([[0.0], x[: n - 1]])
         mu = C * np.stack([np.cos(ang), np.sin(ang)], 1)
-        return _residual(problem, mu, least_squares_fields(ctx, mu, q))
+        w = x[n - 1 :].reshape(n, 2)
+        return mu, Bm * w / np.sqrt(1.0 + np.sum(w**2, axis=1, keepdims=True))
+
+    def r(x):
+        mu, B = design(x)
+        return torque.c + np.einsum("ib,ib->i", torque.Mt @ mu.ravel(), B[torque.step])
 
     best = math.inf
     for _ in range(starts):
-        a0 = rng.uniform(-math.pi, math.pi, n - 1)
-        res = minimize(f, a0, method="Powell", options={"xtol": 1e-6, "ftol": 1e-12})
-        best = min(best, float(res.fun), f(a0))
+        x0 = np.concatenate([rng.uniform(-math.pi, math.pi, n - 1), rng.normal(size=2 * n)])
+        sol = least_squares(r, x0, xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=400)
+        best = min(best, _residual(problem, *design(sol.x)))
     return best
 
 
@@ -80,7 +86,7 @@ def test_lifted_map_at_rank_one_equals_paper_residual():
     rng = np.random.default_rng(3)
     for L, rule in ((1, StiffnessRule.PAPER), (2, StiffnessRule.CONSISTENT)):
         problem = _problem(rng.uniform(-0.2, 0.2, 4), L=L, rule=rule)
-        c, A, p = _affine_map(problem)
+        c, A, _p = _affine_map(problem)
         C, Bm = problem.tentacle.moment_magnitude, problem.max_field
         mu = rng.normal(size=(4, 2))
         mu *= C / np.linalg.norm(mu, axis=1, keepdims=True)
@@ -98,7 +104,7 @@ def test_bound_never_exceeds_the_best_residual_found_by_many_starts(n):
         problem = _problem(rng.uniform(-0.25, 0.25, n), L=L, rule=rule)
         cert = certify(problem)
         assert cert.solver_status == "optimal"
-        best = _best_of_starts(problem, rng, starts=6)
+        best = _best_of_starts(problem, rng, starts=12)
         assert cert.lower_bound_n_m <= best * (1 + 1e-7) + 1e-15, (n, L, cert, best)
         # the extracted design is a design: its residual is no better than the bound either
         assert cert.lower_bound_n_m <= cert.design_residual_n_m * (1 + 1e-7) + 1e-15
@@ -204,3 +210,38 @@ def test_relaxation_start_is_a_valid_magnetisation():
 def test_auto_rule():
     assert should_certify(None, 4) and not should_certify(None, 32)
     assert should_certify(True, 32) and not should_certify(False, 4)
+
+
+def test_design_reports_the_certificate_on_the_wire():
+    """solver.certificate on a request reaches the design, whose bound is below the residual
+    of the design it returns, and travels in diagnostics.certificate."""
+    from datetime import UTC, datetime
+
+    from api_schemas import DesignRequest
+    from service import convert
+    from service.convert import SolverCaps
+    from solvers.design import design
+
+    rng = np.random.default_rng(1)
+    angles = rng.uniform(-0.15, 0.15, 3)
+    points = np.concatenate([[[0.0, 0.0]], np.cumsum(
+        0.014 * np.stack([np.sin(np.cumsum(angles)), -np.cos(np.cumsum(angles))], 1), 0)])
+    caps = SolverCaps(max_starts=4, max_iterations=200, max_time_limit_s=20.0)
+    for setting, expected in ((True, True), (False, False), ("auto", True)):
+        body = {"path": {"points_m": points.tolist()}, "tentacle": {"n_segments": 3},
+                "solver": {"starts": 1, "certificate": setting}, "compare_baseline": False}
+        request = DesignRequest.model_validate(body)
+        problem = convert.to_problem(request, max_segments=64)
+        options, used, _ = convert.to_options(request.solver, caps)
+        result = design(problem, options)
+        assert (result.certificate is not None) == expected
+        wire = convert.to_design_response(
+            result, environment=problem.environment, design_id="x",
+            created_at=datetime.now(UTC), request_sha256="0" * 64, solver=used)
+        if not expected:
+            assert wire.diagnostics.certificate is None
+            continue
+        cert = wire.diagnostics.certificate
+        assert cert is not None and cert.verdict == result.certificate.verdict
+        assert cert.lower_bound_n_m == result.certificate.lower_bound_n_m
+        assert cert.lower_bound_n_m <= wire.metrics.residual_norm_n_m * (1 + 1e-7)
