@@ -1,6 +1,7 @@
 """Whole designs as the service runs them, against IPOPT on the same problem (a script).
 
     python benchmarks/designs.py [--sizes 4 6 16 32] [--problems 8] [--seed 0]
+                                 [--model default|paper]
 
 Needs ``pip install ".[bench]"`` (IPOPT through CasADi). What it does:
 
@@ -16,8 +17,20 @@ Needs ``pip install ".[bench]"`` (IPOPT through CasADi). What it does:
   start 0 axial, starts 1-3 the design's random magnetisations for seed 0, each with its
   least-squares fields. Its time is the solver call only (the NLP is built beforehand);
   single start: start 0; "4 starts": the sum of the four;
+* the full-space IPOPT of issue 16 (benchmarks/_fullspace_ipopt.py: magnetisation angles,
+  fields and every step's joint angles as variables, equilibrium and a stability margin of
+  0.1 per step as constraints, the link-centre error as objective), from the same starts
+  (axial, then the design's random magnetisations; least-squares fields, desired shapes);
+  one start and the sum of 4; its NLP is built beforehand, the time is IPOPT's call;
 * every IPOPT result, and the tip-driven least-squares design (axial magnets, least-
   squares fields), is inserted by the forward model: its reached shape is what it is worth.
+
+``--model default`` is the request's default chain (2 links per segment, consistent
+springs); ``--model paper`` the paper's one link per segment with k = E I / dl.
+
+The second table is issue 16's success criterion: stable, snap-free, within the field limit
+and within 0.05 mm full-shape RMS (2-D), every result forward-simulated by the same judge;
+"worse": designs of ours more than 0.01 mm worse than the full-space best of 4.
 
 Columns: median times and their ratio to IPOPT measured in the same run; the full-shape RMS
 (2-D) of what is reached; "adm&follows": admissible (stable, no snap-through, within the
@@ -45,7 +58,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import httpx
 import numpy as np
-from _paths import smooth_path  # benchmarks/, the script's folder
+from _fullspace_ipopt import FullSpaceIpopt  # benchmarks/, the script's folder
+from _paths import smooth_path
 
 from api_schemas import DesignRequest, DesignResponse
 from service import convert
@@ -62,6 +76,13 @@ from solvers.model import axial_magnetization
 from solvers.problem import DesignProblem
 from solvers.residuals import Context, TorqueResidual
 
+SUCCESS_TOL = 0.05e-3  # [m] issue 16: stable, snap-free, within 0.05 mm
+WORSE_TOL = 0.01e-3  # [m] issue 16: no design worse than the full-space best of 4 by this
+MODELS = {
+    "default": {},
+    "paper": {"links_per_segment": 1, "stiffness_rule": "paper"},
+}
+
 
 @dataclass
 class Judged:
@@ -76,6 +97,10 @@ class Judged:
     @property
     def follows(self) -> bool:
         return self.key[0] == 0 and self.rms <= FOLLOW_TOLERANCE
+
+    @property
+    def success(self) -> bool:
+        return self.key[0] == 0 and self.rms <= SUCCESS_TOL
 
 
 def judge(problem: DesignProblem, mu: np.ndarray, B: np.ndarray) -> Judged:
@@ -180,7 +205,9 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 16, 32])
     ap.add_argument("--problems", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--model", choices=sorted(MODELS), default="default")
     args = ap.parse_args()
+    model = MODELS[args.model]
     import casadi as ca
 
     rows = []
@@ -188,14 +215,16 @@ def main() -> None:
         for n in args.sizes:
             rng = np.random.default_rng(args.seed + 1000 * n)
             paths = [smooth_path(rng, n) for _ in range(args.problems + 1)]
-            warm = {"path": {"points_m": paths[-1]}, "tentacle": {"n_segments": n},
+            warm = {"path": {"points_m": paths[-1]}, "tentacle": {"n_segments": n, **model},
                     "solver": {"starts": 1, "seed": 99}, "compare_baseline": False}
             post(api, warm)  # the worker compiles this size's subproblems
             res = {k: [] for k in ("one", "default", "ip1", "ip4", "ok_one", "ok_def",
                                    "rms_one", "rms_def", "rms_ip", "rms_tip", "asgood",
-                                   "ip_follows", "adm_def", "adm_ip")}
+                                   "ip_follows", "adm_def", "adm_ip", "fs1", "fs4",
+                                   "s_one", "s_def", "s_fs1", "s_fs4", "s_ip4",
+                                   "worse_one", "worse_def", "rms_fs")}
             for i, path in enumerate(paths[:-1]):
-                body = {"path": {"points_m": path}, "tentacle": {"n_segments": n},
+                body = {"path": {"points_m": path}, "tentacle": {"n_segments": n, **model},
                         "solver": {"seed": args.seed}}
                 one = {**body, "solver": {"starts": 1, "seed": args.seed},
                        "compare_baseline": False}
@@ -208,13 +237,33 @@ def main() -> None:
                     t, mu, B = ip.solve(mu0, B0)
                     times.append(t)
                     judged.append(judge(problem, mu, B))
+                fs = FullSpaceIpopt(problem, ca)
+                fs_times, fs_judged = [], []
+                for mu0, _ in starts(problem, 4):
+                    t, mu, B, _status = fs.solve(mu0)
+                    fs_times.append(t)
+                    fs_judged.append(judge(problem, mu, B))
+                best_fs = min(fs_judged, key=lambda j: j.key)
                 tip = judge(problem, *tip_driven_design(problem))
                 best_ip = min(judged, key=lambda j: j.key)
                 # the returned inputs forward-simulated by the same judge as IPOPT's
                 ours = judge(problem,
                              np.array([m.vector_a_m2 for m in d_def.magnetization]),
                              np.array([f.vector_t for f in d_def.fields]))
+                ours_one = judge(problem,
+                                 np.array([m.vector_a_m2 for m in d_one.magnetization]),
+                                 np.array([f.vector_t for f in d_one.fields]))
                 reference = min([best_ip, tip], key=lambda j: j.key)
+                res["fs1"].append(fs_times[0])
+                res["fs4"].append(sum(fs_times))
+                res["rms_fs"].append(best_fs.rms)
+                res["s_one"].append(ours_one.success)
+                res["s_def"].append(ours.success)
+                res["s_fs1"].append(fs_judged[0].success)
+                res["s_fs4"].append(best_fs.success)
+                res["s_ip4"].append(best_ip.success)
+                res["worse_one"].append(ours_one.rms > best_fs.rms + WORSE_TOL)
+                res["worse_def"].append(ours.rms > best_fs.rms + WORSE_TOL)
                 res["one"].append(t_one)
                 res["default"].append(t_def)
                 res["ip1"].append(times[0])
@@ -235,7 +284,10 @@ def main() -> None:
                       f"IPOPT {times[0] * 1e3:.0f} / {sum(times) * 1e3:.0f} ms; RMS "
                       f"{d_def.metrics.shape_rms_m * 1e3:.3f} mm vs IPOPT "
                       f"{best_ip.rms * 1e3:.3f} (bad {best_ip.bad}), tip-driven "
-                      f"{tip.rms * 1e3:.3f} (bad {tip.bad})", flush=True)
+                      f"{tip.rms * 1e3:.3f} (bad {tip.bad}); full-space "
+                      f"{fs_times[0] * 1e3:.0f} / {sum(fs_times) * 1e3:.0f} ms, RMS "
+                      f"{fs_judged[0].rms * 1e3:.3f} / best of 4 {best_fs.rms * 1e3:.3f} mm "
+                      f"(bad {best_fs.bad})", flush=True)
             rows.append((n, res))
     med = statistics.median
     print()
@@ -252,6 +304,22 @@ def main() -> None:
               f"{sum(r['ok_one']):>9}/{sum(r['ok_def'])}/{sum(r['ip_follows'])} of {len(r['one'])}"
               f" {sum(r['adm_def']):>10}/{sum(r['adm_ip'])}"
               f" {sum(r['asgood']):>6}/{len(r['one'])}")
+    print()
+    print(f"model {args.model}; success = stable, snap-free, within the field limit and "
+          f"within {SUCCESS_TOL * 1e3:g} mm (forward-simulated)")
+    print(f"{'n':>3} {'1-start POST':>13} {'full-space 1':>13} {'ratio':>6} "
+          f"{'default POST':>13} {'full-space x4':>14} {'ratio':>6} {'RMS default':>12} "
+          f"{'RMS fs best4':>13} {'success 1/def':>14} {'fs 1/best4':>11} {'IPOPT-paper4':>13}"
+          f" {'worse 1/def':>12}")
+    for n, r in rows:
+        k = len(r["one"])
+        print(f"{n:>3} {med(r['one']) * 1e3:>11.1f}ms {med(r['fs1']) * 1e3:>11.1f}ms "
+              f"{med(r['one']) / med(r['fs1']):>6.2f} {med(r['default']) * 1e3:>11.1f}ms "
+              f"{med(r['fs4']) * 1e3:>12.1f}ms {med(r['default']) / med(r['fs4']):>6.2f} "
+              f"{med(r['rms_def']) * 1e3:>10.3f}mm {med(r['rms_fs']) * 1e3:>11.3f}mm "
+              f"{sum(r['s_one']):>7}/{sum(r['s_def'])} of {k} {sum(r['s_fs1']):>5}/"
+              f"{sum(r['s_fs4'])} of {k} {sum(r['s_ip4']):>8} of {k}"
+              f" {sum(r['worse_one']):>6}/{sum(r['worse_def'])} of {k}")
 
 
 if __name__ == "__main__":
