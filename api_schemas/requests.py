@@ -381,8 +381,9 @@ class SolverSpec(RequestModel):
         description=(
             "Also solve a semidefinite relaxation of the paper's objective for a lower bound "
             "on the torque residual any design can reach on this path "
-            "(diagnostics.certificate); 'auto': only for n_segments <= 8, where it costs "
-            "well under a second (its cost grows steeply: about 6 s at 16 segments)"
+            "(diagnostics.certificate); 'auto': only for n_segments <= 6, where it adds a "
+            "tenth of a second or so (its cost grows steeply: seconds at 12 to 16 segments, "
+            "minutes at 32)"
         ),
     )
     history: bool = Field(

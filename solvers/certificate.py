@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import cvxpy as cp
@@ -52,7 +53,7 @@ from .result import Certificate, FloatArray
 # residual counts as zero: Clarabel's own tolerances are 1e-8; two orders of margin
 ZERO_TOLERANCE = 1e-6
 # the auto rule: the SDP's cost grows steeply with its side 1 + 4n (docs/solver.md)
-CERTIFICATE_AUTO_MAX_SEGMENTS = 8
+CERTIFICATE_AUTO_MAX_SEGMENTS = 6
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,7 +149,10 @@ def solve_relaxation(problem: DesignProblem, *, fix_gauge: bool = True) -> Relax
         cons += [X[0, u0] == e[0], X[0, u0 + 1] == e[1]]
     prob = cp.Problem(cp.Minimize(cp.norm(lam, 2)), cons)
     try:
-        prob.solve(solver=cp.CLARABEL)
+        with warnings.catch_warnings():
+            # an inaccurate solve is reported by its status, and then claims nothing
+            warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+            prob.solve(solver=cp.CLARABEL)
     except cp.error.SolverError as exc:
         raise SubproblemSolveError(f"the certificate's relaxation failed: {exc}") from exc
     Xv = X.value if X.value is not None else np.full((p, p), np.nan)

@@ -208,7 +208,7 @@ def test_relaxation_start_is_a_valid_magnetisation():
 
 
 def test_auto_rule():
-    assert should_certify(None, 4) and not should_certify(None, 32)
+    assert should_certify(None, 4) and should_certify(None, 6) and not should_certify(None, 7)
     assert should_certify(True, 32) and not should_certify(False, 4)
 
 
