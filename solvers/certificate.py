@@ -21,8 +21,9 @@ Any feasible design gives ``X = [1; z][1; z]^T`` with the same objective, so the
 a lower bound on the residual of *every* design on this path (the gauge fix loses nothing:
 rotating every mu_s and B(k) by one angle changes no torque). Where the relaxation is
 tight, the leading eigenvector of X is a design; it is extracted (moments put on their
-circle, fields refitted by least squares per step) and its *real* residual evaluated with
-``paper_residual``, so a claim that an exact design exists is proven by exhibiting one.
+circle, fields refitted by least squares per step), polished by local least squares when
+the bound leaves room for an exact design, and its *real* residual evaluated with
+``paper_residual``: a claim that an exact design exists is proven by exhibiting one.
 
 Verdicts: ``impossible`` (the bound exceeds the solver's accuracy: no design has zero
 residual), ``possible`` (an extracted design meets every constraint with ~zero residual) or
@@ -219,6 +220,48 @@ def best_extracted(
     return best
 
 
+def polish(
+    problem: DesignProblem, mu: FloatArray, B: FloatArray, max_evaluations: int = 300
+) -> tuple[FloatArray, FloatArray, float]:
+    """Local least squares (scipy, trust-region reflective) on the paper's residual from a
+    design, over the magnetisation angles (mu_1 fixed: the gauge) and the fields, written
+    B(k) = B_max w_k / sqrt(1 + |w_k|^2) so they stay in the disk. Returns (mu, B,
+    ||lambda|| [N m]) of the result, judged by ``paper_residual`` (inf if it breaks the
+    field-change bound)."""
+    from scipy.optimize import least_squares
+
+    ctx = _context(problem)
+    torque = TorqueResidual(ctx)
+    n, C, Bm = ctx.n, ctx.C, ctx.max_field
+    e = problem.environment.e_ins
+    ang0 = np.arctan2(e[0] * mu[:, 1] - e[1] * mu[:, 0], mu @ e)
+    base = math.atan2(e[1], e[0]) + ang0[0]
+    # w from B: |B| / B_max = |w| / sqrt(1 + |w|^2), a little inside the disk's edge
+    rho = np.minimum(np.linalg.norm(B, axis=1) / Bm, 1.0 - 1e-6)
+    w0 = (B / Bm) / np.sqrt(np.maximum(1.0 - rho**2, 1e-12))[:, None]
+
+    def unpack(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        ang = base + np.concatenate([[0.0], x[: n - 1]])
+        m = C * np.stack([np.cos(ang), np.sin(ang)], 1)
+        w = x[n - 1 :].reshape(n, 2)
+        return m, Bm * w / np.sqrt(1.0 + np.sum(w**2, axis=1, keepdims=True))
+
+    def residual(x: FloatArray) -> FloatArray:
+        m, b = unpack(x)
+        r = torque.c + np.einsum("ib,ib->i", torque.Mt @ m.ravel(), b[torque.step])
+        return r / ctx.k_ref
+
+    x0 = np.concatenate([ang0[1:] - ang0[0], w0.ravel()])
+    sol = least_squares(residual, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                        max_nfev=max_evaluations)
+    m, b = unpack(sol.x)
+    if not _feasible(problem, b):
+        return m, b, math.inf
+    res = float(np.linalg.norm(paper_residual(
+        problem.tentacle, problem.environment, problem.desired, m, b)))
+    return m, b, res
+
+
 def certify(problem: DesignProblem) -> Certificate:
     """The certificate of a problem: lower bound [N m] on the paper's residual of any design,
     and the verdict on an exact (zero-residual) design (module docstring)."""
@@ -238,7 +281,11 @@ def certify(problem: DesignProblem) -> Certificate:
     # the interior-point objective is accurate to Clarabel's gap tolerances (1e-8 absolute
     # and relative); take them off so the bound stays a bound
     bound = max(0.0, relax.value - 1e-8 * (1.0 + abs(relax.value)))
-    _, _, res = best_extracted(problem, relax.X)
+    mu, B, res = best_extracted(problem, relax.X)
+    if bound <= tol and res > tol * k_ref:
+        # the bound allows an exact design but the extraction is not one: look for it
+        # locally from there (a proof only by exhibiting it)
+        res = min(res, polish(problem, mu, B)[2])
     if bound > tol:
         verdict = "impossible"
     elif res <= tol * k_ref:
@@ -292,6 +339,7 @@ __all__ = [
     "certify",
     "certify_or_none",
     "extract_design",
+    "polish",
     "relaxation_start",
     "should_certify",
     "solve_relaxation",

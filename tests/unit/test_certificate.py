@@ -162,6 +162,7 @@ def _exact_three_segment_path(rng: np.random.Generator) -> tuple[DesignProblem, 
 
 def test_exact_design_exists_bound_is_zero_and_never_impossible():
     rng = np.random.default_rng(7)
+    verdicts = []
     for _ in range(3):
         problem, exact = _exact_three_segment_path(rng)
         scale = problem.tentacle.reference_stiffness
@@ -169,6 +170,9 @@ def test_exact_design_exists_bound_is_zero_and_never_impossible():
         cert = certify(problem)
         assert cert.verdict != "impossible", cert
         assert cert.lower_bound_n_m <= cert.tolerance_n_m
+        verdicts.append(cert.verdict)
+    # and it finds such a design itself (the claim is its residual, within the tolerance)
+    assert verdicts.count("possible") >= 2, verdicts
 
 
 def test_straight_path_without_gravity_is_proven_possible():
