@@ -221,7 +221,7 @@ def best_extracted(
 
 
 def polish(
-    problem: DesignProblem, mu: FloatArray, B: FloatArray, max_evaluations: int = 300
+    problem: DesignProblem, mu: FloatArray, B: FloatArray, max_evaluations: int = 50
 ) -> tuple[FloatArray, FloatArray, float]:
     """Local least squares (scipy, trust-region reflective) on the paper's residual from a
     design, over the magnetisation angles (mu_1 fixed: the gauge) and the fields, written
