@@ -19,11 +19,17 @@ IPOPT at its default tolerance. The start: axial magnets (or a given magnetisati
 least-squares fields and the desired shapes, L_k the Cholesky factor of the start's margin
 matrix with its eigenvalues clipped at 1e-3 (a stable start where the shape is unstable).
 A solution is judged like every other design: by the forward insertion of (mu, B).
+
+``stability="banded"`` writes the same margin in the absolute angles theta = T q:
+``H_q - 0.1 K >= 0`` iff ``T^-T (H_q - 0.1 K) T^-1 = 0.9 D^T K D + diag(h) >= 0``, a
+tridiagonal matrix whose Cholesky factor is lower bidiagonal (2N - 1 entries per step
+instead of N (N + 1) / 2). Same feasible set, a sparser NLP: the rival at its strongest.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
@@ -40,8 +46,11 @@ REGULARISER = 1e-4  # [1/mT^2 in mm^2] on |B|^2
 class FullSpaceIpopt:
     """The NLP above for one problem, built once; ``solve(mu0)`` from a start magnetisation."""
 
-    def __init__(self, problem: DesignProblem, ca) -> None:
+    def __init__(self, problem: DesignProblem, ca, stability: str = "dense") -> None:
+        if stability not in ("dense", "banded"):
+            raise ValueError(f"stability must be 'dense' or 'banded', got {stability!r}")
         self.problem = problem
+        self.banded = stability == "banded"
         t, env = problem.tentacle, problem.environment
         n, L = t.n_segments, t.links_per_segment
         self.n, self.L = n, L
@@ -60,7 +69,12 @@ class FullSpaceIpopt:
         for k, chain in enumerate(self.chains):
             N = chain.n_links
             q = ca.SX.sym(f"q{k}", N)
-            Lk = ca.SX.sym(f"L{k}", ca.Sparsity.lower(N))
+            if self.banded:
+                bi = list(range(N)) + list(range(1, N))
+                bj = list(range(N)) + list(range(N - 1))
+                Lk = ca.SX.sym(f"L{k}", ca.Sparsity.triplet(N, N, bi, bj))
+            else:
+                Lk = ca.SX.sym(f"L{k}", ca.Sparsity.lower(N))
             qs.append(q)
             Ls.append(Lk)
             Bx, By = 1e-3 * b[2 * k], 1e-3 * b[2 * k + 1]
@@ -84,10 +98,21 @@ class FullSpaceIpopt:
             r = 1.0 / np.sqrt(chain.stiffness)
             LLt = ca.mtimes(Lk, Lk.T)
             rows = []
-            for i in range(N):
-                for j in range(i + 1):
-                    m_ij = sh[i] * (r[i] * r[j]) + (1.0 - MARGIN if i == j else 0.0)
-                    rows.append(m_ij - LLt[i, j])
+            if self.banded:
+                # the same condition in theta = T q: H_q - 0.1 K >= 0 iff
+                # H_theta - 0.1 D^T K D = 0.9 D^T K D + diag(h) >= 0 (tridiagonal), whose
+                # Cholesky factor is lower bidiagonal; scaled by k_ref
+                kk = np.append(chain.stiffness, 0.0)
+                for i in range(N):
+                    m_ii = ((1.0 - MARGIN) * (kk[i] + kk[i + 1]) + h[i]) / chain.k_ref
+                    rows.append(m_ii - LLt[i, i])
+                for i in range(1, N):
+                    rows.append(-(1.0 - MARGIN) * kk[i] / chain.k_ref - LLt[i, i - 1])
+            else:
+                for i in range(N):
+                    for j in range(i + 1):
+                        m_ij = sh[i] * (r[i] * r[j]) + (1.0 - MARGIN if i == j else 0.0)
+                        rows.append(m_ij - LLt[i, j])
             g_stab.append(ca.vertcat(*rows))
             dx = e[0] * c - e[1] * s
             dy = e[0] * s + e[1] * c
@@ -108,8 +133,10 @@ class FullSpaceIpopt:
         self.n_eq = sum(self.sizes["q"])
         self.n_stab = sum(self.sizes["L"])
         self.L_sparsity = [Lk.sparsity() for Lk in Ls]
-        self.solver = ca.nlpsol("fullspace", "ipopt", {"x": x, "f": f, "g": g},
-                                {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes"})
+        opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes"}
+        if os.environ.get("FULLSPACE_IPOPT_VERBOSE"):  # IPOPT's log and timing statistics
+            opts.update({"ipopt.print_level": 5, "ipopt.print_timing_statistics": "yes"})
+        self.solver = ca.nlpsol("fullspace", "ipopt", {"x": x, "f": f, "g": g}, opts)
         self.ca = ca
         self.nx = x.shape[0]
 
@@ -156,11 +183,21 @@ class FullSpaceIpopt:
             sh = np.cumsum(h[::-1])[::-1]
             N = chain.n_links
             idx = np.arange(N)
-            Hq = sh[np.maximum.outer(idx, idx)] + np.diag(chain.stiffness)
-            r = 1.0 / np.sqrt(chain.stiffness)
-            M = Hq * r[:, None] * r[None, :] - MARGIN * np.eye(N)
-            w, V = np.linalg.eigh(M)
-            Lf = np.linalg.cholesky((V * np.maximum(w, 1e-3)) @ V.T)
+            if self.banded:
+                kk = np.append(chain.stiffness, 0.0)
+                M = np.diag(((1.0 - MARGIN) * (kk[:-1] + kk[1:]) + h) / chain.k_ref)
+                off = -(1.0 - MARGIN) * kk[1:N] / chain.k_ref
+                M[idx[1:], idx[:-1]] = off
+                M[idx[:-1], idx[1:]] = off
+                # a shift keeps it tridiagonal (its factor bidiagonal) where it is not PD
+                M += max(0.0, 1e-3 - float(np.linalg.eigvalsh(M)[0])) * np.eye(N)
+                Lf = np.linalg.cholesky(M)
+            else:
+                Hq = sh[np.maximum.outer(idx, idx)] + np.diag(chain.stiffness)
+                r = 1.0 / np.sqrt(chain.stiffness)
+                M = Hq * r[:, None] * r[None, :] - MARGIN * np.eye(N)
+                w, V = np.linalg.eigh(M)
+                Lf = np.linalg.cholesky((V * np.maximum(w, 1e-3)) @ V.T)
             sp = self.L_sparsity[k]
             parts.append(Lf[np.array(sp.row()), np.array(sp.get_col())])
         return np.concatenate(parts)

@@ -1,7 +1,7 @@
 """Whole designs as the service runs them, against IPOPT on the same problem (a script).
 
     python benchmarks/designs.py [--sizes 4 6 16 32] [--problems 8] [--seed 0]
-                                 [--model default|paper]
+                                 [--model default|paper] [--fullspace banded|dense]
 
 Needs ``pip install ".[bench]"`` (IPOPT through CasADi). What it does:
 
@@ -22,6 +22,10 @@ Needs ``pip install ".[bench]"`` (IPOPT through CasADi). What it does:
   0.1 per step as constraints, the link-centre error as objective), from the same starts
   (axial, then the design's random magnetisations; least-squares fields, desired shapes);
   one start and the sum of 4; its NLP is built beforehand, the time is IPOPT's call;
+  ``--fullspace dense`` factors the margin as issue 16 writes it (K^-1/2 H_q K^-1/2 - 0.1 I
+  = L L^T, L dense lower triangular), ``banded`` (default) the same condition in the
+  absolute angles, a tridiagonal matrix with a bidiagonal factor: the same feasible set, 50x
+  faster at n = 8 on two links per segment (the dense form takes minutes at n = 16);
 * every IPOPT result, and the tip-driven least-squares design (axial magnets, least-
   squares fields), is inserted by the forward model: its reached shape is what it is worth.
 
@@ -206,6 +210,7 @@ def main() -> None:
     ap.add_argument("--problems", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--model", choices=sorted(MODELS), default="default")
+    ap.add_argument("--fullspace", choices=["banded", "dense"], default="banded")
     args = ap.parse_args()
     model = MODELS[args.model]
     import casadi as ca
@@ -237,7 +242,7 @@ def main() -> None:
                     t, mu, B = ip.solve(mu0, B0)
                     times.append(t)
                     judged.append(judge(problem, mu, B))
-                fs = FullSpaceIpopt(problem, ca)
+                fs = FullSpaceIpopt(problem, ca, args.fullspace)
                 fs_times, fs_judged = [], []
                 for mu0, _ in starts(problem, 4):
                     t, mu, B, _status = fs.solve(mu0)
@@ -305,8 +310,8 @@ def main() -> None:
               f" {sum(r['adm_def']):>10}/{sum(r['adm_ip'])}"
               f" {sum(r['asgood']):>6}/{len(r['one'])}")
     print()
-    print(f"model {args.model}; success = stable, snap-free, within the field limit and "
-          f"within {SUCCESS_TOL * 1e3:g} mm (forward-simulated)")
+    print(f"model {args.model}, full-space {args.fullspace}; success = stable, snap-free, "
+          f"within the field limit and within {SUCCESS_TOL * 1e3:g} mm (forward-simulated)")
     print(f"{'n':>3} {'1-start POST':>13} {'full-space 1':>13} {'ratio':>6} "
           f"{'default POST':>13} {'full-space x4':>14} {'ratio':>6} {'RMS default':>12} "
           f"{'RMS fs best4':>13} {'success 1/def':>14} {'fs 1/best4':>11} {'IPOPT-paper4':>13}"
