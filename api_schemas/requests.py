@@ -381,8 +381,8 @@ class SolverSpec(RequestModel):
         description=(
             "Also solve a semidefinite relaxation of the paper's objective for a lower bound "
             "on the torque residual any design can reach on this path "
-            "(diagnostics.certificate); 'auto': only for n_segments <= 6, where it adds a "
-            "tenth of a second or so (its cost grows steeply: seconds at 12 to 16 segments, "
+            "(diagnostics.certificate); 'auto': only for n_segments <= 4, where it adds "
+            "about 0.1 s (its cost grows steeply: 0.2 s at 6 segments, seconds at 12 to 16, "
             "minutes at 32)"
         ),
     )

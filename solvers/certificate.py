@@ -54,7 +54,7 @@ from .result import Certificate, FloatArray
 # residual counts as zero: Clarabel's own tolerances are 1e-8; two orders of margin
 ZERO_TOLERANCE = 1e-6
 # the auto rule: the SDP's cost grows steeply with its side 1 + 4n (docs/solver.md)
-CERTIFICATE_AUTO_MAX_SEGMENTS = 6
+CERTIFICATE_AUTO_MAX_SEGMENTS = 4
 
 
 @dataclass(frozen=True, slots=True)

@@ -212,7 +212,7 @@ def test_relaxation_start_is_a_valid_magnetisation():
 
 
 def test_auto_rule():
-    assert should_certify(None, 4) and should_certify(None, 6) and not should_certify(None, 7)
+    assert should_certify(None, 4) and not should_certify(None, 5)
     assert should_certify(True, 32) and not should_certify(False, 4)
 
 
