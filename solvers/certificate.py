@@ -324,6 +324,21 @@ def relaxation_start(problem: DesignProblem) -> FloatArray:
     return best_extracted(problem, relax.X)[0]
 
 
+# measured cost of ``certify`` [s] by n (benchmarks/certificate_cost.py, loaded machine)
+_MEASURED_COST_S = ((4, 0.15), (8, 0.65), (12, 3.5), (16, 18.0), (32, 600.0))
+
+
+def estimated_cost_s(n_segments: int) -> float:
+    """The expected time of ``certify`` [s] at n segments: log-log interpolation of the
+    measured costs (extrapolated with the last slope)."""
+    n = np.log([c[0] for c in _MEASURED_COST_S])
+    t = np.log([c[1] for c in _MEASURED_COST_S])
+    x = math.log(max(n_segments, 1))
+    if x >= n[-1]:
+        return float(math.exp(t[-1] + (t[-1] - t[-2]) / (n[-1] - n[-2]) * (x - n[-1])))
+    return float(math.exp(np.interp(x, n, t)))
+
+
 def should_certify(setting: bool | None, n_segments: int) -> bool:
     """The ``certificate`` option: True/False as given, None (auto) for n <= the auto limit."""
     if setting is None:
@@ -338,6 +353,7 @@ __all__ = [
     "best_extracted",
     "certify",
     "certify_or_none",
+    "estimated_cost_s",
     "extract_design",
     "polish",
     "relaxation_start",

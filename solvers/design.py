@@ -459,11 +459,18 @@ def design(
     result = _result(job, best, pool, baseline, runs, timed_out=coarse.timed_out or job.timed_out)
     # --- certificate hook (solvers/certificate.py): a lower bound on the paper's residual of
     # any design on this path; it neither changes nor delays the choice of the design above
-    from .certificate import certify_or_none, should_certify  # imports this module
+    from .certificate import certify_or_none, estimated_cost_s, should_certify
 
     if should_certify(options.certificate, n):
-        cert = certify_or_none(problem)
-        result = replace(result, certificate=cert, solve_time_s=time.perf_counter() - t0)
+        left = options.time_limit_s - (time.perf_counter() - t0)
+        if estimated_cost_s(n) <= max(left, 0.0) or options.certificate is None:
+            cert = certify_or_none(problem)
+            result = replace(result, certificate=cert, solve_time_s=time.perf_counter() - t0)
+        else:
+            result = replace(result, warnings=(*result.warnings, (
+                f"certificate skipped: its relaxation would take about "
+                f"{estimated_cost_s(n):.3g} s at {n} segments, more than the "
+                f"{max(left, 0.0):.3g} s left of solver.time_limit_s")))
     # --- end of the certificate hook
     report(1.0)
     return result

@@ -249,3 +249,18 @@ def test_design_reports_the_certificate_on_the_wire():
         assert cert is not None and cert.verdict == result.certificate.verdict
         assert cert.lower_bound_n_m == result.certificate.lower_bound_n_m
         assert cert.lower_bound_n_m <= wire.metrics.residual_norm_n_m * (1 + 1e-7)
+
+
+def test_a_forced_certificate_never_overruns_the_time_limit_by_its_cost():
+    """solver.certificate = true at a size whose relaxation takes minutes, with a short time
+    limit: the design says it skipped it rather than running past the limit."""
+    from solvers.certificate import estimated_cost_s
+    from solvers.design import design
+    from solvers.problem import DesignOptions
+
+    assert estimated_cost_s(4) < 1.0 < estimated_cost_s(16) < estimated_cost_s(32)
+    problem = _problem(np.full(20, 0.02), L=1)
+    result = design(problem, DesignOptions(starts=1, certificate=True, time_limit_s=5.0,
+                                           reached_shape_phase=False))
+    assert result.certificate is None
+    assert any("certificate skipped" in w for w in result.warnings)
