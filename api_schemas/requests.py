@@ -376,6 +376,16 @@ class SolverSpec(RequestModel):
             "metrics are then the rod's (diagnostics.predicted_by = 'rod'); slower"
         ),
     )
+    certificate: bool | Literal["auto"] = Field(
+        default="auto",
+        description=(
+            "Also solve a semidefinite relaxation of the paper's objective for a lower bound "
+            "on the torque residual any design can reach on this path "
+            "(diagnostics.certificate); 'auto': only for n_segments <= 4, where it adds "
+            "about 0.1 s (its cost grows steeply: 0.2 s at 6 segments, seconds at 12 to 16, "
+            "minutes at 32)"
+        ),
+    )
     history: bool = Field(
         default=False,
         description=(

@@ -55,6 +55,7 @@ from api_schemas import (
     WallObstacle,
 )
 from api_schemas import ErrorSpread as WireSpread
+from api_schemas.responses import Certificate
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
 from service.store import canonical_json
 from solvers import scenarios
@@ -79,6 +80,7 @@ from solvers.path import Obstacle as SolverObstacle
 from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import Assessment as SolverAssessment
 from solvers.result import Candidate, DesignResult, IterationRecord, Metrics, Shape
+from solvers.result import Certificate as SolverCertificate
 from solvers.robustness import RobustnessReport as SolverRobustnessReport
 from solvers.robustness import Sensitivity, Spread, Tolerances
 from solvers.rod import RodCheck
@@ -367,6 +369,7 @@ def to_options(
         time_limit_s=time_limit,
         backend=Backend(spec.backend),
         refine_on_rod=spec.refine_on_rod,
+        certificate=None if spec.certificate == "auto" else bool(spec.certificate),
     )
     effective = EffectiveSolver(
         starts=starts,
@@ -603,10 +606,24 @@ def to_design_response(
                 for c in result.candidates
             ],
             solver=solver,
+            certificate=_certificate(result.certificate),
         ),
         validation=to_rod_validation(rod) if rod is not None else None,
         request_sha256=request_sha256,
         robustness=to_robustness(robustness) if robustness is not None else None,
+    )
+
+
+def _certificate(cert: SolverCertificate | None) -> Certificate | None:
+    if cert is None:
+        return None
+    return Certificate(
+        lower_bound_n_m=cert.lower_bound_n_m,
+        verdict=cert.verdict,  # type: ignore[arg-type]
+        design_residual_n_m=_finite(cert.design_residual_n_m),
+        tolerance_n_m=cert.tolerance_n_m,
+        solver_status=cert.solver_status,
+        solve_time_s=cert.solve_time_s,
     )
 
 

@@ -179,6 +179,8 @@ class DesignOptions:
         inserts only to check the branch (solvers/fullspace.py); False: every accepted step
         is an inserted one (the nested method); None: the full space up to
         design.FULL_SPACE_MAX_LINKS links, nested beyond (where it was measured better).
+    certificate: also solve the semidefinite relaxation of the paper's objective for a lower
+        bound on any design's torque residual (certificate.py); None: automatic (small n).
     """
 
     starts: int = 4
@@ -193,6 +195,7 @@ class DesignOptions:
     cascade: bool = False
     refine_on_rod: bool = False
     full_space: bool | None = None
+    certificate: bool | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.starts <= 64:
