@@ -5,6 +5,14 @@ numerical stack. The OpenAPI document is generated from these models.
 """
 
 from ._base import RequestModel, ResponseModel
+from .exports import (
+    CONVENTIONS,
+    DesignExport,
+    ExportFormat,
+    ExportTable,
+    SegmentRow,
+    StepRow,
+)
 from .jobs import (
     MAX_GRID_KEYS,
     MAX_GRID_VALUES,
@@ -61,6 +69,7 @@ from .responses import (
     IterationEntry,
     PredictedShape,
     Problem,
+    Provenance,
     Readiness,
     RodStep,
     RodValidation,
@@ -72,6 +81,7 @@ from .responses import (
 )
 
 __all__ = [
+    "CONVENTIONS",
     "MAX_GRID_KEYS",
     "MAX_GRID_VALUES",
     "MAX_LINKS",
@@ -89,6 +99,7 @@ __all__ = [
     "CandidateSummary",
     "CircleObstacle",
     "Contact",
+    "DesignExport",
     "DesignList",
     "DesignRequest",
     "DesignResponse",
@@ -98,6 +109,8 @@ __all__ = [
     "Diagnostics",
     "EffectiveSolver",
     "EnvironmentSpec",
+    "ExportFormat",
+    "ExportTable",
     "FieldError",
     "FixedMagnetization",
     "GivenMagnetization",
@@ -115,6 +128,7 @@ __all__ = [
     "PointsPath",
     "PredictedShape",
     "Problem",
+    "Provenance",
     "Readiness",
     "RequestModel",
     "ResponseModel",
@@ -122,11 +136,13 @@ __all__ = [
     "RodValidation",
     "ScenarioSummary",
     "SegmentMagnetization",
+    "SegmentRow",
     "ShapeMetrics",
     "SimulationRequest",
     "SimulationResponse",
     "SolverSpec",
     "StepField",
+    "StepRow",
     "Sweep",
     "SweepBase",
     "SweepItem",

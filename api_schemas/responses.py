@@ -220,6 +220,19 @@ class RodValidation(ResponseModel):
     )
 
 
+class Provenance(ResponseModel):
+    """What made a design, so that it can be reproduced (DESIGN.md §11)."""
+
+    version: str = Field(description="Version of the design tool that made it")
+    solvers: dict[str, str] = Field(
+        description="Versions of the numerical libraries that made it, by distribution name"
+    )
+    settings: dict[str, str | int | float | bool | None] = Field(
+        description="The effective settings of the solve (the request's solver options "
+        "after the server's caps, and the model resolution)"
+    )
+
+
 class DesignResponse(ResponseModel):
     """``201`` from ``POST /v1/designs`` and ``200`` from ``GET /v1/designs/{id}``.
 
@@ -246,6 +259,11 @@ class DesignResponse(ResponseModel):
     )
     request_sha256: str = Field(
         default="", description="sha256 of the request's canonical JSON (the cache key)"
+    )
+    provenance: Provenance | None = Field(
+        default=None,
+        description="Tool and solver versions and the effective settings (null only for "
+        "designs stored before provenance was recorded)",
     )
 
 

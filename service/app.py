@@ -22,7 +22,16 @@ from fastapi_offline import FastAPIOffline
 from service import convert
 from service.middleware import BodySizeLimit
 from service.problems import PROBLEM_MEDIA_TYPE, problem_response, register_handlers
-from service.routes import designs, health, jobs, scenarios, simulations, sweeps, viewer
+from service.routes import (
+    designs,
+    exports,
+    health,
+    jobs,
+    scenarios,
+    simulations,
+    sweeps,
+    viewer,
+)
 from service.runtime import Runtime
 from service.settings import Settings
 from solvers.errors import ProblemError
@@ -88,7 +97,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
 
-    for router in (designs.router, jobs.router, sweeps.router, simulations.router,
+    for router in (designs.router, exports.router, jobs.router, sweeps.router, simulations.router,
                    scenarios.router):
         app.include_router(router, prefix="/v1")
     app.include_router(health.router)

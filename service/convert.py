@@ -49,6 +49,7 @@ from api_schemas import (
     WallObstacle,
 )
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
+from service.provenance import design_provenance
 from service.store import canonical_json
 from solvers import scenarios
 from solvers.errors import ProblemError
@@ -574,6 +575,7 @@ def to_design_response(
         ),
         validation=to_rod_validation(rod) if rod is not None else None,
         request_sha256=request_sha256,
+        provenance=design_provenance(solver),
     )
 
 
