@@ -6,15 +6,18 @@ import asyncio
 import logging
 from collections.abc import Callable
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar, overload
 
 import httpx
 
 from api_schemas import (
     Accepted,
+    DesignExport,
     DesignList,
     DesignRequest,
     DesignResponse,
+    ExportFormat,
+    ExportTable,
     Job,
     ScenarioSummary,
     SimulationResponse,
@@ -96,6 +99,24 @@ class AsyncDesignClient:
                                  ) -> DesignRequest:
         """``GET /v1/designs/{id}/request``: the request a stored design answers."""
         return await self._send(_base.get_design_request_call(design_id), timeout)
+
+    @overload
+    async def export(self, design_id: str, format: Literal["json"] = ..., *,
+               table: None = ..., timeout: TimeoutLike = None) -> DesignExport: ...
+
+    @overload
+    async def export(self, design_id: str, format: Literal["csv"], *,
+               table: ExportTable | None = ..., timeout: TimeoutLike = None) -> str: ...
+
+    async def export(self, design_id: str, format: ExportFormat = "json", *,
+               table: ExportTable | None = None, timeout: TimeoutLike = None
+               ) -> DesignExport | str:
+        """``GET /v1/designs/{id}/export``: the design as a fabrication and actuation sheet
+        (docs/export.md). ``format="json"`` gives a :class:`~api_schemas.DesignExport`;
+        ``"csv"`` the CSV text, both tables or, with ``table="segments"`` / ``"steps"``,
+        that one alone. Raises NotFoundError for unknown ids."""
+        call: Any = _base.export_call(design_id, format, table)
+        return await self._send(call, timeout)
 
     async def list_designs(self, *, limit: int | None = None, cursor: str | None = None,
                      timeout: TimeoutLike = None) -> DesignList:

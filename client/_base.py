@@ -22,9 +22,12 @@ import pydantic
 
 from api_schemas import (
     Accepted,
+    DesignExport,
     DesignList,
     DesignRequest,
     DesignResponse,
+    ExportFormat,
+    ExportTable,
     Job,
     Problem,
     ScenarioSummary,
@@ -312,6 +315,26 @@ def get_design_call(design_id: str, include_history: bool = False) -> Call[Desig
 
 def get_design_request_call(design_id: str) -> Call[DesignRequest]:
     return Call("GET", make_path("/designs/{}/request", design_id), _parser(DesignRequest))
+
+
+def export_call(
+    design_id: str, format: ExportFormat = "json", table: ExportTable | None = None
+) -> Call[DesignExport] | Call[str]:
+    """``GET /v1/designs/{id}/export``: the sheet as a DesignExport (json) or CSV text."""
+    if format not in ("csv", "json"):
+        raise ValueError(f"format must be 'csv' or 'json', got {format!r}")
+    params: dict[str, str | int] = {"format": format}
+    if table is not None:
+        params["table"] = table
+    path = make_path("/designs/{}/export", design_id)
+    if format == "csv":
+        return Call("GET", path, _text, params=params,
+                    headers={"Accept": "text/csv, application/problem+json"})
+    return Call("GET", path, _parser(DesignExport), params=params)
+
+
+def _text(response: httpx.Response) -> str:
+    return response.text
 
 
 def list_designs_call(limit: int | None, cursor: str | None) -> Call[DesignList]:

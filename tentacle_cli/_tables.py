@@ -7,6 +7,7 @@ from collections.abc import Sequence
 
 from api_schemas import (
     Assessment,
+    DesignExport,
     DesignResponse,
     PredictedShape,
     ScenarioSummary,
@@ -105,8 +106,8 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
     time_s = f", {diag.solve_time_s:.1f} s" if diag.solve_time_s is not None else ""
     lines = [
         f"{what} {result.id}: {result.status}. {result.message}",
-        f"  {diag.iterations} SCP iterations over {diag.starts} start(s){time_s}; "
-        f"selected {diag.selected or '-'}",
+        f"  {diag.starts} start(s), {diag.iterations} iterations{time_s}; "
+        f"selected: {diag.selected or '-'}",
         *assessment_lines(result.assessment),
         "",
         *metrics_table(result.metrics, result.baseline.metrics if result.baseline else None),
@@ -128,8 +129,38 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
                else f", {v.deviation_rms_m * 1e3:.3f} mm from rigid-link")
         lines.append(f"  rod model:     full-shape RMS x {v.metrics.shape_rms_x_m * 1e3:.3f} mm, "
                      f"final tip x {v.metrics.final_tip_x_m * 1e3:.3f} mm{dev}")
+    lines += sheet_lines(result)
     lines += _warnings(result.warnings)
     return "\n".join(lines)
+
+
+def sheet_lines(result: DesignResponse) -> list[str]:
+    """The fabrication and actuation sheet (docs/export.md): how to magnetise each segment,
+    what field to command at each step (A m^2, mT, degrees)."""
+    sheet = DesignExport.from_design(result)
+    lines = [
+        "",
+        "magnetisation (segment 1 = tip; angle from the segment's axis, 0 = towards the tip, "
+        "counter-clockwise):",
+        f"  {'segment':>7} {'angle [deg]':>12} {'mx [A m^2]':>12} {'my [A m^2]':>12} "
+        f"{'|m| [A m^2]':>12}",
+    ]
+    lines += [
+        f"  {r.segment:>7} {r.angle_deg:>12.1f} {r.mx_a_m2:>12.4g} {r.my_a_m2:>12.4g} "
+        f"{r.magnitude_a_m2:>12.4g}"
+        for r in sheet.segments
+    ]
+    lines += [
+        "",
+        "field per insertion step (world frame; angle counter-clockwise from +x):",
+        f"  {'step':>7} {'|B| [mT]':>12} {'angle [deg]':>12} {'Bx [mT]':>12} {'By [mT]':>12}",
+    ]
+    lines += [
+        f"  {r.step:>7} {r.magnitude_mt:>12.2f} {r.angle_deg:>12.1f} {r.bx_mt:>12.2f} "
+        f"{r.by_mt:>12.2f}"
+        for r in sheet.steps
+    ]
+    return lines
 
 
 def _warnings(warnings: Sequence[str]) -> list[str]:

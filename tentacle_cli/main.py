@@ -15,16 +15,19 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import httpx
+from pydantic import ValidationError
 
 import client
-from api_schemas import DesignResponse, SimulationResponse, Sweep
+from api_schemas import DesignExport, DesignResponse, SimulationResponse, Sweep
 
 from ._errors import EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE, CommandError
 from ._progress import Progress, ProgressBar
+from ._serve_help import ServeHelp
 from ._tables import design_table, scenarios_table, simulation_table
 
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -46,21 +49,39 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _version() -> str:
+    try:
+        return metadata.version("magnetic-tentacle-design")
+    except metadata.PackageNotFoundError:  # run from a tree that was never installed
+        return "unknown"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tentacle",
         description="Design magnetisation and field sequences for magnetic soft continuum "
         "robots (SI units in files and on the wire; tables in mm and mT).",
     )
+    parser.add_argument("--version", action="version",
+                        version=f"tentacle {_version()} (magnetic-tentacle-design)")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    serve = commands.add_parser("serve", help="run the design service (HTTP, JSON)")
-    serve.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
-    serve.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    serve = commands.add_parser(
+        "serve", help="run the design service (HTTP, JSON)", add_help=False,
+        description="Serve the design API (POST /v1/designs, exports, jobs, sweeps) and the "
+        "browser viewer at /viewer until interrupted. The options override the TENTACLE_* "
+        "environment variables listed below.",
+    )
+    serve.add_argument("-h", "--help", action=ServeHelp,
+                       help="show this help, with every setting, and exit")
+    serve.add_argument("--host", default=None,
+                       help="interface to bind (default: $TENTACLE_HOST, else 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None,
+                       help="TCP port (default: $TENTACLE_PORT, else 8000)")
     serve.add_argument("--db", type=Path, default=None, metavar="PATH",
-                       help="SQLite file of stored designs")
+                       help="SQLite file of stored designs (default: $TENTACLE_DB_PATH)")
     serve.add_argument("--workers", type=_positive_int, default=None, metavar="N",
-                       help="solver processes (default: CPU count)")
+                       help="solver processes (default: $TENTACLE_WORKERS, else the CPU count)")
 
     where = argparse.ArgumentParser(add_help=False)
     where.add_argument("--url", default=os.environ.get("TENTACLE_URL", DEFAULT_URL),
@@ -116,7 +137,28 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--plot", type=Path, metavar="FIG.png|FIG.svg",
                        help="draw the errors, best tentacle marked (needs matplotlib)")
 
-    scenarios = commands.add_parser("scenarios", parents=[where], help="list built-in scenarios")
+    export = commands.add_parser(
+        "export", parents=[where],
+        help="a design as a fabrication and actuation sheet (CSV or JSON)",
+        description="Write a design's magnetisation per segment (A m^2, angle from the "
+        "segment's axis in degrees) and field per step (mT, angle from +x in degrees) as CSV "
+        "or JSON (docs/export.md). The design is a stored design's id (asked of the service) "
+        "or a result JSON file written by `tentacle design --out`.",
+    )
+    export.add_argument("design", metavar="ID|FILE.json",
+                        help="a stored design's id, or a result JSON file ('-' reads stdin)")
+    export.add_argument("--format", choices=("csv", "json"), default="csv",
+                        help="csv (default) or json")
+    export.add_argument("--table", choices=("segments", "steps"), default=None,
+                        help="CSV: only this table (default: both, separated by an empty line)")
+    export.add_argument("--out", type=Path, metavar="FILE",
+                        help="write the sheet to FILE (default: print it)")
+
+    scenarios = commands.add_parser(
+        "scenarios", parents=[where], help="list the built-in scenarios",
+        description="List the built-in design problems (name, segments, obstacles, title); "
+        "`tentacle design --scenario NAME` solves one.",
+    )
     scenarios.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
     precompile = commands.add_parser(
@@ -295,6 +337,45 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _is_result_file(text: str) -> bool:
+    return text == "-" or text.endswith(".json") or Path(text).is_file()
+
+
+def _design_of(args: argparse.Namespace) -> DesignResponse:
+    if _is_result_file(args.design):
+        data = _read_json(Path(args.design))
+        try:
+            return DesignResponse.model_validate(data)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+            raise CommandError(f"{args.design} is not a design result ({exc.error_count()} "
+                               f"error(s), first at {where}: {first['msg']}); write one with "
+                               "`tentacle design --out FILE.json`", EXIT_USAGE) from exc
+    if args.local:
+        raise CommandError("--local exports a result file (tentacle design --local --out "
+                           "FILE.json), not a stored design's id", EXIT_USAGE)
+    backend = Remote(args.url, args.timeout)
+    try:
+        return backend.api.get_design(args.design)
+    finally:
+        backend.close()
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    if args.table is not None and args.format != "csv":
+        raise CommandError("--table applies to --format csv only", EXIT_USAGE)
+    # the sheet is made here from the design, by the same function as the service's export
+    sheet = DesignExport.from_design(_design_of(args))
+    text = sheet.to_csv(args.table) if args.format == "csv" else sheet.to_json()
+    if args.out is None:
+        sys.stdout.write(text.replace("\r\n", "\n"))
+    else:
+        args.out.write_text(text, encoding="utf-8", newline="")
+        print(f"{args.format.upper()} sheet of design {sheet.design_id} written to {args.out}")
+    return EXIT_OK
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     backend = _backend(args)
     try:
@@ -336,7 +417,8 @@ def cmd_precompile(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"serve": cmd_serve, "design": cmd_design, "simulate": cmd_simulate,
-            "sweep": cmd_sweep, "scenarios": cmd_scenarios, "precompile": cmd_precompile}
+            "sweep": cmd_sweep, "export": cmd_export, "scenarios": cmd_scenarios,
+            "precompile": cmd_precompile}
 
 
 def _describe(error: client.DesignError) -> tuple[str, int]:

@@ -167,3 +167,33 @@ def test_sheet_round_trips_through_a_file(design: DesignResponse, tmp_path: Path
     segments, steps = _tables(DesignExport.from_design(again).to_csv())
     _assert_rows(segments, _expected_segments(design))
     _assert_rows(steps, _expected_steps(design))
+
+
+def test_clients_export(client: TestClient, design: DesignResponse) -> None:
+    import asyncio
+
+    import httpx
+
+    import client as tentacle_client
+
+    with tentacle_client.DesignClient("http://testserver", http_client=client) as api:
+        sheet = api.export(design.id)
+        assert isinstance(sheet, DesignExport)
+        _assert_rows([r.model_dump(exclude_none=True) for r in sheet.steps],
+                     _expected_steps(design))
+        text = api.export(design.id, "csv", table="segments")
+        (segments,) = _tables(text)
+        _assert_rows(segments, _expected_segments(design))
+        with pytest.raises(tentacle_client.NotFoundError):
+            api.export("missing", "csv")
+        with pytest.raises(ValueError, match="format"):
+            api.export(design.id, "xlsx")  # type: ignore[call-overload]
+
+    async def run_async() -> str:
+        transport = httpx.ASGITransport(app=client.app)
+        async with httpx.AsyncClient(transport=transport) as http, \
+                tentacle_client.AsyncDesignClient("http://testserver", http_client=http) as api:
+            return await api.export(design.id, "csv", table="steps")
+
+    (steps,) = _tables(asyncio.run(run_async()))
+    _assert_rows(steps, _expected_steps(design))
