@@ -11,7 +11,14 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Literal
 
-from pydantic import Field, JsonValue, StringConstraints, WithJsonSchema, model_validator
+from pydantic import (
+    AfterValidator,
+    Field,
+    JsonValue,
+    StringConstraints,
+    WithJsonSchema,
+    model_validator,
+)
 
 from ._base import RequestModel, ResponseModel
 from .requests import DesignRequest, PathSpec
@@ -40,6 +47,13 @@ GridKey = Annotated[
 # generate ("Cannot generate an array with 1 demanded elements", about 1 run in 10).
 GridValue = Annotated[JsonValue, WithJsonSchema({})]
 
+# a share of the work, rounded to 0.1 %: sums of fractions read 0.7000000000000001 otherwise
+Share = Annotated[
+    float,
+    AfterValidator(lambda share: round(share, 3)),
+    Field(ge=0.0, le=1.0, description="Share of the work done [-], to 0.001"),
+]
+
 
 class Accepted(ResponseModel):
     """``202``: the work was accepted; poll ``href`` (also in ``Location``) for its state."""
@@ -54,7 +68,7 @@ class Job(ResponseModel):
 
     id: str
     state: JobState
-    progress: Annotated[float, Field(ge=0.0, le=1.0, description="Share of the work done [-]")]
+    progress: Share
     design_href: str | None = Field(
         default=None, description="Path of the stored design, once succeeded"
     )
@@ -133,7 +147,7 @@ class Sweep(ResponseModel):
         description="succeeded once every item has finished (items may have failed: see "
         "their state); failed only if every item failed"
     )
-    progress: Annotated[float, Field(ge=0.0, le=1.0, description="Share of the work done [-]")]
+    progress: Share
     total: int = Field(description="Number of items [-]")
     done: int = Field(description="Items finished: succeeded, failed or cancelled [-]")
     created_at: datetime

@@ -18,6 +18,7 @@ from .result import Assessment, Metrics, Shape
 
 FOLLOW_TOLERANCE = 1e-4  # [m] full-shape RMS (2-D) of a design that "follows the path"
 FIELD_LIMIT_SLACK = 1e-9  # [-] relative: round-off on |B| = B_max is within the limit
+AT_LIMIT = 0.99  # [-] a field of at least this share of B_max "sits at the limit"
 
 
 def assess(
@@ -39,28 +40,33 @@ def assess(
     touching = [s for s in shapes if s.contacts]
     norms = np.linalg.norm(np.asarray(fields, dtype=float), axis=1)
     over = [k + 1 for k in np.flatnonzero(norms > max_field * (1 + FIELD_LIMIT_SLACK))]
+    # only a design that uses all the field it may have can be helped by more of it
+    at_limit = [k + 1 for k in np.flatnonzero(norms >= AT_LIMIT * max_field)]
     clear = min((s.min_clearance for s in shapes), default=math.inf)
     follows = bool(metrics.shape_rms <= FOLLOW_TOLERANCE)
     admissible = not (unstable or snapping or touching or over)
 
     problems: list[str] = []
     if unstable:
-        problems.append(f"the shape at step(s) {_steps(unstable)} is not a stable equilibrium")
+        problems.append(
+            f"at step(s) {_steps(unstable)} the tentacle's shape is not stable (a small "
+            "disturbance would make it spring to another shape)"
+        )
     if snapping:
         problems.append(f"the tentacle snaps through at step(s) {_steps(snapping)}")
     if touching:
         worst = min(touching, key=lambda s: s.min_clearance)
         obs = sorted({c.obstacle for c in worst.contacts})
-        names = ", ".join(map(str, obs))
+        names = ", ".join(f"obstacles[{i}]" for i in obs)
         if worst.min_clearance < 0.0:
             problems.append(
-                f"at step {worst.step} the tentacle overlaps obstacle(s) {names} by "
+                f"at step {worst.step} the tentacle overlaps {names} by "
                 f"{-worst.min_clearance * 1e3:.2f} mm"
             )
         else:
             problems.append(
                 f"at step {worst.step} the tentacle comes within "
-                f"{worst.min_clearance * 1e3:.2f} mm of obstacle(s) {names} (required "
+                f"{worst.min_clearance * 1e3:.2f} mm of {names} (required "
                 f"{min_clearance * 1e3:.2f} mm)"
             )
     if over:
@@ -69,6 +75,7 @@ def assess(
             f"(largest {float(norms.max()) * 1e3:.3g} mT)"
         )
     rms_mm = metrics.shape_rms * 1e3
+    tip = f"the tip ends {metrics.final_tip * 1e3:.2f} mm from its target"
     if admissible:
         where = (
             f", at least {clear * 1e3:.2f} mm clear of every obstacle"
@@ -77,19 +84,21 @@ def assess(
         )
         if follows:
             summary = (
-                f"Admissible and follows the path (full-shape RMS {rms_mm:.3f} mm): stable at "
-                f"every step, no snap-through, fields within {max_field * 1e3:.3g} mT{where}."
+                f"Admissible and follows the path (RMS {rms_mm:.3f} mm over every step and "
+                f"segment): stable at every step, no snap-through, fields within "
+                f"{max_field * 1e3:.3g} mT{where}."
             )
         else:
             summary = (
-                f"Admissible but {rms_mm:.2f} mm off the path (RMS over all steps, above the "
-                f"{FOLLOW_TOLERANCE * 1e3:.1f} mm tolerance){where}; a stronger field limit, "
-                "stiffer material or a gentler path would follow it more closely."
+                f"Admissible but {rms_mm:.2f} mm off the path (RMS over every step and "
+                f"segment, above the {FOLLOW_TOLERANCE * 1e3:.1f} mm tolerance; {tip}){where}."
+                + _closer_advice(at_limit, max_field)
             )
     else:
         summary = (
-            f"Not admissible: {'; '.join(problems)}; full-shape RMS {rms_mm:.2f} mm. "
-            + _advice(unstable or snapping, bool(touching), bool(over))
+            f"Not admissible: {'; '.join(problems)}; {rms_mm:.2f} mm off the path (RMS over "
+            f"every step and segment). "
+            + _advice(unstable or snapping, bool(touching), bool(over), bool(at_limit))
         )
     return Assessment(
         admissible=admissible,
@@ -108,11 +117,28 @@ def _steps(steps: Sequence[int]) -> str:
     return s + (", ..." if len(steps) > 6 else "")
 
 
-def _advice(unstable: object, touching: bool, over: bool) -> str:
-    if touching:
-        return "Move the path further from the obstacle, or allow more field or starts."
-    if unstable:
-        return "Try more starts, a higher field limit or a stiffer tentacle."
+def _closer_advice(at_limit: Sequence[int], max_field: float) -> str:
+    if not at_limit:
+        # the field is not what holds it back: the tentacle's stiffness and segment count
+        # against the path's curvature are, and no advice on the field would follow
+        return ""
+    return (
+        f" The field sits at its {max_field * 1e3:.3g} mT limit at step(s) {_steps(at_limit)}: "
+        "a stronger field (actuation.max_field_t) would let it follow the path more closely."
+    )
+
+
+def _advice(unstable: object, touching: bool, over: bool, at_limit: bool) -> str:
+    # a stronger field is suggested only when the design already uses all it may have
+    field = ["a stronger field (it sits at its limit)"] if at_limit else []
     if over:
-        return "Raise max_field_t or design for a gentler path."
+        return "Lower the fields to the limit or raise actuation.max_field_t."
+    if touching:
+        return f"Move the path further from the obstacle, or try {_or(['more starts', *field])}."
+    if unstable:
+        return f"Try {_or(['more starts', 'a stiffer tentacle', *field])}."
     return ""
+
+
+def _or(options: Sequence[str]) -> str:
+    return options[0] if len(options) == 1 else ", ".join(options[:-1]) + " or " + options[-1]

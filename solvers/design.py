@@ -385,12 +385,12 @@ def design(
     variants: list[_Run] = []  # every tip-driven design tried: all are candidates
     if problem.compare_baseline or mode in ("optimize", "axial"):
         B_ls = limit_field_changes(least_squares_fields(ctx, axial, q_d), problem.max_field_change)
-        baseline = job.judge("tip-driven", 0, ctx.pack(axial, B_ls), fixed_all)
+        baseline = job.judge(TIP_LEAST_SQUARES, 0, ctx.pack(axial, B_ls), fixed_all)
         variants.append(baseline)
         if problem.compare_baseline or mode == "axial":
             # the catheter the design is compared with gets the same treatment: its fields
             # through the torque phase (stable desired shapes), then the reached-shape phase
-            variants.append(job.move(coarse.torque_phase("tip-driven", 0, axial, fixed_all)))
+            variants.append(job.move(coarse.torque_phase(TIP_DESIRED, 0, axial, fixed_all)))
             baseline = min(variants, key=lambda r: r.key)
     report(0.05)
 
@@ -403,7 +403,7 @@ def design(
             if s > 0 and coarse.out_of_time():
                 break
             mu0 = axial if s == 0 else _random_magnetization(ctx, rng)
-            run = coarse.torque_phase(f"start {s}", s + 1, mu0, free)
+            run = coarse.torque_phase(_start_label(s), s + 1, mu0, free)
             runs.append(job.move(run))
             report(0.05 + 0.5 * (s + 1) / options.starts)
             if runs[-1].exact:
@@ -432,6 +432,8 @@ def design(
     ):
         closest = min(variants, key=lambda r: (r.rms, r.bad))
         variants.append(job.reached_phase(closest, keep_better=False, obstacles=False))
+        if variants[-1] is not closest:  # (unchanged when the phase had nothing to do)
+            variants[-1].label = TIP_REACHED
     if variants:
         # the catheter it is compared with: the tip-driven design of least error, contacts
         # and all (the conventional catheter does touch); every variant competes as a
@@ -485,19 +487,40 @@ def _candidate(job: _Design, run: _Run) -> Candidate:
     )
 
 
+# what each candidate is (diagnostics.selected, .candidates[].label): the tip-driven catheter
+# in its three forms, and the shape-forming design of each start (counted from 1)
+TIP_LEAST_SQUARES = "tip-driven, least-squares fields"
+TIP_DESIRED = "tip-driven, fields optimised for the desired shape"
+TIP_REACHED = "tip-driven, fields optimised for the reached shape"
+
+# the phases in a researcher's words (the iteration log keeps the phase names)
+_PHASE_WORDS = {
+    "torque": "fitted so that the desired shapes are balanced equilibria",
+    "reached_shape": "refined on the shapes the tentacle actually reaches",
+}
+
+
+def _start_label(s: int) -> str:
+    """Start s (0-based) as a person counts it, with what it started from."""
+    return f"start {s + 1} ({'axial' if s == 0 else 'random'} magnetisation)"
+
+
 def _status(job: _Design, best: _Run) -> tuple[DesignStatus, str]:
     if not best.outcomes:
         # the closed-form tip-driven design: nothing iterative was needed for it
         status = DesignStatus.TIME_LIMIT if job.timed_out else DesignStatus.CONVERGED
-        return status, f"selected {best.label} (the least-squares fields, in closed form)"
+        return status, f"chose {best.label}, computed in closed form"
     last = best.outcomes[-1]
     status = _STATUS[last.status]
     if job.timed_out:
         # work the design meant to do (starts, phases) was cut short: the design as a whole
         # ended by its time limit, however the selected candidate's own run ended
         status = DesignStatus.TIME_LIMIT
-    phases = " then ".join(o.history[0].phase if o.history else "?" for o in best.outcomes)
-    return status, f"selected {best.label} after the {phases} phase ({last.reason})"
+    phases = " then ".join(
+        _PHASE_WORDS.get(o.history[0].phase.split("/")[0], "refined") if o.history else "refined"
+        for o in best.outcomes
+    )
+    return status, f"chose {best.label}, {phases}; it stopped because {last.reason}"
 
 
 def _result(

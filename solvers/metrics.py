@@ -99,8 +99,8 @@ def validity_warnings(
     worst = float(np.degrees(np.max(np.abs(angles))))
     joints = ", ".join(str(int(j) + 1) for j in big[:8])
     return [
-        f"{label}: |q| exceeds {limit_deg:g} degrees at joint(s) {joints} (max {worst:.1f} deg); "
-        "the rigid-link model is less accurate there"
+        f"{label}: joint(s) {joints} bend by more than {limit_deg:g} degrees (up to "
+        f"{worst:.1f} deg); the rigid-link model is less accurate there"
     ]
 
 

@@ -244,10 +244,11 @@ def design_warnings(
         worst = min(thin, key=lambda s: s.stability_margin)
         steps = ", ".join(str(s.step) for s in thin[:6])
         out.append(
-            f"step(s) {steps}: stable, but with a stability margin below the design's "
-            f"{stability_margin:g} (least {worst.stability_margin:.3f} at step {worst.step}); a "
-            "disturbance there may make the tentacle jump: a stiffer tentacle, a stronger field "
-            "limit or a gentler path would hold it more firmly"
+            f"step(s) {steps}: stable, but only just: against its softest deflection the "
+            f"tentacle keeps {100 * worst.stability_margin:.1f} % of its unloaded stiffness at "
+            f"step {worst.step} (the design aims for {100 * stability_margin:g} %); a "
+            "disturbance there may make it jump: a stiffer tentacle or a gentler path would "
+            "hold it more firmly"
         )
     return out
 
@@ -259,17 +260,19 @@ def shape_warnings(shapes: tuple[Shape, ...]) -> list[str]:
         if s.snap_through:
             out.append(f"step {s.step}: the tentacle snaps through on its way to this shape")
         if not s.stable:
-            out.append(f"step {s.step}: the predicted shape is not a stable equilibrium")
+            out.append(f"step {s.step}: the predicted shape is not stable (a small "
+                       "disturbance would make the tentacle spring to another shape)")
         if s.contacts:
             obs = sorted({c.obstacle for c in s.contacts})
             out.append(
-                f"step {s.step}: within the required clearance of obstacle(s) "
-                f"{', '.join(map(str, obs))} (clearance {s.min_clearance * 1e3:.3f} mm)"
+                f"step {s.step}: the tentacle comes within the required clearance of "
+                f"{', '.join(f'obstacles[{i}]' for i in obs)} (clearance "
+                f"{s.min_clearance * 1e3:.3f} mm)"
             )
         if not s.converged:
             out.append(
-                f"step {s.step}: the equilibrium solver did not meet its tolerance (residual "
-                f"{s.residual_norm:.2e} N m); the shape is approximate"
+                f"step {s.step}: the predicted shape is approximate (its torques balance only "
+                f"to {s.residual_norm:.2e} N m)"
             )
     return out
 

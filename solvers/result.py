@@ -22,11 +22,15 @@ class DesignStatus(StrEnum):
 
 
 _MESSAGES = {
-    DesignStatus.CONVERGED: "The design converged",
-    DesignStatus.MAX_ITERATIONS: "The iteration limit was reached before convergence",
-    DesignStatus.TIME_LIMIT: "The time limit was reached; the best design found so far is returned",
-    DesignStatus.SUBPROBLEM_INACCURATE: "A convex subproblem was solved only inaccurately",
-    DesignStatus.SUBPROBLEM_FAILED: "A convex subproblem could not be solved",
+    DesignStatus.CONVERGED: "Design complete",
+    DesignStatus.MAX_ITERATIONS: "Design stopped at its iteration limit (solver.max_iterations) "
+    "before it settled; the best design found is returned",
+    DesignStatus.TIME_LIMIT: "Design stopped at its time limit (solver.time_limit_s); the best "
+    "design found so far is returned",
+    DesignStatus.SUBPROBLEM_INACCURATE: "Design complete, but its last refinement was computed "
+    "only approximately",
+    DesignStatus.SUBPROBLEM_FAILED: "Design stopped: a refinement of the magnetisation and "
+    "fields could not be computed; the best design found is returned",
 }
 
 

@@ -329,19 +329,19 @@ def run_scp(
     phi = merit(ev, margin, opts.stability_weight, w_c)
     radius = min(opts.max_radius, radius if radius is not None else opts.initial_radius)
     accuracy = Accuracy.ROUGH
-    status, reason = SCPStatus.MAX_ITERATIONS, "iteration limit"
+    status, reason = SCPStatus.MAX_ITERATIONS, "the iteration limit was reached"
     inaccurate_point = False
     merits = [phi]
     it = 0
     while it < opts.max_iterations:
         if phi <= opts.tol_merit:
-            status, reason = SCPStatus.CONVERGED, "merit below tolerance (an exact design)"
+            status, reason = SCPStatus.CONVERGED, "it meets its target exactly"
             break
         if stop is not None and stop(ev):
             status, reason = SCPStatus.CONVERGED, "the reached shapes are the desired ones"
             break
         if time.perf_counter() > deadline:
-            status, reason = SCPStatus.TIME_LIMIT, "time limit"
+            status, reason = SCPStatus.TIME_LIMIT, "the time limit was reached"
             break
         it += 1
         w = effective_weight(opts, phi)
@@ -379,7 +379,7 @@ def run_scp(
                 radius *= 0.25
             record(it, phi_w, radius, sol.status, 0.0, 0.0, False)
             if radius < opts.min_radius:
-                status, reason = SCPStatus.SUBPROBLEM_FAILED, f"subproblem {sol.status}"
+                status, reason = SCPStatus.SUBPROBLEM_FAILED, f"no step computable ({sol.status})"
                 break
             continue
         predicted = sol.zero_value - sol.model_value
@@ -395,9 +395,9 @@ def run_scp(
                 continue
             if sol.status == "optimal_inaccurate":
                 status = SCPStatus.SUBPROBLEM_INACCURATE
-                reason = "stationary, on an inaccurately solved subproblem"
+                reason = "no small change improves it any further (an approximate judgement)"
             else:
-                status, reason = SCPStatus.CONVERGED, "stationary (unit-radius model decrease)"
+                status, reason = SCPStatus.CONVERGED, "no small change improves it any further"
             break
         if accuracy is Accuracy.ROUGH and predicted < opts.rough_until * phi_w:
             accuracy = Accuracy.FINE
@@ -431,16 +431,16 @@ def run_scp(
         ):
             status = SCPStatus.CONVERGED
             reason = (
-                f"no further progress (the merit fell by less than {opts.tol_progress:g} of "
-                f"itself over {window} accepted steps)"
+                f"refining stopped paying: its last {window} improvements together removed "
+                f"less than {100 * opts.tol_progress:g} % of the remaining mismatch"
             )
             break
         if radius < opts.min_radius:
-            status, reason = SCPStatus.STALLED, "the trust region collapsed before convergence"
+            status, reason = SCPStatus.STALLED, "its steps shrank to nothing before it settled"
             break
     if inaccurate_point and status is SCPStatus.CONVERGED and phi > opts.tol_merit:
         status = SCPStatus.SUBPROBLEM_INACCURATE
-        reason += "; the last accepted step came from an inaccurate subproblem"
+        reason += "; its last refinement was computed only approximately"
     n_end = 0
     if status not in (SCPStatus.TIME_LIMIT, SCPStatus.SUBPROBLEM_FAILED) and opts.endgame_steps:
         ev, phi, n_end = endgame(
@@ -455,9 +455,9 @@ def run_scp(
             field_bound=bound,
         )
         if phi <= opts.tol_merit and status is not SCPStatus.CONVERGED:
-            status, reason = SCPStatus.CONVERGED, reason + "; the end-game reached an exact design"
+            status, reason = SCPStatus.CONVERGED, reason + "; fine-tuning met its target exactly"
         elif phi <= opts.tol_merit:
-            reason += "; the end-game reached an exact design"
+            reason += "; fine-tuning met its target exactly"
     return SCPOutcome(
         x=ev.x,
         evaluation=ev,

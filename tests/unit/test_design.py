@@ -202,7 +202,7 @@ def test_axial_mode_returns_the_baseline_itself() -> None:
     )
     C = p.tentacle.moment_magnitude
     np.testing.assert_allclose(res.magnetization, np.tile([0.0, -C], (4, 1)), atol=1e-12 * C)
-    assert res.selected == "tip-driven"
+    assert res.selected.startswith("tip-driven")
 
 
 def test_time_limit_is_a_status_with_the_best_design_so_far() -> None:

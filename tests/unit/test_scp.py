@@ -184,7 +184,7 @@ def test_an_exact_linear_problem_converges_to_its_solution() -> None:
     out = run_scp(res, _start(ctx, xs, 0.1), free, SCPOptions(), max_field_change=None,
                   deadline=time.perf_counter() + 30)
     assert out.status is SCPStatus.CONVERGED
-    assert out.merit <= 1e-20 or "stationary" in out.reason
+    assert out.merit <= 1e-20 or "no small change improves" in out.reason
     np.testing.assert_allclose(out.x, xs, atol=1e-6)
 
 
