@@ -130,13 +130,33 @@ def problem_response(
     )
 
 
-def _field_errors(raw: Iterable[Mapping[str, Any]]) -> list[FieldError]:
+def _json_error(e: Mapping[str, Any], document: Any) -> FieldError:
+    """A body that does not parse, said with its place in words: FastAPI reports the
+    decoder's message and a bare character offset as the last element of ``loc``."""
+    reason = str((e.get("ctx") or {}).get("error") or e.get("msg") or "invalid JSON")
+    loc = list(e.get("loc", ()))
+    pos = loc[-1] if len(loc) > 1 and isinstance(loc[-1], int) else None
+    where = ""
+    if pos is not None:
+        if isinstance(document, bytes):
+            document = document.decode("utf-8", "replace")
+        if isinstance(document, str):
+            line = document.count("\n", 0, pos) + 1
+            column = pos - (document.rfind("\n", 0, pos) + 1) + 1
+            where = f" at line {line}, column {column} (character {pos})"
+        else:
+            where = f" at character {pos}"
+    return FieldError(loc=["body"], msg=f"the body is not valid JSON: {reason}{where}",
+                      type="json_invalid")
+
+
+def _field_errors(raw: Iterable[Mapping[str, Any]], document: Any = None) -> list[FieldError]:
     errors = []
     for e in raw:
+        if e.get("type") == "json_invalid":
+            errors.append(_json_error(e, document))
+            continue
         msg = str(e.get("msg", "invalid value"))
-        ctx = e.get("ctx") or {}
-        if e.get("type") == "json_invalid" and "error" in ctx:
-            msg = f"{msg}: {ctx['error']}"
         errors.append(
             FieldError(loc=clean_location(e.get("loc", ())), msg=msg, type=str(e.get("type")))
         )
@@ -145,7 +165,10 @@ def _field_errors(raw: Iterable[Mapping[str, Any]]) -> list[FieldError]:
 
 async def _on_validation_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
-    errors = _field_errors(exc.errors())
+    errors = _field_errors(exc.errors(), exc.body)
+    if len(errors) == 1 and errors[0].type == "json_invalid":
+        return problem_response(request, 422, type=INVALID_REQUEST, title="Invalid request",
+                                detail=errors[0].msg, errors=errors)
     if len(errors) == 1:
         detail = f"{_dotted(errors[0].loc)}: {errors[0].msg}"
     elif errors:
