@@ -314,7 +314,7 @@ class Health(ResponseModel):
 
 
 class Readiness(ResponseModel):
-    """``GET /readyz``: the store answers and the worker pool takes work."""
+    """``GET /readyz``: the store answers and the worker pool takes work, warmed up."""
 
     status: Literal["ready", "not_ready"]
     store: Literal["ok", "unavailable"]
@@ -322,6 +322,12 @@ class Readiness(ResponseModel):
     busy: int = Field(description="Solves running [-]")
     queued: int = Field(description="Solves waiting for a worker [-]")
     capacity: int = Field(description="Solves that may run or wait at once [-]")
+    warm_workers: int | None = Field(
+        default=None,
+        description="Workers whose numerical kernels and common subproblems are compiled [-] "
+        "(ready needs one: a design then pays no compilation); null where the executor "
+        "does not report it (a Dask cluster)",
+    )
 
 
 class FieldError(ResponseModel):

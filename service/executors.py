@@ -89,7 +89,8 @@ def open_executor(settings: Settings) -> Executor:
     """The executor the settings ask for (not started)."""
     if settings.dask_address:
         return DaskExecutor(settings.dask_address, max_queue=settings.max_queue)
-    return WorkerPool(settings.workers, settings.max_queue, settings.start_method)
+    return WorkerPool(settings.workers, settings.max_queue, settings.start_method,
+                      warm_segments=settings.warm_segments)
 
 
 # --------------------------------------------------------------------------- dask

@@ -28,9 +28,10 @@ import logging
 import multiprocessing
 import os
 import queue
+import signal
 import threading
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
@@ -69,6 +70,7 @@ ProgressCallback = Callable[[float], None]
 # set by the pool's initializer (a multiprocessing queue is handed over at process start).
 _progress_queue: Any = None
 _MIN_PROGRESS_STEP = 0.01  # [-] smaller increments are not worth a message
+_WARM = -2.0  # a worker's report (token 0, no call) that it finished warming up
 
 
 _WORKER_NICENESS = 5  # [-] added to each worker's niceness: see _warm_up
@@ -77,7 +79,7 @@ _WORKER_NICENESS = 5  # [-] added to each worker's niceness: see _warm_up
 _START_REPORT_WAIT_S = 120.0
 
 
-def _warm_up(progress_queue: Any = None) -> None:
+def _warm_up(progress_queue: Any = None, segments: Sequence[int] = ()) -> None:
     """Set up a new worker: lower its scheduling priority, import the numerical core, compile
     its kernels (solvers.forward.compile_kernels) and build the subproblems of the sizes in
     use on this machine (solvers.subproblem.warm_up), so the first solve pays for none of it.
@@ -88,13 +90,21 @@ def _warm_up(progress_queue: Any = None) -> None:
     """
     global _progress_queue
     _progress_queue = progress_queue
+    # Ctrl-C in a terminal reaches the whole process group: the service stops its workers
+    # itself, and a worker interrupted on its own would only print a traceback and break the pool
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError):
         os.nice(_WORKER_NICENESS)
     from solvers.forward import compile_kernels
-    from solvers.subproblem import warm_up
+    from solvers.subproblem import precompile, warm_up
 
     compile_kernels()
     warm_up()
+    for n in segments:  # the common sizes, compiled on a fresh machine, else loaded
+        with contextlib.suppress(ValueError):
+            precompile(n)
+    if progress_queue is not None:
+        progress_queue.put_nowait((0, _WARM))
 
 
 def _tracked(token: int, with_progress: bool, fn: Callable[..., T], *args: Any) -> T:
@@ -144,6 +154,7 @@ class WorkerPool:
         max_queue: int,
         start_method: str = "spawn",
         blas_threads: int | None = 1,
+        warm_segments: Sequence[int] = (),
     ) -> None:
         if start_method not in ("spawn", "forkserver"):
             raise ValueError("start_method must be 'spawn' or 'forkserver' (never 'fork')")
@@ -153,6 +164,8 @@ class WorkerPool:
         self._executor: ProcessPoolExecutor | None = None
         self._in_flight = 0
         self._blas_threads = blas_threads
+        self._warm_segments = tuple(warm_segments)
+        self._warm = 0  # workers of the current executor that finished warming up
         self._closed = False
         # executors this pool killed on purpose: their other calls end Interrupted
         self._sacrificed: weakref.WeakSet[ProcessPoolExecutor] = weakref.WeakSet()
@@ -179,7 +192,7 @@ class WorkerPool:
             max_workers=self.workers,
             mp_context=self._context,
             initializer=_warm_up,
-            initargs=(self._progress_queue,),
+            initargs=(self._progress_queue, self._warm_segments),
         )
         # Processes are spawned on demand, one per submit that finds none idle: one no-op per
         # worker starts them all now, so the first solves do not wait for a process start.
@@ -221,6 +234,7 @@ class WorkerPool:
     # ----------------------------------------------------------------- progress
     def _start_progress_reader(self) -> None:
         self._stop_progress_reader()
+        self._warm = 0  # a new queue serves new processes, none of them warm yet
         channel = self._context.Queue()
         stop = threading.Event()
         self._progress_queue, self._progress_stop = channel, stop
@@ -242,6 +256,9 @@ class WorkerPool:
                 continue
             except (EOFError, OSError, ValueError):  # the queue was torn down
                 return
+            if share == _WARM:
+                self._warm += 1
+                continue
             if share < 0:  # the call started in a process
                 if token in self._kill_on_start and self._loop is not None:
                     self._kill_on_start.discard(token)
@@ -264,6 +281,11 @@ class WorkerPool:
         """True while the pool accepts work (started, not broken)."""
         ex = self._executor
         return ex is not None and not getattr(ex, "_broken", False)
+
+    @property
+    def warm_workers(self) -> int:
+        """Workers that finished warming up (kernels compiled, common subproblems built)."""
+        return min(self._warm, self.workers)
 
     @property
     def in_flight(self) -> int:

@@ -65,7 +65,7 @@ class Runtime:
 
     async def stop(self) -> None:
         """Cancel the solves in flight (nothing of theirs is stored), then stop the pool,
-        killing its processes if solves were still running."""
+        killing its processes."""
         await self.jobs.close()
         tasks = list(self._in_flight.values())
         for task in tasks:
@@ -73,7 +73,10 @@ class Runtime:
         for task in tasks:
             with contextlib.suppress(BaseException):
                 await task
-        await run_in_threadpool(lambda: self.pool.shutdown(kill=bool(tasks)))
+        # nothing a worker still computes is kept (designs in flight are cancelled, jobs
+        # handed back to the store), and idle workers exit in seconds (unloading numba,
+        # cvxpy, scipy) against milliseconds when killed: stop them all at once
+        await run_in_threadpool(lambda: self.pool.shutdown(kill=True))
 
     @property
     def caps(self) -> convert.SolverCaps:

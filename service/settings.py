@@ -24,6 +24,9 @@ Variables (``TENTACLE_`` + the field name in upper case) and defaults:
 - ``TENTACLE_MAX_OBSTACLES`` = ``256``: obstacles limit (at most 256)
 - ``TENTACLE_MAX_PATH_POINTS`` = ``10000``: path points limit (at most 10000)
 - ``TENTACLE_START_METHOD`` = ``spawn``: worker start method, ``spawn`` or ``forkserver``
+- ``TENTACLE_WARM_SEGMENTS`` = ``[2, 3, 4, 5, 6, 7, 8]``: tentacle sizes (JSON list of segment
+  counts) whose subproblems every worker builds before ``/readyz`` says ready, so a first
+  design of these sizes pays no compilation (about 25 s once per machine, then ~4 s a start)
 - ``TENTACLE_LIST_DEFAULT_LIMIT`` = ``20``: page size of ``GET /v1/designs``
 - ``TENTACLE_DATABASE_URL`` = unset: ``postgresql://user:password@host/db`` keeps designs,
   jobs and sweeps in PostgreSQL (shared by several replicas; the ``[postgres]`` extra);
@@ -73,6 +76,7 @@ class Settings(BaseSettings):
     max_obstacles: Annotated[int, Field(ge=0, le=MAX_OBSTACLES)] = MAX_OBSTACLES
     max_path_points: Annotated[int, Field(ge=2, le=MAX_PATH_POINTS)] = MAX_PATH_POINTS
     start_method: Literal["spawn", "forkserver"] = "spawn"
+    warm_segments: tuple[Annotated[int, Field(ge=1, le=MAX_SEGMENTS)], ...] = (2, 3, 4, 5, 6, 7, 8)
     list_default_limit: Annotated[int, Field(ge=1, le=100)] = 20
     database_url: str | None = None
     dask_address: str | None = None

@@ -18,6 +18,10 @@ if "TENTACLE_CACHE_DIR" not in os.environ:
     os.environ["TENTACLE_CACHE_DIR"] = tempfile.mkdtemp(prefix="tentacle-test-cache-")
     atexit.register(shutil.rmtree, os.environ["TENTACLE_CACHE_DIR"], True)
 
+# the services the tests start warm up no tentacle sizes unless a test asks (Settings(
+# warm_segments=...)): each start would otherwise build the subproblems of n = 2-8
+os.environ.setdefault("TENTACLE_WARM_SEGMENTS", "[]")
+
 import math
 import socket
 import threading

@@ -25,10 +25,16 @@ async def healthz() -> Health:
 
 @router.get("/readyz", response_model=Readiness, responses=problem_responses(503))
 async def readyz(runtime: RuntimeDep) -> Readiness:
-    """Readiness: 200 when the store answers and the pool takes work, else 503."""
+    """Readiness: 200 when the store answers, the pool takes work and a worker has warmed up
+    (numerical kernels compiled, the subproblems of TENTACLE_WARM_SEGMENTS built), so that a
+    design of those sizes pays no compilation; else 503."""
     store_ok = await run_in_threadpool(runtime.store.ping)
     pool = runtime.pool
-    ready = store_ok and pool.is_usable
+    # an executor that does not report warming (a Dask cluster) is taken as warm; a worker
+    # still warming up takes no work, so one warm worker is enough for the next design
+    warm: int | None = getattr(pool, "warm_workers", None)
+    is_warm = warm is None or warm > 0
+    ready = store_ok and pool.is_usable and is_warm
     state = Readiness(
         status="ready" if ready else "not_ready",
         store="ok" if store_ok else "unavailable",
@@ -36,12 +42,21 @@ async def readyz(runtime: RuntimeDep) -> Readiness:
         busy=pool.busy,
         queued=pool.queued,
         capacity=pool.capacity,
+        warm_workers=warm,
     )
     if not ready:
+        reasons = []
+        if not store_ok:
+            reasons.append("the store does not answer")
+        if not pool.is_usable:
+            reasons.append("the worker pool is not running")
+        if not is_warm:
+            reasons.append(f"the workers are warming up (0 of {pool.workers} ready: "
+                           "compiling kernels and subproblems)")
         raise ProblemException(
             503,
             title="Not ready",
-            detail=f"store: {state.store}; worker pool usable: {pool.is_usable}",
+            detail="; ".join(reasons),
             headers={"Retry-After": str(runtime.settings.retry_after_s)},
         )
     return state

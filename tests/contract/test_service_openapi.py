@@ -9,6 +9,7 @@ only, so a generated design that happens to be valid is still quick.
 from __future__ import annotations
 
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -77,6 +78,11 @@ def test_every_operation_conforms_to_its_documentation(case: schemathesis.Case) 
     # impossible problem (a path shorter than one segment, or one not starting at the
     # insertion point), which JSON Schema cannot express and the service answers with 422
     response = case.call()
+    deadline = time.monotonic() + 120
+    while case.path == "/readyz" and response.status_code == 503 and time.monotonic() < deadline:
+        # documented: not ready while the workers warm up; then the ready answer is checked
+        time.sleep(0.2)
+        response = case.call()
     excluded = [positive_data_acceptance]
     if response.status_code == 413:
         # a body over the server's size limit is rejected before it is read, which is a

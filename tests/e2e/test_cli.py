@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -185,14 +186,17 @@ def test_serve_starts_the_service_with_the_given_port_and_database(tmp_path: Pat
             env={**os.environ, "TENTACLE_HOST": "127.0.0.1"},
         )
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         ready = None
         while time.monotonic() < deadline and proc.poll() is None:
             try:
-                ready = httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2.0).json()
-                break
+                answer = httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2.0)
+                if answer.status_code == 200:  # 503 while the workers warm up
+                    ready = answer.json()
+                    break
             except httpx.TransportError:
-                time.sleep(0.2)
+                pass
+            time.sleep(0.2)
         assert ready is not None, log.read_text()
         assert ready["workers"] == 1  # --workers reached the service's settings
         assert db.exists()  # --db too
@@ -204,6 +208,52 @@ def test_serve_starts_the_service_with_the_given_port_and_database(tmp_path: Pat
             proc.kill()
             proc.wait()
     assert proc.returncode == 0
+
+
+def test_ctrl_c_stops_the_service_and_its_workers_cleanly(tmp_path: Path) -> None:
+    """Ctrl-C in a terminal signals the whole process group, workers included: the service
+    stops them itself, so no worker prints a KeyboardInterrupt traceback and nothing is left
+    behind (no leaked semaphores, no worker processes)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    log = tmp_path / "serve.log"
+    with log.open("w") as log_file:
+        proc = subprocess.Popen(
+            [TENTACLE, "serve", "--port", str(port), "--db", str(tmp_path / "d.sqlite3"),
+             "--workers", "2"],
+            stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True,
+        )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            with contextlib.suppress(httpx.TransportError):
+                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2.0).status_code == 200:
+                    break
+            time.sleep(0.2)
+        workers = [int(p) for p in subprocess.run(
+            ["pgrep", "-g", str(proc.pid)], capture_output=True, text=True, check=False
+        ).stdout.split() if int(p) != proc.pid]
+        assert workers, log.read_text()  # the pool's processes (and multiprocessing's helper)
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    text = log.read_text()
+    assert proc.returncode == 0, text
+    assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
+    assert "leaked" not in text, text
+    # the workers and multiprocessing's resource tracker end with the service (a tracker
+    # that exited may show as a zombie for a moment, until init reaps it)
+    deadline = time.monotonic() + 15
+    while alive := [line for line in subprocess.run(
+        ["ps", "-o", "stat=,args=", "-g", str(proc.pid)], capture_output=True, text=True,
+        check=False,
+    ).stdout.splitlines() if not line.lstrip().startswith("Z")]:
+        assert time.monotonic() < deadline, alive
+        time.sleep(0.2)
 
 
 def test_precompile_fills_the_cache_that_a_new_process_then_loads(tmp_path: Path) -> None:

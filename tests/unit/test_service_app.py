@@ -89,7 +89,11 @@ def client(settings: Settings) -> Iterator[TestClient]:
 # ------------------------------------------------------------------------- health
 def test_health_and_readiness(client: TestClient) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
-    ready = Readiness.model_validate_json(client.get("/readyz").content)
+    deadline = time.monotonic() + 120
+    while (r := client.get("/readyz")).status_code == 503:  # the workers are warming up
+        assert time.monotonic() < deadline, r.text
+        time.sleep(0.05)
+    ready = Readiness.model_validate_json(r.content)
     assert ready.status == "ready" and ready.store == "ok"
     assert ready.workers == 2 and ready.capacity == 10
 
