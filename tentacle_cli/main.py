@@ -109,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     tuning = design.add_argument_group("solver overrides (merged into the request)")
     tuning.add_argument("--starts", type=_positive_int, help="number of starts")
     tuning.add_argument("--seed", type=int, help="seed of the starts")
-    tuning.add_argument("--max-iterations", type=_positive_int, help="SCP iterations per start")
+    tuning.add_argument("--max-iterations", type=_positive_int,
+                        help="design iterations per start (solver.max_iterations)")
     tuning.add_argument("--time-limit", type=_positive_float, metavar="S",
                         help="wall-clock budget of the design [s]")
     tuning.add_argument("--no-baseline", action="store_true",
