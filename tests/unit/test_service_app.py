@@ -465,8 +465,8 @@ def test_saturated_pool_answers_503_with_retry_after_while_health_answers(
         worker = threading.Thread(
             target=lambda: slow_response.append(c.post("/v1/designs", json=slow(1, 3.0))))
         worker.start()
-        deadline = time.monotonic() + 10
-        while c.get("/readyz").json()["busy"] < 1:
+        deadline = time.monotonic() + 120  # the worker warms up first (readyz 503 until then)
+        while c.get("/readyz").json().get("busy", 0) < 1:
             assert time.monotonic() < deadline
             time.sleep(0.02)
         t0 = time.monotonic()
