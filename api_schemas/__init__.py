@@ -5,6 +5,14 @@ numerical stack. The OpenAPI document is generated from these models.
 """
 
 from ._base import RequestModel, ResponseModel
+from .exports import (
+    CONVENTIONS,
+    DesignExport,
+    ExportFormat,
+    ExportTable,
+    SegmentRow,
+    StepRow,
+)
 from .jobs import (
     MAX_GRID_KEYS,
     MAX_GRID_VALUES,
@@ -63,6 +71,7 @@ from .responses import (
     IterationEntry,
     PredictedShape,
     Problem,
+    Provenance,
     Readiness,
     RobustnessFailure,
     RobustnessReport,
@@ -79,6 +88,7 @@ from .responses import (
 )
 
 __all__ = [
+    "CONVENTIONS",
     "MAX_GRID_KEYS",
     "MAX_GRID_VALUES",
     "MAX_LINKS",
@@ -96,6 +106,7 @@ __all__ = [
     "CandidateSummary",
     "CircleObstacle",
     "Contact",
+    "DesignExport",
     "DesignList",
     "DesignRequest",
     "DesignResponse",
@@ -106,6 +117,8 @@ __all__ = [
     "EffectiveSolver",
     "EnvironmentSpec",
     "ErrorSpread",
+    "ExportFormat",
+    "ExportTable",
     "FieldError",
     "FixedMagnetization",
     "GivenMagnetization",
@@ -123,6 +136,7 @@ __all__ = [
     "PointsPath",
     "PredictedShape",
     "Problem",
+    "Provenance",
     "Readiness",
     "RequestModel",
     "ResponseModel",
@@ -135,11 +149,13 @@ __all__ = [
     "RodValidation",
     "ScenarioSummary",
     "SegmentMagnetization",
+    "SegmentRow",
     "ShapeMetrics",
     "SimulationRequest",
     "SimulationResponse",
     "SolverSpec",
     "StepField",
+    "StepRow",
     "Sweep",
     "SweepBase",
     "SweepItem",

@@ -348,6 +348,19 @@ class RobustnessReport(ResponseModel):
     time_s: float | None = Field(default=None, description="Wall-clock time of the report [s]")
 
 
+class Provenance(ResponseModel):
+    """What made a design, so that it can be reproduced (DESIGN.md §11)."""
+
+    version: str = Field(description="Version of the design tool that made it")
+    solvers: dict[str, str] = Field(
+        description="Versions of the numerical libraries that made it, by distribution name"
+    )
+    settings: dict[str, str | int | float | bool | None] = Field(
+        description="The effective settings of the solve (the request's solver options "
+        "after the server's caps, and the model resolution)"
+    )
+
+
 class DesignResponse(ResponseModel):
     """``201`` from ``POST /v1/designs`` and ``200`` from ``GET /v1/designs/{id}``.
 
@@ -378,6 +391,11 @@ class DesignResponse(ResponseModel):
     robustness: RobustnessReport | None = Field(
         default=None, description="With robustness in the request: the spread over sampled "
         "tentacles (docs/robustness.md)"
+    )
+    provenance: Provenance | None = Field(
+        default=None,
+        description="Tool and solver versions and the effective settings (null only for "
+        "designs stored before provenance was recorded)",
     )
 
 
@@ -432,7 +450,7 @@ class Health(ResponseModel):
 
 
 class Readiness(ResponseModel):
-    """``GET /readyz``: the store answers and the worker pool takes work."""
+    """``GET /readyz``: the store answers and the worker pool takes work, warmed up."""
 
     status: Literal["ready", "not_ready"]
     store: Literal["ok", "unavailable"]
@@ -440,6 +458,12 @@ class Readiness(ResponseModel):
     busy: int = Field(description="Solves running [-]")
     queued: int = Field(description="Solves waiting for a worker [-]")
     capacity: int = Field(description="Solves that may run or wait at once [-]")
+    warm_workers: int | None = Field(
+        default=None,
+        description="Workers whose numerical kernels and common subproblems are compiled [-] "
+        "(ready needs one: a design then pays no compilation); null where the executor "
+        "does not report it (a Dask cluster)",
+    )
 
 
 class FieldError(ResponseModel):

@@ -57,6 +57,7 @@ from api_schemas import (
 from api_schemas import ErrorSpread as WireSpread
 from api_schemas.responses import Certificate
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
+from service.provenance import design_provenance
 from service.store import canonical_json
 from solvers import scenarios
 from solvers.errors import ProblemError
@@ -611,6 +612,7 @@ def to_design_response(
         validation=to_rod_validation(rod) if rod is not None else None,
         request_sha256=request_sha256,
         robustness=to_robustness(robustness) if robustness is not None else None,
+        provenance=design_provenance(solver),
     )
 
 

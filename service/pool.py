@@ -36,8 +36,9 @@ import logging
 import multiprocessing
 import os
 import queue
+import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -85,6 +86,7 @@ ProgressCallback = Callable[[float], None]
 # set by the slot's initializer (a multiprocessing queue is handed over at process start).
 _progress_queue: Any = None
 _MIN_PROGRESS_STEP = 0.01  # [-] smaller increments are not worth a message
+_WARM = -2.0  # a worker's report (token 0, no call) that it finished warming up
 
 
 _WORKER_NICENESS = 5  # [-] added to each worker's niceness: see _warm_up
@@ -97,7 +99,7 @@ _START_REPORT_WAIT_S = 120.0
 _FORKSERVER_PRELOAD = ("service._preload",)
 
 
-def _warm_up(progress_queue: Any = None) -> None:
+def _warm_up(progress_queue: Any = None, segments: Sequence[int] = ()) -> None:
     """Set up a new worker: lower its scheduling priority, import the numerical core, compile
     its kernels (solvers.forward.compile_kernels) and build the subproblems of the sizes in
     use on this machine (solvers.subproblem.warm_up), so the first solve pays for none of it.
@@ -108,13 +110,21 @@ def _warm_up(progress_queue: Any = None) -> None:
     """
     global _progress_queue
     _progress_queue = progress_queue
+    # Ctrl-C in a terminal reaches the whole process group: the service stops its workers
+    # itself, and a worker interrupted on its own would only print a traceback and break the pool
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError):
         os.nice(_WORKER_NICENESS)
     from solvers.forward import compile_kernels
-    from solvers.subproblem import warm_up
+    from solvers.subproblem import precompile, warm_up
 
     compile_kernels()
     warm_up()
+    for n in segments:  # the common sizes, compiled on a fresh machine, else loaded
+        with contextlib.suppress(ValueError):
+            precompile(n)
+    if progress_queue is not None:
+        progress_queue.put_nowait((0, _WARM))
 
 
 def _tracked(token: int, with_progress: bool, fn: Callable[..., T], *args: Any) -> T:
@@ -186,6 +196,7 @@ class _Slot:
     stop: threading.Event = field(default_factory=threading.Event)
     call: _Call | None = None
     killed: bool = False
+    warm: bool = False  # its process finished warming up (kernels, common subproblems)
 
 
 class WorkerPool:
@@ -207,6 +218,7 @@ class WorkerPool:
         max_queue: int,
         start_method: str = "spawn",
         blas_threads: int | None = 1,
+        warm_segments: Sequence[int] = (),
     ) -> None:
         if start_method not in ("spawn", "forkserver"):
             raise ValueError("start_method must be 'spawn' or 'forkserver' (never 'fork')")
@@ -214,6 +226,7 @@ class WorkerPool:
         self.capacity = workers + max_queue
         self._context = multiprocessing.get_context(start_method)
         self._blas_threads = blas_threads
+        self._warm_segments = tuple(warm_segments)
         self._closed = True
         self._slots: list[_Slot] = []
         self._waiting: collections.deque[_Call] = collections.deque()
@@ -243,7 +256,7 @@ class WorkerPool:
         reports = self._context.Queue()
         executor = ProcessPoolExecutor(
             max_workers=1, mp_context=self._context, initializer=_warm_up,
-            initargs=(reports,),
+            initargs=(reports, self._warm_segments),
         )
         slot = _Slot(executor=executor, reports=reports)
         threading.Thread(
@@ -288,6 +301,9 @@ class WorkerPool:
                 continue
             except (EOFError, OSError, ValueError):  # the queue was torn down
                 return
+            if share == _WARM:
+                slot.warm = True
+                continue
             loop = self._loop
             if loop is None:
                 continue
@@ -325,6 +341,12 @@ class WorkerPool:
     def is_usable(self) -> bool:
         """True while the pool accepts work (started, not shut down)."""
         return not self._closed and bool(self._slots)
+
+    @property
+    def warm_workers(self) -> int:
+        """Workers that finished warming up (kernels compiled, common subproblems built); a
+        replaced process counts again once its successor has warmed up."""
+        return sum(slot.warm for slot in self._slots)
 
     @property
     def in_flight(self) -> int:

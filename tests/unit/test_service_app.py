@@ -89,7 +89,11 @@ def client(settings: Settings) -> Iterator[TestClient]:
 # ------------------------------------------------------------------------- health
 def test_health_and_readiness(client: TestClient) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
-    ready = Readiness.model_validate_json(client.get("/readyz").content)
+    deadline = time.monotonic() + 120
+    while (r := client.get("/readyz")).status_code == 503:  # the workers are warming up
+        assert time.monotonic() < deadline, r.text
+        time.sleep(0.05)
+    ready = Readiness.model_validate_json(r.content)
     assert ready.status == "ready" and ready.store == "ok"
     assert ready.workers == 2 and ready.capacity == 10
 
@@ -461,8 +465,8 @@ def test_saturated_pool_answers_503_with_retry_after_while_health_answers(
         worker = threading.Thread(
             target=lambda: slow_response.append(c.post("/v1/designs", json=slow(1, 3.0))))
         worker.start()
-        deadline = time.monotonic() + 10
-        while c.get("/readyz").json()["busy"] < 1:
+        deadline = time.monotonic() + 120  # the worker warms up first (readyz 503 until then)
+        while c.get("/readyz").json().get("busy", 0) < 1:
             assert time.monotonic() < deadline
             time.sleep(0.02)
         t0 = time.monotonic()
