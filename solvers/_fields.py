@@ -1,0 +1,297 @@
+"""Field kernels of the field sources: point dipoles, circular loops, magnets (private).
+
+Every kernel returns the field ``B`` (N, 3) [T], its gradient ``G`` (N, 3, 3) [T/m] with
+``G[n, i, j] = dB_i / dx_j`` and its curvature ``H`` (N, 3, 3, 3) [T/m^2] with
+``H[n, i, j, k] = d^2 B_i / dx_j dx_k`` at N points, in the world frame.
+
+* Point dipoles: closed forms.
+* Circular loops: ``B`` from magpylib (exact elliptic integrals, Ortner et al. 2023);
+  ``G`` and ``H`` from the trapezoidal rule of the Biot-Savart integral, differentiated under
+  the integral sign. The integrand is periodic and analytic in the loop angle within a strip
+  of half-width ``sigma = acosh((rho^2 + a^2 + z^2) / (2 a rho))`` (the complex angle where
+  ``|p - l(theta)| = 0``), so the rule converges like ``exp(-sigma n)``: the node count is
+  chosen from the smallest ``sigma`` over the points for round-off accuracy.
+* Magnets: ``B`` from magpylib; ``G`` and ``H`` by central differences of magpylib's field with
+  steps set by the distance to the magnet (see `magnet_field`).
+
+mu0 is scipy's (CODATA), the constant magpylib uses, so every kernel agrees with magpylib to
+round-off.
+"""
+
+from __future__ import annotations
+
+import math
+
+import magpylib as magpy
+import numpy as np
+from numpy.typing import NDArray
+from scipy.constants import mu_0
+from scipy.spatial.transform import Rotation
+
+FloatArray = NDArray[np.float64]
+
+K_DIPOLE = mu_0 / (4.0 * math.pi)  # [T m / A]
+_EYE = np.eye(3)
+
+
+# ----------------------------------------------------------------------------- rotations
+def quat_to_matrix(q: FloatArray) -> FloatArray:
+    """Rotation matrix of a unit quaternion ``[w, x, y, z]`` (normalised here)."""
+    q = np.asarray(q, dtype=np.float64)
+    return Rotation.from_quat(np.roll(q, -1, axis=-1)).as_matrix()
+
+
+def quat_retract(q: FloatArray, rotvec: FloatArray) -> FloatArray:
+    """``exp([rotvec]x) * R(q)`` as a quaternion ``[w, x, y, z]``: a rotation in the world frame."""
+    r = Rotation.from_rotvec(rotvec) * Rotation.from_quat(np.roll(q, -1))
+    out = np.roll(r.as_quat(), 1)
+    return out if out[0] >= 0 else -out
+
+
+def frame_from_normal(normal: FloatArray) -> FloatArray:
+    """A rotation matrix whose third column is the unit ``normal`` (columns u, v, n)."""
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    helper = _EYE[int(np.argmin(np.abs(n)))]
+    u = np.cross(helper, n)
+    u /= np.linalg.norm(u)
+    return np.column_stack([u, np.cross(n, u), n])
+
+
+# ----------------------------------------------------------------------------- dipoles
+def dipole_field(
+    positions: FloatArray, moments: FloatArray, points: FloatArray, *, curvature: bool = True
+) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """Summed field of point dipoles ``moments`` (D, 3) [A m^2] at ``positions`` (D, 3) [m].
+
+    ``B = k (3 (m.r) r / r^5 - m / r^3)``, ``k = mu0 / 4 pi``, r = p - position; G and H are its
+    exact derivatives (fully symmetric and trace-free away from the dipoles).
+    """
+    r = points[:, None, :] - positions[None, :, :]  # (N, D, 3)
+    r2 = np.einsum("ndi,ndi->nd", r, r)
+    inv = 1.0 / np.sqrt(r2)
+    i3, i5, i7 = inv**3, inv**5, inv**7
+    m = np.broadcast_to(moments[None], r.shape)
+    s = np.einsum("ndi,ndi->nd", m, r)  # m . r
+    B = K_DIPOLE * (3 * (s * i5)[..., None] * r - i3[..., None] * m).sum(axis=1)
+    rr = r[..., :, None] * r[..., None, :]
+    G = (
+        3
+        * i5[..., None, None]
+        * (r[..., :, None] * m[..., None, :] + m[..., :, None] * r[..., None, :])
+        + 3 * (s * i5)[..., None, None] * _EYE
+        - 15 * (s * i7)[..., None, None] * rr
+    )
+    G = K_DIPOLE * G.sum(axis=1)
+    if not curvature:
+        return B, G, None
+    d = _EYE
+    sym_md = (
+        np.einsum("ndi,jk->ndijk", m, d)
+        + np.einsum("ndj,ik->ndijk", m, d)
+        + np.einsum("ndk,ij->ndijk", m, d)
+    )
+    sym_mrr = (
+        np.einsum("ndi,ndj,ndk->ndijk", m, r, r)
+        + np.einsum("ndj,ndi,ndk->ndijk", m, r, r)
+        + np.einsum("ndk,ndi,ndj->ndijk", m, r, r)
+    )
+    sym_dr = (
+        np.einsum("ij,ndk->ndijk", d, r)
+        + np.einsum("ik,ndj->ndijk", d, r)
+        + np.einsum("jk,ndi->ndijk", d, r)
+    )
+    rrr = np.einsum("ndi,ndj,ndk->ndijk", r, r, r)
+    H = (
+        3 * i5[..., None, None, None] * sym_md
+        - 15 * i7[..., None, None, None] * (sym_mrr + s[..., None, None, None] * sym_dr)
+        + 105 * (s * inv**9)[..., None, None, None] * rrr
+    )
+    return B, G, K_DIPOLE * H.sum(axis=1)
+
+
+# ----------------------------------------------------------------------------- loops
+_QUADRATURE_EXPONENT = 45.0  # exp(-45) ~ 3e-20: round-off dominates even near the wire
+_MIN_NODES = 24
+MAX_NODES = 1 << 16
+
+
+def loop_nodes(center: FloatArray, frame: FloatArray, radius: float, points: FloatArray) -> int:
+    """Trapezoidal node count for round-off accuracy at every point (see the module notes)."""
+    local = (points - center) @ frame
+    rho = np.hypot(local[:, 0], local[:, 1])
+    with np.errstate(divide="ignore"):
+        c = (rho**2 + radius**2 + local[:, 2] ** 2) / (2 * radius * rho)
+    sigma = float(np.min(np.arccosh(np.maximum(c, 1.0))))
+    if sigma <= 0.0:
+        return MAX_NODES + 1  # a point on the wire: the caller reports it
+    return max(_MIN_NODES, math.ceil(_QUADRATURE_EXPONENT / sigma) + 8)
+
+
+def loop_field_quadrature(
+    center: FloatArray,
+    frame: FloatArray,
+    radius: float,
+    points: FloatArray,
+    n_nodes: int,
+    *,
+    curvature: bool = True,
+) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """B, G, H of one loop carrying 1 A (counter-clockwise about ``frame[:, 2]``).
+
+    ``B(p) = mu0/(4 pi) sum_q dl_q x r_q / |r_q|^3``, ``r_q = p - l(theta_q)``, at equally
+    spaced ``theta_q``; with ``u = dl x r`` and ``D = [dl]_x`` (so ``du_i/dr_j = D_ij``):
+    ``dB_i/dx_j ~ D_ij / r^3 - 3 u_i r_j / r^5`` and
+    ``d2B_i/dx_j dx_k ~ -3 (D_ij r_k + D_ik r_j + u_i delta_jk) / r^5 + 15 u_i r_j r_k / r^7``.
+    """
+    u_ax, v_ax = frame[:, 0], frame[:, 1]
+    N = len(points)
+    B = np.zeros((N, 3))
+    G = np.zeros((N, 3, 3))
+    H = np.zeros((N, 3, 3, 3)) if curvature else None
+    w = K_DIPOLE * 2 * math.pi * radius / n_nodes  # |dl| of one node, times k
+    chunk = max(1, 200_000 // max(N, 1))
+    for start in range(0, n_nodes, chunk):
+        th = 2 * math.pi * (np.arange(start, min(n_nodes, start + chunk)) + 0.5) / n_nodes
+        cos, sin = np.cos(th)[:, None], np.sin(th)[:, None]
+        l = center + radius * (cos * u_ax + sin * v_ax)  # (Q, 3)
+        dl = w * (-sin * u_ax + cos * v_ax)  # (Q, 3), includes the weight and k
+        r = points[:, None, :] - l[None]  # (N, Q, 3)
+        inv = 1.0 / np.sqrt(np.einsum("nqi,nqi->nq", r, r))
+        i3, i5 = inv**3, inv**5
+        u = np.cross(np.broadcast_to(dl, r.shape), r)
+        D = np.zeros((len(th), 3, 3))  # cross-product matrix of dl
+        D[:, 0, 1], D[:, 0, 2], D[:, 1, 2] = -dl[:, 2], dl[:, 1], -dl[:, 0]
+        D[:, 1, 0], D[:, 2, 0], D[:, 2, 1] = dl[:, 2], -dl[:, 1], dl[:, 0]
+        B += np.einsum("nqi,nq->ni", u, i3)
+        G += np.einsum("qij,nq->nij", D, i3) - 3 * np.einsum("nqi,nqj,nq->nij", u, r, i5)
+        if H is not None:
+            Dr = np.einsum("qij,nqk,nq->nijk", D, r, i5)
+            H += (
+                -3 * (Dr + Dr.transpose(0, 1, 3, 2))
+                - 3 * np.einsum("nqi,nq,jk->nijk", u, i5, _EYE)
+                + 15 * np.einsum("nqi,nqj,nqk,nq->nijk", u, r, r, inv**7)
+            )
+    return B, G, H
+
+
+def loop_field_magpylib(
+    center: FloatArray, frame: FloatArray, radius: float, points: FloatArray
+) -> FloatArray:
+    """B (N, 3) [T] of one loop carrying 1 A, by magpylib (the kept library's exact field)."""
+    src = magpy.current.Circle(
+        current=1.0,
+        diameter=2 * radius,
+        position=center,
+        orientation=Rotation.from_matrix(frame),
+    )
+    return np.asarray(src.getB(points), dtype=np.float64).reshape(len(points), 3)
+
+
+# ----------------------------------------------------------------------------- magnets
+GRADIENT_STEP_REL = 2e-5  # central first differences: truncation ~ s^2, round-off ~ eps / s
+CURVATURE_STEP_REL = 1e-3  # second differences: truncation ~ s^2, round-off ~ eps / s^2
+
+
+def magnet_source(
+    shape: str, dimensions: FloatArray, remanence: float, position: FloatArray, quat: FloatArray
+) -> magpy.magnet.Cylinder | magpy.magnet.Cuboid:
+    """A magpylib magnet magnetised along its own z axis, at a pose (quaternion w, x, y, z)."""
+    rot = Rotation.from_quat(np.roll(np.asarray(quat, dtype=np.float64), -1))
+    pol = (0.0, 0.0, float(remanence))
+    if shape == "cylinder":
+        return magpy.magnet.Cylinder(
+            polarization=pol, dimension=tuple(dimensions), position=position, orientation=rot
+        )
+    return magpy.magnet.Cuboid(
+        polarization=pol, dimension=tuple(dimensions), position=position, orientation=rot
+    )
+
+
+def magnet_field(
+    sources: list[magpy.magnet.Cylinder | magpy.magnet.Cuboid],
+    centers: FloatArray,
+    bounding_radii: FloatArray,
+    points: FloatArray,
+    *,
+    curvature: bool = True,
+) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """Per-magnet B (M, N, 3), G (M, N, 3, 3), H (M, N, 3, 3, 3) by magpylib and differences.
+
+    The field varies on the length ``L`` = distance from the point to the magnet's bounding
+    sphere (at least 10 % of its radius), so the steps are ``h = 2e-5 L`` for the gradient
+    (central differences, relative error ~ (h/L)^2 + eps L/h ~ 1e-9) and ``h = 1e-3 L`` for the
+    curvature (second differences, ~ (h/L)^2 + eps (L/h)^2 ~ 1e-6); docs/sources.md gives
+    the measured accuracy. One magpylib call evaluates all stencils of all magnets.
+    """
+    M, N = len(sources), len(points)
+    dist = np.linalg.norm(points[None, :, :] - centers[:, None, :], axis=-1)
+    L = np.maximum(dist - bounding_radii[:, None], 0.1 * bounding_radii[:, None])  # (M, N)
+    hg = GRADIENT_STEP_REL * L
+    offsets = [np.zeros(3)] + [s * e for e in _EYE for s in (1.0, -1.0)]
+    n_g = len(offsets)
+    pair_offsets: list[FloatArray] = []
+    if curvature:
+        pair_offsets = [s * e for e in _EYE for s in (1.0, -1.0)]
+        for j in range(3):
+            for k in range(j + 1, 3):
+                for sj in (1.0, -1.0):
+                    for sk in (1.0, -1.0):
+                        pair_offsets.append(sj * _EYE[j] + sk * _EYE[k])
+    hc = CURVATURE_STEP_REL * L
+    B = np.empty((M, N, 3))
+    G = np.empty((M, N, 3, 3))
+    H = np.empty((M, N, 3, 3, 3)) if curvature else None
+    for m, src in enumerate(sources):
+        stencil = [points + hg[m, :, None] * o for o in offsets]
+        stencil += [points + hc[m, :, None] * o for o in pair_offsets]
+        obs = np.stack(stencil)  # (S, N, 3)
+        F = np.asarray(src.getB(obs.reshape(-1, 3)), dtype=np.float64).reshape(len(stencil), N, 3)
+        B[m] = F[0]
+        for j in range(3):
+            G[m, :, :, j] = (F[1 + 2 * j] - F[2 + 2 * j]) / (2 * hg[m, :, None])
+        if H is not None:
+            h2 = (hc[m] ** 2)[:, None]
+            P = F[n_g:]
+            for j in range(3):
+                H[m, :, :, j, j] = (P[2 * j] - 2 * F[0] + P[2 * j + 1]) / h2
+            idx = 6
+            for j in range(3):
+                for k in range(j + 1, 3):
+                    pp, pm, mp, mm = P[idx], P[idx + 1], P[idx + 2], P[idx + 3]
+                    H[m, :, :, j, k] = H[m, :, :, k, j] = (pp - pm - mp + mm) / (4 * h2)
+                    idx += 4
+    return B, G, H
+
+
+def box_distance(local: FloatArray, half: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Signed distance (N,) from local points to a centred box, and its gradient (N, 3)."""
+    q = np.abs(local) - half
+    outside = np.maximum(q, 0.0)
+    n_out = np.linalg.norm(outside, axis=1)
+    inside = np.minimum(q.max(axis=1), 0.0)
+    d = n_out + inside
+    grad = np.zeros_like(local)
+    out = n_out > 0
+    grad[out] = outside[out] / n_out[out, None]
+    ins = ~out
+    axis = np.argmax(q[ins], axis=1)
+    grad[np.flatnonzero(ins), axis] = 1.0
+    return d, grad * np.sign(local + (local == 0))
+
+
+def cylinder_distance(
+    local: FloatArray, radius: float, half_height: float
+) -> tuple[FloatArray, FloatArray]:
+    """Signed distance (N,) from local points to a centred z-axis cylinder, and its gradient."""
+    rho = np.hypot(local[:, 0], local[:, 1])
+    two = np.column_stack([rho, np.abs(local[:, 2])])
+    d2, g2 = box_distance(two, np.array([radius, half_height]))
+    e_rho = np.zeros((len(local), 2))
+    nz = rho > 0
+    e_rho[nz] = local[nz, :2] / rho[nz, None]
+    e_rho[~nz, 0] = 1.0
+    grad = np.column_stack(
+        [g2[:, 0:1] * e_rho, g2[:, 1] * np.sign(local[:, 2] + (local[:, 2] == 0))]
+    )
+    return d2, grad

@@ -1,0 +1,658 @@
+"""Field sources behind one interface: uniform field, coil sets, permanent magnets.
+
+A `Source` turns a *command* (the field vector, the coil currents, the magnet poses) into the
+field at many points at once, with the derivatives the rigid-link model needs:
+
+* ``at(command, points) -> FieldAtLinks``: ``B`` (N, 3) [T], ``G = grad B`` (N, 3, 3) [T/m]
+  with ``G[n, i, j] = dB_i/dx_j``, and the curvature ``H`` (N, 3, 3, 3) [T/m^2] with
+  ``H[n, i, j, k] = d^2 B_i / dx_j dx_k``. A magnetic link with moment ``m`` at centre ``c``
+  has energy ``-m . B(c)``, force ``F_j = m_i G_ij`` and energy Hessian in ``c``
+  ``-m_i H_ijk``; with a rotating moment the mixed term is ``-(dm/dtheta)_i G_ij``.
+* ``command_jacobian(command, points) -> FieldJacobian``: ``d(B, G) / d delta`` for a step
+  ``delta`` in the command's tangent space (`tangent_size` components), where the new command
+  is ``retract(command, delta)``. For the uniform field and coils this is plain addition and
+  the field is linear, so the Jacobian is exact and constant. For magnets, ``delta`` holds per
+  magnet ``(dx, dy, dz, wx, wy, wz)``: a translation [m] and a rotation vector [rad] applied in
+  the world frame on the left, ``R <- exp([w]x) R``.
+* ``limits(command)``: the convex limits of the command as data (`BoxLimit`, `ConeLimit`) in
+  the step ``delta`` about ``command``, plus `ClearanceLimit` (not convex: to be linearised
+  with `PermanentMagnets.surface_distance`).
+
+All points, positions and vectors are in the 3-D world frame [m]; a planar model uses the
+plane z = 0. SI units throughout. See docs/sources.md for how each derivative is computed and
+its measured accuracy.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _fields
+from .errors import ProblemError
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "BoxLimit",
+    "ClearanceLimit",
+    "Coil",
+    "Coils",
+    "ConeLimit",
+    "DipoleCoil",
+    "FieldAtLinks",
+    "FieldJacobian",
+    "Limit",
+    "LoopCoil",
+    "Magnet",
+    "PermanentMagnets",
+    "Source",
+    "Uniform",
+    "magnet_poses",
+]
+
+
+# ============================================================================ results
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FieldAtLinks:
+    """The field of a source at N points (world frame).
+
+    field_t : (N, 3) [T] ``B``
+    gradient_t_per_m : (N, 3, 3) [T/m] ``G[n, i, j] = dB_i / dx_j`` (symmetric, trace-free
+        away from sources: curl B = 0 and div B = 0)
+    curvature_t_per_m2 : (N, 3, 3, 3) [T/m^2] ``H[n, i, j, k] = d^2 B_i / dx_j dx_k``, or None
+        when not asked for
+    """
+
+    field_t: FloatArray
+    gradient_t_per_m: FloatArray
+    curvature_t_per_m2: FloatArray | None
+
+    def force_n(self, moments_a_m2: FloatArray) -> FloatArray:
+        """Force on point dipoles ``m`` (N, 3) [A m^2] at the points: ``F_j = m_i G_ij`` [N]."""
+        return np.einsum("ni,nij->nj", moments_a_m2, self.gradient_t_per_m)
+
+    def torque_n_m(self, moments_a_m2: FloatArray) -> FloatArray:
+        """Torque ``m x B`` (N, 3) [N m] on point dipoles at the points."""
+        return np.cross(moments_a_m2, self.field_t)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FieldJacobian:
+    """Derivatives of the field with respect to a command step ``delta`` (T components).
+
+    field : (N, 3, T) [T per command unit] ``dB_i / d delta_t``
+    gradient : (N, 3, 3, T) [T/m per command unit] ``dG_ij / d delta_t``
+    """
+
+    field: FloatArray
+    gradient: FloatArray
+
+
+# ============================================================================ limits
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BoxLimit:
+    """``lower <= delta[indices] <= upper`` (linear; exact)."""
+
+    name: str
+    indices: NDArray[np.int64]
+    lower: FloatArray
+    upper: FloatArray
+
+    def violation(self, delta: FloatArray) -> float:
+        """Largest excess over the bounds (<= 0 when kept), in the bounded quantity's unit."""
+        x = np.asarray(delta, dtype=np.float64)[self.indices]
+        return float(np.max(np.maximum(self.lower - x, x - self.upper)))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ConeLimit:
+    """Second-order cone ``||A delta + b||_2 <= bound`` (convex; exact)."""
+
+    name: str
+    A: FloatArray
+    b: FloatArray
+    bound: float
+
+    def violation(self, delta: FloatArray) -> float:
+        return float(
+            np.linalg.norm(self.A @ np.asarray(delta, dtype=np.float64) + self.b) - self.bound
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ClearanceLimit:
+    """Magnet ``magnet``'s surface at least ``min_distance_m`` from the tentacle's surface.
+
+    Not convex in the pose: a design linearises
+    ``surface_distance(command, centres)[magnet] - radius_of_tentacle >= min_distance_m``
+    with the Jacobian `PermanentMagnets.surface_distance` returns, and re-checks the result.
+    """
+
+    name: str
+    magnet: int
+    min_distance_m: float
+
+
+Limit = BoxLimit | ConeLimit | ClearanceLimit
+
+
+# ============================================================================ protocol
+@runtime_checkable
+class Source(Protocol):
+    """What makes the field: the chain, the forward insertion and the SCP see only this."""
+
+    @property
+    def tangent_size(self) -> int:
+        """Number of components of a command step ``delta``."""
+        ...
+
+    def at(
+        self, command: FloatArray, points: FloatArray, *, curvature: bool = True
+    ) -> FieldAtLinks: ...
+
+    def command_jacobian(self, command: FloatArray, points: FloatArray) -> FieldJacobian: ...
+
+    def retract(self, command: FloatArray, delta: FloatArray) -> FloatArray: ...
+
+    def limits(self, command: FloatArray) -> list[Limit]: ...
+
+
+def _points(points: FloatArray) -> FloatArray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1 and p.shape == (3,):
+        p = p[None]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ProblemError(f"points must have shape (N, 3) [m], got {p.shape}", ("points",))
+    if not np.all(np.isfinite(p)):
+        raise ProblemError("points must be finite", ("points",))
+    return p
+
+
+def _vector(x: object, n: int, what: str, location: tuple[str | int, ...]) -> FloatArray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ProblemError(f"{what} must be {n} finite numbers, got {a.tolist()!r}", location)
+    return a
+
+
+# ============================================================================ uniform
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Uniform:
+    """Today's homogeneous field: the command is the field vector ``B`` (3,) [T] itself.
+
+    ``at`` returns ``B`` at every point with zero gradient and curvature; the Jacobian is the
+    identity. ``max_field_t`` (optional) bounds ``||B||_2`` as a cone.
+    """
+
+    max_field_t: float | None = None
+
+    @property
+    def tangent_size(self) -> int:
+        return 3
+
+    def at(
+        self, command: FloatArray, points: FloatArray, *, curvature: bool = True
+    ) -> FieldAtLinks:
+        p = _points(points)
+        b = _vector(command, 3, "a uniform field command", ("command",))
+        N = len(p)
+        return FieldAtLinks(
+            field_t=np.tile(b, (N, 1)),
+            gradient_t_per_m=np.zeros((N, 3, 3)),
+            curvature_t_per_m2=np.zeros((N, 3, 3, 3)) if curvature else None,
+        )
+
+    def command_jacobian(self, command: FloatArray, points: FloatArray) -> FieldJacobian:
+        _vector(command, 3, "a uniform field command", ("command",))
+        N = len(_points(points))
+        return FieldJacobian(field=np.tile(np.eye(3), (N, 1, 1)), gradient=np.zeros((N, 3, 3, 3)))
+
+    def retract(self, command: FloatArray, delta: FloatArray) -> FloatArray:
+        return _vector(command, 3, "command", ("command",)) + _vector(delta, 3, "step", ("delta",))
+
+    def limits(self, command: FloatArray) -> list[Limit]:
+        b = _vector(command, 3, "a uniform field command", ("command",))
+        if self.max_field_t is None:
+            return []
+        return [ConeLimit(name="max_field_t", A=np.eye(3), b=b, bound=float(self.max_field_t))]
+
+
+# ============================================================================ coils
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LoopCoil:
+    """A circular coil of ``turns`` loops of radius ``radius_m`` [m] at ``center_m`` [m].
+
+    A positive current circulates counter-clockwise about ``normal`` (right-hand rule: the
+    field on the axis points along ``normal``). ``resistance_ohm`` [ohm] enters the power limit.
+    """
+
+    center_m: tuple[float, float, float]
+    normal: tuple[float, float, float]
+    radius_m: float
+    turns: int = 1
+    resistance_ohm: float | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DipoleCoil:
+    """A calibrated coil: point dipoles per ampere, ``{(position_m, moment_a_m2_per_a)}``."""
+
+    dipoles: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...]
+    resistance_ohm: float | None = None
+
+
+Coil = LoopCoil | DipoleCoil
+
+
+@dataclass(frozen=True, slots=True)
+class _LoopData:
+    center: FloatArray
+    frame: FloatArray
+    radius: float
+    turns: float
+
+
+class Coils:
+    """A set of electromagnets; the command is the current vector ``I`` (n_coils,) [A].
+
+    ``B(p) = A(p) I`` and ``G(p) = sum_c I_c G_c(p)``: linear, so `command_jacobian` is exact
+    and independent of ``I``. Loop fields come from magpylib, their gradient and curvature
+    from the converged Biot-Savart quadrature (`solvers._fields`); dipole coils are closed forms.
+
+    Parameters
+    ----------
+    coils : the coils, in command order
+    max_current_a : [A] bound on every ``|I_c|`` (None: unbounded)
+    max_power_w : [W] bound on ``sum_c R_c I_c^2`` (every coil then needs ``resistance_ohm``)
+    """
+
+    def __init__(
+        self,
+        coils: Sequence[Coil],
+        *,
+        max_current_a: float | None = None,
+        max_power_w: float | None = None,
+    ) -> None:
+        if len(coils) == 0:
+            raise ProblemError("a coil set needs at least one coil", ("coils",))
+        self.coils = tuple(coils)
+        self._loops: list[_LoopData | None] = []
+        self._dipoles: list[tuple[FloatArray, FloatArray] | None] = []
+        for c, coil in enumerate(self.coils):
+            loc: tuple[str | int, ...] = ("coils", c)
+            if isinstance(coil, LoopCoil):
+                center = _vector(coil.center_m, 3, "center_m", (*loc, "center_m"))
+                normal = _vector(coil.normal, 3, "normal", (*loc, "normal"))
+                if np.linalg.norm(normal) == 0:
+                    raise ProblemError("a coil's normal must be non-zero", (*loc, "normal"))
+                if not (math.isfinite(coil.radius_m) and coil.radius_m > 0):
+                    raise ProblemError("radius_m must be positive [m]", (*loc, "radius_m"))
+                if coil.turns < 1:
+                    raise ProblemError("turns must be at least 1", (*loc, "turns"))
+                self._loops.append(
+                    _LoopData(
+                        center,
+                        _fields.frame_from_normal(normal),
+                        float(coil.radius_m),
+                        float(coil.turns),
+                    )
+                )
+                self._dipoles.append(None)
+            else:
+                if len(coil.dipoles) == 0:
+                    raise ProblemError(
+                        "a calibrated coil needs at least one dipole", (*loc, "dipoles")
+                    )
+                pos = np.array(
+                    [
+                        _vector(p, 3, "position_m", (*loc, "dipoles", d, "position_m"))
+                        for d, (p, _) in enumerate(coil.dipoles)
+                    ]
+                )
+                mom = np.array(
+                    [
+                        _vector(
+                            m, 3, "moment_a_m2_per_a", (*loc, "dipoles", d, "moment_a_m2_per_a")
+                        )
+                        for d, (_, m) in enumerate(coil.dipoles)
+                    ]
+                )
+                self._loops.append(None)
+                self._dipoles.append((pos, mom))
+            if coil.resistance_ohm is not None and not (
+                math.isfinite(coil.resistance_ohm) and coil.resistance_ohm > 0
+            ):
+                raise ProblemError(
+                    "resistance_ohm must be positive [ohm]", (*loc, "resistance_ohm")
+                )
+        if max_current_a is not None and not (math.isfinite(max_current_a) and max_current_a > 0):
+            raise ProblemError("max_current_a must be positive [A]", ("max_current_a",))
+        if max_power_w is not None:
+            if not (math.isfinite(max_power_w) and max_power_w > 0):
+                raise ProblemError("max_power_w must be positive [W]", ("max_power_w",))
+            missing = [c for c, coil in enumerate(self.coils) if coil.resistance_ohm is None]
+            if missing:
+                raise ProblemError(
+                    f"max_power_w needs resistance_ohm on every coil; missing on coils {missing}",
+                    ("coils", missing[0], "resistance_ohm"),
+                )
+        self.max_current_a = max_current_a
+        self.max_power_w = max_power_w
+
+    @property
+    def n_coils(self) -> int:
+        return len(self.coils)
+
+    @property
+    def tangent_size(self) -> int:
+        return self.n_coils
+
+    def per_ampere(
+        self, points: FloatArray, *, curvature: bool = True
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        """Each coil's field per ampere and its derivatives.
+
+        Returns A (N, 3, C) [T/A], dA/dx (N, 3, 3, C) [T/(A m)] and d2A/dx2 (N, 3, 3, 3, C)
+        [T/(A m^2)] (None unless ``curvature``); column c is coil c carrying 1 A.
+        """
+        p = _points(points)
+        N, C = len(p), self.n_coils
+        A = np.empty((N, 3, C))
+        GA = np.empty((N, 3, 3, C))
+        HA = np.empty((N, 3, 3, 3, C)) if curvature else None
+        for c in range(C):
+            loop = self._loops[c]
+            if loop is not None:
+                n_nodes = _fields.loop_nodes(loop.center, loop.frame, loop.radius, p)
+                if n_nodes > _fields.MAX_NODES:
+                    raise ProblemError(
+                        f"a point lies on the wire of coil {c} or within "
+                        f"{7e-4 * loop.radius:.2g} m of it",
+                        ("points",),
+                    )
+                _, G, H = _fields.loop_field_quadrature(
+                    loop.center, loop.frame, loop.radius, p, n_nodes, curvature=curvature
+                )
+                B = _fields.loop_field_magpylib(loop.center, loop.frame, loop.radius, p)
+                scale = loop.turns
+            else:
+                pos, mom = self._dipoles[c]  # type: ignore[misc]
+                if np.min(np.linalg.norm(p[:, None] - pos[None], axis=-1)) == 0.0:
+                    raise ProblemError(f"a point coincides with a dipole of coil {c}", ("points",))
+                B, G, H = _fields.dipole_field(pos, mom, p, curvature=curvature)
+                scale = 1.0
+            A[:, :, c] = scale * B
+            GA[:, :, :, c] = scale * G
+            if HA is not None and H is not None:
+                HA[..., c] = scale * H
+        return A, GA, HA
+
+    def _currents(self, command: FloatArray) -> FloatArray:
+        return _vector(command, self.n_coils, "the coil currents [A]", ("command",))
+
+    def at(
+        self, command: FloatArray, points: FloatArray, *, curvature: bool = True
+    ) -> FieldAtLinks:
+        current = self._currents(command)
+        A, GA, HA = self.per_ampere(points, curvature=curvature)
+        return FieldAtLinks(
+            field_t=A @ current,
+            gradient_t_per_m=GA @ current,
+            curvature_t_per_m2=None if HA is None else HA @ current,
+        )
+
+    def command_jacobian(self, command: FloatArray, points: FloatArray) -> FieldJacobian:
+        self._currents(command)
+        A, GA, _ = self.per_ampere(points, curvature=False)
+        return FieldJacobian(field=A, gradient=GA)
+
+    def retract(self, command: FloatArray, delta: FloatArray) -> FloatArray:
+        return self._currents(command) + _vector(delta, self.n_coils, "step", ("delta",))
+
+    def limits(self, command: FloatArray) -> list[Limit]:
+        """``|I_c + d_c| <= max_current_a`` (a box) and ``||sqrt(R) (I + d)||_2 <= sqrt(P)``."""
+        current = self._currents(command)
+        out: list[Limit] = []
+        C = self.n_coils
+        if self.max_current_a is not None:
+            out.append(
+                BoxLimit(
+                    name="max_current_a",
+                    indices=np.arange(C),
+                    lower=-self.max_current_a - current,
+                    upper=self.max_current_a - current,
+                )
+            )
+        if self.max_power_w is not None:
+            root_r = np.sqrt([float(c.resistance_ohm) for c in self.coils])  # type: ignore[arg-type]
+            out.append(
+                ConeLimit(
+                    name="max_power_w",
+                    A=np.diag(root_r),
+                    b=root_r * current,
+                    bound=math.sqrt(self.max_power_w),
+                )
+            )
+        return out
+
+    def power_w(self, command: FloatArray) -> float:
+        """Dissipated power ``sum_c R_c I_c^2`` [W] (needs every resistance)."""
+        current = self._currents(command)
+        return float(
+            sum(float(c.resistance_ohm) * i * i for c, i in zip(self.coils, current, strict=True))
+        )  # type: ignore[arg-type]
+
+
+# ============================================================================ magnets
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Magnet:
+    """A permanent magnet magnetised along its own z axis (an arm-held external magnet).
+
+    shape : "cylinder" (dimensions_m = (diameter, height)) or "cuboid" ((a, b, c) side lengths
+        along the magnet's x, y, z)
+    remanence_t : [T] remanent flux density (magpylib's polarization), along local +z
+    workspace_min_m, workspace_max_m : [m] box that the magnet's centre must stay in
+    min_distance_m : [m] least distance from its surface to the tentacle's surface
+    """
+
+    shape: Literal["cylinder", "cuboid"]
+    dimensions_m: tuple[float, ...]
+    remanence_t: float
+    workspace_min_m: tuple[float, float, float] | None = None
+    workspace_max_m: tuple[float, float, float] | None = None
+    min_distance_m: float = 0.0
+    bounding_radius_m: float = field(init=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        dims = np.asarray(self.dimensions_m, dtype=np.float64)
+        if self.shape == "cylinder":
+            if dims.shape != (2,):
+                raise ProblemError(
+                    "a cylinder's dimensions_m are (diameter, height) [m]", ("dimensions_m",)
+                )
+            radius = math.hypot(dims[0] / 2, dims[1] / 2)
+        elif self.shape == "cuboid":
+            if dims.shape != (3,):
+                raise ProblemError(
+                    "a cuboid's dimensions_m are three side lengths [m]", ("dimensions_m",)
+                )
+            radius = float(np.linalg.norm(dims / 2))
+        else:
+            raise ProblemError(f"unknown magnet shape {self.shape!r}", ("shape",))
+        if not (np.all(np.isfinite(dims)) and np.all(dims > 0)):
+            raise ProblemError("dimensions_m must be positive [m]", ("dimensions_m",))
+        if not math.isfinite(self.remanence_t):
+            raise ProblemError("remanence_t must be finite [T]", ("remanence_t",))
+        if (self.workspace_min_m is None) != (self.workspace_max_m is None):
+            raise ProblemError(
+                "give both workspace_min_m and workspace_max_m, or neither", ("workspace",)
+            )
+        if self.workspace_min_m is not None and np.any(
+            np.asarray(self.workspace_min_m) > np.asarray(self.workspace_max_m)
+        ):
+            raise ProblemError("workspace_min_m must not exceed workspace_max_m", ("workspace",))
+        if not (math.isfinite(self.min_distance_m) and self.min_distance_m >= 0):
+            raise ProblemError("min_distance_m must be >= 0 [m]", ("min_distance_m",))
+        object.__setattr__(self, "bounding_radius_m", radius)
+
+
+def magnet_poses(positions_m: FloatArray, orientations: FloatArray) -> FloatArray:
+    """Pack poses into a command (M, 7): position [m] then unit quaternion [w, x, y, z]."""
+    p = np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(orientations, dtype=np.float64).reshape(-1, 4)
+    return np.hstack([p, q / np.linalg.norm(q, axis=1, keepdims=True)])
+
+
+class PermanentMagnets:
+    """Permanent magnets at poses; the command is (M, 7): ``[x, y, z, qw, qx, qy, qz]`` each.
+
+    A magnet at pose (x0, R) gives ``B(p) = R B0(R^T (p - x0))`` (B0: the magnet at the
+    origin, axis z), so with ``r = p - x0``, for the step ``(dx, w)`` (``R <- exp([w]x) R``):
+    ``dB = -G dx + w x B - G (w x r)``  and
+    ``dG = -H[dx] + [w]x G - G [w]x - H[w x r]``  (``H[v]_ij = H_ijk v_k``),
+    exact given B, G, H. B is magpylib's; G and H are central differences of it
+    (`solvers._fields.magnet_field`).
+    """
+
+    def __init__(self, magnets: Sequence[Magnet]) -> None:
+        if len(magnets) == 0:
+            raise ProblemError("give at least one magnet", ("magnets",))
+        self.magnets = tuple(magnets)
+
+    @property
+    def n_magnets(self) -> int:
+        return len(self.magnets)
+
+    @property
+    def tangent_size(self) -> int:
+        return 6 * self.n_magnets
+
+    def _poses(self, command: FloatArray) -> FloatArray:
+        c = np.asarray(command, dtype=np.float64)
+        if c.shape != (self.n_magnets, 7) or not np.all(np.isfinite(c)):
+            raise ProblemError(
+                f"magnet poses must be finite, shape ({self.n_magnets}, 7): "
+                f"[x, y, z, qw, qx, qy, qz] per magnet; got {c.shape}",
+                ("command",),
+            )
+        norms = np.linalg.norm(c[:, 3:], axis=1)
+        if np.any(norms == 0):
+            raise ProblemError("a magnet's orientation quaternion is zero", ("command",))
+        return np.hstack([c[:, :3], c[:, 3:] / norms[:, None]])
+
+    def _per_magnet(
+        self, poses: FloatArray, points: FloatArray, curvature: bool
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        srcs = [
+            _fields.magnet_source(
+                m.shape, np.asarray(m.dimensions_m), m.remanence_t, pose[:3], pose[3:]
+            )
+            for m, pose in zip(self.magnets, poses, strict=True)
+        ]
+        radii = np.array([m.bounding_radius_m for m in self.magnets])
+        d, _ = self.surface_distance(poses, points)
+        if np.any(d <= 0):
+            k, n = np.argwhere(d <= 0)[0]
+            raise ProblemError(f"point {n} lies on or inside magnet {k}", ("points", int(n)))
+        return _fields.magnet_field(srcs, poses[:, :3], radii, points, curvature=curvature)
+
+    def at(
+        self, command: FloatArray, points: FloatArray, *, curvature: bool = True
+    ) -> FieldAtLinks:
+        poses, p = self._poses(command), _points(points)
+        B, G, H = self._per_magnet(poses, p, curvature)
+        return FieldAtLinks(
+            field_t=B.sum(axis=0),
+            gradient_t_per_m=G.sum(axis=0),
+            curvature_t_per_m2=None if H is None else H.sum(axis=0),
+        )
+
+    def command_jacobian(self, command: FloatArray, points: FloatArray) -> FieldJacobian:
+        poses, p = self._poses(command), _points(points)
+        B, G, H = self._per_magnet(poses, p, True)
+        assert H is not None
+        N, M = len(p), self.n_magnets
+        JB = np.zeros((N, 3, 6 * M))
+        JG = np.zeros((N, 3, 3, 6 * M))
+        eps = np.zeros((3, 3, 3))  # Levi-Civita: (w x v)_i = eps_ijk w_j v_k
+        eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
+        eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
+        for k in range(M):
+            r = p - poses[k, :3]
+            JB[:, :, 6 * k : 6 * k + 3] = -G[k]
+            JG[:, :, :, 6 * k : 6 * k + 3] = -H[k]
+            # d/dw_a of (w x v) = eps_iak v_k ; w x B and G (w x r)
+            cross_r = np.einsum("iak,nk->nia", eps, r)  # (N, 3, 3): d(w x r)_i / dw_a
+            JB[:, :, 6 * k + 3 : 6 * k + 6] = np.einsum("iak,nk->nia", eps, B[k]) - np.einsum(
+                "nij,nja->nia", G[k], cross_r
+            )
+            # [w]x G - G [w]x - H[w x r]; ([w]x)_il = eps_ial w_a
+            JG[:, :, :, 6 * k + 3 : 6 * k + 6] = (
+                np.einsum("ial,nlj->nija", eps, G[k])
+                - np.einsum("nil,laj->nija", G[k], eps)
+                - np.einsum("nijl,nla->nija", H[k], cross_r)
+            )
+        return FieldJacobian(field=JB, gradient=JG)
+
+    def retract(self, command: FloatArray, delta: FloatArray) -> FloatArray:
+        poses = self._poses(command)
+        d = _vector(delta, self.tangent_size, "step", ("delta",)).reshape(-1, 6)
+        out = poses.copy()
+        out[:, :3] += d[:, :3]
+        for k in range(self.n_magnets):
+            out[k, 3:] = _fields.quat_retract(poses[k, 3:], d[k, 3:])
+        return out
+
+    def limits(self, command: FloatArray) -> list[Limit]:
+        """Each magnet's centre in its workspace box (exact) and its clearance (nonconvex)."""
+        poses = self._poses(command)
+        out: list[Limit] = []
+        for k, m in enumerate(self.magnets):
+            if m.workspace_min_m is not None:
+                out.append(
+                    BoxLimit(
+                        name=f"magnet {k} workspace",
+                        indices=np.arange(6 * k, 6 * k + 3),
+                        lower=np.asarray(m.workspace_min_m, dtype=np.float64) - poses[k, :3],
+                        upper=np.asarray(m.workspace_max_m, dtype=np.float64) - poses[k, :3],
+                    )
+                )
+            out.append(
+                ClearanceLimit(
+                    name=f"magnet {k} clearance", magnet=k, min_distance_m=m.min_distance_m
+                )
+            )
+        return out
+
+    def surface_distance(
+        self, command: FloatArray, points: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Signed distance (M, N) [m] from each magnet's surface to the points (< 0 inside).
+
+        Also returns its derivative (M, N, 6 M) in the pose step: translation invariance gives
+        ``-grad_p d`` for the position and ``-(r x grad_p d)`` for the rotation vector.
+        """
+        poses, p = self._poses(command), _points(points)
+        M, N = self.n_magnets, len(p)
+        dist = np.empty((M, N))
+        jac = np.zeros((M, N, 6 * M))
+        for k, m in enumerate(self.magnets):
+            R = _fields.quat_to_matrix(poses[k, 3:])
+            r = p - poses[k, :3]
+            local = r @ R
+            dims = np.asarray(m.dimensions_m, dtype=np.float64)
+            if m.shape == "cylinder":
+                d, g_local = _fields.cylinder_distance(local, dims[0] / 2, dims[1] / 2)
+            else:
+                d, g_local = _fields.box_distance(local, dims / 2)
+            g = g_local @ R.T
+            dist[k] = d
+            jac[k, :, 6 * k : 6 * k + 3] = -g
+            jac[k, :, 6 * k + 3 : 6 * k + 6] = -np.cross(r, g)
+        return dist, jac
