@@ -74,40 +74,32 @@ def dipole_field(
     m = np.broadcast_to(moments[None], r.shape)
     s = np.einsum("ndi,ndi->nd", m, r)  # m . r
     B = K_DIPOLE * (3 * (s * i5)[..., None] * r - i3[..., None] * m).sum(axis=1)
+    # sums over the dipoles as matrix products: [n, d] weights times per-dipole tensors
+    rm = r[..., :, None] * m[..., None, :]  # (N, D, 3, 3) r_i m_j
     rr = r[..., :, None] * r[..., None, :]
     G = (
-        3
-        * i5[..., None, None]
-        * (r[..., :, None] * m[..., None, :] + m[..., :, None] * r[..., None, :])
-        + 3 * (s * i5)[..., None, None] * _EYE
-        - 15 * (s * i7)[..., None, None] * rr
+        3 * np.einsum("nd,ndij->nij", i5, rm + rm.transpose(0, 1, 3, 2))
+        + 3 * np.einsum("nd->n", s * i5)[:, None, None] * _EYE
+        - 15 * np.einsum("nd,ndij->nij", s * i7, rr)
     )
-    G = K_DIPOLE * G.sum(axis=1)
+    G *= K_DIPOLE
     if not curvature:
         return B, G, None
-    d = _EYE
-    sym_md = (
-        np.einsum("ndi,jk->ndijk", m, d)
-        + np.einsum("ndj,ik->ndijk", m, d)
-        + np.einsum("ndk,ij->ndijk", m, d)
-    )
-    sym_mrr = (
-        np.einsum("ndi,ndj,ndk->ndijk", m, r, r)
-        + np.einsum("ndj,ndi,ndk->ndijk", m, r, r)
-        + np.einsum("ndk,ndi,ndj->ndijk", m, r, r)
-    )
-    sym_dr = (
-        np.einsum("ij,ndk->ndijk", d, r)
-        + np.einsum("ik,ndj->ndijk", d, r)
-        + np.einsum("jk,ndi->ndijk", d, r)
-    )
-    rrr = np.einsum("ndi,ndj,ndk->ndijk", r, r, r)
+    m5 = np.einsum("nd,ndi->ni", i5, m)  # sum_d m / r^5
+    s7r = np.einsum("nd,ndi->ni", s * i7, r)  # sum_d (m.r) r / r^7
+    mrr = np.einsum("nd,ndi,ndjk->nijk", i7, m, rr)  # sum_d m_i r_j r_k / r^7
+    rrr = np.einsum("nd,ndi,ndjk->nijk", s * inv**9, r, rr)  # sum_d (m.r) r_i r_j r_k / r^9
+
+    def sym(v: FloatArray) -> FloatArray:  # v_i d_jk + v_j d_ik + v_k d_ij
+        t = v[:, :, None, None] * _EYE
+        return t + t.transpose(0, 2, 1, 3) + t.transpose(0, 2, 3, 1)
+
     H = (
-        3 * i5[..., None, None, None] * sym_md
-        - 15 * i7[..., None, None, None] * (sym_mrr + s[..., None, None, None] * sym_dr)
-        + 105 * (s * inv**9)[..., None, None, None] * rrr
+        3 * sym(m5)
+        - 15 * (mrr + mrr.transpose(0, 2, 1, 3) + mrr.transpose(0, 3, 2, 1) + sym(s7r))
+        + 105 * rrr
     )
-    return B, G, K_DIPOLE * H.sum(axis=1)
+    return B, G, K_DIPOLE * H
 
 
 # ----------------------------------------------------------------------------- loops
@@ -163,15 +155,19 @@ def loop_field_quadrature(
         D = np.zeros((len(th), 3, 3))  # cross-product matrix of dl
         D[:, 0, 1], D[:, 0, 2], D[:, 1, 2] = -dl[:, 2], dl[:, 1], -dl[:, 0]
         D[:, 1, 0], D[:, 2, 0], D[:, 2, 1] = dl[:, 2], -dl[:, 1], dl[:, 0]
+        Q = len(th)
         B += np.einsum("nqi,nq->ni", u, i3)
-        G += np.einsum("qij,nq->nij", D, i3) - 3 * np.einsum("nqi,nqj,nq->nij", u, r, i5)
+        # sums over the nodes as matrix products (einsum with 3+ operands is ~10x slower)
+        G += (i3 @ D.reshape(Q, 9)).reshape(N, 3, 3)
+        G -= 3 * ((u * i5[..., None]).transpose(0, 2, 1) @ r)
         if H is not None:
-            Dr = np.einsum("qij,nqk,nq->nijk", D, r, i5)
-            H += (
-                -3 * (Dr + Dr.transpose(0, 1, 3, 2))
-                - 3 * np.einsum("nqi,nq,jk->nijk", u, i5, _EYE)
-                + 15 * np.einsum("nqi,nqj,nqk,nq->nijk", u, r, r, inv**7)
-            )
+            r5 = r * i5[..., None]
+            Dr = (r5.transpose(0, 2, 1) @ D.reshape(Q, 9)).reshape(N, 3, 3, 3)  # [n, k, i, j]
+            Dr = Dr.transpose(0, 2, 3, 1)  # [n, i, j, k] = sum_q D_ij r_k / r^5
+            rr = (r[..., :, None] * r[..., None, :]).reshape(N, Q, 9)
+            urr = ((u * (inv**7)[..., None]).transpose(0, 2, 1) @ rr).reshape(N, 3, 3, 3)
+            u5 = np.einsum("nqi,nq->ni", u, i5)
+            H += -3 * (Dr + Dr.transpose(0, 1, 3, 2)) - 3 * u5[:, :, None, None] * _EYE + 15 * urr
     return B, G, H
 
 
