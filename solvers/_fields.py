@@ -136,39 +136,87 @@ def loop_field_quadrature(
     ``dB_i/dx_j ~ D_ij / r^3 - 3 u_i r_j / r^5`` and
     ``d2B_i/dx_j dx_k ~ -3 (D_ij r_k + D_ik r_j + u_i delta_jk) / r^5 + 15 u_i r_j r_k / r^7``.
     """
-    u_ax, v_ax = frame[:, 0], frame[:, 1]
-    N = len(points)
-    B = np.zeros((N, 3))
-    G = np.zeros((N, 3, 3))
-    H = np.zeros((N, 3, 3, 3)) if curvature else None
-    w = K_DIPOLE * 2 * math.pi * radius / n_nodes  # |dl| of one node, times k
-    chunk = max(1, 200_000 // max(N, 1))
+    B, G, H = loops_field_quadrature(
+        np.asarray(center, dtype=np.float64)[None],
+        np.asarray(frame, dtype=np.float64)[None],
+        np.array([radius], dtype=np.float64),
+        points,
+        n_nodes,
+        curvature=curvature,
+    )
+    return B[0], G[0], None if H is None else H[0]
+
+
+def loops_field_quadrature(
+    centers: FloatArray,
+    frames: FloatArray,
+    radii: FloatArray,
+    points: FloatArray,
+    n_nodes: int,
+    *,
+    curvature: bool = True,
+) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    """`loop_field_quadrature` for C loops at once: B (C, N, 3), G (C, N, 3, 3), H (C, N, 3, 3, 3).
+
+    All loops use the same ``n_nodes`` (the largest any of them needs: more nodes only
+    reduce the error), so one batch of array operations serves the whole coil set.
+    """
+    C, N = len(centers), len(points)
+    B = np.zeros((C, N, 3))
+    G = np.zeros((C, N, 3, 3))
+    H = np.zeros((C, N, 3, 3, 3)) if curvature else None
+    u_ax, v_ax = frames[:, None, :, 0], frames[:, None, :, 1]  # (C, 1, 3)
+    w = (K_DIPOLE * 2 * math.pi / n_nodes) * radii[:, None, None]  # |dl| of a node, times k
+    chunk = max(1, 100_000 // max(N * C, 1))
     for start in range(0, n_nodes, chunk):
         th = 2 * math.pi * (np.arange(start, min(n_nodes, start + chunk)) + 0.5) / n_nodes
-        cos, sin = np.cos(th)[:, None], np.sin(th)[:, None]
-        l = center + radius * (cos * u_ax + sin * v_ax)  # (Q, 3)
-        dl = w * (-sin * u_ax + cos * v_ax)  # (Q, 3), includes the weight and k
-        r = points[:, None, :] - l[None]  # (N, Q, 3)
-        inv = 1.0 / np.sqrt(np.einsum("nqi,nqi->nq", r, r))
-        i3, i5 = inv**3, inv**5
-        u = np.cross(np.broadcast_to(dl, r.shape), r)
-        D = np.zeros((len(th), 3, 3))  # cross-product matrix of dl
-        D[:, 0, 1], D[:, 0, 2], D[:, 1, 2] = -dl[:, 2], dl[:, 1], -dl[:, 0]
-        D[:, 1, 0], D[:, 2, 0], D[:, 2, 1] = dl[:, 2], -dl[:, 1], dl[:, 0]
         Q = len(th)
-        B += np.einsum("nqi,nq->ni", u, i3)
-        # sums over the nodes as matrix products (einsum with 3+ operands is ~10x slower)
-        G += (i3 @ D.reshape(Q, 9)).reshape(N, 3, 3)
-        G -= 3 * ((u * i5[..., None]).transpose(0, 2, 1) @ r)
+        cos, sin = np.cos(th)[None, :, None], np.sin(th)[None, :, None]
+        l = centers[:, None] + radii[:, None, None] * (cos * u_ax + sin * v_ax)  # (C, Q, 3)
+        dl = w * (-sin * u_ax + cos * v_ax)  # (C, Q, 3)
+        r = points[None, :, None, :] - l[:, None]  # (C, N, Q, 3)
+        inv = 1.0 / np.sqrt(np.einsum("cnqi,cnqi->cnq", r, r))
+        i3, i5 = inv**3, inv**5
+        dlb = dl[:, None]
+        u = np.stack(  # dl x r
+            [
+                dlb[..., 1] * r[..., 2] - dlb[..., 2] * r[..., 1],
+                dlb[..., 2] * r[..., 0] - dlb[..., 0] * r[..., 2],
+                dlb[..., 0] * r[..., 1] - dlb[..., 1] * r[..., 0],
+            ],
+            axis=-1,
+        )
+        D = np.zeros((C, Q, 3, 3))  # cross-product matrix of dl
+        D[..., 0, 1], D[..., 0, 2], D[..., 1, 2] = -dl[..., 2], dl[..., 1], -dl[..., 0]
+        D[..., 1, 0], D[..., 2, 0], D[..., 2, 1] = dl[..., 2], -dl[..., 1], dl[..., 0]
+        D9 = D.reshape(C, 1, Q, 9)
+        ut = u.transpose(0, 1, 3, 2)  # (C, N, 3, Q)
+        # sums over the nodes as (batched) matrix products
+        B += (ut @ i3[..., None])[..., 0]
+        G += (i3[:, :, None, :] @ D9)[:, :, 0].reshape(C, N, 3, 3)
+        G -= 3 * ((ut * i5[:, :, None, :]) @ r)
         if H is not None:
-            r5 = r * i5[..., None]
-            Dr = (r5.transpose(0, 2, 1) @ D.reshape(Q, 9)).reshape(N, 3, 3, 3)  # [n, k, i, j]
-            Dr = Dr.transpose(0, 2, 3, 1)  # [n, i, j, k] = sum_q D_ij r_k / r^5
-            rr = (r[..., :, None] * r[..., None, :]).reshape(N, Q, 9)
-            urr = ((u * (inv**7)[..., None]).transpose(0, 2, 1) @ rr).reshape(N, 3, 3, 3)
-            u5 = np.einsum("nqi,nq->ni", u, i5)
-            H += -3 * (Dr + Dr.transpose(0, 1, 3, 2)) - 3 * u5[:, :, None, None] * _EYE + 15 * urr
+            r5t = (r * i5[..., None]).transpose(0, 1, 3, 2)  # (C, N, 3, Q)
+            Dr = (r5t @ D9).reshape(C, N, 3, 3, 3).transpose(0, 1, 3, 4, 2)  # D_ij r_k / r^5
+            rr = (r[..., :, None] * r[..., None, :]).reshape(C, N, Q, 9)
+            urr = ((ut * (inv**7)[:, :, None, :]) @ rr).reshape(C, N, 3, 3, 3)
+            u5 = (ut @ i5[..., None])[..., 0]
+            H += -3 * (Dr + Dr.transpose(0, 1, 2, 4, 3)) - 3 * u5[..., None, None] * _EYE + 15 * urr
     return B, G, H
+
+
+def loops_field_magpylib(
+    centers: FloatArray, frames: FloatArray, radii: FloatArray, points: FloatArray
+) -> FloatArray:
+    """B (C, N, 3) [T] of C loops carrying 1 A each, by magpylib in one call."""
+    srcs = [
+        magpy.current.Circle(
+            current=1.0, diameter=2 * float(a), position=c, orientation=Rotation.from_matrix(f)
+        )
+        for c, f, a in zip(centers, frames, radii, strict=True)
+    ]
+    out = np.asarray(magpy.getB(srcs, points), dtype=np.float64)
+    return out.reshape(len(srcs), len(points), 3)
 
 
 def loop_field_magpylib(

@@ -366,31 +366,42 @@ class Coils:
         A = np.empty((N, 3, C))
         GA = np.empty((N, 3, 3, C))
         HA = np.empty((N, 3, 3, 3, C)) if curvature else None
-        for c in range(C):
-            loop = self._loops[c]
-            if loop is not None:
-                n_nodes = _fields.loop_nodes(loop.center, loop.frame, loop.radius, p)
-                if n_nodes > _fields.MAX_NODES:
+        loop_ids = [c for c in range(C) if self._loops[c] is not None]
+        if loop_ids:
+            loops = [self._loops[c] for c in loop_ids]
+            centers = np.array([lp.center for lp in loops])  # type: ignore[union-attr]
+            frames = np.array([lp.frame for lp in loops])  # type: ignore[union-attr]
+            radii = np.array([lp.radius for lp in loops])  # type: ignore[union-attr]
+            turns = np.array([lp.turns for lp in loops])  # type: ignore[union-attr]
+            n_nodes = 0
+            for c, lp in zip(loop_ids, loops, strict=True):
+                n_c = _fields.loop_nodes(lp.center, lp.frame, lp.radius, p)  # type: ignore[union-attr]
+                if n_c > _fields.MAX_NODES:
                     raise ProblemError(
                         f"a point lies on the wire of coil {c} or within "
-                        f"{7e-4 * loop.radius:.2g} m of it",
+                        f"{7e-4 * lp.radius:.2g} m of it",  # type: ignore[union-attr]
                         ("points",),
                     )
-                _, G, H = _fields.loop_field_quadrature(
-                    loop.center, loop.frame, loop.radius, p, n_nodes, curvature=curvature
-                )
-                B = _fields.loop_field_magpylib(loop.center, loop.frame, loop.radius, p)
-                scale = loop.turns
-            else:
-                pos, mom = self._dipoles[c]  # type: ignore[misc]
-                if np.min(np.linalg.norm(p[:, None] - pos[None], axis=-1)) == 0.0:
-                    raise ProblemError(f"a point coincides with a dipole of coil {c}", ("points",))
-                B, G, H = _fields.dipole_field(pos, mom, p, curvature=curvature)
-                scale = 1.0
-            A[:, :, c] = scale * B
-            GA[:, :, :, c] = scale * G
+                n_nodes = max(n_nodes, n_c)
+            _, G, H = _fields.loops_field_quadrature(
+                centers, frames, radii, p, n_nodes, curvature=curvature
+            )
+            B = _fields.loops_field_magpylib(centers, frames, radii, p)
+            A[:, :, loop_ids] = np.moveaxis(B * turns[:, None, None], 0, -1)
+            GA[..., loop_ids] = np.moveaxis(G * turns[:, None, None, None], 0, -1)
             if HA is not None and H is not None:
-                HA[..., c] = scale * H
+                HA[..., loop_ids] = np.moveaxis(H * turns[:, None, None, None, None], 0, -1)
+        for c in range(C):
+            if self._loops[c] is not None:
+                continue
+            pos, mom = self._dipoles[c]  # type: ignore[misc]
+            if np.min(np.linalg.norm(p[:, None] - pos[None], axis=-1)) == 0.0:
+                raise ProblemError(f"a point coincides with a dipole of coil {c}", ("points",))
+            Bd, Gd, Hd = _fields.dipole_field(pos, mom, p, curvature=curvature)
+            A[:, :, c] = Bd
+            GA[:, :, :, c] = Gd
+            if HA is not None and Hd is not None:
+                HA[..., c] = Hd
         return A, GA, HA
 
     def _currents(self, command: FloatArray) -> FloatArray:
