@@ -254,23 +254,23 @@ def magnet_source(
 
 def magnet_field(
     sources: list[magpy.magnet.Cylinder | magpy.magnet.Cuboid],
-    centers: FloatArray,
-    bounding_radii: FloatArray,
+    surface_distances: FloatArray,
     points: FloatArray,
     *,
     curvature: bool = True,
 ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
     """Per-magnet B (M, N, 3), G (M, N, 3, 3), H (M, N, 3, 3, 3) by magpylib and differences.
 
-    The field varies on the length ``L`` = distance from the point to the magnet's bounding
-    sphere (at least 10 % of its radius), so the steps are ``h = 2e-5 L`` for the gradient
-    (central differences, relative error ~ (h/L)^2 + eps L/h ~ 1e-9) and ``h = 1e-3 L`` for the
-    curvature (second differences, ~ (h/L)^2 + eps (L/h)^2 ~ 1e-6); docs/sources.md gives
-    the measured accuracy. One magpylib call evaluates all stencils of all magnets.
+    The field of a uniformly magnetised body varies on the length ``L`` = the distance from
+    the point to the body's surface (``surface_distances`` (M, N) [m], > 0): its edges are
+    the singularities. The steps are ``h = 2e-5 L`` for the gradient (central differences,
+    relative error ~ (h/L)^2 + eps_B L/h ~ 1e-8) and ``h = 1e-3 L`` for the curvature
+    (second differences, ~ (h/L)^2 + eps_B (L/h)^2 ~ 1e-6), eps_B ~ 1e-13 being magpylib's
+    smoothness; docs/sources.md gives the measured accuracy. One magpylib call per magnet
+    evaluates all stencils at all points.
     """
     M, N = len(sources), len(points)
-    dist = np.linalg.norm(points[None, :, :] - centers[:, None, :], axis=-1)
-    L = np.maximum(dist - bounding_radii[:, None], 0.1 * bounding_radii[:, None])  # (M, N)
+    L = np.asarray(surface_distances, dtype=np.float64)
     hg = GRADIENT_STEP_REL * L
     offsets = [np.zeros(3)] + [s * e for e in _EYE for s in (1.0, -1.0)]
     n_g = len(offsets)

@@ -566,12 +566,11 @@ class PermanentMagnets:
             )
             for m, pose in zip(self.magnets, poses, strict=True)
         ]
-        radii = np.array([m.bounding_radius_m for m in self.magnets])
         d, _ = self.surface_distance(poses, points)
         if np.any(d <= 0):
             k, n = np.argwhere(d <= 0)[0]
             raise ProblemError(f"point {n} lies on or inside magnet {k}", ("points", int(n)))
-        return _fields.magnet_field(srcs, poses[:, :3], radii, points, curvature=curvature)
+        return _fields.magnet_field(srcs, d, points, curvature=curvature)
 
     def at(
         self, command: FloatArray, points: FloatArray, *, curvature: bool = True

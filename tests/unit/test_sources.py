@@ -288,6 +288,28 @@ def test_curl_and_divergence_vanish_away_from_sources(name, tol_g, tol_h):
     assert np.max(np.linalg.norm(np.einsum("nijj->ni", H), axis=1) / scale_h) < tol_h
 
 
+def test_magnet_derivatives_stay_accurate_next_to_an_edge():
+    # the edges are where a magnet's field is singular: the difference steps scale with the
+    # distance to the surface, so points 0.2-2 mm from an edge of a 4 cm magnet keep
+    # div B = 0 and curl B = 0 in G and H
+    mags = PermanentMagnets(
+        [Magnet(shape="cuboid", dimensions_m=(0.04, 0.04, 0.01), remanence_t=1.3)]
+    )
+    rng = np.random.default_rng(14)
+    P = np.c_[
+        0.02 + rng.uniform(2e-4, 2e-3, 50),
+        rng.uniform(-0.02, 0.02, 50),
+        0.005 + rng.uniform(2e-4, 2e-3, 50),
+    ]
+    f = mags.at(magnet_poses([0, 0, 0], [1, 0, 0, 0]), P)
+    G, H = f.gradient_t_per_m, f.curvature_t_per_m2
+    scale_g = np.linalg.norm(G, axis=(1, 2))
+    scale_h = np.linalg.norm(H.reshape(len(H), -1), axis=1)
+    assert np.max(np.abs(np.trace(G, axis1=1, axis2=2)) / scale_g) < 1e-7
+    assert np.max(np.linalg.norm(G - G.transpose(0, 2, 1), axis=(1, 2)) / scale_g) < 1e-7
+    assert np.max(np.linalg.norm(np.einsum("nijj->ni", H), axis=1) / scale_h) < 1e-5
+
+
 # ------------------------------------------------------------------ derivatives vs differences
 def _central(fun, P: np.ndarray, h: float) -> np.ndarray:
     return np.stack([(fun(P + h * e) - fun(P - h * e)) / (2 * h) for e in np.eye(3)], axis=-1)
