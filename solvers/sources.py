@@ -470,6 +470,8 @@ class Magnet:
     remanence_t : [T] remanent flux density (magpylib's polarization), along local +z
     workspace_min_m, workspace_max_m : [m] box that the magnet's centre must stay in
     min_distance_m : [m] least distance from its surface to the tentacle's surface
+    bounding_radius_m : [m] (derived) radius of the smallest centred sphere holding the
+        magnet: a cheap, conservative first test of clearance
     """
 
     shape: Literal["cylinder", "cuboid"]

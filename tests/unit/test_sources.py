@@ -333,6 +333,31 @@ def test_spatial_derivatives_match_central_differences(name, tol_g, tol_h):
     assert _rel(f.curvature_t_per_m2, H_fd) < tol_h
 
 
+def test_force_is_the_gradient_of_the_dipole_energy():
+    # F = grad (m . B): what the model's gradient forces will use
+    rng = np.random.default_rng(15)
+    P = _workspace_points(rng, 10)
+    m = rng.normal(size=(10, 3)) * 1e-3
+    for src, command in (
+        (_mixed_coils(), np.array([3.0, -2.0, 5.0])),
+        (_magnets(), _magnet_command()),
+    ):
+        F = src.at(command, P, curvature=False).force_n(m)
+        h = 1e-6
+        F_fd = np.stack(
+            [
+                (
+                    np.einsum("ni,ni->n", m, src.at(command, P + h * e, curvature=False).field_t)
+                    - np.einsum("ni,ni->n", m, src.at(command, P - h * e, curvature=False).field_t)
+                )
+                / (2 * h)
+                for e in np.eye(3)
+            ],
+            axis=1,
+        )
+        assert _rel(F, F_fd) < 1e-6
+
+
 def test_coil_field_is_linear_in_the_currents_and_superposes():
     rng = np.random.default_rng(9)
     P = _workspace_points(rng)
