@@ -164,7 +164,10 @@ class Source(Protocol):
 
 
 def _points(points: FloatArray) -> FloatArray:
-    p = np.asarray(points, dtype=np.float64)
+    try:
+        p = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ProblemError("points must be an (N, 3) array of numbers [m]", ("points",)) from None
     if p.ndim == 1 and p.shape == (3,):
         p = p[None]
     if p.ndim != 2 or p.shape[1] != 3:
@@ -175,9 +178,12 @@ def _points(points: FloatArray) -> FloatArray:
 
 
 def _vector(x: object, n: int, what: str, location: tuple[str | int, ...]) -> FloatArray:
-    a = np.asarray(x, dtype=np.float64)
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ProblemError(f"{what} must be {n} finite numbers, got {x!r:.80}", location) from None
     if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ProblemError(f"{what} must be {n} finite numbers, got {a.tolist()!r}", location)
+        raise ProblemError(f"{what} must be {n} finite numbers, got shape {a.shape}", location)
     return a
 
 

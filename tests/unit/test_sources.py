@@ -497,6 +497,12 @@ def test_bad_input_raises_problem_errors_that_say_where():
         coils.at(np.zeros(3), np.zeros((4, 2)))
     with pytest.raises(ProblemError, match="currents"):
         coils.at(np.zeros(2), np.zeros((4, 3)))
+    with pytest.raises(ProblemError, match="currents"):
+        coils.at([1.0, [2.0], 3.0], np.zeros((4, 3)))
+    with pytest.raises(ProblemError, match="points"):
+        coils.at(np.zeros(3), [[0.0, 0.0, 0.0], [1.0]])
+    with pytest.raises(ProblemError, match="finite"):
+        coils.at(np.array([1.0, np.nan, 0.0]), np.zeros((4, 3)))
     with pytest.raises(ProblemError, match="wire"):
         Coils([LoopCoil(center_m=(0, 0, 0), normal=(0, 0, 1), radius_m=0.1)]).at(
             np.ones(1), np.array([[0.1, 0.0, 0.0]])
