@@ -445,6 +445,34 @@ def test_coil_limits_are_the_current_box_and_the_power_cone():
     assert math.isclose(coils.power_w(new), power, rel_tol=1e-12)
 
 
+def test_coil_limits_become_cvxpy_constraints_that_the_solution_keeps():
+    # how a subproblem uses them: delta is the variable, each limit one constraint
+    cp = pytest.importorskip("cvxpy")
+    coils = _eight_coils()
+    rng = np.random.default_rng(16)
+    P = _workspace_points(rng, 5)
+    current = rng.uniform(-2, 2, size=8)
+    A = coils.command_jacobian(current, P).field.reshape(-1, 8)  # [T/A]
+    target = np.tile([0.0, 0.0, 0.05], 5)  # 50 mT everywhere: more than the limits allow
+    delta = cp.Variable(8)
+    constraints = []
+    for lim in coils.limits(current):
+        if isinstance(lim, BoxLimit):
+            constraints += [delta[lim.indices] >= lim.lower, delta[lim.indices] <= lim.upper]
+        else:
+            constraints.append(cp.norm(lim.A @ delta + lim.b, 2) <= lim.bound)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(A @ (current + delta) - target)), constraints)
+    problem.solve(solver=cp.CLARABEL)
+    assert problem.status == "optimal"
+    step = np.asarray(delta.value)
+    # the limits bind (the target is out of reach) and are kept, by the limits' own check
+    assert max(lim.violation(step) for lim in coils.limits(current)) < 1e-6
+    assert max(lim.violation(step) for lim in coils.limits(current)) > -1e-3
+    # and the field the new currents make is what the linear model predicted, exactly
+    f = coils.at(coils.retract(current, step), P)
+    np.testing.assert_allclose(f.field_t.ravel(), A @ (current + step), rtol=1e-12, atol=1e-15)
+
+
 def test_magnet_limits_box_the_centre_and_name_the_clearance():
     mags = _magnets()
     command = _magnet_command()
