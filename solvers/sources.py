@@ -81,6 +81,30 @@ class FieldAtLinks:
         """Torque ``m x B`` (N, 3) [N m] on point dipoles at the points."""
         return np.cross(moments_a_m2, self.field_t)
 
+    def in_plane(self) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        """The x-y parts for a planar model in z = 0 (DESIGN.md §9).
+
+        Returns B (N, 2) [T], G (N, 2, 2) [T/m] and H (N, 2, 2, 2) [T/m^2] (or None): the
+        in-plane components differentiated along in-plane directions.
+        """
+        H = self.curvature_t_per_m2
+        return (
+            self.field_t[:, :2],
+            self.gradient_t_per_m[:, :2, :2],
+            None if H is None else H[:, :2, :2, :2],
+        )
+
+    def out_of_plane(self, moments_a_m2: FloatArray) -> tuple[float, float]:
+        """What a planar model leaves out, for its warning: max ``|B_z|`` [T], max ``|F_z|`` [N].
+
+        ``moments_a_m2`` (N, 3) or (N, 2) (in-plane moments, z = 0) [A m^2].
+        """
+        m = np.asarray(moments_a_m2, dtype=np.float64)
+        if m.shape[1] == 2:
+            m = np.column_stack([m, np.zeros(len(m))])
+        force_z = self.force_n(m)[:, 2]
+        return float(np.max(np.abs(self.field_t[:, 2]))), float(np.max(np.abs(force_z)))
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class FieldJacobian:

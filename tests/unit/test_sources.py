@@ -358,6 +358,23 @@ def test_force_is_the_gradient_of_the_dipole_energy():
         assert _rel(F, F_fd) < 1e-6
 
 
+def test_planar_parts_and_what_the_plane_leaves_out():
+    # a loop in the plane z = 0 about the z axis: in that plane its field is purely along z,
+    # so the planar model sees nothing, and the warning must report all of it
+    coils = Coils([LoopCoil(center_m=(0.0, 0.0, 0.0), normal=(0, 0, 1), radius_m=0.1, turns=10)])
+    P = np.array([[0.02, 0.01, 0.0], [-0.03, 0.0, 0.0]])
+    f = coils.at(np.array([5.0]), P)
+    B2, G2, H2 = f.in_plane()
+    assert B2.shape == (2, 2) and G2.shape == (2, 2, 2) and H2.shape == (2, 2, 2, 2)
+    np.testing.assert_allclose(B2, 0.0, atol=1e-18)
+    m = np.array([[1e-3, 0.0], [0.0, 2e-3]])
+    bz, fz = f.out_of_plane(m)
+    assert bz == pytest.approx(np.max(np.abs(f.field_t[:, 2])), rel=1e-15) and bz > 1e-5
+    # in-plane moments feel F_z = m_x dB_x/dz + m_y dB_y/dz, which a loop makes off its axis
+    expected = np.abs(np.einsum("ni,ni->n", m, f.gradient_t_per_m[:, :2, 2])).max()
+    assert fz == pytest.approx(expected, rel=1e-12) and fz > 0
+
+
 def test_coil_field_is_linear_in_the_currents_and_superposes():
     rng = np.random.default_rng(9)
     P = _workspace_points(rng)
