@@ -24,6 +24,7 @@ import math
 
 import magpylib as magpy
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.constants import mu_0
 from scipy.spatial.transform import Rotation
@@ -162,67 +163,100 @@ def loops_field_quadrature(
     reduce the error), so one batch of array operations serves the whole coil set.
     """
     C, N = len(centers), len(points)
+    th = 2 * math.pi * (np.arange(n_nodes) + 0.5) / n_nodes
+    cos, sin = np.cos(th)[None, :, None], np.sin(th)[None, :, None]
+    u_ax, v_ax = frames[:, None, :, 0], frames[:, None, :, 1]  # (C, 1, 3)
+    nodes = centers[:, None] + radii[:, None, None] * (cos * u_ax + sin * v_ax)  # (C, Q, 3)
+    # |dl| of a node times k, so the kernel sums plain products
+    dl = (K_DIPOLE * 2 * math.pi / n_nodes) * radii[:, None, None] * (-sin * u_ax + cos * v_ax)
     B = np.zeros((C, N, 3))
     G = np.zeros((C, N, 3, 3))
-    H = np.zeros((C, N, 3, 3, 3)) if curvature else None
-    u_ax, v_ax = frames[:, None, :, 0], frames[:, None, :, 1]  # (C, 1, 3)
-    w = (K_DIPOLE * 2 * math.pi / n_nodes) * radii[:, None, None]  # |dl| of a node, times k
-    chunk = max(1, 100_000 // max(N * C, 1))
-    for start in range(0, n_nodes, chunk):
-        th = 2 * math.pi * (np.arange(start, min(n_nodes, start + chunk)) + 0.5) / n_nodes
-        Q = len(th)
-        cos, sin = np.cos(th)[None, :, None], np.sin(th)[None, :, None]
-        l = centers[:, None] + radii[:, None, None] * (cos * u_ax + sin * v_ax)  # (C, Q, 3)
-        dl = w * (-sin * u_ax + cos * v_ax)  # (C, Q, 3)
-        r = points[None, :, None, :] - l[:, None]  # (C, N, Q, 3)
-        inv = 1.0 / np.sqrt(np.einsum("cnqi,cnqi->cnq", r, r))
-        i3, i5 = inv**3, inv**5
-        dlb = dl[:, None]
-        u = np.stack(  # dl x r
-            [
-                dlb[..., 1] * r[..., 2] - dlb[..., 2] * r[..., 1],
-                dlb[..., 2] * r[..., 0] - dlb[..., 0] * r[..., 2],
-                dlb[..., 0] * r[..., 1] - dlb[..., 1] * r[..., 0],
-            ],
-            axis=-1,
-        )
-        D = np.zeros((C, Q, 3, 3))  # cross-product matrix of dl
-        D[..., 0, 1], D[..., 0, 2], D[..., 1, 2] = -dl[..., 2], dl[..., 1], -dl[..., 0]
-        D[..., 1, 0], D[..., 2, 0], D[..., 2, 1] = dl[..., 2], -dl[..., 1], dl[..., 0]
-        D9 = D.reshape(C, 1, Q, 9)
-        ut = u.transpose(0, 1, 3, 2)  # (C, N, 3, Q)
-        # sums over the nodes as (batched) matrix products
-        B += (ut @ i3[..., None])[..., 0]
-        G += (i3[:, :, None, :] @ D9)[:, :, 0].reshape(C, N, 3, 3)
-        G -= 3 * ((ut * i5[:, :, None, :]) @ r)
-        if H is not None:
-            r5t = (r * i5[..., None]).transpose(0, 1, 3, 2)  # (C, N, 3, Q)
-            Dr = (r5t @ D9).reshape(C, N, 3, 3, 3).transpose(0, 1, 3, 4, 2)  # D_ij r_k / r^5
-            rr = (r[..., :, None] * r[..., None, :]).reshape(C, N, Q, 9)
-            urr = ((ut * (inv**7)[:, :, None, :]) @ rr).reshape(C, N, 3, 3, 3)
-            u5 = (ut @ i5[..., None])[..., 0]
-            H += -3 * (Dr + Dr.transpose(0, 1, 2, 4, 3)) - 3 * u5[..., None, None] * _EYE + 15 * urr
-    return B, G, H
+    H = np.zeros((C, N, 3, 3, 3) if curvature else (0, 0, 3, 3, 3))
+    _biot_savart_sums(
+        np.ascontiguousarray(nodes),
+        np.ascontiguousarray(dl),
+        np.ascontiguousarray(points, dtype=np.float64),
+        curvature,
+        B,
+        G,
+        H,
+    )
+    return B, G, (H if curvature else None)
+
+
+@njit(cache=True)
+def _biot_savart_sums(nodes, dl, points, curvature, B, G, H):  # pragma: no cover - compiled
+    """B, G, H sums of `loops_field_quadrature` (one compiled loop over loops, points, nodes).
+
+    Per node, with ``r = p - l``, ``u = dl x r`` and ``D = [dl]_x``:
+    ``B_i += u_i / r^3``; ``G_ij += D_ij / r^3 - 3 u_i r_j / r^5``;
+    ``H_ijk += -3 (D_ij r_k + D_ik r_j + u_i delta_jk) / r^5 + 15 u_i r_j r_k / r^7``.
+    """
+    C, Q = nodes.shape[0], nodes.shape[1]
+    N = points.shape[0]
+    r = np.empty(3)
+    u = np.empty(3)
+    D = np.empty((3, 3))
+    for c in range(C):
+        for q in range(Q):
+            a0, a1, a2 = dl[c, q, 0], dl[c, q, 1], dl[c, q, 2]
+            D[0, 0], D[0, 1], D[0, 2] = 0.0, -a2, a1
+            D[1, 0], D[1, 1], D[1, 2] = a2, 0.0, -a0
+            D[2, 0], D[2, 1], D[2, 2] = -a1, a0, 0.0
+            for n in range(N):
+                for i in range(3):
+                    r[i] = points[n, i] - nodes[c, q, i]
+                u[0] = a1 * r[2] - a2 * r[1]
+                u[1] = a2 * r[0] - a0 * r[2]
+                u[2] = a0 * r[1] - a1 * r[0]
+                inv = 1.0 / math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+                i3 = inv * inv * inv
+                i5 = i3 * inv * inv
+                for i in range(3):
+                    B[c, n, i] += u[i] * i3
+                    for j in range(3):
+                        G[c, n, i, j] += D[i, j] * i3 - 3.0 * u[i] * r[j] * i5
+                if curvature:
+                    i7 = i5 * inv * inv
+                    for i in range(3):
+                        for j in range(3):
+                            for k in range(3):
+                                h = -3.0 * (D[i, j] * r[k] + D[i, k] * r[j]) * i5
+                                h += 15.0 * u[i] * r[j] * r[k] * i7
+                                if j == k:
+                                    h -= 3.0 * u[i] * i5
+                                H[c, n, i, j, k] += h
 
 
 def loops_field_magpylib(
     centers: FloatArray, frames: FloatArray, radii: FloatArray, points: FloatArray
 ) -> FloatArray:
-    """B (C, N, 3) [T] of C loops carrying 1 A each, by magpylib in one call."""
-    srcs = [
-        magpy.current.Circle(
-            current=1.0, diameter=2 * float(a), position=c, orientation=Rotation.from_matrix(f)
-        )
-        for c, f, a in zip(centers, frames, radii, strict=True)
-    ]
-    out = np.asarray(magpy.getB(srcs, points), dtype=np.float64)
-    return out.reshape(len(srcs), len(points), 3)
+    """B (C, N, 3) [T] of C loops carrying 1 A each, by magpylib's vectorised loop field.
+
+    ``magpylib.core.current_circle_Hfield`` (the function behind ``magpylib.current.Circle``,
+    without building objects, 10x faster here) works in each loop's cylindrical coordinates:
+    ``(rho, z)`` of the point in the frame ``(u, v, n)``, giving ``(H_rho, 0, H_z)``.
+    """
+    C, N = len(centers), len(points)
+    local = np.einsum("cnj,cjk->cnk", points[None] - centers[:, None], frames)  # (C, N, 3)
+    rho = np.hypot(local[..., 0], local[..., 1])
+    H = magpy.core.current_circle_Hfield(
+        r0=np.repeat(radii, N),
+        r=rho.ravel(),
+        z=local[..., 2].ravel(),
+        i0=np.ones(C * N),
+    ).reshape(3, C, N)
+    safe = np.where(rho > 0, rho, 1.0)
+    cos = np.where(rho > 0, local[..., 0] / safe, 1.0)
+    sin = np.where(rho > 0, local[..., 1] / safe, 0.0)
+    b_local = mu_0 * np.stack([H[0] * cos, H[0] * sin, H[2]], axis=-1)  # (C, N, 3)
+    return np.einsum("cjk,cnk->cnj", frames, b_local)
 
 
 def loop_field_magpylib(
     center: FloatArray, frame: FloatArray, radius: float, points: FloatArray
 ) -> FloatArray:
-    """B (N, 3) [T] of one loop carrying 1 A, by magpylib (the kept library's exact field)."""
+    """B (N, 3) [T] of one loop carrying 1 A through magpylib's object API (a reference)."""
     src = magpy.current.Circle(
         current=1.0,
         diameter=2 * radius,

@@ -171,6 +171,20 @@ def test_loop_quadrature_field_agrees_with_magpylib_to_round_off():
     assert _rel(B, _fields.loop_field_magpylib(center, frame, a, P)) < 1e-12
 
 
+def test_loop_fields_from_magpylibs_core_function_equal_its_object_api():
+    # Coils calls magpylib.core.current_circle_Hfield in each loop's cylindrical frame; the
+    # object API (magpylib.current.Circle) does its own frames: they must agree, on the axes too
+    rng = np.random.default_rng(17)
+    centers = rng.normal(size=(3, 3)) * 0.1
+    frames = np.array([_fields.frame_from_normal(rng.normal(size=3)) for _ in range(3)])
+    radii = np.array([0.03, 0.05, 0.08])
+    P = np.vstack([rng.normal(size=(40, 3)) * 0.1, centers[0] + 0.02 * frames[0][:, 2]])
+    batched = _fields.loops_field_magpylib(centers, frames, radii, P)
+    for c in range(3):
+        ref = _fields.loop_field_magpylib(centers[c], frames[c], radii[c], P)
+        np.testing.assert_allclose(batched[c], ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
 def test_loop_quadrature_is_converged_in_its_node_count():
     rng = np.random.default_rng(2)
     center, a = np.zeros(3), 0.05
