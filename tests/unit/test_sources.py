@@ -389,6 +389,58 @@ def test_planar_parts_and_what_the_plane_leaves_out():
     assert fz == pytest.approx(expected, rel=1e-12) and fz > 0
 
 
+def test_energy_hessian_of_a_link_from_gradient_and_curvature_matches_differences():
+    # docs/sources.md's Hessian of E(q) = -m(q) . B(c(q)) for one link pivoting by theta
+    # about a pivot that slides by s along x: what the model will assemble per link
+    L, mu, alpha = 0.014, 2e-3, 0.4
+    coils, current = _mixed_coils(), np.array([3.0, -2.0, 5.0])
+
+    def parts(q):
+        th, s = q
+        e = np.array([math.cos(th), math.sin(th), 0.0])
+        n = np.array([-math.sin(th), math.cos(th), 0.0])
+        c = np.array([s, 0.0, 0.0]) + 0.5 * L * e
+        m = mu * np.array([math.cos(th + alpha), math.sin(th + alpha), 0.0])
+        dm = [mu * np.array([-math.sin(th + alpha), math.cos(th + alpha), 0.0]), np.zeros(3)]
+        dc = [0.5 * L * n, np.array([1.0, 0.0, 0.0])]
+        ddm = np.zeros((2, 2, 3))
+        ddm[0, 0] = -m
+        ddc = np.zeros((2, 2, 3))
+        ddc[0, 0] = -0.5 * L * e
+        return c, m, dm, dc, ddm, ddc
+
+    def energy(q):
+        c, m, *_ = parts(q)
+        return -float(m @ coils.at(current, c[None], curvature=False).field_t[0])
+
+    q0 = np.array([0.3, 0.01])
+    c, m, dm, dc, ddm, ddc = parts(q0)
+    f = coils.at(current, c[None])
+    B, G, H = f.field_t[0], f.gradient_t_per_m[0], f.curvature_t_per_m2[0]
+    hess = np.empty((2, 2))
+    for a in range(2):
+        for b in range(2):
+            hess[a, b] = -(
+                ddm[a, b] @ B
+                + dm[a] @ G @ dc[b]
+                + dm[b] @ G @ dc[a]
+                + np.einsum("i,ijk,j,k->", m, H, dc[a], dc[b])
+                + m @ G @ ddc[a, b]
+            )
+    h = 1e-5
+    fd = np.empty((2, 2))
+    for a in range(2):
+        for b in range(2):
+            ea, eb = h * np.eye(2)[a], h * np.eye(2)[b]
+            fd[a, b] = (
+                energy(q0 + ea + eb)
+                - energy(q0 + ea - eb)
+                - energy(q0 - ea + eb)
+                + energy(q0 - ea - eb)
+            ) / (4 * h * h)
+    np.testing.assert_allclose(hess, fd, rtol=1e-5, atol=1e-5 * np.abs(hess).max())
+
+
 def test_coil_field_is_linear_in_the_currents_and_superposes():
     rng = np.random.default_rng(9)
     P = _workspace_points(rng)
