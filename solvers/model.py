@@ -94,6 +94,8 @@ class Tentacle:
     magnetic: Material = field(default_factory=lambda: Material(young_modulus=80e3, density=1400.0))
     remanence: float = 0.107  # [T]
     stiffness_rule: StiffnessRule = StiffnessRule.PAPER
+    # torsion springs of the 3-D chain (solvers/spatial.py): G = E / (2 (1 + nu)); silicone
+    poisson_ratio: float = 0.5
 
     def __post_init__(self) -> None:
         validate_tentacle(self)

@@ -1,0 +1,657 @@
+"""The 3-D chain: the planar chain's links, free to bend out of the plane and to twist.
+
+Conventions (SI; DESIGN.md section 8, docs/model.md "3-D chain")
+--------------------------------------------------------------
+* Position-indexed as the planar chain: j = 0 is the link at the insertion point, j = N - 1
+  the tip; link j holds material segment ``segment[j]`` (0-based, tip first) and the share
+  ``fraction[j]`` of its moment. The per-link data (lengths, masses, bending springs under
+  either stiffness rule, gravity levers, shares) are the planar ``Chain``'s, taken from it.
+* ``R_j`` in SO(3) is link j's orientation, body to world; the straight tentacle has every
+  ``R_j = I`` and points along ``e_ins`` (default (0, -1, 0)); link j points along
+  ``d_j = R_j e_ins``. The introducer is the fixed frame ``R_{-1} = I``.
+* Joint j is the relative rotation ``Q_j = R_{j-1}^T R_j = exp([phi_j]x)``; ``phi_j`` (N, 3)
+  [rad] in link j-1's body frame: its component along e_ins is torsion, the rest bending.
+* ``mu_s`` (n, 3) [A m^2] in the body frame, the field ``B`` (3,) [T] and gravity in the world.
+
+Energy::
+
+    U = 1/2 sum_j phi_j^T K_j phi_j - sum_j (R_j b_j) . B - sum_j w_j (R_j e_ins) . g
+
+with ``K_j = k_b I + (k_t - k_b) e_ins e_ins^T`` (diag(k_b, k_b, k_t) in a basis whose third
+axis is e_ins), ``b_j = f_j mu_s(j)`` and ``w_j`` the planar chain's gravity lever (so the
+gravity term is exactly -sum_j m_j g . c_j). The torsion spring is ``k_t = G J / l`` with
+``J = 2 I`` and ``G = E / (2 (1 + nu))``: ``G J = E I / (1 + nu)`` link by link, so under
+either stiffness rule (each is linear in the moduli of the links it combines)
+``k_t = k_b / (1 + nu)`` exactly.
+
+Coordinates. The Newton step and the Hessian use the *link-local* exponential coordinates
+``R_j -> R_j exp([delta_j]x)`` (delta (N, 3), body frame): every load depends on one link's
+orientation, so the Hessian is block tridiagonal (the 3-D form of the planar chain's
+tridiagonal Hessian in theta) and a Newton step is O(N). ``evaluate`` returns the exact
+second-order expansion of U in delta (second derivatives of the SO(3) logarithm included).
+The joint torques and ``min_hessian_eigenvalue`` are reported in the *joint-local*
+coordinates ``eps`` (rotate link i and everything distal to it about link i's body frame:
+``Q_i -> Q_i exp([eps_i]x)``), the 3-D form of the planar joint angles q: ``delta = T eps``
+with ``T_ji = R_j^T R_i`` (j >= i), torques ``T^T g`` and Hessian ``T^T H T`` (the Hessian
+of the eps chart at an equilibrium, where the two charts' Hessians are congruent and have
+the same inertia). Restricted to the plane (rotations about z) delta_z is theta and eps_z is
+q, so the in-plane blocks are the planar chain's theta- and q-space Hessians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from .chain import Chain
+from .errors import ProblemError
+from .model import Environment, FloatArray, Tentacle
+
+_SMALL = 0.1  # [rad] below this the SO(3) coefficient functions use their Taylor series
+
+
+# ------------------------------------------------------------------------------ SO(3)
+def hat(v: FloatArray) -> FloatArray:
+    """[v]x (..., 3, 3): hat(v) @ u = v x u."""
+    v = np.asarray(v, dtype=np.float64)
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def so3_exp(phi: FloatArray) -> FloatArray:
+    """exp([phi]x) (..., 3, 3) by Rodrigues' formula (series near zero)."""
+    phi = np.asarray(phi, dtype=np.float64)
+    th2 = np.sum(phi * phi, axis=-1)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / ths**2)
+    P = hat(phi)
+    return np.eye(3) + a[..., None, None] * P + b[..., None, None] * (P @ P)
+
+
+def quaternions(R: FloatArray) -> FloatArray:
+    """Unit quaternions (w, x, y, z) (..., 4) of rotation matrices, w >= 0 (Shepperd)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    cand = np.stack(
+        [
+            1.0 + tr,
+            1.0 + 2.0 * R[..., 0, 0] - tr,
+            1.0 + 2.0 * R[..., 1, 1] - tr,
+            1.0 + 2.0 * R[..., 2, 2] - tr,
+        ],
+        -1,
+    )  # 4 w^2, 4 x^2, 4 y^2, 4 z^2: divide by the largest for accuracy
+    k = np.argmax(cand, axis=-1)
+    q = np.empty((*R.shape[:-2], 4))
+    r = 0.5 * np.sqrt(np.maximum(np.take_along_axis(cand, k[..., None], -1)[..., 0], 0.0))
+    s = 0.25 / r
+    w_ = (R[..., 2, 1] - R[..., 1, 2]) * s
+    x_ = (R[..., 0, 2] - R[..., 2, 0]) * s
+    y_ = (R[..., 1, 0] - R[..., 0, 1]) * s
+    xy = (R[..., 0, 1] + R[..., 1, 0]) * s
+    xz = (R[..., 0, 2] + R[..., 2, 0]) * s
+    yz = (R[..., 1, 2] + R[..., 2, 1]) * s
+    q[...] = np.where(
+        (k == 0)[..., None],
+        np.stack([r, w_, x_, y_], -1),
+        np.where(
+            (k == 1)[..., None],
+            np.stack([w_, r, xy, xz], -1),
+            np.where(
+                (k == 2)[..., None],
+                np.stack([x_, xy, r, yz], -1),
+                np.stack([y_, xz, yz, r], -1),
+            ),
+        ),
+    )
+    q *= np.where(q[..., :1] < 0.0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def so3_log(R: FloatArray) -> FloatArray:
+    """The rotation vector (..., 3) of R, |phi| <= pi (via the quaternion: robust at 0 and pi)."""
+    q = quaternions(R)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1)
+    th = 2.0 * np.arctan2(s, q[..., 0])
+    small = s < 1e-12
+    scale = np.where(small, 2.0 / np.maximum(q[..., 0], 1e-300), th / np.where(small, 1.0, s))
+    return scale[..., None] * v
+
+
+def _jr_inv_coeffs(th: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """c(theta) = 1/theta^2 - (1 + cos theta) / (2 theta sin theta) and c'(theta) / theta.
+
+    J_r^{-1}(phi) = I + [phi]x / 2 + c [phi]x^2 is the inverse right Jacobian of SO(3)."""
+    small = th < _SMALL
+    t = np.where(small, 1.0, th)
+    half = 0.5 * t
+    cot = np.cos(half) / np.sin(half)
+    c_big = 1.0 / t**2 - cot / (2.0 * t)
+    c1_big = (-2.0 / t**3 + 1.0 / (4.0 * t * np.sin(half) ** 2) + cot / (2.0 * t**2)) / t
+    t2 = th * th
+    c_small = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2**3 / 1209600.0
+    c1_small = 1.0 / 360.0 + t2 / 7560.0 + t2 * t2 / 201600.0
+    return np.where(small, c_small, c_big), np.where(small, c1_small, c1_big)
+
+
+def right_jacobian_inverse(phi: FloatArray) -> FloatArray:
+    """J_r^{-1}(phi) (..., 3, 3): d log(exp(phi) exp(w)) / dw at w = 0."""
+    th = np.linalg.norm(phi, axis=-1)
+    c, _ = _jr_inv_coeffs(th)
+    P = hat(phi)
+    return np.eye(3) + 0.5 * P + c[..., None, None] * (P @ P)
+
+
+# ------------------------------------------------------------------------- environment
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SpatialEnvironment:
+    """gravity [m/s^2] (world frame, default (0, -9.81, 0)) and unit insertion direction."""
+
+    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
+    insertion_direction: tuple[float, float, float] = (0.0, -1.0, 0.0)
+
+    def __post_init__(self) -> None:
+        g = np.asarray(self.gravity, dtype=float)
+        e = np.asarray(self.insertion_direction, dtype=float)
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            raise ProblemError(
+                "gravity must be three finite numbers", ("environment", "gravity_m_per_s2")
+            )
+        if float(np.linalg.norm(g)) > 1000.0:
+            raise ProblemError(
+                "gravity above 1000 m/s^2 is not a plausible load",
+                ("environment", "gravity_m_per_s2"),
+            )
+        if e.shape != (3,) or not np.all(np.isfinite(e)) or abs(np.linalg.norm(e) - 1.0) > 1e-6:
+            raise ProblemError(
+                "insertion_direction must be a unit 3-vector",
+                ("environment", "insertion_direction"),
+            )
+
+    @property
+    def g(self) -> FloatArray:
+        return np.asarray(self.gravity, dtype=float)
+
+    @property
+    def e_ins(self) -> FloatArray:
+        return np.asarray(self.insertion_direction, dtype=float)
+
+    @staticmethod
+    def from_planar(env: Environment) -> SpatialEnvironment:
+        """The planar environment embedded in z = 0."""
+        gx, gy = (float(v) for v in env.gravity)
+        ex, ey = (float(v) for v in env.insertion_direction)
+        return SpatialEnvironment(gravity=(gx, gy, 0.0), insertion_direction=(ex, ey, 0.0))
+
+
+# --------------------------------------------------------------------------- Hessian
+@dataclass(slots=True)
+class BlockTridiagonal:
+    """A symmetric (3N, 3N) matrix of 3x3 blocks: diag (N, 3, 3), off (N-1, 3, 3) with
+    off[j] the block (j, j+1) (its transpose is (j+1, j))."""
+
+    diag: FloatArray
+    off: FloatArray
+
+    def full(self) -> FloatArray:
+        N = len(self.diag)
+        H = np.zeros((N, 3, N, 3))
+        j = np.arange(N)
+        H[j, :, j, :] = self.diag
+        if N > 1:
+            i = np.arange(N - 1)
+            H[i, :, i + 1, :] = self.off
+            H[i + 1, :, i, :] = np.swapaxes(self.off, 1, 2)
+        return H.reshape(3 * N, 3 * N)
+
+    def banded(self) -> FloatArray:
+        """Upper banded storage (6, 3N) for scipy's cholesky_banded (5 super-diagonals)."""
+        A = self.full()
+        n, u = A.shape[0], 5
+        ab = np.zeros((u + 1, n))
+        for d in range(u + 1):
+            ab[u - d, d:] = np.diagonal(A, d)
+        return ab
+
+    def solve(self, rhs: FloatArray) -> FloatArray | None:
+        """H^-1 rhs (rhs (N, 3)) by banded Cholesky, or None if H is not positive definite."""
+        try:
+            c = sla.cholesky_banded(self.banded(), lower=False, check_finite=False)
+        except (np.linalg.LinAlgError, sla.LinAlgError, ValueError):
+            return None
+        x = sla.cho_solve_banded((c, False), rhs.reshape(-1), check_finite=False)
+        if not np.all(np.isfinite(x)):
+            return None
+        return x.reshape(-1, 3)
+
+    def lowest(self) -> tuple[float, FloatArray]:
+        """Smallest eigenvalue and its unit eigenvector (N, 3)."""
+        w, V = sla.eigh(self.full(), subset_by_index=[0, 0])
+        return float(w[0]), V[:, 0].reshape(-1, 3)
+
+
+# ------------------------------------------------------------------------------ chain
+class SpatialChain:
+    """The tentacle in 3-D with a length ``length`` [m] of material outside the introducer.
+
+    ``SpatialChain.at_step(tentacle, environment, k)`` is insertion step k (k whole segments,
+    k L links). Per-link data come from the planar ``Chain`` at the same length (one mesh,
+    one set of stiffness rules): h (N,) [m], mass (N,) [kg], fraction (N,) [-], segment (N,)
+    0-based, material (N,), stiffness (N,) the bending springs k_b [N m/rad], torsion (N,)
+    k_t [N m/rad], lever (N,) [kg m], k_ref [N m/rad], and K (N, 3, 3) the joint stiffness
+    matrices in the body frame.
+
+    Every method takes the link orientations R (N, 3, 3) (``orientations(phi)`` builds them
+    from the joint rotation vectors), mu (n, 3) [A m^2] body frame and B (3,) [T] world.
+    """
+
+    def __init__(self, tentacle: Tentacle, environment: SpatialEnvironment, length: float):
+        if not isinstance(environment, SpatialEnvironment):
+            raise ProblemError(
+                "environment must be a solvers.spatial.SpatialEnvironment", ("environment",)
+            )
+        nu = float(getattr(tentacle, "poisson_ratio", 0.5))
+        if not (math.isfinite(nu) and -1.0 < nu <= 0.5):
+            raise ProblemError(
+                f"poisson_ratio must lie in (-1, 0.5], got {nu!r}", ("tentacle", "poisson_ratio")
+            )
+        # the planar chain supplies the per-link data; its (planar) environment affects none
+        # of the quantities taken from it
+        planar = Chain(tentacle, Environment(), length)
+        self.tentacle = tentacle
+        self.environment = environment
+        self.length = planar.length
+        self.n_links = planar.n_links
+        self.material = planar.material
+        self.h = planar.h
+        self.young = planar.young
+        self.segment = planar.segment
+        self.mass = planar.mass
+        self.fraction = planar.fraction
+        self.stiffness = planar.stiffness
+        self.lever = planar.lever
+        self.k_ref = planar.k_ref
+        self.poisson_ratio = nu
+        self.torsion = self.stiffness / (1.0 + nu)
+        self.e_ins = environment.e_ins
+        self.g = environment.g
+        ee = np.outer(self.e_ins, self.e_ins)
+        self.K = (
+            self.stiffness[:, None, None] * np.eye(3)
+            + (self.torsion - self.stiffness)[:, None, None] * ee
+        )
+        self._grav_scale = float(np.sum(self.mass)) * float(np.linalg.norm(self.g)) * self.length
+
+    @staticmethod
+    def at_step(tentacle: Tentacle, environment: SpatialEnvironment, step: int) -> SpatialChain:
+        """The chain at insertion step k (1-based): k whole segments outside."""
+        if not (isinstance(step, int | np.integer) and 1 <= step <= tentacle.n_segments):
+            raise ProblemError(f"step {step!r} outside 1..{tentacle.n_segments}", ("step",))
+        return SpatialChain(tentacle, environment, int(step) * tentacle.segment_length)
+
+    # ------------------------------------------------------------ inputs and kinematics
+    def check(self, mu: object, B: object) -> tuple[FloatArray, FloatArray]:
+        """(mu (n, 3), B (3,)) as float64, or ProblemError saying what is wrong."""
+        n = self.tentacle.n_segments
+        mu_a = np.asarray(mu, dtype=np.float64)
+        B_a = np.asarray(B, dtype=np.float64)
+        if mu_a.shape != (n, 3) or not np.all(np.isfinite(mu_a)):
+            raise ProblemError(
+                f"magnetization must be finite with shape ({n}, 3), got {mu_a.shape}",
+                ("magnetization",),
+            )
+        if B_a.shape != (3,) or not np.all(np.isfinite(B_a)):
+            raise ProblemError(f"field must be 3 finite numbers, got {B_a.shape}", ("fields",))
+        return mu_a, B_a
+
+    def orientations(self, phi: FloatArray) -> FloatArray:
+        """R (N, 3, 3) from the joint rotation vectors phi (N, 3): R_j = R_{j-1} exp(phi_j)."""
+        phi = np.asarray(phi, dtype=np.float64)
+        if phi.shape != (self.n_links, 3) or not np.all(np.isfinite(phi)):
+            raise ProblemError(
+                f"joint rotations must be finite with shape ({self.n_links}, 3), "
+                f"got {phi.shape}",
+                ("joint_rotations_rad",),
+            )
+        Q = so3_exp(phi)
+        R = np.empty_like(Q)
+        acc = np.eye(3)
+        for j in range(self.n_links):
+            acc = acc @ Q[j]
+            R[j] = acc
+        return R
+
+    def joint_rotations(self, R: FloatArray) -> FloatArray:
+        """phi (N, 3) [rad]: log(R_{j-1}^T R_j), R_{-1} = I, each |phi_j| <= pi."""
+        return so3_log(self.relative(R))
+
+    @staticmethod
+    def relative(R: FloatArray) -> FloatArray:
+        """Q (N, 3, 3): Q_j = R_{j-1}^T R_j, R_{-1} = I."""
+        Q = np.empty_like(R)
+        Q[0] = R[0]
+        Q[1:] = np.swapaxes(R[:-1], 1, 2) @ R[1:]
+        return Q
+
+    def kinematics(self, R: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Unit directions d (N, 3) and joint positions p (N+1, 3) [m], p[0] = 0, p[N] the tip."""
+        d = R @ self.e_ins
+        p = np.zeros((self.n_links + 1, 3))
+        np.cumsum(self.h[:, None] * d, axis=0, out=p[1:])
+        return d, p
+
+    def centres(self, R: FloatArray) -> FloatArray:
+        d, p = self.kinematics(R)
+        return p[:-1] + 0.5 * self.h[:, None] * d
+
+    def body_moments(self, mu: FloatArray) -> FloatArray:
+        """b_j = f_j mu_{segment(j)} (N, 3) [A m^2], body frame."""
+        return self.fraction[:, None] * mu[self.segment]
+
+    def world_moments(self, R: FloatArray, mu: FloatArray) -> FloatArray:
+        """R_j b_j (N, 3) [A m^2]."""
+        return np.einsum("jab,jb->ja", R, self.body_moments(mu))
+
+    # ---------------------------------------------------------------- energy
+    def _loads(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """b (N, 3), beta = R^T B, w e_ins, gamma = R^T g: the link loads in the body frame."""
+        b = self.body_moments(mu)
+        Rt = np.swapaxes(R, 1, 2)
+        beta = Rt @ B
+        gamma = Rt @ self.g
+        we = self.lever[:, None] * self.e_ins
+        return b, beta, we, gamma
+
+    def energy(self, R: FloatArray, mu: FloatArray, B: FloatArray) -> float:
+        """U [J]."""
+        phi = self.joint_rotations(R)
+        elastic = 0.5 * float(np.einsum("ja,jab,jb->", phi, self.K, phi))
+        b, beta, we, gamma = self._loads(R, mu, B)
+        return elastic - float(np.sum(b * beta) + np.sum(we * gamma))
+
+    def evaluate(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray
+    ) -> tuple[float, FloatArray, BlockTridiagonal]:
+        """U [J], the gradient g (N, 3) [N m] and the Hessian [N m/rad] in the link-local
+        coordinates delta (R_j -> R_j exp([delta_j]x)): the exact second-order expansion
+        U(R exp(delta)) = U + g . delta + 1/2 delta^T H delta + O(|delta|^3)."""
+        N = self.n_links
+        Q = self.relative(R)
+        phi = so3_log(Q)
+        K = self.K
+        lam = np.einsum("jab,jb->ja", K, phi)  # K phi
+        th = np.linalg.norm(phi, axis=-1)
+        c, c1 = _jr_inv_coeffs(th)
+        P = hat(phi)
+        Ji = np.eye(3) + 0.5 * P + c[:, None, None] * (P @ P)  # J_r^{-1}(phi)
+        JiT = np.swapaxes(Ji, 1, 2)
+        gw = np.einsum("jba,jb->ja", Ji, lam)  # J^{-T} K phi: gradient in w
+        # Hessian of lam . log(exp(phi) exp(w)) at w = 0 (second derivative of the logarithm)
+        lp = np.sum(lam * phi, axis=-1)
+        G = 0.5 * hat(lam) @ Ji
+        G += c1[:, None, None] * np.einsum(
+            "ja,jb->jab", lp[:, None] * phi - (th * th)[:, None] * lam, phi
+        )
+        G += c[:, None, None] * np.einsum("ja,jb->jab", phi, np.einsum("jab,jb->ja", JiT, lam))
+        G += (c * lp)[:, None, None] * Ji
+        G -= 2.0 * c[:, None, None] * np.einsum("ja,jb->jab", lam, phi)
+        Hw = JiT @ K @ Ji + 0.5 * (G + np.swapaxes(G, 1, 2))
+
+        U = 0.5 * float(np.sum(lam * phi))
+        g = gw.copy()
+        D = Hw.copy()
+        off = np.zeros((max(N - 1, 0), 3, 3))
+        if N > 1:
+            # joint j (>= 1) also moves with link j-1: log(Q exp(u) exp(v)), u = -Q^T delta_{j-1}
+            Qj = Q[1:]
+            g[:-1] -= np.einsum("jab,jb->ja", Qj, gw[1:])
+            D[:-1] += Qj @ Hw[1:] @ np.swapaxes(Qj, 1, 2)
+            off[:] = -Qj @ (Hw[1:] - 0.5 * hat(gw[1:]))
+        # loads: -(b . beta + w e . gamma), one link each
+        b, beta, we, gamma = self._loads(R, mu, B)
+        U -= float(np.sum(b * beta) + np.sum(we * gamma))
+        g += np.cross(beta, b) + np.cross(gamma, we)
+        Pl = np.einsum("ja,jb->jab", b, beta) + np.einsum("ja,jb->jab", we, gamma)
+        trace = np.trace(Pl, axis1=1, axis2=2)
+        D += trace[:, None, None] * np.eye(3) - 0.5 * (Pl + np.swapaxes(Pl, 1, 2))
+        return U, g, BlockTridiagonal(D, off)
+
+    def retract(self, R: FloatArray, delta: FloatArray) -> FloatArray:
+        """R_j exp([delta_j]x), re-built from the joint rotations so that R stays in SO(3)."""
+        Rn = R @ so3_exp(delta)
+        return self.orientations(self.joint_rotations(Rn))
+
+    # ---------------------------------------------------------------- joint coordinates
+    def transport(self, R: FloatArray) -> FloatArray:
+        """T (3N, 3N): delta = T eps, block (j, i) = R_j^T R_i for j >= i, else 0."""
+        N = self.n_links
+        T = np.einsum("jba,ibc->jaic", R, R)  # R_j^T R_i
+        mask = np.tril(np.ones((N, N), dtype=bool))
+        T *= mask[:, None, :, None]
+        return T.reshape(3 * N, 3 * N)
+
+    def joint_torques(self, R: FloatArray, g: FloatArray) -> FloatArray:
+        """tau = T^T g (N, 3) [N m]: dU/d eps, the joint torques (joint i's in link i's body
+        frame: the load torque on links i..N-1 less the spring's), zero at an equilibrium;
+        the 3-D torque residual. tau_i = g_i + Q_{i+1} tau_{i+1}."""
+        Q = self.relative(R)
+        tau = np.array(g, dtype=np.float64, copy=True)
+        for i in range(self.n_links - 2, -1, -1):
+            tau[i] += Q[i + 1] @ tau[i + 1]
+        return tau
+
+    def torques(self, R: FloatArray, mu: FloatArray, B: FloatArray) -> FloatArray:
+        """The joint torque residual tau (N, 3) [N m] at R."""
+        return self.joint_torques(R, self.evaluate(R, mu, B)[1])
+
+    def joint_hessian(self, R: FloatArray, H: BlockTridiagonal) -> FloatArray:
+        """T^T H T (3N, 3N) [N m/rad]: the Hessian in the joint-local coordinates eps."""
+        T = self.transport(R)
+        return T.T @ H.full() @ T
+
+    def stability(self, R: FloatArray, H: BlockTridiagonal) -> tuple[float, float]:
+        """(margin [-], lambda_min [N m/rad]) at an equilibrium, in joint coordinates.
+
+        margin: the smallest generalised eigenvalue of (T^T H T, blockdiag K): 1 for the
+        unloaded straight chain (whose joint Hessian is K itself), 0 at neutral stability;
+        lambda_min: the smallest eigenvalue of T^T H T, what a shape reports as
+        ``min_hessian_eigenvalue``. Both have the sign of the smallest eigenvalue of H
+        (congruence). Dense O(N^3) for now: both pencils are block tridiagonal in delta
+        (T^-T K T^-1 = D^T K D with D block bidiagonal), so inertia counting as in the
+        planar chain applies when this is compiled.
+        """
+        Hq = self.joint_hessian(R, H)
+        Kb = sla.block_diag(*self.K)
+        margin = float(sla.eigh(Hq, Kb, eigvals_only=True, subset_by_index=[0, 0])[0])
+        lam = float(np.linalg.eigvalsh(Hq)[0])
+        return margin, lam
+
+    # ---------------------------------------------------------------- design Jacobians
+    def design_jacobians(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Jacobians of the link gradient g and of the joint torques tau w.r.t. mu and B.
+
+        Returns dg_dmu (N, 3, n, 3) [N m per A m^2], dg_dB (N, 3, 3) [N m/T],
+        dtau_dmu (N, 3, n, 3), dtau_dB (N, 3, 3). The magnetic part of g_j is
+        ``beta_j x b_j`` with ``beta_j = R_j^T B``: linear in mu at fixed B and in B at fixed
+        mu (bilinear), so these are exact; gravity and elasticity do not depend on either.
+        """
+        n, N = self.tentacle.n_segments, self.n_links
+        b, beta, _, _ = self._loads(R, mu, B)
+        dg_db = hat(beta)  # d(beta x b)/db
+        dg_dB = -hat(b) @ np.swapaxes(R, 1, 2)  # d(beta x b)/dB = -[b]x R^T
+        dg_dmu = np.zeros((N, 3, n, 3))
+        rows = np.arange(N)
+        dg_dmu[rows, :, self.segment, :] = self.fraction[:, None, None] * dg_db
+        Q = self.relative(R)
+        dtau_dmu = dg_dmu.copy()
+        dtau_dB = dg_dB.copy()
+        for i in range(N - 2, -1, -1):
+            dtau_dmu[i] += np.einsum("ab,bsc->asc", Q[i + 1], dtau_dmu[i + 1])
+            dtau_dB[i] += Q[i + 1] @ dtau_dB[i + 1]
+        return dg_dmu, dg_dB, dtau_dmu, dtau_dB
+
+    def equilibrium_jacobians(
+        self, R: FloatArray, H: BlockTridiagonal, mu: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Total derivatives of an equilibrium w.r.t. the design (implicit function theorem).
+
+        At an equilibrium R with positive definite H, the equilibrium moves by the link-local
+        rotations ``ddelta_dmu`` (N, 3, n, 3) [rad per A m^2] and ``ddelta_dB`` (N, 3, 3)
+        [rad/T]: ``H ddelta = -dg``; at a stationary point the chart's Hessian is the
+        covariant one, so this is exact to first order. ProblemError if H is not
+        positive definite (no such derivative on an unstable branch)."""
+        n, N = self.tentacle.n_segments, self.n_links
+        dg_dmu, dg_dB, _, _ = self.design_jacobians(R, mu, B)
+        rhs = np.concatenate([dg_dmu.reshape(3 * N, 3 * n), dg_dB.reshape(3 * N, 3)], axis=1)
+        try:
+            c = sla.cholesky_banded(H.banded(), lower=False, check_finite=False)
+        except (np.linalg.LinAlgError, sla.LinAlgError, ValueError) as exc:
+            raise ProblemError(
+                "the Hessian is not positive definite: no equilibrium derivative", ("hessian",)
+            ) from exc
+        x = -sla.cho_solve_banded((c, False), rhs, check_finite=False)
+        return x[:, : 3 * n].reshape(N, 3, n, 3), x[:, 3 * n :].reshape(N, 3, 3)
+
+    def torque_scale(self, mu: FloatArray, B: FloatArray) -> float:
+        """The magnitude [N m] of the largest torques in a balance (spring, gravity, magnetic)."""
+        mag = float(self.fraction @ np.linalg.norm(mu, axis=1)[self.segment]) * float(
+            np.linalg.norm(B)
+        )
+        return self.k_ref + self._grav_scale + mag
+
+
+# --------------------------------------------------------------------------- equilibria
+@dataclass(slots=True)
+class SpatialEquilibrium:
+    """A solver outcome: orientations R (N, 3, 3), joint rotations phi (N, 3) [rad], the
+    largest joint torque [N m], whether Newton converged, whether the Hessian (link-local
+    coordinates) is positive definite there, the iterations, the energy [J] and the Hessian."""
+
+    R: FloatArray
+    phi: FloatArray
+    torque_norm: float
+    converged: bool
+    positive_definite: bool
+    iterations: int
+    energy: float
+    hessian: BlockTridiagonal
+
+
+def equilibrium(
+    chain: SpatialChain,
+    phi0: FloatArray,
+    mu: FloatArray,
+    B: FloatArray,
+    *,
+    gradient_tol: float = 1e-11,
+    max_newton: int = 100,
+    max_step: float = 0.5,
+) -> SpatialEquilibrium:
+    """The energy minimum reached by descent from phi0: modified Newton in the link-local
+    coordinates with Armijo backtracking along R_j exp(t delta_j).
+
+    Converged when the joint torques are below gradient_tol * chain.torque_scale on a
+    positive definite Hessian. Where the Hessian is indefinite it is shifted past its lowest
+    eigenvalue, and near a saddle the step follows the negative-curvature direction downhill.
+    Never raises for a hard case: at most max_newton iterations, then converged=False.
+    ``max_step`` [rad] caps the largest link rotation of one step.
+    """
+    mu, B = chain.check(mu, B)
+    R = chain.orientations(phi0)
+    tol = gradient_tol * chain.torque_scale(mu, B)
+    scale = float(np.mean(chain.stiffness))
+    U, g, H = chain.evaluate(R, mu, B)
+    converged = pd = False
+    it = 0
+    for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
+        gn = float(np.abs(chain.joint_torques(R, g)).max())
+        if not (math.isfinite(gn) and math.isfinite(U)):
+            break
+        p = H.solve(-g)
+        pd = p is not None
+        if pd and gn <= tol:
+            converged = True
+            break
+        if p is None:
+            lam, v = H.lowest()
+            Hs = BlockTridiagonal(H.diag + (-lam + 1e-3 * scale) * np.eye(3), H.off)
+            p = Hs.solve(-g)
+            if p is None:
+                p = -g / scale
+            if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                sgn = 0.1 if float(np.sum(g * v)) <= 0.0 else -0.1
+                p = p + sgn * v / float(np.max(np.abs(v)))
+        pn = float(np.linalg.norm(p, axis=1).max())
+        if not math.isfinite(pn):
+            break
+        if pn > max_step:
+            p *= max_step / pn
+            pn = max_step
+        if pd and pn < 1e-4:
+            # in Newton's quadratic region energy differences drown in round-off: take the
+            # full step when it lowers the torques
+            R_try = chain.retract(R, p)
+            U_try, g_try, H_try = chain.evaluate(R_try, mu, B)
+            if float(np.abs(chain.joint_torques(R_try, g_try)).max()) < gn:
+                R, U, g, H = R_try, U_try, g_try, H_try
+                continue
+        slope = float(np.sum(g * p))
+        t = 1.0
+        accepted = False
+        for _ls in range(40):
+            R_try = chain.retract(R, t * p)
+            U_try, g_try, H_try = chain.evaluate(R_try, mu, B)
+            if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
+                gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
+            ):
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            break
+        R, U, g, H = R_try, U_try, g_try, H_try
+    gn = float(np.abs(chain.joint_torques(R, g)).max())
+    if not converged:
+        pd = H.solve(-g) is not None
+        converged = pd and gn <= 1e3 * tol
+    return SpatialEquilibrium(
+        R=R,
+        phi=chain.joint_rotations(R),
+        torque_norm=gn,
+        converged=converged,
+        positive_definite=pd,
+        iterations=it,
+        energy=U,
+        hessian=H,
+    )
+
+
+__all__ = [
+    "BlockTridiagonal",
+    "SpatialChain",
+    "SpatialEnvironment",
+    "SpatialEquilibrium",
+    "equilibrium",
+    "hat",
+    "quaternions",
+    "right_jacobian_inverse",
+    "so3_exp",
+    "so3_log",
+]
