@@ -322,8 +322,7 @@ class SpatialChain:
         phi = np.asarray(phi, dtype=np.float64)
         if phi.shape != (self.n_links, 3) or not np.all(np.isfinite(phi)):
             raise ProblemError(
-                f"joint rotations must be finite with shape ({self.n_links}, 3), "
-                f"got {phi.shape}",
+                f"joint rotations must be finite with shape ({self.n_links}, 3), got {phi.shape}",
                 ("joint_rotations_rad",),
             )
         Q = so3_exp(phi)

@@ -1,0 +1,396 @@
+"""The 3-D chain against finite differences, closed forms, the planar chain and invariants."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from solvers import Environment, ProblemError, StiffnessRule, Tentacle
+from solvers.chain import Chain, congruence_T, minimize
+from solvers.spatial import (
+    SpatialChain,
+    SpatialEnvironment,
+    equilibrium,
+    quaternions,
+    so3_exp,
+    so3_log,
+)
+
+RULES = [StiffnessRule.PAPER, StiffnessRule.CONSISTENT]
+
+
+def _random_problem(rng: np.random.Generator, L: int, rule: StiffnessRule, step: int = 2):
+    t = Tentacle(n_segments=3, links_per_segment=L, stiffness_rule=rule)
+    env = SpatialEnvironment(gravity=tuple(rng.normal(size=3) * 6.0))
+    ch = SpatialChain.at_step(t, env, step)
+    phi = rng.normal(size=(ch.n_links, 3)) * 0.6
+    mu = rng.normal(size=(3, 3)) * t.moment_magnitude
+    B = rng.normal(size=3) * 0.005
+    return ch, ch.orientations(phi), mu, B
+
+
+def _energy_at(ch: SpatialChain, R: np.ndarray, mu, B, delta: np.ndarray) -> float:
+    return ch.energy(R @ so3_exp(delta.reshape(-1, 3)), mu, B)
+
+
+# ------------------------------------------------------------------------------ SO(3)
+def test_exp_log_round_trip_including_small_and_near_pi_angles() -> None:
+    rng = np.random.default_rng(0)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate(
+        [[0.0, 1e-13, 1e-7, 1e-3, 0.099, 0.101, 1.0], np.pi - np.logspace(-9, -1, 7)]
+    )
+    for a in angles:
+        phi = a * axes
+        R = so3_exp(phi)
+        assert np.allclose(R @ np.swapaxes(R, 1, 2), np.eye(3), atol=1e-14)
+        assert np.allclose(np.linalg.det(R), 1.0)
+        assert np.abs(so3_log(R) - phi).max() < 1e-9 * max(a, 1e-3)
+    # the quaternion rotates vectors as R does: v' = q v q*
+    phi = axes[:5] * 2.0
+    q = quaternions(so3_exp(phi))
+    w, v = q[:, 0], q[:, 1:]
+    x = np.array([0.3, -1.0, 0.5])
+    rotated = (
+        (w**2 - np.sum(v * v, 1))[:, None] * x
+        + 2.0 * np.sum(v * x, 1)[:, None] * v
+        + 2.0 * w[:, None] * np.cross(v, x)
+    )
+    assert np.allclose(rotated, so3_exp(phi) @ x, atol=1e-13)
+
+
+def test_orientations_and_joint_rotations_are_inverse() -> None:
+    rng = np.random.default_rng(1)
+    ch = SpatialChain.at_step(Tentacle(n_segments=3, links_per_segment=2), SpatialEnvironment(), 3)
+    phi = rng.normal(size=(ch.n_links, 3)) * 0.8
+    R = ch.orientations(phi)
+    assert np.allclose(R[0], so3_exp(phi[0]))
+    assert np.allclose(R[2], so3_exp(phi[0]) @ so3_exp(phi[1]) @ so3_exp(phi[2]))
+    assert np.abs(ch.joint_rotations(R) - phi).max() < 1e-13
+    d, p = ch.kinematics(R)
+    assert np.allclose(d, R @ np.array([0.0, -1.0, 0.0]))
+    assert np.allclose(np.linalg.norm(np.diff(p, axis=0), axis=1), ch.h)
+
+
+# ------------------------------------------------------------------ finite differences
+@pytest.mark.parametrize("L", [1, 2])
+@pytest.mark.parametrize("rule", RULES)
+def test_gradient_and_hessian_match_finite_differences(L: int, rule: StiffnessRule) -> None:
+    rng = np.random.default_rng(10 + L)
+    ch, R, mu, B = _random_problem(rng, L, rule)
+    U, g, H = ch.evaluate(R, mu, B)
+    assert U == pytest.approx(ch.energy(R, mu, B), rel=1e-14)
+    n3 = 3 * ch.n_links
+    I3 = np.eye(n3)
+    e = 1e-5
+    g_fd = np.array(
+        [
+            (_energy_at(ch, R, mu, B, e * I3[a]) - _energy_at(ch, R, mu, B, -e * I3[a])) / (2 * e)
+            for a in range(n3)
+        ]
+    )
+    assert np.abs(g_fd - g.ravel()).max() <= 1e-8 * np.abs(g).max()
+    e = 1e-4
+    Hfd = np.empty((n3, n3))
+    for a in range(n3):
+        for b in range(a, n3):
+            pp = _energy_at(ch, R, mu, B, e * (I3[a] + I3[b]))
+            pm = _energy_at(ch, R, mu, B, e * (I3[a] - I3[b]))
+            mp = _energy_at(ch, R, mu, B, e * (I3[b] - I3[a]))
+            mm = _energy_at(ch, R, mu, B, -e * (I3[a] + I3[b]))
+            Hfd[a, b] = Hfd[b, a] = (pp - pm - mp + mm) / (4 * e * e)
+    Hf = H.full()
+    assert np.allclose(Hf, Hf.T)
+    assert np.abs(Hfd - Hf).max() <= 1e-6 * np.abs(Hf).max()
+    # block tridiagonal: links two apart do not interact
+    for i in range(ch.n_links):
+        for j in range(i + 2, ch.n_links):
+            assert np.all(Hf[3 * i : 3 * i + 3, 3 * j : 3 * j + 3] == 0.0)
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_joint_torques_are_the_energy_gradient_in_joint_coordinates(L: int) -> None:
+    """tau_i = dU/d eps_i with eps_i rotating links i.. about link i's body frame."""
+    rng = np.random.default_rng(20 + L)
+    ch, R, mu, B = _random_problem(rng, L, StiffnessRule.CONSISTENT)
+    tau = ch.torques(R, mu, B)
+
+    def moved(i: int, eps: np.ndarray) -> np.ndarray:
+        R2 = R.copy()
+        M = R[i] @ so3_exp(eps) @ R[i].T
+        R2[i:] = M @ R[i:]
+        return R2
+
+    e = 1e-6
+    for i in range(ch.n_links):
+        for a in range(3):
+            v = e * np.eye(3)[a]
+            fd = (ch.energy(moved(i, v), mu, B) - ch.energy(moved(i, -v), mu, B)) / (2 * e)
+            assert fd == pytest.approx(tau[i, a], abs=1e-8 * np.abs(tau).max())
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_design_jacobians_match_finite_differences(L: int) -> None:
+    rng = np.random.default_rng(30 + L)
+    ch, R, mu, B = _random_problem(rng, L, StiffnessRule.CONSISTENT)
+    dg_dmu, dg_dB, dtau_dmu, dtau_dB = ch.design_jacobians(R, mu, B)
+    n = ch.tentacle.n_segments
+
+    def both(mu_, B_):
+        g = ch.evaluate(R, mu_, B_)[1]
+        return g, ch.joint_torques(R, g)
+
+    em, eb = 1e-3 * ch.tentacle.moment_magnitude, 1e-5
+    for s in range(n):
+        for c in range(3):
+            dm = np.zeros_like(mu)
+            dm[s, c] = em
+            gp, tp = both(mu + dm, B)
+            gm, tm = both(mu - dm, B)
+            assert np.allclose((gp - gm) / (2 * em), dg_dmu[:, :, s, c], rtol=1e-7, atol=1e-12)
+            assert np.allclose((tp - tm) / (2 * em), dtau_dmu[:, :, s, c], rtol=1e-7, atol=1e-12)
+    for c in range(3):
+        db = eb * np.eye(3)[c]
+        gp, tp = both(mu, B + db)
+        gm, tm = both(mu, B - db)
+        assert np.allclose((gp - gm) / (2 * eb), dg_dB[:, :, c], rtol=1e-7, atol=1e-10)
+        assert np.allclose((tp - tm) / (2 * eb), dtau_dB[:, :, c], rtol=1e-7, atol=1e-10)
+    # segments not outside at this step carry no torque
+    assert np.all(dg_dmu[:, :, 2, :] == 0.0)
+
+
+# --------------------------------------------------------------------------- equilibria
+@pytest.mark.parametrize("L", [1, 2])
+def test_newton_reaches_a_stable_equilibrium_and_its_design_derivatives(L: int) -> None:
+    rng = np.random.default_rng(40 + L)
+    t = Tentacle(n_segments=4, links_per_segment=L, stiffness_rule=StiffnessRule.CONSISTENT)
+    env = SpatialEnvironment(gravity=(0.0, -9.81, 3.0))
+    ch = SpatialChain.at_step(t, env, 4)
+    mu = rng.normal(size=(4, 3))
+    mu *= t.moment_magnitude / np.linalg.norm(mu, axis=1, keepdims=True)
+    B = np.array([0.004, -0.001, 0.003])
+    eq = equilibrium(ch, np.zeros((ch.n_links, 3)), mu, B)
+    assert eq.converged and eq.positive_definite
+    tau = ch.torques(eq.R, mu, B)
+    assert np.abs(tau).max() <= 1e-9 * ch.torque_scale(mu, B)
+    assert np.abs(tau).max() == pytest.approx(eq.torque_norm, abs=1e-18)
+    assert np.linalg.eigvalsh(eq.hessian.full())[0] > 0.0
+    margin, lam = ch.stability(eq.R, eq.hessian)
+    assert margin > 0.0 and lam > 0.0
+    assert np.abs(eq.phi).max() > 0.1  # it did bend (and twist) out of the plane
+    assert np.abs(eq.phi[:, 0]).max() > 1e-3 and np.abs(eq.phi[:, 2]).max() > 1e-3
+    # total derivative of the equilibrium w.r.t. the field, against re-solved equilibria
+    _, ddelta_dB = ch.equilibrium_jacobians(eq.R, eq.hessian, mu, B)
+    e = 1e-6
+    for c in range(3):
+        db = e * np.eye(3)[c]
+        Rp = equilibrium(ch, eq.phi, mu, B + db).R
+        Rm = equilibrium(ch, eq.phi, mu, B - db).R
+        dp = so3_log(np.swapaxes(eq.R, 1, 2) @ Rp)
+        dm = so3_log(np.swapaxes(eq.R, 1, 2) @ Rm)
+        fd = (dp - dm) / (2 * e)
+        assert np.abs(fd - ddelta_dB[:, :, c]).max() <= 1e-5 * np.abs(ddelta_dB).max()
+
+
+def _single_link(**kw) -> tuple[Tentacle, SpatialChain]:
+    t = Tentacle(n_segments=1, links_per_segment=1, **kw)
+    return t, SpatialChain.at_step(t, SpatialEnvironment(gravity=(0.0, 0.0, 0.0)), 1)
+
+
+def test_single_link_bends_by_the_closed_form_angle_in_any_perpendicular_field() -> None:
+    """mu = C e_ins, B perpendicular to it: k theta = C |B| cos theta, about e_ins x B."""
+    t, ch = _single_link()
+    e = np.array([0.0, -1.0, 0.0])
+    C = t.moment_magnitude
+    k = t.homogenised_young_modulus * t.second_moment / t.segment_length  # paper rule, L = 1
+    assert ch.stiffness[0] == pytest.approx(k, rel=1e-14)
+    mu = (C * e)[None, :]
+    for alpha in (0.0, 0.7, 2.0):  # direction of B in the plane perpendicular to e_ins
+        for Bn in (0.001, 0.004):
+            n_hat = np.array([math.cos(alpha), 0.0, math.sin(alpha)])
+            B = Bn * n_hat
+            theta = brentq(lambda th, Bn=Bn: k * th - C * Bn * math.cos(th), 0.0, math.pi / 2)
+            eq = equilibrium(ch, np.zeros((1, 3)), mu, B)
+            assert eq.converged and eq.positive_definite
+            axis = np.cross(e, n_hat)
+            assert np.allclose(eq.phi[0], theta * axis, atol=1e-10)
+            d = eq.R[0] @ e
+            assert d @ n_hat == pytest.approx(math.sin(theta), abs=1e-10)
+
+
+def test_pure_torsion_twists_by_the_closed_form_angle_with_the_torsion_spring() -> None:
+    """mu perpendicular to the axis, B perpendicular to the axis at angle a from mu:
+    k_t psi = C |B| sin(a - psi) with k_t = G J / l = k_b / (1 + nu)."""
+    for nu in (0.5, 0.3):
+        t, ch = _single_link(poisson_ratio=nu)
+        C = t.moment_magnitude
+        E, I, ell = t.homogenised_young_modulus, t.second_moment, t.segment_length
+        k_t = (E / (2 * (1 + nu))) * (2 * I) / ell
+        assert ch.torsion[0] == pytest.approx(k_t, rel=1e-14)
+        mu = np.array([[C, 0.0, 0.0]])
+        e = np.array([0.0, -1.0, 0.0])
+        for a in (0.5, 1.2):
+            Bn = 0.003
+            # rotating x about e = -y by a: (cos a, 0, sin a)
+            B = Bn * (so3_exp(a * e) @ np.array([1.0, 0.0, 0.0]))
+            psi = brentq(lambda p, a=a: k_t * p - C * Bn * math.sin(a - p), 0.0, a)
+            eq = equilibrium(ch, np.zeros((1, 3)), mu, B)
+            assert eq.converged and eq.positive_definite
+            assert np.allclose(eq.phi[0], psi * e, atol=1e-10)
+
+
+# ------------------------------------------------------------------ the planar special case
+@pytest.mark.parametrize("L", [1, 2])
+@pytest.mark.parametrize("rule", RULES)
+def test_restricted_to_the_plane_it_is_the_planar_chain(L: int, rule: StiffnessRule) -> None:
+    rng = np.random.default_rng(50 + L)
+    t = Tentacle(n_segments=4, links_per_segment=L, stiffness_rule=rule)
+    env2 = Environment(gravity=(1.5, -9.81))
+    env3 = SpatialEnvironment.from_planar(env2)
+    outcomes = {"stays": 0, "twists away": 0}
+    for step in (1, 3, 4, 4, 4):
+        pc = Chain.at_step(t, env2, step)
+        ch = SpatialChain.at_step(t, env3, step)
+        N = ch.n_links
+        assert N == pc.n_links == step * L
+        mu2 = rng.normal(size=(4, 2)) * t.moment_magnitude
+        B2 = rng.normal(size=2) * 0.003
+        mu3, B3 = np.c_[mu2, np.zeros(4)], np.r_[B2, 0.0]
+        # any planar configuration: energy, in-plane gradient, in-plane Hessian
+        q = rng.normal(size=N) * 0.4
+        phi = np.zeros((N, 3))
+        phi[:, 2] = q
+        R = ch.orientations(phi)
+        theta = np.cumsum(q)
+        alpha, beta = pc.loads(mu2, B2)
+        U2, g2, H2 = pc.evaluate(theta, alpha, beta)
+        U3, g3, H3 = ch.evaluate(R, mu3, B3)
+        scale = abs(U2) + pc.k_ref
+        assert U3 == pytest.approx(U2, abs=1e-13 * scale)
+        assert np.abs(g3[:, 2] - g2).max() <= 1e-13 * scale
+        assert np.abs(g3[:, :2]).max() <= 1e-13 * scale  # no out-of-plane torque
+        assert np.abs(H3.full()[2::3, 2::3] - H2.full()).max() <= 1e-12 * scale
+        tau = ch.torques(R, mu3, B3)
+        assert np.abs(tau[:, 2] - pc.torques(theta, mu2, B2)).max() <= 1e-13 * scale
+        # the planar equilibrium is a 3-D equilibrium; where it is stable out of the plane
+        # too the 3-D descent started near it (an in-plane perturbation) returns to it,
+        # where it is not the descent leaves the plane to a lower, stable equilibrium
+        eq2 = minimize(pc, np.zeros(N), mu2, B2)
+        assert eq2.converged and eq2.positive_definite
+        phi2 = np.zeros((N, 3))
+        phi2[:, 2] = eq2.q
+        R2 = ch.orientations(phi2)
+        tau2 = ch.torques(R2, mu3, B3)
+        assert np.abs(tau2).max() <= 1e-9 * ch.torque_scale(mu3, B3)
+        Hq = ch.joint_hessian(R2, ch.evaluate(R2, mu3, B3)[2])
+        Hq2 = congruence_T(eq2.hessian.full())
+        # the joint Hessian's in-plane block is the planar q-Hessian, decoupled from the rest
+        assert np.abs(Hq[2::3, 2::3] - Hq2).max() <= 1e-12 * np.abs(Hq2).max()
+        ip = np.arange(2, 3 * N, 3)
+        op = np.setdiff1d(np.arange(3 * N), ip)
+        assert np.abs(Hq[np.ix_(ip, op)]).max() <= 1e-12 * np.abs(Hq2).max()
+        lam_in = float(np.linalg.eigvalsh(Hq2)[0])
+        lam_out = float(np.linalg.eigvalsh(Hq[np.ix_(op, op)])[0])
+        assert pc.stability(eq2.hessian)[1] == pytest.approx(lam_in, rel=1e-8)
+        phi2[:, 2] += 0.02 * rng.normal(size=N)
+        eq3 = equilibrium(ch, phi2, mu3, B3)
+        assert eq3.converged and eq3.positive_definite
+        if lam_out > 0.0:
+            outcomes["stays"] += 1
+            assert np.abs(eq3.phi[:, 2] - eq2.q).max() <= 1e-9
+            assert np.abs(eq3.phi[:, :2]).max() <= 1e-12
+            assert eq3.energy == pytest.approx(eq2.energy, abs=1e-12 * scale)
+            assert ch.stability(eq3.R, eq3.hessian)[1] == pytest.approx(min(lam_in, lam_out))
+        else:
+            outcomes["twists away"] += 1
+            assert eq3.energy < eq2.energy
+            assert np.abs(eq3.phi[:, :2]).max() > 1e-3
+        # from straight, under fields weak enough for one in-plane equilibrium branch: the
+        # same equilibrium wherever the planar one is stable in 3-D
+        weak = minimize(pc, np.zeros(N), mu2, 0.3 * B2)
+        weak3 = equilibrium(ch, np.zeros((N, 3)), mu3, 0.3 * B3)
+        assert weak.converged and weak3.converged
+        if _out_of_plane_min_eig(ch, weak.q, mu3, 0.3 * B3) > 0.0:
+            outcomes["stays"] += 1
+            assert np.abs(weak3.phi[:, 2] - weak.q).max() <= 1e-9
+            assert np.abs(weak3.phi[:, :2]).max() <= 1e-12
+        else:
+            assert weak3.energy < weak.energy
+    assert outcomes["stays"] >= 2
+
+
+def _out_of_plane_min_eig(ch: SpatialChain, q: np.ndarray, mu3, B3) -> float:
+    N = ch.n_links
+    phi = np.zeros((N, 3))
+    phi[:, 2] = q
+    R = ch.orientations(phi)
+    Hq = ch.joint_hessian(R, ch.evaluate(R, mu3, B3)[2])
+    op = np.setdiff1d(np.arange(3 * N), np.arange(2, 3 * N, 3))
+    return float(np.linalg.eigvalsh(Hq[np.ix_(op, op)])[0])
+
+
+# -------------------------------------------------------------------------- invariance
+@pytest.mark.parametrize("L", [1, 2])
+def test_frame_objectivity_under_rotation_about_the_insertion_axis(L: int) -> None:
+    """Rotating B, g and every mu_s about e_ins by Q maps the solution to Q R Q^T."""
+    rng = np.random.default_rng(60 + L)
+    t = Tentacle(n_segments=3, links_per_segment=L, stiffness_rule=StiffnessRule.CONSISTENT)
+    g = np.array([2.0, -9.81, 1.0])
+    e = np.array([0.0, -1.0, 0.0])
+    Q = so3_exp(0.9 * e)
+    ch = SpatialChain.at_step(t, SpatialEnvironment(gravity=tuple(g)), 3)
+    chq = SpatialChain.at_step(t, SpatialEnvironment(gravity=tuple(Q @ g)), 3)
+    mu = rng.normal(size=(3, 3)) * t.moment_magnitude
+    B = np.array([0.003, 0.001, -0.002])
+    muq, Bq = mu @ Q.T, Q @ B
+    R = ch.orientations(rng.normal(size=(ch.n_links, 3)) * 0.5)
+    Rq = Q @ R @ Q.T
+    U, gr, H = ch.evaluate(R, mu, B)
+    Uq, grq, Hq = chq.evaluate(Rq, muq, Bq)
+    assert Uq == pytest.approx(U, rel=1e-12)
+    assert np.allclose(grq, gr @ Q.T, rtol=0, atol=1e-12 * np.abs(gr).max())
+    Qb = np.kron(np.eye(ch.n_links), Q)
+    assert np.allclose(Hq.full(), Qb @ H.full() @ Qb.T, rtol=0, atol=1e-11 * np.abs(H.full()).max())
+    eq = equilibrium(ch, np.zeros((ch.n_links, 3)), mu, B)
+    eqq = equilibrium(chq, np.zeros((ch.n_links, 3)), muq, Bq)
+    assert eq.converged and eqq.converged
+    assert np.abs(eqq.R - Q @ eq.R @ Q.T).max() <= 1e-9
+    assert np.allclose(eqq.phi, eq.phi @ Q.T, atol=1e-9)
+    assert chq.stability(eqq.R, eqq.hessian)[1] == pytest.approx(
+        ch.stability(eq.R, eq.hessian)[1], rel=1e-8
+    )
+    # a rotation about another axis is no symmetry: the torsion axis is the body's e_ins
+    P = so3_exp(0.9 * np.array([1.0, 0.0, 0.0]))
+    R_bad = P @ R @ P.T
+    chp = SpatialChain.at_step(t, SpatialEnvironment(gravity=tuple(P @ g)), 3)
+    assert abs(chp.evaluate(R_bad, mu @ P.T, P @ B)[0] - U) > 1e-6 * abs(U)
+
+
+# ------------------------------------------------------------------------------ inputs
+def test_bad_inputs_raise_problem_errors_saying_where() -> None:
+    t = Tentacle(n_segments=2)
+    ch = SpatialChain.at_step(t, SpatialEnvironment(), 2)
+    with pytest.raises(ProblemError) as err:
+        equilibrium(ch, np.zeros((2, 3)), np.zeros((2, 2)), np.zeros(3))
+    assert err.value.location == ("magnetization",)
+    with pytest.raises(ProblemError) as err:
+        equilibrium(ch, np.zeros((2, 3)), np.zeros((2, 3)), np.array([0.0, np.nan, 0.0]))
+    assert err.value.location == ("fields",)
+    with pytest.raises(ProblemError) as err:
+        ch.orientations(np.zeros((3, 3)))
+    assert err.value.location == ("joint_rotations_rad",)
+    with pytest.raises(ProblemError) as err:
+        SpatialChain.at_step(Tentacle(poisson_ratio=0.7), SpatialEnvironment(), 1)
+    assert err.value.location == ("tentacle", "poisson_ratio")
+    with pytest.raises(ProblemError):
+        SpatialEnvironment(gravity=(0.0, -9.81))  # type: ignore[arg-type]
+    with pytest.raises(ProblemError):
+        SpatialEnvironment(insertion_direction=(0.0, -2.0, 0.0))
+    with pytest.raises(ProblemError):
+        SpatialChain.at_step(t, SpatialEnvironment(), 3)
+    with pytest.raises(ProblemError):
+        SpatialChain(t, Environment(), 0.01)  # type: ignore[arg-type]
