@@ -83,7 +83,7 @@ def test_gradient_and_hessian_match_finite_differences(L: int, rule: StiffnessRu
     rng = np.random.default_rng(10 + L)
     ch, R, mu, B = _random_problem(rng, L, rule)
     U, g, H = ch.evaluate(R, mu, B)
-    assert U == pytest.approx(ch.energy(R, mu, B), rel=1e-14)
+    assert ch.energy(R, mu, B) == pytest.approx(U, rel=1e-14)
     n3 = 3 * ch.n_links
     I3 = np.eye(n3)
     e = 1e-5
@@ -237,7 +237,7 @@ def test_pure_torsion_twists_by_the_closed_form_angle_with_the_torsion_spring() 
             Bn = 0.003
             # rotating x about e = -y by a: (cos a, 0, sin a)
             B = Bn * (so3_exp(a * e) @ np.array([1.0, 0.0, 0.0]))
-            psi = brentq(lambda p, a=a: k_t * p - C * Bn * math.sin(a - p), 0.0, a)
+            psi = brentq(lambda p, a=a, k=k_t, cb=C * Bn: k * p - cb * math.sin(a - p), 0.0, a)
             eq = equilibrium(ch, np.zeros((1, 3)), mu, B)
             assert eq.converged and eq.positive_definite
             assert np.allclose(eq.phi[0], psi * e, atol=1e-10)
@@ -270,7 +270,7 @@ def test_restricted_to_the_plane_it_is_the_planar_chain(L: int, rule: StiffnessR
         U2, g2, H2 = pc.evaluate(theta, alpha, beta)
         U3, g3, H3 = ch.evaluate(R, mu3, B3)
         scale = abs(U2) + pc.k_ref
-        assert U3 == pytest.approx(U2, abs=1e-13 * scale)
+        assert abs(U3 - U2) <= 1e-13 * scale
         assert np.abs(g3[:, 2] - g2).max() <= 1e-13 * scale
         assert np.abs(g3[:, :2]).max() <= 1e-13 * scale  # no out-of-plane torque
         assert np.abs(H3.full()[2::3, 2::3] - H2.full()).max() <= 1e-12 * scale
