@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
+from . import _spatial_kernels
 from .chain import Chain
 from .errors import ProblemError
 from .model import Environment, FloatArray, Tentacle
@@ -384,12 +385,31 @@ class SpatialChain:
         return elastic - float(np.sum(b * beta) + np.sum(we * gamma))
 
     def evaluate(
-        self, R: FloatArray, mu: FloatArray, B: FloatArray
+        self, R: FloatArray, mu: FloatArray, B: FloatArray, *, compiled: bool = True
     ) -> tuple[float, FloatArray, BlockTridiagonal]:
         """U [J], the gradient g (N, 3) [N m] and the Hessian [N m/rad] in the link-local
         coordinates delta (R_j -> R_j exp([delta_j]x)): the exact second-order expansion
-        U(R exp(delta)) = U + g . delta + 1/2 delta^T H delta + O(|delta|^3)."""
+        U(R exp(delta)) = U + g . delta + 1/2 delta^T H delta + O(|delta|^3).
+
+        ``compiled`` runs the numba kernel (solvers/_spatial_kernels.py); False the NumPy
+        code below, which is its reference (tests/unit/test_spatial.py checks both)."""
         N = self.n_links
+        if compiled:
+            g_out = np.empty((N, 3))
+            D_out = np.empty((N, 3, 3))
+            off_out = np.zeros((max(N - 1, 0), 3, 3))
+            U = _spatial_kernels.evaluate(
+                np.ascontiguousarray(R, dtype=np.float64),
+                self.K,
+                self.body_moments(mu),
+                np.ascontiguousarray(B, dtype=np.float64),
+                self.lever[:, None] * self.e_ins,
+                self.g,
+                g_out,
+                D_out,
+                off_out,
+            )
+            return float(U), g_out, BlockTridiagonal(D_out, off_out)
         Q = self.relative(R)
         phi = so3_log(Q)
         K = self.K

@@ -77,12 +77,15 @@ def test_orientations_and_joint_rotations_are_inverse() -> None:
 
 
 # ------------------------------------------------------------------ finite differences
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("L", [1, 2])
 @pytest.mark.parametrize("rule", RULES)
-def test_gradient_and_hessian_match_finite_differences(L: int, rule: StiffnessRule) -> None:
+def test_gradient_and_hessian_match_finite_differences(
+    L: int, rule: StiffnessRule, compiled: bool
+) -> None:
     rng = np.random.default_rng(10 + L)
     ch, R, mu, B = _random_problem(rng, L, rule)
-    U, g, H = ch.evaluate(R, mu, B)
+    U, g, H = ch.evaluate(R, mu, B, compiled=compiled)
     assert ch.energy(R, mu, B) == pytest.approx(U, rel=1e-14)
     n3 = 3 * ch.n_links
     I3 = np.eye(n3)
@@ -110,6 +113,22 @@ def test_gradient_and_hessian_match_finite_differences(L: int, rule: StiffnessRu
     for i in range(ch.n_links):
         for j in range(i + 2, ch.n_links):
             assert np.all(Hf[3 * i : 3 * i + 3, 3 * j : 3 * j + 3] == 0.0)
+
+
+def test_compiled_kernel_equals_the_numpy_reference_at_all_angle_scales() -> None:
+    rng = np.random.default_rng(5)
+    t = Tentacle(n_segments=4, links_per_segment=2, stiffness_rule=StiffnessRule.CONSISTENT)
+    ch = SpatialChain.at_step(t, SpatialEnvironment(gravity=(1.0, -9.81, 2.0)), 4)
+    for scale in (0.0, 1e-9, 0.02, 0.099, 0.3, 1.5):  # both sides of the series switch
+        phi = rng.normal(size=(ch.n_links, 3)) * scale
+        R = ch.orientations(phi)
+        mu = rng.normal(size=(4, 3)) * t.moment_magnitude
+        B = rng.normal(size=3) * 0.005
+        Ua, ga, Ha = ch.evaluate(R, mu, B, compiled=False)
+        Ub, gb, Hb = ch.evaluate(R, mu, B, compiled=True)
+        assert abs(Ua - Ub) <= 1e-14 * abs(Ua)
+        assert np.abs(ga - gb).max() <= 1e-14 * np.abs(ga).max()
+        assert np.abs(Ha.full() - Hb.full()).max() <= 1e-14 * np.abs(Ha.full()).max()
 
 
 @pytest.mark.parametrize("L", [1, 2])

@@ -1,0 +1,209 @@
+"""Compiled energy, gradient and Hessian of the 3-D chain (numba, cached on disk).
+
+The same arithmetic as ``SpatialChain.evaluate`` (solvers/spatial.py, which documents the
+model and the coordinates) in one loop over the joints: for the few links of a design step
+NumPy's per-call overhead, not the arithmetic, is the cost. Conventions are spatial.py's:
+R (N, 3, 3) link orientations, K (N, 3, 3) joint stiffness matrices, b (N, 3) body moments,
+we (N, 3) gravity levers times e_ins, B and g (3,) world vectors; the gradient and the
+block-tridiagonal Hessian are in the link-local coordinates R_j exp([delta_j]x).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_SMALL = 0.1  # as spatial._SMALL
+
+
+@njit(cache=True)
+def _log(Q, phi):  # pragma: no cover - compiled
+    """phi = log(Q) through the unit quaternion (Shepperd), |phi| <= pi."""
+    tr = Q[0, 0] + Q[1, 1] + Q[2, 2]
+    c0 = 1.0 + tr
+    c1 = 1.0 + 2.0 * Q[0, 0] - tr
+    c2 = 1.0 + 2.0 * Q[1, 1] - tr
+    c3 = 1.0 + 2.0 * Q[2, 2] - tr
+    if c0 >= c1 and c0 >= c2 and c0 >= c3:
+        r = 0.5 * math.sqrt(max(c0, 0.0))
+        s = 0.25 / r
+        w, x, y, z = r, (Q[2, 1] - Q[1, 2]) * s, (Q[0, 2] - Q[2, 0]) * s, (Q[1, 0] - Q[0, 1]) * s
+    elif c1 >= c2 and c1 >= c3:
+        r = 0.5 * math.sqrt(max(c1, 0.0))
+        s = 0.25 / r
+        w, x, y, z = (Q[2, 1] - Q[1, 2]) * s, r, (Q[0, 1] + Q[1, 0]) * s, (Q[0, 2] + Q[2, 0]) * s
+    elif c2 >= c3:
+        r = 0.5 * math.sqrt(max(c2, 0.0))
+        s = 0.25 / r
+        w, x, y, z = (Q[0, 2] - Q[2, 0]) * s, (Q[0, 1] + Q[1, 0]) * s, r, (Q[1, 2] + Q[2, 1]) * s
+    else:
+        r = 0.5 * math.sqrt(max(c3, 0.0))
+        s = 0.25 / r
+        w, x, y, z = (Q[1, 0] - Q[0, 1]) * s, (Q[0, 2] + Q[2, 0]) * s, (Q[1, 2] + Q[2, 1]) * s, r
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    nq = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / nq, x / nq, y / nq, z / nq
+    sv = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 / max(w, 1e-300) if sv < 1e-12 else 2.0 * math.atan2(sv, w) / sv
+    phi[0] = scale * x
+    phi[1] = scale * y
+    phi[2] = scale * z
+
+
+@njit(cache=True)
+def evaluate(R, K, b, B, we, gvec, g, D, off):  # pragma: no cover - compiled
+    """U [J]; fills g (N, 3), D (N, 3, 3) and off (N-1, 3, 3) (block (j, j+1))."""
+    N = R.shape[0]
+    U = 0.0
+    g[:] = 0.0
+    D[:] = 0.0
+    phi = np.empty(3)
+    lam = np.empty(3)
+    gw = np.empty(3)
+    Q = np.empty((3, 3))
+    P = np.empty((3, 3))
+    Ji = np.empty((3, 3))
+    G = np.empty((3, 3))
+    Hw = np.empty((3, 3))
+    KJ = np.empty((3, 3))
+    QH = np.empty((3, 3))
+    for j in range(N):
+        # joint j: Q = R_{j-1}^T R_j
+        for a in range(3):
+            for c in range(3):
+                if j == 0:
+                    Q[a, c] = R[0, a, c]
+                else:
+                    acc = 0.0
+                    for k in range(3):
+                        acc += R[j - 1, k, a] * R[j, k, c]
+                    Q[a, c] = acc
+        _log(Q, phi)
+        th2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+        th = math.sqrt(th2)
+        if th < _SMALL:
+            cc = 1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0 + th2**3 / 1209600.0
+            cc1 = 1.0 / 360.0 + th2 / 7560.0 + th2 * th2 / 201600.0
+        else:
+            half = 0.5 * th
+            cot = math.cos(half) / math.sin(half)
+            cc = 1.0 / th2 - cot / (2.0 * th)
+            cc1 = (
+                -2.0 / (th2 * th) + 1.0 / (4.0 * th * math.sin(half) ** 2) + cot / (2.0 * th2)
+            ) / th
+        for a in range(3):
+            acc = 0.0
+            for c in range(3):
+                acc += K[j, a, c] * phi[c]
+            lam[a] = acc
+        P[0, 0], P[0, 1], P[0, 2] = 0.0, -phi[2], phi[1]
+        P[1, 0], P[1, 1], P[1, 2] = phi[2], 0.0, -phi[0]
+        P[2, 0], P[2, 1], P[2, 2] = -phi[1], phi[0], 0.0
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += P[a, k] * P[k, c]
+                Ji[a, c] = (1.0 if a == c else 0.0) + 0.5 * P[a, c] + cc * acc
+        lp = 0.0
+        for a in range(3):
+            acc = 0.0
+            for c in range(3):
+                acc += Ji[c, a] * lam[c]
+            gw[a] = acc
+            lp += lam[a] * phi[a]
+        U += 0.5 * lp
+        # G = 1/2 [lam]x Ji + c1 (lp phi - th^2 lam) phi^T + c phi gw^T + c lp Ji - 2 c lam phi^T
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    # [lam]x[a, k]
+                    if a == k:
+                        lx = 0.0
+                    elif a == 0 and k == 1:
+                        lx = -lam[2]
+                    elif a == 0 and k == 2:
+                        lx = lam[1]
+                    elif a == 1 and k == 0:
+                        lx = lam[2]
+                    elif a == 1 and k == 2:
+                        lx = -lam[0]
+                    elif a == 2 and k == 0:
+                        lx = -lam[1]
+                    else:
+                        lx = lam[0]
+                    acc += lx * Ji[k, c]
+                G[a, c] = (
+                    0.5 * acc
+                    + cc1 * (lp * phi[a] - th2 * lam[a]) * phi[c]
+                    + cc * phi[a] * gw[c]
+                    + cc * lp * Ji[a, c]
+                    - 2.0 * cc * lam[a] * phi[c]
+                )
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += K[j, a, k] * Ji[k, c]
+                KJ[a, c] = acc
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += Ji[k, a] * KJ[k, c]
+                Hw[a, c] = acc + 0.5 * (G[a, c] + G[c, a])
+        for a in range(3):
+            g[j, a] += gw[a]
+            for c in range(3):
+                D[j, a, c] += Hw[a, c]
+        if j > 0:
+            for a in range(3):
+                acc = 0.0
+                for c in range(3):
+                    acc += Q[a, c] * gw[c]
+                g[j - 1, a] -= acc
+            # Q Hw, then Q Hw Q^T and -Q (Hw - 1/2 [gw]x)
+            for a in range(3):
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += Q[a, k] * Hw[k, c]
+                    QH[a, c] = acc
+            for a in range(3):
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += QH[a, k] * Q[c, k]
+                    D[j - 1, a, c] += acc
+            for a in range(3):
+                # Q [gw]x column by column: [gw]x e_c = gw x e_c
+                q0, q1, q2 = Q[a, 0], Q[a, 1], Q[a, 2]
+                off[j - 1, a, 0] = -QH[a, 0] + 0.5 * (q1 * gw[2] - q2 * gw[1])
+                off[j - 1, a, 1] = -QH[a, 1] + 0.5 * (q2 * gw[0] - q0 * gw[2])
+                off[j - 1, a, 2] = -QH[a, 2] + 0.5 * (q0 * gw[1] - q1 * gw[0])
+        # loads of link j: beta = R^T B, gamma = R^T g
+        b0, b1, b2 = b[j, 0], b[j, 1], b[j, 2]
+        w0, w1, w2 = we[j, 0], we[j, 1], we[j, 2]
+        be = np.zeros(3)
+        ga = np.zeros(3)
+        for a in range(3):
+            for k in range(3):
+                be[a] += R[j, k, a] * B[k]
+                ga[a] += R[j, k, a] * gvec[k]
+        U -= b0 * be[0] + b1 * be[1] + b2 * be[2] + w0 * ga[0] + w1 * ga[1] + w2 * ga[2]
+        g[j, 0] += be[1] * b2 - be[2] * b1 + ga[1] * w2 - ga[2] * w1
+        g[j, 1] += be[2] * b0 - be[0] * b2 + ga[2] * w0 - ga[0] * w2
+        g[j, 2] += be[0] * b1 - be[1] * b0 + ga[0] * w1 - ga[1] * w0
+        bb = (b0, b1, b2)
+        ww = (w0, w1, w2)
+        trace = b0 * be[0] + b1 * be[1] + b2 * be[2] + w0 * ga[0] + w1 * ga[1] + w2 * ga[2]
+        for a in range(3):
+            for c in range(3):
+                pac = bb[a] * be[c] + ww[a] * ga[c]
+                pca = bb[c] * be[a] + ww[c] * ga[a]
+                D[j, a, c] += (trace if a == c else 0.0) - 0.5 * (pac + pca)
+    return U
