@@ -526,6 +526,36 @@ class SpatialChain:
             dtau_dB[i] += Q[i + 1] @ dtau_dB[i + 1]
         return dg_dmu, dg_dB, dtau_dmu, dtau_dB
 
+    def hessian_design_jacobians(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Jacobians of the Hessian's diagonal blocks w.r.t. mu and B (for the stability LMI).
+
+        Only the magnetic load enters them: block j gains ``(b_j . beta_j) I - sym(b_j
+        beta_j^T)`` with ``beta_j = R_j^T B``, bilinear in (b_j, B); the off-diagonal blocks
+        and the springs do not depend on the design. Returns dD_dmu (N, 3, 3, n, 3)
+        [N m/rad per A m^2] and dD_dB (N, 3, 3, 3) [N m/rad per T]."""
+        n, N = self.tentacle.n_segments, self.n_links
+        b, beta, _, _ = self._loads(R, mu, B)
+        eye = np.eye(3)
+        # d/db_c: beta_c I - (e_c beta^T + beta e_c^T) / 2
+        dD_db = beta[:, None, None, :] * eye[None, :, :, None]
+        dD_db -= 0.5 * (
+            eye[None, :, None, :] * beta[:, None, :, None]
+            + beta[:, :, None, None] * eye[None, None, :, :]
+        )
+        # d/dB_k: with r_k = R^T e_k (row k of R): (b . r_k) I - (b r_k^T + r_k b^T) / 2
+        r = R  # r[j, k, :] = R_j^T e_k
+        br = np.einsum("ja,jka->jk", b, r)
+        dD_dB = br[:, None, None, :] * eye[None, :, :, None]
+        dD_dB -= 0.5 * (
+            b[:, :, None, None] * np.swapaxes(r, 1, 2)[:, None, :, :]
+            + np.swapaxes(r, 1, 2)[:, :, None, :] * b[:, None, :, None]
+        )
+        dD_dmu = np.zeros((N, 3, 3, n, 3))
+        dD_dmu[np.arange(N), :, :, self.segment, :] = self.fraction[:, None, None, None] * dD_db
+        return dD_dmu, dD_dB
+
     def equilibrium_jacobians(
         self, R: FloatArray, H: BlockTridiagonal, mu: FloatArray, B: FloatArray
     ) -> tuple[FloatArray, FloatArray]:

@@ -180,6 +180,22 @@ def test_design_jacobians_match_finite_differences(L: int) -> None:
         assert np.allclose((tp - tm) / (2 * eb), dtau_dB[:, :, c], rtol=1e-7, atol=1e-10)
     # segments not outside at this step carry no torque
     assert np.all(dg_dmu[:, :, 2, :] == 0.0)
+    # the Hessian's diagonal blocks (the stability LMI's design dependence); nothing else moves
+    dD_dmu, dD_dB = ch.hessian_design_jacobians(R, mu, B)
+    H0 = ch.evaluate(R, mu, B)[2]
+    for s in range(n):
+        for c in range(3):
+            dm = np.zeros_like(mu)
+            dm[s, c] = em
+            Hp, Hm = ch.evaluate(R, mu + dm, B)[2], ch.evaluate(R, mu - dm, B)[2]
+            fd = (Hp.diag - Hm.diag) / (2 * em)
+            assert np.allclose(fd, dD_dmu[:, :, :, s, c], rtol=1e-7, atol=1e-12)
+            assert np.array_equal(Hp.off, H0.off)
+    for c in range(3):
+        db = eb * np.eye(3)[c]
+        Hp, Hm = ch.evaluate(R, mu, B + db)[2], ch.evaluate(R, mu, B - db)[2]
+        assert np.allclose((Hp.diag - Hm.diag) / (2 * eb), dD_dB[:, :, :, c], rtol=1e-7, atol=1e-10)
+        assert np.array_equal(Hp.off, H0.off)
 
 
 # --------------------------------------------------------------------------- equilibria
@@ -413,3 +429,26 @@ def test_bad_inputs_raise_problem_errors_saying_where() -> None:
         SpatialChain.at_step(t, SpatialEnvironment(), 3)
     with pytest.raises(ProblemError):
         SpatialChain(t, Environment(), 0.01)  # type: ignore[arg-type]
+
+
+def test_partly_emerged_chain_uses_the_planar_per_link_data() -> None:
+    """A length between steps (the push-out): the last link is partly out, as in the plane."""
+    rng = np.random.default_rng(70)
+    t = Tentacle(n_segments=3, links_per_segment=2, stiffness_rule=StiffnessRule.CONSISTENT)
+    env2 = Environment(gravity=(0.5, -9.81))
+    length = 1.7 * t.segment_length
+    pc = Chain(t, env2, length)
+    ch = SpatialChain(t, SpatialEnvironment.from_planar(env2), length)
+    assert ch.n_links == pc.n_links == 4
+    assert ch.h.sum() == pytest.approx(length, rel=1e-14)
+    assert np.allclose(ch.torsion, ch.stiffness / 1.5)
+    q = rng.normal(size=4) * 0.3
+    phi = np.zeros((4, 3))
+    phi[:, 2] = q
+    mu2 = rng.normal(size=(3, 2)) * t.moment_magnitude
+    B2 = np.array([0.002, 0.001])
+    alpha, beta = pc.loads(mu2, B2)
+    U2, g2, _ = pc.evaluate(np.cumsum(q), alpha, beta)
+    U3, g3, _ = ch.evaluate(ch.orientations(phi), np.c_[mu2, np.zeros(3)], np.r_[B2, 0.0])
+    assert abs(U3 - U2) <= 1e-13 * (abs(U2) + pc.k_ref)
+    assert np.abs(g3[:, 2] - g2).max() <= 1e-13 * (abs(U2) + pc.k_ref)
