@@ -207,3 +207,52 @@ def evaluate(R, K, b, B, we, gvec, g, D, off):  # pragma: no cover - compiled
                 pca = bb[c] * be[a] + ww[c] * ga[a]
                 D[j, a, c] += (trace if a == c else 0.0) - 0.5 * (pac + pca)
     return U
+
+
+_BAND = 5  # a block-tridiagonal matrix of 3x3 blocks has 5 sub-diagonals
+
+
+@njit(cache=True)
+def _entry(D, off, i, j):  # pragma: no cover - compiled
+    bi, bj = i // 3, j // 3
+    if bi == bj:
+        return D[bi, i % 3, j % 3]
+    if bj == bi + 1:
+        return off[bi, i % 3, j % 3]
+    if bi == bj + 1:
+        return off[bj, j % 3, i % 3]
+    return 0.0
+
+
+@njit(cache=True)
+def solve_spd(D, off, rhs, x, L):  # pragma: no cover - compiled
+    """x = H^-1 rhs (flat, 3N) by banded Cholesky of the block-tridiagonal H (D, off);
+    L (3N, 6) is work space. False (x untouched) if a pivot is not positive."""
+    n = rhs.shape[0]
+    for i in range(n):
+        lo = max(0, i - _BAND)
+        for j in range(lo, i + 1):
+            s = _entry(D, off, i, j)
+            for k in range(max(lo, j - _BAND), j):
+                s -= L[i, i - k] * L[j, j - k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, 0] = math.sqrt(s)
+            else:
+                L[i, i - j] = s / L[j, 0]
+    # L y = rhs, then L^T x = y
+    for i in range(n):
+        s = rhs[i]
+        for k in range(max(0, i - _BAND), i):
+            s -= L[i, i - k] * x[k]
+        x[i] = s / L[i, 0]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, min(n, i + _BAND + 1)):
+            s -= L[k, k - i] * x[k]
+        x[i] = s / L[i, 0]
+    for i in range(n):  # noqa: SIM110  (numba compiles loops, not generator expressions)
+        if not math.isfinite(x[i]):
+            return False
+    return True

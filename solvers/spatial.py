@@ -228,7 +228,21 @@ class BlockTridiagonal:
         return ab
 
     def solve(self, rhs: FloatArray) -> FloatArray | None:
-        """H^-1 rhs (rhs (N, 3)) by banded Cholesky, or None if H is not positive definite."""
+        """H^-1 rhs (rhs (N, 3)) by banded Cholesky (compiled, O(N)), or None if H is not
+        positive definite."""
+        n = rhs.size
+        x = np.empty(n)
+        ok = _spatial_kernels.solve_spd(
+            np.ascontiguousarray(self.diag),
+            np.ascontiguousarray(self.off),
+            np.ascontiguousarray(rhs, dtype=np.float64).reshape(-1),
+            x,
+            np.zeros((n, 6)),
+        )
+        return x.reshape(-1, 3) if ok else None
+
+    def solve_reference(self, rhs: FloatArray) -> FloatArray | None:
+        """As solve, by SciPy's banded Cholesky (the compiled solve's reference)."""
         try:
             c = sla.cholesky_banded(self.banded(), lower=False, check_finite=False)
         except (np.linalg.LinAlgError, sla.LinAlgError, ValueError):

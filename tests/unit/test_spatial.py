@@ -11,6 +11,7 @@ from scipy.optimize import brentq
 from solvers import Environment, ProblemError, StiffnessRule, Tentacle
 from solvers.chain import Chain, congruence_T, minimize
 from solvers.spatial import (
+    BlockTridiagonal,
     SpatialChain,
     SpatialEnvironment,
     equilibrium,
@@ -452,3 +453,21 @@ def test_partly_emerged_chain_uses_the_planar_per_link_data() -> None:
     U3, g3, _ = ch.evaluate(ch.orientations(phi), np.c_[mu2, np.zeros(3)], np.r_[B2, 0.0])
     assert abs(U3 - U2) <= 1e-13 * (abs(U2) + pc.k_ref)
     assert np.abs(g3[:, 2] - g2).max() <= 1e-13 * (abs(U2) + pc.k_ref)
+
+
+def test_block_tridiagonal_solve_is_the_dense_solve_and_refuses_indefinite_matrices() -> None:
+    rng = np.random.default_rng(80)
+    for N in (1, 2, 5, 16):
+        D = rng.normal(size=(N, 3, 3))
+        D = D @ np.swapaxes(D, 1, 2) + 8.0 * np.eye(3)
+        H = BlockTridiagonal(D, rng.normal(size=(max(N - 1, 0), 3, 3)))
+        assert np.linalg.eigvalsh(H.full())[0] > 0.0
+        rhs = rng.normal(size=(N, 3))
+        x = H.solve(rhs)
+        assert x is not None
+        assert np.allclose(H.full() @ x.ravel(), rhs.ravel(), rtol=0, atol=1e-12)
+        xr = H.solve_reference(rhs)
+        assert xr is not None and np.allclose(x, xr, rtol=0, atol=1e-13)
+        bad = BlockTridiagonal(D - 20.0 * np.eye(3), H.off)
+        assert np.linalg.eigvalsh(bad.full())[0] < 0.0
+        assert bad.solve(rhs) is None and bad.solve_reference(rhs) is None
