@@ -5,8 +5,8 @@
 At insertion step n of an n-segment tentacle (n L links), random configurations and designs:
 the planar chain's evaluate (NumPy) and its compiled energy/gradient/Hessian kernels, the
 3-D chain's NumPy reference and its compiled kernel, and one equilibrium from straight by
-each engine (planar: chain.minimize, compiled Newton; 3-D: spatial.equilibrium, NumPy
-Newton around the compiled kernel). Medians over rounds of process CPU time per call [us],
+each engine (planar: chain.minimize, compiled Newton; 3-D: spatial.equilibrium, compiled
+Newton, and its NumPy reference). Medians over rounds of process CPU time per call [us],
 measured in one process and interleaved, so the ratios are the meaningful numbers on a
 shared machine.
 """
@@ -67,6 +67,9 @@ def main() -> None:
         "3-D evaluate (compiled)": lambda: sc.evaluate(R, mu3, B3),
         "planar equilibrium": lambda: minimize(pc, np.zeros(N), mu2, B2),
         "3-D equilibrium": lambda: equilibrium(sc, np.zeros((N, 3)), mu3, B3),
+        "3-D equilibrium (NumPy)": lambda: equilibrium(
+            sc, np.zeros((N, 3)), mu3, B3, compiled=False
+        ),
     }
     reps = {k: (a.repeats if "equilibrium" not in k else max(a.repeats // 30, 3)) for k in cases}
     for fn in cases.values():  # compile and warm

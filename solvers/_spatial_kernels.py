@@ -256,3 +256,227 @@ def solve_spd(D, off, rhs, x, L):  # pragma: no cover - compiled
         if not math.isfinite(x[i]):
             return False
     return True
+
+
+# ------------------------------------------------------------------ Newton (spatial.equilibrium)
+_OUT_U, _OUT_GN, _OUT_CONV, _OUT_PD, _OUT_IT = range(5)
+
+
+@njit(cache=True)
+def _exp(v, out):  # pragma: no cover - compiled
+    """exp([v]x) into out (3, 3), Rodrigues (series near zero) as spatial.so3_exp."""
+    th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    th = math.sqrt(th2)
+    if th < 1e-4:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    x, y, z = v[0], v[1], v[2]
+    out[0, 0] = 1.0 - b * (y * y + z * z)
+    out[1, 1] = 1.0 - b * (x * x + z * z)
+    out[2, 2] = 1.0 - b * (x * x + y * y)
+    out[0, 1] = -a * z + b * x * y
+    out[1, 0] = a * z + b * x * y
+    out[0, 2] = a * y + b * x * z
+    out[2, 0] = -a * y + b * x * z
+    out[1, 2] = -a * x + b * y * z
+    out[2, 1] = a * x + b * y * z
+
+
+@njit(cache=True)
+def orientations(phi, R):  # pragma: no cover - compiled
+    """R_j = R_{j-1} exp([phi_j]x), R_{-1} = I."""
+    E = np.empty((3, 3))
+    for j in range(phi.shape[0]):
+        _exp(phi[j], E)
+        if j == 0:
+            R[0] = E
+        else:
+            for a in range(3):
+                for c in range(3):
+                    R[j, a, c] = (
+                        R[j - 1, a, 0] * E[0, c]
+                        + R[j - 1, a, 1] * E[1, c]
+                        + R[j - 1, a, 2] * E[2, c]
+                    )
+
+
+@njit(cache=True)
+def joint_rotations(R, phi):  # pragma: no cover - compiled
+    Q = np.empty((3, 3))
+    for j in range(R.shape[0]):
+        for a in range(3):
+            for c in range(3):
+                if j == 0:
+                    Q[a, c] = R[0, a, c]
+                else:
+                    Q[a, c] = (
+                        R[j - 1, 0, a] * R[j, 0, c]
+                        + R[j - 1, 1, a] * R[j, 1, c]
+                        + R[j - 1, 2, a] * R[j, 2, c]
+                    )
+        _log(Q, phi[j])
+
+
+@njit(cache=True)
+def _retract(R, p, t, R_out, phi_work):  # pragma: no cover - compiled
+    """R_out = R_j exp([t p_j]x), re-built from its joint rotations (stays in SO(3))."""
+    E = np.empty((3, 3))
+    v = np.empty(3)
+    for j in range(R.shape[0]):
+        v[0], v[1], v[2] = t * p[j, 0], t * p[j, 1], t * p[j, 2]
+        _exp(v, E)
+        for a in range(3):
+            for c in range(3):
+                R_out[j, a, c] = R[j, a, 0] * E[0, c] + R[j, a, 1] * E[1, c] + R[j, a, 2] * E[2, c]
+    joint_rotations(R_out, phi_work)
+    orientations(phi_work, R_out)
+
+
+@njit(cache=True)
+def torque_norm(R, g):  # pragma: no cover - compiled
+    """max |tau| with tau_i = g_i + Q_{i+1} tau_{i+1} (spatial.SpatialChain.joint_torques)."""
+    N = R.shape[0]
+    tau = g[N - 1].copy()
+    best = max(abs(tau[0]), abs(tau[1]), abs(tau[2]))
+    nxt = np.empty(3)
+    for i in range(N - 2, -1, -1):
+        for a in range(3):
+            acc = 0.0
+            for c in range(3):
+                # Q_{i+1} = R_i^T R_{i+1}
+                q = (
+                    R[i, 0, a] * R[i + 1, 0, c]
+                    + R[i, 1, a] * R[i + 1, 1, c]
+                    + R[i, 2, a] * R[i + 1, 2, c]
+                )
+                acc += q * tau[c]
+            nxt[a] = g[i, a] + acc
+        tau[:] = nxt
+        best = max(best, abs(tau[0]), abs(tau[1]), abs(tau[2]))
+    return best
+
+
+@njit(cache=True)
+def newton(
+    phi0, K, b, B, we, gvec, tol, max_newton, max_step, scale
+):  # pragma: no cover - compiled
+    """spatial.equilibrium's iteration, compiled. Returns R, g, D, off and
+    out = [U, torque norm, converged, positive definite, iterations]."""
+    N = phi0.shape[0]
+    n = 3 * N
+    R = np.empty((N, 3, 3))
+    orientations(phi0, R)
+    g = np.empty((N, 3))
+    D = np.empty((N, 3, 3))
+    off = np.zeros((max(N - 1, 0), 3, 3))
+    R_try = np.empty((N, 3, 3))
+    g_try = np.empty((N, 3))
+    D_try = np.empty((N, 3, 3))
+    off_try = np.zeros((max(N - 1, 0), 3, 3))
+    phi_work = np.empty((N, 3))
+    Lw = np.zeros((n, 6))
+    rhs = np.empty(n)
+    x = np.empty(n)
+    Ds = np.empty((N, 3, 3))
+    A = np.zeros((n, n))
+    U = evaluate(R, K, b, B, we, gvec, g, D, off)
+    converged = False
+    pd = False
+    it = 0
+    for it in range(1, max_newton + 1):  # noqa: B007
+        gn = torque_norm(R, g)
+        if not (math.isfinite(gn) and math.isfinite(U)):
+            break
+        for i in range(n):
+            rhs[i] = -g[i // 3, i % 3]
+        pd = solve_spd(D, off, rhs, x, Lw)
+        if pd and gn <= tol:
+            converged = True
+            break
+        p = np.empty((N, 3))
+        if pd:
+            for i in range(n):
+                p[i // 3, i % 3] = x[i]
+        else:
+            for i in range(n):
+                for j in range(n):
+                    A[i, j] = _entry(D, off, i, j)
+            w, V = np.linalg.eigh(A)
+            lam = w[0]
+            for j in range(N):
+                for a in range(3):
+                    for c in range(3):
+                        Ds[j, a, c] = D[j, a, c]
+                    Ds[j, a, a] += -lam + 1e-3 * scale
+            if solve_spd(Ds, off, rhs, x, Lw):
+                for i in range(n):
+                    p[i // 3, i % 3] = x[i]
+            else:
+                for i in range(n):
+                    p[i // 3, i % 3] = -g[i // 3, i % 3] / scale
+            if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                gv = 0.0
+                vmax = 0.0
+                for i in range(n):
+                    gv += g[i // 3, i % 3] * V[i, 0]
+                    vmax = max(vmax, abs(V[i, 0]))
+                sgn = 0.1 if gv <= 0.0 else -0.1
+                for i in range(n):
+                    p[i // 3, i % 3] += sgn * V[i, 0] / vmax
+        pn = 0.0
+        for j in range(N):
+            pn = max(pn, math.sqrt(p[j, 0] ** 2 + p[j, 1] ** 2 + p[j, 2] ** 2))
+        if not math.isfinite(pn):
+            break
+        if pn > max_step:
+            p *= max_step / pn
+            pn = max_step
+        if pd and pn < 1e-4:
+            _retract(R, p, 1.0, R_try, phi_work)
+            U_try = evaluate(R_try, K, b, B, we, gvec, g_try, D_try, off_try)
+            if torque_norm(R_try, g_try) < gn:
+                R, R_try = R_try, R
+                g, g_try = g_try, g
+                D, D_try = D_try, D
+                off, off_try = off_try, off
+                U = U_try
+                continue
+        slope = 0.0
+        for j in range(N):
+            for a in range(3):
+                slope += g[j, a] * p[j, a]
+        t = 1.0
+        accepted = False
+        U_try = U
+        for _ls in range(40):
+            _retract(R, p, t, R_try, phi_work)
+            U_try = evaluate(R_try, K, b, B, we, gvec, g_try, D_try, off_try)
+            if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
+                gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
+            ):
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            break
+        R, R_try = R_try, R
+        g, g_try = g_try, g
+        D, D_try = D_try, D
+        off, off_try = off_try, off
+        U = U_try
+    gn = torque_norm(R, g)
+    if not converged:
+        for i in range(n):
+            rhs[i] = -g[i // 3, i % 3]
+        pd = solve_spd(D, off, rhs, x, Lw)
+        converged = pd and gn <= 1e3 * tol
+    out = np.empty(5)
+    out[_OUT_U] = U
+    out[_OUT_GN] = gn
+    out[_OUT_CONV] = 1.0 if converged else 0.0
+    out[_OUT_PD] = 1.0 if pd else 0.0
+    out[_OUT_IT] = it
+    return R, g, D, off, out

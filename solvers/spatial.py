@@ -332,14 +332,19 @@ class SpatialChain:
             raise ProblemError(f"field must be 3 finite numbers, got {B_a.shape}", ("fields",))
         return mu_a, B_a
 
-    def orientations(self, phi: FloatArray) -> FloatArray:
-        """R (N, 3, 3) from the joint rotation vectors phi (N, 3): R_j = R_{j-1} exp(phi_j)."""
-        phi = np.asarray(phi, dtype=np.float64)
-        if phi.shape != (self.n_links, 3) or not np.all(np.isfinite(phi)):
+    def check_rotations(self, phi: object) -> FloatArray:
+        """phi (N, 3) as float64, or ProblemError."""
+        phi_a = np.asarray(phi, dtype=np.float64)
+        if phi_a.shape != (self.n_links, 3) or not np.all(np.isfinite(phi_a)):
             raise ProblemError(
-                f"joint rotations must be finite with shape ({self.n_links}, 3), got {phi.shape}",
+                f"joint rotations must be finite with shape ({self.n_links}, 3), got {phi_a.shape}",
                 ("joint_rotations_rad",),
             )
+        return phi_a
+
+    def orientations(self, phi: FloatArray) -> FloatArray:
+        """R (N, 3, 3) from the joint rotation vectors phi (N, 3): R_j = R_{j-1} exp(phi_j)."""
+        phi = self.check_rotations(phi)
         Q = so3_exp(phi)
         R = np.empty_like(Q)
         acc = np.eye(3)
@@ -626,6 +631,7 @@ def equilibrium(
     gradient_tol: float = 1e-11,
     max_newton: int = 100,
     max_step: float = 0.5,
+    compiled: bool = True,
 ) -> SpatialEquilibrium:
     """The energy minimum reached by descent from phi0: modified Newton in the link-local
     coordinates with Armijo backtracking along R_j exp(t delta_j).
@@ -634,12 +640,40 @@ def equilibrium(
     positive definite Hessian. Where the Hessian is indefinite it is shifted past its lowest
     eigenvalue, and near a saddle the step follows the negative-curvature direction downhill.
     Never raises for a hard case: at most max_newton iterations, then converged=False.
-    ``max_step`` [rad] caps the largest link rotation of one step.
+    ``max_step`` [rad] caps the largest link rotation of one step. ``compiled`` runs the
+    numba kernel (_spatial_kernels.newton); False this function's NumPy iteration, its
+    reference.
     """
     mu, B = chain.check(mu, B)
-    R = chain.orientations(phi0)
+    phi0 = chain.check_rotations(phi0)
     tol = gradient_tol * chain.torque_scale(mu, B)
     scale = float(np.mean(chain.stiffness))
+    if compiled:
+        R, _, D, off, out = _spatial_kernels.newton(
+            phi0,
+            chain.K,
+            chain.body_moments(mu),
+            B,
+            chain.lever[:, None] * chain.e_ins,
+            chain.g,
+            tol,
+            max_newton,
+            max_step,
+            scale,
+        )
+        phi = np.empty((chain.n_links, 3))
+        _spatial_kernels.joint_rotations(R, phi)
+        return SpatialEquilibrium(
+            R=R,
+            phi=phi,
+            torque_norm=float(out[1]),
+            converged=bool(out[2] > 0.5),
+            positive_definite=bool(out[3] > 0.5),
+            iterations=int(out[4]),
+            energy=float(out[0]),
+            hessian=BlockTridiagonal(D, off),
+        )
+    R = chain.orientations(phi0)
     U, g, H = chain.evaluate(R, mu, B)
     converged = pd = False
     it = 0

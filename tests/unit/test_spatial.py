@@ -471,3 +471,36 @@ def test_block_tridiagonal_solve_is_the_dense_solve_and_refuses_indefinite_matri
         bad = BlockTridiagonal(D - 20.0 * np.eye(3), H.off)
         assert np.linalg.eigvalsh(bad.full())[0] < 0.0
         assert bad.solve(rhs) is None and bad.solve_reference(rhs) is None
+
+
+def test_compiled_newton_follows_the_numpy_iteration() -> None:
+    """Same iterates (to round-off), including the escape from a saddle."""
+    rng = np.random.default_rng(90)
+    for L in (1, 2):
+        t = Tentacle(n_segments=5, links_per_segment=L, stiffness_rule=StiffnessRule.CONSISTENT)
+        ch = SpatialChain.at_step(t, SpatialEnvironment(gravity=(1.0, -9.81, 2.0)), 5)
+        N = ch.n_links
+        for _ in range(4):
+            mu = rng.normal(size=(5, 3))
+            mu *= t.moment_magnitude / np.linalg.norm(mu, axis=1, keepdims=True)
+            B = rng.normal(size=3) * 0.003
+            phi0 = rng.normal(size=(N, 3)) * 0.2
+            a = equilibrium(ch, phi0, mu, B, compiled=False)
+            b = equilibrium(ch, phi0, mu, B)
+            assert a.converged and b.converged and a.iterations == b.iterations
+            assert np.abs(a.phi - b.phi).max() <= 1e-10
+            assert b.energy == pytest.approx(a.energy, rel=1e-12)
+    # straight in a field opposing an axial moment: a saddle with zero gradient, whose
+    # softest modes (bending about any axis across e_ins) are degenerate; both engines
+    # leave it to a bent, stable shape, the same up to a rotation about e_ins
+    t = Tentacle(n_segments=2, links_per_segment=2)
+    ch = SpatialChain.at_step(t, SpatialEnvironment(gravity=(0.0, 0.0, 0.0)), 2)
+    mu = np.tile([0.0, -t.moment_magnitude, 0.0], (2, 1))
+    B = np.array([0.0, 0.01, 0.0])
+    a = equilibrium(ch, np.zeros((4, 3)), mu, B, compiled=False)
+    b = equilibrium(ch, np.zeros((4, 3)), mu, B)
+    assert a.converged and b.converged and a.positive_definite and b.positive_definite
+    assert np.abs(a.phi).max() > 0.1
+    assert b.energy == pytest.approx(a.energy, rel=1e-10)
+    assert np.allclose(np.linalg.norm(a.phi, axis=1), np.linalg.norm(b.phi, axis=1), atol=1e-9)
+    assert np.allclose(a.phi[:, 1], b.phi[:, 1], atol=1e-9)  # the torsion component
