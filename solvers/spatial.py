@@ -36,6 +36,10 @@ with ``T_ji = R_j^T R_i`` (j >= i), torques ``T^T g`` and Hessian ``T^T H T`` (t
 of the eps chart at an equilibrium, where the two charts' Hessians are congruent and have
 the same inertia). Restricted to the plane (rotations about z) delta_z is theta and eps_z is
 q, so the in-plane blocks are the planar chain's theta- and q-space Hessians.
+
+Limits: joint rotations are taken on the principal branch, |phi_j| <= pi (a joint bent by
+more than half a turn is outside the model anyway); no dipole-dipole interaction between
+the links (the planar chain's ``dipole_interaction``) in 3-D yet.
 """
 
 from __future__ import annotations

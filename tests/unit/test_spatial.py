@@ -75,6 +75,15 @@ def test_orientations_and_joint_rotations_are_inverse() -> None:
     d, p = ch.kinematics(R)
     assert np.allclose(d, R @ np.array([0.0, -1.0, 0.0]))
     assert np.allclose(np.linalg.norm(np.diff(p, axis=0), axis=1), ch.h)
+    assert np.allclose(ch.centres(R), 0.5 * (p[:-1] + p[1:]))
+    mu = rng.normal(size=(3, 3))
+    m = ch.world_moments(R, mu)
+    assert np.allclose(m, ch.fraction[:, None] * np.einsum("jab,jb->ja", R, mu[ch.segment]))
+    # the magnetic energy is -sum m_j . B (gravity off, springs subtracted)
+    chg = SpatialChain.at_step(ch.tentacle, SpatialEnvironment(gravity=(0.0, 0.0, 0.0)), 3)
+    B = np.array([0.01, -0.02, 0.005])
+    springs = 0.5 * float(np.einsum("ja,jab,jb->", phi, chg.K, phi))
+    assert chg.energy(R, mu, B) == pytest.approx(springs - float(np.sum(m @ B)), rel=1e-12)
 
 
 # ------------------------------------------------------------------ finite differences
