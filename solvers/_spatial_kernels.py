@@ -480,3 +480,54 @@ def newton(
     out[_OUT_PD] = 1.0 if pd else 0.0
     out[_OUT_IT] = it
     return R, g, D, off, out
+
+
+# ------------------------------------------------------------------ stability (pencils)
+@njit(cache=True)
+def _count_below(HD, Hoff, MD, Moff, sigma, L, d):  # pragma: no cover - compiled
+    """Eigenvalues of the pencil (H, M) below sigma: the negative pivots of the LDL^T of
+    H - sigma M (Sylvester's law of inertia), both block tridiagonal; L (n, 6), d (n,) work."""
+    n = 3 * HD.shape[0]
+    count = 0
+    for i in range(n):
+        lo = max(0, i - _BAND)
+        for j in range(lo, i + 1):
+            s = _entry(HD, Hoff, i, j) - sigma * _entry(MD, Moff, i, j)
+            for k in range(max(lo, j - _BAND), j):
+                s -= L[i, i - k] * L[j, j - k] * d[k]
+            if i == j:
+                if s == 0.0:
+                    s = 1e-300  # sigma hit an eigenvalue of a leading block
+                d[i] = s
+                L[i, 0] = 1.0
+                if s < 0.0:
+                    count += 1
+            else:
+                L[i, i - j] = s / d[j]
+    return count
+
+
+@njit(cache=True)
+def pencil_min(HD, Hoff, MD, Moff):  # pragma: no cover - compiled
+    """Smallest eigenvalue of the pencil H v = lambda M v (M positive definite, both block
+    tridiagonal) by bisection on the inertia count, to round-off."""
+    n = 3 * HD.shape[0]
+    L = np.zeros((n, 6))
+    d = np.empty(n)
+    hi = np.inf
+    for i in range(n):  # Rayleigh quotients of the unit vectors bound it from above
+        hi = min(hi, _entry(HD, Hoff, i, i) / _entry(MD, Moff, i, i))
+    step = abs(hi) + 1e-300
+    lo = hi - step
+    while _count_below(HD, Hoff, MD, Moff, lo, L, d) > 0:
+        step *= 2.0
+        lo = hi - step
+    for _ in range(200):
+        if hi - lo <= 1e-13 * max(abs(hi), abs(lo)):
+            break
+        mid = 0.5 * (lo + hi)
+        if _count_below(HD, Hoff, MD, Moff, mid, L, d) > 0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)

@@ -506,16 +506,35 @@ class SpatialChain:
         T = self.transport(R)
         return T.T @ H.full() @ T
 
+    def joint_metric(self, R: FloatArray, M: FloatArray) -> BlockTridiagonal:
+        """D^T blockdiag(M) D (block tridiagonal), D = T^-1 (eps = D delta: identity blocks,
+        -Q_j^T below them): the form eps^T M eps in the link-local coordinates."""
+        Q = self.relative(R)
+        diag = np.array(M, dtype=np.float64, copy=True)
+        diag[:-1] += Q[1:] @ M[1:] @ np.swapaxes(Q[1:], 1, 2)
+        return BlockTridiagonal(diag, -Q[1:] @ M[1:])
+
     def stability(self, R: FloatArray, H: BlockTridiagonal) -> tuple[float, float]:
+        """(margin [-], lambda_min [N m/rad]) at an equilibrium, in joint coordinates.
+
+        As stability_dense, in O(N) per inertia count: eps^T A eps over eps^T M eps is
+        delta^T H delta over delta^T (D^T M D) delta, so both numbers are the smallest
+        eigenvalues of block-tridiagonal pencils (H, D^T K D) and (H, D^T D), found by
+        bisection on Sylvester's inertia count as in the planar chain."""
+        Kd = self.joint_metric(R, self.K)
+        Id = self.joint_metric(R, np.broadcast_to(np.eye(3), (self.n_links, 3, 3)))
+        margin = _spatial_kernels.pencil_min(H.diag, H.off, Kd.diag, Kd.off)
+        lam = _spatial_kernels.pencil_min(H.diag, H.off, Id.diag, Id.off)
+        return float(margin), float(lam)
+
+    def stability_dense(self, R: FloatArray, H: BlockTridiagonal) -> tuple[float, float]:
         """(margin [-], lambda_min [N m/rad]) at an equilibrium, in joint coordinates.
 
         margin: the smallest generalised eigenvalue of (T^T H T, blockdiag K): 1 for the
         unloaded straight chain (whose joint Hessian is K itself), 0 at neutral stability;
         lambda_min: the smallest eigenvalue of T^T H T, what a shape reports as
         ``min_hessian_eigenvalue``. Both have the sign of the smallest eigenvalue of H
-        (congruence). Dense O(N^3) for now: both pencils are block tridiagonal in delta
-        (T^-T K T^-1 = D^T K D with D block bidiagonal), so inertia counting as in the
-        planar chain applies when this is compiled.
+        (congruence). Dense, O(N^3): the reference of ``stability``.
         """
         Hq = self.joint_hessian(R, H)
         Kb = sla.block_diag(*self.K)

@@ -513,3 +513,29 @@ def test_compiled_newton_follows_the_numpy_iteration() -> None:
     assert b.energy == pytest.approx(a.energy, rel=1e-10)
     assert np.allclose(np.linalg.norm(a.phi, axis=1), np.linalg.norm(b.phi, axis=1), atol=1e-9)
     assert np.allclose(a.phi[:, 1], b.phi[:, 1], atol=1e-9)  # the torsion component
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_stability_by_inertia_counting_equals_the_dense_eigenvalues(L: int) -> None:
+    rng = np.random.default_rng(100 + L)
+    t = Tentacle(n_segments=4, links_per_segment=L, stiffness_rule=StiffnessRule.CONSISTENT)
+    ch = SpatialChain.at_step(t, SpatialEnvironment(gravity=(1.0, -9.81, 2.0)), 4)
+    N = ch.n_links
+    for _ in range(3):  # arbitrary (mostly indefinite) configurations and equilibria
+        R = ch.orientations(rng.normal(size=(N, 3)) * 0.4)
+        mu = rng.normal(size=(4, 3)) * t.moment_magnitude
+        B = rng.normal(size=3) * 0.004
+        H = ch.evaluate(R, mu, B)[2]
+        assert ch.stability(R, H) == pytest.approx(ch.stability_dense(R, H), rel=1e-10)
+        eq = equilibrium(ch, np.zeros((N, 3)), mu, B)
+        assert eq.converged
+        fast, dense = ch.stability(eq.R, eq.hessian), ch.stability_dense(eq.R, eq.hessian)
+        assert fast == pytest.approx(dense, rel=1e-10)
+        assert fast[0] > 0.0 and fast[1] > 0.0
+    # the unloaded straight chain: the joint Hessian is the springs themselves
+    free = SpatialChain.at_step(t, SpatialEnvironment(gravity=(0.0, 0.0, 0.0)), 4)
+    R0 = free.orientations(np.zeros((N, 3)))
+    H0 = free.evaluate(R0, np.zeros((4, 3)), np.zeros(3))[2]
+    margin, lam = free.stability(R0, H0)
+    assert margin == pytest.approx(1.0, rel=1e-12)
+    assert lam == pytest.approx(float(free.torsion.min()), rel=1e-12)
