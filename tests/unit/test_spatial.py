@@ -229,16 +229,22 @@ def test_newton_reaches_a_stable_equilibrium_and_its_design_derivatives(L: int) 
     assert np.abs(eq.phi).max() > 0.1  # it did bend (and twist) out of the plane
     assert np.abs(eq.phi[:, 0]).max() > 1e-3 and np.abs(eq.phi[:, 2]).max() > 1e-3
     # total derivative of the equilibrium w.r.t. the field, against re-solved equilibria
-    _, ddelta_dB = ch.equilibrium_jacobians(eq.R, eq.hessian, mu, B)
+    ddelta_dmu, ddelta_dB = ch.equilibrium_jacobians(eq.R, eq.hessian, mu, B)
+
+    def moved(mu_, B_):
+        return so3_log(np.swapaxes(eq.R, 1, 2) @ equilibrium(ch, eq.phi, mu_, B_).R)
+
     e = 1e-6
     for c in range(3):
         db = e * np.eye(3)[c]
-        Rp = equilibrium(ch, eq.phi, mu, B + db).R
-        Rm = equilibrium(ch, eq.phi, mu, B - db).R
-        dp = so3_log(np.swapaxes(eq.R, 1, 2) @ Rp)
-        dm = so3_log(np.swapaxes(eq.R, 1, 2) @ Rm)
-        fd = (dp - dm) / (2 * e)
+        fd = (moved(mu, B + db) - moved(mu, B - db)) / (2 * e)
         assert np.abs(fd - ddelta_dB[:, :, c]).max() <= 1e-5 * np.abs(ddelta_dB).max()
+    em = 1e-6 * t.moment_magnitude
+    for s, c in ((0, 0), (1, 2), (3, 1)):
+        dm = np.zeros_like(mu)
+        dm[s, c] = em
+        fd = (moved(mu + dm, B) - moved(mu - dm, B)) / (2 * em)
+        assert np.abs(fd - ddelta_dmu[:, :, s, c]).max() <= 1e-5 * np.abs(ddelta_dmu).max()
 
 
 def _single_link(**kw) -> tuple[Tentacle, SpatialChain]:
