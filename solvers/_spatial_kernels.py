@@ -1,0 +1,533 @@
+"""Compiled energy, gradient and Hessian of the 3-D chain (numba, cached on disk).
+
+The same arithmetic as ``SpatialChain.evaluate`` (solvers/spatial.py, which documents the
+model and the coordinates) in one loop over the joints: for the few links of a design step
+NumPy's per-call overhead, not the arithmetic, is the cost. Conventions are spatial.py's:
+R (N, 3, 3) link orientations, K (N, 3, 3) joint stiffness matrices, b (N, 3) body moments,
+we (N, 3) gravity levers times e_ins, B and g (3,) world vectors; the gradient and the
+block-tridiagonal Hessian are in the link-local coordinates R_j exp([delta_j]x).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_SMALL = 0.1  # as spatial._SMALL
+
+
+@njit(cache=True)
+def _log(Q, phi):  # pragma: no cover - compiled
+    """phi = log(Q) through the unit quaternion (Shepperd), |phi| <= pi."""
+    tr = Q[0, 0] + Q[1, 1] + Q[2, 2]
+    c0 = 1.0 + tr
+    c1 = 1.0 + 2.0 * Q[0, 0] - tr
+    c2 = 1.0 + 2.0 * Q[1, 1] - tr
+    c3 = 1.0 + 2.0 * Q[2, 2] - tr
+    if c0 >= c1 and c0 >= c2 and c0 >= c3:
+        r = 0.5 * math.sqrt(max(c0, 0.0))
+        s = 0.25 / r
+        w, x, y, z = r, (Q[2, 1] - Q[1, 2]) * s, (Q[0, 2] - Q[2, 0]) * s, (Q[1, 0] - Q[0, 1]) * s
+    elif c1 >= c2 and c1 >= c3:
+        r = 0.5 * math.sqrt(max(c1, 0.0))
+        s = 0.25 / r
+        w, x, y, z = (Q[2, 1] - Q[1, 2]) * s, r, (Q[0, 1] + Q[1, 0]) * s, (Q[0, 2] + Q[2, 0]) * s
+    elif c2 >= c3:
+        r = 0.5 * math.sqrt(max(c2, 0.0))
+        s = 0.25 / r
+        w, x, y, z = (Q[0, 2] - Q[2, 0]) * s, (Q[0, 1] + Q[1, 0]) * s, r, (Q[1, 2] + Q[2, 1]) * s
+    else:
+        r = 0.5 * math.sqrt(max(c3, 0.0))
+        s = 0.25 / r
+        w, x, y, z = (Q[1, 0] - Q[0, 1]) * s, (Q[0, 2] + Q[2, 0]) * s, (Q[1, 2] + Q[2, 1]) * s, r
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    nq = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / nq, x / nq, y / nq, z / nq
+    sv = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 / max(w, 1e-300) if sv < 1e-12 else 2.0 * math.atan2(sv, w) / sv
+    phi[0] = scale * x
+    phi[1] = scale * y
+    phi[2] = scale * z
+
+
+@njit(cache=True)
+def evaluate(R, K, b, B, we, gvec, g, D, off):  # pragma: no cover - compiled
+    """U [J]; fills g (N, 3), D (N, 3, 3) and off (N-1, 3, 3) (block (j, j+1))."""
+    N = R.shape[0]
+    U = 0.0
+    g[:] = 0.0
+    D[:] = 0.0
+    phi = np.empty(3)
+    lam = np.empty(3)
+    gw = np.empty(3)
+    Q = np.empty((3, 3))
+    P = np.empty((3, 3))
+    Ji = np.empty((3, 3))
+    G = np.empty((3, 3))
+    Hw = np.empty((3, 3))
+    KJ = np.empty((3, 3))
+    QH = np.empty((3, 3))
+    for j in range(N):
+        # joint j: Q = R_{j-1}^T R_j
+        for a in range(3):
+            for c in range(3):
+                if j == 0:
+                    Q[a, c] = R[0, a, c]
+                else:
+                    acc = 0.0
+                    for k in range(3):
+                        acc += R[j - 1, k, a] * R[j, k, c]
+                    Q[a, c] = acc
+        _log(Q, phi)
+        th2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+        th = math.sqrt(th2)
+        if th < _SMALL:
+            cc = 1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0 + th2**3 / 1209600.0
+            cc1 = 1.0 / 360.0 + th2 / 7560.0 + th2 * th2 / 201600.0
+        else:
+            half = 0.5 * th
+            cot = math.cos(half) / math.sin(half)
+            cc = 1.0 / th2 - cot / (2.0 * th)
+            cc1 = (
+                -2.0 / (th2 * th) + 1.0 / (4.0 * th * math.sin(half) ** 2) + cot / (2.0 * th2)
+            ) / th
+        for a in range(3):
+            acc = 0.0
+            for c in range(3):
+                acc += K[j, a, c] * phi[c]
+            lam[a] = acc
+        P[0, 0], P[0, 1], P[0, 2] = 0.0, -phi[2], phi[1]
+        P[1, 0], P[1, 1], P[1, 2] = phi[2], 0.0, -phi[0]
+        P[2, 0], P[2, 1], P[2, 2] = -phi[1], phi[0], 0.0
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += P[a, k] * P[k, c]
+                Ji[a, c] = (1.0 if a == c else 0.0) + 0.5 * P[a, c] + cc * acc
+        lp = 0.0
+        for a in range(3):
+            acc = 0.0
+            for c in range(3):
+                acc += Ji[c, a] * lam[c]
+            gw[a] = acc
+            lp += lam[a] * phi[a]
+        U += 0.5 * lp
+        # G = 1/2 [lam]x Ji + c1 (lp phi - th^2 lam) phi^T + c phi gw^T + c lp Ji - 2 c lam phi^T
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    # [lam]x[a, k]
+                    if a == k:
+                        lx = 0.0
+                    elif a == 0 and k == 1:
+                        lx = -lam[2]
+                    elif a == 0 and k == 2:
+                        lx = lam[1]
+                    elif a == 1 and k == 0:
+                        lx = lam[2]
+                    elif a == 1 and k == 2:
+                        lx = -lam[0]
+                    elif a == 2 and k == 0:
+                        lx = -lam[1]
+                    else:
+                        lx = lam[0]
+                    acc += lx * Ji[k, c]
+                G[a, c] = (
+                    0.5 * acc
+                    + cc1 * (lp * phi[a] - th2 * lam[a]) * phi[c]
+                    + cc * phi[a] * gw[c]
+                    + cc * lp * Ji[a, c]
+                    - 2.0 * cc * lam[a] * phi[c]
+                )
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += K[j, a, k] * Ji[k, c]
+                KJ[a, c] = acc
+        for a in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += Ji[k, a] * KJ[k, c]
+                Hw[a, c] = acc + 0.5 * (G[a, c] + G[c, a])
+        for a in range(3):
+            g[j, a] += gw[a]
+            for c in range(3):
+                D[j, a, c] += Hw[a, c]
+        if j > 0:
+            for a in range(3):
+                acc = 0.0
+                for c in range(3):
+                    acc += Q[a, c] * gw[c]
+                g[j - 1, a] -= acc
+            # Q Hw, then Q Hw Q^T and -Q (Hw - 1/2 [gw]x)
+            for a in range(3):
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += Q[a, k] * Hw[k, c]
+                    QH[a, c] = acc
+            for a in range(3):
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += QH[a, k] * Q[c, k]
+                    D[j - 1, a, c] += acc
+            for a in range(3):
+                # Q [gw]x column by column: [gw]x e_c = gw x e_c
+                q0, q1, q2 = Q[a, 0], Q[a, 1], Q[a, 2]
+                off[j - 1, a, 0] = -QH[a, 0] + 0.5 * (q1 * gw[2] - q2 * gw[1])
+                off[j - 1, a, 1] = -QH[a, 1] + 0.5 * (q2 * gw[0] - q0 * gw[2])
+                off[j - 1, a, 2] = -QH[a, 2] + 0.5 * (q0 * gw[1] - q1 * gw[0])
+        # loads of link j: beta = R^T B, gamma = R^T g
+        b0, b1, b2 = b[j, 0], b[j, 1], b[j, 2]
+        w0, w1, w2 = we[j, 0], we[j, 1], we[j, 2]
+        be = np.zeros(3)
+        ga = np.zeros(3)
+        for a in range(3):
+            for k in range(3):
+                be[a] += R[j, k, a] * B[k]
+                ga[a] += R[j, k, a] * gvec[k]
+        U -= b0 * be[0] + b1 * be[1] + b2 * be[2] + w0 * ga[0] + w1 * ga[1] + w2 * ga[2]
+        g[j, 0] += be[1] * b2 - be[2] * b1 + ga[1] * w2 - ga[2] * w1
+        g[j, 1] += be[2] * b0 - be[0] * b2 + ga[2] * w0 - ga[0] * w2
+        g[j, 2] += be[0] * b1 - be[1] * b0 + ga[0] * w1 - ga[1] * w0
+        bb = (b0, b1, b2)
+        ww = (w0, w1, w2)
+        trace = b0 * be[0] + b1 * be[1] + b2 * be[2] + w0 * ga[0] + w1 * ga[1] + w2 * ga[2]
+        for a in range(3):
+            for c in range(3):
+                pac = bb[a] * be[c] + ww[a] * ga[c]
+                pca = bb[c] * be[a] + ww[c] * ga[a]
+                D[j, a, c] += (trace if a == c else 0.0) - 0.5 * (pac + pca)
+    return U
+
+
+_BAND = 5  # a block-tridiagonal matrix of 3x3 blocks has 5 sub-diagonals
+
+
+@njit(cache=True)
+def _entry(D, off, i, j):  # pragma: no cover - compiled
+    bi, bj = i // 3, j // 3
+    if bi == bj:
+        return D[bi, i % 3, j % 3]
+    if bj == bi + 1:
+        return off[bi, i % 3, j % 3]
+    if bi == bj + 1:
+        return off[bj, j % 3, i % 3]
+    return 0.0
+
+
+@njit(cache=True)
+def solve_spd(D, off, rhs, x, L):  # pragma: no cover - compiled
+    """x = H^-1 rhs (flat, 3N) by banded Cholesky of the block-tridiagonal H (D, off);
+    L (3N, 6) is work space. False (x untouched) if a pivot is not positive."""
+    n = rhs.shape[0]
+    for i in range(n):
+        lo = max(0, i - _BAND)
+        for j in range(lo, i + 1):
+            s = _entry(D, off, i, j)
+            for k in range(max(lo, j - _BAND), j):
+                s -= L[i, i - k] * L[j, j - k]
+            if i == j:
+                if not s > 0.0:
+                    return False
+                L[i, 0] = math.sqrt(s)
+            else:
+                L[i, i - j] = s / L[j, 0]
+    # L y = rhs, then L^T x = y
+    for i in range(n):
+        s = rhs[i]
+        for k in range(max(0, i - _BAND), i):
+            s -= L[i, i - k] * x[k]
+        x[i] = s / L[i, 0]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, min(n, i + _BAND + 1)):
+            s -= L[k, k - i] * x[k]
+        x[i] = s / L[i, 0]
+    for i in range(n):  # noqa: SIM110  (numba compiles loops, not generator expressions)
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+# ------------------------------------------------------------------ Newton (spatial.equilibrium)
+_OUT_U, _OUT_GN, _OUT_CONV, _OUT_PD, _OUT_IT = range(5)
+
+
+@njit(cache=True)
+def _exp(v, out):  # pragma: no cover - compiled
+    """exp([v]x) into out (3, 3), Rodrigues (series near zero) as spatial.so3_exp."""
+    th2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    th = math.sqrt(th2)
+    if th < 1e-4:
+        a = 1.0 - th2 / 6.0
+        b = 0.5 - th2 / 24.0
+    else:
+        a = math.sin(th) / th
+        b = (1.0 - math.cos(th)) / th2
+    x, y, z = v[0], v[1], v[2]
+    out[0, 0] = 1.0 - b * (y * y + z * z)
+    out[1, 1] = 1.0 - b * (x * x + z * z)
+    out[2, 2] = 1.0 - b * (x * x + y * y)
+    out[0, 1] = -a * z + b * x * y
+    out[1, 0] = a * z + b * x * y
+    out[0, 2] = a * y + b * x * z
+    out[2, 0] = -a * y + b * x * z
+    out[1, 2] = -a * x + b * y * z
+    out[2, 1] = a * x + b * y * z
+
+
+@njit(cache=True)
+def orientations(phi, R):  # pragma: no cover - compiled
+    """R_j = R_{j-1} exp([phi_j]x), R_{-1} = I."""
+    E = np.empty((3, 3))
+    for j in range(phi.shape[0]):
+        _exp(phi[j], E)
+        if j == 0:
+            R[0] = E
+        else:
+            for a in range(3):
+                for c in range(3):
+                    R[j, a, c] = (
+                        R[j - 1, a, 0] * E[0, c]
+                        + R[j - 1, a, 1] * E[1, c]
+                        + R[j - 1, a, 2] * E[2, c]
+                    )
+
+
+@njit(cache=True)
+def joint_rotations(R, phi):  # pragma: no cover - compiled
+    Q = np.empty((3, 3))
+    for j in range(R.shape[0]):
+        for a in range(3):
+            for c in range(3):
+                if j == 0:
+                    Q[a, c] = R[0, a, c]
+                else:
+                    Q[a, c] = (
+                        R[j - 1, 0, a] * R[j, 0, c]
+                        + R[j - 1, 1, a] * R[j, 1, c]
+                        + R[j - 1, 2, a] * R[j, 2, c]
+                    )
+        _log(Q, phi[j])
+
+
+@njit(cache=True)
+def _retract(R, p, t, R_out, phi_work):  # pragma: no cover - compiled
+    """R_out = R_j exp([t p_j]x), re-built from its joint rotations (stays in SO(3))."""
+    E = np.empty((3, 3))
+    v = np.empty(3)
+    for j in range(R.shape[0]):
+        v[0], v[1], v[2] = t * p[j, 0], t * p[j, 1], t * p[j, 2]
+        _exp(v, E)
+        for a in range(3):
+            for c in range(3):
+                R_out[j, a, c] = R[j, a, 0] * E[0, c] + R[j, a, 1] * E[1, c] + R[j, a, 2] * E[2, c]
+    joint_rotations(R_out, phi_work)
+    orientations(phi_work, R_out)
+
+
+@njit(cache=True)
+def torque_norm(R, g):  # pragma: no cover - compiled
+    """max |tau| with tau_i = g_i + Q_{i+1} tau_{i+1} (spatial.SpatialChain.joint_torques)."""
+    N = R.shape[0]
+    tau = g[N - 1].copy()
+    best = max(abs(tau[0]), abs(tau[1]), abs(tau[2]))
+    nxt = np.empty(3)
+    for i in range(N - 2, -1, -1):
+        for a in range(3):
+            acc = 0.0
+            for c in range(3):
+                # Q_{i+1} = R_i^T R_{i+1}
+                q = (
+                    R[i, 0, a] * R[i + 1, 0, c]
+                    + R[i, 1, a] * R[i + 1, 1, c]
+                    + R[i, 2, a] * R[i + 1, 2, c]
+                )
+                acc += q * tau[c]
+            nxt[a] = g[i, a] + acc
+        tau[:] = nxt
+        best = max(best, abs(tau[0]), abs(tau[1]), abs(tau[2]))
+    return best
+
+
+@njit(cache=True)
+def newton(
+    phi0, K, b, B, we, gvec, tol, max_newton, max_step, scale
+):  # pragma: no cover - compiled
+    """spatial.equilibrium's iteration, compiled. Returns R, g, D, off and
+    out = [U, torque norm, converged, positive definite, iterations]."""
+    N = phi0.shape[0]
+    n = 3 * N
+    R = np.empty((N, 3, 3))
+    orientations(phi0, R)
+    g = np.empty((N, 3))
+    D = np.empty((N, 3, 3))
+    off = np.zeros((max(N - 1, 0), 3, 3))
+    R_try = np.empty((N, 3, 3))
+    g_try = np.empty((N, 3))
+    D_try = np.empty((N, 3, 3))
+    off_try = np.zeros((max(N - 1, 0), 3, 3))
+    phi_work = np.empty((N, 3))
+    Lw = np.zeros((n, 6))
+    rhs = np.empty(n)
+    x = np.empty(n)
+    Ds = np.empty((N, 3, 3))
+    A = np.zeros((n, n))
+    U = evaluate(R, K, b, B, we, gvec, g, D, off)
+    converged = False
+    pd = False
+    it = 0
+    for it in range(1, max_newton + 1):  # noqa: B007
+        gn = torque_norm(R, g)
+        if not (math.isfinite(gn) and math.isfinite(U)):
+            break
+        for i in range(n):
+            rhs[i] = -g[i // 3, i % 3]
+        pd = solve_spd(D, off, rhs, x, Lw)
+        if pd and gn <= tol:
+            converged = True
+            break
+        p = np.empty((N, 3))
+        if pd:
+            for i in range(n):
+                p[i // 3, i % 3] = x[i]
+        else:
+            for i in range(n):
+                for j in range(n):
+                    A[i, j] = _entry(D, off, i, j)
+            w, V = np.linalg.eigh(A)
+            lam = w[0]
+            for j in range(N):
+                for a in range(3):
+                    for c in range(3):
+                        Ds[j, a, c] = D[j, a, c]
+                    Ds[j, a, a] += -lam + 1e-3 * scale
+            if solve_spd(Ds, off, rhs, x, Lw):
+                for i in range(n):
+                    p[i // 3, i % 3] = x[i]
+            else:
+                for i in range(n):
+                    p[i // 3, i % 3] = -g[i // 3, i % 3] / scale
+            if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                gv = 0.0
+                vmax = 0.0
+                for i in range(n):
+                    gv += g[i // 3, i % 3] * V[i, 0]
+                    vmax = max(vmax, abs(V[i, 0]))
+                sgn = 0.1 if gv <= 0.0 else -0.1
+                for i in range(n):
+                    p[i // 3, i % 3] += sgn * V[i, 0] / vmax
+        pn = 0.0
+        for j in range(N):
+            pn = max(pn, math.sqrt(p[j, 0] ** 2 + p[j, 1] ** 2 + p[j, 2] ** 2))
+        if not math.isfinite(pn):
+            break
+        if pn > max_step:
+            p *= max_step / pn
+            pn = max_step
+        if pd and pn < 1e-4:
+            _retract(R, p, 1.0, R_try, phi_work)
+            U_try = evaluate(R_try, K, b, B, we, gvec, g_try, D_try, off_try)
+            if torque_norm(R_try, g_try) < gn:
+                R, R_try = R_try, R
+                g, g_try = g_try, g
+                D, D_try = D_try, D
+                off, off_try = off_try, off
+                U = U_try
+                continue
+        slope = 0.0
+        for j in range(N):
+            for a in range(3):
+                slope += g[j, a] * p[j, a]
+        t = 1.0
+        accepted = False
+        U_try = U
+        for _ls in range(40):
+            _retract(R, p, t, R_try, phi_work)
+            U_try = evaluate(R_try, K, b, B, we, gvec, g_try, D_try, off_try)
+            if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
+                gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
+            ):
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            break
+        R, R_try = R_try, R
+        g, g_try = g_try, g
+        D, D_try = D_try, D
+        off, off_try = off_try, off
+        U = U_try
+    gn = torque_norm(R, g)
+    if not converged:
+        for i in range(n):
+            rhs[i] = -g[i // 3, i % 3]
+        pd = solve_spd(D, off, rhs, x, Lw)
+        converged = pd and gn <= 1e3 * tol
+    out = np.empty(5)
+    out[_OUT_U] = U
+    out[_OUT_GN] = gn
+    out[_OUT_CONV] = 1.0 if converged else 0.0
+    out[_OUT_PD] = 1.0 if pd else 0.0
+    out[_OUT_IT] = it
+    return R, g, D, off, out
+
+
+# ------------------------------------------------------------------ stability (pencils)
+@njit(cache=True)
+def _count_below(HD, Hoff, MD, Moff, sigma, L, d):  # pragma: no cover - compiled
+    """Eigenvalues of the pencil (H, M) below sigma: the negative pivots of the LDL^T of
+    H - sigma M (Sylvester's law of inertia), both block tridiagonal; L (n, 6), d (n,) work."""
+    n = 3 * HD.shape[0]
+    count = 0
+    for i in range(n):
+        lo = max(0, i - _BAND)
+        for j in range(lo, i + 1):
+            s = _entry(HD, Hoff, i, j) - sigma * _entry(MD, Moff, i, j)
+            for k in range(max(lo, j - _BAND), j):
+                s -= L[i, i - k] * L[j, j - k] * d[k]
+            if i == j:
+                if s == 0.0:
+                    s = 1e-300  # sigma hit an eigenvalue of a leading block
+                d[i] = s
+                L[i, 0] = 1.0
+                if s < 0.0:
+                    count += 1
+            else:
+                L[i, i - j] = s / d[j]
+    return count
+
+
+@njit(cache=True)
+def pencil_min(HD, Hoff, MD, Moff):  # pragma: no cover - compiled
+    """Smallest eigenvalue of the pencil H v = lambda M v (M positive definite, both block
+    tridiagonal) by bisection on the inertia count, to round-off."""
+    n = 3 * HD.shape[0]
+    L = np.zeros((n, 6))
+    d = np.empty(n)
+    hi = np.inf
+    for i in range(n):  # Rayleigh quotients of the unit vectors bound it from above
+        hi = min(hi, _entry(HD, Hoff, i, i) / _entry(MD, Moff, i, i))
+    step = abs(hi) + 1e-300
+    lo = hi - step
+    while _count_below(HD, Hoff, MD, Moff, lo, L, d) > 0:
+        step *= 2.0
+        lo = hi - step
+    for _ in range(200):
+        if hi - lo <= 1e-13 * max(abs(hi), abs(lo)):
+            break
+        mid = 0.5 * (lo + hi)
+        if _count_below(HD, Hoff, MD, Moff, mid, L, d) > 0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
