@@ -8,14 +8,19 @@ becomes ``null``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from datetime import datetime
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 
+import solvers
 from api_schemas import (
     MAX_LINKS,
     AnglesPath,
@@ -49,7 +54,7 @@ from api_schemas import (
     WallObstacle,
 )
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
-from service.store import canonical_json
+from service.store import canonical_json, request_hash
 from solvers import scenarios
 from solvers.errors import ProblemError
 from solvers.model import (
@@ -368,6 +373,50 @@ def to_options(
         refine_on_rod=spec.refine_on_rod,
     )
     return options, effective, warnings
+
+
+# what the numbers of a design depend on besides its request: these distributions' versions
+_NUMERICAL_DISTRIBUTIONS = ("magnetic-tentacle-design", "numpy", "scipy", "cvxpy", "clarabel",
+                            "osqp", "numba")
+
+
+@lru_cache(maxsize=1)
+def solver_version() -> str:
+    """An identifier of the code that computes a design: the versions of this project and
+    of its numerical dependencies, and a digest of the sources of ``solvers`` and of this
+    module (the translation into and out of it).
+
+    Any change to them (a new release, a local edit, an upgraded solver) gives a new value,
+    so a design computed by other code is never replayed for a request (``cache_key``).
+    """
+    parts = []
+    for name in _NUMERICAL_DISTRIBUTIONS:
+        try:
+            parts.append(f"{name}={metadata.version(name)}")
+        except metadata.PackageNotFoundError:
+            parts.append(f"{name}=?")
+    digest = hashlib.sha256()
+    root = Path(solvers.__file__).parent
+    for source in [*sorted(root.rglob("*.py")), Path(__file__)]:
+        digest.update(source.name.encode())
+        digest.update(source.read_bytes())
+    parts.append(f"source={digest.hexdigest()[:16]}")
+    return ";".join(parts)
+
+
+def cache_key(canonical: str, effective: EffectiveSolver) -> str:
+    """The key of a request's design in the store: sha256 of the canonical request with its
+    solver settings replaced by those actually used (``to_options``: after the server's
+    caps), together with ``solver_version()``.
+
+    Two requests get one key exactly when the same code solves the same problem with the
+    same settings: a design solved under another server's cap, or by other code, is not
+    the answer to this one. (``request_sha256`` in a response stays the hash of the request
+    as sent, defaults filled in.)
+    """
+    request = json.loads(canonical)
+    request["solver"] = {**request.get("solver", {}), **effective.model_dump(mode="json")}
+    return request_hash(canonical_json({"request": request, "solver_version": solver_version()}))
 
 
 @dataclass(frozen=True, slots=True)

@@ -42,8 +42,15 @@ from api_schemas import DesignRequest, Job, Problem, Sweep, SweepItem, SweepRequ
 from service import convert, sweeps
 from service.pool import Cancelled, Saturated, SolveOverrun, WorkerLost
 from service.problems import WORKER_LOST, ProblemException, saturated
-from service.sqlstore import JobRecord, JobStore, NewJob, SweepRecord, release
-from service.store import StoredDesign, new_design_id, request_hash
+from service.store import (
+    JobRecord,
+    JobStore,
+    NewJob,
+    SweepRecord,
+    new_design_id,
+    release,
+    request_hash,
+)
 from solvers.errors import ProblemError
 
 if TYPE_CHECKING:
@@ -78,13 +85,6 @@ def _problem_json(job_id: str, exc: ProblemException) -> str:
 
 def _lost(detail: str) -> ProblemException:
     return ProblemException(503, type=WORKER_LOST, title="Solve interrupted", detail=detail)
-
-
-def _replayable(stored: StoredDesign | None) -> StoredDesign | None:
-    """The stored design if it may answer a new request for it: never one that stopped at
-    its time limit (``find_by_hash`` skips those stored as provisional; this also skips one
-    stored as the answer before that rule), as for a synchronous ``POST /v1/designs``."""
-    return stored if stored is not None and stored.status != "time_limit" else None
 
 
 def _quality(response_json: str) -> tuple[float | None, bool | None]:
@@ -198,7 +198,7 @@ class JobRunner:
 
     async def submit_design(self, body: DesignRequest, canonical: str, digest: str) -> JobRecord:
         """Accept one design as a job (already succeeded if the store has the design)."""
-        stored = _replayable(await run_in_threadpool(self.runtime.store.find_by_hash, digest))
+        stored = await run_in_threadpool(self.runtime.find_answer, body, canonical)
         job_id = new_design_id()
         if stored is not None:
             rms, ok = _quality(stored.response_json)
@@ -216,7 +216,7 @@ class JobRunner:
         settings = self.runtime.settings
         entries = await run_in_threadpool(sweeps.expand, request, settings)
         found = await run_in_threadpool(
-            lambda: [_replayable(self.runtime.store.find_by_hash(e.digest)) for e in entries]
+            lambda: [self.runtime.find_answer(e.body, e.canonical) for e in entries]
         )
         self._admit(sum(f is None for f in found))
         items: list[NewJob] = []

@@ -1,7 +1,9 @@
 """The service's moving parts for one app: settings, store, worker pool, in-flight solves.
 
-Design requests are coalesced: identical bodies (same canonical JSON) arriving while the
-first is still solving wait for that one solve instead of starting another. A solve runs
+Design requests are coalesced: requests with one cache key (``convert.cache_key``: the
+canonical request with the solver settings after this server's caps, and the solver's
+version) arriving while the first is still solving wait for that one solve instead of
+starting another. A solve runs
 in its own task, detached from the request that started it, so a client that disconnects
 does not waste the work: the design is still stored and a retry finds it. A design is
 stored only after it has finished; a solve that fails or is cancelled (shutdown) stores
@@ -9,7 +11,7 @@ nothing.
 
 Solves run on an executor (``service.executors``: the local process pool, or a Dask
 cluster); asynchronous designs and sweeps are jobs (``service.jobs``), kept in the job store
-beside the designs (``service.sqlstore``).
+beside the designs (``service.store``).
 """
 
 from __future__ import annotations
@@ -30,9 +32,7 @@ from service.executors import Executor, open_executor
 from service.jobs import JobRunner
 from service.pool import Interrupted, ProgressCallback
 from service.settings import Settings
-from service.sqlstore import open_stores
-from service.store import DesignStore, StoredDesign, new_design_id
-from solvers.result import DesignStatus
+from service.store import DesignStore, StoredDesign, new_design_id, open_stores, replayable
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +46,7 @@ class DesignOutcome:
 @dataclass
 class Runtime:
     settings: Settings
-    store: DesignStore  # or sqlstore.SqlDesignStore: the same methods
+    store: DesignStore
     pool: Executor
     jobs: JobRunner = field(init=False)
     _in_flight: dict[str, asyncio.Task[DesignOutcome]] = field(default_factory=dict)
@@ -59,7 +59,7 @@ class Runtime:
         store, job_store = open_stores(settings)
         pool = open_executor(settings)
         pool.start()
-        runtime = cls(settings=settings, store=store, pool=pool)  # type: ignore[arg-type]
+        runtime = cls(settings=settings, store=store, pool=pool)
         runtime.jobs.open(job_store)
         return runtime
 
@@ -85,19 +85,32 @@ class Runtime:
         )
 
     # ------------------------------------------------------------------ designs
+    def cache_key(self, body: DesignRequest, canonical: str) -> str:
+        """The store's key of this request's design on this server (``convert.cache_key``)."""
+        _, effective, _ = convert.to_options(body.solver, self.caps)
+        return convert.cache_key(canonical, effective)
+
+    def find_answer(self, body: DesignRequest, canonical: str) -> StoredDesign | None:
+        """The stored design that answers this request here, if any may be replayed
+        (blocking: call it in a worker thread)."""
+        return self.store.find_answer(self.cache_key(body, canonical))
+
     async def design(self, body: DesignRequest, canonical: str, digest: str) -> DesignOutcome:
-        """The stored design of this request, solving it if needed (coalesced by digest)."""
-        task = self._in_flight.get(digest)
+        """The stored design of this request, solving it if needed (coalesced by cache key).
+
+        ``digest``: the request's hash (``request_sha256`` of the response)."""
+        key = self.cache_key(body, canonical)
+        task = self._in_flight.get(key)
         if task is not None:
             outcome = await asyncio.shield(task)
             return DesignOutcome(stored=outcome.stored, created=False)
         task = asyncio.create_task(self.solve_and_store(body, canonical, digest))
-        self._in_flight[digest] = task
-        task.add_done_callback(lambda t: self._finished(digest, t))
+        self._in_flight[key] = task
+        task.add_done_callback(lambda t: self._finished(key, t))
         return await asyncio.shield(task)
 
-    def _finished(self, digest: str, task: asyncio.Task[DesignOutcome]) -> None:
-        self._in_flight.pop(digest, None)
+    def _finished(self, key: str, task: asyncio.Task[DesignOutcome]) -> None:
+        self._in_flight.pop(key, None)
         if not task.cancelled() and task.exception() is not None:
             # retrieved here so that a solve whose requests all went away is not reported as
             # "exception never retrieved"; the requests that waited get it re-raised
@@ -146,8 +159,7 @@ class Runtime:
         if run.rod_error is not None:
             warnings.append(f"validate: the rod model could not be evaluated: {run.rod_error}")
         # a run cut short by its time limit (under load, say) is not the request's answer
-        provisional = run.result.status is DesignStatus.TIME_LIMIT
-        if provisional:
+        if not replayable(run.result.status.value):
             warnings.append(
                 "the solve stopped at its time limit: this design is stored under its id, but "
                 "not as the answer to this request, so the same request is solved again"
@@ -169,12 +181,12 @@ class Runtime:
             self.store.put,
             design_id=design_id,
             created_at=created_at,
+            cache_key=convert.cache_key(canonical, effective),
             request_json=canonical,
             response_json=response.model_dump_json(),
             status=response.status,
             n_segments=len(response.magnetization),
             shape_rms_x_m=response.metrics.shape_rms_x_m,
-            provisional=provisional,
         )
         return DesignOutcome(stored=stored, created=inserted)
 

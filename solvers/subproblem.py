@@ -906,12 +906,24 @@ def _key_of_entry(path: Path) -> SubproblemKey | None:
     return key if _cache_path(key) == path else None
 
 
+def posed_clearance_rows() -> tuple[int, ...]:
+    """The numbers of clearance rows a design poses: none without obstacles, else
+    ``residuals.CLEARANCE_ROWS`` per step (``residuals.Context``)."""
+    from .residuals import CLEARANCE_ROWS
+
+    return (0, CLEARANCE_ROWS)
+
+
 def precompile(
-    n_segments: int, links_per_segment: int = 2, stability_rank: int = 2
+    n_segments: int,
+    links_per_segment: int = 2,
+    stability_rank: int = 2,
+    backends: tuple[Backend, ...] = (Backend.CLARABEL,),
 ) -> list[SubproblemKey]:
     """Compile (into the disk cache) every subproblem a design of this size can pose with
-    the Clarabel backend: 0, 1 or 2 clearance rows, with and without a field-change bound.
-    Returns the keys. Raises ValueError for sizes outside the model's range."""
+    these backends: with no obstacles and with obstacles (``posed_clearance_rows``), with
+    and without a field-change bound. Returns the keys. Raises ValueError for sizes outside
+    the model's range."""
     from .model import MAX_LINKS, MAX_LINKS_PER_SEGMENT
 
     if not (n_segments >= 1 and 1 <= links_per_segment <= MAX_LINKS_PER_SEGMENT
@@ -921,8 +933,9 @@ def precompile(
             f"(at most {MAX_LINKS} links), stability rank {stability_rank}")
     ranks = ranks_for(n_segments, links_per_segment, stability_rank)
     keys = [
-        SubproblemKey(n_segments, ranks, Backend.CLARABEL, change, rows)
-        for rows in (0, 1, 2)
+        SubproblemKey(n_segments, ranks, Backend(backend), change, rows)
+        for backend in backends
+        for rows in posed_clearance_rows()
         for change in (False, True)
     ]
     for key in keys:
@@ -933,16 +946,26 @@ def precompile(
 def warm_up(limit: int = 24, budget_s: float = 10.0) -> int:
     """Build the subproblems of the sizes in use on this machine: those in the disk cache,
     most recently used first, at most ``limit`` of them and for about ``budget_s`` seconds.
-    A worker calls this when it starts, so requests find their subproblems ready. Returns
-    how many were built."""
+    A worker calls this when it starts, so requests find their subproblems ready. Entries
+    that no design poses (stale ones, or clearance rows the solver does not use) are
+    removed rather than built. Returns how many were built."""
     root = cache_dir()
     if root is None or not root.is_dir():
         return 0
     t0 = time.perf_counter()
     built = 0
+    posed = posed_clearance_rows()
     entries = sorted(root.glob("*.npz"), key=lambda q: q.stat().st_mtime, reverse=True)
-    for entry in entries[:limit]:
+    for entry in entries:
+        if built >= limit:
+            break
         key = _key_of_entry(entry)
+        if key is not None and key.clearance_rows not in posed:
+            # compiled by an older precompile: it would take a place in the limit and the
+            # budget, and no request would ever load it
+            with contextlib.suppress(OSError):
+                entry.unlink()
+            continue
         if key is not None:
             get_subproblem(key)
             built += 1

@@ -132,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
                             help="model resolution (default 2, the service's default)")
     precompile.add_argument("--stability-rank", type=_positive_int, default=2, metavar="R",
                             help="softest modes in the stability constraint (default 2)")
+    precompile.add_argument("--backend", choices=["clarabel", "osqp", "all"],
+                            default="clarabel",
+                            help="the solver.backend the designs will use (default clarabel)")
     return parser
 
 
@@ -324,10 +327,14 @@ def cmd_precompile(args: argparse.Namespace) -> int:
     where = subproblem.cache_dir()
     if where is None:
         raise CommandError("the subproblem cache is off (TENTACLE_CACHE_DIR=off)", EXIT_FAILED)
+    backends = tuple(subproblem.Backend) if args.backend == "all" else (
+        subproblem.Backend(args.backend),)
     for n in args.segments:
         t0 = time.perf_counter()
         try:
-            keys = subproblem.precompile(n, args.links_per_segment, args.stability_rank)
+            # what a design of this size poses, with and without obstacles
+            keys = subproblem.precompile(n, args.links_per_segment, args.stability_rank,
+                                         backends)
         except ValueError as exc:
             raise CommandError(str(exc), EXIT_USAGE) from exc
         print(f"{n:3d} segments: {len(keys)} subproblems in {time.perf_counter() - t0:.1f} s")

@@ -92,8 +92,10 @@ async def create_design(
     (capped by the server; the cap is reported in ``warnings``). A run that does not converge
     is still a 201: ``status`` says how it ended (``time_limit``: the best design found in
     time). The same body (canonical JSON, defaults filled in) returns the stored design with
-    200 and ``X-Design-Cache: hit`` instead of solving again, except a ``time_limit`` design:
-    that one is stored under its id but never replayed, so the same body solves again.
+    200 and ``X-Design-Cache: hit`` instead of solving again, when it was solved with the same
+    effective solver settings (after this server's caps) by the same solver version, and
+    not cut by its time limit: a ``time_limit`` design is stored under its id but never
+    replayed, so the same body solves again.
     ``diagnostics.history`` is included with ``solver.history: true``. 503 with
     ``Retry-After`` when every worker is busy and the queue is full.
 
@@ -107,8 +109,8 @@ async def create_design(
     if prefers_async(prefer):
         return await accept_design(body, canonical, digest, runtime)
     history = body.solver.history
-    stored = await run_in_threadpool(runtime.store.find_by_hash, digest)
-    if stored is not None and stored.status != "time_limit":  # (stored before this rule)
+    stored = await run_in_threadpool(runtime.find_answer, body, canonical)
+    if stored is not None:
         return _stored_response(stored, status=200, cache="hit", include_history=history)
     outcome = await runtime.design(body, canonical, digest)
     if outcome.created:

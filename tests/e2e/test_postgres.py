@@ -26,8 +26,18 @@ from typing import Any
 import httpx
 import pytest
 
-from service.sqlstore import JobStore, NewJob, SqlDesignStore, create_engine, create_tables
-from service.store import canonical_json, new_design_id, request_hash
+from service.store import (
+    DesignStore,
+    InvalidCursor,
+    JobStore,
+    NewJob,
+    canonical_json,
+    create_engine,
+    create_tables,
+    encode_cursor,
+    new_design_id,
+    request_hash,
+)
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
 
@@ -81,27 +91,29 @@ def postgres_url() -> Iterator[str]:
 @pytest.fixture
 def engine(postgres_url: str) -> Iterator[Any]:
     engine = create_engine(postgres_url)
-    create_tables(engine, with_designs=True)
+    create_tables(engine)
     with engine.begin() as db:
         db.exec_driver_sql("TRUNCATE designs, jobs, sweeps")
     yield engine
     engine.dispose()
 
 
-def _put(store: SqlDesignStore, request: dict[str, Any], response: str = "{}") -> Any:
+def _put(store: DesignStore, request: dict[str, Any], response: str = "{}") -> Any:
+    canonical = canonical_json(request)
     return store.put(design_id=new_design_id(), created_at=datetime.now(UTC),
-                     request_json=canonical_json(request), response_json=response,
-                     status="converged", n_segments=2, shape_rms_x_m=1e-4)
+                     cache_key=request_hash(canonical), request_json=canonical,
+                     response_json=response, status="converged", n_segments=2,
+                     shape_rms_x_m=1e-4)
 
 
 def test_designs_are_stored_once_per_request_and_listed_newest_first(engine: Any) -> None:
-    store = SqlDesignStore(engine)
+    store = DesignStore(engine)
     assert store.ping() and store.count() == 0
     first, inserted = _put(store, {"a": 1}, '{"x": 1}')
     assert inserted
     twin, inserted_again = _put(store, {"a": 1}, '{"x": 2}')
     assert not inserted_again and twin.id == first.id and twin.response_json == '{"x": 1}'
-    assert store.get(first.id) == first == store.find_by_hash(first.request_hash)
+    assert store.get(first.id) == first == store.find_answer(first.cache_key)
     assert store.request_of(first.id) == {"a": 1}
     ids = [first.id] + [_put(store, {"a": i})[0].id for i in range(2, 6)]
     page = store.list(limit=3)
@@ -109,34 +121,36 @@ def test_designs_are_stored_once_per_request_and_listed_newest_first(engine: Any
     rest = store.list(limit=3, cursor=page.next_cursor)
     assert [d.id for d in rest.items] == ids[::-1][3:] and rest.next_cursor is None
     assert store.get("missing") is None and store.count() == 5
+    # a cursor beyond 64 bits never reaches the database (it cannot compare it)
+    with pytest.raises(InvalidCursor):
+        store.list(limit=3, cursor=encode_cursor(2**63))
 
 
 def test_time_limited_designs_are_stored_but_not_the_answer(engine: Any) -> None:
     # the rules of service.store.DesignStore (tests/unit/test_service_store.py), in PostgreSQL
-    store = SqlDesignStore(engine)
+    store = DesignStore(engine)
     request = canonical_json({"same": True})
+    key = request_hash(request)
 
-    def put(status: str, provisional: bool = False) -> str:
+    def put(status: str) -> str:
         stored, inserted = store.put(
-            design_id=new_design_id(), created_at=datetime.now(UTC), request_json=request,
-            response_json="{}", status=status, n_segments=2, shape_rms_x_m=None,
-            provisional=provisional)
+            design_id=new_design_id(), created_at=datetime.now(UTC), cache_key=key,
+            request_json=request, response_json="{}", status=status, n_segments=2,
+            shape_rms_x_m=None)
         assert inserted
         return stored.id
 
-    digest = request_hash(request)
-    provisional = [put("time_limit", provisional=True) for _ in range(2)]
-    assert store.find_by_hash(digest) is None
+    provisional = [put("time_limit") for _ in range(2)]
+    assert store.find_answer(key) is None
     assert store.count() == 2 and store.request_of(provisional[0]) == {"same": True}
     with engine.begin() as db:  # a time-limited answer stored before that rule
         db.exec_driver_sql(
-            "UPDATE designs SET request_hash = %(digest)s WHERE id = %(id)s",
-            {"digest": digest, "id": provisional[0]},
+            "UPDATE designs SET request_hash = %(key)s WHERE id = %(id)s",
+            {"key": key, "id": provisional[0]},
         )
-    found = store.find_by_hash(digest)
-    assert found is not None and found.id == provisional[0]
+    assert store.find_answer(key) is None  # never replayed
     final = put("converged")
-    found = store.find_by_hash(digest)
+    found = store.find_answer(key)
     assert found is not None and found.id == final
     assert store.get(provisional[0]) is not None and store.count() == 3
 

@@ -17,12 +17,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import sqlalchemy as sa
 from fastapi.testclient import TestClient
 
 from api_schemas import Accepted, DesignRequest, DesignResponse, Job, Problem, Sweep
 from service import Settings, convert, create_app
 from service.runtime import get_runtime
-from service.store import new_design_id, request_hash
+from service.store import new_design_id
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
 FINAL = ("succeeded", "failed", "cancelled")
@@ -166,11 +167,14 @@ def test_a_time_limited_design_is_not_replayed_to_jobs_or_sweeps(api: TestClient
     # a time-limited design stored as the answer before that rule is not replayed either
     legacy_body = tiny(17)
     canonical = convert.canonical_request(DesignRequest.model_validate(legacy_body))
+    key = runtime.cache_key(DesignRequest.model_validate(legacy_body), canonical)
     legacy, _ = runtime.store.put(
-        design_id=new_design_id(), created_at=datetime.now(UTC), request_json=canonical,
-        response_json=api.get(first.design_href).text, status="time_limit", n_segments=2,
-        shape_rms_x_m=None)
-    assert runtime.store.find_by_hash(request_hash(canonical)).id == legacy.id  # type: ignore[union-attr]
+        design_id=new_design_id(), created_at=datetime.now(UTC), cache_key=key,
+        request_json=canonical, response_json=api.get(first.design_href).text,
+        status="time_limit", n_segments=2, shape_rms_x_m=None)
+    with runtime.store.engine.begin() as db:  # stored as the answer, as it used to be
+        db.execute(sa.text("UPDATE designs SET request_hash = :k WHERE id = :id"),
+                   {"k": key, "id": legacy.id})
     job = submit(api, legacy_body)
     assert job.state in ("queued", "running")
     done = Job.model_validate(poll(api, job.href, lambda j: j["state"] in FINAL))
