@@ -383,8 +383,9 @@ _NUMERICAL_DISTRIBUTIONS = ("magnetic-tentacle-design", "numpy", "scipy", "cvxpy
 @lru_cache(maxsize=1)
 def solver_version() -> str:
     """An identifier of the code that computes a design: the versions of this project and
-    of its numerical dependencies, and a digest of the sources of ``solvers`` and of this
-    module (the translation into and out of it).
+    of its numerical dependencies, and a digest of the sources of ``solvers``, of this
+    module (the translation into and out of it) and of ``service._worker`` (what a worker
+    runs for a design).
 
     Any change to them (a new release, a local edit, an upgraded solver) gives a new value,
     so a design computed by other code is never replayed for a request (``cache_key``).
@@ -397,7 +398,8 @@ def solver_version() -> str:
             parts.append(f"{name}=?")
     digest = hashlib.sha256()
     root = Path(solvers.__file__).parent
-    for source in [*sorted(root.rglob("*.py")), Path(__file__)]:
+    here = Path(__file__).parent
+    for source in [*sorted(root.rglob("*.py")), here / "convert.py", here / "_worker.py"]:
         digest.update(source.name.encode())
         digest.update(source.read_bytes())
     parts.append(f"source={digest.hexdigest()[:16]}")

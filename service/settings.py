@@ -8,11 +8,14 @@ Variables (``TENTACLE_`` + the field name in upper case) and defaults:
 
 - ``TENTACLE_HOST`` = ``127.0.0.1``: interface ``tentacle serve`` binds
 - ``TENTACLE_PORT`` = ``8000``: TCP port
-- ``TENTACLE_DB_PATH`` = ``./tentacle-designs.sqlite3``: SQLite file of stored designs (WAL)
+- ``TENTACLE_DB_PATH`` = ``./tentacle-designs.sqlite3``: SQLite file of stored designs, jobs and
+  sweeps (WAL), when ``TENTACLE_DATABASE_URL`` is unset
 - ``TENTACLE_WORKERS`` = the CPU count: solver processes
 - ``TENTACLE_MAX_QUEUE`` = ``64``: solves that may wait for a worker (503 beyond)
 - ``TENTACLE_RETRY_AFTER_S`` = ``5``: ``Retry-After`` [s] on 503
-- ``TENTACLE_MAX_TIME_LIMIT_S`` = ``120``: cap on a request's ``solver.time_limit_s`` [s]
+- ``TENTACLE_MAX_TIME_LIMIT_S`` = ``120``: cap on a request's ``solver.time_limit_s`` [s]; a
+  request's solver settings after these caps are part of the store's cache key (a design
+  solved under another cap is not replayed)
 - ``TENTACLE_MAX_STARTS`` = ``64``: cap on ``solver.starts``
 - ``TENTACLE_MAX_ITERATIONS`` = ``10000``: cap on ``solver.max_iterations``
 - ``TENTACLE_SOLVE_GRACE_S`` = ``60``: overrun [s] past the time limit after which a solve's

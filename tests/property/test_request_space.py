@@ -34,11 +34,12 @@ from hypothesis import strategies as st
 
 from api_schemas import DesignResponse, Job, Problem
 from service import Settings, create_app
+from service.problems import SOLVER_FAILED
 
 DATA = Path(__file__).parents[1] / "data" / "request_space"
 LINK_M = 0.014  # the default segment length [m]
 MOMENT_A_M2 = 1.87e-3  # about the default segment's saturation moment [A m^2]
-EXAMPLES = int(os.environ.get("TENTACLE_REQUEST_SPACE_EXAMPLES", "30"))
+EXAMPLES = int(os.environ.get("TENTACLE_REQUEST_SPACE_EXAMPLES", "40"))
 FINAL = ("succeeded", "failed", "cancelled")
 
 
@@ -57,7 +58,7 @@ def design_cases(draw: st.DrawFn) -> dict[str, Any]:
     """A valid design request (as JSON) and whether it is sent with respond-async."""
     n = draw(st.integers(2, 4), label="n_segments")
     links = draw(st.sampled_from([1, 2, 3]), label="links_per_segment")
-    bends = draw(st.lists(st.floats(-0.15, 0.15), min_size=n, max_size=n), label="bends")
+    bends = draw(st.lists(st.floats(-0.5, 0.5), min_size=n, max_size=n), label="bends")
     tentacle: dict[str, Any] = {
         "n_segments": n,
         "links_per_segment": links,
@@ -77,7 +78,7 @@ def design_cases(draw: st.DrawFn) -> dict[str, Any]:
     obstacles: list[dict[str, Any]] = []
     for _ in range(draw(st.integers(0, 2), label="obstacles")):
         side = draw(st.sampled_from([-1.0, 1.0]))
-        gap = draw(st.floats(0.003, 0.012))  # [m] from the path's centre line
+        gap = draw(st.floats(0.0, 0.012))  # [m] from the path's centre line
         if draw(st.booleans(), label="circle"):
             x, y = points[draw(st.integers(1, n))]
             radius = draw(st.floats(0.001, 0.004))
@@ -100,20 +101,20 @@ def design_cases(draw: st.DrawFn) -> dict[str, Any]:
     request = {
         "path": path,
         "obstacles": obstacles,
-        "min_clearance_m": draw(st.sampled_from([0.0, 0.0005])),
+        "min_clearance_m": draw(st.sampled_from([0.0, 0.0005, 0.002])),
         "tentacle": tentacle,
         "magnetization": magnetization,
         # in-plane gravity (the default), or a workspace where it is out of the plane
         "environment": {"gravity_m_per_s2": draw(st.sampled_from([[0.0, -9.81], [0.0, 0.0]]))},
         "actuation": {
-            "max_field_t": draw(st.sampled_from([0.01, 0.02])),
-            "max_field_change_t": draw(st.none() | st.sampled_from([0.002, 0.005, 0.02])),
+            "max_field_t": draw(st.sampled_from([0.001, 0.01, 0.02, 0.1])),
+            "max_field_change_t": draw(st.none() | st.sampled_from([1e-4, 0.002, 0.005, 0.02])),
         },
         "solver": {
             "starts": 1,
             "seed": draw(st.integers(0, 3)),
             "max_iterations": draw(st.integers(1, 6)),
-            "time_limit_s": 3.0,
+            "time_limit_s": draw(st.sampled_from([0.2, 3.0]), label="time_limit_s"),
             "backend": draw(st.sampled_from(["clarabel", "osqp"])),
             "refine_on_rod": refine,
             "history": draw(st.booleans(), label="history"),
@@ -133,13 +134,21 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
         yield client
 
 
+def _deliberate(problem: Problem) -> None:
+    """A 4xx that names what is wrong with the request. A numerical failure
+    (``solver-failed``) on a valid request is the engine's fault, not a deliberate answer."""
+    assert 400 <= problem.status < 500, problem
+    assert problem.type.startswith("urn:tentacle:problem:"), problem
+    assert problem.type != SOLVER_FAILED, problem
+    assert problem.title and problem.detail, problem
+
+
 def _problem(answer: Any) -> Problem:
     """A deliberate client error: an RFC 9457 document with a 4xx status."""
     assert answer.headers["content-type"] == "application/problem+json", answer.text
     problem = Problem.model_validate_json(answer.content)
-    assert problem.status == answer.status_code and problem.title and problem.detail
-    assert 400 <= problem.status < 500, answer.text
-    assert problem.type.startswith("urn:tentacle:problem:") or problem.status in (404, 405)
+    assert problem.status == answer.status_code, answer.text
+    _deliberate(problem)
     return problem
 
 
@@ -149,8 +158,8 @@ def _design(body: bytes, request: dict[str, Any]) -> DesignResponse:
     n = request["tentacle"].get("n_segments", len(design.magnetization))
     assert len(design.magnetization) == n and len(design.fields) == n
     assert [s.step for s in design.shapes] == list(range(1, n + 1))
-    if not request["validate"]:
-        assert design.validation is None
+    # the rod check was made when asked for (a failed one is only a warning)
+    assert (design.validation is not None) == request["validate"], design.warnings
     if request["magnetization"]["mode"] == "fixed":
         given_ = request["magnetization"]["vectors_a_m2"]
         got = [m.vector_a_m2 for m in design.magnetization]
@@ -167,7 +176,9 @@ def check(api: TestClient, case: dict[str, Any], *, drawn: bool = False) -> None
         event(f"answer {answer.status_code}")
     assert answer.status_code < 500, answer.text
     if answer.status_code >= 400:
-        _problem(answer)
+        problem = _problem(answer)
+        if drawn:
+            event(f"problem {problem.type.rsplit(':', 1)[-1]}")
         return
     if answer.status_code in (200, 201):
         design = _design(answer.content, request)
@@ -186,7 +197,8 @@ def check(api: TestClient, case: dict[str, Any], *, drawn: bool = False) -> None
     if drawn:
         event(f"job {job.state}")
     if job.state == "failed":
-        assert job.problem is not None and 400 <= job.problem.status < 500, job.problem
+        assert job.problem is not None, job
+        _deliberate(job.problem)
         return
     assert job.design_href is not None
     stored = api.get(job.design_href)
