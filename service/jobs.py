@@ -359,7 +359,7 @@ class JobRunner:
                 if job_id in self._cancel:
                     self._cancel[job_id].set()
         if beat:
-            await run_in_threadpool(store.heartbeat)
+            await run_in_threadpool(store.heartbeat, list(self._tasks))
             for job in await run_in_threadpool(store.adopt_orphans, _ORPHAN_AFTER_S):
                 await self._adopt(job)
             refresh: Any = getattr(self.runtime.pool, "refresh", None)

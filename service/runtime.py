@@ -3,11 +3,11 @@
 Design requests are coalesced: requests with one cache key (``convert.cache_key``: the
 canonical request with the solver settings after this server's caps, and the solver's
 version) arriving while the first is still solving wait for that one solve instead of
-starting another. A solve runs
-in its own task, detached from the request that started it, so a client that disconnects
-does not waste the work: the design is still stored and a retry finds it. A design is
-stored only after it has finished; a solve that fails or is cancelled (shutdown) stores
-nothing.
+starting another. A solve runs in its own task, detached from the request that started it,
+so a client that disconnects does not waste the work: the design is still stored and a
+retry finds it. A design is stored only after it has finished; a solve that fails or is
+cancelled (shutdown) stores nothing; one that the store may not replay
+(``store.replayable``: cut by its time limit) is stored under its id only.
 
 Solves run on an executor (``service.executors``: the local process pool, or a Dask
 cluster); asynchronous designs and sweeps are jobs (``service.jobs``), kept in the job store

@@ -614,17 +614,20 @@ class JobStore:
             ).all()
         return {r.id for r in rows}
 
-    def heartbeat(self, job_ids: Iterable[str] | None = None) -> None:
-        """This replica is alive: stamp the active jobs it owns (only ``job_ids`` among
-        them, when given: the jobs it has a live task for)."""
-        condition = [jobs.c.owner == self.owner, jobs.c.state.in_(ACTIVE_STATES)]
-        if job_ids is not None:
-            ids = list(job_ids)
-            if not ids:
-                return
-            condition.append(jobs.c.id.in_(ids))
+    def heartbeat(self, job_ids: Iterable[str]) -> None:
+        """These jobs are alive (a task of this replica runs each): stamp them. Only those:
+        an active row of this replica with no task left (its end could not be stored) must
+        go stale, so that it is adopted and run again."""
+        ids = list(job_ids)
+        if not ids:
+            return
         with self.engine.begin() as db:
-            db.execute(sa.update(jobs).where(*condition).values(heartbeat=time.time()))
+            db.execute(
+                sa.update(jobs)
+                .where(jobs.c.id.in_(ids), jobs.c.owner == self.owner,
+                       jobs.c.state.in_(ACTIVE_STATES))
+                .values(heartbeat=time.time())
+            )
 
     def adopt_orphans(self, stale_s: float) -> list[JobRecord]:
         """Take over the active jobs whose owner gave no sign of life for ``stale_s`` [s]

@@ -15,6 +15,8 @@ import sqlalchemy as sa
 from service.store import (
     DesignStore,
     InvalidCursor,
+    JobStore,
+    NewJob,
     canonical_json,
     decode_cursor,
     encode_cursor,
@@ -247,3 +249,22 @@ def test_the_listing_answers_an_out_of_range_cursor_with_a_422_problem(tmp_path:
     assert answer.status_code == 422, answer.text
     assert answer.headers["content-type"] == "application/problem+json"
     assert answer.json()["errors"][0]["loc"] == ["query", "cursor"]
+
+
+def test_jobs_change_state_by_compare_and_set_and_only_live_ones_beat(tmp_path: Path) -> None:
+    # the job store on the same SQLite file as the designs (tests/e2e/test_postgres.py: the
+    # same on PostgreSQL)
+    engine = _open(tmp_path / "d.sqlite3").engine
+    jobs = JobStore(engine, owner="replica-a")
+    assert jobs.ping() and jobs.add_job(NewJob(id="j1", request_json="{}")).state == "queued"
+    assert jobs.start("j1")
+    assert jobs.cancel("j1").state == "cancelled"  # type: ignore[union-attr]
+    assert not jobs.finish("j1", "succeeded", design_id="d1")  # the cancel stands
+    for job_id in ("live", "lost"):
+        jobs.add_job(NewJob(id=job_id, request_json="{}"))
+    with engine.begin() as db:
+        db.execute(sa.text("UPDATE jobs SET heartbeat = 0"))
+    jobs.heartbeat(["live"])  # a task runs it; "lost" has none (its end was never stored)
+    other = JobStore(engine, owner="replica-b")
+    assert [j.id for j in other.adopt_orphans(stale_s=30.0)] == ["lost"]
+    assert other.adopt_orphans(stale_s=30.0) == []
