@@ -9,9 +9,11 @@ compare_baseline, circles and walls, min_clearance_m, history, max_field_change_
 solves are kept small (2-4 segments, one start, a few iterations, seconds of time limit)
 so the file runs in CI.
 
-Requests that once failed are kept in ``tests/data/request_space/*.json`` and replayed by
-``test_a_recorded_request_answers_within_the_contract``; a file with an ``xfail`` reason is a
-known defect outside the service (strict: the test says so when it is fixed). The examples
+Requests that failed once, and hand-picked corners of the space, are kept in
+``tests/data/request_space/*.json`` (``{"request": ..., "async": ..., "xfail": reason}``) and
+replayed by ``test_a_recorded_request_answers_within_the_contract``; a file with an ``xfail``
+reason is a known defect outside the service (strict: the test says so when it is fixed,
+and the reason is then removed). The examples
 are drawn deterministically (``derandomize``) so that CI is the same on every machine; set
 ``TENTACLE_REQUEST_SPACE_EXAMPLES`` (and ``TENTACLE_REQUEST_SPACE_RANDOM=1``) to search more
 widely, and record what it finds.
@@ -32,7 +34,7 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
-from api_schemas import DesignResponse, Job, Problem
+from api_schemas import DesignRequest, DesignResponse, Job, Problem
 from service import Settings, create_app
 from service.problems import SOLVER_FAILED
 
@@ -170,6 +172,7 @@ def _design(body: bytes, request: dict[str, Any]) -> DesignResponse:
 def check(api: TestClient, case: dict[str, Any], *, drawn: bool = False) -> None:
     """POST the case and check what comes back (for a job: its design or its problem)."""
     request = case["request"]
+    DesignRequest.model_validate_json(json.dumps(request))  # the space: valid requests only
     headers = {"Prefer": "respond-async"} if case["async"] else {}
     answer = api.post("/v1/designs", json=request, headers=headers)
     if drawn:  # what the examples covered: --hypothesis-show-statistics
