@@ -268,3 +268,29 @@ def test_jobs_change_state_by_compare_and_set_and_only_live_ones_beat(tmp_path: 
     other = JobStore(engine, owner="replica-b")
     assert [j.id for j in other.adopt_orphans(stale_s=30.0)] == ["lost"]
     assert other.adopt_orphans(stale_s=30.0) == []
+
+
+# the designs table as the previous, sqlite3-only store wrote it (keys: sha256 of the request)
+_LEGACY_SCHEMA = """
+CREATE TABLE designs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT NOT NULL UNIQUE, created_at TEXT NOT NULL,
+    request_hash TEXT NOT NULL UNIQUE, request_json TEXT NOT NULL, response_json TEXT NOT NULL,
+    status TEXT NOT NULL, n_segments INTEGER NOT NULL, shape_rms_x_m REAL);
+"""
+
+
+def test_a_database_of_the_previous_store_opens_and_keeps_its_designs(tmp_path: Path) -> None:
+    path = tmp_path / "d.sqlite3"
+    request = canonical_json({"old": True})
+    with sqlite3.connect(path) as db:
+        db.executescript(_LEGACY_SCHEMA)
+        db.execute("INSERT INTO designs (id, created_at, request_hash, request_json, "
+                   "response_json, status, n_segments, shape_rms_x_m) VALUES "
+                   "(?, ?, ?, ?, '{}', 'converged', 2, NULL)",
+                   ("a" * 32, T0.isoformat(), request_hash(request), request))
+    db.close()
+    store = _open(path)  # adds the job tables beside it
+    assert store.get("a" * 32) is not None and store.request_of("a" * 32) == {"old": True}
+    assert JobStore(store.engine, owner="r").ping()
+    new_id, inserted = _put(store, 1)
+    assert inserted and [d.id for d in store.list(limit=5).items] == [new_id, "a" * 32]
