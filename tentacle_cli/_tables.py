@@ -124,7 +124,6 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
                      f"{_events(result.baseline.shapes)}{admissible}")
         lines.append(f"  full-shape error {_percent(result.baseline.shape_error_reduction)} "
                      "lower than the tip-driven catheter")
-    lines += robustness_lines(result.robustness)
     if result.validation is not None:
         v = result.validation
         dev = ("" if v.deviation_rms_m is None
@@ -132,6 +131,7 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
         lines.append(f"  rod model:     full-shape RMS x {v.metrics.shape_rms_x_m * 1e3:.3f} mm, "
                      f"final tip x {v.metrics.final_tip_x_m * 1e3:.3f} mm{dev}")
     lines += sheet_lines(result)
+    lines += robustness_lines(result.robustness)
     lines += _warnings(result.warnings)
     return "\n".join(lines)
 

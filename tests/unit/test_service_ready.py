@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 
 from api_schemas import Problem, Readiness
@@ -25,7 +26,11 @@ def subproblems_built(n_segments: int) -> int:
     return get_subproblem.cache_info().misses - before
 
 
-def test_readyz_waits_for_the_warm_up_and_then_nothing_is_compiled(tmp_path: Path) -> None:
+def test_readyz_waits_for_the_warm_up_and_then_nothing_is_compiled(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a cache of this test's own: COLD must be cold whatever earlier runs left on disk
+    monkeypatch.setenv("TENTACLE_CACHE_DIR", str(tmp_path / "cache"))
     settings = Settings(db_path=tmp_path / "d.sqlite3", workers=1, warm_segments=(WARM,))
     with TestClient(create_app(settings)) as client:
         answers = []

@@ -156,8 +156,10 @@ def test_the_cli_asks_for_the_default_tolerances_and_prints_the_report(
     saved = DesignResponse.model_validate_json(out.read_text())
     assert saved.robustness is not None and saved.robustness.samples == 64
     mean_mm = f"{saved.robustness.shape_rms_m.mean * 1e3:.3f}"  # type: ignore[operator]
+    lines = printed.splitlines()
+    report = next(i for i, line in enumerate(lines) if line.startswith("robustness:"))
     assert any(line.strip().startswith("full-shape RMS, 2-D [mm]") and mean_mm in line
-               for line in printed.splitlines()[-12:])
+               for line in lines[report : report + 6])
     # without the flag: no report
     assert main(["design", str(request), "--local", "-q", "--out", str(out)]) == 0
     assert DesignResponse.model_validate_json(out.read_text()).robustness is None
