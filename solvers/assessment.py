@@ -1,7 +1,7 @@
 """What a design is worth, as opposed to how its solver ended (docs/wire-format.md).
 
-A design is *admissible* when every reached shape is a stable equilibrium, no step snaps
-through, every shape keeps the required clearance to every obstacle and every field is
+A design is *admissible* when every reached shape is an equilibrium the solver converged to
+(a shape off its tolerance is no prediction), a stable one, no step snaps through, every shape keeps the required clearance to every obstacle and every field is
 within the actuator's limit. It *follows the path* when, in addition to whatever else, the
 full-shape RMS error (2-D, all steps, all link centres) is at most 0.1 mm.
 """
@@ -34,6 +34,7 @@ def assess(
     ``max_field`` [T] is the actuator's limit on |B(k)|; ``min_clearance`` [m] the clearance
     every shape must keep (contacts on the shapes are pairs closer than it).
     """
+    unconverged = [s.step for s in shapes if not s.converged]
     unstable = [s.step for s in shapes if not s.stable]
     snapping = [s.step for s in shapes if s.snap_through]
     touching = [s for s in shapes if s.contacts]
@@ -41,9 +42,14 @@ def assess(
     over = [k + 1 for k in np.flatnonzero(norms > max_field * (1 + FIELD_LIMIT_SLACK))]
     clear = min((s.min_clearance for s in shapes), default=math.inf)
     follows = bool(metrics.shape_rms <= FOLLOW_TOLERANCE)
-    admissible = not (unstable or snapping or touching or over)
+    admissible = not (unconverged or unstable or snapping or touching or over)
 
     problems: list[str] = []
+    if unconverged:
+        problems.append(
+            f"the equilibrium at step(s) {_steps(unconverged)} was not solved to tolerance "
+            "(the predicted shape there is not reliable)"
+        )
     if unstable:
         problems.append(f"the shape at step(s) {_steps(unstable)} is not a stable equilibrium")
     if snapping:
@@ -89,7 +95,7 @@ def assess(
     else:
         summary = (
             f"Not admissible: {'; '.join(problems)}; full-shape RMS {rms_mm:.2f} mm. "
-            + _advice(unstable or snapping, bool(touching), bool(over))
+            + _advice(unstable or snapping or unconverged, bool(touching), bool(over))
         )
     return Assessment(
         admissible=admissible,

@@ -159,8 +159,24 @@ def _random_magnetization(ctx: Context, rng: np.random.Generator) -> FloatArray:
 
 
 def bad_steps(shapes: tuple[Shape, ...]) -> int:
-    """Steps that are unstable, snap through or touch (closer than the required clearance)."""
-    return sum((not s.stable) or s.snap_through or bool(s.contacts) for s in shapes)
+    """Steps that are unstable, snap through, touch (closer than the required clearance) or
+    whose equilibrium was not solved to tolerance (no reliable prediction)."""
+    return sum(bool(faults(s)) for s in shapes)
+
+
+def faults(shape: Shape) -> tuple[str, ...]:
+    """Why a step counts as faulty (empty: it does not), in words for the candidate list:
+    "not_converged", "unstable", "snap_through", "contact"."""
+    out = []
+    if not shape.converged:
+        out.append("not_converged")
+    if not shape.stable:
+        out.append("unstable")
+    if shape.snap_through:
+        out.append("snap_through")
+    if shape.contacts:
+        out.append("contact")
+    return tuple(out)
 
 
 @dataclass(slots=True)
@@ -187,7 +203,7 @@ class _Run:
         """The ranking of candidates still to be polished: unstable or snapping steps, then
         error plus contact depth. The reached-shape phase removes a shallow contact far more
         easily than a large error, so a count of touching steps would mislead."""
-        unsound = sum((not s.stable) or s.snap_through for s in self.shapes)
+        unsound = sum((not s.stable) or s.snap_through or not s.converged for s in self.shapes)
         return (unsound, self.rms + self.depth)
 
     @property
@@ -538,6 +554,7 @@ def _result(
         predicted_by=model_name(job.ctx.tentacle),
         candidates=tuple(_candidate(job, r) for r in sorted(pool, key=lambda r: r.key)),
         assessment=cand.assessment,
+        tentacle=job.ctx.tentacle,
     )
 
 

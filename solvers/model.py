@@ -28,10 +28,12 @@ FloatArray = NDArray[np.float64]
 
 MU0 = 4e-7 * math.pi  # [T m / A] vacuum permeability
 MAX_SEGMENTS = 64  # above this the dense per-step algebra stops being interactive
-# the finest chains are the rod used to validate designs (64 links per segment by default);
-# the service's own limits on the design model are tighter (api_schemas)
+# the finest chains are the rod used to validate designs (64 links per segment by default)
 MAX_LINKS_PER_SEGMENT = 1024
-MAX_LINKS = 8192
+MAX_CHAIN_LINKS = 8192  # any chain, the validating rod included
+# the chain a design is optimised on (n_segments * links_per_segment): the wire's limit too
+# (api_schemas.MAX_LINKS; tests/contract/test_bounds_agree.py holds them equal)
+MAX_LINKS = 512
 
 
 def _rot(theta: FloatArray) -> FloatArray:
@@ -171,9 +173,9 @@ def validate_tentacle(t: Tentacle) -> None:
                 raise ProblemError(
                     f"{part}.{name} must be a positive finite number", (*loc, part, name)
                 )
-    if t.n_links > MAX_LINKS:
+    if t.n_links > MAX_CHAIN_LINKS:
         raise ProblemError(
-            f"n_segments * links_per_segment must not exceed {MAX_LINKS}",
+            f"n_segments * links_per_segment must not exceed {MAX_CHAIN_LINKS}",
             (*loc, "links_per_segment"),
         )
 

@@ -8,6 +8,8 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from .model import Tentacle
+
 FloatArray = NDArray[np.float64]
 
 
@@ -163,6 +165,8 @@ class DesignResult:
     Not converging is a status, not an exception. magnetization (n, 2) [A m^2] in each
     segment's body frame, segment 1 = tip; fields (n, 2) [T], row k-1 applied at step k;
     shapes the *predicted* equilibria along the insertion (forward simulation).
+    tentacle: the chain that predicted ``shapes`` (its resolution and stiffness rule), which
+    is not the request's after ``refine_on_rod``; desired_* are at that resolution too.
     """
 
     status: DesignStatus
@@ -184,6 +188,7 @@ class DesignResult:
     predicted_by: str = "rigid_link"  # the model that predicted `shapes` and `metrics`
     candidates: tuple[Candidate, ...] = field(default=(), repr=False)
     assessment: Assessment | None = None
+    tentacle: Tentacle | None = None  # None: the problem's own
 
     @property
     def success(self) -> bool:

@@ -25,7 +25,7 @@ from .errors import ProblemError
 from .forward import DEFAULT_OPTIONS, ForwardOptions, Insertion, insert
 from .metrics import centres_of, compute_metrics_from_centres, desired_shape_points
 from .model import (
-    MAX_LINKS,
+    MAX_CHAIN_LINKS,
     MAX_LINKS_PER_SEGMENT,
     Environment,
     FloatArray,
@@ -33,7 +33,7 @@ from .model import (
     Tentacle,
 )
 from .path import ObstacleLike
-from .problem import DesignProblem
+from .problem import DesignProblem, at_resolution
 from .result import DesignResult, Metrics, Shape
 
 DEFAULT_ELEMENTS_PER_SEGMENT = 64  # shape error ~3 um on a strongly bent 4-segment design
@@ -48,7 +48,7 @@ def rod_tentacle(
     """The tentacle as a rod: ``elements_per_segment`` links per segment, consistent rule.
 
     Raises ProblemError for a resolution outside 2..MAX_LINKS_PER_SEGMENT, or more than
-    MAX_LINKS links in all.
+    MAX_CHAIN_LINKS links in all.
     """
     E = elements_per_segment
     if (
@@ -61,9 +61,9 @@ def rod_tentacle(
             f"got {E!r}",
             ("rod", "elements_per_segment"),
         )
-    if tentacle.n_segments * E > MAX_LINKS:
+    if tentacle.n_segments * E > MAX_CHAIN_LINKS:
         raise ProblemError(
-            f"n_segments * elements_per_segment must not exceed {MAX_LINKS}",
+            f"n_segments * elements_per_segment must not exceed {MAX_CHAIN_LINKS}",
             ("rod", "elements_per_segment"),
         )
     return replace(tentacle, links_per_segment=int(E), stiffness_rule=StiffnessRule.CONSISTENT)
@@ -179,8 +179,15 @@ def check_on_rod(
 
     The rod is sampled at the design model's joints (arclength j dl/L) and link centres
     ((j - 1/2) dl/L) of every step, so it compares with the desired path (Table I) and with
-    the design's own prediction. Raises ProblemError if the rod rejects the inputs.
+    the design's own prediction, at the resolution of the chain that predicted the result's
+    shapes (``result.tentacle``: after refine_on_rod it is not the problem's). Raises
+    ProblemError if the rod rejects the inputs.
     """
+    own_tentacle = result.tentacle or problem.tentacle
+    if own_tentacle != problem.tentacle:
+        problem = at_resolution(
+            problem, own_tentacle.links_per_segment, own_tentacle.stiffness_rule
+        )
     t = problem.tentacle
     sim = rod_insertion(
         t,
