@@ -44,7 +44,8 @@ def main() -> None:
     seeds = range(int(lo), int(hi or lo) + 1)
     body = json.loads(Path(a.request).read_text())
     rows = []
-    print(f"{'seed':>4} {'selected':<12} {'rms mm':>8} {'bad':>3} {'adm':>4} {'status':<15} {'s':>6}")
+    print(f"{'seed':>4} {'selected':<12} {'rms mm':>8} {'bad':>3} {'adm':>4} "
+          f"{'status':<15} {'s':>6}")
     for s in seeds:
         res, wall = run(body, s)
         best = next(c for c in res.candidates if c.label == res.selected)

@@ -1,8 +1,9 @@
 """What a design is worth, as opposed to how its solver ended (docs/wire-format.md).
 
 A design is *admissible* when every reached shape is an equilibrium the solver converged to
-(a shape off its tolerance is no prediction), a stable one, no step snaps through, every shape keeps the required clearance to every obstacle and every field is
-within the actuator's limit. It *follows the path* when, in addition to whatever else, the
+(a shape off its tolerance is no prediction) and a stable one, no step snaps through, every
+shape keeps the required clearance to every obstacle and every field is within the
+actuator's limit. It *follows the path* when, in addition to whatever else, the
 full-shape RMS error (2-D, all steps, all link centres) is at most 0.1 mm.
 """
 

@@ -191,7 +191,10 @@ class _Run:
     bad: int
     rms: float  # [m] 2-D full-shape RMS
     depth: float = 0.0  # [m] the deepest shortfall of clearance at any step (0: none)
+    # every SCP run this candidate went through, kept or not (for the history and the time
+    # limit), and the one whose end point is x (None: x is in closed form)
     outcomes: list[SCPOutcome] = field(default_factory=list)
+    source: SCPOutcome | None = None
 
     @property
     def key(self) -> tuple[int, float]:
@@ -264,6 +267,7 @@ class _Design:
             return run
         moved = self.judge(run.label, run.start, run.x, run.free)
         moved.outcomes = list(run.outcomes)
+        moved.source = run.source
         return moved
 
     def reached_stop(self, ev: Evaluation) -> bool:
@@ -301,6 +305,7 @@ class _Design:
         self.carry(out)
         run = self.judge(label, start, out.x, free)
         run.outcomes.append(out)
+        run.source = out
         return run
 
     def reached_phase(
@@ -335,8 +340,9 @@ class _Design:
         outcomes = [*run.outcomes, out]
         if new.key <= run.key or not keep_better:
             new.outcomes = outcomes
+            new.source = out
             return new
-        run.outcomes = outcomes
+        run.outcomes = outcomes  # the run is recorded; its x is not the one returned
         return run
 
 
@@ -502,18 +508,22 @@ def _candidate(job: _Design, run: _Run) -> Candidate:
 
 
 def _status(job: _Design, best: _Run) -> tuple[DesignStatus, str]:
-    if not best.outcomes:
+    """The status of the run that produced the returned x (not of a later run from it that
+    ended worse and was dropped), or time_limit when the design as a whole was cut short."""
+    src = best.source
+    if src is None:
         # the closed-form tip-driven design: nothing iterative was needed for it
         status = DesignStatus.TIME_LIMIT if job.timed_out else DesignStatus.CONVERGED
         return status, f"selected {best.label} (the least-squares fields, in closed form)"
-    last = best.outcomes[-1]
-    status = _STATUS[last.status]
+    status = _STATUS[src.status]
     if job.timed_out:
         # work the design meant to do (starts, phases) was cut short: the design as a whole
         # ended by its time limit, however the selected candidate's own run ended
         status = DesignStatus.TIME_LIMIT
-    phases = " then ".join(o.history[0].phase if o.history else "?" for o in best.outcomes)
-    return status, f"selected {best.label} after the {phases} phase ({last.reason})"
+    upto = best.outcomes[: next(i for i, o in enumerate(best.outcomes) if o is src) + 1] \
+        if any(o is src for o in best.outcomes) else [src]
+    phases = " then ".join(o.history[0].phase if o.history else "?" for o in upto)
+    return status, f"selected {best.label} after the {phases} phase ({src.reason})"
 
 
 def _result(
@@ -531,7 +541,16 @@ def _result(
     everything = [*runs, *([baseline] if baseline is not None else [])]
     outcomes = [o for r in everything for o in r.outcomes]
     history = tuple(sorted((rec for o in outcomes for rec in o.history), key=lambda r: r.time_s))
-    job.timed_out = timed_out
+    solve_time = time.perf_counter() - job.t0
+    # cut short anywhere (a phase's own SCP run that hit the deadline, a start or phase not
+    # run) or over its limit at all: the work meant for this request did not fit its time,
+    # and the answer may depend on the machine's load, so it is not final
+    job.timed_out = (
+        timed_out
+        or any(o.status is SCPStatus.TIME_LIMIT for r in pool for o in r.outcomes)
+        or any(o.status is SCPStatus.TIME_LIMIT for o in outcomes)
+        or solve_time > job.options.time_limit_s
+    )
     status, detail = _status(job, best)
     warnings = design_warnings(problem, cand.shapes, stability_margin=job.options.stability_margin)
     return DesignResult(
@@ -547,7 +566,7 @@ def _result(
         warnings=tuple(warnings),
         iterations=sum(o.iterations + o.endgame_steps for o in outcomes),
         n_starts=len(runs) or 1,
-        solve_time_s=time.perf_counter() - job.t0,
+        solve_time_s=solve_time,
         history=history,
         selected=best.label,
         optimized_on=model_name(job.ctx.tentacle),

@@ -4,7 +4,10 @@ path validity and the bounds of a request's size."""
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import json
+import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -15,10 +18,25 @@ from fastapi.testclient import TestClient
 
 from api_schemas import DesignResponse
 from service import Settings, create_app
-from solvers import DesiredPath, Environment, Tentacle, assess, compute_metrics, simulate
+from solvers import (
+    DesignOptions,
+    DesignProblem,
+    DesignStatus,
+    DesiredPath,
+    Environment,
+    Tentacle,
+    assess,
+    compute_metrics,
+    design,
+    desired_from_points,
+    load_scenario,
+    simulate,
+)
 from solvers.design import bad_steps, faults
 from solvers.model import axial_magnetization
+from solvers.scp import SCPStatus
 
+DESIGN = importlib.import_module("solvers.design")  # the module (solvers.design is the function)
 DATA = Path(__file__).resolve().parents[1] / "data"
 
 
@@ -71,3 +89,97 @@ def test_a_shape_the_equilibrium_solver_did_not_converge_on_is_not_admissible() 
     assert "step(s) 2" in a.summary and "not solved to tolerance" in a.summary
     assert bad_steps(broken) == 1
     assert faults(broken[1]) == ("not_converged",)
+
+
+# ------------------------------------------------------------ statuses that belong to x
+def _open_problem(compare_baseline: bool = False) -> DesignProblem:
+    """Scenario A's path without its obstacles: the torque phase lands near the path and the
+    reached-shape phase polishes it (one keep-the-better run per candidate)."""
+    sc = load_scenario("A")
+    env = Environment()
+    desired, t = desired_from_points(sc["path"]["points_m"], Tentacle(), env, n_segments=4)
+    return DesignProblem(tentacle=t, environment=env, desired=desired,
+                         max_field=sc["actuation"]["max_field_t"],
+                         compare_baseline=compare_baseline)
+
+
+def _patched_reached(monkeypatch: pytest.MonkeyPatch, status: SCPStatus, *,
+                     worse: DesignProblem | None = None,
+                     torque_status: SCPStatus | None = None, starts: tuple[int, ...] = ()):
+    """run_scp as it is, except that the reached-shape runs (of the given starts; all when
+    empty) end with ``status``, with ``worse`` at that problem's tip-driven design (on
+    scenario A's path 29 mm off, against the torque phase's 4 mm); the torque runs' status
+    is replaced by ``torque_status`` if given."""
+    real = DESIGN.run_scp
+
+    def run(residual, x0, free, opts, **kw):
+        out = real(residual, x0, free, opts, **kw)
+        if kw.get("phase") == "torque" and torque_status is not None:
+            return dataclasses.replace(out, status=torque_status, reason="patched")
+        if kw.get("phase") != "reached_shape" or (starts and kw.get("start") not in starts):
+            return out
+        if worse is not None:
+            x = residual.ctx.pack(*DESIGN.tip_driven_design(worse))
+            return dataclasses.replace(out, x=x, evaluation=None, status=status,
+                                       reason="patched")
+        return dataclasses.replace(out, status=status, reason="patched")
+
+    monkeypatch.setattr(DESIGN, "run_scp", run)
+
+
+def test_a_dropped_reached_shape_run_does_not_give_the_result_its_status(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The reached-shape run ends worse and its x is dropped: the status and the message are
+    those of the torque phase whose x is returned, not subproblem_failed."""
+    p = _open_problem()
+    plain = design(p, DesignOptions(starts=1, reached_shape_phase=False))
+    _patched_reached(monkeypatch, SCPStatus.SUBPROBLEM_FAILED, worse=p)
+    res = design(p, DesignOptions(starts=1))
+    np.testing.assert_array_equal(res.fields, plain.fields)  # the torque phase's x
+    assert res.status is plain.status is DesignStatus.CONVERGED
+    assert "torque phase" in res.message and "reached_shape" not in res.message
+
+
+def test_a_real_max_iterations_is_not_hidden_by_a_later_dropped_run(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    p = _open_problem()
+    _patched_reached(monkeypatch, SCPStatus.CONVERGED, worse=p,
+                     torque_status=SCPStatus.MAX_ITERATIONS)
+    res = design(p, DesignOptions(starts=1))
+    assert res.selected == "start 0"
+    assert res.status is DesignStatus.MAX_ITERATIONS
+
+
+def test_a_time_limit_inside_any_run_makes_the_design_time_limited(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The baseline's reached-shape run (start 0) is cut by the deadline: the design as a
+    whole did not get the work it was meant to, whichever candidate wins."""
+    p = _open_problem(compare_baseline=True)
+    _patched_reached(monkeypatch, SCPStatus.TIME_LIMIT, starts=(0,))
+    res = design(p, DesignOptions(starts=2))
+    assert res.selected != "tip-driven"
+    assert res.status is DesignStatus.TIME_LIMIT
+
+
+def test_a_design_over_its_wall_time_is_time_limited(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Time spent after the last deadline check (here, a slow assessment of the candidates)
+    still counts: solve_time_s > time_limit_s is never reported converged."""
+    real = DESIGN.assess
+    slept = []
+
+    def slow(*a, **kw):
+        if not slept:
+            time.sleep(1.5)
+            slept.append(1)
+        return real(*a, **kw)
+
+    p = _open_problem()
+    fast = design(p, DesignOptions(starts=1))
+    limit = fast.solve_time_s + 1.0
+    monkeypatch.setattr(DESIGN, "assess", slow)
+    res = design(p, DesignOptions(starts=1, time_limit_s=limit))
+    assert res.solve_time_s > limit
+    assert res.status is DesignStatus.TIME_LIMIT
