@@ -47,6 +47,7 @@ from .requests import (
 from .responses import (
     Assessment,
     Baseline,
+    CandidateFault,
     CandidateSummary,
     Contact,
     DesignList,
@@ -86,6 +87,7 @@ __all__ = [
     "Assessment",
     "AxialMagnetization",
     "Baseline",
+    "CandidateFault",
     "CandidateSummary",
     "CircleObstacle",
     "Contact",

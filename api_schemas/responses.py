@@ -148,16 +148,47 @@ class IterationEntry(ResponseModel):
     time_s: float | None = Field(description="Time since the run began [s]")
 
 
+StepFaultCause = Literal["not_converged", "unstable", "snap_through", "contact"]
+
+
+class CandidateFault(ResponseModel):
+    """One faulty insertion step of a candidate and why it counts as one."""
+
+    step: int = Field(description="Insertion step k, 1-based")
+    causes: list[StepFaultCause] = Field(
+        description="not_converged: the equilibrium was not solved to tolerance; unstable: "
+        "not a stable equilibrium; snap_through: the tentacle jumps on its way to this "
+        "shape; contact: closer to an obstacle than min_clearance_m"
+    )
+    detail: str = Field(description="The same in words, with the obstacle and the depth")
+
+
 class CandidateSummary(ResponseModel):
-    """One candidate design that the selection compared (one per start, plus baselines)."""
+    """One candidate design that the selection compared (one per start, plus baselines).
+
+    Candidates are listed in selection order: fewest faulty steps first, then least
+    full-shape RMS error (2-D); the first is the one returned.
+    """
 
     label: str
     score: float | None = Field(
-        description="Selection key, lower is better: count of unstable, snapping or touching "
-        "steps plus the full-shape RMS error [m]"
+        description="The error part of the selection key: full-shape RMS error (2-D) [m]; "
+        "candidates rank by faulty_steps first, then by score"
     )
     shape_rms_x_m: float | None = None
-    status: str | None = Field(default=None, description="How this start ended, if known")
+    status: str | None = Field(
+        default=None, description="How the run that produced this candidate ended, if known"
+    )
+    faulty_steps: int | None = Field(
+        default=None,
+        description="Steps that are unstable, snap through, touch or did not converge [-]: "
+        "the first part of the selection key (0: admissible shapes)",
+    )
+    faults: list[CandidateFault] = Field(
+        default_factory=list, description="Each faulty step and why"
+    )
+    admissible: bool | None = Field(default=None, description="The candidate's assessment")
+    shape_rms_m: float | None = Field(default=None, description="Full-shape RMS error (2-D) [m]")
 
 
 class EffectiveSolver(ResponseModel):

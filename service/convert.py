@@ -22,6 +22,7 @@ from api_schemas import (
     Assessment,
     AxialMagnetization,
     Baseline,
+    CandidateFault,
     CandidateSummary,
     Contact,
     DesignRequest,
@@ -567,6 +568,18 @@ def to_design_response(
                     label=c.label,
                     score=_finite(c.score),
                     shape_rms_x_m=_finite(c.metrics.shape_rms_x),
+                    status=c.status or None,
+                    faulty_steps=c.bad_steps,
+                    faults=[
+                        CandidateFault(
+                            step=f.step,
+                            causes=list(f.causes),  # type: ignore[arg-type]
+                            detail=f.detail,
+                        )
+                        for f in c.faults
+                    ],
+                    admissible=c.assessment.admissible if c.assessment is not None else None,
+                    shape_rms_m=_finite(c.metrics.shape_rms),
                 )
                 for c in result.candidates
             ],

@@ -29,11 +29,14 @@ def assess(
     max_field: float,
     min_clearance: float = 0.0,
     has_obstacles: bool = True,
+    radius: float | None = None,
 ) -> Assessment:
     """The assessment of reached ``shapes`` under ``fields`` (n, 2) [T].
 
     ``max_field`` [T] is the actuator's limit on |B(k)|; ``min_clearance`` [m] the clearance
-    every shape must keep (contacts on the shapes are pairs closer than it).
+    every shape must keep (contacts on the shapes are pairs closer than it). ``radius`` [m],
+    the tentacle's: an admissible design whose full-shape RMS (2-D) exceeds it does not
+    follow the path at all, and its summary says so (it is no answer a planner can use).
     """
     unconverged = [s.step for s in shapes if not s.converged]
     unstable = [s.step for s in shapes if not s.stable]
@@ -82,7 +85,14 @@ def assess(
             if has_obstacles and math.isfinite(clear)
             else ""
         )
-        if follows:
+        if radius is not None and metrics.shape_rms > radius:
+            summary = (
+                f"Admissible (stable at every step, no snap-through, fields within "
+                f"{max_field * 1e3:.3g} mT{where}) but {rms_mm:.2f} mm off the path, more than "
+                f"the tentacle's radius ({radius * 1e3:.2f} mm): it does not follow the path "
+                "and is not a usable design."
+            )
+        elif follows:
             summary = (
                 f"Admissible and follows the path (full-shape RMS {rms_mm:.3f} mm): stable at "
                 f"every step, no snap-through, fields within {max_field * 1e3:.3g} mT{where}."

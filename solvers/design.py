@@ -46,14 +46,29 @@ from .problem import (
     DesignOptions,
     DesignProblem,
     at_resolution,
+    check_size,
     design_warnings,
     shape_warnings,
 )
 from .residuals import Context, Evaluation, ReachedShapeResidual, TorqueResidual
-from .result import Candidate, DesignResult, DesignStatus, Metrics, Shape, status_message
+from .result import (
+    Candidate,
+    DesignResult,
+    DesignStatus,
+    Metrics,
+    Shape,
+    StepFault,
+    status_message,
+)
 from .scp import SCPOutcome, SCPStatus, run_scp
 
 EXACT_TOLERANCE = 1e-6  # [m] reached-shape RMS at which the design reaches the desired shapes
+# A near miss (less error than every admissible candidate, at most this many faulty steps)
+# gets one more reached-shape run, with a larger stability margin: a snap-through on the way
+# to a shape comes from a margin that reaches zero along the ramp, so a larger margin at the
+# shapes themselves moves the ramp away from it
+RESCUE_MAX_FAULTY = 2
+RESCUE_STABILITY_MARGIN = 0.2  # [-]
 # The torque phase only has to find the basin the reached-shape phase polishes: it stops
 # once a unit trust radius would win it less than this share of its merit.
 TORQUE_TOL_DECREASE = 1e-2
@@ -195,6 +210,7 @@ class _Run:
     # limit), and the one whose end point is x (None: x is in closed form)
     outcomes: list[SCPOutcome] = field(default_factory=list)
     source: SCPOutcome | None = None
+    radius: float | None = None  # the trust radius its own torque phase ended with
 
     @property
     def key(self) -> tuple[int, float]:
@@ -241,6 +257,11 @@ class _Design:
         self.reached_tol = EXACT_TOLERANCE**2 * n_centres / self.reached.norm**2
         self.radius = self.scp.initial_radius
         self.timed_out = False
+        # the candidate being polished and the best admissible point any of its reached-shape
+        # runs accepted on the way (a run that goes on to a lower error can end on a faulty
+        # step: the admissible point it passed is a candidate too)
+        self.current: _Run | None = None
+        self.seen: _Run | None = None
 
     def out_of_time(self) -> bool:
         if time.perf_counter() > self.deadline:
@@ -268,17 +289,71 @@ class _Design:
         moved = self.judge(run.label, run.start, run.x, run.free)
         moved.outcomes = list(run.outcomes)
         moved.source = run.source
+        moved.radius = run.radius
         return moved
 
     def reached_stop(self, ev: Evaluation) -> bool:
-        """The answer is known: admissible and on the desired shapes."""
+        """The answer is known: admissible and on the desired shapes. Records the best
+        admissible point accepted on the way (``seen``) for the candidate being polished."""
         if ev.insertion is None:
             return False
         shapes = ev.insertion.shapes
         if bad_steps(shapes):
             return False
         m = compute_metrics(shapes, self.ctx.desired, self.ctx.tentacle, 0.0)
+        cur = self.current
+        if cur is not None and (self.seen is None or m.shape_rms < self.seen.rms):
+            self.seen = _Run(cur.label, cur.start, ev.x, cur.free, ev, 0, m.shape_rms)
         return m.shape_rms <= EXACT_TOLERANCE
+
+    def polished(self, run: _Run, polish: Callable[[_Run], _Run]) -> _Run:
+        """``polish(run)``, or the best admissible point its runs passed when that is better
+        by key than where they ended (x is then an accepted iterate of the last run)."""
+        self.current, self.seen = run, None
+        try:
+            out = polish(run)
+        finally:
+            seen, self.current, self.seen = self.seen, None, None
+        if seen is not None and seen.key < out.key:
+            seen.outcomes = list(out.outcomes)
+            seen.source = out.outcomes[-1] if out.outcomes else out.source
+            return seen
+        return out
+
+    def rescue(self, run: _Run) -> _Run:
+        """A near miss driven towards admissibility: one more reached-shape run with the
+        clearance penalty and RESCUE_STABILITY_MARGIN, from a fresh trust radius; the better
+        by key of the start, its end and the best admissible point it passed."""
+        if not self.options.reached_shape_phase or run.exact or self.out_of_time():
+            return run
+        opts = replace(
+            self.scp,
+            tol_merit=self.reached_tol,
+            tol_decrease=REACHED_TOL_DECREASE,
+            stability_margin=max(self.scp.stability_margin, RESCUE_STABILITY_MARGIN),
+            clearance=bool(self.ctx.obstacles),
+        )
+
+        def attempt(r: _Run) -> _Run:
+            out = run_scp(
+                self.reached, r.x, r.free, opts,
+                max_field_change=self.problem.max_field_change,
+                deadline=self.deadline,
+                start=r.start,
+                phase="reached_shape/rescue",
+                radius=self.scp.initial_radius,
+                stop=self.reached_stop,
+                t0=self.t0,
+            )
+            new = self.judge(r.label, r.start, out.x, r.free, out.evaluation)
+            new.outcomes = [*r.outcomes, out]
+            if new.key <= r.key:
+                new.source = out
+                return new
+            r.outcomes = new.outcomes
+            return r
+
+        return self.polished(run, attempt)
 
     def carry(self, outcome: SCPOutcome) -> None:
         """The next phase starts from this phase's trust radius (kept within sane bounds:
@@ -306,6 +381,7 @@ class _Design:
         run = self.judge(label, start, out.x, free)
         run.outcomes.append(out)
         run.source = out
+        run.radius = self.radius
         return run
 
     def reached_phase(
@@ -392,6 +468,7 @@ def design(
     report = _Progress(progress)
     t0 = time.perf_counter()
     options = (options or DesignOptions()).resolved(problem.tentacle.n_links)
+    check_size(problem, options)
     L = problem.tentacle.links_per_segment
     coarse_problem = at_resolution(problem, 1) if (options.cascade and L > 1) else problem
     coarse = _Design(coarse_problem, options, t0)
@@ -442,9 +519,21 @@ def design(
     for i in range(min(options.reached_shape_starts, len(runs))):
         if any(r.exact for r in runs) or job.out_of_time():
             break
-        runs[i] = job.polish(runs[i])
+        # each candidate is polished from the radius of its own torque phase, not from
+        # whichever run went before: what a start becomes must not depend on the others
+        # (start 0 is the same for every seed, so its candidate must be too)
+        if runs[i].radius is not None:
+            job.radius = runs[i].radius
+        runs[i] = job.polished(runs[i], job.polish)
         report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
         runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
+
+    # a near miss (less error than every admissible candidate, few faulty steps) gets driven
+    # towards admissibility before the design falls back on a worse admissible one
+    near = _near_miss(runs)
+    if near is not None and not job.out_of_time():
+        i = runs.index(near)
+        runs[i] = job.rescue(near)
 
     # the catheter it is compared with gets its fields optimised for the reached shape too
     if (
@@ -483,6 +572,48 @@ def design(
     return result
 
 
+def _near_miss(runs: list[_Run]) -> _Run | None:
+    """The candidate of least error among those with 1..RESCUE_MAX_FAULTY faulty steps, if
+    it has less error than every admissible one."""
+    faulty = [r for r in runs if 0 < r.bad <= RESCUE_MAX_FAULTY]
+    if not faulty:
+        return None
+    near = min(faulty, key=lambda r: r.rms)
+    admissible = [r.rms for r in runs if r.bad == 0]
+    return near if not admissible or near.rms < min(admissible) else None
+
+
+def step_faults(shapes: tuple[Shape, ...], min_clearance: float) -> tuple[StepFault, ...]:
+    """The faulty steps of a candidate, each with its causes and a sentence saying them."""
+    out = []
+    for s in shapes:
+        causes = faults(s)
+        if not causes:
+            continue
+        words = []
+        if "not_converged" in causes:
+            words.append(f"the equilibrium was not solved to tolerance (residual "
+                         f"{s.residual_norm:.2e} N m)")
+        if "unstable" in causes:
+            words.append("the shape is not a stable equilibrium")
+        if "snap_through" in causes:
+            words.append("the tentacle snaps through on its way to this shape")
+        if "contact" in causes:
+            obs = ", ".join(str(o) for o in sorted({c.obstacle for c in s.contacts}))
+            if s.min_clearance < 0.0:
+                words.append(f"it overlaps obstacle(s) {obs} by {-s.min_clearance * 1e3:.2f} mm")
+            else:
+                words.append(f"it comes within {s.min_clearance * 1e3:.2f} mm of obstacle(s) "
+                             f"{obs} (required {min_clearance * 1e3:.2f} mm)")
+        out.append(StepFault(step=s.step, causes=causes,
+                             detail=f"step {s.step}: " + " and ".join(words)))
+    return tuple(out)
+
+
+def _run_status(run: _Run) -> DesignStatus:
+    return DesignStatus.CONVERGED if run.source is None else _STATUS[run.source.status]
+
+
 def _candidate(job: _Design, run: _Run) -> Candidate:
     ctx = job.ctx
     mu, B = ctx.unpack(run.x)
@@ -501,9 +632,12 @@ def _candidate(job: _Design, run: _Run) -> Candidate:
             max_field=ctx.max_field,
             min_clearance=ctx.min_clearance,
             has_obstacles=bool(ctx.obstacles),
+            radius=ctx.tentacle.radius,
         ),
         bad_steps=run.bad,
         score=run.rms,
+        faults=step_faults(run.shapes, ctx.min_clearance),
+        status=_run_status(run).value,
     )
 
 
@@ -524,6 +658,37 @@ def _status(job: _Design, best: _Run) -> tuple[DesignStatus, str]:
         if any(o is src for o in best.outcomes) else [src]
     phases = " then ".join(o.history[0].phase if o.history else "?" for o in upto)
     return status, f"selected {best.label} after the {phases} phase ({src.reason})"
+
+
+def _not_near_the_path(job: _Design, best: _Run, pool: list[_Run]) -> str:
+    """When the selected design misses the path by more than the tentacle's radius (full-shape
+    RMS, 2-D): a sentence saying that no admissible design was found near the path, with the
+    nearest miss and what fails in it; "" otherwise."""
+    radius = job.ctx.tentacle.radius
+    if best.rms <= radius:
+        return ""
+    mm = 1e3
+    if best.bad == 0:
+        head = (
+            f"No admissible design was found near the path: the best admissible one, "
+            f"{best.label}, is {best.rms * mm:.2f} mm off it (full-shape RMS), more than the "
+            f"tentacle's radius ({radius * mm:.2f} mm), so it does not follow the path"
+        )
+    else:
+        head = (
+            f"No admissible design was found near the path: the selected one, {best.label}, "
+            f"has faulty steps and is {best.rms * mm:.2f} mm off it (full-shape RMS), more "
+            f"than the tentacle's radius ({radius * mm:.2f} mm)"
+        )
+    closer = [r for r in pool if r is not best and r.rms < best.rms]
+    if not closer:
+        return head + "; no candidate came closer."
+    near = min(closer, key=lambda r: (r.bad, r.rms))
+    what = "; ".join(f.detail for f in step_faults(near.shapes, job.ctx.min_clearance))
+    return (
+        f"{head}; the nearest miss is {near.label}, {near.rms * mm:.2f} mm off, which fails "
+        f"at {what or 'no step'}."
+    )
 
 
 def _result(
@@ -553,6 +718,13 @@ def _result(
     )
     status, detail = _status(job, best)
     warnings = design_warnings(problem, cand.shapes, stability_margin=job.options.stability_margin)
+    assessment = cand.assessment
+    far = _not_near_the_path(job, best, pool)
+    if far:
+        detail = f"{detail}; {far[0].lower()}{far[1:].rstrip('.')}"
+        warnings.insert(0, far)
+        if assessment is not None:
+            assessment = replace(assessment, summary=far)
     return DesignResult(
         status=status,
         message=status_message(status, detail),
@@ -572,7 +744,7 @@ def _result(
         optimized_on=model_name(job.ctx.tentacle),
         predicted_by=model_name(job.ctx.tentacle),
         candidates=tuple(_candidate(job, r) for r in sorted(pool, key=lambda r: r.key)),
-        assessment=cand.assessment,
+        assessment=assessment,
         tentacle=job.ctx.tentacle,
     )
 

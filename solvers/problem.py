@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import ProblemError
 from .metrics import validity_warnings
-from .model import Environment, FloatArray, StiffnessRule, Tentacle
+from .model import MAX_LINKS, Environment, FloatArray, StiffnessRule, Tentacle
 from .path import DesiredPath, ObstacleLike, Wall, desired_from_points, obstacle_clearances
 from .result import Shape
 from .scp import SCPOptions, auto_stability_rank
@@ -25,6 +25,12 @@ from .subproblem import Backend
 MagnetizationMode = Literal["optimize", "axial", "fixed"]
 MAX_FIELD_LIMIT = 1.0  # [T] beyond any electromagnetic navigation system
 ROD_RESOLUTION = 16  # links per segment of the rod a design is refined on (refine_on_rod)
+# [B] what one design may hold at once: a worker among several on a machine of 24 GiB
+MEMORY_LIMIT_BYTES = 2 * 2**30
+# [-] live copies of the per-step arrays (evaluations kept, trial points, the linearisation's
+# work arrays), fitted to peak RSS measured by benchmarks/memory.py
+_MEMORY_COPIES = 4.0
+_MEMORY_BASE_BYTES = 64 * 2**20  # [B] the subproblems and the per-design constant state
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -216,6 +222,53 @@ class DesignOptions:
         )
 
 
+def _chain_bytes(n: int, links_per_segment: int) -> float:
+    """[B] the per-step arrays of one evaluation of the reached-shape model on a chain of n
+    segments of ``links_per_segment`` links: the residual's Jacobian (2 rows per link centre
+    of every step, 4n columns), the shape sensitivities (one row per joint of every step)
+    and the dense Hessians of every step."""
+    L = links_per_segment
+    joints = L * n * (n + 1) / 2  # joints of all steps together
+    hessians = sum((k * L) ** 2 for k in range(1, n + 1))
+    return 8.0 * (3.0 * joints * 4 * n + hessians)
+
+
+def estimate_memory(problem: DesignProblem, options: DesignOptions) -> float:
+    """[B] an estimate of the peak memory of ``design(problem, options)``, for refusing a
+    request before it is solved (benchmarks/memory.py compares it with measured peaks).
+
+    The reached-shape phase dominates: its per-step arrays grow as L n^3 (Jacobian and
+    sensitivities) and L^2 n^3 (Hessians); refine_on_rod adds the same at ROD_RESOLUTION.
+    """
+    n, L = problem.tentacle.n_segments, problem.tentacle.links_per_segment
+    chain = _chain_bytes(n, L)
+    if options.refine_on_rod:
+        chain = max(chain, _chain_bytes(n, ROD_RESOLUTION))
+    return _MEMORY_BASE_BYTES + _MEMORY_COPIES * chain
+
+
+def check_size(problem: DesignProblem, options: DesignOptions) -> None:
+    """Raise ProblemError for a design larger than the design model allows (MAX_LINKS) or
+    than a worker's memory bound (MEMORY_LIMIT_BYTES), naming the size and the bound."""
+    t = problem.tentacle
+    if t.n_links > MAX_LINKS:
+        raise ProblemError(
+            f"the design model has {t.n_segments} x {t.links_per_segment} = {t.n_links} "
+            f"links; at most {MAX_LINKS} can be designed on",
+            ("tentacle", "links_per_segment"),
+        )
+    need = estimate_memory(problem, options)
+    if need > MEMORY_LIMIT_BYTES:
+        rod = " with refine_on_rod" if options.refine_on_rod else ""
+        raise ProblemError(
+            f"a design of {t.n_segments} segments at {t.links_per_segment} links per "
+            f"segment{rod} would need about {need / 2**30:.1f} GiB, more than the "
+            f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB a design may use: fewer segments or "
+            "links per segment",
+            ("tentacle", "n_segments"),
+        )
+
+
 def design_warnings(
     problem: DesignProblem,
     shapes: tuple[Shape, ...],
@@ -276,12 +329,15 @@ def shape_warnings(shapes: tuple[Shape, ...]) -> list[str]:
 
 __all__ = [
     "MAX_FIELD_LIMIT",
+    "MEMORY_LIMIT_BYTES",
     "ROD_RESOLUTION",
     "DesignOptions",
     "DesignProblem",
     "MagnetizationMode",
     "at_resolution",
     "check_path_clearance",
+    "check_size",
     "design_warnings",
+    "estimate_memory",
     "shape_warnings",
 ]

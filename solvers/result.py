@@ -142,6 +142,17 @@ class IterationRecord:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class StepFault:
+    """Why one insertion step of a candidate counts as faulty: causes, each of
+    "not_converged" (the equilibrium was not solved to tolerance), "unstable", "snap_through"
+    and "contact" (closer to an obstacle than required); detail: the same in words."""
+
+    step: int
+    causes: tuple[str, ...]
+    detail: str
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Candidate:
     """A (magnetisation, fields) pair with its predicted shapes and scores."""
 
@@ -156,6 +167,8 @@ class Candidate:
     # full-shape RMS error score [m]
     bad_steps: int = 0
     score: float
+    faults: tuple[StepFault, ...] = ()  # the faulty steps counted by bad_steps, and why
+    status: str = ""  # how the run that produced this candidate's x ended (DesignStatus value)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

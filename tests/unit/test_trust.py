@@ -10,14 +10,15 @@ import json
 import time
 from collections.abc import Iterator
 from dataclasses import replace
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from api_schemas import DesignResponse
-from service import Settings, create_app
+from api_schemas import DesignRequest, DesignResponse
+from service import Settings, convert, create_app
 from solvers import (
     DesignOptions,
     DesignProblem,
@@ -37,6 +38,7 @@ from solvers.model import axial_magnetization
 from solvers.scp import SCPStatus
 
 DESIGN = importlib.import_module("solvers.design")  # the module (solvers.design is the function)
+NO_CAPS = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
 DATA = Path(__file__).resolve().parents[1] / "data"
 
 
@@ -183,3 +185,68 @@ def test_a_design_over_its_wall_time_is_time_limited(monkeypatch: pytest.MonkeyP
     res = design(p, DesignOptions(starts=1, time_limit_s=limit))
     assert res.solve_time_s > limit
     assert res.status is DesignStatus.TIME_LIMIT
+
+
+# ------------------------------------------------------------ the S-curve (issue 17)
+def _s_curve(seed: int) -> tuple[DesignProblem, DesignOptions]:
+    body = json.loads((DATA / "s_curve.json").read_text())
+    request = DesignRequest.model_validate(body)
+    problem = convert.to_problem(request, max_segments=64)
+    options, _, _ = convert.to_options(request.solver, NO_CAPS)
+    return problem, dataclasses.replace(options, seed=seed)
+
+
+def _check_candidates_explain_their_rank(res) -> None:
+    """Each candidate's faults are its shapes' own flags, and the list is in selection
+    order: faulty steps first, then error."""
+    keys = [(c.bad_steps, c.score) for c in res.candidates]
+    assert keys == sorted(keys)
+    for c in res.candidates:
+        flagged = {s.step for s in c.shapes
+                   if s.snap_through or not s.stable or s.contacts or not s.converged}
+        assert {f.step for f in c.faults} == flagged and c.bad_steps == len(flagged)
+        for f in c.faults:
+            s = c.shapes[f.step - 1]
+            assert ("snap_through" in f.causes) == s.snap_through
+            assert ("contact" in f.causes) == bool(s.contacts)
+            assert f"step {f.step}" in f.detail
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_the_s_curve_design_is_near_the_path_whatever_the_seed(seed: int) -> None:
+    """Seed 5 returned the tip-driven design 19.3 mm off the path, called admissible, while
+    start 0 passes designs within 1.6 mm that are admissible: the engine must find one."""
+    problem, options = _s_curve(seed)
+    res = design(problem, options)
+    assert res.assessment is not None and res.assessment.admissible
+    assert res.metrics.shape_rms < 1.6e-3
+    assert res.selected != "tip-driven"
+    _check_candidates_explain_their_rank(res)
+
+
+def test_a_design_further_off_than_the_tentacle_radius_is_not_called_usable() -> None:
+    """Without the reached-shape phase, the S-curve's only admissible candidate is the
+    tip-driven one, 19 mm off: the report must say that no admissible design was found near
+    the path and name the nearest miss and its failing step."""
+    problem, options = _s_curve(5)
+    res = design(problem, dataclasses.replace(options, reached_shape_phase=False))
+    assert res.metrics.shape_rms > problem.tentacle.radius
+    summary = res.assessment.summary
+    assert summary.startswith("No admissible design was found near the path")
+    # the nearest miss: of the candidates closer to the path, the one with fewest faulty steps
+    closer = [c for c in res.candidates if c.score < res.metrics.shape_rms]
+    near = min(closer, key=lambda c: (c.bad_steps, c.score))
+    assert near.bad_steps > 0
+    assert near.label in summary and f"step {near.faults[0].step}" in summary
+    assert "no admissible design was found near the path" in res.message
+    assert any(w.startswith("No admissible design") for w in res.warnings)
+    _check_candidates_explain_their_rank(res)
+    # on the wire: the candidates carry their faulty steps and why
+    wire = convert.to_design_response(
+        res, environment=problem.environment, design_id="d", created_at=datetime.now(UTC),
+        request_sha256="0" * 64, solver=None, extra_warnings=[],
+    )
+    by = {c.label: c for c in wire.diagnostics.candidates}
+    assert by[near.label].faulty_steps == near.bad_steps == len(by[near.label].faults)
+    assert by[near.label].faults[0].causes and by[near.label].admissible is False
+    assert by[res.selected].faulty_steps == 0 and by[res.selected].admissible is True
