@@ -318,6 +318,80 @@ def desired_from_points(
     return desired, t
 
 
+def segment_bends(desired: DesiredPath, tentacle: Tentacle, e_ins: FloatArray) -> FloatArray:
+    """The bend of the desired chain at each segment joint [rad] (n,): the turn from the
+    chord of segment s - 1 to the chord of segment s (from ``e_ins`` for s = 1), signed,
+    counter-clockwise positive. At one link per segment these are the joint angles q; at
+    finer resolutions, the same joints of the paper's model (one per segment), whose
+    validity the paper bounds (15 degrees)."""
+    L = tentacle.links_per_segment
+    ends = desired.points[::L]
+    chords = np.diff(ends, axis=0)
+    ang = np.arctan2(chords[:, 1], chords[:, 0])
+    prev = np.concatenate([[math.atan2(float(e_ins[1]), float(e_ins[0]))], ang[:-1]])
+    return (ang - prev + math.pi) % (2 * math.pi) - math.pi
+
+
+def check_followable(
+    desired: DesiredPath, tentacle: Tentacle, environment: Environment
+) -> list[str]:
+    """Refuse a desired chain nothing can follow; warn where it stretches the model.
+
+    ProblemError: a joint of the desired chain lies behind the insertion point, more than
+    the tentacle's radius back along ``-e_ins`` (the plane through the insertion point normal
+    to the insertion direction is where the tentacle enters the workspace: the introducer
+    and what it passes through lie behind it, and a tentacle pushed out forward cannot be
+    laid back there).
+    Warnings (sentences): a segment chord pointing against the insertion direction (the path
+    turns back, more than 90 degrees from it: follow-the-leader insertion then pushes the
+    earlier segments backwards along the path), and a bend beyond the rigid-link model's
+    validity (VALIDITY_LIMIT_RAD per segment joint, ``segment_bends``).
+    """
+    e = environment.e_ins
+    P = desired.points
+    ahead = P @ e  # [m] progress along the insertion direction
+    behind = np.flatnonzero(ahead < -tentacle.radius)
+    if behind.size:
+        j = int(behind[0])
+        raise ProblemError(
+            f"the path turns back behind the insertion point: its point {j} of the desired "
+            f"chain, ({P[j, 0]:.4g}, {P[j, 1]:.4g}) m, is {-ahead[j] * 1e3:.2f} mm behind "
+            "the plane of the introducer's tip (normal to the insertion direction); the "
+            "tentacle leaves the introducer forward and cannot be laid back past it: keep "
+            "the path ahead of the insertion point",
+            ("path",),
+        )
+    out = []
+    L = tentacle.links_per_segment
+    ends = P[::L]
+    chords = np.diff(ends, axis=0)
+    back = np.flatnonzero(chords @ e < 0.0)
+    if back.size:
+        s = int(back[0])
+        mid = 0.5 * (ends[s] + ends[s + 1])
+        segs = ", ".join(str(int(i) + 1) for i in back[:8])
+        out.append(
+            f"the path turns back against the insertion direction: segment(s) {segs} of "
+            f"the desired chain point more than 90 degrees away from it (first near "
+            f"({mid[0]:.4g}, {mid[1]:.4g}) m); follow-the-leader insertion there pushes the "
+            "earlier segments back along the path, and the designed shape may be far from it"
+        )
+    bends = segment_bends(desired, tentacle, e)
+    big = np.flatnonzero(np.abs(bends) > VALIDITY_LIMIT_RAD)
+    if big.size:
+        j = int(big[np.argmax(np.abs(bends[big]))])
+        at = ends[j]
+        joints = ", ".join(str(int(i) + 1) for i in big[:8])
+        out.append(
+            f"the path bends more than {math.degrees(VALIDITY_LIMIT_RAD):g} degrees at "
+            f"segment joint(s) {joints} (most: {math.degrees(abs(bends[j])):.1f} degrees at "
+            f"joint {j + 1}, ({at[0]:.4g}, {at[1]:.4g}) m), beyond the rigid-link model's "
+            "validity (the paper's 15 degrees per joint): predicted shapes there are less "
+            "accurate; a gentler path or shorter segments keep within it"
+        )
+    return out
+
+
 def desired_from_angles(
     joint_angles: object, tentacle: Tentacle, environment: Environment
 ) -> tuple[DesiredPath, Tentacle]:

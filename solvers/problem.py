@@ -17,7 +17,14 @@ import numpy as np
 from .errors import ProblemError
 from .metrics import validity_warnings
 from .model import MAX_LINKS, Environment, FloatArray, StiffnessRule, Tentacle
-from .path import DesiredPath, ObstacleLike, Wall, desired_from_points, obstacle_clearances
+from .path import (
+    DesiredPath,
+    ObstacleLike,
+    Wall,
+    check_followable,
+    desired_from_points,
+    obstacle_clearances,
+)
 from .result import Shape
 from .scp import SCPOptions, auto_stability_rank
 from .subproblem import Backend
@@ -79,6 +86,7 @@ class DesignProblem:
                 f"min_clearance must be in [0, 1] m, got {self.min_clearance!r}",
                 ("min_clearance_m",),
             )
+        check_followable(self.desired, self.tentacle, self.environment)
         check_path_clearance(self.desired, self.tentacle, self.obstacles, self.min_clearance)
         if self.magnetization_mode not in ("optimize", "axial", "fixed"):
             raise ProblemError(
@@ -281,12 +289,11 @@ def design_warnings(
     stability margin is named too: the design could not keep the margin there, and a
     small disturbance (or a model error) may make the tentacle jump.
     """
-    out = []
-    if problem.tentacle.links_per_segment == 1:
+    # the path itself, at any resolution: turning back, bending past the model's validity
+    out = check_followable(problem.desired, problem.tentacle, problem.environment)
+    if problem.tentacle.links_per_segment == 1 and shapes:
         # the paper saw the one-link-per-segment model break down beyond 15 degrees
-        out += validity_warnings("desired path", problem.desired.joint_angles)
-        if shapes:
-            out += validity_warnings("predicted final shape", shapes[-1].joint_angles)
+        out += validity_warnings("predicted final shape", shapes[-1].joint_angles)
     out += shape_warnings(shapes)
     thin = [
         s

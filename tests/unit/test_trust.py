@@ -25,6 +25,7 @@ from solvers import (
     DesignStatus,
     DesiredPath,
     Environment,
+    ProblemError,
     Tentacle,
     assess,
     compute_metrics,
@@ -35,6 +36,8 @@ from solvers import (
 )
 from solvers.design import bad_steps, faults
 from solvers.model import axial_magnetization
+from solvers.path import check_followable, segment_bends
+from solvers.problem import design_warnings
 from solvers.scp import SCPStatus
 
 DESIGN = importlib.import_module("solvers.design")  # the module (solvers.design is the function)
@@ -250,3 +253,62 @@ def test_a_design_further_off_than_the_tentacle_radius_is_not_called_usable() ->
     assert by[near.label].faulty_steps == near.bad_steps == len(by[near.label].faults)
     assert by[near.label].faults[0].causes and by[near.label].admissible is False
     assert by[res.selected].faulty_steps == 0 and by[res.selected].admissible is True
+
+
+# ------------------------------------------------------------ paths nothing can follow
+def _problem_on(points: list[list[float]], L: int = 1) -> DesignProblem:
+    env = Environment()
+    desired, t = desired_from_points(np.array(points), Tentacle(links_per_segment=L), env)
+    return DesignProblem(tentacle=t, environment=env, desired=desired)
+
+
+def test_a_path_that_turns_back_behind_the_introducer_is_refused_naming_where() -> None:
+    """Down 14 mm, then back up to 14 mm above the insertion point: the tentacle leaves the
+    introducer downwards and cannot be laid behind it."""
+    pts = [[0.0, 0.0], [0.0, -0.014], [0.006, -0.014], [0.006, 0.014]]
+    with pytest.raises(ProblemError, match="behind the insertion point") as err:
+        _problem_on(pts)
+    assert err.value.location == ("path",)
+
+
+def test_the_api_answers_422_for_a_path_behind_the_introducer(client: TestClient) -> None:
+    body = {"path": {"points_m": [[0, 0], [0, -0.014], [0.006, -0.014], [0.006, 0.014]]},
+            "solver": {"starts": 1}, "compare_baseline": False}
+    r = client.post("/v1/designs", json=body)
+    assert r.status_code == 422, r.text
+    assert "behind the insertion point" in r.text
+
+
+def test_a_u_turn_ahead_of_the_introducer_is_designed_with_a_warning() -> None:
+    """A hairpin 40 mm down: it stays ahead of the insertion point, but its last segments
+    point back up (against the insertion direction)."""
+    a = np.linspace(0.0, np.pi, 60)
+    bend = np.stack([0.008 - 0.008 * np.cos(a), -0.04 - 0.008 * np.sin(a)], 1)
+    pts = np.vstack([[[0.0, 0.0]], bend, [[0.016, -0.015]]])
+    p = _problem_on(pts.tolist())
+    warnings = check_followable(p.desired, p.tentacle, p.environment)
+    back = [w for w in warnings if "turns back against the insertion direction" in w]
+    assert back
+    # the chords that point up (+y) are the ones named
+    ends = p.desired.points
+    up = [s + 1 for s in range(len(ends) - 1) if ends[s + 1, 1] > ends[s, 1]]
+    assert f"segment(s) {', '.join(map(str, up[:8]))}" in back[0]
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_a_bend_past_15_degrees_per_joint_is_a_warning_naming_the_joint(L: int) -> None:
+    """Straight down one segment, then turned by 20 degrees (a kink at segment joint 2), then
+    two segments turned a further 10 degrees: only joint 2 is past the paper's 15."""
+    dl = 0.014
+    angles = np.radians([0.0, 20.0, 10.0, 0.0])
+    theta = np.cumsum(angles)
+    d = np.stack([np.sin(theta), -np.cos(theta)], 1) * dl
+    pts = np.vstack([[0.0, 0.0], np.cumsum(d, axis=0)])
+    p = _problem_on(pts.tolist(), L)
+    np.testing.assert_allclose(segment_bends(p.desired, p.tentacle, p.environment.e_ins),
+                               angles, atol=1e-9)
+    (w,) = [w for w in check_followable(p.desired, p.tentacle, p.environment)
+            if "15 degrees" in w]
+    assert "joint(s) 2 " in w and "20.0 degrees at joint 2" in w
+    res_w = design_warnings(p, (), stability_margin=0.05)
+    assert w in res_w
