@@ -32,11 +32,17 @@ from .subproblem import Backend
 MagnetizationMode = Literal["optimize", "axial", "fixed"]
 MAX_FIELD_LIMIT = 1.0  # [T] beyond any electromagnetic navigation system
 ROD_RESOLUTION = 16  # links per segment of the rod a design is refined on (refine_on_rod)
-# [B] what one design may hold at once: a worker among several on a machine of 24 GiB
-MEMORY_LIMIT_BYTES = 2 * 2**30
+# [B] what one design may hold at once: a third of a 24 GiB machine, so that two of the
+# largest and the service's other workers still fit
+MEMORY_LIMIT_BYTES = 8 * 2**30
 # [-] live copies of the per-step arrays (evaluations kept, trial points, the linearisation's
-# work arrays), fitted to peak RSS measured by benchmarks/memory.py
+# work arrays)
 _MEMORY_COPIES = 4.0
+# compiling a size's subproblem (cvxpy's canonicalisation, once per size and process when
+# it is not in the disk cache) dominates: measured peak growth by benchmarks/memory.py on
+# this machine, 475 / 1334 / 3030 MiB at 24 / 32 / 40 segments, grows as n^3.6
+_COMPILE_BYTES_AT_40 = 3030 * 2**20
+_COMPILE_EXPONENT = 3.6
 _MEMORY_BASE_BYTES = 64 * 2**20  # [B] the subproblems and the per-design constant state
 
 
@@ -245,14 +251,17 @@ def estimate_memory(problem: DesignProblem, options: DesignOptions) -> float:
     """[B] an estimate of the peak memory of ``design(problem, options)``, for refusing a
     request before it is solved (benchmarks/memory.py compares it with measured peaks).
 
-    The reached-shape phase dominates: its per-step arrays grow as L n^3 (Jacobian and
-    sensitivities) and L^2 n^3 (Hessians); refine_on_rod adds the same at ROD_RESOLUTION.
+    Two parts: compiling the convex subproblem of n segments (as if it were not cached: a
+    fresh worker must), measured to grow as n^3.6, and the reached-shape phase's per-step
+    arrays, L n^3 (Jacobian and sensitivities) and L^2 n^3 (Hessians); refine_on_rod adds
+    the latter at ROD_RESOLUTION. A conservative estimate: 40 segments measured 3.0 GiB.
     """
     n, L = problem.tentacle.n_segments, problem.tentacle.links_per_segment
     chain = _chain_bytes(n, L)
     if options.refine_on_rod:
         chain = max(chain, _chain_bytes(n, ROD_RESOLUTION))
-    return _MEMORY_BASE_BYTES + _MEMORY_COPIES * chain
+    compile_ = _COMPILE_BYTES_AT_40 * (n / 40.0) ** _COMPILE_EXPONENT
+    return _MEMORY_BASE_BYTES + compile_ + _MEMORY_COPIES * chain
 
 
 def check_size(problem: DesignProblem, options: DesignOptions) -> None:

@@ -37,7 +37,7 @@ from solvers import (
 from solvers.design import bad_steps, faults
 from solvers.model import axial_magnetization
 from solvers.path import check_followable, segment_bends
-from solvers.problem import design_warnings
+from solvers.problem import MEMORY_LIMIT_BYTES, design_warnings, estimate_memory
 from solvers.scp import SCPStatus
 
 DESIGN = importlib.import_module("solvers.design")  # the module (solvers.design is the function)
@@ -312,3 +312,31 @@ def test_a_bend_past_15_degrees_per_joint_is_a_warning_naming_the_joint(L: int) 
     assert "joint(s) 2 " in w and "20.0 degrees at joint 2" in w
     res_w = design_warnings(p, (), stability_margin=0.05)
     assert w in res_w
+
+
+# ------------------------------------------------------------ sizes a worker cannot hold
+def _straight(n: int, L: int = 1) -> DesignProblem:
+    env = Environment()
+    dl = 0.014
+    pts = [[0.0, 0.0], [0.0, -n * dl]]
+    desired, t = desired_from_points(np.array(pts), Tentacle(links_per_segment=L), env,
+                                     n_segments=n)
+    return DesignProblem(tentacle=t, environment=env, desired=desired)
+
+
+def test_a_design_that_would_need_more_memory_than_the_bound_is_refused_before_solving() -> None:
+    big = _straight(60)
+    assert estimate_memory(big, DesignOptions()) > MEMORY_LIMIT_BYTES
+    t = time.perf_counter()
+    with pytest.raises(ProblemError, match="GiB") as err:
+        design(big, DesignOptions(starts=1))
+    assert time.perf_counter() - t < 5.0  # refused, not attempted
+    assert err.value.location == ("tentacle", "n_segments")
+    # the estimate grows with the size, and the sizes the service designs every day fit
+    assert estimate_memory(_straight(8, 2), DesignOptions()) < 2**30
+
+
+def test_more_links_than_the_design_model_allows_is_a_problem_error() -> None:
+    p = _straight(4, 200)  # 800 links: a chain the rod may have, not a design model
+    with pytest.raises(ProblemError, match="at most 512"):
+        design(p, DesignOptions(starts=1))
