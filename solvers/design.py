@@ -550,7 +550,9 @@ def design(
         baseline = min(variants, key=lambda r: (r.rms, r.bad))
     report(0.9)
 
-    if options.refine_on_rod:
+    # the refinement runs inside the design's time: with none left, the design stays on its
+    # own model (and says time_limit)
+    if options.refine_on_rod and not job.out_of_time():
         rod = _Design(at_resolution(problem, ROD_RESOLUTION, StiffnessRule.CONSISTENT), options, t0)
         rod.radius = job.radius
         runs = [rod.move(r) for r in sorted(runs, key=lambda r: r.key)[:1]]

@@ -340,3 +340,14 @@ def test_more_links_than_the_design_model_allows_is_a_problem_error() -> None:
     p = _straight(4, 200)  # 800 links: a chain the rod may have, not a design model
     with pytest.raises(ProblemError, match="at most 512"):
         design(p, DesignOptions(starts=1))
+
+
+def test_refine_on_rod_runs_inside_the_time_limit() -> None:
+    """With no time left after the design-model phases, the refinement on the rod (a full
+    insertion at 16 links per segment, then a reached-shape run) is not started: the result
+    stays on its own model and says time_limit."""
+    p = _open_problem()
+    res = design(p, DesignOptions(starts=2, time_limit_s=0.01, refine_on_rod=True))
+    assert res.status is DesignStatus.TIME_LIMIT
+    assert res.tentacle is not None and res.tentacle.links_per_segment == 1
+    assert res.predicted_by == "rigid_link"
