@@ -693,6 +693,13 @@ def _not_near_the_path(job: _Design, best: _Run, pool: list[_Run]) -> str:
     )
 
 
+def _outcome(src: SCPOutcome | None) -> str:
+    if src is None:
+        return ""
+    phase = src.history[0].phase if src.history else "?"
+    return f"{phase}: {src.status.value} ({src.reason})"
+
+
 def _result(
     job: _Design,
     best: _Run,
@@ -748,6 +755,7 @@ def _result(
         candidates=tuple(_candidate(job, r) for r in sorted(pool, key=lambda r: r.key)),
         assessment=assessment,
         tentacle=job.ctx.tentacle,
+        outcome=_outcome(best.source),
     )
 
 

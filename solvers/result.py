@@ -202,6 +202,9 @@ class DesignResult:
     candidates: tuple[Candidate, ...] = field(default=(), repr=False)
     assessment: Assessment | None = None
     tentacle: Tentacle | None = None  # None: the problem's own
+    # how the SCP run that produced the returned x ended, "<phase>: <status> (<reason>)"
+    # ("" for the closed-form tip-driven design); ``status`` rests on it and on the clock
+    outcome: str = ""
 
     @property
     def success(self) -> bool:

@@ -144,6 +144,7 @@ def test_a_dropped_reached_shape_run_does_not_give_the_result_its_status(
     np.testing.assert_array_equal(res.fields, plain.fields)  # the torque phase's x
     assert res.status is plain.status is DesignStatus.CONVERGED
     assert "torque phase" in res.message and "reached_shape" not in res.message
+    assert res.outcome.startswith("torque: converged")
 
 
 def test_a_real_max_iterations_is_not_hidden_by_a_later_dropped_run(
