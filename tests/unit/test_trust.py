@@ -38,7 +38,7 @@ from solvers.design import bad_steps, faults
 from solvers.model import axial_magnetization
 from solvers.path import check_followable, segment_bends
 from solvers.problem import MEMORY_LIMIT_BYTES, design_warnings, estimate_memory
-from solvers.scp import SCPStatus
+from solvers.scp import SCPOutcome, SCPStatus
 
 DESIGN = importlib.import_module("solvers.design")  # the module (solvers.design is the function)
 NO_CAPS = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
@@ -118,16 +118,17 @@ def _patched_reached(monkeypatch: pytest.MonkeyPatch, status: SCPStatus, *,
     real = DESIGN.run_scp
 
     def run(residual, x0, free, opts, **kw):
+        mine = kw.get("phase") == "reached_shape" and not (starts and kw.get("start")
+                                                           not in starts)
+        if mine and worse is not None:
+            # not run at all: a run that accepted nothing and ended at the worse point
+            x = residual.ctx.pack(*DESIGN.tip_driven_design(worse))
+            return SCPOutcome(x=x, evaluation=None, merit=1.0, status=status,
+                              reason="patched", iterations=1, radius=0.1)
         out = real(residual, x0, free, opts, **kw)
         if kw.get("phase") == "torque" and torque_status is not None:
             return dataclasses.replace(out, status=torque_status, reason="patched")
-        if kw.get("phase") != "reached_shape" or (starts and kw.get("start") not in starts):
-            return out
-        if worse is not None:
-            x = residual.ctx.pack(*DESIGN.tip_driven_design(worse))
-            return dataclasses.replace(out, x=x, evaluation=None, status=status,
-                                       reason="patched")
-        return dataclasses.replace(out, status=status, reason="patched")
+        return dataclasses.replace(out, status=status, reason="patched") if mine else out
 
     monkeypatch.setattr(DESIGN, "run_scp", run)
 
