@@ -16,11 +16,19 @@
    error plus contact depth) and the tip-driven design, when it is reported as the
    baseline; it stops as soon as one reaches the desired shapes. With obstacles it runs in
    two stages: towards the desired shapes alone, then, if that touches, from there with the
-   clearance penalty (``_Design.polish``).
+   clearance penalty (``_Design.polish``). The best admissible point a run accepts on its
+   way is kept (``_Design.polished``).
+5. The rescue (``_Design.rescue``): a near miss (less error than every admissible candidate,
+   at most RESCUE_MAX_FAULTY faulty steps), and each of the best candidates still further
+   off the path than the tentacle's radius, gets one more reached-shape run with a larger
+   stability margin from a fresh trust radius. A design still further off than the radius
+   is reported as "no admissible design near the path", with the nearest miss.
 
 Candidates are ranked by admissibility first (the number of steps that are unstable, snap
-through or come closer to an obstacle than ``min_clearance``), then by the full-shape RMS
-error (2-D). The trust radius carries from one phase to the next.
+through, come closer to an obstacle than ``min_clearance`` or did not converge), then by
+the full-shape RMS error (2-D). The trust radius carries from one phase to the next, except that each
+candidate's reached-shape phase starts from the radius its own torque phase ended with (so
+what a start becomes does not depend on the starts before it).
 
 Gauge: rotating every mu_s and B(k) by one angle changes nothing, so mu_1 (the tip
 segment) is fixed along its distal axis; the other 3n - 2 unknowns are free.
@@ -534,6 +542,9 @@ def design(
     if near is not None and not job.out_of_time():
         i = runs.index(near)
         runs[i] = job.rescue(near)
+    for i in sorted(range(len(runs)), key=lambda i: runs[i].key)[: options.reached_shape_starts]:
+        if runs[i].rms > job.ctx.tentacle.radius and not job.out_of_time():
+            runs[i] = job.rescue(runs[i])
 
     # the catheter it is compared with gets its fields optimised for the reached shape too
     if (

@@ -111,15 +111,15 @@ def _open_problem(compare_baseline: bool = False) -> DesignProblem:
 def _patched_reached(monkeypatch: pytest.MonkeyPatch, status: SCPStatus, *,
                      worse: DesignProblem | None = None,
                      torque_status: SCPStatus | None = None, starts: tuple[int, ...] = ()):
-    """run_scp as it is, except that the reached-shape runs (of the given starts; all when
-    empty) end with ``status``, with ``worse`` at that problem's tip-driven design (on
+    """run_scp as it is, except that the reached-shape runs, the rescue included (of the
+    given starts; all when empty), end with ``status``, with ``worse`` at that problem's tip-driven design (on
     scenario A's path 29 mm off, against the torque phase's 4 mm); the torque runs' status
     is replaced by ``torque_status`` if given."""
     real = DESIGN.run_scp
 
     def run(residual, x0, free, opts, **kw):
-        mine = kw.get("phase") == "reached_shape" and not (starts and kw.get("start")
-                                                           not in starts)
+        mine = str(kw.get("phase", "")).startswith("reached_shape") and not (
+            starts and kw.get("start") not in starts)
         if mine and worse is not None:
             # not run at all: a run that accepted nothing and ended at the worse point
             x = residual.ctx.pack(*DESIGN.tip_driven_design(worse))
