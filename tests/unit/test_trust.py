@@ -112,9 +112,9 @@ def _patched_reached(monkeypatch: pytest.MonkeyPatch, status: SCPStatus, *,
                      worse: DesignProblem | None = None,
                      torque_status: SCPStatus | None = None, starts: tuple[int, ...] = ()):
     """run_scp as it is, except that the reached-shape runs, the rescue included (of the
-    given starts; all when empty), end with ``status``, with ``worse`` at that problem's tip-driven design (on
-    scenario A's path 29 mm off, against the torque phase's 4 mm); the torque runs' status
-    is replaced by ``torque_status`` if given."""
+    given starts; all when empty), end with ``status``, with ``worse`` at that problem's
+    tip-driven design (on scenario A's path 29 mm off, against the torque phase's 4 mm);
+    the torque runs' status is replaced by ``torque_status`` if given."""
     real = DESIGN.run_scp
 
     def run(residual, x0, free, opts, **kw):
