@@ -56,6 +56,7 @@ from .requests import (
 from .responses import (
     Assessment,
     Baseline,
+    CandidateFault,
     CandidateSummary,
     Contact,
     DesignList,
@@ -103,6 +104,7 @@ __all__ = [
     "Assessment",
     "AxialMagnetization",
     "Baseline",
+    "CandidateFault",
     "CandidateSummary",
     "CircleObstacle",
     "Contact",

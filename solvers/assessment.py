@@ -1,8 +1,9 @@
 """What a design is worth, as opposed to how its solver ended (docs/wire-format.md).
 
-A design is *admissible* when every reached shape is a stable equilibrium, no step snaps
-through, every shape keeps the required clearance to every obstacle and every field is
-within the actuator's limit. It *follows the path* when, in addition to whatever else, the
+A design is *admissible* when every reached shape is an equilibrium the solver converged to
+(a shape off its tolerance is no prediction) and a stable one, no step snaps through, every
+shape keeps the required clearance to every obstacle and every field is within the
+actuator's limit. It *follows the path* when, in addition to whatever else, the
 full-shape RMS error (2-D, all steps, all link centres) is at most 0.1 mm.
 """
 
@@ -29,12 +30,16 @@ def assess(
     max_field: float,
     min_clearance: float = 0.0,
     has_obstacles: bool = True,
+    radius: float | None = None,
 ) -> Assessment:
     """The assessment of reached ``shapes`` under ``fields`` (n, 2) [T].
 
     ``max_field`` [T] is the actuator's limit on |B(k)|; ``min_clearance`` [m] the clearance
-    every shape must keep (contacts on the shapes are pairs closer than it).
+    every shape must keep (contacts on the shapes are pairs closer than it). ``radius`` [m],
+    the tentacle's: an admissible design whose full-shape RMS (2-D) exceeds it does not
+    follow the path at all, and its summary says so (it is no answer a planner can use).
     """
+    unconverged = [s.step for s in shapes if not s.converged]
     unstable = [s.step for s in shapes if not s.stable]
     snapping = [s.step for s in shapes if s.snap_through]
     touching = [s for s in shapes if s.contacts]
@@ -44,9 +49,14 @@ def assess(
     at_limit = [k + 1 for k in np.flatnonzero(norms >= AT_LIMIT * max_field)]
     clear = min((s.min_clearance for s in shapes), default=math.inf)
     follows = bool(metrics.shape_rms <= FOLLOW_TOLERANCE)
-    admissible = not (unstable or snapping or touching or over)
+    admissible = not (unconverged or unstable or snapping or touching or over)
 
     problems: list[str] = []
+    if unconverged:
+        problems.append(
+            f"the equilibrium at step(s) {_steps(unconverged)} was not solved to tolerance "
+            "(the predicted shape there is not reliable)"
+        )
     if unstable:
         problems.append(
             f"at step(s) {_steps(unstable)} the tentacle's shape is not stable (a small "
@@ -82,7 +92,14 @@ def assess(
             if has_obstacles and math.isfinite(clear)
             else ""
         )
-        if follows:
+        if radius is not None and metrics.shape_rms > radius:
+            summary = (
+                f"Admissible (stable at every step, no snap-through, fields within "
+                f"{max_field * 1e3:.3g} mT{where}) but {rms_mm:.2f} mm off the path, more than "
+                f"the tentacle's radius ({radius * 1e3:.2f} mm): it does not follow the path "
+                "and is not a usable design."
+            )
+        elif follows:
             summary = (
                 f"Admissible and follows the path (RMS {rms_mm:.3f} mm over every step and "
                 f"segment): stable at every step, no snap-through, fields within "
@@ -98,7 +115,8 @@ def assess(
         summary = (
             f"Not admissible: {'; '.join(problems)}; {rms_mm:.2f} mm off the path (RMS over "
             f"every step and segment). "
-            + _advice(unstable or snapping, bool(touching), bool(over), bool(at_limit))
+            + _advice(unstable or snapping or unconverged, bool(touching), bool(over),
+                      bool(at_limit))
         )
     return Assessment(
         admissible=admissible,

@@ -16,11 +16,19 @@
    error plus contact depth) and the tip-driven design, when it is reported as the
    baseline; it stops as soon as one reaches the desired shapes. With obstacles it runs in
    two stages: towards the desired shapes alone, then, if that touches, from there with the
-   clearance penalty (``_Design.polish``).
+   clearance penalty (``_Design.polish``). The best admissible point a run accepts on its
+   way is kept (``_Design.polished``).
+5. The rescue (``_Design.rescue``): a near miss (less error than every admissible candidate,
+   at most RESCUE_MAX_FAULTY faulty steps), and each of the best candidates still further
+   off the path than the tentacle's radius, gets one more reached-shape run with a larger
+   stability margin from a fresh trust radius. A design still further off than the radius
+   is reported as "no admissible design near the path", with the nearest miss.
 
 Candidates are ranked by admissibility first (the number of steps that are unstable, snap
-through or come closer to an obstacle than ``min_clearance``), then by the full-shape RMS
-error (2-D). The trust radius carries from one phase to the next.
+through, come closer to an obstacle than ``min_clearance`` or did not converge), then by
+the full-shape RMS error (2-D). The trust radius carries from one phase to the next,
+except that each candidate's reached-shape phase starts from the radius its own torque
+phase ended with (so what a start becomes does not depend on the starts before it).
 
 Gauge: rotating every mu_s and B(k) by one angle changes nothing, so mu_1 (the tip
 segment) is fixed along its distal axis; the other 3n - 2 unknowns are free.
@@ -47,14 +55,29 @@ from .problem import (
     DesignOptions,
     DesignProblem,
     at_resolution,
+    check_size,
     design_warnings,
     shape_warnings,
 )
 from .residuals import Context, Evaluation, ReachedShapeResidual, TorqueResidual
-from .result import Candidate, DesignResult, DesignStatus, Metrics, Shape, status_message
+from .result import (
+    Candidate,
+    DesignResult,
+    DesignStatus,
+    Metrics,
+    Shape,
+    StepFault,
+    status_message,
+)
 from .scp import SCPOptions, SCPOutcome, SCPStatus, clearance_weight, merit, run_scp
 
 EXACT_TOLERANCE = 1e-6  # [m] reached-shape RMS at which the design reaches the desired shapes
+# A near miss (less error than every admissible candidate, at most this many faulty steps)
+# gets one more reached-shape run, with a larger stability margin: a snap-through on the way
+# to a shape comes from a margin that reaches zero along the ramp, so a larger margin at the
+# shapes themselves moves the ramp away from it
+RESCUE_MAX_FAULTY = 2
+RESCUE_STABILITY_MARGIN = 0.2  # [-]
 # The torque phase only has to find the basin the reached-shape phase polishes: it stops
 # once a unit trust radius would win it less than this share of its merit.
 TORQUE_TOL_DECREASE = 1e-2
@@ -169,8 +192,24 @@ def _random_magnetization(ctx: Context, rng: np.random.Generator) -> FloatArray:
 
 
 def bad_steps(shapes: tuple[Shape, ...]) -> int:
-    """Steps that are unstable, snap through or touch (closer than the required clearance)."""
-    return sum((not s.stable) or s.snap_through or bool(s.contacts) for s in shapes)
+    """Steps that are unstable, snap through, touch (closer than the required clearance) or
+    whose equilibrium was not solved to tolerance (no reliable prediction)."""
+    return sum(bool(faults(s)) for s in shapes)
+
+
+def faults(shape: Shape) -> tuple[str, ...]:
+    """Why a step counts as faulty (empty: it does not), in words for the candidate list:
+    "not_converged", "unstable", "snap_through", "contact"."""
+    out = []
+    if not shape.converged:
+        out.append("not_converged")
+    if not shape.stable:
+        out.append("unstable")
+    if shape.snap_through:
+        out.append("snap_through")
+    if shape.contacts:
+        out.append("contact")
+    return tuple(out)
 
 
 @dataclass(slots=True)
@@ -185,7 +224,11 @@ class _Run:
     bad: int
     rms: float  # [m] 2-D full-shape RMS
     depth: float = 0.0  # [m] the deepest shortfall of clearance at any step (0: none)
+    # every SCP run this candidate went through, kept or not (for the history and the time
+    # limit), and the one whose end point is x (None: x is in closed form)
     outcomes: list[SCPOutcome] = field(default_factory=list)
+    source: SCPOutcome | None = None
+    radius: float | None = None  # the trust radius its own torque phase ended with
 
     @property
     def key(self) -> tuple[int, float]:
@@ -197,7 +240,7 @@ class _Run:
         """The ranking of candidates still to be polished: unstable or snapping steps, then
         error plus contact depth. The reached-shape phase removes a shallow contact far more
         easily than a large error, so a count of touching steps would mislead."""
-        unsound = sum((not s.stable) or s.snap_through for s in self.shapes)
+        unsound = sum((not s.stable) or s.snap_through or not s.converged for s in self.shapes)
         return (unsound, self.rms + self.depth)
 
     @property
@@ -238,6 +281,11 @@ class _Design:
         self.reached_tol = EXACT_TOLERANCE**2 * n_centres / self.reached.norm**2
         self.radius = self.scp.initial_radius
         self.timed_out = False
+        # the candidate being polished and the best admissible point any of its reached-shape
+        # runs accepted on the way (a run that goes on to a lower error can end on a faulty
+        # step: the admissible point it passed is a candidate too)
+        self.current: _Run | None = None
+        self.seen: _Run | None = None
 
     def out_of_time(self) -> bool:
         if time.perf_counter() > self.deadline:
@@ -264,17 +312,72 @@ class _Design:
             return run
         moved = self.judge(run.label, run.start, run.x, run.free)
         moved.outcomes = list(run.outcomes)
+        moved.source = run.source
+        moved.radius = run.radius
         return moved
 
     def reached_stop(self, ev: Evaluation) -> bool:
-        """The answer is known: admissible and on the desired shapes."""
+        """The answer is known: admissible and on the desired shapes. Records the best
+        admissible point accepted on the way (``seen``) for the candidate being polished."""
         if ev.insertion is None:
             return False
         shapes = ev.insertion.shapes
         if bad_steps(shapes):
             return False
         m = compute_metrics(shapes, self.ctx.desired, self.ctx.tentacle, 0.0)
+        cur = self.current
+        if cur is not None and (self.seen is None or m.shape_rms < self.seen.rms):
+            self.seen = _Run(cur.label, cur.start, ev.x, cur.free, ev, 0, m.shape_rms)
         return m.shape_rms <= EXACT_TOLERANCE
+
+    def polished(self, run: _Run, polish: Callable[[_Run], _Run]) -> _Run:
+        """``polish(run)``, or the best admissible point its runs passed when that is better
+        by key than where they ended (x is then an accepted iterate of the last run)."""
+        self.current, self.seen = run, None
+        try:
+            out = polish(run)
+        finally:
+            seen, self.current, self.seen = self.seen, None, None
+        if seen is not None and seen.key < out.key:
+            seen.outcomes = list(out.outcomes)
+            seen.source = out.outcomes[-1] if out.outcomes else out.source
+            return seen
+        return out
+
+    def rescue(self, run: _Run) -> _Run:
+        """A near miss driven towards admissibility: one more reached-shape run with the
+        clearance penalty and RESCUE_STABILITY_MARGIN, from a fresh trust radius; the better
+        by key of the start, its end and the best admissible point it passed."""
+        if not self.options.reached_shape_phase or run.exact or self.out_of_time():
+            return run
+        opts = replace(
+            self.scp,
+            tol_merit=self.reached_tol,
+            tol_decrease=REACHED_TOL_DECREASE,
+            stability_margin=max(self.scp.stability_margin, RESCUE_STABILITY_MARGIN),
+            clearance=bool(self.ctx.obstacles),
+        )
+
+        def attempt(r: _Run) -> _Run:
+            out = run_scp(
+                self.reached, r.x, r.free, opts,
+                max_field_change=self.problem.max_field_change,
+                deadline=self.deadline,
+                start=r.start,
+                phase="reached_shape/rescue",
+                radius=self.scp.initial_radius,
+                stop=self.reached_stop,
+                t0=self.t0,
+            )
+            new = self.judge(r.label, r.start, out.x, r.free, out.evaluation)
+            new.outcomes = [*r.outcomes, out]
+            if new.key <= r.key:
+                new.source = out
+                return new
+            r.outcomes = new.outcomes
+            return r
+
+        return self.polished(run, attempt)
 
     def carry(self, outcome: SCPOutcome) -> None:
         """The next phase starts from this phase's trust radius (kept within sane bounds:
@@ -301,6 +404,8 @@ class _Design:
         self.carry(out)
         run = self.judge(label, start, out.x, free)
         run.outcomes.append(out)
+        run.source = out
+        run.radius = self.radius
         return run
 
     def reached_phase(
@@ -322,8 +427,9 @@ class _Design:
         outcomes = [*run.outcomes, out]
         if new.key <= run.key or not keep_better:
             new.outcomes = outcomes
+            new.source = out
             return new
-        run.outcomes = outcomes
+        run.outcomes = outcomes  # the run is recorded; its x is not the one returned
         return run
 
     def reached_run(self, run: _Run, opts: SCPOptions) -> SCPOutcome:
@@ -430,6 +536,7 @@ def design(
     report = _Progress(progress)
     t0 = time.perf_counter()
     options = (options or DesignOptions()).resolved(problem.tentacle.n_links)
+    check_size(problem, options)
     L = problem.tentacle.links_per_segment
     coarse_problem = at_resolution(problem, 1) if (options.cascade and L > 1) else problem
     coarse = _Design(coarse_problem, options, t0)
@@ -480,9 +587,24 @@ def design(
     for i in range(min(options.reached_shape_starts, len(runs))):
         if any(r.exact for r in runs) or job.out_of_time():
             break
-        runs[i] = job.polish(runs[i])
+        # each candidate is polished from the radius of its own torque phase, not from
+        # whichever run went before: what a start becomes must not depend on the others
+        # (start 0 is the same for every seed, so its candidate must be too)
+        if runs[i].radius is not None:
+            job.radius = runs[i].radius
+        runs[i] = job.polished(runs[i], job.polish)
         report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
         runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
+
+    # a near miss (less error than every admissible candidate, few faulty steps) gets driven
+    # towards admissibility before the design falls back on a worse admissible one
+    near = _near_miss(runs)
+    if near is not None and not job.out_of_time():
+        i = runs.index(near)
+        runs[i] = job.rescue(near)
+    for i in sorted(range(len(runs)), key=lambda i: runs[i].key)[: options.reached_shape_starts]:
+        if runs[i].rms > job.ctx.tentacle.radius and not job.out_of_time():
+            runs[i] = job.rescue(runs[i])
 
     # the catheter it is compared with gets its fields optimised for the reached shape too
     if (
@@ -501,7 +623,9 @@ def design(
         baseline = min(variants, key=lambda r: (r.rms, r.bad))
     report(0.9)
 
-    if options.refine_on_rod:
+    # the refinement runs inside the design's time: with none left, the design stays on its
+    # own model (and says time_limit)
+    if options.refine_on_rod and not job.out_of_time():
         rod = _Design(at_resolution(problem, ROD_RESOLUTION, StiffnessRule.CONSISTENT), options, t0)
         rod.radius = job.radius
         runs = [rod.move(r) for r in sorted(runs, key=lambda r: r.key)[:1]]
@@ -538,6 +662,48 @@ def design(
     return result
 
 
+def _near_miss(runs: list[_Run]) -> _Run | None:
+    """The candidate of least error among those with 1..RESCUE_MAX_FAULTY faulty steps, if
+    it has less error than every admissible one."""
+    faulty = [r for r in runs if 0 < r.bad <= RESCUE_MAX_FAULTY]
+    if not faulty:
+        return None
+    near = min(faulty, key=lambda r: r.rms)
+    admissible = [r.rms for r in runs if r.bad == 0]
+    return near if not admissible or near.rms < min(admissible) else None
+
+
+def step_faults(shapes: tuple[Shape, ...], min_clearance: float) -> tuple[StepFault, ...]:
+    """The faulty steps of a candidate, each with its causes and a sentence saying them."""
+    out = []
+    for s in shapes:
+        causes = faults(s)
+        if not causes:
+            continue
+        words = []
+        if "not_converged" in causes:
+            words.append(f"the equilibrium was not solved to tolerance (residual "
+                         f"{s.residual_norm:.2e} N m)")
+        if "unstable" in causes:
+            words.append("the shape is not a stable equilibrium")
+        if "snap_through" in causes:
+            words.append("the tentacle snaps through on its way to this shape")
+        if "contact" in causes:
+            obs = ", ".join(str(o) for o in sorted({c.obstacle for c in s.contacts}))
+            if s.min_clearance < 0.0:
+                words.append(f"it overlaps obstacle(s) {obs} by {-s.min_clearance * 1e3:.2f} mm")
+            else:
+                words.append(f"it comes within {s.min_clearance * 1e3:.2f} mm of obstacle(s) "
+                             f"{obs} (required {min_clearance * 1e3:.2f} mm)")
+        out.append(StepFault(step=s.step, causes=causes,
+                             detail=f"step {s.step}: " + " and ".join(words)))
+    return tuple(out)
+
+
+def _run_status(run: _Run) -> DesignStatus:
+    return DesignStatus.CONVERGED if run.source is None else _STATUS[run.source.status]
+
+
 def _candidate(job: _Design, run: _Run) -> Candidate:
     ctx = job.ctx
     mu, B = ctx.unpack(run.x)
@@ -556,9 +722,12 @@ def _candidate(job: _Design, run: _Run) -> Candidate:
             max_field=ctx.max_field,
             min_clearance=ctx.min_clearance,
             has_obstacles=bool(ctx.obstacles),
+            radius=ctx.tentacle.radius,
         ),
         bad_steps=run.bad,
         score=run.rms,
+        faults=step_faults(run.shapes, ctx.min_clearance),
+        status=_run_status(run).value,
     )
 
 
@@ -581,21 +750,63 @@ def _start_label(s: int) -> str:
 
 
 def _status(job: _Design, best: _Run) -> tuple[DesignStatus, str]:
-    if not best.outcomes:
+    """The status of the run that produced the returned x (not of a later run from it that
+    ended worse and was dropped), or time_limit when the design as a whole was cut short."""
+    src = best.source
+    if src is None:
         # the closed-form tip-driven design: nothing iterative was needed for it
         status = DesignStatus.TIME_LIMIT if job.timed_out else DesignStatus.CONVERGED
         return status, f"chose {best.label}, computed in closed form"
-    last = best.outcomes[-1]
-    status = _STATUS[last.status]
+    status = _STATUS[src.status]
     if job.timed_out:
         # work the design meant to do (starts, phases) was cut short: the design as a whole
         # ended by its time limit, however the selected candidate's own run ended
         status = DesignStatus.TIME_LIMIT
+    upto = best.outcomes[: next(i for i, o in enumerate(best.outcomes) if o is src) + 1] \
+        if any(o is src for o in best.outcomes) else [src]
     phases = " then ".join(
         _PHASE_WORDS.get(o.history[0].phase.split("/")[0], "refined") if o.history else "refined"
-        for o in best.outcomes
+        for o in upto
     )
-    return status, f"chose {best.label}, {phases}; it stopped because {last.reason}"
+    return status, f"chose {best.label}, {phases}; it stopped because {src.reason}"
+
+
+def _not_near_the_path(job: _Design, best: _Run, pool: list[_Run]) -> str:
+    """When the selected design misses the path by more than the tentacle's radius (full-shape
+    RMS, 2-D): a sentence saying that no admissible design was found near the path, with the
+    nearest miss and what fails in it; "" otherwise."""
+    radius = job.ctx.tentacle.radius
+    if best.rms <= radius:
+        return ""
+    mm = 1e3
+    if best.bad == 0:
+        head = (
+            f"No admissible design was found near the path: the best admissible one, "
+            f"{best.label}, is {best.rms * mm:.2f} mm off it (full-shape RMS), more than the "
+            f"tentacle's radius ({radius * mm:.2f} mm), so it does not follow the path"
+        )
+    else:
+        head = (
+            f"No admissible design was found near the path: the selected one, {best.label}, "
+            f"has faulty steps and is {best.rms * mm:.2f} mm off it (full-shape RMS), more "
+            f"than the tentacle's radius ({radius * mm:.2f} mm)"
+        )
+    closer = [r for r in pool if r is not best and r.rms < best.rms]
+    if not closer:
+        return head + "; no candidate came closer."
+    near = min(closer, key=lambda r: (r.bad, r.rms))
+    what = "; ".join(f.detail for f in step_faults(near.shapes, job.ctx.min_clearance))
+    return (
+        f"{head}; the nearest miss is {near.label}, {near.rms * mm:.2f} mm off, which fails "
+        f"at {what or 'no step'}."
+    )
+
+
+def _outcome(src: SCPOutcome | None) -> str:
+    if src is None:
+        return ""
+    phase = src.history[0].phase if src.history else "?"
+    return f"{phase}: {src.status.value} ({src.reason})"
 
 
 def _result(
@@ -613,9 +824,25 @@ def _result(
     everything = [*runs, *([baseline] if baseline is not None else [])]
     outcomes = [o for r in everything for o in r.outcomes]
     history = tuple(sorted((rec for o in outcomes for rec in o.history), key=lambda r: r.time_s))
-    job.timed_out = timed_out
+    solve_time = time.perf_counter() - job.t0
+    # cut short anywhere (a phase's own SCP run that hit the deadline, a start or phase not
+    # run) or over its limit at all: the work meant for this request did not fit its time,
+    # and the answer may depend on the machine's load, so it is not final
+    job.timed_out = (
+        timed_out
+        or any(o.status is SCPStatus.TIME_LIMIT for r in pool for o in r.outcomes)
+        or any(o.status is SCPStatus.TIME_LIMIT for o in outcomes)
+        or solve_time > job.options.time_limit_s
+    )
     status, detail = _status(job, best)
     warnings = design_warnings(problem, cand.shapes, stability_margin=job.options.stability_margin)
+    assessment = cand.assessment
+    far = _not_near_the_path(job, best, pool)
+    if far:
+        detail = f"{detail}; {far[0].lower()}{far[1:].rstrip('.')}"
+        warnings.insert(0, far)
+        if assessment is not None:
+            assessment = replace(assessment, summary=far)
     return DesignResult(
         status=status,
         message=status_message(status, detail),
@@ -629,13 +856,15 @@ def _result(
         warnings=tuple(warnings),
         iterations=sum(o.iterations + o.endgame_steps for o in outcomes),
         n_starts=len(runs) or 1,
-        solve_time_s=time.perf_counter() - job.t0,
+        solve_time_s=solve_time,
         history=history,
         selected=best.label,
         optimized_on=model_name(job.ctx.tentacle),
         predicted_by=model_name(job.ctx.tentacle),
         candidates=tuple(_candidate(job, r) for r in sorted(pool, key=lambda r: r.key)),
-        assessment=cand.assessment,
+        assessment=assessment,
+        tentacle=job.ctx.tentacle,
+        outcome=_outcome(best.source),
     )
 
 

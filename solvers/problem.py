@@ -16,8 +16,15 @@ import numpy as np
 
 from .errors import ProblemError
 from .metrics import validity_warnings
-from .model import Environment, FloatArray, StiffnessRule, Tentacle
-from .path import DesiredPath, ObstacleLike, Wall, desired_from_points, obstacle_clearances
+from .model import MAX_LINKS, Environment, FloatArray, StiffnessRule, Tentacle
+from .path import (
+    DesiredPath,
+    ObstacleLike,
+    Wall,
+    check_followable,
+    desired_from_points,
+    obstacle_clearances,
+)
 from .result import Shape
 from .scp import SCPOptions, auto_stability_rank
 from .subproblem import Backend
@@ -25,6 +32,18 @@ from .subproblem import Backend
 MagnetizationMode = Literal["optimize", "axial", "fixed"]
 MAX_FIELD_LIMIT = 1.0  # [T] beyond any electromagnetic navigation system
 ROD_RESOLUTION = 16  # links per segment of the rod a design is refined on (refine_on_rod)
+# [B] what one design may hold at once: a third of a 24 GiB machine, so that two of the
+# largest and the service's other workers still fit
+MEMORY_LIMIT_BYTES = 8 * 2**30
+# [-] live copies of the per-step arrays (evaluations kept, trial points, the linearisation's
+# work arrays)
+_MEMORY_COPIES = 4.0
+# compiling a size's subproblem (cvxpy's canonicalisation, once per size and process when
+# it is not in the disk cache) dominates: measured peak growth by benchmarks/memory.py on
+# this machine, 475 / 1334 / 3030 MiB at 24 / 32 / 40 segments, grows as n^3.6
+_COMPILE_BYTES_AT_40 = 3030 * 2**20
+_COMPILE_EXPONENT = 3.6
+_MEMORY_BASE_BYTES = 64 * 2**20  # [B] the subproblems and the per-design constant state
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -73,6 +92,7 @@ class DesignProblem:
                 f"min_clearance must be in [0, 1] m, got {self.min_clearance!r}",
                 ("min_clearance_m",),
             )
+        check_followable(self.desired, self.tentacle, self.environment)
         check_path_clearance(self.desired, self.tentacle, self.obstacles, self.min_clearance)
         if self.magnetization_mode not in ("optimize", "axial", "fixed"):
             raise ProblemError(
@@ -224,6 +244,56 @@ class DesignOptions:
         )
 
 
+def _chain_bytes(n: int, links_per_segment: int) -> float:
+    """[B] the per-step arrays of one evaluation of the reached-shape model on a chain of n
+    segments of ``links_per_segment`` links: the residual's Jacobian (2 rows per link centre
+    of every step, 4n columns), the shape sensitivities (one row per joint of every step)
+    and the dense Hessians of every step."""
+    L = links_per_segment
+    joints = L * n * (n + 1) / 2  # joints of all steps together
+    hessians = sum((k * L) ** 2 for k in range(1, n + 1))
+    return 8.0 * (3.0 * joints * 4 * n + hessians)
+
+
+def estimate_memory(problem: DesignProblem, options: DesignOptions) -> float:
+    """[B] an estimate of the peak memory of ``design(problem, options)``, for refusing a
+    request before it is solved (benchmarks/memory.py compares it with measured peaks).
+
+    Two parts: compiling the convex subproblem of n segments (as if it were not cached: a
+    fresh worker must), measured to grow as n^3.6, and the reached-shape phase's per-step
+    arrays, L n^3 (Jacobian and sensitivities) and L^2 n^3 (Hessians); refine_on_rod adds
+    the latter at ROD_RESOLUTION. A conservative estimate: 40 segments measured 3.0 GiB.
+    """
+    n, L = problem.tentacle.n_segments, problem.tentacle.links_per_segment
+    chain = _chain_bytes(n, L)
+    if options.refine_on_rod:
+        chain = max(chain, _chain_bytes(n, ROD_RESOLUTION))
+    compile_ = _COMPILE_BYTES_AT_40 * (n / 40.0) ** _COMPILE_EXPONENT
+    return _MEMORY_BASE_BYTES + compile_ + _MEMORY_COPIES * chain
+
+
+def check_size(problem: DesignProblem, options: DesignOptions) -> None:
+    """Raise ProblemError for a design larger than the design model allows (MAX_LINKS) or
+    than a worker's memory bound (MEMORY_LIMIT_BYTES), naming the size and the bound."""
+    t = problem.tentacle
+    if t.n_links > MAX_LINKS:
+        raise ProblemError(
+            f"the design model has {t.n_segments} x {t.links_per_segment} = {t.n_links} "
+            f"links; at most {MAX_LINKS} can be designed on",
+            ("tentacle", "links_per_segment"),
+        )
+    need = estimate_memory(problem, options)
+    if need > MEMORY_LIMIT_BYTES:
+        rod = " with refine_on_rod" if options.refine_on_rod else ""
+        raise ProblemError(
+            f"a design of {t.n_segments} segments at {t.links_per_segment} links per "
+            f"segment{rod} would need about {need / 2**30:.1f} GiB, more than the "
+            f"{MEMORY_LIMIT_BYTES / 2**30:.0f} GiB a design may use: fewer segments or "
+            "links per segment",
+            ("tentacle", "n_segments"),
+        )
+
+
 def design_warnings(
     problem: DesignProblem,
     shapes: tuple[Shape, ...],
@@ -236,12 +306,11 @@ def design_warnings(
     stability margin is named too: the design could not keep the margin there, and a
     small disturbance (or a model error) may make the tentacle jump.
     """
-    out = []
-    if problem.tentacle.links_per_segment == 1:
+    # the path itself, at any resolution: turning back, bending past the model's validity
+    out = check_followable(problem.desired, problem.tentacle, problem.environment)
+    if problem.tentacle.links_per_segment == 1 and shapes:
         # the paper saw the one-link-per-segment model break down beyond 15 degrees
-        out += validity_warnings("desired path", problem.desired.joint_angles)
-        if shapes:
-            out += validity_warnings("predicted final shape", shapes[-1].joint_angles)
+        out += validity_warnings("predicted final shape", shapes[-1].joint_angles)
     out += shape_warnings(shapes)
     thin = [
         s
@@ -287,12 +356,15 @@ def shape_warnings(shapes: tuple[Shape, ...]) -> list[str]:
 
 __all__ = [
     "MAX_FIELD_LIMIT",
+    "MEMORY_LIMIT_BYTES",
     "ROD_RESOLUTION",
     "DesignOptions",
     "DesignProblem",
     "MagnetizationMode",
     "at_resolution",
     "check_path_clearance",
+    "check_size",
     "design_warnings",
+    "estimate_memory",
     "shape_warnings",
 ]

@@ -8,6 +8,8 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from .model import Tentacle
+
 FloatArray = NDArray[np.float64]
 
 
@@ -144,6 +146,17 @@ class IterationRecord:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class StepFault:
+    """Why one insertion step of a candidate counts as faulty: causes, each of
+    "not_converged" (the equilibrium was not solved to tolerance), "unstable", "snap_through"
+    and "contact" (closer to an obstacle than required); detail: the same in words."""
+
+    step: int
+    causes: tuple[str, ...]
+    detail: str
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Candidate:
     """A (magnetisation, fields) pair with its predicted shapes and scores."""
 
@@ -158,6 +171,8 @@ class Candidate:
     # full-shape RMS error score [m]
     bad_steps: int = 0
     score: float
+    faults: tuple[StepFault, ...] = ()  # the faulty steps counted by bad_steps, and why
+    status: str = ""  # how the run that produced this candidate's x ended (DesignStatus value)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -186,6 +201,8 @@ class DesignResult:
     Not converging is a status, not an exception. magnetization (n, 2) [A m^2] in each
     segment's body frame, segment 1 = tip; fields (n, 2) [T], row k-1 applied at step k;
     shapes the *predicted* equilibria along the insertion (forward simulation).
+    tentacle: the chain that predicted ``shapes`` (its resolution and stiffness rule), which
+    is not the request's after ``refine_on_rod``; desired_* are at that resolution too.
     """
 
     status: DesignStatus
@@ -208,6 +225,10 @@ class DesignResult:
     candidates: tuple[Candidate, ...] = field(default=(), repr=False)
     assessment: Assessment | None = None
     certificate: Certificate | None = None  # the relaxation's bound, when it was run
+    tentacle: Tentacle | None = None  # None: the problem's own
+    # how the SCP run that produced the returned x ended, "<phase>: <status> (<reason>)"
+    # ("" for the closed-form tip-driven design); ``status`` rests on it and on the clock
+    outcome: str = ""
 
     @property
     def success(self) -> bool:
