@@ -50,29 +50,6 @@ def _rotate(vector: Sequence[float], angle: float) -> tuple[float, float]:
     return c * vector[0] - s * vector[1], s * vector[0] + c * vector[1]
 
 
-Circle_ = tuple[tuple[float, float], float]  # centre [m], radius [m]
-Wall_ = list[tuple[float, float]]  # polyline vertices [m]
-
-
-def _obstacles(
-    obstacles: Sequence[Any] | None, request: dict[str, Any] | None, result: dict[str, Any]
-) -> tuple[list[Circle_], list[Wall_]]:
-    """The circles and the walls of the first source that has obstacles (SI units)."""
-    for source in (obstacles, (request or {}).get("obstacles"), result.get("obstacles"),
-                   (result.get("request") or {}).get("obstacles")):
-        if source is not None:
-            circles: list[Circle_] = []
-            walls: list[Wall_] = []
-            for item in (_as_dict(o, "an obstacle") for o in source):
-                if "polyline_m" in item:
-                    walls.append([(float(x), float(y)) for x, y in item["polyline_m"]])
-                else:
-                    circles.append(((float(item["center_m"][0]), float(item["center_m"][1])),
-                                    float(item["radius_m"])))
-            return circles, walls
-    return [], []
-
-
 def _path_end(request: Mapping[str, Any] | None) -> tuple[float, float] | None:
     """The end point [m] of the request's path, if it is given as points."""
     points = ((request or {}).get("path") or {}).get("points_m")
@@ -165,125 +142,209 @@ class _Bounds:
         return (cx - wx / 2, cx + wx / 2), (cy - wy / 2, cy + wy / 2)
 
 
-def _arrow(ax: Axes, start: tuple[float, float], delta: tuple[float, float], colour: Any,
-           gid: str, bounds: _Bounds, width: float = 1.5) -> None:
-    end = (start[0] + delta[0], start[1] + delta[1])
-    ax.annotate("", xy=end, xytext=start, gid=gid, zorder=6, annotation_clip=False,
-                arrowprops={"arrowstyle": "-|>,head_length=0.5,head_width=0.25",
-                            "color": colour, "linewidth": width, "shrinkA": 0, "shrinkB": 0})
-    bounds.add(*end)
+_ARROW_PT = 22.0  # [pt] length of a field arrow, whatever the magnitude: fields of 0.5 mT show
+_DEFAULT_RADIUS_M = 1e-3  # the contract's default tentacle radius, when no request is given
 
 
-def _draw_panel(
+def _tube_outline(points_mm: Sequence[Sequence[float]], radius_mm: float,
+                  cap: bool = True) -> list[tuple[float, float]]:
+    """Outline [mm] of a tube of ``radius_mm`` around a polyline: both sides offset along the
+    mean normal at each joint, a round cap at the tip (the far end)."""
+    pts = [(float(x), float(y)) for x, y in points_mm]
+    if len(pts) < 2:
+        return pts
+    normals = []
+    for i in range(len(pts)):
+        a, b = pts[max(i - 1, 0)], pts[min(i + 1, len(pts) - 1)]
+        dx, dy = b[0] - a[0], b[1] - a[1]
+        n = math.hypot(dx, dy) or 1.0
+        normals.append((-dy / n, dx / n))
+    left = [(x + radius_mm * nx, y + radius_mm * ny) for (x, y), (nx, ny) in zip(pts, normals,
+                                                                                   strict=True)]
+    right = [(x - radius_mm * nx, y - radius_mm * ny) for (x, y), (nx, ny) in zip(pts, normals,
+                                                                                    strict=True)]
+    (tx, ty), (nx, ny) = pts[-1], normals[-1]
+    start = math.atan2(ny, nx)
+    cap = [(tx + radius_mm * math.cos(start - math.pi * t / 8),
+            ty + radius_mm * math.sin(start - math.pi * t / 8)) for t in range(1, 8)] if cap else []
+    return [*left, *cap, *right[::-1]]
+
+
+def _closest_on_segment(p: tuple[float, float], a: tuple[float, float],
+                        b: tuple[float, float]) -> tuple[float, float]:
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    length2 = dx * dx + dy * dy
+    t = 0.0 if length2 == 0 else max(0.0, min(1.0, ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy)
+                                              / length2))
+    return a[0] + t * dx, a[1] + t * dy
+
+
+def _contact_point(link: tuple[tuple[float, float], tuple[float, float]], obstacle: Any,
+                   radius: float) -> tuple[float, float]:
+    """Where a link's surface [m] meets an obstacle: the point of the link's axis nearest the
+    obstacle, moved ``radius`` towards it (so the mark sits on the obstacle's edge)."""
+    a, b = link
+    if obstacle is None:
+        return 0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])
+    if obstacle[0] == "circle":
+        target = obstacle[1]
+        on_axis = _closest_on_segment(target, a, b)
+    else:
+        best = None
+        for u, v in zip(obstacle[1][:-1], obstacle[1][1:], strict=True):
+            # nearest pair between the link and this wall piece, sampled along the link
+            for t in (i / 10 for i in range(11)):
+                p = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
+                q = _closest_on_segment(p, u, v)
+                d = math.dist(p, q)
+                if best is None or d < best[0]:
+                    best = (d, p, q)
+        assert best is not None
+        on_axis, target = best[1], best[2]
+    dx, dy = target[0] - on_axis[0], target[1] - on_axis[1]
+    d = math.hypot(dx, dy) or 1.0
+    return on_axis[0] + radius * dx / d, on_axis[1] + radius * dy / d
+
+
+def _draw_step(
     ax: Axes,
     bounds: _Bounds,
     *,
-    shapes: Sequence[Mapping[str, Any]],
-    fields: Sequence[Mapping[str, Any]],
+    shape: Mapping[str, Any],
+    colour: Any,
+    field: Sequence[float] | None,
     moments: Sequence[Sequence[float]] | None,
+    links_per_segment: int,
     desired: Mapping[str, Any] | None,
-    obstacles: tuple[list[Circle_], list[Wall_]],
+    obstacles: list[Any],
+    clearance: float,
+    radius: float,
     target: tuple[float, float] | None,
-    title: str,
-    field_scale: float,
-) -> list[Any]:
-    """Draw one insertion into ``ax``; returns legend handles that have no artist in it.
+) -> None:
+    """One panel: one step's shape (a tube of the tentacle's radius), its field, the path."""
+    from matplotlib.patches import Circle, Polygon
 
-    ``field_scale`` [mm/T] turns a field into an arrow length, the same in every panel.
-    """
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Circle
+    step = int(shape["step"])
+    for index, obstacle in enumerate(obstacles):
+        if obstacle[0] == "circle":
+            (cx, cy), r = obstacle[1], obstacle[2]
+            ax.add_patch(Circle((cx * _MM, cy * _MM), r * _MM, facecolor="0.65",
+                                edgecolor="0.35", zorder=1, gid=f"obstacle-{index}"))
+            if clearance > 0:
+                ax.add_patch(Circle((cx * _MM, cy * _MM), (r + clearance) * _MM, fill=False,
+                                    edgecolor="0.35", linestyle=":", linewidth=1.0, zorder=1,
+                                    gid=f"clearance-{index}"))
+            bounds.add(cx * _MM, cy * _MM, pad=(r + clearance) * _MM)
+        else:
+            xs = [x * _MM for x, _ in obstacle[1]]
+            ys = [y * _MM for _, y in obstacle[1]]
+            ax.plot(xs, ys, "-", color="0.3", linewidth=3, solid_capstyle="round", zorder=1,
+                    gid=f"wall-{index}", label="wall")
+            if clearance > 0:
+                ax.add_patch(Polygon(_tube_outline(list(zip(xs, ys, strict=True)),
+                                                   clearance * _MM, cap=False),
+                                     closed=True, fill=False, edgecolor="0.35", linestyle=":",
+                                     linewidth=1.0, zorder=1, gid=f"clearance-{index}"))
+            for x, y in zip(xs, ys, strict=True):
+                bounds.add(x, y, pad=clearance * _MM)
 
-    shapes = sorted(shapes, key=lambda s: s["step"])
-    n_steps = len(shapes)
-    colours = _step_colours(n_steps)
-    links_per_segment = _links_per_segment(shapes)
-    final = shapes[-1]
-    extra_handles: list[Any] = []
-
-    circles, walls = obstacles
-    for (cx, cy), radius in circles:
-        ax.add_patch(Circle((cx * _MM, cy * _MM), radius * _MM, facecolor="0.65",
-                            edgecolor="0.35", zorder=1))
-        bounds.add(cx * _MM, cy * _MM, pad=radius * _MM)
-    if circles:
-        extra_handles.append(Line2D([], [], marker="o", linestyle="none", color="0.65",
-                                    markersize=9, label="obstacle (to scale)"))
-    for index, wall in enumerate(walls):
-        xs = [x * _MM for x, _ in wall]
-        ys = [y * _MM for _, y in wall]
-        # a wall has no thickness: a line, under the shapes
-        ax.plot(xs, ys, "-", color="0.3", linewidth=3, solid_capstyle="round", zorder=1,
-                gid=f"wall-{index}", label="wall")
-        for x, y in zip(xs, ys, strict=True):
-            bounds.add(x, y)
+    points_mm = [(p[0] * _MM, p[1] * _MM) for p in shape["points_m"]]
+    xs = [p[0] for p in points_mm]
+    ys = [p[1] for p in points_mm]
+    ax.add_patch(Polygon(_tube_outline(points_mm, radius * _MM), closed=True, facecolor=colour,
+                         edgecolor="black", linewidth=0.6, alpha=0.55, zorder=4,
+                         gid=f"body-step-{step}"))
+    label = f"step {step}" + (" (snap-through)" if shape.get("snap_through") else "")
+    ax.plot(xs, ys, "-", color=colour, linewidth=1.0, label=label, gid=f"shape-step-{step}",
+            zorder=5)
+    for x, y in points_mm:
+        bounds.add(x, y, pad=radius * _MM)
 
     if desired is not None and desired.get("points_m"):
         dx = [p[0] * _MM for p in desired["points_m"]]
         dy = [p[1] * _MM for p in desired["points_m"]]
-        ax.plot(dx, dy, "--", color="black", linewidth=1.2, label="desired path", zorder=3)
-        # the target is the requested path's end: the desired chain may run on past it to
-        # make a whole last segment (a warning of the result says by how much)
+        # on top of the tube: the path must stay visible in every panel
+        ax.plot(dx, dy, "--", color="black", linewidth=1.1, label="desired path", zorder=7,
+                gid="desired-path")
         tx, ty = (target[0] * _MM, target[1] * _MM) if target is not None else (dx[-1], dy[-1])
-        ax.plot(tx, ty, "o", markersize=11, markerfacecolor="none",
-                markeredgecolor="tab:green", markeredgewidth=2, label="target", zorder=3)
+        ax.plot(tx, ty, "o", markersize=9, markerfacecolor="none", markeredgecolor="tab:green",
+                markeredgewidth=2, label="target", zorder=7)
         for x, y in zip([*dx, tx], [*dy, ty], strict=True):
             bounds.add(x, y)
 
-    field_by_step = {int(f["step"]): f["vector_t"] for f in fields}
     contact_x: list[float] = []
     contact_y: list[float] = []
-    for index, (shape, colour) in enumerate(zip(shapes, colours, strict=True)):
-        step = int(shape["step"])
-        xs = [p[0] * _MM for p in shape["points_m"]]
-        ys = [p[1] * _MM for p in shape["points_m"]]
-        field = field_by_step.get(step)
-        label = f"step {step}"
-        if shape.get("snap_through"):
-            label += " (snap-through)"
-        # Follow-the-leader shapes overlap: later (longer) steps go underneath, wider.
-        ax.plot(xs, ys, "-o", color=colour, linewidth=1.4 + 2.0 * index / max(n_steps - 1, 1),
-                markersize=3, label=label, gid=f"shape-step-{step}", zorder=5 - index / n_steps)
-        for x, y in zip(xs, ys, strict=True):
-            bounds.add(x, y)
-        # The field of this step, at its tip, with its magnitude at the arrow head.
-        if field is not None and field_scale > 0:
-            dx, dy = field[0] * field_scale, field[1] * field_scale
-            _arrow(ax, (xs[-1], ys[-1]), (dx, dy), colour, f"field-step-{step}", bounds)
-            ax.annotate(f"{math.hypot(*field) * _MT:.1f} mT", (xs[-1] + dx, ys[-1] + dy),
-                        xytext=(3, 3), textcoords="offset points", fontsize="x-small",
-                        color=colour, gid=f"field-label-step-{step}", zorder=10,
-                        bbox={"boxstyle": "round,pad=0.1", "facecolor": "white",
-                              "edgecolor": "none", "alpha": 0.75})
-        for contact in shape.get("contacts") or []:
-            link = int(contact["link"])
-            (xa, ya), (xb, yb) = shape["points_m"][link - 1], shape["points_m"][link]
-            contact_x.append(0.5 * (xa + xb) * _MM)
-            contact_y.append(0.5 * (ya + yb) * _MM)
+    for contact in shape.get("contacts") or []:
+        link = int(contact["link"])
+        index = int(contact.get("obstacle", -1))
+        obstacle = obstacles[index] if 0 <= index < len(obstacles) else None
+        cx, cy = _contact_point((tuple(shape["points_m"][link - 1]),
+                                 tuple(shape["points_m"][link])), obstacle, radius)
+        contact_x.append(cx * _MM)
+        contact_y.append(cy * _MM)
     if contact_x:
-        ax.plot(contact_x, contact_y, "x", color="red", markersize=10, markeredgewidth=2.5,
-                label="contact", zorder=8)
-    if moments:
-        mx, my, mu, mv = _segment_arrows(final, moments, links_per_segment)
-        length = 0.35 * _MM * math.dist(final["points_m"][0],
-                                        final["points_m"][links_per_segment])
-        for s, (x, y, u, v) in enumerate(zip(mx, my, mu, mv, strict=True), start=1):
-            _arrow(ax, (x * _MM - 0.5 * u * length, y * _MM - 0.5 * v * length),
-                   (u * length, v * length), "tab:red", f"magnetization-segment-{s}", bounds,
-                   width=2.0)
-        extra_handles.append(Line2D([], [], color="tab:red", marker=r"$\rightarrow$",
-                                    linestyle="none", markersize=14,
-                                    label="magnetisation of each segment (final step)"))
+        ax.plot(contact_x, contact_y, "x", color="red", markersize=9, markeredgewidth=2.5,
+                label="contact", zorder=9)
 
-    ax.plot(0.0, 0.0, "s", color="black", markersize=6, zorder=9, label="insertion point")
+    if moments:
+        mx, my, mu, mv = _segment_arrows(shape, moments, links_per_segment)
+        length = 0.35 * _MM * math.dist(shape["points_m"][0],
+                                        shape["points_m"][links_per_segment])
+        for s, (x, y, u, v) in enumerate(zip(mx, my, mu, mv, strict=True), start=1):
+            ax.annotate("", xy=(x * _MM + 0.5 * u * length, y * _MM + 0.5 * v * length),
+                        xytext=(x * _MM - 0.5 * u * length, y * _MM - 0.5 * v * length),
+                        gid=f"magnetization-segment-{s}", zorder=8,
+                        arrowprops={"arrowstyle": "-|>,head_length=0.4,head_width=0.2",
+                                    "color": "tab:red", "linewidth": 1.6, "shrinkA": 0,
+                                    "shrinkB": 0})
+            # the segment's number beside it, off the tube on the side away from the arrow
+            off = radius * _MM + 0.12 * length + 1.0
+            nx, ny = _segment_normal(shape, s, links_per_segment)
+            ax.text(x * _MM + nx * off, y * _MM + ny * off, str(s), fontsize="x-small",
+                    ha="center", va="center", zorder=10, gid=f"segment-number-{s}",
+                    bbox={"boxstyle": "circle,pad=0.15", "facecolor": "white",
+                          "edgecolor": "0.4", "linewidth": 0.5})
+            bounds.add(x * _MM + nx * off, y * _MM + ny * off, pad=1.5)
+
+    ax.plot(0.0, 0.0, "s", color="black", markersize=5, zorder=9, label="insertion point")
     bounds.add(0.0, 0.0)
-    ax.set_title(title, fontsize="medium")
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("y [mm]")
+    # The field as words in the corner, and an arrow of fixed length: its direction only.
+    magnitude = math.hypot(*field) if field is not None else None
+    words = "no field" if magnitude is None else (
+        f"|B| {magnitude * _MT:.1f} mT, {math.degrees(math.atan2(field[1], field[0])):.0f}°"
+        if magnitude > 0 else "|B| 0.0 mT")
+    ax.set_title(f"step {step}", loc="left", fontsize="small")
+    ax.text(0.03, 0.97, words, transform=ax.transAxes, ha="left", va="top", fontsize="x-small",
+            zorder=11, gid=f"field-label-step-{step}",
+            bbox={"boxstyle": "round,pad=0.2", "facecolor": "white", "edgecolor": "0.7",
+                  "alpha": 0.9})
+    if magnitude:
+        u, v = field[0] / magnitude, field[1] / magnitude
+        from matplotlib.transforms import ScaledTranslation
+
+        # head half an arrow past the badge's centre, tail half an arrow before it
+        head = ax.transAxes + ScaledTranslation(0.5 * _ARROW_PT * u / 72, 0.5 * _ARROW_PT * v / 72,
+                                                ax.get_figure().dpi_scale_trans)
+        ax.annotate("", xy=(0.86, 0.86), xycoords=head,
+                    xytext=(-_ARROW_PT * u, -_ARROW_PT * v),
+                    textcoords="offset points", gid=f"field-step-{step}", zorder=12,
+                    arrowprops={"arrowstyle": "-|>,head_length=0.5,head_width=0.25",
+                                "color": "tab:blue", "linewidth": 1.8, "shrinkA": 0,
+                                "shrinkB": 0}, annotation_clip=False)
     ax.set_aspect("equal", adjustable="box")
     ax.grid(True, linewidth=0.4, alpha=0.5)
-    return extra_handles
 
+
+def _segment_normal(shape: Mapping[str, Any], s: int, links_per_segment: int) -> tuple[float,
+                                                                                       float]:
+    """Unit normal (left of the direction of insertion) at segment s's middle link."""
+    points = shape["points_m"]
+    n_links = len(points) - 1
+    distal_j = n_links - (s - 1) * links_per_segment
+    middle_j = max(1, distal_j - links_per_segment // 2)
+    (xa, ya), (xb, yb) = points[middle_j - 1], points[middle_j]
+    length = math.hypot(xb - xa, yb - ya) or 1.0
+    return -(yb - ya) / length, (xb - xa) / length
 
 def _step_colours(n_steps: int) -> Any:
     """One colour per insertion step (viridis, its bright end left out), (n, 4) RGBA."""
@@ -292,17 +353,58 @@ def _step_colours(n_steps: int) -> Any:
     return colormaps["viridis"]([0.85 * i / max(n_steps - 1, 1) for i in range(n_steps)])
 
 
+def _ordered_obstacles(
+    obstacles: Sequence[Any] | None, request: dict[str, Any] | None, result: dict[str, Any]
+) -> list[Any]:
+    """The first source's obstacles in their wire order (a contact names one by index):
+    ``("circle", centre, radius)`` or ``("wall", vertices)``, SI units."""
+    for source in (obstacles, (request or {}).get("obstacles"), result.get("obstacles"),
+                   (result.get("request") or {}).get("obstacles")):
+        if source is not None:
+            out: list[Any] = []
+            for item in (_as_dict(o, "an obstacle") for o in source):
+                if "polyline_m" in item:
+                    out.append(("wall", [(float(x), float(y)) for x, y in item["polyline_m"]]))
+                else:
+                    out.append(("circle", (float(item["center_m"][0]),
+                                           float(item["center_m"][1])), float(item["radius_m"])))
+            return out
+    return []
+
+
 def _error_mm(metrics: Mapping[str, Any] | None) -> str:
-    if not metrics or metrics.get("shape_rms_x_m") is None:
+    """The full-shape error the assessment quotes: 2-D (the x-only one for older results)."""
+    if not metrics:
         return ""
-    return f"full-shape RMS x {metrics['shape_rms_x_m'] * _MM:.2f} mm"
+    if metrics.get("shape_rms_m") is not None:
+        return f"full-shape RMS {metrics['shape_rms_m'] * _MM:.2f} mm"
+    if metrics.get("shape_rms_x_m") is not None:
+        return f"full-shape RMS x {metrics['shape_rms_x_m'] * _MM:.2f} mm"
+    return ""
 
 
 def _panel_title(name: str, metrics: Mapping[str, Any] | None,
                  assessment: Mapping[str, Any] | None) -> str:
     first = " — ".join(filter(None, [name, _error_mm(metrics)]))
     verdict = _verdict(assessment)
-    return f"{first}\n{verdict}" if verdict else first
+    return f"{first}: {verdict}" if verdict else first
+
+
+def _reduction(data: Mapping[str, Any], baseline: Mapping[str, Any]) -> float | None:
+    """1 - design / baseline full-shape error, 2-D when both have it [-]."""
+    mine = (data.get("metrics") or {}).get("shape_rms_m")
+    theirs = (baseline.get("metrics") or {}).get("shape_rms_m")
+    if mine is not None and theirs:
+        return 1.0 - mine / theirs
+    return baseline.get("shape_error_reduction")
+
+
+def _radius_and_clearance(request: Mapping[str, Any] | None) -> tuple[float, float]:
+    """Tentacle radius [m] and the requested clearance [m] (contract defaults without)."""
+    request = request or {}
+    radius = (request.get("tentacle") or {}).get("radius_m")
+    return (float(radius) if radius is not None else _DEFAULT_RADIUS_M,
+            float(request.get("min_clearance_m") or 0.0))
 
 
 def insertion(
@@ -314,8 +416,9 @@ def insertion(
     show_baseline: bool = True,
     title: str | None = None,
     dpi: int = 120,
+    max_columns: int = 6,
 ) -> Figure:
-    """Draw an insertion: every step's predicted shape, its field, the magnetisation.
+    """Draw an insertion as small multiples: one panel per step, every panel on the same axes.
 
     Parameters
     ----------
@@ -327,31 +430,35 @@ def insertion(
     save_as : path, optional
         Write the figure there; the suffix picks the format (``.png`` or ``.svg``).
     request : api_schemas.DesignRequest or mapping, optional
-        The request the result answers; its ``obstacles`` are drawn, and the end of its
-        path is the target marked.
+        The request the result answers: its ``obstacles`` and ``min_clearance_m`` are drawn,
+        its ``tentacle.radius_m`` gives the tube's width (1 mm without a request), and the
+        end of its path is the target marked.
     obstacles : sequence, optional
         Obstacles to draw instead of the request's: circles (``center_m`` [m],
         ``radius_m`` [m]) and walls (``polyline_m`` [m]).
     show_baseline : bool
-        With a ``baseline`` in the result, draw the tip-driven catheter on the left and the
-        shape-forming design on the right, on the same axes limits (the paper's Figs. 2
-        and 3).
+        With a ``baseline`` in the result, a row of the tip-driven catheter's steps above the
+        shape-forming design's (the paper's Figs. 2 and 3).
     title : str, optional
-        Figure title; with a baseline, the full-shape error reduction is appended.
+        Figure title; with a baseline, the full-shape (2-D) error reduction is appended.
     dpi : int
         Resolution of a PNG [dots per inch].
+    max_columns : int
+        Panels per row before a design's steps wrap onto another row.
 
     Returns
     -------
     matplotlib.figure.Figure
-        Not attached to pyplot (no global state, safe in threads and servers). Each step's
-        shape is a ``Line2D`` labelled ``"step k..."``; its field is an arrow at the tip,
-        scaled so the strongest field is about half a segment long; the magnetisation is
-        drawn at the segment centres of the final shape; contacts are red crosses; axes in
-        millimetres, equal aspect, circles to scale, walls as thick grey lines (``gid``
-        ``wall-i``). Each panel's title gives the full-shape error and, when the result
-        has one, the assessment in a few words (admissible, follows the path, or what
-        fails).
+        Not attached to pyplot (no global state, safe in threads and servers). One
+        subfigure per design (baseline first), titled with its 2-D full-shape error and the
+        assessment in a few words; in it one panel per step (axes shared, millimetres,
+        equal aspect) with: the step's shape as a tube of the tentacle's radius (``gid``
+        ``body-step-k``) around its centreline (``Line2D`` labelled ``"step k..."``), the
+        desired path dashed on top, obstacles to scale with their clearance margin dotted,
+        walls as thick grey lines (``wall-i``), contacts as red crosses on the tube's surface,
+        each inserted segment's magnetisation as a red arrow and its number (1 = tip), and
+        the field as text in the top-left corner (``field-label-step-k``: |B| in mT, angle
+        in degrees from +x) with an arrow of fixed length giving its direction.
 
     Raises
     ------
@@ -363,6 +470,8 @@ def insertion(
     """
     _require_matplotlib()
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
     data = _as_dict(result, "result")
     request_data = _as_dict(request, "request") if request is not None else None
@@ -373,7 +482,8 @@ def insertion(
         fmt = _FORMATS.get(Path(save_as).suffix.lower())
         if fmt is None:
             raise ValueError(f"save_as must end in .png or .svg, got {str(save_as)!r}")
-    drawn_obstacles = _obstacles(obstacles, request_data, data)
+    drawn_obstacles = _ordered_obstacles(obstacles, request_data, data)
+    radius, clearance = _radius_and_clearance(request_data)
     target = _path_end(request_data)
     desired = data.get("desired")
     moments = [m["vector_a_m2"] for m in sorted(data.get("magnetization") or [],
@@ -381,11 +491,8 @@ def insertion(
     baseline = data.get("baseline") if show_baseline else None
     if not (baseline and baseline.get("shapes")):
         baseline = None
-    has_baseline = baseline is not None
 
-    fig = Figure(layout="constrained")
-    axes = fig.subplots(1, 2 if has_baseline else 1, sharex=True, sharey=True, squeeze=False)[0]
-    panels = []
+    designs = []
     if baseline is not None:
         base_moments = [m["vector_a_m2"] for m in sorted(baseline.get("magnetization") or [],
                                                          key=lambda m: m["segment"])]
@@ -393,53 +500,76 @@ def insertion(
             # The tip-driven catheter is magnetised along each segment's distal axis, e_ins.
             e_ins = _insertion_direction(min(baseline["shapes"], key=lambda s: s["step"]))
             base_moments = [e_ins] * len(moments)
-        panels.append((baseline, base_moments, _panel_title(
+        designs.append((baseline, base_moments, _panel_title(
             "Tip-driven (baseline)", baseline.get("metrics"), baseline.get("assessment"))))
-    panels.append((data, moments, _panel_title(
-        "Shape-forming" if has_baseline else "Predicted", data.get("metrics"),
+    designs.append((data, moments, _panel_title(
+        "Shape-forming" if baseline is not None else "Predicted", data.get("metrics"),
         data.get("assessment"))))
-    # One field scale for all panels: the strongest field is half a segment long.
-    b_max = max((math.hypot(*f["vector_t"]) for source, _, _ in panels
-                 for f in source.get("fields") or []), default=0.0)
-    first = min(data["shapes"], key=lambda s: s["step"])
-    segment_mm = _MM * math.dist(first["points_m"][0], first["points_m"][-1])
-    field_scale = 0.5 * segment_mm / b_max if b_max > 0 else 0.0
+
+    n_steps = max(len(source["shapes"]) for source, _, _ in designs)
+    columns = max(1, min(n_steps, max_columns))
+    rows = math.ceil(n_steps / columns)
+    fig = Figure(layout="constrained")
+    subfigs = fig.subfigures(len(designs), 1, squeeze=False)[:, 0]
     bounds = _Bounds()
+    all_axes: list[Any] = []
     handles: dict[str, Any] = {}
-    for ax, (source, panel_moments, panel_title) in zip(axes, panels, strict=True):
-        extra = _draw_panel(ax, bounds, shapes=source["shapes"],
-                            fields=source.get("fields") or [], moments=panel_moments,
-                            desired=desired, obstacles=drawn_obstacles, target=target,
-                            title=panel_title,
-                            field_scale=field_scale)
-        for handle in [*ax.get_legend_handles_labels()[0], *extra]:
-            handles.setdefault(handle.get_label(), handle)
-    if field_scale > 0:
-        from matplotlib.lines import Line2D
-
-        # the arrows take their step's colour: so does their legend entry, one per step
-        label = f"field B(k) at the tip, colour of step k ({b_max * _MT:.1f} mT: half a segment)"
-        handles[label] = tuple(
-            Line2D([], [], color=colour, marker=r"$\rightarrow$", linestyle="none",
-                   markersize=12)
-            for colour in _step_colours(len(data["shapes"]))
-        )
-    from matplotlib.legend_handler import HandlerTuple
-
+    first_ax = None
+    for subfig, (source, design_moments, design_title) in zip(subfigs, designs, strict=True):
+        shapes = sorted(source["shapes"], key=lambda s: s["step"])
+        links_per_segment = _links_per_segment(shapes)
+        colours = _step_colours(len(shapes))
+        fields = {int(f["step"]): f["vector_t"] for f in source.get("fields") or []}
+        grid = subfig.subplots(rows, columns, squeeze=False)
+        first_ax = first_ax or grid[0][0]
+        for index, ax in enumerate(grid.flat):
+            if index >= len(shapes):
+                ax.set_visible(False)
+                continue
+            if ax is not first_ax:
+                ax.sharex(first_ax)
+                ax.sharey(first_ax)
+            shape = shapes[index]
+            _draw_step(ax, bounds, shape=shape, colour=colours[index],
+                       field=fields.get(int(shape["step"])), moments=design_moments,
+                       links_per_segment=links_per_segment, desired=desired,
+                       obstacles=drawn_obstacles, clearance=clearance, radius=radius,
+                       target=target)
+            if index % columns == 0:
+                ax.set_ylabel("y [mm]")
+            if index >= len(shapes) - columns:
+                ax.set_xlabel("x [mm]")
+            all_axes.append(ax)
+            for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+                if not label.startswith("step "):
+                    handles.setdefault(label, handle)
+        subfig.suptitle(design_title, fontsize="medium")
+    if any(o[0] == "circle" for o in drawn_obstacles):
+        handles["obstacle (to scale)"] = Patch(facecolor="0.65", edgecolor="0.35")
+    if clearance > 0 and drawn_obstacles:
+        handles[f"clearance margin ({clearance * _MM:.1f} mm)"] = Line2D(
+            [], [], color="0.35", linestyle=":")
+    handles[f"tentacle (radius {radius * _MM:.1f} mm), colour by step"] = Patch(
+        facecolor=_step_colours(2)[0], edgecolor="black", alpha=0.55)
+    if moments:
+        handles["magnetisation, segment number (1 = tip)"] = Line2D(
+            [], [], color="tab:red", marker=r"$\rightarrow$", linestyle="none", markersize=12)
+    handles["field direction (fixed length; |B| in the corner)"] = Line2D(
+        [], [], color="tab:blue", marker=r"$\rightarrow$", linestyle="none", markersize=12)
     fig.legend(handles=list(handles.values()), labels=list(handles), loc="outside lower center",
-               ncols=3, fontsize="small", frameon=False,
-               handler_map={tuple: HandlerTuple(ndivide=None, pad=0.0)})
-    xlim, ylim = bounds.limits()
-    axes[0].set_xlim(*xlim)  # the axes are shared: one call sets every panel
-    axes[0].set_ylim(*ylim)
-    # Size the figure to the data: equal aspect, panels no wider than they need to be.
-    height = 6.5
-    panel_width = max(2.8, (xlim[1] - xlim[0]) / (ylim[1] - ylim[0]) * (height - 2.2)) + 1.0
-    fig.set_size_inches(max(len(axes) * panel_width, 7.0), height)
-    reduction = baseline.get("shape_error_reduction") if baseline is not None else None
-    if reduction is not None:
-        sentence = f"full-shape error {100 * reduction:.0f} % lower than tip-driven"
-        title = f"{title}: {sentence}" if title else sentence[0].upper() + sentence[1:]
+               ncols=3, fontsize="small", frameon=False)
+    xlim, ylim = bounds.limits(margin=0.12)
+    first_ax.set_xlim(*xlim)  # the axes are shared: one call sets every panel
+    first_ax.set_ylim(*ylim)
+    panel_height = 2.6
+    panel_width = max(1.6, panel_height * (xlim[1] - xlim[0]) / (ylim[1] - ylim[0]))
+    fig.set_size_inches(max(columns * (panel_width + 0.35) + 0.6, 7.0),
+                        len(designs) * rows * (panel_height + 0.6) + 1.3)
+    if baseline is not None:
+        reduction = _reduction(data, baseline)
+        if reduction is not None:
+            sentence = f"full-shape error {100 * reduction:.0f} % lower than tip-driven"
+            title = f"{title}: {sentence}" if title else sentence[0].upper() + sentence[1:]
     if title:
         fig.suptitle(title)
     if save_as is not None:

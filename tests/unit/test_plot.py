@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import subprocess
 import sys
@@ -29,48 +30,127 @@ def _arrows(ax: Any, prefix: str) -> list[Annotation]:
         prefix)]
 
 
-def test_side_by_side_panels_draw_one_shape_and_one_field_per_step(
+def _panels(fig: Any) -> list[Any]:
+    return [ax for ax in fig.axes if ax.get_visible()]
+
+
+def _texts(ax: Any, prefix: str) -> list[str]:
+    return [t.get_text() for t in ax.texts if (t.get_gid() or "").startswith(prefix)]
+
+
+def test_one_panel_per_step_each_with_its_shape_its_field_and_the_desired_path(
     design_result_json: dict[str, Any],
 ) -> None:
     fig = plot.insertion(design_result_json, obstacles=[OBSTACLE])
-    baseline_ax, design_ax = fig.axes[:2]
-    assert "Tip-driven" in baseline_ax.get_title() and "Shape-forming" in design_ax.get_title()
-    for ax in (baseline_ax, design_ax):
-        lines = _step_lines(ax)
-        assert [line.get_gid() for line in lines] == [f"shape-step-{k}" for k in range(1, 5)]
-        assert len(_arrows(ax, "field-step-")) == 4
-        assert len(_arrows(ax, "magnetization-segment-")) == 4
-        assert (ax.get_xlabel(), ax.get_ylabel()) == ("x [mm]", "y [mm]")
-        (circle,) = [p for p in ax.patches if isinstance(p, Circle)]
-        assert circle.get_radius() == pytest.approx(3.0)  # mm, to scale
-        assert circle.center == pytest.approx((8.0, -30.0))
-    # The step-4 shape is drawn in millimetres, point by point.
-    points_mm = 1e3 * np.asarray(design_result_json["shapes"][3]["points_m"])
-    line4 = _step_lines(design_ax)[3]
-    np.testing.assert_allclose(np.column_stack(line4.get_data()), points_mm, rtol=1e-12)
-    # Each field arrow is labelled with |B| in mT: 10 mT for every made-up step.
-    labels = [t.get_text() for t in design_ax.texts if (t.get_gid() or "").startswith(
-        "field-label-step-")]
-    assert labels == ["10.0 mT"] * 4
-    # One legend for the figure, naming each step once.
+    panels = _panels(fig)
+    assert len(panels) == 2 * 4  # a row of baseline steps, a row of design steps
+    baseline_fig, design_fig = fig.subfigs
+    assert "Tip-driven" in baseline_fig._suptitle.get_text()
+    assert "Shape-forming" in design_fig._suptitle.get_text()
+    desired_mm = 1e3 * np.asarray(design_result_json["desired"]["points_m"])
+    for row, source in ((panels[:4], design_result_json["baseline"]),
+                        (panels[4:], design_result_json)):
+        for k, ax in enumerate(row, start=1):
+            (line,) = _step_lines(ax)  # one shape per panel, in millimetres, point by point
+            assert line.get_gid() == f"shape-step-{k}"
+            points_mm = 1e3 * np.asarray(source["shapes"][k - 1]["points_m"])
+            np.testing.assert_allclose(np.column_stack(line.get_data()), points_mm, rtol=1e-12)
+            # the desired path in every panel, drawn over the tube
+            (path,) = [ln for ln in ax.get_lines() if ln.get_gid() == "desired-path"]
+            np.testing.assert_allclose(np.column_stack(path.get_data()), desired_mm)
+            assert path.get_zorder() > line.get_zorder()
+            # the field of step k in the corner: 10 mT at angle k rad for the made-up steps
+            angle = math.degrees(math.atan2(math.sin(k), math.cos(k)))
+            assert _texts(ax, "field-label-step-") == [f"|B| 10.0 mT, {angle:.0f}°"]
+            assert len(_arrows(ax, "field-step-")) == 1
+            # the k inserted segments' moments, numbered from the tip
+            assert len(_arrows(ax, "magnetization-segment-")) == k
+            assert sorted(_texts(ax, "segment-number-")) == [str(s) for s in range(1, k + 1)]
+            (circle,) = [p for p in ax.patches if isinstance(p, Circle)]
+            assert circle.get_radius() == pytest.approx(3.0)  # mm, to scale
+            assert circle.center == pytest.approx((8.0, -30.0))
+            assert ax.get_xlim() == panels[0].get_xlim()  # shared axes
+            assert ax.get_ylim() == panels[0].get_ylim()
+    # One legend for the figure.
     (legend,) = fig.legends
-    texts = [t.get_text() for t in legend.get_texts()]
-    assert [t for t in texts if t.startswith("step ")] == [f"step {k}" for k in range(1, 5)]
-    # Only the baseline touches an obstacle: one contact cross, on its tip link at step 4.
-    (cross,) = [line for line in baseline_ax.get_lines() if line.get_label() == "contact"]
-    tip_link = 1e3 * np.asarray(design_result_json["baseline"]["shapes"][3]["points_m"][3:5])
-    np.testing.assert_allclose(np.column_stack(cross.get_data())[0], tip_link.mean(axis=0))
-    assert not [line for line in design_ax.get_lines() if line.get_label() == "contact"]
-    assert "80 %" in fig.get_suptitle()
+    assert "desired path" in [t.get_text() for t in legend.get_texts()]
+    # Only the baseline touches an obstacle: one contact cross, at its step 4.
+    crosses = [[ln for ln in ax.get_lines() if ln.get_label() == "contact"] for ax in panels]
+    assert [len(c) for c in crosses] == [0, 0, 0, 1, 0, 0, 0, 0]
 
 
-def test_field_arrows_point_along_each_steps_field(design_result_json: dict[str, Any]) -> None:
-    fig = plot.insertion(design_result_json, show_baseline=False)
-    (ax,) = fig.axes
-    for arrow, field in zip(_arrows(ax, "field-step-"), design_result_json["fields"], strict=True):
-        (x0, y0), (x1, y1) = arrow.xyann, arrow.xy
-        direction = math.atan2(y1 - y0, x1 - x0)
-        assert direction == pytest.approx(math.atan2(field["vector_t"][1], field["vector_t"][0]))
+def test_titles_quote_the_2d_error_and_its_reduction(design_result_json: dict[str, Any]) -> None:
+    result = {**design_result_json,
+              "metrics": {**design_result_json["metrics"], "shape_rms_m": 3e-4},
+              "baseline": {**design_result_json["baseline"],
+                           "metrics": {**design_result_json["baseline"]["metrics"],
+                                       "shape_rms_m": 1.5e-3}}}
+    fig = plot.insertion(result)
+    assert "full-shape RMS 1.50 mm" in fig.subfigs[0]._suptitle.get_text()
+    assert "full-shape RMS 0.30 mm" in fig.subfigs[1]._suptitle.get_text()
+    assert "80 % lower" in fig.get_suptitle()  # 1 - 0.3 / 1.5, not the x-only 0.8 given
+
+
+def _distance_to_polyline(p: np.ndarray, polyline: np.ndarray) -> float:
+    best = math.inf
+    for a, b in itertools.pairwise(polyline):
+        t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0, 1)
+        best = min(best, float(np.linalg.norm(p - (a + t * (b - a)))))
+    return best
+
+
+def test_the_tentacle_is_a_tube_of_its_radius_and_the_clearance_margin_is_drawn(
+    design_result_json: dict[str, Any],
+) -> None:
+    from matplotlib.patches import Polygon
+
+    request = {"path": {"points_m": [[0, 0]]}, "obstacles": [OBSTACLE],
+               "tentacle": {"radius_m": 0.002}, "min_clearance_m": 0.0015}
+    fig = plot.insertion(design_result_json, request=request, show_baseline=False)
+    for k, ax in enumerate(_panels(fig), start=1):
+        (body,) = [p for p in ax.patches if isinstance(p, Polygon)
+                   and p.get_gid() == f"body-step-{k}"]
+        axis = 1e3 * np.asarray(design_result_json["shapes"][k - 1]["points_m"])
+        outline = body.get_xy()
+        # every outline vertex is one radius (2 mm) from the centreline, to 1 %
+        np.testing.assert_allclose([_distance_to_polyline(p, axis) for p in outline], 2.0,
+                                   rtol=0.01)
+        (margin,) = [p for p in ax.patches if p.get_gid() == "clearance-0"]
+        assert margin.get_radius() == pytest.approx(3.0 + 1.5)
+
+
+def test_a_contact_mark_sits_on_the_obstacle_not_on_the_axis() -> None:
+    # a straight 14 mm link down from the origin; a 3 mm obstacle centred 3.5 mm to its right
+    # overlaps the 1 mm tube by 0.5 mm: the surface point facing it is (1, -7) mm
+    result = {"shapes": [{"step": 1, "joint_angles_rad": [0.0],
+                          "points_m": [[0.0, 0.0], [0.0, -0.014]],
+                          "contacts": [{"obstacle": 0, "link": 1, "clearance_m": -5e-4}]}],
+              "fields": [{"step": 1, "vector_t": [0.0, 0.0]}], "magnetization": []}
+    obstacle = {"center_m": [0.0035, -0.007], "radius_m": 0.003}
+    fig = plot.insertion(result, obstacles=[obstacle])
+    (ax,) = _panels(fig)
+    (cross,) = [ln for ln in ax.get_lines() if ln.get_label() == "contact"]
+    np.testing.assert_allclose(np.column_stack(cross.get_data())[0], [1.0, -7.0], atol=1e-9)
+    # a zero field is said, not drawn as a dot
+    assert _texts(ax, "field-label-step-") == ["|B| 0.0 mT"]
+    assert not _arrows(ax, "field-step-")
+
+
+def test_weak_fields_get_the_same_visible_arrow_as_strong_ones(
+    design_result_json: dict[str, Any],
+) -> None:
+    fields = [{"step": k, "vector_t": [b, 0.0]} for k, b in
+              enumerate([0.5e-3, 20e-3, 1e-3, 2e-3], start=1)]
+    fig = plot.insertion({**design_result_json, "fields": fields}, show_baseline=False)
+    lengths = []
+    for k, ax in enumerate(_panels(fig), start=1):
+        (arrow,) = _arrows(ax, "field-step-")
+        dx, dy = arrow.xyann  # tail offset from the head [pt], along -B
+        assert math.atan2(-dy, -dx) == pytest.approx(0.0)
+        lengths.append(math.hypot(dx, dy))
+        b_mt = fields[k - 1]["vector_t"][0] * 1e3
+        assert _texts(ax, "field-label-step-") == [f"|B| {b_mt:.1f} mT, 0°"]
+    assert lengths == pytest.approx([lengths[0]] * 4) and lengths[0] > 15  # points
 
 
 def test_axial_moments_are_drawn_along_their_link_towards_the_tip() -> None:
@@ -97,7 +177,7 @@ def test_baseline_without_moments_is_drawn_axial(design_result_json: dict[str, A
     assert design_result_json["baseline"]["magnetization"] == []
     fig = plot.insertion(design_result_json)
     final = design_result_json["baseline"]["shapes"][3]["points_m"]
-    arrows = _arrows(fig.axes[0], "magnetization-segment-")
+    arrows = _arrows(_panels(fig)[3], "magnetization-segment-")  # baseline, step 4
     for s, arrow in enumerate(arrows, start=1):
         j = 4 - s + 1
         (x0, y0), (x1, y1) = arrow.xyann, arrow.xy
@@ -111,16 +191,17 @@ def test_a_response_model_and_its_request_obstacles_draw_like_the_dict(
     model = DesignResponse.model_validate(design_result_json)
     fig = plot.insertion(model, request={"path": {"points_m": [[0, 0]]}, "obstacles": [OBSTACLE]},
                          show_baseline=False)
-    (ax,) = fig.axes
-    assert len(_step_lines(ax)) == 4
-    assert len([p for p in ax.patches if isinstance(p, Circle)]) == 1
+    panels = _panels(fig)
+    assert [len(_step_lines(ax)) for ax in panels] == [1] * 4
+    assert [len([p for p in ax.patches if isinstance(p, Circle)]) for ax in panels] == [1] * 4
 
 
 def test_walls_are_drawn_as_lines_beside_the_circles(design_result_json: dict[str, Any]) -> None:
     wall = {"polyline_m": [[-0.004, 0.0], [-0.004, -0.030], [-0.002, -0.060]]}
     fig = plot.insertion(design_result_json, obstacles=[OBSTACLE, wall])
-    for ax in fig.axes[:2]:
-        (line,) = [ln for ln in ax.get_lines() if ln.get_gid() == "wall-0"]
+    for ax in _panels(fig):
+        # gids count obstacles in wire order, as contacts name them: the wall is obstacle 1
+        (line,) = [ln for ln in ax.get_lines() if ln.get_gid() == "wall-1"]
         np.testing.assert_allclose(np.column_stack(line.get_data()),
                                    [[-4.0, 0.0], [-4.0, -30.0], [-2.0, -60.0]])  # mm
         assert len([p for p in ax.patches if isinstance(p, Circle)]) == 1
@@ -128,27 +209,8 @@ def test_walls_are_drawn_as_lines_beside_the_circles(design_result_json: dict[st
     assert "wall" in [t.get_text() for t in legend.get_texts()]
     # walls given in the request draw the same
     request = {"path": {"points_m": [[0, 0]]}, "obstacles": [wall]}
-    (ax,) = plot.insertion(design_result_json, request=request, show_baseline=False).axes
-    assert [ln.get_gid() for ln in ax.get_lines() if ln.get_label() == "wall"] == ["wall-0"]
-
-
-def test_the_field_legend_shows_the_colours_the_arrows_are_drawn_in(
-    design_result_json: dict[str, Any],
-) -> None:
-    from matplotlib.colors import to_rgba
-    from matplotlib.lines import Line2D
-
-    fig = plot.insertion(design_result_json, show_baseline=False)
-    (ax,) = fig.axes
-    step_colours = [to_rgba(line.get_color()) for line in _step_lines(ax)]
-    arrow_colours = [to_rgba(a.arrow_patch.get_edgecolor()) for a in _arrows(ax, "field-step-")]
-    assert arrow_colours == step_colours  # each field arrow in its step's colour
-    (legend,) = fig.legends
-    (label,) = [t.get_text() for t in legend.get_texts() if t.get_text().startswith("field")]
-    assert "colour of step k" in label
-    arrows_in_legend = [to_rgba(line.get_color()) for line in legend.findobj(Line2D)
-                        if line.get_marker() == r"$\rightarrow$"]
-    assert all(colour in arrows_in_legend for colour in step_colours)
+    for ax in _panels(plot.insertion(design_result_json, request=request, show_baseline=False)):
+        assert [ln.get_gid() for ln in ax.get_lines() if ln.get_label() == "wall"] == ["wall-0"]
 
 
 def test_panel_titles_say_what_the_assessment_says(design_result_json: dict[str, Any]) -> None:
@@ -158,11 +220,12 @@ def test_panel_titles_say_what_the_assessment_says(design_result_json: dict[str,
     touching = {**good, "admissible": False, "contact_free": False, "summary": "Not."}
     result = {**design_result_json, "assessment": good,
               "baseline": {**design_result_json["baseline"], "assessment": touching}}
-    baseline_ax, design_ax = plot.insertion(result).axes[:2]
-    assert design_ax.get_title().endswith("\nadmissible, follows the path")
-    assert baseline_ax.get_title().endswith("\nnot admissible: touches an obstacle")
+    baseline_fig, design_fig = plot.insertion(result).subfigs
+    assert design_fig._suptitle.get_text().endswith(": admissible, follows the path")
+    assert baseline_fig._suptitle.get_text().endswith(": not admissible: touches an obstacle")
     # without an assessment (an older service) the titles keep to the error
-    assert "\n" not in plot.insertion(design_result_json).axes[1].get_title()
+    title = plot.insertion(design_result_json).subfigs[1]._suptitle.get_text()
+    assert title == "Shape-forming — full-shape RMS 0.20 mm"
 
 
 def test_the_target_is_the_paths_end_not_the_extended_chains(
@@ -171,13 +234,13 @@ def test_the_target_is_the_paths_end_not_the_extended_chains(
     # a path ending 6 mm before the desired chain's tip (the chain was extended)
     end = design_result_json["desired"]["points_m"][-1]
     request = {"path": {"points_m": [[0.0, 0.0], [end[0], end[1] + 0.006]]}}
-    (ax,) = plot.insertion(design_result_json, request=request, show_baseline=False).axes
-    (target,) = [line for line in ax.get_lines() if line.get_label() == "target"]
-    np.testing.assert_allclose(np.column_stack(target.get_data())[0],
-                               [1e3 * end[0], 1e3 * end[1] + 6.0])
-    (ax,) = plot.insertion(design_result_json, show_baseline=False).axes  # no request
-    (target,) = [line for line in ax.get_lines() if line.get_label() == "target"]
-    np.testing.assert_allclose(np.column_stack(target.get_data())[0], np.multiply(1e3, end))
+    for ax in _panels(plot.insertion(design_result_json, request=request, show_baseline=False)):
+        (target,) = [line for line in ax.get_lines() if line.get_label() == "target"]
+        np.testing.assert_allclose(np.column_stack(target.get_data())[0],
+                                   [1e3 * end[0], 1e3 * end[1] + 6.0])
+    for ax in _panels(plot.insertion(design_result_json, show_baseline=False)):  # no request
+        (target,) = [line for line in ax.get_lines() if line.get_label() == "target"]
+        np.testing.assert_allclose(np.column_stack(target.get_data())[0], np.multiply(1e3, end))
 
 
 def test_png_and_svg_files_are_written_and_the_svg_has_one_shape_per_step(
