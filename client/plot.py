@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["insertion"]
+__all__ = ["actuation", "insertion"]
 
 _MM = 1e3  # [mm/m], display only
 _MT = 1e3  # [mT/T], display only
@@ -572,6 +572,101 @@ def insertion(
             title = f"{title}: {sentence}" if title else sentence[0].upper() + sentence[1:]
     if title:
         fig.suptitle(title)
+    if save_as is not None:
+        fig.savefig(save_as, format=fmt, dpi=dpi)
+    return fig
+
+
+def actuation(
+    result: Any,
+    save_as: str | Path | None = None,
+    *,
+    request: Any = None,
+    dpi: int = 120,
+) -> Figure:
+    """What to command and what to mould: the field per step and the magnetisation per segment.
+
+    Parameters
+    ----------
+    result : api_schemas.DesignResponse or mapping
+        ``fields`` (``vector_t`` [T], world frame) and ``magnetization`` (``angle_rad`` from
+        the segment's distal axis, 0 = towards the tip; segment 1 = tip).
+    save_as : path, optional
+        Write the figure there (``.png`` or ``.svg``).
+    request : api_schemas.DesignRequest or mapping, optional
+        With ``actuation.max_field_t``, the field limit is drawn on the |B| panel.
+    dpi : int
+        Resolution of a PNG [dots per inch].
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Three panels: |B| [mT] against the step (``gid`` ``field-magnitude``), the field's
+        angle [deg] from +x against the step (``field-angle``), the magnetisation angle
+        [deg] from the distal axis against the segment (``magnetization-angle``); each point
+        labelled with its value.
+
+    Raises
+    ------
+    ImportError
+        If matplotlib is not installed.
+    ValueError
+        If the result has neither fields nor a magnetisation, or ``save_as`` has a suffix
+        other than ``.png`` or ``.svg``.
+    """
+    _require_matplotlib()
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    data = _as_dict(result, "result")
+    request_data = _as_dict(request, "request") if request is not None else {}
+    fields = sorted(data.get("fields") or [], key=lambda f: f["step"])
+    magnetization = sorted(data.get("magnetization") or [], key=lambda m: m["segment"])
+    if not fields and not magnetization:
+        raise ValueError("the result has neither fields nor a magnetisation to draw")
+    fmt = None
+    if save_as is not None:
+        fmt = _FORMATS.get(Path(save_as).suffix.lower())
+        if fmt is None:
+            raise ValueError(f"save_as must end in .png or .svg, got {str(save_as)!r}")
+
+    fig = Figure(figsize=(10.0, 3.4), layout="constrained")
+    ax_b, ax_angle, ax_mu = fig.subplots(1, 3)
+    steps = [int(f["step"]) for f in fields]
+    magnitudes = [math.hypot(*f["vector_t"]) * _MT for f in fields]
+    angles = [math.degrees(math.atan2(f["vector_t"][1], f["vector_t"][0])) for f in fields]
+    segments = [int(m["segment"]) for m in magnetization]
+    mu_angles = [math.degrees(float(m["angle_rad"])) for m in magnetization]
+
+    def points(ax: Axes, xs: list[int], ys: list[float], gid: str, fmt_value: str,
+               colour: str, style: str = "-o") -> None:
+        ax.plot(xs, ys, style, color=colour, gid=gid)
+        for x, y in zip(xs, ys, strict=True):
+            ax.annotate(fmt_value.format(y), (x, y), xytext=(0, 7), textcoords="offset points",
+                        ha="center", fontsize="x-small", zorder=5,
+                        bbox={"boxstyle": "round,pad=0.1", "facecolor": "white",
+                              "edgecolor": "none", "alpha": 0.85})
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(True, linewidth=0.4, alpha=0.5)
+        ax.margins(x=0.12, y=0.18)
+
+    points(ax_b, steps, magnitudes, "field-magnitude", "{:.1f}", "tab:blue")
+    max_field = (request_data.get("actuation") or {}).get("max_field_t")
+    if max_field is not None:
+        ax_b.axhline(max_field * _MT, color="tab:red", linestyle="--", linewidth=1,
+                     label=f"limit {max_field * _MT:.1f} mT", gid="field-limit")
+        ax_b.legend(fontsize="x-small", loc="best")
+    ax_b.set_ylim(bottom=0)
+    ax_b.set(xlabel="insertion step", ylabel="|B| [mT]", title="field magnitude")
+    points(ax_angle, steps, angles, "field-angle", "{:.0f}°", "tab:blue")
+    ax_angle.set(xlabel="insertion step", ylabel="angle of B from +x [deg]",
+                 title="field direction (world frame)")
+    points(ax_mu, segments, mu_angles, "magnetization-angle", "{:.0f}°", "tab:red",
+           style="o")  # segments are separate parts: no line between them
+    ax_mu.set(xlabel="segment (1 = tip)", ylabel="angle from distal axis [deg]",
+              title="magnetisation direction")
+    for ax in (ax_angle, ax_mu):
+        ax.axhline(0.0, color="0.5", linewidth=0.6)
     if save_as is not None:
         fig.savefig(save_as, format=fmt, dpi=dpi)
     return fig

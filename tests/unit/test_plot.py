@@ -277,3 +277,28 @@ def test_client_imports_without_matplotlib_and_plot_says_how_to_get_it() -> None
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "[plot]" in out.stdout
+
+
+def test_actuation_plots_the_field_per_step_and_the_magnetisation_per_segment(
+    design_result_json: dict[str, Any], tmp_path: Path,
+) -> None:
+    request = {"path": {"points_m": [[0, 0]]}, "actuation": {"max_field_t": 0.02}}
+    fig = plot.actuation(design_result_json, tmp_path / "act.png", request=request)
+    assert (tmp_path / "act.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    lines = {ln.get_gid(): ln for ax in fig.axes for ln in ax.get_lines() if ln.get_gid()}
+    # made-up fields: 10 mT at angle k rad for step k
+    steps, b_mt = lines["field-magnitude"].get_data()
+    assert list(steps) == [1, 2, 3, 4]
+    np.testing.assert_allclose(b_mt, 10.0)
+    _, angle = lines["field-angle"].get_data()
+    np.testing.assert_allclose(angle, [math.degrees(math.atan2(math.sin(k), math.cos(k)))
+                                       for k in range(1, 5)])
+    segments, mu = lines["magnetization-angle"].get_data()
+    assert list(segments) == [1, 2, 3, 4]
+    np.testing.assert_allclose(mu, np.degrees([0.3, -1.2, 2.0, 0.5]))
+    _, limit = lines["field-limit"].get_data()
+    np.testing.assert_allclose(limit, 20.0)
+    labels = [t.get_text() for t in fig.axes[2].texts]
+    assert labels == ["17°", "-69°", "115°", "29°"]
+    with pytest.raises(ValueError, match="neither"):
+        plot.actuation({"fields": [], "magnetization": []})
