@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["actuation", "insertion"]
+__all__ = ["actuation", "animation", "insertion"]
 
 _MM = 1e3  # [mm/m], display only
 _MT = 1e3  # [mT/T], display only
@@ -238,7 +238,8 @@ def _draw_step(
         else:
             xs = [x * _MM for x, _ in obstacle[1]]
             ys = [y * _MM for _, y in obstacle[1]]
-            ax.plot(xs, ys, "-", color="0.3", linewidth=3, solid_capstyle="round", zorder=1,
+            # thin: a channel is often barely wider than the tentacle drawn in it
+            ax.plot(xs, ys, "-", color="0.35", linewidth=1.5, solid_capstyle="round", zorder=1,
                     gid=f"wall-{index}", label="wall")
             if clearance > 0:
                 ax.add_patch(Polygon(_tube_outline(list(zip(xs, ys, strict=True)),
@@ -507,8 +508,8 @@ def insertion(
         data.get("assessment"))))
 
     n_steps = max(len(source["shapes"]) for source, _, _ in designs)
-    columns = max(1, min(n_steps, max_columns))
-    rows = math.ceil(n_steps / columns)
+    rows = math.ceil(n_steps / max(1, max_columns))
+    columns = math.ceil(n_steps / rows)  # balanced rows: 8 steps as 4 + 4, not 6 + 2
     fig = Figure(layout="constrained")
     subfigs = fig.subfigures(len(designs), 1, squeeze=False)[:, 0]
     bounds = _Bounds()
@@ -558,7 +559,7 @@ def insertion(
         [], [], color="tab:blue", marker=r"$\rightarrow$", linestyle="none", markersize=12)
     fig.legend(handles=list(handles.values()), labels=list(handles), loc="outside lower center",
                ncols=3, fontsize="small", frameon=False)
-    xlim, ylim = bounds.limits(margin=0.12)
+    xlim, ylim = bounds.limits(margin=0.12)  # wide enough for the field text
     first_ax.set_xlim(*xlim)  # the axes are shared: one call sets every panel
     first_ax.set_ylim(*ylim)
     panel_height = 2.6
@@ -669,4 +670,92 @@ def actuation(
         ax.axhline(0.0, color="0.5", linewidth=0.6)
     if save_as is not None:
         fig.savefig(save_as, format=fmt, dpi=dpi)
+    return fig
+
+
+def animation(
+    result: Any,
+    save_as: str | Path,
+    *,
+    request: Any = None,
+    obstacles: Sequence[Any] | None = None,
+    seconds_per_step: float = 0.8,
+    dpi: int = 100,
+) -> Figure:
+    """The insertion as a GIF: one frame per step, drawn as a panel of :func:`insertion`.
+
+    Parameters
+    ----------
+    result, request, obstacles
+        As for :func:`insertion` (the design's steps; the baseline is not animated).
+    save_as : path
+        The ``.gif`` to write (matplotlib's PillowWriter: pillow comes with matplotlib).
+    seconds_per_step : float
+        How long each step is shown [s].
+    dpi : int
+        Resolution [dots per inch].
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure as it stands after the last frame (the final step drawn).
+
+    Raises
+    ------
+    ImportError
+        If matplotlib (or pillow) is not installed.
+    ValueError
+        If ``save_as`` does not end in ``.gif`` or the result has no shapes.
+    """
+    _require_matplotlib()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.figure import Figure
+
+    if Path(save_as).suffix.lower() != ".gif":
+        raise ValueError(f"save_as must end in .gif, got {str(save_as)!r}")
+    data = _as_dict(result, "result")
+    request_data = _as_dict(request, "request") if request is not None else None
+    if not data.get("shapes"):
+        raise ValueError("the result has no shapes to draw")
+    drawn_obstacles = _ordered_obstacles(obstacles, request_data, data)
+    radius, clearance = _radius_and_clearance(request_data)
+    target = _path_end(request_data)
+    moments = [m["vector_a_m2"] for m in sorted(data.get("magnetization") or [],
+                                                  key=lambda m: m["segment"])]
+    shapes = sorted(data["shapes"], key=lambda s: s["step"])
+    colours = _step_colours(len(shapes))
+    links_per_segment = _links_per_segment(shapes)
+    fields = {int(f["step"]): f["vector_t"] for f in data.get("fields") or []}
+    fig = Figure(layout="constrained")
+    ax = fig.subplots()
+    bounds = _Bounds()
+    # two lines: a frame is narrow
+    title = _panel_title("Insertion", data.get("metrics"), data.get("assessment")).replace(
+        ": ", "\n", 1)
+
+    def draw(index: int) -> list[Any]:
+        ax.clear()
+        shape = shapes[index]
+        _draw_step(ax, bounds, shape=shape, colour=colours[index],
+                   field=fields.get(int(shape["step"])), moments=moments,
+                   links_per_segment=links_per_segment, desired=data.get("desired"),
+                   obstacles=drawn_obstacles, clearance=clearance, radius=radius,
+                   target=target)
+        ax.set_title(f"step {shape['step']} of {len(shapes)}", loc="left", fontsize="small")
+        ax.set_xlabel("x [mm]")
+        ax.set_ylabel("y [mm]")
+        xlim, ylim = bounds.limits(margin=0.12)
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
+        return []
+
+    for index in range(len(shapes)):  # a dry run: every frame on the same axes limits
+        draw(index)
+    xlim, ylim = bounds.limits(margin=0.12)
+    height = 5.0
+    fig.set_size_inches(max(4.5, (height - 1.0) * (xlim[1] - xlim[0]) / (ylim[1] - ylim[0])
+                            + 1.2), height)
+    fig.suptitle(title, fontsize="small")
+    movie = FuncAnimation(fig, draw, frames=len(shapes), blit=False, repeat=False)
+    movie.save(save_as, writer=PillowWriter(fps=1.0 / seconds_per_step), dpi=dpi)
     return fig

@@ -302,3 +302,26 @@ def test_actuation_plots_the_field_per_step_and_the_magnetisation_per_segment(
     assert labels == ["17°", "-69°", "115°", "29°"]
     with pytest.raises(ValueError, match="neither"):
         plot.actuation({"fields": [], "magnetization": []})
+
+
+def test_the_animation_has_one_frame_per_step_ending_on_the_final_shape(
+    design_result_json: dict[str, Any], tmp_path: Path,
+) -> None:
+    from PIL import Image
+
+    gif = tmp_path / "insertion.gif"
+    fig = plot.animation(design_result_json, gif, obstacles=[OBSTACLE])
+    with Image.open(gif) as movie:
+        assert movie.n_frames == 4
+        frames = []
+        for k in range(4):
+            movie.seek(k)
+            frames.append(np.asarray(movie.convert("RGB")))
+    assert all(not np.array_equal(a, b) for a, b in itertools.pairwise(frames))
+    (ax,) = fig.axes
+    (line,) = _step_lines(ax)  # the last frame: step 4, in mm
+    np.testing.assert_allclose(np.column_stack(line.get_data()),
+                               1e3 * np.asarray(design_result_json["shapes"][3]["points_m"]))
+    assert _texts(ax, "field-label-step-") == [f"|B| 10.0 mT, {math.degrees(4 - 2 * math.pi):.0f}°"]
+    with pytest.raises(ValueError, match=r"\.gif"):
+        plot.animation(design_result_json, tmp_path / "insertion.mp4")
