@@ -301,6 +301,9 @@ def _draw_step(
             # the segment's number beside it, off the tube on the side away from the arrow
             off = radius * _MM + 0.12 * length + 1.0
             nx, ny = _segment_normal(shape, s, links_per_segment)
+            # the side farther from any circle, so the number does not sit on an obstacle
+            nx, ny = max(((nx, ny), (-nx, -ny)), key=lambda n: _room(
+                (x * _MM + n[0] * off, y * _MM + n[1] * off), obstacles))
             ax.text(x * _MM + nx * off, y * _MM + ny * off, str(s), fontsize="x-small",
                     ha="center", va="center", zorder=10, gid=f"segment-number-{s}",
                     bbox={"boxstyle": "circle,pad=0.15", "facecolor": "white",
@@ -334,6 +337,12 @@ def _draw_step(
                                 "shrinkB": 0}, annotation_clip=False)
     ax.set_aspect("equal", adjustable="box")
     ax.grid(True, linewidth=0.4, alpha=0.5)
+
+
+def _room(point_mm: tuple[float, float], obstacles: list[Any]) -> float:
+    """Distance [mm] from a point to the nearest circle's surface (inf without circles)."""
+    return min((math.dist(point_mm, (o[1][0] * _MM, o[1][1] * _MM)) - o[2] * _MM
+                for o in obstacles if o[0] == "circle"), default=math.inf)
 
 
 def _segment_normal(shape: Mapping[str, Any], s: int, links_per_segment: int) -> tuple[float,
@@ -388,7 +397,7 @@ def _panel_title(name: str, metrics: Mapping[str, Any] | None,
                  assessment: Mapping[str, Any] | None) -> str:
     first = " — ".join(filter(None, [name, _error_mm(metrics)]))
     verdict = _verdict(assessment)
-    return f"{first}: {verdict}" if verdict else first
+    return f"{first}; {verdict}" if verdict else first
 
 
 def _reduction(data: Mapping[str, Any], baseline: Mapping[str, Any]) -> float | None:
@@ -731,7 +740,7 @@ def animation(
     bounds = _Bounds()
     # two lines: a frame is narrow
     title = _panel_title("Insertion", data.get("metrics"), data.get("assessment")).replace(
-        ": ", "\n", 1)
+        "; ", "\n", 1)
 
     def draw(index: int) -> list[Any]:
         ax.clear()

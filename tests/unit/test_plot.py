@@ -221,8 +221,8 @@ def test_panel_titles_say_what_the_assessment_says(design_result_json: dict[str,
     result = {**design_result_json, "assessment": good,
               "baseline": {**design_result_json["baseline"], "assessment": touching}}
     baseline_fig, design_fig = plot.insertion(result).subfigs
-    assert design_fig._suptitle.get_text().endswith(": admissible, follows the path")
-    assert baseline_fig._suptitle.get_text().endswith(": not admissible: touches an obstacle")
+    assert design_fig._suptitle.get_text().endswith("; admissible, follows the path")
+    assert baseline_fig._suptitle.get_text().endswith("; not admissible: touches an obstacle")
     # without an assessment (an older service) the titles keep to the error
     title = plot.insertion(design_result_json).subfigs[1]._suptitle.get_text()
     assert title == "Shape-forming — full-shape RMS 0.20 mm"
