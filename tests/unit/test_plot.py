@@ -325,3 +325,28 @@ def test_the_animation_has_one_frame_per_step_ending_on_the_final_shape(
     assert _texts(ax, "field-label-step-") == [f"|B| 10.0 mT, {math.degrees(4 - 2 * math.pi):.0f}°"]
     with pytest.raises(ValueError, match=r"\.gif"):
         plot.animation(design_result_json, tmp_path / "insertion.mp4")
+
+
+def test_many_steps_wrap_into_balanced_rows_and_a_simulation_draws_without_a_path(
+    design_result_json: dict[str, Any],
+) -> None:
+    def chain(k: int) -> list[list[float]]:  # k links of 14 mm bending 0.05 rad each
+        theta = 0.05 * np.arange(1, k + 1)
+        steps = 0.014 * np.column_stack([np.sin(theta), -np.cos(theta)])
+        return np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)]).tolist()
+
+    shapes = [{"step": k, "joint_angles_rad": [0.05] * k, "points_m": chain(k),
+               "contacts": []} for k in range(1, 9)]
+    fields = [{"step": k, "vector_t": [0.0, -1e-3 * k]} for k in range(1, 9)]
+    simulation = {"shapes": shapes, "fields": fields, "magnetization": []}
+    fig = plot.insertion(simulation, max_columns=6)
+    panels = _panels(fig)
+    assert len(panels) == 8
+    # 8 steps as two rows of four (not 6 + 2): panel k sits in row (k-1)//4, column (k-1)%4
+    spec = [ax.get_subplotspec() for ax in panels]
+    assert [(s.rowspan.start, s.colspan.start) for s in spec] == [
+        (k // 4, k % 4) for k in range(8)]
+    for k, ax in enumerate(panels, start=1):
+        assert _texts(ax, "field-label-step-") == [f"|B| {k:.1f} mT, -90°"]
+        assert not [ln for ln in ax.get_lines() if ln.get_gid() == "desired-path"]
+    assert fig.subfigs[0]._suptitle.get_text() == "Predicted"
