@@ -8,6 +8,7 @@ CI (``CI`` set) they fail instead, so a green CI run has really run them.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from collections.abc import Iterator
@@ -97,6 +98,64 @@ def _assert_assessment_shown(page: Any, design: dict[str, Any]) -> None:
         assert expected in (item.get_attribute("class") or "").split()
 
 
+def _number(text: str) -> float:
+    """The first number in a cell's text ("12.34 mT", "-45.0°")."""
+    return float(text.split()[0].rstrip("°,"))
+
+
+def _assert_numbers_shown(p: Any, design: dict[str, Any]) -> None:
+    """The step panel and the sheet show the design's field and magnetisation, in mT and deg.
+
+    The expected values are worked out here from the response's SI vectors (|B| = hypot,
+    angle = atan2 from +x), not read from the page's own code.
+    """
+    magnetization = sorted(design["magnetization"], key=lambda m: m["segment"])
+    n = len(magnetization)
+    # the sheet: one row per segment (1 = tip) and one per step
+    rows = p.locator("#sheet table.segments tbody tr")
+    assert rows.count() == n == len(design["shapes"])
+    for i, m in enumerate(magnetization):
+        row = rows.nth(i)
+        assert row.get_attribute("data-segment") == str(m["segment"]) == str(i + 1)
+        shown = _number(row.locator('[data-q="angle_deg"]').inner_text())
+        assert shown == pytest.approx(math.degrees(m["angle_rad"]), abs=0.051)
+        mx = _number(row.locator('[data-q="mx_ma_m2"]').inner_text())
+        assert mx == pytest.approx(1e3 * m["vector_a_m2"][0], abs=5.1e-4)
+    step_rows = p.locator("#sheet table.steps tbody tr")
+    assert step_rows.count() == len(design["fields"])
+    for field in design["fields"]:
+        bx, by = field["vector_t"][:2]
+        magnitude_mt = 1e3 * math.hypot(*field["vector_t"])
+        angle_deg = math.degrees(math.atan2(by, bx))
+        row = p.locator(f'#sheet table.steps tr[data-row-step="{field["step"]}"]')
+        assert _number(row.locator('[data-q="field_mt"]').inner_text()) \
+            == pytest.approx(magnitude_mt, abs=0.0051)
+        assert _number(row.locator('[data-q="field_angle_deg"]').inner_text()) \
+            == pytest.approx(angle_deg, abs=0.051)
+        # the panel of the shown step, step by step through the slider
+        p.fill("#step", str(field["step"]))
+        p.dispatch_event("#step", "input")
+        panel = p.locator("#step-panel")
+        assert panel.get_attribute("data-shown-step") == str(field["step"])
+        assert f"Step {field['step']} of {len(design['shapes'])}" in panel.inner_text()
+        assert _number(panel.locator('[data-q="field_mt"]').inner_text()) \
+            == pytest.approx(magnitude_mt, abs=0.0051)
+        assert _number(panel.locator('[data-q="field_angle_deg"]').inner_text()) \
+            == pytest.approx(angle_deg, abs=0.051)
+        bx_shown, by_shown = (float(v) for v in panel.locator('[data-q="field_xy_mt"]')
+                              .inner_text().replace("mT", "").split(","))
+        assert (bx_shown, by_shown) == pytest.approx((1e3 * bx, 1e3 * by), abs=0.0051)
+        # one segment per step: at step k the k distal-most segments (1..k) are out
+        out = panel.locator("table.step-magnets tbody tr")
+        assert out.count() == field["step"]
+        for j in range(field["step"]):
+            assert out.nth(j).get_attribute("data-segment") == str(j + 1)
+            assert _number(out.nth(j).locator('[data-q="angle_deg"]').inner_text()) \
+                == pytest.approx(math.degrees(magnetization[j]["angle_rad"]), abs=0.051)
+        # the sheet marks the shown step
+        assert "current" in (row.get_attribute("class") or "").split()
+
+
 def test_the_viewer_designs_scenario_a_and_draws_every_step(page: Page) -> None:
     scenario = httpx.get(f"{page.base}/v1/scenarios/A").json()
     p = page.open("/viewer?scenario=A")
@@ -120,6 +179,10 @@ def test_the_viewer_designs_scenario_a_and_draws_every_step(page: Page) -> None:
     assert p.locator("#fields [data-field-step]").count() == 4
     assert p.locator("#magnets [data-segment]").count() == 4
     _assert_assessment_shown(p, design)
+    # the axes say their unit
+    labels = p.locator("#labels text.axis-title").all_text_contents()
+    assert labels == ["y [mm]", "x [mm]"]
+    _assert_numbers_shown(p, design)
     # step by step: the slider hides the later steps
     p.fill("#step", "2")
     p.dispatch_event("#step", "input")
@@ -150,6 +213,69 @@ def test_a_stored_design_opens_with_its_walls_circles_and_contacts(page: Page) -
     assert p.locator("#contacts .contact").count() == contacts
     _assert_assessment_shown(p, design)
     page.assert_clean()
+
+
+def test_a_design_id_that_does_not_exist_is_said_where_the_design_would_be(page: Page) -> None:
+    p = page.open("/viewer?design=nope")
+    p.wait_for_selector("body[data-ready=true]")
+    box = p.locator("#design-error")
+    assert box.is_visible()
+    text = box.inner_text()
+    assert "nope" in text and "404" in text
+    # in the stage, above the drawing, not at the foot of the controls
+    stage = p.locator("#stage").bounding_box()
+    shown = box.bounding_box()
+    assert stage["x"] <= shown["x"] and shown["x"] + shown["width"] <= stage["x"] + stage["width"]
+    assert shown["y"] < p.locator("#drawing").bounding_box()["y"]
+    assert p.locator("#error").is_hidden()
+    assert "No design yet" not in p.inner_text("#results")
+    assert "nope" in p.inner_text("#summary-line")
+    # the browser logs the 404s of the fetches themselves; nothing else may go wrong
+    assert page.errors and all("404" in e for e in page.errors), page.errors
+
+
+@pytest.mark.parametrize("width", [900, 1400])
+def test_the_viewer_fits_the_window_without_overlap(browser: Any, live_server: str,
+                                                    width: int) -> None:
+    scenario = httpx.get(f"{live_server}/v1/scenarios/A").json()
+    r = httpx.post(f"{live_server}/v1/designs", json=scenario, timeout=180.0)
+    assert r.status_code in (200, 201), r.text
+    design = r.json()
+    page = Page(browser, live_server)
+    try:
+        page.page.set_viewport_size({"width": width, "height": 900})
+        p = page.open(f"/viewer?design={design['id']}")
+        p.wait_for_selector("#assessment .summary")
+        p.screenshot(path=f"/tmp/viewer-{width}.png", full_page=True)
+        assert p.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+        assert p.locator("#step-panel table.step-magnets").is_visible()
+        # the three parts of the page do not lie on one another
+        boxes = {name: p.locator(name).bounding_box()
+                 for name in ("#controls", "#stage", "#results")}
+        names = list(boxes)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                u, v = boxes[a], boxes[b]
+                apart = (u["x"] + u["width"] <= v["x"] or v["x"] + v["width"] <= u["x"]
+                         or u["y"] + u["height"] <= v["y"] or v["y"] + v["height"] <= u["y"])
+                assert apart, (a, u, b, v)
+        # each legend entry keeps its symbol on its line: one line high, the key inside it
+        entries = p.locator("#legend li")
+        assert entries.count() == 6
+        for i in range(entries.count()):
+            entry = entries.nth(i).bounding_box()
+            key = entries.nth(i).locator(".key").bounding_box()
+            assert entry["height"] < 2.2 * 0.78 * 16, entries.nth(i).inner_text()
+            assert entry["y"] <= key["y"] and key["y"] + key["height"] <= entry["y"] \
+                + entry["height"] + 1
+        # no numbers table is wider than its panel
+        panel = p.locator("#results").bounding_box()
+        for t in p.locator("#results table").all():
+            b = t.bounding_box()
+            assert b["x"] + b["width"] <= panel["x"] + panel["width"] + 1
+        page.assert_clean()
+    finally:
+        page.close()
 
 
 def test_a_person_can_draw_and_paste_a_problem_and_run_it(page: Page) -> None:

@@ -3,11 +3,15 @@
 //
 // Units: the wire is SI (metres, tesla, A m^2); the drawing is in millimetres, y up, the
 // insertion point at the origin. Hooks that tests and tools rely on: every reached shape is
-// an SVG element with data-step="k", and the assessment is shown in #assessment.
+// an SVG element with data-step="k", and the assessment is shown in #assessment. The numbers
+// of the shown step are in #step-panel, those of all steps and segments in #sheet; each number
+// cell carries data-q (the quantity and its unit) so a tool can read it back.
 
 const SVG_NS = "http://www.w3.org/2000/svg";
 const MM = 1000; // [mm/m], display only
 const MT = 1000; // [mT/T], display only
+const MAM2 = 1000; // [mA m^2 / A m^2], display only
+const DEG = 180 / Math.PI; // [deg/rad], display only
 const STEP_MS = 700; // playback: time per insertion step [ms]
 
 const $ = (id) => document.getElementById(id);
@@ -89,21 +93,48 @@ async function api(method, url, body) {
   return { ok: response.ok, status: response.status, data };
 }
 
-function showProblem(problem, status) {
-  const box = $("error");
+function problemText(problem, status) {
   const lines = [`${problem.title || "Error"}${status ? ` (${status})` : ""}`];
   if (problem.detail) lines.push(problem.detail);
   for (const e of problem.errors || []) {
     const loc = (e.loc || []).filter((part) => part !== "body").join(".");
     if (!problem.detail || !problem.detail.includes(e.msg)) lines.push(`• ${loc}: ${e.msg}`);
   }
-  box.textContent = lines.join("\n");
+  return lines.join("\n");
+}
+
+function showProblem(problem, status) {
+  const box = $("error");
+  box.textContent = problemText(problem, status);
   box.hidden = false;
+}
+
+function showDesignProblem(id, problem, status) {
+  // in the drawing's place: the design asked for by the link is what is missing
+  const box = $("design-error");
+  clear(box);
+  const h = document.createElement("h2");
+  h.textContent = `Design ${id} could not be shown`;
+  const pre = document.createElement("p");
+  pre.className = "problem";
+  pre.textContent = problemText(problem, status);
+  const hint = document.createElement("p");
+  hint.textContent = "Check the link, or draw or load a problem and run it.";
+  box.append(h, pre, hint);
+  box.hidden = false;
+  document.body.dataset.designError = "true";
+  $("summary-line").textContent = `Design ${id} could not be loaded (${status || "no answer"}).`;
 }
 
 function hideProblem() {
   $("error").hidden = true;
   $("error").textContent = "";
+  $("design-error").hidden = true;
+  clear($("design-error"));
+  if (document.body.dataset.designError) {
+    delete document.body.dataset.designError;
+    renderResults();
+  }
 }
 
 function setStatus(text) {
@@ -293,17 +324,25 @@ function drawGrid() {
   const spacing = v.w > 150 || v.h > 150 ? 20 : v.w > 60 || v.h > 60 ? 10 : 5;
   const x0 = Math.floor(v.x0 / spacing) * spacing;
   const y0 = Math.floor(v.y0 / spacing) * spacing;
+  const px = 1 / pxPerMm(); // [mm] per screen pixel
+  const top = v.y0 + v.h - 12 * px; // the row of x tick labels, along the top edge
+  // tick labels keep clear of the axis titles in the top corners
   for (let x = x0; x <= v.x0 + v.w; x += spacing) {
     el("line", { x1: x, y1: v.y0, x2: x, y2: v.y0 + v.h,
                  class: x === 0 ? "grid-axis" : "grid-line" }, g);
-    if (x % (2 * spacing) === 0) label(`${x}`, x, v.y0 + v.h - 12 / pxPerMm());
+    if (x % (2 * spacing) === 0 && x > v.x0 + 60 * px && x < v.x0 + v.w - 64 * px) {
+      label(`${x}`, x, top);
+    }
   }
   for (let y = y0; y <= v.y0 + v.h; y += spacing) {
     el("line", { x1: v.x0, y1: y, x2: v.x0 + v.w, y2: y,
                  class: y === 0 ? "grid-axis" : "grid-line" }, g);
-    if (y % (2 * spacing) === 0) label(`${y}`, v.x0, y);
+    if (y % (2 * spacing) === 0 && y < top - 16 * px && y > v.y0 + 6 * px) {
+      label(`${y}`, v.x0, y);
+    }
   }
-  label("mm", v.x0 + v.w - 24 / pxPerMm(), v.y0 + v.h - 12 / pxPerMm());
+  label("y [mm]", v.x0, top, "axis-title");
+  label("x [mm]", v.x0 + v.w - 46 * px, top, "axis-title");
 }
 
 function drawObstacles() {
@@ -462,8 +501,149 @@ function render() {
   drawDesired();
   drawInsertion();
   drawDraft();
+  renderStepPanel();
   $("step-label").textContent = state.design ? `${state.step} of ${state.design.shapes.length}`
     : "–";
+}
+
+// ------------------------------------------------------------------ the numbers
+// What a fabricator and a coil controller need, in the units people use: field in mT and
+// its angle in degrees from the world +x axis (counter-clockwise, as the drawing's axes);
+// magnetisation angle in degrees from the segment's distal axis (0 = towards the tip), its
+// vector in the segment's body frame in mA m^2. Segment 1 is the tip.
+function fieldNumbers(field) {
+  const b = field.vector_t;
+  return { bx: b[0] * MT, by: b[1] * MT, bz: b.length > 2 ? b[2] * MT : null,
+           magnitude: Math.hypot(...b) * MT, angle: Math.atan2(b[1], b[0]) * DEG };
+}
+
+function segmentsOut(design, step) {
+  // the segments pushed out by step k: k L links, segment s spans links (s-1)L+1..sL from
+  // the tip
+  const shapes = design.shapes;
+  const shape = shapes.find((s) => s.step === step);
+  if (!shape) return [];
+  const links = shape.points_m.length - 1;
+  const L = linksPerSegment(shapes);
+  return [...design.magnetization].sort((a, b) => a.segment - b.segment)
+    .filter((m) => m.segment * L <= links);
+}
+
+function cell(row, text, quantity = null, tag = "td") {
+  const c = document.createElement(tag);
+  c.textContent = text;
+  if (quantity) c.dataset.q = quantity;
+  row.appendChild(c);
+  return c;
+}
+
+function table(caption, headings, cls) {
+  const t = document.createElement("table");
+  t.className = `numbers ${cls}`;
+  const cap = document.createElement("caption");
+  cap.textContent = caption;
+  t.appendChild(cap);
+  const head = t.createTHead().insertRow();
+  for (const h of headings) cell(head, h, null, "th");
+  t.createTBody();
+  return t;
+}
+
+function renderStepPanel() {
+  const box = $("step-panel");
+  clear(box);
+  const design = state.design;
+  box.hidden = !design;
+  if (!design) return;
+  box.dataset.shownStep = String(state.step);
+  const h = document.createElement("h3");
+  h.textContent = `Step ${state.step} of ${design.shapes.length}`;
+  box.appendChild(h);
+  const field = design.fields.find((f) => f.step === state.step);
+  const dl = document.createElement("dl");
+  dl.className = "readout";
+  const item = (term, value, quantity) => {
+    const dt = document.createElement("dt");
+    dt.textContent = term;
+    const dd = document.createElement("dd");
+    dd.textContent = value;
+    if (quantity) dd.dataset.q = quantity;
+    dl.append(dt, dd);
+  };
+  if (field) {
+    const f = fieldNumbers(field);
+    item("field |B|", `${fmt(f.magnitude, 2)} mT`, "field_mt");
+    item("field angle", `${fmt(f.angle, 1)}°`, "field_angle_deg");
+    item("Bx, By", `${fmt(f.bx, 2)}, ${fmt(f.by, 2)} mT`, "field_xy_mt");
+    if (f.bz !== null) item("Bz", `${fmt(f.bz, 2)} mT`, "field_z_mt");
+  } else {
+    item("field", "none given for this step", null);
+  }
+  box.appendChild(dl);
+  const out = segmentsOut(design, state.step);
+  const t = table(`Magnetisation of the ${out.length} segment${out.length === 1 ? "" : "s"} ` +
+                  "out (1 = tip)", ["segment", "angle from distal axis [deg]"], "step-magnets");
+  for (const m of out) {
+    const row = t.tBodies[0].insertRow();
+    row.dataset.segment = String(m.segment);
+    cell(row, String(m.segment));
+    cell(row, fmt(m.angle_rad * DEG, 1), "angle_deg");
+  }
+  box.appendChild(t);
+  for (const row of document.querySelectorAll("#sheet tr[data-row-step]")) {
+    row.classList.toggle("current", Number(row.dataset.rowStep) === state.step);
+  }
+}
+
+function renderSheet() {
+  const box = $("sheet");
+  clear(box);
+  const design = state.design;
+  box.hidden = !design;
+  if (!design) return;
+  const h = document.createElement("h3");
+  h.textContent = "All segments and steps";
+  box.appendChild(h);
+  const segs = table("Magnetisation per segment (1 = tip): angle from its distal axis, " +
+                     "vector mx, my in its own frame [mA m²]",
+                     ["segment", "angle [deg]", "mx", "my"], "segments");
+  for (const m of [...design.magnetization].sort((a, b) => a.segment - b.segment)) {
+    const row = segs.tBodies[0].insertRow();
+    row.dataset.segment = String(m.segment);
+    cell(row, String(m.segment));
+    cell(row, fmt(m.angle_rad * DEG, 1), "angle_deg");
+    cell(row, fmt(m.vector_a_m2[0] * MAM2, 3), "mx_ma_m2");
+    cell(row, fmt(m.vector_a_m2[1] * MAM2, 3), "my_ma_m2");
+  }
+  box.appendChild(segs);
+  const steps = table("Field per step: angle from +x, counter-clockwise; Bx, By in mT",
+                      ["step", "|B| [mT]", "angle [deg]", "Bx", "By"], "steps");
+  for (const field of [...design.fields].sort((a, b) => a.step - b.step)) {
+    const f = fieldNumbers(field);
+    const row = steps.tBodies[0].insertRow();
+    row.dataset.rowStep = String(field.step);
+    row.title = "show this step";
+    row.addEventListener("click", () => {
+      stopPlayback();
+      showStep(field.step);
+    });
+    cell(row, String(field.step));
+    cell(row, fmt(f.magnitude, 2), "field_mt");
+    cell(row, fmt(f.angle, 1), "field_angle_deg");
+    cell(row, fmt(f.bx, 2), "bx_mt");
+    cell(row, fmt(f.by, 2), "by_mt");
+  }
+  box.appendChild(steps);
+  const p = document.createElement("p");
+  p.className = "export";
+  p.append("Export this sheet: ");
+  for (const [text, format] of [["CSV", "csv"], ["JSON", "json"]]) {
+    const a = document.createElement("a");
+    a.href = `/v1/designs/${encodeURIComponent(design.id)}/export?format=${format}`;
+    a.textContent = text;
+    p.append(a, " ");
+  }
+  box.appendChild(p);
 }
 
 // ------------------------------------------------------------------ results panel
@@ -487,6 +667,8 @@ function renderResults() {
   clear(box);
   box.className = "";
   for (const id of ["metrics", "warnings", "links"]) clear($(id));
+  renderSheet();
+  renderStepPanel();
   const design = state.design;
   if (!design) {
     $("summary-line").textContent = "No design yet: draw or load a problem and run it.";
@@ -697,7 +879,7 @@ async function loadDesign(id) {
   const [design, request] = await Promise.all([api("GET", path), api("GET", `${path}/request`)]);
   if (!design.ok) {
     setStatus("");
-    showProblem(design.data, design.status);
+    showDesignProblem(id, design.data, design.status);
     return;
   }
   // the stored request carries the obstacles (the response does not)
