@@ -230,6 +230,7 @@ def test_a_design_id_that_does_not_exist_is_said_where_the_design_would_be(page:
     assert p.locator("#error").is_hidden()
     assert "No design yet" not in p.inner_text("#results")
     assert "nope" in p.inner_text("#summary-line")
+    p.screenshot(path="/tmp/viewer-nope.png")
     # the browser logs the 404s of the fetches themselves; nothing else may go wrong
     assert page.errors and all("404" in e for e in page.errors), page.errors
 

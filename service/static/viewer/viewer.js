@@ -421,8 +421,16 @@ function drawInsertion() {
                       { class: `field ${cls}`, "data-field-step": shape.step });
       g.setAttribute("stroke", colour);
       if (cls === "current") {
-        label(`${fmt(Math.hypot(...field.vector_t) * MT, 1)} mT`, tip[0] + delta[0],
-              tip[1] + delta[1], "field-label", colour);
+        // beyond the arrowhead, on the side it points to, so the label neither sits on the
+        // arrow nor on the tentacle's tip (a weak field's arrow is short)
+        const len = Math.hypot(...delta);
+        const px = 1 / pxPerMm();
+        const u = len > 0 ? [delta[0] / len, delta[1] / len] : [1, 0];
+        const at = [tip[0] + delta[0] + 8 * px * u[0], tip[1] + delta[1] + 8 * px * u[1]];
+        const t = label(`${fmt(Math.hypot(...field.vector_t) * MT, 1)} mT`, at[0],
+                        at[1] + (u[1] < -0.3 ? -11 : 2) * px, "field-label", colour);
+        t.setAttribute("x", String(at[0]));
+        t.setAttribute("text-anchor", u[0] < -0.3 ? "end" : u[0] > 0.3 ? "start" : "middle");
       }
     }
   });
