@@ -18,6 +18,8 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
+from api_schemas import DesignRequest
+
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -154,6 +156,9 @@ def _assert_numbers_shown(p: Any, design: dict[str, Any]) -> None:
                 == pytest.approx(math.degrees(magnetization[j]["angle_rad"]), abs=0.051)
         # the sheet marks the shown step
         assert "current" in (row.get_attribute("class") or "").split()
+        # the drawing numbers the segments out, as the tables do
+        numbers = p.locator("#labels [data-segment-label]").all_text_contents()
+        assert numbers == [str(j + 1) for j in range(field["step"])]
 
 
 def test_the_viewer_designs_scenario_a_and_draws_every_step(page: Page) -> None:
@@ -183,6 +188,11 @@ def test_the_viewer_designs_scenario_a_and_draws_every_step(page: Page) -> None:
     labels = p.locator("#labels text.axis-title").all_text_contents()
     assert labels == ["y [mm]", "x [mm]"]
     _assert_numbers_shown(p, design)
+    # the shown step's tentacle is drawn with its diameter [mm], as the request sets it
+    radius_m = DesignRequest.model_validate(scenario).tentacle.radius_m
+    (body,) = p.locator("#body .body").all()
+    assert body.get_attribute("data-body-step") == "4"
+    assert float(body.get_attribute("stroke-width")) == pytest.approx(2e3 * radius_m)
     # step by step: the slider hides the later steps
     p.fill("#step", "2")
     p.dispatch_event("#step", "input")
@@ -262,7 +272,7 @@ def test_the_viewer_fits_the_window_without_overlap(browser: Any, live_server: s
                 assert apart, (a, u, b, v)
         # each legend entry keeps its symbol on its line: one line high, the key inside it
         entries = p.locator("#legend li")
-        assert entries.count() == 6
+        assert entries.count() == 8
         for i in range(entries.count()):
             entry = entries.nth(i).bounding_box()
             key = entries.nth(i).locator(".key").bounding_box()

@@ -311,7 +311,7 @@ function arrow(parent, from, delta, colour, headMm, attrs = {}) {
 function label(text, xMm, yMm, cls = "", colour = null) {
   const size = 11 / pxPerMm(); // 11 screen pixels whatever the zoom
   const t = el("text", { x: xMm + 0.4 * size, y: -yMm - 0.3 * size, "font-size": size,
-                         class: cls }, $("labels"));
+                         "stroke-width": (3 * size) / 11, class: cls }, $("labels"));
   if (colour) t.setAttribute("fill", colour);
   t.textContent = text;
   return t;
@@ -342,7 +342,7 @@ function drawGrid() {
     }
   }
   label("y [mm]", v.x0, top, "axis-title");
-  label("x [mm]", v.x0 + v.w - 46 * px, top, "axis-title");
+  label("x [mm]", v.x0 + v.w - 50 * px, top, "axis-title");
 }
 
 function drawObstacles() {
@@ -383,6 +383,12 @@ function drawDesired() {
                height: 6 / pxPerMm() }, g);
 }
 
+function tentacleRadiusM() {
+  // the request's radius, else the service's default (DESIGN.md §1: r = 1 mm)
+  const t = state.request && state.request.tentacle;
+  return t && Number.isFinite(t.radius_m) && t.radius_m > 0 ? t.radius_m : 0.001;
+}
+
 function stepClass(step) {
   if (step < state.step) return "earlier";
   if (step > state.step) return "later";
@@ -390,7 +396,7 @@ function stepClass(step) {
 }
 
 function drawInsertion() {
-  for (const id of ["shapes", "fields", "magnets", "contacts", "baseline"]) clear($(id));
+  for (const id of ["body", "shapes", "fields", "magnets", "contacts", "baseline"]) clear($(id));
   const design = state.design;
   if (!design) return;
   const shapes = [...design.shapes].sort((a, b) => a.step - b.step);
@@ -410,6 +416,10 @@ function drawInsertion() {
     el("polyline", { class: `shape ${cls}`, "data-step": shape.step, stroke: colour,
                      points: pts.map((p) => p.join(",")).join(" ") }, $("shapes"));
     if (cls === "current") {
+      // the tentacle to scale (its diameter in world units), so a contact visibly touches
+      el("polyline", { class: "body", "data-body-step": shape.step, stroke: colour,
+                       "stroke-width": 2 * tentacleRadiusM() * MM,
+                       points: pts.map((p) => p.join(",")).join(" ") }, $("body"));
       for (const p of pts) el("circle", { class: "joint", cx: p[0], cy: p[1],
                                           r: 2.5 / pxPerMm(), fill: colour }, $("shapes"));
     }
@@ -481,6 +491,15 @@ function drawMagnets(shape, magnetization, L, segment) {
     const g = arrow($("magnets"), [centre[0] - u[0] / 2, centre[1] - u[1] / 2], u, "#d62728",
                     0.3 * len, { class: "magnet", "data-segment": m.segment });
     g.setAttribute("stroke", "#d62728");
+    // its number (1 = tip), beside the body on the left of the insertion direction
+    const d = [(a[0] - b[0]) * MM, (a[1] - b[1]) * MM];
+    const dl = Math.hypot(d[0], d[1]) || 1;
+    const off = tentacleRadiusM() * MM + 9 / pxPerMm();
+    const t = label(String(m.segment), centre[0] + (d[1] / dl) * off,
+                    centre[1] - (d[0] / dl) * off - 4 / pxPerMm(), "segment-label");
+    t.setAttribute("x", String(centre[0] + (d[1] / dl) * off));
+    t.setAttribute("text-anchor", "middle");
+    t.dataset.segmentLabel = String(m.segment);
   }
 }
 
