@@ -245,7 +245,7 @@ def test_a_design_id_that_does_not_exist_is_said_where_the_design_would_be(page:
     assert page.errors and all("404" in e for e in page.errors), page.errors
 
 
-@pytest.mark.parametrize("width", [900, 1400])
+@pytest.mark.parametrize("width", [900, 1200, 1400])  # 1200: where the layout switches
 def test_the_viewer_fits_the_window_without_overlap(browser: Any, live_server: str,
                                                     width: int) -> None:
     scenario = httpx.get(f"{live_server}/v1/scenarios/A").json()
