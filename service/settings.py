@@ -26,7 +26,7 @@ Variables (``TENTACLE_`` + the field name in upper case) and defaults:
   cost of a solve grows with the number of links, not of segments
 - ``TENTACLE_MAX_OBSTACLES`` = ``256``: obstacles limit (at most 256)
 - ``TENTACLE_MAX_PATH_POINTS`` = ``10000``: path points limit (at most 10000)
-- ``TENTACLE_START_METHOD`` = ``spawn``: worker start method, ``spawn`` or ``forkserver``
+- ``TENTACLE_START_METHOD`` = ``forkserver``: worker start method, ``forkserver`` or ``spawn``
 - ``TENTACLE_WARM_SEGMENTS`` = ``[2, 3, 4, 5, 6, 7, 8]``: tentacle sizes (JSON list of segment
   counts) whose subproblems every worker builds before ``/readyz`` says ready, so a first
   design of these sizes pays no compilation (about 25 s once per machine, then ~4 s a start)
@@ -78,7 +78,10 @@ class Settings(BaseSettings):
     max_links: Annotated[int, Field(ge=1, le=MAX_LINKS)] = MAX_LINKS
     max_obstacles: Annotated[int, Field(ge=0, le=MAX_OBSTACLES)] = MAX_OBSTACLES
     max_path_points: Annotated[int, Field(ge=2, le=MAX_PATH_POINTS)] = MAX_PATH_POINTS
-    start_method: Literal["spawn", "forkserver"] = "spawn"
+    # forkserver: a worker replaced after a cancel or an overrun is a fork of a server that has
+    # imported the numerical core once, so a cancel costs the other solves little CPU
+    # (benchmarks/isolation.py: 1.14x against 1.64x with spawn on 2 cores)
+    start_method: Literal["spawn", "forkserver"] = "forkserver"
     warm_segments: tuple[Annotated[int, Field(ge=1, le=MAX_SEGMENTS)], ...] = (2, 3, 4, 5, 6, 7, 8)
     list_default_limit: Annotated[int, Field(ge=1, le=100)] = 20
     database_url: str | None = None

@@ -21,7 +21,7 @@ def test_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
     assert s.workers == (os.cpu_count() or 1)
     assert s.max_body_bytes == 1024 * 1024
     assert (s.max_segments, s.max_obstacles, s.max_path_points) == (64, 256, 10_000)
-    assert s.start_method == "spawn"
+    assert s.start_method == "forkserver"
     assert s.capacity == s.workers + s.max_queue
 
 
