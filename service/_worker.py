@@ -7,6 +7,7 @@ ProblemError would arrive without its ``location``. So an invalid problem comes 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -14,7 +15,7 @@ import numpy as np
 
 from service.convert import SimulationJob
 from solvers.design import design, simulate_design
-from solvers.errors import ProblemError, SubproblemSolveError
+from solvers.errors import OutOfTime, ProblemError, SubproblemSolveError
 from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import DesignResult, Metrics, Shape
 from solvers.robustness import (
@@ -66,9 +67,12 @@ class DesignRun:
     robustness_error: str | None = None  # why the robustness report could not be made
 
 
-def rod_check(problem: DesignProblem, result: DesignResult) -> RodCheck:
-    """The design applied to the rod model (``solvers.rod.check_on_rod``)."""
-    return check_on_rod(problem, result)
+def rod_check(
+    problem: DesignProblem, result: DesignResult, deadline: float | None = None
+) -> RodCheck:
+    """The design applied to the rod model (``solvers.rod.check_on_rod``), stopped at
+    ``deadline`` (a ``time.perf_counter()`` value; OutOfTime)."""
+    return check_on_rod(problem, result, deadline=deadline)
 
 
 def run_design(
@@ -89,6 +93,9 @@ def run_design(
     and a failure there fails the run). ``progress`` gets the share done [-].
     """
     report = None
+    # the rod check is part of the answer, so it ends within the design's time limit: a
+    # design that used all of it is returned unchecked rather than overrun (a 5xx)
+    deadline = time.perf_counter() + options.time_limit_s
     try:
         if tolerances is not None and tolerances.optimize:
             # robust design: the reports are part of the design, not an afterthought
@@ -105,7 +112,11 @@ def run_design(
     run = DesignRun(result=result, rod=None, rod_error=None, robustness=report)
     if validate:
         try:
-            run = replace(run, rod=rod_check(problem, result))
+            run = replace(run, rod=rod_check(problem, result, deadline))
+        except OutOfTime:
+            run = replace(run, rod_error=(
+                f"not done: the design and its rod check must end within the time limit "
+                f"({options.time_limit_s:g} s), and the design left too little of it"))
         except (ProblemError, *_NUMERICAL_FAILURES) as exc:
             run = replace(run, rod_error=str(exc))
     if tolerances is not None and report is None:

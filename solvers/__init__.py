@@ -7,7 +7,7 @@ per-segment array); field row k-1 is applied at insertion step k. See docs/model
 from .assessment import FOLLOW_TOLERANCE, assess
 from .chain import Chain, StepModel
 from .design import design, least_squares_fields, simulate_design
-from .errors import ProblemError, SubproblemSolveError
+from .errors import OutOfTime, ProblemError, SubproblemSolveError
 from .forward import ForwardOptions, insert, simulate
 from .metrics import compute_metrics, paper_residual
 from .model import (
@@ -58,6 +58,7 @@ __all__ = [
     "Material",
     "Metrics",
     "Obstacle",
+    "OutOfTime",
     "ProblemError",
     "Shape",
     "StepModel",

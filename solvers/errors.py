@@ -27,5 +27,10 @@ class ProblemError(ValueError):
         return (type(self), (str(self), self.location))
 
 
+class OutOfTime(RuntimeError):
+    """A forward computation reached the deadline its caller gave it (``deadline``, a
+    ``time.perf_counter()`` value) and stopped between two insertion steps: no result."""
+
+
 class SubproblemSolveError(RuntimeError):
     """A convex subproblem solver crashed (not: returned a non-optimal status)."""

@@ -33,6 +33,7 @@ and solves the chains with dipole interaction (dense Hessians) that the kernels 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -48,7 +49,7 @@ from .chain import (
     mesh_of,
     minimize,
 )
-from .errors import ProblemError
+from .errors import OutOfTime, ProblemError
 from .model import (
     Environment,
     FloatArray,
@@ -469,6 +470,7 @@ def insert(
     min_clearance: float = 0.0,
     dipole_interaction: bool = False,
     compiled: bool | None = None,
+    deadline: float | None = None,
 ) -> Insertion:
     """The follow-the-leader insertion with everything the design solver needs.
 
@@ -476,7 +478,8 @@ def insert(
     row k-1 applied at step k (world frame). A link closer than ``min_clearance`` [m] to an
     obstacle is a contact. ``compiled=False`` runs the NumPy reference of the compiled
     kernels (push-out, ramp and Newton; see _Run). Raises ProblemError on wrong shapes or
-    non-finite values.
+    non-finite values; with ``deadline`` (a ``time.perf_counter()`` value) raises OutOfTime
+    when a step would start after it (a rod check must end within its design's time limit).
     """
     mu, Bs = check_design_inputs(tentacle, magnetization, fields)
     if not isinstance(environment, Environment):
@@ -489,7 +492,11 @@ def insert(
     theta = np.zeros(0)
     B_prev = np.zeros(2)
     for step in range(1, tentacle.n_segments + 1):
+        if deadline is not None and time.perf_counter() > deadline:
+            raise OutOfTime(f"the insertion reached its deadline before step {step}")
         chain, eq, pushed_snap = run.push(theta, (step - 1) * dl, step * dl, B_prev)
+        if deadline is not None and time.perf_counter() > deadline:
+            raise OutOfTime(f"the insertion reached its deadline at step {step}")
         eq, ramp_snap = run.ramp(chain, eq, B_prev, Bs[step - 1])
         snapped = pushed_snap or ramp_snap
         shape, margin, lam = make_shape(

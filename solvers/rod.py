@@ -80,6 +80,7 @@ def rod_insertion(
     dipole_interaction: bool = False,
     options: ForwardOptions = ROD_OPTIONS,
     min_clearance: float = 0.0,
+    deadline: float | None = None,
 ) -> Insertion:
     """The follow-the-leader insertion of the rod (forward.insert on ``rod_tentacle``).
 
@@ -96,6 +97,7 @@ def rod_insertion(
         options,
         min_clearance=min_clearance,
         dipole_interaction=dipole_interaction,
+        deadline=deadline,
     )
 
 
@@ -174,6 +176,8 @@ def check_on_rod(
     problem: DesignProblem,
     result: DesignResult,
     elements_per_segment: int = DEFAULT_ELEMENTS_PER_SEGMENT,
+    *,
+    deadline: float | None = None,
 ) -> RodCheck:
     """Apply a design's magnetisation and fields to the rod and compare point by point.
 
@@ -181,7 +185,8 @@ def check_on_rod(
     ((j - 1/2) dl/L) of every step, so it compares with the desired path (Table I) and with
     the design's own prediction, at the resolution of the chain that predicted the result's
     shapes (``result.tentacle``: after refine_on_rod it is not the problem's). Raises
-    ProblemError if the rod rejects the inputs.
+    ProblemError if the rod rejects the inputs, OutOfTime past ``deadline`` (a
+    ``time.perf_counter()`` value).
     """
     own_tentacle = result.tentacle or problem.tentacle
     if own_tentacle != problem.tentacle:
@@ -197,6 +202,7 @@ def check_on_rod(
         problem.obstacles,
         elements_per_segment=elements_per_segment,
         min_clearance=problem.min_clearance,
+        deadline=deadline,
     )
     L, h, dl = t.links_per_segment, t.link_length, t.segment_length
     joints, centres, tips, desired_centres, desired_tips, gaps = [], [], [], [], [], []

@@ -116,10 +116,9 @@ def design_cases(draw: st.DrawFn) -> dict[str, Any]:
             "starts": 1,
             "seed": draw(st.integers(0, 3)),
             "max_iterations": draw(st.integers(1, 6)),
-            # a design cut at once by a tiny limit, then validated, spends up to minutes in
-            # the rod check (see _known_rod_overrun): not drawn together, so that the
-            # examples stay cheap
-            "time_limit_s": 3.0 if validate else draw(st.sampled_from([0.2, 3.0])),
+            # a tiny limit with validate: the rod check must end within it too (it is
+            # skipped with a warning rather than overrun)
+            "time_limit_s": draw(st.sampled_from([0.2, 3.0])),
             "backend": draw(st.sampled_from(["clarabel", "osqp"])),
             "refine_on_rod": refine,
             "history": draw(st.booleans(), label="history"),
@@ -145,17 +144,6 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
 NOT_DELIBERATE = (SOLVER_FAILED, "urn:tentacle:problem:solve-overrun")
 
 
-def _known_rod_overrun(request: dict[str, Any], problem: Problem) -> bool:
-    """The one tolerated failure, until it is fixed (issue 17, Deliver 2: helper
-    "isolation"): the rod check of ``validate`` runs after the design, outside its time
-    limit, and on a design cut short (a cold worker, a loaded machine) it can take minutes,
-    so the solve overruns its limit plus the grace. Timing-dependent, so no recorded case
-    can replay it; the test notes it (``--hypothesis-show-statistics``) instead of failing."""
-    overran = problem.type.endswith(("worker-lost", "solve-overrun")) and "longer than" in (
-        problem.detail or "")
-    return bool(request["validate"]) and overran
-
-
 def _deliberate(problem: Problem) -> None:
     """A 4xx that names what is wrong with the request (not one of NOT_DELIBERATE)."""
     assert 400 <= problem.status < 500, problem
@@ -179,9 +167,14 @@ def _design(body: bytes, request: dict[str, Any]) -> DesignResponse:
     n = request["tentacle"].get("n_segments", len(design.magnetization))
     assert len(design.magnetization) == n and len(design.fields) == n
     assert [s.step for s in design.shapes] == list(range(1, n + 1))
-    # the rod check was made when asked for (a failed one is only a warning)
-    assert (design.validation is not None) == request["validate"], design.warnings
-    if request["magnetization"]["mode"] == "fixed":
+    # the rod check was made when asked for (a failed one is only a warning), unless the
+    # design left it no time within the time limit, which a warning then says
+    if request.get("validate"):
+        assert design.validation is not None or any(
+            "rod model" in w and "time limit" in w for w in design.warnings), design.warnings
+    else:
+        assert design.validation is None
+    if request.get("magnetization", {}).get("mode") == "fixed":
         given_ = request["magnetization"]["vectors_a_m2"]
         got = [m.vector_a_m2 for m in design.magnetization]
         assert all(math.dist(a, b) <= 1e-12 for a, b in zip(got, given_, strict=True))
@@ -196,11 +189,6 @@ def check(api: TestClient, case: dict[str, Any], *, drawn: bool = False) -> None
     answer = api.post("/v1/designs", json=request, headers=headers)
     if drawn:  # what the examples covered: --hypothesis-show-statistics
         event(f"answer {answer.status_code}")
-    if answer.status_code >= 400 and _known_rod_overrun(
-            request, Problem.model_validate_json(answer.content)):
-        if drawn:
-            event("known defect: a validated solve overran its time limit")
-        return
     assert answer.status_code < 500, answer.text
     if answer.status_code >= 400:
         problem = _problem(answer)
@@ -209,7 +197,7 @@ def check(api: TestClient, case: dict[str, Any], *, drawn: bool = False) -> None
         return
     if answer.status_code in (200, 201):
         design = _design(answer.content, request)
-        assert (design.diagnostics.history is not None) == request["solver"]["history"]
+        assert (design.diagnostics.history is not None) == request["solver"].get("history", False)
         return
     assert answer.status_code == 202 and case["async"], answer.text
     href = answer.json()["href"]
@@ -225,10 +213,6 @@ def check(api: TestClient, case: dict[str, Any], *, drawn: bool = False) -> None
         event(f"job {job.state}")
     if job.state == "failed":
         assert job.problem is not None, job
-        if _known_rod_overrun(request, job.problem):
-            if drawn:
-                event("known defect: a validated solve overran its time limit")
-            return
         _deliberate(job.problem)
         return
     assert job.design_href is not None
