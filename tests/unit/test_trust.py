@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from api_schemas import DesignRequest, DesignResponse
+from api_schemas import DesignRequest, DesignResponse, EffectiveSolver
 from service import Settings, convert, create_app
 from solvers import (
     DesignOptions,
@@ -123,7 +123,10 @@ def _patched_reached(monkeypatch: pytest.MonkeyPatch, status: SCPStatus, *,
         if mine and worse is not None:
             # not run at all: a run that accepted nothing and ended at the worse point
             x = residual.ctx.pack(*DESIGN.tip_driven_design(worse))
-            return SCPOutcome(x=x, evaluation=None, merit=1.0, status=status,
+            # its evaluation is what the residual's own insertion says of x (an outcome
+            # always carries one: the full-space phase verifies it)
+            ev = residual.confirm(residual.evaluate(x))
+            return SCPOutcome(x=x, evaluation=ev, merit=1.0, status=status,
                               reason="patched", iterations=1, radius=0.1)
         out = real(residual, x0, free, opts, **kw)
         if kw.get("phase") == "torque" and torque_status is not None:
@@ -144,7 +147,9 @@ def test_a_dropped_reached_shape_run_does_not_give_the_result_its_status(
     res = design(p, DesignOptions(starts=1))
     np.testing.assert_array_equal(res.fields, plain.fields)  # the torque phase's x
     assert res.status is plain.status is DesignStatus.CONVERGED
-    assert "torque phase" in res.message and "reached_shape" not in res.message
+    # in words: the torque phase's fit, and nothing of the dropped reached-shape run
+    assert "balanced equilibria" in res.message
+    assert "actually reaches" not in res.message
     assert res.outcome.startswith("torque: converged")
 
 
@@ -155,7 +160,7 @@ def test_a_real_max_iterations_is_not_hidden_by_a_later_dropped_run(
     _patched_reached(monkeypatch, SCPStatus.CONVERGED, worse=p,
                      torque_status=SCPStatus.MAX_ITERATIONS)
     res = design(p, DesignOptions(starts=1))
-    assert res.selected == "start 0"
+    assert res.selected == "start 1 (axial magnetisation)"
     assert res.status is DesignStatus.MAX_ITERATIONS
 
 
@@ -249,7 +254,10 @@ def test_a_design_further_off_than_the_tentacle_radius_is_not_called_usable() ->
     # on the wire: the candidates carry their faulty steps and why
     wire = convert.to_design_response(
         res, environment=problem.environment, design_id="d", created_at=datetime.now(UTC),
-        request_sha256="0" * 64, solver=None, extra_warnings=[],
+        request_sha256="0" * 64, extra_warnings=[],
+        solver=EffectiveSolver(starts=options.starts, seed=options.seed,
+                               max_iterations=options.max_iterations,
+                               time_limit_s=options.time_limit_s, backend="clarabel"),
     )
     by = {c.label: c for c in wire.diagnostics.candidates}
     assert by[near.label].faulty_steps == near.bad_steps == len(by[near.label].faults)
