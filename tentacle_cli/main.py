@@ -96,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     outputs.add_argument("--out", type=Path, metavar="FILE.json", help="write the result JSON")
     outputs.add_argument("--plot", type=Path, metavar="FIG.png|FIG.svg",
                          help="draw the insertion (needs matplotlib: the [plot] extra)")
+    outputs.add_argument("--actuation-plot", type=Path, metavar="FIG.png|FIG.svg",
+                         help="draw the field per step and the magnetisation per segment")
+    outputs.add_argument("--animation", type=Path, metavar="FILM.gif",
+                         help="write the insertion as an animated GIF, one frame per step")
 
     design = commands.add_parser(
         "design", parents=[where, outputs], help="design magnetisation and fields for a path",
@@ -287,6 +291,22 @@ def _write_outputs(result: Any, args: argparse.Namespace, request: dict[str, Any
         except ValueError as exc:
             raise CommandError(str(exc), EXIT_USAGE) from exc
         print(f"figure written to {args.plot}")
+    if getattr(args, "actuation_plot", None) is not None:
+        from client import plot
+
+        try:
+            plot.actuation(result, args.actuation_plot, request=request)
+        except ValueError as exc:
+            raise CommandError(str(exc), EXIT_USAGE) from exc
+        print(f"figure written to {args.actuation_plot}")
+    if getattr(args, "animation", None) is not None:
+        from client import plot
+
+        try:
+            plot.animation(result, args.animation, request=request)
+        except ValueError as exc:
+            raise CommandError(str(exc), EXIT_USAGE) from exc
+        print(f"animation written to {args.animation}")
 
 
 def cmd_design(args: argparse.Namespace) -> int:

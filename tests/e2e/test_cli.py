@@ -282,3 +282,20 @@ def test_precompile_refuses_an_impossible_size(tmp_path: Path) -> None:
                          check=False)
     assert run.returncode == 2
     assert "links" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_design_writes_the_actuation_figure_and_an_animation_of_every_step(
+    tmp_path: Path,
+) -> None:
+    from PIL import Image
+
+    out, act, gif = tmp_path / "a.json", tmp_path / "act.png", tmp_path / "a.gif"
+    run = _tentacle("design", "--scenario", "A", "--local", *QUICK, "--no-baseline",
+                    "--out", str(out), "--actuation-plot", str(act), "--animation", str(gif))
+    assert run.returncode == 0, run.stderr
+    result = DesignResponse.model_validate_json(out.read_text())
+    with Image.open(act) as figure:
+        assert figure.format == "PNG" and figure.size[0] > 200
+    with Image.open(gif) as film:
+        assert film.n_frames == len(result.shapes)  # one frame per insertion step
+    assert f"animation written to {gif}" in run.stdout
