@@ -372,12 +372,14 @@ def run_scp(
             # a breakdown of the interior-point method on one subproblem is treated like an
             # unusable step: a smaller trust region gives it better-conditioned data
             sol = SubproblemSolution(f"solver_error: {exc}", np.zeros(sub.p), math.nan, math.nan)
+        # the history says when OSQP stopped short and Clarabel solved the same QP
+        label = f"{sol.status} (clarabel fallback)" if sol.fallback else sol.status
         if sol.status not in ("optimal", "optimal_inaccurate"):
             if accuracy is Accuracy.ROUGH:
                 accuracy = Accuracy.FINE  # a rough solve that fails gets a fine one first
             else:
                 radius *= 0.25
-            record(it, phi_w, radius, sol.status, 0.0, 0.0, False)
+            record(it, phi_w, radius, label, 0.0, 0.0, False)
             if radius < opts.min_radius:
                 status, reason = SCPStatus.SUBPROBLEM_FAILED, f"no step computable ({sol.status})"
                 break
@@ -389,7 +391,7 @@ def run_scp(
         interior = step_scaled < 0.99 * radius
         unit_decrease = predicted if interior else predicted / min(radius, 1.0)
         if unit_decrease <= opts.tol_decrease * phi_w + 1e-30:
-            record(it, phi_w, radius, sol.status, predicted, 0.0, False)
+            record(it, phi_w, radius, label, predicted, 0.0, False)
             if accuracy is Accuracy.ROUGH:
                 accuracy = Accuracy.FINE  # a certificate needs an accurate solve
                 continue
@@ -419,7 +421,7 @@ def run_scp(
             # shorter wherever a moment moved along its circle: judged by it, the radius of
             # a run whose moments move never grew, and the run crawled)
             radius = min(2.0 * radius, opts.max_radius)
-        record(it, phi_w, radius, sol.status, predicted, phi_w - phi_new, accepted)
+        record(it, phi_w, radius, label, predicted, phi_w - phi_new, accepted)
         window = opts.progress_window
         if accepted:
             ev = residual.linearize(ev_new)

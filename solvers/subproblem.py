@@ -202,6 +202,9 @@ class SubproblemSolution:
     d: FloatArray
     model_value: float  # objective at d, without the constant the QR dropped
     zero_value: float  # objective at d = 0 (with the best t, sigma for it)
+    # True when OSQP stopped short (iteration cap or inaccurate) and Clarabel solved the
+    # same QP instead (``Subproblem._solve_osqp``)
+    fallback: bool = False
 
 
 def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray:
@@ -544,6 +547,7 @@ class Subproblem:
             self._params["G"] = self.Gflat
             self._params["g"] = self.gc
         self._map: ParameterMap | None = None
+        self.last_fallback = False  # whether the last OSQP solve was Clarabel's (see solve)
         self._solvers: dict[Accuracy, clarabel.DefaultSolver] = {}
         self._compile()
 
@@ -647,15 +651,18 @@ class Subproblem:
             status, d, t, sig = self._solve_clarabel(values, accuracy)
         else:
             status, d, t, sig = self._solve_osqp(values, accuracy)
+        fallback = self.key.backend is Backend.OSQP and self.last_fallback
         if d is None:
             return SubproblemSolution(
-                status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan
+                status=status, d=np.zeros(self.p), model_value=math.nan, zero_value=math.nan,
+                fallback=fallback,
             )
         return SubproblemSolution(
             status=status,
             d=d,
             model_value=self._unscaled_value(d, t, sig, data),
             zero_value=self.zero_value(data),
+            fallback=fallback,
         )
 
     def _solve_clarabel(
@@ -711,6 +718,16 @@ class Subproblem:
         except Exception as exc:  # OSQP raises plain exceptions on bad data
             raise SubproblemSolveError(f"OSQP failed: {exc}") from exc
         status = _OSQP_STATUS.get(int(res.info.status_val), f"osqp: {res.info.status}")
+        self.last_fallback = False
+        if status in ("max_iterations", "optimal_inaccurate"):
+            # ADMM stalls on these ill-conditioned QPs exactly where it matters: near an
+            # active clearance or stability row at a small trust radius, where its iterate
+            # can sit inside an obstacle (issue 17, scenario E). The same QP, from the same
+            # compiled data, goes to the interior-point method, which solves it to digits
+            fallback = self._solve_qp_clarabel(P, q, A, b, accuracy)
+            if fallback is not None:
+                self.last_fallback = True
+                return fallback
         if status == "max_iterations" and max(res.info.prim_res, res.info.dual_res) <= (
             _OSQP_TOLERANCE[Accuracy.ROUGH]
         ):
@@ -721,6 +738,26 @@ class Subproblem:
         if status not in ("optimal", "optimal_inaccurate") or res.x is None:
             return status, None, np.zeros(0), np.zeros(0)
         return (status, *self._split(np.asarray(res.x, dtype=np.float64)))
+
+    def _solve_qp_clarabel(
+        self, P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, b: FloatArray,
+        accuracy: Accuracy,
+    ) -> tuple[str, FloatArray, FloatArray, FloatArray] | None:
+        """The OSQP form solved by Clarabel: its rows are equalities then ``A x <= b``, i.e.
+        a zero cone and a nonnegative cone. A fresh instance each time (as for OSQP, so a
+        solve depends on its own data only). None if Clarabel does not solve it either."""
+        cones = [clarabel.ZeroConeT(self._n_eq)] if self._n_eq else []
+        cones.append(clarabel.NonnegativeConeT(A.shape[0] - self._n_eq))
+        try:
+            sol = clarabel.DefaultSolver(
+                P, q, A, b, cones, _clarabel_settings(_TOLERANCE[accuracy])).solve()
+        except Exception as exc:  # a breakdown here leaves OSQP's own answer to be judged
+            _log.info("Clarabel fallback of an OSQP subproblem failed: %s", exc)
+            return None
+        status = _CLARABEL_STATUS.get(str(sol.status), f"clarabel: {sol.status}")
+        if status not in ("optimal", "optimal_inaccurate"):
+            return None
+        return (status, *self._split(np.asarray(sol.x, dtype=np.float64)))
 
     def _split(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(d, t, sigma) from a solver's variable vector; the clearance slacks go to _xi."""

@@ -30,6 +30,7 @@ from solvers import (
 )
 from solvers.design import disk_least_squares, tip_driven_design
 from solvers.path import obstacle_clearances
+from solvers.residuals import CLEARANCE_BUFFER
 
 
 def _plant(seed: int):
@@ -225,15 +226,26 @@ def test_osqp_backend_solves_a_planted_problem() -> None:
 
 @pytest.mark.parametrize("name", ["A", "B", "C", "D", "E"])
 def test_osqp_designs_the_built_in_scenarios_within_twice_clarabels_error(name: str) -> None:
-    """On the service's default model (two links per segment, consistent springs)."""
+    """On the service's default model (two links per segment, consistent springs).
+
+    OSQP's design must be a converged one that keeps most of the engine's clearance buffer
+    at every step: scenario E's lumen binds its clearance rows, where OSQP alone stopped at
+    its iteration cap and the run ended ``subproblem_failed`` on a design a few micrometres
+    from (or inside) obstacle 1, depending on the machine (issue 17); the Clarabel fallback
+    of capped subproblems is what makes it converge onto the buffer.
+    """
     p = _scenario_problem(name, Tentacle(links_per_segment=2,
                                          stiffness_rule=StiffnessRule.CONSISTENT))
     starts = load_scenario(name)["solver"]["starts"]
     by = {b: design(p, DesignOptions(starts=starts, backend=b, time_limit_s=120))
           for b in ("clarabel", "osqp")}
-    for res in by.values():  # re-simulated: what the returned inputs really do
+    for b, res in by.items():  # re-simulated: what the returned inputs really do
         shapes = simulate(p.tentacle, p.environment, res.magnetization, res.fields, p.obstacles)
         assert all(s.stable and not s.snap_through and not s.contacts for s in shapes)
+        if b == "osqp" and p.obstacles:
+            clear = min(s.min_clearance for s in shapes)
+            assert clear >= p.min_clearance + 0.5 * CLEARANCE_BUFFER, (name, clear)
+    assert by["osqp"].status is DesignStatus.CONVERGED, by["osqp"].outcome
     assert by["osqp"].metrics.shape_rms <= 2.0 * by["clarabel"].metrics.shape_rms + 1e-6
 
 

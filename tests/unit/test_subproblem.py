@@ -11,6 +11,7 @@ import scipy.sparse as sp
 
 import solvers.subproblem as sub_module
 from solvers import Environment, Tentacle, desired_from_angles
+from solvers.path import Obstacle
 from solvers.residuals import Context, TorqueResidual
 from solvers.scp import SCPOptions, run_scp
 from solvers.subproblem import (
@@ -114,6 +115,85 @@ def test_our_osqp_path_solves_what_cvxpy_would() -> None:
     again = subp.solve(data, Accuracy.FINE)
     np.testing.assert_array_equal(again.d, ours.d)
 
+
+
+def _osqp_data_with_an_active_clearance_row() -> tuple[Subproblem, SubproblemData]:
+    """The QP form of a real first subproblem whose step-3 clearance row is made to bind:
+    a margin of -0.2 that only the third field's step can restore, against the residual's
+    wish (unconstrained, that row's value is about 0.1 short of what it needs)."""
+    key, data = _captured_data(obstacles=(Obstacle((0.03, -0.03), 0.002),))
+    n = key.n_segments
+    assert key.clearance_rows
+    G = [np.zeros_like(Gk) for Gk in data.G]
+    g = [np.ones_like(gk) for gk in data.g]
+    G[2][0, 2 * n + 4], G[2][0, 2 * n + 5], g[2][0] = 1.0, 0.5, -0.2
+    data = replace(data, G=G, g=g, w_clearance=100.0 * data.scale)
+    qp_key = SubproblemKey(n, key.ranks, Backend.OSQP, key.has_field_change, key.clearance_rows)
+    return Subproblem(qp_key), data
+
+
+def test_osqp_stopped_at_its_cap_hands_the_same_qp_to_clarabel(monkeypatch) -> None:
+    """OSQP capped at 5 iterations cannot solve this QP; the fallback solves the same QP
+    (same compiled data) with Clarabel, and its optimum is the one cvxpy's own
+    canonicalisation of the QP reaches with Clarabel, the binding row held."""
+    subp, data = _osqp_data_with_an_active_clearance_row()
+    monkeypatch.setattr(sub_module, "_OSQP_MAX_ITER", 5)
+    # without the fallback the capped solve gives no step at all
+    with monkeypatch.context() as m:
+        m.setattr(Subproblem, "_solve_qp_clarabel", lambda self, *a: None)
+        alone = subp.solve(data, Accuracy.FINE)
+    assert alone.status == "max_iterations" and not alone.fallback
+    ours = subp.solve(data, Accuracy.FINE)
+    assert ours.fallback and ours.status == "optimal"
+    for name, value in subp.values(data).items():
+        subp._params[name].value = value
+    subp.problem.solve(solver=cp.CLARABEL)
+    assert subp.problem.status == "optimal"
+    # the objective is divided by the merit (data.scale) in the compiled problem
+    assert ours.model_value == pytest.approx(subp.problem.value * data.scale, rel=1e-6)
+    row = data.G[2][0]
+    assert float(row @ np.asarray(subp.d.value)) + data.g[2][0] == pytest.approx(0.0, abs=1e-8)
+    assert float(row @ ours.d) + data.g[2][0] == pytest.approx(0.0, abs=1e-8)  # it binds
+    assert np.max(np.abs(ours.d)) <= data.radius * (1 + 1e-8)
+    # a solve that OSQP finishes is OSQP's own (no fallback)
+    monkeypatch.setattr(sub_module, "_OSQP_MAX_ITER", 4_000)
+    key, plain = _captured_data()
+    qp = Subproblem(SubproblemKey(key.n_segments, key.ranks, Backend.OSQP,
+                                  key.has_field_change, key.clearance_rows))
+    sol = qp.solve(plain, Accuracy.ROUGH)
+    assert sol.status == "optimal" and not sol.fallback
+
+
+def test_the_scp_history_says_which_subproblems_clarabel_solved(monkeypatch) -> None:
+    """With OSQP capped at 5 iterations every subproblem falls back, and each iteration's
+    record says so; without the fallback the same run takes no step."""
+    n = 3
+    t = Tentacle(n_segments=n, links_per_segment=1)
+    env = Environment(gravity=(1.0, -9.81))
+    d, t = desired_from_angles(np.radians([6.0, -4.0, 9.0]), t, env)
+    ctx = Context(tentacle=t, environment=env, desired=d, obstacles=(), max_field=0.02,
+                  stability_rank=2)
+    rng = np.random.default_rng(3)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    x0 = np.concatenate([np.stack([np.cos(ang), np.sin(ang)], 1).ravel(),
+                         rng.normal(size=2 * n) * 0.3])
+    opts = SCPOptions(max_iterations=6, backend=Backend.OSQP, endgame_steps=0)
+    monkeypatch.setattr(sub_module, "_OSQP_MAX_ITER", 5)
+
+    def run():
+        return run_scp(TorqueResidual(ctx), x0, np.ones(n), opts, deadline=np.inf,
+                       max_field_change=None)
+
+    with monkeypatch.context() as m:
+        m.setattr(Subproblem, "_solve_qp_clarabel", lambda self, *a: None)
+        alone = run()
+    assert not any(r.accepted for r in alone.history)
+    assert all(r.subproblem_status == "max_iterations" for r in alone.history)
+    res = run()
+    assert any(r.accepted for r in res.history)
+    assert res.history and all(r.subproblem_status.endswith("(clarabel fallback)")
+                               for r in res.history)
+    assert res.history[-1].merit < res.history[0].merit
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
