@@ -46,7 +46,9 @@ factorisation. With the OSQP backend the subproblem must be a QP: the disks beco
 polygons (circumscribed for the relaxed magnetisation, inscribed for the field bound, so
 |B| <= B_max still holds) and the LMI becomes its diagonal (each soft mode's Rayleigh
 quotient linearised), a necessary condition of it, compiled the same way for OSQP's
-(P, q, A, l, u) and solved by a fresh OSQP instance each time (see ``_solve_osqp``).
+(P, q, A, l, u) and solved by a fresh OSQP instance each time (see ``_solve_osqp``); a
+QP that OSQP does not solve to its tolerance is handed, the same data, to Clarabel
+(``SubproblemSolution.fallback``, docs/solver.md).
 """
 
 from __future__ import annotations
