@@ -542,6 +542,24 @@ def _escape(
 
 
 @njit(cache=True)
+def _partial_loads(frac, seg, mu, mu_norm, lever, g_along, g_across, Bx, By):  # pragma: no cover
+    """The load coefficients (alpha, beta) of a partly emerged chain's links, whose moments are
+    the fraction ``frac`` of their segment's, and the magnitude of its moments [A m^2] (the
+    scale of the gradient tolerance): the same at every push-out piece and at the relaxation."""
+    N = frac.shape[0]
+    alpha = np.empty(N)
+    beta = np.empty(N)
+    mag = 0.0
+    for j in range(N):
+        bx = frac[j] * mu[seg[j], 0]
+        by = frac[j] * mu[seg[j], 1]
+        alpha[j] = bx * Bx + by * By + lever[j] * g_along
+        beta[j] = bx * By - by * Bx + lever[j] * g_across
+        mag += frac[j] * mu_norm[seg[j]]
+    return alpha, beta, mag
+
+
+@njit(cache=True)
 def push(
     theta0,
     ell_from,
@@ -608,15 +626,8 @@ def push(
             target, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent
         )
         N = k.shape[0]
-        alpha = np.empty(N)
-        beta = np.empty(N)
-        mag = 0.0
-        for j in range(N):
-            bx = frac[j] * mu[seg[j], 0]
-            by = frac[j] * mu[seg[j], 1]
-            alpha[j] = bx * Bx + by * By + lever[j] * g_along
-            beta[j] = bx * By - by * Bx + lever[j] * g_across
-            mag += frac[j] * mu_norm[seg[j]]
+        alpha, beta, mag = _partial_loads(frac, seg, mu, mu_norm, lever, g_along, g_across,
+                                          Bx, By)
         tol = gradient_tol * (k_ref + total * g_norm * target + mag * B_abs)
         new = N - th.shape[0]
         start = np.zeros(N)
@@ -656,15 +667,8 @@ def push(
             ell_to, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent
         )
         N = k.shape[0]
-        alpha = np.empty(N)
-        beta = np.empty(N)
-        mag = 0.0
-        for j in range(N):
-            bx = frac[j] * mu[seg[j], 0]
-            by = frac[j] * mu[seg[j], 1]
-            alpha[j] = bx * Bx + by * By + lever[j] * g_along
-            beta[j] = bx * By - by * Bx + lever[j] * g_across
-            mag += frac[j] * mu_norm[seg[j]]
+        alpha, beta, mag = _partial_loads(frac, seg, mu, mu_norm, lever, g_along, g_across,
+                                          Bx, By)
         tol = gradient_tol * (k_ref + total * g_norm * ell_to + mag * B_abs)
         start = np.zeros(N)
         new = N - th.shape[0]
