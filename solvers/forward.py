@@ -277,10 +277,18 @@ class _Run:
             t.link_length,
             self.cap - self.steps,
         )
+        return chain, self._settle(chain, th, hd, res), bool(res[4] > 0.5)
+
+    def _settle(
+        self, chain: Chain, theta: FloatArray, hd: FloatArray, res: FloatArray
+    ) -> Equilibrium:
+        """The Equilibrium a compiled push or ramp ended on (its summary ``res``: energy,
+        gradient norm, converged, positive definite, snapped, solves, Newton iterations),
+        its solves and iterations counted against this insertion's budget."""
         self.steps += int(res[5])
         self.newton += int(res[6])
-        eq = Equilibrium(
-            theta=th,
+        return Equilibrium(
+            theta=theta,
             gradient_norm=float(res[1]),
             converged=bool(res[2] > 0.5),
             positive_definite=bool(res[3] > 0.5),
@@ -288,7 +296,6 @@ class _Run:
             energy=float(res[0]),
             hessian=Tridiagonal(hd, chain._bend_off),
         )
-        return chain, eq, bool(res[4] > 0.5)
 
     def ramp(
         self,
@@ -384,18 +391,7 @@ class _Run:
             opts.min_ramp_step,
             self.cap - self.steps,
         )
-        self.steps += int(res[5])
-        self.newton += int(res[6])
-        out = Equilibrium(
-            theta=theta,
-            gradient_norm=float(res[1]),
-            converged=bool(res[2] > 0.5),
-            positive_definite=bool(res[3] > 0.5),
-            iterations=int(res[6]),
-            energy=float(res[0]),
-            hessian=Tridiagonal(hd, chain._bend_off),
-        )
-        return out, bool(res[4] > 0.5)
+        return self._settle(chain, theta, hd, res), bool(res[4] > 0.5)
 
 
 def ramp_field(
