@@ -82,11 +82,9 @@ class FullSpaceResidual(ReachedShapeResidual):
         corrects; a step the corrector cannot follow in one piece is followed in 2, 4, 8
         (a continuation in the design, a few links per step: cheap). None where a step
         cannot be followed (the trial is then rejected)."""
-        ctx = self.ctx
-        opts = ctx.forward
+        opts = self.ctx.forward
         dx = x - near.x
-        centres, margins, points = [], [], []
-        states: list[StepState] = []
+        followed = []
         self.predictions += 1
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             eq = None
@@ -96,21 +94,8 @@ class FullSpaceResidual(ReachedShapeResidual):
                     break
             if eq is None:
                 return None
-            margin, lam = st.chain.stability(eq.hessian)
-            states.append(StepState(st.chain, eq, ctx.unpack(x)[1][k].copy(), False, margin, lam))
-            d, p = st.chain.kinematics(eq.theta)
-            centres.append(p[:-1] + 0.5 * st.chain.h[:, None] * d)
-            points.append(p)
-            margins.append(margin)
-        return Evaluation(
-            x=x,
-            r=self._residual(centres),
-            margins=np.array(margins),
-            bounds=self.bounds,
-            clearance_violation=self._violation(points),
-            confirmed=False,
-            states=tuple(states),
-        )
+            followed.append((st, eq))
+        return self._tracked_evaluation(x, followed)
 
     def _follow(
         self,

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .chain import Chain, minimize
+from .chain import Chain, Equilibrium, minimize
 from .forward import (
     DEFAULT_OPTIONS,
     ForwardOptions,
@@ -354,8 +354,7 @@ class ReachedShapeResidual:
         mu, B = ctx.unpack(x)
         dx = x - near.x
         opts = ctx.forward
-        centres, margins, points = [], [], []
-        states: list[StepState] = []
+        followed: list[tuple[StepState, Equilibrium]] = []
         self.predictions += 1
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             pred = st.equilibrium.theta + dth @ dx
@@ -368,6 +367,18 @@ class ReachedShapeResidual:
                 and float(np.max(np.abs(eq.theta - pred))) <= opts.corrector_tol
             ):
                 return None
+            followed.append((st, eq))
+        return self._tracked_evaluation(x, followed)
+
+    def _tracked_evaluation(
+        self, x: FloatArray, followed: list[tuple[StepState, Equilibrium]]
+    ) -> Evaluation:
+        """The (unconfirmed) evaluation at x of equilibria followed step by step from an
+        earlier evaluation's states: each (that step's earlier state, its new equilibrium)."""
+        B = self.ctx.unpack(x)[1]
+        centres, margins, points = [], [], []
+        states: list[StepState] = []
+        for k, (st, eq) in enumerate(followed):
             margin, lam = st.chain.stability(eq.hessian)
             states.append(StepState(st.chain, eq, B[k].copy(), False, margin, lam))
             d, p = st.chain.kinematics(eq.theta)
