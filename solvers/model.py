@@ -182,6 +182,28 @@ def validate_tentacle(t: Tentacle) -> None:
         )
 
 
+def check_environment(gravity: object, insertion_direction: object, dim: int) -> None:
+    """Raise ProblemError unless gravity [m/s^2] is ``dim`` finite numbers of a plausible size
+    and insertion_direction a unit ``dim``-vector (the planar and the 3-D environment alike)."""
+    g = np.asarray(gravity, dtype=float)
+    e = np.asarray(insertion_direction, dtype=float)
+    count = {2: "two", 3: "three"}[dim]
+    if g.shape != (dim,) or not np.all(np.isfinite(g)):
+        raise ProblemError(
+            f"gravity must be {count} finite numbers", ("environment", "gravity_m_per_s2")
+        )
+    if float(np.linalg.norm(g)) > 1000.0:
+        raise ProblemError(
+            "gravity above 1000 m/s^2 is not a plausible load",
+            ("environment", "gravity_m_per_s2"),
+        )
+    if e.shape != (dim,) or not np.all(np.isfinite(e)) or abs(np.linalg.norm(e) - 1.0) > 1e-6:
+        raise ProblemError(
+            f"insertion_direction must be a unit vector of {count} components",
+            ("environment", "insertion_direction"),
+        )
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Environment:
     """gravity [m/s^2] (world frame) and unit insertion direction e_ins."""
@@ -190,21 +212,7 @@ class Environment:
     insertion_direction: tuple[float, float] = (0.0, -1.0)
 
     def __post_init__(self) -> None:
-        g = np.asarray(self.gravity, dtype=float)
-        e = np.asarray(self.insertion_direction, dtype=float)
-        if g.shape != (2,) or not np.all(np.isfinite(g)):
-            raise ProblemError(
-                "gravity must be two finite numbers", ("environment", "gravity_m_per_s2")
-            )
-        if float(np.linalg.norm(g)) > 1000.0:
-            raise ProblemError(
-                "gravity above 1000 m/s^2 is not a plausible load",
-                ("environment", "gravity_m_per_s2"),
-            )
-        if e.shape != (2,) or not np.all(np.isfinite(e)) or abs(np.linalg.norm(e) - 1.0) > 1e-6:
-            raise ProblemError(
-                "insertion_direction must be a unit vector", ("environment", "insertion_direction")
-            )
+        check_environment(self.gravity, self.insertion_direction, 2)
 
     @property
     def g(self) -> FloatArray:

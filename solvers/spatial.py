@@ -53,7 +53,7 @@ import scipy.linalg as sla
 from . import _spatial_kernels
 from .chain import Chain
 from .errors import ProblemError
-from .model import Environment, FloatArray, Tentacle
+from .model import Environment, FloatArray, Tentacle, check_environment
 
 _SMALL = 0.1  # [rad] below this the SO(3) coefficient functions use their Taylor series
 
@@ -169,22 +169,7 @@ class SpatialEnvironment:
     insertion_direction: tuple[float, float, float] = (0.0, -1.0, 0.0)
 
     def __post_init__(self) -> None:
-        g = np.asarray(self.gravity, dtype=float)
-        e = np.asarray(self.insertion_direction, dtype=float)
-        if g.shape != (3,) or not np.all(np.isfinite(g)):
-            raise ProblemError(
-                "gravity must be three finite numbers", ("environment", "gravity_m_per_s2")
-            )
-        if float(np.linalg.norm(g)) > 1000.0:
-            raise ProblemError(
-                "gravity above 1000 m/s^2 is not a plausible load",
-                ("environment", "gravity_m_per_s2"),
-            )
-        if e.shape != (3,) or not np.all(np.isfinite(e)) or abs(np.linalg.norm(e) - 1.0) > 1e-6:
-            raise ProblemError(
-                "insertion_direction must be a unit 3-vector",
-                ("environment", "insertion_direction"),
-            )
+        check_environment(self.gravity, self.insertion_direction, 3)
 
     @property
     def g(self) -> FloatArray:

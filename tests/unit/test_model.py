@@ -11,6 +11,7 @@ from scipy.optimize import brentq, minimize
 from solvers import Environment, ProblemError, StepModel, StiffnessRule, Tentacle
 from solvers.chain import mesh_of
 from solvers.model import MU0, axial_magnetization, magnetization_angles
+from solvers.spatial import SpatialEnvironment
 
 
 def _random_state(rng: np.random.Generator, t: Tentacle, step: int):
@@ -212,3 +213,20 @@ def test_problem_error_keeps_its_location_across_processes() -> None:
     assert isinstance(err, ProblemError)
     assert str(err) == "bad radius"
     assert err.location == ("tentacle", "radius_m")
+
+
+@pytest.mark.parametrize(
+    ("make", "where"),
+    [
+        (lambda: Environment(gravity=(0.0, float("nan"))), "gravity_m_per_s2"),
+        (lambda: Environment(gravity=(0.0, -9810.0)), "gravity_m_per_s2"),  # mm/s^2 sent
+        (lambda: Environment(insertion_direction=(0.0, -2.0)), "insertion_direction"),
+        (lambda: Environment(gravity=(0.0, -9.81, 0.0)), "gravity_m_per_s2"),
+        (lambda: SpatialEnvironment(gravity=(0.0, -9.81)), "gravity_m_per_s2"),
+        (lambda: SpatialEnvironment(insertion_direction=(0.0, 0.0, 0.0)), "insertion_direction"),
+    ],
+)
+def test_a_bad_environment_is_a_problem_error_naming_the_field(make, where) -> None:
+    with pytest.raises(ProblemError) as info:
+        make()
+    assert info.value.location == ("environment", where)
