@@ -259,7 +259,7 @@ def solve_spd(D, off, rhs, x, L):  # pragma: no cover - compiled
 
 
 # ------------------------------------------------------------------ Newton (spatial.equilibrium)
-_OUT_U, _OUT_GN, _OUT_CONV, _OUT_PD, _OUT_IT = range(5)
+_OUT_U, _OUT_GN, _OUT_CONV, _OUT_PD, _OUT_IT, _OUT_SADDLE = range(6)
 
 
 @njit(cache=True)
@@ -364,7 +364,7 @@ def newton(
     phi0, K, b, B, we, gvec, tol, max_newton, max_step, scale
 ):  # pragma: no cover - compiled
     """spatial.equilibrium's iteration, compiled. Returns R, g, D, off and
-    out = [U, torque norm, converged, positive definite, iterations]."""
+    out = [U, torque norm, converged, positive definite, iterations, escaped a saddle]."""
     N = phi0.shape[0]
     n = 3 * N
     R = np.empty((N, 3, 3))
@@ -385,6 +385,7 @@ def newton(
     U = evaluate(R, K, b, B, we, gvec, g, D, off)
     converged = False
     pd = False
+    saddle = False
     it = 0
     for it in range(1, max_newton + 1):  # noqa: B007
         gn = torque_norm(R, g)
@@ -418,6 +419,7 @@ def newton(
                 for i in range(n):
                     p[i // 3, i % 3] = -g[i // 3, i % 3] / scale
             if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                saddle = True
                 gv = 0.0
                 vmax = 0.0
                 for i in range(n):
@@ -473,7 +475,8 @@ def newton(
             rhs[i] = -g[i // 3, i % 3]
         pd = solve_spd(D, off, rhs, x, Lw)
         converged = pd and gn <= 1e3 * tol
-    out = np.empty(5)
+    out = np.empty(6)
+    out[_OUT_SADDLE] = 1.0 if saddle else 0.0
     out[_OUT_U] = U
     out[_OUT_GN] = gn
     out[_OUT_CONV] = 1.0 if converged else 0.0

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -47,8 +47,8 @@ from .chain import (
     NewtonOptions,
     Tridiagonal,
     mesh_of,
-    minimize,
 )
+from .chains import ChainFamily, PlanarFamily, SpatialFamily, chain_at, spatial_chain_at
 from .errors import OutOfTime, ProblemError
 from .model import (
     Environment,
@@ -56,10 +56,16 @@ from .model import (
     StiffnessRule,
     Tentacle,
     check_design_inputs,
-    cross2,
 )
 from .path import ObstacleLike, as_obstacles, clearance
 from .result import Shape
+from .spatial import (
+    SpatialChain,
+    SpatialEnvironment,
+    SpatialEquilibrium,
+    check_spatial_inputs,
+    quaternions,
+)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -97,11 +103,12 @@ DEFAULT_OPTIONS = ForwardOptions()
 
 @dataclass(slots=True)
 class StepState:
-    """The reached equilibrium of one insertion step, what design sensitivities start from."""
+    """The reached equilibrium of one insertion step, what design sensitivities start from
+    (planar: Chain and Equilibrium; 3-D: SpatialChain and SpatialEquilibrium)."""
 
-    chain: Chain
-    equilibrium: Equilibrium
-    field: FloatArray  # (2,) [T] B(k)
+    chain: Chain | SpatialChain
+    equilibrium: Equilibrium | SpatialEquilibrium
+    field: FloatArray  # (dim,) [T] B(k)
     snapped: bool
     margin: float
     min_eigenvalue: float
@@ -125,25 +132,23 @@ class Insertion:
         return all(self.converged)
 
 
-@lru_cache(maxsize=4096)
-def chain_at(tentacle: Tentacle, environment: Environment, length: float, dipole: bool) -> Chain:
-    """The chain with ``length`` [m] outside, built once: insertions revisit the same ones."""
-    return Chain(tentacle, environment, length, dipole_interaction=dipole)
-
-
 class _Run:
-    """The continuation of one insertion: a chain per layout, the budget, the moments.
+    """The continuation of one insertion: a chain family (chains.py), the budget, the moments.
 
-    ``compiled`` None runs the push-out and the ramp in the compiled kernels (_kernels.push,
-    _kernels.ramp) unless the chain has a dipole term (a dense Hessian); False runs the NumPy
-    iteration here, which is the kernels' reference (tests/unit/test_kernels.py) and the
-    dipole chains' solver. Both follow the same rules and report the same flags.
+    The push-out and the ramp are written once against the chain interface of chains.py
+    (``push``, ``ramp``): the planar chain's NumPy reference and the 3-D chain alike. For the
+    planar chain ``compiled`` None runs them in the compiled kernels (_kernels.push,
+    _kernels.ramp) unless the chain has a dipole term (a dense Hessian); False runs the
+    interface's iteration, which is the kernels' reference (tests/unit/test_kernels.py) and
+    the dipole chains' solver. Both follow the same rules and report the same flags. For
+    the 3-D chain the iteration runs here around the compiled Newton
+    (_spatial_kernels.newton; ``compiled=False``: spatial.equilibrium's NumPy reference).
     """
 
     def __init__(
         self,
         tentacle: Tentacle,
-        environment: Environment,
+        environment: Environment | SpatialEnvironment,
         mu: FloatArray,
         opts: ForwardOptions,
         dipole_interaction: bool,
@@ -152,38 +157,54 @@ class _Run:
         self.t, self.env, self.opts = tentacle, environment, opts
         self.mu = mu = np.ascontiguousarray(mu, dtype=np.float64)
         self.dipole = dipole_interaction
-        self.compiled = compiled is not False and not dipole_interaction
+        self.family: ChainFamily
+        if isinstance(environment, SpatialEnvironment):
+            self.family = SpatialFamily(
+                tentacle, environment, mu, opts.newton, compiled=compiled is not False
+            )
+            self.compiled = False  # no compiled 3-D push or ramp: the interface's iteration
+        else:
+            self.compiled = compiled is not False and not dipole_interaction
+            self.family = PlanarFamily(
+                tentacle,
+                environment,
+                mu,
+                opts.newton,
+                dipole=dipole_interaction,
+                compiled=self.compiled,
+            )
+            self.mesh = mesh_of(tentacle)
+            self.g_norm = float(np.linalg.norm(environment.g))
+            self.mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
         self.cap = opts.max_continuation_steps * tentacle.n_segments
         self.steps = 0
         self.newton = 0
-        self.mesh = mesh_of(tentacle)
-        self.g_norm = float(np.linalg.norm(environment.g))
-        self.mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
 
     @property
     def exhausted(self) -> bool:
         return self.steps >= self.cap
 
-    def chain(self, length: float) -> Chain:
-        return chain_at(self.t, self.env, length, self.dipole)
+    def chain(self, length: float) -> Any:
+        return self.family.chain(length)
 
-    def solve(self, chain: Chain, theta0: FloatArray, B: FloatArray) -> Equilibrium:
-        eq = minimize(chain, theta0, self.mu, B, self.opts.newton, compiled=self.compiled)
+    def solve(self, chain: Any, state: Any, B: FloatArray) -> Any:
+        eq = self.family.solve(chain, state, B)
         self.steps += 1
         self.newton += eq.iterations
         return eq
 
-    def escape_saddle(self, chain: Chain, eq: Equilibrium, B: FloatArray) -> Equilibrium:
+    def escape_saddle(self, chain: Any, eq: Any, B: FloatArray) -> Any:
         """From an equilibrium that is not a minimum, descend along the softest mode."""
-        _, v = eq.hessian.lowest()
-        v = v / float(np.max(np.abs(v)))
+        fam = self.family
+        v = fam.softest(eq)
+        here = fam.state(eq)
         # deterministic: both ways, keep a minimum (positive definite) of lower energy
-        trials = [self.solve(chain, eq.theta + sign * 0.05 * v, B) for sign in (1.0, -1.0)]
+        trials = [self.solve(chain, fam.advance(here, v, sign * 0.05), B) for sign in (1.0, -1.0)]
         return max(trials, key=lambda tr: (tr.positive_definite, -tr.energy))
 
     def push(
-        self, theta: FloatArray, length_from: float, length_to: float, B: FloatArray
-    ) -> tuple[Chain, Equilibrium, bool]:
+        self, state: Any, length_from: float, length_to: float, B: FloatArray
+    ) -> tuple[Any, Any, bool]:
         """Grow the outside length from length_from to length_to [m] under the field B.
 
         The same rule at every resolution: the first piece is max(one link, the segment /
@@ -193,36 +214,33 @@ class _Run:
         until the branch is tracked or the finest piece shows a jump (a snap-through).
         """
         if self.compiled:
-            return self._push_compiled(theta, length_from, length_to, B)
-        opts = self.opts
+            return self._push_compiled(state, length_from, length_to, B)
+        opts, fam = self.opts, self.family
         span = length_to - length_from
         min_piece = span / 2**opts.max_push_refinement
         ell, piece = length_from, span / max(1, opts.push_per_segment)
         piece = max(piece, self.t.link_length)  # at least a whole link per piece
-        th = theta
+        th = state
         snapped = False
-        eq: Equilibrium | None = None
-        chain: Chain | None = None
+        eq: Any = None
+        chain: Any = None
         while ell < length_to and not self.exhausted:
             piece = min(piece, length_to - ell)
             # land exactly on length_to (no sliver of a link left for the next push)
             target = length_to if length_to - (ell + piece) < 1e-3 * min_piece else ell + piece
             chain = self.chain(target)
-            new = chain.n_links - len(th)
-            start = np.concatenate([np.zeros(new), th])
-            trial = self.solve(chain, start, B)
+            new = chain.n_links - fam.size(th)
+            trial = self.solve(chain, fam.emerge(th, new), B)
             # the emerging links leave the introducer straight and swing to their place: the
             # branch test is on the links that were already out (carried distally)
-            moved = (
-                float(np.max(np.abs(trial.theta[new:] - th))) if len(th) else 0.0
-            )
+            moved = fam.carried_distance(fam.state(trial), th, new)
             if (
                 trial.converged
                 and trial.positive_definite
                 and not trial.escaped_saddle
                 and moved <= opts.push_tol
             ):
-                eq, th, ell = trial, trial.theta, target
+                eq, th, ell = trial, fam.state(trial), target
                 piece *= 2.0
                 continue
             if piece > min_piece * 1.0001:
@@ -232,12 +250,12 @@ class _Run:
             snapped = True
             if not trial.positive_definite:
                 trial = self.escape_saddle(chain, trial, B)
-            eq, th, ell = trial, trial.theta, target
+            eq, th, ell = trial, fam.state(trial), target
             piece = span
         if eq is None or chain is None or ell < length_to:
             # budget spent: relax once at the full length, and say it did not converge
             chain = self.chain(length_to)
-            eq = self.solve(chain, np.concatenate([np.zeros(chain.n_links - len(th)), th]), B)
+            eq = self.solve(chain, fam.emerge(th, chain.n_links - fam.size(th)), B)
             eq.converged = False
         return chain, eq, snapped
 
@@ -299,48 +317,45 @@ class _Run:
 
     def ramp(
         self,
-        chain: Chain,
-        eq: Equilibrium,
+        chain: Any,
+        eq: Any,
         B_from: FloatArray,
         B_to: FloatArray,
-    ) -> tuple[Equilibrium, bool]:
+    ) -> tuple[Any, bool]:
         """Track the equilibrium while B moves linearly from B_from to B_to.
 
-        Predictor: the tangent dtheta/ds = -H^-1 d(dU/dtheta)/ds, capped at
-        max_predicted_step; corrector: energy descent from the prediction. Returns
-        (equilibrium at B_to, snapped). Once the budget is spent the chain is relaxed once
-        at B_to and reported not converged.
+        Predictor: the tangent d state/ds = -H^-1 d(gradient)/ds (link-local coordinates),
+        capped at max_predicted_step; corrector: energy descent from the prediction.
+        Returns (equilibrium at B_to, snapped). Once the budget is spent the chain is relaxed
+        once at B_to and reported not converged.
         """
-        opts = self.opts
+        opts, fam = self.opts, self.family
         dB = np.asarray(B_to, dtype=np.float64) - np.asarray(B_from, dtype=np.float64)
         if not np.any(dB):
             return eq, False
         if self.compiled:
             return self._ramp_compiled(chain, eq, B_from, B_to)
-        b = chain.body_moments(self.mu)
-        d_alpha = b @ dB  # the loads are linear in B
-        d_beta = cross2(b, dB)
+        rate = fam.ramp_rate(chain, dB)
         s, ds = 0.0, 1.0
         snapped = False
         while s < 1.0 and not self.exhausted:
             ds = min(ds, 1.0 - s)
-            c, sn = np.cos(eq.theta), np.sin(eq.theta)
-            dg_ds = d_alpha * sn - d_beta * c  # d(dU/dtheta)/ds at fixed theta
-            tangent = eq.hessian.solve(-dg_ds) if eq.positive_definite else None
+            here = fam.state(eq)
+            tangent = fam.tangent(eq, rate)
             if tangent is not None:
-                tn = float(np.max(np.abs(tangent)))
+                tn = fam.magnitude(tangent)
                 if tn * ds > opts.max_predicted_step:
                     ds = min(max(opts.max_predicted_step / tn, opts.min_ramp_step), 1.0 - s)
-                pred = eq.theta + ds * tangent
+                pred = fam.advance(here, tangent, ds)
             else:
-                pred = eq.theta
+                pred = here
             B_new = B_from + (s + ds) * dB
             trial = self.solve(chain, pred, B_new)
             if (
                 trial.converged
                 and trial.positive_definite
                 and not trial.escaped_saddle
-                and float(np.max(np.abs(trial.theta - pred))) <= opts.corrector_tol
+                and fam.distance(fam.state(trial), pred) <= opts.corrector_tol
             ):
                 eq, s = trial, s + ds
                 ds = min(2.0 * ds, 1.0)
@@ -350,13 +365,13 @@ class _Run:
                 continue
             # the tracked branch ended inside the smallest ramp step: the chain jumps
             snapped = True
-            eq = self.solve(chain, eq.theta, B_new)
+            eq = self.solve(chain, here, B_new)
             if not eq.positive_definite:
                 eq = self.escape_saddle(chain, eq, B_new)
             s += ds
             ds = 1.0
         if s < 1.0:  # budget spent mid-ramp: relax at the final field, not converged
-            eq = self.solve(chain, eq.theta, np.asarray(B_to, dtype=np.float64))
+            eq = self.solve(chain, fam.state(eq), np.asarray(B_to, dtype=np.float64))
             eq.converged = False
         return eq, snapped
 
@@ -395,27 +410,28 @@ class _Run:
 
 
 def ramp_field(
-    chain: Chain,
-    eq: Equilibrium,
+    chain: Chain | SpatialChain,
+    eq: Equilibrium | SpatialEquilibrium,
     mu: FloatArray,
     B_from: FloatArray,
     B_to: FloatArray,
     opts: ForwardOptions = DEFAULT_OPTIONS,
     *,
     compiled: bool | None = None,
-) -> tuple[Equilibrium, bool]:
+) -> tuple[Any, bool]:
     """Track ``eq`` while the field moves linearly from B_from to B_to [T] (the insertion's
     ramp, on its own): returns (equilibrium at B_to, snapped). ``compiled=False`` runs the
-    NumPy reference of the compiled kernel."""
+    NumPy reference of the compiled kernel. A SpatialChain takes (3,) fields."""
+    dipole = bool(getattr(chain, "dipole_interaction", False))
     run = _Run(chain.tentacle, chain.environment, np.asarray(mu, dtype=np.float64), opts,
-               chain.dipole_interaction, compiled)
+               dipole, compiled)
     return run.ramp(chain, eq, np.asarray(B_from, float), np.asarray(B_to, float))
 
 
 def make_shape(
     step: int,
-    chain: Chain,
-    eq: Equilibrium,
+    chain: Chain | SpatialChain,
+    eq: Equilibrium | SpatialEquilibrium,
     mu: FloatArray,
     B: FloatArray,
     *,
@@ -425,7 +441,13 @@ def make_shape(
     stability_tol: float,
 ) -> tuple[Shape, float, float]:
     """The Shape of an equilibrium (with stability, clearance and residual), its margin and
-    the smallest joint-space Hessian eigenvalue."""
+    the smallest joint-space Hessian eigenvalue. A SpatialChain's shape carries points
+    (N+1, 3), joint_angles = phi (N, 3) and frames (N, 4)."""
+    if isinstance(chain, SpatialChain):
+        return _spatial_shape(
+            step, chain, eq, mu, B, snapped=snapped, obstacles=obstacles,
+            min_clearance=min_clearance, stability_tol=stability_tol,
+        )
     margin, lam = chain.stability(eq.hessian)
     if chain.dipole_interaction:
         _, points = chain.kinematics(eq.theta)
@@ -455,9 +477,43 @@ def make_shape(
     return shape, margin, lam
 
 
+def _spatial_shape(
+    step: int,
+    chain: SpatialChain,
+    eq: SpatialEquilibrium,
+    mu: FloatArray,
+    B: FloatArray,
+    *,
+    snapped: bool,
+    obstacles: tuple[ObstacleLike, ...],
+    min_clearance: float,
+    stability_tol: float,
+) -> tuple[Shape, float, float]:
+    margin, lam = chain.stability(eq.R, eq.hessian)
+    _, points = chain.kinematics(eq.R)
+    _, g, _ = chain.evaluate(eq.R, mu, B)
+    residual = float(np.linalg.norm(chain.joint_torques(eq.R, g)))
+    min_c, contacts = clearance(points, chain.tentacle.radius, obstacles, min_clearance)
+    shape = Shape(
+        step=step,
+        joint_angles=eq.phi,
+        points=points,
+        frames=quaternions(eq.R),
+        stable=bool(margin > stability_tol),
+        min_hessian_eigenvalue=lam,
+        snap_through=snapped,
+        min_clearance=min_c,
+        contacts=contacts,
+        residual_norm=residual,
+        stability_margin=margin,
+        converged=bool(eq.converged),
+    )
+    return shape, margin, lam
+
+
 def insert(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     magnetization: FloatArray,
     fields: FloatArray,
     obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),
@@ -467,30 +523,55 @@ def insert(
     dipole_interaction: bool = False,
     compiled: bool | None = None,
     deadline: float | None = None,
+    source: object | None = None,
 ) -> Insertion:
     """The follow-the-leader insertion with everything the design solver needs.
 
-    magnetization (n, 2) [A m^2], body frame, row 0 = segment 1 (tip); fields (n, 2) [T],
-    row k-1 applied at step k (world frame). A link closer than ``min_clearance`` [m] to an
-    obstacle is a contact. ``compiled=False`` runs the NumPy reference of the compiled
-    kernels (push-out, ramp and Newton; see _Run). Raises ProblemError on wrong shapes or
+    Planar (``environment`` a model.Environment): magnetization (n, 2) [A m^2], body frame,
+    row 0 = segment 1 (tip); fields (n, 2) [T], row k-1 applied at step k (world frame).
+    3-D (a spatial.SpatialEnvironment): magnetization (n, 3), fields (n, 3); the same rules
+    (DESIGN.md §8), shapes with points (N+1, 3), joint_angles = phi (N, 3) and frames (N, 4),
+    states holding SpatialChain and SpatialEquilibrium. A link closer than ``min_clearance``
+    [m] to an obstacle is a contact. ``compiled=False`` runs the NumPy reference of the
+    compiled kernels (push-out, ramp and Newton; see _Run). ``source``: None or a
+    sources.Uniform (the rows of ``fields`` are the field itself); other sources are not
+    taken by the insertion yet (ProblemError). Raises ProblemError on wrong shapes or
     non-finite values; with ``deadline`` (a ``time.perf_counter()`` value) raises OutOfTime
     when a step would start after it (a rod check must end within its design's time limit).
     """
-    mu, Bs = check_design_inputs(tentacle, magnetization, fields)
-    if not isinstance(environment, Environment):
-        raise ProblemError("environment must be a solvers.model.Environment", ("environment",))
+    if source is not None:
+        from .sources import Uniform
+
+        if not isinstance(source, Uniform):
+            raise ProblemError(
+                "the forward insertion takes only a uniform field source so far", ("source",)
+            )
+    if isinstance(environment, SpatialEnvironment):
+        if dipole_interaction:
+            raise ProblemError(
+                "dipole_interaction is not modelled in 3-D", ("dipole_interaction",)
+            )
+        mu, Bs = check_spatial_inputs(tentacle, magnetization, fields)
+    elif isinstance(environment, Environment):
+        mu, Bs = check_design_inputs(tentacle, magnetization, fields)
+    else:
+        raise ProblemError(
+            "environment must be a solvers.model.Environment or a "
+            "solvers.spatial.SpatialEnvironment",
+            ("environment",),
+        )
+    dim = mu.shape[1]
     obstacles = as_obstacles(obstacles)
     run = _Run(tentacle, environment, mu, opts, dipole_interaction, compiled)
     dl = tentacle.segment_length
     shapes: list[Shape] = []
     states: list[StepState] = []
-    theta = np.zeros(0)
-    B_prev = np.zeros(2)
+    state = run.family.empty()
+    B_prev = np.zeros(dim)
     for step in range(1, tentacle.n_segments + 1):
         if deadline is not None and time.perf_counter() > deadline:
             raise OutOfTime(f"the insertion reached its deadline before step {step}")
-        chain, eq, pushed_snap = run.push(theta, (step - 1) * dl, step * dl, B_prev)
+        chain, eq, pushed_snap = run.push(state, (step - 1) * dl, step * dl, B_prev)
         if deadline is not None and time.perf_counter() > deadline:
             raise OutOfTime(f"the insertion reached its deadline at step {step}")
         eq, ramp_snap = run.ramp(chain, eq, B_prev, Bs[step - 1])
@@ -508,7 +589,7 @@ def insert(
         )
         shapes.append(shape)
         states.append(StepState(chain, eq, Bs[step - 1].copy(), snapped, margin, lam))
-        theta, B_prev = eq.theta, Bs[step - 1]
+        state, B_prev = run.family.state(eq), Bs[step - 1]
     return Insertion(
         shapes=tuple(shapes),
         states=tuple(states),
@@ -519,7 +600,7 @@ def insert(
 
 def simulate(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     magnetization: FloatArray,
     fields: FloatArray,
     obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),
@@ -527,13 +608,16 @@ def simulate(
     *,
     min_clearance: float = 0.0,
     dipole_interaction: bool = False,
+    source: object | None = None,
 ) -> tuple[Shape, ...]:
     """Predicted equilibrium shapes along the insertion, one per step k = 1..n (see insert).
 
-    Each Shape: joint_angles (N,) [rad] position-indexed (N = k * links_per_segment);
-    points (N+1, 2) [m] from the insertion point to the tip; stable (the margin exceeds
-    ``opts.stability_tol``), min_hessian_eigenvalue [N m/rad], stability_margin [-];
-    snap_through; min_clearance [m] and contacts; residual_norm [N m] ||dU/dq||_2;
+    Each Shape: joint_angles (N,) [rad] position-indexed (N = k * links_per_segment; in 3-D
+    the joint rotation vectors phi (N, 3) [rad]); points (N+1, dim) [m] from the insertion
+    point to the tip; frames (N, 4) unit quaternions (w, x, y, z) body to world in 3-D, None
+    in the plane; stable (the margin exceeds ``opts.stability_tol``),
+    min_hessian_eigenvalue [N m/rad], stability_margin [-]; snap_through; min_clearance [m]
+    and contacts; residual_norm [N m] ||dU/dq||_2 (3-D: the joint torques);
     converged (the step's equilibrium met the solver's tolerance).
     """
     return insert(
@@ -545,18 +629,35 @@ def simulate(
         opts,
         min_clearance=min_clearance,
         dipole_interaction=dipole_interaction,
+        source=source,
     ).shapes
 
 
 def equilibrium_sensitivity(
-    chain: Chain, eq: Equilibrium, mu: FloatArray, B: FloatArray
+    chain: Chain | SpatialChain,
+    eq: Equilibrium | SpatialEquilibrium,
+    mu: FloatArray,
+    B: FloatArray,
 ) -> tuple[FloatArray, FloatArray] | None:
-    """Implicit derivatives of a stable equilibrium theta*(mu, B).
+    """Implicit derivatives of a stable equilibrium (mu, B) -> its orientations.
 
     From dU/dtheta (theta*, mu, B) = 0: dtheta*/dx = -H^-1 d(dU/dtheta)/dx. Returns
     (dtheta_dmu (N, n, 2) [rad per A m^2], dtheta_dB (N, 2) [rad/T]), or None where the
-    Hessian is not positive definite (no implicit derivative there).
+    Hessian is not positive definite (no implicit derivative there). For a SpatialChain the
+    derivatives are in the link-local coordinates (R_j -> R_j exp([delta_j]x)):
+    (ddelta_dmu (N, 3, n, 3) [rad per A m^2], ddelta_dB (N, 3, 3) [rad/T]).
     """
+    if isinstance(chain, SpatialChain):
+        if not eq.positive_definite:
+            return None
+        mu_a, B_a = chain.check(mu, B)
+        try:
+            dmu, dB = chain.equilibrium_jacobians(eq.R, eq.hessian, mu_a, B_a)
+        except ProblemError:
+            return None
+        if not (np.all(np.isfinite(dmu)) and np.all(np.isfinite(dB))):
+            return None
+        return dmu, dB
     n = chain.tentacle.n_segments
     N = chain.n_links
     dG_db, dG_dB, _, _ = chain.load_jacobians(eq.theta, mu, B)
@@ -575,15 +676,22 @@ def equilibrium_sensitivity(
     return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
-
 def compile_kernels() -> None:
-    """Compile the equilibrium kernels (numba: Newton and the field ramp) with a tiny
-    insertion, so that a worker's first request does not pay for it (several seconds on a
-    fresh install; later processes load the compiled code from numba's on-disk cache)."""
+    """Compile the equilibrium kernels (numba: the planar Newton, push-out and field ramp,
+    the 3-D Newton, Hessian solve and stability pencils) with tiny insertions, so that a
+    worker's first request does not pay for it (several seconds on a fresh install; later
+    processes load the compiled code from numba's on-disk cache)."""
     tentacle = Tentacle(n_segments=1)
     environment = Environment()
     mu = np.array([[0.0, -tentacle.moment_magnitude]])
     simulate(tentacle, environment, mu, np.array([[1e-3, 0.0]]))
+    spatial = SpatialEnvironment()
+    simulate(
+        tentacle,
+        spatial,
+        np.array([[0.0, -tentacle.moment_magnitude, 0.0]]),
+        np.array([[1e-3, 0.0, 5e-4]]),
+    )
 
 
 __all__ = [
@@ -591,10 +699,12 @@ __all__ = [
     "ForwardOptions",
     "Insertion",
     "StepState",
+    "chain_at",
     "compile_kernels",
     "equilibrium_sensitivity",
     "insert",
     "make_shape",
     "ramp_field",
     "simulate",
+    "spatial_chain_at",
 ]

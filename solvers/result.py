@@ -62,7 +62,11 @@ class Shape:
     insertion point to the tip. stable: Hessian positive definite (stability_margin [-] > 0);
     min_hessian_eigenvalue [N m/rad]; snap_through: the tracked equilibrium lost stability on
     the way to this step and the chain jumped. min_clearance [m] to any obstacle (inf
-    without obstacles).
+    without obstacles). In 3-D points are (N+1, 3), joint_angles the joint rotation vectors
+    phi (N, 3) [rad] (body frame of the proximal link; the e_ins component is torsion) and
+    frames (N, 4) the links' unit quaternions (w, x, y, z), body to world; frames is None in
+    the plane. field_at_links (N, dim) [T]: the field at each link's centre, set when a
+    non-uniform field source is used (None for a uniform field).
     """
 
     step: int
@@ -77,6 +81,8 @@ class Shape:
     # [-] least Rayleigh quotient v^T H v / v^T K v: 1 unloaded, 0 neutral, resolution-free
     stability_margin: float = float("nan")
     converged: bool = True  # the equilibrium solve met its tolerance
+    frames: FloatArray | None = None  # (N, 4) unit quaternions (w, x, y, z), 3-D only
+    field_at_links: FloatArray | None = None  # (N, dim) [T], with a non-uniform source
 
     @property
     def centres(self) -> FloatArray:

@@ -187,6 +187,29 @@ class SpatialEnvironment:
         return SpatialEnvironment(gravity=(gx, gy, 0.0), insertion_direction=(ex, ey, 0.0))
 
 
+def check_spatial_inputs(
+    tentacle: Tentacle, magnetization: object, fields: object
+) -> tuple[FloatArray, FloatArray]:
+    """(mu (n, 3) [A m^2], B (n, 3) [T]) as float64, or ProblemError saying what and where
+    (the 3-D form of model.check_design_inputs)."""
+    if not isinstance(tentacle, Tentacle):
+        raise ProblemError("tentacle must be a solvers.model.Tentacle", ("tentacle",))
+    n = tentacle.n_segments
+    mu = np.asarray(magnetization, dtype=np.float64)
+    Bs = np.asarray(fields, dtype=np.float64)
+    if mu.shape != (n, 3):
+        raise ProblemError(
+            f"magnetization must have shape ({n}, 3) in 3-D, got {mu.shape}", ("magnetization",)
+        )
+    if Bs.shape != (n, 3):
+        raise ProblemError(f"fields must have shape ({n}, 3) in 3-D, got {Bs.shape}", ("fields",))
+    if not np.all(np.isfinite(mu)):
+        raise ProblemError("magnetization must be finite", ("magnetization",))
+    if not np.all(np.isfinite(Bs)):
+        raise ProblemError("fields must be finite", ("fields",))
+    return mu, Bs
+
+
 # --------------------------------------------------------------------------- Hessian
 @dataclass(slots=True)
 class BlockTridiagonal:
@@ -618,7 +641,9 @@ class SpatialChain:
 class SpatialEquilibrium:
     """A solver outcome: orientations R (N, 3, 3), joint rotations phi (N, 3) [rad], the
     largest joint torque [N m], whether Newton converged, whether the Hessian (link-local
-    coordinates) is positive definite there, the iterations, the energy [J] and the Hessian."""
+    coordinates) is positive definite there, the iterations, the energy [J] and the Hessian.
+    escaped_saddle: the descent had to leave an equilibrium that is not a minimum (where it
+    started from a tracked branch, that branch lost its stability)."""
 
     R: FloatArray
     phi: FloatArray
@@ -628,6 +653,7 @@ class SpatialEquilibrium:
     iterations: int
     energy: float
     hessian: BlockTridiagonal
+    escaped_saddle: bool = False
 
 
 def equilibrium(
@@ -680,10 +706,11 @@ def equilibrium(
             iterations=int(out[4]),
             energy=float(out[0]),
             hessian=BlockTridiagonal(D, off),
+            escaped_saddle=bool(out[5] > 0.5),
         )
     R = chain.orientations(phi0)
     U, g, H = chain.evaluate(R, mu, B)
-    converged = pd = False
+    converged = pd = saddle = False
     it = 0
     for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
         gn = float(np.abs(chain.joint_torques(R, g)).max())
@@ -701,6 +728,7 @@ def equilibrium(
             if p is None:
                 p = -g / scale
             if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                saddle = True
                 sgn = 0.1 if float(np.sum(g * v)) <= 0.0 else -0.1
                 p = p + sgn * v / float(np.max(np.abs(v)))
         pn = float(np.linalg.norm(p, axis=1).max())
@@ -745,6 +773,7 @@ def equilibrium(
         iterations=it,
         energy=U,
         hessian=H,
+        escaped_saddle=saddle,
     )
 
 
@@ -753,6 +782,7 @@ __all__ = [
     "SpatialChain",
     "SpatialEnvironment",
     "SpatialEquilibrium",
+    "check_spatial_inputs",
     "equilibrium",
     "hat",
     "quaternions",

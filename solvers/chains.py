@@ -1,0 +1,273 @@
+"""One chain interface for the continuation: the planar chain (chain.py) and the 3-D chain
+(spatial.py) as the forward insertion (forward.py) sees them.
+
+The insertion's rules (DESIGN.md §2 and §8: push-out by pieces, the field ramp by
+predictor-corrector continuation, snap-through at a fold or a bifurcation, the budget) are
+written once, in forward.py, against the few operations a chain family supplies here:
+
+* a *state*: the link orientations (planar: the absolute angles theta (N,) [rad]; 3-D: the
+  rotations R (N, 3, 3), body to world);
+* ``emerge``: the state after ``new`` links left the introducer, straight along e_ins
+  (theta = 0, R = I) at the insertion point, the links already outside carried one position
+  distally with their absolute orientation;
+* ``solve``: Newton to the energy minimum reached by descent (planar: chain.minimize; 3-D:
+  spatial.equilibrium, compiled);
+* ``distance``: the largest link rotation [rad] between two states (planar max |dtheta|,
+  3-D the largest rotation angle of R_a^T R_b), what the push and the ramp bound;
+* ``ramp_rate`` / ``tangent``: the field-ramp predictor, d state/ds = -H^-1 d(gradient)/ds
+  (link-local coordinates: the planar dtheta, the 3-D delta of R_j exp([delta_j]x));
+  ``advance`` applies a direction (theta + t v; on SO(3) R_j exp([t v_j]x), re-built from
+  the joint rotations so that R stays orthonormal);
+* ``softest``: the Hessian's softest mode, scaled to a largest link rotation of 1, along
+  which a saddle is left;
+* ``stability``: (margin [-], lambda_min [N m/rad]) in joint coordinates.
+
+The planar operations are the exact arithmetic of the NumPy reference the compiled planar
+kernels (_kernels.push, _kernels.ramp) follow, so rewriting that reference against this
+interface changed none of its results.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any, Protocol
+
+import numpy as np
+
+from .chain import Chain, Equilibrium, NewtonOptions, minimize
+from .model import Environment, FloatArray, Tentacle, cross2
+from .spatial import (
+    SpatialChain,
+    SpatialEnvironment,
+    SpatialEquilibrium,
+    _spatial_kernels,
+    equilibrium,
+    so3_exp,
+)
+
+State = Any  # FloatArray: theta (N,) planar, R (N, 3, 3) in 3-D
+Direction = Any  # FloatArray: (N,) planar, (N, 3) in 3-D (link-local)
+
+
+class ChainFamily(Protocol):
+    """What the forward insertion needs of a chain (see the module docstring)."""
+
+    dim: int
+
+    def chain(self, length: float) -> Any: ...
+
+    def empty(self) -> State: ...
+
+    def size(self, state: State) -> int: ...
+
+    def emerge(self, state: State, new: int) -> State: ...
+
+    def state(self, eq: Any) -> State: ...
+
+    def solve(self, chain: Any, state: State, B: FloatArray) -> Any: ...
+
+    def carried_distance(self, trial: State, before: State, new: int) -> float: ...
+
+    def distance(self, a: State, b: State) -> float: ...
+
+    def ramp_rate(self, chain: Any, dB: FloatArray) -> Any: ...
+
+    def tangent(self, eq: Any, rate: Any) -> Direction | None: ...
+
+    def magnitude(self, direction: Direction) -> float: ...
+
+    def advance(self, state: State, direction: Direction, t: float) -> State: ...
+
+    def softest(self, eq: Any) -> Direction: ...
+
+    def stability(self, chain: Any, eq: Any) -> tuple[float, float]: ...
+
+
+@lru_cache(maxsize=4096)
+def chain_at(tentacle: Tentacle, environment: Environment, length: float, dipole: bool) -> Chain:
+    """The planar chain with ``length`` [m] outside, built once: insertions revisit them."""
+    return Chain(tentacle, environment, length, dipole_interaction=dipole)
+
+
+@lru_cache(maxsize=4096)
+def spatial_chain_at(
+    tentacle: Tentacle, environment: SpatialEnvironment, length: float
+) -> SpatialChain:
+    """The 3-D chain with ``length`` [m] outside, built once."""
+    return SpatialChain(tentacle, environment, length)
+
+
+class PlanarFamily:
+    """The planar chain: state theta (N,) [rad], absolute link angles from e_ins."""
+
+    dim = 2
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment,
+        mu: FloatArray,
+        newton: NewtonOptions,
+        *,
+        dipole: bool = False,
+        compiled: bool = True,
+    ) -> None:
+        self.t, self.env, self.mu, self.newton = tentacle, environment, mu, newton
+        self.dipole = dipole
+        self.compiled = compiled
+
+    def chain(self, length: float) -> Chain:
+        return chain_at(self.t, self.env, length, self.dipole)
+
+    def empty(self) -> FloatArray:
+        return np.zeros(0)
+
+    def size(self, state: FloatArray) -> int:
+        return len(state)
+
+    def emerge(self, state: FloatArray, new: int) -> FloatArray:
+        return np.concatenate([np.zeros(new), state])
+
+    def state(self, eq: Equilibrium) -> FloatArray:
+        return eq.theta
+
+    def solve(self, chain: Chain, state: FloatArray, B: FloatArray) -> Equilibrium:
+        return minimize(chain, state, self.mu, B, self.newton, compiled=self.compiled)
+
+    def carried_distance(self, trial: FloatArray, before: FloatArray, new: int) -> float:
+        return float(np.max(np.abs(trial[new:] - before))) if len(before) else 0.0
+
+    def distance(self, a: FloatArray, b: FloatArray) -> float:
+        return float(np.max(np.abs(a - b)))
+
+    def ramp_rate(self, chain: Chain, dB: FloatArray) -> tuple[FloatArray, FloatArray]:
+        b = chain.body_moments(self.mu)
+        return b @ dB, cross2(b, dB)  # the loads are linear in B
+
+    def tangent(
+        self, eq: Equilibrium, rate: tuple[FloatArray, FloatArray]
+    ) -> FloatArray | None:
+        if not eq.positive_definite:
+            return None
+        d_alpha, d_beta = rate
+        c, sn = np.cos(eq.theta), np.sin(eq.theta)
+        dg_ds = d_alpha * sn - d_beta * c  # d(dU/dtheta)/ds at fixed theta
+        return eq.hessian.solve(-dg_ds)
+
+    def magnitude(self, direction: FloatArray) -> float:
+        return float(np.max(np.abs(direction)))
+
+    def advance(self, state: FloatArray, direction: FloatArray, t: float) -> FloatArray:
+        return state + t * direction
+
+    def softest(self, eq: Equilibrium) -> FloatArray:
+        _, v = eq.hessian.lowest()
+        return v / float(np.max(np.abs(v)))
+
+    def stability(self, chain: Chain, eq: Equilibrium) -> tuple[float, float]:
+        return chain.stability(eq.hessian)
+
+
+def _rotation_angles(Q: FloatArray) -> FloatArray:
+    """Rotation angles (...,) [rad] of rotation matrices, accurate near 0 (from the
+    antisymmetric part and the trace together)."""
+    s = 0.5 * np.linalg.norm(
+        np.stack([Q[..., 2, 1] - Q[..., 1, 2], Q[..., 0, 2] - Q[..., 2, 0],
+                  Q[..., 1, 0] - Q[..., 0, 1]], -1),
+        axis=-1,
+    )
+    c = 0.5 * (np.trace(Q, axis1=-2, axis2=-1) - 1.0)
+    return np.arctan2(s, c)
+
+
+class SpatialFamily:
+    """The 3-D chain: state R (N, 3, 3), link orientations body to world."""
+
+    dim = 3
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: SpatialEnvironment,
+        mu: FloatArray,
+        newton: NewtonOptions,
+        *,
+        compiled: bool = True,
+    ) -> None:
+        self.t, self.env, self.mu, self.newton = tentacle, environment, mu, newton
+        self.compiled = compiled
+
+    def chain(self, length: float) -> SpatialChain:
+        return spatial_chain_at(self.t, self.env, length)
+
+    def empty(self) -> FloatArray:
+        return np.zeros((0, 3, 3))
+
+    def size(self, state: FloatArray) -> int:
+        return len(state)
+
+    def emerge(self, state: FloatArray, new: int) -> FloatArray:
+        return np.concatenate([np.broadcast_to(np.eye(3), (new, 3, 3)), state])
+
+    def state(self, eq: SpatialEquilibrium) -> FloatArray:
+        return eq.R
+
+    def solve(self, chain: SpatialChain, state: FloatArray, B: FloatArray) -> SpatialEquilibrium:
+        phi = np.empty((len(state), 3))
+        _spatial_kernels.joint_rotations(np.ascontiguousarray(state), phi)
+        opts = self.newton
+        return equilibrium(
+            chain,
+            phi,
+            self.mu,
+            B,
+            gradient_tol=opts.gradient_tol,
+            max_newton=opts.max_newton,
+            max_step=opts.max_step,
+            compiled=self.compiled,
+        )
+
+    def carried_distance(self, trial: FloatArray, before: FloatArray, new: int) -> float:
+        return self.distance(trial[new:], before) if len(before) else 0.0
+
+    def distance(self, a: FloatArray, b: FloatArray) -> float:
+        return float(np.max(_rotation_angles(np.swapaxes(a, 1, 2) @ b)))
+
+    def ramp_rate(self, chain: SpatialChain, dB: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return chain.body_moments(self.mu), np.asarray(dB, dtype=np.float64)
+
+    def tangent(
+        self, eq: SpatialEquilibrium, rate: tuple[FloatArray, FloatArray]
+    ) -> FloatArray | None:
+        if not eq.positive_definite:
+            return None
+        b, dB = rate
+        # the magnetic part of link j's gradient is (R_j^T B) x b_j: linear in B
+        dg_ds = np.cross(np.swapaxes(eq.R, 1, 2) @ dB, b)
+        return eq.hessian.solve(-dg_ds)
+
+    def magnitude(self, direction: FloatArray) -> float:
+        return float(np.max(np.linalg.norm(direction, axis=1)))
+
+    def advance(self, state: FloatArray, direction: FloatArray, t: float) -> FloatArray:
+        R = np.ascontiguousarray(state) @ so3_exp(t * direction)
+        phi = np.empty((len(R), 3))
+        _spatial_kernels.joint_rotations(R, phi)  # back onto SO(3) link by link
+        _spatial_kernels.orientations(phi, R)
+        return R
+
+    def softest(self, eq: SpatialEquilibrium) -> FloatArray:
+        _, v = eq.hessian.lowest()
+        return v / float(np.max(np.linalg.norm(v, axis=1)))
+
+    def stability(self, chain: SpatialChain, eq: SpatialEquilibrium) -> tuple[float, float]:
+        return chain.stability(eq.R, eq.hessian)
+
+
+__all__ = [
+    "ChainFamily",
+    "PlanarFamily",
+    "SpatialFamily",
+    "chain_at",
+    "spatial_chain_at",
+]
