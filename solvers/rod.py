@@ -124,7 +124,8 @@ def rod_simulate(
 
 
 def points_at(shape: Shape, segment_length: float, arclengths: FloatArray) -> FloatArray:
-    """Positions (M, 2) [m] on a shape at arclengths (M,) [m] from the insertion point.
+    """Positions (M, dim) [m] on a shape at arclengths (M,) [m] from the insertion point
+    (dim = 2 in the plane, 3 in 3-D: the shape's own).
 
     The links are straight, so linear interpolation between the joints is exact. A chain's
     link centres at step k of a model with L links per segment sit at arclengths
@@ -152,14 +153,14 @@ def points_at(shape: Shape, segment_length: float, arclengths: FloatArray) -> Fl
             f"arclengths must be finite, 1-D and within [0, {total}] m", ("arclengths",)
         )
     s = np.clip(s, 0.0, node_s[-1])
-    return np.stack([np.interp(s, node_s, pts[:, 0]), np.interp(s, node_s, pts[:, 1])], -1)
+    return np.stack([np.interp(s, node_s, pts[:, a]) for a in range(pts.shape[1])], -1)
 
 
 @dataclass(frozen=True, slots=True)
 class RodCheck:
     """A design applied to the rod, sampled at the design model's joints and link centres.
 
-    points: per step, rod positions (kL+1, 2) [m] at arclengths j dl/L, j = 0..kL;
+    points: per step, rod positions (kL+1, dim) [m] at arclengths j dl/L, j = 0..kL;
     metrics: Table I errors of the rod against the desired path [m];
     deviation_rms: RMS distance of rod and design-model link centres over all steps [m].
     """
