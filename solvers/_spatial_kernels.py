@@ -381,7 +381,7 @@ def newton(
     rhs = np.empty(n)
     x = np.empty(n)
     Ds = np.empty((N, 3, 3))
-    A = np.zeros((n, n))
+    vlow = np.empty(n)
     U = evaluate(R, K, b, B, we, gvec, g, D, off)
     converged = False
     pd = False
@@ -402,11 +402,7 @@ def newton(
             for i in range(n):
                 p[i // 3, i % 3] = x[i]
         else:
-            for i in range(n):
-                for j in range(n):
-                    A[i, j] = _entry(D, off, i, j)
-            w, V = np.linalg.eigh(A)
-            lam = w[0]
+            lam = lowest_mode(D, off, vlow)
             for j in range(N):
                 for a in range(3):
                     for c in range(3):
@@ -423,11 +419,11 @@ def newton(
                 gv = 0.0
                 vmax = 0.0
                 for i in range(n):
-                    gv += g[i // 3, i % 3] * V[i, 0]
-                    vmax = max(vmax, abs(V[i, 0]))
+                    gv += g[i // 3, i % 3] * vlow[i]
+                    vmax = max(vmax, abs(vlow[i]))
                 sgn = 0.1 if gv <= 0.0 else -0.1
                 for i in range(n):
-                    p[i // 3, i % 3] += sgn * V[i, 0] / vmax
+                    p[i // 3, i % 3] += sgn * vlow[i] / vmax
         pn = 0.0
         for j in range(N):
             pn = max(pn, math.sqrt(p[j, 0] ** 2 + p[j, 1] ** 2 + p[j, 2] ** 2))
@@ -534,3 +530,135 @@ def pencil_min(HD, Hoff, MD, Moff):  # pragma: no cover - compiled
         else:
             lo = mid
     return 0.5 * (lo + hi)
+
+
+@njit(cache=True)
+def _count_band(Ab, sigma, L, d):  # pragma: no cover - compiled
+    """Eigenvalues of the banded symmetric A below sigma: the negative pivots of the LDL^T
+    of A - sigma I; Ab (n, 6) holds A[i, i - k] in column k."""
+    n = Ab.shape[0]
+    count = 0
+    for i in range(n):
+        lo = max(0, i - _BAND)
+        for j in range(lo, i + 1):
+            s = Ab[i, i - j] - (sigma if i == j else 0.0)
+            for k in range(max(lo, j - _BAND), j):
+                s -= L[i, i - k] * L[j, j - k] * d[k]
+            if i == j:
+                if s == 0.0:
+                    s = 1e-300
+                d[i] = s
+                if s < 0.0:
+                    count += 1
+            else:
+                L[i, i - j] = s / d[j]
+    return count
+
+
+@njit(cache=True)
+def lowest_mode(D, off, v):  # pragma: no cover - compiled
+    """Smallest eigenvalue of the block-tridiagonal H (D, off) and its unit eigenvector in v
+    (3N,), its largest component positive (a deterministic sign). O(N): the eigenvalue is
+    bracketed by bisection on the inertia count (to 1e-4 relative), the vector found by
+    inverse iteration just below the bracket (fast: the shift is that close) and the value
+    is its Rayleigh quotient (accurate to the square of the vector's error). A dense
+    eigensolver costs O(N^3) and, through a threaded BLAS on a loaded machine, milliseconds
+    for a few dozen links."""
+    N = D.shape[0]
+    n = 3 * N
+    Ab = np.zeros((n, 6))
+    size = 0.0
+    for i in range(n):
+        for k in range(min(i, _BAND) + 1):
+            Ab[i, k] = _entry(D, off, i, i - k)
+            size = max(size, abs(Ab[i, k]))
+    Lw = np.zeros((n, 6))
+    dw = np.empty(n)
+    hi = np.inf
+    for i in range(n):
+        hi = min(hi, Ab[i, 0])
+    step = abs(hi) + 1e-300
+    lo = hi - step
+    while _count_band(Ab, lo, Lw, dw) > 0:
+        step *= 2.0
+        lo = hi - step
+    for _ in range(200):
+        if hi - lo <= 1e-4 * max(abs(hi), abs(lo), 1e-12 * size):
+            break
+        mid = 0.5 * (lo + hi)
+        if _count_band(Ab, mid, Lw, dw) > 0:
+            hi = mid
+        else:
+            lo = mid
+    Ds = np.empty((N, 3, 3))
+    L = np.zeros((n, 6))
+    x = np.empty(n)
+    # shift below the bracket: H - (lo - gap) I is positive definite but for round-off
+    gap = 1e-9 * max(size, 1e-300)
+    for _ in range(60):  # a shift that the bisection's round-off leaves positive definite
+        for j in range(N):
+            for a in range(3):
+                for c in range(3):
+                    Ds[j, a, c] = D[j, a, c]
+                Ds[j, a, a] -= lo - gap
+        for i in range(n):  # a start with a component along every eigenvector (generic)
+            v[i] = 1.0 + 0.1 * math.sin(1.0 + 7.0 * i)
+        ok = True
+        for _it in range(8):
+            if not solve_spd(Ds, off, v, x, L):
+                ok = False
+                break
+            nrm = 0.0
+            for i in range(n):
+                nrm += x[i] * x[i]
+            nrm = math.sqrt(nrm)
+            for i in range(n):
+                v[i] = x[i] / nrm
+        if ok:
+            break
+        gap *= 4.0
+    k = 0
+    for i in range(n):
+        if abs(v[i]) > abs(v[k]) * (1.0 + 1e-12):
+            k = i
+    if v[k] < 0.0:
+        for i in range(n):
+            v[i] = -v[i]
+    lam = 0.0  # the Rayleigh quotient v^T H v (v is a unit vector)
+    for i in range(n):
+        acc = 0.0
+        for j in range(max(0, i - _BAND), min(n, i + _BAND + 1)):
+            acc += _entry(D, off, i, j) * v[j]
+        lam += v[i] * acc
+    return lam
+
+
+# ------------------------------------------------------------------ continuation helpers
+@njit(cache=True)
+def max_rotation(A, B):  # pragma: no cover - compiled
+    """The largest rotation angle [rad] of A_j^T B_j over the links (A, B (N, 3, 3))."""
+    best = 0.0
+    for j in range(A.shape[0]):
+        tr = 0.0
+        for a in range(3):
+            for k in range(3):
+                tr += A[j, k, a] * B[j, k, a]
+
+        def q(a, c, j=j):
+            return A[j, 0, a] * B[j, 0, c] + A[j, 1, a] * B[j, 1, c] + A[j, 2, a] * B[j, 2, c]
+
+        s0 = q(2, 1) - q(1, 2)
+        s1 = q(0, 2) - q(2, 0)
+        s2 = q(1, 0) - q(0, 1)
+        # sin from the antisymmetric part, cos from the trace: accurate at 0 and near pi
+        angle = math.atan2(0.5 * math.sqrt(s0 * s0 + s1 * s1 + s2 * s2), 0.5 * (tr - 1.0))
+        best = max(best, angle)
+    return best
+
+
+@njit(cache=True)
+def advance(R, p, t):  # pragma: no cover - compiled
+    """R_j exp([t p_j]x) (N, 3, 3), re-built from its joint rotations (stays in SO(3))."""
+    out = np.empty_like(R)
+    _retract(R, p, t, out, np.empty((R.shape[0], 3)))
+    return out

@@ -34,15 +34,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from . import _spatial_kernels
 from .chain import Chain, Equilibrium, NewtonOptions, minimize
 from .model import Environment, FloatArray, Tentacle, cross2
 from .spatial import (
+    BlockTridiagonal,
     SpatialChain,
     SpatialEnvironment,
     SpatialEquilibrium,
-    _spatial_kernels,
     equilibrium,
-    so3_exp,
 )
 
 State = Any  # FloatArray: theta (N,) planar, R (N, 3, 3) in 3-D
@@ -168,18 +168,6 @@ class PlanarFamily:
         return chain.stability(eq.hessian)
 
 
-def _rotation_angles(Q: FloatArray) -> FloatArray:
-    """Rotation angles (...,) [rad] of rotation matrices, accurate near 0 (from the
-    antisymmetric part and the trace together)."""
-    s = 0.5 * np.linalg.norm(
-        np.stack([Q[..., 2, 1] - Q[..., 1, 2], Q[..., 0, 2] - Q[..., 2, 0],
-                  Q[..., 1, 0] - Q[..., 0, 1]], -1),
-        axis=-1,
-    )
-    c = 0.5 * (np.trace(Q, axis1=-2, axis2=-1) - 1.0)
-    return np.arctan2(s, c)
-
-
 class SpatialFamily:
     """The 3-D chain: state R (N, 3, 3), link orientations body to world."""
 
@@ -196,6 +184,7 @@ class SpatialFamily:
     ) -> None:
         self.t, self.env, self.mu, self.newton = tentacle, environment, mu, newton
         self.compiled = compiled
+        self._per_chain: dict[SpatialChain, tuple[Any, ...]] = {}
 
     def chain(self, length: float) -> SpatialChain:
         return spatial_chain_at(self.t, self.env, length)
@@ -212,26 +201,63 @@ class SpatialFamily:
     def state(self, eq: SpatialEquilibrium) -> FloatArray:
         return eq.R
 
+    def _data(self, chain: SpatialChain) -> tuple[Any, ...]:
+        """The kernel's per-chain inputs, built once per chain of the run (mu is fixed)."""
+        data = self._per_chain.get(chain)
+        if data is None:
+            mag = float(chain.fraction @ np.linalg.norm(self.mu, axis=1)[chain.segment])
+            data = (
+                chain.body_moments(self.mu),
+                chain.lever[:, None] * chain.e_ins,
+                chain.k_ref + chain._grav_scale,
+                mag,
+                float(np.mean(chain.stiffness)),
+            )
+            self._per_chain[chain] = data
+        return data
+
     def solve(self, chain: SpatialChain, state: FloatArray, B: FloatArray) -> SpatialEquilibrium:
         phi = np.empty((len(state), 3))
         _spatial_kernels.joint_rotations(np.ascontiguousarray(state), phi)
         opts = self.newton
-        return equilibrium(
-            chain,
-            phi,
-            self.mu,
-            B,
-            gradient_tol=opts.gradient_tol,
-            max_newton=opts.max_newton,
-            max_step=opts.max_step,
-            compiled=self.compiled,
+        if not self.compiled:
+            return equilibrium(
+                chain,
+                phi,
+                self.mu,
+                B,
+                gradient_tol=opts.gradient_tol,
+                max_newton=opts.max_newton,
+                max_step=opts.max_step,
+                compiled=False,
+            )
+        # spatial.equilibrium's compiled call, its checks and scales hoisted out of the loop
+        b, we, fixed, mag, scale = self._data(chain)
+        B = np.ascontiguousarray(B, dtype=np.float64)
+        tol = opts.gradient_tol * (fixed + mag * float(np.linalg.norm(B)))
+        R, _, D, off, out = _spatial_kernels.newton(
+            phi, chain.K, b, B, we, chain.g, tol, opts.max_newton, opts.max_step, scale
+        )
+        _spatial_kernels.joint_rotations(R, phi)
+        return SpatialEquilibrium(
+            R=R,
+            phi=phi,
+            torque_norm=float(out[1]),
+            converged=bool(out[2] > 0.5),
+            positive_definite=bool(out[3] > 0.5),
+            iterations=int(out[4]),
+            energy=float(out[0]),
+            hessian=BlockTridiagonal(D, off),
+            escaped_saddle=bool(out[5] > 0.5),
         )
 
     def carried_distance(self, trial: FloatArray, before: FloatArray, new: int) -> float:
         return self.distance(trial[new:], before) if len(before) else 0.0
 
     def distance(self, a: FloatArray, b: FloatArray) -> float:
-        return float(np.max(_rotation_angles(np.swapaxes(a, 1, 2) @ b)))
+        return float(
+            _spatial_kernels.max_rotation(np.ascontiguousarray(a), np.ascontiguousarray(b))
+        )
 
     def ramp_rate(self, chain: SpatialChain, dB: FloatArray) -> tuple[FloatArray, FloatArray]:
         return chain.body_moments(self.mu), np.asarray(dB, dtype=np.float64)
@@ -250,11 +276,11 @@ class SpatialFamily:
         return float(np.max(np.linalg.norm(direction, axis=1)))
 
     def advance(self, state: FloatArray, direction: FloatArray, t: float) -> FloatArray:
-        R = np.ascontiguousarray(state) @ so3_exp(t * direction)
-        phi = np.empty((len(R), 3))
-        _spatial_kernels.joint_rotations(R, phi)  # back onto SO(3) link by link
-        _spatial_kernels.orientations(phi, R)
-        return R
+        # R_j exp([t v_j]x), re-built from the joint rotations: stays on SO(3)
+        return _spatial_kernels.advance(
+            np.ascontiguousarray(state), np.ascontiguousarray(direction, dtype=np.float64),
+            float(t),
+        )
 
     def softest(self, eq: SpatialEquilibrium) -> FloatArray:
         _, v = eq.hessian.lowest()

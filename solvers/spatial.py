@@ -265,9 +265,20 @@ class BlockTridiagonal:
         return x.reshape(-1, 3)
 
     def lowest(self) -> tuple[float, FloatArray]:
-        """Smallest eigenvalue and its unit eigenvector (N, 3)."""
+        """Smallest eigenvalue and its unit eigenvector (N, 3), the vector's largest
+        component positive (compiled, O(N): _spatial_kernels.lowest_mode)."""
+        v = np.empty(3 * len(self.diag))
+        lam = _spatial_kernels.lowest_mode(
+            np.ascontiguousarray(self.diag), np.ascontiguousarray(self.off), v
+        )
+        return float(lam), v.reshape(-1, 3)
+
+    def lowest_dense(self) -> tuple[float, FloatArray]:
+        """As lowest, by a dense symmetric eigensolver (its reference)."""
         w, V = sla.eigh(self.full(), subset_by_index=[0, 0])
-        return float(w[0]), V[:, 0].reshape(-1, 3)
+        v = V[:, 0]
+        k = int(np.argmax(np.abs(v)))
+        return float(w[0]), (v if v[k] >= 0.0 else -v).reshape(-1, 3)
 
 
 # ------------------------------------------------------------------------------ chain

@@ -383,3 +383,22 @@ def test_check_on_rod_takes_a_3d_design() -> None:
     assert check.metrics.final_tip == pytest.approx(
         float(np.linalg.norm(rod.shapes[-1].points[-1] - final.points[-1])), rel=1e-12
     )
+
+
+def test_the_compiled_softest_mode_is_the_dense_eigensolvers() -> None:
+    """BlockTridiagonal.lowest (bisection on the inertia count, inverse iteration, Rayleigh
+    quotient; what the 3-D Newton and the saddle escape use) against LAPACK's eigh."""
+    from solvers.spatial import BlockTridiagonal
+
+    rng = np.random.default_rng(7)
+    for N in (1, 2, 5, 24):
+        for _ in range(3):
+            D = rng.normal(size=(N, 3, 3))
+            D = D + np.swapaxes(D, 1, 2)
+            H = BlockTridiagonal(D, rng.normal(size=(N - 1, 3, 3)))
+            w, V = np.linalg.eigh(H.full())
+            lam, v = H.lowest()
+            assert lam == pytest.approx(w[0], rel=1e-12, abs=1e-12)
+            assert abs(abs(float(v.reshape(-1) @ V[:, 0])) - 1.0) < 1e-12
+            flat = v.reshape(-1)
+            assert flat[np.argmax(np.abs(flat))] > 0.0  # the sign convention
