@@ -10,6 +10,11 @@ resolution) links of one material each. It converges at second order in the link
 continuation and snap-through detection, the clearances, is the same code as for the
 paper's one link per segment.
 
+In 3-D (a ``SpatialEnvironment``) the rod is the 3-D chain (spatial.py) at the same
+resolution: bending about both axes across the tentacle and torsion (k_t = k_b / (1 + nu)),
+the geometrically exact discretisation of a Kirchhoff rod with circular cross-section,
+second order as in the plane (tests/unit/test_forward3d.py); the same insertion rules.
+
 The optional magnetic dipole-dipole interaction between the magnetic parts of different
 segments (_dipole.py) makes the Hessian dense; the equilibrium solver then takes its dense
 path.
@@ -35,6 +40,7 @@ from .model import (
 from .path import ObstacleLike
 from .problem import DesignProblem, at_resolution
 from .result import DesignResult, Metrics, Shape
+from .spatial import SpatialEnvironment
 
 DEFAULT_ELEMENTS_PER_SEGMENT = 64  # shape error ~3 um on a strongly bent 4-segment design
 # the rod's continuation budget per insertion step: pushing out 64 links per segment takes
@@ -71,7 +77,7 @@ def rod_tentacle(
 
 def rod_insertion(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     magnetization: FloatArray,
     fields: FloatArray,
     obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),
@@ -85,7 +91,8 @@ def rod_insertion(
     """The follow-the-leader insertion of the rod (forward.insert on ``rod_tentacle``).
 
     ``tentacle``'s own links_per_segment and stiffness_rule are replaced; its geometry and
-    materials are the rod's. Shapes are position-indexed link by link (N = k E at step k).
+    materials are the rod's. Shapes are position-indexed link by link (N = k E at step k);
+    with a SpatialEnvironment magnetization and fields are (n, 3) and the shapes 3-D.
     """
     rod = rod_tentacle(tentacle, elements_per_segment)
     return insert(
@@ -103,7 +110,7 @@ def rod_insertion(
 
 def rod_simulate(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     magnetization: FloatArray,
     fields: FloatArray,
     obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),

@@ -402,3 +402,51 @@ def test_the_compiled_softest_mode_is_the_dense_eigensolvers() -> None:
             assert abs(abs(float(v.reshape(-1) @ V[:, 0])) - 1.0) < 1e-12
             flat = v.reshape(-1)
             assert flat[np.argmax(np.abs(flat))] > 0.0  # the sign convention
+
+
+def test_the_3d_ramp_predictor_is_the_equilibrium_tangent() -> None:
+    """The predictor direction (SpatialFamily.tangent: H^-1 of d(gradient)/ds) against
+    finite differences of equilibria re-solved along the field ramp B + s dB."""
+    from solvers.chains import SpatialFamily
+    from solvers.forward import DEFAULT_OPTIONS
+
+    t, env, mu, B = _random_3d(2)
+    st = insert(t, env, mu, B).states[-1]
+    ch, eq = st.chain, st.equilibrium
+    dB = np.array([0.002, -0.001, 0.0015])
+    fam = SpatialFamily(t, env, mu, DEFAULT_OPTIONS.newton)
+    v = fam.tangent(eq, fam.ramp_rate(ch, dB))
+    h = 1e-5
+
+    def at(s):
+        e = equilibrium(ch, eq.phi, mu, B[-1] + s * dB)
+        return Rotation.from_matrix(np.swapaxes(eq.R, 1, 2) @ e.R).as_rotvec()
+
+    fd = (at(h) - at(-h)) / (2 * h)
+    assert np.abs(fd - v).max() < 1e-6 * np.abs(v).max()
+    # and the predicted point, retracted on SO(3), is first-order accurate
+    pred = fam.advance(eq.R, v, 1e-3)
+    e = equilibrium(ch, eq.phi, mu, B[-1] + 1e-3 * dB)
+    assert fam.distance(pred, e.R) < 1e-3 * fam.magnitude(v) * 1e-2
+
+
+def test_3d_ramp_field_deadline_and_budget() -> None:
+    from dataclasses import replace
+
+    from solvers.errors import OutOfTime
+    from solvers.forward import DEFAULT_OPTIONS, ramp_field
+
+    t, env, mu, B = _random_3d(0)
+    ins = insert(t, env, mu, B)
+    st = ins.states[-1]
+    # ramping back to where the run started from (B(n-1)) and forth reaches the same shape
+    back, _ = ramp_field(st.chain, st.equilibrium, mu, B[-1], B[-2])
+    forth, snapped = ramp_field(st.chain, back, mu, B[-2], B[-1])
+    assert not snapped
+    assert np.abs(forth.phi - st.equilibrium.phi).max() < 1e-8
+    with pytest.raises(OutOfTime):
+        insert(t, env, mu, B, deadline=0.0)
+    starved = insert(t, env, mu, B, (), replace(DEFAULT_OPTIONS, max_continuation_steps=1))
+    assert not starved.success and starved.continuation_steps <= 3 * t.n_segments + 3
+    for s in starved.shapes:
+        assert np.all(np.isfinite(s.points)) and s.frames.shape == (len(s.joint_angles), 4)
