@@ -450,3 +450,35 @@ def test_3d_ramp_field_deadline_and_budget() -> None:
     assert not starved.success and starved.continuation_steps <= 3 * t.n_segments + 3
     for s in starved.shapes:
         assert np.all(np.isfinite(s.points)) and s.frames.shape == (len(s.joint_angles), 4)
+
+
+def test_a_planar_insertion_that_loses_stability_out_of_the_plane_snaps_in_3d() -> None:
+    """Found by search (seed 23 of the in-plane family above, one link per segment): the
+    planar insertion is smooth and stable, but at the end of the second push-out (under
+    B(1)) its equilibrium is unstable out of the plane (lambda_min < 0 in 3-D, > 0 in 2-D):
+    the 3-D insertion must report a snap-through at step 2."""
+    from solvers.chain import Chain, minimize
+
+    rng = np.random.default_rng(23)
+    n = 4
+    fm = rng.choice([0.001, 0.0015, 0.002, 0.003])
+    ang = rng.uniform(-math.pi, math.pi, n)
+    B = rng.normal(size=(n, 2)) * fm
+    t = Tentacle(n_segments=n)
+    mu = t.moment_magnitude * np.stack([np.cos(ang), np.sin(ang)], 1)
+    env = Environment()
+    senv = SpatialEnvironment.from_planar(env)
+    planar = insert(t, env, mu, B)
+    assert all(s.stable and not s.snap_through for s in planar.shapes)
+    # the planar equilibrium just pushed out to two segments, still under B(1)
+    ch = Chain.at_step(t, env, 2)
+    eq = minimize(ch, np.r_[0.0, np.cumsum(planar.shapes[0].joint_angles)], mu, B[0])
+    assert eq.converged and ch.stability(eq.hessian)[1] > 0.0
+    sch = SpatialChain.at_step(t, senv, 2)
+    R = Rotation.from_rotvec(np.c_[np.zeros((2, 2)), eq.theta]).as_matrix()
+    mu3 = np.c_[mu, np.zeros(n)]
+    g, H_fd = _fd_gradient_hessian(sch, _relative(R), mu3, np.r_[B[0], 0.0])
+    assert np.abs(g).max() < 1e-9 * t.reference_stiffness  # an equilibrium in 3-D too
+    assert np.linalg.eigvalsh(H_fd)[0] < 0.0  # ... but not a minimum
+    spatial = insert(t, senv, mu3, np.c_[B, np.zeros(n)])
+    assert spatial.shapes[1].snap_through and not spatial.shapes[0].snap_through
