@@ -483,15 +483,27 @@ def newton(
 
 # ------------------------------------------------------------------ stability (pencils)
 @njit(cache=True)
-def _count_below(HD, Hoff, MD, Moff, sigma, L, d):  # pragma: no cover - compiled
+def _band_of(D, off):  # pragma: no cover - compiled
+    """The lower band (3N, 6) of a block-tridiagonal matrix: Ab[i, k] = A[i, i - k]."""
+    n = 3 * D.shape[0]
+    Ab = np.zeros((n, _BAND + 1))
+    for i in range(n):
+        for k in range(min(i, _BAND) + 1):
+            Ab[i, k] = _entry(D, off, i, i - k)
+    return Ab
+
+
+@njit(cache=True)
+def _count_pencil(Ab, Mb, sigma, L, d):  # pragma: no cover - compiled
     """Eigenvalues of the pencil (H, M) below sigma: the negative pivots of the LDL^T of
-    H - sigma M (Sylvester's law of inertia), both block tridiagonal; L (n, 6), d (n,) work."""
-    n = 3 * HD.shape[0]
+    H - sigma M (Sylvester's law of inertia), from their lower bands Ab, Mb (3N, 6)
+    (_band_of); L (3N, 6) and d (3N,) are work space."""
+    n = Ab.shape[0]
     count = 0
     for i in range(n):
         lo = max(0, i - _BAND)
         for j in range(lo, i + 1):
-            s = _entry(HD, Hoff, i, j) - sigma * _entry(MD, Moff, i, j)
+            s = Ab[i, i - j] - sigma * Mb[i, i - j]
             for k in range(max(lo, j - _BAND), j):
                 s -= L[i, i - k] * L[j, j - k] * d[k]
             if i == j:
@@ -513,19 +525,21 @@ def pencil_min(HD, Hoff, MD, Moff):  # pragma: no cover - compiled
     n = 3 * HD.shape[0]
     L = np.zeros((n, 6))
     d = np.empty(n)
+    Ab = _band_of(HD, Hoff)
+    Mb = _band_of(MD, Moff)
     hi = np.inf
     for i in range(n):  # Rayleigh quotients of the unit vectors bound it from above
-        hi = min(hi, _entry(HD, Hoff, i, i) / _entry(MD, Moff, i, i))
+        hi = min(hi, Ab[i, 0] / Mb[i, 0])
     step = abs(hi) + 1e-300
     lo = hi - step
-    while _count_below(HD, Hoff, MD, Moff, lo, L, d) > 0:
+    while _count_pencil(Ab, Mb, lo, L, d) > 0:
         step *= 2.0
         lo = hi - step
     for _ in range(200):
         if hi - lo <= 1e-13 * max(abs(hi), abs(lo)):
             break
         mid = 0.5 * (lo + hi)
-        if _count_below(HD, Hoff, MD, Moff, mid, L, d) > 0:
+        if _count_pencil(Ab, Mb, mid, L, d) > 0:
             hi = mid
         else:
             lo = mid
@@ -566,11 +580,10 @@ def lowest_mode(D, off, v):  # pragma: no cover - compiled
     for a few dozen links."""
     N = D.shape[0]
     n = 3 * N
-    Ab = np.zeros((n, 6))
+    Ab = _band_of(D, off)
     size = 0.0
     for i in range(n):
-        for k in range(min(i, _BAND) + 1):
-            Ab[i, k] = _entry(D, off, i, i - k)
+        for k in range(_BAND + 1):
             size = max(size, abs(Ab[i, k]))
     Lw = np.zeros((n, 6))
     dw = np.empty(n)
