@@ -675,3 +675,27 @@ def advance(R, p, t):  # pragma: no cover - compiled
     out = np.empty_like(R)
     _retract(R, p, t, out, np.empty((R.shape[0], 3)))
     return out
+
+
+@njit(cache=True)
+def ramp_rhs(R, dB, b):  # pragma: no cover - compiled
+    """-(R_j^T dB) x b_j (N, 3): minus the rate of the link gradients along a field ramp."""
+    N = R.shape[0]
+    out = np.empty((N, 3))
+    for j in range(N):
+        be0 = R[j, 0, 0] * dB[0] + R[j, 1, 0] * dB[1] + R[j, 2, 0] * dB[2]
+        be1 = R[j, 0, 1] * dB[0] + R[j, 1, 1] * dB[1] + R[j, 2, 1] * dB[2]
+        be2 = R[j, 0, 2] * dB[0] + R[j, 1, 2] * dB[1] + R[j, 2, 2] * dB[2]
+        out[j, 0] = -(be1 * b[j, 2] - be2 * b[j, 1])
+        out[j, 1] = -(be2 * b[j, 0] - be0 * b[j, 2])
+        out[j, 2] = -(be0 * b[j, 1] - be1 * b[j, 0])
+    return out
+
+
+@njit(cache=True)
+def max_norm(v):  # pragma: no cover - compiled
+    """max_j |v_j| over the rows of v (N, 3)."""
+    best = 0.0
+    for j in range(v.shape[0]):
+        best = max(best, math.sqrt(v[j, 0] ** 2 + v[j, 1] ** 2 + v[j, 2] ** 2))
+    return best

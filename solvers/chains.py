@@ -185,6 +185,7 @@ class SpatialFamily:
         self.t, self.env, self.mu, self.newton = tentacle, environment, mu, newton
         self.compiled = compiled
         self._per_chain: dict[SpatialChain, tuple[Any, ...]] = {}
+        self._mu_norm = np.sqrt(np.sum(mu * mu, axis=1))
 
     def chain(self, length: float) -> SpatialChain:
         return spatial_chain_at(self.t, self.env, length)
@@ -196,7 +197,10 @@ class SpatialFamily:
         return len(state)
 
     def emerge(self, state: FloatArray, new: int) -> FloatArray:
-        return np.concatenate([np.broadcast_to(np.eye(3), (new, 3, 3)), state])
+        out = np.zeros((new + len(state), 3, 3))
+        out[:new, 0, 0] = out[:new, 1, 1] = out[:new, 2, 2] = 1.0
+        out[new:] = state
+        return out
 
     def state(self, eq: SpatialEquilibrium) -> FloatArray:
         return eq.R
@@ -205,13 +209,13 @@ class SpatialFamily:
         """The kernel's per-chain inputs, built once per chain of the run (mu is fixed)."""
         data = self._per_chain.get(chain)
         if data is None:
-            mag = float(chain.fraction @ np.linalg.norm(self.mu, axis=1)[chain.segment])
+            f = chain.fraction
             data = (
-                chain.body_moments(self.mu),
+                f[:, None] * self.mu[chain.segment],  # chain.body_moments(mu)
                 chain.lever[:, None] * chain.e_ins,
                 chain.k_ref + chain._grav_scale,
-                mag,
-                float(np.mean(chain.stiffness)),
+                float(f @ self._mu_norm[chain.segment]),
+                float(np.sum(chain.stiffness)) / len(f),
             )
             self._per_chain[chain] = data
         return data
@@ -260,7 +264,7 @@ class SpatialFamily:
         )
 
     def ramp_rate(self, chain: SpatialChain, dB: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return chain.body_moments(self.mu), np.asarray(dB, dtype=np.float64)
+        return self._data(chain)[0], np.ascontiguousarray(dB, dtype=np.float64)
 
     def tangent(
         self, eq: SpatialEquilibrium, rate: tuple[FloatArray, FloatArray]
@@ -269,11 +273,10 @@ class SpatialFamily:
             return None
         b, dB = rate
         # the magnetic part of link j's gradient is (R_j^T B) x b_j: linear in B
-        dg_ds = np.cross(np.swapaxes(eq.R, 1, 2) @ dB, b)
-        return eq.hessian.solve(-dg_ds)
+        return eq.hessian.solve(_spatial_kernels.ramp_rhs(np.ascontiguousarray(eq.R), dB, b))
 
     def magnitude(self, direction: FloatArray) -> float:
-        return float(np.max(np.linalg.norm(direction, axis=1)))
+        return float(_spatial_kernels.max_norm(np.ascontiguousarray(direction)))
 
     def advance(self, state: FloatArray, direction: FloatArray, t: float) -> FloatArray:
         # R_j exp([t v_j]x), re-built from the joint rotations: stays on SO(3)
