@@ -15,6 +15,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ._kernels import chain_layout
+
 _SMALL = 0.1  # as spatial._SMALL
 
 
@@ -699,3 +701,266 @@ def max_norm(v):  # pragma: no cover - compiled
     for j in range(v.shape[0]):
         best = max(best, math.sqrt(v[j, 0] ** 2 + v[j, 1] ** 2 + v[j, 2] ** 2))
     return best
+
+
+# ------------------------------------------------------- compiled push-out and field ramp
+# forward._Run.push and ._Run.ramp on the 3-D chain (chains.SpatialFamily), the Python
+# iteration over the chain interface being their reference: the same rules, the same
+# arithmetic (tests/unit/test_forward3d.py compares the two).
+_RES_U, _RES_GN, _RES_CONV, _RES_PD, _RES_SNAP, _RES_SOLVES, _RES_ITS = range(7)
+
+
+@njit(cache=True)
+def _layout(ell, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent,
+            nu, e, mu, mu_norm):  # pragma: no cover - compiled
+    """The 3-D chain with ``ell`` [m] outside (spatial.SpatialChain on chain.Chain's links):
+    K (N, 3, 3), body moments b (N, 3), gravity levers times e_ins (N, 3), the total mass
+    [kg], the moments' magnitude [A m^2] and the mean bending spring [N m/rad]."""
+    frac, seg, k, _, _, lever, total = chain_layout(
+        ell, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent
+    )
+    N = k.shape[0]
+    K = np.empty((N, 3, 3))
+    b = np.empty((N, 3))
+    we = np.empty((N, 3))
+    mag = 0.0
+    ksum = 0.0
+    for j in range(N):
+        kt = k[j] / (1.0 + nu)
+        for a in range(3):
+            for c in range(3):
+                K[j, a, c] = k[j] * (1.0 if a == c else 0.0) + (kt - k[j]) * (e[a] * e[c])
+            b[j, a] = frac[j] * mu[seg[j], a]
+            we[j, a] = lever[j] * e[a]
+        mag += frac[j] * mu_norm[seg[j]]
+        ksum += k[j]
+    return K, b, we, total, mag, ksum / N
+
+
+@njit(cache=True)
+def _solve_from(R0, K, b, B, we, gvec, tol, max_newton, max_step, scale):  # pragma: no cover
+    """Newton from the orientations R0 (chains.SpatialFamily.solve)."""
+    phi = np.empty((R0.shape[0], 3))
+    joint_rotations(R0, phi)
+    return newton(phi, K, b, B, we, gvec, tol, max_newton, max_step, scale)
+
+
+@njit(cache=True)
+def _escape3(R, D, off, K, b, B, we, gvec, tol, max_newton, max_step, scale):  # pragma: no cover
+    """forward._Run.escape_saddle: both ways along the softest mode (largest link rotation
+    0.05 rad), keep a minimum of lower energy (the first on a tie). Returns (R, D, off,
+    out, Newton iterations)."""
+    N = R.shape[0]
+    v = np.empty(3 * N)
+    lowest_mode(D, off, v)
+    vm = np.empty((N, 3))
+    for i in range(3 * N):
+        vm[i // 3, i % 3] = v[i]
+    vmax = max_norm(vm)
+    for j in range(N):
+        for a in range(3):
+            vm[j, a] = vm[j, a] / vmax
+    R1, _, D1, o1, out1 = _solve_from(advance(R, vm, 0.05), K, b, B, we, gvec, tol,
+                                      max_newton, max_step, scale)
+    R2, _, D2, o2, out2 = _solve_from(advance(R, vm, -0.05), K, b, B, we, gvec, tol,
+                                      max_newton, max_step, scale)
+    its = int(out1[_OUT_IT]) + int(out2[_OUT_IT])
+    pd1, pd2 = out1[_OUT_PD] > 0.5, out2[_OUT_PD] > 0.5
+    if (pd2 and not pd1) or (pd2 == pd1 and -out2[_OUT_U] > -out1[_OUT_U]):
+        return R2, D2, o2, out2, its
+    return R1, D1, o1, out1, its
+
+
+@njit(cache=True)
+def push(R0, ell_from, ell_to, B, mu, node, mlen, myoung, mdens, mfrac, mseg, area,
+         second_moment, consistent, nu, e, gvec, g_norm, k_ref, gradient_tol, max_newton,
+         max_step, push_per_segment, push_tol, max_push_refinement, link_length,
+         budget):  # pragma: no cover - compiled
+    """Grow the outside length from ell_from to ell_to [m] under the field B (3,) [T]
+    (forward._Run.push over chains.SpatialFamily, its reference): the emerging links leave
+    the introducer straight (R = I), the links already out carried distally with their
+    orientations; a piece whose carried links rotate by more than push_tol [rad], that lands
+    off a minimum or whose descent left a saddle is halved, and a jump that survives the
+    finest piece is a snap-through. Returns (R, D, off, [U, torque norm, converged, pd,
+    snapped, solves, Newton iterations])."""
+    mu_norm = np.empty(mu.shape[0])
+    for s in range(mu.shape[0]):
+        mu_norm[s] = math.sqrt(mu[s, 0] * mu[s, 0] + mu[s, 1] * mu[s, 1] + mu[s, 2] * mu[s, 2])
+    B_abs = math.sqrt(B[0] * B[0] + B[1] * B[1] + B[2] * B[2])
+    span = ell_to - ell_from
+    min_piece = span / 2.0**max_push_refinement
+    ell = ell_from
+    piece = max(span / max(1, push_per_segment), link_length)
+    th = R0.copy()
+    snapped = False
+    solves = 0
+    its = 0
+    have = False
+    D = np.zeros((0, 3, 3))
+    off = np.zeros((0, 3, 3))
+    info = np.zeros(6)
+    while ell < ell_to and solves < budget:
+        piece = min(piece, ell_to - ell)
+        target = ell_to if ell_to - (ell + piece) < 1e-3 * min_piece else ell + piece
+        K, b, we, total, mag, scale = _layout(target, node, mlen, myoung, mdens, mfrac, mseg,
+                                              area, second_moment, consistent, nu, e, mu,
+                                              mu_norm)
+        N = K.shape[0]
+        tol = gradient_tol * (k_ref + total * g_norm * target + mag * B_abs)
+        new = N - th.shape[0]
+        start = np.zeros((N, 3, 3))
+        for j in range(new):
+            start[j, 0, 0] = start[j, 1, 1] = start[j, 2, 2] = 1.0
+        start[new:] = th
+        R2, _, D2, o2, out2 = _solve_from(start, K, b, B, we, gvec, tol, max_newton,
+                                          max_step, scale)
+        solves += 1
+        its += int(out2[_OUT_IT])
+        moved = max_rotation(R2[new:], th) if th.shape[0] > 0 else 0.0
+        if (
+            out2[_OUT_CONV] > 0.5
+            and out2[_OUT_PD] > 0.5
+            and out2[_OUT_SADDLE] < 0.5
+            and moved <= push_tol
+        ):
+            th, D, off, info, ell, have = R2, D2, o2, out2, target, True
+            piece *= 2.0
+            continue
+        if piece > min_piece * 1.0001:
+            piece *= 0.5
+            continue
+        # the tracked branch ended inside the finest piece: the chain jumps
+        snapped = True
+        if out2[_OUT_PD] < 0.5:
+            R2, D2, o2, out2, more = _escape3(R2, D2, o2, K, b, B, we, gvec, tol, max_newton,
+                                              max_step, scale)
+            solves += 2
+            its += more
+        th, D, off, info, ell, have = R2, D2, o2, out2, target, True
+        piece = span
+    if not have or ell < ell_to:
+        # budget spent: relax once at the full length, reported not converged
+        K, b, we, total, mag, scale = _layout(ell_to, node, mlen, myoung, mdens, mfrac, mseg,
+                                              area, second_moment, consistent, nu, e, mu,
+                                              mu_norm)
+        N = K.shape[0]
+        tol = gradient_tol * (k_ref + total * g_norm * ell_to + mag * B_abs)
+        new = N - th.shape[0]
+        start = np.zeros((N, 3, 3))
+        for j in range(new):
+            start[j, 0, 0] = start[j, 1, 1] = start[j, 2, 2] = 1.0
+        start[new:] = th
+        th, _, D, off, info = _solve_from(start, K, b, B, we, gvec, tol, max_newton, max_step,
+                                          scale)
+        solves += 1
+        its += int(info[_OUT_IT])
+        info[_OUT_CONV] = 0.0
+    res = np.empty(7)
+    res[_RES_U] = info[_OUT_U]
+    res[_RES_GN] = info[_OUT_GN]
+    res[_RES_CONV] = info[_OUT_CONV]
+    res[_RES_PD] = info[_OUT_PD]
+    res[_RES_SNAP] = 1.0 if snapped else 0.0
+    res[_RES_SOLVES] = solves
+    res[_RES_ITS] = its
+    return th, D, off, res
+
+
+@njit(cache=True)
+def ramp(R0, D0, off0, pd0, K, b, we, gvec, B_from, B_to, fixed, mag, scale, gradient_tol,
+         max_newton, max_step, max_predicted_step, corrector_tol, min_ramp_step,
+         budget):  # pragma: no cover - compiled
+    """Track the equilibrium R0 (Hessian D0, off0; pd0 positive definite) while the field
+    moves linearly from B_from to B_to (forward._Run.ramp over chains.SpatialFamily, its
+    reference): predictor along the tangent -H^-1 d(gradient)/ds retracted on SO(3),
+    capped at max_predicted_step [rad]; a corrector landing off a minimum, after leaving a
+    saddle or further than corrector_tol [rad] from the prediction halves the step; below
+    min_ramp_step the branch is lost (snap-through). ``fixed`` [N m] is k_ref plus the
+    gravity scale, ``mag`` [A m^2] the moments' magnitude (the tolerance's scale).
+    Returns (R, D, off, [U, torque norm, converged, pd, snapped, solves, iterations])."""
+    N = R0.shape[0]
+    n = 3 * N
+    dB = np.empty(3)
+    for a in range(3):
+        dB[a] = B_to[a] - B_from[a]
+    R, D, off = R0, D0, off0
+    pd = pd0
+    info = np.zeros(6)
+    info[_OUT_PD] = 1.0 if pd0 else 0.0
+    info[_OUT_CONV] = 1.0
+    s, ds = 0.0, 1.0
+    snapped = False
+    solves = 0
+    its = 0
+    x = np.empty(n)
+    Lw = np.zeros((n, 6))
+    Bn = np.empty(3)
+    tangent = np.empty((N, 3))
+    while s < 1.0 and solves < budget:
+        ds = min(ds, 1.0 - s)
+        ok = False
+        if pd:
+            rhs = ramp_rhs(R, dB, b)
+            ok = solve_spd(D, off, rhs.reshape(n), x, Lw)
+        if ok:
+            for i in range(n):
+                tangent[i // 3, i % 3] = x[i]
+            tn = max_norm(tangent)
+            if tn * ds > max_predicted_step:
+                ds = min(max(max_predicted_step / tn, min_ramp_step), 1.0 - s)
+            pred = advance(R, tangent, ds)
+        else:
+            pred = R
+        for a in range(3):
+            Bn[a] = B_from[a] + (s + ds) * dB[a]
+        tol = gradient_tol * (fixed + mag * math.sqrt(Bn[0] ** 2 + Bn[1] ** 2 + Bn[2] ** 2))
+        R2, _, D2, o2, out2 = _solve_from(pred, K, b, Bn, we, gvec, tol, max_newton,
+                                          max_step, scale)
+        solves += 1
+        its += int(out2[_OUT_IT])
+        if (
+            out2[_OUT_CONV] > 0.5
+            and out2[_OUT_PD] > 0.5
+            and out2[_OUT_SADDLE] < 0.5
+            and max_rotation(R2, pred) <= corrector_tol
+        ):
+            R, D, off, info = R2, D2, o2, out2
+            pd = True
+            s += ds
+            ds = min(2.0 * ds, 1.0)
+            continue
+        if ds > min_ramp_step * 1.0001:
+            ds *= 0.5
+            continue
+        # the tracked branch ended inside the smallest ramp step: the chain jumps
+        snapped = True
+        R, _, D, off, info = _solve_from(R, K, b, Bn, we, gvec, tol, max_newton, max_step,
+                                         scale)
+        solves += 1
+        its += int(info[_OUT_IT])
+        if info[_OUT_PD] < 0.5:
+            R, D, off, info, more = _escape3(R, D, off, K, b, Bn.copy(), we, gvec, tol,
+                                             max_newton, max_step, scale)
+            solves += 2
+            its += more
+        pd = info[_OUT_PD] > 0.5
+        s += ds
+        ds = 1.0
+    if s < 1.0:  # budget spent mid-ramp: relax at the final field, not converged
+        tol = gradient_tol * (
+            fixed + mag * math.sqrt(B_to[0] ** 2 + B_to[1] ** 2 + B_to[2] ** 2)
+        )
+        R, _, D, off, info = _solve_from(R, K, b, B_to, we, gvec, tol, max_newton, max_step,
+                                         scale)
+        solves += 1
+        its += int(info[_OUT_IT])
+        info[_OUT_CONV] = 0.0
+    res = np.empty(7)
+    res[_RES_U] = info[_OUT_U]
+    res[_RES_GN] = info[_OUT_GN]
+    res[_RES_CONV] = info[_OUT_CONV]
+    res[_RES_PD] = info[_OUT_PD]
+    res[_RES_SNAP] = 1.0 if snapped else 0.0
+    res[_RES_SOLVES] = solves
+    res[_RES_ITS] = its
+    return R, D, off, res

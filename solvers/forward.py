@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _kernels
+from . import _kernels, _spatial_kernels
 from .chain import (
     DEFAULT_NEWTON,
     Chain,
@@ -60,6 +60,7 @@ from .model import (
 from .path import ObstacleLike, as_obstacles, clearance
 from .result import Shape
 from .spatial import (
+    BlockTridiagonal,
     SpatialChain,
     SpatialEnvironment,
     SpatialEquilibrium,
@@ -99,6 +100,10 @@ class ForwardOptions:
 
 
 DEFAULT_OPTIONS = ForwardOptions()
+
+# the 3-D push-out and ramp in the compiled kernels (_spatial_kernels.push, .ramp); False runs
+# their reference, the chain-interface iteration here around the compiled Newton (tests)
+_SPATIAL_KERNELS = True
 
 
 @dataclass(slots=True)
@@ -158,11 +163,15 @@ class _Run:
         self.mu = mu = np.ascontiguousarray(mu, dtype=np.float64)
         self.dipole = dipole_interaction
         self.family: ChainFamily
+        self.spatial_kernels = False
         if isinstance(environment, SpatialEnvironment):
             self.family = SpatialFamily(
                 tentacle, environment, mu, opts.newton, compiled=compiled is not False
             )
-            self.compiled = False  # no compiled 3-D push or ramp: the interface's iteration
+            self.compiled = False  # the planar kernels
+            self.spatial_kernels = compiled is not False and _SPATIAL_KERNELS
+            self.mesh = mesh_of(tentacle)
+            self.g_norm = float(np.linalg.norm(environment.g))
         else:
             self.compiled = compiled is not False and not dipole_interaction
             self.family = PlanarFamily(
@@ -215,6 +224,8 @@ class _Run:
         """
         if self.compiled:
             return self._push_compiled(state, length_from, length_to, B)
+        if self.spatial_kernels:
+            return self._push_spatial(state, length_from, length_to, B)
         opts, fam = self.opts, self.family
         span = length_to - length_from
         min_piece = span / 2**opts.max_push_refinement
@@ -315,6 +326,94 @@ class _Run:
             hessian=Tridiagonal(hd, chain._bend_off),
         )
 
+    def _push_spatial(
+        self, R: FloatArray, length_from: float, length_to: float, B: FloatArray
+    ) -> tuple[SpatialChain, SpatialEquilibrium, bool]:
+        """The push of ``push`` on the 3-D chain in the compiled kernel."""
+        opts, t, mesh = self.opts, self.t, self.mesh
+        env = self.env
+        R, D, off, res = _spatial_kernels.push(
+            np.ascontiguousarray(R, dtype=np.float64),
+            float(length_from),
+            float(length_to),
+            np.ascontiguousarray(B, dtype=np.float64),
+            self.mu,
+            mesh.node,
+            mesh.length,
+            mesh.young,
+            mesh.density,
+            mesh.fraction,
+            mesh.segment,
+            t.area,
+            t.second_moment,
+            t.stiffness_rule is StiffnessRule.CONSISTENT,
+            float(getattr(t, "poisson_ratio", 0.5)),
+            env.e_ins,
+            env.g,
+            self.g_norm,
+            t.reference_stiffness,
+            opts.newton.gradient_tol,
+            opts.newton.max_newton,
+            opts.newton.max_step,
+            opts.push_per_segment,
+            opts.push_tol,
+            opts.max_push_refinement,
+            t.link_length,
+            self.cap - self.steps,
+        )
+        chain = self.chain(length_to)
+        return chain, self._settle_spatial(R, D, off, res), bool(res[4] > 0.5)
+
+    def _settle_spatial(
+        self, R: FloatArray, D: FloatArray, off: FloatArray, res: FloatArray
+    ) -> SpatialEquilibrium:
+        """The SpatialEquilibrium a compiled 3-D push or ramp ended on (``res`` as in
+        _settle), its solves and iterations counted against the budget."""
+        self.steps += int(res[5])
+        self.newton += int(res[6])
+        phi = np.empty((len(R), 3))
+        _spatial_kernels.joint_rotations(R, phi)
+        return SpatialEquilibrium(
+            R=R,
+            phi=phi,
+            torque_norm=float(res[1]),
+            converged=bool(res[2] > 0.5),
+            positive_definite=bool(res[3] > 0.5),
+            iterations=int(res[6]),
+            energy=float(res[0]),
+            hessian=BlockTridiagonal(D, off),
+        )
+
+    def _ramp_spatial(
+        self, chain: SpatialChain, eq: SpatialEquilibrium, B_from: FloatArray, B_to: FloatArray
+    ) -> tuple[SpatialEquilibrium, bool]:
+        """The ramp of ``ramp`` on the 3-D chain in the compiled kernel."""
+        opts = self.opts
+        b, we, fixed, mag, scale = self.family._data(chain)  # type: ignore[attr-defined]
+        R, D, off, res = _spatial_kernels.ramp(
+            np.ascontiguousarray(eq.R, dtype=np.float64),
+            np.ascontiguousarray(eq.hessian.diag),
+            np.ascontiguousarray(eq.hessian.off),
+            bool(eq.positive_definite),
+            chain.K,
+            b,
+            we,
+            chain.g,
+            np.ascontiguousarray(B_from, dtype=np.float64),
+            np.ascontiguousarray(B_to, dtype=np.float64),
+            fixed,
+            mag,
+            scale,
+            opts.newton.gradient_tol,
+            opts.newton.max_newton,
+            opts.newton.max_step,
+            opts.max_predicted_step,
+            opts.corrector_tol,
+            opts.min_ramp_step,
+            self.cap - self.steps,
+        )
+        return self._settle_spatial(R, D, off, res), bool(res[4] > 0.5)
+
     def ramp(
         self,
         chain: Any,
@@ -335,6 +434,8 @@ class _Run:
             return eq, False
         if self.compiled:
             return self._ramp_compiled(chain, eq, B_from, B_to)
+        if self.spatial_kernels:
+            return self._ramp_spatial(chain, eq, B_from, B_to)
         rate = fam.ramp_rate(chain, dB)
         s, ds = 0.0, 1.0
         snapped = False

@@ -482,3 +482,36 @@ def test_a_planar_insertion_that_loses_stability_out_of_the_plane_snaps_in_3d() 
     assert np.linalg.eigvalsh(H_fd)[0] < 0.0  # ... but not a minimum
     spatial = insert(t, senv, mu3, np.c_[B, np.zeros(n)])
     assert spatial.shapes[1].snap_through and not spatial.shapes[0].snap_through
+
+
+@pytest.mark.parametrize("L", [1, 4])
+def test_the_compiled_3d_push_and_ramp_follow_the_interface_iteration(
+    L: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """_spatial_kernels.push/ramp against their reference, forward._Run's iteration over
+    chains.SpatialFamily (both around the compiled Newton): the same shapes, flags and
+    solve counts, snap-throughs included."""
+    import solvers.forward as fw
+
+    cases = [_random_3d(seed, n=4, L=L) for seed in (0, 5)]
+    t = Tentacle(n_segments=1)
+    C = t.moment_magnitude
+    kb = float(SpatialChain.at_step(t, ZERO_G, 1).stiffness[0])
+    cases.append((t, ZERO_G, np.array([[C, 0.0, 0.0]]), np.array([[-0.85 * kb / C, 0, 0]])))
+    snaps = 0
+    for t, env, mu, B in cases:
+        monkeypatch.setattr(fw, "_SPATIAL_KERNELS", True)
+        a = insert(t, env, mu, B)
+        monkeypatch.setattr(fw, "_SPATIAL_KERNELS", False)
+        b = insert(t, env, mu, B)
+        assert (a.continuation_steps, a.newton_iterations) == (
+            b.continuation_steps, b.newton_iterations
+        )
+        for x, y in zip(a.shapes, b.shapes, strict=True):
+            assert np.abs(x.points - y.points).max() < 1e-15
+            assert np.abs(x.frames - y.frames).max() < 1e-13
+            assert (x.snap_through, x.stable, x.converged) == (
+                y.snap_through, y.stable, y.converged
+            )
+            snaps += x.snap_through
+    assert snaps >= 2  # the snap-through paths are compared too
