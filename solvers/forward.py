@@ -26,9 +26,13 @@ descent finds. Snap-through is reported on the step's shape. The work is bounded
 never loops and never raises for a hard case (a step whose budget ran out is relaxed once and
 reported as not converged, ``Shape.converged``).
 
-The push-out, the ramp and Newton run in compiled kernels (_kernels.py); the NumPy iteration
-here (``compiled=False``) is their reference, follows the same rules, reports the same flags,
-and solves the chains with dipole interaction (dense Hessians) that the kernels do not.
+The rules are written once, against the chain interface of chains.py (the planar chain's
+absolute angles, the 3-D chain's link rotations in SO(3): DESIGN.md §8), and run for a
+``SpatialEnvironment`` as for the plane. The push-out, the ramp and Newton run in compiled
+kernels (_kernels.py for the plane, _spatial_kernels.py in 3-D); the iteration here over the
+chain interface (``compiled=False``) is their reference, follows the same rules, reports the
+same flags, and solves the chains with dipole interaction (dense Hessians) that the kernels
+do not.
 """
 
 from __future__ import annotations
@@ -146,8 +150,10 @@ class _Run:
     _kernels.ramp) unless the chain has a dipole term (a dense Hessian); False runs the
     interface's iteration, which is the kernels' reference (tests/unit/test_kernels.py) and
     the dipole chains' solver. Both follow the same rules and report the same flags. For
-    the 3-D chain the iteration runs here around the compiled Newton
-    (_spatial_kernels.newton; ``compiled=False``: spatial.equilibrium's NumPy reference).
+    the 3-D chain ``compiled`` None runs them in _spatial_kernels.push and .ramp
+    (bit-identical to the interface iteration around the compiled Newton, which
+    ``_SPATIAL_KERNELS = False`` selects); False runs the interface iteration around
+    spatial.equilibrium's NumPy reference.
     """
 
     def __init__(
