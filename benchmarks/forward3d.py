@@ -5,11 +5,12 @@
 Per (n, L): random in-plane designs (fields ~2 mT) run by the planar compiled path (the
 push-out and ramp kernels, today's cost), the planar NumPy reference (the chain-interface
 iteration, compiled=False), and the 3-D engine on the same design embedded in z = 0; then
-random out-of-plane designs by the 3-D engine. Medians over rounds of process CPU time per
-insertion [ms], interleaved in one process, and the ratios to the planar compiled path (the
-meaningful numbers on a shared machine). Also the corrector solves per insertion: the 3-D
-engine's continuation loop runs in Python around the compiled Newton, so its cost per
-solve, not the solve count, is what a compiled 3-D push/ramp would remove.
+random out-of-plane designs by the 3-D engine (compiled push-out and ramp). Medians over
+rounds of process CPU time per insertion [ms], interleaved in one process, and the ratios
+to the planar compiled path (the meaningful numbers on a shared machine). Also the
+corrector solves per insertion: an in-plane design that stays stable in 3-D takes exactly
+the planar solves; the 3-D engine takes more where the planar branch turns unstable out of
+the plane (halved pieces and ramp steps, snap-throughs).
 
 ``--rod`` adds the slow sweep: a 3-D design on the rod at 8, 16, 32, 64 links per segment,
 the largest point distance to 64 and the ratios (second order: 63/15 = 4.2, 15/3 = 5).
