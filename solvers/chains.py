@@ -205,8 +205,11 @@ class SpatialFamily:
     def state(self, eq: SpatialEquilibrium) -> FloatArray:
         return eq.R
 
-    def _data(self, chain: SpatialChain) -> tuple[Any, ...]:
-        """The kernel's per-chain inputs, built once per chain of the run (mu is fixed)."""
+    def kernel_inputs(self, chain: SpatialChain) -> tuple[Any, ...]:
+        """The compiled Newton's per-chain inputs, built once per chain of the run (mu is
+        fixed): body moments b (N, 3) [A m^2], gravity levers times e_ins (N, 3) [kg m],
+        k_ref plus the gravity scale [N m], the moments' magnitude [A m^2] (the tolerance
+        scales with it times |B|) and the mean bending spring [N m/rad]."""
         data = self._per_chain.get(chain)
         if data is None:
             f = chain.fraction
@@ -236,7 +239,7 @@ class SpatialFamily:
                 compiled=False,
             )
         # spatial.equilibrium's compiled call, its checks and scales hoisted out of the loop
-        b, we, fixed, mag, scale = self._data(chain)
+        b, we, fixed, mag, scale = self.kernel_inputs(chain)
         B = np.ascontiguousarray(B, dtype=np.float64)
         tol = opts.gradient_tol * (fixed + mag * float(np.linalg.norm(B)))
         R, _, D, off, out = _spatial_kernels.newton(
@@ -264,7 +267,7 @@ class SpatialFamily:
         )
 
     def ramp_rate(self, chain: SpatialChain, dB: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return self._data(chain)[0], np.ascontiguousarray(dB, dtype=np.float64)
+        return self.kernel_inputs(chain)[0], np.ascontiguousarray(dB, dtype=np.float64)
 
     def tangent(
         self, eq: SpatialEquilibrium, rate: tuple[FloatArray, FloatArray]

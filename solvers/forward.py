@@ -395,7 +395,7 @@ class _Run:
     ) -> tuple[SpatialEquilibrium, bool]:
         """The ramp of ``ramp`` on the 3-D chain in the compiled kernel."""
         opts = self.opts
-        b, we, fixed, mag, scale = self.family._data(chain)  # type: ignore[attr-defined]
+        b, we, fixed, mag, scale = self.family.kernel_inputs(chain)  # type: ignore[attr-defined]
         R, D, off, res = _spatial_kernels.ramp(
             np.ascontiguousarray(eq.R, dtype=np.float64),
             np.ascontiguousarray(eq.hessian.diag),
