@@ -9,6 +9,7 @@ from .chain import Chain, StepModel
 from .design import design, least_squares_fields, simulate_design
 from .errors import OutOfTime, ProblemError, SubproblemSolveError
 from .forward import ForwardOptions, insert, simulate
+from .geometry import Lumen, Sphere, SurfaceMesh, Tube, tube_mesh
 from .metrics import compute_metrics, paper_residual
 from .model import (
     Environment,
@@ -20,11 +21,14 @@ from .model import (
 )
 from .path import (
     DesiredPath,
+    NearestPair,
     Obstacle,
     Wall,
     clearance,
     desired_from_angles,
     desired_from_points,
+    nearest_pairs,
+    obstacle_clearances,
 )
 from .problem import DesignOptions, DesignProblem
 from .result import (
@@ -55,16 +59,21 @@ __all__ = [
     "Environment",
     "ForwardOptions",
     "IterationRecord",
+    "Lumen",
     "Material",
     "Metrics",
+    "NearestPair",
     "Obstacle",
     "OutOfTime",
     "ProblemError",
     "Shape",
+    "Sphere",
     "StepModel",
     "StiffnessRule",
     "SubproblemSolveError",
+    "SurfaceMesh",
     "Tentacle",
+    "Tube",
     "Wall",
     "assess",
     "axial_magnetization",
@@ -78,7 +87,10 @@ __all__ = [
     "list_scenarios",
     "load_scenario",
     "magnetization_angles",
+    "nearest_pairs",
+    "obstacle_clearances",
     "paper_residual",
     "simulate",
     "simulate_design",
+    "tube_mesh",
 ]

@@ -1,9 +1,19 @@
-"""Desired path -> desired rigid-link chain; obstacles (circles, walls) and clearance.
+"""Desired path -> desired rigid-link chain; obstacles and clearance, in the plane and in 3-D.
 
 A path is a polyline in metres from the insertion point (the origin). The desired chain puts
 its joints on the path, consecutive joints one link length apart (chords), so the desired
 absolute angle of link j is the direction of chord j measured from ``e_ins``. With
 follow-the-leader insertion the desired shape at step k is the first ``k L`` links of it.
+
+In 3-D (a ``SpatialEnvironment``) the chords are found the same way; the desired link
+orientations are the minimal-twist (parallel-transport) frames along them: R_j is R_{j-1}
+turned by the least rotation taking chord j-1 onto chord j (R_{-1} = I, chord -1 = e_ins),
+so every joint rotation phi_j is a pure bend (no component along e_ins). The desired shape's
+twist is free (errors are on positions only); these frames are one representative.
+
+Planar obstacles are ``Obstacle`` (circle) and ``Wall``; 3-D ones (``solvers.geometry``)
+``Sphere``, ``Tube``, ``Lumen`` and ``SurfaceMesh``. The clearance functions take (N+1, 2) or
+(N+1, 3) points and the obstacles of that dimension.
 """
 
 from __future__ import annotations
@@ -13,9 +23,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import geometry
 from .errors import ProblemError
+from .geometry import Lumen, Sphere, SurfaceMesh, Tube
 from .model import MAX_SEGMENTS, Environment, FloatArray, Tentacle, cross2, kinematics
 from .result import Contact
+from .spatial import SpatialEnvironment, so3_exp
 
 ORIGIN_TOLERANCE = 1e-6  # [m] a path must start this close to the insertion point
 VALIDITY_LIMIT_RAD = math.radians(15.0)  # the paper saw the rigid-link model fail beyond this
@@ -68,25 +81,32 @@ class Wall:
         object.__setattr__(self, "points", P)
 
 
-ObstacleLike = Obstacle | Wall
+ObstacleLike = Obstacle | Wall | Sphere | Tube | Lumen | SurfaceMesh
+PLANAR_OBSTACLES = (Obstacle, Wall)
 
 
 def as_obstacles(obstacles: object) -> tuple[ObstacleLike, ...]:
-    """The obstacles as this module's types (walls and circles as they are; anything with
-    ``.center`` and ``.radius`` as a circle), or ProblemError naming the offending one."""
+    """The obstacles as this module's types (walls, circles and the 3-D obstacles as they are;
+    anything with ``.center`` and ``.radius`` as a circle, or a sphere if its centre has three
+    components), or ProblemError naming the offending one."""
     out: list[ObstacleLike] = []
     for i, o in enumerate(tuple(obstacles)):  # type: ignore[call-overload]
-        if isinstance(o, Wall | Obstacle):
+        if isinstance(o, PLANAR_OBSTACLES + geometry.SPATIAL_OBSTACLES):
             out.append(o)
             continue
         try:
             c = np.asarray(o.center, dtype=np.float64)
-            out.append(Obstacle(center=(float(c[0]), float(c[1])), radius=float(o.radius)))
+            if c.shape == (3,):
+                centre = (float(c[0]), float(c[1]), float(c[2]))
+                out.append(Sphere(center=centre, radius=float(o.radius)))
+            else:
+                out.append(Obstacle(center=(float(c[0]), float(c[1])), radius=float(o.radius)))
         except ProblemError as exc:
             raise ProblemError(str(exc), ("obstacles", i)) from exc
         except (AttributeError, TypeError, ValueError, IndexError) as exc:
             raise ProblemError(
-                "an obstacle needs .center (2,) [m] and .radius [m], or is a Wall",
+                "an obstacle needs .center (2,) or (3,) [m] and .radius [m], or is a Wall, "
+                "Tube, Lumen or SurfaceMesh",
                 ("obstacles", i),
             ) from exc
     return tuple(out)
@@ -94,7 +114,10 @@ def as_obstacles(obstacles: object) -> tuple[ObstacleLike, ...]:
 
 @dataclass(frozen=True, slots=True)
 class DesiredPath:
-    """The desired final chain: joint_angles (N,) [rad] position-indexed, points (N+1, 2) [m].
+    """The desired final chain: joint_angles (N,) [rad] position-indexed, points (N+1, 2) [m];
+    in 3-D joint_angles are the joint rotation vectors phi (N, 3) [rad] (body frame of the
+    previous link, DESIGN.md section 8) of the minimal-twist frames, points (N+1, 3) [m] and
+    orientations (N, 3, 3) the links' R_j (body to world).
 
     notes: sentences for the user about how the path was turned into the chain (a part of
     the path not followed, a straight extension past its end), to be reported as warnings;
@@ -106,19 +129,36 @@ class DesiredPath:
     points: FloatArray
     notes: tuple[str, ...] = ()
     extension: float = 0.0
+    orientations: FloatArray | None = None
+
+    @property
+    def dim(self) -> int:
+        """2 (planar) or 3."""
+        return int(self.points.shape[1])
 
     def at_step(self, step: int, links_per_segment: int) -> FloatArray:
-        """Desired joint angles at insertion step k (follow-the-leader): the first k L."""
+        """Desired joint angles at insertion step k (follow-the-leader): the first k L (rows
+        of phi in 3-D)."""
         return self.joint_angles[: step * links_per_segment]
 
 
-def _as_points(points: object) -> FloatArray:
+def _fmt(p: FloatArray) -> str:
+    """A point for a message: (x, y) or (x, y, z) [m]."""
+    return "(" + ", ".join(f"{float(v):.4g}" for v in p) + ")"
+
+
+def _as_points(points: object, dim: int = 2) -> FloatArray:
     try:
         P = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ProblemError("path points must be numbers", ("path", "points_m")) from exc
-    if P.ndim != 2 or P.shape[1] != 2:
-        raise ProblemError("path points must be a list of [x, y] pairs", ("path", "points_m"))
+    if P.ndim != 2 or P.shape[1] != dim:
+        raise ProblemError(
+            "path points must be a list of [x, y] pairs"
+            if dim == 2
+            else "path points must be a list of [x, y, z] triples (a 3-D environment)",
+            ("path", "points_m"),
+        )
     if len(P) < 2:
         raise ProblemError("a path needs at least two points", ("path", "points_m"))
     if len(P) > MAX_PATH_POINTS:
@@ -129,9 +169,10 @@ def _as_points(points: object) -> FloatArray:
     if bad.size:
         raise ProblemError("path points must be finite", ("path", "points_m", int(bad[0])))
     if np.linalg.norm(P[0]) > ORIGIN_TOLERANCE:
+        origin = "(0, 0)" if dim == 2 else "(0, 0, 0)"
+        start = ", ".join(f"{float(v):.6g}" for v in P[0])
         raise ProblemError(
-            "the path must start at the insertion point (0, 0); "
-            f"it starts at ({P[0, 0]:.6g}, {P[0, 1]:.6g}) m",
+            f"the path must start at the insertion point {origin}; it starts at ({start}) m",
             ("path", "points_m", 0),
         )
     return P
@@ -145,7 +186,8 @@ class SegmentLimitError(ProblemError):
 def chord_walk(P: FloatArray, h: float, max_chords: int) -> FloatArray:
     """Joints on the polyline P, consecutive ones exactly h apart (Euclidean), from P[0].
 
-    Returns (m+1, 2) joint positions, m <= max_chords the number of whole chords that fit.
+    Returns (m+1, dim) joint positions, m <= max_chords the number of whole chords that fit
+    (P (M, 2) or (M, 3): the walk is the same in the plane and in space).
     Each next joint is the first point of the polyline, beyond the current one, on the circle
     of radius h around the current joint.
     """
@@ -209,6 +251,47 @@ def _mm(x: float) -> str:
     return f"{x * 1e3:.1f} mm"
 
 
+def minimal_rotation(u: FloatArray, v: FloatArray, fallback_axis: FloatArray) -> FloatArray:
+    """The rotation vector (3,) [rad] of the least rotation taking unit u onto unit v (axis
+    u x v, angle atan2(|u x v|, u . v)); for v = -u a half turn about ``fallback_axis`` (a
+    unit vector normal to u)."""
+    w = np.cross(u, v)
+    s = float(np.linalg.norm(w))
+    c = float(u @ v)
+    if s > 1e-300:
+        return math.atan2(s, c) * w / s
+    return np.zeros(3) if c > 0.0 else math.pi * fallback_axis
+
+
+def transported_frames(J: FloatArray, e_ins: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Minimal-twist orientations of the chords of joints J (N+1, 3): (R (N, 3, 3), phi (N, 3)).
+
+    R_j = exp([w_j]x) R_{j-1} with w_j the least rotation (world frame) from chord j-1 to
+    chord j (R_{-1} = I, chord -1 = e_ins), so R_j e_ins is chord j's direction; the joint
+    rotation phi_j = log(R_{j-1}^T R_j) = R_{j-1}^T w_j is normal to R_{j-1} e_ins in the world,
+    i.e. to e_ins in the body frame: no torsion.
+    """
+    d = np.diff(J, axis=0)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    N = len(d)
+    R = np.empty((N, 3, 3))
+    phi = np.empty((N, 3))
+    e = np.asarray(e_ins, dtype=np.float64)
+    # a body axis normal to e_ins, for the (degenerate) half turn back along a chord
+    helper = np.array([1.0, 0.0, 0.0]) if abs(e[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    body_normal = np.cross(e, helper)
+    body_normal /= np.linalg.norm(body_normal)
+    prev_R = np.eye(3)
+    prev_d = e
+    for j in range(N):
+        w = minimal_rotation(prev_d, d[j], prev_R @ body_normal)
+        phi[j] = prev_R.T @ w
+        prev_R = prev_R @ so3_exp(phi[j])
+        R[j] = prev_R
+        prev_d = prev_R @ e
+    return R, phi
+
+
 def desired_from_points(
     points: object,
     tentacle: Tentacle,
@@ -230,11 +313,16 @@ def desired_from_points(
     max_segments: the most segments the automatic choice may take.
     Returns the desired chain and the tentacle with n_segments set.
 
+    In 3-D (environment a ``SpatialEnvironment``, points (M, 3)) the walk is the same and the
+    desired chain's joint_angles are the joint rotations phi (N, 3) of the minimal-twist
+    frames along the chords (``transported_frames``), with their orientations.
+
     Raises ProblemError: malformed or non-finite points, a path not starting at the origin,
     shorter than one segment, or too short for the requested n_segments;
     SegmentLimitError: with n_segments None, a path that needs more than max_segments.
     """
-    P = _as_points(points)
+    dim = 3 if isinstance(environment, SpatialEnvironment) else 2
+    P = _as_points(points, dim)
     L = tentacle.links_per_segment
     h = tentacle.link_length
     dl = tentacle.segment_length
@@ -270,7 +358,7 @@ def desired_from_points(
             notes.append(
                 f"{n} segments follow the first {_mm(s[n * L])} of the {_mm(total)} path: "
                 f"its last {_mm(unfollowed)}, to the end point "
-                f"({P[-1, 0]:.4g}, {P[-1, 1]:.4g}) m, are not followed ("
+                f"{_fmt(P[-1])} m, are not followed ("
                 + (
                     f"following all of it needs more than {cap} segments)"
                     if too_long
@@ -308,6 +396,15 @@ def desired_from_points(
                 f"path's final direction{stop_short}"
             )
     t = replace(tentacle, n_segments=n)
+    if dim == 3:
+        R, phi = transported_frames(J, environment.e_ins)
+        points3 = np.zeros((len(R) + 1, 3))
+        np.cumsum(h * (R @ environment.e_ins), axis=0, out=points3[1:])
+        desired = DesiredPath(
+            joint_angles=phi, points=points3, notes=tuple(notes), extension=extension,
+            orientations=R,
+        )
+        return desired, t
     q = _angles_from_joints(J, environment.e_ins)
     desired = DesiredPath(
         joint_angles=q,
@@ -323,17 +420,23 @@ def segment_bends(desired: DesiredPath, tentacle: Tentacle, e_ins: FloatArray) -
     chord of segment s - 1 to the chord of segment s (from ``e_ins`` for s = 1), signed,
     counter-clockwise positive. At one link per segment these are the joint angles q; at
     finer resolutions, the same joints of the paper's model (one per segment), whose
-    validity the paper bounds (15 degrees)."""
+    validity the paper bounds (15 degrees). In 3-D the angle between the chords, >= 0 (a
+    bend has no sign in space)."""
     L = tentacle.links_per_segment
     ends = desired.points[::L]
     chords = np.diff(ends, axis=0)
+    if chords.shape[1] == 3:
+        prev = np.vstack([np.asarray(e_ins, dtype=np.float64)[None, :], chords[:-1]])
+        return np.arctan2(
+            np.linalg.norm(np.cross(prev, chords), axis=1), np.sum(prev * chords, axis=1)
+        )
     ang = np.arctan2(chords[:, 1], chords[:, 0])
     prev = np.concatenate([[math.atan2(float(e_ins[1]), float(e_ins[0]))], ang[:-1]])
     return (ang - prev + math.pi) % (2 * math.pi) - math.pi
 
 
 def check_followable(
-    desired: DesiredPath, tentacle: Tentacle, environment: Environment
+    desired: DesiredPath, tentacle: Tentacle, environment: Environment | SpatialEnvironment
 ) -> list[str]:
     """Refuse a desired chain nothing can follow; warn where it stretches the model.
 
@@ -345,17 +448,21 @@ def check_followable(
     Warnings (sentences): a segment chord pointing against the insertion direction (the path
     turns back, more than 90 degrees from it: follow-the-leader insertion then pushes the
     earlier segments backwards along the path), and a bend beyond the rigid-link model's
-    validity (VALIDITY_LIMIT_RAD per segment joint, ``segment_bends``).
+    validity (VALIDITY_LIMIT_RAD per segment joint, ``segment_bends``). The same in 3-D.
     """
     e = environment.e_ins
     P = desired.points
+    if P.shape[1] != len(e):
+        raise ProblemError(
+            f"the desired chain is {P.shape[1]}-D, the environment {len(e)}-D", ("path",)
+        )
     ahead = P @ e  # [m] progress along the insertion direction
     behind = np.flatnonzero(ahead < -tentacle.radius)
     if behind.size:
         j = int(behind[0])
         raise ProblemError(
             f"the path turns back behind the insertion point: its point {j} of the desired "
-            f"chain, ({P[j, 0]:.4g}, {P[j, 1]:.4g}) m, is {-ahead[j] * 1e3:.2f} mm behind "
+            f"chain, {_fmt(P[j])} m, is {-ahead[j] * 1e3:.2f} mm behind "
             "the plane of the introducer's tip (normal to the insertion direction); the "
             "tentacle leaves the introducer forward and cannot be laid back past it: keep "
             "the path ahead of the insertion point",
@@ -373,7 +480,7 @@ def check_followable(
         out.append(
             f"the path turns back against the insertion direction: segment(s) {segs} of "
             f"the desired chain point more than 90 degrees away from it (first near "
-            f"({mid[0]:.4g}, {mid[1]:.4g}) m); follow-the-leader insertion there pushes the "
+            f"{_fmt(mid)} m); follow-the-leader insertion there pushes the "
             "earlier segments back along the path, and the designed shape may be far from it"
         )
     bends = segment_bends(desired, tentacle, e)
@@ -385,7 +492,7 @@ def check_followable(
         out.append(
             f"the path bends more than {math.degrees(VALIDITY_LIMIT_RAD):g} degrees at "
             f"segment joint(s) {joints} (most: {math.degrees(abs(bends[j])):.1f} degrees at "
-            f"joint {j + 1}, ({at[0]:.4g}, {at[1]:.4g}) m), beyond the rigid-link model's "
+            f"joint {j + 1}, {_fmt(at)} m), beyond the rigid-link model's "
             "validity (the paper's 15 degrees per joint): predicted shapes there are less "
             "accurate; a gentler path or shorter segments keep within it"
         )
@@ -504,7 +611,15 @@ def obstacle_clearances(
     how far the link must move to stop crossing, the least of its end points' distances to
     the wall and the wall's end points' distances to it. The value is continuous, and keeps
     falling as a link passes deeper through a wall, so an optimiser sees the way back.
+
+    With (N+1, 3) points the obstacles must be 3-D ones (``solvers.geometry``), and planar
+    ones with (N+1, 2) points (ProblemError otherwise).
     """
+    points = _check_dims(points, obstacles)
+    if points.shape[1] == 3:
+        return np.stack([t[0] for t in _spatial_terms(points, radius, obstacles)]) if len(
+            obstacles
+        ) else np.empty((0, len(points) - 1))
     a, b = points[:-1], points[1:]
     out = np.empty((len(obstacles), len(a)))
     for o, obs in enumerate(obstacles):
@@ -516,13 +631,39 @@ def obstacle_clearances(
     return out
 
 
+def _check_dims(
+    points: object, obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike]
+) -> FloatArray:
+    """points as an (N+1, dim) array; ProblemError where an obstacle is of the other dimension."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] not in (2, 3) or len(P) < 2:
+        raise ProblemError(f"chain points must be (N+1, 2) or (N+1, 3), got {P.shape}", ("points",))
+    spatial = P.shape[1] == 3
+    for i, o in enumerate(obstacles):
+        if spatial != isinstance(o, geometry.SPATIAL_OBSTACLES):
+            raise ProblemError(
+                f"obstacle {i} is a {type(o).__name__}, a "
+                + ("planar obstacle: a 3-D chain needs Sphere, Tube, Lumen or SurfaceMesh"
+                   if spatial else "3-D obstacle: a planar chain needs circles or walls"),
+                ("obstacles", i),
+            )
+    return P
+
+
+def _spatial_terms(points: FloatArray, radius: float, obstacles) -> list:
+    """Per 3-D obstacle: (clearance (N,), t (N,), normal (N, 3)) of the chain's links."""
+    a, b = points[:-1], points[1:]
+    return [geometry.link_terms(o, a, b, radius, points[:2]) for o in obstacles]
+
+
 @dataclass(frozen=True, slots=True)
 class NearestPair:
     """The nearest point of a link to an obstacle, for linearising its clearance.
 
     link: 0-based link index; t: position of the nearest point on the link's axis
-    (p_link + t (p_link+1 - p_link)); clearance [m]; normal (2,): the unit direction in which
-    moving the nearest point raises the clearance (d clearance = normal . dP).
+    (p_link + t (p_link+1 - p_link)); clearance [m]; normal (dim,): the direction in which
+    moving the nearest point raises the clearance (d clearance = normal . dP; a unit vector,
+    except for a lumen of varying radius, where it is the clearance's gradient).
     """
 
     obstacle: int
@@ -606,6 +747,17 @@ def nearest_pairs(
     """
     if not obstacles or count <= 0:
         return []
+    points = _check_dims(points, obstacles)
+    if points.shape[1] == 3:
+        terms = _spatial_terms(points, radius, obstacles)
+        dist = np.stack([t[0] for t in terms])
+        order = np.argsort(dist, axis=None, kind="stable")[:count]
+        out3 = []
+        for flat in order:
+            o, j = (int(v) for v in np.unravel_index(flat, dist.shape))
+            _, t_o, n_o = terms[o]
+            out3.append(NearestPair(o, j, float(t_o[j]), float(dist[o, j]), n_o[j].copy()))
+        return out3
     dist = obstacle_clearances(points, radius, obstacles)
     # the nearest link-obstacle pairs, several links per obstacle where they are nearest (a
     # chain pressed along a wall touches it with many links at once)
@@ -647,10 +799,11 @@ def clearance(
 ) -> tuple[float, tuple[Contact, ...]]:
     """Smallest surface clearance [m] between the chain's links and the obstacles.
 
-    ``points`` (N+1, 2) [m] are the chain's joints; see ``obstacle_clearances`` for the
-    geometry. Returns (min clearance, contacts), where a contact is a link-obstacle pair
-    closer than ``margin`` [m] (the request's ``min_clearance_m``; 0: overlap), and the
-    clearance is inf without obstacles. Contact.link is 1-based, Contact.obstacle 0-based.
+    ``points`` (N+1, 2) or (N+1, 3) [m] are the chain's joints; see ``obstacle_clearances``
+    (and ``solvers.geometry`` in 3-D) for the geometry. Returns (min clearance, contacts),
+    where a contact is a link-obstacle pair closer than ``margin`` [m] (the request's
+    ``min_clearance_m``; 0: overlap), and the clearance is inf without obstacles.
+    Contact.link is 1-based, Contact.obstacle 0-based.
     """
     if not obstacles:
         return math.inf, ()

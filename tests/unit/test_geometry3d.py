@@ -1,0 +1,385 @@
+"""3-D desired paths and obstacles: analytic distances, finite differences, brute force."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from solvers import Environment, ProblemError, Tentacle
+from solvers.geometry import (
+    Lumen,
+    Sphere,
+    SurfaceMesh,
+    Tube,
+    point_triangle,
+    segment_segment,
+    segment_triangle,
+)
+from solvers.path import (
+    SegmentLimitError,
+    Wall,
+    check_followable,
+    clearance,
+    desired_from_points,
+    nearest_pairs,
+    obstacle_clearances,
+    segment_bends,
+)
+from solvers.spatial import SpatialChain, SpatialEnvironment
+
+E3 = SpatialEnvironment()
+
+
+def _rz(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _smooth3d(length: float = 0.056, m: int = 80) -> np.ndarray:
+    s = np.linspace(0.0, length, m)
+    return np.stack([0.012 * np.sin(s * 35.0), -s, 0.008 * (1.0 - np.cos(s * 28.0))], axis=1)
+
+
+# ------------------------------------------------------------------ desired path in 3-D
+@pytest.mark.parametrize("links", [1, 3])
+def test_planar_path_sent_in_3d_gives_the_planar_chain(links: int) -> None:
+    s = np.linspace(0.0, 0.05, 60)
+    P2 = np.stack([0.01 * np.sin(s * 40.0), -s], axis=1)
+    t = Tentacle(n_segments=4, links_per_segment=links)
+    d2, t2 = desired_from_points(P2, t, Environment())
+    d3, t3 = desired_from_points(np.c_[P2, np.zeros(len(P2))], t, E3)
+    assert t2.n_segments == t3.n_segments
+    assert d3.points.shape == (len(d2.points), 3) and d3.joint_angles.shape == (
+        len(d2.points) - 1,
+        3,
+    )
+    np.testing.assert_allclose(d3.points[:, :2], d2.points, atol=1e-15)
+    np.testing.assert_array_equal(d3.points[:, 2], 0.0)
+    assert d3.notes == d2.notes and d3.extension == pytest.approx(d2.extension, abs=1e-15)
+    # orientations: the planar absolute angles' rotations about z
+    theta = np.cumsum(d2.joint_angles)
+    for j, th in enumerate(theta):
+        np.testing.assert_allclose(d3.orientations[j], _rz(th), atol=1e-14)
+    np.testing.assert_allclose(d3.joint_angles[:, 2], d2.joint_angles, atol=1e-14)
+    np.testing.assert_allclose(d3.joint_angles[:, :2], 0.0, atol=1e-15)
+    np.testing.assert_allclose(d3.at_step(2, links), d3.joint_angles[: 2 * links])
+
+
+def test_3d_desired_chain_is_the_chords_with_minimal_twist() -> None:
+    t = Tentacle(n_segments=4, links_per_segment=2)
+    P = _smooth3d()
+    d, t4 = desired_from_points(P, t, E3, n_segments=3)  # within the path: no extension
+    N = t4.n_links
+    h = t4.link_length
+    assert d.points.shape == (N + 1, 3) and d.joint_angles.shape == (N, 3)
+    # joints one link apart, on the path (the path's polyline, within its sampling)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(d.points, axis=0), axis=1), h, rtol=1e-12)
+    dense = np.concatenate([np.linspace(P[i], P[i + 1], 50) for i in range(len(P) - 1)])
+    gap = np.min(np.linalg.norm(d.points[:-1, None, :] - dense[None], axis=-1), axis=1)
+    assert gap.max() < 1e-5
+    # the chain built from phi (the 3-D chain's own kinematics) reproduces the points
+    chain = SpatialChain(t4, E3, t4.n_segments * t4.segment_length)
+    R = chain.orientations(d.joint_angles)
+    np.testing.assert_allclose(R, d.orientations, atol=1e-14)
+    np.testing.assert_allclose(chain.kinematics(R)[1], d.points, atol=1e-15)
+    # no torsion, and each joint turns by exactly the angle between its chords (the least
+    # rotation taking one onto the other)
+    np.testing.assert_allclose(d.joint_angles @ E3.e_ins, 0.0, atol=1e-15)
+    chords = np.diff(d.points, axis=0) / h
+    prev = np.vstack([E3.e_ins, chords[:-1]])
+    between = np.arccos(np.clip(np.sum(prev * chords, axis=1), -1.0, 1.0))
+    np.testing.assert_allclose(np.linalg.norm(d.joint_angles, axis=1), between, atol=1e-7)
+    # minimal twist: transporting the body frame never spins it about the chord, i.e. each
+    # R_j differs from R_{j-1} by a rotation about an axis normal to both chords
+    for j in range(1, N):
+        w = d.orientations[j] @ d.orientations[j - 1].T
+        axis = np.array([w[2, 1] - w[1, 2], w[0, 2] - w[2, 0], w[1, 0] - w[0, 1]])
+        if np.linalg.norm(axis) > 1e-9:
+            assert abs(axis @ chords[j]) < 1e-9 * np.linalg.norm(axis) + 1e-12
+            assert abs(axis @ chords[j - 1]) < 1e-9 * np.linalg.norm(axis) + 1e-12
+
+
+def test_3d_path_errors_and_limits() -> None:
+    t = Tentacle(n_segments=4)
+    with pytest.raises(ProblemError, match=r"\[x, y, z\]") as e:
+        desired_from_points([[0, 0], [0, -0.05]], t, E3)
+    assert e.value.location == ("path", "points_m")
+    with pytest.raises(ProblemError, match=r"insertion point \(0, 0, 0\)"):
+        desired_from_points([[0, 0, 0.01], [0, -0.05, 0]], t, E3)
+    with pytest.raises(ProblemError) as e:
+        desired_from_points([[0, 0, 0], [0, -0.05, np.nan]], t, E3)
+    assert e.value.location == ("path", "points_m", 1)
+    with pytest.raises(SegmentLimitError):
+        desired_from_points([[0, 0, 0], [0, -2.0, 1.0]], t, E3, max_segments=20)
+    with pytest.raises(ProblemError, match="shorter than one segment"):
+        desired_from_points([[0, 0, 0], [0, -0.001, 0.001]], t, E3)
+    # a given n_segments shorter than the path: a note, as in 2-D, naming a 3-D end point
+    d, t2 = desired_from_points(_smooth3d(), t, E3, n_segments=2)
+    assert t2.n_segments == 2 and "are not followed" in d.notes[0] and d.points.shape == (3, 3)
+
+
+def test_3d_followability_rules() -> None:
+    t = Tentacle(n_segments=3)
+    # straight down, then off to +z: bends 0 and 30 degrees, no turn-back
+    a = math.radians(30.0)
+    P = np.array(
+        [[0, 0, 0], [0, -0.014, 0], [0, -0.014 - 0.014 * math.cos(a), 0.014 * math.sin(a)]]
+    )
+    P = np.vstack([P, P[-1] + [0, -0.014 * math.cos(a), 0.014 * math.sin(a)]])
+    d, t3 = desired_from_points(P, t, E3)
+    bends = segment_bends(d, t3, E3.e_ins)
+    np.testing.assert_allclose(bends, [0.0, a, 0.0], atol=1e-12)
+    warnings = check_followable(d, t3, E3)
+    assert len(warnings) == 1 and "bends more than 15 degrees" in warnings[0]
+    # turning back (more than 90 degrees from e_ins) warns; lying behind the introducer fails
+    Q = np.array([[0, 0, 0], [0, -0.014, 0], [0.0099, -0.0041, 0.0099], [0.02, 0.0, 0.019]])
+    d, t3 = desired_from_points(Q, t, E3)
+    with pytest.raises(ProblemError, match="behind the insertion point"):
+        check_followable(d, t3, E3)
+    Q2 = np.array([[0, 0, 0], [0, -0.014, 0], [0.0, -0.0160, 0.0139], [0.0, -0.0150, 0.0279]])
+    d, t3 = desired_from_points(Q2, t, E3)
+    warnings = check_followable(d, t3, E3)
+    assert any("turns back against the insertion direction" in w for w in warnings)
+    with pytest.raises(ProblemError, match="3-D, the environment 2-D"):
+        check_followable(d, t3, Environment())
+
+
+# ------------------------------------------------------------------- analytic distances
+def test_segment_kernels_against_dense_sampling() -> None:
+    rng = np.random.default_rng(1)
+    n = 300
+    a, b, c, d = (rng.normal(size=(n, 3)) for _ in range(4))
+    d[:20] = c[:20] + 1e-9 * rng.normal(size=(20, 3))  # near-point segments
+    b[20:40] = a[20:40] + 0.5 * (d[20:40] - c[20:40])  # parallel
+    s, t, dist = segment_segment(a, b, c, d)
+    for i in range(0, n, 3):
+        res = minimize(
+            lambda z, i=i: np.sum((a[i] + z[0] * (b[i] - a[i]) - c[i] - z[1] * (d[i] - c[i])) ** 2),
+            [0.5, 0.5],
+            bounds=[(0, 1), (0, 1)],
+            method="SLSQP",
+            options={"ftol": 1e-15},
+        )
+        assert dist[i] <= math.sqrt(max(res.fun, 0.0)) + 1e-9
+        assert dist[i] == pytest.approx(math.sqrt(max(res.fun, 0.0)), abs=1e-6)
+    np.testing.assert_allclose(
+        np.linalg.norm(a + s[:, None] * (b - a) - c - t[:, None] * (d - c), axis=1),
+        dist,
+        atol=1e-12,
+    )
+    # point and segment to triangle against an independent convex solve (the squared
+    # distance is convex in the segment's and the triangle's barycentric parameters)
+    v0, v1, v2 = (rng.normal(size=(n, 3)) for _ in range(3))
+    p = rng.normal(size=(n, 3)) * 2
+    q, dq = point_triangle(p, v0, v1, v2)
+    sa, sq, sd, cross = segment_triangle(a, b, v0, v1, v2)
+    cons = [{"type": "ineq", "fun": lambda z: np.array([z[-2], z[-1], 1.0 - z[-2] - z[-1]])}]
+    for i in range(0, n, 5):
+        e0, e1 = v1[i] - v0[i], v2[i] - v0[i]
+        res = minimize(
+            lambda z, i=i, e0=e0, e1=e1: np.sum((p[i] - v0[i] - z[0] * e0 - z[1] * e1) ** 2),
+            [1 / 3, 1 / 3],
+            constraints=cons,
+            method="SLSQP",
+            options={"ftol": 1e-14},
+        )
+        assert dq[i] == pytest.approx(math.sqrt(res.fun), abs=1e-6)
+        res = minimize(
+            lambda z, i=i, e0=e0, e1=e1: np.sum(
+                (a[i] + z[0] * (b[i] - a[i]) - v0[i] - z[1] * e0 - z[2] * e1) ** 2
+            ),
+            [0.5, 1 / 3, 1 / 3],
+            constraints=cons,
+            bounds=[(0, 1), (0, 1), (0, 1)],
+            method="SLSQP",
+            options={"ftol": 1e-14},
+        )
+        assert sd[i] == pytest.approx(math.sqrt(max(res.fun, 0.0)), abs=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(p - q, axis=1), dq, atol=1e-12)
+    np.testing.assert_allclose(
+        np.linalg.norm(a + sa[:, None] * (b - a) - sq, axis=1), sd, atol=1e-12
+    )
+    assert cross.any() and np.all(sd[cross] == 0.0)
+
+
+def test_capsule_to_sphere_tube_and_lumen_analytic() -> None:
+    r = 0.0005
+    # link along x from (-1, 0, 0) mm to (1, 0, 0) mm; the segment stored as a 2-link chain
+    pts = np.array([[-0.001, 0, 0], [0.001, 0, 0], [0.003, 0, 0]])
+    sph = Sphere((0.0002, 0.002, 0.001), 0.0007)
+    got = obstacle_clearances(pts, r, [sph])[0]
+    assert got[0] == pytest.approx(math.hypot(0.002, 0.001) - r - 0.0007, abs=1e-15)
+    assert got[1] == pytest.approx(
+        math.sqrt(0.0008**2 + 0.002**2 + 0.001**2) - r - 0.0007, abs=1e-15
+    )
+    # solid tube along z through (0.0005, 0.0015, *): skew to the link, distance 1.5 mm
+    tube = Tube(
+        np.array([[0.0005, 0.0015, -0.01], [0.0005, 0.0015, 0.0], [0.0005, 0.0015, 0.01]]), 0.0003
+    )
+    got = obstacle_clearances(pts, r, [tube])[0]
+    assert got[0] == pytest.approx(0.0015 - r - 0.0003, abs=1e-15)
+    assert got[1] == pytest.approx(math.hypot(0.0005, 0.0015) - r - 0.0003, abs=1e-15)
+    # lumen: straight centreline along x at y = 0.3 mm, radius 3 mm: the link's farthest
+    # point is 0.3 mm off it
+    lum = Lumen(np.array([[-0.02, 0.0003, 0.0], [0.02, 0.0003, 0.0]]), 0.003)
+    np.testing.assert_allclose(
+        obstacle_clearances(pts, r, [lum])[0], 0.003 - r - 0.0003, atol=1e-15
+    )
+    # a lumen whose radius narrows linearly along the link (a cone): the least clearance is at
+    # the narrow end, R(x) - offset - r
+    cone = Lumen(np.array([[-0.01, 0.0, 0.0], [0.01, 0.0, 0.0]]), [0.004, 0.002])
+    tilted = np.array([[-0.001, 0.0, 0.0002], [0.002, 0.0, 0.0008]])
+    R_end = 0.004 + (0.002 - 0.004) * (0.002 + 0.01) / 0.02
+    got = obstacle_clearances(tilted, r, [cone])[0, 0]
+    assert got == pytest.approx(R_end - 0.0008 - r, abs=1e-15)
+
+
+def _lumen_brute(lumen: Lumen, a: np.ndarray, b: np.ndarray, radius: float) -> float:
+    """min over 20001 points of the link of R(nearest point) - distance - radius."""
+    C, Rr = lumen.centerline, lumen.radii
+    x = a + np.linspace(0.0, 1.0, 20001)[:, None] * (b - a)
+    u = C[1:] - C[:-1]
+    s = np.clip(np.einsum("pki,ki->pk", x[:, None] - C[None, :-1], u) / np.sum(u * u, axis=1), 0, 1)
+    dist = np.linalg.norm(x[:, None] - (C[None, :-1] + s[..., None] * u[None]), axis=-1)
+    val = Rr[:-1] + s * (Rr[1:] - Rr[:-1]) - dist
+    # where two centreline segments are equally near, the lower value (as Lumen documents)
+    val = np.where(dist <= dist.min(axis=1, keepdims=True) + 1e-12, val, np.inf)
+    return float(val.min()) - radius
+
+
+@pytest.mark.parametrize("varying", [False, True])
+def test_lumen_clearance_of_links_cutting_bends_matches_brute_force(varying: bool) -> None:
+    rng = np.random.default_rng(7)
+    # a coarse, sharply bent centreline: chords of the chain cut the inside of its bends
+    C = np.array(
+        [
+            [0, 0, 0],
+            [0, -0.004, 0],
+            [0.003, -0.007, 0.001],
+            [0.003, -0.011, 0.004],
+            [0.0, -0.014, 0.004],
+        ]
+    )
+    radius = np.array([0.0030, 0.0025, 0.0035, 0.0020, 0.0028]) if varying else 0.003
+    lumen = Lumen(C, radius)
+    for k in range(90):
+        if k % 2:  # anywhere near the lumen
+            i = rng.integers(0, len(C) - 1)
+            a = C[i] + rng.normal(scale=0.0012, size=3)
+            b = a + rng.normal(scale=0.003, size=3)
+        else:  # a chord across a bend, from one centreline segment to the next
+            i = rng.integers(0, len(C) - 2)
+            a = C[i] + rng.uniform(0.3, 0.9) * (C[i + 1] - C[i]) + rng.normal(scale=2e-4, size=3)
+            b = C[i + 1] + rng.uniform(0.1, 0.7) * (C[i + 2] - C[i + 1])
+        got = obstacle_clearances(np.array([a, b]), 0.0004, [lumen])[0, 0]
+        want = _lumen_brute(lumen, a, b, 0.0004)
+        assert got <= want + 1e-12  # attained at a point of the link
+        assert got == pytest.approx(want, abs=2e-7)
+
+
+def _fd_normal(obstacle, pts: np.ndarray, radius: float, link: int, h: float = 1e-8) -> np.ndarray:
+    g = np.empty(3)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = h
+        cp = obstacle_clearances(pts + e, radius, [obstacle])[0, link]
+        cm = obstacle_clearances(pts - e, radius, [obstacle])[0, link]
+        g[k] = (cp - cm) / (2 * h)
+    return g
+
+
+@pytest.mark.parametrize(
+    "obstacle",
+    [
+        Sphere((0.002, -0.01, 0.003), 0.002),
+        Tube(np.add(_smooth3d()[::7], [0.004, 0.0, -0.002]), 0.0008),
+        Lumen(_smooth3d()[::5], 0.004),
+        Lumen(_smooth3d()[::5], np.linspace(0.005, 0.003, len(_smooth3d()[::5]))),
+    ],
+    ids=["sphere", "tube", "lumen", "lumen-varying"],
+)
+def test_normals_are_the_clearance_gradient(obstacle) -> None:
+    """Translating a link by dP changes its clearance by normal . dP (finite differences)."""
+    rng = np.random.default_rng(3)
+    d, _ = desired_from_points(_smooth3d(), Tentacle(n_segments=4, links_per_segment=2), E3)
+    checked = 0
+    for _ in range(6):
+        pts = d.points + rng.normal(scale=0.0006, size=d.points.shape)
+        pairs = nearest_pairs(pts, 0.0004, [obstacle], 4)
+        for p in pairs:
+            link = np.array([pts[p.link], pts[p.link + 1]])
+            fd = _fd_normal(obstacle, link, 0.0004, 0)
+            np.testing.assert_allclose(p.normal, fd, atol=2e-6)
+            # the pair's point is where the clearance is attained
+            x = link[0] + p.t * (link[1] - link[0])
+            assert np.all(np.isfinite(x))
+            checked += 1
+    assert checked >= 20
+
+
+def test_clearance_contacts_and_dimension_checks() -> None:
+    d, _ = desired_from_points(_smooth3d(), Tentacle(n_segments=4), E3)
+    # 1.5 mm off joint 2, normal to both links that meet there: they are nearest there
+    chords = np.diff(d.points, axis=0)
+    n = np.cross(chords[1], chords[2])
+    sph = Sphere(tuple(d.points[2] + 0.0015 * n / np.linalg.norm(n)), 0.0005)
+    cmin, contacts = clearance(d.points, 0.0005, [sph], 0.0006)
+    assert cmin == pytest.approx(0.0015 - 0.001, abs=1e-12)
+    assert {c.link for c in contacts} == {2, 3} and all(c.obstacle == 0 for c in contacts)
+    with pytest.raises(ProblemError, match="planar obstacle") as e:
+        clearance(d.points, 0.0005, [sph, Wall(np.array([[0, 0], [1, 0]]))])
+    assert e.value.location == ("obstacles", 1)
+    with pytest.raises(ProblemError, match="3-D obstacle"):
+        obstacle_clearances(d.points[:, :2], 0.0005, [sph])
+
+
+@pytest.mark.parametrize(
+    ("make", "where"),
+    [
+        (lambda: Sphere((0, 0), 0.001), ("obstacles", "center_m")),
+        (lambda: Sphere((0, 0, np.inf), 0.001), ("obstacles", "center_m")),
+        (lambda: Sphere((0, 0, 0), 0.0), ("obstacles", "radius_m")),
+        (lambda: Tube([[0, 0, 0]], 0.001), ("obstacles", "polyline_m")),
+        (lambda: Tube([[0, 0, 0], [0, 1, np.nan]], 0.001), ("obstacles", "polyline_m", 1)),
+        (lambda: Tube([[0, 0, 0], [0, 1, 0]], -1.0), ("obstacles", "radius_m")),
+        (
+            lambda: Lumen([[0, 0, 0], [0, 1, 0], [0, 2, 0]], [0.1, 0.1]),
+            ("obstacles", "lumen", "radius_m"),
+        ),
+        (lambda: Lumen([[0, 0, 0], [0, 1, 0]], [0.1, 0.0]), ("obstacles", "lumen", "radius_m", 1)),
+        (lambda: Lumen([[0, 0], [0, 1]], 0.1), ("obstacles", "lumen", "centerline_m")),
+        (
+            lambda: SurfaceMesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 3]]),
+            ("obstacles", "mesh", "triangles", 0),
+        ),
+        (
+            lambda: SurfaceMesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 1]]),
+            ("obstacles", "mesh", "triangles", 0),
+        ),
+        (
+            lambda: SurfaceMesh([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [[0, 1, 2]]),
+            ("obstacles", "mesh", "triangles", 0),
+        ),
+        (
+            lambda: SurfaceMesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2.5]]),
+            ("obstacles", "mesh", "triangles", 0),
+        ),
+        (
+            lambda: SurfaceMesh([[0, 0, 0], [1, 0, 0], [0, np.nan, 0]], [[0, 1, 2]]),
+            ("obstacles", "mesh", "vertices_m", 2),
+        ),
+        (
+            lambda: SurfaceMesh(
+                [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 2, 3]]
+            ),
+            ("obstacles", "mesh", "triangles", 1),
+        ),
+    ],
+)
+def test_bad_obstacles_name_the_field(make, where) -> None:
+    with pytest.raises(ProblemError) as e:
+        make()
+    assert e.value.location == where
