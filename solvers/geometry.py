@@ -36,10 +36,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import _geometry_kernels as _gk
 from .errors import ProblemError
 from .model import FloatArray
 
@@ -220,12 +222,14 @@ class _Index:
         primitives whose bounding sphere comes within reach of x_i), sorted by query."""
         qs, ps = [], []
         for tree, members, rmax in self.classes:
-            lists = tree.query_ball_point(x, reach + rmax, return_sorted=False)
-            counts = np.fromiter((len(v) for v in lists), dtype=np.int64, count=len(lists))
-            if counts.sum() == 0:
+            r = reach + rmax
+            counts = np.asarray(tree.query_ball_point(x, r, return_length=True), dtype=np.int64)
+            total = int(counts.sum())
+            if total == 0:
                 continue
+            lists = tree.query_ball_point(x, r, return_sorted=False)
             qs.append(np.repeat(np.arange(len(x)), counts))
-            ps.append(members[np.concatenate([np.asarray(v, dtype=np.int64) for v in lists])])
+            ps.append(members[np.fromiter(chain.from_iterable(lists), dtype=np.int64, count=total)])
         if not qs:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         q, p = np.concatenate(qs), np.concatenate(ps)
@@ -566,6 +570,7 @@ class SurfaceMesh:
     _edge_normals: FloatArray = field(init=False, repr=False, compare=False, default=None)  # type: ignore[assignment]
     _vertex_normals: FloatArray = field(init=False, repr=False, compare=False, default=None)  # type: ignore[assignment]
     _index: _Index = field(init=False, repr=False, compare=False, default=None)  # type: ignore[assignment]
+    _sides: dict = field(init=False, repr=False, compare=False, default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         V = _finite_points(self.vertices, "mesh vertices", ("obstacles", "mesh", "vertices_m"), 3)
@@ -670,40 +675,79 @@ class SurfaceMesh:
         object.__setattr__(self, "_edge_normals", en)
         object.__setattr__(self, "_vertex_normals", vn)
         object.__setattr__(self, "_index", _Index(centre, rad))
+        object.__setattr__(self, "_sides", {})
 
     # ---------------------------------------------------------------- nearest queries
+    def _csr(self, x: FloatArray, half: FloatArray, bound: FloatArray):
+        """Candidate triangles of queries at x (half-extent ``half``) within ``bound``, as
+        CSR lists (starts (Q+1,), triangle indices)."""
+        n = len(x)
+        qi, pk = _pairs(self._index, x, half, bound)
+        starts = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(qi, minlength=n), out=starts[1:])
+        return starts, np.ascontiguousarray(pk, dtype=np.int64)
+
     def nearest_to_segments(self, a: FloatArray, b: FloatArray):
         """For segments a_i b_i (N, 3): (triangle (N,), s on the segment, nearest surface
         point q (N, 3), distance (N,)), exact."""
-        v0, v1, v2 = self._v
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        n = len(a)
         m, half = 0.5 * (a + b), 0.5 * np.linalg.norm(b - a, axis=-1)
-        seeds = self._index.seeds(m).ravel()
-        rows = np.repeat(np.arange(len(a)), len(seeds) // len(a))
-        _, _, d0, _ = segment_triangle(a[rows], b[rows], v0[seeds], v1[seeds], v2[seeds])
-        bound = d0.reshape(len(a), -1).min(axis=1)
-        qi, pk = _pairs(self._index, m, half, bound)
-        # a triangle whose bounding sphere stays farther than the bound cannot be nearest
-        _, dc = point_segment(self._index.centres[pk], a[qi], b[qi])
-        keep = dc - self._index.radii[pk] <= bound[qi] * (1 + 1e-9) + 1e-15
-        qi, pk = qi[keep], pk[keep]
-        s, q, d, _ = segment_triangle(a[qi], b[qi], v0[pk], v1[pk], v2[pk])
-        best = _group_argmin(qi, d, len(a))
-        return pk[best], s[best], q[best], d[best]
+        tri = np.empty(n, dtype=np.int64)
+        s = np.empty(n)
+        q = np.empty((n, 3))
+        d = np.empty(n)
+        # a few triangles near the midpoint bound the distance; then every triangle whose
+        # bounding sphere comes within that bound is a candidate
+        seeds = np.ascontiguousarray(self._index.seeds(m), dtype=np.int64)
+        k = seeds.shape[1]
+        args = (*self._v, self._index.centres, self._index.radii)
+        _gk.nearest_triangle_to_segments(
+            a,
+            b,
+            *args,
+            np.arange(0, n * k + 1, k),
+            seeds.ravel(),
+            np.full(n, np.inf),
+            tri,
+            s,
+            q,
+            d,
+        )
+        bound = d * (1.0 + 1e-9) + 1e-15
+        starts, cand = self._csr(m, half, bound)
+        tri2, s2, q2, d2 = np.empty_like(tri), np.empty_like(s), np.empty_like(q), np.empty_like(d)
+        _gk.nearest_triangle_to_segments(a, b, *args, starts, cand, bound, tri2, s2, q2, d2)
+        better = (tri2 >= 0) & (d2 < d)
+        tri[better], s[better], q[better], d[better] = (
+            tri2[better],
+            s2[better],
+            q2[better],
+            d2[better],
+        )
+        return tri, s, q, d
 
     def nearest_to_points(self, x: FloatArray):
         """For points x (P, 3): (triangle (P,), nearest surface point q (P, 3), distance)."""
-        v0, v1, v2 = self._v
-        seeds = self._index.seeds(x).ravel()
-        rows = np.repeat(np.arange(len(x)), len(seeds) // len(x))
-        _, d0 = point_triangle(x[rows], v0[seeds], v1[seeds], v2[seeds])
-        bound = d0.reshape(len(x), -1).min(axis=1)
-        qi, pk = _pairs(self._index, x, np.zeros(len(x)), bound)
-        dc = np.linalg.norm(self._index.centres[pk] - x[qi], axis=-1)
-        keep = dc - self._index.radii[pk] <= bound[qi] * (1 + 1e-9) + 1e-15
-        qi, pk = qi[keep], pk[keep]
-        q, d = point_triangle(x[qi], v0[pk], v1[pk], v2[pk])
-        best = _group_argmin(qi, d, len(x))
-        return pk[best], q[best], d[best]
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        n = len(x)
+        tri = np.empty(n, dtype=np.int64)
+        q = np.empty((n, 3))
+        d = np.empty(n)
+        seeds = np.ascontiguousarray(self._index.seeds(x), dtype=np.int64)
+        k = seeds.shape[1]
+        args = (*self._v, self._index.centres, self._index.radii)
+        _gk.nearest_triangle_to_points(
+            x, *args, np.arange(0, n * k + 1, k), seeds.ravel(), np.full(n, np.inf), tri, q, d
+        )
+        bound = d * (1.0 + 1e-9) + 1e-15
+        starts, cand = self._csr(x, np.zeros(n), bound)
+        tri2, q2, d2 = np.empty_like(tri), np.empty_like(q), np.empty_like(d)
+        _gk.nearest_triangle_to_points(x, *args, starts, cand, bound, tri2, q2, d2)
+        better = (tri2 >= 0) & (d2 < d)
+        tri[better], q[better], d[better] = tri2[better], q2[better], d2[better]
+        return tri, q, d
 
     def pseudo_normals(self, tri: FloatArray, q: FloatArray) -> FloatArray:
         """The surface's pseudo-normal (N, 3) at points q on triangles tri: the face's normal
@@ -744,14 +788,21 @@ class SurfaceMesh:
     def allowed_side(self, reference: FloatArray) -> float:
         """+1: the allowed side is the one the triangles face, -1: the other. Closed: +1.
         Open: the side of the chain's first link (``reference`` (2, 3): its two ends; the
-        first end that is not on the surface decides)."""
+        first end that is not on the surface decides: the insertion point, unless it lies on
+        the surface)."""
         if self.closed:
             return 1.0
-        sd, _ = self.signed_distance(np.asarray(reference, dtype=np.float64).reshape(-1, 3))
-        for v in sd:
-            if abs(v) > 1e-12:
-                return 1.0 if v > 0.0 else -1.0
-        return 1.0
+        ref = np.asarray(reference, dtype=np.float64).reshape(-1, 3)
+        key = ref[0].tobytes()
+        side = self._sides.get(key)
+        if side is None:
+            sd, _ = self.signed_distance(ref)
+            side = next((1.0 if v > 0.0 else -1.0 for v in sd if abs(v) > 1e-12), 1.0)
+            if abs(sd[0]) > 1e-12:  # decided by the insertion point alone: keep it
+                if len(self._sides) > 64:
+                    self._sides.clear()
+                self._sides[key] = side
+        return side
 
     def link_terms(self, a: FloatArray, b: FloatArray, radius: float, reference: FloatArray):
         """(clearance (N,) [m], t (N,), normal (N, 3)) of links a_i b_i (module docstring)."""
@@ -778,14 +829,15 @@ class SurfaceMesh:
         """The least allowed-side signed distance along links a_i b_i: (t, value, gradient),
         by sampling the link and refining the best sample's bracket by golden sections."""
 
-        def f(t: FloatArray) -> tuple[FloatArray, FloatArray]:
-            sd, g = self.signed_distance(a + t[:, None] * (b - a))
+        def f(t: FloatArray, rows: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+            aa, bb = (a, b) if rows is None else (a[rows], b[rows])
+            sd, g = self.signed_distance(aa + t[:, None] * (bb - aa))
             return sigma * sd, sigma * g
 
         n = len(a)
         K = 16
         ts = np.linspace(0.0, 1.0, K + 1)
-        vals = f(np.tile(ts, n))[0].reshape(n, K + 1)
+        vals = f(np.tile(ts, n), np.repeat(np.arange(n), K + 1))[0].reshape(n, K + 1)
         k = np.argmin(vals, axis=1)
         lo = ts[np.maximum(k - 1, 0)]
         hi = ts[np.minimum(k + 1, K)]
@@ -808,7 +860,7 @@ class SurfaceMesh:
         t_best = np.where(f1 < f2, c1, c2)
         # the refined point or the best sample, whichever is lower
         t_all = np.stack([t_best, ts[k]], axis=1)
-        v_all, g_all = f(t_all.ravel())
+        v_all, g_all = f(t_all.ravel(), np.repeat(np.arange(n), 2))
         v_all, g_all = v_all.reshape(n, 2), g_all.reshape(n, 2, 3)
         pick = np.argmin(v_all, axis=1)
         r = np.arange(n)

@@ -17,6 +17,7 @@ from solvers.geometry import (
     point_triangle,
     segment_segment,
     segment_triangle,
+    tube_mesh,
 )
 from solvers.path import (
     SegmentLimitError,
@@ -383,3 +384,233 @@ def test_bad_obstacles_name_the_field(make, where) -> None:
     with pytest.raises(ProblemError) as e:
         make()
     assert e.value.location == where
+
+
+# ------------------------------------------------------------------------------ meshes
+def _cube(h: float) -> SurfaceMesh:
+    """The cube [-h, h]^3, 12 outward-facing triangles."""
+    V = h * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    T = []
+    for a, b, c, d in quads:
+        T += [(a, b, c), (a, c, d)]
+    return SurfaceMesh(V, np.array(T))
+
+
+def _icosphere(radius: float, level: int, centre=(0.0, 0.0, 0.0)) -> SurfaceMesh:
+    """A sphere's inscribed polyhedron: the icosahedron subdivided ``level`` times (outward)."""
+    t = (1 + 5**0.5) / 2
+    V = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
+         [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]  # fmt: skip
+    F = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]  # fmt: skip
+    V = [np.array(v, float) / np.linalg.norm(v) for v in V]
+    for _ in range(level):
+        mids: dict[tuple[int, int], int] = {}
+
+        def mid(i: int, j: int, mids: dict[tuple[int, int], int] = mids) -> int:
+            key = (min(i, j), max(i, j))
+            if key not in mids:
+                m = V[i] + V[j]
+                V.append(m / np.linalg.norm(m))
+                mids[key] = len(V) - 1
+            return mids[key]
+
+        F = [f for a, b, c in F for f in ([a, mid(a, b), mid(c, a)], [b, mid(b, c), mid(a, b)],
+             [c, mid(c, a), mid(b, c)], [mid(a, b), mid(b, c), mid(c, a)])]  # fmt: skip
+    return SurfaceMesh(np.asarray(centre) + radius * np.array(V), np.array(F))
+
+
+def _winding(mesh: SurfaceMesh, p: np.ndarray) -> np.ndarray:
+    """Generalised winding numbers (P,) of a closed mesh at points p (solid angles, Van
+    Oosterom and Strackee): 1 inside, 0 outside -- an inside test independent of normals."""
+    V, T = mesh.vertices, mesh.triangles
+    a = V[T[:, 0]][None] - p[:, None]
+    b = V[T[:, 1]][None] - p[:, None]
+    c = V[T[:, 2]][None] - p[:, None]
+    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+    num = np.einsum("pti,pti->pt", a, np.cross(b, c))
+    den = la * lb * lc + np.einsum("pti,pti->pt", a, b) * lc
+    den += np.einsum("pti,pti->pt", a, c) * lb + np.einsum("pti,pti->pt", b, c) * la
+    return np.sum(2 * np.arctan2(num, den), axis=1) / (4 * np.pi)
+
+
+def _brute_distance(mesh: SurfaceMesh, a: np.ndarray, b: np.ndarray) -> float:
+    """The segment's distance to every triangle (NumPy kernel), least."""
+    V, T = mesh.vertices, mesh.triangles
+    n = len(T)
+    return float(segment_triangle(np.repeat(a[None], n, 0), np.repeat(b[None], n, 0),
+                                  V[T[:, 0]], V[T[:, 1]], V[T[:, 2]])[2].min())  # fmt: skip
+
+
+def _brute_point_distance(mesh: SurfaceMesh, x: np.ndarray) -> np.ndarray:
+    V, T = mesh.vertices, mesh.triangles
+    out = np.empty(len(x))
+    for i, p in enumerate(x):
+        out[i] = point_triangle(np.repeat(p[None], len(T), 0), V[T[:, 0]], V[T[:, 1]], V[T[:, 2]])[
+            1
+        ].min()
+    return out
+
+
+def test_closed_cube_signed_distance_and_capsules_analytic() -> None:
+    h = 0.002
+    cube = _cube(h)
+    assert cube.closed
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-2.5 * h, 2.5 * h, size=(400, 3))
+    sd, _ = cube.signed_distance(x)
+    outside = np.linalg.norm(np.maximum(np.abs(x) - h, 0.0), axis=1)
+    inside = np.min(h - np.abs(x), axis=1)
+    want = np.where(np.all(np.abs(x) <= h, axis=1), -inside, outside)
+    np.testing.assert_allclose(sd, want, atol=1e-15)
+    r = 0.0003
+    # beside a face, parallel to it: the distance to the face
+    out = obstacle_clearances(np.array([[-h, 0.0, 1.5 * h], [h, 0.0, 1.5 * h]]), r, [cube])[0, 0]
+    assert out == pytest.approx(0.5 * h - r, abs=1e-15)
+    # poking in through the top face by 0.4 mm: the depth of its inner end
+    poke = obstacle_clearances(
+        np.array([[0.2 * h, 0.1 * h, 2 * h], [0.2 * h, 0.1 * h, h - 0.0004]]), r, [cube]
+    )
+    assert poke[0, 0] == pytest.approx(-0.0004 - r, abs=1e-12)
+    # wholly inside, across the centre: its deepest point is the centre, h deep
+    deep = np.array([[-0.3 * h, 0.0, 0.0], [0.3 * h, 0.0, 0.0]])
+    assert obstacle_clearances(deep, r, [cube])[0, 0] == pytest.approx(-h - r, abs=1e-10)
+
+
+def test_icosphere_sign_and_distance_against_brute_force() -> None:
+    R = 0.004
+    mesh = _icosphere(R, 3)  # 1280 triangles
+    assert mesh.closed and len(mesh.triangles) == 1280
+    rng = np.random.default_rng(11)
+    x = rng.normal(size=(300, 3))
+    x *= (R * rng.uniform(0.2, 1.6, size=300) / np.linalg.norm(x, axis=1))[:, None]
+    sd, _ = mesh.signed_distance(x)
+    wind = _winding(mesh, x)
+    assert np.all(np.abs(wind - np.round(wind)) < 1e-6)
+    np.testing.assert_array_equal(sd < 0, np.round(wind) == 1)
+    np.testing.assert_allclose(np.abs(sd), _brute_point_distance(mesh, x), atol=1e-15)
+
+
+@pytest.mark.parametrize("kind", ["icosphere", "lumen-wall"])
+def test_mesh_clearance_of_random_links_matches_brute_force(kind: str) -> None:
+    """Thousands of triangles, random links near and through the surface: the indexed query
+    against every triangle (outside: the exact distance; across or inside: the least signed
+    distance along the link, sampled densely, with the side from the winding number)."""
+    rng = np.random.default_rng(2)
+    r = 0.0002
+    if kind == "icosphere":
+        mesh = _icosphere(0.005, 4, centre=(0.002, -0.02, 0.001))  # 5120 triangles
+        centre = np.array([0.002, -0.02, 0.001])
+        ref = np.zeros((2, 3))
+    else:
+        C = _smooth3d(0.08, 60)
+        mesh = tube_mesh(C, 0.003, sides=64)  # 7552 triangles, open, facing inward
+        centre = None
+        ref = np.array([[0.0, 0.0, 0.0], [0.0, -0.001, 0.0]])
+    assert len(mesh.triangles) > 5000
+    V, T = mesh.vertices, mesh.triangles
+    v0 = V[T[:, 0]]
+    fn = np.cross(V[T[:, 1]] - v0, V[T[:, 2]] - v0)
+    n = 50
+    if centre is not None:
+        u = rng.normal(size=(n, 3))
+        a = (
+            centre
+            + (0.005 * rng.uniform(0.6, 1.3, size=n) / np.linalg.norm(u, axis=1))[:, None] * u
+        )
+    else:
+        k = rng.integers(5, 55, size=n)
+        a = C[k] + rng.normal(scale=0.0016, size=(n, 3))
+    b = a + rng.normal(scale=0.0012, size=(n, 3))
+    pairs = [
+        next(p for p in nearest_pairs(np.array([ref[0], a[i], b[i]]), r, [mesh], 2) if p.link == 1)
+        for i in range(n)
+    ]
+    crossings = 0
+    for i, p in enumerate(pairs):
+        dist = _brute_distance(mesh, a[i], b[i])
+        ts = np.linspace(0.0, 1.0, 401)
+        xs = a[i] + ts[:, None] * (b[i] - a[i])
+        sd = mesh.signed_distance(xs)[0]  # the indexed point query, checked above
+        if kind == "icosphere":  # convex: outside iff beyond some face's plane
+            allowed = np.any(np.einsum("pti,ti->pt", xs[:, None] - v0[None], fn) > 0.0, axis=1)
+        else:  # the lumen's inside, where the insertion point is
+            allowed = sd > 0
+        if dist > 0 and (allowed.all() or kind == "lumen-wall"):
+            assert p.clearance == pytest.approx(dist - r, abs=1e-15)
+        else:
+            crossings += 1
+            sampled = np.where(allowed, 1.0, -1.0) * np.abs(sd)
+            spacing = np.linalg.norm(b[i] - a[i]) / 400  # sd is 1-Lipschitz along the link
+            assert p.clearance <= min(sampled.min(), 0.0) - r + 1e-12
+            assert p.clearance >= sampled.min() - r - spacing
+            # the depth at the pair's point, against every triangle
+            x = a[i] + p.t * (b[i] - a[i])
+            depth = _brute_point_distance(mesh, x[None])[0]
+            assert p.clearance == pytest.approx(-depth - r, abs=1e-15)
+    assert crossings >= 10
+
+
+def test_dense_and_indexed_mesh_queries_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    import solvers.geometry as geometry
+
+    mesh = _icosphere(0.004, 2)
+    rng = np.random.default_rng(4)
+    pts = np.cumsum(rng.normal(scale=0.0015, size=(30, 3)), axis=0)
+    monkeypatch.setattr(geometry, "_DENSE_PAIRS", 10**9)
+    dense = nearest_pairs(pts, 0.0003, [mesh], 29)
+    monkeypatch.setattr(geometry, "_DENSE_PAIRS", 0)
+    indexed = nearest_pairs(pts, 0.0003, [mesh], 29)
+    for p, q in zip(dense, indexed, strict=True):
+        assert (p.link, p.obstacle) == (q.link, q.obstacle)
+        assert p.clearance == pytest.approx(q.clearance, abs=1e-15)
+
+
+def test_mesh_normals_are_the_clearance_gradient() -> None:
+    mesh = _icosphere(0.004, 3, centre=(0.0, -0.012, 0.0))
+    rng = np.random.default_rng(8)
+    checked = deep = 0
+    while checked < 30:
+        c = np.array([0.0, -0.012, 0.0])
+        u = rng.normal(size=3)
+        a = c + u / np.linalg.norm(u) * rng.uniform(0.0035, 0.006)
+        b = a + rng.normal(scale=0.0015, size=3)
+        pts = np.array([[0.0, 0.0, 0.0], a, b])
+        (p,) = [q for q in nearest_pairs(pts, 0.0002, [mesh], 2) if q.link == 1]
+        fd = _fd_normal(mesh, pts[1:], 0.0002, 0, h=1e-9)
+        if abs(p.clearance + 0.0002) < 1e-7:  # touching: the clearance has a corner there
+            continue
+        x = a + p.t * (b - a)
+        g_before = mesh.signed_distance((x - 1e-3 * (b - a))[None])[1]
+        g_after = mesh.signed_distance((x + 1e-3 * (b - a))[None])[1]
+        if np.abs(g_before - g_after).max() > 1e-6:
+            continue  # deepest on a ridge of the inside distance (two faces as near): a corner
+        np.testing.assert_allclose(p.normal, fd, atol=1e-5)
+        checked += 1
+        deep += p.clearance < -0.0002
+    assert deep >= 5
+
+
+def test_open_and_capped_lumen_walls() -> None:
+    C = np.array([[0.0, 0.001, 0.0], [0.0, -0.01, 0.0], [0.0, -0.02, 0.002], [0.0, -0.03, 0.004]])
+    wall = tube_mesh(C, 0.003, sides=32)
+    capped = tube_mesh(C, 0.003, sides=32, caps=True)
+    assert not wall.closed and capped.closed
+    r = 0.0003
+    inside = np.array([[0.0, 0.0, 0.0], [0.0, -0.008, 0.001], [0.0, -0.016, 0.0015]])
+    for mesh in (wall, capped):
+        c = obstacle_clearances(inside, r, [mesh])[0]
+        assert np.all(c > 0.0) and np.all(c < 0.003 - r)
+    # a link through the wall: as deep as its far end is beyond it (4.5 mm off the
+    # centreline, the 32-gon's faces 3 cos(pi/32) to 3 mm from it)
+    through = np.array([[0.0, 0.0, 0.0], [0.0, -0.008, 0.0], [0.0045, -0.0085, 0.0]])
+    c = obstacle_clearances(through, r, [wall])[0]
+    assert -(0.0045 - 0.003 * math.cos(math.pi / 32)) - r - 1e-12 <= c[1] <= -0.0015 - r + 1e-12
+    # an open wall: passing round its free end is no crossing; capped it is
+    round_end = np.array(
+        [[0.0, 0.0, 0.0], [0.0, 0.001, 0.0], [0.0, 0.002, 0.005], [0.0, 0.0005, 0.006]]
+    )
+    assert obstacle_clearances(round_end, 0.0001, [wall])[0].min() > 0.0
+    assert obstacle_clearances(round_end, 0.0001, [capped])[0].min() < -0.0001
