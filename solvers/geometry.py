@@ -49,7 +49,7 @@ MAX_MESH_TRIANGLES = 2_000_000
 MAX_POLYLINE_POINTS = 100_000
 # pairs (query x primitive) below which every pair is computed directly (no index): a
 # handful of links against a short polyline or a small mesh
-_DENSE_PAIRS = 20_000
+_DENSE_PAIRS = 4_000
 _TINY = 1e-300
 
 
@@ -223,11 +223,11 @@ class _Index:
         qs, ps = [], []
         for tree, members, rmax in self.classes:
             r = reach + rmax
-            counts = np.asarray(tree.query_ball_point(x, r, return_length=True), dtype=np.int64)
+            lists = tree.query_ball_point(x, r, return_sorted=False)
+            counts = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
             total = int(counts.sum())
             if total == 0:
                 continue
-            lists = tree.query_ball_point(x, r, return_sorted=False)
             qs.append(np.repeat(np.arange(len(x)), counts))
             ps.append(members[np.fromiter(chain.from_iterable(lists), dtype=np.int64, count=total)])
         if not qs:
