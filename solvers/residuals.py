@@ -1,7 +1,8 @@
 """The residual models the SCP loop linearises: the paper's torques and the reached shapes.
 
 Both work on the scaled design ``x = (mu_1 / C, ..., mu_n / C, B_1 / B_max, ..., B_n / B_max)``
-(4n entries, row-major pairs) and give an ``Evaluation``: the residual r, the stability
+(2 dim n entries, each vector's dim components in turn: dim = 2 in the plane, 3 in space)
+and give an ``Evaluation``: the residual r, the stability
 margin of every step (the merit needs both), and, once ``linearize``d, the Jacobian J and the
 data of the linearised stability LMI of every step.
 
@@ -42,6 +43,7 @@ from .forward import (
 from .model import Environment, FloatArray, Tentacle, suffix_sum
 from .path import DesiredPath, ObstacleLike, nearest_pairs, obstacle_clearances
 from .result import Shape
+from .spatial import SpatialChain, SpatialEnvironment
 
 # [m] the optimisation aims this far beyond min_clearance: the penalty is exact but its
 # linearisation is not, and a design that converges onto the bound from either side would
@@ -57,7 +59,7 @@ class Context:
     """Everything the residual models need, with the scaling of x."""
 
     tentacle: Tentacle
-    environment: Environment
+    environment: Environment | SpatialEnvironment
     desired: DesiredPath
     obstacles: tuple[ObstacleLike, ...]
     max_field: float  # [T]
@@ -68,13 +70,16 @@ class Context:
     clearance_rows: int = field(default=-1)
     C: float = field(init=False)
     k_ref: float = field(init=False)
-    chains: list[Chain] = field(init=False)
+    chains: list[Chain] | list[SpatialChain] = field(init=False)
+    dim: int = field(init=False)  # 2: the planar chain, 3: the spatial one
 
     def __post_init__(self) -> None:
         self.C = self.tentacle.moment_magnitude
         self.k_ref = self.tentacle.reference_stiffness
         n = self.tentacle.n_segments
-        self.chains = [Chain.at_step(self.tentacle, self.environment, k) for k in range(1, n + 1)]
+        self.dim = 3 if isinstance(self.environment, SpatialEnvironment) else 2
+        make = SpatialChain.at_step if self.dim == 3 else Chain.at_step
+        self.chains = [make(self.tentacle, self.environment, k) for k in range(1, n + 1)]
         if self.clearance_rows < 0:
             self.clearance_rows = CLEARANCE_ROWS if self.obstacles else 0
 
@@ -84,18 +89,22 @@ class Context:
 
     @property
     def p(self) -> int:
-        return 4 * self.tentacle.n_segments
+        return 2 * self.dim * self.tentacle.n_segments
 
     def unpack(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Scaled x -> (mu (n, 2) [A m^2], B (n, 2) [T])."""
-        n = self.n
-        return self.C * x[: 2 * n].reshape(n, 2), self.max_field * x[2 * n :].reshape(n, 2)
+        """Scaled x -> (mu (n, dim) [A m^2], B (n, dim) [T])."""
+        n, dim = self.n, self.dim
+        return (self.C * x[: dim * n].reshape(n, dim),
+                self.max_field * x[dim * n :].reshape(n, dim))
 
     def pack(self, mu: FloatArray, B: FloatArray) -> FloatArray:
         return np.concatenate([(mu / self.C).ravel(), (B / self.max_field).ravel()])
 
     def ranks(self) -> list[int]:
-        return [min(c.n_links, self.stability_rank) for c in self.chains]
+        """Per step, the size of its stability block: at most the chain's modes (one per
+        link in the plane, three in 3-D)."""
+        per_link = 1 if self.dim == 2 else 3
+        return [min(per_link * c.n_links, self.stability_rank) for c in self.chains]
 
     def insert(self, x: FloatArray) -> Insertion:
         mu, B = self.unpack(x)
@@ -110,12 +119,13 @@ class Context:
         )
 
     def scaled_columns(self, k: int, d_dmu: FloatArray, d_dB: FloatArray) -> FloatArray:
-        """Derivatives w.r.t. (mu, B_k) [per A m^2, per T] as columns of scaled x: (rows, 4n)."""
+        """Derivatives w.r.t. (mu (rows, n, dim), B_k (rows, dim)) [per A m^2, per T] as
+        columns of scaled x: (rows, p)."""
         rows = d_dmu.shape[0]
-        n = self.n
-        out = np.zeros((rows, 4 * n))
-        out[:, : 2 * n] = d_dmu.reshape(rows, 2 * n) * self.C
-        out[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = d_dB * self.max_field
+        n, dim = self.n, self.dim
+        out = np.zeros((rows, 2 * dim * n))
+        out[:, : dim * n] = d_dmu.reshape(rows, dim * n) * self.C
+        out[:, dim * n + dim * k : dim * n + dim * k + dim] = d_dB.reshape(rows, dim) * self.max_field
         return out
 
 
@@ -202,16 +212,105 @@ def lmi_data(
     return np.diag(w), outer.T @ dh_dx
 
 
+def spatial_soft_modes(
+    Hq: FloatArray, K_inv_half: FloatArray, rank: int
+) -> tuple[FloatArray, FloatArray]:
+    """The ``rank`` softest generalised modes of (Hq, blockdiag K) of a 3-D chain.
+
+    Hq (3N, 3N) the Hessian in joint coordinates, K_inv_half (N, 3, 3) the blocks of
+    K^-1/2. Returns (lambda (r,), V (3N, r)) with V^T blockdiag(K) V = I."""
+    N = len(K_inv_half)
+    S = np.zeros((N, 3, N, 3))
+    S[np.arange(N), :, np.arange(N), :] = K_inv_half
+    S = S.reshape(3 * N, 3 * N)
+    w, U = np.linalg.eigh(S @ Hq @ S)
+    r = min(rank, 3 * N)
+    return w[:r].copy(), S @ U[:, :r]
+
+
+def spatial_lmi_data(
+    modes: tuple[FloatArray, FloatArray], T: FloatArray, dD_dx: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """(M0 = diag(lambda), A) of one 3-D step: V^T T^T H T V = W^T H W with W = T V (the
+    modes in link-local coordinates), and the design moves only H's diagonal blocks, so
+    A = sum_j (W_j (x) W_j)^T dD_j/dx. dD_dx (9N, p): d vec(D_j)/dx, scaled columns."""
+    w, V = modes
+    r = len(w)
+    W = (T @ V).reshape(-1, 3, r)  # (N, 3, r)
+    outer = (W[:, :, None, :, None] * W[:, None, :, None, :]).reshape(-1, r * r)
+    return np.diag(w), outer.T @ dD_dx
+
+
+def _k_inv_half(K: FloatArray) -> FloatArray:
+    """K_j^-1/2 (N, 3, 3) of symmetric positive definite 3x3 blocks."""
+    w, U = np.linalg.eigh(K)
+    return np.einsum("jab,jb,jcb->jac", U, 1.0 / np.sqrt(w), U)
+
+
+class _SpatialTorques:
+    """The 3-D torque residual's data at the desired shapes (``TorqueResidual`` in 3-D).
+
+    Per step, at the desired orientations R (from the desired joint rotations phi): the joint
+    torques tau (N, 3) = c + sum M[., s, c, b] mu_sc B_b (bilinear: ``design_jacobians`` at unit
+    fields), the Hessian in link-local coordinates H = H0 + blockdiag(D_j) with the magnetic
+    blocks D_j bilinear too (``hessian_design_jacobians``), the transport T (delta = T eps) and
+    the blocks of K^-1/2 for the generalised soft modes of (T^T H T, blockdiag K)."""
+
+    def __init__(self, ctx: Context) -> None:
+        L = ctx.tentacle.links_per_segment
+        n = ctx.n
+        zero = np.zeros((n, 3))
+        self.c, self.M, self.H0, self.D2, self.T, self.Kih = [], [], [], [], [], []
+        for k, chain in enumerate(ctx.chains):
+            R = chain.orientations(ctx.desired.at_step(k + 1, L))
+            self.c.append(chain.torques(R, zero, np.zeros(3)).ravel())
+            jac = [chain.design_jacobians(R, zero, e) for e in np.eye(3)]
+            N = chain.n_links
+            # (3N, n, 3, 3): [row, s, c, b]
+            self.M.append(np.stack([j[2] for j in jac], axis=-1).reshape(3 * N, n, 3, 3))
+            self.H0.append(chain.evaluate(R, zero, np.zeros(3))[2].full())
+            hj = [chain.hessian_design_jacobians(R, zero, e)[0] for e in np.eye(3)]
+            self.D2.append(np.stack(hj, axis=-1).reshape(N, 9, n, 3, 3))
+            self.T.append(chain.transport(R))
+            self.Kih.append(_k_inv_half(chain.K))
+        self.bounds = np.concatenate([[0], np.cumsum([len(c) for c in self.c])])
+
+    def residual(self, ctx: Context, mu: FloatArray, B: FloatArray) -> FloatArray:
+        return np.concatenate([
+            (c + np.einsum("isab,sa,b->i", M, mu, B[k])) / ctx.k_ref
+            for k, (c, M) in enumerate(zip(self.c, self.M, strict=True))
+        ])
+
+    def joint_hessian(self, k: int, mu: FloatArray, B: FloatArray) -> FloatArray:
+        D = np.einsum("jesab,sa,b->je", self.D2[k], mu, B[k]).reshape(-1, 3, 3)
+        H = self.H0[k].copy()
+        N = len(D)
+        Hv = H.reshape(N, 3, N, 3)
+        Hv[np.arange(N), :, np.arange(N), :] += D
+        T = self.T[k]
+        return T.T @ H @ T
+
+    def modes(self, k: int, mu: FloatArray, B: FloatArray, rank: int) -> tuple[FloatArray, FloatArray]:
+        return spatial_soft_modes(self.joint_hessian(k, mu, B), self.Kih[k], rank)
+
+
 class TorqueResidual:
     """The paper's torques / k at the desired shapes, exactly bilinear in (mu, B).
 
     At a fixed shape every joint torque and every load curvature is ``c + sum_s mu_s^T M_s B``:
     the tensors are extracted once (the model's Jacobians are linear in B) and stacked over
-    all steps, so an evaluation is a few tensor contractions.
+    all steps, so an evaluation is a few tensor contractions. In 3-D (``ctx.dim == 3``) the
+    rows are the three components of every joint torque (joint-local frames) and the
+    stability data the 3-D soft modes (``_SpatialTorques``).
     """
 
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
+        self.spatial: _SpatialTorques | None = None
+        if ctx.dim == 3:
+            self.spatial = _SpatialTorques(ctx)
+            self.bounds = self.spatial.bounds
+            return
         L = ctx.tentacle.links_per_segment
         n = ctx.n
         zero = np.zeros((n, 2))
@@ -245,6 +344,11 @@ class TorqueResidual:
     def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:  # noqa: ARG002
         ctx = self.ctx
         mu, B = ctx.unpack(x)
+        if self.spatial is not None:
+            sp = self.spatial
+            margins = np.array([sp.modes(k, mu, B, 1)[0][0] for k in range(ctx.n)])
+            return Evaluation(x=x, r=sp.residual(ctx, mu, B), margins=margins,
+                              bounds=self.bounds)
         Br = B[self.step]
         dr_dB = self.Mt @ mu.ravel()  # (m, 2): the residual is affine in each row's field
         r = (self.c + np.einsum("ib,ib->i", dr_dB, Br)) / ctx.k_ref
@@ -258,7 +362,32 @@ class TorqueResidual:
     def confirm(self, ev: Evaluation) -> Evaluation:
         return ev
 
+    def _linearize_spatial(self, ev: Evaluation) -> Evaluation:
+        ctx, sp = self.ctx, self.spatial
+        assert sp is not None
+        mu, B = ctx.unpack(ev.x)
+        Js, M0s, As = [], [], []
+        for k in range(ctx.n):
+            M = sp.M[k]
+            dr_dmu = np.einsum("isab,b->isa", M, B[k]) / ctx.k_ref
+            dr_dB = np.einsum("isab,sa->ib", M, mu) / ctx.k_ref
+            Js.append(ctx.scaled_columns(k, dr_dmu, dr_dB))
+            D2 = sp.D2[k]
+            N = D2.shape[0]
+            dD_dmu = np.einsum("jesab,b->jesa", D2, B[k]).reshape(9 * N, ctx.n, 3)
+            dD_dB = np.einsum("jesab,sa->jeb", D2, mu).reshape(9 * N, 3)
+            modes = sp.modes(k, mu, B, ctx.ranks()[k])
+            M0, A = spatial_lmi_data(modes, sp.T[k], ctx.scaled_columns(k, dD_dmu, dD_dB))
+            M0s.append(M0)
+            As.append(A)
+        rows = ctx.clearance_rows
+        G = [np.zeros((rows, ctx.p)) for _ in range(ctx.n)]
+        g = [np.ones(rows) for _ in range(ctx.n)]
+        return replace(ev, J=np.vstack(Js), M0=M0s, A=As, G=G, g=g)
+
     def linearize(self, ev: Evaluation) -> Evaluation:
+        if self.spatial is not None:
+            return self._linearize_spatial(ev)
         ctx = self.ctx
         mu, B = ctx.unpack(ev.x)
         n, m = ctx.n, len(self.c)
@@ -507,4 +636,6 @@ __all__ = [
     "TorqueResidual",
     "lmi_data",
     "soft_modes",
+    "spatial_lmi_data",
+    "spatial_soft_modes",
 ]

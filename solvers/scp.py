@@ -167,18 +167,20 @@ def project(
 ) -> FloatArray:
     """Exact projection: |mu_s| = 1 (scaled) for every free segment, |B_k| <= field_bound.
 
-    Fixed moments (free_mu = 0, e.g. a user's fixed magnetisation) keep their magnitude.
-    ``field_bound`` is 1 (|B| <= B_max) for Clarabel; the OSQP subproblem bounds B by an
-    inscribed polygon, so its iterates stay in that polygon's inscribed circle.
+    x has 2 dim n entries (dim 2 or 3, from its length). Fixed moments (free_mu = 0, e.g. a
+    user's fixed magnetisation) keep their magnitude. ``field_bound`` is 1 (|B| <= B_max)
+    for Clarabel; the OSQP subproblem bounds B by an inscribed polygon (polyhedron), so its
+    iterates stay in that polytope's inscribed ball.
     """
     y = x.copy()
-    mu = y[: 2 * n].reshape(n, 2)
+    dim = len(y) // (2 * n)
+    mu = y[: dim * n].reshape(n, dim)
     nrm = np.linalg.norm(mu, axis=1)
     ok = nrm > 1e-9
     if free_mu is not None:
         ok &= free_mu > 0
     mu[ok] /= nrm[ok, None]
-    B = y[2 * n :].reshape(n, 2)
+    B = y[dim * n :].reshape(n, dim)
     bn = np.linalg.norm(B, axis=1)
     big = bn > field_bound
     B[big] *= field_bound / bn[big, None]
@@ -197,8 +199,9 @@ def _hold_fixed(d: FloatArray, free_mu: FloatArray) -> FloatArray:
     """The step with the fixed moments' entries exactly zero (the subproblem's equality
     holds them only to its tolerance, and a fixed moment is never re-normalised)."""
     out = d.copy()
+    dim = len(d) // (2 * len(free_mu))
     for s in np.flatnonzero(free_mu <= 0):
-        out[2 * s : 2 * s + 2] = 0.0
+        out[dim * s : dim * s + dim] = 0.0
     return out
 
 
@@ -235,8 +238,8 @@ def feasible(
     ctx: Context, x: FloatArray, max_field_change: float | None, field_bound: float = 1.0
 ) -> bool:
     """|B_k| <= B_max (and the field-change bound) hold at scaled x, up to round-off."""
-    n = ctx.n
-    B = x[2 * n :].reshape(n, 2)
+    n, dim = ctx.n, ctx.dim
+    B = x[dim * n :].reshape(n, dim)
     if np.any(np.linalg.norm(B, axis=1) > field_bound * (1.0 + 1e-12)):
         return False
     if max_field_change is not None and n > 1:
@@ -304,13 +307,14 @@ def run_scp(
     evaluations that ends the run as converged ("the answer is known").
     """
     ctx = residual.ctx
-    n = ctx.n
+    n, dim = ctx.n, ctx.dim
     key = SubproblemKey(
         n_segments=n,
         ranks=tuple(ctx.ranks()),
         backend=opts.backend,
         has_field_change=max_field_change is not None,
         clearance_rows=ctx.clearance_rows,
+        dim=dim,
     )
     sub = get_subproblem(key)
     bound = sub.field_bound
@@ -347,12 +351,12 @@ def run_scp(
         w = effective_weight(opts, phi)
         w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
         phi_w = merit(ev, margin, w, w_c)
-        mu_now = ev.x[: 2 * n].reshape(n, 2)
+        mu_now = ev.x[: dim * n].reshape(n, dim)
         Jt = tangential(ev.J, mu_now, free_mu)
         data = SubproblemData(
-            model=block_qr(Jt, ev.r, ev.bounds, n),
-            mu=ev.x[: 2 * n].reshape(n, 2),
-            B=ev.x[2 * n :].reshape(n, 2),
+            model=block_qr(Jt, ev.r, ev.bounds, n, dim),
+            mu=ev.x[: dim * n].reshape(n, dim),
+            B=ev.x[dim * n :].reshape(n, dim),
             free_mu=free_mu,
             M0=ev.M0,
             A=_tangential_blocks(ev.A, mu_now, free_mu),
@@ -505,7 +509,7 @@ def endgame(
     B_max, the field-change bound, the stability margin).
     """
     ctx = residual.ctx
-    n = ctx.n
+    n, dim = ctx.n, ctx.dim
     margin = opts.stability_margin
     w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
     phi = merit(ev, margin, opts.stability_weight, w_c)
@@ -515,12 +519,17 @@ def endgame(
         if phi <= opts.tol_merit or time.perf_counter() > deadline or (stop and stop(ev)):
             steps -= 1
             break
-        mu = ev.x[: 2 * n].reshape(n, 2)
-        # tangent directions perp(mu_s) of the free moments, then all field components
-        T = np.zeros((4 * n, len(free_idx) + 2 * n))
+        mu = ev.x[: dim * n].reshape(n, dim)
+        # tangent directions of the free moments (perp(mu_s) in the plane, two orthonormal
+        # ones of the sphere's tangent plane in 3-D), then all field components
+        nt = (dim - 1) * len(free_idx)
+        T = np.zeros((2 * dim * n, nt + dim * n))
         for c, s in enumerate(free_idx):
-            T[2 * s : 2 * s + 2, c] = (-mu[s, 1], mu[s, 0])
-        T[2 * n :, len(free_idx) :] = np.eye(2 * n)
+            if dim == 2:
+                T[2 * s : 2 * s + 2, c] = (-mu[s, 1], mu[s, 0])
+            else:
+                T[3 * s : 3 * s + 3, 2 * c : 2 * c + 2] = _tangent_basis(mu[s])
+        T[dim * n :, nt:] = np.eye(dim * n)
         Jt = ev.J @ T
         dz, *_ = np.linalg.lstsq(Jt, -ev.r, rcond=None)
         predicted = float(ev.r @ ev.r - np.sum((ev.r + Jt @ dz) ** 2))
@@ -558,6 +567,17 @@ def endgame(
             break
         ev, phi = residual.linearize(cand), phi_new
     return ev, phi, steps
+
+
+def _tangent_basis(u: FloatArray) -> FloatArray:
+    """(3, 2): two orthonormal vectors perpendicular to u (3,), scaled by |u|."""
+    nrm = float(np.linalg.norm(u))
+    e = u / max(nrm, 1e-300)
+    a = np.eye(3)[int(np.argmin(np.abs(e)))]
+    t1 = np.cross(e, a)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(e, t1)
+    return nrm * np.stack([t1, t2], axis=1)
 
 
 def _endgame_keeps(

@@ -1,11 +1,12 @@
 """The convex subproblem of one SCP iteration: built once per size in cvxpy (DPP), solved fast.
 
 Unknowns are scaled [-]: ``mu_s / C`` and ``B_k / B_max`` stacked as
-``x = (mu_1, ..., mu_n, B_1, ..., B_n)`` (4n entries); ``d`` is the step.
+``x = (mu_1, ..., mu_n, B_1, ..., B_n)`` (2 dim n entries: dim = 2 in the plane, 3 in
+space, each vector's dim components in turn); ``d`` is the step.
 
     minimize    ||t + R d||_2^2 + w_t sum_s t_s + w_s sum_k sigma_k + w_c sum xi + w_d ||d||^2
     subject to  ||d||_inf <= radius                               (trust region)
-                ||mu_s + d_mu_s||_2 <= 1                           (relaxed |mu_s| = C)
+                ||mu_s + d_mu_s||_2 <= 1                           (relaxed |mu_s| = C, disk / ball)
                 u_s . (mu_s + d_mu_s) >= c_s - t_s,  t_s >= 0      (pulls mu back to the circle)
                 ||B_k + d_B_k||_2 <= 1                             (|B(k)| <= B_max)
                 ||B_{k+1} + d_B_{k+1} - B_k - d_B_k||_2 <= delta  (optional field-change bound)
@@ -17,11 +18,11 @@ Unknowns are scaled [-]: ``mu_s / C`` and ``B_k / B_max`` stacked as
 ``R, t`` come from a QR factorisation of the linearised residual ``r + J d`` that keeps its
 structure: step k's residual depends on the moments and on B_k alone, so with the field
 columns eliminated first, step by step, R = [[R_B, S], [0, R_mu]] with R_B block diagonal
-(one upper-triangular 2x2 block per step) and R_mu upper triangular (``block_qr``). The
+(one upper-triangular dim x dim block per step) and R_mu upper triangular (``block_qr``). The
 Gauss-Newton Hessian R^T R is then an arrowhead, which the solver factorises at the cost of
-the moments' block alone; a dense R would make every interior-point iteration cubic in 4n.
-There are 4n rows whatever the residual's length, so one compiled problem serves every
-residual model.
+the moments' block alone; a dense R would make every interior-point iteration cubic in the
+unknowns. There are 2 dim n rows whatever the residual's length, so one compiled problem
+serves every residual model.
 ``M0_k = diag(lambda)`` holds the ``r_k`` softest generalised eigenvalues of the step-k
 Hessian against the joint stiffnesses and ``A_k`` the derivative of the Hessian projected on
 those modes, so the LMI is the linearised condition "margin <= lambda_min"; it is exact for
@@ -36,7 +37,9 @@ slack is an exact penalty, so a subproblem is always feasible yet never buys err
 contact. The residual and stability models see the free moments' steps along the circle only
 (``tangential``): moving into the disk gains them nothing, so the relaxation's chord costs
 only the pull back to the circle (weight ``w_t`` relative to the merit), and projecting the
-step back onto the circle changes the merit at second order only.
+step back onto the circle changes the merit at second order only. In 3-D the same holds with
+the sphere |mu_s| = C and its tangent plane, the disks become balls, and the stability LMI
+acts on the 3-D soft modes (out-of-plane bending and torsion included).
 
 Every datum is a ``cp.Parameter`` and the problem is DPP. cvxpy compiles it once per size;
 its compiled affine map from the parameters to Clarabel's data (P, q, A, b) is extracted
@@ -44,7 +47,7 @@ then (``ParameterMap``), and each iteration only evaluates that map (three spars
 mat-vecs) and updates the data of one persistent Clarabel solver, which keeps its symbolic
 factorisation. With the OSQP backend the subproblem must be a QP: the disks become regular
 polygons (circumscribed for the relaxed magnetisation, inscribed for the field bound, so
-|B| <= B_max still holds) and the LMI becomes its diagonal (each soft mode's Rayleigh
+|B| <= B_max still holds; in 3-D polyhedra, ``polyhedron_normals``) and the LMI becomes its diagonal (each soft mode's Rayleigh
 quotient linearised), a necessary condition of it, compiled the same way for OSQP's
 (P, q, A, l, u) and solved by a fresh OSQP instance each time (see ``_solve_osqp``); a
 QP that OSQP does not solve to its tolerance is handed, the same data, to Clarabel
@@ -61,7 +64,7 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from functools import lru_cache
 from pathlib import Path
@@ -109,6 +112,8 @@ class SubproblemKey:
     """What fixes the structure of a compiled subproblem.
 
     ranks: per step, the size of its stability block (min(links outside, stability rank)).
+    dim: 2 (the plane) or 3; left out of the key's repr, so a planar key names the same
+    cache entry it always did (``_cache_path`` adds it for 3-D).
     """
 
     n_segments: int
@@ -116,24 +121,71 @@ class SubproblemKey:
     backend: Backend
     has_field_change: bool
     clearance_rows: int = 0
+    dim: int = field(default=2, repr=False)
+
+
+def _triu(dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """The upper triangle of a dim x dim block, row by row: (0,0), (0,1), (1,1) in 2-D."""
+    return np.triu_indices(dim)
+
+
+@lru_cache(maxsize=4)
+def polyhedron_normals(dim: int) -> tuple[FloatArray, float]:
+    """Outward unit normals F (m, dim) of the polygon (2-D) or polyhedron (3-D) that stands
+    for the unit disk / ball in the OSQP form, and the cosine c of their covering angle: the
+    polytope {F x <= 1} contains the unit ball, {F x <= c} lies inside it (a direction is at
+    most the covering angle from its nearest normal), and c is the radius of the ball
+    inscribed in the latter. 2-D: POLYGON_SIDES regular sides, c = cos(pi / sides); 3-D: the
+    42 vertices of a once-subdivided icosahedron, c from its spherical Voronoi vertices."""
+    if dim == 2:
+        ang = 2 * math.pi * np.arange(POLYGON_SIDES) / POLYGON_SIDES
+        return np.stack([np.cos(ang), np.sin(ang)], axis=1), math.cos(math.pi / POLYGON_SIDES)
+    from scipy.spatial import SphericalVoronoi
+
+    g = (1.0 + math.sqrt(5.0)) / 2.0
+    V = np.array([[-1, g, 0], [1, g, 0], [-1, -g, 0], [1, -g, 0], [0, -1, g], [0, 1, g],
+                  [0, -1, -g], [0, 1, -g], [g, 0, -1], [g, 0, 1], [-g, 0, -1], [-g, 0, 1]],
+                 dtype=np.float64)
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    near = np.isclose(V @ V.T, float(np.max((V @ V.T)[~np.eye(12, dtype=bool)])))
+    mids = [V[i] + V[j] for i, j in zip(*np.nonzero(np.triu(near, 1)), strict=True)]
+    F = np.vstack([V, np.array(mids)])
+    F /= np.linalg.norm(F, axis=1, keepdims=True)
+    sv = SphericalVoronoi(F)
+    # a Voronoi vertex is a point of the sphere furthest from every normal near it
+    c = float(np.min(np.max(sv.vertices @ F.T, axis=1)))
+    return F, c * (1.0 - 1e-12)
 
 
 @dataclass(slots=True)
 class LeastSquaresModel:
-    """||r + J d||^2 = ||tB + R_B d_B + S d_mu||^2 + ||tm + Rm d_mu||^2 + const (block_qr)."""
+    """||r + J d||^2 = ||tB + R_B d_B + S d_mu||^2 + ||tm + Rm d_mu||^2 + const (block_qr).
 
-    tB: FloatArray  # (2n,)
-    RB: FloatArray  # (n, 3) per step: R_B[2k, 2k], R_B[2k, 2k+1], R_B[2k+1, 2k+1]
-    S: FloatArray  # (2n, 2n)
-    tm: FloatArray  # (2n,)
-    Rm: FloatArray  # (2n, 2n) upper triangular
+    dn = dim n; RB (n, dim (dim + 1) / 2) holds each step's upper-triangular dim x dim block
+    row by row (2-D: R_B[2k, 2k], R_B[2k, 2k+1], R_B[2k+1, 2k+1])."""
+
+    tB: FloatArray  # (dn,)
+    RB: FloatArray  # (n, dim (dim + 1) / 2)
+    S: FloatArray  # (dn, dn)
+    tm: FloatArray  # (dn,)
+    Rm: FloatArray  # (dn, dn) upper triangular
+
+    @property
+    def dim(self) -> int:
+        return 2 if self.RB.shape[1] == 3 else 3
 
     def residual(self, d: FloatArray) -> tuple[FloatArray, FloatArray]:
-        n = len(self.RB)
-        dmu, dB = d[: 2 * n], d[2 * n :].reshape(n, 2)
+        n, dim = len(self.RB), self.dim
+        dmu, dB = d[: dim * n], d[dim * n :].reshape(n, dim)
         yB = self.tB + self.S @ dmu
-        yB[0::2] += self.RB[:, 0] * dB[:, 0] + self.RB[:, 1] * dB[:, 1]
-        yB[1::2] += self.RB[:, 2] * dB[:, 1]
+        iu = _triu(dim)
+        for a in range(dim):
+            terms = [self.RB[:, c] * dB[:, b] for c, (a_, b) in enumerate(zip(*iu, strict=True))
+                     if a_ == a]
+            total = terms[0]
+            for t in terms[1:]:
+                total = total + t
+            yB[a::dim] += total
         return yB, self.tm + self.Rm @ dmu
 
     def value(self, d: FloatArray) -> float:
@@ -145,33 +197,34 @@ class LeastSquaresModel:
 
 
 def block_qr(
-    J: FloatArray, r: FloatArray, bounds: FloatArray, n: int
+    J: FloatArray, r: FloatArray, bounds: FloatArray, n: int, dim: int = 2
 ) -> LeastSquaresModel:
     """The structured QR of ``r + J d`` (see the module docstring).
 
-    J (m, 4n) with columns (mu_1..mu_n, B_1..B_n); the rows of step k are
+    J (m, 2 dim n) with columns (mu_1..mu_n, B_1..B_n); the rows of step k are
     ``bounds[k]:bounds[k+1]`` and have no entries in the other steps' field columns. The
-    steps' 2-column factorisations run as one batched QR (steps padded with zero rows).
+    steps' dim-column factorisations run as one batched QR (steps padded with zero rows).
     """
-    p2 = 2 * n
+    p2 = dim * n
     sizes = np.diff(bounds).astype(np.int64)
-    m_max = max(int(sizes.max()), 2)
-    # per step: [J_B (2 columns) | J_mu (2n) | r], zero-padded to m_max rows
-    blocks = np.zeros((n, m_max, 3 + p2))
+    m_max = max(int(sizes.max()), dim)
+    # per step: [J_B (dim columns) | J_mu (dim n) | r], zero-padded to m_max rows
+    blocks = np.zeros((n, m_max, dim + 1 + p2))
     for k in range(n):
         a, b = int(bounds[k]), int(bounds[k + 1])
-        blocks[k, : b - a, :2] = J[a:b, p2 + 2 * k : p2 + 2 * k + 2]
-        blocks[k, : b - a, 2 : 2 + p2] = J[a:b, :p2]
-        blocks[k, : b - a, 2 + p2] = r[a:b]
-    # the triangular factor of [J_B | J_mu | r] alone: its first two rows are the pivots
+        blocks[k, : b - a, :dim] = J[a:b, p2 + dim * k : p2 + dim * k + dim]
+        blocks[k, : b - a, dim : dim + p2] = J[a:b, :p2]
+        blocks[k, : b - a, dim + p2] = r[a:b]
+    # the triangular factor of [J_B | J_mu | r] alone: its first dim rows are the pivots
     # [R_B | S | tB], the rest an orthogonal image of the rows beyond them (all the second
     # stage needs); no Q is formed (at n = 32 forming it was most of the factorisation)
-    R = np.linalg.qr(blocks, mode="r")  # (n, min(m, 3 + 2n), 3 + 2n)
-    RB = np.stack([R[:, 0, 0], R[:, 0, 1], R[:, 1, 1]], axis=1)
-    # a step with a single row has no second pivot: its second row is zero
-    S = R[:, :2, 2 : 2 + p2].reshape(p2, p2)
-    tB = R[:, :2, 2 + p2].reshape(p2)
-    tail = R[:, 2:, 2:]  # rows beyond the pivots: they see the moments only
+    R = np.linalg.qr(blocks, mode="r")  # (n, min(m, dim + 1 + dim n), dim + 1 + dim n)
+    iu = _triu(dim)
+    RB = np.stack([R[:, a, b] for a, b in zip(*iu, strict=True)], axis=1)
+    # a step with fewer rows than dim has fewer pivots: its remaining rows are zero
+    S = R[:, :dim, dim : dim + p2].reshape(p2, p2)
+    tB = R[:, :dim, dim + p2].reshape(p2)
+    tail = R[:, dim:, dim:]  # rows beyond the pivots: they see the moments only
     rest = np.vstack([tail.reshape(-1, p2 + 1), np.zeros((p2, p2 + 1))])
     R2 = np.linalg.qr(rest, mode="r")
     return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=R2[:p2, :p2].copy())
@@ -182,8 +235,8 @@ class SubproblemData:
     """Numerical data of one iteration (scaled units)."""
 
     model: LeastSquaresModel
-    mu: FloatArray  # (n, 2) current scaled magnetisation
-    B: FloatArray  # (n, 2) current scaled fields
+    mu: FloatArray  # (n, dim) current scaled magnetisation
+    B: FloatArray  # (n, dim) current scaled fields
     free_mu: FloatArray  # (n,) 1 where mu_s may move, 0 where fixed
     M0: list[FloatArray]  # per step (r_k, r_k): diag of the softest generalised eigenvalues
     A: list[FloatArray]  # per step (r_k * r_k, p): d vec(V^T H V) / d x, scaled by 1 / K
@@ -192,7 +245,7 @@ class SubproblemData:
     field_change: float  # scaled bound on |B_{k+1} - B_k|
     w_stability: float  # weight of the stability slack, in the merit's own units
     w_circle: float  # weight of the pull back to the circle, in the merit's own units
-    G: list[FloatArray] | None = None  # per step (rows, 4n) clearance-margin gradients
+    G: list[FloatArray] | None = None  # per step (rows, p) clearance-margin gradients
     g: list[FloatArray] | None = None  # per step (rows,) scaled clearance margins
     w_clearance: float = 0.0  # weight of the clearance slack, in the merit's own units
     scale: float = 1.0  # the objective is divided by this (the current merit)
@@ -210,7 +263,8 @@ class SubproblemSolution:
 
 
 def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray:
-    """M with every free moment's column pair projected on the circle's tangent there.
+    """M with every free moment's columns projected on the circle's tangent there (in 3-D,
+    the sphere's tangent plane, I - u u^T).
 
     A model that could gain by shrinking a moment (moving into the disk) would predict
     decreases the projection back onto the circle then takes away; with the moment columns
@@ -218,7 +272,17 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
     residual and stability models, so the relaxation's chord costs only the small pull back
     to the circle, and the model is exact to first order along the circle.
     """
-    n = len(mu)
+    n, dim = mu.shape
+    if dim == 3:
+        U3 = mu / np.maximum(np.linalg.norm(mu, axis=1, keepdims=True), 1e-12)
+        out = M.copy()
+        trip = M[:, : 3 * n].reshape(M.shape[0], n, 3)
+        radial = (trip * U3[None, :, :]).sum(axis=2)
+        proj = trip - radial[:, :, None] * U3[None, :, :]
+        fixed = free_mu <= 0
+        proj[:, fixed, :] = trip[:, fixed, :]
+        out[:, : 3 * n] = proj.reshape(M.shape[0], 3 * n)
+        return out
     U = mu / np.maximum(np.linalg.norm(mu, axis=1, keepdims=True), 1e-12)
     T = np.stack([-U[:, 1], U[:, 0]], axis=1) * (free_mu > 0)[:, None]  # (n, 2) tangents
     out = M.copy()
@@ -385,21 +449,24 @@ class Subproblem:
 
     def __init__(self, key: SubproblemKey) -> None:
         self.key = key
-        n = key.n_segments
-        p = 4 * n
+        n, dim = key.n_segments, key.dim
+        if dim not in (2, 3):
+            raise SubproblemSolveError(f"a subproblem is planar or 3-D, not dim = {dim}")
+        self.dim = dim
+        p = 2 * dim * n
         self.p = p
         self.ranks = list(key.ranks)
-        # the largest |B| / B_max every iterate may have: the OSQP polygon's inscribed circle
-        self.field_bound = (
-            math.cos(math.pi / POLYGON_SIDES) if key.backend is Backend.OSQP else 1.0
-        )
+        is_qp = key.backend is Backend.OSQP
+        F, inscribed = polyhedron_normals(dim)
+        # the largest |B| / B_max every iterate may have: the OSQP polytope's inscribed ball
+        self.field_bound = inscribed if is_qp else 1.0
         if len(self.ranks) != n or min(self.ranks) < 1:
             raise SubproblemSolveError("one stability block of size >= 1 per step is needed")
-        is_qp = key.backend is Backend.OSQP
 
-        p2 = 2 * n
+        p2 = dim * n
+        n_tri = dim * (dim + 1) // 2
         self.tB = cp.Parameter(p2, name="tB")
-        self.RB = cp.Parameter((n, 3), name="RB")
+        self.RB = cp.Parameter((n, n_tri), name="RB")
         self.S = cp.Parameter((p2, p2), name="S")
         self.tm = cp.Parameter(p2, name="tm")
         iu = np.triu_indices(p2)
@@ -412,7 +479,7 @@ class Subproblem:
         )
         Rm_mat = cp.reshape(select @ self.Rm, (p2, p2), order="C")
         # the state and the small data go in few, stacked parameters
-        self.state = cp.Parameter((3 * n, 2), name="state")  # rows: mu, u = mu/|mu|, B
+        self.state = cp.Parameter((3 * n, dim), name="state")  # rows: mu, u = mu/|mu|, B
         self.c = cp.Parameter(n, name="c")
         self.free = cp.Parameter(n, nonneg=True, name="free_mu")
         self.sigma_max = cp.Parameter(n, nonneg=True, name="sigma_max")
@@ -430,27 +497,27 @@ class Subproblem:
         t = cp.Variable(n, name="t")
         sigma = cp.Variable(n, name="sigma")
         self.d, self.t, self.sigma = d, t, sigma
-        dmu = cp.reshape(d[: 2 * n], (n, 2), order="C")
-        dB = cp.reshape(d[2 * n :], (n, 2), order="C")
+        dmu = cp.reshape(d[:p2], (n, dim), order="C")
+        dB = cp.reshape(d[p2:], (n, dim), order="C")
         mu_new = mu0 + dmu
         B_new = B0 + dB
 
         cons = [cp.norm(d, "inf") <= self.knobs[0], t >= 0, sigma >= 0, sigma <= self.sigma_max]
         fixed = 1.0 - self.free  # a fixed segment's mu step is scaled by 1 and must vanish
-        cons.append(cp.multiply(cp.hstack([fixed, fixed]), cp.hstack([dmu[:, 0], dmu[:, 1]])) == 0)
+        cons.append(cp.multiply(cp.hstack([fixed] * dim),
+                                cp.hstack([dmu[:, i] for i in range(dim)])) == 0)
         cons.append(cp.sum(cp.multiply(U, dmu), axis=1) + self.c >= 1.0 - t)
         if is_qp:
-            ang = 2 * math.pi * np.arange(POLYGON_SIDES) / POLYGON_SIDES
-            F = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (m, 2) outward normals
+            # F (m, dim) outward normals: circumscribed for mu, inscribed for B
             cons.append(mu_new @ F.T <= 1.0)
-            cons.append(B_new @ F.T <= math.cos(math.pi / POLYGON_SIDES))
+            cons.append(B_new @ F.T <= inscribed)
         else:
             cons.append(cp.norm(mu_new, 2, axis=1) <= 1.0)
             cons.append(cp.norm(B_new, 2, axis=1) <= 1.0)
         if key.has_field_change and n > 1:
             dBk = B_new[1:] - B_new[:-1]
             if is_qp:
-                cons.append(dBk @ F.T <= delta * math.cos(math.pi / POLYGON_SIDES))
+                cons.append(dBk @ F.T <= delta * inscribed)
             else:
                 cons.append(cp.norm(dBk, 2, axis=1) <= delta)
 
@@ -458,14 +525,14 @@ class Subproblem:
         self.offs = np.concatenate([[0], np.cumsum([r * r for r in self.ranks])])
         self.M0all = cp.Parameter(int(self.offs[-1]), name="M0")
         # Step k's Hessian depends only on the moments of the k segments outside (the first
-        # 2k entries of x) and on B_k: only those columns of its LMI Jacobian are stored
+        # dim k entries of x) and on B_k: only those columns of its LMI Jacobian are stored
         # (dense full-width rows would make Clarabel's KKT system dense).
         self.a_blocks: list[tuple[int, int, int, int, int]] = []
         off = 0
         for k, r in enumerate(self.ranks):
-            ncol = 2 * (k + 1)
-            mid, end = off + r * r * ncol, off + r * r * (ncol + 2)
-            self.a_blocks.append((off, mid, end, ncol, 2 * n + 2 * k))
+            ncol = dim * (k + 1)
+            mid, end = off + r * r * ncol, off + r * r * (ncol + dim)
+            self.a_blocks.append((off, mid, end, ncol, p2 + dim * k))
             off = end
         self.Aflat = cp.Parameter(off, name="A")
         for k, r in enumerate(self.ranks):
@@ -473,8 +540,8 @@ class Subproblem:
             M0 = cp.reshape(self.M0all[lo:hi], (r, r), order="C")
             a0, a1, a2, ncol, cb = self.a_blocks[k]
             A_mu = cp.reshape(self.Aflat[a0:a1], (r * r, ncol), order="C")
-            A_B = cp.reshape(self.Aflat[a1:a2], (r * r, 2), order="C")
-            S = M0 + cp.reshape(A_mu @ d[:ncol] + A_B @ d[cb : cb + 2], (r, r), order="C")
+            A_B = cp.reshape(self.Aflat[a1:a2], (r * r, dim), order="C")
+            S = M0 + cp.reshape(A_mu @ d[:ncol] + A_B @ d[cb : cb + dim], (r, r), order="C")
             shift = sigma[k] - margin
             if is_qp:
                 cons.append(cp.diag(S) + shift >= 0)
@@ -488,12 +555,18 @@ class Subproblem:
                 cons.append(S + shift * np.eye(r) == Sv)
                 cons.append(Sv >> 0)
 
-        dmu_flat, dBx, dBy = d[:p2], d[p2::2], d[p2 + 1 :: 2]
-        yB_even = (
-            cp.multiply(self.RB[:, 0], dBx) + cp.multiply(self.RB[:, 1], dBy)
-            + self.S[0::2, :] @ dmu_flat
-        )
-        yB_odd = cp.multiply(self.RB[:, 2], dBy) + self.S[1::2, :] @ dmu_flat
+        dmu_flat = d[:p2]
+        dBc = [d[p2 + b :: dim] for b in range(dim)]  # the fields' components, step by step
+        # row a of every step's block: sum_{b >= a} R_B[a, b] dB_b + S[a] d_mu
+        yB = []
+        iu = _triu(dim)
+        for a in range(dim):
+            expr = None
+            for c, (a_, b) in enumerate(zip(*iu, strict=True)):
+                if a_ == a:
+                    term = cp.multiply(self.RB[:, c], dBc[b])
+                    expr = term if expr is None else expr + term
+            yB.append(expr + self.S[a::dim, :] @ dmu_flat)
         rows = key.clearance_rows
         clearance_terms = []
         if rows:
@@ -501,10 +574,10 @@ class Subproblem:
             self.c_offs = []
             off = 0
             for k in range(n):
-                ncol = 2 * (k + 1)
-                self.c_offs.append((off, off + rows * ncol, off + rows * (ncol + 2), ncol,
-                                    2 * n + 2 * k))
-                off += rows * (ncol + 2)
+                ncol = dim * (k + 1)
+                self.c_offs.append((off, off + rows * ncol, off + rows * (ncol + dim), ncol,
+                                    p2 + dim * k))
+                off += rows * (ncol + dim)
             self.Gflat = cp.Parameter(off, name="G")
             self.gc = cp.Parameter(n * rows, name="g")
             xi = cp.Variable(n * rows, name="xi")
@@ -512,16 +585,18 @@ class Subproblem:
             cons.append(xi >= 0)
             for k, (a0, a1, a2, ncol, cb) in enumerate(self.c_offs):
                 G_mu = cp.reshape(self.Gflat[a0:a1], (rows, ncol), order="C")
-                G_B = cp.reshape(self.Gflat[a1:a2], (rows, 2), order="C")
+                G_B = cp.reshape(self.Gflat[a1:a2], (rows, dim), order="C")
                 lo = k * rows
                 cons.append(
-                    self.gc[lo : lo + rows] + G_mu @ d[:ncol] + G_B @ d[cb : cb + 2]
+                    self.gc[lo : lo + rows] + G_mu @ d[:ncol] + G_B @ d[cb : cb + dim]
                     + xi[lo : lo + rows] >= 0
                 )
             clearance_terms.append(w_c * cp.sum(xi))
+        obj = cp.sum_squares(self.tB[0::dim] + yB[0])
+        for a in range(1, dim):
+            obj = obj + cp.sum_squares(self.tB[a::dim] + yB[a])
         obj = (
-            cp.sum_squares(self.tB[0::2] + yB_even)
-            + cp.sum_squares(self.tB[1::2] + yB_odd)
+            obj
             + cp.sum_squares(self.tm + Rm_mat @ dmu_flat)
             + w_t * cp.sum(t)
             + w_s * cp.sum(sigma)
@@ -628,19 +703,19 @@ class Subproblem:
         g = data.g if data.g is not None else [np.ones(rows)] * n
         parts = []
         for Gk, (_, _, _, ncol, cb) in zip(G, self.c_offs, strict=True):
-            parts += [Gk[:, :ncol].ravel(), Gk[:, cb : cb + 2].ravel()]
+            parts += [Gk[:, :ncol].ravel(), Gk[:, cb : cb + self.dim].ravel()]
         return np.concatenate(parts), np.concatenate(g)
 
     def _pack_lmi_jacobians(self, A: list[FloatArray]) -> FloatArray:
         """The stored columns of each step's (r^2, 4n) LMI Jacobian, flattened."""
         parts = []
         for Ak, (_, _, _, ncol, cb) in zip(A, self.a_blocks, strict=True):
-            rest = np.abs(Ak[:, ncol:cb]).sum() + np.abs(Ak[:, cb + 2 :]).sum()
+            rest = np.abs(Ak[:, ncol:cb]).sum() + np.abs(Ak[:, cb + self.dim :]).sum()
             if rest > 1e-12 * (1.0 + np.abs(Ak).sum()):
                 # a residual model whose stability depends on segments not yet inserted, or
                 # on another step's field, is a bug, not data
                 raise SubproblemSolveError("stability Jacobian outside its step's columns")
-            parts += [Ak[:, :ncol].ravel(), Ak[:, cb : cb + 2].ravel()]
+            parts += [Ak[:, :ncol].ravel(), Ak[:, cb : cb + self.dim].ravel()]
         return np.concatenate(parts)
 
     # ------------------------------------------------------------------ solve
@@ -895,7 +970,9 @@ def _cache_path(key: SubproblemKey) -> Path | None:
     root = cache_dir()
     if root is None:
         return None
-    digest = hashlib.sha256(f"{_fingerprint()}|{key!r}".encode()).hexdigest()[:24]
+    # a planar key's text is what it always was (dim is not in its repr); 3-D keys add it
+    text = f"{_fingerprint()}|{key!r}" + ("" if key.dim == 2 else f"|dim={key.dim}")
+    digest = hashlib.sha256(text.encode()).hexdigest()[:24]
     return root / f"{key.n_segments:02d}-{digest}.npz"
 
 
@@ -926,6 +1003,7 @@ def _key_json(key: SubproblemKey) -> dict[str, object]:
         "backend": str(key.backend),
         "has_field_change": key.has_field_change,
         "clearance_rows": key.clearance_rows,
+        "dim": key.dim,
     }
 
 
@@ -946,6 +1024,7 @@ def _key_of_entry(path: Path) -> SubproblemKey | None:
             backend=Backend(k["backend"]),
             has_field_change=bool(k["has_field_change"]),
             clearance_rows=int(k["clearance_rows"]),
+            dim=int(k.get("dim", 2)),
         )
     except (OSError, ValueError, KeyError, TypeError):
         return None
@@ -965,21 +1044,23 @@ def precompile(
     links_per_segment: int = 2,
     stability_rank: int = 2,
     backends: tuple[Backend, ...] = (Backend.CLARABEL,),
+    dim: int = 2,
 ) -> list[SubproblemKey]:
     """Compile (into the disk cache) every subproblem a design of this size can pose with
     these backends: with no obstacles and with obstacles (``posed_clearance_rows``), with
-    and without a field-change bound. Returns the keys. Raises ValueError for sizes outside
-    the model's range."""
+    and without a field-change bound, planar (dim 2) or 3-D (dim 3). Returns the keys.
+    Raises ValueError for sizes outside the model's range."""
     from .model import MAX_LINKS, MAX_LINKS_PER_SEGMENT
 
     if not (n_segments >= 1 and 1 <= links_per_segment <= MAX_LINKS_PER_SEGMENT
-            and n_segments * links_per_segment <= MAX_LINKS and stability_rank >= 1):
+            and n_segments * links_per_segment <= MAX_LINKS and stability_rank >= 1
+            and dim in (2, 3)):
         raise ValueError(
             f"no such size: {n_segments} segments of {links_per_segment} links "
             f"(at most {MAX_LINKS} links), stability rank {stability_rank}")
-    ranks = ranks_for(n_segments, links_per_segment, stability_rank)
+    ranks = ranks_for(n_segments, links_per_segment, stability_rank, dim)
     keys = [
-        SubproblemKey(n_segments, ranks, Backend(backend), change, rows)
+        SubproblemKey(n_segments, ranks, Backend(backend), change, rows, dim)
         for backend in backends
         for rows in posed_clearance_rows()
         for change in (False, True)
@@ -1026,6 +1107,11 @@ def get_subproblem(key: SubproblemKey) -> Subproblem:
     return Subproblem(key)
 
 
-def ranks_for(n_segments: int, links_per_segment: int, stability_rank: int) -> tuple[int, ...]:
-    """Per step, the size of its stability block: min(links outside, stability_rank)."""
-    return tuple(min(k * links_per_segment, stability_rank) for k in range(1, n_segments + 1))
+def ranks_for(
+    n_segments: int, links_per_segment: int, stability_rank: int, dim: int = 2
+) -> tuple[int, ...]:
+    """Per step, the size of its stability block: min(modes of the chain outside,
+    stability_rank); a link has one mode in the plane, three in 3-D (two bending, torsion)."""
+    per_link = 1 if dim == 2 else 3
+    return tuple(min(k * links_per_segment * per_link, stability_rank)
+                 for k in range(1, n_segments + 1))
