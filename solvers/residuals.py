@@ -125,7 +125,8 @@ class Context:
         n, dim = self.n, self.dim
         out = np.zeros((rows, 2 * dim * n))
         out[:, : dim * n] = d_dmu.reshape(rows, dim * n) * self.C
-        out[:, dim * n + dim * k : dim * n + dim * k + dim] = d_dB.reshape(rows, dim) * self.max_field
+        c0 = dim * n + dim * k
+        out[:, c0 : c0 + dim] = d_dB.reshape(rows, dim) * self.max_field
         return out
 
 
@@ -290,7 +291,9 @@ class _SpatialTorques:
         T = self.T[k]
         return T.T @ H @ T
 
-    def modes(self, k: int, mu: FloatArray, B: FloatArray, rank: int) -> tuple[FloatArray, FloatArray]:
+    def modes(
+        self, k: int, mu: FloatArray, B: FloatArray, rank: int
+    ) -> tuple[FloatArray, FloatArray]:
         return spatial_soft_modes(self.joint_hessian(k, mu, B), self.Kih[k], rank)
 
 

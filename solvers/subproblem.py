@@ -47,11 +47,11 @@ then (``ParameterMap``), and each iteration only evaluates that map (three spars
 mat-vecs) and updates the data of one persistent Clarabel solver, which keeps its symbolic
 factorisation. With the OSQP backend the subproblem must be a QP: the disks become regular
 polygons (circumscribed for the relaxed magnetisation, inscribed for the field bound, so
-|B| <= B_max still holds; in 3-D polyhedra, ``polyhedron_normals``) and the LMI becomes its diagonal (each soft mode's Rayleigh
-quotient linearised), a necessary condition of it, compiled the same way for OSQP's
-(P, q, A, l, u) and solved by a fresh OSQP instance each time (see ``_solve_osqp``); a
-QP that OSQP does not solve to its tolerance is handed, the same data, to Clarabel
-(``SubproblemSolution.fallback``, docs/solver.md).
+|B| <= B_max still holds; in 3-D, polyhedra: ``polyhedron_normals``) and the LMI becomes
+its diagonal (each soft mode's Rayleigh quotient linearised), a necessary condition of it,
+compiled the same way for OSQP's (P, q, A, l, u) and solved by a fresh OSQP instance each
+time (see ``_solve_osqp``); a QP that OSQP does not solve to its tolerance is handed, the
+same data, to Clarabel (``SubproblemSolution.fallback``, docs/solver.md).
 """
 
 from __future__ import annotations
