@@ -32,6 +32,12 @@ phase ended with (so what a start becomes does not depend on the starts before i
 
 Gauge: rotating every mu_s and B(k) by one angle changes nothing, so mu_1 (the tip
 segment) is fixed along its distal axis; the other 3n - 2 unknowns are free.
+
+3-D (the environment a ``SpatialEnvironment``): the same phases on the 3-D chain (the
+residual models and the subproblem take the dimension from the context); there is no gauge
+(rotating all of them together is no symmetry of a 3-D path), so every magnetisation is
+free, random starts are uniform on the sphere, and the full-space phase and the certificate,
+planar only, are skipped (the design says so in its warnings).
 """
 
 from __future__ import annotations
@@ -104,7 +110,7 @@ _STATUS = {
 
 
 def disk_least_squares(A: FloatArray, r0: FloatArray, radius: float) -> FloatArray:
-    """argmin ||r0 + A B|| over |B| <= radius, B (2,): exact (a 2-D trust-region problem).
+    """argmin ||r0 + A B|| over |B| <= radius, B (2,) or (3,): exact (a trust-region problem).
 
     Inside the disk it is the least-squares solution of least norm: a rank-deficient A (one
     joint out, or moments all along one axis: one torque equation for two field components)
@@ -120,7 +126,7 @@ def disk_least_squares(A: FloatArray, r0: FloatArray, radius: float) -> FloatArr
     # which a division by a vanishing eigenvalue would blow up to the whole disk
     seen = w > 1e-12 * max(float(w[-1]), 1e-300)
     gv = np.where(seen, gv, 0.0)
-    z = np.zeros(2)
+    z = np.zeros(len(w))
     z[seen] = -gv[seen] / w[seen]
     if float(np.linalg.norm(z)) <= radius:
         return V @ z
@@ -144,9 +150,17 @@ def disk_least_squares(A: FloatArray, r0: FloatArray, radius: float) -> FloatArr
 
 
 def least_squares_fields(ctx: Context, mu: FloatArray, q_steps: list[FloatArray]) -> FloatArray:
-    """Per step, the B (2,) [T] minimising ||lambda_k|| at shape q_k for magnetisation mu,
-    within |B| <= B_max (lambda_k is affine in B(k): an exact 2-D problem)."""
-    out = np.zeros((ctx.n, 2))
+    """Per step, the B (dim,) [T] minimising ||lambda_k|| at shape q_k (3-D: the joint
+    rotations phi_k) for magnetisation mu, within |B| <= B_max (lambda_k is affine in B(k):
+    an exact trust-region problem)."""
+    out = np.zeros((ctx.n, ctx.dim))
+    if ctx.dim == 3:
+        for k, chain in enumerate(ctx.chains):
+            R = chain.orientations(q_steps[k])
+            r0 = chain.torques(R, mu, np.zeros(3)).ravel()
+            dr_dB = chain.design_jacobians(R, mu, np.zeros(3))[3].reshape(-1, 3)
+            out[k] = disk_least_squares(dr_dB, r0, ctx.max_field)
+        return out
     for k, chain in enumerate(ctx.chains):
         theta = np.cumsum(q_steps[k])
         r0 = chain.torques(theta, mu, np.zeros(2))
@@ -158,8 +172,8 @@ def least_squares_fields(ctx: Context, mu: FloatArray, q_steps: list[FloatArray]
 def tip_driven_design(problem: DesignProblem) -> tuple[FloatArray, FloatArray]:
     """The conventional catheter, nothing optimised for the shape it reaches: every segment
     magnetised along its axis, each step's field the least-squares fit of the torques at the
-    desired shape (within the field limit and the field-change bound). Returns (mu (n, 2)
-    [A m^2] body frame, B (n, 2) [T]); the design starts its baseline from the same."""
+    desired shape (within the field limit and the field-change bound). Returns (mu (n, dim)
+    [A m^2] body frame, B (n, dim) [T]); the design starts its baseline from the same."""
     ctx = Context(tentacle=problem.tentacle, environment=problem.environment,
                   desired=problem.desired, obstacles=(), max_field=problem.max_field,
                   stability_rank=2)
@@ -170,7 +184,7 @@ def tip_driven_design(problem: DesignProblem) -> tuple[FloatArray, FloatArray]:
 
 
 def limit_field_changes(B: FloatArray, max_change: float | None) -> FloatArray:
-    """Fields (n, 2) [T] moved, step by step, towards their predecessor until no change
+    """Fields (n, dim) [T] moved, step by step, towards their predecessor until no change
     exceeds ``max_change`` [T] (each stays in the disk: it moves along a chord of it)."""
     if max_change is None:
         return B
@@ -184,6 +198,10 @@ def limit_field_changes(B: FloatArray, max_change: float | None) -> FloatArray:
 
 
 def _random_magnetization(ctx: Context, rng: np.random.Generator) -> FloatArray:
+    if ctx.dim == 3:
+        # uniform on the sphere, no gauge in 3-D
+        v = rng.normal(size=(ctx.n, 3))
+        return ctx.C * v / np.linalg.norm(v, axis=1, keepdims=True)
     ang = rng.uniform(-math.pi, math.pi, ctx.n)
     ang[0] = 0.0  # the gauge: tip segment along its distal axis
     e = ctx.environment.e_ins
@@ -222,7 +240,7 @@ class _Run:
     free: FloatArray
     evaluation: Evaluation  # reached-shape model at x, confirmed (full insertion)
     bad: int
-    rms: float  # [m] 2-D full-shape RMS
+    rms: float  # [m] full-shape RMS (2-D, or 3-D distances in 3-D)
     depth: float = 0.0  # [m] the deepest shortfall of clearance at any step (0: none)
     # every SCP run this candidate went through, kept or not (for the history and the time
     # limit), and the one whose end point is x (None: x is in closed form)
@@ -274,7 +292,7 @@ class _Design:
             options.full_space
             if options.full_space is not None
             else problem.tentacle.n_links <= FULL_SPACE_MAX_LINKS
-        )
+        ) and self.ctx.dim == 2  # the full-space phase is planar only
         self.scp = options.scp_options()
         n_centres = problem.tentacle.links_per_segment * self.ctx.n * (self.ctx.n + 1) // 2
         # ||r||^2 of the reached-shape residual at an RMS of EXACT_TOLERANCE
@@ -547,6 +565,11 @@ def design(
     axial = axial_magnetization(problem.tentacle, problem.environment)
     fixed_all = np.zeros(n)
     q_d = [ctx.desired.at_step(k, 1 if coarse is not job else L) for k in range(1, n + 1)]
+    spatial = ctx.dim == 3
+    notes: list[str] = []
+    if spatial and options.full_space:
+        notes.append("the full-space reached-shape phase is planar only: this 3-D design "
+                     "used the nested method (every accepted step an insertion)")
 
     baseline: _Run | None = None
     variants: list[_Run] = []  # every tip-driven design tried: all are candidates
@@ -565,7 +588,8 @@ def design(
     if mode == "optimize":
         rng = np.random.default_rng(options.seed)
         free = np.ones(n)
-        free[0] = 0.0  # the gauge
+        if not spatial:
+            free[0] = 0.0  # the gauge (in 3-D there is none)
         for s in range(options.starts):
             if s > 0 and coarse.out_of_time():
                 break
@@ -647,7 +671,10 @@ def design(
     # any design on this path; it neither changes nor delays the choice of the design above
     from .certificate import certify_or_none, estimated_cost_s, should_certify
 
-    if should_certify(options.certificate, n):
+    if spatial:
+        if options.certificate:
+            notes.append("certificate skipped: its relaxation is planar only")
+    elif should_certify(options.certificate, n):
         left = options.time_limit_s - (time.perf_counter() - t0)
         if estimated_cost_s(n) <= max(left, 0.0) or options.certificate is None:
             cert = certify_or_none(problem)
@@ -658,6 +685,8 @@ def design(
                 f"{estimated_cost_s(n):.3g} s at {n} segments, more than the "
                 f"{max(left, 0.0):.3g} s left of solver.time_limit_s")))
     # --- end of the certificate hook
+    if notes:
+        result = replace(result, warnings=(*result.warnings, *notes))
     report(1.0)
     return result
 
@@ -895,7 +924,7 @@ def simulate_design(
     ).shapes
     metrics = None
     if desired is not None:
-        if desired.joint_angles.size != tentacle.n_links:
+        if desired.joint_angles.shape[0] != tentacle.n_links:
             raise ProblemError(
                 "the path and the tentacle have different numbers of links", ("path",)
             )

@@ -27,6 +27,7 @@ from .path import (
 )
 from .result import Shape
 from .scp import SCPOptions, auto_stability_rank
+from .spatial import SpatialEnvironment
 from .subproblem import Backend
 
 MagnetizationMode = Literal["optimize", "axial", "fixed"]
@@ -50,15 +51,18 @@ _MEMORY_BASE_BYTES = 64 * 2**20  # [B] the subproblems and the per-design consta
 class DesignProblem:
     """A design problem in SI units.
 
+    environment: a planar ``Environment`` (the problem of DESIGN.md §1-§7) or a
+    ``spatial.SpatialEnvironment`` (3-D, §8: the desired chain's joint_angles are then the
+    joint rotations phi (N, 3) and its points (N+1, 3)); dim = 2 or 3 below.
     max_field [T] bounds |B(k)|; max_field_change [T] optionally bounds |B(k+1) - B(k)|.
-    fixed_magnetization (n, 2) [A m^2] body frame, used with magnetization_mode "fixed".
-    path (M, 2) [m]: the polyline the desired chain was walked on, if it came from one (the
+    fixed_magnetization (n, dim) [A m^2] body frame, used with magnetization_mode "fixed".
+    path (M, dim) [m]: the polyline the desired chain was walked on, if it came from one (the
     design re-walks it at other resolutions; without it the desired chain's own joints are
     the path).
     """
 
     tentacle: Tentacle
-    environment: Environment
+    environment: Environment | SpatialEnvironment
     desired: DesiredPath
     obstacles: tuple[ObstacleLike, ...] = ()
     magnetization_mode: MagnetizationMode = "optimize"
@@ -69,13 +73,31 @@ class DesignProblem:
     min_clearance: float = 0.0  # [m] every reached shape must keep this from every obstacle
     path: FloatArray | None = None
 
+    @property
+    def dim(self) -> int:
+        """2 for the planar problem, 3 for the 3-D one."""
+        return 3 if isinstance(self.environment, SpatialEnvironment) else 2
+
     def __post_init__(self) -> None:
         n, L = self.tentacle.n_segments, self.tentacle.links_per_segment
-        if self.desired.joint_angles.shape != (n * L,):
+        if not isinstance(self.environment, Environment | SpatialEnvironment):
             raise ProblemError(
-                f"desired chain has {self.desired.joint_angles.size} links, the tentacle {n * L}",
+                "environment must be a solvers.model.Environment (planar) or a "
+                "solvers.spatial.SpatialEnvironment (3-D)", ("environment",))
+        dim = self.dim
+        want = (n * L,) if dim == 2 else (n * L, 3)
+        if self.desired.joint_angles.shape != want:
+            got = self.desired.joint_angles.shape
+            raise ProblemError(
+                f"desired chain has {got[0] if got else 0} links"
+                f"{'' if dim == 2 else ' of 3-D joint rotations'}, shape {got}; the tentacle "
+                f"needs {want}",
                 ("path",),
             )
+        if self.desired.points.shape != (n * L + 1, dim):
+            raise ProblemError(
+                f"desired chain points must be ({n * L + 1}, {dim}) in {dim}-D, got "
+                f"{self.desired.points.shape}", ("path",))
         if not (math.isfinite(self.max_field) and 0 < self.max_field <= MAX_FIELD_LIMIT):
             raise ProblemError(
                 f"max_field must be in (0, {MAX_FIELD_LIMIT}] T, got {self.max_field!r}",
@@ -105,9 +127,10 @@ class DesignProblem:
                     "fixed magnetization needs vectors", ("magnetization", "vectors_a_m2")
                 )
             m = np.asarray(m, dtype=float)
-            if m.shape != (n, 2) or not np.all(np.isfinite(m)):
+            if m.shape != (n, dim) or not np.all(np.isfinite(m)):
+                what = "[mx, my] pairs" if dim == 2 else "[mx, my, mz] vectors"
                 raise ProblemError(
-                    f"fixed magnetization must be {n} finite [mx, my] pairs",
+                    f"fixed magnetization must be {n} finite {what}",
                     ("magnetization", "vectors_a_m2"),
                 )
             C = self.tentacle.moment_magnitude
@@ -168,10 +191,13 @@ def check_path_clearance(
     if dist[o, j] < min_clearance:
         a, b = desired.points[j], desired.points[j + 1]
         mid = 0.5 * (a + b)
-        kind = "wall" if isinstance(obstacles[o], Wall) else "circle"
+        name = type(obstacles[o]).__name__
+        kind = "wall" if isinstance(obstacles[o], Wall) else (
+            "circle" if name == "Obstacle" else name.lower())
+        at = ", ".join(f"{v:.4g}" for v in mid)
         raise ProblemError(
             f"the desired path comes within {dist[o, j] * 1e3:.3f} mm of obstacle {o} ({kind}) "
-            f"near ({mid[0]:.4g}, {mid[1]:.4g}) m (link {j + 1}), closer than the required "
+            f"near ({at}) m (link {j + 1}), closer than the required "
             f"min_clearance_m = {min_clearance * 1e3:.3f} mm (the tentacle radius "
             f"{tentacle.radius * 1e3:.3g} mm included): move the path or the obstacle",
             ("obstacles", int(o)),

@@ -43,7 +43,8 @@ from .forward import (
 from .model import Environment, FloatArray, Tentacle, suffix_sum
 from .path import DesiredPath, ObstacleLike, nearest_pairs, obstacle_clearances
 from .result import Shape
-from .spatial import SpatialChain, SpatialEnvironment
+from .spatial import SpatialChain, SpatialEnvironment, SpatialEquilibrium, hat, so3_exp, so3_log
+from .spatial import equilibrium as spatial_equilibrium
 
 # [m] the optimisation aims this far beyond min_clearance: the penalty is exact but its
 # linearisation is not, and a design that converges onto the bound from either side would
@@ -439,7 +440,9 @@ class ReachedShapeResidual:
             pts = ctx.desired.points[: k * L + 1]
             self.desired_centres.append(0.5 * (pts[:-1] + pts[1:]))
         self.desired_flat = np.concatenate([c.ravel() for c in self.desired_centres])
-        self.bounds = np.concatenate([[0], np.cumsum([2 * len(c) for c in self.desired_centres])])
+        self.bounds = np.concatenate(
+            [[0], np.cumsum([ctx.dim * len(c) for c in self.desired_centres])]
+        )
         self.full_insertions = 0
         self.predictions = 0
 
@@ -488,6 +491,13 @@ class ReachedShapeResidual:
         opts = ctx.forward
         followed: list[tuple[StepState, Equilibrium]] = []
         self.predictions += 1
+        if ctx.dim == 3:
+            for k, (st, dd) in enumerate(zip(near.states, near.sensitivities, strict=True)):
+                eq = _spatial_corrector(st, (dd @ dx).reshape(-1, 3), mu, B[k], opts)
+                if eq is None:
+                    return None
+                followed.append((st, eq))
+            return self._tracked_evaluation(x, followed)
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             pred = st.equilibrium.theta + dth @ dx
             if not np.all(np.isfinite(pred)):
@@ -510,10 +520,14 @@ class ReachedShapeResidual:
         B = self.ctx.unpack(x)[1]
         centres, margins, points = [], [], []
         states: list[StepState] = []
+        spatial = self.ctx.dim == 3
         for k, (st, eq) in enumerate(followed):
-            margin, lam = st.chain.stability(eq.hessian)
+            if spatial:
+                margin, lam = st.chain.stability(eq.R, eq.hessian)
+            else:
+                margin, lam = st.chain.stability(eq.hessian)
             states.append(StepState(st.chain, eq, B[k].copy(), False, margin, lam))
-            d, p = st.chain.kinematics(eq.theta)
+            d, p = st.chain.kinematics(eq.R if spatial else eq.theta)
             centres.append(p[:-1] + 0.5 * st.chain.h[:, None] * d)
             points.append(p)
             margins.append(margin)
@@ -536,9 +550,58 @@ class ReachedShapeResidual:
             ev = self._full(ev.x)
         return ev.insertion.shapes  # type: ignore[union-attr]
 
+    def _linearize_spatial(self, ev: Evaluation) -> Evaluation:
+        """The 3-D linearisation: the link-local sensitivities d delta/dx of every reached
+        equilibrium (implicit function theorem), the centres' Jacobian through them
+        (dc_j/d delta_i = -w_ji h_i R_i [e_ins]x), and the stability LMI's total derivative:
+        the design's own (bilinear) part on the Hessian's diagonal blocks and the shape's
+        part, V^T Hq V along each link rotation by central differences, through d delta/dx."""
+        ctx = self.ctx
+        mu, B = ctx.unpack(ev.x)
+        Js, M0s, As, sens = [], [], [], []
+        G_all: list[FloatArray] = []
+        g_all: list[FloatArray] = []
+        e_hat = hat(ctx.environment.e_ins)
+        for k, st in enumerate(ev.states or ()):
+            chain, eq = st.chain, st.equilibrium
+            N = chain.n_links
+            s = equilibrium_sensitivity(chain, eq, mu, B[k]) if st.margin > 0 else None
+            if s is None:
+                dd = np.zeros((3 * N, ctx.p))
+            else:
+                dd = ctx.scaled_columns(k, s[0].reshape(3 * N, ctx.n, 3), s[1].reshape(3 * N, 3))
+            sens.append(dd)
+            R = eq.R
+            _, pts = chain.kinematics(R)
+            col = -chain.h[:, None, None] * (R @ e_hat)  # (N, 3, 3): d d_i / d delta_i * h_i
+            tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+            dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None, :, :, :]  # (j, xyz, i, a)
+            Js.append(dc.reshape(3 * N, 3 * N) @ dd / self.norm)
+            Gk, gk = self._clearance_rows(pts, col, dd)
+            G_all.append(Gk)
+            g_all.append(gk)
+            # the LMI at the reached shape
+            H = eq.hessian
+            lam, V = spatial_soft_modes(chain.joint_hessian(R, H), _k_inv_half(chain.K),
+                                        ctx.ranks()[k])
+            T = chain.transport(R)
+            dD_dmu, dD_dB = chain.hessian_design_jacobians(R, mu, B[k])
+            partial = ctx.scaled_columns(k, dD_dmu.reshape(9 * N, ctx.n, 3),
+                                         dD_dB.reshape(9 * N, 3))
+            M0, A = spatial_lmi_data((lam, V), T, partial)
+            if s is not None:
+                A = A + _projected_hessian_shape_derivative(chain, R, mu, B[k], V) @ dd
+            M0s.append(M0)
+            As.append(A)
+        return replace(
+            ev, J=np.vstack(Js), M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all
+        )
+
     def linearize(self, ev: Evaluation) -> Evaluation:
         ctx = self.ctx
         ev = self.confirm(ev)
+        if ctx.dim == 3:
+            return self._linearize_spatial(ev)
         mu, B = ctx.unpack(ev.x)
         Js, M0s, As, sens, dh_all, h_all = [], [], [], [], [], []
         G_all: list[FloatArray] = []
@@ -591,7 +654,8 @@ class ReachedShapeResidual:
 
         The nearest point of link j is P = p_j + t (p_j+1 - p_j) (position-indexed joints
         p_0 = 0); dp_i/dtheta_l = h_l perp(d_l) for l < i, and the clearance moves by
-        normal . dP (the nearest point's parameter t is stationary or at a bound).
+        normal . dP (the nearest point's parameter t is stationary or at a bound). In 3-D
+        ``col`` is (N, 3, 3), the link-local d(h_l d_l)/d delta_l, and ``dth`` is d delta/dx.
         """
         ctx = self.ctx
         rows = ctx.clearance_rows
@@ -604,10 +668,73 @@ class ReachedShapeResidual:
             weight = np.zeros(len(col))
             weight[:j] = 1.0
             weight[j] = pair.t
-            dP_dth = (weight[:, None] * col).T  # (2, N)
+            if col.ndim == 3:
+                dP_dth = (weight[:, None, None] * col).transpose(1, 0, 2).reshape(3, -1)
+            else:
+                dP_dth = (weight[:, None] * col).T  # (2, N)
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+def _spatial_corrector(
+    st: StepState, delta: FloatArray, mu: FloatArray, B: FloatArray, opts: ForwardOptions
+) -> SpatialEquilibrium | None:
+    """The 3-D predictor-corrector of one step: the earlier equilibrium rotated link by link
+    by the predicted delta (N, 3), then Newton (spatial.equilibrium); None when the corrector
+    fails, lands on a non-minimum or further than ``opts.corrector_tol`` [rad] from the
+    prediction (another branch)."""
+    if not np.all(np.isfinite(delta)):
+        return None
+    chain = st.chain
+    R_pred = st.equilibrium.R @ so3_exp(delta)
+    newton = opts.newton
+    eq = spatial_equilibrium(
+        chain, chain.joint_rotations(R_pred), mu, B, gradient_tol=newton.gradient_tol,
+        max_newton=newton.max_newton, max_step=newton.max_step,
+    )
+    if not (eq.converged and eq.positive_definite):
+        return None
+    moved = so3_log(np.swapaxes(R_pred, 1, 2) @ eq.R)
+    if float(np.max(np.linalg.norm(moved, axis=1))) > opts.corrector_tol:
+        return None
+    return eq
+
+
+def _projected_hessian(
+    chain: SpatialChain, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray
+) -> FloatArray:
+    """V^T T(R)^T H(R) T(R) V (r, r): the joint-coordinate Hessian on the modes V (3N, r),
+    in O(N r^2) (T V by a running sum, H block tridiagonal)."""
+    N, r = chain.n_links, V.shape[1]
+    _, _, H = chain.evaluate(R, mu, B)
+    Vb = V.reshape(N, 3, r)
+    W = np.swapaxes(R, 1, 2) @ np.cumsum(R @ Vb, axis=0)  # (T V)_j = R_j^T sum_i<=j R_i V_i
+    HW = H.diag @ W
+    if N > 1:
+        HW[:-1] += H.off @ W[1:]
+        HW[1:] += np.swapaxes(H.off, 1, 2) @ W[:-1]
+    return np.einsum("jar,jas->rs", W, HW)
+
+
+def _projected_hessian_shape_derivative(
+    chain: SpatialChain, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray,
+    step: float = 1e-6,
+) -> FloatArray:
+    """d vec(V^T Hq V) / d delta (r^2, 3N) at fixed design, the modes V held fixed: central
+    differences along each link-local rotation R_i -> R_i exp(+-step e_a)."""
+    N, r = chain.n_links, V.shape[1]
+    out = np.zeros((r * r, 3 * N))
+    for i in range(N):
+        for a in range(3):
+            w = np.zeros(3)
+            w[a] = step
+            Rp, Rm = R.copy(), R.copy()
+            Rp[i] = R[i] @ so3_exp(w)
+            Rm[i] = R[i] @ so3_exp(-w)
+            diff = _projected_hessian(chain, Rp, mu, B, V) - _projected_hessian(chain, Rm, mu, B, V)
+            out[:, 3 * i + a] = diff.ravel() / (2.0 * step)
+    return out
 
 
 def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:

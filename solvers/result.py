@@ -85,15 +85,16 @@ class Shape:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Metrics:
-    """The paper's Table I errors (docs/metrics.md) [m], x-only and 2-D, and the residual.
+    """The paper's Table I errors (docs/metrics.md) [m], x-only and 2-D (3-D distances in
+    3-D, where the x-only forms are None), and the residual.
 
     residual_norm [N m] is ||lambda|| of the paper objective at the desired shapes;
     residual_relative [-] is that divided by the reference joint stiffness k.
     """
 
-    tip_rms_x: float
-    shape_rms_x: float
-    final_tip_x: float
+    tip_rms_x: float | None
+    shape_rms_x: float | None
+    final_tip_x: float | None
     tip_rms: float
     shape_rms: float
     final_tip: float
@@ -236,7 +237,13 @@ class DesignResult:
 
     @property
     def shape_error_reduction(self) -> float | None:
-        """1 - shape_rms_x / baseline shape_rms_x, or None without a baseline."""
-        if self.baseline is None or self.baseline.metrics.shape_rms_x <= 0:
+        """1 - shape_rms_x / baseline shape_rms_x (in 3-D, where there is no x-only error,
+        of the 3-D shape_rms), or None without a baseline."""
+        if self.baseline is None:
             return None
-        return 1.0 - self.metrics.shape_rms_x / self.baseline.metrics.shape_rms_x
+        own, base = self.metrics.shape_rms_x, self.baseline.metrics.shape_rms_x
+        if own is None or base is None:
+            own, base = self.metrics.shape_rms, self.baseline.metrics.shape_rms
+        if base <= 0:
+            return None
+        return 1.0 - own / base
