@@ -103,3 +103,71 @@ def test_torque_phase_margin_is_the_chains_stability_at_an_equilibrium() -> None
     assert np.max(np.abs(ev.r[ev.bounds[2]:])) < 1e-8  # the final step is balanced
     margin, _ = chain.stability(eq.R, eq.hessian)
     assert ev.margins[2] == pytest.approx(margin, rel=1e-6)
+
+
+def _stable_design(ctx: Context, seed: int) -> np.ndarray:
+    """A random scaled design whose insertion is stable at every step without snap-through."""
+    from solvers.forward import insert
+
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        x = _x(ctx, rng)
+        x[3 * ctx.n :] *= 0.5
+        ins = insert(ctx.tentacle, ctx.environment, *ctx.unpack(x))
+        if all(s.stable and not s.snap_through and s.converged and s.stability_margin > 0.1
+               for s in ins.shapes):
+            return x
+    raise AssertionError("no stable design")  # pragma: no cover
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_reached_residual_jacobian_and_lmi_match_finite_differences(L: int) -> None:
+    """J = d(centres)/dx through the link-local sensitivities, and the LMI's total
+    derivative (the shape's motion included), against central differences of full
+    insertions."""
+    from solvers.residuals import ReachedShapeResidual
+
+    ctx = _ctx(3, L, seed=7, rank=3)
+    x = _stable_design(ctx, 8)
+    res = ReachedShapeResidual(ctx)
+    ev = res.linearize(res.evaluate(x))
+    h = 1e-6
+    plus, minus = [], []
+    for i in range(ctx.p):
+        e = np.zeros(ctx.p)
+        e[i] = h
+        plus.append(res.evaluate(x + e))
+        minus.append(res.evaluate(x - e))
+    J_fd = np.stack([(p.r - m.r) / (2 * h) for p, m in zip(plus, minus, strict=True)], axis=1)
+    np.testing.assert_allclose(ev.J, J_fd, atol=2e-5 * np.abs(J_fd).max())
+    from solvers.residuals import _k_inv_half, spatial_soft_modes
+
+    for k, st in enumerate(ev.states):
+        chain = st.chain
+        lam, V = spatial_soft_modes(chain.joint_hessian(st.equilibrium.R, st.equilibrium.hessian),
+                                    _k_inv_half(chain.K), ctx.ranks()[k])
+        np.testing.assert_allclose(np.diag(ev.M0[k]), lam, atol=1e-12)
+        assert lam[0] == pytest.approx(st.margin, rel=1e-6)
+
+        def proj(e: object, k: int = k, V: np.ndarray = V) -> np.ndarray:
+            s = e.states[k]
+            return V.T @ s.chain.joint_hessian(s.equilibrium.R, s.equilibrium.hessian) @ V
+
+        A_fd = np.stack([(proj(p) - proj(m)).ravel() / (2 * h)
+                         for p, m in zip(plus, minus, strict=True)], axis=1)
+        np.testing.assert_allclose(ev.A[k], A_fd, atol=2e-5 * np.abs(A_fd).max())
+
+
+def test_reached_predictor_corrector_agrees_with_the_full_insertion() -> None:
+    from solvers.residuals import ReachedShapeResidual
+
+    ctx = _ctx(3, 2, seed=9)
+    x = _stable_design(ctx, 10)
+    res = ReachedShapeResidual(ctx)
+    ev = res.linearize(res.evaluate(x))
+    dx = np.random.default_rng(11).normal(size=ctx.p) * 0.01
+    pred = res.evaluate(x + dx, near=ev)
+    full = res.evaluate(x + dx)
+    assert not pred.confirmed and full.confirmed
+    np.testing.assert_allclose(pred.r, full.r, atol=1e-8)
+    np.testing.assert_allclose(pred.margins, full.margins, rtol=1e-6)
