@@ -171,3 +171,115 @@ def test_reached_predictor_corrector_agrees_with_the_full_insertion() -> None:
     assert not pred.confirmed and full.confirmed
     np.testing.assert_allclose(pred.r, full.r, atol=1e-8)
     np.testing.assert_allclose(pred.margins, full.margins, rtol=1e-6)
+
+
+# Known exact 3-D designs (scaled moments mu / C, fields [T]) at one link per segment,
+# found offline by scipy's least squares on the 3-D torque equations at the desired shapes
+# (joint rotations, fields and moment directions free, a small pull towards random bent
+# shapes). Inputs only: the tests derive the desired path from their 3-D insertion and
+# check that they are exact there.
+_KNOWN = {
+    3: (
+        [[0.9551718183962074, -0.20338417163979633, -0.21513176443304816],
+         [-0.5243666611879635, 0.679576466661864, 0.5130452519943672],
+         [-0.991091698634765, 0.1247427873241774, 0.046652780279970725]],
+        [[3.9992873289230988e-05, 1.2248501481912128e-04, 1.4345095829010096e-04],
+         [-5.0545756869768460e-04, 7.5980601896691560e-05, 6.0837100404849711e-06],
+         [4.8986525414018747e-06, -4.1253423604481552e-04, -2.2877869418370052e-04]],
+    ),
+    4: (
+        [[-7.4368568698987081e-01, -8.0467653054276855e-12, -6.6852943014231159e-01],
+         [2.1684063529756667e-01, 1.9742838823216797e-11, 9.7620701640776353e-01],
+         [9.5385869232082732e-01, 6.7175520708889949e-12, 3.0025588268009223e-01],
+         [-2.2757360434595569e-01, -3.6437740264911635e-11, -9.7376088163624153e-01]],
+        [[-9.3430729894818581e-05, 7.4167988272182372e-16, 1.3404493478720781e-04],
+         [8.0446275437225540e-05, 3.9174246902620229e-15, 2.3114083171650411e-04],
+         [4.2181436165662968e-04, 1.7718322759807697e-15, 8.1749415397178168e-05],
+         [-1.2880236052041890e-04, -1.2119339915210221e-14, -3.6001805529955767e-04]],
+    ),
+}
+
+
+def _assert_resimulated(res, t, env, obstacles=()) -> None:
+    """Every returned shape is what an independent insertion with the returned design reaches."""
+    from solvers.forward import insert
+
+    again = insert(t, env, res.magnetization, res.fields, obstacles).shapes
+    assert len(again) == len(res.shapes)
+    for a, b in zip(again, res.shapes, strict=True):
+        assert np.max(np.abs(a.points - b.points)) <= 1e-8
+        assert a.stable == b.stable and a.snap_through == b.snap_through
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_3d_design_recovers_a_known_exact_design(n: int) -> None:
+    """The desired path is the final shape a known design reaches in the 3-D insertion (its
+    chain re-walked by the 3-D chord walk with minimal-twist frames); the known design
+    follows it exactly, so the design must reach it within 0.1 mm, admissibly."""
+    from solvers import DesignOptions, DesignProblem, design
+    from solvers.forward import insert
+    from solvers.metrics import compute_metrics
+    from solvers.path import desired_from_points
+
+    t = Tentacle(n_segments=n)
+    env = SpatialEnvironment()
+    mu_s, B = (np.array(v) for v in _KNOWN[n])
+    mu = mu_s * t.moment_magnitude
+    known = insert(t, env, mu, B).shapes
+    desired, t = desired_from_points(known[-1].points, t, env, n_segments=n)
+    assert desired.joint_angles.shape == (n, 3)
+    assert compute_metrics(known, desired, t, 0.0).shape_rms < 1e-6  # it is a known answer
+    assert all(s.stable and not s.snap_through for s in known)
+    res = design(DesignProblem(tentacle=t, environment=env, desired=desired),
+                 DesignOptions(time_limit_s=120))
+    assert res.magnetization.shape == (n, 3) and res.fields.shape == (n, 3)
+    np.testing.assert_allclose(np.linalg.norm(res.magnetization, axis=1), t.moment_magnitude,
+                               rtol=1e-9)
+    assert res.metrics.shape_rms <= 1e-4
+    assert res.metrics.shape_rms_x is None  # no x-only metric in 3-D
+    assert res.assessment.admissible
+    assert res.shapes[-1].frames is not None and res.shapes[-1].points.shape == (n + 1, 3)
+    _assert_resimulated(res, t, env)
+
+
+# An exact planar design of random desired joint angles [rad] (scaled moments, fields [T]),
+# found offline by scipy's least squares on the planar torque equations (the tip moment
+# along its axis, the planar gauge); one whose insertion is stable in 3-D too (the test
+# checks both).
+_PLANAR = (
+    [0.040809503380786705, 0.029516287206507397, 0.008526662688161712, -0.07947379234180973],
+    [[0.0, -1.0], [-0.9712863108557627, -0.2379136447205222],
+     [-0.9999967329284022, -0.002556194930345117], [-0.9060147870169432, -0.42324603448425013]],
+    [[0.0006934114010872229, -0.012757352181800699],
+     [0.0002215826539045436, -0.0002160375701951762],
+     [0.00020990406542330088, -0.000422854887061041],
+     [-0.00017909743171804643, -0.0007617816707110824]],
+)
+
+
+def test_3d_engine_restricted_to_the_plane_reaches_a_planar_exact_design() -> None:
+    """A 3-D problem whose path lies in z = 0 and whose exact planar design is stable in 3-D
+    too (checked: many are not): the 3-D engine reaches that accuracy, as the planar engine
+    does on the planar problem."""
+    from solvers import DesignOptions, DesignProblem, Environment, design, desired_from_angles
+    from solvers.forward import insert
+    from solvers.metrics import compute_metrics, paper_residual
+
+    env = Environment()
+    d2, t = desired_from_angles(np.array(_PLANAR[0]), Tentacle(n_segments=4), env)
+    mu, B = np.array(_PLANAR[1]) * t.moment_magnitude, np.array(_PLANAR[2])
+    assert np.linalg.norm(paper_residual(t, env, d2, mu, B)) < 1e-9 * t.reference_stiffness
+    env3 = SpatialEnvironment.from_planar(env)
+    q = d2.joint_angles
+    d3 = DesiredPath(joint_angles=np.stack([0 * q, 0 * q, q], axis=1),
+                     points=np.hstack([d2.points, np.zeros((len(d2.points), 1))]))
+    pad = np.zeros((4, 1))
+    known = insert(t, env3, np.hstack([mu, pad]), np.hstack([B, pad])).shapes
+    assert all(s.stable and not s.snap_through for s in known)  # stable out of the plane too
+    assert compute_metrics(known, d3, t, 0.0).shape_rms < 1e-9
+    planar = design(DesignProblem(tentacle=t, environment=env, desired=d2))
+    spatial = design(DesignProblem(tentacle=t, environment=env3, desired=d3),
+                     DesignOptions(time_limit_s=120))
+    assert spatial.metrics.shape_rms <= max(planar.metrics.shape_rms, 1e-6)
+    assert spatial.assessment.admissible
+    _assert_resimulated(spatial, t, env3)
