@@ -725,16 +725,16 @@ def _projected_hessian_shape_derivative(
     differences along each link-local rotation R_i -> R_i exp(+-step e_a)."""
     N, r = chain.n_links, V.shape[1]
     out = np.zeros((r * r, 3 * N))
+    E = so3_exp(step * np.eye(3))  # exp(+step e_a); exp(-step e_a) is its transpose
+    Rp = R.copy()
     for i in range(N):
         for a in range(3):
-            w = np.zeros(3)
-            w[a] = step
-            Rp, Rm = R.copy(), R.copy()
-            Rp[i] = R[i] @ so3_exp(w)
-            Rm[i] = R[i] @ so3_exp(-w)
-            diff = _projected_hessian(chain, Rp, mu, B, V) - _projected_hessian(chain, Rm, mu, B, V)
-            out[:, 3 * i + a] = diff.ravel() / (2.0 * step)
-    return out
+            Rp[i] = R[i] @ E[a]
+            plus = _projected_hessian(chain, Rp, mu, B, V)
+            Rp[i] = R[i] @ E[a].T
+            out[:, 3 * i + a] = (plus - _projected_hessian(chain, Rp, mu, B, V)).ravel()
+        Rp[i] = R[i]
+    return out / (2.0 * step)
 
 
 def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:
