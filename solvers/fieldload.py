@@ -29,25 +29,43 @@ Links without magnetic material are skipped. SI units throughout.
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import scipy.linalg as sla
 
-from .chain import Chain
+from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
+from .chains import PlanarFamily, SpatialFamily
 from .errors import ProblemError
-from .model import FloatArray, perp
-from .sources import FieldAtLinks, PermanentMagnets, Source
-from .spatial import SpatialChain, hat
+from .model import Environment, FloatArray, Tentacle, perp
+from .path import ObstacleLike, clearance
+from .result import Shape
+from .sources import FieldAtLinks, PermanentMagnets, Source, Uniform
+from .spatial import (
+    SpatialChain,
+    SpatialEnvironment,
+    SpatialEquilibrium,
+    hat,
+    quaternions,
+)
 
 __all__ = [
+    "CommandPath",
     "DenseHessian",
     "PlanarFieldLoad",
+    "SourcedPlanarFamily",
+    "SourcedSpatialFamily",
     "SpatialFieldLoad",
     "field_at_centres",
     "initial_command",
     "interpolate_command",
+    "is_nonuniform",
+    "planar_equilibrium",
+    "source_family",
+    "sourced_shape",
+    "spatial_equilibrium",
 ]
 
 
@@ -223,6 +241,7 @@ class SpatialFieldLoad:
         self.pos = np.flatnonzero(np.any(b != 0.0, axis=1))
         self.body = b[self.pos]
         self.W = _lever_weights(chain.h, self.pos)
+        self.last_scale_t = 0.0  # [T] the largest |B| at the magnetic links, last evaluate
 
     def with_command(self, command: FloatArray) -> SpatialFieldLoad:
         out = object.__new__(SpatialFieldLoad)
@@ -248,6 +267,7 @@ class SpatialFieldLoad:
         m, centre = self._moments_centres(R)
         fa = self.source.at(self.command, centre, curvature=hessian)
         B, G, H = fa.field_t, fa.gradient_t_per_m, fa.curvature_t_per_m2
+        self.last_scale_t = float(np.max(np.linalg.norm(B, axis=1)))
         Rm = R[pos]
         beta = np.einsum("mab,ma->mb", Rm, B)  # R_j^T B(c_j)
         U = -float(np.sum(m * B))
@@ -340,10 +360,406 @@ def interpolate_command(source: Source, c0: FloatArray, c1: FloatArray, s: float
     return out
 
 
-def _check_source(source: object) -> Source:
+def is_nonuniform(source: object | None) -> bool:
+    """True for a source the insertion must sample along the tentacle (not None/Uniform);
+    ProblemError for something that is not a Source."""
+    if source is None or isinstance(source, Uniform):
+        return False
     if not isinstance(source, Source):
         raise ProblemError(
             "source must be a solvers.sources Source (Uniform, Coils, PermanentMagnets)",
             ("source",),
         )
-    return source
+    return True
+
+
+class CommandPath:
+    """The commands of an insertion as one path ``t`` in [0, n] (DESIGN §9).
+
+    ``t = k`` is step k's command (row k-1 of ``commands``), ``t = 0`` the command before the
+    first step (`initial_command`); between two steps the command follows
+    `interpolate_command`. The insertion's continuation sees ``t`` (a (1,) vector) as its
+    "field": ramping ``t`` linearly from k-1 to k is the commands' own ramp, so the
+    continuation's rules apply unchanged.
+    """
+
+    def __init__(self, source: Source, commands: object) -> None:
+        try:
+            rows = [np.asarray(c, dtype=np.float64) for c in commands]  # type: ignore[attr-defined]
+        except (TypeError, ValueError):
+            raise ProblemError("fields must be one command per step", ("fields",)) from None
+        if not rows:
+            raise ProblemError("fields must hold one command per step", ("fields",))
+        for k, c in enumerate(rows):
+            if not np.all(np.isfinite(c)):
+                raise ProblemError(f"the command of step {k + 1} must be finite", ("fields", k))
+            try:  # the source's own check of a command's shape and values
+                source.retract(c, np.zeros(source.tangent_size))
+            except ProblemError as exc:
+                raise ProblemError(
+                    f"the command of step {k + 1} is not one of this source's: {exc}",
+                    ("fields", k),
+                ) from None
+        self.source = source
+        self.commands = [initial_command(source, rows[0]), *rows]
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.commands) - 1
+
+    def at(self, t: float) -> FloatArray:
+        i = min(max(math.floor(t), 0), self.n_steps - 1)
+        return interpolate_command(self.source, self.commands[i], self.commands[i + 1], t - i)
+
+    def rate(self, t: float, h: float = 1e-5) -> tuple[FloatArray, FloatArray]:
+        """The commands a step h [-] either side of t along t's segment (for d/dt)."""
+        i = min(max(math.floor(t), 0), self.n_steps - 1)
+        c0, c1 = self.commands[i], self.commands[i + 1]
+        return (
+            interpolate_command(self.source, c0, c1, t - i - h),
+            interpolate_command(self.source, c0, c1, t - i + h),
+        )
+
+
+# ============================================================================ equilibria
+class _SourcedChain(Chain):
+    """A planar chain whose extra energy term (the slot of the dipole interaction) is a
+    field load: chain.minimize and chain.evaluate then take their dense path."""
+
+    _field_load: PlanarFieldLoad
+
+    def dipole(self, mu: FloatArray):  # type: ignore[override]  # noqa: ARG002
+        return self._field_load
+
+
+def _sourced_chain(chain: Chain, load: PlanarFieldLoad) -> _SourcedChain:
+    out = copy.copy(chain)
+    out.__class__ = _SourcedChain
+    out._field_load = load  # type: ignore[attr-defined]
+    return out  # type: ignore[return-value]
+
+
+def planar_load(
+    chain: Chain, mu: FloatArray, source: Source, command: FloatArray
+) -> PlanarFieldLoad:
+    """The field load on ``chain`` (with its own dipole interaction, if any, included)."""
+    return PlanarFieldLoad(chain, mu, source, command, extra=chain.dipole(mu))
+
+
+def planar_equilibrium(
+    chain: Chain,
+    theta0: FloatArray,
+    mu: FloatArray,
+    source: Source,
+    command: FloatArray,
+    opts: NewtonOptions,
+) -> Equilibrium:
+    """chain.minimize (its dense NumPy path) with the field of ``source`` at ``command``
+    sampled at every magnetic link: gravity and springs from the chain, the field from the
+    load. The torque scale of the convergence test takes the largest |B| at the links."""
+    load = planar_load(chain, mu, source, command)
+    alpha, beta = chain.loads(mu, np.zeros(2))
+    B_scale = np.array([load.field_scale(np.asarray(theta0, dtype=np.float64)), 0.0])
+    return minimize(
+        _sourced_chain(chain, load),
+        theta0,
+        mu,
+        B_scale,
+        opts,
+        loads=(alpha, beta),
+        compiled=False,
+    )
+
+
+def _spatial_total(
+    chain: SpatialChain, R: FloatArray, mu: FloatArray, load: SpatialFieldLoad
+) -> tuple[float, FloatArray, DenseHessian]:
+    U0, g0, H0 = chain.evaluate(R, mu, np.zeros(3))
+    U1, g1, H1 = load.evaluate(R)
+    assert H1 is not None
+    return U0 + U1, g0 + g1, DenseHessian(H0.full() + H1)
+
+
+def spatial_equilibrium(
+    chain: SpatialChain,
+    R0: FloatArray,
+    mu: FloatArray,
+    source: Source,
+    command: FloatArray,
+    opts: NewtonOptions,
+) -> SpatialEquilibrium:
+    """The energy minimum reached by descent from R0 with the field of ``source`` at
+    ``command``: the 3-D chain's modified Newton (spatial.equilibrium's NumPy iteration) with
+    a dense Hessian in the link-local coordinates. Never raises for a hard case."""
+    load = SpatialFieldLoad(chain, mu, source, command)
+    R = np.array(R0, dtype=np.float64)
+    scale = float(np.mean(chain.stiffness))
+    U, g, H = _spatial_total(chain, R, mu, load)
+    B_scale = np.array([load.last_scale_t, 0.0, 0.0])  # the largest |B| at the links
+    tol = opts.gradient_tol * chain.torque_scale(mu, B_scale)
+    converged = pd = False
+    it = 0
+    for it in range(1, opts.max_newton + 1):  # noqa: B007  (it is reported)
+        gn = float(np.abs(chain.joint_torques(R, g)).max())
+        if not (math.isfinite(gn) and math.isfinite(U)):
+            break
+        p = H.solve(-g)
+        pd = p is not None
+        if pd and gn <= tol:
+            converged = True
+            break
+        if p is None:
+            lam, v = H.lowest()
+            p = H.shifted(-lam + 1e-3 * scale).solve(-g)
+            if p is None:
+                p = -g / scale
+            if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                sgn = 0.1 if float(np.sum(g * v)) <= 0.0 else -0.1
+                p = p + sgn * v / float(np.max(np.abs(v)))
+        pn = float(np.linalg.norm(p, axis=1).max())
+        if not math.isfinite(pn):
+            break
+        if pn > opts.max_step:
+            p *= opts.max_step / pn
+            pn = opts.max_step
+        if pd and pn < 1e-4:
+            R_try = chain.retract(R, p)
+            U_try, g_try, H_try = _spatial_total(chain, R_try, mu, load)
+            if float(np.abs(chain.joint_torques(R_try, g_try)).max()) < gn:
+                R, U, g, H = R_try, U_try, g_try, H_try
+                continue
+        slope = float(np.sum(g * p))
+        t = 1.0
+        accepted = False
+        for _ls in range(40):
+            R_try = chain.retract(R, t * p)
+            U_try, g_try, H_try = _spatial_total(chain, R_try, mu, load)
+            if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
+                gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
+            ):
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            break
+        R, U, g, H = R_try, U_try, g_try, H_try
+        if pd and pn * t <= opts.step_tol:
+            pd = H.solve(-g) is not None
+            converged = pd
+            break
+    gn = float(np.abs(chain.joint_torques(R, g)).max())
+    if not converged:
+        pd = H.solve(-g) is not None
+        converged = pd and gn <= 1e3 * tol
+    return SpatialEquilibrium(
+        R=R,
+        phi=chain.joint_rotations(R),
+        torque_norm=gn,
+        converged=converged,
+        positive_definite=pd,
+        iterations=it,
+        energy=U,
+        hessian=H,  # type: ignore[arg-type]
+    )
+
+
+# ============================================================================ insertion
+@dataclass(slots=True)
+class _PlanarAt(Equilibrium):
+    """An Equilibrium that remembers the command path parameter t it was solved at."""
+
+    path_t: float = 0.0
+
+
+@dataclass(slots=True)
+class _SpatialAt(SpatialEquilibrium):
+    path_t: float = 0.0
+
+
+def _tagged(cls: type, eq: object, t: float) -> object:
+    return cls(**{f.name: getattr(eq, f.name) for f in fields(eq)}, path_t=t)  # type: ignore[arg-type]
+
+
+class SourcedPlanarFamily(PlanarFamily):
+    """The planar chain family of solvers/chains.py with a field source: the insertion's
+    "field" is the command path parameter t (`CommandPath`), each solve samples the source
+    at the commanded pose/currents, and the ramp's predictor differentiates the load in t."""
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment,
+        mu: FloatArray,
+        newton: NewtonOptions,
+        path: CommandPath,
+        *,
+        dipole: bool = False,
+    ) -> None:
+        super().__init__(tentacle, environment, mu, newton, dipole=dipole, compiled=False)
+        self.path = path
+
+    def solve(self, chain: Chain, state: FloatArray, B: FloatArray) -> Equilibrium:
+        t = float(np.asarray(B).reshape(-1)[0])
+        eq = planar_equilibrium(
+            chain, state, self.mu, self.path.source, self.path.at(t), self.newton
+        )
+        return _tagged(_PlanarAt, eq, t)  # type: ignore[return-value]
+
+    def ramp_rate(self, chain: Chain, dB: FloatArray) -> tuple[Chain, float]:
+        return chain, float(np.asarray(dB).reshape(-1)[0])
+
+    def tangent(self, eq: Equilibrium, rate: tuple[Chain, float]) -> FloatArray | None:
+        if not eq.positive_definite:
+            return None
+        chain, dt = rate
+        t = float(eq.path_t)  # type: ignore[attr-defined]
+        lo, hi = self.path.rate(t)
+        h = 1e-5
+        d, p = chain.kinematics(eq.theta)
+        g = [
+            PlanarFieldLoad(chain, self.mu, self.path.source, c).evaluate(
+                eq.theta, d, p, hessian=False
+            )[1]
+            for c in (lo, hi)
+        ]
+        return eq.hessian.solve(-(g[1] - g[0]) / (2 * h) * dt)
+
+
+class SourcedSpatialFamily(SpatialFamily):
+    """The 3-D chain family of solvers/chains.py with a field source (see
+    SourcedPlanarFamily): dense Newton (`spatial_equilibrium`), dense stability."""
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: SpatialEnvironment,
+        mu: FloatArray,
+        newton: NewtonOptions,
+        path: CommandPath,
+    ) -> None:
+        super().__init__(tentacle, environment, mu, newton, compiled=False)
+        self.path = path
+
+    def solve(self, chain: SpatialChain, state: FloatArray, B: FloatArray) -> SpatialEquilibrium:
+        t = float(np.asarray(B).reshape(-1)[0])
+        eq = spatial_equilibrium(
+            chain, state, self.mu, self.path.source, self.path.at(t), self.newton
+        )
+        return _tagged(_SpatialAt, eq, t)  # type: ignore[return-value]
+
+    def ramp_rate(self, chain: SpatialChain, dB: FloatArray) -> tuple[SpatialChain, float]:
+        return chain, float(np.asarray(dB).reshape(-1)[0])
+
+    def tangent(
+        self, eq: SpatialEquilibrium, rate: tuple[SpatialChain, float]
+    ) -> FloatArray | None:
+        if not eq.positive_definite:
+            return None
+        chain, dt = rate
+        lo, hi = self.path.rate(float(eq.path_t))  # type: ignore[attr-defined]
+        h = 1e-5
+        g = [
+            SpatialFieldLoad(chain, self.mu, self.path.source, c).evaluate(eq.R, hessian=False)[1]
+            for c in (lo, hi)
+        ]
+        return eq.hessian.solve(-(g[1] - g[0]) / (2 * h) * dt)
+
+    def stability(self, chain: SpatialChain, eq: SpatialEquilibrium) -> tuple[float, float]:
+        return chain.stability_dense(eq.R, eq.hessian)  # type: ignore[arg-type]
+
+
+def source_family(
+    tentacle: Tentacle,
+    environment: Environment | SpatialEnvironment,
+    mu: FloatArray,
+    newton: NewtonOptions,
+    source: Source,
+    commands: object,
+    *,
+    dipole: bool = False,
+) -> SourcedPlanarFamily | SourcedSpatialFamily:
+    """The chain family the insertion runs with a non-uniform source (forward.insert's hook)."""
+    path = CommandPath(source, commands)
+    if path.n_steps != tentacle.n_segments:
+        raise ProblemError(
+            f"fields must hold one command per step ({tentacle.n_segments}), got {path.n_steps}",
+            ("fields",),
+        )
+    if isinstance(environment, SpatialEnvironment):
+        if dipole:
+            raise ProblemError("dipole_interaction is not modelled in 3-D", ("dipole_interaction",))
+        return SourcedSpatialFamily(tentacle, environment, mu, newton, path)
+    return SourcedPlanarFamily(tentacle, environment, mu, newton, path, dipole=dipole)
+
+
+def sourced_shape(
+    step: int,
+    family: SourcedPlanarFamily | SourcedSpatialFamily,
+    chain: Chain | SpatialChain,
+    eq: Equilibrium | SpatialEquilibrium,
+    *,
+    snapped: bool,
+    obstacles: tuple[ObstacleLike, ...],
+    min_clearance: float,
+    stability_tol: float,
+) -> tuple[Shape, float, float, FloatArray]:
+    """The Shape of an equilibrium in a source's field (forward.make_shape's counterpart):
+    with ``field_at_links`` (N, dim) [T], the residual norm of the joint torques [N m], the
+    margin, lambda_min and the field at the tip link's centre (dim,) [T]."""
+    command = family.path.commands[step]
+    source, mu = family.path.source, family.mu
+    margin, lam = family.stability(chain, eq)  # type: ignore[arg-type]
+    if isinstance(chain, SpatialChain):
+        R = eq.R  # type: ignore[union-attr]
+        _, points = chain.kinematics(R)
+        load = SpatialFieldLoad(chain, mu, source, command)
+        _, g0, _ = chain.evaluate(R, mu, np.zeros(3))
+        g = g0 + load.evaluate(R, hessian=False)[1]
+        residual = float(np.linalg.norm(chain.joint_torques(R, g)))
+        field = load.field_at_links(R)
+        joint_angles, frames = eq.phi, quaternions(R)  # type: ignore[union-attr]
+    else:
+        theta = eq.theta  # type: ignore[union-attr]
+        _, points = chain.kinematics(theta)
+        load = planar_load(chain, mu, source, command)
+        _, g, _ = chain.evaluate(theta, *chain.loads(mu, np.zeros(2)), load)
+        residual = float(np.linalg.norm(suffix_sum(g)))
+        field = load.field_at_links(theta)
+        joint_angles, frames = np.diff(theta, prepend=0.0), None
+    min_c, contacts = clearance(points, chain.tentacle.radius, obstacles, min_clearance)
+    shape = Shape(
+        step=step,
+        joint_angles=joint_angles,
+        points=points,
+        stable=bool(margin > stability_tol),
+        min_hessian_eigenvalue=lam,
+        snap_through=snapped,
+        min_clearance=min_c,
+        contacts=contacts,
+        residual_norm=residual,
+        stability_margin=margin,
+        converged=bool(eq.converged),
+        frames=frames,
+        field_at_links=field,
+    )
+    return shape, margin, lam, field[-1].copy()
+
+
+def out_of_plane(
+    tentacle: Tentacle,
+    environment: Environment,
+    mu: FloatArray,
+    source: Source,
+    commands: object,
+    shapes: tuple[Shape, ...],
+) -> tuple[float, float]:
+    """(max |B_z| [T], max |F_z| [N]) over the steps of a planar insertion in ``source``'s
+    field: what the plane z = 0 leaves out (DESIGN §9's warning)."""
+    path = CommandPath(source, commands)
+    bz = fz = 0.0
+    for k, shape in enumerate(shapes, start=1):
+        chain = Chain(tentacle, environment, k * tentacle.segment_length)
+        theta = np.cumsum(shape.joint_angles)
+        b, f = PlanarFieldLoad(chain, mu, source, path.commands[k]).out_of_plane(theta)
+        bz, fz = max(bz, b), max(fz, f)
+    return bz, fz

@@ -534,18 +534,19 @@ def insert(
     states holding SpatialChain and SpatialEquilibrium. A link closer than ``min_clearance``
     [m] to an obstacle is a contact. ``compiled=False`` runs the NumPy reference of the
     compiled kernels (push-out, ramp and Newton; see _Run). ``source``: None or a
-    sources.Uniform (the rows of ``fields`` are the field itself); other sources are not
-    taken by the insertion yet (ProblemError). Raises ProblemError on wrong shapes or
+    sources.Uniform (the rows of ``fields`` are the field itself), or another sources.Source
+    (Coils, PermanentMagnets): then the rows of ``fields`` are its commands per step, the
+    field is sampled at every magnetic link (torques, gradient forces, the field's curvature
+    in the Hessian; solvers/fieldload.py), the commands ramp as DESIGN.md §9 says and every
+    shape carries ``field_at_links``. Raises ProblemError on wrong shapes or
     non-finite values; with ``deadline`` (a ``time.perf_counter()`` value) raises OutOfTime
     when a step would start after it (a rod check must end within its design's time limit).
     """
-    if source is not None:
-        from .sources import Uniform
+    from . import fieldload  # the field-source hook (fieldload imports chains, not forward)
 
-        if not isinstance(source, Uniform):
-            raise ProblemError(
-                "the forward insertion takes only a uniform field source so far", ("source",)
-            )
+    commands = None
+    if fieldload.is_nonuniform(source):
+        commands, fields = fields, np.zeros((tentacle.n_segments, _dim_of(environment)))
     if isinstance(environment, SpatialEnvironment):
         if dipole_interaction:
             raise ProblemError(
@@ -563,6 +564,14 @@ def insert(
     dim = mu.shape[1]
     obstacles = as_obstacles(obstacles)
     run = _Run(tentacle, environment, mu, opts, dipole_interaction, compiled)
+    if commands is not None:
+        # the continuation ramps the command path parameter t = 0..n (fieldload.CommandPath)
+        run.family = fieldload.source_family(
+            tentacle, environment, mu, opts.newton, source, commands,  # type: ignore[arg-type]
+            dipole=dipole_interaction,
+        )
+        run.compiled = False
+        Bs, dim = np.arange(1.0, tentacle.n_segments + 1.0)[:, None], 1
     dl = tentacle.segment_length
     shapes: list[Shape] = []
     states: list[StepState] = []
@@ -576,6 +585,16 @@ def insert(
             raise OutOfTime(f"the insertion reached its deadline at step {step}")
         eq, ramp_snap = run.ramp(chain, eq, B_prev, Bs[step - 1])
         snapped = pushed_snap or ramp_snap
+        if commands is not None:
+            shape, margin, lam, tip_field = fieldload.sourced_shape(
+                step, run.family, chain, eq, snapped=snapped,  # type: ignore[arg-type]
+                obstacles=obstacles, min_clearance=min_clearance,
+                stability_tol=opts.stability_tol,
+            )
+            shapes.append(shape)
+            states.append(StepState(chain, eq, tip_field, snapped, margin, lam))
+            state, B_prev = run.family.state(eq), Bs[step - 1]
+            continue
         shape, margin, lam = make_shape(
             step,
             chain,
@@ -596,6 +615,10 @@ def insert(
         newton_iterations=run.newton,
         continuation_steps=run.steps,
     )
+
+
+def _dim_of(environment: object) -> int:
+    return 3 if isinstance(environment, SpatialEnvironment) else 2
 
 
 def simulate(
