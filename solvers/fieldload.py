@@ -62,10 +62,12 @@ __all__ = [
     "initial_command",
     "interpolate_command",
     "is_nonuniform",
+    "out_of_plane",
     "planar_equilibrium",
     "source_family",
     "sourced_shape",
     "spatial_equilibrium",
+    "strongest_link_fields",
 ]
 
 
@@ -763,3 +765,21 @@ def out_of_plane(
         b, f = PlanarFieldLoad(chain, mu, source, path.commands[k]).out_of_plane(theta)
         bz, fz = max(bz, b), max(fz, f)
     return bz, fz
+
+
+def strongest_link_fields(shapes: tuple[Shape, ...] | list[Shape]) -> FloatArray:
+    """Per step, the field vector (n, dim) [T] at the link centre where |B| is largest.
+
+    ``max_field_t`` binds at every link centre (DESIGN §9): handing these rows to
+    `solvers.assessment.assess` as the step fields makes its field-limit test exactly that.
+    Shapes without ``field_at_links`` (a uniform field) raise ProblemError.
+    """
+    rows = []
+    for s in shapes:
+        if s.field_at_links is None:
+            raise ProblemError(
+                f"shape {s.step} has no field_at_links (not from a field source)", ("shapes",)
+            )
+        f = np.asarray(s.field_at_links)
+        rows.append(f[int(np.argmax(np.linalg.norm(f, axis=1)))])
+    return np.array(rows)

@@ -185,3 +185,48 @@ def test_commands_of_the_wrong_shape_are_a_problem_error():
         insert(t, Environment(), _moments(t, 2), [[1.0, 2, 3], [1.0, 2], [1, 2, 3]], source=COILS)
     with pytest.raises(ProblemError, match="one command per step"):
         insert(t, Environment(), _moments(t, 2), CURRENTS[:2], source=COILS)
+
+
+def test_the_field_limit_binds_at_every_link_and_the_plane_reports_what_it_leaves_out():
+    from solvers.assessment import assess
+    from solvers.fieldload import out_of_plane, strongest_link_fields
+    from solvers.result import Metrics
+
+    t = Tentacle(n_segments=3)
+    env = Environment()
+    mu = _moments(t, 2)
+    ins = insert(t, env, mu, CURRENTS, source=COILS)
+    strongest = strongest_link_fields(ins.shapes)
+    for s, row in zip(ins.shapes, strongest, strict=True):
+        norms = np.linalg.norm(s.field_at_links, axis=1)
+        assert np.linalg.norm(row) == norms.max()
+    # the field is not strongest at the tip at every step: a tip-only check would miss it,
+    # and these rows handed to assess make its limit test the per-link one
+    tip = np.array([np.linalg.norm(s.field_at_links[-1]) for s in ins.shapes])
+    top = np.linalg.norm(strongest, axis=1)
+    k = int(np.argmax(top - tip))
+    assert top[k] > 1.02 * tip[k]
+    metrics = Metrics(
+        tip_rms_x=0,
+        shape_rms_x=0,
+        final_tip_x=0,
+        tip_rms=0,
+        shape_rms=0,
+        final_tip=0,
+        residual_norm=0,
+        residual_relative=0,
+    )
+    limit = 0.5 * (top[k] + tip[k])
+    over = assess(ins.shapes, strongest, metrics, max_field=limit)
+    assert not over.within_field_limit
+    # with the limit just above step k's tip field and only step k's rows, only the per-link
+    # rows break it
+    only_k = [ins.shapes[k]]
+    limit_k = 1.01 * tip[k]
+    tips_k = np.array([ins.shapes[k].field_at_links[-1]])
+    assert assess(only_k, tips_k, metrics, max_field=limit_k).within_field_limit
+    assert not assess(only_k, strongest[k : k + 1], metrics, max_field=limit_k).within_field_limit
+    # the third coil lies off the plane: its field has a z component at z = 0
+    bz, fz = out_of_plane(t, env, mu, COILS, CURRENTS, ins.shapes)
+    B_z = COILS.at(CURRENTS[-1], np.column_stack([ins.shapes[-1].centres, np.zeros(3)])).field_t
+    assert bz >= np.abs(B_z[:, 2]).max() > 1e-5 and fz > 0
