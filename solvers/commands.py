@@ -1,0 +1,390 @@
+"""Design over coil currents: the torque residual at the desired shapes, bilinear in (mu, I).
+
+A source whose field is linear in its command (coils, ``B(p) = A(p) I``; the uniform field,
+``A = identity``) keeps the paper's structure: at a fixed desired shape every link centre
+``c_j`` is fixed, so the field ``B(c_j) = A(c_j) I_k`` and its gradient ``G(c_j) =
+dA(c_j) I_k`` are linear in step k's currents, and every joint torque is
+
+    tau_k = c_k + sum_{s, a, c} M_k[:, s, a, c] mu_sa I_kc
+
+(c_k: springs and gravity at the desired shape; M_k from the per-ampere fields, torque and
+gradient force through the levers, solvers/fieldload.py). With mu fixed, step k's currents
+enter only step k, linearly: the current design is one convex problem per step (current
+bounds as a box, the power limit and ``|A(c_j) I_k| <= max_field_t`` at every link centre as
+second-order cones). With the currents fixed the residual is linear in mu (``|mu_s| <= C``
+a cone), so `co_design` alternates the two convex problems, as the uniform-field design's
+SCP linearises its bilinear residual (docs/sources.md "Design over currents" says how this
+plugs into the SCP of solvers/scp.py).
+
+Rows and units as solvers/residuals.TorqueResidual: joint torques / k_ref [-], steps stacked,
+position-indexed; 3-D rows are the three joint-local components of every joint torque.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from .chain import Chain, congruence_T
+from .errors import ProblemError
+from .fieldload import PlanarFieldLoad, SpatialFieldLoad, _lever_weights
+from .model import Environment, FloatArray, Tentacle, perp, suffix_sum
+from .path import DesiredPath
+from .sources import BoxLimit, Coils, ConeLimit, Uniform
+from .spatial import SpatialChain, SpatialEnvironment, hat
+
+__all__ = ["CommandDesign", "CurrentTorqueModel", "co_design", "design_currents"]
+
+
+def _per_command(source: Coils | Uniform, points3: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """A (N, 3, C) [T per unit] and dA/dx (N, 3, 3, C) at the points."""
+    if isinstance(source, Coils):
+        A, GA, _ = source.per_ampere(points3, curvature=False)
+        return A, GA
+    if isinstance(source, Uniform):
+        N = len(points3)
+        return np.tile(np.eye(3), (N, 1, 1)), np.zeros((N, 3, 3, 3))
+    raise ProblemError(
+        "design over commands takes a source linear in its command (Coils or Uniform)",
+        ("source",),
+    )
+
+
+class CurrentTorqueModel:
+    """The joint torques at the desired shapes of every step as ``c_k + M_k[mu, I_k]``.
+
+    tentacle, environment (planar Environment or SpatialEnvironment), desired (its
+    ``at_step(k, L)`` gives step k's desired joint angles q (N,) or rotations phi (N, 3)),
+    source (Coils or Uniform). Attributes per step k (0-based lists): ``c[k]`` (m_k,) [N m],
+    ``M[k]`` (m_k, n, dim, C) [N m per (A m^2 A)], ``A_links[k]`` (N_k, 3, C) [T/A] the
+    per-ampere field at every link centre of the desired shape (for the field limit).
+    """
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment | SpatialEnvironment,
+        desired: DesiredPath,
+        source: Coils | Uniform,
+    ) -> None:
+        self.tentacle, self.environment, self.source = tentacle, environment, source
+        self.dim = 3 if isinstance(environment, SpatialEnvironment) else 2
+        self.n = tentacle.n_segments
+        self.k_ref = tentacle.reference_stiffness
+        L = tentacle.links_per_segment
+        self.c: list[FloatArray] = []
+        self.M: list[FloatArray] = []
+        self.A_links: list[FloatArray] = []
+        self.H0: list[FloatArray] = []
+        self.Hb: list[FloatArray] = []
+        for k in range(1, self.n + 1):
+            if self.dim == 2:
+                chain = Chain.at_step(tentacle, environment, k)  # type: ignore[arg-type]
+                theta = np.cumsum(desired.at_step(k, L))
+                c, M, A = self._planar(chain, theta)
+                H0, Hb = self._planar_hessians(chain, theta, M.shape[-1])
+            else:
+                chain3 = SpatialChain.at_step(tentacle, environment, k)  # type: ignore[arg-type]
+                R = chain3.orientations(desired.at_step(k, L))
+                c, M, A = self._spatial(chain3, R)
+                H0, Hb = self._spatial_hessians(chain3, R, M.shape[-1])
+            self.c.append(c)
+            self.M.append(M)
+            self.A_links.append(A)
+            self.H0.append(H0)
+            self.Hb.append(Hb)
+        self.n_commands = self.M[0].shape[-1]
+        self.bounds = np.concatenate([[0], np.cumsum([len(c) for c in self.c])])
+
+    # ------------------------------------------------------------------ extraction
+    def _planar(self, chain: Chain, theta: FloatArray) -> tuple[FloatArray, ...]:
+        n, N = self.n, chain.n_links
+        zero = np.zeros((n, 2))
+        c = chain.torques(theta, zero, np.zeros(2))
+        d, p = chain.kinematics(theta)
+        centres = p[:-1] + 0.5 * chain.h[:, None] * d
+        A, GA = _per_command(self.source, np.column_stack([centres, np.zeros(N)]))
+        A2, G2 = A[:, :2], GA[:, :2, :2]  # the in-plane parts (DESIGN §9)
+        W = _lever_weights(chain.h, np.arange(N))  # (N links j, N levers l)
+        dp = perp(d)
+        C = A.shape[-1]
+        # K[j, l, a, c]: d g_l / d m_j,a per unit command c (m_j world moment of link j)
+        K = -W[:, :, None, None] * np.einsum("jabc,lb->jlac", G2, dp)
+        K[np.arange(N), np.arange(N)] += perp(np.moveaxis(A2, 1, 2)).transpose(0, 2, 1)
+        # m_j = R(theta_j) f_j mu_s(j): d g / d mu_s = sum_j f_j K_j R(theta_j)
+        ct, st = np.cos(theta), np.sin(theta)
+        Rm = np.stack([np.stack([ct, -st], -1), np.stack([st, ct], -1)], -2)  # (N, 2, 2)
+        Kb = np.einsum("jlac,jab->jlbc", K, Rm) * chain.fraction[:, None, None, None]
+        M = np.zeros((N, n, 2, C))
+        for j in range(N):
+            M[:, chain.segment[j]] += Kb[j]
+        M = suffix_sum(M)  # dU/dq = suffix sums of dU/dtheta
+        return c, M, A
+
+    def _spatial(self, chain: SpatialChain, R: FloatArray) -> tuple[FloatArray, ...]:
+        n, N = self.n, chain.n_links
+        zero = np.zeros((n, 3))
+        c = chain.torques(R, zero, np.zeros(3)).ravel()
+        centres = chain.centres(R)
+        A, GA = _per_command(self.source, centres)
+        W = _lever_weights(chain.h, np.arange(N))
+        e = chain.e_ins
+        C = A.shape[-1]
+        # K[j, l, :, :, c]: d g_l / d b_j per unit command c (b_j body moment of link j):
+        # own torque hat(R_j^T B_j), and -W_jl [e]x R_l^T G_j^T R_j from the force
+        beta = np.einsum("jai,jac->jic", R, A)  # R_j^T A_j  (N, 3, C)
+        K = np.zeros((N, N, 3, 3, C))
+        Gt = np.einsum("jiac,jib->jabc", GA, R)  # G_j^T R_j : (N, 3, 3, C)
+        RtG = np.einsum("lia,jibc->jlabc", R, Gt)  # R_l^T G_j^T R_j
+        K -= W[:, :, None, None, None] * np.einsum("ai,jlibc->jlabc", hat(e), RtG)
+        for c_ in range(C):
+            K[np.arange(N), np.arange(N), :, :, c_] += hat(beta[:, :, c_])
+        K *= chain.fraction[:, None, None, None, None]
+        g = np.zeros((N, 3, n, 3, C))  # d g_l / d mu_s
+        for j in range(N):
+            g[:, :, chain.segment[j]] += K[j]
+        # joint torques tau_i = g_i + Q_{i+1} tau_{i+1}
+        Q = chain.relative(R)
+        tau = g.copy()
+        for i in range(N - 2, -1, -1):
+            tau[i] += np.einsum("ab,bsdc->asdc", Q[i + 1], tau[i + 1])
+        return c, tau.reshape(3 * N, n, 3, C), A
+
+    # ------------------------------------------------------------------ stability
+    def _unit_commands(self, C: int) -> list[FloatArray]:
+        return [np.eye(C)[c] if isinstance(self.source, Coils) else np.eye(3)[c] for c in range(C)]
+
+    def _planar_hessians(
+        self, chain: Chain, theta: FloatArray, C: int
+    ) -> tuple[FloatArray, FloatArray]:
+        """The joint-space Hessian at the desired shape, scaled by K^-1/2 on both sides (so
+        that ``H >= margin I`` is the margin of chain.Chain.stability): the springs and
+        gravity H0 (N, N) and the field's part per unit (mu_sa, I_c), Hb (N, N, n, 2, C),
+        from the field load (torque, force, curvature of the field; exact: bilinear)."""
+        n, N = self.n, chain.n_links
+        zero = np.zeros((n, 2))
+        _, _, H = chain.evaluate(theta, *chain.loads(zero, np.zeros(2)))
+        r = 1.0 / np.sqrt(chain.stiffness)
+        scale = r[:, None] * r[None, :]
+        H0 = congruence_T(H.full()) * scale
+        d, p = chain.kinematics(theta)
+        Hb = np.zeros((N, N, n, 2, C))
+        for s_ in range(n):
+            for a in range(2):
+                mu = np.zeros((n, 2))
+                mu[s_, a] = 1.0
+                for c, unit in enumerate(self._unit_commands(C)):
+                    load = PlanarFieldLoad(chain, mu, self.source, unit)
+                    Hf = load.evaluate(theta, d, p, hessian=True)[2]
+                    Hb[:, :, s_, a, c] = congruence_T(Hf) * scale  # type: ignore[arg-type]
+        return H0, Hb
+
+    def _spatial_hessians(
+        self, chain: SpatialChain, R: FloatArray, C: int
+    ) -> tuple[FloatArray, FloatArray]:
+        """As _planar_hessians in 3-D: T^T H T scaled by blockdiag(K^-1/2) (3N, 3N)."""
+        n, N = self.n, chain.n_links
+        T = chain.transport(R)
+        w, U = np.linalg.eigh(chain.K)
+        Kih = np.einsum("jab,jb,jcb->jac", U, 1.0 / np.sqrt(w), U)
+        S = np.zeros((N, 3, N, 3))
+        S[np.arange(N), :, np.arange(N), :] = Kih
+        S = S.reshape(3 * N, 3 * N) @ np.eye(3 * N)
+        ST = T @ S
+        H = chain.evaluate(R, np.zeros((n, 3)), np.zeros(3))[2].full()
+        H0 = ST.T @ H @ ST
+        Hb = np.zeros((3 * N, 3 * N, n, 3, C))
+        for s_ in range(n):
+            for a in range(3):
+                mu = np.zeros((n, 3))
+                mu[s_, a] = 1.0
+                for c, unit in enumerate(self._unit_commands(C)):
+                    Hf = SpatialFieldLoad(chain, mu, self.source, unit).evaluate(R)[2]
+                    Hb[:, :, s_, a, c] = ST.T @ Hf @ ST
+        return H0, Hb
+
+    def margin(self, k: int, mu: FloatArray, current: FloatArray) -> float:
+        """Step k's stability margin at its desired shape (chain.Chain.stability's)."""
+        H = self.H0[k - 1] + np.einsum("ijsac,sa,c->ij", self.Hb[k - 1], mu, current)
+        return float(np.linalg.eigvalsh(0.5 * (H + H.T))[0])
+
+    # ------------------------------------------------------------------ evaluation
+    def torques(self, k: int, mu: FloatArray, current: FloatArray) -> FloatArray:
+        """Step k's (1-based) joint torques [N m] at its desired shape."""
+        return self.c[k - 1] + np.einsum("isac,sa,c->i", self.M[k - 1], mu, current)
+
+    def residual(self, mu: FloatArray, currents: FloatArray) -> FloatArray:
+        """All steps' torques / k_ref [-], stacked (currents (n, C))."""
+        return (
+            np.concatenate([self.torques(k, mu, currents[k - 1]) for k in range(1, self.n + 1)])
+            / self.k_ref
+        )
+
+    def current_jacobian(self, k: int, mu: FloatArray) -> FloatArray:
+        """d torques_k / d I_k (m_k, C) [N m/A] (exact: linear)."""
+        return np.einsum("isac,sa->ic", self.M[k - 1], mu)
+
+    def moment_jacobian(self, k: int, current: FloatArray) -> FloatArray:
+        """d torques_k / d mu (m_k, n * dim) [N m per A m^2] (exact: linear)."""
+        J = np.einsum("isac,c->isa", self.M[k - 1], current)
+        return J.reshape(len(J), -1)
+
+    def link_fields(self, k: int, current: FloatArray) -> FloatArray:
+        """B (N_k, dim) [T] at the desired shape's link centres (in-plane in 2-D)."""
+        return (self.A_links[k - 1] @ current)[:, : self.dim]
+
+
+def _limit_constraints(source: Coils | Uniform, x: cp.Variable) -> list[cp.Constraint]:
+    out: list[cp.Constraint] = []
+    for lim in source.limits(np.zeros(source.tangent_size)):
+        if isinstance(lim, BoxLimit):
+            out += [x[lim.indices] >= lim.lower, x[lim.indices] <= lim.upper]
+        elif isinstance(lim, ConeLimit):
+            out.append(cp.norm(lim.A @ x + lim.b, 2) <= lim.bound)
+    return out
+
+
+def _psd(M: cp.Expression) -> cp.Expression:
+    return 0.5 * (M + M.T)
+
+
+STABILITY_WEIGHT = 1e3  # [-] the penalty on the margin's shortfall (a soft LMI: always feasible)
+
+
+def design_currents(
+    model: CurrentTorqueModel,
+    mu: FloatArray,
+    *,
+    max_field_t: float,
+    regularization: float = 1e-6,
+    stability_margin: float = 0.05,
+    smoothing: float = 0.0,
+) -> FloatArray:
+    """Per step, the commands minimising the step's torque residual at fixed mu (convex).
+
+    Constraints: the source's own limits (current box, power cone) and ``|B(c_j)| <=
+    max_field_t`` at every link centre of the desired shape (the full 3-D field, also in the
+    plane: the limit is on what the coils make). ``regularization`` [-] weighs
+    ``||I / I_scale||^2`` against the residual (picks one of the many exact solutions where
+    the coils have more freedom than the step has torques). The desired shape's stability
+    margin (the smallest eigenvalue of K^-1/2 H_q K^-1/2, affine in the currents at fixed mu)
+    should reach ``stability_margin``: an LMI with a penalised shortfall. ``smoothing`` [-]
+    weighs ``||(I_k - I_{k-1}) / I_scale||^2`` (steps designed in turn, I_0 = 0): the ramp
+    between two steps' currents then stays short, where a large jump can leave the tracked
+    equilibrium even between two stable shapes. Returns (n, C)."""
+    src = model.source
+    C = model.n_commands
+    # the command's natural unit: the current limit, or the field limit for a uniform field
+    scale = (getattr(src, "max_current_a", None) if isinstance(src, Coils) else None) or (
+        max_field_t if isinstance(src, Uniform) else 1.0
+    )
+    out = np.zeros((model.n, C))
+    previous = np.zeros(C)
+    for k in range(1, model.n + 1):
+        x = cp.Variable(C)
+        J = model.current_jacobian(k, mu) / model.k_ref
+        r = model.c[k - 1] / model.k_ref + J @ x
+        A = model.A_links[k - 1]
+        cons = _limit_constraints(src, x)
+        cons += [cp.norm(A[j] @ x, 2) <= max_field_t for j in range(len(A))]
+        Hc = np.einsum("ijsac,sa->cij", model.Hb[k - 1], mu)
+        H = model.H0[k - 1] + sum(x[c] * Hc[c] for c in range(C))
+        short = cp.Variable(nonneg=True)
+        m_size = len(model.H0[k - 1])
+        cons.append(_psd(H) - (stability_margin - short) * np.eye(m_size) >> 0)
+        prob = cp.Problem(
+            cp.Minimize(
+                cp.sum_squares(r)
+                + regularization * cp.sum_squares(x / scale)
+                + STABILITY_WEIGHT * short
+                + smoothing * cp.sum_squares((x - previous) / scale)
+            ),
+            cons,
+        )
+        prob.solve(solver=cp.CLARABEL)
+        if x.value is None:
+            raise ProblemError(f"no currents found for step {k}: {prob.status}", ("commands",))
+        out[k - 1] = x.value
+        previous = out[k - 1]
+    return out
+
+
+def _design_moments(
+    model: CurrentTorqueModel, currents: FloatArray, C_mag: float, stability_margin: float
+) -> FloatArray:
+    """mu minimising the stacked residual at fixed currents, |mu_s| <= C, and the desired
+    shapes' margins (affine in mu at fixed currents) as soft LMIs (convex)."""
+    n, dim = model.n, model.dim
+    x = cp.Variable(n * dim)
+    terms = []
+    cons = [cp.norm(x[dim * s : dim * (s + 1)], 2) <= C_mag for s in range(n)]
+    short = cp.Variable(n, nonneg=True)
+    for k in range(1, n + 1):
+        J = model.moment_jacobian(k, currents[k - 1]) / model.k_ref
+        terms.append(model.c[k - 1] / model.k_ref + J @ x)
+        Hm = np.einsum("ijsac,c->saij", model.Hb[k - 1], currents[k - 1]).reshape(
+            n * dim, *model.H0[k - 1].shape
+        )
+        H = model.H0[k - 1] + sum(x[i] * Hm[i] for i in range(n * dim))
+        eye = np.eye(len(model.H0[k - 1]))
+        cons.append(_psd(H) - (stability_margin - short[k - 1]) * eye >> 0)
+    objective = cp.sum_squares(cp.hstack(terms)) + STABILITY_WEIGHT * cp.sum(short)
+    cp.Problem(cp.Minimize(objective), cons).solve(solver=cp.CLARABEL)
+    if x.value is None:
+        raise ProblemError("no magnetisation found", ("magnetization",))
+    return np.asarray(x.value).reshape(n, dim)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CommandDesign:
+    """mu (n, dim) [A m^2], commands (n, C), residual_norm [-] (||torques / k_ref|| at the
+    desired shapes), history: residual norm after each round."""
+
+    magnetization: FloatArray
+    commands: FloatArray
+    residual_norm: float
+    history: tuple[float, ...]
+
+
+def co_design(
+    model: CurrentTorqueModel,
+    mu0: FloatArray,
+    *,
+    max_field_t: float,
+    rounds: int = 8,
+    fixed_magnetization: bool = False,
+    regularization: float = 1e-6,
+    stability_margin: float = 0.05,
+    smoothing: float = 0.0,
+) -> CommandDesign:
+    """Alternate the convex current design (mu fixed) and moment design (currents fixed),
+    keeping ``|mu_s| = C`` (the moments are scaled back onto the fabrication constraint
+    after each moment step, and the currents re-designed for them). With
+    ``fixed_magnetization`` only the currents are designed (the tip-driven baseline's
+    counterpart). Every round's currents keep every limit."""
+    C_mag = model.tentacle.moment_magnitude
+    mu = np.asarray(mu0, dtype=np.float64)
+    kw = {
+        "max_field_t": max_field_t,
+        "regularization": regularization,
+        "stability_margin": stability_margin,
+        "smoothing": smoothing,
+    }
+    currents = design_currents(model, mu, **kw)  # type: ignore[arg-type]
+    history = [float(np.linalg.norm(model.residual(mu, currents)))]
+    best = (history[0], mu, currents)
+    for _ in range(0 if fixed_magnetization else rounds):
+        mu_new = _design_moments(model, currents, C_mag, stability_margin)
+        norms = np.linalg.norm(mu_new, axis=1, keepdims=True)
+        mu_new = np.where(norms > 0, mu_new * (C_mag / np.maximum(norms, 1e-300)), mu)
+        currents_new = design_currents(model, mu_new, **kw)  # type: ignore[arg-type]
+        rn = float(np.linalg.norm(model.residual(mu_new, currents_new)))
+        history.append(rn)
+        if rn < best[0]:
+            best = (rn, mu_new, currents_new)
+        mu, currents = mu_new, currents_new
+    return CommandDesign(
+        magnetization=best[1], commands=best[2], residual_norm=best[0], history=tuple(history)
+    )
