@@ -35,7 +35,15 @@ from .path import DesiredPath
 from .sources import BoxLimit, Coils, ConeLimit, Uniform
 from .spatial import SpatialChain, SpatialEnvironment, hat
 
-__all__ = ["CommandDesign", "CurrentTorqueModel", "co_design", "design_currents"]
+__all__ = [
+    "CANDIDATES",
+    "CoilDesign",
+    "CommandDesign",
+    "CurrentTorqueModel",
+    "co_design",
+    "design_coils",
+    "design_currents",
+]
 
 
 def _per_command(source: Coils | Uniform, points3: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -387,4 +395,133 @@ def co_design(
         mu, currents = mu_new, currents_new
     return CommandDesign(
         magnetization=best[1], commands=best[2], residual_norm=best[0], history=tuple(history)
+    )
+
+
+# (stability_margin, smoothing) of the candidate current designs: a margin above the
+# design default and step-to-step smoothing keep the insertion on the designed branch where
+# the torque residual alone lets the ramp between two stable shapes snap through
+CANDIDATES: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.3, 0.0), (0.05, 1.0), (0.3, 1.0))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CoilDesign:
+    """A design over commands judged by the shapes it reaches.
+
+    magnetization (n, dim) [A m^2]; commands (n, C); fields (n, dim) [T] the field at the
+    tip link's centre per step (DESIGN §9); shapes: the forward insertion in the source's
+    field (with field_at_links); metrics, assessment as for a uniform design (the field
+    limit at every link centre); candidates: (label, shape_rms [m], admissible) of every
+    candidate tried; selected: the winner's label; solve_time_s [s]."""
+
+    magnetization: FloatArray
+    commands: FloatArray
+    fields: FloatArray
+    shapes: tuple
+    metrics: object
+    assessment: object
+    candidates: tuple[tuple[str, float, bool], ...]
+    selected: str
+    residual_norm: float
+    solve_time_s: float
+
+
+def design_coils(
+    tentacle: Tentacle,
+    environment: Environment | SpatialEnvironment,
+    desired: DesiredPath,
+    source: Coils | Uniform,
+    *,
+    max_field_t: float,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    mu0: FloatArray | None = None,
+    fixed_magnetization: bool = False,
+    rounds: int = 6,
+    candidates: tuple[tuple[float, float], ...] = CANDIDATES,
+) -> CoilDesign:
+    """Co-design the magnetisation and the commands per step (`co_design`) for each
+    candidate setting, insert each result in the source's field (forward.insert) and keep the
+    admissible one closest to the path (full-shape RMS), as the uniform design selects by
+    the reached shapes. ``mu0`` defaults to the tip-driven (axial) magnetisation."""
+    import time
+
+    from .assessment import assess
+    from .fieldload import strongest_link_fields
+    from .forward import insert
+    from .metrics import compute_metrics
+    from .model import axial_magnetization
+
+    t0 = time.perf_counter()
+    model = CurrentTorqueModel(tentacle, environment, desired, source)
+    if mu0 is None:
+        if isinstance(environment, SpatialEnvironment):
+            mu0 = np.tile(tentacle.moment_magnitude * environment.e_ins, (tentacle.n_segments, 1))
+        else:
+            mu0 = axial_magnetization(tentacle, environment)
+    tried = []
+    best = None
+    for margin, smoothing in candidates:
+        label = f"margin {margin:g}, smoothing {smoothing:g}"
+        d = co_design(
+            model,
+            mu0,
+            max_field_t=max_field_t,
+            rounds=rounds,
+            stability_margin=margin,
+            smoothing=smoothing,
+            fixed_magnetization=fixed_magnetization,
+        )
+        if isinstance(source, Uniform):
+            ins = insert(
+                tentacle,
+                environment,
+                d.magnetization,
+                d.commands[:, : model.dim],
+                tuple(obstacles),
+                min_clearance=min_clearance,
+            )
+            strongest = np.array([c[: model.dim] for c in d.commands])
+        else:
+            ins = insert(
+                tentacle,
+                environment,
+                d.magnetization,
+                d.commands,
+                tuple(obstacles),
+                min_clearance=min_clearance,
+                source=source,
+            )
+            strongest = strongest_link_fields(ins.shapes)
+        metrics = compute_metrics(ins.shapes, desired, tentacle, d.residual_norm * model.k_ref)
+        a = assess(
+            ins.shapes,
+            strongest,
+            metrics,
+            max_field=max_field_t,
+            min_clearance=min_clearance,
+            has_obstacles=bool(obstacles),
+            radius=tentacle.radius,
+        )
+        tried.append((label, float(metrics.shape_rms), bool(a.admissible)))
+        key = (not a.admissible, metrics.shape_rms)
+        if best is None or key < best[0]:
+            best = (key, label, d, ins, metrics, a)
+    assert best is not None
+    _, label, d, ins, metrics, a = best
+    if isinstance(source, Uniform):
+        tip_fields = d.commands[:, : model.dim]
+    else:
+        tip_fields = np.array([s.field_at_links[-1] for s in ins.shapes])
+    return CoilDesign(
+        magnetization=d.magnetization,
+        commands=d.commands,
+        fields=tip_fields,
+        shapes=ins.shapes,
+        metrics=metrics,
+        assessment=a,
+        candidates=tuple(tried),
+        selected=label,
+        residual_norm=d.residual_norm,
+        solve_time_s=time.perf_counter() - t0,
     )

@@ -136,3 +136,31 @@ def test_designed_currents_keep_every_limit_and_lower_the_residual(planar):
     np.testing.assert_allclose(
         np.linalg.norm(d.magnetization, axis=1), t.moment_magnitude, rtol=1e-9
     )
+
+
+def test_design_coils_selects_by_the_reached_shapes_and_keeps_the_limits():
+    from solvers.commands import design_coils
+
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([4.0, -6.0]), t, Environment())
+    max_field = 0.01
+    res = design_coils(
+        t,
+        Environment(),
+        desired,
+        COILS,
+        max_field_t=max_field,
+        rounds=2,
+        candidates=((0.05, 0.0), (0.3, 1.0)),
+    )
+    assert len(res.candidates) == 2 and res.selected in [c[0] for c in res.candidates]
+    admissible = [c for c in res.candidates if c[2]]
+    pool = admissible or list(res.candidates)
+    assert res.metrics.shape_rms == min(c[1] for c in pool)
+    for s, current in zip(res.shapes, res.commands, strict=True):
+        assert s.field_at_links is not None
+        # the reached links may sit a little off the desired ones the cones were put on
+        assert np.linalg.norm(s.field_at_links, axis=1).max() <= max_field * 1.05
+        for lim in COILS.limits(np.zeros(COILS.n_coils)):
+            assert lim.violation(current) <= 1e-5, lim.name
+    np.testing.assert_array_equal(res.fields, [s.field_at_links[-1] for s in res.shapes])

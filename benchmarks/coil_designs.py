@@ -1,0 +1,97 @@
+"""Design over coil currents vs the best homogeneous-field design, on scenarios A-E.
+
+    python benchmarks/coil_designs.py [--scenarios ABCDE] [--actuator eight_coil]
+
+Per scenario (the request as the service converts it): the project's design in a uniform
+field (solvers.design.design, the SCP with its defaults) and `commands.design_coils` with the
+built-in eight-coil system, on the same desired path, obstacles, field limit (|B| at every
+link centre) and stability default. Each row: full-shape RMS of the reached shapes [mm]
+(DESIGN §4's 2-D shape_rms), whether the design is admissible, wall time [s], and for the
+coils the ratio of RMS to the uniform design's, the candidate chosen, the largest |B| at any
+link, the peak current and power, and the largest relative error of the claimed
+``field_at_links`` against magpylib ``Circle`` objects built here (independent of
+solvers/_fields.py). The targets of issue 19: on paths where the homogeneous design misses
+by more than 0.5 mm a coil design halves the error at the same maximum field; claimed fields
+within 1 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+from actuators import magpylib_field  # benchmarks/, the script's folder
+
+from api_schemas import DesignRequest
+from service import convert
+from service.settings import Settings
+from solvers import actuators
+from solvers.commands import design_coils
+from solvers.design import design
+from solvers.scenarios import load_scenario
+
+SETTINGS = Settings()
+CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
+
+
+def scenario_body(name: str) -> dict[str, Any]:
+    meta = ("name", "title", "description")
+    return {k: v for k, v in load_scenario(name).items() if k not in meta}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenarios", default="ABCDE")
+    ap.add_argument("--actuator", default="eight_coil")
+    args = ap.parse_args()
+    src = actuators.builtin()[args.actuator][1]
+    print(
+        f"{'sc':<3} {'design':<9} {'rms mm':>8} {'adm':>4} {'time s':>7} {'/unif':>6} "
+        f"{'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9}  selected"
+    )
+    for name in args.scenarios:
+        request = DesignRequest.model_validate(scenario_body(name))
+        problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
+        options, _, _ = convert.to_options(request.solver, CAPS)
+        t0 = time.perf_counter()
+        uni = design(problem, options)
+        t_uni = time.perf_counter() - t0
+        rms_u = uni.metrics.shape_rms
+        adm_u = bool(uni.assessment.admissible) if uni.assessment is not None else False
+        bmax_u = float(np.linalg.norm(uni.fields, axis=1).max())
+        print(
+            f"{name:<3} {'uniform':<9} {rms_u * 1e3:>8.3f} {adm_u!s:>4} {t_uni:>7.1f} "
+            f"{'':>6} {bmax_u * 1e3:>9.2f}"
+        )
+        res = design_coils(
+            problem.tentacle,
+            problem.environment,
+            problem.desired,
+            src,
+            max_field_t=problem.max_field,
+            obstacles=tuple(problem.obstacles),
+            min_clearance=problem.min_clearance,
+        )
+        worst = bmax = 0.0
+        for s in res.shapes:
+            pts = np.column_stack(
+                [s.centres, np.zeros(s.step * problem.tentacle.links_per_segment)]
+            )
+            ref = magpylib_field(src, res.commands[s.step - 1], pts)[:, :2]
+            rel = np.linalg.norm(s.field_at_links - ref, axis=1) / np.linalg.norm(ref, axis=1)
+            worst = max(worst, float(rel.max()))
+            bmax = max(bmax, float(np.linalg.norm(s.field_at_links, axis=1).max()))
+        power = max(src.power_w(c) for c in res.commands)
+        rms_c = res.metrics.shape_rms
+        print(
+            f"{name:<3} {args.actuator[:9]:<9} {rms_c * 1e3:>8.3f} "
+            f"{res.assessment.admissible!s:>4} {res.solve_time_s:>7.1f} "
+            f"{rms_c / rms_u:>6.2f} {bmax * 1e3:>9.2f} {np.abs(res.commands).max():>8.2f} "
+            f"{power:>7.0f} {worst:>9.1e}  {res.selected}"
+        )
+
+
+if __name__ == "__main__":
+    main()
