@@ -1,11 +1,14 @@
 """Design over coil currents vs the best homogeneous-field design, on scenarios A-E.
 
-    python benchmarks/coil_designs.py [--scenarios ABCDE] [--actuator eight_coil]
+    python benchmarks/coil_designs.py [--scenarios ABCDE] [--request FILE ...]
+                                      [--actuator eight_coil]
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design, the SCP with its defaults) and `commands.design_coils` with the
 built-in eight-coil system, on the same desired path, obstacles, field limit (|B| at every
-link centre) and stability default. Each row: full-shape RMS of the reached shapes [mm]
+link centre) and stability default; the coil design starts from the uniform design (its
+magnetisation, and its fields realised by the coils as one candidate) and from the
+co-design candidates (`commands.CANDIDATES`). Each row: full-shape RMS of the reached shapes [mm]
 (DESIGN §4's 2-D shape_rms), whether the design is admissible, wall time [s], and for the
 coils the ratio of RMS to the uniform design's, the candidate chosen, the largest |B| at any
 link, the peak current and power, and the largest relative error of the claimed
@@ -18,7 +21,9 @@ within 1 %.
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,15 +49,18 @@ def scenario_body(name: str) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenarios", default="ABCDE")
+    ap.add_argument("--request", nargs="*", default=[], help="design request JSON files")
     ap.add_argument("--actuator", default="eight_coil")
     args = ap.parse_args()
+    bodies = [(name, scenario_body(name)) for name in args.scenarios]
+    bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
     src = actuators.builtin()[args.actuator][1]
     print(
         f"{'sc':<3} {'design':<9} {'rms mm':>8} {'adm':>4} {'time s':>7} {'/unif':>6} "
         f"{'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9}  selected"
     )
-    for name in args.scenarios:
-        request = DesignRequest.model_validate(scenario_body(name))
+    for name, body in bodies:
+        request = DesignRequest.model_validate(body)
         problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
         options, _, _ = convert.to_options(request.solver, CAPS)
         t0 = time.perf_counter()
@@ -73,6 +81,7 @@ def main() -> None:
             max_field_t=problem.max_field,
             obstacles=tuple(problem.obstacles),
             min_clearance=problem.min_clearance,
+            uniform_design=(uni.magnetization, uni.fields),
         )
         worst = bmax = 0.0
         for s in res.shapes:

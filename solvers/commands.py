@@ -43,6 +43,7 @@ __all__ = [
     "co_design",
     "design_coils",
     "design_currents",
+    "fit_fields",
 ]
 
 
@@ -398,6 +399,27 @@ def co_design(
     )
 
 
+def fit_fields(model: CurrentTorqueModel, fields: FloatArray, *, max_field_t: float) -> FloatArray:
+    """Per step, the commands whose field at the desired shape's link centres is closest
+    (least squares over the links) to the uniform field ``fields[k]`` (n, dim) [T], within
+    the source's limits and the field limit at every link: a uniform design realised by the
+    coils. Returns (n, C)."""
+    src, C, dim = model.source, model.n_commands, model.dim
+    out = np.zeros((model.n, C))
+    for k in range(1, model.n + 1):
+        x = cp.Variable(C)
+        A = model.A_links[k - 1]
+        target = np.asarray(fields[k - 1], dtype=np.float64)[:dim]
+        err = cp.hstack([A[j][:dim] @ x - target for j in range(len(A))])
+        cons = _limit_constraints(src, x)
+        cons += [cp.norm(A[j] @ x, 2) <= max_field_t for j in range(len(A))]
+        cp.Problem(cp.Minimize(cp.sum_squares(err / max_field_t)), cons).solve(solver=cp.CLARABEL)
+        if x.value is None:
+            raise ProblemError(f"no currents fit step {k}'s field", ("commands",))
+        out[k - 1] = x.value
+    return out
+
+
 # (stability_margin, smoothing) of the candidate current designs: a margin above the
 # design default and step-to-step smoothing keep the insertion on the designed branch where
 # the torque residual alone lets the ramp between two stable shapes snap through
@@ -439,11 +461,15 @@ def design_coils(
     fixed_magnetization: bool = False,
     rounds: int = 6,
     candidates: tuple[tuple[float, float], ...] = CANDIDATES,
+    uniform_design: tuple[FloatArray, FloatArray] | None = None,
 ) -> CoilDesign:
     """Co-design the magnetisation and the commands per step (`co_design`) for each
     candidate setting, insert each result in the source's field (forward.insert) and keep the
     admissible one closest to the path (full-shape RMS), as the uniform design selects by
-    the reached shapes. ``mu0`` defaults to the tip-driven (axial) magnetisation."""
+    the reached shapes. ``mu0`` defaults to the tip-driven (axial) magnetisation.
+    ``uniform_design`` (mu (n, dim), fields (n, dim)): a uniform-field design (the SCP's) to
+    start from: it is realised by the coils (`fit_fields`) as one more candidate, and its mu
+    starts the co-design in place of ``mu0``."""
     import time
 
     from .assessment import assess
@@ -461,6 +487,18 @@ def design_coils(
             mu0 = axial_magnetization(tentacle, environment)
     tried = []
     best = None
+    runs: list[tuple[str, CommandDesign]] = []
+    if uniform_design is not None:
+        mu_u = np.asarray(uniform_design[0], dtype=np.float64)
+        cmd_u = fit_fields(model, np.asarray(uniform_design[1]), max_field_t=max_field_t)
+        rn = float(np.linalg.norm(model.residual(mu_u, cmd_u)))
+        runs.append(
+            (
+                "the uniform design realised",
+                CommandDesign(magnetization=mu_u, commands=cmd_u, residual_norm=rn, history=()),
+            )
+        )
+        mu0 = mu_u
     for margin, smoothing in candidates:
         label = f"margin {margin:g}, smoothing {smoothing:g}"
         d = co_design(
@@ -472,6 +510,8 @@ def design_coils(
             smoothing=smoothing,
             fixed_magnetization=fixed_magnetization,
         )
+        runs.append((label, d))
+    for label, d in runs:
         if isinstance(source, Uniform):
             ins = insert(
                 tentacle,
