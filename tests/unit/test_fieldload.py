@@ -13,6 +13,7 @@ import pytest
 from scipy.constants import mu_0
 
 from solvers.chain import Chain
+from solvers.errors import ProblemError
 from solvers.fieldload import PlanarFieldLoad, SpatialFieldLoad, interpolate_command
 from solvers.model import Environment, Tentacle
 from solvers.sources import (
@@ -270,3 +271,19 @@ def test_magnet_poses_ramp_by_the_shortest_rotation():
     w, z = mid[0, 3], mid[0, 6]
     assert np.degrees(2 * np.arctan2(abs(z), abs(w))) == pytest.approx(45.0)
     np.testing.assert_allclose(interpolate_command(COILS, [0.0, 2.0], [4.0, -2.0], 0.25), [1, 1])
+
+
+def test_command_path_starts_coils_at_zero_and_magnets_at_their_first_pose():
+    from solvers.fieldload import CommandPath
+
+    path = CommandPath(COILS, [[1.0, 2.0], [3.0, -1.0]])
+    np.testing.assert_array_equal(path.at(0.0), [0.0, 0.0])
+    np.testing.assert_array_equal(path.at(1.0), [1.0, 2.0])
+    np.testing.assert_array_equal(path.at(2.0), [3.0, -1.0])
+    np.testing.assert_allclose(path.at(1.5), [2.0, 0.5])
+    second = magnet_poses([[0.05, -0.07, 0.04]], [[0.8, 0.0, 0.6, 0.0]])
+    mpath = CommandPath(MAGNET, [MAGNET_CMD, second])
+    np.testing.assert_array_equal(mpath.at(0.0), mpath.at(1.0))  # never switched off
+    np.testing.assert_allclose(mpath.at(2.0), second)
+    with pytest.raises(ProblemError, match="step 2"):
+        CommandPath(COILS, [[1.0, 2.0], [np.nan, 0.0]])
