@@ -15,7 +15,9 @@ link, the peak current and power, and the largest relative error of the claimed
 ``field_at_links`` against magpylib ``Circle`` objects built here (independent of
 solvers/_fields.py). The targets of issue 19: on paths where the homogeneous design misses
 by more than 0.5 mm a coil design halves the error at the same maximum field; claimed fields
-within 1 %.
+within 1 %. ``realised``: the RMS [mm] the uniform design reaches when its fields are made
+by the coils (`commands.fit_fields`), i.e. what the coil field's variation along the
+tentacle costs it.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def main() -> None:
     src = actuators.builtin()[args.actuator][1]
     print(
         f"{'sc':<3} {'design':<9} {'rms mm':>8} {'adm':>4} {'time s':>7} {'/unif':>6} "
-        f"{'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9}  selected"
+        f"{'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9} {'realised':>8}  selected"
     )
     for name, body in bodies:
         request = DesignRequest.model_validate(body)
@@ -93,12 +95,14 @@ def main() -> None:
             worst = max(worst, float(rel.max()))
             bmax = max(bmax, float(np.linalg.norm(s.field_at_links, axis=1).max()))
         power = max(src.power_w(c) for c in res.commands)
+        # the uniform design realised by the coils: what the field's non-uniformity costs
+        realised = next(c[1] for c in res.candidates if c[0] == "the uniform design realised")
         rms_c = res.metrics.shape_rms
         print(
             f"{name:<3} {args.actuator[:9]:<9} {rms_c * 1e3:>8.3f} "
             f"{res.assessment.admissible!s:>4} {res.solve_time_s:>7.1f} "
             f"{rms_c / rms_u:>6.2f} {bmax * 1e3:>9.2f} {np.abs(res.commands).max():>8.2f} "
-            f"{power:>7.0f} {worst:>9.1e}  {res.selected}"
+            f"{power:>7.0f} {worst:>9.1e} {realised * 1e3:>8.3f}  {res.selected}"
         )
 
 
