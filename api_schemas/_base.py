@@ -41,7 +41,7 @@ class ResponseModel(BaseModel):
 # Sending millimetres where metres are due is the most likely mistake a user makes, and
 # the generic "less than or equal to" error of a range check does not say so. Lengths are
 # therefore checked here, once per value or list, with one error that names the unit.
-WORKSPACE_M = 1.0  # [m] every position lies within |x|, |y| <= 1 m of the insertion point
+WORKSPACE_M = 1.0  # [m] every coordinate lies within 1 m of the insertion point
 MAX_PATH_LENGTH_M = 2.0  # [m] no tentacle path is longer
 
 
@@ -74,31 +74,38 @@ def check_positions(points: Sequence[Sequence[float]], name: str, *, indexed: bo
     points rather than one).
     """
     for i, point in enumerate(points):
-        for axis, value in zip("xy", point, strict=False):
+        for axis, value in zip("xyz", point, strict=False):
             if abs(value) > WORKSPACE_M:
                 where = f"{name}[{i}]" if indexed else name
                 raise not_metres(
-                    f"{where} has {axis} = {value:.6g} m, outside |x|, |y| <= "
+                    f"{where} has {axis} = {value:.6g} m, outside |x|, |y|, |z| <= "
                     f"{WORKSPACE_M:g} m around the insertion point",
                     abs(value),
                 )
 
 
-# A planar position in the insertion frame [m], within the workspace (checked by the model
-# that holds it, with check_positions: one error for a list, not one per coordinate).
-# Pairs travel as two-element JSON arrays. They are lists, not tuples: strict validation of a
-# parsed JSON body (what FastAPI does) would reject a list where a tuple is declared.
+# A position in the insertion frame [m], within the workspace (checked by the model that
+# holds it, with check_positions: one error for a list, not one per coordinate). Vectors
+# travel as JSON arrays of 2 components (the planar problem) or 3 (the 3-D problem, DESIGN.md
+# §8); the request as a whole decides which (requests.py: one dimension for every vector).
+# They are lists, not tuples: strict validation of a parsed JSON body (what FastAPI does)
+# would reject a list where a tuple is declared.
 Coordinate = Annotated[
     float, Field(json_schema_extra={"minimum": -WORKSPACE_M, "maximum": WORKSPACE_M})
 ]
-Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
+Point = Annotated[
+    list[Coordinate],
+    Field(min_length=2, max_length=3, description="[x, y] (planar) or [x, y, z] (3-D) [m]"),
+]
+# Always 3-D: the parts of a request that only exist in space (a lumen, a mesh)
+Point3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
 
-# A planar field component [T]: 1 T is already far above what an actuator delivers
-# homogeneously over a workspace.
+# A field component [T]: 1 T is already far above what an actuator delivers homogeneously
+# over a workspace.
 FieldComponent = Annotated[float, Field(ge=-1.0, le=1.0)]
-FieldVector = Annotated[list[FieldComponent], Field(min_length=2, max_length=2)]
+FieldVector = Annotated[list[FieldComponent], Field(min_length=2, max_length=3)]
 
 # A magnetic moment component [A m^2]: the paper's segment carries 1.87e-3 A m^2; 1 A m^2 is
 # a large permanent magnet, not a doped silicone segment.
 MomentComponent = Annotated[float, Field(ge=-1.0, le=1.0)]
-MomentVector = Annotated[list[MomentComponent], Field(min_length=2, max_length=2)]
+MomentVector = Annotated[list[MomentComponent], Field(min_length=2, max_length=3)]

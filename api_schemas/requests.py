@@ -17,18 +17,29 @@ import itertools
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import Discriminator, Field, Tag, field_validator, model_validator
+from pydantic import (
+    Discriminator,
+    Field,
+    ModelWrapValidatorHandler,
+    Tag,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from ._base import (
     MAX_PATH_LENGTH_M,
     FieldVector,
     MomentVector,
     Point,
+    Point3,
     RequestModel,
     at_most_metres,
     check_positions,
     not_metres,
 )
+from .actuators import FieldSource, PoseChangeSpec, UniformSource
 
 MAX_SEGMENTS = 64  # segments per tentacle (the dense per-step algebra stops being interactive)
 MAX_LINKS_PER_SEGMENT = 16
@@ -36,6 +47,12 @@ MAX_LINKS = 512  # n_segments * links_per_segment
 MAX_OBSTACLES = 256
 MAX_PATH_POINTS = 10_000
 MAX_WALL_POINTS = 1_000  # per wall: a segmented lumen boundary, resampled
+MAX_LUMEN_POINTS = 10_000  # per lumen centreline (or solid tube)
+# a segmented anatomy, decimated: tens of thousands of triangles (the body-size limit of the
+# server, 1 MiB by default, binds first: ~20 000 triangles in JSON)
+MAX_MESH_VERTICES = 100_000
+MAX_MESH_TRIANGLES = 200_000
+POISSON_RATIO_SILICONE = 0.5  # [-] silicone rubber is nearly incompressible
 
 
 # --------------------------------------------------------------------------- path
@@ -59,6 +76,15 @@ class PointsPath(RequestModel):
     @field_validator("points_m")
     @classmethod
     def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
+        if len({len(p) for p in points}) > 1:  # as the whole request would say (§8)
+            first3 = next(i for i, p in enumerate(points) if len(p) == 3)
+            i = next(i for i, p in enumerate(points) if len(p) != 3)
+            raise _located(
+                (i,), "dimension_mismatch",
+                f"the path is 3-D (points_m[{first3}] has 3 components), so every point must "
+                f"have 3: points_m[{i}] = {points[i]} has {len(points[i])}",
+                points[i],
+            )
         check_positions(points, "points_m")
         length = sum(math.dist(a, b) for a, b in itertools.pairwise(points))
         if length > MAX_PATH_LENGTH_M:
@@ -117,15 +143,19 @@ PathSpec = Annotated[
 
 
 # ---------------------------------------------------------------------- obstacles
+_RADIUS_M = Annotated[
+    float,
+    Field(gt=0.0, description="Radius [m]", json_schema_extra={"maximum": 1.0}),
+    at_most_metres(1.0),
+]
+
+
 class Obstacle(RequestModel):
-    """A circular obstacle in the plane; clearances include the tentacle radius."""
+    """A circular obstacle in the plane, a sphere in 3-D (DESIGN.md §8: a circle sent with a
+    3-D centre is a sphere); clearances include the tentacle radius."""
 
     center_m: Point = Field(description="Centre in the insertion frame [m]")
-    radius_m: Annotated[
-        float,
-        Field(gt=0.0, description="Radius [m]", json_schema_extra={"maximum": 1.0}),
-        at_most_metres(1.0),
-    ]
+    radius_m: _RADIUS_M
 
     @field_validator("center_m")
     @classmethod
@@ -135,12 +165,14 @@ class Obstacle(RequestModel):
 
 
 CircleObstacle = Obstacle
+SphereObstacle = Obstacle
 
 
 class WallObstacle(RequestModel):
-    """A thin wall (a lumen boundary, say) as a polyline; the tentacle must stay on whichever
-    side it starts. Its clearance is the distance from the tentacle's axis to the nearest
-    wall segment minus the tentacle radius."""
+    """A thin wall (a lumen boundary, say) as a polyline in the plane; the tentacle must stay
+    on whichever side it starts. Its clearance is the distance from the tentacle's axis to the
+    nearest wall segment minus the tentacle radius. Planar only: in 3-D a polyline is a solid
+    tube (give ``radius_m``) and a wall is a surface (``mesh``)."""
 
     polyline_m: Annotated[
         list[Point],
@@ -158,31 +190,191 @@ class WallObstacle(RequestModel):
         return points
 
 
+class TubeObstacle(RequestModel):
+    """A solid tube in 3-D (a vessel wall, a rod): every point within ``radius_m`` of the
+    polyline. Clearance = distance to the polyline minus both radii."""
+
+    polyline_m: Annotated[
+        list[Point],
+        Field(
+            min_length=2,
+            max_length=MAX_LUMEN_POINTS,
+            description="Axis vertices [x, y, z] [m] in the insertion frame, at least two",
+        ),
+    ]
+    radius_m: _RADIUS_M
+
+    @field_validator("polyline_m")
+    @classmethod
+    def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
+        check_positions(points, "polyline_m")
+        return points
+
+
+class LumenSpec(RequestModel):
+    """A lumen (an airway, a vessel) by its centreline and radius; the tentacle stays inside.
+
+    ``radius_m`` is one radius, or one per centreline point (linear in between, taken at the
+    nearest point of the centreline)."""
+
+    centerline_m: Annotated[
+        list[Point3],
+        Field(
+            min_length=2,
+            max_length=MAX_LUMEN_POINTS,
+            description="Centreline vertices [x, y, z] [m] in the insertion frame",
+        ),
+    ]
+    radius_m: float | list[float] = Field(
+        description="Lumen radius [m]: one, or one per centreline point"
+    )
+
+    @field_validator("centerline_m")
+    @classmethod
+    def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
+        check_positions(points, "centerline_m")
+        return points
+
+    @model_validator(mode="after")
+    def _check_radii(self) -> LumenSpec:
+        radii = self.radius_m if isinstance(self.radius_m, list) else [self.radius_m]
+        if isinstance(self.radius_m, list) and len(radii) != len(self.centerline_m):
+            raise ValueError(
+                f"lumen.radius_m has {len(radii)} radii for {len(self.centerline_m)} "
+                "centreline points: give one radius, or one per point"
+            )
+        for i, r in enumerate(radii):
+            if not r > 0.0:
+                where = f"radius_m[{i}]" if isinstance(self.radius_m, list) else "radius_m"
+                raise ValueError(f"lumen.{where} must be positive ({r:.6g} m)")
+            if r > 1.0:
+                raise not_metres(f"a lumen radius of {r:.6g} m is more than 1 m", r)
+        return self
+
+
+class LumenObstacle(RequestModel):
+    """``{"lumen": {...}}``: the tentacle must stay inside; clearance = R - tentacle radius -
+    distance to the centreline."""
+
+    lumen: LumenSpec
+
+
+class MeshSpec(RequestModel):
+    """A triangulated surface (a segmented anatomy). Triangles index ``vertices_m`` from 0;
+    a closed mesh has outward-oriented triangles (counter-clockwise seen from outside)."""
+
+    vertices_m: Annotated[
+        list[Point3],
+        Field(
+            min_length=3,
+            max_length=MAX_MESH_VERTICES,
+            description="Vertices [x, y, z] [m] in the insertion frame",
+        ),
+    ]
+    triangles: Annotated[
+        list[Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=3, max_length=3)]],
+        Field(
+            min_length=1,
+            max_length=MAX_MESH_TRIANGLES,
+            description="Vertex indices [i, j, k] (0-based) of each triangle",
+        ),
+    ]
+
+    @field_validator("vertices_m")
+    @classmethod
+    def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
+        check_positions(points, "vertices_m")
+        return points
+
+    @model_validator(mode="after")
+    def _check_indices(self) -> MeshSpec:
+        n = len(self.vertices_m)
+        for t, tri in enumerate(self.triangles):
+            bad = [i for i in tri if i >= n]
+            if bad:
+                raise _located(
+                    ("triangles", t),
+                    "mesh_index",
+                    f"triangles[{t}] = {tri} indexes vertex {bad[0]}, but there are only {n} "
+                    f"vertices (0-based: at most {n - 1})",
+                    tri,
+                )
+            if len(set(tri)) < 3:
+                raise _located(
+                    ("triangles", t),
+                    "mesh_degenerate",
+                    f"triangles[{t}] = {tri} repeats a vertex: a triangle needs three",
+                    tri,
+                )
+        return self
+
+
+class MeshObstacle(RequestModel):
+    """``{"mesh": {...}}``: a surface the tentacle must not cross (outside a closed mesh with
+    outward triangles, else on the side of its first link)."""
+
+    mesh: MeshSpec
+
+
 def _obstacle_kind(value: Any) -> str | None:
     """Pick the obstacle variant by the key present, so an error names one variant."""
     if isinstance(value, dict):
+        if "lumen" in value:
+            return "lumen"
+        if "mesh" in value:
+            return "mesh"
         if "polyline_m" in value:
-            return "wall"
+            return "tube" if "radius_m" in value else "wall"
         if "center_m" in value or "radius_m" in value:
             return "circle"
         return None
-    if isinstance(value, WallObstacle):
-        return "wall"
-    if isinstance(value, Obstacle):
-        return "circle"
+    for kind, model in _OBSTACLE_MODELS.items():
+        if isinstance(value, model):
+            return kind
     return None
 
 
 ObstacleSpec = Annotated[
-    Annotated[Obstacle, Tag("circle")] | Annotated[WallObstacle, Tag("wall")],
+    Annotated[Obstacle, Tag("circle")]
+    | Annotated[WallObstacle, Tag("wall")]
+    | Annotated[TubeObstacle, Tag("tube")]
+    | Annotated[LumenObstacle, Tag("lumen")]
+    | Annotated[MeshObstacle, Tag("mesh")],
     Discriminator(
         _obstacle_kind,
         custom_error_type="obstacle_kind",
         custom_error_message=(
-            "an obstacle is a circle {'center_m', 'radius_m'} or a wall {'polyline_m'}"
+            "an obstacle is a circle or sphere {'center_m', 'radius_m'}, a planar wall "
+            "{'polyline_m'}, a solid tube {'polyline_m', 'radius_m'} (3-D), a lumen "
+            "{'lumen': {'centerline_m', 'radius_m'}} (3-D) or a surface mesh "
+            "{'mesh': {'vertices_m', 'triangles'}} (3-D)"
         ),
     ),
 ]
+_OBSTACLE_MODELS: dict[str, type[RequestModel]] = {
+    "lumen": LumenObstacle,
+    "mesh": MeshObstacle,
+    "tube": TubeObstacle,
+    "wall": WallObstacle,
+    "circle": Obstacle,
+}
+
+
+def _located(
+    loc: tuple[str | int, ...], kind: str, message: str, value: Any
+) -> ValidationError:
+    """A validation error at ``loc`` (relative to the model raising it): pydantic prefixes the
+    location of that model, so the problem document points at the offending value itself."""
+    return ValidationError.from_exception_data(
+        "request",
+        [
+            InitErrorDetails(
+                type=PydanticCustomError(kind, message),  # no context: the text is as is
+                loc=loc,
+                input=value,
+            )
+        ],
+    )
 
 
 # ----------------------------------------------------------------------- tentacle
@@ -271,6 +463,16 @@ class TentacleSpec(RequestModel):
         ),
     )
 
+    poisson_ratio: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=0.5,
+            description="Poisson ratio nu [-] of both materials: the torsion springs of the "
+            "3-D chain, k_t = G J / l with G = E / (2 (1 + nu)); no effect in the plane",
+        ),
+    ] = POISSON_RATIO_SILICONE
+
     @model_validator(mode="after")
     def _check_lengths(self) -> TentacleSpec:
         if self.magnetic_length_m > self.segment_length_m:
@@ -280,22 +482,52 @@ class TentacleSpec(RequestModel):
         return self
 
 
+GRAVITY_2D = (0.0, -9.81)
+INSERTION_2D = (0.0, -1.0)
+GRAVITY_3D = (0.0, -9.81, 0.0)
+INSERTION_3D = (0.0, -1.0, 0.0)
+
+
 class EnvironmentSpec(RequestModel):
-    """Gravity and insertion direction, both in the world (insertion) frame."""
+    """Gravity and insertion direction, both in the world (insertion) frame: 2 components in
+    the plane, 3 in 3-D (defaults (0, -9.81, 0) and (0, -1, 0) there)."""
 
     gravity_m_per_s2: Annotated[
-        list[Annotated[float, Field(ge=-100.0, le=100.0)]], Field(min_length=2, max_length=2)
+        list[Annotated[float, Field(ge=-100.0, le=100.0)]], Field(min_length=2, max_length=3)
     ] = Field(
-        default_factory=lambda: [0.0, -9.81],
-        description="Gravity g [m/s^2]; [0, 0] if it acts out of the plane",
+        default_factory=lambda: list(GRAVITY_2D),
+        description="Gravity g [m/s^2]; in the plane [0, 0] if it acts out of the plane; "
+        "default [0, -9.81] (3-D: [0, -9.81, 0])",
     )
     insertion_direction: Annotated[
-        list[Annotated[float, Field(ge=-1.0, le=1.0)]], Field(min_length=2, max_length=2)
-    ] = Field(default_factory=lambda: [0.0, -1.0], description="Unit insertion direction e_ins [-]")
+        list[Annotated[float, Field(ge=-1.0, le=1.0)]], Field(min_length=2, max_length=3)
+    ] = Field(
+        default_factory=lambda: list(INSERTION_2D),
+        description="Unit insertion direction e_ins [-]; default [0, -1] (3-D: [0, -1, 0])",
+    )
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _fill_3d(
+        cls, data: Any, handler: ModelWrapValidatorHandler[EnvironmentSpec]
+    ) -> EnvironmentSpec:
+        spec = handler(data)
+        if 3 in (len(spec.gravity_m_per_s2), len(spec.insertion_direction)):
+            spec = spec.in_3d()
+        return spec
+
+    def in_3d(self) -> EnvironmentSpec:
+        """This environment with its defaults (the fields not given) in 3-D."""
+        update: dict[str, list[float]] = {}
+        if "gravity_m_per_s2" not in self.model_fields_set:
+            update["gravity_m_per_s2"] = list(GRAVITY_3D)
+        if "insertion_direction" not in self.model_fields_set:
+            update["insertion_direction"] = list(INSERTION_3D)
+        return self.model_copy(update=update) if update else self
 
     @model_validator(mode="after")
     def _check_unit(self) -> EnvironmentSpec:
-        norm = math.hypot(*self.insertion_direction)
+        norm = math.sqrt(sum(v * v for v in self.insertion_direction))
         if abs(norm - 1.0) > 1e-6:
             raise ValueError(f"insertion_direction must be a unit vector (norm {norm:.6g})")
         return self
@@ -348,6 +580,26 @@ class ActuationSpec(RequestModel):
         float | None,
         Field(gt=0.0, le=2.0, description="Bound on |B(k) - B(k-1)| [T]; null: unbounded"),
     ] = None
+    source: FieldSource = Field(
+        default_factory=UniformSource,
+        description="What makes the field (DESIGN.md §9): a homogeneous field designed per "
+        "step (default), coils whose currents are designed, or permanent magnets whose "
+        "poses are designed; given in 3-D coordinates [m] also for a planar request (solved "
+        "in z = 0). GET /v1/actuators lists built-in ones",
+    )
+    max_pose_change: PoseChangeSpec | None = Field(
+        default=None,
+        description="Permanent magnets: the largest move of a magnet between two steps",
+    )
+
+    @model_validator(mode="after")
+    def _check_pose_change(self) -> ActuationSpec:
+        if self.max_pose_change is not None and self.source.kind != "permanent_magnets":
+            raise ValueError(
+                "max_pose_change bounds the moves of permanent magnets; the source is "
+                f"{self.source.kind!r}"
+            )
+        return self
 
 
 class SolverSpec(RequestModel):
@@ -438,6 +690,101 @@ class RobustnessSpec(RequestModel):
     )
 
 
+# ------------------------------------------------------------------ dimension (§8)
+Loc = tuple[str | int, ...]
+
+
+def _obstacle_vectors(obstacles: list[Any]) -> list[tuple[Loc, list[float]]]:
+    out: list[tuple[Loc, list[float]]] = []
+    for i, o in enumerate(obstacles):
+        if isinstance(o, Obstacle):
+            out.append((("obstacles", i, "center_m"), o.center_m))
+        elif isinstance(o, WallObstacle | TubeObstacle):
+            out += [(("obstacles", i, "polyline_m", j), p) for j, p in enumerate(o.polyline_m)]
+    return out
+
+
+def _spatial_only(obstacles: list[Any]) -> list[tuple[Loc, str]]:
+    """Obstacles that exist only in 3-D, with what they are."""
+    out: list[tuple[Loc, str]] = []
+    for i, o in enumerate(obstacles):
+        if isinstance(o, LumenObstacle):
+            out.append((("obstacles", i, "lumen"), "a lumen"))
+        elif isinstance(o, MeshObstacle):
+            out.append((("obstacles", i, "mesh"), "a surface mesh"))
+        elif isinstance(o, TubeObstacle):
+            out.append((("obstacles", i), "a solid tube {'polyline_m', 'radius_m'}"))
+    return out
+
+
+def _dotted(loc: Loc) -> str:
+    text = ""
+    for part in loc:
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else part)
+    return text
+
+
+def resolve_dimension(
+    vectors: list[tuple[Loc, list[float]]],
+    obstacles: list[Any],
+    environment: EnvironmentSpec,
+    path: Any,
+) -> int:
+    """The request's dimension by DESIGN.md §8: 3 if any vector has 3 components (or an
+    obstacle exists only in space), then every vector must have 3; else 2 (the planar
+    problem). ``vectors`` are (location, vector) in document order, the environment's left
+    out (it is 3-D by itself when any of its vectors is). Raises a ValidationError located at
+    the first vector (or planar-only part) that does not fit."""
+    env: list[tuple[Loc, list[float]]] = [
+        (("environment", name), getattr(environment, name))
+        for name in ("gravity_m_per_s2", "insertion_direction")
+        if name in environment.model_fields_set
+    ]
+    every = vectors + env
+    why = next(((loc, f"{_dotted(loc)} has 3 components") for loc, v in every if len(v) == 3),
+               None)
+    if why is None:
+        spatial = _spatial_only(obstacles)
+        if not spatial:
+            return 2
+        why = (spatial[0][0], f"{_dotted(spatial[0][0])} is {spatial[0][1]}, which is 3-D")
+    reason = f"the request is 3-D ({why[1]}), so every vector must have 3 components"
+    for loc, v in every:
+        if len(v) != 3:
+            raise _located(
+                loc, "dimension_mismatch",
+                f"{reason}: {_dotted(loc)} = {v} has {len(v)} (DESIGN.md §8: all vectors "
+                "2 components for the planar problem, or all 3)",
+                v,
+            )
+    for i, o in enumerate(obstacles):
+        if isinstance(o, WallObstacle):
+            raise _located(
+                ("obstacles", i), "planar_only",
+                f"{reason}: obstacles[{i}] is a wall {{'polyline_m'}}, which exists only in the "
+                "plane; in 3-D give it a radius_m (a solid tube) or send a surface mesh",
+                None,
+            )
+    if isinstance(path, AnglesPath):
+        raise _located(
+            ("path", "joint_angles_rad"), "planar_only",
+            f"{reason}: a path of joint_angles_rad is planar; a 3-D path is "
+            "{'points_m': [[x, y, z], ...]}",
+            None,
+        )
+    return 3
+
+
+def _with_environment(handler_result: Any, dimension: int) -> Any:
+    """The request with its environment's defaults in its dimension (3-D: (0, -9.81, 0) and
+    (0, -1, 0)), so that what is stored and echoed is a request of one dimension."""
+    if dimension == 3 and len(handler_result.environment.insertion_direction) != 3:
+        return handler_result.model_copy(
+            update={"environment": handler_result.environment.in_3d()}
+        )
+    return handler_result
+
+
 class DesignRequest(RequestModel):
     """``POST /v1/designs``: a desired path and everything else the design needs.
 
@@ -483,6 +830,29 @@ class DesignRequest(RequestModel):
         "the 'robustness' report of the returned design (absent: no report)",
     )
 
+    @model_validator(mode="wrap")
+    @classmethod
+    def _one_dimension(
+        cls, data: Any, handler: ModelWrapValidatorHandler[DesignRequest]
+    ) -> DesignRequest:
+        request = handler(data)
+        vectors: list[tuple[Loc, list[float]]] = []
+        if isinstance(request.path, PointsPath):
+            vectors += [(("path", "points_m", i), p) for i, p in enumerate(request.path.points_m)]
+        vectors += _obstacle_vectors(request.obstacles)
+        if isinstance(request.magnetization, FixedMagnetization):
+            vectors += [
+                (("magnetization", "vectors_a_m2", i), v)
+                for i, v in enumerate(request.magnetization.vectors_a_m2)
+            ]
+        dim = resolve_dimension(vectors, request.obstacles, request.environment, request.path)
+        return _with_environment(request, dim)
+
+    @property
+    def dimension(self) -> int:
+        """2 (the planar problem) or 3 (DESIGN.md §8), from the request's vectors."""
+        return len(self.environment.insertion_direction)
+
     @model_validator(mode="after")
     def _check_consistency(self) -> DesignRequest:
         n = self.tentacle.n_segments
@@ -526,6 +896,30 @@ class SimulationRequest(RequestModel):
         description="Tolerances; with them the response carries the 'robustness' report "
         "(errors against the path, or without one against the nominal shapes)",
     )
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _one_dimension(
+        cls, data: Any, handler: ModelWrapValidatorHandler[SimulationRequest]
+    ) -> SimulationRequest:
+        request = handler(data)
+        vectors: list[tuple[Loc, list[float]]] = []
+        if isinstance(request.magnetization, FixedMagnetization):
+            vectors += [
+                (("magnetization", "vectors_a_m2", i), v)
+                for i, v in enumerate(request.magnetization.vectors_a_m2)
+            ]
+        vectors += [(("fields_t", k), b) for k, b in enumerate(request.fields_t)]
+        vectors += _obstacle_vectors(request.obstacles)
+        if isinstance(request.path, PointsPath):
+            vectors += [(("path", "points_m", i), p) for i, p in enumerate(request.path.points_m)]
+        dim = resolve_dimension(vectors, request.obstacles, request.environment, request.path)
+        return _with_environment(request, dim)
+
+    @property
+    def dimension(self) -> int:
+        """2 (the planar problem) or 3 (DESIGN.md §8), from the request's vectors."""
+        return len(self.environment.insertion_direction)
 
     @model_validator(mode="after")
     def _check_counts(self) -> SimulationRequest:

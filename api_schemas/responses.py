@@ -13,8 +13,18 @@ from typing import Annotated, Literal
 from pydantic import Field
 
 from ._base import ResponseModel
+from .actuators import FieldSource
 
-Vector = tuple[float, float]
+Vector = tuple[float, float] | tuple[float, float, float]
+"""A planar vector (2 components) or, in a 3-D design (DESIGN.md §8), a spatial one (3)."""
+Vector3 = tuple[float, float, float]
+Quaternion = tuple[float, float, float, float]
+
+
+def _absent(value: object) -> bool:
+    """Optional fields of the 3-D and actuator extensions are left out when null, so a planar
+    response with a uniform field is byte for byte what it was before they existed."""
+    return value is None
 
 DesignStatus = Literal[
     "converged", "max_iterations", "time_limit", "subproblem_inaccurate", "subproblem_failed"
@@ -52,7 +62,9 @@ class PredictedShape(ResponseModel):
 
     step: int = Field(description="Insertion step k, 1-based")
     joint_angles_rad: list[float] = Field(
-        description="Relative joint angles [rad], position-indexed from the insertion point"
+        description="Relative joint angles [rad], position-indexed from the insertion point; "
+        "in 3-D the component of each joint rotation about the body z axis (the in-plane "
+        "angle of a shape in z = 0; the whole rotation is joint_rotations_rad)"
     )
     points_m: list[Vector] = Field(
         description="Joint positions [m] from the insertion point to the tip (every link end)"
@@ -72,18 +84,70 @@ class PredictedShape(ResponseModel):
     residual_norm_n_m: float | None = Field(
         default=None, description="|grad U| at the returned shape [N m] (solver accuracy)"
     )
+    frames: list[Quaternion] | None = Field(
+        default=None,
+        exclude_if=_absent,
+        description="3-D only: each link's orientation R_j as a unit quaternion [w, x, y, z] "
+        "(body to world), position-indexed, so twist is visible",
+    )
+    joint_rotations_rad: list[Vector3] | None = Field(
+        default=None,
+        exclude_if=_absent,
+        description="3-D only: joint rotation vectors phi_j [rad] in the body frame of link "
+        "j-1 (R_j = R_{j-1} exp([phi_j]x)), position-indexed; the component along e_ins is "
+        "torsion, the other two bending",
+    )
+    field_at_links_t: list[Vector] | None = Field(
+        default=None,
+        exclude_if=_absent,
+        description="With a non-uniform actuation.source: B(c_j) [T] at every link centre, "
+        "world frame, position order (j = 1 at the introducer)",
+    )
 
 
 class DesiredShape(ResponseModel):
     """The desired rigid-link chain at the final step (earlier steps are its prefixes)."""
 
-    joint_angles_rad: list[float] = Field(description="q^d_1..q^d_N [rad]")
+    joint_angles_rad: list[float] = Field(
+        description="q^d_1..q^d_N [rad]; in 3-D the component of each joint rotation about "
+        "the body z axis (the in-plane angle of a path in z = 0)"
+    )
     points_m: list[Vector] = Field(description="Desired joint positions [m]")
+    joint_rotations_rad: list[Vector3] | None = Field(
+        default=None,
+        exclude_if=_absent,
+        description="3-D only: the desired chain's joint rotation vectors [rad] "
+        "(minimal-twist frames along the chords; the twist is free, errors are on positions)",
+    )
+
+
+class CoilCommand(ResponseModel):
+    """The coil currents of one insertion step."""
+
+    step: int = Field(description="Insertion step k, 1-based")
+    currents_a: list[float] = Field(description="I_c per coil [A], in the request's order")
+
+
+class MagnetPose(ResponseModel):
+    """One permanent magnet's pose: centre and orientation (its axis is local +z)."""
+
+    position_m: Vector3 = Field(description="Centre of the magnet [m], world frame")
+    orientation: Quaternion = Field(description="Unit quaternion [w, x, y, z], body to world")
+
+
+class MagnetCommand(ResponseModel):
+    """The magnet poses of one insertion step."""
+
+    step: int = Field(description="Insertion step k, 1-based")
+    magnets: list[MagnetPose] = Field(description="One pose per magnet, in the request's order")
+
+
+ActuationCommand = CoilCommand | MagnetCommand
 
 
 class ShapeMetrics(ResponseModel):
     """The paper's Table I errors, predicted vs desired, x-only and 2-D [m]
-    (docs/metrics.md)."""
+    (docs/metrics.md). In 3-D the distances are 3-D and the x-only metrics are null."""
 
     tip_rms_x_m: float | None = Field(description="RMS over steps of the tip's x error [m]")
     shape_rms_x_m: float | None = Field(description="RMS over steps and link centres, x [m]")
@@ -108,7 +172,11 @@ class Baseline(ResponseModel):
     metrics: ShapeMetrics
     assessment: Assessment | None = None
     shape_error_reduction: float | None = Field(
-        description="1 - shape_rms_x_m / baseline shape_rms_x_m [-]; null if undefined"
+        description="1 - shape_rms_x_m / baseline shape_rms_x_m [-] (3-D: 1 - shape_rms_m / "
+        "baseline shape_rms_m); null if undefined"
+    )
+    actuation_commands: list[ActuationCommand] | None = Field(
+        default=None, exclude_if=_absent, description="With a coil or magnet source"
     )
 
 
@@ -407,6 +475,13 @@ class DesignResponse(ResponseModel):
     shapes: list[PredictedShape] = Field(description="Predicted equilibria, one per step")
     desired: DesiredShape
     metrics: ShapeMetrics
+    actuation_commands: list[ActuationCommand] | None = Field(
+        default=None,
+        exclude_if=_absent,
+        description="With a coil or magnet actuation.source: what to command at every step "
+        "(currents, or magnet poses); fields[].vector_t is then the field at the tip link's "
+        "centre",
+    )
     assessment: Assessment | None = Field(
         default=None, description="What the design is worth (admissible, follows the path)"
     )
@@ -472,6 +547,15 @@ class ScenarioSummary(ResponseModel):
     n_segments: int | None = None
     n_obstacles: int = 0
     href: str
+
+
+class ActuatorSummary(ResponseModel):
+    """A built-in actuator (``GET /v1/actuators``): put its ``source`` in a request's
+    ``actuation.source``."""
+
+    name: str
+    description: str = Field(description="What it is and how it is built (geometry, units)")
+    source: FieldSource = Field(description="The actuator as an actuation.source")
 
 
 class Health(ResponseModel):

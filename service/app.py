@@ -23,6 +23,7 @@ from service import convert
 from service.middleware import BodySizeLimit
 from service.problems import PROBLEM_MEDIA_TYPE, problem_response, register_handlers
 from service.routes import (
+    actuators,
     designs,
     exports,
     health,
@@ -98,7 +99,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
 
     for router in (designs.router, exports.router, jobs.router, sweeps.router, simulations.router,
-                   scenarios.router):
+                   scenarios.router, actuators.router):
         app.include_router(router, prefix="/v1")
     app.include_router(health.router)
     app.include_router(viewer.router)

@@ -12,7 +12,7 @@ import hashlib
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from datetime import datetime
 from functools import lru_cache
 from importlib import metadata
@@ -23,12 +23,16 @@ import numpy as np
 import solvers
 from api_schemas import (
     MAX_LINKS,
+    ActuationCommand,
+    ActuatorSummary,
     AnglesPath,
     Assessment,
     AxialMagnetization,
     Baseline,
     CandidateFault,
     CandidateSummary,
+    CoilCommand,
+    CoilsSource,
     Contact,
     DesignRequest,
     DesignResponse,
@@ -37,10 +41,18 @@ from api_schemas import (
     EffectiveSolver,
     EnvironmentSpec,
     FieldError,
+    FieldSource,
     FixedMagnetization,
     IterationEntry,
+    LoopCoilSpec,
+    LumenObstacle,
+    MagnetCommand,
+    MagnetPose,
+    MagnetSpec,
+    MeshObstacle,
     Obstacle,
     PathSpec,
+    PermanentMagnetsSource,
     PointsPath,
     PredictedShape,
     RobustnessFailure,
@@ -58,14 +70,18 @@ from api_schemas import (
     StepField,
     TentacleSpec,
     ToleranceSensitivity,
+    TubeObstacle,
+    UniformSource,
     WallObstacle,
 )
 from api_schemas import ErrorSpread as WireSpread
+from api_schemas.actuators import DipoleCoilSpec, DipoleSpec, WorkspaceBox
 from api_schemas.responses import Certificate
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
 from service.provenance import design_provenance
 from service.store import canonical_json, request_hash
 from solvers import scenarios
+from solvers import sources as field_sources
 from solvers.errors import ProblemError
 from solvers.model import (
     Environment,
@@ -91,7 +107,10 @@ from solvers.result import Certificate as SolverCertificate
 from solvers.robustness import RobustnessReport as SolverRobustnessReport
 from solvers.robustness import Sensitivity, Spread, Tolerances
 from solvers.rod import RodCheck
+from solvers.spatial import SpatialEnvironment, quaternions, so3_exp
 from solvers.subproblem import Backend
+
+AnyEnvironment = Environment | SpatialEnvironment
 
 
 # ----------------------------------------------------------------------------- errors
@@ -136,8 +155,22 @@ _DISPLAY_ONLY = {"solver": {"history"}}
 
 def canonical_request(request: DesignRequest) -> str:
     """The canonical JSON of a design request (defaults filled in, display options left
-    out): the text whose sha256 identifies the design in the store."""
-    return canonical_json(request.model_dump(mode="json", exclude=_DISPLAY_ONLY))
+    out): the text whose sha256 identifies the design in the store.
+
+    The fields that arrived with 3-D and actuators are left out where they cannot change
+    the design: ``tentacle.poisson_ratio`` in the plane (there is no torsion), and a uniform
+    ``actuation.source`` without ``max_pose_change`` (today's field). A planar request thus
+    keeps the hash, and the stored designs, it had before they existed.
+    """
+    data = request.model_dump(mode="json", exclude=_DISPLAY_ONLY)
+    if request.dimension == 2:
+        data["tentacle"].pop("poisson_ratio", None)
+    actuation = data["actuation"]
+    if actuation.get("source") == {"kind": "uniform"}:
+        actuation.pop("source")
+    if actuation.get("max_pose_change", 0) is None:
+        actuation.pop("max_pose_change")
+    return canonical_json(data)
 
 
 def strip_history(response_json: str) -> str:
@@ -171,31 +204,202 @@ def to_tentacle(spec: TentacleSpec, n_segments: int | None = None) -> Tentacle:
         ),
         remanence=spec.magnetic.remanence_t,
         stiffness_rule=StiffnessRule(spec.stiffness_rule),
+        poisson_ratio=spec.poisson_ratio,
     )
 
 
-def to_environment(spec: EnvironmentSpec) -> Environment:
+def to_environment(spec: EnvironmentSpec) -> AnyEnvironment:
+    """The planar Environment of a 2-D spec, the SpatialEnvironment of a 3-D one (§8: the
+    problem is 3-D exactly when its environment is)."""
+    gravity = tuple(map(float, spec.gravity_m_per_s2))
+    direction = tuple(map(float, spec.insertion_direction))
+    if len(direction) == 3:
+        return SpatialEnvironment(
+            gravity=gravity,  # type: ignore[arg-type]
+            insertion_direction=direction,  # type: ignore[arg-type]
+        )
     return Environment(
-        gravity=tuple(map(float, spec.gravity_m_per_s2)),  # type: ignore[arg-type]
-        insertion_direction=tuple(map(float, spec.insertion_direction)),  # type: ignore[arg-type]
+        gravity=gravity,  # type: ignore[arg-type]
+        insertion_direction=direction,  # type: ignore[arg-type]
     )
 
 
-def to_obstacles(
-    obstacles: Sequence[Obstacle | WallObstacle],
-) -> tuple[SolverObstacle | Wall, ...]:
-    out: list[SolverObstacle | Wall] = []
+def is_spatial(environment: object) -> bool:
+    return isinstance(environment, SpatialEnvironment)
+
+
+def _spatial_obstacle(o: object) -> object:
+    """A 3-D obstacle of solvers.geometry (sphere, solid tube, lumen, surface mesh)."""
+    from solvers import geometry
+
+    if isinstance(o, Obstacle):
+        return geometry.Sphere(
+            center=np.asarray(o.center_m, dtype=np.float64), radius=o.radius_m
+        )
+    if isinstance(o, TubeObstacle):
+        return geometry.Tube(
+            polyline=np.asarray(o.polyline_m, dtype=np.float64), radius=o.radius_m
+        )
+    if isinstance(o, LumenObstacle):
+        radius = o.lumen.radius_m
+        return geometry.Lumen(
+            centerline=np.asarray(o.lumen.centerline_m, dtype=np.float64),
+            radius=np.asarray(radius, dtype=np.float64) if isinstance(radius, list) else radius,
+        )
+    if isinstance(o, MeshObstacle):
+        return geometry.SurfaceMesh(
+            vertices=np.asarray(o.mesh.vertices_m, dtype=np.float64),
+            triangles=np.asarray(o.mesh.triangles, dtype=np.int64),
+        )
+    raise ProblemError("a planar wall has no 3-D counterpart; use a tube or a mesh", ())
+
+
+def to_obstacles(obstacles: Sequence[object], dimension: int = 2) -> tuple[object, ...]:
+    """solvers obstacles of the request's: circles and walls in the plane; spheres, solid
+    tubes, lumens and surface meshes (solvers.geometry) in 3-D. A ProblemError is located at
+    the offending obstacle."""
+    out: list[object] = []
     for i, o in enumerate(obstacles):
         try:
-            if isinstance(o, WallObstacle):
+            if dimension == 3:
+                out.append(_spatial_obstacle(o))
+            elif isinstance(o, WallObstacle):
                 out.append(Wall(points=np.asarray(o.polyline_m, dtype=np.float64)))
-            else:
+            elif isinstance(o, Obstacle):
                 out.append(
                     SolverObstacle(center=(o.center_m[0], o.center_m[1]), radius=o.radius_m)
                 )
+            else:  # the request's validation keeps 3-D kinds out of planar requests
+                raise ProblemError("a 3-D obstacle in a planar request", ())
         except ProblemError as exc:  # locate the offending obstacle, not just the list
-            raise ProblemError(str(exc), ("obstacles", i)) from exc
+            raise ProblemError(str(exc), ("obstacles", i, *exc.location)) from exc
     return tuple(out)
+
+
+# ------------------------------------------------------------------------- sources
+def to_source(spec: FieldSource) -> field_sources.Source | None:
+    """The solvers field source of ``actuation.source``; None for the uniform field (the
+    solvers' default, so a uniform request is exactly today's problem)."""
+    if isinstance(spec, UniformSource):
+        return None
+    try:
+        if isinstance(spec, CoilsSource):
+            coils: list[field_sources.Coil] = []
+            for coil in spec.coils:
+                if isinstance(coil, LoopCoilSpec):
+                    coils.append(
+                        field_sources.LoopCoil(
+                            center_m=tuple(coil.center_m),  # type: ignore[arg-type]
+                            normal=tuple(coil.normal),  # type: ignore[arg-type]
+                            radius_m=coil.radius_m,
+                            turns=coil.turns,
+                            resistance_ohm=coil.resistance_ohm,
+                        )
+                    )
+                else:
+                    coils.append(
+                        field_sources.DipoleCoil(
+                            dipoles=tuple(
+                                (tuple(d.position_m), tuple(d.moment_a_m2_per_a))
+                                for d in coil.dipoles
+                            ),  # type: ignore[arg-type]
+                            resistance_ohm=coil.resistance_ohm,
+                        )
+                    )
+            return field_sources.Coils(
+                coils, max_current_a=spec.max_current_a, max_power_w=spec.max_power_w
+            )
+        return field_sources.PermanentMagnets(
+            [
+                field_sources.Magnet(
+                    shape=m.shape,
+                    dimensions_m=tuple(m.dimensions_m),
+                    remanence_t=m.remanence_t,
+                    workspace_min_m=(
+                        tuple(m.workspace.min_m) if m.workspace else None  # type: ignore[arg-type]
+                    ),
+                    workspace_max_m=(
+                        tuple(m.workspace.max_m) if m.workspace else None  # type: ignore[arg-type]
+                    ),
+                    min_distance_m=m.min_distance_m,
+                )
+                for m in spec.magnets
+            ]
+        )
+    except ProblemError as exc:
+        raise ProblemError(str(exc), ("actuation", "source", *exc.location)) from exc
+
+
+def from_source(source: object) -> FieldSource:
+    """The wire form of a solvers source (the built-in actuators of ``GET /v1/actuators``)."""
+    if isinstance(source, field_sources.Coils):
+        coils: list[LoopCoilSpec | DipoleCoilSpec] = []
+        for c in source.coils:
+            if isinstance(c, field_sources.LoopCoil):
+                coils.append(
+                    LoopCoilSpec(
+                        center_m=[float(v) for v in c.center_m],
+                        normal=[float(v) for v in c.normal],
+                        radius_m=float(c.radius_m),
+                        turns=int(c.turns),
+                        resistance_ohm=c.resistance_ohm,
+                    )
+                )
+            else:
+                coils.append(
+                    DipoleCoilSpec(
+                        dipoles=[
+                            DipoleSpec(
+                                position_m=[float(v) for v in p],
+                                moment_a_m2_per_a=[float(v) for v in m],
+                            )
+                            for p, m in c.dipoles
+                        ],
+                        resistance_ohm=c.resistance_ohm,
+                    )
+                )
+        return CoilsSource(
+            coils=coils,
+            max_current_a=getattr(source, "max_current_a", None),
+            max_power_w=getattr(source, "max_power_w", None),
+        )
+    if isinstance(source, field_sources.PermanentMagnets):
+        return PermanentMagnetsSource(
+            magnets=[
+                MagnetSpec(
+                    shape=m.shape,
+                    dimensions_m=[float(v) for v in m.dimensions_m],
+                    remanence_t=float(m.remanence_t),
+                    workspace=(
+                        WorkspaceBox(
+                            min_m=[float(v) for v in m.workspace_min_m],
+                            max_m=[float(v) for v in m.workspace_max_m],  # type: ignore[union-attr]
+                        )
+                        if m.workspace_min_m is not None
+                        else None
+                    ),
+                    min_distance_m=float(m.min_distance_m),
+                )
+                for m in source.magnets
+            ]
+        )
+    return UniformSource()
+
+
+def builtin_actuators() -> list[ActuatorSummary]:
+    """The built-in actuators of ``solvers.actuators.builtin()`` in their wire form (none
+    in a build without that module)."""
+    try:
+        from solvers import actuators
+    except ModuleNotFoundError as exc:
+        if exc.name != "solvers.actuators":
+            raise
+        return []
+
+    return [
+        ActuatorSummary(name=name, description=description, source=from_source(source))
+        for name, (description, source) in actuators.builtin().items()
+    ]
 
 
 def to_desired(
@@ -282,6 +486,47 @@ def to_problem(
         raise invalid_problem(exc) from None
 
 
+def _source_kwargs(request: DesignRequest) -> dict[str, object]:
+    """``source=`` for DesignProblem when the request names a non-uniform one (a uniform
+    source is the solvers' default: the request is then exactly today's problem)."""
+    source = to_source(request.actuation.source)
+    if source is None:
+        return {}
+    if "source" not in {f.name for f in fields(DesignProblem)}:
+        raise ProblemError(
+            f"actuation.source {request.actuation.source.kind!r}: designs with field sources "
+            "other than the uniform field are not available in this version",
+            ("actuation", "source"),
+        )
+    extra: dict[str, object] = {"source": source}
+    if request.actuation.max_pose_change is not None and "max_pose_change" in {
+        f.name for f in fields(DesignProblem)
+    }:
+        change = request.actuation.max_pose_change
+        extra["max_pose_change"] = (change.position_m, change.angle_rad)
+    return extra
+
+
+def planar_source_warning(result: object) -> str:
+    """§9: a planar request with a non-uniform source is solved in z = 0 with the in-plane
+    components of the field and its gradient; the warning says what the plane leaves out.
+
+    Hook: the solvers report the largest out-of-plane field [T] and force [N] on a result
+    as ``out_of_plane_field_t`` / ``out_of_plane_force_n`` (None until they do)."""
+    field_t = getattr(result, "out_of_plane_field_t", None)
+    force_n = getattr(result, "out_of_plane_force_n", None)
+    text = (
+        "a planar request with a non-uniform actuation.source is solved in the plane z = 0, "
+        "with the in-plane components of the field and its gradient"
+    )
+    if field_t is None or force_n is None:
+        return text + "; the out-of-plane field and force it leaves out are not reported"
+    return (
+        f"{text}; the plane leaves out an out-of-plane field of up to {field_t * 1e3:.3g} mT "
+        f"and a force of up to {force_n * 1e3:.3g} mN on a link"
+    )
+
+
 def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) -> DesignProblem:
     environment = to_environment(request.environment)
     desired, tentacle = to_desired(
@@ -296,7 +541,7 @@ def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) ->
             tentacle=tentacle,
             environment=environment,
             desired=desired,
-            obstacles=to_obstacles(request.obstacles),
+            obstacles=to_obstacles(request.obstacles, request.dimension),
             magnetization_mode=request.magnetization.mode,
             fixed_magnetization=fixed,
             max_field=request.actuation.max_field_t,
@@ -308,6 +553,7 @@ def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) ->
                 if isinstance(request.path, PointsPath)
                 else None
             ),
+            **_source_kwargs(request),  # type: ignore[arg-type]
         )
     except ProblemError as exc:
         if desired.extension > 0.0 and exc.location[:1] == ("obstacles",):
@@ -328,7 +574,7 @@ MIN_MOMENT_FRACTION = 1e-3  # [-]
 
 
 def check_moments(vectors: FloatArray, tentacle: Tentacle) -> None:
-    """Raise ProblemError naming the first segment whose given moment (n, 2) [A m^2] is zero
+    """Raise ProblemError naming the first segment whose given moment (n, dim) [A m^2] is zero
     or below ``MIN_MOMENT_FRACTION`` of the segment's saturation moment."""
     C = tentacle.moment_magnitude
     norms = np.linalg.norm(vectors, axis=1)
@@ -457,10 +703,10 @@ class SimulationJob:
     """A forward simulation in solvers' types: what a worker process needs."""
 
     tentacle: Tentacle
-    environment: Environment
-    magnetization: FloatArray  # (n, 2) [A m^2], body frame, row 0 = segment 1 (tip)
-    fields: FloatArray  # (n, 2) [T], row k-1 at step k
-    obstacles: tuple[SolverObstacle | Wall, ...]
+    environment: AnyEnvironment  # SpatialEnvironment: the 3-D insertion
+    magnetization: FloatArray  # (n, dim) [A m^2], body frame, row 0 = segment 1 (tip)
+    fields: FloatArray  # (n, dim) [T], row k-1 at step k
+    obstacles: tuple[object, ...]
     desired: DesiredPath | None
     tolerances: Tolerances | None = None  # with them, the robustness report is computed too
 
@@ -501,7 +747,7 @@ def _to_simulation(
         environment=environment,
         magnetization=mu,
         fields=np.asarray(request.fields_t, dtype=np.float64),
-        obstacles=to_obstacles(request.obstacles),
+        obstacles=to_obstacles(request.obstacles, request.dimension),
         desired=desired,
         tolerances=to_tolerances(request.robustness),
     )
@@ -516,12 +762,25 @@ def _finite(x: float | None) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _vec(v: FloatArray) -> tuple[float, float]:
-    return (float(v[0]), float(v[1]))
+def _vec(v: FloatArray) -> tuple[float, ...]:
+    """A vector for the wire: 2 components in the plane, 3 in 3-D."""
+    return tuple(float(x) for x in v)
 
 
-def to_magnetization(mu: FloatArray, environment: Environment) -> list[SegmentMagnetization]:
-    angles = magnetization_angles(mu, environment)
+def _e_ins(environment: AnyEnvironment) -> FloatArray:
+    return np.asarray(environment.insertion_direction, dtype=np.float64)
+
+
+def to_magnetization(mu: FloatArray, environment: AnyEnvironment) -> list[SegmentMagnetization]:
+    """In 3-D ``angle_rad`` is the unsigned angle between mu_s and the distal axis e_ins (in
+    the plane it is signed, counter-clockwise positive)."""
+    if is_spatial(environment):
+        e = _e_ins(environment)
+        norms = np.linalg.norm(mu, axis=1)
+        cosines = np.divide(mu @ e, norms, out=np.ones(len(mu)), where=norms > 0)
+        angles = np.arccos(np.clip(cosines, -1.0, 1.0))
+    else:
+        angles = magnetization_angles(mu, environment)  # type: ignore[arg-type]
     return [
         SegmentMagnetization(segment=s + 1, vector_a_m2=_vec(mu[s]), angle_rad=float(angles[s]))
         for s in range(len(mu))
@@ -532,10 +791,38 @@ def to_fields(fields: FloatArray) -> list[StepField]:
     return [StepField(step=k + 1, vector_t=_vec(fields[k])) for k in range(len(fields))]
 
 
+def frames_of(phi: FloatArray) -> FloatArray:
+    """Unit quaternions (N, 4) [w, x, y, z] of the links from the joint rotation vectors
+    phi (N, 3) [rad]: R_j = R_{j-1} exp([phi_j]x), R_0 = I (§8)."""
+    R = np.eye(3)
+    out = np.empty((len(phi), 4))
+    for j, p in enumerate(np.asarray(phi, dtype=np.float64)):
+        R = R @ so3_exp(p)
+        out[j] = quaternions(R)
+    return out
+
+
+def _in_plane_angles(joint_angles: FloatArray) -> list[float]:
+    """``joint_angles_rad``: the planar angles, or in 3-D each rotation's body-z component
+    (the in-plane angle of a shape in z = 0: rotations about one axis add)."""
+    q = np.asarray(joint_angles, dtype=np.float64)
+    return [float(v) for v in (q[:, 2] if q.ndim == 2 else q)]
+
+
 def to_shape(shape: Shape) -> PredictedShape:
+    spatial = np.asarray(shape.points).shape[1] == 3
+    extra: dict[str, object] = {}
+    if spatial:
+        phi = np.asarray(shape.joint_angles, dtype=np.float64).reshape(-1, 3)
+        frames = getattr(shape, "frames", None)
+        extra["frames"] = [_vec(f) for f in (frames if frames is not None else frames_of(phi))]
+        extra["joint_rotations_rad"] = [_vec(p) for p in phi]
+    field_at_links = getattr(shape, "field_at_links", None)
+    if field_at_links is not None:
+        extra["field_at_links_t"] = [_vec(b) for b in field_at_links]
     return PredictedShape(
         step=shape.step,
-        joint_angles_rad=[float(q) for q in shape.joint_angles],
+        joint_angles_rad=_in_plane_angles(shape.joint_angles),
         points_m=[_vec(p) for p in shape.points],
         stable=bool(shape.stable),
         min_hessian_eigenvalue=_finite(shape.min_hessian_eigenvalue),
@@ -546,14 +833,16 @@ def to_shape(shape: Shape) -> PredictedShape:
             for c in shape.contacts
         ],
         residual_norm_n_m=_finite(shape.residual_norm),
+        **extra,  # type: ignore[arg-type]
     )
 
 
-def to_metrics(m: Metrics) -> ShapeMetrics:
+def to_metrics(m: Metrics, *, spatial: bool = False) -> ShapeMetrics:
+    """Table I metrics; in 3-D the x-only ones are null (§8: distances are 3-D)."""
     return ShapeMetrics(
-        tip_rms_x_m=_finite(m.tip_rms_x),
-        shape_rms_x_m=_finite(m.shape_rms_x),
-        final_tip_x_m=_finite(m.final_tip_x),
+        tip_rms_x_m=None if spatial else _finite(m.tip_rms_x),
+        shape_rms_x_m=None if spatial else _finite(m.shape_rms_x),
+        final_tip_x_m=None if spatial else _finite(m.final_tip_x),
         tip_rms_m=_finite(m.tip_rms),
         shape_rms_m=_finite(m.shape_rms),
         final_tip_m=_finite(m.final_tip),
@@ -563,9 +852,34 @@ def to_metrics(m: Metrics) -> ShapeMetrics:
 
 
 def to_desired_shape(joint_angles: FloatArray, points: FloatArray) -> DesiredShape:
+    q = np.asarray(joint_angles, dtype=np.float64)
     return DesiredShape(
-        joint_angles_rad=[float(q) for q in joint_angles], points_m=[_vec(p) for p in points]
+        joint_angles_rad=_in_plane_angles(q),
+        points_m=[_vec(p) for p in points],
+        joint_rotations_rad=[_vec(p) for p in q] if q.ndim == 2 else None,
     )
+
+
+def to_commands(commands: FloatArray | None, source: object) -> list[ActuationCommand] | None:
+    """``actuation_commands`` (§9) of a design's commands (n, n_cmd): currents per coil, or
+    per magnet a pose [x, y, z, qw, qx, qy, qz]; None for the uniform field."""
+    if commands is None or source is None or isinstance(source, field_sources.Uniform):
+        return None
+    rows = np.asarray(commands, dtype=np.float64)
+    if isinstance(source, field_sources.PermanentMagnets):
+        return [
+            MagnetCommand(
+                step=k + 1,
+                magnets=[
+                    MagnetPose(position_m=_vec(pose[:3]), orientation=_vec(pose[3:]))
+                    for pose in row.reshape(-1, 7)
+                ],
+            )
+            for k, row in enumerate(rows)
+        ]
+    return [
+        CoilCommand(step=k + 1, currents_a=[float(i) for i in row]) for k, row in enumerate(rows)
+    ]
 
 
 def _iteration(r: IterationRecord) -> IterationEntry:
@@ -598,15 +912,27 @@ def to_assessment(a: SolverAssessment | None) -> Assessment | None:
     )
 
 
-def _baseline(c: Candidate, reduction: float | None, environment: Environment) -> Baseline:
+def _baseline(
+    c: Candidate, reduction: float | None, environment: AnyEnvironment, source: object
+) -> Baseline:
     return Baseline(
         magnetization=to_magnetization(c.magnetization, environment),
         fields=to_fields(c.fields),
         shapes=[to_shape(s) for s in c.shapes],
-        metrics=to_metrics(c.metrics),
+        metrics=to_metrics(c.metrics, spatial=is_spatial(environment)),
         assessment=to_assessment(c.assessment),
         shape_error_reduction=_finite(reduction),
+        actuation_commands=to_commands(getattr(c, "commands", None), source),
     )
+
+
+def _reduction(result: DesignResult, spatial: bool) -> float | None:
+    """1 - error / the baseline's: x-only in the plane (the paper's), 3-D distance in 3-D."""
+    if not spatial:
+        return result.shape_error_reduction
+    if result.baseline is None or not result.baseline.metrics.shape_rms > 0:
+        return None
+    return 1.0 - result.metrics.shape_rms / result.baseline.metrics.shape_rms
 
 
 def to_design_response(
@@ -620,9 +946,16 @@ def to_design_response(
     extra_warnings: Sequence[str] = (),
     rod: RodCheck | None = None,
     robustness: SolverRobustnessReport | None = None,
+    source: object | None = None,
 ) -> DesignResponse:
     """The wire form of a design result (docs/wire-format.md), with any rod check and
-    robustness report."""
+    robustness report. ``source``: the problem's field source (None: uniform)."""
+    spatial = is_spatial(environment)
+    source = source if source is not None else getattr(result, "source", None)
+    if isinstance(source, field_sources.Uniform):
+        source = None
+    if source is not None and not spatial:
+        extra_warnings = [*extra_warnings, planar_source_warning(result)]
     return DesignResponse(
         id=design_id,
         created_at=created_at,
@@ -632,10 +965,11 @@ def to_design_response(
         fields=to_fields(result.fields),
         shapes=[to_shape(s) for s in result.shapes],
         desired=to_desired_shape(result.desired_joint_angles, result.desired_points),
-        metrics=to_metrics(result.metrics),
+        metrics=to_metrics(result.metrics, spatial=spatial),
+        actuation_commands=to_commands(getattr(result, "commands", None), source),
         assessment=to_assessment(result.assessment),
         baseline=(
-            _baseline(result.baseline, result.shape_error_reduction, environment)
+            _baseline(result.baseline, _reduction(result, spatial), environment, source)
             if result.baseline is not None
             else None
         ),
@@ -652,7 +986,7 @@ def to_design_response(
                 CandidateSummary(
                     label=c.label,
                     score=_finite(c.score),
-                    shape_rms_x_m=_finite(c.metrics.shape_rms_x),
+                    shape_rms_x_m=None if spatial else _finite(c.metrics.shape_rms_x),
                     status=c.status or None,
                     faulty_steps=c.bad_steps,
                     faults=[
@@ -726,7 +1060,11 @@ def to_simulation_response(
             if job.desired is not None
             else None
         ),
-        metrics=to_metrics(metrics) if metrics is not None else None,
+        metrics=(
+            to_metrics(metrics, spatial=is_spatial(job.environment))
+            if metrics is not None
+            else None
+        ),
         warnings=[*(job.desired.notes if job.desired is not None else ()), *warnings],
         robustness=to_robustness(robustness) if robustness is not None else None,
     )

@@ -63,7 +63,9 @@ SOLVER_FAILED = "urn:tentacle:problem:solver-failed"
 _UNION_TAGS = {
     "path": {"points", "angles"},
     "magnetization": {"optimize", "axial", "fixed"},
-    "obstacles": {"circle", "wall"},  # follows the list index: obstacles.3.wall.polyline_m
+    "obstacles": {"circle", "wall", "tube", "lumen", "mesh"},  # after the index: obstacles.3.wall
+    "source": {"uniform", "coils", "permanent_magnets"},
+    "coils": {"loop", "dipoles"},  # after the index: source.coils.0.loop.radius_m
 }
 
 
@@ -215,7 +217,8 @@ _METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
 
 # Where a person who hits a wrong path should look instead.
 _API_ROOTS = (
-    "/v1/designs, /v1/jobs, /v1/sweeps, /v1/simulations, /v1/scenarios, /healthz, /readyz"
+    "/v1/designs, /v1/jobs, /v1/sweeps, /v1/simulations, /v1/scenarios, /v1/actuators, "
+    "/healthz, /readyz"
 )
 
 

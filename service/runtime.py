@@ -191,6 +191,7 @@ class Runtime:
             extra_warnings=warnings,
             rod=run.rod,
             robustness=run.robustness,
+            source=getattr(problem, "source", None),
         )
         stored, inserted = await run_in_threadpool(
             self.store.put,
