@@ -93,6 +93,7 @@ class Local:
             extra_warnings=warnings,
             rod=rod,
             robustness=report,
+            source=getattr(problem, "source", None),
         )
         if request.solver.history:
             return response

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 
 from api_schemas import (
     Assessment,
+    CoilCommand,
     DesignExport,
     DesignResponse,
     PredictedShape,
@@ -63,15 +64,27 @@ def _events(shapes: Sequence[PredictedShape]) -> str:
     return ", ".join(parts)
 
 
-def metrics_table(ours: ShapeMetrics, baseline: ShapeMetrics | None) -> list[str]:
+# In 3-D the x-only rows do not exist (null on the wire) and distances are 3-D (DESIGN.md §8)
+TABLE_I_3D = tuple((label.replace("2-D", "3-D"), key) for label, key in TABLE_I[3:])
+
+
+def is_spatial(shapes: Sequence[PredictedShape]) -> bool:
+    """A 3-D result: its shapes' points have 3 components."""
+    return bool(shapes) and bool(shapes[0].points_m) and len(shapes[0].points_m[0]) == 3
+
+
+def metrics_table(
+    ours: ShapeMetrics, baseline: ShapeMetrics | None, *, spatial: bool = False
+) -> list[str]:
     """Table I rows [mm]: shape-forming next to tip-driven, with the improvement."""
+    rows = TABLE_I_3D if spatial else TABLE_I
     if baseline is None:
         lines = [f"  {'error vs desired':<24}{'predicted':>12}"]
-        lines += [f"  {label + ' [mm]':<24}{_mm(getattr(ours, key)):>12}" for label, key in TABLE_I]
+        lines += [f"  {label + ' [mm]':<24}{_mm(getattr(ours, key)):>12}" for label, key in rows]
         return lines
     lines = [f"  {'error vs desired':<24}{'shape-forming':>15}{'tip-driven':>12}"
              f"{'improvement':>13}"]
-    for label, key in TABLE_I:
+    for label, key in rows:
         a, b = getattr(ours, key), getattr(baseline, key)
         lines.append(f"  {label + ' [mm]':<24}{_mm(a):>15}{_mm(b):>12}"
                      f"{_percent(improvement(a, b)):>13}")
@@ -111,7 +124,8 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
         f"selected: {diag.selected or '-'}",
         *assessment_lines(result.assessment),
         "",
-        *metrics_table(result.metrics, result.baseline.metrics if result.baseline else None),
+        *metrics_table(result.metrics, result.baseline.metrics if result.baseline else None,
+                       spatial=is_spatial(result.shapes)),
         "",
         f"  shape-forming: max |B| {_max_field_mt(result.fields):.1f} mT, "
         f"{_events(result.shapes)}",
@@ -130,10 +144,32 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
                else f", {v.deviation_rms_m * 1e3:.3f} mm from rigid-link")
         lines.append(f"  rod model:     full-shape RMS x {v.metrics.shape_rms_x_m * 1e3:.3f} mm, "
                      f"final tip x {v.metrics.final_tip_x_m * 1e3:.3f} mm{dev}")
+    lines += commands_lines(result)
     lines += sheet_lines(result)
     lines += robustness_lines(result.robustness)
     lines += _warnings(result.warnings)
     return "\n".join(lines)
+
+
+def commands_lines(result: DesignResponse) -> list[str]:
+    """What to command per step with a coil or magnet source: currents [A], magnet poses
+    [mm] (a table a lab can copy)."""
+    commands = result.actuation_commands
+    if not commands:
+        return []
+    lines = ["", "  actuation commands:"]
+    for command in commands:
+        if isinstance(command, CoilCommand):
+            currents = " ".join(f"{i:8.3f}" for i in command.currents_a)
+            lines.append(f"    step {command.step:>3}: currents [A] {currents}")
+        else:
+            poses = "; ".join(
+                "(" + ", ".join(f"{v * MM:.1f}" for v in m.position_m) + ") mm, q ["
+                + ", ".join(f"{v:.3f}" for v in m.orientation) + "]"
+                for m in command.magnets
+            )
+            lines.append(f"    step {command.step:>3}: magnets {poses}")
+    return lines
 
 
 # (wire name, label, what its parts are per): the tolerances in the order a lab reads them
@@ -229,19 +265,21 @@ def _warnings(warnings: Sequence[str]) -> list[str]:
 def simulation_table(result: SimulationResponse) -> str:
     """Step by step: field, tip, stability, snap-through, clearance (mm, mT)."""
     fields = {f.step: f for f in result.fields}
-    lines = [f"  {'step':>4} {'|B| [mT]':>9} {'tip x [mm]':>11} {'tip y [mm]':>11} "
+    spatial = is_spatial(result.shapes)
+    tip_z = f" {'tip z [mm]':>11}" if spatial else ""
+    lines = [f"  {'step':>4} {'|B| [mT]':>9} {'tip x [mm]':>11} {'tip y [mm]':>11}{tip_z} "
              f"{'stable':>7} {'snap':>5} {'clearance [mm]':>15} {'contacts':>9}"]
     for shape in result.shapes:
         field = fields.get(shape.step)
         b = f"{math.hypot(*field.vector_t) * MT:.2f}" if field else "-"
-        x, y = shape.points_m[-1]
+        tip = "".join(f" {v * MM:>11.3f}" for v in shape.points_m[-1])
         lines.append(
-            f"  {shape.step:>4} {b:>9} {x * MM:>11.3f} {y * MM:>11.3f} "
+            f"  {shape.step:>4} {b:>9}{tip} "
             f"{'yes' if shape.stable else 'NO':>7} {'YES' if shape.snap_through else 'no':>5} "
             f"{_mm(shape.min_clearance_m):>15} {len(shape.contacts):>9}"
         )
     if result.metrics is not None:
-        lines += ["", *metrics_table(result.metrics, None)]
+        lines += ["", *metrics_table(result.metrics, None, spatial=spatial)]
     lines += robustness_lines(result.robustness)
     lines += _warnings(result.warnings)
     return "\n".join(lines)

@@ -110,6 +110,20 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("file", nargs="?", type=Path, metavar="FILE.json",
                         help="the request (docs/wire-format.md); '-' reads stdin")
     source.add_argument("--scenario", metavar="NAME", help="a built-in scenario (A, B, ...)")
+    source.add_argument("--path-csv", type=Path, metavar="PATH.csv",
+                        help="design for this centreline (header x_mm,y_mm,z_mm or x_m,y_m,z_m: "
+                        "a 3-D path; first point = insertion point), default tentacle")
+    anatomy = design.add_argument_group("3-D anatomy (added to the request's obstacles)")
+    anatomy.add_argument("--mesh-stl", type=Path, metavar="ANATOMY.stl",
+                         help="a surface mesh the tentacle must not cross (binary or ASCII STL)")
+    anatomy.add_argument("--stl-unit", choices=("mm", "m"), default="mm",
+                         help="length unit of the STL file (STL stores none; default mm, "
+                         "what segmentation tools export)")
+    anatomy.add_argument("--lumen-radius-mm", type=_positive_float, metavar="R",
+                         help="with --path-csv: a lumen of this radius [mm] around the "
+                         "centreline, which the tentacle must stay inside")
+    anatomy.add_argument("--n-segments", type=_positive_int, metavar="N",
+                         help="tentacle.n_segments (default: as many as the path needs)")
     tuning = design.add_argument_group("solver overrides (merged into the request)")
     tuning.add_argument("--starts", type=_positive_int, help="number of starts")
     tuning.add_argument("--seed", type=int, help="seed of the starts")
@@ -309,16 +323,51 @@ def _write_outputs(result: Any, args: argparse.Namespace, request: dict[str, Any
         print(f"animation written to {args.animation}")
 
 
+def _apply_anatomy(body: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+    """The request with the centreline (--path-csv), mesh (--mesh-stl) and lumen
+    (--lumen-radius-mm) of the command line; a file that cannot be read is a usage error."""
+    from client import geometry  # standard library only
+
+    body = dict(body)
+    try:
+        obstacles = list(body.get("obstacles") or [])
+        if args.path_csv is not None:
+            points = geometry.read_centerline_csv(args.path_csv)
+            body["path"] = {"points_m": points}
+            if args.lumen_radius_mm is not None:
+                lumen = geometry.lumen_obstacle(points, args.lumen_radius_mm * 1e-3)
+                obstacles.append(lumen.model_dump(mode="json"))
+        elif args.lumen_radius_mm is not None:
+            raise CommandError("--lumen-radius-mm needs the centreline: give --path-csv",
+                               EXIT_USAGE)
+        if args.mesh_stl is not None:
+            mesh = geometry.read_stl(args.mesh_stl, unit=args.stl_unit)
+            if mesh.dropped:
+                print(f"{args.mesh_stl}: {mesh.dropped} degenerate triangle(s) left out",
+                      file=sys.stderr)
+            obstacles.append(mesh.obstacle().model_dump(mode="json"))
+    except (geometry.GeometryFileError, ValidationError) as exc:
+        raise CommandError(str(exc), EXIT_USAGE) from exc
+    if obstacles:
+        body["obstacles"] = obstacles
+    if args.n_segments is not None:
+        body["tentacle"] = {**(body.get("tentacle") or {}), "n_segments": args.n_segments}
+    return body
+
+
 def cmd_design(args: argparse.Namespace) -> int:
     backend = _backend(args)
     try:
         if args.scenario is not None:
             body = backend.scenario(args.scenario)
             what = f"designing scenario {args.scenario}"
+        elif args.path_csv is not None:
+            body = {}
+            what = f"designing for {args.path_csv}"
         else:
             body = _read_json(args.file)
             what = f"designing {args.file}"
-        body = _apply_overrides(body, args)
+        body = _apply_overrides(_apply_anatomy(body, args), args)
         if args.local:
             with Progress(f"{what} in this process", enabled=not args.quiet):
                 result = backend.design(body)
