@@ -206,6 +206,8 @@ def read_stl(path: str | Path, *, unit: Unit = "mm") -> Mesh:
         data = path.read_bytes()
     except OSError as exc:
         raise GeometryFileError(f"cannot read {path}: {exc.strerror or exc}") from exc
+    if not data.strip():
+        raise GeometryFileError(f"{path} is empty")
     facets = _binary_facets(data, path) if _is_binary(data) else _ascii_facets(data, path)
     if not facets:
         raise GeometryFileError(f"{path} holds no triangles")

@@ -1,0 +1,262 @@
+"""The 3-D wire format and actuation sources (DESIGN.md §8-§9): dimension detection, the
+422 that names the first vector of the wrong length, every 3-D obstacle kind, response
+shapes, the canonical form of planar requests, and the built-in actuators."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from api_schemas import (
+    ActuatorSummary,
+    DesignRequest,
+    PredictedShape,
+    SimulationRequest,
+)
+from service import convert
+from service.problems import clean_location
+
+PLANAR = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028]]
+SPATIAL = [[0.0, 0.0, 0.0], [0.001, -0.014, 0.001], [0.003, -0.028, 0.003]]
+
+
+def validate(body: dict[str, Any]) -> DesignRequest:
+    # as the service does: strict JSON mode
+    return DesignRequest.model_validate_json(json.dumps(body))
+
+
+def first_error(body: dict[str, Any], model: type = DesignRequest) -> dict[str, Any]:
+    """The first validation error, its location as the problem document gives it (union
+    tags dropped, without the leading 'body')."""
+    with pytest.raises(ValidationError) as info:
+        model.model_validate_json(json.dumps(body))
+    error = info.value.errors()[0]
+    return {**error, "loc": tuple(clean_location(error["loc"]))}
+
+
+# -------------------------------------------------------------------- detection
+def test_a_request_of_two_component_vectors_is_the_planar_problem() -> None:
+    request = validate({"path": {"points_m": PLANAR},
+                        "obstacles": [{"center_m": [0.004, -0.02], "radius_m": 0.002}]})
+    assert request.dimension == 2
+    assert request.environment.gravity_m_per_s2 == [0.0, -9.81]
+    assert request.environment.insertion_direction == [0.0, -1.0]
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {"path": {"points_m": SPATIAL}},
+        {"path": {"points_m": PLANAR}, "environment": {"gravity_m_per_s2": [0.0, 0.0, 0.0]}},
+        {"path": {"points_m": PLANAR},
+         "obstacles": [{"lumen": {"centerline_m": SPATIAL, "radius_m": 0.004}}]},
+        {"path": {"points_m": PLANAR},
+         "magnetization": {"mode": "fixed", "vectors_a_m2": [[0.0, 0.001, 0.0]]}},
+    ],
+    ids=["path", "gravity", "lumen", "magnetization"],
+)
+def test_any_three_component_vector_makes_the_request_3d(extra: dict[str, Any]) -> None:
+    """Every vector counts, and so does an obstacle that exists only in space; the request
+    is then 3-D throughout, so its 2-component vectors are the 422 (the path here)."""
+    body = {"tentacle": {"n_segments": 1}, **extra}
+    if body["path"]["points_m"] is SPATIAL:
+        assert validate(body).dimension == 3
+    else:
+        error = first_error(body)
+        assert error["type"] == "dimension_mismatch"
+        assert error["loc"] == ("path", "points_m", 0)
+
+
+def test_3d_defaults_are_filled_into_the_request() -> None:
+    """e_ins (0, -1, 0), gravity (0, -9.81, 0): in the request itself, so that what is
+    stored and echoed (GET /v1/designs/{id}/request) is a request of one dimension."""
+    request = validate({"path": {"points_m": SPATIAL}})
+    assert request.dimension == 3
+    assert request.environment.gravity_m_per_s2 == [0.0, -9.81, 0.0]
+    assert request.environment.insertion_direction == [0.0, -1.0, 0.0]
+    echoed = validate(json.loads(request.model_dump_json()))
+    assert echoed == request
+    # one environment vector given in 3-D: the other's default is the 3-D one
+    request = validate({"path": {"points_m": SPATIAL},
+                        "environment": {"insertion_direction": [1.0, 0.0, 0.0]}})
+    assert request.environment.gravity_m_per_s2 == [0.0, -9.81, 0.0]
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({"path": {"points_m": [[0.0, 0.0, 0.0], [0.0, -0.014], [0.0, -0.028, 0.0]]}},
+         ("path", "points_m", 1)),
+        ({"path": {"points_m": [[0.0, 0.0], [0.0, -0.014, 0.0]]}},
+         ("path", "points_m", 0)),
+        ({"path": {"points_m": SPATIAL}, "obstacles": [
+            {"center_m": [0.004, -0.02, 0.0], "radius_m": 0.001},
+            {"center_m": [0.004, -0.02], "radius_m": 0.002}]},
+         ("obstacles", 1, "center_m")),
+        ({"path": {"points_m": SPATIAL}, "environment": {"gravity_m_per_s2": [0.0, -9.81]}},
+         ("environment", "gravity_m_per_s2")),
+        ({"path": {"points_m": SPATIAL},
+          "magnetization": {"mode": "fixed", "vectors_a_m2": [[0.0, 0.001, 0.0], [0.001, 0.0]]},
+          "tentacle": {"n_segments": 2}},
+         ("magnetization", "vectors_a_m2", 1)),
+        ({"path": {"points_m": SPATIAL},
+          "obstacles": [{"polyline_m": [[0.0, 0.0, 0.0], [0.0, -0.05]], "radius_m": 0.001}]},
+         ("obstacles", 0, "polyline_m", 1)),
+    ],
+    ids=["path-middle", "path-first", "sphere", "gravity", "magnetization", "tube"],
+)
+def test_mixed_dimensions_are_a_422_located_at_the_first_misfit(
+    body: dict[str, Any], loc: tuple[Any, ...]
+) -> None:
+    error = first_error(body)
+    assert error["type"] == "dimension_mismatch", error
+    assert error["loc"] == loc
+    assert "has 2" in error["msg"] and "3-D" in error["msg"]
+
+
+def test_simulation_requests_detect_their_dimension_too() -> None:
+    body = {"magnetization": {"mode": "axial"}, "fields_t": [[0.01, 0.0, 0.0], [0.01, 0.0]]}
+    error = first_error(body, SimulationRequest)
+    assert error["type"] == "dimension_mismatch" and error["loc"] == ("fields_t", 1)
+    ok = SimulationRequest.model_validate_json(json.dumps(
+        {"magnetization": {"mode": "axial"}, "fields_t": [[0.01, 0.0, 0.0]]}))
+    assert ok.dimension == 3 and ok.environment.insertion_direction == [0.0, -1.0, 0.0]
+
+
+# -------------------------------------------------------------------- obstacles
+def test_each_3d_obstacle_kind_validates() -> None:
+    request = validate({"path": {"points_m": SPATIAL}, "obstacles": [
+        {"center_m": [0.004, -0.02, 0.001], "radius_m": 0.001},
+        {"polyline_m": [[0.01, 0.0, 0.0], [0.01, -0.05, 0.0]], "radius_m": 0.002},
+        {"lumen": {"centerline_m": SPATIAL, "radius_m": 0.004}},
+        {"lumen": {"centerline_m": SPATIAL, "radius_m": [0.004, 0.005, 0.004]}},
+        {"mesh": {"vertices_m": [[0.02, 0, 0], [0.02, -0.05, 0], [0.02, 0, 0.05]],
+                  "triangles": [[0, 1, 2]]}},
+    ]})
+    kinds = [type(o).__name__ for o in request.obstacles]
+    assert kinds == ["Obstacle", "TubeObstacle", "LumenObstacle", "LumenObstacle",
+                     "MeshObstacle"]
+
+
+@pytest.mark.parametrize(
+    ("obstacle", "loc_tail", "kind"),
+    [
+        ({"polyline_m": [[0.0, 0.0, 0.0], [0.0, -0.05, 0.0]]}, ("obstacles", 0), "planar_only"),
+        ({"lumen": {"centerline_m": SPATIAL, "radius_m": [0.004, 0.004]}},
+         ("obstacles", 0, "lumen"), "value_error"),
+        ({"lumen": {"centerline_m": SPATIAL, "radius_m": -0.004}},
+         ("obstacles", 0, "lumen"), "value_error"),
+        ({"lumen": {"centerline_m": SPATIAL, "radius_m": 4.0}},
+         ("obstacles", 0, "lumen"), "not_metres"),
+        ({"lumen": {"centerline_m": [[0.0, 0.0], [0.0, -0.05]], "radius_m": 0.004}},
+         ("obstacles", 0, "lumen", "centerline_m", 0), "too_short"),
+        ({"mesh": {"vertices_m": [[0, 0, 0], [0, -1e-2, 0], [1e-2, 0, 0]],
+                   "triangles": [[0, 1, 2], [0, 1, 3]]}},
+         ("obstacles", 0, "mesh", "triangles", 1), "mesh_index"),
+        ({"mesh": {"vertices_m": [[0, 0, 0], [0, -1e-2, 0], [1e-2, 0, 0]],
+                   "triangles": [[0, 1, 1]]}},
+         ("obstacles", 0, "mesh", "triangles", 0), "mesh_degenerate"),
+        ({"mesh": {"vertices_m": [[0, 0, 0], [0, -1e-2, 0], [1e-2, 0, 0]],
+                   "triangles": [[0, 1, -2]]}},
+         ("obstacles", 0, "mesh", "triangles", 0, 2), "greater_than_equal"),
+        ({"mesh": {"vertices_m": [[0, 0, 0], [0, -1e-2, 0], [10.0, 0, 0]],
+                   "triangles": [[0, 1, 2]]}},
+         ("obstacles", 0, "mesh", "vertices_m"), "not_metres"),
+    ],
+    ids=["wall-in-3d", "lumen-radii-count", "lumen-radius-negative", "lumen-mm",
+         "lumen-planar", "mesh-index", "mesh-degenerate", "mesh-negative", "mesh-mm"],
+)
+def test_bad_3d_obstacles_are_located_422s(
+    obstacle: dict[str, Any], loc_tail: tuple[Any, ...], kind: str
+) -> None:
+    error = first_error({"path": {"points_m": SPATIAL}, "obstacles": [obstacle]})
+    assert error["type"] == kind, error
+    assert error["loc"] == loc_tail
+
+
+def test_a_solid_tube_in_a_planar_request_makes_it_3d() -> None:
+    """A tube exists only in space: the planar path is then the misfit."""
+    error = first_error({"path": {"points_m": PLANAR}, "obstacles": [
+        {"polyline_m": [[0.01, 0.0], [0.01, -0.05]], "radius_m": 0.001}]})
+    assert error["type"] == "dimension_mismatch"
+    assert "solid tube" in error["msg"]
+
+
+# ------------------------------------------------------------------ the problem
+def test_convert_builds_the_spatial_environment_and_3d_obstacles() -> None:
+    from solvers.spatial import SpatialEnvironment
+
+    request = validate({"path": {"points_m": SPATIAL}})
+    env = convert.to_environment(request.environment)
+    assert isinstance(env, SpatialEnvironment)
+    assert env.insertion_direction == (0.0, -1.0, 0.0) and env.gravity == (0.0, -9.81, 0.0)
+    planar = convert.to_environment(validate({"path": {"points_m": PLANAR}}).environment)
+    assert not isinstance(planar, SpatialEnvironment)
+
+
+def test_planar_canonical_form_has_no_3d_or_source_fields() -> None:
+    """poisson_ratio cannot change a planar design (no torsion), a uniform source is
+    today's field: left out, a planar request keeps the hash and stored designs it had."""
+    base = {"path": {"points_m": PLANAR}}
+    canonical = json.loads(convert.canonical_request(validate(base)))
+    assert "poisson_ratio" not in canonical["tentacle"]
+    assert "source" not in canonical["actuation"]
+    assert "max_pose_change" not in canonical["actuation"]
+    other_nu = validate({**base, "tentacle": {"poisson_ratio": 0.3}})
+    assert convert.canonical_request(other_nu) == convert.canonical_request(validate(base))
+    # in 3-D the Poisson ratio sets the torsion springs: part of the problem
+    a = validate({"path": {"points_m": SPATIAL}})
+    b = validate({"path": {"points_m": SPATIAL}, "tentacle": {"poisson_ratio": 0.3}})
+    assert convert.canonical_request(a) != convert.canonical_request(b)
+    coils = {"kind": "coils", "coils": [{"center_m": [0.1, 0.0, 0.0], "normal": [1, 0, 0],
+                                         "radius_m": 0.05, "turns": 100}]}
+    with_source = validate({**base, "actuation": {"source": coils}})
+    assert "source" in json.loads(convert.canonical_request(with_source))["actuation"]
+
+
+def test_planar_shapes_carry_no_3d_fields_on_the_wire() -> None:
+    shape = PredictedShape(step=1, joint_angles_rad=[0.1], points_m=[(0.0, 0.0), (0.0, -0.01)],
+                           stable=True, min_hessian_eigenvalue=1e-5, snap_through=False)
+    data = json.loads(shape.model_dump_json())
+    assert not {"frames", "joint_rotations_rad", "field_at_links_t"} & set(data)
+
+
+def test_max_pose_change_needs_magnets() -> None:
+    error = first_error({"path": {"points_m": PLANAR},
+                         "actuation": {"max_pose_change": {"angle_rad": 0.1}}})
+    assert "permanent magnets" in error["msg"]
+
+
+# -------------------------------------------------------------------- actuators
+def _builtin() -> dict[str, Any]:
+    actuators = pytest.importorskip("solvers.actuators")
+    return actuators.builtin()
+
+
+def test_builtin_actuators_are_listed_as_ready_sources() -> None:
+    """Each listed source goes into a request as it is, and turned back into a solvers
+    source it makes the same field as the built-in one (the wire form loses nothing)."""
+    builtin = _builtin()
+    listed = convert.builtin_actuators()
+    assert {a.name for a in listed} == set(builtin) and len(listed) >= 2
+    assert {a.source.kind for a in listed} >= {"coils", "permanent_magnets"}
+    points = np.array([[0.0, -0.02, 0.0], [0.005, -0.04, 0.003], [-0.01, -0.06, 0.01]])
+    for summary in listed:
+        ActuatorSummary.model_validate_json(summary.model_dump_json())
+        request = validate({"path": {"points_m": SPATIAL},
+                            "actuation": {"source": summary.source.model_dump(mode="json")}})
+        again = convert.to_source(request.actuation.source)
+        original = builtin[summary.name][1]
+        if summary.source.kind == "coils":
+            command = np.linspace(-1.0, 1.0, len(original.coils))
+        else:
+            command = np.array([[0.15 * (-1) ** i, -0.03, 0.0, 1.0, 0.0, 0.0, 0.0]
+                                for i in range(original.n_magnets)])
+        b0 = original.at(command, points, curvature=False).field_t
+        b1 = again.at(command, points, curvature=False).field_t
+        assert np.abs(b0).max() > 0
+        np.testing.assert_allclose(b1, b0, rtol=1e-12, atol=1e-15)
