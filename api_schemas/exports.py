@@ -18,7 +18,10 @@ Conventions (also written into every sheet's ``conventions``):
 
 Columns that do not apply are absent (JSON: the key is left out; CSV: no column): a planar
 design has no ``mz_a_m2``/``bz_mt``; a design without actuator commands has no command
-columns.
+columns. With coils a step carries ``currents_a`` (CSV ``i1_a``, ``i2_a``, ...), with
+magnets their poses (CSV ``magnet1_x_m`` ... ``magnet1_qz``); ``bx_mt`` ... are then the field
+at the tip link's centre. In 3-D a segment's ``angle_deg`` is unsigned (the angle between the
+moment and the segment's axis).
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field
 
 from ._base import ResponseModel
-from .responses import DesignResponse, Provenance
+from .responses import CoilCommand, DesignResponse, MagnetPose, Provenance
 
 ExportFormat = Literal["csv", "json"]
 ExportTable = Literal["segments", "steps"]
@@ -76,8 +79,16 @@ class StepRow(ResponseModel):
     angle_deg: float = Field(
         description="Direction of B(k) [deg], counter-clockwise from the world +x axis"
     )
-    # TODO(deliverable): actuator commands (DESIGN.md §9) go here as optional fields, e.g.
-    # currents_a: list[float] | None, flattened into i1_a, i2_a, ... columns in the CSV.
+    currents_a: list[float] | None = Field(
+        default=None,
+        description="With coils: the current of each coil [A], in the request's order (CSV "
+        "columns i1_a, i2_a, ...)",
+    )
+    magnets: list[MagnetPose] | None = Field(
+        default=None,
+        description="With permanent magnets: each magnet's pose (CSV columns magnet1_x_m, "
+        "..., magnet1_qw, magnet1_qx, magnet1_qy, magnet1_qz, ...)",
+    )
 
 
 class DesignExport(ResponseModel):
@@ -108,9 +119,11 @@ class DesignExport(ResponseModel):
             )
             for m in design.magnetization
         ]
+        commands = {c.step: c for c in design.actuation_commands or ()}
         steps = []
         for f in design.fields:
             b = [c * MT_PER_T for c in f.vector_t]
+            command = commands.get(f.step)
             steps.append(
                 StepRow(
                     step=f.step,
@@ -119,6 +132,14 @@ class DesignExport(ResponseModel):
                     bz_mt=_third(b),
                     magnitude_mt=math.sqrt(sum(c * c for c in b)),
                     angle_deg=math.degrees(math.atan2(b[1], b[0])),
+                    currents_a=(
+                        list(command.currents_a) if isinstance(command, CoilCommand) else None
+                    ),
+                    magnets=(
+                        list(command.magnets)
+                        if command is not None and not isinstance(command, CoilCommand)
+                        else None
+                    ),
                 )
             )
         return cls(
@@ -154,8 +175,21 @@ def _third(v: Sequence[float]) -> float | None:
     return float(v[2]) if len(v) > 2 else None
 
 
+def _flat(row: dict[str, Any]) -> dict[str, Any]:
+    """A row with its command lists as one column per value (a CSV cell holds one number)."""
+    out = {k: v for k, v in row.items() if k not in ("currents_a", "magnets")}
+    for c, current in enumerate(row.get("currents_a") or (), start=1):
+        out[f"i{c}_a"] = current
+    for m, pose in enumerate(row.get("magnets") or (), start=1):
+        for axis, value in zip("xyz", pose["position_m"], strict=True):
+            out[f"magnet{m}_{axis}_m"] = value
+        for part, value in zip(("qw", "qx", "qy", "qz"), pose["orientation"], strict=True):
+            out[f"magnet{m}_{part}"] = value
+    return out
+
+
 def _csv_table(rows: Iterable[BaseModel]) -> str:
-    dumped: list[dict[str, Any]] = [r.model_dump(exclude_none=True) for r in rows]
+    dumped: list[dict[str, Any]] = [_flat(r.model_dump(exclude_none=True)) for r in rows]
     # a column applies when any row has it; the model's field order is the column order
     columns = [name for name in (dumped[0] if dumped else {}) if name]
     for row in dumped[1:]:

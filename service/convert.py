@@ -234,7 +234,7 @@ def _spatial_obstacle(o: object) -> object:
 
     if isinstance(o, Obstacle):
         return geometry.Sphere(
-            center=np.asarray(o.center_m, dtype=np.float64), radius=o.radius_m
+            center=tuple(map(float, o.center_m)), radius=o.radius_m  # type: ignore[arg-type]
         )
     if isinstance(o, TubeObstacle):
         return geometry.Tube(
@@ -272,7 +272,9 @@ def to_obstacles(obstacles: Sequence[object], dimension: int = 2) -> tuple[objec
             else:  # the request's validation keeps 3-D kinds out of planar requests
                 raise ProblemError("a 3-D obstacle in a planar request", ())
         except ProblemError as exc:  # locate the offending obstacle, not just the list
-            raise ProblemError(str(exc), ("obstacles", i, *exc.location)) from exc
+            tail = exc.location[1:] if exc.location[:1] == ("obstacles",) else exc.location
+            raise ProblemError(str(exc), ("obstacles", i, *tail) if dimension == 3
+                               else ("obstacles", i)) from exc
     return tuple(out)
 
 

@@ -229,28 +229,33 @@ def robustness_lines(report: RobustnessReport | None) -> list[str]:
 
 def sheet_lines(result: DesignResponse) -> list[str]:
     """The fabrication and actuation sheet (docs/export.md): how to magnetise each segment,
-    what field to command at each step (A m^2, mT, degrees)."""
+    what field to command at each step (A m^2, mT, degrees); z columns in 3-D."""
     sheet = DesignExport.from_design(result)
+    spatial = bool(sheet.segments) and sheet.segments[0].mz_a_m2 is not None
+    angle = ("unsigned, in 3-D" if spatial else "counter-clockwise")
     lines = [
         "",
-        "magnetisation (segment 1 = tip; angle from the segment's axis, 0 = towards the tip, "
-        "counter-clockwise):",
+        f"magnetisation (segment 1 = tip; angle from the segment's axis, 0 = towards the tip, "
+        f"{angle}):",
         f"  {'segment':>7} {'angle [deg]':>12} {'mx [A m^2]':>12} {'my [A m^2]':>12} "
-        f"{'|m| [A m^2]':>12}",
+        + (f"{'mz [A m^2]':>12} " if spatial else "") + f"{'|m| [A m^2]':>12}",
     ]
     lines += [
         f"  {r.segment:>7} {r.angle_deg:>12.1f} {r.mx_a_m2:>12.4g} {r.my_a_m2:>12.4g} "
-        f"{r.magnitude_a_m2:>12.4g}"
+        + (f"{r.mz_a_m2:>12.4g} " if r.mz_a_m2 is not None else "")
+        + f"{r.magnitude_a_m2:>12.4g}"
         for r in sheet.segments
     ]
     lines += [
         "",
-        "field per insertion step (world frame; angle counter-clockwise from +x):",
-        f"  {'step':>7} {'|B| [mT]':>12} {'angle [deg]':>12} {'Bx [mT]':>12} {'By [mT]':>12}",
+        "field per insertion step (world frame; angle counter-clockwise from +x"
+        + (", of the field's x-y part):" if spatial else "):"),
+        f"  {'step':>7} {'|B| [mT]':>12} {'angle [deg]':>12} {'Bx [mT]':>12} {'By [mT]':>12}"
+        + (f" {'Bz [mT]':>12}" if spatial else ""),
     ]
     lines += [
         f"  {r.step:>7} {r.magnitude_mt:>12.2f} {r.angle_deg:>12.1f} {r.bx_mt:>12.2f} "
-        f"{r.by_mt:>12.2f}"
+        f"{r.by_mt:>12.2f}" + (f" {r.bz_mt:>12.2f}" if r.bz_mt is not None else "")
         for r in sheet.steps
     ]
     return lines

@@ -260,3 +260,39 @@ def test_builtin_actuators_are_listed_as_ready_sources() -> None:
         b1 = again.at(command, points, curvature=False).field_t
         assert np.abs(b0).max() > 0
         np.testing.assert_allclose(b1, b0, rtol=1e-12, atol=1e-15)
+
+
+# ---------------------------------------------------------------- commands sheet
+def _response_with(commands: list[dict[str, Any]]) -> Any:
+    from api_schemas import DesignResponse
+
+    shape = {"step": 1, "joint_angles_rad": [0.0], "points_m": [[0, 0, 0], [0, -0.014, 0]],
+             "stable": True, "min_hessian_eigenvalue": 1e-5, "snap_through": False}
+    return DesignResponse.model_validate({
+        "id": "x", "created_at": "2026-01-01T00:00:00Z", "status": "converged", "message": "",
+        "magnetization": [{"segment": 1, "vector_a_m2": [0.0, -0.001, 0.0005], "angle_rad": 0.4}],
+        "fields": [{"step": 1, "vector_t": [0.001, 0.002, -0.003]}],
+        "shapes": [shape], "desired": {"joint_angles_rad": [0.0], "points_m": [[0, 0, 0]]},
+        "metrics": dict.fromkeys(("tip_rms_x_m", "shape_rms_x_m", "final_tip_x_m", "tip_rms_m",
+                                  "shape_rms_m", "final_tip_m", "residual_norm_n_m")),
+        "diagnostics": {"iterations": 0, "solve_time_s": None, "starts": 1},
+        "actuation_commands": commands,
+    })
+
+
+def test_the_sheet_lists_the_commands_per_step() -> None:
+    import csv
+    import io
+
+    from api_schemas import DesignExport, MagnetCommand
+
+    coils = DesignExport.from_design(_response_with([{"step": 1, "currents_a": [1.5, -2.25]}]))
+    (row,) = csv.DictReader(io.StringIO(coils.to_csv("steps")))
+    assert (float(row["i1_a"]), float(row["i2_a"])) == (1.5, -2.25)
+    assert float(row["bz_mt"]) == pytest.approx(-3.0)
+    pose = {"position_m": [0.12, -0.03, 0.05], "orientation": [0.5, 0.5, 0.5, 0.5]}
+    design = _response_with([{"step": 1, "magnets": [pose]}])
+    assert isinstance(design.actuation_commands[0], MagnetCommand)
+    (row,) = csv.DictReader(io.StringIO(DesignExport.from_design(design).to_csv("steps")))
+    assert [float(row[f"magnet1_{a}_m"]) for a in "xyz"] == pose["position_m"]
+    assert [float(row[f"magnet1_{q}"]) for q in ("qw", "qx", "qy", "qz")] == pose["orientation"]
