@@ -22,6 +22,7 @@ import pydantic
 
 from api_schemas import (
     Accepted,
+    ActuatorSummary,
     DesignExport,
     DesignList,
     DesignRequest,
@@ -307,6 +308,21 @@ def parse_scenarios(response: httpx.Response) -> list[ScenarioSummary]:
         ) from exc
 
 
+_ACTUATOR_LIST: Final = pydantic.TypeAdapter(list[ActuatorSummary])
+
+
+def parse_actuators(response: httpx.Response) -> list[ActuatorSummary]:
+    """The body of ``GET /v1/actuators``: a JSON array of built-in actuators."""
+    try:
+        return _ACTUATOR_LIST.validate_json(response.content)
+    except pydantic.ValidationError as exc:
+        raise errors.APIResponseValidationError(
+            f"GET {response.request.url} answered {response.status_code} with a body that is "
+            f"not a list of ActuatorSummary: {exc.errors()[0]['msg']}",
+            response=response,
+        ) from exc
+
+
 # --------------------------------------------------------------------------- operations
 
 
@@ -385,6 +401,10 @@ def scenarios_call() -> Call[list[ScenarioSummary]]:
 
 def scenario_call(name: str) -> Call[DesignRequest]:
     return Call("GET", make_path("/scenarios/{}", name), _parser(DesignRequest))
+
+
+def actuators_call() -> Call[list[ActuatorSummary]]:
+    return Call("GET", "/actuators", parse_actuators)
 
 
 # --------------------------------------------------------------------------- jobs and sweeps

@@ -12,6 +12,7 @@ import httpx
 
 from api_schemas import (
     Accepted,
+    ActuatorSummary,
     DesignExport,
     DesignList,
     DesignRequest,
@@ -136,6 +137,11 @@ class DesignClient:
     def scenario(self, name: str, *, timeout: TimeoutLike = None) -> DesignRequest:
         """``GET /v1/scenarios/{name}``: a built-in scenario as a ready request."""
         return self._send(_base.scenario_call(name), timeout)
+
+    def actuators(self, *, timeout: TimeoutLike = None) -> list[ActuatorSummary]:
+        """``GET /v1/actuators``: the built-in actuators; put one's ``source`` into a
+        request's ``actuation.source``."""
+        return self._send(_base.actuators_call(), timeout)
 
     # ------------------------------------------------------------------ jobs and sweeps
     def submit(self, request: DesignRequestLike, *, timeout: TimeoutLike = None) -> Accepted:

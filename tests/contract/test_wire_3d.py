@@ -233,7 +233,8 @@ def test_max_pose_change_needs_magnets() -> None:
 
 # -------------------------------------------------------------------- actuators
 def _builtin() -> dict[str, Any]:
-    actuators = pytest.importorskip("solvers.actuators")
+    from solvers import actuators
+
     return actuators.builtin()
 
 

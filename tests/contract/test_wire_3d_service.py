@@ -68,7 +68,6 @@ def test_mixed_dimensions_answer_a_problem_document_naming_the_vector(
 
 
 def test_actuators_are_listed(client: TestClient) -> None:
-    pytest.importorskip("solvers.actuators")
     response = client.get("/v1/actuators")
     assert response.status_code == 200, response.text
     listed = response.json()
@@ -191,3 +190,23 @@ def test_a_3d_design_end_to_end(client: TestClient) -> None:
     for claimed, redone in zip(result.shapes, again.shapes, strict=True):
         assert claimed.frames is not None
         np.testing.assert_allclose(redone.points_m, claimed.points_m, atol=1e-8)
+
+
+def test_the_client_speaks_3d(client: TestClient) -> None:
+    """The Python client's typed models carry a 3-D simulation and the actuator list."""
+    import client as api_client
+    from api_schemas import SimulationRequest
+    from client.geometry import points_path
+
+    with api_client.DesignClient("http://testserver", http_client=client) as api:
+        request = SimulationRequest.model_validate({
+            "magnetization": {"mode": "axial"}, "fields_t": [[0.004, 0.0, 0.003]],
+            "path": points_path([[0.0, 0.0, 0.0], [0.002, -0.0138, 0.0015]]).model_dump(),
+            "tentacle": {"links_per_segment": 1},
+        })
+        result = api.simulate(request)
+        assert result.shapes[0].frames is not None and len(result.shapes[0].points_m[0]) == 3
+        assert result.metrics is not None and result.metrics.tip_rms_x_m is None
+        assert result.desired is not None and result.desired.joint_rotations_rad is not None
+        listed = api.actuators()
+        assert {a.source.kind for a in listed} >= {"coils", "permanent_magnets"}
