@@ -101,6 +101,13 @@ def expand(request: SweepRequest, settings: Settings) -> list[SweepEntry]:
                                msg=f"at most {settings.max_sweep_items} items on this server")],
         )
     base = request.base.model_dump(mode="json")
+    if request.base.path is None:
+        # the paths decide each item's dimension (DESIGN.md §8): leave the environment's
+        # defaults to it, or a 3-D path would meet the planar defaults as a mixed request
+        for name in ("gravity_m_per_s2", "insertion_direction"):
+            if (name not in request.base.environment.model_fields_set
+                    and f"environment.{name}" not in keys):
+                base["environment"].pop(name)
     base_json = json.dumps(base)
     path_dumps = [p.model_dump(mode="json") for p in paths] if paths is not None else [None]
     # a key that names nothing in the base is wrong for every item: say so once

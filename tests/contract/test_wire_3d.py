@@ -297,3 +297,18 @@ def test_the_sheet_lists_the_commands_per_step() -> None:
     (row,) = csv.DictReader(io.StringIO(DesignExport.from_design(design).to_csv("steps")))
     assert [float(row[f"magnet1_{a}_m"]) for a in "xyz"] == pose["position_m"]
     assert [float(row[f"magnet1_{q}"]) for q in ("qw", "qx", "qy", "qz")] == pose["orientation"]
+
+
+def test_a_sweep_of_3d_and_planar_paths_gives_each_item_its_dimension() -> None:
+    """A base without a path leaves the environment's defaults to each path's dimension
+    (before: the planar defaults met a 3-D path as a mixed request, a 422)."""
+    from api_schemas import SweepRequest
+    from service import Settings, sweeps
+
+    request = SweepRequest.model_validate_json(json.dumps({
+        "base": {"tentacle": {"n_segments": 2}},
+        "paths": [{"points_m": PLANAR}, {"points_m": SPATIAL}],
+    }))
+    items = sweeps.expand(request, Settings())
+    assert [e.body.dimension for e in items] == [2, 3]
+    assert items[1].body.environment.gravity_m_per_s2 == [0.0, -9.81, 0.0]
