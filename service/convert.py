@@ -509,7 +509,26 @@ def _source_kwargs(request: DesignRequest) -> dict[str, object]:
     return extra
 
 
-def planar_source_warning(result: object) -> str:
+def _out_of_plane(
+    result: object, environment: object, source: object
+) -> tuple[float | None, float | None]:
+    """(max |B_z| [T], max |F_z| [N]) of a planar design's insertion in its source's field
+    (solvers.fieldload.out_of_plane), or (None, None) where the result lacks what it needs."""
+    tentacle = getattr(result, "tentacle", None)
+    commands = getattr(result, "commands", None)
+    if tentacle is None or commands is None:
+        return None, None
+    from solvers import fieldload
+
+    bz, fz = fieldload.out_of_plane(
+        tentacle, environment, result.magnetization, source, commands, result.shapes  # type: ignore[attr-defined]
+    )
+    return bz, fz
+
+
+def planar_source_warning(
+    result: object, environment: object = None, source: object = None
+) -> str:
     """§9: a planar request with a non-uniform source is solved in z = 0 with the in-plane
     components of the field and its gradient; the warning says what the plane leaves out.
 
@@ -517,6 +536,8 @@ def planar_source_warning(result: object) -> str:
     as ``out_of_plane_field_t`` / ``out_of_plane_force_n`` (None until they do)."""
     field_t = getattr(result, "out_of_plane_field_t", None)
     force_n = getattr(result, "out_of_plane_force_n", None)
+    if field_t is None and source is not None:
+        field_t, force_n = _out_of_plane(result, environment, source)
     text = (
         "a planar request with a non-uniform actuation.source is solved in the plane z = 0, "
         "with the in-plane components of the field and its gradient"
@@ -957,7 +978,7 @@ def to_design_response(
     if isinstance(source, field_sources.Uniform):
         source = None
     if source is not None and not spatial:
-        extra_warnings = [*extra_warnings, planar_source_warning(result)]
+        extra_warnings = [*extra_warnings, planar_source_warning(result, environment, source)]
     return DesignResponse(
         id=design_id,
         created_at=created_at,
@@ -1041,7 +1062,9 @@ def to_rod_validation(rod: RodCheck) -> RodValidation:
             )
             for shape, points, converged in zip(rod.shapes, rod.points, rod.converged, strict=True)
         ],
-        metrics=to_metrics(rod.metrics),
+        metrics=to_metrics(
+            rod.metrics, spatial=bool(rod.points) and np.asarray(rod.points[0]).shape[1] == 3
+        ),
         deviation_rms_m=_finite(rod.deviation_rms),
     )
 

@@ -312,3 +312,34 @@ def test_a_sweep_of_3d_and_planar_paths_gives_each_item_its_dimension() -> None:
     items = sweeps.expand(request, Settings())
     assert [e.body.dimension for e in items] == [2, 3]
     assert items[1].body.environment.gravity_m_per_s2 == [0.0, -9.81, 0.0]
+
+
+def test_a_planar_design_in_a_coil_field_warns_what_the_plane_leaves_out() -> None:
+    """§9: a planar request with a non-uniform source is solved in z = 0; the warning gives
+    the largest out-of-plane field, here checked against the coils' field evaluated
+    directly at the reached shapes' link centres."""
+    import re
+    from types import SimpleNamespace
+
+    from solvers import actuators
+    from solvers.forward import insert
+    from solvers.model import Environment, Tentacle, axial_magnetization
+
+    coils = actuators.builtin()["eight_coil"][1]
+    tentacle = Tentacle(n_segments=2, links_per_segment=1)
+    environment = Environment()
+    mu = axial_magnetization(tentacle, environment)
+    commands = np.array([[0.3, -0.2, 0.1, 0.0, 0.4, -0.1, 0.2, 0.1],
+                         [0.5, -0.3, 0.2, 0.1, 0.6, -0.2, 0.3, 0.0]])
+    shapes = insert(tentacle, environment, mu, commands, source=coils).shapes
+    result = SimpleNamespace(tentacle=tentacle, commands=commands, magnetization=mu,
+                             shapes=shapes)
+    text = convert.planar_source_warning(result, environment, coils)
+    claimed_mt = float(re.search(r"field of up to ([0-9.e+-]+) mT", text).group(1))
+    bz = 0.0
+    for k, shape in enumerate(shapes):
+        p = np.asarray(shape.points)
+        centres = np.column_stack([0.5 * (p[:-1] + p[1:]), np.zeros(len(p) - 1)])
+        bz = max(bz, float(np.abs(coils.at(commands[k], centres).field_t[:, 2]).max()))
+    assert bz > 1e-6  # the test means something: the coils do have a z field here
+    assert claimed_mt == pytest.approx(bz * 1e3, rel=2e-3)
