@@ -6,6 +6,7 @@ numerical stack. The OpenAPI document is generated from these models.
 
 from ._base import RequestModel, ResponseModel
 from .actuators import (
+    BuiltinSource,
     CoilSpec,
     CoilsSource,
     DipoleCoilSpec,
@@ -136,6 +137,7 @@ __all__ = [
     "Assessment",
     "AxialMagnetization",
     "Baseline",
+    "BuiltinSource",
     "CandidateFault",
     "CandidateSummary",
     "CircleObstacle",

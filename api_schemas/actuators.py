@@ -226,7 +226,24 @@ class PermanentMagnetsSource(RequestModel):
     magnets: Annotated[list[MagnetSpec], Field(min_length=1, max_length=MAX_MAGNETS)]
 
 
+class BuiltinSource(RequestModel):
+    """A built-in actuator by name (``GET /v1/actuators`` lists them with their geometry):
+    the same as sending its ``source`` in full."""
+
+    kind: Literal["builtin"] = "builtin"
+    name: Annotated[
+        str,
+        Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$",
+              description="Name of a built-in actuator, e.g. 'eight_coil'"),
+    ]
+
+
 FieldSource = Annotated[
+    UniformSource | CoilsSource | PermanentMagnetsSource | BuiltinSource,
+    Field(discriminator="kind"),
+]
+# what GET /v1/actuators gives: a source in full, never a name
+DescribedSource = Annotated[
     UniformSource | CoilsSource | PermanentMagnetsSource, Field(discriminator="kind")
 ]
 
@@ -256,8 +273,10 @@ class PoseChangeSpec(RequestModel):
 
 
 __all__ = [
+    "BuiltinSource",
     "CoilSpec",
     "CoilsSource",
+    "DescribedSource",
     "DipoleCoilSpec",
     "DipoleSpec",
     "FieldSource",

@@ -585,7 +585,8 @@ class ActuationSpec(RequestModel):
         description="What makes the field (DESIGN.md §9): a homogeneous field designed per "
         "step (default), coils whose currents are designed, or permanent magnets whose "
         "poses are designed; given in 3-D coordinates [m] also for a planar request (solved "
-        "in z = 0). GET /v1/actuators lists built-in ones",
+        "in z = 0). GET /v1/actuators lists built-in ones, which may also be named: "
+        "{\"kind\": \"builtin\", \"name\": ...}",
     )
     max_pose_change: PoseChangeSpec | None = Field(
         default=None,
@@ -594,7 +595,10 @@ class ActuationSpec(RequestModel):
 
     @model_validator(mode="after")
     def _check_pose_change(self) -> ActuationSpec:
-        if self.max_pose_change is not None and self.source.kind != "permanent_magnets":
+        # a built-in actuator is checked once resolved (the service knows what it is)
+        if self.max_pose_change is not None and self.source.kind not in (
+            "permanent_magnets", "builtin"
+        ):
             raise ValueError(
                 "max_pose_change bounds the moves of permanent magnets; the source is "
                 f"{self.source.kind!r}"

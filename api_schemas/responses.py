@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 from pydantic import Field
 
 from ._base import ResponseModel
-from .actuators import FieldSource
+from .actuators import DescribedSource
 
 Vector = tuple[float, float] | tuple[float, float, float]
 """A planar vector (2 components) or, in a 3-D design (DESIGN.md §8), a spatial one (3)."""
@@ -555,7 +555,7 @@ class ActuatorSummary(ResponseModel):
 
     name: str
     description: str = Field(description="What it is and how it is built (geometry, units)")
-    source: FieldSource = Field(description="The actuator as an actuation.source")
+    source: DescribedSource = Field(description="The actuator as an actuation.source")
 
 
 class Health(ResponseModel):

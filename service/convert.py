@@ -29,6 +29,7 @@ from api_schemas import (
     Assessment,
     AxialMagnetization,
     Baseline,
+    BuiltinSource,
     CandidateFault,
     CandidateSummary,
     CoilCommand,
@@ -75,7 +76,7 @@ from api_schemas import (
     WallObstacle,
 )
 from api_schemas import ErrorSpread as WireSpread
-from api_schemas.actuators import DipoleCoilSpec, DipoleSpec, WorkspaceBox
+from api_schemas.actuators import DescribedSource, DipoleCoilSpec, DipoleSpec, WorkspaceBox
 from api_schemas.responses import Certificate
 from service.problems import INVALID_PROBLEM, LIMIT_EXCEEDED, SOLVER_FAILED, ProblemException
 from service.provenance import design_provenance
@@ -284,6 +285,15 @@ def to_source(spec: FieldSource) -> field_sources.Source | None:
     solvers' default, so a uniform request is exactly today's problem)."""
     if isinstance(spec, UniformSource):
         return None
+    if isinstance(spec, BuiltinSource):
+        builtin = _builtin_sources()
+        if spec.name not in builtin:
+            raise ProblemError(
+                f"no built-in actuator named {spec.name!r}; the built-in ones are "
+                f"{', '.join(sorted(builtin)) or 'none'} (GET /v1/actuators)",
+                ("actuation", "source", "name"),
+            )
+        return builtin[spec.name][1]  # type: ignore[return-value]
     try:
         if isinstance(spec, CoilsSource):
             coils: list[field_sources.Coil] = []
@@ -332,7 +342,7 @@ def to_source(spec: FieldSource) -> field_sources.Source | None:
         raise ProblemError(str(exc), ("actuation", "source", *exc.location)) from exc
 
 
-def from_source(source: object) -> FieldSource:
+def from_source(source: object) -> DescribedSource:
     """The wire form of a solvers source (the built-in actuators of ``GET /v1/actuators``)."""
     if isinstance(source, field_sources.Coils):
         coils: list[LoopCoilSpec | DipoleCoilSpec] = []
@@ -388,19 +398,22 @@ def from_source(source: object) -> FieldSource:
     return UniformSource()
 
 
-def builtin_actuators() -> list[ActuatorSummary]:
-    """The built-in actuators of ``solvers.actuators.builtin()`` in their wire form (none
-    in a build without that module)."""
+def _builtin_sources() -> dict[str, tuple[str, object]]:
+    """``solvers.actuators.builtin()`` (empty in a build without that module)."""
     try:
         from solvers import actuators
     except ModuleNotFoundError as exc:
         if exc.name != "solvers.actuators":
             raise
-        return []
+        return {}
+    return actuators.builtin()  # type: ignore[return-value]
 
+
+def builtin_actuators() -> list[ActuatorSummary]:
+    """The built-in actuators of ``solvers.actuators.builtin()`` in their wire form."""
     return [
         ActuatorSummary(name=name, description=description, source=from_source(source))
-        for name, (description, source) in actuators.builtin().items()
+        for name, (description, source) in _builtin_sources().items()
     ]
 
 
@@ -499,6 +512,13 @@ def _source_kwargs(request: DesignRequest) -> dict[str, object]:
             f"actuation.source {request.actuation.source.kind!r}: designs with field sources "
             "other than the uniform field are not available in this version",
             ("actuation", "source"),
+        )
+    if request.actuation.max_pose_change is not None and not isinstance(
+        source, field_sources.PermanentMagnets
+    ):
+        raise ProblemError(
+            "max_pose_change bounds the moves of permanent magnets; this source has none",
+            ("actuation", "max_pose_change"),
         )
     extra: dict[str, object] = {"source": source}
     if request.actuation.max_pose_change is not None and "max_pose_change" in {

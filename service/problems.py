@@ -64,7 +64,7 @@ _UNION_TAGS = {
     "path": {"points", "angles"},
     "magnetization": {"optimize", "axial", "fixed"},
     "obstacles": {"circle", "wall", "tube", "lumen", "mesh"},  # after the index: obstacles.3.wall
-    "source": {"uniform", "coils", "permanent_magnets"},
+    "source": {"uniform", "coils", "permanent_magnets", "builtin"},
     "coils": {"loop", "dipoles"},  # after the index: source.coils.0.loop.radius_m
 }
 

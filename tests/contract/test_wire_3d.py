@@ -343,3 +343,22 @@ def test_a_planar_design_in_a_coil_field_warns_what_the_plane_leaves_out() -> No
         bz = max(bz, float(np.abs(coils.at(commands[k], centres).field_t[:, 2]).max()))
     assert bz > 1e-6  # the test means something: the coils do have a z field here
     assert claimed_mt == pytest.approx(bz * 1e3, rel=2e-3)
+
+
+def test_a_builtin_actuator_may_be_named() -> None:
+    from solvers import sources
+    from solvers.errors import ProblemError
+
+    named = validate({"path": {"points_m": SPATIAL},
+                      "actuation": {"source": {"kind": "builtin", "name": "eight_coil"}}})
+    source = convert.to_source(named.actuation.source)
+    assert source is _builtin()["eight_coil"][1] and isinstance(source, sources.Coils)
+    unknown = validate({"path": {"points_m": SPATIAL},
+                        "actuation": {"source": {"kind": "builtin", "name": "octomag"}}})
+    with pytest.raises(ProblemError) as info:
+        convert.to_source(unknown.actuation.source)
+    assert info.value.location == ("actuation", "source", "name")
+    assert "eight_coil" in str(info.value) and "dual_magnet" in str(info.value)
+    error = first_error({"path": {"points_m": SPATIAL},
+                         "actuation": {"source": {"kind": "builtin", "name": "a b"}}})
+    assert error["loc"] == ("actuation", "source", "name")
