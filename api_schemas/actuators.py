@@ -1,12 +1,11 @@
 """Request models of `actuation.source` (DESIGN.md §9): uniform field, coil sets, magnets.
 
-Not yet referenced by `requests.py`: the integrator wires `FieldSource` into
-`ActuationSpec.source` (default `UniformSource()`) and `PoseChangeSpec` into
-`ActuationSpec.max_pose_change`. Sources are always given in 3-D world coordinates [m];
-`solvers.sources` holds the matching numerical types (service/convert.py maps one to the
-other). Positions of coils and magnets may lie up to 2 m from the insertion point (a coil
-system's frame is far larger than the tentacle's workspace); beyond that a length is taken
-for millimetres sent as metres (error type ``not_metres``).
+`ActuationSpec.source` (requests.py) is a `FieldSource` (default `UniformSource()`),
+`ActuationSpec.max_pose_change` a `PoseChangeSpec`. Sources are always given in 3-D world
+coordinates [m]; `solvers.sources` holds the matching numerical types (service/convert.py
+maps one to the other). Positions of coils and magnets may lie up to 2 m from the insertion
+point (a coil system's frame is far larger than the tentacle's workspace); beyond that a
+length is taken for millimetres sent as metres (error type ``not_metres``).
 """
 
 from __future__ import annotations
