@@ -362,3 +362,28 @@ def test_a_builtin_actuator_may_be_named() -> None:
     error = first_error({"path": {"points_m": SPATIAL},
                          "actuation": {"source": {"kind": "builtin", "name": "a b"}}})
     assert error["loc"] == ("actuation", "source", "name")
+
+
+@pytest.mark.parametrize(
+    ("extra", "loc"),
+    [
+        ({"obstacles": [{"mesh": {"vertices_m": [[0.02, 0, 0], [0.02, -0.01, 0], [0.02, -0.02, 0]],
+                                  "triangles": [[0, 1, 2]]}}]},
+         ["body", "obstacles", 0, "mesh", "triangles", 0]),
+        ({"obstacles": [{"lumen": {"centerline_m": [[0.05, 0, 0], [0.05, -0.05, 0]],
+                                   "radius_m": 0.002}}]},
+         ["body", "obstacles", 0]),
+        ({"path": {"points_m": [[0.01, 0, 0], [0.01, -0.03, 0]]}},
+         ["body", "path", "points_m", 0]),
+    ],
+    ids=["collinear-triangle", "path-outside-the-lumen", "path-off-the-insertion-point"],
+)
+def test_impossible_3d_problems_are_located_422s(extra: dict[str, Any], loc: list[Any]) -> None:
+    """Valid JSON, no physical problem: the solvers' refusal reaches the wire located."""
+    from service.problems import ProblemException
+
+    request = validate({"path": {"points_m": SPATIAL}, **extra})
+    with pytest.raises(ProblemException) as info:
+        convert.to_problem(request, max_segments=16)
+    assert info.value.status == 422
+    assert info.value.errors is not None and info.value.errors[0].loc == loc
