@@ -16,6 +16,7 @@ import pydantic
 
 from api_schemas import (
     MAX_SEGMENTS,
+    ActuatorSummary,
     DesignRequest,
     DesignResponse,
     FieldError,
@@ -140,6 +141,10 @@ class Local:
             raise CommandError(f"404 Not Found: no scenario named {name!r} "
                                f"(built-in: {', '.join(names)})")
         return convert.load_scenario(name).request.model_dump(mode="json")
+
+    def actuators(self) -> list[ActuatorSummary]:
+        """What ``GET /v1/actuators`` lists."""
+        return convert.builtin_actuators()
 
     def close(self) -> None:
         pass

@@ -6,6 +6,7 @@ import math
 from collections.abc import Sequence
 
 from api_schemas import (
+    ActuatorSummary,
     Assessment,
     CoilCommand,
     DesignExport,
@@ -295,4 +296,15 @@ def scenarios_table(scenarios: Sequence[ScenarioSummary]) -> str:
     for s in scenarios:
         n = "-" if s.n_segments is None else str(s.n_segments)
         lines.append(f"{s.name:<8}{n:>9}{s.n_obstacles:>10}  {s.title or s.description}")
+    return "\n".join(lines)
+
+
+def actuators_table(actuators: Sequence[ActuatorSummary]) -> str:
+    """Name, kind, size (coils or magnets) and description of each built-in actuator."""
+    lines = [f"{'name':<22}{'kind':<19}{'parts':>6}  description"]
+    for a in actuators:
+        source = a.source
+        parts = (len(source.coils) if source.kind == "coils"
+                 else len(source.magnets) if source.kind == "permanent_magnets" else 0)
+        lines.append(f"{a.name:<22}{source.kind:<19}{parts:>6}  {a.description}")
     return "\n".join(lines)

@@ -28,7 +28,7 @@ from api_schemas import DesignExport, DesignResponse, SimulationResponse, Sweep
 from ._errors import EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE, CommandError
 from ._progress import Progress, ProgressBar
 from ._serve_help import ServeHelp
-from ._tables import design_table, scenarios_table, simulation_table
+from ._tables import actuators_table, design_table, scenarios_table, simulation_table
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 
@@ -187,6 +187,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     scenarios.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
+    actuators = commands.add_parser(
+        "actuators", parents=[where], help="list the built-in actuators",
+        description="List the built-in coil systems and magnet arrangements (name, kind, "
+        "geometry); put one into a request as \"actuation\": {\"source\": {\"kind\": "
+        "\"builtin\", \"name\": NAME}}.",
+    )
+    actuators.add_argument("--json", action="store_true",
+                           help="print JSON (each with its full source) instead of a table")
+
     precompile = commands.add_parser(
         "precompile", help="compile the convex subproblems of some sizes, once per machine",
         description="Compile the design's convex subproblems for these tentacle sizes into "
@@ -242,6 +251,9 @@ class Remote:
 
     def scenario(self, name: str) -> dict[str, Any]:
         return self.api.scenario(name).model_dump(mode="json")
+
+    def actuators(self) -> list[Any]:
+        return self.api.actuators()
 
     def close(self) -> None:
         self.api.close()
@@ -473,6 +485,19 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_actuators(args: argparse.Namespace) -> int:
+    backend = _backend(args)
+    try:
+        items = backend.actuators()
+    finally:
+        backend.close()
+    if args.json:
+        print(json.dumps([a.model_dump(mode="json") for a in items], indent=2))
+    else:
+        print(actuators_table(items))
+    return EXIT_OK
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from service import run  # the service's own entry point: settings, pool, uvicorn
 
@@ -506,7 +531,7 @@ def cmd_precompile(args: argparse.Namespace) -> int:
 
 COMMANDS = {"serve": cmd_serve, "design": cmd_design, "simulate": cmd_simulate,
             "sweep": cmd_sweep, "export": cmd_export, "scenarios": cmd_scenarios,
-            "precompile": cmd_precompile}
+            "actuators": cmd_actuators, "precompile": cmd_precompile}
 
 
 def _describe(error: client.DesignError) -> tuple[str, int]:

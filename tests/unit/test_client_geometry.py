@@ -216,3 +216,15 @@ def test_cli_designs_in_3d_at_small_n(tmp_path: Path,
     assert len(result["shapes"][-1]["points_m"][0]) == 3 and "frames" in result["shapes"][-1]
     assert all(len(m["vector_a_m2"]) == 3 for m in result["magnetization"])
     assert result["metrics"]["shape_rms_x_m"] is None
+
+
+def test_cli_lists_the_builtin_actuators(capsys: pytest.CaptureFixture[str]) -> None:
+    from api_schemas import ActuatorSummary
+
+    main = importlib.import_module("tentacle_cli.main")
+    assert main.main(["actuators", "--local", "--json"]) == 0
+    listed = [ActuatorSummary.model_validate(a) for a in json.loads(capsys.readouterr().out)]
+    assert {a.source.kind for a in listed} >= {"coils", "permanent_magnets"}
+    assert main.main(["actuators", "--local"]) == 0
+    table = capsys.readouterr().out
+    assert all(a.name in table for a in listed)
