@@ -383,3 +383,102 @@ def test_check_on_rod_takes_a_3d_design() -> None:
     assert check.metrics.final_tip == pytest.approx(
         float(np.linalg.norm(rod.shapes[-1].points[-1] - final.points[-1])), rel=1e-12
     )
+
+
+def test_the_compiled_softest_mode_is_the_dense_eigensolvers() -> None:
+    """BlockTridiagonal.lowest (bisection on the inertia count, inverse iteration, Rayleigh
+    quotient; what the 3-D Newton and the saddle escape use) against LAPACK's eigh."""
+    from solvers.spatial import BlockTridiagonal
+
+    rng = np.random.default_rng(7)
+    for N in (1, 2, 5, 24):
+        for _ in range(3):
+            D = rng.normal(size=(N, 3, 3))
+            D = D + np.swapaxes(D, 1, 2)
+            H = BlockTridiagonal(D, rng.normal(size=(N - 1, 3, 3)))
+            w, V = np.linalg.eigh(H.full())
+            lam, v = H.lowest()
+            assert lam == pytest.approx(w[0], rel=1e-12, abs=1e-12)
+            assert abs(abs(float(v.reshape(-1) @ V[:, 0])) - 1.0) < 1e-12
+            flat = v.reshape(-1)
+            assert flat[np.argmax(np.abs(flat))] > 0.0  # the sign convention
+
+
+def test_the_3d_ramp_predictor_is_the_equilibrium_tangent() -> None:
+    """The predictor direction (SpatialFamily.tangent: H^-1 of d(gradient)/ds) against
+    finite differences of equilibria re-solved along the field ramp B + s dB."""
+    from solvers.chains import SpatialFamily
+    from solvers.forward import DEFAULT_OPTIONS
+
+    t, env, mu, B = _random_3d(2)
+    st = insert(t, env, mu, B).states[-1]
+    ch, eq = st.chain, st.equilibrium
+    dB = np.array([0.002, -0.001, 0.0015])
+    fam = SpatialFamily(t, env, mu, DEFAULT_OPTIONS.newton)
+    v = fam.tangent(eq, fam.ramp_rate(ch, dB))
+    h = 1e-5
+
+    def at(s):
+        e = equilibrium(ch, eq.phi, mu, B[-1] + s * dB)
+        return Rotation.from_matrix(np.swapaxes(eq.R, 1, 2) @ e.R).as_rotvec()
+
+    fd = (at(h) - at(-h)) / (2 * h)
+    assert np.abs(fd - v).max() < 1e-6 * np.abs(v).max()
+    # and the predicted point, retracted on SO(3), is first-order accurate
+    pred = fam.advance(eq.R, v, 1e-3)
+    e = equilibrium(ch, eq.phi, mu, B[-1] + 1e-3 * dB)
+    assert fam.distance(pred, e.R) < 1e-3 * fam.magnitude(v) * 1e-2
+
+
+def test_3d_ramp_field_deadline_and_budget() -> None:
+    from dataclasses import replace
+
+    from solvers.errors import OutOfTime
+    from solvers.forward import DEFAULT_OPTIONS, ramp_field
+
+    t, env, mu, B = _random_3d(0)
+    ins = insert(t, env, mu, B)
+    st = ins.states[-1]
+    # ramping back to where the run started from (B(n-1)) and forth reaches the same shape
+    back, _ = ramp_field(st.chain, st.equilibrium, mu, B[-1], B[-2])
+    forth, snapped = ramp_field(st.chain, back, mu, B[-2], B[-1])
+    assert not snapped
+    assert np.abs(forth.phi - st.equilibrium.phi).max() < 1e-8
+    with pytest.raises(OutOfTime):
+        insert(t, env, mu, B, deadline=0.0)
+    starved = insert(t, env, mu, B, (), replace(DEFAULT_OPTIONS, max_continuation_steps=1))
+    assert not starved.success and starved.continuation_steps <= 3 * t.n_segments + 3
+    for s in starved.shapes:
+        assert np.all(np.isfinite(s.points)) and s.frames.shape == (len(s.joint_angles), 4)
+
+
+def test_a_planar_insertion_that_loses_stability_out_of_the_plane_snaps_in_3d() -> None:
+    """Found by search (seed 23 of the in-plane family above, one link per segment): the
+    planar insertion is smooth and stable, but at the end of the second push-out (under
+    B(1)) its equilibrium is unstable out of the plane (lambda_min < 0 in 3-D, > 0 in 2-D):
+    the 3-D insertion must report a snap-through at step 2."""
+    from solvers.chain import Chain, minimize
+
+    rng = np.random.default_rng(23)
+    n = 4
+    fm = rng.choice([0.001, 0.0015, 0.002, 0.003])
+    ang = rng.uniform(-math.pi, math.pi, n)
+    B = rng.normal(size=(n, 2)) * fm
+    t = Tentacle(n_segments=n)
+    mu = t.moment_magnitude * np.stack([np.cos(ang), np.sin(ang)], 1)
+    env = Environment()
+    senv = SpatialEnvironment.from_planar(env)
+    planar = insert(t, env, mu, B)
+    assert all(s.stable and not s.snap_through for s in planar.shapes)
+    # the planar equilibrium just pushed out to two segments, still under B(1)
+    ch = Chain.at_step(t, env, 2)
+    eq = minimize(ch, np.r_[0.0, np.cumsum(planar.shapes[0].joint_angles)], mu, B[0])
+    assert eq.converged and ch.stability(eq.hessian)[1] > 0.0
+    sch = SpatialChain.at_step(t, senv, 2)
+    R = Rotation.from_rotvec(np.c_[np.zeros((2, 2)), eq.theta]).as_matrix()
+    mu3 = np.c_[mu, np.zeros(n)]
+    g, H_fd = _fd_gradient_hessian(sch, _relative(R), mu3, np.r_[B[0], 0.0])
+    assert np.abs(g).max() < 1e-9 * t.reference_stiffness  # an equilibrium in 3-D too
+    assert np.linalg.eigvalsh(H_fd)[0] < 0.0  # ... but not a minimum
+    spatial = insert(t, senv, mu3, np.c_[B, np.zeros(n)])
+    assert spatial.shapes[1].snap_through and not spatial.shapes[0].snap_through
