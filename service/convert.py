@@ -570,7 +570,19 @@ def planar_source_warning(
     )
 
 
+def check_planar_only(request: DesignRequest | SimulationRequest) -> None:
+    """Raise ProblemError for what the solvers answer in the plane only (a clear 422 rather
+    than a shape error from deep inside): the robustness report."""
+    if request.dimension == 3 and request.robustness is not None:
+        raise ProblemError(
+            "the robustness report (sampled tolerances) is available for planar requests "
+            "only in this version; leave out 'robustness' for a 3-D request",
+            ("robustness",),
+        )
+
+
 def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) -> DesignProblem:
+    check_planar_only(request)
     environment = to_environment(request.environment)
     desired, tentacle = to_desired(
         request.path, request.tentacle, environment, max_segments=max_segments, max_links=max_links
@@ -767,6 +779,7 @@ def to_simulation(
 def _to_simulation(
     request: SimulationRequest, *, max_segments: int, max_links: int
 ) -> SimulationJob:
+    check_planar_only(request)
     n = len(request.fields_t)
     if n > max_segments:
         raise _limit(("fields_t",), f"at most {max_segments} steps on this server")

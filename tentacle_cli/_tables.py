@@ -143,8 +143,12 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
         v = result.validation
         dev = ("" if v.deviation_rms_m is None
                else f", {v.deviation_rms_m * 1e3:.3f} mm from rigid-link")
-        lines.append(f"  rod model:     full-shape RMS x {v.metrics.shape_rms_x_m * 1e3:.3f} mm, "
-                     f"final tip x {v.metrics.final_tip_x_m * 1e3:.3f} mm{dev}")
+        if v.metrics.shape_rms_x_m is None:  # 3-D: no x-only metrics, 3-D distances
+            lines.append(f"  rod model:     full-shape RMS {_mm(v.metrics.shape_rms_m)} mm, "
+                         f"final tip {_mm(v.metrics.final_tip_m)} mm{dev}")
+        else:
+            lines.append(f"  rod model:     full-shape RMS x {v.metrics.shape_rms_x_m * 1e3:.3f} "
+                         f"mm, final tip x {_mm(v.metrics.final_tip_x_m)} mm{dev}")
     lines += commands_lines(result)
     lines += sheet_lines(result)
     lines += robustness_lines(result.robustness)

@@ -387,3 +387,30 @@ def test_impossible_3d_problems_are_located_422s(extra: dict[str, Any], loc: lis
         convert.to_problem(request, max_segments=16)
     assert info.value.status == 422
     assert info.value.errors is not None and info.value.errors[0].loc == loc
+
+
+def test_robustness_in_3d_is_a_clear_422() -> None:
+    from service.problems import ProblemException
+
+    request = validate({"path": {"points_m": SPATIAL}, "robustness": {"samples": 4}})
+    with pytest.raises(ProblemException) as info:
+        convert.to_problem(request, max_segments=16)
+    assert info.value.errors is not None and info.value.errors[0].loc == ["body", "robustness"]
+    assert "planar requests only" in (info.value.detail or "")
+
+
+def test_the_cli_tables_read_a_3d_design_with_its_rod_check() -> None:
+    """3-D: no x-only rows, 3-D distances, z columns, commands per step, the rod's 3-D
+    errors (the x-only ones are null)."""
+    from api_schemas import DesignResponse
+    from tentacle_cli._tables import design_table
+
+    data = json.loads(_response_with([{"step": 1, "currents_a": [1.5, -2.25]}]).model_dump_json())
+    data["metrics"].update(tip_rms_m=1e-4, shape_rms_m=2e-4, final_tip_m=3e-4)
+    metrics = dict(data["metrics"], shape_rms_m=4.5e-4, final_tip_m=5.5e-4)
+    data["validation"] = {"elements_per_segment": 64, "steps": [], "metrics": metrics,
+                          "deviation_rms_m": 1e-4}
+    text = design_table(DesignResponse.model_validate(data))
+    assert "full-shape RMS, 3-D [mm]" in text and "RMS, x" not in text
+    assert "rod model:     full-shape RMS 0.450 mm, final tip 0.550 mm" in text
+    assert "mz [A m^2]" in text and "Bz [mT]" in text and "currents [A]" in text
