@@ -28,3 +28,11 @@ def test_osqp_lower_bound_admits_only_the_api_the_code_uses() -> None:
     assert hasattr(osqp, "SolverStatus")
     assert not req.specifier.contains("0.6.5") and not req.specifier.contains("0.6.7")
     assert req.specifier.contains("1.0.0") and req.specifier.contains(osqp.__version__)
+
+
+def test_3d_obstacle_sizes_of_the_wire_fit_the_solvers() -> None:
+    """What the wire admits the geometry takes: a size error never surfaces from inside."""
+    import solvers.geometry
+
+    assert api_schemas.MAX_LUMEN_POINTS <= solvers.geometry.MAX_POLYLINE_POINTS
+    assert api_schemas.MAX_MESH_TRIANGLES <= solvers.geometry.MAX_MESH_TRIANGLES
