@@ -152,9 +152,15 @@ class ShapeMetrics(ResponseModel):
     tip_rms_x_m: float | None = Field(description="RMS over steps of the tip's x error [m]")
     shape_rms_x_m: float | None = Field(description="RMS over steps and link centres, x [m]")
     final_tip_x_m: float | None = Field(description="|x error| of the tip at the last step [m]")
-    tip_rms_m: float | None = Field(description="As tip_rms_x_m with 2-D distances [m]")
-    shape_rms_m: float | None = Field(description="As shape_rms_x_m with 2-D distances [m]")
-    final_tip_m: float | None = Field(description="As final_tip_x_m with 2-D distance [m]")
+    tip_rms_m: float | None = Field(
+        description="As tip_rms_x_m with 2-D distances (3-D in a 3-D design) [m]"
+    )
+    shape_rms_m: float | None = Field(
+        description="As shape_rms_x_m with 2-D distances (3-D in a 3-D design) [m]"
+    )
+    final_tip_m: float | None = Field(
+        description="As final_tip_x_m with 2-D distance (3-D in a 3-D design) [m]"
+    )
     residual_norm_n_m: float | None = Field(
         description="||lambda|| of the paper's objective at the desired shapes [N m]"
     )
@@ -188,7 +194,9 @@ class Assessment(ResponseModel):
         description="Stable at every step, no snap-through, contact free and within the "
         "field limit"
     )
-    follows_path: bool = Field(description="Full-shape RMS error (2-D) <= 0.1 mm")
+    follows_path: bool = Field(
+        description="Full-shape RMS error (2-D; 3-D in a 3-D design) <= 0.1 mm"
+    )
     stable: bool = Field(description="Every reached shape is a stable equilibrium")
     snap_free: bool = Field(default=True, description="No step snaps through")
     contact_free: bool = Field(
