@@ -414,3 +414,25 @@ def test_the_cli_tables_read_a_3d_design_with_its_rod_check() -> None:
     assert "full-shape RMS, 3-D [mm]" in text and "RMS, x" not in text
     assert "rod model:     full-shape RMS 0.450 mm, final tip 0.550 mm" in text
     assert "mz [A m^2]" in text and "Bz [mT]" in text and "currents [A]" in text
+
+
+def test_a_design_with_coils_reaches_the_problem_or_is_refused_clearly() -> None:
+    """The coils of a request become the DesignProblem's source; in a build whose
+    DesignProblem takes no source the request is a 422 naming actuation.source, never a
+    design in a homogeneous field that the request did not ask for."""
+    from dataclasses import fields as dataclass_fields
+
+    from service.problems import ProblemException
+    from solvers import sources
+    from solvers.problem import DesignProblem
+
+    request = validate({"path": {"points_m": SPATIAL},
+                        "actuation": {"source": {"kind": "builtin", "name": "eight_coil"}}})
+    if "source" in {f.name for f in dataclass_fields(DesignProblem)}:
+        problem = convert.to_problem(request, max_segments=16)
+        assert isinstance(problem.source, sources.Coils)  # type: ignore[attr-defined]
+    else:
+        with pytest.raises(ProblemException) as info:
+            convert.to_problem(request, max_segments=16)
+        assert info.value.errors is not None
+        assert info.value.errors[0].loc == ["body", "actuation", "source"]
