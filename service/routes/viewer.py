@@ -2,8 +2,9 @@
 
 No build step and nothing from a CDN: the page talks to this service's own API (``POST
 /v1/designs``, ``GET /v1/designs/{id}`` and ``/request``, ``GET /v1/scenarios``) and draws
-with SVG. ``/viewer?design={id}`` opens a stored design, ``/viewer?scenario={name}`` loads a
-built-in scenario's request. Not part of the API's schema.
+with SVG, a 3-D problem with WebGL (three.js, vendored as one file). ``/viewer?design={id}``
+opens a stored design, ``/viewer?scenario={name}`` loads a built-in scenario's request. Not
+part of the API's schema.
 """
 
 from __future__ import annotations
@@ -22,6 +23,10 @@ router = APIRouter(tags=["viewer"], include_in_schema=False)
 _ASSETS: Final = {
     "viewer.js": "text/javascript; charset=utf-8",
     "viewer.css": "text/css; charset=utf-8",
+    # the 3-D view and the kept library it draws with (three.js r160, MIT), vendored: offline
+    "viewer3d.js": "text/javascript; charset=utf-8",
+    "three.module.min.js": "text/javascript; charset=utf-8",
+    "three-LICENSE.txt": "text/plain; charset=utf-8",
 }
 # the page is small and changes with the package: revalidate rather than cache for long
 _CACHE: Final = {"Cache-Control": "no-cache"}

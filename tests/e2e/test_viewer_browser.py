@@ -345,3 +345,257 @@ def test_the_interactive_docs_load_without_the_internet(page: Page) -> None:
     # the operations are rendered from the OpenAPI 3.1 document
     p.wait_for_selector("#operations-designs-designs-create_design", timeout=30_000)
     page.assert_clean()
+
+
+# ------------------------------------------------------------------------------- 3-D
+# A 3-D response (DESIGN.md §8-§9) of true 3-D equilibria, built in tests/response3d.py, is
+# served to the page by intercepting its two fetches: the viewer is tested on the wire format,
+# whatever the service answers today.
+
+def _serve_design(p: Any, request: dict[str, Any], design: dict[str, Any]) -> None:
+    base = f"**/v1/designs/{design['id']}"
+    p.route(base, lambda route: route.fulfill(status=200, content_type="application/json",
+                                              body=json.dumps(design)))
+    p.route(f"{base}/request", lambda route: route.fulfill(
+        status=200, content_type="application/json", body=json.dumps(request)))
+
+
+def _open_3d(page: Page, request: dict[str, Any], design: dict[str, Any]) -> Any:
+    p = page.page
+    _serve_design(p, request, design)
+    p.goto(f"{page.base}/viewer?design={design['id']}")
+    p.wait_for_selector("body[data-ready=true]")
+    p.wait_for_selector(f'#view3d[data-shown-step="{len(design["shapes"])}"]')
+    p.evaluate("() => new Promise((r) => requestAnimationFrame(() => r()))")
+    return p
+
+
+def _drawn(p: Any) -> dict[str, dict[str, Any]]:
+    return {o["name"]: o for o in p.evaluate("window.viewer3d.summary()")}
+
+
+def _world_mm(vectors: list[list[float]]) -> list[float]:
+    """Points [m] as one flat list of coordinates [mm] (pytest.approx takes no nesting)."""
+    return [1e3 * v for p in vectors for v in p]
+
+
+def _flat(points: list[list[float]]) -> list[float]:
+    return [v for p in points for v in p]
+
+
+def _rotate(q: list[float], v: list[float]) -> list[float]:
+    """q (w, x, y, z) applied to v: v + 2 w (u x v) + 2 u x (u x v), worked out here."""
+    w, u = q[0], q[1:]
+
+    def cross(a: list[float], b: list[float]) -> list[float]:
+        return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+    t = [2 * c for c in cross(u, v)]
+    return [v[i] + w * t[i] + cross(u, t)[i] for i in range(3)]
+
+
+@pytest.mark.parametrize("links_per_segment", [1, 2])
+def test_a_3d_design_is_drawn_in_3d_with_every_step_and_obstacle(
+        page: Page, links_per_segment: int) -> None:
+    from response3d import response3d
+
+    request, design = response3d("uniform", links_per_segment=links_per_segment)
+    p = _open_3d(page, request, design)
+    assert p.get_attribute("body", "data-view") == "3d"
+    assert p.locator("#drawing").is_hidden() and p.locator("#canvas3d").is_visible()
+    assert p.locator("#legend3d").is_visible() and p.locator("#legend").is_hidden()
+    drawn = _drawn(p)
+    # every obstacle, as its kind
+    kinds = {f"obstacle-{i}": k for i, k in enumerate(["sphere", "tube", "lumen", "mesh"])}
+    assert {name: drawn[name]["kind"] for name in kinds} == kinds
+    assert drawn["obstacle-3"]["triangles"] == len(request["obstacles"][3]["mesh"]["triangles"])
+    centre = request["obstacles"][0]["center_m"]
+    assert drawn["obstacle-0"]["position"] == pytest.approx([1e3 * c for c in centre])
+    # every step, through its predicted joints [mm], and on screen
+    n = len(design["shapes"])
+    for shape in design["shapes"]:
+        line = drawn[f"shape-{shape['step']}"]
+        assert line["visible"]
+        assert _flat(line["points"]) == pytest.approx(_world_mm(shape["points_m"]), abs=1e-4)
+        ndc = p.evaluate(f"window.viewer3d.project('shape-{shape['step']}')")
+        assert all(-1 <= x <= 1 and -1 <= y <= 1 for x, y, _ in ndc), ndc
+        assert drawn[f"field-{shape['step']}"]["vector_t"] == pytest.approx(
+            design["fields"][shape["step"] - 1]["vector_t"])
+    assert drawn[f"body-{n}"]["kind"] == "body"
+    # the magnetisation of each segment: mu (body frame) turned by its middle link's frame
+    last = design["shapes"][-1]
+    N = len(last["points_m"]) - 1
+    for m in design["magnetization"]:
+        distal = N - (m["segment"] - 1) * links_per_segment
+        middle = (distal - links_per_segment + 1 + distal) // 2
+        world = _rotate(last["frames"][middle - 1], m["vector_a_m2"])
+        norm = math.sqrt(sum(c * c for c in world))
+        assert drawn[f"magnet-{m['segment']}"]["world"] == pytest.approx(
+            [c / norm for c in world], abs=1e-6)
+    # the contact of the last step is marked
+    assert sum(1 for o in drawn.values() if o["kind"] == "contact") == len(last["contacts"]) >= 1
+    # the canvas is really drawn on (not a blank WebGL context)
+    inked = p.evaluate("window.viewer3d.inkedPixels()")
+    assert inked["inked"] > 0.01 * inked["total"], inked
+    _assert_assessment_shown(p, design)
+    # step back: the later steps are hidden, their field arrows gone
+    p.fill("#step", "2")
+    p.dispatch_event("#step", "input")
+    p.wait_for_selector('#view3d[data-shown-step="2"]')
+    drawn = _drawn(p)
+    assert [drawn[f"shape-{k}"]["visible"] for k in range(1, n + 1)] \
+        == [k <= 2 for k in range(1, n + 1)]
+    assert sorted(o["step"] for o in drawn.values() if o["kind"] == "field") == [1, 2]
+    assert sorted(o["segment"] for o in drawn.values() if o["kind"] == "magnet") == [1, 2]
+    page.assert_clean()
+
+
+def test_the_3d_view_rotates_zooms_and_shows_the_numbers(page: Page) -> None:
+    from response3d import response3d
+
+    request, design = response3d("uniform")
+    p = _open_3d(page, request, design)
+    tip = "window.viewer3d.project('shape-4').at(-1)"
+    before = p.evaluate(tip)
+    box = p.locator("#canvas3d").bounding_box()
+    p.mouse.move(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
+    p.mouse.down()
+    p.mouse.move(box["x"] + 0.7 * box["width"], box["y"] + 0.55 * box["height"], steps=5)
+    p.mouse.up()
+    rotated = p.evaluate(tip)
+    assert math.dist(before[:2], rotated[:2]) > 0.05  # the drag turned the scene
+    # the front view looks along -z: screen x grows with world x, screen y with world y
+    p.click('#view3d-controls button[data-view="front"]')
+    a, b = p.evaluate("window.viewer3d.project('shape-4')")[0:2]
+    pa, pb = design["shapes"][3]["points_m"][0:2]
+    assert (b[0] - a[0]) * (pb[0] - pa[0]) >= 0 and (b[1] - a[1]) * (pb[1] - pa[1]) > 0
+    # the wheel zooms in: the shape spans more of the screen
+    span = p.evaluate("(() => { const q = window.viewer3d.project('shape-4');"
+                      " return Math.hypot(q[0][0] - q.at(-1)[0], q[0][1] - q.at(-1)[1]); })()")
+    p.mouse.move(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
+    p.mouse.wheel(0, -400)
+    p.evaluate("() => new Promise((r) => requestAnimationFrame(() => r()))")
+    zoomed = p.evaluate("(() => { const q = window.viewer3d.project('shape-4');"
+                        " return Math.hypot(q[0][0] - q.at(-1)[0], q[0][1] - q.at(-1)[1]); })()")
+    assert zoomed > 1.2 * span
+    # the numbers: three field components per step and three magnetisation components
+    for field in design["fields"]:
+        row = p.locator(f'#sheet table.steps tr[data-row-step="{field["step"]}"]')
+        shown = [_number(row.locator(f'[data-q="{q}"]').inner_text())
+                 for q in ("bx_mt", "by_mt", "bz_mt")]
+        assert shown == pytest.approx([1e3 * b for b in field["vector_t"]], abs=0.0051)
+    for m in design["magnetization"]:
+        row = p.locator(f'#sheet table.segments tr[data-segment="{m["segment"]}"]')
+        assert _number(row.locator('[data-q="mz_ma_m2"]').inner_text()) \
+            == pytest.approx(1e3 * m["vector_a_m2"][2], abs=5.1e-4)
+    # x-only errors are null in 3-D: not listed; 3-D distances are
+    metrics = p.inner_text("#metrics")
+    assert "3-D" in metrics and ", x" not in metrics
+    page.assert_clean()
+
+
+@pytest.mark.parametrize("source", ["coils", "magnets"])
+def test_the_actuator_is_drawn_with_the_tentacle_and_its_commands_listed(
+        page: Page, source: str) -> None:
+    from response3d import response3d
+
+    request, design = response3d(source)
+    p = _open_3d(page, request, design)
+    p.check("#show-actuator")
+    p.wait_for_function("window.viewer3d.summary().some((o) => o.kind === 'coil' ||"
+                        " o.kind === 'magnet-body')")
+    drawn = _drawn(p)
+    n = len(design["shapes"])
+    spec = request["actuation"]["source"]
+    if source == "coils":
+        coils = [o for o in drawn.values() if o["kind"] == "coil"]
+        assert len(coils) == len(spec["coils"])
+        for i, coil in enumerate(spec["coils"]):
+            assert drawn[f"coil-{i}"]["position"] == pytest.approx(
+                [1e3 * c for c in coil["center_m"]])
+        rows = p.locator("#sheet table.commands tbody tr")
+        assert rows.count() == n
+        for command in design["actuation_commands"]:
+            row = p.locator(f'#sheet table.commands tr[data-command-step="{command["step"]}"]')
+            shown = [_number(row.locator(f'[data-q="current_{c + 1}_a"]').inner_text())
+                     for c in range(len(spec["coils"]))]
+            assert shown == pytest.approx(command["currents_a"], abs=0.051)
+    else:
+        for i in range(len(spec["magnets"])):
+            body = drawn[f"magnet-body-{i}"]
+            pose = design["actuation_commands"][-1]["magnets"][i]
+            assert body["position"] == pytest.approx([1e3 * c for c in pose["position_m"]])
+            path = _flat(drawn[f"magnet-path-{i}"]["points"])
+            assert path == pytest.approx(_world_mm(
+                [c["magnets"][i]["position_m"] for c in design["actuation_commands"]]), abs=1e-4)
+        assert p.locator("#sheet table.commands tbody tr").count() == n * len(spec["magnets"])
+    # the field at every link of the shown step, as the response gives it
+    links = sorted((o for o in drawn.values() if o["kind"] == "link-field"),
+                   key=lambda o: o["link"])
+    assert _flat([o["vector_t"] for o in links]) \
+        == pytest.approx(_flat(design["shapes"][-1]["field_at_links_t"]))
+    p.screenshot(path=f"/tmp/viewer3d-{source}.png")
+    # with the actuator in the fit, the whole set is on screen
+    for name in (o["name"] for o in drawn.values()
+                 if o["kind"] in ("coil", "magnet-body")):
+        ndc = p.evaluate(f"window.viewer3d.project('{name}')")
+        assert all(-1.05 <= x <= 1.05 and -1.05 <= y <= 1.05 for x, y, _ in ndc), name
+    page.assert_clean()
+
+
+@pytest.mark.parametrize("width", [900, 1400])
+def test_the_3d_viewer_fits_the_window(browser: Any, live_server: str, width: int) -> None:
+    from response3d import response3d
+
+    request, design = response3d("coils")
+    page = Page(browser, live_server)
+    try:
+        page.page.set_viewport_size({"width": width, "height": 900})
+        p = _open_3d(page, request, design)
+        p.screenshot(path=f"/tmp/viewer3d-{width}.png", full_page=True)
+        assert p.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+        boxes = {name: p.locator(name).bounding_box()
+                 for name in ("#controls", "#stage", "#results")}
+        names = list(boxes)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                u, v = boxes[a], boxes[b]
+                apart = (u["x"] + u["width"] <= v["x"] or v["x"] + v["width"] <= u["x"]
+                         or u["y"] + u["height"] <= v["y"] or v["y"] + v["height"] <= u["y"])
+                assert apart, (a, u, b, v)
+        canvas = p.locator("#canvas3d").bounding_box()
+        stage = boxes["#stage"]
+        assert canvas["width"] > 300 and canvas["height"] > 250
+        assert canvas["x"] + canvas["width"] <= stage["x"] + stage["width"] + 1
+        panel = p.locator("#results").bounding_box()
+        for t in p.locator("#results table").all():
+            b = t.bounding_box()
+            assert b["x"] + b["width"] <= panel["x"] + panel["width"] + 1, t.get_attribute("class")
+        page.assert_clean()
+    finally:
+        page.close()
+
+
+def test_a_pasted_3d_request_is_drawn_in_3d_before_it_is_run(page: Page) -> None:
+    from response3d import response3d
+
+    request, _ = response3d("uniform")
+    p = page.open("/viewer")
+    p.wait_for_selector("body[data-ready=true]")
+    assert p.get_attribute("body", "data-view") == "2d"
+    # nothing of the 3-D view is loaded for a planar page
+    assert not any("three" in u or "viewer3d" in u for u in page.requests)
+    p.fill("#request", json.dumps(request))
+    p.click("#apply-request")
+    p.wait_for_function("window.viewer3d.summary() !== null")
+    assert p.get_attribute("body", "data-view") == "3d"
+    p.wait_for_function("window.viewer3d.summary().some((o) => o.name === 'obstacle-3')")
+    drawn = _drawn(p)
+    assert [drawn[f"obstacle-{i}"]["kind"] for i in range(4)] == ["sphere", "tube", "lumen",
+                                                                   "mesh"]
+    assert p.locator('input[name="tool"][value="path"]').is_disabled()
+    # pasted 3-D points replace the path
+    p.fill("#points", "0, 0, 0\n0.001, -0.014, 0.002\n0.003, -0.028, 0.004\n")
+    p.click("#apply-points")
+    assert _request_json(p)["path"]["points_m"][2] == [0.003, -0.028, 0.004]
+    page.assert_clean()

@@ -6,6 +6,10 @@
 // an SVG element with data-step="k", and the assessment is shown in #assessment. The numbers
 // of the shown step are in #step-panel, those of all steps and segments in #sheet; each number
 // cell carries data-q (the quantity and its unit) so a tool can read it back.
+//
+// A 3-D request or design (DESIGN.md §8: any vector with three components) is shown by
+// viewer3d.js instead of the SVG (WebGL, three.js vendored next to this file), loaded only
+// then: the planar page is what it was.
 
 const SVG_NS = "http://www.w3.org/2000/svg";
 const MM = 1000; // [mm/m], display only
@@ -26,6 +30,9 @@ const state = {
   pointer: null, // last pointer position [m]
   view: { x0: -30, y0: -70, w: 60, h: 80 }, // visible world box [mm]
   timer: null, // playback interval
+  view3d: null, // the 3-D view (viewer3d.js), once loaded
+  view3dLoading: null, // its import, while it loads
+  view3dKey: null, // what the 3-D view was last fitted to
 };
 
 // ------------------------------------------------------------------ small helpers
@@ -68,6 +75,32 @@ function stepColour(index, count) {
 function pathPoints(request) {
   const path = request && request.path;
   return path && Array.isArray(path.points_m) ? path.points_m : null;
+}
+
+// a request or design is 3-D when any of its vectors has three components (DESIGN.md §8)
+function requestIs3d(request) {
+  if (!request || typeof request !== "object") return false;
+  const three = (v) => Array.isArray(v) && v.length === 3 && v.every((x) => typeof x === "number");
+  const points = pathPoints(request) || [];
+  if (points.some(three)) return true;
+  for (const o of request.obstacles || []) {
+    if (!o || typeof o !== "object") continue;
+    if (o.lumen || o.mesh || three(o.center_m)) return true;
+    if (Array.isArray(o.polyline_m) && o.polyline_m.some(three)) return true;
+  }
+  const env = request.environment || {};
+  if (three(env.gravity_m_per_s2) || three(env.insertion_direction)) return true;
+  const m = request.magnetization || {};
+  return Array.isArray(m.vectors_a_m2) && m.vectors_a_m2.some(three);
+}
+
+function designIs3d(design) {
+  const shape = design && design.shapes && design.shapes[0];
+  return Boolean(shape && shape.points_m.length && shape.points_m[0].length === 3);
+}
+
+function is3d() {
+  return state.design ? designIs3d(state.design) : requestIs3d(state.request);
 }
 
 // ------------------------------------------------------------------ the API
@@ -196,9 +229,11 @@ function parsePoints(text) {
       .map((line) => line.trim().split(/[\s,;]+/).map(Number));
   }
   if (!Array.isArray(points) || points.length < 2) throw new Error("at least two points");
+  const dim = Array.isArray(points[0]) && points[0].length === 3 ? 3 : 2;
   for (const p of points) {
-    if (!Array.isArray(p) || p.length !== 2 || !p.every(Number.isFinite)) {
-      throw new Error(`not an [x, y] pair of numbers: ${JSON.stringify(p)}`);
+    if (!Array.isArray(p) || p.length !== dim || !p.every(Number.isFinite)) {
+      throw new Error(dim === 2 ? `not an [x, y] pair of numbers: ${JSON.stringify(p)}`
+        : `not an [x, y, z] triple of numbers like the first point: ${JSON.stringify(p)}`);
     }
   }
   return points;
@@ -226,7 +261,7 @@ function linksPerSegment(shapes) {
 function segmentLengthMm(design) {
   const first = design.shapes.reduce((a, b) => (a.step <= b.step ? a : b));
   const [a, b] = [first.points_m[0], first.points_m[first.points_m.length - 1]];
-  return Math.hypot(b[0] - a[0], b[1] - a[1]) * MM;
+  return Math.hypot(...b.map((v, i) => v - a[i])) * MM;
 }
 
 // ------------------------------------------------------------------ drawing
@@ -253,6 +288,11 @@ function contentBounds() {
 }
 
 function fitView() {
+  if (is3d()) {
+    state.view3dKey = null; // refit on the next 3-D render
+    render();
+    return;
+  }
   const b = contentBounds();
   const w = Math.max(b.x1 - b.x0, 20);
   const h = Math.max(b.y1 - b.y0, 20);
@@ -520,6 +560,21 @@ function drawDraft() {
 }
 
 function render() {
+  const three = is3d();
+  document.body.dataset.view = three ? "3d" : "2d";
+  $("drawing").toggleAttribute("hidden", three); // an SVG element has no .hidden
+  $("view3d").hidden = !three;
+  $("legend").hidden = three;
+  $("legend3d").hidden = !three;
+  $("view3d-controls").hidden = !three;
+  $("tools").disabled = three;
+  if (three) {
+    render3d();
+    renderStepPanel();
+    $("step-label").textContent = state.design ? `${state.step} of ${state.design.shapes.length}`
+      : "–";
+    return;
+  }
   const v = visibleView();
   $("drawing").setAttribute("viewBox", `${v.x0} ${-(v.y0 + v.h)} ${v.w} ${v.h}`);
   clear($("labels"));
@@ -531,6 +586,52 @@ function render() {
   renderStepPanel();
   $("step-label").textContent = state.design ? `${state.step} of ${state.design.shapes.length}`
     : "–";
+}
+
+// ------------------------------------------------------------------ the 3-D view
+function load3d() {
+  if (!state.view3dLoading) {
+    state.view3dLoading = import("/viewer/viewer3d.js").then((module) => {
+      try {
+        state.view3d = new module.View3d($("view3d"));
+      } catch (error) {
+        // no WebGL: say so where the drawing would be; the numbers stay in the panel
+        $("view3d").dataset.error = "no-webgl";
+        const p = document.createElement("p");
+        p.className = "problem";
+        p.textContent = `The 3-D view needs WebGL, which this browser does not offer (${error}).` +
+          " The numbers of the design are in the panel on the right.";
+        $("view3d").appendChild(p);
+      }
+      render();
+    });
+  }
+  return state.view3dLoading;
+}
+
+function render3d() {
+  const view = state.view3d;
+  if (!view) {
+    load3d();
+    return;
+  }
+  const design = state.design;
+  const shapes = design ? design.shapes : [];
+  view.show(state.request, design, state.step, {
+    radiusMm: tentacleRadiusM() * MM,
+    stepColour,
+    linksPerSegment: shapes.length ? linksPerSegment(shapes) : 1,
+    segmentLengthMm: shapes.length ? segmentLengthMm(design) : 14,
+    showLinkFields: $("show-link-fields").checked,
+    showActuator: $("show-actuator").checked,
+  });
+  // fit once per problem and whenever the actuator is shown or hidden (it is far larger)
+  const key = `${design ? design.id : "request"}|${$("show-actuator").checked}`;
+  if (state.view3dKey !== key) {
+    state.view3dKey = key;
+    view.fit();
+  }
+  $("view3d").dataset.shownStep = design ? String(state.step) : "";
 }
 
 // ------------------------------------------------------------------ the numbers
@@ -597,7 +698,14 @@ function renderStepPanel() {
     if (quantity) dd.dataset.q = quantity;
     dl.append(dt, dd);
   };
-  if (field) {
+  const three = designIs3d(design);
+  if (field && three) {
+    // in 3-D an angle from +x says little: the three components, world frame
+    const f = fieldNumbers(field);
+    item(design.actuation_commands ? "field |B| at the tip" : "field |B|",
+         `${fmt(f.magnitude, 2)} mT`, "field_mt");
+    item("Bx, By, Bz", `${fmt(f.bx, 2)}, ${fmt(f.by, 2)}, ${fmt(f.bz, 2)} mT`, "field_xyz_mt");
+  } else if (field) {
     const f = fieldNumbers(field);
     item("field |B|", `${fmt(f.magnitude, 2)} mT`, "field_mt");
     item("field angle", `${fmt(f.angle, 1)}°`, "field_angle_deg");
@@ -605,6 +713,23 @@ function renderStepPanel() {
     if (f.bz !== null) item("Bz", `${fmt(f.bz, 2)} mT`, "field_z_mt");
   } else {
     item("field", "none given for this step", null);
+  }
+  const shape = design.shapes.find((s) => s.step === state.step);
+  if (shape && Number.isFinite(shape.min_hessian_eigenvalue)) {
+    item("stable", shape.stable ? "yes" : "no", "stable");
+  }
+  if (shape && shape.min_clearance_m !== null && shape.min_clearance_m !== undefined) {
+    item("least clearance", `${fmt(shape.min_clearance_m * MM, 2)} mm`, "clearance_mm");
+  }
+  const command = (design.actuation_commands || []).find((c) => c.step === state.step);
+  if (command && Array.isArray(command.currents_a)) {
+    item("coil currents", `${command.currents_a.map((i) => fmt(i, 2)).join(", ")} A`,
+         "currents_a");
+  } else if (command && Array.isArray(command.magnets)) {
+    command.magnets.forEach((m, i) => {
+      item(`magnet ${i + 1} at`, `${m.position_m.map((v) => fmt(v * MM, 1)).join(", ")} mm`,
+           `magnet_${i + 1}_mm`);
+    });
   }
   box.appendChild(dl);
   const out = segmentsOut(design, state.step);
@@ -622,6 +747,39 @@ function renderStepPanel() {
   }
 }
 
+function commandsTable(design) {
+  // what to command per step (DESIGN.md §9): coil currents, or each magnet's centre
+  const commands = [...(design.actuation_commands || [])].sort((a, b) => a.step - b.step);
+  if (!commands.length) return null;
+  let t;
+  if (Array.isArray(commands[0].currents_a)) {
+    const n = commands[0].currents_a.length;
+    t = table("Coil currents per step [A] (positive: counter-clockwise about the normal)",
+              ["step", ...Array.from({ length: n }, (_, c) => `I${c + 1}`)],
+              "commands compact");
+    for (const c of commands) {
+      const row = t.tBodies[0].insertRow();
+      row.dataset.commandStep = String(c.step);
+      cell(row, String(c.step));
+      // 0.1 A on screen (eight coils fit the panel); the JSON has them in full
+      c.currents_a.forEach((i, k) => cell(row, fmt(i, 1), `current_${k + 1}_a`));
+    }
+  } else {
+    t = table("Magnet centres per step [mm] (orientation in the design JSON)",
+              ["step", "magnet", "x", "y", "z"], "commands compact");
+    for (const c of commands) {
+      (c.magnets || []).forEach((m, i) => {
+        const row = t.tBodies[0].insertRow();
+        row.dataset.commandStep = String(c.step);
+        cell(row, String(c.step));
+        cell(row, String(i + 1));
+        m.position_m.forEach((v, k) => cell(row, fmt(v * MM, 1), `magnet_${"xyz"[k]}_mm`));
+      });
+    }
+  }
+  return t;
+}
+
 function renderSheet() {
   const box = $("sheet");
   clear(box);
@@ -631,9 +789,11 @@ function renderSheet() {
   const h = document.createElement("h3");
   h.textContent = "All segments and steps";
   box.appendChild(h);
+  const three = designIs3d(design);
   const segs = table("Magnetisation per segment (1 = tip): angle from its distal axis, " +
-                     "vector mx, my in its own frame [mA m²]",
-                     ["segment", "angle [deg]", "mx", "my"], "segments");
+                     `vector ${three ? "mx, my, mz" : "mx, my"} in its own frame [mA m²]`,
+                     ["segment", "angle [deg]", "mx", "my", ...(three ? ["mz"] : [])],
+                     three ? "segments compact" : "segments");
   for (const m of [...design.magnetization].sort((a, b) => a.segment - b.segment)) {
     const row = segs.tBodies[0].insertRow();
     row.dataset.segment = String(m.segment);
@@ -641,10 +801,15 @@ function renderSheet() {
     cell(row, fmt(m.angle_rad * DEG, 1), "angle_deg");
     cell(row, fmt(m.vector_a_m2[0] * MAM2, 3), "mx_ma_m2");
     cell(row, fmt(m.vector_a_m2[1] * MAM2, 3), "my_ma_m2");
+    if (three) cell(row, fmt(m.vector_a_m2[2] * MAM2, 3), "mz_ma_m2");
   }
   box.appendChild(segs);
-  const steps = table("Field per step: angle from +x, counter-clockwise; Bx, By in mT",
-                      ["step", "|B| [mT]", "angle [deg]", "Bx", "By"], "steps");
+  const steps = three
+    ? table(`Field per step${design.actuation_commands ? " at the tip link" : ""}: ` +
+            "Bx, By, Bz in mT, world frame", ["step", "|B| [mT]", "Bx", "By", "Bz"],
+            "steps compact")
+    : table("Field per step: angle from +x, counter-clockwise; Bx, By in mT",
+            ["step", "|B| [mT]", "angle [deg]", "Bx", "By"], "steps");
   for (const field of [...design.fields].sort((a, b) => a.step - b.step)) {
     const f = fieldNumbers(field);
     const row = steps.tBodies[0].insertRow();
@@ -656,11 +821,14 @@ function renderSheet() {
     });
     cell(row, String(field.step));
     cell(row, fmt(f.magnitude, 2), "field_mt");
-    cell(row, fmt(f.angle, 1), "field_angle_deg");
+    if (!three) cell(row, fmt(f.angle, 1), "field_angle_deg");
     cell(row, fmt(f.bx, 2), "bx_mt");
     cell(row, fmt(f.by, 2), "by_mt");
+    if (three) cell(row, fmt(f.bz, 2), "bz_mt");
   }
   box.appendChild(steps);
+  const commands = commandsTable(design);
+  if (commands) box.appendChild(commands);
   const p = document.createElement("p");
   p.className = "export";
   p.append("Export this sheet: ");
@@ -738,8 +906,10 @@ function renderResults() {
     head.appendChild(th);
   }
   for (const [text, key] of TABLE_I) {
+    const three = designIs3d(design);
+    if (three && key.endsWith("_x_m")) continue; // x-only errors are null in 3-D (§8)
     const row = table.insertRow();
-    row.insertCell().textContent = text;
+    row.insertCell().textContent = three ? text.replace("2-D", "3-D") : text;
     row.insertCell().textContent = fmt(design.metrics[key] === null ? null
       : design.metrics[key] * MM);
     if (base) row.insertCell().textContent = fmt(base[key] === null ? null : base[key] * MM);
@@ -1006,6 +1176,13 @@ function wire() {
   });
   $("play").addEventListener("click", togglePlayback);
   $("show-baseline").addEventListener("change", render);
+  $("show-link-fields").addEventListener("change", render);
+  $("show-actuator").addEventListener("change", render);
+  for (const button of document.querySelectorAll("#view3d-controls button[data-view]")) {
+    button.addEventListener("click", () => {
+      if (state.view3d) state.view3d.setView(button.dataset.view);
+    });
+  }
   window.addEventListener("resize", render);
 }
 
@@ -1018,7 +1195,15 @@ async function main() {
   if (params.get("design")) await loadDesign(params.get("design"));
   else if (params.get("scenario")) await loadScenario(params.get("scenario"));
   else fitView();
+  if (is3d()) await load3d();
   document.body.dataset.ready = "true"; // for tools: the page has done its first load
+  window.viewer3d = {
+    // for tests and tools: what the 3-D view has drawn (see viewer3d.js)
+    summary: () => (state.view3d ? state.view3d.summary() : null),
+    project: (name) => (state.view3d ? state.view3d.project(name) : null),
+    inkedPixels: () => (state.view3d ? state.view3d.inkedPixels() : null),
+    setView: (name) => state.view3d && state.view3d.setView(name),
+  };
 }
 
 main();
