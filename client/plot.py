@@ -4,7 +4,8 @@ matplotlib is an optional extra: ``pip install 'magnetic-tentacle-design[plot]'`
 imported inside the functions, so ``import client`` works without it.
 
 Everything on the wire is SI; the figures show millimetres (positions) and millitesla
-(fields) only.
+(fields) only. A 3-D result (DESIGN.md §8: points with three components) is drawn as three
+orthographic projections and a perspective view (client/_plot3d.py); a planar one as before.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import pydantic
+
+from . import _plot3d
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -436,7 +439,8 @@ def insertion(
         A design (or simulation) result shaped like docs/wire-format.md: ``shapes`` (one per
         step, ``points_m`` [m], ``contacts``), ``fields`` (``vector_t`` [T], world frame),
         ``magnetization`` (``vector_a_m2`` [A m^2], body frame, segment 1 = tip) and,
-        when present, ``desired`` and ``baseline``.
+        when present, ``desired`` and ``baseline``. In 3-D (DESIGN.md §8) the shapes also
+        carry ``frames`` (quaternions w, x, y, z of each link, body to world).
     save_as : path, optional
         Write the figure there; the suffix picks the format (``.png`` or ``.svg``).
     request : api_schemas.DesignRequest or mapping, optional
@@ -470,6 +474,16 @@ def insertion(
         the field as text in the top-left corner (``field-label-step-k``: |B| in mT, angle
         in degrees from +x) with an arrow of fixed length giving its direction.
 
+        A 3-D result instead gets one figure of four views, every step overlaid in its
+        colour: the front (x-y), side (z-y) and top (x-z) orthographic projections (axes
+        ``gid`` ``view-front``, ``view-side``, ``view-top``; each step's centreline a
+        ``Line2D`` ``shape-step-k`` holding the projected coordinates [mm]; obstacles
+        ``obstacle-i`` to scale: spheres as circles, tubes and lumens as bands of their
+        radius, meshes as their projected triangles; the desired path; the last step's tube,
+        magnetisation arrows and contacts; each step's field as an arrow at its tip) and a
+        perspective view (``view-perspective``, matplotlib's 3-D axes, y drawn up). The
+        ``max_columns`` argument does not apply.
+
     Raises
     ------
     ImportError
@@ -492,6 +506,16 @@ def insertion(
         fmt = _FORMATS.get(Path(save_as).suffix.lower())
         if fmt is None:
             raise ValueError(f"save_as must end in .png or .svg, got {str(save_as)!r}")
+    if _plot3d.is_3d(data):
+        radius, _ = _radius_and_clearance(request_data)
+        fig = _plot3d.insertion3d(
+            data, request_data,
+            obstacles=[_as_dict(o, "an obstacle") for o in obstacles] if obstacles is not None
+            else None, show_baseline=show_baseline, title=title, radius_m=radius,
+            panel_title=_panel_title("Predicted", data.get("metrics"), data.get("assessment")))
+        if save_as is not None:
+            fig.savefig(save_as, format=fmt, dpi=dpi)
+        return fig
     drawn_obstacles = _ordered_obstacles(obstacles, request_data, data)
     radius, clearance = _radius_and_clearance(request_data)
     target = _path_end(request_data)
@@ -614,7 +638,14 @@ def actuation(
         Three panels: |B| [mT] against the step (``gid`` ``field-magnitude``), the field's
         angle [deg] from +x against the step (``field-angle``), the magnetisation angle
         [deg] from the distal axis against the segment (``magnetization-angle``); each point
-        labelled with its value.
+        labelled with its value. In 3-D (fields with three components) the angle panel
+        gives the components Bx, By, Bz [mT] instead (``field-x``, ``field-y``,
+        ``field-z``). With ``actuation_commands`` (a coil set or magnets, DESIGN.md §9) the
+        |B| panel is the field at the tip link, with the largest over the links dashed when
+        shapes carry ``field_at_links_t`` (``field-max-over-links``), and a fourth panel
+        gives the commands: each coil's current [A] against the step (``current-coil-c``,
+        c from 1, the request's ``max_current_a`` as dashed bounds), or each magnet's centre
+        x, y, z [mm] against the step (``magnet-i-x`` ...), its path.
 
     Raises
     ------
@@ -640,8 +671,14 @@ def actuation(
         if fmt is None:
             raise ValueError(f"save_as must end in .png or .svg, got {str(save_as)!r}")
 
-    fig = Figure(figsize=(10.0, 3.4), layout="constrained")
-    ax_b, ax_angle, ax_mu = fig.subplots(1, 3)
+    three = bool(fields) and len(fields[0]["vector_t"]) == 3
+    commands = sorted(data.get("actuation_commands") or [], key=lambda c: c["step"])
+    if commands:
+        fig = Figure(figsize=(13.2, 3.4), layout="constrained")
+        ax_b, ax_angle, ax_mu, ax_cmd = fig.subplots(1, 4)
+    else:
+        fig = Figure(figsize=(10.0, 3.4), layout="constrained")
+        ax_b, ax_angle, ax_mu = fig.subplots(1, 3)
     steps = [int(f["step"]) for f in fields]
     magnitudes = [math.hypot(*f["vector_t"]) * _MT for f in fields]
     angles = [math.degrees(math.atan2(f["vector_t"][1], f["vector_t"][0])) for f in fields]
@@ -661,25 +698,86 @@ def actuation(
         ax.margins(x=0.12, y=0.18)
 
     points(ax_b, steps, magnitudes, "field-magnitude", "{:.1f}", "tab:blue")
+    link_fields = [(int(s["step"]), max(math.sqrt(sum(c * c for c in b))
+                                        for b in s["field_at_links_t"]) * _MT)
+                   for s in sorted(data.get("shapes") or [], key=lambda s: s["step"])
+                   if s.get("field_at_links_t")]
+    if link_fields:
+        ax_b.plot(*zip(*link_fields, strict=True), "--", color="tab:cyan", linewidth=1,
+                  label="largest over the links", gid="field-max-over-links")
     max_field = (request_data.get("actuation") or {}).get("max_field_t")
     if max_field is not None:
         ax_b.axhline(max_field * _MT, color="tab:red", linestyle="--", linewidth=1,
                      label=f"limit {max_field * _MT:.1f} mT", gid="field-limit")
+    if max_field is not None or link_fields:
         ax_b.legend(fontsize="x-small", loc="best")
     ax_b.set_ylim(bottom=0)
-    ax_b.set(xlabel="insertion step", ylabel="|B| [mT]", title="field magnitude")
-    points(ax_angle, steps, angles, "field-angle", "{:.0f}°", "tab:blue")
-    ax_angle.set(xlabel="insertion step", ylabel="angle of B from +x [deg]",
-                 title="field direction (world frame)")
+    ax_b.set(xlabel="insertion step", ylabel="|B| [mT]",
+             title="field at the tip link" if commands else "field magnitude")
+    if three:
+        for i, (axis, colour) in enumerate(zip("xyz", ("tab:red", "tab:green", "tab:blue"),
+                                               strict=True)):
+            ax_angle.plot(steps, [f["vector_t"][i] * _MT for f in fields], "-o", color=colour,
+                          markersize=4, label=f"B{axis}", gid=f"field-{axis}")
+        ax_angle.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax_angle.grid(True, linewidth=0.4, alpha=0.5)
+        ax_angle.legend(fontsize="x-small", loc="best")
+        ax_angle.set(xlabel="insertion step", ylabel="component of B [mT]",
+                     title="field components (world frame)")
+    else:
+        points(ax_angle, steps, angles, "field-angle", "{:.0f}°", "tab:blue")
+        ax_angle.set(xlabel="insertion step", ylabel="angle of B from +x [deg]",
+                     title="field direction (world frame)")
     points(ax_mu, segments, mu_angles, "magnetization-angle", "{:.0f}°", "tab:red",
            style="o")  # segments are separate parts: no line between them
     ax_mu.set(xlabel="segment (1 = tip)", ylabel="angle from distal axis [deg]",
               title="magnetisation direction")
     for ax in (ax_angle, ax_mu):
         ax.axhline(0.0, color="0.5", linewidth=0.6)
+    if commands:
+        _draw_commands(ax_cmd, commands, request_data)
     if save_as is not None:
         fig.savefig(save_as, format=fmt, dpi=dpi)
     return fig
+
+
+def _draw_commands(ax: Axes, commands: list[Mapping[str, Any]],
+                   request: Mapping[str, Any]) -> None:
+    """What to command per step (DESIGN.md §9): coil currents [A] or magnet centres [mm]."""
+    from matplotlib import colormaps
+    from matplotlib.ticker import MaxNLocator
+
+    steps = [int(c["step"]) for c in commands]
+    source = (request.get("actuation") or {}).get("source") or {}
+    if commands[0].get("currents_a") is not None:
+        n = len(commands[0]["currents_a"])
+        colours = colormaps["tab10"]([c % 10 for c in range(n)])
+        for c in range(n):
+            ax.plot(steps, [float(cmd["currents_a"][c]) for cmd in commands], "-o",
+                    markersize=3.5, color=colours[c], label=f"coil {c + 1}",
+                    gid=f"current-coil-{c + 1}")
+        bound = source.get("max_current_a")
+        if bound is not None:
+            for sign in (1, -1):
+                ax.axhline(sign * bound, color="tab:red", linestyle="--", linewidth=1,
+                           gid="current-limit")
+        ax.axhline(0.0, color="0.5", linewidth=0.6)
+        ax.set(xlabel="insertion step", ylabel="current [A]", title="coil currents")
+        ax.legend(fontsize="xx-small", loc="best", ncols=2 if n > 4 else 1)
+    else:
+        n = len(commands[0].get("magnets") or [])
+        colours = colormaps["tab10"]([i % 10 for i in range(n)])
+        for i in range(n):
+            for k, (axis, style) in enumerate(zip("xyz", ("-o", "--s", ":^"), strict=True)):
+                ax.plot(steps, [float(cmd["magnets"][i]["position_m"][k]) * _MM
+                                for cmd in commands], style, markersize=3.5,
+                        color=colours[i], label=f"magnet {i + 1} {axis}",
+                        gid=f"magnet-{i + 1}-{axis}")
+        ax.set(xlabel="insertion step", ylabel="centre [mm]",
+               title="magnet paths (centres, world frame)")
+        ax.legend(fontsize="xx-small", loc="best", ncols=2)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.grid(True, linewidth=0.4, alpha=0.5)
 
 
 def animation(
@@ -707,7 +805,9 @@ def animation(
     Returns
     -------
     matplotlib.figure.Figure
-        The figure as it stands after the last frame (the final step drawn).
+        The figure as it stands after the last frame (the final step drawn). A 3-D result
+        is animated as the four views of :func:`insertion`, frame k drawing steps 1..k in the
+        box of the whole insertion.
 
     Raises
     ------
@@ -726,6 +826,8 @@ def animation(
     request_data = _as_dict(request, "request") if request is not None else None
     if not data.get("shapes"):
         raise ValueError("the result has no shapes to draw")
+    if _plot3d.is_3d(data):
+        return _animation3d(data, save_as, request_data, obstacles, seconds_per_step, dpi)
     drawn_obstacles = _ordered_obstacles(obstacles, request_data, data)
     radius, clearance = _radius_and_clearance(request_data)
     target = _path_end(request_data)
@@ -767,4 +869,30 @@ def animation(
     fig.suptitle(title, fontsize="small")
     movie = FuncAnimation(fig, draw, frames=len(shapes), blit=False, repeat=False)
     movie.save(save_as, writer=PillowWriter(fps=1.0 / seconds_per_step), dpi=dpi)
+    return fig
+
+
+def _animation3d(data: dict[str, Any], save_as: str | Path, request: dict[str, Any] | None,
+                 obstacles: Sequence[Any] | None, seconds_per_step: float, dpi: int) -> Figure:
+    """A 3-D insertion as a GIF: each frame the four views up to its step (pillow writes it)."""
+    import io
+
+    from PIL import Image
+
+    radius, _ = _radius_and_clearance(request)
+    title = _panel_title("Insertion", data.get("metrics"), data.get("assessment"))
+    frames, fig = [], None
+    for shape in sorted(data["shapes"], key=lambda s: s["step"]):
+        fig = _plot3d.insertion3d(
+            data, request, obstacles=[_as_dict(o, "an obstacle") for o in obstacles]
+            if obstacles is not None else None, show_baseline=False,
+            title=f"step {shape['step']} of {len(data['shapes'])}", radius_m=radius,
+            panel_title=title, up_to_step=int(shape["step"]))
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=dpi)
+        buffer.seek(0)
+        frames.append(Image.open(buffer).convert("RGB"))
+    frames[0].save(save_as, save_all=True, append_images=frames[1:], loop=0,
+                   duration=int(1000 * seconds_per_step))
+    assert fig is not None
     return fig
