@@ -302,3 +302,102 @@ def response3d(source: str = "uniform", *, links_per_segment: int = 1,
                                              "orientation": row[3:].tolist()} for row in c]}
                 for k, c in enumerate(commands)]
     return request, response
+
+
+
+def response2d(source: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(request, response) of a planar insertion with a 3-D source (DESIGN.md §9: solved in
+    the plane z = 0 with the in-plane field), the shapes from the planar engine
+    (``solvers.forward.simulate``) in the field the source gives at the tip link's centre.
+
+    Coils: the shapes are simulated in hand-made fields, then minimum-norm currents make the
+    in-plane field at each step's tip centre equal to them. Magnets: hand-made poses; the
+    fields are what they give at the simulated tip, iterated to a fixed point.
+    """
+    from solvers.forward import simulate
+    from solvers.model import Environment
+
+    tentacle = Tentacle()
+    env = Environment()
+    n = tentacle.n_segments
+    C = tentacle.remanence / MU0 * math.pi * tentacle.radius**2 * tentacle.magnetic_length
+    angles = [0.6, 2.0, -1.2, 2.6]  # from +x, body frame
+    mu = C * np.array([[math.cos(a), math.sin(a)] for a in angles])
+    fields = np.array([[0.01 * math.cos(0.5 + 0.7 * k), 0.01 * math.sin(0.5 + 0.7 * k)]
+                       for k in range(1, n + 1)])
+    if source == "coils":
+        specs, src = _coil_set()
+        shapes = simulate(tentacle, env, mu, fields)
+        commands = []
+        for k, shape in enumerate(shapes):
+            tip = np.append(shape.centres[-1], 0.0)[None]
+            A = src.per_ampere(tip, curvature=False)[0][0][:2]  # the in-plane rows
+            commands.append(np.linalg.lstsq(A, fields[k], rcond=None)[0])
+        source_spec: dict[str, Any] = {"kind": "coils", "coils": specs, "max_current_a": 20.0}
+    elif source == "magnets":
+        specs, src = _magnet_set()
+        commands = [magnet_poses(
+            [[0.1 * math.cos(0.5 * k), -0.02 - 0.01 * k, 0.06], [-0.09, -0.05, -0.05]],
+            [_quaternion_about([0, 0, 1], 0.8 * k), _quaternion_about([0, 1, 0], 0.5)])
+            for k in range(1, n + 1)]
+        for _ in range(20):
+            shapes = simulate(tentacle, env, mu, fields)
+            tips = [np.append(s.centres[-1], 0.0)[None] for s in shapes]
+            new = np.array([src.at(c, t, curvature=False).field_t[0][:2]
+                            for c, t in zip(commands, tips, strict=True)])
+            if np.abs(new - fields).max() <= 1e-10:
+                break
+            fields = new
+        source_spec = {"kind": "permanent_magnets", "magnets": specs}
+    else:
+        raise ValueError(f"unknown source {source!r}")
+    shapes = simulate(tentacle, env, mu, fields)
+    out = []
+    for shape, command in zip(shapes, commands, strict=True):
+        centres = np.column_stack([shape.centres, np.zeros(len(shape.centres))])
+        out.append({
+            "step": shape.step, "joint_angles_rad": shape.joint_angles.tolist(),
+            "points_m": shape.points.tolist(), "stable": bool(shape.stable),
+            "min_hessian_eigenvalue": float(shape.min_hessian_eigenvalue),
+            "snap_through": bool(shape.snap_through), "min_clearance_m": None, "contacts": [],
+            "residual_norm_n_m": float(shape.residual_norm),
+            "field_at_links_t": src.at(command, centres, curvature=False).field_t[:, :2].tolist(),
+        })
+    final = shapes[-1].points
+    request = {
+        "path": {"points_m": final.tolist()},
+        "magnetization": {"mode": "fixed", "vectors_a_m2": mu.tolist()},
+        "actuation": {"max_field_t": 0.02, "source": source_spec},
+    }
+    e_ins = env.insertion_direction
+    response = {
+        "id": f"fixture2d-{source}", "status": "converged",
+        "message": "a planar fixture with a source, built in tests/response3d.py",
+        "magnetization": [{"segment": s + 1, "vector_a_m2": mu[s].tolist(),
+                           "angle_rad": float(math.atan2(
+                               e_ins[0] * mu[s][1] - e_ins[1] * mu[s][0],
+                               e_ins[0] * mu[s][0] + e_ins[1] * mu[s][1]))}
+                          for s in range(n)],
+        "fields": [{"step": k + 1, "vector_t": fields[k].tolist()} for k in range(n)],
+        "shapes": out,
+        "desired": {"joint_angles_rad": shapes[-1].joint_angles.tolist(),
+                    "points_m": final.tolist()},
+        # not worked out for this fixture (its path is its own final shape): null, as the
+        # wire says a quantity without a value is
+        "metrics": dict.fromkeys(("tip_rms_x_m", "shape_rms_x_m", "final_tip_x_m", "tip_rms_m",
+                                  "shape_rms_m", "final_tip_m", "residual_norm_n_m")),
+        "assessment": {"admissible": all(s["stable"] for s in out), "follows_path": True,
+                       "stable": all(s["stable"] for s in out), "snap_free": True,
+                       "contact_free": True, "within_field_limit": True,
+                       "min_clearance_m": None,
+                       "summary": "A planar fixture whose path is its own final shape."},
+        "baseline": None, "warnings": [],
+        "diagnostics": {"iterations": 0, "solve_time_s": 0.0, "starts": 1},
+        "actuation_commands": (
+            [{"step": k + 1, "currents_a": c.tolist()} for k, c in enumerate(commands)]
+            if source == "coils" else
+            [{"step": k + 1, "magnets": [{"position_m": row[:3].tolist(),
+                                          "orientation": row[3:].tolist()} for row in c]}
+             for k, c in enumerate(commands)]),
+    }
+    return request, response

@@ -599,3 +599,59 @@ def test_a_pasted_3d_request_is_drawn_in_3d_before_it_is_run(page: Page) -> None
     p.click("#apply-points")
     assert _request_json(p)["path"]["points_m"][2] == [0.003, -0.028, 0.004]
     page.assert_clean()
+
+
+@pytest.mark.parametrize("source", ["coils", "magnets"])
+def test_a_planar_design_with_a_source_draws_its_actuator_projected_and_the_link_fields(
+        page: Page, source: str) -> None:
+    from response3d import response2d
+
+    request, design = response2d(source)
+    p = page.page
+    _serve_design(p, request, design)
+    p.goto(f"{page.base}/viewer?design={design['id']}")
+    p.wait_for_selector("#assessment .summary")
+    assert p.get_attribute("body", "data-view") == "2d"
+    assert not any("three" in u for u in page.requests)  # the planar page stays planar
+    n = len(design["shapes"])
+    last = design["shapes"][-1]
+    # the in-plane field at every link of the shown step
+    assert p.locator("#fields .link-field").count() == len(last["points_m"]) - 1
+    spec = request["actuation"]["source"]
+    if source == "coils":
+        coils = p.locator("#actuator .coil")
+        assert coils.count() == len(spec["coils"])
+        for i, coil in enumerate(spec["coils"]):
+            pts = [tuple(map(float, q.split(","))) for q in
+                   coils.nth(i).get_attribute("points").split()]
+            # a loop of radius r about the unit normal n projects onto x-y with half-widths
+            # r sqrt(1 - n_x^2) and r sqrt(1 - n_y^2) about its centre [mm]
+            r = 1e3 * coil["radius_m"]
+            nx, ny, _ = (c / math.hypot(*coil["normal"]) for c in coil["normal"])
+            xs, ys = [q[0] for q in pts], [q[1] for q in pts]
+            assert 0.5 * (max(xs) - min(xs)) == pytest.approx(r * math.sqrt(1 - nx**2),
+                                                              rel=3e-3, abs=1e-6)
+            assert 0.5 * (max(ys) - min(ys)) == pytest.approx(r * math.sqrt(1 - ny**2),
+                                                              rel=3e-3, abs=1e-6)
+            assert 0.5 * (max(xs) + min(xs)) == pytest.approx(1e3 * coil["center_m"][0],
+                                                              abs=1e-3 * r)
+        assert p.locator("#sheet table.commands tbody tr").count() == n
+        currents = p.locator('#step-panel [data-q="currents_a"]').inner_text()
+        assert len(currents.split(",")) == len(spec["coils"])
+    else:
+        for i in range(len(spec["magnets"])):
+            path = p.locator(f'#actuator .magnet-path[data-magnet="{i}"]').get_attribute(
+                "points").split()
+            drawn = [tuple(map(float, q.split(","))) for q in path]
+            for q, c in zip(drawn, design["actuation_commands"], strict=True):
+                x, y = (1e3 * v for v in c["magnets"][i]["position_m"][:2])
+                assert q == pytest.approx((x, y), abs=1e-6)
+            body = p.locator(f'#actuator .magnet-body[data-magnet="{i}"]')
+            corners = [tuple(map(float, q.split(","))) for q in
+                       body.get_attribute("points").split()]
+            x, y = (1e3 * v for v in design["actuation_commands"][-1]["magnets"][i]
+                    ["position_m"][:2])
+            assert min(q[0] for q in corners) < x < max(q[0] for q in corners)
+            assert min(q[1] for q in corners) < y < max(q[1] for q in corners)
+        assert p.locator("#sheet table.commands tbody tr").count() == n * len(spec["magnets"])
+    page.assert_clean()

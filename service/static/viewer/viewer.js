@@ -486,6 +486,16 @@ function drawInsertion() {
   });
 
   const current = shapes.find((s) => s.step === state.step);
+  if (current && scale > 0) {
+    // a non-uniform source (DESIGN.md §9): the in-plane field at every link centre
+    (current.field_at_links_t || []).forEach((b, j) => {
+      const [a, c] = [current.points_m[j], current.points_m[j + 1]];
+      const centre = [((a[0] + c[0]) / 2) * MM, ((a[1] + c[1]) / 2) * MM];
+      const g = arrow($("fields"), centre, [b[0] * scale * 0.6, b[1] * scale * 0.6], "#17becf",
+                      0.6 * head, { class: "link-field", "data-link": j + 1 });
+      g.setAttribute("stroke", "#17becf");
+    });
+  }
   if (current) {
     drawMagnets(current, design.magnetization, linksPerSegment(shapes), segment);
     for (const c of current.contacts || []) {
@@ -543,6 +553,87 @@ function drawMagnets(shape, magnetization, L, segment) {
   }
 }
 
+// the actuator in the plane: coils and magnets projected onto z = 0 (they lie outside it)
+function convexHull(points) {
+  const p = [...points].sort((a, b) => a[0] - b[0] || a[1] - b[1]);
+  const cross = (o, a, b) => (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+  const half = (list) => {
+    const out = [];
+    for (const q of list) {
+      while (out.length >= 2 && cross(out[out.length - 2], out[out.length - 1], q) <= 0) out.pop();
+      out.push(q);
+    }
+    out.pop();
+    return out;
+  };
+  return [...half(p), ...half([...p].reverse())];
+}
+
+function rotateByQuaternion([w, x, y, z], v) {
+  // v + 2 w (u x v) + 2 u x (u x v), u = (x, y, z)
+  const u = [x, y, z];
+  const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                           a[0] * b[1] - a[1] * b[0]];
+  const t = cross(u, v).map((c) => 2 * c);
+  const ut = cross(u, t);
+  return v.map((c, i) => c + w * t[i] + ut[i]);
+}
+
+function drawActuator2d() {
+  const g = $("actuator");
+  clear(g);
+  const source = state.request.actuation && state.request.actuation.source;
+  if (!source) return;
+  const mm = (p) => `${p[0] * MM},${p[1] * MM}`;
+  if (source.kind === "coils") {
+    (source.coils || []).forEach((coil, c) => {
+      if (Array.isArray(coil.center_m) && Array.isArray(coil.normal)) {
+        const n = coil.normal.map((v) => v / Math.hypot(...coil.normal));
+        const ref = Math.abs(n[0]) < 0.9 ? [1, 0, 0] : [0, 1, 0];
+        const dot = ref.reduce((acc, v, i) => acc + v * n[i], 0);
+        let u = ref.map((v, i) => v - dot * n[i]);
+        u = u.map((v) => v / Math.hypot(...u));
+        const w = [n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]];
+        const ring = Array.from({ length: 49 }, (_, k) => {
+          const a = (2 * Math.PI * k) / 48;
+          return coil.center_m.map((v, i) => v + coil.radius_m * (Math.cos(a) * u[i]
+                                                                  + Math.sin(a) * w[i]));
+        });
+        el("polyline", { class: "actuator coil", "data-coil": c, points: ring.map(mm).join(" ") },
+           g);
+      } else if (Array.isArray(coil.dipoles)) {
+        for (const d of coil.dipoles) {
+          el("circle", { class: "actuator coil", "data-coil": c, cx: d.position_m[0] * MM,
+                         cy: d.position_m[1] * MM, r: 3 / pxPerMm() }, g);
+        }
+      }
+    });
+  } else if (source.kind === "permanent_magnets" && state.design) {
+    const commands = [...(state.design.actuation_commands || [])].sort((a, b) => a.step - b.step);
+    (source.magnets || []).forEach((magnet, i) => {
+      const path = commands.filter((c) => c.magnets && c.magnets[i])
+        .map((c) => c.magnets[i].position_m);
+      if (path.length > 1) {
+        el("polyline", { class: "actuator magnet-path", "data-magnet": i,
+                         points: path.map(mm).join(" ") }, g);
+      }
+      const now = commands.find((c) => c.step === state.step);
+      const pose = now && now.magnets && now.magnets[i];
+      if (!pose) return;
+      const d = magnet.shape === "cylinder"
+        ? [magnet.dimensions_m[0], magnet.dimensions_m[0], magnet.dimensions_m[1]]
+        : magnet.dimensions_m;
+      const corners = [];
+      for (const sx of [-0.5, 0.5]) for (const sy of [-0.5, 0.5]) for (const sz of [-0.5, 0.5]) {
+        const r = rotateByQuaternion(pose.orientation, [sx * d[0], sy * d[1], sz * d[2]]);
+        corners.push([(pose.position_m[0] + r[0]) * MM, (pose.position_m[1] + r[1]) * MM]);
+      }
+      el("polygon", { class: "actuator magnet-body", "data-magnet": i,
+                      points: convexHull(corners).map((p) => p.join(",")).join(" ") }, g);
+    });
+  }
+}
+
 function drawDraft() {
   const g = $("draft");
   clear(g);
@@ -580,6 +671,7 @@ function render() {
   clear($("labels"));
   drawGrid();
   drawObstacles();
+  drawActuator2d();
   drawDesired();
   drawInsertion();
   drawDraft();
@@ -623,6 +715,7 @@ function render3d() {
     linksPerSegment: shapes.length ? linksPerSegment(shapes) : 1,
     segmentLengthMm: shapes.length ? segmentLengthMm(design) : 14,
     showLinkFields: $("show-link-fields").checked,
+    showBaseline: $("show-baseline").checked,
     showActuator: $("show-actuator").checked,
   });
   // fit once per problem and whenever the actuator is shown or hidden (it is far larger)

@@ -162,7 +162,7 @@ export class View3d {
     this.scene.add(this.camera);
     this.groups = {};
     for (const name of ["helpers", "obstacles", "desired", "shapes", "body", "fields",
-                        "magnets", "contacts", "actuator"]) {
+                        "magnets", "contacts", "baseline", "actuator"]) {
       this.groups[name] = named(new THREE.Group(), name, "group");
       this.scene.add(this.groups[name]);
     }
@@ -301,6 +301,7 @@ export class View3d {
     this.drawObstacles(request.obstacles || [], radius);
     this.drawDesired(request, design);
     if (design) this.drawInsertion(design, step, radius, options);
+    if (design && design.baseline && options.showBaseline) this.drawBaseline(design, step);
     this.drawActuator(request, design, step);
     this.includeActuator = Boolean(options.showActuator);
     this.groups.actuator.visible = this.includeActuator;
@@ -450,6 +451,17 @@ export class View3d {
                                        { link: c.link, obstacle: c.obstacle }));
       });
     });
+  }
+
+  drawBaseline(design, step) {
+    // the tip-driven catheter's shapes, grey, up to the shown step
+    for (const shape of design.baseline.shapes || []) {
+      if (shape.step > step || !shape.points_m.length || shape.points_m[0].length !== 3) continue;
+      const line = lineObject(shape.points_m.map(vec), 0x555555,
+                              { dashed: true, opacity: shape.step === step ? 1 : 0.5 });
+      this.groups.baseline.add(named(line, `baseline-${shape.step}`, "baseline",
+                                     { step: shape.step }));
+    }
   }
 
   drawMagnets(shape, magnetization, L, segmentMm) {
