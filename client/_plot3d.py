@@ -359,7 +359,12 @@ def insertion3d(data: Mapping[str, Any], request: Mapping[str, Any] | None, *,
     radius_mm = radius_m * _MM
 
     # one scale in every view: each world axis gets one range [mm], the panels sized by them
-    lo, hi = _extent(every, desired, drawn_obstacles, radius_mm)
+    baseline = data.get("baseline") if show_baseline else None
+    if not (baseline and baseline.get("shapes")):
+        baseline = None
+    base_final = max(baseline["shapes"], key=lambda s: s["step"]) if baseline else None
+    lo, hi = _extent(every + ([base_final] if base_final else []), desired, drawn_obstacles,
+                     radius_mm)
     span = [hi[i] - lo[i] for i in range(3)]
     widest = max(span)
     span = [max(w, 0.45 * widest) * 1.12 for w in span]  # a thin view still gets room
@@ -384,9 +389,8 @@ def insertion3d(data: Mapping[str, Any], request: Mapping[str, Any] | None, *,
         ax.set_xlim(*limits[h])
         ax.set_ylim(*limits[v])
         ax.set_aspect("equal", adjustable="box")
-    baseline = data.get("baseline") if show_baseline else None
-    if baseline and baseline.get("shapes"):
-        final = max(baseline["shapes"], key=lambda s: s["step"])
+    if base_final is not None:
+        final = base_final
         pts = _mm(final["points_m"])
         for ax, (_, _, h, v) in zip((front, side, top), VIEWS, strict=True):
             ax.plot([p[h] for p in pts], [p[v] for p in pts], ":", color="0.3", linewidth=1.2,

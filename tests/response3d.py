@@ -135,6 +135,35 @@ def _quaternion_about(axis: Any, angle: float) -> list[float]:
     return [math.cos(angle / 2), *(math.sin(angle / 2) * u)]
 
 
+def _baseline(tentacle: Tentacle, env: SpatialEnvironment, C: float,
+              fields: list[np.ndarray]) -> dict[str, Any]:
+    """The tip-driven catheter (every segment magnetised along its distal axis, e_ins) in the
+    same fields: its reached shapes, continued step to step as the design's."""
+    mu = np.tile(C * env.e_ins, (tentacle.n_segments, 1))
+    shapes, phi = [], np.zeros((0, 3))
+    L = tentacle.links_per_segment
+    for k, B in enumerate(fields, start=1):
+        chain = SpatialChain.at_step(tentacle, env, k)
+        eq = equilibrium(chain, np.vstack([np.zeros((L, 3)), phi]), mu, B)
+        phi = eq.phi
+        _, points = chain.kinematics(eq.R)
+        shapes.append({"step": k, "joint_angles_rad": eq.phi[:, 2].tolist(),
+                       "joint_rotations_rad": eq.phi.tolist(),
+                       "frames": quaternions(eq.R).tolist(), "points_m": points.tolist(),
+                       "stable": bool(eq.positive_definite and eq.converged),
+                       "min_hessian_eigenvalue": chain.stability(eq.R, eq.hessian)[1],
+                       "snap_through": False, "min_clearance_m": None, "contacts": []})
+    return {"magnetization": [{"segment": s + 1, "vector_a_m2": mu[s].tolist(),
+                               "angle_rad": 0.0} for s in range(tentacle.n_segments)],
+            "fields": [{"step": k + 1, "vector_t": np.asarray(b).tolist()}
+                       for k, b in enumerate(fields)],
+            "shapes": shapes,
+            "metrics": dict.fromkeys(("tip_rms_x_m", "shape_rms_x_m", "final_tip_x_m",
+                                      "tip_rms_m", "shape_rms_m", "final_tip_m",
+                                      "residual_norm_n_m")),
+            "shape_error_reduction": None}
+
+
 def response3d(source: str = "uniform", *, links_per_segment: int = 1,
                n_segments: int = 4) -> tuple[dict[str, Any], dict[str, Any]]:
     """(request, response) of a small 3-D insertion, shaped as DESIGN.md §8-§9.
@@ -194,7 +223,8 @@ def response3d(source: str = "uniform", *, links_per_segment: int = 1,
         _, lam = chain.stability(eq.R, eq.hessian)
         shape: dict[str, Any] = {
             "step": k,
-            "joint_angles_rad": [],
+            # on the wire, the component about the body z axis (the in-plane angle in z = 0)
+            "joint_angles_rad": eq.phi[:, 2].tolist(),
             "joint_rotations_rad": eq.phi.tolist(),
             "frames": quaternions(eq.R).tolist(),
             "points_m": points.tolist(),
@@ -275,6 +305,7 @@ def response3d(source: str = "uniform", *, links_per_segment: int = 1,
     }
     response: dict[str, Any] = {
         "id": f"fixture3d-{source}-L{links_per_segment}",
+        "created_at": "2026-01-01T00:00:00Z",
         "status": "converged",
         "message": "a 3-D fixture built in tests/response3d.py",
         "magnetization": [
@@ -287,7 +318,7 @@ def response3d(source: str = "uniform", *, links_per_segment: int = 1,
         "desired": {"joint_angles_rad": [], "points_m": desired.tolist()},
         "metrics": metrics,
         "assessment": assessment,
-        "baseline": None,
+        "baseline": _baseline(tentacle, env, C, tip_fields) if source == "uniform" else None,
         "warnings": [],
         "diagnostics": {"iterations": 0, "solve_time_s": 0.0, "starts": 1},
     }
@@ -371,7 +402,8 @@ def response2d(source: str) -> tuple[dict[str, Any], dict[str, Any]]:
     }
     e_ins = env.insertion_direction
     response = {
-        "id": f"fixture2d-{source}", "status": "converged",
+        "id": f"fixture2d-{source}", "created_at": "2026-01-01T00:00:00Z",
+        "status": "converged",
         "message": "a planar fixture with a source, built in tests/response3d.py",
         "magnetization": [{"segment": s + 1, "vector_a_m2": mu[s].tolist(),
                            "angle_rad": float(math.atan2(

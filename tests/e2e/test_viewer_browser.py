@@ -478,6 +478,15 @@ def test_the_3d_view_rotates_zooms_and_shows_the_numbers(page: Page) -> None:
     zoomed = p.evaluate("(() => { const q = window.viewer3d.project('shape-4');"
                         " return Math.hypot(q[0][0] - q.at(-1)[0], q[0][1] - q.at(-1)[1]); })()")
     assert zoomed > 1.2 * span
+    # the tip-driven baseline on request, up to the shown step, through its own points
+    assert not [o for o in _drawn(p).values() if o["kind"] == "baseline"]
+    p.check("#show-baseline")
+    p.wait_for_function("window.viewer3d.summary().some((o) => o.kind === 'baseline')")
+    baseline = {o["step"]: o for o in _drawn(p).values() if o["kind"] == "baseline"}
+    assert sorted(baseline) == [1, 2, 3, 4]
+    for shape in design["baseline"]["shapes"]:
+        assert _flat(baseline[shape["step"]]["points"]) == pytest.approx(
+            _world_mm(shape["points_m"]), abs=1e-4)
     # the numbers: three field components per step and three magnetisation components
     for field in design["fields"]:
         row = p.locator(f'#sheet table.steps tr[data-row-step="{field["step"]}"]')
@@ -655,3 +664,27 @@ def test_a_planar_design_with_a_source_draws_its_actuator_projected_and_the_link
             assert min(q[1] for q in corners) < y < max(q[1] for q in corners)
         assert p.locator("#sheet table.commands tbody tr").count() == n * len(spec["magnets"])
     page.assert_clean()
+
+
+def test_without_webgl_the_3d_view_says_so_and_the_numbers_stay(browser: Any,
+                                                                 live_server: str) -> None:
+    from response3d import response3d
+
+    request, design = response3d("uniform")
+    no_gl = browser.browser_type.launch(executable_path=CHROMIUM,
+                                        args=[*ARGS, "--disable-webgl", "--disable-3d-apis"])
+    page = Page(no_gl, live_server)
+    try:
+        p = page.page
+        _serve_design(p, request, design)
+        p.goto(f"{live_server}/viewer?design={design['id']}")
+        p.wait_for_selector("body[data-ready=true]")
+        p.wait_for_selector('#view3d[data-error="no-webgl"]')
+        assert "needs WebGL" in p.inner_text("#view3d")
+        _assert_assessment_shown(p, design)
+        assert p.locator("#sheet table.steps tbody tr").count() == len(design["fields"])
+        # only three.js's own report of the missing context, nothing thrown at the page
+        assert all("WebGL" in e for e in page.errors), page.errors
+    finally:
+        page.close()
+        no_gl.close()

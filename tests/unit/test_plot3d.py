@@ -214,3 +214,19 @@ def test_3d_files_are_written(tmp_path: Path) -> None:
     plot.animation(rs, tmp_path / "c.gif", request=rq, dpi=30)
     with Image.open(tmp_path / "c.gif") as gif:
         assert gif.n_frames == len(rs["shapes"])
+
+
+def test_the_tip_driven_baseline_is_drawn_in_every_projection() -> None:
+    rq, rs = response3d("uniform")
+    final = rs["baseline"]["shapes"][-1]
+    mm = 1e3 * np.asarray(final["points_m"])
+    fig = plot.insertion(rs, request=rq)
+    for gid, (h, v) in VIEWS.items():
+        ax = _axes(fig)[gid]
+        line = _line(ax, f"baseline-step-{final['step']}")
+        np.testing.assert_allclose(np.column_stack(line.get_data()), mm[:, [h, v]])
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        assert np.all((x0 < mm[:, h]) & (mm[:, h] < x1) & (y0 < mm[:, v]) & (mm[:, v] < y1))
+    fig = plot.insertion(rs, request=rq, show_baseline=False)
+    assert not any((ln.get_gid() or "").startswith("baseline")
+                   for ax in fig.axes for ln in ax.get_lines())
