@@ -688,3 +688,49 @@ def test_without_webgl_the_3d_view_says_so_and_the_numbers_stay(browser: Any,
     finally:
         page.close()
         no_gl.close()
+
+
+def _tube_mesh(centreline: list[list[float]], radius: float, around: int) -> dict[str, Any]:
+    """A segmented-anatomy stand-in: a closed-around (open-ended) tube of triangles."""
+    import numpy as np
+
+    c = np.asarray(centreline)
+    t = np.gradient(c, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    n = np.cross(t, [0.0, 0.0, 1.0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    b = np.cross(t, n)
+    a = np.linspace(0, 2 * np.pi, around, endpoint=False)
+    rings = c[:, None] + radius * (np.cos(a)[None, :, None] * n[:, None]
+                                   + np.sin(a)[None, :, None] * b[:, None])
+    triangles = []
+    for i in range(len(c) - 1):
+        for k in range(around):
+            p, q = i * around + k, i * around + (k + 1) % around
+            triangles += [[p, q, p + around], [q, q + around, p + around]]
+    return {"mesh": {"vertices_m": rings.reshape(-1, 3).tolist(), "triangles": triangles}}
+
+
+def test_a_large_anatomy_mesh_is_drawn_once_and_kept_while_stepping(page: Page) -> None:
+    import numpy as np
+    from response3d import response3d
+
+    request, design = response3d("uniform")
+    desired = np.asarray(design["desired"]["points_m"])
+    # 60 rings of 64 around the desired chain, refined along it: 7552 triangles
+    s = np.linspace(0, len(desired) - 1, 60)
+    centreline = np.column_stack([np.interp(s, np.arange(len(desired)), desired[:, i])
+                                  for i in range(3)])
+    request["obstacles"].append(_tube_mesh(centreline.tolist(), 0.0075, 64))
+    p = _open_3d(page, request, design)
+    drawn = _drawn(p)
+    mesh = drawn["obstacle-4"]
+    assert mesh["kind"] == "mesh" and mesh["triangles"] == 59 * 64 * 2
+    for step in (1, 3, 2):
+        p.fill("#step", str(step))
+        p.dispatch_event("#step", "input")
+        p.wait_for_selector(f'#view3d[data-shown-step="{step}"]')
+        again = _drawn(p)
+        assert again["obstacle-4"]["uuid"] == mesh["uuid"]  # not rebuilt
+        assert again[f"shape-{step}"]["visible"] and not again.get(f"body-{step + 1}")
+    page.assert_clean()

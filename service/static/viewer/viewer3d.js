@@ -294,11 +294,23 @@ export class View3d {
   // response or null; step: the shown step; options: {stepColour(i, n), showLinkFields,
   // showActuator}
   show(request, design, step, options) {
-    for (const g of Object.values(this.groups)) disposeAll(g);
+    // the obstacles are rebuilt only when they change: a segmented anatomy has thousands
+    // of triangles, and stepping through the insertion must not rebuild it at every step
+    const obstacles = request.obstacles || [];
+    const rebuild = this.obstacleSource !== obstacles
+      || this.obstacleCount !== obstacles.length;
+    for (const [name, g] of Object.entries(this.groups)) {
+      if (rebuild || (name !== "obstacles" && name !== "helpers")) disposeAll(g);
+    }
     this.resize(); // the container may have been hidden when the view was made
     const radius = options.radiusMm;
-    this.drawHelpers(request, design);
-    this.drawObstacles(request.obstacles || [], radius);
+    this.tentacleRadius = radius;
+    if (rebuild) {
+      this.drawHelpers(request, design);
+      this.drawObstacles(obstacles);
+      this.obstacleSource = obstacles;
+      this.obstacleCount = obstacles.length;
+    }
     this.drawDesired(request, design);
     if (design) this.drawInsertion(design, step, radius, options);
     if (design && design.baseline && options.showBaseline) this.drawBaseline(design, step);
@@ -322,7 +334,7 @@ export class View3d {
     g.add(named(insertion, "insertion", "insertion"));
   }
 
-  drawObstacles(obstacles, tentacleRadius) {
+  drawObstacles(obstacles) {
     const g = this.groups.obstacles;
     obstacles.forEach((o, i) => {
       let object = null;
@@ -344,8 +356,11 @@ export class View3d {
         object = new THREE.Group();
         object.add(new THREE.Mesh(geometry, solid(0xc49c94, { opacity: 0.55,
                                                               side: THREE.DoubleSide })));
-        object.add(new THREE.LineSegments(new THREE.EdgesGeometry(geometry, 20),
-                                          new THREE.LineBasicMaterial({ color: 0x8c564b })));
+        if (o.mesh.triangles.length <= 20000) {
+          // its creases (a dense, smooth anatomy has few): the shape reads better with them
+          object.add(new THREE.LineSegments(new THREE.EdgesGeometry(geometry, 20),
+                                            new THREE.LineBasicMaterial({ color: 0x8c564b })));
+        }
         named(object, `obstacle-${i}`, "mesh", { triangles: o.mesh.triangles.length });
       } else if (Array.isArray(o.polyline_m)) {
         const line = o.polyline_m.map(vec);
@@ -374,7 +389,6 @@ export class View3d {
       }
       if (object) g.add(object);
     });
-    this.tentacleRadius = tentacleRadius;
   }
 
   drawDesired(request, design) {
@@ -567,7 +581,7 @@ export class View3d {
         if (!o.name) continue;
         const visible = o.visible && group.visible;
         const isLine = o.isLine && !o.isLineSegments;
-        items.push({ name: o.name, kind: o.userData.kind, visible,
+        items.push({ name: o.name, kind: o.userData.kind, visible, uuid: o.uuid,
                      ...o.userData,
                      position: o.position.toArray(),
                      // a line's own vertices; for solids, only their count (large)
