@@ -18,7 +18,8 @@ Issue 18's benchmark set (its "Targets"), every path sent as a planning tool wou
 
 For every path: the design as the service makes it, in process (tentacle_cli's ``--local``
 backend: the contract's request validation, service.convert, solvers, the response model),
-timed from request to response; the planar design of the planar paths the same way;
+timed from request to response (process CPU time, and wall clock: the machine may be
+shared); the planar design of the planar paths the same way;
 IPOPT on the paper's objective in 3-D (benchmarks/_ipopt3d.py; from axial magnets and
 three random magnetisations, each with its least-squares fields; the time is IPOPT's calls,
 the NLP built beforehand; the best of 4 by the judge) and the tip-driven catheter (axial
@@ -157,18 +158,18 @@ def request(case: Case, planar: bool = False) -> dict:
 
 
 def run_engine(local, body: dict):
-    """(seconds, mu (n, dim), B (n, dim), claimed points per step, admissible flag) or the
-    reason it could not be had (str)."""
+    """((wall, CPU) seconds, mu (n, dim), B (n, dim), claimed points per step, admissible
+    flag) or the reason it could not be had (str)."""
     from tentacle_cli._errors import CommandError
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         r = local.design(body)
     except CommandError as exc:
         return str(exc).strip().splitlines()[0][:100]
     except Exception as exc:  # a benchmark reports, it does not crash
         return f"{type(exc).__name__}: {exc}"[:100]
-    elapsed = time.perf_counter() - t0
+    elapsed = (time.perf_counter() - t0, time.process_time() - c0)
     mu = np.array([m.vector_a_m2 for m in r.magnetization])
     B = np.array([f.vector_t for f in r.fields])
     claimed = [np.array(s.points_m) for s in r.shapes]
@@ -196,6 +197,12 @@ def fmt_mm(x: float | None, width: int = 8) -> str:
     return f"{x * 1e3:>{width}.3f}"
 
 
+def fmt_um(x: float | None, width: int = 8) -> str:
+    if x is None or not math.isfinite(x):
+        return f"{'n/a':>{width}}"
+    return f"{x * 1e6:>{width}.2f}"
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="2 paths per set (1 helix)")
@@ -215,12 +222,12 @@ def main() -> int:
     todo = cases(args.quick, args.sets)
     print(f"{len(todo)} paths ({time.perf_counter() - t0:.1f} s to make them)", flush=True)
     # as a service worker would, compile each size's subproblems before the timed designs
-    # (a one-start design of a straight path, in 2-D and in 3-D; untimed)
+    # (a one-start design of another planar path, in 2-D and in 3-D; untimed)
     for n in sorted({c.n for c in todo}):
-        for dim in (2, 3):
-            straight = [[0.0, -s * n * 0.014] + [0.0] * (dim - 2) for s in (0.0, 1.0)]
-            run_engine(local, {"path": {"points_m": straight}, "tentacle": {"n_segments": n},
-                               "solver": {"starts": 1, "seed": 0}, "compare_baseline": False})
+        warm = smooth_path(np.random.default_rng(999), n)
+        for pts in (warm, [[x, y, 0.0] for x, y in warm]):
+            run_engine(local, {"path": {"points_m": pts}, "tentacle": {"n_segments": n},
+                               "solver": {"starts": 1, "seed": 99}, "compare_baseline": False})
     print(f"warm-up done ({time.perf_counter() - t0:.1f} s)", flush=True)
     for case in todo:
         t = model(case.n)
@@ -289,21 +296,25 @@ def report(todo: list[Case]) -> None:
     print("full-shape RMS [mm] of what the independent 3-D re-simulation reaches; * = unstable "
           "or snapping, c = too close to an obstacle")
     print(f"{'set':>7} {'n':>2} {'known':>13} {'engine':>13} {'planar':>13} {'IPOPT best4':>13}"
-          f" {'tip-driven':>13} {'t engine':>9} {'t planar':>9} {'t IPOPT4':>9} "
-          f"{'claimed':>9} {'clear eng':>9} {'clear known':>11}   (times [s], gaps and "
-          "clearances [mm])")
+          f" {'tip-driven':>13} {'t engine':>13} {'t planar':>13} {'t IPOPT4':>13} "
+          f"{'claimed':>9} {'clear eng':>9} {'clear known':>11}")
+    print(f"{'':>77} {'CPU/wall [s]':>13} {'CPU/wall [s]':>13} {'[s]':>13} {'[um]':>9}"
+          f" {'[mm]':>9} {'[mm]':>11}")
     for c in todo:
         r = c.results
         eng = r.get("engine")
         kn = r.get("known")
 
         def sec(key, r=r):
-            return f"{r[key]:>9.2f}" if key in r else f"{'n/a':>9}"
+            if key not in r:
+                return f"{'n/a':>13}"
+            wall, cpu = r[key] if isinstance(r[key], tuple) else (r[key], r[key])
+            return f"{cpu:>6.2f}/{wall:<6.2f}"
 
         print(f"{c.kind:>7} {c.n:>2} {cell(kn)} {cell(eng)} {cell(r.get('planar'))} "
               f"{cell(r.get('ipopt'))} {cell(r.get('tip'))} {sec('t_engine')} "
               f"{sec('t_planar')} {sec('t_ipopt')} "
-              f"{fmt_mm(r.get('claimed'), 9)} "
+              f"{fmt_um(r.get('claimed'), 9)} "
               f"{fmt_mm(eng.clearance if eng and c.obstacles else None, 9)} "
               f"{fmt_mm(kn.clearance if kn and c.obstacles else None, 11)}")
     print()
@@ -337,22 +348,30 @@ def report(todo: list[Case]) -> None:
         print(f"- mean error vs the tip-driven catheter: {100 * (1 - e / tip):.0f} % below "
               f"(target 75 %)")
         gap = max(c.results["claimed"] for c in eng_all)
-        print(f"- claimed shapes vs re-simulation: largest gap {fmt_mm(gap, 0)} mm "
-              f"(target 0.010 mm)")
+        print(f"- claimed shapes vs re-simulation: largest gap {fmt_um(gap, 0)} um "
+              f"(target 10 um)")
     else:
         tip = statistics.mean(c.results["tip"].rms for c in todo)
         print(f"- mean error vs the tip-driven catheter: n/a (the catheter's mean "
               f"{fmt_mm(tip, 0)} mm)")
         print("- claimed shapes vs re-simulation: n/a")
-    ratios = [c.results["t_engine"] / c.results["t_planar"] for c in pl
-              if "t_engine" in c.results and "t_planar" in c.results]
+    both = [c for c in pl if "t_engine" in c.results and "t_planar" in c.results]
+    ratios = [c.results["t_engine"][1] / c.results["t_planar"][1] for c in both]
+    ratios_w = [c.results["t_engine"][0] / c.results["t_planar"][0] for c in both]
     t8 = [c.results["t_engine"] for c in todo if c.n == 8 and "t_engine" in c.results]
-    print(f"- time: 3-D / planar design of the same planar path "
-          f"{'n/a' if not ratios else f'median {statistics.median(ratios):.2f}x'} (target 3x);"
-          f" 3-D designs at n = 8 {'n/a' if not t8 else f'up to {max(t8):.1f} s'} (target 10 s)")
-    tp = [c.results["t_planar"] for c in pl if "t_planar" in c.results]
+    rtxt = ("n/a" if not ratios else f"median {statistics.median(ratios):.2f}x CPU, "
+            f"{statistics.median(ratios_w):.2f}x wall, per path "
+            + ", ".join(f"{x:.1f}" for x in ratios))
+    t8txt = ("n/a" if not t8 else f"up to {max(x[1] for x in t8):.1f} s CPU, "
+             f"{max(x[0] for x in t8):.1f} s wall")
+    print(f"- time: 3-D / planar design of the same planar path {rtxt} (target 3x); 3-D "
+          f"designs at n = 8 {t8txt} (target 10 s)")
+    tp = [c.results["t_planar"][1] for c in pl if "t_planar" in c.results]
     if tp:
-        print(f"  planar designs of those paths: median {statistics.median(tp):.2f} s")
+        print(f"  planar designs of those paths: median {statistics.median(tp):.2f} s CPU")
+    te = [c.results["t_engine"][1] for c in todo if "t_engine" in c.results]
+    if te:
+        print(f"  3-D designs: median {statistics.median(te):.2f} s CPU")
     ti = [c.results["t_ipopt"] for c in todo if "t_ipopt" in c.results]
     if ti:
         print(f"  IPOPT, 4 starts: median {statistics.median(ti):.2f} s")
