@@ -18,12 +18,12 @@ than the library but keeps it simple and strict.
 Paths (all from the insertion point at the origin, e_ins = (0, -1, 0), metres, as a
 planning tool would send them: a smooth curve sampled 50 points per segment):
 
-* ``known_design_path``: a path made by a design, so that a near-exact design is known.
-  The magnetisation of the tip segment and the first field are random (on the sphere;
-  1-4 mT); then, step by step, the newly emerging segment's magnetisation direction and that
-  step's field are fitted by least squares so that the first k-1 segments of the step-k
-  shape stay where step k-1 put them (follow the leader); the path is the last step's
-  shape. The known design is (mu, B); its error is what the judge measures.
+* ``known_design`` / ``design_path``: a path made by a design, so that a near-exact design
+  is known: random magnetisations on the sphere, the last field raised along a random
+  direction until the last shape turns 4-12 degrees at its most bent segment joint (that
+  shape is the path), the earlier fields the least-squares fields that put each step on the
+  path, then everything refitted together (kept where the judge finds it admissible and
+  nearer). Its error is what the judge measures.
 * ``helix_path``: constant curvature and torsion.
 * ``lumen_case``: a known-design path as a lumen centreline (radius 3 mm) with a sphere
   inside it beside the path, placed so that the known design clears it by 0.3 mm.
