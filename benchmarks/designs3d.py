@@ -122,8 +122,10 @@ def cases(quick: bool, sets: list[str]) -> list[Case]:
     except (OSError, ValueError):
         cache = {}
     if "smooth" in sets:
-        sizes = [4, 6] if quick else [4, 5, 6, 7, 8, 4, 6, 8]
+        sizes = [4, 5, 6, 7, 8, 4, 6, 8]
         for i, n in enumerate(sizes):
+            if quick and i not in (0, 2):  # the quick set is part of the full one
+                continue
             d = _known("smooth", 100 + i, n, cache)
             mu, B = np.array(d["mu"]), np.array(d["B"])
             out.append(Case("smooth", n, design_path(model(n), mu, B), known=(mu, B)))
@@ -200,7 +202,7 @@ def fmt_mm(x: float | None, width: int = 8) -> str:
 def fmt_um(x: float | None, width: int = 8) -> str:
     if x is None or not math.isfinite(x):
         return f"{'n/a':>{width}}"
-    return f"{x * 1e6:>{width}.2f}"
+    return f"{x * 1e6:>{width}.3f}"
 
 
 def main() -> int:
@@ -320,27 +322,30 @@ def report(todo: list[Case]) -> None:
     print()
     print("issue 18's targets (n/a: the 3-D engine answered no 3-D request):")
     smooth = [c for c in todo if c.kind == "smooth"]
-    ok = [c for c in smooth if "engine" in c.results and c.results["engine"].admissible and (
-        c.results["engine"].rms <= FOLLOW
-        or c.results["engine"].rms <= c.results["known"].rms + NEAR_KNOWN)]
-    kn_ok = sum(c.results["known"].admissible for c in smooth)
-    near = sum(c.results["known"].rms <= 0.06e-3 for c in smooth)
-    print(f"- smooth: known designs admissible {kn_ok}/{len(smooth)}, within 0.06 mm "
-          f"{near}/{len(smooth)} (median {_med([c.results['known'].rms for c in smooth])}); "
-          f"engine admissible and within 0.1 mm or 0.05 mm of the known design: "
-          f"{_count(ok, smooth)} (target 7 of 8)")
+    if smooth:
+        ok = [c for c in smooth if "engine" in c.results and c.results["engine"].admissible
+              and (c.results["engine"].rms <= FOLLOW
+                   or c.results["engine"].rms <= c.results["known"].rms + NEAR_KNOWN)]
+        kn_ok = sum(c.results["known"].admissible for c in smooth)
+        near = sum(c.results["known"].rms <= 0.06e-3 for c in smooth)
+        print(f"- smooth: known designs admissible {kn_ok}/{len(smooth)}, within 0.06 mm "
+              f"{near}/{len(smooth)} (median {_med([c.results['known'].rms for c in smooth])});"
+              f" engine admissible and within 0.1 mm or 0.05 mm of the known design: "
+              f"{_count(ok, smooth)} (target 7 of 8)")
     lum = [c for c in todo if c.kind == "lumen"]
-    print(f"- lumen: known designs' clearance "
-          f"{', '.join(fmt_mm(c.results['known'].clearance, 0) for c in lum)} mm; engine "
-          f"admissible {_count([c for c in lum if _adm(c)], lum)} (target 3 of 4)")
+    if lum:
+        print(f"- lumen: known designs' clearance "
+              f"{', '.join(fmt_mm(c.results['known'].clearance, 0) for c in lum)} mm; engine "
+              f"admissible {_count([c for c in lum if _adm(c)], lum)} (target 3 of 4)")
     pl = [c for c in todo if c.kind == "planar"]
-    stable2 = [c for c in pl if "planar" in c.results and c.results["planar"].admissible]
-    no_worse = [c for c in stable2 if "engine" in c.results and c.results["engine"].rms
-                <= c.results["planar"].rms + 1e-6]
-    adm3 = _count([c for c in pl if _adm(c)], pl)
-    print(f"- planar sent in 3-D: engine admissible in 3-D {adm3};"
-          f" planar designs admissible in 3-D {len(stable2)}/{len(pl)}, where they are the 3-D "
-          f"design no worse (+1 um) {_count(no_worse, stable2)}")
+    if pl:
+        stable2 = [c for c in pl if "planar" in c.results and c.results["planar"].admissible]
+        no_worse = [c for c in stable2 if "engine" in c.results and c.results["engine"].rms
+                    <= c.results["planar"].rms + 1e-6]
+        adm3 = _count([c for c in pl if _adm(c)], pl)
+        print(f"- planar sent in 3-D: engine admissible in 3-D {adm3}; planar designs "
+              f"admissible in 3-D {len(stable2)}/{len(pl)}, where they are the 3-D design no "
+              f"worse (+1 um) {_count(no_worse, stable2)}")
     eng_all = [c for c in todo if "engine" in c.results]
     if eng_all:
         e = statistics.mean(c.results["engine"].rms for c in eng_all)
