@@ -459,14 +459,20 @@ def lumen_case(rng: np.random.Generator, n: int, lumen_radius: float = 0.003,
                sphere_radius: float = 0.00075, known_clearance: float = 0.0003,
                max_field: float = 0.02):
     """(path, obstacles (Lumen, Sphere), mu, B): a known-design path as the centreline of a
-    lumen, with a sphere inside it beside the path at mid-length, moved out from the path
-    until the known design (judged by Judge3D) clears it by ``known_clearance``."""
+    lumen, with a sphere inside it beside the path at 55 % of its length, moved out from the
+    path until the known design (judged by Judge3D) clears it by ``known_clearance``. A
+    known design that is not admissible or does not clear the lumen wall by as much is
+    drawn again (up to 10 times): a design that clear must exist."""
     t = model(n)
-    mu, B = known_design(rng, n, max_field)
-    path = design_path(t, mu, B)
-    P = np.asarray(path)
-    lumen = Lumen(P[::10].copy(), lumen_radius)
-    steps = Judge3D(t).insert(mu, B)
+    for _ in range(10):
+        mu, B = known_design(rng, n, max_field)
+        path = design_path(t, mu, B)
+        P = np.asarray(path)
+        lumen = Lumen(P[::10].copy(), lumen_radius)
+        jd = judge(Judge3D(t), desired_joints(path, t), mu, B, max_field, (lumen,))
+        if jd.admissible and jd.clearance >= known_clearance:
+            break
+    steps = jd.steps
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
     i = int(np.searchsorted(s, 0.55 * n * SEGMENT))
     tangent = unit(P[i + 1] - P[i - 1])

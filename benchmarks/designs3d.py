@@ -75,7 +75,7 @@ MAX_FIELD = 0.02  # [T] the request's default max_field_t
 MARGIN = 1e-4  # [m] min_clearance_m of the lumen cases
 FOLLOW = 1e-4  # [m] issue 18: within 0.1 mm of the path ...
 NEAR_KNOWN = 0.05e-3  # [m] ... or no more than 0.05 mm further than the known design
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass
