@@ -33,8 +33,9 @@ on the request's default chain (2 links per segment, consistent springs): full-s
 over every step (3-D distances of the link centres to the desired chain's), admissible =
 stable at every step, no snap-through, |B| <= max_field_t, clear of every obstacle by
 min_clearance_m. "claimed": the largest distance between the shapes the engine returned and
-the judge's re-simulation of its inputs. Until the 3-D engine is merged, a 3-D request is
-refused and its columns say n/a.
+the judge's re-simulation of its inputs; "status" the design's own (``time_limit``: cut by
+``solver.time_limit_s``, 20 s of wall clock by default). Until the 3-D engine is merged,
+a 3-D request is refused and its columns say n/a.
 
 Known designs are cached in $TENTACLE_CACHE_DIR (or the system's temporary directory):
 generating them takes ~10 s a path.
@@ -160,8 +161,8 @@ def request(case: Case, planar: bool = False) -> dict:
 
 
 def run_engine(local, body: dict):
-    """((wall, CPU) seconds, mu (n, dim), B (n, dim), claimed points per step, admissible
-    flag) or the reason it could not be had (str)."""
+    """((wall, CPU) seconds, mu (n, dim), B (n, dim), claimed points per step, the design's
+    status) or the reason it could not be had (str)."""
     from tentacle_cli._errors import CommandError
 
     t0, c0 = time.perf_counter(), time.process_time()
@@ -175,8 +176,7 @@ def run_engine(local, body: dict):
     mu = np.array([m.vector_a_m2 for m in r.magnetization])
     B = np.array([f.vector_t for f in r.fields])
     claimed = [np.array(s.points_m) for s in r.shapes]
-    adm = bool(r.assessment and r.assessment.admissible)
-    return elapsed, mu, B, claimed, adm
+    return elapsed, mu, B, claimed, str(getattr(r.status, "value", r.status))
 
 
 def to3(v: np.ndarray) -> np.ndarray:
@@ -262,8 +262,9 @@ def main() -> int:
         if isinstance(eng, str):
             res["engine_error"] = eng
         else:
-            el, mu, B, claimed, _adm = eng
+            el, mu, B, claimed, status = eng
             res["t_engine"] = el
+            res["status"] = status
             res["engine"] = jd = judged(mu, B)
             res["claimed"] = claimed_gap(claimed, jd)
         if case.path2d is not None:
@@ -271,8 +272,9 @@ def main() -> int:
             if isinstance(eng2, str):
                 res["planar_error"] = eng2
             else:
-                el, mu, B, _claimed, _adm = eng2
+                el, mu, B, _claimed, status2 = eng2
                 res["t_planar"] = el
+                res["status_planar"] = status2
                 res["planar"] = judged(mu, B)  # the planar design, judged in 3-D
         line = [f"{case.kind} n={case.n}:"]
         for key in ("known", "engine", "planar", "ipopt", "tip"):
@@ -299,7 +301,7 @@ def report(todo: list[Case]) -> None:
           "or snapping, c = too close to an obstacle")
     print(f"{'set':>7} {'n':>2} {'known':>13} {'engine':>13} {'planar':>13} {'IPOPT best4':>13}"
           f" {'tip-driven':>13} {'t engine':>13} {'t planar':>13} {'t IPOPT4':>13} "
-          f"{'claimed':>9} {'clear eng':>9} {'clear known':>11}")
+          f"{'claimed':>9} {'clear eng':>9} {'clear known':>11}  status 3-D / 2-D")
     print(f"{'':>77} {'CPU/wall [s]':>13} {'CPU/wall [s]':>13} {'[s]':>13} {'[um]':>9}"
           f" {'[mm]':>9} {'[mm]':>11}")
     for c in todo:
@@ -318,7 +320,8 @@ def report(todo: list[Case]) -> None:
               f"{sec('t_planar')} {sec('t_ipopt')} "
               f"{fmt_um(r.get('claimed'), 9)} "
               f"{fmt_mm(eng.clearance if eng and c.obstacles else None, 9)} "
-              f"{fmt_mm(kn.clearance if kn and c.obstacles else None, 11)}")
+              f"{fmt_mm(kn.clearance if kn and c.obstacles else None, 11)}  "
+              f"{r.get('status', 'n/a')} / {r.get('status_planar', '-')}")
     print()
     print("issue 18's targets (n/a: the 3-D engine answered no 3-D request):")
     smooth = [c for c in todo if c.kind == "smooth"]
