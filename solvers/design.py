@@ -4,10 +4,10 @@
    conventional catheter, the paper's A*) and, per step, the field of least torque residual
    at the desired shape within |B| <= B_max (exact: the residual is affine in B). It is
    always a candidate, so no design is returned that reaches a worse shape than it.
-2. The torque phase, per start (deterministic from ``seed``; start 0 is axial, the others
-   random directions, each with its least-squares fields): SCP on the paper's torque
-   residual at the desired shapes, with the stability LMI at every step, so the desired
-   shapes become stable equilibria with a margin.
+2. The torque phase, per start (solvers/starts.py: start 0 axial, start 1 read off the
+   relaxation, the others random from ``seed``; each with its least-squares fields): SCP
+   on the paper's torque residual at the desired shapes, with the stability LMI at every
+   step, so the desired shapes become stable equilibria with a margin.
 3. Every torque-phase result is inserted (the full follow-the-leader continuation) and
    judged by the shape it reaches. Once a candidate is admissible and reaches the desired
    shapes to the forward solver's tolerance, the answer is known: nothing else is run.
@@ -563,14 +563,17 @@ def design(
 
     runs: list[_Run] = []
     if mode == "optimize":
-        rng = np.random.default_rng(options.seed)
+        # the starts (solvers/starts.py): axial, the relaxation's read-off, then the seed's
+        from .starts import StartPlan
+
+        plan = StartPlan(coarse_problem, ctx, options.seed)
         free = np.ones(n)
         free[0] = 0.0  # the gauge
         for s in range(options.starts):
             if s > 0 and coarse.out_of_time():
                 break
-            mu0 = axial if s == 0 else _random_magnetization(ctx, rng)
-            run = coarse.torque_phase(_start_label(s), s + 1, mu0, free)
+            mu0, kind = plan.start(s)
+            run = coarse.torque_phase(_start_label(s, kind), s + 1, mu0, free)
             runs.append(job.move(run))
             report(0.05 + 0.5 * (s + 1) / options.starts)
             if runs[-1].exact:
@@ -744,9 +747,9 @@ _PHASE_WORDS = {
 }
 
 
-def _start_label(s: int) -> str:
-    """Start s (0-based) as a person counts it, with what it started from."""
-    return f"start {s + 1} ({'axial' if s == 0 else 'random'} magnetisation)"
+def _start_label(s: int, kind: str) -> str:
+    """Start s (0-based) as a person counts it, with what it started from (starts.py)."""
+    return f"start {s + 1} ({kind} magnetisation)"
 
 
 def _status(job: _Design, best: _Run) -> tuple[DesignStatus, str]:
