@@ -18,7 +18,6 @@ from api_schemas import DesignRequest
 from service import convert
 from solvers import certificate, starts
 from solvers.design import _random_magnetization, design
-from solvers.errors import SubproblemSolveError
 from solvers.model import Environment, Tentacle, axial_magnetization
 from solvers.path import desired_from_angles
 from solvers.problem import DesignOptions, DesignProblem
@@ -82,11 +81,40 @@ def test_the_core_is_axial_then_the_relaxation_whatever_the_seed() -> None:
     # a property of the path: another seed reads off the same magnetisation
     assert b.start(0)[1] == "axial"
     np.testing.assert_array_equal(b.start(1)[0], mu1)
-    # the relaxation's own read-off (certificate.py), a valid magnetisation in the gauge
-    ref, _ = certificate.extract_design(problem, certificate.solve_relaxation(problem).X)
-    np.testing.assert_allclose(mu1, ref, atol=1e-9 * C)
+    # the read-off of the relaxation (certificate.extract_design), a valid magnetisation
+    X, _ = starts.solve_start_relaxation(problem)
+    np.testing.assert_allclose(mu1, certificate.extract_design(problem, X)[0], atol=1e-12 * C)
     np.testing.assert_allclose(np.linalg.norm(mu1, axis=1), C, rtol=1e-12)
     np.testing.assert_allclose(mu1[0] / C, problem.environment.e_ins, atol=1e-6)
+
+
+@pytest.mark.parametrize("change", [None, 0.002])
+def test_the_start_relaxation_is_the_certificate_relaxation(change) -> None:
+    """Posed to Clarabel directly, the start's relaxation has the optimum of certificate.py's
+    (cvxpy, 1e-8), at a feasible X: PSD, X_00 = 1, unit moment traces, fields in the disk and
+    within the change bound, the gauge; its objective is the norm of the lifted residual."""
+    rng = np.random.default_rng(9)
+    problem = dataclasses.replace(_problem(rng.uniform(-0.25, 0.25, 4), L=2),
+                                  max_field_change=change)
+    X, value = starts.solve_start_relaxation(problem)
+    ref = certificate.solve_relaxation(problem)
+    assert value == pytest.approx(ref.value, rel=1e-4, abs=1e-6 * ref.scale)
+    n, tol = problem.tentacle.n_segments, 1e-5
+    assert np.linalg.eigvalsh(X).min() >= -tol
+    assert X[0, 0] == pytest.approx(1.0, abs=tol)
+    for s in range(n):
+        assert X[1 + 2 * s, 1 + 2 * s] + X[2 + 2 * s, 2 + 2 * s] == pytest.approx(1.0, abs=tol)
+    v = 1 + 2 * n
+    tr = [X[v + 2 * k, v + 2 * k] + X[v + 2 * k + 1, v + 2 * k + 1] for k in range(n)]
+    assert max(tr) <= 1.0 + tol
+    if change is not None:
+        for k in range(1, n):
+            a, b = v + 2 * k, v + 2 * (k - 1)
+            d = tr[k] + tr[k - 1] - 2 * (X[a, b] + X[a + 1, b + 1])
+            assert d <= (change / problem.max_field) ** 2 + tol
+    np.testing.assert_allclose(X[0, 1:3], problem.environment.e_ins, atol=tol)
+    c, A, _ = certificate._affine_map(problem)
+    assert value == pytest.approx(float(np.linalg.norm(c + A @ X.ravel(order="F"))), rel=1e-4)
 
 
 def test_the_seed_draws_the_starts_beyond_the_core_as_it_did_before() -> None:
@@ -107,51 +135,57 @@ def test_beyond_the_size_limit_the_second_start_is_random(monkeypatch) -> None:
     problem = _problem(np.random.default_rng(5).uniform(-0.2, 0.2, 4))
     monkeypatch.setattr(starts, "RELAXATION_START_MAX_SEGMENTS", 3)
     called = []
-    monkeypatch.setattr(certificate, "solve_relaxation", lambda *a, **k: called.append(1))
+    monkeypatch.setattr(starts, "solve_start_relaxation", lambda *a, **k: called.append(1))
     mu, kind = _plan(problem, 2).start(1)
     assert kind == "random" and not called
     np.testing.assert_array_equal(
         mu, _random_magnetization(_ctx(problem), np.random.default_rng(2)))
 
 
-def test_a_failed_relaxation_falls_back_to_a_random_start(monkeypatch) -> None:
+class _Broken:
+    """Clarabel standing in: raises, or returns a solution of NaN."""
+
+    def __init__(self, *a, raise_: bool) -> None:
+        self.raise_, self.size = raise_, a[1].size
+
+    def solve(self):
+        if self.raise_:
+            raise RuntimeError("solver crashed")
+        return type("Sol", (), {"x": np.full(self.size, np.nan)})()
+
+
+@pytest.mark.parametrize("raise_", [True, False])
+def test_a_failed_relaxation_falls_back_to_a_random_start(monkeypatch, raise_: bool) -> None:
+    import clarabel
+
     problem = _problem(np.random.default_rng(6).uniform(-0.2, 0.2, 3))
-
-    def fail(*a, **k):
-        raise SubproblemSolveError("the certificate's relaxation failed: test")
-
-    monkeypatch.setattr(certificate, "solve_relaxation", fail)
-    mu, kind = _plan(problem, 1).start(1)
+    monkeypatch.setattr(clarabel, "DefaultSolver", lambda *a: _Broken(*a, raise_=raise_))
+    assert starts.solve_start_relaxation(problem) is None
+    plan = _plan(problem, 1)
+    mu, kind = plan.start(1)
     assert kind == "random"
-    np.testing.assert_allclose(np.linalg.norm(mu, axis=1), problem.tentacle.moment_magnitude)
-    # and a design with it still answers
+    np.testing.assert_array_equal(
+        mu, _random_magnetization(_ctx(problem), np.random.default_rng(1)))
+
+
+def test_a_design_whose_relaxation_fails_still_answers(monkeypatch) -> None:
+    problem = _problem(np.random.default_rng(6).uniform(-0.2, 0.2, 3))
+    monkeypatch.setattr(starts, "solve_start_relaxation", lambda *a, **k: None)
     res = design(problem, DesignOptions(starts=2, certificate=False))
     assert res.n_starts == 2
-    assert any(c.label == "start 2 (random magnetisation)" for c in res.candidates)
-
-
-def test_a_non_finite_relaxation_falls_back_to_a_random_start(monkeypatch) -> None:
-    problem = _problem(np.random.default_rng(6).uniform(-0.2, 0.2, 3))
-    real = certificate.solve_relaxation
-
-    def nan(*a, **k):
-        r = real(*a, **k)
-        return dataclasses.replace(r, X=np.full_like(r.X, np.nan))
-
-    monkeypatch.setattr(certificate, "solve_relaxation", nan)
-    assert _plan(problem, 1).start(1)[1] == "random"
+    assert "start 2 (random magnetisation)" in {c.label for c in res.candidates}
 
 
 def test_the_relaxation_is_solved_only_when_its_start_is_run(monkeypatch) -> None:
     problem = _problem(np.random.default_rng(7).uniform(-0.2, 0.2, 3))
-    real = certificate.solve_relaxation
+    real = starts.solve_start_relaxation
     calls = []
 
     def counted(*a, **k):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(certificate, "solve_relaxation", counted)
+    monkeypatch.setattr(starts, "solve_start_relaxation", counted)
     plan = _plan(problem, 0)
     plan.start(0)
     assert not calls
