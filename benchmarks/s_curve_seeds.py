@@ -10,14 +10,15 @@ after the first are all random from the seed (solvers/starts.py with the relaxat
 switched off: RELAXATION_START_MAX_SEGMENTS = 0, which reproduces the old start sequence),
 and "after", the default (start 2 read off the relaxation). ``--peers`` then measures what
 the change does to other designs: the built-in scenarios and ``--paths`` smooth paths
-(benchmarks/_paths.py) of each of ``--sizes`` segments, default settings (4 starts, seed
-0), the request's default tentacle; per problem both engines in the same process, in
-alternating order, after one warm-up design of each size (the subproblems compile then).
+(benchmarks/_paths.py) of each of ``--sizes`` segments (the default request: 4 starts,
+seed 0, the default tentacle; a scenario has its own settings); per problem both engines
+in the same process, in alternating order, after one warm-up design of each size (the
+subproblems compile then).
 It prints each design's full-shape RMS, admissibility and CPU time, then the medians and
 the median of the per-problem CPU-time ratios (after / before).
 
     python benchmarks/s_curve_seeds.py [--seeds 0-9] [--request FILE] [--starts N]
-                                       [--compare] [--peers] [--paths 3] [--sizes 4 6 8]
+                                       [--compare] [--peers] [--paths 3] [--sizes 4 5 6 8]
 """
 
 from __future__ import annotations
@@ -146,7 +147,7 @@ def main() -> None:
     ap.add_argument("--compare", action="store_true", help="also the engine before the change")
     ap.add_argument("--peers", action="store_true", help="scenarios and smooth paths too")
     ap.add_argument("--paths", type=int, default=3)
-    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 5, 6, 8])
     a = ap.parse_args()
     lo, _, hi = a.seeds.partition("-")
     body = json.loads(Path(a.request).read_text())

@@ -4,10 +4,10 @@
    conventional catheter, the paper's A*) and, per step, the field of least torque residual
    at the desired shape within |B| <= B_max (exact: the residual is affine in B). It is
    always a candidate, so no design is returned that reaches a worse shape than it.
-2. The torque phase, per start (solvers/starts.py: start 0 axial, start 1 read off the
-   relaxation, the others random from ``seed``; each with its least-squares fields): SCP
-   on the paper's torque residual at the desired shapes, with the stability LMI at every
-   step, so the desired shapes become stable equilibria with a margin.
+2. The torque phase, per start (deterministic from ``seed``; start 0 is axial, the others
+   random directions, each with its least-squares fields): SCP on the paper's torque
+   residual at the desired shapes, with the stability LMI at every step, so the desired
+   shapes become stable equilibria with a margin.
 3. Every torque-phase result is inserted (the full follow-the-leader continuation) and
    judged by the shape it reaches. Once a candidate is admissible and reaches the desired
    shapes to the forward solver's tolerance, the answer is known: nothing else is run.
@@ -17,7 +17,9 @@
    baseline; it stops as soon as one reaches the desired shapes. With obstacles it runs in
    two stages: towards the desired shapes alone, then, if that touches, from there with the
    clearance penalty (``_Design.polish``). The best admissible point a run accepts on its
-   way is kept (``_Design.polished``).
+   way is kept (``_Design.polished``). When no candidate then follows the path, one more
+   start, read off the relaxation of the paper's objective and so the same for every
+   seed, goes through both phases (solvers/starts.py).
 5. The rescue (``_Design.rescue``): a near miss (less error than every admissible candidate,
    at most RESCUE_MAX_FAULTY faulty steps), and each of the best candidates still further
    off the path than the tentacle's radius, gets one more reached-shape run with a larger
@@ -563,17 +565,14 @@ def design(
 
     runs: list[_Run] = []
     if mode == "optimize":
-        # the starts (solvers/starts.py): axial, the relaxation's read-off, then the seed's
-        from .starts import StartPlan
-
-        plan = StartPlan(coarse_problem, ctx, options.seed)
+        rng = np.random.default_rng(options.seed)
         free = np.ones(n)
         free[0] = 0.0  # the gauge
         for s in range(options.starts):
             if s > 0 and coarse.out_of_time():
                 break
-            mu0, kind = plan.start(s)
-            run = coarse.torque_phase(_start_label(s, kind), s + 1, mu0, free)
+            mu0 = axial if s == 0 else _random_magnetization(ctx, rng)
+            run = coarse.torque_phase(_start_label(s), s + 1, mu0, free)
             runs.append(job.move(run))
             report(0.05 + 0.5 * (s + 1) / options.starts)
             if runs[-1].exact:
@@ -598,6 +597,15 @@ def design(
         runs[i] = job.polished(runs[i], job.polish)
         report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
         runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
+
+    # no candidate follows the path yet: one more start, from the relaxation of the paper's
+    # objective, the same whatever the seed (solvers/starts.py)
+    if mode == "optimize" and not job.out_of_time():
+        from .starts import relaxation_candidate
+
+        extra = relaxation_candidate(coarse, job, [*runs, *variants], options.starts + 1, free)
+        if extra is not None:
+            runs.append(extra)
 
     # a near miss (less error than every admissible candidate, few faulty steps) gets driven
     # towards admissibility before the design falls back on a worse admissible one
@@ -747,9 +755,9 @@ _PHASE_WORDS = {
 }
 
 
-def _start_label(s: int, kind: str) -> str:
-    """Start s (0-based) as a person counts it, with what it started from (starts.py)."""
-    return f"start {s + 1} ({kind} magnetisation)"
+def _start_label(s: int) -> str:
+    """Start s (0-based) as a person counts it, with what it started from."""
+    return f"start {s + 1} ({'axial' if s == 0 else 'random'} magnetisation)"
 
 
 def _status(job: _Design, best: _Run) -> tuple[DesignStatus, str]:

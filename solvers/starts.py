@@ -1,49 +1,57 @@
-"""Where the torque phase starts: a deterministic core, then directions drawn from the seed.
+"""A start that does not depend on the seed: the relaxation's, when the seed's starts miss.
 
-A design's starts (``DesignOptions.starts``) are, in order:
+The design's starts (``DesignOptions.starts``: axial, then random directions from
+``seed``) go through the torque phase, and the most promising of them through the
+reached-shape phase. When no candidate then follows the path (admissible and within
+``FOLLOW_TOLERANCE`` full-shape RMS), ``relaxation_candidate`` runs one more start: the
+magnetisation read off the semidefinite (Shor) relaxation of the paper's torque residual
+(certificate.py's relaxation, solved by ``solve_start_relaxation``; its leading
+eigenvector, moments put on their circles, mu_1 along the distal axis), through both
+phases whatever its rank.
 
-- start 0, the axial magnetisation (every segment along its own axis: the conventional
-  catheter's magnetisation);
-- start 1, the magnetisation read off the semidefinite (Shor) relaxation of the paper's
-  torque residual (certificate.py's relaxation, solved here by ``solve_start_relaxation``;
-  its leading eigenvector, moments put on their circles, the gauge mu_1 along the distal
-  axis), on paths of at most ``RELAXATION_START_MAX_SEGMENTS`` segments;
-- the others, random directions from ``seed`` (``design._random_magnetization``).
+Why: the paper's objective is bilinear in the moments and the fields, and over the
+moments' angles it has many local minima; which of them a random start falls into is a
+lottery, and the reached-shape phase polishes whatever basin it is given. On the S-curve
+of issue 17 (tests/data/s_curve.json, 2 starts), 40 random starts end anywhere from 0.60 to
+2.6 mm, and seeds 0-9 answered 0.61-1.20 mm. The relaxation sees every basin at once (its
+optimum bounds every design's residual from below), and its read-off is a property of the
+path alone: the same for every seed. So the answer of a request either follows the path
+(every seed's then agree within FOLLOW_TOLERANCE) or is at least as good as the
+relaxation's candidate, whatever the seed; the seed can only find a better basin.
 
-Why the relaxation: the paper's objective is bilinear in the moments and the fields, and
-its landscape over the moments' angles has many local minima; which of them a random
-start falls into is a lottery, and the reached-shape phase polishes whatever basin it is
-given (on the S-curve of issue 17, 40 random starts ended at 0.60-2.6 mm full-shape RMS).
-The relaxation sees every basin at once (its optimum bounds every design's residual from
-below), and its read-off is a property of the path alone: the same for every seed, and so
-is everything the deterministic core leads to. The seed only draws the starts beyond it,
-so a request's answer depends on the seed only where an extra start finds a better basin.
+It is an extra start, not in place of a random one: in place of the second start it
+changed the answers of other paths both ways (measured on 25: 5 better, 3 worse) and on
+scenario B (paper chain, 2 starts) it took the place of the random start that reaches
+the desired shapes exactly. Run only where the seed's starts missed, it makes nothing
+worse (the candidates are a superset) and costs nothing on paths already followed.
 
 The relaxation is a semidefinite program of side 1 + 4n (its cost grows like n^6:
-docs/solver.md "A lower bound"); beyond the size limit, or when its solver fails or
-returns no finite solution, start 1 is a random direction as the others (the design never
-fails for its start).
+docs/solver.md "A lower bound"); beyond RELAXATION_START_MAX_SEGMENTS, or when its solver
+fails or returns no finite solution, there is no extra start (the design never fails for
+it).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 
-from .model import FloatArray, axial_magnetization
+from .assessment import FOLLOW_TOLERANCE
+from .model import FloatArray
 from .problem import DesignProblem
-from .residuals import Context
+
+if TYPE_CHECKING:
+    from .design import _Design, _Run
 
 # The start's relaxation costs (solve_start_relaxation, one process, CPU): 15 ms at n = 4,
 # 37 ms at 6, 0.15-0.18 s at 8, growing like n^6 (docs/solver.md "A lower bound"), against
 # 0.25-0.6 s for a whole default design at n = 4-6 and 0.45-0.9 s at 8
 # (benchmarks/s_curve_seeds.py --peers): up to 6 segments it stays under a tenth of the
-# design; beyond, start 1 is random as the others
+# design
 RELAXATION_START_MAX_SEGMENTS = 6
-RELAXATION_START = 1  # the start (0-based) the relaxation's read-off takes
 # Clarabel's gap and feasibility tolerances for the start's relaxation [-]: a start uses only
 # the leading eigenvector. Measured against certificate.py's solve (1e-8): the same optimum
 # to 1e-5, the read-off within 5 degrees on scenarios B-D, the S-curve and smooth paths of
@@ -51,49 +59,32 @@ RELAXATION_START = 1  # the start (0-based) the relaxation's read-off takes
 START_TOLERANCE = 1e-5
 
 
-@dataclass(slots=True)
-class StartPlan:
-    """The start magnetisations of one design, computed when asked for (a design that stops
-    after its first start never solves the relaxation).
+def follows(run: _Run) -> bool:
+    """A candidate that is admissible and within FOLLOW_TOLERANCE of the path (the
+    assessment's "follows the path")."""
+    return run.bad == 0 and run.rms <= FOLLOW_TOLERANCE
 
-    ``problem`` is the problem the torque phase runs on (for a cascade, the coarse one);
-    ``ctx`` its context; ``seed`` draws the random starts.
-    """
 
-    problem: DesignProblem
-    ctx: Context
-    seed: int
-    _rng: np.random.Generator = field(init=False)
-    _relaxed: FloatArray | None = field(init=False, default=None)
-    _tried: bool = field(init=False, default=False)
-
-    def __post_init__(self) -> None:
-        self._rng = np.random.default_rng(self.seed)
-
-    def uses_relaxation(self, s: int) -> bool:
-        """Whether start s (0-based) is the relaxation's read-off (if it can be computed)."""
-        return s == RELAXATION_START and self.ctx.n <= RELAXATION_START_MAX_SEGMENTS
-
-    def start(self, s: int) -> tuple[FloatArray, str]:
-        """Start s (0-based) of the torque phase, asked for in order 0, 1, 2, ...: (mu0 (n, 2)
-        [A m^2] body frame, what it is in words: "axial", "relaxation" or "random")."""
-        if s == 0:
-            return axial_magnetization(self.problem.tentacle, self.problem.environment), "axial"
-        if self.uses_relaxation(s):
-            mu = self.relaxed()
-            if mu is not None:
-                return mu, "relaxation"
-        from .design import _random_magnetization
-
-        return _random_magnetization(self.ctx, self._rng), "random"
-
-    def relaxed(self) -> FloatArray | None:
-        """The relaxation's read-off magnetisation (solved once), or None if its solver
-        failed or gave no finite solution."""
-        if not self._tried:
-            self._tried = True
-            self._relaxed = relaxation_magnetization(self.problem)
-        return self._relaxed
+def relaxation_candidate(
+    coarse: _Design, job: _Design, pool: list[_Run], start: int, free: FloatArray
+) -> _Run | None:
+    """The relaxation's start through the torque phase (on ``coarse``, the problem the
+    other starts ran on) and the reached-shape phase (on ``job``), labelled as start
+    ``start`` (1-based); None when a candidate of ``pool`` already follows the path, the
+    problem has more than RELAXATION_START_MAX_SEGMENTS segments, or the relaxation gives
+    nothing."""
+    if any(follows(r) for r in pool) or coarse.ctx.n > RELAXATION_START_MAX_SEGMENTS:
+        return None
+    mu0 = relaxation_magnetization(coarse.problem)
+    if mu0 is None or job.out_of_time():
+        return None
+    run = job.move(coarse.torque_phase(
+        f"start {start} (relaxation magnetisation)", start, mu0, free))
+    if run.exact or job.out_of_time():
+        return run
+    if run.radius is not None:  # polished from its own torque phase's radius, as the others
+        job.radius = run.radius
+    return job.polished(run, job.polish)
 
 
 def relaxation_magnetization(problem: DesignProblem) -> FloatArray | None:
@@ -116,13 +107,13 @@ def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] |
     objective [-]), or None if Clarabel ends without a finite solution.
 
     Why not ``certificate.solve_relaxation``: a start needs the relaxation's leading
-    eigenvector, not a bound to 1e-8, and through cvxpy the build costs as much as the
-    solve at n = 4 (about 30 ms, as much as a tenth of a whole design there).
+    eigenvector, not a bound to 1e-8, and through cvxpy the build costs more than the solve
+    at n = 4 (35-60 ms against 15 ms here).
 
     Variables: t and svec(X) (Clarabel's PSD triangle: upper triangle by columns,
     off-diagonal entries times sqrt 2); minimise t subject to (t, c + A vec X) in the
-    second-order cone, the trace equalities and the gauge (zero cone), the field bounds
-    (non-negative cone) and svec(X) in the PSD triangle cone.
+    second-order cone, X_00 = 1, the unit moment traces and the gauge (zero cone), the field
+    bounds (non-negative cone) and svec(X) in the PSD triangle cone.
     """
     import clarabel
 
@@ -140,60 +131,45 @@ def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] |
     index[ju, iu] = np.arange(nv)
     scale = np.where(iu == ju, 1.0, 1.0 / math.sqrt(2.0))  # X_ij = scale * svec_k
 
-    def entry(i: int, j: int) -> tuple[int, float]:
-        k = index[i, j]
-        return 1 + int(k), float(scale[k])  # (column in x = [t, svec], coefficient)
+    def row(terms: list[tuple[int, int, float]]) -> sp.csr_matrix:
+        """One constraint row sum w X_ij over x = [t, svec(X)]."""
+        cols = [1 + int(index[i, j]) for i, j, _ in terms]
+        vals = [w * float(scale[index[i, j]]) for i, j, w in terms]
+        return sp.csr_matrix((vals, ([0] * len(cols), cols)), shape=(1, 1 + nv))
 
     # A vec(X) (vec by columns) as a map of svec(X)
     Acoo = A.tocoo()
-    flat_i, flat_j = Acoo.col % p, Acoo.col // p
-    k = index[flat_i, flat_j]
-    lifted = sp.csc_matrix((Acoo.data * scale[k], (Acoo.row, 1 + k)), shape=(A.shape[0], 1 + nv))
-
-    def row(terms: list[tuple[int, int, float]]) -> sp.csr_matrix:
-        cols, vals = [], []
-        for i, j, w in terms:
-            col, s = entry(i, j)
-            cols.append(col)
-            vals.append(w * s)
-        return sp.csr_matrix((vals, ([0] * len(cols), cols)), shape=(1, 1 + nv))
+    k = index[Acoo.col % p, Acoo.col // p]
+    lifted = sp.csr_matrix((Acoo.data * scale[k], (Acoo.row, 1 + k)), shape=(A.shape[0], 1 + nv))
 
     u0, v0 = 1, 1 + 2 * n
-    eq_rows, eq_b = [row([(0, 0, 1.0)])], [1.0]
-    for s in range(n):
-        a = u0 + 2 * s
-        eq_rows.append(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]))
-        eq_b.append(1.0)
     e = problem.environment.e_ins
-    eq_rows += [row([(0, u0, 1.0)]), row([(0, u0 + 1, 1.0)])]
-    eq_b += [float(e[0]), float(e[1])]
-    in_rows, in_b = [], []
-    for kk in range(n):
-        a = v0 + 2 * kk
-        in_rows.append(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]))
-        in_b.append(1.0)
+    eq = [(row([(0, 0, 1.0)]), 1.0)]
+    eq += [(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]), 1.0) for a in u0 + 2 * np.arange(n)]
+    eq += [(row([(0, u0, 1.0)]), float(e[0])), (row([(0, u0 + 1, 1.0)]), float(e[1]))]
+    ineq = [(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]), 1.0) for a in v0 + 2 * np.arange(n)]
     if problem.max_field_change is not None:
         bound = (problem.max_field_change / problem.max_field) ** 2
         for kk in range(1, n):
             a, b = v0 + 2 * kk, v0 + 2 * (kk - 1)
-            in_rows.append(row([(a, a, 1.0), (a + 1, a + 1, 1.0), (b, b, 1.0),
-                                (b + 1, b + 1, 1.0), (a, b, -2.0), (a + 1, b + 1, -2.0)]))
-            in_b.append(bound)
+            ineq.append((row([(a, a, 1.0), (a + 1, a + 1, 1.0), (b, b, 1.0), (b + 1, b + 1, 1.0),
+                              (a, b, -2.0), (a + 1, b + 1, -2.0)]), bound))
     t_row = sp.csr_matrix(([-1.0], ([0], [0])), shape=(1, 1 + nv))
     psd = sp.hstack([sp.csr_matrix((nv, 1)), -sp.identity(nv, format="csr")])
-    Aall = sp.vstack([*eq_rows, *in_rows, t_row, -lifted, psd], format="csc")
-    b = np.concatenate([eq_b, in_b, [0.0], c, np.zeros(nv)])
+    rows = [r for r, _ in eq] + [r for r, _ in ineq]
+    Aall = sp.vstack([*rows, t_row, -lifted, psd], format="csc")
+    b = np.concatenate([[v for _, v in eq], [v for _, v in ineq], [0.0], c, np.zeros(nv)])
     q = np.zeros(1 + nv)
     q[0] = 1.0
-    cones = [clarabel.ZeroConeT(len(eq_rows)), clarabel.NonnegativeConeT(len(in_rows)),
+    cones = [clarabel.ZeroConeT(len(eq)), clarabel.NonnegativeConeT(len(ineq)),
              clarabel.SecondOrderConeT(1 + len(c)), clarabel.PSDTriangleConeT(p)]
-    st = clarabel.DefaultSettings()
-    st.verbose = False
-    st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = START_TOLERANCE
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = START_TOLERANCE
     try:
         sol = clarabel.DefaultSolver(sp.csc_matrix((1 + nv, 1 + nv)), q, Aall, b, cones,
-                                     st).solve()
-    except Exception:  # a crash of the solver only loses this start: it falls back
+                                     settings).solve()
+    except Exception:  # a crash of the solver only loses this start
         return None
     x = np.asarray(sol.x, dtype=np.float64)
     if x.size != 1 + nv or not np.all(np.isfinite(x)):
@@ -205,10 +181,10 @@ def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] |
 
 
 __all__ = [
-    "RELAXATION_START",
     "RELAXATION_START_MAX_SEGMENTS",
     "START_TOLERANCE",
-    "StartPlan",
+    "follows",
+    "relaxation_candidate",
     "relaxation_magnetization",
     "solve_start_relaxation",
 ]
