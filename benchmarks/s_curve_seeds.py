@@ -5,10 +5,10 @@ in this process for each seed and prints the selected candidate, its full-shape 
 its faulty steps, whether it is admissible, the status and the wall time, then the spread
 of the RMS over the seeds (the target: within 0.1 mm).
 
-``--compare`` runs every seed twice in the same process: "before", the engine whose starts
-after the first are all random from the seed (solvers/starts.py with the relaxation start
-switched off: RELAXATION_START_MAX_SEGMENTS = 0, which reproduces the old start sequence),
-and "after", the default (start 2 read off the relaxation). ``--peers`` then measures what
+``--compare`` runs every seed twice in the same process: "before", the engine without the
+relaxation's start (solvers/starts.py with RELAXATION_START_MAX_SEGMENTS = 0: the request's
+starts only, as before the change), and "after", the default (the relaxation's start added
+when no candidate follows the path). ``--peers`` then measures what
 the change does to other designs: the built-in scenarios and ``--paths`` smooth paths
 (benchmarks/_paths.py) of each of ``--sizes`` segments (the default request: 4 starts,
 seed 0, the default tentacle; a scenario has its own settings); per problem both engines
