@@ -586,6 +586,7 @@ def design(
     # the reached-shape phase is the expensive one: the most promising candidates only, and
     # none once one of them reaches the desired shapes
     runs.sort(key=lambda r: r.promise)
+    ranked = [r.promise for r in runs]  # as ranked for it (solvers/starts.py ranks by it)
     for i in range(min(options.reached_shape_starts, len(runs))):
         if any(r.exact for r in runs) or job.out_of_time():
             break
@@ -603,7 +604,8 @@ def design(
     if mode == "optimize" and not job.out_of_time():
         from .starts import relaxation_candidate
 
-        extra = relaxation_candidate(coarse, job, [*runs, *variants], options.starts + 1, free)
+        extra = relaxation_candidate(coarse, job, [*runs, *variants], options.starts + 1, free,
+                                     ranked, options.reached_shape_starts)
         if extra is not None:
             runs.append(extra)
 

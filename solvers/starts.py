@@ -66,13 +66,21 @@ def follows(run: _Run) -> bool:
 
 
 def relaxation_candidate(
-    coarse: _Design, job: _Design, pool: list[_Run], start: int, free: FloatArray
+    coarse: _Design,
+    job: _Design,
+    pool: list[_Run],
+    start: int,
+    free: FloatArray,
+    ranked: list[tuple[int, float]],
+    polish_count: int,
 ) -> _Run | None:
-    """The relaxation's start through the torque phase (on ``coarse``, the problem the
-    other starts ran on) and the reached-shape phase (on ``job``), labelled as start
-    ``start`` (1-based); None when a candidate of ``pool`` already follows the path, the
-    problem has more than RELAXATION_START_MAX_SEGMENTS segments, or the relaxation gives
-    nothing."""
+    """The relaxation's start as one more start: its torque phase (on ``coarse``, the
+    problem the other starts ran on), judged on ``job``, and the reached-shape phase if it
+    would have been among the ``polish_count`` most promising of the starts (``ranked``:
+    their ``_Run.promise`` as ranked before that phase), in addition to them. Labelled as
+    start ``start`` (1-based). None when a candidate of ``pool`` already follows the path,
+    the problem has more than RELAXATION_START_MAX_SEGMENTS segments, or the relaxation
+    gives nothing."""
     if any(follows(r) for r in pool) or coarse.ctx.n > RELAXATION_START_MAX_SEGMENTS:
         return None
     mu0 = relaxation_magnetization(coarse.problem)
@@ -80,7 +88,10 @@ def relaxation_candidate(
         return None
     run = job.move(coarse.torque_phase(
         f"start {start} (relaxation magnetisation)", start, mu0, free))
-    if run.exact or job.out_of_time():
+    # the same rule as for every start: where it is less promising than the candidates that
+    # were polished (scenarios A, C, D: 3.3-4.0 mm against 0.3-1.4 mm), polishing it would
+    # cost as much again for a worse answer (measured on A: 69 iterations, 0.58 mm)
+    if run.exact or job.out_of_time() or sum(p < run.promise for p in ranked) >= polish_count:
         return run
     if run.radius is not None:  # polished from its own torque phase's radius, as the others
         job.radius = run.radius

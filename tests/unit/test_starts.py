@@ -176,3 +176,22 @@ def test_a_design_whose_relaxation_fails_still_answers(monkeypatch) -> None:
     res = design(problem, options)
     assert res.n_starts == options.starts and res.assessment.admissible
     assert not any(RELAXATION in c.label for c in res.candidates)
+
+
+@pytest.mark.parametrize("better", [0, 1, 2])
+def test_the_relaxation_start_is_polished_only_where_it_would_have_ranked(better: int) -> None:
+    """Ranked with the request's starts by the same promise, it gets the reached-shape phase
+    only if fewer than reached_shape_starts (here 2) of them were more promising."""
+    import time
+
+    from solvers.design import _Design
+
+    problem, options = _s_curve(0)
+    job = _Design(problem, options.resolved(problem.tentacle.n_links), time.perf_counter())
+    free = np.ones(problem.tentacle.n_segments)
+    free[0] = 0.0
+    ranked = [(0, 0.0)] * better + [(9, 1.0)] * 3  # more, then less promising than any run
+    run = starts.relaxation_candidate(job, job, [], 3, free, ranked, 2)
+    assert run is not None and run.label == f"start 3 ({RELAXATION})"
+    phases = {h.phase.split("/")[0] for o in run.outcomes for h in o.history}
+    assert ("reached_shape" in phases) == (better < 2), phases
