@@ -74,10 +74,12 @@ def seeds_table(body: dict, seeds: range, n_starts: int | None, engines: list[st
     print(f"{'engine':<7} {'seed':>4} {'selected':<38} {'rms mm':>8} {'bad':>3} {'adm':>4} "
           f"{'status':<15} {'s':>6}")
     rms: dict[str, list[float]] = {e: [] for e in engines}
+    cpu: dict[str, list[float]] = {e: [] for e in engines}
     for s in seeds:
         for e in engines:
             with engine(e):
-                res, wall, _ = run(body, s, n_starts)
+                res, wall, used = run(body, s, n_starts)
+            cpu[e].append(used)
             best = next(c for c in res.candidates if c.label == res.selected)
             rms[e].append(res.metrics.shape_rms)
             print(f"{e:<7} {s:>4} {res.selected:<38} {res.metrics.shape_rms * 1e3:8.3f} "
@@ -86,7 +88,8 @@ def seeds_table(body: dict, seeds: range, n_starts: int | None, engines: list[st
     for e in engines:
         r = rms[e]
         print(f"{e}: spread of the full-shape RMS over seeds: {(max(r) - min(r)) * 1e3:.3f} mm "
-              f"(min {min(r) * 1e3:.3f}, max {max(r) * 1e3:.3f})")
+              f"(min {min(r) * 1e3:.3f}, max {max(r) * 1e3:.3f}); median CPU "
+              f"{statistics.median(cpu[e]):.2f} s")
 
 
 def peer_bodies(sizes: list[int], paths: int) -> list[tuple[str, dict]]:
