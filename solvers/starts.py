@@ -6,8 +6,9 @@ reached-shape phase. When no candidate then follows the path (admissible and wit
 ``FOLLOW_TOLERANCE`` full-shape RMS), ``relaxation_candidate`` runs one more start: the
 magnetisation read off the semidefinite (Shor) relaxation of the paper's torque residual
 (certificate.py's relaxation, solved by ``solve_start_relaxation``; its leading
-eigenvector, moments put on their circles, mu_1 along the distal axis), through both
-phases whatever its rank.
+eigenvector, moments put on their circles, mu_1 along the distal axis). It goes through
+the torque phase, and through the reached-shape phase if it would have ranked among the
+``reached_shape_starts`` most promising starts, in addition to them.
 
 Why: the paper's objective is bilinear in the moments and the fields, and over the
 moments' angles it has many local minima; which of them a random start falls into is a
@@ -15,15 +16,18 @@ lottery, and the reached-shape phase polishes whatever basin it is given. On the
 of issue 17 (tests/data/s_curve.json, 2 starts), 40 random starts end anywhere from 0.60 to
 2.6 mm, and seeds 0-9 answered 0.61-1.20 mm. The relaxation sees every basin at once (its
 optimum bounds every design's residual from below), and its read-off is a property of the
-path alone: the same for every seed. So the answer of a request either follows the path
-(every seed's then agree within FOLLOW_TOLERANCE) or is at least as good as the
-relaxation's candidate, whatever the seed; the seed can only find a better basin.
+path alone: the same for every seed. So an answer either follows the path (every seed's
+answers then agree within FOLLOW_TOLERANCE) or, where the relaxation's candidate ranks to
+be polished, is at least as good as that candidate, whatever the seed. With more starts
+than ``reached_shape_starts`` the seed's own starts can rank ahead of it, and the answer
+still depends on the seed (the S-curve with 4 starts: 0.61-0.85 mm).
 
 It is an extra start, not in place of a random one: in place of the second start it
 changed the answers of other paths both ways (measured on 25: 5 better, 3 worse) and on
 scenario B (paper chain, 2 starts) it took the place of the random start that reaches
-the desired shapes exactly. Run only where the seed's starts missed, it makes nothing
-worse (the candidates are a superset) and costs nothing on paths already followed.
+the desired shapes exactly. Run only where the seed's starts missed, and polished in
+addition to them, it makes nothing worse (the candidates are a superset) and costs
+nothing on paths already followed.
 
 The relaxation is a semidefinite program of side 1 + 4n (its cost grows like n^6:
 docs/solver.md "A lower bound"); beyond RELAXATION_START_MAX_SEGMENTS, or when its solver
@@ -40,7 +44,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .assessment import FOLLOW_TOLERANCE
-from .model import FloatArray
+from .model import Environment, FloatArray
 from .problem import DesignProblem
 
 if TYPE_CHECKING:
@@ -81,7 +85,11 @@ def relaxation_candidate(
     start ``start`` (1-based). None when a candidate of ``pool`` already follows the path,
     the problem has more than RELAXATION_START_MAX_SEGMENTS segments, or the relaxation
     gives nothing."""
-    if any(follows(r) for r in pool) or coarse.ctx.n > RELAXATION_START_MAX_SEGMENTS:
+    if (
+        any(follows(r) for r in pool)
+        or coarse.ctx.n > RELAXATION_START_MAX_SEGMENTS
+        or not isinstance(coarse.problem.environment, Environment)  # the relaxation is planar
+    ):
         return None
     mu0 = relaxation_magnetization(coarse.problem)
     if mu0 is None or job.out_of_time():

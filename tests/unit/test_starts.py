@@ -195,3 +195,17 @@ def test_the_relaxation_start_is_polished_only_where_it_would_have_ranked(better
     assert run is not None and run.label == f"start 3 ({RELAXATION})"
     phases = {h.phase.split("/")[0] for o in run.outcomes for h in o.history}
     assert ("reached_shape" in phases) == (better < 2), phases
+
+
+def test_a_three_dimensional_problem_gets_no_relaxation_start(monkeypatch) -> None:
+    """The relaxation is of the planar torque residual: a 3-D problem (scp3d) gets none,
+    and it is not even solved."""
+    from types import SimpleNamespace
+
+    from solvers.spatial import SpatialEnvironment
+
+    calls = _count_relaxations(monkeypatch)
+    coarse = SimpleNamespace(ctx=SimpleNamespace(n=3),
+                             problem=SimpleNamespace(environment=SpatialEnvironment()))
+    assert starts.relaxation_candidate(coarse, coarse, [], 4, np.ones(3), [], 2) is None
+    assert not calls
