@@ -17,7 +17,9 @@
    baseline; it stops as soon as one reaches the desired shapes. With obstacles it runs in
    two stages: towards the desired shapes alone, then, if that touches, from there with the
    clearance penalty (``_Design.polish``). The best admissible point a run accepts on its
-   way is kept (``_Design.polished``).
+   way is kept (``_Design.polished``). When no candidate then follows the path, one more
+   start, read off the relaxation of the paper's objective and so the same for every
+   seed, goes through both phases (solvers/starts.py).
 5. The rescue (``_Design.rescue``): a near miss (less error than every admissible candidate,
    at most RESCUE_MAX_FAULTY faulty steps), and each of the best candidates still further
    off the path than the tentacle's radius, gets one more reached-shape run with a larger
@@ -608,6 +610,7 @@ def design(
     # the reached-shape phase is the expensive one: the most promising candidates only, and
     # none once one of them reaches the desired shapes
     runs.sort(key=lambda r: r.promise)
+    ranked = [r.promise for r in runs]  # as ranked for it (solvers/starts.py ranks by it)
     for i in range(min(options.reached_shape_starts, len(runs))):
         if any(r.exact for r in runs) or job.out_of_time():
             break
@@ -619,6 +622,16 @@ def design(
         runs[i] = job.polished(runs[i], job.polish)
         report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
         runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
+
+    # no candidate follows the path yet: one more start, from the relaxation of the paper's
+    # objective, the same whatever the seed (solvers/starts.py)
+    if mode == "optimize" and not job.out_of_time():
+        from .starts import relaxation_candidate
+
+        extra = relaxation_candidate(coarse, job, [*runs, *variants], options.starts + 1, free,
+                                     ranked, options.reached_shape_starts)
+        if extra is not None:
+            runs.append(extra)
 
     # a near miss (less error than every admissible candidate, few faulty steps) gets driven
     # towards admissibility before the design falls back on a worse admissible one

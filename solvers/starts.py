@@ -1,0 +1,209 @@
+"""A start that does not depend on the seed: the relaxation's, when the seed's starts miss.
+
+The design's starts (``DesignOptions.starts``: axial, then random directions from
+``seed``) go through the torque phase, and the most promising of them through the
+reached-shape phase. When no candidate then follows the path (admissible and within
+``FOLLOW_TOLERANCE`` full-shape RMS), ``relaxation_candidate`` runs one more start: the
+magnetisation read off the semidefinite (Shor) relaxation of the paper's torque residual
+(certificate.py's relaxation, solved by ``solve_start_relaxation``; its leading
+eigenvector, moments put on their circles, mu_1 along the distal axis). It goes through
+the torque phase, and through the reached-shape phase if it would have ranked among the
+``reached_shape_starts`` most promising starts, in addition to them.
+
+Why: the paper's objective is bilinear in the moments and the fields, and over the
+moments' angles it has many local minima; which of them a random start falls into is a
+lottery, and the reached-shape phase polishes whatever basin it is given. On the S-curve
+of issue 17 (tests/data/s_curve.json, 2 starts), 40 random starts end anywhere from 0.60 to
+2.6 mm, and seeds 0-9 answered 0.61-1.20 mm. The relaxation sees every basin at once (its
+optimum bounds every design's residual from below), and its read-off is a property of the
+path alone: the same for every seed. So an answer either follows the path (every seed's
+answers then agree within FOLLOW_TOLERANCE) or, where the relaxation's candidate ranks to
+be polished, is at least as good as that candidate, whatever the seed. With more starts
+than ``reached_shape_starts`` the seed's own starts can rank ahead of it, and the answer
+still depends on the seed (the S-curve with 4 starts: 0.61-0.85 mm).
+
+It is an extra start, not in place of a random one: in place of the second start it
+changed the answers of other paths both ways (measured on 25: 5 better, 3 worse) and on
+scenario B (paper chain, 2 starts) it took the place of the random start that reaches
+the desired shapes exactly. Run only where the seed's starts missed, and polished in
+addition to them, it makes nothing worse (the candidates are a superset) and costs
+nothing on paths already followed.
+
+The relaxation is a semidefinite program of side 1 + 4n (its cost grows like n^6:
+docs/solver.md "A lower bound"); beyond RELAXATION_START_MAX_SEGMENTS, or when its solver
+fails or returns no finite solution, there is no extra start (the design never fails for
+it).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.sparse as sp
+
+from .assessment import FOLLOW_TOLERANCE
+from .model import Environment, FloatArray
+from .problem import DesignProblem
+
+if TYPE_CHECKING:
+    from .design import _Design, _Run
+
+# The start's relaxation costs (solve_start_relaxation, one process, CPU): 15 ms at n = 4,
+# 37 ms at 6, 0.15-0.18 s at 8, growing like n^6 (docs/solver.md "A lower bound"), against
+# 0.25-0.6 s for a whole default design at n = 4-6 and 0.45-0.9 s at 8
+# (benchmarks/s_curve_seeds.py --peers): up to 6 segments it stays under a tenth of the
+# design
+RELAXATION_START_MAX_SEGMENTS = 6
+# Clarabel's gap and feasibility tolerances for the start's relaxation [-]: a start uses only
+# the leading eigenvector. Measured against certificate.py's solve (1e-8): the same optimum
+# to 1e-5, the read-off within 5 degrees on scenarios B-D, the S-curve and smooth paths of
+# n = 4 and 6, 17-28 degrees apart on scenario A, E and an n = 8 path
+START_TOLERANCE = 1e-5
+
+
+def follows(run: _Run) -> bool:
+    """A candidate that is admissible and within FOLLOW_TOLERANCE of the path (the
+    assessment's "follows the path")."""
+    return run.bad == 0 and run.rms <= FOLLOW_TOLERANCE
+
+
+def relaxation_candidate(
+    coarse: _Design,
+    job: _Design,
+    pool: list[_Run],
+    start: int,
+    free: FloatArray,
+    ranked: list[tuple[int, float]],
+    polish_count: int,
+) -> _Run | None:
+    """The relaxation's start as one more start: its torque phase (on ``coarse``, the
+    problem the other starts ran on), judged on ``job``, and the reached-shape phase if it
+    would have been among the ``polish_count`` most promising of the starts (``ranked``:
+    their ``_Run.promise`` as ranked before that phase), in addition to them. Labelled as
+    start ``start`` (1-based). None when a candidate of ``pool`` already follows the path,
+    the problem has more than RELAXATION_START_MAX_SEGMENTS segments, or the relaxation
+    gives nothing."""
+    if (
+        any(follows(r) for r in pool)
+        or coarse.ctx.n > RELAXATION_START_MAX_SEGMENTS
+        or not isinstance(coarse.problem.environment, Environment)  # the relaxation is planar
+    ):
+        return None
+    mu0 = relaxation_magnetization(coarse.problem)
+    if mu0 is None or job.out_of_time():
+        return None
+    run = job.move(coarse.torque_phase(
+        f"start {start} (relaxation magnetisation)", start, mu0, free))
+    # the same rule as for every start: where it is less promising than the candidates that
+    # were polished (scenarios A, C, D: 3.3-4.0 mm against 0.3-1.4 mm), polishing it would
+    # cost as much again for a worse answer (measured on A: 69 iterations, 0.58 mm)
+    if run.exact or job.out_of_time() or sum(p < run.promise for p in ranked) >= polish_count:
+        return run
+    if run.radius is not None:  # polished from its own torque phase's radius, as the others
+        job.radius = run.radius
+    return job.polished(run, job.polish)
+
+
+def relaxation_magnetization(problem: DesignProblem) -> FloatArray | None:
+    """The magnetisation (n, 2) [A m^2] body frame read off the Shor relaxation of the
+    paper's objective on ``problem`` (certificate.py: leading eigenvector, moments on their
+    circles, mu_1 along the distal axis), or None when the relaxation's solver fails or its
+    solution is not finite. Deterministic: a function of the problem alone."""
+    from .certificate import extract_design
+
+    solved = solve_start_relaxation(problem)
+    if solved is None:
+        return None
+    mu, _ = extract_design(problem, solved[0])
+    return mu
+
+
+def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] | None:
+    """certificate.py's relaxation (the same lifted map, constraints and gauge), posed to
+    Clarabel directly and to START_TOLERANCE: (X (1 + 4n, 1 + 4n) scaled units, its
+    objective [-]), or None if Clarabel ends without a finite solution.
+
+    Why not ``certificate.solve_relaxation``: a start needs the relaxation's leading
+    eigenvector, not a bound to 1e-8, and through cvxpy the build costs more than the solve
+    at n = 4 (35-60 ms against 15 ms here).
+
+    Variables: t and svec(X) (Clarabel's PSD triangle: upper triangle by columns,
+    off-diagonal entries times sqrt 2); minimise t subject to (t, c + A vec X) in the
+    second-order cone, X_00 = 1, the unit moment traces and the gauge (zero cone), the field
+    bounds (non-negative cone) and svec(X) in the PSD triangle cone.
+    """
+    import clarabel
+
+    from .certificate import _affine_map
+
+    n = problem.tentacle.n_segments
+    c, A, p = _affine_map(problem)
+    # svec index of X[i, j] (i <= j), column by column, and the scale of that entry
+    iu, ju = np.triu_indices(p)
+    order = np.lexsort((iu, ju))  # by column, then row
+    iu, ju = iu[order], ju[order]
+    nv = iu.size
+    index = np.empty((p, p), dtype=np.int64)
+    index[iu, ju] = np.arange(nv)
+    index[ju, iu] = np.arange(nv)
+    scale = np.where(iu == ju, 1.0, 1.0 / math.sqrt(2.0))  # X_ij = scale * svec_k
+
+    def row(terms: list[tuple[int, int, float]]) -> sp.csr_matrix:
+        """One constraint row sum w X_ij over x = [t, svec(X)]."""
+        cols = [1 + int(index[i, j]) for i, j, _ in terms]
+        vals = [w * float(scale[index[i, j]]) for i, j, w in terms]
+        return sp.csr_matrix((vals, ([0] * len(cols), cols)), shape=(1, 1 + nv))
+
+    # A vec(X) (vec by columns) as a map of svec(X)
+    Acoo = A.tocoo()
+    k = index[Acoo.col % p, Acoo.col // p]
+    lifted = sp.csr_matrix((Acoo.data * scale[k], (Acoo.row, 1 + k)), shape=(A.shape[0], 1 + nv))
+
+    u0, v0 = 1, 1 + 2 * n
+    e = problem.environment.e_ins
+    eq = [(row([(0, 0, 1.0)]), 1.0)]
+    eq += [(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]), 1.0) for a in u0 + 2 * np.arange(n)]
+    eq += [(row([(0, u0, 1.0)]), float(e[0])), (row([(0, u0 + 1, 1.0)]), float(e[1]))]
+    ineq = [(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]), 1.0) for a in v0 + 2 * np.arange(n)]
+    if problem.max_field_change is not None:
+        bound = (problem.max_field_change / problem.max_field) ** 2
+        for kk in range(1, n):
+            a, b = v0 + 2 * kk, v0 + 2 * (kk - 1)
+            ineq.append((row([(a, a, 1.0), (a + 1, a + 1, 1.0), (b, b, 1.0), (b + 1, b + 1, 1.0),
+                              (a, b, -2.0), (a + 1, b + 1, -2.0)]), bound))
+    t_row = sp.csr_matrix(([-1.0], ([0], [0])), shape=(1, 1 + nv))
+    psd = sp.hstack([sp.csr_matrix((nv, 1)), -sp.identity(nv, format="csr")])
+    rows = [r for r, _ in eq] + [r for r, _ in ineq]
+    Aall = sp.vstack([*rows, t_row, -lifted, psd], format="csc")
+    b = np.concatenate([[v for _, v in eq], [v for _, v in ineq], [0.0], c, np.zeros(nv)])
+    q = np.zeros(1 + nv)
+    q[0] = 1.0
+    cones = [clarabel.ZeroConeT(len(eq)), clarabel.NonnegativeConeT(len(ineq)),
+             clarabel.SecondOrderConeT(1 + len(c)), clarabel.PSDTriangleConeT(p)]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = START_TOLERANCE
+    try:
+        sol = clarabel.DefaultSolver(sp.csc_matrix((1 + nv, 1 + nv)), q, Aall, b, cones,
+                                     settings).solve()
+    except Exception:  # a crash of the solver only loses this start
+        return None
+    x = np.asarray(sol.x, dtype=np.float64)
+    if x.size != 1 + nv or not np.all(np.isfinite(x)):
+        return None
+    X = np.empty((p, p))
+    X[iu, ju] = x[1:] * scale
+    X[ju, iu] = x[1:] * scale
+    return X, float(x[0])
+
+
+__all__ = [
+    "RELAXATION_START_MAX_SEGMENTS",
+    "START_TOLERANCE",
+    "follows",
+    "relaxation_candidate",
+    "relaxation_magnetization",
+    "solve_start_relaxation",
+]
