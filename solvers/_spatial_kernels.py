@@ -404,7 +404,8 @@ def newton(
             for i in range(n):
                 p[i // 3, i % 3] = x[i]
         else:
-            lam = lowest_mode(D, off, vlow)
+            # a shift past the lowest eigenvalue needs only a bracket of it
+            lam, _ = lowest_bound(D, off, 1e-2)
             for j in range(N):
                 for a in range(3):
                     for c in range(3):
@@ -418,6 +419,7 @@ def newton(
                     p[i // 3, i % 3] = -g[i // 3, i % 3] / scale
             if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
                 saddle = True
+                lowest_mode(D, off, vlow)
                 gv = 0.0
                 vmax = 0.0
                 for i in range(n):
@@ -572,6 +574,38 @@ def _count_band(Ab, sigma, L, d):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def lowest_bound(D, off, rtol):  # pragma: no cover - compiled
+    """A bracket (lo, hi) of the smallest eigenvalue of the block-tridiagonal H (D, off),
+    hi - lo <= rtol * max(|lo|, |hi|), by bisection on the inertia count: H - lo I is
+    positive semi-definite, so a shift past -lo makes H positive definite."""
+    Ab = _band_of(D, off)
+    n = Ab.shape[0]
+    size = 0.0
+    for i in range(n):
+        for k in range(_BAND + 1):
+            size = max(size, abs(Ab[i, k]))
+    Lw = np.zeros((n, 6))
+    dw = np.empty(n)
+    hi = np.inf
+    for i in range(n):
+        hi = min(hi, Ab[i, 0])
+    step = abs(hi) + 1e-12 * size + 1e-300
+    lo = hi - step
+    while _count_band(Ab, lo, Lw, dw) > 0:
+        step *= 2.0
+        lo = hi - step
+    for _ in range(200):
+        if hi - lo <= rtol * max(abs(hi), abs(lo), 1e-12 * size):
+            break
+        mid = 0.5 * (lo + hi)
+        if _count_band(Ab, mid, Lw, dw) > 0:
+            hi = mid
+        else:
+            lo = mid
+    return lo, hi
+
+
+@njit(cache=True)
 def lowest_mode(D, off, v):  # pragma: no cover - compiled
     """Smallest eigenvalue of the block-tridiagonal H (D, off) and its unit eigenvector in v
     (3N,), its largest component positive (a deterministic sign). O(N): the eigenvalue is
@@ -582,29 +616,14 @@ def lowest_mode(D, off, v):  # pragma: no cover - compiled
     for a few dozen links."""
     N = D.shape[0]
     n = 3 * N
-    Ab = _band_of(D, off)
+    lo, _ = lowest_bound(D, off, 1e-4)
     size = 0.0
-    for i in range(n):
-        for k in range(_BAND + 1):
-            size = max(size, abs(Ab[i, k]))
-    Lw = np.zeros((n, 6))
-    dw = np.empty(n)
-    hi = np.inf
-    for i in range(n):
-        hi = min(hi, Ab[i, 0])
-    step = abs(hi) + 1e-300
-    lo = hi - step
-    while _count_band(Ab, lo, Lw, dw) > 0:
-        step *= 2.0
-        lo = hi - step
-    for _ in range(200):
-        if hi - lo <= 1e-4 * max(abs(hi), abs(lo), 1e-12 * size):
-            break
-        mid = 0.5 * (lo + hi)
-        if _count_band(Ab, mid, Lw, dw) > 0:
-            hi = mid
-        else:
-            lo = mid
+    for j in range(N):
+        for a in range(3):
+            for c in range(3):
+                size = max(size, abs(D[j, a, c]))
+                if j < N - 1:
+                    size = max(size, abs(off[j, a, c]))
     Ds = np.empty((N, 3, 3))
     L = np.zeros((n, 6))
     x = np.empty(n)

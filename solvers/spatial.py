@@ -273,6 +273,14 @@ class BlockTridiagonal:
         )
         return float(lam), v.reshape(-1, 3)
 
+    def lowest_bound(self, rtol: float) -> float:
+        """A lower bound of the smallest eigenvalue within ``rtol`` of it (relative):
+        H - lowest_bound I is positive semi-definite (compiled inertia bisection)."""
+        lo, _ = _spatial_kernels.lowest_bound(
+            np.ascontiguousarray(self.diag), np.ascontiguousarray(self.off), float(rtol)
+        )
+        return float(lo)
+
     def lowest_dense(self) -> tuple[float, FloatArray]:
         """As lowest, by a dense symmetric eigensolver (its reference)."""
         w, V = sla.eigh(self.full(), subset_by_index=[0, 0])
@@ -733,13 +741,14 @@ def equilibrium(
             converged = True
             break
         if p is None:
-            lam, v = H.lowest()
+            lam = H.lowest_bound(1e-2)  # a shift past the lowest eigenvalue
             Hs = BlockTridiagonal(H.diag + (-lam + 1e-3 * scale) * np.eye(3), H.off)
             p = Hs.solve(-g)
             if p is None:
                 p = -g / scale
             if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
                 saddle = True
+                _, v = H.lowest()
                 sgn = 0.1 if float(np.sum(g * v)) <= 0.0 else -0.1
                 p = p + sgn * v / float(np.max(np.abs(v)))
         pn = float(np.linalg.norm(p, axis=1).max())
