@@ -210,3 +210,56 @@ def nearest_triangle_to_points(
                 q_out[i, 1] = q[1]
                 q_out[i, 2] = q[2]
         d_out[i] = math.sqrt(best)
+
+
+@njit(cache=True)
+def lumen_values(x, A, B, R0, R1, lo, hi, cand, tol, val, grad, dist):  # pragma: no cover
+    """For every point x_i: R(q) - |x_i - q| with q its nearest point on the candidate
+    centreline segments A_k B_k, k in cand[lo_i:hi_i] (radius R0_k + t (R1_k - R0_k) along
+    each), the least value among the segments within ``tol`` of the nearest (a tie between
+    two segments); its gradient and |x_i - q|."""
+    for i in range(x.shape[0]):
+        xi = _row(x, i)
+        dmin = math.inf
+        for j in range(lo[i], hi[i]):
+            k = cand[j]
+            a = _row(A, k)
+            u = _sub(_row(B, k), a)
+            uu = _dot(u, u)
+            t = min(max(_dot(_sub(xi, a), u) / uu, 0.0), 1.0) if uu > 1e-300 else 0.0
+            w = _sub(xi, _axpy(t, u, a))
+            d = math.sqrt(_dot(w, w))
+            if d < dmin:
+                dmin = d
+        best = math.inf
+        bk = -1
+        bt = 0.0
+        bd = 0.0
+        for j in range(lo[i], hi[i]):
+            k = cand[j]
+            a = _row(A, k)
+            u = _sub(_row(B, k), a)
+            uu = _dot(u, u)
+            t = min(max(_dot(_sub(xi, a), u) / uu, 0.0), 1.0) if uu > 1e-300 else 0.0
+            w = _sub(xi, _axpy(t, u, a))
+            d = math.sqrt(_dot(w, w))
+            if d <= dmin + tol:
+                v = R0[k] + t * (R1[k] - R0[k]) - d
+                if v < best:
+                    best, bk, bt, bd = v, k, t, d
+        val[i] = best
+        dist[i] = bd
+        a = _row(A, bk)
+        u = _sub(_row(B, bk), a)
+        w = _sub(xi, _axpy(bt, u, a))
+        g0 = g1 = g2 = 0.0
+        if bd > 1e-15:
+            g0, g1, g2 = -w[0] / bd, -w[1] / bd, -w[2] / bd
+        if 0.0 < bt < 1.0:
+            slope = (R1[bk] - R0[bk]) / _dot(u, u)
+            g0 += slope * u[0]
+            g1 += slope * u[1]
+            g2 += slope * u[2]
+        grad[i, 0] = g0
+        grad[i, 1] = g1
+        grad[i, 2] = g2

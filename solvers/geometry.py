@@ -50,6 +50,8 @@ MAX_POLYLINE_POINTS = 100_000
 # pairs (query x primitive) below which every pair is computed directly (no index): a
 # handful of links against a short polyline or a small mesh
 _DENSE_PAIRS = 4_000
+# the same for the compiled point-to-centreline loop, whose pairs cost a few nanoseconds
+_DENSE_COMPILED = 2_000_000
 _TINY = 1e-300
 
 
@@ -337,17 +339,6 @@ class _Polyline:
         best = _group_argmin(qi, d, len(a))
         return pk[best], s[best], t[best], d[best]
 
-    def near_points(self, x: FloatArray, slack: float):
-        """Candidate pairs (point i, segment k, t on k, distance) holding, for every point,
-        every segment within ``slack`` [m] of its nearest one."""
-        seeds = self.index.seeds(x)
-        rows = np.repeat(np.arange(len(x)), seeds.shape[1])
-        _, d0 = point_segment(x[rows], self.A[seeds.ravel()], self.B[seeds.ravel()])
-        bound = d0.reshape(seeds.shape).min(axis=1) + slack
-        qi, pk = _pairs(self.index, x, np.zeros(len(x)), bound)
-        t, d = point_segment(x[qi], self.A[pk], self.B[pk])
-        return qi, pk, t, d
-
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Tube:
@@ -409,7 +400,6 @@ class Lumen:
     radius: float | FloatArray
     _lines: _Polyline = field(init=False, repr=False, compare=False)
     _radii: FloatArray = field(init=False, repr=False, compare=False)
-    _plane_tree: cKDTree | None = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
         loc = ("obstacles", "lumen", "centerline_m")
@@ -457,89 +447,97 @@ class Lumen:
         """The radius at each centreline point (M,) [m]."""
         return self._radii
 
-    def wall_distance(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def wall_distance(
+        self, x: FloatArray, ranges: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """For points x (P, 3): R(q) - |x - q| [m] (positive inside), its gradient (P, 3), and
         the distance |x - q| (P,) [m].
 
         Where two centreline features are equally near (within 1e-12 m), the smaller value is
-        taken: the clearance is the lower of its one-sided limits there."""
+        taken: the clearance is the lower of its one-sided limits there. ``ranges`` (lo, hi,
+        candidates): point i's nearest point is sought among segments candidates[lo_i:hi_i]
+        (a superset of those that can be nearest); None: among all, or those the index finds.
+        """
         lines = self._lines
-        qi, pk, t, d = lines.near_points(x, 1e-12)
-        dmin = np.full(len(x), np.inf)
-        np.minimum.at(dmin, qi, d)
-        keep = d <= dmin[qi] + 1e-12
-        qi, pk, t, d = qi[keep], pk[keep], t[keep], d[keep]
-        R0, R1 = self._radii[:-1][pk], self._radii[1:][pk]
-        val = R0 + t * (R1 - R0) - d
-        best = _group_argmin(qi, val, len(x))
-        k, tb, db = pk[best], t[best], d[best]
-        A, B = lines.A[k], lines.B[k]
-        u = B - A
-        q = A + tb[:, None] * u
-        v = x - q
-        grad = -v / np.maximum(db, _TINY)[:, None]
-        grad[db <= 1e-15] = 0.0
-        interior = (tb > 0.0) & (tb < 1.0)
-        slope = (self._radii[1:][k] - self._radii[:-1][k]) / np.maximum(_dot(u, u), _TINY)
-        grad += np.where(interior, slope, 0.0)[:, None] * u
-        return val[best], grad, db
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        n, M = len(x), lines.index.count
+        if ranges is not None:
+            lo, hi, cand = ranges
+        elif n * M <= _DENSE_COMPILED:  # every segment: cheaper than asking the index
+            lo, hi = np.zeros(n, dtype=np.int64), np.full(n, M, dtype=np.int64)
+            cand = np.arange(M)
+        else:
+            seeds = lines.index.seeds(x)
+            rows = np.repeat(np.arange(n), seeds.shape[1])
+            _, d0 = point_segment(x[rows], lines.A[seeds.ravel()], lines.B[seeds.ravel()])
+            bound = d0.reshape(seeds.shape).min(axis=1) + 1e-12
+            qi, pk = lines.index.within(x, bound + 1e-12 * (1.0 + bound))
+            starts = np.zeros(n + 1, dtype=np.int64)
+            np.cumsum(np.bincount(qi, minlength=n), out=starts[1:])
+            lo, hi = starts[:-1], starts[1:]
+            cand = np.ascontiguousarray(pk, dtype=np.int64)
+        val, grad, dist = np.empty(n), np.empty((n, 3)), np.empty(n)
+        R = self._radii
+        _gk.lumen_values(x, lines.A, lines.B, R[:-1], R[1:], lo, hi, cand, 1e-12, val, grad, dist)
+        return val, grad, dist
 
     def _cuts(
-        self, a: FloatArray, b: FloatArray, reach: FloatArray
+        self, a: FloatArray, b: FloatArray, li: FloatArray, seg: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         """Parameters t in (0, 1) where links a_i b_i meet the planes bounding the regions of
-        the centreline's features (vertices within ``reach`` [m] of the link's midpoint):
-        (link index, t)."""
+        the features of their candidate segments (pairs li, seg): the planes normal to each
+        segment at its ends and, at its start vertex, the two bisecting planes of the bend
+        there. Returns (link index, t)."""
         P = self.centerline
         u = np.diff(P, axis=0)
         un = u / np.maximum(np.linalg.norm(u, axis=-1), _TINY)[:, None]
-        # at every vertex: the normal planes of the segments on either side and, at an
-        # interior vertex, the two bisecting planes of the bend
-        normals = [un, un]
-        points = [P[:-1], P[1:]]
-        if len(P) > 2:
-            normals += [un[:-1] - un[1:], un[:-1] + un[1:]]
-            points += [P[1:-1], P[1:-1]]
-        Nn = np.concatenate(normals)
-        Pp = np.concatenate(points)
-        ok = np.linalg.norm(Nn, axis=-1) > 1e-12
-        Nn, Pp = Nn[ok], Pp[ok]
-        m = 0.5 * (a + b)
-        if len(a) * len(Pp) <= _DENSE_PAIRS:
-            li = np.repeat(np.arange(len(a)), len(Pp))
-            pj = np.tile(np.arange(len(Pp)), len(a))
-        else:
-            if self._plane_tree is None:
-                object.__setattr__(self, "_plane_tree", cKDTree(Pp))
-            lists = self._plane_tree.query_ball_point(m, reach + 1e-9, return_sorted=False)
-            counts = np.fromiter((len(v) for v in lists), dtype=np.int64, count=len(lists))
-            if counts.sum() == 0:
-                return np.zeros(0, dtype=np.int64), np.zeros(0)
-            li = np.repeat(np.arange(len(a)), counts)
-            pj = np.concatenate([np.asarray(v, dtype=np.int64) for v in lists])
-        den = _dot(b[li] - a[li], Nn[pj])
-        num = _dot(Pp[pj] - a[li], Nn[pj])
+        prev = un[np.maximum(seg - 1, 0)]
+        here = un[seg]
+        normals = np.stack([here, here, prev - here, prev + here], axis=1)  # (pairs, 4, 3)
+        origins = np.stack([P[seg], P[seg + 1], P[seg], P[seg]], axis=1)
+        valid = np.ones((len(seg), 4), dtype=bool)
+        valid[:, 2:] = (seg > 0)[:, None]
+        valid &= np.linalg.norm(normals, axis=-1) > 1e-12
+        L = np.repeat(li, 4)
+        Nn, Oo, ok = normals.reshape(-1, 3), origins.reshape(-1, 3), valid.ravel()
+        L, Nn, Oo = L[ok], Nn[ok], Oo[ok]
+        den = _dot(b[L] - a[L], Nn)
+        num = _dot(Oo - a[L], Nn)
         okd = np.abs(den) > 1e-300
         t = np.where(okd, num / np.where(okd, den, 1.0), -1.0)
         inside = (t > 0.0) & (t < 1.0)
-        return li[inside], t[inside]
+        return L[inside], t[inside]
 
 
 def _lumen_terms(lumen: Lumen, a: FloatArray, b: FloatArray, radius: float):
     n = len(a)
+    lines = lumen._lines
+    M = lines.index.count
     ends = np.concatenate([a, b])
     v_end, g_end, d_end = lumen.wall_distance(ends)
-    # every point of a link lies within min(d(a), d(b)) + |b - a| of the centreline, so its
-    # nearest feature is a vertex or a segment within that of the link's midpoint
+    # every point x of a link has d(x) <= min(d(a), d(b)) + |b - a|, so the segments that can
+    # be nearest to any of its points lie within that + half the link of its midpoint
     half = 0.5 * np.linalg.norm(b - a, axis=-1)
-    li, t = lumen._cuts(a, b, np.minimum(d_end[:n], d_end[n:]) + 3.0 * half)
+    m = 0.5 * (a + b)
+    reach = np.minimum(d_end[:n], d_end[n:]) + 3.0 * half + 1e-12
+    if n * M <= _DENSE_PAIRS:
+        li, seg = np.repeat(np.arange(n), M), np.tile(np.arange(M), n)
+    else:
+        li, seg = lines.index.within(m, reach)
+    starts = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(li, minlength=n), out=starts[1:])
+    seg = np.ascontiguousarray(seg, dtype=np.int64)
+    lc, t = lumen._cuts(a, b, li, seg)
     # evaluate at every cut and just either side of it: the value may jump where the nearest
     # centreline point jumps from one segment to the next
     eps = 1e-9
-    link = np.concatenate([li, li, li])
+    link = np.concatenate([lc, lc, lc])
     tt = np.concatenate([t, np.clip(t - eps, 0.0, 1.0), np.clip(t + eps, 0.0, 1.0)])
     x = a[link] + tt[:, None] * (b[link] - a[link])
-    v_cut, g_cut, _ = lumen.wall_distance(x) if len(x) else (np.zeros(0), np.zeros((0, 3)), None)
+    if len(x):
+        v_cut, g_cut, _ = lumen.wall_distance(x, (starts[link], starts[link + 1], seg))
+    else:
+        v_cut, g_cut = np.zeros(0), np.zeros((0, 3))
     link = np.concatenate([np.arange(n), np.arange(n), link])
     tt = np.concatenate([np.zeros(n), np.ones(n), tt])
     val = np.concatenate([v_end, v_cut])
