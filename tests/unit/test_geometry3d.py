@@ -614,3 +614,30 @@ def test_open_and_capped_lumen_walls() -> None:
     )
     assert obstacle_clearances(round_end, 0.0001, [wall])[0].min() > 0.0
     assert obstacle_clearances(round_end, 0.0001, [capped])[0].min() < -0.0001
+
+
+def test_obstacles_survive_pickling_and_duck_typed_spheres() -> None:
+    """The service solves in worker processes: obstacles (with their indices) pickle, and
+    answer the same after."""
+    import pickle
+    from types import SimpleNamespace
+
+    from solvers.path import as_obstacles
+
+    d, _ = desired_from_points(_smooth3d(), Tentacle(n_segments=4), E3)
+    obstacles = [
+        Sphere((0.004, -0.02, 0.0), 0.002),
+        Tube(np.add(_smooth3d()[::9], [0.004, 0.0, 0.0]), 0.001),
+        Lumen(_smooth3d()[::5], np.linspace(0.004, 0.003, len(_smooth3d()[::5]))),
+        tube_mesh(_smooth3d(), 0.004, sides=12),
+    ]
+    again = pickle.loads(pickle.dumps(obstacles))
+    np.testing.assert_array_equal(
+        obstacle_clearances(d.points, 0.0005, again),
+        obstacle_clearances(d.points, 0.0005, obstacles),
+    )
+    (s,) = as_obstacles([SimpleNamespace(center=[0.0, -0.01, 0.002], radius=0.001)])
+    assert isinstance(s, Sphere) and s.center == (0.0, -0.01, 0.002)
+    with pytest.raises(ProblemError) as e:
+        as_obstacles([obstacles[0], SimpleNamespace(center=[0.0, -0.01, 0.002], radius=-1.0)])
+    assert e.value.location == ("obstacles", 1)
