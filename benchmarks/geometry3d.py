@@ -28,6 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+import solvers.path as path_module
 from solvers import _geometry_kernels as gk
 from solvers.geometry import Lumen, Sphere, Tube, segment_triangle, tube_mesh
 from solvers.model import Tentacle
@@ -38,9 +39,12 @@ RADIUS = Tentacle().radius
 
 
 def _median(fn, repeat: int) -> float:
+    """Median time of fn over ``repeat`` calls after a warm-up, each answered anew (the
+    3-D queries keep their last answers: a repeated shape would be a cache hit)."""
     fn()
     times = []
     for _ in range(repeat):
+        path_module._TERMS_CACHE.clear()
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
@@ -72,12 +76,13 @@ def main() -> None:
     rows: list[tuple[str, float, str]] = []
     base = _median(lambda: obstacle_clearances(planar, RADIUS, circle), args.repeat)
     rows.append(("planar circle, obstacle_clearances", base, ""))
+    mesh_name = f"mesh ({len(mesh.triangles)} triangles)"
     obstacles = {
         "sphere": Sphere((0.01, -0.05, 0.0), 0.003),
         "tube (200-point polyline)": Tube(np.add(C, [0.006, 0.0, 0.0]), 0.001),
         "lumen (200 points, one radius)": Lumen(C, 0.003),
         "lumen (200 points, radius per point)": Lumen(C, np.linspace(0.004, 0.002, len(C))),
-        f"mesh ({len(mesh.triangles)} triangles)": mesh,
+        mesh_name: mesh,
     }
     for name, o in obstacles.items():
         rows.append(
@@ -88,6 +93,14 @@ def main() -> None:
             (f"{name}, nearest_pairs (8)",
              _median(lambda o=o: nearest_pairs(P, RADIUS, [o], 8), args.repeat), "")
         )  # fmt: skip
+
+    # what a design does: a shape's clearances, then its nearest pairs (the second answered
+    # from the first's kept terms)
+    rows.append(
+        (f"{mesh_name}, clearances then nearest_pairs (8)",
+         _median(lambda: (obstacle_clearances(P, RADIUS, [mesh]),
+                          nearest_pairs(P, RADIUS, [mesh], 8)), args.repeat), "pairs from cache")
+    )  # fmt: skip
 
     # the mesh's peers: every triangle, compiled and NumPy
     a, b = np.ascontiguousarray(P[:-1]), np.ascontiguousarray(P[1:])

@@ -19,6 +19,8 @@ Planar obstacles are ``Obstacle`` (circle) and ``Wall``; 3-D ones (``solvers.geo
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -650,10 +652,33 @@ def _check_dims(
     return P
 
 
+_TERMS_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
+_TERMS_LOCK = threading.Lock()
+_TERMS_KEEP = 64  # the shapes of a design's steps, asked for clearances and then for pairs
+
+
 def _spatial_terms(points: FloatArray, radius: float, obstacles) -> list:
-    """Per 3-D obstacle: (clearance (N,), t (N,), normal (N, 3)) of the chain's links."""
+    """Per 3-D obstacle: (clearance (N,), t (N,), normal (N, 3)) of the chain's links.
+
+    The last few answers are kept: a design asks for a shape's clearances and then for its
+    nearest pairs, and a mesh query is the expensive part. The cached entry holds the
+    obstacles themselves, so their ids in the key cannot be reused while it lives."""
+    key = (points.tobytes(), points.shape, float(radius), tuple(id(o) for o in obstacles))
+    with _TERMS_LOCK:
+        hit = _TERMS_CACHE.get(key)
+        if hit is not None:
+            _TERMS_CACHE.move_to_end(key)
+            return hit[1]
     a, b = points[:-1], points[1:]
-    return [geometry.link_terms(o, a, b, radius, points[:2]) for o in obstacles]
+    terms = [geometry.link_terms(o, a, b, radius, points[:2]) for o in obstacles]
+    for t in terms:
+        for arr in t:
+            arr.setflags(write=False)
+    with _TERMS_LOCK:
+        _TERMS_CACHE[key] = (tuple(obstacles), terms)
+        while len(_TERMS_CACHE) > _TERMS_KEEP:
+            _TERMS_CACHE.popitem(last=False)
+    return terms
 
 
 @dataclass(frozen=True, slots=True)

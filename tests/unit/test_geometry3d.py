@@ -555,6 +555,7 @@ def test_mesh_clearance_of_random_links_matches_brute_force(kind: str) -> None:
 
 def test_dense_and_indexed_mesh_queries_agree(monkeypatch: pytest.MonkeyPatch) -> None:
     import solvers.geometry as geometry
+    import solvers.path as path_module
 
     mesh = _icosphere(0.004, 2)
     rng = np.random.default_rng(4)
@@ -562,6 +563,7 @@ def test_dense_and_indexed_mesh_queries_agree(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setattr(geometry, "_DENSE_PAIRS", 10**9)
     dense = nearest_pairs(pts, 0.0003, [mesh], 29)
     monkeypatch.setattr(geometry, "_DENSE_PAIRS", 0)
+    path_module._TERMS_CACHE.clear()  # the same shape again: answer it anew
     indexed = nearest_pairs(pts, 0.0003, [mesh], 29)
     for p, q in zip(dense, indexed, strict=True):
         assert (p.link, p.obstacle) == (q.link, q.obstacle)
@@ -641,3 +643,21 @@ def test_obstacles_survive_pickling_and_duck_typed_spheres() -> None:
     with pytest.raises(ProblemError) as e:
         as_obstacles([obstacles[0], SimpleNamespace(center=[0.0, -0.01, 0.002], radius=-1.0)])
     assert e.value.location == ("obstacles", 1)
+
+
+def test_repeated_queries_are_answered_from_the_cache_unchanged() -> None:
+    import solvers.path as path_module
+
+    mesh = tube_mesh(_smooth3d(), 0.004, sides=16)
+    d, _ = desired_from_points(_smooth3d(), Tentacle(n_segments=4, links_per_segment=2), E3)
+    path_module._TERMS_CACHE.clear()
+    first = obstacle_clearances(d.points, 0.0005, [mesh])
+    pairs = nearest_pairs(d.points, 0.0005, [mesh], 3)
+    assert len(path_module._TERMS_CACHE) == 1  # the pairs came from the same answer
+    first[...] = 0.0  # a caller's copy: the cached answer stays
+    again = obstacle_clearances(d.points, 0.0005, [mesh])
+    path_module._TERMS_CACHE.clear()
+    np.testing.assert_array_equal(again, obstacle_clearances(d.points, 0.0005, [mesh]))
+    assert pairs[0].clearance == again.min()
+    # another radius or another shape is another question
+    assert obstacle_clearances(d.points, 0.0006, [mesh]).min() == pytest.approx(again.min() - 1e-4)
