@@ -783,6 +783,16 @@ class SurfaceMesh:
         grad[on] = n[on]
         return side * d, grad
 
+    def encloses(self, point: object = (0.0, 0.0, 0.0)) -> bool:
+        """Whether a point [m] (default: the insertion point) lies on the forbidden side of a
+        closed mesh: e.g. an outward-oriented lumen surface around the insertion point, which
+        keeps the tentacle outside it (its triangles should face inward). For messages that
+        say why every shape is in contact; False for an open mesh."""
+        if not self.closed:
+            return False
+        x = np.asarray(point, dtype=np.float64).reshape(1, 3)
+        return bool(self.signed_distance(x)[0][0] < 0.0)
+
     def allowed_side(self, reference: FloatArray) -> float:
         """+1: the allowed side is the one the triangles face, -1: the other. Closed: +1.
         Open: the side of the chain's first link (``reference`` (2, 3): its two ends; the

@@ -616,6 +616,19 @@ def test_open_and_capped_lumen_walls() -> None:
     )
     assert obstacle_clearances(round_end, 0.0001, [wall])[0].min() > 0.0
     assert obstacle_clearances(round_end, 0.0001, [capped])[0].min() < -0.0001
+    # a closed lumen facing outward (the STL convention) encloses the insertion point: the
+    # tentacle would have to stay outside it
+    outward = SurfaceMesh(capped.vertices, capped.triangles[:, ::-1])
+    assert outward.closed and outward.encloses() and not capped.encloses()
+    assert not wall.encloses()
+    assert obstacle_clearances(inside, r, [outward])[0].max() < -r
+    # tube_mesh's own input checks
+    with pytest.raises(ProblemError, match="repeats a point"):
+        tube_mesh(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, -0.01, 0.0]]), 0.003)
+    with pytest.raises(ProblemError, match="at least 3 sides"):
+        tube_mesh(C, 0.003, sides=2)
+    with pytest.raises(ProblemError, match="positive"):
+        tube_mesh(C, [0.003, 0.003, -0.001, 0.003])
 
 
 def test_obstacles_survive_pickling_and_duck_typed_spheres() -> None:
@@ -661,3 +674,32 @@ def test_repeated_queries_are_answered_from_the_cache_unchanged() -> None:
     assert pairs[0].clearance == again.min()
     # another radius or another shape is another question
     assert obstacle_clearances(d.points, 0.0006, [mesh]).min() == pytest.approx(again.min() - 1e-4)
+
+
+@pytest.mark.parametrize("kind", ["tube", "lumen", "lumen-varying"])
+def test_polyline_obstacles_indexed_and_dense_agree(
+    kind: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Long polylines go through the spatial index; short ones are compared pair by pair:
+    both must give the same clearances, points and normals."""
+    import solvers.geometry as geometry
+    import solvers.path as path_module
+
+    C = _smooth3d(0.08, 400)
+    rng = np.random.default_rng(12)
+    if kind == "tube":
+        obstacle = Tube(C + rng.normal(scale=1e-4, size=C.shape), 0.0008)
+    else:
+        radius = 0.003 if kind == "lumen" else 0.002 + 0.002 * rng.uniform(size=len(C))
+        obstacle = Lumen(C, radius)
+    pts = C[::6][:40] + rng.normal(scale=0.0015, size=(40, 3))
+    answers = []
+    for dense, compiled in ((10**12, 10**12), (0, 0)):
+        monkeypatch.setattr(geometry, "_DENSE_PAIRS", dense)
+        monkeypatch.setattr(geometry, "_DENSE_COMPILED", compiled)
+        path_module._TERMS_CACHE.clear()
+        answers.append(nearest_pairs(pts, 0.0003, [obstacle], 39))
+    for p, q in zip(*answers, strict=True):
+        assert p.link == q.link and p.t == pytest.approx(q.t, abs=1e-12)
+        assert p.clearance == pytest.approx(q.clearance, abs=1e-15)
+        np.testing.assert_allclose(p.normal, q.normal, atol=1e-12)
