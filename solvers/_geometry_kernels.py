@@ -186,15 +186,15 @@ def nearest_triangle_to_segments(
 
 @njit(cache=True)
 def nearest_triangle_to_points(
-    x, V0, V1, V2, centre, rad, starts, cand, init, tri_out, q_out, d_out
+    x, V0, V1, V2, centre, rad, lo, hi, cand, init, tri_out, q_out, d_out
 ):  # pragma: no cover - compiled
-    """For every point x_i the nearest of its candidate triangles (exact), among those nearer
-    than init[i] (tri_out[i] = -1 if none)."""
+    """For every point x_i the nearest of its candidate triangles cand[lo_i:hi_i] (exact),
+    among those nearer than init[i] (tri_out[i] = -1 if none)."""
     for i in range(x.shape[0]):
         xi = _row(x, i)
         best = init[i] * init[i]
         tri_out[i] = -1
-        for j in range(starts[i], starts[i + 1]):
+        for j in range(lo[i], hi[i]):
             k = cand[j]
             w = _sub(_row(centre, k), xi)
             lower = math.sqrt(_dot(w, w)) - rad[k]

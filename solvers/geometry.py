@@ -726,23 +726,35 @@ class SurfaceMesh:
         )
         return tri, s, q, d
 
-    def nearest_to_points(self, x: FloatArray):
-        """For points x (P, 3): (triangle (P,), nearest surface point q (P, 3), distance)."""
+    def nearest_to_points(
+        self, x: FloatArray, ranges: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    ):
+        """For points x (P, 3): (triangle (P,), nearest surface point q (P, 3), distance).
+
+        ``ranges`` (lo, hi, candidates[, bound]): point i's nearest triangle is among
+        candidates[lo_i:hi_i] (a superset of those that can be nearest), and no farther than
+        bound_i [m] if given; None: the index finds them."""
         x = np.ascontiguousarray(x, dtype=np.float64)
         n = len(x)
         tri = np.empty(n, dtype=np.int64)
         q = np.empty((n, 3))
         d = np.empty(n)
+        args = (*self._v, self._index.centres, self._index.radii)
+        if ranges is not None:
+            lo, hi, cand = ranges[:3]
+            init = ranges[3] if len(ranges) > 3 else np.full(n, np.inf)  # type: ignore[misc]
+            _gk.nearest_triangle_to_points(x, *args, lo, hi, cand, init, tri, q, d)
+            return tri, q, d
         seeds = np.ascontiguousarray(self._index.seeds(x), dtype=np.int64)
         k = seeds.shape[1]
-        args = (*self._v, self._index.centres, self._index.radii)
+        lo = np.arange(0, n * k, k)
         _gk.nearest_triangle_to_points(
-            x, *args, np.arange(0, n * k + 1, k), seeds.ravel(), np.full(n, np.inf), tri, q, d
+            x, *args, lo, lo + k, seeds.ravel(), np.full(n, np.inf), tri, q, d
         )
         bound = d * (1.0 + 1e-9) + 1e-15
         starts, cand = self._csr(x, np.zeros(n), bound)
         tri2, q2, d2 = np.empty_like(tri), np.empty_like(q), np.empty_like(d)
-        _gk.nearest_triangle_to_points(x, *args, starts, cand, bound, tri2, q2, d2)
+        _gk.nearest_triangle_to_points(x, *args, starts[:-1], starts[1:], cand, bound, tri2, q2, d2)
         better = (tri2 >= 0) & (d2 < d)
         tri[better], q[better], d[better] = tri2[better], q2[better], d2[better]
         return tri, q, d
@@ -772,10 +784,13 @@ class SurfaceMesh:
             out[vert] = self._vertex_normals[self.triangles[tri[vert], k]]
         return out
 
-    def signed_distance(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def signed_distance(
+        self, x: FloatArray, ranges: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    ) -> tuple[FloatArray, FloatArray]:
         """Distance to the surface of points x (P, 3), positive on the side the triangles
-        face, and the unit direction (P, 3) in which it grows."""
-        tri, q, d = self.nearest_to_points(x)
+        face, and the unit direction (P, 3) in which it grows (``ranges``: as in
+        ``nearest_to_points``)."""
+        tri, q, d = self.nearest_to_points(x, ranges)
         n = self.pseudo_normals(tri, q)
         side = np.where(_dot(x - q, n) >= 0.0, 1.0, -1.0)
         grad = side[:, None] * (x - q) / np.maximum(d, _TINY)[:, None]
@@ -837,12 +852,28 @@ class SurfaceMesh:
         """The least allowed-side signed distance along links a_i b_i: (t, value, gradient),
         by sampling the link and refining the best sample's bracket by golden sections."""
 
+        n = len(a)
+        # the triangles that can be nearest to any point of a link: d(x) <= min(d(a), d(b)) +
+        # |b - a| on it, so they lie within that plus half the link of its midpoint
+        _, _, d_ends = self.nearest_to_points(np.concatenate([a, b]))
+        half = 0.5 * np.linalg.norm(b - a, axis=-1)
+        starts, cand = self._csr(
+            0.5 * (a + b), half, np.minimum(d_ends[:n], d_ends[n:]) + 2.0 * half + 1e-12
+        )
+
+        length = 2.0 * half
+
         def f(t: FloatArray, rows: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
-            aa, bb = (a, b) if rows is None else (a[rows], b[rows])
-            sd, g = self.signed_distance(aa + t[:, None] * (bb - aa))
+            rows = np.arange(n) if rows is None else rows
+            aa, bb = a[rows], b[rows]
+            x = aa + t[:, None] * (bb - aa)
+            # d(x) is no more than an end's distance plus the way to it: prunes the search
+            L = length[rows]
+            bound = np.minimum(d_ends[rows] + t * L, d_ends[n + rows] + (1.0 - t) * L)
+            ranges = (starts[rows], starts[rows + 1], cand, bound * (1.0 + 1e-9) + 1e-15)
+            sd, g = self.signed_distance(x, ranges)
             return sigma * sd, sigma * g
 
-        n = len(a)
         K = 16
         ts = np.linspace(0.0, 1.0, K + 1)
         vals = f(np.tile(ts, n), np.repeat(np.arange(n), K + 1))[0].reshape(n, K + 1)
