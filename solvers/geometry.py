@@ -28,8 +28,13 @@ where the capsule overlaps the obstacle (or leaves a lumen):
 clearance (N,), the parameter t (N,) of the link's point where it is attained (a + t (b - a))
 and the clearance's gradient (N, 3) with respect to that point (d clearance = normal . dP; a
 unit vector except for a lumen whose radius varies, and zero where it is not defined, on a
-lumen's centreline). ``reference`` is the chain's first point (the insertion point), used by
-open meshes only.
+lumen's centreline). ``reference`` (2, 3) is the chain's first link (from the insertion
+point), used by open meshes only.
+
+The exact distances have NumPy kernels here (``point_segment``, ``segment_segment``,
+``point_triangle``, ``segment_triangle``: the references, checked against a convex solver in
+the tests) and compiled twins in ``_geometry_kernels`` (numba, cached on disk) that the mesh
+and lumen queries run.
 """
 
 from __future__ import annotations
