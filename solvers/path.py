@@ -641,6 +641,8 @@ def _check_dims(
     if P.ndim != 2 or P.shape[1] not in (2, 3) or len(P) < 2:
         raise ProblemError(f"chain points must be (N+1, 2) or (N+1, 3), got {P.shape}", ("points",))
     spatial = P.shape[1] == 3
+    if spatial and not np.all(np.isfinite(P)):
+        raise ProblemError("chain points must be finite", ("points",))
     for i, o in enumerate(obstacles):
         if spatial != isinstance(o, geometry.SPATIAL_OBSTACLES):
             raise ProblemError(

@@ -335,6 +335,14 @@ def test_clearance_contacts_and_dimension_checks() -> None:
     assert e.value.location == ("obstacles", 1)
     with pytest.raises(ProblemError, match="3-D obstacle"):
         obstacle_clearances(d.points[:, :2], 0.0005, [sph])
+    bad = d.points.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ProblemError, match="finite"):
+        nearest_pairs(bad, 0.0005, [sph], 2)
+    # a zero-length link is a point: its distance, no failure
+    twice = np.vstack([d.points[:3], d.points[2:]])
+    c = obstacle_clearances(twice, 0.0005, [sph, tube_mesh(_smooth3d(), 0.004, sides=8)])
+    assert np.all(np.isfinite(c)) and c[0, 2] == pytest.approx(0.0015 - 0.001, abs=1e-12)
 
 
 @pytest.mark.parametrize(
