@@ -711,3 +711,36 @@ def test_polyline_obstacles_indexed_and_dense_agree(
         assert p.link == q.link and p.t == pytest.approx(q.t, abs=1e-12)
         assert p.clearance == pytest.approx(q.clearance, abs=1e-15)
         np.testing.assert_allclose(p.normal, q.normal, atol=1e-12)
+
+
+def test_mesh_of_mixed_triangle_sizes_matches_brute_force(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Triangles from 0.1 mm to 40 mm in one mesh (one index tree per size class): the
+    indexed distance equals the distance to every triangle."""
+    import solvers.geometry as geometry
+    import solvers.path as path_module
+
+    big = np.array([[-0.02, -0.04, 0.0], [0.02, -0.04, 0.0], [0.02, 0.0, 0.0], [-0.02, 0.0, 0.0]])
+    g = np.linspace(0.0, 0.004, 41)
+    X, Y = np.meshgrid(g, g - 0.03)
+    fine = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.006)]
+    V = np.vstack([big, fine])
+    T = [[0, 1, 2], [0, 2, 3]]
+    for i in range(40):
+        for j in range(40):
+            a = 4 + i * 41 + j
+            T += [[a, a + 1, a + 42], [a, a + 42, a + 41]]
+    mesh = SurfaceMesh(V, np.array(T))
+    assert len(mesh._index.classes) >= 2  # the big pair apart from the fine patch
+    monkeypatch.setattr(geometry, "_DENSE_PAIRS", 0)
+    rng = np.random.default_rng(9)
+    checked = 0
+    for _ in range(60):
+        a = rng.uniform([-0.01, -0.035, 0.001], [0.01, -0.01, 0.012])
+        b = a + rng.normal(scale=0.002, size=3)
+        if min(a[2], b[2]) <= 0.0 or (min(a[2], b[2]) - 0.006) * (max(a[2], b[2]) - 0.006) <= 0:
+            continue  # crossing a sheet: the depth, not the distance
+        path_module._TERMS_CACHE.clear()
+        got = obstacle_clearances(np.array([[0.0, 0.0, 0.003], a, b]), 0.0001, [mesh])[0, 1]
+        assert got == pytest.approx(_brute_distance(mesh, a, b) - 0.0001, abs=1e-15)
+        checked += 1
+    assert checked >= 30
