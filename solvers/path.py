@@ -502,12 +502,16 @@ def check_followable(
 
 
 def desired_from_angles(
-    joint_angles: object, tentacle: Tentacle, environment: Environment
+    joint_angles: object, tentacle: Tentacle, environment: Environment | SpatialEnvironment
 ) -> tuple[DesiredPath, Tentacle]:
     """Desired chain from relative joint angles [rad], position-indexed from the insertion point.
 
-    The count must be a multiple of links_per_segment; n_segments is set from it.
+    The count must be a multiple of links_per_segment; n_segments is set from it. In 3-D (a
+    ``SpatialEnvironment``) the joint rotation vectors phi (N, 3) [rad] (DESIGN.md section 8:
+    R_j = R_{j-1} exp([phi_j]x), |phi_j| <= pi), e.g. the joints of a known 3-D shape.
     """
+    if isinstance(environment, SpatialEnvironment):
+        return _desired_from_rotations(joint_angles, tentacle, environment)
     try:
         q = np.asarray(joint_angles, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -530,6 +534,43 @@ def desired_from_angles(
         raise ProblemError(f"at most {MAX_SEGMENTS} segments", ("path", "joint_angles_rad"))
     t = replace(tentacle, n_segments=n)
     return DesiredPath(joint_angles=q, points=kinematics(q, t.link_length, environment.e_ins).p), t
+
+
+def _desired_from_rotations(
+    rotations: object, tentacle: Tentacle, environment: SpatialEnvironment
+) -> tuple[DesiredPath, Tentacle]:
+    loc: tuple[str | int, ...] = ("path", "joint_rotations_rad")
+    try:
+        phi = np.array(rotations, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ProblemError("joint rotations must be numbers", loc) from exc
+    if phi.ndim != 2 or phi.shape[1] != 3 or len(phi) == 0:
+        raise ProblemError("joint rotations must be a non-empty list of [x, y, z] vectors", loc)
+    bad = np.flatnonzero(~np.all(np.isfinite(phi), axis=1))
+    if bad.size:
+        raise ProblemError("joint rotations must be finite", (*loc, int(bad[0])))
+    big = np.flatnonzero(np.linalg.norm(phi, axis=1) > np.pi)
+    if big.size:
+        raise ProblemError("a joint rotation turns by at most pi", (*loc, int(big[0])))
+    L = tentacle.links_per_segment
+    if len(phi) % L:
+        raise ProblemError(
+            f"{len(phi)} joint rotations do not make whole segments of {L} links", loc
+        )
+    n = len(phi) // L
+    if n > MAX_SEGMENTS:
+        raise ProblemError(f"at most {MAX_SEGMENTS} segments", loc)
+    t = replace(tentacle, n_segments=n)
+    Q = so3_exp(phi)
+    R = np.empty_like(Q)
+    acc = np.eye(3)
+    for j in range(len(Q)):
+        acc = acc @ Q[j]
+        R[j] = acc
+    points = np.zeros((len(R) + 1, 3))
+    np.cumsum(t.link_length * (R @ environment.e_ins), axis=0, out=points[1:])
+    phi.setflags(write=False)
+    return DesiredPath(joint_angles=phi, points=points, orientations=R), t
 
 
 def _point_segment_distance(P: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:

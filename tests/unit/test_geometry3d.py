@@ -103,6 +103,32 @@ def test_3d_desired_chain_is_the_chords_with_minimal_twist() -> None:
             assert abs(axis @ chords[j - 1]) < 1e-9 * np.linalg.norm(axis) + 1e-12
 
 
+def test_3d_desired_chain_from_rotations_round_trips_through_the_path() -> None:
+    """A chain given by its joint rotations (twist included) has the points the 3-D chain's
+    kinematics give; walking those points again gives the same points and a twist-free chain
+    with the same link directions."""
+    from solvers.path import desired_from_angles
+
+    rng = np.random.default_rng(6)
+    t = Tentacle(n_segments=3, links_per_segment=2)
+    phi = rng.normal(scale=0.12, size=(6, 3))
+    d, t3 = desired_from_angles(phi, t, E3)
+    chain = SpatialChain(t3, E3, t3.n_segments * t3.segment_length)
+    R = chain.orientations(phi)
+    np.testing.assert_allclose(d.orientations, R, atol=1e-15)
+    np.testing.assert_allclose(d.points, chain.kinematics(R)[1], atol=1e-15)
+    again, _ = desired_from_points(d.points, t, E3)
+    np.testing.assert_allclose(again.points, d.points, atol=1e-12)
+    np.testing.assert_allclose(again.orientations @ E3.e_ins, R @ E3.e_ins, atol=1e-12)
+    np.testing.assert_allclose(again.joint_angles @ E3.e_ins, 0.0, atol=1e-15)
+    with pytest.raises(ProblemError, match="whole segments") as e:
+        desired_from_angles(phi[:5], t, E3)
+    assert e.value.location == ("path", "joint_rotations_rad")
+    with pytest.raises(ProblemError, match="at most pi") as e:
+        desired_from_angles(np.vstack([phi[:5], [4.0, 0.0, 0.0]]), t, E3)
+    assert e.value.location == ("path", "joint_rotations_rad", 5)
+
+
 def test_3d_path_errors_and_limits() -> None:
     t = Tentacle(n_segments=4)
     with pytest.raises(ProblemError, match=r"\[x, y, z\]") as e:
