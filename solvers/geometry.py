@@ -28,8 +28,13 @@ where the capsule overlaps the obstacle (or leaves a lumen):
 clearance (N,), the parameter t (N,) of the link's point where it is attained (a + t (b - a))
 and the clearance's gradient (N, 3) with respect to that point (d clearance = normal . dP; a
 unit vector except for a lumen whose radius varies, and zero where it is not defined, on a
-lumen's centreline). ``reference`` is the chain's first point (the insertion point), used by
-open meshes only.
+lumen's centreline). ``reference`` (2, 3) is the chain's first link (from the insertion
+point), used by open meshes only.
+
+The exact distances have NumPy kernels here (``point_segment``, ``segment_segment``,
+``point_triangle``, ``segment_triangle``: the references, checked against a convex solver in
+the tests) and compiled twins in ``_geometry_kernels`` (numba, cached on disk) that the mesh
+and lumen queries run.
 """
 
 from __future__ import annotations
@@ -50,6 +55,8 @@ MAX_POLYLINE_POINTS = 100_000
 # pairs (query x primitive) below which every pair is computed directly (no index): a
 # handful of links against a short polyline or a small mesh
 _DENSE_PAIRS = 4_000
+# the same for the compiled point-to-centreline loop, whose pairs cost a few nanoseconds
+_DENSE_COMPILED = 2_000_000
 _TINY = 1e-300
 
 
@@ -337,17 +344,6 @@ class _Polyline:
         best = _group_argmin(qi, d, len(a))
         return pk[best], s[best], t[best], d[best]
 
-    def near_points(self, x: FloatArray, slack: float):
-        """Candidate pairs (point i, segment k, t on k, distance) holding, for every point,
-        every segment within ``slack`` [m] of its nearest one."""
-        seeds = self.index.seeds(x)
-        rows = np.repeat(np.arange(len(x)), seeds.shape[1])
-        _, d0 = point_segment(x[rows], self.A[seeds.ravel()], self.B[seeds.ravel()])
-        bound = d0.reshape(seeds.shape).min(axis=1) + slack
-        qi, pk = _pairs(self.index, x, np.zeros(len(x)), bound)
-        t, d = point_segment(x[qi], self.A[pk], self.B[pk])
-        return qi, pk, t, d
-
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Tube:
@@ -409,7 +405,6 @@ class Lumen:
     radius: float | FloatArray
     _lines: _Polyline = field(init=False, repr=False, compare=False)
     _radii: FloatArray = field(init=False, repr=False, compare=False)
-    _plane_tree: cKDTree | None = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
         loc = ("obstacles", "lumen", "centerline_m")
@@ -457,89 +452,97 @@ class Lumen:
         """The radius at each centreline point (M,) [m]."""
         return self._radii
 
-    def wall_distance(self, x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def wall_distance(
+        self, x: FloatArray, ranges: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """For points x (P, 3): R(q) - |x - q| [m] (positive inside), its gradient (P, 3), and
         the distance |x - q| (P,) [m].
 
         Where two centreline features are equally near (within 1e-12 m), the smaller value is
-        taken: the clearance is the lower of its one-sided limits there."""
+        taken: the clearance is the lower of its one-sided limits there. ``ranges`` (lo, hi,
+        candidates): point i's nearest point is sought among segments candidates[lo_i:hi_i]
+        (a superset of those that can be nearest); None: among all, or those the index finds.
+        """
         lines = self._lines
-        qi, pk, t, d = lines.near_points(x, 1e-12)
-        dmin = np.full(len(x), np.inf)
-        np.minimum.at(dmin, qi, d)
-        keep = d <= dmin[qi] + 1e-12
-        qi, pk, t, d = qi[keep], pk[keep], t[keep], d[keep]
-        R0, R1 = self._radii[:-1][pk], self._radii[1:][pk]
-        val = R0 + t * (R1 - R0) - d
-        best = _group_argmin(qi, val, len(x))
-        k, tb, db = pk[best], t[best], d[best]
-        A, B = lines.A[k], lines.B[k]
-        u = B - A
-        q = A + tb[:, None] * u
-        v = x - q
-        grad = -v / np.maximum(db, _TINY)[:, None]
-        grad[db <= 1e-15] = 0.0
-        interior = (tb > 0.0) & (tb < 1.0)
-        slope = (self._radii[1:][k] - self._radii[:-1][k]) / np.maximum(_dot(u, u), _TINY)
-        grad += np.where(interior, slope, 0.0)[:, None] * u
-        return val[best], grad, db
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        n, M = len(x), lines.index.count
+        if ranges is not None:
+            lo, hi, cand = ranges
+        elif n * M <= _DENSE_COMPILED:  # every segment: cheaper than asking the index
+            lo, hi = np.zeros(n, dtype=np.int64), np.full(n, M, dtype=np.int64)
+            cand = np.arange(M)
+        else:
+            seeds = lines.index.seeds(x)
+            rows = np.repeat(np.arange(n), seeds.shape[1])
+            _, d0 = point_segment(x[rows], lines.A[seeds.ravel()], lines.B[seeds.ravel()])
+            bound = d0.reshape(seeds.shape).min(axis=1) + 1e-12
+            qi, pk = lines.index.within(x, bound + 1e-12 * (1.0 + bound))
+            starts = np.zeros(n + 1, dtype=np.int64)
+            np.cumsum(np.bincount(qi, minlength=n), out=starts[1:])
+            lo, hi = starts[:-1], starts[1:]
+            cand = np.ascontiguousarray(pk, dtype=np.int64)
+        val, grad, dist = np.empty(n), np.empty((n, 3)), np.empty(n)
+        R = self._radii
+        _gk.lumen_values(x, lines.A, lines.B, R[:-1], R[1:], lo, hi, cand, 1e-12, val, grad, dist)
+        return val, grad, dist
 
     def _cuts(
-        self, a: FloatArray, b: FloatArray, reach: FloatArray
+        self, a: FloatArray, b: FloatArray, li: FloatArray, seg: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         """Parameters t in (0, 1) where links a_i b_i meet the planes bounding the regions of
-        the centreline's features (vertices within ``reach`` [m] of the link's midpoint):
-        (link index, t)."""
+        the features of their candidate segments (pairs li, seg): the planes normal to each
+        segment at its ends and, at its start vertex, the two bisecting planes of the bend
+        there. Returns (link index, t)."""
         P = self.centerline
         u = np.diff(P, axis=0)
         un = u / np.maximum(np.linalg.norm(u, axis=-1), _TINY)[:, None]
-        # at every vertex: the normal planes of the segments on either side and, at an
-        # interior vertex, the two bisecting planes of the bend
-        normals = [un, un]
-        points = [P[:-1], P[1:]]
-        if len(P) > 2:
-            normals += [un[:-1] - un[1:], un[:-1] + un[1:]]
-            points += [P[1:-1], P[1:-1]]
-        Nn = np.concatenate(normals)
-        Pp = np.concatenate(points)
-        ok = np.linalg.norm(Nn, axis=-1) > 1e-12
-        Nn, Pp = Nn[ok], Pp[ok]
-        m = 0.5 * (a + b)
-        if len(a) * len(Pp) <= _DENSE_PAIRS:
-            li = np.repeat(np.arange(len(a)), len(Pp))
-            pj = np.tile(np.arange(len(Pp)), len(a))
-        else:
-            if self._plane_tree is None:
-                object.__setattr__(self, "_plane_tree", cKDTree(Pp))
-            lists = self._plane_tree.query_ball_point(m, reach + 1e-9, return_sorted=False)
-            counts = np.fromiter((len(v) for v in lists), dtype=np.int64, count=len(lists))
-            if counts.sum() == 0:
-                return np.zeros(0, dtype=np.int64), np.zeros(0)
-            li = np.repeat(np.arange(len(a)), counts)
-            pj = np.concatenate([np.asarray(v, dtype=np.int64) for v in lists])
-        den = _dot(b[li] - a[li], Nn[pj])
-        num = _dot(Pp[pj] - a[li], Nn[pj])
+        prev = un[np.maximum(seg - 1, 0)]
+        here = un[seg]
+        normals = np.stack([here, here, prev - here, prev + here], axis=1)  # (pairs, 4, 3)
+        origins = np.stack([P[seg], P[seg + 1], P[seg], P[seg]], axis=1)
+        valid = np.ones((len(seg), 4), dtype=bool)
+        valid[:, 2:] = (seg > 0)[:, None]
+        valid &= np.linalg.norm(normals, axis=-1) > 1e-12
+        L = np.repeat(li, 4)
+        Nn, Oo, ok = normals.reshape(-1, 3), origins.reshape(-1, 3), valid.ravel()
+        L, Nn, Oo = L[ok], Nn[ok], Oo[ok]
+        den = _dot(b[L] - a[L], Nn)
+        num = _dot(Oo - a[L], Nn)
         okd = np.abs(den) > 1e-300
         t = np.where(okd, num / np.where(okd, den, 1.0), -1.0)
         inside = (t > 0.0) & (t < 1.0)
-        return li[inside], t[inside]
+        return L[inside], t[inside]
 
 
 def _lumen_terms(lumen: Lumen, a: FloatArray, b: FloatArray, radius: float):
     n = len(a)
+    lines = lumen._lines
+    M = lines.index.count
     ends = np.concatenate([a, b])
     v_end, g_end, d_end = lumen.wall_distance(ends)
-    # every point of a link lies within min(d(a), d(b)) + |b - a| of the centreline, so its
-    # nearest feature is a vertex or a segment within that of the link's midpoint
+    # every point x of a link has d(x) <= min(d(a), d(b)) + |b - a|, so the segments that can
+    # be nearest to any of its points lie within that + half the link of its midpoint
     half = 0.5 * np.linalg.norm(b - a, axis=-1)
-    li, t = lumen._cuts(a, b, np.minimum(d_end[:n], d_end[n:]) + 3.0 * half)
+    m = 0.5 * (a + b)
+    reach = np.minimum(d_end[:n], d_end[n:]) + 3.0 * half + 1e-12
+    if n * M <= _DENSE_PAIRS:
+        li, seg = np.repeat(np.arange(n), M), np.tile(np.arange(M), n)
+    else:
+        li, seg = lines.index.within(m, reach)
+    starts = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(li, minlength=n), out=starts[1:])
+    seg = np.ascontiguousarray(seg, dtype=np.int64)
+    lc, t = lumen._cuts(a, b, li, seg)
     # evaluate at every cut and just either side of it: the value may jump where the nearest
     # centreline point jumps from one segment to the next
     eps = 1e-9
-    link = np.concatenate([li, li, li])
+    link = np.concatenate([lc, lc, lc])
     tt = np.concatenate([t, np.clip(t - eps, 0.0, 1.0), np.clip(t + eps, 0.0, 1.0)])
     x = a[link] + tt[:, None] * (b[link] - a[link])
-    v_cut, g_cut, _ = lumen.wall_distance(x) if len(x) else (np.zeros(0), np.zeros((0, 3)), None)
+    if len(x):
+        v_cut, g_cut, _ = lumen.wall_distance(x, (starts[link], starts[link + 1], seg))
+    else:
+        v_cut, g_cut = np.zeros(0), np.zeros((0, 3))
     link = np.concatenate([np.arange(n), np.arange(n), link])
     tt = np.concatenate([np.zeros(n), np.ones(n), tt])
     val = np.concatenate([v_end, v_cut])
@@ -728,23 +731,35 @@ class SurfaceMesh:
         )
         return tri, s, q, d
 
-    def nearest_to_points(self, x: FloatArray):
-        """For points x (P, 3): (triangle (P,), nearest surface point q (P, 3), distance)."""
+    def nearest_to_points(
+        self, x: FloatArray, ranges: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    ):
+        """For points x (P, 3): (triangle (P,), nearest surface point q (P, 3), distance).
+
+        ``ranges`` (lo, hi, candidates[, bound]): point i's nearest triangle is among
+        candidates[lo_i:hi_i] (a superset of those that can be nearest), and no farther than
+        bound_i [m] if given; None: the index finds them."""
         x = np.ascontiguousarray(x, dtype=np.float64)
         n = len(x)
         tri = np.empty(n, dtype=np.int64)
         q = np.empty((n, 3))
         d = np.empty(n)
+        args = (*self._v, self._index.centres, self._index.radii)
+        if ranges is not None:
+            lo, hi, cand = ranges[:3]
+            init = ranges[3] if len(ranges) > 3 else np.full(n, np.inf)  # type: ignore[misc]
+            _gk.nearest_triangle_to_points(x, *args, lo, hi, cand, init, tri, q, d)
+            return tri, q, d
         seeds = np.ascontiguousarray(self._index.seeds(x), dtype=np.int64)
         k = seeds.shape[1]
-        args = (*self._v, self._index.centres, self._index.radii)
+        lo = np.arange(0, n * k, k)
         _gk.nearest_triangle_to_points(
-            x, *args, np.arange(0, n * k + 1, k), seeds.ravel(), np.full(n, np.inf), tri, q, d
+            x, *args, lo, lo + k, seeds.ravel(), np.full(n, np.inf), tri, q, d
         )
         bound = d * (1.0 + 1e-9) + 1e-15
         starts, cand = self._csr(x, np.zeros(n), bound)
         tri2, q2, d2 = np.empty_like(tri), np.empty_like(q), np.empty_like(d)
-        _gk.nearest_triangle_to_points(x, *args, starts, cand, bound, tri2, q2, d2)
+        _gk.nearest_triangle_to_points(x, *args, starts[:-1], starts[1:], cand, bound, tri2, q2, d2)
         better = (tri2 >= 0) & (d2 < d)
         tri[better], q[better], d[better] = tri2[better], q2[better], d2[better]
         return tri, q, d
@@ -774,16 +789,29 @@ class SurfaceMesh:
             out[vert] = self._vertex_normals[self.triangles[tri[vert], k]]
         return out
 
-    def signed_distance(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def signed_distance(
+        self, x: FloatArray, ranges: tuple[FloatArray, FloatArray, FloatArray] | None = None
+    ) -> tuple[FloatArray, FloatArray]:
         """Distance to the surface of points x (P, 3), positive on the side the triangles
-        face, and the unit direction (P, 3) in which it grows."""
-        tri, q, d = self.nearest_to_points(x)
+        face, and the unit direction (P, 3) in which it grows (``ranges``: as in
+        ``nearest_to_points``)."""
+        tri, q, d = self.nearest_to_points(x, ranges)
         n = self.pseudo_normals(tri, q)
         side = np.where(_dot(x - q, n) >= 0.0, 1.0, -1.0)
         grad = side[:, None] * (x - q) / np.maximum(d, _TINY)[:, None]
         on = d <= 1e-15
         grad[on] = n[on]
         return side * d, grad
+
+    def encloses(self, point: object = (0.0, 0.0, 0.0)) -> bool:
+        """Whether a point [m] (default: the insertion point) lies on the forbidden side of a
+        closed mesh: e.g. an outward-oriented lumen surface around the insertion point, which
+        keeps the tentacle outside it (its triangles should face inward). For messages that
+        say why every shape is in contact; False for an open mesh."""
+        if not self.closed:
+            return False
+        x = np.asarray(point, dtype=np.float64).reshape(1, 3)
+        return bool(self.signed_distance(x)[0][0] < 0.0)
 
     def allowed_side(self, reference: FloatArray) -> float:
         """+1: the allowed side is the one the triangles face, -1: the other. Closed: +1.
@@ -829,12 +857,28 @@ class SurfaceMesh:
         """The least allowed-side signed distance along links a_i b_i: (t, value, gradient),
         by sampling the link and refining the best sample's bracket by golden sections."""
 
+        n = len(a)
+        # the triangles that can be nearest to any point of a link: d(x) <= min(d(a), d(b)) +
+        # |b - a| on it, so they lie within that plus half the link of its midpoint
+        _, _, d_ends = self.nearest_to_points(np.concatenate([a, b]))
+        half = 0.5 * np.linalg.norm(b - a, axis=-1)
+        starts, cand = self._csr(
+            0.5 * (a + b), half, np.minimum(d_ends[:n], d_ends[n:]) + 2.0 * half + 1e-12
+        )
+
+        length = 2.0 * half
+
         def f(t: FloatArray, rows: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
-            aa, bb = (a, b) if rows is None else (a[rows], b[rows])
-            sd, g = self.signed_distance(aa + t[:, None] * (bb - aa))
+            rows = np.arange(n) if rows is None else rows
+            aa, bb = a[rows], b[rows]
+            x = aa + t[:, None] * (bb - aa)
+            # d(x) is no more than an end's distance plus the way to it: prunes the search
+            L = length[rows]
+            bound = np.minimum(d_ends[rows] + t * L, d_ends[n + rows] + (1.0 - t) * L)
+            ranges = (starts[rows], starts[rows + 1], cand, bound * (1.0 + 1e-9) + 1e-15)
+            sd, g = self.signed_distance(x, ranges)
             return sigma * sd, sigma * g
 
-        n = len(a)
         K = 16
         ts = np.linspace(0.0, 1.0, K + 1)
         vals = f(np.tile(ts, n), np.repeat(np.arange(n), K + 1))[0].reshape(n, K + 1)

@@ -103,6 +103,32 @@ def test_3d_desired_chain_is_the_chords_with_minimal_twist() -> None:
             assert abs(axis @ chords[j - 1]) < 1e-9 * np.linalg.norm(axis) + 1e-12
 
 
+def test_3d_desired_chain_from_rotations_round_trips_through_the_path() -> None:
+    """A chain given by its joint rotations (twist included) has the points the 3-D chain's
+    kinematics give; walking those points again gives the same points and a twist-free chain
+    with the same link directions."""
+    from solvers.path import desired_from_angles
+
+    rng = np.random.default_rng(6)
+    t = Tentacle(n_segments=3, links_per_segment=2)
+    phi = rng.normal(scale=0.12, size=(6, 3))
+    d, t3 = desired_from_angles(phi, t, E3)
+    chain = SpatialChain(t3, E3, t3.n_segments * t3.segment_length)
+    R = chain.orientations(phi)
+    np.testing.assert_allclose(d.orientations, R, atol=1e-15)
+    np.testing.assert_allclose(d.points, chain.kinematics(R)[1], atol=1e-15)
+    again, _ = desired_from_points(d.points, t, E3)
+    np.testing.assert_allclose(again.points, d.points, atol=1e-12)
+    np.testing.assert_allclose(again.orientations @ E3.e_ins, R @ E3.e_ins, atol=1e-12)
+    np.testing.assert_allclose(again.joint_angles @ E3.e_ins, 0.0, atol=1e-15)
+    with pytest.raises(ProblemError, match="whole segments") as e:
+        desired_from_angles(phi[:5], t, E3)
+    assert e.value.location == ("path", "joint_rotations_rad")
+    with pytest.raises(ProblemError, match="at most pi") as e:
+        desired_from_angles(np.vstack([phi[:5], [4.0, 0.0, 0.0]]), t, E3)
+    assert e.value.location == ("path", "joint_rotations_rad", 5)
+
+
 def test_3d_path_errors_and_limits() -> None:
     t = Tentacle(n_segments=4)
     with pytest.raises(ProblemError, match=r"\[x, y, z\]") as e:
@@ -335,6 +361,14 @@ def test_clearance_contacts_and_dimension_checks() -> None:
     assert e.value.location == ("obstacles", 1)
     with pytest.raises(ProblemError, match="3-D obstacle"):
         obstacle_clearances(d.points[:, :2], 0.0005, [sph])
+    bad = d.points.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ProblemError, match="finite"):
+        nearest_pairs(bad, 0.0005, [sph], 2)
+    # a zero-length link is a point: its distance, no failure
+    twice = np.vstack([d.points[:3], d.points[2:]])
+    c = obstacle_clearances(twice, 0.0005, [sph, tube_mesh(_smooth3d(), 0.004, sides=8)])
+    assert np.all(np.isfinite(c)) and c[0, 2] == pytest.approx(0.0015 - 0.001, abs=1e-12)
 
 
 @pytest.mark.parametrize(
@@ -555,6 +589,7 @@ def test_mesh_clearance_of_random_links_matches_brute_force(kind: str) -> None:
 
 def test_dense_and_indexed_mesh_queries_agree(monkeypatch: pytest.MonkeyPatch) -> None:
     import solvers.geometry as geometry
+    import solvers.path as path_module
 
     mesh = _icosphere(0.004, 2)
     rng = np.random.default_rng(4)
@@ -562,6 +597,7 @@ def test_dense_and_indexed_mesh_queries_agree(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setattr(geometry, "_DENSE_PAIRS", 10**9)
     dense = nearest_pairs(pts, 0.0003, [mesh], 29)
     monkeypatch.setattr(geometry, "_DENSE_PAIRS", 0)
+    path_module._TERMS_CACHE.clear()  # the same shape again: answer it anew
     indexed = nearest_pairs(pts, 0.0003, [mesh], 29)
     for p, q in zip(dense, indexed, strict=True):
         assert (p.link, p.obstacle) == (q.link, q.obstacle)
@@ -614,3 +650,123 @@ def test_open_and_capped_lumen_walls() -> None:
     )
     assert obstacle_clearances(round_end, 0.0001, [wall])[0].min() > 0.0
     assert obstacle_clearances(round_end, 0.0001, [capped])[0].min() < -0.0001
+    # a closed lumen facing outward (the STL convention) encloses the insertion point: the
+    # tentacle would have to stay outside it
+    outward = SurfaceMesh(capped.vertices, capped.triangles[:, ::-1])
+    assert outward.closed and outward.encloses() and not capped.encloses()
+    assert not wall.encloses()
+    assert obstacle_clearances(inside, r, [outward])[0].max() < -r
+    # tube_mesh's own input checks
+    with pytest.raises(ProblemError, match="repeats a point"):
+        tube_mesh(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, -0.01, 0.0]]), 0.003)
+    with pytest.raises(ProblemError, match="at least 3 sides"):
+        tube_mesh(C, 0.003, sides=2)
+    with pytest.raises(ProblemError, match="positive"):
+        tube_mesh(C, [0.003, 0.003, -0.001, 0.003])
+
+
+def test_obstacles_survive_pickling_and_duck_typed_spheres() -> None:
+    """The service solves in worker processes: obstacles (with their indices) pickle, and
+    answer the same after."""
+    import pickle
+    from types import SimpleNamespace
+
+    from solvers.path import as_obstacles
+
+    d, _ = desired_from_points(_smooth3d(), Tentacle(n_segments=4), E3)
+    obstacles = [
+        Sphere((0.004, -0.02, 0.0), 0.002),
+        Tube(np.add(_smooth3d()[::9], [0.004, 0.0, 0.0]), 0.001),
+        Lumen(_smooth3d()[::5], np.linspace(0.004, 0.003, len(_smooth3d()[::5]))),
+        tube_mesh(_smooth3d(), 0.004, sides=12),
+    ]
+    again = pickle.loads(pickle.dumps(obstacles))
+    np.testing.assert_array_equal(
+        obstacle_clearances(d.points, 0.0005, again),
+        obstacle_clearances(d.points, 0.0005, obstacles),
+    )
+    (s,) = as_obstacles([SimpleNamespace(center=[0.0, -0.01, 0.002], radius=0.001)])
+    assert isinstance(s, Sphere) and s.center == (0.0, -0.01, 0.002)
+    with pytest.raises(ProblemError) as e:
+        as_obstacles([obstacles[0], SimpleNamespace(center=[0.0, -0.01, 0.002], radius=-1.0)])
+    assert e.value.location == ("obstacles", 1)
+
+
+def test_repeated_queries_are_answered_from_the_cache_unchanged() -> None:
+    import solvers.path as path_module
+
+    mesh = tube_mesh(_smooth3d(), 0.004, sides=16)
+    d, _ = desired_from_points(_smooth3d(), Tentacle(n_segments=4, links_per_segment=2), E3)
+    path_module._TERMS_CACHE.clear()
+    first = obstacle_clearances(d.points, 0.0005, [mesh])
+    pairs = nearest_pairs(d.points, 0.0005, [mesh], 3)
+    assert len(path_module._TERMS_CACHE) == 1  # the pairs came from the same answer
+    first[...] = 0.0  # a caller's copy: the cached answer stays
+    again = obstacle_clearances(d.points, 0.0005, [mesh])
+    path_module._TERMS_CACHE.clear()
+    np.testing.assert_array_equal(again, obstacle_clearances(d.points, 0.0005, [mesh]))
+    assert pairs[0].clearance == again.min()
+    # another radius or another shape is another question
+    assert obstacle_clearances(d.points, 0.0006, [mesh]).min() == pytest.approx(again.min() - 1e-4)
+
+
+@pytest.mark.parametrize("kind", ["tube", "lumen", "lumen-varying"])
+def test_polyline_obstacles_indexed_and_dense_agree(
+    kind: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Long polylines go through the spatial index; short ones are compared pair by pair:
+    both must give the same clearances, points and normals."""
+    import solvers.geometry as geometry
+    import solvers.path as path_module
+
+    C = _smooth3d(0.08, 400)
+    rng = np.random.default_rng(12)
+    if kind == "tube":
+        obstacle = Tube(C + rng.normal(scale=1e-4, size=C.shape), 0.0008)
+    else:
+        radius = 0.003 if kind == "lumen" else 0.002 + 0.002 * rng.uniform(size=len(C))
+        obstacle = Lumen(C, radius)
+    pts = C[::6][:40] + rng.normal(scale=0.0015, size=(40, 3))
+    answers = []
+    for dense, compiled in ((10**12, 10**12), (0, 0)):
+        monkeypatch.setattr(geometry, "_DENSE_PAIRS", dense)
+        monkeypatch.setattr(geometry, "_DENSE_COMPILED", compiled)
+        path_module._TERMS_CACHE.clear()
+        answers.append(nearest_pairs(pts, 0.0003, [obstacle], 39))
+    for p, q in zip(*answers, strict=True):
+        assert p.link == q.link and p.t == pytest.approx(q.t, abs=1e-12)
+        assert p.clearance == pytest.approx(q.clearance, abs=1e-15)
+        np.testing.assert_allclose(p.normal, q.normal, atol=1e-12)
+
+
+def test_mesh_of_mixed_triangle_sizes_matches_brute_force(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Triangles from 0.1 mm to 40 mm in one mesh (one index tree per size class): the
+    indexed distance equals the distance to every triangle."""
+    import solvers.geometry as geometry
+    import solvers.path as path_module
+
+    big = np.array([[-0.02, -0.04, 0.0], [0.02, -0.04, 0.0], [0.02, 0.0, 0.0], [-0.02, 0.0, 0.0]])
+    g = np.linspace(0.0, 0.004, 41)
+    X, Y = np.meshgrid(g, g - 0.03)
+    fine = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.006)]
+    V = np.vstack([big, fine])
+    T = [[0, 1, 2], [0, 2, 3]]
+    for i in range(40):
+        for j in range(40):
+            a = 4 + i * 41 + j
+            T += [[a, a + 1, a + 42], [a, a + 42, a + 41]]
+    mesh = SurfaceMesh(V, np.array(T))
+    assert len(mesh._index.classes) >= 2  # the big pair apart from the fine patch
+    monkeypatch.setattr(geometry, "_DENSE_PAIRS", 0)
+    rng = np.random.default_rng(9)
+    checked = 0
+    for _ in range(60):
+        a = rng.uniform([-0.01, -0.035, 0.001], [0.01, -0.01, 0.012])
+        b = a + rng.normal(scale=0.002, size=3)
+        if min(a[2], b[2]) <= 0.0 or (min(a[2], b[2]) - 0.006) * (max(a[2], b[2]) - 0.006) <= 0:
+            continue  # crossing a sheet: the depth, not the distance
+        path_module._TERMS_CACHE.clear()
+        got = obstacle_clearances(np.array([[0.0, 0.0, 0.003], a, b]), 0.0001, [mesh])[0, 1]
+        assert got == pytest.approx(_brute_distance(mesh, a, b) - 0.0001, abs=1e-15)
+        checked += 1
+    assert checked >= 30
