@@ -44,6 +44,7 @@ __all__ = [
     "design_coils",
     "design_currents",
     "fit_fields",
+    "refine_reached",
 ]
 
 
@@ -462,6 +463,7 @@ def design_coils(
     rounds: int = 6,
     candidates: tuple[tuple[float, float], ...] = CANDIDATES,
     uniform_design: tuple[FloatArray, FloatArray] | None = None,
+    refine: int = 6,
 ) -> CoilDesign:
     """Co-design the magnetisation and the commands per step (`co_design`) for each
     candidate setting, insert each result in the source's field (forward.insert) and keep the
@@ -469,7 +471,9 @@ def design_coils(
     the reached shapes. ``mu0`` defaults to the tip-driven (axial) magnetisation.
     ``uniform_design`` (mu (n, dim), fields (n, dim)): a uniform-field design (the SCP's) to
     start from: it is realised by the coils (`fit_fields`) as one more candidate, and its mu
-    starts the co-design in place of ``mu0``."""
+    starts the co-design in place of ``mu0``. ``refine``: Gauss-Newton rounds on the reached
+    shapes over the currents of the winner (`refine_reached`, planar coils; 0 skips it),
+    reported in ``candidates`` as "refined"."""
     import time
 
     from .assessment import assess
@@ -549,6 +553,45 @@ def design_coils(
             best = (key, label, d, ins, metrics, a)
     assert best is not None
     _, label, d, ins, metrics, a = best
+    if refine > 0 and isinstance(source, Coils) and not isinstance(environment, SpatialEnvironment):
+        cmds, _, _ = refine_reached(
+            tentacle,
+            environment,
+            desired,
+            source,
+            d.magnetization,
+            d.commands,
+            max_field_t=max_field_t,
+            obstacles=tuple(obstacles),
+            min_clearance=min_clearance,
+            iterations=refine,
+        )
+        if not np.array_equal(cmds, d.commands):
+            ins = insert(
+                tentacle,
+                environment,
+                d.magnetization,
+                cmds,
+                tuple(obstacles),
+                min_clearance=min_clearance,
+                source=source,
+            )
+            rn = float(np.linalg.norm(model.residual(d.magnetization, cmds)))
+            d = CommandDesign(
+                magnetization=d.magnetization, commands=cmds, residual_norm=rn, history=()
+            )
+            metrics = compute_metrics(ins.shapes, desired, tentacle, rn * model.k_ref)
+            a = assess(
+                ins.shapes,
+                strongest_link_fields(ins.shapes),
+                metrics,
+                max_field=max_field_t,
+                min_clearance=min_clearance,
+                has_obstacles=bool(obstacles),
+                radius=tentacle.radius,
+            )
+            label = f"{label}, refined"
+            tried.append((label, float(metrics.shape_rms), bool(a.admissible)))
     if isinstance(source, Uniform):
         tip_fields = d.commands[:, : model.dim]
     else:
@@ -565,3 +608,110 @@ def design_coils(
         residual_norm=d.residual_norm,
         solve_time_s=time.perf_counter() - t0,
     )
+
+
+def refine_reached(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: Coils,
+    mu: FloatArray,
+    commands: FloatArray,
+    *,
+    max_field_t: float,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    iterations: int = 6,
+    trust_a: float | None = None,
+) -> tuple[FloatArray, float, tuple[float, ...]]:
+    """Gauss-Newton on the reached shapes over the currents, mu fixed (planar).
+
+    At each step's reached equilibrium theta_k the implicit function theorem gives
+    ``dtheta_k / dI_k = -H^-1 dg/dI_k`` (the load's gradient is linear in the currents), so
+    the reached centres move by ``J_k dI_k`` with ``J_k = dc/dtheta dtheta/dI_k``. Each step
+    solves the convex problem: least squares of (reached - desired centres + J_k dI_k), the
+    source's limits and the field cones at the reached centres, a trust region
+    ``|dI| <= trust_a``. A round is kept when the re-run insertion's full-shape RMS drops and
+    it stays admissible (assessment.assess with the field limit at every link centre and
+    the obstacles' clearance) where it was; otherwise the trust region halves. Returns
+    (commands, full-shape RMS [m], the RMS history)."""
+    from .assessment import assess
+    from .fieldload import strongest_link_fields
+    from .forward import insert
+    from .metrics import compute_metrics, desired_shape_points
+
+    if isinstance(environment, SpatialEnvironment):
+        raise ProblemError("refine_reached is planar only so far", ("environment",))
+    C = source.n_coils
+    trust = trust_a if trust_a is not None else 0.25 * (source.max_current_a or 10.0)
+    L = tentacle.links_per_segment
+
+    def run(cmds: FloatArray):
+        ins = insert(
+            tentacle,
+            environment,
+            mu,
+            cmds,
+            tuple(obstacles),
+            min_clearance=min_clearance,
+            source=source,
+        )
+        metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
+        a = assess(
+            ins.shapes,
+            strongest_link_fields(ins.shapes),
+            metrics,
+            max_field=max_field_t,
+            min_clearance=min_clearance,
+            has_obstacles=bool(obstacles),
+            radius=tentacle.radius,
+        )
+        return ins, float(metrics.shape_rms), bool(a.admissible)
+
+    cmds = np.array(commands, dtype=np.float64)
+    ins, rms, ok = run(cmds)
+    history = [rms]
+    for _ in range(iterations):
+        proposal = cmds.copy()
+        for st in ins.states:
+            chain, eq = st.chain, st.equilibrium
+            k = len(eq.theta) // L
+            theta = eq.theta
+            d, p = chain.kinematics(theta)
+            N = chain.n_links
+            dg = np.column_stack(
+                [
+                    PlanarFieldLoad(chain, mu, source, np.eye(C)[c]).evaluate(
+                        theta, d, p, hessian=False
+                    )[1]
+                    for c in range(C)
+                ]
+            )
+            dtheta = eq.hessian.solve(-dg)
+            if dtheta is None:
+                continue
+            W = _lever_weights(chain.h, np.arange(N))
+            dc_dtheta = W[:, None, :] * perp(d).T[None]  # (N, 2, N)
+            J = np.einsum("jal,lc->jac", dc_dtheta, dtheta).reshape(2 * N, C)
+            centres = p[:-1] + 0.5 * chain.h[:, None] * d
+            want = desired_shape_points(desired, tentacle, k)
+            err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
+            A, _ = _per_command(source, np.column_stack([centres, np.zeros(N)]))
+            x = cp.Variable(C)
+            cons = _limit_constraints(source, cmds[k - 1] + x)
+            cons += [cp.norm(A[j] @ (cmds[k - 1] + x), 2) <= max_field_t for j in range(N)]
+            cons.append(cp.norm(x, "inf") <= trust)
+            scale = tentacle.segment_length
+            cp.Problem(cp.Minimize(cp.sum_squares((err + J @ x) / scale)), cons).solve(
+                solver=cp.CLARABEL
+            )
+            if x.value is not None:
+                proposal[k - 1] = cmds[k - 1] + x.value
+        ins_new, rms_new, ok_new = run(proposal)
+        if rms_new < rms and (ok_new or not ok):
+            cmds, ins, rms, ok = proposal, ins_new, rms_new, ok_new
+            history.append(rms)
+        else:
+            trust *= 0.5
+            history.append(rms)
+    return cmds, rms, tuple(history)
