@@ -542,11 +542,13 @@ def insert(
     non-finite values; with ``deadline`` (a ``time.perf_counter()`` value) raises OutOfTime
     when a step would start after it (a rod check must end within its design's time limit).
     """
-    from . import fieldload  # the field-source hook (fieldload imports chains, not forward)
-
     commands = None
-    if fieldload.is_nonuniform(source):
-        commands, fields = fields, np.zeros((tentacle.n_segments, _dim_of(environment)))
+    if source is not None:
+        # the field-source hook, imported only with a source (it loads magpylib)
+        from . import fieldload
+
+        if fieldload.is_nonuniform(source):
+            commands, fields = fields, np.zeros((tentacle.n_segments, _dim_of(environment)))
     if isinstance(environment, SpatialEnvironment):
         if dipole_interaction:
             raise ProblemError(
