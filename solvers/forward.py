@@ -679,7 +679,7 @@ def insert(
             tentacle, environment, mu, opts.newton, source, commands,  # type: ignore[arg-type]
             dipole=dipole_interaction,
         )
-        run.compiled = False
+        run.compiled = run.spatial_kernels = False  # the kernels know only uniform fields
         Bs, dim = np.arange(1.0, tentacle.n_segments + 1.0)[:, None], 1
     dl = tentacle.segment_length
     shapes: list[Shape] = []
