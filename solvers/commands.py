@@ -43,6 +43,7 @@ __all__ = [
     "co_design",
     "design_coils",
     "design_currents",
+    "design_with_source",
     "fit_fields",
     "refine_reached",
 ]
@@ -715,3 +716,61 @@ def refine_reached(
             trust *= 0.5
             history.append(rms)
     return cmds, rms, tuple(history)
+
+
+def design_with_source(
+    problem: object,
+    options: object | None = None,
+    source: Coils | Uniform | None = None,
+    *,
+    refine: int = 6,
+) -> tuple[object, FloatArray | None]:
+    """A design request with a coil system: the uniform design (solvers.design.design), then
+    `design_coils` started from it (its magnetisation; its fields realised by the coils).
+
+    Returns (DesignResult, commands (n, C)) where the result carries the coil design's
+    magnetization, ``fields`` (the field at the tip link's centre per step, DESIGN §9),
+    shapes (with ``field_at_links``), metrics, assessment and ``selected``, and a warning
+    saying how it was designed; status, history and solver diagnostics are the uniform
+    design's. A None or Uniform source returns design()'s result unchanged and None. The
+    hook for solvers.design / the service until DesignProblem carries its source."""
+    from dataclasses import replace as _replace
+
+    from .design import design
+
+    result = design(problem, options)  # type: ignore[arg-type]
+    if source is None or isinstance(source, Uniform):
+        return result, None
+    if not isinstance(source, Coils):
+        raise ProblemError(
+            "design over commands takes coils so far (magnet poses: not yet)", ("source",)
+        )
+    p = problem
+    coil = design_coils(
+        p.tentacle,  # type: ignore[attr-defined]
+        p.environment,  # type: ignore[attr-defined]
+        p.desired,  # type: ignore[attr-defined]
+        source,
+        max_field_t=p.max_field,  # type: ignore[attr-defined]
+        obstacles=tuple(p.obstacles),  # type: ignore[attr-defined]
+        min_clearance=p.min_clearance,  # type: ignore[attr-defined]
+        uniform_design=(result.magnetization, result.fields),  # type: ignore[attr-defined]
+        refine=refine,
+    )
+    note = (
+        f"Designed for the coil system: started from the uniform design "
+        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), "  # type: ignore[attr-defined]
+        f"{coil.selected} ({1e3 * coil.metrics.shape_rms:.3f} mm); fields are the field at "  # type: ignore[attr-defined]
+        "the tip link's centre, every link's field in field_at_links."
+    )
+    out = _replace(
+        result,  # type: ignore[type-var]
+        magnetization=coil.magnetization,
+        fields=coil.fields,
+        shapes=coil.shapes,
+        metrics=coil.metrics,
+        assessment=coil.assessment,
+        selected=coil.selected,
+        warnings=(*result.warnings, note),  # type: ignore[attr-defined]
+    )
+    return out, coil.commands

@@ -194,3 +194,21 @@ def test_refine_reached_lowers_the_reached_error_within_the_limits():
         assert np.linalg.norm(s.field_at_links, axis=1).max() <= 0.01 * (1 + 1e-6)
         for lim in COILS.limits(np.zeros(COILS.n_coils)):
             assert lim.violation(current) <= 1e-5, lim.name
+
+
+def test_design_with_source_returns_the_coil_design_and_its_commands():
+    from solvers.commands import design_with_source
+    from solvers.problem import DesignOptions, DesignProblem
+
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([4.0, -6.0]), t, Environment())
+    problem = DesignProblem(tentacle=t, environment=Environment(), desired=desired, max_field=0.01)
+    options = DesignOptions(starts=1, seed=0)
+    plain, none = design_with_source(problem, options, None)
+    assert none is None and plain.shapes[0].field_at_links is None
+    result, commands = design_with_source(problem, options, COILS, refine=2)
+    assert commands is not None and commands.shape == (2, COILS.n_coils)
+    for s, row in zip(result.shapes, result.fields, strict=True):
+        np.testing.assert_array_equal(row, s.field_at_links[-1])
+    assert result.warnings[-1].startswith("Designed for the coil system")
+    assert result.assessment is not None
