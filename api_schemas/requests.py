@@ -698,14 +698,29 @@ class RobustnessSpec(RequestModel):
 Loc = tuple[str | int, ...]
 
 
-def _obstacle_vectors(obstacles: list[Any]) -> list[tuple[Loc, list[float]]]:
-    out: list[tuple[Loc, list[float]]] = []
+# A group of vectors: where they are, the vectors, whether the location takes their index
+# (a list of points) or not (one vector). Locations are made only for the one reported:
+# building one per path point cost a fifth of a 5000-point request's validation.
+Group = tuple[Loc, list[list[float]], bool]
+
+
+def _obstacle_vectors(obstacles: list[Any]) -> list[Group]:
+    out: list[Group] = []
     for i, o in enumerate(obstacles):
         if isinstance(o, Obstacle):
-            out.append((("obstacles", i, "center_m"), o.center_m))
+            out.append((("obstacles", i, "center_m"), [o.center_m], False))
         elif isinstance(o, WallObstacle | TubeObstacle):
-            out += [(("obstacles", i, "polyline_m", j), p) for j, p in enumerate(o.polyline_m)]
+            out.append((("obstacles", i, "polyline_m"), o.polyline_m, True))
     return out
+
+
+def _first(groups: list[Group], test: Any) -> tuple[Loc, list[float]] | None:
+    """The location and value of the first vector (document order) that passes ``test``."""
+    for prefix, vectors, indexed in groups:
+        for j, v in enumerate(vectors):
+            if test(v):
+                return ((*prefix, j) if indexed else prefix), v
+    return None
 
 
 def _spatial_only(obstacles: list[Any]) -> list[tuple[Loc, str]]:
@@ -729,38 +744,39 @@ def _dotted(loc: Loc) -> str:
 
 
 def resolve_dimension(
-    vectors: list[tuple[Loc, list[float]]],
+    groups: list[Group],
     obstacles: list[Any],
     environment: EnvironmentSpec,
     path: Any,
 ) -> int:
     """The request's dimension by DESIGN.md §8: 3 if any vector has 3 components (or an
     obstacle exists only in space), then every vector must have 3; else 2 (the planar
-    problem). ``vectors`` are (location, vector) in document order, the environment's left
-    out (it is 3-D by itself when any of its vectors is). Raises a ValidationError located at
-    the first vector (or planar-only part) that does not fit."""
-    env: list[tuple[Loc, list[float]]] = [
-        (("environment", name), getattr(environment, name))
+    problem). ``groups`` hold the vectors in document order, the environment's left out (it
+    is 3-D by itself when any of its vectors is). Raises a ValidationError located at the
+    first vector (or planar-only part) that does not fit."""
+    every = groups + [
+        (("environment", name), [getattr(environment, name)], False)
         for name in ("gravity_m_per_s2", "insertion_direction")
         if name in environment.model_fields_set
     ]
-    every = vectors + env
-    why = next(((loc, f"{_dotted(loc)} has 3 components") for loc, v in every if len(v) == 3),
-               None)
-    if why is None:
+    three = _first(every, lambda v: len(v) == 3)
+    if three is not None:
+        why = f"{_dotted(three[0])} has 3 components"
+    else:
         spatial = _spatial_only(obstacles)
         if not spatial:
             return 2
-        why = (spatial[0][0], f"{_dotted(spatial[0][0])} is {spatial[0][1]}, which is 3-D")
-    reason = f"the request is 3-D ({why[1]}), so every vector must have 3 components"
-    for loc, v in every:
-        if len(v) != 3:
-            raise _located(
-                loc, "dimension_mismatch",
-                f"{reason}: {_dotted(loc)} = {v} has {len(v)} (DESIGN.md §8: all vectors "
-                "2 components for the planar problem, or all 3)",
-                v,
-            )
+        why = f"{_dotted(spatial[0][0])} is {spatial[0][1]}, which is 3-D"
+    reason = f"the request is 3-D ({why}), so every vector must have 3 components"
+    misfit = _first(every, lambda v: len(v) != 3)
+    if misfit is not None:
+        loc, v = misfit
+        raise _located(
+            loc, "dimension_mismatch",
+            f"{reason}: {_dotted(loc)} = {v} has {len(v)} (DESIGN.md §8: all vectors "
+            "2 components for the planar problem, or all 3)",
+            v,
+        )
     for i, o in enumerate(obstacles):
         if isinstance(o, WallObstacle):
             raise _located(
@@ -840,16 +856,15 @@ class DesignRequest(RequestModel):
         cls, data: Any, handler: ModelWrapValidatorHandler[DesignRequest]
     ) -> DesignRequest:
         request = handler(data)
-        vectors: list[tuple[Loc, list[float]]] = []
+        groups: list[Group] = []
         if isinstance(request.path, PointsPath):
-            vectors += [(("path", "points_m", i), p) for i, p in enumerate(request.path.points_m)]
-        vectors += _obstacle_vectors(request.obstacles)
+            groups.append((("path", "points_m"), request.path.points_m, True))
+        groups += _obstacle_vectors(request.obstacles)
         if isinstance(request.magnetization, FixedMagnetization):
-            vectors += [
-                (("magnetization", "vectors_a_m2", i), v)
-                for i, v in enumerate(request.magnetization.vectors_a_m2)
-            ]
-        dim = resolve_dimension(vectors, request.obstacles, request.environment, request.path)
+            groups.append(
+                (("magnetization", "vectors_a_m2"), request.magnetization.vectors_a_m2, True)
+            )
+        dim = resolve_dimension(groups, request.obstacles, request.environment, request.path)
         return _with_environment(request, dim)
 
     @property
@@ -907,17 +922,16 @@ class SimulationRequest(RequestModel):
         cls, data: Any, handler: ModelWrapValidatorHandler[SimulationRequest]
     ) -> SimulationRequest:
         request = handler(data)
-        vectors: list[tuple[Loc, list[float]]] = []
+        groups: list[Group] = []
         if isinstance(request.magnetization, FixedMagnetization):
-            vectors += [
-                (("magnetization", "vectors_a_m2", i), v)
-                for i, v in enumerate(request.magnetization.vectors_a_m2)
-            ]
-        vectors += [(("fields_t", k), b) for k, b in enumerate(request.fields_t)]
-        vectors += _obstacle_vectors(request.obstacles)
+            groups.append(
+                (("magnetization", "vectors_a_m2"), request.magnetization.vectors_a_m2, True)
+            )
+        groups.append((("fields_t",), request.fields_t, True))
+        groups += _obstacle_vectors(request.obstacles)
         if isinstance(request.path, PointsPath):
-            vectors += [(("path", "points_m", i), p) for i, p in enumerate(request.path.points_m)]
-        dim = resolve_dimension(vectors, request.obstacles, request.environment, request.path)
+            groups.append((("path", "points_m"), request.path.points_m, True))
+        dim = resolve_dimension(groups, request.obstacles, request.environment, request.path)
         return _with_environment(request, dim)
 
     @property
