@@ -77,8 +77,9 @@ def check_positions(points: Sequence[Sequence[float]], name: str, *, indexed: bo
         for axis, value in zip("xyz", point, strict=False):
             if abs(value) > WORKSPACE_M:
                 where = f"{name}[{i}]" if indexed else name
+                box = "|x|, |y|, |z|" if len(point) == 3 else "|x|, |y|"
                 raise not_metres(
-                    f"{where} has {axis} = {value:.6g} m, outside |x|, |y|, |z| <= "
+                    f"{where} has {axis} = {value:.6g} m, outside {box} <= "
                     f"{WORKSPACE_M:g} m around the insertion point",
                     abs(value),
                 )
