@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.linalg as sla
 
+from . import _spatial_kernels
 from .chain import Chain, Equilibrium, minimize
 from .forward import (
     DEFAULT_OPTIONS,
@@ -44,7 +45,14 @@ from .forward import (
 from .model import Environment, FloatArray, Tentacle, suffix_sum
 from .path import DesiredPath, ObstacleLike, nearest_pairs, obstacle_clearances
 from .result import Shape
-from .spatial import SpatialChain, SpatialEnvironment, SpatialEquilibrium, hat, so3_exp, so3_log
+from .spatial import (
+    SpatialChain,
+    SpatialEnvironment,
+    SpatialEquilibrium,
+    hat,
+    so3_exp,
+    so3_log,
+)
 from .spatial import equilibrium as spatial_equilibrium
 
 # [m] the optimisation aims this far beyond min_clearance: the penalty is exact but its
@@ -709,35 +717,55 @@ def _projected_hessian(
 ) -> FloatArray:
     """V^T T(R)^T H(R) T(R) V (r, r): the joint-coordinate Hessian on the modes V (3N, r),
     in O(N r^2) (T V by a running sum, H block tridiagonal)."""
-    N, r = chain.n_links, V.shape[1]
-    _, _, H = chain.evaluate(R, mu, B)
-    Vb = V.reshape(N, 3, r)
-    W = np.swapaxes(R, 1, 2) @ np.cumsum(R @ Vb, axis=0)  # (T V)_j = R_j^T sum_i<=j R_i V_i
-    HW = H.diag @ W
-    if N > 1:
-        HW[:-1] += H.off @ W[1:]
-        HW[1:] += np.swapaxes(H.off, 1, 2) @ W[:-1]
-    return np.einsum("jar,jas->rs", W, HW)
+    return _ProjectedHessian(chain, mu, B, V)(R)
+
+
+class _ProjectedHessian:
+    """``_projected_hessian`` at many orientations of one chain and design: the compiled
+    energy kernel called on buffers allocated once."""
+
+    def __init__(self, chain: SpatialChain, mu: FloatArray, B: FloatArray, V: FloatArray):
+        N = chain.n_links
+        self.N, self.r = N, V.shape[1]
+        self.V = V.reshape(N, 3, self.r)
+        self.args = (chain.K, chain.body_moments(mu), np.ascontiguousarray(B, dtype=np.float64),
+                     chain.lever[:, None] * chain.e_ins, chain.g)
+        self.g = np.empty((N, 3))
+        self.D = np.empty((N, 3, 3))
+        self.off = np.zeros((max(N - 1, 0), 3, 3))
+
+    def __call__(self, R: FloatArray) -> FloatArray:
+        K, b, B, we, gv = self.args
+        _spatial_kernels.evaluate(R, K, b, B, we, gv, self.g, self.D, self.off)
+        Rt = np.swapaxes(R, 1, 2)
+        W = Rt @ np.cumsum(R @ self.V, axis=0)  # (T V)_j = R_j^T sum_i<=j R_i V_i
+        HW = self.D @ W
+        if self.N > 1:
+            HW[:-1] += self.off @ W[1:]
+            HW[1:] += np.swapaxes(self.off, 1, 2) @ W[:-1]
+        return np.einsum("jar,jas->rs", W, HW)
 
 
 def _projected_hessian_shape_derivative(
     chain: SpatialChain, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray,
-    step: float = 1e-6,
+    step: float = 1e-7,
 ) -> FloatArray:
-    """d vec(V^T Hq V) / d delta (r^2, 3N) at fixed design, the modes V held fixed: central
-    differences along each link-local rotation R_i -> R_i exp(+-step e_a)."""
+    """d vec(V^T Hq V) / d delta (r^2, 3N) at fixed design, the modes V held fixed: forward
+    differences along each link-local rotation R_i -> R_i exp(step e_a) (truncation about
+    step, round-off about 1e-16 / step of the projected Hessian: both far below what a
+    linearised LMI needs)."""
     N, r = chain.n_links, V.shape[1]
+    f = _ProjectedHessian(chain, mu, B, V)
+    Rp = np.ascontiguousarray(R, dtype=np.float64).copy()
+    base = f(Rp)
     out = np.zeros((r * r, 3 * N))
-    E = so3_exp(step * np.eye(3))  # exp(+step e_a); exp(-step e_a) is its transpose
-    Rp = R.copy()
+    E = so3_exp(step * np.eye(3))  # exp(step e_a)
     for i in range(N):
         for a in range(3):
             Rp[i] = R[i] @ E[a]
-            plus = _projected_hessian(chain, Rp, mu, B, V)
-            Rp[i] = R[i] @ E[a].T
-            out[:, 3 * i + a] = (plus - _projected_hessian(chain, Rp, mu, B, V)).ravel()
+            out[:, 3 * i + a] = (f(Rp) - base).ravel()
         Rp[i] = R[i]
-    return out / (2.0 * step)
+    return out / step
 
 
 def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:
