@@ -8,7 +8,7 @@ import pytest
 
 from solvers.model import Tentacle
 from solvers.path import DesiredPath
-from solvers.residuals import Context, TorqueResidual
+from solvers.residuals import CLEARANCE_BUFFER, Context, TorqueResidual
 from solvers.spatial import SpatialChain, SpatialEnvironment
 
 
@@ -283,3 +283,46 @@ def test_3d_engine_restricted_to_the_plane_reaches_a_planar_exact_design() -> No
     assert spatial.metrics.shape_rms <= max(planar.metrics.shape_rms, 1e-6)
     assert spatial.assessment.admissible
     _assert_resimulated(spatial, t, env3)
+
+
+def test_reached_clearance_rows_match_finite_differences() -> None:
+    """The 3-D clearance rows (nearest link-sphere pairs, 3-D normals, through the link-local
+    sensitivities) against central differences of the inserted shapes' clearances."""
+    from solvers.geometry import Sphere
+    from solvers.path import obstacle_clearances
+    from solvers.residuals import ReachedShapeResidual
+
+    ctx0 = _ctx(3, 2, seed=12)
+    x = _stable_design(ctx0, 13)
+    res0 = ReachedShapeResidual(ctx0)
+    P = res0.evaluate(x).states[-1]
+    _, pts = P.chain.kinematics(P.equilibrium.R)
+    c = 0.5 * (pts[-3] + pts[-2]) + np.array([0.0, 0.0, ctx0.tentacle.radius + 0.0023])
+    sphere = Sphere(center=tuple(c), radius=0.002)
+    ctx = Context(tentacle=ctx0.tentacle, environment=ctx0.environment, desired=ctx0.desired,
+                  obstacles=(sphere,), max_field=ctx0.max_field, stability_rank=2,
+                  min_clearance=1e-4)
+    res = ReachedShapeResidual(ctx)
+    ev = res.linearize(res.evaluate(x))
+    h, dl = 1e-6, ctx.tentacle.segment_length
+    checked = 0
+    for k, st in enumerate(ev.states):
+        _, pts = st.chain.kinematics(st.equilibrium.R)
+        clear = obstacle_clearances(pts, ctx.tentacle.radius, ctx.obstacles)[0]
+        # the rows are the nearest pairs, nearest first: one per link here (one sphere)
+        order = np.argsort(clear)[: ctx.clearance_rows]
+        np.testing.assert_allclose(ev.g[k][: len(order)] * dl + ctx.min_clearance,
+                                   clear[order] - CLEARANCE_BUFFER, atol=1e-12)
+        fd = np.zeros((len(order), ctx.p))
+        for i in range(ctx.p):
+            e = np.zeros(ctx.p)
+            e[i] = h
+            vals = []
+            for xx in (x + e, x - e):
+                s = res.evaluate(xx).states[k]
+                _, q = s.chain.kinematics(s.equilibrium.R)
+                vals.append(obstacle_clearances(q, ctx.tentacle.radius, ctx.obstacles)[0][order])
+            fd[:, i] = (vals[0] - vals[1]) / (2 * h) / dl
+        np.testing.assert_allclose(ev.G[k][: len(order)], fd, atol=1e-5 * np.abs(fd).max())
+        checked += len(order)
+    assert checked >= 6
