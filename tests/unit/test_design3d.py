@@ -326,3 +326,75 @@ def test_reached_clearance_rows_match_finite_differences() -> None:
         np.testing.assert_allclose(ev.G[k][: len(order)], fd, atol=1e-5 * np.abs(fd).max())
         checked += len(order)
     assert checked >= 6
+
+
+def test_subproblem_key_of_the_plane_names_the_same_cache_entry() -> None:
+    """dim is not in a planar key's text, so the disk cache keeps its planar entries' names;
+    a 3-D key names its own entry."""
+    import hashlib
+
+    from solvers import subproblem as sub
+
+    ranks = sub.ranks_for(3, 1, 2)
+    planar = sub.SubproblemKey(3, ranks, sub.Backend.CLARABEL, False, 0)
+    assert planar.dim == 2
+    old_text = f"{sub._fingerprint()}|SubproblemKey(n_segments=3, ranks={ranks!r}, " \
+        "backend=<Backend.CLARABEL: 'clarabel'>, has_field_change=False, clearance_rows=0)"
+    path = sub._cache_path(planar)
+    if path is not None:
+        assert path.name.endswith(hashlib.sha256(old_text.encode()).hexdigest()[:24] + ".npz")
+        spatial = sub.SubproblemKey(3, sub.ranks_for(3, 1, 2, 3), sub.Backend.CLARABEL, False,
+                                    0, dim=3)
+        assert sub._cache_path(spatial) != path
+    assert sub.ranks_for(3, 1, 4, 3) == (3, 4, 4)  # three modes per link in 3-D
+
+
+@pytest.mark.parametrize("backend", ["clarabel", "osqp"])
+def test_3d_subproblem_keeps_the_balls_and_the_fixed_moments(backend: str) -> None:
+    """One 3-D subproblem solve: the step keeps |mu_s + d| <= 1 (OSQP: the circumscribed
+    polyhedron), |B_k + d| <= the field bound, fixed moments fixed, the trust region."""
+    from solvers.residuals import TorqueResidual
+    from solvers.scp import _tangential_blocks
+    from solvers.subproblem import (
+        Backend,
+        SubproblemData,
+        SubproblemKey,
+        block_qr,
+        get_subproblem,
+        polyhedron_normals,
+        tangential,
+    )
+
+    ctx = _ctx(3, 1, seed=14)
+    rng = np.random.default_rng(15)
+    x = _x(ctx, rng)
+    x[3 * ctx.n :] *= 0.5  # |B_k| <= 0.61, |B_k+1 - B_k| <= 1.22: d = 0 is feasible
+    res = TorqueResidual(ctx)
+    ev = res.linearize(res.evaluate(x))
+    n = ctx.n
+    key = SubproblemKey(n, tuple(ctx.ranks()), Backend(backend), True, 0, dim=3)
+    sub = get_subproblem(key)
+    mu, B = x[: 3 * n].reshape(n, 3), x[3 * n :].reshape(n, 3)
+    free = np.array([0.0, 1.0, 1.0])
+    data = SubproblemData(
+        model=block_qr(tangential(ev.J, mu, free), ev.r, ev.bounds, n, 3), mu=mu, B=B,
+        free_mu=free, M0=ev.M0, A=_tangential_blocks(ev.A, mu, free), radius=0.3, margin=0.05,
+        field_change=1.3, w_stability=10.0, w_circle=0.1, scale=float(ev.r @ ev.r))
+    sol = sub.solve(data)
+    assert sol.status in ("optimal", "optimal_inaccurate")
+    d = sol.d
+    slack = 1e-6 if backend == "clarabel" else 1e-4  # OSQP: a first-order method's tolerance
+    assert np.max(np.abs(d)) <= 0.3 * (1 + slack)
+    np.testing.assert_allclose(d[:3], 0.0, atol=slack)
+    F, inscribed = polyhedron_normals(3)
+    mu_new, B_new = mu + d[: 3 * n].reshape(n, 3), B + d[3 * n :].reshape(n, 3)
+    tol = 1e-6
+    if backend == "clarabel":
+        assert np.all(np.linalg.norm(mu_new[1:], axis=1) <= 1 + tol)
+        assert np.all(np.linalg.norm(B_new, axis=1) <= 1 + tol)
+    else:
+        assert np.all(mu_new[1:] @ F.T <= 1 + 1e-4)
+        assert np.all(np.linalg.norm(B_new, axis=1) <= 1 + 1e-4)  # inside the ball
+        assert sub.field_bound == pytest.approx(inscribed)
+    assert np.all(np.linalg.norm(np.diff(B_new, axis=0), axis=1) <= 1.3 * (1 + 1e-4))
+    assert sol.model_value <= sol.zero_value + 1e-9
