@@ -270,15 +270,19 @@ class DesignOptions:
         )
 
 
-def _chain_bytes(n: int, links_per_segment: int) -> float:
+def _chain_bytes(n: int, links_per_segment: int, dim: int = 2) -> float:
     """[B] the per-step arrays of one evaluation of the reached-shape model on a chain of n
-    segments of ``links_per_segment`` links: the residual's Jacobian (2 rows per link centre
-    of every step, 4n columns), the shape sensitivities (one row per joint of every step)
-    and the dense Hessians of every step."""
+    segments of ``links_per_segment`` links: the residual's Jacobian (dim rows per link
+    centre of every step, 2 dim n columns), the shape sensitivities (one row per joint
+    coordinate of every step: 1 in the plane, 3 in 3-D) and the dense Hessians of every
+    step. The planar expression is the one measured (benchmarks/memory.py)."""
     L = links_per_segment
     joints = L * n * (n + 1) / 2  # joints of all steps together
-    hessians = sum((k * L) ** 2 for k in range(1, n + 1))
-    return 8.0 * (3.0 * joints * 4 * n + hessians)
+    if dim == 2:
+        hessians = sum((k * L) ** 2 for k in range(1, n + 1))
+        return 8.0 * (3.0 * joints * 4 * n + hessians)
+    hessians = sum((3 * k * L) ** 2 for k in range(1, n + 1))
+    return 8.0 * (3.0 * 3 * joints * 6 * n + hessians)
 
 
 def estimate_memory(problem: DesignProblem, options: DesignOptions) -> float:
@@ -291,9 +295,9 @@ def estimate_memory(problem: DesignProblem, options: DesignOptions) -> float:
     the latter at ROD_RESOLUTION. A conservative estimate: 40 segments measured 3.0 GiB.
     """
     n, L = problem.tentacle.n_segments, problem.tentacle.links_per_segment
-    chain = _chain_bytes(n, L)
+    chain = _chain_bytes(n, L, problem.dim)
     if options.refine_on_rod:
-        chain = max(chain, _chain_bytes(n, ROD_RESOLUTION))
+        chain = max(chain, _chain_bytes(n, ROD_RESOLUTION, problem.dim))
     compile_ = _COMPILE_BYTES_AT_40 * (n / 40.0) ** _COMPILE_EXPONENT
     return _MEMORY_BASE_BYTES + compile_ + _MEMORY_COPIES * chain
 
