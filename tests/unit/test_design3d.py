@@ -176,26 +176,27 @@ def test_reached_predictor_corrector_agrees_with_the_full_insertion() -> None:
 # Known exact 3-D designs (scaled moments mu / C, fields [T]) at one link per segment,
 # found offline by scipy's least squares on the 3-D torque equations at the desired shapes
 # (joint rotations, fields and moment directions free, a small pull towards random bent
-# shapes). Inputs only: the tests derive the desired path from their 3-D insertion and
+# shapes; the exact designs it lands on bend in one plane through the insertion axis, tilted
+# out of x-y). Inputs only: the tests derive the desired path from their 3-D insertion and
 # check that they are exact there.
 _KNOWN = {
     3: (
-        [[0.9551718183962074, -0.20338417163979633, -0.21513176443304816],
-         [-0.5243666611879635, 0.679576466661864, 0.5130452519943672],
-         [-0.991091698634765, 0.1247427873241774, 0.046652780279970725]],
-        [[3.9992873289230988e-05, 1.2248501481912128e-04, 1.4345095829010096e-04],
-         [-5.0545756869768460e-04, 7.5980601896691560e-05, 6.0837100404849711e-06],
-         [4.8986525414018747e-06, -4.1253423604481552e-04, -2.2877869418370052e-04]],
+        [[0.023673346075753613, 0.9955189556539246, -0.09155097825417736],
+         [-0.17118579817912616, 0.7296745944831854, 0.6620199458230653],
+         [-0.17717647500954203, 0.7064889639728898, 0.685187449160962]],
+        [[7.3335032794804783e-05, -4.9003337668132765e-05, -2.8360562005820230e-04],
+         [1.0333160752565530e-04, 2.2688211925137356e-04, -3.9961016593423202e-04],
+         [1.4102411397842306e-04, 4.8510558325103910e-04, -5.4537687874113322e-04]],
     ),
     4: (
-        [[-7.4368568698987081e-01, -8.0467653054276855e-12, -6.6852943014231159e-01],
-         [2.1684063529756667e-01, 1.9742838823216797e-11, 9.7620701640776353e-01],
-         [9.5385869232082732e-01, 6.7175520708889949e-12, 3.0025588268009223e-01],
-         [-2.2757360434595569e-01, -3.6437740264911635e-11, -9.7376088163624153e-01]],
-        [[-9.3430729894818581e-05, 7.4167988272182372e-16, 1.3404493478720781e-04],
-         [8.0446275437225540e-05, 3.9174246902620229e-15, 2.3114083171650411e-04],
-         [4.2181436165662968e-04, 1.7718322759807697e-15, 8.1749415397178168e-05],
-         [-1.2880236052041890e-04, -1.2119339915210221e-14, -3.6001805529955767e-04]],
+        [[0.20261035921712142, -0.8997590815856331, -0.3865005012184166],
+         [0.3785504065814057, -0.5789953982363873, -0.7221245865487061],
+         [0.45428558902166083, -0.20647898840597606, -0.8665973868839483],
+         [0.18704472008497938, -0.9152610244702745, -0.3568074127228235]],
+        [[9.4200152447852599e-05, 1.1520604420327732e-04, -1.7969666643219504e-04],
+         [1.3707818113678282e-04, 1.9667502599526366e-04, -2.6149100134954182e-04],
+         [1.7088269973780334e-04, 4.9353169975536776e-04, -3.2597666453688414e-04],
+         [1.5404297883393070e-04, 1.0334876165927756e-03, -2.9385313149112149e-04]],
     ),
 }
 
@@ -226,7 +227,13 @@ def test_3d_design_recovers_a_known_exact_design(n: int) -> None:
     mu_s, B = (np.array(v) for v in _KNOWN[n])
     mu = mu_s * t.moment_magnitude
     known = insert(t, env, mu, B).shapes
-    desired, t = desired_from_points(known[-1].points, t, env, n_segments=n)
+    P = known[-1].points
+    # a bent path, millimetres off the insertion axis, and not in the x-y plane: these exact
+    # designs bend in a plane through the axis tilted about it (with gravity along e_ins a
+    # rotated planar design; the 3-D engine is not told the plane)
+    assert np.max(np.linalg.norm(P[:, [0, 2]], axis=1)) > 1e-3
+    assert np.max(np.abs(P[:, 2])) > 1e-4 and np.max(np.abs(P[:, 0])) > 1e-4
+    desired, t = desired_from_points(P, t, env, n_segments=n)
     assert desired.joint_angles.shape == (n, 3)
     assert compute_metrics(known, desired, t, 0.0).shape_rms < 1e-6  # it is a known answer
     assert all(s.stable and not s.snap_through for s in known)
@@ -305,6 +312,11 @@ def test_reached_clearance_rows_match_finite_differences() -> None:
     res = ReachedShapeResidual(ctx)
     ev = res.linearize(res.evaluate(x))
     h, dl = 1e-6, ctx.tentacle.segment_length
+    shifted = []
+    for i in range(ctx.p):
+        e = np.zeros(ctx.p)
+        e[i] = h
+        shifted.append((res.evaluate(x + e), res.evaluate(x - e)))
     checked = 0
     for k, st in enumerate(ev.states):
         _, pts = st.chain.kinematics(st.equilibrium.R)
@@ -314,12 +326,10 @@ def test_reached_clearance_rows_match_finite_differences() -> None:
         np.testing.assert_allclose(ev.g[k][: len(order)] * dl + ctx.min_clearance,
                                    clear[order] - CLEARANCE_BUFFER, atol=1e-12)
         fd = np.zeros((len(order), ctx.p))
-        for i in range(ctx.p):
-            e = np.zeros(ctx.p)
-            e[i] = h
+        for i, pair in enumerate(shifted):
             vals = []
-            for xx in (x + e, x - e):
-                s = res.evaluate(xx).states[k]
+            for other in pair:
+                s = other.states[k]
                 _, q = s.chain.kinematics(s.equilibrium.R)
                 vals.append(obstacle_clearances(q, ctx.tentacle.radius, ctx.obstacles)[0][order])
             fd[:, i] = (vals[0] - vals[1]) / (2 * h) / dl
