@@ -753,19 +753,30 @@ def _projected_hessian_shape_derivative(
     """d vec(V^T Hq V) / d delta (r^2, 3N) at fixed design, the modes V held fixed: forward
     differences along each link-local rotation R_i -> R_i exp(step e_a) (truncation about
     step, round-off about 1e-16 / step of the projected Hessian: both far below what a
-    linearised LMI needs)."""
+    linearised LMI needs). The 3N perturbed chains' Hessian blocks come from the compiled
+    energy kernel, their projections in one batch."""
     N, r = chain.n_links, V.shape[1]
     f = _ProjectedHessian(chain, mu, B, V)
-    Rp = np.ascontiguousarray(R, dtype=np.float64).copy()
-    base = f(Rp)
-    out = np.zeros((r * r, 3 * N))
+    R = np.ascontiguousarray(R, dtype=np.float64)
+    base = f(R)
+    P = 3 * N
     E = so3_exp(step * np.eye(3))  # exp(step e_a)
-    for i in range(N):
-        for a in range(3):
-            Rp[i] = R[i] @ E[a]
-            out[:, 3 * i + a] = (f(Rp) - base).ravel()
-        Rp[i] = R[i]
-    return out / step
+    Rs = np.broadcast_to(R, (P, N, 3, 3)).copy()
+    idx = np.arange(N)
+    for a in range(3):
+        Rs[3 * idx + a, idx] = R @ E[a]
+    D = np.empty((P, N, 3, 3))
+    off = np.zeros((P, max(N - 1, 0), 3, 3))
+    K, b, Bv, we, gv = f.args
+    for q in range(P):
+        _spatial_kernels.evaluate(Rs[q], K, b, Bv, we, gv, f.g, D[q], off[q])
+    W = np.swapaxes(Rs, 2, 3) @ np.cumsum(Rs @ f.V, axis=1)  # (P, N, 3, r)
+    HW = D @ W
+    if N > 1:
+        HW[:, :-1] += off @ W[:, 1:]
+        HW[:, 1:] += np.swapaxes(off, 2, 3) @ W[:, :-1]
+    F = np.einsum("pjar,pjas->prs", W, HW)
+    return (F - base).reshape(P, r * r).T / step
 
 
 def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:
