@@ -147,28 +147,9 @@ def test_a_3d_simulation_in_the_plane_is_the_planar_one(client: TestClient) -> N
     assert planar.shapes[0].frames is None
 
 
-def _desired_3d_available() -> bool:
-    """The solvers walk a 3-D polyline into a desired chain (helper geom3d's
-    desired_from_points with (M, 3) points)."""
-    from solvers.errors import ProblemError
-    from solvers.model import Tentacle
-    from solvers.path import desired_from_points
-    from solvers.spatial import SpatialEnvironment
-
-    try:
-        desired_from_points(np.array([[0.0, 0.0, 0.0], [0.0, -0.03, 0.0]]),
-                            Tentacle(n_segments=1), SpatialEnvironment(), n_segments=2)
-    except (ProblemError, ValueError):
-        return False
-    return True
-
-
 def test_a_3d_design_end_to_end(client: TestClient) -> None:
     """A short out-of-plane path in a lumen: a 3-D response whose shapes re-simulated
     through /v1/simulations (the returned magnetisation and fields) are the claimed ones."""
-    if not _desired_3d_available():
-        pytest.xfail("the 3-D desired path (solvers.path.desired_from_points with (M, 3) "
-                     "points, helper geom3d) is not merged yet")
     path = [[0.0, 0.0, 0.0], [0.0015, -0.0138, 0.001], [0.0045, -0.0272, 0.003]]
     body = {"path": {"points_m": path}, "tentacle": {"n_segments": 2},
             "obstacles": [{"lumen": {"centerline_m": path, "radius_m": 0.004}}],

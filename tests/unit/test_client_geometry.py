@@ -132,23 +132,6 @@ def test_bad_csv_files_say_what_is_wrong(tmp_path: Path, content: str, message: 
 
 
 # ---------------------------------------------------------------------------- CLI
-def _desired_3d_available() -> bool:
-    """The solvers walk a 3-D polyline into a desired chain (helper geom3d's work)."""
-    import numpy as np
-
-    from solvers.errors import ProblemError
-    from solvers.model import Tentacle
-    from solvers.path import desired_from_points
-    from solvers.spatial import SpatialEnvironment
-
-    try:
-        desired_from_points(np.array([[0.0, 0.0, 0.0], [0.0, -0.03, 0.0]]),
-                            Tentacle(n_segments=1), SpatialEnvironment(), n_segments=2)
-    except (ProblemError, ValueError):
-        return False
-    return True
-
-
 def _design_args(tmp_path: Path, *extra: str) -> list[str]:
     csv = tmp_path / "centreline.csv"
     points = [(0.0, 0.0, 0.0), (1.5, -13.8, 1.0), (4.5, -27.2, 3.0)]
@@ -202,9 +185,6 @@ def test_cli_designs_in_3d_at_small_n(tmp_path: Path,
                                       capsys: pytest.CaptureFixture[str]) -> None:
     """Smoke: a 2-segment 3-D design in a lumen from the command line, to a result file."""
     main = importlib.import_module("tentacle_cli.main")
-    if not _desired_3d_available():
-        pytest.xfail("the 3-D desired path (solvers.path.desired_from_points with (M, 3) "
-                     "points, helper geom3d) is not merged yet")
     out = tmp_path / "result.json"
     code = main.main(_design_args(tmp_path, "--lumen-radius-mm", "4", "--n-segments", "2",
                                   "--starts", "1", "--max-iterations", "20", "--no-baseline",
