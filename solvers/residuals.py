@@ -1,7 +1,8 @@
 """The residual models the SCP loop linearises: the paper's torques and the reached shapes.
 
 Both work on the scaled design ``x = (mu_1 / C, ..., mu_n / C, B_1 / B_max, ..., B_n / B_max)``
-(4n entries, row-major pairs) and give an ``Evaluation``: the residual r, the stability
+(2 dim n entries, each vector's dim components in turn: dim = 2 in the plane, 3 in space)
+and give an ``Evaluation``: the residual r, the stability
 margin of every step (the merit needs both), and, once ``linearize``d, the Jacobian J and the
 data of the linearised stability LMI of every step.
 
@@ -28,6 +29,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import scipy.linalg as sla
 
 from .chain import Chain, Equilibrium, minimize
 from .forward import (
@@ -42,6 +44,8 @@ from .forward import (
 from .model import Environment, FloatArray, Tentacle, suffix_sum
 from .path import DesiredPath, ObstacleLike, nearest_pairs, obstacle_clearances
 from .result import Shape
+from .spatial import SpatialChain, SpatialEnvironment, SpatialEquilibrium, hat, so3_exp, so3_log
+from .spatial import equilibrium as spatial_equilibrium
 
 # [m] the optimisation aims this far beyond min_clearance: the penalty is exact but its
 # linearisation is not, and a design that converges onto the bound from either side would
@@ -57,7 +61,7 @@ class Context:
     """Everything the residual models need, with the scaling of x."""
 
     tentacle: Tentacle
-    environment: Environment
+    environment: Environment | SpatialEnvironment
     desired: DesiredPath
     obstacles: tuple[ObstacleLike, ...]
     max_field: float  # [T]
@@ -68,13 +72,16 @@ class Context:
     clearance_rows: int = field(default=-1)
     C: float = field(init=False)
     k_ref: float = field(init=False)
-    chains: list[Chain] = field(init=False)
+    chains: list[Chain] | list[SpatialChain] = field(init=False)
+    dim: int = field(init=False)  # 2: the planar chain, 3: the spatial one
 
     def __post_init__(self) -> None:
         self.C = self.tentacle.moment_magnitude
         self.k_ref = self.tentacle.reference_stiffness
         n = self.tentacle.n_segments
-        self.chains = [Chain.at_step(self.tentacle, self.environment, k) for k in range(1, n + 1)]
+        self.dim = 3 if isinstance(self.environment, SpatialEnvironment) else 2
+        make = SpatialChain.at_step if self.dim == 3 else Chain.at_step
+        self.chains = [make(self.tentacle, self.environment, k) for k in range(1, n + 1)]
         if self.clearance_rows < 0:
             self.clearance_rows = CLEARANCE_ROWS if self.obstacles else 0
 
@@ -84,18 +91,22 @@ class Context:
 
     @property
     def p(self) -> int:
-        return 4 * self.tentacle.n_segments
+        return 2 * self.dim * self.tentacle.n_segments
 
     def unpack(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Scaled x -> (mu (n, 2) [A m^2], B (n, 2) [T])."""
-        n = self.n
-        return self.C * x[: 2 * n].reshape(n, 2), self.max_field * x[2 * n :].reshape(n, 2)
+        """Scaled x -> (mu (n, dim) [A m^2], B (n, dim) [T])."""
+        n, dim = self.n, self.dim
+        return (self.C * x[: dim * n].reshape(n, dim),
+                self.max_field * x[dim * n :].reshape(n, dim))
 
     def pack(self, mu: FloatArray, B: FloatArray) -> FloatArray:
         return np.concatenate([(mu / self.C).ravel(), (B / self.max_field).ravel()])
 
     def ranks(self) -> list[int]:
-        return [min(c.n_links, self.stability_rank) for c in self.chains]
+        """Per step, the size of its stability block: at most the chain's modes (one per
+        link in the plane, three in 3-D)."""
+        per_link = 1 if self.dim == 2 else 3
+        return [min(per_link * c.n_links, self.stability_rank) for c in self.chains]
 
     def insert(self, x: FloatArray) -> Insertion:
         mu, B = self.unpack(x)
@@ -110,12 +121,14 @@ class Context:
         )
 
     def scaled_columns(self, k: int, d_dmu: FloatArray, d_dB: FloatArray) -> FloatArray:
-        """Derivatives w.r.t. (mu, B_k) [per A m^2, per T] as columns of scaled x: (rows, 4n)."""
+        """Derivatives w.r.t. (mu (rows, n, dim), B_k (rows, dim)) [per A m^2, per T] as
+        columns of scaled x: (rows, p)."""
         rows = d_dmu.shape[0]
-        n = self.n
-        out = np.zeros((rows, 4 * n))
-        out[:, : 2 * n] = d_dmu.reshape(rows, 2 * n) * self.C
-        out[:, 2 * n + 2 * k : 2 * n + 2 * k + 2] = d_dB * self.max_field
+        n, dim = self.n, self.dim
+        out = np.zeros((rows, 2 * dim * n))
+        out[:, : dim * n] = d_dmu.reshape(rows, dim * n) * self.C
+        c0 = dim * n + dim * k
+        out[:, c0 : c0 + dim] = d_dB.reshape(rows, dim) * self.max_field
         return out
 
 
@@ -202,16 +215,109 @@ def lmi_data(
     return np.diag(w), outer.T @ dh_dx
 
 
+def spatial_soft_modes(
+    Hq: FloatArray, K_inv_half: FloatArray, rank: int
+) -> tuple[FloatArray, FloatArray]:
+    """The ``rank`` softest generalised modes of (Hq, blockdiag K) of a 3-D chain.
+
+    Hq (3N, 3N) the Hessian in joint coordinates, K_inv_half (N, 3, 3) the blocks of
+    K^-1/2. Returns (lambda (r,), V (3N, r)) with V^T blockdiag(K) V = I."""
+    N = len(K_inv_half)
+    S = np.zeros((N, 3, N, 3))
+    S[np.arange(N), :, np.arange(N), :] = K_inv_half
+    S = S.reshape(3 * N, 3 * N)
+    r = min(rank, 3 * N)
+    # only the r softest pairs (LAPACK's evx): measured 0.2 ms at 3N = 48 against 30 ms
+    # for numpy's full decomposition on this machine
+    w, U = sla.eigh(S @ Hq @ S, subset_by_index=[0, r - 1], driver="evx", check_finite=False)
+    return w, S @ U
+
+
+def spatial_lmi_data(
+    modes: tuple[FloatArray, FloatArray], T: FloatArray, dD_dx: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """(M0 = diag(lambda), A) of one 3-D step: V^T T^T H T V = W^T H W with W = T V (the
+    modes in link-local coordinates), and the design moves only H's diagonal blocks, so
+    A = sum_j (W_j (x) W_j)^T dD_j/dx. dD_dx (9N, p): d vec(D_j)/dx, scaled columns."""
+    w, V = modes
+    r = len(w)
+    W = (T @ V).reshape(-1, 3, r)  # (N, 3, r)
+    outer = (W[:, :, None, :, None] * W[:, None, :, None, :]).reshape(-1, r * r)
+    return np.diag(w), outer.T @ dD_dx
+
+
+def _k_inv_half(K: FloatArray) -> FloatArray:
+    """K_j^-1/2 (N, 3, 3) of symmetric positive definite 3x3 blocks."""
+    w, U = np.linalg.eigh(K)
+    return np.einsum("jab,jb,jcb->jac", U, 1.0 / np.sqrt(w), U)
+
+
+class _SpatialTorques:
+    """The 3-D torque residual's data at the desired shapes (``TorqueResidual`` in 3-D).
+
+    Per step, at the desired orientations R (from the desired joint rotations phi): the joint
+    torques tau (N, 3) = c + sum M[., s, c, b] mu_sc B_b (bilinear: ``design_jacobians`` at unit
+    fields), the Hessian in link-local coordinates H = H0 + blockdiag(D_j) with the magnetic
+    blocks D_j bilinear too (``hessian_design_jacobians``), the transport T (delta = T eps) and
+    the blocks of K^-1/2 for the generalised soft modes of (T^T H T, blockdiag K)."""
+
+    def __init__(self, ctx: Context) -> None:
+        L = ctx.tentacle.links_per_segment
+        n = ctx.n
+        zero = np.zeros((n, 3))
+        self.c, self.M, self.H0, self.D2, self.T, self.Kih = [], [], [], [], [], []
+        for k, chain in enumerate(ctx.chains):
+            R = chain.orientations(ctx.desired.at_step(k + 1, L))
+            self.c.append(chain.torques(R, zero, np.zeros(3)).ravel())
+            jac = [chain.design_jacobians(R, zero, e) for e in np.eye(3)]
+            N = chain.n_links
+            # (3N, n, 3, 3): [row, s, c, b]
+            self.M.append(np.stack([j[2] for j in jac], axis=-1).reshape(3 * N, n, 3, 3))
+            self.H0.append(chain.evaluate(R, zero, np.zeros(3))[2].full())
+            hj = [chain.hessian_design_jacobians(R, zero, e)[0] for e in np.eye(3)]
+            self.D2.append(np.stack(hj, axis=-1).reshape(N, 9, n, 3, 3))
+            self.T.append(chain.transport(R))
+            self.Kih.append(_k_inv_half(chain.K))
+        self.bounds = np.concatenate([[0], np.cumsum([len(c) for c in self.c])])
+
+    def residual(self, ctx: Context, mu: FloatArray, B: FloatArray) -> FloatArray:
+        return np.concatenate([
+            (c + np.einsum("isab,sa,b->i", M, mu, B[k])) / ctx.k_ref
+            for k, (c, M) in enumerate(zip(self.c, self.M, strict=True))
+        ])
+
+    def joint_hessian(self, k: int, mu: FloatArray, B: FloatArray) -> FloatArray:
+        D = np.einsum("jesab,sa,b->je", self.D2[k], mu, B[k]).reshape(-1, 3, 3)
+        H = self.H0[k].copy()
+        N = len(D)
+        Hv = H.reshape(N, 3, N, 3)
+        Hv[np.arange(N), :, np.arange(N), :] += D
+        T = self.T[k]
+        return T.T @ H @ T
+
+    def modes(
+        self, k: int, mu: FloatArray, B: FloatArray, rank: int
+    ) -> tuple[FloatArray, FloatArray]:
+        return spatial_soft_modes(self.joint_hessian(k, mu, B), self.Kih[k], rank)
+
+
 class TorqueResidual:
     """The paper's torques / k at the desired shapes, exactly bilinear in (mu, B).
 
     At a fixed shape every joint torque and every load curvature is ``c + sum_s mu_s^T M_s B``:
     the tensors are extracted once (the model's Jacobians are linear in B) and stacked over
-    all steps, so an evaluation is a few tensor contractions.
+    all steps, so an evaluation is a few tensor contractions. In 3-D (``ctx.dim == 3``) the
+    rows are the three components of every joint torque (joint-local frames) and the
+    stability data the 3-D soft modes (``_SpatialTorques``).
     """
 
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
+        self.spatial: _SpatialTorques | None = None
+        if ctx.dim == 3:
+            self.spatial = _SpatialTorques(ctx)
+            self.bounds = self.spatial.bounds
+            return
         L = ctx.tentacle.links_per_segment
         n = ctx.n
         zero = np.zeros((n, 2))
@@ -245,6 +351,11 @@ class TorqueResidual:
     def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:  # noqa: ARG002
         ctx = self.ctx
         mu, B = ctx.unpack(x)
+        if self.spatial is not None:
+            sp = self.spatial
+            margins = np.array([sp.modes(k, mu, B, 1)[0][0] for k in range(ctx.n)])
+            return Evaluation(x=x, r=sp.residual(ctx, mu, B), margins=margins,
+                              bounds=self.bounds)
         Br = B[self.step]
         dr_dB = self.Mt @ mu.ravel()  # (m, 2): the residual is affine in each row's field
         r = (self.c + np.einsum("ib,ib->i", dr_dB, Br)) / ctx.k_ref
@@ -258,7 +369,32 @@ class TorqueResidual:
     def confirm(self, ev: Evaluation) -> Evaluation:
         return ev
 
+    def _linearize_spatial(self, ev: Evaluation) -> Evaluation:
+        ctx, sp = self.ctx, self.spatial
+        assert sp is not None
+        mu, B = ctx.unpack(ev.x)
+        Js, M0s, As = [], [], []
+        for k in range(ctx.n):
+            M = sp.M[k]
+            dr_dmu = np.einsum("isab,b->isa", M, B[k]) / ctx.k_ref
+            dr_dB = np.einsum("isab,sa->ib", M, mu) / ctx.k_ref
+            Js.append(ctx.scaled_columns(k, dr_dmu, dr_dB))
+            D2 = sp.D2[k]
+            N = D2.shape[0]
+            dD_dmu = np.einsum("jesab,b->jesa", D2, B[k]).reshape(9 * N, ctx.n, 3)
+            dD_dB = np.einsum("jesab,sa->jeb", D2, mu).reshape(9 * N, 3)
+            modes = sp.modes(k, mu, B, ctx.ranks()[k])
+            M0, A = spatial_lmi_data(modes, sp.T[k], ctx.scaled_columns(k, dD_dmu, dD_dB))
+            M0s.append(M0)
+            As.append(A)
+        rows = ctx.clearance_rows
+        G = [np.zeros((rows, ctx.p)) for _ in range(ctx.n)]
+        g = [np.ones(rows) for _ in range(ctx.n)]
+        return replace(ev, J=np.vstack(Js), M0=M0s, A=As, G=G, g=g)
+
     def linearize(self, ev: Evaluation) -> Evaluation:
+        if self.spatial is not None:
+            return self._linearize_spatial(ev)
         ctx = self.ctx
         mu, B = ctx.unpack(ev.x)
         n, m = ctx.n, len(self.c)
@@ -307,7 +443,9 @@ class ReachedShapeResidual:
             pts = ctx.desired.points[: k * L + 1]
             self.desired_centres.append(0.5 * (pts[:-1] + pts[1:]))
         self.desired_flat = np.concatenate([c.ravel() for c in self.desired_centres])
-        self.bounds = np.concatenate([[0], np.cumsum([2 * len(c) for c in self.desired_centres])])
+        self.bounds = np.concatenate(
+            [[0], np.cumsum([ctx.dim * len(c) for c in self.desired_centres])]
+        )
         self.full_insertions = 0
         self.predictions = 0
 
@@ -356,6 +494,13 @@ class ReachedShapeResidual:
         opts = ctx.forward
         followed: list[tuple[StepState, Equilibrium]] = []
         self.predictions += 1
+        if ctx.dim == 3:
+            for k, (st, dd) in enumerate(zip(near.states, near.sensitivities, strict=True)):
+                eq = _spatial_corrector(st, (dd @ dx).reshape(-1, 3), mu, B[k], opts)
+                if eq is None:
+                    return None
+                followed.append((st, eq))
+            return self._tracked_evaluation(x, followed)
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             pred = st.equilibrium.theta + dth @ dx
             if not np.all(np.isfinite(pred)):
@@ -378,10 +523,14 @@ class ReachedShapeResidual:
         B = self.ctx.unpack(x)[1]
         centres, margins, points = [], [], []
         states: list[StepState] = []
+        spatial = self.ctx.dim == 3
         for k, (st, eq) in enumerate(followed):
-            margin, lam = st.chain.stability(eq.hessian)
+            if spatial:
+                margin, lam = st.chain.stability(eq.R, eq.hessian)
+            else:
+                margin, lam = st.chain.stability(eq.hessian)
             states.append(StepState(st.chain, eq, B[k].copy(), False, margin, lam))
-            d, p = st.chain.kinematics(eq.theta)
+            d, p = st.chain.kinematics(eq.R if spatial else eq.theta)
             centres.append(p[:-1] + 0.5 * st.chain.h[:, None] * d)
             points.append(p)
             margins.append(margin)
@@ -404,9 +553,58 @@ class ReachedShapeResidual:
             ev = self._full(ev.x)
         return ev.insertion.shapes  # type: ignore[union-attr]
 
+    def _linearize_spatial(self, ev: Evaluation) -> Evaluation:
+        """The 3-D linearisation: the link-local sensitivities d delta/dx of every reached
+        equilibrium (implicit function theorem), the centres' Jacobian through them
+        (dc_j/d delta_i = -w_ji h_i R_i [e_ins]x), and the stability LMI's total derivative:
+        the design's own (bilinear) part on the Hessian's diagonal blocks and the shape's
+        part, V^T Hq V along each link rotation by central differences, through d delta/dx."""
+        ctx = self.ctx
+        mu, B = ctx.unpack(ev.x)
+        Js, M0s, As, sens = [], [], [], []
+        G_all: list[FloatArray] = []
+        g_all: list[FloatArray] = []
+        e_hat = hat(ctx.environment.e_ins)
+        for k, st in enumerate(ev.states or ()):
+            chain, eq = st.chain, st.equilibrium
+            N = chain.n_links
+            s = equilibrium_sensitivity(chain, eq, mu, B[k]) if st.margin > 0 else None
+            if s is None:
+                dd = np.zeros((3 * N, ctx.p))
+            else:
+                dd = ctx.scaled_columns(k, s[0].reshape(3 * N, ctx.n, 3), s[1].reshape(3 * N, 3))
+            sens.append(dd)
+            R = eq.R
+            _, pts = chain.kinematics(R)
+            col = -chain.h[:, None, None] * (R @ e_hat)  # (N, 3, 3): d d_i / d delta_i * h_i
+            tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+            dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None, :, :, :]  # (j, xyz, i, a)
+            Js.append(dc.reshape(3 * N, 3 * N) @ dd / self.norm)
+            Gk, gk = self._clearance_rows(pts, col, dd)
+            G_all.append(Gk)
+            g_all.append(gk)
+            # the LMI at the reached shape
+            H = eq.hessian
+            lam, V = spatial_soft_modes(chain.joint_hessian(R, H), _k_inv_half(chain.K),
+                                        ctx.ranks()[k])
+            T = chain.transport(R)
+            dD_dmu, dD_dB = chain.hessian_design_jacobians(R, mu, B[k])
+            partial = ctx.scaled_columns(k, dD_dmu.reshape(9 * N, ctx.n, 3),
+                                         dD_dB.reshape(9 * N, 3))
+            M0, A = spatial_lmi_data((lam, V), T, partial)
+            if s is not None:
+                A = A + _projected_hessian_shape_derivative(chain, R, mu, B[k], V) @ dd
+            M0s.append(M0)
+            As.append(A)
+        return replace(
+            ev, J=np.vstack(Js), M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all
+        )
+
     def linearize(self, ev: Evaluation) -> Evaluation:
         ctx = self.ctx
         ev = self.confirm(ev)
+        if ctx.dim == 3:
+            return self._linearize_spatial(ev)
         mu, B = ctx.unpack(ev.x)
         Js, M0s, As, sens, dh_all, h_all = [], [], [], [], [], []
         G_all: list[FloatArray] = []
@@ -459,7 +657,8 @@ class ReachedShapeResidual:
 
         The nearest point of link j is P = p_j + t (p_j+1 - p_j) (position-indexed joints
         p_0 = 0); dp_i/dtheta_l = h_l perp(d_l) for l < i, and the clearance moves by
-        normal . dP (the nearest point's parameter t is stationary or at a bound).
+        normal . dP (the nearest point's parameter t is stationary or at a bound). In 3-D
+        ``col`` is (N, 3, 3), the link-local d(h_l d_l)/d delta_l, and ``dth`` is d delta/dx.
         """
         ctx = self.ctx
         rows = ctx.clearance_rows
@@ -472,10 +671,73 @@ class ReachedShapeResidual:
             weight = np.zeros(len(col))
             weight[:j] = 1.0
             weight[j] = pair.t
-            dP_dth = (weight[:, None] * col).T  # (2, N)
+            if col.ndim == 3:
+                dP_dth = (weight[:, None, None] * col).transpose(1, 0, 2).reshape(3, -1)
+            else:
+                dP_dth = (weight[:, None] * col).T  # (2, N)
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+def _spatial_corrector(
+    st: StepState, delta: FloatArray, mu: FloatArray, B: FloatArray, opts: ForwardOptions
+) -> SpatialEquilibrium | None:
+    """The 3-D predictor-corrector of one step: the earlier equilibrium rotated link by link
+    by the predicted delta (N, 3), then Newton (spatial.equilibrium); None when the corrector
+    fails, lands on a non-minimum or further than ``opts.corrector_tol`` [rad] from the
+    prediction (another branch)."""
+    if not np.all(np.isfinite(delta)):
+        return None
+    chain = st.chain
+    R_pred = st.equilibrium.R @ so3_exp(delta)
+    newton = opts.newton
+    eq = spatial_equilibrium(
+        chain, chain.joint_rotations(R_pred), mu, B, gradient_tol=newton.gradient_tol,
+        max_newton=newton.max_newton, max_step=newton.max_step,
+    )
+    if not (eq.converged and eq.positive_definite):
+        return None
+    moved = so3_log(np.swapaxes(R_pred, 1, 2) @ eq.R)
+    if float(np.max(np.linalg.norm(moved, axis=1))) > opts.corrector_tol:
+        return None
+    return eq
+
+
+def _projected_hessian(
+    chain: SpatialChain, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray
+) -> FloatArray:
+    """V^T T(R)^T H(R) T(R) V (r, r): the joint-coordinate Hessian on the modes V (3N, r),
+    in O(N r^2) (T V by a running sum, H block tridiagonal)."""
+    N, r = chain.n_links, V.shape[1]
+    _, _, H = chain.evaluate(R, mu, B)
+    Vb = V.reshape(N, 3, r)
+    W = np.swapaxes(R, 1, 2) @ np.cumsum(R @ Vb, axis=0)  # (T V)_j = R_j^T sum_i<=j R_i V_i
+    HW = H.diag @ W
+    if N > 1:
+        HW[:-1] += H.off @ W[1:]
+        HW[1:] += np.swapaxes(H.off, 1, 2) @ W[:-1]
+    return np.einsum("jar,jas->rs", W, HW)
+
+
+def _projected_hessian_shape_derivative(
+    chain: SpatialChain, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray,
+    step: float = 1e-6,
+) -> FloatArray:
+    """d vec(V^T Hq V) / d delta (r^2, 3N) at fixed design, the modes V held fixed: central
+    differences along each link-local rotation R_i -> R_i exp(+-step e_a)."""
+    N, r = chain.n_links, V.shape[1]
+    out = np.zeros((r * r, 3 * N))
+    E = so3_exp(step * np.eye(3))  # exp(+step e_a); exp(-step e_a) is its transpose
+    Rp = R.copy()
+    for i in range(N):
+        for a in range(3):
+            Rp[i] = R[i] @ E[a]
+            plus = _projected_hessian(chain, Rp, mu, B, V)
+            Rp[i] = R[i] @ E[a].T
+            out[:, 3 * i + a] = (plus - _projected_hessian(chain, Rp, mu, B, V)).ravel()
+        Rp[i] = R[i]
+    return out / (2.0 * step)
 
 
 def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:
@@ -507,4 +769,6 @@ __all__ = [
     "TorqueResidual",
     "lmi_data",
     "soft_modes",
+    "spatial_lmi_data",
+    "spatial_soft_modes",
 ]

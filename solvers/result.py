@@ -62,7 +62,11 @@ class Shape:
     insertion point to the tip. stable: Hessian positive definite (stability_margin [-] > 0);
     min_hessian_eigenvalue [N m/rad]; snap_through: the tracked equilibrium lost stability on
     the way to this step and the chain jumped. min_clearance [m] to any obstacle (inf
-    without obstacles).
+    without obstacles). In 3-D points are (N+1, 3), joint_angles the joint rotation vectors
+    phi (N, 3) [rad] (body frame of the proximal link; the e_ins component is torsion) and
+    frames (N, 4) the links' unit quaternions (w, x, y, z), body to world; frames is None in
+    the plane. field_at_links (N, dim) [T]: the field at each link's centre, set when a
+    non-uniform field source is used (None for a uniform field).
     """
 
     step: int
@@ -77,6 +81,8 @@ class Shape:
     # [-] least Rayleigh quotient v^T H v / v^T K v: 1 unloaded, 0 neutral, resolution-free
     stability_margin: float = float("nan")
     converged: bool = True  # the equilibrium solve met its tolerance
+    frames: FloatArray | None = None  # (N, 4) unit quaternions (w, x, y, z), 3-D only
+    field_at_links: FloatArray | None = None  # (N, dim) [T], with a non-uniform source
 
     @property
     def centres(self) -> FloatArray:
@@ -85,15 +91,16 @@ class Shape:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Metrics:
-    """The paper's Table I errors (docs/metrics.md) [m], x-only and 2-D, and the residual.
+    """The paper's Table I errors (docs/metrics.md) [m], x-only and 2-D (3-D distances in
+    3-D, where the x-only forms are None), and the residual.
 
     residual_norm [N m] is ||lambda|| of the paper objective at the desired shapes;
     residual_relative [-] is that divided by the reference joint stiffness k.
     """
 
-    tip_rms_x: float
-    shape_rms_x: float
-    final_tip_x: float
+    tip_rms_x: float | None
+    shape_rms_x: float | None
+    final_tip_x: float | None
     tip_rms: float
     shape_rms: float
     final_tip: float
@@ -236,7 +243,13 @@ class DesignResult:
 
     @property
     def shape_error_reduction(self) -> float | None:
-        """1 - shape_rms_x / baseline shape_rms_x, or None without a baseline."""
-        if self.baseline is None or self.baseline.metrics.shape_rms_x <= 0:
+        """1 - shape_rms_x / baseline shape_rms_x (in 3-D, where there is no x-only error,
+        of the 3-D shape_rms), or None without a baseline."""
+        if self.baseline is None:
             return None
-        return 1.0 - self.metrics.shape_rms_x / self.baseline.metrics.shape_rms_x
+        own, base = self.metrics.shape_rms_x, self.baseline.metrics.shape_rms_x
+        if own is None or base is None:
+            own, base = self.metrics.shape_rms, self.baseline.metrics.shape_rms
+        if base <= 0:
+            return None
+        return 1.0 - own / base

@@ -10,6 +10,11 @@ resolution) links of one material each. It converges at second order in the link
 continuation and snap-through detection, the clearances, is the same code as for the
 paper's one link per segment.
 
+In 3-D (a ``SpatialEnvironment``) the rod is the 3-D chain (spatial.py) at the same
+resolution: bending about both axes across the tentacle and torsion (k_t = k_b / (1 + nu)),
+the geometrically exact discretisation of a Kirchhoff rod with circular cross-section,
+second order as in the plane (tests/unit/test_forward3d.py); the same insertion rules.
+
 The optional magnetic dipole-dipole interaction between the magnetic parts of different
 segments (_dipole.py) makes the Hessian dense; the equilibrium solver then takes its dense
 path.
@@ -35,6 +40,7 @@ from .model import (
 from .path import ObstacleLike
 from .problem import DesignProblem, at_resolution
 from .result import DesignResult, Metrics, Shape
+from .spatial import SpatialEnvironment
 
 DEFAULT_ELEMENTS_PER_SEGMENT = 64  # shape error ~3 um on a strongly bent 4-segment design
 # the rod's continuation budget per insertion step: pushing out 64 links per segment takes
@@ -71,7 +77,7 @@ def rod_tentacle(
 
 def rod_insertion(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     magnetization: FloatArray,
     fields: FloatArray,
     obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),
@@ -85,7 +91,8 @@ def rod_insertion(
     """The follow-the-leader insertion of the rod (forward.insert on ``rod_tentacle``).
 
     ``tentacle``'s own links_per_segment and stiffness_rule are replaced; its geometry and
-    materials are the rod's. Shapes are position-indexed link by link (N = k E at step k).
+    materials are the rod's. Shapes are position-indexed link by link (N = k E at step k);
+    with a SpatialEnvironment magnetization and fields are (n, 3) and the shapes 3-D.
     """
     rod = rod_tentacle(tentacle, elements_per_segment)
     return insert(
@@ -103,7 +110,7 @@ def rod_insertion(
 
 def rod_simulate(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     magnetization: FloatArray,
     fields: FloatArray,
     obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike] = (),
@@ -124,7 +131,8 @@ def rod_simulate(
 
 
 def points_at(shape: Shape, segment_length: float, arclengths: FloatArray) -> FloatArray:
-    """Positions (M, 2) [m] on a shape at arclengths (M,) [m] from the insertion point.
+    """Positions (M, dim) [m] on a shape at arclengths (M,) [m] from the insertion point
+    (dim = 2 in the plane, 3 in 3-D: the shape's own).
 
     The links are straight, so linear interpolation between the joints is exact. A chain's
     link centres at step k of a model with L links per segment sit at arclengths
@@ -152,14 +160,14 @@ def points_at(shape: Shape, segment_length: float, arclengths: FloatArray) -> Fl
             f"arclengths must be finite, 1-D and within [0, {total}] m", ("arclengths",)
         )
     s = np.clip(s, 0.0, node_s[-1])
-    return np.stack([np.interp(s, node_s, pts[:, 0]), np.interp(s, node_s, pts[:, 1])], -1)
+    return np.stack([np.interp(s, node_s, pts[:, a]) for a in range(pts.shape[1])], -1)
 
 
 @dataclass(frozen=True, slots=True)
 class RodCheck:
     """A design applied to the rod, sampled at the design model's joints and link centres.
 
-    points: per step, rod positions (kL+1, 2) [m] at arclengths j dl/L, j = 0..kL;
+    points: per step, rod positions (kL+1, dim) [m] at arclengths j dl/L, j = 0..kL;
     metrics: Table I errors of the rod against the desired path [m];
     deviation_rms: RMS distance of rod and design-model link centres over all steps [m].
     """

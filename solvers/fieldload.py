@@ -1,0 +1,785 @@
+"""The load of a position-dependent field source on the planar and the 3-D chain (DESIGN §9).
+
+A `solvers.sources.Source` and its command make a field ``B(x)`` that varies along the
+tentacle. Each magnetic link j carries the point dipole ``m_j = R_j b_j`` (world frame;
+``b_j = f_j mu_s(j)`` its share of its segment's moment, body frame) at its centre ``c_j``,
+and contributes the energy ``-m_j . B(c_j)``: a torque ``m x B(c)`` and the gradient force
+``F = grad(m . B)(c)`` (``F_k = m_i G_ik``), which acts through the lever of ``c_j`` on every
+proximal joint. The Hessian is dense (a link's position depends on every proximal link) and
+carries the field's curvature ``H_ikl = d^2 B_i / dx_k dx_l``.
+
+Coordinates are the chains' own (so the load adds to their elastic and gravity terms):
+
+* planar (`solvers.chain.Chain`, plane z = 0): the absolute link angles ``theta`` (N,). The
+  source is evaluated at ``(c_x, c_y, 0)`` and its in-plane components of B, grad B and the
+  curvature are kept (§9); `PlanarFieldLoad.out_of_plane` reports what the plane leaves out.
+  ``dm_j/dtheta_j = perp(m_j)``, ``dc_j/dtheta_l = W_jl perp(d_l)`` with the lever weight
+  ``W_jl = h_l`` for ``l < j``, ``h_j / 2`` for ``l = j`` and 0 beyond.
+* 3-D (`solvers.spatial.SpatialChain`): the link-local rotations ``delta`` (N, 3),
+  ``R_j -> R_j exp([delta_j]x)``, with the exact second-order expansion in delta (the chain's
+  own convention): ``dm_j/d delta_j = -R_j [b_j]x`` and ``dc_j/d delta_l = -W_jl R_l [e]x``
+  (``e = e_ins``), plus the second-order terms of ``exp``.
+
+With ``z = (m_j, c_j)`` functions of the coordinates, per link (`docs/sources.md`)::
+
+    d2E = -(d2 m) . B - 2 sym((dm)^T G dc) - m_i H_ikl dc_k dc_l - F . d2 c
+
+Links without magnetic material are skipped. SI units throughout.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+import scipy.linalg as sla
+
+from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
+from .chains import PlanarFamily, SpatialFamily
+from .errors import ProblemError
+from .model import Environment, FloatArray, Tentacle, perp
+from .path import ObstacleLike, clearance
+from .result import Shape
+from .sources import FieldAtLinks, PermanentMagnets, Source, Uniform
+from .spatial import (
+    SpatialChain,
+    SpatialEnvironment,
+    SpatialEquilibrium,
+    hat,
+    quaternions,
+)
+
+__all__ = [
+    "CommandPath",
+    "DenseHessian",
+    "PlanarFieldLoad",
+    "SourcedPlanarFamily",
+    "SourcedSpatialFamily",
+    "SpatialFieldLoad",
+    "field_at_centres",
+    "initial_command",
+    "interpolate_command",
+    "is_nonuniform",
+    "out_of_plane",
+    "planar_equilibrium",
+    "source_family",
+    "sourced_shape",
+    "spatial_equilibrium",
+    "strongest_link_fields",
+]
+
+
+def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
+    """W (M, N) [m]: dc_j / d(direction of link l) for the magnetic links j = pos."""
+    N, M = len(h), len(pos)
+    W = (np.arange(N)[None, :] < pos[:, None]) * h[None, :]
+    W = W.astype(np.float64)
+    W[np.arange(M), pos] = 0.5 * h[pos]
+    return W
+
+
+# ============================================================================ planar
+class PlanarFieldLoad:
+    """The field load of ``source`` at ``command`` on the planar chain with moments ``mu``.
+
+    ``evaluate(theta, d, p, hessian=)`` has the signature of the chain's dipole term
+    (`solvers._dipole.DipoleTerm`), so the chain adds it to its energy, gradient and (dense)
+    Hessian in theta: energy [J], gradient (N,) [N m], Hessian (N, N) [N m/rad].
+    ``extra`` (a DipoleTerm) is added as well: the links' own dipole interaction.
+    """
+
+    def __init__(
+        self,
+        chain: Chain,
+        mu: FloatArray,
+        source: Source,
+        command: FloatArray,
+        *,
+        extra: object | None = None,
+    ) -> None:
+        self.chain, self.source = chain, source
+        self.command = np.asarray(command, dtype=np.float64)
+        b = chain.body_moments(np.asarray(mu, dtype=np.float64))
+        self.pos = np.flatnonzero(np.any(b != 0.0, axis=1))
+        self.body = b[self.pos]
+        self.W = _lever_weights(chain.h, self.pos)
+        self.extra = extra
+
+    def with_command(self, command: FloatArray) -> PlanarFieldLoad:
+        out = object.__new__(PlanarFieldLoad)
+        out.__dict__.update(self.__dict__)
+        out.command = np.asarray(command, dtype=np.float64)
+        return out
+
+    def _moments_centres(
+        self, theta: FloatArray, d: FloatArray, p: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        pos, b = self.pos, self.body
+        c_, s_ = np.cos(theta[pos]), np.sin(theta[pos])
+        m = np.stack([c_ * b[:, 0] - s_ * b[:, 1], s_ * b[:, 0] + c_ * b[:, 1]], -1)
+        centre = p[pos] + 0.5 * self.chain.h[pos, None] * d[pos]
+        return m, centre
+
+    def sample(self, centres: FloatArray, *, curvature: bool) -> FieldAtLinks:
+        """The source at planar points (M, 2) [m], embedded in z = 0."""
+        pts = np.column_stack([centres, np.zeros(len(centres))])
+        return self.source.at(self.command, pts, curvature=curvature)
+
+    def evaluate(
+        self, theta: FloatArray, d: FloatArray, p: FloatArray, *, hessian: bool = True
+    ) -> tuple[float, FloatArray, FloatArray | None]:
+        N = len(theta)
+        g = np.zeros(N)
+        Hs = np.zeros((N, N)) if hessian else None
+        U = 0.0
+        if len(self.pos):
+            pos, W = self.pos, self.W
+            m, centre = self._moments_centres(theta, d, p)
+            B, G, H = self.sample(centre, curvature=hessian).in_plane()
+            mB = np.sum(m * B, axis=1)
+            U = -float(np.sum(mB))
+            mp = perp(m)
+            dp = perp(d)
+            F = np.einsum("mi,mik->mk", m, G)  # force (M, 2) [N]
+            g[pos] -= np.sum(mp * B, axis=1)  # torque (m x B)_z, with the sign of dE
+            g -= np.sum(W * (F @ dp.T), axis=0)  # the force through the levers
+            if Hs is not None and H is not None:
+                Hs[pos, pos] += mB  # -(d2 m) . B, d2 m / dtheta^2 = -m
+                X = W * np.einsum("mi,mik,nk->mn", mp, G, dp)  # (dm)^T G dc, (M, N)
+                Hs[pos, :] -= X
+                Hs[:, pos] -= X.T
+                C = W[:, :, None] * dp[None]  # dc_j / dtheta_l (M, N, 2)
+                Hm = np.einsum("mi,mikl->mkl", m, H)
+                A = np.einsum("mkl,mnl->mkn", Hm, C).reshape(-1, N)
+                Hs -= np.swapaxes(C, 1, 2).reshape(-1, N).T @ A
+                Hs[np.arange(N), np.arange(N)] += np.sum(W * (F @ d.T), axis=0)  # -F . d2c
+        if self.extra is not None:
+            Ue, ge, He = self.extra.evaluate(theta, d, p, hessian=hessian)  # type: ignore[attr-defined]
+            U += Ue
+            g += ge
+            if Hs is not None and He is not None:
+                Hs += He
+        return U, g, Hs
+
+    def field_at_links(self, theta: FloatArray) -> FloatArray:
+        """B (N, 2) [T] in-plane at every link centre (magnetic or not), position order."""
+        centres = self.chain.centres(theta)
+        return self.sample(centres, curvature=False).field_t[:, :2]
+
+    def out_of_plane(self, theta: FloatArray) -> tuple[float, float]:
+        """(max |B_z| [T] at the link centres, max |F_z| [N] on the magnetic links): what the
+        plane z = 0 leaves out (§9's warning)."""
+        d, p = self.chain.kinematics(theta)
+        if not len(self.pos):
+            return float(
+                np.max(
+                    np.abs(self.sample(self.chain.centres(theta), curvature=False).field_t[:, 2])
+                )
+            ), 0.0
+        m, centre = self._moments_centres(theta, d, p)
+        fa = self.sample(self.chain.centres(theta), curvature=False)
+        fm = self.sample(centre, curvature=False)
+        bz = float(np.max(np.abs(fa.field_t[:, 2])))
+        return bz, fm.out_of_plane(m)[1]
+
+    def field_scale(self, theta: FloatArray) -> float:
+        """The largest |B| [T] at the magnetic links (for the solver's torque scale)."""
+        if not len(self.pos):
+            return 0.0
+        d, p = self.chain.kinematics(theta)
+        _, centre = self._moments_centres(theta, d, p)
+        return float(np.max(np.linalg.norm(self.sample(centre, curvature=False).field_t, axis=1)))
+
+
+# ============================================================================ 3-D
+@dataclass(slots=True)
+class DenseHessian:
+    """A symmetric (3N, 3N) Hessian in the link-local coordinates, stored dense (a
+    position-dependent field couples every pair of links). Duck-types the parts of
+    `solvers.spatial.BlockTridiagonal` the solvers use: full, solve, lowest."""
+
+    matrix: FloatArray
+
+    def full(self) -> FloatArray:
+        return self.matrix
+
+    def solve(self, rhs: FloatArray) -> FloatArray | None:
+        """H^-1 rhs (rhs (N, 3) or (3N, k)) by Cholesky, or None if not positive definite."""
+        shape = rhs.shape
+        r = rhs.reshape(len(self.matrix), -1)
+        try:
+            c = sla.cho_factor(self.matrix, check_finite=False)
+        except (np.linalg.LinAlgError, sla.LinAlgError, ValueError):
+            return None
+        x = sla.cho_solve(c, r, check_finite=False)
+        if not np.all(np.isfinite(x)):
+            return None
+        return x.reshape(shape)
+
+    def lowest(self) -> tuple[float, FloatArray]:
+        w, V = sla.eigh(self.matrix, subset_by_index=[0, 0])
+        return float(w[0]), V[:, 0].reshape(-1, 3)
+
+    def shifted(self, shift: float) -> DenseHessian:
+        return DenseHessian(self.matrix + shift * np.eye(len(self.matrix)))
+
+
+class SpatialFieldLoad:
+    """The field load of ``source`` at ``command`` on the 3-D chain with moments ``mu``.
+
+    ``evaluate(R)`` returns the energy [J], the gradient (N, 3) [N m] and the dense Hessian
+    (3N, 3N) [N m/rad] in the link-local coordinates delta: the exact second-order expansion
+    of ``-sum_j m_j . B(c_j)`` at ``R exp([delta]x)``.
+    """
+
+    def __init__(
+        self, chain: SpatialChain, mu: FloatArray, source: Source, command: FloatArray
+    ) -> None:
+        self.chain, self.source = chain, source
+        self.command = np.asarray(command, dtype=np.float64)
+        b = chain.body_moments(np.asarray(mu, dtype=np.float64))
+        self.pos = np.flatnonzero(np.any(b != 0.0, axis=1))
+        self.body = b[self.pos]
+        self.W = _lever_weights(chain.h, self.pos)
+        self.last_scale_t = 0.0  # [T] the largest |B| at the magnetic links, last evaluate
+
+    def with_command(self, command: FloatArray) -> SpatialFieldLoad:
+        out = object.__new__(SpatialFieldLoad)
+        out.__dict__.update(self.__dict__)
+        out.command = np.asarray(command, dtype=np.float64)
+        return out
+
+    def _moments_centres(self, R: FloatArray) -> tuple[FloatArray, FloatArray]:
+        d, p = self.chain.kinematics(R)
+        pos = self.pos
+        m = np.einsum("mab,mb->ma", R[pos], self.body)
+        return m, p[pos] + 0.5 * self.chain.h[pos, None] * d[pos]
+
+    def evaluate(
+        self, R: FloatArray, *, hessian: bool = True
+    ) -> tuple[float, FloatArray, FloatArray | None]:
+        N = self.chain.n_links
+        g = np.zeros((N, 3))
+        Hs = np.zeros((N, 3, N, 3)) if hessian else None
+        if not len(self.pos):
+            return 0.0, g, (None if Hs is None else Hs.reshape(3 * N, 3 * N))
+        pos, W, b, e = self.pos, self.W, self.body, self.chain.e_ins
+        m, centre = self._moments_centres(R)
+        fa = self.source.at(self.command, centre, curvature=hessian)
+        B, G, H = fa.field_t, fa.gradient_t_per_m, fa.curvature_t_per_m2
+        self.last_scale_t = float(np.max(np.linalg.norm(B, axis=1)))
+        Rm = R[pos]
+        beta = np.einsum("mab,ma->mb", Rm, B)  # R_j^T B(c_j)
+        U = -float(np.sum(m * B))
+        F = np.einsum("mi,mik->mk", m, G)
+        g[pos] += np.cross(beta, b)
+        u = np.einsum("aik,ai->ak", R, W.T @ F)  # R_a^T sum_j W_ja F_j
+        g += np.cross(u, e)
+        if Hs is None or H is None:
+            return U, g, None
+        M = len(pos)
+        eye = np.eye(3)
+        # -(d2 m) . B: (beta . b) I - sym(b beta^T), on the link's own block
+        bb = np.sum(beta * b, axis=1)
+        own = bb[:, None, None] * eye - 0.5 * (
+            np.einsum("ma,mb->mab", b, beta) + np.einsum("ma,mb->mab", beta, b)
+        )
+        Hs[pos, :, pos, :] += own
+        # -(dm)^T G dc - transpose: block (j, a) += W_ja [b_j]x R_j^T G_j R_a [e]x
+        Re = R @ hat(e)  # (N, 3, 3): R_a [e]x
+        P = hat(b) @ np.swapaxes(Rm, 1, 2) @ G  # (M, 3, 3)
+        X = W[:, None, :, None] * np.einsum("mik,nkl->minl", P, Re)  # (M, 3, N, 3)
+        Hs[pos] += X
+        Hs[:, :, pos, :] += np.transpose(X, (2, 3, 0, 1))
+        # -m_i H_ikl dc_k dc_l with dc_j / d delta_a = -W_ja R_a [e]x
+        Hm = np.einsum("mi,mikl->mkl", m, H)
+        C = (W[:, None, :, None] * np.swapaxes(Re, 0, 1)[None]).reshape(M, 3, 3 * N)
+        A = np.einsum("mkl,mlA->mkA", Hm, C).reshape(3 * M, 3 * N)
+        Hs -= (C.reshape(3 * M, 3 * N).T @ A).reshape(N, 3, N, 3)
+        # -F . d2c: the second-order term of exp([delta_a]x) e in c_j
+        ue = u @ e
+        quad = 0.5 * (np.einsum("na,b->nab", u, e) + np.einsum("a,nb->nab", e, u))
+        quad -= ue[:, None, None] * eye
+        Hs[np.arange(N), :, np.arange(N), :] -= quad
+        return U, g, Hs.reshape(3 * N, 3 * N)
+
+    def field_at_links(self, R: FloatArray) -> FloatArray:
+        """B (N, 3) [T] at every link centre, position order."""
+        return self.source.at(self.command, self.chain.centres(R), curvature=False).field_t
+
+    def field_scale(self, R: FloatArray) -> float:
+        if not len(self.pos):
+            return 0.0
+        _, centre = self._moments_centres(R)
+        fa = self.source.at(self.command, centre, curvature=False)
+        return float(np.max(np.linalg.norm(fa.field_t, axis=1)))
+
+
+def field_at_centres(source: Source, command: FloatArray, centres: FloatArray) -> FloatArray:
+    """B (N, dim) [T] of ``source`` at link centres (N, 2) (plane z = 0) or (N, 3)."""
+    c = np.asarray(centres, dtype=np.float64)
+    if c.shape[1] == 2:
+        return source.at(command, np.column_stack([c, np.zeros(len(c))]), curvature=False).field_t[
+            :, :2
+        ]
+    return source.at(command, c, curvature=False).field_t
+
+
+# ============================================================================ commands
+def initial_command(source: Source, first: FloatArray) -> FloatArray:
+    """The command before step 1: zero for a source that can be switched off (uniform field,
+    coils), the first command for permanent magnets (DESIGN §8: they are never off)."""
+    first = np.asarray(first, dtype=np.float64)
+    if isinstance(source, PermanentMagnets):
+        return first.copy()
+    return np.zeros_like(first)
+
+
+def interpolate_command(source: Source, c0: FloatArray, c1: FloatArray, s: float) -> FloatArray:
+    """The command a share ``s`` in [0, 1] of the way from c0 to c1 (DESIGN §9): currents and
+    uniform fields linearly; magnet poses linearly in position and by the shortest rotation
+    (slerp) in orientation."""
+    c0 = np.asarray(c0, dtype=np.float64)
+    c1 = np.asarray(c1, dtype=np.float64)
+    if not isinstance(source, PermanentMagnets):
+        return c0 + s * (c1 - c0)
+    out = np.empty_like(c1)
+    out[:, :3] = c0[:, :3] + s * (c1[:, :3] - c0[:, :3])
+    for k in range(len(c1)):
+        q0 = c0[k, 3:] / np.linalg.norm(c0[k, 3:])
+        q1 = c1[k, 3:] / np.linalg.norm(c1[k, 3:])
+        dot = float(q0 @ q1)
+        if dot < 0.0:  # the shortest rotation: q and -q are the same orientation
+            q1, dot = -q1, -dot
+        if dot > 1.0 - 1e-12:
+            q = q0 + s * (q1 - q0)
+        else:
+            om = math.acos(min(dot, 1.0))
+            q = (math.sin((1 - s) * om) * q0 + math.sin(s * om) * q1) / math.sin(om)
+        out[k, 3:] = q / np.linalg.norm(q)
+    return out
+
+
+def is_nonuniform(source: object | None) -> bool:
+    """True for a source the insertion must sample along the tentacle (not None/Uniform);
+    ProblemError for something that is not a Source."""
+    if source is None or isinstance(source, Uniform):
+        return False
+    if not isinstance(source, Source):
+        raise ProblemError(
+            "source must be a solvers.sources Source (Uniform, Coils, PermanentMagnets)",
+            ("source",),
+        )
+    return True
+
+
+class CommandPath:
+    """The commands of an insertion as one path ``t`` in [0, n] (DESIGN §9).
+
+    ``t = k`` is step k's command (row k-1 of ``commands``), ``t = 0`` the command before the
+    first step (`initial_command`); between two steps the command follows
+    `interpolate_command`. The insertion's continuation sees ``t`` (a (1,) vector) as its
+    "field": ramping ``t`` linearly from k-1 to k is the commands' own ramp, so the
+    continuation's rules apply unchanged.
+    """
+
+    def __init__(self, source: Source, commands: object) -> None:
+        try:
+            rows = [np.asarray(c, dtype=np.float64) for c in commands]  # type: ignore[attr-defined]
+        except (TypeError, ValueError):
+            raise ProblemError("fields must be one command per step", ("fields",)) from None
+        if not rows:
+            raise ProblemError("fields must hold one command per step", ("fields",))
+        for k, c in enumerate(rows):
+            if not np.all(np.isfinite(c)):
+                raise ProblemError(f"the command of step {k + 1} must be finite", ("fields", k))
+            try:  # the source's own check of a command's shape and values
+                source.retract(c, np.zeros(source.tangent_size))
+            except ProblemError as exc:
+                raise ProblemError(
+                    f"the command of step {k + 1} is not one of this source's: {exc}",
+                    ("fields", k),
+                ) from None
+        self.source = source
+        self.commands = [initial_command(source, rows[0]), *rows]
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.commands) - 1
+
+    def at(self, t: float) -> FloatArray:
+        i = min(max(math.floor(t), 0), self.n_steps - 1)
+        return interpolate_command(self.source, self.commands[i], self.commands[i + 1], t - i)
+
+    def rate(self, t: float, h: float = 1e-5) -> tuple[FloatArray, FloatArray]:
+        """The commands a step h [-] either side of t along t's segment (for d/dt)."""
+        i = min(max(math.floor(t), 0), self.n_steps - 1)
+        c0, c1 = self.commands[i], self.commands[i + 1]
+        return (
+            interpolate_command(self.source, c0, c1, t - i - h),
+            interpolate_command(self.source, c0, c1, t - i + h),
+        )
+
+
+# ============================================================================ equilibria
+class _SourcedChain(Chain):
+    """A planar chain whose extra energy term (the slot of the dipole interaction) is a
+    field load: chain.minimize and chain.evaluate then take their dense path."""
+
+    _field_load: PlanarFieldLoad
+
+    def dipole(self, mu: FloatArray):  # type: ignore[override]  # noqa: ARG002
+        return self._field_load
+
+
+def _sourced_chain(chain: Chain, load: PlanarFieldLoad) -> _SourcedChain:
+    out = copy.copy(chain)
+    out.__class__ = _SourcedChain
+    out._field_load = load  # type: ignore[attr-defined]
+    return out  # type: ignore[return-value]
+
+
+def planar_load(
+    chain: Chain, mu: FloatArray, source: Source, command: FloatArray
+) -> PlanarFieldLoad:
+    """The field load on ``chain`` (with its own dipole interaction, if any, included)."""
+    return PlanarFieldLoad(chain, mu, source, command, extra=chain.dipole(mu))
+
+
+def planar_equilibrium(
+    chain: Chain,
+    theta0: FloatArray,
+    mu: FloatArray,
+    source: Source,
+    command: FloatArray,
+    opts: NewtonOptions,
+) -> Equilibrium:
+    """chain.minimize (its dense NumPy path) with the field of ``source`` at ``command``
+    sampled at every magnetic link: gravity and springs from the chain, the field from the
+    load. The torque scale of the convergence test takes the largest |B| at the links."""
+    load = planar_load(chain, mu, source, command)
+    alpha, beta = chain.loads(mu, np.zeros(2))
+    B_scale = np.array([load.field_scale(np.asarray(theta0, dtype=np.float64)), 0.0])
+    return minimize(
+        _sourced_chain(chain, load),
+        theta0,
+        mu,
+        B_scale,
+        opts,
+        loads=(alpha, beta),
+        compiled=False,
+    )
+
+
+def _spatial_total(
+    chain: SpatialChain, R: FloatArray, mu: FloatArray, load: SpatialFieldLoad
+) -> tuple[float, FloatArray, DenseHessian]:
+    U0, g0, H0 = chain.evaluate(R, mu, np.zeros(3))
+    U1, g1, H1 = load.evaluate(R)
+    assert H1 is not None
+    return U0 + U1, g0 + g1, DenseHessian(H0.full() + H1)
+
+
+def spatial_equilibrium(
+    chain: SpatialChain,
+    R0: FloatArray,
+    mu: FloatArray,
+    source: Source,
+    command: FloatArray,
+    opts: NewtonOptions,
+) -> SpatialEquilibrium:
+    """The energy minimum reached by descent from R0 with the field of ``source`` at
+    ``command``: the 3-D chain's modified Newton (spatial.equilibrium's NumPy iteration) with
+    a dense Hessian in the link-local coordinates. Never raises for a hard case."""
+    load = SpatialFieldLoad(chain, mu, source, command)
+    R = np.array(R0, dtype=np.float64)
+    scale = float(np.mean(chain.stiffness))
+    U, g, H = _spatial_total(chain, R, mu, load)
+    B_scale = np.array([load.last_scale_t, 0.0, 0.0])  # the largest |B| at the links
+    tol = opts.gradient_tol * chain.torque_scale(mu, B_scale)
+    converged = pd = False
+    it = 0
+    for it in range(1, opts.max_newton + 1):  # noqa: B007  (it is reported)
+        gn = float(np.abs(chain.joint_torques(R, g)).max())
+        if not (math.isfinite(gn) and math.isfinite(U)):
+            break
+        p = H.solve(-g)
+        pd = p is not None
+        if pd and gn <= tol:
+            converged = True
+            break
+        if p is None:
+            lam, v = H.lowest()
+            p = H.shifted(-lam + 1e-3 * scale).solve(-g)
+            if p is None:
+                p = -g / scale
+            if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                sgn = 0.1 if float(np.sum(g * v)) <= 0.0 else -0.1
+                p = p + sgn * v / float(np.max(np.abs(v)))
+        pn = float(np.linalg.norm(p, axis=1).max())
+        if not math.isfinite(pn):
+            break
+        if pn > opts.max_step:
+            p *= opts.max_step / pn
+            pn = opts.max_step
+        if pd and pn < 1e-4:
+            R_try = chain.retract(R, p)
+            U_try, g_try, H_try = _spatial_total(chain, R_try, mu, load)
+            if float(np.abs(chain.joint_torques(R_try, g_try)).max()) < gn:
+                R, U, g, H = R_try, U_try, g_try, H_try
+                continue
+        slope = float(np.sum(g * p))
+        t = 1.0
+        accepted = False
+        for _ls in range(40):
+            R_try = chain.retract(R, t * p)
+            U_try, g_try, H_try = _spatial_total(chain, R_try, mu, load)
+            if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
+                gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
+            ):
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            break
+        R, U, g, H = R_try, U_try, g_try, H_try
+        if pd and pn * t <= opts.step_tol:
+            pd = H.solve(-g) is not None
+            converged = pd
+            break
+    gn = float(np.abs(chain.joint_torques(R, g)).max())
+    if not converged:
+        pd = H.solve(-g) is not None
+        converged = pd and gn <= 1e3 * tol
+    return SpatialEquilibrium(
+        R=R,
+        phi=chain.joint_rotations(R),
+        torque_norm=gn,
+        converged=converged,
+        positive_definite=pd,
+        iterations=it,
+        energy=U,
+        hessian=H,  # type: ignore[arg-type]
+    )
+
+
+# ============================================================================ insertion
+@dataclass(slots=True)
+class _PlanarAt(Equilibrium):
+    """An Equilibrium that remembers the command path parameter t it was solved at."""
+
+    path_t: float = 0.0
+
+
+@dataclass(slots=True)
+class _SpatialAt(SpatialEquilibrium):
+    path_t: float = 0.0
+
+
+def _tagged(cls: type, eq: object, t: float) -> object:
+    return cls(**{f.name: getattr(eq, f.name) for f in fields(eq)}, path_t=t)  # type: ignore[arg-type]
+
+
+class SourcedPlanarFamily(PlanarFamily):
+    """The planar chain family of solvers/chains.py with a field source: the insertion's
+    "field" is the command path parameter t (`CommandPath`), each solve samples the source
+    at the commanded pose/currents, and the ramp's predictor differentiates the load in t."""
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment,
+        mu: FloatArray,
+        newton: NewtonOptions,
+        path: CommandPath,
+        *,
+        dipole: bool = False,
+    ) -> None:
+        super().__init__(tentacle, environment, mu, newton, dipole=dipole, compiled=False)
+        self.path = path
+
+    def solve(self, chain: Chain, state: FloatArray, B: FloatArray) -> Equilibrium:
+        t = float(np.asarray(B).reshape(-1)[0])
+        eq = planar_equilibrium(
+            chain, state, self.mu, self.path.source, self.path.at(t), self.newton
+        )
+        return _tagged(_PlanarAt, eq, t)  # type: ignore[return-value]
+
+    def ramp_rate(self, chain: Chain, dB: FloatArray) -> tuple[Chain, float]:
+        return chain, float(np.asarray(dB).reshape(-1)[0])
+
+    def tangent(self, eq: Equilibrium, rate: tuple[Chain, float]) -> FloatArray | None:
+        if not eq.positive_definite:
+            return None
+        chain, dt = rate
+        t = float(eq.path_t)  # type: ignore[attr-defined]
+        lo, hi = self.path.rate(t)
+        h = 1e-5
+        d, p = chain.kinematics(eq.theta)
+        g = [
+            PlanarFieldLoad(chain, self.mu, self.path.source, c).evaluate(
+                eq.theta, d, p, hessian=False
+            )[1]
+            for c in (lo, hi)
+        ]
+        return eq.hessian.solve(-(g[1] - g[0]) / (2 * h) * dt)
+
+
+class SourcedSpatialFamily(SpatialFamily):
+    """The 3-D chain family of solvers/chains.py with a field source (see
+    SourcedPlanarFamily): dense Newton (`spatial_equilibrium`), dense stability."""
+
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: SpatialEnvironment,
+        mu: FloatArray,
+        newton: NewtonOptions,
+        path: CommandPath,
+    ) -> None:
+        super().__init__(tentacle, environment, mu, newton, compiled=False)
+        self.path = path
+
+    def solve(self, chain: SpatialChain, state: FloatArray, B: FloatArray) -> SpatialEquilibrium:
+        t = float(np.asarray(B).reshape(-1)[0])
+        eq = spatial_equilibrium(
+            chain, state, self.mu, self.path.source, self.path.at(t), self.newton
+        )
+        return _tagged(_SpatialAt, eq, t)  # type: ignore[return-value]
+
+    def ramp_rate(self, chain: SpatialChain, dB: FloatArray) -> tuple[SpatialChain, float]:
+        return chain, float(np.asarray(dB).reshape(-1)[0])
+
+    def tangent(
+        self, eq: SpatialEquilibrium, rate: tuple[SpatialChain, float]
+    ) -> FloatArray | None:
+        if not eq.positive_definite:
+            return None
+        chain, dt = rate
+        lo, hi = self.path.rate(float(eq.path_t))  # type: ignore[attr-defined]
+        h = 1e-5
+        g = [
+            SpatialFieldLoad(chain, self.mu, self.path.source, c).evaluate(eq.R, hessian=False)[1]
+            for c in (lo, hi)
+        ]
+        return eq.hessian.solve(-(g[1] - g[0]) / (2 * h) * dt)
+
+    def stability(self, chain: SpatialChain, eq: SpatialEquilibrium) -> tuple[float, float]:
+        return chain.stability_dense(eq.R, eq.hessian)  # type: ignore[arg-type]
+
+
+def source_family(
+    tentacle: Tentacle,
+    environment: Environment | SpatialEnvironment,
+    mu: FloatArray,
+    newton: NewtonOptions,
+    source: Source,
+    commands: object,
+    *,
+    dipole: bool = False,
+) -> SourcedPlanarFamily | SourcedSpatialFamily:
+    """The chain family the insertion runs with a non-uniform source (forward.insert's hook)."""
+    path = CommandPath(source, commands)
+    if path.n_steps != tentacle.n_segments:
+        raise ProblemError(
+            f"fields must hold one command per step ({tentacle.n_segments}), got {path.n_steps}",
+            ("fields",),
+        )
+    if isinstance(environment, SpatialEnvironment):
+        if dipole:
+            raise ProblemError("dipole_interaction is not modelled in 3-D", ("dipole_interaction",))
+        return SourcedSpatialFamily(tentacle, environment, mu, newton, path)
+    return SourcedPlanarFamily(tentacle, environment, mu, newton, path, dipole=dipole)
+
+
+def sourced_shape(
+    step: int,
+    family: SourcedPlanarFamily | SourcedSpatialFamily,
+    chain: Chain | SpatialChain,
+    eq: Equilibrium | SpatialEquilibrium,
+    *,
+    snapped: bool,
+    obstacles: tuple[ObstacleLike, ...],
+    min_clearance: float,
+    stability_tol: float,
+) -> tuple[Shape, float, float, FloatArray]:
+    """The Shape of an equilibrium in a source's field (forward.make_shape's counterpart):
+    with ``field_at_links`` (N, dim) [T], the residual norm of the joint torques [N m], the
+    margin, lambda_min and the field at the tip link's centre (dim,) [T]."""
+    command = family.path.commands[step]
+    source, mu = family.path.source, family.mu
+    margin, lam = family.stability(chain, eq)  # type: ignore[arg-type]
+    if isinstance(chain, SpatialChain):
+        R = eq.R  # type: ignore[union-attr]
+        _, points = chain.kinematics(R)
+        load = SpatialFieldLoad(chain, mu, source, command)
+        _, g0, _ = chain.evaluate(R, mu, np.zeros(3))
+        g = g0 + load.evaluate(R, hessian=False)[1]
+        residual = float(np.linalg.norm(chain.joint_torques(R, g)))
+        field = load.field_at_links(R)
+        joint_angles, frames = eq.phi, quaternions(R)  # type: ignore[union-attr]
+    else:
+        theta = eq.theta  # type: ignore[union-attr]
+        _, points = chain.kinematics(theta)
+        load = planar_load(chain, mu, source, command)
+        _, g, _ = chain.evaluate(theta, *chain.loads(mu, np.zeros(2)), load)
+        residual = float(np.linalg.norm(suffix_sum(g)))
+        field = load.field_at_links(theta)
+        joint_angles, frames = np.diff(theta, prepend=0.0), None
+    min_c, contacts = clearance(points, chain.tentacle.radius, obstacles, min_clearance)
+    shape = Shape(
+        step=step,
+        joint_angles=joint_angles,
+        points=points,
+        stable=bool(margin > stability_tol),
+        min_hessian_eigenvalue=lam,
+        snap_through=snapped,
+        min_clearance=min_c,
+        contacts=contacts,
+        residual_norm=residual,
+        stability_margin=margin,
+        converged=bool(eq.converged),
+        frames=frames,
+        field_at_links=field,
+    )
+    return shape, margin, lam, field[-1].copy()
+
+
+def out_of_plane(
+    tentacle: Tentacle,
+    environment: Environment,
+    mu: FloatArray,
+    source: Source,
+    commands: object,
+    shapes: tuple[Shape, ...],
+) -> tuple[float, float]:
+    """(max |B_z| [T], max |F_z| [N]) over the steps of a planar insertion in ``source``'s
+    field: what the plane z = 0 leaves out (DESIGN §9's warning)."""
+    path = CommandPath(source, commands)
+    bz = fz = 0.0
+    for k, shape in enumerate(shapes, start=1):
+        chain = Chain(tentacle, environment, k * tentacle.segment_length)
+        theta = np.cumsum(shape.joint_angles)
+        b, f = PlanarFieldLoad(chain, mu, source, path.commands[k]).out_of_plane(theta)
+        bz, fz = max(bz, b), max(fz, f)
+    return bz, fz
+
+
+def strongest_link_fields(shapes: tuple[Shape, ...] | list[Shape]) -> FloatArray:
+    """Per step, the field vector (n, dim) [T] at the link centre where |B| is largest.
+
+    ``max_field_t`` binds at every link centre (DESIGN §9): handing these rows to
+    `solvers.assessment.assess` as the step fields makes its field-limit test exactly that.
+    Shapes without ``field_at_links`` (a uniform field) raise ProblemError.
+    """
+    rows = []
+    for s in shapes:
+        if s.field_at_links is None:
+            raise ProblemError(
+                f"shape {s.step} has no field_at_links (not from a field source)", ("shapes",)
+            )
+        f = np.asarray(s.field_at_links)
+        rows.append(f[int(np.argmax(np.linalg.norm(f, axis=1)))])
+    return np.array(rows)
