@@ -734,3 +734,42 @@ def test_a_large_anatomy_mesh_is_drawn_once_and_kept_while_stepping(page: Page) 
         assert again["obstacle-4"]["uuid"] == mesh["uuid"]  # not rebuilt
         assert again[f"shape-{step}"]["visible"] and not again.get(f"body-{step + 1}")
     page.assert_clean()
+
+
+def test_a_pasted_3d_request_is_designed_by_the_service_and_drawn(page: Page) -> None:
+    """End to end: the viewer sends a 3-D request to the real service and draws its answer."""
+    request = {
+        "path": {"points_m": [[0.0, 0.0, 0.0], [0.001, -0.014, 0.0015],
+                              [0.003, -0.028, 0.004]]},
+        "obstacles": [
+            {"center_m": [0.008, -0.02, 0.0], "radius_m": 0.002},
+            {"lumen": {"centerline_m": [[0.0, 0.005, 0.0], [0.001, -0.014, 0.0015],
+                                        [0.003, -0.028, 0.004], [0.004, -0.035, 0.005]],
+                       "radius_m": 0.005}},
+        ],
+        "tentacle": {"n_segments": 2},
+        "solver": {"starts": 1, "max_iterations": 15},
+    }
+    p = page.open("/viewer")
+    p.wait_for_selector("body[data-ready=true]")
+    p.fill("#request", json.dumps(request))
+    p.click("#run")
+    p.wait_for_selector("#assessment .summary", timeout=DESIGN_TIMEOUT_MS)
+    design_id = p.url.split("design=")[1]
+    design = httpx.get(f"{page.base}/v1/designs/{design_id}").json()
+    assert len(design["shapes"][0]["points_m"][0]) == 3 and design["shapes"][0]["frames"]
+    n = len(design["shapes"])
+    p.wait_for_selector(f'#view3d[data-shown-step="{n}"]')
+    drawn = _drawn(p)
+    assert [drawn[f"obstacle-{i}"]["kind"] for i in range(2)] == ["sphere", "lumen"]
+    for shape in design["shapes"]:
+        line = drawn[f"shape-{shape['step']}"]
+        assert _flat(line["points"]) == pytest.approx(_world_mm(shape["points_m"]), abs=1e-4)
+    assert sorted(o["segment"] for o in drawn.values() if o["kind"] == "magnet") \
+        == [m["segment"] for m in design["magnetization"]]
+    _assert_assessment_shown(p, design)
+    # the stored design reopens in 3-D with its request's obstacles
+    p.goto(f"{page.base}/viewer?design={design_id}")
+    p.wait_for_selector(f'#view3d[data-shown-step="{n}"]')
+    assert _drawn(p)["obstacle-1"]["kind"] == "lumen"
+    page.assert_clean()

@@ -230,3 +230,18 @@ def test_the_tip_driven_baseline_is_drawn_in_every_projection() -> None:
     fig = plot.insertion(rs, request=rq, show_baseline=False)
     assert not any((ln.get_gid() or "").startswith("baseline")
                    for ax in fig.axes for ln in ax.get_lines())
+
+
+def test_a_3d_response_model_draws_like_its_dict() -> None:
+    from api_schemas import DesignRequest, DesignResponse
+
+    rq, rs = response3d("coils")
+    from_dict = plot.insertion(rs, request=rq)
+    from_model = plot.insertion(DesignResponse.model_validate(rs),
+                                request=DesignRequest.model_validate(rq))
+    for gid in VIEWS:
+        a, b = _axes(from_dict)[gid], _axes(from_model)[gid]
+        assert [ln.get_gid() for ln in a.get_lines()] == [ln.get_gid() for ln in b.get_lines()]
+        for la, lb in zip(a.get_lines(), b.get_lines(), strict=True):
+            np.testing.assert_allclose(np.column_stack(la.get_data()),
+                                       np.column_stack(lb.get_data()))
