@@ -773,3 +773,21 @@ def test_a_pasted_3d_request_is_designed_by_the_service_and_drawn(page: Page) ->
     p.wait_for_selector(f'#view3d[data-shown-step="{n}"]')
     assert _drawn(p)["obstacle-1"]["kind"] == "lumen"
     page.assert_clean()
+
+
+def test_a_built_in_actuator_named_in_the_request_is_drawn_from_its_listing(page: Page) -> None:
+    from response3d import response3d
+
+    listing = {a["name"]: a for a in httpx.get(f"{page.base}/v1/actuators").json()}
+    coils = listing["eight_coil"]["source"]["coils"]
+    request, design = response3d("uniform")
+    request["actuation"] = {"max_field_t": 0.02,
+                            "source": {"kind": "builtin", "name": "eight_coil"}}
+    p = _open_3d(page, request, design)
+    p.check("#show-actuator")
+    p.wait_for_function("window.viewer3d.summary().some((o) => o.kind === 'coil')")
+    drawn = _drawn(p)
+    assert sum(1 for o in drawn.values() if o["kind"] == "coil") == len(coils) == 8
+    for i, coil in enumerate(coils):
+        assert drawn[f"coil-{i}"]["position"] == pytest.approx([1e3 * c for c in coil["center_m"]])
+    page.assert_clean()

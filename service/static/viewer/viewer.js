@@ -33,6 +33,7 @@ const state = {
   view3d: null, // the 3-D view (viewer3d.js), once loaded
   view3dLoading: null, // its import, while it loads
   view3dKey: null, // what the 3-D view was last fitted to
+  actuators: null, // GET /v1/actuators, once a request names a built-in one
 };
 
 // ------------------------------------------------------------------ small helpers
@@ -579,10 +580,27 @@ function rotateByQuaternion([w, x, y, z], v) {
   return v.map((c, i) => c + w * t[i] + ut[i]);
 }
 
+// the request's field source in full: a built-in one (DESIGN.md §9, {"kind": "builtin",
+// "name"}) is looked up in GET /v1/actuators, once, and drawn when the answer is in
+function actuatorSource() {
+  const source = state.request.actuation && state.request.actuation.source;
+  if (!source || source.kind !== "builtin") return source || null;
+  if (state.actuators === null) {
+    state.actuators = "loading";
+    api("GET", "/v1/actuators").then((answer) => {
+      state.actuators = answer.ok ? answer.data : [];
+      render();
+    });
+  }
+  if (!Array.isArray(state.actuators)) return null;
+  const known = state.actuators.find((a) => a.name === source.name);
+  return known ? known.source : null;
+}
+
 function drawActuator2d() {
   const g = $("actuator");
   clear(g);
-  const source = state.request.actuation && state.request.actuation.source;
+  const source = actuatorSource();
   if (!source) return;
   const mm = (p) => `${p[0] * MM},${p[1] * MM}`;
   if (source.kind === "coils") {
@@ -716,6 +734,7 @@ function render3d() {
     segmentLengthMm: shapes.length ? segmentLengthMm(design) : 14,
     showLinkFields: $("show-link-fields").checked,
     showBaseline: $("show-baseline").checked,
+    source: actuatorSource(),
     showActuator: $("show-actuator").checked,
   });
   // fit once per problem and whenever the actuator is shown or hidden (it is far larger)

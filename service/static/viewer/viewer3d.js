@@ -314,7 +314,7 @@ export class View3d {
     this.drawDesired(request, design);
     if (design) this.drawInsertion(design, step, radius, options);
     if (design && design.baseline && options.showBaseline) this.drawBaseline(design, step);
-    this.drawActuator(request, design, step);
+    this.drawActuator(options.source, design, step);
     this.includeActuator = Boolean(options.showActuator);
     this.groups.actuator.visible = this.includeActuator;
     this.requestRender();
@@ -507,9 +507,9 @@ export class View3d {
     }
   }
 
-  drawActuator(request, design, step) {
+  drawActuator(source, design, step) {
+    // source: the request's actuation.source in full (viewer.js resolves a built-in name)
     const g = this.groups.actuator;
-    const source = request.actuation && request.actuation.source;
     if (!source) return;
     if (source.kind === "coils") {
       (source.coils || []).forEach((coil, c) => {
