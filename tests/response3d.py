@@ -52,6 +52,18 @@ def _polyline_distance(q: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.
     return d.min(axis=1), d.argmin(axis=1)
 
 
+def _polyline_nearest(q: np.ndarray,
+                      line: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance of each q (P, 3) to a polyline, the nearest segment and its parameter t."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(np.einsum("pmi,mi->pm", q[:, None] - a[None], ab) / np.sum(ab * ab, 1), 0, 1)
+    d = np.linalg.norm(q[:, None] - (a[None] + t[..., None] * ab[None]), axis=2)
+    best = d.argmin(axis=1)
+    rows = np.arange(len(q))
+    return d[rows, best], best, t[rows, best]
+
+
 def _triangle_distance(q: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Distance of each q (P, 3) to a triangle mesh, by dense barycentric sampling (20x20)."""
     u, v = np.meshgrid(np.linspace(0, 1, 21), np.linspace(0, 1, 21))
@@ -75,8 +87,10 @@ def clearances(points: np.ndarray, obstacles: list[dict[str, Any]]) -> list[np.n
             d = _polyline_distance(q, np.asarray(o["polyline_m"]))[0] - o["radius_m"] - RADIUS_M
         elif "lumen" in o:
             lumen = o["lumen"]
-            d = lumen["radius_m"] - RADIUS_M - _polyline_distance(
-                q, np.asarray(lumen["centerline_m"]))[0]
+            line = np.asarray(lumen["centerline_m"])
+            distance, segment, t = _polyline_nearest(q, line)
+            r = np.broadcast_to(np.asarray(lumen["radius_m"], dtype=float), (len(line),))
+            d = (1 - t) * r[segment] + t * r[segment + 1] - RADIUS_M - distance
         else:
             mesh = o["mesh"]
             d = _triangle_distance(q, np.asarray(mesh["vertices_m"]),
@@ -255,8 +269,9 @@ def response3d(source: str = "uniform", *, links_per_segment: int = 1,
                       + np.array([0.0, 0.0, 0.0])).tolist(), "radius_m": 0.0016},
         {"polyline_m": [[0.012, 0.0, -0.01], [0.012, -0.03, 0.0], [0.014, -0.06, 0.01]],
          "radius_m": 0.0015},
+        # a lumen narrowing towards the tip: one radius per centreline point
         {"lumen": {"centerline_m": np.vstack([[0.0, 0.005, 0.0], desired]).tolist(),
-                   "radius_m": 0.006}},
+                   "radius_m": np.linspace(0.0065, 0.0055, len(desired) + 1).tolist()}},
         _box_mesh(mid + np.array([-0.012, 0.0, 0.0]), [0.003, 0.006, 0.004]),
     ]
     rows = [clearances(np.asarray(s["points_m"]), obstacles) for s in shapes]

@@ -117,12 +117,13 @@ def test_obstacles_are_projected_to_scale(
             c = collections[gid_o]
             assert isinstance(c, PatchCollection)
             discs = list(c.get_paths()[: len(line)])
-            for disc, point in zip(discs, line, strict=True):
+            radii = np.broadcast_to(radius, (len(line),))  # the lumen's: one per point
+            for disc, point, r in zip(discs, line, radii, strict=True):
                 ext = disc.get_extents()
                 centre = 1e3 * np.asarray(point)[[h, v]]
                 assert (0.5 * (ext.x0 + ext.x1), 0.5 * (ext.y0 + ext.y1)) \
                     == pytest.approx(tuple(centre), abs=1e-9)
-                assert 0.5 * ext.width == pytest.approx(1e3 * radius)
+                assert 0.5 * ext.width == pytest.approx(1e3 * r)
         # the mesh: its triangles, projected
         poly = collections["obstacle-3"]
         assert isinstance(poly, PolyCollection)
