@@ -117,12 +117,13 @@ def test_obstacles_are_projected_to_scale(
             c = collections[gid_o]
             assert isinstance(c, PatchCollection)
             discs = list(c.get_paths()[: len(line)])
-            for disc, point in zip(discs, line, strict=True):
+            radii = np.broadcast_to(radius, (len(line),))  # the lumen's: one per point
+            for disc, point, r in zip(discs, line, radii, strict=True):
                 ext = disc.get_extents()
                 centre = 1e3 * np.asarray(point)[[h, v]]
                 assert (0.5 * (ext.x0 + ext.x1), 0.5 * (ext.y0 + ext.y1)) \
                     == pytest.approx(tuple(centre), abs=1e-9)
-                assert 0.5 * ext.width == pytest.approx(1e3 * radius)
+                assert 0.5 * ext.width == pytest.approx(1e3 * r)
         # the mesh: its triangles, projected
         poly = collections["obstacle-3"]
         assert isinstance(poly, PolyCollection)
@@ -230,3 +231,18 @@ def test_the_tip_driven_baseline_is_drawn_in_every_projection() -> None:
     fig = plot.insertion(rs, request=rq, show_baseline=False)
     assert not any((ln.get_gid() or "").startswith("baseline")
                    for ax in fig.axes for ln in ax.get_lines())
+
+
+def test_a_3d_response_model_draws_like_its_dict() -> None:
+    from api_schemas import DesignRequest, DesignResponse
+
+    rq, rs = response3d("coils")
+    from_dict = plot.insertion(rs, request=rq)
+    from_model = plot.insertion(DesignResponse.model_validate(rs),
+                                request=DesignRequest.model_validate(rq))
+    for gid in VIEWS:
+        a, b = _axes(from_dict)[gid], _axes(from_model)[gid]
+        assert [ln.get_gid() for ln in a.get_lines()] == [ln.get_gid() for ln in b.get_lines()]
+        for la, lb in zip(a.get_lines(), b.get_lines(), strict=True):
+            np.testing.assert_allclose(np.column_stack(la.get_data()),
+                                       np.column_stack(lb.get_data()))
