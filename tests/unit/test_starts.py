@@ -25,6 +25,7 @@ from solvers.design import design
 from solvers.model import Environment, Tentacle
 from solvers.path import desired_from_angles
 from solvers.problem import DesignOptions, DesignProblem
+from solvers.result import DesignStatus
 from tentacle_cli._local import _NO_CAPS
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -32,11 +33,13 @@ RELAXATION = "relaxation magnetisation"
 
 
 def _s_curve(seed: int) -> tuple[DesignProblem, DesignOptions]:
+    """The S-curve request with ``seed``, and a time limit no loaded machine reaches (the
+    answer, not the time, is under test: a cut design runs fewer starts)."""
     body = json.loads((DATA / "s_curve.json").read_text())
     request = DesignRequest.model_validate(body)
     problem = convert.to_problem(request, max_segments=64)
     options, _, _ = convert.to_options(request.solver, _NO_CAPS)
-    return problem, dataclasses.replace(options, seed=seed)
+    return problem, dataclasses.replace(options, seed=seed, time_limit_s=600.0)
 
 
 def test_the_s_curve_answer_does_not_depend_on_the_seed() -> None:
@@ -47,6 +50,7 @@ def test_the_s_curve_answer_does_not_depend_on_the_seed() -> None:
     for seed in (0, 5, 7):
         problem, options = _s_curve(seed)
         res = design(problem, options)
+        assert res.status is not DesignStatus.TIME_LIMIT, seed
         assert res.assessment is not None and res.assessment.admissible, seed
         assert res.metrics.shape_rms < problem.tentacle.radius, seed
         rms.append(res.metrics.shape_rms)
