@@ -808,19 +808,23 @@ def equilibrium_sensitivity(
     return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
-def compile_kernels() -> None:
+def compile_kernels(*, spatial: bool = True) -> None:
     """Compile the equilibrium kernels (numba: the planar Newton, push-out and field ramp,
-    the 3-D Newton, Hessian solve and stability pencils) with tiny insertions, so that a
-    worker's first request does not pay for it (several seconds on a fresh install; later
-    processes load the compiled code from numba's on-disk cache)."""
+    and with ``spatial`` the 3-D Newton, Hessian solve and stability pencils) with tiny
+    insertions, so that a worker's first request does not pay for it (several seconds on a
+    fresh install, over a minute for the 3-D kernels on a loaded machine; later processes
+    load the compiled code from numba's on-disk cache). The service's fork server compiles
+    the planar kernels only: it blocks the service's start, and the workers compile the 3-D
+    ones while they warm up."""
     tentacle = Tentacle(n_segments=1)
     environment = Environment()
     mu = np.array([[0.0, -tentacle.moment_magnitude]])
     simulate(tentacle, environment, mu, np.array([[1e-3, 0.0]]))
-    spatial = SpatialEnvironment()
+    if not spatial:
+        return
     simulate(
         tentacle,
-        spatial,
+        SpatialEnvironment(),
         np.array([[0.0, -tentacle.moment_magnitude, 0.0]]),
         np.array([[1e-3, 0.0, 5e-4]]),
     )

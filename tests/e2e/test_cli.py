@@ -105,7 +105,13 @@ def test_design_scenario_against_the_service_fetches_it_and_applies_overrides(
     assert main(["design", "--scenario", "B", "--url", live_server, *QUICK, "--seed", "3"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("scenario B ")
-    assert "1 start(s)" in out  # --starts 1 replaced the scenario's own setting
+    # --starts 1 replaced the scenario's own setting: the stored request says so (the
+    # printed count may include the deterministic relaxation start, solvers/starts.py)
+    design_id = out.split()[2].rstrip(":")
+    with httpx.Client() as http:
+        stored = http.get(f"{live_server}/v1/designs/{design_id}/request").json()
+    assert stored["solver"]["starts"] == 1 and stored["solver"]["seed"] == 3
+    assert re.search(r"\b[12] start\(s\)", out)
     assert re.search(r"shape-forming\s+tip-driven\s+improvement", out)
 
 

@@ -278,9 +278,11 @@ def test_the_request_of_a_stored_design_comes_back_with_its_obstacles(
     assert request.solver.seed == 21 and request.tentacle.n_segments == 2
     # what identifies the design: the same as sent, less the display-only history flag
     assert request.solver.history is False
-    sent = DesignRequest.model_validate(body).model_dump(mode="json")
-    del sent["solver"]["history"]
-    assert json.loads(r.content) == sent
+    # the stored form is canonical: defaults that do not change a planar problem (a uniform
+    # source, poisson_ratio) are left out, so it is compared as the request it stands for
+    sent = {**body, "solver": {k: v for k, v in body["solver"].items() if k != "history"}}
+    assert request == DesignRequest.model_validate(sent)
+    assert "source" not in json.loads(r.content)["actuation"]  # planar hashes unchanged
 
 
 def test_the_docs_say_how_history_and_caching_work(tmp_path: Path) -> None:
