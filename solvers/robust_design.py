@@ -1,0 +1,266 @@
+"""Robust design: the reached-shape phase optimised for a set of sampled tentacles (planar).
+
+The design's reached-shape residual (``residuals.ReachedShapeResidual``) is evaluated for
+the nominal tentacle and for S sampled ones (``SCENARIOS`` fixed draws of the request's
+tolerances, from a seed other than the report's), and the SCP minimises the mean of their
+squared residuals, with every member's reached shapes kept stable and clear (the worst
+member's LMI and clearance rows per step). Each member's moments and fields are linear in
+the design's (a per-segment scale-rotation, a per-step factor: ``member_map``) and its
+Young's modulus is its own tentacle's, so the stacked Jacobian is exact (Gauss-Newton on
+the true sampled residuals) and keeps the per-step block structure the compiled subproblem
+factorises: no new subproblem shape, no change to the nominal phases.
+
+Why not the first-order approach (a variance term sum_p var_p ||dr/dp||^2 with dr/dp held
+linear in the step, and constraint rows tightened by their first-order worst case): it was
+built and measured first (docs/robustness.md). Holding the sensitivities at the iterate, the
+model cannot see that moving away from a knife edge is what shrinks them; its accepted steps
+made the true variance term grow twenty-fold, and the tightened rows asked for decreases the
+merit could not register (the run stalled at its start). The scenario set sees the
+sensitivities' change through the members' own Jacobians.
+
+The result is judged afterwards by the sampled report (``robustness.robustness_report``,
+on the report's own draws), which decides whether it replaces the nominal design.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from .assessment import assess
+from .errors import ProblemError
+from .metrics import compute_metrics, paper_residual
+from .model import Tentacle
+from .problem import DesignOptions, DesignProblem, FloatArray
+from .residuals import Context, Evaluation, ReachedShapeResidual
+from .robustness import Perturbation, Tolerances, draw_perturbations
+from .scp import SCPOptions, SCPOutcome, run_scp
+
+_MEMO = 64  # combined evaluations whose members are remembered
+SCENARIOS = 8  # sampled tentacles the robust phase optimises for (plus the nominal one)
+SCENARIO_SEED_OFFSET = 7919  # the phase's draws are not the report's (an honest check)
+
+
+def member_map(ctx: Context, member_ctx: Context, pert: Perturbation | None) -> FloatArray:
+    """T (p, p): the member's scaled x is T x. Linear: per segment a scale-rotation of mu_s,
+    per step a factor on B_k (``Perturbation``); the identity for the nominal member."""
+    p = ctx.p
+    if pert is None:
+        return np.eye(p)
+    T = np.zeros((p, p))
+    for i in range(p):
+        e = np.zeros(p)
+        e[i] = 1.0
+        mu, B = ctx.unpack(e)
+        T[:, i] = member_ctx.pack(pert.magnetization(mu), pert.fields(B))
+    return T
+
+
+class ScenarioSetResidual:
+    """The reached-shape residual of a set of tentacles: the nominal one and S sampled ones
+    (fixed draws, common to every iteration), stacked step by step and scaled by
+    1/sqrt(S + 1), so that ||r||^2 is the mean over the set of the nominal residual's
+    ||r_j||^2 (the mean square full-shape error, up to the residual's scale).
+
+    Member j sees the scaled design T_j x (``member_map``) on its own tentacle (its Young's
+    modulus), so its rows' Jacobian is J_j(T_j x) T_j. The margins are the worst member's
+    per step and the stability LMI and clearance rows are those of the worst member per
+    step (re-chosen at each linearisation), so the compiled subproblem keeps its shape.
+    The clearance violation is the worst member's.
+    """
+
+    def __init__(self, ctx: Context, perturbations: tuple[Perturbation, ...]) -> None:
+        if ctx.dim != 2:
+            raise ProblemError("robust design optimises planar problems only in this version",
+                               ("robustness", "optimize"))
+        self.ctx = ctx
+        self.members: list[tuple[ReachedShapeResidual, FloatArray]] = [
+            (ReachedShapeResidual(ctx), np.eye(ctx.p))
+        ]
+        for pert in perturbations:
+            mctx = replace_context(ctx, pert.tentacle(ctx.tentacle))
+            self.members.append((ReachedShapeResidual(mctx), member_map(ctx, mctx, pert)))
+        self.scale = 1.0 / math.sqrt(len(self.members))
+        self._memo: dict[int, tuple[Evaluation, list[Evaluation]]] = {}
+
+    @property
+    def nominal_residual(self) -> ReachedShapeResidual:
+        return self.members[0][0]
+
+    def parts(self, ev: Evaluation) -> list[Evaluation]:
+        """The members' evaluations behind a combined one."""
+        got = self._memo.get(id(ev))
+        if got is None or got[0] is not ev:
+            raise ProblemError("an evaluation this scenario set did not make")
+        return got[1]
+
+    def _combine(self, x: FloatArray, evs: list[Evaluation]) -> Evaluation:
+        n = self.ctx.n
+        rows, bounds = [], [0]
+        for k in range(n):
+            for ev in evs:
+                a, b = int(ev.bounds[k]), int(ev.bounds[k + 1])
+                rows.append(self.scale * ev.r[a:b])
+            bounds.append(bounds[-1] + sum(int(e.bounds[k + 1] - e.bounds[k]) for e in evs))
+        margins = np.min(np.stack([e.margins for e in evs]), axis=0)
+        nom = evs[0]
+        out = Evaluation(
+            x=x,
+            r=np.concatenate(rows),
+            margins=margins,
+            bounds=np.array(bounds),
+            clearance_violation=max(e.clearance_violation for e in evs),
+            confirmed=all(e.confirmed for e in evs),
+            insertion=nom.insertion,
+            states=nom.states,
+        )
+        if len(self._memo) > _MEMO:
+            self._memo.pop(next(iter(self._memo)))
+        self._memo[id(out)] = (out, evs)
+        return out
+
+    def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:
+        nears = self.parts(near) if near is not None else [None] * len(self.members)
+        return self._combine(x, [res.evaluate(T @ x, nr)
+                                 for (res, T), nr in zip(self.members, nears, strict=True)])
+
+    def confirm(self, ev: Evaluation) -> Evaluation:
+        evs = self.parts(ev)
+        done = [res.confirm(e) for (res, _), e in zip(self.members, evs, strict=True)]
+        if all(a is b for a, b in zip(done, evs, strict=True)):
+            return ev
+        return self._combine(ev.x, done)
+
+    def shapes_of(self, ev: Evaluation):  # noqa: ANN201
+        return self.nominal_residual.shapes_of(self.parts(ev)[0])
+
+    def linearize(self, ev: Evaluation) -> Evaluation:
+        evs = [res.linearize(e) for (res, _), e in
+               zip(self.members, self.parts(self.confirm(ev)), strict=True)]
+        out = self._combine(ev.x, evs)
+        n = self.ctx.n
+        J_rows, M0s, As, Gs, gs = [], [], [], [], []
+        for k in range(n):
+            for (_, T), e in zip(self.members, evs, strict=True):
+                a, b = int(e.bounds[k]), int(e.bounds[k + 1])
+                J_rows.append(self.scale * (e.J[a:b] @ T))  # type: ignore[index]
+            worst = int(np.argmin([e.margins[k] for e in evs]))
+            T = self.members[worst][1]
+            M0s.append(evs[worst].M0[k])  # type: ignore[index]
+            As.append(evs[worst].A[k] @ T)  # type: ignore[index]
+            if evs[0].G is not None:
+                clear = int(np.argmin([float(np.min(e.g[k], initial=np.inf))  # type: ignore[index]
+                                       for e in evs]))
+                Gs.append(evs[clear].G[k] @ self.members[clear][1])  # type: ignore[index]
+                gs.append(evs[clear].g[k])  # type: ignore[index]
+        lin = replace(out, J=np.vstack(J_rows), M0=M0s, A=As,
+                      G=Gs if evs[0].G is not None else None,
+                      g=gs if evs[0].G is not None else None)
+        self._memo[id(lin)] = (lin, evs)
+        return lin
+
+
+def replace_context(ctx: Context, tentacle: Tentacle) -> Context:
+    """The context of another tentacle (same scaling, desired shapes and obstacles)."""
+    if tentacle is ctx.tentacle:
+        return ctx
+    return Context(
+        tentacle=tentacle,
+        environment=ctx.environment,
+        desired=ctx.desired,
+        obstacles=ctx.obstacles,
+        max_field=ctx.max_field,
+        stability_rank=ctx.stability_rank,
+        min_clearance=ctx.min_clearance,
+        forward=ctx.forward,
+        clearance_rows=ctx.clearance_rows,
+    )
+
+
+def context_of(problem: DesignProblem, options: DesignOptions) -> Context:
+    """The residual context ``design`` builds for ``problem`` (same scaling)."""
+    return Context(
+        tentacle=problem.tentacle,
+        environment=problem.environment,
+        desired=problem.desired,
+        obstacles=tuple(problem.obstacles),
+        max_field=problem.max_field,
+        stability_rank=options.stability_rank or 4,
+        min_clearance=problem.min_clearance,
+    )
+
+
+def free_moments(problem: DesignProblem) -> FloatArray:
+    """Which moments the robust phase may move: as ``design`` (the tip segment's fixed by
+    the plane's gauge), none when the magnetisation is given."""
+    n = problem.tentacle.n_segments
+    free = np.zeros(n)
+    if problem.magnetization_mode == "optimize":
+        free[:] = 1.0
+        free[0] = 0.0
+    return free
+
+
+def scenario_draws(tolerances: Tolerances, n_segments: int,
+                   scenarios: int = SCENARIOS) -> tuple[Perturbation, ...]:
+    """The phase's sampled tentacles: the first ``scenarios`` draws of the tolerances at
+    seed + ``SCENARIO_SEED_OFFSET`` (so the report's samples are not the ones optimised)."""
+    t = replace(tolerances, samples=scenarios, seed=tolerances.seed + SCENARIO_SEED_OFFSET)
+    return draw_perturbations(t, n_segments)
+
+
+def robust_phase(
+    problem: DesignProblem,
+    options: DesignOptions,
+    magnetization: FloatArray,
+    fields: FloatArray,
+    tolerances: Tolerances,
+    *,
+    deadline: float,
+    scenarios: int = SCENARIOS,
+    scp: SCPOptions | None = None,
+) -> tuple[SCPOutcome, ScenarioSetResidual]:
+    """The robust reached-shape phase from a design's (magnetisation, fields)."""
+    ctx = context_of(problem, options)
+    residual = ScenarioSetResidual(ctx, scenario_draws(tolerances, ctx.n, scenarios))
+    opts = scp if scp is not None else options.scp_options()
+    out = run_scp(
+        residual,
+        ctx.pack(magnetization, fields),
+        free_moments(problem),
+        opts,
+        max_field_change=problem.max_field_change,
+        deadline=deadline,
+        phase="reached_shape/robust",
+    )
+    return out, residual
+
+
+def robust_candidate(problem: DesignProblem, options: DesignOptions, residual:
+                     ScenarioSetResidual, out: SCPOutcome) -> dict:
+    """(magnetization, fields, shapes, metrics, assessment) of a robust phase's end point."""
+    ctx = residual.ctx
+    mu, B = ctx.unpack(out.x)
+    shapes = residual.shapes_of(out.evaluation)
+    res = float(np.linalg.norm(paper_residual(ctx.tentacle, ctx.environment, ctx.desired, mu, B)))
+    metrics = compute_metrics(shapes, ctx.desired, ctx.tentacle, res)
+    assessment = assess(shapes, B, metrics, max_field=ctx.max_field,
+                        min_clearance=ctx.min_clearance, has_obstacles=bool(ctx.obstacles),
+                        radius=ctx.tentacle.radius)
+    return {"magnetization": mu, "fields": B, "shapes": shapes, "metrics": metrics,
+            "assessment": assessment}
+
+
+__all__ = [
+    "SCENARIOS",
+    "ScenarioSetResidual",
+    "context_of",
+    "free_moments",
+    "member_map",
+    "replace_context",
+    "robust_candidate",
+    "robust_phase",
+    "scenario_draws",
+]
