@@ -25,17 +25,29 @@ on the report's own draws), which decides whether it replaces the nominal design
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
 
 from .assessment import assess
+from .design import bad_steps, model_name, step_faults
 from .errors import ProblemError
 from .metrics import compute_metrics, paper_residual
-from .model import Tentacle
-from .problem import DesignOptions, DesignProblem, FloatArray
+from .model import Environment, Tentacle
+from .problem import DesignOptions, DesignProblem, FloatArray, design_warnings
 from .residuals import Context, Evaluation, ReachedShapeResidual
-from .robustness import Perturbation, Tolerances, draw_perturbations
+from .result import Candidate, DesignResult
+from .robustness import (
+    Perturbation,
+    RobustnessReport,
+    Tolerances,
+    _report,
+    _verdict,
+    draw_perturbations,
+    robust_key,
+    robust_selection,
+)
 from .scp import SCPOptions, SCPOutcome, run_scp
 
 _MEMO = 64  # combined evaluations whose members are remembered
@@ -133,7 +145,7 @@ class ScenarioSetResidual:
             return ev
         return self._combine(ev.x, done)
 
-    def shapes_of(self, ev: Evaluation):  # noqa: ANN201
+    def shapes_of(self, ev: Evaluation):
         return self.nominal_residual.shapes_of(self.parts(ev)[0])
 
     def linearize(self, ev: Evaluation) -> Evaluation:
@@ -238,22 +250,92 @@ def robust_phase(
     return out, residual
 
 
-def robust_candidate(problem: DesignProblem, options: DesignOptions, residual:
-                     ScenarioSetResidual, out: SCPOutcome) -> dict:
-    """(magnetization, fields, shapes, metrics, assessment) of a robust phase's end point."""
+ROBUST_LABEL = "robust (sampled tentacles)"
+
+
+def robust_candidate(residual: ScenarioSetResidual, out: SCPOutcome) -> Candidate:
+    """The Candidate of a robust phase's end point, judged nominally as ``design`` judges."""
     ctx = residual.ctx
     mu, B = ctx.unpack(out.x)
     shapes = residual.shapes_of(out.evaluation)
     res = float(np.linalg.norm(paper_residual(ctx.tentacle, ctx.environment, ctx.desired, mu, B)))
     metrics = compute_metrics(shapes, ctx.desired, ctx.tentacle, res)
-    assessment = assess(shapes, B, metrics, max_field=ctx.max_field,
-                        min_clearance=ctx.min_clearance, has_obstacles=bool(ctx.obstacles),
-                        radius=ctx.tentacle.radius)
-    return {"magnetization": mu, "fields": B, "shapes": shapes, "metrics": metrics,
-            "assessment": assessment}
+    return Candidate(
+        label=ROBUST_LABEL,
+        magnetization=mu,
+        fields=B,
+        shapes=shapes,
+        metrics=metrics,
+        assessment=assess(shapes, B, metrics, max_field=ctx.max_field,
+                          min_clearance=ctx.min_clearance, has_obstacles=bool(ctx.obstacles),
+                          radius=ctx.tentacle.radius),
+        bad_steps=bad_steps(shapes),
+        score=metrics.shape_rms,
+        faults=step_faults(shapes, ctx.min_clearance),
+        status=out.status.value,
+    )
+
+
+def robust_optimization(
+    problem: DesignProblem,
+    options: DesignOptions,
+    result: DesignResult,
+    tolerances: Tolerances,
+    *,
+    time_limit_s: float = math.inf,
+    scenarios: int = SCENARIOS,
+) -> tuple[DesignResult, RobustnessReport]:
+    """Robust design of a finished nominal design: the robust phase from its optimum, then
+    both judged by the sampled report (the report's own draws), and the better by
+    ``robustness.robust_key`` returned (the nominal design on a tie), with its report.
+
+    A design whose shapes come from the rod (``refine_on_rod``), or a 3-D one, is not
+    re-optimised here: it gets robust selection among its candidates instead.
+    """
+    t0 = time.perf_counter()
+    if (problem.environment.__class__ is not Environment
+            or result.predicted_by != model_name(problem.tentacle)):
+        return robust_selection(problem, result, tolerances, time_limit_s=time_limit_s,
+                                stability_margin=options.stability_margin)
+
+    def left() -> float:
+        return max(0.0, time_limit_s - (time.perf_counter() - t0))
+
+    out, residual = robust_phase(problem, options, result.magnetization, result.fields,
+                                 tolerances, scenarios=scenarios,
+                                 deadline=t0 + min(options.time_limit_s, time_limit_s))
+    cand = robust_candidate(residual, out)
+    before = _report(problem, result.magnetization, result.fields, tolerances, left())
+    after = _report(problem, cand.magnetization, cand.fields, tolerances, left())
+    candidates = (*result.candidates, cand)
+    if not robust_key(after) < robust_key(before):
+        note = (f"robust design: the robust phase ({_verdict(after)}) did not improve on the "
+                f"nominal optimum ({_verdict(before)}), which is kept")
+        return replace(result, candidates=candidates,
+                       warnings=(*result.warnings, note)), before
+    note = (
+        f"robust design: optimised for {len(residual.members) - 1} sampled tentacles and the "
+        f"nominal one ({_verdict(after)}, against {_verdict(before)} for the nominal optimum; "
+        f"nominal full-shape RMS {cand.metrics.shape_rms * 1e3:.3f} mm against "
+        f"{result.metrics.shape_rms * 1e3:.3f} mm)"
+    )
+    warnings = design_warnings(problem, cand.shapes, stability_margin=options.stability_margin)
+    robust = replace(
+        result,
+        magnetization=cand.magnetization,
+        fields=cand.fields,
+        shapes=cand.shapes,
+        metrics=cand.metrics,
+        assessment=cand.assessment,
+        selected=cand.label,
+        candidates=candidates,
+        warnings=(note, *warnings),
+    )
+    return robust, after
 
 
 __all__ = [
+    "ROBUST_LABEL",
     "SCENARIOS",
     "ScenarioSetResidual",
     "context_of",
@@ -261,6 +343,7 @@ __all__ = [
     "member_map",
     "replace_context",
     "robust_candidate",
+    "robust_optimization",
     "robust_phase",
     "scenario_draws",
 ]

@@ -682,11 +682,14 @@ def robust_design(
     progress: ProgressCallback | None = None,
     time_limit_s: float = math.inf,
 ) -> tuple[DesignResult, RobustnessReport]:
-    """``design`` then ``robust_selection`` (the design's own candidates ranked by the
-    sampled tentacles); the reports get ``time_limit_s`` [s] after the design."""
+    """``design`` then robust design (``robust_design.robust_optimization``: the
+    reached-shape phase re-run for a set of sampled tentacles, kept when the report says it
+    is better; robust selection for the rod and 3-D); the robust phase and the reports get
+    ``time_limit_s`` [s] after the design."""
+    from .robust_design import robust_optimization  # it builds on this module
+
     result = design(problem, options, progress=progress)
-    return robust_selection(problem, result, tolerances, time_limit_s=time_limit_s,
-                            stability_margin=options.stability_margin)
+    return robust_optimization(problem, options, result, tolerances, time_limit_s=time_limit_s)
 
 
 __all__ = [

@@ -1,0 +1,144 @@
+"""Robust design over a scenario set of sampled tentacles (solvers/robust_design.py).
+
+The references are independent of the module: each sampled tentacle is built here by hand
+(its Young's modulus, its moments rotated as complex numbers, its fields) and inserted with
+``forward.insert``; the robust residual's Jacobian is checked against central differences
+of those re-simulated tentacles, and the robust design's spread is measured by the report's
+own Monte Carlo on draws the phase did not optimise for.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from solvers import Environment, Material, Tentacle
+from solvers.design import tip_driven_design
+from solvers.forward import insert
+from solvers.path import desired_from_points
+from solvers.problem import DesignOptions, DesignProblem
+from solvers.robust_design import (
+    ROBUST_LABEL,
+    ScenarioSetResidual,
+    context_of,
+    scenario_draws,
+)
+from solvers.robustness import Tolerances
+
+MAX_FIELD = 0.02  # [T]
+SEGMENT = 0.014  # [m]
+
+
+def smooth_path(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A smooth path of n segments from the origin along (0, -1) [m] (benchmarks/_paths.py's
+    recipe: curvature a sum of three random sine modes, 4-12 degrees of turn per segment)."""
+    length = n * SEGMENT
+    s = np.linspace(0.0, length * 1.01, int(n * 50 * 1.01) + 1)
+    u = s / length
+    kappa = sum(rng.normal() * np.sin(math.pi * (m + 1) * u + rng.uniform(0, math.pi))
+                for m in range(3))
+    kappa = kappa / max(1e-9, float(np.max(np.abs(kappa)))) * math.radians(
+        rng.uniform(4.0, 12.0)) / SEGMENT
+    theta = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * np.diff(s))])
+    d = np.stack([np.sin(theta), -np.cos(theta)], 1)
+    steps = 0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None]
+    return np.concatenate([[[0.0, 0.0]], np.cumsum(steps, 0)]).round(9)
+
+
+def _sampled_residual(problem: DesignProblem, perts, x: np.ndarray, C: float) -> np.ndarray:
+    """The stacked residual of the nominal tentacle and the sampled ones, by hand."""
+    t, env, desired = problem.tentacle, problem.environment, problem.desired
+    n, L = t.n_segments, t.links_per_segment
+    mu = C * x[: 2 * n].reshape(n, 2)
+    B = problem.max_field * x[2 * n :].reshape(n, 2)
+    members = []
+    for pert in (None, *perts):
+        if pert is None:
+            tt, m, b = t, mu, B
+        else:
+            f = pert.young_modulus_factor
+            tt = Tentacle(
+                n_segments=n, segment_length=t.segment_length, radius=t.radius,
+                links_per_segment=L, magnetic_length=t.magnetic_length,
+                magnetic_distal=t.magnetic_distal, remanence=t.remanence,
+                stiffness_rule=t.stiffness_rule,
+                plain=Material(young_modulus=t.plain.young_modulus * f,
+                               density=t.plain.density),
+                magnetic=Material(young_modulus=t.magnetic.young_modulus * f,
+                                  density=t.magnetic.density),
+            )
+            z = (mu[:, 0] + 1j * mu[:, 1]) * pert.remanence_factor * np.exp(1j * pert.rotation)
+            m = np.stack([z.real, z.imag], 1)
+            b = B * pert.field_factor[:, None]
+        members.append(insert(tt, env, m, b).shapes)
+    norm = t.segment_length * math.sqrt(L) * math.sqrt(len(members))
+    rows = []
+    for k in range(n):
+        pts = desired.points[: (k + 1) * L + 1]
+        want = 0.5 * (pts[:-1] + pts[1:])
+        rows += [(shapes[k].centres - want).ravel() / norm for shapes in members]
+    return np.concatenate(rows)
+
+
+def test_the_robust_jacobian_matches_differences_of_resimulated_sampled_tentacles() -> None:
+    n = 3
+    env = Environment()
+    pts = np.array(smooth_path(np.random.default_rng(7), n))
+    desired, t = desired_from_points(pts, Tentacle(n_segments=n), env, n_segments=n)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
+    mu, B = tip_driven_design(problem)
+    tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
+                     magnetization_angle=math.radians(5.0), field_rel=0.05, seed=3)
+    perts = scenario_draws(tol, n, 3)
+    ctx = context_of(problem, DesignOptions())
+    res = ScenarioSetResidual(ctx, perts)
+    x = ctx.pack(mu, B)
+    ev = res.linearize(res.confirm(res.evaluate(x)))
+    # the values: the stacked residual of the hand-built sampled tentacles
+    np.testing.assert_allclose(ev.r, _sampled_residual(problem, perts, x, ctx.C),
+                               rtol=1e-9, atol=1e-12)
+    h = 1e-6
+    fd = np.zeros_like(ev.J)
+    for i in range(ctx.p):
+        e = np.zeros(ctx.p)
+        e[i] = h
+        fd[:, i] = (_sampled_residual(problem, perts, x + e, ctx.C)
+                    - _sampled_residual(problem, perts, x - e, ctx.C)) / (2 * h)
+    scale = float(np.max(np.abs(fd)))
+    assert scale > 0.0
+    np.testing.assert_allclose(ev.J, fd, rtol=0.0, atol=1e-5 * scale)
+    # the margins are the worst member's per step: never above the nominal tentacle's
+    assert np.all(ev.margins <= res.parts(ev)[0].margins)
+
+
+def test_robust_design_shrinks_the_sampled_spread_of_a_fragile_design() -> None:
+    """A smooth n = 4 path whose nominal optimum snaps through for some sampled tentacles:
+    the robust phase's design has a much smaller p95 on the report's own draws (which it was
+    not optimised on), keeps the nominal tentacle admissible and its error within 2x."""
+    from api_schemas import DesignRequest
+    from service import convert
+    from solvers.design import design
+    from solvers.robust_design import robust_optimization
+    from solvers.robustness import design_robustness
+
+    body = {"path": {"points_m": smooth_path(np.random.default_rng(0), 4).tolist()},
+            "tentacle": {"n_segments": 4}}
+    request = DesignRequest.model_validate(body)
+    problem = convert.to_problem(request, max_segments=64)
+    options, _, _ = convert.to_options(
+        request.solver,
+        convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=120.0))
+    tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
+                     magnetization_angle=math.radians(5.0), samples=64, seed=0)
+    nominal = design(problem, options)
+    before = design_robustness(problem, nominal, tol)
+    robust, after = robust_optimization(problem, options, nominal, tol)
+    assert robust.selected == ROBUST_LABEL, robust.warnings
+    # the returned report is the returned design's, by a fresh Monte Carlo of it
+    again = design_robustness(problem, robust, tol)
+    assert again.shape_rms == after.shape_rms
+    assert after.shape_rms.p95 < 0.5 * before.shape_rms.p95
+    assert after.admissible_fraction >= before.admissible_fraction
+    assert after.nominal_admissible
+    assert robust.metrics.shape_rms <= 2.0 * nominal.metrics.shape_rms
