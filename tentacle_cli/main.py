@@ -140,8 +140,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "robustness block, or the default tolerances: remanence +-10 %%, "
                         "Young's modulus +-20 %%, magnetisation +-5 deg, 64 samples)")
     tuning.add_argument("--robust-design", action="store_true",
-                        help="robust design: return the design's candidate that is best for "
-                        "the sampled tentacles (robustness.optimize; implies --robust)")
+                        help="robust design: re-optimise the design for sampled tentacles and "
+                        "keep it when the report prefers it (robustness.optimize; implies "
+                        "--robust)")
 
     simulate = commands.add_parser(
         "simulate", parents=[where, outputs], help="predict the insertion for given inputs",

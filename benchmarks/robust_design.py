@@ -1,0 +1,123 @@
+"""Robust design (``robustness.optimize``) against the nominal design (a script).
+
+    python benchmarks/robust_design.py [--sizes 4 6 8] [--paths 2] [--samples 64]
+                                       [--seed 0] [--no-scenarios] [--scenarios-set 8]
+
+For every built-in scenario and ``--paths`` smooth desired paths per size (benchmarks/
+_paths.py, the service's default model), in this process as a worker runs them:
+
+* the nominal design (``solvers.design.design``): its time, and its sampled report at the
+  issue's tolerances (remanence +-10 %, Young's modulus +-20 %, magnetisation angle +-5
+  degrees, ``--samples`` sampled tentacles, each a full insertion);
+* robust design on it (``solvers.robust_design.robust_optimization``: the reached-shape
+  phase over ``--scenarios-set`` sampled tentacles and the nominal one, from a seed other
+  than the report's, then both designs judged by the report and the better kept): its
+  time (design + robust phase + both reports) against the design's, and the returned
+  design's report.
+
+Columns: admissible share of the samples, p95 of their full-shape RMS (2-D) [mm], the
+nominal full-shape RMS [mm], for the nominal design and the robust one; "kept" says whether
+the robust phase's design was returned; the ratios the issue's targets are on (p95 at most
+0.5x, nominal error at most 2x, time at most 5x, at least 95 % admissible). The machine is
+shared: read the ratios, and the medians at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+from _paths import smooth_path  # benchmarks/, the script's folder
+
+from api_schemas import DesignRequest
+from service import convert
+from solvers.design import design
+from solvers.forward import compile_kernels
+from solvers.robust_design import ROBUST_LABEL, robust_optimization
+from solvers.robustness import Tolerances, design_robustness
+
+CAPS = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=120.0)
+
+
+def _cases(args: argparse.Namespace) -> list[tuple[str, DesignRequest]]:
+    cases = []
+    if args.scenarios:
+        for name in convert.scenario_names():
+            cases.append((f"scenario {name}", convert.load_scenario(name).request))
+    rng = np.random.default_rng(args.seed)
+    for n in args.sizes:
+        for i in range(args.paths):
+            body = {"path": {"points_m": smooth_path(rng, n)}, "tentacle": {"n_segments": n}}
+            cases.append((f"smooth n={n} #{i}", DesignRequest.model_validate(body)))
+    return cases
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8])
+    parser.add_argument("--paths", type=int, default=2, help="smooth paths per size")
+    parser.add_argument("--samples", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the paths and the draws")
+    parser.add_argument("--no-scenarios", dest="scenarios", action="store_false")
+    parser.add_argument("--scenarios-set", type=int, default=8,
+                        help="sampled tentacles the robust phase optimises for")
+    args = parser.parse_args()
+    compile_kernels()
+    tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
+                     magnetization_angle=np.radians(5.0), field_rel=0.0,
+                     samples=args.samples, seed=args.seed)
+    print(f"tolerances: remanence +-10 %, E +-20 %, angle +-5 deg, {args.samples} samples; "
+          f"robust phase over {args.scenarios_set} other draws + the nominal tentacle\n")
+    head = (f"{'case':<15}{'adm nom':>8}{'rob':>5}{'p95 nom':>9}{'rob':>7}{'err nom':>9}"
+            f"{'rob':>7}{'kept':>5}{'p95 x':>7}{'err x':>7}{'time x':>7}  targets")
+    print(head)
+    print("-" * len(head))
+    rows = []
+    for label, request in _cases(args):
+        problem = convert.to_problem(request, max_segments=64)
+        options, _, _ = convert.to_options(request.solver, CAPS)
+        t0 = time.perf_counter()
+        nominal = design(problem, options)
+        t_design = time.perf_counter() - t0
+        before = design_robustness(problem, nominal, tol)
+        t0 = time.perf_counter()
+        robust, after = robust_optimization(problem, options, nominal, tol,
+                                            scenarios=args.scenarios_set)
+        t_robust = t_design + time.perf_counter() - t0
+        e0, e1 = nominal.metrics.shape_rms, robust.metrics.shape_rms
+        p_ratio = after.shape_rms.p95 / before.shape_rms.p95
+        e_ratio = e1 / e0 if e0 > 0 else float("nan")
+        t_ratio = t_robust / t_design
+        checks = {
+            "adm": after.admissible_fraction >= 0.95,
+            "p95": p_ratio <= 0.5,
+            "err": e_ratio <= 2.0,
+            "time": t_ratio <= 5.0,
+        }
+        rows.append((label, checks, t_ratio, p_ratio))
+        missed = [k for k, ok in checks.items() if not ok]
+        print(
+            f"{label:<15}{100 * before.admissible_fraction:>7.0f}%"
+            f"{100 * after.admissible_fraction:>4.0f}%"
+            f"{before.shape_rms.p95 * 1e3:>9.3f}{after.shape_rms.p95 * 1e3:>7.3f}"
+            f"{e0 * 1e3:>9.3f}{e1 * 1e3:>7.3f}"
+            f"{'yes' if robust.selected == ROBUST_LABEL else 'no':>5}"
+            f"{p_ratio:>7.2f}{e_ratio:>7.2f}{t_ratio:>7.2f}  "
+            f"{'all met' if not missed else 'missed: ' + ', '.join(missed)}",
+            flush=True,
+        )
+    met = sum(all(c.values()) for _, c, _, _ in rows)
+    print(f"\nall four targets met in {met} of {len(rows)} cases")
+    for key in ("adm", "p95", "err", "time"):
+        print(f"  {key:<5} met in {sum(c[key] for _, c, _, _ in rows)} of {len(rows)}")
+    print(f"median time {statistics.median(r[2] for r in rows):.2f}x the design "
+          f"(max {max(r[2] for r in rows):.2f}); median p95 ratio "
+          f"{statistics.median(r[3] for r in rows):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
