@@ -50,7 +50,7 @@ from .robustness import (
 )
 from .scp import SCPOptions, SCPOutcome, run_scp
 
-_MEMO = 64  # combined evaluations whose members are remembered
+_MEMO = 64  # combined evaluations whose members are remembered (least recently used out)
 SCENARIOS = 8  # sampled tentacles the robust phase optimises for (plus the nominal one)
 SCENARIO_SEED_OFFSET = 7919  # the phase's draws are not the report's (an honest check)
 
@@ -103,9 +103,10 @@ class ScenarioSetResidual:
 
     def parts(self, ev: Evaluation) -> list[Evaluation]:
         """The members' evaluations behind a combined one."""
-        got = self._memo.get(id(ev))
+        got = self._memo.pop(id(ev), None)
         if got is None or got[0] is not ev:
             raise ProblemError("an evaluation this scenario set did not make")
+        self._memo[id(ev)] = got  # the most recently used: the loop's current point stays
         return got[1]
 
     def _combine(self, x: FloatArray, evs: list[Evaluation]) -> Evaluation:

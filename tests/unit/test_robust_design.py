@@ -142,3 +142,23 @@ def test_robust_design_shrinks_the_sampled_spread_of_a_fragile_design() -> None:
     assert after.admissible_fraction >= before.admissible_fraction
     assert after.nominal_admissible
     assert robust.metrics.shape_rms <= 2.0 * nominal.metrics.shape_rms
+
+
+def test_the_current_point_survives_many_rejected_trial_points() -> None:
+    """The SCP loop predicts from its current point again and again while steps are
+    rejected: the members behind that point must stay available however many trials."""
+    n = 3
+    env = Environment()
+    pts = np.array(smooth_path(np.random.default_rng(7), n))
+    desired, t = desired_from_points(pts, Tentacle(n_segments=n), env, n_segments=n)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
+    mu, B = tip_driven_design(problem)
+    ctx = context_of(problem, DesignOptions())
+    res = ScenarioSetResidual(ctx, scenario_draws(Tolerances(), n, 1))
+    x = ctx.pack(mu, B)
+    ev = res.linearize(res.confirm(res.evaluate(x)))
+    rng = np.random.default_rng(1)
+    for _ in range(80):
+        trial = res.evaluate(x + 1e-6 * rng.normal(size=ctx.p), near=ev)
+        assert len(res.parts(trial)) == 2
+    assert len(res.parts(ev)) == 2
