@@ -31,7 +31,7 @@ from dataclasses import replace
 import numpy as np
 
 from .assessment import assess
-from .design import bad_steps, model_name, step_faults
+from .design import _STATUS, bad_steps, model_name, step_faults
 from .errors import ProblemError
 from .metrics import compute_metrics, paper_residual
 from .model import Environment, Tentacle
@@ -273,7 +273,7 @@ def robust_candidate(residual: ScenarioSetResidual, out: SCPOutcome) -> Candidat
         bad_steps=bad_steps(shapes),
         score=metrics.shape_rms,
         faults=step_faults(shapes, ctx.min_clearance),
-        status=out.status.value,
+        status=_STATUS[out.status].value,
     )
 
 
