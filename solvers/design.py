@@ -566,10 +566,14 @@ def design(
     fixed_all = np.zeros(n)
     q_d = [ctx.desired.at_step(k, 1 if coarse is not job else L) for k in range(1, n + 1)]
     spatial = ctx.dim == 3
-    notes: list[str] = []
-    if spatial and options.full_space:
-        notes.append("the full-space reached-shape phase is planar only: this 3-D design "
-                     "used the nested method (every accepted step an insertion)")
+    notes: list[str] = []  # warnings: what the caller asked for and did not get
+    skipped: list[str] = []  # diagnostics: parts of the method not run here
+    if spatial:
+        skipped.append("full_space: planar only; the 3-D reached-shape phase is nested "
+                       "(every accepted step is an insertion)")
+        if options.full_space:
+            notes.append("the full-space reached-shape phase is planar only: this 3-D design "
+                         "used the nested method (every accepted step an insertion)")
 
     baseline: _Run | None = None
     variants: list[_Run] = []  # every tip-driven design tried: all are candidates
@@ -672,6 +676,8 @@ def design(
     from .certificate import certify_or_none, estimated_cost_s, should_certify
 
     if spatial:
+        if options.certificate or should_certify(options.certificate, n):
+            skipped.append("certificate: its relaxation is planar only")
         if options.certificate:
             notes.append("certificate skipped: its relaxation is planar only")
     elif should_certify(options.certificate, n):
@@ -685,8 +691,8 @@ def design(
                 f"{estimated_cost_s(n):.3g} s at {n} segments, more than the "
                 f"{max(left, 0.0):.3g} s left of solver.time_limit_s")))
     # --- end of the certificate hook
-    if notes:
-        result = replace(result, warnings=(*result.warnings, *notes))
+    if notes or skipped:
+        result = replace(result, warnings=(*result.warnings, *notes), skipped=tuple(skipped))
     report(1.0)
     return result
 

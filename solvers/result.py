@@ -205,8 +205,9 @@ class Certificate:
 class DesignResult:
     """Outcome of one design run, in the spirit of scipy's OptimizeResult.
 
-    Not converging is a status, not an exception. magnetization (n, 2) [A m^2] in each
-    segment's body frame, segment 1 = tip; fields (n, 2) [T], row k-1 applied at step k;
+    Not converging is a status, not an exception. magnetization (n, dim) [A m^2] in each
+    segment's body frame, segment 1 = tip; fields (n, dim) [T], row k-1 applied at step k
+    (dim 2 in the plane, 3 in 3-D);
     shapes the *predicted* equilibria along the insertion (forward simulation).
     tentacle: the chain that predicted ``shapes`` (its resolution and stiffness rule), which
     is not the request's after ``refine_on_rod``; desired_* are at that resolution too.
@@ -236,6 +237,9 @@ class DesignResult:
     # how the SCP run that produced the returned x ended, "<phase>: <status> (<reason>)"
     # ("" for the closed-form tip-driven design); ``status`` rests on it and on the clock
     outcome: str = ""
+    # parts of the method not run on this problem, each "<part>: <why>" (diagnostics: in
+    # 3-D the planar-only full-space phase and certificate)
+    skipped: tuple[str, ...] = ()
 
     @property
     def success(self) -> bool:
