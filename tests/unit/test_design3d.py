@@ -265,24 +265,64 @@ _PLANAR = (
 )
 
 
-def test_3d_engine_restricted_to_the_plane_reaches_a_planar_exact_design() -> None:
-    """A 3-D problem whose path lies in z = 0 and whose exact planar design is stable in 3-D
-    too (checked: many are not): the 3-D engine reaches that accuracy, as the planar engine
-    does on the planar problem."""
-    from solvers import DesignOptions, DesignProblem, Environment, design, desired_from_angles
-    from solvers.forward import insert
-    from solvers.metrics import compute_metrics, paper_residual
+# Another exact planar design (found the same way) that is NOT stable in 3-D: inserted in
+# space it leaves the plane (the test checks that).
+_PLANAR_TWISTING = (
+    [0.18239879350829324, 0.1776512574660295, 0.15551169939217108, -0.1192768192917617],
+    [[0.0, -1.0], [-0.9936981640398203, -0.1120890662994854],
+     [-0.9965174673402523, -0.08338427481107755], [-0.42174147872392126, -0.9067161215748621]],
+    [[0.0015007323407906711, -0.0038998680098190725],
+     [0.0014397006809026567, -0.000706859740132225],
+     [0.002248155096097853, -0.0012711805055460274],
+     [0.0018296523707870744, -0.003070470709788678]],
+)
+
+
+def _embedded(data):
+    """(tentacle, planar env, planar desired, 3-D env, 3-D desired in z = 0, mu3, B3)."""
+    from solvers import Environment, desired_from_angles
 
     env = Environment()
-    d2, t = desired_from_angles(np.array(_PLANAR[0]), Tentacle(n_segments=4), env)
-    mu, B = np.array(_PLANAR[1]) * t.moment_magnitude, np.array(_PLANAR[2])
-    assert np.linalg.norm(paper_residual(t, env, d2, mu, B)) < 1e-9 * t.reference_stiffness
-    env3 = SpatialEnvironment.from_planar(env)
+    d2, t = desired_from_angles(np.array(data[0]), Tentacle(n_segments=4), env)
+    mu, B = np.array(data[1]) * t.moment_magnitude, np.array(data[2])
     q = d2.joint_angles
     d3 = DesiredPath(joint_angles=np.stack([0 * q, 0 * q, q], axis=1),
                      points=np.hstack([d2.points, np.zeros((len(d2.points), 1))]))
     pad = np.zeros((4, 1))
-    known = insert(t, env3, np.hstack([mu, pad]), np.hstack([B, pad])).shapes
+    return (t, env, d2, SpatialEnvironment.from_planar(env), d3, mu, B,
+            np.hstack([mu, pad]), np.hstack([B, pad]))
+
+
+def test_planar_path_in_3d_gets_a_design_stable_out_of_the_plane() -> None:
+    """A planar path whose exact planar design twists out of the plane in 3-D: the 3-D
+    design of the same path (sent in 3-D) is admissible in 3-D and still on the path."""
+    from solvers import DesignProblem, design
+    from solvers.forward import insert
+    from solvers.metrics import compute_metrics, paper_residual
+
+    t, env, d2, env3, d3, mu, B, mu3, B3 = _embedded(_PLANAR_TWISTING)
+    assert np.linalg.norm(paper_residual(t, env, d2, mu, B)) < 1e-9 * t.reference_stiffness
+    assert all(s.stable and not s.snap_through for s in insert(t, env, mu, B).shapes)
+    known3 = insert(t, env3, mu3, B3).shapes
+    assert not all(s.stable and not s.snap_through for s in known3)  # it leaves the plane
+    assert compute_metrics(known3, d3, t, 0.0).shape_rms > 1e-3
+    res = design(DesignProblem(tentacle=t, environment=env3, desired=d3))
+    assert res.assessment.admissible
+    assert res.metrics.shape_rms <= 1e-4
+    _assert_resimulated(res, t, env3)
+
+
+def test_3d_engine_restricted_to_the_plane_reaches_a_planar_exact_design() -> None:
+    """A 3-D problem whose path lies in z = 0 and whose exact planar design is stable in 3-D
+    too (checked: many are not): the 3-D engine reaches that accuracy, as the planar engine
+    does on the planar problem."""
+    from solvers import DesignOptions, DesignProblem, design
+    from solvers.forward import insert
+    from solvers.metrics import compute_metrics, paper_residual
+
+    t, env, d2, env3, d3, mu, B, mu3, B3 = _embedded(_PLANAR)
+    assert np.linalg.norm(paper_residual(t, env, d2, mu, B)) < 1e-9 * t.reference_stiffness
+    known = insert(t, env3, mu3, B3).shapes
     assert all(s.stable and not s.snap_through for s in known)  # stable out of the plane too
     assert compute_metrics(known, d3, t, 0.0).shape_rms < 1e-9
     planar = design(DesignProblem(tentacle=t, environment=env, desired=d2))
