@@ -4,7 +4,8 @@ A design is *admissible* when every reached shape is an equilibrium the solver c
 (a shape off its tolerance is no prediction) and a stable one, no step snaps through, every
 shape keeps the required clearance to every obstacle and every field is within the
 actuator's limit. It *follows the path* when, in addition to whatever else, the
-full-shape RMS error (2-D, all steps, all link centres) is at most 0.1 mm.
+full-shape RMS error (2-D distances, 3-D ones in 3-D; all steps, all link centres) is at
+most 0.1 mm.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def assess(
     has_obstacles: bool = True,
     radius: float | None = None,
 ) -> Assessment:
-    """The assessment of reached ``shapes`` under ``fields`` (n, 2) [T].
+    """The assessment of reached ``shapes`` under ``fields`` (n, dim) [T].
 
     ``max_field`` [T] is the actuator's limit on |B(k)|; ``min_clearance`` [m] the clearance
     every shape must keep (contacts on the shapes are pairs closer than it). ``radius`` [m],

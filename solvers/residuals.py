@@ -17,6 +17,17 @@ data of the linearised stability LMI of every step.
   implicit-function predictor and a Newton corrector; ``confirm`` runs the full insertion
   (continuation, snap-through detection) on a point the loop wants to accept.
 
+3-D (``Context.dim == 3``, a SpatialEnvironment): the same two models on the spatial chain.
+The torque rows are the three components of every joint torque at the desired orientations
+(built from the desired joint rotations, minimal-twist frames), again exactly bilinear; the
+sensitivities are link-local (R_j -> R_j exp([delta_j]x), forward.equilibrium_sensitivity),
+the centres move by dc_j/d delta_i = -w_ji h_i R_i [e_ins]x (w = 1 for i < j, 1/2 for i = j),
+a trial point is predicted by rotating each link by its predicted delta and corrected by
+spatial.equilibrium, and the stability data are the softest generalised modes of (joint
+Hessian T^T H T, blockdiag K): out-of-plane bending and torsion modes with the in-plane ones.
+The design moves only H's diagonal blocks (bilinearly); the reached shape's own motion enters
+the LMI's total derivative through differences of V^T T^T H T V along each link rotation.
+
 Stability data: per step, the ``r`` softest generalised modes V of (H_q, K) (K = diag of the
 joint stiffnesses, V^T K V = I), so ``V^T H_q V = diag(lambda)`` and the LMI
 ``V^T H_q(x + d) V >= margin I`` linearises to ``diag(lambda) + A d >= margin I`` with
