@@ -19,6 +19,8 @@ Planar obstacles are ``Obstacle`` (circle) and ``Wall``; 3-D ones (``solvers.geo
 from __future__ import annotations
 
 import math
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -500,12 +502,16 @@ def check_followable(
 
 
 def desired_from_angles(
-    joint_angles: object, tentacle: Tentacle, environment: Environment
+    joint_angles: object, tentacle: Tentacle, environment: Environment | SpatialEnvironment
 ) -> tuple[DesiredPath, Tentacle]:
     """Desired chain from relative joint angles [rad], position-indexed from the insertion point.
 
-    The count must be a multiple of links_per_segment; n_segments is set from it.
+    The count must be a multiple of links_per_segment; n_segments is set from it. In 3-D (a
+    ``SpatialEnvironment``) the joint rotation vectors phi (N, 3) [rad] (DESIGN.md section 8:
+    R_j = R_{j-1} exp([phi_j]x), |phi_j| <= pi), e.g. the joints of a known 3-D shape.
     """
+    if isinstance(environment, SpatialEnvironment):
+        return _desired_from_rotations(joint_angles, tentacle, environment)
     try:
         q = np.asarray(joint_angles, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -528,6 +534,43 @@ def desired_from_angles(
         raise ProblemError(f"at most {MAX_SEGMENTS} segments", ("path", "joint_angles_rad"))
     t = replace(tentacle, n_segments=n)
     return DesiredPath(joint_angles=q, points=kinematics(q, t.link_length, environment.e_ins).p), t
+
+
+def _desired_from_rotations(
+    rotations: object, tentacle: Tentacle, environment: SpatialEnvironment
+) -> tuple[DesiredPath, Tentacle]:
+    loc: tuple[str | int, ...] = ("path", "joint_rotations_rad")
+    try:
+        phi = np.array(rotations, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ProblemError("joint rotations must be numbers", loc) from exc
+    if phi.ndim != 2 or phi.shape[1] != 3 or len(phi) == 0:
+        raise ProblemError("joint rotations must be a non-empty list of [x, y, z] vectors", loc)
+    bad = np.flatnonzero(~np.all(np.isfinite(phi), axis=1))
+    if bad.size:
+        raise ProblemError("joint rotations must be finite", (*loc, int(bad[0])))
+    big = np.flatnonzero(np.linalg.norm(phi, axis=1) > np.pi)
+    if big.size:
+        raise ProblemError("a joint rotation turns by at most pi", (*loc, int(big[0])))
+    L = tentacle.links_per_segment
+    if len(phi) % L:
+        raise ProblemError(
+            f"{len(phi)} joint rotations do not make whole segments of {L} links", loc
+        )
+    n = len(phi) // L
+    if n > MAX_SEGMENTS:
+        raise ProblemError(f"at most {MAX_SEGMENTS} segments", loc)
+    t = replace(tentacle, n_segments=n)
+    Q = so3_exp(phi)
+    R = np.empty_like(Q)
+    acc = np.eye(3)
+    for j in range(len(Q)):
+        acc = acc @ Q[j]
+        R[j] = acc
+    points = np.zeros((len(R) + 1, 3))
+    np.cumsum(t.link_length * (R @ environment.e_ins), axis=0, out=points[1:])
+    phi.setflags(write=False)
+    return DesiredPath(joint_angles=phi, points=points, orientations=R), t
 
 
 def _point_segment_distance(P: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
@@ -639,6 +682,8 @@ def _check_dims(
     if P.ndim != 2 or P.shape[1] not in (2, 3) or len(P) < 2:
         raise ProblemError(f"chain points must be (N+1, 2) or (N+1, 3), got {P.shape}", ("points",))
     spatial = P.shape[1] == 3
+    if spatial and not np.all(np.isfinite(P)):
+        raise ProblemError("chain points must be finite", ("points",))
     for i, o in enumerate(obstacles):
         if spatial != isinstance(o, geometry.SPATIAL_OBSTACLES):
             raise ProblemError(
@@ -650,10 +695,33 @@ def _check_dims(
     return P
 
 
+_TERMS_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
+_TERMS_LOCK = threading.Lock()
+_TERMS_KEEP = 64  # the shapes of a design's steps, asked for clearances and then for pairs
+
+
 def _spatial_terms(points: FloatArray, radius: float, obstacles) -> list:
-    """Per 3-D obstacle: (clearance (N,), t (N,), normal (N, 3)) of the chain's links."""
+    """Per 3-D obstacle: (clearance (N,), t (N,), normal (N, 3)) of the chain's links.
+
+    The last few answers are kept: a design asks for a shape's clearances and then for its
+    nearest pairs, and a mesh query is the expensive part. The cached entry holds the
+    obstacles themselves, so their ids in the key cannot be reused while it lives."""
+    key = (points.tobytes(), points.shape, float(radius), tuple(id(o) for o in obstacles))
+    with _TERMS_LOCK:
+        hit = _TERMS_CACHE.get(key)
+        if hit is not None:
+            _TERMS_CACHE.move_to_end(key)
+            return hit[1]
     a, b = points[:-1], points[1:]
-    return [geometry.link_terms(o, a, b, radius, points[:2]) for o in obstacles]
+    terms = [geometry.link_terms(o, a, b, radius, points[:2]) for o in obstacles]
+    for t in terms:
+        for arr in t:
+            arr.setflags(write=False)
+    with _TERMS_LOCK:
+        _TERMS_CACHE[key] = (tuple(obstacles), terms)
+        while len(_TERMS_CACHE) > _TERMS_KEEP:
+            _TERMS_CACHE.popitem(last=False)
+    return terms
 
 
 @dataclass(frozen=True, slots=True)
