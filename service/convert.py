@@ -581,8 +581,29 @@ def check_planar_only(request: DesignRequest | SimulationRequest) -> None:
         )
 
 
+def check_source_options(request: DesignRequest) -> None:
+    """Raise ProblemError for what a design with a non-uniform field source does not do yet
+    (a clear 422): the rod check and the robustness report, which apply the design's
+    fields as a uniform field."""
+    if isinstance(request.actuation.source, UniformSource):
+        return
+    if request.validate_rod:
+        raise ProblemError(
+            "validate_rod is not available with a field source other than the uniform field "
+            "in this version (the rod check applies uniform fields); leave it out",
+            ("validate_rod",),
+        )
+    if request.robustness is not None:
+        raise ProblemError(
+            "the robustness report is not available with a field source other than the "
+            "uniform field in this version; leave out 'robustness'",
+            ("robustness",),
+        )
+
+
 def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) -> DesignProblem:
     check_planar_only(request)
+    check_source_options(request)
     environment = to_environment(request.environment)
     desired, tentacle = to_desired(
         request.path, request.tentacle, environment, max_segments=max_segments, max_links=max_links

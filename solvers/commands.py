@@ -40,9 +40,11 @@ __all__ = [
     "CoilDesign",
     "CommandDesign",
     "CurrentTorqueModel",
+    "check_source_design",
     "co_design",
     "design_coils",
     "design_currents",
+    "design_for_source",
     "design_with_source",
     "fit_fields",
     "refine_reached",
@@ -724,28 +726,45 @@ def design_with_source(
     source: Coils | Uniform | None = None,
     *,
     refine: int = 6,
+    candidates: tuple[tuple[float, float], ...] | None = None,
+    progress: object | None = None,
 ) -> tuple[object, FloatArray | None]:
-    """A design request with a coil system: the uniform design (solvers.design.design), then
-    `design_coils` started from it (its magnetisation; its fields realised by the coils).
+    """A design request with a coil system: the uniform design (solvers.design.design of the
+    same problem without its source), then `design_coils` started from it (its
+    magnetisation; its fields realised by the coils).
 
-    Returns (DesignResult, commands (n, C)) where the result carries the coil design's
-    magnetization, ``fields`` (the field at the tip link's centre per step, DESIGN §9),
-    shapes (with ``field_at_links``), metrics, assessment and ``selected``, and a warning
-    saying how it was designed; status, history and solver diagnostics are the uniform
-    design's. A None or Uniform source returns design()'s result unchanged and None. The
-    hook for solvers.design / the service until DesignProblem carries its source."""
+    ``source`` defaults to the problem's own. Returns (DesignResult, commands (n, C)) where
+    the result carries the coil design's magnetization, ``commands`` (the currents per step
+    [A]), ``fields`` (the field at the tip link's centre per step, DESIGN §9), shapes (with
+    ``field_at_links``), metrics, assessment, ``selected`` and warnings (of those shapes,
+    and one saying how it was designed); status, history, candidates and the baseline are
+    the uniform design's (the baseline: the tip-driven catheter in a uniform field). The
+    uniform design gets half of ``options.time_limit_s``. A None or Uniform source returns
+    design()'s result unchanged and None. Raises ProblemError for what is not designed yet
+    (magnet poses, 3-D coil problems, refine_on_rod with a source)."""
+    import time
     from dataclasses import replace as _replace
 
     from .design import design
+    from .problem import DesignOptions, design_warnings
 
-    result = design(problem, options)  # type: ignore[arg-type]
-    if source is None or isinstance(source, Uniform):
-        return result, None
-    if not isinstance(source, Coils):
-        raise ProblemError(
-            "design over commands takes coils so far (magnet poses: not yet)", ("source",)
-        )
+    t0 = time.perf_counter()
     p = problem
+    if source is None:
+        source = getattr(p, "source", None)
+    options = options if options is not None else DesignOptions()
+    inner = _replace(p, source=None, max_pose_change=None)  # type: ignore[type-var]
+    if source is None or isinstance(source, Uniform):
+        return design(inner, options, progress=progress), None  # type: ignore[arg-type]
+    check_source_design(p, options, source)
+    assert isinstance(source, Coils)
+
+    def share(x: float) -> None:  # the uniform design is the first half of the work
+        if progress is not None and x < 1.0:
+            progress(0.5 * x)  # type: ignore[operator]
+
+    uniform_options = _replace(options, time_limit_s=0.5 * options.time_limit_s)  # type: ignore[type-var]
+    result = design(inner, uniform_options, progress=share)  # type: ignore[arg-type]
     coil = design_coils(
         p.tentacle,  # type: ignore[attr-defined]
         p.environment,  # type: ignore[attr-defined]
@@ -755,22 +774,78 @@ def design_with_source(
         obstacles=tuple(p.obstacles),  # type: ignore[attr-defined]
         min_clearance=p.min_clearance,  # type: ignore[attr-defined]
         uniform_design=(result.magnetization, result.fields),  # type: ignore[attr-defined]
+        # "fixed" and "axial": the uniform design's magnetisation, kept (only currents)
+        fixed_magnetization=p.magnetization_mode != "optimize",  # type: ignore[attr-defined]
         refine=refine,
+        candidates=CANDIDATES if candidates is None else candidates,
     )
     note = (
         f"Designed for the coil system: started from the uniform design "
         f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), "  # type: ignore[attr-defined]
         f"{coil.selected} ({1e3 * coil.metrics.shape_rms:.3f} mm); fields are the field at "  # type: ignore[attr-defined]
-        "the tip link's centre, every link's field in field_at_links."
+        "the tip link's centre, every link's field in field_at_links; the baseline and the "
+        "candidates are the uniform-field design's."
+    )
+    warnings = design_warnings(
+        p,  # type: ignore[arg-type]
+        coil.shapes,
+        stability_margin=options.stability_margin,  # type: ignore[attr-defined]
     )
     out = _replace(
         result,  # type: ignore[type-var]
         magnetization=coil.magnetization,
         fields=coil.fields,
+        commands=coil.commands,
         shapes=coil.shapes,
         metrics=coil.metrics,
         assessment=coil.assessment,
         selected=coil.selected,
-        warnings=(*result.warnings, note),  # type: ignore[attr-defined]
+        certificate=None,  # its relaxation bounds uniform-field designs only
+        warnings=(*warnings, note),
+        solve_time_s=time.perf_counter() - t0,
     )
+    if progress is not None:
+        progress(1.0)  # type: ignore[operator]
     return out, coil.commands
+
+
+def check_source_design(problem: object, options: object, source: object) -> None:
+    """Raise ProblemError for a design over a source's commands that is not available yet:
+    magnet poses, 3-D coil problems, refine_on_rod (the rod's shapes would not be the coil
+    design's)."""
+    from .sources import PermanentMagnets
+
+    if isinstance(source, PermanentMagnets):
+        raise ProblemError(
+            "designs over magnet poses are not available yet: actuation.source "
+            "'permanent_magnets' can be simulated (POST /v1/simulations) but not designed",
+            ("actuation", "source"),
+        )
+    if not isinstance(source, Coils):
+        raise ProblemError(
+            f"design over commands takes coils, not {type(source).__name__}",
+            ("actuation", "source"),
+        )
+    if isinstance(getattr(problem, "environment", None), SpatialEnvironment):
+        raise ProblemError(
+            "3-D coil designs are not available yet: a coil source designs planar requests "
+            "only in this version",
+            ("actuation", "source"),
+        )
+    if getattr(options, "refine_on_rod", False):
+        raise ProblemError(
+            "solver.refine_on_rod is not available with a field source other than the uniform "
+            "field in this version (the coil design runs on the request's own chain)",
+            ("solver", "refine_on_rod"),
+        )
+
+
+def design_for_source(problem: object, options: object | None, progress: object | None):
+    """solvers.design.design's field-source hook: the design of a problem whose source is not
+    the uniform field (`design_with_source`'s result), or None to design it as today."""
+    from .sources import Uniform as _Uniform
+
+    source = getattr(problem, "source", None)
+    if source is None or isinstance(source, _Uniform):
+        return None
+    return design_with_source(problem, options, source, progress=progress)[0]

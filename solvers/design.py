@@ -553,6 +553,11 @@ def design(
     Returns a DesignResult for every outcome of a well-posed problem (status says how it
     ended); raises ProblemError for an invalid one.
     """
+    if problem.source is not None:  # --- field-source hook: coil currents (solvers/commands.py)
+        from .commands import design_for_source
+
+        if (sourced := design_for_source(problem, options, progress)) is not None:
+            return sourced  # type: ignore[no-any-return]
     report = _Progress(progress)
     t0 = time.perf_counter()
     options = (options or DesignOptions()).resolved(problem.tentacle.n_links)

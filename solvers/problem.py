@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -29,6 +29,9 @@ from .result import Shape
 from .scp import SCPOptions, auto_stability_rank
 from .spatial import SpatialEnvironment
 from .subproblem import Backend
+
+if TYPE_CHECKING:  # solvers.sources loads magpylib: only a problem with a source needs it
+    from .sources import Source
 
 MagnetizationMode = Literal["optimize", "axial", "fixed"]
 MAX_FIELD_LIMIT = 1.0  # [T] beyond any electromagnetic navigation system
@@ -59,6 +62,10 @@ class DesignProblem:
     path (M, dim) [m]: the polyline the desired chain was walked on, if it came from one (the
     design re-walks it at other resolutions; without it the desired chain's own joints are
     the path).
+    source: what makes the field (a solvers.sources Source; DESIGN §9). None or a Uniform
+    source is today's homogeneous field, exactly; a Coils source makes the design one over
+    the coil currents per step (solvers/commands.py). max_pose_change (position [m], angle
+    [rad]): the step-to-step bound on a permanent magnet's move (magnet sources only).
     """
 
     tentacle: Tentacle
@@ -72,6 +79,8 @@ class DesignProblem:
     compare_baseline: bool = True
     min_clearance: float = 0.0  # [m] every reached shape must keep this from every obstacle
     path: FloatArray | None = None
+    source: Source | None = None
+    max_pose_change: tuple[float, float] | None = None
 
     @property
     def dim(self) -> int:
@@ -114,6 +123,7 @@ class DesignProblem:
                 f"min_clearance must be in [0, 1] m, got {self.min_clearance!r}",
                 ("min_clearance_m",),
             )
+        _check_source(self.source, self.max_pose_change)
         check_followable(self.desired, self.tentacle, self.environment)
         check_path_clearance(self.desired, self.tentacle, self.obstacles, self.min_clearance)
         if self.magnetization_mode not in ("optimize", "axial", "fixed"):
@@ -149,6 +159,41 @@ class DesignProblem:
                     f"cannot be steered (|mu| = C = {C:.3g} A m^2 for the given remanence)",
                     ("magnetization", "vectors_a_m2", s),
                 )
+
+
+def _check_source(source: object, max_pose_change: object) -> None:
+    """Raise ProblemError for a source that is not a field source, or a pose-change bound
+    that is not (position [m] > 0, angle [rad] > 0) on a permanent-magnet source."""
+    if source is not None:
+        from .sources import Coils, PermanentMagnets, Uniform
+
+        if not isinstance(source, Uniform | Coils | PermanentMagnets):
+            raise ProblemError(
+                f"source must be a solvers.sources Uniform, Coils or PermanentMagnets, got "
+                f"{type(source).__name__}",
+                ("actuation", "source"),
+            )
+    if max_pose_change is None:
+        return
+    from .sources import PermanentMagnets
+
+    if not isinstance(source, PermanentMagnets):
+        raise ProblemError(
+            "max_pose_change bounds the moves of permanent magnets; this source has none",
+            ("actuation", "max_pose_change"),
+        )
+    try:
+        position, angle = (float(v) for v in max_pose_change)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ProblemError(
+            "max_pose_change must be (position [m], angle [rad])", ("actuation", "max_pose_change")
+        ) from None
+    for name, v in (("position_m", position), ("angle_rad", angle)):
+        if not (math.isfinite(v) and v > 0):
+            raise ProblemError(
+                f"max_pose_change.{name} must be positive and finite, got {v!r}",
+                ("actuation", "max_pose_change", name),
+            )
 
 
 def at_resolution(

@@ -210,6 +210,10 @@ class DesignResult:
     shapes the *predicted* equilibria along the insertion (forward simulation).
     tentacle: the chain that predicted ``shapes`` (its resolution and stiffness rule), which
     is not the request's after ``refine_on_rod``; desired_* are at that resolution too.
+    With a field source other than the uniform field (DESIGN §9): commands (n, n_cmd) the
+    source's commands per step (coil currents [A]; row k-1 at step k), ``fields`` the field
+    at the tip link's centre per step and every shape's ``field_at_links``; commands is None
+    for the uniform field.
     """
 
     status: DesignStatus
@@ -236,6 +240,7 @@ class DesignResult:
     # how the SCP run that produced the returned x ended, "<phase>: <status> (<reason>)"
     # ("" for the closed-form tip-driven design); ``status`` rests on it and on the clock
     outcome: str = ""
+    commands: FloatArray | None = None  # (n, n_cmd) per step, with a non-uniform source
 
     @property
     def success(self) -> bool:
