@@ -589,9 +589,9 @@ def check_source_options(request: DesignRequest) -> None:
         return
     if request.validate_rod:
         raise ProblemError(
-            "validate_rod is not available with a field source other than the uniform field "
-            "in this version (the rod check applies uniform fields); leave it out",
-            ("validate_rod",),
+            "validate (the rod check) is not available with a field source other than the "
+            "uniform field in this version (it applies uniform fields); leave it out",
+            ("validate",),
         )
     if request.robustness is not None:
         raise ProblemError(
