@@ -137,8 +137,11 @@ def test_the_returned_commands_reach_the_claimed_shapes(designed: DesignResponse
          "robustness report is not available with a field source"),
         ({"solver": {"starts": 1, "refine_on_rod": True}}, ["body", "solver", "refine_on_rod"],
          "refine_on_rod is not available"),
+        ({"path": {"points_m": [[0.0, 0.0, 0.0], [0.001, -0.014, 0.001],
+                                [0.003, -0.028, 0.003]]}},
+         ["body", "actuation", "source"], "3-D coil designs are not available yet"),
     ],
-    ids=["magnets", "validate", "robustness", "refine_on_rod"],
+    ids=["magnets", "validate", "robustness", "refine_on_rod", "3-D"],
 )
 def test_what_is_not_designed_yet_is_a_422_saying_so(
     client: TestClient, change: dict[str, Any], loc: list[Any], sentence: str
