@@ -211,6 +211,10 @@ class DesignResult:
     shapes the *predicted* equilibria along the insertion (forward simulation).
     tentacle: the chain that predicted ``shapes`` (its resolution and stiffness rule), which
     is not the request's after ``refine_on_rod``; desired_* are at that resolution too.
+    With a field source other than the uniform field (DESIGN §9): commands (n, n_cmd) the
+    source's commands per step (coil currents [A]; row k-1 at step k), ``fields`` the field
+    at the tip link's centre per step and every shape's ``field_at_links``; commands is None
+    for the uniform field.
     """
 
     status: DesignStatus
@@ -240,6 +244,7 @@ class DesignResult:
     # parts of the method not run on this problem, each "<part>: <why>" (diagnostics: in
     # 3-D the planar-only full-space phase and certificate)
     skipped: tuple[str, ...] = ()
+    commands: FloatArray | None = None  # (n, n_cmd) per step, with a non-uniform source
 
     @property
     def success(self) -> bool:
