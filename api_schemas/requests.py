@@ -39,7 +39,7 @@ from ._base import (
     check_positions,
     not_metres,
 )
-from .actuators import FieldSource, PoseChangeSpec, UniformSource
+from .actuators import FieldSource, PoseChangeSpec, Position3, UniformSource
 
 MAX_SEGMENTS = 64  # segments per tentacle (the dense per-step algebra stops being interactive)
 MAX_LINKS_PER_SEGMENT = 16
@@ -606,6 +606,83 @@ class ActuationSpec(RequestModel):
         return self
 
 
+class SimulationActuationSpec(RequestModel):
+    """What makes the field of a simulation (DESIGN.md §9): ``source`` as in a design's
+    ``actuation.source``. With a source other than uniform the request gives its commands
+    per step (``actuation_commands``) instead of ``fields_t``."""
+
+    source: FieldSource = Field(
+        default_factory=UniformSource,
+        description="A homogeneous field (default: fields_t per step), coils or permanent "
+        "magnets (actuation_commands per step), or a built-in actuator by name "
+        "{\"kind\": \"builtin\", \"name\": ...} (GET /v1/actuators); 3-D coordinates [m]",
+    )
+
+
+Current = Annotated[float, Field(ge=-1e6, le=1e6)]
+OrientationQuaternion = Annotated[
+    list[Annotated[float, Field(ge=-1e6, le=1e6)]], Field(min_length=4, max_length=4)
+]
+
+
+class CoilCommandSpec(RequestModel):
+    """The coil currents of one step: the form of a design's ``actuation_commands``."""
+
+    step: Annotated[int, Field(ge=1, description="Insertion step k, 1-based")]
+    currents_a: Annotated[
+        list[Current],
+        Field(min_length=1, max_length=64, description="I_c per coil [A], in the source's order"),
+    ]
+
+
+class MagnetPoseSpec(RequestModel):
+    """One permanent magnet's pose: its centre and orientation (its axis is local +z)."""
+
+    position_m: Position3 = Field(description="Centre of the magnet [m], world frame")
+    orientation: OrientationQuaternion = Field(
+        description="Quaternion [w, x, y, z], body to world (normalised; not zero)"
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> MagnetPoseSpec:
+        if math.hypot(*self.orientation) == 0.0:
+            raise ValueError("orientation must be a non-zero quaternion [w, x, y, z]")
+        return self
+
+
+class MagnetCommandSpec(RequestModel):
+    """The magnet poses of one step: the form of a design's ``actuation_commands``."""
+
+    step: Annotated[int, Field(ge=1, description="Insertion step k, 1-based")]
+    magnets: Annotated[
+        list[MagnetPoseSpec],
+        Field(min_length=1, max_length=8, description="One pose per magnet, the source's order"),
+    ]
+
+
+def _command_kind(value: Any) -> str | None:
+    if isinstance(value, dict):
+        return "magnets" if "magnets" in value else "currents"
+    if isinstance(value, MagnetCommandSpec):
+        return "magnets"
+    if isinstance(value, CoilCommandSpec):
+        return "currents"
+    return None
+
+
+ActuationCommandSpec = Annotated[
+    Annotated[CoilCommandSpec, Tag("currents")] | Annotated[MagnetCommandSpec, Tag("magnets")],
+    Discriminator(
+        _command_kind,
+        custom_error_type="command_kind",
+        custom_error_message=(
+            "a command is {'step', 'currents_a': [...]} (coils) or "
+            "{'step', 'magnets': [{'position_m', 'orientation'}, ...]} (permanent magnets)"
+        ),
+    ),
+]
+
+
 class SolverSpec(RequestModel):
     """SCP settings. The server may cap starts, iterations and the time limit."""
 
@@ -890,20 +967,33 @@ class DesignRequest(RequestModel):
 class SimulationRequest(RequestModel):
     """``POST /v1/simulations``: the forward problem only.
 
-    Given the magnetisation and one field per insertion step, predict the equilibrium shapes
-    along the insertion (with stability, snap-through and clearances). With a ``path`` the
-    response also compares them with the desired shapes (docs/metrics.md).
+    Given the magnetisation and one field per insertion step (or, with a coil or magnet
+    ``actuation.source``, one command per step), predict the equilibrium shapes along the
+    insertion (with stability, snap-through and clearances). With a ``path`` the response
+    also compares them with the desired shapes (docs/metrics.md).
     """
 
     magnetization: GivenMagnetization
     fields_t: Annotated[
-        list[FieldVector],
+        list[FieldVector] | None,
         Field(
             min_length=1,
             max_length=MAX_SEGMENTS,
-            description="B(k) [T] in the world frame, one per step k = 1..n (this fixes n)",
+            description="B(k) [T] in the world frame, one per step k = 1..n (this fixes n); "
+            "with a uniform (default) actuation.source only",
         ),
-    ]
+    ] = None
+    actuation: SimulationActuationSpec = SimulationActuationSpec()
+    actuation_commands: Annotated[
+        list[ActuationCommandSpec] | None,
+        Field(
+            min_length=1,
+            max_length=MAX_SEGMENTS,
+            description="With a coil, magnet or built-in actuation.source: its command per "
+            "step k = 1..n in order (this fixes n), as a design's actuation_commands: "
+            "{'step', 'currents_a'} or {'step', 'magnets': [{'position_m', 'orientation'}]}",
+        ),
+    ] = None
     tentacle: TentacleSpec = TentacleSpec()
     environment: EnvironmentSpec = EnvironmentSpec()
     obstacles: Annotated[list[ObstacleSpec], Field(max_length=MAX_OBSTACLES)] = Field(
@@ -927,12 +1017,69 @@ class SimulationRequest(RequestModel):
             groups.append(
                 (("magnetization", "vectors_a_m2"), request.magnetization.vectors_a_m2, True)
             )
-        groups.append((("fields_t",), request.fields_t, True))
+        if request.fields_t is not None:
+            groups.append((("fields_t",), request.fields_t, True))
         groups += _obstacle_vectors(request.obstacles)
         if isinstance(request.path, PointsPath):
             groups.append((("path", "points_m"), request.path.points_m, True))
         dim = resolve_dimension(groups, request.obstacles, request.environment, request.path)
         return _with_environment(request, dim)
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _fields_or_commands(
+        cls, data: Any, handler: ModelWrapValidatorHandler[SimulationRequest]
+    ) -> SimulationRequest:
+        """fields_t with a uniform source, actuation_commands (steps 1..n) with any other."""
+        request = handler(data)
+        kind = request.actuation.source.kind
+        if kind == "uniform":
+            if request.actuation_commands is not None:
+                raise _located(
+                    ("actuation_commands",), "commands_without_source",
+                    "actuation_commands are the commands of a coil or magnet "
+                    "actuation.source; with the uniform field (no actuation.source) give "
+                    "fields_t, one field per step",
+                    None,
+                )
+            if request.fields_t is None:
+                raise _located(
+                    ("fields_t",), "missing",
+                    "fields_t is required: one field [T] per step (or give an "
+                    "actuation.source and its actuation_commands)",
+                    None,
+                )
+            return request
+        if request.fields_t is not None:
+            raise _located(
+                ("fields_t",), "fields_with_source",
+                f"actuation.source is {kind!r}, whose field is not uniform: give its commands "
+                "per step as actuation_commands instead of fields_t (currents_a for coils, "
+                "magnet poses for permanent magnets)",
+                None,
+            )
+        if request.actuation_commands is None:
+            raise _located(
+                ("actuation_commands",), "missing",
+                f"actuation.source is {kind!r}: give its commands per step as "
+                "actuation_commands [{'step': 1, ...}, ...]",
+                None,
+            )
+        for i, command in enumerate(request.actuation_commands):
+            if command.step != i + 1:
+                raise _located(
+                    ("actuation_commands", i, "step"), "step_order",
+                    f"actuation_commands[{i}] has step {command.step}; the commands are one "
+                    f"per step in order, so it must be step {i + 1}",
+                    command.step,
+                )
+        return request
+
+    @property
+    def n_steps(self) -> int:
+        """n: the number of fields (uniform field) or of commands."""
+        rows = self.fields_t if self.fields_t is not None else self.actuation_commands
+        return len(rows or ())
 
     @property
     def dimension(self) -> int:
@@ -941,10 +1088,13 @@ class SimulationRequest(RequestModel):
 
     @model_validator(mode="after")
     def _check_counts(self) -> SimulationRequest:
-        n = len(self.fields_t)
+        n = self.n_steps
+        what = "fields" if self.fields_t is not None else "actuation_commands"
+        if n == 0:
+            return self  # neither given: _fields_or_commands says which is due
         if self.tentacle.n_segments is not None and self.tentacle.n_segments != n:
             raise ValueError(
-                f"tentacle.n_segments = {self.tentacle.n_segments} but {n} fields were given "
+                f"tentacle.n_segments = {self.tentacle.n_segments} but {n} {what} were given "
                 "(one per insertion step)"
             )
         if self.tentacle.links_per_segment * n > MAX_LINKS:
@@ -955,6 +1105,6 @@ class SimulationRequest(RequestModel):
         ):
             raise ValueError(
                 "magnetization.vectors_a_m2 needs one vector per segment "
-                f"({len(self.magnetization.vectors_a_m2)} given, {n} fields)"
+                f"({len(self.magnetization.vectors_a_m2)} given, {n} {what})"
             )
         return self

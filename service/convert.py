@@ -33,6 +33,7 @@ from api_schemas import (
     CandidateFault,
     CandidateSummary,
     CoilCommand,
+    CoilCommandSpec,
     CoilsSource,
     Contact,
     DesignRequest,
@@ -48,6 +49,7 @@ from api_schemas import (
     LoopCoilSpec,
     LumenObstacle,
     MagnetCommand,
+    MagnetCommandSpec,
     MagnetPose,
     MagnetSpec,
     MeshObstacle,
@@ -558,6 +560,12 @@ def planar_source_warning(
     force_n = getattr(result, "out_of_plane_force_n", None)
     if field_t is None and source is not None:
         field_t, force_n = _out_of_plane(result, environment, source)
+    return out_of_plane_warning(field_t, force_n)
+
+
+def out_of_plane_warning(field_t: float | None, force_n: float | None) -> str:
+    """§9's warning of a planar request with a non-uniform source, with the largest
+    out-of-plane field [T] and force [N] on a link (None: not known)."""
     text = (
         "a planar request with a non-uniform actuation.source is solved in the plane z = 0, "
         "with the in-plane components of the field and its gradient"
@@ -760,10 +768,11 @@ class SimulationJob:
     tentacle: Tentacle
     environment: AnyEnvironment  # SpatialEnvironment: the 3-D insertion
     magnetization: FloatArray  # (n, dim) [A m^2], body frame, row 0 = segment 1 (tip)
-    fields: FloatArray  # (n, dim) [T], row k-1 at step k
+    fields: FloatArray  # (n, dim) [T], row k-1 at step k; with a source (n, n_cmd) commands
     obstacles: tuple[object, ...]
     desired: DesiredPath | None
     tolerances: Tolerances | None = None  # with them, the robustness report is computed too
+    source: field_sources.Source | None = None  # None: uniform (fields are the fields)
 
 
 def to_simulation(
@@ -780,9 +789,10 @@ def _to_simulation(
     request: SimulationRequest, *, max_segments: int, max_links: int
 ) -> SimulationJob:
     check_planar_only(request)
-    n = len(request.fields_t)
+    n = request.n_steps
     if n > max_segments:
-        raise _limit(("fields_t",), f"at most {max_segments} steps on this server")
+        rows = "fields_t" if request.fields_t is not None else "actuation_commands"
+        raise _limit((rows,), f"at most {max_segments} steps on this server")
     if n * request.tentacle.links_per_segment > max_links:
         raise _limit(("tentacle", "links_per_segment"), f"at most {max_links} links on this server")
     environment = to_environment(request.environment)
@@ -798,15 +808,116 @@ def _to_simulation(
     else:
         mu = np.asarray(request.magnetization.vectors_a_m2, dtype=np.float64)
         check_moments(mu, tentacle)
+    source = to_source(request.actuation.source)
+    if source is not None and request.robustness is not None:
+        raise ProblemError(
+            "the robustness report (sampled tolerances) is available for the uniform field "
+            "only in this version; leave out 'robustness' with a coil or magnet "
+            "actuation.source",
+            ("robustness",),
+        )
+    rows = (
+        np.asarray(request.fields_t, dtype=np.float64)
+        if source is None
+        else to_command_rows(request.actuation_commands or [], source)
+    )
     return SimulationJob(
         tentacle=tentacle,
         environment=environment,
         magnetization=mu,
-        fields=np.asarray(request.fields_t, dtype=np.float64),
+        fields=rows,
         obstacles=to_obstacles(request.obstacles, request.dimension),
         desired=desired,
         tolerances=to_tolerances(request.robustness),
+        source=source,
     )
+
+
+def to_command_rows(
+    commands: Sequence[CoilCommandSpec | MagnetCommandSpec], source: field_sources.Source
+) -> FloatArray:
+    """The commands (n, n_cmd) of ``actuation_commands`` for ``source`` (forward.insert's
+    rows): currents [A] per coil, or per magnet [x, y, z, qw, qx, qy, qz] flattened.
+
+    Raises ProblemError located at the first command that does not fit the source: a wrong
+    kind or count, a current over max_current_a, a power over max_power_w, a magnet centre
+    outside its workspace box."""
+    out: list[FloatArray] = []
+    if isinstance(source, field_sources.Coils):
+        C = source.n_coils
+        for i, cmd in enumerate(commands):
+            where = ("actuation_commands", i)
+            if not isinstance(cmd, CoilCommandSpec):
+                raise ProblemError(
+                    f"actuation_commands[{i}] (step {cmd.step}) gives magnet poses, but "
+                    "actuation.source is coils: give {'step', 'currents_a': [...]}",
+                    where,
+                )
+            current = np.asarray(cmd.currents_a, dtype=np.float64)
+            if len(current) != C:
+                raise ProblemError(
+                    f"actuation_commands[{i}].currents_a (step {cmd.step}) has "
+                    f"{len(current)} currents; the source has {C} coils (one current each, "
+                    "in the source's order)",
+                    (*where, "currents_a"),
+                )
+            limit = source.max_current_a
+            if limit is not None and np.any(np.abs(current) > limit):
+                c = int(np.argmax(np.abs(current)))
+                raise ProblemError(
+                    f"actuation_commands[{i}].currents_a[{c}] (step {cmd.step}) = "
+                    f"{current[c]:.6g} A exceeds actuation.source.max_current_a = {limit:g} A",
+                    (*where, "currents_a", c),
+                )
+            if source.max_power_w is not None:
+                power = source.power_w(current)
+                if power > source.max_power_w:
+                    raise ProblemError(
+                        f"actuation_commands[{i}].currents_a (step {cmd.step}) dissipate "
+                        f"{power:.6g} W (sum_c R_c I_c^2), more than "
+                        f"actuation.source.max_power_w = {source.max_power_w:g} W",
+                        (*where, "currents_a"),
+                    )
+            out.append(current)
+    elif isinstance(source, field_sources.PermanentMagnets):
+        M = source.n_magnets
+        for i, cmd in enumerate(commands):
+            where = ("actuation_commands", i)
+            if not isinstance(cmd, MagnetCommandSpec):
+                raise ProblemError(
+                    f"actuation_commands[{i}] (step {cmd.step}) gives currents, but "
+                    "actuation.source is permanent_magnets: give {'step', 'magnets': "
+                    "[{'position_m', 'orientation'}, ...]}",
+                    where,
+                )
+            if len(cmd.magnets) != M:
+                raise ProblemError(
+                    f"actuation_commands[{i}].magnets (step {cmd.step}) has "
+                    f"{len(cmd.magnets)} poses; the source has {M} magnets (one pose each, "
+                    "in the source's order)",
+                    (*where, "magnets"),
+                )
+            for k, (pose, magnet) in enumerate(zip(cmd.magnets, source.magnets, strict=True)):
+                lo, hi = magnet.workspace_min_m, magnet.workspace_max_m
+                p = np.asarray(pose.position_m, dtype=np.float64)
+                if lo is not None and hi is not None and (
+                    np.any(p < np.asarray(lo)) or np.any(p > np.asarray(hi))
+                ):
+                    raise ProblemError(
+                        f"actuation_commands[{i}].magnets[{k}].position_m (step {cmd.step}) "
+                        f"= {list(pose.position_m)} m lies outside magnet {k}'s workspace box "
+                        f"min_m {list(lo)}, max_m {list(hi)}",
+                        (*where, "magnets", k, "position_m"),
+                    )
+            out.append(
+                np.array([[*pose.position_m, *pose.orientation] for pose in cmd.magnets])
+            )
+    else:
+        raise ProblemError(
+            f"actuation.source of type {type(source).__name__} takes no actuation_commands",
+            ("actuation", "source"),
+        )
+    return np.asarray(out, dtype=np.float64)
 
 
 # ---------------------------------------------------------------------------- outputs
@@ -1109,9 +1220,15 @@ def to_simulation_response(
     warnings: Sequence[str],
     robustness: SolverRobustnessReport | None = None,
 ) -> SimulationResponse:
+    if job.source is not None:
+        # §9: with a source, fields[].vector_t is the field at the tip link's centre (the
+        # last link in position order)
+        fields = np.array([np.asarray(s.field_at_links)[-1] for s in shapes])
+    else:
+        fields = job.fields
     return SimulationResponse(
         magnetization=to_magnetization(job.magnetization, job.environment),
-        fields=to_fields(job.fields),
+        fields=to_fields(fields),
         shapes=[to_shape(s) for s in shapes],
         desired=(
             to_desired_shape(job.desired.joint_angles, job.desired.points)

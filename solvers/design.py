@@ -930,10 +930,17 @@ def simulate_design(
     desired: DesiredPath | None = None,
     *,
     min_clearance: float = 0.0,
+    source: object | None = None,
 ) -> tuple[tuple[Shape, ...], Metrics | None, list[str]]:
-    """Forward only: shapes, metrics (when a desired path is given) and warnings."""
+    """Forward only: shapes, metrics (when a desired path is given) and warnings.
+
+    ``source``: None (uniform: ``fields`` are the fields) or a solvers.sources Source whose
+    commands per step are the rows of ``fields`` (forward.insert); the shapes then carry
+    ``field_at_links``. The paper's residual at the desired shapes is defined for the uniform
+    field only: with a non-uniform source the metrics' residual_norm is NaN."""
     shapes = insert(
-        tentacle, environment, magnetization, fields, obstacles, min_clearance=min_clearance
+        tentacle, environment, magnetization, fields, obstacles, min_clearance=min_clearance,
+        source=source,
     ).shapes
     metrics = None
     if desired is not None:
@@ -941,7 +948,8 @@ def simulate_design(
             raise ProblemError(
                 "the path and the tentacle have different numbers of links", ("path",)
             )
-        res = float(
+        nonuniform = shapes[-1].field_at_links is not None
+        res = math.nan if nonuniform else float(
             np.linalg.norm(paper_residual(tentacle, environment, desired, magnetization, fields))
         )
         metrics = compute_metrics(shapes, desired, tentacle, res)
