@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from service.convert import SimulationJob, is_spatial, out_of_plane_warning
+from service.convert import SimulationJob, simulation_source_warnings
 from solvers.design import design, simulate_design
 from solvers.errors import OutOfTime, ProblemError, SubproblemSolveError
 from solvers.problem import DesignOptions, DesignProblem
@@ -149,14 +149,7 @@ def run_simulation(
             job.desired,
             source=job.source,
         )
-        if job.source is not None and not is_spatial(job.environment):
-            from solvers import fieldload  # with a source only (it loads magpylib)
-
-            bz, fz = fieldload.out_of_plane(
-                job.tentacle, job.environment, job.magnetization, job.source, job.fields,
-                shapes,
-            )
-            warnings = [*warnings, out_of_plane_warning(bz, fz)]
+        warnings = [*warnings, *simulation_source_warnings(job, shapes)]
         report = None
         if job.tolerances is not None:
             report = robustness_report(

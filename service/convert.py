@@ -578,6 +578,19 @@ def out_of_plane_warning(field_t: float | None, force_n: float | None) -> str:
     )
 
 
+def simulation_source_warnings(job: SimulationJob, shapes: Sequence[Shape]) -> list[str]:
+    """§9's out-of-plane warning of a planar simulation with a non-uniform source (none in
+    3-D or with the uniform field)."""
+    if job.source is None or is_spatial(job.environment):
+        return []
+    from solvers import fieldload  # with a source only (it loads magpylib)
+
+    bz, fz = fieldload.out_of_plane(
+        job.tentacle, job.environment, job.magnetization, job.source, job.fields, tuple(shapes)
+    )
+    return [out_of_plane_warning(bz, fz)]
+
+
 def check_planar_only(request: DesignRequest | SimulationRequest) -> None:
     """Raise ProblemError for what the solvers answer in the plane only (a clear 422 rather
     than a shape error from deep inside): the robustness report."""

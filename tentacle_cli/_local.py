@@ -108,8 +108,9 @@ class Local:
             job = convert.to_simulation(request, max_segments=MAX_SEGMENTS)
             shapes, metrics, warnings = simulate_design(
                 job.tentacle, job.environment, job.magnetization, job.fields, job.obstacles,
-                job.desired,
+                job.desired, source=job.source,
             )
+            warnings = [*warnings, *convert.simulation_source_warnings(job, shapes)]
             report = (
                 robustness_report(job.tentacle, job.environment, job.magnetization, job.fields,
                                   job.tolerances, obstacles=job.obstacles, desired=job.desired)

@@ -186,3 +186,16 @@ def test_uniform_simulation_is_unchanged_and_commands_need_a_source(client: Test
     problem = problem_of(client.post("/v1/simulations", json={
         "magnetization": {"mode": "axial"}, "actuation_commands": coil_commands(CURRENTS)}))
     assert ["body", "actuation_commands"] in located(problem)
+
+
+def test_local_cli_simulation_gives_the_services_answer(client: TestClient) -> None:
+    from tentacle_cli._local import Local
+
+    request = body(coil_source(), coil_commands(CURRENTS))
+    local = Local().simulate(request)
+    served = SimulationResponse.model_validate_json(
+        client.post("/v1/simulations", json=request).content)
+    assert local.warnings == served.warnings
+    for a, b in zip(local.shapes, served.shapes, strict=True):
+        np.testing.assert_allclose(a.field_at_links_t, b.field_at_links_t, rtol=1e-12)
+        np.testing.assert_allclose(a.points_m, b.points_m, rtol=0, atol=1e-12)
