@@ -199,3 +199,45 @@ def test_local_cli_simulation_gives_the_services_answer(client: TestClient) -> N
     for a, b in zip(local.shapes, served.shapes, strict=True):
         np.testing.assert_allclose(a.field_at_links_t, b.field_at_links_t, rtol=1e-12)
         np.testing.assert_allclose(a.points_m, b.points_m, rtol=0, atol=1e-12)
+
+
+def test_3d_coil_simulation_fields_match_magpylib_without_the_planar_warning(
+    client: TestClient,
+) -> None:
+    request = body(coil_source(), coil_commands(CURRENTS))
+    request["magnetization"] = {"mode": "fixed",
+                                "vectors_a_m2": [[0.0, -0.002, 0.001], [0.001, 0.0, 0.0]]}
+    r = client.post("/v1/simulations", json=request)
+    assert r.status_code == 200, r.text
+    sim = SimulationResponse.model_validate_json(r.content)
+    assert not any("plane z = 0" in w for w in sim.warnings)
+    for shape, currents in zip(sim.shapes, CURRENTS, strict=True):
+        p = np.asarray(shape.points_m)
+        assert p.shape[1] == 3 and shape.frames is not None
+        centres = 0.5 * (p[1:] + p[:-1])
+        expected = magpylib_field(centres, currents)
+        got = np.asarray(shape.field_at_links_t)
+        scale = np.linalg.norm(expected, axis=1)
+        assert np.all(np.linalg.norm(got - expected, axis=1) <= 0.01 * scale)
+
+
+def test_builtin_dual_magnet_poses_posted_back(client: TestClient) -> None:
+    from solvers import actuators
+
+    home = actuators.home_commands()["dual_magnet"]
+    commands = [
+        {"step": k + 1, "magnets": [{"position_m": list(row[:3]), "orientation": list(row[3:])}
+                                    for row in home]}
+        for k in range(2)
+    ]
+    r = client.post("/v1/simulations",
+                    json=body({"kind": "builtin", "name": "dual_magnet"}, commands))
+    assert r.status_code == 200, r.text
+    sim = SimulationResponse.model_validate_json(r.content)
+    _, source = actuators.builtin()["dual_magnet"]
+    for shape, field in zip(sim.shapes, sim.fields, strict=True):
+        p = np.asarray(shape.points_m)
+        centres = np.column_stack([0.5 * (p[1:] + p[:-1]), np.zeros(len(p) - 1)])
+        expected = source.at(home, centres, curvature=False).field_t[:, :2]
+        np.testing.assert_allclose(shape.field_at_links_t, expected, rtol=1e-9)
+        np.testing.assert_allclose(field.vector_t, expected[-1], rtol=1e-9)
