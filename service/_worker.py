@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from service.convert import SimulationJob
+from service.convert import SimulationJob, simulation_source_warnings
 from solvers.design import design, simulate_design
 from solvers.errors import OutOfTime, ProblemError, SubproblemSolveError
 from solvers.problem import DesignOptions, DesignProblem
@@ -147,7 +147,9 @@ def run_simulation(
             job.fields,
             job.obstacles,
             job.desired,
+            source=job.source,
         )
+        warnings = [*warnings, *simulation_source_warnings(job, shapes)]
         report = None
         if job.tolerances is not None:
             report = robustness_report(
