@@ -22,7 +22,10 @@ position-indexed; 3-D rows are the three joint-local components of every joint t
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cvxpy as cp
 import numpy as np
@@ -32,8 +35,12 @@ from .errors import ProblemError
 from .fieldload import PlanarFieldLoad, SpatialFieldLoad, _lever_weights
 from .model import Environment, FloatArray, Tentacle, perp, suffix_sum
 from .path import DesiredPath
-from .sources import BoxLimit, Coils, ConeLimit, Uniform
+from .sources import BoxLimit, Coils, ConeLimit, Source, Uniform
 from .spatial import SpatialChain, SpatialEnvironment, hat
+
+if TYPE_CHECKING:
+    from .problem import DesignOptions, DesignProblem
+    from .result import Assessment, DesignResult, Metrics, Shape
 
 __all__ = [
     "CANDIDATES",
@@ -353,12 +360,19 @@ def _design_moments(
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CommandDesign:
     """mu (n, dim) [A m^2], commands (n, C), residual_norm [-] (||torques / k_ref|| at the
-    desired shapes), history: residual norm after each round."""
+    desired shapes), history: residual norm after each round; timed_out: the alternation
+    stopped at its deadline before its last round (the best round run is returned)."""
 
     magnetization: FloatArray
     commands: FloatArray
     residual_norm: float
     history: tuple[float, ...]
+    timed_out: bool = False
+
+
+def _late(deadline: float | None) -> bool:
+    """The deadline (a time.perf_counter() instant) has passed."""
+    return deadline is not None and time.perf_counter() >= deadline
 
 
 def co_design(
@@ -371,35 +385,51 @@ def co_design(
     regularization: float = 1e-6,
     stability_margin: float = 0.05,
     smoothing: float = 0.0,
+    deadline: float | None = None,
 ) -> CommandDesign:
     """Alternate the convex current design (mu fixed) and moment design (currents fixed),
     keeping ``|mu_s| = C`` (the moments are scaled back onto the fabrication constraint
     after each moment step, and the currents re-designed for them). With
     ``fixed_magnetization`` only the currents are designed (the tip-driven baseline's
-    counterpart). Every round's currents keep every limit."""
+    counterpart). Every round's currents keep every limit. ``deadline`` (a
+    time.perf_counter() instant): no round starts after it (the first current design always
+    runs); the best complete round is returned, with ``timed_out`` set."""
     C_mag = model.tentacle.moment_magnitude
     mu = np.asarray(mu0, dtype=np.float64)
-    kw = {
-        "max_field_t": max_field_t,
-        "regularization": regularization,
-        "stability_margin": stability_margin,
-        "smoothing": smoothing,
-    }
-    currents = design_currents(model, mu, **kw)  # type: ignore[arg-type]
+
+    def currents_for(m: FloatArray) -> FloatArray:
+        return design_currents(
+            model,
+            m,
+            max_field_t=max_field_t,
+            regularization=regularization,
+            stability_margin=stability_margin,
+            smoothing=smoothing,
+        )
+
+    currents = currents_for(mu)
     history = [float(np.linalg.norm(model.residual(mu, currents)))]
     best = (history[0], mu, currents)
+    timed_out = False
     for _ in range(0 if fixed_magnetization else rounds):
+        if _late(deadline):
+            timed_out = True
+            break
         mu_new = _design_moments(model, currents, C_mag, stability_margin)
         norms = np.linalg.norm(mu_new, axis=1, keepdims=True)
         mu_new = np.where(norms > 0, mu_new * (C_mag / np.maximum(norms, 1e-300)), mu)
-        currents_new = design_currents(model, mu_new, **kw)  # type: ignore[arg-type]
+        currents_new = currents_for(mu_new)
         rn = float(np.linalg.norm(model.residual(mu_new, currents_new)))
         history.append(rn)
         if rn < best[0]:
             best = (rn, mu_new, currents_new)
         mu, currents = mu_new, currents_new
     return CommandDesign(
-        magnetization=best[1], commands=best[2], residual_norm=best[0], history=tuple(history)
+        magnetization=best[1],
+        commands=best[2],
+        residual_norm=best[0],
+        history=tuple(history),
+        timed_out=timed_out,
     )
 
 
@@ -438,18 +468,22 @@ class CoilDesign:
     tip link's centre per step (DESIGN §9); shapes: the forward insertion in the source's
     field (with field_at_links); metrics, assessment as for a uniform design (the field
     limit at every link centre); candidates: (label, shape_rms [m], admissible) of every
-    candidate tried; selected: the winner's label; solve_time_s [s]."""
+    candidate tried; selected: the winner's label; solve_time_s [s]. timed_out: work the
+    design meant to do (candidates, alternation rounds, refinement rounds) was left out at
+    its deadline; ``cut`` then says what, in words ("" otherwise)."""
 
     magnetization: FloatArray
     commands: FloatArray
     fields: FloatArray
-    shapes: tuple
-    metrics: object
-    assessment: object
+    shapes: tuple[Shape, ...]
+    metrics: Metrics
+    assessment: Assessment
     candidates: tuple[tuple[str, float, bool], ...]
     selected: str
     residual_norm: float
     solve_time_s: float
+    timed_out: bool = False
+    cut: str = ""
 
 
 def design_coils(
@@ -467,6 +501,7 @@ def design_coils(
     candidates: tuple[tuple[float, float], ...] = CANDIDATES,
     uniform_design: tuple[FloatArray, FloatArray] | None = None,
     refine: int = 6,
+    deadline: float | None = None,
 ) -> CoilDesign:
     """Co-design the magnetisation and the commands per step (`co_design`) for each
     candidate setting, insert each result in the source's field (forward.insert) and keep the
@@ -476,9 +511,13 @@ def design_coils(
     start from: it is realised by the coils (`fit_fields`) as one more candidate, and its mu
     starts the co-design in place of ``mu0``. ``refine``: Gauss-Newton rounds on the reached
     shapes over the currents of the winner (`refine_reached`, planar coils; 0 skips it),
-    reported in ``candidates`` as "refined"."""
-    import time
+    reported in ``candidates`` as "refined".
 
+    ``deadline`` (a time.perf_counter() instant, None: none): no candidate, alternation
+    round or refinement round starts after it; the first candidate always runs (there is
+    nothing to return without it). Every candidate kept is inserted and assessed before it
+    can win, so the result's shapes are always its commands' insertion; ``timed_out`` and
+    ``cut`` say what was left out."""
     from .assessment import assess
     from .fieldload import strongest_link_fields
     from .forward import insert
@@ -492,33 +531,13 @@ def design_coils(
             mu0 = np.tile(tentacle.moment_magnitude * environment.e_ins, (tentacle.n_segments, 1))
         else:
             mu0 = axial_magnetization(tentacle, environment)
-    tried = []
+    tried: list[tuple[str, float, bool]] = []
     best = None
-    runs: list[tuple[str, CommandDesign]] = []
-    if uniform_design is not None:
-        mu_u = np.asarray(uniform_design[0], dtype=np.float64)
-        cmd_u = fit_fields(model, np.asarray(uniform_design[1]), max_field_t=max_field_t)
-        rn = float(np.linalg.norm(model.residual(mu_u, cmd_u)))
-        runs.append(
-            (
-                "the uniform design realised",
-                CommandDesign(magnetization=mu_u, commands=cmd_u, residual_norm=rn, history=()),
-            )
-        )
-        mu0 = mu_u
-    for margin, smoothing in candidates:
-        label = f"margin {margin:g}, smoothing {smoothing:g}"
-        d = co_design(
-            model,
-            mu0,
-            max_field_t=max_field_t,
-            rounds=rounds,
-            stability_margin=margin,
-            smoothing=smoothing,
-            fixed_magnetization=fixed_magnetization,
-        )
-        runs.append((label, d))
-    for label, d in runs:
+    cut: list[str] = []
+
+    def evaluate(label: str, d: CommandDesign) -> None:
+        """Insert d's commands, assess the reached shapes, keep d if it ranks first."""
+        nonlocal best
         if isinstance(source, Uniform):
             ins = insert(
                 tentacle,
@@ -554,47 +573,76 @@ def design_coils(
         key = (not a.admissible, metrics.shape_rms)
         if best is None or key < best[0]:
             best = (key, label, d, ins, metrics, a)
+
+    # each candidate is evaluated as soon as it is designed (the same order, so the same
+    # ranking, as designing all first): at the deadline every candidate kept is assessed
+    if uniform_design is not None:
+        mu_u = np.asarray(uniform_design[0], dtype=np.float64)
+        cmd_u = fit_fields(model, np.asarray(uniform_design[1]), max_field_t=max_field_t)
+        rn = float(np.linalg.norm(model.residual(mu_u, cmd_u)))
+        evaluate(
+            "the uniform design realised",
+            CommandDesign(magnetization=mu_u, commands=cmd_u, residual_norm=rn, history=()),
+        )
+        mu0 = mu_u
+    for i, (margin, smoothing) in enumerate(candidates):
+        if best is not None and _late(deadline):
+            cut.append(f"{len(candidates) - i} of {len(candidates)} candidate settings not tried")
+            break
+        label = f"margin {margin:g}, smoothing {smoothing:g}"
+        d = co_design(
+            model,
+            mu0,
+            max_field_t=max_field_t,
+            rounds=rounds,
+            stability_margin=margin,
+            smoothing=smoothing,
+            fixed_magnetization=fixed_magnetization,
+            deadline=deadline,
+        )
+        if d.timed_out:
+            cut.append(f"{label}: {len(d.history) - 1} of {rounds} alternation rounds")
+        evaluate(label, d)
     assert best is not None
     _, label, d, ins, metrics, a = best
     if refine > 0 and isinstance(source, Coils) and not isinstance(environment, SpatialEnvironment):
-        cmds, _, _ = refine_reached(
-            tentacle,
-            environment,
-            desired,
-            source,
-            d.magnetization,
-            d.commands,
-            max_field_t=max_field_t,
-            obstacles=tuple(obstacles),
-            min_clearance=min_clearance,
-            iterations=refine,
-        )
-        if not np.array_equal(cmds, d.commands):
-            ins = insert(
+        if _late(deadline):
+            cut.append("the refinement on the reached shapes not run")
+        else:
+            cmds, _, history, ins_r, refine_cut = _refine_reached(
                 tentacle,
                 environment,
+                desired,
+                source,
                 d.magnetization,
-                cmds,
-                tuple(obstacles),
+                d.commands,
+                max_field_t=max_field_t,
+                obstacles=tuple(obstacles),
                 min_clearance=min_clearance,
-                source=source,
+                iterations=refine,
+                deadline=deadline,
             )
-            rn = float(np.linalg.norm(model.residual(d.magnetization, cmds)))
-            d = CommandDesign(
-                magnetization=d.magnetization, commands=cmds, residual_norm=rn, history=()
-            )
-            metrics = compute_metrics(ins.shapes, desired, tentacle, rn * model.k_ref)
-            a = assess(
-                ins.shapes,
-                strongest_link_fields(ins.shapes),
-                metrics,
-                max_field=max_field_t,
-                min_clearance=min_clearance,
-                has_obstacles=bool(obstacles),
-                radius=tentacle.radius,
-            )
-            label = f"{label}, refined"
-            tried.append((label, float(metrics.shape_rms), bool(a.admissible)))
+            if refine_cut:
+                cut.append(f"the refinement: {len(history) - 1} of {refine} rounds")
+            if not np.array_equal(cmds, d.commands):
+                # ins_r: the insertion of exactly these commands (refine_reached's own run)
+                ins = ins_r
+                rn = float(np.linalg.norm(model.residual(d.magnetization, cmds)))
+                d = CommandDesign(
+                    magnetization=d.magnetization, commands=cmds, residual_norm=rn, history=()
+                )
+                metrics = compute_metrics(ins.shapes, desired, tentacle, rn * model.k_ref)
+                a = assess(
+                    ins.shapes,
+                    strongest_link_fields(ins.shapes),
+                    metrics,
+                    max_field=max_field_t,
+                    min_clearance=min_clearance,
+                    has_obstacles=bool(obstacles),
+                    radius=tentacle.radius,
+                )
+                label = f"{label}, refined"
+                tried.append((label, float(metrics.shape_rms), bool(a.admissible)))
     if isinstance(source, Uniform):
         tip_fields = d.commands[:, : model.dim]
     else:
@@ -610,6 +658,8 @@ def design_coils(
         selected=label,
         residual_norm=d.residual_norm,
         solve_time_s=time.perf_counter() - t0,
+        timed_out=bool(cut),
+        cut="; ".join(cut),
     )
 
 
@@ -626,6 +676,7 @@ def refine_reached(
     min_clearance: float = 0.0,
     iterations: int = 6,
     trust_a: float | None = None,
+    deadline: float | None = None,
 ) -> tuple[FloatArray, float, tuple[float, ...]]:
     """Gauss-Newton on the reached shapes over the currents, mu fixed (planar).
 
@@ -636,8 +687,44 @@ def refine_reached(
     source's limits and the field cones at the reached centres, a trust region
     ``|dI| <= trust_a``. A round is kept when the re-run insertion's full-shape RMS drops and
     it stays admissible (assessment.assess with the field limit at every link centre and
-    the obstacles' clearance) where it was; otherwise the trust region halves. Returns
-    (commands, full-shape RMS [m], the RMS history)."""
+    the obstacles' clearance) where it was; otherwise the trust region halves. ``deadline``
+    (a time.perf_counter() instant): a round not finished by then is dropped unevaluated and
+    no other starts; the last kept commands are returned. Returns (commands, full-shape RMS
+    [m], the RMS history: one entry more than the rounds run)."""
+    cmds, rms, history, _, _ = _refine_reached(
+        tentacle,
+        environment,
+        desired,
+        source,
+        mu,
+        commands,
+        max_field_t=max_field_t,
+        obstacles=obstacles,
+        min_clearance=min_clearance,
+        iterations=iterations,
+        trust_a=trust_a,
+        deadline=deadline,
+    )
+    return cmds, rms, history
+
+
+def _refine_reached(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: Coils,
+    mu: FloatArray,
+    commands: FloatArray,
+    *,
+    max_field_t: float,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    iterations: int = 6,
+    trust_a: float | None = None,
+    deadline: float | None = None,
+):
+    """`refine_reached`, also returning the insertion of the returned commands and whether
+    the deadline cut rounds: (commands, rms, history, insertion, cut)."""
     from .assessment import assess
     from .fieldload import strongest_link_fields
     from .forward import insert
@@ -674,9 +761,16 @@ def refine_reached(
     cmds = np.array(commands, dtype=np.float64)
     ins, rms, ok = run(cmds)
     history = [rms]
+    cut = False
     for _ in range(iterations):
+        if _late(deadline):
+            cut = True
+            break
         proposal = cmds.copy()
         for st in ins.states:
+            if _late(deadline):
+                cut = True  # a half-built proposal is never evaluated nor kept
+                break
             chain, eq = st.chain, st.equilibrium
             k = len(eq.theta) // L
             theta = eq.theta
@@ -710,6 +804,8 @@ def refine_reached(
             )
             if x.value is not None:
                 proposal[k - 1] = cmds[k - 1] + x.value
+        if cut:
+            break
         ins_new, rms_new, ok_new = run(proposal)
         if rms_new < rms and (ok_new or not ok):
             cmds, ins, rms, ok = proposal, ins_new, rms_new, ok_new
@@ -717,18 +813,18 @@ def refine_reached(
         else:
             trust *= 0.5
             history.append(rms)
-    return cmds, rms, tuple(history)
+    return cmds, rms, tuple(history), ins, cut
 
 
 def design_with_source(
-    problem: object,
-    options: object | None = None,
+    problem: DesignProblem,
+    options: DesignOptions | None = None,
     source: Coils | Uniform | None = None,
     *,
     refine: int = 6,
     candidates: tuple[tuple[float, float], ...] | None = None,
-    progress: object | None = None,
-) -> tuple[object, FloatArray | None]:
+    progress: Callable[[float], None] | None = None,
+) -> tuple[DesignResult, FloatArray | None]:
     """A design request with a coil system: the uniform design (solvers.design.design of the
     same problem without its source), then `design_coils` started from it (its
     magnetisation; its fields realised by the coils).
@@ -737,62 +833,82 @@ def design_with_source(
     the result carries the coil design's magnetization, ``commands`` (the currents per step
     [A]), ``fields`` (the field at the tip link's centre per step, DESIGN §9), shapes (with
     ``field_at_links``), metrics, assessment, ``selected`` and warnings (of those shapes,
-    and one saying how it was designed); status, history, candidates and the baseline are
-    the uniform design's (the baseline: the tip-driven catheter in a uniform field). The
-    uniform design gets half of ``options.time_limit_s``. A None or Uniform source returns
-    design()'s result unchanged and None. Raises ProblemError for what is not designed yet
-    (magnet poses, 3-D coil problems, refine_on_rod with a source)."""
-    import time
+    and one saying how it was designed); history, candidates and the baseline are the
+    uniform design's (the baseline: the tip-driven catheter in a uniform field). The
+    uniform design gets half of ``options.time_limit_s``; the coil design stops at the
+    whole limit, counted from this call's start. The status is the uniform design's, except
+    time_limit (its message saying what was cut) when the uniform design or the coil
+    design was cut by its time limit or the whole took longer than the limit. A None or
+    Uniform source returns design()'s result unchanged and None. Raises ProblemError for
+    what is not designed yet (magnet poses, 3-D coil problems, refine_on_rod with a
+    source)."""
     from dataclasses import replace as _replace
 
     from .design import design
     from .problem import DesignOptions, design_warnings
+    from .result import DesignStatus, status_message
 
     t0 = time.perf_counter()
     p = problem
-    if source is None:
-        source = getattr(p, "source", None)
+    src: Source | None = source if source is not None else p.source
     options = options if options is not None else DesignOptions()
-    inner = _replace(p, source=None, max_pose_change=None)  # type: ignore[type-var]
-    if source is None or isinstance(source, Uniform):
-        return design(inner, options, progress=progress), None  # type: ignore[arg-type]
-    check_source_design(p, options, source)
-    assert isinstance(source, Coils)
+    deadline = t0 + options.time_limit_s
+    inner = _replace(p, source=None, max_pose_change=None)
+    if src is None or isinstance(src, Uniform):
+        return design(inner, options, progress=progress), None
+    check_source_design(p, options, src)
+    assert isinstance(src, Coils)
 
     def share(x: float) -> None:  # the uniform design is the first half of the work
         if progress is not None and x < 1.0:
-            progress(0.5 * x)  # type: ignore[operator]
+            progress(0.5 * x)
 
-    uniform_options = _replace(options, time_limit_s=0.5 * options.time_limit_s)  # type: ignore[type-var]
-    result = design(inner, uniform_options, progress=share)  # type: ignore[arg-type]
+    uniform_options = _replace(options, time_limit_s=0.5 * options.time_limit_s)
+    result = design(inner, uniform_options, progress=share)
     coil = design_coils(
-        p.tentacle,  # type: ignore[attr-defined]
-        p.environment,  # type: ignore[attr-defined]
-        p.desired,  # type: ignore[attr-defined]
-        source,
-        max_field_t=p.max_field,  # type: ignore[attr-defined]
-        obstacles=tuple(p.obstacles),  # type: ignore[attr-defined]
-        min_clearance=p.min_clearance,  # type: ignore[attr-defined]
-        uniform_design=(result.magnetization, result.fields),  # type: ignore[attr-defined]
+        p.tentacle,
+        p.environment,
+        p.desired,
+        src,
+        max_field_t=p.max_field,
+        obstacles=tuple(p.obstacles),
+        min_clearance=p.min_clearance,
+        uniform_design=(result.magnetization, result.fields),
         # "fixed" and "axial": the uniform design's magnetisation, kept (only currents)
-        fixed_magnetization=p.magnetization_mode != "optimize",  # type: ignore[attr-defined]
+        fixed_magnetization=p.magnetization_mode != "optimize",
         refine=refine,
         candidates=CANDIDATES if candidates is None else candidates,
+        deadline=deadline,
     )
     note = (
         f"Designed for the coil system: started from the uniform design "
-        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), "  # type: ignore[attr-defined]
-        f"{coil.selected} ({1e3 * coil.metrics.shape_rms:.3f} mm); fields are the field at "  # type: ignore[attr-defined]
+        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), "
+        f"{coil.selected} ({1e3 * coil.metrics.shape_rms:.3f} mm); fields are the field at "
         "the tip link's centre, every link's field in field_at_links; the baseline and the "
         "candidates are the uniform-field design's."
     )
-    warnings = design_warnings(
-        p,  # type: ignore[arg-type]
-        coil.shapes,
-        stability_margin=options.stability_margin,  # type: ignore[attr-defined]
-    )
+    warnings = design_warnings(p, coil.shapes, stability_margin=options.stability_margin)
+    solve_time = time.perf_counter() - t0
+    status, message = result.status, result.message
+    # cut anywhere, or over its limit at all: the answer depends on the machine's load, so
+    # it is not final (as solvers.design says of a uniform design)
+    why = []
+    if coil.timed_out:
+        why.append(f"the coil design stopped at the time limit ({coil.cut})")
+    if result.status is DesignStatus.TIME_LIMIT:
+        why.append("the uniform design it started from stopped at its share of the time limit")
+    if solve_time > options.time_limit_s and not why:
+        why.append(
+            f"the coil design stopped at the time limit: it ended at {solve_time:.3g} s, past "
+            f"the {options.time_limit_s:.3g} s of solver.time_limit_s"
+        )
+    if why:
+        status = DesignStatus.TIME_LIMIT
+        message = status_message(status, f"{'; '.join(why)}; chose {coil.selected}")
     out = _replace(
-        result,  # type: ignore[type-var]
+        result,
+        status=status,
+        message=message,
         magnetization=coil.magnetization,
         fields=coil.fields,
         commands=coil.commands,
@@ -802,10 +918,10 @@ def design_with_source(
         selected=coil.selected,
         certificate=None,  # its relaxation bounds uniform-field designs only
         warnings=(*warnings, note),
-        solve_time_s=time.perf_counter() - t0,
+        solve_time_s=solve_time,
     )
     if progress is not None:
-        progress(1.0)  # type: ignore[operator]
+        progress(1.0)
     return out, coil.commands
 
 
