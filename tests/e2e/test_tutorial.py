@@ -36,7 +36,8 @@ def test_every_command_of_the_tutorial_works_and_prints_what_it_quotes(
             assert line.strip() in run.stdout, line
     for output in ("request.json", "design.json", "design-with-history.json",
                    "stored-request.json", "result.json", "result-local.json", "figure.png",
-                   "design.png"):
+                   "design.png", "centreline.csv", "lumen.stl", "design3d.json",
+                   "design3d.png"):
         assert (tmp_path / output).stat().st_size > 0, output
     assert "\n201\n" in run.stdout
     assert re.search(r"^\d+ iterations logged$", run.stdout, re.M)
