@@ -72,6 +72,8 @@ def evaluate(R, K, b, B, we, gvec, g, D, off):  # pragma: no cover - compiled
     Hw = np.empty((3, 3))
     KJ = np.empty((3, 3))
     QH = np.empty((3, 3))
+    be = np.empty(3)
+    ga = np.empty(3)
     for j in range(N):
         # joint j: Q = R_{j-1}^T R_j
         for a in range(3):
@@ -190,12 +192,15 @@ def evaluate(R, K, b, B, we, gvec, g, D, off):  # pragma: no cover - compiled
         # loads of link j: beta = R^T B, gamma = R^T g
         b0, b1, b2 = b[j, 0], b[j, 1], b[j, 2]
         w0, w1, w2 = we[j, 0], we[j, 1], we[j, 2]
-        be = np.zeros(3)
-        ga = np.zeros(3)
+        # (into preallocated vectors: an allocation per link was a tenth of the call)
         for a in range(3):
+            acc_b = 0.0
+            acc_g = 0.0
             for k in range(3):
-                be[a] += R[j, k, a] * B[k]
-                ga[a] += R[j, k, a] * gvec[k]
+                acc_b += R[j, k, a] * B[k]
+                acc_g += R[j, k, a] * gvec[k]
+            be[a] = acc_b
+            ga[a] = acc_g
         U -= b0 * be[0] + b1 * be[1] + b2 * be[2] + w0 * ga[0] + w1 * ga[1] + w2 * ga[2]
         g[j, 0] += be[1] * b2 - be[2] * b1 + ga[1] * w2 - ga[2] * w1
         g[j, 1] += be[2] * b0 - be[0] * b2 + ga[2] * w0 - ga[0] * w2
@@ -964,3 +969,93 @@ def ramp(R0, D0, off0, pd0, K, b, we, gvec, B_from, B_to, fixed, mag, scale, gra
     res[_RES_SOLVES] = solves
     res[_RES_ITS] = its
     return R, D, off, res
+
+
+# ------------------------------------------------ projected Hessian and its shape derivative
+@njit(cache=True)
+def _project(R, D, off, V, W, HW, out):  # pragma: no cover - compiled
+    """out (r, r) = W^T H W with W = T(R) V: (T V)_j = R_j^T sum_{i<=j} R_i V_i (V (3N, r)),
+    H the block-tridiagonal Hessian (D, off); W, HW (N, 3, r) work space."""
+    N = R.shape[0]
+    r = V.shape[1]
+    for c in range(r):
+        s0 = s1 = s2 = 0.0
+        for j in range(N):
+            v0, v1, v2 = V[3 * j, c], V[3 * j + 1, c], V[3 * j + 2, c]
+            s0 += R[j, 0, 0] * v0 + R[j, 0, 1] * v1 + R[j, 0, 2] * v2
+            s1 += R[j, 1, 0] * v0 + R[j, 1, 1] * v1 + R[j, 1, 2] * v2
+            s2 += R[j, 2, 0] * v0 + R[j, 2, 1] * v1 + R[j, 2, 2] * v2
+            for a in range(3):
+                W[j, a, c] = R[j, 0, a] * s0 + R[j, 1, a] * s1 + R[j, 2, a] * s2
+    for j in range(N):
+        for a in range(3):
+            for c in range(r):
+                acc = D[j, a, 0] * W[j, 0, c] + D[j, a, 1] * W[j, 1, c] + D[j, a, 2] * W[j, 2, c]
+                if j + 1 < N:
+                    acc += (off[j, a, 0] * W[j + 1, 0, c] + off[j, a, 1] * W[j + 1, 1, c]
+                            + off[j, a, 2] * W[j + 1, 2, c])
+                if j > 0:
+                    acc += (off[j - 1, 0, a] * W[j - 1, 0, c] + off[j - 1, 1, a] * W[j - 1, 1, c]
+                            + off[j - 1, 2, a] * W[j - 1, 2, c])
+                HW[j, a, c] = acc
+    for c in range(r):
+        for d in range(r):
+            acc = 0.0
+            for j in range(N):
+                for a in range(3):
+                    acc += W[j, a, c] * HW[j, a, d]
+            out[c, d] = acc
+
+
+@njit(cache=True)
+def projected_hessian(R, K, b, B, we, gvec, V):  # pragma: no cover - compiled
+    """V^T T(R)^T H(R) T(R) V (r, r): the joint-coordinate Hessian on the modes V (3N, r)
+    (spatial.SpatialChain.projected_hessian)."""
+    N = R.shape[0]
+    r = V.shape[1]
+    g = np.empty((N, 3))
+    D = np.empty((N, 3, 3))
+    off = np.zeros((max(N - 1, 0), 3, 3))
+    evaluate(R, K, b, B, we, gvec, g, D, off)
+    W = np.empty((N, 3, r))
+    HW = np.empty((N, 3, r))
+    out = np.empty((r, r))
+    _project(R, D, off, V, W, HW, out)
+    return out
+
+
+@njit(cache=True)
+def projected_hessian_shape_derivative(R, K, b, B, we, gvec, V, E, step):  # pragma: no cover
+    """d vec(V^T Hq V) / d delta (r^2, 3N) by central differences along R_i -> R_i E_a^{+-1}
+    (E (3, 3, 3): exp(step [e_a]x)), the modes V held fixed
+    (spatial.SpatialChain.projected_hessian_shape_derivative)."""
+    N = R.shape[0]
+    r = V.shape[1]
+    g = np.empty((N, 3))
+    D = np.empty((N, 3, 3))
+    off = np.zeros((max(N - 1, 0), 3, 3))
+    W = np.empty((N, 3, r))
+    HW = np.empty((N, 3, r))
+    plus = np.empty((r, r))
+    minus = np.empty((r, r))
+    Rp = R.copy()
+    res = np.zeros((r * r, 3 * N))
+    for i in range(N):
+        for a in range(3):
+            for sgn in range(2):
+                for p in range(3):
+                    for q in range(3):
+                        acc = 0.0
+                        for k in range(3):
+                            e = E[a, k, q] if sgn == 0 else E[a, q, k]
+                            acc += R[i, p, k] * e
+                        Rp[i, p, q] = acc
+                evaluate(Rp, K, b, B, we, gvec, g, D, off)
+                _project(Rp, D, off, V, W, HW, plus if sgn == 0 else minus)
+            for c in range(r):
+                for d in range(r):
+                    res[c * r + d, 3 * i + a] = (plus[c, d] - minus[c, d]) / (2.0 * step)
+        for p in range(3):
+            for q in range(3):
+                Rp[i, p, q] = R[i, p, q]
+    return res

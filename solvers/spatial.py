@@ -332,6 +332,8 @@ class SpatialChain:
             + (self.torsion - self.stiffness)[:, None, None] * ee
         )
         self._grav_scale = float(np.sum(self.mass)) * float(np.linalg.norm(self.g)) * self.length
+        # w_j e_ins (N, 3): the gravity levers along e_ins, an input of every compiled call
+        self._lever_e = np.ascontiguousarray(self.lever[:, None] * self.e_ins)
 
     @staticmethod
     def at_step(tentacle: Tentacle, environment: SpatialEnvironment, step: int) -> SpatialChain:
@@ -445,7 +447,7 @@ class SpatialChain:
                 self.K,
                 self.body_moments(mu),
                 np.ascontiguousarray(B, dtype=np.float64),
-                self.lever[:, None] * self.e_ins,
+                self._lever_e,
                 self.g,
                 g_out,
                 D_out,
@@ -491,6 +493,31 @@ class SpatialChain:
         trace = np.trace(Pl, axis1=1, axis2=2)
         D += trace[:, None, None] * np.eye(3) - 0.5 * (Pl + np.swapaxes(Pl, 1, 2))
         return U, g, BlockTridiagonal(D, off)
+
+    def projected_hessian(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray
+    ) -> FloatArray:
+        """V^T T^T H T V (r, r) [N m/rad]: the Hessian in joint coordinates eps (delta =
+        T eps, see ``transport``) on the modes V (3N, r), in one compiled O(N r^2) pass."""
+        return _spatial_kernels.projected_hessian(
+            np.ascontiguousarray(R, dtype=np.float64), self.K,
+            np.ascontiguousarray(self.body_moments(mu)),
+            np.ascontiguousarray(B, dtype=np.float64), self._lever_e, self.g,
+            np.ascontiguousarray(V, dtype=np.float64))
+
+    def projected_hessian_shape_derivative(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray, step: float = 1e-6
+    ) -> FloatArray:
+        """d vec(V^T T^T H T V) / d delta (r^2, 3N) [N m/rad^2] at fixed design and modes V:
+        central differences along each link-local rotation R_i -> R_i exp(+-step [e_a]x)
+        [rad], all 6N evaluations in one compiled call (the SCP's stability LMI moves with
+        the shape; a Python loop over them was a quarter of a 3-D design)."""
+        E = np.ascontiguousarray(so3_exp(step * np.eye(3)))
+        return _spatial_kernels.projected_hessian_shape_derivative(
+            np.ascontiguousarray(R, dtype=np.float64), self.K,
+            np.ascontiguousarray(self.body_moments(mu)),
+            np.ascontiguousarray(B, dtype=np.float64), self._lever_e, self.g,
+            np.ascontiguousarray(V, dtype=np.float64), E, float(step))
 
     def retract(self, R: FloatArray, delta: FloatArray) -> FloatArray:
         """R_j exp([delta_j]x), re-built from the joint rotations so that R stays in SO(3)."""

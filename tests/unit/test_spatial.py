@@ -545,3 +545,31 @@ def test_stability_by_inertia_counting_equals_the_dense_eigenvalues(L: int) -> N
     margin, lam = free.stability(R0, H0)
     assert margin == pytest.approx(1.0, rel=1e-12)
     assert lam == pytest.approx(float(free.torsion.min()), rel=1e-12)
+
+
+@pytest.mark.parametrize("L", [1, 2])
+def test_compiled_projected_hessian_and_its_shape_derivative(L: int) -> None:
+    """The joint-coordinate Hessian on modes V is V^T T^T H T V with the dense transport and
+    the NumPy reference Hessian; its compiled shape derivative (one coordinate at a time)
+    contracted with a direction is the directional central difference of that dense form."""
+    rng = np.random.default_rng(40 + L)
+    ch, R, mu, B = _random_problem(rng, L, StiffnessRule.CONSISTENT, step=3)
+    N = ch.n_links
+    V = rng.normal(size=(3 * N, 4))
+
+    def dense(Rx: np.ndarray) -> np.ndarray:
+        T = ch.transport(Rx)
+        _, _, H = ch.evaluate(Rx, mu, B, compiled=False)
+        return V.T @ T.T @ H.full() @ T @ V
+
+    P = dense(R)
+    assert np.abs(ch.projected_hessian(R, mu, B, V) - P).max() <= 1e-12 * np.abs(P).max()
+    dP = ch.projected_hessian_shape_derivative(R, mu, B, V)
+    assert dP.shape == (16, 3 * N)
+    for _ in range(3):
+        dd = rng.normal(size=(N, 3))
+        h = 1e-5
+        fd = (dense(R @ so3_exp(h * dd)) - dense(R @ so3_exp(-h * dd))) / (2 * h)
+        scale = np.abs(fd).max()
+        assert scale > 0
+        assert np.abs(dP @ dd.ravel() - fd.ravel()).max() <= 1e-6 * scale
