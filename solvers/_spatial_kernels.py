@@ -232,14 +232,32 @@ def _entry(D, off, i, j):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _fill_band(D, off, Ab):  # pragma: no cover - compiled
+    """Ab (3N, 6) = the lower band of the block-tridiagonal (D, off), Ab[i, k] = A[i, i - k]
+    (the entries of _entry, block by block: no index division per entry); entries outside
+    the two blocks are left as they are (zero in a fresh array)."""
+    N = D.shape[0]
+    for j in range(N):
+        for a in range(3):
+            i = 3 * j + a
+            for c in range(a + 1):
+                Ab[i, a - c] = D[j, a, c]
+            if j > 0:  # A[3j + a, 3(j-1) + c] = off[j-1, c, a]
+                for c in range(3):
+                    Ab[i, 3 + a - c] = off[j - 1, c, a]
+
+
+@njit(cache=True)
 def solve_spd(D, off, rhs, x, L):  # pragma: no cover - compiled
     """x = H^-1 rhs (flat, 3N) by banded Cholesky of the block-tridiagonal H (D, off);
     L (3N, 6) is work space. False (x untouched) if a pivot is not positive."""
     n = rhs.shape[0]
+    Ab = np.zeros((n, _BAND + 1))
+    _fill_band(D, off, Ab)
     for i in range(n):
         lo = max(0, i - _BAND)
         for j in range(lo, i + 1):
-            s = _entry(D, off, i, j)
+            s = Ab[i, i - j]
             for k in range(max(lo, j - _BAND), j):
                 s -= L[i, i - k] * L[j, j - k]
             if i == j:
@@ -494,9 +512,7 @@ def _band_of(D, off):  # pragma: no cover - compiled
     """The lower band (3N, 6) of a block-tridiagonal matrix: Ab[i, k] = A[i, i - k]."""
     n = 3 * D.shape[0]
     Ab = np.zeros((n, _BAND + 1))
-    for i in range(n):
-        for k in range(min(i, _BAND) + 1):
-            Ab[i, k] = _entry(D, off, i, i - k)
+    _fill_band(D, off, Ab)
     return Ab
 
 
@@ -648,7 +664,8 @@ def lowest_mode(D, off, v):  # pragma: no cover - compiled
     for i in range(n):
         acc = 0.0
         for j in range(max(0, i - _BAND), min(n, i + _BAND + 1)):
-            acc += _entry(D, off, i, j) * v[j]
+            acc += _entry(D, off, i, j) * v[j]  # the upper entries too (D is symmetric
+            # only to round-off)
         lam += v[i] * acc
     return lam
 
