@@ -1076,3 +1076,46 @@ def projected_hessian_shape_derivative(R, K, b, B, we, gvec, V, E, step):  # pra
             for q in range(3):
                 Rp[i, p, q] = R[i, p, q]
     return res
+
+
+@njit(cache=True)
+def quaternions(R, q):  # pragma: no cover - compiled
+    """spatial.quaternions on R (M, 3, 3) into q (M, 4): Shepperd's method, w >= 0, the same
+    arithmetic as the NumPy reference (which it replaces for every call: so3_log is on the
+    path of every 3-D joint-rotation evaluation)."""
+    for m in range(R.shape[0]):
+        tr = R[m, 0, 0] + R[m, 1, 1] + R[m, 2, 2]
+        c0 = 1.0 + tr
+        c1 = 1.0 + 2.0 * R[m, 0, 0] - tr
+        c2 = 1.0 + 2.0 * R[m, 1, 1] - tr
+        c3 = 1.0 + 2.0 * R[m, 2, 2] - tr
+        k, ck = 0, c0  # the first largest, as numpy.argmax
+        if c1 > ck:
+            k, ck = 1, c1
+        if c2 > ck:
+            k, ck = 2, c2
+        if c3 > ck:
+            k, ck = 3, c3
+        r = 0.5 * math.sqrt(max(ck, 0.0))
+        s = 0.25 / r
+        w_ = (R[m, 2, 1] - R[m, 1, 2]) * s
+        x_ = (R[m, 0, 2] - R[m, 2, 0]) * s
+        y_ = (R[m, 1, 0] - R[m, 0, 1]) * s
+        xy = (R[m, 0, 1] + R[m, 1, 0]) * s
+        xz = (R[m, 0, 2] + R[m, 2, 0]) * s
+        yz = (R[m, 1, 2] + R[m, 2, 1]) * s
+        if k == 0:
+            a, b, c, d = r, w_, x_, y_
+        elif k == 1:
+            a, b, c, d = w_, r, xy, xz
+        elif k == 2:
+            a, b, c, d = x_, xy, r, yz
+        else:
+            a, b, c, d = y_, xz, yz, r
+        if a < 0.0:
+            a, b, c, d = -a, -b, -c, -d
+        nq = math.sqrt(a * a + b * b + c * c + d * d)
+        q[m, 0] = a / nq
+        q[m, 1] = b / nq
+        q[m, 2] = c / nq
+        q[m, 3] = d / nq

@@ -85,9 +85,18 @@ def so3_exp(phi: FloatArray) -> FloatArray:
     return np.eye(3) + a[..., None, None] * P + b[..., None, None] * (P @ P)
 
 
-def quaternions(R: FloatArray) -> FloatArray:
-    """Unit quaternions (w, x, y, z) (..., 4) of rotation matrices, w >= 0 (Shepperd)."""
+def quaternions(R: FloatArray, *, compiled: bool = True) -> FloatArray:
+    """Unit quaternions (w, x, y, z) (..., 4) of rotation matrices, w >= 0 (Shepperd).
+
+    ``compiled`` runs the numba kernel (the same arithmetic, one loop: this is on the path
+    of every so3_log); False the NumPy code below, its reference (tests/unit/test_spatial.py
+    checks the two agree bit for bit)."""
     R = np.asarray(R, dtype=np.float64)
+    if compiled and R.ndim >= 2 and R.shape[-2:] == (3, 3) and np.all(np.isfinite(R)):
+        flat = np.ascontiguousarray(R.reshape(-1, 3, 3))
+        q = np.empty((flat.shape[0], 4))
+        _spatial_kernels.quaternions(flat, q)
+        return q.reshape(*R.shape[:-2], 4)
     tr = np.trace(R, axis1=-2, axis2=-1)
     cand = np.stack(
         [

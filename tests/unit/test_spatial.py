@@ -573,3 +573,25 @@ def test_compiled_projected_hessian_and_its_shape_derivative(L: int) -> None:
         scale = np.abs(fd).max()
         assert scale > 0
         assert np.abs(dP @ dd.ravel() - fd.ravel()).max() <= 1e-6 * scale
+
+
+def test_compiled_quaternions_equal_the_numpy_reference_bit_for_bit() -> None:
+    """Every branch of Shepperd's method (w, x, y or z largest), near 0 and near pi, any
+    batch shape: the compiled quaternions are the reference's exactly, and they are the
+    rotations (R e = q e q*)."""
+    rng = np.random.default_rng(11)
+    axes = rng.normal(size=(400, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0, math.pi, 300), [0.0, 1e-12, math.pi] * 33,
+                             [math.pi - 1e-9]])
+    R = so3_exp(axes * angles[:, None]).reshape(20, 20, 3, 3)
+    R[0, 0] = np.diag([1.0, -1.0, -1.0])  # exactly pi about x: the x branch
+    R[0, 1] = np.diag([-1.0, -1.0, 1.0])  # exactly pi about z
+    q = quaternions(R)
+    assert q.shape == (20, 20, 4)
+    assert np.array_equal(q, quaternions(R, compiled=False))
+    w, v = q[..., :1], q[..., 1:]
+    e = rng.normal(size=3)
+    rotated = (w * w - np.sum(v * v, -1, keepdims=True)) * e + 2 * v * (v @ e)[..., None] \
+        + 2 * w * np.cross(v, e)
+    assert np.abs(rotated - R @ e).max() <= 1e-14 * np.linalg.norm(e) * 10
