@@ -72,6 +72,8 @@ def evaluate(R, K, b, B, we, gvec, g, D, off):  # pragma: no cover - compiled
     Hw = np.empty((3, 3))
     KJ = np.empty((3, 3))
     QH = np.empty((3, 3))
+    be = np.empty(3)
+    ga = np.empty(3)
     for j in range(N):
         # joint j: Q = R_{j-1}^T R_j
         for a in range(3):
@@ -190,12 +192,15 @@ def evaluate(R, K, b, B, we, gvec, g, D, off):  # pragma: no cover - compiled
         # loads of link j: beta = R^T B, gamma = R^T g
         b0, b1, b2 = b[j, 0], b[j, 1], b[j, 2]
         w0, w1, w2 = we[j, 0], we[j, 1], we[j, 2]
-        be = np.zeros(3)
-        ga = np.zeros(3)
+        # (into preallocated vectors: an allocation per link was a tenth of the call)
         for a in range(3):
+            acc_b = 0.0
+            acc_g = 0.0
             for k in range(3):
-                be[a] += R[j, k, a] * B[k]
-                ga[a] += R[j, k, a] * gvec[k]
+                acc_b += R[j, k, a] * B[k]
+                acc_g += R[j, k, a] * gvec[k]
+            be[a] = acc_b
+            ga[a] = acc_g
         U -= b0 * be[0] + b1 * be[1] + b2 * be[2] + w0 * ga[0] + w1 * ga[1] + w2 * ga[2]
         g[j, 0] += be[1] * b2 - be[2] * b1 + ga[1] * w2 - ga[2] * w1
         g[j, 1] += be[2] * b0 - be[0] * b2 + ga[2] * w0 - ga[0] * w2
@@ -227,14 +232,32 @@ def _entry(D, off, i, j):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _fill_band(D, off, Ab):  # pragma: no cover - compiled
+    """Ab (3N, 6) = the lower band of the block-tridiagonal (D, off), Ab[i, k] = A[i, i - k]
+    (the entries of _entry, block by block: no index division per entry); entries outside
+    the two blocks are left as they are (zero in a fresh array)."""
+    N = D.shape[0]
+    for j in range(N):
+        for a in range(3):
+            i = 3 * j + a
+            for c in range(a + 1):
+                Ab[i, a - c] = D[j, a, c]
+            if j > 0:  # A[3j + a, 3(j-1) + c] = off[j-1, c, a]
+                for c in range(3):
+                    Ab[i, 3 + a - c] = off[j - 1, c, a]
+
+
+@njit(cache=True)
 def solve_spd(D, off, rhs, x, L):  # pragma: no cover - compiled
     """x = H^-1 rhs (flat, 3N) by banded Cholesky of the block-tridiagonal H (D, off);
     L (3N, 6) is work space. False (x untouched) if a pivot is not positive."""
     n = rhs.shape[0]
+    Ab = np.zeros((n, _BAND + 1))
+    _fill_band(D, off, Ab)
     for i in range(n):
         lo = max(0, i - _BAND)
         for j in range(lo, i + 1):
-            s = _entry(D, off, i, j)
+            s = Ab[i, i - j]
             for k in range(max(lo, j - _BAND), j):
                 s -= L[i, i - k] * L[j, j - k]
             if i == j:
@@ -491,9 +514,7 @@ def _band_of(D, off):  # pragma: no cover - compiled
     """The lower band (3N, 6) of a block-tridiagonal matrix: Ab[i, k] = A[i, i - k]."""
     n = 3 * D.shape[0]
     Ab = np.zeros((n, _BAND + 1))
-    for i in range(n):
-        for k in range(min(i, _BAND) + 1):
-            Ab[i, k] = _entry(D, off, i, i - k)
+    _fill_band(D, off, Ab)
     return Ab
 
 
@@ -662,7 +683,8 @@ def lowest_mode(D, off, v):  # pragma: no cover - compiled
     for i in range(n):
         acc = 0.0
         for j in range(max(0, i - _BAND), min(n, i + _BAND + 1)):
-            acc += _entry(D, off, i, j) * v[j]
+            acc += _entry(D, off, i, j) * v[j]  # the upper entries too (D is symmetric
+            # only to round-off)
         lam += v[i] * acc
     return lam
 
@@ -983,3 +1005,136 @@ def ramp(R0, D0, off0, pd0, K, b, we, gvec, B_from, B_to, fixed, mag, scale, gra
     res[_RES_SOLVES] = solves
     res[_RES_ITS] = its
     return R, D, off, res
+
+
+# ------------------------------------------------ projected Hessian and its shape derivative
+@njit(cache=True)
+def _project(R, D, off, V, W, HW, out):  # pragma: no cover - compiled
+    """out (r, r) = W^T H W with W = T(R) V: (T V)_j = R_j^T sum_{i<=j} R_i V_i (V (3N, r)),
+    H the block-tridiagonal Hessian (D, off); W, HW (N, 3, r) work space."""
+    N = R.shape[0]
+    r = V.shape[1]
+    for c in range(r):
+        s0 = s1 = s2 = 0.0
+        for j in range(N):
+            v0, v1, v2 = V[3 * j, c], V[3 * j + 1, c], V[3 * j + 2, c]
+            s0 += R[j, 0, 0] * v0 + R[j, 0, 1] * v1 + R[j, 0, 2] * v2
+            s1 += R[j, 1, 0] * v0 + R[j, 1, 1] * v1 + R[j, 1, 2] * v2
+            s2 += R[j, 2, 0] * v0 + R[j, 2, 1] * v1 + R[j, 2, 2] * v2
+            for a in range(3):
+                W[j, a, c] = R[j, 0, a] * s0 + R[j, 1, a] * s1 + R[j, 2, a] * s2
+    for j in range(N):
+        for a in range(3):
+            for c in range(r):
+                acc = D[j, a, 0] * W[j, 0, c] + D[j, a, 1] * W[j, 1, c] + D[j, a, 2] * W[j, 2, c]
+                if j + 1 < N:
+                    acc += (off[j, a, 0] * W[j + 1, 0, c] + off[j, a, 1] * W[j + 1, 1, c]
+                            + off[j, a, 2] * W[j + 1, 2, c])
+                if j > 0:
+                    acc += (off[j - 1, 0, a] * W[j - 1, 0, c] + off[j - 1, 1, a] * W[j - 1, 1, c]
+                            + off[j - 1, 2, a] * W[j - 1, 2, c])
+                HW[j, a, c] = acc
+    for c in range(r):
+        for d in range(r):
+            acc = 0.0
+            for j in range(N):
+                for a in range(3):
+                    acc += W[j, a, c] * HW[j, a, d]
+            out[c, d] = acc
+
+
+@njit(cache=True)
+def projected_hessian(R, K, b, B, we, gvec, V):  # pragma: no cover - compiled
+    """V^T T(R)^T H(R) T(R) V (r, r): the joint-coordinate Hessian on the modes V (3N, r)
+    (spatial.SpatialChain.projected_hessian)."""
+    N = R.shape[0]
+    r = V.shape[1]
+    g = np.empty((N, 3))
+    D = np.empty((N, 3, 3))
+    off = np.zeros((max(N - 1, 0), 3, 3))
+    evaluate(R, K, b, B, we, gvec, g, D, off)
+    W = np.empty((N, 3, r))
+    HW = np.empty((N, 3, r))
+    out = np.empty((r, r))
+    _project(R, D, off, V, W, HW, out)
+    return out
+
+
+@njit(cache=True)
+def projected_hessian_shape_derivative(R, K, b, B, we, gvec, V, E, step):  # pragma: no cover
+    """d vec(V^T Hq V) / d delta (r^2, 3N) by central differences along R_i -> R_i E_a^{+-1}
+    (E (3, 3, 3): exp(step [e_a]x)), the modes V held fixed
+    (spatial.SpatialChain.projected_hessian_shape_derivative)."""
+    N = R.shape[0]
+    r = V.shape[1]
+    g = np.empty((N, 3))
+    D = np.empty((N, 3, 3))
+    off = np.zeros((max(N - 1, 0), 3, 3))
+    W = np.empty((N, 3, r))
+    HW = np.empty((N, 3, r))
+    plus = np.empty((r, r))
+    minus = np.empty((r, r))
+    Rp = R.copy()
+    res = np.zeros((r * r, 3 * N))
+    for i in range(N):
+        for a in range(3):
+            for sgn in range(2):
+                for p in range(3):
+                    for q in range(3):
+                        acc = 0.0
+                        for k in range(3):
+                            e = E[a, k, q] if sgn == 0 else E[a, q, k]
+                            acc += R[i, p, k] * e
+                        Rp[i, p, q] = acc
+                evaluate(Rp, K, b, B, we, gvec, g, D, off)
+                _project(Rp, D, off, V, W, HW, plus if sgn == 0 else minus)
+            for c in range(r):
+                for d in range(r):
+                    res[c * r + d, 3 * i + a] = (plus[c, d] - minus[c, d]) / (2.0 * step)
+        for p in range(3):
+            for q in range(3):
+                Rp[i, p, q] = R[i, p, q]
+    return res
+
+
+@njit(cache=True)
+def quaternions(R, q):  # pragma: no cover - compiled
+    """spatial.quaternions on R (M, 3, 3) into q (M, 4): Shepperd's method, w >= 0, the same
+    arithmetic as the NumPy reference (which it replaces for every call: so3_log is on the
+    path of every 3-D joint-rotation evaluation)."""
+    for m in range(R.shape[0]):
+        tr = R[m, 0, 0] + R[m, 1, 1] + R[m, 2, 2]
+        c0 = 1.0 + tr
+        c1 = 1.0 + 2.0 * R[m, 0, 0] - tr
+        c2 = 1.0 + 2.0 * R[m, 1, 1] - tr
+        c3 = 1.0 + 2.0 * R[m, 2, 2] - tr
+        k, ck = 0, c0  # the first largest, as numpy.argmax
+        if c1 > ck:
+            k, ck = 1, c1
+        if c2 > ck:
+            k, ck = 2, c2
+        if c3 > ck:
+            k, ck = 3, c3
+        r = 0.5 * math.sqrt(max(ck, 0.0))
+        s = 0.25 / r
+        w_ = (R[m, 2, 1] - R[m, 1, 2]) * s
+        x_ = (R[m, 0, 2] - R[m, 2, 0]) * s
+        y_ = (R[m, 1, 0] - R[m, 0, 1]) * s
+        xy = (R[m, 0, 1] + R[m, 1, 0]) * s
+        xz = (R[m, 0, 2] + R[m, 2, 0]) * s
+        yz = (R[m, 1, 2] + R[m, 2, 1]) * s
+        if k == 0:
+            a, b, c, d = r, w_, x_, y_
+        elif k == 1:
+            a, b, c, d = w_, r, xy, xz
+        elif k == 2:
+            a, b, c, d = x_, xy, r, yz
+        else:
+            a, b, c, d = y_, xz, yz, r
+        if a < 0.0:
+            a, b, c, d = -a, -b, -c, -d
+        nq = math.sqrt(a * a + b * b + c * c + d * d)
+        q[m, 0] = a / nq
+        q[m, 1] = b / nq
+        q[m, 2] = c / nq
+        q[m, 3] = d / nq

@@ -85,9 +85,18 @@ def so3_exp(phi: FloatArray) -> FloatArray:
     return np.eye(3) + a[..., None, None] * P + b[..., None, None] * (P @ P)
 
 
-def quaternions(R: FloatArray) -> FloatArray:
-    """Unit quaternions (w, x, y, z) (..., 4) of rotation matrices, w >= 0 (Shepperd)."""
+def quaternions(R: FloatArray, *, compiled: bool = True) -> FloatArray:
+    """Unit quaternions (w, x, y, z) (..., 4) of rotation matrices, w >= 0 (Shepperd).
+
+    ``compiled`` runs the numba kernel (the same arithmetic, one loop: this is on the path
+    of every so3_log); False the NumPy code below, its reference (tests/unit/test_spatial.py
+    checks the two agree bit for bit)."""
     R = np.asarray(R, dtype=np.float64)
+    if compiled and R.ndim >= 2 and R.shape[-2:] == (3, 3) and np.all(np.isfinite(R)):
+        flat = np.ascontiguousarray(R.reshape(-1, 3, 3))
+        q = np.empty((flat.shape[0], 4))
+        _spatial_kernels.quaternions(flat, q)
+        return q.reshape(*R.shape[:-2], 4)
     tr = np.trace(R, axis1=-2, axis2=-1)
     cand = np.stack(
         [
@@ -340,6 +349,8 @@ class SpatialChain:
             + (self.torsion - self.stiffness)[:, None, None] * ee
         )
         self._grav_scale = float(np.sum(self.mass)) * float(np.linalg.norm(self.g)) * self.length
+        # w_j e_ins (N, 3): the gravity levers along e_ins, an input of every compiled call
+        self._lever_e = np.ascontiguousarray(self.lever[:, None] * self.e_ins)
 
     @staticmethod
     def at_step(tentacle: Tentacle, environment: SpatialEnvironment, step: int) -> SpatialChain:
@@ -453,7 +464,7 @@ class SpatialChain:
                 self.K,
                 self.body_moments(mu),
                 np.ascontiguousarray(B, dtype=np.float64),
-                self.lever[:, None] * self.e_ins,
+                self._lever_e,
                 self.g,
                 g_out,
                 D_out,
@@ -499,6 +510,31 @@ class SpatialChain:
         trace = np.trace(Pl, axis1=1, axis2=2)
         D += trace[:, None, None] * np.eye(3) - 0.5 * (Pl + np.swapaxes(Pl, 1, 2))
         return U, g, BlockTridiagonal(D, off)
+
+    def projected_hessian(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray
+    ) -> FloatArray:
+        """V^T T^T H T V (r, r) [N m/rad]: the Hessian in joint coordinates eps (delta =
+        T eps, see ``transport``) on the modes V (3N, r), in one compiled O(N r^2) pass."""
+        return _spatial_kernels.projected_hessian(
+            np.ascontiguousarray(R, dtype=np.float64), self.K,
+            np.ascontiguousarray(self.body_moments(mu)),
+            np.ascontiguousarray(B, dtype=np.float64), self._lever_e, self.g,
+            np.ascontiguousarray(V, dtype=np.float64))
+
+    def projected_hessian_shape_derivative(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray, step: float = 1e-6
+    ) -> FloatArray:
+        """d vec(V^T T^T H T V) / d delta (r^2, 3N) [N m/rad^2] at fixed design and modes V:
+        central differences along each link-local rotation R_i -> R_i exp(+-step [e_a]x)
+        [rad], all 6N evaluations in one compiled call (the SCP's stability LMI moves with
+        the shape; a Python loop over them was a quarter of a 3-D design)."""
+        E = np.ascontiguousarray(so3_exp(step * np.eye(3)))
+        return _spatial_kernels.projected_hessian_shape_derivative(
+            np.ascontiguousarray(R, dtype=np.float64), self.K,
+            np.ascontiguousarray(self.body_moments(mu)),
+            np.ascontiguousarray(B, dtype=np.float64), self._lever_e, self.g,
+            np.ascontiguousarray(V, dtype=np.float64), E, float(step))
 
     def retract(self, R: FloatArray, delta: FloatArray) -> FloatArray:
         """R_j exp([delta_j]x), re-built from the joint rotations so that R stays in SO(3)."""
