@@ -1,6 +1,6 @@
 """Cost of a 3-D design against the planar one, measured in the same run (a script).
 
-    python benchmarks/speed3d.py [--runs 3] [--sizes 4 8] [--profile] [--top 20] [--proposed]
+    python benchmarks/speed3d.py [--runs 3] [--sizes 4 8] [--profile] [--top 20]
 
 Issue 18's time targets: a 3-D design of a planar path within 3x the 2-D design of it
 (measured in the same run), under 10 s at n = 8. For each n: one smooth planar path
@@ -14,13 +14,6 @@ Reported: median wall clock and process CPU over ``--runs`` runs, the design's s
 its reached error (the engine's own, RMS over steps [mm]), and the 3-D / 2-D ratio of the
 planar path (medians of the same run). ``--profile``: a cProfile top-N (cumulative time)
 of one 3-D design of the planar path at the largest n.
-
-``--proposed`` adds rows marked ``*``: the same 3-D designs with a change proposed for
-solvers/residuals.py (not made there: another helper's file) applied by monkeypatching for
-those runs only: its ``_projected_hessian_shape_derivative`` (6N Python calls of the
-chain's evaluate per stability-LMI linearisation) replaced by the compiled
-``SpatialChain.projected_hessian_shape_derivative`` (the same central differences in one
-numba call; tests/unit/test_spatial.py checks it against residuals.py's).
 """
 
 from __future__ import annotations
@@ -36,32 +29,15 @@ import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from contextlib import contextmanager
-
 import numpy as np
 from _paths import smooth_path
 from _paths3d import helix_path
 
 from api_schemas.requests import DesignRequest
 from service.convert import SolverCaps, to_options, to_problem
-from solvers import design, residuals
+from solvers import design
 
 CAPS = SolverCaps(max_starts=64, max_iterations=1000, max_time_limit_s=600.0)
-
-
-@contextmanager
-def proposed():
-    """residuals.py's LMI shape derivative through the compiled chain method, for a while."""
-    old = residuals._projected_hessian_shape_derivative
-
-    def compiled(chain, R, mu, B, V, step=1e-6):
-        return chain.projected_hessian_shape_derivative(R, mu, B, V, step)
-
-    residuals._projected_hessian_shape_derivative = compiled
-    try:
-        yield
-    finally:
-        residuals._projected_hessian_shape_derivative = old
 
 
 def request(points: list[list[float]], n: int) -> DesignRequest:
@@ -99,34 +75,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--top", type=int, default=20)
     ap.add_argument("--only", nargs="*", default=None, help="case labels to run")
-    ap.add_argument("--proposed", action="store_true",
-                    help="also time the 3-D cases with the proposed residuals.py change")
     args = ap.parse_args(argv)
 
     rows = []
     for n in args.sizes:
         todo = [(lab, r, False) for lab, r in cases(n) if not args.only or lab in args.only]
-        if args.proposed:
-            todo += [(lab + "*", r, True) for lab, r, _ in todo if "3-D" in lab]
         for lab, r, _ in todo:
             if lab == "planar 2-D" or lab == "planar 3-D":
                 run(r)  # compile this size and dimension
         med = {}
-        for lab, r, patched in todo:
+        for lab, r, _ in todo:
             walls, cpus = [], []
             for _ in range(args.runs):
-                if patched:
-                    with proposed():
-                        w, c, res = run(r)
-                else:
-                    w, c, res = run(r)
+                w, c, res = run(r)
                 walls.append(w)
                 cpus.append(c)
             med[lab] = statistics.median(walls), statistics.median(cpus)
             rows.append((n, lab, med[lab][0], med[lab][1], res.status, res))
             print(f"n={n} {lab:<11} wall {med[lab][0]:7.2f} s  cpu {med[lab][1]:7.2f} s  "
                   f"status {res.status}", flush=True)
-        for lab in ("planar 3-D", "planar 3-D*"):
+        for lab in ("planar 3-D",):
             if "planar 2-D" in med and lab in med:
                 rows.append((n, f"ratio {lab}/2-D", med[lab][0] / med["planar 2-D"][0],
                              med[lab][1] / med["planar 2-D"][1], "", None))

@@ -42,7 +42,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.linalg as sla
 
-from . import _spatial_kernels
 from .chain import Chain, Equilibrium, minimize
 from .forward import (
     DEFAULT_OPTIONS,
@@ -612,7 +611,7 @@ class ReachedShapeResidual:
                                          dD_dB.reshape(9 * N, 3))
             M0, A = spatial_lmi_data((lam, V), T, partial)
             if s is not None:
-                A = A + _projected_hessian_shape_derivative(chain, R, mu, B[k], V) @ dd
+                A = A + chain.projected_hessian_shape_derivative(R, mu, B[k], V) @ dd
             M0s.append(M0)
             As.append(A)
         return replace(
@@ -721,73 +720,6 @@ def _spatial_corrector(
     if float(np.max(np.linalg.norm(moved, axis=1))) > opts.corrector_tol:
         return None
     return eq
-
-
-def _projected_hessian(
-    chain: SpatialChain, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray
-) -> FloatArray:
-    """V^T T(R)^T H(R) T(R) V (r, r): the joint-coordinate Hessian on the modes V (3N, r),
-    in O(N r^2) (T V by a running sum, H block tridiagonal)."""
-    return _ProjectedHessian(chain, mu, B, V)(R)
-
-
-class _ProjectedHessian:
-    """``_projected_hessian`` at many orientations of one chain and design: the compiled
-    energy kernel called on buffers allocated once."""
-
-    def __init__(self, chain: SpatialChain, mu: FloatArray, B: FloatArray, V: FloatArray):
-        N = chain.n_links
-        self.N, self.r = N, V.shape[1]
-        self.V = V.reshape(N, 3, self.r)
-        self.args = (chain.K, chain.body_moments(mu), np.ascontiguousarray(B, dtype=np.float64),
-                     chain.lever[:, None] * chain.e_ins, chain.g)
-        self.g = np.empty((N, 3))
-        self.D = np.empty((N, 3, 3))
-        self.off = np.zeros((max(N - 1, 0), 3, 3))
-
-    def __call__(self, R: FloatArray) -> FloatArray:
-        K, b, B, we, gv = self.args
-        _spatial_kernels.evaluate(R, K, b, B, we, gv, self.g, self.D, self.off)
-        Rt = np.swapaxes(R, 1, 2)
-        W = Rt @ np.cumsum(R @ self.V, axis=0)  # (T V)_j = R_j^T sum_i<=j R_i V_i
-        HW = self.D @ W
-        if self.N > 1:
-            HW[:-1] += self.off @ W[1:]
-            HW[1:] += np.swapaxes(self.off, 1, 2) @ W[:-1]
-        return np.einsum("jar,jas->rs", W, HW)
-
-
-def _projected_hessian_shape_derivative(
-    chain: SpatialChain, R: FloatArray, mu: FloatArray, B: FloatArray, V: FloatArray,
-    step: float = 1e-7,
-) -> FloatArray:
-    """d vec(V^T Hq V) / d delta (r^2, 3N) at fixed design, the modes V held fixed: forward
-    differences along each link-local rotation R_i -> R_i exp(step e_a) (truncation about
-    step, round-off about 1e-16 / step of the projected Hessian: both far below what a
-    linearised LMI needs). The 3N perturbed chains' Hessian blocks come from the compiled
-    energy kernel, their projections in one batch."""
-    N, r = chain.n_links, V.shape[1]
-    f = _ProjectedHessian(chain, mu, B, V)
-    R = np.ascontiguousarray(R, dtype=np.float64)
-    base = f(R)
-    P = 3 * N
-    E = so3_exp(step * np.eye(3))  # exp(step e_a)
-    Rs = np.broadcast_to(R, (P, N, 3, 3)).copy()
-    idx = np.arange(N)
-    for a in range(3):
-        Rs[3 * idx + a, idx] = R @ E[a]
-    D = np.empty((P, N, 3, 3))
-    off = np.zeros((P, max(N - 1, 0), 3, 3))
-    K, b, Bv, we, gv = f.args
-    for q in range(P):
-        _spatial_kernels.evaluate(Rs[q], K, b, Bv, we, gv, f.g, D[q], off[q])
-    W = np.swapaxes(Rs, 2, 3) @ np.cumsum(Rs @ f.V, axis=1)  # (P, N, 3, r)
-    HW = D @ W
-    if N > 1:
-        HW[:, :-1] += off @ W[:, 1:]
-        HW[:, 1:] += np.swapaxes(off, 2, 3) @ W[:, :-1]
-    F = np.einsum("pjar,pjas->prs", W, HW)
-    return (F - base).reshape(P, r * r).T / step
 
 
 def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:
