@@ -1,12 +1,11 @@
 """Request models of `actuation.source` (DESIGN.md §9): uniform field, coil sets, magnets.
 
-Not yet referenced by `requests.py`: the integrator wires `FieldSource` into
-`ActuationSpec.source` (default `UniformSource()`) and `PoseChangeSpec` into
-`ActuationSpec.max_pose_change`. Sources are always given in 3-D world coordinates [m];
-`solvers.sources` holds the matching numerical types (service/convert.py maps one to the
-other). Positions of coils and magnets may lie up to 2 m from the insertion point (a coil
-system's frame is far larger than the tentacle's workspace); beyond that a length is taken
-for millimetres sent as metres (error type ``not_metres``).
+`ActuationSpec.source` (requests.py) is a `FieldSource` (default `UniformSource()`),
+`ActuationSpec.max_pose_change` a `PoseChangeSpec`. Sources are always given in 3-D world
+coordinates [m]; `solvers.sources` holds the matching numerical types (service/convert.py
+maps one to the other). Positions of coils and magnets may lie up to 2 m from the insertion
+point (a coil system's frame is far larger than the tentacle's workspace); beyond that a
+length is taken for millimetres sent as metres (error type ``not_metres``).
 """
 
 from __future__ import annotations
@@ -226,7 +225,24 @@ class PermanentMagnetsSource(RequestModel):
     magnets: Annotated[list[MagnetSpec], Field(min_length=1, max_length=MAX_MAGNETS)]
 
 
+class BuiltinSource(RequestModel):
+    """A built-in actuator by name (``GET /v1/actuators`` lists them with their geometry):
+    the same as sending its ``source`` in full."""
+
+    kind: Literal["builtin"] = "builtin"
+    name: Annotated[
+        str,
+        Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$",
+              description="Name of a built-in actuator, e.g. 'eight_coil'"),
+    ]
+
+
 FieldSource = Annotated[
+    UniformSource | CoilsSource | PermanentMagnetsSource | BuiltinSource,
+    Field(discriminator="kind"),
+]
+# what GET /v1/actuators gives: a source in full, never a name
+DescribedSource = Annotated[
     UniformSource | CoilsSource | PermanentMagnetsSource, Field(discriminator="kind")
 ]
 
@@ -256,8 +272,10 @@ class PoseChangeSpec(RequestModel):
 
 
 __all__ = [
+    "BuiltinSource",
     "CoilSpec",
     "CoilsSource",
+    "DescribedSource",
     "DipoleCoilSpec",
     "DipoleSpec",
     "FieldSource",

@@ -187,6 +187,29 @@ class SpatialEnvironment:
         return SpatialEnvironment(gravity=(gx, gy, 0.0), insertion_direction=(ex, ey, 0.0))
 
 
+def check_spatial_inputs(
+    tentacle: Tentacle, magnetization: object, fields: object
+) -> tuple[FloatArray, FloatArray]:
+    """(mu (n, 3) [A m^2], B (n, 3) [T]) as float64, or ProblemError saying what and where
+    (the 3-D form of model.check_design_inputs)."""
+    if not isinstance(tentacle, Tentacle):
+        raise ProblemError("tentacle must be a solvers.model.Tentacle", ("tentacle",))
+    n = tentacle.n_segments
+    mu = np.asarray(magnetization, dtype=np.float64)
+    Bs = np.asarray(fields, dtype=np.float64)
+    if mu.shape != (n, 3):
+        raise ProblemError(
+            f"magnetization must have shape ({n}, 3) in 3-D, got {mu.shape}", ("magnetization",)
+        )
+    if Bs.shape != (n, 3):
+        raise ProblemError(f"fields must have shape ({n}, 3) in 3-D, got {Bs.shape}", ("fields",))
+    if not np.all(np.isfinite(mu)):
+        raise ProblemError("magnetization must be finite", ("magnetization",))
+    if not np.all(np.isfinite(Bs)):
+        raise ProblemError("fields must be finite", ("fields",))
+    return mu, Bs
+
+
 # --------------------------------------------------------------------------- Hessian
 @dataclass(slots=True)
 class BlockTridiagonal:
@@ -242,9 +265,28 @@ class BlockTridiagonal:
         return x.reshape(-1, 3)
 
     def lowest(self) -> tuple[float, FloatArray]:
-        """Smallest eigenvalue and its unit eigenvector (N, 3)."""
+        """Smallest eigenvalue and its unit eigenvector (N, 3), the vector's largest
+        component positive (compiled, O(N): _spatial_kernels.lowest_mode)."""
+        v = np.empty(3 * len(self.diag))
+        lam = _spatial_kernels.lowest_mode(
+            np.ascontiguousarray(self.diag), np.ascontiguousarray(self.off), v
+        )
+        return float(lam), v.reshape(-1, 3)
+
+    def lowest_bound(self, rtol: float) -> float:
+        """A lower bound of the smallest eigenvalue within ``rtol`` of it (relative):
+        H - lowest_bound I is positive semi-definite (compiled inertia bisection)."""
+        lo, _ = _spatial_kernels.lowest_bound(
+            np.ascontiguousarray(self.diag), np.ascontiguousarray(self.off), float(rtol)
+        )
+        return float(lo)
+
+    def lowest_dense(self) -> tuple[float, FloatArray]:
+        """As lowest, by a dense symmetric eigensolver (its reference)."""
         w, V = sla.eigh(self.full(), subset_by_index=[0, 0])
-        return float(w[0]), V[:, 0].reshape(-1, 3)
+        v = V[:, 0]
+        k = int(np.argmax(np.abs(v)))
+        return float(w[0]), (v if v[k] >= 0.0 else -v).reshape(-1, 3)
 
 
 # ------------------------------------------------------------------------------ chain
@@ -618,7 +660,9 @@ class SpatialChain:
 class SpatialEquilibrium:
     """A solver outcome: orientations R (N, 3, 3), joint rotations phi (N, 3) [rad], the
     largest joint torque [N m], whether Newton converged, whether the Hessian (link-local
-    coordinates) is positive definite there, the iterations, the energy [J] and the Hessian."""
+    coordinates) is positive definite there, the iterations, the energy [J] and the Hessian.
+    escaped_saddle: the descent had to leave an equilibrium that is not a minimum (where it
+    started from a tracked branch, that branch lost its stability)."""
 
     R: FloatArray
     phi: FloatArray
@@ -628,6 +672,7 @@ class SpatialEquilibrium:
     iterations: int
     energy: float
     hessian: BlockTridiagonal
+    escaped_saddle: bool = False
 
 
 def equilibrium(
@@ -680,10 +725,11 @@ def equilibrium(
             iterations=int(out[4]),
             energy=float(out[0]),
             hessian=BlockTridiagonal(D, off),
+            escaped_saddle=bool(out[5] > 0.5),
         )
     R = chain.orientations(phi0)
     U, g, H = chain.evaluate(R, mu, B)
-    converged = pd = False
+    converged = pd = saddle = False
     it = 0
     for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
         gn = float(np.abs(chain.joint_torques(R, g)).max())
@@ -695,12 +741,14 @@ def equilibrium(
             converged = True
             break
         if p is None:
-            lam, v = H.lowest()
+            lam = H.lowest_bound(1e-2)  # a shift past the lowest eigenvalue
             Hs = BlockTridiagonal(H.diag + (-lam + 1e-3 * scale) * np.eye(3), H.off)
             p = Hs.solve(-g)
             if p is None:
                 p = -g / scale
             if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
+                saddle = True
+                _, v = H.lowest()
                 sgn = 0.1 if float(np.sum(g * v)) <= 0.0 else -0.1
                 p = p + sgn * v / float(np.max(np.abs(v)))
         pn = float(np.linalg.norm(p, axis=1).max())
@@ -745,6 +793,7 @@ def equilibrium(
         iterations=it,
         energy=U,
         hessian=H,
+        escaped_saddle=saddle,
     )
 
 
@@ -753,6 +802,7 @@ __all__ = [
     "SpatialChain",
     "SpatialEnvironment",
     "SpatialEquilibrium",
+    "check_spatial_inputs",
     "equilibrium",
     "hat",
     "quaternions",

@@ -6,7 +6,9 @@ import math
 from collections.abc import Sequence
 
 from api_schemas import (
+    ActuatorSummary,
     Assessment,
+    CoilCommand,
     DesignExport,
     DesignResponse,
     PredictedShape,
@@ -63,15 +65,27 @@ def _events(shapes: Sequence[PredictedShape]) -> str:
     return ", ".join(parts)
 
 
-def metrics_table(ours: ShapeMetrics, baseline: ShapeMetrics | None) -> list[str]:
+# In 3-D the x-only rows do not exist (null on the wire) and distances are 3-D (DESIGN.md §8)
+TABLE_I_3D = tuple((label.replace("2-D", "3-D"), key) for label, key in TABLE_I[3:])
+
+
+def is_spatial(shapes: Sequence[PredictedShape]) -> bool:
+    """A 3-D result: its shapes' points have 3 components."""
+    return bool(shapes) and bool(shapes[0].points_m) and len(shapes[0].points_m[0]) == 3
+
+
+def metrics_table(
+    ours: ShapeMetrics, baseline: ShapeMetrics | None, *, spatial: bool = False
+) -> list[str]:
     """Table I rows [mm]: shape-forming next to tip-driven, with the improvement."""
+    rows = TABLE_I_3D if spatial else TABLE_I
     if baseline is None:
         lines = [f"  {'error vs desired':<24}{'predicted':>12}"]
-        lines += [f"  {label + ' [mm]':<24}{_mm(getattr(ours, key)):>12}" for label, key in TABLE_I]
+        lines += [f"  {label + ' [mm]':<24}{_mm(getattr(ours, key)):>12}" for label, key in rows]
         return lines
     lines = [f"  {'error vs desired':<24}{'shape-forming':>15}{'tip-driven':>12}"
              f"{'improvement':>13}"]
-    for label, key in TABLE_I:
+    for label, key in rows:
         a, b = getattr(ours, key), getattr(baseline, key)
         lines.append(f"  {label + ' [mm]':<24}{_mm(a):>15}{_mm(b):>12}"
                      f"{_percent(improvement(a, b)):>13}")
@@ -111,7 +125,8 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
         f"selected: {diag.selected or '-'}",
         *assessment_lines(result.assessment),
         "",
-        *metrics_table(result.metrics, result.baseline.metrics if result.baseline else None),
+        *metrics_table(result.metrics, result.baseline.metrics if result.baseline else None,
+                       spatial=is_spatial(result.shapes)),
         "",
         f"  shape-forming: max |B| {_max_field_mt(result.fields):.1f} mT, "
         f"{_events(result.shapes)}",
@@ -128,12 +143,38 @@ def design_table(result: DesignResponse, name: str | None = None) -> str:
         v = result.validation
         dev = ("" if v.deviation_rms_m is None
                else f", {v.deviation_rms_m * 1e3:.3f} mm from rigid-link")
-        lines.append(f"  rod model:     full-shape RMS x {v.metrics.shape_rms_x_m * 1e3:.3f} mm, "
-                     f"final tip x {v.metrics.final_tip_x_m * 1e3:.3f} mm{dev}")
+        if v.metrics.shape_rms_x_m is None:  # 3-D: no x-only metrics, 3-D distances
+            lines.append(f"  rod model:     full-shape RMS {_mm(v.metrics.shape_rms_m)} mm, "
+                         f"final tip {_mm(v.metrics.final_tip_m)} mm{dev}")
+        else:
+            lines.append(f"  rod model:     full-shape RMS x {v.metrics.shape_rms_x_m * 1e3:.3f} "
+                         f"mm, final tip x {_mm(v.metrics.final_tip_x_m)} mm{dev}")
+    lines += commands_lines(result)
     lines += sheet_lines(result)
     lines += robustness_lines(result.robustness)
     lines += _warnings(result.warnings)
     return "\n".join(lines)
+
+
+def commands_lines(result: DesignResponse) -> list[str]:
+    """What to command per step with a coil or magnet source: currents [A], magnet poses
+    [mm] (a table a lab can copy)."""
+    commands = result.actuation_commands
+    if not commands:
+        return []
+    lines = ["", "  actuation commands:"]
+    for command in commands:
+        if isinstance(command, CoilCommand):
+            currents = " ".join(f"{i:8.3f}" for i in command.currents_a)
+            lines.append(f"    step {command.step:>3}: currents [A] {currents}")
+        else:
+            poses = "; ".join(
+                "(" + ", ".join(f"{v * MM:.1f}" for v in m.position_m) + ") mm, q ["
+                + ", ".join(f"{v:.3f}" for v in m.orientation) + "]"
+                for m in command.magnets
+            )
+            lines.append(f"    step {command.step:>3}: magnets {poses}")
+    return lines
 
 
 # (wire name, label, what its parts are per): the tolerances in the order a lab reads them
@@ -193,28 +234,33 @@ def robustness_lines(report: RobustnessReport | None) -> list[str]:
 
 def sheet_lines(result: DesignResponse) -> list[str]:
     """The fabrication and actuation sheet (docs/export.md): how to magnetise each segment,
-    what field to command at each step (A m^2, mT, degrees)."""
+    what field to command at each step (A m^2, mT, degrees); z columns in 3-D."""
     sheet = DesignExport.from_design(result)
+    spatial = bool(sheet.segments) and sheet.segments[0].mz_a_m2 is not None
+    angle = ("unsigned, in 3-D" if spatial else "counter-clockwise")
     lines = [
         "",
-        "magnetisation (segment 1 = tip; angle from the segment's axis, 0 = towards the tip, "
-        "counter-clockwise):",
+        f"magnetisation (segment 1 = tip; angle from the segment's axis, 0 = towards the tip, "
+        f"{angle}):",
         f"  {'segment':>7} {'angle [deg]':>12} {'mx [A m^2]':>12} {'my [A m^2]':>12} "
-        f"{'|m| [A m^2]':>12}",
+        + (f"{'mz [A m^2]':>12} " if spatial else "") + f"{'|m| [A m^2]':>12}",
     ]
     lines += [
         f"  {r.segment:>7} {r.angle_deg:>12.1f} {r.mx_a_m2:>12.4g} {r.my_a_m2:>12.4g} "
-        f"{r.magnitude_a_m2:>12.4g}"
+        + (f"{r.mz_a_m2:>12.4g} " if r.mz_a_m2 is not None else "")
+        + f"{r.magnitude_a_m2:>12.4g}"
         for r in sheet.segments
     ]
     lines += [
         "",
-        "field per insertion step (world frame; angle counter-clockwise from +x):",
-        f"  {'step':>7} {'|B| [mT]':>12} {'angle [deg]':>12} {'Bx [mT]':>12} {'By [mT]':>12}",
+        "field per insertion step (world frame; angle counter-clockwise from +x"
+        + (", of the field's x-y part):" if spatial else "):"),
+        f"  {'step':>7} {'|B| [mT]':>12} {'angle [deg]':>12} {'Bx [mT]':>12} {'By [mT]':>12}"
+        + (f" {'Bz [mT]':>12}" if spatial else ""),
     ]
     lines += [
         f"  {r.step:>7} {r.magnitude_mt:>12.2f} {r.angle_deg:>12.1f} {r.bx_mt:>12.2f} "
-        f"{r.by_mt:>12.2f}"
+        f"{r.by_mt:>12.2f}" + (f" {r.bz_mt:>12.2f}" if r.bz_mt is not None else "")
         for r in sheet.steps
     ]
     return lines
@@ -229,19 +275,21 @@ def _warnings(warnings: Sequence[str]) -> list[str]:
 def simulation_table(result: SimulationResponse) -> str:
     """Step by step: field, tip, stability, snap-through, clearance (mm, mT)."""
     fields = {f.step: f for f in result.fields}
-    lines = [f"  {'step':>4} {'|B| [mT]':>9} {'tip x [mm]':>11} {'tip y [mm]':>11} "
+    spatial = is_spatial(result.shapes)
+    tip_z = f" {'tip z [mm]':>11}" if spatial else ""
+    lines = [f"  {'step':>4} {'|B| [mT]':>9} {'tip x [mm]':>11} {'tip y [mm]':>11}{tip_z} "
              f"{'stable':>7} {'snap':>5} {'clearance [mm]':>15} {'contacts':>9}"]
     for shape in result.shapes:
         field = fields.get(shape.step)
         b = f"{math.hypot(*field.vector_t) * MT:.2f}" if field else "-"
-        x, y = shape.points_m[-1]
+        tip = "".join(f" {v * MM:>11.3f}" for v in shape.points_m[-1])
         lines.append(
-            f"  {shape.step:>4} {b:>9} {x * MM:>11.3f} {y * MM:>11.3f} "
+            f"  {shape.step:>4} {b:>9}{tip} "
             f"{'yes' if shape.stable else 'NO':>7} {'YES' if shape.snap_through else 'no':>5} "
             f"{_mm(shape.min_clearance_m):>15} {len(shape.contacts):>9}"
         )
     if result.metrics is not None:
-        lines += ["", *metrics_table(result.metrics, None)]
+        lines += ["", *metrics_table(result.metrics, None, spatial=spatial)]
     lines += robustness_lines(result.robustness)
     lines += _warnings(result.warnings)
     return "\n".join(lines)
@@ -252,4 +300,15 @@ def scenarios_table(scenarios: Sequence[ScenarioSummary]) -> str:
     for s in scenarios:
         n = "-" if s.n_segments is None else str(s.n_segments)
         lines.append(f"{s.name:<8}{n:>9}{s.n_obstacles:>10}  {s.title or s.description}")
+    return "\n".join(lines)
+
+
+def actuators_table(actuators: Sequence[ActuatorSummary]) -> str:
+    """Name, kind, size (coils or magnets) and description of each built-in actuator."""
+    lines = [f"{'name':<22}{'kind':<19}{'parts':>6}  description"]
+    for a in actuators:
+        source = a.source
+        parts = (len(source.coils) if source.kind == "coils"
+                 else len(source.magnets) if source.kind == "permanent_magnets" else 0)
+        lines.append(f"{a.name:<22}{source.kind:<19}{parts:>6}  {a.description}")
     return "\n".join(lines)
