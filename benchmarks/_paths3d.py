@@ -10,7 +10,7 @@ under the previous field B(k-1) (B(0) = 0), each piece relaxed from the last sta
 the field moves linearly from B(k-1) to B(k) in ramp steps, each relaxed from the last. A
 piece or a ramp step is accepted when the relaxed chain converged on a positive definite
 Hessian and no link turned by more than ``tol`` [rad]; otherwise it is halved; when the
-finest piece (dl / 2^10) or ramp step (1/1024) still fails, the tracked branch is lost: the
+finest piece (dl / 2^16) or ramp step (2^-16) still fails, the tracked branch is lost: the
 step *snaps through* (the chain goes to the minimum descent finds, leaving a saddle along its
 softest mode). No predictor: every step is a plain relaxation, which makes the judge slower
 than the library but keeps it simple and strict.
@@ -45,6 +45,10 @@ from solvers.spatial import SpatialChain, SpatialEnvironment, equilibrium, so3_l
 
 SEGMENT = 0.014  # [m]
 ENV = SpatialEnvironment()  # the 3-D defaults: e_ins (0, -1, 0), gravity (0, -9.81, 0)
+# the finest push piece (dl / 2^16) and ramp step (2^-16 of the ramp): a fast but continuous
+# swing (a stable branch that turns a link by a radian within a few per cent of a ramp,
+# near a fold) must be resolved there, so that only a jump counts as a snap-through
+FINEST = 16
 
 
 def model(n: int) -> Tentacle:
@@ -167,7 +171,7 @@ class Judge3D:
             # push-out under the previous field
             ell, end = (k - 1) * dl, k * dl
             piece = max(dl / self.pieces, self.t.link_length)
-            finest = dl / 2**10
+            finest = dl / 2**FINEST
             eq = None
             while ell < end - 1e-12 * dl:
                 piece = min(piece, end - ell)
@@ -196,7 +200,7 @@ class Judge3D:
                 trial = self._solve(chain, phi, mu, B)
                 if self._ok(trial, R):
                     eq, s, ds = trial, s + ds, min(2.0 * ds, 1.0)
-                elif ds > 1.0 / 1024 * 1.0001:
+                elif ds > 2.0**-FINEST * 1.0001:
                     ds *= 0.5
                     continue
                 else:
