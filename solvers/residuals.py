@@ -17,6 +17,17 @@ data of the linearised stability LMI of every step.
   implicit-function predictor and a Newton corrector; ``confirm`` runs the full insertion
   (continuation, snap-through detection) on a point the loop wants to accept.
 
+3-D (``Context.dim == 3``, a SpatialEnvironment): the same two models on the spatial chain.
+The torque rows are the three components of every joint torque at the desired orientations
+(built from the desired joint rotations, minimal-twist frames), again exactly bilinear; the
+sensitivities are link-local (R_j -> R_j exp([delta_j]x), forward.equilibrium_sensitivity),
+the centres move by dc_j/d delta_i = -w_ji h_i R_i [e_ins]x (w = 1 for i < j, 1/2 for i = j),
+a trial point is predicted by rotating each link by its predicted delta and corrected by
+spatial.equilibrium, and the stability data are the softest generalised modes of (joint
+Hessian T^T H T, blockdiag K): out-of-plane bending and torsion modes with the in-plane ones.
+The design moves only H's diagonal blocks (bilinearly); the reached shape's own motion enters
+the LMI's total derivative through differences of V^T T^T H T V along each link rotation.
+
 Stability data: per step, the ``r`` softest generalised modes V of (H_q, K) (K = diag of the
 joint stiffnesses, V^T K V = I), so ``V^T H_q V = diag(lambda)`` and the LMI
 ``V^T H_q(x + d) V >= margin I`` linearises to ``diag(lambda) + A d >= margin I`` with
@@ -753,19 +764,30 @@ def _projected_hessian_shape_derivative(
     """d vec(V^T Hq V) / d delta (r^2, 3N) at fixed design, the modes V held fixed: forward
     differences along each link-local rotation R_i -> R_i exp(step e_a) (truncation about
     step, round-off about 1e-16 / step of the projected Hessian: both far below what a
-    linearised LMI needs)."""
+    linearised LMI needs). The 3N perturbed chains' Hessian blocks come from the compiled
+    energy kernel, their projections in one batch."""
     N, r = chain.n_links, V.shape[1]
     f = _ProjectedHessian(chain, mu, B, V)
-    Rp = np.ascontiguousarray(R, dtype=np.float64).copy()
-    base = f(Rp)
-    out = np.zeros((r * r, 3 * N))
+    R = np.ascontiguousarray(R, dtype=np.float64)
+    base = f(R)
+    P = 3 * N
     E = so3_exp(step * np.eye(3))  # exp(step e_a)
-    for i in range(N):
-        for a in range(3):
-            Rp[i] = R[i] @ E[a]
-            out[:, 3 * i + a] = (f(Rp) - base).ravel()
-        Rp[i] = R[i]
-    return out / step
+    Rs = np.broadcast_to(R, (P, N, 3, 3)).copy()
+    idx = np.arange(N)
+    for a in range(3):
+        Rs[3 * idx + a, idx] = R @ E[a]
+    D = np.empty((P, N, 3, 3))
+    off = np.zeros((P, max(N - 1, 0), 3, 3))
+    K, b, Bv, we, gv = f.args
+    for q in range(P):
+        _spatial_kernels.evaluate(Rs[q], K, b, Bv, we, gv, f.g, D[q], off[q])
+    W = np.swapaxes(Rs, 2, 3) @ np.cumsum(Rs @ f.V, axis=1)  # (P, N, 3, r)
+    HW = D @ W
+    if N > 1:
+        HW[:, :-1] += off @ W[:, 1:]
+        HW[:, 1:] += np.swapaxes(off, 2, 3) @ W[:, :-1]
+    F = np.einsum("pjar,pjas->prs", W, HW)
+    return (F - base).reshape(P, r * r).T / step
 
 
 def shapes_with_obstacles(ctx: Context, ev: Evaluation) -> tuple[Shape, ...]:

@@ -103,6 +103,32 @@ def test_3d_desired_chain_is_the_chords_with_minimal_twist() -> None:
             assert abs(axis @ chords[j - 1]) < 1e-9 * np.linalg.norm(axis) + 1e-12
 
 
+def test_3d_desired_chain_from_rotations_round_trips_through_the_path() -> None:
+    """A chain given by its joint rotations (twist included) has the points the 3-D chain's
+    kinematics give; walking those points again gives the same points and a twist-free chain
+    with the same link directions."""
+    from solvers.path import desired_from_angles
+
+    rng = np.random.default_rng(6)
+    t = Tentacle(n_segments=3, links_per_segment=2)
+    phi = rng.normal(scale=0.12, size=(6, 3))
+    d, t3 = desired_from_angles(phi, t, E3)
+    chain = SpatialChain(t3, E3, t3.n_segments * t3.segment_length)
+    R = chain.orientations(phi)
+    np.testing.assert_allclose(d.orientations, R, atol=1e-15)
+    np.testing.assert_allclose(d.points, chain.kinematics(R)[1], atol=1e-15)
+    again, _ = desired_from_points(d.points, t, E3)
+    np.testing.assert_allclose(again.points, d.points, atol=1e-12)
+    np.testing.assert_allclose(again.orientations @ E3.e_ins, R @ E3.e_ins, atol=1e-12)
+    np.testing.assert_allclose(again.joint_angles @ E3.e_ins, 0.0, atol=1e-15)
+    with pytest.raises(ProblemError, match="whole segments") as e:
+        desired_from_angles(phi[:5], t, E3)
+    assert e.value.location == ("path", "joint_rotations_rad")
+    with pytest.raises(ProblemError, match="at most pi") as e:
+        desired_from_angles(np.vstack([phi[:5], [4.0, 0.0, 0.0]]), t, E3)
+    assert e.value.location == ("path", "joint_rotations_rad", 5)
+
+
 def test_3d_path_errors_and_limits() -> None:
     t = Tentacle(n_segments=4)
     with pytest.raises(ProblemError, match=r"\[x, y, z\]") as e:
@@ -335,6 +361,14 @@ def test_clearance_contacts_and_dimension_checks() -> None:
     assert e.value.location == ("obstacles", 1)
     with pytest.raises(ProblemError, match="3-D obstacle"):
         obstacle_clearances(d.points[:, :2], 0.0005, [sph])
+    bad = d.points.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ProblemError, match="finite"):
+        nearest_pairs(bad, 0.0005, [sph], 2)
+    # a zero-length link is a point: its distance, no failure
+    twice = np.vstack([d.points[:3], d.points[2:]])
+    c = obstacle_clearances(twice, 0.0005, [sph, tube_mesh(_smooth3d(), 0.004, sides=8)])
+    assert np.all(np.isfinite(c)) and c[0, 2] == pytest.approx(0.0015 - 0.001, abs=1e-12)
 
 
 @pytest.mark.parametrize(
@@ -703,3 +737,36 @@ def test_polyline_obstacles_indexed_and_dense_agree(
         assert p.link == q.link and p.t == pytest.approx(q.t, abs=1e-12)
         assert p.clearance == pytest.approx(q.clearance, abs=1e-15)
         np.testing.assert_allclose(p.normal, q.normal, atol=1e-12)
+
+
+def test_mesh_of_mixed_triangle_sizes_matches_brute_force(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Triangles from 0.1 mm to 40 mm in one mesh (one index tree per size class): the
+    indexed distance equals the distance to every triangle."""
+    import solvers.geometry as geometry
+    import solvers.path as path_module
+
+    big = np.array([[-0.02, -0.04, 0.0], [0.02, -0.04, 0.0], [0.02, 0.0, 0.0], [-0.02, 0.0, 0.0]])
+    g = np.linspace(0.0, 0.004, 41)
+    X, Y = np.meshgrid(g, g - 0.03)
+    fine = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.006)]
+    V = np.vstack([big, fine])
+    T = [[0, 1, 2], [0, 2, 3]]
+    for i in range(40):
+        for j in range(40):
+            a = 4 + i * 41 + j
+            T += [[a, a + 1, a + 42], [a, a + 42, a + 41]]
+    mesh = SurfaceMesh(V, np.array(T))
+    assert len(mesh._index.classes) >= 2  # the big pair apart from the fine patch
+    monkeypatch.setattr(geometry, "_DENSE_PAIRS", 0)
+    rng = np.random.default_rng(9)
+    checked = 0
+    for _ in range(60):
+        a = rng.uniform([-0.01, -0.035, 0.001], [0.01, -0.01, 0.012])
+        b = a + rng.normal(scale=0.002, size=3)
+        if min(a[2], b[2]) <= 0.0 or (min(a[2], b[2]) - 0.006) * (max(a[2], b[2]) - 0.006) <= 0:
+            continue  # crossing a sheet: the depth, not the distance
+        path_module._TERMS_CACHE.clear()
+        got = obstacle_clearances(np.array([[0.0, 0.0, 0.003], a, b]), 0.0001, [mesh])[0, 1]
+        assert got == pytest.approx(_brute_distance(mesh, a, b) - 0.0001, abs=1e-15)
+        checked += 1
+    assert checked >= 30
