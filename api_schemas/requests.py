@@ -765,9 +765,10 @@ class RobustnessSpec(RequestModel):
     ] = 0
     optimize: bool = Field(
         default=False,
-        description="Robust design: of the design's candidates, return the one best for the "
-        "sampled tentacles (nominal admissible, then the share of samples admissible, then "
-        "their p95 error) instead of the nominal optimum; metrics and assessment stay nominal",
+        description="Robust design: re-optimise the reached shapes for a set of sampled "
+        "tentacles (drawn apart from the report's samples) and return that design when the "
+        "report ranks it better (nominal admissible, then the share of samples admissible, "
+        "then their p95 error) than the nominal optimum; metrics and assessment stay nominal",
     )
 
 
