@@ -593,12 +593,12 @@ def simulation_source_warnings(job: SimulationJob, shapes: Sequence[Shape]) -> l
 
 def check_planar_only(request: DesignRequest | SimulationRequest) -> None:
     """Raise ProblemError for what the solvers answer in the plane only (a clear 422 rather
-    than a shape error from deep inside): the robustness report."""
-    if request.dimension == 3 and request.robustness is not None:
+    than a shape error from deep inside): robust design (the report itself is 3-D too)."""
+    if request.dimension == 3 and request.robustness is not None and request.robustness.optimize:
         raise ProblemError(
-            "the robustness report (sampled tolerances) is available for planar requests "
-            "only in this version; leave out 'robustness' for a 3-D request",
-            ("robustness",),
+            "robust design (robustness.optimize) is available for planar requests only in "
+            "this version; a 3-D request gets the robustness report with 'optimize': false",
+            ("robustness", "optimize"),
         )
 
 

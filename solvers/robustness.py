@@ -43,6 +43,7 @@ loss of stability, which the samples report.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Sequence
@@ -68,6 +69,7 @@ from .model import (
 from .path import DesiredPath, ObstacleLike
 from .problem import ROD_RESOLUTION, DesignOptions, DesignProblem, at_resolution, design_warnings
 from .result import Candidate, DesignResult, Metrics, Shape
+from .spatial import SpatialChain, SpatialEnvironment, check_spatial_inputs, hat
 
 MAX_SAMPLES = 4096
 MAX_RELATIVE_TOLERANCE = 0.9  # [-] a factor 1 + u must stay positive, with room to spare
@@ -204,12 +206,7 @@ def rotate_moments(mu: FloatArray, angle: FloatArray, axis_phase: FloatArray) ->
         if norm == 0.0:
             out[i] = m
             continue
-        e = m / norm
-        # any vector not parallel to e seeds the perpendicular basis
-        seed = np.eye(3)[int(np.argmin(np.abs(e)))]
-        e1 = np.cross(e, seed)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(e, e1)
+        e1, e2 = perpendicular_basis(m)
         k = math.cos(phi) * e1 + math.sin(phi) * e2
         # Rodrigues with k perpendicular to m: k . m = 0
         out[i] = m * ci + np.cross(k, m) * si
@@ -396,15 +393,93 @@ def shape_jacobian(insertion: Insertion, mu: FloatArray, fields: FloatArray) -> 
     return np.transpose(J, (0, 2, 1))
 
 
+def perpendicular_basis(m: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """An orthonormal basis (e1, e2) of the plane normal to the nonzero 3-vector ``m`` (the
+    one ``rotate_moments`` draws its rotation axes in)."""
+    e = m / float(np.linalg.norm(m))
+    # any vector not parallel to e seeds the perpendicular basis
+    seed = np.eye(3)[int(np.argmin(np.abs(e)))]
+    e1 = np.cross(e, seed)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(e, e1)
+
+
+def spatial_centre_jacobian(chain: SpatialChain, R: FloatArray, delta: FloatArray) -> FloatArray:
+    """Centre deviations (N, 3, P) [m per unit] of link-local rotations delta (N, 3, P)
+    (R_j -> R_j exp([delta_j]x)).
+
+    d_i = R_i e_ins moves by R_i (delta_i x e_ins) = -R_i [e_ins]x delta_i, and
+    c_j = sum_{i<j} h_i d_i + h_j d_j / 2 as in the plane."""
+    A = -chain.h[:, None, None] * (R @ hat(chain.e_ins))  # (N, 3, 3)
+    w = np.einsum("jab,jbp->jap", A, delta)
+    before = np.cumsum(w, axis=0) - w
+    return before + 0.5 * w
+
+
+def spatial_elastic_gradient(chain: SpatialChain, R: FloatArray) -> FloatArray:
+    """The elastic part of the link-local gradient (N, 3) [N m] at R: the derivative of the
+    gradient with respect to a factor on every joint stiffness matrix. The gradient is
+    affine in K, so the difference with K doubled is exactly that part."""
+    stiffer = copy.copy(chain)
+    stiffer.K = 2.0 * chain.K
+    zero_mu = np.zeros((chain.tentacle.n_segments, 3))
+    zero_B = np.zeros(3)
+    _, g2, _ = stiffer.evaluate(R, zero_mu, zero_B)
+    _, g1, _ = chain.evaluate(R, zero_mu, zero_B)
+    return g2 - g1
+
+
+def spatial_shape_jacobian(
+    insertion: Insertion, mu: FloatArray, fields: FloatArray
+) -> FloatArray | None:
+    """The 3-D form of ``shape_jacobian``: (N_c, 3, 4n + 1) [m per unit], columns
+    ``[u_rem (n) | a e1 (n) | a e2 (n) | u_E | u_field (n)]``, where ``a e1``, ``a e2`` are
+    the rotation of segment s's moment by a unit angle about each of the two axes of
+    ``perpendicular_basis(mu_s)`` (a moment of zero has zero columns). ``sensitivities``
+    averages the two (the axis is uniform on the circle they span). None if a step's
+    equilibrium is not a minimum."""
+    n = len(mu)
+    turned = np.zeros((2, n, 3))  # d mu_s / d a about e1 and e2: e_i x mu_s
+    for s in range(n):
+        if np.any(mu[s] != 0.0):
+            e1, e2 = perpendicular_basis(mu[s])
+            turned[0, s] = np.cross(e1, mu[s])
+            turned[1, s] = np.cross(e2, mu[s])
+    blocks = []
+    for k, state in enumerate(insertion.states):
+        chain, eq = state.chain, state.equilibrium
+        sens = equilibrium_sensitivity(chain, eq, mu, state.field)
+        if sens is None:
+            return None
+        d_el = eq.hessian.solve(-spatial_elastic_gradient(chain, eq.R))
+        if d_el is None:
+            return None
+        d_mu, d_B = sens  # (N, 3, n, 3), (N, 3, 3)
+        cols = np.zeros((chain.n_links, 3, 4 * n + 1))
+        cols[:, :, :n] = np.einsum("jasc,sc->jas", d_mu, mu)
+        cols[:, :, n : 2 * n] = np.einsum("jasc,sc->jas", d_mu, turned[0])
+        cols[:, :, 2 * n : 3 * n] = np.einsum("jasc,sc->jas", d_mu, turned[1])
+        cols[:, :, 3 * n] = np.asarray(d_el).reshape(chain.n_links, 3)
+        cols[:, :, 3 * n + 1 + k] = d_B @ fields[k]
+        blocks.append(spatial_centre_jacobian(chain, eq.R, cols))
+    return np.concatenate(blocks, axis=0)  # (N_c, 3, 4n + 1)
+
+
 def sensitivities(
     J: FloatArray, tolerances: Tolerances
 ) -> tuple[dict[str, Sensitivity], float]:
     """Per tolerance, the first-order RMS deviation of the centres (module docstring), and
     the total [m]."""
-    n = (J.shape[2] - 1) // 3
     n_c = J.shape[0]
     # ||J_i||^2 / (3 N_c): mean square centre deviation per unit^2 of parameter i
     unit = np.sum(J**2, axis=(0, 1)) / (3.0 * n_c)
+    if J.shape[1] == 3:
+        # 3-D (spatial_shape_jacobian): the axis cos(phi) e1 + sin(phi) e2 with phi uniform
+        # gives E[(cos(phi) x + sin(phi) y)^2] = (x^2 + y^2) / 2 for each segment's angle
+        n = (J.shape[2] - 1) // 4
+        unit = np.concatenate([unit[:n], 0.5 * (unit[n : 2 * n] + unit[2 * n : 3 * n]),
+                               unit[3 * n :]])
+    n = (unit.size - 1) // 3
     groups = {
         "remanence_rel": slice(0, n),
         "magnetization_angle": slice(n, 2 * n),
@@ -438,7 +513,7 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
 # --------------------------------------------------------------------------------- report
 def robustness_report(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     magnetization: FloatArray,
     fields: FloatArray,
     tolerances: Tolerances,
@@ -449,8 +524,9 @@ def robustness_report(
     min_clearance: float = 0.0,
     time_limit_s: float = math.inf,
 ) -> RobustnessReport:
-    """The spread of a design (magnetization (n, 2) [A m^2] body frame, fields (n, 2) [T]
-    commanded, row k-1 at step k) over ``tolerances.samples`` sampled tentacles.
+    """The spread of a design (magnetization (n, dim) [A m^2] body frame, fields (n, dim)
+    [T] commanded, row k-1 at step k) over ``tolerances.samples`` sampled tentacles; 3-D
+    exactly when ``environment`` is a SpatialEnvironment (the 3-D insertion, 3-D errors).
 
     ``desired``: errors against the desired shapes (else against the nominal reached ones);
     ``max_field`` [T] and ``min_clearance`` [m] as in ``assessment.assess``. Sampling stops
@@ -458,8 +534,10 @@ def robustness_report(
     Raises ProblemError for invalid inputs.
     """
     t0 = time.perf_counter()
-    mu, B = check_design_inputs(tentacle, magnetization, fields)
-    if desired is not None and desired.joint_angles.size != tentacle.n_links:
+    spatial = isinstance(environment, SpatialEnvironment)
+    check = check_spatial_inputs if spatial else check_design_inputs
+    mu, B = check(tentacle, magnetization, fields)
+    if desired is not None and len(desired.joint_angles) != tentacle.n_links:
         raise ProblemError("the path and the tentacle have different numbers of links", ("path",))
     obstacles = tuple(obstacles)
 
@@ -512,7 +590,7 @@ def robustness_report(
             "robustness: the nominal tentacle's own insertion is not admissible (see the "
             "design's assessment); the samples say how often the fabricated one is"
         )
-    J = shape_jacobian(nominal, mu, B)
+    J = (spatial_shape_jacobian if spatial else shape_jacobian)(nominal, mu, B)
     if J is None:
         sens, first = None, None
         warnings.append(
@@ -705,11 +783,13 @@ __all__ = [
     "centre_jacobian",
     "design_robustness",
     "draw_perturbations",
+    "perpendicular_basis",
     "robust_design",
     "robust_key",
     "robust_selection",
     "robustness_report",
     "rotate_moments",
     "shape_jacobian",
+    "spatial_shape_jacobian",
     "wilson_interval",
 ]
