@@ -27,8 +27,9 @@ push-out, field ramp, snap-through) of the sampled tentacle under the design's c
 fields, judged as a design is judged (``assessment.assess``): admissible when every shape is
 stable, none snaps through, every shape keeps ``min_clearance`` and every *commanded* field
 is within the actuator's limit (the calibration error changes what the tentacle feels, not
-what the actuator is asked for). The error is the 2-D full-shape RMS (metrics.py) against
-the desired shapes, or, without a desired path, against the nominal reached shapes.
+what the actuator is asked for). The error is the full-shape RMS (metrics.py; 3-D distances
+in 3-D) against the desired shapes, or, without a desired path, against the nominal reached
+shapes.
 
 Sensitivity (``sensitivity``): first order, from implicit derivatives of every nominal
 reached equilibrium (no extra insertion). With ``dtheta/dp = -H^-1 d(dU/dtheta)/dp`` at each
@@ -39,6 +40,11 @@ root of its terms (the RMS deviation it alone causes, to first order), ``per_uni
 per unit of tolerance (``shape_rms / t``, defined at ``t = 0`` too), ``share`` its part of
 the total variance. It is a local statement: it says nothing about snap-through, contact or
 loss of stability, which the samples report.
+
+In 3-D (a SpatialEnvironment) each sample is the 3-D insertion and the derivatives are in the
+chain's link-local rotations (``spatial_shape_jacobian``); a segment's angle has a column per
+axis of ``perpendicular_basis``, and, the axis being uniform on their circle, its mean square
+is half their sum.
 """
 
 from __future__ import annotations
