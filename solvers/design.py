@@ -632,6 +632,22 @@ def design(
         report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
         runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
 
+    # --- lift hook (solvers/lift.py): a 3-D problem lying in z = 0 gets its planar design,
+    # lifted, as one more candidate, so the 3-D design is never further off than a planar
+    # design that is stable in 3-D
+    if spatial and mode == "optimize" and not any(r.exact for r in runs) \
+            and not job.out_of_time():
+        from .lift import LIFTED, lifted_planar_design
+
+        if (lifted := lifted_planar_design(problem, options, job.deadline)) is not None:
+            run = job.judge(LIFTED, 0, job.ctx.pack(*lifted), free)
+            # only when admissible in 3-D: a faulty one would take the near-miss rescue
+            # below from the 3-D starts' own near misses (and polishing it in 3-D, measured,
+            # cost up to 2.7x the 3-D design at n = 8 for nothing)
+            if run.bad == 0:
+                runs.append(run)
+    # --- end of the lift hook
+
     # no candidate follows the path yet: one more start, from the relaxation of the paper's
     # objective, the same whatever the seed (solvers/starts.py)
     if mode == "optimize" and not job.out_of_time():

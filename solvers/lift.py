@@ -1,0 +1,116 @@
+"""The planar design of a 3-D problem that lies in the plane z = 0, lifted to 3-D.
+
+A 3-D request whose path lies in a plane is a 3-D problem (DESIGN.md §8): its design must
+be stable out of the plane, and where the planar design is itself stable in 3-D, at least
+as close to the path. The 3-D SCP starts from other points than the planar one and can end
+a little further off; so the lifted planar design is one more candidate of the 3-D design,
+judged by the 3-D insertion and ranked like every other (admissible first, then error). The
+guarantee then holds by construction: a planar design stable in 3-D is in the pool.
+
+Only the plane z = 0 is recognised (every desired point, the insertion direction, gravity
+and every obstacle in it): the wire's planar requests sent with 3-D vectors are in z = 0,
+and a general plane would need a rotation of every vector in and out, for no request seen.
+Only spheres map exactly to the plane (a sphere centred in z = 0 is, for a chain in z = 0,
+the circle of the same radius); with a tube, lumen or mesh the lift is skipped.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from .geometry import Sphere
+from .model import Environment, FloatArray
+from .path import DesiredPath, Obstacle
+from .problem import DesignOptions, DesignProblem
+from .spatial import SpatialEnvironment
+
+LIFTED = "planar design, lifted to 3-D"
+# Off by default: measured (benchmarks/designs3d.py --sets planar --no-ipopt, same session)
+# the lift takes the 3-D / 2-D time of a planar path from 2.57x to 3.61x median CPU (issue
+# 18's bound: 3x), as it costs a whole planar design; with 1 start 2.89x, 2 starts 3.69x
+# (noisy, +-0.5x), but then the lifted design is not the 2-D request's and no guarantee.
+ENABLED = False
+# the starts of the planar design run for the lift (None: the request's, so that the lifted
+# design is the one a 2-D request of the same path gets)
+LIFT_STARTS: int | None = None
+# [m] / [rad]: how far out of z = 0 a coordinate may be and still count as in it
+PLANE_TOLERANCE = 1e-12
+
+
+def planar_problem(problem: DesignProblem) -> DesignProblem | None:
+    """The planar DesignProblem of a 3-D one lying in z = 0, or None when it does not (or
+    has something the plane cannot represent exactly: a tube, lumen or mesh, a field
+    source, a fixed magnetisation)."""
+    env = problem.environment
+    if not isinstance(env, SpatialEnvironment) or problem.source is not None:
+        return None
+    if problem.magnetization_mode != "optimize":
+        return None
+    d = problem.desired
+    scale = max(float(np.abs(d.points).max()), 1.0)
+    tol = PLANE_TOLERANCE * scale
+    if abs(env.e_ins[2]) > PLANE_TOLERANCE or abs(env.g[2]) > PLANE_TOLERANCE * max(
+        float(np.linalg.norm(env.g)), 1.0
+    ):
+        return None
+    if float(np.abs(d.points[:, 2]).max()) > tol:
+        return None
+    # in z = 0 every minimal-twist frame turns about z alone: phi = (0, 0, q)
+    if float(np.abs(d.joint_angles[:, :2]).max(initial=0.0)) > PLANE_TOLERANCE:
+        return None
+    if problem.path is not None and float(np.abs(problem.path[:, 2]).max()) > tol:
+        return None
+    circles = []
+    for ob in problem.obstacles:
+        if not isinstance(ob, Sphere) or abs(float(ob.center[2])) > tol:
+            return None
+        circles.append(Obstacle(center=(float(ob.center[0]), float(ob.center[1])),
+                                radius=float(ob.radius)))
+    env2 = Environment(gravity=(float(env.g[0]), float(env.g[1])),
+                       insertion_direction=(float(env.e_ins[0]), float(env.e_ins[1])))
+    desired2 = DesiredPath(joint_angles=np.array(d.joint_angles[:, 2]),
+                           points=np.array(d.points[:, :2]), notes=d.notes,
+                           extension=d.extension)
+    return replace(
+        problem,
+        environment=env2,
+        desired=desired2,
+        obstacles=tuple(circles),
+        compare_baseline=False,  # its catheter is the 3-D design's own
+        path=None if problem.path is None else np.array(problem.path[:, :2]),
+    )
+
+
+def lift(mu: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Planar (mu (n, 2), B (n, 2)) as 3-D (n, 3) in z = 0 (the planar body frame is the
+    3-D one restricted to the plane)."""
+    pad = np.zeros((len(mu), 1))
+    return np.hstack([mu, pad]), np.hstack([B, pad])
+
+
+def lifted_planar_design(
+    problem: DesignProblem, options: DesignOptions, deadline: float
+) -> tuple[FloatArray, FloatArray] | None:
+    """(mu (n, 3) [A m^2], B (n, 3) [T]) of the planar design of ``problem`` lifted to z = 0,
+    designed with ``options`` (LIFT_STARTS starts if set) and within what is left before
+    ``deadline`` (time.perf_counter); None when the lift is off (ENABLED), the problem not
+    planar or no time left."""
+    if not ENABLED:
+        return None
+    planar = planar_problem(problem)
+    left = deadline - time.perf_counter()
+    if planar is None or left <= 0.0:
+        return None
+    from .design import design  # (design imports this module's hook lazily too)
+
+    starts = options.starts if LIFT_STARTS is None else min(LIFT_STARTS, options.starts)
+    opts = replace(options, starts=starts, time_limit_s=left,
+                   certificate=False)
+    res = design(planar, opts)
+    return lift(res.magnetization, res.fields)
+
+
+__all__ = ["ENABLED", "LIFTED", "lift", "lifted_planar_design", "planar_problem"]
