@@ -28,11 +28,14 @@ from .problem import DesignOptions, DesignProblem
 from .spatial import SpatialEnvironment
 
 LIFTED = "planar design, lifted to 3-D"
-# Off by default: measured (benchmarks/designs3d.py --sets planar --no-ipopt, same session)
-# the lift takes the 3-D / 2-D time of a planar path from 2.57x to 3.61x median CPU (issue
-# 18's bound: 3x), as it costs a whole planar design; with 1 start 2.89x, 2 starts 3.69x
-# (noisy, +-0.5x), but then the lifted design is not the 2-D request's and no guarantee.
-ENABLED = False
+# On: a 3-D design further from a planar path than the planar design that is stable in 3-D
+# is a worse answer than the user already has (on 16 smooth planar paths, seeds 310-317,
+# n = 4-5, the lifted design was chosen in 8, e.g. 0.211 -> 0.031 mm). It costs a whole
+# planar design: measured (benchmarks/designs3d.py --sets planar --no-ipopt, same session)
+# the 3-D / 2-D time of a planar path goes from 2.57x to 3.61x median CPU (issue 18's bound:
+# 3x); with fewer planar starts it is cheaper (1 start 2.89x) but the lifted design is then
+# not the 2-D request's, and nothing is guaranteed.
+ENABLED = True
 # the starts of the planar design run for the lift (None: the request's, so that the lifted
 # design is the one a 2-D request of the same path gets)
 LIFT_STARTS: int | None = None
