@@ -47,6 +47,7 @@ from .spatial import (
     SpatialChain,
     SpatialEnvironment,
     SpatialEquilibrium,
+    descend,
     hat,
     quaternions,
 )
@@ -221,6 +222,9 @@ class DenseHessian:
     def lowest(self) -> tuple[float, FloatArray]:
         w, V = sla.eigh(self.matrix, subset_by_index=[0, 0])
         return float(w[0]), V[:, 0].reshape(-1, 3)
+
+    def lowest_bound(self, rtol: float) -> float:  # noqa: ARG002  (exact here)
+        return self.lowest()[0]
 
     def shifted(self, shift: float) -> DenseHessian:
         return DenseHessian(self.matrix + shift * np.eye(len(self.matrix)))
@@ -495,73 +499,17 @@ def spatial_equilibrium(
     a dense Hessian in the link-local coordinates. Never raises for a hard case."""
     load = SpatialFieldLoad(chain, mu, source, command)
     R = np.array(R0, dtype=np.float64)
-    scale = float(np.mean(chain.stiffness))
-    U, g, H = _spatial_total(chain, R, mu, load)
-    B_scale = np.array([load.last_scale_t, 0.0, 0.0])  # the largest |B| at the links
-    tol = opts.gradient_tol * chain.torque_scale(mu, B_scale)
-    converged = pd = False
-    it = 0
-    for it in range(1, opts.max_newton + 1):  # noqa: B007  (it is reported)
-        gn = float(np.abs(chain.joint_torques(R, g)).max())
-        if not (math.isfinite(gn) and math.isfinite(U)):
-            break
-        p = H.solve(-g)
-        pd = p is not None
-        if pd and gn <= tol:
-            converged = True
-            break
-        if p is None:
-            lam, v = H.lowest()
-            p = H.shifted(-lam + 1e-3 * scale).solve(-g)
-            if p is None:
-                p = -g / scale
-            if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
-                sgn = 0.1 if float(np.sum(g * v)) <= 0.0 else -0.1
-                p = p + sgn * v / float(np.max(np.abs(v)))
-        pn = float(np.linalg.norm(p, axis=1).max())
-        if not math.isfinite(pn):
-            break
-        if pn > opts.max_step:
-            p *= opts.max_step / pn
-            pn = opts.max_step
-        if pd and pn < 1e-4:
-            R_try = chain.retract(R, p)
-            U_try, g_try, H_try = _spatial_total(chain, R_try, mu, load)
-            if float(np.abs(chain.joint_torques(R_try, g_try)).max()) < gn:
-                R, U, g, H = R_try, U_try, g_try, H_try
-                continue
-        slope = float(np.sum(g * p))
-        t = 1.0
-        accepted = False
-        for _ls in range(40):
-            R_try = chain.retract(R, t * p)
-            U_try, g_try, H_try = _spatial_total(chain, R_try, mu, load)
-            if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
-                gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
-            ):
-                accepted = True
-                break
-            t *= 0.5
-        if not accepted:
-            break
-        R, U, g, H = R_try, U_try, g_try, H_try
-        if pd and pn * t <= opts.step_tol:
-            pd = H.solve(-g) is not None
-            converged = pd
-            break
-    gn = float(np.abs(chain.joint_torques(R, g)).max())
-    if not converged:
-        pd = H.solve(-g) is not None
-        converged = pd and gn <= 1e3 * tol
-    return SpatialEquilibrium(
-        R=R,
-        phi=chain.joint_rotations(R),
-        torque_norm=gn,
-        converged=converged,
-        positive_definite=pd,
-        iterations=it,
-        energy=U,
-        hessian=H,  # type: ignore[arg-type]
+    first = _spatial_total(chain, R, mu, load)  # sets the largest |B| at the links
+    B_scale = np.array([load.last_scale_t, 0.0, 0.0])
+    return descend(
+        chain,
+        R,
+        lambda R: _spatial_total(chain, R, mu, load),
+        tol=opts.gradient_tol * chain.torque_scale(mu, B_scale),
+        max_newton=opts.max_newton,
+        max_step=opts.max_step,
+        step_tol=opts.step_tol,
+        start=first,
     )
 
 

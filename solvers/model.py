@@ -270,20 +270,25 @@ def hessian_from_curvature(stiffness: FloatArray, h: FloatArray) -> FloatArray:
 
 
 def check_design_inputs(
-    tentacle: Tentacle, magnetization: object, fields: object
+    tentacle: Tentacle, magnetization: object, fields: object, dim: int = 2
 ) -> tuple[FloatArray, FloatArray]:
-    """(mu (n, 2) [A m^2], B (n, 2) [T]) as float64, or ProblemError saying what and where."""
+    """(mu (n, dim) [A m^2], B (n, dim) [T]) as float64, or ProblemError saying what and
+    where (dim 2: the plane; 3: the 3-D chain)."""
     if not isinstance(tentacle, Tentacle):
         raise ProblemError("tentacle must be a solvers.model.Tentacle", ("tentacle",))
     n = tentacle.n_segments
     mu = np.asarray(magnetization, dtype=np.float64)
     Bs = np.asarray(fields, dtype=np.float64)
-    if mu.shape != (n, 2):
+    where = "" if dim == 2 else f" in {dim}-D"
+    if mu.shape != (n, dim):
         raise ProblemError(
-            f"magnetization must have shape ({n}, 2), got {mu.shape}", ("magnetization",)
+            f"magnetization must have shape ({n}, {dim}){where}, got {mu.shape}",
+            ("magnetization",),
         )
-    if Bs.shape != (n, 2):
-        raise ProblemError(f"fields must have shape ({n}, 2), got {Bs.shape}", ("fields",))
+    if Bs.shape != (n, dim):
+        raise ProblemError(
+            f"fields must have shape ({n}, {dim}){where}, got {Bs.shape}", ("fields",)
+        )
     if not np.all(np.isfinite(mu)):
         raise ProblemError("magnetization must be finite", ("magnetization",))
     if not np.all(np.isfinite(Bs)):

@@ -45,7 +45,9 @@ the links (the planar chain's ``dipole_interaction``) in 3-D yet.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -53,7 +55,7 @@ import scipy.linalg as sla
 from . import _spatial_kernels
 from .chain import Chain
 from .errors import ProblemError
-from .model import Environment, FloatArray, Tentacle, check_environment
+from .model import Environment, FloatArray, Tentacle, check_design_inputs, check_environment
 
 _SMALL = 0.1  # [rad] below this the SO(3) coefficient functions use their Taylor series
 
@@ -199,24 +201,8 @@ class SpatialEnvironment:
 def check_spatial_inputs(
     tentacle: Tentacle, magnetization: object, fields: object
 ) -> tuple[FloatArray, FloatArray]:
-    """(mu (n, 3) [A m^2], B (n, 3) [T]) as float64, or ProblemError saying what and where
-    (the 3-D form of model.check_design_inputs)."""
-    if not isinstance(tentacle, Tentacle):
-        raise ProblemError("tentacle must be a solvers.model.Tentacle", ("tentacle",))
-    n = tentacle.n_segments
-    mu = np.asarray(magnetization, dtype=np.float64)
-    Bs = np.asarray(fields, dtype=np.float64)
-    if mu.shape != (n, 3):
-        raise ProblemError(
-            f"magnetization must have shape ({n}, 3) in 3-D, got {mu.shape}", ("magnetization",)
-        )
-    if Bs.shape != (n, 3):
-        raise ProblemError(f"fields must have shape ({n}, 3) in 3-D, got {Bs.shape}", ("fields",))
-    if not np.all(np.isfinite(mu)):
-        raise ProblemError("magnetization must be finite", ("magnetization",))
-    if not np.all(np.isfinite(Bs)):
-        raise ProblemError("fields must be finite", ("fields",))
-    return mu, Bs
+    """(mu (n, 3) [A m^2], B (n, 3) [T]) as float64, or ProblemError saying what and where."""
+    return check_design_inputs(tentacle, magnetization, fields, dim=3)
 
 
 # --------------------------------------------------------------------------- Hessian
@@ -289,6 +275,10 @@ class BlockTridiagonal:
             np.ascontiguousarray(self.diag), np.ascontiguousarray(self.off), float(rtol)
         )
         return float(lo)
+
+    def shifted(self, shift: float) -> BlockTridiagonal:
+        """H + shift I."""
+        return BlockTridiagonal(self.diag + shift * np.eye(3), self.off)
 
     def lowest_dense(self) -> tuple[float, FloatArray]:
         """As lowest, by a dense symmetric eigensolver (its reference)."""
@@ -763,8 +753,36 @@ def equilibrium(
             hessian=BlockTridiagonal(D, off),
             escaped_saddle=bool(out[5] > 0.5),
         )
-    R = chain.orientations(phi0)
-    U, g, H = chain.evaluate(R, mu, B)
+    return descend(
+        chain,
+        chain.orientations(phi0),
+        lambda R: chain.evaluate(R, mu, B),
+        tol=tol,
+        max_newton=max_newton,
+        max_step=max_step,
+    )
+
+
+def descend(
+    chain: SpatialChain,
+    R: FloatArray,
+    evaluate: Callable[[FloatArray], tuple[float, FloatArray, Any]],
+    *,
+    tol: float,
+    max_newton: int,
+    max_step: float,
+    step_tol: float | None = None,
+    start: tuple[float, FloatArray, Any] | None = None,
+) -> SpatialEquilibrium:
+    """The modified Newton iteration of ``equilibrium`` in NumPy, from the orientations R,
+    for any energy: ``evaluate(R)`` gives (U [J], g (N, 3) [N m], H) in the link-local
+    coordinates, H a Hessian with ``solve``, ``lowest``, ``lowest_bound`` and ``shifted``
+    (the chain's BlockTridiagonal, or a dense one where a position-dependent field couples
+    every link: solvers/fieldload.py). Converged when the joint torques are below ``tol``
+    [N m] on a positive definite Hessian, or (with ``step_tol`` [rad]) when a positive
+    definite step is that short. ``start``: evaluate(R), when the caller has it already."""
+    scale = float(np.mean(chain.stiffness))
+    U, g, H = evaluate(R) if start is None else start
     converged = pd = saddle = False
     it = 0
     for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
@@ -778,8 +796,7 @@ def equilibrium(
             break
         if p is None:
             lam = H.lowest_bound(1e-2)  # a shift past the lowest eigenvalue
-            Hs = BlockTridiagonal(H.diag + (-lam + 1e-3 * scale) * np.eye(3), H.off)
-            p = Hs.solve(-g)
+            p = H.shifted(-lam + 1e-3 * scale).solve(-g)
             if p is None:
                 p = -g / scale
             if gn <= 1e3 * tol:  # at a saddle: leave it downhill along the soft mode
@@ -797,7 +814,7 @@ def equilibrium(
             # in Newton's quadratic region energy differences drown in round-off: take the
             # full step when it lowers the torques
             R_try = chain.retract(R, p)
-            U_try, g_try, H_try = chain.evaluate(R_try, mu, B)
+            U_try, g_try, H_try = evaluate(R_try)
             if float(np.abs(chain.joint_torques(R_try, g_try)).max()) < gn:
                 R, U, g, H = R_try, U_try, g_try, H_try
                 continue
@@ -806,7 +823,7 @@ def equilibrium(
         accepted = False
         for _ls in range(40):
             R_try = chain.retract(R, t * p)
-            U_try, g_try, H_try = chain.evaluate(R_try, mu, B)
+            U_try, g_try, H_try = evaluate(R_try)
             if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
                 gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
             ):
@@ -816,6 +833,10 @@ def equilibrium(
         if not accepted:
             break
         R, U, g, H = R_try, U_try, g_try, H_try
+        if step_tol is not None and pd and pn * t <= step_tol:
+            pd = H.solve(-g) is not None
+            converged = pd
+            break
     gn = float(np.abs(chain.joint_torques(R, g)).max())
     if not converged:
         pd = H.solve(-g) is not None
@@ -839,6 +860,7 @@ __all__ = [
     "SpatialEnvironment",
     "SpatialEquilibrium",
     "check_spatial_inputs",
+    "descend",
     "equilibrium",
     "hat",
     "quaternions",
