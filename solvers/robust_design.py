@@ -234,8 +234,10 @@ def robust_phase(
     deadline: float,
     scenarios: int = SCENARIOS,
     scp: SCPOptions | None = None,
+    t0: float | None = None,
 ) -> tuple[SCPOutcome, ScenarioSetResidual]:
-    """The robust reached-shape phase from a design's (magnetisation, fields)."""
+    """The robust reached-shape phase from a design's (magnetisation, fields); ``t0``: the
+    perf_counter its history's times count from (default: its own start)."""
     ctx = context_of(problem, options)
     residual = ScenarioSetResidual(ctx, scenario_draws(tolerances, ctx.n, scenarios))
     opts = scp if scp is not None else options.scp_options()
@@ -247,6 +249,7 @@ def robust_phase(
         max_field_change=problem.max_field_change,
         deadline=deadline,
         phase="reached_shape/robust",
+        t0=t0,
     )
     return out, residual
 
@@ -296,24 +299,35 @@ def robust_optimization(
     t0 = time.perf_counter()
     if (problem.environment.__class__ is not Environment
             or result.predicted_by != model_name(problem.tentacle)):
-        return robust_selection(problem, result, tolerances, time_limit_s=time_limit_s,
-                                stability_margin=options.stability_margin)
+        chosen, report = robust_selection(problem, result, tolerances,
+                                          time_limit_s=time_limit_s,
+                                          stability_margin=options.stability_margin)
+        return replace(chosen, solve_time_s=result.solve_time_s + time.perf_counter() - t0), \
+            report
 
     def left() -> float:
         return max(0.0, time_limit_s - (time.perf_counter() - t0))
 
     out, residual = robust_phase(problem, options, result.magnetization, result.fields,
                                  tolerances, scenarios=scenarios,
-                                 deadline=t0 + min(options.time_limit_s, time_limit_s))
+                                 deadline=t0 + min(options.time_limit_s, time_limit_s),
+                                 t0=t0 - result.solve_time_s)
     cand = robust_candidate(residual, out)
     before = _report(problem, result.magnetization, result.fields, tolerances, left())
     after = _report(problem, cand.magnetization, cand.fields, tolerances, left())
-    candidates = (*result.candidates, cand)
+    # the robust stage is part of the design whichever design is returned: its time (phase
+    # and both verdict reports), its iterations and its history count in the result's
+    # (the history's times continue the design's clock)
+    spent = dict(
+        candidates=(*result.candidates, cand),
+        iterations=result.iterations + out.iterations + out.endgame_steps,
+        history=(*result.history, *out.history),
+        solve_time_s=result.solve_time_s + time.perf_counter() - t0,
+    )
     if not robust_key(after) < robust_key(before):
         note = (f"robust design: the robust phase ({_verdict(after)}) did not improve on the "
                 f"nominal optimum ({_verdict(before)}), which is kept")
-        return replace(result, candidates=candidates,
-                       warnings=(*result.warnings, note)), before
+        return replace(result, warnings=(*result.warnings, note), **spent), before
     note = (
         f"robust design: optimised for {len(residual.members) - 1} sampled tentacles and the "
         f"nominal one ({_verdict(after)}, against {_verdict(before)} for the nominal optimum; "
@@ -329,8 +343,9 @@ def robust_optimization(
         metrics=cand.metrics,
         assessment=cand.assessment,
         selected=cand.label,
-        candidates=candidates,
         warnings=(note, *warnings),
+        outcome=f"reached_shape/robust: {out.status.value} ({out.reason})",
+        **spent,
     )
     return robust, after
 

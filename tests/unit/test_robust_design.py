@@ -162,3 +162,30 @@ def test_the_current_point_survives_many_rejected_trial_points() -> None:
         trial = res.evaluate(x + 1e-6 * rng.normal(size=ctx.p), near=ev)
         assert len(res.parts(trial)) == 2
     assert len(res.parts(ev)) == 2
+
+
+def test_a_robust_result_counts_the_robust_phase_in_its_time_iterations_and_history() -> None:
+    """The robust stage is part of the design: its time, its SCP iterations and its history
+    are the result's, whether the robust design or the nominal one is returned."""
+    import time
+
+    from solvers.design import design
+    from solvers.robust_design import robust_optimization
+
+    n = 3
+    env = Environment()
+    pts = np.array(smooth_path(np.random.default_rng(7), n))
+    desired, t = desired_from_points(pts, Tentacle(n_segments=n), env, n_segments=n)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
+    options = DesignOptions(starts=2)
+    nominal = design(problem, options)
+    tol = Tolerances(samples=8, seed=1)
+    t0 = time.perf_counter()
+    robust, _ = robust_optimization(problem, options, nominal, tol)
+    spent = time.perf_counter() - t0
+    phase = [r for r in robust.history if r.phase == "reached_shape/robust"]
+    assert phase, "the robust phase's iterations are missing from the history"
+    assert robust.iterations >= nominal.iterations + len({r.iteration for r in phase})
+    assert nominal.solve_time_s < robust.solve_time_s <= nominal.solve_time_s + spent
+    # the phase's records continue the design's clock
+    assert min(r.time_s for r in phase) >= max((r.time_s for r in nominal.history), default=0.0)
