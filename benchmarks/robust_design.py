@@ -64,19 +64,29 @@ def main() -> int:
     parser.add_argument("--no-scenarios", dest="scenarios", action="store_false")
     parser.add_argument("--scenarios-set", type=int, default=8,
                         help="sampled tentacles the robust phase optimises for")
+    parser.add_argument("--tail", type=float, default=None,
+                        help="optimise the CVaR of this worst share of the scenario set "
+                             "(default: the mean)")
+    parser.add_argument("--blend", type=float, default=1.0,
+                        help="weight of the CVaR against the mean (with --tail)")
+    parser.add_argument("--only", nargs="*", default=None, help="run only these case labels")
     args = parser.parse_args()
     compile_kernels()
     tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
                      magnetization_angle=np.radians(5.0), field_rel=0.0,
                      samples=args.samples, seed=args.seed)
     print(f"tolerances: remanence +-10 %, E +-20 %, angle +-5 deg, {args.samples} samples; "
-          f"robust phase over {args.scenarios_set} other draws + the nominal tentacle\n")
+          f"robust phase over {args.scenarios_set} other draws + the nominal tentacle, "
+          + (f"CVaR of the worst {args.tail:g} (blend {args.blend:g})\n" if args.tail
+             else "their mean\n"))
     head = (f"{'case':<15}{'adm nom':>8}{'rob':>5}{'p95 nom':>9}{'rob':>7}{'err nom':>9}"
             f"{'rob':>7}{'kept':>5}{'p95 x':>7}{'err x':>7}{'time x':>7}  targets")
     print(head)
     print("-" * len(head))
     rows = []
     for label, request in _cases(args):
+        if args.only and label not in args.only:
+            continue
         problem = convert.to_problem(request, max_segments=64)
         options, _, _ = convert.to_options(request.solver, CAPS)
         t0 = time.perf_counter()
@@ -85,7 +95,8 @@ def main() -> int:
         before = design_robustness(problem, nominal, tol)
         t0 = time.perf_counter()
         robust, after = robust_optimization(problem, options, nominal, tol,
-                                            scenarios=args.scenarios_set)
+                                            scenarios=args.scenarios_set,
+                                            tail=args.tail, blend=args.blend)
         t_robust = t_design + time.perf_counter() - t0
         e0, e1 = nominal.metrics.shape_rms, robust.metrics.shape_rms
         p_ratio = after.shape_rms.p95 / before.shape_rms.p95

@@ -83,7 +83,8 @@ class ScenarioSetResidual:
     The clearance violation is the worst member's.
     """
 
-    def __init__(self, ctx: Context, perturbations: tuple[Perturbation, ...]) -> None:
+    def __init__(self, ctx: Context, perturbations: tuple[Perturbation, ...], *,
+                 tail: float | None = None, blend: float = 1.0) -> None:
         if ctx.dim != 2:
             raise ProblemError("robust design optimises planar problems only in this version",
                                ("robustness", "optimize"))
@@ -94,7 +95,12 @@ class ScenarioSetResidual:
         for pert in perturbations:
             mctx = replace_context(ctx, pert.tentacle(ctx.tentacle))
             self.members.append((ReachedShapeResidual(mctx), member_map(ctx, mctx, pert)))
-        self.scale = 1.0 / math.sqrt(len(self.members))
+        if tail is not None and not 0.0 < tail <= 1.0:
+            raise ProblemError(f"the CVaR tail must be in (0, 1], got {tail!r}")
+        if not 0.0 <= blend <= 1.0:
+            raise ProblemError(f"the CVaR blend must be in [0, 1], got {blend!r}")
+        self.tail = tail
+        self.blend = blend if tail is not None else 0.0
         self._memo: dict[int, tuple[Evaluation, list[Evaluation]]] = {}
 
     @property
@@ -109,13 +115,44 @@ class ScenarioSetResidual:
         self._memo[id(ev)] = got  # the most recently used: the loop's current point stays
         return got[1]
 
+    def weights(self, evs: list[Evaluation]) -> FloatArray:
+        """Each member's weight in ||r||^2 = sum_j w_j ||r_j||^2 (they sum to 1).
+
+        The mean: 1 / m each. With a CVaR ``tail`` beta: (1 - blend) / m + blend w_cvar, w_cvar
+        the maximiser of sum_j w_j ||r_j||^2 over 0 <= w_j <= 1 / (beta m), sum w_j = 1 (the
+        dual form of the CVaR: the mean of the worst beta share of the members, the boundary
+        member counted in part). At a point it is that CVaR exactly; the SCP's model holds it
+        fixed at the linearisation point, which bounds the CVaR's model from below (a max
+        over w), so the ratio test judges a step that reorders the members.
+        """
+        m = len(evs)
+        w = np.full(m, 1.0 / m)
+        if self.tail is None or self.blend == 0.0:
+            return w
+        e = np.array([float(ev.r @ ev.r) for ev in evs])
+        cap = 1.0 / (self.tail * m)
+        cvar = np.zeros(m)
+        left = 1.0
+        for j in np.argsort(-e, kind="stable"):  # ties: the lower index first, reproducibly
+            cvar[j] = min(cap, left)
+            left -= cvar[j]
+            if left <= 0.0:
+                break
+        return (1.0 - self.blend) * w + self.blend * cvar
+
+    def _scales(self, evs: list[Evaluation]) -> FloatArray:
+        if self.tail is None or self.blend == 0.0:
+            return np.full(len(evs), 1.0 / math.sqrt(len(evs)))  # the mean, as it always was
+        return np.sqrt(self.weights(evs))
+
     def _combine(self, x: FloatArray, evs: list[Evaluation]) -> Evaluation:
         n = self.ctx.n
+        scales = self._scales(evs)
         rows, bounds = [], [0]
         for k in range(n):
-            for ev in evs:
+            for ev, scale in zip(evs, scales, strict=True):
                 a, b = int(ev.bounds[k]), int(ev.bounds[k + 1])
-                rows.append(self.scale * ev.r[a:b])
+                rows.append(scale * ev.r[a:b])
             bounds.append(bounds[-1] + sum(int(e.bounds[k + 1] - e.bounds[k]) for e in evs))
         margins = np.min(np.stack([e.margins for e in evs]), axis=0)
         nom = evs[0]
@@ -153,12 +190,13 @@ class ScenarioSetResidual:
         evs = [res.linearize(e) for (res, _), e in
                zip(self.members, self.parts(self.confirm(ev)), strict=True)]
         out = self._combine(ev.x, evs)
+        scales = self._scales(evs)
         n = self.ctx.n
         J_rows, M0s, As, Gs, gs = [], [], [], [], []
         for k in range(n):
-            for (_, T), e in zip(self.members, evs, strict=True):
+            for (_, T), e, scale in zip(self.members, evs, scales, strict=True):
                 a, b = int(e.bounds[k]), int(e.bounds[k + 1])
-                J_rows.append(self.scale * (e.J[a:b] @ T))  # type: ignore[index]
+                J_rows.append(scale * (e.J[a:b] @ T))  # type: ignore[index]
             worst = int(np.argmin([e.margins[k] for e in evs]))
             T = self.members[worst][1]
             M0s.append(evs[worst].M0[k])  # type: ignore[index]
@@ -235,11 +273,15 @@ def robust_phase(
     scenarios: int = SCENARIOS,
     scp: SCPOptions | None = None,
     t0: float | None = None,
+    tail: float | None = None,
+    blend: float = 1.0,
 ) -> tuple[SCPOutcome, ScenarioSetResidual]:
     """The robust reached-shape phase from a design's (magnetisation, fields); ``t0``: the
-    perf_counter its history's times count from (default: its own start)."""
+    perf_counter its history's times count from (default: its own start); ``tail``,
+    ``blend``: the objective (``ScenarioSetResidual.weights``; None: the mean)."""
     ctx = context_of(problem, options)
-    residual = ScenarioSetResidual(ctx, scenario_draws(tolerances, ctx.n, scenarios))
+    residual = ScenarioSetResidual(ctx, scenario_draws(tolerances, ctx.n, scenarios),
+                                   tail=tail, blend=blend)
     opts = scp if scp is not None else options.scp_options()
     out = run_scp(
         residual,
@@ -288,6 +330,8 @@ def robust_optimization(
     *,
     time_limit_s: float = math.inf,
     scenarios: int = SCENARIOS,
+    tail: float | None = None,
+    blend: float = 1.0,
 ) -> tuple[DesignResult, RobustnessReport]:
     """Robust design of a finished nominal design: the robust phase from its optimum, then
     both judged by the sampled report (the report's own draws), and the better by
@@ -309,7 +353,7 @@ def robust_optimization(
         return max(0.0, time_limit_s - (time.perf_counter() - t0))
 
     out, residual = robust_phase(problem, options, result.magnetization, result.fields,
-                                 tolerances, scenarios=scenarios,
+                                 tolerances, scenarios=scenarios, tail=tail, blend=blend,
                                  deadline=t0 + min(options.time_limit_s, time_limit_s),
                                  t0=t0 - result.solve_time_s)
     cand = robust_candidate(residual, out)
@@ -318,12 +362,12 @@ def robust_optimization(
     # the robust stage is part of the design whichever design is returned: its time (phase
     # and both verdict reports), its iterations and its history count in the result's
     # (the history's times continue the design's clock)
-    spent = dict(
-        candidates=(*result.candidates, cand),
-        iterations=result.iterations + out.iterations + out.endgame_steps,
-        history=(*result.history, *out.history),
-        solve_time_s=result.solve_time_s + time.perf_counter() - t0,
-    )
+    spent = {
+        "candidates": (*result.candidates, cand),
+        "iterations": result.iterations + out.iterations + out.endgame_steps,
+        "history": (*result.history, *out.history),
+        "solve_time_s": result.solve_time_s + time.perf_counter() - t0,
+    }
     if not robust_key(after) < robust_key(before):
         note = (f"robust design: the robust phase ({_verdict(after)}) did not improve on the "
                 f"nominal optimum ({_verdict(before)}), which is kept")

@@ -189,3 +189,61 @@ def test_a_robust_result_counts_the_robust_phase_in_its_time_iterations_and_hist
     assert nominal.solve_time_s < robust.solve_time_s <= nominal.solve_time_s + spent
     # the phase's records continue the design's clock
     assert min(r.time_s for r in phase) >= max((r.time_s for r in nominal.history), default=0.0)
+
+
+def test_the_cvar_objective_is_the_mean_of_the_worst_members_and_its_jacobian_is_exact() -> None:
+    """With a CVaR tail of 1/2 over 4 members, ||r||^2 is the mean of the two largest
+    members' squared residuals (hand-built sampled tentacles), and, away from a tie, the
+    Jacobian matches central differences of those members' residuals weighted alike."""
+    n = 3
+    env = Environment()
+    pts = np.array(smooth_path(np.random.default_rng(7), n))
+    desired, t = desired_from_points(pts, Tentacle(n_segments=n), env, n_segments=n)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
+    mu, B = tip_driven_design(problem)
+    tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
+                     magnetization_angle=math.radians(5.0), field_rel=0.05, seed=3)
+    perts = scenario_draws(tol, n, 3)
+    ctx = context_of(problem, DesignOptions())
+    res = ScenarioSetResidual(ctx, perts, tail=0.5)
+    x = ctx.pack(mu, B)
+    ev = res.linearize(res.confirm(res.evaluate(x)))
+    m = 4
+
+    def members(y: np.ndarray) -> list[np.ndarray]:
+        """Each member's own rows, unscaled, from the hand-built stacked residual."""
+        r = _sampled_residual(problem, perts, y, ctx.C) * math.sqrt(m)
+        L = t.links_per_segment
+        out: list[list[np.ndarray]] = [[] for _ in range(m)]
+        at = 0
+        for k in range(n):
+            size = 2 * (k + 1) * L
+            for j in range(m):
+                out[j].append(r[at : at + size])
+                at += size
+        return [np.concatenate(o) for o in out]
+
+    e = np.array([float(v @ v) for v in members(x)])
+    worst = np.sort(e)[::-1]
+    assert worst[1] - worst[2] > 1e-3 * worst[1]  # no tie at the CVaR's boundary
+    np.testing.assert_allclose(float(ev.r @ ev.r), 0.5 * (worst[0] + worst[1]), rtol=1e-9)
+    np.testing.assert_allclose(float(ev.r @ ev.r), float(e @ res.weights(res.parts(ev))),
+                               rtol=1e-12)
+    w = np.where(e >= worst[1], 0.5, 0.0)  # the two worst, each 1 / (tail m)
+
+    def weighted(y: np.ndarray) -> np.ndarray:
+        parts = members(y)
+        return np.concatenate([math.sqrt(w[j]) * parts[j] for j in range(m)])
+
+    h = 1e-6
+    fd = np.zeros((len(weighted(x)), ctx.p))
+    for i in range(ctx.p):
+        d = np.zeros(ctx.p)
+        d[i] = h
+        fd[:, i] = (weighted(x + d) - weighted(x - d)) / (2 * h)
+    # the same rows, ordered step by step in the module: compare the normal matrices
+    scale = float(np.max(np.abs(fd.T @ fd)))
+    assert scale > 0.0
+    np.testing.assert_allclose(ev.J.T @ ev.J, fd.T @ fd, rtol=0.0, atol=1e-5 * scale)
+    np.testing.assert_allclose(ev.J.T @ ev.r, fd.T @ weighted(x), rtol=0.0,
+                               atol=1e-5 * float(np.max(np.abs(fd.T @ weighted(x)))))
