@@ -45,29 +45,60 @@ from .robustness import (
     _report,
     _verdict,
     draw_perturbations,
+    perpendicular_basis,
     robust_key,
     robust_selection,
 )
 from .scp import SCPOptions, SCPOutcome, run_scp
+from .spatial import SpatialEnvironment, hat
 
 _MEMO = 64  # combined evaluations whose members are remembered (least recently used out)
 SCENARIOS = 8  # sampled tentacles the robust phase optimises for (plus the nominal one)
 SCENARIO_SEED_OFFSET = 7919  # the phase's draws are not the report's (an honest check)
 
 
-def member_map(ctx: Context, member_ctx: Context, pert: Perturbation | None) -> FloatArray:
+def member_map(ctx: Context, member_ctx: Context, pert: Perturbation | None,
+               anchor: FloatArray | None = None) -> FloatArray:
     """T (p, p): the member's scaled x is T x. Linear: per segment a scale-rotation of mu_s,
-    per step a factor on B_k (``Perturbation``); the identity for the nominal member."""
+    per step a factor on B_k (``Perturbation``); the identity for the nominal member.
+
+    In 3-D the sampled rotation turns mu_s about an axis perpendicular to it, which is not
+    linear in mu_s: here each segment's rotation is the matrix of that axis and angle taken
+    perpendicular to ``anchor[s]`` (the moments the phase starts from, (n, 3)), and held
+    fixed in the body frame as the design moves (a jig that turns the magnet by a fixed
+    rotation). At the anchor it is the report's sampled moment exactly.
+    """
     p = ctx.p
     if pert is None:
         return np.eye(p)
+    if ctx.dim == 3:
+        if anchor is None:
+            raise ProblemError("a 3-D scenario set needs the moments it starts from")
+        R = np.stack([_rotation(a, c, phi) for a, c, phi in
+                      zip(pert.rotation, np.asarray(anchor, dtype=np.float64),
+                          pert.axis_phase, strict=True)])
     T = np.zeros((p, p))
     for i in range(p):
         e = np.zeros(p)
         e[i] = 1.0
         mu, B = ctx.unpack(e)
-        T[:, i] = member_ctx.pack(pert.magnetization(mu), pert.fields(B))
+        if ctx.dim == 3:
+            m = np.einsum("sij,sj->si", R, mu) * pert.remanence_factor[:, None]
+        else:
+            m = pert.magnetization(mu)
+        T[:, i] = member_ctx.pack(m, pert.fields(B))
     return T
+
+
+def _rotation(angle: float, m: FloatArray, axis_phase: float) -> FloatArray:
+    """The rotation (3, 3) by ``angle`` [rad] about ``cos(phi) e1 + sin(phi) e2``, (e1, e2)
+    ``perpendicular_basis(m)`` (Rodrigues; robustness.rotate_moments turns m alike)."""
+    if float(np.linalg.norm(m)) == 0.0:
+        return np.eye(3)
+    e1, e2 = perpendicular_basis(m)
+    k = math.cos(axis_phase) * e1 + math.sin(axis_phase) * e2
+    K = hat(k)
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
 class ScenarioSetResidual:
@@ -84,17 +115,16 @@ class ScenarioSetResidual:
     """
 
     def __init__(self, ctx: Context, perturbations: tuple[Perturbation, ...], *,
-                 tail: float | None = None, blend: float = 1.0) -> None:
-        if ctx.dim != 2:
-            raise ProblemError("robust design optimises planar problems only in this version",
-                               ("robustness", "optimize"))
+                 tail: float | None = None, blend: float = 1.0,
+                 anchor: FloatArray | None = None) -> None:
         self.ctx = ctx
         self.members: list[tuple[ReachedShapeResidual, FloatArray]] = [
             (ReachedShapeResidual(ctx), np.eye(ctx.p))
         ]
         for pert in perturbations:
             mctx = replace_context(ctx, pert.tentacle(ctx.tentacle))
-            self.members.append((ReachedShapeResidual(mctx), member_map(ctx, mctx, pert)))
+            self.members.append((ReachedShapeResidual(mctx),
+                                 member_map(ctx, mctx, pert, anchor)))
         if tail is not None and not 0.0 < tail <= 1.0:
             raise ProblemError(f"the CVaR tail must be in (0, 1], got {tail!r}")
         if not 0.0 <= blend <= 1.0:
@@ -244,13 +274,14 @@ def context_of(problem: DesignProblem, options: DesignOptions) -> Context:
 
 
 def free_moments(problem: DesignProblem) -> FloatArray:
-    """Which moments the robust phase may move: as ``design`` (the tip segment's fixed by
-    the plane's gauge), none when the magnetisation is given."""
+    """Which moments the robust phase may move: as ``design`` (in the plane the tip
+    segment's is fixed by the gauge), none when the magnetisation is given."""
     n = problem.tentacle.n_segments
     free = np.zeros(n)
     if problem.magnetization_mode == "optimize":
         free[:] = 1.0
-        free[0] = 0.0
+        if not isinstance(problem.environment, SpatialEnvironment):
+            free[0] = 0.0  # the gauge (in 3-D there is none)
     return free
 
 
@@ -281,7 +312,7 @@ def robust_phase(
     ``blend``: the objective (``ScenarioSetResidual.weights``; None: the mean)."""
     ctx = context_of(problem, options)
     residual = ScenarioSetResidual(ctx, scenario_draws(tolerances, ctx.n, scenarios),
-                                   tail=tail, blend=blend)
+                                   tail=tail, blend=blend, anchor=magnetization)
     opts = scp if scp is not None else options.scp_options()
     out = run_scp(
         residual,
@@ -341,7 +372,7 @@ def robust_optimization(
     re-optimised here: it gets robust selection among its candidates instead.
     """
     t0 = time.perf_counter()
-    if (problem.environment.__class__ is not Environment
+    if (problem.environment.__class__ not in (Environment, SpatialEnvironment)
             or result.predicted_by != model_name(problem.tentacle)):
         chosen, report = robust_selection(problem, result, tolerances,
                                           time_limit_s=time_limit_s,
