@@ -591,17 +591,6 @@ def simulation_source_warnings(job: SimulationJob, shapes: Sequence[Shape]) -> l
     return [out_of_plane_warning(bz, fz)]
 
 
-def check_planar_only(request: DesignRequest | SimulationRequest) -> None:
-    """Raise ProblemError for what the solvers answer in the plane only (a clear 422 rather
-    than a shape error from deep inside): robust design (the report itself is 3-D too)."""
-    if request.dimension == 3 and request.robustness is not None and request.robustness.optimize:
-        raise ProblemError(
-            "robust design (robustness.optimize) is available for planar requests only in "
-            "this version; a 3-D request gets the robustness report with 'optimize': false",
-            ("robustness", "optimize"),
-        )
-
-
 def check_source_options(request: DesignRequest) -> None:
     """Raise ProblemError for what a design with a non-uniform field source does not do yet
     (a clear 422): the rod check and the robustness report, which apply the design's
@@ -623,7 +612,6 @@ def check_source_options(request: DesignRequest) -> None:
 
 
 def _to_problem(request: DesignRequest, *, max_segments: int, max_links: int) -> DesignProblem:
-    check_planar_only(request)
     check_source_options(request)
     environment = to_environment(request.environment)
     desired, tentacle = to_desired(
@@ -822,7 +810,6 @@ def to_simulation(
 def _to_simulation(
     request: SimulationRequest, *, max_segments: int, max_links: int
 ) -> SimulationJob:
-    check_planar_only(request)
     n = request.n_steps
     if n > max_segments:
         rows = "fields_t" if request.fields_t is not None else "actuation_commands"

@@ -389,18 +389,11 @@ def test_impossible_3d_problems_are_located_422s(extra: dict[str, Any], loc: lis
     assert info.value.errors is not None and info.value.errors[0].loc == loc
 
 
-def test_robust_design_in_3d_is_a_clear_422_and_the_report_is_not() -> None:
-    from service.problems import ProblemException
-
-    request = validate({"path": {"points_m": SPATIAL},
-                        "robustness": {"samples": 4, "optimize": True}})
-    with pytest.raises(ProblemException) as info:
-        convert.to_problem(request, max_segments=16)
-    assert info.value.errors is not None
-    assert info.value.errors[0].loc == ["body", "robustness", "optimize"]
-    assert "planar requests only" in (info.value.detail or "")
-    report_only = validate({"path": {"points_m": SPATIAL}, "robustness": {"samples": 4}})
-    assert convert.to_problem(report_only, max_segments=16).environment.e_ins.shape == (3,)
+def test_robust_design_in_3d_converts_like_the_report() -> None:
+    """Robust design (robustness.optimize) runs in 3-D too: the request converts."""
+    for spec in ({"samples": 4, "optimize": True}, {"samples": 4}):
+        request = validate({"path": {"points_m": SPATIAL}, "robustness": spec})
+        assert convert.to_problem(request, max_segments=16).environment.e_ins.shape == (3,)
 
 
 def test_the_cli_tables_read_a_3d_design_with_its_rod_check() -> None:

@@ -75,14 +75,30 @@ def test_a_3d_simulation_reports_the_spread_around_its_nominal_shapes(
     assert rep.shape_rms_m.max is not None and rep.shape_rms_m.max > 0.0
 
 
-def test_robust_design_in_3d_is_a_422_saying_the_report_is_available(
+def test_a_3d_robust_design_carries_the_report_of_the_design_it_returns(
     client: TestClient,
 ) -> None:
+    """Robust design in 3-D: the robust phase's candidate is listed and the report is the
+    library's for the returned inputs, whichever design the verdict kept."""
     r = client.post("/v1/designs", json={
         "path": {"points_m": PATH3}, "tentacle": {"n_segments": 2},
-        "robustness": {"samples": 4, "optimize": True},
+        "solver": {"starts": 1, "max_iterations": 10, "seed": 0}, "compare_baseline": False,
+        "robustness": {**SPEC, "optimize": True},
     })
-    assert r.status_code == 422, r.text
-    problem = r.json()
-    assert "robust design" in problem["detail"] and "optimize" in problem["detail"]
-    assert problem["errors"][0]["loc"] == ["body", "robustness", "optimize"]
+    assert r.status_code == 201, r.text
+    design = DesignResponse.model_validate_json(r.content)
+    labels = [c.label for c in design.diagnostics.candidates]
+    assert "robust (sampled tentacles)" in labels
+    rep = design.robustness
+    assert rep is not None and rep.samples == 4
+    request = DesignRequest.model_validate_json(r.request.content)
+    problem = convert.to_problem(request, max_segments=64)
+    mu = np.array([m.vector_a_m2 for m in design.magnetization])
+    B = np.array([f.vector_t for f in design.fields])
+    here = robustness_report(
+        problem.tentacle, problem.environment, mu, B,
+        Tolerances(field_rel=0.02, samples=4, seed=3),
+        obstacles=problem.obstacles, desired=problem.desired, max_field=problem.max_field,
+    )
+    assert rep.admissible_fraction == here.admissible_fraction
+    assert rep.shape_rms_m.p95 == pytest.approx(here.shape_rms.p95, rel=1e-9)
