@@ -2,6 +2,7 @@
 
     python benchmarks/robust_design.py [--sizes 4 6 8] [--paths 2] [--samples 64]
                                        [--seed 0] [--no-scenarios] [--scenarios-set 8]
+                                       [--tail 0.25 [--blend 1]] [--dim 3] [--only LABEL ...]
 
 For every built-in scenario and ``--paths`` smooth desired paths per size (benchmarks/
 _paths.py, the service's default model), in this process as a worker runs them:
@@ -14,6 +15,9 @@ _paths.py, the service's default model), in this process as a worker runs them:
   than the report's, then both designs judged by the report and the better kept): its
   time (design + robust phase + both reports) against the design's, and the returned
   design's report.
+
+With ``--dim 3`` the cases are 3-D (benchmarks/_paths3d.py: two helices and two paths a
+known design makes) and the errors 3-D full-shape RMS.
 
 Columns: admissible share of the samples, p95 of their full-shape RMS (2-D) [mm], the
 nominal full-shape RMS [mm], for the nominal design and the robust one; "kept" says whether
@@ -42,7 +46,23 @@ from solvers.robustness import Tolerances, design_robustness
 CAPS = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=120.0)
 
 
+def _cases3d(args: argparse.Namespace) -> list[tuple[str, DesignRequest]]:
+    """3-D paths of benchmarks/_paths3d.py: two helices and two paths a known design makes."""
+    from _paths3d import design_path, helix_path, known_design, model
+
+    paths = [(f"helix n={n}", n, helix_path(n, bend, ratio))
+             for n, bend, ratio in [(6, 8.0, 1.0), (8, 6.0, -0.6)]]
+    for i, n in enumerate(args.sizes[:2]):
+        mu, B = known_design(np.random.default_rng(100 + i), n, 0.02)
+        paths.append((f"smooth3d n={n}", n, design_path(model(n), mu, B)))
+    return [(label, DesignRequest.model_validate(
+        {"path": {"points_m": pts}, "tentacle": {"n_segments": n}}))
+        for label, n, pts in paths]
+
+
 def _cases(args: argparse.Namespace) -> list[tuple[str, DesignRequest]]:
+    if args.dim == 3:
+        return _cases3d(args)
     cases = []
     if args.scenarios:
         for name in convert.scenario_names():
@@ -69,6 +89,9 @@ def main() -> int:
                              "(default: the mean)")
     parser.add_argument("--blend", type=float, default=1.0,
                         help="weight of the CVaR against the mean (with --tail)")
+    parser.add_argument("--dim", type=int, choices=(2, 3), default=2,
+                        help="3: 3-D paths (helices, known-design paths of the first two "
+                             "--sizes) instead of the planar set")
     parser.add_argument("--only", nargs="*", default=None, help="run only these case labels")
     args = parser.parse_args()
     compile_kernels()
