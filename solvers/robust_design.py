@@ -1,4 +1,5 @@
-"""Robust design: the reached-shape phase optimised for a set of sampled tentacles (planar).
+"""Robust design: the reached-shape phase optimised for a set of sampled tentacles (planar
+and 3-D).
 
 The design's reached-shape residual (``residuals.ReachedShapeResidual``) is evaluated for
 the nominal tentacle and for S sampled ones (``SCENARIOS`` fixed draws of the request's
@@ -17,6 +18,13 @@ model cannot see that moving away from a knife edge is what shrinks them; its ac
 made the true variance term grow twenty-fold, and the tightened rows asked for decreases the
 merit could not register (the run stalled at its start). The scenario set sees the
 sensitivities' change through the members' own Jacobians.
+
+The objective is the mean over the set; a CVaR of its worst share (``tail``) is an option,
+measured worse than the mean on the benchmark's robust-already scenarios (docs/robustness.md:
+9 members estimate a tail poorly, and the max-type objective moves one member at a time).
+In 3-D a member's magnetisation error is a rotation fixed in the body frame, taken about an
+axis perpendicular to the moment the phase starts from (``member_map``), so that members
+stay linear in the design.
 
 The result is judged afterwards by the sampled report (``robustness.robustness_report``,
 on the report's own draws), which decides whether it replaces the nominal design.
@@ -368,8 +376,10 @@ def robust_optimization(
     both judged by the sampled report (the report's own draws), and the better by
     ``robustness.robust_key`` returned (the nominal design on a tie), with its report.
 
-    A design whose shapes come from the rod (``refine_on_rod``), or a 3-D one, is not
-    re-optimised here: it gets robust selection among its candidates instead.
+    A design whose shapes come from the rod (``refine_on_rod``) is not re-optimised here: it
+    gets robust selection among its candidates instead. The result's ``solve_time_s``,
+    ``iterations`` and ``history`` include the robust stage (the phase and both reports),
+    whichever design is returned.
     """
     t0 = time.perf_counter()
     if (problem.environment.__class__ not in (Environment, SpatialEnvironment)

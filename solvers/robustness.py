@@ -768,7 +768,7 @@ def robust_design(
 ) -> tuple[DesignResult, RobustnessReport]:
     """``design`` then robust design (``robust_design.robust_optimization``: the
     reached-shape phase re-run for a set of sampled tentacles, kept when the report says it
-    is better; robust selection for the rod and 3-D); the robust phase and the reports get
+    is better; robust selection for the rod); the robust phase and the reports get
     ``time_limit_s`` [s] after the design."""
     from .robust_design import robust_optimization  # it builds on this module
 
