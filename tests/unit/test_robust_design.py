@@ -247,3 +247,22 @@ def test_the_cvar_objective_is_the_mean_of_the_worst_members_and_its_jacobian_is
     np.testing.assert_allclose(ev.J.T @ ev.J, fd.T @ fd, rtol=0.0, atol=1e-5 * scale)
     np.testing.assert_allclose(ev.J.T @ ev.r, fd.T @ weighted(x), rtol=0.0,
                                atol=1e-5 * float(np.max(np.abs(fd.T @ weighted(x)))))
+
+
+def test_robust_selection_counts_its_time_in_the_result() -> None:
+    """A design the robust phase does not re-optimise (refined on the rod) gets robust
+    selection, whose time is part of the result's too."""
+    from solvers.design import design
+    from solvers.robust_design import robust_optimization
+
+    n = 3
+    env = Environment()
+    pts = np.array(smooth_path(np.random.default_rng(7), n))
+    desired, t = desired_from_points(pts, Tentacle(n_segments=n), env, n_segments=n)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
+    options = DesignOptions(starts=2, refine_on_rod=True)
+    nominal = design(problem, options)
+    assert nominal.predicted_by == "rod"
+    robust, _ = robust_optimization(problem, options, nominal, Tolerances(samples=4, seed=1))
+    assert not any(r.phase == "reached_shape/robust" for r in robust.history)
+    assert robust.solve_time_s > nominal.solve_time_s
