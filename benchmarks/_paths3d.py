@@ -9,11 +9,15 @@ material straight along e_ins at the insertion point, the links outside carried 
 under the previous field B(k-1) (B(0) = 0), each piece relaxed from the last state; then
 the field moves linearly from B(k-1) to B(k) in ramp steps, each relaxed from the last. A
 piece or a ramp step is accepted when the relaxed chain converged on a positive definite
-Hessian and no link turned by more than ``tol`` [rad]; otherwise it is halved; when the
-finest piece (dl / 2^16) or ramp step (2^-16) still fails, the tracked branch is lost: the
-step *snaps through* (the chain goes to the minimum descent finds, leaving a saddle along its
-softest mode). No predictor: every step is a plain relaxation, which makes the judge slower
-than the library but keeps it simple and strict.
+Hessian, its descent did not have to leave a saddle on the way (the last state, at the new
+length or field, is no longer a minimum: the tracked branch lost its stability, at a fold
+or at a bifurcation such as out of the plane, where the shape leaves the branch smoothly and
+a small step would otherwise pass for a fast but continuous swing; DESIGN.md section 8
+counts both as a snap-through) and no link turned by more than ``tol`` [rad]; otherwise it
+is halved; when the finest piece (dl / 2^16) or ramp step (2^-16) still fails, the tracked
+branch is lost: the step *snaps through* (the chain goes to the minimum descent finds,
+leaving a saddle along its softest mode). No predictor: every step is a plain relaxation,
+which makes the judge slower than the library but keeps it simple and strict.
 
 Paths (all from the insertion point at the origin, e_ins = (0, -1, 0), metres, as a
 planning tool would send them: a smooth curve sampled 50 points per segment):
@@ -153,7 +157,8 @@ class Judge3D:
         return float(np.max(np.linalg.norm(so3_log(np.swapaxes(Ra, 1, 2) @ Rb), axis=1)))
 
     def _ok(self, eq, R_before) -> bool:
-        return eq.converged and eq.positive_definite and self._turn(R_before, eq.R) <= self.tol
+        return (eq.converged and eq.positive_definite and not eq.escaped_saddle
+                and self._turn(R_before, eq.R) <= self.tol)
 
     def insert(self, mu: np.ndarray, fields: np.ndarray) -> list[Step]:
         """The shapes reached at steps 1..n: mu (n, 3) [A m^2] body frame (row 0 the tip
@@ -216,7 +221,7 @@ class Judge3D:
 
     def _ok_carried(self, eq, R_before, new: int) -> bool:
         """A push piece: the links already outside (carried distally by ``new``) stayed."""
-        return (eq.converged and eq.positive_definite
+        return (eq.converged and eq.positive_definite and not eq.escaped_saddle
                 and self._turn(R_before, eq.R[new:]) <= self.tol)
 
 

@@ -515,3 +515,66 @@ def test_the_compiled_3d_push_and_ramp_follow_the_interface_iteration(
             )
             snaps += x.snap_through
     assert snaps >= 2  # the snap-through paths are compared too
+
+
+# The planar design of benchmarks/designs3d.py's n = 6 planar path (benchmarks/_paths.py,
+# seed 301), rounded to 9 digits (the magnetisations rescaled to |mu| = C): inputs, not answers.
+_PLANAR6_MU = np.array([
+    [0.0, -1.87250000e-03], [-4.89353563e-04, -1.80742616e-03],
+    [-9.10725851e-04, -1.63610350e-03], [-6.16562569e-04, 1.76807999e-03],
+    [-3.56949327e-04, 1.83816306e-03], [-1.08513725e-04, 1.86935310e-03]])
+_PLANAR6_B = np.array([
+    [2.94126274e-05, 9.44096459e-04], [1.76282933e-04, 9.35123853e-04],
+    [3.55965189e-04, 4.49112831e-04], [5.71809278e-04, -1.36847816e-03],
+    [5.48366161e-04, -3.59171502e-03], [5.83542550e-05, -4.58400755e-03]])
+
+
+def test_a_push_out_that_leaves_the_plane_at_a_bifurcation_snaps_for_engine_and_judge() -> None:
+    """Issue 18's open question (a planar design whose 3-D insertion the engine sees snap at
+    step 6 and the benchmark's judge, resolving to 2^-16, saw as continuous): while segment 6
+    is pushed out under B(5) the planar branch, stable in the plane all the way, stops being a
+    minimum in 3-D (the lowest eigenvalue of an independent energy's finite-difference Hessian
+    changes sign near 5.59 segments): a bifurcation out of the plane, which DESIGN.md §8 calls
+    a snap-through however smoothly the shape then leaves the plane. The engine says so; the
+    judge (benchmarks/_paths3d.py) must too: it took the descent's escape from the saddle,
+    a small move at its finest piece, for a continuous swing."""
+    import sys
+    from pathlib import Path
+
+    from solvers.chain import Chain, minimize
+    from solvers.model import StiffnessRule
+
+    t = Tentacle(n_segments=6, links_per_segment=2, stiffness_rule=StiffnessRule.CONSISTENT)
+    mu = t.moment_magnitude * _PLANAR6_MU / np.linalg.norm(_PLANAR6_MU, axis=1, keepdims=True)
+    env = Environment()
+    senv = SpatialEnvironment.from_planar(env)
+    planar = insert(t, env, mu, _PLANAR6_B)
+    assert all(s.stable and not s.snap_through and s.converged for s in planar.shapes)
+    # the planar branch while segment 6 emerges, from the planar insertion's step 5
+    theta5 = planar.states[4].equilibrium.theta
+    mu3, B5 = np.c_[mu, np.zeros(6)], np.r_[_PLANAR6_B[4], 0.0]
+    lowest = []
+    for pushed in (5.5, 5.58, 5.61, 6.0):  # [segments outside]
+        ch = Chain(t, env, pushed * t.segment_length)
+        new = ch.n_links - len(theta5)
+        eq = minimize(ch, np.r_[np.zeros(new), theta5], mu, _PLANAR6_B[4])
+        assert eq.converged and ch.stability(eq.hessian)[0] > 0.5  # well stable in the plane
+        assert np.abs(eq.theta[new:] - theta5).max() < 0.01  # the branch, carried on
+        sch = SpatialChain(t, senv, pushed * t.segment_length)
+        R = Rotation.from_rotvec(np.c_[np.zeros((ch.n_links, 2)), eq.theta]).as_matrix()
+        g, H_fd = _fd_gradient_hessian(sch, _relative(R), mu3, B5)
+        assert np.abs(g).max() < 1e-9 * t.reference_stiffness  # an equilibrium in 3-D too
+        lowest.append(float(np.linalg.eigvalsh(H_fd)[0]))
+    assert lowest[0] > 0.0 and lowest[1] > 0.0 and lowest[2] < 0.0 and lowest[3] < 0.0
+    # the engine: step 6 snaps, nothing before it
+    spatial = insert(t, senv, mu3, np.c_[_PLANAR6_B, np.zeros(6)])
+    assert [s.snap_through for s in spatial.shapes] == [False] * 5 + [True]
+    # the benchmark's independent judge: the same
+    bench = str(Path(__file__).resolve().parents[2] / "benchmarks")
+    sys.path.insert(0, bench)
+    try:
+        from _paths3d import Judge3D
+    finally:
+        sys.path.remove(bench)
+    steps = Judge3D(t, senv).insert(mu3, np.c_[_PLANAR6_B, np.zeros(6)])
+    assert [s.snapped for s in steps] == [False] * 5 + [True]
