@@ -51,7 +51,8 @@ SEGMENT = 0.014  # [m]
 ENV = SpatialEnvironment()  # the 3-D defaults: e_ins (0, -1, 0), gravity (0, -9.81, 0)
 # the finest push piece (dl / 2^16) and ramp step (2^-16 of the ramp): a fast but continuous
 # swing (a stable branch that turns a link by a radian within a few per cent of a ramp,
-# near a fold) must be resolved there, so that only a jump counts as a snap-through
+# near a fold) must be resolved there, so that only a lost branch (a jump, or a descent that
+# had to leave a saddle: a bifurcation) counts as a snap-through
 FINEST = 16
 
 
