@@ -616,6 +616,18 @@ def design(
     report(0.55)
     job.radius = coarse.radius
 
+    # --- lift hook (solvers/lift.py): a 3-D problem lying in z = 0 gets its planar design,
+    # lifted, as one more candidate, so the 3-D design is never further off than a planar
+    # design that is stable in 3-D; judged before the reached-shape phase, so that the 3-D
+    # work it already dominates is not done
+    lifted: _Run | None = None
+    if spatial and mode == "optimize" and not any(r.exact for r in runs) \
+            and not job.out_of_time():
+        from .lift import dominated, lifted_candidate
+
+        lifted = lifted_candidate(job, problem, options, free)
+    # --- end of the lift hook
+
     # the reached-shape phase is the expensive one: the most promising candidates only, and
     # none once one of them reaches the desired shapes
     runs.sort(key=lambda r: r.promise)
@@ -623,6 +635,8 @@ def design(
     for i in range(min(options.reached_shape_starts, len(runs))):
         if any(r.exact for r in runs) or job.out_of_time():
             break
+        if lifted is not None and dominated(runs[i].promise, lifted):
+            break  # (ranked by promise: every later one is dominated too)
         # each candidate is polished from the radius of its own torque phase, not from
         # whichever run went before: what a start becomes must not depend on the others
         # (start 0 is the same for every seed, so its candidate must be too)
@@ -632,21 +646,8 @@ def design(
         report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
         runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
 
-    # --- lift hook (solvers/lift.py): a 3-D problem lying in z = 0 gets its planar design,
-    # lifted, as one more candidate, so the 3-D design is never further off than a planar
-    # design that is stable in 3-D
-    if spatial and mode == "optimize" and not any(r.exact for r in runs) \
-            and not job.out_of_time():
-        from .lift import LIFTED, lifted_planar_design
-
-        if (lifted := lifted_planar_design(problem, options, job.deadline)) is not None:
-            run = job.judge(LIFTED, 0, job.ctx.pack(*lifted), free)
-            # only when admissible in 3-D: a faulty one would take the near-miss rescue
-            # below from the 3-D starts' own near misses (and polishing it in 3-D, measured,
-            # cost up to 2.7x the 3-D design at n = 8 for nothing)
-            if run.bad == 0:
-                runs.append(run)
-    # --- end of the lift hook
+    if lifted is not None:
+        runs.append(lifted)
 
     # no candidate follows the path yet: one more start, from the relaxation of the paper's
     # objective, the same whatever the seed (solvers/starts.py)
@@ -665,6 +666,8 @@ def design(
         i = runs.index(near)
         runs[i] = job.rescue(near)
     for i in sorted(range(len(runs)), key=lambda i: runs[i].key)[: options.reached_shape_starts]:
+        if lifted is not None and runs[i] is not lifted and dominated(runs[i].key, lifted):
+            continue
         if runs[i].rms > job.ctx.tentacle.radius and not job.out_of_time():
             runs[i] = job.rescue(runs[i])
 

@@ -7,6 +7,12 @@ a little further off; so the lifted planar design is one more candidate of the 3
 judged by the 3-D insertion and ranked like every other (admissible first, then error). The
 guarantee then holds by construction: a planar design stable in 3-D is in the pool.
 
+It is judged right after the 3-D starts' torque phase, before their reached-shape phase, so
+that its work is not done twice: when it follows the path in 3-D, the 3-D starts it already
+dominates are neither polished nor rescued (``dominated``). Where it is not admissible in
+3-D (a planar design that twists away or leaves the plane at a bifurcation) it is dropped
+and the 3-D design runs as it would without it; that planar design is then the lift's cost.
+
 Only the plane z = 0 is recognised (every desired point, the insertion direction, gravity
 and every obstacle in it): the wire's planar requests sent with 3-D vectors are in z = 0,
 and a general plane would need a rotation of every vector in and out, for no request seen.
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -31,10 +38,10 @@ LIFTED = "planar design, lifted to 3-D"
 # On: a 3-D design further from a planar path than the planar design that is stable in 3-D
 # is a worse answer than the user already has (on 16 smooth planar paths, seeds 310-317,
 # n = 4-5, the lifted design was chosen in 8, e.g. 0.211 -> 0.031 mm). It costs a whole
-# planar design: measured (benchmarks/designs3d.py --sets planar --no-ipopt, same session)
-# the 3-D / 2-D time of a planar path goes from 2.57x to 3.61x median CPU (issue 18's bound:
-# 3x); with fewer planar starts it is cheaper (1 start 2.89x) but the lifted design is then
-# not the 2-D request's, and nothing is guaranteed.
+# planar design (3-D / 2-D time of a planar path 2.57x -> 3.61x median CPU when it was
+# judged after the 3-D phases); judged before the reached-shape phase it saves the 3-D
+# polishing it dominates (``dominated``). With fewer planar starts it would be cheaper (1
+# start: 2.89x) but the lifted design would not be the 2-D request's: nothing guaranteed.
 ENABLED = True
 # the starts of the planar design run for the lift (None: the request's, so that the lifted
 # design is the one a 2-D request of the same path gets)
@@ -116,4 +123,34 @@ def lifted_planar_design(
     return lift(res.magnetization, res.fields)
 
 
-__all__ = ["ENABLED", "LIFTED", "lift", "lifted_planar_design", "planar_problem"]
+def lifted_candidate(job: Any, problem: DesignProblem, options: DesignOptions,
+                     free: FloatArray) -> Any:
+    """The lifted planar design as a candidate of the 3-D design ``job`` (design._Design),
+    judged by the 3-D insertion: a design._Run when it is admissible in 3-D, else None (a
+    faulty one would take the near-miss rescue from the 3-D starts' own near misses, and
+    polishing it in 3-D, measured, cost up to 2.7x the 3-D design at n = 8 for nothing)."""
+    lifted = lifted_planar_design(problem, options, job.deadline)
+    if lifted is None:
+        return None
+    run = job.judge(LIFTED, 0, job.ctx.pack(*lifted), free)
+    return run if run.bad == 0 else None
+
+
+def dominated(rank: tuple[int, float], lifted: Any) -> bool:
+    """Whether a 3-D candidate ranked ``rank`` ((faulty steps, error [m]): a design._Run's
+    promise before its reached-shape phase, or its key after) is left unpolished and
+    unrescued because of ``lifted`` (lifted_candidate's run): the lifted design follows the
+    path (starts.follows: admissible in 3-D, within FOLLOW_TOLERANCE) and the candidate is
+    not already ahead of it. Measured on 20 planar paths sent in 3-D (seeds 300-303 and
+    310-317): in each of the 13 whose lifted design followed the path, no 3-D start's torque
+    phase came within 1.4x of its error, and polishing them all improved on it by at most
+    1.3 um (0.0165 -> 0.0152 mm), at about a third of the 3-D design's time. A lifted design
+    that does not follow the path prunes nothing: polishing a start can take its error down
+    several-fold (1.40 -> 0.30 mm on one path at n = 8)."""
+    from .starts import follows
+
+    return follows(lifted) and not rank < lifted.key
+
+
+__all__ = ["ENABLED", "LIFTED", "dominated", "lift", "lifted_candidate",
+           "lifted_planar_design", "planar_problem"]

@@ -98,3 +98,23 @@ def test_planar_path_in_3d_is_no_worse_than_its_planar_design_stable_in_3d(monke
     assert _admissible(again)
     assert compute_metrics(again, p3.desired, t, 0.0).shape_rms <= rms_planar + 1e-9
     assert res.assessment.admissible
+
+
+def test_only_a_lifted_design_that_follows_the_path_leaves_3d_starts_unpolished() -> None:
+    """The pruning rule (lift.dominated): a 3-D start is skipped only when the lifted design
+    follows the path (admissible, within FOLLOW_TOLERANCE) and the start is not ahead of it
+    by (faulty steps, error); a lifted design that misses the path by more prunes nothing."""
+    from types import SimpleNamespace
+
+    from solvers.assessment import FOLLOW_TOLERANCE as F
+    from solvers.lift import dominated
+
+    def run(bad: int, rms: float) -> SimpleNamespace:
+        return SimpleNamespace(bad=bad, rms=rms, key=(bad, rms))
+
+    near = run(0, 0.3 * F)
+    assert dominated((0, 0.5 * F), near) and dominated((1, 0.1 * F), near)
+    assert not dominated((0, 0.2 * F), near)
+    far = run(0, 2.0 * F)
+    assert not dominated((0, 5.0 * F), far) and not dominated((3, 9.0 * F), far)
+    assert not dominated((0, 0.5 * F), run(1, 0.3 * F))  # (never a candidate: not admissible)
