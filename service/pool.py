@@ -121,8 +121,9 @@ def _warm_up(progress_queue: Any = None, segments: Sequence[int] = ()) -> None:
     compile_kernels()
     warm_up()
     for n in segments:  # the common sizes, compiled on a fresh machine, else loaded
-        with contextlib.suppress(ValueError):
-            precompile(n)
+        for dim in (2, 3):  # planar and 3-D requests (about as cheap to build)
+            with contextlib.suppress(ValueError):
+                precompile(n, dim=dim)
     if progress_queue is not None:
         progress_queue.put_nowait((0, _WARM))
 

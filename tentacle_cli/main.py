@@ -213,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
     precompile.add_argument("--backend", choices=["clarabel", "osqp", "all"],
                             default="clarabel",
                             help="the solver.backend the designs will use (default clarabel)")
+    precompile.add_argument("--dim", choices=["2", "3", "both"], default="both",
+                            help="planar (2) or 3-D (3) requests, or both (default)")
     return parser
 
 
@@ -517,12 +519,14 @@ def cmd_precompile(args: argparse.Namespace) -> int:
         raise CommandError("the subproblem cache is off (TENTACLE_CACHE_DIR=off)", EXIT_FAILED)
     backends = tuple(subproblem.Backend) if args.backend == "all" else (
         subproblem.Backend(args.backend),)
+    dims = (2, 3) if args.dim == "both" else (int(args.dim),)
     for n in args.segments:
         t0 = time.perf_counter()
         try:
             # what a design of this size poses, with and without obstacles
-            keys = subproblem.precompile(n, args.links_per_segment, args.stability_rank,
-                                         backends)
+            keys = [key for dim in dims
+                    for key in subproblem.precompile(n, args.links_per_segment,
+                                                     args.stability_rank, backends, dim)]
         except ValueError as exc:
             raise CommandError(str(exc), EXIT_USAGE) from exc
         print(f"{n:3d} segments: {len(keys)} subproblems in {time.perf_counter() - t0:.1f} s")

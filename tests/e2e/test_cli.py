@@ -269,8 +269,8 @@ def test_precompile_fills_the_cache_that_a_new_process_then_loads(tmp_path: Path
     assert run.returncode == 0, run.stderr
     entries = sorted((tmp_path / "subproblems").glob("*.npz"))
     # 2 sizes x (no obstacles, the 8 clearance rows a design with obstacles poses)
-    # x (with, without field bound)
-    assert len(entries) == 8
+    # x (with, without field bound) x (planar, 3-D)
+    assert len(entries) == 16
     # a worker starting afterwards builds them all from the cache, compiling none
     probe = ("import solvers.subproblem as s\n"
              "s.ParameterMap.compile = None\n"
@@ -278,7 +278,7 @@ def test_precompile_fills_the_cache_that_a_new_process_then_loads(tmp_path: Path
     loaded = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
                             text=True, timeout=300, check=False)
     assert loaded.returncode == 0, loaded.stderr
-    assert loaded.stdout.strip() == "8"
+    assert loaded.stdout.strip() == "16"
 
 
 def test_precompile_refuses_an_impossible_size(tmp_path: Path) -> None:

@@ -16,13 +16,14 @@ WARM = 3  # segments; the size the test asks the workers to warm
 COLD = 13  # a size nothing in this test run builds
 
 
-def subproblems_built(n_segments: int) -> int:
+def subproblems_built(n_segments: int, dim: int = 2) -> int:
     """In a worker: how many subproblems a design of n_segments (the service's default
-    resolution) still has to build, i.e. compile or load (lru cache misses)."""
+    resolution; planar, or 3-D with dim 3) still has to build, i.e. compile or load (lru
+    cache misses)."""
     from solvers.subproblem import get_subproblem, precompile
 
     before = get_subproblem.cache_info().misses
-    precompile(n_segments)
+    precompile(n_segments, dim=dim)
     return get_subproblem.cache_info().misses - before
 
 
@@ -49,6 +50,7 @@ def test_readyz_waits_for_the_warm_up_and_then_nothing_is_compiled(
         assert ready.status == "ready" and ready.warm_workers == 1
         pool = client.app.state.runtime.pool  # type: ignore[attr-defined]
         assert client.portal.call(pool.run, subproblems_built, WARM) == 0
+        assert client.portal.call(pool.run, subproblems_built, WARM, 3) == 0  # 3-D too
         assert client.portal.call(pool.run, subproblems_built, COLD) > 0  # the check can fail
 
 
