@@ -10,9 +10,11 @@ _paths3d.py). Every design is made as the service makes it: the request model
 (api_schemas), service.convert's problem and options (the request's default solver settings
 under generous caps), ``solvers.design``. Before the timed runs one untimed design per size
 and dimension compiles that size's kernels and subproblems (as a service worker does).
-Reported: median wall clock and process CPU over ``--runs`` runs, the design's status and
-its reached error (the engine's own, RMS over steps [mm]), and the 3-D / 2-D ratio of the
-planar path (medians of the same run). ``--profile``: a cProfile top-N (cumulative time)
+Reported: median wall clock and process CPU over ``--runs`` runs, the design's status, its
+reached error (the engine's own, RMS over steps [mm]) and the candidate it selected (for the
+planar path in 3-D, "planar design, lifted to 3-D" where the planar design holds in 3-D and
+wins: solvers/lift.py), and the 3-D / 2-D ratio of the planar path (medians of the same
+run). ``--profile``: a cProfile top-N (cumulative time)
 of one 3-D design of the planar path at the largest n.
 """
 
@@ -99,14 +101,15 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append((n, f"ratio {lab}/2-D", med[lab][0] / med["planar 2-D"][0],
                              med[lab][1] / med["planar 2-D"][1], "", None))
 
-    print(f"\n| n | case | wall median [s] | cpu median [s] | status | error [mm] |  "
-          f"(runs = {args.runs})")
-    print("|---|---|---|---|---|---|")
+    print(f"\n| n | case | wall median [s] | cpu median [s] | status | error [mm] | selected |"
+          f"  (runs = {args.runs})")
+    print("|---|---|---|---|---|---|---|")
     for n, lab, w, c, st, res in rows:
         if res is None:
-            print(f"| {n} | **{lab}** | {w:.2f}x | {c:.2f}x | | |")
+            print(f"| {n} | **{lab}** | {w:.2f}x | {c:.2f}x | | | |")
         else:
-            print(f"| {n} | {lab} | {w:.2f} | {c:.2f} | {st} | {error_mm(res):.3f} |")
+            print(f"| {n} | {lab} | {w:.2f} | {c:.2f} | {st} | {error_mm(res):.3f} | "
+                  f"{res.selected} |")
 
     if args.profile:
         n = max(args.sizes)
