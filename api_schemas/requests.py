@@ -208,7 +208,22 @@ class TubeObstacle(RequestModel):
     @classmethod
     def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
         check_positions(points, "polyline_m")
+        _check_distinct(points, "polyline_m")
         return points
+
+
+def _check_distinct(points: list[list[float]], name: str) -> None:
+    """A ``repeated_point`` error at the first point equal to the one before it: an axis
+    segment of zero length has no direction, and a tube or lumen of coinciding points is a
+    ball nobody meant."""
+    for i in range(1, len(points)):
+        if points[i] == points[i - 1]:
+            raise _located(
+                (i,), "repeated_point",
+                f"{name}[{i}] = {points[i]} repeats {name}[{i - 1}]: consecutive points "
+                "must differ (remove the duplicate)",
+                points[i],
+            )
 
 
 class LumenSpec(RequestModel):
@@ -233,6 +248,7 @@ class LumenSpec(RequestModel):
     @classmethod
     def _check_metres(cls, points: list[list[float]]) -> list[list[float]]:
         check_positions(points, "centerline_m")
+        _check_distinct(points, "centerline_m")
         return points
 
     @model_validator(mode="after")

@@ -79,6 +79,20 @@ def _finite_points(value: object, what: str, loc: tuple[str | int, ...], least: 
     return P
 
 
+def _distinct_steps(P: FloatArray, what: str, loc: tuple[str | int, ...]) -> None:
+    """Refuse consecutive points that coincide: a zero-length axis segment has no direction,
+    and a lumen or tube of identical points is a ball nobody meant (the normal planes that cut
+    a link at the lumen's vertices would be undefined)."""
+    same = np.flatnonzero(np.all(P[1:] == P[:-1], axis=1))
+    if same.size:
+        i = int(same[0]) + 1
+        raise ProblemError(
+            f"{what} point {i} repeats point {i - 1} ({list(map(float, P[i]))} m): consecutive "
+            "points must differ (remove the duplicate)",
+            (*loc, i),
+        )
+
+
 def _positive(value: object, what: str, loc: tuple[str | int, ...]) -> float:
     try:
         r = float(value)  # type: ignore[arg-type]
@@ -362,6 +376,7 @@ class Tube:
                 f"a tube polyline may have at most {MAX_POLYLINE_POINTS} points",
                 ("obstacles", "polyline_m"),
             )
+        _distinct_steps(P, "tube polyline", ("obstacles", "polyline_m"))
         object.__setattr__(self, "polyline", P)
         object.__setattr__(
             self, "radius", _positive(self.radius, "tube radius", ("obstacles", "radius_m"))
@@ -413,6 +428,7 @@ class Lumen:
             raise ProblemError(
                 f"a lumen centreline may have at most {MAX_POLYLINE_POINTS} points", loc
             )
+        _distinct_steps(P, "lumen centreline", loc)
         rloc = ("obstacles", "lumen", "radius_m")
         try:
             r = np.array(self.radius, dtype=np.float64)

@@ -154,6 +154,17 @@ def test_each_3d_obstacle_kind_validates() -> None:
          ("obstacles", 0, "lumen"), "not_metres"),
         ({"lumen": {"centerline_m": [[0.0, 0.0], [0.0, -0.05]], "radius_m": 0.004}},
          ("obstacles", 0, "lumen", "centerline_m", 0), "too_short"),
+        ({"lumen": {"centerline_m": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], "radius_m": 0.004}},
+         ("obstacles", 0, "lumen", "centerline_m", 1), "repeated_point"),
+        ({"lumen": {"centerline_m": [SPATIAL[0], SPATIAL[1], SPATIAL[1], SPATIAL[2]],
+                    "radius_m": 0.004}},
+         ("obstacles", 0, "lumen", "centerline_m", 2), "repeated_point"),
+        ({"polyline_m": [[0.01, 0.0, 0.0], [0.01, 0.0, 0.0]], "radius_m": 0.002},
+         ("obstacles", 0, "polyline_m", 1), "repeated_point"),
+        ({"polyline_m": [[0.01, 0.0, 0.0], [0.01, -0.05, 0.0]], "radius_m": 0.0},
+         ("obstacles", 0, "radius_m"), "greater_than"),
+        ({"lumen": {"centerline_m": SPATIAL, "radius_m": [0.004, 0.0, 0.004]}},
+         ("obstacles", 0, "lumen"), "value_error"),
         ({"mesh": {"vertices_m": [[0, 0, 0], [0, -1e-2, 0], [1e-2, 0, 0]],
                    "triangles": [[0, 1, 2], [0, 1, 3]]}},
          ("obstacles", 0, "mesh", "triangles", 1), "mesh_index"),
@@ -168,7 +179,9 @@ def test_each_3d_obstacle_kind_validates() -> None:
          ("obstacles", 0, "mesh", "vertices_m"), "not_metres"),
     ],
     ids=["wall-in-3d", "lumen-radii-count", "lumen-radius-negative", "lumen-mm",
-         "lumen-planar", "mesh-index", "mesh-degenerate", "mesh-negative", "mesh-mm"],
+         "lumen-planar", "lumen-two-identical-points", "lumen-repeated-point",
+         "tube-identical-points", "tube-radius-zero", "lumen-radius-zero-in-list", "mesh-index",
+         "mesh-degenerate", "mesh-negative", "mesh-mm"],
 )
 def test_bad_3d_obstacles_are_located_422s(
     obstacle: dict[str, Any], loc_tail: tuple[Any, ...], kind: str

@@ -386,6 +386,24 @@ def test_clearance_contacts_and_dimension_checks() -> None:
         ),
         (lambda: Lumen([[0, 0, 0], [0, 1, 0]], [0.1, 0.0]), ("obstacles", "lumen", "radius_m", 1)),
         (lambda: Lumen([[0, 0], [0, 1]], 0.1), ("obstacles", "lumen", "centerline_m")),
+        # zero-length axis segments: two identical points, or a repeated one further on
+        (lambda: Lumen([[0, 0, 0], [0, 0, 0]], 0.1), ("obstacles", "lumen", "centerline_m", 1)),
+        (
+            lambda: Lumen([[0, 0, 0], [0, -1, 0], [0, -1, 0], [0, -2, 0]], [0.1, 0.1, 0.2, 0.1]),
+            ("obstacles", "lumen", "centerline_m", 2),
+        ),
+        (lambda: Tube([[0, 1, 0], [0, 1, 0]], 0.001), ("obstacles", "polyline_m", 1)),
+        (lambda: Tube([[0, 0, 0], [0, 1, 0], [0, 1, 0]], 0.001), ("obstacles", "polyline_m", 2)),
+        # radii that are not positive and finite
+        (lambda: Tube([[0, 0, 0], [0, 1, 0]], np.nan), ("obstacles", "radius_m")),
+        (lambda: Tube([[0, 0, 0], [0, 1, 0]], np.inf), ("obstacles", "radius_m")),
+        (lambda: Tube([[0, 0, 0], [0, 1, 0]], 0.0), ("obstacles", "radius_m")),
+        (lambda: Lumen([[0, 0, 0], [0, 1, 0]], -0.1), ("obstacles", "lumen", "radius_m")),
+        (lambda: Lumen([[0, 0, 0], [0, 1, 0]], np.nan), ("obstacles", "lumen", "radius_m")),
+        (
+            lambda: Lumen([[0, 0, 0], [0, 1, 0]], [0.1, np.inf]),
+            ("obstacles", "lumen", "radius_m", 1),
+        ),
         (
             lambda: SurfaceMesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 3]]),
             ("obstacles", "mesh", "triangles", 0),
