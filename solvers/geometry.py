@@ -952,6 +952,31 @@ SPATIAL_OBSTACLES: tuple[type, ...] = (Sphere, Tube, Lumen, SurfaceMesh)
 
 
 # ------------------------------------------------------------------ building meshes
+def check_not_enclosed(points: FloatArray, obstacles: object) -> None:
+    """Raise ProblemError, located at the obstacle, when the insertion point (``points[0]``
+    [m], the desired chain's first joint) lies inside a closed surface mesh whose triangles
+    face outward: such a mesh keeps the tentacle out, so every shape would be in contact.
+    That is almost always a lumen or an anatomy meant to keep the tentacle *in*, sent with
+    the outward orientation of STL files; the message says how to send it the other way."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        return
+    for o, obstacle in enumerate(obstacles):  # type: ignore[arg-type]
+        if not (isinstance(obstacle, SurfaceMesh) and obstacle.encloses(P[0])):
+            continue
+        inside = int(np.count_nonzero(obstacle.signed_distance(P)[0] < 0.0))
+        raise ProblemError(
+            f"the path lies inside obstacle {o}, a closed surface mesh whose triangles "
+            f"face outward (the insertion point and {inside - 1} of the desired chain's "
+            f"other {len(P) - 1} joints are inside it), so the tentacle would have to stay "
+            "outside it and every shape is in contact. If it is the wall of a lumen or an "
+            "anatomy the tentacle moves inside, reverse every triangle ([i, j, k] -> "
+            "[i, k, j]) so they face inward; a tubular lumen can also be sent as "
+            "{'lumen': {'centerline_m', 'radius_m'}}",
+            ("obstacles", o),
+        )
+
+
 def tube_mesh(
     centerline: object,
     radius: float | object,

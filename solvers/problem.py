@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from . import geometry
 from .errors import ProblemError
 from .metrics import validity_warnings
 from .model import MAX_LINKS, Environment, FloatArray, StiffnessRule, Tentacle
@@ -231,6 +232,7 @@ def check_path_clearance(
     to an obstacle: no design can then be both on the path and clear of it."""
     if not obstacles:
         return
+    geometry.check_not_enclosed(desired.points, obstacles)  # the cause, not just "in contact"
     dist = obstacle_clearances(desired.points, tentacle.radius, obstacles)
     o, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
     if dist[o, j] < min_clearance:

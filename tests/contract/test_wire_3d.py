@@ -402,6 +402,35 @@ def test_impossible_3d_problems_are_located_422s(extra: dict[str, Any], loc: lis
     assert info.value.errors is not None and info.value.errors[0].loc == loc
 
 
+def test_a_closed_mesh_facing_outward_around_the_path_is_a_422_that_says_so() -> None:
+    """A lumen's wall from an STL file faces outward: the tentacle would have to stay
+    outside it. The 422 names that cause and the fix; the same mesh facing inward is the
+    lumen the user meant and is accepted."""
+    from service.problems import ProblemException
+    from solvers.geometry import tube_mesh
+
+    wall = tube_mesh([[0.0, 0.005, 0.0], [0.0015, -0.035, 0.0015]], 0.006, sides=12, caps=True)
+    inward = wall.triangles.tolist()
+    outward = [[i, k, j] for i, j, k in inward]
+    obstacles: list[Any] = [{"center_m": [0.03, -0.02, 0.0], "radius_m": 0.001}]
+    for triangles in (outward, inward):
+        obstacles.append({"mesh": {"vertices_m": wall.vertices.tolist(),
+                                   "triangles": triangles}})
+    request = validate({"path": {"points_m": SPATIAL}, "obstacles": obstacles[:2]})
+    with pytest.raises(ProblemException) as info:
+        convert.to_problem(request, max_segments=16)
+    assert info.value.status == 422
+    assert info.value.errors is not None
+    assert info.value.errors[0].loc == ["body", "obstacles", 1]
+    detail = info.value.detail or ""
+    assert "inside obstacle 1, a closed surface mesh whose triangles face outward" in detail
+    assert "the insertion point and 4 of the desired chain's other 4 joints" in detail
+    assert "[i, j, k] -> [i, k, j]" in detail
+    accepted = validate({"path": {"points_m": SPATIAL}, "obstacles": [obstacles[0],
+                                                                      obstacles[2]]})
+    convert.to_problem(accepted, max_segments=16)
+
+
 def test_robust_design_in_3d_is_a_clear_422_and_the_report_is_not() -> None:
     from service.problems import ProblemException
 

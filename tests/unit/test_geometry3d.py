@@ -14,6 +14,7 @@ from solvers.geometry import (
     Sphere,
     SurfaceMesh,
     Tube,
+    check_not_enclosed,
     point_triangle,
     segment_segment,
     segment_triangle,
@@ -674,6 +675,12 @@ def test_open_and_capped_lumen_walls() -> None:
     assert outward.closed and outward.encloses() and not capped.encloses()
     assert not wall.encloses()
     assert obstacle_clearances(inside, r, [outward])[0].max() < -r
+    # ... and a problem stated that way is refused for that reason, at that obstacle
+    with pytest.raises(ProblemError, match="lies inside obstacle 1, a closed") as e:
+        check_not_enclosed(inside, [capped, outward])
+    assert e.value.location == ("obstacles", 1)
+    check_not_enclosed(inside, [capped, wall])
+    check_not_enclosed(inside + np.array([0.0, 0.0, 0.01]), [outward])  # outside it
     # tube_mesh's own input checks
     with pytest.raises(ProblemError, match="repeats a point"):
         tube_mesh(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, -0.01, 0.0]]), 0.003)
