@@ -197,6 +197,24 @@ def _check_source(source: object, max_pose_change: object) -> None:
             )
 
 
+def require_uniform_field(problem: DesignProblem, what: str) -> None:
+    """Raise ProblemError (at ``actuation.source``) when ``problem`` has a field source other
+    than the uniform field: ``what`` applies the design's fields as uniform ones, so with
+    coils or magnets it would answer another problem without saying so."""
+    source = problem.source
+    if source is None:
+        return
+    from .sources import Uniform
+
+    if not isinstance(source, Uniform):
+        raise ProblemError(
+            f"{what} is not available with a field source other than the uniform field (this "
+            f"problem's is {type(source).__name__}): it applies the design's fields as a "
+            "uniform field",
+            ("actuation", "source"),
+        )
+
+
 def at_resolution(
     problem: DesignProblem, links_per_segment: int, rule: StiffnessRule | None = None
 ) -> DesignProblem:
@@ -443,5 +461,6 @@ __all__ = [
     "check_size",
     "design_warnings",
     "estimate_memory",
+    "require_uniform_field",
     "shape_warnings",
 ]

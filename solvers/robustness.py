@@ -73,7 +73,14 @@ from .model import (
     check_design_inputs,
 )
 from .path import DesiredPath, ObstacleLike
-from .problem import ROD_RESOLUTION, DesignOptions, DesignProblem, at_resolution, design_warnings
+from .problem import (
+    ROD_RESOLUTION,
+    DesignOptions,
+    DesignProblem,
+    at_resolution,
+    design_warnings,
+    require_uniform_field,
+)
 from .result import Candidate, DesignResult, Metrics, Shape
 from .spatial import SpatialChain, SpatialEnvironment, check_spatial_inputs, hat
 
@@ -669,8 +676,11 @@ def design_robustness(
     time_limit_s: float = math.inf,
 ) -> RobustnessReport:
     """The report of a finished design (``design.design``'s result for ``problem``), on the
-    model its shapes were predicted by (the rod when it was refined on the rod)."""
+    model its shapes were predicted by (the rod when it was refined on the rod). Raises
+    ProblemError for a problem with a non-uniform field source (the samples get the design's
+    fields as uniform ones)."""
     judged = _judged_problem(problem, result)
+    require_uniform_field(judged, "the robustness report")
     return _report(judged, result.magnetization, result.fields, tolerances, time_limit_s)
 
 
@@ -769,8 +779,11 @@ def robust_design(
     """``design`` then robust design (``robust_design.robust_optimization``: the
     reached-shape phase re-run for a set of sampled tentacles, kept when the report says it
     is better; robust selection for the rod and 3-D); the robust phase and the reports get
-    ``time_limit_s`` [s] after the design."""
+    ``time_limit_s`` [s] after the design. Raises ProblemError for a problem with a
+    non-uniform field source, before designing."""
     from .robust_design import robust_optimization  # it builds on this module
+
+    require_uniform_field(problem, "robust design")
 
     result = design(problem, options, progress=progress)
     return robust_optimization(problem, options, result, tolerances, time_limit_s=time_limit_s)

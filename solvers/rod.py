@@ -38,7 +38,7 @@ from .model import (
     Tentacle,
 )
 from .path import ObstacleLike
-from .problem import DesignProblem, at_resolution
+from .problem import DesignProblem, at_resolution, require_uniform_field
 from .result import DesignResult, Metrics, Shape
 from .spatial import SpatialEnvironment
 
@@ -194,8 +194,10 @@ def check_on_rod(
     the design's own prediction, at the resolution of the chain that predicted the result's
     shapes (``result.tentacle``: after refine_on_rod it is not the problem's). Raises
     ProblemError if the rod rejects the inputs, OutOfTime past ``deadline`` (a
-    ``time.perf_counter()`` value).
+    ``time.perf_counter()`` value); ProblemError for a problem with a non-uniform field
+    source (the rod gets the design's fields as uniform ones).
     """
+    require_uniform_field(problem, "the rod check (check_on_rod)")
     own_tentacle = result.tentacle or problem.tentacle
     if own_tentacle != problem.tentacle:
         problem = at_resolution(
