@@ -616,6 +616,7 @@ def actuation(
     save_as: str | Path | None = None,
     *,
     request: Any = None,
+    actuators: Sequence[Any] | None = None,
     dpi: int = 120,
 ) -> Figure:
     """What to command and what to mould: the field per step and the magnetisation per segment.
@@ -629,6 +630,11 @@ def actuation(
         Write the figure there (``.png`` or ``.svg``).
     request : api_schemas.DesignRequest or mapping, optional
         With ``actuation.max_field_t``, the field limit is drawn on the |B| panel.
+    actuators : sequence of api_schemas.ActuatorSummary or mappings, optional
+        The built-in actuators (``Client.actuators()``, ``GET /v1/actuators``). A request
+        that names one (``{"kind": "builtin", "name": ...}``) carries no current bound of its
+        own: its ``max_current_a`` is read from here. Without them such a request's bounds
+        cannot be drawn, and the commands panel says so.
     dpi : int
         Resolution of a PNG [dots per inch].
 
@@ -644,7 +650,7 @@ def actuation(
         |B| panel is the field at the tip link, with the largest over the links dashed when
         shapes carry ``field_at_links_t`` (``field-max-over-links``), and a fourth panel
         gives the commands: each coil's current [A] against the step (``current-coil-c``,
-        c from 1, the request's ``max_current_a`` as dashed bounds), or each magnet's centre
+        c from 1, the source's ``max_current_a`` as dashed bounds), or each magnet's centre
         x, y, z [mm] against the step (``magnet-i-x`` ...), its path.
 
     Raises
@@ -735,20 +741,33 @@ def actuation(
     for ax in (ax_angle, ax_mu):
         ax.axhline(0.0, color="0.5", linewidth=0.6)
     if commands:
-        _draw_commands(ax_cmd, commands, request_data)
+        _draw_commands(ax_cmd, commands, _request_source(request_data, actuators))
     if save_as is not None:
         fig.savefig(save_as, format=fmt, dpi=dpi)
     return fig
 
 
+def _request_source(request: Mapping[str, Any], actuators: Sequence[Any] | None
+                    ) -> dict[str, Any]:
+    """The request's ``actuation.source`` in full: a built-in one named in the request is
+    looked up in ``actuators`` (``GET /v1/actuators``); not found, it stays the name."""
+    source = dict((request.get("actuation") or {}).get("source") or {})
+    if source.get("kind") != "builtin":
+        return source
+    for item in actuators or ():
+        summary = _as_dict(item, "an actuator")
+        if summary.get("name") == source.get("name"):
+            return dict(summary["source"])
+    return source
+
+
 def _draw_commands(ax: Axes, commands: list[Mapping[str, Any]],
-                   request: Mapping[str, Any]) -> None:
+                   source: Mapping[str, Any]) -> None:
     """What to command per step (DESIGN.md §9): coil currents [A] or magnet centres [mm]."""
     from matplotlib import colormaps
     from matplotlib.ticker import MaxNLocator
 
     steps = [int(c["step"]) for c in commands]
-    source = (request.get("actuation") or {}).get("source") or {}
     if commands[0].get("currents_a") is not None:
         n = len(commands[0]["currents_a"])
         colours = colormaps["tab10"]([c % 10 for c in range(n)])
@@ -761,6 +780,10 @@ def _draw_commands(ax: Axes, commands: list[Mapping[str, Any]],
             for sign in (1, -1):
                 ax.axhline(sign * bound, color="tab:red", linestyle="--", linewidth=1,
                            gid="current-limit")
+        elif source.get("kind") == "builtin":  # better said than silently left out
+            ax.text(0.5, 0.02, f"bounds of {source.get('name')!r}: pass actuators=",
+                    transform=ax.transAxes, ha="center", va="bottom", fontsize="x-small",
+                    color="tab:red", gid="current-limit-unknown")
         ax.axhline(0.0, color="0.5", linewidth=0.6)
         ax.set(xlabel="insertion step", ylabel="current [A]", title="coil currents")
         ax.legend(fontsize="xx-small", loc="best", ncols=2 if n > 4 else 1)

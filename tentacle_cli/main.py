@@ -305,7 +305,17 @@ def _apply_overrides(body: dict[str, Any], args: argparse.Namespace) -> dict[str
     return body
 
 
-def _write_outputs(result: Any, args: argparse.Namespace, request: dict[str, Any]) -> None:
+def _actuators_for_plot(backend: Any, args: argparse.Namespace,
+                        body: dict[str, Any]) -> list[Any] | None:
+    """The built-in actuators, when the actuation figure needs a named one's bounds."""
+    source = (body.get("actuation") or {}).get("source") or {}
+    if getattr(args, "actuation_plot", None) is None or source.get("kind") != "builtin":
+        return None
+    return backend.actuators()
+
+
+def _write_outputs(result: Any, args: argparse.Namespace, request: dict[str, Any],
+                   actuators: list[Any] | None = None) -> None:
     if args.out is not None:
         args.out.write_text(result.model_dump_json(indent=2) + "\n", encoding="utf-8")
         print(f"result written to {args.out}")
@@ -322,7 +332,7 @@ def _write_outputs(result: Any, args: argparse.Namespace, request: dict[str, Any
         from client import plot
 
         try:
-            plot.actuation(result, args.actuation_plot, request=request)
+            plot.actuation(result, args.actuation_plot, request=request, actuators=actuators)
         except ValueError as exc:
             raise CommandError(str(exc), EXIT_USAGE) from exc
         print(f"figure written to {args.actuation_plot}")
@@ -387,10 +397,11 @@ def cmd_design(args: argparse.Namespace) -> int:
         else:
             with ProgressBar(f"{what} at {backend.where}", enabled=not args.quiet) as bar:
                 result = backend.design(body, bar)
+        actuators = _actuators_for_plot(backend, args, body)
     finally:
         backend.close()
     print(design_table(result, args.scenario))
-    _write_outputs(result, args, body)
+    _write_outputs(result, args, body, actuators)
     return EXIT_OK
 
 
@@ -400,10 +411,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         body = _read_json(args.file)
         with Progress(f"simulating {args.file}", enabled=not args.quiet):
             result = backend.simulate(body)
+        actuators = _actuators_for_plot(backend, args, body)
     finally:
         backend.close()
     print(simulation_table(result))
-    _write_outputs(result, args, body)
+    _write_outputs(result, args, body, actuators)
     return EXIT_OK
 
 

@@ -197,6 +197,30 @@ def test_the_3d_actuation_figure_gives_the_components_currents_and_magnet_paths(
                 1e3 * c["magnets"][i]["position_m"][k] for c in rs["actuation_commands"]])
 
 
+def test_a_builtin_actuator_named_in_the_request_gets_its_current_bounds() -> None:
+    """A request naming a built-in actuator carries no bound itself: the listing of the
+    built-in ones (GET /v1/actuators, here the service's own) gives it; without the listing
+    the panel says the bounds are missing instead of leaving them out silently."""
+    from service.convert import builtin_actuators
+
+    listing = builtin_actuators()
+    (eight,) = [a for a in listing if a.name == "eight_coil"]
+    bound = eight.source.max_current_a
+    assert bound is not None and bound > 0.0
+    rq, rs = response3d("coils")
+    rq = {**rq, "actuation": {**rq["actuation"],
+                              "source": {"kind": "builtin", "name": "eight_coil"}}}
+    for actuators in (listing, [a.model_dump(mode="json") for a in listing]):
+        ax_cmd = plot.actuation(rs, request=rq, actuators=actuators).axes[3]
+        limits = {ln.get_ydata()[0] for ln in ax_cmd.get_lines()
+                  if ln.get_gid() == "current-limit"}
+        assert limits == {bound, -bound}
+    ax_cmd = plot.actuation(rs, request=rq).axes[3]
+    assert not [ln for ln in ax_cmd.get_lines() if ln.get_gid() == "current-limit"]
+    (note,) = [t for t in ax_cmd.texts if t.get_gid() == "current-limit-unknown"]
+    assert "eight_coil" in note.get_text() and "actuators=" in note.get_text()
+
+
 def test_a_planar_result_still_gets_the_planar_figures(design_result_json: dict[str, Any]) -> None:
     fig = plot.insertion(design_result_json)
     assert not any(ax.get_gid() for ax in fig.axes)  # no 3-D views
