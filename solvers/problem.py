@@ -200,8 +200,9 @@ def _check_source(source: object, max_pose_change: object) -> None:
 def require_uniform_field(problem: DesignProblem, what: str) -> None:
     """Raise ProblemError (at ``actuation.source``) when ``problem`` has a field source other
     than the uniform field: ``what`` applies the design's fields as uniform ones, so with
-    coils or magnets it would answer another problem without saying so."""
-    source = problem.source
+    coils or magnets it would answer another problem without saying so. A problem-like
+    object without a ``source`` (duck-typed, as tests build them) is the uniform field."""
+    source = getattr(problem, "source", None)
     if source is None:
         return
     from .sources import Uniform
