@@ -779,6 +779,41 @@ def _layout(ell, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, co
 
 
 @njit(cache=True)
+def _emerged(th, ell, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment,
+             consistent, nu, e, mu, mu_norm, gradient_tol, k_ref, g_norm,
+             B_abs):  # pragma: no cover - compiled
+    """The push-out's problem at ``ell`` [m] outside, the same at every piece and at the
+    budget-spent relaxation: the chain's loads (``_layout``: K, b, we, scale), the gradient
+    tolerance and the start, the emerging links straight (R = I) ahead of the carried ``th``.
+    Returns (start, K, b, we, tol, scale)."""
+    K, b, we, total, mag, scale = _layout(ell, node, mlen, myoung, mdens, mfrac, mseg, area,
+                                          second_moment, consistent, nu, e, mu, mu_norm)
+    N = K.shape[0]
+    tol = gradient_tol * (k_ref + total * g_norm * ell + mag * B_abs)
+    new = N - th.shape[0]
+    start = np.zeros((N, 3, 3))
+    for j in range(new):
+        start[j, 0, 0] = start[j, 1, 1] = start[j, 2, 2] = 1.0
+    start[new:] = th
+    return start, K, b, we, tol, scale
+
+
+@njit(cache=True)
+def _result(info, snapped, solves, its):  # pragma: no cover - compiled
+    """push's and ramp's summary: [U, torque norm, converged, pd, snapped, solves,
+    Newton iterations]."""
+    res = np.empty(7)
+    res[_RES_U] = info[_OUT_U]
+    res[_RES_GN] = info[_OUT_GN]
+    res[_RES_CONV] = info[_OUT_CONV]
+    res[_RES_PD] = info[_OUT_PD]
+    res[_RES_SNAP] = 1.0 if snapped else 0.0
+    res[_RES_SOLVES] = solves
+    res[_RES_ITS] = its
+    return res
+
+
+@njit(cache=True)
 def _solve_from(R0, K, b, B, we, gvec, tol, max_newton, max_step, scale):  # pragma: no cover
     """Newton from the orientations R0 (chains.SpatialFamily.solve)."""
     phi = np.empty((R0.shape[0], 3))
@@ -843,20 +878,14 @@ def push(R0, ell_from, ell_to, B, mu, node, mlen, myoung, mdens, mfrac, mseg, ar
     while ell < ell_to and solves < budget:
         piece = min(piece, ell_to - ell)
         target = ell_to if ell_to - (ell + piece) < 1e-3 * min_piece else ell + piece
-        K, b, we, total, mag, scale = _layout(target, node, mlen, myoung, mdens, mfrac, mseg,
-                                              area, second_moment, consistent, nu, e, mu,
-                                              mu_norm)
-        N = K.shape[0]
-        tol = gradient_tol * (k_ref + total * g_norm * target + mag * B_abs)
-        new = N - th.shape[0]
-        start = np.zeros((N, 3, 3))
-        for j in range(new):
-            start[j, 0, 0] = start[j, 1, 1] = start[j, 2, 2] = 1.0
-        start[new:] = th
+        start, K, b, we, tol, scale = _emerged(th, target, node, mlen, myoung, mdens, mfrac,
+                                               mseg, area, second_moment, consistent, nu, e,
+                                               mu, mu_norm, gradient_tol, k_ref, g_norm, B_abs)
         R2, _, D2, o2, out2 = _solve_from(start, K, b, B, we, gvec, tol, max_newton,
                                           max_step, scale)
         solves += 1
         its += int(out2[_OUT_IT])
+        new = K.shape[0] - th.shape[0]
         moved = max_rotation(R2[new:], th) if th.shape[0] > 0 else 0.0
         if (
             out2[_OUT_CONV] > 0.5
@@ -881,30 +910,15 @@ def push(R0, ell_from, ell_to, B, mu, node, mlen, myoung, mdens, mfrac, mseg, ar
         piece = span
     if not have or ell < ell_to:
         # budget spent: relax once at the full length, reported not converged
-        K, b, we, total, mag, scale = _layout(ell_to, node, mlen, myoung, mdens, mfrac, mseg,
-                                              area, second_moment, consistent, nu, e, mu,
-                                              mu_norm)
-        N = K.shape[0]
-        tol = gradient_tol * (k_ref + total * g_norm * ell_to + mag * B_abs)
-        new = N - th.shape[0]
-        start = np.zeros((N, 3, 3))
-        for j in range(new):
-            start[j, 0, 0] = start[j, 1, 1] = start[j, 2, 2] = 1.0
-        start[new:] = th
+        start, K, b, we, tol, scale = _emerged(th, ell_to, node, mlen, myoung, mdens, mfrac,
+                                               mseg, area, second_moment, consistent, nu, e,
+                                               mu, mu_norm, gradient_tol, k_ref, g_norm, B_abs)
         th, _, D, off, info = _solve_from(start, K, b, B, we, gvec, tol, max_newton, max_step,
                                           scale)
         solves += 1
         its += int(info[_OUT_IT])
         info[_OUT_CONV] = 0.0
-    res = np.empty(7)
-    res[_RES_U] = info[_OUT_U]
-    res[_RES_GN] = info[_OUT_GN]
-    res[_RES_CONV] = info[_OUT_CONV]
-    res[_RES_PD] = info[_OUT_PD]
-    res[_RES_SNAP] = 1.0 if snapped else 0.0
-    res[_RES_SOLVES] = solves
-    res[_RES_ITS] = its
-    return th, D, off, res
+    return th, D, off, _result(info, snapped, solves, its)
 
 
 @njit(cache=True)
@@ -996,15 +1010,7 @@ def ramp(R0, D0, off0, pd0, K, b, we, gvec, B_from, B_to, fixed, mag, scale, gra
         solves += 1
         its += int(info[_OUT_IT])
         info[_OUT_CONV] = 0.0
-    res = np.empty(7)
-    res[_RES_U] = info[_OUT_U]
-    res[_RES_GN] = info[_OUT_GN]
-    res[_RES_CONV] = info[_OUT_CONV]
-    res[_RES_PD] = info[_OUT_PD]
-    res[_RES_SNAP] = 1.0 if snapped else 0.0
-    res[_RES_SOLVES] = solves
-    res[_RES_ITS] = its
-    return R, D, off, res
+    return R, D, off, _result(info, snapped, solves, its)
 
 
 # ------------------------------------------------ projected Hessian and its shape derivative
