@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Annotated
+from collections.abc import Callable, Sequence
+from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from pydantic_core import PydanticCustomError
@@ -35,6 +35,24 @@ class ResponseModel(BaseModel):
     (the clearance with no obstacles, say) is ``null``."""
 
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False, serialize_by_alias=True)
+
+
+def key_discriminator(
+    key: str, present: tuple[str, type[BaseModel]], absent: tuple[str, type[BaseModel]]
+) -> Callable[[Any], str | None]:
+    """The discriminator of a union of two variants told apart by one key: a mapping with
+    ``key`` gets ``present``'s tag, any other mapping ``absent``'s (so its errors name that
+    one variant, not both); a model gets the tag of its class; anything else None."""
+
+    def kind(value: Any) -> str | None:
+        if isinstance(value, dict):
+            return present[0] if key in value else absent[0]
+        for tag, model in (present, absent):
+            if isinstance(value, model):
+                return tag
+        return None
+
+    return kind
 
 
 # ------------------------------------------------------------------------ lengths

@@ -11,11 +11,11 @@ length is taken for millimetres sent as metres (error type ``not_metres``).
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import Discriminator, Field, Tag, model_validator
 
-from ._base import RequestModel, at_most_metres, not_metres
+from ._base import RequestModel, at_most_metres, key_discriminator, not_metres
 
 ACTUATOR_REACH_M = 2.0  # [m] every coil and magnet position within 2 m of the origin
 MAX_COIL_RADIUS_M = 1.0  # [m] a whole-body MRI coil is ~0.35 m
@@ -112,20 +112,10 @@ class DipoleCoilSpec(RequestModel):
     ] = None
 
 
-def _coil_kind(value: Any) -> str | None:
-    if isinstance(value, dict):
-        return "dipoles" if "dipoles" in value else "loop"
-    if isinstance(value, DipoleCoilSpec):
-        return "dipoles"
-    if isinstance(value, LoopCoilSpec):
-        return "loop"
-    return None
-
-
 CoilSpec = Annotated[
     Annotated[LoopCoilSpec, Tag("loop")] | Annotated[DipoleCoilSpec, Tag("dipoles")],
     Discriminator(
-        _coil_kind,
+        key_discriminator("dipoles", ("dipoles", DipoleCoilSpec), ("loop", LoopCoilSpec)),
         custom_error_type="coil_kind",
         custom_error_message=(
             "a coil is a loop {'center_m', 'normal', 'radius_m', 'turns', 'resistance_ohm'} "

@@ -37,6 +37,7 @@ from ._base import (
     RequestModel,
     at_most_metres,
     check_positions,
+    key_discriminator,
     not_metres,
 )
 from .actuators import FieldSource, PoseChangeSpec, Position3, UniformSource
@@ -676,20 +677,12 @@ class MagnetCommandSpec(RequestModel):
     ]
 
 
-def _command_kind(value: Any) -> str | None:
-    if isinstance(value, dict):
-        return "magnets" if "magnets" in value else "currents"
-    if isinstance(value, MagnetCommandSpec):
-        return "magnets"
-    if isinstance(value, CoilCommandSpec):
-        return "currents"
-    return None
-
-
 ActuationCommandSpec = Annotated[
     Annotated[CoilCommandSpec, Tag("currents")] | Annotated[MagnetCommandSpec, Tag("magnets")],
     Discriminator(
-        _command_kind,
+        key_discriminator(
+            "magnets", ("magnets", MagnetCommandSpec), ("currents", CoilCommandSpec)
+        ),
         custom_error_type="command_kind",
         custom_error_message=(
             "a command is {'step', 'currents_a': [...]} (coils) or "
