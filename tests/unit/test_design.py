@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 
@@ -58,7 +59,12 @@ def _plant(seed: int):
             return paper_residual(t, env, d, mu, B) / t.reference_stiffness
 
         z0 = np.concatenate([rng.uniform(-np.pi, np.pi, n - 1), rng.normal(size=2 * n) * 0.8])
-        sol = least_squares(res, z0, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        # a start that converges does so in under 200 evaluations (seeds 0-2: at most 165);
+        # one that does not used to spend scipy's default 1100 (12 s of seed 1's set-up) to
+        # end where it would have ended at 300, rejected on its residual (0.1-0.2) either way:
+        # the plants found are the same
+        sol = least_squares(res, z0, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                            max_nfev=300)
         mu, B = unpack(sol.x)
         if np.linalg.norm(res(sol.x)) > 1e-11 or np.linalg.norm(B, axis=1).max() > 0.018:
             continue
@@ -163,11 +169,21 @@ def test_returned_design_is_never_worse_than_the_baseline(scenario_results) -> N
         assert res.metrics.shape_rms <= res.baseline.metrics.shape_rms + 1e-15
 
 
+@functools.cache
+def _default_model_design(name: str, backend: str = "clarabel"):
+    """(problem, design) of a scenario on the service's default model (two links per
+    segment, consistent springs) with the scenario's own starts: the lumen test and the OSQP
+    comparison judge the same Clarabel design of E, designed once."""
+    p = _scenario_problem(name, Tentacle(links_per_segment=2,
+                                         stiffness_rule=StiffnessRule.CONSISTENT))
+    starts = load_scenario(name)["solver"]["starts"]
+    return p, design(p, DesignOptions(starts=starts, backend=backend, time_limit_s=120))
+
+
 def test_in_the_lumen_the_design_clears_the_walls_where_the_obstacle_blind_optimum_touches():
     """Scenario E: walls 0.35-0.9 mm from the tentacle's desired surface, 12 mT, the
     service's default model (two links per segment, consistent springs)."""
-    p = _scenario_problem("E", Tentacle(links_per_segment=2,
-                                        stiffness_rule=StiffnessRule.CONSISTENT))
+    p, ours = _default_model_design("E")
     walls = p.obstacles
     assert all(isinstance(w, Wall) for w in walls) and len(walls) == 2
     desired_gap = obstacle_clearances(p.desired.points, p.tentacle.radius, walls).min()
@@ -176,11 +192,10 @@ def test_in_the_lumen_the_design_clears_the_walls_where_the_obstacle_blind_optim
     def reached(res):
         return simulate(p.tentacle, p.environment, res.magnetization, res.fields, walls)
 
-    options = DesignOptions(starts=4, time_limit_s=120)
-    blind = design(replace(p, obstacles=()), options)
+    assert load_scenario("E")["solver"]["starts"] == 4
+    blind = design(replace(p, obstacles=()), DesignOptions(starts=4, time_limit_s=120))
     assert min(s.min_clearance for s in reached(blind)) < 0.0  # it overlaps a wall
 
-    ours = design(p, options)
     shapes = reached(ours)
     assert all(s.stable and not s.snap_through and not s.contacts for s in shapes)
     assert min(s.min_clearance for s in shapes) > 0.0
@@ -234,11 +249,8 @@ def test_osqp_designs_the_built_in_scenarios_within_twice_clarabels_error(name: 
     from (or inside) obstacle 1, depending on the machine (issue 17); the Clarabel fallback
     of capped subproblems is what makes it converge onto the buffer.
     """
-    p = _scenario_problem(name, Tentacle(links_per_segment=2,
-                                         stiffness_rule=StiffnessRule.CONSISTENT))
-    starts = load_scenario(name)["solver"]["starts"]
-    by = {b: design(p, DesignOptions(starts=starts, backend=b, time_limit_s=120))
-          for b in ("clarabel", "osqp")}
+    p, clarabel = _default_model_design(name)
+    by = {"clarabel": clarabel, "osqp": _default_model_design(name, "osqp")[1]}
     for b, res in by.items():  # re-simulated: what the returned inputs really do
         shapes = simulate(p.tentacle, p.environment, res.magnetization, res.fields, p.obstacles)
         assert all(s.stable and not s.snap_through and not s.contacts for s in shapes)
