@@ -79,6 +79,20 @@ def _finite_points(value: object, what: str, loc: tuple[str | int, ...], least: 
     return P
 
 
+def _distinct_steps(P: FloatArray, what: str, loc: tuple[str | int, ...]) -> None:
+    """Refuse consecutive points that coincide: a zero-length axis segment has no direction,
+    and a lumen or tube of identical points is a ball nobody meant (the normal planes that cut
+    a link at the lumen's vertices would be undefined)."""
+    same = np.flatnonzero(np.all(P[1:] == P[:-1], axis=1))
+    if same.size:
+        i = int(same[0]) + 1
+        raise ProblemError(
+            f"{what} point {i} repeats point {i - 1} ({list(map(float, P[i]))} m): consecutive "
+            "points must differ (remove the duplicate)",
+            (*loc, i),
+        )
+
+
 def _positive(value: object, what: str, loc: tuple[str | int, ...]) -> float:
     try:
         r = float(value)  # type: ignore[arg-type]
@@ -362,6 +376,7 @@ class Tube:
                 f"a tube polyline may have at most {MAX_POLYLINE_POINTS} points",
                 ("obstacles", "polyline_m"),
             )
+        _distinct_steps(P, "tube polyline", ("obstacles", "polyline_m"))
         object.__setattr__(self, "polyline", P)
         object.__setattr__(
             self, "radius", _positive(self.radius, "tube radius", ("obstacles", "radius_m"))
@@ -413,6 +428,7 @@ class Lumen:
             raise ProblemError(
                 f"a lumen centreline may have at most {MAX_POLYLINE_POINTS} points", loc
             )
+        _distinct_steps(P, "lumen centreline", loc)
         rloc = ("obstacles", "lumen", "radius_m")
         try:
             r = np.array(self.radius, dtype=np.float64)
@@ -936,6 +952,31 @@ SPATIAL_OBSTACLES: tuple[type, ...] = (Sphere, Tube, Lumen, SurfaceMesh)
 
 
 # ------------------------------------------------------------------ building meshes
+def check_not_enclosed(points: FloatArray, obstacles: object) -> None:
+    """Raise ProblemError, located at the obstacle, when the insertion point (``points[0]``
+    [m], the desired chain's first joint) lies inside a closed surface mesh whose triangles
+    face outward: such a mesh keeps the tentacle out, so every shape would be in contact.
+    That is almost always a lumen or an anatomy meant to keep the tentacle *in*, sent with
+    the outward orientation of STL files; the message says how to send it the other way."""
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        return
+    for o, obstacle in enumerate(obstacles):  # type: ignore[arg-type]
+        if not (isinstance(obstacle, SurfaceMesh) and obstacle.encloses(P[0])):
+            continue
+        inside = int(np.count_nonzero(obstacle.signed_distance(P)[0] < 0.0))
+        raise ProblemError(
+            f"the path lies inside obstacle {o}, a closed surface mesh whose triangles "
+            f"face outward (the insertion point and {inside - 1} of the desired chain's "
+            f"other {len(P) - 1} joints are inside it), so the tentacle would have to stay "
+            "outside it and every shape is in contact. If it is the wall of a lumen or an "
+            "anatomy the tentacle moves inside, reverse every triangle ([i, j, k] -> "
+            "[i, k, j]) so they face inward; a tubular lumen can also be sent as "
+            "{'lumen': {'centerline_m', 'radius_m'}}",
+            ("obstacles", o),
+        )
+
+
 def tube_mesh(
     centerline: object,
     radius: float | object,

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from . import geometry
 from .errors import ProblemError
 from .metrics import validity_warnings
 from .model import MAX_LINKS, Environment, FloatArray, StiffnessRule, Tentacle
@@ -196,6 +197,25 @@ def _check_source(source: object, max_pose_change: object) -> None:
             )
 
 
+def require_uniform_field(problem: DesignProblem, what: str) -> None:
+    """Raise ProblemError (at ``actuation.source``) when ``problem`` has a field source other
+    than the uniform field: ``what`` applies the design's fields as uniform ones, so with
+    coils or magnets it would answer another problem without saying so. A problem-like
+    object without a ``source`` (duck-typed, as tests build them) is the uniform field."""
+    source = getattr(problem, "source", None)
+    if source is None:
+        return
+    from .sources import Uniform
+
+    if not isinstance(source, Uniform):
+        raise ProblemError(
+            f"{what} is not available with a field source other than the uniform field (this "
+            f"problem's is {type(source).__name__}): it applies the design's fields as a "
+            "uniform field",
+            ("actuation", "source"),
+        )
+
+
 def at_resolution(
     problem: DesignProblem, links_per_segment: int, rule: StiffnessRule | None = None
 ) -> DesignProblem:
@@ -231,6 +251,7 @@ def check_path_clearance(
     to an obstacle: no design can then be both on the path and clear of it."""
     if not obstacles:
         return
+    geometry.check_not_enclosed(desired.points, obstacles)  # the cause, not just "in contact"
     dist = obstacle_clearances(desired.points, tentacle.radius, obstacles)
     o, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
     if dist[o, j] < min_clearance:
@@ -441,5 +462,6 @@ __all__ = [
     "check_size",
     "design_warnings",
     "estimate_memory",
+    "require_uniform_field",
     "shape_warnings",
 ]

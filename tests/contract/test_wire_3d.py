@@ -154,6 +154,17 @@ def test_each_3d_obstacle_kind_validates() -> None:
          ("obstacles", 0, "lumen"), "not_metres"),
         ({"lumen": {"centerline_m": [[0.0, 0.0], [0.0, -0.05]], "radius_m": 0.004}},
          ("obstacles", 0, "lumen", "centerline_m", 0), "too_short"),
+        ({"lumen": {"centerline_m": [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], "radius_m": 0.004}},
+         ("obstacles", 0, "lumen", "centerline_m", 1), "repeated_point"),
+        ({"lumen": {"centerline_m": [SPATIAL[0], SPATIAL[1], SPATIAL[1], SPATIAL[2]],
+                    "radius_m": 0.004}},
+         ("obstacles", 0, "lumen", "centerline_m", 2), "repeated_point"),
+        ({"polyline_m": [[0.01, 0.0, 0.0], [0.01, 0.0, 0.0]], "radius_m": 0.002},
+         ("obstacles", 0, "polyline_m", 1), "repeated_point"),
+        ({"polyline_m": [[0.01, 0.0, 0.0], [0.01, -0.05, 0.0]], "radius_m": 0.0},
+         ("obstacles", 0, "radius_m"), "greater_than"),
+        ({"lumen": {"centerline_m": SPATIAL, "radius_m": [0.004, 0.0, 0.004]}},
+         ("obstacles", 0, "lumen"), "value_error"),
         ({"mesh": {"vertices_m": [[0, 0, 0], [0, -1e-2, 0], [1e-2, 0, 0]],
                    "triangles": [[0, 1, 2], [0, 1, 3]]}},
          ("obstacles", 0, "mesh", "triangles", 1), "mesh_index"),
@@ -168,7 +179,9 @@ def test_each_3d_obstacle_kind_validates() -> None:
          ("obstacles", 0, "mesh", "vertices_m"), "not_metres"),
     ],
     ids=["wall-in-3d", "lumen-radii-count", "lumen-radius-negative", "lumen-mm",
-         "lumen-planar", "mesh-index", "mesh-degenerate", "mesh-negative", "mesh-mm"],
+         "lumen-planar", "lumen-two-identical-points", "lumen-repeated-point",
+         "tube-identical-points", "tube-radius-zero", "lumen-radius-zero-in-list", "mesh-index",
+         "mesh-degenerate", "mesh-negative", "mesh-mm"],
 )
 def test_bad_3d_obstacles_are_located_422s(
     obstacle: dict[str, Any], loc_tail: tuple[Any, ...], kind: str
@@ -394,6 +407,35 @@ def test_robust_design_in_3d_converts_like_the_report() -> None:
     for spec in ({"samples": 4, "optimize": True}, {"samples": 4}):
         request = validate({"path": {"points_m": SPATIAL}, "robustness": spec})
         assert convert.to_problem(request, max_segments=16).environment.e_ins.shape == (3,)
+
+
+def test_a_closed_mesh_facing_outward_around_the_path_is_a_422_that_says_so() -> None:
+    """A lumen's wall from an STL file faces outward: the tentacle would have to stay
+    outside it. The 422 names that cause and the fix; the same mesh facing inward is the
+    lumen the user meant and is accepted."""
+    from service.problems import ProblemException
+    from solvers.geometry import tube_mesh
+
+    wall = tube_mesh([[0.0, 0.005, 0.0], [0.0015, -0.035, 0.0015]], 0.006, sides=12, caps=True)
+    inward = wall.triangles.tolist()
+    outward = [[i, k, j] for i, j, k in inward]
+    obstacles: list[Any] = [{"center_m": [0.03, -0.02, 0.0], "radius_m": 0.001}]
+    for triangles in (outward, inward):
+        obstacles.append({"mesh": {"vertices_m": wall.vertices.tolist(),
+                                   "triangles": triangles}})
+    request = validate({"path": {"points_m": SPATIAL}, "obstacles": obstacles[:2]})
+    with pytest.raises(ProblemException) as info:
+        convert.to_problem(request, max_segments=16)
+    assert info.value.status == 422
+    assert info.value.errors is not None
+    assert info.value.errors[0].loc == ["body", "obstacles", 1]
+    detail = info.value.detail or ""
+    assert "inside obstacle 1, a closed surface mesh whose triangles face outward" in detail
+    assert "the insertion point and 4 of the desired chain's other 4 joints" in detail
+    assert "[i, j, k] -> [i, k, j]" in detail
+    accepted = validate({"path": {"points_m": SPATIAL}, "obstacles": [obstacles[0],
+                                                                      obstacles[2]]})
+    convert.to_problem(accepted, max_segments=16)
 
 
 def test_the_cli_tables_read_a_3d_design_with_its_rod_check() -> None:

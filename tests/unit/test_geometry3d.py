@@ -14,6 +14,7 @@ from solvers.geometry import (
     Sphere,
     SurfaceMesh,
     Tube,
+    check_not_enclosed,
     point_triangle,
     segment_segment,
     segment_triangle,
@@ -386,6 +387,24 @@ def test_clearance_contacts_and_dimension_checks() -> None:
         ),
         (lambda: Lumen([[0, 0, 0], [0, 1, 0]], [0.1, 0.0]), ("obstacles", "lumen", "radius_m", 1)),
         (lambda: Lumen([[0, 0], [0, 1]], 0.1), ("obstacles", "lumen", "centerline_m")),
+        # zero-length axis segments: two identical points, or a repeated one further on
+        (lambda: Lumen([[0, 0, 0], [0, 0, 0]], 0.1), ("obstacles", "lumen", "centerline_m", 1)),
+        (
+            lambda: Lumen([[0, 0, 0], [0, -1, 0], [0, -1, 0], [0, -2, 0]], [0.1, 0.1, 0.2, 0.1]),
+            ("obstacles", "lumen", "centerline_m", 2),
+        ),
+        (lambda: Tube([[0, 1, 0], [0, 1, 0]], 0.001), ("obstacles", "polyline_m", 1)),
+        (lambda: Tube([[0, 0, 0], [0, 1, 0], [0, 1, 0]], 0.001), ("obstacles", "polyline_m", 2)),
+        # radii that are not positive and finite
+        (lambda: Tube([[0, 0, 0], [0, 1, 0]], np.nan), ("obstacles", "radius_m")),
+        (lambda: Tube([[0, 0, 0], [0, 1, 0]], np.inf), ("obstacles", "radius_m")),
+        (lambda: Tube([[0, 0, 0], [0, 1, 0]], 0.0), ("obstacles", "radius_m")),
+        (lambda: Lumen([[0, 0, 0], [0, 1, 0]], -0.1), ("obstacles", "lumen", "radius_m")),
+        (lambda: Lumen([[0, 0, 0], [0, 1, 0]], np.nan), ("obstacles", "lumen", "radius_m")),
+        (
+            lambda: Lumen([[0, 0, 0], [0, 1, 0]], [0.1, np.inf]),
+            ("obstacles", "lumen", "radius_m", 1),
+        ),
         (
             lambda: SurfaceMesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 3]]),
             ("obstacles", "mesh", "triangles", 0),
@@ -656,6 +675,12 @@ def test_open_and_capped_lumen_walls() -> None:
     assert outward.closed and outward.encloses() and not capped.encloses()
     assert not wall.encloses()
     assert obstacle_clearances(inside, r, [outward])[0].max() < -r
+    # ... and a problem stated that way is refused for that reason, at that obstacle
+    with pytest.raises(ProblemError, match="lies inside obstacle 1, a closed") as e:
+        check_not_enclosed(inside, [capped, outward])
+    assert e.value.location == ("obstacles", 1)
+    check_not_enclosed(inside, [capped, wall])
+    check_not_enclosed(inside + np.array([0.0, 0.0, 0.01]), [outward])  # outside it
     # tube_mesh's own input checks
     with pytest.raises(ProblemError, match="repeats a point"):
         tube_mesh(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, -0.01, 0.0]]), 0.003)
