@@ -72,6 +72,37 @@ def _per_command(source: Coils | Uniform, points3: FloatArray) -> tuple[FloatArr
     )
 
 
+def planar_load_tensor(
+    chain: Chain, theta: FloatArray, source: Coils | Uniform, n: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """At the planar chain's shape theta (absolute link angles): c (N,) [N m] the joint
+    torques of springs and gravity (chain.torques), M (N, n, 2, C) [N m per (A m^2 A)] the
+    field load's energy gradient in theta per unit (mu_sa, I_c) (torque and gradient force
+    through the levers; exact: bilinear; its suffix sums are the joint torques), and
+    A (N, 3, C) [T/A] the per-ampere field at every link centre."""
+    N = chain.n_links
+    zero = np.zeros((n, 2))
+    c = chain.torques(theta, zero, np.zeros(2))
+    d, p = chain.kinematics(theta)
+    centres = p[:-1] + 0.5 * chain.h[:, None] * d
+    A, GA = _per_command(source, np.column_stack([centres, np.zeros(N)]))
+    A2, G2 = A[:, :2], GA[:, :2, :2]  # the in-plane parts (DESIGN §9)
+    W = _lever_weights(chain.h, np.arange(N))  # (N links j, N levers l)
+    dp = perp(d)
+    C = A.shape[-1]
+    # K[j, l, a, c]: d g_l / d m_j,a per unit command c (m_j world moment of link j)
+    K = -W[:, :, None, None] * np.einsum("jabc,lb->jlac", G2, dp)
+    K[np.arange(N), np.arange(N)] += perp(np.moveaxis(A2, 1, 2)).transpose(0, 2, 1)
+    # m_j = R(theta_j) f_j mu_s(j): d g / d mu_s = sum_j f_j K_j R(theta_j)
+    ct, st = np.cos(theta), np.sin(theta)
+    Rm = np.stack([np.stack([ct, -st], -1), np.stack([st, ct], -1)], -2)  # (N, 2, 2)
+    Kb = np.einsum("jlac,jab->jlbc", K, Rm) * chain.fraction[:, None, None, None]
+    M = np.zeros((N, n, 2, C))
+    for j in range(N):
+        M[:, chain.segment[j]] += Kb[j]
+    return c, M, A
+
+
 class CurrentTorqueModel:
     """The joint torques at the desired shapes of every step as ``c_k + M_k[mu, I_k]``.
 
@@ -80,6 +111,8 @@ class CurrentTorqueModel:
     source (Coils or Uniform). Attributes per step k (0-based lists): ``c[k]`` (m_k,) [N m],
     ``M[k]`` (m_k, n, dim, C) [N m per (A m^2 A)], ``A_links[k]`` (N_k, 3, C) [T/A] the
     per-ampere field at every link centre of the desired shape (for the field limit).
+    ``stability=False`` leaves out the margins' data (H0, Hb: the costly part), for uses
+    that judge stability on the reached shapes instead.
     """
 
     def __init__(
@@ -88,6 +121,8 @@ class CurrentTorqueModel:
         environment: Environment | SpatialEnvironment,
         desired: DesiredPath,
         source: Coils | Uniform,
+        *,
+        stability: bool = True,
     ) -> None:
         self.tentacle, self.environment, self.source = tentacle, environment, source
         self.dim = 3 if isinstance(environment, SpatialEnvironment) else 2
@@ -104,44 +139,27 @@ class CurrentTorqueModel:
                 chain = Chain.at_step(tentacle, environment, k)  # type: ignore[arg-type]
                 theta = np.cumsum(desired.at_step(k, L))
                 c, M, A = self._planar(chain, theta)
-                H0, Hb = self._planar_hessians(chain, theta, M.shape[-1])
+                if stability:
+                    H0, Hb = self._planar_hessians(chain, theta, M.shape[-1])
             else:
                 chain3 = SpatialChain.at_step(tentacle, environment, k)  # type: ignore[arg-type]
                 R = chain3.orientations(desired.at_step(k, L))
                 c, M, A = self._spatial(chain3, R)
-                H0, Hb = self._spatial_hessians(chain3, R, M.shape[-1])
+                if stability:
+                    H0, Hb = self._spatial_hessians(chain3, R, M.shape[-1])
             self.c.append(c)
             self.M.append(M)
             self.A_links.append(A)
-            self.H0.append(H0)
-            self.Hb.append(Hb)
+            if stability:
+                self.H0.append(H0)
+                self.Hb.append(Hb)
         self.n_commands = self.M[0].shape[-1]
         self.bounds = np.concatenate([[0], np.cumsum([len(c) for c in self.c])])
 
     # ------------------------------------------------------------------ extraction
     def _planar(self, chain: Chain, theta: FloatArray) -> tuple[FloatArray, ...]:
-        n, N = self.n, chain.n_links
-        zero = np.zeros((n, 2))
-        c = chain.torques(theta, zero, np.zeros(2))
-        d, p = chain.kinematics(theta)
-        centres = p[:-1] + 0.5 * chain.h[:, None] * d
-        A, GA = _per_command(self.source, np.column_stack([centres, np.zeros(N)]))
-        A2, G2 = A[:, :2], GA[:, :2, :2]  # the in-plane parts (DESIGN §9)
-        W = _lever_weights(chain.h, np.arange(N))  # (N links j, N levers l)
-        dp = perp(d)
-        C = A.shape[-1]
-        # K[j, l, a, c]: d g_l / d m_j,a per unit command c (m_j world moment of link j)
-        K = -W[:, :, None, None] * np.einsum("jabc,lb->jlac", G2, dp)
-        K[np.arange(N), np.arange(N)] += perp(np.moveaxis(A2, 1, 2)).transpose(0, 2, 1)
-        # m_j = R(theta_j) f_j mu_s(j): d g / d mu_s = sum_j f_j K_j R(theta_j)
-        ct, st = np.cos(theta), np.sin(theta)
-        Rm = np.stack([np.stack([ct, -st], -1), np.stack([st, ct], -1)], -2)  # (N, 2, 2)
-        Kb = np.einsum("jlac,jab->jlbc", K, Rm) * chain.fraction[:, None, None, None]
-        M = np.zeros((N, n, 2, C))
-        for j in range(N):
-            M[:, chain.segment[j]] += Kb[j]
-        M = suffix_sum(M)  # dU/dq = suffix sums of dU/dtheta
-        return c, M, A
+        c, M, A = planar_load_tensor(chain, theta, self.source, self.n)
+        return c, suffix_sum(M), A  # dU/dq = suffix sums of dU/dtheta
 
     def _spatial(self, chain: SpatialChain, R: FloatArray) -> tuple[FloatArray, ...]:
         n, N = self.n, chain.n_links
@@ -821,13 +839,13 @@ def design_with_source(
     options: DesignOptions | None = None,
     source: Coils | Uniform | None = None,
     *,
-    refine: int = 6,
-    candidates: tuple[tuple[float, float], ...] | None = None,
+    refine: int | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> tuple[DesignResult, FloatArray | None]:
     """A design request with a coil system: the uniform design (solvers.design.design of the
-    same problem without its source), then `design_coils` started from it (its
-    magnetisation; its fields realised by the coils).
+    same problem without its source), then `command_scp.design_coils_scp` started from it
+    (its magnetisation; its fields realised by the coils, and torque-phase currents), whose
+    reached-shape SCP over (mu, I) runs at most ``refine`` iterations (None: its default).
 
     ``source`` defaults to the problem's own. Returns (DesignResult, commands (n, C)) where
     the result carries the coil design's magnetization, ``commands`` (the currents per step
@@ -844,6 +862,7 @@ def design_with_source(
     source)."""
     from dataclasses import replace as _replace
 
+    from .command_scp import design_coils_scp
     from .design import design
     from .problem import DesignOptions, design_warnings
     from .result import DesignStatus, status_message
@@ -865,7 +884,7 @@ def design_with_source(
 
     uniform_options = _replace(options, time_limit_s=0.5 * options.time_limit_s)
     result = design(inner, uniform_options, progress=share)
-    coil = design_coils(
+    coil = design_coils_scp(
         p.tentacle,
         p.environment,
         p.desired,
@@ -876,9 +895,8 @@ def design_with_source(
         uniform_design=(result.magnetization, result.fields),
         # "fixed" and "axial": the uniform design's magnetisation, kept (only currents)
         fixed_magnetization=p.magnetization_mode != "optimize",
-        refine=refine,
-        candidates=CANDIDATES if candidates is None else candidates,
         deadline=deadline,
+        **({} if refine is None else {"max_iterations": refine}),
     )
     note = (
         f"Designed for the coil system: started from the uniform design "

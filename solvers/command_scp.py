@@ -1,0 +1,558 @@
+"""The reached-shape SCP over coil commands and magnetisation: x = (mu, I_k per step).
+
+A coil field is linear in the currents, ``B(c) = A(c) I``, so at a reached equilibrium
+theta_k of step k the field load's energy gradient is bilinear in (mu, I_k)
+(`commands.planar_load_tensor`): the implicit function theorem gives the reached shape's
+sensitivity to both at once,
+
+    d theta_k = -H_k^-1 (dg/d alpha d alpha + dg/dI_k dI_k),
+
+alpha the moments' angles (``mu_s = |mu_s| (cos alpha_s, sin alpha_s)``: the fabrication
+constraint |mu_s| = C holds exactly, with no relaxation to pull back), H_k the equilibrium's
+Hessian with the field's curvature. One SCP iteration solves the convex problem
+
+    minimise   sum_k ||e_k + J_k z_k||^2 / norm^2 + w_c sum xi + w_d ||z||^2
+    subject to ||z||_inf <= radius                      (scaled: rad, I / I_scale)
+               I_k + dI_k within the source's limits    (current box, power cone)
+               ||A(c_kj) (I_k + dI_k)|| <= max_field_t  (every link centre of the reached shape)
+               g_k + G_k z_k + xi_k >= 0, xi >= 0       (the nearest obstacles, linearised)
+
+(e_k: reached minus desired link centres; J_k through d theta_k), and the trial point is
+judged by the exact insertion in the source's field (`forward.insert(source=)`) and its
+assessment (`assessment.assess` with the field limit at every link centre and the
+clearance): accepted when the ratio of actual to predicted decrease of the merit passes
+``accept_ratio`` and it does not lose admissibility; the trust radius follows
+solvers/scp.py's rules (its `SCPOptions` defaults). So every accepted point, and the one
+returned, is its commands' exact insertion.
+
+Why not `scp.run_scp` itself: its compiled subproblem (solvers/subproblem.py) is laid out
+for x = (mu, B_k) with one field ball per step; here a step has C currents, a power cone
+and one field cone per link, and the iterate is verified by an insertion that costs
+far more than the subproblem (a cvxpy problem built per iteration is no bottleneck).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from .chain import Chain
+from .commands import _limit_constraints, planar_load_tensor
+from .errors import OutOfTime, ProblemError
+from .fieldload import _lever_weights, strongest_link_fields
+from .model import Environment, FloatArray, Tentacle, perp
+from .path import DesiredPath, nearest_pairs
+from .scp import SCPOptions
+from .sources import Coils
+
+__all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque_phase_currents"]
+
+_log = logging.getLogger(__name__)
+CLEARANCE_ROWS = 8  # linearised clearance rows per step (its nearest link-obstacle pairs)
+CLEARANCE_BUFFER = 2e-6  # [m] aimed beyond min_clearance (residuals.py's reason)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Judged:
+    """One point's exact insertion and its assessment."""
+
+    mu: FloatArray
+    commands: FloatArray
+    insertion: object
+    metrics: object
+    assessment: object
+    merit: float  # ||e||^2 / norm^2 + w_c (clearance violation) [-]
+    sq_error: float  # ||e||^2 / norm^2 [-]
+    violation: float  # sum of clearance shortfalls / dl [-]
+
+    @property
+    def admissible(self) -> bool:
+        return bool(self.assessment.admissible)  # type: ignore[attr-defined]
+
+    @property
+    def rms(self) -> float:
+        return float(self.metrics.shape_rms)  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReachedOutcome:
+    """How a reached-shape run ended: the best point (Judged), the merit after each
+    iteration, the iterations run, status ("converged", "stalled", "max_iterations",
+    "time_limit") and the number of insertions it cost."""
+
+    best: Judged
+    history: tuple[float, ...]
+    iterations: int
+    status: str
+    insertions: int
+
+
+class _Problem:
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment,
+        desired: DesiredPath,
+        source: Coils,
+        *,
+        max_field_t: float,
+        obstacles: tuple,
+        min_clearance: float,
+    ) -> None:
+        self.tentacle, self.environment, self.desired = tentacle, environment, desired
+        self.source, self.max_field_t = source, max_field_t
+        self.obstacles, self.min_clearance = tuple(obstacles), min_clearance
+        self.n = tentacle.n_segments
+        self.L = tentacle.links_per_segment
+        self.C = source.n_coils
+        self.norm = tentacle.segment_length * math.sqrt(self.L)
+        self.dl = tentacle.segment_length
+        pts = desired.points
+        self.want = [
+            0.5 * (pts[: k * self.L] + pts[1 : k * self.L + 1]) for k in range(1, self.n + 1)
+        ]
+        self.insertions = 0
+
+    def violation(self, shapes) -> float:
+        from .path import obstacle_clearances
+
+        if not self.obstacles:
+            return 0.0
+        total = 0.0
+        for s in shapes:
+            c = obstacle_clearances(s.points, self.tentacle.radius, self.obstacles)
+            total += float(np.sum(np.maximum(0.0, self.min_clearance + CLEARANCE_BUFFER - c)))
+        return total / self.dl
+
+
+def judge(
+    prob: _Problem, mu: FloatArray, commands: FloatArray, w_c: float, deadline: float | None
+) -> Judged:
+    """The exact insertion of (mu, commands) in the source's field and its assessment.
+    Raises errors.OutOfTime when ``deadline`` cuts the insertion."""
+    from .assessment import assess
+    from .forward import insert
+    from .metrics import compute_metrics
+
+    ins = insert(
+        prob.tentacle,
+        prob.environment,
+        mu,
+        commands,
+        prob.obstacles,
+        min_clearance=prob.min_clearance,
+        source=prob.source,
+        deadline=deadline,
+    )
+    prob.insertions += 1
+    metrics = compute_metrics(ins.shapes, prob.desired, prob.tentacle, 0.0)
+    a = assess(
+        ins.shapes,
+        strongest_link_fields(ins.shapes),
+        metrics,
+        max_field=prob.max_field_t,
+        min_clearance=prob.min_clearance,
+        has_obstacles=bool(prob.obstacles),
+        radius=prob.tentacle.radius,
+    )
+    e2 = 0.0
+    for s, w in zip(ins.shapes, prob.want, strict=True):
+        e2 += float(np.sum((s.centres - w) ** 2))
+    e2 /= prob.norm**2
+    v = prob.violation(ins.shapes)
+    return Judged(
+        mu=np.array(mu, dtype=np.float64),
+        commands=np.array(commands, dtype=np.float64),
+        insertion=ins,
+        metrics=metrics,
+        assessment=a,
+        merit=e2 + w_c * v,
+        sq_error=e2,
+        violation=v,
+    )
+
+
+def _clearance_weight(sq_error: float) -> float:
+    """scp.clearance_weight's rule: ten times ||r|| with a floor."""
+    return 10.0 * math.sqrt(max(sq_error, 0.0)) + 1e-3
+
+
+def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
+    """Per step: (e_k (2N,) scaled, J_k (2N, n_free + C) scaled, A (N, 3, C) at the reached
+    centres, clearance rows G (rows, n_free + C), g (rows,)) or None where the step's
+    equilibrium has no usable sensitivity (unstable, singular)."""
+    out = []
+    mu = pt.mu
+    tang = perp(mu)  # d mu_s / d alpha_s
+    I_scale = prob.source.max_current_a or 10.0
+    for k, st in enumerate(pt.insertion.states):  # type: ignore[attr-defined]
+        chain: Chain = st.chain
+        eq = st.equilibrium
+        theta = eq.theta
+        N = chain.n_links
+        _, M, A = planar_load_tensor(chain, theta, prob.source, prob.n)  # (N, n, 2, C)
+        I_k = pt.commands[k]
+        dg_dI = np.einsum("isac,sa->ic", M, mu) * I_scale
+        dg_dalpha = np.einsum("isac,c,sa->is", M, I_k, tang)[:, free]
+        X = np.column_stack([dg_dalpha, dg_dI])
+        dth = eq.hessian.solve(-X) if st.margin > 0 else None
+        d, p = chain.kinematics(theta)
+        centres = p[:-1] + 0.5 * chain.h[:, None] * d
+        e = (centres - prob.want[k]).ravel() / prob.norm
+        if dth is None or not np.all(np.isfinite(dth)):
+            out.append((e, None, A, None, None))
+            continue
+        W = _lever_weights(chain.h, np.arange(N))
+        dc_dth = (W[:, None, :] * perp(d).T[None]).reshape(2 * N, N)
+        J = dc_dth @ dth / prob.norm
+        G = g = None
+        if prob.obstacles:
+            col = chain.h[:, None] * perp(d)  # (N, 2): d(h_l d_l)/d theta_l
+            pairs = nearest_pairs(p, prob.tentacle.radius, prob.obstacles, CLEARANCE_ROWS)
+            G = np.zeros((len(pairs), X.shape[1]))
+            g = np.zeros(len(pairs))
+            for i, pair in enumerate(pairs):
+                w = np.zeros(N)
+                w[: pair.link] = 1.0
+                w[pair.link] = pair.t
+                G[i] = pair.normal @ (w[:, None] * col).T @ dth / prob.dl
+                g[i] = (pair.clearance - prob.min_clearance - CLEARANCE_BUFFER) / prob.dl
+        out.append((e, J, A, G, g))
+    return out
+
+
+def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radius: float, w_c: float):
+    """The convex step (module docstring): (d_alpha (n_free,) [rad], dI (n, C) [A],
+    predicted merit decrease) or None when the solver found none."""
+    nf, C, n = int(free.sum()), prob.C, prob.n
+    I_scale = prob.source.max_current_a or 10.0
+    da = cp.Variable(nf) if nf else None
+    dI = cp.Variable((n, C))
+    terms, cons, slack = [], [], []
+    if da is not None:
+        cons.append(cp.norm(da, "inf") <= radius)
+    cons.append(cp.norm(cp.vec(dI, order="C"), "inf") <= radius)
+    for k, (e, J, A, G, g) in enumerate(lin):
+        I_new = pt.commands[k] + I_scale * dI[k]
+        cons += _limit_constraints(prob.source, I_new)
+        cons += [cp.norm(A[j] @ I_new, 2) <= prob.max_field_t for j in range(len(A))]
+        if J is None:  # no model of this step: its currents stay
+            cons.append(dI[k] == 0)
+            terms.append(cp.sum_squares(e))
+            continue
+        z = cp.hstack([da, dI[k]]) if da is not None else dI[k]
+        terms.append(cp.sum_squares(e + J @ z))
+        if G is not None and len(G):
+            xi = cp.Variable(len(G), nonneg=True)
+            cons.append(g + G @ z + xi >= 0)
+            slack.append((xi, g))
+    model = sum(terms)
+    objective = model + w_c * sum(cp.sum(xi) for xi, _ in slack) if slack else model
+    reg = 1e-8 * (cp.sum_squares(dI) + (cp.sum_squares(da) if da is not None else 0.0))
+    scale = max(pt.merit, 1e-12)
+    problem = cp.Problem(cp.Minimize((objective + reg) / scale), cons)
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.SolverError:
+        return None
+    if dI.value is None or problem.status not in ("optimal", "optimal_inaccurate"):
+        return None
+    zero = sum(float(np.sum(e**2)) for e, *_ in lin) + w_c * sum(
+        float(np.sum(np.maximum(0.0, -g))) for _, g in slack
+    )
+    predicted = zero - (float(objective.value) if objective.value is not None else zero)
+    a = np.zeros(n)
+    if da is not None and da.value is not None:
+        a[free] = da.value
+    return a, I_scale * np.asarray(dI.value), predicted
+
+
+def _rotate(mu: FloatArray, alpha: FloatArray) -> FloatArray:
+    c, s = np.cos(alpha), np.sin(alpha)
+    return np.stack([c * mu[:, 0] - s * mu[:, 1], s * mu[:, 0] + c * mu[:, 1]], -1)
+
+
+def _clip_limits(source: Coils, commands: FloatArray) -> FloatArray:
+    """The currents pulled inside the box (the subproblem's solution keeps it to its
+    tolerance only; the assessment and the limits test the returned commands exactly)."""
+    lim = source.max_current_a
+    return np.clip(commands, -lim, lim) if lim else commands
+
+
+def reached_scp(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: Coils,
+    mu0: FloatArray,
+    commands0: FloatArray,
+    *,
+    max_field_t: float,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    fixed_magnetization: bool = False,
+    max_iterations: int = 20,
+    options: SCPOptions | None = None,
+    deadline: float | None = None,
+    start: Judged | None = None,
+) -> ReachedOutcome:
+    """The reached-shape SCP over (mu, I) from (mu0, commands0) (module docstring).
+
+    ``fixed_magnetization``: only the currents move. ``deadline`` (a time.perf_counter()
+    instant): no iteration starts after it and an insertion it cuts is rejected; the best
+    point judged is returned (status "time_limit"). ``start``: the start's judgement when
+    the caller has it (it must be of mu0, commands0). Planar coils only."""
+    from .spatial import SpatialEnvironment
+
+    if isinstance(environment, SpatialEnvironment):
+        raise ProblemError("the reached-shape SCP over currents is planar", ("environment",))
+    opts = options if options is not None else SCPOptions()
+    prob = _Problem(
+        tentacle,
+        environment,
+        desired,
+        source,
+        max_field_t=max_field_t,
+        obstacles=obstacles,
+        min_clearance=min_clearance,
+    )
+    n = tentacle.n_segments
+    free = np.zeros(n, dtype=bool) if fixed_magnetization else np.ones(n, dtype=bool)
+    cur = start if start is not None else judge(prob, mu0, commands0, 0.0, deadline)
+    w_c = _clearance_weight(cur.sq_error) if obstacles else 0.0
+    cur = _rejudged(cur, w_c)
+    history = [cur.merit]
+    radius = opts.initial_radius
+    status, it = "max_iterations", 0
+    lin = None
+    accepted_merits = [cur.merit]
+    while it < max_iterations:
+        if deadline is not None and time.perf_counter() >= deadline:
+            status = "time_limit"
+            break
+        if cur.merit <= opts.tol_merit:
+            status = "converged"
+            break
+        it += 1
+        if lin is None:
+            lin = _linearize(prob, cur, free)
+        step = _subproblem(prob, cur, lin, free, radius, w_c)
+        if step is None:
+            radius *= 0.25
+            history.append(cur.merit)
+            if radius < 1e-6:
+                status = "stalled"
+                break
+            continue
+        da, dI, predicted = step
+        if predicted <= opts.tol_decrease * cur.merit:
+            status = "converged"
+            break
+        trial_cmds = _clip_limits(source, cur.commands + dI)
+        try:
+            trial = judge(prob, _rotate(cur.mu, da), trial_cmds, w_c, deadline)
+        except OutOfTime:  # a trial the deadline cut is never kept
+            status = "time_limit"
+            history.append(cur.merit)
+            break
+        ratio = (cur.merit - trial.merit) / predicted
+        ok = (
+            ratio > opts.accept_ratio
+            and all(s.converged for s in trial.insertion.shapes)  # type: ignore[attr-defined]
+            and (trial.admissible or not cur.admissible)
+        )
+        _log.debug(
+            "reached SCP it %d radius %.3g predicted %.3g actual %.3g admissible %s rms %.4g mm",
+            it, radius, predicted, cur.merit - trial.merit, trial.admissible, 1e3 * trial.rms,
+        )
+        step_inf = max(float(np.max(np.abs(da), initial=0.0)),
+                       float(np.max(np.abs(dI))) / (source.max_current_a or 10.0))
+        if not ok or ratio < opts.shrink_ratio:
+            radius = 0.25 * min(radius, max(step_inf, 1e-12))
+        elif ratio > opts.expand_ratio and step_inf >= 0.99 * radius:
+            radius = min(2.0 * radius, opts.max_radius)
+        if ok:
+            cur, lin = trial, None
+            accepted_merits.append(cur.merit)
+            w = opts.progress_window
+            crawl = 0.0
+            if len(accepted_merits) > w:  # scp's no-progress rule over the last w steps
+                crawl = (1 - opts.tol_progress) * accepted_merits[-1 - w]
+            if cur.merit >= crawl > 0:
+                history.append(cur.merit)
+                status = "converged"
+                break
+        history.append(cur.merit)
+        if radius < 1e-6:
+            status = "stalled"
+            break
+    return ReachedOutcome(
+        best=cur, history=tuple(history), iterations=it, status=status, insertions=prob.insertions
+    )
+
+
+def _rejudged(pt: Judged, w_c: float) -> Judged:
+    from dataclasses import replace
+
+    return replace(pt, merit=pt.sq_error + w_c * pt.violation)
+
+
+def torque_phase_currents(
+    model: object,
+    mu: FloatArray,
+    *,
+    max_field_t: float,
+    smoothing: float = 1.0,
+    regularization: float = 1e-6,
+) -> FloatArray:
+    """Per step, the currents that best balance the torques at the desired shape at fixed
+    mu (`commands.CurrentTorqueModel` rows, no stability term: the reached-shape phase
+    judges stability on the insertion), within the source's limits and ``|A(c_j) I_k| <=
+    max_field_t`` at every desired link centre, ``smoothing`` [-] weighing the change from
+    the previous step's currents (scaled by the current limit). Returns (n, C)."""
+    src = model.source  # type: ignore[attr-defined]
+    C, n = model.n_commands, model.n  # type: ignore[attr-defined]
+    scale = getattr(src, "max_current_a", None) or 10.0
+    out = np.zeros((n, C))
+    previous = np.zeros(C)
+    for k in range(1, n + 1):
+        x = cp.Variable(C)
+        J = model.current_jacobian(k, mu) / model.k_ref  # type: ignore[attr-defined]
+        r = model.c[k - 1] / model.k_ref + J @ x  # type: ignore[attr-defined]
+        A = model.A_links[k - 1]  # type: ignore[attr-defined]
+        cons = _limit_constraints(src, x)
+        cons += [cp.norm(A[j] @ x, 2) <= max_field_t for j in range(len(A))]
+        objective = (
+            cp.sum_squares(r)
+            + regularization * cp.sum_squares(x / scale)
+            + smoothing * cp.sum_squares((x - previous) / scale) * float(np.sum(J**2) + 1e-30)
+        )
+        cp.Problem(cp.Minimize(objective), cons).solve(solver=cp.CLARABEL)
+        if x.value is None:
+            raise ProblemError(f"no currents found for step {k}", ("commands",))
+        out[k - 1] = x.value
+        previous = out[k - 1]
+    return out
+
+
+# the torque-phase starts' step-to-step smoothing [-]: without a stability term the
+# unsmoothed currents jump and the ramps snap through (S-curve: 3.1 mm at 0 against 0.71 mm
+# at 10, the realised uniform design 1.35 mm)
+START_SMOOTHING: tuple[float, ...] = (10.0,)
+REACHED_ITERATIONS = 15
+REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
+# shapes hold to about 0.02 on the S-curve, a larger first step is rejected
+
+
+def design_coils_scp(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: Coils,
+    *,
+    max_field_t: float,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    uniform_design: tuple[FloatArray, FloatArray],
+    fixed_magnetization: bool = False,
+    max_iterations: int = REACHED_ITERATIONS,
+    smoothing: tuple[float, ...] = START_SMOOTHING,
+    deadline: float | None = None,
+):
+    """The coil design: starts, each judged by its exact insertion, then the reached-shape
+    SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
+    full-shape RMS). Starts: the uniform design (mu, fields) realised by the coils
+    (`commands.fit_fields`) and the torque-phase currents at its mu for each ``smoothing``
+    (`torque_phase_currents`: a coil set makes gradients, so each segment can see its own
+    field). ``deadline`` (a time.perf_counter() instant): the first start is always judged;
+    no other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
+    insertion of its commands)."""
+    from .commands import CoilDesign, CurrentTorqueModel, fit_fields
+
+    t0 = time.perf_counter()
+    prob = _Problem(
+        tentacle,
+        environment,
+        desired,
+        source,
+        max_field_t=max_field_t,
+        obstacles=obstacles,
+        min_clearance=min_clearance,
+    )
+    model = CurrentTorqueModel(tentacle, environment, desired, source, stability=False)
+    mu_u = np.asarray(uniform_design[0], dtype=np.float64)
+    cut: list[str] = []
+
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
+    starts: list[tuple[str, Judged]] = []
+    cmd_u = fit_fields(model, np.asarray(uniform_design[1]), max_field_t=max_field_t)
+    # the first start is judged whatever the deadline: there is nothing to return without it
+    starts.append(("the uniform design realised", judge(prob, mu_u, cmd_u, 0.0, None)))
+    for i, sm in enumerate(smoothing):
+        cmd = None if late() else torque_phase_currents(
+            model, mu_u, max_field_t=max_field_t, smoothing=sm
+        )
+        try:
+            if cmd is None:
+                raise OutOfTime("the deadline passed")
+            judged = judge(prob, mu_u, cmd, 0.0, deadline)
+        except OutOfTime:
+            cut.append(f"{len(smoothing) - i} of {len(smoothing)} torque-phase starts not tried")
+            break
+        starts.append((f"torque phase, smoothing {sm:g}", judged))
+    tried = [(label, j.rms, j.admissible) for label, j in starts]
+
+    def rank(j: Judged) -> tuple[bool, float]:
+        return (not j.admissible, j.rms)
+
+    label, best = min(starts, key=lambda s: rank(s[1]))
+    outcome = None
+    if late():
+        cut.append("the reached-shape SCP not run")
+    else:
+        outcome = reached_scp(
+            tentacle,
+            environment,
+            desired,
+            source,
+            best.mu,
+            best.commands,
+            max_field_t=max_field_t,
+            obstacles=obstacles,
+            min_clearance=min_clearance,
+            fixed_magnetization=fixed_magnetization,
+            max_iterations=max_iterations,
+            options=SCPOptions(initial_radius=REACHED_RADIUS),
+            deadline=deadline,
+            start=best,
+        )
+        if outcome.status == "time_limit":
+            cut.append(f"the reached-shape SCP: {outcome.iterations} iterations")
+        if rank(outcome.best) < rank(best):
+            best = outcome.best
+            label = f"{label}, reached-shape SCP"
+            tried.append((label, best.rms, best.admissible))
+    ins = best.insertion
+    shapes = ins.shapes  # type: ignore[attr-defined]
+    rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))
+    return CoilDesign(
+        magnetization=best.mu,
+        commands=best.commands,
+        fields=np.array([s.field_at_links[-1] for s in shapes]),
+        shapes=shapes,
+        metrics=best.metrics,  # type: ignore[arg-type]
+        assessment=best.assessment,  # type: ignore[arg-type]
+        candidates=tuple(tried),
+        selected=label,
+        residual_norm=rn,
+        solve_time_s=time.perf_counter() - t0,
+        timed_out=bool(cut),
+        cut="; ".join(cut),
+    )
