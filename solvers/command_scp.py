@@ -53,6 +53,8 @@ from .sources import Coils
 __all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque_phase_currents"]
 
 _log = logging.getLogger(__name__)
+MARGIN_WATCH = 0.3  # [-] steps with a stability margin below this get a linearised margin row
+MARGIN_TARGET = 0.05  # [-] what that row keeps (DesignOptions' stability_margin default)
 CLEARANCE_ROWS = 8  # linearised clearance rows per step (its nearest link-obstacle pairs)
 CLEARANCE_BUFFER = 2e-6  # [m] aimed beyond min_clearance (residuals.py's reason)
 
@@ -83,13 +85,15 @@ class Judged:
 class ReachedOutcome:
     """How a reached-shape run ended: the best point (Judged), the merit after each
     iteration, the iterations run, status ("converged", "stalled", "max_iterations",
-    "time_limit") and the number of insertions it cost."""
+    "time_limit"), the number of insertions it cost and of trial steps refused on their
+    followed equilibria alone (no insertion)."""
 
     best: Judged
     history: tuple[float, ...]
     iterations: int
     status: str
     insertions: int
+    screened: int = 0
 
 
 class _Problem:
@@ -184,8 +188,11 @@ def _clearance_weight(sq_error: float) -> float:
 
 def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
     """Per step: (e_k (2N,) scaled, J_k (2N, n_free + C) scaled, A (N, 3, C) at the reached
-    centres, clearance rows G (rows, n_free + C), g (rows,)) or None where the step's
-    equilibrium has no usable sensitivity (unstable, singular)."""
+    centres, clearance rows G (rows, n_free + C), g (rows,), d theta / dz (N, n_free + C),
+    (margin, d margin / dz or None)) with None for J, G, g and d theta where the step's
+    equilibrium has no usable sensitivity (unstable, singular); the margin's gradient only
+    for steps whose margin is below MARGIN_WATCH. z: the free moments' angles [rad] and the step's
+    currents / I_scale."""
     out = []
     mu = pt.mu
     tang = perp(mu)  # d mu_s / d alpha_s
@@ -205,7 +212,7 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
         centres = p[:-1] + 0.5 * chain.h[:, None] * d
         e = (centres - prob.want[k]).ravel() / prob.norm
         if dth is None or not np.all(np.isfinite(dth)):
-            out.append((e, None, A, None, None))
+            out.append((e, None, A, None, None, None, (st.margin, None)))
             continue
         W = _lever_weights(chain.h, np.arange(N))
         dc_dth = (W[:, None, :] * perp(d).T[None]).reshape(2 * N, N)
@@ -222,7 +229,49 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
                 w[pair.link] = pair.t
                 G[i] = pair.normal @ (w[:, None] * col).T @ dth / prob.dl
                 g[i] = (pair.clearance - prob.min_clearance - CLEARANCE_BUFFER) / prob.dl
-        out.append((e, J, A, G, g))
+        mg = None
+        if st.margin < MARGIN_WATCH:
+            mg = _margin_gradient(prob, chain, theta, mu, I_k, dth, free)
+        out.append((e, J, A, G, g, dth, (st.margin, mg)))
+    return out
+
+
+def _margin_gradient(
+    prob: _Problem,
+    chain: Chain,
+    theta: FloatArray,
+    mu: FloatArray,
+    current: FloatArray,
+    dth: FloatArray,
+    free: np.ndarray,
+    eps: float = 1e-4,
+) -> FloatArray:
+    """d margin / dz (n_free + C,) of a reached step: the total derivative of its stability
+    margin (chain.Chain.stability: the smallest generalised eigenvalue of the joint-space
+    Hessian against the joint stiffnesses, the field's curvature included), the shape
+    following the design through d theta / dz, by central differences."""
+    from .fieldload import planar_load
+
+    I_scale = prob.source.max_current_a or 10.0
+    idx = np.flatnonzero(free)
+
+    def margin_at(th: FloatArray, m: FloatArray, cur: FloatArray) -> float:
+        load = planar_load(chain, m, prob.source, cur)
+        H = chain.evaluate(th, *chain.loads(m, np.zeros(2)), load)[2]
+        return chain.stability(H)[0]
+
+    out = np.zeros(dth.shape[1])
+    for i in range(dth.shape[1]):
+        vals = []
+        for sgn in (1.0, -1.0):
+            a = np.zeros(len(mu))
+            cur = np.array(current, dtype=np.float64)
+            if i < len(idx):
+                a[idx[i]] = sgn * eps
+            else:
+                cur[i - len(idx)] += sgn * eps * I_scale
+            vals.append(margin_at(theta + sgn * eps * dth[:, i], _rotate(mu, a), cur))
+        out[i] = (vals[0] - vals[1]) / (2 * eps)
     return out
 
 
@@ -237,16 +286,23 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radius: float
     if da is not None:
         cons.append(cp.norm(da, "inf") <= radius)
     cons.append(cp.norm(cp.vec(dI, order="C"), "inf") <= radius)
-    for k, (e, J, A, G, g) in enumerate(lin):
+    for k, (e, J, A, G, g, _, (margin, mg)) in enumerate(lin):
         I_new = pt.commands[k] + I_scale * dI[k]
         cons += _limit_constraints(prob.source, I_new)
-        cons += [cp.norm(A[j] @ I_new, 2) <= prob.max_field_t for j in range(len(A))]
+        # every link's field cone in one constraint (rows of A stacked: one cvxpy atom)
+        B_links = cp.reshape(A.reshape(-1, C) @ I_new, (len(A), 3), order="C")
+        cons.append(cp.norm(B_links, 2, axis=1) <= prob.max_field_t)
         if J is None:  # no model of this step: its currents stay
             cons.append(dI[k] == 0)
             terms.append(cp.sum_squares(e))
             continue
         z = cp.hstack([da, dI[k]]) if da is not None else dI[k]
         terms.append(cp.sum_squares(e + J @ z))
+        if mg is not None:
+            # the linearised margin may not fall below the target (nor below where it is):
+            # the optimum of a near-snapping path lies on this boundary, and without it the
+            # SCP crawls along it by rejected steps
+            cons.append(margin + mg @ z >= min(MARGIN_TARGET, margin))
         if G is not None and len(G):
             xi = cp.Variable(len(G), nonneg=True)
             cons.append(g + G @ z + xi >= 0)
@@ -262,7 +318,7 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radius: float
         return None
     if dI.value is None or problem.status not in ("optimal", "optimal_inaccurate"):
         return None
-    zero = sum(float(np.sum(e**2)) for e, *_ in lin) + w_c * sum(
+    zero = sum(float(np.sum(item[0] ** 2)) for item in lin) + w_c * sum(
         float(np.sum(np.maximum(0.0, -g))) for _, g in slack
     )
     predicted = zero - (float(objective.value) if objective.value is not None else zero)
@@ -327,6 +383,7 @@ def reached_scp(
     w_c = _clearance_weight(cur.sq_error) if obstacles else 0.0
     cur = _rejudged(cur, w_c)
     history = [cur.merit]
+    screened_out = 0
     radius = opts.initial_radius
     status, it = "max_iterations", 0
     lin = None
@@ -354,8 +411,20 @@ def reached_scp(
             status = "converged"
             break
         trial_cmds = _clip_limits(source, cur.commands + dI)
+        mu_trial = _rotate(cur.mu, da)
+        screened = _screen(prob, cur, lin, free, mu_trial, trial_cmds, da, w_c)
+        if screened is not None and (cur.merit - screened) / predicted <= opts.accept_ratio:
+            # the equilibria followed from the linearisation already refuse the step: no
+            # insertion (the model is no better than that there)
+            radius = 0.25 * min(radius, max(_step_inf(da, dI, source), 1e-12))
+            history.append(cur.merit)
+            screened_out += 1
+            if radius < 1e-6:
+                status = "stalled"
+                break
+            continue
         try:
-            trial = judge(prob, _rotate(cur.mu, da), trial_cmds, w_c, deadline)
+            trial = judge(prob, mu_trial, trial_cmds, w_c, deadline)
         except OutOfTime:  # a trial the deadline cut is never kept
             status = "time_limit"
             history.append(cur.merit)
@@ -370,8 +439,7 @@ def reached_scp(
             "reached SCP it %d radius %.3g predicted %.3g actual %.3g admissible %s rms %.4g mm",
             it, radius, predicted, cur.merit - trial.merit, trial.admissible, 1e3 * trial.rms,
         )
-        step_inf = max(float(np.max(np.abs(da), initial=0.0)),
-                       float(np.max(np.abs(dI))) / (source.max_current_a or 10.0))
+        step_inf = _step_inf(da, dI, source)
         if not ok or ratio < opts.shrink_ratio:
             radius = 0.25 * min(radius, max(step_inf, 1e-12))
         elif ratio > opts.expand_ratio and step_inf >= 0.99 * radius:
@@ -392,8 +460,65 @@ def reached_scp(
             status = "stalled"
             break
     return ReachedOutcome(
-        best=cur, history=tuple(history), iterations=it, status=status, insertions=prob.insertions
+        best=cur,
+        history=tuple(history),
+        iterations=it,
+        status=status,
+        insertions=prob.insertions,
+        screened=screened_out,
     )
+
+
+def _step_inf(da: FloatArray, dI: FloatArray, source: Coils) -> float:
+    """The step's scaled inf-norm (the trust region's)."""
+    return max(
+        float(np.max(np.abs(da), initial=0.0)),
+        float(np.max(np.abs(dI))) / (source.max_current_a or 10.0),
+    )
+
+
+def _screen(
+    prob: _Problem,
+    cur: Judged,
+    lin,
+    free: np.ndarray,
+    mu: FloatArray,
+    commands: FloatArray,
+    da: FloatArray,
+    w_c: float,
+) -> float | None:
+    """The merit at a trial point from each step's equilibrium followed by Newton from the
+    linearised prediction ``theta + dtheta/dz z`` (as residuals.ReachedShapeResidual
+    predicts), or None where a step has no model or its corrector fails or lands on
+    another branch (then only the insertion can tell). Never the accepted value: an accepted
+    point is always the exact insertion's."""
+    from .fieldload import planar_equilibrium
+    from .forward import DEFAULT_OPTIONS
+    from .path import obstacle_clearances
+
+    I_scale = prob.source.max_current_a or 10.0
+    opts = DEFAULT_OPTIONS
+    e2, v = 0.0, 0.0
+    for k, (st, item) in enumerate(zip(cur.insertion.states, lin, strict=True)):  # type: ignore[attr-defined]
+        dth = item[5]
+        if dth is None:
+            return None
+        z = np.concatenate([da[free], (commands[k] - cur.commands[k]) / I_scale])
+        pred = st.equilibrium.theta + dth @ z
+        eq = planar_equilibrium(st.chain, pred, mu, prob.source, commands[k], opts.newton)
+        if not (
+            eq.converged
+            and eq.positive_definite
+            and float(np.max(np.abs(eq.theta - pred))) <= opts.corrector_tol
+        ):
+            return None
+        d, p = st.chain.kinematics(eq.theta)
+        centres = p[:-1] + 0.5 * st.chain.h[:, None] * d
+        e2 += float(np.sum((centres - prob.want[k]) ** 2))
+        if prob.obstacles:
+            c = obstacle_clearances(p, prob.tentacle.radius, prob.obstacles)
+            v += float(np.sum(np.maximum(0.0, prob.min_clearance + CLEARANCE_BUFFER - c)))
+    return e2 / prob.norm**2 + w_c * v / prob.dl
 
 
 def _rejudged(pt: Judged, w_c: float) -> Judged:
