@@ -1,0 +1,169 @@
+"""The reached-shape SCP over (mu, I) of a coil system (solvers/command_scp.py).
+
+Its linearisation against finite differences of the exact insertion (the reached centres'
+and the stability margin's sensitivity to the moments' angles and the currents); a run only
+ever accepts points that lower the merit, each its commands' exact insertion, within the
+current box, the power limit and the field limit at every link; a passed deadline leaves
+the first start, assessed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import numpy as np
+import pytest
+
+from solvers import command_scp as cs
+from solvers.actuators import builtin
+from solvers.commands import CurrentTorqueModel, design_currents
+from solvers.forward import insert
+from solvers.metrics import compute_metrics
+from solvers.model import Environment, Tentacle
+from solvers.path import desired_from_angles
+
+COILS = builtin()["eight_coil"][1]
+MAX_FIELD = 0.01  # [T]
+
+
+@pytest.fixture(scope="module")
+def case():
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([5.0, -8.0]), t, Environment())
+    model = CurrentTorqueModel(t, Environment(), desired, COILS)
+    mu = np.array([[0.0, -1.0], [1.0, 0.0]]) * t.moment_magnitude
+    start = design_currents(model, mu, max_field_t=MAX_FIELD, stability_margin=0.3)
+    return t, desired, mu, start
+
+
+def _problem(t, desired):
+    return cs._Problem(
+        t, Environment(), desired, COILS, max_field_t=MAX_FIELD, obstacles=(), min_clearance=0.0
+    )
+
+
+def test_the_reached_sensitivities_are_the_insertions_finite_differences(case):
+    t, desired, mu, start = case
+    prob = _problem(t, desired)
+    free = np.ones(t.n_segments, dtype=bool)
+    pt = cs.judge(prob, mu, start, 0.0, None)
+    lin = cs._linearize(prob, pt, free)
+    I_scale = COILS.max_current_a
+    eps = 1e-5
+    n_free = int(free.sum())
+    for k, (e, J, *_rest) in enumerate(lin):
+        assert J is not None
+        fd = np.zeros_like(J)
+        for i in range(J.shape[1]):
+            cols = []
+            for sgn in (1.0, -1.0):
+                a = np.zeros(t.n_segments)
+                cmds = start.copy()
+                if i < n_free:
+                    a[i] = sgn * eps
+                else:
+                    cmds[k, i - n_free] += sgn * eps * I_scale
+                s = insert(t, Environment(), cs._rotate(mu, a), cmds, source=COILS).shapes[k]
+                cols.append(s.centres.ravel() / prob.norm)
+            fd[:, i] = (cols[0] - cols[1]) / (2 * eps)
+        scale = np.abs(fd).max()
+        assert scale > 0
+        np.testing.assert_allclose(J, fd, rtol=0, atol=2e-4 * scale)
+        # and the residual is the reached minus the desired link centres
+        s = pt.insertion.shapes[k]
+        np.testing.assert_allclose(e, (s.centres - prob.want[k]).ravel() / prob.norm)
+
+
+def test_the_margin_gradient_is_the_insertions_finite_difference(case):
+    t, desired, mu, start = case
+    prob = _problem(t, desired)
+    free = np.ones(t.n_segments, dtype=bool)
+    pt = cs.judge(prob, mu, start, 0.0, None)
+    k = t.n_segments - 1
+    st = pt.insertion.states[k]
+    item = cs._linearize(prob, pt, free)[k]
+    dth = item[5]
+    mg = cs._margin_gradient(prob, st.chain, st.equilibrium.theta, mu, start[k], dth, free)
+    eps = 1e-5
+    for i in range(len(mg)):
+        vals = []
+        for sgn in (1.0, -1.0):
+            a = np.zeros(t.n_segments)
+            cmds = start.copy()
+            if i < t.n_segments:
+                a[i] = sgn * eps
+            else:
+                cmds[k, i - t.n_segments] += sgn * eps * COILS.max_current_a
+            ins = insert(t, Environment(), cs._rotate(mu, a), cmds, source=COILS)
+            vals.append(ins.states[k].margin)
+        fd = (vals[0] - vals[1]) / (2 * eps)
+        assert mg[i] == pytest.approx(fd, rel=1e-3, abs=1e-4 * np.abs(mg).max())
+
+
+def _assert_within_limits(shapes, commands):
+    for s, current in zip(shapes, commands, strict=True):
+        assert np.linalg.norm(s.field_at_links, axis=1).max() <= MAX_FIELD * (1 + 1e-6)
+        for lim in COILS.limits(np.zeros(COILS.n_coils)):
+            assert lim.violation(current) <= 1e-6, lim.name
+
+
+def test_a_run_lowers_the_merit_and_returns_its_commands_insertion(case):
+    t, desired, mu, start = case
+    out = cs.reached_scp(
+        t, Environment(), desired, COILS, mu, start, max_field_t=MAX_FIELD, max_iterations=5
+    )
+    assert out.iterations >= 1 and out.insertions >= 2
+    assert all(b <= a for a, b in itertools.pairwise(out.history))
+    assert out.history[-1] < out.history[0]
+    best = out.best
+    again = insert(t, Environment(), best.mu, best.commands, source=COILS).shapes
+    for claimed, redone in zip(best.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+        assert redone.stable and not redone.snap_through
+    assert compute_metrics(again, desired, t, 0.0).shape_rms == pytest.approx(best.rms)
+    # |mu_s| = C is kept exactly: the moments turn, they never shrink
+    np.testing.assert_allclose(
+        np.linalg.norm(best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
+    )
+    _assert_within_limits(again, best.commands)
+    start_rms = compute_metrics(
+        insert(t, Environment(), mu, start, source=COILS).shapes, desired, t, 0.0
+    ).shape_rms
+    assert best.rms < start_rms
+
+
+def test_fixed_magnetisation_moves_the_currents_only(case):
+    t, desired, mu, start = case
+    out = cs.reached_scp(
+        t, Environment(), desired, COILS, mu, start, max_field_t=MAX_FIELD,
+        fixed_magnetization=True, max_iterations=2,
+    )
+    np.testing.assert_array_equal(out.best.mu, mu)
+
+
+def test_a_passed_deadline_leaves_the_first_start_assessed(case):
+    t, desired, _, _ = case
+    from solvers.design import design
+    from solvers.problem import DesignOptions, DesignProblem
+
+    uni = design(
+        DesignProblem(tentacle=t, environment=Environment(), desired=desired, max_field=MAX_FIELD),
+        DesignOptions(starts=1, seed=0),
+    )
+    res = cs.design_coils_scp(
+        t, Environment(), desired, COILS, max_field_t=MAX_FIELD,
+        uniform_design=(uni.magnetization, uni.fields), deadline=time.perf_counter(),
+    )
+    assert res.timed_out and "reached-shape SCP not run" in res.cut
+    assert res.selected == "the uniform design realised"
+    again = insert(t, Environment(), res.magnetization, res.commands, source=COILS).shapes
+    for claimed, redone in zip(res.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+    full = cs.design_coils_scp(
+        t, Environment(), desired, COILS, max_field_t=MAX_FIELD,
+        uniform_design=(uni.magnetization, uni.fields), max_iterations=3,
+    )
+    assert not full.timed_out and full.cut == ""
+    assert full.metrics.shape_rms <= min(c[1] for c in full.candidates if c[2]) + 1e-15
+    _assert_within_limits(full.shapes, full.commands)
