@@ -275,7 +275,7 @@ def _margin_gradient(
     return out
 
 
-def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radius: float, w_c: float):
+def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatArray, w_c: float):
     """The convex step (module docstring): (d_alpha (n_free,) [rad], dI (n, C) [A],
     predicted merit decrease) or None when the solver found none."""
     nf, C, n = int(free.sum()), prob.C, prob.n
@@ -284,8 +284,8 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radius: float
     dI = cp.Variable((n, C))
     terms, cons, slack = [], [], []
     if da is not None:
-        cons.append(cp.norm(da, "inf") <= radius)
-    cons.append(cp.norm(cp.vec(dI, order="C"), "inf") <= radius)
+        cons.append(cp.norm(da, "inf") <= radii[0])
+    cons.append(cp.abs(dI) <= np.repeat(np.asarray(radii[1:])[:, None], C, axis=1))
     for k, (e, J, A, G, g, _, (margin, mg)) in enumerate(lin):
         I_new = pt.commands[k] + I_scale * dI[k]
         cons += _limit_constraints(prob.source, I_new)
@@ -384,7 +384,10 @@ def reached_scp(
     cur = _rejudged(cur, w_c)
     history = [cur.merit]
     screened_out = 0
-    radius = opts.initial_radius
+    # trust radii (scaled): R[0] the moments' angles [rad], R[1 + k] step k's currents
+    # [I / I_scale]; one per step, since a step near its fold (the S-curve's second) has a
+    # far shorter linear range than the others, and one shared radius made them all crawl
+    R = np.full(n + 1, opts.initial_radius)
     status, it = "max_iterations", 0
     lin = None
     accepted_merits = [cur.merit]
@@ -395,16 +398,16 @@ def reached_scp(
         if cur.merit <= opts.tol_merit:
             status = "converged"
             break
+        if float(R.max()) < opts.min_radius:
+            status = "stalled"
+            break
         it += 1
         if lin is None:
             lin = _linearize(prob, cur, free)
-        step = _subproblem(prob, cur, lin, free, radius, w_c)
+        step = _subproblem(prob, cur, lin, free, R, w_c)
         if step is None:
-            radius *= 0.25
+            R *= 0.25
             history.append(cur.merit)
-            if radius < 1e-6:
-                status = "stalled"
-                break
             continue
         da, dI, predicted = step
         if predicted <= opts.tol_decrease * cur.merit:
@@ -412,16 +415,18 @@ def reached_scp(
             break
         trial_cmds = _clip_limits(source, cur.commands + dI)
         mu_trial = _rotate(cur.mu, da)
+        sizes = _step_sizes(da, dI, source)
         screened = _screen(prob, cur, lin, free, mu_trial, trial_cmds, da, w_c)
-        if screened is not None and (cur.merit - screened) / predicted <= opts.accept_ratio:
+        if screened is not None and (cur.merit - screened[0]) / predicted <= opts.accept_ratio:
             # the equilibria followed from the linearisation already refuse the step: no
-            # insertion (the model is no better than that there)
-            radius = 0.25 * min(radius, max(_step_inf(da, dI, source), 1e-12))
+            # insertion; the steps whose equilibria moved furthest from their prediction
+            # (the linearisation's worst) get the smaller radius
+            dev = screened[1]
+            worst = dev >= 0.5 * dev.max()
+            R[1:][worst] = 0.25 * np.minimum(R[1:][worst], np.maximum(sizes[1:][worst], 1e-12))
+            R[0] = 0.5 * min(R[0], max(sizes[0], 1e-12))
             history.append(cur.merit)
             screened_out += 1
-            if radius < 1e-6:
-                status = "stalled"
-                break
             continue
         try:
             trial = judge(prob, mu_trial, trial_cmds, w_c, deadline)
@@ -436,14 +441,15 @@ def reached_scp(
             and (trial.admissible or not cur.admissible)
         )
         _log.debug(
-            "reached SCP it %d radius %.3g predicted %.3g actual %.3g admissible %s rms %.4g mm",
-            it, radius, predicted, cur.merit - trial.merit, trial.admissible, 1e3 * trial.rms,
+            "reached SCP it %d radii %s predicted %.3g actual %.3g admissible %s rms %.4g mm",
+            it, np.array2string(R, precision=3), predicted, cur.merit - trial.merit,
+            trial.admissible, 1e3 * trial.rms,
         )
-        step_inf = _step_inf(da, dI, source)
         if not ok or ratio < opts.shrink_ratio:
-            radius = 0.25 * min(radius, max(step_inf, 1e-12))
-        elif ratio > opts.expand_ratio and step_inf >= 0.99 * radius:
-            radius = min(2.0 * radius, opts.max_radius)
+            R = 0.25 * np.minimum(R, np.maximum(sizes, 1e-12))
+        elif ratio > opts.expand_ratio:
+            at_boundary = sizes >= 0.99 * R
+            R[at_boundary] = np.minimum(2.0 * R[at_boundary], opts.max_radius)
         if ok:
             cur, lin = trial, None
             accepted_merits.append(cur.merit)
@@ -456,9 +462,6 @@ def reached_scp(
                 status = "converged"
                 break
         history.append(cur.merit)
-        if radius < 1e-6:
-            status = "stalled"
-            break
     return ReachedOutcome(
         best=cur,
         history=tuple(history),
@@ -469,11 +472,11 @@ def reached_scp(
     )
 
 
-def _step_inf(da: FloatArray, dI: FloatArray, source: Coils) -> float:
-    """The step's scaled inf-norm (the trust region's)."""
-    return max(
-        float(np.max(np.abs(da), initial=0.0)),
-        float(np.max(np.abs(dI))) / (source.max_current_a or 10.0),
+def _step_sizes(da: FloatArray, dI: FloatArray, source: Coils) -> FloatArray:
+    """The step's scaled inf-norms, as the trust radii: (angles, step 1's currents, ...)."""
+    return np.concatenate(
+        [[float(np.max(np.abs(da), initial=0.0))],
+         np.max(np.abs(dI), axis=1) / (source.max_current_a or 10.0)]
     )
 
 
@@ -486,12 +489,13 @@ def _screen(
     commands: FloatArray,
     da: FloatArray,
     w_c: float,
-) -> float | None:
-    """The merit at a trial point from each step's equilibrium followed by Newton from the
-    linearised prediction ``theta + dtheta/dz z`` (as residuals.ReachedShapeResidual
-    predicts), or None where a step has no model or its corrector fails or lands on
-    another branch (then only the insertion can tell). Never the accepted value: an accepted
-    point is always the exact insertion's."""
+) -> tuple[float, FloatArray] | None:
+    """(The merit at a trial point, each step's |theta - prediction|_inf [rad]) from each
+    step's equilibrium followed by Newton from the linearised prediction ``theta + dtheta/dz
+    z`` (as residuals.ReachedShapeResidual predicts), or None where a step has no model or
+    its corrector fails. Used to refuse steps only, never to accept one: an accepted point is
+    always the exact insertion's (a followed equilibrium may lie on another branch than the
+    insertion's ramp reaches)."""
     from .fieldload import planar_equilibrium
     from .forward import DEFAULT_OPTIONS
     from .path import obstacle_clearances
@@ -499,6 +503,7 @@ def _screen(
     I_scale = prob.source.max_current_a or 10.0
     opts = DEFAULT_OPTIONS
     e2, v = 0.0, 0.0
+    dev = np.zeros(len(lin))
     for k, (st, item) in enumerate(zip(cur.insertion.states, lin, strict=True)):  # type: ignore[attr-defined]
         dth = item[5]
         if dth is None:
@@ -506,19 +511,16 @@ def _screen(
         z = np.concatenate([da[free], (commands[k] - cur.commands[k]) / I_scale])
         pred = st.equilibrium.theta + dth @ z
         eq = planar_equilibrium(st.chain, pred, mu, prob.source, commands[k], opts.newton)
-        if not (
-            eq.converged
-            and eq.positive_definite
-            and float(np.max(np.abs(eq.theta - pred))) <= opts.corrector_tol
-        ):
+        if not (eq.converged and eq.positive_definite):
             return None
+        dev[k] = float(np.max(np.abs(eq.theta - pred)))
         d, p = st.chain.kinematics(eq.theta)
         centres = p[:-1] + 0.5 * st.chain.h[:, None] * d
         e2 += float(np.sum((centres - prob.want[k]) ** 2))
         if prob.obstacles:
             c = obstacle_clearances(p, prob.tentacle.radius, prob.obstacles)
             v += float(np.sum(np.maximum(0.0, prob.min_clearance + CLEARANCE_BUFFER - c)))
-    return e2 / prob.norm**2 + w_c * v / prob.dl
+    return e2 / prob.norm**2 + w_c * v / prob.dl, dev
 
 
 def _rejudged(pt: Judged, w_c: float) -> Judged:
