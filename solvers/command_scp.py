@@ -55,6 +55,7 @@ __all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque
 _log = logging.getLogger(__name__)
 MARGIN_WATCH = 0.3  # [-] steps with a stability margin below this get a linearised margin row
 MARGIN_TARGET = 0.05  # [-] what that row keeps (DesignOptions' stability_margin default)
+RAMP_SAMPLES = 7  # shares of each step's ramp where its stability is sampled
 CLEARANCE_ROWS = 8  # linearised clearance rows per step (its nearest link-obstacle pairs)
 CLEARANCE_BUFFER = 2e-6  # [m] aimed beyond min_clearance (residuals.py's reason)
 
@@ -189,10 +190,10 @@ def _clearance_weight(sq_error: float) -> float:
 def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
     """Per step: (e_k (2N,) scaled, J_k (2N, n_free + C) scaled, A (N, 3, C) at the reached
     centres, clearance rows G (rows, n_free + C), g (rows,), d theta / dz (N, n_free + C),
-    (margin, d margin / dz or None)) with None for J, G, g and d theta where the step's
-    equilibrium has no usable sensitivity (unstable, singular); the margin's gradient only
-    for steps whose margin is below MARGIN_WATCH. z: the free moments' angles [rad] and the step's
-    currents / I_scale."""
+    (margin, d margin / dz or None), `_ramp_row`) with None for J, G, g and d theta where
+    the step's equilibrium has no usable sensitivity (unstable, singular); the margin's
+    gradient only for steps whose margin is below MARGIN_WATCH. z: the free moments' angles
+    [rad] and the step's currents / I_scale."""
     out = []
     mu = pt.mu
     tang = perp(mu)  # d mu_s / d alpha_s
@@ -212,7 +213,7 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
         centres = p[:-1] + 0.5 * chain.h[:, None] * d
         e = (centres - prob.want[k]).ravel() / prob.norm
         if dth is None or not np.all(np.isfinite(dth)):
-            out.append((e, None, A, None, None, None, (st.margin, None)))
+            out.append((e, None, A, None, None, None, (st.margin, None), None))
             continue
         W = _lever_weights(chain.h, np.arange(N))
         dc_dth = (W[:, None, :] * perp(d).T[None]).reshape(2 * N, N)
@@ -232,7 +233,8 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
         mg = None
         if st.margin < MARGIN_WATCH:
             mg = _margin_gradient(prob, chain, theta, mu, I_k, dth, free)
-        out.append((e, J, A, G, g, dth, (st.margin, mg)))
+        ramp = _ramp_row(prob, chain, theta, pt, k, free)
+        out.append((e, J, A, G, g, dth, (st.margin, mg), ramp))
     return out
 
 
@@ -245,15 +247,20 @@ def _margin_gradient(
     dth: FloatArray,
     free: np.ndarray,
     eps: float = 1e-4,
+    current_columns: FloatArray | None = None,
 ) -> FloatArray:
-    """d margin / dz (n_free + C,) of a reached step: the total derivative of its stability
-    margin (chain.Chain.stability: the smallest generalised eigenvalue of the joint-space
-    Hessian against the joint stiffnesses, the field's curvature included), the shape
-    following the design through d theta / dz, by central differences."""
+    """d margin / dz of an equilibrium theta of ``chain`` at (mu, current): the total
+    derivative of its stability margin (chain.Chain.stability: the smallest generalised
+    eigenvalue of the joint-space Hessian against the joint stiffnesses, the field's
+    curvature included), the shape following the design through d theta / dz (N, n_free +
+    m), by central differences. z: the free moments' angles [rad], then m current columns,
+    column i moving the current by ``current_columns[i]`` [A] (default: I_scale times each
+    coil in turn, m = C)."""
     from .fieldload import planar_load
 
     I_scale = prob.source.max_current_a or 10.0
     idx = np.flatnonzero(free)
+    cols = I_scale * np.eye(prob.C) if current_columns is None else current_columns
 
     def margin_at(th: FloatArray, m: FloatArray, cur: FloatArray) -> float:
         load = planar_load(chain, m, prob.source, cur)
@@ -269,10 +276,67 @@ def _margin_gradient(
             if i < len(idx):
                 a[idx[i]] = sgn * eps
             else:
-                cur[i - len(idx)] += sgn * eps * I_scale
+                cur = cur + sgn * eps * cols[i - len(idx)]
             vals.append(margin_at(theta + sgn * eps * dth[:, i], _rotate(mu, a), cur))
         out[i] = (vals[0] - vals[1]) / (2 * eps)
     return out
+
+
+def _ramp_row(
+    prob: _Problem, chain: Chain, theta: FloatArray, pt: Judged, k: int, free: np.ndarray
+) -> tuple[float, FloatArray, FloatArray | None] | None:
+    """The stability of step k's ramp (step k's chain from the previous step's currents to
+    its own, linearly; before step 1 the coils are off), where an insertion whose endpoints
+    are stable can still snap: the ramp is followed back from the reached equilibrium at
+    RAMP_SAMPLES shares s, and at the least stable one (margin below MARGIN_WATCH) the row
+    (margin, its gradient on (angles, dI_k / I_scale), on dI_{k-1} / I_scale or None for
+    step 1); None when every sample is stable enough or the path is lost."""
+    from .fieldload import planar_equilibrium
+    from .forward import DEFAULT_OPTIONS
+
+    I_k = pt.commands[k]
+    I_prev = pt.commands[k - 1] if k > 0 else np.zeros_like(I_k)
+    worst = None
+
+    def sample(shares: FloatArray, th: FloatArray) -> None:
+        nonlocal worst
+        for s in shares:
+            cur = I_prev + s * (I_k - I_prev)
+            eq = planar_equilibrium(chain, th, pt.mu, prob.source, cur, DEFAULT_OPTIONS.newton)
+            if not (eq.converged and eq.positive_definite):
+                return
+            th = eq.theta
+            margin = chain.stability(eq.hessian)[0]
+            if worst is None or margin < worst[0]:
+                worst = (margin, float(s), eq)
+
+    h = 1.0 / (RAMP_SAMPLES + 1)
+    sample(np.linspace(1.0, 0.0, RAMP_SAMPLES + 2)[1:-1], theta)
+    if worst is None or worst[0] >= MARGIN_WATCH:
+        return None
+    # the dip is sharp near a fold (S-curve step 1: 0.016 at s = 0.85 between samples
+    # of 0.04): refined around the worst sample, followed from it
+    s0, eq0 = worst[1], worst[2]
+    sample(np.clip(s0 + h * np.linspace(0.125, 0.5, 4), 0.0, 1.0), eq0.theta)
+    sample(np.clip(s0 - h * np.linspace(0.125, 0.5, 4), 0.0, 1.0), eq0.theta)
+    margin, s, eq = worst
+    I_mid = I_prev + s * (I_k - I_prev)
+    I_scale = prob.source.max_current_a or 10.0
+    _, M, _ = planar_load_tensor(chain, eq.theta, prob.source, prob.n)
+    mu = pt.mu
+    dg_dI = np.einsum("isac,sa->ic", M, mu) * I_scale
+    dg_dalpha = np.einsum("isac,c,sa->is", M, I_mid, perp(mu))[:, free]
+    blocks = [dg_dalpha, s * dg_dI] + ([(1.0 - s) * dg_dI] if k > 0 else [])
+    dth = eq.hessian.solve(-np.column_stack(blocks))
+    if dth is None or not np.all(np.isfinite(dth)):
+        return None
+    C = prob.C
+    cols = [s * I_scale * np.eye(C)] + ([(1.0 - s) * I_scale * np.eye(C)] if k > 0 else [])
+    g = _margin_gradient(
+        prob, chain, eq.theta, mu, I_mid, dth, free, current_columns=np.vstack(cols)
+    )
+    nf = int(free.sum())
+    return margin, g[: nf + C], (g[nf + C :] if k > 0 else None)
 
 
 def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatArray, w_c: float):
@@ -286,7 +350,7 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
     if da is not None:
         cons.append(cp.norm(da, "inf") <= radii[0])
     cons.append(cp.abs(dI) <= np.repeat(np.asarray(radii[1:])[:, None], C, axis=1))
-    for k, (e, J, A, G, g, _, (margin, mg)) in enumerate(lin):
+    for k, (e, J, A, G, g, _, (margin, mg), ramp) in enumerate(lin):
         I_new = pt.commands[k] + I_scale * dI[k]
         cons += _limit_constraints(prob.source, I_new)
         # every link's field cone in one constraint (rows of A stacked: one cvxpy atom)
@@ -303,6 +367,12 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
             # the optimum of a near-snapping path lies on this boundary, and without it the
             # SCP crawls along it by rejected steps
             cons.append(margin + mg @ z >= min(MARGIN_TARGET, margin))
+        if ramp is not None:
+            m_mid, g_own, g_prev = ramp
+            expr = m_mid + g_own @ z
+            if g_prev is not None:
+                expr = expr + g_prev @ dI[k - 1]
+            cons.append(expr >= min(MARGIN_TARGET, m_mid))
         if G is not None and len(G):
             xi = cp.Variable(len(G), nonneg=True)
             cons.append(g + G @ z + xi >= 0)
@@ -441,9 +511,11 @@ def reached_scp(
             and (trial.admissible or not cur.admissible)
         )
         _log.debug(
-            "reached SCP it %d radii %s predicted %.3g actual %.3g admissible %s rms %.4g mm",
+            "reached SCP it %d radii %s predicted %.3g actual %.3g admissible %s rms %.4g mm "
+            "snapped %s",
             it, np.array2string(R, precision=3), predicted, cur.merit - trial.merit,
             trial.admissible, 1e3 * trial.rms,
+            [s.step for s in trial.insertion.shapes if s.snap_through],  # type: ignore[attr-defined]
         )
         if not ok or ratio < opts.shrink_ratio:
             R = 0.25 * np.minimum(R, np.maximum(sizes, 1e-12))
