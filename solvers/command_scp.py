@@ -55,6 +55,9 @@ __all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque
 _log = logging.getLogger(__name__)
 MARGIN_WATCH = 0.3  # [-] steps with a stability margin below this get a linearised margin row
 MARGIN_TARGET = 0.05  # [-] what that row keeps (DesignOptions' stability_margin default)
+# accepted points judged on followed equilibria between two insertions (the insertion is
+# most of an iteration's cost; the followed equilibria equal its own where it does not snap)
+VERIFY_EVERY = 3
 RAMP_SAMPLES = 7  # shares of each step's ramp where its stability is sampled
 CLEARANCE_ROWS = 8  # linearised clearance rows per step (its nearest link-obstacle pairs)
 CLEARANCE_BUFFER = 2e-6  # [m] aimed beyond min_clearance (residuals.py's reason)
@@ -62,7 +65,10 @@ CLEARANCE_BUFFER = 2e-6  # [m] aimed beyond min_clearance (residuals.py's reason
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Judged:
-    """One point's exact insertion and its assessment."""
+    """One point: its exact insertion and assessment (``verified``), or, provisionally, its
+    equilibria followed from an earlier point's linearisation (insertion, metrics and
+    assessment None; ``followed_ok``: every step stable, within the field limit at every
+    link and clear of the obstacles)."""
 
     mu: FloatArray
     commands: FloatArray
@@ -72,13 +78,20 @@ class Judged:
     merit: float  # ||e||^2 / norm^2 + w_c (clearance violation) [-]
     sq_error: float  # ||e||^2 / norm^2 [-]
     violation: float  # sum of clearance shortfalls / dl [-]
+    states: tuple = ()  # per step: .chain, .equilibrium, .margin
+    verified: bool = True
+    followed_ok: bool = True
 
     @property
     def admissible(self) -> bool:
+        if self.assessment is None:
+            return self.followed_ok
         return bool(self.assessment.admissible)  # type: ignore[attr-defined]
 
     @property
     def rms(self) -> float:
+        if self.metrics is None:
+            return math.nan
         return float(self.metrics.shape_rms)  # type: ignore[attr-defined]
 
 
@@ -179,6 +192,7 @@ def judge(
         merit=e2 + w_c * v,
         sq_error=e2,
         violation=v,
+        states=tuple(ins.states),
     )
 
 
@@ -198,7 +212,7 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
     mu = pt.mu
     tang = perp(mu)  # d mu_s / d alpha_s
     I_scale = prob.source.max_current_a or 10.0
-    for k, st in enumerate(pt.insertion.states):  # type: ignore[attr-defined]
+    for k, st in enumerate(pt.states):
         chain: Chain = st.chain
         eq = st.equilibrium
         theta = eq.theta
@@ -454,6 +468,7 @@ def reached_scp(
     cur = _rejudged(cur, w_c)
     history = [cur.merit]
     screened_out = 0
+    verified, pending = cur, 0  # the last point judged by its insertion; accepted since
     # trust radii (scaled): R[0] the moments' angles [rad], R[1 + k] step k's currents
     # [I / I_scale]; one per step, since a step near its fold (the S-curve's second) has a
     # far shorter linear range than the others, and one shared radius made them all crawl
@@ -487,43 +502,67 @@ def reached_scp(
         mu_trial = _rotate(cur.mu, da)
         sizes = _step_sizes(da, dI, source)
         screened = _screen(prob, cur, lin, free, mu_trial, trial_cmds, da, w_c)
-        if screened is not None and (cur.merit - screened[0]) / predicted <= opts.accept_ratio:
+        refused = screened is not None and (
+            (cur.merit - screened[0].merit) / predicted <= opts.accept_ratio
+        )
+        if refused:
             # the equilibria followed from the linearisation already refuse the step: no
             # insertion; the steps whose equilibria moved furthest from their prediction
             # (the linearisation's worst) get the smaller radius
             dev = screened[1]
             worst = dev >= 0.5 * dev.max()
             R[1:][worst] = 0.25 * np.minimum(R[1:][worst], np.maximum(sizes[1:][worst], 1e-12))
-            R[0] = 0.5 * min(R[0], max(sizes[0], 1e-12))
+            R[0] = 0.5 * min(R[0], max(sizes[0], 1e-12))  # type: ignore[index]
             history.append(cur.merit)
             screened_out += 1
             continue
-        try:
-            trial = judge(prob, mu_trial, trial_cmds, w_c, deadline)
-        except OutOfTime:  # a trial the deadline cut is never kept
-            status = "time_limit"
-            history.append(cur.merit)
-            break
+        provisional = (
+            screened is not None
+            and pending < VERIFY_EVERY - 1
+            and (screened[0].admissible or not verified.admissible)
+        )
+        if provisional:
+            trial = screened[0]  # type: ignore[index]
+        else:
+            try:
+                trial = judge(prob, mu_trial, trial_cmds, w_c, deadline)
+            except OutOfTime:  # a trial the deadline cut is never kept
+                status = "time_limit"
+                history.append(cur.merit)
+                break
         ratio = (cur.merit - trial.merit) / predicted
         ok = (
             ratio > opts.accept_ratio
-            and all(s.converged for s in trial.insertion.shapes)  # type: ignore[attr-defined]
-            and (trial.admissible or not cur.admissible)
+            and (provisional or all(s.converged for s in trial.insertion.shapes))  # type: ignore[attr-defined]
+            and (trial.admissible or not verified.admissible)
         )
         _log.debug(
             "reached SCP it %d radii %s predicted %.3g actual %.3g admissible %s rms %.4g mm "
-            "snapped %s",
+            "%s",
             it, np.array2string(R, precision=3), predicted, cur.merit - trial.merit,
             trial.admissible, 1e3 * trial.rms,
-            [s.step for s in trial.insertion.shapes if s.snap_through],  # type: ignore[attr-defined]
+            "followed" if provisional else "snapped " + str(
+                [s.step for s in trial.insertion.shapes if s.snap_through]  # type: ignore[attr-defined]
+            ),
         )
         if not ok or ratio < opts.shrink_ratio:
             R = 0.25 * np.minimum(R, np.maximum(sizes, 1e-12))
         elif ratio > opts.expand_ratio:
             at_boundary = sizes >= 0.99 * R
             R[at_boundary] = np.minimum(2.0 * R[at_boundary], opts.max_radius)
+        if not ok and not cur.verified:
+            # the insertion refused a step from a provisional point: is that point itself
+            # what its followed equilibria said?
+            cur, lin, pending = _verify(prob, cur, verified, w_c, deadline), None, 0
+            verified = cur
+            history.append(cur.merit)
+            continue
         if ok:
             cur, lin = trial, None
+            if trial.verified:
+                verified, pending = trial, 0
+            else:
+                pending += 1
             accepted_merits.append(cur.merit)
             w = opts.progress_window
             crawl = 0.0
@@ -534,6 +573,8 @@ def reached_scp(
                 status = "converged"
                 break
         history.append(cur.merit)
+    if not cur.verified:
+        cur = _verify(prob, cur, verified, w_c, deadline)
     return ReachedOutcome(
         best=cur,
         history=tuple(history),
@@ -542,6 +583,22 @@ def reached_scp(
         insertions=prob.insertions,
         screened=screened_out,
     )
+
+
+def _verify(
+    prob: _Problem, pt: Judged, fallback: Judged, w_c: float, deadline: float | None
+) -> Judged:
+    """A provisional point judged by its exact insertion: kept when it is admissible (or
+    the fallback is not) and at least as good as ``fallback`` (the last verified point),
+    else the fallback."""
+    try:
+        exact = judge(prob, pt.mu, pt.commands, w_c, deadline)
+    except OutOfTime:
+        return fallback
+    good = all(s.converged for s in exact.insertion.shapes)  # type: ignore[attr-defined]
+    if good and (exact.admissible or not fallback.admissible) and exact.merit <= fallback.merit:
+        return exact
+    return fallback
 
 
 def _step_sizes(da: FloatArray, dI: FloatArray, source: Coils) -> FloatArray:
@@ -561,13 +618,13 @@ def _screen(
     commands: FloatArray,
     da: FloatArray,
     w_c: float,
-) -> tuple[float, FloatArray] | None:
-    """(The merit at a trial point, each step's |theta - prediction|_inf [rad]) from each
-    step's equilibrium followed by Newton from the linearised prediction ``theta + dtheta/dz
-    z`` (as residuals.ReachedShapeResidual predicts), or None where a step has no model or
-    its corrector fails. Used to refuse steps only, never to accept one: an accepted point is
-    always the exact insertion's (a followed equilibrium may lie on another branch than the
-    insertion's ramp reaches)."""
+) -> tuple[Judged, FloatArray] | None:
+    """(The trial point judged provisionally, each step's |theta - prediction|_inf [rad])
+    from each step's equilibrium followed by Newton from the linearised prediction ``theta +
+    dtheta/dz z`` (as residuals.ReachedShapeResidual predicts), or None where a step has no
+    model or its corrector fails. A followed equilibrium is the insertion's unless the
+    insertion's push or ramp snaps on the way: a provisional point is verified by the
+    insertion before it can be returned (`reached_scp`)."""
     from .fieldload import planar_equilibrium
     from .forward import DEFAULT_OPTIONS
     from .path import obstacle_clearances
@@ -576,7 +633,10 @@ def _screen(
     opts = DEFAULT_OPTIONS
     e2, v = 0.0, 0.0
     dev = np.zeros(len(lin))
-    for k, (st, item) in enumerate(zip(cur.insertion.states, lin, strict=True)):  # type: ignore[attr-defined]
+    followed = []
+    ok = True
+    tol = opts.stability_tol
+    for k, (st, item) in enumerate(zip(cur.states, lin, strict=True)):
         dth = item[5]
         if dth is None:
             return None
@@ -589,10 +649,48 @@ def _screen(
         d, p = st.chain.kinematics(eq.theta)
         centres = p[:-1] + 0.5 * st.chain.h[:, None] * d
         e2 += float(np.sum((centres - prob.want[k]) ** 2))
+        margin = st.chain.stability(eq.hessian)[0]
+        followed.append(_Followed(st.chain, eq, margin))
+        B = np.einsum("jac,c->ja", st_field(prob, centres), commands[k])
+        ok = ok and margin > tol and float(np.linalg.norm(B, axis=1).max()) <= (
+            prob.max_field_t * (1 + 1e-9)
+        )
         if prob.obstacles:
             c = obstacle_clearances(p, prob.tentacle.radius, prob.obstacles)
             v += float(np.sum(np.maximum(0.0, prob.min_clearance + CLEARANCE_BUFFER - c)))
-    return e2 / prob.norm**2 + w_c * v / prob.dl, dev
+            ok = ok and float(c.min()) >= prob.min_clearance
+    e2 /= prob.norm**2
+    v /= prob.dl
+    pt = Judged(
+        mu=mu,
+        commands=commands,
+        insertion=None,
+        metrics=None,
+        assessment=None,
+        merit=e2 + w_c * v,
+        sq_error=e2,
+        violation=v,
+        states=tuple(followed),
+        verified=False,
+        followed_ok=ok,
+    )
+    return pt, dev
+
+
+@dataclass(slots=True)
+class _Followed:
+    """A followed equilibrium, as forward.StepState carries it (what `_linearize` reads)."""
+
+    chain: Chain
+    equilibrium: object
+    margin: float
+
+
+def st_field(prob: _Problem, centres: FloatArray) -> FloatArray:
+    """The per-ampere field (N, 3, C) [T/A] at planar link centres."""
+    from .commands import _per_command
+
+    return _per_command(prob.source, np.column_stack([centres, np.zeros(len(centres))]))[0]
 
 
 def _rejudged(pt: Judged, w_c: float) -> Judged:

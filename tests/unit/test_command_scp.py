@@ -117,6 +117,8 @@ def test_a_run_lowers_the_merit_and_returns_its_commands_insertion(case):
     assert all(b <= a for a, b in itertools.pairwise(out.history))
     assert out.history[-1] < out.history[0]
     best = out.best
+    # points accepted on followed equilibria are verified before one is returned
+    assert best.verified and best.insertion is not None
     again = insert(t, Environment(), best.mu, best.commands, source=COILS).shapes
     for claimed, redone in zip(best.insertion.shapes, again, strict=True):
         np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
