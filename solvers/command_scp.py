@@ -125,6 +125,9 @@ class _Problem:
         self.tentacle, self.environment, self.desired = tentacle, environment, desired
         self.source, self.max_field_t = source, max_field_t
         self.obstacles, self.min_clearance = tuple(obstacles), min_clearance
+        from .spatial import SpatialEnvironment
+
+        self.dim = 3 if isinstance(environment, SpatialEnvironment) else 2
         self.n = tentacle.n_segments
         self.L = tentacle.links_per_segment
         self.C = source.n_coils
@@ -208,6 +211,8 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
     the step's equilibrium has no usable sensitivity (unstable, singular); the margin's
     gradient only for steps whose margin is below MARGIN_WATCH. z: the free moments' angles
     [rad] and the step's currents / I_scale."""
+    if prob.dim == 3:
+        return _linearize_spatial(prob, pt, free)
     out = []
     mu = pt.mu
     tang = perp(mu)  # d mu_s / d alpha_s
@@ -252,6 +257,66 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
     return out
 
 
+def _linearize_spatial(prob: _Problem, pt: Judged, free: np.ndarray):
+    """`_linearize` in 3-D: the field load's link-local gradient (fieldload.SpatialFieldLoad,
+    linear in the currents and in the moments) per unit current and per tangent move of each
+    free moment, the reached equilibrium's sensitivity d delta / dz = -H^-1 dg/dz (H the
+    dense link-local Hessian with the field's curvature), the centres through dc_j /
+    d delta_i = -w_ji h_i R_i [e_ins]x, and the clearance rows; no margin or ramp rows (the
+    insertion judges stability)."""
+    from .fieldload import SpatialFieldLoad
+    from .spatial import hat
+
+    out = []
+    mu = pt.mu
+    T = _tangents(mu)  # (n, 3, 2)
+    I_scale = prob.source.max_current_a or 10.0
+    e_hat = hat(prob.environment.e_ins)  # type: ignore[attr-defined]
+    C = prob.C
+    for k, st in enumerate(pt.states):
+        chain, eq = st.chain, st.equilibrium
+        R = eq.R
+        N = chain.n_links
+        I_k = pt.commands[k]
+        cols = []
+        for s in np.flatnonzero(free):
+            for t in range(2):
+                unit = np.zeros_like(mu)
+                unit[s] = T[s, :, t]
+                cols.append(SpatialFieldLoad(chain, unit, prob.source, I_k).evaluate(
+                    R, hessian=False)[1].ravel())
+        for c in range(C):
+            cols.append(I_scale * SpatialFieldLoad(chain, mu, prob.source, np.eye(C)[c]).evaluate(
+                R, hessian=False)[1].ravel())
+        X = np.column_stack(cols)
+        dth = eq.hessian.solve(-X) if st.margin > 0 else None
+        d, p = chain.kinematics(R)
+        centres = p[:-1] + 0.5 * chain.h[:, None] * d
+        A = st_field(prob, centres)
+        e = (centres - prob.want[k]).ravel() / prob.norm
+        if dth is None or not np.all(np.isfinite(dth)):
+            out.append((e, None, A, None, None, None, (st.margin, None), None))
+            continue
+        col = -chain.h[:, None, None] * (R @ e_hat)  # (N, 3, 3): d(h_i d_i)/d delta_i
+        tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+        dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None]  # (j, xyz, i, a)
+        J = dc.reshape(3 * N, 3 * N) @ dth / prob.norm
+        G = g = None
+        if prob.obstacles:
+            pairs = nearest_pairs(p, prob.tentacle.radius, prob.obstacles, CLEARANCE_ROWS)
+            G = np.zeros((len(pairs), X.shape[1]))
+            g = np.zeros(len(pairs))
+            for i, pair in enumerate(pairs):
+                w = np.zeros(N)
+                w[: pair.link] = 1.0
+                w[pair.link] = pair.t
+                dP = (w[:, None, None] * col).transpose(1, 0, 2).reshape(3, -1)
+                G[i] = pair.normal @ dP @ dth / prob.dl
+                g[i] = (pair.clearance - prob.min_clearance - CLEARANCE_BUFFER) / prob.dl
+        out.append((e, J, A, G, g, None, (st.margin, None), None))
+    return out
+
+
 def _margin_gradient(
     prob: _Problem,
     chain: Chain,
@@ -288,7 +353,7 @@ def _margin_gradient(
             a = np.zeros(len(mu))
             cur = np.array(current, dtype=np.float64)
             if i < len(idx):
-                a[idx[i]] = sgn * eps
+                a[idx[i]] = sgn * eps  # planar: one angle per free moment
             else:
                 cur = cur + sgn * eps * cols[i - len(idx)]
             vals.append(margin_at(theta + sgn * eps * dth[:, i], _rotate(mu, a), cur))
@@ -356,7 +421,7 @@ def _ramp_row(
 def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatArray, w_c: float):
     """The convex step (module docstring): (d_alpha (n_free,) [rad], dI (n, C) [A],
     predicted merit decrease) or None when the solver found none."""
-    nf, C, n = int(free.sum()), prob.C, prob.n
+    nf, C, n = int(free.sum()) * (prob.dim - 1), prob.C, prob.n
     I_scale = prob.source.max_current_a or 10.0
     da = cp.Variable(nf) if nf else None
     dI = cp.Variable((n, C))
@@ -406,15 +471,36 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
         float(np.sum(np.maximum(0.0, -g))) for _, g in slack
     )
     predicted = zero - (float(objective.value) if objective.value is not None else zero)
-    a = np.zeros(n)
+    a = np.zeros((n, prob.dim - 1))
     if da is not None and da.value is not None:
-        a[free] = da.value
+        a[free] = np.asarray(da.value).reshape(-1, prob.dim - 1)
     return a, I_scale * np.asarray(dI.value), predicted
 
 
 def _rotate(mu: FloatArray, alpha: FloatArray) -> FloatArray:
-    c, s = np.cos(alpha), np.sin(alpha)
-    return np.stack([c * mu[:, 0] - s * mu[:, 1], s * mu[:, 0] + c * mu[:, 1]], -1)
+    """The moments turned by ``alpha``, keeping every |mu_s|: in the plane alpha (n,) or
+    (n, 1) [rad] the rotation angles; in 3-D alpha (n, 2) [rad] the steps along the two
+    tangent directions of `_tangents` (a retraction onto the sphere |mu_s|: its derivative
+    at alpha = 0 is those tangents)."""
+    alpha = np.asarray(alpha, dtype=np.float64)
+    if mu.shape[1] == 2:
+        a = alpha.reshape(len(mu))
+        c, s = np.cos(a), np.sin(a)
+        return np.stack([c * mu[:, 0] - s * mu[:, 1], s * mu[:, 0] + c * mu[:, 1]], -1)
+    T = _tangents(mu)  # (n, 3, 2)
+    moved = mu + np.einsum("sat,st->sa", T, alpha.reshape(len(mu), 2))
+    nrm = np.linalg.norm(mu, axis=1, keepdims=True)
+    return moved * nrm / np.maximum(np.linalg.norm(moved, axis=1, keepdims=True), 1e-300)
+
+
+def _tangents(mu: FloatArray) -> FloatArray:
+    """d mu_s / d alpha_s: (n, 2, 1) in the plane (perp(mu_s)); (n, 3, 2) in 3-D, two
+    orthogonal tangents of length |mu_s| (scp's end-game basis)."""
+    from .scp import _tangent_basis
+
+    if mu.shape[1] == 2:
+        return perp(mu)[:, :, None]
+    return np.stack([_tangent_basis(m) for m in mu])
 
 
 def _clip_limits(source: Coils, commands: FloatArray) -> FloatArray:
@@ -446,11 +532,8 @@ def reached_scp(
     ``fixed_magnetization``: only the currents move. ``deadline`` (a time.perf_counter()
     instant): no iteration starts after it and an insertion it cuts is rejected; the best
     point judged is returned (status "time_limit"). ``start``: the start's judgement when
-    the caller has it (it must be of mu0, commands0). Planar coils only."""
-    from .spatial import SpatialEnvironment
-
-    if isinstance(environment, SpatialEnvironment):
-        raise ProblemError("the reached-shape SCP over currents is planar", ("environment",))
+    the caller has it (it must be of mu0, commands0). Planar and 3-D (in 3-D without the
+    margin and ramp rows and without the followed-equilibria screening)."""
     opts = options if options is not None else SCPOptions()
     prob = _Problem(
         tentacle,
@@ -629,6 +712,8 @@ def _screen(
     from .forward import DEFAULT_OPTIONS
     from .path import obstacle_clearances
 
+    if prob.dim == 3:
+        return None  # 3-D: every trial is judged by its insertion
     I_scale = prob.source.max_current_a or 10.0
     opts = DEFAULT_OPTIONS
     e2, v = 0.0, 0.0
@@ -640,7 +725,7 @@ def _screen(
         dth = item[5]
         if dth is None:
             return None
-        z = np.concatenate([da[free], (commands[k] - cur.commands[k]) / I_scale])
+        z = np.concatenate([da[free].ravel(), (commands[k] - cur.commands[k]) / I_scale])
         pred = st.equilibrium.theta + dth @ z
         eq = planar_equilibrium(st.chain, pred, mu, prob.source, commands[k], opts.newton)
         if not (eq.converged and eq.positive_definite):
@@ -687,10 +772,12 @@ class _Followed:
 
 
 def st_field(prob: _Problem, centres: FloatArray) -> FloatArray:
-    """The per-ampere field (N, 3, C) [T/A] at planar link centres."""
+    """The per-ampere field (N, 3, C) [T/A] at link centres (planar ones in z = 0)."""
     from .commands import _per_command
 
-    return _per_command(prob.source, np.column_stack([centres, np.zeros(len(centres))]))[0]
+    if centres.shape[1] == 2:
+        centres = np.column_stack([centres, np.zeros(len(centres))])
+    return _per_command(prob.source, centres)[0]
 
 
 def _rejudged(pt: Judged, w_c: float) -> Judged:

@@ -858,8 +858,7 @@ def design_with_source(
     time_limit (its message saying what was cut) when the uniform design or the coil
     design was cut by its time limit or the whole took longer than the limit. A None or
     Uniform source returns design()'s result unchanged and None. Raises ProblemError for
-    what is not designed yet (magnet poses, 3-D coil problems, refine_on_rod with a
-    source)."""
+    what is not designed yet (magnet poses, refine_on_rod with a source)."""
     from dataclasses import replace as _replace
 
     from .command_scp import design_coils_scp
@@ -943,10 +942,9 @@ def design_with_source(
     return out, coil.commands
 
 
-def check_source_design(problem: object, options: object, source: object) -> None:
+def check_source_design(problem: object, options: object, source: object) -> None:  # noqa: ARG001  (the problem's dimension no longer matters; kept for the dispatch's callers)
     """Raise ProblemError for a design over a source's commands that is not available yet:
-    magnet poses, 3-D coil problems, refine_on_rod (the rod's shapes would not be the coil
-    design's)."""
+    magnet poses, refine_on_rod (the rod's shapes would not be the coil design's)."""
     from .sources import PermanentMagnets
 
     if isinstance(source, PermanentMagnets):
@@ -958,12 +956,6 @@ def check_source_design(problem: object, options: object, source: object) -> Non
     if not isinstance(source, Coils):
         raise ProblemError(
             f"design over commands takes coils, not {type(source).__name__}",
-            ("actuation", "source"),
-        )
-    if isinstance(getattr(problem, "environment", None), SpatialEnvironment):
-        raise ProblemError(
-            "3-D coil designs are not available yet: a coil source designs planar requests "
-            "only in this version",
             ("actuation", "source"),
         )
     if getattr(options, "refine_on_rod", False):

@@ -137,11 +137,8 @@ def test_the_returned_commands_reach_the_claimed_shapes(designed: DesignResponse
          "robustness report is not available with a field source"),
         ({"solver": {"starts": 1, "refine_on_rod": True}}, ["body", "solver", "refine_on_rod"],
          "refine_on_rod is not available"),
-        ({"path": {"points_m": [[0.0, 0.0, 0.0], [0.001, -0.014, 0.001],
-                                [0.003, -0.028, 0.003]]}},
-         ["body", "actuation", "source"], "3-D coil designs are not available yet"),
     ],
-    ids=["magnets", "validate", "robustness", "refine_on_rod", "3-D"],
+    ids=["magnets", "validate", "robustness", "refine_on_rod"],
 )
 def test_what_is_not_designed_yet_is_a_422_saying_so(
     client: TestClient, change: dict[str, Any], loc: list[Any], sentence: str
@@ -152,3 +149,41 @@ def test_what_is_not_designed_yet_is_a_422_saying_so(
     problem = response.json()
     assert sentence in problem["detail"]
     assert problem["errors"][0]["loc"] == loc
+
+
+PATH_3D = [[0.0, 0.0, 0.0], [0.001, -0.014, 0.001], [0.003, -0.028, 0.003]]
+
+
+def test_a_3d_coil_design_reaches_the_claimed_fields_and_shapes(client: TestClient) -> None:
+    """A 3-D request with a coil system is designed (it was a 422): the claimed fields are
+    the listed coils' at the claimed 3-D link centres to 1 %, every current keeps the
+    limits, and the insertion re-simulated with the returned commands is the claim."""
+    from solvers.forward import insert
+
+    body = {**BODY, "path": {"points_m": PATH_3D}}
+    response = client.post("/v1/designs", json=body)
+    assert response.status_code == 201, response.text
+    designed = DesignResponse.model_validate_json(response.content)
+    coils = _listed_coils(client, "eight_coil")
+    assert designed.actuation_commands is not None
+    R = np.array([c["resistance_ohm"] for c in coils["coils"]])
+    for shape, command in zip(designed.shapes, designed.actuation_commands, strict=True):
+        points = np.asarray(shape.points_m)
+        assert points.shape[1] == 3
+        truth = _magpylib_field(coils, command.currents_a, 0.5 * (points[:-1] + points[1:]))
+        claimed = np.asarray(shape.field_at_links_t)
+        assert claimed.shape == truth.shape
+        err = np.linalg.norm(claimed - truth, axis=1)
+        assert np.all(err <= 0.01 * np.linalg.norm(truth, axis=1)), shape.step
+        currents = np.asarray(command.currents_a)
+        assert np.abs(currents).max() <= coils["max_current_a"] * (1 + 1e-6)
+        assert float(R @ currents**2) <= coils["max_power_w"] * (1 + 1e-6)
+    problem = convert.to_problem(DesignRequest.model_validate_json(json.dumps(body)),
+                                 max_segments=4)
+    mu = np.array([m.vector_a_m2 for m in designed.magnetization])
+    currents = np.array([c.currents_a for c in designed.actuation_commands])
+    again = insert(problem.tentacle, problem.environment, mu, currents,
+                   source=problem.source).shapes
+    for claimed, redone in zip(designed.shapes, again, strict=True):
+        np.testing.assert_allclose(redone.points, claimed.points_m, atol=1e-5)
+        assert redone.stable and claimed.stable

@@ -133,8 +133,9 @@ def test_what_is_not_designed_yet_is_refused_with_its_sentence(problem):
 
     desired3, t = desired_from_points(pts, t, env3)
     p3 = DesignProblem(tentacle=t, environment=env3, desired=desired3, source=COILS)
-    with pytest.raises(ProblemError, match="3-D coil designs are not available yet"):
-        design(p3, DesignOptions(starts=1))
+    # a 3-D coil design is designed now (tests/unit/test_command_scp.py), not refused
+    r3 = design(p3, DesignOptions(starts=1, seed=0))
+    assert r3.commands is not None and r3.commands.shape == (2, COILS.n_coils)
 
 
 def test_source_fields_are_checked(problem):

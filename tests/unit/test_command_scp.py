@@ -169,3 +169,69 @@ def test_a_passed_deadline_leaves_the_first_start_assessed(case):
     assert not full.timed_out and full.cut == ""
     assert full.metrics.shape_rms <= min(c[1] for c in full.candidates if c[2]) + 1e-15
     _assert_within_limits(full.shapes, full.commands)
+
+
+@pytest.fixture(scope="module")
+def case3d():
+    from solvers.path import desired_from_points
+    from solvers.spatial import SpatialEnvironment
+
+    env = SpatialEnvironment()
+    t = Tentacle(n_segments=2)
+    pts = np.array([[0.0, 0.0, 0.0], [0.001, -0.014, 0.001], [0.003, -0.028, 0.003]])
+    desired, t = desired_from_points(pts, t, env)
+    mu = np.array([[0.0, -1.0, 0.0], [0.6, 0.0, 0.8]]) * t.moment_magnitude
+    currents = np.array(
+        [[2.0, -1.0, 0.5, 1.5, -2.0, 1.0, 0.0, 0.5], [1.0, 2.0, -1.5, 0.5, 1.0, -1.0, 2.0, 0.0]]
+    )
+    return t, env, desired, mu, currents
+
+
+def test_the_3d_reached_sensitivities_are_the_insertions_finite_differences(case3d):
+    t, env, desired, mu, currents = case3d
+    prob = cs._Problem(
+        t, env, desired, COILS, max_field_t=MAX_FIELD, obstacles=(), min_clearance=0.0
+    )
+    free = np.ones(t.n_segments, dtype=bool)
+    pt = cs.judge(prob, mu, currents, 0.0, None)
+    lin = cs._linearize(prob, pt, free)
+    eps = 1e-5
+    n_ang = 2 * t.n_segments
+    for k, (_e, J, *_rest) in enumerate(lin):
+        assert J is not None and J.shape == (3 * (k + 1) * t.links_per_segment, n_ang + 8)
+        fd = np.zeros_like(J)
+        for i in range(J.shape[1]):
+            cols = []
+            for sgn in (1.0, -1.0):
+                a = np.zeros((t.n_segments, 2))
+                cmds = currents.copy()
+                if i < n_ang:
+                    a.flat[i] = sgn * eps
+                else:
+                    cmds[k, i - n_ang] += sgn * eps * COILS.max_current_a
+                s = insert(t, env, cs._rotate(mu, a), cmds, source=COILS).shapes[k]
+                cols.append(s.centres.ravel() / prob.norm)
+            fd[:, i] = (cols[0] - cols[1]) / (2 * eps)
+        scale = np.abs(fd).max()
+        assert scale > 0
+        np.testing.assert_allclose(J, fd, rtol=0, atol=2e-4 * scale)
+
+
+def test_a_3d_coil_design_reaches_its_claims_within_the_limits(case3d):
+    t, env, desired, mu, currents = case3d
+    out = cs.reached_scp(
+        t, env, desired, COILS, mu, currents, max_field_t=MAX_FIELD, max_iterations=4
+    )
+    best = out.best
+    assert best.rms < cs.judge(
+        cs._Problem(t, env, desired, COILS, max_field_t=MAX_FIELD, obstacles=(),
+                    min_clearance=0.0), mu, currents, 0.0, None,
+    ).rms
+    again = insert(t, env, best.mu, best.commands, source=COILS).shapes
+    for claimed, redone in zip(best.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+        assert claimed.field_at_links.shape == (len(claimed.points) - 1, 3)
+    np.testing.assert_allclose(
+        np.linalg.norm(best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
+    )
+    _assert_within_limits(again, best.commands)
