@@ -135,7 +135,9 @@ def test_what_is_not_designed_yet_is_refused_with_its_sentence(problem):
     p3 = DesignProblem(tentacle=t, environment=env3, desired=desired3, source=COILS)
     # a 3-D coil design is designed now (tests/unit/test_command_scp.py), not refused
     r3 = design(p3, DesignOptions(starts=1, seed=0))
-    assert r3.commands is not None and r3.commands.shape == (2, COILS.n_coils)
+    assert r3.commands is not None and r3.commands.shape == (t.n_segments, COILS.n_coils)
+    # the path is straight: the coils off hold it exactly
+    assert r3.metrics.shape_rms < 1e-9
 
 
 def test_source_fields_are_checked(problem):
