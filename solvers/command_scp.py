@@ -97,10 +97,10 @@ class Judged:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ReachedOutcome:
-    """How a reached-shape run ended: the best point (Judged), the merit after each
-    iteration, the iterations run, status ("converged", "stalled", "max_iterations",
-    "time_limit"), the number of insertions it cost and of trial steps refused on their
-    followed equilibria alone (no insertion)."""
+    """How a reached-shape run ended: the best point (Judged), the merit of the last point
+    verified by its insertion after each iteration (never rising), the iterations run,
+    status ("converged", "stalled", "max_iterations", "time_limit"), the number of
+    insertions it cost and of trial steps refused on their followed equilibria alone."""
 
     best: Judged
     history: tuple[float, ...]
@@ -575,7 +575,7 @@ def reached_scp(
         step = _subproblem(prob, cur, lin, free, R, w_c)
         if step is None:
             R *= 0.25
-            history.append(cur.merit)
+            history.append(verified.merit)
             continue
         da, dI, predicted = step
         if predicted <= opts.tol_decrease * cur.merit:
@@ -596,7 +596,7 @@ def reached_scp(
             worst = dev >= 0.5 * dev.max()
             R[1:][worst] = 0.25 * np.minimum(R[1:][worst], np.maximum(sizes[1:][worst], 1e-12))
             R[0] = 0.5 * min(R[0], max(sizes[0], 1e-12))  # type: ignore[index]
-            history.append(cur.merit)
+            history.append(verified.merit)
             screened_out += 1
             continue
         provisional = (
@@ -611,7 +611,7 @@ def reached_scp(
                 trial = judge(prob, mu_trial, trial_cmds, w_c, deadline)
             except OutOfTime:  # a trial the deadline cut is never kept
                 status = "time_limit"
-                history.append(cur.merit)
+                history.append(verified.merit)
                 break
         ratio = (cur.merit - trial.merit) / predicted
         ok = (
@@ -638,7 +638,7 @@ def reached_scp(
             # what its followed equilibria said?
             cur, lin, pending = _verify(prob, cur, verified, w_c, deadline), None, 0
             verified = cur
-            history.append(cur.merit)
+            history.append(verified.merit)
             continue
         if ok:
             cur, lin = trial, None
@@ -652,12 +652,14 @@ def reached_scp(
             if len(accepted_merits) > w:  # scp's no-progress rule over the last w steps
                 crawl = (1 - opts.tol_progress) * accepted_merits[-1 - w]
             if cur.merit >= crawl > 0:
-                history.append(cur.merit)
+                history.append(verified.merit)
                 status = "converged"
                 break
-        history.append(cur.merit)
+        history.append(verified.merit)
     if not cur.verified:
         cur = _verify(prob, cur, verified, w_c, deadline)
+        if cur.merit < history[-1]:
+            history.append(cur.merit)  # the provisional point the run ended on, verified
     return ReachedOutcome(
         best=cur,
         history=tuple(history),
@@ -880,9 +882,12 @@ def design_coils_scp(
     # the first start is judged whatever the deadline: there is nothing to return without it
     starts.append(("the uniform design realised", judge(prob, mu_u, cmd_u, 0.0, None)))
     for i, sm in enumerate(smoothing):
-        cmd = None if late() else torque_phase_currents(
-            model, mu_u, max_field_t=max_field_t, smoothing=sm
-        )
+        try:
+            cmd = None if late() else torque_phase_currents(
+                model, mu_u, max_field_t=max_field_t, smoothing=sm
+            )
+        except ProblemError:  # no torque-phase currents: the other starts remain
+            continue
         try:
             if cmd is None:
                 raise OutOfTime("the deadline passed")
