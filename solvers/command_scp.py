@@ -1,0 +1,947 @@
+"""The reached-shape SCP over coil commands and magnetisation: x = (mu, I_k per step).
+
+A coil field is linear in the currents, ``B(c) = A(c) I``, so at a reached equilibrium
+theta_k of step k the field load's energy gradient is bilinear in (mu, I_k)
+(`commands.planar_load_tensor`): the implicit function theorem gives the reached shape's
+sensitivity to both at once,
+
+    d theta_k = -H_k^-1 (dg/d alpha d alpha + dg/dI_k dI_k),
+
+alpha the moments' angles (``mu_s = |mu_s| (cos alpha_s, sin alpha_s)``: the fabrication
+constraint |mu_s| = C holds exactly, with no relaxation to pull back), H_k the equilibrium's
+Hessian with the field's curvature. One SCP iteration solves the convex problem
+
+    minimise   sum_k ||e_k + J_k z_k||^2 / norm^2 + w_c sum xi + w_d ||z||^2
+    subject to ||z||_inf <= radius                      (scaled: rad, I / I_scale)
+               I_k + dI_k within the source's limits    (current box, power cone)
+               ||A(c_kj) (I_k + dI_k)|| <= max_field_t  (every link centre of the reached shape)
+               g_k + G_k z_k + xi_k >= 0, xi >= 0       (the nearest obstacles, linearised)
+
+(e_k: reached minus desired link centres; J_k through d theta_k), and the trial point is
+judged by the exact insertion in the source's field (`forward.insert(source=)`) and its
+assessment (`assessment.assess` with the field limit at every link centre and the
+clearance): accepted when the ratio of actual to predicted decrease of the merit passes
+``accept_ratio`` and it does not lose admissibility; the trust radius follows
+solvers/scp.py's rules (its `SCPOptions` defaults). So every accepted point, and the one
+returned, is its commands' exact insertion.
+
+Why not `scp.run_scp` itself: its compiled subproblem (solvers/subproblem.py) is laid out
+for x = (mu, B_k) with one field ball per step; here a step has C currents, a power cone
+and one field cone per link, and the iterate is verified by an insertion that costs
+far more than the subproblem (a cvxpy problem built per iteration is no bottleneck).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from .chain import Chain
+from .commands import _limit_constraints, planar_load_tensor
+from .errors import OutOfTime, ProblemError
+from .fieldload import _lever_weights, strongest_link_fields
+from .model import Environment, FloatArray, Tentacle, perp
+from .path import DesiredPath, nearest_pairs
+from .scp import SCPOptions
+from .sources import Coils
+
+__all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque_phase_currents"]
+
+_log = logging.getLogger(__name__)
+MARGIN_WATCH = 0.3  # [-] steps with a stability margin below this get a linearised margin row
+MARGIN_TARGET = 0.05  # [-] what that row keeps (DesignOptions' stability_margin default)
+# accepted points judged on followed equilibria between two insertions (the insertion is
+# most of an iteration's cost; the followed equilibria equal its own where it does not snap)
+VERIFY_EVERY = 3
+RAMP_SAMPLES = 7  # shares of each step's ramp where its stability is sampled
+CLEARANCE_ROWS = 8  # linearised clearance rows per step (its nearest link-obstacle pairs)
+CLEARANCE_BUFFER = 2e-6  # [m] aimed beyond min_clearance (residuals.py's reason)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Judged:
+    """One point: its exact insertion and assessment (``verified``), or, provisionally, its
+    equilibria followed from an earlier point's linearisation (insertion, metrics and
+    assessment None; ``followed_ok``: every step stable, within the field limit at every
+    link and clear of the obstacles)."""
+
+    mu: FloatArray
+    commands: FloatArray
+    insertion: object
+    metrics: object
+    assessment: object
+    merit: float  # ||e||^2 / norm^2 + w_c (clearance violation) [-]
+    sq_error: float  # ||e||^2 / norm^2 [-]
+    violation: float  # sum of clearance shortfalls / dl [-]
+    states: tuple = ()  # per step: .chain, .equilibrium, .margin
+    verified: bool = True
+    followed_ok: bool = True
+
+    @property
+    def admissible(self) -> bool:
+        if self.assessment is None:
+            return self.followed_ok
+        return bool(self.assessment.admissible)  # type: ignore[attr-defined]
+
+    @property
+    def rms(self) -> float:
+        if self.metrics is None:
+            return math.nan
+        return float(self.metrics.shape_rms)  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReachedOutcome:
+    """How a reached-shape run ended: the best point (Judged), the merit of the last point
+    verified by its insertion after each iteration (never rising), the iterations run,
+    status ("converged", "stalled", "max_iterations", "time_limit"), the number of
+    insertions it cost and of trial steps refused on their followed equilibria alone."""
+
+    best: Judged
+    history: tuple[float, ...]
+    iterations: int
+    status: str
+    insertions: int
+    screened: int = 0
+
+
+class _Problem:
+    def __init__(
+        self,
+        tentacle: Tentacle,
+        environment: Environment,
+        desired: DesiredPath,
+        source: Coils,
+        *,
+        max_field_t: float,
+        obstacles: tuple,
+        min_clearance: float,
+    ) -> None:
+        self.tentacle, self.environment, self.desired = tentacle, environment, desired
+        self.source, self.max_field_t = source, max_field_t
+        self.obstacles, self.min_clearance = tuple(obstacles), min_clearance
+        from .spatial import SpatialEnvironment
+
+        self.dim = 3 if isinstance(environment, SpatialEnvironment) else 2
+        self.n = tentacle.n_segments
+        self.L = tentacle.links_per_segment
+        self.C = source.n_coils
+        self.norm = tentacle.segment_length * math.sqrt(self.L)
+        self.dl = tentacle.segment_length
+        pts = desired.points
+        self.want = [
+            0.5 * (pts[: k * self.L] + pts[1 : k * self.L + 1]) for k in range(1, self.n + 1)
+        ]
+        self.insertions = 0
+
+    def violation(self, shapes) -> float:
+        from .path import obstacle_clearances
+
+        if not self.obstacles:
+            return 0.0
+        total = 0.0
+        for s in shapes:
+            c = obstacle_clearances(s.points, self.tentacle.radius, self.obstacles)
+            total += float(np.sum(np.maximum(0.0, self.min_clearance + CLEARANCE_BUFFER - c)))
+        return total / self.dl
+
+
+def judge(
+    prob: _Problem, mu: FloatArray, commands: FloatArray, w_c: float, deadline: float | None
+) -> Judged:
+    """The exact insertion of (mu, commands) in the source's field and its assessment.
+    Raises errors.OutOfTime when ``deadline`` cuts the insertion."""
+    from .assessment import assess
+    from .forward import insert
+    from .metrics import compute_metrics
+
+    ins = insert(
+        prob.tentacle,
+        prob.environment,
+        mu,
+        commands,
+        prob.obstacles,
+        min_clearance=prob.min_clearance,
+        source=prob.source,
+        deadline=deadline,
+    )
+    prob.insertions += 1
+    metrics = compute_metrics(ins.shapes, prob.desired, prob.tentacle, 0.0)
+    a = assess(
+        ins.shapes,
+        strongest_link_fields(ins.shapes),
+        metrics,
+        max_field=prob.max_field_t,
+        min_clearance=prob.min_clearance,
+        has_obstacles=bool(prob.obstacles),
+        radius=prob.tentacle.radius,
+    )
+    e2 = 0.0
+    for s, w in zip(ins.shapes, prob.want, strict=True):
+        e2 += float(np.sum((s.centres - w) ** 2))
+    e2 /= prob.norm**2
+    v = prob.violation(ins.shapes)
+    return Judged(
+        mu=np.array(mu, dtype=np.float64),
+        commands=np.array(commands, dtype=np.float64),
+        insertion=ins,
+        metrics=metrics,
+        assessment=a,
+        merit=e2 + w_c * v,
+        sq_error=e2,
+        violation=v,
+        states=tuple(ins.states),
+    )
+
+
+def _clearance_weight(sq_error: float) -> float:
+    """scp.clearance_weight's rule: ten times ||r|| with a floor."""
+    return 10.0 * math.sqrt(max(sq_error, 0.0)) + 1e-3
+
+
+def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
+    """Per step: (e_k (2N,) scaled, J_k (2N, n_free + C) scaled, A (N, 3, C) at the reached
+    centres, clearance rows G (rows, n_free + C), g (rows,), d theta / dz (N, n_free + C),
+    (margin, d margin / dz or None), `_ramp_row`) with None for J, G, g and d theta where
+    the step's equilibrium has no usable sensitivity (unstable, singular); the margin's
+    gradient only for steps whose margin is below MARGIN_WATCH. z: the free moments' angles
+    [rad] and the step's currents / I_scale."""
+    if prob.dim == 3:
+        return _linearize_spatial(prob, pt, free)
+    out = []
+    mu = pt.mu
+    tang = perp(mu)  # d mu_s / d alpha_s
+    I_scale = prob.source.max_current_a or 10.0
+    for k, st in enumerate(pt.states):
+        chain: Chain = st.chain
+        eq = st.equilibrium
+        theta = eq.theta
+        N = chain.n_links
+        _, M, A = planar_load_tensor(chain, theta, prob.source, prob.n)  # (N, n, 2, C)
+        I_k = pt.commands[k]
+        dg_dI = np.einsum("isac,sa->ic", M, mu) * I_scale
+        dg_dalpha = np.einsum("isac,c,sa->is", M, I_k, tang)[:, free]
+        X = np.column_stack([dg_dalpha, dg_dI])
+        dth = eq.hessian.solve(-X) if st.margin > 0 else None
+        d, p = chain.kinematics(theta)
+        centres = p[:-1] + 0.5 * chain.h[:, None] * d
+        e = (centres - prob.want[k]).ravel() / prob.norm
+        if dth is None or not np.all(np.isfinite(dth)):
+            out.append((e, None, A, None, None, None, (st.margin, None), None))
+            continue
+        W = _lever_weights(chain.h, np.arange(N))
+        dc_dth = (W[:, None, :] * perp(d).T[None]).reshape(2 * N, N)
+        J = dc_dth @ dth / prob.norm
+        G = g = None
+        if prob.obstacles:
+            col = chain.h[:, None] * perp(d)  # (N, 2): d(h_l d_l)/d theta_l
+            pairs = nearest_pairs(p, prob.tentacle.radius, prob.obstacles, CLEARANCE_ROWS)
+            G = np.zeros((len(pairs), X.shape[1]))
+            g = np.zeros(len(pairs))
+            for i, pair in enumerate(pairs):
+                w = np.zeros(N)
+                w[: pair.link] = 1.0
+                w[pair.link] = pair.t
+                G[i] = pair.normal @ (w[:, None] * col).T @ dth / prob.dl
+                g[i] = (pair.clearance - prob.min_clearance - CLEARANCE_BUFFER) / prob.dl
+        mg = None
+        if st.margin < MARGIN_WATCH:
+            mg = _margin_gradient(prob, chain, theta, mu, I_k, dth, free)
+        ramp = _ramp_row(prob, chain, theta, pt, k, free)
+        out.append((e, J, A, G, g, dth, (st.margin, mg), ramp))
+    return out
+
+
+def _linearize_spatial(prob: _Problem, pt: Judged, free: np.ndarray):
+    """`_linearize` in 3-D: the field load's link-local gradient (fieldload.SpatialFieldLoad,
+    linear in the currents and in the moments) per unit current and per tangent move of each
+    free moment, the reached equilibrium's sensitivity d delta / dz = -H^-1 dg/dz (H the
+    dense link-local Hessian with the field's curvature), the centres through dc_j /
+    d delta_i = -w_ji h_i R_i [e_ins]x, and the clearance rows; no margin or ramp rows (the
+    insertion judges stability)."""
+    from .fieldload import SpatialFieldLoad
+    from .spatial import hat
+
+    out = []
+    mu = pt.mu
+    T = _tangents(mu)  # (n, 3, 2)
+    I_scale = prob.source.max_current_a or 10.0
+    e_hat = hat(prob.environment.e_ins)  # type: ignore[attr-defined]
+    C = prob.C
+    for k, st in enumerate(pt.states):
+        chain, eq = st.chain, st.equilibrium
+        R = eq.R
+        N = chain.n_links
+        I_k = pt.commands[k]
+        cols = []
+        for s in np.flatnonzero(free):
+            for t in range(2):
+                unit = np.zeros_like(mu)
+                unit[s] = T[s, :, t]
+                cols.append(SpatialFieldLoad(chain, unit, prob.source, I_k).evaluate(
+                    R, hessian=False)[1].ravel())
+        for c in range(C):
+            cols.append(I_scale * SpatialFieldLoad(chain, mu, prob.source, np.eye(C)[c]).evaluate(
+                R, hessian=False)[1].ravel())
+        X = np.column_stack(cols)
+        dth = eq.hessian.solve(-X) if st.margin > 0 else None
+        d, p = chain.kinematics(R)
+        centres = p[:-1] + 0.5 * chain.h[:, None] * d
+        A = st_field(prob, centres)
+        e = (centres - prob.want[k]).ravel() / prob.norm
+        if dth is None or not np.all(np.isfinite(dth)):
+            out.append((e, None, A, None, None, None, (st.margin, None), None))
+            continue
+        col = -chain.h[:, None, None] * (R @ e_hat)  # (N, 3, 3): d(h_i d_i)/d delta_i
+        tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+        dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None]  # (j, xyz, i, a)
+        J = dc.reshape(3 * N, 3 * N) @ dth / prob.norm
+        G = g = None
+        if prob.obstacles:
+            pairs = nearest_pairs(p, prob.tentacle.radius, prob.obstacles, CLEARANCE_ROWS)
+            G = np.zeros((len(pairs), X.shape[1]))
+            g = np.zeros(len(pairs))
+            for i, pair in enumerate(pairs):
+                w = np.zeros(N)
+                w[: pair.link] = 1.0
+                w[pair.link] = pair.t
+                dP = (w[:, None, None] * col).transpose(1, 0, 2).reshape(3, -1)
+                G[i] = pair.normal @ dP @ dth / prob.dl
+                g[i] = (pair.clearance - prob.min_clearance - CLEARANCE_BUFFER) / prob.dl
+        out.append((e, J, A, G, g, None, (st.margin, None), None))
+    return out
+
+
+def _margin_gradient(
+    prob: _Problem,
+    chain: Chain,
+    theta: FloatArray,
+    mu: FloatArray,
+    current: FloatArray,
+    dth: FloatArray,
+    free: np.ndarray,
+    eps: float = 1e-4,
+    current_columns: FloatArray | None = None,
+) -> FloatArray:
+    """d margin / dz of an equilibrium theta of ``chain`` at (mu, current): the total
+    derivative of its stability margin (chain.Chain.stability: the smallest generalised
+    eigenvalue of the joint-space Hessian against the joint stiffnesses, the field's
+    curvature included), the shape following the design through d theta / dz (N, n_free +
+    m), by central differences. z: the free moments' angles [rad], then m current columns,
+    column i moving the current by ``current_columns[i]`` [A] (default: I_scale times each
+    coil in turn, m = C)."""
+    from .fieldload import planar_load
+
+    I_scale = prob.source.max_current_a or 10.0
+    idx = np.flatnonzero(free)
+    cols = I_scale * np.eye(prob.C) if current_columns is None else current_columns
+
+    def margin_at(th: FloatArray, m: FloatArray, cur: FloatArray) -> float:
+        load = planar_load(chain, m, prob.source, cur)
+        H = chain.evaluate(th, *chain.loads(m, np.zeros(2)), load)[2]
+        return chain.stability(H)[0]
+
+    out = np.zeros(dth.shape[1])
+    for i in range(dth.shape[1]):
+        vals = []
+        for sgn in (1.0, -1.0):
+            a = np.zeros(len(mu))
+            cur = np.array(current, dtype=np.float64)
+            if i < len(idx):
+                a[idx[i]] = sgn * eps  # planar: one angle per free moment
+            else:
+                cur = cur + sgn * eps * cols[i - len(idx)]
+            vals.append(margin_at(theta + sgn * eps * dth[:, i], _rotate(mu, a), cur))
+        out[i] = (vals[0] - vals[1]) / (2 * eps)
+    return out
+
+
+def _ramp_row(
+    prob: _Problem, chain: Chain, theta: FloatArray, pt: Judged, k: int, free: np.ndarray
+) -> tuple[float, FloatArray, FloatArray | None] | None:
+    """The stability of step k's ramp (step k's chain from the previous step's currents to
+    its own, linearly; before step 1 the coils are off), where an insertion whose endpoints
+    are stable can still snap: the ramp is followed back from the reached equilibrium at
+    RAMP_SAMPLES shares s, and at the least stable one (margin below MARGIN_WATCH) the row
+    (margin, its gradient on (angles, dI_k / I_scale), on dI_{k-1} / I_scale or None for
+    step 1); None when every sample is stable enough or the path is lost."""
+    from .fieldload import planar_equilibrium
+    from .forward import DEFAULT_OPTIONS
+
+    I_k = pt.commands[k]
+    I_prev = pt.commands[k - 1] if k > 0 else np.zeros_like(I_k)
+    worst = None
+
+    def sample(shares: FloatArray, th: FloatArray) -> None:
+        nonlocal worst
+        for s in shares:
+            cur = I_prev + s * (I_k - I_prev)
+            eq = planar_equilibrium(chain, th, pt.mu, prob.source, cur, DEFAULT_OPTIONS.newton)
+            if not (eq.converged and eq.positive_definite):
+                return
+            th = eq.theta
+            margin = chain.stability(eq.hessian)[0]
+            if worst is None or margin < worst[0]:
+                worst = (margin, float(s), eq)
+
+    h = 1.0 / (RAMP_SAMPLES + 1)
+    sample(np.linspace(1.0, 0.0, RAMP_SAMPLES + 2)[1:-1], theta)
+    if worst is None or worst[0] >= MARGIN_WATCH:
+        return None
+    # the dip is sharp near a fold (S-curve step 1: 0.016 at s = 0.85 between samples
+    # of 0.04): refined around the worst sample, followed from it
+    s0, eq0 = worst[1], worst[2]
+    sample(np.clip(s0 + h * np.linspace(0.125, 0.5, 4), 0.0, 1.0), eq0.theta)
+    sample(np.clip(s0 - h * np.linspace(0.125, 0.5, 4), 0.0, 1.0), eq0.theta)
+    margin, s, eq = worst
+    I_mid = I_prev + s * (I_k - I_prev)
+    I_scale = prob.source.max_current_a or 10.0
+    _, M, _ = planar_load_tensor(chain, eq.theta, prob.source, prob.n)
+    mu = pt.mu
+    dg_dI = np.einsum("isac,sa->ic", M, mu) * I_scale
+    dg_dalpha = np.einsum("isac,c,sa->is", M, I_mid, perp(mu))[:, free]
+    blocks = [dg_dalpha, s * dg_dI] + ([(1.0 - s) * dg_dI] if k > 0 else [])
+    dth = eq.hessian.solve(-np.column_stack(blocks))
+    if dth is None or not np.all(np.isfinite(dth)):
+        return None
+    C = prob.C
+    cols = [s * I_scale * np.eye(C)] + ([(1.0 - s) * I_scale * np.eye(C)] if k > 0 else [])
+    g = _margin_gradient(
+        prob, chain, eq.theta, mu, I_mid, dth, free, current_columns=np.vstack(cols)
+    )
+    nf = int(free.sum())
+    return margin, g[: nf + C], (g[nf + C :] if k > 0 else None)
+
+
+def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatArray, w_c: float):
+    """The convex step (module docstring): (d_alpha (n_free,) [rad], dI (n, C) [A],
+    predicted merit decrease) or None when the solver found none."""
+    nf, C, n = int(free.sum()) * (prob.dim - 1), prob.C, prob.n
+    I_scale = prob.source.max_current_a or 10.0
+    da = cp.Variable(nf) if nf else None
+    dI = cp.Variable((n, C))
+    terms, cons, slack = [], [], []
+    if da is not None:
+        cons.append(cp.norm(da, "inf") <= radii[0])
+    cons.append(cp.abs(dI) <= np.repeat(np.asarray(radii[1:])[:, None], C, axis=1))
+    for k, (e, J, A, G, g, _, (margin, mg), ramp) in enumerate(lin):
+        I_new = pt.commands[k] + I_scale * dI[k]
+        cons += _limit_constraints(prob.source, I_new)
+        # every link's field cone in one constraint (rows of A stacked: one cvxpy atom)
+        B_links = cp.reshape(A.reshape(-1, C) @ I_new, (len(A), 3), order="C")
+        cons.append(cp.norm(B_links, 2, axis=1) <= prob.max_field_t)
+        if J is None:  # no model of this step: its currents stay
+            cons.append(dI[k] == 0)
+            terms.append(cp.sum_squares(e))
+            continue
+        z = cp.hstack([da, dI[k]]) if da is not None else dI[k]
+        terms.append(cp.sum_squares(e + J @ z))
+        if mg is not None:
+            # the linearised margin may not fall below the target (nor below where it is):
+            # the optimum of a near-snapping path lies on this boundary, and without it the
+            # SCP crawls along it by rejected steps
+            cons.append(margin + mg @ z >= min(MARGIN_TARGET, margin))
+        if ramp is not None:
+            m_mid, g_own, g_prev = ramp
+            expr = m_mid + g_own @ z
+            if g_prev is not None:
+                expr = expr + g_prev @ dI[k - 1]
+            cons.append(expr >= min(MARGIN_TARGET, m_mid))
+        if G is not None and len(G):
+            xi = cp.Variable(len(G), nonneg=True)
+            cons.append(g + G @ z + xi >= 0)
+            slack.append((xi, g))
+    model = sum(terms)
+    objective = model + w_c * sum(cp.sum(xi) for xi, _ in slack) if slack else model
+    reg = 1e-8 * (cp.sum_squares(dI) + (cp.sum_squares(da) if da is not None else 0.0))
+    scale = max(pt.merit, 1e-12)
+    problem = cp.Problem(cp.Minimize((objective + reg) / scale), cons)
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.SolverError:
+        return None
+    if dI.value is None or problem.status not in ("optimal", "optimal_inaccurate"):
+        return None
+    zero = sum(float(np.sum(item[0] ** 2)) for item in lin) + w_c * sum(
+        float(np.sum(np.maximum(0.0, -g))) for _, g in slack
+    )
+    predicted = zero - (float(objective.value) if objective.value is not None else zero)
+    a = np.zeros((n, prob.dim - 1))
+    if da is not None and da.value is not None:
+        a[free] = np.asarray(da.value).reshape(-1, prob.dim - 1)
+    return a, I_scale * np.asarray(dI.value), predicted
+
+
+def _rotate(mu: FloatArray, alpha: FloatArray) -> FloatArray:
+    """The moments turned by ``alpha``, keeping every |mu_s|: in the plane alpha (n,) or
+    (n, 1) [rad] the rotation angles; in 3-D alpha (n, 2) [rad] the steps along the two
+    tangent directions of `_tangents` (a retraction onto the sphere |mu_s|: its derivative
+    at alpha = 0 is those tangents)."""
+    alpha = np.asarray(alpha, dtype=np.float64)
+    if mu.shape[1] == 2:
+        a = alpha.reshape(len(mu))
+        c, s = np.cos(a), np.sin(a)
+        return np.stack([c * mu[:, 0] - s * mu[:, 1], s * mu[:, 0] + c * mu[:, 1]], -1)
+    T = _tangents(mu)  # (n, 3, 2)
+    moved = mu + np.einsum("sat,st->sa", T, alpha.reshape(len(mu), 2))
+    nrm = np.linalg.norm(mu, axis=1, keepdims=True)
+    return moved * nrm / np.maximum(np.linalg.norm(moved, axis=1, keepdims=True), 1e-300)
+
+
+def _tangents(mu: FloatArray) -> FloatArray:
+    """d mu_s / d alpha_s: (n, 2, 1) in the plane (perp(mu_s)); (n, 3, 2) in 3-D, two
+    orthogonal tangents of length |mu_s| (scp's end-game basis)."""
+    from .scp import _tangent_basis
+
+    if mu.shape[1] == 2:
+        return perp(mu)[:, :, None]
+    return np.stack([_tangent_basis(m) for m in mu])
+
+
+def _clip_limits(source: Coils, commands: FloatArray) -> FloatArray:
+    """The currents pulled inside the box (the subproblem's solution keeps it to its
+    tolerance only; the assessment and the limits test the returned commands exactly)."""
+    lim = source.max_current_a
+    return np.clip(commands, -lim, lim) if lim else commands
+
+
+def reached_scp(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: Coils,
+    mu0: FloatArray,
+    commands0: FloatArray,
+    *,
+    max_field_t: float,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    fixed_magnetization: bool = False,
+    max_iterations: int = 20,
+    options: SCPOptions | None = None,
+    deadline: float | None = None,
+    start: Judged | None = None,
+) -> ReachedOutcome:
+    """The reached-shape SCP over (mu, I) from (mu0, commands0) (module docstring).
+
+    ``fixed_magnetization``: only the currents move. ``deadline`` (a time.perf_counter()
+    instant): no iteration starts after it and an insertion it cuts is rejected; the best
+    point judged is returned (status "time_limit"). ``start``: the start's judgement when
+    the caller has it (it must be of mu0, commands0). Planar and 3-D (in 3-D without the
+    margin and ramp rows and without the followed-equilibria screening)."""
+    opts = options if options is not None else SCPOptions()
+    prob = _Problem(
+        tentacle,
+        environment,
+        desired,
+        source,
+        max_field_t=max_field_t,
+        obstacles=obstacles,
+        min_clearance=min_clearance,
+    )
+    n = tentacle.n_segments
+    free = np.zeros(n, dtype=bool) if fixed_magnetization else np.ones(n, dtype=bool)
+    cur = start if start is not None else judge(prob, mu0, commands0, 0.0, deadline)
+    w_c = _clearance_weight(cur.sq_error) if obstacles else 0.0
+    cur = _rejudged(cur, w_c)
+    history = [cur.merit]
+    screened_out = 0
+    verified, pending = cur, 0  # the last point judged by its insertion; accepted since
+    # trust radii (scaled): R[0] the moments' angles [rad], R[1 + k] step k's currents
+    # [I / I_scale]; one per step, since a step near its fold (the S-curve's second) has a
+    # far shorter linear range than the others, and one shared radius made them all crawl
+    R = np.full(n + 1, opts.initial_radius)
+    status, it = "max_iterations", 0
+    lin = None
+    accepted_merits = [cur.merit]
+    while it < max_iterations:
+        if deadline is not None and time.perf_counter() >= deadline:
+            status = "time_limit"
+            break
+        if cur.merit <= opts.tol_merit:
+            status = "converged"
+            break
+        if float(R.max()) < opts.min_radius:
+            status = "stalled"
+            break
+        it += 1
+        if lin is None:
+            lin = _linearize(prob, cur, free)
+        step = _subproblem(prob, cur, lin, free, R, w_c)
+        if step is None:
+            R *= 0.25
+            history.append(verified.merit)
+            continue
+        da, dI, predicted = step
+        if predicted <= opts.tol_decrease * cur.merit:
+            status = "converged"
+            break
+        trial_cmds = _clip_limits(source, cur.commands + dI)
+        mu_trial = _rotate(cur.mu, da)
+        sizes = _step_sizes(da, dI, source)
+        screened = _screen(prob, cur, lin, free, mu_trial, trial_cmds, da, w_c)
+        refused = screened is not None and (
+            (cur.merit - screened[0].merit) / predicted <= opts.accept_ratio
+        )
+        if refused:
+            # the equilibria followed from the linearisation already refuse the step: no
+            # insertion; the steps whose equilibria moved furthest from their prediction
+            # (the linearisation's worst) get the smaller radius
+            dev = screened[1]
+            worst = dev >= 0.5 * dev.max()
+            R[1:][worst] = 0.25 * np.minimum(R[1:][worst], np.maximum(sizes[1:][worst], 1e-12))
+            R[0] = 0.5 * min(R[0], max(sizes[0], 1e-12))  # type: ignore[index]
+            history.append(verified.merit)
+            screened_out += 1
+            continue
+        provisional = (
+            screened is not None
+            and pending < VERIFY_EVERY - 1
+            and (screened[0].admissible or not verified.admissible)
+        )
+        if provisional:
+            trial = screened[0]  # type: ignore[index]
+        else:
+            try:
+                trial = judge(prob, mu_trial, trial_cmds, w_c, deadline)
+            except OutOfTime:  # a trial the deadline cut is never kept
+                status = "time_limit"
+                history.append(verified.merit)
+                break
+        ratio = (cur.merit - trial.merit) / predicted
+        ok = (
+            ratio > opts.accept_ratio
+            and (provisional or all(s.converged for s in trial.insertion.shapes))  # type: ignore[attr-defined]
+            and (trial.admissible or not verified.admissible)
+        )
+        _log.debug(
+            "reached SCP it %d radii %s predicted %.3g actual %.3g admissible %s rms %.4g mm "
+            "%s",
+            it, np.array2string(R, precision=3), predicted, cur.merit - trial.merit,
+            trial.admissible, 1e3 * trial.rms,
+            "followed" if provisional else "snapped " + str(
+                [s.step for s in trial.insertion.shapes if s.snap_through]  # type: ignore[attr-defined]
+            ),
+        )
+        if not ok or ratio < opts.shrink_ratio:
+            R = 0.25 * np.minimum(R, np.maximum(sizes, 1e-12))
+        elif ratio > opts.expand_ratio:
+            at_boundary = sizes >= 0.99 * R
+            R[at_boundary] = np.minimum(2.0 * R[at_boundary], opts.max_radius)
+        if not ok and not cur.verified:
+            # the insertion refused a step from a provisional point: is that point itself
+            # what its followed equilibria said?
+            cur, lin, pending = _verify(prob, cur, verified, w_c, deadline), None, 0
+            verified = cur
+            history.append(verified.merit)
+            continue
+        if ok:
+            cur, lin = trial, None
+            if trial.verified:
+                verified, pending = trial, 0
+            else:
+                pending += 1
+            accepted_merits.append(cur.merit)
+            w = opts.progress_window
+            crawl = 0.0
+            if len(accepted_merits) > w:  # scp's no-progress rule over the last w steps
+                crawl = (1 - opts.tol_progress) * accepted_merits[-1 - w]
+            if cur.merit >= crawl > 0:
+                history.append(verified.merit)
+                status = "converged"
+                break
+        history.append(verified.merit)
+    if not cur.verified:
+        cur = _verify(prob, cur, verified, w_c, deadline)
+        if cur.merit < history[-1]:
+            history.append(cur.merit)  # the provisional point the run ended on, verified
+    return ReachedOutcome(
+        best=cur,
+        history=tuple(history),
+        iterations=it,
+        status=status,
+        insertions=prob.insertions,
+        screened=screened_out,
+    )
+
+
+def _verify(
+    prob: _Problem, pt: Judged, fallback: Judged, w_c: float, deadline: float | None
+) -> Judged:
+    """A provisional point judged by its exact insertion: kept when it is admissible (or
+    the fallback is not) and at least as good as ``fallback`` (the last verified point),
+    else the fallback."""
+    try:
+        exact = judge(prob, pt.mu, pt.commands, w_c, deadline)
+    except OutOfTime:
+        return fallback
+    good = all(s.converged for s in exact.insertion.shapes)  # type: ignore[attr-defined]
+    if good and (exact.admissible or not fallback.admissible) and exact.merit <= fallback.merit:
+        return exact
+    return fallback
+
+
+def _step_sizes(da: FloatArray, dI: FloatArray, source: Coils) -> FloatArray:
+    """The step's scaled inf-norms, as the trust radii: (angles, step 1's currents, ...)."""
+    return np.concatenate(
+        [[float(np.max(np.abs(da), initial=0.0))],
+         np.max(np.abs(dI), axis=1) / (source.max_current_a or 10.0)]
+    )
+
+
+def _screen(
+    prob: _Problem,
+    cur: Judged,
+    lin,
+    free: np.ndarray,
+    mu: FloatArray,
+    commands: FloatArray,
+    da: FloatArray,
+    w_c: float,
+) -> tuple[Judged, FloatArray] | None:
+    """(The trial point judged provisionally, each step's |theta - prediction|_inf [rad])
+    from each step's equilibrium followed by Newton from the linearised prediction ``theta +
+    dtheta/dz z`` (as residuals.ReachedShapeResidual predicts), or None where a step has no
+    model or its corrector fails. A followed equilibrium is the insertion's unless the
+    insertion's push or ramp snaps on the way: a provisional point is verified by the
+    insertion before it can be returned (`reached_scp`)."""
+    from .fieldload import planar_equilibrium
+    from .forward import DEFAULT_OPTIONS
+    from .path import obstacle_clearances
+
+    if prob.dim == 3:
+        return None  # 3-D: every trial is judged by its insertion
+    I_scale = prob.source.max_current_a or 10.0
+    opts = DEFAULT_OPTIONS
+    e2, v = 0.0, 0.0
+    dev = np.zeros(len(lin))
+    followed = []
+    ok = True
+    tol = opts.stability_tol
+    for k, (st, item) in enumerate(zip(cur.states, lin, strict=True)):
+        dth = item[5]
+        if dth is None:
+            return None
+        z = np.concatenate([da[free].ravel(), (commands[k] - cur.commands[k]) / I_scale])
+        pred = st.equilibrium.theta + dth @ z
+        eq = planar_equilibrium(st.chain, pred, mu, prob.source, commands[k], opts.newton)
+        if not (eq.converged and eq.positive_definite):
+            return None
+        dev[k] = float(np.max(np.abs(eq.theta - pred)))
+        d, p = st.chain.kinematics(eq.theta)
+        centres = p[:-1] + 0.5 * st.chain.h[:, None] * d
+        e2 += float(np.sum((centres - prob.want[k]) ** 2))
+        margin = st.chain.stability(eq.hessian)[0]
+        followed.append(_Followed(st.chain, eq, margin))
+        B = np.einsum("jac,c->ja", st_field(prob, centres), commands[k])
+        ok = ok and margin > tol and float(np.linalg.norm(B, axis=1).max()) <= (
+            prob.max_field_t * (1 + 1e-9)
+        )
+        if prob.obstacles:
+            c = obstacle_clearances(p, prob.tentacle.radius, prob.obstacles)
+            v += float(np.sum(np.maximum(0.0, prob.min_clearance + CLEARANCE_BUFFER - c)))
+            ok = ok and float(c.min()) >= prob.min_clearance
+    e2 /= prob.norm**2
+    v /= prob.dl
+    pt = Judged(
+        mu=mu,
+        commands=commands,
+        insertion=None,
+        metrics=None,
+        assessment=None,
+        merit=e2 + w_c * v,
+        sq_error=e2,
+        violation=v,
+        states=tuple(followed),
+        verified=False,
+        followed_ok=ok,
+    )
+    return pt, dev
+
+
+@dataclass(slots=True)
+class _Followed:
+    """A followed equilibrium, as forward.StepState carries it (what `_linearize` reads)."""
+
+    chain: Chain
+    equilibrium: object
+    margin: float
+
+
+def st_field(prob: _Problem, centres: FloatArray) -> FloatArray:
+    """The per-ampere field (N, 3, C) [T/A] at link centres (planar ones in z = 0)."""
+    from .commands import _per_command
+
+    if centres.shape[1] == 2:
+        centres = np.column_stack([centres, np.zeros(len(centres))])
+    return _per_command(prob.source, centres)[0]
+
+
+def _rejudged(pt: Judged, w_c: float) -> Judged:
+    from dataclasses import replace
+
+    return replace(pt, merit=pt.sq_error + w_c * pt.violation)
+
+
+def torque_phase_currents(
+    model: object,
+    mu: FloatArray,
+    *,
+    max_field_t: float,
+    smoothing: float = 1.0,
+    regularization: float = 1e-6,
+) -> FloatArray:
+    """Per step, the currents that best balance the torques at the desired shape at fixed
+    mu (`commands.CurrentTorqueModel` rows, no stability term: the reached-shape phase
+    judges stability on the insertion), within the source's limits and ``|A(c_j) I_k| <=
+    max_field_t`` at every desired link centre, ``smoothing`` [-] weighing the change from
+    the previous step's currents (scaled by the current limit). Returns (n, C)."""
+    src = model.source  # type: ignore[attr-defined]
+    C, n = model.n_commands, model.n  # type: ignore[attr-defined]
+    scale = getattr(src, "max_current_a", None) or 10.0
+    out = np.zeros((n, C))
+    previous = np.zeros(C)
+    for k in range(1, n + 1):
+        x = cp.Variable(C)
+        J = model.current_jacobian(k, mu) / model.k_ref  # type: ignore[attr-defined]
+        r = model.c[k - 1] / model.k_ref + J @ x  # type: ignore[attr-defined]
+        A = model.A_links[k - 1]  # type: ignore[attr-defined]
+        cons = _limit_constraints(src, x)
+        cons += [cp.norm(A[j] @ x, 2) <= max_field_t for j in range(len(A))]
+        objective = (
+            cp.sum_squares(r)
+            + regularization * cp.sum_squares(x / scale)
+            + smoothing * cp.sum_squares((x - previous) / scale) * float(np.sum(J**2) + 1e-30)
+        )
+        cp.Problem(cp.Minimize(objective), cons).solve(solver=cp.CLARABEL)
+        if x.value is None:
+            raise ProblemError(f"no currents found for step {k}", ("commands",))
+        out[k - 1] = x.value
+        previous = out[k - 1]
+    return out
+
+
+# the torque-phase starts' step-to-step smoothing [-]: without a stability term the
+# unsmoothed currents jump and the ramps snap through (S-curve: 3.1 mm at 0 against 0.71 mm
+# at 10, the realised uniform design 1.35 mm)
+START_SMOOTHING: tuple[float, ...] = (10.0,)
+REACHED_ITERATIONS = 15
+REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
+# shapes hold to about 0.02 on the S-curve, a larger first step is rejected
+
+
+def design_coils_scp(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: Coils,
+    *,
+    max_field_t: float,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    uniform_design: tuple[FloatArray, FloatArray],
+    fixed_magnetization: bool = False,
+    max_iterations: int = REACHED_ITERATIONS,
+    smoothing: tuple[float, ...] = START_SMOOTHING,
+    deadline: float | None = None,
+):
+    """The coil design: starts, each judged by its exact insertion, then the reached-shape
+    SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
+    full-shape RMS). Starts: the uniform design (mu, fields) realised by the coils
+    (`commands.fit_fields`) and the torque-phase currents at its mu for each ``smoothing``
+    (`torque_phase_currents`: a coil set makes gradients, so each segment can see its own
+    field). ``deadline`` (a time.perf_counter() instant): the first start is always judged;
+    no other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
+    insertion of its commands)."""
+    from .commands import CoilDesign, CurrentTorqueModel, fit_fields
+
+    t0 = time.perf_counter()
+    prob = _Problem(
+        tentacle,
+        environment,
+        desired,
+        source,
+        max_field_t=max_field_t,
+        obstacles=obstacles,
+        min_clearance=min_clearance,
+    )
+    model = CurrentTorqueModel(tentacle, environment, desired, source, stability=False)
+    mu_u = np.asarray(uniform_design[0], dtype=np.float64)
+    cut: list[str] = []
+
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
+    starts: list[tuple[str, Judged]] = []
+    cmd_u = fit_fields(model, np.asarray(uniform_design[1]), max_field_t=max_field_t)
+    # the first start is judged whatever the deadline: there is nothing to return without it
+    starts.append(("the uniform design realised", judge(prob, mu_u, cmd_u, 0.0, None)))
+    for i, sm in enumerate(smoothing):
+        try:
+            cmd = None if late() else torque_phase_currents(
+                model, mu_u, max_field_t=max_field_t, smoothing=sm
+            )
+        except ProblemError:  # no torque-phase currents: the other starts remain
+            continue
+        try:
+            if cmd is None:
+                raise OutOfTime("the deadline passed")
+            judged = judge(prob, mu_u, cmd, 0.0, deadline)
+        except OutOfTime:
+            cut.append(f"{len(smoothing) - i} of {len(smoothing)} torque-phase starts not tried")
+            break
+        starts.append((f"torque phase, smoothing {sm:g}", judged))
+    tried = [(label, j.rms, j.admissible) for label, j in starts]
+
+    def rank(j: Judged) -> tuple[bool, float]:
+        return (not j.admissible, j.rms)
+
+    label, best = min(starts, key=lambda s: rank(s[1]))
+    outcome = None
+    if late():
+        cut.append("the reached-shape SCP not run")
+    else:
+        outcome = reached_scp(
+            tentacle,
+            environment,
+            desired,
+            source,
+            best.mu,
+            best.commands,
+            max_field_t=max_field_t,
+            obstacles=obstacles,
+            min_clearance=min_clearance,
+            fixed_magnetization=fixed_magnetization,
+            max_iterations=max_iterations,
+            options=SCPOptions(initial_radius=REACHED_RADIUS),
+            deadline=deadline,
+            start=best,
+        )
+        if outcome.status == "time_limit":
+            cut.append(f"the reached-shape SCP: {outcome.iterations} iterations")
+        if rank(outcome.best) < rank(best):
+            best = outcome.best
+            label = f"{label}, reached-shape SCP"
+            tried.append((label, best.rms, best.admissible))
+    ins = best.insertion
+    shapes = ins.shapes  # type: ignore[attr-defined]
+    rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))
+    return CoilDesign(
+        magnetization=best.mu,
+        commands=best.commands,
+        fields=np.array([s.field_at_links[-1] for s in shapes]),
+        shapes=shapes,
+        metrics=best.metrics,  # type: ignore[arg-type]
+        assessment=best.assessment,  # type: ignore[arg-type]
+        candidates=tuple(tried),
+        selected=label,
+        residual_norm=rn,
+        solve_time_s=time.perf_counter() - t0,
+        timed_out=bool(cut),
+        cut="; ".join(cut),
+    )
