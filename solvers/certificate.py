@@ -35,12 +35,11 @@ docs/solver.md for measured times and the ``auto`` rule (``CERTIFICATE_AUTO_MAX_
 
 from __future__ import annotations
 
+import functools
 import math
 import time
-import warnings
 from dataclasses import dataclass
 
-import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
@@ -61,7 +60,7 @@ CERTIFICATE_AUTO_MAX_SEGMENTS = 4
 class Relaxation:
     """The solved relaxation: ``X`` (1 + 4n, 1 + 4n) in scaled units, its objective
     ``value`` [-] (residual / k_ref), the torque ``scale`` [-] tolerances are taken from, the
-    cvxpy status and the solve time [s] (build and solve)."""
+    solver's status (cvxpy's words) and the solve time [s] (build and solve)."""
 
     X: FloatArray
     value: float
@@ -81,10 +80,13 @@ def _context(problem: DesignProblem) -> Context:
     )
 
 
-def _affine_map(problem: DesignProblem) -> tuple[FloatArray, sp.csr_matrix, float]:
-    """(c [-], A, p): lambda / k_ref = c + A vec(X) (vec column-major, X of side p)."""
-    ctx = _context(problem)
-    torque = TorqueResidual(ctx)
+def _affine_map(
+    problem: DesignProblem, torque: TorqueResidual | None = None
+) -> tuple[FloatArray, sp.csr_matrix, int]:
+    """(c [-], A, p): lambda / k_ref = c + A vec(X) (vec column-major, X of side p).
+    ``torque``: the problem's TorqueResidual (on ``_context(problem)``) if the caller has it."""
+    torque = torque if torque is not None else TorqueResidual(_context(problem))
+    ctx = torque.ctx
     n = ctx.n
     p = 1 + 4 * n
     m = len(torque.c)
@@ -107,62 +109,168 @@ def _affine_map(problem: DesignProblem) -> tuple[FloatArray, sp.csr_matrix, floa
     return torque.c / ctx.k_ref, A, p
 
 
-def torque_scale(problem: DesignProblem) -> float:
+def torque_scale(problem: DesignProblem, torque: TorqueResidual | None = None) -> float:
     """The path's natural torque scale [-] (in units of k_ref): the larger of the torques
     at zero field (gravity and bending at the desired shapes) and one moment in the full
-    field, C B_max / k_ref."""
-    ctx = _context(problem)
-    c = TorqueResidual(ctx).c / ctx.k_ref
+    field, C B_max / k_ref. ``torque`` as for ``_affine_map``."""
+    torque = torque if torque is not None else TorqueResidual(_context(problem))
+    ctx = torque.ctx
+    c = torque.c / ctx.k_ref
     return max(float(np.linalg.norm(c)), ctx.C * ctx.max_field / ctx.k_ref)
 
 
-def solve_relaxation(problem: DesignProblem, *, fix_gauge: bool = True) -> Relaxation:
-    """Solve the Shor relaxation of the paper's objective (module docstring) by Clarabel.
+# Clarabel's status -> the status word a certificate reports (cvxpy's words, which the
+# certificate reported when it was solved through cvxpy)
+_STATUS_WORDS = {
+    "Solved": "optimal",
+    "AlmostSolved": "optimal_inaccurate",
+    "PrimalInfeasible": "infeasible",
+    "AlmostPrimalInfeasible": "infeasible_inaccurate",
+    "DualInfeasible": "unbounded",
+    "AlmostDualInfeasible": "unbounded_inaccurate",
+    "MaxIterations": "user_limit",
+    "MaxTime": "user_limit",
+}
+SOLVER_ERROR = "solver_error"  # NumericalError, InsufficientProgress, ...: nothing usable
+OPTIMAL = "optimal"
+
+
+@functools.lru_cache(maxsize=16)
+def _svec_layout(p: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Clarabel's svec of a symmetric (p, p) matrix: (index (p, p) of X_ij in svec, the scale
+    (X_ij = scale * svec_k: 1 on the diagonal, 1/sqrt 2 off it), and the rows and columns
+    (iu <= ju) of svec's entries: the upper triangle by columns)."""
+    iu, ju = np.triu_indices(p)
+    order = np.lexsort((iu, ju))  # by column, then row
+    iu, ju = iu[order], ju[order]
+    index = np.empty((p, p), dtype=np.int64)
+    index[iu, ju] = np.arange(iu.size)
+    index[ju, iu] = np.arange(iu.size)
+    scale = np.where(iu == ju, 1.0, 1.0 / math.sqrt(2.0))
+    for arr in (index, scale, iu, ju):
+        arr.flags.writeable = False
+    return index, scale, iu, ju
+
+
+def solve_lifted(
+    problem: DesignProblem,
+    *,
+    tolerance: float | None = None,
+    fix_gauge: bool = True,
+    affine: tuple[FloatArray, sp.csr_matrix, int] | None = None,
+) -> tuple[FloatArray, float, str]:
+    """The relaxation (module docstring) posed to Clarabel directly: (X (1 + 4n, 1 + 4n) in
+    scaled units, its objective [-], the status word). ``tolerance`` sets Clarabel's gap and
+    feasibility tolerances (None: its defaults, 1e-8); ``affine``: ``_affine_map(problem)``
+    if the caller has it.
+
+    Why not cvxpy: its canonicalisation costs several times the solve (at n = 4, 95 of the
+    120 ms a certificate took); the program is small and fixed, so it is written out here.
+
+    Variables: t and svec(X) (Clarabel's PSD triangle: upper triangle by columns,
+    off-diagonal entries times sqrt 2); minimise t subject to (t, c + A vec X) in the
+    second-order cone, X_00 = 1, the unit moment traces and the gauge (zero cone), the field
+    bounds (non-negative cone) and svec(X) in the PSD triangle cone.
+
+    Raises ``SubproblemSolveError`` when Clarabel raises; every end is returned with its
+    status (``SOLVER_ERROR`` for a numerical failure; the caller judges it)."""
+    import clarabel
+
+    from .errors import SubproblemSolveError
+
+    n = problem.tentacle.n_segments
+    c, A, p = affine if affine is not None else _affine_map(problem)
+    index, scale, iu, ju = _svec_layout(p)
+    nv = iu.size
+    u0, v0 = 1, 1 + 2 * n
+    ua = u0 + 2 * np.arange(n)  # first entry of each moment block
+    va = v0 + 2 * np.arange(n)  # ... of each field block
+    # rows as (row, i, j, weight) of sum w X_ij: equalities (X_00, the unit moment traces,
+    # the gauge), then inequalities (the field traces, the field changes)
+    terms = [(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64), np.ones(1))]
+    rhs = [np.ones(1)]
+    nr = 1
+
+    def block(first: FloatArray, pairs: list[tuple[FloatArray, FloatArray, float]],
+              value: float | FloatArray) -> None:
+        nonlocal nr
+        r = nr + np.arange(len(first))
+        for i, j, w in pairs:
+            terms.append((r, i, j, np.full(len(first), w)))
+        rhs.append(np.broadcast_to(np.asarray(value, dtype=np.float64), (len(first),)))
+        nr += len(first)
+
+    block(ua, [(ua, ua, 1.0), (ua + 1, ua + 1, 1.0)], 1.0)
+    if fix_gauge:
+        e = problem.environment.e_ins
+        zero = np.zeros(2, np.int64)
+        block(zero, [(zero, np.array([u0, u0 + 1]), 1.0)], np.asarray(e, dtype=np.float64))
+    n_eq = nr
+    block(va, [(va, va, 1.0), (va + 1, va + 1, 1.0)], 1.0)
+    if problem.max_field_change is not None and n > 1:
+        bound = (problem.max_field_change / problem.max_field) ** 2
+        a1, b1 = va[1:], va[:-1]
+        block(a1, [(a1, a1, 1.0), (a1 + 1, a1 + 1, 1.0), (b1, b1, 1.0), (b1 + 1, b1 + 1, 1.0),
+                   (a1, b1, -2.0), (a1 + 1, b1 + 1, -2.0)], bound)
+    n_ineq = nr - n_eq
+    rr, ii, jj, ww = (np.concatenate(t) for t in zip(*terms, strict=True))
+    kk = index[ii, jj]
+    head = sp.csr_matrix((ww * scale[kk], (rr, 1 + kk)), shape=(nr, 1 + nv))
+    # A vec(X) (vec by columns) as a map of svec(X)
+    Acoo = A.tocoo()
+    k = index[Acoo.col % p, Acoo.col // p]
+    lifted = sp.csr_matrix((Acoo.data * scale[k], (Acoo.row, 1 + k)), shape=(A.shape[0], 1 + nv))
+    t_row = sp.csr_matrix(([-1.0], ([0], [0])), shape=(1, 1 + nv))
+    psd = sp.csr_matrix((-np.ones(nv), (np.arange(nv), 1 + np.arange(nv))), shape=(nv, 1 + nv))
+    Aall = sp.vstack([head, t_row, -lifted, psd], format="csc")
+    b = np.concatenate([*rhs, [0.0], c, np.zeros(nv)])
+    q = np.zeros(1 + nv)
+    q[0] = 1.0
+    cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_ineq),
+             clarabel.SecondOrderConeT(1 + len(c)), clarabel.PSDTriangleConeT(p)]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    if tolerance is not None:
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
+    try:
+        sol = clarabel.DefaultSolver(sp.csc_matrix((1 + nv, 1 + nv)), q, Aall, b, cones,
+                                     settings).solve()
+    except Exception as exc:  # a crash of the solver: no point to judge
+        raise SubproblemSolveError(f"the certificate's relaxation failed: {exc}") from exc
+    status = str(getattr(sol, "status", "Solved")).split(".")[-1]
+    word = _STATUS_WORDS.get(status, SOLVER_ERROR)
+    x = np.asarray(sol.x, dtype=np.float64)
+    if x.size != 1 + nv:
+        raise SubproblemSolveError("the certificate's relaxation returned no solution")
+    X = np.empty((p, p))
+    X[iu, ju] = x[1:] * scale
+    X[ju, iu] = x[1:] * scale
+    return X, float(x[0]), word
+
+
+def solve_relaxation(
+    problem: DesignProblem, *, fix_gauge: bool = True, torque: TorqueResidual | None = None
+) -> Relaxation:
+    """Solve the Shor relaxation of the paper's objective (module docstring) by Clarabel, at
+    its default tolerances (1e-8).
 
     Raises ``SubproblemSolveError`` if Clarabel fails outright; an inaccurate solve is
     returned with its status (the caller claims nothing from it)."""
     from .errors import SubproblemSolveError
 
     t0 = time.perf_counter()
-    n = problem.tentacle.n_segments
-    c, A, p = _affine_map(problem)
-    X = cp.Variable((p, p), PSD=True)
-    lam = c + A @ cp.vec(X, order="F")
-    u0, v0 = 1, 1 + 2 * n
-    cons = [X[0, 0] == 1]
-    for s in range(n):
-        a = u0 + 2 * s
-        cons.append(X[a, a] + X[a + 1, a + 1] == 1)
-    for k in range(n):
-        a = v0 + 2 * k
-        cons.append(X[a, a] + X[a + 1, a + 1] <= 1)
-    if problem.max_field_change is not None:
-        bound = (problem.max_field_change / problem.max_field) ** 2
-        for k in range(1, n):
-            a, b = v0 + 2 * k, v0 + 2 * (k - 1)
-            cons.append(
-                X[a, a] + X[a + 1, a + 1] + X[b, b] + X[b + 1, b + 1]
-                - 2 * (X[a, b] + X[a + 1, b + 1])
-                <= bound
-            )
-    if fix_gauge:
-        e = problem.environment.e_ins
-        cons += [X[0, u0] == e[0], X[0, u0 + 1] == e[1]]
-    prob = cp.Problem(cp.Minimize(cp.norm(lam, 2)), cons)
-    try:
-        with warnings.catch_warnings():
-            # an inaccurate solve is reported by its status, and then claims nothing
-            warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-            prob.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError as exc:
-        raise SubproblemSolveError(f"the certificate's relaxation failed: {exc}") from exc
-    Xv = X.value if X.value is not None else np.full((p, p), np.nan)
-    value = float(prob.value) if prob.value is not None else math.nan
+    torque = torque if torque is not None else TorqueResidual(_context(problem))
+    X, value, status = solve_lifted(problem, fix_gauge=fix_gauge,
+                                    affine=_affine_map(problem, torque))
+    if status == SOLVER_ERROR:  # as cvxpy did: a failure, not an inaccurate answer
+        raise SubproblemSolveError("the certificate's relaxation failed: Clarabel gave up")
+    if status not in (OPTIMAL, "optimal_inaccurate"):  # infeasible/limits: no point, no value
+        X, value = np.full_like(X, np.nan), math.nan
     return Relaxation(
-        X=np.asarray(Xv, dtype=np.float64),
+        X=X,
         value=value,
-        scale=torque_scale(problem),
-        status=str(prob.status),
+        scale=torque_scale(problem, torque),
+        status=status,
         time_s=time.perf_counter() - t0,
     )
 
@@ -197,13 +305,13 @@ def _feasible(problem: DesignProblem, B: FloatArray) -> bool:
 
 
 def best_extracted(
-    problem: DesignProblem, X: FloatArray
+    problem: DesignProblem, X: FloatArray, torque: TorqueResidual | None = None
 ) -> tuple[FloatArray, FloatArray, float]:
     """The extracted design of least real residual among its own fields and the least-squares
     refit for its moments (that refit ignores a field-change bound: then only if it meets it).
-    Returns (mu, B, ||lambda|| [N m])."""
+    Returns (mu, B, ||lambda|| [N m]). ``torque`` as for ``_affine_map``."""
     mu, B = extract_design(problem, X)
-    ctx = _context(problem)
+    ctx = torque.ctx if torque is not None else _context(problem)
     L = problem.tentacle.links_per_segment
     q = [problem.desired.at_step(k, L) for k in range(1, ctx.n + 1)]
     options = [B, least_squares_fields(ctx, mu, q)]
@@ -221,7 +329,11 @@ def best_extracted(
 
 
 def polish(
-    problem: DesignProblem, mu: FloatArray, B: FloatArray, max_evaluations: int = 50
+    problem: DesignProblem,
+    mu: FloatArray,
+    B: FloatArray,
+    max_evaluations: int = 50,
+    torque: TorqueResidual | None = None,
 ) -> tuple[FloatArray, FloatArray, float]:
     """Local least squares (scipy, trust-region reflective) on the paper's residual from a
     design, over the magnetisation angles (mu_1 fixed: the gauge) and the fields, written
@@ -230,8 +342,8 @@ def polish(
     field-change bound)."""
     from scipy.optimize import least_squares
 
-    ctx = _context(problem)
-    torque = TorqueResidual(ctx)
+    torque = torque if torque is not None else TorqueResidual(_context(problem))
+    ctx = torque.ctx
     n, C, Bm = ctx.n, ctx.C, ctx.max_field
     e = problem.environment.e_ins
     ang0 = np.arctan2(e[0] * mu[:, 1] - e[1] * mu[:, 0], mu @ e)
@@ -265,10 +377,11 @@ def polish(
 def certify(problem: DesignProblem) -> Certificate:
     """The certificate of a problem: lower bound [N m] on the paper's residual of any design,
     and the verdict on an exact (zero-residual) design (module docstring)."""
-    relax = solve_relaxation(problem)
+    torque = TorqueResidual(_context(problem))
+    relax = solve_relaxation(problem, torque=torque)
     k_ref = problem.tentacle.reference_stiffness
     tol = ZERO_TOLERANCE * relax.scale
-    accurate = relax.status == cp.OPTIMAL and math.isfinite(relax.value)
+    accurate = relax.status == OPTIMAL and math.isfinite(relax.value)
     if not accurate:
         return Certificate(
             lower_bound_n_m=0.0,
@@ -281,11 +394,11 @@ def certify(problem: DesignProblem) -> Certificate:
     # the interior-point objective is accurate to Clarabel's gap tolerances (1e-8 absolute
     # and relative); take them off so the bound stays a bound
     bound = max(0.0, relax.value - 1e-8 * (1.0 + abs(relax.value)))
-    mu, B, res = best_extracted(problem, relax.X)
+    mu, B, res = best_extracted(problem, relax.X, torque)
     if bound <= tol and res > tol * k_ref:
         # the bound allows an exact design but the extraction is not one: look for it
         # locally from there (a proof only by exhibiting it)
-        res = min(res, polish(problem, mu, B)[2])
+        res = min(res, polish(problem, mu, B, torque=torque)[2])
     if bound > tol:
         verdict = "impossible"
     elif res <= tol * k_ref:

@@ -41,7 +41,6 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from .assessment import FOLLOW_TOLERANCE
 from .model import Environment, FloatArray
@@ -126,77 +125,18 @@ def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] |
     objective [-]), or None if Clarabel ends without a finite solution.
 
     Why not ``certificate.solve_relaxation``: a start needs the relaxation's leading
-    eigenvector, not a bound to 1e-8, and through cvxpy the build costs more than the solve
-    at n = 4 (35-60 ms against 15 ms here).
-
-    Variables: t and svec(X) (Clarabel's PSD triangle: upper triangle by columns,
-    off-diagonal entries times sqrt 2); minimise t subject to (t, c + A vec X) in the
-    second-order cone, X_00 = 1, the unit moment traces and the gauge (zero cone), the field
-    bounds (non-negative cone) and svec(X) in the PSD triangle cone.
+    eigenvector, not a bound to 1e-8 (``certificate.solve_lifted`` poses the program).
     """
-    import clarabel
+    from .certificate import solve_lifted
+    from .errors import SubproblemSolveError
 
-    from .certificate import _affine_map
-
-    n = problem.tentacle.n_segments
-    c, A, p = _affine_map(problem)
-    # svec index of X[i, j] (i <= j), column by column, and the scale of that entry
-    iu, ju = np.triu_indices(p)
-    order = np.lexsort((iu, ju))  # by column, then row
-    iu, ju = iu[order], ju[order]
-    nv = iu.size
-    index = np.empty((p, p), dtype=np.int64)
-    index[iu, ju] = np.arange(nv)
-    index[ju, iu] = np.arange(nv)
-    scale = np.where(iu == ju, 1.0, 1.0 / math.sqrt(2.0))  # X_ij = scale * svec_k
-
-    def row(terms: list[tuple[int, int, float]]) -> sp.csr_matrix:
-        """One constraint row sum w X_ij over x = [t, svec(X)]."""
-        cols = [1 + int(index[i, j]) for i, j, _ in terms]
-        vals = [w * float(scale[index[i, j]]) for i, j, w in terms]
-        return sp.csr_matrix((vals, ([0] * len(cols), cols)), shape=(1, 1 + nv))
-
-    # A vec(X) (vec by columns) as a map of svec(X)
-    Acoo = A.tocoo()
-    k = index[Acoo.col % p, Acoo.col // p]
-    lifted = sp.csr_matrix((Acoo.data * scale[k], (Acoo.row, 1 + k)), shape=(A.shape[0], 1 + nv))
-
-    u0, v0 = 1, 1 + 2 * n
-    e = problem.environment.e_ins
-    eq = [(row([(0, 0, 1.0)]), 1.0)]
-    eq += [(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]), 1.0) for a in u0 + 2 * np.arange(n)]
-    eq += [(row([(0, u0, 1.0)]), float(e[0])), (row([(0, u0 + 1, 1.0)]), float(e[1]))]
-    ineq = [(row([(a, a, 1.0), (a + 1, a + 1, 1.0)]), 1.0) for a in v0 + 2 * np.arange(n)]
-    if problem.max_field_change is not None:
-        bound = (problem.max_field_change / problem.max_field) ** 2
-        for kk in range(1, n):
-            a, b = v0 + 2 * kk, v0 + 2 * (kk - 1)
-            ineq.append((row([(a, a, 1.0), (a + 1, a + 1, 1.0), (b, b, 1.0), (b + 1, b + 1, 1.0),
-                              (a, b, -2.0), (a + 1, b + 1, -2.0)]), bound))
-    t_row = sp.csr_matrix(([-1.0], ([0], [0])), shape=(1, 1 + nv))
-    psd = sp.hstack([sp.csr_matrix((nv, 1)), -sp.identity(nv, format="csr")])
-    rows = [r for r, _ in eq] + [r for r, _ in ineq]
-    Aall = sp.vstack([*rows, t_row, -lifted, psd], format="csc")
-    b = np.concatenate([[v for _, v in eq], [v for _, v in ineq], [0.0], c, np.zeros(nv)])
-    q = np.zeros(1 + nv)
-    q[0] = 1.0
-    cones = [clarabel.ZeroConeT(len(eq)), clarabel.NonnegativeConeT(len(ineq)),
-             clarabel.SecondOrderConeT(1 + len(c)), clarabel.PSDTriangleConeT(p)]
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = START_TOLERANCE
     try:
-        sol = clarabel.DefaultSolver(sp.csc_matrix((1 + nv, 1 + nv)), q, Aall, b, cones,
-                                     settings).solve()
-    except Exception:  # a crash of the solver only loses this start
+        X, value, _status = solve_lifted(problem, tolerance=START_TOLERANCE)
+    except SubproblemSolveError:  # a crash of the solver only loses this start
         return None
-    x = np.asarray(sol.x, dtype=np.float64)
-    if x.size != 1 + nv or not np.all(np.isfinite(x)):
+    if not (np.all(np.isfinite(X)) and math.isfinite(value)):
         return None
-    X = np.empty((p, p))
-    X[iu, ju] = x[1:] * scale
-    X[ju, iu] = x[1:] * scale
-    return X, float(x[0])
+    return X, value
 
 
 __all__ = [

@@ -110,6 +110,64 @@ def test_bound_never_exceeds_the_best_residual_found_by_many_starts(n):
         assert cert.lower_bound_n_m <= cert.design_residual_n_m * (1 + 1e-7) + 1e-15
 
 
+def _cvxpy_relaxation(problem: DesignProblem) -> float:
+    """The relaxation written independently, in cvxpy's modelling language (a full PSD
+    variable X, no svec), solved by Clarabel at 1e-8: its optimal value [-]."""
+    import cvxpy as cp
+
+    n = problem.tentacle.n_segments
+    c, A, p = _affine_map(problem)
+    X = cp.Variable((p, p), PSD=True)
+    u0, v0 = 1, 1 + 2 * n
+    cons = [X[0, 0] == 1, X[0, u0] == problem.environment.e_ins[0],
+            X[0, u0 + 1] == problem.environment.e_ins[1]]
+    cons += [X[u0 + 2 * s, u0 + 2 * s] + X[u0 + 2 * s + 1, u0 + 2 * s + 1] == 1
+             for s in range(n)]
+    tr = [X[v0 + 2 * k, v0 + 2 * k] + X[v0 + 2 * k + 1, v0 + 2 * k + 1] for k in range(n)]
+    cons += [t <= 1 for t in tr]
+    if problem.max_field_change is not None:
+        for k in range(1, n):
+            a, b = v0 + 2 * k, v0 + 2 * (k - 1)
+            cons.append(tr[k] + tr[k - 1] - 2 * (X[a, b] + X[a + 1, b + 1])
+                        <= (problem.max_field_change / problem.max_field) ** 2)
+    prob = cp.Problem(cp.Minimize(cp.norm(c + A @ cp.vec(X, order="F"), 2)), cons)
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == cp.OPTIMAL
+    return float(prob.value)
+
+
+@pytest.mark.parametrize("change", [None, 0.002])
+def test_the_directly_posed_relaxation_is_the_modelled_one(change):
+    """solve_relaxation poses the SDP to Clarabel by hand (svec, cones): its optimum equals the
+    same relaxation written in cvxpy, and its X is feasible (PSD, X_00 = 1, unit moment
+    traces, fields in the disk and within the change bound, the gauge) with the objective
+    its lifted residual."""
+    rng = np.random.default_rng(21)
+    problem = _problem(rng.uniform(-0.25, 0.25, 4), L=2, rule=StiffnessRule.CONSISTENT,
+                       max_field_change=change)
+    relax = solve_relaxation(problem)
+    assert relax.status == "optimal"
+    assert relax.value == pytest.approx(_cvxpy_relaxation(problem), rel=1e-6,
+                                        abs=1e-8 * relax.scale)
+    X, n, tol = relax.X, problem.tentacle.n_segments, 1e-7
+    assert np.linalg.eigvalsh(X).min() >= -tol
+    assert X[0, 0] == pytest.approx(1.0, abs=tol)
+    for s in range(n):
+        assert X[1 + 2 * s, 1 + 2 * s] + X[2 + 2 * s, 2 + 2 * s] == pytest.approx(1.0, abs=tol)
+    v = 1 + 2 * n
+    tr = [X[v + 2 * k, v + 2 * k] + X[v + 2 * k + 1, v + 2 * k + 1] for k in range(n)]
+    assert max(tr) <= 1.0 + tol
+    if change is not None:
+        for k in range(1, n):
+            a, b = v + 2 * k, v + 2 * (k - 1)
+            assert tr[k] + tr[k - 1] - 2 * (X[a, b] + X[a + 1, b + 1]) \
+                <= (change / problem.max_field) ** 2 + tol
+    np.testing.assert_allclose(X[0, 1:3], problem.environment.e_ins, atol=tol)
+    c, A, _ = _affine_map(problem)
+    assert relax.value == pytest.approx(float(np.linalg.norm(c + A @ X.ravel(order="F"))),
+                                        rel=1e-6)
+
+
 def test_bound_respects_the_field_change_bound():
     """A tighter actuator can only raise the bound, and it stays below a feasible design."""
     rng = np.random.default_rng(5)
