@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 import scipy.linalg as sla
@@ -631,7 +632,9 @@ class ReachedShapeResidual:
         for k, st in enumerate(states):
             chain, eq = st.chain, st.equilibrium
             N = chain.n_links
-            s = equilibrium_sensitivity(chain, eq, mu, B[k]) if st.margin > 0 else None
+            # one load Jacobian for the sensitivity and the curvature's total derivative
+            dG_db, dG_dB, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
+            s = _sensitivity(chain, eq, dG_db, dG_dB) if st.margin > 0 else None
             # no implicit derivative at an unstable or singular point: the ratio test then
             # judges steps on the true insertion alone
             dth = np.zeros((N, ctx.p)) if s is None else ctx.scaled_columns(k, s[0], s[1])
@@ -643,8 +646,7 @@ class ReachedShapeResidual:
             Gk, gk = self._clearance_rows(pts, col, dth)
             G_all.append(Gk)
             g_all.append(gk)
-            tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
-            dc = tri[:, :, None] * col[None, :, :]  # (j, i, xy)
+            dc = _centre_weights(N)[:, :, None] * col[None, :, :]  # (j, i, xy)
             dc_dth = dc.transpose(0, 2, 1).reshape(2 * N, N)
             Js.append(dc_dth @ dth / self.norm)
             # total derivative of the load curvature h_j(theta_j(x), x):
@@ -653,7 +655,6 @@ class ReachedShapeResidual:
             c_, s_ = np.cos(eq.theta), np.sin(eq.theta)
             h = alpha * c_ + beta * s_
             G = alpha * s_ - beta * c_
-            _, _, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
             dh_dmu = np.zeros((N, ctx.n, 2))
             dh_dmu[np.arange(N), chain.segment] = chain.fraction[:, None] * dh_db
             dh = ctx.scaled_columns(k, dh_dmu, dh_dB) - G[:, None] * dth
@@ -696,6 +697,35 @@ class ReachedShapeResidual:
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+@lru_cache(maxsize=64)
+def _centre_weights(N: int) -> FloatArray:
+    """(N, N) dc_j/d(h_i perp d_i): 1 for i < j, 1/2 for i = j (read-only, shared)."""
+    tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+    tri.flags.writeable = False
+    return tri
+
+
+def _sensitivity(
+    chain: Chain, eq: Equilibrium, dG_db: FloatArray, dG_dB: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """forward.equilibrium_sensitivity of a planar chain from its load Jacobians (the same
+    arithmetic; the caller has them for the curvature's derivative too): (dtheta_dmu (N, n,
+    2), dtheta_dB (N, 2)), or None where the Hessian solve fails."""
+    n = chain.tentacle.n_segments
+    N = chain.n_links
+    rhs = np.zeros((N, 2 * n + 2))
+    cols = 2 * chain.segment
+    f = chain.fraction
+    rows = np.arange(N)
+    rhs[rows, cols] = f * dG_db[:, 0]
+    rhs[rows, cols + 1] = f * dG_db[:, 1]
+    rhs[:, 2 * n :] = dG_dB
+    sol = eq.hessian.solve(-rhs)
+    if sol is None or not np.all(np.isfinite(sol)):
+        return None
+    return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
 def _spatial_corrector(

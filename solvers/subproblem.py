@@ -124,9 +124,14 @@ class SubproblemKey:
     dim: int = field(default=2, repr=False)
 
 
+@lru_cache(maxsize=4)
 def _triu(dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """The upper triangle of a dim x dim block, row by row: (0,0), (0,1), (1,1) in 2-D."""
-    return np.triu_indices(dim)
+    """The upper triangle of a dim x dim block, row by row: (0,0), (0,1), (1,1) in 2-D
+    (read-only arrays, shared: every iteration asks for them)."""
+    iu = np.triu_indices(dim)
+    for a in iu:
+        a.flags.writeable = False
+    return iu
 
 
 @lru_cache(maxsize=4)
