@@ -158,6 +158,7 @@ def solve_lifted(
     tolerance: float | None = None,
     fix_gauge: bool = True,
     affine: tuple[FloatArray, sp.csr_matrix, int] | None = None,
+    eliminate_gauge: bool = False,
 ) -> tuple[FloatArray, float, str]:
     """The relaxation (module docstring) posed to Clarabel directly: (X (1 + 4n, 1 + 4n) in
     scaled units, its objective [-], the status word). ``tolerance`` sets Clarabel's gap and
@@ -172,6 +173,15 @@ def solve_lifted(
     second-order cone, X_00 = 1, the unit moment traces and the gauge (zero cone), the field
     bounds (non-negative cone) and svec(X) in the PSD triangle cone.
 
+    ``eliminate_gauge`` (with ``fix_gauge``): the same program with the gauge's two rows
+    and columns eliminated, X = T Y T^T with Y of side 4n - 1. With X_00 = 1, z_(u_1) = e and
+    tr Z_(u_1 u_1) = 1 = |z_(u_1)|^2, the Schur complement Z - z z^T >= 0 has a zero-trace
+    u_1 block, hence zero u_1 rows: X_(u_1, j) = e X_(0, j) for every j. So X = T Y T^T, T
+    the identity but for the u_1 rows (e times row 0), is every feasible X, and every PSD Y
+    gives a feasible one: the same optimum, on a PSD cone of side 4n - 1 instead of 4n + 1
+    (the interior point's dense block shrinks by (1 - 2 / (4n + 1))^2; at n = 4 half the
+    work). The X returned is T Y T^T.
+
     Raises ``SubproblemSolveError`` when Clarabel raises; every end is returned with its
     status (``SOLVER_ERROR`` for a numerical failure; the caller judges it)."""
     import clarabel
@@ -180,13 +190,23 @@ def solve_lifted(
 
     n = problem.tentacle.n_segments
     c, A, p = affine if affine is not None else _affine_map(problem)
-    index, scale, iu, ju = _svec_layout(p)
-    nv = iu.size
     u0, v0 = 1, 1 + 2 * n
+    e = np.asarray(problem.environment.e_ins, dtype=np.float64)
+    # X_ij = coef_i coef_j Y_(red_i, red_j): the identity, or the gauge eliminated
+    reduced = eliminate_gauge and fix_gauge
+    if reduced:
+        red = np.concatenate([[0, 0, 0], np.arange(1, p - 2)])
+        coef = np.concatenate([[1.0], e, np.ones(p - 3)])
+    else:
+        red, coef = np.arange(p), np.ones(p)
+    pr = int(red.max()) + 1
+    index, scale, iu, ju = _svec_layout(pr)
+    nv = iu.size
     ua = u0 + 2 * np.arange(n)  # first entry of each moment block
     va = v0 + 2 * np.arange(n)  # ... of each field block
     # rows as (row, i, j, weight) of sum w X_ij: equalities (X_00, the unit moment traces,
-    # the gauge), then inequalities (the field traces, the field changes)
+    # the gauge), then inequalities (the field traces, the field changes); with the gauge
+    # eliminated its rows and tr Z_(u_1 u_1) = 1 hold by construction
     terms = [(np.zeros(1, np.int64), np.zeros(1, np.int64), np.zeros(1, np.int64), np.ones(1))]
     rhs = [np.ones(1)]
     nr = 1
@@ -200,11 +220,11 @@ def solve_lifted(
         rhs.append(np.broadcast_to(np.asarray(value, dtype=np.float64), (len(first),)))
         nr += len(first)
 
-    block(ua, [(ua, ua, 1.0), (ua + 1, ua + 1, 1.0)], 1.0)
-    if fix_gauge:
-        e = problem.environment.e_ins
+    traced = ua[1:] if reduced else ua
+    block(traced, [(traced, traced, 1.0), (traced + 1, traced + 1, 1.0)], 1.0)
+    if fix_gauge and not reduced:
         zero = np.zeros(2, np.int64)
-        block(zero, [(zero, np.array([u0, u0 + 1]), 1.0)], np.asarray(e, dtype=np.float64))
+        block(zero, [(zero, np.array([u0, u0 + 1]), 1.0)], e)
     n_eq = nr
     block(va, [(va, va, 1.0), (va + 1, va + 1, 1.0)], 1.0)
     if problem.max_field_change is not None and n > 1:
@@ -214,12 +234,15 @@ def solve_lifted(
                    (a1, b1, -2.0), (a1 + 1, b1 + 1, -2.0)], bound)
     n_ineq = nr - n_eq
     rr, ii, jj, ww = (np.concatenate(t) for t in zip(*terms, strict=True))
-    kk = index[ii, jj]
-    head = sp.csr_matrix((ww * scale[kk], (rr, 1 + kk)), shape=(nr, 1 + nv))
-    # A vec(X) (vec by columns) as a map of svec(X)
+    kk = index[red[ii], red[jj]]
+    head = sp.csr_matrix((ww * coef[ii] * coef[jj] * scale[kk], (rr, 1 + kk)),
+                         shape=(nr, 1 + nv))
+    # A vec(X) (vec by columns) as a map of svec(Y) (duplicates, if any, are summed)
     Acoo = A.tocoo()
-    k = index[Acoo.col % p, Acoo.col // p]
-    lifted = sp.csr_matrix((Acoo.data * scale[k], (Acoo.row, 1 + k)), shape=(A.shape[0], 1 + nv))
+    ai, aj = Acoo.col % p, Acoo.col // p
+    k = index[red[ai], red[aj]]
+    lifted = sp.csr_matrix((Acoo.data * coef[ai] * coef[aj] * scale[k], (Acoo.row, 1 + k)),
+                           shape=(A.shape[0], 1 + nv))
     t_row = sp.csr_matrix(([-1.0], ([0], [0])), shape=(1, 1 + nv))
     psd = sp.csr_matrix((-np.ones(nv), (np.arange(nv), 1 + np.arange(nv))), shape=(nv, 1 + nv))
     Aall = sp.vstack([head, t_row, -lifted, psd], format="csc")
@@ -227,7 +250,7 @@ def solve_lifted(
     q = np.zeros(1 + nv)
     q[0] = 1.0
     cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(n_ineq),
-             clarabel.SecondOrderConeT(1 + len(c)), clarabel.PSDTriangleConeT(p)]
+             clarabel.SecondOrderConeT(1 + len(c)), clarabel.PSDTriangleConeT(pr)]
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     if tolerance is not None:
@@ -242,9 +265,10 @@ def solve_lifted(
     x = np.asarray(sol.x, dtype=np.float64)
     if x.size != 1 + nv:
         raise SubproblemSolveError("the certificate's relaxation returned no solution")
-    X = np.empty((p, p))
-    X[iu, ju] = x[1:] * scale
-    X[ju, iu] = x[1:] * scale
+    Y = np.empty((pr, pr))
+    Y[iu, ju] = x[1:] * scale
+    Y[ju, iu] = x[1:] * scale
+    X = Y if not reduced else coef[:, None] * Y[np.ix_(red, red)] * coef[None, :]
     return X, float(x[0]), word
 
 
@@ -260,7 +284,7 @@ def solve_relaxation(
 
     t0 = time.perf_counter()
     torque = torque if torque is not None else TorqueResidual(_context(problem))
-    X, value, status = solve_lifted(problem, fix_gauge=fix_gauge,
+    X, value, status = solve_lifted(problem, fix_gauge=fix_gauge, eliminate_gauge=True,
                                     affine=_affine_map(problem, torque))
     if status == SOLVER_ERROR:  # as cvxpy did: a failure, not an inaccurate answer
         raise SubproblemSolveError("the certificate's relaxation failed: Clarabel gave up")

@@ -19,6 +19,7 @@ from solvers.certificate import (
     certify,
     relaxation_start,
     should_certify,
+    solve_lifted,
     solve_relaxation,
 )
 from solvers.chain import Chain
@@ -138,8 +139,9 @@ def _cvxpy_relaxation(problem: DesignProblem) -> float:
 
 @pytest.mark.parametrize("change", [None, 0.002])
 def test_the_directly_posed_relaxation_is_the_modelled_one(change):
-    """solve_relaxation poses the SDP to Clarabel by hand (svec, cones): its optimum equals the
-    same relaxation written in cvxpy, and its X is feasible (PSD, X_00 = 1, unit moment
+    """solve_relaxation poses the SDP to Clarabel by hand (svec, cones, the gauge's rows
+    eliminated): its optimum equals the same relaxation written in cvxpy, and so does the
+    hand-posed program without the elimination; its X is feasible (PSD, X_00 = 1, unit moment
     traces, fields in the disk and within the change bound, the gauge) with the objective
     its lifted residual."""
     rng = np.random.default_rng(21)
@@ -147,8 +149,12 @@ def test_the_directly_posed_relaxation_is_the_modelled_one(change):
                        max_field_change=change)
     relax = solve_relaxation(problem)
     assert relax.status == "optimal"
-    assert relax.value == pytest.approx(_cvxpy_relaxation(problem), rel=1e-6,
-                                        abs=1e-8 * relax.scale)
+    reference = _cvxpy_relaxation(problem)
+    assert relax.value == pytest.approx(reference, rel=1e-6, abs=1e-8 * relax.scale)
+    # the certificate solves it with the gauge's rows eliminated; the full program agrees
+    _, full_value, full_status = solve_lifted(problem, eliminate_gauge=False)
+    assert full_status.startswith("optimal")
+    assert full_value == pytest.approx(reference, rel=1e-6, abs=1e-8 * relax.scale)
     X, n, tol = relax.X, problem.tentacle.n_segments, 1e-7
     assert np.linalg.eigvalsh(X).min() >= -tol
     assert X[0, 0] == pytest.approx(1.0, abs=tol)
