@@ -235,17 +235,19 @@ def solve_lifted(
     n_ineq = nr - n_eq
     rr, ii, jj, ww = (np.concatenate(t) for t in zip(*terms, strict=True))
     kk = index[red[ii], red[jj]]
-    head = sp.csr_matrix((ww * coef[ii] * coef[jj] * scale[kk], (rr, 1 + kk)),
-                         shape=(nr, 1 + nv))
     # A vec(X) (vec by columns) as a map of svec(Y) (duplicates, if any, are summed)
     Acoo = A.tocoo()
     ai, aj = Acoo.col % p, Acoo.col // p
     k = index[red[ai], red[aj]]
-    lifted = sp.csr_matrix((Acoo.data * coef[ai] * coef[aj] * scale[k], (Acoo.row, 1 + k)),
-                           shape=(A.shape[0], 1 + nv))
-    t_row = sp.csr_matrix(([-1.0], ([0], [0])), shape=(1, 1 + nv))
-    psd = sp.csr_matrix((-np.ones(nv), (np.arange(nv), 1 + np.arange(nv))), shape=(nv, 1 + nv))
-    Aall = sp.vstack([head, t_row, -lifted, psd], format="csc")
+    m = A.shape[0]
+    # the rows, stacked: the constraints above, -t (the cone's head), -(A vec X), -svec(Y);
+    # one COO assembly (scipy's per-block construction cost more than the solve at n = 4)
+    Aall = sp.csc_matrix((
+        np.concatenate([ww * coef[ii] * coef[jj] * scale[kk], [-1.0],
+                        -(Acoo.data * coef[ai] * coef[aj] * scale[k]), -np.ones(nv)]),
+        (np.concatenate([rr, [nr], nr + 1 + Acoo.row, nr + 1 + m + np.arange(nv)]),
+         np.concatenate([1 + kk, [0], 1 + k, 1 + np.arange(nv)])),
+    ), shape=(nr + 1 + m + nv, 1 + nv))
     b = np.concatenate([*rhs, [0.0], c, np.zeros(nv)])
     q = np.zeros(1 + nv)
     q[0] = 1.0
