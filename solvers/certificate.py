@@ -400,10 +400,12 @@ def polish(
     return m, b, res
 
 
-def certify(problem: DesignProblem) -> Certificate:
+def certify(problem: DesignProblem, torque: TorqueResidual | None = None) -> Certificate:
     """The certificate of a problem: lower bound [N m] on the paper's residual of any design,
-    and the verdict on an exact (zero-residual) design (module docstring)."""
-    torque = TorqueResidual(_context(problem))
+    and the verdict on an exact (zero-residual) design (module docstring). ``torque``: the
+    problem's planar TorqueResidual if the caller has one (its tensors at the desired shapes
+    depend on the chain, the environment and the path only)."""
+    torque = torque if torque is not None else TorqueResidual(_context(problem))
     relax = solve_relaxation(problem, torque=torque)
     k_ref = problem.tentacle.reference_stiffness
     tol = ZERO_TOLERANCE * relax.scale
@@ -441,13 +443,15 @@ def certify(problem: DesignProblem) -> Certificate:
     )
 
 
-def certify_or_none(problem: DesignProblem) -> Certificate | None:
+def certify_or_none(
+    problem: DesignProblem, torque: TorqueResidual | None = None
+) -> Certificate | None:
     """``certify``, or None if the relaxation's solver fails outright (the design does not
     depend on it, so a failed bound never fails a design)."""
     from .errors import SubproblemSolveError
 
     try:
-        return certify(problem)
+        return certify(problem, torque)
     except SubproblemSolveError:
         return None
 

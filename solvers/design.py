@@ -566,6 +566,7 @@ def design(
     coarse_problem = at_resolution(problem, 1) if (options.cascade and L > 1) else problem
     coarse = _Design(coarse_problem, options, t0)
     job = coarse if coarse_problem is problem else _Design(problem, options, t0)
+    at_problem = job  # the _Design of ``problem`` itself (job may become the rod's below)
     ctx = coarse.ctx
     n = ctx.n
     mode = problem.magnetization_mode
@@ -717,7 +718,7 @@ def design(
     elif should_certify(options.certificate, n):
         left = options.time_limit_s - (time.perf_counter() - t0)
         if estimated_cost_s(n) <= max(left, 0.0) or options.certificate is None:
-            cert = certify_or_none(problem)
+            cert = certify_or_none(problem, at_problem.torque)
             result = replace(result, certificate=cert, solve_time_s=time.perf_counter() - t0)
         else:
             result = replace(result, warnings=(*result.warnings, (
