@@ -59,6 +59,7 @@ from .result import IterationRecord
 from .subproblem import (
     Accuracy,
     Backend,
+    LeastSquaresModel,
     SubproblemData,
     SubproblemKey,
     SubproblemSolution,
@@ -336,6 +337,7 @@ def run_scp(
     status, reason = SCPStatus.MAX_ITERATIONS, "the iteration limit was reached"
     inaccurate_point = False
     accepted_evs = [ev]  # the accepted points, for the no-progress rule
+    factored: tuple[Evaluation, LeastSquaresModel, list[FloatArray]] | None = None
     it = 0
     while it < opts.max_iterations:
         if phi <= opts.tol_merit:
@@ -352,14 +354,19 @@ def run_scp(
         w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
         phi_w = merit(ev, margin, w, w_c)
         mu_now = ev.x[: dim * n].reshape(n, dim)
-        Jt = tangential(ev.J, mu_now, free_mu)
+        if factored is None or factored[0] is not ev:
+            # the model's factorisation and the LMI's tangential Jacobians depend on the
+            # iterate alone: after a rejected trial (a third or more of all iterations) the
+            # next subproblem differs only in its radius or accuracy, and reuses them
+            factored = (ev, block_qr(tangential(ev.J, mu_now, free_mu), ev.r, ev.bounds, n, dim),
+                        _tangential_blocks(ev.A, mu_now, free_mu))
         data = SubproblemData(
-            model=block_qr(Jt, ev.r, ev.bounds, n, dim),
+            model=factored[1],
             mu=ev.x[: dim * n].reshape(n, dim),
             B=ev.x[dim * n :].reshape(n, dim),
             free_mu=free_mu,
             M0=ev.M0,
-            A=_tangential_blocks(ev.A, mu_now, free_mu),
+            A=factored[2],
             radius=radius,
             margin=margin,
             field_change=delta,
