@@ -23,7 +23,8 @@ Stopping rules:
   ``tol_decrease * phi``. The subproblem's model is convex, so its decrease at radius Delta
   is at least min(Delta, 1) times its decrease at radius 1: predicted / min(Delta, 1) bounds
   the unit-radius decrease from above, a test that does not depend on how far the radius has
-  shrunk. It is only taken on an accurately solved subproblem;
+  shrunk. It is only taken on an accurately solved subproblem, or on a rough one whose
+  decrease stays below the threshold with ten times its error bound added;
 * ``converged``, answer known: the caller's ``stop`` predicate holds (e.g. the reached shape
   is the desired one to the forward solver's tolerance);
 * ``converged``, no further progress: the merit fell by less than ``tol_progress`` of itself
@@ -37,7 +38,8 @@ Stopping rules:
 
 Early iterations solve the subproblem roughly (``Accuracy.ROUGH``: the step only has to
 pass the ratio test); once the predicted decrease is small against the merit the loop
-switches to fine solves, and it always re-solves finely before it declares stationarity.
+switches to fine solves, and it re-solves finely before it declares stationarity unless the
+rough solve's decrease is below the threshold by far more than its accuracy.
 When the loop stops the end-game takes Gauss-Newton steps on the circle (``endgame``).
 """
 
@@ -65,11 +67,15 @@ from .subproblem import (
     SubproblemSolution,
     block_qr,
     get_subproblem,
+    rough_tolerance,
     tangential,
 )
 
 CIRCLE_WEIGHT = 0.1  # [-] the pull back to the circle, relative to the merit
 ENDGAME_EXACTNESS = 1e-3  # [-] Gauss-Newton must predict ||r||^2 down by all but this share
+# a rough solve certifies stationarity by itself when its decrease stays below the threshold
+# with this many times its own error bound (twice the gap tolerance, of the merit) added
+ROUGH_CERTIFICATE_SAFETY = 10.0
 
 
 def auto_stability_rank(n_links: int) -> int:  # noqa: ARG001  (a function of the size by design)
@@ -403,8 +409,18 @@ def run_scp(
         unit_decrease = predicted if interior else predicted / min(radius, 1.0)
         if unit_decrease <= opts.tol_decrease * phi_w + 1e-30:
             record(it, phi_w, radius, label, predicted, 0.0, False)
-            if accuracy is Accuracy.ROUGH:
-                accuracy = Accuracy.FINE  # a certificate needs an accurate solve
+            # a certificate needs an accurate solve, unless the rough one's own accuracy
+            # (ROUGH_CERTIFICATE_SAFETY times its gap, per unit radius) cannot lift its
+            # decrease over the threshold: then a fine solve would only say the same again
+            # (in the torque phase, whose threshold is 1e-2, that is most of its ends)
+            slack = ROUGH_CERTIFICATE_SAFETY * 2.0 * rough_tolerance(opts.backend) * phi_w
+            if accuracy is Accuracy.ROUGH and not (
+                sol.status == "optimal"
+                and not sol.fallback
+                and unit_decrease + slack / (1.0 if interior else min(radius, 1.0))
+                <= opts.tol_decrease * phi_w
+            ):
+                accuracy = Accuracy.FINE
                 continue
             if sol.status == "optimal_inaccurate":
                 status = SCPStatus.SUBPROBLEM_INACCURATE

@@ -107,6 +107,13 @@ _OSQP_TOLERANCE = {Accuracy.ROUGH: 1e-3, Accuracy.FINE: 1e-7}
 _OSQP_MAX_ITER = 4_000
 
 
+def rough_tolerance(backend: Backend) -> float:
+    """The relative accuracy [-] of a rough solve (its gap and feasibility tolerances) on
+    ``backend``: what a caller may assume of a rough solve's objective, in units of the
+    subproblem's scale (the current merit)."""
+    return (_OSQP_TOLERANCE if backend is Backend.OSQP else _TOLERANCE)[Accuracy.ROUGH]
+
+
 @dataclass(frozen=True, slots=True)
 class SubproblemKey:
     """What fixes the structure of a compiled subproblem.

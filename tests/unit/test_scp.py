@@ -416,3 +416,34 @@ def test_soft_modes_are_the_softest_generalised_eigenpairs_at_every_size() -> No
         np.testing.assert_allclose(V.T @ np.diag(k) @ V, np.eye(r), atol=1e-10)
         np.testing.assert_allclose(Hq @ V, np.diag(k) @ V * lam[None, :],
                                    atol=1e-10 * np.abs(Hq).max())
+
+
+def test_a_rough_stationarity_certificate_ends_where_a_fine_one_would() -> None:
+    """A rough solve that certifies stationarity by a wide margin ends the run where the
+    fine re-solve would have: the same point, status and merit, with fewer subproblems
+    (torque-phase threshold, several random starts); with the safety factor made infinite
+    every certificate is re-solved finely, as before."""
+    import solvers.scp as scp_module
+
+    ctx = _ctx(2, n=4)
+    res = TorqueResidual(ctx)
+    free = np.ones(4)
+    free[0] = 0.0
+    opts = SCPOptions(tol_decrease=1e-2, endgame_steps=0)
+    rng = np.random.default_rng(5)
+    fewer = 0
+    for _ in range(4):
+        x0 = _unit_moments(rng, 4, 0.3)
+        x0[:2] = (0.0, -1.0)  # the gauge, as the design holds it
+        quick = run_scp(res, x0, free, opts, max_field_change=None,
+                        deadline=time.perf_counter() + 60)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(scp_module, "ROUGH_CERTIFICATE_SAFETY", float("inf"))
+            fine = run_scp(res, x0, free, opts, max_field_change=None,
+                           deadline=time.perf_counter() + 60)
+        assert quick.status is fine.status
+        np.testing.assert_array_equal(quick.x, fine.x)
+        assert quick.merit == fine.merit
+        assert len(quick.history) <= len(fine.history)
+        fewer += len(quick.history) < len(fine.history)
+    assert fewer >= 1  # the rule did take effect somewhere
