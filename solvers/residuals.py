@@ -333,6 +333,8 @@ class TorqueResidual:
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
         self.spatial: _SpatialTorques | None = None
+        # the soft modes of the last evaluated x (its bytes, the modes)
+        self._modes: tuple[bytes, list[tuple[FloatArray, FloatArray]]] | None = None
         if ctx.dim == 3:
             self.spatial = _SpatialTorques(ctx)
             self.bounds = self.spatial.bounds
@@ -380,7 +382,10 @@ class TorqueResidual:
         r = (self.c + np.einsum("ib,ib->i", dr_dB, Br)) / ctx.k_ref
         h, _ = self._curvatures(mu, B)
         hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
-        modes = soft_modes(self.stiffness, hs, 1)
+        # the LMI's modes, not the margin's alone: the same eigendecomposition, which
+        # ``linearize`` at an accepted x then reuses instead of repeating it
+        modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
+        self._modes = (x.tobytes(), modes)
         return Evaluation(
             x=x, r=r, margins=np.array([m[0][0] for m in modes]), bounds=self.bounds
         )
@@ -429,8 +434,12 @@ class TorqueResidual:
         h, dh_dmu = self._curvatures(mu, B)
         dh_dB = self.Nct @ mu.ravel()
         M0s, As = [], []
-        hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
-        modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
+        cached = self._modes
+        if cached is not None and cached[0] == ev.x.tobytes():
+            modes = cached[1]  # evaluated at this very x
+        else:
+            hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
+            modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
         for k, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:], strict=True)):
             dh = ctx.scaled_columns(k, dh_dmu[a:b], dh_dB[a:b])
             M0, A = lmi_data(modes[k], dh)
