@@ -470,8 +470,9 @@ def relaxation_start(problem: DesignProblem) -> FloatArray:
     return best_extracted(problem, relax.X)[0]
 
 
-# measured cost of ``certify`` [s] by n (benchmarks/certificate_cost.py, loaded machine)
-_MEASURED_COST_S = ((4, 0.15), (8, 0.65), (12, 3.5), (16, 18.0), (32, 600.0))
+# measured cost of ``certify`` [s] by n (benchmarks/certificate_cost.py, loaded machine;
+# n = 4-12 with the hand-posed program, 16 and 32 through cvxpy: upper estimates there)
+_MEASURED_COST_S = ((4, 0.08), (8, 0.56), (12, 4.2), (16, 18.0), (32, 600.0))
 
 
 def estimated_cost_s(n_segments: int) -> float:
