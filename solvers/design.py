@@ -889,8 +889,15 @@ def _result(
     timed_out: bool,
 ) -> DesignResult:
     problem = job.problem
-    cand = _candidate(job, best)
-    base_cand = _candidate(job, baseline) if (baseline and problem.compare_baseline) else None
+    made: dict[int, Candidate] = {}  # each run's Candidate once (best and baseline are in pool)
+
+    def candidate(run: _Run) -> Candidate:
+        if id(run) not in made:
+            made[id(run)] = _candidate(job, run)
+        return made[id(run)]
+
+    cand = candidate(best)
+    base_cand = candidate(baseline) if (baseline and problem.compare_baseline) else None
     everything = [*runs, *([baseline] if baseline is not None else [])]
     outcomes = [o for r in everything for o in r.outcomes]
     history = tuple(sorted((rec for o in outcomes for rec in o.history), key=lambda r: r.time_s))
@@ -931,7 +938,7 @@ def _result(
         selected=best.label,
         optimized_on=model_name(job.ctx.tentacle),
         predicted_by=model_name(job.ctx.tentacle),
-        candidates=tuple(_candidate(job, r) for r in sorted(pool, key=lambda r: r.key)),
+        candidates=tuple(candidate(r) for r in sorted(pool, key=lambda r: r.key)),
         assessment=assessment,
         tentacle=job.ctx.tentacle,
         outcome=_outcome(best.source),
