@@ -207,8 +207,8 @@ def soft_modes(
         for b, i in enumerate(members):
             k, hk, N = stiffness[i], h[i], sizes[i]
             s = suffix_sum(hk)
-            idx = np.arange(N)
-            Hq = s[np.maximum.outer(idx, idx)]
+            idx, later = _outer_max(N)
+            Hq = s[later]
             Hq[idx, idx] += k
             r = 1.0 / np.sqrt(k)
             batch[b, :N, :N] = Hq * r[:, None] * r[None, :]
@@ -706,6 +706,15 @@ class ReachedShapeResidual:
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+@lru_cache(maxsize=128)
+def _outer_max(N: int) -> tuple[FloatArray, FloatArray]:
+    """(arange(N), max(a, b) for every entry (a, b) of an N x N matrix), read-only."""
+    idx = np.arange(N)
+    later = np.maximum.outer(idx, idx)
+    idx.flags.writeable = later.flags.writeable = False
+    return idx, later
 
 
 @lru_cache(maxsize=64)

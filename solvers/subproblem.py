@@ -310,7 +310,7 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
 def stability_violation(M0: list[FloatArray], margin: float) -> FloatArray:
     """max(0, margin - lambda_min(M0_k)) per step: the least sigma_k that d = 0 needs
     (M0_k is diagonal: the soft modes' eigenvalues)."""
-    return np.array([max(0.0, margin - float(np.min(np.diag(M)))) for M in M0])
+    return np.array([max(0.0, margin - float(M.diagonal().min())) for M in M0])
 
 
 class ParameterMap:
