@@ -125,7 +125,10 @@ def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] |
     objective [-]), or None if Clarabel ends without a finite solution.
 
     Why not ``certificate.solve_relaxation``: a start needs the relaxation's leading
-    eigenvector, not a bound to 1e-8 (``certificate.solve_lifted`` poses the program).
+    eigenvector, not a bound to 1e-8 (``certificate.solve_lifted`` poses the program). The
+    gauge stays a constraint here rather than eliminated as the certificate does: the
+    relaxation's optimal X is not unique (measured: the two forms' X 1e-3 to 4e-2 apart at
+    the same optimum), so the other form would read off another start.
     """
     from .certificate import solve_lifted
     from .errors import SubproblemSolveError
