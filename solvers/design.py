@@ -566,6 +566,7 @@ def design(
     coarse_problem = at_resolution(problem, 1) if (options.cascade and L > 1) else problem
     coarse = _Design(coarse_problem, options, t0)
     job = coarse if coarse_problem is problem else _Design(problem, options, t0)
+    at_problem = job  # the _Design of ``problem`` itself (job may become the rod's below)
     ctx = coarse.ctx
     n = ctx.n
     mode = problem.magnetization_mode
@@ -720,7 +721,7 @@ def design(
     elif should_certify(options.certificate, n):
         left = options.time_limit_s - (time.perf_counter() - t0)
         if estimated_cost_s(n) <= max(left, 0.0) or options.certificate is None:
-            cert = certify_or_none(problem)
+            cert = certify_or_none(problem, at_problem.torque)
             result = replace(result, certificate=cert, solve_time_s=time.perf_counter() - t0)
         else:
             result = replace(result, warnings=(*result.warnings, (
@@ -891,8 +892,15 @@ def _result(
     timed_out: bool,
 ) -> DesignResult:
     problem = job.problem
-    cand = _candidate(job, best)
-    base_cand = _candidate(job, baseline) if (baseline and problem.compare_baseline) else None
+    made: dict[int, Candidate] = {}  # each run's Candidate once (best and baseline are in pool)
+
+    def candidate(run: _Run) -> Candidate:
+        if id(run) not in made:
+            made[id(run)] = _candidate(job, run)
+        return made[id(run)]
+
+    cand = candidate(best)
+    base_cand = candidate(baseline) if (baseline and problem.compare_baseline) else None
     everything = [*runs, *([baseline] if baseline is not None else [])]
     outcomes = [o for r in everything for o in r.outcomes]
     history = tuple(sorted((rec for o in outcomes for rec in o.history), key=lambda r: r.time_s))
@@ -933,7 +941,7 @@ def _result(
         selected=best.label,
         optimized_on=model_name(job.ctx.tentacle),
         predicted_by=model_name(job.ctx.tentacle),
-        candidates=tuple(_candidate(job, r) for r in sorted(pool, key=lambda r: r.key)),
+        candidates=tuple(candidate(r) for r in sorted(pool, key=lambda r: r.key)),
         assessment=assessment,
         tentacle=job.ctx.tentacle,
         outcome=_outcome(best.source),

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 
 import numpy as np
 import scipy.linalg as sla
@@ -206,8 +207,8 @@ def soft_modes(
         for b, i in enumerate(members):
             k, hk, N = stiffness[i], h[i], sizes[i]
             s = suffix_sum(hk)
-            idx = np.arange(N)
-            Hq = s[np.maximum.outer(idx, idx)]
+            idx, later = _outer_max(N)
+            Hq = s[later]
             Hq[idx, idx] += k
             r = 1.0 / np.sqrt(k)
             batch[b, :N, :N] = Hq * r[:, None] * r[None, :]
@@ -332,6 +333,8 @@ class TorqueResidual:
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
         self.spatial: _SpatialTorques | None = None
+        # the soft modes of the last evaluated x (its bytes, the modes)
+        self._modes: tuple[bytes, list[tuple[FloatArray, FloatArray]]] | None = None
         if ctx.dim == 3:
             self.spatial = _SpatialTorques(ctx)
             self.bounds = self.spatial.bounds
@@ -379,7 +382,10 @@ class TorqueResidual:
         r = (self.c + np.einsum("ib,ib->i", dr_dB, Br)) / ctx.k_ref
         h, _ = self._curvatures(mu, B)
         hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
-        modes = soft_modes(self.stiffness, hs, 1)
+        # the LMI's modes, not the margin's alone: the same eigendecomposition, which
+        # ``linearize`` at an accepted x then reuses instead of repeating it
+        modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
+        self._modes = (x.tobytes(), modes)
         return Evaluation(
             x=x, r=r, margins=np.array([m[0][0] for m in modes]), bounds=self.bounds
         )
@@ -428,8 +434,12 @@ class TorqueResidual:
         h, dh_dmu = self._curvatures(mu, B)
         dh_dB = self.Nct @ mu.ravel()
         M0s, As = [], []
-        hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
-        modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
+        cached = self._modes
+        if cached is not None and cached[0] == ev.x.tobytes():
+            modes = cached[1]  # evaluated at this very x
+        else:
+            hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
+            modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
         for k, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:], strict=True)):
             dh = ctx.scaled_columns(k, dh_dmu[a:b], dh_dB[a:b])
             M0, A = lmi_data(modes[k], dh)
@@ -631,7 +641,9 @@ class ReachedShapeResidual:
         for k, st in enumerate(states):
             chain, eq = st.chain, st.equilibrium
             N = chain.n_links
-            s = equilibrium_sensitivity(chain, eq, mu, B[k]) if st.margin > 0 else None
+            # one load Jacobian for the sensitivity and the curvature's total derivative
+            dG_db, dG_dB, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
+            s = _sensitivity(chain, eq, dG_db, dG_dB) if st.margin > 0 else None
             # no implicit derivative at an unstable or singular point: the ratio test then
             # judges steps on the true insertion alone
             dth = np.zeros((N, ctx.p)) if s is None else ctx.scaled_columns(k, s[0], s[1])
@@ -643,8 +655,7 @@ class ReachedShapeResidual:
             Gk, gk = self._clearance_rows(pts, col, dth)
             G_all.append(Gk)
             g_all.append(gk)
-            tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
-            dc = tri[:, :, None] * col[None, :, :]  # (j, i, xy)
+            dc = _centre_weights(N)[:, :, None] * col[None, :, :]  # (j, i, xy)
             dc_dth = dc.transpose(0, 2, 1).reshape(2 * N, N)
             Js.append(dc_dth @ dth / self.norm)
             # total derivative of the load curvature h_j(theta_j(x), x):
@@ -653,7 +664,6 @@ class ReachedShapeResidual:
             c_, s_ = np.cos(eq.theta), np.sin(eq.theta)
             h = alpha * c_ + beta * s_
             G = alpha * s_ - beta * c_
-            _, _, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
             dh_dmu = np.zeros((N, ctx.n, 2))
             dh_dmu[np.arange(N), chain.segment] = chain.fraction[:, None] * dh_db
             dh = ctx.scaled_columns(k, dh_dmu, dh_dB) - G[:, None] * dth
@@ -696,6 +706,44 @@ class ReachedShapeResidual:
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+@lru_cache(maxsize=128)
+def _outer_max(N: int) -> tuple[FloatArray, FloatArray]:
+    """(arange(N), max(a, b) for every entry (a, b) of an N x N matrix), read-only."""
+    idx = np.arange(N)
+    later = np.maximum.outer(idx, idx)
+    idx.flags.writeable = later.flags.writeable = False
+    return idx, later
+
+
+@lru_cache(maxsize=64)
+def _centre_weights(N: int) -> FloatArray:
+    """(N, N) dc_j/d(h_i perp d_i): 1 for i < j, 1/2 for i = j (read-only, shared)."""
+    tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+    tri.flags.writeable = False
+    return tri
+
+
+def _sensitivity(
+    chain: Chain, eq: Equilibrium, dG_db: FloatArray, dG_dB: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """forward.equilibrium_sensitivity of a planar chain from its load Jacobians (the same
+    arithmetic; the caller has them for the curvature's derivative too): (dtheta_dmu (N, n,
+    2), dtheta_dB (N, 2)), or None where the Hessian solve fails."""
+    n = chain.tentacle.n_segments
+    N = chain.n_links
+    rhs = np.zeros((N, 2 * n + 2))
+    cols = 2 * chain.segment
+    f = chain.fraction
+    rows = np.arange(N)
+    rhs[rows, cols] = f * dG_db[:, 0]
+    rhs[rows, cols + 1] = f * dG_db[:, 1]
+    rhs[:, 2 * n :] = dG_dB
+    sol = eq.hessian.solve(-rhs)
+    if sol is None or not np.all(np.isfinite(sol)):
+        return None
+    return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
 def _spatial_corrector(

@@ -107,6 +107,13 @@ _OSQP_TOLERANCE = {Accuracy.ROUGH: 1e-3, Accuracy.FINE: 1e-7}
 _OSQP_MAX_ITER = 4_000
 
 
+def rough_tolerance(backend: Backend) -> float:
+    """The relative accuracy [-] of a rough solve (its gap and feasibility tolerances) on
+    ``backend``: what a caller may assume of a rough solve's objective, in units of the
+    subproblem's scale (the current merit)."""
+    return (_OSQP_TOLERANCE if backend is Backend.OSQP else _TOLERANCE)[Accuracy.ROUGH]
+
+
 @dataclass(frozen=True, slots=True)
 class SubproblemKey:
     """What fixes the structure of a compiled subproblem.
@@ -124,9 +131,14 @@ class SubproblemKey:
     dim: int = field(default=2, repr=False)
 
 
+@lru_cache(maxsize=4)
 def _triu(dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """The upper triangle of a dim x dim block, row by row: (0,0), (0,1), (1,1) in 2-D."""
-    return np.triu_indices(dim)
+    """The upper triangle of a dim x dim block, row by row: (0,0), (0,1), (1,1) in 2-D
+    (read-only arrays, shared: every iteration asks for them)."""
+    iu = np.triu_indices(dim)
+    for a in iu:
+        a.flags.writeable = False
+    return iu
 
 
 @lru_cache(maxsize=4)
@@ -298,7 +310,7 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
 def stability_violation(M0: list[FloatArray], margin: float) -> FloatArray:
     """max(0, margin - lambda_min(M0_k)) per step: the least sigma_k that d = 0 needs
     (M0_k is diagonal: the soft modes' eigenvalues)."""
-    return np.array([max(0.0, margin - float(np.min(np.diag(M)))) for M in M0])
+    return np.array([max(0.0, margin - float(M.diagonal().min())) for M in M0])
 
 
 class ParameterMap:
