@@ -926,17 +926,9 @@ def design_with_source(
 
 
 def check_source_design(problem: object, options: object, source: object) -> None:
-    """Raise ProblemError for a design over a source's commands that is not available yet:
-    magnet poses, 3-D coil problems, refine_on_rod (the rod's shapes would not be the coil
-    design's)."""
-    from .sources import PermanentMagnets
-
-    if isinstance(source, PermanentMagnets):
-        raise ProblemError(
-            "designs over magnet poses are not available yet: actuation.source "
-            "'permanent_magnets' can be simulated (POST /v1/simulations) but not designed",
-            ("actuation", "source"),
-        )
+    """Raise ProblemError for a design over coil currents that is not available yet (magnet
+    poses are solvers/poses.py's): a source other than coils, 3-D coil problems,
+    refine_on_rod (the rod's shapes would not be the coil design's)."""
     if not isinstance(source, Coils):
         raise ProblemError(
             f"design over commands takes coils, not {type(source).__name__}",
@@ -964,4 +956,10 @@ def design_for_source(problem: object, options: object | None, progress: object 
     source = getattr(problem, "source", None)
     if source is None or isinstance(source, _Uniform):
         return None
+    from .sources import PermanentMagnets
+
+    if isinstance(source, PermanentMagnets):  # magnet poses: solvers/poses.py
+        from .poses import design_with_magnets
+
+        return design_with_magnets(problem, options, progress=progress)
     return design_with_source(problem, options, source, progress=progress)[0]

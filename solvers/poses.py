@@ -1,0 +1,930 @@
+"""Design over the poses of arm-held permanent magnets (planar; DESIGN.md §9, issue 19).
+
+The command of a `sources.PermanentMagnets` source is each magnet's pose per step. A planar
+request is solved in the plane z = 0; its magnets are moved *in* that plane: each keeps its
+height z and turns only about the world z axis (a yaw), so a magnet whose axis lies in the
+plane at z = 0 makes, by the mirror symmetry of an axially magnetised body about a plane
+holding its axis, no out-of-plane field at the tentacle. The design variables per magnet are
+the planar part ``(dx, dy, wz)`` of the source's tangent step ``(dx, dy, dz, wx, wy, wz)``.
+
+Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per step):
+
+1. **Field fit** (`fit_poses`): per step in insertion order, the poses whose field at the
+   desired shape's link centres is closest, in least squares, to the uniform design's field
+   ``B_k``: Gauss-Newton with a trust region on the linearised field (`command_jacobian`,
+   exact given magpylib's B and its differenced G and H), each subproblem convex (CLARABEL):
+   the workspace box (exact), every magnet's surface at least ``min_distance_m`` from the
+   tentacle's surface (the signed distance to points along every link, linearised; the
+   step is kept only if the exact distance holds), ``|B| <= max_field_t`` at every link
+   centre (linearised, re-checked), and the step-to-step limits to the previous step's poses
+   (position: a cone, exact; yaw: a box, exact for rotations about one axis). Step 1's
+   start is the best of a grid of symmetric and opposed placements either side.
+2. **Magnetisation** at the fitted poses: the torque residual at the desired shapes is
+   linear in mu (the field and its gradient at the fixed link centres are fixed), so one
+   convex least squares with ``|mu_s| <= C`` gives a second candidate (scaled to ``C``).
+3. **Refinement on the reached shapes** (`refine_poses`): Gauss-Newton over the poses at
+   fixed mu. At step k's reached equilibrium the implicit function theorem gives
+   ``dtheta/d delta = -H^-1 dg/d delta``; ``dg/d delta`` is the field load's gradient with
+   (B, G) replaced by the pose Jacobian's columns (the load is linear in them). The same
+   constraints as the fit, at the reached shape; a round is kept when the re-run insertion's
+   full-shape RMS drops and it stays admissible where it was.
+
+Every candidate is inserted (forward.insert with the source) and assessed; the admissible
+one closest to the path wins. SI units: positions [m], angles [rad], fields [T].
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from . import _fields
+from .chain import Chain, suffix_sum
+from .errors import ProblemError
+from .fieldload import PlanarFieldLoad, _lever_weights
+from .model import Environment, FloatArray, Tentacle, perp
+from .path import DesiredPath
+from .sources import BoxLimit, FieldAtLinks, PermanentMagnets
+from .spatial import SpatialEnvironment
+
+__all__ = [
+    "LINK_SAMPLES",
+    "PoseLimits",
+    "clearance_m",
+    "design_poses",
+    "fit_poses",
+    "link_points",
+    "load_pose_jacobian",
+    "planar_start",
+    "pose_violations",
+    "refine_poses",
+    "yaw_between",
+]
+
+LINK_SAMPLES = 5  # points along each link (ends included) where the clearance is measured
+FIELD_MARGIN = 1e-3  # [-] the linearised field cones aim this share below max_field_t
+CLEARANCE_MARGIN_M = 2e-4  # [m] the linearised clearance aims this far beyond its minimum
+PLANAR_DOF = (0, 1, 5)  # (dx, dy, wz) within a magnet's tangent step
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PoseLimits:
+    """What every pose of a design must keep (besides each magnet's workspace box).
+
+    max_field_t [T]: ``|B|`` at every link centre; radius_m [m]: the tentacle's radius (the
+    clearance is magnet surface to tentacle surface); max_position_change_m [m] and
+    max_angle_change_rad [rad]: DESIGN §9's ``max_pose_change`` between consecutive steps
+    (None: unbounded).
+    """
+
+    max_field_t: float
+    radius_m: float
+    max_position_change_m: float | None = None
+    max_angle_change_rad: float | None = None
+
+
+# ============================================================================ geometry
+def link_points(points: FloatArray, samples: int = LINK_SAMPLES) -> FloatArray:
+    """Points (samples per link, 3) [m] along every link of a planar shape's joints (N+1, 2),
+    in z = 0: where the clearance to the magnets is measured."""
+    p = np.asarray(points, dtype=np.float64)
+    s = np.linspace(0.0, 1.0, samples)
+    pts = (p[:-1, None, :] * (1 - s)[None, :, None] + p[1:, None, :] * s[None, :, None]).reshape(
+        -1, 2
+    )
+    return np.column_stack([pts, np.zeros(len(pts))])
+
+
+def clearance_m(
+    source: PermanentMagnets, command: FloatArray, points3: FloatArray, radius_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """Per magnet, the least distance [m] from its surface to the tentacle's surface over the
+    points (M,), and its derivative in the planar step (M, 3 M) (at the nearest point)."""
+    d, J = source.surface_distance(command, points3)
+    near = np.argmin(d, axis=1)
+    M = source.n_magnets
+    return d[np.arange(M), near] - radius_m, J[np.arange(M), near][:, _planar_index(M)]
+
+
+def _planar_index(M: int) -> np.ndarray:
+    return np.array([6 * k + i for k in range(M) for i in PLANAR_DOF])
+
+
+def _full_step(M: int, x: FloatArray) -> FloatArray:
+    delta = np.zeros(6 * M)
+    delta[_planar_index(M)] = x
+    return delta
+
+
+def yaw_between(q0: FloatArray, q1: FloatArray) -> float:
+    """The signed angle [rad] about world z of the rotation from q0 to q1 (R1 R0^T), and
+    ProblemError-free for any pair: the rotation's angle when its axis is not z."""
+    R = _fields.quat_to_matrix(np.asarray(q1)) @ _fields.quat_to_matrix(np.asarray(q0)).T
+    return math.atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+
+
+def rotation_angle(q0: FloatArray, q1: FloatArray) -> float:
+    """The angle [rad] of the shortest rotation from q0 to q1 (unit quaternions)."""
+    a = np.asarray(q0, dtype=np.float64)
+    b = np.asarray(q1, dtype=np.float64)
+    dot = abs(float(a @ b)) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return 2.0 * math.acos(min(1.0, dot))
+
+
+def pose_violations(
+    source: PermanentMagnets,
+    commands: FloatArray,
+    shapes_points: list[FloatArray],
+    limits: PoseLimits,
+) -> list[str]:
+    """What a sequence of poses (n, M, 7) breaks, in words (empty: every pose keeps its
+    workspace box, its clearance to the shape of its step (joints (N+1, 2) each) and the
+    step-to-step limits). The field limit is the assessment's (at the reached shapes)."""
+    out: list[str] = []
+    cmds = np.asarray(commands, dtype=np.float64)
+    for k, cmd in enumerate(cmds):
+        for i, m in enumerate(source.magnets):
+            if m.workspace_min_m is not None:
+                lo = np.asarray(m.workspace_min_m) - 1e-9
+                hi = np.asarray(m.workspace_max_m) + 1e-9
+                if np.any(cmd[i, :3] < lo) or np.any(cmd[i, :3] > hi):
+                    out.append(f"step {k + 1}: magnet {i} outside its workspace box")
+        gap, _ = clearance_m(source, cmd, link_points(shapes_points[k]), limits.radius_m)
+        for i, m in enumerate(source.magnets):
+            if gap[i] < m.min_distance_m - 1e-7:
+                out.append(
+                    f"step {k + 1}: magnet {i} {gap[i] * 1e3:.2f} mm from the tentacle "
+                    f"(min_distance_m {m.min_distance_m * 1e3:.2f} mm)"
+                )
+        if k == 0:
+            continue
+        for i in range(source.n_magnets):
+            dp = float(np.linalg.norm(cmd[i, :3] - cmds[k - 1, i, :3]))
+            da = rotation_angle(cmds[k - 1, i, 3:], cmd[i, 3:])
+            if limits.max_position_change_m is not None and dp > limits.max_position_change_m * (
+                1 + 1e-6
+            ):
+                out.append(f"step {k + 1}: magnet {i} moved {dp * 1e3:.2f} mm")
+            if limits.max_angle_change_rad is not None and da > limits.max_angle_change_rad * (
+                1 + 1e-6
+            ):
+                out.append(f"step {k + 1}: magnet {i} turned {math.degrees(da):.2f} deg")
+    return out
+
+
+# ============================================================================ the fit
+def _b_only(source: PermanentMagnets, command: FloatArray, points3: FloatArray) -> FloatArray:
+    """B (N, 3) [T] alone (no differenced derivatives): for scanning many starts cheaply."""
+    total = np.zeros((len(points3), 3))
+    for m, pose in zip(source.magnets, command, strict=True):
+        src = _fields.magnet_source(
+            m.shape, np.asarray(m.dimensions_m), m.remanence_t, pose[:3], pose[3:]
+        )
+        total += np.asarray(src.getB(points3), dtype=np.float64)
+    return total
+
+
+def _yaw_quat(yaw: float) -> FloatArray:
+    """The orientation whose magnet axis (local z) points along (cos yaw, sin yaw, 0)."""
+    # first turn local z onto world x (+90 deg about y), then yaw about world z
+    qy = np.array([math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0])
+    qz = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+    w1, x1, y1, z1 = qz
+    w2, x2, y2, z2 = qy
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+def planar_start(
+    source: PermanentMagnets,
+    centres: FloatArray,
+    target: FloatArray,
+    limits: PoseLimits,
+    shape_points: FloatArray,
+    *,
+    n_yaw: int = 12,
+) -> FloatArray:
+    """Poses (M, 7) for a first step: each magnet at the height z = 0 (or its box's nearest
+    height), level with the desired shape's mid-point in y, at one of three distances in its
+    box; its axis in the plane at one of ``n_yaw`` yaws. The placement (over all distance
+    levels and yaw combinations) whose field at ``centres`` (N, 2) is closest to ``target``
+    (2,) [T] in least squares and which keeps the clearance and the field limit is returned
+    (the closest of all when none keeps them)."""
+    M = source.n_magnets
+    c3 = np.column_stack([centres, np.zeros(len(centres))])
+    pts = link_points(shape_points)
+    mid = np.mean(centres, axis=0)
+    base = []
+    for m in source.magnets:
+        lo = np.asarray(m.workspace_min_m if m.workspace_min_m is not None else [-1.0] * 3)
+        hi = np.asarray(m.workspace_max_m if m.workspace_max_m is not None else [1.0] * 3)
+        base.append((lo, hi))
+    levels = (0.0, 0.35, 1.0)  # the share of the way from the nearest face to the farthest
+    yaws = np.linspace(0.0, 2 * math.pi, n_yaw, endpoint=False)
+    bound = np.array([m.min_distance_m for m in source.magnets])
+    best = (math.inf, None)
+    best_any = (math.inf, None)
+    for level in levels:
+        pos = []
+        for lo, hi in base:
+            p = np.clip(np.array([mid[0], mid[1], 0.0]), lo, hi)
+            # along x: from the face nearest the tentacle towards the far one
+            near_x = lo[0] if abs(lo[0] - mid[0]) < abs(hi[0] - mid[0]) else hi[0]
+            far_x = hi[0] if near_x == lo[0] else lo[0]
+            p[0] = near_x + level * (far_x - near_x)
+            pos.append(p)
+        # each magnet's field per yaw, once (the field of a placement is their sum)
+        single = [
+            [
+                _b_only(
+                    PermanentMagnets([source.magnets[i]]),
+                    np.concatenate([pos[i], _yaw_quat(y)])[None],
+                    c3,
+                )
+                for y in yaws
+            ]
+            for i in range(M)
+        ]
+        for combo in np.ndindex(*(n_yaw,) * M):
+            B = sum(single[i][combo[i]] for i in range(M))
+            cost = float(np.sum((B[:, :2] - target[None]) ** 2))
+            if cost >= best_any[0] and cost >= best[0]:
+                continue
+            cmd = np.array(
+                [np.concatenate([pos[i], _yaw_quat(yaws[combo[i]])]) for i in range(M)]
+            )
+            if cost < best_any[0]:
+                best_any = (cost, cmd)
+            if cost >= best[0]:
+                continue
+            gap, _ = clearance_m(source, cmd, pts, limits.radius_m)
+            if np.any(gap < bound):
+                continue
+            if np.max(np.linalg.norm(B, axis=1)) > limits.max_field_t:
+                continue
+            best = (cost, cmd)
+    out = best[1] if best[1] is not None else best_any[1]
+    assert out is not None
+    return out
+
+
+def _fit_objective(
+    source: PermanentMagnets, cmd: FloatArray, c3: FloatArray, target: FloatArray, scale: float
+) -> float:
+    B = _b_only(source, cmd, c3)
+    return float(np.sum(((B[:, :2] - target[None]) / scale) ** 2))
+
+
+def _feasible(
+    source: PermanentMagnets,
+    cmd: FloatArray,
+    pts: FloatArray,
+    c3: FloatArray,
+    limits: PoseLimits,
+) -> bool:
+    gap, _ = clearance_m(source, cmd, pts, limits.radius_m)
+    if np.any(gap < np.array([m.min_distance_m for m in source.magnets]) - 1e-9):
+        return False
+    B = _b_only(source, cmd, c3)
+    return bool(np.max(np.linalg.norm(B, axis=1)) <= limits.max_field_t * (1 + 1e-9))
+
+
+def _step_constraints(
+    source: PermanentMagnets,
+    cmd: FloatArray,
+    x: cp.Variable,
+    pts: FloatArray,
+    c3: FloatArray,
+    limits: PoseLimits,
+    previous: FloatArray | None,
+    trust: tuple[float, float],
+) -> tuple[list[cp.Constraint], FloatArray, FloatArray]:
+    """The convex constraints on the planar step x (3 M) about cmd; also returns the pose
+    Jacobian of B at c3 in x (N, 3, 3 M) and B (N, 3) [T]."""
+    M = source.n_magnets
+    idx = _planar_index(M)
+    cons: list[cp.Constraint] = []
+    for lim in source.limits(cmd):
+        if isinstance(lim, BoxLimit):
+            # only the planar entries move: x, y of the box (z is kept where it is)
+            for row, i in enumerate(lim.indices):
+                where = np.flatnonzero(idx == i)
+                if len(where):
+                    cons += [x[where[0]] >= lim.lower[row], x[where[0]] <= lim.upper[row]]
+    gap, _ = clearance_m(source, cmd, pts, limits.radius_m)
+    d_all, J_all = source.surface_distance(cmd, pts)
+    for i, m in enumerate(source.magnets):
+        # every point within reach of the trust region, not only the nearest one
+        close = np.flatnonzero(d_all[i] - limits.radius_m < gap[i] + 2 * trust[0] + 0.01)
+        A = J_all[i][close][:, idx]
+        cons.append(
+            d_all[i][close] - limits.radius_m + A @ x >= m.min_distance_m + CLEARANCE_MARGIN_M
+        )
+    JB, fa = _field_pose_jacobian(source, cmd, c3)
+    bound = limits.max_field_t * (1 - FIELD_MARGIN)
+    cons += [cp.norm(fa.field_t[j] + JB[j] @ x, 2) <= bound for j in range(len(c3))]
+    for i in range(M):
+        cons.append(cp.norm(x[3 * i : 3 * i + 2], "inf") <= trust[0])
+        cons.append(cp.abs(x[3 * i + 2]) <= trust[1])
+        if previous is None:
+            continue
+        if limits.max_position_change_m is not None:
+            d0 = cmd[i, :2] - previous[i, :2]
+            dz = float(cmd[i, 2] - previous[i, 2])
+            cons.append(
+                cp.norm(cp.hstack([d0 + x[3 * i : 3 * i + 2], dz]), 2)
+                <= limits.max_position_change_m
+            )
+        if limits.max_angle_change_rad is not None:
+            yaw = yaw_between(previous[i, 3:], cmd[i, 3:])
+            cons.append(cp.abs(yaw + x[3 * i + 2]) <= limits.max_angle_change_rad)
+    return cons, JB, fa.field_t
+
+
+def _field_pose_jacobian(
+    source: PermanentMagnets, cmd: FloatArray, c3: FloatArray
+) -> tuple[FloatArray, FieldAtLinks]:
+    """dB/dx (N, 3, 3 M) in the planar step and the field itself, from B and G alone: the
+    source's pose Jacobian ``dB = -G dx + w x B - G (w x r)`` needs no curvature, and the fit
+    needs no dG (sources.PermanentMagnets.command_jacobian has both)."""
+    poses = source._poses(cmd)
+    B, G, _ = source._per_magnet(poses, c3, False)
+    M = source.n_magnets
+    JB = np.zeros((len(c3), 3, 3 * M))
+    for k in range(M):
+        r = c3 - poses[k, :3]
+        JB[:, :, 3 * k] = -G[k][:, :, 0]
+        JB[:, :, 3 * k + 1] = -G[k][:, :, 1]
+        # w = wz e_z: w x B = (-B_y, B_x, 0), w x r = (-r_y, r_x, 0)
+        wxb = np.column_stack([-B[k][:, 1], B[k][:, 0], np.zeros(len(c3))])
+        wxr = np.column_stack([-r[:, 1], r[:, 0], np.zeros(len(c3))])
+        JB[:, :, 3 * k + 2] = wxb - np.einsum("nij,nj->ni", G[k], wxr)
+    fa = FieldAtLinks(field_t=B.sum(axis=0), gradient_t_per_m=G.sum(axis=0),
+                      curvature_t_per_m2=None)
+    return JB, fa
+
+
+def _within_steps(cmd: FloatArray, previous: FloatArray | None, limits: PoseLimits) -> bool:
+    if previous is None:
+        return True
+    for i in range(len(cmd)):
+        if limits.max_position_change_m is not None and np.linalg.norm(
+            cmd[i, :3] - previous[i, :3]
+        ) > limits.max_position_change_m * (1 + 1e-6):
+            return False
+        if limits.max_angle_change_rad is not None and rotation_angle(
+            previous[i, 3:], cmd[i, 3:]
+        ) > limits.max_angle_change_rad * (1 + 1e-6):
+            return False
+    return True
+
+
+def _retract_planar(source: PermanentMagnets, cmd: FloatArray, x: FloatArray) -> FloatArray:
+    return source.retract(cmd, _full_step(source.n_magnets, x))
+
+
+def _fit_step(
+    source: PermanentMagnets,
+    start: FloatArray,
+    centres: FloatArray,
+    target: FloatArray,
+    shape_points: FloatArray,
+    limits: PoseLimits,
+    previous: FloatArray | None,
+    *,
+    iterations: int = 25,
+) -> tuple[FloatArray, float]:
+    """Gauss-Newton with a trust region for one step's field fit (see the module)."""
+    c3 = np.column_stack([centres, np.zeros(len(centres))])
+    pts = link_points(shape_points)
+    scale = limits.max_field_t
+    cmd = np.asarray(start, dtype=np.float64).copy()
+    obj = _fit_objective(source, cmd, c3, target, scale)
+    trust = [0.02, 0.5]
+    M = source.n_magnets
+    for _ in range(iterations):
+        x = cp.Variable(3 * M)
+        cons, JB, B = _step_constraints(
+            source, cmd, x, pts, c3, limits, previous, tuple(trust)
+        )
+        err = cp.hstack([(B[j, :2] - target + JB[j, :2] @ x) / scale for j in range(len(c3))])
+        # a slight pull to short moves keeps the step well posed where the fit is flat
+        reg = 1e-6 * (cp.sum_squares(x[0::3] / 0.01) + cp.sum_squares(x[1::3] / 0.01))
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(err) + reg), cons)
+        try:
+            prob.solve(solver=cp.CLARABEL)
+        except cp.error.SolverError:
+            x.value = None
+        if x.value is None:
+            trust = [0.5 * trust[0], 0.5 * trust[1]]
+            if trust[0] < 1e-6:
+                break
+            continue
+        new = _retract_planar(source, cmd, np.asarray(x.value))
+        new_obj = _fit_objective(source, new, c3, target, scale)
+        if (
+            new_obj < obj
+            and _feasible(source, new, pts, c3, limits)
+            and _within_steps(new, previous, limits)
+        ):
+            gain = obj - new_obj
+            cmd, obj = new, new_obj
+            if gain < 1e-10 * max(obj, 1e-12) or gain < 1e-14:
+                break
+        else:
+            trust = [0.5 * trust[0], 0.5 * trust[1]]
+            if trust[0] < 1e-6:
+                break
+    return cmd, obj
+
+
+def fit_poses(
+    source: PermanentMagnets,
+    tentacle: Tentacle,
+    desired: DesiredPath,
+    fields: FloatArray,
+    limits: PoseLimits,
+    *,
+    start: FloatArray | None = None,
+) -> FloatArray:
+    """Per step, the poses (n, M, 7) whose field at the desired shape's link centres is closest
+    to the uniform field ``fields[k]`` (n, 2) [T], within every limit (see the module).
+    ``start`` (M, 7): step 1's first guess (default `planar_start`)."""
+    from .metrics import desired_shape_points
+
+    n = tentacle.n_segments
+    out = np.zeros((n, source.n_magnets, 7))
+    previous: FloatArray | None = None
+    for k in range(1, n + 1):
+        pts = desired_shape_points(desired, tentacle, k)
+        centres = 0.5 * (pts[:-1] + pts[1:])
+        target = np.asarray(fields[k - 1], dtype=np.float64)[:2]
+        starts = []
+        if previous is not None:
+            starts.append(previous)
+        if previous is None or (
+            limits.max_position_change_m is None and limits.max_angle_change_rad is None
+        ):
+            starts.append(
+                planar_start(source, centres, target, limits, pts) if start is None or k > 1
+                else np.asarray(start, dtype=np.float64)
+            )
+        best = None
+        for s in starts:
+            # the previous poses are kept even when they no longer fit this step's shape:
+            # the fit then moves them out of the way
+            if s is not previous and not _feasible(
+                source, s, link_points(pts), np.column_stack([centres, 0 * centres[:, 0]]), limits
+            ):
+                continue
+            cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous)
+            # prefer continuity: a fresh placement must fit clearly better to be taken
+            key = obj if s is previous else 2.0 * obj
+            if best is None or key < best[0]:
+                best = (key, cmd)
+        if best is None:
+            raise ProblemError(
+                f"no magnet placement keeps the clearance and field limits at step {k}",
+                ("actuation", "source"),
+            )
+        out[k - 1] = best[1]
+        previous = best[1]
+    return out
+
+
+# ============================================================================ magnetisation
+def moment_design(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: PermanentMagnets,
+    commands: FloatArray,
+) -> FloatArray:
+    """mu (n, 2) minimising the stacked joint torques at the desired shapes at fixed poses,
+    ``|mu_s| <= C`` (convex; the load is linear in mu), scaled back to ``|mu_s| = C``."""
+    n, L = tentacle.n_segments, tentacle.links_per_segment
+    C = tentacle.moment_magnitude
+    rows, consts = [], []
+    zero = np.zeros((n, 2))
+    for k in range(1, n + 1):
+        chain = Chain.at_step(tentacle, environment, k)
+        theta = np.cumsum(desired.at_step(k, L))
+        d, p = chain.kinematics(theta)
+        c = chain.torques(theta, zero, np.zeros(2))
+        J = np.zeros((len(theta), 2 * n))
+        for s in range(n):
+            for a in range(2):
+                mu = zero.copy()
+                mu[s, a] = 1.0
+                g = PlanarFieldLoad(chain, mu, source, commands[k - 1]).evaluate(
+                    theta, d, p, hessian=False
+                )[1]
+                J[:, 2 * s + a] = suffix_sum(g)
+        rows.append(J)
+        consts.append(c)
+    J = np.vstack(rows) / tentacle.reference_stiffness
+    c = np.concatenate(consts) / tentacle.reference_stiffness
+    x = cp.Variable(2 * n)
+    cons = [cp.norm(x[2 * s : 2 * s + 2], 2) <= C for s in range(n)]
+    cp.Problem(cp.Minimize(cp.sum_squares(c + J @ x)), cons).solve(solver=cp.CLARABEL)
+    if x.value is None:
+        raise ProblemError("no magnetisation found for the magnet poses", ("magnetization",))
+    mu = np.asarray(x.value).reshape(n, 2)
+    norms = np.linalg.norm(mu, axis=1, keepdims=True)
+    return np.where(norms > 1e-12 * C, mu * (C / np.maximum(norms, 1e-300)), C * np.array([0, 1.0]))
+
+
+# ============================================================================ refinement
+class _Columns:
+    """A stand-in source whose "field" at the load's points is one column t of the pose
+    Jacobian (dB/d delta_t, dG/d delta_t): the field load is linear in (B, G), so its
+    gradient with this source is d g / d delta_t (`load_pose_jacobian`)."""
+
+    def __init__(self, JB: FloatArray, JG: FloatArray) -> None:
+        self.JB, self.JG = JB, JG
+
+    def at(self, command: FloatArray, points: FloatArray, *, curvature: bool = True):  # noqa: ARG002
+        t = int(command[0])
+        return FieldAtLinks(
+            field_t=self.JB[:, :, t], gradient_t_per_m=self.JG[:, :, :, t], curvature_t_per_m2=None
+        )
+
+
+def load_pose_jacobian(
+    chain: Chain,
+    mu: FloatArray,
+    source: PermanentMagnets,
+    command: FloatArray,
+    theta: FloatArray,
+) -> FloatArray:
+    """d g / d x (N, 3 M) [N m per unit step]: the field load's energy gradient in the link
+    angles theta (PlanarFieldLoad's) differentiated in the planar pose step x (dx [m], dy
+    [m], wz [rad] per magnet), from the source's analytic pose Jacobian."""
+    load = PlanarFieldLoad(chain, mu, source, command)
+    d, p = chain.kinematics(theta)
+    M = source.n_magnets
+    out = np.zeros((len(theta), 3 * M))
+    if not len(load.pos):
+        return out
+    _, centre = load._moments_centres(theta, d, p)
+    jac = source.command_jacobian(command, np.column_stack([centre, np.zeros(len(centre))]))
+    idx = _planar_index(M)
+    cols = _Columns(jac.field[:, :, idx], jac.gradient[:, :, :, idx])
+    for t in range(3 * M):
+        part = load.with_command(np.array([float(t)]))
+        part.source = cols  # type: ignore[assignment]
+        out[:, t] = part.evaluate(theta, d, p, hessian=False)[1]
+    return out
+
+
+def refine_poses(
+    tentacle: Tentacle,
+    environment: Environment,
+    desired: DesiredPath,
+    source: PermanentMagnets,
+    mu: FloatArray,
+    commands: FloatArray,
+    limits: PoseLimits,
+    *,
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    iterations: int = 6,
+    deadline: float | None = None,
+):
+    """Gauss-Newton on the reached shapes over the poses at fixed mu (see the module).
+
+    Returns (commands, rms [m], history, (insertion, rms, admissible) of the commands, cut):
+    ``cut`` when the deadline stopped rounds (a half-built round is never evaluated nor kept)."""
+    from .metrics import desired_shape_points
+
+    L = tentacle.links_per_segment
+    M = source.n_magnets
+    trust = [0.01, 0.2]
+    cmds = np.array(commands, dtype=np.float64)
+    ins, rms, ok = _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles,
+                        min_clearance)
+    history = [rms]
+    cut = False
+    for _ in range(iterations):
+        if _late(deadline):
+            cut = True
+            break
+        proposal = cmds.copy()
+        for st in ins.states:
+            if _late(deadline):
+                cut = True
+                break
+            chain, eq = st.chain, st.equilibrium
+            k = len(eq.theta) // L
+            theta = eq.theta
+            d, p = chain.kinematics(theta)
+            N = chain.n_links
+            dg = load_pose_jacobian(chain, mu, source, proposal[k - 1], theta)
+            dtheta = eq.hessian.solve(-dg)
+            if dtheta is None:
+                continue
+            W = _lever_weights(chain.h, np.arange(N))
+            dc_dtheta = W[:, None, :] * perp(d).T[None]  # (N, 2, N)
+            J = np.einsum("jal,lc->jac", dc_dtheta, dtheta).reshape(2 * N, 3 * M)
+            centres = p[:-1] + 0.5 * chain.h[:, None] * d
+            want = desired_shape_points(desired, tentacle, k)
+            err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
+            c3 = np.column_stack([centres, np.zeros(N)])
+            previous = proposal[k - 2] if k > 1 else None
+            x = cp.Variable(3 * M)
+            cons, _, _ = _step_constraints(
+                source, proposal[k - 1], x, link_points(p), c3, limits, previous, tuple(trust)
+            )
+            if k < tentacle.n_segments:  # the next step's pose must stay within reach
+                cons += _next_step_constraints(proposal[k - 1], proposal[k], x, limits)
+            try:
+                cp.Problem(
+                    cp.Minimize(cp.sum_squares((err + J @ x) / tentacle.segment_length)), cons
+                ).solve(solver=cp.CLARABEL)
+            except cp.error.SolverError:
+                x.value = None
+            if x.value is not None:
+                proposal[k - 1] = _retract_planar(source, proposal[k - 1], np.asarray(x.value))
+        if cut:
+            break
+        ins_new, rms_new, ok_new = _run(tentacle, environment, desired, source, mu, proposal,
+                                        limits, obstacles, min_clearance)
+        if rms_new < rms and (ok_new or not ok):
+            cmds, ins, rms, ok = proposal, ins_new, rms_new, ok_new
+        else:
+            trust = [0.5 * trust[0], 0.5 * trust[1]]
+        history.append(rms)
+    return cmds, rms, tuple(history), (ins, rms, ok), cut
+
+
+def _next_step_constraints(
+    cmd: FloatArray, nxt: FloatArray, x: cp.Variable, limits: PoseLimits
+) -> list[cp.Constraint]:
+    out: list[cp.Constraint] = []
+    for i in range(len(cmd)):
+        if limits.max_position_change_m is not None:
+            d0 = nxt[i, :2] - cmd[i, :2]
+            dz = float(nxt[i, 2] - cmd[i, 2])
+            out.append(
+                cp.norm(cp.hstack([d0 - x[3 * i : 3 * i + 2], dz]), 2)
+                <= limits.max_position_change_m
+            )
+        if limits.max_angle_change_rad is not None:
+            yaw = yaw_between(cmd[i, 3:], nxt[i, 3:])
+            out.append(cp.abs(yaw - x[3 * i + 2]) <= limits.max_angle_change_rad)
+    return out
+
+
+def _late(deadline: float | None) -> bool:
+    return deadline is not None and time.perf_counter() >= deadline
+
+
+def _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles, min_clearance):
+    """Insert, assess (the field limit at every link centre, the obstacles' clearance) and
+    check the poses' own limits: (insertion, full-shape RMS [m], admissible)."""
+    from .assessment import assess
+    from .fieldload import strongest_link_fields
+    from .forward import insert
+    from .metrics import compute_metrics
+
+    ins = insert(tentacle, environment, mu, cmds, tuple(obstacles), min_clearance=min_clearance,
+                 source=source)
+    metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
+    a = assess(
+        ins.shapes,
+        strongest_link_fields(ins.shapes),
+        metrics,
+        max_field=limits.max_field_t,
+        min_clearance=min_clearance,
+        has_obstacles=bool(obstacles),
+        radius=tentacle.radius,
+    )
+    poses_ok = not pose_violations(source, cmds, [s.points for s in ins.shapes], limits)
+    return ins, float(metrics.shape_rms), bool(a.admissible) and poses_ok
+
+
+# ============================================================================ the design
+def design_poses(
+    tentacle: Tentacle,
+    environment: Environment | SpatialEnvironment,
+    desired: DesiredPath,
+    source: PermanentMagnets,
+    *,
+    max_field_t: float,
+    uniform_design: tuple[FloatArray, FloatArray],
+    obstacles: tuple = (),
+    min_clearance: float = 0.0,
+    max_pose_change: tuple[float, float] | None = None,
+    fixed_magnetization: bool = False,
+    refine: int = 6,
+    deadline: float | None = None,
+):
+    """The magnet poses per step and the magnetisation, judged by the reached shapes.
+
+    ``uniform_design`` (mu (n, 2) [A m^2], fields (n, 2) [T]): the uniform-field design to
+    start from. Returns a `solvers.commands.CoilDesign` (the one result type of a design
+    over commands): commands (n, M, 7) the poses ``[x, y, z, qw, qx, qy, qz]`` per magnet,
+    fields the field at the tip link's centre, the shapes with field_at_links, metrics and
+    assessment (admissible also requires every pose limit), candidates (label, RMS [m],
+    admissible). ``fixed_magnetization``: keep the uniform design's mu (only poses).
+    """
+    from .assessment import assess
+    from .commands import CoilDesign
+    from .fieldload import strongest_link_fields
+    from .metrics import compute_metrics
+
+    if isinstance(environment, SpatialEnvironment):
+        raise ProblemError(
+            "3-D magnet-pose designs are not available yet: a permanent-magnet source "
+            "designs planar requests only in this version",
+            ("actuation", "source"),
+        )
+    t0 = time.perf_counter()
+    limits = PoseLimits(
+        max_field_t=float(max_field_t),
+        radius_m=float(tentacle.radius),
+        max_position_change_m=None if max_pose_change is None else float(max_pose_change[0]),
+        max_angle_change_rad=None if max_pose_change is None else float(max_pose_change[1]),
+    )
+    mu_u = np.asarray(uniform_design[0], dtype=np.float64)
+    fields = np.asarray(uniform_design[1], dtype=np.float64)
+    tried: list[tuple[str, float, bool]] = []
+    cut: list[str] = []
+    best = None
+
+    def consider(label, mu, cmds, ins=None):
+        nonlocal best
+        if ins is None:
+            ins, rms, ok = _run(tentacle, environment, desired, source, mu, cmds, limits,
+                                obstacles, min_clearance)
+        else:
+            rms, ok = ins[1], ins[2]
+            ins = ins[0]
+        tried.append((label, rms, ok))
+        key = (not ok, rms)
+        if best is None or key < best[0]:
+            best = (key, label, mu, cmds, ins)
+
+    cmds_fit = fit_poses(source, tentacle, desired, fields, limits)
+    consider("the uniform design realised", mu_u, cmds_fit)
+    if not fixed_magnetization and not _late(deadline):
+        mu_m = moment_design(tentacle, environment, desired, source, cmds_fit)
+        consider("magnetisation for the poses", mu_m, cmds_fit)
+    assert best is not None
+    if refine > 0:
+        if _late(deadline):
+            cut.append("the refinement on the reached shapes not run")
+        else:
+            _, label, mu, cmds, _ = best
+            new, _, history, ins_r, refine_cut = refine_poses(
+                tentacle, environment, desired, source, mu, cmds, limits,
+                obstacles=tuple(obstacles), min_clearance=min_clearance,
+                iterations=refine, deadline=deadline,
+            )
+            if refine_cut:
+                cut.append(f"the refinement: {len(history) - 1} of {refine} rounds")
+            if not np.array_equal(new, cmds):
+                consider(f"{label}, refined", mu, new, ins_r)
+    _, label, mu, cmds, ins = best
+    metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
+    a = assess(
+        ins.shapes,
+        strongest_link_fields(ins.shapes),
+        metrics,
+        max_field=max_field_t,
+        min_clearance=min_clearance,
+        has_obstacles=bool(obstacles),
+        radius=tentacle.radius,
+    )
+    violations = pose_violations(source, cmds, [s.points for s in ins.shapes], limits)
+    if violations:
+        from dataclasses import replace
+
+        a = replace(a, admissible=False)
+    return CoilDesign(
+        magnetization=mu,
+        commands=cmds,
+        fields=np.array([s.field_at_links[-1] for s in ins.shapes]),
+        shapes=ins.shapes,
+        metrics=metrics,
+        assessment=a,
+        candidates=tuple(tried),
+        selected=label,
+        residual_norm=float("nan"),
+        solve_time_s=time.perf_counter() - t0,
+        timed_out=bool(cut),
+        cut="; ".join(cut),
+    )
+
+
+def check_pose_design(problem: object, options: object) -> None:
+    """Raise ProblemError for a magnet-pose design not available yet: 3-D, refine_on_rod."""
+    if isinstance(getattr(problem, "environment", None), SpatialEnvironment):
+        raise ProblemError(
+            "3-D magnet-pose designs are not available yet: a permanent-magnet source "
+            "designs planar requests only in this version",
+            ("actuation", "source"),
+        )
+    if getattr(options, "refine_on_rod", False):
+        raise ProblemError(
+            "solver.refine_on_rod is not available with a field source other than the uniform "
+            "field in this version (the pose design runs on the request's own chain)",
+            ("solver", "refine_on_rod"),
+        )
+
+
+def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None):
+    """A design request with permanent magnets (solvers.design.design's hook): the uniform
+    design of the same problem without its source (half of ``options.time_limit_s``), then
+    `design_poses` from it, stopping at the whole limit counted from this call's start.
+
+    Returns a DesignResult carrying the pose design's magnetization, ``commands`` (n, M, 7)
+    the poses per step, ``fields`` (the field at the tip link's centre per step), shapes
+    (with ``field_at_links``), metrics, assessment, ``selected`` and warnings (one saying
+    how it was designed); history, candidates and the baseline are the uniform design's.
+    The status is the uniform design's, or time_limit when either part was cut."""
+    from dataclasses import replace as _replace
+
+    from .design import design
+    from .problem import DesignOptions, design_warnings
+    from .result import DesignStatus, status_message
+
+    t0 = time.perf_counter()
+    options = options if options is not None else DesignOptions()
+    check_pose_design(problem, options)
+    source = problem.source
+    deadline = t0 + options.time_limit_s
+    inner = _replace(problem, source=None, max_pose_change=None)
+
+    def share(x: float) -> None:
+        if progress is not None and x < 1.0:
+            progress(0.5 * x)
+
+    result = design(inner, _replace(options, time_limit_s=0.5 * options.time_limit_s),
+                    progress=share)
+    pose = design_poses(
+        problem.tentacle,
+        problem.environment,
+        problem.desired,
+        source,
+        max_field_t=problem.max_field,
+        uniform_design=(result.magnetization, result.fields),
+        obstacles=tuple(problem.obstacles),
+        min_clearance=problem.min_clearance,
+        max_pose_change=problem.max_pose_change,
+        fixed_magnetization=problem.magnetization_mode != "optimize",
+        refine=refine,
+        deadline=deadline,
+    )
+    note = (
+        f"Designed for the permanent magnets: started from the uniform design "
+        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), its fields fitted by "
+        f"magnet poses in the plane z = 0, {pose.selected} "
+        f"({1e3 * pose.metrics.shape_rms:.3f} mm); fields are the field at the tip link's "
+        "centre, every link's field in field_at_links; the baseline and the candidates are "
+        "the uniform-field design's."
+    )
+    warnings = design_warnings(problem, pose.shapes, stability_margin=options.stability_margin)
+    solve_time = time.perf_counter() - t0
+    status, message = result.status, result.message
+    why = []
+    if pose.timed_out:
+        why.append(f"the pose design stopped at the time limit ({pose.cut})")
+    if result.status is DesignStatus.TIME_LIMIT:
+        why.append("the uniform design it started from stopped at its share of the time limit")
+    if solve_time > options.time_limit_s and not why:
+        why.append(
+            f"the pose design ended at {solve_time:.3g} s, past the "
+            f"{options.time_limit_s:.3g} s of solver.time_limit_s"
+        )
+    if why:
+        status = DesignStatus.TIME_LIMIT
+        message = status_message(status, f"{'; '.join(why)}; chose {pose.selected}")
+    out = _replace(
+        result,
+        status=status,
+        message=message,
+        magnetization=pose.magnetization,
+        fields=pose.fields,
+        commands=pose.commands,
+        shapes=pose.shapes,
+        metrics=pose.metrics,
+        assessment=pose.assessment,
+        selected=pose.selected,
+        certificate=None,
+        warnings=(*warnings, note),
+        solve_time_s=solve_time,
+    )
+    if progress is not None:
+        progress(1.0)
+    return out
