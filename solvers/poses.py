@@ -410,6 +410,9 @@ def _fit_step(
     scale = limits.max_field_t
     cmd = np.asarray(start, dtype=np.float64).copy()
     obj = _fit_objective(source, cmd, c3, target, scale)
+    # an infeasible start (the previous step's poses, now too close to the longer tentacle)
+    # takes any feasible step; from then on only steps that fit better
+    feasible = _feasible(source, cmd, pts, c3, limits) and _within_steps(cmd, previous, limits)
     trust = [0.02, 0.5]
     M = source.n_magnets
     for _ in range(iterations):
@@ -433,13 +436,13 @@ def _fit_step(
         new = _retract_planar(source, cmd, np.asarray(x.value))
         new_obj = _fit_objective(source, new, c3, target, scale)
         if (
-            new_obj < obj
+            (new_obj < obj or not feasible)
             and _feasible(source, new, pts, c3, limits)
             and _within_steps(new, previous, limits)
         ):
             gain = obj - new_obj
-            cmd, obj = new, new_obj
-            if gain < 1e-10 * max(obj, 1e-12) or gain < 1e-14:
+            cmd, obj, feasible = new, new_obj, True
+            if 0 <= gain < 1e-10 * max(obj, 1e-12) or 0 <= gain < 1e-14:
                 break
         else:
             trust = [0.5 * trust[0], 0.5 * trust[1]]

@@ -130,8 +130,6 @@ def test_the_returned_commands_reach_the_claimed_shapes(designed: DesignResponse
 @pytest.mark.parametrize(
     ("change", "loc", "sentence"),
     [
-        ({"actuation": {"source": {"kind": "builtin", "name": "dual_magnet"}}},
-         ["body", "actuation", "source"], "designs over magnet poses are not available yet"),
         ({"validate": True}, ["body", "validate"], "validate (the rod check) is not available"),
         ({"robustness": {"samples": 4}}, ["body", "robustness"],
          "robustness report is not available with a field source"),
@@ -141,7 +139,7 @@ def test_the_returned_commands_reach_the_claimed_shapes(designed: DesignResponse
                                 [0.003, -0.028, 0.003]]}},
          ["body", "actuation", "source"], "3-D coil designs are not available yet"),
     ],
-    ids=["magnets", "validate", "robustness", "refine_on_rod", "3-D"],
+    ids=["validate", "robustness", "refine_on_rod", "3-D"],
 )
 def test_what_is_not_designed_yet_is_a_422_saying_so(
     client: TestClient, change: dict[str, Any], loc: list[Any], sentence: str

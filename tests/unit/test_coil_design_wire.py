@@ -118,11 +118,6 @@ def test_a_uniform_source_is_todays_design_bit_for_bit(problem):
 
 
 def test_what_is_not_designed_yet_is_refused_with_its_sentence(problem):
-    from dataclasses import replace
-
-    magnets = builtin()["dual_magnet"][1]
-    with pytest.raises(ProblemError, match="designs over magnet poses are not available yet"):
-        design(replace(problem, source=magnets), DesignOptions(starts=1))
     with pytest.raises(ProblemError, match="refine_on_rod") as info:
         design(problem, DesignOptions(starts=1, refine_on_rod=True))
     assert info.value.location == ("solver", "refine_on_rod")

@@ -1,0 +1,194 @@
+"""Design over permanent-magnet poses (solvers/poses.py).
+
+Truths independent of the code under test: central differences of the field and of the field
+load in the pose; the mirror symmetry of an axially magnetised cylinder about a plane holding
+its axis (no field across that plane); the returned poses turned into fields by magpylib
+objects built here from the magnets' description (not through solvers/_fields.py); distances,
+moves and turns measured directly from the returned poses; the insertion re-simulated with
+the returned poses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import magpylib as magpy
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from solvers import poses
+from solvers.actuators import builtin
+from solvers.chain import Chain
+from solvers.design import design
+from solvers.errors import ProblemError
+from solvers.fieldload import PlanarFieldLoad
+from solvers.forward import insert
+from solvers.metrics import desired_shape_points
+from solvers.model import Environment, Tentacle
+from solvers.path import desired_from_angles
+from solvers.problem import DesignOptions, DesignProblem
+from solvers.sources import PermanentMagnets
+
+MAGNETS = builtin()["dual_magnet"][1]
+MAX_FIELD = 0.01  # [T]
+
+
+def magpylib_field(source: PermanentMagnets, command: np.ndarray, points3: np.ndarray):
+    """B (N, 3) [T]: one magpylib Cylinder per magnet, polarised along its local z."""
+    B = np.zeros((len(points3), 3))
+    for magnet, pose in zip(source.magnets, command, strict=True):
+        w, x, y, z = pose[3:] / np.linalg.norm(pose[3:])
+        body = magpy.magnet.Cylinder(
+            polarization=(0.0, 0.0, magnet.remanence_t),
+            dimension=tuple(magnet.dimensions_m),
+            position=tuple(pose[:3]),
+            orientation=Rotation.from_quat([x, y, z, w]),
+        )
+        B += np.asarray(body.getB(points3)).reshape(-1, 3)
+    return B
+
+
+def _home(yaw0: float = 0.3, yaw1: float = 2.0) -> np.ndarray:
+    return np.array(
+        [
+            [0.12, -0.03, 0.0, *poses._yaw_quat(yaw0)],
+            [-0.14, -0.06, 0.0, *poses._yaw_quat(yaw1)],
+        ]
+    )
+
+
+@pytest.fixture(scope="module")
+def problem() -> DesignProblem:
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([4.0, -6.0]), t, Environment())
+    return DesignProblem(
+        tentacle=t, environment=Environment(), desired=desired, max_field=MAX_FIELD,
+        source=MAGNETS,
+    )
+
+
+def test_yaw_orientation_points_the_axis_in_the_plane():
+    for yaw in (0.0, 0.7, -2.5):
+        R = Rotation.from_quat(np.roll(poses._yaw_quat(yaw), -1)).as_matrix()
+        np.testing.assert_allclose(R[:, 2], [math.cos(yaw), math.sin(yaw), 0.0], atol=1e-15)
+    q0, q1 = poses._yaw_quat(0.2), poses._yaw_quat(0.5)
+    assert poses.yaw_between(q0, q1) == pytest.approx(0.3, abs=1e-12)
+    assert poses.rotation_angle(q0, q1) == pytest.approx(0.3, abs=1e-7)
+
+
+def test_a_magnet_in_the_plane_makes_no_field_across_it():
+    # mirror symmetry: a cylinder at z = 0 with its axis in the plane
+    pts = np.column_stack([np.linspace(-0.02, 0.02, 7), np.linspace(0, -0.06, 7), np.zeros(7)])
+    B = magpylib_field(MAGNETS, _home(), pts)
+    assert np.max(np.abs(B[:, 2])) < 1e-12 * np.max(np.abs(B))
+
+
+def test_the_field_pose_jacobian_matches_central_differences():
+    cmd = _home()
+    pts = np.column_stack([np.linspace(-0.01, 0.01, 5), np.linspace(0, -0.05, 5), np.zeros(5)])
+    JB, fa = poses._field_pose_jacobian(MAGNETS, cmd, pts)
+    np.testing.assert_allclose(fa.field_t, magpylib_field(MAGNETS, cmd, pts), rtol=1e-12)
+    for t, h in enumerate([1e-6, 1e-6, 1e-6] * 2):
+        x = np.zeros(6)
+        x[t] = h
+        up = magpylib_field(MAGNETS, poses._retract_planar(MAGNETS, cmd, x), pts)
+        dn = magpylib_field(MAGNETS, poses._retract_planar(MAGNETS, cmd, -x), pts)
+        fd = (up - dn) / (2 * h)
+        scale = np.max(np.abs(fd))
+        assert scale > 0
+        np.testing.assert_allclose(JB[:, :, t], fd, atol=1e-5 * scale)
+
+
+def test_the_load_pose_jacobian_matches_central_differences(problem):
+    chain = Chain.at_step(problem.tentacle, problem.environment, 2)
+    theta = np.cumsum(problem.desired.at_step(2, problem.tentacle.links_per_segment))
+    mu = np.array([[0.0, 0.02], [0.015, 0.01]]) * problem.tentacle.moment_magnitude / 0.02
+    cmd = _home()
+    d, p = chain.kinematics(theta)
+    J = poses.load_pose_jacobian(chain, mu, MAGNETS, cmd, theta)
+
+    def g(c):
+        return PlanarFieldLoad(chain, mu, MAGNETS, c).evaluate(theta, d, p, hessian=False)[1]
+
+    for t in range(6):
+        x = np.zeros(6)
+        x[t] = 1e-6
+        fd = (g(poses._retract_planar(MAGNETS, cmd, x))
+              - g(poses._retract_planar(MAGNETS, cmd, -x))) / 2e-6
+        assert np.max(np.abs(fd)) > 0
+        np.testing.assert_allclose(J[:, t], fd, atol=1e-4 * np.max(np.abs(fd)))
+
+
+def _check_poses(problem, cmds, shapes_points, limits):
+    """Every limit measured directly from the poses (not through pose_violations)."""
+    for k, cmd in enumerate(cmds):
+        pts = poses.link_points(shapes_points[k])
+        for i, magnet in enumerate(MAGNETS.magnets):
+            lo, hi = np.asarray(magnet.workspace_min_m), np.asarray(magnet.workspace_max_m)
+            assert np.all(cmd[i, :3] >= lo - 1e-9) and np.all(cmd[i, :3] <= hi + 1e-9)
+            # a cylinder's surface distance from its axis frame, by hand
+            R = Rotation.from_quat(np.roll(cmd[i, 3:], -1)).as_matrix()
+            local = (pts - cmd[i, :3]) @ R
+            radial = np.hypot(local[:, 0], local[:, 1]) - magnet.dimensions_m[0] / 2
+            axial = np.abs(local[:, 2]) - magnet.dimensions_m[1] / 2
+            outside = np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
+            dist = np.where((radial > 0) | (axial > 0), outside, np.maximum(radial, axial))
+            gap = dist.min() - problem.tentacle.radius
+            assert gap >= magnet.min_distance_m - 1e-6
+        if k and limits.max_position_change_m is not None:
+            moved = np.linalg.norm(cmd[:, :3] - cmds[k - 1][:, :3], axis=1)
+            assert np.all(moved <= limits.max_position_change_m * (1 + 1e-6))
+        if k and limits.max_angle_change_rad is not None:
+            for i in range(len(cmd)):
+                r = Rotation.from_quat(np.roll(cmd[i, 3:], -1)) * Rotation.from_quat(
+                    np.roll(cmds[k - 1][i, 3:], -1)
+                ).inv()
+                assert r.magnitude() <= limits.max_angle_change_rad * (1 + 1e-6)
+
+
+def test_fitted_poses_make_the_asked_field_within_every_limit(problem):
+    fields = np.array([[0.002, -0.004], [-0.003, -0.006]])
+    limits = poses.PoseLimits(
+        max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius,
+        max_position_change_m=0.01, max_angle_change_rad=0.3,
+    )
+    cmds = poses.fit_poses(MAGNETS, problem.tentacle, problem.desired, fields, limits)
+    shapes = [desired_shape_points(problem.desired, problem.tentacle, k) for k in (1, 2)]
+    _check_poses(problem, cmds, shapes, limits)
+    assert poses.pose_violations(MAGNETS, cmds, shapes, limits) == []
+    # step 1 is free: its field at the link centres matches the target closely
+    c = 0.5 * (shapes[0][:-1] + shapes[0][1:])
+    B = magpylib_field(MAGNETS, cmds[0], np.column_stack([c, np.zeros(len(c))]))
+    assert np.max(np.linalg.norm(B[:, :2] - fields[0], axis=1)) < 0.05 * np.linalg.norm(fields[0])
+    assert np.max(np.abs(B[:, 2])) < 1e-9  # poses stay in the plane
+
+
+def test_a_magnet_design_reaches_its_claims_from_outside(problem):
+    options = DesignOptions(starts=1, seed=0, max_iterations=20, time_limit_s=600)
+    result = design(replace(problem, max_pose_change=(0.02, 0.5)), options)
+    assert result.commands is not None and result.commands.shape == (2, 2, 7)
+    # the claimed link fields = magpylib's at the claimed centres, to 1 %
+    for s in result.shapes:
+        c3 = np.column_stack([s.centres, np.zeros(len(s.centres))])
+        ref = magpylib_field(MAGNETS, result.commands[s.step - 1], c3)
+        rel = np.linalg.norm(s.field_at_links - ref[:, :2], axis=1) / np.linalg.norm(ref, axis=1)
+        assert rel.max() < 0.01
+        np.testing.assert_allclose(result.fields[s.step - 1], s.field_at_links[-1])
+        assert np.linalg.norm(ref, axis=1).max() <= MAX_FIELD * (1 + 1e-6)
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius,
+                              max_position_change_m=0.02, max_angle_change_rad=0.5)
+    _check_poses(problem, result.commands, [s.points for s in result.shapes], limits)
+    again = insert(problem.tentacle, problem.environment, result.magnetization,
+                   result.commands, source=MAGNETS).shapes
+    for claimed, redone in zip(result.shapes, again, strict=True):
+        np.testing.assert_allclose(redone.points, claimed.points, atol=1e-5)
+    assert result.assessment.admissible
+    assert any(w.startswith("Designed for the permanent magnets") for w in result.warnings)
+
+
+def test_what_is_not_designed_yet_is_refused(problem):
+    with pytest.raises(ProblemError, match="refine_on_rod") as info:
+        design(problem, DesignOptions(starts=1, refine_on_rod=True))
+    assert info.value.location == ("solver", "refine_on_rod")
