@@ -27,7 +27,8 @@ Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per st
    ``dtheta/d delta = -H^-1 dg/d delta``; ``dg/d delta`` is the field load's gradient with
    (B, G) replaced by the pose Jacobian's columns (the load is linear in them). The same
    constraints as the fit, at the reached shape; a round is kept when the re-run insertion's
-   full-shape RMS drops and it stays admissible where it was.
+   full-shape RMS drops and it stays admissible where it was; the rounds stop after two
+   rejections in a row or a gain under 0.1 % of the RMS (each round costs an insertion).
 
 Every candidate is inserted (forward.insert with the source) and assessed; the admissible
 one closest to the path wins. SI units: positions [m], angles [rad], fields [T].
@@ -225,10 +226,17 @@ def planar_start(
     pts = link_points(shape_points)
     mid = np.mean(centres, axis=0)
     base = []
-    for m in source.magnets:
-        lo = np.asarray(m.workspace_min_m if m.workspace_min_m is not None else [-1.0] * 3)
-        hi = np.asarray(m.workspace_max_m if m.workspace_max_m is not None else [1.0] * 3)
-        base.append((lo, hi))
+    for i, m in enumerate(source.magnets):
+        if m.workspace_min_m is not None:
+            base.append((np.asarray(m.workspace_min_m), np.asarray(m.workspace_max_m)))
+            continue
+        # no box: 60-300 mm from the path's mid-point, alternately either side along x
+        side = 1.0 if i % 2 == 0 else -1.0
+        a, b = mid[0] + side * 0.06, mid[0] + side * 0.3
+        base.append((np.array([min(a, b), mid[1] - 0.1, -0.1]),
+                     np.array([max(a, b), mid[1] + 0.1, 0.1])))
+    if M > 2:
+        n_yaw = min(n_yaw, 6)  # the grid grows as n_yaw^M
     levels = (0.0, 0.35, 1.0)  # the share of the way from the nearest face to the farthest
     yaws = np.linspace(0.0, 2 * math.pi, n_yaw, endpoint=False)
     bound = np.array([m.min_distance_m for m in source.magnets])
@@ -618,6 +626,7 @@ def refine_poses(
                         min_clearance)
     history = [rms]
     cut = False
+    rejected = 0
     for _ in range(iterations):
         if _late(deadline):
             cut = True
@@ -663,10 +672,17 @@ def refine_poses(
         ins_new, rms_new, ok_new = _run(tentacle, environment, desired, source, mu, proposal,
                                         limits, obstacles, min_clearance)
         if rms_new < rms and (ok_new or not ok):
+            gain = rms - rms_new
             cmds, ins, rms, ok = proposal, ins_new, rms_new, ok_new
+            rejected = 0
         else:
+            gain = math.inf
             trust = [0.5 * trust[0], 0.5 * trust[1]]
+            rejected += 1
         history.append(rms)
+        # each round is an insertion in the magnets' field: stop when rounds stop paying
+        if rejected >= 2 or gain < 1e-3 * rms:
+            break
     return cmds, rms, tuple(history), (ins, rms, ok), cut
 
 

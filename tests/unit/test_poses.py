@@ -192,3 +192,24 @@ def test_what_is_not_designed_yet_is_refused(problem):
     with pytest.raises(ProblemError, match="refine_on_rod") as info:
         design(problem, DesignOptions(starts=1, refine_on_rod=True))
     assert info.value.location == ("solver", "refine_on_rod")
+
+
+def test_pose_violations_names_each_broken_limit(problem):
+    shape = desired_shape_points(problem.desired, problem.tentacle, 2)
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius,
+                              max_position_change_m=0.01, max_angle_change_rad=0.2)
+    first = _home()
+    moved = first.copy()
+    moved[0, 0] += 0.03  # 30 mm, over 10 mm
+    moved[1, 3:] = poses._yaw_quat(2.5)  # 0.5 rad, over 0.2
+    assert poses.pose_violations(MAGNETS, np.stack([first, first]), [shape, shape], limits) == []
+    found = poses.pose_violations(MAGNETS, np.stack([first, moved]), [shape, shape], limits)
+    assert any("magnet 0 moved 30.00 mm" in v for v in found)
+    assert any("magnet 1 turned 28.65 deg" in v for v in found)
+    # magnet 0 (a 40 mm cylinder) centred 30 mm from the path: outside its box (x >= 90 mm)
+    # and its surface within 10 mm of the tentacle, under the 20 mm minimum
+    close = first.copy()
+    close[0, :3] = [0.03, -0.02, 0.0]
+    found = poses.pose_violations(MAGNETS, close[None], [shape], limits)
+    assert any("magnet 0 outside its workspace box" in v for v in found)
+    assert any("magnet 0" in v and "from the tentacle" in v for v in found)

@@ -1,0 +1,152 @@
+"""Design over magnet poses (dual arm-held magnets) vs the best homogeneous-field design.
+
+    python benchmarks/magnet_designs.py [--scenarios ABCDE] [--request FILE ...]
+                                        [--max-pose-change POS_M ANGLE_RAD]
+
+Per scenario (the request as the service converts it): the project's design in a uniform
+field (solvers.design.design with the request's solver options) and `poses.design_poses`
+with the built-in ``dual_magnet`` actuator started from it, on the same path, obstacles,
+field limit (|B| at every link centre) and (optionally) ``max_pose_change``; no time limit
+on the pose design. Each row: full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D
+shape_rms), admissible, wall time [s]; for the magnets the ratio of RMS to the uniform
+design's, the candidate chosen, the largest |B| at any link, and, from outside the design:
+
+* ``field err``: the largest relative error of the claimed ``field_at_links`` against
+  magpylib ``Cylinder`` objects built here (benchmarks/actuators.py, not solvers/_fields.py)
+  at the claimed link centres (target 1 %);
+* ``dipole err``: the same for a point-dipole model of each magnet (``Br V / mu0``), what an
+  analytic dipole model of the field would be off by at these poses;
+* ``resim mm``: the largest distance between the claimed shapes and a fresh insertion with
+  the returned poses and magnetisation (target 0.01 mm);
+* ``viol``: pose limits broken (workspace, clearance, step-to-step), counted from the poses
+  by `poses.pose_violations`; ``gap mm``: the least magnet-surface to tentacle-surface
+  distance over every step (the built-in's minimum is 20 mm).
+
+The machine is shared: compare times within one run, not across runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from actuators import magpylib_field  # benchmarks/, the script's folder
+from scipy.constants import mu_0
+
+from api_schemas import DesignRequest
+from service import convert
+from service.settings import Settings
+from solvers import actuators, poses
+from solvers.design import design
+from solvers.forward import insert
+from solvers.scenarios import load_scenario
+
+SETTINGS = Settings()
+CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
+
+
+def scenario_body(name: str) -> dict[str, Any]:
+    meta = ("name", "title", "description")
+    return {k: v for k, v in load_scenario(name).items() if k not in meta}
+
+
+def dipole_field(source, command, points: np.ndarray) -> np.ndarray:
+    """B (N, 3) [T] of each magnet as a point dipole ``Br V / mu0`` along its axis."""
+    from scipy.spatial.transform import Rotation
+
+    total = np.zeros((len(points), 3))
+    for mag, pose in zip(source.magnets, command, strict=True):
+        d, h = mag.dimensions_m
+        m = mag.remanence_t * np.pi * (d / 2) ** 2 * h / mu_0
+        q = np.asarray(pose[3:], dtype=float)
+        axis = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()[:, 2]
+        r = points - pose[:3]
+        dist = np.linalg.norm(r, axis=1)[:, None]
+        rh = r / dist
+        total += mu_0 / (4 * np.pi) * (3 * rh * (rh @ (m * axis))[:, None] - m * axis) / dist**3
+    return total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scenarios", default="ABCDE")
+    ap.add_argument("--request", nargs="*", default=[], help="design request JSON files")
+    ap.add_argument("--max-pose-change", nargs=2, type=float, default=None)
+    args = ap.parse_args()
+    bodies = [(name, scenario_body(name)) for name in args.scenarios]
+    bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
+    src = actuators.builtin()["dual_magnet"][1]
+    print(
+        f"{'sc':<3} {'design':<8} {'rms mm':>7} {'adm':>5} {'time s':>7} {'/unif':>6} "
+        f"{'max|B| mT':>9} {'field err':>9} {'dipole err':>10} {'resim mm':>8} {'viol':>4} "
+        f"{'gap mm':>6}  selected",
+        flush=True,
+    )
+    for name, body in bodies:
+        request = DesignRequest.model_validate(body)
+        problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
+        options, _, _ = convert.to_options(request.solver, CAPS)
+        t0 = time.perf_counter()
+        uni = design(problem, options)
+        t_uni = time.perf_counter() - t0
+        rms_u = uni.metrics.shape_rms
+        adm_u = bool(uni.assessment.admissible) if uni.assessment is not None else False
+        print(
+            f"{name:<3} {'uniform':<8} {rms_u * 1e3:>7.3f} {adm_u!s:>5} {t_uni:>7.1f} {'':>6} "
+            f"{float(np.linalg.norm(uni.fields, axis=1).max()) * 1e3:>9.2f}",
+            flush=True,
+        )
+        change = tuple(args.max_pose_change) if args.max_pose_change else None
+        res = poses.design_poses(
+            problem.tentacle,
+            problem.environment,
+            problem.desired,
+            src,
+            max_field_t=problem.max_field,
+            uniform_design=(uni.magnetization, uni.fields),
+            obstacles=tuple(problem.obstacles),
+            min_clearance=problem.min_clearance,
+            max_pose_change=change,
+        )
+        worst = worst_dip = bmax = 0.0
+        gap = np.inf
+        for s in res.shapes:
+            pts = np.column_stack([s.centres, np.zeros(len(s.centres))])
+            ref = magpylib_field(src, res.commands[s.step - 1], pts)
+            norm = np.linalg.norm(ref, axis=1)
+            worst = max(worst, float((np.linalg.norm(s.field_at_links - ref[:, :2], axis=1)
+                                      / norm).max()))
+            dip = dipole_field(src, res.commands[s.step - 1], pts)
+            worst_dip = max(worst_dip, float((np.linalg.norm(dip - ref, axis=1) / norm).max()))
+            bmax = max(bmax, float(norm.max()))
+            g, _ = poses.clearance_m(src, res.commands[s.step - 1], poses.link_points(s.points),
+                                     problem.tentacle.radius)
+            gap = min(gap, float(g.min()))
+        again = insert(problem.tentacle, problem.environment, res.magnetization, res.commands,
+                       tuple(problem.obstacles), min_clearance=problem.min_clearance,
+                       source=src).shapes
+        resim = max(float(np.linalg.norm(a.points - b.points, axis=1).max())
+                    for a, b in zip(again, res.shapes, strict=True))
+        limits = poses.PoseLimits(
+            max_field_t=problem.max_field, radius_m=problem.tentacle.radius,
+            max_position_change_m=None if change is None else change[0],
+            max_angle_change_rad=None if change is None else change[1],
+        )
+        viol = len(poses.pose_violations(src, res.commands, [s.points for s in res.shapes],
+                                         limits))
+        rms_m = res.metrics.shape_rms
+        print(
+            f"{name:<3} {'magnets':<8} {rms_m * 1e3:>7.3f} {res.assessment.admissible!s:>5} "
+            f"{res.solve_time_s:>7.1f} {rms_m / rms_u:>6.2f} {bmax * 1e3:>9.2f} {worst:>9.1e} "
+            f"{worst_dip:>10.1e} {resim * 1e3:>8.1e} {viol:>4} {gap * 1e3:>6.1f}  "
+            f"{res.selected}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
