@@ -450,7 +450,8 @@ def _fit_step(
         ):
             gain = obj - new_obj
             cmd, obj, feasible = new, new_obj, True
-            if 0 <= gain < 1e-10 * max(obj, 1e-12) or 0 <= gain < 1e-14:
+            # the fit is a start for the refinement on the reached shapes: 0.1 % will do
+            if 0 <= gain < 1e-3 * (obj + gain) or obj < 1e-8:
                 break
         else:
             trust = [0.5 * trust[0], 0.5 * trust[1]]
@@ -467,10 +468,13 @@ def fit_poses(
     limits: PoseLimits,
     *,
     start: FloatArray | None = None,
+    deadline: float | None = None,
 ) -> FloatArray:
     """Per step, the poses (n, M, 7) whose field at the desired shape's link centres is closest
     to the uniform field ``fields[k]`` (n, 2) [T], within every limit (see the module).
-    ``start`` (M, 7): step 1's first guess (default `planar_start`)."""
+    ``start`` (M, 7): step 1's first guess (default `planar_start`). Past ``deadline`` (a
+    time.perf_counter() instant) each remaining step gets three Gauss-Newton iterations
+    from the previous step's poses only: every step still gets poses within the limits."""
     from .metrics import desired_shape_points
 
     n = tentacle.n_segments
@@ -483,8 +487,11 @@ def fit_poses(
         starts = []
         if previous is not None:
             starts.append(previous)
+        late = _late(deadline)
         if previous is None or (
-            limits.max_position_change_m is None and limits.max_angle_change_rad is None
+            not late
+            and limits.max_position_change_m is None
+            and limits.max_angle_change_rad is None
         ):
             starts.append(
                 planar_start(source, centres, target, limits, pts) if start is None or k > 1
@@ -498,7 +505,8 @@ def fit_poses(
                 source, s, link_points(pts), np.column_stack([centres, 0 * centres[:, 0]]), limits
             ):
                 continue
-            cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous)
+            cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous,
+                                 iterations=3 if late else 25)
             # prefer continuity: a fresh placement must fit clearly better to be taken
             key = obj if s is previous else 2.0 * obj
             if best is None or key < best[0]:
@@ -794,7 +802,9 @@ def design_poses(
         if best is None or key < best[0]:
             best = (key, label, mu, cmds, ins)
 
-    cmds_fit = fit_poses(source, tentacle, desired, fields, limits)
+    cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
+    if _late(deadline):
+        cut.append("the field fit reached the time limit (later steps shortened)")
     consider("the uniform design realised", mu_u, cmds_fit)
     if not fixed_magnetization and not _late(deadline):
         mu_m = moment_design(tentacle, environment, desired, source, cmds_fit)
