@@ -213,3 +213,18 @@ def test_pose_violations_names_each_broken_limit(problem):
     found = poses.pose_violations(MAGNETS, close[None], [shape], limits)
     assert any("magnet 0 outside its workspace box" in v for v in found)
     assert any("magnet 0" in v and "from the tentacle" in v for v in found)
+
+
+def test_past_its_deadline_a_pose_design_still_keeps_every_limit(problem):
+    fields = np.array([[0.002, -0.004], [-0.003, -0.006]])
+    mu = np.tile([0.0, problem.tentacle.moment_magnitude], (2, 1))
+    res = poses.design_poses(
+        problem.tentacle, problem.environment, problem.desired, MAGNETS,
+        max_field_t=MAX_FIELD, uniform_design=(mu, fields), max_pose_change=(0.01, 0.3),
+        deadline=0.0,  # long past
+    )
+    assert res.timed_out and "field fit" in res.cut and "refinement" in res.cut
+    assert [c[0] for c in res.candidates] == ["the uniform design realised"]
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius,
+                              max_position_change_m=0.01, max_angle_change_rad=0.3)
+    _check_poses(problem, res.commands, [s.points for s in res.shapes], limits)
