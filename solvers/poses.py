@@ -401,34 +401,6 @@ def _retract_planar(source: PermanentMagnets, cmd: FloatArray, x: FloatArray) ->
     return source.retract(cmd, _full_step(source.n_magnets, x))
 
 
-TORQUE_FIT_FIELD_WEIGHT = 1e-3  # [-] the field mismatch's weight in a torque fit
-
-
-class _StepTorque:
-    """Step k's joint torques / k_ref [-] at its desired shape as a function of the poses,
-    mu fixed: springs and gravity plus the field load (torques and gradient forces), and
-    their Jacobian in the planar pose step (`load_pose_jacobian`, suffix-summed to joints)."""
-
-    def __init__(self, tentacle: Tentacle, environment: Environment, desired: DesiredPath,
-                 source: PermanentMagnets, mu: FloatArray, k: int) -> None:
-        self.chain = Chain.at_step(tentacle, environment, k)
-        self.theta = np.cumsum(desired.at_step(k, tentacle.links_per_segment))
-        self.d, self.p = self.chain.kinematics(self.theta)
-        n = tentacle.n_segments
-        self.c = self.chain.torques(self.theta, np.zeros((n, 2)), np.zeros(2))
-        self.mu, self.source, self.k_ref = mu, source, tentacle.reference_stiffness
-
-    def value(self, cmd: FloatArray) -> FloatArray:
-        g = PlanarFieldLoad(self.chain, self.mu, self.source, cmd).evaluate(
-            self.theta, self.d, self.p, hessian=False
-        )[1]
-        return (self.c + suffix_sum(g)) / self.k_ref
-
-    def jacobian(self, cmd: FloatArray) -> FloatArray:
-        J = load_pose_jacobian(self.chain, self.mu, self.source, cmd, self.theta)
-        return suffix_sum(J) / self.k_ref
-
-
 def _fit_step(
     source: PermanentMagnets,
     start: FloatArray,
@@ -439,23 +411,13 @@ def _fit_step(
     previous: FloatArray | None,
     *,
     iterations: int = 25,
-    torque: _StepTorque | None = None,
 ) -> tuple[FloatArray, float]:
-    """Gauss-Newton with a trust region for one step's field fit (see the module); with
-    ``torque`` the objective is the desired shape's joint torques / k_ref instead, the
-    field mismatch kept with the small weight TORQUE_FIT_FIELD_WEIGHT."""
+    """Gauss-Newton with a trust region for one step's field fit (see the module)."""
     c3 = np.column_stack([centres, np.zeros(len(centres))])
     pts = link_points(shape_points)
     scale = limits.max_field_t
     cmd = np.asarray(start, dtype=np.float64).copy()
-
-    def objective(c: FloatArray) -> float:
-        f = _fit_objective(source, c, c3, target, scale)
-        if torque is None:
-            return f
-        return float(np.sum(torque.value(c) ** 2)) + TORQUE_FIT_FIELD_WEIGHT * f
-
-    obj = objective(cmd)
+    obj = _fit_objective(source, cmd, c3, target, scale)
     # an infeasible start (the previous step's poses, now too close to the longer tentacle)
     # takes any feasible step; from then on only steps that fit better
     feasible = _feasible(source, cmd, pts, c3, limits) and _within_steps(cmd, previous, limits)
@@ -469,11 +431,7 @@ def _fit_step(
         err = cp.hstack([(B[j, :2] - target + JB[j, :2] @ x) / scale for j in range(len(c3))])
         # a slight pull to short moves keeps the step well posed where the fit is flat
         reg = 1e-6 * (cp.sum_squares(x[0::3] / 0.01) + cp.sum_squares(x[1::3] / 0.01))
-        cost = cp.sum_squares(err)
-        if torque is not None:
-            cost = (cp.sum_squares(torque.value(cmd) + torque.jacobian(cmd) @ x)
-                    + TORQUE_FIT_FIELD_WEIGHT * cost)
-        prob = cp.Problem(cp.Minimize(cost + reg), cons)
+        prob = cp.Problem(cp.Minimize(cp.sum_squares(err) + reg), cons)
         try:
             prob.solve(solver=cp.CLARABEL)
         except cp.error.SolverError:
@@ -484,7 +442,7 @@ def _fit_step(
                 break
             continue
         new = _retract_planar(source, cmd, np.asarray(x.value))
-        new_obj = objective(new)
+        new_obj = _fit_objective(source, new, c3, target, scale)
         if (
             (new_obj < obj or not feasible)
             and _feasible(source, new, pts, c3, limits)
@@ -511,16 +469,12 @@ def fit_poses(
     *,
     start: FloatArray | None = None,
     deadline: float | None = None,
-    torques: tuple[Environment, FloatArray] | None = None,
 ) -> FloatArray:
     """Per step, the poses (n, M, 7) whose field at the desired shape's link centres is closest
     to the uniform field ``fields[k]`` (n, 2) [T], within every limit (see the module).
     ``start`` (M, 7): step 1's first guess (default `planar_start`). Past ``deadline`` (a
     time.perf_counter() instant) each remaining step gets three Gauss-Newton iterations
-    from the previous step's poses only: every step still gets poses within the limits.
-    ``torques`` (environment, mu (n, 2)): fit the desired shapes' joint torques at that mu
-    instead of the fields (the gradient forces included), each step started from its field
-    fit (`fit_poses` without it)."""
+    from the previous step's poses only: every step still gets poses within the limits."""
     from .metrics import desired_shape_points
 
     n = tentacle.n_segments
@@ -553,10 +507,6 @@ def fit_poses(
                 continue
             cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous,
                                  iterations=3 if late else 25)
-            if torques is not None and not late:
-                model = _StepTorque(tentacle, torques[0], desired, source, torques[1], k)
-                cmd, obj = _fit_step(source, cmd, centres, target, pts, limits, previous,
-                                     torque=model)
             # prefer continuity: a fresh placement must fit clearly better to be taken
             key = obj if s is previous else 2.0 * obj
             if best is None or key < best[0]:
@@ -856,11 +806,6 @@ def design_poses(
     if _late(deadline):
         cut.append("the field fit reached the time limit (later steps shortened)")
     consider("the uniform design realised", mu_u, cmds_fit)
-    if not _late(deadline):
-        # the field fit is blind to the gradient forces: fit the torques they make as well
-        cmds_tq = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline,
-                            torques=(environment, mu_u))
-        consider("poses fitted to the torques", mu_u, cmds_tq)
     if not fixed_magnetization and not _late(deadline):
         mu_m = moment_design(tentacle, environment, desired, source, cmds_fit)
         consider("magnetisation for the poses", mu_m, cmds_fit)

@@ -228,26 +228,3 @@ def test_past_its_deadline_a_pose_design_still_keeps_every_limit(problem):
     limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius,
                               max_position_change_m=0.01, max_angle_change_rad=0.3)
     _check_poses(problem, res.commands, [s.points for s in res.shapes], limits)
-
-
-def test_the_torque_fit_model_matches_central_differences(problem):
-    mu = np.array([[0.0, 1.0], [0.6, 0.8]]) * problem.tentacle.moment_magnitude
-    model = poses._StepTorque(problem.tentacle, problem.environment, problem.desired,
-                              MAGNETS, mu, 2)
-    cmd = _home()
-    J = model.jacobian(cmd)
-    for t in range(6):
-        x = np.zeros(6)
-        x[t] = 1e-6
-        fd = (model.value(poses._retract_planar(MAGNETS, cmd, x))
-              - model.value(poses._retract_planar(MAGNETS, cmd, -x))) / 2e-6
-        assert np.max(np.abs(fd)) > 0
-        np.testing.assert_allclose(J[:, t], fd, atol=1e-4 * np.max(np.abs(fd)))
-    # with no field load the torques are the chain's own at the desired shape
-    chain = Chain.at_step(problem.tentacle, problem.environment, 2)
-    far = cmd.copy()
-    far[:, 0] *= 1e3  # magnets a hundred metres away: no field to speak of
-    np.testing.assert_allclose(
-        model.value(far) * problem.tentacle.reference_stiffness,
-        chain.torques(model.theta, np.zeros((2, 2)), np.zeros(2)), atol=1e-12,
-    )
