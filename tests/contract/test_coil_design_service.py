@@ -130,15 +130,13 @@ def test_the_returned_commands_reach_the_claimed_shapes(designed: DesignResponse
 @pytest.mark.parametrize(
     ("change", "loc", "sentence"),
     [
-        ({"actuation": {"source": {"kind": "builtin", "name": "dual_magnet"}}},
-         ["body", "actuation", "source"], "designs over magnet poses are not available yet"),
         ({"validate": True}, ["body", "validate"], "validate (the rod check) is not available"),
         ({"robustness": {"samples": 4}}, ["body", "robustness"],
          "robustness report is not available with a field source"),
         ({"solver": {"starts": 1, "refine_on_rod": True}}, ["body", "solver", "refine_on_rod"],
          "refine_on_rod is not available"),
     ],
-    ids=["magnets", "validate", "robustness", "refine_on_rod"],
+    ids=["validate", "robustness", "refine_on_rod"],
 )
 def test_what_is_not_designed_yet_is_a_422_saying_so(
     client: TestClient, change: dict[str, Any], loc: list[Any], sentence: str
