@@ -863,8 +863,7 @@ def design_with_source(
 
     from .command_scp import design_coils_scp
     from .design import design
-    from .problem import DesignOptions, design_warnings
-    from .result import DesignStatus, status_message
+    from .problem import DesignOptions
 
     t0 = time.perf_counter()
     p = problem
@@ -877,12 +876,7 @@ def design_with_source(
     check_source_design(p, options, src)
     assert isinstance(src, Coils)
 
-    def share(x: float) -> None:  # the uniform design is the first half of the work
-        if progress is not None and x < 1.0:
-            progress(0.5 * x)
-
-    uniform_options = _replace(options, time_limit_s=0.5 * options.time_limit_s)
-    result = design(inner, uniform_options, progress=share)
+    result = uniform_first(inner, options, progress)
     coil = design_coils_scp(
         p.tentacle,
         p.environment,
@@ -897,49 +891,90 @@ def design_with_source(
         deadline=deadline,
         **({} if refine is None else {"max_iterations": refine}),
     )
+    out = source_design_result(
+        p, options, result, coil, t0=t0, actuator="the coil system", how="", what="coil",
+        progress=progress,
+    )
+    return out, coil.commands
+
+
+def uniform_first(inner, options, progress=None):
+    """The uniform design a command design starts from: ``inner`` (the problem without its
+    source) designed in half of ``options.time_limit_s``, reporting the first half of the
+    whole design's progress."""
+    from dataclasses import replace as _replace
+
+    from .design import design
+
+    def share(x: float) -> None:
+        if progress is not None and x < 1.0:
+            progress(0.5 * x)
+
+    return design(inner, _replace(options, time_limit_s=0.5 * options.time_limit_s),
+                  progress=share)
+
+
+def source_design_result(
+    problem, options, result, made, *, t0: float, actuator: str, how: str, what: str,
+    progress=None,
+):
+    """The DesignResult of a design over a source's commands, shared by the coil design
+    and the magnet-pose design (solvers/poses.py).
+
+    ``result`` is the uniform design it started from; ``made`` the command design (a
+    CoilDesign: magnetization, fields, commands, shapes, metrics, assessment, selected,
+    timed_out, cut); ``t0`` [s, perf_counter] when the whole design started; ``actuator``
+    and ``how`` word the note, ``what`` ("coil", "pose") the time-limit message. The status
+    is the uniform design's, except time_limit (its message saying what was cut) when the
+    uniform design or the command design was cut by its time limit or the whole took longer
+    than ``options.time_limit_s``: the answer then depends on the machine's load, so it is
+    not final (as solvers.design says of a uniform design)."""
+    from dataclasses import replace as _replace
+
+    from .problem import design_warnings
+    from .result import DesignStatus, status_message
+
     note = (
-        f"Designed for the coil system: started from the uniform design "
-        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), "
-        f"{coil.selected} ({1e3 * coil.metrics.shape_rms:.3f} mm); fields are the field at "
+        f"Designed for {actuator}: started from the uniform design "
+        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), {how}"
+        f"{made.selected} ({1e3 * made.metrics.shape_rms:.3f} mm); fields are the field at "
         "the tip link's centre, every link's field in field_at_links; the baseline and the "
         "candidates are the uniform-field design's."
     )
-    warnings = design_warnings(p, coil.shapes, stability_margin=options.stability_margin)
+    warnings = design_warnings(problem, made.shapes, stability_margin=options.stability_margin)
     solve_time = time.perf_counter() - t0
     status, message = result.status, result.message
-    # cut anywhere, or over its limit at all: the answer depends on the machine's load, so
-    # it is not final (as solvers.design says of a uniform design)
     why = []
-    if coil.timed_out:
-        why.append(f"the coil design stopped at the time limit ({coil.cut})")
+    if made.timed_out:
+        why.append(f"the {what} design stopped at the time limit ({made.cut})")
     if result.status is DesignStatus.TIME_LIMIT:
         why.append("the uniform design it started from stopped at its share of the time limit")
     if solve_time > options.time_limit_s and not why:
         why.append(
-            f"the coil design stopped at the time limit: it ended at {solve_time:.3g} s, past "
-            f"the {options.time_limit_s:.3g} s of solver.time_limit_s"
+            f"the {what} design stopped at the time limit: it ended at {solve_time:.3g} s, "
+            f"past the {options.time_limit_s:.3g} s of solver.time_limit_s"
         )
     if why:
         status = DesignStatus.TIME_LIMIT
-        message = status_message(status, f"{'; '.join(why)}; chose {coil.selected}")
+        message = status_message(status, f"{'; '.join(why)}; chose {made.selected}")
     out = _replace(
         result,
         status=status,
         message=message,
-        magnetization=coil.magnetization,
-        fields=coil.fields,
-        commands=coil.commands,
-        shapes=coil.shapes,
-        metrics=coil.metrics,
-        assessment=coil.assessment,
-        selected=coil.selected,
+        magnetization=made.magnetization,
+        fields=made.fields,
+        commands=made.commands,
+        shapes=made.shapes,
+        metrics=made.metrics,
+        assessment=made.assessment,
+        selected=made.selected,
         certificate=None,  # its relaxation bounds uniform-field designs only
         warnings=(*warnings, note),
         solve_time_s=solve_time,
     )
     if progress is not None:
         progress(1.0)
-    return out, coil.commands
+    return out
 
 
 def check_source_design(problem: object, options: object, source: object) -> None:  # noqa: ARG001  (the problem's dimension no longer matters; kept for the dispatch's callers)

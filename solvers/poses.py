@@ -884,9 +884,8 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     The status is the uniform design's, or time_limit when either part was cut."""
     from dataclasses import replace as _replace
 
-    from .design import design
-    from .problem import DesignOptions, design_warnings
-    from .result import DesignStatus, status_message
+    from .commands import source_design_result, uniform_first
+    from .problem import DesignOptions
 
     t0 = time.perf_counter()
     options = options if options is not None else DesignOptions()
@@ -895,12 +894,7 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     deadline = t0 + options.time_limit_s
     inner = _replace(problem, source=None, max_pose_change=None)
 
-    def share(x: float) -> None:
-        if progress is not None and x < 1.0:
-            progress(0.5 * x)
-
-    result = design(inner, _replace(options, time_limit_s=0.5 * options.time_limit_s),
-                    progress=share)
+    result = uniform_first(inner, options, progress)
     pose = design_poses(
         problem.tentacle,
         problem.environment,
@@ -915,45 +909,8 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
         refine=refine,
         deadline=deadline,
     )
-    note = (
-        f"Designed for the permanent magnets: started from the uniform design "
-        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), its fields fitted by "
-        f"magnet poses in the plane z = 0, {pose.selected} "
-        f"({1e3 * pose.metrics.shape_rms:.3f} mm); fields are the field at the tip link's "
-        "centre, every link's field in field_at_links; the baseline and the candidates are "
-        "the uniform-field design's."
+    return source_design_result(
+        problem, options, result, pose, t0=t0, actuator="the permanent magnets",
+        how="its fields fitted by magnet poses in the plane z = 0, ", what="pose",
+        progress=progress,
     )
-    warnings = design_warnings(problem, pose.shapes, stability_margin=options.stability_margin)
-    solve_time = time.perf_counter() - t0
-    status, message = result.status, result.message
-    why = []
-    if pose.timed_out:
-        why.append(f"the pose design stopped at the time limit ({pose.cut})")
-    if result.status is DesignStatus.TIME_LIMIT:
-        why.append("the uniform design it started from stopped at its share of the time limit")
-    if solve_time > options.time_limit_s and not why:
-        why.append(
-            f"the pose design ended at {solve_time:.3g} s, past the "
-            f"{options.time_limit_s:.3g} s of solver.time_limit_s"
-        )
-    if why:
-        status = DesignStatus.TIME_LIMIT
-        message = status_message(status, f"{'; '.join(why)}; chose {pose.selected}")
-    out = _replace(
-        result,
-        status=status,
-        message=message,
-        magnetization=pose.magnetization,
-        fields=pose.fields,
-        commands=pose.commands,
-        shapes=pose.shapes,
-        metrics=pose.metrics,
-        assessment=pose.assessment,
-        selected=pose.selected,
-        certificate=None,
-        warnings=(*warnings, note),
-        solve_time_s=solve_time,
-    )
-    if progress is not None:
-        progress(1.0)
-    return out
