@@ -185,11 +185,15 @@ def serve():
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(600):
+        # readiness compiles the small subproblems: minutes on a loaded machine, and a
+        # request sent before it is refused
+        for _ in range(6000):
             with contextlib.suppress(httpx.HTTPError):
                 if httpx.get(f"{base}/readyz", timeout=1.0).status_code == 200:
                     break
             time.sleep(0.1)
+        else:
+            raise RuntimeError("the service did not become ready within 10 minutes")
         yield base
     finally:
         proc.terminate()

@@ -447,6 +447,138 @@ def pencil_min(a, b, m, c):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _tridiagonal_solve(dl, d, du, x):  # pragma: no cover - compiled
+    """x <- A^-1 x for the tridiagonal A = (dl, d, du), by Gaussian elimination with partial
+    pivoting (LAPACK's gtsv; the arrays are overwritten). A zero pivot is replaced by a tiny
+    one: inverse iteration solves with a shift on an eigenvalue, where that is what it wants
+    (the solution blows up along the eigenvector)."""
+    N = d.shape[0]
+    scale = 0.0
+    for i in range(N):
+        scale = max(scale, abs(d[i]))
+    for i in range(N - 1):
+        scale = max(scale, abs(dl[i]), abs(du[i]))
+    tiny = 1e-300 + 1e-17 * scale
+    du2 = np.zeros(max(N - 2, 0))
+    for i in range(N - 1):
+        if abs(d[i]) >= abs(dl[i]):
+            if d[i] == 0.0:
+                d[i] = tiny
+            fact = dl[i] / d[i]
+            d[i + 1] -= fact * du[i]
+            x[i + 1] -= fact * x[i]
+        else:
+            fact = d[i] / dl[i]
+            d[i] = dl[i]
+            temp = d[i + 1]
+            d[i + 1] = du[i] - fact * temp
+            if i < N - 2:
+                du2[i] = du[i + 1]
+                du[i + 1] = -fact * du2[i]
+            du[i] = temp
+            temp = x[i]
+            x[i] = x[i + 1]
+            x[i + 1] = temp - fact * x[i + 1]
+    if d[N - 1] == 0.0:
+        d[N - 1] = tiny
+    x[N - 1] /= d[N - 1]
+    if N > 1:
+        x[N - 2] = (x[N - 2] - du[N - 2] * x[N - 1]) / d[N - 2]
+    for i in range(N - 3, -1, -1):
+        x[i] = (x[i] - du[i] * x[i + 1] - du2[i] * x[i + 2]) / d[i]
+
+
+@njit(cache=True)
+def pencil_lowest(a, b, m, c, r, values, vectors):  # pragma: no cover - compiled
+    """The r smallest eigenpairs of the tridiagonal pencil A w = lambda M w (M positive
+    definite; A = tridiag(b, a, b), M = tridiag(c, m, c)), in O(N) work per pair.
+
+    The values by bisection on Sylvester's inertia count of A - sigma M (to round-off),
+    the vectors by inverse iteration with the shift on the value, M-orthogonalised against
+    the lower ones (a cluster yields an M-orthonormal basis of its subspace). Fills values
+    (r,) ascending and vectors (N, r) with W^T M W = I.
+    """
+    N = a.shape[0]
+    lo = -1.0
+    for _ in range(2100):
+        if _count_below(a, b, m, c, lo) == 0:
+            break
+        lo *= 2.0
+    hi = 1.0
+    for _ in range(2100):
+        if _count_below(a, b, m, c, hi) >= r:
+            break
+        hi *= 2.0
+    left = lo
+    for j in range(r):
+        lo_j, hi_j = left, hi
+        for _ in range(300):
+            mid = 0.5 * (lo_j + hi_j)
+            if hi_j - lo_j <= 1e-15 * max(abs(hi_j), abs(lo_j), 1e-300) or mid in (lo_j, hi_j):
+                break
+            if _count_below(a, b, m, c, mid) >= j + 1:
+                hi_j = mid
+            else:
+                lo_j = mid
+        values[j] = 0.5 * (lo_j + hi_j)
+        left = lo_j
+    x = np.empty(N)
+    y = np.empty(N)
+    dl = np.empty(max(N - 1, 0))
+    dd = np.empty(N)
+    du = np.empty(max(N - 1, 0))
+    for j in range(r):
+        # the shift just below the value: on it exactly, A - sigma M can be singular to the
+        # last bit (a one-link chain, or no load at all: A = M), and the solve would
+        # overflow; this close, each iteration still gains a factor of gap / 1e-10
+        sigma = values[j] - 1e-10 * max(abs(values[j]), 1.0)
+        for i in range(N):  # a fixed start with no symmetry (any overlap will do)
+            x[i] = 1.0 + 0.5 * math.sin(1.0 + 2.3 * (i + 1) * (j + 1))
+        for _ in range(3):
+            # y = M x, then x = (A - sigma M)^-1 y
+            for i in range(N):
+                y[i] = m[i] * x[i]
+                if i > 0:
+                    y[i] += c[i - 1] * x[i - 1]
+                if i < N - 1:
+                    y[i] += c[i] * x[i + 1]
+            for i in range(N):
+                dd[i] = a[i] - sigma * m[i]
+            for i in range(N - 1):
+                dl[i] = b[i] - sigma * c[i]
+                du[i] = dl[i]
+            _tridiagonal_solve(dl, dd, du, y)
+            for i in range(N):
+                x[i] = y[i]
+            # M-orthogonalise against the lower modes (twice, for a cluster) and normalise
+            for _rep in range(2):
+                for p in range(j):
+                    dot = 0.0
+                    for i in range(N):
+                        mw = m[i] * vectors[i, p]
+                        if i > 0:
+                            mw += c[i - 1] * vectors[i - 1, p]
+                        if i < N - 1:
+                            mw += c[i] * vectors[i + 1, p]
+                        dot += x[i] * mw
+                    for i in range(N):
+                        x[i] -= dot * vectors[i, p]
+            nrm = 0.0
+            for i in range(N):
+                mx = m[i] * x[i]
+                if i > 0:
+                    mx += c[i - 1] * x[i - 1]
+                if i < N - 1:
+                    mx += c[i] * x[i + 1]
+                nrm += x[i] * mx
+            nrm = math.sqrt(max(nrm, 1e-300))
+            for i in range(N):
+                x[i] /= nrm
+        for i in range(N):
+            vectors[i, j] = x[i]
+
+
+@njit(cache=True)
 def chain_layout(
     ell, node, mlen, myoung, mdens, mfrac, mseg, area, second_moment, consistent
 ):  # pragma: no cover - compiled

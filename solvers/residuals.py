@@ -42,6 +42,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.linalg as sla
 
+from . import _kernels
 from .chain import Chain, Equilibrium, minimize
 from .forward import (
     DEFAULT_OPTIONS,
@@ -72,6 +73,11 @@ CLEARANCE_BUFFER = 20e-6
 CLEARANCE_ROWS = 8  # linearised clearance rows per step: its nearest link-obstacle pairs
 _PAD = 1e12  # diagonal of the padding in batched eigenproblems: far above any real mode
 _EIG_BUCKET = 8  # batched eigenproblems are padded to a multiple of this size
+# beyond this many links (the longest step's chain) the soft modes come from the tridiagonal
+# pencil in theta, O(N) per mode, instead of dense eigenproblems, O(N^3) per step (measured:
+# a call for the 32 steps of a 64-link chain, 85 ms -> 2.5 ms of CPU); the small chains keep
+# the dense path, whose numbers their designs were tuned and tested on
+TRIDIAGONAL_MODES_MIN_LINKS = 17
 
 
 @dataclass(slots=True)
@@ -198,6 +204,8 @@ def soft_modes(
     (at 64 links, 2.5 times the bucketed cost).
     """
     sizes = [len(k) for k in stiffness]
+    if max(sizes) >= TRIDIAGONAL_MODES_MIN_LINKS:
+        return tridiagonal_soft_modes(stiffness, h, rank)
     padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
     for P in sorted(set(padded)):
@@ -220,6 +228,34 @@ def soft_modes(
             V = U[b, :N, :r] / np.sqrt(stiffness[i])[:, None]
             out[i] = (w[b, :r].copy(), V)
     return out  # type: ignore[return-value]
+
+
+def tridiagonal_soft_modes(
+    stiffness: list[FloatArray], h: list[FloatArray], rank: int
+) -> list[tuple[FloatArray, FloatArray]]:
+    """``soft_modes`` by the pencil of tridiagonal matrices it is in theta.
+
+    With w = T v (the modes' theta-space image) the generalised problem
+    (K + T^T diag(h) T) v = lambda K v is (K_theta + diag(h)) w = lambda K_theta w, with
+    K_theta = T^-T K T^-1 = tridiag(-k_{i+1}, k_i + k_{i+1}, -k_{i+1}) (the springs in the
+    absolute angles; the last diagonal entry k_N): both tridiagonal, K_theta positive
+    definite. Its lowest pairs cost O(N) each (``_kernels.pencil_lowest``); v = T^-1 w is a
+    first difference, and W^T K_theta W = I is V^T K V = I.
+    """
+    out = []
+    for k, hk in zip(stiffness, h, strict=True):
+        N = len(k)
+        r = min(rank, N)
+        m = k.astype(np.float64, copy=True)
+        m[:-1] += k[1:]
+        c = -np.ascontiguousarray(k[1:], dtype=np.float64)
+        w = np.empty(r)
+        W = np.empty((N, r))
+        _kernels.pencil_lowest(m + hk, c, m, c, r, w, W)
+        V = W.copy()
+        V[1:] -= W[:-1]
+        out.append((w, V))
+    return out
 
 
 def lmi_data(
@@ -753,4 +789,5 @@ __all__ = [
     "soft_modes",
     "spatial_lmi_data",
     "spatial_soft_modes",
+    "tridiagonal_soft_modes",
 ]

@@ -416,3 +416,42 @@ def test_soft_modes_are_the_softest_generalised_eigenpairs_at_every_size() -> No
         np.testing.assert_allclose(V.T @ np.diag(k) @ V, np.eye(r), atol=1e-10)
         np.testing.assert_allclose(Hq @ V, np.diag(k) @ V * lam[None, :],
                                    atol=1e-10 * np.abs(Hq).max())
+
+
+def test_tridiagonal_soft_modes_match_the_dense_pencil_in_hard_cases() -> None:
+    """The O(N) soft modes of long chains (the tridiagonal pencil in theta) against scipy's
+    dense generalised eigensolver on (H_q, K): unstable steps (negative curvature), no load
+    at all (every value 1: a fully degenerate pencil, any K-orthonormal basis is right),
+    a single link, the longest chains, and values in a tight cluster (tiny loads)."""
+    from scipy.linalg import eigh
+
+    from solvers.residuals import TRIDIAGONAL_MODES_MIN_LINKS, soft_modes, tridiagonal_soft_modes
+
+    rng = np.random.default_rng(5)
+    cases = []
+    for N in (1, 2, 17, 40, 64, 128):
+        k = rng.uniform(0.5, 1.5, N) * 1e-3
+        cases += [(k, rng.normal(size=N) * 2e-4), (k, -np.abs(rng.normal(size=N)) * 5e-3),
+                  (k, np.zeros(N)), (k, rng.normal(size=N) * 1e-12)]
+    for rank in (1, 2, 3):
+        modes = tridiagonal_soft_modes([c[0] for c in cases], [c[1] for c in cases], rank)
+        for (k, hk), (lam, V) in zip(cases, modes, strict=True):
+            N = len(k)
+            T = np.tril(np.ones((N, N)))
+            Hq = np.diag(k) + T.T @ np.diag(hk) @ T
+            w = eigh(Hq, np.diag(k), eigvals_only=True)
+            r = min(rank, N)
+            np.testing.assert_allclose(lam, w[:r], rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(V.T @ np.diag(k) @ V, np.eye(r), atol=1e-9)
+            # (V^T K V = I: the scale of V^T H_q V is that of the values)
+            np.testing.assert_allclose(V.T @ Hq @ V, np.diag(lam),
+                                       atol=1e-10 * max(1.0, float(np.abs(w).max())))
+    # the dispatch: below the threshold the dense path (the numbers small designs were
+    # tested on), from it on the tridiagonal one; both the same modes up to sign
+    small = [rng.uniform(0.5, 1.5, N) * 1e-3 for N in (3, TRIDIAGONAL_MODES_MIN_LINKS - 1)]
+    hs = [rng.normal(size=len(k)) * 2e-4 for k in small]
+    for (l1, V1), (l2, V2) in zip(soft_modes(small, hs, 2), tridiagonal_soft_modes(small, hs, 2),
+                                  strict=True):
+        np.testing.assert_allclose(l1, l2, rtol=1e-10)
+        np.testing.assert_allclose(np.abs(V1.T @ np.diag(small[-1] if len(V1) > 3 else small[0])
+                                          @ V2), np.eye(2), atol=1e-8)
