@@ -81,6 +81,13 @@ from .model import FloatArray
 _log = logging.getLogger(__name__)
 
 POLYGON_SIDES = 16
+# From this many segments a 2x2 stability block enters the compiled problem as its cone's
+# three rows (S00 - S11, S01 + S10, S00 + S11), each a parameter of its own, instead of a
+# reshaped 2x2 expression indexed entry by entry: the same cone, but cvxpy's
+# canonicalisation of the indexed form needed memory growing as n^3.6 (measured 456 vs
+# 46 MiB at n = 24, about 16 GiB by extrapolation at n = 64, where it refused designs).
+# Below it the form the small designs were tuned and tested on is kept (same numbers).
+SOC_ROWS_MIN_SEGMENTS = 9
 _DIRECT_SOLVER = "qdldl"
 
 
@@ -535,7 +542,14 @@ class Subproblem:
             self.a_blocks.append((off, mid, end, ncol, p2 + dim * k))
             off = end
         self.Aflat = cp.Parameter(off, name="A")
+        # long chains: each 2x2 block as its cone's rows (SOC_ROWS_MIN_SEGMENTS)
+        self.soc_rows = (not is_qp and n >= SOC_ROWS_MIN_SEGMENTS and dim == 2
+                         and all(r == 2 for r in self.ranks[1:]) and self.ranks[0] <= 2)
+        if self.soc_rows:
+            cons += self._soc_rows(d, sigma, margin)
         for k, r in enumerate(self.ranks):
+            if self.soc_rows:
+                break
             lo, hi = int(self.offs[k]), int(self.offs[k + 1])
             M0 = cp.reshape(self.M0all[lo:hi], (r, r), order="C")
             a0, a1, a2, ncol, cb = self.a_blocks[k]
@@ -620,6 +634,9 @@ class Subproblem:
             "M0": self.M0all,
             "A": self.Aflat,
         }
+        if self.soc_rows:
+            del self._params["M0"], self._params["A"]
+            self._params.update(self.soc_params)
         if key.clearance_rows:
             self._params["G"] = self.Gflat
             self._params["g"] = self.gc
@@ -627,6 +644,72 @@ class Subproblem:
         self.last_fallback = False  # whether the last OSQP solve was Clarabel's (see solve)
         self._solvers: dict[Accuracy, clarabel.DefaultSolver] = {}
         self._compile()
+
+    def _soc_rows(
+        self, d: cp.Variable, sigma: cp.Variable, margin: cp.Expression
+    ) -> list[cp.Constraint]:
+        """Every step's stability block as cone rows, each row a parameter of its own.
+
+        Step k's block S = M0 + A[d] (2x2; the first step's may be 1x1) is PSD with the
+        shift sigma_k - margin iff ||(S00 - S11, S01 + S10)|| <= S00 + S11 + 2 shift; the
+        rows (one per cone row, on the step's own columns: the moments outside and B_k) are
+        formed from vec(M0) and A in ``values``. A 1x1 block is the row S00 + shift >= 0."""
+        dim = self.dim
+        sizes = [ncol + dim for (_, _, _, ncol, _) in self.a_blocks]
+        offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        total = int(offs[-1])
+        n = len(self.ranks)
+        self.soc_params = {
+            "Sdiff": cp.Parameter(total, name="Sdiff"),
+            "Soff": cp.Parameter(total, name="Soff"),
+            "Ssum": cp.Parameter(total, name="Ssum"),
+            "S0": cp.Parameter((n, 3), name="S0"),
+        }
+        self.soc_offs = offs
+        P = self.soc_params
+        # the cone acts on variables of its own, tied to the rows by equalities: a cone on
+        # parameter-affine arguments is what cvxpy canonicalises at that memory cost
+        z = cp.Variable((n, 3), name="soc_rows")
+        cons: list[cp.Constraint] = [cp.SOC(z[:, 0], z[:, 1:], axis=1)]
+        for k, (_, _, _, ncol, cb) in enumerate(self.a_blocks):
+            lo, hi = int(offs[k]), int(offs[k + 1])
+            xk = cp.hstack([d[:ncol], d[cb : cb + dim]])
+            shift = sigma[k] - margin
+            e_sum = P["S0"][k, 2] + P["Ssum"][lo:hi] @ xk
+            if self.ranks[k] == 1:
+                cons += [e_sum + shift >= 0, z[k, :] == 0]
+                continue
+            e_diff = P["S0"][k, 0] + P["Sdiff"][lo:hi] @ xk
+            e_off = P["S0"][k, 1] + P["Soff"][lo:hi] @ xk
+            cons += [z[k, 0] == e_sum + 2 * shift, z[k, 1] == e_diff, z[k, 2] == e_off]
+        return cons
+
+    def _soc_values(self, data: SubproblemData) -> dict[str, FloatArray]:
+        """The cone rows of ``_soc_rows`` from vec(M0) and the LMI Jacobians (a 1x1 block:
+        its one entry in the sum row, the others unused)."""
+        dim = self.dim
+        parts: dict[str, list[FloatArray]] = {"Sdiff": [], "Soff": [], "Ssum": []}
+        S0 = np.zeros((len(self.ranks), 3))
+        packed = self._pack_lmi_jacobians(data.A)
+        for k, (a0, a1, a2, ncol, _) in enumerate(self.a_blocks):
+            r = self.ranks[k]
+            rows = np.hstack([packed[a0:a1].reshape(r * r, ncol),
+                              packed[a1:a2].reshape(r * r, dim)])
+            m0 = data.M0[k].ravel()
+            if r == 1:
+                S0[k] = (0.0, 0.0, m0[0])
+                zero = np.zeros(ncol + dim)
+                parts["Sdiff"].append(zero)
+                parts["Soff"].append(zero)
+                parts["Ssum"].append(rows[0])
+                continue
+            S0[k] = (m0[0] - m0[3], m0[1] + m0[2], m0[0] + m0[3])
+            parts["Sdiff"].append(rows[0] - rows[3])
+            parts["Soff"].append(rows[1] + rows[2])
+            parts["Ssum"].append(rows[0] + rows[3])
+        out = {name: np.concatenate(v) for name, v in parts.items()}
+        out["S0"] = S0
+        return out
 
     # ------------------------------------------------------------------ compilation
     def _compile(self) -> None:
@@ -689,9 +772,12 @@ class Subproblem:
                     data.w_clearance / sc,
                 ]
             ),
-            "M0": np.concatenate([M.ravel() for M in data.M0]),
-            "A": self._pack_lmi_jacobians(data.A),
         }
+        if self.soc_rows:
+            values.update(self._soc_values(data))
+        else:
+            values["M0"] = np.concatenate([M.ravel() for M in data.M0])
+            values["A"] = self._pack_lmi_jacobians(data.A)
         if self.key.clearance_rows:
             values["G"], values["g"] = self._pack_clearance(data)
         return values

@@ -297,3 +297,63 @@ def test_block_factorisation_is_the_least_squares_model_up_to_a_constant(rows) -
         assert model.value(d1) - model.value(d2) == pytest.approx(direct, rel=1e-10, abs=1e-10)
     # and d = 0 is the residual itself, less what no step can remove
     assert model.zero_value() <= float(r @ r) + 1e-10
+
+
+def _long_data(n: int) -> tuple[SubproblemKey, SubproblemData]:
+    """The first subproblem of a real SCP run on a long chain (n segments, 2 links each),
+    from random moments: unstable steps, so the stability rows are active."""
+    t = Tentacle(n_segments=n, links_per_segment=2)
+    env = Environment(gravity=(1.0, -9.81))
+    rng = np.random.default_rng(4)
+    d, t = desired_from_angles(np.radians(rng.uniform(-6.0, 6.0, 2 * n)), t, env)
+    ctx = Context(tentacle=t, environment=env, desired=d, obstacles=(), max_field=0.02,
+                  stability_rank=2)
+    seen: list[tuple[SubproblemKey, SubproblemData]] = []
+    real = Subproblem.solve
+
+    def spy(self, data, accuracy=Accuracy.FINE):
+        seen.append((self.key, data))
+        return real(self, data, accuracy)
+
+    ang = rng.uniform(-np.pi, np.pi, n)
+    x0 = np.concatenate([np.stack([np.cos(ang), np.sin(ang)], 1).ravel(),
+                         rng.normal(size=2 * n) * 0.3])
+    mp = pytest.MonkeyPatch()
+    mp.setattr(Subproblem, "solve", spy)
+    try:
+        run_scp(TorqueResidual(ctx), x0, np.ones(n), SCPOptions(max_iterations=1),
+                deadline=np.inf, max_field_change=0.3)
+    finally:
+        mp.undo()
+    return seen[0]
+
+
+def test_long_chains_cone_rows_solve_the_same_subproblem_as_the_2x2_blocks(
+    tmp_path, monkeypatch
+) -> None:
+    """From SOC_ROWS_MIN_SEGMENTS segments every 2x2 stability block enters as its cone's
+    rows (a form cvxpy compiles in a fraction of the memory): the same convex problem, so
+    the same optimum as the 2x2 form, and at it every block S + (sigma - margin) I is
+    positive semidefinite (checked on the matrix itself, from the data)."""
+    monkeypatch.setenv("TENTACLE_CACHE_DIR", "off")
+    key, data = _long_data(10)
+    rows = Subproblem(key)
+    assert rows.soc_rows
+    monkeypatch.setattr(sub_module, "SOC_ROWS_MIN_SEGMENTS", 10**6)
+    blocks = Subproblem(key)
+    assert not blocks.soc_rows
+    a = rows.solve(data, Accuracy.FINE)
+    b = blocks.solve(data, Accuracy.FINE)
+    assert a.status == b.status == "optimal"
+    assert a.model_value == pytest.approx(b.model_value, rel=1e-6, abs=1e-12)
+    assert a.model_value < a.zero_value
+    # (the minimiser itself need not be unique: step 1's field is nearly free here)
+    violation = sub_module.stability_violation(data.M0, data.margin)
+    assert violation.max() > 0.0  # the stability rows matter in this subproblem
+    for d in (a.d, b.d):
+        for k, (M0, A) in enumerate(zip(data.M0, data.A, strict=True)):
+            r = M0.shape[0]
+            S = M0 + (A @ d).reshape(r, r)
+            # sigma_k <= its bound: the block's least eigenvalue is at least margin - bound
+            lam = float(np.linalg.eigvalsh(0.5 * (S + S.T))[0])
+            assert lam >= data.margin - violation[k] - 1e-6 * (1.0 + abs(lam)), (k, lam)
