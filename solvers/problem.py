@@ -28,7 +28,7 @@ from .path import (
 from .result import Shape
 from .scp import SCPOptions, auto_stability_rank
 from .spatial import SpatialEnvironment
-from .subproblem import Backend
+from .subproblem import SOC_ROWS_MIN_SEGMENTS, Backend
 
 if TYPE_CHECKING:  # solvers.sources loads magpylib: only a problem with a source needs it
     from .sources import Source
@@ -47,6 +47,11 @@ _MEMORY_COPIES = 4.0
 # this machine, 475 / 1334 / 3030 MiB at 24 / 32 / 40 segments, grows as n^3.6
 _COMPILE_BYTES_AT_40 = 3030 * 2**20
 _COMPILE_EXPONENT = 3.6
+# from subproblem.SOC_ROWS_MIN_SEGMENTS segments the stability cones are compiled in their
+# lean form: measured peak growth (one compile, this machine) 100 / 395 / 1535 MiB at
+# 24 / 40 / 64 segments, grows as n^2.9
+_COMPILE_ROWS_BYTES_AT_64 = 1600 * 2**20
+_COMPILE_ROWS_EXPONENT = 2.9
 _MEMORY_BASE_BYTES = 64 * 2**20  # [B] the subproblems and the per-design constant state
 
 
@@ -344,6 +349,8 @@ def estimate_memory(problem: DesignProblem, options: DesignOptions) -> float:
     if options.refine_on_rod:
         chain = max(chain, _chain_bytes(n, ROD_RESOLUTION, problem.dim))
     compile_ = _COMPILE_BYTES_AT_40 * (n / 40.0) ** _COMPILE_EXPONENT
+    if n >= SOC_ROWS_MIN_SEGMENTS and problem.dim == 2:
+        compile_ = _COMPILE_ROWS_BYTES_AT_64 * (n / 64.0) ** _COMPILE_ROWS_EXPONENT
     return _MEMORY_BASE_BYTES + compile_ + _MEMORY_COPIES * chain
 
 

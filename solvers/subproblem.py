@@ -88,6 +88,10 @@ POLYGON_SIDES = 16
 # 46 MiB at n = 24, about 16 GiB by extrapolation at n = 64, where it refused designs).
 # Below it the form the small designs were tuned and tested on is kept (same numbers).
 SOC_ROWS_MIN_SEGMENTS = 9
+# From this many segments ``block_qr`` factorises each step on its own rows and columns
+# (``_block_qr_trimmed``): measured (CPU, 2 links per segment) 1.0 -> 2.3 ms at n = 16
+# (slower: one LAPACK call per step), 13.6 -> 11.0 ms at n = 32, 90 -> 57 ms at n = 64
+TRIMMED_QR_MIN_SEGMENTS = 32
 _DIRECT_SOLVER = "qdldl"
 
 
@@ -213,6 +217,8 @@ def block_qr(
     steps' dim-column factorisations run as one batched QR (steps padded with zero rows).
     """
     p2 = dim * n
+    if n >= TRIMMED_QR_MIN_SEGMENTS:
+        return _block_qr_trimmed(J, r, bounds, n, dim)
     sizes = np.diff(bounds).astype(np.int64)
     m_max = max(int(sizes.max()), dim)
     # per step: [J_B (dim columns) | J_mu (dim n) | r], zero-padded to m_max rows
@@ -233,6 +239,42 @@ def block_qr(
     tB = R[:, :dim, dim + p2].reshape(p2)
     tail = R[:, dim:, dim:]  # rows beyond the pivots: they see the moments only
     rest = np.vstack([tail.reshape(-1, p2 + 1), np.zeros((p2, p2 + 1))])
+    R2 = np.linalg.qr(rest, mode="r")
+    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=R2[:p2, :p2].copy())
+
+
+def _block_qr_trimmed(
+    J: FloatArray, r: FloatArray, bounds: FloatArray, n: int, dim: int
+) -> LeastSquaresModel:
+    """``block_qr`` for long chains: each step factorised on its own rows and on the moment
+    columns up to its last nonzero one (step k sees the k segments outside: the padded
+    batch does about four times the arithmetic), and the second stage on the rows that
+    can be nonzero only. The same model up to round-off (and the signs of R's rows)."""
+    p2 = dim * n
+    iu = _triu(dim)
+    RB = np.zeros((n, len(iu[0])))
+    S = np.zeros((p2, p2))
+    tB = np.zeros(p2)
+    tails = []
+    for k in range(n):
+        a, b = int(bounds[k]), int(bounds[k + 1])
+        Jmu = J[a:b, :p2]
+        used = np.flatnonzero(np.any(Jmu != 0.0, axis=0))
+        c = int(used[-1]) + 1 if len(used) else 0
+        block = np.zeros((max(b - a, dim), dim + c + 1))
+        block[: b - a, :dim] = J[a:b, p2 + dim * k : p2 + dim * k + dim]
+        block[: b - a, dim : dim + c] = Jmu[:, :c]
+        block[: b - a, dim + c] = r[a:b]
+        R = np.linalg.qr(block, mode="r")
+        RB[k] = R[iu]
+        S[dim * k : dim * k + dim, :c] = R[:dim, dim : dim + c]
+        tB[dim * k : dim * k + dim] = R[:dim, dim + c]
+        if R.shape[0] > dim:
+            tail = np.zeros((R.shape[0] - dim, p2 + 1))
+            tail[:, :c] = R[dim:, dim : dim + c]
+            tail[:, p2] = R[dim:, dim + c]
+            tails.append(tail)
+    rest = np.vstack([*tails, np.zeros((p2, p2 + 1))])
     R2 = np.linalg.qr(rest, mode="r")
     return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=R2[:p2, :p2].copy())
 

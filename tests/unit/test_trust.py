@@ -37,7 +37,7 @@ from solvers import (
 from solvers.design import bad_steps, faults
 from solvers.model import axial_magnetization
 from solvers.path import check_followable, segment_bends
-from solvers.problem import MEMORY_LIMIT_BYTES, design_warnings, estimate_memory
+from solvers.problem import design_warnings, estimate_memory
 from solvers.scp import SCPOutcome, SCPStatus
 
 DESIGN = importlib.import_module("solvers.design")  # the module (solvers.design is the function)
@@ -334,9 +334,16 @@ def _straight(n: int, L: int = 1) -> DesignProblem:
     return DesignProblem(tentacle=t, environment=env, desired=desired)
 
 
-def test_a_design_that_would_need_more_memory_than_the_bound_is_refused_before_solving() -> None:
+def test_a_design_that_would_need_more_memory_than_the_bound_is_refused_before_solving(
+    monkeypatch,
+) -> None:
+    # (since the lean stability cones every planar size up to MAX_SEGMENTS fits the real
+    # bound: a 60-segment design is estimated at about 1.4 GiB, so a lower bound is set)
+    import solvers.problem as problem_module
+
+    monkeypatch.setattr(problem_module, "MEMORY_LIMIT_BYTES", 2**30)
     big = _straight(60)
-    assert estimate_memory(big, DesignOptions()) > MEMORY_LIMIT_BYTES
+    assert estimate_memory(big, DesignOptions()) > problem_module.MEMORY_LIMIT_BYTES
     t = time.perf_counter()
     with pytest.raises(ProblemError, match="GiB") as err:
         design(big, DesignOptions(starts=1))
