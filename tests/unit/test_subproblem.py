@@ -276,11 +276,14 @@ def test_model_value_carries_the_regulariser_weight_the_solver_used() -> None:
     assert predicted >= -1e-6 * sol.zero_value
 
 
-@pytest.mark.parametrize("rows", [[1, 2, 3, 4], [2, 6, 12, 20], [1, 1, 9, 30]])
+@pytest.mark.parametrize("rows", [[1, 2, 3, 4], [2, 6, 12, 20], [1, 1, 9, 30],
+                                  [1] + [2 * (k + 1) for k in range(1, 33)]])
 def test_block_factorisation_is_the_least_squares_model_up_to_a_constant(rows) -> None:
     """||r + J d||^2 - ||r + J d'||^2 from the structured factors equals the same computed
     directly, for random data of the loop's structure (step k's rows free of the other
-    steps' field columns), tall and short steps alike."""
+    steps' field columns), tall and short steps alike; the long case (33 steps, beyond
+    TRIMMED_QR_MIN_SEGMENTS) also has step k free of the moments not yet inserted, which
+    the trimmed factorisation skips."""
     n = len(rows)
     rng = np.random.default_rng(5)
     bounds = np.concatenate([[0], np.cumsum(rows)])
@@ -289,6 +292,8 @@ def test_block_factorisation_is_the_least_squares_model_up_to_a_constant(rows) -
         for j in range(n):
             if j != k:
                 J[bounds[k] : bounds[k + 1], 2 * n + 2 * j : 2 * n + 2 * j + 2] = 0.0
+            if j > k and n >= sub_module.TRIMMED_QR_MIN_SEGMENTS:
+                J[bounds[k] : bounds[k + 1], 2 * j : 2 * j + 2] = 0.0
     r = rng.normal(size=bounds[-1])
     model = sub_module.block_qr(J, r, bounds, n)
     for _ in range(5):
