@@ -18,8 +18,9 @@ that turns back behind the insertion point, is skipped and the next drawn; at n 
 * "as good": the default design reaches a shape at least as good as the better of IPOPT's
   best of 4 and the tip-driven design (admissible steps first, then RMS), as in designs.py.
 
-The table gives medians and the ratios of the default design to IPOPT x4 (wall, and CPU
-against IPOPT's wall, which is CPU on one thread). No full-space IPOPT here: at n = 32 its
+The table gives medians and the ratios of the default design to IPOPT x4, wall to wall and
+CPU to CPU (process time around IPOPT's calls): on a loaded machine the wall clock of both
+measures the load as much as the work. No full-space IPOPT here: at n = 32 its
 4 starts take minutes (benchmarks/designs.py has it). The machine is shared: ratios within
 one run; run it on two code versions at once (PYTHONPATH) to compare them under one load.
 """
@@ -88,7 +89,7 @@ def main() -> None:
             print(f"n = {n}: refused: {exc}", flush=True)
             continue
         res: dict[str, list] = {k: [] for k in ("wall", "cpu", "ip4", "rms", "rms_ip", "rms_tip",
-                                                "asgood", "limit", "adm")}
+                                                "asgood", "limit", "adm", "ipc4")}
         for i, (request, problem) in enumerate(pairs[:-1]):
             options, _, _ = convert.to_options(request.solver, CAPS)
             t0, c0 = time.perf_counter(), time.process_time()
@@ -97,8 +98,11 @@ def main() -> None:
             ours = judge(problem, result.magnetization, result.fields)
             ip = Ipopt(problem, ca)
             times, judged = [], []
+            ip_cpu = 0.0
             for mu0, B0 in starts(problem, 4):
+                c1 = time.process_time()
                 t, mu, B = ip.solve(mu0, B0)
+                ip_cpu += time.process_time() - c1
                 times.append(t)
                 judged.append(judge(problem, mu, B))
             best_ip = min(judged, key=lambda j: j.key)
@@ -108,6 +112,7 @@ def main() -> None:
             res["wall"].append(wall)
             res["cpu"].append(cpu)
             res["ip4"].append(sum(times))
+            res["ipc4"].append(ip_cpu)
             res["rms"].append(ours.rms)
             res["rms_ip"].append(best_ip.rms)
             res["rms_tip"].append(tip.rms)
@@ -115,19 +120,20 @@ def main() -> None:
             res["limit"].append(result.status.value == "time_limit")
             res["adm"].append(ours.key[0] == 0)
             print(f"n = {n} path {i}: default {wall:.2f} s wall, {cpu:.2f} s CPU, "
-                  f"{result.status.value}; IPOPT x4 {sum(times):.2f} s; RMS {ours.rms * 1e3:.3f} "
-                  f"mm (bad {ours.bad}) vs IPOPT best4 {best_ip.rms * 1e3:.3f} (bad "
-                  f"{best_ip.bad}), tip-driven {tip.rms * 1e3:.3f} (bad {tip.bad}); "
-                  f"as good {asgood}", flush=True)
+                  f"{result.status.value}; IPOPT x4 {sum(times):.2f} s ({ip_cpu:.2f} s CPU); "
+                  f"RMS {ours.rms * 1e3:.3f} mm (bad {ours.bad}) vs IPOPT best4 "
+                  f"{best_ip.rms * 1e3:.3f} (bad {best_ip.bad}), tip-driven "
+                  f"{tip.rms * 1e3:.3f} (bad {tip.bad}); as good {asgood}", flush=True)
         rows.append((n, res))
     print()
-    print(f"{'n':>3} {'default wall':>13} {'CPU':>8} {'IPOPT x4':>9} {'wall/x4':>8} "
-          f"{'CPU/x4':>7} {'RMS default':>12} {'IPOPT best4':>12} {'tip LS':>9} {'adm':>5} "
+    print(f"{'n':>3} {'default wall':>13} {'CPU':>8} {'IPOPT x4':>9} {'CPU':>7} {'wall/x4':>8} "
+          f"{'CPU/CPU':>7} {'RMS default':>12} {'IPOPT best4':>12} {'tip LS':>9} {'adm':>5} "
           f"{'as good':>8} {'time_limit':>11}")
     for n, r in rows:
         k = len(r["wall"])
         print(f"{n:>3} {med(r['wall']):>12.2f}s {med(r['cpu']):>7.2f}s {med(r['ip4']):>8.2f}s "
-              f"{med(r['wall']) / med(r['ip4']):>8.2f} {med(r['cpu']) / med(r['ip4']):>7.2f} "
+              f"{med(r['ipc4']):>6.2f}s {med(r['wall']) / med(r['ip4']):>8.2f} "
+              f"{med(r['cpu']) / med(r['ipc4']):>7.2f} "
               f"{med(r['rms']) * 1e3:>10.3f}mm {med(r['rms_ip']) * 1e3:>10.3f}mm "
               f"{med(r['rms_tip']) * 1e3:>7.3f}mm {sum(r['adm']):>3}/{k} "
               f"{sum(r['asgood']):>6}/{k} {sum(r['limit']):>9}/{k}")
