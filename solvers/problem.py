@@ -349,7 +349,9 @@ def estimate_memory(problem: DesignProblem, options: DesignOptions) -> float:
     if options.refine_on_rod:
         chain = max(chain, _chain_bytes(n, ROD_RESOLUTION, problem.dim))
     compile_ = _COMPILE_BYTES_AT_40 * (n / 40.0) ** _COMPILE_EXPONENT
-    if n >= SOC_ROWS_MIN_SEGMENTS and problem.dim == 2:
+    lean = (options.stability_rank or auto_stability_rank(problem.tentacle.n_links)) <= 2
+    if n >= SOC_ROWS_MIN_SEGMENTS and problem.dim == 2 and lean:
+        # (larger stability blocks are PSD cones, compiled in the old form)
         compile_ = _COMPILE_ROWS_BYTES_AT_64 * (n / 64.0) ** _COMPILE_ROWS_EXPONENT
     return _MEMORY_BASE_BYTES + compile_ + _MEMORY_COPIES * chain
 
