@@ -276,11 +276,14 @@ def test_model_value_carries_the_regulariser_weight_the_solver_used() -> None:
     assert predicted >= -1e-6 * sol.zero_value
 
 
-@pytest.mark.parametrize("rows", [[1, 2, 3, 4], [2, 6, 12, 20], [1, 1, 9, 30]])
+@pytest.mark.parametrize("rows", [[1, 2, 3, 4], [2, 6, 12, 20], [1, 1, 9, 30],
+                                  [1] + [2 * (k + 1) for k in range(1, 33)]])
 def test_block_factorisation_is_the_least_squares_model_up_to_a_constant(rows) -> None:
     """||r + J d||^2 - ||r + J d'||^2 from the structured factors equals the same computed
     directly, for random data of the loop's structure (step k's rows free of the other
-    steps' field columns), tall and short steps alike."""
+    steps' field columns), tall and short steps alike; the long case (33 steps, beyond
+    TRIMMED_QR_MIN_SEGMENTS) also has step k free of the moments not yet inserted, which
+    the trimmed factorisation skips."""
     n = len(rows)
     rng = np.random.default_rng(5)
     bounds = np.concatenate([[0], np.cumsum(rows)])
@@ -289,6 +292,8 @@ def test_block_factorisation_is_the_least_squares_model_up_to_a_constant(rows) -
         for j in range(n):
             if j != k:
                 J[bounds[k] : bounds[k + 1], 2 * n + 2 * j : 2 * n + 2 * j + 2] = 0.0
+            if j > k and n >= sub_module.TRIMMED_QR_MIN_SEGMENTS:
+                J[bounds[k] : bounds[k + 1], 2 * j : 2 * j + 2] = 0.0
     r = rng.normal(size=bounds[-1])
     model = sub_module.block_qr(J, r, bounds, n)
     for _ in range(5):
@@ -297,3 +302,63 @@ def test_block_factorisation_is_the_least_squares_model_up_to_a_constant(rows) -
         assert model.value(d1) - model.value(d2) == pytest.approx(direct, rel=1e-10, abs=1e-10)
     # and d = 0 is the residual itself, less what no step can remove
     assert model.zero_value() <= float(r @ r) + 1e-10
+
+
+def _long_data(n: int) -> tuple[SubproblemKey, SubproblemData]:
+    """The first subproblem of a real SCP run on a long chain (n segments, 2 links each),
+    from random moments: unstable steps, so the stability rows are active."""
+    t = Tentacle(n_segments=n, links_per_segment=2)
+    env = Environment(gravity=(1.0, -9.81))
+    rng = np.random.default_rng(4)
+    d, t = desired_from_angles(np.radians(rng.uniform(-6.0, 6.0, 2 * n)), t, env)
+    ctx = Context(tentacle=t, environment=env, desired=d, obstacles=(), max_field=0.02,
+                  stability_rank=2)
+    seen: list[tuple[SubproblemKey, SubproblemData]] = []
+    real = Subproblem.solve
+
+    def spy(self, data, accuracy=Accuracy.FINE):
+        seen.append((self.key, data))
+        return real(self, data, accuracy)
+
+    ang = rng.uniform(-np.pi, np.pi, n)
+    x0 = np.concatenate([np.stack([np.cos(ang), np.sin(ang)], 1).ravel(),
+                         rng.normal(size=2 * n) * 0.3])
+    mp = pytest.MonkeyPatch()
+    mp.setattr(Subproblem, "solve", spy)
+    try:
+        run_scp(TorqueResidual(ctx), x0, np.ones(n), SCPOptions(max_iterations=1),
+                deadline=np.inf, max_field_change=0.3)
+    finally:
+        mp.undo()
+    return seen[0]
+
+
+def test_long_chains_cone_rows_solve_the_same_subproblem_as_the_2x2_blocks(
+    tmp_path, monkeypatch
+) -> None:
+    """From SOC_ROWS_MIN_SEGMENTS segments every 2x2 stability block enters as its cone's
+    rows (a form cvxpy compiles in a fraction of the memory): the same convex problem, so
+    the same optimum as the 2x2 form, and at it every block S + (sigma - margin) I is
+    positive semidefinite (checked on the matrix itself, from the data)."""
+    monkeypatch.setenv("TENTACLE_CACHE_DIR", "off")
+    key, data = _long_data(10)
+    rows = Subproblem(key)
+    assert rows.soc_rows
+    monkeypatch.setattr(sub_module, "SOC_ROWS_MIN_SEGMENTS", 10**6)
+    blocks = Subproblem(key)
+    assert not blocks.soc_rows
+    a = rows.solve(data, Accuracy.FINE)
+    b = blocks.solve(data, Accuracy.FINE)
+    assert a.status == b.status == "optimal"
+    assert a.model_value == pytest.approx(b.model_value, rel=1e-6, abs=1e-12)
+    assert a.model_value < a.zero_value
+    # (the minimiser itself need not be unique: step 1's field is nearly free here)
+    violation = sub_module.stability_violation(data.M0, data.margin)
+    assert violation.max() > 0.0  # the stability rows matter in this subproblem
+    for d in (a.d, b.d):
+        for k, (M0, A) in enumerate(zip(data.M0, data.A, strict=True)):
+            r = M0.shape[0]
+            S = M0 + (A @ d).reshape(r, r)
+            # sigma_k <= its bound: the block's least eigenvalue is at least margin - bound
+            lam = float(np.linalg.eigvalsh(0.5 * (S + S.T))[0])
+            assert lam >= data.margin - violation[k] - 1e-6 * (1.0 + abs(lam)), (k, lam)
