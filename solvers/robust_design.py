@@ -63,6 +63,11 @@ from .spatial import SpatialEnvironment, hat
 _MEMO = 64  # combined evaluations whose members are remembered (least recently used out)
 SCENARIOS = 8  # sampled tentacles the robust phase optimises for (plus the nominal one)
 SCENARIO_SEED_OFFSET = 7919  # the phase's draws are not the report's (an honest check)
+# clearance first when more sampled tentacles of the nominal design touch a wall than the
+# issue's 95 % admissible target leaves room for
+CONTACT_SHARE = 0.05
+MEMBER_ROWS = 32  # clearance first: nearest pairs per step each member linearises
+NOMINAL_ROWS = 2  # clearance first: rows per step kept for the nominal tentacle's nearest pairs
 
 
 def member_map(ctx: Context, member_ctx: Context, pert: Perturbation | None,
@@ -124,13 +129,19 @@ class ScenarioSetResidual:
 
     def __init__(self, ctx: Context, perturbations: tuple[Perturbation, ...], *,
                  tail: float | None = None, blend: float = 1.0,
-                 anchor: FloatArray | None = None) -> None:
+                 anchor: FloatArray | None = None, clearance_first: bool = False) -> None:
         self.ctx = ctx
+        self.clearance_first = clearance_first
+        # clearance first, each member linearises more of its nearest pairs than the
+        # subproblem has rows: its violated ones are summed into one row (clearance_rows)
+        rows = max(ctx.clearance_rows, MEMBER_ROWS) if clearance_first and ctx.obstacles \
+            else ctx.clearance_rows
+        own = replace_context(ctx, ctx.tentacle, clearance_rows=rows)
         self.members: list[tuple[ReachedShapeResidual, FloatArray]] = [
-            (ReachedShapeResidual(ctx), np.eye(ctx.p))
+            (ReachedShapeResidual(own), np.eye(ctx.p))
         ]
         for pert in perturbations:
-            mctx = replace_context(ctx, pert.tentacle(ctx.tentacle))
+            mctx = replace_context(ctx, pert.tentacle(ctx.tentacle), clearance_rows=rows)
             self.members.append((ReachedShapeResidual(mctx),
                                  member_map(ctx, mctx, pert, anchor)))
         if tail is not None and not 0.0 < tail <= 1.0:
@@ -183,6 +194,63 @@ class ScenarioSetResidual:
             return np.full(len(evs), 1.0 / math.sqrt(len(evs)))  # the mean, as it always was
         return np.sqrt(self.weights(evs))
 
+    def _violation(self, evs: list[Evaluation]) -> float:
+        """The set's clearance violation: the worst member's, or, clearance first, the sum
+        of every member's (each counted as a lone design counts its own, so the merit's
+        clearance weight never trades one member's contact for the others' error)."""
+        if self.clearance_first:
+            return float(sum(e.clearance_violation for e in evs))
+        return max(e.clearance_violation for e in evs)
+
+    def clearance_rows(self, evs: list[Evaluation], k: int
+                       ) -> tuple[FloatArray, FloatArray, list[tuple[tuple[int, int], ...]]]:
+        """Step k's linearised clearance rows in the design's x, G (rows, p) and g (rows,),
+        from the members' linearised evaluations, and which (member, member's row) pairs
+        each row sums.
+
+        The worst member's rows (the one with the least margin), one pair each. Clearance
+        first: the nominal tentacle's ``NOMINAL_ROWS`` nearest pairs (the verdict needs it
+        clear), then per sampled member, worst first, the sum of its violated pairs' rows
+        (the linearisation of its violation, which the merit sums over every pair; a member
+        that is clear gives its nearest pair); the members beyond the subproblem's row count
+        share its last row. So the model sees every member it pushes into a wall and how
+        deep, in the compiled subproblem's own row count.
+        """
+        if not self.clearance_first:
+            clear = int(np.argmin([float(np.min(e.g[k], initial=np.inf))  # type: ignore[index]
+                                   for e in evs]))
+            groups = [((clear, i),) for i in range(len(evs[clear].g[k]))]  # type: ignore[index]
+        else:
+            rows = self.ctx.clearance_rows
+            own = [int(i) for i in np.argsort(evs[0].g[k], kind="stable")  # type: ignore[index]
+                   [:min(NOMINAL_ROWS, rows)]]
+            groups = [((0, i),) for i in own]
+            per: list[tuple[float, tuple[tuple[int, int], ...]]] = []
+            for j, e in enumerate(evs[1:], start=1):
+                gk = e.g[k]  # type: ignore[index]
+                bad = tuple((j, int(i)) for i in np.flatnonzero(gk < 0.0))
+                if bad:
+                    per.append((float(np.sum(gk[gk < 0.0])), bad))
+                else:
+                    per.append((float(np.min(gk, initial=np.inf)), ((j, int(np.argmin(gk))),)))
+            per.sort(key=lambda v: v[0])
+            room = rows - len(groups)
+            if len(per) <= room:
+                groups += [grp for _, grp in per]
+            else:
+                groups += [grp for _, grp in per[:room - 1]]
+                rest = tuple(pair for _, grp in per[room - 1:] for pair in grp
+                             if evs[pair[0]].g[k][pair[1]] < 0.0)  # type: ignore[index]
+                groups.append(rest or per[room - 1][1])
+        G = np.zeros((self.ctx.clearance_rows, self.ctx.p))
+        g = np.ones(self.ctx.clearance_rows)  # unused rows: a margin of one segment, no gradient
+        g[:len(groups)] = 0.0
+        for r, grp in enumerate(groups):
+            for j, i in grp:
+                G[r] += evs[j].G[k][i] @ self.members[j][1]  # type: ignore[index]
+                g[r] += evs[j].g[k][i]  # type: ignore[index]
+        return G, g, groups
+
     def _combine(self, x: FloatArray, evs: list[Evaluation]) -> Evaluation:
         n = self.ctx.n
         scales = self._scales(evs)
@@ -199,7 +267,7 @@ class ScenarioSetResidual:
             r=np.concatenate(rows),
             margins=margins,
             bounds=np.array(bounds),
-            clearance_violation=max(e.clearance_violation for e in evs),
+            clearance_violation=self._violation(evs),
             confirmed=all(e.confirmed for e in evs),
             insertion=nom.insertion,
             states=nom.states,
@@ -240,10 +308,9 @@ class ScenarioSetResidual:
             M0s.append(evs[worst].M0[k])  # type: ignore[index]
             As.append(evs[worst].A[k] @ T)  # type: ignore[index]
             if evs[0].G is not None:
-                clear = int(np.argmin([float(np.min(e.g[k], initial=np.inf))  # type: ignore[index]
-                                       for e in evs]))
-                Gs.append(evs[clear].G[k] @ self.members[clear][1])  # type: ignore[index]
-                gs.append(evs[clear].g[k])  # type: ignore[index]
+                Gk, gk, _ = self.clearance_rows(evs, k)
+                Gs.append(Gk)
+                gs.append(gk)
         lin = replace(out, J=np.vstack(J_rows), M0=M0s, A=As,
                       G=Gs if evs[0].G is not None else None,
                       g=gs if evs[0].G is not None else None)
@@ -251,9 +318,12 @@ class ScenarioSetResidual:
         return lin
 
 
-def replace_context(ctx: Context, tentacle: Tentacle) -> Context:
-    """The context of another tentacle (same scaling, desired shapes and obstacles)."""
-    if tentacle is ctx.tentacle:
+def replace_context(ctx: Context, tentacle: Tentacle, *,
+                    clearance_rows: int | None = None) -> Context:
+    """The context of another tentacle (same scaling, desired shapes and obstacles; the
+    same linearised clearance rows per step unless ``clearance_rows`` is given)."""
+    rows = ctx.clearance_rows if clearance_rows is None else clearance_rows
+    if tentacle is ctx.tentacle and rows == ctx.clearance_rows:
         return ctx
     return Context(
         tentacle=tentacle,
@@ -264,7 +334,7 @@ def replace_context(ctx: Context, tentacle: Tentacle) -> Context:
         stability_rank=ctx.stability_rank,
         min_clearance=ctx.min_clearance,
         forward=ctx.forward,
-        clearance_rows=ctx.clearance_rows,
+        clearance_rows=rows,
     )
 
 
@@ -314,13 +384,17 @@ def robust_phase(
     t0: float | None = None,
     tail: float | None = None,
     blend: float = 1.0,
+    clearance_first: bool = False,
 ) -> tuple[SCPOutcome, ScenarioSetResidual]:
     """The robust reached-shape phase from a design's (magnetisation, fields); ``t0``: the
     perf_counter its history's times count from (default: its own start); ``tail``,
-    ``blend``: the objective (``ScenarioSetResidual.weights``; None: the mean)."""
+    ``blend``: the objective (``ScenarioSetResidual.weights``; None: the mean);
+    ``clearance_first``: every member's clearance in the merit and the model
+    (``ScenarioSetResidual``), not the worst member's alone."""
     ctx = context_of(problem, options)
     residual = ScenarioSetResidual(ctx, scenario_draws(tolerances, ctx.n, scenarios),
-                                   tail=tail, blend=blend, anchor=magnetization)
+                                   tail=tail, blend=blend, anchor=magnetization,
+                                   clearance_first=clearance_first)
     opts = scp if scp is not None else options.scp_options()
     out = run_scp(
         residual,
@@ -361,6 +435,12 @@ def robust_candidate(residual: ScenarioSetResidual, out: SCPOutcome) -> Candidat
     )
 
 
+def contact_share(report: RobustnessReport) -> float:
+    """The share of a report's sampled tentacles that touch an obstacle at some step."""
+    return sum(any(c == "contact" for _, c in o.failures)
+               for o in report.outcomes) / max(len(report.outcomes), 1)
+
+
 def robust_optimization(
     problem: DesignProblem,
     options: DesignOptions,
@@ -393,12 +473,13 @@ def robust_optimization(
     def left() -> float:
         return max(0.0, time_limit_s - (time.perf_counter() - t0))
 
+    before = _report(problem, result.magnetization, result.fields, tolerances, left())
+    first = bool(problem.obstacles) and contact_share(before) > CONTACT_SHARE
     out, residual = robust_phase(problem, options, result.magnetization, result.fields,
                                  tolerances, scenarios=scenarios, tail=tail, blend=blend,
                                  deadline=t0 + min(options.time_limit_s, time_limit_s),
-                                 t0=t0 - result.solve_time_s)
+                                 t0=t0 - result.solve_time_s, clearance_first=first)
     cand = robust_candidate(residual, out)
-    before = _report(problem, result.magnetization, result.fields, tolerances, left())
     after = _report(problem, cand.magnetization, cand.fields, tolerances, left())
     # the robust stage is part of the design whichever design is returned: its time (phase
     # and both verdict reports), its iterations and its history count in the result's
@@ -439,6 +520,7 @@ __all__ = [
     "ROBUST_LABEL",
     "SCENARIOS",
     "ScenarioSetResidual",
+    "contact_share",
     "context_of",
     "free_moments",
     "member_map",

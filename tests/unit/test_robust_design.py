@@ -10,6 +10,7 @@ own Monte Carlo on draws the phase did not optimise for.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -46,9 +47,9 @@ def smooth_path(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.concatenate([[[0.0, 0.0]], np.cumsum(steps, 0)]).round(9)
 
 
-def _sampled_residual(problem: DesignProblem, perts, x: np.ndarray, C: float) -> np.ndarray:
-    """The stacked residual of the nominal tentacle and the sampled ones, by hand."""
-    t, env, desired = problem.tentacle, problem.environment, problem.desired
+def _member_shapes(problem: DesignProblem, perts, x: np.ndarray, C: float) -> list:
+    """The reached shapes of the nominal tentacle and the sampled ones, built by hand."""
+    t, env = problem.tentacle, problem.environment
     n, L = t.n_segments, t.links_per_segment
     mu = C * x[: 2 * n].reshape(n, 2)
     B = problem.max_field * x[2 * n :].reshape(n, 2)
@@ -72,6 +73,14 @@ def _sampled_residual(problem: DesignProblem, perts, x: np.ndarray, C: float) ->
             m = np.stack([z.real, z.imag], 1)
             b = B * pert.field_factor[:, None]
         members.append(insert(tt, env, m, b).shapes)
+    return members
+
+
+def _sampled_residual(problem: DesignProblem, perts, x: np.ndarray, C: float) -> np.ndarray:
+    """The stacked residual of the nominal tentacle and the sampled ones, by hand."""
+    t, desired = problem.tentacle, problem.desired
+    n, L = t.n_segments, t.links_per_segment
+    members = _member_shapes(problem, perts, x, C)
     norm = t.segment_length * math.sqrt(L) * math.sqrt(len(members))
     rows = []
     for k in range(n):
@@ -266,3 +275,97 @@ def test_robust_selection_counts_its_time_in_the_result() -> None:
     robust, _ = robust_optimization(problem, options, nominal, Tolerances(samples=4, seed=1))
     assert not any(r.phase == "reached_shape/robust" for r in robust.history)
     assert robust.solve_time_s > nominal.solve_time_s
+
+
+def _walled_set(clearance_first: bool):
+    """A 3-segment design near a wall that two of its three sampled tentacles cross or
+    touch at the last step (the nominal one stays 0.6 mm clear)."""
+    from solvers.path import Wall
+
+    n = 3
+    env = Environment()
+    pts = np.array(smooth_path(np.random.default_rng(7), n))
+    desired, t = desired_from_points(pts, Tentacle(n_segments=n), env, n_segments=n)
+    wall = Wall(np.array([[-0.029, 0.01], [-0.029, -0.06]]))
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD,
+                            obstacles=(wall,))
+    mu, B = tip_driven_design(replace(problem, obstacles=()))
+    tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
+                     magnetization_angle=math.radians(5.0), field_rel=0.05, seed=3)
+    perts = scenario_draws(tol, n, 3)
+    ctx = context_of(problem, DesignOptions())
+    res = ScenarioSetResidual(ctx, perts, clearance_first=clearance_first)
+    return problem, perts, ctx, res, ctx.pack(mu, B)
+
+
+def _violations(problem: DesignProblem, shapes) -> float:
+    """A member's clearance violation, by hand: over steps, links and obstacles, the
+    shortfall below the target clearance, in segment lengths."""
+    from solvers.path import obstacle_clearances
+    from solvers.residuals import CLEARANCE_BUFFER
+
+    t = problem.tentacle
+    target = problem.min_clearance + CLEARANCE_BUFFER
+    return sum(float(np.sum(np.maximum(0.0, target - obstacle_clearances(
+        s.points, t.radius, problem.obstacles)))) for s in shapes) / t.segment_length
+
+
+def test_clearance_first_counts_every_sampled_tentacles_contact_in_the_merit() -> None:
+    """Clearance first, the set's violation is the sum of every member's (hand-built
+    tentacles, clearances measured by hand); otherwise it is the worst member's."""
+    problem, perts, ctx, res, x = _walled_set(True)
+    each = [_violations(problem, shapes) for shapes in _member_shapes(problem, perts, x, ctx.C)]
+    assert each[0] == 0.0 and sum(v > 0.0 for v in each) == 2  # the case is as described
+    ev = res.confirm(res.evaluate(x))
+    np.testing.assert_allclose(ev.clearance_violation, sum(each), rtol=1e-9)
+    _, _, _, worst, _ = _walled_set(False)
+    np.testing.assert_allclose(worst.confirm(worst.evaluate(x)).clearance_violation,
+                               max(each), rtol=1e-9)
+
+
+def test_clearance_first_rows_sum_each_members_violations_and_match_differences() -> None:
+    """Clearance first, the last step's rows are the nominal tentacle's two nearest pairs,
+    then one row per sampled tentacle summing its violated pairs' margins; their values are
+    the hand-built tentacles' clearances and their gradients central differences of those
+    clearances over re-simulated tentacles."""
+    from solvers.path import nearest_pairs, obstacle_clearances
+    from solvers.residuals import CLEARANCE_BUFFER
+
+    problem, perts, ctx, res, x = _walled_set(True)
+    t = problem.tentacle
+    dl, target = t.segment_length, problem.min_clearance + CLEARANCE_BUFFER
+    ev = res.linearize(res.confirm(res.evaluate(x)))
+    k = t.n_segments - 1
+    G, g, groups = res.clearance_rows(res.parts(ev), k)
+    assert G.shape == (ctx.clearance_rows, ctx.p)
+    np.testing.assert_array_equal(ev.G[k], G)
+    shapes = _member_shapes(problem, perts, x, ctx.C)
+    pairs = [nearest_pairs(s[k].points, t.radius, problem.obstacles, 32) for s in shapes]
+
+    def clearance(y: np.ndarray, grp) -> float:
+        sh = _member_shapes(problem, perts, y, ctx.C)
+        return sum(float(obstacle_clearances(sh[j][k].points, t.radius, problem.obstacles)[
+            pairs[j][i].obstacle, pairs[j][i].link]) - target for j, i in grp) / dl
+
+    assert [j for j, _ in groups[0] + groups[1]] == [0, 0]  # the nominal's two nearest
+    violated = [j for j in range(1, len(shapes))
+                if np.min(obstacle_clearances(shapes[j][k].points, t.radius,
+                                              problem.obstacles)) < target]
+    assert len(violated) == 2
+    for j in violated:  # one row each, holding every violated pair of that member
+        (grp,) = [grp for grp in groups if grp[0][0] == j]
+        c = obstacle_clearances(shapes[j][k].points, t.radius, problem.obstacles)
+        assert len(grp) == int(np.sum(c < target))
+    h = 1e-6
+    for r, grp in enumerate(groups):
+        if any(i >= len(pairs[j]) for j, i in grp):
+            # a member more than a segment clear everywhere: its least row is the residual's
+            # inert padding (every link-wall pair is farther), which the model ignores alike
+            assert len(grp) == 1 and g[r] == 1.0 and np.all(G[r] == 0.0)
+            continue
+        np.testing.assert_allclose(g[r], clearance(x, grp), rtol=1e-9, atol=1e-12)
+        fd = np.array([(clearance(x + h * e, grp) - clearance(x - h * e, grp)) / (2 * h)
+                       for e in np.eye(ctx.p)])
+        np.testing.assert_allclose(G[r], fd, rtol=0.0, atol=1e-5 * max(1.0, np.abs(fd).max()))
+    # the unused rows are inert: no gradient, a margin of one segment
+    assert np.all(G[len(groups):] == 0.0) and np.all(g[len(groups):] == 1.0)
