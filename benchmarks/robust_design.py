@@ -3,6 +3,7 @@
     python benchmarks/robust_design.py [--sizes 4 6 8] [--paths 2] [--samples 64]
                                        [--seed 0] [--no-scenarios] [--scenarios-set 8]
                                        [--tail 0.25 [--blend 1]] [--dim 3] [--only LABEL ...]
+                                       [--no-pick]
 
 For every built-in scenario and ``--paths`` smooth desired paths per size (benchmarks/
 _paths.py, the service's default model), in this process as a worker runs them:
@@ -12,7 +13,9 @@ _paths.py, the service's default model), in this process as a worker runs them:
   degrees, ``--samples`` sampled tentacles, each a full insertion);
 * robust design on it (``solvers.robust_design.robust_optimization``: the reached-shape
   phase over ``--scenarios-set`` sampled tentacles and the nominal one, from a seed other
-  than the report's, then both designs judged by the report and the better kept): its
+  than the report's, clearance first when the nominal design's samples touch walls; robust
+  selection's pick among the design's other candidates; all three judged by the report and
+  the best kept): its
   time (design + robust phase + both reports) against the design's, and the returned
   design's report.
 
@@ -20,8 +23,9 @@ With ``--dim 3`` the cases are 3-D (benchmarks/_paths3d.py: two helices and two 
 known design makes) and the errors 3-D full-shape RMS.
 
 Columns: admissible share of the samples, p95 of their full-shape RMS (2-D) [mm], the
-nominal full-shape RMS [mm], for the nominal design and the robust one; "kept" says whether
-the robust phase's design was returned; the ratios the issue's targets are on (p95 at most
+nominal full-shape RMS [mm], for the nominal design and the robust one; "kept" says which
+design the verdict returned (the robust phase's, robust selection's pick among the design's
+other candidates, or the nominal one: "no"); the ratios the issue's targets are on (p95 at most
 0.5x, nominal error at most 2x, time at most 5x, at least 95 % admissible). The machine is
 shared: read the ratios, and the medians at the end.
 """
@@ -75,6 +79,14 @@ def _cases(args: argparse.Namespace) -> list[tuple[str, DesignRequest]]:
     return cases
 
 
+def _kept(nominal, robust) -> str:
+    """Which design the verdict returned: the robust phase's, robust selection's pick among
+    the design's other candidates, or the nominal one."""
+    if robust.selected == ROBUST_LABEL:
+        return "phase"
+    return "no" if robust.selected == nominal.selected else "pick"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8])
@@ -93,6 +105,9 @@ def main() -> int:
                         help="3: 3-D paths (helices, known-design paths of the first two "
                              "--sizes) instead of the planar set")
     parser.add_argument("--only", nargs="*", default=None, help="run only these case labels")
+    parser.add_argument("--no-pick", dest="pick", action="store_false",
+                        help="judge the robust phase's design alone against the nominal one "
+                             "(no robust-selection pick as a third candidate)")
     args = parser.parse_args()
     compile_kernels()
     tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
@@ -103,7 +118,7 @@ def main() -> int:
           + (f"CVaR of the worst {args.tail:g} (blend {args.blend:g})\n" if args.tail
              else "their mean\n"))
     head = (f"{'case':<15}{'adm nom':>8}{'rob':>5}{'p95 nom':>9}{'rob':>7}{'err nom':>9}"
-            f"{'rob':>7}{'kept':>5}{'p95 x':>7}{'err x':>7}{'time x':>7}  targets")
+            f"{'rob':>7}{'kept':>6}{'p95 x':>7}{'err x':>7}{'time x':>7}  targets")
     print(head)
     print("-" * len(head))
     rows = []
@@ -119,7 +134,8 @@ def main() -> int:
         t0 = time.perf_counter()
         robust, after = robust_optimization(problem, options, nominal, tol,
                                             scenarios=args.scenarios_set,
-                                            tail=args.tail, blend=args.blend)
+                                            tail=args.tail, blend=args.blend,
+                                            pick=args.pick)
         t_robust = t_design + time.perf_counter() - t0
         e0, e1 = nominal.metrics.shape_rms, robust.metrics.shape_rms
         p_ratio = after.shape_rms.p95 / before.shape_rms.p95
@@ -138,7 +154,7 @@ def main() -> int:
             f"{100 * after.admissible_fraction:>4.0f}%"
             f"{before.shape_rms.p95 * 1e3:>9.3f}{after.shape_rms.p95 * 1e3:>7.3f}"
             f"{e0 * 1e3:>9.3f}{e1 * 1e3:>7.3f}"
-            f"{'yes' if robust.selected == ROBUST_LABEL else 'no':>5}"
+            f"{_kept(nominal, robust):>6}"
             f"{p_ratio:>7.2f}{e_ratio:>7.2f}{t_ratio:>7.2f}  "
             f"{'all met' if not missed else 'missed: ' + ', '.join(missed)}",
             flush=True,

@@ -441,6 +441,55 @@ def contact_share(report: RobustnessReport) -> float:
                for o in report.outcomes) / max(len(report.outcomes), 1)
 
 
+# the issue's budget for robust design: a nominal error at most this many times the nominal
+# design's (the verdict prefers candidates within it, and the pick is drawn from them)
+ERROR_FACTOR = 2.0
+PICK_POOL = 4  # the design's best other candidates screened for the robust pick
+SCREEN_SAMPLES = 16  # draws each of them is screened on (the report's first ones)
+
+
+def verdict_key(report: RobustnessReport, error: float, nominal_error: float
+                ) -> tuple[bool, float, bool, float]:
+    """How the verdict ranks designs, lower is better: ``robust_key`` (the nominal tentacle
+    admissible, then the share of samples admissible) with, before the p95, whether the
+    nominal error ``error`` [m] exceeds ``ERROR_FACTOR`` times the nominal design's
+    ``nominal_error`` [m] (a robust design is asked to cost at most that)."""
+    first, share, p95 = robust_key(report)
+    return (first, share, error > ERROR_FACTOR * nominal_error, p95)
+
+
+def selection_pick(problem: DesignProblem, result: DesignResult, tolerances: Tolerances,
+                   time_limit_s: float) -> tuple[Candidate, RobustnessReport] | None:
+    """Robust selection's pick among the design's other candidates: of the ``PICK_POOL``
+    best by the design's own ranking that are admissible, differ from its choice and are
+    within ``ERROR_FACTOR`` times its error, the best by ``robust_key`` on the report's
+    first ``SCREEN_SAMPLES`` draws (common to all), with its full report; None when there is
+    none. A different branch than the robust phase, which stays on the nominal optimum's."""
+    t0 = time.perf_counter()
+    pool: list[Candidate] = []
+    for c in sorted(result.candidates, key=lambda c: (c.bad_steps, c.score)):
+        same = [o for o in (*pool, result) if np.array_equal(c.magnetization, o.magnetization)
+                and np.array_equal(c.fields, o.fields)]
+        if (same or c.label == ROBUST_LABEL or c.assessment is None
+                or not c.assessment.admissible
+                or c.metrics.shape_rms > ERROR_FACTOR * result.metrics.shape_rms):
+            continue
+        pool.append(c)
+        if len(pool) == PICK_POOL:
+            break
+    if not pool:
+        return None
+
+    def left() -> float:
+        return max(0.0, time_limit_s - (time.perf_counter() - t0))
+
+    screen = replace(tolerances, samples=min(SCREEN_SAMPLES, tolerances.samples))
+    keys = [robust_key(_report(problem, c.magnetization, c.fields, screen, left()))
+            for c in pool]
+    best = pool[min(range(len(pool)), key=lambda i: (keys[i], i))]
+    return best, _report(problem, best.magnetization, best.fields, tolerances, left())
+
+
 def robust_optimization(
     problem: DesignProblem,
     options: DesignOptions,
@@ -451,15 +500,19 @@ def robust_optimization(
     scenarios: int = SCENARIOS,
     tail: float | None = None,
     blend: float = 1.0,
+    pick: bool = True,
 ) -> tuple[DesignResult, RobustnessReport]:
-    """Robust design of a finished nominal design: the robust phase from its optimum, then
-    both judged by the sampled report (the report's own draws), and the better by
-    ``robustness.robust_key`` returned (the nominal design on a tie), with its report.
+    """Robust design of a finished nominal design: the robust phase from its optimum
+    (clearance first when more than ``CONTACT_SHARE`` of the nominal design's samples touch
+    an obstacle), and, with ``pick``, robust selection's pick among the design's other
+    candidates (``selection_pick``); all judged by the sampled report (the report's own
+    draws) and the best by ``verdict_key`` returned (ties: the nominal design, then the
+    phase's), with its report.
 
     A design whose shapes come from the rod (``refine_on_rod``) is not re-optimised here: it
     gets robust selection among its candidates instead. The result's ``solve_time_s``,
-    ``iterations`` and ``history`` include the robust stage (the phase and both reports),
-    whichever design is returned.
+    ``iterations`` and ``history`` include the robust stage (the phase, the pick and every
+    report), whichever design is returned.
     """
     t0 = time.perf_counter()
     if (problem.environment.__class__ not in (Environment, SpatialEnvironment)
@@ -481,42 +534,57 @@ def robust_optimization(
                                  t0=t0 - result.solve_time_s, clearance_first=first)
     cand = robust_candidate(residual, out)
     after = _report(problem, cand.magnetization, cand.fields, tolerances, left())
-    # the robust stage is part of the design whichever design is returned: its time (phase
-    # and both verdict reports), its iterations and its history count in the result's
-    # (the history's times continue the design's clock)
+    picked = selection_pick(problem, result, tolerances, left()) if pick else None
+    # the robust stage is part of the design whichever design is returned: its time (phase,
+    # pick and every report), its iterations and its history count in the result's (the
+    # history's times continue the design's clock)
     spent = {
         "candidates": (*result.candidates, cand),
         "iterations": result.iterations + out.iterations + out.endgame_steps,
         "history": (*result.history, *out.history),
         "solve_time_s": result.solve_time_s + time.perf_counter() - t0,
     }
-    if not robust_key(after) < robust_key(before):
-        note = (f"robust design: the robust phase ({_verdict(after)}) did not improve on the "
-                f"nominal optimum ({_verdict(before)}), which is kept")
+    e0 = result.metrics.shape_rms
+    entries: list[tuple[Candidate | None, RobustnessReport]] = [(None, before), (cand, after)]
+    if picked is not None:
+        entries.append(picked)
+    best = min(range(len(entries)), key=lambda i: (verdict_key(
+        entries[i][1], e0 if i == 0 else entries[i][0].metrics.shape_rms, e0), i))  # type: ignore[union-attr]
+    if best == 0:
+        note = (f"robust design: neither the robust phase ({_verdict(after)})"
+                + (f" nor robust selection's pick ({_verdict(picked[1])})" if picked else "")
+                + f" improved on the nominal optimum ({_verdict(before)}), which is kept")
         return replace(result, warnings=(*result.warnings, note), **spent), before
+    chosen, report = entries[best]
+    assert chosen is not None
+    how = (f"optimised for {len(residual.members) - 1} sampled tentacles and the nominal one"
+           + (", clearance first" if first else "") if best == 1
+           else f"selected {chosen.label} for the sampled tentacles")
     note = (
-        f"robust design: optimised for {len(residual.members) - 1} sampled tentacles and the "
-        f"nominal one ({_verdict(after)}, against {_verdict(before)} for the nominal optimum; "
-        f"nominal full-shape RMS {cand.metrics.shape_rms * 1e3:.3f} mm against "
-        f"{result.metrics.shape_rms * 1e3:.3f} mm)"
+        f"robust design: {how} ({_verdict(report)}, against {_verdict(before)} for the "
+        f"nominal optimum; nominal full-shape RMS {chosen.metrics.shape_rms * 1e3:.3f} mm "
+        f"against {e0 * 1e3:.3f} mm)"
     )
-    warnings = design_warnings(problem, cand.shapes, stability_margin=options.stability_margin)
+    warnings = design_warnings(problem, chosen.shapes,
+                               stability_margin=options.stability_margin)
     robust = replace(
         result,
-        magnetization=cand.magnetization,
-        fields=cand.fields,
-        shapes=cand.shapes,
-        metrics=cand.metrics,
-        assessment=cand.assessment,
-        selected=cand.label,
+        magnetization=chosen.magnetization,
+        fields=chosen.fields,
+        shapes=chosen.shapes,
+        metrics=chosen.metrics,
+        assessment=chosen.assessment,
+        selected=chosen.label,
         warnings=(note, *warnings),
-        outcome=f"reached_shape/robust: {out.status.value} ({out.reason})",
+        outcome=(f"reached_shape/robust: {out.status.value} ({out.reason})" if best == 1
+                 else result.outcome),
         **spent,
     )
-    return robust, after
+    return robust, report
 
 
 __all__ = [
+    "ERROR_FACTOR",
     "ROBUST_LABEL",
     "SCENARIOS",
     "ScenarioSetResidual",
@@ -529,4 +597,6 @@ __all__ = [
     "robust_optimization",
     "robust_phase",
     "scenario_draws",
+    "selection_pick",
+    "verdict_key",
 ]

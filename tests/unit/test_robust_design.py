@@ -369,3 +369,88 @@ def test_clearance_first_rows_sum_each_members_violations_and_match_differences(
         np.testing.assert_allclose(G[r], fd, rtol=0.0, atol=1e-5 * max(1.0, np.abs(fd).max()))
     # the unused rows are inert: no gradient, a margin of one segment
     assert np.all(G[len(groups):] == 0.0) and np.all(g[len(groups):] == 1.0)
+
+
+def _hand_spread(problem: DesignProblem, mu: np.ndarray, B: np.ndarray, perts) -> tuple:
+    """By hand, over the given sampled tentacles: the share admissible (every shape stable,
+    none snapping through, every commanded field within the limit) and the full-shape RMS
+    of each against the desired centres (all steps, all link centres)."""
+    t, desired = problem.tentacle, problem.desired
+    C = t.moment_magnitude
+    x = np.concatenate([(mu / C).ravel(), (B / problem.max_field).ravel()])
+    fields_ok = bool(np.all(np.linalg.norm(B, axis=1) <= problem.max_field * (1 + 1e-9)))
+    L, ok, rms = t.links_per_segment, [], []
+    for shapes in _member_shapes(problem, perts, x, C)[1:]:
+        ok.append(fields_ok and all(s.stable and not s.snap_through for s in shapes))
+        sq = []
+        for k, s in enumerate(shapes):
+            pts = desired.points[: (k + 1) * L + 1]
+            sq.append(np.sum((s.centres - 0.5 * (pts[:-1] + pts[1:])) ** 2, axis=1))
+        rms.append(math.sqrt(float(np.mean(np.concatenate(sq)))))
+    return float(np.mean(ok)), np.array(rms)
+
+
+def test_robust_selections_pick_is_the_best_candidate_by_a_hand_monte_carlo() -> None:
+    """The verdict's third candidate: of the design's other admissible candidates within
+    twice its error (the best PICK_POOL by its own ranking), the one a hand Monte Carlo of
+    the report's first 16 draws ranks best (admissible share, then p95), with its full
+    report; and the verdict prefers a design within the error budget to a more robust one
+    beyond it."""
+    from dataclasses import replace as dc_replace
+
+    from solvers.design import design
+    from solvers.robust_design import (
+        ERROR_FACTOR,
+        PICK_POOL,
+        SCREEN_SAMPLES,
+        selection_pick,
+        verdict_key,
+    )
+    from solvers.robustness import draw_perturbations
+
+    n = 3
+    env = Environment()
+    pts = np.array(smooth_path(np.random.default_rng(7), n))
+    desired, t = desired_from_points(pts, Tentacle(n_segments=n), env, n_segments=n)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
+    found = design(problem, DesignOptions(starts=6))
+    # this path is followed exactly (1e-13 m), so no other start is within 2x of it: the
+    # result here is the design with a start whose error others come within 2x of (0.1 mm)
+    ok = [c for c in found.candidates if c.assessment.admissible]
+    base = min((c for c in ok if sum(o.metrics.shape_rms <= 2 * c.metrics.shape_rms
+                                     for o in ok) >= 3), key=lambda c: c.metrics.shape_rms)
+    nominal = dc_replace(found, magnetization=base.magnetization, fields=base.fields,
+                         shapes=base.shapes, metrics=base.metrics, assessment=base.assessment,
+                         selected=base.label)
+    tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
+                     magnetization_angle=math.radians(5.0), samples=24, seed=2)
+    e0 = nominal.metrics.shape_rms
+    pool = []
+    for c in sorted(nominal.candidates, key=lambda c: (c.bad_steps, c.score)):
+        if (c.assessment.admissible and c.metrics.shape_rms <= ERROR_FACTOR * e0
+                and not any(np.array_equal(c.magnetization, o.magnetization)
+                            and np.array_equal(c.fields, o.fields)
+                            for o in (*pool, nominal))):
+            pool.append(c)
+    pool = pool[:PICK_POOL]
+    assert len(pool) >= 2, "the case needs a choice"
+    screen = draw_perturbations(tol, n)[:SCREEN_SAMPLES]
+    keys = []
+    for c in pool:
+        share, rms = _hand_spread(problem, c.magnetization, c.fields, screen)
+        keys.append((-share, float(np.percentile(rms, 95))))
+    want = pool[int(np.argmin([k[0] * 1e6 + k[1] for k in keys]))]
+    got = selection_pick(problem, nominal, tol, math.inf)
+    assert got is not None
+    cand, report = got
+    assert cand.label == want.label
+    share, rms = _hand_spread(problem, cand.magnetization, cand.fields,
+                              draw_perturbations(tol, n))
+    assert report.samples == tol.samples
+    np.testing.assert_allclose(report.admissible_fraction, share)
+    np.testing.assert_allclose(report.shape_rms.p95, np.percentile(rms, 95), rtol=1e-6)
+    # the error budget ranks before the p95: a tighter spread beyond 2x the error loses
+    tighter = dc_replace(report, shape_rms=dc_replace(report.shape_rms,
+                                                      p95=0.5 * report.shape_rms.p95))
+    assert verdict_key(report, 1.5 * e0, e0) < verdict_key(tighter, 2.5 * e0, e0)
+    assert verdict_key(tighter, 1.5 * e0, e0) < verdict_key(report, 1.5 * e0, e0)
