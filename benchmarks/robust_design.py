@@ -3,7 +3,7 @@
     python benchmarks/robust_design.py [--sizes 4 6 8] [--paths 2] [--samples 64]
                                        [--seed 0] [--no-scenarios] [--scenarios-set 8]
                                        [--tail 0.25 [--blend 1]] [--dim 3] [--only LABEL ...]
-                                       [--no-pick]
+                                       [--no-pick] [--clearance-first auto|on|off]
 
 For every built-in scenario and ``--paths`` smooth desired paths per size (benchmarks/
 _paths.py, the service's default model), in this process as a worker runs them:
@@ -105,6 +105,9 @@ def main() -> int:
                         help="3: 3-D paths (helices, known-design paths of the first two "
                              "--sizes) instead of the planar set")
     parser.add_argument("--only", nargs="*", default=None, help="run only these case labels")
+    parser.add_argument("--clearance-first", choices=("auto", "on", "off"), default="auto",
+                        help="the robust phase's clearance-first objective: when the nominal "
+                             "design's samples touch walls (auto), always, never")
     parser.add_argument("--no-pick", dest="pick", action="store_false",
                         help="judge the robust phase's design alone against the nominal one "
                              "(no robust-selection pick as a third candidate)")
@@ -135,7 +138,9 @@ def main() -> int:
         robust, after = robust_optimization(problem, options, nominal, tol,
                                             scenarios=args.scenarios_set,
                                             tail=args.tail, blend=args.blend,
-                                            pick=args.pick)
+                                            pick=args.pick,
+                                            clearance_first={"auto": None, "on": True,
+                                                             "off": False}[args.clearance_first])
         t_robust = t_design + time.perf_counter() - t0
         e0, e1 = nominal.metrics.shape_rms, robust.metrics.shape_rms
         p_ratio = after.shape_rms.p95 / before.shape_rms.p95

@@ -501,10 +501,11 @@ def robust_optimization(
     tail: float | None = None,
     blend: float = 1.0,
     pick: bool = True,
+    clearance_first: bool | None = None,
 ) -> tuple[DesignResult, RobustnessReport]:
     """Robust design of a finished nominal design: the robust phase from its optimum
-    (clearance first when more than ``CONTACT_SHARE`` of the nominal design's samples touch
-    an obstacle), and, with ``pick``, robust selection's pick among the design's other
+    (``clearance_first``; None: when more than ``CONTACT_SHARE`` of the nominal design's
+    samples touch an obstacle), and, with ``pick``, robust selection's pick among the design's other
     candidates (``selection_pick``); all judged by the sampled report (the report's own
     draws) and the best by ``verdict_key`` returned (ties: the nominal design, then the
     phase's), with its report.
@@ -527,10 +528,14 @@ def robust_optimization(
         return max(0.0, time_limit_s - (time.perf_counter() - t0))
 
     before = _report(problem, result.magnetization, result.fields, tolerances, left())
-    first = bool(problem.obstacles) and contact_share(before) > CONTACT_SHARE
+    first = bool(problem.obstacles) and (
+        contact_share(before) > CONTACT_SHARE if clearance_first is None else clearance_first)
+    # the phase gets the design's own time limit from its start, as before the nominal
+    # report was moved ahead of it (a report that ate into it made the phase load-dependent)
     out, residual = robust_phase(problem, options, result.magnetization, result.fields,
                                  tolerances, scenarios=scenarios, tail=tail, blend=blend,
-                                 deadline=t0 + min(options.time_limit_s, time_limit_s),
+                                 deadline=time.perf_counter() + min(options.time_limit_s,
+                                                                    left()),
                                  t0=t0 - result.solve_time_s, clearance_first=first)
     cand = robust_candidate(residual, out)
     after = _report(problem, cand.magnetization, cand.fields, tolerances, left())
