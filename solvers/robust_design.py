@@ -26,8 +26,16 @@ In 3-D a member's magnetisation error is a rotation fixed in the body frame, tak
 axis perpendicular to the moment the phase starts from (``member_map``), so that members
 stay linear in the design.
 
+Clearance first (``clearance_first``, chosen when more than ``CONTACT_SHARE`` of the
+nominal design's samples touch an obstacle): the merit counts every member's clearance
+violation, not the worst member's, and each step's clearance rows are the nominal
+tentacle's nearest pairs and one row per sampled member summing its violated pairs' rows,
+so that the model sees every member it pushes into a wall.
+
 The result is judged afterwards by the sampled report (``robustness.robustness_report``,
-on the report's own draws), which decides whether it replaces the nominal design.
+on the report's own draws), with robust selection's pick among the design's other
+candidates (``selection_pick``), and the best by ``verdict_key`` replaces the nominal
+design.
 """
 
 from __future__ import annotations
@@ -124,7 +132,9 @@ class ScenarioSetResidual:
     modulus), so its rows' Jacobian is J_j(T_j x) T_j. The margins are the worst member's
     per step and the stability LMI and clearance rows are those of the worst member per
     step (re-chosen at each linearisation), so the compiled subproblem keeps its shape.
-    The clearance violation is the worst member's.
+    The clearance violation is the worst member's; with ``clearance_first`` it is the sum
+    of every member's, and the clearance rows are pooled from every member
+    (``clearance_rows``).
     """
 
     def __init__(self, ctx: Context, perturbations: tuple[Perturbation, ...], *,
