@@ -454,6 +454,9 @@ def contact_share(report: RobustnessReport) -> float:
 # the issue's budget for robust design: a nominal error at most this many times the nominal
 # design's (the verdict prefers candidates within it, and the pick is drawn from them)
 ERROR_FACTOR = 2.0
+# the issue's other robust targets: the pick runs only when the phase's design misses one
+ADMISSIBLE_TARGET = 0.95  # share of sampled tentacles admissible
+P95_TARGET = 0.5  # p95 error over the nominal design's
 PICK_POOL = 4  # the design's best other candidates screened for the robust pick
 SCREEN_SAMPLES = 16  # draws each of them is screened on (the report's first ones)
 
@@ -515,10 +518,11 @@ def robust_optimization(
 ) -> tuple[DesignResult, RobustnessReport]:
     """Robust design of a finished nominal design: the robust phase from its optimum
     (``clearance_first``; None: when more than ``CONTACT_SHARE`` of the nominal design's
-    samples touch an obstacle), and, with ``pick``, robust selection's pick among the design's other
-    candidates (``selection_pick``); all judged by the sampled report (the report's own
-    draws) and the best by ``verdict_key`` returned (ties: the nominal design, then the
-    phase's), with its report.
+    samples touch an obstacle), and, with ``pick`` and when the phase's design misses one of
+    the issue's targets (``ADMISSIBLE_TARGET``, ``P95_TARGET``, ``ERROR_FACTOR``), robust
+    selection's pick among the design's other candidates (``selection_pick``); all judged by
+    the sampled report (the report's own draws) and the best by ``verdict_key`` returned
+    (ties: the nominal design, then the phase's), with its report.
 
     A design whose shapes come from the rod (``refine_on_rod``) is not re-optimised here: it
     gets robust selection among its candidates instead. The result's ``solve_time_s``,
@@ -549,7 +553,13 @@ def robust_optimization(
                                  t0=t0 - result.solve_time_s, clearance_first=first)
     cand = robust_candidate(residual, out)
     after = _report(problem, cand.magnetization, cand.fields, tolerances, left())
-    picked = selection_pick(problem, result, tolerances, left()) if pick else None
+    e0 = result.metrics.shape_rms
+    # the pick costs up to four screens and a full report (in 3-D more than the phase): it
+    # is a fallback for a phase whose design misses one of the issue's robust targets
+    met = (after.nominal_admissible and after.admissible_fraction >= ADMISSIBLE_TARGET
+           and after.shape_rms.p95 <= P95_TARGET * before.shape_rms.p95
+           and cand.metrics.shape_rms <= ERROR_FACTOR * e0)
+    picked = selection_pick(problem, result, tolerances, left()) if pick and not met else None
     # the robust stage is part of the design whichever design is returned: its time (phase,
     # pick and every report), its iterations and its history count in the result's (the
     # history's times continue the design's clock)
@@ -559,7 +569,6 @@ def robust_optimization(
         "history": (*result.history, *out.history),
         "solve_time_s": result.solve_time_s + time.perf_counter() - t0,
     }
-    e0 = result.metrics.shape_rms
     entries: list[tuple[Candidate | None, RobustnessReport]] = [(None, before), (cand, after)]
     if picked is not None:
         entries.append(picked)

@@ -121,10 +121,13 @@ def test_the_robust_jacobian_matches_differences_of_resimulated_sampled_tentacle
     assert np.all(ev.margins <= res.parts(ev)[0].margins)
 
 
-def test_robust_design_shrinks_the_sampled_spread_of_a_fragile_design() -> None:
+def test_robust_design_shrinks_the_sampled_spread_of_a_fragile_design(monkeypatch) -> None:
     """A smooth n = 4 path whose nominal optimum snaps through for some sampled tentacles:
     the robust phase's design has a much smaller p95 on the report's own draws (which it was
-    not optimised on), keeps the nominal tentacle admissible and its error within 2x."""
+    not optimised on), keeps the nominal tentacle admissible and its error within 2x; so the
+    costly pick among the other candidates, a fallback for a phase that misses a target, is
+    not run."""
+    import solvers.robust_design as rd
     from api_schemas import DesignRequest
     from service import convert
     from solvers.design import design
@@ -142,6 +145,11 @@ def test_robust_design_shrinks_the_sampled_spread_of_a_fragile_design() -> None:
                      magnetization_angle=math.radians(5.0), samples=64, seed=0)
     nominal = design(problem, options)
     before = design_robustness(problem, nominal, tol)
+
+    def no_pick(*args, **kwargs):
+        raise AssertionError("the pick ran although the phase's design meets the targets")
+
+    monkeypatch.setattr(rd, "selection_pick", no_pick)
     robust, after = robust_optimization(problem, options, nominal, tol)
     assert robust.selected == ROBUST_LABEL, robust.warnings
     # the returned report is the returned design's, by a fresh Monte Carlo of it
