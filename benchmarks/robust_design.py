@@ -13,21 +13,21 @@ _paths.py, the service's default model), in this process as a worker runs them:
   degrees, ``--samples`` sampled tentacles, each a full insertion);
 * robust design on it (``solvers.robust_design.robust_optimization``: the reached-shape
   phase over ``--scenarios-set`` sampled tentacles and the nominal one, from a seed other
-  than the report's, clearance first when the nominal design's samples touch walls; robust
-  selection's pick among the design's other candidates; all three judged by the report and
-  the best kept): its
-  time (design + robust phase + both reports) against the design's, and the returned
-  design's report.
+  than the report's, clearance first when the nominal design's samples touch walls; when
+  its design misses a target, robust selection's pick among the design's other
+  candidates; all judged by the report and the best kept): its time (design + the whole
+  robust stage: phase, pick, every report) against the design's, and the returned design's
+  report.
 
 With ``--dim 3`` the cases are 3-D (benchmarks/_paths3d.py: two helices and two paths a
 known design makes) and the errors 3-D full-shape RMS.
 
 Columns: admissible share of the samples, p95 of their full-shape RMS (2-D) [mm], the
 nominal full-shape RMS [mm], for the nominal design and the robust one; "kept" says which
-design the verdict returned (the robust phase's, robust selection's pick among the design's
-other candidates, or the nominal one: "no"); the ratios the issue's targets are on (p95 at most
-0.5x, nominal error at most 2x, time at most 5x, at least 95 % admissible). The machine is
-shared: read the ratios, and the medians at the end.
+design the verdict returned (the robust phase's, robust selection's pick among the
+design's other candidates, or the nominal one: "no"); the ratios the issue's targets are on
+(p95 at most 0.5x, nominal error at most 2x, time at most 5x, at least 95 % admissible).
+The machine is shared: read the ratios, and the medians at the end.
 """
 
 from __future__ import annotations
