@@ -462,3 +462,27 @@ def test_robust_selections_pick_is_the_best_candidate_by_a_hand_monte_carlo() ->
                                                       p95=0.5 * report.shape_rms.p95))
     assert verdict_key(report, 1.5 * e0, e0) < verdict_key(tighter, 2.5 * e0, e0)
     assert verdict_key(tighter, 1.5 * e0, e0) < verdict_key(report, 1.5 * e0, e0)
+
+
+def test_the_contact_share_that_sends_the_phase_clearance_first_is_a_hand_count() -> None:
+    """The share of sampled tentacles touching an obstacle (what decides clearance first)
+    is the share whose hand-built insertion comes closer to the wall than min_clearance at
+    some step."""
+    from solvers.path import obstacle_clearances
+    from solvers.robust_design import contact_share
+    from solvers.robustness import draw_perturbations, robustness_report
+
+    problem, _, ctx, _, x = _walled_set(True)
+    t = problem.tentacle
+    mu, B = ctx.unpack(x)
+    tol = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
+                     magnetization_angle=math.radians(5.0), field_rel=0.05, samples=12, seed=3)
+    report = robustness_report(t, problem.environment, mu, B, tol,
+                               obstacles=tuple(problem.obstacles), desired=problem.desired,
+                               max_field=problem.max_field)
+    perts = draw_perturbations(tol, t.n_segments)
+    touching = [min(float(np.min(obstacle_clearances(s.points, t.radius, problem.obstacles)))
+                    for s in shapes) < problem.min_clearance
+                for shapes in _member_shapes(problem, perts, x, ctx.C)[1:]]
+    assert 0 < sum(touching) < len(touching)  # the case has both
+    assert contact_share(report) == sum(touching) / len(touching)
