@@ -26,8 +26,16 @@ In 3-D a member's magnetisation error is a rotation fixed in the body frame, tak
 axis perpendicular to the moment the phase starts from (``member_map``), so that members
 stay linear in the design.
 
+Clearance first (``clearance_first``, chosen when more than ``CONTACT_SHARE`` of the
+nominal design's samples touch an obstacle): the merit counts every member's clearance
+violation, not the worst member's, and each step's clearance rows are the nominal
+tentacle's nearest pairs and one row per sampled member summing its violated pairs' rows,
+so that the model sees every member it pushes into a wall.
+
 The result is judged afterwards by the sampled report (``robustness.robustness_report``,
-on the report's own draws), which decides whether it replaces the nominal design.
+on the report's own draws), with robust selection's pick among the design's other
+candidates (``selection_pick``), and the best by ``verdict_key`` replaces the nominal
+design.
 """
 
 from __future__ import annotations
@@ -63,6 +71,11 @@ from .spatial import SpatialEnvironment, hat
 _MEMO = 64  # combined evaluations whose members are remembered (least recently used out)
 SCENARIOS = 8  # sampled tentacles the robust phase optimises for (plus the nominal one)
 SCENARIO_SEED_OFFSET = 7919  # the phase's draws are not the report's (an honest check)
+# clearance first when more sampled tentacles of the nominal design touch a wall than the
+# issue's 95 % admissible target leaves room for
+CONTACT_SHARE = 0.05
+MEMBER_ROWS = 32  # clearance first: nearest pairs per step each member linearises
+NOMINAL_ROWS = 2  # clearance first: rows per step kept for the nominal tentacle's nearest pairs
 
 
 def member_map(ctx: Context, member_ctx: Context, pert: Perturbation | None,
@@ -119,18 +132,26 @@ class ScenarioSetResidual:
     modulus), so its rows' Jacobian is J_j(T_j x) T_j. The margins are the worst member's
     per step and the stability LMI and clearance rows are those of the worst member per
     step (re-chosen at each linearisation), so the compiled subproblem keeps its shape.
-    The clearance violation is the worst member's.
+    The clearance violation is the worst member's; with ``clearance_first`` it is the sum
+    of every member's, and the clearance rows are pooled from every member
+    (``clearance_rows``).
     """
 
     def __init__(self, ctx: Context, perturbations: tuple[Perturbation, ...], *,
                  tail: float | None = None, blend: float = 1.0,
-                 anchor: FloatArray | None = None) -> None:
+                 anchor: FloatArray | None = None, clearance_first: bool = False) -> None:
         self.ctx = ctx
+        self.clearance_first = clearance_first
+        # clearance first, each member linearises more of its nearest pairs than the
+        # subproblem has rows: its violated ones are summed into one row (clearance_rows)
+        rows = max(ctx.clearance_rows, MEMBER_ROWS) if clearance_first and ctx.obstacles \
+            else ctx.clearance_rows
+        own = replace_context(ctx, ctx.tentacle, clearance_rows=rows)
         self.members: list[tuple[ReachedShapeResidual, FloatArray]] = [
-            (ReachedShapeResidual(ctx), np.eye(ctx.p))
+            (ReachedShapeResidual(own), np.eye(ctx.p))
         ]
         for pert in perturbations:
-            mctx = replace_context(ctx, pert.tentacle(ctx.tentacle))
+            mctx = replace_context(ctx, pert.tentacle(ctx.tentacle), clearance_rows=rows)
             self.members.append((ReachedShapeResidual(mctx),
                                  member_map(ctx, mctx, pert, anchor)))
         if tail is not None and not 0.0 < tail <= 1.0:
@@ -183,6 +204,63 @@ class ScenarioSetResidual:
             return np.full(len(evs), 1.0 / math.sqrt(len(evs)))  # the mean, as it always was
         return np.sqrt(self.weights(evs))
 
+    def _violation(self, evs: list[Evaluation]) -> float:
+        """The set's clearance violation: the worst member's, or, clearance first, the sum
+        of every member's (each counted as a lone design counts its own, so the merit's
+        clearance weight never trades one member's contact for the others' error)."""
+        if self.clearance_first:
+            return float(sum(e.clearance_violation for e in evs))
+        return max(e.clearance_violation for e in evs)
+
+    def clearance_rows(self, evs: list[Evaluation], k: int
+                       ) -> tuple[FloatArray, FloatArray, list[tuple[tuple[int, int], ...]]]:
+        """Step k's linearised clearance rows in the design's x, G (rows, p) and g (rows,),
+        from the members' linearised evaluations, and which (member, member's row) pairs
+        each row sums.
+
+        The worst member's rows (the one with the least margin), one pair each. Clearance
+        first: the nominal tentacle's ``NOMINAL_ROWS`` nearest pairs (the verdict needs it
+        clear), then per sampled member, worst first, the sum of its violated pairs' rows
+        (the linearisation of its violation, which the merit sums over every pair; a member
+        that is clear gives its nearest pair); the members beyond the subproblem's row count
+        share its last row. So the model sees every member it pushes into a wall and how
+        deep, in the compiled subproblem's own row count.
+        """
+        if not self.clearance_first:
+            clear = int(np.argmin([float(np.min(e.g[k], initial=np.inf))  # type: ignore[index]
+                                   for e in evs]))
+            groups = [((clear, i),) for i in range(len(evs[clear].g[k]))]  # type: ignore[index]
+        else:
+            rows = self.ctx.clearance_rows
+            own = [int(i) for i in np.argsort(evs[0].g[k], kind="stable")  # type: ignore[index]
+                   [:min(NOMINAL_ROWS, rows)]]
+            groups = [((0, i),) for i in own]
+            per: list[tuple[float, tuple[tuple[int, int], ...]]] = []
+            for j, e in enumerate(evs[1:], start=1):
+                gk = e.g[k]  # type: ignore[index]
+                bad = tuple((j, int(i)) for i in np.flatnonzero(gk < 0.0))
+                if bad:
+                    per.append((float(np.sum(gk[gk < 0.0])), bad))
+                else:
+                    per.append((float(np.min(gk, initial=np.inf)), ((j, int(np.argmin(gk))),)))
+            per.sort(key=lambda v: v[0])
+            room = rows - len(groups)
+            if len(per) <= room:
+                groups += [grp for _, grp in per]
+            else:
+                groups += [grp for _, grp in per[:room - 1]]
+                rest = tuple(pair for _, grp in per[room - 1:] for pair in grp
+                             if evs[pair[0]].g[k][pair[1]] < 0.0)  # type: ignore[index]
+                groups.append(rest or per[room - 1][1])
+        G = np.zeros((self.ctx.clearance_rows, self.ctx.p))
+        g = np.ones(self.ctx.clearance_rows)  # unused rows: a margin of one segment, no gradient
+        g[:len(groups)] = 0.0
+        for r, grp in enumerate(groups):
+            for j, i in grp:
+                G[r] += evs[j].G[k][i] @ self.members[j][1]  # type: ignore[index]
+                g[r] += evs[j].g[k][i]  # type: ignore[index]
+        return G, g, groups
+
     def _combine(self, x: FloatArray, evs: list[Evaluation]) -> Evaluation:
         n = self.ctx.n
         scales = self._scales(evs)
@@ -199,7 +277,7 @@ class ScenarioSetResidual:
             r=np.concatenate(rows),
             margins=margins,
             bounds=np.array(bounds),
-            clearance_violation=max(e.clearance_violation for e in evs),
+            clearance_violation=self._violation(evs),
             confirmed=all(e.confirmed for e in evs),
             insertion=nom.insertion,
             states=nom.states,
@@ -240,10 +318,9 @@ class ScenarioSetResidual:
             M0s.append(evs[worst].M0[k])  # type: ignore[index]
             As.append(evs[worst].A[k] @ T)  # type: ignore[index]
             if evs[0].G is not None:
-                clear = int(np.argmin([float(np.min(e.g[k], initial=np.inf))  # type: ignore[index]
-                                       for e in evs]))
-                Gs.append(evs[clear].G[k] @ self.members[clear][1])  # type: ignore[index]
-                gs.append(evs[clear].g[k])  # type: ignore[index]
+                Gk, gk, _ = self.clearance_rows(evs, k)
+                Gs.append(Gk)
+                gs.append(gk)
         lin = replace(out, J=np.vstack(J_rows), M0=M0s, A=As,
                       G=Gs if evs[0].G is not None else None,
                       g=gs if evs[0].G is not None else None)
@@ -251,9 +328,12 @@ class ScenarioSetResidual:
         return lin
 
 
-def replace_context(ctx: Context, tentacle: Tentacle) -> Context:
-    """The context of another tentacle (same scaling, desired shapes and obstacles)."""
-    if tentacle is ctx.tentacle:
+def replace_context(ctx: Context, tentacle: Tentacle, *,
+                    clearance_rows: int | None = None) -> Context:
+    """The context of another tentacle (same scaling, desired shapes and obstacles; the
+    same linearised clearance rows per step unless ``clearance_rows`` is given)."""
+    rows = ctx.clearance_rows if clearance_rows is None else clearance_rows
+    if tentacle is ctx.tentacle and rows == ctx.clearance_rows:
         return ctx
     return Context(
         tentacle=tentacle,
@@ -264,7 +344,7 @@ def replace_context(ctx: Context, tentacle: Tentacle) -> Context:
         stability_rank=ctx.stability_rank,
         min_clearance=ctx.min_clearance,
         forward=ctx.forward,
-        clearance_rows=ctx.clearance_rows,
+        clearance_rows=rows,
     )
 
 
@@ -314,13 +394,17 @@ def robust_phase(
     t0: float | None = None,
     tail: float | None = None,
     blend: float = 1.0,
+    clearance_first: bool = False,
 ) -> tuple[SCPOutcome, ScenarioSetResidual]:
     """The robust reached-shape phase from a design's (magnetisation, fields); ``t0``: the
     perf_counter its history's times count from (default: its own start); ``tail``,
-    ``blend``: the objective (``ScenarioSetResidual.weights``; None: the mean)."""
+    ``blend``: the objective (``ScenarioSetResidual.weights``; None: the mean);
+    ``clearance_first``: every member's clearance in the merit and the model
+    (``ScenarioSetResidual``), not the worst member's alone."""
     ctx = context_of(problem, options)
     residual = ScenarioSetResidual(ctx, scenario_draws(tolerances, ctx.n, scenarios),
-                                   tail=tail, blend=blend, anchor=magnetization)
+                                   tail=tail, blend=blend, anchor=magnetization,
+                                   clearance_first=clearance_first)
     opts = scp if scp is not None else options.scp_options()
     out = run_scp(
         residual,
@@ -361,6 +445,64 @@ def robust_candidate(residual: ScenarioSetResidual, out: SCPOutcome) -> Candidat
     )
 
 
+def contact_share(report: RobustnessReport) -> float:
+    """The share of a report's sampled tentacles that touch an obstacle at some step."""
+    return sum(any(c == "contact" for _, c in o.failures)
+               for o in report.outcomes) / max(len(report.outcomes), 1)
+
+
+# the issue's budget for robust design: a nominal error at most this many times the nominal
+# design's (the verdict prefers candidates within it, and the pick is drawn from them)
+ERROR_FACTOR = 2.0
+# the issue's other robust targets: the pick runs only when the phase's design misses one
+ADMISSIBLE_TARGET = 0.95  # share of sampled tentacles admissible
+P95_TARGET = 0.5  # p95 error over the nominal design's
+PICK_POOL = 4  # the design's best other candidates screened for the robust pick
+SCREEN_SAMPLES = 16  # draws each of them is screened on (the report's first ones)
+
+
+def verdict_key(report: RobustnessReport, error: float, nominal_error: float
+                ) -> tuple[bool, float, bool, float]:
+    """How the verdict ranks designs, lower is better: ``robust_key`` (the nominal tentacle
+    admissible, then the share of samples admissible) with, before the p95, whether the
+    nominal error ``error`` [m] exceeds ``ERROR_FACTOR`` times the nominal design's
+    ``nominal_error`` [m] (a robust design is asked to cost at most that)."""
+    first, share, p95 = robust_key(report)
+    return (first, share, error > ERROR_FACTOR * nominal_error, p95)
+
+
+def selection_pick(problem: DesignProblem, result: DesignResult, tolerances: Tolerances,
+                   time_limit_s: float) -> tuple[Candidate, RobustnessReport] | None:
+    """Robust selection's pick among the design's other candidates: of the ``PICK_POOL``
+    best by the design's own ranking that are admissible, differ from its choice and are
+    within ``ERROR_FACTOR`` times its error, the best by ``robust_key`` on the report's
+    first ``SCREEN_SAMPLES`` draws (common to all), with its full report; None when there is
+    none. A different branch than the robust phase, which stays on the nominal optimum's."""
+    t0 = time.perf_counter()
+    pool: list[Candidate] = []
+    for c in sorted(result.candidates, key=lambda c: (c.bad_steps, c.score)):
+        same = [o for o in (*pool, result) if np.array_equal(c.magnetization, o.magnetization)
+                and np.array_equal(c.fields, o.fields)]
+        if (same or c.label == ROBUST_LABEL or c.assessment is None
+                or not c.assessment.admissible
+                or c.metrics.shape_rms > ERROR_FACTOR * result.metrics.shape_rms):
+            continue
+        pool.append(c)
+        if len(pool) == PICK_POOL:
+            break
+    if not pool:
+        return None
+
+    def left() -> float:
+        return max(0.0, time_limit_s - (time.perf_counter() - t0))
+
+    screen = replace(tolerances, samples=min(SCREEN_SAMPLES, tolerances.samples))
+    keys = [robust_key(_report(problem, c.magnetization, c.fields, screen, left()))
+            for c in pool]
+    best = pool[min(range(len(pool)), key=lambda i: (keys[i], i))]
+    return best, _report(problem, best.magnetization, best.fields, tolerances, left())
+
+
 def robust_optimization(
     problem: DesignProblem,
     options: DesignOptions,
@@ -371,15 +513,21 @@ def robust_optimization(
     scenarios: int = SCENARIOS,
     tail: float | None = None,
     blend: float = 1.0,
+    pick: bool = True,
+    clearance_first: bool | None = None,
 ) -> tuple[DesignResult, RobustnessReport]:
-    """Robust design of a finished nominal design: the robust phase from its optimum, then
-    both judged by the sampled report (the report's own draws), and the better by
-    ``robustness.robust_key`` returned (the nominal design on a tie), with its report.
+    """Robust design of a finished nominal design: the robust phase from its optimum
+    (``clearance_first``; None: when more than ``CONTACT_SHARE`` of the nominal design's
+    samples touch an obstacle), and, with ``pick`` and when the phase's design misses one of
+    the issue's targets (``ADMISSIBLE_TARGET``, ``P95_TARGET``, ``ERROR_FACTOR``), robust
+    selection's pick among the design's other candidates (``selection_pick``); all judged by
+    the sampled report (the report's own draws) and the best by ``verdict_key`` returned
+    (ties: the nominal design, then the phase's), with its report.
 
     A design whose shapes come from the rod (``refine_on_rod``) is not re-optimised here: it
     gets robust selection among its candidates instead. The result's ``solve_time_s``,
-    ``iterations`` and ``history`` include the robust stage (the phase and both reports),
-    whichever design is returned.
+    ``iterations`` and ``history`` include the robust stage (the phase, the pick and every
+    report), whichever design is returned.
     """
     t0 = time.perf_counter()
     if (problem.environment.__class__ not in (Environment, SpatialEnvironment)
@@ -393,52 +541,78 @@ def robust_optimization(
     def left() -> float:
         return max(0.0, time_limit_s - (time.perf_counter() - t0))
 
+    before = _report(problem, result.magnetization, result.fields, tolerances, left())
+    first = bool(problem.obstacles) and (
+        contact_share(before) > CONTACT_SHARE if clearance_first is None else clearance_first)
+    # the phase gets the design's own time limit from its start, as before the nominal
+    # report was moved ahead of it (a report that ate into it made the phase load-dependent)
     out, residual = robust_phase(problem, options, result.magnetization, result.fields,
                                  tolerances, scenarios=scenarios, tail=tail, blend=blend,
-                                 deadline=t0 + min(options.time_limit_s, time_limit_s),
-                                 t0=t0 - result.solve_time_s)
+                                 deadline=time.perf_counter() + min(options.time_limit_s,
+                                                                    left()),
+                                 t0=t0 - result.solve_time_s, clearance_first=first)
     cand = robust_candidate(residual, out)
-    before = _report(problem, result.magnetization, result.fields, tolerances, left())
     after = _report(problem, cand.magnetization, cand.fields, tolerances, left())
-    # the robust stage is part of the design whichever design is returned: its time (phase
-    # and both verdict reports), its iterations and its history count in the result's
-    # (the history's times continue the design's clock)
+    e0 = result.metrics.shape_rms
+    # the pick costs up to four screens and a full report (in 3-D more than the phase): it
+    # is a fallback for a phase whose design misses one of the issue's robust targets
+    met = (after.nominal_admissible and after.admissible_fraction >= ADMISSIBLE_TARGET
+           and after.shape_rms.p95 <= P95_TARGET * before.shape_rms.p95
+           and cand.metrics.shape_rms <= ERROR_FACTOR * e0)
+    picked = selection_pick(problem, result, tolerances, left()) if pick and not met else None
+    # the robust stage is part of the design whichever design is returned: its time (phase,
+    # pick and every report), its iterations and its history count in the result's (the
+    # history's times continue the design's clock)
     spent = {
         "candidates": (*result.candidates, cand),
         "iterations": result.iterations + out.iterations + out.endgame_steps,
         "history": (*result.history, *out.history),
         "solve_time_s": result.solve_time_s + time.perf_counter() - t0,
     }
-    if not robust_key(after) < robust_key(before):
-        note = (f"robust design: the robust phase ({_verdict(after)}) did not improve on the "
-                f"nominal optimum ({_verdict(before)}), which is kept")
+    entries: list[tuple[Candidate | None, RobustnessReport]] = [(None, before), (cand, after)]
+    if picked is not None:
+        entries.append(picked)
+    best = min(range(len(entries)), key=lambda i: (verdict_key(
+        entries[i][1], e0 if i == 0 else entries[i][0].metrics.shape_rms, e0), i))  # type: ignore[union-attr]
+    if best == 0:
+        note = (f"robust design: neither the robust phase ({_verdict(after)})"
+                + (f" nor robust selection's pick ({_verdict(picked[1])})" if picked else "")
+                + f" improved on the nominal optimum ({_verdict(before)}), which is kept")
         return replace(result, warnings=(*result.warnings, note), **spent), before
+    chosen, report = entries[best]
+    assert chosen is not None
+    how = (f"optimised for {len(residual.members) - 1} sampled tentacles and the nominal one"
+           + (", clearance first" if first else "") if best == 1
+           else f"selected {chosen.label} for the sampled tentacles")
     note = (
-        f"robust design: optimised for {len(residual.members) - 1} sampled tentacles and the "
-        f"nominal one ({_verdict(after)}, against {_verdict(before)} for the nominal optimum; "
-        f"nominal full-shape RMS {cand.metrics.shape_rms * 1e3:.3f} mm against "
-        f"{result.metrics.shape_rms * 1e3:.3f} mm)"
+        f"robust design: {how} ({_verdict(report)}, against {_verdict(before)} for the "
+        f"nominal optimum; nominal full-shape RMS {chosen.metrics.shape_rms * 1e3:.3f} mm "
+        f"against {e0 * 1e3:.3f} mm)"
     )
-    warnings = design_warnings(problem, cand.shapes, stability_margin=options.stability_margin)
+    warnings = design_warnings(problem, chosen.shapes,
+                               stability_margin=options.stability_margin)
     robust = replace(
         result,
-        magnetization=cand.magnetization,
-        fields=cand.fields,
-        shapes=cand.shapes,
-        metrics=cand.metrics,
-        assessment=cand.assessment,
-        selected=cand.label,
+        magnetization=chosen.magnetization,
+        fields=chosen.fields,
+        shapes=chosen.shapes,
+        metrics=chosen.metrics,
+        assessment=chosen.assessment,
+        selected=chosen.label,
         warnings=(note, *warnings),
-        outcome=f"reached_shape/robust: {out.status.value} ({out.reason})",
+        outcome=(f"reached_shape/robust: {out.status.value} ({out.reason})" if best == 1
+                 else result.outcome),
         **spent,
     )
-    return robust, after
+    return robust, report
 
 
 __all__ = [
+    "ERROR_FACTOR",
     "ROBUST_LABEL",
     "SCENARIOS",
     "ScenarioSetResidual",
+    "contact_share",
     "context_of",
     "free_moments",
     "member_map",
@@ -447,4 +621,6 @@ __all__ = [
     "robust_optimization",
     "robust_phase",
     "scenario_draws",
+    "selection_pick",
+    "verdict_key",
 ]
