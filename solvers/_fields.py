@@ -5,12 +5,14 @@ Every kernel returns the field ``B`` (N, 3) [T], its gradient ``G`` (N, 3, 3) [T
 ``H[n, i, j, k] = d^2 B_i / dx_j dx_k`` at N points, in the world frame.
 
 * Point dipoles: closed forms.
-* Circular loops: ``B`` from magpylib (exact elliptic integrals, Ortner et al. 2023);
-  ``G`` and ``H`` from the trapezoidal rule of the Biot-Savart integral, differentiated under
-  the integral sign. The integrand is periodic and analytic in the loop angle within a strip
-  of half-width ``sigma = acosh((rho^2 + a^2 + z^2) / (2 a rho))`` (the complex angle where
+* Circular loops: ``B``, ``G`` and ``H`` from the trapezoidal rule of the Biot-Savart
+  integral, differentiated under the integral sign, in one compiled pass. The integrand is
+  periodic and analytic in the loop angle within a strip of half-width
+  ``sigma = acosh((rho^2 + a^2 + z^2) / (2 a rho))`` (the complex angle where
   ``|p - l(theta)| = 0``), so the rule converges like ``exp(-sigma n)``: the node count is
-  chosen from the smallest ``sigma`` over the points for round-off accuracy.
+  chosen from the smallest ``sigma`` over the points for round-off accuracy. magpylib's loop
+  field (exact elliptic integrals, Ortner et al. 2023; `loops_field_magpylib`) is the
+  independent check the tests and benchmarks hold the quadrature's ``B`` to (round-off).
 * Magnets: ``B`` from magpylib; ``G`` and ``H`` by central differences of magpylib's field with
   steps set by the distance to the magnet (see `magnet_field`).
 
@@ -119,6 +121,23 @@ def loop_nodes(center: FloatArray, frame: FloatArray, radius: float, points: Flo
     if sigma <= 0.0:
         return MAX_NODES + 1  # a point on the wire: the caller reports it
     return max(_MIN_NODES, math.ceil(_QUADRATURE_EXPONENT / sigma) + 8)
+
+
+def loops_nodes(
+    centers: FloatArray, frames: FloatArray, radii: FloatArray, points: FloatArray
+) -> np.ndarray:
+    """`loop_nodes` of C loops at once (C,): one array pass over every loop and point (a
+    coil set's Python loop over its coils cost more than the quadrature itself)."""
+    local = np.einsum("cnj,cjk->cnk", points[None] - centers[:, None], frames)  # (C, N, 3)
+    rho = np.hypot(local[..., 0], local[..., 1])
+    a = radii[:, None]
+    with np.errstate(divide="ignore"):
+        c = (rho**2 + a**2 + local[..., 2] ** 2) / (2 * a * rho)
+    sigma = np.min(np.arccosh(np.maximum(c, 1.0)), axis=1)
+    out = np.full(len(centers), MAX_NODES + 1, dtype=np.int64)  # a point on the wire
+    ok = sigma > 0.0
+    out[ok] = np.maximum(_MIN_NODES, np.ceil(_QUADRATURE_EXPONENT / sigma[ok]).astype(np.int64) + 8)
+    return out
 
 
 def loop_field_quadrature(

@@ -28,7 +28,9 @@ returned, is its commands' exact insertion.
 Why not `scp.run_scp` itself: its compiled subproblem (solvers/subproblem.py) is laid out
 for x = (mu, B_k) with one field ball per step; here a step has C currents, a power cone
 and one field cone per link, and the iterate is verified by an insertion that costs
-far more than the subproblem (a cvxpy problem built per iteration is no bottleneck).
+far more than the subproblem. The subproblem is posed to Clarabel directly (`_subproblem`):
+its rows change from one iteration to the next, and a cvxpy problem rebuilt per iteration
+cost 0.19 s of canonicalisation per solve (scenario B: 4.2 of 14 s).
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from .fieldload import _lever_weights, strongest_link_fields
 from .model import Environment, FloatArray, Tentacle, perp
 from .path import DesiredPath, nearest_pairs
 from .scp import SCPOptions
-from .sources import Coils
+from .sources import BoxLimit, Coils, ConeLimit
 
 __all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque_phase_currents"]
 
@@ -420,7 +422,145 @@ def _ramp_row(
 
 def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatArray, w_c: float):
     """The convex step (module docstring): (d_alpha (n_free,) [rad], dI (n, C) [A],
-    predicted merit decrease) or None when the solver found none."""
+    predicted merit decrease) or None when the solver found none.
+
+    Posed to Clarabel directly (``min 1/2 x'Px + q'x, Ax + s = b, s in cones``) over x =
+    (d_alpha, dI / I_scale row by row, clearance slacks): its structure (which steps have a
+    model, margin, ramp and clearance rows) changes from one iteration to the next, so a
+    cvxpy problem with parameters would be rebuilt as often, and its canonicalisation cost
+    more than the solve (`_subproblem_cvxpy`, the same problem through cvxpy, is the
+    tests' reference)."""
+    import clarabel
+    import scipy.sparse as sp
+
+    nf, C, n = int(free.sum()) * (prob.dim - 1), prob.C, prob.n
+    I_scale = prob.source.max_current_a or 10.0
+    n_xi = sum(len(item[3]) for item in lin if item[1] is not None and item[3] is not None)
+    # the residuals r_k = e_k + J_k z_k are variables of their own (as cvxpy poses a sum of
+    # squares): P is then diagonal, where J'J made it dense and ill-conditioned near an optimum
+    n_r = sum(len(item[0]) for item in lin if item[1] is not None)
+    nx = nf + n * C + n_xi + n_r
+
+    def cols(k: int) -> np.ndarray:  # x's columns of z_k = (d_alpha, dI_k / I_scale)
+        return np.concatenate([np.arange(nf), nf + k * C + np.arange(C)])
+
+    P = np.zeros((nx, nx))
+    q = np.zeros(nx)
+    zero_rows: list[np.ndarray] = []  # the A rows and b of each cone kind
+    zero_b: list[np.ndarray] = []
+    lin_A: list[np.ndarray] = []
+    lin_b: list[np.ndarray] = []
+    socs: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def rows_on(k: int, M: np.ndarray) -> np.ndarray:  # M (r, nf + C) on z_k as x rows
+        out = np.zeros((len(M), nx))
+        out[:, cols(k)] = M
+        return out
+
+    # trust region (inf-norms) and the current box
+    if nf:
+        eye = np.zeros((nf, nx))
+        eye[:, :nf] = np.eye(nf)
+        lin_A += [eye, -eye]
+        lin_b += [np.full(nf, radii[0])] * 2
+    eyeI = np.zeros((n * C, nx))
+    eyeI[:, nf : nf + n * C] = np.eye(n * C)
+    rI = np.repeat(np.asarray(radii[1:], dtype=np.float64), C)
+    lin_A += [eyeI, -eyeI]
+    lin_b += [rI, rI]
+    zero_e = 0.0
+    xi_at = nf + n * C
+    r_at = nf + n * C + n_xi
+    slack_g: list[np.ndarray] = []
+    for k, (e, J, A, G, g, _, (margin, mg), ramp) in enumerate(lin):
+        I_k = pt.commands[k]
+        sel = np.zeros((C, nx))
+        sel[:, nf + k * C + np.arange(C)] = I_scale * np.eye(C)  # x -> I_scale dI_k
+        for limit in prob.source.limits(np.zeros(C)):
+            if isinstance(limit, BoxLimit):
+                S = sel[limit.indices]
+                lin_A += [S, -S]
+                lin_b += [limit.upper - I_k[limit.indices], I_k[limit.indices] - limit.lower]
+            elif isinstance(limit, ConeLimit):
+                Ap = np.vstack([np.zeros((1, nx)), -limit.A @ sel])
+                socs.append((Ap, np.concatenate([[limit.bound], limit.A @ I_k + limit.b])))
+        for j in range(len(A)):  # every link's field cone
+            Aj = np.vstack([np.zeros((1, nx)), -A[j] @ sel])
+            socs.append((Aj, np.concatenate([[prob.max_field_t], A[j] @ I_k])))
+        zero_e += float(np.sum(e**2))
+        if J is None:  # no model of this step: its currents stay
+            zero_rows.append(sel / I_scale)
+            zero_b.append(np.zeros(C))
+            continue
+        rows = r_at + np.arange(len(e))
+        P[rows, rows] = 2.0
+        link = rows_on(k, J)  # J z - r = -e
+        link[:, rows] = -np.eye(len(e))
+        zero_rows.append(link)
+        zero_b.append(-e)
+        r_at += len(e)
+        if mg is not None:  # as in _subproblem_cvxpy: the margin row
+            lin_A.append(-rows_on(k, mg[None]))
+            lin_b.append(np.array([margin - min(MARGIN_TARGET, margin)]))
+        if ramp is not None:
+            m_mid, g_own, g_prev = ramp
+            row = -rows_on(k, g_own[None])
+            if g_prev is not None:
+                row[0, nf + (k - 1) * C + np.arange(C)] -= g_prev
+            lin_A.append(row)
+            lin_b.append(np.array([m_mid - min(MARGIN_TARGET, m_mid)]))
+        if G is not None and len(G):
+            r = len(G)
+            row = -rows_on(k, G)
+            row[:, xi_at : xi_at + r] = -np.eye(r)
+            lin_A.append(row)
+            lin_b.append(np.asarray(g, dtype=np.float64))
+            q[xi_at : xi_at + r] += w_c
+            slack_g.append(np.asarray(g, dtype=np.float64))
+            xi_at += r
+    if n_xi:
+        nonneg = np.zeros((n_xi, nx))
+        nonneg[:, nf + n * C : nf + n * C + n_xi] = -np.eye(n_xi)
+        lin_A.append(nonneg)
+        lin_b.append(np.zeros(n_xi))
+    reg = np.zeros(nx)
+    reg[: nf + n * C] = 2e-8
+    P += np.diag(reg)
+    scale = max(pt.merit, 1e-12)
+    blocks = [*zero_rows, *lin_A, *(a for a, _ in socs)]
+    b = np.concatenate([*zero_b, *lin_b, *(v for _, v in socs)])
+    cones = [clarabel.ZeroConeT(sum(len(z) for z in zero_rows))] if zero_rows else []
+    cones.append(clarabel.NonnegativeConeT(sum(len(a) for a in lin_A)))
+    cones += [clarabel.SecondOrderConeT(len(a)) for a, _ in socs]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    try:
+        sol = clarabel.DefaultSolver(
+            sp.triu(sp.csc_matrix(P / scale), format="csc"),
+            q / scale,
+            sp.csc_matrix(np.vstack(blocks)),
+            b,
+            cones,
+            settings,
+        ).solve()
+    except Exception:  # a breakdown of the solver: no step (the caller shrinks the radii)
+        return None
+    if str(sol.status) not in ("Solved", "AlmostSolved"):
+        return None
+    x = np.asarray(sol.x, dtype=np.float64)
+    model = float(0.5 * x @ (P - np.diag(reg)) @ x + q @ x)  # sum ||e + J z||^2 + w_c xi
+    zero = zero_e + w_c * sum(float(np.sum(np.maximum(0.0, -g))) for g in slack_g)
+    a = np.zeros((n, prob.dim - 1))
+    if nf:
+        a[free] = x[:nf].reshape(-1, prob.dim - 1)
+    return a, I_scale * x[nf : nf + n * C].reshape(n, C), zero - model
+
+
+def _subproblem_cvxpy(
+    prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatArray, w_c: float
+):
+    """`_subproblem` posed through cvxpy: the reference its direct form is tested against
+    (tests/unit/test_command_scp.py)."""
     nf, C, n = int(free.sum()) * (prob.dim - 1), prob.C, prob.n
     I_scale = prob.source.max_current_a or 10.0
     da = cp.Variable(nf) if nf else None

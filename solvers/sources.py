@@ -288,12 +288,16 @@ class _LoopData:
     turns: float
 
 
+_PER_AMPERE_CACHE = 8  # point sets whose per-ampere fields a Coils keeps
+
+
 class Coils:
     """A set of electromagnets; the command is the current vector ``I`` (n_coils,) [A].
 
     ``B(p) = A(p) I`` and ``G(p) = sum_c I_c G_c(p)``: linear, so `command_jacobian` is exact
-    and independent of ``I``. Loop fields come from magpylib, their gradient and curvature
-    from the converged Biot-Savart quadrature (`solvers._fields`); dipole coils are closed forms.
+    and independent of ``I``. Loop fields, their gradient and curvature come from the converged
+    Biot-Savart quadrature (`solvers._fields`; magpylib's loop field is the tests' check);
+    dipole coils are closed forms.
 
     Parameters
     ----------
@@ -374,6 +378,18 @@ class Coils:
                 )
         self.max_current_a = max_current_a
         self.max_power_w = max_power_w
+        self._loop_ids = [c for c in range(self.n_coils) if self._loops[c] is not None]
+        loops = [lp for lp in self._loops if lp is not None]
+        self._loop_arrays = (
+            np.array([lp.center for lp in loops]).reshape(-1, 3),
+            np.array([lp.frame for lp in loops]).reshape(-1, 3, 3),
+            np.array([lp.radius for lp in loops], dtype=np.float64),
+            np.array([lp.turns for lp in loops], dtype=np.float64),
+        )
+        # the last few point sets' per-ampere fields: a Newton line search, the torque scale
+        # and the step's Hessian evaluate the same link centres again (read-only arrays;
+        # replaced whole, so concurrent designs sharing a built-in coil set only miss)
+        self._cache: tuple[tuple[bytes, bool, tuple], ...] = ()
 
     @property
     def n_coils(self) -> int:
@@ -392,31 +408,42 @@ class Coils:
         [T/(A m^2)] (None unless ``curvature``); column c is coil c carrying 1 A.
         """
         p = _points(points)
+        key = p.tobytes()
+        for k, has_curvature, value in self._cache:
+            if k == key and (has_curvature or not curvature):
+                return value if curvature else (value[0], value[1], None)
+        value = self._per_ampere(p, curvature)
+        for a in value:
+            if a is not None:
+                a.flags.writeable = False
+        self._cache = ((key, curvature, value), *self._cache[: _PER_AMPERE_CACHE - 1])
+        return value
+
+    def _per_ampere(
+        self, p: FloatArray, curvature: bool
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         N, C = len(p), self.n_coils
         A = np.empty((N, 3, C))
         GA = np.empty((N, 3, 3, C))
         HA = np.empty((N, 3, 3, 3, C)) if curvature else None
-        loop_ids = [c for c in range(C) if self._loops[c] is not None]
+        loop_ids = self._loop_ids
         if loop_ids:
-            loops = [self._loops[c] for c in loop_ids]
-            centers = np.array([lp.center for lp in loops])  # type: ignore[union-attr]
-            frames = np.array([lp.frame for lp in loops])  # type: ignore[union-attr]
-            radii = np.array([lp.radius for lp in loops])  # type: ignore[union-attr]
-            turns = np.array([lp.turns for lp in loops])  # type: ignore[union-attr]
-            n_nodes = 0
-            for c, lp in zip(loop_ids, loops, strict=True):
-                n_c = _fields.loop_nodes(lp.center, lp.frame, lp.radius, p)  # type: ignore[union-attr]
-                if n_c > _fields.MAX_NODES:
-                    raise ProblemError(
-                        f"a point lies on the wire of coil {c} or within "
-                        f"{7e-4 * lp.radius:.2g} m of it",  # type: ignore[union-attr]
-                        ("points",),
-                    )
-                n_nodes = max(n_nodes, n_c)
-            _, G, H = _fields.loops_field_quadrature(
-                centers, frames, radii, p, n_nodes, curvature=curvature
+            centers, frames, radii, turns = self._loop_arrays
+            counts = _fields.loops_nodes(centers, frames, radii, p)
+            bad = np.flatnonzero(counts > _fields.MAX_NODES)
+            if len(bad):
+                c = loop_ids[int(bad[0])]
+                raise ProblemError(
+                    f"a point lies on the wire of coil {c} or within "
+                    f"{7e-4 * radii[bad[0]]:.2g} m of it",
+                    ("points",),
+                )
+            # B from the same converged quadrature as G and H (magpylib's elliptic integrals,
+            # the independent check of tests/unit/test_sources.py and the benchmarks, agree to
+            # round-off): one compiled pass instead of a second field library per call
+            B, G, H = _fields.loops_field_quadrature(
+                centers, frames, radii, p, int(counts.max()), curvature=curvature
             )
-            B = _fields.loops_field_magpylib(centers, frames, radii, p)
             A[:, :, loop_ids] = np.moveaxis(B * turns[:, None, None], 0, -1)
             GA[..., loop_ids] = np.moveaxis(G * turns[:, None, None, None], 0, -1)
             if HA is not None and H is not None:

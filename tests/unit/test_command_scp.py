@@ -235,3 +235,67 @@ def test_a_3d_coil_design_reaches_its_claims_within_the_limits(case3d):
         np.linalg.norm(best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
     )
     _assert_within_limits(again, best.commands)
+
+
+def _with_every_row_kind(lin, n_ang, C, rng):
+    """The linearisation with a margin row, a ramp row and clearance rows added to every
+    step that has a model (random but feasible at z = 0), so every constraint kind of the
+    subproblem is exercised."""
+    out = []
+    for k, (e, J, A, G, g, dth, (margin, mg), ramp) in enumerate(lin):
+        if J is not None:
+            width = J.shape[1]
+            mg = 0.02 * rng.normal(size=width)
+            margin = 0.04
+            ramp = (0.03, 0.02 * rng.normal(size=width), 0.02 * rng.normal(size=C) if k else None)
+            G = 0.5 * rng.normal(size=(3, width))
+            g = np.array([0.01, -0.002, 0.03])  # one row violated at z = 0: its slack works
+        out.append((e, J, A, G, g, dth, (margin, mg), ramp))
+    return out
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_direct_subproblem_equals_its_cvxpy_form(case, case3d, dim):
+    # the step posed to Clarabel by hand and the same problem written in cvxpy (its own
+    # canonicalisation) must give the same step and predicted decrease, with every row kind
+    rng = np.random.default_rng(5)
+    if dim == 2:
+        t, desired, mu, cmds = case
+        env = Environment()
+    else:
+        t, env, desired, mu, cmds = case3d
+    prob = cs._Problem(t, env, desired, COILS, max_field_t=MAX_FIELD, obstacles=(),
+                       min_clearance=0.0)
+    free = np.ones(t.n_segments, dtype=bool)
+    cmds = cmds + 0.5 * rng.normal(size=cmds.shape)  # off the optimum: a real step
+    pt = cs.judge(prob, mu, cmds, 0.0, None)
+    lin = _with_every_row_kind(cs._linearize(prob, pt, free), (dim - 1) * t.n_segments,
+                               COILS.n_coils, rng)
+    uneven = np.array([0.01, 0.2, 0.003])[: t.n_segments + 1]
+    for radii in (np.full(t.n_segments + 1, 0.05), uneven):
+        direct = cs._subproblem(prob, pt, lin, free, radii, 0.7)
+        ref = cs._subproblem_cvxpy(prob, pt, lin, free, radii, 0.7)
+        assert direct is not None and ref is not None
+        # the optimum's value is unique (the step is not: the model is flat along some
+        # current combinations), so compare values and check the direct step by hand
+        assert direct[2] == pytest.approx(ref[2], rel=1e-6)
+        assert direct[2] > 0
+        da, dI, _ = direct
+        scale = COILS.max_current_a
+        assert np.abs(da).max() <= radii[0] * (1 + 1e-7)
+        assert (np.abs(dI).max(axis=1) / scale <= radii[1:] * (1 + 1e-7)).all()
+        zero = model = 0.0
+        for k, (e, J, A, G, g, _, (margin, mg), ramp) in enumerate(lin):
+            z = np.concatenate([da.ravel(), dI[k] / scale])
+            new = pt.commands[k] + dI[k]
+            for lim in COILS.limits(np.zeros(COILS.n_coils)):
+                assert lim.violation(new) <= 1e-7, lim.name
+            assert np.linalg.norm(A @ new, axis=1).max() <= MAX_FIELD * (1 + 1e-7)
+            assert margin + mg @ z >= min(cs.MARGIN_TARGET, margin) - 1e-8
+            m_mid, g_own, g_prev = ramp
+            prev = g_prev @ dI[k - 1] / scale if g_prev is not None else 0.0
+            assert m_mid + g_own @ z + prev >= min(cs.MARGIN_TARGET, m_mid) - 1e-8
+            zero += float(e @ e) + 0.7 * float(np.sum(np.maximum(0.0, -g)))
+            r = e + J @ z
+            model += float(r @ r) + 0.7 * float(np.sum(np.maximum(0.0, -(g + G @ z))))
+        assert direct[2] == pytest.approx(zero - model, rel=1e-6)
