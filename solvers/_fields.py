@@ -126,17 +126,42 @@ def loop_nodes(center: FloatArray, frame: FloatArray, radius: float, points: Flo
 def loops_nodes(
     centers: FloatArray, frames: FloatArray, radii: FloatArray, points: FloatArray
 ) -> np.ndarray:
-    """`loop_nodes` of C loops at once (C,): one array pass over every loop and point (a
-    coil set's Python loop over its coils cost more than the quadrature itself)."""
-    local = np.einsum("cnj,cjk->cnk", points[None] - centers[:, None], frames)  # (C, N, 3)
-    rho = np.hypot(local[..., 0], local[..., 1])
-    a = radii[:, None]
-    with np.errstate(divide="ignore"):
-        c = (rho**2 + a**2 + local[..., 2] ** 2) / (2 * a * rho)
-    sigma = np.min(np.arccosh(np.maximum(c, 1.0)), axis=1)
-    out = np.full(len(centers), MAX_NODES + 1, dtype=np.int64)  # a point on the wire
-    ok = sigma > 0.0
-    out[ok] = np.maximum(_MIN_NODES, np.ceil(_QUADRATURE_EXPONENT / sigma[ok]).astype(np.int64) + 8)
+    """`loop_nodes` of C loops at once (C,), compiled (a coil set's Python loop over its
+    coils, or even one array pass, cost more than the quadrature itself)."""
+    return _loops_nodes(
+        np.ascontiguousarray(centers, dtype=np.float64),
+        np.ascontiguousarray(frames, dtype=np.float64),
+        np.ascontiguousarray(radii, dtype=np.float64),
+        np.ascontiguousarray(points, dtype=np.float64),
+    )
+
+
+@njit(cache=True)
+def _loops_nodes(centers, frames, radii, points):  # pragma: no cover - compiled
+    C, N = centers.shape[0], points.shape[0]
+    out = np.empty(C, dtype=np.int64)
+    for c in range(C):
+        a = radii[c]
+        sigma = np.inf
+        for n in range(N):
+            x = y = z = 0.0
+            for i in range(3):
+                d = points[n, i] - centers[c, i]
+                x += d * frames[c, i, 0]
+                y += d * frames[c, i, 1]
+                z += d * frames[c, i, 2]
+            rho = math.sqrt(x * x + y * y)
+            if rho == 0.0:
+                continue  # on the axis: the integrand is constant in the angle
+            v = (rho * rho + a * a + z * z) / (2.0 * a * rho)
+            s = math.acosh(v) if v > 1.0 else 0.0
+            sigma = min(sigma, s)
+        if sigma <= 0.0:
+            out[c] = MAX_NODES + 1  # a point on the wire: the caller reports it
+        elif sigma == np.inf:
+            out[c] = _MIN_NODES
+        else:
+            out[c] = max(_MIN_NODES, math.ceil(_QUADRATURE_EXPONENT / sigma) + 8)
     return out
 
 
@@ -245,6 +270,110 @@ def _biot_savart_sums(nodes, dl, points, curvature, B, G, H):  # pragma: no cove
                                 if j == k:
                                     h -= 3.0 * u[i] * i5
                                 H[c, n, i, j, k] += h
+
+
+def loops_per_ampere(
+    centers: FloatArray,
+    frames: FloatArray,
+    radii: FloatArray,
+    weights: FloatArray,
+    counts: np.ndarray,
+    points: FloatArray,
+    A: FloatArray,
+    GA: FloatArray,
+    HA: FloatArray | None,
+    columns: np.ndarray,
+) -> None:
+    """`loops_field_quadrature` of C loops, each with its own node count ``counts`` (C,) and
+    scaled by ``weights`` (C,) (turns), written straight into the coil-set layout: loop c
+    into column ``columns[c]`` of A (N, 3, C') [T/A], GA (N, 3, 3, C') and HA (N, 3, 3, 3,
+    C') (None: no curvature). One compiled pass, no intermediate arrays (`Coils.per_ampere`
+    calls it once per Newton step)."""
+    H = HA if HA is not None else np.zeros((0, 3, 3, 3, 1))
+    _loops_per_ampere(
+        np.ascontiguousarray(centers, dtype=np.float64),
+        np.ascontiguousarray(frames, dtype=np.float64),
+        np.ascontiguousarray(radii, dtype=np.float64),
+        np.ascontiguousarray(weights, dtype=np.float64),
+        np.ascontiguousarray(counts, dtype=np.int64),
+        np.ascontiguousarray(points, dtype=np.float64),
+        HA is not None,
+        np.ascontiguousarray(columns, dtype=np.int64),
+        A,
+        GA,
+        H,
+    )
+
+
+@njit(cache=True)
+def _loops_per_ampere(
+    centers, frames, radii, weights, counts, points, curvature, columns, A, GA, HA
+):  # pragma: no cover - compiled
+    """The sums of `_biot_savart_sums` per loop with its own nodes, accumulated locally and
+    stored once per point; H's symmetric pair (j, k) computed once."""
+    N = points.shape[0]
+    b = np.empty(3)
+    g = np.empty((3, 3))
+    h = np.empty((3, 3, 3))
+    r = np.empty(3)
+    u = np.empty(3)
+    D = np.empty((3, 3))
+    nodes = np.empty((counts.max(), 3))
+    dls = np.empty((counts.max(), 3))
+    for c in range(centers.shape[0]):
+        Q = counts[c]
+        col = columns[c]
+        a = radii[c]
+        k_dl = K_DIPOLE * 2.0 * math.pi / Q * a * weights[c]
+        for q in range(Q):
+            th = 2.0 * math.pi * (q + 0.5) / Q
+            ct, st = math.cos(th), math.sin(th)
+            for i in range(3):
+                nodes[q, i] = centers[c, i] + a * (ct * frames[c, i, 0] + st * frames[c, i, 1])
+                dls[q, i] = k_dl * (-st * frames[c, i, 0] + ct * frames[c, i, 1])
+        for n in range(N):
+            b[:] = 0.0
+            g[:, :] = 0.0
+            if curvature:
+                h[:, :, :] = 0.0
+            for q in range(Q):
+                a0, a1, a2 = dls[q, 0], dls[q, 1], dls[q, 2]
+                for i in range(3):
+                    r[i] = points[n, i] - nodes[q, i]
+                D[0, 0], D[0, 1], D[0, 2] = 0.0, -a2, a1
+                D[1, 0], D[1, 1], D[1, 2] = a2, 0.0, -a0
+                D[2, 0], D[2, 1], D[2, 2] = -a1, a0, 0.0
+                u[0] = a1 * r[2] - a2 * r[1]
+                u[1] = a2 * r[0] - a0 * r[2]
+                u[2] = a0 * r[1] - a1 * r[0]
+                inv = 1.0 / math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+                i3 = inv * inv * inv
+                i5 = i3 * inv * inv
+                for i in range(3):
+                    b[i] += u[i] * i3
+                    for j in range(3):
+                        g[i, j] += D[i, j] * i3 - 3.0 * u[i] * r[j] * i5
+                if curvature:
+                    i7 = i5 * inv * inv
+                    for i in range(3):
+                        ui5 = 3.0 * u[i] * i5
+                        ui7 = 15.0 * u[i] * i7
+                        for j in range(3):
+                            for k in range(j, 3):
+                                v = -3.0 * (D[i, j] * r[k] + D[i, k] * r[j]) * i5
+                                v += ui7 * r[j] * r[k]
+                                if j == k:
+                                    v -= ui5
+                                h[i, j, k] += v
+            for i in range(3):
+                A[n, i, col] = b[i]
+                for j in range(3):
+                    GA[n, i, j, col] = g[i, j]
+                if curvature:
+                    for j in range(3):
+                        for k in range(j, 3):
+                            HA[n, i, j, k, col] = h[i, j, k]
+                            HA[n, i, k, j, col] = h[i, j, k]
 
 
 def loops_field_magpylib(

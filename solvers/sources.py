@@ -441,13 +441,9 @@ class Coils:
             # B from the same converged quadrature as G and H (magpylib's elliptic integrals,
             # the independent check of tests/unit/test_sources.py and the benchmarks, agree to
             # round-off): one compiled pass instead of a second field library per call
-            B, G, H = _fields.loops_field_quadrature(
-                centers, frames, radii, p, int(counts.max()), curvature=curvature
+            _fields.loops_per_ampere(
+                centers, frames, radii, turns, counts, p, A, GA, HA, np.asarray(loop_ids)
             )
-            A[:, :, loop_ids] = np.moveaxis(B * turns[:, None, None], 0, -1)
-            GA[..., loop_ids] = np.moveaxis(G * turns[:, None, None, None], 0, -1)
-            if HA is not None and H is not None:
-                HA[..., loop_ids] = np.moveaxis(H * turns[:, None, None, None, None], 0, -1)
         for c in range(C):
             if self._loops[c] is not None:
                 continue

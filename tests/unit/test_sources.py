@@ -625,3 +625,57 @@ def test_bad_input_raises_problem_errors_that_say_where():
         mags.at(_magnet_command(), np.array([[0.01, -0.02, 0.12]]))
     with pytest.raises(ProblemError, match="shape"):
         mags.at(np.zeros((2, 6)), np.zeros((1, 3)))
+
+
+def test_coil_set_fields_equal_magpylib_circles_and_the_per_loop_quadrature():
+    # Coils.per_ampere takes B, G and H from one compiled pass with a node count per loop:
+    # B against magpylib's elliptic integrals (Circle objects, its turns as current), G and H
+    # against the per-loop quadrature at its own node count, at points near and far
+    rng = np.random.default_rng(21)
+    specs = [
+        ((0.01, -0.02, 0.03), (0.3, 0.2, 1.0), 0.08, 3),
+        ((-0.05, 0.04, 0.0), (1.0, 0.0, 0.2), 0.03, 1),
+        ((0.0, 0.0, -0.06), (0.0, 1.0, 1.0), 0.05, 250),
+    ]
+    coils = Coils([
+        LoopCoil(center_m=c, normal=nv, radius_m=a, turns=t) for c, nv, a, t in specs
+    ])
+    u = _fields.frame_from_normal(np.array(specs[1][1]))[:, 0]
+    near = np.array(specs[1][0]) + 0.0315 * u  # 1.5 mm from loop 1's wire, in its plane
+    P = np.vstack([rng.normal(size=(60, 3)) * 0.08, near])
+    A, GA, HA = coils.per_ampere(P)
+    for c, (center, nv, a, t) in enumerate(specs):
+        src = magpy.current.Circle(
+            current=float(t), diameter=2 * a, position=center,
+            orientation=Rotation.from_matrix(_fields.frame_from_normal(np.array(nv))),
+        )
+        assert _rel(A[..., c], np.asarray(src.getB(P))) < 1e-12
+        frame = _fields.frame_from_normal(np.array(nv))
+        n = _fields.loop_nodes(np.array(center), frame, a, P)
+        _, G, H = _fields.loop_field_quadrature(np.array(center), frame, a, P, n)
+        assert _rel(GA[..., c], t * G) < 1e-12 and _rel(HA[..., c], t * H) < 1e-12
+    # the compiled node count equals the per-loop one, points on a loop's axis included
+    on_axis = np.vstack([P, np.array(specs[0][0]) + 0.02 * _fields.frame_from_normal(
+        np.array(specs[0][1]))[:, 2]])
+    centers, frames, radii, _ = coils._loop_arrays
+    expected = [_fields.loop_nodes(centers[c], frames[c], radii[c], on_axis) for c in range(3)]
+    np.testing.assert_array_equal(_fields.loops_nodes(centers, frames, radii, on_axis), expected)
+
+
+def test_coil_per_ampere_reuses_only_the_same_points_and_is_read_only():
+    coils = _mixed_coils()
+    rng = np.random.default_rng(22)
+    P, Q = rng.normal(size=(5, 3)) * 0.05, rng.normal(size=(5, 3)) * 0.05
+    fresh = Coils(coils.coils)  # no cache yet: the reference values
+    a1 = coils.per_ampere(P, curvature=False)
+    a2 = coils.per_ampere(P)  # curvature asked for: computed, not the cached entry
+    assert a2[2] is not None
+    a3 = coils.per_ampere(P, curvature=False)  # served by the curvature entry
+    b = coils.per_ampere(Q)
+    for x, y in zip(a3[:2], fresh.per_ampere(P)[:2], strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a1[0], a2[0])
+    np.testing.assert_array_equal(b[0], fresh.per_ampere(Q)[0])
+    assert not np.array_equal(b[0], a2[0])
+    with pytest.raises(ValueError):
+        a2[0][0, 0, 0] = 1.0  # a caller cannot corrupt what later calls are served
