@@ -2,7 +2,6 @@
 
     python benchmarks/coil_designs.py [--scenarios ABCDE] [--request FILE ...]
                                       [--actuator eight_coil] [--seeds 0,5]
-                                      [--alternation]
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design, the SCP with its defaults; with ``--seeds`` one design per
@@ -11,9 +10,7 @@ of the service (`command_scp.design_coils_scp`: the reached-shape SCP over (mu, 
 the built-in eight-coil system, on the same desired path, obstacles, field limit (|B| at
 every link centre) and stability default; the coil design starts from the uniform design
 (its magnetisation, and its fields realised by the coils) and from smoothed torque-phase
-currents. ``--alternation`` adds, in the same run, the previous coil design
-(`commands.design_coils`: the alternation and the currents-only refinement) as a third row
-for the time and error ratios. Each row: full-shape RMS of the reached shapes [mm]
+currents. Each row: full-shape RMS of the reached shapes [mm]
 (DESIGN §4's 2-D shape_rms), whether the design is admissible, wall time [s], and for the
 coils the ratio of RMS to the uniform design's, the candidate chosen, the largest |B| at any
 link, the peak current and power, and the largest relative error of the claimed
@@ -42,7 +39,6 @@ from service import convert
 from service.settings import Settings
 from solvers import actuators
 from solvers.command_scp import design_coils_scp
-from solvers.commands import design_coils
 from solvers.design import design
 from solvers.scenarios import load_scenario
 
@@ -61,7 +57,6 @@ def main() -> None:
     ap.add_argument("--request", nargs="*", default=[], help="design request JSON files")
     ap.add_argument("--actuator", default="eight_coil")
     ap.add_argument("--seeds", default="", help="uniform designs at these seeds, best kept")
-    ap.add_argument("--alternation", action="store_true", help="also the previous coil design")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
@@ -95,15 +90,8 @@ def main() -> None:
             "min_clearance": problem.min_clearance,
             "uniform_design": (uni.magnetization, uni.fields),
         }
-        designs = [("scp", design_coils_scp(
-            problem.tentacle, problem.environment, problem.desired, src, **kw
-        ))]
-        if args.alternation:
-            designs.append(("altern.", design_coils(
-                problem.tentacle, problem.environment, problem.desired, src, **kw
-            )))
-        for label, res in designs:
-            _row(name, f"{args.actuator[:5]} {label}", res, src, problem, rms_u)
+        res = design_coils_scp(problem.tentacle, problem.environment, problem.desired, src, **kw)
+        _row(name, f"{args.actuator[:5]} scp", res, src, problem, rms_u)
 
 
 def _admissible(result) -> bool:

@@ -12,9 +12,9 @@ gradient force through the levers, solvers/fieldload.py). With mu fixed, step k'
 enter only step k, linearly: the current design is one convex problem per step (current
 bounds as a box, the power limit and ``|A(c_j) I_k| <= max_field_t`` at every link centre as
 second-order cones). With the currents fixed the residual is linear in mu (``|mu_s| <= C``
-a cone), so `co_design` alternates the two convex problems, as the uniform-field design's
-SCP linearises its bilinear residual (docs/sources.md "Design over currents" says how this
-plugs into the SCP of solvers/scp.py).
+a cone). The coil design itself is the reached-shape SCP over (mu, I) of
+solvers/command_scp.py, which starts from `fit_fields` and takes its linearisation from
+`planar_load_tensor`; `design_with_source` is the service's entry.
 
 Rows and units as solvers/residuals.TorqueResidual: joint torques / k_ref [-], steps stacked,
 position-indexed; 3-D rows are the three joint-local components of every joint torque.
@@ -43,18 +43,13 @@ if TYPE_CHECKING:
     from .result import Assessment, DesignResult, Metrics, Shape
 
 __all__ = [
-    "CANDIDATES",
     "CoilDesign",
-    "CommandDesign",
     "CurrentTorqueModel",
     "check_source_design",
-    "co_design",
-    "design_coils",
     "design_currents",
     "design_for_source",
     "design_with_source",
     "fit_fields",
-    "refine_reached",
 ]
 
 
@@ -349,108 +344,6 @@ def design_currents(
     return out
 
 
-def _design_moments(
-    model: CurrentTorqueModel, currents: FloatArray, C_mag: float, stability_margin: float
-) -> FloatArray:
-    """mu minimising the stacked residual at fixed currents, |mu_s| <= C, and the desired
-    shapes' margins (affine in mu at fixed currents) as soft LMIs (convex)."""
-    n, dim = model.n, model.dim
-    x = cp.Variable(n * dim)
-    terms = []
-    cons = [cp.norm(x[dim * s : dim * (s + 1)], 2) <= C_mag for s in range(n)]
-    short = cp.Variable(n, nonneg=True)
-    for k in range(1, n + 1):
-        J = model.moment_jacobian(k, currents[k - 1]) / model.k_ref
-        terms.append(model.c[k - 1] / model.k_ref + J @ x)
-        Hm = np.einsum("ijsac,c->saij", model.Hb[k - 1], currents[k - 1]).reshape(
-            n * dim, *model.H0[k - 1].shape
-        )
-        H = model.H0[k - 1] + sum(x[i] * Hm[i] for i in range(n * dim))
-        eye = np.eye(len(model.H0[k - 1]))
-        cons.append(_psd(H) - (stability_margin - short[k - 1]) * eye >> 0)
-    objective = cp.sum_squares(cp.hstack(terms)) + STABILITY_WEIGHT * cp.sum(short)
-    cp.Problem(cp.Minimize(objective), cons).solve(solver=cp.CLARABEL)
-    if x.value is None:
-        raise ProblemError("no magnetisation found", ("magnetization",))
-    return np.asarray(x.value).reshape(n, dim)
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class CommandDesign:
-    """mu (n, dim) [A m^2], commands (n, C), residual_norm [-] (||torques / k_ref|| at the
-    desired shapes), history: residual norm after each round; timed_out: the alternation
-    stopped at its deadline before its last round (the best round run is returned)."""
-
-    magnetization: FloatArray
-    commands: FloatArray
-    residual_norm: float
-    history: tuple[float, ...]
-    timed_out: bool = False
-
-
-def _late(deadline: float | None) -> bool:
-    """The deadline (a time.perf_counter() instant) has passed."""
-    return deadline is not None and time.perf_counter() >= deadline
-
-
-def co_design(
-    model: CurrentTorqueModel,
-    mu0: FloatArray,
-    *,
-    max_field_t: float,
-    rounds: int = 8,
-    fixed_magnetization: bool = False,
-    regularization: float = 1e-6,
-    stability_margin: float = 0.05,
-    smoothing: float = 0.0,
-    deadline: float | None = None,
-) -> CommandDesign:
-    """Alternate the convex current design (mu fixed) and moment design (currents fixed),
-    keeping ``|mu_s| = C`` (the moments are scaled back onto the fabrication constraint
-    after each moment step, and the currents re-designed for them). With
-    ``fixed_magnetization`` only the currents are designed (the tip-driven baseline's
-    counterpart). Every round's currents keep every limit. ``deadline`` (a
-    time.perf_counter() instant): no round starts after it (the first current design always
-    runs); the best complete round is returned, with ``timed_out`` set."""
-    C_mag = model.tentacle.moment_magnitude
-    mu = np.asarray(mu0, dtype=np.float64)
-
-    def currents_for(m: FloatArray) -> FloatArray:
-        return design_currents(
-            model,
-            m,
-            max_field_t=max_field_t,
-            regularization=regularization,
-            stability_margin=stability_margin,
-            smoothing=smoothing,
-        )
-
-    currents = currents_for(mu)
-    history = [float(np.linalg.norm(model.residual(mu, currents)))]
-    best = (history[0], mu, currents)
-    timed_out = False
-    for _ in range(0 if fixed_magnetization else rounds):
-        if _late(deadline):
-            timed_out = True
-            break
-        mu_new = _design_moments(model, currents, C_mag, stability_margin)
-        norms = np.linalg.norm(mu_new, axis=1, keepdims=True)
-        mu_new = np.where(norms > 0, mu_new * (C_mag / np.maximum(norms, 1e-300)), mu)
-        currents_new = currents_for(mu_new)
-        rn = float(np.linalg.norm(model.residual(mu_new, currents_new)))
-        history.append(rn)
-        if rn < best[0]:
-            best = (rn, mu_new, currents_new)
-        mu, currents = mu_new, currents_new
-    return CommandDesign(
-        magnetization=best[1],
-        commands=best[2],
-        residual_norm=best[0],
-        history=tuple(history),
-        timed_out=timed_out,
-    )
-
-
 def fit_fields(model: CurrentTorqueModel, fields: FloatArray, *, max_field_t: float) -> FloatArray:
     """Per step, the commands whose field at the desired shape's link centres is closest
     (least squares over the links) to the uniform field ``fields[k]`` (n, dim) [T], within
@@ -472,12 +365,6 @@ def fit_fields(model: CurrentTorqueModel, fields: FloatArray, *, max_field_t: fl
     return out
 
 
-# (stability_margin, smoothing) of the candidate current designs: a margin above the
-# design default and step-to-step smoothing keep the insertion on the designed branch where
-# the torque residual alone lets the ramp between two stable shapes snap through
-CANDIDATES: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.3, 0.0), (0.05, 1.0), (0.3, 1.0))
-
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CoilDesign:
     """A design over commands judged by the shapes it reaches.
@@ -487,8 +374,8 @@ class CoilDesign:
     field (with field_at_links); metrics, assessment as for a uniform design (the field
     limit at every link centre); candidates: (label, shape_rms [m], admissible) of every
     candidate tried; selected: the winner's label; solve_time_s [s]. timed_out: work the
-    design meant to do (candidates, alternation rounds, refinement rounds) was left out at
-    its deadline; ``cut`` then says what, in words ("" otherwise)."""
+    design meant to do (starts, SCP iterations) was left out at its deadline; ``cut`` then
+    says what, in words ("" otherwise)."""
 
     magnetization: FloatArray
     commands: FloatArray
@@ -502,336 +389,6 @@ class CoilDesign:
     solve_time_s: float
     timed_out: bool = False
     cut: str = ""
-
-
-def design_coils(
-    tentacle: Tentacle,
-    environment: Environment | SpatialEnvironment,
-    desired: DesiredPath,
-    source: Coils | Uniform,
-    *,
-    max_field_t: float,
-    obstacles: tuple = (),
-    min_clearance: float = 0.0,
-    mu0: FloatArray | None = None,
-    fixed_magnetization: bool = False,
-    rounds: int = 6,
-    candidates: tuple[tuple[float, float], ...] = CANDIDATES,
-    uniform_design: tuple[FloatArray, FloatArray] | None = None,
-    refine: int = 6,
-    deadline: float | None = None,
-) -> CoilDesign:
-    """Co-design the magnetisation and the commands per step (`co_design`) for each
-    candidate setting, insert each result in the source's field (forward.insert) and keep the
-    admissible one closest to the path (full-shape RMS), as the uniform design selects by
-    the reached shapes. ``mu0`` defaults to the tip-driven (axial) magnetisation.
-    ``uniform_design`` (mu (n, dim), fields (n, dim)): a uniform-field design (the SCP's) to
-    start from: it is realised by the coils (`fit_fields`) as one more candidate, and its mu
-    starts the co-design in place of ``mu0``. ``refine``: Gauss-Newton rounds on the reached
-    shapes over the currents of the winner (`refine_reached`, planar coils; 0 skips it),
-    reported in ``candidates`` as "refined".
-
-    ``deadline`` (a time.perf_counter() instant, None: none): no candidate, alternation
-    round or refinement round starts after it; the first candidate always runs (there is
-    nothing to return without it). Every candidate kept is inserted and assessed before it
-    can win, so the result's shapes are always its commands' insertion; ``timed_out`` and
-    ``cut`` say what was left out."""
-    from .assessment import assess
-    from .fieldload import strongest_link_fields
-    from .forward import insert
-    from .metrics import compute_metrics
-    from .model import axial_magnetization
-
-    t0 = time.perf_counter()
-    model = CurrentTorqueModel(tentacle, environment, desired, source)
-    if mu0 is None:
-        if isinstance(environment, SpatialEnvironment):
-            mu0 = np.tile(tentacle.moment_magnitude * environment.e_ins, (tentacle.n_segments, 1))
-        else:
-            mu0 = axial_magnetization(tentacle, environment)
-    tried: list[tuple[str, float, bool]] = []
-    best = None
-    cut: list[str] = []
-
-    def evaluate(label: str, d: CommandDesign) -> None:
-        """Insert d's commands, assess the reached shapes, keep d if it ranks first."""
-        nonlocal best
-        if isinstance(source, Uniform):
-            ins = insert(
-                tentacle,
-                environment,
-                d.magnetization,
-                d.commands[:, : model.dim],
-                tuple(obstacles),
-                min_clearance=min_clearance,
-            )
-            strongest = np.array([c[: model.dim] for c in d.commands])
-        else:
-            ins = insert(
-                tentacle,
-                environment,
-                d.magnetization,
-                d.commands,
-                tuple(obstacles),
-                min_clearance=min_clearance,
-                source=source,
-            )
-            strongest = strongest_link_fields(ins.shapes)
-        metrics = compute_metrics(ins.shapes, desired, tentacle, d.residual_norm * model.k_ref)
-        a = assess(
-            ins.shapes,
-            strongest,
-            metrics,
-            max_field=max_field_t,
-            min_clearance=min_clearance,
-            has_obstacles=bool(obstacles),
-            radius=tentacle.radius,
-        )
-        tried.append((label, float(metrics.shape_rms), bool(a.admissible)))
-        key = (not a.admissible, metrics.shape_rms)
-        if best is None or key < best[0]:
-            best = (key, label, d, ins, metrics, a)
-
-    # each candidate is evaluated as soon as it is designed (the same order, so the same
-    # ranking, as designing all first): at the deadline every candidate kept is assessed
-    if uniform_design is not None:
-        mu_u = np.asarray(uniform_design[0], dtype=np.float64)
-        cmd_u = fit_fields(model, np.asarray(uniform_design[1]), max_field_t=max_field_t)
-        rn = float(np.linalg.norm(model.residual(mu_u, cmd_u)))
-        evaluate(
-            "the uniform design realised",
-            CommandDesign(magnetization=mu_u, commands=cmd_u, residual_norm=rn, history=()),
-        )
-        mu0 = mu_u
-    for i, (margin, smoothing) in enumerate(candidates):
-        if best is not None and _late(deadline):
-            cut.append(f"{len(candidates) - i} of {len(candidates)} candidate settings not tried")
-            break
-        label = f"margin {margin:g}, smoothing {smoothing:g}"
-        d = co_design(
-            model,
-            mu0,
-            max_field_t=max_field_t,
-            rounds=rounds,
-            stability_margin=margin,
-            smoothing=smoothing,
-            fixed_magnetization=fixed_magnetization,
-            deadline=deadline,
-        )
-        if d.timed_out:
-            cut.append(f"{label}: {len(d.history) - 1} of {rounds} alternation rounds")
-        evaluate(label, d)
-    assert best is not None
-    _, label, d, ins, metrics, a = best
-    if refine > 0 and isinstance(source, Coils) and not isinstance(environment, SpatialEnvironment):
-        if _late(deadline):
-            cut.append("the refinement on the reached shapes not run")
-        else:
-            cmds, _, history, ins_r, refine_cut = _refine_reached(
-                tentacle,
-                environment,
-                desired,
-                source,
-                d.magnetization,
-                d.commands,
-                max_field_t=max_field_t,
-                obstacles=tuple(obstacles),
-                min_clearance=min_clearance,
-                iterations=refine,
-                deadline=deadline,
-            )
-            if refine_cut:
-                cut.append(f"the refinement: {len(history) - 1} of {refine} rounds")
-            if not np.array_equal(cmds, d.commands):
-                # ins_r: the insertion of exactly these commands (refine_reached's own run)
-                ins = ins_r
-                rn = float(np.linalg.norm(model.residual(d.magnetization, cmds)))
-                d = CommandDesign(
-                    magnetization=d.magnetization, commands=cmds, residual_norm=rn, history=()
-                )
-                metrics = compute_metrics(ins.shapes, desired, tentacle, rn * model.k_ref)
-                a = assess(
-                    ins.shapes,
-                    strongest_link_fields(ins.shapes),
-                    metrics,
-                    max_field=max_field_t,
-                    min_clearance=min_clearance,
-                    has_obstacles=bool(obstacles),
-                    radius=tentacle.radius,
-                )
-                label = f"{label}, refined"
-                tried.append((label, float(metrics.shape_rms), bool(a.admissible)))
-    if isinstance(source, Uniform):
-        tip_fields = d.commands[:, : model.dim]
-    else:
-        tip_fields = np.array([s.field_at_links[-1] for s in ins.shapes])
-    return CoilDesign(
-        magnetization=d.magnetization,
-        commands=d.commands,
-        fields=tip_fields,
-        shapes=ins.shapes,
-        metrics=metrics,
-        assessment=a,
-        candidates=tuple(tried),
-        selected=label,
-        residual_norm=d.residual_norm,
-        solve_time_s=time.perf_counter() - t0,
-        timed_out=bool(cut),
-        cut="; ".join(cut),
-    )
-
-
-def refine_reached(
-    tentacle: Tentacle,
-    environment: Environment,
-    desired: DesiredPath,
-    source: Coils,
-    mu: FloatArray,
-    commands: FloatArray,
-    *,
-    max_field_t: float,
-    obstacles: tuple = (),
-    min_clearance: float = 0.0,
-    iterations: int = 6,
-    trust_a: float | None = None,
-    deadline: float | None = None,
-) -> tuple[FloatArray, float, tuple[float, ...]]:
-    """Gauss-Newton on the reached shapes over the currents, mu fixed (planar).
-
-    At each step's reached equilibrium theta_k the implicit function theorem gives
-    ``dtheta_k / dI_k = -H^-1 dg/dI_k`` (the load's gradient is linear in the currents), so
-    the reached centres move by ``J_k dI_k`` with ``J_k = dc/dtheta dtheta/dI_k``. Each step
-    solves the convex problem: least squares of (reached - desired centres + J_k dI_k), the
-    source's limits and the field cones at the reached centres, a trust region
-    ``|dI| <= trust_a``. A round is kept when the re-run insertion's full-shape RMS drops and
-    it stays admissible (assessment.assess with the field limit at every link centre and
-    the obstacles' clearance) where it was; otherwise the trust region halves. ``deadline``
-    (a time.perf_counter() instant): a round not finished by then is dropped unevaluated and
-    no other starts; the last kept commands are returned. Returns (commands, full-shape RMS
-    [m], the RMS history: one entry more than the rounds run)."""
-    cmds, rms, history, _, _ = _refine_reached(
-        tentacle,
-        environment,
-        desired,
-        source,
-        mu,
-        commands,
-        max_field_t=max_field_t,
-        obstacles=obstacles,
-        min_clearance=min_clearance,
-        iterations=iterations,
-        trust_a=trust_a,
-        deadline=deadline,
-    )
-    return cmds, rms, history
-
-
-def _refine_reached(
-    tentacle: Tentacle,
-    environment: Environment,
-    desired: DesiredPath,
-    source: Coils,
-    mu: FloatArray,
-    commands: FloatArray,
-    *,
-    max_field_t: float,
-    obstacles: tuple = (),
-    min_clearance: float = 0.0,
-    iterations: int = 6,
-    trust_a: float | None = None,
-    deadline: float | None = None,
-):
-    """`refine_reached`, also returning the insertion of the returned commands and whether
-    the deadline cut rounds: (commands, rms, history, insertion, cut)."""
-    from .assessment import assess
-    from .fieldload import strongest_link_fields
-    from .forward import insert
-    from .metrics import compute_metrics, desired_shape_points
-
-    if isinstance(environment, SpatialEnvironment):
-        raise ProblemError("refine_reached is planar only so far", ("environment",))
-    C = source.n_coils
-    trust = trust_a if trust_a is not None else 0.25 * (source.max_current_a or 10.0)
-    L = tentacle.links_per_segment
-
-    def run(cmds: FloatArray):
-        ins = insert(
-            tentacle,
-            environment,
-            mu,
-            cmds,
-            tuple(obstacles),
-            min_clearance=min_clearance,
-            source=source,
-        )
-        metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
-        a = assess(
-            ins.shapes,
-            strongest_link_fields(ins.shapes),
-            metrics,
-            max_field=max_field_t,
-            min_clearance=min_clearance,
-            has_obstacles=bool(obstacles),
-            radius=tentacle.radius,
-        )
-        return ins, float(metrics.shape_rms), bool(a.admissible)
-
-    cmds = np.array(commands, dtype=np.float64)
-    ins, rms, ok = run(cmds)
-    history = [rms]
-    cut = False
-    for _ in range(iterations):
-        if _late(deadline):
-            cut = True
-            break
-        proposal = cmds.copy()
-        for st in ins.states:
-            if _late(deadline):
-                cut = True  # a half-built proposal is never evaluated nor kept
-                break
-            chain, eq = st.chain, st.equilibrium
-            k = len(eq.theta) // L
-            theta = eq.theta
-            d, p = chain.kinematics(theta)
-            N = chain.n_links
-            dg = np.column_stack(
-                [
-                    PlanarFieldLoad(chain, mu, source, np.eye(C)[c]).evaluate(
-                        theta, d, p, hessian=False
-                    )[1]
-                    for c in range(C)
-                ]
-            )
-            dtheta = eq.hessian.solve(-dg)
-            if dtheta is None:
-                continue
-            W = _lever_weights(chain.h, np.arange(N))
-            dc_dtheta = W[:, None, :] * perp(d).T[None]  # (N, 2, N)
-            J = np.einsum("jal,lc->jac", dc_dtheta, dtheta).reshape(2 * N, C)
-            centres = p[:-1] + 0.5 * chain.h[:, None] * d
-            want = desired_shape_points(desired, tentacle, k)
-            err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
-            A, _ = _per_command(source, np.column_stack([centres, np.zeros(N)]))
-            x = cp.Variable(C)
-            cons = _limit_constraints(source, cmds[k - 1] + x)
-            cons += [cp.norm(A[j] @ (cmds[k - 1] + x), 2) <= max_field_t for j in range(N)]
-            cons.append(cp.norm(x, "inf") <= trust)
-            scale = tentacle.segment_length
-            cp.Problem(cp.Minimize(cp.sum_squares((err + J @ x) / scale)), cons).solve(
-                solver=cp.CLARABEL
-            )
-            if x.value is not None:
-                proposal[k - 1] = cmds[k - 1] + x.value
-        if cut:
-            break
-        ins_new, rms_new, ok_new = run(proposal)
-        if rms_new < rms and (ok_new or not ok):
-            cmds, ins, rms, ok = proposal, ins_new, rms_new, ok_new
-            history.append(rms)
-        else:
-            trust *= 0.5
-            history.append(rms)
-    return cmds, rms, tuple(history), ins, cut
 
 
 def design_with_source(

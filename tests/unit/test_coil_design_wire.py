@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from solvers import commands
 from solvers.actuators import builtin
 from solvers.design import design
 from solvers.errors import ProblemError
@@ -60,10 +59,8 @@ def problem() -> DesignProblem:
 
 @pytest.fixture(scope="module")
 def result(problem: DesignProblem):
-    # through solvers.design.design, with one candidate setting of the coil design (speed)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(commands, "CANDIDATES", ((0.3, 1.0),))
-        return design(problem, DesignOptions(starts=1, seed=0))
+    # through solvers.design.design
+    return design(problem, DesignOptions(starts=1, seed=0))
 
 
 def test_the_claimed_fields_are_the_coils_fields_of_the_returned_currents(problem, result):

@@ -2,8 +2,8 @@
 
 Truths: the wall clock (a generous margin: this is a behaviour, not a benchmark); the
 returned shapes are the forward insertion of the returned magnetisation and currents in the
-coils' field (forward.insert, run here again); a deadline already passed leaves exactly the
-work that must run (one candidate, no alternation or refinement round).
+coils' field (forward.insert, run here again). A passed deadline leaving exactly the first
+start, assessed: tests/unit/test_command_scp.py.
 """
 
 from __future__ import annotations
@@ -13,13 +13,11 @@ import time
 import numpy as np
 import pytest
 
-from solvers import commands
 from solvers.actuators import builtin
-from solvers.commands import CurrentTorqueModel, co_design, design_coils, refine_reached
 from solvers.design import design
 from solvers.forward import insert
 from solvers.metrics import compute_metrics
-from solvers.model import Environment, Tentacle, axial_magnetization
+from solvers.model import Environment, Tentacle
 from solvers.path import desired_from_angles
 from solvers.problem import DesignOptions, DesignProblem
 from solvers.result import DesignStatus
@@ -66,53 +64,8 @@ def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit(
 
 def test_a_coil_design_with_a_large_time_limit_says_its_real_status():
     problem = _problem([4.0, -6.0])
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(commands, "CANDIDATES", ((0.3, 1.0),))
-        result = design(problem, DesignOptions(starts=1, seed=0, time_limit_s=300.0))
+    result = design(problem, DesignOptions(starts=1, seed=0, time_limit_s=300.0))
     assert result.solve_time_s < 300.0
     assert result.status is DesignStatus.CONVERGED, result.message
     assert "time limit" not in result.message
     _assert_shapes_are_the_insertion(problem, result)
-
-
-@pytest.fixture(scope="module")
-def small():
-    t = Tentacle(n_segments=2)
-    desired, t = desired_from_angles(np.radians([4.0, -6.0]), t, Environment())
-    return t, desired
-
-
-def test_a_passed_deadline_leaves_one_assessed_candidate_and_no_refinement(small):
-    t, desired = small
-    res = design_coils(
-        t, Environment(), desired, COILS, max_field_t=MAX_FIELD, rounds=3,
-        candidates=((0.05, 0.0), (0.3, 1.0)), refine=4, deadline=time.perf_counter(),
-    )
-    assert res.timed_out
-    assert "1 of 2 candidate settings not tried" in res.cut
-    assert "alternation rounds" in res.cut and "refinement" in res.cut
-    assert [c[0] for c in res.candidates] == ["margin 0.05, smoothing 0"] == [res.selected]
-    again = insert(t, Environment(), res.magnetization, res.commands, source=COILS).shapes
-    for claimed, redone in zip(res.shapes, again, strict=True):
-        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
-    # without a deadline nothing is cut
-    full = design_coils(
-        t, Environment(), desired, COILS, max_field_t=MAX_FIELD, rounds=1,
-        candidates=((0.3, 1.0),), refine=1,
-    )
-    assert not full.timed_out and full.cut == ""
-
-
-def test_a_passed_deadline_stops_the_alternation_and_the_refinement(small):
-    t, desired = small
-    model = CurrentTorqueModel(t, Environment(), desired, COILS)
-    mu = axial_magnetization(t, Environment())
-    d = co_design(model, mu, max_field_t=MAX_FIELD, rounds=4, deadline=time.perf_counter())
-    assert d.timed_out and len(d.history) == 1
-    np.testing.assert_array_equal(d.magnetization, mu)
-    cmds, rms, history = refine_reached(
-        t, Environment(), desired, COILS, mu, d.commands, max_field_t=MAX_FIELD,
-        iterations=3, deadline=time.perf_counter(),
-    )
-    np.testing.assert_array_equal(cmds, d.commands)
-    assert history == (rms,)

@@ -9,13 +9,11 @@ linear-in-B torque residual.
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
 from solvers.chain import Chain, suffix_sum
-from solvers.commands import CurrentTorqueModel, co_design, design_currents
+from solvers.commands import CurrentTorqueModel, design_currents
 from solvers.fieldload import SpatialFieldLoad, planar_load
 from solvers.model import Environment, Tentacle
 from solvers.path import desired_from_angles
@@ -133,67 +131,6 @@ def test_designed_currents_keep_every_limit_and_lower_the_residual(planar):
         assert np.linalg.norm(link_fields, axis=1).max() <= max_field * (1 + 1e-6)
     zero = np.linalg.norm(model.residual(mu, np.zeros_like(currents)))
     assert np.linalg.norm(model.residual(mu, currents)) < zero
-    d = co_design(model, mu, max_field_t=max_field, rounds=3)
-    assert d.residual_norm <= d.history[0] + 1e-12
-    np.testing.assert_allclose(
-        np.linalg.norm(d.magnetization, axis=1), t.moment_magnitude, rtol=1e-9
-    )
-
-
-def test_design_coils_selects_by_the_reached_shapes_and_keeps_the_limits():
-    from solvers.commands import design_coils
-
-    t = Tentacle(n_segments=2)
-    desired, t = desired_from_angles(np.radians([4.0, -6.0]), t, Environment())
-    max_field = 0.01
-    res = design_coils(
-        t,
-        Environment(),
-        desired,
-        COILS,
-        max_field_t=max_field,
-        rounds=2,
-        candidates=((0.05, 0.0), (0.3, 1.0)),
-    )
-    tried = [c for c in res.candidates if not c[0].endswith("refined")]
-    assert len(tried) == 2 and res.selected in [c[0] for c in res.candidates]
-    admissible = [c for c in tried if c[2]]
-    pool = admissible or tried
-    # the refinement on the reached shapes only ever keeps an improvement
-    assert res.metrics.shape_rms <= min(c[1] for c in pool)
-    if res.selected.endswith("refined"):
-        assert res.metrics.shape_rms < min(c[1] for c in pool)
-    for s, current in zip(res.shapes, res.commands, strict=True):
-        assert s.field_at_links is not None
-        # the reached links may sit a little off the desired ones the cones were put on
-        assert np.linalg.norm(s.field_at_links, axis=1).max() <= max_field * 1.05
-        for lim in COILS.limits(np.zeros(COILS.n_coils)):
-            assert lim.violation(current) <= 1e-5, lim.name
-    np.testing.assert_array_equal(res.fields, [s.field_at_links[-1] for s in res.shapes])
-
-
-def test_refine_reached_lowers_the_reached_error_within_the_limits():
-    from solvers.commands import refine_reached
-    from solvers.forward import insert
-    from solvers.metrics import compute_metrics
-
-    t = Tentacle(n_segments=2)
-    desired, t = desired_from_angles(np.radians([5.0, -8.0]), t, Environment())
-    model = CurrentTorqueModel(t, Environment(), desired, COILS)
-    mu = np.array([[0.0, -1.0], [1.0, 0.0]]) * t.moment_magnitude
-    start = design_currents(model, mu, max_field_t=0.01, stability_margin=0.3)
-    cmds, rms, history = refine_reached(
-        t, Environment(), desired, COILS, mu, start, max_field_t=0.01, iterations=4
-    )
-    assert history[0] > 0 and rms < history[0]
-    assert all(b <= a for a, b in itertools.pairwise(history))
-    ins = insert(t, Environment(), mu, cmds, source=COILS)
-    assert compute_metrics(ins.shapes, desired, t, 0.0).shape_rms == pytest.approx(rms)
-    for s, current in zip(ins.shapes, cmds, strict=True):
-        assert s.stable and not s.snap_through
-        assert np.linalg.norm(s.field_at_links, axis=1).max() <= 0.01 * (1 + 1e-6)
-        for lim in COILS.limits(np.zeros(COILS.n_coils)):
-            assert lim.violation(current) <= 1e-5, lim.name
 
 
 def test_design_with_source_returns_the_coil_design_and_its_commands():
