@@ -1,7 +1,7 @@
 """Design over coil currents vs the best homogeneous-field design, on scenarios A-E.
 
     python benchmarks/coil_designs.py [--scenarios ABCDE] [--request FILE ...]
-                                      [--actuator eight_coil] [--seeds 0,5]
+                                      [--actuator eight_coil] [--seeds 0,5] [--service]
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design, the SCP with its defaults; with ``--seeds`` one design per
@@ -10,8 +10,13 @@ of the service (`command_scp.design_coils_scp`: the reached-shape SCP over (mu, 
 the built-in eight-coil system, on the same desired path, obstacles, field limit (|B| at
 every link centre) and stability default; the coil design starts from the uniform design
 (its magnetisation, and its fields realised by the coils) and from smoothed torque-phase
-currents. Each row: full-shape RMS of the reached shapes [mm]
-(DESIGN §4's 2-D shape_rms), whether the design is admissible, wall time [s], and for the
+currents. ``--service`` adds, per path, the whole design as the service runs it
+(solvers.design.design of the request with the coil system as its source, the request's own
+``solver.time_limit_s``, default 20 s: the uniform design in half of it, then the coil
+design to the whole), its status, RMS and times. Times: wall clock and this process's CPU
+time (the shared machine's load inflates the wall clock, not the CPU time). Each row:
+full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D shape_rms), whether the design
+is admissible, wall and CPU time [s], and for the
 coils the ratio of RMS to the uniform design's, the candidate chosen, the largest |B| at any
 link, the peak current and power, and the largest relative error of the claimed
 ``field_at_links`` against magpylib ``Circle`` objects built here (independent of
@@ -57,30 +62,32 @@ def main() -> None:
     ap.add_argument("--request", nargs="*", default=[], help="design request JSON files")
     ap.add_argument("--actuator", default="eight_coil")
     ap.add_argument("--seeds", default="", help="uniform designs at these seeds, best kept")
+    ap.add_argument("--service", action="store_true", help="also the design as the service runs it")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
     src = actuators.builtin()[args.actuator][1]
     print(
-        f"{'sc':<3} {'design':<9} {'rms mm':>8} {'adm':>4} {'time s':>7} {'/unif':>6} "
+        f"{'sc':<3} {'design':<9} {'rms mm':>8} {'adm':>4} {'time s':>7} {'cpu s':>6} {'/unif':>6} "
         f"{'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9} {'realised':>8}  selected"
     )
     for name, body in bodies:
         request = DesignRequest.model_validate(body)
         problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
         options, _, _ = convert.to_options(request.solver, CAPS)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         picks = [replace(options, seed=sd) for sd in seeds] or [options]
         runs = [(o.seed, design(problem, o)) for o in picks]
         t_uni = (time.perf_counter() - t0) / len(runs)  # per uniform design
+        c_uni = (time.process_time() - c0) / len(runs)
         seed, uni = min(runs, key=lambda r: (not _admissible(r[1]), r[1].metrics.shape_rms))
         rms_u = uni.metrics.shape_rms
         adm_u = _admissible(uni)
         bmax_u = float(np.linalg.norm(uni.fields, axis=1).max())
         print(
             f"{name:<3} {'uniform':<9} {rms_u * 1e3:>8.3f} {adm_u!s:>4} {t_uni:>7.1f} "
-            f"{'':>6} {bmax_u * 1e3:>9.2f}"
+            f"{c_uni:>6.1f} {'':>6} {bmax_u * 1e3:>9.2f}"
             + (f"  best of seeds {seeds}: seed {seed}" if len(runs) > 1 else ""),
             flush=True,
         )
@@ -90,15 +97,26 @@ def main() -> None:
             "min_clearance": problem.min_clearance,
             "uniform_design": (uni.magnetization, uni.fields),
         }
+        c0 = time.process_time()
         res = design_coils_scp(problem.tentacle, problem.environment, problem.desired, src, **kw)
-        _row(name, f"{args.actuator[:5]} scp", res, src, problem, rms_u)
+        _row(name, f"{args.actuator[:5]} scp", res, src, problem, rms_u, time.process_time() - c0)
+        if args.service:
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = design(replace(problem, source=src), options)
+            print(
+                f"{name:<3} {'service':<9} {out.metrics.shape_rms * 1e3:>8.3f} "
+                f"{_admissible(out)!s:>4} {time.perf_counter() - t0:>7.1f} "
+                f"{time.process_time() - c0:>6.1f} {out.metrics.shape_rms / rms_u:>6.2f}  "
+                f"status {out.status.value} (time limit {options.time_limit_s:g} s)",
+                flush=True,
+            )
 
 
 def _admissible(result) -> bool:
     return bool(result.assessment.admissible) if result.assessment is not None else False
 
 
-def _row(name, label, res, src, problem, rms_u) -> None:
+def _row(name, label, res, src, problem, rms_u, cpu) -> None:
     worst = bmax = 0.0
     for s in res.shapes:
         pts = np.column_stack(
@@ -114,7 +132,7 @@ def _row(name, label, res, src, problem, rms_u) -> None:
     rms_c = res.metrics.shape_rms
     print(
         f"{name:<3} {label:<9} {rms_c * 1e3:>8.3f} "
-        f"{res.assessment.admissible!s:>4} {res.solve_time_s:>7.1f} "
+        f"{res.assessment.admissible!s:>4} {res.solve_time_s:>7.1f} {cpu:>6.1f} "
         f"{rms_c / rms_u:>6.2f} {bmax * 1e3:>9.2f} {np.abs(res.commands).max():>8.2f} "
         f"{power:>7.0f} {worst:>9.1e} {realised * 1e3:>8.3f}  {res.selected}",
         flush=True,
