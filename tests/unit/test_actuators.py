@@ -43,7 +43,10 @@ def test_each_coil_gives_the_on_axis_loop_field_at_the_centre():
     a, d, N = actuators.COIL_RADIUS_M, actuators.COIL_DISTANCE_M, actuators.COIL_TURNS
     expected = mu_0 * N * a**2 / (2 * (a**2 + d**2) ** 1.5)  # [T/A] on the axis
     for c, coil in enumerate(src.coils):
-        np.testing.assert_allclose(A[0, :, c], expected * np.asarray(coil.normal), rtol=1e-12)
+        # components the symmetry makes zero hold to round-off of the field's magnitude
+        np.testing.assert_allclose(
+            A[0, :, c], expected * np.asarray(coil.normal), rtol=1e-12, atol=1e-14 * expected
+        )
 
 
 def test_eight_coils_make_20_mT_in_every_direction_within_their_limits():
