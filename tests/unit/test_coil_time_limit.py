@@ -47,10 +47,18 @@ def _assert_shapes_are_the_insertion(problem: DesignProblem, result) -> None:
     assert result.metrics.shape_rms == pytest.approx(m.shape_rms, rel=1e-9, abs=1e-12)
 
 
-def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit():
+@pytest.fixture(scope="module")
+def two_segments():
+    """A two-segment coil design with a limit it keeps well inside: the large-limit test's
+    subject, and what warms the compiled code for the tiny-limit test (the same kernels; a
+    design of its own three-segment problem cost a whole design more)."""
+    problem = _problem([4.0, -6.0])
+    return problem, design(problem, DesignOptions(starts=1, seed=0, time_limit_s=300.0))
+
+
+def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit(two_segments):
     problem = _problem([4.0, -6.0, 5.0])
     limit = 1.0
-    design(problem, DesignOptions(starts=1, seed=0, time_limit_s=60.0))  # warm compiled code
     t0 = time.perf_counter()
     result = design(problem, DesignOptions(starts=1, seed=0, time_limit_s=limit))
     wall = time.perf_counter() - t0
@@ -62,9 +70,8 @@ def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit(
     _assert_shapes_are_the_insertion(problem, result)
 
 
-def test_a_coil_design_with_a_large_time_limit_says_its_real_status():
-    problem = _problem([4.0, -6.0])
-    result = design(problem, DesignOptions(starts=1, seed=0, time_limit_s=300.0))
+def test_a_coil_design_with_a_large_time_limit_says_its_real_status(two_segments):
+    problem, result = two_segments
     assert result.solve_time_s < 300.0
     assert result.status is DesignStatus.CONVERGED, result.message
     assert "time limit" not in result.message
