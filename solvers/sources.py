@@ -405,7 +405,8 @@ class Coils:
         """Each coil's field per ampere and its derivatives.
 
         Returns A (N, 3, C) [T/A], dA/dx (N, 3, 3, C) [T/(A m)] and d2A/dx2 (N, 3, 3, 3, C)
-        [T/(A m^2)] (None unless ``curvature``); column c is coil c carrying 1 A.
+        [T/(A m^2)] (None unless ``curvature``); column c is coil c carrying 1 A. The arrays
+        are read-only: the last few point sets' values are kept and served again.
         """
         p = _points(points)
         key = p.tobytes()
