@@ -1,6 +1,7 @@
 """3-D designs as the service runs them, judged by an independent 3-D re-simulation (a script).
 
     python benchmarks/designs3d.py [--quick] [--sets smooth helix lumen planar] [--no-ipopt]
+                                   [--time-limit S]
 
 Issue 18's benchmark set (its "Targets"), every path sent as a planning tool would send it
 (a smooth centreline, 50 points per segment, metres, 3-D vectors):
@@ -34,7 +35,10 @@ over every step (3-D distances of the link centres to the desired chain's), admi
 stable at every step, no snap-through, |B| <= max_field_t, clear of every obstacle by
 min_clearance_m. "claimed": the largest distance between the shapes the engine returned and
 the judge's re-simulation of its inputs; "status" the design's own (``time_limit``: cut by
-``solver.time_limit_s``, 20 s of wall clock by default). Until the 3-D engine is merged,
+``solver.time_limit_s``, 20 s of wall clock by default; ``--time-limit`` sets it in every
+request: on a shared, loaded machine the wall clock cuts designs whose CPU time is well
+inside the limit, and a cut design's time and error then say more about the load than
+about the engine). Until the 3-D engine is merged,
 a 3-D request is refused and its columns say n/a.
 
 Known designs are cached in $TENTACLE_CACHE_DIR (or the system's temporary directory):
@@ -151,9 +155,15 @@ def cases(quick: bool, sets: list[str]) -> list[Case]:
     return out
 
 
+TIME_LIMIT: float | None = None  # [s] solver.time_limit_s of every request (None: default)
+
+
 def request(case: Case, planar: bool = False) -> dict:
+    solver: dict = {"seed": 0}
+    if TIME_LIMIT is not None:
+        solver["time_limit_s"] = TIME_LIMIT
     body = {"path": {"points_m": case.path2d if planar else case.path},
-            "tentacle": {"n_segments": case.n}, "solver": {"seed": 0}}
+            "tentacle": {"n_segments": case.n}, "solver": solver}
     if case.obstacles:
         body["obstacles"] = [o.wire() for o in case.obstacles]
         body["min_clearance_m"] = case.margin
@@ -211,7 +221,11 @@ def main() -> int:
     ap.add_argument("--sets", nargs="+", default=["smooth", "helix", "lumen", "planar"],
                     choices=["smooth", "helix", "lumen", "planar"])
     ap.add_argument("--no-ipopt", action="store_true", help="skip the IPOPT rival")
+    ap.add_argument("--time-limit", type=float, default=None, metavar="S",
+                    help="solver.time_limit_s of every request [s] (default: the request's)")
     args = ap.parse_args()
+    global TIME_LIMIT
+    TIME_LIMIT = args.time_limit
     from tentacle_cli._local import Local
 
     try:
@@ -228,8 +242,11 @@ def main() -> int:
     for n in sorted({c.n for c in todo}):
         warm = smooth_path(np.random.default_rng(999), n)
         for pts in (warm, [[x, y, 0.0] for x, y in warm]):
+            warm_solver = {"starts": 1, "seed": 99}
+            if TIME_LIMIT is not None:
+                warm_solver["time_limit_s"] = TIME_LIMIT
             run_engine(local, {"path": {"points_m": pts}, "tentacle": {"n_segments": n},
-                               "solver": {"starts": 1, "seed": 99}, "compare_baseline": False})
+                               "solver": warm_solver, "compare_baseline": False})
     print(f"warm-up done ({time.perf_counter() - t0:.1f} s)", flush=True)
     for case in todo:
         t = model(case.n)
