@@ -649,7 +649,7 @@ class ReachedShapeResidual:
             g_all.append(gk)
             # the LMI at the reached shape
             H = eq.hessian
-            lam, V = spatial_soft_modes(chain.joint_hessian(R, H), _k_inv_half(chain.K),
+            lam, V = spatial_soft_modes(chain.joint_hessian(R, H), chain.k_inv_half,
                                         ctx.ranks()[k])
             T = chain.transport(R)
             dD_dmu, dD_dB = chain.hessian_design_jacobians(R, mu, B[k])

@@ -339,8 +339,20 @@ class SpatialChain:
             + (self.torsion - self.stiffness)[:, None, None] * ee
         )
         self._grav_scale = float(np.sum(self.mass)) * float(np.linalg.norm(self.g)) * self.length
+        self._k_inv_half: FloatArray | None = None
         # w_j e_ins (N, 3): the gravity levers along e_ins, an input of every compiled call
         self._lever_e = np.ascontiguousarray(self.lever[:, None] * self.e_ins)
+
+    @property
+    def k_inv_half(self) -> FloatArray:
+        """K_j^-1/2 (N, 3, 3): the blocks of blockdiag(K)^-1/2 (the soft modes' metric),
+        computed once per chain (chains are cached per length, and the reached-shape
+        linearisation asks for them at every step of every accepted point)."""
+        if self._k_inv_half is None:
+            w, U = np.linalg.eigh(self.K)
+            self._k_inv_half = np.einsum("jab,jb,jcb->jac", U, 1.0 / np.sqrt(w), U)
+            self._k_inv_half.setflags(write=False)
+        return self._k_inv_half
 
     @staticmethod
     def at_step(tentacle: Tentacle, environment: SpatialEnvironment, step: int) -> SpatialChain:
@@ -606,13 +618,8 @@ class SpatialChain:
         ``beta_j x b_j`` with ``beta_j = R_j^T B``: linear in mu at fixed B and in B at fixed
         mu (bilinear), so these are exact; gravity and elasticity do not depend on either.
         """
-        n, N = self.tentacle.n_segments, self.n_links
-        b, beta, _, _ = self._loads(R, mu, B)
-        dg_db = hat(beta)  # d(beta x b)/db
-        dg_dB = -hat(b) @ np.swapaxes(R, 1, 2)  # d(beta x b)/dB = -[b]x R^T
-        dg_dmu = np.zeros((N, 3, n, 3))
-        rows = np.arange(N)
-        dg_dmu[rows, :, self.segment, :] = self.fraction[:, None, None] * dg_db
+        N = self.n_links
+        dg_dmu, dg_dB = self.gradient_design_jacobians(R, mu, B)
         Q = self.relative(R)
         dtau_dmu = dg_dmu.copy()
         dtau_dB = dg_dB.copy()
@@ -620,6 +627,21 @@ class SpatialChain:
             dtau_dmu[i] += np.einsum("ab,bsc->asc", Q[i + 1], dtau_dmu[i + 1])
             dtau_dB[i] += Q[i + 1] @ dtau_dB[i + 1]
         return dg_dmu, dg_dB, dtau_dmu, dtau_dB
+
+    def gradient_design_jacobians(
+        self, R: FloatArray, mu: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """The first half of ``design_jacobians``: dg_dmu (N, 3, n, 3) [N m per A m^2] and
+        dg_dB (N, 3, 3) [N m/T] of the link gradient alone (what the equilibrium's derivative
+        needs; the joint torques' recursion is most of ``design_jacobians``' cost)."""
+        n, N = self.tentacle.n_segments, self.n_links
+        b, beta, _, _ = self._loads(R, mu, B)
+        dg_db = hat(beta)  # d(beta x b)/db
+        dg_dB = -hat(b) @ np.swapaxes(R, 1, 2)  # d(beta x b)/dB = -[b]x R^T
+        dg_dmu = np.zeros((N, 3, n, 3))
+        rows = np.arange(N)
+        dg_dmu[rows, :, self.segment, :] = self.fraction[:, None, None] * dg_db
+        return dg_dmu, dg_dB
 
     def hessian_design_jacobians(
         self, R: FloatArray, mu: FloatArray, B: FloatArray
@@ -662,7 +684,7 @@ class SpatialChain:
         covariant one, so this is exact to first order. ProblemError if H is not
         positive definite (no such derivative on an unstable branch)."""
         n, N = self.tentacle.n_segments, self.n_links
-        dg_dmu, dg_dB, _, _ = self.design_jacobians(R, mu, B)
+        dg_dmu, dg_dB = self.gradient_design_jacobians(R, mu, B)
         rhs = np.concatenate([dg_dmu.reshape(3 * N, 3 * n), dg_dB.reshape(3 * N, 3)], axis=1)
         try:
             c = sla.cholesky_banded(H.banded(), lower=False, check_finite=False)
