@@ -595,3 +595,17 @@ def test_compiled_quaternions_equal_the_numpy_reference_bit_for_bit() -> None:
     rotated = (w * w - np.sum(v * v, -1, keepdims=True)) * e + 2 * v * (v @ e)[..., None] \
         + 2 * w * np.cross(v, e)
     assert np.abs(rotated - R @ e).max() <= 1e-14 * np.linalg.norm(e) * 10
+
+
+@pytest.mark.parametrize("rule", RULES)
+def test_k_inv_half_is_the_inverse_square_root_of_every_spring_block(rule) -> None:
+    """K_j^-1/2 K_j K_j^-1/2 = I and K_j^-1/2 symmetric (poisson_ratio makes the torsion
+    spring differ from the bending one, so the blocks are not multiples of I); computed
+    once per chain and read-only, so no caller can alter the cached blocks."""
+    ch, _, _, _ = _random_problem(np.random.default_rng(7), 2, rule)
+    S = ch.k_inv_half
+    eye = np.broadcast_to(np.eye(3), S.shape)
+    assert np.allclose(S @ ch.K @ S, eye, rtol=0.0, atol=1e-12)
+    assert np.allclose(S, np.swapaxes(S, 1, 2), rtol=0.0, atol=1e-12 * np.abs(S).max())
+    assert not np.allclose(ch.K[0], ch.K[0, 0, 0] * np.eye(3))
+    assert ch.k_inv_half is S and not S.flags.writeable
