@@ -181,95 +181,23 @@ def loop_field_quadrature(
     ``dB_i/dx_j ~ D_ij / r^3 - 3 u_i r_j / r^5`` and
     ``d2B_i/dx_j dx_k ~ -3 (D_ij r_k + D_ik r_j + u_i delta_jk) / r^5 + 15 u_i r_j r_k / r^7``.
     """
-    B, G, H = loops_field_quadrature(
+    n_nodes = int(n_nodes)
+    A = np.empty((len(points), 3, 1))
+    GA = np.empty((len(points), 3, 3, 1))
+    HA = np.empty((len(points), 3, 3, 3, 1)) if curvature else None
+    loops_per_ampere(
         np.asarray(center, dtype=np.float64)[None],
         np.asarray(frame, dtype=np.float64)[None],
         np.array([radius], dtype=np.float64),
-        points,
-        n_nodes,
-        curvature=curvature,
+        np.ones(1),
+        np.array([n_nodes]),
+        np.asarray(points, dtype=np.float64),
+        A,
+        GA,
+        HA,
+        np.zeros(1, dtype=np.int64),
     )
-    return B[0], G[0], None if H is None else H[0]
-
-
-def loops_field_quadrature(
-    centers: FloatArray,
-    frames: FloatArray,
-    radii: FloatArray,
-    points: FloatArray,
-    n_nodes: int,
-    *,
-    curvature: bool = True,
-) -> tuple[FloatArray, FloatArray, FloatArray | None]:
-    """`loop_field_quadrature` for C loops at once: B (C, N, 3), G (C, N, 3, 3), H (C, N, 3, 3, 3).
-
-    All loops use the same ``n_nodes`` (the largest any of them needs: more nodes only
-    reduce the error), so one batch of array operations serves the whole coil set.
-    """
-    C, N = len(centers), len(points)
-    th = 2 * math.pi * (np.arange(n_nodes) + 0.5) / n_nodes
-    cos, sin = np.cos(th)[None, :, None], np.sin(th)[None, :, None]
-    u_ax, v_ax = frames[:, None, :, 0], frames[:, None, :, 1]  # (C, 1, 3)
-    nodes = centers[:, None] + radii[:, None, None] * (cos * u_ax + sin * v_ax)  # (C, Q, 3)
-    # |dl| of a node times k, so the kernel sums plain products
-    dl = (K_DIPOLE * 2 * math.pi / n_nodes) * radii[:, None, None] * (-sin * u_ax + cos * v_ax)
-    B = np.zeros((C, N, 3))
-    G = np.zeros((C, N, 3, 3))
-    H = np.zeros((C, N, 3, 3, 3) if curvature else (0, 0, 3, 3, 3))
-    _biot_savart_sums(
-        np.ascontiguousarray(nodes),
-        np.ascontiguousarray(dl),
-        np.ascontiguousarray(points, dtype=np.float64),
-        curvature,
-        B,
-        G,
-        H,
-    )
-    return B, G, (H if curvature else None)
-
-
-@njit(cache=True)
-def _biot_savart_sums(nodes, dl, points, curvature, B, G, H):  # pragma: no cover - compiled
-    """B, G, H sums of `loops_field_quadrature` (one compiled loop over loops, points, nodes).
-
-    Per node, with ``r = p - l``, ``u = dl x r`` and ``D = [dl]_x``:
-    ``B_i += u_i / r^3``; ``G_ij += D_ij / r^3 - 3 u_i r_j / r^5``;
-    ``H_ijk += -3 (D_ij r_k + D_ik r_j + u_i delta_jk) / r^5 + 15 u_i r_j r_k / r^7``.
-    """
-    C, Q = nodes.shape[0], nodes.shape[1]
-    N = points.shape[0]
-    r = np.empty(3)
-    u = np.empty(3)
-    D = np.empty((3, 3))
-    for c in range(C):
-        for q in range(Q):
-            a0, a1, a2 = dl[c, q, 0], dl[c, q, 1], dl[c, q, 2]
-            D[0, 0], D[0, 1], D[0, 2] = 0.0, -a2, a1
-            D[1, 0], D[1, 1], D[1, 2] = a2, 0.0, -a0
-            D[2, 0], D[2, 1], D[2, 2] = -a1, a0, 0.0
-            for n in range(N):
-                for i in range(3):
-                    r[i] = points[n, i] - nodes[c, q, i]
-                u[0] = a1 * r[2] - a2 * r[1]
-                u[1] = a2 * r[0] - a0 * r[2]
-                u[2] = a0 * r[1] - a1 * r[0]
-                inv = 1.0 / math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
-                i3 = inv * inv * inv
-                i5 = i3 * inv * inv
-                for i in range(3):
-                    B[c, n, i] += u[i] * i3
-                    for j in range(3):
-                        G[c, n, i, j] += D[i, j] * i3 - 3.0 * u[i] * r[j] * i5
-                if curvature:
-                    i7 = i5 * inv * inv
-                    for i in range(3):
-                        for j in range(3):
-                            for k in range(3):
-                                h = -3.0 * (D[i, j] * r[k] + D[i, k] * r[j]) * i5
-                                h += 15.0 * u[i] * r[j] * r[k] * i7
-                                if j == k:
-                                    h -= 3.0 * u[i] * i5
-                                H[c, n, i, j, k] += h
+    return A[..., 0], GA[..., 0], None if HA is None else HA[..., 0]
 
 
 def loops_per_ampere(
@@ -284,7 +212,7 @@ def loops_per_ampere(
     HA: FloatArray | None,
     columns: np.ndarray,
 ) -> None:
-    """`loops_field_quadrature` of C loops, each with its own node count ``counts`` (C,) and
+    """`loop_field_quadrature` of C loops, each with its own node count ``counts`` (C,) and
     scaled by ``weights`` (C,) (turns), written straight into the coil-set layout: loop c
     into column ``columns[c]`` of A (N, 3, C') [T/A], GA (N, 3, 3, C') and HA (N, 3, 3, 3,
     C') (None: no curvature). One compiled pass, no intermediate arrays (`Coils.per_ampere`
@@ -309,8 +237,13 @@ def loops_per_ampere(
 def _loops_per_ampere(
     centers, frames, radii, weights, counts, points, curvature, columns, A, GA, HA
 ):  # pragma: no cover - compiled
-    """The sums of `_biot_savart_sums` per loop with its own nodes, accumulated locally and
-    stored once per point; H's symmetric pair (j, k) computed once."""
+    """The Biot-Savart sums of `loop_field_quadrature` per loop with its own nodes, accumulated
+    locally and stored once per point; H's symmetric pair (j, k) computed once.
+
+    Per node, with ``r = p - l``, ``u = dl x r`` and ``D = [dl]_x``:
+    ``B_i += u_i / r^3``; ``G_ij += D_ij / r^3 - 3 u_i r_j / r^5``;
+    ``H_ijk += -3 (D_ij r_k + D_ik r_j + u_i delta_jk) / r^5 + 15 u_i r_j r_k / r^7``.
+    """
     N = points.shape[0]
     b = np.empty(3)
     g = np.empty((3, 3))
