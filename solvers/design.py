@@ -90,6 +90,13 @@ RESCUE_STABILITY_MARGIN = 0.2  # [-]
 # once a unit trust radius would win it less than this share of its merit.
 TORQUE_TOL_DECREASE = 1e-2
 REACHED_TOL_DECREASE = 1e-4
+# a candidate's reached-shape run that still has this many times the merit of an admissible
+# candidate already found, this many iterations in, is stopped (_Design.dominated). Measured
+# on the 32 one-start and default designs of benchmarks/designs.py's n = 4 and 6 paths: the
+# runs that went on to beat the incumbent were within 5x of it after 6 iterations, and those
+# over 20x there ended 7-320x above it
+DOMINATED_AFTER = 6
+DOMINATED_FACTOR = 20.0
 # the full-space phase checks by one insertion, every this many accepted points, that the
 # insertion still reaches the equilibria it tracks
 VERIFY_EVERY = 4
@@ -108,6 +115,9 @@ _STATUS = {
     SCPStatus.TIME_LIMIT: DesignStatus.TIME_LIMIT,
     SCPStatus.SUBPROBLEM_INACCURATE: DesignStatus.SUBPROBLEM_INACCURATE,
     SCPStatus.SUBPROBLEM_FAILED: DesignStatus.SUBPROBLEM_FAILED,
+    # (a dominated run is never the chosen one's source: an admissible candidate far better
+    # than it is known; should it end best anyway, it ended as its loop did, unfinished)
+    SCPStatus.DOMINATED: DesignStatus.MAX_ITERATIONS,
 }
 
 
@@ -301,11 +311,27 @@ class _Design:
         self.reached_tol = EXACT_TOLERANCE**2 * n_centres / self.reached.norm**2
         self.radius = self.scp.initial_radius
         self.timed_out = False
+        # the least merit of an admissible candidate a reached-shape run has ended on: later
+        # candidates' runs that stay far above it are stopped (``dominated``); planar only
+        self.incumbent = math.inf
         # the candidate being polished and the best admissible point any of its reached-shape
         # runs accepted on the way (a run that goes on to a lower error can end on a faulty
         # step: the admissible point it passed is a candidate too)
         self.current: _Run | None = None
         self.seen: _Run | None = None
+
+    def dominated(self, it: int, phi: float) -> bool:
+        """A candidate's reached-shape run that, DOMINATED_AFTER iterations in, still has
+        more than DOMINATED_FACTOR times the merit of an admissible candidate already found
+        is not worth finishing (measured on 32 paths of n = 4 and 6: such runs never ended
+        below it)."""
+        return (self.ctx.dim == 2 and it >= DOMINATED_AFTER
+                and phi > DOMINATED_FACTOR * self.incumbent)
+
+    def record(self, run: _Run, out: SCPOutcome) -> None:
+        """An admissible end of a reached-shape run: the incumbent for ``dominated``."""
+        if run.bad == 0 and math.isfinite(out.merit):
+            self.incumbent = min(self.incumbent, out.merit)
 
     def out_of_time(self) -> bool:
         if time.perf_counter() > self.deadline:
@@ -388,8 +414,10 @@ class _Design:
                 radius=self.scp.initial_radius,
                 stop=self.reached_stop,
                 t0=self.t0,
+                dominated=self.dominated,
             )
             new = self.judge(r.label, r.start, out.x, r.free, out.evaluation)
+            self.record(new, out)
             new.outcomes = [*r.outcomes, out]
             if new.key <= r.key:
                 new.source = out
@@ -429,10 +457,12 @@ class _Design:
         return run
 
     def reached_phase(
-        self, run: _Run, *, keep_better: bool = True, obstacles: bool = True
+        self, run: _Run, *, keep_better: bool = True, obstacles: bool = True, race: bool = True
     ) -> _Run:
         """The reached-shape phase from ``run``; the better of the two by key (or the new one
-        with ``keep_better=False``). ``obstacles=False`` ignores them (the catheter)."""
+        with ``keep_better=False``). ``obstacles=False`` ignores them (the catheter).
+        ``race``: a candidate's run, stopped when it is ``dominated`` (not the catheter's,
+        which is a reference, nor the rod's refinement of the chosen design)."""
         if not self.options.reached_shape_phase or run.exact or self.out_of_time():
             return run
         opts = replace(
@@ -441,9 +471,11 @@ class _Design:
             tol_decrease=REACHED_TOL_DECREASE,
             clearance=obstacles,
         )
-        out = self.reached_run(run, opts)
+        out = self.reached_run(run, opts, race=race)
         self.carry(out)
         new = self.judge(run.label, run.start, out.x, run.free, out.evaluation)
+        if race:
+            self.record(new, out)
         outcomes = [*run.outcomes, out]
         if new.key <= run.key or not keep_better:
             new.outcomes = outcomes
@@ -452,7 +484,7 @@ class _Design:
         run.outcomes = outcomes  # the run is recorded; its x is not the one returned
         return run
 
-    def reached_run(self, run: _Run, opts: SCPOptions) -> SCPOutcome:
+    def reached_run(self, run: _Run, opts: SCPOptions, *, race: bool = True) -> SCPOutcome:
         """One reached-shape SCP run from ``run``: in the full space (the default), its
         result verified by one insertion, and continued by the nested method from the
         inserted states where the insertion lands on another branch; or nested throughout."""
@@ -462,6 +494,7 @@ class _Design:
             "start": run.start,
             "phase": "reached_shape",
             "t0": self.t0,
+            "dominated": self.dominated if race else None,
         }
         if not self.full_space:
             return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
@@ -474,6 +507,9 @@ class _Design:
             ev, same = watch.elsewhere, False
         else:
             ev, same = self.full.verify(out.evaluation)
+        if not same and out.status is SCPStatus.DOMINATED:
+            # not worth continuing from what is reached either: judged where it stopped
+            same = True
         if not same and (out.status is SCPStatus.TIME_LIMIT or self.out_of_time()):
             # no time to continue: what is returned is what the insertion reaches, and the
             # run's own certificate (about the tracked equilibria) does not hold for it
@@ -679,7 +715,8 @@ def design(
         and not job.out_of_time()
     ):
         closest = min(variants, key=lambda r: (r.rms, r.bad))
-        variants.append(job.reached_phase(closest, keep_better=False, obstacles=False))
+        variants.append(job.reached_phase(closest, keep_better=False, obstacles=False,
+                                          race=False))
         if variants[-1] is not closest:  # (unchanged when the phase had nothing to do)
             variants[-1].label = TIP_REACHED
     if variants:
@@ -696,11 +733,11 @@ def design(
         rod.radius = job.radius
         runs = [rod.move(r) for r in sorted(runs, key=lambda r: r.key)[:1]]
         if runs and not rod.out_of_time():
-            runs[0] = rod.reached_phase(runs[0])
+            runs[0] = rod.reached_phase(runs[0], race=False)
         if baseline is not None:
             baseline = rod.move(baseline)
             if problem.compare_baseline and not rod.out_of_time():
-                baseline = rod.reached_phase(baseline)
+                baseline = rod.reached_phase(baseline, race=False)
             variants = [baseline]
         job = rod
 

@@ -97,6 +97,7 @@ class SCPStatus(StrEnum):
     STALLED = "stalled"
     SUBPROBLEM_INACCURATE = "subproblem_inaccurate"
     SUBPROBLEM_FAILED = "subproblem_failed"
+    DOMINATED = "dominated"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -306,12 +307,15 @@ def run_scp(
     stop: Callable[[Evaluation], bool] | None = None,
     t0: float | None = None,
     initial: Evaluation | None = None,
+    dominated: Callable[[int, float], bool] | None = None,
 ) -> SCPOutcome:
     """Run the SCP loop from x0 (scaled). Never raises for non-convergence.
 
     ``initial``: the evaluation at x0 when the caller has it (confirmed); ``radius``: the
     trust radius to begin with (the last run's); ``stop``: a predicate on accepted
-    evaluations that ends the run as converged ("the answer is known").
+    evaluations that ends the run as converged ("the answer is known"); ``dominated``: a
+    predicate on (iterations done, merit) that ends the run as ``dominated`` (another
+    candidate is known to be far better, so this one is not worth finishing).
     """
     ctx = residual.ctx
     n, dim = ctx.n, ctx.dim
@@ -354,6 +358,10 @@ def run_scp(
             break
         if time.perf_counter() > deadline:
             status, reason = SCPStatus.TIME_LIMIT, "the time limit was reached"
+            break
+        if dominated is not None and dominated(it, phi):
+            status = SCPStatus.DOMINATED
+            reason = "it stayed far behind a better candidate found before it"
             break
         it += 1
         w = effective_weight(opts, phi)
@@ -472,7 +480,8 @@ def run_scp(
         status = SCPStatus.SUBPROBLEM_INACCURATE
         reason += "; its last refinement was computed only approximately"
     n_end = 0
-    if status not in (SCPStatus.TIME_LIMIT, SCPStatus.SUBPROBLEM_FAILED) and opts.endgame_steps:
+    if status not in (SCPStatus.TIME_LIMIT, SCPStatus.SUBPROBLEM_FAILED, SCPStatus.DOMINATED) \
+            and opts.endgame_steps:
         ev, phi, n_end = endgame(
             residual,
             ev,

@@ -486,3 +486,25 @@ def test_tridiagonal_soft_modes_match_the_dense_pencil_in_hard_cases() -> None:
         np.testing.assert_allclose(l1, l2, rtol=1e-10)
         np.testing.assert_allclose(np.abs(V1.T @ np.diag(small[-1] if len(V1) > 3 else small[0])
                                           @ V2), np.eye(2), atol=1e-8)
+
+
+def test_a_dominated_run_stops_where_the_predicate_says_without_its_endgame() -> None:
+    ctx = _ctx(1)
+    xs = _x_star(ctx)
+    seen: list[tuple[int, float]] = []
+
+    def dominated(it: int, phi: float) -> bool:
+        seen.append((it, phi))
+        return it >= 3
+
+    opts = SCPOptions(initial_radius=1e-3, tol_progress=0.0)  # slow: far from done at 3
+    out = run_scp(Quadratic(ctx, xs), _start(ctx, xs, 0.3), np.ones(3), opts,
+                  max_field_change=None, deadline=time.perf_counter() + 30,
+                  dominated=dominated)
+    assert out.status is SCPStatus.DOMINATED and not out.converged
+    assert out.iterations == 3 and out.endgame_steps == 0
+    assert not any("endgame" in h.phase for h in out.history)
+    # the predicate sees the iterations done and the merit of the point it would go on from
+    assert [it for it, _ in seen] == [0, 1, 2, 3]
+    assert seen[-1][1] == pytest.approx(out.merit)
+    assert seen[-1][1] < seen[0][1]
