@@ -21,6 +21,9 @@ answers then agree within FOLLOW_TOLERANCE) or, where the relaxation's candidate
 be polished, is at least as good as that candidate, whatever the seed. With more starts
 than ``reached_shape_starts`` the seed's own starts can rank ahead of it, and the answer
 still depends on the seed (the S-curve with 4 starts: 0.61-0.85 mm).
+Its reached-shape run is stopped, like any candidate's, when it is dominated
+(``design._Design.dominated``: 6 iterations in, still over 20 times the merit of an
+admissible candidate already found); the answer is then better than that candidate by far.
 
 It is an extra start, not in place of a random one: in place of the second start it
 changed the answers of other paths both ways (measured on 25: 5 better, 3 worse) and on
