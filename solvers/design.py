@@ -98,13 +98,8 @@ REACHED_TOL_DECREASE = 1e-4
 DOMINATED_AFTER = 6
 DOMINATED_FACTOR = 20.0
 # the full-space phase checks by one insertion, every this many accepted points, that the
-# insertion still reaches the equilibria it tracks. Measured against every 4 (CPU, in-process,
-# the same run): on benchmarks/designs.py's 32 one-start and default designs at n = 4 and 6
-# the branch was never lost, and the designs and iteration counts were the same at 0.82-0.88x
-# the CPU (3 of 4 groups; the fourth 1.04x, noise); on 12 passage and lumen designs
-# (benchmarks/passages.py, n = 6), where it was lost 9 times, 11 were the same and one closer
-# (1.38 -> 1.32 mm), at 0.70-1.07x the CPU (median 0.88x)
-VERIFY_EVERY = 8
+# insertion still reaches the equilibria it tracks
+VERIFY_EVERY = 4
 # the reached-shape phase runs in the full space up to this many links (DesignOptions.
 # full_space = None). Measured (benchmarks/engine.py, CPU time against the nested method, same
 # run; the service's chains have 2 links per segment): the same shapes and time at n = 4-8
