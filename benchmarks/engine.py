@@ -1,7 +1,7 @@
 """The engine alone: whole designs in-process, this checkout against another (a script).
 
     python benchmarks/engine.py [--peer /work/main] [--sizes 4 6 8 16 32] [--per 3 3 3 1 1]
-                                [--passages 2]
+                                [--passages 2] [--starts 1]
 
 Every case is a request as the service receives it (``service.convert``: the request's
 problem and the options a worker gets, default solver settings), designed by
@@ -11,8 +11,10 @@ in the same run and interleaved case by case, by a child process whose PYTHONPAT
 it returned (this checkout's ``simulate``, the same judge for both): the full-shape RMS
 (2-D), and admissibility (stable, no snap-through, clear of the obstacles by the required
 clearance, |B| <= B_max). Cases: smooth paths (benchmarks/_paths.py) of the given sizes,
-and ``--passages`` passage and lumen cases of n = 6 (benchmarks/passages.py's generators).
-Times are the design call only (the subproblems of each size are compiled by a warm-up
+and ``--passages`` passage and lumen cases of n = 6 (benchmarks/passages.py's generators);
+``--starts k`` makes every case a k-start design without the tip-driven comparison (as
+``benchmarks/designs.py``'s one-start POSTs: ``solver.starts = k``, ``compare_baseline:
+false``). Times are the design call only (the subproblems of each size are compiled by a warm-up
 design first), wall clock and CPU time of the process; the machine is shared (the wall
 clock of a loaded machine is several times the CPU time, and time limits act on the wall
 clock): medians, and CPU-time ratios measured in the same run.
@@ -113,6 +115,8 @@ def main() -> None:
                          "loaded machine's wall clock cuts designs its CPU time would finish")
     ap.add_argument("--nested", action="store_true",
                     help="this checkout with the nested reached-shape phase (full_space off)")
+    ap.add_argument("--starts", type=int, default=None,
+                    help="every case with this many starts and no tip-driven comparison")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -122,6 +126,10 @@ def main() -> None:
     if args.time_limit is not None:
         for c in todo:
             c["body"]["solver"]["time_limit_s"] = args.time_limit
+    if args.starts is not None:
+        for c in todo:
+            c["body"]["solver"]["starts"] = args.starts
+            c["body"]["compare_baseline"] = False
     peer = None
     if args.peer:
         env = {**os.environ, "PYTHONPATH": args.peer}
