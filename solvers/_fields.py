@@ -11,8 +11,9 @@ Every kernel returns the field ``B`` (N, 3) [T], its gradient ``G`` (N, 3, 3) [T
   of half-width ``sigma = acosh((rho^2 + a^2 + z^2) / (2 a rho))`` (the complex angle where
   ``|p - l(theta)| = 0``), so the rule converges like ``exp(-sigma n)``: the node count is
   chosen from the smallest ``sigma`` over the points for round-off accuracy.
-* Magnets: ``B`` from magpylib; ``G`` and ``H`` by central differences of magpylib's field with
-  steps set by the distance to the magnet (see `magnet_field`).
+* Magnets: ``B`` from magpylib's core functions; ``G`` and ``H`` by central differences of it in
+  x and y, with steps set by the distance to the magnet, the z derivatives from the field
+  being curl- and divergence-free (see `magnet_field`).
 
 mu0 is scipy's (CODATA), the constant magpylib uses, so every kernel agrees with magpylib to
 round-off.
@@ -37,9 +38,20 @@ _EYE = np.eye(3)
 
 # ----------------------------------------------------------------------------- rotations
 def quat_to_matrix(q: FloatArray) -> FloatArray:
-    """Rotation matrix of a unit quaternion ``[w, x, y, z]`` (normalised here)."""
+    """Rotation matrix (..., 3, 3) of unit quaternions ``[w, x, y, z]`` (..., 4) (normalised
+    here): the closed form, as scipy's Rotation gives it, without its per-call cost."""
     q = np.asarray(q, dtype=np.float64)
-    return Rotation.from_quat(np.roll(q, -1, axis=-1)).as_matrix()
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    R = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+            2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+            2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return R.reshape(*q.shape[:-1], 3, 3)
 
 
 def quat_retract(q: FloatArray, rotvec: FloatArray) -> FloatArray:
@@ -274,7 +286,8 @@ CURVATURE_STEP_REL = 1e-3  # second differences: truncation ~ s^2, round-off ~ e
 def magnet_source(
     shape: str, dimensions: FloatArray, remanence: float, position: FloatArray, quat: FloatArray
 ) -> magpy.magnet.Cylinder | magpy.magnet.Cuboid:
-    """A magpylib magnet magnetised along its own z axis, at a pose (quaternion w, x, y, z)."""
+    """A magpylib magnet magnetised along its own z axis, at a pose (quaternion w, x, y, z):
+    magpylib's object API, kept as a reference for the core-function kernel below."""
     rot = Rotation.from_quat(np.roll(np.asarray(quat, dtype=np.float64), -1))
     pol = (0.0, 0.0, float(remanence))
     if shape == "cylinder":
@@ -286,8 +299,67 @@ def magnet_source(
     )
 
 
+def magnets_b(
+    shapes: list[str],
+    dimensions: list[FloatArray],
+    remanences: FloatArray,
+    positions: FloatArray,
+    frames: FloatArray,
+    points: FloatArray,
+) -> FloatArray:
+    """B (M, K, 3) [T] of M magnets (magnetised along their own z) at K points each.
+
+    ``points`` (M, K, 3) (each magnet its own points) or (K, 3) (shared); ``frames`` (M, 3, 3)
+    the rotation matrices (columns: the magnet's axes in the world). magpylib's core functions
+    (``magnet_cylinder_axial_Bfield``, ``magnet_cuboid_Bfield``: what its ``Cylinder`` and
+    ``Cuboid`` objects call, without building objects or checking inputs) in each magnet's
+    frame, one call per shape for every magnet and point: the points must lie outside the
+    magnets (the callers check), where no special case of the objects applies.
+    """
+    M = len(shapes)
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim == 2:
+        P = np.broadcast_to(P, (M, *P.shape))
+    K = P.shape[1]
+    local = (P - positions[:, None]) @ frames  # R^T (p - x0), row-wise
+    out = np.empty((M, K, 3))
+    cyl = [m for m in range(M) if shapes[m] == "cylinder"]
+    box = [m for m in range(M) if shapes[m] != "cylinder"]
+    if cyl:
+        loc = local[cyl].reshape(-1, 3)
+        r0 = np.repeat([dimensions[m][0] / 2 for m in cyl], K)
+        half = np.repeat([dimensions[m][1] / 2 for m in cyl], K)
+        rho = np.hypot(loc[:, 0], loc[:, 1])
+        Bc = magpy.core.magnet_cylinder_axial_Bfield(z0=half / r0, r=rho / r0, z=loc[:, 2] / r0)
+        safe = np.where(rho > 0, rho, 1.0)
+        cos = np.where(rho > 0, loc[:, 0] / safe, 1.0)
+        sin = np.where(rho > 0, loc[:, 1] / safe, 0.0)
+        Bl = np.stack([Bc[0] * cos, Bc[0] * sin, Bc[2]], axis=-1)
+        out[cyl] = Bl.reshape(len(cyl), K, 3) * np.asarray(remanences)[cyl, None, None]
+    if box:
+        loc = local[box].reshape(-1, 3)
+        dims = np.repeat(np.array([dimensions[m] for m in box], dtype=np.float64), K, axis=0)
+        pol = np.zeros((len(loc), 3))
+        pol[:, 2] = np.repeat(np.asarray(remanences)[box], K)
+        out[box] = magpy.core.magnet_cuboid_Bfield(
+            observers=loc, dimensions=dims, polarizations=pol
+        ).reshape(len(box), K, 3)
+    return out @ np.swapaxes(frames, 1, 2)  # back to the world: R B_local, row-wise
+
+
+# H_ijk's entry in the 10 index multisets (xxx, xxy, xxz, xyy, xyz, xzz, yyy, yyz, yzz, zzz)
+_MULTISETS = [(0, 0, 0), (0, 0, 1), (0, 0, 2), (0, 1, 1), (0, 1, 2), (0, 2, 2), (1, 1, 1),
+              (1, 1, 2), (1, 2, 2), (2, 2, 2)]
+_SYM3 = np.array([_MULTISETS.index(tuple(sorted((i, j, k))))
+                  for i in range(3) for j in range(3) for k in range(3)])
+
+
 def magnet_field(
-    sources: list[magpy.magnet.Cylinder | magpy.magnet.Cuboid],
+    shapes: list[str],
+    dimensions: list[FloatArray],
+    remanences: FloatArray,
+    positions: FloatArray,
+    frames: FloatArray,
     surface_distances: FloatArray,
     points: FloatArray,
     *,
@@ -295,51 +367,79 @@ def magnet_field(
 ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
     """Per-magnet B (M, N, 3), G (M, N, 3, 3), H (M, N, 3, 3, 3) by magpylib and differences.
 
+    Outside the magnets ``B = -mu0 grad phi`` with ``phi`` harmonic, so G (symmetric,
+    trace-free) and H (fully symmetric, trace-free in every pair) are fixed by their x and y
+    derivatives: G from central differences of B along x and y (``G_iz = dB_z/dx_i``,
+    ``G_zz = -(G_xx + G_yy)``), H from the second differences ``d2B/dx2``, ``d2B/dy2`` and,
+    by the diagonal points ``+-(h, h)``, ``d2B/dxdy`` (the rest by symmetry and
+    ``H_izz = -(H_ixx + H_iyy)``). That is 5 stencil points (B, G) or 11 (B, G, H) per point
+    instead of 7 and 25 for independent differences in all three directions; the z
+    derivatives are tested against central differences along z.
+
     The field of a uniformly magnetised body varies on the length ``L`` = the distance from
     the point to the body's surface (``surface_distances`` (M, N) [m], > 0): its edges are
     the singularities. The steps are ``h = 2e-5 L`` for the gradient (central differences,
     relative error ~ (h/L)^2 + eps_B L/h ~ 1e-8) and ``h = 1e-3 L`` for the curvature
     (second differences, ~ (h/L)^2 + eps_B (L/h)^2 ~ 1e-6), eps_B ~ 1e-13 being magpylib's
-    smoothness; docs/sources.md gives the measured accuracy. One magpylib call per magnet
-    evaluates all stencils at all points.
+    smoothness; docs/sources.md gives the measured accuracy. One call of magpylib's core
+    function (`magnets_b`) evaluates every stencil point of every magnet.
     """
-    M, N = len(sources), len(points)
+    M, N = len(shapes), len(points)
     L = np.asarray(surface_distances, dtype=np.float64)
-    hg = GRADIENT_STEP_REL * L
-    offsets = [np.zeros(3)] + [s * e for e in _EYE for s in (1.0, -1.0)]
-    n_g = len(offsets)
-    pair_offsets: list[FloatArray] = []
-    if curvature:
-        pair_offsets = [s * e for e in _EYE for s in (1.0, -1.0)]
-        for j in range(3):
-            for k in range(j + 1, 3):
-                for sj in (1.0, -1.0):
-                    for sk in (1.0, -1.0):
-                        pair_offsets.append(sj * _EYE[j] + sk * _EYE[k])
+    hg = GRADIENT_STEP_REL * L  # (M, N)
+    ex, ey = _EYE[0], _EYE[1]
+    offs_g = [ex, -ex, ey, -ey]
+    offs_c = [ex, -ex, ey, -ey, ex + ey, -ex - ey] if curvature else []
     hc = CURVATURE_STEP_REL * L
-    B = np.empty((M, N, 3))
+    P = np.asarray(points, dtype=np.float64)
+    stencil = [np.broadcast_to(P, (M, N, 3))]
+    stencil += [P[None] + hg[..., None] * o for o in offs_g]
+    stencil += [P[None] + hc[..., None] * o for o in offs_c]
+    S = len(stencil)
+    obs = np.stack(stencil, axis=1).reshape(M, S * N, 3)  # (M, S N, 3)
+    F = magnets_b(shapes, dimensions, remanences, positions, frames, obs).reshape(M, S, N, 3)
+    B = F[:, 0]
+    two_h = 2 * hg[..., None]
+    dx = (F[:, 1] - F[:, 2]) / two_h  # dB_i/dx, (M, N, 3)
+    dy = (F[:, 3] - F[:, 4]) / two_h
     G = np.empty((M, N, 3, 3))
-    H = np.empty((M, N, 3, 3, 3)) if curvature else None
-    for m, src in enumerate(sources):
-        stencil = [points + hg[m, :, None] * o for o in offsets]
-        stencil += [points + hc[m, :, None] * o for o in pair_offsets]
-        obs = np.stack(stencil)  # (S, N, 3)
-        F = np.asarray(src.getB(obs.reshape(-1, 3)), dtype=np.float64).reshape(len(stencil), N, 3)
-        B[m] = F[0]
-        for j in range(3):
-            G[m, :, :, j] = (F[1 + 2 * j] - F[2 + 2 * j]) / (2 * hg[m, :, None])
-        if H is not None:
-            h2 = (hc[m] ** 2)[:, None]
-            P = F[n_g:]
-            for j in range(3):
-                H[m, :, :, j, j] = (P[2 * j] - 2 * F[0] + P[2 * j + 1]) / h2
-            idx = 6
-            for j in range(3):
-                for k in range(j + 1, 3):
-                    pp, pm, mp, mm = P[idx], P[idx + 1], P[idx + 2], P[idx + 3]
-                    H[m, :, :, j, k] = H[m, :, :, k, j] = (pp - pm - mp + mm) / (4 * h2)
-                    idx += 4
+    gxy = 0.5 * (dx[..., 1] + dy[..., 0])  # curl B = 0: dB_y/dx = dB_x/dy
+    G[..., 0, 0], G[..., 1, 1] = dx[..., 0], dy[..., 1]
+    G[..., 0, 1] = G[..., 1, 0] = gxy
+    G[..., 0, 2] = G[..., 2, 0] = dx[..., 2]  # dB_x/dz = dB_z/dx
+    G[..., 1, 2] = G[..., 2, 1] = dy[..., 2]
+    G[..., 2, 2] = -(dx[..., 0] + dy[..., 1])  # div B = 0
+    if not curvature:
+        return B, G, None
+    h2 = (hc**2)[..., None]
+    C = F[:, 5:]
+    fxx = (C[:, 0] - 2 * B + C[:, 1]) / h2  # d2 B_i / dx2, (M, N, 3)
+    fyy = (C[:, 2] - 2 * B + C[:, 3]) / h2
+    fxy = (C[:, 4] + C[:, 5] - 2 * B) / (2 * h2) - 0.5 * (fxx + fyy)
+    # the fully symmetric H by its index multiset; two estimates where there are two
+    t_xxx, t_yyy = fxx[..., 0], fyy[..., 1]
+    t_xxy = 0.5 * (fxx[..., 1] + fxy[..., 0])
+    t_xyy = 0.5 * (fyy[..., 0] + fxy[..., 1])
+    t_xxz, t_yyz, t_xyz = fxx[..., 2], fyy[..., 2], fxy[..., 2]
+    t_xzz = -(t_xxx + t_xyy)  # Laplace in each component
+    t_yzz = -(t_xxy + t_yyy)
+    t_zzz = -(t_xxz + t_yyz)
+    T = np.stack([t_xxx, t_xxy, t_xxz, t_xyy, t_xyz, t_xzz, t_yyy, t_yyz, t_yzz, t_zzz], -1)
+    H = T[..., _SYM3].reshape(M, N, 3, 3, 3)
     return B, G, H
+
+
+def box_distance_only(local: FloatArray, half: FloatArray) -> FloatArray:
+    """`box_distance` without the gradient (N,)."""
+    q = np.abs(local) - half
+    return np.sqrt(np.sum(np.maximum(q, 0.0) ** 2, axis=1)) + np.minimum(q.max(axis=1), 0.0)
+
+
+def cylinder_distance_only(local: FloatArray, radius: float, half_height: float) -> FloatArray:
+    """`cylinder_distance` without the gradient (N,)."""
+    a = np.hypot(local[:, 0], local[:, 1]) - radius
+    b = np.abs(local[:, 2]) - half_height
+    return np.hypot(np.maximum(a, 0.0), np.maximum(b, 0.0)) + np.minimum(np.maximum(a, b), 0.0)
 
 
 def box_distance(local: FloatArray, half: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -179,14 +179,14 @@ def pose_violations(
 
 # ============================================================================ the fit
 def _b_only(source: PermanentMagnets, command: FloatArray, points3: FloatArray) -> FloatArray:
-    """B (N, 3) [T] alone (no differenced derivatives): for scanning many starts cheaply."""
-    total = np.zeros((len(points3), 3))
-    for m, pose in zip(source.magnets, command, strict=True):
-        src = _fields.magnet_source(
-            m.shape, np.asarray(m.dimensions_m), m.remanence_t, pose[:3], pose[3:]
-        )
-        total += np.asarray(src.getB(points3), dtype=np.float64)
-    return total
+    """B (N, 3) [T] alone (no differenced derivatives): for scanning many starts cheaply.
+    Unchecked: a point inside a magnet gets a finite number, and the clearance test that
+    every caller applies rejects that placement."""
+    poses = source._poses(command)
+    return _fields.magnets_b(
+        source._shapes, source._dims, source._remanences, poses[:, :3],
+        _fields.quat_to_matrix(poses[:, 3:]), np.asarray(points3, dtype=np.float64),
+    ).sum(axis=0)
 
 
 def _yaw_quat(yaw: float) -> FloatArray:
@@ -322,13 +322,18 @@ def _step_constraints(
     M = source.n_magnets
     idx = _planar_index(M)
     cons: list[cp.Constraint] = []
+    rows, lower, upper = [], [], []
     for lim in source.limits(cmd):
         if isinstance(lim, BoxLimit):
             # only the planar entries move: x, y of the box (z is kept where it is)
             for row, i in enumerate(lim.indices):
                 where = np.flatnonzero(idx == i)
                 if len(where):
-                    cons += [x[where[0]] >= lim.lower[row], x[where[0]] <= lim.upper[row]]
+                    rows.append(int(where[0]))
+                    lower.append(lim.lower[row])
+                    upper.append(lim.upper[row])
+    if rows:
+        cons += [x[rows] >= np.array(lower), x[rows] <= np.array(upper)]
     gap, _ = clearance_m(source, cmd, pts, limits.radius_m)
     d_all, J_all = source.surface_distance(cmd, pts)
     for i, m in enumerate(source.magnets):
@@ -340,7 +345,10 @@ def _step_constraints(
         )
     JB, fa = _field_pose_jacobian(source, cmd, c3)
     bound = limits.max_field_t * (1 - FIELD_MARGIN)
-    cons += [cp.norm(fa.field_t[j] + JB[j] @ x, 2) <= bound for j in range(len(c3))]
+    # one vector cone atom for every link (a list of N scalar cones costs cvxpy ~10x the time)
+    N = len(c3)
+    lin = cp.reshape(fa.field_t.ravel() + JB.reshape(3 * N, 3 * M) @ x, (N, 3), order="C")
+    cons.append(cp.norm(lin, 2, axis=1) <= bound)
     for i in range(M):
         cons.append(cp.norm(x[3 * i : 3 * i + 2], "inf") <= trust[0])
         cons.append(cp.abs(x[3 * i + 2]) <= trust[1])
@@ -428,7 +436,8 @@ def _fit_step(
         cons, JB, B = _step_constraints(
             source, cmd, x, pts, c3, limits, previous, tuple(trust)
         )
-        err = cp.hstack([(B[j, :2] - target + JB[j, :2] @ x) / scale for j in range(len(c3))])
+        N = len(c3)
+        err = ((B[:, :2] - target[None]).ravel() + JB[:, :2].reshape(2 * N, 3 * M) @ x) / scale
         # a slight pull to short moves keeps the step well posed where the fit is flat
         reg = 1e-6 * (cp.sum_squares(x[0::3] / 0.01) + cp.sum_squares(x[1::3] / 0.01))
         prob = cp.Problem(cp.Minimize(cp.sum_squares(err) + reg), cons)

@@ -552,6 +552,9 @@ def magnet_poses(positions_m: FloatArray, orientations: FloatArray) -> FloatArra
     return np.hstack([p, q / np.linalg.norm(q, axis=1, keepdims=True)])
 
 
+_RECENT = 8  # evaluations PermanentMagnets keeps (see _per_magnet)
+
+
 class PermanentMagnets:
     """Permanent magnets at poses; the command is (M, 7): ``[x, y, z, qw, qx, qy, qz]`` each.
 
@@ -559,14 +562,24 @@ class PermanentMagnets:
     origin, axis z), so with ``r = p - x0``, for the step ``(dx, w)`` (``R <- exp([w]x) R``):
     ``dB = -G dx + w x B - G (w x r)``  and
     ``dG = -H[dx] + [w]x G - G [w]x - H[w x r]``  (``H[v]_ij = H_ijk v_k``),
-    exact given B, G, H. B is magpylib's; G and H are central differences of it
-    (`solvers._fields.magnet_field`).
+    exact given B, G, H. B is magpylib's (its core functions); G and H are central differences
+    of it in x and y, completed by curl B = 0 and div B = 0 (`solvers._fields.magnet_field`).
     """
 
     def __init__(self, magnets: Sequence[Magnet]) -> None:
         if len(magnets) == 0:
             raise ProblemError("give at least one magnet", ("magnets",))
         self.magnets = tuple(magnets)
+        self._shapes = [m.shape for m in self.magnets]
+        self._dims = [np.asarray(m.dimensions_m, dtype=np.float64) for m in self.magnets]
+        self._remanences = np.array([m.remanence_t for m in self.magnets], dtype=np.float64)
+        self._recent: dict[tuple[bytes, bytes], tuple] = {}
+
+    def __getstate__(self) -> dict:
+        return {"magnets": self.magnets}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["magnets"])  # type: ignore[misc]
 
     @property
     def n_magnets(self) -> int:
@@ -592,17 +605,47 @@ class PermanentMagnets:
     def _per_magnet(
         self, poses: FloatArray, points: FloatArray, curvature: bool
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
-        srcs = [
-            _fields.magnet_source(
-                m.shape, np.asarray(m.dimensions_m), m.remanence_t, pose[:3], pose[3:]
-            )
-            for m, pose in zip(self.magnets, poses, strict=True)
-        ]
-        d, _ = self.surface_distance(poses, points)
+        # a Newton step, its line search, the stability check and the field report evaluate
+        # the same pose at the same points again (a third of the calls in a pose design):
+        # the last few results are kept, an entry with curvature also serving one without.
+        # The arrays returned are shared, so callers only read them (at() sums copies).
+        key = (poses.tobytes(), points.tobytes())
+        hit = self._recent.get(key)
+        if hit is not None and (hit[2] is not None or not curvature):
+            return hit[0], hit[1], hit[2] if curvature else None
+        out = self._evaluate(poses, points, curvature)
+        self._recent[key] = out
+        while len(self._recent) > _RECENT:
+            try:
+                self._recent.pop(next(iter(self._recent)))
+            except (KeyError, StopIteration, RuntimeError):  # another thread trimmed it
+                break
+        return out
+
+    def _evaluate(
+        self, poses: FloatArray, points: FloatArray, curvature: bool
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        frames = _fields.quat_to_matrix(poses[:, 3:])
+        d = self._distances(poses, frames, points)
         if np.any(d <= 0):
             k, n = np.argwhere(d <= 0)[0]
             raise ProblemError(f"point {n} lies on or inside magnet {k}", ("points", int(n)))
-        return _fields.magnet_field(srcs, d, points, curvature=curvature)
+        return _fields.magnet_field(
+            self._shapes, self._dims, self._remanences, poses[:, :3], frames, d, points,
+            curvature=curvature,
+        )
+
+    def field_only(self, command: FloatArray, points: FloatArray) -> FloatArray:
+        """B (N, 3) [T] alone, summed over the magnets (no derivatives): one core call."""
+        poses, p = self._poses(command), _points(points)
+        frames = _fields.quat_to_matrix(poses[:, 3:])
+        d = self._distances(poses, frames, p)
+        if np.any(d <= 0):
+            k, n = np.argwhere(d <= 0)[0]
+            raise ProblemError(f"point {n} lies on or inside magnet {k}", ("points", int(n)))
+        return _fields.magnets_b(
+            self._shapes, self._dims, self._remanences, poses[:, :3], frames, p
+        ).sum(axis=0)
 
     def at(
         self, command: FloatArray, points: FloatArray, *, curvature: bool = True
@@ -672,6 +715,18 @@ class PermanentMagnets:
             )
         return out
 
+    def _distances(self, poses: FloatArray, frames: FloatArray, p: FloatArray) -> FloatArray:
+        """Signed surface distances (M, N) [m] alone (`surface_distance` without its Jacobian)."""
+        dist = np.empty((self.n_magnets, len(p)))
+        for k, m in enumerate(self.magnets):
+            local = (p - poses[k, :3]) @ frames[k]
+            dims = self._dims[k]
+            if m.shape == "cylinder":
+                dist[k] = _fields.cylinder_distance_only(local, dims[0] / 2, dims[1] / 2)
+            else:
+                dist[k] = _fields.box_distance_only(local, dims / 2)
+        return dist
+
     def surface_distance(
         self, command: FloatArray, points: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
@@ -684,11 +739,12 @@ class PermanentMagnets:
         M, N = self.n_magnets, len(p)
         dist = np.empty((M, N))
         jac = np.zeros((M, N, 6 * M))
+        frames = _fields.quat_to_matrix(poses[:, 3:])
         for k, m in enumerate(self.magnets):
-            R = _fields.quat_to_matrix(poses[k, 3:])
+            R = frames[k]
             r = p - poses[k, :3]
             local = r @ R
-            dims = np.asarray(m.dimensions_m, dtype=np.float64)
+            dims = self._dims[k]
             if m.shape == "cylinder":
                 d, g_local = _fields.cylinder_distance(local, dims[0] / 2, dims[1] / 2)
             else:

@@ -89,7 +89,8 @@ def test_the_field_pose_jacobian_matches_central_differences():
     cmd = _home()
     pts = np.column_stack([np.linspace(-0.01, 0.01, 5), np.linspace(0, -0.05, 5), np.zeros(5)])
     JB, fa = poses._field_pose_jacobian(MAGNETS, cmd, pts)
-    np.testing.assert_allclose(fa.field_t, magpylib_field(MAGNETS, cmd, pts), rtol=1e-12)
+    ref = magpylib_field(MAGNETS, cmd, pts)  # B_z is 0 by symmetry: round-off of |B| there
+    np.testing.assert_allclose(fa.field_t, ref, rtol=1e-12, atol=1e-14 * np.max(np.abs(ref)))
     for t, h in enumerate([1e-6, 1e-6, 1e-6] * 2):
         x = np.zeros(6)
         x[t] = h

@@ -2,9 +2,10 @@
 
 Truths used: the on-axis field of a loop and of an axially magnetised cylinder (closed
 forms), a point dipole's field (closed form) against a small loop and a small magnet of the
-same moment, magpylib's own dipole, Maxwell's equations away from sources (curl B = 0 and
-div B = 0: a symmetric, trace-free gradient and a fully symmetric, trace-free curvature),
-linearity in the currents, and the invariance of a magnet's field under rigid motions.
+same moment, magpylib's own dipole and magnet objects, Maxwell's equations away from sources
+(curl B = 0 and div B = 0: a symmetric, trace-free gradient and a fully symmetric, trace-free
+curvature; for coils, since a magnet's derivatives are completed by them), linearity in the
+currents, and the invariance of a magnet's field under rigid motions.
 """
 
 from __future__ import annotations
@@ -278,50 +279,97 @@ def test_magnet_field_moves_rigidly_with_its_pose():
 
 
 # ------------------------------------------------------------------ Maxwell away from sources
-@pytest.mark.parametrize(
-    ("name", "tol_g", "tol_h"),
-    [("coils", 1e-12, 1e-12), ("magnets", 1e-6, 1e-4)],
-)
-def test_curl_and_divergence_vanish_away_from_sources(name, tol_g, tol_h):
+# (coils only: a magnet's G and H are built from their x and y derivatives *by* curl B = 0 and
+# div B = 0, so for magnets the check could not fail; their z derivatives are checked against
+# central differences along z below instead)
+def test_curl_and_divergence_vanish_away_from_sources():
     rng = np.random.default_rng(7)
     P = _workspace_points(rng)
-    if name == "coils":
-        src, command = _mixed_coils(), np.array([3.0, -2.0, 5.0])
-    else:
-        src, command = _magnets(), _magnet_command()
+    src, command = _mixed_coils(), np.array([3.0, -2.0, 5.0])
     f = src.at(command, P)
     G, H = f.gradient_t_per_m, f.curvature_t_per_m2
     scale_g = np.linalg.norm(G.reshape(len(G), -1), axis=1)
     scale_h = np.linalg.norm(H.reshape(len(H), -1), axis=1)
     # curl B = 0: G symmetric; div B = 0: trace G = 0; and their derivatives for H
-    assert np.max(np.linalg.norm(G - G.transpose(0, 2, 1), axis=(1, 2)) / scale_g) < tol_g
-    assert np.max(np.abs(np.trace(G, axis1=1, axis2=2)) / scale_g) < tol_g
+    assert np.max(np.linalg.norm(G - G.transpose(0, 2, 1), axis=(1, 2)) / scale_g) < 1e-12
+    assert np.max(np.abs(np.trace(G, axis1=1, axis2=2)) / scale_g) < 1e-12
     for perm in ((0, 2, 1, 3), (0, 3, 2, 1), (0, 1, 3, 2)):
         asym = np.linalg.norm((H - H.transpose(perm)).reshape(len(H), -1), axis=1)
-        assert np.max(asym / scale_h) < tol_h
-    assert np.max(np.linalg.norm(np.einsum("nijj->ni", H), axis=1) / scale_h) < tol_h
+        assert np.max(asym / scale_h) < 1e-12
+    assert np.max(np.linalg.norm(np.einsum("nijj->ni", H), axis=1) / scale_h) < 1e-12
+
+
+def _object_field(magnet: Magnet, pose: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """B (N, 3) [T] of magpylib's own object for the magnet (not the core-function kernel)."""
+    w, x, y, z = pose[3:] / np.linalg.norm(pose[3:])
+    cls = magpy.magnet.Cylinder if magnet.shape == "cylinder" else magpy.magnet.Cuboid
+    body = cls(
+        polarization=(0.0, 0.0, magnet.remanence_t),
+        dimension=tuple(magnet.dimensions_m),
+        position=tuple(pose[:3]),
+        orientation=Rotation.from_quat([x, y, z, w]),
+    )
+    return np.asarray(body.getB(P), dtype=np.float64).reshape(-1, 3)
+
+
+def test_magnet_field_is_magpylibs_objects_field_and_z_derivatives_match_differences():
+    # the kernel calls magpylib's core functions in each magnet's frame, differences only in
+    # x and y and completes G, H by Maxwell: B against magpylib's objects, and every
+    # derivative (z included) against central differences of the objects' field
+    mags, command = _magnets(), _magnet_command()
+    P = _workspace_points(np.random.default_rng(17), 30)
+    ref = sum(_object_field(m, pose, P) for m, pose in zip(mags.magnets, command, strict=True))
+    f = mags.at(command, P)
+    assert _rel(f.field_t, ref) < 1e-12
+    h = 1e-6
+    G_fd = np.stack(
+        [
+            sum(
+                _object_field(m, pose, P + h * e) - _object_field(m, pose, P - h * e)
+                for m, pose in zip(mags.magnets, command, strict=True)
+            )
+            / (2 * h)
+            for e in np.eye(3)
+        ],
+        axis=-1,
+    )
+    assert _rel(f.gradient_t_per_m[:, :, 2], G_fd[:, :, 2]) < 1e-7
+    assert _rel(f.gradient_t_per_m, G_fd) < 1e-7
 
 
 def test_magnet_derivatives_stay_accurate_next_to_an_edge():
     # the edges are where a magnet's field is singular: the difference steps scale with the
-    # distance to the surface, so points 0.2-2 mm from an edge of a 4 cm magnet keep
-    # div B = 0 and curl B = 0 in G and H
-    mags = PermanentMagnets(
-        [Magnet(shape="cuboid", dimensions_m=(0.04, 0.04, 0.01), remanence_t=1.3)]
-    )
+    # distance to the surface, so points 0.2-2 mm from an edge of a 4 cm magnet keep G and H
+    # (z derivatives included) to central differences of magpylib's object with steps of
+    # 1e-4 of that distance
+    magnet = Magnet(shape="cuboid", dimensions_m=(0.04, 0.04, 0.01), remanence_t=1.3)
+    mags = PermanentMagnets([magnet])
+    pose = magnet_poses([0, 0, 0], [1, 0, 0, 0])
     rng = np.random.default_rng(14)
     P = np.c_[
         0.02 + rng.uniform(2e-4, 2e-3, 50),
         rng.uniform(-0.02, 0.02, 50),
         0.005 + rng.uniform(2e-4, 2e-3, 50),
     ]
-    f = mags.at(magnet_poses([0, 0, 0], [1, 0, 0, 0]), P)
-    G, H = f.gradient_t_per_m, f.curvature_t_per_m2
-    scale_g = np.linalg.norm(G, axis=(1, 2))
-    scale_h = np.linalg.norm(H.reshape(len(H), -1), axis=1)
-    assert np.max(np.abs(np.trace(G, axis1=1, axis2=2)) / scale_g) < 1e-7
-    assert np.max(np.linalg.norm(G - G.transpose(0, 2, 1), axis=(1, 2)) / scale_g) < 1e-7
-    assert np.max(np.linalg.norm(np.einsum("nijj->ni", H), axis=1) / scale_h) < 1e-5
+    f = mags.at(pose, P)
+    h = 1e-4 * mags.surface_distance(pose, P)[0][0][:, None]
+    G_fd = np.stack(
+        [(_object_field(magnet, pose[0], P + h * e) - _object_field(magnet, pose[0], P - h * e))
+         / (2 * h) for e in np.eye(3)],
+        axis=-1,
+    )
+    H_fd = np.stack(
+        [(mags.at(pose, P + h * e, curvature=False).gradient_t_per_m
+          - mags.at(pose, P - h * e, curvature=False).gradient_t_per_m) / (2 * h)[:, :, None]
+         for e in np.eye(3)],
+        axis=-1,
+    )
+    scale_g = np.linalg.norm(G_fd, axis=(1, 2))
+    scale_h = np.linalg.norm(H_fd.reshape(len(P), -1), axis=1)
+    err_g = np.linalg.norm(f.gradient_t_per_m - G_fd, axis=(1, 2)) / scale_g
+    err_h = np.linalg.norm((f.curvature_t_per_m2 - H_fd).reshape(len(P), -1), axis=1) / scale_h
+    assert np.max(err_g) < 1e-6
+    assert np.max(err_h) < 1e-4
 
 
 # ------------------------------------------------------------------ derivatives vs differences
