@@ -177,6 +177,70 @@ def pose_violations(
     return out
 
 
+
+# ============================================================================ the subproblem
+class _Conic:
+    """A small convex subproblem in the planar step x (n,), handed to Clarabel directly:
+    ``min ||e + J x||^2 + sum_i r_i x_i^2`` subject to linear rows ``A x <= b`` and cones
+    ``||u + U x||_2 <= t``. (Built through cvxpy, each subproblem cost ~0.1-0.3 s of
+    canonicalisation for a solve of ~1 ms: a third of a pose design's time.)"""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.rows: list[FloatArray] = []
+        self.rhs: list[FloatArray] = []
+        self.cones: list[tuple[float, FloatArray, FloatArray]] = []
+
+    def leq(self, A: FloatArray, b: FloatArray) -> None:
+        """``A x <= b`` (rows (k, n), (k,))."""
+        self.rows.append(np.atleast_2d(np.asarray(A, dtype=np.float64)))
+        self.rhs.append(np.atleast_1d(np.asarray(b, dtype=np.float64)))
+
+    def abs_leq(self, a: FloatArray, c: float, bound: float) -> None:
+        """``|c + a . x| <= bound``."""
+        a = np.asarray(a, dtype=np.float64)
+        self.leq(np.vstack([a, -a]), np.array([bound - c, bound + c]))
+
+    def cone(self, t: float, u: FloatArray, U: FloatArray) -> None:
+        self.cones.append((float(t), np.asarray(u, dtype=np.float64), np.atleast_2d(U)))
+
+    def unit(self, i: int) -> FloatArray:
+        e = np.zeros(self.n)
+        e[i] = 1.0
+        return e
+
+    def solve(self, e: FloatArray, J: FloatArray, reg: FloatArray | None = None):
+        """The minimiser x (n,), or None when Clarabel finds none."""
+        import clarabel
+        from scipy import sparse
+
+        n = self.n
+        P = 2.0 * (J.T @ J + (np.diag(reg) if reg is not None else 0.0))
+        q = 2.0 * (J.T @ e)
+        blocks, rhs, cones = [], [], []
+        if self.rows:
+            A = np.vstack(self.rows)
+            blocks.append(A)
+            rhs.append(np.concatenate(self.rhs))
+            cones.append(clarabel.NonnegativeConeT(len(A)))
+        for t, u, U in self.cones:
+            blocks.append(np.vstack([np.zeros((1, n)), -U]))
+            rhs.append(np.concatenate([[t], u]))
+            cones.append(clarabel.SecondOrderConeT(1 + len(u)))
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        solver = clarabel.DefaultSolver(
+            sparse.triu(sparse.csc_matrix(P)).tocsc(), q,
+            sparse.csc_matrix(np.vstack(blocks)), np.concatenate(rhs), cones, settings,
+        )
+        sol = solver.solve()
+        ok = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
+        if sol.status not in ok:
+            return None
+        x = np.asarray(sol.x, dtype=np.float64)
+        return x if np.all(np.isfinite(x)) else None
+
+
 # ============================================================================ the fit
 def _b_only(source: PermanentMagnets, command: FloatArray, points3: FloatArray) -> FloatArray:
     """B (N, 3) [T] alone (no differenced derivatives): for scanning many starts cheaply.
@@ -310,18 +374,17 @@ def _feasible(
 def _step_constraints(
     source: PermanentMagnets,
     cmd: FloatArray,
-    x: cp.Variable,
+    prob: _Conic,
     pts: FloatArray,
     c3: FloatArray,
     limits: PoseLimits,
     previous: FloatArray | None,
     trust: tuple[float, float],
-) -> tuple[list[cp.Constraint], FloatArray, FloatArray]:
-    """The convex constraints on the planar step x (3 M) about cmd; also returns the pose
-    Jacobian of B at c3 in x (N, 3, 3 M) and B (N, 3) [T]."""
+) -> tuple[FloatArray, FloatArray]:
+    """Add the convex constraints on the planar step x (3 M) about cmd to ``prob``; returns
+    the pose Jacobian of B at c3 in x (N, 3, 3 M) and B (N, 3) [T]."""
     M = source.n_magnets
     idx = _planar_index(M)
-    cons: list[cp.Constraint] = []
     rows, lower, upper = [], [], []
     for lim in source.limits(cmd):
         if isinstance(lim, BoxLimit):
@@ -333,38 +396,37 @@ def _step_constraints(
                     lower.append(lim.lower[row])
                     upper.append(lim.upper[row])
     if rows:
-        cons += [x[rows] >= np.array(lower), x[rows] <= np.array(upper)]
+        E = np.eye(3 * M)[rows]
+        prob.leq(E, np.array(upper))
+        prob.leq(-E, -np.array(lower))
     gap, _ = clearance_m(source, cmd, pts, limits.radius_m)
     d_all, J_all = source.surface_distance(cmd, pts)
     for i, m in enumerate(source.magnets):
         # every point within reach of the trust region, not only the nearest one
         close = np.flatnonzero(d_all[i] - limits.radius_m < gap[i] + 2 * trust[0] + 0.01)
         A = J_all[i][close][:, idx]
-        cons.append(
-            d_all[i][close] - limits.radius_m + A @ x >= m.min_distance_m + CLEARANCE_MARGIN_M
-        )
+        # d - radius + A x >= min_distance + margin
+        prob.leq(-A, d_all[i][close] - limits.radius_m - m.min_distance_m - CLEARANCE_MARGIN_M)
     JB, fa = _field_pose_jacobian(source, cmd, c3)
     bound = limits.max_field_t * (1 - FIELD_MARGIN)
-    # one vector cone atom for every link (a list of N scalar cones costs cvxpy ~10x the time)
-    N = len(c3)
-    lin = cp.reshape(fa.field_t.ravel() + JB.reshape(3 * N, 3 * M) @ x, (N, 3), order="C")
-    cons.append(cp.norm(lin, 2, axis=1) <= bound)
+    for j in range(len(c3)):
+        prob.cone(bound, fa.field_t[j], JB[j])
     for i in range(M):
-        cons.append(cp.norm(x[3 * i : 3 * i + 2], "inf") <= trust[0])
-        cons.append(cp.abs(x[3 * i + 2]) <= trust[1])
+        for a in (3 * i, 3 * i + 1):
+            prob.abs_leq(prob.unit(a), 0.0, trust[0])
+        prob.abs_leq(prob.unit(3 * i + 2), 0.0, trust[1])
         if previous is None:
             continue
         if limits.max_position_change_m is not None:
             d0 = cmd[i, :2] - previous[i, :2]
             dz = float(cmd[i, 2] - previous[i, 2])
-            cons.append(
-                cp.norm(cp.hstack([d0 + x[3 * i : 3 * i + 2], dz]), 2)
-                <= limits.max_position_change_m
-            )
+            U = np.zeros((3, 3 * M))
+            U[0, 3 * i] = U[1, 3 * i + 1] = 1.0
+            prob.cone(limits.max_position_change_m, np.array([*d0, dz]), U)
         if limits.max_angle_change_rad is not None:
             yaw = yaw_between(previous[i, 3:], cmd[i, 3:])
-            cons.append(cp.abs(yaw + x[3 * i + 2]) <= limits.max_angle_change_rad)
-    return cons, JB, fa.field_t
+            prob.abs_leq(prob.unit(3 * i + 2), yaw, limits.max_angle_change_rad)
+    return JB, fa.field_t
 
 
 def _field_pose_jacobian(
@@ -432,25 +494,20 @@ def _fit_step(
     trust = [0.02, 0.5]
     M = source.n_magnets
     for _ in range(iterations):
-        x = cp.Variable(3 * M)
-        cons, JB, B = _step_constraints(
-            source, cmd, x, pts, c3, limits, previous, tuple(trust)
-        )
+        prob = _Conic(3 * M)
+        JB, B = _step_constraints(source, cmd, prob, pts, c3, limits, previous, tuple(trust))
         N = len(c3)
-        err = ((B[:, :2] - target[None]).ravel() + JB[:, :2].reshape(2 * N, 3 * M) @ x) / scale
+        e = (B[:, :2] - target[None]).ravel() / scale
+        J = JB[:, :2].reshape(2 * N, 3 * M) / scale
         # a slight pull to short moves keeps the step well posed where the fit is flat
-        reg = 1e-6 * (cp.sum_squares(x[0::3] / 0.01) + cp.sum_squares(x[1::3] / 0.01))
-        prob = cp.Problem(cp.Minimize(cp.sum_squares(err) + reg), cons)
-        try:
-            prob.solve(solver=cp.CLARABEL)
-        except cp.error.SolverError:
-            x.value = None
-        if x.value is None:
+        reg = np.tile([1e-6 / 0.01**2, 1e-6 / 0.01**2, 0.0], M)
+        x = prob.solve(e, J, reg)
+        if x is None:
             trust = [0.5 * trust[0], 0.5 * trust[1]]
             if trust[0] < 1e-6:
                 break
             continue
-        new = _retract_planar(source, cmd, np.asarray(x.value))
+        new = _retract_planar(source, cmd, x)
         new_obj = _fit_objective(source, new, c3, target, scale)
         if (
             (new_obj < obj or not feasible)
@@ -670,20 +727,15 @@ def refine_poses(
             err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
             c3 = np.column_stack([centres, np.zeros(N)])
             previous = proposal[k - 2] if k > 1 else None
-            x = cp.Variable(3 * M)
-            cons, _, _ = _step_constraints(
-                source, proposal[k - 1], x, link_points(p), c3, limits, previous, tuple(trust)
+            prob = _Conic(3 * M)
+            _step_constraints(
+                source, proposal[k - 1], prob, link_points(p), c3, limits, previous, tuple(trust)
             )
             if k < tentacle.n_segments:  # the next step's pose must stay within reach
-                cons += _next_step_constraints(proposal[k - 1], proposal[k], x, limits)
-            try:
-                cp.Problem(
-                    cp.Minimize(cp.sum_squares((err + J @ x) / tentacle.segment_length)), cons
-                ).solve(solver=cp.CLARABEL)
-            except cp.error.SolverError:
-                x.value = None
-            if x.value is not None:
-                proposal[k - 1] = _retract_planar(source, proposal[k - 1], np.asarray(x.value))
+                _next_step_constraints(proposal[k - 1], proposal[k], prob, limits)
+            x = prob.solve(err / tentacle.segment_length, J / tentacle.segment_length)
+            if x is not None:
+                proposal[k - 1] = _retract_planar(source, proposal[k - 1], x)
         if cut:
             break
         ins_new, rms_new, ok_new = _run(tentacle, environment, desired, source, mu, proposal,
@@ -704,21 +756,19 @@ def refine_poses(
 
 
 def _next_step_constraints(
-    cmd: FloatArray, nxt: FloatArray, x: cp.Variable, limits: PoseLimits
-) -> list[cp.Constraint]:
-    out: list[cp.Constraint] = []
-    for i in range(len(cmd)):
+    cmd: FloatArray, nxt: FloatArray, prob: _Conic, limits: PoseLimits
+) -> None:
+    M = len(cmd)
+    for i in range(M):
         if limits.max_position_change_m is not None:
             d0 = nxt[i, :2] - cmd[i, :2]
             dz = float(nxt[i, 2] - cmd[i, 2])
-            out.append(
-                cp.norm(cp.hstack([d0 - x[3 * i : 3 * i + 2], dz]), 2)
-                <= limits.max_position_change_m
-            )
+            U = np.zeros((3, 3 * M))
+            U[0, 3 * i] = U[1, 3 * i + 1] = -1.0
+            prob.cone(limits.max_position_change_m, np.array([*d0, dz]), U)
         if limits.max_angle_change_rad is not None:
             yaw = yaw_between(cmd[i, 3:], nxt[i, 3:])
-            out.append(cp.abs(yaw - x[3 * i + 2]) <= limits.max_angle_change_rad)
-    return out
+            prob.abs_leq(-prob.unit(3 * i + 2), yaw, limits.max_angle_change_rad)
 
 
 def _late(deadline: float | None) -> bool:
