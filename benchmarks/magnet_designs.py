@@ -2,13 +2,16 @@
 
     python benchmarks/magnet_designs.py [--scenarios ABCDE] [--request FILE ...]
                                         [--max-pose-change POS_M ANGLE_RAD]
+                                        [--uniform-time-limit S]
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design with the request's solver options) and `poses.design_poses`
 with the built-in ``dual_magnet`` actuator started from it, on the same path, obstacles,
 field limit (|B| at every link centre) and (optionally) ``max_pose_change``; no time limit
-on the pose design. Each row: full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D
-shape_rms), admissible, wall time [s]; for the magnets the ratio of RMS to the uniform
+on the pose design (``--uniform-time-limit``: the uniform design's, default the request's;
+on a loaded machine the request's 20 s can cut it far from its converged design). Each
+row: full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D shape_rms), admissible,
+wall time [s]; for the magnets the ratio of RMS to the uniform
 design's, the candidate chosen, the largest |B| at any link, and, from outside the design:
 
 * ``field err``: the largest relative error of the claimed ``field_at_links`` against
@@ -30,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +80,7 @@ def main() -> None:
     ap.add_argument("--scenarios", default="ABCDE")
     ap.add_argument("--request", nargs="*", default=[], help="design request JSON files")
     ap.add_argument("--max-pose-change", nargs=2, type=float, default=None)
+    ap.add_argument("--uniform-time-limit", type=float, default=None)
     args = ap.parse_args()
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
@@ -90,6 +95,8 @@ def main() -> None:
         request = DesignRequest.model_validate(body)
         problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
         options, _, _ = convert.to_options(request.solver, CAPS)
+        if args.uniform_time_limit is not None:
+            options = replace(options, time_limit_s=args.uniform_time_limit)
         t0 = time.perf_counter()
         uni = design(problem, options)
         t_uni = time.perf_counter() - t0

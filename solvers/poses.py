@@ -70,6 +70,7 @@ LINK_SAMPLES = 5  # points along each link (ends included) where the clearance i
 FIELD_MARGIN = 1e-3  # [-] the linearised field cones aim this share below max_field_t
 CLEARANCE_MARGIN_M = 2e-4  # [m] the linearised clearance aims this far beyond its minimum
 PLANAR_DOF = (0, 1, 5)  # (dx, dy, wz) within a magnet's tangent step
+_MAGNETS_TAG = PermanentMagnets.__new__(PermanentMagnets)  # interpolate_command's pose rule
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -350,11 +351,42 @@ def planar_start(
     return out
 
 
+RAMP_SHARES = (1 / 3, 2 / 3)  # where along a step's ramp the fit also compares the fields
+RAMP_WEIGHT = 0.5  # [-] the weight of each ramp point's residual against the step's own
+
+
+def _ramp_targets(
+    previous: FloatArray, cmd: FloatArray, prev_target: FloatArray, target: FloatArray
+) -> list[tuple[float, FloatArray, FloatArray]]:
+    """(share s, the poses s of the way from previous to cmd, the uniform ramp's field there)."""
+    from .fieldload import interpolate_command
+
+    return [
+        (t, interpolate_command(_MAGNETS_TAG, previous, cmd, t),
+         (1 - t) * prev_target + t * target)
+        for t in RAMP_SHARES
+    ]
+
+
 def _fit_objective(
-    source: PermanentMagnets, cmd: FloatArray, c3: FloatArray, target: FloatArray, scale: float
+    source: PermanentMagnets,
+    cmd: FloatArray,
+    c3: FloatArray,
+    target: FloatArray,
+    scale: float,
+    ramp: tuple[FloatArray, FloatArray] | None = None,
 ) -> float:
+    """The field misfit at the step's link centres, plus (``ramp``: the previous step's poses
+    and field) the weighted misfit at `RAMP_SHARES` of the ramp from the previous poses,
+    against the uniform design's linear ramp: poses whose ramp makes a very different field
+    on the way (a jump, a half turn the wrong way) send the tentacle onto another branch."""
     B = _b_only(source, cmd, c3)
-    return float(np.sum(((B[:, :2] - target[None]) / scale) ** 2))
+    out = float(np.sum(((B[:, :2] - target[None]) / scale) ** 2))
+    if ramp is not None:
+        for _, mid, want in _ramp_targets(ramp[0], cmd, ramp[1], target):
+            Bm = _b_only(source, mid, c3)
+            out += RAMP_WEIGHT * float(np.sum(((Bm[:, :2] - want[None]) / scale) ** 2))
+    return out
 
 
 def _feasible(
@@ -481,13 +513,16 @@ def _fit_step(
     previous: FloatArray | None,
     *,
     iterations: int = 25,
+    prev_target: FloatArray | None = None,
 ) -> tuple[FloatArray, float]:
-    """Gauss-Newton with a trust region for one step's field fit (see the module)."""
+    """Gauss-Newton with a trust region for one step's field fit (see the module);
+    ``prev_target`` (2,) [T]: the previous step's field, for the ramp terms (`_fit_objective`)."""
     c3 = np.column_stack([centres, np.zeros(len(centres))])
     pts = link_points(shape_points)
     scale = limits.max_field_t
     cmd = np.asarray(start, dtype=np.float64).copy()
-    obj = _fit_objective(source, cmd, c3, target, scale)
+    ramp = None if previous is None or prev_target is None else (previous, prev_target)
+    obj = _fit_objective(source, cmd, c3, target, scale, ramp)
     # an infeasible start (the previous step's poses, now too close to the longer tentacle)
     # takes any feasible step; from then on only steps that fit better
     feasible = _feasible(source, cmd, pts, c3, limits) and _within_steps(cmd, previous, limits)
@@ -499,6 +534,18 @@ def _fit_step(
         N = len(c3)
         e = (B[:, :2] - target[None]).ravel() / scale
         J = JB[:, :2].reshape(2 * N, 3 * M) / scale
+        if ramp is not None:
+            es, Js = [e], [J]
+            w = math.sqrt(RAMP_WEIGHT)
+            for t, mid, want in _ramp_targets(ramp[0], cmd, ramp[1], target):
+                try:
+                    JBm, fam = _field_pose_jacobian(source, mid, c3)
+                except ProblemError:  # the ramp passes a magnet through a link centre
+                    continue
+                # a share t of the way: its pose moves t times the step's (yaw: slerp about z)
+                es.append(w * (fam.field_t[:, :2] - want[None]).ravel() / scale)
+                Js.append(w * t * JBm[:, :2].reshape(2 * N, 3 * M) / scale)
+            e, J = np.concatenate(es), np.vstack(Js)
         # a slight pull to short moves keeps the step well posed where the fit is flat
         reg = np.tile([1e-6 / 0.01**2, 1e-6 / 0.01**2, 0.0], M)
         x = prob.solve(e, J, reg)
@@ -508,7 +555,7 @@ def _fit_step(
                 break
             continue
         new = _retract_planar(source, cmd, x)
-        new_obj = _fit_objective(source, new, c3, target, scale)
+        new_obj = _fit_objective(source, new, c3, target, scale, ramp)
         if (
             (new_obj < obj or not feasible)
             and _feasible(source, new, pts, c3, limits)
@@ -546,6 +593,7 @@ def fit_poses(
     n = tentacle.n_segments
     out = np.zeros((n, source.n_magnets, 7))
     previous: FloatArray | None = None
+    prev_target: FloatArray | None = None
     for k in range(1, n + 1):
         pts = desired_shape_points(desired, tentacle, k)
         centres = 0.5 * (pts[:-1] + pts[1:])
@@ -572,7 +620,7 @@ def fit_poses(
             ):
                 continue
             cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous,
-                                 iterations=3 if late else 25)
+                                 iterations=3 if late else 25, prev_target=prev_target)
             # prefer continuity: a fresh placement must fit clearly better to be taken
             key = obj if s is previous else 2.0 * obj
             if best is None or key < best[0]:
@@ -584,6 +632,7 @@ def fit_poses(
             )
         out[k - 1] = best[1]
         previous = best[1]
+        prev_target = target
     return out
 
 
@@ -701,6 +750,8 @@ def refine_poses(
     history = [rms]
     cut = False
     rejected = 0
+    if ins is None:  # nothing reached to linearise about
+        return cmds, rms, tuple(history), (ins, rms, ok), cut
     for _ in range(iterations):
         if _late(deadline):
             cut = True
@@ -783,8 +834,13 @@ def _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles, mi
     from .forward import insert
     from .metrics import compute_metrics
 
-    ins = insert(tentacle, environment, mu, cmds, tuple(obstacles), min_clearance=min_clearance,
-                 source=source)
+    try:
+        ins = insert(tentacle, environment, mu, cmds, tuple(obstacles),
+                     min_clearance=min_clearance, source=source)
+    except ProblemError:
+        # the tentacle (or a ramp's magnet) reached a link into a magnet: no shape to assess,
+        # and no design with these poses
+        return None, math.inf, False
     metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
     a = assess(
         ins.shapes,
@@ -857,6 +913,8 @@ def design_poses(
             rms, ok = ins[1], ins[2]
             ins = ins[0]
         tried.append((label, rms, ok))
+        if ins is None:  # the insertion ran a link into a magnet
+            return
         key = (not ok, rms)
         if best is None or key < best[0]:
             best = (key, label, mu, cmds, ins)
@@ -868,8 +926,7 @@ def design_poses(
     if not fixed_magnetization and not _late(deadline):
         mu_m = moment_design(tentacle, environment, desired, source, cmds_fit)
         consider("magnetisation for the poses", mu_m, cmds_fit)
-    assert best is not None
-    if refine > 0:
+    if refine > 0 and best is not None:
         if _late(deadline):
             cut.append("the refinement on the reached shapes not run")
         else:
@@ -883,6 +940,12 @@ def design_poses(
                 cut.append(f"the refinement: {len(history) - 1} of {refine} rounds")
             if not np.array_equal(new, cmds):
                 consider(f"{label}, refined", mu, new, ins_r)
+    if best is None:
+        raise ProblemError(
+            "every magnet-pose candidate's insertion runs the tentacle into a magnet: no "
+            "design keeps the magnets clear of the tentacle along the insertion",
+            ("actuation", "source"),
+        )
     _, label, mu, cmds, ins = best
     metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
     a = assess(

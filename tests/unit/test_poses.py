@@ -229,3 +229,23 @@ def test_past_its_deadline_a_pose_design_still_keeps_every_limit(problem):
     limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius,
                               max_position_change_m=0.01, max_angle_change_rad=0.3)
     _check_poses(problem, res.commands, [s.points for s in res.shapes], limits)
+
+
+def test_an_insertion_that_runs_into_a_magnet_is_a_failed_candidate_not_a_crash(problem):
+    # a magnet placed over the path: the links emerge inside it, so the insertion cannot
+    # evaluate the field there; the design loop must score that candidate as failed (a
+    # refinement proposal like this used to abort the whole design with a ProblemError)
+    inside = _home()
+    inside[0, :3] = [0.0, -0.02, 0.0]
+    mu = np.tile([0.0, problem.tentacle.moment_magnitude], (2, 1))
+    cmds = np.stack([inside, inside])
+    with pytest.raises(ProblemError):
+        insert(problem.tentacle, problem.environment, mu, cmds, source=MAGNETS)
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius)
+    ins, rms, ok = poses._run(problem.tentacle, problem.environment, problem.desired, MAGNETS,
+                              mu, cmds, limits, (), 0.0)
+    assert ins is None and rms == math.inf and not ok
+    _, rms_r, history, _, _ = poses.refine_poses(
+        problem.tentacle, problem.environment, problem.desired, MAGNETS, mu, cmds, limits
+    )
+    assert rms_r == math.inf and history == (math.inf,)
