@@ -19,8 +19,11 @@ Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per st
    centre (linearised, re-checked), and the step-to-step limits to the previous step's poses
    (position: a cone, exact; yaw: a box, exact for rotations about one axis). Step 1's
    start is the best of a grid of symmetric and opposed placements either side.
-2. **Magnetisation** at the fitted poses: the torque residual at the desired shapes is
-   linear in mu (the field and its gradient at the fixed link centres are fixed), so one
+   A second fit (``ramps=True``) also matches the field at 1/3 and 2/3 of every step's ramp
+   (the poses interpolated as the insertion does) to the uniform design's linear ramp;
+   both fits are inserted and the better one goes on.
+2. **Magnetisation** at the better fit's poses: the torque residual at the desired shapes
+   is linear in mu (the field and its gradient at the fixed link centres are fixed), so one
    convex least squares with ``|mu_s| <= C`` gives a second candidate (scaled to ``C``).
 3. **Refinement on the reached shapes** (`refine_poses`): Gauss-Newton over the poses at
    fixed mu. At step k's reached equilibrium the implicit function theorem gives
@@ -582,9 +585,12 @@ def fit_poses(
     *,
     start: FloatArray | None = None,
     deadline: float | None = None,
+    ramps: bool = False,
 ) -> FloatArray:
     """Per step, the poses (n, M, 7) whose field at the desired shape's link centres is closest
     to the uniform field ``fields[k]`` (n, 2) [T], within every limit (see the module).
+    ``ramps``: also fit the field along each step's ramp to the uniform design's linear ramp
+    (`_fit_objective`).
     ``start`` (M, 7): step 1's first guess (default `planar_start`). Past ``deadline`` (a
     time.perf_counter() instant) each remaining step gets three Gauss-Newton iterations
     from the previous step's poses only: every step still gets poses within the limits."""
@@ -620,7 +626,8 @@ def fit_poses(
             ):
                 continue
             cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous,
-                                 iterations=3 if late else 25, prev_target=prev_target)
+                                 iterations=3 if late else 25,
+                                 prev_target=prev_target if ramps else None)
             # prefer continuity: a fresh placement must fit clearly better to be taken
             key = obj if s is previous else 2.0 * obj
             if best is None or key < best[0]:
@@ -923,9 +930,18 @@ def design_poses(
     if _late(deadline):
         cut.append("the field fit reached the time limit (later steps shortened)")
     consider("the uniform design realised", mu_u, cmds_fit)
-    if not fixed_magnetization and not _late(deadline):
-        mu_m = moment_design(tentacle, environment, desired, source, cmds_fit)
-        consider("magnetisation for the poses", mu_m, cmds_fit)
+    if not _late(deadline) and tentacle.n_segments > 1:
+        # the same fit with the ramps' fields: it loses closeness at the steps where the plain
+        # fit's ramps are harmless (A: 2.8 against 1.0 mm realised) and wins where they send
+        # the tentacle onto another branch (E's field reversals): both are inserted
+        cmds_ramp = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline,
+                              ramps=True)
+        consider("the uniform design realised, fitted along the ramps", mu_u, cmds_ramp)
+    if not fixed_magnetization and not _late(deadline) and best is not None:
+        _, label, _, cmds_best, _ = best
+        mu_m = moment_design(tentacle, environment, desired, source, cmds_best)
+        tail = label.removeprefix("the uniform design realised")
+        consider(f"magnetisation for the poses{tail}", mu_m, cmds_best)
     if refine > 0 and best is not None:
         if _late(deadline):
             cut.append("the refinement on the reached shapes not run")
