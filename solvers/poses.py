@@ -20,8 +20,8 @@ Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per st
    (position: a cone, exact; yaw: a box, exact for rotations about one axis). Step 1's
    start is the best of a grid of symmetric and opposed placements either side.
    A second fit (``ramps=True``) also matches the field at 1/3 and 2/3 of every step's ramp
-   (the poses interpolated as the insertion does) to the uniform design's linear ramp;
-   both fits are inserted and the better one goes on.
+   (the poses interpolated as the insertion does) to the uniform design's linear ramp,
+   when the plain fit's insertion snaps through; both are inserted, the better goes on.
 2. **Magnetisation** at the better fit's poses: the torque residual at the desired shapes
    is linear in mu (the field and its gradient at the fixed link centres are fixed), so one
    convex least squares with ``|mu_s| <= C`` gives a second candidate (scaled to ``C``).
@@ -921,19 +921,22 @@ def design_poses(
             ins = ins[0]
         tried.append((label, rms, ok))
         if ins is None:  # the insertion ran a link into a magnet
-            return
+            return None
         key = (not ok, rms)
         if best is None or key < best[0]:
             best = (key, label, mu, cmds, ins)
+        return ins
 
     cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
     if _late(deadline):
         cut.append("the field fit reached the time limit (later steps shortened)")
-    consider("the uniform design realised", mu_u, cmds_fit)
-    if not _late(deadline) and tentacle.n_segments > 1:
-        # the same fit with the ramps' fields: it loses closeness at the steps where the plain
-        # fit's ramps are harmless (A: 2.8 against 1.0 mm realised) and wins where they send
-        # the tentacle onto another branch (E's field reversals): both are inserted
+    plain = consider("the uniform design realised", mu_u, cmds_fit)
+    jumped = plain is None or any(sh.snap_through for sh in plain.shapes)
+    if not _late(deadline) and tentacle.n_segments > 1 and jumped:
+        # the same fit with the ramps' fields, when the plain fit's insertion snaps (or runs
+        # into a magnet): its ramps sent the tentacle onto another branch (E's field
+        # reversals). Where they are harmless it costs closeness (A: 2.8 against 1.0 mm
+        # realised, 0.214 against 0.160 mm refined), so it is only tried then.
         cmds_ramp = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline,
                               ramps=True)
         consider("the uniform design realised, fitted along the ramps", mu_u, cmds_ramp)
