@@ -249,3 +249,28 @@ def test_an_insertion_that_runs_into_a_magnet_is_a_failed_candidate_not_a_crash(
         problem.tentacle, problem.environment, problem.desired, MAGNETS, mu, cmds, limits
     )
     assert rms_r == math.inf and history == (math.inf,)
+
+
+def test_the_ramp_fit_follows_the_uniform_ramp_where_the_field_reverses(problem):
+    # a field that reverses between the steps: the uniform insertion ramps it linearly
+    # through zero; the plain fit only matches the steps' fields, the ramp fit also 1/3 and
+    # 2/3 of the way. Judged at the half-way pose (a share neither fit uses), by magpylib
+    # objects built here, at the step's desired link centres
+    from solvers.fieldload import interpolate_command
+
+    fields = np.array([[0.0015, -0.004], [-0.0015, 0.004]])
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius)
+    shape = desired_shape_points(problem.desired, problem.tentacle, 2)
+    c = 0.5 * (shape[:-1] + shape[1:])
+    c3 = np.column_stack([c, np.zeros(len(c))])
+    misfit = {}
+    for ramps in (False, True):
+        cmds = poses.fit_poses(MAGNETS, problem.tentacle, problem.desired, fields, limits,
+                               ramps=ramps)
+        half = interpolate_command(MAGNETS, cmds[0], cmds[1], 0.5)
+        B = magpylib_field(MAGNETS, half, c3)[:, :2]
+        misfit[ramps] = float(np.sqrt(np.mean(np.sum((B - fields.mean(axis=0)) ** 2, axis=1))))
+        # and each step's own field still close to its target at the tip link
+        B2 = magpylib_field(MAGNETS, cmds[1], c3)[-1, :2]
+        assert np.linalg.norm(B2 - fields[1]) < 0.25 * np.linalg.norm(fields[1])
+    assert misfit[True] < 0.5 * misfit[False], misfit
