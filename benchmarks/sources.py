@@ -97,6 +97,15 @@ def main() -> None:
         for c in loops
     ]
     t_ref = median_s(lambda: magpy.getB(bare, P), args.repeats)
+    bodies = [
+        _fields.magnet_source(m.shape, np.asarray(m.dimensions_m), m.remanence_t, x[:3], x[3:])
+        for m, x in zip(mags.magnets, pose, strict=True)
+    ]
+    t_obj = median_s(lambda: magpy.getB(bodies, P), args.repeats)
+    shift = iter(range(10**9))
+
+    def fresh() -> np.ndarray:
+        return P + 1e-9 * next(shift)
     rows = [
         ("magpylib getB, 8 loops (reference)", t_ref),
         ("uniform at", median_s(lambda: Uniform().at(np.ones(3), P), args.repeats)),
@@ -113,11 +122,16 @@ def main() -> None:
             "8 dipole coils (3 each) at (B, G, H)",
             median_s(lambda: dipole_coils.at(current, P), args.repeats),
         ),
-        ("2 magnets at (B, G, H)", median_s(lambda: mags.at(pose, P), args.repeats)),
-        ("2 magnets at (B, G)", median_s(lambda: mags.at(pose, P, curvature=False), args.repeats)),
+        # (each call its own points: PermanentMagnets keeps its last evaluations)
+        ("magpylib getB, 2 magnet objects (B only)", t_obj),
+        ("2 magnets at (B, G, H)", median_s(lambda: mags.at(pose, fresh()), args.repeats)),
+        (
+            "2 magnets at (B, G)",
+            median_s(lambda: mags.at(pose, fresh(), curvature=False), args.repeats),
+        ),
         (
             "2 magnets command_jacobian",
-            median_s(lambda: mags.command_jacobian(pose, P), args.repeats),
+            median_s(lambda: mags.command_jacobian(pose, fresh()), args.repeats),
         ),
     ]
     print(f"{args.points} points, median of {args.repeats}")
