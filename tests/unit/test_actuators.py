@@ -74,4 +74,5 @@ def test_dual_magnet_home_poses_lie_in_their_boxes_and_add_up_along_minus_x():
     B = src.at(home, np.array([actuators.WORKSPACE_CENTER_M])).field_t[0]
     assert B[0] < -1e-3 and abs(B[1]) < 1e-12 * abs(B[0]) + 1e-15
     one = PermanentMagnets(src.magnets[:1]).at(home[:1], np.array([actuators.WORKSPACE_CENTER_M]))
-    np.testing.assert_allclose(B, 2 * one.field_t[0], rtol=1e-9)  # mirror-symmetric pair
+    # mirror-symmetric pair (the components that vanish by symmetry are round-off)
+    np.testing.assert_allclose(B, 2 * one.field_t[0], rtol=1e-9, atol=1e-12 * abs(B[0]))
