@@ -552,7 +552,16 @@ def magnet_poses(positions_m: FloatArray, orientations: FloatArray) -> FloatArra
     return np.hstack([p, q / np.linalg.norm(q, axis=1, keepdims=True)])
 
 
-_RECENT = 8  # evaluations PermanentMagnets keeps (see _per_magnet)
+_RECENT = 8  # evaluations (and checked commands) PermanentMagnets keeps (see _per_magnet)
+
+
+def _trim(kept: dict) -> None:
+    """Drop the oldest entries beyond _RECENT (insertion order)."""
+    while len(kept) > _RECENT:
+        try:
+            kept.pop(next(iter(kept)))
+        except (KeyError, StopIteration, RuntimeError):  # another thread trimmed it
+            break
 
 
 class PermanentMagnets:
@@ -574,6 +583,7 @@ class PermanentMagnets:
         self._dims = [np.asarray(m.dimensions_m, dtype=np.float64) for m in self.magnets]
         self._remanences = np.array([m.remanence_t for m in self.magnets], dtype=np.float64)
         self._recent: dict[tuple[bytes, bytes], tuple] = {}
+        self._checked: dict[bytes, tuple[FloatArray, FloatArray]] = {}  # command: poses, frames
 
     def __getstate__(self) -> dict:
         return {"magnets": self.magnets}
@@ -591,6 +601,23 @@ class PermanentMagnets:
 
     def _poses(self, command: FloatArray) -> FloatArray:
         c = np.asarray(command, dtype=np.float64)
+        key = c.tobytes()
+        hit = self._checked.get(key)
+        if hit is not None and hit[0].shape == c.shape:
+            return hit[0].copy()
+        poses = self._check_poses(c)
+        entry = (poses, _fields.quat_to_matrix(poses[:, 3:]))
+        self._checked[key] = entry
+        self._checked[poses.tobytes()] = entry  # what _frames looks up (normalised)
+        _trim(self._checked)
+        return poses.copy()
+
+    def _frames(self, poses: FloatArray) -> FloatArray:
+        """The magnets' rotation matrices (M, 3, 3) of checked poses (kept, as `_poses`)."""
+        hit = self._checked.get(poses.tobytes())
+        return hit[1] if hit is not None else _fields.quat_to_matrix(poses[:, 3:])
+
+    def _check_poses(self, c: FloatArray) -> FloatArray:
         if c.shape != (self.n_magnets, 7) or not np.all(np.isfinite(c)):
             raise ProblemError(
                 f"magnet poses must be finite, shape ({self.n_magnets}, 7): "
@@ -615,17 +642,13 @@ class PermanentMagnets:
             return hit[0], hit[1], hit[2] if curvature else None
         out = self._evaluate(poses, points, curvature)
         self._recent[key] = out
-        while len(self._recent) > _RECENT:
-            try:
-                self._recent.pop(next(iter(self._recent)))
-            except (KeyError, StopIteration, RuntimeError):  # another thread trimmed it
-                break
+        _trim(self._recent)
         return out
 
     def _evaluate(
         self, poses: FloatArray, points: FloatArray, curvature: bool
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
-        frames = _fields.quat_to_matrix(poses[:, 3:])
+        frames = self._frames(poses)
         d = self._distances(poses, frames, points)
         if np.any(d <= 0):
             k, n = np.argwhere(d <= 0)[0]
@@ -638,7 +661,7 @@ class PermanentMagnets:
     def field_only(self, command: FloatArray, points: FloatArray) -> FloatArray:
         """B (N, 3) [T] alone, summed over the magnets (no derivatives): one core call."""
         poses, p = self._poses(command), _points(points)
-        frames = _fields.quat_to_matrix(poses[:, 3:])
+        frames = self._frames(poses)
         d = self._distances(poses, frames, p)
         if np.any(d <= 0):
             k, n = np.argwhere(d <= 0)[0]
@@ -739,7 +762,7 @@ class PermanentMagnets:
         M, N = self.n_magnets, len(p)
         dist = np.empty((M, N))
         jac = np.zeros((M, N, 6 * M))
-        frames = _fields.quat_to_matrix(poses[:, 3:])
+        frames = self._frames(poses)
         for k, m in enumerate(self.magnets):
             R = frames[k]
             r = p - poses[k, :3]
