@@ -741,8 +741,11 @@ def refine_poses(
     min_clearance: float = 0.0,
     iterations: int = 6,
     deadline: float | None = None,
+    start: tuple | None = None,
 ):
     """Gauss-Newton on the reached shapes over the poses at fixed mu (see the module).
+    ``start``: (insertion, rms, admissible) of ``commands`` when the caller has inserted them
+    already (each insertion is most of a round's cost).
 
     Returns (commands, rms [m], history, (insertion, rms, admissible) of the commands, cut):
     ``cut`` when the deadline stopped rounds (a half-built round is never evaluated nor kept)."""
@@ -752,8 +755,11 @@ def refine_poses(
     M = source.n_magnets
     trust = [0.01, 0.2]
     cmds = np.array(commands, dtype=np.float64)
-    ins, rms, ok = _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles,
-                        min_clearance)
+    if start is not None:
+        ins, rms, ok = start
+    else:
+        ins, rms, ok = _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles,
+                            min_clearance)
     history = [rms]
     cut = False
     rejected = 0
@@ -949,11 +955,11 @@ def design_poses(
         if _late(deadline):
             cut.append("the refinement on the reached shapes not run")
         else:
-            _, label, mu, cmds, _ = best
+            (bad, rms_b), label, mu, cmds, ins_b = best
             new, _, history, ins_r, refine_cut = refine_poses(
                 tentacle, environment, desired, source, mu, cmds, limits,
                 obstacles=tuple(obstacles), min_clearance=min_clearance,
-                iterations=refine, deadline=deadline,
+                iterations=refine, deadline=deadline, start=(ins_b, rms_b, not bad),
             )
             if refine_cut:
                 cut.append(f"the refinement: {len(history) - 1} of {refine} rounds")
