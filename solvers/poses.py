@@ -19,8 +19,11 @@ Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per st
    centre (linearised, re-checked), and the step-to-step limits to the previous step's poses
    (position: a cone, exact; yaw: a box, exact for rotations about one axis). Step 1's
    start is the best of a grid of symmetric and opposed placements either side.
-2. **Magnetisation** at the fitted poses: the torque residual at the desired shapes is
-   linear in mu (the field and its gradient at the fixed link centres are fixed), so one
+   A second fit (``ramps=True``) also matches the field at 1/3 and 2/3 of every step's ramp
+   (the poses interpolated as the insertion does) to the uniform design's linear ramp,
+   when the plain fit's insertion snaps through; both are inserted, the better goes on.
+2. **Magnetisation** at the better fit's poses: the torque residual at the desired shapes
+   is linear in mu (the field and its gradient at the fixed link centres are fixed), so one
    convex least squares with ``|mu_s| <= C`` gives a second candidate (scaled to ``C``).
 3. **Refinement on the reached shapes** (`refine_poses`): Gauss-Newton over the poses at
    fixed mu. At step k's reached equilibrium the implicit function theorem gives
@@ -70,6 +73,7 @@ LINK_SAMPLES = 5  # points along each link (ends included) where the clearance i
 FIELD_MARGIN = 1e-3  # [-] the linearised field cones aim this share below max_field_t
 CLEARANCE_MARGIN_M = 2e-4  # [m] the linearised clearance aims this far beyond its minimum
 PLANAR_DOF = (0, 1, 5)  # (dx, dy, wz) within a magnet's tangent step
+_MAGNETS_TAG = PermanentMagnets.__new__(PermanentMagnets)  # interpolate_command's pose rule
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -177,16 +181,80 @@ def pose_violations(
     return out
 
 
+
+# ============================================================================ the subproblem
+class _Conic:
+    """A small convex subproblem in the planar step x (n,), handed to Clarabel directly:
+    ``min ||e + J x||^2 + sum_i r_i x_i^2`` subject to linear rows ``A x <= b`` and cones
+    ``||u + U x||_2 <= t``. (Built through cvxpy, each subproblem cost ~0.1-0.3 s of
+    canonicalisation for a solve of ~1 ms: a third of a pose design's time.)"""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.rows: list[FloatArray] = []
+        self.rhs: list[FloatArray] = []
+        self.cones: list[tuple[float, FloatArray, FloatArray]] = []
+
+    def leq(self, A: FloatArray, b: FloatArray) -> None:
+        """``A x <= b`` (rows (k, n), (k,))."""
+        self.rows.append(np.atleast_2d(np.asarray(A, dtype=np.float64)))
+        self.rhs.append(np.atleast_1d(np.asarray(b, dtype=np.float64)))
+
+    def abs_leq(self, a: FloatArray, c: float, bound: float) -> None:
+        """``|c + a . x| <= bound``."""
+        a = np.asarray(a, dtype=np.float64)
+        self.leq(np.vstack([a, -a]), np.array([bound - c, bound + c]))
+
+    def cone(self, t: float, u: FloatArray, U: FloatArray) -> None:
+        self.cones.append((float(t), np.asarray(u, dtype=np.float64), np.atleast_2d(U)))
+
+    def unit(self, i: int) -> FloatArray:
+        e = np.zeros(self.n)
+        e[i] = 1.0
+        return e
+
+    def solve(self, e: FloatArray, J: FloatArray, reg: FloatArray | None = None):
+        """The minimiser x (n,), or None when Clarabel finds none."""
+        import clarabel
+        from scipy import sparse
+
+        n = self.n
+        P = 2.0 * (J.T @ J + (np.diag(reg) if reg is not None else 0.0))
+        q = 2.0 * (J.T @ e)
+        blocks, rhs, cones = [], [], []
+        if self.rows:
+            A = np.vstack(self.rows)
+            blocks.append(A)
+            rhs.append(np.concatenate(self.rhs))
+            cones.append(clarabel.NonnegativeConeT(len(A)))
+        for t, u, U in self.cones:
+            blocks.append(np.vstack([np.zeros((1, n)), -U]))
+            rhs.append(np.concatenate([[t], u]))
+            cones.append(clarabel.SecondOrderConeT(1 + len(u)))
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        solver = clarabel.DefaultSolver(
+            sparse.triu(sparse.csc_matrix(P)).tocsc(), q,
+            sparse.csc_matrix(np.vstack(blocks)), np.concatenate(rhs), cones, settings,
+        )
+        sol = solver.solve()
+        ok = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
+        if sol.status not in ok:
+            return None
+        x = np.asarray(sol.x, dtype=np.float64)
+        return x if np.all(np.isfinite(x)) else None
+
+
 # ============================================================================ the fit
 def _b_only(source: PermanentMagnets, command: FloatArray, points3: FloatArray) -> FloatArray:
-    """B (N, 3) [T] alone (no differenced derivatives): for scanning many starts cheaply."""
-    total = np.zeros((len(points3), 3))
-    for m, pose in zip(source.magnets, command, strict=True):
-        src = _fields.magnet_source(
-            m.shape, np.asarray(m.dimensions_m), m.remanence_t, pose[:3], pose[3:]
-        )
-        total += np.asarray(src.getB(points3), dtype=np.float64)
-    return total
+    """B (N, 3) [T] alone (no differenced derivatives): for scanning many starts cheaply.
+    Unchecked: a point inside a magnet gets a finite number, and the clearance test that
+    every caller applies rejects that placement."""
+    poses = source._poses(command)
+    return _fields.magnets_b(
+        source._shapes, source._dims, source._remanences, poses[:, :3],
+        _fields.quat_to_matrix(poses[:, 3:]), np.asarray(points3, dtype=np.float64),
+    ).sum(axis=0)
 
 
 def _yaw_quat(yaw: float) -> FloatArray:
@@ -286,11 +354,42 @@ def planar_start(
     return out
 
 
+RAMP_SHARES = (1 / 3, 2 / 3)  # where along a step's ramp the fit also compares the fields
+RAMP_WEIGHT = 0.5  # [-] the weight of each ramp point's residual against the step's own
+
+
+def _ramp_targets(
+    previous: FloatArray, cmd: FloatArray, prev_target: FloatArray, target: FloatArray
+) -> list[tuple[float, FloatArray, FloatArray]]:
+    """(share s, the poses s of the way from previous to cmd, the uniform ramp's field there)."""
+    from .fieldload import interpolate_command
+
+    return [
+        (t, interpolate_command(_MAGNETS_TAG, previous, cmd, t),
+         (1 - t) * prev_target + t * target)
+        for t in RAMP_SHARES
+    ]
+
+
 def _fit_objective(
-    source: PermanentMagnets, cmd: FloatArray, c3: FloatArray, target: FloatArray, scale: float
+    source: PermanentMagnets,
+    cmd: FloatArray,
+    c3: FloatArray,
+    target: FloatArray,
+    scale: float,
+    ramp: tuple[FloatArray, FloatArray] | None = None,
 ) -> float:
+    """The field misfit at the step's link centres, plus (``ramp``: the previous step's poses
+    and field) the weighted misfit at `RAMP_SHARES` of the ramp from the previous poses,
+    against the uniform design's linear ramp: poses whose ramp makes a very different field
+    on the way (a jump, a half turn the wrong way) send the tentacle onto another branch."""
     B = _b_only(source, cmd, c3)
-    return float(np.sum(((B[:, :2] - target[None]) / scale) ** 2))
+    out = float(np.sum(((B[:, :2] - target[None]) / scale) ** 2))
+    if ramp is not None:
+        for _, mid, want in _ramp_targets(ramp[0], cmd, ramp[1], target):
+            Bm = _b_only(source, mid, c3)
+            out += RAMP_WEIGHT * float(np.sum(((Bm[:, :2] - want[None]) / scale) ** 2))
+    return out
 
 
 def _feasible(
@@ -310,53 +409,59 @@ def _feasible(
 def _step_constraints(
     source: PermanentMagnets,
     cmd: FloatArray,
-    x: cp.Variable,
+    prob: _Conic,
     pts: FloatArray,
     c3: FloatArray,
     limits: PoseLimits,
     previous: FloatArray | None,
     trust: tuple[float, float],
-) -> tuple[list[cp.Constraint], FloatArray, FloatArray]:
-    """The convex constraints on the planar step x (3 M) about cmd; also returns the pose
-    Jacobian of B at c3 in x (N, 3, 3 M) and B (N, 3) [T]."""
+) -> tuple[FloatArray, FloatArray]:
+    """Add the convex constraints on the planar step x (3 M) about cmd to ``prob``; returns
+    the pose Jacobian of B at c3 in x (N, 3, 3 M) and B (N, 3) [T]."""
     M = source.n_magnets
     idx = _planar_index(M)
-    cons: list[cp.Constraint] = []
+    rows, lower, upper = [], [], []
     for lim in source.limits(cmd):
         if isinstance(lim, BoxLimit):
             # only the planar entries move: x, y of the box (z is kept where it is)
             for row, i in enumerate(lim.indices):
                 where = np.flatnonzero(idx == i)
                 if len(where):
-                    cons += [x[where[0]] >= lim.lower[row], x[where[0]] <= lim.upper[row]]
+                    rows.append(int(where[0]))
+                    lower.append(lim.lower[row])
+                    upper.append(lim.upper[row])
+    if rows:
+        E = np.eye(3 * M)[rows]
+        prob.leq(E, np.array(upper))
+        prob.leq(-E, -np.array(lower))
     gap, _ = clearance_m(source, cmd, pts, limits.radius_m)
     d_all, J_all = source.surface_distance(cmd, pts)
     for i, m in enumerate(source.magnets):
         # every point within reach of the trust region, not only the nearest one
         close = np.flatnonzero(d_all[i] - limits.radius_m < gap[i] + 2 * trust[0] + 0.01)
         A = J_all[i][close][:, idx]
-        cons.append(
-            d_all[i][close] - limits.radius_m + A @ x >= m.min_distance_m + CLEARANCE_MARGIN_M
-        )
+        # d - radius + A x >= min_distance + margin
+        prob.leq(-A, d_all[i][close] - limits.radius_m - m.min_distance_m - CLEARANCE_MARGIN_M)
     JB, fa = _field_pose_jacobian(source, cmd, c3)
     bound = limits.max_field_t * (1 - FIELD_MARGIN)
-    cons += [cp.norm(fa.field_t[j] + JB[j] @ x, 2) <= bound for j in range(len(c3))]
+    for j in range(len(c3)):
+        prob.cone(bound, fa.field_t[j], JB[j])
     for i in range(M):
-        cons.append(cp.norm(x[3 * i : 3 * i + 2], "inf") <= trust[0])
-        cons.append(cp.abs(x[3 * i + 2]) <= trust[1])
+        for a in (3 * i, 3 * i + 1):
+            prob.abs_leq(prob.unit(a), 0.0, trust[0])
+        prob.abs_leq(prob.unit(3 * i + 2), 0.0, trust[1])
         if previous is None:
             continue
         if limits.max_position_change_m is not None:
             d0 = cmd[i, :2] - previous[i, :2]
             dz = float(cmd[i, 2] - previous[i, 2])
-            cons.append(
-                cp.norm(cp.hstack([d0 + x[3 * i : 3 * i + 2], dz]), 2)
-                <= limits.max_position_change_m
-            )
+            U = np.zeros((3, 3 * M))
+            U[0, 3 * i] = U[1, 3 * i + 1] = 1.0
+            prob.cone(limits.max_position_change_m, np.array([*d0, dz]), U)
         if limits.max_angle_change_rad is not None:
             yaw = yaw_between(previous[i, 3:], cmd[i, 3:])
-            cons.append(cp.abs(yaw + x[3 * i + 2]) <= limits.max_angle_change_rad)
-    return cons, JB, fa.field_t
+            prob.abs_leq(prob.unit(3 * i + 2), yaw, limits.max_angle_change_rad)
+    return JB, fa.field_t
 
 
 def _field_pose_jacobian(
@@ -411,38 +516,49 @@ def _fit_step(
     previous: FloatArray | None,
     *,
     iterations: int = 25,
+    prev_target: FloatArray | None = None,
 ) -> tuple[FloatArray, float]:
-    """Gauss-Newton with a trust region for one step's field fit (see the module)."""
+    """Gauss-Newton with a trust region for one step's field fit (see the module);
+    ``prev_target`` (2,) [T]: the previous step's field, for the ramp terms (`_fit_objective`)."""
     c3 = np.column_stack([centres, np.zeros(len(centres))])
     pts = link_points(shape_points)
     scale = limits.max_field_t
     cmd = np.asarray(start, dtype=np.float64).copy()
-    obj = _fit_objective(source, cmd, c3, target, scale)
+    ramp = None if previous is None or prev_target is None else (previous, prev_target)
+    obj = _fit_objective(source, cmd, c3, target, scale, ramp)
     # an infeasible start (the previous step's poses, now too close to the longer tentacle)
     # takes any feasible step; from then on only steps that fit better
     feasible = _feasible(source, cmd, pts, c3, limits) and _within_steps(cmd, previous, limits)
     trust = [0.02, 0.5]
     M = source.n_magnets
     for _ in range(iterations):
-        x = cp.Variable(3 * M)
-        cons, JB, B = _step_constraints(
-            source, cmd, x, pts, c3, limits, previous, tuple(trust)
-        )
-        err = cp.hstack([(B[j, :2] - target + JB[j, :2] @ x) / scale for j in range(len(c3))])
+        prob = _Conic(3 * M)
+        JB, B = _step_constraints(source, cmd, prob, pts, c3, limits, previous, tuple(trust))
+        N = len(c3)
+        e = (B[:, :2] - target[None]).ravel() / scale
+        J = JB[:, :2].reshape(2 * N, 3 * M) / scale
+        if ramp is not None:
+            es, Js = [e], [J]
+            w = math.sqrt(RAMP_WEIGHT)
+            for t, mid, want in _ramp_targets(ramp[0], cmd, ramp[1], target):
+                try:
+                    JBm, fam = _field_pose_jacobian(source, mid, c3)
+                except ProblemError:  # the ramp passes a magnet through a link centre
+                    continue
+                # a share t of the way: its pose moves t times the step's (yaw: slerp about z)
+                es.append(w * (fam.field_t[:, :2] - want[None]).ravel() / scale)
+                Js.append(w * t * JBm[:, :2].reshape(2 * N, 3 * M) / scale)
+            e, J = np.concatenate(es), np.vstack(Js)
         # a slight pull to short moves keeps the step well posed where the fit is flat
-        reg = 1e-6 * (cp.sum_squares(x[0::3] / 0.01) + cp.sum_squares(x[1::3] / 0.01))
-        prob = cp.Problem(cp.Minimize(cp.sum_squares(err) + reg), cons)
-        try:
-            prob.solve(solver=cp.CLARABEL)
-        except cp.error.SolverError:
-            x.value = None
-        if x.value is None:
+        reg = np.tile([1e-6 / 0.01**2, 1e-6 / 0.01**2, 0.0], M)
+        x = prob.solve(e, J, reg)
+        if x is None:
             trust = [0.5 * trust[0], 0.5 * trust[1]]
             if trust[0] < 1e-6:
                 break
             continue
-        new = _retract_planar(source, cmd, np.asarray(x.value))
-        new_obj = _fit_objective(source, new, c3, target, scale)
+        new = _retract_planar(source, cmd, x)
+        new_obj = _fit_objective(source, new, c3, target, scale, ramp)
         if (
             (new_obj < obj or not feasible)
             and _feasible(source, new, pts, c3, limits)
@@ -469,9 +585,12 @@ def fit_poses(
     *,
     start: FloatArray | None = None,
     deadline: float | None = None,
+    ramps: bool = False,
 ) -> FloatArray:
     """Per step, the poses (n, M, 7) whose field at the desired shape's link centres is closest
     to the uniform field ``fields[k]`` (n, 2) [T], within every limit (see the module).
+    ``ramps``: also fit the field along each step's ramp to the uniform design's linear ramp
+    (`_fit_objective`).
     ``start`` (M, 7): step 1's first guess (default `planar_start`). Past ``deadline`` (a
     time.perf_counter() instant) each remaining step gets three Gauss-Newton iterations
     from the previous step's poses only: every step still gets poses within the limits."""
@@ -480,6 +599,7 @@ def fit_poses(
     n = tentacle.n_segments
     out = np.zeros((n, source.n_magnets, 7))
     previous: FloatArray | None = None
+    prev_target: FloatArray | None = None
     for k in range(1, n + 1):
         pts = desired_shape_points(desired, tentacle, k)
         centres = 0.5 * (pts[:-1] + pts[1:])
@@ -506,7 +626,8 @@ def fit_poses(
             ):
                 continue
             cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous,
-                                 iterations=3 if late else 25)
+                                 iterations=3 if late else 25,
+                                 prev_target=prev_target if ramps else None)
             # prefer continuity: a fresh placement must fit clearly better to be taken
             key = obj if s is previous else 2.0 * obj
             if best is None or key < best[0]:
@@ -518,6 +639,7 @@ def fit_poses(
             )
         out[k - 1] = best[1]
         previous = best[1]
+        prev_target = target
     return out
 
 
@@ -619,8 +741,11 @@ def refine_poses(
     min_clearance: float = 0.0,
     iterations: int = 6,
     deadline: float | None = None,
+    start: tuple | None = None,
 ):
     """Gauss-Newton on the reached shapes over the poses at fixed mu (see the module).
+    ``start``: (insertion, rms, admissible) of ``commands`` when the caller has inserted them
+    already (each insertion is most of a round's cost).
 
     Returns (commands, rms [m], history, (insertion, rms, admissible) of the commands, cut):
     ``cut`` when the deadline stopped rounds (a half-built round is never evaluated nor kept)."""
@@ -630,11 +755,16 @@ def refine_poses(
     M = source.n_magnets
     trust = [0.01, 0.2]
     cmds = np.array(commands, dtype=np.float64)
-    ins, rms, ok = _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles,
-                        min_clearance)
+    if start is not None:
+        ins, rms, ok = start
+    else:
+        ins, rms, ok = _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles,
+                            min_clearance)
     history = [rms]
     cut = False
     rejected = 0
+    if ins is None:  # nothing reached to linearise about
+        return cmds, rms, tuple(history), (ins, rms, ok), cut
     for _ in range(iterations):
         if _late(deadline):
             cut = True
@@ -661,20 +791,15 @@ def refine_poses(
             err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
             c3 = np.column_stack([centres, np.zeros(N)])
             previous = proposal[k - 2] if k > 1 else None
-            x = cp.Variable(3 * M)
-            cons, _, _ = _step_constraints(
-                source, proposal[k - 1], x, link_points(p), c3, limits, previous, tuple(trust)
+            prob = _Conic(3 * M)
+            _step_constraints(
+                source, proposal[k - 1], prob, link_points(p), c3, limits, previous, tuple(trust)
             )
             if k < tentacle.n_segments:  # the next step's pose must stay within reach
-                cons += _next_step_constraints(proposal[k - 1], proposal[k], x, limits)
-            try:
-                cp.Problem(
-                    cp.Minimize(cp.sum_squares((err + J @ x) / tentacle.segment_length)), cons
-                ).solve(solver=cp.CLARABEL)
-            except cp.error.SolverError:
-                x.value = None
-            if x.value is not None:
-                proposal[k - 1] = _retract_planar(source, proposal[k - 1], np.asarray(x.value))
+                _next_step_constraints(proposal[k - 1], proposal[k], prob, limits)
+            x = prob.solve(err / tentacle.segment_length, J / tentacle.segment_length)
+            if x is not None:
+                proposal[k - 1] = _retract_planar(source, proposal[k - 1], x)
         if cut:
             break
         ins_new, rms_new, ok_new = _run(tentacle, environment, desired, source, mu, proposal,
@@ -695,21 +820,19 @@ def refine_poses(
 
 
 def _next_step_constraints(
-    cmd: FloatArray, nxt: FloatArray, x: cp.Variable, limits: PoseLimits
-) -> list[cp.Constraint]:
-    out: list[cp.Constraint] = []
-    for i in range(len(cmd)):
+    cmd: FloatArray, nxt: FloatArray, prob: _Conic, limits: PoseLimits
+) -> None:
+    M = len(cmd)
+    for i in range(M):
         if limits.max_position_change_m is not None:
             d0 = nxt[i, :2] - cmd[i, :2]
             dz = float(nxt[i, 2] - cmd[i, 2])
-            out.append(
-                cp.norm(cp.hstack([d0 - x[3 * i : 3 * i + 2], dz]), 2)
-                <= limits.max_position_change_m
-            )
+            U = np.zeros((3, 3 * M))
+            U[0, 3 * i] = U[1, 3 * i + 1] = -1.0
+            prob.cone(limits.max_position_change_m, np.array([*d0, dz]), U)
         if limits.max_angle_change_rad is not None:
             yaw = yaw_between(cmd[i, 3:], nxt[i, 3:])
-            out.append(cp.abs(yaw - x[3 * i + 2]) <= limits.max_angle_change_rad)
-    return out
+            prob.abs_leq(-prob.unit(3 * i + 2), yaw, limits.max_angle_change_rad)
 
 
 def _late(deadline: float | None) -> bool:
@@ -724,8 +847,13 @@ def _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles, mi
     from .forward import insert
     from .metrics import compute_metrics
 
-    ins = insert(tentacle, environment, mu, cmds, tuple(obstacles), min_clearance=min_clearance,
-                 source=source)
+    try:
+        ins = insert(tentacle, environment, mu, cmds, tuple(obstacles),
+                     min_clearance=min_clearance, source=source)
+    except ProblemError:
+        # the tentacle (or a ramp's magnet) reached a link into a magnet: no shape to assess,
+        # and no design with these poses
+        return None, math.inf, False
     metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
     a = assess(
         ins.shapes,
@@ -798,32 +926,51 @@ def design_poses(
             rms, ok = ins[1], ins[2]
             ins = ins[0]
         tried.append((label, rms, ok))
+        if ins is None:  # the insertion ran a link into a magnet
+            return None
         key = (not ok, rms)
         if best is None or key < best[0]:
             best = (key, label, mu, cmds, ins)
+        return ins
 
     cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
     if _late(deadline):
         cut.append("the field fit reached the time limit (later steps shortened)")
-    consider("the uniform design realised", mu_u, cmds_fit)
-    if not fixed_magnetization and not _late(deadline):
-        mu_m = moment_design(tentacle, environment, desired, source, cmds_fit)
-        consider("magnetisation for the poses", mu_m, cmds_fit)
-    assert best is not None
-    if refine > 0:
+    plain = consider("the uniform design realised", mu_u, cmds_fit)
+    jumped = plain is None or any(sh.snap_through for sh in plain.shapes)
+    if not _late(deadline) and tentacle.n_segments > 1 and jumped:
+        # the same fit with the ramps' fields, when the plain fit's insertion snaps (or runs
+        # into a magnet): its ramps sent the tentacle onto another branch (E's field
+        # reversals). Where they are harmless it costs closeness (A: 2.8 against 1.0 mm
+        # realised, 0.214 against 0.160 mm refined), so it is only tried then.
+        cmds_ramp = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline,
+                              ramps=True)
+        consider("the uniform design realised, fitted along the ramps", mu_u, cmds_ramp)
+    if not fixed_magnetization and not _late(deadline) and best is not None:
+        _, label, _, cmds_best, _ = best
+        mu_m = moment_design(tentacle, environment, desired, source, cmds_best)
+        tail = label.removeprefix("the uniform design realised")
+        consider(f"magnetisation for the poses{tail}", mu_m, cmds_best)
+    if refine > 0 and best is not None:
         if _late(deadline):
             cut.append("the refinement on the reached shapes not run")
         else:
-            _, label, mu, cmds, _ = best
+            (bad, rms_b), label, mu, cmds, ins_b = best
             new, _, history, ins_r, refine_cut = refine_poses(
                 tentacle, environment, desired, source, mu, cmds, limits,
                 obstacles=tuple(obstacles), min_clearance=min_clearance,
-                iterations=refine, deadline=deadline,
+                iterations=refine, deadline=deadline, start=(ins_b, rms_b, not bad),
             )
             if refine_cut:
                 cut.append(f"the refinement: {len(history) - 1} of {refine} rounds")
             if not np.array_equal(new, cmds):
                 consider(f"{label}, refined", mu, new, ins_r)
+    if best is None:
+        raise ProblemError(
+            "every magnet-pose candidate's insertion runs the tentacle into a magnet: no "
+            "design keeps the magnets clear of the tentacle along the insertion",
+            ("actuation", "source"),
+        )
     _, label, mu, cmds, ins = best
     metrics = compute_metrics(ins.shapes, desired, tentacle, 0.0)
     a = assess(

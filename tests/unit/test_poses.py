@@ -89,7 +89,8 @@ def test_the_field_pose_jacobian_matches_central_differences():
     cmd = _home()
     pts = np.column_stack([np.linspace(-0.01, 0.01, 5), np.linspace(0, -0.05, 5), np.zeros(5)])
     JB, fa = poses._field_pose_jacobian(MAGNETS, cmd, pts)
-    np.testing.assert_allclose(fa.field_t, magpylib_field(MAGNETS, cmd, pts), rtol=1e-12)
+    ref = magpylib_field(MAGNETS, cmd, pts)  # B_z is 0 by symmetry: round-off of |B| there
+    np.testing.assert_allclose(fa.field_t, ref, rtol=1e-12, atol=1e-14 * np.max(np.abs(ref)))
     for t, h in enumerate([1e-6, 1e-6, 1e-6] * 2):
         x = np.zeros(6)
         x[t] = h
@@ -228,3 +229,48 @@ def test_past_its_deadline_a_pose_design_still_keeps_every_limit(problem):
     limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius,
                               max_position_change_m=0.01, max_angle_change_rad=0.3)
     _check_poses(problem, res.commands, [s.points for s in res.shapes], limits)
+
+
+def test_an_insertion_that_runs_into_a_magnet_is_a_failed_candidate_not_a_crash(problem):
+    # a magnet placed over the path: the links emerge inside it, so the insertion cannot
+    # evaluate the field there; the design loop must score that candidate as failed (a
+    # refinement proposal like this used to abort the whole design with a ProblemError)
+    inside = _home()
+    inside[0, :3] = [0.0, -0.02, 0.0]
+    mu = np.tile([0.0, problem.tentacle.moment_magnitude], (2, 1))
+    cmds = np.stack([inside, inside])
+    with pytest.raises(ProblemError):
+        insert(problem.tentacle, problem.environment, mu, cmds, source=MAGNETS)
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius)
+    ins, rms, ok = poses._run(problem.tentacle, problem.environment, problem.desired, MAGNETS,
+                              mu, cmds, limits, (), 0.0)
+    assert ins is None and rms == math.inf and not ok
+    _, rms_r, history, _, _ = poses.refine_poses(
+        problem.tentacle, problem.environment, problem.desired, MAGNETS, mu, cmds, limits
+    )
+    assert rms_r == math.inf and history == (math.inf,)
+
+
+def test_the_ramp_fit_follows_the_uniform_ramp_where_the_field_reverses(problem):
+    # a field that reverses between the steps: the uniform insertion ramps it linearly
+    # through zero; the plain fit only matches the steps' fields, the ramp fit also 1/3 and
+    # 2/3 of the way. Judged at the half-way pose (a share neither fit uses), by magpylib
+    # objects built here, at the step's desired link centres
+    from solvers.fieldload import interpolate_command
+
+    fields = np.array([[0.0015, -0.004], [-0.0015, 0.004]])
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius)
+    shape = desired_shape_points(problem.desired, problem.tentacle, 2)
+    c = 0.5 * (shape[:-1] + shape[1:])
+    c3 = np.column_stack([c, np.zeros(len(c))])
+    misfit = {}
+    for ramps in (False, True):
+        cmds = poses.fit_poses(MAGNETS, problem.tentacle, problem.desired, fields, limits,
+                               ramps=ramps)
+        half = interpolate_command(MAGNETS, cmds[0], cmds[1], 0.5)
+        B = magpylib_field(MAGNETS, half, c3)[:, :2]
+        misfit[ramps] = float(np.sqrt(np.mean(np.sum((B - fields.mean(axis=0)) ** 2, axis=1))))
+        # and each step's own field still close to its target at the tip link
+        B2 = magpylib_field(MAGNETS, cmds[1], c3)[-1, :2]
+        assert np.linalg.norm(B2 - fields[1]) < 0.25 * np.linalg.norm(fields[1])
+    assert misfit[True] < 0.5 * misfit[False], misfit
