@@ -120,7 +120,22 @@ class StepState:
     field: FloatArray  # (dim,) [T] B(k)
     snapped: bool
     margin: float
-    min_eigenvalue: float
+    # [N m/rad] lambda_min of the joint Hessian; None until read: a predicted 3-D state
+    # (residuals' tracked evaluation) leaves it out, as nothing on the design path reads it
+    # and it costs one block-tridiagonal bisection per step
+    _min_eigenvalue: float | None = None
+
+    @property
+    def min_eigenvalue(self) -> float:
+        """lambda_min [N m/rad] of the joint-space Hessian at this equilibrium (computed on
+        the first read where the state was made without it)."""
+        if self._min_eigenvalue is None:
+            eq = self.equilibrium
+            if isinstance(self.chain, SpatialChain):
+                self._min_eigenvalue = self.chain.min_eigenvalue(eq.R, eq.hessian)
+            else:
+                self._min_eigenvalue = self.chain.stability(eq.hessian)[1]
+        return self._min_eigenvalue
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -589,11 +589,12 @@ class ReachedShapeResidual:
         states: list[StepState] = []
         spatial = self.ctx.dim == 3
         for k, (st, eq) in enumerate(followed):
-            if spatial:
-                margin, lam = st.chain.stability(eq.R, eq.hessian)
+            if spatial:  # the margin alone: the state's lambda_min is computed if ever read
+                margin = st.chain.stability_margin(eq.R, eq.hessian)
+                states.append(StepState(st.chain, eq, B[k].copy(), False, margin))
             else:
                 margin, lam = st.chain.stability(eq.hessian)
-            states.append(StepState(st.chain, eq, B[k].copy(), False, margin, lam))
+                states.append(StepState(st.chain, eq, B[k].copy(), False, margin, lam))
             d, p = st.chain.kinematics(eq.R if spatial else eq.theta)
             centres.append(p[:-1] + 0.5 * st.chain.h[:, None] * d)
             points.append(p)

@@ -586,11 +586,19 @@ class SpatialChain:
         delta^T H delta over delta^T (D^T M D) delta, so both numbers are the smallest
         eigenvalues of block-tridiagonal pencils (H, D^T K D) and (H, D^T D), found by
         bisection on Sylvester's inertia count as in the planar chain."""
+        return self.stability_margin(R, H), self.min_eigenvalue(R, H)
+
+    def stability_margin(self, R: FloatArray, H: BlockTridiagonal) -> float:
+        """The margin [-] of ``stability`` alone: one of its two bisections, for callers that
+        need no lambda_min (a predicted equilibrium's state, whose lambda_min nobody reads)."""
         Kd = self.joint_metric(R, self.K)
+        return float(_spatial_kernels.pencil_min(H.diag, H.off, Kd.diag, Kd.off))
+
+    def min_eigenvalue(self, R: FloatArray, H: BlockTridiagonal) -> float:
+        """lambda_min [N m/rad] of ``stability`` alone (the smallest eigenvalue of the joint
+        Hessian T^T H T, as the pencil (H, D^T D))."""
         Id = self.joint_metric(R, np.broadcast_to(np.eye(3), (self.n_links, 3, 3)))
-        margin = _spatial_kernels.pencil_min(H.diag, H.off, Kd.diag, Kd.off)
-        lam = _spatial_kernels.pencil_min(H.diag, H.off, Id.diag, Id.off)
-        return float(margin), float(lam)
+        return float(_spatial_kernels.pencil_min(H.diag, H.off, Id.diag, Id.off))
 
     def stability_dense(self, R: FloatArray, H: BlockTridiagonal) -> tuple[float, float]:
         """(margin [-], lambda_min [N m/rad]) at an equilibrium, in joint coordinates.

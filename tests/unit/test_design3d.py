@@ -171,6 +171,15 @@ def test_reached_predictor_corrector_agrees_with_the_full_insertion() -> None:
     assert not pred.confirmed and full.confirmed
     np.testing.assert_allclose(pred.r, full.r, atol=1e-8)
     np.testing.assert_allclose(pred.margins, full.margins, rtol=1e-6)
+    # a predicted state leaves lambda_min out until read; read, it is its equilibrium's
+    # (the dense eigenvalues) and the full insertion's
+    for p_st, f_st in zip(pred.states, full.states, strict=True):
+        assert p_st._min_eigenvalue is None
+        eq = p_st.equilibrium
+        dense = p_st.chain.stability_dense(eq.R, eq.hessian)
+        assert p_st.min_eigenvalue == pytest.approx(dense[1], rel=1e-10)
+        assert p_st.margin == pytest.approx(dense[0], rel=1e-10)
+        assert p_st.min_eigenvalue == pytest.approx(f_st.min_eigenvalue, rel=1e-6)
 
 
 # Known exact 3-D designs (scaled moments mu / C, fields [T]) at one link per segment,
