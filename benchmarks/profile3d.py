@@ -16,7 +16,9 @@ run before the reached-shape phase so that the 3-D starts it dominates are skipp
 reached-shape runs (polish and rescue, the catheter's included) and the rest (candidate
 insertions, least-squares fields, result assembly). The phases are timed by wrapping
 ``solvers.design.run_scp`` and ``solvers.lift.lifted_planar_design``; SCP runs inside the
-lifted planar design count towards the lift alone. ``--cprofile N`` prints the N costliest
+lifted planar design count towards the lift alone. ``confirm`` (a part of ``reached``): the
+full 3-D insertions that confirm a predicted point (``ReachedShapeResidual.confirm``), their
+count in brackets. ``--cprofile N`` prints the N costliest
 functions (own time, CPU clock) of the 3-D reached-shape runs of all paths.
 """
 
@@ -42,12 +44,24 @@ class PhaseClock:
     """CPU seconds per phase of the 3-D design being timed (``on``), by wrapping run_scp and
     the lift; SCP runs nested in the lift are not counted twice."""
 
-    def __init__(self, design_mod, lift_mod, profile: cProfile.Profile | None) -> None:
+    def __init__(self, design_mod, lift_mod, residuals_mod,
+                 profile: cProfile.Profile | None) -> None:
         self.on = False
         self.depth = 0  # > 0 inside the lifted planar design
         self.split: dict[str, float] = {}
         self.profile = profile
         run_scp, lifted = design_mod.run_scp, lift_mod.lifted_planar_design
+        confirm = residuals_mod.ReachedShapeResidual.confirm
+
+        def timed_confirm(residual, ev):
+            if not self.on or self.depth or ev.confirmed or residual.ctx.dim != 3:
+                return confirm(residual, ev)
+            c0 = time.process_time()
+            try:
+                return confirm(residual, ev)
+            finally:
+                self.add("confirm", time.process_time() - c0)
+                self.add("confirms", 1.0)
 
         def timed_scp(residual, *args, **kwargs):
             phase = str(kwargs.get("phase", "")).split("/")[0]
@@ -76,6 +90,7 @@ class PhaseClock:
 
         design_mod.run_scp = timed_scp
         lift_mod.lifted_planar_design = timed_lift
+        residuals_mod.ReachedShapeResidual.confirm = timed_confirm
 
     def add(self, key: str, seconds: float) -> None:
         self.split[key] = self.split.get(key, 0.0) + seconds
@@ -93,8 +108,9 @@ def main() -> int:
 
     design_mod = importlib.import_module("solvers.design")
     lift_mod = importlib.import_module("solvers.lift")
+    residuals_mod = importlib.import_module("solvers.residuals")
     profile = cProfile.Profile(time.process_time) if args.cprofile else None
-    clock = PhaseClock(design_mod, lift_mod, profile)
+    clock = PhaseClock(design_mod, lift_mod, residuals_mod, profile)
 
     def problem(points: list, n: int):
         req = DesignRequest.model_validate({
@@ -126,14 +142,16 @@ def main() -> int:
     print("CPU [s] of the planar (2-D) and the 3-D design of each planar path, and the 3-D "
           "design by phase")
     print(f"{'path':>4} {'n':>2} {'2-D':>7} {'3-D':>7} {'3-D/2-D':>8} {'torque':>7} "
-          f"{'lift':>7} {'reached':>8} {'rest':>7}  3-D selected, RMS [mm] (2-D RMS [mm])")
+          f"{'lift':>7} {'reached':>8} {'confirm':>11} {'rest':>7}  "
+          "3-D selected, RMS [mm] (2-D RMS [mm])")
     for i, n, t2, t3, split, r2, r3 in rows:
         torque = split.get("torque", 0.0)
         lift = split.get("lift", 0.0)
         reached = split.get("reached_shape", 0.0)
         rest = t3 - torque - lift - reached
+        confirm = f"{split.get('confirm', 0.0):.2f} ({int(split.get('confirms', 0))})"
         print(f"{i:>4} {n:>2} {t2:>7.2f} {t3:>7.2f} {t3 / t2:>7.2f}x {torque:>7.2f} "
-              f"{lift:>7.2f} {reached:>8.2f} {rest:>7.2f}  {r3.selected}, "
+              f"{lift:>7.2f} {reached:>8.2f} {confirm:>11} {rest:>7.2f}  {r3.selected}, "
               f"{r3.metrics.shape_rms * 1e3:.4f} ({r2.metrics.shape_rms * 1e3:.4f})")
     if rows:
         shares = {k: sum(r[4].get(k, 0.0) for r in rows) / sum(r[3] for r in rows)
