@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
+from ._conic import ConicProgram
 from .chain import Chain
 from .commands import _limit_constraints, planar_load_tensor
 from .errors import OutOfTime, ProblemError
@@ -424,15 +425,11 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
     """The convex step (module docstring): (d_alpha (n_free,) [rad], dI (n, C) [A],
     predicted merit decrease) or None when the solver found none.
 
-    Posed to Clarabel directly (``min 1/2 x'Px + q'x, Ax + s = b, s in cones``) over x =
-    (d_alpha, dI / I_scale row by row, clearance slacks): its structure (which steps have a
-    model, margin, ramp and clearance rows) changes from one iteration to the next, so a
-    cvxpy problem with parameters would be rebuilt as often, and its canonicalisation cost
-    more than the solve (`_subproblem_cvxpy`, the same problem through cvxpy, is the
-    tests' reference)."""
-    import clarabel
-    import scipy.sparse as sp
-
+    Posed to Clarabel directly (`_conic.ConicProgram`) over x = (d_alpha, dI / I_scale row
+    by row, clearance slacks, residuals): its structure (which steps have a model, margin,
+    ramp and clearance rows) changes from one iteration to the next, so a cvxpy problem
+    with parameters would be rebuilt as often, and its canonicalisation cost more than the
+    solve (`_subproblem_cvxpy`, the same problem through cvxpy, is the tests' reference)."""
     nf, C, n = int(free.sum()) * (prob.dim - 1), prob.C, prob.n
     I_scale = prob.source.max_current_a or 10.0
     n_xi = sum(len(item[3]) for item in lin if item[1] is not None and item[3] is not None)
@@ -440,17 +437,13 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
     # squares): P is then diagonal, where J'J made it dense and ill-conditioned near an optimum
     n_r = sum(len(item[0]) for item in lin if item[1] is not None)
     nx = nf + n * C + n_xi + n_r
+    conic = ConicProgram(nx)
 
     def cols(k: int) -> np.ndarray:  # x's columns of z_k = (d_alpha, dI_k / I_scale)
         return np.concatenate([np.arange(nf), nf + k * C + np.arange(C)])
 
     P = np.zeros((nx, nx))
     q = np.zeros(nx)
-    zero_rows: list[np.ndarray] = []  # the A rows and b of each cone kind
-    zero_b: list[np.ndarray] = []
-    lin_A: list[np.ndarray] = []
-    lin_b: list[np.ndarray] = []
-    socs: list[tuple[np.ndarray, np.ndarray]] = []
 
     def rows_on(k: int, M: np.ndarray) -> np.ndarray:  # M (r, nf + C) on z_k as x rows
         out = np.zeros((len(M), nx))
@@ -461,13 +454,13 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
     if nf:
         eye = np.zeros((nf, nx))
         eye[:, :nf] = np.eye(nf)
-        lin_A += [eye, -eye]
-        lin_b += [np.full(nf, radii[0])] * 2
+        conic.leq(eye, np.full(nf, radii[0]))
+        conic.leq(-eye, np.full(nf, radii[0]))
     eyeI = np.zeros((n * C, nx))
     eyeI[:, nf : nf + n * C] = np.eye(n * C)
     rI = np.repeat(np.asarray(radii[1:], dtype=np.float64), C)
-    lin_A += [eyeI, -eyeI]
-    lin_b += [rI, rI]
+    conic.leq(eyeI, rI)
+    conic.leq(-eyeI, rI)
     zero_e = 0.0
     xi_at = nf + n * C
     r_at = nf + n * C + n_xi
@@ -479,75 +472,50 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
         for limit in prob.source.limits(np.zeros(C)):
             if isinstance(limit, BoxLimit):
                 S = sel[limit.indices]
-                lin_A += [S, -S]
-                lin_b += [limit.upper - I_k[limit.indices], I_k[limit.indices] - limit.lower]
+                conic.leq(S, limit.upper - I_k[limit.indices])
+                conic.leq(-S, I_k[limit.indices] - limit.lower)
             elif isinstance(limit, ConeLimit):
-                Ap = np.vstack([np.zeros((1, nx)), -limit.A @ sel])
-                socs.append((Ap, np.concatenate([[limit.bound], limit.A @ I_k + limit.b])))
+                conic.soc(limit.bound, limit.A @ I_k + limit.b, limit.A @ sel)
         for j in range(len(A)):  # every link's field cone
-            Aj = np.vstack([np.zeros((1, nx)), -A[j] @ sel])
-            socs.append((Aj, np.concatenate([[prob.max_field_t], A[j] @ I_k])))
+            conic.soc(prob.max_field_t, A[j] @ I_k, A[j] @ sel)
         zero_e += float(np.sum(e**2))
         if J is None:  # no model of this step: its currents stay
-            zero_rows.append(sel / I_scale)
-            zero_b.append(np.zeros(C))
+            conic.eq(sel / I_scale, np.zeros(C))
             continue
         rows = r_at + np.arange(len(e))
         P[rows, rows] = 2.0
         link = rows_on(k, J)  # J z - r = -e
         link[:, rows] = -np.eye(len(e))
-        zero_rows.append(link)
-        zero_b.append(-e)
+        conic.eq(link, -e)
         r_at += len(e)
         if mg is not None:  # as in _subproblem_cvxpy: the margin row
-            lin_A.append(-rows_on(k, mg[None]))
-            lin_b.append(np.array([margin - min(MARGIN_TARGET, margin)]))
+            conic.leq(-rows_on(k, mg[None]), np.array([margin - min(MARGIN_TARGET, margin)]))
         if ramp is not None:
             m_mid, g_own, g_prev = ramp
             row = -rows_on(k, g_own[None])
             if g_prev is not None:
                 row[0, nf + (k - 1) * C + np.arange(C)] -= g_prev
-            lin_A.append(row)
-            lin_b.append(np.array([m_mid - min(MARGIN_TARGET, m_mid)]))
+            conic.leq(row, np.array([m_mid - min(MARGIN_TARGET, m_mid)]))
         if G is not None and len(G):
             r = len(G)
             row = -rows_on(k, G)
             row[:, xi_at : xi_at + r] = -np.eye(r)
-            lin_A.append(row)
-            lin_b.append(np.asarray(g, dtype=np.float64))
+            conic.leq(row, np.asarray(g, dtype=np.float64))
             q[xi_at : xi_at + r] += w_c
             slack_g.append(np.asarray(g, dtype=np.float64))
             xi_at += r
     if n_xi:
         nonneg = np.zeros((n_xi, nx))
         nonneg[:, nf + n * C : nf + n * C + n_xi] = -np.eye(n_xi)
-        lin_A.append(nonneg)
-        lin_b.append(np.zeros(n_xi))
+        conic.leq(nonneg, np.zeros(n_xi))
     reg = np.zeros(nx)
     reg[: nf + n * C] = 2e-8
     P += np.diag(reg)
     scale = max(pt.merit, 1e-12)
-    blocks = [*zero_rows, *lin_A, *(a for a, _ in socs)]
-    b = np.concatenate([*zero_b, *lin_b, *(v for _, v in socs)])
-    cones = [clarabel.ZeroConeT(sum(len(z) for z in zero_rows))] if zero_rows else []
-    cones.append(clarabel.NonnegativeConeT(sum(len(a) for a in lin_A)))
-    cones += [clarabel.SecondOrderConeT(len(a)) for a, _ in socs]
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    try:
-        sol = clarabel.DefaultSolver(
-            sp.triu(sp.csc_matrix(P / scale), format="csc"),
-            q / scale,
-            sp.csc_matrix(np.vstack(blocks)),
-            b,
-            cones,
-            settings,
-        ).solve()
-    except Exception:  # a breakdown of the solver: no step (the caller shrinks the radii)
+    # a breakdown of the solver or no solved status: no step (the caller shrinks the radii)
+    x = conic.solve(P / scale, q / scale)
+    if x is None:
         return None
-    if str(sol.status) not in ("Solved", "AlmostSolved"):
-        return None
-    x = np.asarray(sol.x, dtype=np.float64)
     model = float(0.5 * x @ (P - np.diag(reg)) @ x + q @ x)  # sum ||e + J z||^2 + w_c xi
     zero = zero_e + w_c * sum(float(np.sum(np.maximum(0.0, -g))) for g in slack_g)
     a = np.zeros((n, prob.dim - 1))

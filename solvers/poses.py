@@ -47,6 +47,7 @@ import cvxpy as cp
 import numpy as np
 
 from . import _fields
+from ._conic import ConicProgram
 from .chain import Chain, suffix_sum
 from .errors import ProblemError
 from .fieldload import PlanarFieldLoad, _lever_weights
@@ -183,66 +184,23 @@ def pose_violations(
 
 
 # ============================================================================ the subproblem
-class _Conic:
-    """A small convex subproblem in the planar step x (n,), handed to Clarabel directly:
-    ``min ||e + J x||^2 + sum_i r_i x_i^2`` subject to linear rows ``A x <= b`` and cones
-    ``||u + U x||_2 <= t``. (Built through cvxpy, each subproblem cost ~0.1-0.3 s of
-    canonicalisation for a solve of ~1 ms: a third of a pose design's time.)"""
+# A step's subproblem is a small convex program in the planar step x (3 M,), handed to
+# Clarabel directly (`_conic.ConicProgram`): ``min ||e + J x||^2 + sum_i r_i x_i^2`` subject
+# to linear rows and cones. (Built through cvxpy, each subproblem cost ~0.1-0.3 s of
+# canonicalisation for a solve of ~1 ms: a third of a pose design's time.)
+def _unit(n: int, i: int) -> FloatArray:
+    e = np.zeros(n)
+    e[i] = 1.0
+    return e
 
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self.rows: list[FloatArray] = []
-        self.rhs: list[FloatArray] = []
-        self.cones: list[tuple[float, FloatArray, FloatArray]] = []
 
-    def leq(self, A: FloatArray, b: FloatArray) -> None:
-        """``A x <= b`` (rows (k, n), (k,))."""
-        self.rows.append(np.atleast_2d(np.asarray(A, dtype=np.float64)))
-        self.rhs.append(np.atleast_1d(np.asarray(b, dtype=np.float64)))
-
-    def abs_leq(self, a: FloatArray, c: float, bound: float) -> None:
-        """``|c + a . x| <= bound``."""
-        a = np.asarray(a, dtype=np.float64)
-        self.leq(np.vstack([a, -a]), np.array([bound - c, bound + c]))
-
-    def cone(self, t: float, u: FloatArray, U: FloatArray) -> None:
-        self.cones.append((float(t), np.asarray(u, dtype=np.float64), np.atleast_2d(U)))
-
-    def unit(self, i: int) -> FloatArray:
-        e = np.zeros(self.n)
-        e[i] = 1.0
-        return e
-
-    def solve(self, e: FloatArray, J: FloatArray, reg: FloatArray | None = None):
-        """The minimiser x (n,), or None when Clarabel finds none."""
-        import clarabel
-        from scipy import sparse
-
-        n = self.n
-        P = 2.0 * (J.T @ J + (np.diag(reg) if reg is not None else 0.0))
-        q = 2.0 * (J.T @ e)
-        blocks, rhs, cones = [], [], []
-        if self.rows:
-            A = np.vstack(self.rows)
-            blocks.append(A)
-            rhs.append(np.concatenate(self.rhs))
-            cones.append(clarabel.NonnegativeConeT(len(A)))
-        for t, u, U in self.cones:
-            blocks.append(np.vstack([np.zeros((1, n)), -U]))
-            rhs.append(np.concatenate([[t], u]))
-            cones.append(clarabel.SecondOrderConeT(1 + len(u)))
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        solver = clarabel.DefaultSolver(
-            sparse.triu(sparse.csc_matrix(P)).tocsc(), q,
-            sparse.csc_matrix(np.vstack(blocks)), np.concatenate(rhs), cones, settings,
-        )
-        sol = solver.solve()
-        ok = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
-        if sol.status not in ok:
-            return None
-        x = np.asarray(sol.x, dtype=np.float64)
-        return x if np.all(np.isfinite(x)) else None
+def _least_squares(
+    prob: ConicProgram, e: FloatArray, J: FloatArray, reg: FloatArray | None = None
+) -> FloatArray | None:
+    """The minimiser x of ``||e + J x||^2 + sum_i reg_i x_i^2`` under ``prob``'s constraints,
+    or None when Clarabel finds none."""
+    P = 2.0 * (J.T @ J + (np.diag(reg) if reg is not None else 0.0))
+    return prob.solve(P, 2.0 * (J.T @ e))
 
 
 # ============================================================================ the fit
@@ -409,7 +367,7 @@ def _feasible(
 def _step_constraints(
     source: PermanentMagnets,
     cmd: FloatArray,
-    prob: _Conic,
+    prob: ConicProgram,
     pts: FloatArray,
     c3: FloatArray,
     limits: PoseLimits,
@@ -445,11 +403,11 @@ def _step_constraints(
     JB, fa = _field_pose_jacobian(source, cmd, c3)
     bound = limits.max_field_t * (1 - FIELD_MARGIN)
     for j in range(len(c3)):
-        prob.cone(bound, fa.field_t[j], JB[j])
+        prob.soc(bound, fa.field_t[j], JB[j])
     for i in range(M):
         for a in (3 * i, 3 * i + 1):
-            prob.abs_leq(prob.unit(a), 0.0, trust[0])
-        prob.abs_leq(prob.unit(3 * i + 2), 0.0, trust[1])
+            prob.abs_leq(_unit(3 * M, a), 0.0, trust[0])
+        prob.abs_leq(_unit(3 * M, 3 * i + 2), 0.0, trust[1])
         if previous is None:
             continue
         if limits.max_position_change_m is not None:
@@ -457,10 +415,10 @@ def _step_constraints(
             dz = float(cmd[i, 2] - previous[i, 2])
             U = np.zeros((3, 3 * M))
             U[0, 3 * i] = U[1, 3 * i + 1] = 1.0
-            prob.cone(limits.max_position_change_m, np.array([*d0, dz]), U)
+            prob.soc(limits.max_position_change_m, np.array([*d0, dz]), U)
         if limits.max_angle_change_rad is not None:
             yaw = yaw_between(previous[i, 3:], cmd[i, 3:])
-            prob.abs_leq(prob.unit(3 * i + 2), yaw, limits.max_angle_change_rad)
+            prob.abs_leq(_unit(3 * M, 3 * i + 2), yaw, limits.max_angle_change_rad)
     return JB, fa.field_t
 
 
@@ -532,7 +490,7 @@ def _fit_step(
     trust = [0.02, 0.5]
     M = source.n_magnets
     for _ in range(iterations):
-        prob = _Conic(3 * M)
+        prob = ConicProgram(3 * M)
         JB, B = _step_constraints(source, cmd, prob, pts, c3, limits, previous, tuple(trust))
         N = len(c3)
         e = (B[:, :2] - target[None]).ravel() / scale
@@ -551,7 +509,7 @@ def _fit_step(
             e, J = np.concatenate(es), np.vstack(Js)
         # a slight pull to short moves keeps the step well posed where the fit is flat
         reg = np.tile([1e-6 / 0.01**2, 1e-6 / 0.01**2, 0.0], M)
-        x = prob.solve(e, J, reg)
+        x = _least_squares(prob, e, J, reg)
         if x is None:
             trust = [0.5 * trust[0], 0.5 * trust[1]]
             if trust[0] < 1e-6:
@@ -791,13 +749,13 @@ def refine_poses(
             err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
             c3 = np.column_stack([centres, np.zeros(N)])
             previous = proposal[k - 2] if k > 1 else None
-            prob = _Conic(3 * M)
+            prob = ConicProgram(3 * M)
             _step_constraints(
                 source, proposal[k - 1], prob, link_points(p), c3, limits, previous, tuple(trust)
             )
             if k < tentacle.n_segments:  # the next step's pose must stay within reach
                 _next_step_constraints(proposal[k - 1], proposal[k], prob, limits)
-            x = prob.solve(err / tentacle.segment_length, J / tentacle.segment_length)
+            x = _least_squares(prob, err / tentacle.segment_length, J / tentacle.segment_length)
             if x is not None:
                 proposal[k - 1] = _retract_planar(source, proposal[k - 1], x)
         if cut:
@@ -820,7 +778,7 @@ def refine_poses(
 
 
 def _next_step_constraints(
-    cmd: FloatArray, nxt: FloatArray, prob: _Conic, limits: PoseLimits
+    cmd: FloatArray, nxt: FloatArray, prob: ConicProgram, limits: PoseLimits
 ) -> None:
     M = len(cmd)
     for i in range(M):
@@ -829,10 +787,10 @@ def _next_step_constraints(
             dz = float(nxt[i, 2] - cmd[i, 2])
             U = np.zeros((3, 3 * M))
             U[0, 3 * i] = U[1, 3 * i + 1] = -1.0
-            prob.cone(limits.max_position_change_m, np.array([*d0, dz]), U)
+            prob.soc(limits.max_position_change_m, np.array([*d0, dz]), U)
         if limits.max_angle_change_rad is not None:
             yaw = yaw_between(cmd[i, 3:], nxt[i, 3:])
-            prob.abs_leq(-prob.unit(3 * i + 2), yaw, limits.max_angle_change_rad)
+            prob.abs_leq(-_unit(3 * M, 3 * i + 2), yaw, limits.max_angle_change_rad)
 
 
 def _late(deadline: float | None) -> bool:
