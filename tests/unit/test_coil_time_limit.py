@@ -48,17 +48,19 @@ def _assert_shapes_are_the_insertion(problem: DesignProblem, result) -> None:
 
 
 @pytest.fixture(scope="module")
-def two_segments():
-    """A two-segment coil design with a limit it keeps well inside: the large-limit test's
-    subject, and what warms the compiled code for the tiny-limit test (the same kernels; a
-    design of its own three-segment problem cost a whole design more)."""
-    problem = _problem([4.0, -6.0])
+def unlimited():
+    """A three-segment coil design with a limit it keeps well inside: the large-limit test's
+    subject, and the yardstick of the tiny-limit test (a fixed "tiny" limit stops being
+    tiny once the design gets faster: at 1 s this design converged on a quiet machine). A
+    two-segment design first compiles the kernels, so the yardstick is not compile time."""
+    design(_problem([4.0, -6.0]), DesignOptions(starts=1, seed=0, time_limit_s=300.0))
+    problem = _problem([4.0, -6.0, 5.0])
     return problem, design(problem, DesignOptions(starts=1, seed=0, time_limit_s=300.0))
 
 
-def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit(two_segments):
-    problem = _problem([4.0, -6.0, 5.0])
-    limit = 1.0
+def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit(unlimited):
+    problem, whole = unlimited
+    limit = whole.solve_time_s / 3.0  # a third of what the same design takes without a limit
     t0 = time.perf_counter()
     result = design(problem, DesignOptions(starts=1, seed=0, time_limit_s=limit))
     wall = time.perf_counter() - t0
@@ -70,8 +72,8 @@ def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit(
     _assert_shapes_are_the_insertion(problem, result)
 
 
-def test_a_coil_design_with_a_large_time_limit_says_its_real_status(two_segments):
-    problem, result = two_segments
+def test_a_coil_design_with_a_large_time_limit_says_its_real_status(unlimited):
+    problem, result = unlimited
     assert result.solve_time_s < 300.0
     assert result.status is DesignStatus.CONVERGED, result.message
     assert "time limit" not in result.message
