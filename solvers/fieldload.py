@@ -36,10 +36,11 @@ from dataclasses import dataclass, fields
 import numpy as np
 import scipy.linalg as sla
 
+from . import _fieldload_kernels as _k
 from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
 from .chains import PlanarFamily, SpatialFamily
 from .errors import ProblemError
-from .model import Environment, FloatArray, Tentacle, perp
+from .model import Environment, FloatArray, Tentacle
 from .path import ObstacleLike, clearance
 from .result import Shape
 from .sources import FieldAtLinks, PermanentMagnets, Source, Uniform
@@ -70,6 +71,9 @@ __all__ = [
     "spatial_equilibrium",
     "strongest_link_fields",
 ]
+
+
+_DUMMY_H = np.zeros((1, 3, 3, 3))  # the kernels' H argument when no curvature is asked
 
 
 def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
@@ -136,26 +140,31 @@ class PlanarFieldLoad:
         Hs = np.zeros((N, N)) if hessian else None
         U = 0.0
         if len(self.pos):
-            pos, W = self.pos, self.W
-            m, centre = self._moments_centres(theta, d, p)
-            B, G, H = self.sample(centre, curvature=hessian).in_plane()
-            mB = np.sum(m * B, axis=1)
-            U = -float(np.sum(mB))
-            mp = perp(m)
-            dp = perp(d)
-            F = np.einsum("mi,mik->mk", m, G)  # force (M, 2) [N]
-            g[pos] -= np.sum(mp * B, axis=1)  # torque (m x B)_z, with the sign of dE
-            g -= np.sum(W * (F @ dp.T), axis=0)  # the force through the levers
-            if Hs is not None and H is not None:
-                Hs[pos, pos] += mB  # -(d2 m) . B, d2 m / dtheta^2 = -m
-                X = W * np.einsum("mi,mik,nk->mn", mp, G, dp)  # (dm)^T G dc, (M, N)
-                Hs[pos, :] -= X
-                Hs[:, pos] -= X.T
-                C = W[:, :, None] * dp[None]  # dc_j / dtheta_l (M, N, 2)
-                Hm = np.einsum("mi,mikl->mkl", m, H)
-                A = np.einsum("mkl,mnl->mkn", Hm, C).reshape(-1, N)
-                Hs -= np.swapaxes(C, 1, 2).reshape(-1, N).T @ A
-                Hs[np.arange(N), np.arange(N)] += np.sum(W * (F @ d.T), axis=0)  # -F . d2c
+            # one compiled pass (solvers/_fieldload_kernels.py): the NumPy expression of
+            # the same sums cost about a third of a Newton evaluation in overhead
+            d = np.ascontiguousarray(d, dtype=np.float64)
+            m, centre = _k.planar_moments_centres(
+                np.ascontiguousarray(theta, dtype=np.float64),
+                d,
+                np.ascontiguousarray(p, dtype=np.float64),
+                self.chain.h,
+                self.pos,
+                self.body,
+            )
+            fa = self.source.at(self.command, centre, curvature=hessian)
+            Hf = fa.curvature_t_per_m2 if hessian else None
+            U, g, Hk = _k.planar_load(
+                m,
+                d,
+                self.pos,
+                self.W,
+                np.ascontiguousarray(fa.field_t),
+                np.ascontiguousarray(fa.gradient_t_per_m),
+                _DUMMY_H if Hf is None else np.ascontiguousarray(Hf),
+                Hf is not None,
+            )
+            if Hs is not None and Hf is not None:
+                Hs = Hk
         if self.extra is not None:
             Ue, ge, He = self.extra.evaluate(theta, d, p, hessian=hessian)  # type: ignore[attr-defined]
             U += Ue
