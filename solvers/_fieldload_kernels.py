@@ -83,3 +83,124 @@ def planar_load(m, d, pos, W, B, G, H, hessian):  # type: ignore[no-untyped-def]
                 wk = W[j, k]
                 Hs[n, k] -= wk * (r0 * -d[k, 1] + r1 * d[k, 0])
     return U, g, Hs
+
+
+@njit(cache=True)
+def _hat(v):  # type: ignore[no-untyped-def]
+    out = np.zeros((3, 3))
+    out[0, 1], out[0, 2] = -v[2], v[1]
+    out[1, 0], out[1, 2] = v[2], -v[0]
+    out[2, 0], out[2, 1] = -v[1], v[0]
+    return out
+
+
+@njit(cache=True)
+def spatial_load(R, pos, body, W, e, B, G, H, hessian):  # type: ignore[no-untyped-def]
+    """Energy [J], gradient (N, 3) [N m] and Hessian (N, 3, N, 3) [N m/rad] in the link-local
+    rotations delta of ``-sum_j m_j . B(c_j)`` on the 3-D chain (``R_j -> R_j exp([delta_j]x)``,
+    the exact second-order expansion).
+
+    R (N, 3, 3) the link frames, body (M, 3) the body moments of the magnetic links ``pos``,
+    W (M, N) the lever weights, ``e`` the insertion direction (body frame); B (M, 3),
+    G (M, 3, 3), H (M, 3, 3, 3) the source at the centres. Without ``hessian`` (H may then be
+    a dummy) the returned Hessian is a (0, 3, 0, 3) array.
+    """
+    M, N = W.shape
+    g = np.zeros((N, 3))
+    Hs = np.zeros((N, 3, N, 3)) if hessian else np.zeros((0, 3, 0, 3))
+    U = 0.0
+    lever = np.zeros((N, 3))  # sum_j W_ja F_j (world frame)
+    Re = np.zeros((N, 3, 3))  # R_a [e]x: dc/d delta_a = -W R_a [e]x
+    he = _hat(e)
+    for a in range(N):
+        for i in range(3):
+            for k in range(3):
+                Re[a, i, k] = R[a, i, 0] * he[0, k] + R[a, i, 1] * he[1, k] + R[a, i, 2] * he[2, k]
+    m = np.zeros(3)
+    beta = np.zeros(3)
+    F = np.zeros(3)
+    P = np.zeros((3, 3))
+    Hm = np.zeros((3, 3))
+    T = np.zeros((N, 3, 3))
+    for j in range(M):
+        a0 = pos[j]
+        bj = body[j]
+        for i in range(3):
+            m[i] = R[a0, i, 0] * bj[0] + R[a0, i, 1] * bj[1] + R[a0, i, 2] * bj[2]
+        for i in range(3):
+            beta[i] = R[a0, 0, i] * B[j, 0] + R[a0, 1, i] * B[j, 1] + R[a0, 2, i] * B[j, 2]
+            U -= m[i] * B[j, i]
+        for k in range(3):
+            F[k] = m[0] * G[j, 0, k] + m[1] * G[j, 1, k] + m[2] * G[j, 2, k]
+        # the torque: beta x b on the link itself
+        g[a0, 0] += beta[1] * bj[2] - beta[2] * bj[1]
+        g[a0, 1] += beta[2] * bj[0] - beta[0] * bj[2]
+        g[a0, 2] += beta[0] * bj[1] - beta[1] * bj[0]
+        for n in range(a0 + 1):
+            w = W[j, n]
+            for k in range(3):
+                lever[n, k] += w * F[k]
+        if not hessian:
+            continue
+        # -(d2 m) . B: (beta . b) I - sym(b beta^T) on the link's own block
+        bb = beta[0] * bj[0] + beta[1] * bj[1] + beta[2] * bj[2]
+        for i in range(3):
+            Hs[a0, i, a0, i] += bb
+            for k in range(3):
+                Hs[a0, i, a0, k] -= 0.5 * (bj[i] * beta[k] + beta[i] * bj[k])
+        # P = [b]x R^T G and Hm = m_i H_ikl
+        hb = _hat(bj)
+        for i in range(3):
+            for k in range(3):
+                s = 0.0
+                for q in range(3):
+                    rg = (
+                        R[a0, 0, q] * G[j, 0, k]
+                        + R[a0, 1, q] * G[j, 1, k]
+                        + R[a0, 2, q] * G[j, 2, k]
+                    )
+                    s += hb[i, q] * rg
+                P[i, k] = s
+                Hm[i, k] = m[0] * H[j, 0, i, k] + m[1] * H[j, 1, i, k] + m[2] * H[j, 2, i, k]
+        for n in range(a0 + 1):
+            w = W[j, n]
+            # -(dm)^T G dc and its transpose: block (j, n) += W_jn P R_n [e]x
+            for i in range(3):
+                for l in range(3):
+                    x = w * (P[i, 0] * Re[n, 0, l] + P[i, 1] * Re[n, 1, l] + P[i, 2] * Re[n, 2, l])
+                    Hs[a0, i, n, l] += x
+                    Hs[n, l, a0, i] += x
+            # T_n = Hm R_n [e]x
+            for i in range(3):
+                for l in range(3):
+                    T[n, i, l] = (
+                        Hm[i, 0] * Re[n, 0, l] + Hm[i, 1] * Re[n, 1, l] + Hm[i, 2] * Re[n, 2, l]
+                    )
+        # -m_i H_ikl dc_k dc_l: block (a, n) -= W_ja W_jn (R_a [e]x)^T Hm R_n [e]x
+        for a in range(a0 + 1):
+            wa = W[j, a]
+            for n in range(a0 + 1):
+                wan = wa * W[j, n]
+                for i in range(3):
+                    for l in range(3):
+                        Hs[a, i, n, l] -= wan * (
+                            Re[a, 0, i] * T[n, 0, l]
+                            + Re[a, 1, i] * T[n, 1, l]
+                            + Re[a, 2, i] * T[n, 2, l]
+                        )
+    # the force through the levers: u_a = R_a^T sum_j W_ja F_j, gradient u_a x e
+    for a in range(N):
+        u = np.zeros(3)
+        for k in range(3):
+            u[k] = R[a, 0, k] * lever[a, 0] + R[a, 1, k] * lever[a, 1] + R[a, 2, k] * lever[a, 2]
+        g[a, 0] += u[1] * e[2] - u[2] * e[1]
+        g[a, 1] += u[2] * e[0] - u[0] * e[2]
+        g[a, 2] += u[0] * e[1] - u[1] * e[0]
+        if hessian:
+            # -F . d2c: the second-order term of exp([delta_a]x) e in c_j
+            ue = u[0] * e[0] + u[1] * e[1] + u[2] * e[2]
+            for i in range(3):
+                Hs[a, i, a, i] += ue
+                for k in range(3):
+                    Hs[a, i, a, k] -= 0.5 * (u[i] * e[k] + e[i] * u[k])
+    return U, g, Hs

@@ -49,7 +49,6 @@ from .spatial import (
     SpatialEnvironment,
     SpatialEquilibrium,
     descend,
-    hat,
     quaternions,
 )
 
@@ -274,49 +273,28 @@ class SpatialFieldLoad:
         self, R: FloatArray, *, hessian: bool = True
     ) -> tuple[float, FloatArray, FloatArray | None]:
         N = self.chain.n_links
-        g = np.zeros((N, 3))
-        Hs = np.zeros((N, 3, N, 3)) if hessian else None
         if not len(self.pos):
-            return 0.0, g, (None if Hs is None else Hs.reshape(3 * N, 3 * N))
-        pos, W, b, e = self.pos, self.W, self.body, self.chain.e_ins
-        m, centre = self._moments_centres(R)
+            return 0.0, np.zeros((N, 3)), (np.zeros((3 * N, 3 * N)) if hessian else None)
+        R = np.ascontiguousarray(R, dtype=np.float64)
+        _, centre = self._moments_centres(R)
         fa = self.source.at(self.command, centre, curvature=hessian)
-        B, G, H = fa.field_t, fa.gradient_t_per_m, fa.curvature_t_per_m2
-        self.last_scale_t = float(np.max(np.linalg.norm(B, axis=1)))
-        Rm = R[pos]
-        beta = np.einsum("mab,ma->mb", Rm, B)  # R_j^T B(c_j)
-        U = -float(np.sum(m * B))
-        F = np.einsum("mi,mik->mk", m, G)
-        g[pos] += np.cross(beta, b)
-        u = np.einsum("aik,ai->ak", R, W.T @ F)  # R_a^T sum_j W_ja F_j
-        g += np.cross(u, e)
-        if Hs is None or H is None:
-            return U, g, None
-        M = len(pos)
-        eye = np.eye(3)
-        # -(d2 m) . B: (beta . b) I - sym(b beta^T), on the link's own block
-        bb = np.sum(beta * b, axis=1)
-        own = bb[:, None, None] * eye - 0.5 * (
-            np.einsum("ma,mb->mab", b, beta) + np.einsum("ma,mb->mab", beta, b)
+        self.last_scale_t = float(np.max(np.linalg.norm(fa.field_t, axis=1)))
+        Hf = fa.curvature_t_per_m2 if hessian else None
+        # one compiled pass (solvers/_fieldload_kernels.py), as in the plane
+        U, g, Hk = _k.spatial_load(
+            R,
+            self.pos,
+            self.body,
+            self.W,
+            np.ascontiguousarray(self.chain.e_ins, dtype=np.float64),
+            np.ascontiguousarray(fa.field_t),
+            np.ascontiguousarray(fa.gradient_t_per_m),
+            _DUMMY_H if Hf is None else np.ascontiguousarray(Hf),
+            Hf is not None,
         )
-        Hs[pos, :, pos, :] += own
-        # -(dm)^T G dc - transpose: block (j, a) += W_ja [b_j]x R_j^T G_j R_a [e]x
-        Re = R @ hat(e)  # (N, 3, 3): R_a [e]x
-        P = hat(b) @ np.swapaxes(Rm, 1, 2) @ G  # (M, 3, 3)
-        X = W[:, None, :, None] * np.einsum("mik,nkl->minl", P, Re)  # (M, 3, N, 3)
-        Hs[pos] += X
-        Hs[:, :, pos, :] += np.transpose(X, (2, 3, 0, 1))
-        # -m_i H_ikl dc_k dc_l with dc_j / d delta_a = -W_ja R_a [e]x
-        Hm = np.einsum("mi,mikl->mkl", m, H)
-        C = (W[:, None, :, None] * np.swapaxes(Re, 0, 1)[None]).reshape(M, 3, 3 * N)
-        A = np.einsum("mkl,mlA->mkA", Hm, C).reshape(3 * M, 3 * N)
-        Hs -= (C.reshape(3 * M, 3 * N).T @ A).reshape(N, 3, N, 3)
-        # -F . d2c: the second-order term of exp([delta_a]x) e in c_j
-        ue = u @ e
-        quad = 0.5 * (np.einsum("na,b->nab", u, e) + np.einsum("a,nb->nab", e, u))
-        quad -= ue[:, None, None] * eye
-        Hs[np.arange(N), :, np.arange(N), :] -= quad
-        return U, g, Hs.reshape(3 * N, 3 * N)
+        if Hf is None:
+            return U, g, None
+        return U, g, Hk.reshape(3 * N, 3 * N)
 
     def field_at_links(self, R: FloatArray) -> FloatArray:
         """B (N, 3) [T] at every link centre, position order."""
