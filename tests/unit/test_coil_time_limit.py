@@ -58,7 +58,9 @@ def two_segments():
 
 def test_a_coil_design_with_a_tiny_time_limit_stops_near_it_and_says_time_limit(two_segments):
     problem = _problem([4.0, -6.0, 5.0])
-    limit = 1.0
+    # well under the ~0.8 s this design takes warm since the compiled field loads (1.0 s no
+    # longer stopped it)
+    limit = 0.3
     t0 = time.perf_counter()
     result = design(problem, DesignOptions(starts=1, seed=0, time_limit_s=limit))
     wall = time.perf_counter() - t0
