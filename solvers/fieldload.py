@@ -59,6 +59,7 @@ __all__ = [
     "SourcedPlanarFamily",
     "SourcedSpatialFamily",
     "SpatialFieldLoad",
+    "compile_kernels",
     "field_at_centres",
     "initial_command",
     "interpolate_command",
@@ -316,6 +317,28 @@ def field_at_centres(source: Source, command: FloatArray, centres: FloatArray) -
             :, :2
         ]
     return source.at(command, c, curvature=False).field_t
+
+
+def compile_kernels(*, spatial: bool = True) -> None:
+    """Compile the field-load kernels (solvers/_fieldload_kernels.py) through the loads' own
+    evaluate, so the argument types are those of a real call: the first coil or magnet
+    request of a fresh install otherwise pays several seconds for them (later processes
+    load them from numba's disk cache). ``spatial`` as in forward.compile_kernels."""
+    tentacle = Tentacle(n_segments=1)
+    mu = np.array([[0.0, -tentacle.moment_magnitude]])
+    field = np.array([1e-3, 0.0, 0.0])
+    chain = Chain(tentacle, Environment(), tentacle.segment_length)
+    theta = np.zeros(chain.n_links)
+    d, p = chain.kinematics(theta)
+    for hessian in (True, False):
+        PlanarFieldLoad(chain, mu, Uniform(), field).evaluate(theta, d, p, hessian=hessian)
+    if not spatial:
+        return
+    sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
+    load = SpatialFieldLoad(sch, np.column_stack([mu, np.zeros(1)]), Uniform(), field)
+    R = np.tile(np.eye(3), (sch.n_links, 1, 1))
+    for hessian in (True, False):
+        load.evaluate(R, hessian=hessian)
 
 
 # ============================================================================ commands

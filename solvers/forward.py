@@ -820,14 +820,16 @@ def compile_kernels(*, spatial: bool = True) -> None:
     environment = Environment()
     mu = np.array([[0.0, -tentacle.moment_magnitude]])
     simulate(tentacle, environment, mu, np.array([[1e-3, 0.0]]))
-    if not spatial:
-        return
-    simulate(
-        tentacle,
-        SpatialEnvironment(),
-        np.array([[0.0, -tentacle.moment_magnitude, 0.0]]),
-        np.array([[1e-3, 0.0, 5e-4]]),
-    )
+    if spatial:
+        simulate(
+            tentacle,
+            SpatialEnvironment(),
+            np.array([[0.0, -tentacle.moment_magnitude, 0.0]]),
+            np.array([[1e-3, 0.0, 5e-4]]),
+        )
+    from . import fieldload  # (lazy, as in insert) the coil and magnet field loads
+
+    fieldload.compile_kernels(spatial=spatial)
 
 
 __all__ = [
