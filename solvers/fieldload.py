@@ -36,10 +36,11 @@ from dataclasses import dataclass, fields
 import numpy as np
 import scipy.linalg as sla
 
+from . import _fieldload_kernels as _k
 from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
 from .chains import PlanarFamily, SpatialFamily
 from .errors import ProblemError
-from .model import Environment, FloatArray, Tentacle, perp
+from .model import Environment, FloatArray, Tentacle
 from .path import ObstacleLike, clearance
 from .result import Shape
 from .sources import FieldAtLinks, PermanentMagnets, Source, Uniform
@@ -48,7 +49,6 @@ from .spatial import (
     SpatialEnvironment,
     SpatialEquilibrium,
     descend,
-    hat,
     quaternions,
 )
 
@@ -59,6 +59,7 @@ __all__ = [
     "SourcedPlanarFamily",
     "SourcedSpatialFamily",
     "SpatialFieldLoad",
+    "compile_kernels",
     "field_at_centres",
     "initial_command",
     "interpolate_command",
@@ -70,6 +71,9 @@ __all__ = [
     "spatial_equilibrium",
     "strongest_link_fields",
 ]
+
+
+_DUMMY_H = np.zeros((1, 3, 3, 3))  # the kernels' H argument when no curvature is asked
 
 
 def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
@@ -136,26 +140,31 @@ class PlanarFieldLoad:
         Hs = np.zeros((N, N)) if hessian else None
         U = 0.0
         if len(self.pos):
-            pos, W = self.pos, self.W
-            m, centre = self._moments_centres(theta, d, p)
-            B, G, H = self.sample(centre, curvature=hessian).in_plane()
-            mB = np.sum(m * B, axis=1)
-            U = -float(np.sum(mB))
-            mp = perp(m)
-            dp = perp(d)
-            F = np.einsum("mi,mik->mk", m, G)  # force (M, 2) [N]
-            g[pos] -= np.sum(mp * B, axis=1)  # torque (m x B)_z, with the sign of dE
-            g -= np.sum(W * (F @ dp.T), axis=0)  # the force through the levers
-            if Hs is not None and H is not None:
-                Hs[pos, pos] += mB  # -(d2 m) . B, d2 m / dtheta^2 = -m
-                X = W * np.einsum("mi,mik,nk->mn", mp, G, dp)  # (dm)^T G dc, (M, N)
-                Hs[pos, :] -= X
-                Hs[:, pos] -= X.T
-                C = W[:, :, None] * dp[None]  # dc_j / dtheta_l (M, N, 2)
-                Hm = np.einsum("mi,mikl->mkl", m, H)
-                A = np.einsum("mkl,mnl->mkn", Hm, C).reshape(-1, N)
-                Hs -= np.swapaxes(C, 1, 2).reshape(-1, N).T @ A
-                Hs[np.arange(N), np.arange(N)] += np.sum(W * (F @ d.T), axis=0)  # -F . d2c
+            # one compiled pass (solvers/_fieldload_kernels.py): the NumPy expression of
+            # the same sums cost about a third of a Newton evaluation in overhead
+            d = np.ascontiguousarray(d, dtype=np.float64)
+            m, centre = _k.planar_moments_centres(
+                np.ascontiguousarray(theta, dtype=np.float64),
+                d,
+                np.ascontiguousarray(p, dtype=np.float64),
+                self.chain.h,
+                self.pos,
+                self.body,
+            )
+            fa = self.source.at(self.command, centre, curvature=hessian)
+            Hf = fa.curvature_t_per_m2 if hessian else None
+            U, g, Hk = _k.planar_load(
+                m,
+                d,
+                self.pos,
+                self.W,
+                np.ascontiguousarray(fa.field_t),
+                np.ascontiguousarray(fa.gradient_t_per_m),
+                _DUMMY_H if Hf is None else np.ascontiguousarray(Hf),
+                Hf is not None,
+            )
+            if Hs is not None and Hf is not None:
+                Hs = Hk
         if self.extra is not None:
             Ue, ge, He = self.extra.evaluate(theta, d, p, hessian=hessian)  # type: ignore[attr-defined]
             U += Ue
@@ -265,49 +274,28 @@ class SpatialFieldLoad:
         self, R: FloatArray, *, hessian: bool = True
     ) -> tuple[float, FloatArray, FloatArray | None]:
         N = self.chain.n_links
-        g = np.zeros((N, 3))
-        Hs = np.zeros((N, 3, N, 3)) if hessian else None
         if not len(self.pos):
-            return 0.0, g, (None if Hs is None else Hs.reshape(3 * N, 3 * N))
-        pos, W, b, e = self.pos, self.W, self.body, self.chain.e_ins
-        m, centre = self._moments_centres(R)
+            return 0.0, np.zeros((N, 3)), (np.zeros((3 * N, 3 * N)) if hessian else None)
+        R = np.ascontiguousarray(R, dtype=np.float64)
+        _, centre = self._moments_centres(R)
         fa = self.source.at(self.command, centre, curvature=hessian)
-        B, G, H = fa.field_t, fa.gradient_t_per_m, fa.curvature_t_per_m2
-        self.last_scale_t = float(np.max(np.linalg.norm(B, axis=1)))
-        Rm = R[pos]
-        beta = np.einsum("mab,ma->mb", Rm, B)  # R_j^T B(c_j)
-        U = -float(np.sum(m * B))
-        F = np.einsum("mi,mik->mk", m, G)
-        g[pos] += np.cross(beta, b)
-        u = np.einsum("aik,ai->ak", R, W.T @ F)  # R_a^T sum_j W_ja F_j
-        g += np.cross(u, e)
-        if Hs is None or H is None:
-            return U, g, None
-        M = len(pos)
-        eye = np.eye(3)
-        # -(d2 m) . B: (beta . b) I - sym(b beta^T), on the link's own block
-        bb = np.sum(beta * b, axis=1)
-        own = bb[:, None, None] * eye - 0.5 * (
-            np.einsum("ma,mb->mab", b, beta) + np.einsum("ma,mb->mab", beta, b)
+        self.last_scale_t = float(np.max(np.linalg.norm(fa.field_t, axis=1)))
+        Hf = fa.curvature_t_per_m2 if hessian else None
+        # one compiled pass (solvers/_fieldload_kernels.py), as in the plane
+        U, g, Hk = _k.spatial_load(
+            R,
+            self.pos,
+            self.body,
+            self.W,
+            np.ascontiguousarray(self.chain.e_ins, dtype=np.float64),
+            np.ascontiguousarray(fa.field_t),
+            np.ascontiguousarray(fa.gradient_t_per_m),
+            _DUMMY_H if Hf is None else np.ascontiguousarray(Hf),
+            Hf is not None,
         )
-        Hs[pos, :, pos, :] += own
-        # -(dm)^T G dc - transpose: block (j, a) += W_ja [b_j]x R_j^T G_j R_a [e]x
-        Re = R @ hat(e)  # (N, 3, 3): R_a [e]x
-        P = hat(b) @ np.swapaxes(Rm, 1, 2) @ G  # (M, 3, 3)
-        X = W[:, None, :, None] * np.einsum("mik,nkl->minl", P, Re)  # (M, 3, N, 3)
-        Hs[pos] += X
-        Hs[:, :, pos, :] += np.transpose(X, (2, 3, 0, 1))
-        # -m_i H_ikl dc_k dc_l with dc_j / d delta_a = -W_ja R_a [e]x
-        Hm = np.einsum("mi,mikl->mkl", m, H)
-        C = (W[:, None, :, None] * np.swapaxes(Re, 0, 1)[None]).reshape(M, 3, 3 * N)
-        A = np.einsum("mkl,mlA->mkA", Hm, C).reshape(3 * M, 3 * N)
-        Hs -= (C.reshape(3 * M, 3 * N).T @ A).reshape(N, 3, N, 3)
-        # -F . d2c: the second-order term of exp([delta_a]x) e in c_j
-        ue = u @ e
-        quad = 0.5 * (np.einsum("na,b->nab", u, e) + np.einsum("a,nb->nab", e, u))
-        quad -= ue[:, None, None] * eye
-        Hs[np.arange(N), :, np.arange(N), :] -= quad
-        return U, g, Hs.reshape(3 * N, 3 * N)
+        if Hf is None:
+            return U, g, None
+        return U, g, Hk.reshape(3 * N, 3 * N)
 
     def field_at_links(self, R: FloatArray) -> FloatArray:
         """B (N, 3) [T] at every link centre, position order."""
@@ -329,6 +317,28 @@ def field_at_centres(source: Source, command: FloatArray, centres: FloatArray) -
             :, :2
         ]
     return source.at(command, c, curvature=False).field_t
+
+
+def compile_kernels(*, spatial: bool = True) -> None:
+    """Compile the field-load kernels (solvers/_fieldload_kernels.py) through the loads' own
+    evaluate, so the argument types are those of a real call: the first coil or magnet
+    request of a fresh install otherwise pays several seconds for them (later processes
+    load them from numba's disk cache). ``spatial`` as in forward.compile_kernels."""
+    tentacle = Tentacle(n_segments=1)
+    mu = np.array([[0.0, -tentacle.moment_magnitude]])
+    field = np.array([1e-3, 0.0, 0.0])
+    chain = Chain(tentacle, Environment(), tentacle.segment_length)
+    theta = np.zeros(chain.n_links)
+    d, p = chain.kinematics(theta)
+    for hessian in (True, False):
+        PlanarFieldLoad(chain, mu, Uniform(), field).evaluate(theta, d, p, hessian=hessian)
+    if not spatial:
+        return
+    sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
+    load = SpatialFieldLoad(sch, np.column_stack([mu, np.zeros(1)]), Uniform(), field)
+    R = np.tile(np.eye(3), (sch.n_links, 1, 1))
+    for hessian in (True, False):
+        load.evaluate(R, hessian=hessian)
 
 
 # ============================================================================ commands
