@@ -193,6 +193,21 @@ def _spatial_total(chain, R, mu, load):
     return U0 + U1, g0 + g1, H0.full() + H1
 
 
+def _chart_differences(E, n: int, h: float = 1e-5, h2: float = 1e-4):
+    """Central first and second differences of ``E(delta)`` at ``delta = 0`` (n,): the
+    gradient and the Hessian of the exponential chart, independent of any analytic form."""
+    eye = np.eye(n)
+    g_fd = np.array([(E(h * e) - E(-h * e)) / (2 * h) for e in eye])
+    H_fd = np.empty((n, n))
+    for a in range(n):
+        for b in range(a, n):
+            ea, eb = eye[a], eye[b]
+            H_fd[a, b] = H_fd[b, a] = (
+                E(h2 * (ea + eb)) - E(h2 * (ea - eb)) - E(h2 * (eb - ea)) + E(-h2 * (ea + eb))
+            ) / (4 * h2 * h2)
+    return g_fd, H_fd
+
+
 @pytest.mark.parametrize("source,command", SOURCES)
 def test_spatial_load_matches_finite_differences_of_the_chain_energy(source, command):
     rng = np.random.default_rng(7)
@@ -204,23 +219,12 @@ def test_spatial_load_matches_finite_differences_of_the_chain_energy(source, com
     U, g, H = _spatial_total(chain, R, mu, load)
     assert pytest.approx(_spatial_energy(chain, R, mu, source, command), rel=1e-12) == U
     N = chain.n_links
-    I3 = np.eye(3 * N)
 
     def E(delta):
         return _spatial_energy(chain, R @ so3_exp(delta.reshape(N, 3)), mu, source, command)
 
-    h = 1e-5
-    g_fd = np.array([(E(h * e) - E(-h * e)) / (2 * h) for e in I3])
+    g_fd, H_fd = _chart_differences(E, 3 * N)
     np.testing.assert_allclose(g.reshape(-1), g_fd, rtol=0, atol=1e-7 * np.abs(g_fd).max())
-    # the Hessian of the exponential chart at delta = 0: second differences of the energy
-    h2 = 1e-4
-    H_fd = np.empty((3 * N, 3 * N))
-    for a in range(3 * N):
-        for b in range(a, 3 * N):
-            ea, eb = I3[a], I3[b]
-            H_fd[a, b] = H_fd[b, a] = (
-                E(h2 * (ea + eb)) - E(h2 * (ea - eb)) - E(h2 * (eb - ea)) + E(-h2 * (ea + eb))
-            ) / (4 * h2 * h2)
     np.testing.assert_allclose(
         H, H_fd, rtol=0, atol=max(3e-6, FD_TOL[id(source)]) * np.abs(H_fd).max()
     )

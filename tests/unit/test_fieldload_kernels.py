@@ -11,6 +11,7 @@ import pytest
 from test_fieldload import (  # tests/unit/, the same independent link-by-link energies
     FD_TOL,
     SOURCES,
+    _chart_differences,
     _planar_energy,
     _spatial_energy,
     _unit_rows,
@@ -78,7 +79,6 @@ def test_spatial_load_with_a_non_magnetic_segment_matches_finite_differences(sou
     assert H0 is None and U0 == U
     np.testing.assert_array_equal(g0, g)
     N = chain.n_links
-    I3 = np.eye(3 * N)
     elastic = _spatial_energy(chain, R, mu, source, command) - U
 
     def E(delta):  # the field's share: the link-by-link energy less the chain's own terms
@@ -88,17 +88,8 @@ def test_spatial_load_with_a_non_magnetic_segment_matches_finite_differences(sou
         )
 
     assert pytest.approx(chain.evaluate(R, mu, np.zeros(3))[0], rel=1e-12) == elastic
-    h = 1e-5
-    g_fd = np.array([(E(h * e) - E(-h * e)) / (2 * h) for e in I3])
+    g_fd, H_fd = _chart_differences(E, 3 * N)
     np.testing.assert_allclose(g.reshape(-1), g_fd, rtol=0, atol=1e-7 * np.abs(g_fd).max())
-    h2 = 1e-4
-    H_fd = np.empty((3 * N, 3 * N))
-    for a in range(3 * N):
-        for b in range(a, 3 * N):
-            ea, eb = I3[a], I3[b]
-            H_fd[a, b] = H_fd[b, a] = (
-                E(h2 * (ea + eb)) - E(h2 * (ea - eb)) - E(h2 * (eb - ea)) + E(-h2 * (ea + eb))
-            ) / (4 * h2 * h2)
     # the chain's own Hessian is not in H: compare the field's share only
     np.testing.assert_allclose(
         H, H_fd, rtol=0, atol=max(3e-6, FD_TOL[id(source)]) * np.abs(H_fd).max()
