@@ -805,9 +805,19 @@ def equilibrium_sensitivity(
         if not (np.all(np.isfinite(dmu)) and np.all(np.isfinite(dB))):
             return None
         return dmu, dB
+    dG_db, dG_dB, _, _ = chain.load_jacobians(eq.theta, mu, B)
+    return planar_sensitivity(chain, eq, dG_db, dG_dB)
+
+
+def planar_sensitivity(
+    chain: Chain, eq: Equilibrium, dG_db: FloatArray, dG_dB: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """`equilibrium_sensitivity` of a planar chain from its load Jacobians ``dG_db`` (N, 2)
+    and ``dG_dB`` (N, 2) (`Chain.load_jacobians`; a caller that already has them for other
+    derivatives passes them instead of recomputing): (dtheta_dmu (N, n, 2), dtheta_dB
+    (N, 2)), or None where the Hessian solve fails."""
     n = chain.tentacle.n_segments
     N = chain.n_links
-    dG_db, dG_dB, _, _ = chain.load_jacobians(eq.theta, mu, B)
     # d(dU/dtheta_j)/d mu_s = f_j dG_db_j on the segment of link j: only the segments
     # outside have columns
     rhs = np.zeros((N, 2 * n + 2))
@@ -857,6 +867,7 @@ __all__ = [
     "equilibrium_sensitivity",
     "insert",
     "make_shape",
+    "planar_sensitivity",
     "ramp_field",
     "simulate",
     "spatial_chain_at",

@@ -53,6 +53,7 @@ from .forward import (
     equilibrium_sensitivity,
     insert,
     make_shape,
+    planar_sensitivity,
 )
 from .model import Environment, FloatArray, Tentacle, suffix_sum
 from .path import DesiredPath, ObstacleLike, nearest_pairs, obstacle_clearances
@@ -680,7 +681,7 @@ class ReachedShapeResidual:
             N = chain.n_links
             # one load Jacobian for the sensitivity and the curvature's total derivative
             dG_db, dG_dB, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
-            s = _sensitivity(chain, eq, dG_db, dG_dB) if st.margin > 0 else None
+            s = planar_sensitivity(chain, eq, dG_db, dG_dB) if st.margin > 0 else None
             # no implicit derivative at an unstable or singular point: the ratio test then
             # judges steps on the true insertion alone
             dth = np.zeros((N, ctx.p)) if s is None else ctx.scaled_columns(k, s[0], s[1])
@@ -760,27 +761,6 @@ def _centre_weights(N: int) -> FloatArray:
     tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
     tri.flags.writeable = False
     return tri
-
-
-def _sensitivity(
-    chain: Chain, eq: Equilibrium, dG_db: FloatArray, dG_dB: FloatArray
-) -> tuple[FloatArray, FloatArray] | None:
-    """forward.equilibrium_sensitivity of a planar chain from its load Jacobians (the same
-    arithmetic; the caller has them for the curvature's derivative too): (dtheta_dmu (N, n,
-    2), dtheta_dB (N, 2)), or None where the Hessian solve fails."""
-    n = chain.tentacle.n_segments
-    N = chain.n_links
-    rhs = np.zeros((N, 2 * n + 2))
-    cols = 2 * chain.segment
-    f = chain.fraction
-    rows = np.arange(N)
-    rhs[rows, cols] = f * dG_db[:, 0]
-    rhs[rows, cols + 1] = f * dG_db[:, 1]
-    rhs[:, 2 * n :] = dG_dB
-    sol = eq.hessian.solve(-rhs)
-    if sol is None or not np.all(np.isfinite(sol)):
-        return None
-    return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
 def _spatial_corrector(
