@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from scipy.spatial.transform import Rotation
+from small_service import small_client  # tests/contract/, the shared small service
 
 from api_schemas import DesignRequest, DesignResponse
-from service import Settings, convert, create_app
+from service import convert
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028]]
 BODY: dict[str, Any] = {
@@ -33,17 +34,7 @@ BODY: dict[str, Any] = {
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    settings = Settings(
-        db_path=tmp_path_factory.mktemp("coils") / "designs.sqlite3",
-        workers=1,
-        max_queue=4,
-        max_time_limit_s=60.0,
-        max_starts=1,
-        max_iterations=30,
-        max_segments=4,
-        warm_segments=(),
-    )
-    with TestClient(create_app(settings)) as c:
+    with small_client(tmp_path_factory.mktemp("coils"), 60.0) as c:
         yield c
 
 

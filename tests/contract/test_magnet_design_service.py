@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from scipy.spatial.transform import Rotation
+from small_service import small_client  # tests/contract/, the shared small service
 
 from api_schemas import DesignResponse, SimulationResponse
-from service import Settings, create_app
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028]]
 CHANGE = {"position_m": 0.02, "angle_rad": 0.5}
@@ -35,17 +35,7 @@ BODY: dict[str, Any] = {
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    settings = Settings(
-        db_path=tmp_path_factory.mktemp("magnets") / "designs.sqlite3",
-        workers=1,
-        max_queue=4,
-        max_time_limit_s=120.0,
-        max_starts=1,
-        max_iterations=30,
-        max_segments=4,
-        warm_segments=(),
-    )
-    with TestClient(create_app(settings)) as c:
+    with small_client(tmp_path_factory.mktemp("magnets"), 120.0) as c:
         yield c
 
 

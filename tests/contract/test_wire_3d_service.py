@@ -10,26 +10,16 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from small_service import small_client  # tests/contract/, the shared small service
 
 from api_schemas import DesignResponse, Problem, SimulationResponse
-from service import Settings, create_app
 
 LINK_M = 0.007  # [m] default segment 14 mm at the default 2 links per segment
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    settings = Settings(
-        db_path=tmp_path_factory.mktemp("wire3d") / "designs.sqlite3",
-        workers=1,
-        max_queue=4,
-        max_time_limit_s=60.0,
-        max_starts=1,
-        max_iterations=30,
-        max_segments=4,
-        warm_segments=(),
-    )
-    with TestClient(create_app(settings)) as c:
+    with small_client(tmp_path_factory.mktemp("wire3d"), 60.0) as c:
         yield c
 
 
