@@ -50,6 +50,7 @@ __all__ = [
     "design_for_source",
     "design_with_source",
     "fit_fields",
+    "refuse_rod_refinement",
 ]
 
 
@@ -430,7 +431,7 @@ def design_with_source(
     inner = _replace(p, source=None, max_pose_change=None)
     if src is None or isinstance(src, Uniform):
         return design(inner, options, progress=progress), None
-    check_source_design(p, options, src)
+    check_source_design(options, src)
     assert isinstance(src, Coils)
 
     result = uniform_first(inner, options, progress)
@@ -534,21 +535,27 @@ def source_design_result(
     return out
 
 
-def check_source_design(problem: object, options: object, source: object) -> None:  # noqa: ARG001  (the problem's dimension no longer matters; kept for the dispatch's callers)
+def refuse_rod_refinement(options: object, what: str) -> None:
+    """Raise ProblemError at solver.refine_on_rod when it is asked of a design over commands
+    (``what``: "coil", "pose"): the rod's shapes would not be that design's, which runs on the
+    request's own chain."""
+    if getattr(options, "refine_on_rod", False):
+        raise ProblemError(
+            "solver.refine_on_rod is not available with a field source other than the uniform "
+            f"field in this version (the {what} design runs on the request's own chain)",
+            ("solver", "refine_on_rod"),
+        )
+
+
+def check_source_design(options: object, source: object) -> None:
     """Raise ProblemError for a design over coil currents that is not available yet (magnet
-    poses are solvers/poses.py's): a source other than coils, refine_on_rod (the rod's
-    shapes would not be the coil design's)."""
+    poses are solvers/poses.py's): a source other than coils, refine_on_rod."""
     if not isinstance(source, Coils):
         raise ProblemError(
             f"design over commands takes coils, not {type(source).__name__}",
             ("actuation", "source"),
         )
-    if getattr(options, "refine_on_rod", False):
-        raise ProblemError(
-            "solver.refine_on_rod is not available with a field source other than the uniform "
-            "field in this version (the coil design runs on the request's own chain)",
-            ("solver", "refine_on_rod"),
-        )
+    refuse_rod_refinement(options, "coil")
 
 
 def design_for_source(problem: object, options: object | None, progress: object | None):

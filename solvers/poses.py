@@ -969,12 +969,9 @@ def check_pose_design(problem: object, options: object) -> None:
             "designs planar requests only in this version",
             ("actuation", "source"),
         )
-    if getattr(options, "refine_on_rod", False):
-        raise ProblemError(
-            "solver.refine_on_rod is not available with a field source other than the uniform "
-            "field in this version (the pose design runs on the request's own chain)",
-            ("solver", "refine_on_rod"),
-        )
+    from .commands import refuse_rod_refinement
+
+    refuse_rod_refinement(options, "pose")
 
 
 def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None):
