@@ -106,6 +106,17 @@ VERIFY_EVERY = 4
 # (8-16 links); at n = 16 (32 links) shapes 0.004-0.02 mm closer but up to 1.5x the time; at
 # n = 32 (64 links) 0.03-0.4 mm further in 2 of 3 paths and 10 % slower
 FULL_SPACE_MAX_LINKS = 16
+# how many torque-phase results the reached-shape phase polishes when the request leaves it
+# open (DesignOptions.reached_shape_starts = None). Measured on benchmarks/designs.py's 24
+# paths of n = 4, 6, 8 (default designs, against the full-space IPOPT's best of 4): with 2
+# the design was more than 0.01 mm worse than that IPOPT on 2 / 1 / 1 of 8 paths, with 3 on
+# 0 / 1 / 0, with all 4 on none (8 designs 0.015-0.09 mm closer, none further), for 1.3 /
+# 1.4 / 1.6 times the CPU (the dominated-run stop cuts the hopeless ones after 6
+# iterations). Which start's basin is the best one is not predictable from the torque phase:
+# the winners ranked 3rd or 4th by promise on 7 of the 24 paths. The nested method (long
+# tentacles, 3-D) keeps 2: there a reached-shape run costs an insertion per step
+FULL_SPACE_REACHED_STARTS = 4
+NESTED_REACHED_STARTS = 2
 ProgressCallback = Callable[[float], None]
 
 _STATUS = {
@@ -606,6 +617,9 @@ def design(
     ctx = coarse.ctx
     n = ctx.n
     mode = problem.magnetization_mode
+    polish_count = options.reached_shape_starts
+    if polish_count is None:
+        polish_count = FULL_SPACE_REACHED_STARTS if job.full_space else NESTED_REACHED_STARTS
     axial = axial_magnetization(problem.tentacle, problem.environment)
     fixed_all = np.zeros(n)
     q_d = [ctx.desired.at_step(k, 1 if coarse is not job else L) for k in range(1, n + 1)]
@@ -669,7 +683,7 @@ def design(
     # none once one of them reaches the desired shapes
     runs.sort(key=lambda r: r.promise)
     ranked = [r.promise for r in runs]  # as ranked for it (solvers/starts.py ranks by it)
-    for i in range(min(options.reached_shape_starts, len(runs))):
+    for i in range(min(polish_count, len(runs))):
         if any(r.exact for r in runs) or job.out_of_time():
             break
         if lifted is not None and dominated(runs[i].promise, lifted):
@@ -680,7 +694,7 @@ def design(
         if runs[i].radius is not None:
             job.radius = runs[i].radius
         runs[i] = job.polished(runs[i], job.polish)
-        report(0.55 + 0.3 * (i + 1) / max(1, options.reached_shape_starts))
+        report(0.55 + 0.3 * (i + 1) / max(1, polish_count))
         runs[i + 1 :] = sorted(runs[i + 1 :], key=lambda r: r.promise)
 
     if lifted is not None:
@@ -692,7 +706,7 @@ def design(
         from .starts import relaxation_candidate
 
         extra = relaxation_candidate(coarse, job, [*runs, *variants], options.starts + 1, free,
-                                     ranked, options.reached_shape_starts)
+                                     ranked, polish_count)
         if extra is not None:
             runs.append(extra)
 
@@ -702,7 +716,7 @@ def design(
     if near is not None and not job.out_of_time():
         i = runs.index(near)
         runs[i] = job.rescue(near)
-    for i in sorted(range(len(runs)), key=lambda i: runs[i].key)[: options.reached_shape_starts]:
+    for i in sorted(range(len(runs)), key=lambda i: runs[i].key)[:polish_count]:
         if lifted is not None and runs[i] is not lifted and dominated(runs[i].key, lifted):
             continue
         if runs[i].rms > job.ctx.tentacle.radius and not job.out_of_time():

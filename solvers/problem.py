@@ -286,7 +286,9 @@ class DesignOptions:
     stability_margin: required margin of every desired and reached shape (chain.py);
     stability_rank: size of the per-step stability LMI (None: automatic);
     reached_shape_phase: optimise the shapes actually reached after the torque phase;
-    reached_shape_starts: how many of the best torque-phase results get that phase;
+    reached_shape_starts: how many of the best torque-phase results get that phase; None:
+        automatic (design.FULL_SPACE_REACHED_STARTS where that phase runs in the full space,
+        design.NESTED_REACHED_STARTS where it is nested);
     cascade: on a chain of several links per segment, run the torque phase's starts on one
         link per segment (same stiffness rule) and move the candidates to the problem's own
         resolution for judging and the reached-shape phase (a warm start of the fine model);
@@ -308,7 +310,7 @@ class DesignOptions:
     stability_margin: float = 0.05
     stability_rank: int | None = None
     reached_shape_phase: bool = True
-    reached_shape_starts: int = 2
+    reached_shape_starts: int | None = None
     cascade: bool = False
     refine_on_rod: bool = False
     full_space: bool | None = None
