@@ -177,3 +177,34 @@ def test_where_the_insertion_lands_elsewhere_the_nested_method_continues(monkeyp
     again = simulate(problem.tentacle, problem.environment, res.magnetization, res.fields)
     for a, b in zip(res.shapes, again, strict=True):
         np.testing.assert_allclose(a.points, b.points, atol=1e-9)
+
+
+def _polished_starts(res) -> set[int]:
+    """The request's starts (1..starts) that went through the reached-shape phase."""
+    return {h.start for h in res.history
+            if h.phase.startswith("reached_shape") and 1 <= h.start <= 4}
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_the_full_space_phase_polishes_every_start_and_the_nested_two(seed: int) -> None:
+    """With reached_shape_starts left open, every one of the 4 starts is polished where the
+    reached-shape phase runs in the full space (the better basin is often the 3rd or 4th by
+    promise), 2 where it is nested; an explicit count is obeyed. Polishing more starts only
+    adds candidates: the design is never worse by (admissibility, RMS) than with 2."""
+    problem = _path_problem(5, seed)
+    auto = design(problem, DesignOptions(starts=4, full_space=True))
+    two = design(problem, DesignOptions(starts=4, full_space=True, reached_shape_starts=2))
+    nested = design(problem, DesignOptions(starts=4, full_space=False))
+    assert DesignOptions().reached_shape_starts is None
+    assert len(_polished_starts(auto)) == 4
+    assert len(_polished_starts(two)) == 2
+    assert len(_polished_starts(nested)) == 2
+    assert _polished_starts(two) < _polished_starts(auto)
+
+    def key(res):
+        return (sum(not (s.stable and not s.snap_through) for s in res.shapes),
+                res.metrics.shape_rms)
+
+    assert key(auto)[0] <= key(two)[0]
+    if key(auto)[0] == key(two)[0]:
+        assert key(auto)[1] <= key(two)[1] + 1e-12
