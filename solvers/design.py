@@ -110,7 +110,7 @@ FULL_SPACE_MAX_LINKS = 16
 # open (DesignOptions.reached_shape_starts = None). Measured on benchmarks/designs.py's 24
 # paths of n = 4, 6, 8 (default designs, against the full-space IPOPT's best of 4): with 2
 # the design was more than 0.01 mm worse than that IPOPT on 2 / 1 / 1 of 8 paths, with 3 on
-# 0 / 1 / 0, with all 4 on none (8 designs 0.015-0.09 mm closer, none further), for 1.3 /
+# 0 / 1 / 0, with all 4 on none (7 designs 0.015-0.09 mm closer, none further), for 1.3 /
 # 1.4 / 1.6 times the CPU (the dominated-run stop cuts the hopeless ones after 6
 # iterations). Which start's basin is the best one is not predictable from the torque phase:
 # the winners ranked 3rd or 4th by promise on 7 of the 24 paths. The nested method (long
