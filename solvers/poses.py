@@ -50,7 +50,7 @@ from . import _fields
 from ._conic import ConicProgram
 from .chain import Chain, suffix_sum
 from .errors import ProblemError
-from .fieldload import PlanarFieldLoad, _lever_weights
+from .fieldload import PlanarFieldLoad, SpatialFieldLoad, _lever_weights
 from .model import Environment, FloatArray, Tentacle, perp
 from .path import DesiredPath
 from .sources import BoxLimit, FieldAtLinks, PermanentMagnets
@@ -74,6 +74,8 @@ LINK_SAMPLES = 5  # points along each link (ends included) where the clearance i
 FIELD_MARGIN = 1e-3  # [-] the linearised field cones aim this share below max_field_t
 CLEARANCE_MARGIN_M = 2e-4  # [m] the linearised clearance aims this far beyond its minimum
 PLANAR_DOF = (0, 1, 5)  # (dx, dy, wz) within a magnet's tangent step
+SPATIAL_DOF = (0, 1, 2, 3, 4, 5)  # the whole step (dx, dy, dz, wx, wy, wz) in 3-D
+ANGLE_MARGIN = 1e-2  # [-] the linearised 3-D turn limit aims this share below its bound
 _MAGNETS_TAG = PermanentMagnets.__new__(PermanentMagnets)  # interpolate_command's pose rule
 
 
@@ -95,34 +97,55 @@ class PoseLimits:
 
 # ============================================================================ geometry
 def link_points(points: FloatArray, samples: int = LINK_SAMPLES) -> FloatArray:
-    """Points (samples per link, 3) [m] along every link of a planar shape's joints (N+1, 2),
-    in z = 0: where the clearance to the magnets is measured."""
+    """Points (samples per link, 3) [m] along every link of a shape's joints (N+1, dim) (a
+    planar shape lies in z = 0): where the clearance to the magnets is measured."""
     p = np.asarray(points, dtype=np.float64)
     s = np.linspace(0.0, 1.0, samples)
     pts = (p[:-1, None, :] * (1 - s)[None, :, None] + p[1:, None, :] * s[None, :, None]).reshape(
-        -1, 2
+        -1, p.shape[1]
     )
-    return np.column_stack([pts, np.zeros(len(pts))])
+    return _as3(pts)
+
+
+def _as3(points: FloatArray) -> FloatArray:
+    """Points (N, 3) [m]: planar points (N, 2) put in z = 0, 3-D points unchanged."""
+    p = np.asarray(points, dtype=np.float64)
+    return p if p.shape[1] == 3 else np.column_stack([p, np.zeros(len(p))])
 
 
 def clearance_m(
-    source: PermanentMagnets, command: FloatArray, points3: FloatArray, radius_m: float
+    source: PermanentMagnets,
+    command: FloatArray,
+    points3: FloatArray,
+    radius_m: float,
+    dim: int = 2,
 ) -> tuple[FloatArray, FloatArray]:
     """Per magnet, the least distance [m] from its surface to the tentacle's surface over the
-    points (M,), and its derivative in the planar step (M, 3 M) (at the nearest point)."""
+    points (M,), and its derivative in the design step (M, 3 M planar, 6 M in 3-D) (at the
+    nearest point)."""
     d, J = source.surface_distance(command, points3)
     near = np.argmin(d, axis=1)
     M = source.n_magnets
-    return d[np.arange(M), near] - radius_m, J[np.arange(M), near][:, _planar_index(M)]
+    return d[np.arange(M), near] - radius_m, J[np.arange(M), near][:, _dof_index(M, dim)]
+
+
+def _dof(dim: int) -> tuple[int, ...]:
+    """Which entries of a magnet's tangent step (dx, dy, dz, wx, wy, wz) a design moves: in the
+    plane (dx, dy, wz), in 3-D all six."""
+    return PLANAR_DOF if dim == 2 else SPATIAL_DOF
+
+
+def _dof_index(M: int, dim: int = 2) -> np.ndarray:
+    return np.array([6 * k + i for k in range(M) for i in _dof(dim)])
 
 
 def _planar_index(M: int) -> np.ndarray:
-    return np.array([6 * k + i for k in range(M) for i in PLANAR_DOF])
+    return _dof_index(M, 2)
 
 
-def _full_step(M: int, x: FloatArray) -> FloatArray:
+def _full_step(M: int, x: FloatArray, dim: int = 2) -> FloatArray:
     delta = np.zeros(6 * M)
-    delta[_planar_index(M)] = x
+    delta[_dof_index(M, dim)] = x
     return delta
 
 
@@ -232,6 +255,38 @@ def _yaw_quat(yaw: float) -> FloatArray:
     )
 
 
+def _axis_quat(u: FloatArray) -> FloatArray:
+    """An orientation whose magnet axis (local z) points along the unit vector u: an axis in
+    the plane z = 0 gets `_yaw_quat`'s (the planar designs' own), any other the shortest
+    rotation from world z."""
+    u = np.asarray(u, dtype=np.float64) / np.linalg.norm(u)
+    if abs(u[2]) < 1e-12:
+        return _yaw_quat(math.atan2(u[1], u[0]))
+    axis = np.cross([0.0, 0.0, 1.0], u)
+    s = np.linalg.norm(axis)
+    angle = math.atan2(s, u[2])
+    if s < 1e-12:  # along -z: half a turn about x
+        return np.array([0.0, 1.0, 0.0, 0.0])
+    return np.array([math.cos(angle / 2), *(math.sin(angle / 2) * axis / s)])
+
+
+def _start_orientations(dim: int, n_yaw: int) -> list[FloatArray]:
+    """Orientations a first step's placements try: ``n_yaw`` yaws in the plane (the planar
+    grid), and in 3-D also the axis along +-z and at +-45 deg elevation at four azimuths, so
+    that a 3-D design starts from the planar placements as well as from ones out of the
+    plane."""
+    yaws = np.linspace(0.0, 2 * math.pi, n_yaw, endpoint=False)
+    out = [_yaw_quat(y) for y in yaws]
+    if dim == 3:
+        r = math.sqrt(0.5)
+        axes = [np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])]
+        for a in np.linspace(0.0, 2 * math.pi, 4, endpoint=False):
+            for z in (r, -r):
+                axes.append(np.array([r * math.cos(a), r * math.sin(a), z]))
+        out += [_axis_quat(u) for u in axes]
+    return out
+
+
 def planar_start(
     source: PermanentMagnets,
     centres: FloatArray,
@@ -243,14 +298,18 @@ def planar_start(
 ) -> FloatArray:
     """Poses (M, 7) for a first step: each magnet at the height z = 0 (or its box's nearest
     height), level with the desired shape's mid-point in y, at one of three distances in its
-    box; its axis in the plane at one of ``n_yaw`` yaws. The placement (over all distance
-    levels and yaw combinations) whose field at ``centres`` (N, 2) is closest to ``target``
-    (2,) [T] in least squares and which keeps the clearance and the field limit is returned
-    (the closest of all when none keeps them)."""
+    box; its axis in the plane at one of ``n_yaw`` yaws (in 3-D, also out of the plane:
+    `_start_axes`). The placement (over all distance levels and axis combinations) whose
+    field at ``centres`` (N, dim) is closest to ``target`` (dim,) [T] in least squares and
+    which keeps the clearance and the field limit is returned (the closest of all when none
+    keeps them). A 3-D request puts its magnets level with the path's mid-point in z."""
     M = source.n_magnets
-    c3 = np.column_stack([centres, np.zeros(len(centres))])
+    dim = np.asarray(centres).shape[1]
+    c3 = _as3(centres)
     pts = link_points(shape_points)
-    mid = np.mean(centres, axis=0)
+    mid = np.mean(c3, axis=0)
+    if dim == 2:
+        mid[2] = 0.0
     base = []
     for i, m in enumerate(source.magnets):
         if m.workspace_min_m is not None:
@@ -259,19 +318,21 @@ def planar_start(
         # no box: 60-300 mm from the path's mid-point, alternately either side along x
         side = 1.0 if i % 2 == 0 else -1.0
         a, b = mid[0] + side * 0.06, mid[0] + side * 0.3
-        base.append((np.array([min(a, b), mid[1] - 0.1, -0.1]),
-                     np.array([max(a, b), mid[1] + 0.1, 0.1])))
+        base.append((np.array([min(a, b), mid[1] - 0.1, mid[2] - 0.1]),
+                     np.array([max(a, b), mid[1] + 0.1, mid[2] + 0.1])))
     if M > 2:
         n_yaw = min(n_yaw, 6)  # the grid grows as n_yaw^M
     levels = (0.0, 0.35, 1.0)  # the share of the way from the nearest face to the farthest
-    yaws = np.linspace(0.0, 2 * math.pi, n_yaw, endpoint=False)
+    # more than two magnets: the in-plane grid only (the grid grows as its size^M)
+    quats = _start_orientations(dim if M <= 2 else 2, n_yaw)
+    n_ax = len(quats)
     bound = np.array([m.min_distance_m for m in source.magnets])
     best = (math.inf, None)
     best_any = (math.inf, None)
     for level in levels:
         pos = []
         for lo, hi in base:
-            p = np.clip(np.array([mid[0], mid[1], 0.0]), lo, hi)
+            p = np.clip(mid, lo, hi)
             # along x: from the face nearest the tentacle towards the far one
             near_x = lo[0] if abs(lo[0] - mid[0]) < abs(hi[0] - mid[0]) else hi[0]
             far_x = hi[0] if near_x == lo[0] else lo[0]
@@ -282,21 +343,19 @@ def planar_start(
             [
                 _b_only(
                     PermanentMagnets([source.magnets[i]]),
-                    np.concatenate([pos[i], _yaw_quat(y)])[None],
+                    np.concatenate([pos[i], q])[None],
                     c3,
                 )
-                for y in yaws
+                for q in quats
             ]
             for i in range(M)
         ]
-        for combo in np.ndindex(*(n_yaw,) * M):
+        for combo in np.ndindex(*(n_ax,) * M):
             B = sum(single[i][combo[i]] for i in range(M))
-            cost = float(np.sum((B[:, :2] - target[None]) ** 2))
+            cost = float(np.sum((B[:, :dim] - target[None]) ** 2))
             if cost >= best_any[0] and cost >= best[0]:
                 continue
-            cmd = np.array(
-                [np.concatenate([pos[i], _yaw_quat(yaws[combo[i]])]) for i in range(M)]
-            )
+            cmd = np.array([np.concatenate([pos[i], quats[combo[i]]]) for i in range(M)])
             if cost < best_any[0]:
                 best_any = (cost, cmd)
             if cost >= best[0]:
@@ -341,12 +400,13 @@ def _fit_objective(
     and field) the weighted misfit at `RAMP_SHARES` of the ramp from the previous poses,
     against the uniform design's linear ramp: poses whose ramp makes a very different field
     on the way (a jump, a half turn the wrong way) send the tentacle onto another branch."""
+    dim = len(target)  # the plane compares (Bx, By), 3-D all three
     B = _b_only(source, cmd, c3)
-    out = float(np.sum(((B[:, :2] - target[None]) / scale) ** 2))
+    out = float(np.sum(((B[:, :dim] - target[None]) / scale) ** 2))
     if ramp is not None:
         for _, mid, want in _ramp_targets(ramp[0], cmd, ramp[1], target):
             Bm = _b_only(source, mid, c3)
-            out += RAMP_WEIGHT * float(np.sum(((Bm[:, :2] - want[None]) / scale) ** 2))
+            out += RAMP_WEIGHT * float(np.sum(((Bm[:, :dim] - want[None]) / scale) ** 2))
     return out
 
 
@@ -373,11 +433,13 @@ def _step_constraints(
     limits: PoseLimits,
     previous: FloatArray | None,
     trust: tuple[float, float],
+    dim: int = 2,
 ) -> tuple[FloatArray, FloatArray]:
-    """Add the convex constraints on the planar step x (3 M) about cmd to ``prob``; returns
-    the pose Jacobian of B at c3 in x (N, 3, 3 M) and B (N, 3) [T]."""
+    """Add the convex constraints on the step x (3 M planar, 6 M in 3-D: `_dof`) about cmd to
+    ``prob``; returns the pose Jacobian of B at c3 in x (N, 3, 3 M | 6 M) and B (N, 3) [T]."""
     M = source.n_magnets
-    idx = _planar_index(M)
+    idx = _dof_index(M, dim)
+    nx = len(idx)
     rows, lower, upper = [], [], []
     for lim in source.limits(cmd):
         if isinstance(lim, BoxLimit):
@@ -389,7 +451,7 @@ def _step_constraints(
                     lower.append(lim.lower[row])
                     upper.append(lim.upper[row])
     if rows:
-        E = np.eye(3 * M)[rows]
+        E = np.eye(nx)[rows]
         prob.leq(E, np.array(upper))
         prob.leq(-E, -np.array(lower))
     gap, _ = clearance_m(source, cmd, pts, limits.radius_m)
@@ -400,10 +462,13 @@ def _step_constraints(
         A = J_all[i][close][:, idx]
         # d - radius + A x >= min_distance + margin
         prob.leq(-A, d_all[i][close] - limits.radius_m - m.min_distance_m - CLEARANCE_MARGIN_M)
-    JB, fa = _field_pose_jacobian(source, cmd, c3)
+    JB, fa = _field_pose_jacobian(source, cmd, c3, dim)
     bound = limits.max_field_t * (1 - FIELD_MARGIN)
     for j in range(len(c3)):
         prob.soc(bound, fa.field_t[j], JB[j])
+    if dim == 3:
+        _spatial_step_rows(cmd, prob, limits, previous, trust)
+        return JB, fa.field_t
     for i in range(M):
         for a in (3 * i, 3 * i + 1):
             prob.abs_leq(_unit(3 * M, a), 0.0, trust[0])
@@ -423,14 +488,29 @@ def _step_constraints(
 
 
 def _field_pose_jacobian(
-    source: PermanentMagnets, cmd: FloatArray, c3: FloatArray
+    source: PermanentMagnets, cmd: FloatArray, c3: FloatArray, dim: int = 2
 ) -> tuple[FloatArray, FieldAtLinks]:
-    """dB/dx (N, 3, 3 M) in the planar step and the field itself, from B and G alone: the
-    source's pose Jacobian ``dB = -G dx + w x B - G (w x r)`` needs no curvature, and the fit
-    needs no dG (sources.PermanentMagnets.command_jacobian has both)."""
+    """dB/dx (N, 3, 3 M) in the planar step (dim 3: (N, 3, 6 M) in the whole step) and the
+    field itself, from B and G alone: the source's pose Jacobian
+    ``dB = -G dx + w x B - G (w x r)`` needs no curvature, and the fit needs no dG
+    (sources.PermanentMagnets.command_jacobian has both)."""
     poses = source._poses(cmd)
     B, G, _ = source._per_magnet(poses, c3, False)
     M = source.n_magnets
+    if dim == 3:
+        JB = np.zeros((len(c3), 3, 6 * M))
+        for k in range(M):
+            r = c3 - poses[k, :3]
+            JB[:, :, 6 * k : 6 * k + 3] = -G[k]
+            for a in range(3):  # w = e_a: w x B - G (w x r)
+                e = np.zeros(3)
+                e[a] = 1.0
+                JB[:, :, 6 * k + 3 + a] = np.cross(e, B[k]) - np.einsum(
+                    "nij,nj->ni", G[k], np.cross(e, r)
+                )
+        fa = FieldAtLinks(field_t=B.sum(axis=0), gradient_t_per_m=G.sum(axis=0),
+                          curvature_t_per_m2=None)
+        return JB, fa
     JB = np.zeros((len(c3), 3, 3 * M))
     for k in range(M):
         r = c3 - poses[k, :3]
@@ -460,8 +540,52 @@ def _within_steps(cmd: FloatArray, previous: FloatArray | None, limits: PoseLimi
     return True
 
 
-def _retract_planar(source: PermanentMagnets, cmd: FloatArray, x: FloatArray) -> FloatArray:
-    return source.retract(cmd, _full_step(source.n_magnets, x))
+def _retract_planar(
+    source: PermanentMagnets, cmd: FloatArray, x: FloatArray, dim: int = 2
+) -> FloatArray:
+    return source.retract(cmd, _full_step(source.n_magnets, x, dim))
+
+
+def _relative_rotvec(q0: FloatArray, q1: FloatArray) -> FloatArray:
+    """The world-frame rotation vector r [rad] of R1 R0^T (exp([r]x) R0 = R1), |r| <= pi."""
+    from .spatial import so3_log
+
+    R = _fields.quat_to_matrix(np.asarray(q1)) @ _fields.quat_to_matrix(np.asarray(q0)).T
+    return so3_log(R[None])[0]
+
+
+def _spatial_step_rows(
+    cmd: FloatArray,
+    prob: ConicProgram,
+    limits: PoseLimits,
+    previous: FloatArray | None,
+    trust: tuple[float, float],
+) -> None:
+    """The trust region and the step-to-step limits on the 3-D step x (6 M: per magnet dx
+    [m], then the world rotation vector w [rad], R <- exp([w]x) R): the move from the
+    previous poses is a cone (exact); the turn ``|log(exp([w]x) R R_prev^T)|`` is linearised
+    as ``|r + J_l(r)^-1 w|`` (r the turn so far, J_l the left Jacobian of SO(3)) and aimed
+    ANGLE_MARGIN below the bound; the caller re-checks the exact turn."""
+    from .spatial import right_jacobian_inverse
+
+    M = len(cmd)
+    n = 6 * M
+    for i in range(M):
+        for a in range(3):
+            prob.abs_leq(_unit(n, 6 * i + a), 0.0, trust[0])
+            prob.abs_leq(_unit(n, 6 * i + 3 + a), 0.0, trust[1])
+        if previous is None:
+            continue
+        if limits.max_position_change_m is not None:
+            U = np.zeros((3, n))
+            U[:, 6 * i : 6 * i + 3] = np.eye(3)
+            prob.soc(limits.max_position_change_m, cmd[i, :3] - previous[i, :3], U)
+        if limits.max_angle_change_rad is not None:
+            r = _relative_rotvec(previous[i, 3:], cmd[i, 3:])
+            U = np.zeros((3, n))
+            # J_l(r)^-1 = J_r(-r)^-1
+            U[:, 6 * i + 3 : 6 * i + 6] = right_jacobian_inverse(-r[None])[0]
+            prob.soc(limits.max_angle_change_rad * (1 - ANGLE_MARGIN), r, U)
 
 
 def _fit_step(
@@ -477,8 +601,10 @@ def _fit_step(
     prev_target: FloatArray | None = None,
 ) -> tuple[FloatArray, float]:
     """Gauss-Newton with a trust region for one step's field fit (see the module);
-    ``prev_target`` (2,) [T]: the previous step's field, for the ramp terms (`_fit_objective`)."""
-    c3 = np.column_stack([centres, np.zeros(len(centres))])
+    ``prev_target`` (dim,) [T]: the previous step's field, for the ramp terms
+    (`_fit_objective`). The dimension is the centres' (N, 2 | 3)."""
+    dim = np.asarray(centres).shape[1]
+    c3 = _as3(centres)
     pts = link_points(shape_points)
     scale = limits.max_field_t
     cmd = np.asarray(start, dtype=np.float64).copy()
@@ -489,33 +615,39 @@ def _fit_step(
     feasible = _feasible(source, cmd, pts, c3, limits) and _within_steps(cmd, previous, limits)
     trust = [0.02, 0.5]
     M = source.n_magnets
+    nx = len(_dof(dim)) * M
     for _ in range(iterations):
-        prob = ConicProgram(3 * M)
-        JB, B = _step_constraints(source, cmd, prob, pts, c3, limits, previous, tuple(trust))
+        prob = ConicProgram(nx)
+        JB, B = _step_constraints(source, cmd, prob, pts, c3, limits, previous, tuple(trust),
+                                  dim)
         N = len(c3)
-        e = (B[:, :2] - target[None]).ravel() / scale
-        J = JB[:, :2].reshape(2 * N, 3 * M) / scale
+        e = (B[:, :dim] - target[None]).ravel() / scale
+        J = JB[:, :dim].reshape(dim * N, nx) / scale
         if ramp is not None:
             es, Js = [e], [J]
             w = math.sqrt(RAMP_WEIGHT)
             for t, mid, want in _ramp_targets(ramp[0], cmd, ramp[1], target):
                 try:
-                    JBm, fam = _field_pose_jacobian(source, mid, c3)
+                    JBm, fam = _field_pose_jacobian(source, mid, c3, dim)
                 except ProblemError:  # the ramp passes a magnet through a link centre
                     continue
-                # a share t of the way: its pose moves t times the step's (yaw: slerp about z)
-                es.append(w * (fam.field_t[:, :2] - want[None]).ravel() / scale)
-                Js.append(w * t * JBm[:, :2].reshape(2 * N, 3 * M) / scale)
+                # a share t of the way: its pose moves t times the step's (yaw: slerp about z;
+                # in 3-D to first order)
+                es.append(w * (fam.field_t[:, :dim] - want[None]).ravel() / scale)
+                Js.append(w * t * JBm[:, :dim].reshape(dim * N, nx) / scale)
             e, J = np.concatenate(es), np.vstack(Js)
-        # a slight pull to short moves keeps the step well posed where the fit is flat
-        reg = np.tile([1e-6 / 0.01**2, 1e-6 / 0.01**2, 0.0], M)
+        # a slight pull to short moves keeps the step well posed where the fit is flat; in
+        # 3-D also to short turns: the spin about an axially magnetised magnet's own axis
+        # changes no field and would otherwise be free
+        reg = (np.tile([1e-6 / 0.01**2, 1e-6 / 0.01**2, 0.0], M) if dim == 2 else
+               np.tile([1e-6 / 0.01**2] * 3 + [1e-6 / 0.5**2] * 3, M))
         x = _least_squares(prob, e, J, reg)
         if x is None:
             trust = [0.5 * trust[0], 0.5 * trust[1]]
             if trust[0] < 1e-6:
                 break
             continue
-        new = _retract_planar(source, cmd, x)
+        new = _retract_planar(source, cmd, x, dim)
         new_obj = _fit_objective(source, new, c3, target, scale, ramp)
         if (
             (new_obj < obj or not feasible)
@@ -546,7 +678,7 @@ def fit_poses(
     ramps: bool = False,
 ) -> FloatArray:
     """Per step, the poses (n, M, 7) whose field at the desired shape's link centres is closest
-    to the uniform field ``fields[k]`` (n, 2) [T], within every limit (see the module).
+    to the uniform field ``fields[k]`` (n, dim) [T], within every limit (see the module).
     ``ramps``: also fit the field along each step's ramp to the uniform design's linear ramp
     (`_fit_objective`).
     ``start`` (M, 7): step 1's first guess (default `planar_start`). Past ``deadline`` (a
@@ -561,7 +693,7 @@ def fit_poses(
     for k in range(1, n + 1):
         pts = desired_shape_points(desired, tentacle, k)
         centres = 0.5 * (pts[:-1] + pts[1:])
-        target = np.asarray(fields[k - 1], dtype=np.float64)[:2]
+        target = np.asarray(fields[k - 1], dtype=np.float64)[: pts.shape[1]]
         starts = []
         if previous is not None:
             starts.append(previous)
@@ -580,7 +712,7 @@ def fit_poses(
             # the previous poses are kept even when they no longer fit this step's shape:
             # the fit then moves them out of the way
             if s is not previous and not _feasible(
-                source, s, link_points(pts), np.column_stack([centres, 0 * centres[:, 0]]), limits
+                source, s, link_points(pts), _as3(centres), limits
             ):
                 continue
             cmd, obj = _fit_step(source, s, centres, target, pts, limits, previous,
@@ -602,17 +734,51 @@ def fit_poses(
 
 
 # ============================================================================ magnetisation
+def _spatial_torque_rows(
+    tentacle: Tentacle,
+    environment: SpatialEnvironment,
+    desired: DesiredPath,
+    source: PermanentMagnets,
+    commands: FloatArray,
+) -> tuple[list[FloatArray], list[FloatArray]]:
+    """Per step, the joint torques (3 N,) [N m] at the desired 3-D shape without magnetic
+    load (springs, gravity) and their derivative in mu (3 N, 3 n) [N m per A m^2]: the field
+    load (fieldload.SpatialFieldLoad) is linear in the body moments, the joint torques
+    (SpatialChain.joint_torques) linear in the link-local gradient."""
+    from .spatial import SpatialChain
+
+    n, L = tentacle.n_segments, tentacle.links_per_segment
+    rows, consts = [], []
+    zero = np.zeros((n, 3))
+    for k in range(1, n + 1):
+        chain = SpatialChain.at_step(tentacle, environment, k)
+        R = chain.orientations(desired.at_step(k, L))
+        consts.append(chain.torques(R, zero, np.zeros(3)).ravel())
+        J = np.zeros((3 * len(R), 3 * n))
+        for s in range(n):
+            for a in range(3):
+                mu = zero.copy()
+                mu[s, a] = 1.0
+                g = SpatialFieldLoad(chain, mu, source, commands[k - 1]).evaluate(
+                    R, hessian=False)[1]
+                J[:, 3 * s + a] = chain.joint_torques(R, g).ravel()
+        rows.append(J)
+    return rows, consts
+
+
 def moment_design(
     tentacle: Tentacle,
-    environment: Environment,
+    environment: Environment | SpatialEnvironment,
     desired: DesiredPath,
     source: PermanentMagnets,
     commands: FloatArray,
 ) -> FloatArray:
-    """mu (n, 2) minimising the stacked joint torques at the desired shapes at fixed poses,
+    """mu (n, dim) minimising the stacked joint torques at the desired shapes at fixed poses,
     ``|mu_s| <= C`` (convex; the load is linear in mu), scaled back to ``|mu_s| = C``."""
     n, L = tentacle.n_segments, tentacle.links_per_segment
-    C = tentacle.moment_magnitude
+    if isinstance(environment, SpatialEnvironment):
+        rows, consts = _spatial_torque_rows(tentacle, environment, desired, source, commands)
+        return _moments_least_squares(tentacle, rows, consts, 3)
     rows, consts = [], []
     zero = np.zeros((n, 2))
     for k in range(1, n + 1):
@@ -631,16 +797,26 @@ def moment_design(
                 J[:, 2 * s + a] = suffix_sum(g)
         rows.append(J)
         consts.append(c)
+    return _moments_least_squares(tentacle, rows, consts, 2)
+
+
+def _moments_least_squares(
+    tentacle: Tentacle, rows: list[FloatArray], consts: list[FloatArray], dim: int
+) -> FloatArray:
+    """mu (n, dim) minimising ``|c + J mu|^2`` (the stacked torques) with ``|mu_s| <= C``,
+    scaled back to ``|mu_s| = C`` (a zero moment gets C along the second axis)."""
+    n, C = tentacle.n_segments, tentacle.moment_magnitude
     J = np.vstack(rows) / tentacle.reference_stiffness
     c = np.concatenate(consts) / tentacle.reference_stiffness
-    x = cp.Variable(2 * n)
-    cons = [cp.norm(x[2 * s : 2 * s + 2], 2) <= C for s in range(n)]
+    x = cp.Variable(dim * n)
+    cons = [cp.norm(x[dim * s : dim * s + dim], 2) <= C for s in range(n)]
     cp.Problem(cp.Minimize(cp.sum_squares(c + J @ x)), cons).solve(solver=cp.CLARABEL)
     if x.value is None:
         raise ProblemError("no magnetisation found for the magnet poses", ("magnetization",))
-    mu = np.asarray(x.value).reshape(n, 2)
+    mu = np.asarray(x.value).reshape(n, dim)
     norms = np.linalg.norm(mu, axis=1, keepdims=True)
-    return np.where(norms > 1e-12 * C, mu * (C / np.maximum(norms, 1e-300)), C * np.array([0, 1.0]))
+    return np.where(norms > 1e-12 * C, mu * (C / np.maximum(norms, 1e-300)),
+                    C * np.eye(dim)[1])
 
 
 # ============================================================================ refinement
@@ -686,6 +862,101 @@ def load_pose_jacobian(
     return out
 
 
+def spatial_load_pose_jacobian(
+    chain: object,
+    mu: FloatArray,
+    source: PermanentMagnets,
+    command: FloatArray,
+    R: FloatArray,
+) -> FloatArray:
+    """`load_pose_jacobian` on the 3-D chain (a solvers.spatial.SpatialChain at orientations
+    R (N, 3, 3)): d g / d x (3 N, 6 M) [N m per unit step], g the SpatialFieldLoad's
+    link-local gradient (N, 3) raveled, x the whole pose step (dx [m], w [rad]) per
+    magnet."""
+    load = SpatialFieldLoad(chain, mu, source, command)  # type: ignore[arg-type]
+    M = source.n_magnets
+    N = len(R)
+    out = np.zeros((3 * N, 6 * M))
+    if not len(load.pos):
+        return out
+    _, centre = load._moments_centres(R)
+    jac = source.command_jacobian(command, centre)
+    cols = _Columns(jac.field, jac.gradient)
+    for t in range(6 * M):
+        part = load.with_command(np.array([float(t)]))
+        part.source = cols  # type: ignore[assignment]
+        out[:, t] = part.evaluate(R, hessian=False)[1].ravel()
+    return out
+
+
+def _spatial_reached_rows(
+    tentacle: Tentacle,
+    desired: DesiredPath,
+    source: PermanentMagnets,
+    mu: FloatArray,
+    command: FloatArray,
+    st: object,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:
+    """At a 3-D step's reached equilibrium: the centres' error to the desired ones (3 N,) [m]
+    and its derivative in the pose step (3 N, 6 M) (d delta = -H^-1 dg/dx, H the link-local
+    Hessian with the field's curvature; dc_j / d delta_i = -w_ji h_i R_i [e_ins]x, as
+    command_scp's 3-D linearisation), the joints (N+1, 3) and the centres (N, 3); None where
+    the Hessian gives no sensitivity."""
+    from .metrics import desired_shape_points
+    from .spatial import hat
+
+    chain, eq = st.chain, st.equilibrium  # type: ignore[attr-defined]
+    R = eq.R
+    N = chain.n_links
+    k = N // tentacle.links_per_segment
+    dg = spatial_load_pose_jacobian(chain, mu, source, command, R)
+    dth = eq.hessian.solve(-dg)
+    if dth is None or not np.all(np.isfinite(dth)):
+        return None
+    d, p = chain.kinematics(R)
+    col = -chain.h[:, None, None] * (R @ hat(chain.e_ins))  # (N, 3, 3): d(h_i d_i)/d delta_i
+    tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+    dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None]  # (j, xyz, i, a)
+    J = dc.reshape(3 * N, 3 * N) @ dth
+    centres = p[:-1] + 0.5 * chain.h[:, None] * d
+    want = desired_shape_points(desired, tentacle, k)
+    err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
+    return err, J, p, centres
+
+
+def _planar_reached_rows(
+    tentacle: Tentacle,
+    desired: DesiredPath,
+    source: PermanentMagnets,
+    mu: FloatArray,
+    command: FloatArray,
+    st: object,
+) -> tuple[FloatArray, FloatArray | None, FloatArray, FloatArray]:
+    """`_spatial_reached_rows` in the plane: the centres' error (2 N,) [m], its derivative in
+    the planar step (2 N, 3 M) (None where the Hessian gives no sensitivity), the joints
+    (N+1, 2) and the centres in z = 0 (N, 3)."""
+    from .metrics import desired_shape_points
+
+    chain, eq = st.chain, st.equilibrium  # type: ignore[attr-defined]
+    k = len(eq.theta) // tentacle.links_per_segment
+    theta = eq.theta
+    d, p = chain.kinematics(theta)
+    N = chain.n_links
+    M = source.n_magnets
+    centres = p[:-1] + 0.5 * chain.h[:, None] * d
+    want = desired_shape_points(desired, tentacle, k)
+    err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
+    c3 = np.column_stack([centres, np.zeros(N)])
+    dg = load_pose_jacobian(chain, mu, source, command, theta)
+    dtheta = eq.hessian.solve(-dg)
+    if dtheta is None:
+        return err, None, p, c3
+    W = _lever_weights(chain.h, np.arange(N))
+    dc_dtheta = W[:, None, :] * perp(d).T[None]  # (N, 2, N)
+    J = np.einsum("jal,lc->jac", dc_dtheta, dtheta).reshape(2 * N, 3 * M)
+    return err, J, p, c3
+
+
 def refine_poses(
     tentacle: Tentacle,
     environment: Environment,
@@ -707,10 +978,11 @@ def refine_poses(
 
     Returns (commands, rms [m], history, (insertion, rms, admissible) of the commands, cut):
     ``cut`` when the deadline stopped rounds (a half-built round is never evaluated nor kept)."""
-    from .metrics import desired_shape_points
 
     L = tentacle.links_per_segment
     M = source.n_magnets
+    dim = 3 if isinstance(environment, SpatialEnvironment) else 2
+    nx = len(_dof(dim)) * M
     trust = [0.01, 0.2]
     cmds = np.array(commands, dtype=np.float64)
     if start is not None:
@@ -732,32 +1004,29 @@ def refine_poses(
             if _late(deadline):
                 cut = True
                 break
-            chain, eq = st.chain, st.equilibrium
-            k = len(eq.theta) // L
-            theta = eq.theta
-            d, p = chain.kinematics(theta)
-            N = chain.n_links
-            dg = load_pose_jacobian(chain, mu, source, proposal[k - 1], theta)
-            dtheta = eq.hessian.solve(-dg)
-            if dtheta is None:
-                continue
-            W = _lever_weights(chain.h, np.arange(N))
-            dc_dtheta = W[:, None, :] * perp(d).T[None]  # (N, 2, N)
-            J = np.einsum("jal,lc->jac", dc_dtheta, dtheta).reshape(2 * N, 3 * M)
-            centres = p[:-1] + 0.5 * chain.h[:, None] * d
-            want = desired_shape_points(desired, tentacle, k)
-            err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()
-            c3 = np.column_stack([centres, np.zeros(N)])
+            if dim == 3:
+                k = st.chain.n_links // L
+                rows = _spatial_reached_rows(tentacle, desired, source, mu, proposal[k - 1], st)
+                if rows is None:
+                    continue
+                err, J, p, c3 = rows
+            else:
+                k = len(st.equilibrium.theta) // L
+                err, J, p, c3 = _planar_reached_rows(tentacle, desired, source, mu,
+                                                     proposal[k - 1], st)
+                if J is None:
+                    continue
             previous = proposal[k - 2] if k > 1 else None
-            prob = ConicProgram(3 * M)
+            prob = ConicProgram(nx)
             _step_constraints(
-                source, proposal[k - 1], prob, link_points(p), c3, limits, previous, tuple(trust)
+                source, proposal[k - 1], prob, link_points(p), c3, limits, previous, tuple(trust),
+                dim,
             )
             if k < tentacle.n_segments:  # the next step's pose must stay within reach
-                _next_step_constraints(proposal[k - 1], proposal[k], prob, limits)
+                _next_step_constraints(proposal[k - 1], proposal[k], prob, limits, dim)
             x = _least_squares(prob, err / tentacle.segment_length, J / tentacle.segment_length)
             if x is not None:
-                proposal[k - 1] = _retract_planar(source, proposal[k - 1], x)
+                proposal[k - 1] = _retract_planar(source, proposal[k - 1], x, dim)
         if cut:
             break
         ins_new, rms_new, ok_new = _run(tentacle, environment, desired, source, mu, proposal,
@@ -778,9 +1047,26 @@ def refine_poses(
 
 
 def _next_step_constraints(
-    cmd: FloatArray, nxt: FloatArray, prob: ConicProgram, limits: PoseLimits
+    cmd: FloatArray, nxt: FloatArray, prob: ConicProgram, limits: PoseLimits, dim: int = 2
 ) -> None:
+    """The next step's (fixed) poses within the step-to-step limits of cmd moved by x."""
     M = len(cmd)
+    if dim == 3:
+        from .spatial import right_jacobian_inverse
+
+        n = 6 * M
+        for i in range(M):
+            if limits.max_position_change_m is not None:
+                U = np.zeros((3, n))
+                U[:, 6 * i : 6 * i + 3] = -np.eye(3)
+                prob.soc(limits.max_position_change_m, nxt[i, :3] - cmd[i, :3], U)
+            if limits.max_angle_change_rad is not None:
+                # log(R_next R^T exp(-[w]x)) ~ r - J_r(r)^-1 w
+                r = _relative_rotvec(cmd[i, 3:], nxt[i, 3:])
+                U = np.zeros((3, n))
+                U[:, 6 * i + 3 : 6 * i + 6] = -right_jacobian_inverse(r[None])[0]
+                prob.soc(limits.max_angle_change_rad * (1 - ANGLE_MARGIN), r, U)
+        return
     for i in range(M):
         if limits.max_position_change_m is not None:
             d0 = nxt[i, :2] - cmd[i, :2]
@@ -856,12 +1142,6 @@ def design_poses(
     from .fieldload import strongest_link_fields
     from .metrics import compute_metrics
 
-    if isinstance(environment, SpatialEnvironment):
-        raise ProblemError(
-            "3-D magnet-pose designs are not available yet: a permanent-magnet source "
-            "designs planar requests only in this version",
-            ("actuation", "source"),
-        )
     t0 = time.perf_counter()
     limits = PoseLimits(
         max_field_t=float(max_field_t),
@@ -961,14 +1241,9 @@ def design_poses(
     )
 
 
-def check_pose_design(problem: object, options: object) -> None:
-    """Raise ProblemError for a magnet-pose design not available yet: 3-D, refine_on_rod."""
-    if isinstance(getattr(problem, "environment", None), SpatialEnvironment):
-        raise ProblemError(
-            "3-D magnet-pose designs are not available yet: a permanent-magnet source "
-            "designs planar requests only in this version",
-            ("actuation", "source"),
-        )
+def check_pose_design(problem: object, options: object) -> None:  # noqa: ARG001
+    """Raise ProblemError for a magnet-pose design not available yet: refine_on_rod (the rod's
+    shapes would not be the design's). Planar and 3-D requests are both designed."""
     from .commands import refuse_rod_refinement
 
     refuse_rod_refinement(options, "pose")
@@ -1013,6 +1288,9 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     )
     return source_design_result(
         problem, options, result, pose, t0=t0, actuator="the permanent magnets",
-        how="its fields fitted by magnet poses in the plane z = 0, ", what="pose",
+        how=("its fields fitted by magnet poses in 3-D, "
+             if isinstance(problem.environment, SpatialEnvironment)
+             else "its fields fitted by magnet poses in the plane z = 0, "),
+        what="pose",
         progress=progress,
     )
