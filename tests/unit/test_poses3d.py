@@ -1,0 +1,228 @@
+"""Design over permanent-magnet poses in 3-D (solvers/poses.py with a SpatialEnvironment).
+
+Truths independent of the code under test: central differences (of magpylib objects built
+here from the magnets' description, of the 3-D field load, of the 3-D insertion itself);
+distances, moves and turns measured directly from the returned poses (scipy rotations, a
+cylinder's surface distance by hand); the insertion re-simulated with the returned poses;
+the claimed link fields against magpylib objects at the claimed centres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import magpylib as magpy
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from solvers import poses
+from solvers.actuators import builtin
+from solvers.design import design
+from solvers.errors import ProblemError
+from solvers.fieldload import SpatialFieldLoad
+from solvers.forward import insert
+from solvers.metrics import desired_shape_points
+from solvers.model import Tentacle
+from solvers.path import desired_from_points
+from solvers.problem import DesignOptions, DesignProblem
+from solvers.sources import PermanentMagnets
+from solvers.spatial import SpatialChain, SpatialEnvironment
+
+MAGNETS = builtin()["dual_magnet"][1]
+MAX_FIELD = 0.01  # [T]
+CHANGE = (0.005, 0.1)  # [m], [rad]: tight enough to bind in the design below
+
+
+def magpylib_field(source: PermanentMagnets, command: np.ndarray, points3: np.ndarray):
+    """B (N, 3) [T]: one magpylib Cylinder per magnet, polarised along its local z."""
+    B = np.zeros((len(points3), 3))
+    for magnet, pose in zip(source.magnets, command, strict=True):
+        w, x, y, z = pose[3:] / np.linalg.norm(pose[3:])
+        body = magpy.magnet.Cylinder(
+            polarization=(0.0, 0.0, magnet.remanence_t),
+            dimension=tuple(magnet.dimensions_m),
+            position=tuple(pose[:3]),
+            orientation=Rotation.from_quat([x, y, z, w]),
+        )
+        B += np.asarray(body.getB(points3)).reshape(-1, 3)
+    return B
+
+
+def _tilted() -> np.ndarray:
+    """Two poses with axes out of the plane and off the workspace's centre height."""
+    q0 = np.roll(Rotation.from_rotvec([0.4, 1.2, -0.3]).as_quat(), 1)
+    q1 = np.roll(Rotation.from_rotvec([-0.9, -0.5, 0.7]).as_quat(), 1)
+    return np.array([[0.12, -0.03, 0.02, *q0], [-0.14, -0.06, -0.015, *q1]])
+
+
+@pytest.fixture(scope="module")
+def case():
+    env = SpatialEnvironment()
+    t = Tentacle(n_segments=2)
+    pts = np.array([[0.0, 0.0, 0.0], [0.001, -0.014, 0.001], [0.003, -0.028, 0.003]])
+    desired, t = desired_from_points(pts, t, env)
+    return t, env, desired
+
+
+@pytest.fixture(scope="module")
+def designed(case):
+    t, env, desired = case
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD,
+                            source=MAGNETS, max_pose_change=CHANGE)
+    return problem, design(problem, DesignOptions(starts=1, seed=0, max_iterations=20,
+                                                  time_limit_s=600))
+
+
+def _check_poses(tentacle, cmds, shapes_points, limits):
+    """Every limit measured directly from the poses (not through pose_violations)."""
+    for k, cmd in enumerate(cmds):
+        p = np.asarray(shapes_points[k])
+        s = np.linspace(0.0, 1.0, 9)
+        pts = (p[:-1, None] * (1 - s)[None, :, None] + p[1:, None] * s[None, :, None]).reshape(-1, 3)
+        for i, magnet in enumerate(MAGNETS.magnets):
+            lo, hi = np.asarray(magnet.workspace_min_m), np.asarray(magnet.workspace_max_m)
+            assert np.all(cmd[i, :3] >= lo - 1e-9) and np.all(cmd[i, :3] <= hi + 1e-9)
+            R = Rotation.from_quat(np.roll(cmd[i, 3:], -1)).as_matrix()
+            local = (pts - cmd[i, :3]) @ R
+            radial = np.hypot(local[:, 0], local[:, 1]) - magnet.dimensions_m[0] / 2
+            axial = np.abs(local[:, 2]) - magnet.dimensions_m[1] / 2
+            outside = np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
+            dist = np.where((radial > 0) | (axial > 0), outside, np.maximum(radial, axial))
+            assert dist.min() - tentacle.radius >= magnet.min_distance_m - 1e-6
+        if k == 0:
+            continue
+        moved = np.linalg.norm(cmd[:, :3] - cmds[k - 1][:, :3], axis=1)
+        assert np.all(moved <= limits.max_position_change_m * (1 + 1e-6))
+        for i in range(len(cmd)):
+            r = Rotation.from_quat(np.roll(cmd[i, 3:], -1)) * Rotation.from_quat(
+                np.roll(cmds[k - 1][i, 3:], -1)
+            ).inv()
+            assert r.magnitude() <= limits.max_angle_change_rad * (1 + 1e-6)
+
+
+def test_the_3d_field_pose_jacobian_matches_central_differences():
+    cmd = _tilted()
+    pts = np.column_stack([np.linspace(-0.01, 0.01, 5), np.linspace(0, -0.05, 5),
+                           np.linspace(0.004, -0.006, 5)])
+    JB, fa = poses._field_pose_jacobian(MAGNETS, cmd, pts, 3)
+    assert JB.shape == (5, 3, 12)
+    ref = magpylib_field(MAGNETS, cmd, pts)
+    np.testing.assert_allclose(fa.field_t, ref, rtol=1e-10, atol=1e-14 * np.max(np.abs(ref)))
+    for t in range(12):
+        x = np.zeros(12)
+        x[t] = 1e-6
+        up = magpylib_field(MAGNETS, poses._retract_planar(MAGNETS, cmd, x, 3), pts)
+        dn = magpylib_field(MAGNETS, poses._retract_planar(MAGNETS, cmd, -x, 3), pts)
+        fd = (up - dn) / 2e-6
+        scale = np.max(np.abs(fd))
+        assert scale > 0
+        np.testing.assert_allclose(JB[:, :, t], fd, atol=1e-5 * scale)
+
+
+def test_the_3d_load_pose_jacobian_matches_central_differences(case):
+    t, env, desired = case
+    chain = SpatialChain.at_step(t, env, 2)
+    R = chain.orientations(desired.at_step(2, t.links_per_segment))
+    mu = np.array([[0.0, -1.0, 0.0], [0.6, 0.0, 0.8]]) * t.moment_magnitude
+    cmd = _tilted()
+    J = poses.spatial_load_pose_jacobian(chain, mu, MAGNETS, cmd, R)
+
+    def g(c):
+        return SpatialFieldLoad(chain, mu, MAGNETS, c).evaluate(R, hessian=False)[1].ravel()
+
+    for i in range(12):
+        x = np.zeros(12)
+        x[i] = 1e-6
+        fd = (g(poses._retract_planar(MAGNETS, cmd, x, 3))
+              - g(poses._retract_planar(MAGNETS, cmd, -x, 3))) / 2e-6
+        assert np.max(np.abs(fd)) > 0
+        np.testing.assert_allclose(J[:, i], fd, atol=1e-4 * np.max(np.abs(fd)))
+
+
+def test_the_3d_reached_sensitivity_is_the_insertions_finite_difference(designed):
+    # the refinement's linearisation of step 2's reached link centres in step 2's poses,
+    # against the 3-D insertion re-run with those poses moved either way
+    problem, result = designed
+    t, env, desired = problem.tentacle, problem.environment, problem.desired
+    mu, cmds = result.magnetization, result.commands
+    ins = insert(t, env, mu, cmds, source=MAGNETS)
+    rows = poses._spatial_reached_rows(t, desired, MAGNETS, mu, cmds[1], ins.states[1])
+    assert rows is not None
+    _, J, _, _ = rows
+    for i, h in enumerate([1e-5] * 3 + [1e-4] * 3 + [1e-5] * 3 + [1e-4] * 3):
+        x = np.zeros(12)
+        x[i] = h
+        c = []
+        for sgn in (1.0, -1.0):
+            moved = cmds.copy()
+            moved[1] = poses._retract_planar(MAGNETS, cmds[1], sgn * x, 3)
+            c.append(insert(t, env, mu, moved, source=MAGNETS).shapes[1].centres.ravel())
+        fd = (c[0] - c[1]) / (2 * h)
+        assert np.max(np.abs(fd)) > 0
+        np.testing.assert_allclose(J[:, i], fd, atol=2e-3 * np.max(np.abs(J)))
+
+
+def test_3d_fitted_poses_make_the_asked_field_within_every_limit(case):
+    t, env, desired = case
+    fields = np.array([[0.002, -0.004, 0.002], [-0.003, -0.006, -0.001]])
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=t.radius,
+                              max_position_change_m=0.01, max_angle_change_rad=0.3)
+    cmds = poses.fit_poses(MAGNETS, t, desired, fields, limits)
+    shapes = [desired_shape_points(desired, t, k) for k in (1, 2)]
+    _check_poses(t, cmds, shapes, limits)
+    assert poses.pose_violations(MAGNETS, cmds, shapes, limits) == []
+    # step 1 is free: its 3-D field at the link centres matches the target closely
+    c = 0.5 * (shapes[0][:-1] + shapes[0][1:])
+    B = magpylib_field(MAGNETS, cmds[0], c)
+    assert np.max(np.linalg.norm(B - fields[0], axis=1)) < 0.01 * np.linalg.norm(fields[0])
+    # the out-of-plane component is matched, not only the in-plane ones
+    assert abs(B[-1, 2] - fields[0, 2]) < 0.01 * abs(fields[0, 2])
+    # step 2's field reverses: the bounded move and turn stop it short, at a bound
+    moved = np.linalg.norm(cmds[1, :, :3] - cmds[0, :, :3], axis=1)
+    turned = [poses.rotation_angle(cmds[0, i, 3:], cmds[1, i, 3:]) for i in range(2)]
+    assert max(moved.max() / 0.01, max(turned) / 0.3) > 0.9
+
+
+def test_a_3d_magnet_design_reaches_its_claims_from_outside(designed):
+    problem, result = designed
+    t = problem.tentacle
+    assert result.commands is not None and result.commands.shape == (2, 2, 7)
+    assert result.magnetization.shape == (2, 3)
+    np.testing.assert_allclose(np.linalg.norm(result.magnetization, axis=1),
+                               t.moment_magnitude, rtol=1e-9)
+    # the claimed link fields = magpylib's at the claimed (3-D) centres, to 1 %
+    for s in result.shapes:
+        assert s.points.shape[1] == 3 and s.field_at_links.shape == (len(s.centres), 3)
+        ref = magpylib_field(MAGNETS, result.commands[s.step - 1], s.centres)
+        rel = np.linalg.norm(s.field_at_links - ref, axis=1) / np.linalg.norm(ref, axis=1)
+        assert rel.max() < 0.01
+        np.testing.assert_allclose(result.fields[s.step - 1], s.field_at_links[-1])
+        assert np.linalg.norm(ref, axis=1).max() <= MAX_FIELD * (1 + 1e-6)
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=t.radius,
+                              max_position_change_m=CHANGE[0], max_angle_change_rad=CHANGE[1])
+    _check_poses(t, result.commands, [s.points for s in result.shapes], limits)
+    # the bounds bind here (the design is not trivially inside them)
+    c = result.commands
+    moved = np.linalg.norm(c[1, :, :3] - c[0, :, :3], axis=1)
+    assert moved.max() > 0.9 * CHANGE[0]
+    # the poses leave the plane: a 3-D design, not a planar one lifted
+    assert np.abs(c[:, :, 2]).max() > 1e-4 or np.abs(
+        [Rotation.from_quat(np.roll(q, -1)).as_matrix()[2, 2] for q in c.reshape(-1, 7)[:, 3:]]
+    ).max() > 1e-3
+    again = insert(t, problem.environment, result.magnetization, result.commands,
+                   source=MAGNETS).shapes
+    for claimed, redone in zip(result.shapes, again, strict=True):
+        np.testing.assert_allclose(redone.points, claimed.points, atol=1e-5)
+        assert redone.stable
+    assert result.assessment.admissible
+    # closer than the best the uniform field's poses made before the refinement
+    assert result.metrics.shape_rms < 0.2e-3
+    assert any("magnet poses in 3-D" in w for w in result.warnings)
+
+
+def test_a_3d_pose_design_still_refuses_refine_on_rod(designed):
+    problem, _ = designed
+    with pytest.raises(ProblemError, match="refine_on_rod") as info:
+        design(replace(problem), DesignOptions(starts=1, refine_on_rod=True))
+    assert info.value.location == ("solver", "refine_on_rod")
