@@ -4,7 +4,7 @@ magpylib cylinders built here from ``GET /v1/actuators``'s description give the 
 ``field_at_links_t`` at the claimed link centres to 1 %; every pose lies in its listed
 workspace box and keeps ``max_pose_change``; the insertion re-simulated by
 ``POST /v1/simulations`` with the returned poses reaches the claimed shapes to 0.01 mm; a
-3-D request is a 422 saying so.
+3-D request is designed in 3-D and judged the same way; refine_on_rod is a 422 saying so.
 """
 
 from __future__ import annotations
@@ -128,11 +128,67 @@ def test_the_returned_poses_reach_the_claimed_shapes(
     assert designed.assessment is not None and designed.assessment.admissible
 
 
-def test_a_3d_magnet_design_is_a_422_saying_so(client: TestClient) -> None:
-    body = {**BODY, "path": {"points_m": [[0.0, 0.0, 0.0], [0.001, -0.014, 0.001],
-                                          [0.003, -0.028, 0.003]]}}
+PATH_3D = [[0.0, 0.0, 0.0], [0.001, -0.014, 0.001], [0.003, -0.028, 0.003]]
+
+
+@pytest.fixture(scope="module")
+def designed_3d(client: TestClient) -> DesignResponse:
+    response = client.post("/v1/designs", json={**BODY, "path": {"points_m": PATH_3D}})
+    assert response.status_code == 201, response.text
+    return DesignResponse.model_validate_json(response.content)
+
+
+def test_a_3d_magnet_design_reaches_its_claims_from_outside(
+    client: TestClient, designed_3d: DesignResponse
+) -> None:
+    # was a 422 at actuation.source ("3-D magnet-pose designs are not available yet")
+    magnets = _listed_magnets(client)
+    commands = designed_3d.actuation_commands
+    assert commands is not None and [c.step for c in commands] == [1, 2]
+    for shape, command in zip(designed_3d.shapes, commands, strict=True):
+        points = np.asarray(shape.points_m)
+        assert points.shape[1] == 3 and shape.frames is not None
+        truth = _magpylib_field(magnets, command.magnets, 0.5 * (points[:-1] + points[1:]))
+        claimed = np.asarray(shape.field_at_links_t)
+        assert claimed.shape == truth.shape
+        err = np.linalg.norm(claimed - truth, axis=1)
+        assert np.all(err <= 0.01 * np.linalg.norm(truth, axis=1)), shape.step
+        assert np.linalg.norm(truth, axis=1).max() <= 0.01 * (1 + 1e-6)
+    for k, command in enumerate(commands):
+        for i, (pose, magnet) in enumerate(zip(command.magnets, magnets, strict=True)):
+            p = np.asarray(pose.position_m)
+            assert np.all(p >= np.asarray(magnet["workspace"]["min_m"]) - 1e-9)
+            assert np.all(p <= np.asarray(magnet["workspace"]["max_m"]) + 1e-9)
+            if k == 0:
+                continue
+            before = commands[k - 1].magnets[i]
+            assert np.linalg.norm(p - np.asarray(before.position_m)) <= CHANGE["position_m"] + 1e-9
+            q0, q1 = (np.roll(np.asarray(q), -1) for q in (before.orientation, pose.orientation))
+            turn = (Rotation.from_quat(q1) * Rotation.from_quat(q0).inv()).magnitude()
+            assert turn <= CHANGE["angle_rad"] + 1e-6
+    assert len(designed_3d.magnetization[0].vector_a_m2) == 3
+    body = {
+        "tentacle": BODY["tentacle"],
+        "magnetization": {
+            "mode": "fixed", "vectors_a_m2": [m.vector_a_m2 for m in designed_3d.magnetization]
+        },
+        "actuation": {"source": SOURCE},
+        "actuation_commands": [c.model_dump(mode="json") for c in commands],
+    }
+    r = client.post("/v1/simulations", json=body)
+    assert r.status_code == 200, r.text
+    sim = SimulationResponse.model_validate_json(r.content)
+    for claimed, redone in zip(designed_3d.shapes, sim.shapes, strict=True):
+        np.testing.assert_allclose(redone.points_m, claimed.points_m, atol=1e-5)
+        assert redone.stable and claimed.stable
+    assert designed_3d.assessment is not None and designed_3d.assessment.admissible
+
+
+def test_a_3d_magnet_design_on_the_rod_is_a_422_saying_so(client: TestClient) -> None:
+    body = {**BODY, "path": {"points_m": PATH_3D},
+            "solver": {**BODY["solver"], "refine_on_rod": True}}
     response = client.post("/v1/designs", json=body)
     assert response.status_code == 422, response.text
     problem = response.json()
-    assert "3-D magnet-pose designs are not available yet" in problem["detail"]
-    assert problem["errors"][0]["loc"] == ["body", "actuation", "source"]
+    assert "refine_on_rod" in problem["detail"]
+    assert problem["errors"][0]["loc"] == ["body", "solver", "refine_on_rod"]
