@@ -3,6 +3,7 @@
     python benchmarks/magnet_designs.py [--scenarios ABCDE] [--request FILE ...]
                                         [--max-pose-change POS_M ANGLE_RAD]
                                         [--uniform-time-limit S]
+                                        [--3d] [--helix N ...]
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design with the request's solver options) and `poses.design_poses`
@@ -24,6 +25,15 @@ design's, the candidate chosen, the largest |B| at any link, and, from outside t
 * ``viol``: pose limits broken (workspace, clearance, step-to-step), counted from the poses
   by `poses.pose_violations`; ``gap mm``: the least magnet-surface to tentacle-surface
   distance over every step (the built-in's minimum is 20 mm).
+
+``--3d``: every scenario is sent in 3-D (its path and circles with z = 0: a 3-D problem on a
+planar path, circles as spheres; E's walls have no 3-D counterpart and are skipped), the
+uniform design and the pose design are the 3-D ones (the magnets' full 6-DOF poses), and a
+``lifted`` row inserts the planar pose design (its poses, its moments with a zero z
+component) in 3-D, for DESIGN §8's "no worse than the planar design where it holds in 3-D".
+``--helix N``: also an out-of-plane path of N segments (benchmarks/_paths3d.helix_path, 8 deg
+per segment, torsion ratio 0.5) in 3-D. ``field err`` and ``gap`` are then 3-D (all three
+field components at the 3-D link centres).
 
 The machine is shared: compare times within one run, not across runs.
 """
@@ -75,15 +85,53 @@ def dipole_field(source, command, points: np.ndarray) -> np.ndarray:
     return total
 
 
+def lift_body(body: dict[str, Any]) -> dict[str, Any] | None:
+    """The request with its path and circles in 3-D (z = 0); None if it has walls."""
+    out = dict(body)
+    if any("center_m" not in o for o in body.get("obstacles", [])):
+        return None
+    out["path"] = {**body["path"], "points_m": [[*p, 0.0] for p in body["path"]["points_m"]]}
+    out["obstacles"] = [{**o, "center_m": [*o["center_m"], 0.0]} for o in body.get("obstacles", [])]
+    return out
+
+
+def helix_body(n: int) -> dict[str, Any]:
+    from _paths3d import helix_path  # benchmarks/
+
+    pts = helix_path(n, 8.0, 0.5)
+    return {"path": {"points_m": np.asarray(pts).tolist()}, "tentacle": {"n_segments": n},
+            "compare_baseline": False}
+
+
+def lifted_rms(problem, src, mu2, cmds) -> tuple[float, bool]:
+    """The planar pose design (mu (n, 2), poses) inserted in the 3-D problem: (RMS [m],
+    admissible), poses kept."""
+    limits = poses.PoseLimits(max_field_t=problem.max_field, radius_m=problem.tentacle.radius)
+    mu3 = np.column_stack([mu2, np.zeros(len(mu2))])
+    _, rms, ok = poses._run(problem.tentacle, problem.environment, problem.desired, src, mu3,
+                            cmds, limits, tuple(problem.obstacles), problem.min_clearance)
+    return rms, ok
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenarios", default="ABCDE")
     ap.add_argument("--request", nargs="*", default=[], help="design request JSON files")
     ap.add_argument("--max-pose-change", nargs=2, type=float, default=None)
     ap.add_argument("--uniform-time-limit", type=float, default=None)
+    ap.add_argument("--3d", dest="three_d", action="store_true")
+    ap.add_argument("--helix", nargs="*", type=int, default=[])
     args = ap.parse_args()
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
+    planar_bodies = dict(bodies)
+    if args.three_d:
+        lifted = [(name, lift_body(b)) for name, b in bodies]
+        for name, b in lifted:
+            if b is None:
+                print(f"{name}: walls have no 3-D counterpart; skipped in 3-D", flush=True)
+        bodies = [(name, b) for name, b in lifted if b is not None]
+    bodies += [(f"H{n}", helix_body(n)) for n in args.helix]
     src = actuators.builtin()["dual_magnet"][1]
     print(
         f"{'sc':<3} {'design':<8} {'rms mm':>7} {'adm':>5} {'time s':>7} {'/unif':>6} "
@@ -122,10 +170,12 @@ def main() -> None:
         worst = worst_dip = bmax = 0.0
         gap = np.inf
         for s in res.shapes:
-            pts = np.column_stack([s.centres, np.zeros(len(s.centres))])
+            pts = s.centres if s.centres.shape[1] == 3 else np.column_stack(
+                [s.centres, np.zeros(len(s.centres))])
             ref = magpylib_field(src, res.commands[s.step - 1], pts)
             norm = np.linalg.norm(ref, axis=1)
-            worst = max(worst, float((np.linalg.norm(s.field_at_links - ref[:, :2], axis=1)
+            dim = s.field_at_links.shape[1]
+            worst = max(worst, float((np.linalg.norm(s.field_at_links - ref[:, :dim], axis=1)
                                       / norm).max()))
             dip = dipole_field(src, res.commands[s.step - 1], pts)
             worst_dip = max(worst_dip, float((np.linalg.norm(dip - ref, axis=1) / norm).max()))
@@ -153,6 +203,31 @@ def main() -> None:
             f"{res.selected}",
             flush=True,
         )
+        if args.three_d and name in planar_bodies:
+            # the planar pose design of the same path, lifted: inserted in 3-D as it is
+            preq = DesignRequest.model_validate(planar_bodies[name])
+            pprob = convert.to_problem(preq, max_segments=SETTINGS.max_segments)
+            t0 = time.perf_counter()
+            puni = design(pprob, options)
+            pres = poses.design_poses(
+                pprob.tentacle, pprob.environment, pprob.desired, src,
+                max_field_t=pprob.max_field, uniform_design=(puni.magnetization, puni.fields),
+                obstacles=tuple(pprob.obstacles), min_clearance=pprob.min_clearance,
+                max_pose_change=change,
+            )
+            t_p = time.perf_counter() - t0
+            rms_l, ok_l = lifted_rms(problem, src, pres.magnetization, pres.commands)
+            print(
+                f"{name:<3} {'planar':<8} {pres.metrics.shape_rms * 1e3:>7.3f} "
+                f"{pres.assessment.admissible!s:>5} {t_p:>7.1f}  (2-D, uniform + poses)",
+                flush=True,
+            )
+            print(
+                f"{name:<3} {'lifted':<8} {rms_l * 1e3:>7.3f} {ok_l!s:>5} {'':>7} "
+                f"{rms_l / rms_u:>6.2f}  the planar pose design inserted in 3-D; 3-D design / "
+                f"lifted = {rms_m / rms_l:.2f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":
