@@ -31,8 +31,10 @@ planar path, circles as spheres; E's walls have no 3-D counterpart and are skipp
 uniform design and the pose design are the 3-D ones (the magnets' full 6-DOF poses), and a
 ``lifted`` row inserts the planar pose design (its poses, its moments with a zero z
 component) in 3-D, for DESIGN §8's "no worse than the planar design where it holds in 3-D".
-``--helix N``: also an out-of-plane path of N segments (benchmarks/_paths3d.helix_path, 8 deg
-per segment, torsion ratio 0.5) in 3-D. ``field err`` and ``gap`` are then 3-D (all three
+The 3-D pose design gets the lifted planar design as a candidate (as ``design()`` gives it;
+``--no-lift``: the 3-D fit alone); its time excludes the planar design's. ``--helix N``:
+also an out-of-plane path of N segments (benchmarks/_paths3d.helix_path, 8 deg per
+segment, torsion ratio 0.5) in 3-D. ``field err`` and ``gap`` are then 3-D (all three
 field components at the 3-D link centres).
 
 The machine is shared: compare times within one run, not across runs.
@@ -121,6 +123,8 @@ def main() -> None:
     ap.add_argument("--uniform-time-limit", type=float, default=None)
     ap.add_argument("--3d", dest="three_d", action="store_true")
     ap.add_argument("--helix", nargs="*", type=int, default=[])
+    ap.add_argument("--no-lift", action="store_true",
+                    help="3-D: the 3-D fit alone (no lifted planar candidate)")
     args = ap.parse_args()
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
@@ -156,6 +160,26 @@ def main() -> None:
             flush=True,
         )
         change = tuple(args.max_pose_change) if args.max_pose_change else None
+        lifted = extra = None
+        if args.three_d and name in planar_bodies:
+            # the planar pose design of the same path (its own uniform start), lifted: one
+            # more candidate of the 3-D design, as design() gives it (poses.lifted_pose_design)
+            preq = DesignRequest.model_validate(planar_bodies[name])
+            pprob = convert.to_problem(preq, max_segments=SETTINGS.max_segments)
+            t0 = time.perf_counter()
+            puni = design(pprob, options)
+            pres = poses.design_poses(
+                pprob.tentacle, pprob.environment, pprob.desired, src,
+                max_field_t=pprob.max_field, uniform_design=(puni.magnetization, puni.fields),
+                obstacles=tuple(pprob.obstacles), min_clearance=pprob.min_clearance,
+                max_pose_change=change,
+            )
+            t_p = time.perf_counter() - t0
+            mu3 = np.column_stack([pres.magnetization, np.zeros(len(pres.magnetization))])
+            rms_l, ok_l = lifted_rms(problem, src, pres.magnetization, pres.commands)
+            lifted = (pres, t_p, rms_l, ok_l)
+            if not args.no_lift:
+                extra = ((poses.LIFTED_POSES, mu3, pres.commands),)
         res = poses.design_poses(
             problem.tentacle,
             problem.environment,
@@ -166,6 +190,7 @@ def main() -> None:
             obstacles=tuple(problem.obstacles),
             min_clearance=problem.min_clearance,
             max_pose_change=change,
+            extra=extra or (),
         )
         worst = worst_dip = bmax = 0.0
         gap = np.inf
@@ -203,20 +228,8 @@ def main() -> None:
             f"{res.selected}",
             flush=True,
         )
-        if args.three_d and name in planar_bodies:
-            # the planar pose design of the same path, lifted: inserted in 3-D as it is
-            preq = DesignRequest.model_validate(planar_bodies[name])
-            pprob = convert.to_problem(preq, max_segments=SETTINGS.max_segments)
-            t0 = time.perf_counter()
-            puni = design(pprob, options)
-            pres = poses.design_poses(
-                pprob.tentacle, pprob.environment, pprob.desired, src,
-                max_field_t=pprob.max_field, uniform_design=(puni.magnetization, puni.fields),
-                obstacles=tuple(pprob.obstacles), min_clearance=pprob.min_clearance,
-                max_pose_change=change,
-            )
-            t_p = time.perf_counter() - t0
-            rms_l, ok_l = lifted_rms(problem, src, pres.magnetization, pres.commands)
+        if lifted is not None:
+            pres, t_p, rms_l, ok_l = lifted
             print(
                 f"{name:<3} {'planar':<8} {pres.metrics.shape_rms * 1e3:>7.3f} "
                 f"{pres.assessment.admissible!s:>5} {t_p:>7.1f}  (2-D, uniform + poses)",

@@ -1127,6 +1127,7 @@ def design_poses(
     fixed_magnetization: bool = False,
     refine: int = 6,
     deadline: float | None = None,
+    extra: tuple[tuple[str, FloatArray, FloatArray], ...] = (),
 ):
     """The magnet poses per step and the magnetisation, judged by the reached shapes.
 
@@ -1136,6 +1137,9 @@ def design_poses(
     fields the field at the tip link's centre, the shapes with field_at_links, metrics and
     assessment (admissible also requires every pose limit), candidates (label, RMS [m],
     admissible). ``fixed_magnetization``: keep the uniform design's mu (only poses).
+    ``extra``: (label, mu (n, dim), poses (n, M, 7)) candidates made elsewhere (the planar
+    pose design of a 3-D problem in z = 0, lifted: `lifted_pose_design`), judged first and
+    ranked like the others; the magnetisation and the refinement start from the best one.
     """
     from .assessment import assess
     from .commands import CoilDesign
@@ -1171,6 +1175,8 @@ def design_poses(
             best = (key, label, mu, cmds, ins)
         return ins
 
+    for label, mu_x, cmds_x in extra:
+        consider(label, np.asarray(mu_x, dtype=np.float64), np.asarray(cmds_x, dtype=np.float64))
     cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
     if _late(deadline):
         cut.append("the field fit reached the time limit (later steps shortened)")
@@ -1249,6 +1255,32 @@ def check_pose_design(problem: object, options: object) -> None:  # noqa: ARG001
     refuse_rod_refinement(options, "pose")
 
 
+LIFTED_POSES = "the planar pose design, lifted to 3-D"
+LIFT_SHARE = 0.75  # [-] the lifted planar pose design ends by this share of the time limit
+
+
+def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6):
+    """(mu (n, 3) [A m^2], poses (n, M, 7)) of the planar pose design of a 3-D problem lying
+    in z = 0 (solvers.lift.planar_problem: path, insertion direction, gravity and spheres in
+    the plane), its moments with a zero z component and its poses as they are; None where
+    the problem is not planar (or fixes its magnetisation) or no time is left before
+    ``deadline`` (time.perf_counter). DESIGN §8: a 3-D design of a planar path must be at
+    least as close as the planar design where that holds in 3-D, and the 3-D fit alone does
+    not guarantee it (scenario A lifted: 0.160 mm against 11.9 mm from the 3-D fit)."""
+    from dataclasses import replace as _replace
+
+    from .lift import planar_problem
+
+    planar = planar_problem(_replace(problem, source=None, max_pose_change=None))
+    left = deadline - time.perf_counter()
+    if planar is None or left <= 0.0:
+        return None
+    planar = _replace(planar, source=problem.source, max_pose_change=problem.max_pose_change)
+    res = design_with_magnets(planar, _replace(options, time_limit_s=left), refine=refine)
+    mu = np.column_stack([res.magnetization, np.zeros(len(res.magnetization))])
+    return mu, np.asarray(res.commands, dtype=np.float64)
+
+
 def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None):
     """A design request with permanent magnets (solvers.design.design's hook): the uniform
     design of the same problem without its source (half of ``options.time_limit_s``), then
@@ -1258,7 +1290,9 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     the poses per step, ``fields`` (the field at the tip link's centre per step), shapes
     (with ``field_at_links``), metrics, assessment, ``selected`` and warnings (one saying
     how it was designed); history, candidates and the baseline are the uniform design's.
-    The status is the uniform design's, or time_limit when either part was cut."""
+    The status is the uniform design's, or time_limit when either part was cut. A 3-D
+    problem lying in z = 0 also gets the planar pose design lifted (`lifted_pose_design`,
+    until LIFT_SHARE of the limit) as a candidate of its 3-D pose design."""
     from dataclasses import replace as _replace
 
     from .commands import source_design_result, uniform_first
@@ -1272,6 +1306,12 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     inner = _replace(problem, source=None, max_pose_change=None)
 
     result = uniform_first(inner, options, progress)
+    extra: tuple = ()
+    if isinstance(problem.environment, SpatialEnvironment):
+        lifted = lifted_pose_design(problem, options, t0 + LIFT_SHARE * options.time_limit_s,
+                                    refine=refine)
+        if lifted is not None:
+            extra = ((LIFTED_POSES, *lifted),)
     pose = design_poses(
         problem.tentacle,
         problem.environment,
@@ -1285,6 +1325,7 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
         fixed_magnetization=problem.magnetization_mode != "optimize",
         refine=refine,
         deadline=deadline,
+        extra=extra,
     )
     return source_design_result(
         problem, options, result, pose, t0=t0, actuator="the permanent magnets",

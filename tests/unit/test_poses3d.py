@@ -79,7 +79,8 @@ def _check_poses(tentacle, cmds, shapes_points, limits):
     for k, cmd in enumerate(cmds):
         p = np.asarray(shapes_points[k])
         s = np.linspace(0.0, 1.0, 9)
-        pts = (p[:-1, None] * (1 - s)[None, :, None] + p[1:, None] * s[None, :, None]).reshape(-1, 3)
+        pts = (p[:-1, None] * (1 - s)[None, :, None]
+               + p[1:, None] * s[None, :, None]).reshape(-1, 3)
         for i, magnet in enumerate(MAGNETS.magnets):
             lo, hi = np.asarray(magnet.workspace_min_m), np.asarray(magnet.workspace_max_m)
             assert np.all(cmd[i, :3] >= lo - 1e-9) and np.all(cmd[i, :3] <= hi + 1e-9)
@@ -164,7 +165,7 @@ def test_the_3d_reached_sensitivity_is_the_insertions_finite_difference(designed
 
 
 def test_3d_fitted_poses_make_the_asked_field_within_every_limit(case):
-    t, env, desired = case
+    t, _, desired = case
     fields = np.array([[0.002, -0.004, 0.002], [-0.003, -0.006, -0.001]])
     limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=t.radius,
                               max_position_change_m=0.01, max_angle_change_rad=0.3)
@@ -226,3 +227,29 @@ def test_a_3d_pose_design_still_refuses_refine_on_rod(designed):
     with pytest.raises(ProblemError, match="refine_on_rod") as info:
         design(replace(problem), DesignOptions(starts=1, refine_on_rod=True))
     assert info.value.location == ("solver", "refine_on_rod")
+
+
+def test_a_3d_design_of_a_planar_path_is_no_worse_than_the_planar_one_lifted():
+    # DESIGN §8: the planar pose design of the same path (a 2-D request), its moments given a
+    # zero z component and its poses kept, inserted in 3-D here; the 3-D design through
+    # design() must be at least as close where that lifted design is admissible in 3-D
+    from solvers.metrics import compute_metrics
+    from solvers.model import Environment
+
+    pts2 = np.array([[0.0, 0.0], [0.002, -0.0139], [0.005, -0.0277]])
+    opts = DesignOptions(starts=1, seed=0, max_iterations=20, time_limit_s=600)
+    env3 = SpatialEnvironment()
+    t = Tentacle(n_segments=2)
+    d3, t3 = desired_from_points(np.column_stack([pts2, np.zeros(3)]), t, env3)
+    d2, t2 = desired_from_points(pts2, t, Environment())
+    planar = design(DesignProblem(tentacle=t2, environment=Environment(), desired=d2,
+                                  max_field=MAX_FIELD, source=MAGNETS), opts)
+    mu3 = np.column_stack([planar.magnetization, np.zeros(2)])
+    lifted = insert(t3, env3, mu3, planar.commands, source=MAGNETS).shapes
+    rms_lifted = compute_metrics(lifted, d3, t3, 0.0).shape_rms
+    assert all(s.stable and not s.snap_through for s in lifted)
+    spatial = design(DesignProblem(tentacle=t3, environment=env3, desired=d3,
+                                   max_field=MAX_FIELD, source=MAGNETS), opts)
+    assert spatial.assessment.admissible
+    assert spatial.metrics.shape_rms <= rms_lifted * (1 + 1e-9)
+    assert spatial.magnetization.shape == (2, 3) and spatial.commands.shape == (2, 2, 7)
