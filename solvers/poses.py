@@ -1276,7 +1276,10 @@ def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6):
     if planar is None or left <= 0.0:
         return None
     planar = _replace(planar, source=problem.source, max_pose_change=problem.max_pose_change)
-    res = design_with_magnets(planar, _replace(options, time_limit_s=left), refine=refine)
+    try:
+        res = design_with_magnets(planar, _replace(options, time_limit_s=left), refine=refine)
+    except ProblemError:  # e.g. no planar placement keeps the clearance: the 3-D fit may
+        return None
     mu = np.column_stack([res.magnetization, np.zeros(len(res.magnetization))])
     return mu, np.asarray(res.commands, dtype=np.float64)
 
