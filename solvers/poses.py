@@ -1177,11 +1177,17 @@ def design_poses(
 
     for label, mu_x, cmds_x in extra:
         consider(label, np.asarray(mu_x, dtype=np.float64), np.asarray(cmds_x, dtype=np.float64))
-    cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
-    if _late(deadline):
-        cut.append("the field fit reached the time limit (later steps shortened)")
-    plain = consider("the uniform design realised", mu_u, cmds_fit)
-    jumped = plain is None or any(sh.snap_through for sh in plain.shapes)
+    if best is not None and _late(deadline):
+        # a candidate made elsewhere and no time left: the fit's insertion (seconds in 3-D)
+        # would only run past the limit
+        cut.append("the field fit not run")
+        jumped = False
+    else:
+        cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
+        if _late(deadline):
+            cut.append("the field fit reached the time limit (later steps shortened)")
+        plain = consider("the uniform design realised", mu_u, cmds_fit)
+        jumped = plain is None or any(sh.snap_through for sh in plain.shapes)
     if not _late(deadline) and tentacle.n_segments > 1 and jumped:
         # the same fit with the ramps' fields, when the plain fit's insertion snaps (or runs
         # into a magnet): its ramps sent the tentacle onto another branch (E's field
@@ -1193,7 +1199,8 @@ def design_poses(
     if not fixed_magnetization and not _late(deadline) and best is not None:
         _, label, _, cmds_best, _ = best
         mu_m = moment_design(tentacle, environment, desired, source, cmds_best)
-        tail = label.removeprefix("the uniform design realised")
+        prefix = "the uniform design realised"
+        tail = label.removeprefix(prefix) if label.startswith(prefix) else f" of {label}"
         consider(f"magnetisation for the poses{tail}", mu_m, cmds_best)
     if refine > 0 and best is not None:
         if _late(deadline):
