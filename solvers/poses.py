@@ -1,4 +1,4 @@
-"""Design over the poses of arm-held permanent magnets (planar; DESIGN.md §9, issue 19).
+"""Design over the poses of arm-held permanent magnets (planar and 3-D; DESIGN.md §8, §9).
 
 The command of a `sources.PermanentMagnets` source is each magnet's pose per step. A planar
 request is solved in the plane z = 0; its magnets are moved *in* that plane: each keeps its
@@ -6,6 +6,12 @@ height z and turns only about the world z axis (a yaw), so a magnet whose axis l
 plane at z = 0 makes, by the mirror symmetry of an axially magnetised body about a plane
 holding its axis, no out-of-plane field at the tentacle. The design variables per magnet are
 the planar part ``(dx, dy, wz)`` of the source's tangent step ``(dx, dy, dz, wx, wy, wz)``.
+A 3-D request (a `spatial.SpatialEnvironment`) runs the same pipeline on the 3-D chain over
+the whole step (`_dof`): all three field components are fitted, the turn between steps is
+the relative rotation's angle (linearised with SO(3)'s left Jacobian, re-checked exactly),
+the moments are (n, 3) and the refinement linearises the 3-D equilibria through the
+`fieldload.SpatialFieldLoad`. A 3-D problem lying in z = 0 also gets the planar pose design
+lifted as a candidate (`lifted_pose_design`).
 
 Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per step):
 
