@@ -177,7 +177,7 @@ def pose_violations(
     limits: PoseLimits,
 ) -> list[str]:
     """What a sequence of poses (n, M, 7) breaks, in words (empty: every pose keeps its
-    workspace box, its clearance to the shape of its step (joints (N+1, 2) each) and the
+    workspace box, its clearance to the shape of its step (joints (N+1, dim) each) and the
     step-to-step limits). The field limit is the assessment's (at the reached shapes)."""
     out: list[str] = []
     cmds = np.asarray(commands, dtype=np.float64)
@@ -1137,7 +1137,7 @@ def design_poses(
 ):
     """The magnet poses per step and the magnetisation, judged by the reached shapes.
 
-    ``uniform_design`` (mu (n, 2) [A m^2], fields (n, 2) [T]): the uniform-field design to
+    ``uniform_design`` (mu (n, dim) [A m^2], fields (n, dim) [T]): the uniform-field design to
     start from. Returns a `solvers.commands.CoilDesign` (the one result type of a design
     over commands): commands (n, M, 7) the poses ``[x, y, z, qw, qx, qy, qz]`` per magnet,
     fields the field at the tip link's centre, the shapes with field_at_links, metrics and
