@@ -1119,6 +1119,26 @@ def _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles, mi
 
 
 # ============================================================================ the design
+# [m] 3-D: when no candidate is admissible, the two closest that snap through are tried with
+# every magnet moved this far along z (in order, until one is admissible). A path in z = 0 with
+# magnets in z = 0 is mirror-symmetric, and its equilibrium can lose stability out of the
+# plane (a pitchfork) although the planar insertion of the same poses does not: scenario D
+# in 3-D snaps through at step 4's push with the magnets in the plane, not with them 5 mm
+# above it (the smallest Hessian eigenvalue at step 3 1.65e-6 -> 1.88e-6 N m/rad).
+OFF_PLANE_SHIFTS_M = (0.005, 0.02)
+
+
+def _shifted_z(source: PermanentMagnets, cmds: FloatArray, dz: float) -> FloatArray:
+    """The poses (n, M, 7) with every magnet's centre moved by dz [m] along z, within its
+    workspace box (the step-to-step moves unchanged where the box does not clip)."""
+    out = np.array(cmds, dtype=np.float64, copy=True)
+    out[:, :, 2] += dz
+    for i, m in enumerate(source.magnets):
+        if m.workspace_min_m is not None:
+            out[:, i, 2] = np.clip(out[:, i, 2], m.workspace_min_m[2], m.workspace_max_m[2])
+    return out
+
+
 def design_poses(
     tentacle: Tentacle,
     environment: Environment | SpatialEnvironment,
@@ -1153,6 +1173,7 @@ def design_poses(
     from .metrics import compute_metrics
 
     t0 = time.perf_counter()
+    dim3 = isinstance(environment, SpatialEnvironment)
     limits = PoseLimits(
         max_field_t=float(max_field_t),
         radius_m=float(tentacle.radius),
@@ -1164,6 +1185,7 @@ def design_poses(
     tried: list[tuple[str, float, bool]] = []
     cut: list[str] = []
     best = None
+    snapped: list[tuple[float, str, FloatArray, FloatArray]] = []  # 3-D: for OFF_PLANE_SHIFTS_M
 
     def consider(label, mu, cmds, ins=None):
         nonlocal best
@@ -1177,6 +1199,8 @@ def design_poses(
         if ins is None:  # the insertion ran a link into a magnet
             return None
         key = (not ok, rms)
+        if not ok and any(sh.snap_through for sh in ins.shapes):
+            snapped.append((rms, label, mu, cmds))
         if best is None or key < best[0]:
             best = (key, label, mu, cmds, ins)
         return ins
@@ -1208,6 +1232,18 @@ def design_poses(
         prefix = "the uniform design realised"
         tail = label.removeprefix(prefix) if label.startswith(prefix) else f" of {label}"
         consider(f"magnetisation for the poses{tail}", mu_m, cmds_best)
+    if dim3 and best is not None and best[0][0]:
+        # the two closest candidates that snap through, shifted off the plane
+        for _, label, mu_b, cmds_b in sorted(snapped, key=lambda c: c[0])[:2]:
+            for dz in OFF_PLANE_SHIFTS_M:
+                if _late(deadline):
+                    break
+                consider(f"{label}, the magnets {dz * 1e3:+.0f} mm in z", mu_b,
+                         _shifted_z(source, cmds_b, dz))
+                if tried[-1][2]:
+                    break
+            if not best[0][0]:
+                break
     if refine > 0 and best is not None:
         if _late(deadline):
             cut.append("the refinement on the reached shapes not run")

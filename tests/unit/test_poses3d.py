@@ -253,3 +253,16 @@ def test_a_3d_design_of_a_planar_path_is_no_worse_than_the_planar_one_lifted():
     assert spatial.assessment.admissible
     assert spatial.metrics.shape_rms <= rms_lifted * (1 + 1e-9)
     assert spatial.magnetization.shape == (2, 3) and spatial.commands.shape == (2, 2, 7)
+
+
+def test_the_off_plane_shift_moves_every_magnet_along_z_within_its_box():
+    cmds = np.stack([_tilted(), _tilted()])
+    cmds[1, :, :3] += [0.004, -0.003, 0.0]
+    up = poses._shifted_z(MAGNETS, cmds, 0.02)
+    np.testing.assert_allclose(up[:, :, 2] - cmds[:, :, 2], 0.02)
+    np.testing.assert_array_equal(up[:, :, :2], cmds[:, :, :2])
+    np.testing.assert_array_equal(up[:, :, 3:], cmds[:, :, 3:])
+    np.testing.assert_allclose(np.diff(up[:, :, :3], axis=0), np.diff(cmds[:, :, :3], axis=0))
+    far = poses._shifted_z(MAGNETS, cmds, 1.0)  # far past the boxes' top: clipped to it
+    for i, magnet in enumerate(MAGNETS.magnets):
+        assert np.all(far[:, i, 2] == magnet.workspace_max_m[2])
