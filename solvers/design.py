@@ -106,6 +106,9 @@ VERIFY_EVERY = 4
 # (8-16 links); at n = 16 (32 links) shapes 0.004-0.02 mm closer but up to 1.5x the time; at
 # n = 32 (64 links) 0.03-0.4 mm further in 2 of 3 paths and 10 % slower
 FULL_SPACE_MAX_LINKS = 16
+# the 3-D reached-shape phase in the full space too (DesignOptions.full_space = None)
+SPATIAL_FULL_SPACE = False
+SPATIAL_VERIFY_EVERY = 4
 ProgressCallback = Callable[[float], None]
 
 _STATUS = {
@@ -304,7 +307,8 @@ class _Design:
             options.full_space
             if options.full_space is not None
             else problem.tentacle.n_links <= FULL_SPACE_MAX_LINKS
-        ) and self.ctx.dim == 2  # the full-space phase is planar only
+            and (self.ctx.dim == 2 or SPATIAL_FULL_SPACE)
+        )
         self.scp = options.scp_options()
         n_centres = problem.tentacle.links_per_segment * self.ctx.n * (self.ctx.n + 1) // 2
         # ||r||^2 of the reached-shape residual at an RMS of EXACT_TOLERANCE
@@ -499,7 +503,8 @@ class _Design:
         if not self.full_space:
             return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
                            stop=self.reached_stop, initial=run.evaluation, **common)
-        watch = BranchWatch(self.full, self.full_stop, VERIFY_EVERY)
+        watch = BranchWatch(self.full, self.full_stop,
+                            VERIFY_EVERY if self.ctx.dim == 2 else SPATIAL_VERIFY_EVERY)
         out = run_scp(self.full, run.x, run.free, opts, radius=self.radius,
                       stop=watch, initial=run.evaluation, **common)
         if watch.elsewhere is not None:
@@ -522,7 +527,10 @@ class _Design:
             out.merit = merit(ev, opts.stability_margin, opts.stability_weight, w_c)
             return out
         # the insertion reaches another equilibrium than the one tracked: the nested method
-        # takes over from what is reached
+        # takes over from what is reached (in 3-D: from the last point whose insertion
+        # reached the tracked equilibria, see SPATIAL_FULL_SPACE)
+        if self.ctx.dim == 3:
+            ev = watch.good if watch.good is not None else run.evaluation
         nested = run_scp(self.reached, ev.x, run.free, opts, radius=out.radius,
                          stop=self.reached_stop, initial=ev, **common)
         nested.history = [*out.history, *nested.history]
@@ -612,12 +620,6 @@ def design(
     spatial = ctx.dim == 3
     notes: list[str] = []  # warnings: what the caller asked for and did not get
     skipped: list[str] = []  # diagnostics: parts of the method not run here
-    if spatial:
-        skipped.append("full_space: planar only; the 3-D reached-shape phase is nested "
-                       "(every accepted step is an insertion)")
-        if options.full_space:
-            notes.append("the full-space reached-shape phase is planar only: this 3-D design "
-                         "used the nested method (every accepted step an insertion)")
 
     baseline: _Run | None = None
     variants: list[_Run] = []  # every tip-driven design tried: all are candidates

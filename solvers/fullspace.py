@@ -38,12 +38,14 @@ import numpy as np
 from .chain import Equilibrium, minimize
 from .forward import ForwardOptions, StepState
 from .model import FloatArray
-from .residuals import Context, Evaluation, ReachedShapeResidual
+from .residuals import Context, Evaluation, ReachedShapeResidual, spatial_follow
 
 # [m] the tracked and the inserted centres agree to this: the same equilibrium (the
 # forward solver's Newton converges far below it; another branch is millimetres away)
 SAME_BRANCH_TOLERANCE = 1e-6
 TRACK_PIECES = (1, 2, 4, 8)  # a trial's step is followed in this many pieces, in turn
+INSERT_UNTRACKED_3D = True
+SPATIAL_TRACK_PIECES = (1,)
 
 
 class FullSpaceResidual(ReachedShapeResidual):
@@ -57,6 +59,9 @@ class FullSpaceResidual(ReachedShapeResidual):
     def __init__(self, ctx: Context) -> None:
         super().__init__(ctx)
         self.rejected = 0  # trial points that could not be tracked
+        # such a trial is inserted instead of rejected (INSERT_UNTRACKED_3D on the 3-D chain)
+        self.insert_untracked = ctx.dim == 3 and INSERT_UNTRACKED_3D
+        self.pieces = SPATIAL_TRACK_PIECES if ctx.dim == 3 else TRACK_PIECES
         self._verified: tuple[bytes, Evaluation, bool] | None = None
 
     def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:
@@ -66,6 +71,8 @@ class FullSpaceResidual(ReachedShapeResidual):
         if ev is not None:
             return ev
         self.rejected += 1
+        if self.insert_untracked:
+            return self._full(x)
         return Evaluation(
             x=x,
             r=np.full(len(self.desired_flat), np.inf),
@@ -88,7 +95,7 @@ class FullSpaceResidual(ReachedShapeResidual):
         self.predictions += 1
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             eq = None
-            for pieces in TRACK_PIECES:
+            for pieces in self.pieces:
                 eq = self._follow(st, dth, near.x, dx, k, pieces, opts)
                 if eq is not None:
                     break
@@ -107,6 +114,8 @@ class FullSpaceResidual(ReachedShapeResidual):
         pieces: int,
         opts: ForwardOptions,
     ) -> Equilibrium | None:
+        if self.ctx.dim == 3:
+            return spatial_follow(self.ctx, st, dth, x0, x0 + dx, k, pieces)
         theta = st.equilibrium.theta
         eq = None
         for j in range(1, pieces + 1):
@@ -166,6 +175,9 @@ class BranchWatch:
         self.accepted = 0
         self.last: Evaluation | None = None
         self.elsewhere: Evaluation | None = None
+        # the last accepted point whose insertion reached the tracked equilibria (inserted
+        # and linearised): where the 3-D phase resumes, nested, after a branch mismatch
+        self.good: Evaluation | None = None
 
     def __call__(self, ev: Evaluation) -> bool:
         if self.done(ev):
@@ -179,6 +191,8 @@ class BranchWatch:
         inserted, same = self.residual.verify(ev)
         if not same:
             self.elsewhere = inserted
+        elif inserted.linearized:
+            self.good = inserted
         return not same
 
 

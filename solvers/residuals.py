@@ -75,6 +75,9 @@ CLEARANCE_BUFFER = 20e-6
 CLEARANCE_ROWS = 8  # linearised clearance rows per step: its nearest link-obstacle pairs
 _PAD = 1e12  # diagonal of the padding in batched eigenproblems: far above any real mode
 _EIG_BUCKET = 8  # batched eigenproblems are padded to a multiple of this size
+# a 3-D trial point's equilibria are followed from the accepted point's in this many pieces,
+# in turn, before the trial is inserted instead (a trial the loop accepts is inserted anyway)
+SPATIAL_PREDICT_PIECES: tuple[int, ...] = (1,)
 # beyond this many links (the longest step's chain) the soft modes come from the tridiagonal
 # pencil in theta, O(N) per mode, instead of dense eigenproblems, O(N^3) per step (measured:
 # a call for the 32 steps of a 64-link chain, 85 ms -> 2.5 ms of CPU); the small chains keep
@@ -561,7 +564,11 @@ class ReachedShapeResidual:
         self.predictions += 1
         if ctx.dim == 3:
             for k, (st, dd) in enumerate(zip(near.states, near.sensitivities, strict=True)):
-                eq = _spatial_corrector(st, (dd @ dx).reshape(-1, 3), mu, B[k], opts)
+                eq = None
+                for pieces in SPATIAL_PREDICT_PIECES:
+                    eq = spatial_follow(ctx, st, dd, near.x, x, k, pieces)
+                    if eq is not None:
+                        break
                 if eq is None:
                     return None
                 followed.append((st, eq))
@@ -763,17 +770,48 @@ def _centre_weights(N: int) -> FloatArray:
     return tri
 
 
-def _spatial_corrector(
-    st: StepState, delta: FloatArray, mu: FloatArray, B: FloatArray, opts: ForwardOptions
+def spatial_follow(
+    ctx: Context,
+    st: StepState,
+    dd: FloatArray,
+    x0: FloatArray,
+    x: FloatArray,
+    k: int,
+    pieces: int,
 ) -> SpatialEquilibrium | None:
-    """The 3-D predictor-corrector of one step: the earlier equilibrium rotated link by link
-    by the predicted delta (N, 3), then Newton (spatial.equilibrium); None when the corrector
-    fails, lands on a non-minimum or further than ``opts.corrector_tol`` [rad] from the
-    prediction (another branch)."""
+    """Step k's equilibrium ``st`` (at the design x0) followed to the design x in ``pieces``
+    equal pieces, each predicted by its link-local sensitivity ``dd`` (3N, p) (taken as that
+    of every piece's start: the pieces are short) and corrected by ``spatial_corrector``;
+    None where a piece cannot be followed. One piece is the plain predictor-corrector."""
+    opts = ctx.forward
+    dx = x - x0
+    step = (dd @ (dx if pieces == 1 else dx / pieces)).reshape(-1, 3)
+    R = st.equilibrium.R
+    eq = None
+    for j in range(1, pieces + 1):
+        mu, B = ctx.unpack(x if j == pieces else x0 + (j / pieces) * dx)
+        eq = spatial_corrector(st.chain, R, step, mu, B[k], opts)
+        if eq is None:
+            return None
+        R = eq.R
+    return eq
+
+
+def spatial_corrector(
+    chain: SpatialChain,
+    R: FloatArray,
+    delta: FloatArray,
+    mu: FloatArray,
+    B: FloatArray,
+    opts: ForwardOptions,
+) -> SpatialEquilibrium | None:
+    """The 3-D predictor-corrector of one step: the orientations R (N, 3, 3) of ``chain``
+    rotated link by link by the predicted delta (N, 3), then Newton (spatial.equilibrium);
+    None when the corrector fails, lands on a non-minimum or further than
+    ``opts.corrector_tol`` [rad] from the prediction (another branch)."""
     if not np.all(np.isfinite(delta)):
         return None
-    chain = st.chain
-    R_pred = st.equilibrium.R @ so3_exp(delta)
+    R_pred = R @ so3_exp(delta)
     newton = opts.newton
     eq = spatial_equilibrium(
         chain, chain.joint_rotations(R_pred), mu, B, gradient_tol=newton.gradient_tol,
@@ -816,6 +854,8 @@ __all__ = [
     "TorqueResidual",
     "lmi_data",
     "soft_modes",
+    "spatial_corrector",
+    "spatial_follow",
     "spatial_lmi_data",
     "spatial_soft_modes",
     "tridiagonal_soft_modes",

@@ -255,7 +255,6 @@ def test_3d_design_recovers_a_known_exact_design(n: int) -> None:
     assert res.metrics.shape_rms_x is None  # no x-only metric in 3-D
     assert res.assessment.admissible
     assert res.shapes[-1].frames is not None and res.shapes[-1].points.shape == (n + 1, 3)
-    assert any(s.startswith("full_space") for s in res.skipped)  # planar only, said so
     _assert_resimulated(res, t, env)
 
 
