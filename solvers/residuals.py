@@ -288,8 +288,31 @@ def spatial_soft_modes(
     r = min(rank, 3 * N)
     # only the r softest pairs (LAPACK's evx): measured 0.2 ms at 3N = 48 against 30 ms
     # for numpy's full decomposition on this machine
-    w, U = sla.eigh(S @ Hq @ S, subset_by_index=[0, r - 1], driver="evx", check_finite=False)
+    w, U = _softest_pairs(S @ Hq @ S, r)
     return w, S @ U
+
+
+@lru_cache(maxsize=64)
+def _syevx_work(n: int) -> int:
+    """LAPACK dsyevx's workspace for order n (scipy.linalg.eigh's own query)."""
+    from scipy.linalg.lapack import _compute_lwork, get_lapack_funcs
+
+    return int(_compute_lwork(get_lapack_funcs("syevx_lwork", (np.zeros(1),)), n, lower=True))
+
+
+_SYEVX = sla.get_lapack_funcs("syevx", (np.zeros(1),))
+
+
+def _softest_pairs(A: FloatArray, r: int) -> tuple[FloatArray, FloatArray]:
+    """The r lowest eigenpairs of the symmetric A: the call ``sla.eigh(A, subset_by_index=
+    [0, r - 1], driver="evx", check_finite=False)`` makes, with the same arguments (so the
+    same numbers), without its checks and workspace query (a third of a 3-D linearisation's
+    eigenproblem time at 3N = 24: they run per step of every evaluation)."""
+    w, v, m, _, info = _SYEVX(A, range="I", il=1, iu=r, lower=1, compute_v=1,
+                              lwork=_syevx_work(len(A)), overwrite_a=0)
+    if info != 0 or m != r:
+        return sla.eigh(A, subset_by_index=[0, r - 1], driver="evx", check_finite=False)
+    return w[:r], v[:, :r]
 
 
 def spatial_lmi_data(
