@@ -1,6 +1,6 @@
 """Where the CPU time of a 3-D design of a planar path goes, against its planar design (a script).
 
-    python benchmarks/profile3d.py [--paths 0 1 2 3] [--cprofile N]
+    python benchmarks/profile3d.py [--paths 0 1 2 3] [--full-space] [--cprofile N]
 
 The paths are designs3d.py's planar set (benchmarks/_paths.py smooth planar paths, seeds
 300-303, n = 4, 6, 8, 8), each designed in process as the service would (the contract's
@@ -18,8 +18,11 @@ insertions, least-squares fields, result assembly). The phases are timed by wrap
 ``solvers.design.run_scp`` and ``solvers.lift.lifted_planar_design``; SCP runs inside the
 lifted planar design count towards the lift alone. ``confirm`` (a part of ``reached``): the
 full 3-D insertions that confirm a predicted point (``ReachedShapeResidual.confirm``), their
-count in brackets. ``--cprofile N`` prints the N costliest
-functions (own time, CPU clock) of the 3-D reached-shape runs of all paths.
+count in brackets; ``ins``: every 3-D insertion of the design outside the lift (candidates
+judged, trials the predictor could not follow, confirmations, full-space branch checks).
+``--full-space`` runs the 3-D reached-shape phase in the full space (solvers/fullspace.py;
+off by default in 3-D, see docs/solver.md "3-D design time"). ``--cprofile N`` prints the N
+costliest functions (own time, CPU clock) of the 3-D reached-shape runs of all paths.
 """
 
 from __future__ import annotations
@@ -52,6 +55,12 @@ class PhaseClock:
         self.profile = profile
         run_scp, lifted = design_mod.run_scp, lift_mod.lifted_planar_design
         confirm = residuals_mod.ReachedShapeResidual.confirm
+        full = residuals_mod.ReachedShapeResidual._full
+
+        def counted_full(residual, x):
+            if self.on and not self.depth and residual.ctx.dim == 3:
+                self.add("insertions", 1.0)
+            return full(residual, x)
 
         def timed_confirm(residual, ev):
             if not self.on or self.depth or ev.confirmed or residual.ctx.dim != 3:
@@ -91,6 +100,7 @@ class PhaseClock:
         design_mod.run_scp = timed_scp
         lift_mod.lifted_planar_design = timed_lift
         residuals_mod.ReachedShapeResidual.confirm = timed_confirm
+        residuals_mod.ReachedShapeResidual._full = counted_full
 
     def add(self, key: str, seconds: float) -> None:
         self.split[key] = self.split.get(key, 0.0) + seconds
@@ -101,12 +111,16 @@ def main() -> int:
     ap.add_argument("--paths", nargs="+", type=int, default=[0, 1, 2, 3], choices=range(4))
     ap.add_argument("--cprofile", type=int, default=0, metavar="N",
                     help="print the N costliest functions of the 3-D reached-shape runs")
+    ap.add_argument("--full-space", action="store_true",
+                    help="the 3-D reached-shape phase in the full space (design."
+                         "SPATIAL_FULL_SPACE; off by default)")
     args = ap.parse_args()
     from api_schemas import MAX_SEGMENTS, DesignRequest
     from service import convert
     from tentacle_cli._local import _NO_CAPS
 
     design_mod = importlib.import_module("solvers.design")
+    design_mod.SPATIAL_FULL_SPACE = args.full_space
     lift_mod = importlib.import_module("solvers.lift")
     residuals_mod = importlib.import_module("solvers.residuals")
     profile = cProfile.Profile(time.process_time) if args.cprofile else None
@@ -142,7 +156,7 @@ def main() -> int:
     print("CPU [s] of the planar (2-D) and the 3-D design of each planar path, and the 3-D "
           "design by phase")
     print(f"{'path':>4} {'n':>2} {'2-D':>7} {'3-D':>7} {'3-D/2-D':>8} {'torque':>7} "
-          f"{'lift':>7} {'reached':>8} {'confirm':>11} {'rest':>7}  "
+          f"{'lift':>7} {'reached':>8} {'confirm':>11} {'ins':>4} {'rest':>7}  "
           "3-D selected, RMS [mm] (2-D RMS [mm])")
     for i, n, t2, t3, split, r2, r3 in rows:
         torque = split.get("torque", 0.0)
@@ -151,7 +165,8 @@ def main() -> int:
         rest = t3 - torque - lift - reached
         confirm = f"{split.get('confirm', 0.0):.2f} ({int(split.get('confirms', 0))})"
         print(f"{i:>4} {n:>2} {t2:>7.2f} {t3:>7.2f} {t3 / t2:>7.2f}x {torque:>7.2f} "
-              f"{lift:>7.2f} {reached:>8.2f} {confirm:>11} {rest:>7.2f}  {r3.selected}, "
+              f"{lift:>7.2f} {reached:>8.2f} {confirm:>11} {int(split.get('insertions', 0)):>4} "
+              f"{rest:>7.2f}  {r3.selected}, "
               f"{r3.metrics.shape_rms * 1e3:.4f} ({r2.metrics.shape_rms * 1e3:.4f})")
     if rows:
         shares = {k: sum(r[4].get(k, 0.0) for r in rows) / sum(r[3] for r in rows)

@@ -106,9 +106,11 @@ VERIFY_EVERY = 4
 # (8-16 links); at n = 16 (32 links) shapes 0.004-0.02 mm closer but up to 1.5x the time; at
 # n = 32 (64 links) 0.03-0.4 mm further in 2 of 3 paths and 10 % slower
 FULL_SPACE_MAX_LINKS = 16
-# the 3-D reached-shape phase in the full space too (DesignOptions.full_space = None)
+# the 3-D reached-shape phase in the full space by default (DesignOptions.full_space = None);
+# off: on the planar paths of benchmarks/designs3d.py it saved 5-11 of 43-69 insertions per
+# design but no CPU beyond the noise (a branch mismatch costs a nested continuation), and one
+# design came out 0.575 -> 0.637 mm (docs/solver.md "3-D design time")
 SPATIAL_FULL_SPACE = False
-SPATIAL_VERIFY_EVERY = 4
 ProgressCallback = Callable[[float], None]
 
 _STATUS = {
@@ -503,8 +505,7 @@ class _Design:
         if not self.full_space:
             return run_scp(self.reached, run.x, run.free, opts, radius=self.radius,
                            stop=self.reached_stop, initial=run.evaluation, **common)
-        watch = BranchWatch(self.full, self.full_stop,
-                            VERIFY_EVERY if self.ctx.dim == 2 else SPATIAL_VERIFY_EVERY)
+        watch = BranchWatch(self.full, self.full_stop, VERIFY_EVERY)
         out = run_scp(self.full, run.x, run.free, opts, radius=self.radius,
                       stop=watch, initial=run.evaluation, **common)
         if watch.elsewhere is not None:

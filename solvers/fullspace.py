@@ -26,6 +26,12 @@ Whether the insertion reaches those equilibria (and not another branch, by a sna
 or a push-out that lands elsewhere) is decided once, at the end, by ``verify``: the exact
 forward insertion of the final design. Where it lands elsewhere, the caller continues with
 the nested method from the inserted states.
+
+The chain is the planar or the 3-D one (``Context.dim``; a 3-D step is followed by
+``residuals.spatial_follow``: each link rotated by its link-local tangent, then Newton). On
+the 3-D chain a trial that cannot be followed in one piece is inserted, not rejected
+(INSERT_UNTRACKED_3D), and ``BranchWatch.good`` keeps the last verified point, from which
+the caller resumes the nested method after a mismatch.
 """
 
 from __future__ import annotations
@@ -44,6 +50,10 @@ from .residuals import Context, Evaluation, ReachedShapeResidual, spatial_follow
 # forward solver's Newton converges far below it; another branch is millimetres away)
 SAME_BRANCH_TOLERANCE = 1e-6
 TRACK_PIECES = (1, 2, 4, 8)  # a trial's step is followed in this many pieces, in turn
+# On the 3-D chain a trial the tangent cannot follow in one piece is inserted instead of
+# rejected, as the nested method does: rejected, and followed in up to 8 pieces, the 3-D
+# runs took up to twice the iterations and ended on worse designs (0.296 -> 0.463 mm on a
+# planar-set path; docs/solver.md "3-D design time")
 INSERT_UNTRACKED_3D = True
 SPATIAL_TRACK_PIECES = (1,)
 
