@@ -117,6 +117,11 @@ FULL_SPACE_MAX_LINKS = 16
 # tentacles, 3-D) keeps 2: there a reached-shape run costs an insertion per step
 FULL_SPACE_REACHED_STARTS = 4
 NESTED_REACHED_STARTS = 2
+# the 3-D reached-shape phase in the full space by default (DesignOptions.full_space = None);
+# off: on the planar paths of benchmarks/designs3d.py it saved 5-11 of 43-69 insertions per
+# design but no CPU beyond the noise (a branch mismatch costs a nested continuation), and one
+# design came out 0.575 -> 0.637 mm (docs/solver.md "3-D design time")
+SPATIAL_FULL_SPACE = False
 ProgressCallback = Callable[[float], None]
 
 _STATUS = {
@@ -315,7 +320,8 @@ class _Design:
             options.full_space
             if options.full_space is not None
             else problem.tentacle.n_links <= FULL_SPACE_MAX_LINKS
-        ) and self.ctx.dim == 2  # the full-space phase is planar only
+            and (self.ctx.dim == 2 or SPATIAL_FULL_SPACE)
+        )
         self.scp = options.scp_options()
         n_centres = problem.tentacle.links_per_segment * self.ctx.n * (self.ctx.n + 1) // 2
         # ||r||^2 of the reached-shape residual at an RMS of EXACT_TOLERANCE
@@ -533,7 +539,10 @@ class _Design:
             out.merit = merit(ev, opts.stability_margin, opts.stability_weight, w_c)
             return out
         # the insertion reaches another equilibrium than the one tracked: the nested method
-        # takes over from what is reached
+        # takes over from what is reached (in 3-D: from the last point whose insertion
+        # reached the tracked equilibria, see SPATIAL_FULL_SPACE)
+        if self.ctx.dim == 3:
+            ev = watch.good if watch.good is not None else run.evaluation
         nested = run_scp(self.reached, ev.x, run.free, opts, radius=out.radius,
                          stop=self.reached_stop, initial=ev, **common)
         nested.history = [*out.history, *nested.history]
@@ -626,12 +635,6 @@ def design(
     spatial = ctx.dim == 3
     notes: list[str] = []  # warnings: what the caller asked for and did not get
     skipped: list[str] = []  # diagnostics: parts of the method not run here
-    if spatial:
-        skipped.append("full_space: planar only; the 3-D reached-shape phase is nested "
-                       "(every accepted step is an insertion)")
-        if options.full_space:
-            notes.append("the full-space reached-shape phase is planar only: this 3-D design "
-                         "used the nested method (every accepted step an insertion)")
 
     baseline: _Run | None = None
     variants: list[_Run] = []  # every tip-driven design tried: all are candidates

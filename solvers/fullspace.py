@@ -26,6 +26,12 @@ Whether the insertion reaches those equilibria (and not another branch, by a sna
 or a push-out that lands elsewhere) is decided once, at the end, by ``verify``: the exact
 forward insertion of the final design. Where it lands elsewhere, the caller continues with
 the nested method from the inserted states.
+
+The chain is the planar or the 3-D one (``Context.dim``; a 3-D step is followed by
+``residuals.spatial_follow``: each link rotated by its link-local tangent, then Newton). On
+the 3-D chain a trial that cannot be followed in one piece is inserted, not rejected
+(INSERT_UNTRACKED_3D), and ``BranchWatch.good`` keeps the last verified point, from which
+the caller resumes the nested method after a mismatch.
 """
 
 from __future__ import annotations
@@ -38,12 +44,18 @@ import numpy as np
 from .chain import Equilibrium, minimize
 from .forward import ForwardOptions, StepState
 from .model import FloatArray
-from .residuals import Context, Evaluation, ReachedShapeResidual
+from .residuals import Context, Evaluation, ReachedShapeResidual, spatial_follow
 
 # [m] the tracked and the inserted centres agree to this: the same equilibrium (the
 # forward solver's Newton converges far below it; another branch is millimetres away)
 SAME_BRANCH_TOLERANCE = 1e-6
 TRACK_PIECES = (1, 2, 4, 8)  # a trial's step is followed in this many pieces, in turn
+# On the 3-D chain a trial the tangent cannot follow in one piece is inserted instead of
+# rejected, as the nested method does: rejected, and followed in up to 8 pieces, the 3-D
+# runs took up to twice the iterations and ended on worse designs (0.296 -> 0.463 mm on a
+# planar-set path; docs/solver.md "3-D design time")
+INSERT_UNTRACKED_3D = True
+SPATIAL_TRACK_PIECES = (1,)
 
 
 class FullSpaceResidual(ReachedShapeResidual):
@@ -57,6 +69,9 @@ class FullSpaceResidual(ReachedShapeResidual):
     def __init__(self, ctx: Context) -> None:
         super().__init__(ctx)
         self.rejected = 0  # trial points that could not be tracked
+        # such a trial is inserted instead of rejected (INSERT_UNTRACKED_3D on the 3-D chain)
+        self.insert_untracked = ctx.dim == 3 and INSERT_UNTRACKED_3D
+        self.pieces = SPATIAL_TRACK_PIECES if ctx.dim == 3 else TRACK_PIECES
         self._verified: tuple[bytes, Evaluation, bool] | None = None
 
     def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:
@@ -66,6 +81,8 @@ class FullSpaceResidual(ReachedShapeResidual):
         if ev is not None:
             return ev
         self.rejected += 1
+        if self.insert_untracked:
+            return self._full(x)
         return Evaluation(
             x=x,
             r=np.full(len(self.desired_flat), np.inf),
@@ -88,7 +105,7 @@ class FullSpaceResidual(ReachedShapeResidual):
         self.predictions += 1
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             eq = None
-            for pieces in TRACK_PIECES:
+            for pieces in self.pieces:
                 eq = self._follow(st, dth, near.x, dx, k, pieces, opts)
                 if eq is not None:
                     break
@@ -107,6 +124,8 @@ class FullSpaceResidual(ReachedShapeResidual):
         pieces: int,
         opts: ForwardOptions,
     ) -> Equilibrium | None:
+        if self.ctx.dim == 3:
+            return spatial_follow(self.ctx, st, dth, x0, x0 + dx, k, pieces)
         theta = st.equilibrium.theta
         eq = None
         for j in range(1, pieces + 1):
@@ -166,6 +185,9 @@ class BranchWatch:
         self.accepted = 0
         self.last: Evaluation | None = None
         self.elsewhere: Evaluation | None = None
+        # the last accepted point whose insertion reached the tracked equilibria (inserted
+        # and linearised): where the 3-D phase resumes, nested, after a branch mismatch
+        self.good: Evaluation | None = None
 
     def __call__(self, ev: Evaluation) -> bool:
         if self.done(ev):
@@ -179,6 +201,8 @@ class BranchWatch:
         inserted, same = self.residual.verify(ev)
         if not same:
             self.elsewhere = inserted
+        elif inserted.linearized:
+            self.good = inserted
         return not same
 
 
