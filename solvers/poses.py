@@ -1207,10 +1207,17 @@ def design_poses(
 
     for label, mu_x, cmds_x in extra:
         consider(label, np.asarray(mu_x, dtype=np.float64), np.asarray(cmds_x, dtype=np.float64))
+    # an admissible candidate made elsewhere (the lifted planar pose design) is refined
+    # directly: the fit and the magnetisation would only add candidates that start further
+    # off (3-D A, B, C: the fit alone 11.9, 0.053, 0.111 mm against the lifted 0.160, 0.050,
+    # 0.091 mm), each costing a 3-D insertion (seconds) the refinement needs
+    given = best is not None and not best[0][0]
     if best is not None and _late(deadline):
         # a candidate made elsewhere and no time left: the fit's insertion (seconds in 3-D)
         # would only run past the limit
         cut.append("the field fit not run")
+        jumped = False
+    elif given:
         jumped = False
     else:
         cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
@@ -1226,7 +1233,7 @@ def design_poses(
         cmds_ramp = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline,
                               ramps=True)
         consider("the uniform design realised, fitted along the ramps", mu_u, cmds_ramp)
-    if not fixed_magnetization and not _late(deadline) and best is not None:
+    if not fixed_magnetization and not _late(deadline) and best is not None and not given:
         _, label, _, cmds_best, _ = best
         mu_m = moment_design(tentacle, environment, desired, source, cmds_best)
         prefix = "the uniform design realised"
@@ -1308,14 +1315,19 @@ LIFTED_POSES = "the planar pose design, lifted to 3-D"
 LIFT_SHARE = 0.75  # [-] the lifted planar pose design ends by this share of the time limit
 
 
-def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6):
+def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6, uniform=None):
     """(mu (n, 3) [A m^2], poses (n, M, 7)) of the planar pose design of a 3-D problem lying
     in z = 0 (solvers.lift.planar_problem: path, insertion direction, gravity and spheres in
     the plane), its moments with a zero z component and its poses as they are; None where
     the problem is not planar (or fixes its magnetisation) or no time is left before
     ``deadline`` (time.perf_counter). DESIGN §8: a 3-D design of a planar path must be at
     least as close as the planar design where that holds in 3-D, and the 3-D fit alone does
-    not guarantee it (scenario A lifted: 0.160 mm against 11.9 mm from the 3-D fit)."""
+    not guarantee it (scenario A lifted: 0.160 mm against 11.9 mm from the 3-D fit).
+
+    ``uniform`` (mu (n, 2|3), fields (n, 2|3)): the planar uniform design when the caller
+    has it (the 3-D uniform design's own lifted planar candidate, solvers.lift: the same
+    design the planar request starts from), so it is not designed a second time; None: the
+    planar request's pose design in full (`design_with_magnets`)."""
     from dataclasses import replace as _replace
 
     from .lift import planar_problem
@@ -1326,7 +1338,19 @@ def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6):
         return None
     planar = _replace(planar, source=problem.source, max_pose_change=problem.max_pose_change)
     try:
-        res = design_with_magnets(planar, _replace(options, time_limit_s=left), refine=refine)
+        if uniform is None:
+            res = design_with_magnets(planar, _replace(options, time_limit_s=left),
+                                      refine=refine)
+        else:
+            res = design_poses(
+                planar.tentacle, planar.environment, planar.desired, planar.source,
+                max_field_t=planar.max_field,
+                uniform_design=(np.asarray(uniform[0])[:, :2], np.asarray(uniform[1])[:, :2]),
+                obstacles=tuple(planar.obstacles), min_clearance=planar.min_clearance,
+                max_pose_change=planar.max_pose_change,
+                fixed_magnetization=planar.magnetization_mode != "optimize",
+                refine=refine, deadline=deadline,
+            )
     except ProblemError:  # e.g. no planar placement keeps the clearance: the 3-D fit may
         return None
     mu = np.column_stack([res.magnetization, np.zeros(len(res.magnetization))])
@@ -1360,8 +1384,12 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     result = uniform_first(inner, options, progress)
     extra: tuple = ()
     if isinstance(problem.environment, SpatialEnvironment):
+        from .lift import LIFTED
+
+        planar_uniform = next(((c.magnetization, c.fields) for c in result.candidates
+                               if c.label == LIFTED), None)
         lifted = lifted_pose_design(problem, options, t0 + LIFT_SHARE * options.time_limit_s,
-                                    refine=refine)
+                                    refine=refine, uniform=planar_uniform)
         if lifted is not None:
             extra = ((LIFTED_POSES, *lifted),)
     pose = design_poses(
