@@ -32,10 +32,14 @@ uniform design and the pose design are the 3-D ones (the magnets' full 6-DOF pos
 ``lifted`` row inserts the planar pose design (its poses, its moments with a zero z
 component) in 3-D, for DESIGN §8's "no worse than the planar design where it holds in 3-D".
 The 3-D pose design gets the lifted planar design as a candidate (as ``design()`` gives it;
-``--no-lift``: the 3-D fit alone); its time excludes the planar design's. ``--helix N``:
-also an out-of-plane path of N segments (benchmarks/_paths3d.helix_path, 8 deg per
-segment, torsion ratio 0.5) in 3-D. ``field err`` and ``gap`` are then 3-D (all three
-field components at the 3-D link centres).
+``--no-lift``: the 3-D fit alone); its time excludes the planar design's. ``--through-
+design``: each request (with the ``dual_magnet`` source and its own ``solver.time_limit_s``,
+default 20 s) goes through ``solvers.design.design`` as the service sends it instead (the
+uniform design, the lifted planar pose design, the pose design, all inside that limit); a
+row per request: RMS, admissible, wall and CPU time [s], status and the candidate chosen.
+``--helix N``: also an out-of-plane path of N segments (benchmarks/_paths3d.helix_path, 8
+deg per segment, torsion ratio 0.5) in 3-D. ``field err`` and ``gap`` are then 3-D (all
+three field components at the 3-D link centres).
 
 The machine is shared: compare times within one run, not across runs.
 """
@@ -115,6 +119,26 @@ def lifted_rms(problem, src, mu2, cmds) -> tuple[float, bool]:
     return rms, ok
 
 
+def through_design(bodies: list[tuple[str, dict[str, Any]]]) -> None:
+    """Each request with the built-in dual magnets through solvers.design.design (the
+    service's path) at its own time limit: one row per request."""
+    print(f"{'sc':<3} {'rms mm':>7} {'adm':>5} {'wall s':>7} {'cpu s':>6} {'limit s':>7} "
+          f"{'status':<11} selected", flush=True)
+    for name, body in bodies:
+        body = {**body, "actuation": {**body.get("actuation", {}),
+                                      "source": {"kind": "builtin", "name": "dual_magnet"}}}
+        request = DesignRequest.model_validate(body)
+        problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
+        options, _, _ = convert.to_options(request.solver, CAPS)
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = design(problem, options)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        adm = bool(res.assessment.admissible) if res.assessment is not None else False
+        print(f"{name:<3} {res.metrics.shape_rms * 1e3:>7.3f} {adm!s:>5} {wall:>7.1f} "
+              f"{cpu:>6.1f} {options.time_limit_s:>7.0f} {res.status.value:<11} "
+              f"{res.selected}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenarios", default="ABCDE")
@@ -125,6 +149,8 @@ def main() -> None:
     ap.add_argument("--helix", nargs="*", type=int, default=[])
     ap.add_argument("--no-lift", action="store_true",
                     help="3-D: the 3-D fit alone (no lifted planar candidate)")
+    ap.add_argument("--through-design", action="store_true",
+                    help="each request through solvers.design.design at its time limit")
     args = ap.parse_args()
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
@@ -137,6 +163,9 @@ def main() -> None:
         bodies = [(name, b) for name, b in lifted if b is not None]
     bodies += [(f"H{n}", helix_body(n)) for n in args.helix]
     src = actuators.builtin()["dual_magnet"][1]
+    if args.through_design:
+        through_design(bodies)
+        return
     print(
         f"{'sc':<3} {'design':<8} {'rms mm':>7} {'adm':>5} {'time s':>7} {'/unif':>6} "
         f"{'max|B| mT':>9} {'field err':>9} {'dipole err':>10} {'resim mm':>8} {'viol':>4} "
