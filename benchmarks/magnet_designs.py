@@ -32,14 +32,14 @@ uniform design and the pose design are the 3-D ones (the magnets' full 6-DOF pos
 ``lifted`` row inserts the planar pose design (its poses, its moments with a zero z
 component) in 3-D, for DESIGN §8's "no worse than the planar design where it holds in 3-D".
 The 3-D pose design gets the lifted planar design as a candidate (as ``design()`` gives it;
-``--no-lift``: the 3-D fit alone); its time excludes the planar design's. ``--through-
-design``: each request (with the ``dual_magnet`` source and its own ``solver.time_limit_s``,
-default 20 s) goes through ``solvers.design.design`` as the service sends it instead (the
-uniform design, the lifted planar pose design, the pose design, all inside that limit); a
-row per request: RMS, admissible, wall and CPU time [s], status and the candidate chosen.
-``--helix N``: also an out-of-plane path of N segments (benchmarks/_paths3d.helix_path, 8
-deg per segment, torsion ratio 0.5) in 3-D. ``field err`` and ``gap`` are then 3-D (all
-three field components at the 3-D link centres).
+``--no-lift``: the 3-D fit alone); its time excludes the planar design's.
+``--through-design``: each request (with the ``dual_magnet`` source and its own
+``solver.time_limit_s``, default 20 s) goes through ``solvers.design.design`` as the service
+sends it instead (the uniform design, the lifted planar pose design, the pose design, all
+inside that limit); a row per request: RMS, admissible, wall and CPU time [s], status and
+the candidate chosen. ``--helix N``: also an out-of-plane path of N segments
+(benchmarks/_paths3d.helix_path, 8 deg per segment, torsion ratio 0.5) in 3-D. ``field err``
+and ``gap`` are then 3-D (all three field components at the 3-D link centres).
 
 The machine is shared: compare times within one run, not across runs.
 """

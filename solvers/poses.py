@@ -1313,13 +1313,6 @@ def check_pose_design(problem: object, options: object) -> None:  # noqa: ARG001
 
 LIFTED_POSES = "the planar pose design, lifted to 3-D"
 LIFT_SHARE = 0.75  # [-] the lifted planar pose design ends by this share of the time limit
-# [-] the lifted planar pose design's refinement gets this many times the 3-D design's rounds.
-# The 3-D refinement of a design in z = 0 repeats the planar rounds (scenario A: its rounds
-# reached 0.155, 0.147, 0.138 mm, the planar refinement's 7th-9th rounds to the um), and a
-# planar round's insertion costs ~2/3 of a 3-D one (A: 0.85 against 1.3 s); each round is
-# kept only when it brings the RMS down, so the lifted design is at least as close as the
-# planar request's own (its first rounds are those)
-LIFT_REFINE_FACTOR = 2
 
 
 def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6, uniform=None):
@@ -1375,9 +1368,8 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     how it was designed); history, candidates and the baseline are the uniform design's.
     The status is the uniform design's, or time_limit when either part was cut. A 3-D
     problem lying in z = 0 also gets the planar pose design lifted (`lifted_pose_design`,
-    until LIFT_SHARE of the limit, LIFT_REFINE_FACTOR times the refinement rounds, started
-    from the 3-D uniform design's own lifted planar candidate when it has one) as a
-    candidate of its 3-D pose design."""
+    until LIFT_SHARE of the limit, started from the 3-D uniform design's own lifted planar
+    candidate when it has one) as a candidate of its 3-D pose design."""
     from dataclasses import replace as _replace
 
     from .commands import source_design_result, uniform_first
@@ -1398,7 +1390,7 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
         planar_uniform = next(((c.magnetization, c.fields) for c in result.candidates
                                if c.label == LIFTED), None)
         lifted = lifted_pose_design(problem, options, t0 + LIFT_SHARE * options.time_limit_s,
-                                    refine=LIFT_REFINE_FACTOR * refine, uniform=planar_uniform)
+                                    refine=refine, uniform=planar_uniform)
         if lifted is not None:
             extra = ((LIFTED_POSES, *lifted),)
     pose = design_poses(
