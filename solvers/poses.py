@@ -1209,8 +1209,8 @@ def design_poses(
         consider(label, np.asarray(mu_x, dtype=np.float64), np.asarray(cmds_x, dtype=np.float64))
     # an admissible candidate made elsewhere (the lifted planar pose design) is refined
     # directly: the fit and the magnetisation would only add candidates that start further
-    # off (3-D A, B, C: the fit alone 11.9, 0.053, 0.111 mm against the lifted 0.160, 0.050,
-    # 0.091 mm), each costing a 3-D insertion (seconds) the refinement needs
+    # off (3-D A, B, C: the fit alone 11.2, 0.053, 0.111 mm against the lifted 0.160, 0.050,
+    # 0.071 mm), each costing a 3-D insertion (seconds) the refinement needs
     given = best is not None and not best[0][0]
     if best is not None and _late(deadline):
         # a candidate made elsewhere and no time left: the fit's insertion (seconds in 3-D)
@@ -1322,7 +1322,7 @@ def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6, un
     the problem is not planar (or fixes its magnetisation) or no time is left before
     ``deadline`` (time.perf_counter). DESIGN §8: a 3-D design of a planar path must be at
     least as close as the planar design where that holds in 3-D, and the 3-D fit alone does
-    not guarantee it (scenario A lifted: 0.160 mm against 11.9 mm from the 3-D fit).
+    not guarantee it (scenario A lifted: 0.160 mm against 11.2 mm from the 3-D fit).
 
     ``uniform`` (mu (n, 2|3), fields (n, 2|3)): the planar uniform design when the caller
     has it (the 3-D uniform design's own lifted planar candidate, solvers.lift: the same
