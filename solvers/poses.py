@@ -1325,8 +1325,9 @@ def lifted_pose_design(problem, options, deadline: float, *, refine: int = 6, un
     not guarantee it (scenario A lifted: 0.160 mm against 11.2 mm from the 3-D fit).
 
     ``uniform`` (mu (n, 2|3), fields (n, 2|3)): the planar uniform design when the caller
-    has it (the 3-D uniform design's own lifted planar candidate, solvers.lift: the same
-    design the planar request starts from), so it is not designed a second time; None: the
+    has it (the 3-D uniform design's own lifted planar candidate, solvers.lift: the design
+    the planar request starts from, made without its certificate, so equal up to the
+    solver's last digits), so it is not designed a second time; None: the
     planar request's pose design in full (`design_with_magnets`)."""
     from dataclasses import replace as _replace
 

@@ -266,3 +266,45 @@ def test_the_off_plane_shift_moves_every_magnet_along_z_within_its_box():
     far = poses._shifted_z(MAGNETS, cmds, 1.0)  # far past the boxes' top: clipped to it
     for i, magnet in enumerate(MAGNETS.magnets):
         assert np.all(far[:, i, 2] == magnet.workspace_max_m[2])
+
+
+def test_the_lift_started_from_the_3d_designs_planar_candidate_is_the_planar_request():
+    # the 3-D pose design takes the planar uniform design from the 3-D uniform design's own
+    # lifted planar candidate instead of designing it again: what it lifts must still be the
+    # pose design a 2-D request of the same path gets (designed here in full, through
+    # design()). Scenario B sent in 3-D (path and circles in z = 0), where the 3-D uniform
+    # design lifts its planar one (on easier paths it reaches the path itself and lifts none)
+    import time
+
+    from api_schemas import DesignRequest
+    from service import convert
+    from solvers import load_scenario
+    from solvers.lift import LIFTED
+
+    body = {k: v for k, v in load_scenario("B").items()
+            if k not in ("name", "title", "description")}
+    body["actuation"] = {**body.get("actuation", {}),
+                         "source": {"kind": "builtin", "name": "dual_magnet"}}
+    body3 = {**body, "path": {**body["path"],
+                              "points_m": [[*p, 0.0] for p in body["path"]["points_m"]]},
+             "obstacles": [{**o, "center_m": [*o["center_m"], 0.0]}
+                           for o in body.get("obstacles", [])]}
+    caps = convert.SolverCaps(64, 1000, 600.0)
+    problems, options = [], None
+    for b in (body, body3):
+        request = DesignRequest.model_validate(b)
+        problems.append(convert.to_problem(request, max_segments=64))
+        options = replace(convert.to_options(request.solver, caps)[0], time_limit_s=600)
+    planar = design(problems[0], options)
+    problem3 = problems[1]
+    uniform3 = design(replace(problem3, source=None, max_pose_change=None), options)
+    cand = next(c for c in uniform3.candidates if c.label == LIFTED)
+    mu3, cmds = poses.lifted_pose_design(problem3, options, time.perf_counter() + 600,
+                                         uniform=(cand.magnetization, cand.fields))
+    # the planar uniform design inside the 3-D one is run with its certificate off, so its
+    # fields may differ in the solver's last digits (B: the poses then by < 1e-7)
+    C = problem3.tentacle.moment_magnitude
+    np.testing.assert_allclose(mu3[:, :2], planar.magnetization, rtol=0, atol=1e-9 * C)
+    np.testing.assert_array_equal(mu3[:, 2], 0.0)
+    np.testing.assert_allclose(cmds[..., :3], planar.commands[..., :3], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(cmds[..., 3:], planar.commands[..., 3:], rtol=0, atol=1e-6)
