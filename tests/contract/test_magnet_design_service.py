@@ -67,6 +67,23 @@ def _magpylib_field(magnets: list[dict[str, Any]], poses: list[Any], points3: np
     return B
 
 
+def _assert_within_limits(commands: list[Any], magnets: list[dict[str, Any]]) -> None:
+    """Every returned pose inside its magnet's listed workspace box, and every step's move
+    and turn within CHANGE, measured from the poses (scipy rotations)."""
+    for k, command in enumerate(commands):
+        for i, (pose, magnet) in enumerate(zip(command.magnets, magnets, strict=True)):
+            p = np.asarray(pose.position_m)
+            assert np.all(p >= np.asarray(magnet["workspace"]["min_m"]) - 1e-9)
+            assert np.all(p <= np.asarray(magnet["workspace"]["max_m"]) + 1e-9)
+            if k == 0:
+                continue
+            before = commands[k - 1].magnets[i]
+            assert np.linalg.norm(p - np.asarray(before.position_m)) <= CHANGE["position_m"] + 1e-9
+            q0, q1 = (np.roll(np.asarray(q), -1) for q in (before.orientation, pose.orientation))
+            turn = (Rotation.from_quat(q1) * Rotation.from_quat(q0).inv()).magnitude()
+            assert turn <= CHANGE["angle_rad"] + 1e-6
+
+
 def test_the_claimed_fields_are_the_listed_magnets_fields_at_the_returned_poses(
     client: TestClient, designed: DesignResponse
 ) -> None:
@@ -90,21 +107,9 @@ def test_the_claimed_fields_are_the_listed_magnets_fields_at_the_returned_poses(
 def test_every_pose_keeps_its_box_and_the_step_limits(
     client: TestClient, designed: DesignResponse
 ) -> None:
-    magnets = _listed_magnets(client)
     commands = designed.actuation_commands
     assert commands is not None
-    for k, command in enumerate(commands):
-        for i, (pose, magnet) in enumerate(zip(command.magnets, magnets, strict=True)):
-            p = np.asarray(pose.position_m)
-            assert np.all(p >= np.asarray(magnet["workspace"]["min_m"]) - 1e-9)
-            assert np.all(p <= np.asarray(magnet["workspace"]["max_m"]) + 1e-9)
-            if k == 0:
-                continue
-            before = commands[k - 1].magnets[i]
-            assert np.linalg.norm(p - np.asarray(before.position_m)) <= CHANGE["position_m"] + 1e-9
-            q0, q1 = (np.roll(np.asarray(q), -1) for q in (before.orientation, pose.orientation))
-            turn = (Rotation.from_quat(q1) * Rotation.from_quat(q0).inv()).magnitude()
-            assert turn <= CHANGE["angle_rad"] + 1e-6
+    _assert_within_limits(commands, _listed_magnets(client))
 
 
 def test_the_returned_poses_reach_the_claimed_shapes(
@@ -154,18 +159,7 @@ def test_a_3d_magnet_design_reaches_its_claims_from_outside(
         err = np.linalg.norm(claimed - truth, axis=1)
         assert np.all(err <= 0.01 * np.linalg.norm(truth, axis=1)), shape.step
         assert np.linalg.norm(truth, axis=1).max() <= 0.01 * (1 + 1e-6)
-    for k, command in enumerate(commands):
-        for i, (pose, magnet) in enumerate(zip(command.magnets, magnets, strict=True)):
-            p = np.asarray(pose.position_m)
-            assert np.all(p >= np.asarray(magnet["workspace"]["min_m"]) - 1e-9)
-            assert np.all(p <= np.asarray(magnet["workspace"]["max_m"]) + 1e-9)
-            if k == 0:
-                continue
-            before = commands[k - 1].magnets[i]
-            assert np.linalg.norm(p - np.asarray(before.position_m)) <= CHANGE["position_m"] + 1e-9
-            q0, q1 = (np.roll(np.asarray(q), -1) for q in (before.orientation, pose.orientation))
-            turn = (Rotation.from_quat(q1) * Rotation.from_quat(q0).inv()).magnitude()
-            assert turn <= CHANGE["angle_rad"] + 1e-6
+    _assert_within_limits(commands, magnets)
     assert len(designed_3d.magnetization[0].vector_a_m2) == 3
     body = {
         "tentacle": BODY["tentacle"],

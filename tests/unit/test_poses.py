@@ -13,9 +13,9 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-import magpylib as magpy
 import numpy as np
 import pytest
+from magnet_truth import magpylib_field  # tests/unit/: the magnets' independent field
 from scipy.spatial.transform import Rotation
 
 from solvers import poses
@@ -29,25 +29,11 @@ from solvers.metrics import desired_shape_points
 from solvers.model import Environment, Tentacle
 from solvers.path import desired_from_angles
 from solvers.problem import DesignOptions, DesignProblem
-from solvers.sources import PermanentMagnets
 
 MAGNETS = builtin()["dual_magnet"][1]
 MAX_FIELD = 0.01  # [T]
 
 
-def magpylib_field(source: PermanentMagnets, command: np.ndarray, points3: np.ndarray):
-    """B (N, 3) [T]: one magpylib Cylinder per magnet, polarised along its local z."""
-    B = np.zeros((len(points3), 3))
-    for magnet, pose in zip(source.magnets, command, strict=True):
-        w, x, y, z = pose[3:] / np.linalg.norm(pose[3:])
-        body = magpy.magnet.Cylinder(
-            polarization=(0.0, 0.0, magnet.remanence_t),
-            dimension=tuple(magnet.dimensions_m),
-            position=tuple(pose[:3]),
-            orientation=Rotation.from_quat([x, y, z, w]),
-        )
-        B += np.asarray(body.getB(points3)).reshape(-1, 3)
-    return B
 
 
 def _home(yaw0: float = 0.3, yaw1: float = 2.0) -> np.ndarray:

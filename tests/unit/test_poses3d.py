@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-import magpylib as magpy
 import numpy as np
 import pytest
+from magnet_truth import magpylib_field  # tests/unit/: the magnets' independent field
 from scipy.spatial.transform import Rotation
 
 from solvers import poses
@@ -26,7 +26,6 @@ from solvers.metrics import desired_shape_points
 from solvers.model import Tentacle
 from solvers.path import desired_from_points
 from solvers.problem import DesignOptions, DesignProblem
-from solvers.sources import PermanentMagnets
 from solvers.spatial import SpatialChain, SpatialEnvironment
 
 MAGNETS = builtin()["dual_magnet"][1]
@@ -34,19 +33,6 @@ MAX_FIELD = 0.01  # [T]
 CHANGE = (0.005, 0.1)  # [m], [rad]: tight enough to bind in the design below
 
 
-def magpylib_field(source: PermanentMagnets, command: np.ndarray, points3: np.ndarray):
-    """B (N, 3) [T]: one magpylib Cylinder per magnet, polarised along its local z."""
-    B = np.zeros((len(points3), 3))
-    for magnet, pose in zip(source.magnets, command, strict=True):
-        w, x, y, z = pose[3:] / np.linalg.norm(pose[3:])
-        body = magpy.magnet.Cylinder(
-            polarization=(0.0, 0.0, magnet.remanence_t),
-            dimension=tuple(magnet.dimensions_m),
-            position=tuple(pose[:3]),
-            orientation=Rotation.from_quat([x, y, z, w]),
-        )
-        B += np.asarray(body.getB(points3)).reshape(-1, 3)
-    return B
 
 
 def _tilted() -> np.ndarray:
