@@ -268,13 +268,11 @@ def _linearize_spatial(prob: _Problem, pt: Judged, free: np.ndarray):
     d delta_i = -w_ji h_i R_i [e_ins]x, and the clearance rows; no margin or ramp rows (the
     insertion judges stability)."""
     from .fieldload import SpatialFieldLoad
-    from .spatial import hat
 
     out = []
     mu = pt.mu
     T = _tangents(mu)  # (n, 3, 2)
     I_scale = prob.source.max_current_a or 10.0
-    e_hat = hat(prob.environment.e_ins)  # type: ignore[attr-defined]
     C = prob.C
     for k, st in enumerate(pt.states):
         chain, eq = st.chain, st.equilibrium
@@ -300,10 +298,8 @@ def _linearize_spatial(prob: _Problem, pt: Judged, free: np.ndarray):
         if dth is None or not np.all(np.isfinite(dth)):
             out.append((e, None, A, None, None, None, (st.margin, None), None))
             continue
-        col = -chain.h[:, None, None] * (R @ e_hat)  # (N, 3, 3): d(h_i d_i)/d delta_i
-        tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
-        dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None]  # (j, xyz, i, a)
-        J = dc.reshape(3 * N, 3 * N) @ dth / prob.norm
+        col, dc = chain.centre_jacobian(R)
+        J = dc @ dth / prob.norm
         G = g = None
         if prob.obstacles:
             pairs = nearest_pairs(p, prob.tentacle.radius, prob.obstacles, CLEARANCE_ROWS)

@@ -905,11 +905,10 @@ def _spatial_reached_rows(
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:
     """At a 3-D step's reached equilibrium: the centres' error to the desired ones (3 N,) [m]
     and its derivative in the pose step (3 N, 6 M) (d delta = -H^-1 dg/dx, H the link-local
-    Hessian with the field's curvature; dc_j / d delta_i = -w_ji h_i R_i [e_ins]x, as
-    command_scp's 3-D linearisation), the joints (N+1, 3) and the centres (N, 3); None where
-    the Hessian gives no sensitivity."""
+    Hessian with the field's curvature; the centres through SpatialChain.centre_jacobian),
+    the joints (N+1, 3) and the centres (N, 3); None where the Hessian gives no
+    sensitivity."""
     from .metrics import desired_shape_points
-    from .spatial import hat
 
     chain, eq = st.chain, st.equilibrium  # type: ignore[attr-defined]
     R = eq.R
@@ -920,10 +919,7 @@ def _spatial_reached_rows(
     if dth is None or not np.all(np.isfinite(dth)):
         return None
     d, p = chain.kinematics(R)
-    col = -chain.h[:, None, None] * (R @ hat(chain.e_ins))  # (N, 3, 3): d(h_i d_i)/d delta_i
-    tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
-    dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None]  # (j, xyz, i, a)
-    J = dc.reshape(3 * N, 3 * N) @ dth
+    J = chain.centre_jacobian(R)[1] @ dth
     centres = p[:-1] + 0.5 * chain.h[:, None] * d
     want = desired_shape_points(desired, tentacle, k)
     err = (centres - 0.5 * (want[:-1] + want[1:])).ravel()

@@ -62,7 +62,6 @@ from .spatial import (
     SpatialChain,
     SpatialEnvironment,
     SpatialEquilibrium,
-    hat,
     so3_exp,
     so3_log,
 )
@@ -660,7 +659,6 @@ class ReachedShapeResidual:
         Js, M0s, As, sens = [], [], [], []
         G_all: list[FloatArray] = []
         g_all: list[FloatArray] = []
-        e_hat = hat(ctx.environment.e_ins)
         for k, st in enumerate(ev.states or ()):
             chain, eq = st.chain, st.equilibrium
             N = chain.n_links
@@ -672,10 +670,8 @@ class ReachedShapeResidual:
             sens.append(dd)
             R = eq.R
             _, pts = chain.kinematics(R)
-            col = -chain.h[:, None, None] * (R @ e_hat)  # (N, 3, 3): d d_i / d delta_i * h_i
-            tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
-            dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None, :, :, :]  # (j, xyz, i, a)
-            Js.append(dc.reshape(3 * N, 3 * N) @ dd / self.norm)
+            col, dc = chain.centre_jacobian(R)
+            Js.append(dc @ dd / self.norm)
             Gk, gk = self._clearance_rows(pts, col, dd)
             G_all.append(Gk)
             g_all.append(gk)

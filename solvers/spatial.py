@@ -420,6 +420,18 @@ class SpatialChain:
         d, p = self.kinematics(R)
         return p[:-1] + 0.5 * self.h[:, None] * d
 
+    def centre_jacobian(self, R: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(col, J) at orientations R: col (N, 3, 3) [m/rad] = d(h_i d_i)/d delta_i =
+        -h_i R_i [e_ins]x (delta_i the link-local rotation of link i), and J (3 N, 3 N) the
+        link centres' derivative dc_j / d delta_i = w_ji col_i (w 1 for i < j, 1/2 for
+        i = j), rows (j, xyz), columns (i, a). The reached-shape linearisations (uniform
+        field, coils, magnets) map it through their own d delta / d x."""
+        N = self.n_links
+        col = -self.h[:, None, None] * (R @ hat(self.e_ins))
+        tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)
+        dc = tri[:, None, :, None] * col.transpose(1, 0, 2)[None]  # (j, xyz, i, a)
+        return col, dc.reshape(3 * N, 3 * N)
+
     def body_moments(self, mu: FloatArray) -> FloatArray:
         """b_j = f_j mu_{segment(j)} (N, 3) [A m^2], body frame."""
         return self.fraction[:, None] * mu[self.segment]
