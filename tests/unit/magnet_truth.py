@@ -28,3 +28,32 @@ def magpylib_field(source: PermanentMagnets, command: np.ndarray, points3: np.nd
         )
         B += np.asarray(body.getB(points3)).reshape(-1, 3)
     return B
+
+
+def check_pose_limits(source: PermanentMagnets, radius_m: float, cmds, sampled_points, limits):
+    """Every pose limit measured directly from the poses (not through poses.pose_violations):
+    each magnet inside its workspace box, its surface (a cylinder's, by hand in its axis
+    frame) at least min_distance_m from the tentacle's surface at the points
+    ``sampled_points[k]`` (P, 3) [m] of step k, and each step's move [m] and turn [rad]
+    within ``limits`` (a poses.PoseLimits; None: unlimited)."""
+    for k, cmd in enumerate(cmds):
+        pts = np.asarray(sampled_points[k])
+        for i, magnet in enumerate(source.magnets):
+            lo, hi = np.asarray(magnet.workspace_min_m), np.asarray(magnet.workspace_max_m)
+            assert np.all(cmd[i, :3] >= lo - 1e-9) and np.all(cmd[i, :3] <= hi + 1e-9)
+            R = Rotation.from_quat(np.roll(cmd[i, 3:], -1)).as_matrix()
+            local = (pts - cmd[i, :3]) @ R
+            radial = np.hypot(local[:, 0], local[:, 1]) - magnet.dimensions_m[0] / 2
+            axial = np.abs(local[:, 2]) - magnet.dimensions_m[1] / 2
+            outside = np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
+            dist = np.where((radial > 0) | (axial > 0), outside, np.maximum(radial, axial))
+            assert dist.min() - radius_m >= magnet.min_distance_m - 1e-6
+        if k and limits.max_position_change_m is not None:
+            moved = np.linalg.norm(cmd[:, :3] - cmds[k - 1][:, :3], axis=1)
+            assert np.all(moved <= limits.max_position_change_m * (1 + 1e-6))
+        if k and limits.max_angle_change_rad is not None:
+            for i in range(len(cmd)):
+                r = Rotation.from_quat(np.roll(cmd[i, 3:], -1)) * Rotation.from_quat(
+                    np.roll(cmds[k - 1][i, 3:], -1)
+                ).inv()
+                assert r.magnitude() <= limits.max_angle_change_rad * (1 + 1e-6)

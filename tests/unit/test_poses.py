@@ -15,7 +15,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from magnet_truth import magpylib_field  # tests/unit/: the magnets' independent field
+from magnet_truth import (  # tests/unit/: the magnets' independent field
+    check_pose_limits,
+    magpylib_field,
+)
 from scipy.spatial.transform import Rotation
 
 from solvers import poses
@@ -109,30 +112,9 @@ def test_the_load_pose_jacobian_matches_central_differences(problem):
 
 
 def _check_poses(problem, cmds, shapes_points, limits):
-    """Every limit measured directly from the poses (not through pose_violations)."""
-    for k, cmd in enumerate(cmds):
-        pts = poses.link_points(shapes_points[k])
-        for i, magnet in enumerate(MAGNETS.magnets):
-            lo, hi = np.asarray(magnet.workspace_min_m), np.asarray(magnet.workspace_max_m)
-            assert np.all(cmd[i, :3] >= lo - 1e-9) and np.all(cmd[i, :3] <= hi + 1e-9)
-            # a cylinder's surface distance from its axis frame, by hand
-            R = Rotation.from_quat(np.roll(cmd[i, 3:], -1)).as_matrix()
-            local = (pts - cmd[i, :3]) @ R
-            radial = np.hypot(local[:, 0], local[:, 1]) - magnet.dimensions_m[0] / 2
-            axial = np.abs(local[:, 2]) - magnet.dimensions_m[1] / 2
-            outside = np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
-            dist = np.where((radial > 0) | (axial > 0), outside, np.maximum(radial, axial))
-            gap = dist.min() - problem.tentacle.radius
-            assert gap >= magnet.min_distance_m - 1e-6
-        if k and limits.max_position_change_m is not None:
-            moved = np.linalg.norm(cmd[:, :3] - cmds[k - 1][:, :3], axis=1)
-            assert np.all(moved <= limits.max_position_change_m * (1 + 1e-6))
-        if k and limits.max_angle_change_rad is not None:
-            for i in range(len(cmd)):
-                r = Rotation.from_quat(np.roll(cmd[i, 3:], -1)) * Rotation.from_quat(
-                    np.roll(cmds[k - 1][i, 3:], -1)
-                ).inv()
-                assert r.magnitude() <= limits.max_angle_change_rad * (1 + 1e-6)
+    """Every limit measured from the poses, at the clearance's own sample points."""
+    check_pose_limits(MAGNETS, problem.tentacle.radius, cmds,
+                      [poses.link_points(p) for p in shapes_points], limits)
 
 
 def test_fitted_poses_make_the_asked_field_within_every_limit(problem):

@@ -13,7 +13,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from magnet_truth import magpylib_field  # tests/unit/: the magnets' independent field
+from magnet_truth import (  # tests/unit/: the magnets' independent field
+    check_pose_limits,
+    magpylib_field,
+)
 from scipy.spatial.transform import Rotation
 
 from solvers import poses
@@ -61,31 +64,12 @@ def designed(case):
 
 
 def _check_poses(tentacle, cmds, shapes_points, limits):
-    """Every limit measured directly from the poses (not through pose_violations)."""
-    for k, cmd in enumerate(cmds):
-        p = np.asarray(shapes_points[k])
-        s = np.linspace(0.0, 1.0, 9)
-        pts = (p[:-1, None] * (1 - s)[None, :, None]
-               + p[1:, None] * s[None, :, None]).reshape(-1, 3)
-        for i, magnet in enumerate(MAGNETS.magnets):
-            lo, hi = np.asarray(magnet.workspace_min_m), np.asarray(magnet.workspace_max_m)
-            assert np.all(cmd[i, :3] >= lo - 1e-9) and np.all(cmd[i, :3] <= hi + 1e-9)
-            R = Rotation.from_quat(np.roll(cmd[i, 3:], -1)).as_matrix()
-            local = (pts - cmd[i, :3]) @ R
-            radial = np.hypot(local[:, 0], local[:, 1]) - magnet.dimensions_m[0] / 2
-            axial = np.abs(local[:, 2]) - magnet.dimensions_m[1] / 2
-            outside = np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
-            dist = np.where((radial > 0) | (axial > 0), outside, np.maximum(radial, axial))
-            assert dist.min() - tentacle.radius >= magnet.min_distance_m - 1e-6
-        if k == 0:
-            continue
-        moved = np.linalg.norm(cmd[:, :3] - cmds[k - 1][:, :3], axis=1)
-        assert np.all(moved <= limits.max_position_change_m * (1 + 1e-6))
-        for i in range(len(cmd)):
-            r = Rotation.from_quat(np.roll(cmd[i, 3:], -1)) * Rotation.from_quat(
-                np.roll(cmds[k - 1][i, 3:], -1)
-            ).inv()
-            assert r.magnitude() <= limits.max_angle_change_rad * (1 + 1e-6)
+    """Every limit measured from the poses, at 9 points per link sampled here."""
+    s = np.linspace(0.0, 1.0, 9)
+    sampled = [(np.asarray(p)[:-1, None] * (1 - s)[None, :, None]
+                + np.asarray(p)[1:, None] * s[None, :, None]).reshape(-1, 3)
+               for p in shapes_points]
+    check_pose_limits(MAGNETS, tentacle.radius, cmds, sampled, limits)
 
 
 def test_the_3d_field_pose_jacobian_matches_central_differences():
