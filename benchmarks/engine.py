@@ -170,11 +170,12 @@ def main() -> None:
 def _print_row(row: dict[str, Any]) -> None:
     o, (orms, ook) = row["ours"], row["our_judge"]
     text = (f"{row['name']:<18} ours {o['time']:7.3f} s ({o['cpu']:6.3f} cpu) "
-            f"{orms * 1e3:8.4f} mm {'adm' if ook else 'NOT'} {o['status']:<14}")
+            f"{orms * 1e3:8.4f} mm {'adm' if ook else 'NOT'} {o['status']:<14} "
+            f"{o['iterations']:4d} it ")
     if "peer" in row:
         p, (prms, pok) = row["peer"], row["peer_judge"]
         text += (f"| peer {p['time']:7.3f} s ({p['cpu']:6.3f} cpu) {prms * 1e3:8.4f} mm "
-                 f"{'adm' if pok else 'NOT'} {p['status']:<14}| cpu ratio "
+                 f"{'adm' if pok else 'NOT'} {p['status']:<14} {p['iterations']:4d} it | cpu ratio "
                  f"{o['cpu'] / p['cpu']:5.2f}  d_rms {(orms - prms) * 1e3:+.4f} mm")
     print(text, flush=True)
 

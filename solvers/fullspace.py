@@ -56,6 +56,8 @@ TRACK_PIECES = (1, 2, 4, 8)  # a trial's step is followed in this many pieces, i
 # planar-set path; docs/solver.md "3-D design time")
 INSERT_UNTRACKED_3D = True
 SPATIAL_TRACK_PIECES = (1,)
+# the planar model carries each step's exact curvature (curvature.py), not Gauss-Newton alone
+EXACT_CURVATURE = False
 
 
 class FullSpaceResidual(ReachedShapeResidual):
@@ -72,6 +74,7 @@ class FullSpaceResidual(ReachedShapeResidual):
         # such a trial is inserted instead of rejected (INSERT_UNTRACKED_3D on the 3-D chain)
         self.insert_untracked = ctx.dim == 3 and INSERT_UNTRACKED_3D
         self.pieces = SPATIAL_TRACK_PIECES if ctx.dim == 3 else TRACK_PIECES
+        self.curvature = ctx.dim == 2 and EXACT_CURVATURE
         self._verified: tuple[bytes, Evaluation, bool] | None = None
 
     def evaluate(self, x: FloatArray, near: Evaluation | None = None) -> Evaluation:

@@ -45,6 +45,7 @@ import scipy.linalg as sla
 
 from . import _kernels
 from .chain import Chain, Equilibrium, minimize
+from .curvature import planar_step_curvature
 from .forward import (
     DEFAULT_OPTIONS,
     ForwardOptions,
@@ -186,6 +187,9 @@ class Evaluation:
     insertion: Insertion | None = None
     states: tuple[StepState, ...] | None = None
     sensitivities: list[FloatArray] | None = None  # per step dtheta/dx (N_k, 4n)
+    # per step (4n, 4n) the exact curvature the Gauss-Newton model drops (planar reached
+    # shapes, when the residual is asked for it: ``curvature.planar_step_curvature``)
+    curvature: list[FloatArray] | None = None
 
     @property
     def shapes(self) -> tuple[Shape, ...] | None:
@@ -538,6 +542,8 @@ class ReachedShapeResidual:
         )
         self.full_insertions = 0
         self.predictions = 0
+        # linearize also computes each step's exact curvature (planar, no dipole term)
+        self.curvature = False
 
     def _residual(self, centres: list[FloatArray]) -> FloatArray:
         return (np.concatenate([c.ravel() for c in centres]) - self.desired_flat) / self.norm
@@ -702,6 +708,10 @@ class ReachedShapeResidual:
         G_all: list[FloatArray] = []
         g_all: list[FloatArray] = []
         states = ev.states or ()
+        curv: list[FloatArray] | None = (
+            [] if self.curvature and not any(st.chain.dipole_interaction for st in states)
+            else None
+        )
         for k, st in enumerate(states):
             chain, eq = st.chain, st.equilibrium
             N = chain.n_links
@@ -730,16 +740,24 @@ class ReachedShapeResidual:
             G = alpha * s_ - beta * c_
             dh_dmu = np.zeros((N, ctx.n, 2))
             dh_dmu[np.arange(N), chain.segment] = chain.fraction[:, None] * dh_db
-            dh = ctx.scaled_columns(k, dh_dmu, dh_dB) - G[:, None] * dth
+            dh_x = ctx.scaled_columns(k, dh_dmu, dh_dB)
+            dh = dh_x - G[:, None] * dth
             h_all.append(h)
             dh_all.append(dh)
+            if curv is not None:
+                a, b = int(ev.bounds[k]), int(ev.bounds[k + 1])
+                Sk = None if s is None else planar_step_curvature(
+                    chain, eq, mu, B[k], ev.r[a:b], dth, dc_dth, dh_x, self.norm, ctx.C,
+                    ctx.max_field, k)
+                curv.append(np.zeros((ctx.p, ctx.p)) if Sk is None else Sk)
         modes = soft_modes([st.chain.stiffness for st in states], h_all, ctx.stability_rank)
         for k in range(len(states)):
             M0, A = lmi_data(modes[k], dh_all[k])
             M0s.append(M0)
             As.append(A)
         return replace(
-            ev, J=np.vstack(Js), M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all
+            ev, J=np.vstack(Js), M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all,
+            curvature=curv,
         )
 
     def _clearance_rows(

@@ -54,6 +54,7 @@ from typing import Protocol
 
 import numpy as np
 
+from .curvature import curvature_rows
 from .errors import SubproblemSolveError
 from .model import FloatArray
 from .residuals import Context, Evaluation
@@ -201,6 +202,20 @@ def _tangential_blocks(
     """``tangential`` of every step's LMI Jacobian at once (one stacked call, then split)."""
     sizes = np.cumsum([len(b) for b in blocks])[:-1]
     return np.split(tangential(np.vstack(blocks), mu, free_mu), sizes)
+
+
+def _least_squares_model(
+    ev: Evaluation, mu: FloatArray, free_mu: FloatArray, n: int, dim: int
+) -> LeastSquaresModel:
+    """The structured factorisation of the iteration's least-squares model: Gauss-Newton
+    along the circles, or, where the evaluation carries the exact curvature (the planar
+    full-space reached shapes), each step's exact quadratic model clipped to PSD
+    (``curvature.curvature_rows``: the same structure, so the same compiled subproblem)."""
+    assert ev.J is not None
+    if ev.curvature is not None and dim == 2:
+        J, r, bounds = curvature_rows(ev.J, ev.r, ev.bounds, ev.curvature, mu, free_mu)
+        return block_qr(J, r, bounds, n, dim)
+    return block_qr(tangential(ev.J, mu, free_mu), ev.r, ev.bounds, n, dim)
 
 
 def _hold_fixed(d: FloatArray, free_mu: FloatArray) -> FloatArray:
@@ -372,7 +387,7 @@ def run_scp(
             # the model's factorisation and the LMI's tangential Jacobians depend on the
             # iterate alone: after a rejected trial (a third or more of all iterations) the
             # next subproblem differs only in its radius or accuracy, and reuses them
-            factored = (ev, block_qr(tangential(ev.J, mu_now, free_mu), ev.r, ev.bounds, n, dim),
+            factored = (ev, _least_squares_model(ev, mu_now, free_mu, n, dim),
                         _tangential_blocks(ev.A, mu_now, free_mu))
         data = SubproblemData(
             model=factored[1],
