@@ -14,8 +14,10 @@ clearance, |B| <= B_max). Cases: smooth paths (benchmarks/_paths.py) of the give
 and ``--passages`` passage and lumen cases of n = 6 (benchmarks/passages.py's generators);
 ``--starts k`` makes every case a k-start design without the tip-driven comparison (as
 ``benchmarks/designs.py``'s one-start POSTs: ``solver.starts = k``, ``compare_baseline:
-false``). Times are the design call only (the subproblems of each size are compiled by a warm-up
-design first), wall clock and CPU time of the process; the machine is shared (the wall
+false``); ``--exact-curvature MODE`` runs this checkout's planar full-space phase with the
+exact-curvature model (solvers/curvature.py; off by default). Times are the design call
+only (the subproblems of each size are compiled by a warm-up design first), wall clock and
+CPU time of the process; the machine is shared (the wall
 clock of a loaded machine is several times the CPU time, and time limits act on the wall
 clock): medians, and CPU-time ratios measured in the same run.
 """
@@ -117,11 +119,21 @@ def main() -> None:
                     help="this checkout with the nested reached-shape phase (full_space off)")
     ap.add_argument("--starts", type=int, default=None,
                     help="every case with this many starts and no tip-driven comparison")
+    ap.add_argument("--exact-curvature", choices=["clip", "gn+s+"], default=None,
+                    help="this checkout's planar full-space phase with the exact curvature "
+                         "model (solvers/curvature.py, off by default): each step's exact "
+                         "Hessian clipped to PSD, or Gauss-Newton plus the PSD part of the rest")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child()
         return
+    if args.exact_curvature:
+        import solvers.curvature
+        import solvers.fullspace
+
+        solvers.fullspace.EXACT_CURVATURE = True
+        solvers.curvature.MODE = args.exact_curvature
     todo = cases(args.sizes, args.per, args.passages)
     if args.time_limit is not None:
         for c in todo:

@@ -25,10 +25,17 @@ The SCP model sees a free moment's step along the circle |mu_s| = 1 only
 mu_s(a) = cos a u_s + sin a t_s, so d^2 f / da^2 = t_s^T nabla^2 f t_s - (nabla_mu_s f . u_s):
 the circle's own curvature, added per step in ``curvature_rows``.
 
-``curvature_rows`` turns each step's exact Hessian, clipped to be positive semidefinite
-(the subproblem is convex), into rows [M_k | t_k] with ||t_k + M_k d||^2 = const + 2 r_k^T
-J_k d + d^T H_k,+ d: step k's rows touch the moments and B_k only, so ``block_qr`` keeps its
-structure and the compiled subproblem is unchanged.
+``curvature_rows`` turns each step's model into least-squares rows that touch the moments
+and B_k only, so ``block_qr`` keeps its structure and the compiled subproblem is unchanged:
+
+* ``MODE = "clip"``: the step's exact Hessian H_k clipped to PSD (eigenvalues at least
+  EIGENVALUE_FLOOR of the largest) as rows [M_k | t_k], ||t_k + M_k d||^2 = const +
+  2 r_k^T J_k d + d^T H_k,+ d;
+* ``MODE = "gn+s+"``: Gauss-Newton's own rows and, appended with zero residual, L^T with
+  L L^T the PSD part of H_k - J_k^T J_k (never less curvature than Gauss-Newton).
+
+Neither is used by default (``fullspace.EXACT_CURVATURE``): measured on benchmarks/engine.py
+they cost more CPU than Gauss-Newton and moved designs both ways (docs/solver.md).
 """
 
 from __future__ import annotations
@@ -37,11 +44,15 @@ import numpy as np
 
 from .chain import Chain, Equilibrium
 from .model import FloatArray
+from .subproblem import tangential
 
 # the smallest eigenvalue a step's clipped Hessian keeps, relative to its largest: a
 # direction of negative curvature becomes (nearly) linear, and its residual entry
 # g_v / sqrt(floor) stays within a few orders of the merit
 EIGENVALUE_FLOOR = 1e-6
+# "clip": each step's exact Hessian clipped to PSD; "gn+s+": Gauss-Newton plus the PSD part
+# of the dropped term (never less curvature than Gauss-Newton)
+MODE = "clip"
 
 
 def planar_step_curvature(
@@ -165,9 +176,21 @@ def curvature_rows(
     along the circles (the moments' tangents)."""
     n = len(mu)
     rows_J, rows_r, sizes = [], [], []
+    Jt = tangential(J, mu, free_mu) if MODE == "gn+s+" else J
     for k in range(n):
         a, b = int(bounds[k]), int(bounds[k + 1])
         E, H, g = step_hessian(J[a:b], r[a:b], S[k], mu, free_mu, k)
+        if MODE == "gn+s+":
+            # Gauss-Newton's own rows, and the PSD part of the rest as rows of zero residual
+            JE = J[a:b] @ E
+            w, V = np.linalg.eigh(H - JE.T @ JE)
+            keep = w > 0.0
+            rows_J.append(Jt[a:b])
+            rows_r.append(r[a:b])
+            rows_J.append((np.sqrt(w[keep])[:, None] * V[:, keep].T) @ E.T)
+            rows_r.append(np.zeros(int(keep.sum())))
+            sizes.append(b - a + int(keep.sum()))
+            continue
         w, V = np.linalg.eigh(H)
         top = max(float(w[-1]), 1e-300)
         w = np.maximum(w, EIGENVALUE_FLOOR * top)

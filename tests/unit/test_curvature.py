@@ -189,6 +189,43 @@ def test_curvature_rows_encode_the_clipped_quadratic_with_the_block_structure() 
         assert np.all(rows[:, 2 * n :].reshape(len(rows), n, 2)[:, other_B] == 0.0)
 
 
+def test_appended_rows_add_the_psd_part_of_the_dropped_term_to_gauss_newton(monkeypatch) -> None:
+    """MODE "gn+s+": Gauss-Newton's own rows plus rows of zero residual L^T with L L^T the
+    PSD part of (exact Hessian - J_t^T J_t) per step: the model is the Gauss-Newton model
+    plus d^T S_+ d exactly (no constant), and never below it."""
+    import solvers.curvature as cv
+
+    monkeypatch.setattr(cv, "MODE", "gn+s+")
+    ctx = _ctx(2)
+    res = _residual(ctx)
+    x = _point(4)
+    ev = res.linearize(res.evaluate(x))
+    n, p = ctx.n, len(x)
+    mu = x[: 2 * n].reshape(n, 2)
+    free = np.ones(n)
+    Jp, rp, _ = cv.curvature_rows(ev.J, ev.r, ev.bounds, ev.curvature, mu, free)
+    Jt = tangential(ev.J, mu, free)
+    assert rp @ rp == pytest.approx(ev.r @ ev.r, rel=1e-14)
+    rng = np.random.default_rng(8)
+    for _ in range(4):
+        d = rng.normal(size=p) * 0.05
+        for s_ in range(n):
+            u = mu[s_] / np.linalg.norm(mu[s_])
+            d[2 * s_ : 2 * s_ + 2] -= (d[2 * s_ : 2 * s_ + 2] @ u) * u
+        gn = np.sum((ev.r + Jt @ d) ** 2)
+        extra = 0.0
+        for k in range(n):
+            lo, hi = ev.bounds[k], ev.bounds[k + 1]
+            E, H, _ = cv.step_hessian(ev.J[lo:hi], ev.r[lo:hi], ev.curvature[k], mu, free, k)
+            JE = ev.J[lo:hi] @ E
+            w, V = np.linalg.eigh(H - JE.T @ JE)
+            y = V.T @ (E.T @ d)
+            extra += float(np.sum(np.maximum(w, 0.0) * y**2))
+        value = np.sum((rp + Jp @ d) ** 2)
+        assert value == pytest.approx(gn + extra, rel=1e-10)
+        assert value >= gn - 1e-12
+
+
 def _plant(seed: int, n: int = 3) -> tuple[Context, np.ndarray]:
     """Desired angles and a design whose torque residual is zero there (scipy's least
     squares on the paper's residual, independent of the engine), its desired shapes
