@@ -209,8 +209,9 @@ def _least_squares_model(
 ) -> LeastSquaresModel:
     """The structured factorisation of the iteration's least-squares model: Gauss-Newton
     along the circles, or, where the evaluation carries the exact curvature (the planar
-    full-space reached shapes), each step's exact quadratic model clipped to PSD
-    (``curvature.curvature_rows``: the same structure, so the same compiled subproblem)."""
+    full-space reached shapes with ``fullspace.EXACT_CURVATURE``), each step's exact
+    quadratic model made convex (``curvature.curvature_rows``, its ``MODE``: the same
+    structure, so the same compiled subproblem)."""
     assert ev.J is not None
     if ev.curvature is not None and dim == 2:
         J, r, bounds = curvature_rows(ev.J, ev.r, ev.bounds, ev.curvature, mu, free_mu)

@@ -11,8 +11,17 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from solvers import Environment, Tentacle, desired_from_angles, paper_residual
+from solvers import (
+    DesignOptions,
+    DesignProblem,
+    Environment,
+    Tentacle,
+    design,
+    desired_from_angles,
+    paper_residual,
+)
 from solvers.curvature import EIGENVALUE_FLOOR, curvature_rows, step_hessian
+from solvers.forward import simulate
 from solvers.fullspace import FullSpaceResidual
 from solvers.residuals import Context, ReachedShapeResidual
 from solvers.scp import SCPOptions, run_scp
@@ -290,6 +299,40 @@ def test_an_scp_run_with_the_exact_curvature_reaches_a_known_exact_design(seed: 
     inserted = ReachedShapeResidual(ctx).evaluate(out.x)
     assert inserted.confirmed and float(inserted.r @ inserted.r) < 1e-14
     assert inserted.margins.min() > 0.05
+
+
+@pytest.mark.parametrize("mode", ["clip", "gn+s+"])
+def test_a_design_with_the_exact_curvature_claims_what_an_insertion_reaches(
+    monkeypatch, mode: str
+) -> None:
+    """With the option on, a whole design runs its full-space phase on the exact-curvature
+    model (the subproblem sees the curvature rows), and the shapes it claims are those an
+    independent forward insertion of its inputs reaches."""
+    import solvers.curvature as cv
+    import solvers.fullspace as fs
+    import solvers.scp as scp
+
+    monkeypatch.setattr(fs, "EXACT_CURVATURE", True)
+    monkeypatch.setattr(cv, "MODE", mode)
+    used = []
+    real = scp.curvature_rows
+
+    def spy(*args, **kwargs):
+        used.append(True)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(scp, "curvature_rows", spy)
+    rng = np.random.default_rng(3)
+    env = Environment()
+    desired, t = desired_from_angles(np.radians(rng.uniform(-9.0, 9.0, 4)),
+                                     Tentacle(n_segments=4), env)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, compare_baseline=False)
+    res = design(problem, DesignOptions(starts=1, full_space=True))
+    assert used
+    again = simulate(problem.tentacle, problem.environment, res.magnetization, res.fields)
+    for a, b in zip(res.shapes, again, strict=True):
+        np.testing.assert_allclose(a.points, b.points, atol=1e-9)
+        assert a.stable == b.stable and a.snap_through == b.snap_through
 
 
 def test_a_run_without_the_option_uses_gauss_newton() -> None:
