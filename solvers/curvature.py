@@ -86,20 +86,20 @@ def planar_step_curvature(
         return None
     d, _ = chain.kinematics(theta)
     rj = r.reshape(N, 2)
-    tri = np.tril(np.ones((N, N)), -1) + 0.5 * np.eye(N)  # w_ji
-    weighted = tri.T @ rj  # (N, 2): sum_j w_ji r_j
+    # sum_j w_ji r_j (w_ji = 1 for j > i, 1/2 for j = i): the links beyond i, half of its own
+    weighted = np.cumsum(rj[::-1], axis=0)[::-1] - 0.5 * rj
     alpha, beta = chain.loads(mu, B)
     c, s = np.cos(theta), np.sin(theta)
     G = alpha * s - beta * c
     diag = -chain.h * np.einsum("ia,ia->i", d, weighted) / norm + lam * G
     A_tx = -lam[:, None] * dh_x  # (N, p)
+    # d^2 G_j / d b_j d B = M_j = [[s, -c], [c, s]], summed per segment with lambda_j f_j
+    M = np.stack([np.stack([s, -c], -1), np.stack([c, s], -1)], 1)  # (N, 2, 2)
+    blocks = np.zeros((n, 2, 2))
+    np.add.at(blocks, chain.segment, (lam * chain.fraction * (C * max_field))[:, None, None] * M)
     A_xx = np.zeros((p, p))
     c0 = 2 * n + 2 * k
-    scale = C * max_field
-    for j in range(N):
-        sj = 2 * int(chain.segment[j])
-        M = np.array([[s[j], -c[j]], [c[j], s[j]]])
-        A_xx[sj : sj + 2, c0 : c0 + 2] -= (lam[j] * chain.fraction[j] * scale) * M
+    A_xx[: 2 * n, c0 : c0 + 2] = -blocks.reshape(2 * n, 2)
     A_xx = A_xx + A_xx.T
     cross = dth.T @ A_tx
     return dth.T @ (diag[:, None] * dth) + cross + cross.T + A_xx
