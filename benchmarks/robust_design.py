@@ -33,6 +33,7 @@ The machine is shared: read the ratios, and the medians at the end.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import statistics
 import sys
 import time
@@ -87,6 +88,21 @@ def _kept(nominal, robust) -> str:
     return "no" if robust.selected == nominal.selected else "pick"
 
 
+def _digest(result, report) -> str:
+    """A short hash of a returned design (magnetisation, fields) and of its report's numbers
+    (every sample's error and admissibility, the spread): equal digests before and after a
+    change say the design and its report are bit-identical."""
+    h = hashlib.sha256()
+    for a in (result.magnetization, result.fields,
+              [o.metrics.shape_rms for o in report.outcomes],
+              [o.metrics.final_tip for o in report.outcomes],
+              [o.admissible for o in report.outcomes],
+              [report.admissible_fraction, report.shape_rms.p95, report.shape_rms.mean,
+               report.shape_rms.max, report.nominal_shape_rms]):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()[:10]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8])
@@ -121,7 +137,7 @@ def main() -> int:
           + (f"CVaR of the worst {args.tail:g} (blend {args.blend:g})\n" if args.tail
              else "their mean\n"))
     head = (f"{'case':<15}{'adm nom':>8}{'rob':>5}{'p95 nom':>9}{'rob':>7}{'err nom':>9}"
-            f"{'rob':>7}{'kept':>6}{'p95 x':>7}{'err x':>7}{'time x':>7}  targets")
+            f"{'rob':>7}{'kept':>6}{'p95 x':>7}{'err x':>7}{'time x':>7}{'digest':>12}  targets")
     print(head)
     print("-" * len(head))
     rows = []
@@ -160,7 +176,7 @@ def main() -> int:
             f"{before.shape_rms.p95 * 1e3:>9.3f}{after.shape_rms.p95 * 1e3:>7.3f}"
             f"{e0 * 1e3:>9.3f}{e1 * 1e3:>7.3f}"
             f"{_kept(nominal, robust):>6}"
-            f"{p_ratio:>7.2f}{e_ratio:>7.2f}{t_ratio:>7.2f}  "
+            f"{p_ratio:>7.2f}{e_ratio:>7.2f}{t_ratio:>7.2f}{_digest(robust, after):>12}  "
             f"{'all met' if not missed else 'missed: ' + ', '.join(missed)}",
             flush=True,
         )
