@@ -665,12 +665,18 @@ def obstacle_clearances(
         ) else np.empty((0, len(points) - 1))
     a, b = points[:-1], points[1:]
     out = np.empty((len(obstacles), len(a)))
+    circles = []
     for o, obs in enumerate(obstacles):
         if isinstance(obs, Wall):
             out[o] = _wall_clearance(a, b, obs.points) - radius
         else:
-            c = np.asarray(obs.center, dtype=float)
-            out[o] = _point_segment_distance(c[None, :], a, b) - radius - obs.radius
+            circles.append(o)
+    if circles:
+        # every circle in one broadcast (the same arithmetic per element as one at a time):
+        # the robust phase asks this of every sampled tentacle's every step
+        c = np.array([obstacles[o].center for o in circles], dtype=float)
+        r = np.array([obstacles[o].radius for o in circles], dtype=float)
+        out[circles] = _point_segment_distance(c[:, None, :], a, b) - radius - r[:, None]
     return out
 
 

@@ -761,9 +761,10 @@ class ReachedShapeResidual:
         )
 
     def _clearance_rows(
-        self, points: FloatArray, col: FloatArray, dth: FloatArray
+        self, points: FloatArray, col: FloatArray, dth: FloatArray, count: int | None = None
     ) -> tuple[FloatArray, FloatArray]:
-        """Gradients (rows, 4n) and values (rows,) of the nearest obstacles' scaled margins.
+        """Gradients (rows, 4n) and values (rows,) of the nearest obstacles' scaled margins;
+        with ``count``, only the first ``count`` rows are filled (the rest as unused rows).
 
         The nearest point of link j is P = p_j + t (p_j+1 - p_j) (position-indexed joints
         p_0 = 0); dp_i/dtheta_l = h_l perp(d_l) for l < i, and the clearance moves by
@@ -775,7 +776,8 @@ class ReachedShapeResidual:
         G = np.zeros((rows, ctx.p))
         g = np.ones(rows)
         dl = ctx.tentacle.segment_length
-        for i, pair in enumerate(nearest_pairs(points, ctx.tentacle.radius, ctx.obstacles, rows)):
+        want = rows if count is None else min(count, rows)
+        for i, pair in enumerate(nearest_pairs(points, ctx.tentacle.radius, ctx.obstacles, want)):
             j = pair.link
             # dP/dtheta_l = (sum over the joints' links before the point) of col_l
             weight = np.zeros(len(col))

@@ -51,8 +51,9 @@ from .design import _STATUS, bad_steps, model_name, step_faults
 from .errors import ProblemError
 from .metrics import compute_metrics, paper_residual
 from .model import Environment, Tentacle
+from .path import obstacle_clearances
 from .problem import DesignOptions, DesignProblem, FloatArray, design_warnings
-from .residuals import Context, Evaluation, ReachedShapeResidual
+from .residuals import CLEARANCE_BUFFER, Context, Evaluation, ReachedShapeResidual
 from .result import Candidate, DesignResult
 from .robustness import (
     Perturbation,
@@ -122,6 +123,45 @@ def _rotation(angle: float, m: FloatArray, axis_phase: float) -> FloatArray:
     return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
+class _ClearanceFirstMember(ReachedShapeResidual):
+    """A clearance-first member's residual whose linearisation fills only the clearance rows
+    ``ScenarioSetResidual.clearance_rows`` reads of it (planar), the rest left unread.
+
+    Of a member's rows (its ``clearance_rows`` nearest pairs, nearest first) that method
+    reads, for the nominal tentacle (``nominal_rows`` set), the ``nominal_rows`` smallest;
+    for a sampled one, the rows whose margin g < 0 (a prefix: g is the clearance less a
+    constant over dl, monotone in the order the pairs are sorted by) or, with none, the
+    argmin of g. Rows past that prefix are filled with g = +inf and no gradient: they sort
+    after every row read and are never negative, so the method picks the same pairs with
+    the same G and g and the model is bit-identical; rows past the chain's pairs keep the
+    unused-row value g = 1 they always had. Each row costs a nearest-pair geometry in
+    Python (``path.nearest_pairs``); with 8 links and 4 circles every member linearised
+    32 of them per step and read one or two.
+    """
+
+    def __init__(self, ctx: Context, nominal_rows: int | None) -> None:
+        super().__init__(ctx)
+        self.nominal_rows = nominal_rows
+
+    def _clearance_rows(self, points: FloatArray, col: FloatArray, dth: FloatArray,
+                        count: int | None = None) -> tuple[FloatArray, FloatArray]:
+        ctx = self.ctx
+        if ctx.dim == 3 or not ctx.obstacles or count is not None:
+            # 3-D pairs are ordered by their own distances (path._spatial_terms)
+            return super()._clearance_rows(points, col, dth, count)
+        dist = np.sort(obstacle_clearances(points, ctx.tentacle.radius, ctx.obstacles),
+                       axis=None, kind="stable")[:ctx.clearance_rows]
+        if self.nominal_rows is not None:
+            need = self.nominal_rows
+        else:
+            # the same arithmetic as the rows' g (residuals._clearance_rows)
+            g = (dist - ctx.min_clearance - CLEARANCE_BUFFER) / ctx.tentacle.segment_length
+            need = max(1, int(np.count_nonzero(g < 0.0)))
+        G, g = super()._clearance_rows(points, col, dth, count=need)
+        g[need:len(dist)] = np.inf
+        return G, g
+
+
 class ScenarioSetResidual:
     """The reached-shape residual of a set of tentacles: the nominal one and S sampled ones
     (fixed draws, common to every iteration), stacked step by step and scaled by
@@ -147,13 +187,17 @@ class ScenarioSetResidual:
         rows = max(ctx.clearance_rows, MEMBER_ROWS) if clearance_first and ctx.obstacles \
             else ctx.clearance_rows
         own = replace_context(ctx, ctx.tentacle, clearance_rows=rows)
+
+        def member(c: Context, nominal_rows: int | None) -> ReachedShapeResidual:
+            return _ClearanceFirstMember(c, nominal_rows) if clearance_first \
+                else ReachedShapeResidual(c)
+
         self.members: list[tuple[ReachedShapeResidual, FloatArray]] = [
-            (ReachedShapeResidual(own), np.eye(ctx.p))
+            (member(own, min(NOMINAL_ROWS, ctx.clearance_rows)), np.eye(ctx.p))
         ]
         for pert in perturbations:
             mctx = replace_context(ctx, pert.tentacle(ctx.tentacle), clearance_rows=rows)
-            self.members.append((ReachedShapeResidual(mctx),
-                                 member_map(ctx, mctx, pert, anchor)))
+            self.members.append((member(mctx, None), member_map(ctx, mctx, pert, anchor)))
         if tail is not None and not 0.0 < tail <= 1.0:
             raise ProblemError(f"the CVaR tail must be in (0, 1], got {tail!r}")
         if not 0.0 <= blend <= 1.0:
