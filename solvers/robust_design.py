@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -56,10 +57,14 @@ from .problem import DesignOptions, DesignProblem, FloatArray, design_warnings
 from .residuals import CLEARANCE_BUFFER, Context, Evaluation, ReachedShapeResidual
 from .result import Candidate, DesignResult
 from .robustness import (
+    GiveUp,
     Perturbation,
     RobustnessReport,
+    Sampled,
+    SampleOutcome,
     Tolerances,
     _report,
+    _sampled,
     _verdict,
     draw_perturbations,
     perpendicular_basis,
@@ -520,8 +525,17 @@ def selection_pick(problem: DesignProblem, result: DesignResult, tolerances: Tol
     """Robust selection's pick among the design's other candidates: of the ``PICK_POOL``
     best by the design's own ranking that are admissible, differ from its choice and are
     within ``ERROR_FACTOR`` times its error, the best by ``robust_key`` on the report's
-    first ``SCREEN_SAMPLES`` draws (common to all), with its full report; None when there is
-    none. A different branch than the robust phase, which stays on the nominal optimum's."""
+    first ``SCREEN_SAMPLES`` draws (common to all; ties: the earlier), with its full report;
+    None when there is none. A different branch than the robust phase, which stays on the
+    nominal optimum's.
+
+    Two savings that cannot change the pick or its report. A screen stops as soon as it
+    cannot beat the best screen so far (``_screen_lost``): the pick is that best one or a
+    later strictly better one, so a screen already worse on ``robust_key``'s first two
+    entries, whatever its remaining draws give, is never picked. The pick's full report
+    reuses its screen's insertions (the nominal one and its first draws: the same draws of
+    the same design, ``robustness.sampled_report``).
+    """
     t0 = time.perf_counter()
     pool: list[Candidate] = []
     for c in sorted(result.candidates, key=lambda c: (c.bad_steps, c.score)):
@@ -541,10 +555,41 @@ def selection_pick(problem: DesignProblem, result: DesignResult, tolerances: Tol
         return max(0.0, time_limit_s - (time.perf_counter() - t0))
 
     screen = replace(tolerances, samples=min(SCREEN_SAMPLES, tolerances.samples))
-    keys = [robust_key(_report(problem, c.magnetization, c.fields, screen, left()))
-            for c in pool]
-    best = pool[min(range(len(pool)), key=lambda i: (keys[i], i))]
-    return best, _report(problem, best.magnetization, best.fields, tolerances, left())
+    best: tuple[int, RobustnessReport, Sampled] | None = None
+    for i, c in enumerate(pool):
+        give_up = None if best is None else _screen_lost(best[1], screen.samples)
+        rep, done = _sampled(problem, c.magnetization, c.fields, screen, left(),
+                             give_up=give_up)
+        # the first strictly smaller key wins, as min over (key, index) picks
+        if rep is not None and (best is None or robust_key(rep) < robust_key(best[1])):
+            best = (i, rep, done)
+    assert best is not None  # the first screen never gives up
+    chosen = pool[best[0]]
+    report, _ = _sampled(problem, chosen.magnetization, chosen.fields, tolerances, left(),
+                         reuse=best[2])
+    assert report is not None
+    return chosen, report
+
+
+def _screen_lost(incumbent: RobustnessReport, samples: int) -> GiveUp | None:
+    """When a later screen is decided to lose to ``incumbent`` (a full screen of ``samples``
+    draws), whatever its remaining draws: its nominal tentacle is inadmissible where the
+    incumbent's is admissible (``robust_key``'s first entry), or it has more inadmissible
+    samples than the incumbent (so its admissible share, over at most ``samples`` draws, is
+    below the incumbent's: the second entry). None when the incumbent's screen was cut
+    short by the time budget (its share is then over fewer draws)."""
+    if incumbent.samples != samples:
+        return None
+    failed = sum(not o.admissible for o in incumbent.outcomes)
+
+    def lost(nominal_admissible: bool, outcomes: Sequence[SampleOutcome]) -> bool:
+        if incumbent.nominal_admissible and not nominal_admissible:
+            return True
+        if nominal_admissible and not incumbent.nominal_admissible:
+            return False  # it beats the incumbent on the first entry: screen it all
+        return sum(not o.admissible for o in outcomes) > failed
+
+    return lost
 
 
 def robust_optimization(

@@ -52,7 +52,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -192,6 +192,13 @@ def draw_perturbations(tolerances: Tolerances, n_segments: int) -> tuple[Perturb
         )
         for row in U
     )
+
+
+def _same_draw(a: Perturbation, b: Perturbation) -> bool:
+    """Whether two sampled tentacles are the same draw, bit for bit."""
+    return a.young_modulus_factor == b.young_modulus_factor and all(
+        np.array_equal(getattr(a, f), getattr(b, f))
+        for f in ("remanence_factor", "rotation", "axis_phase", "field_factor"))
 
 
 def rotate_moments(mu: FloatArray, angle: FloatArray, axis_phase: FloatArray) -> FloatArray:
@@ -546,6 +553,55 @@ def robustness_report(
     once ``time_limit_s`` [s] is spent (at least one sample is always run), with a warning.
     Raises ProblemError for invalid inputs.
     """
+    report, _ = sampled_report(
+        tentacle, environment, magnetization, fields, tolerances, obstacles=obstacles,
+        desired=desired, max_field=max_field, min_clearance=min_clearance,
+        time_limit_s=time_limit_s,
+    )
+    assert report is not None  # no give_up: always a report
+    return report
+
+
+@dataclass(frozen=True, slots=True)
+class Sampled:
+    """The insertions behind a report of one design: the nominal tentacle's and the judged
+    outcomes of the first ``len(outcomes)`` draws (any report of that design at tolerances
+    differing only in ``samples`` draws the same first samples: common random numbers)."""
+
+    nominal: Insertion
+    outcomes: tuple[SampleOutcome, ...]
+
+
+GiveUp = Callable[[bool, Sequence[SampleOutcome]], bool]
+
+
+def sampled_report(
+    tentacle: Tentacle,
+    environment: Environment | SpatialEnvironment,
+    magnetization: FloatArray,
+    fields: FloatArray,
+    tolerances: Tolerances,
+    *,
+    obstacles: tuple[ObstacleLike, ...] = (),
+    desired: DesiredPath | None = None,
+    max_field: float = math.inf,
+    min_clearance: float = 0.0,
+    time_limit_s: float = math.inf,
+    reuse: Sampled | None = None,
+    give_up: GiveUp | None = None,
+) -> tuple[RobustnessReport | None, Sampled]:
+    """``robustness_report`` with the insertions it did (``Sampled``), reusing ``reuse``'s.
+
+    ``reuse``: insertions of this same design (the same tentacle, environment, obstacles,
+    magnetization and fields, bit for bit; the caller's promise) at tolerances equal to
+    ``tolerances`` but for ``samples``: its nominal insertion and its outcomes stand for
+    this report's first ones (they are the same insertions of the same draws, so the report
+    is equal to one that inserts them again). ``give_up(nominal_admissible, outcomes so
+    far)``: asked after the nominal insertion and after each sample; when it says True the
+    sampling stops and the report is None (a screen that is decided: see
+    ``robust_design.selection_pick``). Raises ProblemError for invalid inputs, or a
+    ``reuse`` whose draws are not this report's first ones.
+    """
     t0 = time.perf_counter()
     spatial = isinstance(environment, SpatialEnvironment)
     check = check_spatial_inputs if spatial else check_design_inputs
@@ -557,13 +613,23 @@ def robustness_report(
     def run(t: Tentacle, m: FloatArray, b: FloatArray) -> Insertion:
         return insert(t, environment, m, b, obstacles, min_clearance=min_clearance)
 
-    nominal = run(tentacle, mu, B)
+    draws = draw_perturbations(tolerances, tentacle.n_segments)
+    outcomes: list[SampleOutcome] = []
+    if reuse is not None:
+        done = reuse.outcomes[:len(draws)]
+        if any(not _same_draw(o.perturbation, p) for o, p in zip(done, draws, strict=False)):
+            raise ProblemError("the reused samples are not this report's first draws")
+        nominal = reuse.nominal
+        outcomes.extend(done)
+    else:
+        nominal = run(tentacle, mu, B)
     centres, tips = _reference(desired, tentacle, nominal.shapes)
     judge = _Judge(tentacle, B, max_field, min_clearance, bool(obstacles), centres, tips)
     nominal_metrics, nominal_ok, _ = judge(nominal.shapes)
 
-    outcomes: list[SampleOutcome] = []
-    for p in draw_perturbations(tolerances, tentacle.n_segments):
+    if give_up is not None and give_up(nominal_ok, outcomes):
+        return None, Sampled(nominal, tuple(outcomes))
+    for p in draws[len(outcomes):]:
         if outcomes and time.perf_counter() - t0 > time_limit_s:
             break
         ins = run(p.tentacle(tentacle), p.magnetization(mu), p.fields(B))
@@ -573,6 +639,8 @@ def robustness_report(
             failures=tuple(failures),  # type: ignore[arg-type]
             converged=ins.success,
         ))
+        if give_up is not None and give_up(nominal_ok, outcomes):
+            return None, Sampled(nominal, tuple(outcomes))
 
     m = len(outcomes)
     admissible = sum(o.admissible for o in outcomes)
@@ -628,7 +696,7 @@ def robustness_report(
         outcomes=tuple(outcomes),
         warnings=tuple(warnings),
         time_s=time.perf_counter() - t0,
-    )
+    ), Sampled(nominal, tuple(outcomes))
 
 
 def _judged_problem(problem: DesignProblem, result: DesignResult) -> DesignProblem:
@@ -665,6 +733,33 @@ def _report(
         max_field=problem.max_field,
         min_clearance=problem.min_clearance,
         time_limit_s=time_limit_s,
+    )
+
+
+def _sampled(
+    problem: DesignProblem,
+    magnetization: FloatArray,
+    fields: FloatArray,
+    tolerances: Tolerances,
+    time_limit_s: float,
+    *,
+    reuse: Sampled | None = None,
+    give_up: GiveUp | None = None,
+) -> tuple[RobustnessReport | None, Sampled]:
+    """``_report`` with its insertions, reusing ``reuse``'s (``sampled_report``)."""
+    return sampled_report(
+        problem.tentacle,
+        problem.environment,
+        magnetization,
+        fields,
+        tolerances,
+        obstacles=tuple(problem.obstacles),
+        desired=problem.desired,
+        max_field=problem.max_field,
+        min_clearance=problem.min_clearance,
+        time_limit_s=time_limit_s,
+        reuse=reuse,
+        give_up=give_up,
     )
 
 
@@ -796,6 +891,7 @@ __all__ = [
     "Perturbation",
     "RobustnessReport",
     "SampleOutcome",
+    "Sampled",
     "Sensitivity",
     "Spread",
     "Tolerances",
@@ -808,6 +904,7 @@ __all__ = [
     "robust_selection",
     "robustness_report",
     "rotate_moments",
+    "sampled_report",
     "shape_jacobian",
     "spatial_shape_jacobian",
     "wilson_interval",
