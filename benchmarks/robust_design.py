@@ -26,7 +26,9 @@ Columns: admissible share of the samples, p95 of their full-shape RMS (2-D) [mm]
 nominal full-shape RMS [mm], for the nominal design and the robust one; "kept" says which
 design the verdict returned (the robust phase's, robust selection's pick among the
 design's other candidates, or the nominal one: "no"); the ratios the issue's targets are on
-(p95 at most 0.5x, nominal error at most 2x, time at most 5x, at least 95 % admissible).
+(p95 at most 0.5x, nominal error at most 2x, time at most 5x, at least 95 % admissible);
+"digest" a hash of the returned design and its report's numbers (``_digest``: two runs,
+or two versions of the code, with equal digests returned bit-identical designs and reports).
 The machine is shared: read the ratios, and the medians at the end.
 """
 

@@ -663,6 +663,28 @@ def obstacle_clearances(
         return np.stack([t[0] for t in _spatial_terms(points, radius, obstacles)]) if len(
             obstacles
         ) else np.empty((0, len(points) - 1))
+    # the last answers are kept (read-only), as _spatial_terms keeps its own: an insertion
+    # asks for each shape's clearances, the residual then for its violation and the
+    # linearisation for its nearest pairs, all of the same points
+    key = (points.tobytes(), points.shape, float(radius), tuple(id(o) for o in obstacles))
+    with _TERMS_LOCK:
+        hit = _PLANAR_CACHE.get(key)
+        if hit is not None:
+            _PLANAR_CACHE.move_to_end(key)
+            return hit[1]
+    out = _planar_clearances(points, radius, obstacles)
+    out.setflags(write=False)
+    with _TERMS_LOCK:
+        _PLANAR_CACHE[key] = (tuple(obstacles), out)  # holds the obstacles: ids stay theirs
+        while len(_PLANAR_CACHE) > _PLANAR_KEEP:
+            _PLANAR_CACHE.popitem(last=False)
+    return out
+
+
+def _planar_clearances(
+    points: FloatArray, radius: float, obstacles: tuple[ObstacleLike, ...] | list[ObstacleLike]
+) -> FloatArray:
+    """obstacle_clearances of planar points (N+1, 2), computed."""
     a, b = points[:-1], points[1:]
     out = np.empty((len(obstacles), len(a)))
     circles = []
@@ -704,6 +726,9 @@ def _check_dims(
 _TERMS_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
 _TERMS_LOCK = threading.Lock()
 _TERMS_KEEP = 64  # the shapes of a design's steps, asked for clearances and then for pairs
+_PLANAR_CACHE: OrderedDict[tuple, tuple] = OrderedDict()
+# a robust phase's scenario set: 9 tentacles' shapes of every step of an evaluation
+_PLANAR_KEEP = 256
 
 
 def _spatial_terms(points: FloatArray, radius: float, obstacles) -> list:

@@ -155,3 +155,28 @@ def test_every_circle_at_once_equals_each_circle_alone_and_the_hand_distance() -
                 t = min(1.0, max(0.0, ((cx - ax) * ux + (cy - ay) * uy) / (ux * ux + uy * uy)))
                 d = math.hypot(cx - ax - t * ux, cy - ay - t * uy) - radius - obs.radius
                 assert abs(got[o, j] - d) <= 1e-15
+
+
+def test_kept_planar_clearances_are_read_only_and_those_of_the_points_asked() -> None:
+    """path.obstacle_clearances keeps its last answers: asked again for the same points it
+    returns the kept array (read-only); for points moved in place, other obstacles or
+    another radius, it computes theirs."""
+    from solvers import path
+
+    rng = np.random.default_rng(4)
+    points = np.cumsum(rng.normal(size=(7, 2)) * 0.004, axis=0)
+    obstacles = (Obstacle(center=(0.003, -0.01), radius=0.002),
+                 Wall(np.array([[0.01, 0.0], [0.01, -0.03]])))
+    first = obstacle_clearances(points, 0.001, obstacles)
+    assert not first.flags.writeable
+    assert obstacle_clearances(points.copy(), 0.001, obstacles) is first
+    np.testing.assert_array_equal(first, path._planar_clearances(points, 0.001, obstacles))
+    points[3] += 0.002  # the same array, moved: its own clearances, not the kept ones
+    moved = obstacle_clearances(points, 0.001, obstacles)
+    np.testing.assert_array_equal(moved, path._planar_clearances(points, 0.001, obstacles))
+    assert not np.array_equal(moved, first)
+    shifted = (Obstacle(center=(0.003, -0.012), radius=0.002), obstacles[1])
+    np.testing.assert_array_equal(obstacle_clearances(points, 0.001, shifted),
+                                  path._planar_clearances(points, 0.001, shifted))
+    np.testing.assert_allclose(obstacle_clearances(points, 0.0015, obstacles),
+                               moved - 0.0005, rtol=0.0, atol=1e-15)  # another radius
