@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -51,14 +52,19 @@ from .design import _STATUS, bad_steps, model_name, step_faults
 from .errors import ProblemError
 from .metrics import compute_metrics, paper_residual
 from .model import Environment, Tentacle
+from .path import obstacle_clearances
 from .problem import DesignOptions, DesignProblem, FloatArray, design_warnings
-from .residuals import Context, Evaluation, ReachedShapeResidual
+from .residuals import CLEARANCE_BUFFER, Context, Evaluation, ReachedShapeResidual
 from .result import Candidate, DesignResult
 from .robustness import (
+    GiveUp,
     Perturbation,
     RobustnessReport,
+    Sampled,
+    SampleOutcome,
     Tolerances,
     _report,
+    _sampled,
     _verdict,
     draw_perturbations,
     perpendicular_basis,
@@ -122,6 +128,45 @@ def _rotation(angle: float, m: FloatArray, axis_phase: float) -> FloatArray:
     return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
+class _ClearanceFirstMember(ReachedShapeResidual):
+    """A clearance-first member's residual whose linearisation fills only the clearance rows
+    ``ScenarioSetResidual.clearance_rows`` reads of it (planar), the rest left unread.
+
+    Of a member's rows (its ``clearance_rows`` nearest pairs, nearest first) that method
+    reads, for the nominal tentacle (``nominal_rows`` set), the ``nominal_rows`` smallest;
+    for a sampled one, the rows whose margin g < 0 (a prefix: g is the clearance less a
+    constant over dl, monotone in the order the pairs are sorted by) or, with none, the
+    argmin of g. Rows past that prefix are filled with g = +inf and no gradient: they sort
+    after every row read and are never negative, so the method picks the same pairs with
+    the same G and g and the model is bit-identical; rows past the chain's pairs keep the
+    unused-row value g = 1 they always had. Each row costs a nearest-pair geometry in
+    Python (``path.nearest_pairs``); with 8 links and 4 circles every member linearised
+    32 of them per step and read one or two.
+    """
+
+    def __init__(self, ctx: Context, nominal_rows: int | None) -> None:
+        super().__init__(ctx)
+        self.nominal_rows = nominal_rows
+
+    def _clearance_rows(self, points: FloatArray, col: FloatArray, dth: FloatArray,
+                        count: int | None = None) -> tuple[FloatArray, FloatArray]:
+        ctx = self.ctx
+        if ctx.dim == 3 or not ctx.obstacles or count is not None:
+            # 3-D pairs are ordered by their own distances (path._spatial_terms)
+            return super()._clearance_rows(points, col, dth, count)
+        dist = np.sort(obstacle_clearances(points, ctx.tentacle.radius, ctx.obstacles),
+                       axis=None, kind="stable")[:ctx.clearance_rows]
+        if self.nominal_rows is not None:
+            need = self.nominal_rows
+        else:
+            # the same arithmetic as the rows' g (residuals._clearance_rows)
+            g = (dist - ctx.min_clearance - CLEARANCE_BUFFER) / ctx.tentacle.segment_length
+            need = max(1, int(np.count_nonzero(g < 0.0)))
+        G, g = super()._clearance_rows(points, col, dth, count=need)
+        g[need:len(dist)] = np.inf
+        return G, g
+
+
 class ScenarioSetResidual:
     """The reached-shape residual of a set of tentacles: the nominal one and S sampled ones
     (fixed draws, common to every iteration), stacked step by step and scaled by
@@ -147,13 +192,17 @@ class ScenarioSetResidual:
         rows = max(ctx.clearance_rows, MEMBER_ROWS) if clearance_first and ctx.obstacles \
             else ctx.clearance_rows
         own = replace_context(ctx, ctx.tentacle, clearance_rows=rows)
+
+        def member(c: Context, nominal_rows: int | None) -> ReachedShapeResidual:
+            return _ClearanceFirstMember(c, nominal_rows) if clearance_first \
+                else ReachedShapeResidual(c)
+
         self.members: list[tuple[ReachedShapeResidual, FloatArray]] = [
-            (ReachedShapeResidual(own), np.eye(ctx.p))
+            (member(own, min(NOMINAL_ROWS, ctx.clearance_rows)), np.eye(ctx.p))
         ]
         for pert in perturbations:
             mctx = replace_context(ctx, pert.tentacle(ctx.tentacle), clearance_rows=rows)
-            self.members.append((ReachedShapeResidual(mctx),
-                                 member_map(ctx, mctx, pert, anchor)))
+            self.members.append((member(mctx, None), member_map(ctx, mctx, pert, anchor)))
         if tail is not None and not 0.0 < tail <= 1.0:
             raise ProblemError(f"the CVaR tail must be in (0, 1], got {tail!r}")
         if not 0.0 <= blend <= 1.0:
@@ -476,8 +525,17 @@ def selection_pick(problem: DesignProblem, result: DesignResult, tolerances: Tol
     """Robust selection's pick among the design's other candidates: of the ``PICK_POOL``
     best by the design's own ranking that are admissible, differ from its choice and are
     within ``ERROR_FACTOR`` times its error, the best by ``robust_key`` on the report's
-    first ``SCREEN_SAMPLES`` draws (common to all), with its full report; None when there is
-    none. A different branch than the robust phase, which stays on the nominal optimum's."""
+    first ``SCREEN_SAMPLES`` draws (common to all; ties: the earlier), with its full report;
+    None when there is none. A different branch than the robust phase, which stays on the
+    nominal optimum's.
+
+    Two savings that cannot change the pick or its report. A screen stops as soon as it
+    cannot beat the best screen so far (``_screen_lost``): the pick is that best one or a
+    later strictly better one, so a screen already worse on ``robust_key``'s first two
+    entries, whatever its remaining draws give, is never picked. The pick's full report
+    reuses its screen's insertions (the nominal one and its first draws: the same draws of
+    the same design, ``robustness.sampled_report``).
+    """
     t0 = time.perf_counter()
     pool: list[Candidate] = []
     for c in sorted(result.candidates, key=lambda c: (c.bad_steps, c.score)):
@@ -497,10 +555,41 @@ def selection_pick(problem: DesignProblem, result: DesignResult, tolerances: Tol
         return max(0.0, time_limit_s - (time.perf_counter() - t0))
 
     screen = replace(tolerances, samples=min(SCREEN_SAMPLES, tolerances.samples))
-    keys = [robust_key(_report(problem, c.magnetization, c.fields, screen, left()))
-            for c in pool]
-    best = pool[min(range(len(pool)), key=lambda i: (keys[i], i))]
-    return best, _report(problem, best.magnetization, best.fields, tolerances, left())
+    best: tuple[int, RobustnessReport, Sampled] | None = None
+    for i, c in enumerate(pool):
+        give_up = None if best is None else _screen_lost(best[1], screen.samples)
+        rep, done = _sampled(problem, c.magnetization, c.fields, screen, left(),
+                             give_up=give_up)
+        # the first strictly smaller key wins, as min over (key, index) picks
+        if rep is not None and (best is None or robust_key(rep) < robust_key(best[1])):
+            best = (i, rep, done)
+    assert best is not None  # the first screen never gives up
+    chosen = pool[best[0]]
+    report, _ = _sampled(problem, chosen.magnetization, chosen.fields, tolerances, left(),
+                         reuse=best[2])
+    assert report is not None
+    return chosen, report
+
+
+def _screen_lost(incumbent: RobustnessReport, samples: int) -> GiveUp | None:
+    """When a later screen is decided to lose to ``incumbent`` (a full screen of ``samples``
+    draws), whatever its remaining draws: its nominal tentacle is inadmissible where the
+    incumbent's is admissible (``robust_key``'s first entry), or it has more inadmissible
+    samples than the incumbent (so its admissible share, over at most ``samples`` draws, is
+    below the incumbent's: the second entry). None when the incumbent's screen was cut
+    short by the time budget (its share is then over fewer draws)."""
+    if incumbent.samples != samples:
+        return None
+    failed = sum(not o.admissible for o in incumbent.outcomes)
+
+    def lost(nominal_admissible: bool, outcomes: Sequence[SampleOutcome]) -> bool:
+        if incumbent.nominal_admissible and not nominal_admissible:
+            return True
+        if nominal_admissible and not incumbent.nominal_admissible:
+            return False  # it beats the incumbent on the first entry: screen it all
+        return sum(not o.admissible for o in outcomes) > failed
+
+    return lost
 
 
 def robust_optimization(
