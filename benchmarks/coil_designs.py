@@ -1,7 +1,15 @@
-"""Design over coil currents vs the best homogeneous-field design, on scenarios A-E.
+"""Design over coil currents vs the best homogeneous-field design, on scenarios A-E and
+on paths that change direction mid-length.
 
-    python benchmarks/coil_designs.py [--scenarios ABCDE] [--request FILE ...]
-                                      [--actuator eight_coil] [--seeds 0,5] [--service]
+    python benchmarks/coil_designs.py [--scenarios ABCDE] [--request FILE ...] [--paths]
+                                      [--actuator eight_coil] [--seeds 0,5]
+                                      [--uniform-starts 16] [--service]
+
+``--paths`` adds the direction-change set of benchmarks/_direction_paths.py (S-curves of
+other lengths and amplitudes, a reversing curl, a Z; n = 4-8; each drawn from a seed).
+``--uniform-starts N`` also designs each path in a uniform field with N starts (the
+request's seed) and keeps the better of that and the request's own starts as "the best
+homogeneous-field design" the coil design starts from and is compared with.
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design, the SCP with its defaults; with ``--seeds`` one design per
@@ -37,7 +45,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from actuators import magpylib_field  # benchmarks/, the script's folder
+from _direction_paths import PATHS, path_request  # benchmarks/, the script's folder
+from actuators import magpylib_field
 
 from api_schemas import DesignRequest
 from service import convert
@@ -49,6 +58,13 @@ from solvers.scenarios import load_scenario
 
 SETTINGS = Settings()
 CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
+
+
+# the coil designs --variants can name: design_coils_scp's keyword arguments
+VARIANTS: dict[str, dict[str, Any]] = {
+    "coils": {},  # the service's coil design (command_scp's defaults)
+    "before": {"continuation": ()},  # without the continuation in the limits (stop 19's)
+}
 
 
 def scenario_body(name: str) -> dict[str, Any]:
@@ -63,80 +79,127 @@ def main() -> None:
     ap.add_argument("--actuator", default="eight_coil")
     ap.add_argument("--seeds", default="", help="uniform designs at these seeds, best kept")
     ap.add_argument("--service", action="store_true", help="also the design as the service runs it")
+    ap.add_argument("--paths", action="store_true", help="add the direction-change paths")
+    ap.add_argument("--variants", default="coils",
+                    help="coil designs to compare, comma-separated: " + ", ".join(VARIANTS))
+    ap.add_argument("--uniform-starts", type=int, default=0,
+                    help="also a uniform design with this many starts, the better one kept")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
+    if args.paths:
+        for kind, n, seed in PATHS:
+            body, label = path_request(kind, n, seed)
+            name = f"{kind[:2]}{n}"
+            print(f"{name}: {label} (seed {seed})")
+            bodies.append((name, body))
     src = actuators.builtin()[args.actuator][1]
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     print(
-        f"{'sc':<3} {'design':<9} {'rms mm':>8} {'adm':>4} {'time s':>7} {'cpu s':>6} {'/unif':>6} "
-        f"{'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9} {'realised':>8}  selected"
+        f"{'sc':<4} {'design':<10} {'rms mm':>8} {'adm':>5} {'time s':>7} {'cpu s':>6} "
+        f"{'/unif':>6} {'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9} "
+        f"{'realised':>8}  selected"
     )
+    summary = []
     for name, body in bodies:
-        request = DesignRequest.model_validate(body)
-        problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
-        options, _, _ = convert.to_options(request.solver, CAPS)
-        t0, c0 = time.perf_counter(), time.process_time()
+        req = DesignRequest.model_validate(body)
+        problem = convert.to_problem(req, max_segments=SETTINGS.max_segments)
+        options, _, _ = convert.to_options(req.solver, CAPS)
         picks = [replace(options, seed=sd) for sd in seeds] or [options]
-        runs = [(o.seed, design(problem, o)) for o in picks]
-        t_uni = (time.perf_counter() - t0) / len(runs)  # per uniform design
-        c_uni = (time.process_time() - c0) / len(runs)
-        seed, uni = min(runs, key=lambda r: (not _admissible(r[1]), r[1].metrics.shape_rms))
+        if args.uniform_starts:
+            picks += [replace(o, starts=args.uniform_starts) for o in picks]
+        runs = []
+        for o in picks:
+            t0, c0 = time.perf_counter(), time.process_time()
+            u = design(problem, o)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            runs.append((o, u))
+            print(
+                f"{name:<4} {'uniform':<10} {u.metrics.shape_rms * 1e3:>8.3f} "
+                f"{_admissible(u)!s:>5} {wall:>7.1f} {cpu:>6.1f} {'':>6} "
+                f"{float(np.linalg.norm(u.fields, axis=1).max()) * 1e3:>9.2f}"
+                f"{'':>37}  seed {o.seed}, {o.starts} starts",
+                flush=True,
+            )
+        best_o, uni = min(runs, key=lambda r: (not _admissible(r[1]), r[1].metrics.shape_rms))
         rms_u = uni.metrics.shape_rms
-        adm_u = _admissible(uni)
-        bmax_u = float(np.linalg.norm(uni.fields, axis=1).max())
-        print(
-            f"{name:<3} {'uniform':<9} {rms_u * 1e3:>8.3f} {adm_u!s:>4} {t_uni:>7.1f} "
-            f"{c_uni:>6.1f} {'':>6} {bmax_u * 1e3:>9.2f}"
-            + (f"  best of seeds {seeds}: seed {seed}" if len(runs) > 1 else ""),
-            flush=True,
-        )
+        how = f"best of {len(runs)} (seed {best_o.seed}, {best_o.starts} starts)"
         kw = {
             "max_field_t": problem.max_field,
             "obstacles": tuple(problem.obstacles),
             "min_clearance": problem.min_clearance,
             "uniform_design": (uni.magnetization, uni.fields),
+            "uniform_rms": rms_u,
         }
-        c0 = time.process_time()
-        res = design_coils_scp(problem.tentacle, problem.environment, problem.desired, src, **kw)
-        _row(name, f"{args.actuator[:5]} scp", res, src, problem, rms_u, time.process_time() - c0)
+        row = {"path": name, "uniform": rms_u, "uniform_adm": _admissible(uni), "how": how}
+        for v in variants:
+            c0 = time.process_time()
+            res = design_coils_scp(
+                problem.tentacle, problem.environment, problem.desired, src, **kw, **VARIANTS[v]
+            )
+            row[v] = _row(name, v, res, src, problem, rms_u, time.process_time() - c0)
         if args.service:
             t0, c0 = time.perf_counter(), time.process_time()
             out = design(replace(problem, source=src), options)
             print(
-                f"{name:<3} {'service':<9} {out.metrics.shape_rms * 1e3:>8.3f} "
-                f"{_admissible(out)!s:>4} {time.perf_counter() - t0:>7.1f} "
+                f"{name:<4} {'service':<10} {out.metrics.shape_rms * 1e3:>8.3f} "
+                f"{_admissible(out)!s:>5} {time.perf_counter() - t0:>7.1f} "
                 f"{time.process_time() - c0:>6.1f} {out.metrics.shape_rms / rms_u:>6.2f}  "
                 f"status {out.status.value} (time limit {options.time_limit_s:g} s)",
                 flush=True,
             )
+        summary.append(row)
+    print("\nissue 19's halving target (applies where the best uniform design misses by > 0.5 mm;")
+    print("met: the coil design admissible, within the same field limit, at most half the error)")
+    for row in summary:
+        applies = row["uniform"] > 0.5e-3
+        parts = [f"{row['path']:<4} uniform {row['uniform'] * 1e3:.3f} mm ({row['how']})"]
+        for v in variants:
+            rms, adm, within = row[v]
+            ratio = rms / row["uniform"]
+            met = adm and within and ratio <= 0.5
+            verdict = ("met" if met else "not met") if applies else "n/a"
+            parts.append(f"{v} {rms * 1e3:.3f} mm x{ratio:.2f} {verdict}")
+        print("; ".join(parts) + ("" if applies else "  (target does not apply)"))
 
 
 def _admissible(result) -> bool:
     return bool(result.assessment.admissible) if result.assessment is not None else False
 
 
-def _row(name, label, res, src, problem, rms_u, cpu) -> None:
+def _row(name, label, res, src, problem, rms_u, cpu) -> tuple[float, bool, bool]:
+    """Print a coil design's row; return (RMS [m], admissible, every limit kept): the field
+    limit at every link centre (magpylib's 3-D field here), the current box, the power."""
     worst = bmax = 0.0
     for s in res.shapes:
         pts = np.column_stack(
             [s.centres, np.zeros(s.step * problem.tentacle.links_per_segment)]
         )
-        ref = magpylib_field(src, res.commands[s.step - 1], pts)[:, :2]
+        ref3 = magpylib_field(src, res.commands[s.step - 1], pts)
+        ref = ref3[:, :2]
         rel = np.linalg.norm(s.field_at_links - ref, axis=1) / np.linalg.norm(ref, axis=1)
         worst = max(worst, float(rel.max()))
-        bmax = max(bmax, float(np.linalg.norm(s.field_at_links, axis=1).max()))
+        bmax = max(bmax, float(np.linalg.norm(ref3, axis=1).max()))
     power = max(src.power_w(c) for c in res.commands)
+    imax = float(np.abs(res.commands).max())
+    within = (
+        bmax <= problem.max_field * (1 + 1e-6)
+        and (src.max_current_a is None or imax <= src.max_current_a * (1 + 1e-9))
+        and (src.max_power_w is None or power <= src.max_power_w * (1 + 1e-6))
+    )
     # the uniform design realised by the coils: what the field's non-uniformity costs
     realised = next(c[1] for c in res.candidates if c[0] == "the uniform design realised")
     rms_c = res.metrics.shape_rms
     print(
-        f"{name:<3} {label:<9} {rms_c * 1e3:>8.3f} "
-        f"{res.assessment.admissible!s:>4} {res.solve_time_s:>7.1f} {cpu:>6.1f} "
-        f"{rms_c / rms_u:>6.2f} {bmax * 1e3:>9.2f} {np.abs(res.commands).max():>8.2f} "
-        f"{power:>7.0f} {worst:>9.1e} {realised * 1e3:>8.3f}  {res.selected}",
+        f"{name:<4} {label:<10} {rms_c * 1e3:>8.3f} "
+        f"{res.assessment.admissible!s:>5} {res.solve_time_s:>7.1f} {cpu:>6.1f} "
+        f"{rms_c / rms_u:>6.2f} {bmax * 1e3:>9.2f} {imax:>8.2f} "
+        f"{power:>7.0f} {worst:>9.1e} {realised * 1e3:>8.3f}  {res.selected}"
+        + ("" if within else "  LIMIT EXCEEDED"),
         flush=True,
     )
+    return rms_c, bool(res.assessment.admissible), within
 
 
 if __name__ == "__main__":

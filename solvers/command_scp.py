@@ -53,7 +53,15 @@ from .path import DesiredPath, nearest_pairs
 from .scp import SCPOptions
 from .sources import BoxLimit, Coils, ConeLimit
 
-__all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque_phase_currents"]
+__all__ = [
+    "Continuation",
+    "ReachedOutcome",
+    "design_coils_scp",
+    "judge",
+    "limit_continuation",
+    "reached_scp",
+    "torque_phase_currents",
+]
 
 _log = logging.getLogger(__name__)
 MARGIN_WATCH = 0.3  # [-] steps with a stability margin below this get a linearised margin row
@@ -935,6 +943,16 @@ def torque_phase_currents(
 # at 10, the realised uniform design 1.35 mm)
 START_SMOOTHING: tuple[float, ...] = (10.0,)
 REACHED_ITERATIONS = 15
+# the continuation in the limits (`limit_continuation`): the factors the field, current and
+# power limits are relaxed by, stage after stage, ending at the request's own (S-curve, from
+# the 0.344 mm design: 1.5 then 1.0 gave 0.320 mm in 11 s of CPU; 1.5, 1.25, 1.1, 1.0 gave
+# 0.315 in 21 s; the 1.2, 1.1, 1.0 of the whole design 0.337)
+CONTINUATION: tuple[float, ...] = (1.5, 1.0)
+CONTINUATION_ITERATIONS = 15
+# the continuation runs where the coil design has not yet halved the uniform design's error
+# (issue 19's target): elsewhere the coils already did what was asked, and the stages would
+# double the design's time for a few percent
+CONTINUATION_WHEN_ABOVE = 0.5  # [-] of the uniform design's full-shape RMS
 REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
 # shapes hold to about 0.02 on the S-curve, a larger first step is rejected
 
@@ -953,15 +971,21 @@ def design_coils_scp(
     max_iterations: int = REACHED_ITERATIONS,
     smoothing: tuple[float, ...] = START_SMOOTHING,
     deadline: float | None = None,
+    continuation: tuple[float, ...] = CONTINUATION,
+    uniform_rms: float | None = None,
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
     full-shape RMS). Starts: the uniform design (mu, fields) realised by the coils
     (`commands.fit_fields`) and the torque-phase currents at its mu for each ``smoothing``
     (`torque_phase_currents`: a coil set makes gradients, so each segment can see its own
-    field). ``deadline`` (a time.perf_counter() instant): the first start is always judged;
+    field). Then, where the result has not halved ``uniform_rms`` [m] (the uniform design's
+    full-shape RMS; None: always), the continuation in the limits from it
+    (`limit_continuation` over the factors ``continuation``; () for none), kept when it ranks
+    better. ``deadline`` (a time.perf_counter() instant): the first start is always judged;
     no other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
-    insertion of its commands)."""
+    insertion of its commands; the best point judged, never one that ranks below a start's
+    or the SCP's)."""
     from .commands import CoilDesign, CurrentTorqueModel, fit_fields
 
     t0 = time.perf_counter()
@@ -1032,6 +1056,23 @@ def design_coils_scp(
             best = outcome.best
             label = f"{label}, reached-shape SCP"
             tried.append((label, best.rms, best.admissible))
+    if (
+        continuation
+        and outcome is not None
+        and (uniform_rms is None or best.rms > CONTINUATION_WHEN_ABOVE * uniform_rms)
+    ):
+        if late():
+            cut.append("the continuation in the limits not run")
+        else:
+            cont = limit_continuation(prob, best, continuation, fixed_magnetization, deadline)
+            if cont.status == "time_limit":
+                cut.append(f"the continuation in the limits: {cont.stages} stages")
+            # only an admissible result replaces the SCP's: a stage's start scaled into the
+            # limits on its old shapes, never improved, could keep a field over the limit
+            if cont.best is not None and cont.best.admissible and rank(cont.best) < rank(best):
+                best = cont.best
+                label = f"{label}, continuation in the limits"
+                tried.append((label, best.rms, best.admissible))
     ins = best.insertion
     shapes = ins.shapes  # type: ignore[attr-defined]
     rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))
@@ -1049,3 +1090,119 @@ def design_coils_scp(
         timed_out=bool(cut),
         cut="; ".join(cut),
     )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Continuation:
+    """How `limit_continuation` ended: its last stage's point (Judged at the request's own
+    limits; None when that stage was not reached), the stages run, and "done" or
+    "time_limit"."""
+
+    best: Judged | None
+    stages: int
+    status: str
+
+
+def relaxed_source(source: Coils, factor: float) -> Coils:
+    """The same coils with the current bound times ``factor`` and the power bound times
+    ``factor**2`` (a current ``factor`` times larger dissipates ``factor**2`` the power)."""
+    return Coils(
+        source.coils,
+        max_current_a=None if source.max_current_a is None else source.max_current_a * factor,
+        max_power_w=None if source.max_power_w is None else source.max_power_w * factor**2,
+    )
+
+
+def scaled_into_limits(
+    prob: _Problem, shapes, commands: FloatArray, source: Coils, max_field_t: float
+) -> FloatArray:
+    """The commands with each step's currents scaled down (by one factor per step, so its
+    field keeps its direction at every point) until the step keeps ``source``'s current box
+    and power limit and ``|B| <= max_field_t`` at the link centres of its reached shape in
+    ``shapes``, with 1e-4 to spare; steps already within are unchanged."""
+    out = np.array(commands, dtype=np.float64)
+    for k, s in enumerate(shapes):
+        I_k = out[k]
+        B = np.einsum("jac,c->ja", st_field(prob, s.centres), I_k)
+        factor = max_field_t / max(float(np.linalg.norm(B, axis=1).max()), 1e-300)
+        if source.max_current_a is not None:
+            factor = min(factor, source.max_current_a / max(float(np.abs(I_k).max()), 1e-300))
+        if source.max_power_w is not None:
+            factor = min(factor, math.sqrt(source.max_power_w / max(source.power_w(I_k), 1e-300)))
+        if factor < 1.0:
+            out[k] = I_k * factor * (1.0 - 1e-4)
+    return out
+
+
+def limit_continuation(
+    prob: _Problem,
+    start: Judged,
+    factors: tuple[float, ...],
+    fixed_magnetization: bool = False,
+    deadline: float | None = None,
+    max_iterations: int = CONTINUATION_ITERATIONS,
+) -> Continuation:
+    """A continuation in the limits from ``start``: per factor f, the reached-shape SCP with
+    the field, current and power limits relaxed by f (`relaxed_source`; the field limit
+    ``f max_field_t``), started from the previous stage's point scaled into the stage's
+    limits (`scaled_into_limits`: a step whose currents a relaxed stage raised beyond them
+    keeps its field directions, at the magnitude allowed). The last factor must be 1: the
+    last stage designs at exactly the request's limits and is judged by the request's
+    assessment, so what it returns keeps every limit as the SCP's own result does.
+
+    Why: the SCP ends where its linearised steps stop paying (the S-curve: the ramp of step
+    1 near its fold), and a stage with room in the limits moves the design off that point;
+    tightening back lands in another local design, often a better one (the S-curve: 0.344
+    -> 0.320 mm). Not guaranteed better: the caller keeps the better of the two."""
+    if not factors or factors[-1] != 1.0:
+        raise ValueError("a continuation in the limits ends at factor 1 (the request's limits)")
+    mu, commands, shapes = start.mu, start.commands, start.insertion.shapes  # type: ignore[attr-defined]
+    last = None
+    for i, f in enumerate(factors):
+        if deadline is not None and time.perf_counter() >= deadline:
+            return Continuation(best=None, stages=i, status="time_limit")
+        src = prob.source if f == 1.0 else relaxed_source(prob.source, f)
+        field = prob.max_field_t * f
+        stage = _Problem(
+            prob.tentacle,
+            prob.environment,
+            prob.desired,
+            src,
+            max_field_t=field,
+            obstacles=prob.obstacles,
+            min_clearance=prob.min_clearance,
+        )
+        try:
+            # scaled on the shapes it reaches: the scaled currents move the shapes, and the
+            # field at the moved link centres can still exceed the limit (twice at most)
+            first = None
+            for _ in range(3):
+                cmds = scaled_into_limits(stage, shapes, commands, src, field)
+                first = judge(stage, mu, cmds, 0.0, deadline)
+                shapes, commands = first.insertion.shapes, cmds  # type: ignore[attr-defined]
+                if np.array_equal(scaled_into_limits(stage, shapes, cmds, src, field), cmds):
+                    break
+            out = reached_scp(
+                prob.tentacle,
+                prob.environment,
+                prob.desired,
+                src,
+                mu,
+                commands,
+                max_field_t=field,
+                obstacles=prob.obstacles,
+                min_clearance=prob.min_clearance,
+                fixed_magnetization=fixed_magnetization,
+                max_iterations=max_iterations,
+                options=SCPOptions(initial_radius=REACHED_RADIUS),
+                deadline=deadline,
+                start=first,
+            )
+        except OutOfTime:  # the deadline cut one of the stage's insertions
+            return Continuation(best=None, stages=i, status="time_limit")
+        last = out.best
+        mu, commands, shapes = last.mu, last.commands, last.insertion.shapes  # type: ignore[attr-defined]
+        if out.status == "time_limit":
+            done = i + 1
+            return Continuation(best=last if f == 1.0 else None, stages=done, status="time_limit")
+    return Continuation(best=last, stages=len(factors), status="done")

@@ -447,6 +447,7 @@ def design_with_source(
         # "fixed" and "axial": the uniform design's magnetisation, kept (only currents)
         fixed_magnetization=p.magnetization_mode != "optimize",
         deadline=deadline,
+        uniform_rms=float(result.metrics.shape_rms),
         **({} if refine is None else {"max_iterations": refine}),
     )
     out = source_design_result(

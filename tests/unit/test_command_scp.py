@@ -171,6 +171,126 @@ def test_a_passed_deadline_leaves_the_first_start_assessed(case):
     _assert_within_limits(full.shapes, full.commands)
 
 
+def _magpylib_field(currents: np.ndarray, points2: np.ndarray) -> np.ndarray:
+    """B (N, 3) [T] of COILS carrying ``currents`` at planar points (z = 0), from magpylib
+    Circle objects (turns x I each, the loop's axis turned onto the coil's normal):
+    independent of solvers/_fields.py."""
+    import magpylib as magpy
+    from scipy.spatial.transform import Rotation
+
+    pts = np.column_stack([points2, np.zeros(len(points2))])
+    B = np.zeros((len(pts), 3))
+    for coil, current in zip(COILS.coils, currents, strict=True):
+        axis = np.asarray(coil.normal) / np.linalg.norm(coil.normal)
+        turn = Rotation.align_vectors([axis], [[0.0, 0.0, 1.0]])[0]
+        loop = magpy.current.Circle(
+            current=coil.turns * float(current), diameter=2.0 * coil.radius_m,
+            position=coil.center_m, orientation=turn,
+        )
+        B += np.asarray(loop.getB(pts)).reshape(-1, 3)
+    return B
+
+
+def _assert_within_by_hand(shapes, commands, max_field):
+    """Every step's current box, power and field limit at each link centre, by hand."""
+    for s, current in zip(shapes, commands, strict=True):
+        B = _magpylib_field(current, s.centres)
+        assert np.linalg.norm(B, axis=1).max() <= max_field * (1 + 1e-9)
+        assert np.abs(current).max() <= COILS.max_current_a * (1 + 1e-12)
+        power = sum(c.resistance_ohm * i**2 for c, i in zip(COILS.coils, current, strict=True))
+        assert power <= COILS.max_power_w * (1 + 1e-9)
+
+
+def test_scaling_into_the_limits_keeps_them_and_each_steps_field_directions(case):
+    t, desired, mu, start = case
+    prob = _problem(t, desired)
+    shapes = insert(t, Environment(), mu, start, source=COILS).shapes
+    B0 = [np.linalg.norm(_magpylib_field(c, s.centres), axis=1).max() for s, c in
+          zip(shapes, start, strict=True)]
+    too_far = start * 3.0
+    tight = 2.0 * max(B0)  # below step 2's field at three times its currents
+    out = cs.scaled_into_limits(prob, shapes, too_far, COILS, tight)
+    _assert_within_by_hand(shapes, out, tight)
+    for k in range(len(out)):
+        # a positive multiple of the step's currents: the field's direction at every point
+        ratio = out[k] / too_far[k]
+        assert np.all(ratio > 0) and np.ptp(ratio) < 1e-12
+    # a step within every limit is left as it is
+    same = cs.scaled_into_limits(prob, shapes, start, COILS, 10 * tight)
+    np.testing.assert_array_equal(same, start)
+
+
+def test_the_continuation_ends_exactly_within_the_requests_limits(case):
+    t, desired, mu, start = case
+    # a field limit below what the start's steps use, so the relaxed stage has room the
+    # request does not give and the last stage must come back under it
+    B0 = max(np.linalg.norm(s.field_at_links, axis=1).max() for s in
+             insert(t, Environment(), mu, start, source=COILS).shapes)
+    tight = 0.8 * B0
+    prob = cs._Problem(
+        t, Environment(), desired, COILS, max_field_t=tight, obstacles=(), min_clearance=0.0
+    )
+    first = cs.judge(prob, mu, cs.scaled_into_limits(
+        prob, insert(t, Environment(), mu, start, source=COILS).shapes, start, COILS, tight
+    ), 0.0, None)
+    out = cs.limit_continuation(prob, first, (1.5, 1.0), max_iterations=4)
+    assert out.status == "done" and out.stages == 2 and out.best is not None
+    best = out.best
+    again = insert(t, Environment(), best.mu, best.commands, source=COILS).shapes
+    for claimed, redone in zip(best.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+    _assert_within_by_hand(again, best.commands, tight)
+    np.testing.assert_allclose(
+        np.linalg.norm(best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
+    )
+    with pytest.raises(ValueError, match="ends at factor 1"):
+        cs.limit_continuation(prob, first, (1.5,))
+
+
+def test_the_coil_design_never_ranks_below_its_starts_exact_insertions(case, monkeypatch):
+    t, desired, _, _ = case
+    ran = []
+    real = cs.limit_continuation
+
+    def counted(*args, **kwargs):
+        ran.append(real(*args, **kwargs))
+        return ran[-1]
+
+    monkeypatch.setattr(cs, "limit_continuation", counted)
+    from solvers.commands import CurrentTorqueModel, fit_fields
+    from solvers.design import design
+    from solvers.problem import DesignOptions, DesignProblem
+
+    uni = design(
+        DesignProblem(tentacle=t, environment=Environment(), desired=desired, max_field=MAX_FIELD),
+        DesignOptions(starts=1, seed=0),
+    )
+    res = cs.design_coils_scp(
+        t, Environment(), desired, COILS, max_field_t=MAX_FIELD,
+        uniform_design=(uni.magnetization, uni.fields), max_iterations=3,
+    )
+    # without the uniform design's error given, the continuation always runs after the SCP
+    assert len(ran) == 1 and ran[0].best is not None
+    assert res.metrics.shape_rms <= ran[0].best.rms or not ran[0].best.admissible
+    # the starts, inserted here: the returned design is at least as good as the best
+    model = CurrentTorqueModel(t, Environment(), desired, COILS, stability=False)
+    mu = uni.magnetization
+    starts = [fit_fields(model, uni.fields, max_field_t=MAX_FIELD)] + [
+        cs.torque_phase_currents(model, mu, max_field_t=MAX_FIELD, smoothing=sm)
+        for sm in cs.START_SMOOTHING
+    ]
+    rms = []
+    for cmd in starts:
+        shapes = insert(t, Environment(), mu, cmd, source=COILS).shapes
+        rms.append(compute_metrics(shapes, desired, t, 0.0).shape_rms)
+    again = insert(t, Environment(), res.magnetization, res.commands, source=COILS).shapes
+    got = compute_metrics(again, desired, t, 0.0).shape_rms
+    assert res.assessment.admissible
+    assert got == pytest.approx(res.metrics.shape_rms, rel=1e-9)
+    assert got <= min(rms) * (1 + 1e-12)
+    _assert_within_by_hand(again, res.commands, MAX_FIELD)
+
+
 @pytest.fixture(scope="module")
 def case3d():
     from solvers.path import desired_from_points

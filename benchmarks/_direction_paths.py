@@ -1,0 +1,95 @@
+"""Planar paths that change direction mid-length (issue 19: "scenario C and harder"), as
+design requests, drawn from a seed (benchmarks/coil_designs.py --paths).
+
+The curl and the Z are built from a curvature profile kappa(s) [1/m] along the arc length,
+integrated from the insertion point along -y (heading 0 = the insertion direction); every
+path is scaled so its largest curvature turns it ``turn`` degrees per segment (``turn``
+drawn in 12-22 degrees; the S-curve of tests/data/s_curve.json turns 19). The kinds:
+
+* ``s``: an S as tests/data/s_curve.json is built, the graph x = a sin(2 pi p y / length)
+  about the insertion axis, ``p`` of 1 to 1.5 periods drawn (1.5: two direction changes)
+  and the amplitude ``a`` from ``turn``;
+* ``curl``: a reversing curl, a bend one way over the first share ``r`` of the length (drawn
+  in 0.35-0.6) and back the other way over the rest, with a smooth sign change;
+* ``z``: a Z, two opposite bends (Gaussian bumps of curvature at about a third and two thirds
+  of the length, drawn) joined by straight runs, so the path ends parallel to its start.
+
+The drawn numbers are the only choice made per path; nothing is tuned to any design's result.
+The requests use the tentacle of tests/data/s_curve.json (14 mm segments of 4 mm magnetic
+silicone), its 10 mT field limit, no obstacle, and the request's default solver settings.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+SEGMENT = 0.014  # [m] the request's default segment length
+KINDS = ("s", "curl", "z")
+
+
+def curvature(kind: str, rng: np.random.Generator, u: np.ndarray) -> tuple[np.ndarray, str]:
+    """The unscaled curvature profile of ``kind`` at u = s / length in [0, 1], and a label
+    with the drawn parameters."""
+    if kind == "curl":
+        r = float(rng.uniform(0.35, 0.6))
+        # tanh edge: the sign change takes about a tenth of the length; the back bend is
+        # weaker in proportion, so the tip heads roughly back along the start
+        k = np.tanh((r - u) / 0.05)
+        return np.where(k > 0, k, k * r / (1.0 - r)), f"reverses at {r:.2f}"
+    if kind == "z":
+        a = float(rng.uniform(0.25, 0.4))
+        b = float(rng.uniform(0.6, 0.75))
+        w = 0.08
+        k = np.exp(-0.5 * ((u - a) / w) ** 2) - np.exp(-0.5 * ((u - b) / w) ** 2)
+        return k, f"bends at {a:.2f}, {b:.2f}"
+    raise ValueError(f"unknown kind {kind!r}: one of {KINDS}")
+
+
+def direction_change_path(kind: str, n: int, seed: int) -> tuple[list[list[float]], str]:
+    """The points [m] of an n-segment path of ``kind`` drawn from ``seed`` (module
+    docstring), spaced 0.28 mm, and a description of what was drawn."""
+    rng = np.random.default_rng(seed)
+    length = n * SEGMENT
+    if kind == "s":
+        periods = float(rng.uniform(1.0, 1.5))
+        turn = float(rng.uniform(12.0, 22.0))
+        wave = 2.0 * math.pi * periods / length  # [1/m]
+        a = math.radians(turn) / SEGMENT / wave**2  # [m] curvature a wave^2 at the peaks
+        if rng.uniform() < 0.5:
+            a = -a
+        # fine in y, cut at the arc length the tentacle covers (1 % spare, as below)
+        y = np.linspace(0.0, 1.2 * length, 4000)
+        x = a * np.sin(wave * y)
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+        keep = arc <= 1.01 * length
+        p = np.stack([x[keep], -y[keep]], 1)[::10]
+        label = f"periods {periods:.2f}, amplitude {abs(a) * 1e3:.1f} mm"
+        return p.round(9).tolist(), f"s, n = {n}, {label}, {turn:.1f} deg per segment"
+    s = np.linspace(0.0, length * 1.01, int(n * 50 * 1.01) + 1)
+    shape, label = curvature(kind, rng, s / length)
+    turn = float(rng.uniform(12.0, 22.0))  # [deg] the largest turn per segment
+    kappa = shape / max(1e-12, float(np.max(np.abs(shape)))) * math.radians(turn) / SEGMENT
+    if rng.uniform() < 0.5:
+        kappa = -kappa  # to either side
+    theta = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * np.diff(s))])
+    d = np.stack([np.sin(theta), -np.cos(theta)], 1)
+    p = np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None], 0)])
+    return p.round(9).tolist(), f"{kind}, n = {n}, {label}, {turn:.1f} deg per segment"
+
+
+def path_request(kind: str, n: int, seed: int) -> tuple[dict, str]:
+    """A design request body of the path (module docstring) and its description."""
+    points, label = direction_change_path(kind, n, seed)
+    body = {
+        "path": {"points_m": points},
+        "tentacle": {"n_segments": n, "magnetic_length_m": 0.004},
+        "actuation": {"max_field_t": 0.01},
+        "compare_baseline": False,
+    }
+    return body, label
+
+
+# the set benchmarks/coil_designs.py --paths runs: (kind, n, seed), n = 4-8
+PATHS: tuple[tuple[str, int, int], ...] = (("s", 6, 1), ("s", 8, 2), ("curl", 5, 3), ("z", 6, 4))
