@@ -38,8 +38,11 @@ tentacle costs it.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -51,7 +54,7 @@ from actuators import magpylib_field
 from api_schemas import DesignRequest
 from service import convert
 from service.settings import Settings
-from solvers import actuators
+from solvers import actuators, command_scp
 from solvers.command_scp import design_coils_scp
 from solvers.design import design
 from solvers.scenarios import load_scenario
@@ -63,7 +66,10 @@ CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS
 # the coil designs --variants can name: design_coils_scp's keyword arguments
 VARIANTS: dict[str, dict[str, Any]] = {
     "coils": {},  # the service's coil design (command_scp's defaults)
-    "before": {"continuation": ()},  # without the continuation in the limits (stop 19's)
+    # stop 19's: no continuation in the limits, no start scaled into the field limit
+    "before": {"continuation": (), "scaled_starts": False},
+    "cont10": {"continuation_iterations": 10},  # shorter continuation stages
+    "cont3": {"continuation": (1.5, 1.2, 1.0), "continuation_iterations": 8},
 }
 
 
@@ -139,11 +145,13 @@ def main() -> None:
                 problem.tentacle, problem.environment, problem.desired, src, **kw, **VARIANTS[v]
             )
             row[v] = _row(name, v, res, src, problem, rms_u, time.process_time() - c0)
-        if args.service:
+        for v in variants if args.service else ():
+            # the whole design as the service runs it, with the variant's coil design
             t0, c0 = time.perf_counter(), time.process_time()
-            out = design(replace(problem, source=src), options)
+            with _coil_design(VARIANTS[v]):
+                out = design(replace(problem, source=src), options)
             print(
-                f"{name:<4} {'service':<10} {out.metrics.shape_rms * 1e3:>8.3f} "
+                f"{name:<4} {'service ' + v:<10} {out.metrics.shape_rms * 1e3:>8.3f} "
                 f"{_admissible(out)!s:>5} {time.perf_counter() - t0:>7.1f} "
                 f"{time.process_time() - c0:>6.1f} {out.metrics.shape_rms / rms_u:>6.2f}  "
                 f"status {out.status.value} (time limit {options.time_limit_s:g} s)",
@@ -162,6 +170,18 @@ def main() -> None:
             verdict = ("met" if met else "not met") if applies else "n/a"
             parts.append(f"{v} {rms * 1e3:.3f} mm x{ratio:.2f} {verdict}")
         print("; ".join(parts) + ("" if applies else "  (target does not apply)"))
+
+
+@contextlib.contextmanager
+def _coil_design(kwargs: dict[str, Any]) -> Iterator[None]:
+    """design() with `command_scp.design_coils_scp` given ``kwargs`` (solvers/commands.py
+    imports it from the module at each call)."""
+    saved = command_scp.design_coils_scp
+    command_scp.design_coils_scp = functools.partial(saved, **kwargs)
+    try:
+        yield
+    finally:
+        command_scp.design_coils_scp = saved
 
 
 def _admissible(result) -> bool:

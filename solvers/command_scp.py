@@ -973,17 +973,22 @@ def design_coils_scp(
     deadline: float | None = None,
     continuation: tuple[float, ...] = CONTINUATION,
     uniform_rms: float | None = None,
+    scaled_starts: bool = True,
+    continuation_iterations: int = CONTINUATION_ITERATIONS,
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
     full-shape RMS). Starts: the uniform design (mu, fields) realised by the coils
     (`commands.fit_fields`) and the torque-phase currents at its mu for each ``smoothing``
     (`torque_phase_currents`: a coil set makes gradients, so each segment can see its own
-    field). Then, where the result has not halved ``uniform_rms`` [m] (the uniform design's
-    full-shape RMS; None: always), the continuation in the limits from it
-    (`limit_continuation` over the factors ``continuation``; () for none), kept when it ranks
-    better. ``deadline`` (a time.perf_counter() instant): the first start is always judged;
-    no other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
+    field); with ``scaled_starts``, each start over the field limit at the link centres it
+    reaches also scaled into it (`scaled_start`). Then, where the result has not halved
+    ``uniform_rms`` [m] (the uniform design's full-shape RMS; None: always), the
+    continuation in the limits from it (`limit_continuation` over the factors
+    ``continuation``; () for none; ``continuation_iterations`` per stage), kept when it is
+    admissible and ranks better.
+    ``deadline`` (a time.perf_counter() instant): the first start is always judged; no
+    other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
     insertion of its commands; the best point judged, never one that ranks below a start's
     or the SCP's)."""
     from .commands import CoilDesign, CurrentTorqueModel, fit_fields
@@ -1024,6 +1029,18 @@ def design_coils_scp(
             cut.append(f"{len(smoothing) - i} of {len(smoothing)} torque-phase starts not tried")
             break
         starts.append((f"torque phase, smoothing {sm:g}", judged))
+    # a start whose currents were fitted at the desired link centres can exceed the field
+    # limit at the centres it reaches (the 8-segment S of coil_designs.py --paths: 10.2 mT at
+    # steps 5 and 8, and the SCP from it ends on a snap): it is also tried scaled into it
+    for label, j in list(starts) if scaled_starts else ():
+        if j.assessment.within_field_limit or late():  # type: ignore[attr-defined]
+            continue
+        try:
+            scaled = scaled_start(prob, j, prob.source, max_field_t, deadline)
+        except OutOfTime:
+            cut.append("a start scaled into the field limit not tried")
+            break
+        starts.append((f"{label}, scaled into the field limit", scaled))
     tried = [(label, j.rms, j.admissible) for label, j in starts]
 
     def rank(j: Judged) -> tuple[bool, float]:
@@ -1064,7 +1081,9 @@ def design_coils_scp(
         if late():
             cut.append("the continuation in the limits not run")
         else:
-            cont = limit_continuation(prob, best, continuation, fixed_magnetization, deadline)
+            cont = limit_continuation(
+                prob, best, continuation, fixed_magnetization, deadline, continuation_iterations
+            )
             if cont.status == "time_limit":
                 cut.append(f"the continuation in the limits: {cont.stages} stages")
             # only an admissible result replaces the SCP's: a stage's start scaled into the
@@ -1134,6 +1153,33 @@ def scaled_into_limits(
     return out
 
 
+def scaled_start(
+    prob: _Problem,
+    pt: Judged,
+    source: Coils,
+    max_field_t: float,
+    deadline: float | None,
+    mu: FloatArray | None = None,
+    commands: FloatArray | None = None,
+) -> Judged:
+    """``pt``'s commands (or ``commands`` at ``mu``, reaching ``pt``'s shapes) scaled into
+    ``source``'s limits and ``max_field_t`` (`scaled_into_limits`) on the shapes they reach,
+    judged by ``prob``: the scaled currents move the shapes, and the field at the moved link
+    centres can still exceed the limit, so it is scaled again on those (at most three
+    insertions). Raises OutOfTime when the deadline cuts an insertion."""
+    mu = pt.mu if mu is None else mu
+    commands = pt.commands if commands is None else commands
+    shapes = pt.insertion.shapes  # type: ignore[attr-defined]
+    out = pt
+    for _ in range(3):
+        cmds = scaled_into_limits(prob, shapes, commands, source, max_field_t)
+        if out is not pt and np.array_equal(cmds, commands):
+            break
+        out = judge(prob, mu, cmds, 0.0, deadline)
+        shapes, commands = out.insertion.shapes, cmds  # type: ignore[attr-defined]
+    return out
+
+
 def limit_continuation(
     prob: _Problem,
     start: Judged,
@@ -1156,7 +1202,7 @@ def limit_continuation(
     -> 0.320 mm). Not guaranteed better: the caller keeps the better of the two."""
     if not factors or factors[-1] != 1.0:
         raise ValueError("a continuation in the limits ends at factor 1 (the request's limits)")
-    mu, commands, shapes = start.mu, start.commands, start.insertion.shapes  # type: ignore[attr-defined]
+    mu, commands = start.mu, start.commands
     last = None
     for i, f in enumerate(factors):
         if deadline is not None and time.perf_counter() >= deadline:
@@ -1173,15 +1219,7 @@ def limit_continuation(
             min_clearance=prob.min_clearance,
         )
         try:
-            # scaled on the shapes it reaches: the scaled currents move the shapes, and the
-            # field at the moved link centres can still exceed the limit (twice at most)
-            first = None
-            for _ in range(3):
-                cmds = scaled_into_limits(stage, shapes, commands, src, field)
-                first = judge(stage, mu, cmds, 0.0, deadline)
-                shapes, commands = first.insertion.shapes, cmds  # type: ignore[attr-defined]
-                if np.array_equal(scaled_into_limits(stage, shapes, cmds, src, field), cmds):
-                    break
+            first = scaled_start(stage, last or start, src, field, deadline, mu, commands)
             out = reached_scp(
                 prob.tentacle,
                 prob.environment,
@@ -1201,7 +1239,7 @@ def limit_continuation(
         except OutOfTime:  # the deadline cut one of the stage's insertions
             return Continuation(best=None, stages=i, status="time_limit")
         last = out.best
-        mu, commands, shapes = last.mu, last.commands, last.insertion.shapes  # type: ignore[attr-defined]
+        mu, commands = last.mu, last.commands
         if out.status == "time_limit":
             done = i + 1
             return Continuation(best=last if f == 1.0 else None, stages=done, status="time_limit")

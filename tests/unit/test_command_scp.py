@@ -220,6 +220,26 @@ def test_scaling_into_the_limits_keeps_them_and_each_steps_field_directions(case
     np.testing.assert_array_equal(same, start)
 
 
+def test_a_start_scaled_into_the_field_limit_keeps_it_where_it_reaches(case):
+    t, desired, mu, start = case
+    B0 = max(np.linalg.norm(s.field_at_links, axis=1).max() for s in
+             insert(t, Environment(), mu, start, source=COILS).shapes)
+    tight = 0.7 * B0  # the start is over this limit where it reaches
+    prob = cs._Problem(
+        t, Environment(), desired, COILS, max_field_t=tight, obstacles=(), min_clearance=0.0
+    )
+    over = cs.judge(prob, mu, start, 0.0, None)
+    assert not over.assessment.within_field_limit
+    scaled = cs.scaled_start(prob, over, COILS, tight, None)
+    # the claim is its commands' insertion, and there (not on the start's shapes) every
+    # link centre's field is within the limit, by magpylib
+    again = insert(t, Environment(), mu, scaled.commands, source=COILS).shapes
+    for claimed, redone in zip(scaled.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+    _assert_within_by_hand(again, scaled.commands, tight)
+    assert scaled.assessment.within_field_limit
+
+
 def test_the_continuation_ends_exactly_within_the_requests_limits(case):
     t, desired, mu, start = case
     # a field limit below what the start's steps use, so the relaxed stage has room the
