@@ -3,13 +3,20 @@ on paths that change direction mid-length.
 
     python benchmarks/coil_designs.py [--scenarios ABCDE] [--request FILE ...] [--paths]
                                       [--actuator eight_coil] [--seeds 0,5]
-                                      [--uniform-starts 16] [--service]
+                                      [--uniform-starts 16] [--variants before,coils]
+                                      [--service]
 
 ``--paths`` adds the direction-change set of benchmarks/_direction_paths.py (S-curves of
 other lengths and amplitudes, a reversing curl, a Z; n = 4-8; each drawn from a seed).
 ``--uniform-starts N`` also designs each path in a uniform field with N starts (the
 request's seed) and keeps the better of that and the request's own starts as "the best
 homogeneous-field design" the coil design starts from and is compared with.
+``--variants`` names the coil designs to run in the same process (``VARIANTS``: "coils" the
+service's, "before" without this stop's continuation in the limits and scaled starts, the
+others shorter continuations). The last lines say per path whether issue 19's halving
+target applies (the best uniform design misses by more than 0.5 mm) and whether each
+variant meets it (admissible, every limit kept by magpylib's field, at most half the error);
+a row ending LIMIT EXCEEDED is a design over a limit by that check.
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design, the SCP with its defaults; with ``--seeds`` one design per
@@ -18,7 +25,7 @@ of the service (`command_scp.design_coils_scp`: the reached-shape SCP over (mu, 
 the built-in eight-coil system, on the same desired path, obstacles, field limit (|B| at
 every link centre) and stability default; the coil design starts from the uniform design
 (its magnetisation, and its fields realised by the coils) and from smoothed torque-phase
-currents. ``--service`` adds, per path, the whole design as the service runs it
+currents. ``--service`` adds, per path and variant, the whole design as the service runs it
 (solvers.design.design of the request with the coil system as its source, the request's own
 ``solver.time_limit_s``, default 20 s: the uniform design in half of it, then the coil
 design to the whole), its status, RMS and times. Times: wall clock and this process's CPU
@@ -69,6 +76,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # stop 19's: no continuation in the limits, no start scaled into the field limit
     "before": {"continuation": (), "scaled_starts": False},
     "cont10": {"continuation_iterations": 10},  # shorter continuation stages
+    "cont8": {"continuation_iterations": 8},
     "cont3": {"continuation": (1.5, 1.2, 1.0), "continuation_iterations": 8},
 }
 

@@ -953,6 +953,10 @@ CONTINUATION_ITERATIONS = 15
 # (issue 19's target): elsewhere the coils already did what was asked, and the stages would
 # double the design's time for a few percent
 CONTINUATION_WHEN_ABOVE = 0.5  # [-] of the uniform design's full-shape RMS
+# with a deadline, the continuation starts only when the time left holds this many times the
+# SCP's own time per stage (measured, two stages: S-curve 11.5 s of CPU after the SCP's 3.3 s,
+# scenario B 6.9 s after 1.8 s: 1.75 and 1.9 per stage)
+CONTINUATION_TIME_SHARE = 2.0
 REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
 # shapes hold to about 0.02 on the S-curve, a larger first step is rejected
 
@@ -981,8 +985,9 @@ def design_coils_scp(
     full-shape RMS). Starts: the uniform design (mu, fields) realised by the coils
     (`commands.fit_fields`) and the torque-phase currents at its mu for each ``smoothing``
     (`torque_phase_currents`: a coil set makes gradients, so each segment can see its own
-    field); with ``scaled_starts``, each start over the field limit at the link centres it
-    reaches also scaled into it (`scaled_start`). Then, where the result has not halved
+    field). With ``scaled_starts``, where that gave nothing admissible, each start over the
+    field limit at the link centres it reaches scaled into it (`scaled_start`) and the SCP
+    from the best of those. Then, where the result has not halved
     ``uniform_rms`` [m] (the uniform design's full-shape RMS; None: always), the
     continuation in the limits from it (`limit_continuation` over the factors
     ``continuation``; () for none; ``continuation_iterations`` per stage), kept when it is
@@ -1029,35 +1034,19 @@ def design_coils_scp(
             cut.append(f"{len(smoothing) - i} of {len(smoothing)} torque-phase starts not tried")
             break
         starts.append((f"torque phase, smoothing {sm:g}", judged))
-    # a start whose currents were fitted at the desired link centres can exceed the field
-    # limit at the centres it reaches (the 8-segment S of coil_designs.py --paths: 10.2 mT at
-    # steps 5 and 8, and the SCP from it ends on a snap): it is also tried scaled into it
-    for label, j in list(starts) if scaled_starts else ():
-        if j.assessment.within_field_limit or late():  # type: ignore[attr-defined]
-            continue
-        try:
-            scaled = scaled_start(prob, j, prob.source, max_field_t, deadline)
-        except OutOfTime:
-            cut.append("a start scaled into the field limit not tried")
-            break
-        starts.append((f"{label}, scaled into the field limit", scaled))
     tried = [(label, j.rms, j.admissible) for label, j in starts]
 
     def rank(j: Judged) -> tuple[bool, float]:
         return (not j.admissible, j.rms)
 
-    label, best = min(starts, key=lambda s: rank(s[1]))
-    outcome = None
-    if late():
-        cut.append("the reached-shape SCP not run")
-    else:
-        outcome = reached_scp(
+    def polish(start: Judged) -> ReachedOutcome:
+        return reached_scp(
             tentacle,
             environment,
             desired,
             source,
-            best.mu,
-            best.commands,
+            start.mu,
+            start.commands,
             max_field_t=max_field_t,
             obstacles=obstacles,
             min_clearance=min_clearance,
@@ -1065,21 +1054,61 @@ def design_coils_scp(
             max_iterations=max_iterations,
             options=SCPOptions(initial_radius=REACHED_RADIUS),
             deadline=deadline,
-            start=best,
+            start=start,
         )
+
+    label, best = min(starts, key=lambda s: rank(s[1]))
+    outcome = None
+    scp_time = 0.0
+    if late():
+        cut.append("the reached-shape SCP not run")
+    else:
+        t_scp = time.perf_counter()
+        outcome = polish(best)
+        scp_time = time.perf_counter() - t_scp
         if outcome.status == "time_limit":
             cut.append(f"the reached-shape SCP: {outcome.iterations} iterations")
         if rank(outcome.best) < rank(best):
             best = outcome.best
             label = f"{label}, reached-shape SCP"
             tried.append((label, best.rms, best.admissible))
+    # a start whose currents were fitted at the desired link centres can exceed the field
+    # limit at the centres it reaches (the 8-segment S of coil_designs.py --paths: 10.2 mT at
+    # steps 5 and 8, and the SCP from either start ended on a snap): where nothing admissible
+    # came out, such starts are tried scaled into it, and the SCP from the best of them
+    rescue = []
+    for s_label, j in starts if scaled_starts and not best.admissible else ():
+        if j.assessment.within_field_limit or late():  # type: ignore[attr-defined]
+            continue
+        try:
+            scaled = scaled_start(prob, j, prob.source, max_field_t, deadline)
+        except OutOfTime:
+            cut.append("a start scaled into the field limit not tried")
+            break
+        rescue.append((f"{s_label}, scaled into the field limit", scaled))
+        tried.append((rescue[-1][0], scaled.rms, scaled.admissible))
+    if rescue:
+        r_label, r_best = min(rescue, key=lambda s: rank(s[1]))
+        if rank(r_best) < rank(best):
+            label, best = r_label, r_best
+        if not late() and outcome is not None:
+            again = polish(r_best)
+            if again.status == "time_limit":
+                cut.append(f"the SCP from a scaled start: {again.iterations} iterations")
+            if rank(again.best) < rank(best):
+                best = again.best
+                label = f"{r_label}, reached-shape SCP"
+                tried.append((label, best.rms, best.admissible))
     if (
         continuation
         and outcome is not None
         and (uniform_rms is None or best.rms > CONTINUATION_WHEN_ABOVE * uniform_rms)
     ):
-        if late():
-            cut.append("the continuation in the limits not run")
+        need = CONTINUATION_TIME_SHARE * scp_time * len(continuation)
+        if deadline is not None and time.perf_counter() + need > deadline:
+            # not started where it would not finish: a cut continuation would turn a
+            # converged design into a time-limited one for nothing it could keep
+            pass
         else:
             cont = limit_continuation(
                 prob, best, continuation, fixed_magnetization, deadline, continuation_iterations

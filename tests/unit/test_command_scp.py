@@ -4,7 +4,10 @@ Its linearisation against finite differences of the exact insertion (the reached
 and the stability margin's sensitivity to the moments' angles and the currents); a run only
 ever accepts points that lower the merit, each its commands' exact insertion, within the
 current box, the power limit and the field limit at every link; a passed deadline leaves
-the first start, assessed.
+the first start, assessed. The continuation in the limits and the starts scaled into them:
+every limit kept where the design reaches, checked by hand with magpylib Circle objects; the
+coil design never ranks below its starts' own insertions; a continuation the time left
+would not hold is not started.
 """
 
 from __future__ import annotations
@@ -439,3 +442,31 @@ def test_the_direct_subproblem_equals_its_cvxpy_form(case, case3d, dim):
             r = e + J @ z
             model += float(r @ r) + 0.7 * float(np.sum(np.maximum(0.0, -(g + G @ z))))
         assert direct[2] == pytest.approx(zero - model, rel=1e-6)
+
+
+def test_the_continuation_is_not_started_where_the_time_left_would_not_hold_it(
+    case, monkeypatch
+):
+    t, desired, _, _ = case
+    from solvers.design import design
+    from solvers.problem import DesignOptions, DesignProblem
+
+    uni = design(
+        DesignProblem(tentacle=t, environment=Environment(), desired=desired, max_field=MAX_FIELD),
+        DesignOptions(starts=1, seed=0),
+    )
+    ran = []
+    real = cs.limit_continuation
+    monkeypatch.setattr(cs, "limit_continuation", lambda *a, **k: ran.append(1) or real(*a, **k))
+    kw = {"max_field_t": MAX_FIELD, "uniform_design": (uni.magnetization, uni.fields),
+          "max_iterations": 3, "continuation_iterations": 2}
+    far = time.perf_counter() + 1e4
+    # a stage predicted to take 1e6 times the SCP's time does not fit in 1e4 s
+    monkeypatch.setattr(cs, "CONTINUATION_TIME_SHARE", 1e6)
+    cut = cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, **kw)
+    assert ran == [] and not cut.timed_out
+    plain = cs.design_coils_scp(t, Environment(), desired, COILS, continuation=(), **kw)
+    np.testing.assert_array_equal(cut.commands, plain.commands)
+    monkeypatch.setattr(cs, "CONTINUATION_TIME_SHARE", 0.0)
+    cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, **kw)
+    assert ran == [1]
