@@ -181,7 +181,7 @@ def _magpylib_field(currents: np.ndarray, points2: np.ndarray) -> np.ndarray:
     import magpylib as magpy
     from scipy.spatial.transform import Rotation
 
-    pts = np.column_stack([points2, np.zeros(len(points2))])
+    pts = points2 if points2.shape[1] == 3 else np.column_stack([points2, np.zeros(len(points2))])
     B = np.zeros((len(pts), 3))
     for coil, current in zip(COILS.coils, currents, strict=True):
         axis = np.asarray(coil.normal) / np.linalg.norm(coil.normal)
@@ -378,6 +378,24 @@ def test_a_3d_coil_design_reaches_its_claims_within_the_limits(case3d):
         np.linalg.norm(best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
     )
     _assert_within_limits(again, best.commands)
+
+
+def test_a_3d_continuation_ends_within_the_requests_limits(case3d):
+    t, env, desired, mu, currents = case3d
+    B0 = max(np.linalg.norm(s.field_at_links, axis=1).max() for s in
+             insert(t, env, mu, currents, source=COILS).shapes)
+    tight = 0.8 * B0
+    prob = cs._Problem(t, env, desired, COILS, max_field_t=tight, obstacles=(), min_clearance=0.0)
+    first = cs.scaled_start(prob, cs.judge(prob, mu, currents, 0.0, None), COILS, tight, None)
+    out = cs.limit_continuation(prob, first, (1.5, 1.0), max_iterations=3)
+    assert out.status == "done" and out.best is not None
+    again = insert(t, env, out.best.mu, out.best.commands, source=COILS).shapes
+    for claimed, redone in zip(out.best.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+    _assert_within_by_hand(again, out.best.commands, tight)
+    np.testing.assert_allclose(
+        np.linalg.norm(out.best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
+    )
 
 
 def _with_every_row_kind(lin, n_ang, C, rng):
