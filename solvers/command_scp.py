@@ -954,9 +954,10 @@ CONTINUATION_ITERATIONS = 15
 # double the design's time for a few percent
 CONTINUATION_WHEN_ABOVE = 0.5  # [-] of the uniform design's full-shape RMS
 # with a deadline, the continuation starts only when the time left holds this many times the
-# SCP's own time per stage (measured, two stages: S-curve 11.5 s of CPU after the SCP's 3.3 s,
-# scenario B 6.9 s after 1.8 s: 1.75 and 1.9 per stage)
-CONTINUATION_TIME_SHARE = 2.0
+# SCP's own time per stage (measured, two stages after the SCP: S-curve 11.8 s of CPU after
+# 3.2 s, B 5.0 after 1.2, s6 9.1 after 4.6: 1.8, 2.1 and 1.0 per stage; at 2, s6 never fitted
+# the service's 20 s, its SCP ending at about 5.5 s)
+CONTINUATION_TIME_SHARE = 1.5
 REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
 # shapes hold to about 0.02 on the S-curve, a larger first step is rejected
 
