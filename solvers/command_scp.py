@@ -955,9 +955,10 @@ CONTINUATION_ITERATIONS = 15
 CONTINUATION_WHEN_ABOVE = 0.5  # [-] of the uniform design's full-shape RMS
 # with a deadline, the continuation starts only when the time left holds this many times the
 # SCP's own time per stage (measured, two stages after the SCP: S-curve 11.8 s of CPU after
-# 3.2 s, B 5.0 after 1.2, s6 9.1 after 4.6: 1.8, 2.1 and 1.0 per stage; at 2, s6 never fitted
-# the service's 20 s, its SCP ending at about 5.5 s)
-CONTINUATION_TIME_SHARE = 1.5
+# 3.2 s, B 5.0 after 1.2, s6 9.1 after 4.6: 1.8, 2.1 and 1.0 per stage). The costliest SCPs
+# have the cheapest stages: at 1.5 or 2, s6 never started it within the service's 20 s (its
+# SCP ends at about 7 s); at 1 it ends converged at 17-18 s, the S-curve at 14-18 s
+CONTINUATION_TIME_SHARE = 1.0
 REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
 # shapes hold to about 0.02 on the S-curve, a larger first step is rejected
 
