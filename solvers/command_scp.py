@@ -53,7 +53,15 @@ from .path import DesiredPath, nearest_pairs
 from .scp import SCPOptions
 from .sources import BoxLimit, Coils, ConeLimit
 
-__all__ = ["ReachedOutcome", "design_coils_scp", "judge", "reached_scp", "torque_phase_currents"]
+__all__ = [
+    "Continuation",
+    "ReachedOutcome",
+    "design_coils_scp",
+    "judge",
+    "limit_continuation",
+    "reached_scp",
+    "torque_phase_currents",
+]
 
 _log = logging.getLogger(__name__)
 MARGIN_WATCH = 0.3  # [-] steps with a stability margin below this get a linearised margin row
@@ -935,6 +943,22 @@ def torque_phase_currents(
 # at 10, the realised uniform design 1.35 mm)
 START_SMOOTHING: tuple[float, ...] = (10.0,)
 REACHED_ITERATIONS = 15
+# the continuation in the limits (`limit_continuation`): the factors the field, current and
+# power limits are relaxed by, stage after stage, ending at the request's own (S-curve, from
+# the 0.344 mm design: 1.5 then 1.0 gave 0.320 mm in 11 s of CPU; 1.5, 1.25, 1.1, 1.0 gave
+# 0.315 in 21 s; the 1.2, 1.1, 1.0 of the whole design 0.337)
+CONTINUATION: tuple[float, ...] = (1.5, 1.0)
+CONTINUATION_ITERATIONS = 15
+# the continuation runs where the coil design has not yet halved the uniform design's error
+# (issue 19's target): elsewhere the coils already did what was asked, and the stages would
+# double the design's time for a few percent
+CONTINUATION_WHEN_ABOVE = 0.5  # [-] of the uniform design's full-shape RMS
+# with a deadline, the continuation starts only when the time left holds this many times the
+# SCP's own time per stage (measured, two stages after the SCP: S-curve 11.8 s of CPU after
+# 3.2 s, B 5.0 after 1.2, s6 9.1 after 4.6: 1.8, 2.1 and 1.0 per stage). The costliest SCPs
+# have the cheapest stages: at 1.5 or 2, s6 never started it within the service's 20 s (its
+# SCP ends at about 7 s); at 1 it ends converged at 17-18 s, the S-curve at 14-18 s
+CONTINUATION_TIME_SHARE = 1.0
 REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
 # shapes hold to about 0.02 on the S-curve, a larger first step is rejected
 
@@ -953,15 +977,27 @@ def design_coils_scp(
     max_iterations: int = REACHED_ITERATIONS,
     smoothing: tuple[float, ...] = START_SMOOTHING,
     deadline: float | None = None,
+    continuation: tuple[float, ...] = CONTINUATION,
+    uniform_rms: float | None = None,
+    scaled_starts: bool = True,
+    continuation_iterations: int = CONTINUATION_ITERATIONS,
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
     full-shape RMS). Starts: the uniform design (mu, fields) realised by the coils
     (`commands.fit_fields`) and the torque-phase currents at its mu for each ``smoothing``
     (`torque_phase_currents`: a coil set makes gradients, so each segment can see its own
-    field). ``deadline`` (a time.perf_counter() instant): the first start is always judged;
-    no other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
-    insertion of its commands)."""
+    field). With ``scaled_starts``, where that gave nothing admissible, each start over the
+    field limit at the link centres it reaches scaled into it (`scaled_start`) and the SCP
+    from the best of those. Then, where the result has not halved
+    ``uniform_rms`` [m] (the uniform design's full-shape RMS; None: always), the
+    continuation in the limits from it (`limit_continuation` over the factors
+    ``continuation``; () for none; ``continuation_iterations`` per stage), kept when it is
+    admissible and ranks better.
+    ``deadline`` (a time.perf_counter() instant): the first start is always judged; no
+    other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
+    insertion of its commands; the best point judged, never one that ranks below a start's
+    or the SCP's)."""
     from .commands import CoilDesign, CurrentTorqueModel, fit_fields
 
     t0 = time.perf_counter()
@@ -1005,18 +1041,14 @@ def design_coils_scp(
     def rank(j: Judged) -> tuple[bool, float]:
         return (not j.admissible, j.rms)
 
-    label, best = min(starts, key=lambda s: rank(s[1]))
-    outcome = None
-    if late():
-        cut.append("the reached-shape SCP not run")
-    else:
-        outcome = reached_scp(
+    def polish(start: Judged) -> ReachedOutcome:
+        return reached_scp(
             tentacle,
             environment,
             desired,
             source,
-            best.mu,
-            best.commands,
+            start.mu,
+            start.commands,
             max_field_t=max_field_t,
             obstacles=obstacles,
             min_clearance=min_clearance,
@@ -1024,14 +1056,73 @@ def design_coils_scp(
             max_iterations=max_iterations,
             options=SCPOptions(initial_radius=REACHED_RADIUS),
             deadline=deadline,
-            start=best,
+            start=start,
         )
+
+    label, best = min(starts, key=lambda s: rank(s[1]))
+    outcome = None
+    scp_time = 0.0
+    if late():
+        cut.append("the reached-shape SCP not run")
+    else:
+        t_scp = time.perf_counter()
+        outcome = polish(best)
+        scp_time = time.perf_counter() - t_scp
         if outcome.status == "time_limit":
             cut.append(f"the reached-shape SCP: {outcome.iterations} iterations")
         if rank(outcome.best) < rank(best):
             best = outcome.best
             label = f"{label}, reached-shape SCP"
             tried.append((label, best.rms, best.admissible))
+    # a start whose currents were fitted at the desired link centres can exceed the field
+    # limit at the centres it reaches (the 8-segment S of coil_designs.py --paths: 10.2 mT at
+    # steps 5 and 8, and the SCP from either start ended on a snap): where nothing admissible
+    # came out, such starts are tried scaled into it, and the SCP from the best of them
+    rescue = []
+    for s_label, j in starts if scaled_starts and not best.admissible else ():
+        if j.assessment.within_field_limit or late():  # type: ignore[attr-defined]
+            continue
+        try:
+            scaled = scaled_start(prob, j, prob.source, max_field_t, deadline)
+        except OutOfTime:
+            cut.append("a start scaled into the field limit not tried")
+            break
+        rescue.append((f"{s_label}, scaled into the field limit", scaled))
+        tried.append((rescue[-1][0], scaled.rms, scaled.admissible))
+    if rescue:
+        r_label, r_best = min(rescue, key=lambda s: rank(s[1]))
+        if rank(r_best) < rank(best):
+            label, best = r_label, r_best
+        if not late() and outcome is not None:
+            again = polish(r_best)
+            if again.status == "time_limit":
+                cut.append(f"the SCP from a scaled start: {again.iterations} iterations")
+            if rank(again.best) < rank(best):
+                best = again.best
+                label = f"{r_label}, reached-shape SCP"
+                tried.append((label, best.rms, best.admissible))
+    if (
+        continuation
+        and outcome is not None
+        and (uniform_rms is None or best.rms > CONTINUATION_WHEN_ABOVE * uniform_rms)
+    ):
+        need = CONTINUATION_TIME_SHARE * scp_time * len(continuation)
+        if deadline is not None and time.perf_counter() + need > deadline:
+            # not started where it would not finish: a cut continuation would turn a
+            # converged design into a time-limited one for nothing it could keep
+            pass
+        else:
+            cont = limit_continuation(
+                prob, best, continuation, fixed_magnetization, deadline, continuation_iterations
+            )
+            if cont.status == "time_limit":
+                cut.append(f"the continuation in the limits: {cont.stages} stages")
+            # only an admissible result replaces the SCP's: a stage's start scaled into the
+            # limits on its old shapes, never improved, could keep a field over the limit
+            if cont.best is not None and cont.best.admissible and rank(cont.best) < rank(best):
+                best = cont.best
+                label = f"{label}, continuation in the limits"
+                tried.append((label, best.rms, best.admissible))
     ins = best.insertion
     shapes = ins.shapes  # type: ignore[attr-defined]
     rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))
@@ -1049,3 +1140,138 @@ def design_coils_scp(
         timed_out=bool(cut),
         cut="; ".join(cut),
     )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Continuation:
+    """How `limit_continuation` ended: its last stage's point (Judged at the request's own
+    limits; None when that stage was not reached), the stages run, and "done" or
+    "time_limit"."""
+
+    best: Judged | None
+    stages: int
+    status: str
+
+
+def relaxed_source(source: Coils, factor: float) -> Coils:
+    """The same coils with the current bound times ``factor`` and the power bound times
+    ``factor**2`` (a current ``factor`` times larger dissipates ``factor**2`` the power)."""
+    return Coils(
+        source.coils,
+        max_current_a=None if source.max_current_a is None else source.max_current_a * factor,
+        max_power_w=None if source.max_power_w is None else source.max_power_w * factor**2,
+    )
+
+
+def scaled_into_limits(
+    prob: _Problem, shapes, commands: FloatArray, source: Coils, max_field_t: float
+) -> FloatArray:
+    """The commands with each step's currents scaled down (by one factor per step, so its
+    field keeps its direction at every point) until the step keeps ``source``'s current box
+    and power limit and ``|B| <= max_field_t`` at the link centres of its reached shape in
+    ``shapes``, with 1e-4 to spare; steps already within are unchanged."""
+    out = np.array(commands, dtype=np.float64)
+    for k, s in enumerate(shapes):
+        I_k = out[k]
+        B = np.einsum("jac,c->ja", st_field(prob, s.centres), I_k)
+        factor = max_field_t / max(float(np.linalg.norm(B, axis=1).max()), 1e-300)
+        if source.max_current_a is not None:
+            factor = min(factor, source.max_current_a / max(float(np.abs(I_k).max()), 1e-300))
+        if source.max_power_w is not None:
+            factor = min(factor, math.sqrt(source.max_power_w / max(source.power_w(I_k), 1e-300)))
+        if factor < 1.0:
+            out[k] = I_k * factor * (1.0 - 1e-4)
+    return out
+
+
+def scaled_start(
+    prob: _Problem,
+    pt: Judged,
+    source: Coils,
+    max_field_t: float,
+    deadline: float | None,
+    mu: FloatArray | None = None,
+    commands: FloatArray | None = None,
+) -> Judged:
+    """``pt``'s commands (or ``commands`` at ``mu``, reaching ``pt``'s shapes) scaled into
+    ``source``'s limits and ``max_field_t`` (`scaled_into_limits`) on the shapes they reach,
+    judged by ``prob``: the scaled currents move the shapes, and the field at the moved link
+    centres can still exceed the limit, so it is scaled again on those (at most three
+    insertions). Raises OutOfTime when the deadline cuts an insertion."""
+    mu = pt.mu if mu is None else mu
+    commands = pt.commands if commands is None else commands
+    shapes = pt.insertion.shapes  # type: ignore[attr-defined]
+    out = pt
+    for _ in range(3):
+        cmds = scaled_into_limits(prob, shapes, commands, source, max_field_t)
+        if out is not pt and np.array_equal(cmds, commands):
+            break
+        out = judge(prob, mu, cmds, 0.0, deadline)
+        shapes, commands = out.insertion.shapes, cmds  # type: ignore[attr-defined]
+    return out
+
+
+def limit_continuation(
+    prob: _Problem,
+    start: Judged,
+    factors: tuple[float, ...],
+    fixed_magnetization: bool = False,
+    deadline: float | None = None,
+    max_iterations: int = CONTINUATION_ITERATIONS,
+) -> Continuation:
+    """A continuation in the limits from ``start``: per factor f, the reached-shape SCP with
+    the field, current and power limits relaxed by f (`relaxed_source`; the field limit
+    ``f max_field_t``), started from the previous stage's point scaled into the stage's
+    limits (`scaled_into_limits`: a step whose currents a relaxed stage raised beyond them
+    keeps its field directions, at the magnitude allowed). The last factor must be 1: the
+    last stage designs at exactly the request's limits and is judged by the request's
+    assessment, so what it returns keeps every limit as the SCP's own result does.
+
+    Why: the SCP ends where its linearised steps stop paying (the S-curve: the ramp of step
+    1 near its fold), and a stage with room in the limits moves the design off that point;
+    tightening back lands in another local design, often a better one (the S-curve: 0.344
+    -> 0.320 mm). Not guaranteed better: the caller keeps the better of the two."""
+    if not factors or factors[-1] != 1.0:
+        raise ValueError("a continuation in the limits ends at factor 1 (the request's limits)")
+    mu, commands = start.mu, start.commands
+    last = None
+    for i, f in enumerate(factors):
+        if deadline is not None and time.perf_counter() >= deadline:
+            return Continuation(best=None, stages=i, status="time_limit")
+        src = prob.source if f == 1.0 else relaxed_source(prob.source, f)
+        field = prob.max_field_t * f
+        stage = _Problem(
+            prob.tentacle,
+            prob.environment,
+            prob.desired,
+            src,
+            max_field_t=field,
+            obstacles=prob.obstacles,
+            min_clearance=prob.min_clearance,
+        )
+        try:
+            first = scaled_start(stage, last or start, src, field, deadline, mu, commands)
+            out = reached_scp(
+                prob.tentacle,
+                prob.environment,
+                prob.desired,
+                src,
+                mu,
+                commands,
+                max_field_t=field,
+                obstacles=prob.obstacles,
+                min_clearance=prob.min_clearance,
+                fixed_magnetization=fixed_magnetization,
+                max_iterations=max_iterations,
+                options=SCPOptions(initial_radius=REACHED_RADIUS),
+                deadline=deadline,
+                start=first,
+            )
+        except OutOfTime:  # the deadline cut one of the stage's insertions
+            return Continuation(best=None, stages=i, status="time_limit")
+        last = out.best
+        mu, commands = last.mu, last.commands
+        if out.status == "time_limit":
+            done = i + 1
+            return Continuation(best=last if f == 1.0 else None, stages=done, status="time_limit")
+    return Continuation(best=last, stages=len(factors), status="done")

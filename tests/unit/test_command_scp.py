@@ -4,7 +4,10 @@ Its linearisation against finite differences of the exact insertion (the reached
 and the stability margin's sensitivity to the moments' angles and the currents); a run only
 ever accepts points that lower the merit, each its commands' exact insertion, within the
 current box, the power limit and the field limit at every link; a passed deadline leaves
-the first start, assessed.
+the first start, assessed. The continuation in the limits and the starts scaled into them:
+every limit kept where the design reaches, checked by hand with magpylib Circle objects; the
+coil design never ranks below its starts' own insertions; a continuation the time left
+would not hold is not started.
 """
 
 from __future__ import annotations
@@ -171,6 +174,146 @@ def test_a_passed_deadline_leaves_the_first_start_assessed(case):
     _assert_within_limits(full.shapes, full.commands)
 
 
+def _magpylib_field(currents: np.ndarray, points2: np.ndarray) -> np.ndarray:
+    """B (N, 3) [T] of COILS carrying ``currents`` at planar points (z = 0), from magpylib
+    Circle objects (turns x I each, the loop's axis turned onto the coil's normal):
+    independent of solvers/_fields.py."""
+    import magpylib as magpy
+    from scipy.spatial.transform import Rotation
+
+    pts = points2 if points2.shape[1] == 3 else np.column_stack([points2, np.zeros(len(points2))])
+    B = np.zeros((len(pts), 3))
+    for coil, current in zip(COILS.coils, currents, strict=True):
+        axis = np.asarray(coil.normal) / np.linalg.norm(coil.normal)
+        turn = Rotation.align_vectors([axis], [[0.0, 0.0, 1.0]])[0]
+        loop = magpy.current.Circle(
+            current=coil.turns * float(current), diameter=2.0 * coil.radius_m,
+            position=coil.center_m, orientation=turn,
+        )
+        B += np.asarray(loop.getB(pts)).reshape(-1, 3)
+    return B
+
+
+def _assert_within_by_hand(shapes, commands, max_field):
+    """Every step's current box, power and field limit at each link centre, by hand."""
+    for s, current in zip(shapes, commands, strict=True):
+        B = _magpylib_field(current, s.centres)
+        assert np.linalg.norm(B, axis=1).max() <= max_field * (1 + 1e-9)
+        assert np.abs(current).max() <= COILS.max_current_a * (1 + 1e-12)
+        power = sum(c.resistance_ohm * i**2 for c, i in zip(COILS.coils, current, strict=True))
+        assert power <= COILS.max_power_w * (1 + 1e-9)
+
+
+def test_scaling_into_the_limits_keeps_them_and_each_steps_field_directions(case):
+    t, desired, mu, start = case
+    prob = _problem(t, desired)
+    shapes = insert(t, Environment(), mu, start, source=COILS).shapes
+    B0 = [np.linalg.norm(_magpylib_field(c, s.centres), axis=1).max() for s, c in
+          zip(shapes, start, strict=True)]
+    too_far = start * 3.0
+    tight = 2.0 * max(B0)  # below step 2's field at three times its currents
+    out = cs.scaled_into_limits(prob, shapes, too_far, COILS, tight)
+    _assert_within_by_hand(shapes, out, tight)
+    for k in range(len(out)):
+        # a positive multiple of the step's currents: the field's direction at every point
+        ratio = out[k] / too_far[k]
+        assert np.all(ratio > 0) and np.ptp(ratio) < 1e-12
+    # a step within every limit is left as it is
+    same = cs.scaled_into_limits(prob, shapes, start, COILS, 10 * tight)
+    np.testing.assert_array_equal(same, start)
+
+
+def test_a_start_scaled_into_the_field_limit_keeps_it_where_it_reaches(case):
+    t, desired, mu, start = case
+    B0 = max(np.linalg.norm(s.field_at_links, axis=1).max() for s in
+             insert(t, Environment(), mu, start, source=COILS).shapes)
+    tight = 0.7 * B0  # the start is over this limit where it reaches
+    prob = cs._Problem(
+        t, Environment(), desired, COILS, max_field_t=tight, obstacles=(), min_clearance=0.0
+    )
+    over = cs.judge(prob, mu, start, 0.0, None)
+    assert not over.assessment.within_field_limit
+    scaled = cs.scaled_start(prob, over, COILS, tight, None)
+    # the claim is its commands' insertion, and there (not on the start's shapes) every
+    # link centre's field is within the limit, by magpylib
+    again = insert(t, Environment(), mu, scaled.commands, source=COILS).shapes
+    for claimed, redone in zip(scaled.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+    _assert_within_by_hand(again, scaled.commands, tight)
+    assert scaled.assessment.within_field_limit
+
+
+def test_the_continuation_ends_exactly_within_the_requests_limits(case):
+    t, desired, mu, start = case
+    # a field limit below what the start's steps use, so the relaxed stage has room the
+    # request does not give and the last stage must come back under it
+    B0 = max(np.linalg.norm(s.field_at_links, axis=1).max() for s in
+             insert(t, Environment(), mu, start, source=COILS).shapes)
+    tight = 0.8 * B0
+    prob = cs._Problem(
+        t, Environment(), desired, COILS, max_field_t=tight, obstacles=(), min_clearance=0.0
+    )
+    first = cs.judge(prob, mu, cs.scaled_into_limits(
+        prob, insert(t, Environment(), mu, start, source=COILS).shapes, start, COILS, tight
+    ), 0.0, None)
+    out = cs.limit_continuation(prob, first, (1.5, 1.0), max_iterations=4)
+    assert out.status == "done" and out.stages == 2 and out.best is not None
+    best = out.best
+    again = insert(t, Environment(), best.mu, best.commands, source=COILS).shapes
+    for claimed, redone in zip(best.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+    _assert_within_by_hand(again, best.commands, tight)
+    np.testing.assert_allclose(
+        np.linalg.norm(best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
+    )
+    with pytest.raises(ValueError, match="ends at factor 1"):
+        cs.limit_continuation(prob, first, (1.5,))
+
+
+def test_the_coil_design_never_ranks_below_its_starts_exact_insertions(case, monkeypatch):
+    t, desired, _, _ = case
+    ran = []
+    real = cs.limit_continuation
+
+    def counted(*args, **kwargs):
+        ran.append(real(*args, **kwargs))
+        return ran[-1]
+
+    monkeypatch.setattr(cs, "limit_continuation", counted)
+    from solvers.commands import CurrentTorqueModel, fit_fields
+    from solvers.design import design
+    from solvers.problem import DesignOptions, DesignProblem
+
+    uni = design(
+        DesignProblem(tentacle=t, environment=Environment(), desired=desired, max_field=MAX_FIELD),
+        DesignOptions(starts=1, seed=0),
+    )
+    res = cs.design_coils_scp(
+        t, Environment(), desired, COILS, max_field_t=MAX_FIELD,
+        uniform_design=(uni.magnetization, uni.fields), max_iterations=3,
+    )
+    # without the uniform design's error given, the continuation always runs after the SCP
+    assert len(ran) == 1 and ran[0].best is not None
+    assert res.metrics.shape_rms <= ran[0].best.rms or not ran[0].best.admissible
+    # the starts, inserted here: the returned design is at least as good as the best
+    model = CurrentTorqueModel(t, Environment(), desired, COILS, stability=False)
+    mu = uni.magnetization
+    starts = [fit_fields(model, uni.fields, max_field_t=MAX_FIELD)] + [
+        cs.torque_phase_currents(model, mu, max_field_t=MAX_FIELD, smoothing=sm)
+        for sm in cs.START_SMOOTHING
+    ]
+    rms = []
+    for cmd in starts:
+        shapes = insert(t, Environment(), mu, cmd, source=COILS).shapes
+        rms.append(compute_metrics(shapes, desired, t, 0.0).shape_rms)
+    again = insert(t, Environment(), res.magnetization, res.commands, source=COILS).shapes
+    got = compute_metrics(again, desired, t, 0.0).shape_rms
+    assert res.assessment.admissible
+    assert got == pytest.approx(res.metrics.shape_rms, rel=1e-9)
+    assert got <= min(rms) * (1 + 1e-12)
+    _assert_within_by_hand(again, res.commands, MAX_FIELD)
+
+
 @pytest.fixture(scope="module")
 def case3d():
     from solvers.path import desired_from_points
@@ -237,6 +380,24 @@ def test_a_3d_coil_design_reaches_its_claims_within_the_limits(case3d):
     _assert_within_limits(again, best.commands)
 
 
+def test_a_3d_continuation_ends_within_the_requests_limits(case3d):
+    t, env, desired, mu, currents = case3d
+    B0 = max(np.linalg.norm(s.field_at_links, axis=1).max() for s in
+             insert(t, env, mu, currents, source=COILS).shapes)
+    tight = 0.8 * B0
+    prob = cs._Problem(t, env, desired, COILS, max_field_t=tight, obstacles=(), min_clearance=0.0)
+    first = cs.scaled_start(prob, cs.judge(prob, mu, currents, 0.0, None), COILS, tight, None)
+    out = cs.limit_continuation(prob, first, (1.5, 1.0), max_iterations=3)
+    assert out.status == "done" and out.best is not None
+    again = insert(t, env, out.best.mu, out.best.commands, source=COILS).shapes
+    for claimed, redone in zip(out.best.insertion.shapes, again, strict=True):
+        np.testing.assert_allclose(claimed.points, redone.points, rtol=0, atol=1e-9)
+    _assert_within_by_hand(again, out.best.commands, tight)
+    np.testing.assert_allclose(
+        np.linalg.norm(out.best.mu, axis=1), np.linalg.norm(mu, axis=1), rtol=1e-12
+    )
+
+
 def _with_every_row_kind(lin, n_ang, C, rng):
     """The linearisation with a margin row, a ramp row and clearance rows added to every
     step that has a model (random but feasible at z = 0), so every constraint kind of the
@@ -299,3 +460,31 @@ def test_the_direct_subproblem_equals_its_cvxpy_form(case, case3d, dim):
             r = e + J @ z
             model += float(r @ r) + 0.7 * float(np.sum(np.maximum(0.0, -(g + G @ z))))
         assert direct[2] == pytest.approx(zero - model, rel=1e-6)
+
+
+def test_the_continuation_is_not_started_where_the_time_left_would_not_hold_it(
+    case, monkeypatch
+):
+    t, desired, _, _ = case
+    from solvers.design import design
+    from solvers.problem import DesignOptions, DesignProblem
+
+    uni = design(
+        DesignProblem(tentacle=t, environment=Environment(), desired=desired, max_field=MAX_FIELD),
+        DesignOptions(starts=1, seed=0),
+    )
+    ran = []
+    real = cs.limit_continuation
+    monkeypatch.setattr(cs, "limit_continuation", lambda *a, **k: ran.append(1) or real(*a, **k))
+    kw = {"max_field_t": MAX_FIELD, "uniform_design": (uni.magnetization, uni.fields),
+          "max_iterations": 3, "continuation_iterations": 2}
+    far = time.perf_counter() + 1e4
+    # a stage predicted to take 1e6 times the SCP's time does not fit in 1e4 s
+    monkeypatch.setattr(cs, "CONTINUATION_TIME_SHARE", 1e6)
+    cut = cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, **kw)
+    assert ran == [] and not cut.timed_out
+    plain = cs.design_coils_scp(t, Environment(), desired, COILS, continuation=(), **kw)
+    np.testing.assert_array_equal(cut.commands, plain.commands)
+    monkeypatch.setattr(cs, "CONTINUATION_TIME_SHARE", 0.0)
+    cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, **kw)
+    assert ran == [1]
