@@ -13,7 +13,8 @@ Every kernel returns the field ``B`` (N, 3) [T], its gradient ``G`` (N, 3, 3) [T
   chosen from the smallest ``sigma`` over the points for round-off accuracy. magpylib's loop
   field (exact elliptic integrals, Ortner et al. 2023; `loops_field_magpylib`) is the
   independent check the tests and benchmarks hold the quadrature's ``B`` to (round-off).
-* Magnets: ``B`` from magpylib's core functions; ``G`` and ``H`` by central differences of it in
+* Magnets: ``B`` from magpylib's core functions (the cylinder's compiled, the same numbers to
+  the bit: `solvers._magnet_kernels`); ``G`` and ``H`` by central differences of it in
   x and y, with steps set by the distance to the magnet, the z derivatives from the field
   being curl- and divergence-free (see `magnet_field`).
 
@@ -31,6 +32,8 @@ from numba import njit
 from numpy.typing import NDArray
 from scipy.constants import mu_0
 from scipy.spatial.transform import Rotation
+
+from ._magnet_kernels import cylinder_axial_b
 
 FloatArray = NDArray[np.float64]
 
@@ -411,7 +414,8 @@ def magnets_b(
         r0 = np.repeat([dimensions[m][0] / 2 for m in cyl], K)
         half = np.repeat([dimensions[m][1] / 2 for m in cyl], K)
         rho = np.hypot(loc[:, 0], loc[:, 1])
-        Bc = magpy.core.magnet_cylinder_axial_Bfield(z0=half / r0, r=rho / r0, z=loc[:, 2] / r0)
+        # magpylib's core function, compiled (the same numbers to the bit, several times faster)
+        Bc = cylinder_axial_b(half / r0, rho / r0, loc[:, 2] / r0)
         safe = np.where(rho > 0, rho, 1.0)
         cos = np.where(rho > 0, loc[:, 0] / safe, 1.0)
         sin = np.where(rho > 0, loc[:, 1] / safe, 0.0)

@@ -1,0 +1,60 @@
+"""The compiled axial-cylinder field against magpylib's own core function, to the bit."""
+
+from __future__ import annotations
+
+import warnings
+
+import magpylib as magpy
+import numpy as np
+import pytest
+
+from solvers._magnet_kernels import CEL_SCALAR_THRESHOLD, cylinder_axial_b
+
+
+def _points(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    z0 = rng.uniform(0.2, 2.0, n)
+    r = rng.uniform(0.0, 8.0, n)
+    z = rng.uniform(-8.0, 8.0, n)
+    return z0, r, z
+
+
+@pytest.mark.parametrize("n", [1, 3, CEL_SCALAR_THRESHOLD - 1, CEL_SCALAR_THRESHOLD, 11, 400])
+def test_equals_magpylib_bit_for_bit(n: int) -> None:
+    # both size regimes of magpylib's cel (entry by entry below the threshold, one shared
+    # iteration count at and above it), near and far points
+    rng = np.random.default_rng(n)
+    for _ in range(5):
+        z0, r, z = _points(n, rng)
+        want = magpy.core.magnet_cylinder_axial_Bfield(z0=z0, r=r, z=z)
+        got = cylinder_axial_b(z0, r, z)
+        assert got.shape == want.shape == (3, n)
+        assert np.array_equal(got, want)
+
+
+def test_special_points_bit_for_bit() -> None:
+    # on the axis (r = 0), on the radius (r = 1: Bulirsch's p <= 0 branch), on an edge
+    # (r = 1, z = z0: kc = 0, NaN in both), far away, mixed in one batch
+    z0 = np.full(12, 0.5)
+    r = np.array([0.0, 1.0, 1.0, 1.0, 0.0, 50.0, 2.0, 1e-9, 0.999, 1.001, 3.0, 1.0])
+    z = np.array([2.0, 0.3, 0.5, -0.5, -3.0, 40.0, 0.0, 1.0, 0.5, 0.5, -0.7, 2.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # magpylib's own, at the edges
+        want = magpy.core.magnet_cylinder_axial_Bfield(z0=z0, r=r, z=z)
+    got = cylinder_axial_b(z0, r, z)
+    assert np.isnan(want).any()  # the edge points are there
+    assert np.array_equal(got, want, equal_nan=True)
+
+
+def test_against_a_magpylib_cylinder_object() -> None:
+    # the kernel in the field's own units: a 40 x 40 mm cylinder of 1.4 T polarisation
+    # built as a magpylib object, its field at points off and on the axis
+    mag = magpy.magnet.Cylinder(polarization=(0, 0, 1.4), dimension=(0.04, 0.04))
+    pts = np.array([[0.05, 0.0, 0.01], [0.0, 0.0, 0.08], [0.03, 0.04, -0.05]])
+    want = mag.getB(pts)
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    a = 0.02
+    Bc = cylinder_axial_b(np.full(3, 0.02 / a), rho / a, pts[:, 2] / a) * 1.4
+    cos = np.where(rho > 0, pts[:, 0] / np.where(rho > 0, rho, 1.0), 1.0)
+    sin = np.where(rho > 0, pts[:, 1] / np.where(rho > 0, rho, 1.0), 0.0)
+    got = np.column_stack([Bc[0] * cos, Bc[0] * sin, Bc[2]])
+    assert np.allclose(got, want, rtol=1e-12, atol=1e-15)
