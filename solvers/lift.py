@@ -23,6 +23,9 @@ the circle of the same radius); with a tube, lumen or mesh the lift is skipped.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import replace
 from typing import Any
 
@@ -48,6 +51,26 @@ ENABLED = True
 LIFT_STARTS: int | None = None
 # [m] / [rad]: how far out of z = 0 a coordinate may be and still count as in it
 PLANE_TOLERANCE = 1e-12
+# where `lifted_planar_design` also hands its lifted planar design back (None: nowhere);
+# set by `keeping_planar_designs`
+_KEPT: ContextVar[list[tuple[FloatArray, FloatArray]] | None] = ContextVar(
+    "lift_kept", default=None)
+
+
+@contextmanager
+def keeping_planar_designs() -> Iterator[list[tuple[FloatArray, FloatArray]]]:
+    """A list that receives every lifted planar design (mu (n, 3) [A m^2], B (n, 3) [T])
+    `lifted_planar_design` makes inside the ``with`` block (in this thread or task), whether
+    or not it turns out admissible in 3-D. A design over magnet poses of a 3-D problem in
+    z = 0 starts its planar pose design from it (solvers/poses.py): without it, where the
+    lifted design is not admissible in 3-D (scenario D) and so is not among the 3-D
+    design's candidates, the planar uniform design would be made a second time."""
+    kept: list[tuple[FloatArray, FloatArray]] = []
+    token = _KEPT.set(kept)
+    try:
+        yield kept
+    finally:
+        _KEPT.reset(token)
 
 
 def planar_problem(problem: DesignProblem) -> DesignProblem | None:
@@ -120,7 +143,11 @@ def lifted_planar_design(
     opts = replace(options, starts=starts, time_limit_s=left,
                    certificate=False)
     res = design(planar, opts)
-    return lift(res.magnetization, res.fields)
+    out = lift(res.magnetization, res.fields)
+    kept = _KEPT.get()
+    if kept is not None:
+        kept.append((out[0].copy(), out[1].copy()))
+    return out
 
 
 def lifted_candidate(job: Any, problem: DesignProblem, options: DesignOptions,
@@ -152,5 +179,5 @@ def dominated(rank: tuple[int, float], lifted: Any) -> bool:
     return follows(lifted) and not rank < lifted.key
 
 
-__all__ = ["ENABLED", "LIFTED", "dominated", "lift", "lifted_candidate",
-           "lifted_planar_design", "planar_problem"]
+__all__ = ["ENABLED", "LIFTED", "dominated", "keeping_planar_designs", "lift",
+           "lifted_candidate", "lifted_planar_design", "planar_problem"]

@@ -1365,8 +1365,9 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     how it was designed); history, candidates and the baseline are the uniform design's.
     The status is the uniform design's, or time_limit when either part was cut. A 3-D
     problem lying in z = 0 also gets the planar pose design lifted (`lifted_pose_design`,
-    until LIFT_SHARE of the limit, started from the 3-D uniform design's own lifted planar
-    candidate when it has one) as a candidate of its 3-D pose design."""
+    until LIFT_SHARE of the limit, started from the planar uniform design the 3-D uniform
+    design lifted, admissible in 3-D or not: `lift.keeping_planar_designs`) as a candidate
+    of its 3-D pose design."""
     from dataclasses import replace as _replace
 
     from .commands import source_design_result, uniform_first
@@ -1379,13 +1380,17 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     deadline = t0 + options.time_limit_s
     inner = _replace(problem, source=None, max_pose_change=None)
 
-    result = uniform_first(inner, options, progress)
+    from .lift import LIFTED, keeping_planar_designs
+
+    with keeping_planar_designs() as kept:
+        result = uniform_first(inner, options, progress)
     extra: tuple = ()
     if isinstance(problem.environment, SpatialEnvironment):
-        from .lift import LIFTED
-
+        # the planar uniform design the 3-D uniform design lifted: one of its candidates
+        # where admissible in 3-D, else the one the lift handed back (scenario D), so that
+        # the planar pose design does not design it a second time
         planar_uniform = next(((c.magnetization, c.fields) for c in result.candidates
-                               if c.label == LIFTED), None)
+                               if c.label == LIFTED), kept[-1] if kept else None)
         lifted = lifted_pose_design(problem, options, t0 + LIFT_SHARE * options.time_limit_s,
                                     refine=refine, uniform=planar_uniform)
         if lifted is not None:

@@ -278,3 +278,52 @@ def test_the_lift_started_from_the_3d_designs_planar_candidate_is_the_planar_req
     np.testing.assert_array_equal(mu3[:, 2], 0.0)
     np.testing.assert_allclose(cmds[..., :3], planar.commands[..., :3], rtol=0, atol=1e-6)
     np.testing.assert_allclose(cmds[..., 3:], planar.commands[..., 3:], rtol=0, atol=1e-6)
+
+
+def test_the_lift_hands_back_its_planar_design_so_the_planar_uniform_design_runs_once(
+    monkeypatch,
+):
+    # where the lifted planar design is not admissible in 3-D (scenario D) it is not among
+    # the 3-D uniform design's candidates; the planar pose design must still start from it
+    # (solvers.lift.keeping_planar_designs) and not design the planar problem again.
+    # "Not admissible in 3-D" is forced here by dropping the lifted candidate after it is
+    # made; every uniform design made is counted, and the planar pose design's start is
+    # compared with the planar design made afresh
+    from solvers import commands, lift
+    from solvers.model import Environment
+
+    pts3 = np.array([[0.0, 0.0, 0.0], [0.002, -0.0139, 0.0], [0.005, -0.0277, 0.0]])
+    env3 = SpatialEnvironment()
+    d3, t3 = desired_from_points(pts3, Tentacle(n_segments=2), env3)
+    # 1 mT: too little to hold this path exactly, so the 3-D design lifts its planar one
+    problem = DesignProblem(tentacle=t3, environment=env3, desired=d3, max_field=0.001,
+                            source=MAGNETS)
+    opts = DesignOptions(starts=1, seed=0, max_iterations=20, time_limit_s=600)
+
+    made: list[str] = []
+    uniform_first = commands.uniform_first
+
+    def counted(inner, options, progress=None):
+        made.append("3-D" if isinstance(inner.environment, SpatialEnvironment) else "planar")
+        return uniform_first(inner, options, progress)
+
+    lifted_candidate = lift.lifted_candidate
+    starts: list[tuple[object, np.ndarray, np.ndarray]] = []
+    design_poses = poses.design_poses
+
+    def spy(tentacle, environment, desired, source, **kw):
+        starts.append((environment, *kw["uniform_design"]))
+        return design_poses(tentacle, environment, desired, source, **kw)
+
+    monkeypatch.setattr(commands, "uniform_first", counted)
+    monkeypatch.setattr(lift, "lifted_candidate", lambda *a: (lifted_candidate(*a), None)[1])
+    monkeypatch.setattr(poses, "design_poses", spy)
+    res = design(problem, opts)
+    assert res.commands.shape == (2, 2, 7)
+    assert made == ["3-D"]  # the planar uniform design is not made a second time
+    planar_starts = [s for s in starts if isinstance(s[0], Environment)]
+    assert len(planar_starts) == 1  # ... and the planar pose design ran from the lift's
+    afresh = design(lift.planar_problem(replace(problem, source=None)),
+                    replace(opts, certificate=False))
+    np.testing.assert_array_equal(planar_starts[0][1], afresh.magnetization)
+    np.testing.assert_array_equal(planar_starts[0][2], afresh.fields)
