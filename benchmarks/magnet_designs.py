@@ -220,6 +220,9 @@ def main() -> None:
             min_clearance=problem.min_clearance,
             max_pose_change=change,
             extra=extra or (),
+            # as design() gives a planar request: a field-change-bounded uniform design
+            # as a second start where nothing from the first is admissible
+            restart=None if args.three_d else poses.bounded_uniform_design(problem, options),
         )
         worst = worst_dip = bmax = 0.0
         gap = np.inf

@@ -45,6 +45,7 @@ one closest to the path wins. SI units: positions [m], angles [rad], fields [T].
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -1135,6 +1136,81 @@ def _shifted_z(source: PermanentMagnets, cmds: FloatArray, dz: float) -> FloatAr
     return out
 
 
+BOUNDED = "the field-change-bounded uniform design realised"
+# [-] the restart's bound on the uniform design's field change between steps, as a share of
+# the field limit. Scenario E (12 mT): its uniform design reverses the field twice (9.6 mT
+# from step 3 to 4), and two magnets cannot ramp through zero as a uniform field does;
+# bounded at 6 mT its fields no longer reverse, and the pose design from it is admissible
+# at 0.186 mm (from the unbounded one: 4.93 mm, not admissible). Refined pose designs from
+# other bounds, measured: 2 mT 1.96 mm, 3 mT 0.70, 4 mT 0.25, 5 mT 0.82, 8 mT 0.44 mm, none
+# admissible (each touching a wall by 0.1-1.8 mm at a step or more).
+RESTART_FIELD_CHANGE_SHARE = 0.5
+
+
+def bounded_uniform_design(problem, options, deadline: float | None = None):
+    """A `design_poses` restart: a callable making the uniform design of ``problem`` (its
+    source and pose limits dropped) with ``|B_{k+1} - B_k| <= RESTART_FIELD_CHANGE_SHARE
+    max_field`` (the SCP's field-change bound, DesignProblem.max_field_change) and returning
+    (mu (n, dim) [A m^2], fields (n, dim) [T]), or None once ``deadline``
+    (time.perf_counter) has passed. None (no restart) where the problem bounds the field
+    change as tightly already, or has one segment (nothing to change between)."""
+    from dataclasses import replace as _replace
+
+    delta = RESTART_FIELD_CHANGE_SHARE * float(problem.max_field)
+    if problem.tentacle.n_segments < 2 or (
+        problem.max_field_change is not None and problem.max_field_change <= delta
+    ):
+        return None
+
+    def make():
+        from .design import design
+
+        left = options.time_limit_s if deadline is None else deadline - time.perf_counter()
+        if left <= 0.0:
+            return None
+        res = design(_replace(problem, source=None, max_pose_change=None,
+                              max_field_change=delta), _replace(options, time_limit_s=left))
+        return res.magnetization, res.fields
+
+    return make
+
+
+def _from_bounded(bounded, consider, tried, source, tentacle, environment, desired, limits,
+                  deadline, fixed_magnetization) -> None:
+    """The candidates of `design_poses`'s restart, from the bounded uniform design
+    ``bounded`` (mu, fields): its plain fit, the ramp fit where the plain one snaps (or runs
+    into a magnet), and the magnetisation for the better of the two's poses, each judged by
+    ``consider`` (which records it in ``tried``)."""
+    mu_b = np.asarray(bounded[0], dtype=np.float64)
+    fields_b = np.asarray(bounded[1], dtype=np.float64)
+    own: list[tuple[tuple[bool, float], str, FloatArray]] = []
+
+    def judge(label, mu, cmds):
+        ins = consider(label, mu, cmds)
+        _, rms, ok = tried[-1]
+        if ins is not None:
+            own.append(((not ok, rms), label, cmds))
+        return ins
+
+    # (a ProblemError of a fit: no placement keeps the limits for these fields, so no
+    # candidate from it)
+    try:
+        plain = judge(BOUNDED, mu_b, fit_poses(source, tentacle, desired, fields_b, limits,
+                                               deadline=deadline))
+    except ProblemError:
+        plain = None
+    if (plain is None or any(sh.snap_through for sh in plain.shapes)) and not _late(deadline):
+        with contextlib.suppress(ProblemError):
+            judge(f"{BOUNDED}, fitted along the ramps", mu_b,
+                  fit_poses(source, tentacle, desired, fields_b, limits, deadline=deadline,
+                            ramps=True))
+    if own and not fixed_magnetization and not _late(deadline):
+        _, label, cmds = min(own, key=lambda c: c[0])
+        mu_m = moment_design(tentacle, environment, desired, source, cmds)
+        consider(f"magnetisation for the poses of the field-change-bounded uniform design"
+                 f"{label.removeprefix(BOUNDED)}", mu_m, cmds)
+
+
 def design_poses(
     tentacle: Tentacle,
     environment: Environment | SpatialEnvironment,
@@ -1150,6 +1226,7 @@ def design_poses(
     refine: int = 6,
     deadline: float | None = None,
     extra: tuple[tuple[str, FloatArray, FloatArray], ...] = (),
+    restart=None,
 ):
     """The magnet poses per step and the magnetisation, judged by the reached shapes.
 
@@ -1162,6 +1239,10 @@ def design_poses(
     ``extra``: (label, mu (n, dim), poses (n, M, 7)) candidates made elsewhere (the planar
     pose design of a 3-D problem in z = 0, lifted: `lifted_pose_design`), judged first and
     ranked like the others; the magnetisation and the refinement start from the best one.
+    ``restart``: a callable returning another uniform design (mu, fields) or None
+    (`bounded_uniform_design`), called only when no candidate from ``uniform_design`` is
+    admissible; its fit, ramp fit and magnetisation become candidates too (labelled
+    `BOUNDED`), before the refinement of the best of all.
     """
     from .assessment import assess
     from .commands import CoilDesign
@@ -1235,6 +1316,11 @@ def design_poses(
         prefix = "the uniform design realised"
         tail = label.removeprefix(prefix) if label.startswith(prefix) else f" of {label}"
         consider(f"magnetisation for the poses{tail}", mu_m, cmds_best)
+    if restart is not None and (best is None or best[0][0]) and not _late(deadline):
+        bounded = restart()
+        if bounded is not None and not _late(deadline):
+            _from_bounded(bounded, consider, tried, source, tentacle, environment, desired,
+                          limits, deadline, fixed_magnetization)
     if dim3 and best is not None and best[0][0]:
         # the two closest candidates that snap through, shifted off the plane
         for _, label, mu_b, cmds_b in sorted(snapped, key=lambda c: c[0])[:2]:
@@ -1409,6 +1495,8 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
         refine=refine,
         deadline=deadline,
         extra=extra,
+        restart=None if isinstance(problem.environment, SpatialEnvironment)
+        else bounded_uniform_design(problem, options, deadline),
     )
     return source_design_result(
         problem, options, result, pose, t0=t0, actuator="the permanent magnets",

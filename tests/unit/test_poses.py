@@ -242,3 +242,59 @@ def test_the_ramp_fit_follows_the_uniform_ramp_where_the_field_reverses(problem)
         B2 = magpylib_field(MAGNETS, cmds[1], c3)[-1, :2]
         assert np.linalg.norm(B2 - fields[1]) < 0.25 * np.linalg.norm(fields[1])
     assert misfit[True] < 0.5 * misfit[False], misfit
+
+
+def test_the_bounded_restart_keeps_every_field_change_within_its_bound(problem):
+    # the restart's uniform design: |B_{k+1} - B_k| <= share * max_field and |B_k| <=
+    # max_field, measured on its fields here; none where the problem bounds the change as
+    # tightly already or has nothing to change between
+    opts = DesignOptions(starts=1, seed=0, max_iterations=20, time_limit_s=600)
+    make = poses.bounded_uniform_design(problem, opts)
+    mu, B = make()
+    delta = poses.RESTART_FIELD_CHANGE_SHARE * MAX_FIELD
+    assert np.linalg.norm(B[1] - B[0]) <= delta * (1 + 1e-6)
+    assert np.linalg.norm(B, axis=1).max() <= MAX_FIELD * (1 + 1e-6)
+    assert np.allclose(np.linalg.norm(mu, axis=1), problem.tentacle.moment_magnitude)
+    assert poses.bounded_uniform_design(replace(problem, max_field_change=delta), opts) is None
+    one = Tentacle(n_segments=1)
+    d1, one = desired_from_angles(np.radians([4.0]), one, Environment())
+    assert poses.bounded_uniform_design(replace(problem, tentacle=one, desired=d1), opts) is None
+    assert poses.bounded_uniform_design(problem, opts, deadline=0.0)() is None  # past it
+
+
+def test_the_restart_runs_only_when_nothing_is_admissible_and_keeps_every_limit(problem):
+    from solvers.path import Obstacle
+
+    opts = DesignOptions(starts=1, seed=0, max_iterations=20, time_limit_s=600)
+    uni = design(replace(problem, source=None), opts)
+    calls: list[int] = []
+    other = (uni.magnetization, np.array([[0.001, -0.003], [0.0015, -0.004]]))
+
+    def restart():
+        calls.append(1)
+        return other
+
+    kw = {"max_field_t": MAX_FIELD, "uniform_design": (uni.magnetization, uni.fields),
+          "refine": 1}
+    args = (problem.tentacle, problem.environment, problem.desired, MAGNETS)
+    plain = poses.design_poses(*args, **kw)
+    assert plain.assessment.admissible
+    again = poses.design_poses(*args, **kw, restart=restart)
+    assert calls == []  # an admissible candidate from the first start: never called
+    np.testing.assert_array_equal(again.commands, plain.commands)
+    # a small circle 30 mm aside and a clearance of 100 mm to keep from it: no shape keeps
+    # it, so nothing is admissible, the restart runs and its candidates are judged too
+    aside = (Obstacle(center=(0.03, -0.01), radius=0.001),)
+    res = poses.design_poses(*args, **kw, obstacles=aside, min_clearance=0.1, restart=restart)
+    assert calls == [1]
+    labels = [c[0] for c in res.candidates]
+    assert poses.BOUNDED in labels
+    assert not res.assessment.admissible
+    # whichever candidate won: its poses keep every limit, its fields are magpylib's
+    limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius)
+    _check_poses(problem, res.commands, [s.points for s in res.shapes], limits)
+    for s in res.shapes:
+        c3 = np.column_stack([s.centres, np.zeros(len(s.centres))])
+        ref = magpylib_field(MAGNETS, res.commands[s.step - 1], c3)
+        rel = np.linalg.norm(s.field_at_links - ref[:, :2], axis=1) / np.linalg.norm(ref, axis=1)
+        assert rel.max() < 0.01
