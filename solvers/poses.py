@@ -64,8 +64,11 @@ from .sources import BoxLimit, FieldAtLinks, PermanentMagnets
 from .spatial import SpatialEnvironment
 
 __all__ = [
+    "BOUNDED",
     "LINK_SAMPLES",
+    "RESTART_FIELD_CHANGE_SHARE",
     "PoseLimits",
+    "bounded_uniform_design",
     "clearance_m",
     "design_poses",
     "fit_poses",
@@ -74,6 +77,7 @@ __all__ = [
     "planar_start",
     "pose_violations",
     "refine_poses",
+    "reverses",
     "yaw_between",
 ]
 
@@ -1147,6 +1151,18 @@ BOUNDED = "the field-change-bounded uniform design realised"
 RESTART_FIELD_CHANGE_SHARE = 0.5
 
 
+def reverses(fields: FloatArray) -> bool:
+    """Whether a uniform design's field (n, dim) [T] turns by more than 90 degrees from one
+    step to the next somewhere: what two magnets cannot ramp as the uniform insertion does
+    (through zero), and so when `design_poses` restarts. Scenario E's does twice (cosines
+    -0.93 and -0.94); A-D's do not (the least cosine 0.22, B), so their designs are the
+    same as without the restart. (Made on every nothing-admissible first start, the restart
+    also ran on A, B and C, costing up to 4x the pose design's time, and changed only C,
+    0.071 -> 0.049 mm, by its second uniform design being another local optimum.)"""
+    B = np.asarray(fields, dtype=np.float64)
+    return bool(np.any(np.sum(B[1:] * B[:-1], axis=1) < 0.0))
+
+
 def bounded_uniform_design(problem, options, deadline: float | None = None):
     """A `design_poses` restart: a callable making the uniform design of ``problem`` (its
     source and pose limits dropped) with ``|B_{k+1} - B_k| <= RESTART_FIELD_CHANGE_SHARE
@@ -1241,8 +1257,9 @@ def design_poses(
     ranked like the others; the magnetisation and the refinement start from the best one.
     ``restart``: a callable returning another uniform design (mu, fields) or None
     (`bounded_uniform_design`), called only when no candidate from ``uniform_design`` is
-    admissible; its fit, ramp fit and magnetisation become candidates too (labelled
-    `BOUNDED`), before the refinement of the best of all.
+    admissible and its fields reverse between steps (`reverses`); its fit, ramp fit and
+    magnetisation become candidates too (labelled `BOUNDED`), before the refinement of the
+    best of all.
     """
     from .assessment import assess
     from .commands import CoilDesign
@@ -1316,7 +1333,8 @@ def design_poses(
         prefix = "the uniform design realised"
         tail = label.removeprefix(prefix) if label.startswith(prefix) else f" of {label}"
         consider(f"magnetisation for the poses{tail}", mu_m, cmds_best)
-    if restart is not None and (best is None or best[0][0]) and not _late(deadline):
+    if (restart is not None and (best is None or best[0][0]) and reverses(fields)
+            and not _late(deadline)):
         bounded = restart()
         if bounded is not None and not _late(deadline):
             _from_bounded(bounded, consider, tried, source, tentacle, environment, desired,

@@ -283,8 +283,16 @@ def test_the_restart_runs_only_when_nothing_is_admissible_and_keeps_every_limit(
     assert calls == []  # an admissible candidate from the first start: never called
     np.testing.assert_array_equal(again.commands, plain.commands)
     # a small circle 30 mm aside and a clearance of 100 mm to keep from it: no shape keeps
-    # it, so nothing is admissible, the restart runs and its candidates are judged too
+    # it, so nothing is admissible; the restart runs only where the field reverses between
+    # the steps, and its candidates are then judged too
     aside = (Obstacle(center=(0.03, -0.01), radius=0.001),)
+    assert not poses.reverses(uni.fields)
+    blocked = poses.design_poses(*args, **kw, obstacles=aside, min_clearance=0.1,
+                                 restart=restart)
+    assert calls == [] and not blocked.assessment.admissible
+    reversing = np.array([[0.0015, -0.004], [-0.0015, 0.004]])
+    assert poses.reverses(reversing)
+    kw["uniform_design"] = (uni.magnetization, reversing)
     res = poses.design_poses(*args, **kw, obstacles=aside, min_clearance=0.1, restart=restart)
     assert calls == [1]
     labels = [c[0] for c in res.candidates]
