@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from scipy.constants import mu_0
 from scipy.spatial.transform import Rotation
 
-from ._magnet_kernels import cylinder_axial_b
+from ._magnet_kernels import cylinder_local_b, stencil_derivatives, stencil_points
 
 FloatArray = NDArray[np.float64]
 
@@ -413,14 +413,10 @@ def magnets_b(
         loc = local[cyl].reshape(-1, 3)
         r0 = np.repeat([dimensions[m][0] / 2 for m in cyl], K)
         half = np.repeat([dimensions[m][1] / 2 for m in cyl], K)
-        rho = np.hypot(loc[:, 0], loc[:, 1])
-        # magpylib's core function, compiled (the same numbers to the bit, several times faster)
-        Bc = cylinder_axial_b(half / r0, rho / r0, loc[:, 2] / r0)
-        safe = np.where(rho > 0, rho, 1.0)
-        cos = np.where(rho > 0, loc[:, 0] / safe, 1.0)
-        sin = np.where(rho > 0, loc[:, 1] / safe, 0.0)
-        Bl = np.stack([Bc[0] * cos, Bc[0] * sin, Bc[2]], axis=-1)
-        out[cyl] = Bl.reshape(len(cyl), K, 3) * np.asarray(remanences)[cyl, None, None]
+        rem = np.repeat(np.asarray(remanences, dtype=np.float64)[cyl], K)
+        # magpylib's core function and the step to Cartesian components around it, compiled
+        # (the same numbers to the bit as magpylib's numpy form, several times faster)
+        out[cyl] = cylinder_local_b(loc, r0, half, rem).reshape(len(cyl), K, 3)
     if box:
         loc = local[box].reshape(-1, 3)
         dims = np.repeat(np.array([dimensions[m] for m in box], dtype=np.float64), K, axis=0)
@@ -437,6 +433,11 @@ _MULTISETS = [(0, 0, 0), (0, 0, 1), (0, 0, 2), (0, 1, 1), (0, 1, 2), (0, 2, 2), 
               (1, 1, 2), (1, 2, 2), (2, 2, 2)]
 _SYM3 = np.array([_MULTISETS.index(tuple(sorted((i, j, k))))
                   for i in range(3) for j in range(3) for k in range(3)])
+# the stencil's offsets from each point, in units of its step: four for the gradient, six
+# for the curvature (`magnet_field`)
+_STENCIL_OFFSETS = np.array([_EYE[0], -_EYE[0], _EYE[1], -_EYE[1],
+                             _EYE[0], -_EYE[0], _EYE[1], -_EYE[1],
+                             _EYE[0] + _EYE[1], -_EYE[0] - _EYE[1]])
 
 
 def magnet_field(
@@ -472,46 +473,20 @@ def magnet_field(
     M, N = len(shapes), len(points)
     L = np.asarray(surface_distances, dtype=np.float64)
     hg = GRADIENT_STEP_REL * L  # (M, N)
-    ex, ey = _EYE[0], _EYE[1]
-    offs_g = [ex, -ex, ey, -ey]
-    offs_c = [ex, -ex, ey, -ey, ex + ey, -ex - ey] if curvature else []
     hc = CURVATURE_STEP_REL * L
-    P = np.asarray(points, dtype=np.float64)
-    stencil = [np.broadcast_to(P, (M, N, 3))]
-    stencil += [P[None] + hg[..., None] * o for o in offs_g]
-    stencil += [P[None] + hc[..., None] * o for o in offs_c]
-    S = len(stencil)
-    obs = np.stack(stencil, axis=1).reshape(M, S * N, 3)  # (M, S N, 3)
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    # the stencil: P, P +- hg e_x, P +- hg e_y, then (curvature) P +- hc e_x, P +- hc e_y,
+    # P +- hc (e_x + e_y); the differences below (compiled: `solvers._magnet_kernels`)
+    # are G_ij = dB_i/dx_j along x and y (curl B = 0: dB_y/dx = dB_x/dy, dB_x/dz =
+    # dB_z/dx; div B = 0: G_zz = -(G_xx + G_yy)) and the second differences d2B/dx2,
+    # d2B/dy2, d2B/dxdy, the fully symmetric H by its index multiset (two estimates
+    # averaged where there are two) and H_izz = -(H_ixx + H_iyy) (Laplace in each component)
+    offsets = _STENCIL_OFFSETS if curvature else _STENCIL_OFFSETS[:4]
+    S = 1 + len(offsets)
+    obs = stencil_points(P, hg, hc, offsets, 4)  # (M, S N, 3)
     F = magnets_b(shapes, dimensions, remanences, positions, frames, obs).reshape(M, S, N, 3)
-    B = F[:, 0]
-    two_h = 2 * hg[..., None]
-    dx = (F[:, 1] - F[:, 2]) / two_h  # dB_i/dx, (M, N, 3)
-    dy = (F[:, 3] - F[:, 4]) / two_h
-    G = np.empty((M, N, 3, 3))
-    gxy = 0.5 * (dx[..., 1] + dy[..., 0])  # curl B = 0: dB_y/dx = dB_x/dy
-    G[..., 0, 0], G[..., 1, 1] = dx[..., 0], dy[..., 1]
-    G[..., 0, 1] = G[..., 1, 0] = gxy
-    G[..., 0, 2] = G[..., 2, 0] = dx[..., 2]  # dB_x/dz = dB_z/dx
-    G[..., 1, 2] = G[..., 2, 1] = dy[..., 2]
-    G[..., 2, 2] = -(dx[..., 0] + dy[..., 1])  # div B = 0
-    if not curvature:
-        return B, G, None
-    h2 = (hc**2)[..., None]
-    C = F[:, 5:]
-    fxx = (C[:, 0] - 2 * B + C[:, 1]) / h2  # d2 B_i / dx2, (M, N, 3)
-    fyy = (C[:, 2] - 2 * B + C[:, 3]) / h2
-    fxy = (C[:, 4] + C[:, 5] - 2 * B) / (2 * h2) - 0.5 * (fxx + fyy)
-    # the fully symmetric H by its index multiset; two estimates where there are two
-    t_xxx, t_yyy = fxx[..., 0], fyy[..., 1]
-    t_xxy = 0.5 * (fxx[..., 1] + fxy[..., 0])
-    t_xyy = 0.5 * (fyy[..., 0] + fxy[..., 1])
-    t_xxz, t_yyz, t_xyz = fxx[..., 2], fyy[..., 2], fxy[..., 2]
-    t_xzz = -(t_xxx + t_xyy)  # Laplace in each component
-    t_yzz = -(t_xxy + t_yyy)
-    t_zzz = -(t_xxz + t_yyz)
-    T = np.stack([t_xxx, t_xxy, t_xxz, t_xyy, t_xyz, t_xzz, t_yyy, t_yyz, t_yzz, t_zzz], -1)
-    H = T[..., _SYM3].reshape(M, N, 3, 3, 3)
-    return B, G, H
+    B, G, H = stencil_derivatives(np.ascontiguousarray(F), hg, hc, curvature, _SYM3)
+    return B, G, (H if curvature else None)
 
 
 def box_distance_only(local: FloatArray, half: FloatArray) -> FloatArray:

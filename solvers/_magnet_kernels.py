@@ -162,3 +162,116 @@ def cylinder_axial_b(z0: FloatArray, r: FloatArray, z: FloatArray) -> FloatArray
         np.ascontiguousarray(r, dtype=np.float64),
         np.ascontiguousarray(z, dtype=np.float64),
     )
+
+
+# ---------------------------------------------------------------------------- the stencil
+# `solvers._fields.magnet_field`'s elementwise work in compiled loops, each expression the
+# numpy one's, in its order (the matrix products stay numpy's: BLAS may fuse their
+# multiply-adds, a loop would not, and the bits would differ)
+@njit(cache=True, error_model="numpy")
+def stencil_points(  # pragma: no cover
+    P: FloatArray, hg: FloatArray, hc: FloatArray, offsets: FloatArray, n_gradient: int
+) -> FloatArray:
+    """The observation points (M, S N, 3) of the stencil: P (N, 3) itself, then P + hg o
+    for the first ``n_gradient`` offsets o (rows of ``offsets``), then P + hc o for the
+    rest; hg, hc (M, N) the steps per magnet and point."""
+    M, N = hg.shape
+    S = 1 + offsets.shape[0]
+    out = np.empty((M, S * N, 3))
+    for m in range(M):
+        for n in range(N):
+            for j in range(3):
+                out[m, n, j] = P[n, j]
+        for s in range(1, S):
+            o = offsets[s - 1]
+            for n in range(N):
+                h = hg[m, n] if s <= n_gradient else hc[m, n]
+                for j in range(3):
+                    out[m, s * N + n, j] = P[n, j] + h * o[j]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def cylinder_local_b(  # pragma: no cover
+    loc: FloatArray, radius: FloatArray, half: FloatArray, remanence: FloatArray
+) -> FloatArray:
+    """B (n, 3) [T] in each cylinder's own frame at the local points ``loc`` (n, 3), per
+    point its cylinder's radius, half height [m] and remanence [T]: `magnets_b`'s
+    cylindrical-to-Cartesian step around `cylinder_axial_b`."""
+    n = loc.shape[0]
+    rho = np.empty(n)
+    for i in range(n):
+        rho[i] = np.hypot(loc[i, 0], loc[i, 1])
+    Bc = _cylinder_axial_b(half / radius, rho / radius, loc[:, 2] / radius)
+    out = np.empty((n, 3))
+    for i in range(n):
+        if rho[i] > 0:
+            cos = loc[i, 0] / rho[i]
+            sin = loc[i, 1] / rho[i]
+        else:
+            cos = 1.0
+            sin = 0.0
+        out[i, 0] = Bc[0, i] * cos * remanence[i]
+        out[i, 1] = Bc[0, i] * sin * remanence[i]
+        out[i, 2] = Bc[2, i] * remanence[i]
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def stencil_derivatives(  # pragma: no cover
+    F: FloatArray, hg: FloatArray, hc: FloatArray, curvature: bool, sym3: np.ndarray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """B (M, N, 3), G (M, N, 3, 3) and (``curvature``) H (M, N, 3, 3, 3) from the stencil's
+    fields F (M, S, N, 3): `solvers._fields.magnet_field`'s differences, completed by
+    curl B = 0 and div B = 0 (H is (0, N, 3, 3, 3) without curvature)."""
+    M, _, N, _ = F.shape
+    B = np.empty((M, N, 3))
+    G = np.empty((M, N, 3, 3))
+    H = np.empty((M if curvature else 0, N, 3, 3, 3))
+    dx = np.empty(3)
+    dy = np.empty(3)
+    fxx = np.empty(3)
+    fyy = np.empty(3)
+    fxy = np.empty(3)
+    T = np.empty(10)
+    for m in range(M):
+        for n in range(N):
+            two_h = 2 * hg[m, n]
+            for i in range(3):
+                B[m, n, i] = F[m, 0, n, i]
+                dx[i] = (F[m, 1, n, i] - F[m, 2, n, i]) / two_h
+                dy[i] = (F[m, 3, n, i] - F[m, 4, n, i]) / two_h
+            gxy = 0.5 * (dx[1] + dy[0])
+            G[m, n, 0, 0] = dx[0]
+            G[m, n, 1, 1] = dy[1]
+            G[m, n, 0, 1] = gxy
+            G[m, n, 1, 0] = gxy
+            G[m, n, 0, 2] = dx[2]
+            G[m, n, 2, 0] = dx[2]
+            G[m, n, 1, 2] = dy[2]
+            G[m, n, 2, 1] = dy[2]
+            G[m, n, 2, 2] = -(dx[0] + dy[1])
+            if not curvature:
+                continue
+            h2 = hc[m, n] * hc[m, n]
+            for i in range(3):
+                b = B[m, n, i]
+                fxx[i] = (F[m, 5, n, i] - 2 * b + F[m, 6, n, i]) / h2
+                fyy[i] = (F[m, 7, n, i] - 2 * b + F[m, 8, n, i]) / h2
+            for i in range(3):
+                b = B[m, n, i]
+                fxy[i] = (F[m, 9, n, i] + F[m, 10, n, i] - 2 * b) / (2 * h2) - 0.5 * (
+                    fxx[i] + fyy[i])
+            T[0] = fxx[0]  # xxx
+            T[1] = 0.5 * (fxx[1] + fxy[0])  # xxy
+            T[2] = fxx[2]  # xxz
+            T[3] = 0.5 * (fyy[0] + fxy[1])  # xyy
+            T[4] = fxy[2]  # xyz
+            T[5] = -(T[0] + T[3])  # xzz
+            T[6] = fyy[1]  # yyy
+            T[7] = fyy[2]  # yyz
+            T[8] = -(T[1] + T[6])  # yzz
+            T[9] = -(T[2] + T[7])  # zzz
+            for q in range(27):
+                H[m, n, q // 9, (q // 3) % 3, q % 3] = T[sym3[q]]
+    return B, G, H

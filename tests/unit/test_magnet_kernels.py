@@ -58,3 +58,38 @@ def test_against_a_magpylib_cylinder_object() -> None:
     sin = np.where(rho > 0, pts[:, 1] / np.where(rho > 0, rho, 1.0), 0.0)
     got = np.column_stack([Bc[0] * cos, Bc[0] * sin, Bc[2]])
     assert np.allclose(got, want, rtol=1e-12, atol=1e-15)
+
+
+def test_the_compiled_stencil_gives_magpylibs_field_and_its_derivatives():
+    # solvers._fields.magnet_field (the compiled stencil and differences) against a magpylib
+    # Cylinder object turned to a pose, its field and its central differences in x, y and z
+    # taken here with magpylib's object API
+    from scipy.spatial.transform import Rotation
+
+    from solvers import _fields
+
+    rot = Rotation.from_rotvec([0.3, -1.1, 0.4])
+    centre = np.array([0.09, -0.02, 0.01])
+    mag = magpy.magnet.Cylinder(polarization=(0, 0, 1.4), dimension=(0.04, 0.04),
+                                position=centre, orientation=rot)
+    pts = np.array([[0.0, 0.0, 0.0], [0.01, -0.05, 0.004], [-0.02, 0.03, -0.01]])
+    d = np.linalg.norm(pts - centre, axis=1) - 0.03  # a lower bound of the surface distance
+    B, G, H = _fields.magnet_field(["cylinder"], [np.array([0.04, 0.04])], np.array([1.4]),
+                                   centre[None], rot.as_matrix()[None], d[None], pts)
+    np.testing.assert_allclose(B[0], mag.getB(pts), rtol=1e-12, atol=1e-16)
+    h = 1e-5
+    for j in range(3):
+        e = np.zeros(3)
+        e[j] = h
+        dB = (mag.getB(pts + e) - mag.getB(pts - e)) / (2 * h)
+        scale = np.abs(dB).max()
+        np.testing.assert_allclose(G[0][:, :, j], dB, rtol=0, atol=1e-6 * scale)
+        hh = 1e-3
+        e[j] = hh
+        f = [hh * np.eye(3)[k] for k in range(3)]
+        dG = np.stack([(mag.getB(pts + e + f[k]) - mag.getB(pts + e - f[k])
+                        - mag.getB(pts - e + f[k]) + mag.getB(pts - e - f[k])) / (4 * hh * hh)
+                       for k in range(3)], axis=-1)
+        np.testing.assert_allclose(H[0][:, :, j, :], dG, rtol=0, atol=2e-3 * np.abs(dG).max())
+    np.testing.assert_allclose(G[0], np.swapaxes(G[0], 1, 2), atol=0)  # curl-free
+    np.testing.assert_allclose(np.trace(G[0], axis1=1, axis2=2), 0.0, atol=1e-12 * np.abs(G).max())
