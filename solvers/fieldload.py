@@ -332,6 +332,14 @@ def compile_kernels(*, spatial: bool = True) -> None:
     d, p = chain.kinematics(theta)
     for hessian in (True, False):
         PlanarFieldLoad(chain, mu, Uniform(), field).evaluate(theta, d, p, hessian=hessian)
+    # the magnets' compiled field (solvers/_magnet_kernels.py: ~8 s to compile), through a
+    # built-in source at its home poses, with and without the curvature, and B alone
+    from .actuators import builtin, home_commands
+
+    magnets, home = builtin()["dual_magnet"][1], home_commands()["dual_magnet"]
+    for curvature in (True, False):
+        magnets.at(home, np.array([[0.0, -0.01, 0.0]]), curvature=curvature)
+    magnets.field_only(home, np.array([[0.0, -0.01, 0.0]]))
     if not spatial:
         return
     sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)

@@ -93,3 +93,26 @@ def test_the_compiled_stencil_gives_magpylibs_field_and_its_derivatives():
         np.testing.assert_allclose(H[0][:, :, j, :], dG, rtol=0, atol=2e-3 * np.abs(dG).max())
     np.testing.assert_allclose(G[0], np.swapaxes(G[0], 1, 2), atol=0)  # curl-free
     np.testing.assert_allclose(np.trace(G[0], axis1=1, axis2=2), 0.0, atol=1e-12 * np.abs(G).max())
+
+
+def test_the_warm_up_compiles_what_a_magnet_insertion_then_calls():
+    # solvers.fieldload.compile_kernels (the service's worker warm-up) must leave nothing
+    # for the first magnet request to compile: an insertion in the built-in magnets' field
+    # afterwards adds no signature to any of the compiled kernels
+    from solvers import _magnet_kernels as mk
+    from solvers.actuators import builtin, home_commands
+    from solvers.fieldload import compile_kernels
+    from solvers.forward import insert
+    from solvers.model import Environment, Tentacle
+
+    compile_kernels(spatial=False)
+    # the entry points solvers._fields calls (the cel and the cylinder's field are compiled
+    # inside them)
+    kernels = [mk.stencil_points, mk.cylinder_local_b, mk.stencil_derivatives]
+    before = [list(k.signatures) for k in kernels]
+    assert all(before)
+    t = Tentacle(n_segments=2)
+    home = home_commands()["dual_magnet"]
+    mu = np.tile([0.0, t.moment_magnitude], (2, 1))
+    insert(t, Environment(), mu, np.stack([home, home]), source=builtin()["dual_magnet"][1])
+    assert [list(k.signatures) for k in kernels] == before
