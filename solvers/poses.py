@@ -31,6 +31,11 @@ Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per st
 2. **Magnetisation** at the better fit's poses: the torque residual at the desired shapes
    is linear in mu (the field and its gradient at the fixed link centres are fixed), so one
    convex least squares with ``|mu_s| <= C`` gives a second candidate (scaled to ``C``).
+2b. **Restart** (planar requests, `bounded_uniform_design`): when no candidate so far is
+   admissible and the uniform design's field reverses between steps (`reverses`), the
+   uniform design is made again with the field-change bound ``|B_{k+1} - B_k| <= 0.5
+   max_field``, and 1-2 from it (labelled `BOUNDED`) add candidates: two magnets cannot
+   ramp a field through zero as the uniform insertion does (scenario E).
 3. **Refinement on the reached shapes** (`refine_poses`): Gauss-Newton over the poses at
    fixed mu. At step k's reached equilibrium the implicit function theorem gives
    ``dtheta/d delta = -H^-1 dg/d delta``; ``dg/d delta`` is the field load's gradient with
