@@ -8,9 +8,12 @@
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design with the request's solver options) and `poses.design_poses`
 with the built-in ``dual_magnet`` actuator started from it, on the same path, obstacles,
-field limit (|B| at every link centre) and (optionally) ``max_pose_change``; no time limit
-on the pose design (``--uniform-time-limit``: the uniform design's, default the request's;
-on a loaded machine the request's 20 s can cut it far from its converged design). Each
+field limit (|B| at every link centre) and (optionally) ``max_pose_change``, and (planar, as
+``design()`` gives it) the restart from a field-change-bounded uniform design
+(`poses.bounded_uniform_design`, made only where nothing is admissible and the uniform
+field reverses between steps: E); no time limit on the pose design
+(``--uniform-time-limit``: the uniform design's, default the request's; on a loaded machine
+the request's 20 s can cut it far from its converged design). Each
 row: full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D shape_rms), admissible,
 wall time [s]; for the magnets the ratio of RMS to the uniform
 design's, the candidate chosen, the largest |B| at any link, and, from outside the design:
