@@ -948,17 +948,19 @@ REACHED_ITERATIONS = 15
 # the 0.344 mm design: 1.5 then 1.0 gave 0.320 mm in 11 s of CPU; 1.5, 1.25, 1.1, 1.0 gave
 # 0.315 in 21 s; the 1.2, 1.1, 1.0 of the whole design 0.337)
 CONTINUATION: tuple[float, ...] = (1.5, 1.0)
-CONTINUATION_ITERATIONS = 15
+CONTINUATION_ITERATIONS = 15  # per relaxed stage
+# the last stage, at the request's limits: its iterations past 8 cost 5 s of CPU on the
+# S-curve for 0.320 -> 0.3195 mm; on the 6-segment S of --paths the same 0.3925 mm at 8 and 15
+CONTINUATION_FINAL_ITERATIONS = 8
 # the continuation runs where the coil design has not yet halved the uniform design's error
 # (issue 19's target): elsewhere the coils already did what was asked, and the stages would
 # double the design's time for a few percent
 CONTINUATION_WHEN_ABOVE = 0.5  # [-] of the uniform design's full-shape RMS
 # with a deadline, the continuation starts only when the time left holds this many times the
-# SCP's own time per stage (measured, two stages after the SCP: S-curve 11.8 s of CPU after
-# 3.2 s, B 5.0 after 1.2, s6 9.1 after 4.6: 1.8, 2.1 and 1.0 per stage). The costliest SCPs
-# have the cheapest stages: at 1.5 or 2, s6 never started it within the service's 20 s (its
-# SCP ends at about 7 s); at 1 it ends converged at 17-18 s, the S-curve at 14-18 s
-CONTINUATION_TIME_SHARE = 1.0
+# SCP's own time per iteration times the continuation's iterations (measured 0.7 of it on the
+# S-curve and the 6-segment S of --paths, 1.2 on the 8-segment S, whose continuation a share
+# of 1 started and the deadline cut: its converged design came back time_limit)
+CONTINUATION_TIME_SHARE = 1.3
 REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
 # shapes hold to about 0.02 on the S-curve, a larger first step is rejected
 
@@ -981,6 +983,7 @@ def design_coils_scp(
     uniform_rms: float | None = None,
     scaled_starts: bool = True,
     continuation_iterations: int = CONTINUATION_ITERATIONS,
+    continuation_final_iterations: int = CONTINUATION_FINAL_ITERATIONS,
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
@@ -992,7 +995,8 @@ def design_coils_scp(
     from the best of those. Then, where the result has not halved
     ``uniform_rms`` [m] (the uniform design's full-shape RMS; None: always), the
     continuation in the limits from it (`limit_continuation` over the factors
-    ``continuation``; () for none; ``continuation_iterations`` per stage), kept when it is
+    ``continuation``; () for none; ``continuation_iterations`` per relaxed stage,
+    ``continuation_final_iterations`` in the last), kept when it is
     admissible and ranks better.
     ``deadline`` (a time.perf_counter() instant): the first start is always judged; no
     other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
@@ -1106,14 +1110,19 @@ def design_coils_scp(
         and outcome is not None
         and (uniform_rms is None or best.rms > CONTINUATION_WHEN_ABOVE * uniform_rms)
     ):
-        need = CONTINUATION_TIME_SHARE * scp_time * len(continuation)
+        stage_iterations = continuation_iterations * (len(continuation) - 1)
+        stage_iterations += continuation_final_iterations
+        need = CONTINUATION_TIME_SHARE * scp_time * stage_iterations / max(
+            outcome.iterations, 1
+        )
         if deadline is not None and time.perf_counter() + need > deadline:
             # not started where it would not finish: a cut continuation would turn a
             # converged design into a time-limited one for nothing it could keep
             pass
         else:
             cont = limit_continuation(
-                prob, best, continuation, fixed_magnetization, deadline, continuation_iterations
+                prob, best, continuation, fixed_magnetization, deadline,
+                continuation_iterations, continuation_final_iterations,
             )
             if cont.status == "time_limit":
                 cut.append(f"the continuation in the limits: {cont.stages} stages")
@@ -1218,6 +1227,7 @@ def limit_continuation(
     fixed_magnetization: bool = False,
     deadline: float | None = None,
     max_iterations: int = CONTINUATION_ITERATIONS,
+    final_iterations: int | None = None,
 ) -> Continuation:
     """A continuation in the limits from ``start``: per factor f, the reached-shape SCP with
     the field, current and power limits relaxed by f (`relaxed_source`; the field limit
@@ -1230,7 +1240,8 @@ def limit_continuation(
     Why: the SCP ends where its linearised steps stop paying (the S-curve: the ramp of step
     1 near its fold), and a stage with room in the limits moves the design off that point;
     tightening back lands in another local design, often a better one (the S-curve: 0.344
-    -> 0.320 mm). Not guaranteed better: the caller keeps the better of the two."""
+    -> 0.320 mm). Not guaranteed better: the caller keeps the better of the two.
+    ``max_iterations`` per relaxed stage, ``final_iterations`` (None: the same) in the last."""
     if not factors or factors[-1] != 1.0:
         raise ValueError("a continuation in the limits ends at factor 1 (the request's limits)")
     mu, commands = start.mu, start.commands
@@ -1256,13 +1267,15 @@ def limit_continuation(
                 prob.environment,
                 prob.desired,
                 src,
-                mu,
-                commands,
+                first.mu,
+                first.commands,
                 max_field_t=field,
                 obstacles=prob.obstacles,
                 min_clearance=prob.min_clearance,
                 fixed_magnetization=fixed_magnetization,
-                max_iterations=max_iterations,
+                max_iterations=(
+                    max_iterations if f != 1.0 or final_iterations is None else final_iterations
+                ),
                 options=SCPOptions(initial_radius=REACHED_RADIUS),
                 deadline=deadline,
                 start=first,
