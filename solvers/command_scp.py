@@ -171,6 +171,8 @@ def judge(
     from .forward import insert
     from .metrics import compute_metrics
 
+    # every judged point can be the one returned (a start the SCP never leaves included)
+    commands = _clip_limits(prob.source, commands)
     ins = insert(
         prob.tentacle,
         prob.environment,
@@ -616,10 +618,21 @@ def _tangents(mu: FloatArray) -> FloatArray:
 
 
 def _clip_limits(source: Coils, commands: FloatArray) -> FloatArray:
-    """The currents pulled inside the box (the subproblem's solution keeps it to its
-    tolerance only; the assessment and the limits test the returned commands exactly)."""
+    """The currents pulled inside the box and, a step at a time, scaled into the power
+    limit (the subproblem's solution keeps both to its tolerance only, and the power ended
+    a few parts in 1e7 over its bound; a planner checks the returned commands exactly).
+    ``commands`` (steps, coils) [A]; the scaling keeps each step's field direction."""
     lim = source.max_current_a
-    return np.clip(commands, -lim, lim) if lim else commands
+    out = np.clip(commands, -lim, lim) if lim else np.array(commands, dtype=np.float64)
+    if source.max_power_w is not None:
+        out = np.atleast_2d(out)
+        for k in range(out.shape[0]):
+            power = source.power_w(out[k])
+            if power > source.max_power_w:
+                # 1e-12 below the bound: sqrt and the square back are each rounded
+                out[k] = out[k] * (math.sqrt(source.max_power_w / power) * (1.0 - 1e-12))
+        out = out.reshape(np.shape(commands))
+    return out
 
 
 def reached_scp(

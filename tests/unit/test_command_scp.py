@@ -488,3 +488,32 @@ def test_the_continuation_is_not_started_where_the_time_left_would_not_hold_it(
     monkeypatch.setattr(cs, "CONTINUATION_TIME_SHARE", 0.0)
     cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, **kw)
     assert ran == [1]
+
+
+def test_the_judged_commands_keep_the_power_and_current_limits_exactly(case):
+    """A point the SCP judges can be the one returned, and a planner checks its currents
+    against the limits exactly, not to the subproblem's tolerance: currents 1e-7 over the
+    power bound (where an interior-point solution of the power cone ends) or over the box
+    come back inside both, by hand, each step a positive multiple of what was asked."""
+    t, desired, mu, start = case
+    prob = _problem(t, desired)
+    R = np.array([c.resistance_ohm for c in COILS.coils])
+    over = np.array(start, dtype=np.float64)
+    # step 1 just over the power bound, step 2 over the current box on one coil
+    # (equal magnitudes: 14.4 A each at the power bound, inside the 20 A box)
+    over[0] = np.where(over[0] < 0, -1.0, 1.0)
+    over[0] *= np.sqrt(COILS.max_power_w / float(R @ over[0] ** 2)) * (1 + 1e-7)
+    assert np.abs(over[0]).max() < COILS.max_current_a
+    over[1] = over[1] * 0.0 + 1.0
+    over[1][3] = COILS.max_current_a * (1 + 1e-7)
+    assert float(R @ over[0] ** 2) > COILS.max_power_w
+    judged = cs.judge(prob, mu, over, 0.0, None)
+    for current in judged.commands:
+        assert float(R @ current**2) <= COILS.max_power_w
+        assert np.abs(current).max() <= COILS.max_current_a
+    ratio = judged.commands[0] / over[0]
+    assert np.all(ratio > 0) and np.ptp(ratio) < 1e-12 and ratio[0] > 1 - 1e-6
+    # what it inserted is what it returns
+    again = insert(t, Environment(), mu, judged.commands, source=COILS)
+    for a, b in zip(again.shapes, judged.insertion.shapes, strict=True):
+        np.testing.assert_array_equal(a.centres, b.centres)
