@@ -186,6 +186,14 @@ def strip_history(response_json: str) -> str:
     return json.dumps(data, separators=(",", ":"), allow_nan=False)
 
 
+def served_design_json(response: DesignResponse) -> str:
+    """``strip_history(response.model_dump_json())``, the body a POST serves, without
+    writing and re-reading the iteration log it leaves out: the same text (the same JSON
+    written by the same ``json.dumps``; tests/unit/test_service_fastpath.py)."""
+    data = json.loads(response.model_dump_json(exclude={"diagnostics": {"history"}}))
+    return json.dumps(data, separators=(",", ":"), allow_nan=False)
+
+
 # ----------------------------------------------------------------------------- inputs
 def to_tentacle(spec: TentacleSpec, n_segments: int | None = None) -> Tentacle:
     """The solvers Tentacle of a spec; ``n_segments`` overrides the spec's (1 if neither is

@@ -41,6 +41,9 @@ log = logging.getLogger(__name__)
 class DesignOutcome:
     stored: StoredDesign
     created: bool  # solved and stored for this request (False: the store already had it)
+    # the stored response without diagnostics.history (convert.strip_history of it), made
+    # from the response model when it was stored for this request; None: not made
+    served_json: str | None = None
 
 
 @dataclass
@@ -93,21 +96,28 @@ class Runtime:
         _, effective, _ = convert.to_options(body.solver, self.caps)
         return convert.cache_key(canonical, effective)
 
-    def find_answer(self, body: DesignRequest, canonical: str) -> StoredDesign | None:
+    def find_answer(
+        self, body: DesignRequest, canonical: str, key: str | None = None
+    ) -> StoredDesign | None:
         """The stored design that answers this request here, if any may be replayed
-        (blocking: call it in a worker thread)."""
-        return self.store.find_answer(self.cache_key(body, canonical))
+        (blocking: call it in a worker thread). ``key``: ``cache_key(body, canonical)`` if
+        the caller has it (it parses and hashes the whole request: about 0.5 ms at n = 4)."""
+        return self.store.find_answer(key if key is not None else self.cache_key(body, canonical))
 
-    async def design(self, body: DesignRequest, canonical: str, digest: str) -> DesignOutcome:
+    async def design(
+        self, body: DesignRequest, canonical: str, digest: str, key: str | None = None
+    ) -> DesignOutcome:
         """The stored design of this request, solving it if needed (coalesced by cache key).
 
-        ``digest``: the request's hash (``request_sha256`` of the response)."""
-        key = self.cache_key(body, canonical)
+        ``digest``: the request's hash (``request_sha256`` of the response); ``key`` as for
+        ``find_answer``."""
+        key = key if key is not None else self.cache_key(body, canonical)
         task = self._in_flight.get(key)
         if task is not None:
             outcome = await asyncio.shield(task)
-            return DesignOutcome(stored=outcome.stored, created=False)
-        task = asyncio.create_task(self.solve_and_store(body, canonical, digest))
+            return DesignOutcome(stored=outcome.stored, created=False,
+                                 served_json=outcome.served_json)
+        task = asyncio.create_task(self.solve_and_store(body, canonical, digest, key=key))
         self._in_flight[key] = task
         task.add_done_callback(lambda t: self._finished(key, t))
         return await asyncio.shield(task)
@@ -127,10 +137,12 @@ class Runtime:
         *,
         progress: ProgressCallback | None = None,
         cancel: asyncio.Event | None = None,
+        key: str | None = None,
     ) -> DesignOutcome:
         """Solve on the executor and store the design (not coalesced: see ``design``).
 
-        ``progress`` gets the share done; ``cancel`` stops the solve (pool.Cancelled).
+        ``progress`` gets the share done; ``cancel`` stops the solve (pool.Cancelled);
+        ``key`` as for ``find_answer``.
         """
         resubmits = 0  # of an Interrupted solve: at most pool.MAX_RESUBMITS
         problem = await run_in_threadpool(
@@ -180,31 +192,39 @@ class Runtime:
             )
         created_at = datetime.now(UTC)
         design_id = new_design_id(created_at.timestamp())
-        response = await run_in_threadpool(
-            convert.to_design_response,
-            run.result,
-            environment=problem.environment,
-            design_id=design_id,
-            created_at=created_at,
-            request_sha256=digest,
-            solver=effective,
-            extra_warnings=warnings,
-            rod=run.rod,
-            robustness=run.robustness,
-            source=getattr(problem, "source", None),
-        )
-        stored, inserted = await run_in_threadpool(
-            self.store.put,
-            design_id=design_id,
-            created_at=created_at,
-            cache_key=convert.cache_key(canonical, effective),
-            request_json=canonical,
-            response_json=response.model_dump_json(),
-            status=response.status,
-            n_segments=len(response.magnetization),
-            shape_rms_x_m=response.metrics.shape_rms_x_m,
-        )
-        return DesignOutcome(stored=stored, created=inserted)
+        if key is None:
+            key = convert.cache_key(canonical, effective)
+
+        def respond_and_store() -> DesignOutcome:
+            # one hand-off to a thread for all of it (each costs a thread switch, more under
+            # load), and the response's JSON written off the event loop
+            response = convert.to_design_response(
+                run.result,
+                environment=problem.environment,
+                design_id=design_id,
+                created_at=created_at,
+                request_sha256=digest,
+                solver=effective,
+                extra_warnings=warnings,
+                rod=run.rod,
+                robustness=run.robustness,
+                source=getattr(problem, "source", None),
+            )
+            stored, inserted = self.store.put(
+                design_id=design_id,
+                created_at=created_at,
+                cache_key=key,
+                request_json=canonical,
+                response_json=response.model_dump_json(),
+                status=response.status,
+                n_segments=len(response.magnetization),
+                shape_rms_x_m=response.metrics.shape_rms_x_m,
+            )
+            # not inserted: the store had another process's design, served as stored
+            served = convert.served_design_json(response) if inserted else None
+            return DesignOutcome(stored=stored, created=inserted, served_json=served)
+
+        return await run_in_threadpool(respond_and_store)
 
     # -------------------------------------------------------------- simulations
     async def simulate(self, body: SimulationRequest) -> SimulationResponse:

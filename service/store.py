@@ -346,11 +346,12 @@ class DesignStore:
         """
         provisional = not replayable(status)
         key = f"{cache_key}/{design_id}" if provisional else cache_key
+        stamp = created_at.astimezone(UTC).isoformat()
         statement = (
             _insert(self.engine, designs)
             .values(
                 id=design_id,
-                created_at=created_at.astimezone(UTC).isoformat(),
+                created_at=stamp,
                 request_hash=key,
                 request_json=request_json,
                 response_json=response_json,
@@ -373,8 +374,14 @@ class DesignStore:
                     .values(request_hash=designs.c.request_hash + "/" + designs.c.id)
                 )
             inserted = db.execute(statement).first() is not None
+            if inserted:  # the row is what was just written: not read back (10-30 kB)
+                return StoredDesign(
+                    id=design_id, created_at=datetime.fromisoformat(stamp), cache_key=key,
+                    response_json=response_json, status=status, n_segments=n_segments,
+                    shape_rms_x_m=shape_rms_x_m,
+                ), True
             row = db.execute(sa.select(designs).where(designs.c.request_hash == key)).one()
-        return _design(row), inserted
+        return _design(row), False
 
     def request_of(self, design_id: str) -> dict[str, Any] | None:
         """The stored request (canonical JSON parsed) of a design."""

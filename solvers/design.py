@@ -785,6 +785,9 @@ def design(
     # --- end of the certificate hook
     if notes or skipped:
         result = replace(result, warnings=(*result.warnings, *notes), skipped=tuple(skipped))
+    # the whole design's time: _result stamps it before it builds the candidates (their
+    # metrics and assessments, 1-3 ms a design), and the certificate may not run
+    result = replace(result, solve_time_s=time.perf_counter() - t0)
     report(1.0)
     return result
 

@@ -48,16 +48,25 @@ IncludeQuery = Annotated[
 
 
 def _stored_response(
-    stored: StoredDesign, *, status: int, cache: str | None, include_history: bool
+    stored: StoredDesign,
+    *,
+    status: int,
+    cache: str | None,
+    include_history: bool,
+    served_json: str | None = None,
 ) -> Response:
     # served from the store as stored, less the iteration log unless it was asked for
+    # (``served_json``: that text already made, runtime.DesignOutcome)
     headers = {"Location": _design_path(stored.id)}
     if cache is not None:
         headers[CACHE_HEADER] = cache
+    if include_history:
+        content = stored.response_json
+    else:
+        content = served_json if served_json is not None \
+            else convert.strip_history(stored.response_json)
     return Response(
-        content=(
-            stored.response_json if include_history else convert.strip_history(stored.response_json)
-        ),
+        content=content,
         status_code=status,
         media_type="application/json",
         headers=headers,
@@ -109,13 +118,16 @@ async def create_design(
     if prefers_async(prefer):
         return await accept_design(body, canonical, digest, runtime)
     history = body.solver.history
-    stored = await run_in_threadpool(runtime.find_answer, body, canonical)
+    key = runtime.cache_key(body, canonical)  # once: the lookup, coalescing and store use it
+    stored = await run_in_threadpool(runtime.find_answer, body, canonical, key)
     if stored is not None:
         return _stored_response(stored, status=200, cache="hit", include_history=history)
-    outcome = await runtime.design(body, canonical, digest)
+    outcome = await runtime.design(body, canonical, digest, key)
     if outcome.created:
-        return _stored_response(outcome.stored, status=201, cache="miss", include_history=history)
-    return _stored_response(outcome.stored, status=200, cache="hit", include_history=history)
+        return _stored_response(outcome.stored, status=201, cache="miss", include_history=history,
+                                served_json=outcome.served_json)
+    return _stored_response(outcome.stored, status=200, cache="hit", include_history=history,
+                            served_json=outcome.served_json)
 
 
 @router.get(
