@@ -3,7 +3,8 @@
 ``run_design`` is ``service._worker.run_design`` with the worker's own stages timed: the
 whole call, the design, every ``run_scp`` (the SCP proper), the certificate, the result's
 assembly (``solvers.design._result``: candidates, metrics, assessment, warnings) and the
-pickling of what goes back (its size and time; the pool pickles it once more). Each call
+pickling of what goes back (its size and time; the pool pickles it once more), and when
+the call entered and left this process (epoch seconds, to split the transport). Each call
 appends one JSON line to the file named by ``TENTACLE_STAGE_PROBE`` (the workers inherit the
 environment), which post_stages.py reads after each POST.
 """
@@ -59,13 +60,14 @@ def run_design(*args: Any, **kwargs: Any) -> Any:
 
     _install()
     _times.clear()
+    entered = time.time()  # the epoch: comparable with the service process's clock
     t0 = time.perf_counter()
     out = _worker.run_design(*args, **kwargs)
     _times["run_design"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     blob = pickle.dumps(out, protocol=pickle.HIGHEST_PROTOCOL)
     _times["result pickle"] = time.perf_counter() - t1
-    record = {**_times, "result_bytes": len(blob)}
+    record = {**_times, "result_bytes": len(blob), "entered": entered, "left": time.time()}
     path = os.environ.get("TENTACLE_STAGE_PROBE")
     if path:
         with open(path, "a", encoding="utf-8") as f:

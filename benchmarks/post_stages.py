@@ -53,16 +53,20 @@ from _paths import smooth_path  # benchmarks/, the script's folder
 _times: dict[str, list[float]] = collections.defaultdict(list)
 
 
+_epochs: dict[str, list[tuple[float, float]]] = collections.defaultdict(list)
+
+
 def _timed(owner: Any, name: str, label: str) -> None:
     f = getattr(owner, name)
     if asyncio.iscoroutinefunction(f):
         @functools.wraps(f)
         async def wrapper(*args: Any, **kwargs: Any) -> Any:
-            t0 = time.perf_counter()
+            t0, e0 = time.perf_counter(), time.time()
             try:
                 return await f(*args, **kwargs)
             finally:
                 _times[label].append(time.perf_counter() - t0)
+                _epochs[label].append((e0, time.time()))
     else:
         @functools.wraps(f)
         def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -148,6 +152,7 @@ def main() -> None:
 
             client.post("/v1/designs", json=body(paths[-1]))  # warm-up of this size
             _times.clear()
+            _epochs.clear()
             with open(probe, "w"):  # emptied: the records of this size's POSTs only
                 pass
             posts, solves = [], []
@@ -171,8 +176,13 @@ def main() -> None:
             for k, v in steps.items():
                 print(f"  {k:>20}: {v * 1e3:7.1f} ms")
             print(f"  {'rest':>20}: {(med(outside) - sum(steps.values())) * 1e3:7.1f} ms")
+            trips = [(e, r) for e, r in zip(_epochs["pool.run"], inside, strict=True)
+                     if "entered" in r]
             print(f"  pool round trip: transport (pool.run less the worker's call) "
-                  f"{med(transport) * 1e3:.1f} ms, the worker's call beyond the design "
+                  f"{med(transport) * 1e3:.1f} ms (to the worker "
+                  f"{med([r['entered'] - e[0] for e, r in trips]) * 1e3:.1f}, back "
+                  f"{med([e[1] - r['left'] for e, r in trips]) * 1e3:.1f} ms), the worker's "
+                  f"call beyond the design "
                   f"{med([w - s for w, s in zip(worker, solves, strict=True)]) * 1e3:.1f} ms")
             other = [r["design"] - r.get("run_scp", 0.0) - r.get("certificate", 0.0)
                      - r.get("result assembly", 0.0) for r in inside]
