@@ -785,9 +785,6 @@ def design(
     # --- end of the certificate hook
     if notes or skipped:
         result = replace(result, warnings=(*result.warnings, *notes), skipped=tuple(skipped))
-    # the whole design's time: _result stamps it before it builds the candidates (their
-    # metrics and assessments, 1-3 ms a design), and the certificate may not run
-    result = replace(result, solve_time_s=time.perf_counter() - t0)
     report(1.0)
     return result
 
@@ -961,6 +958,12 @@ def _result(
     everything = [*runs, *([baseline] if baseline is not None else [])]
     outcomes = [o for r in everything for o in r.outcomes]
     history = tuple(sorted((rec for o in outcomes for rec in o.history), key=lambda r: r.time_s))
+    # everything the result needs is built before the clock is read (the candidates' metrics
+    # and assessments are 2-5 ms of a design): solve_time_s is the design's whole time, and
+    # the time limit below judges all of it
+    candidates = tuple(candidate(r) for r in sorted(pool, key=lambda r: r.key))
+    warnings = design_warnings(problem, cand.shapes, stability_margin=job.options.stability_margin)
+    far = _not_near_the_path(job, best, pool)
     solve_time = time.perf_counter() - job.t0
     # cut short anywhere (a phase's own SCP run that hit the deadline, a start or phase not
     # run) or over its limit at all: the work meant for this request did not fit its time,
@@ -972,9 +975,7 @@ def _result(
         or solve_time > job.options.time_limit_s
     )
     status, detail = _status(job, best)
-    warnings = design_warnings(problem, cand.shapes, stability_margin=job.options.stability_margin)
     assessment = cand.assessment
-    far = _not_near_the_path(job, best, pool)
     if far:
         detail = f"{detail}; {far[0].lower()}{far[1:].rstrip('.')}"
         warnings.insert(0, far)
@@ -998,7 +999,7 @@ def _result(
         selected=best.label,
         optimized_on=model_name(job.ctx.tentacle),
         predicted_by=model_name(job.ctx.tentacle),
-        candidates=tuple(candidate(r) for r in sorted(pool, key=lambda r: r.key)),
+        candidates=candidates,
         assessment=assessment,
         tentacle=job.ctx.tentacle,
         outcome=_outcome(best.source),
