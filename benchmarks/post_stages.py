@@ -16,7 +16,8 @@ For every size, after the warm-up, it POSTs ``--problems`` smooth paths
 * the adapter's steps: ``convert.canonical_request``, the store lookup
   (``Runtime.find_answer``), ``convert.to_problem``, the pool round trip (``pool.run`` less
   the design), ``convert.to_design_response`` and ``store.put``; "rest" is what "outside"
-  leaves (HTTP, request validation, routing, thread hand-offs);
+  leaves (HTTP, request validation, routing, thread hand-offs); and, apart, the calls of
+  ``convert.cache_key`` a POST makes (inside the lookup, or in the rest);
 * inside the worker (benchmarks/_stage_probe.py, in place of ``_worker.run_design``): the
   worker's whole call, the SCP runs (``run_scp``), the certificate, the result's assembly
   (``design._result``), what is left of the design ("design, other": starts, phases'
@@ -121,6 +122,7 @@ def main() -> None:
     _timed(convert, "to_problem", "to_problem")
     _timed(pool.WorkerPool, "run", "pool.run")
     _timed(convert, "to_design_response", "to_design_response")
+    _timed(convert, "cache_key", "cache_key")  # (counted apart: called inside other steps)
     for cls in vars(store).values():  # every store class the settings may open
         if isinstance(cls, type) and callable(getattr(cls, "put", None)) and cls.__module__ \
                 == store.__name__:
@@ -164,6 +166,7 @@ def main() -> None:
                 solves.append(float(r.json()["diagnostics"]["solve_time_s"]))
             outside = [p - s for p, s in zip(posts, solves, strict=True)]
             trip = [t - s for t, s in zip(_times["pool.run"], solves, strict=True)]
+            keys = _times.pop("cache_key", [])
             steps = {k: med(v) for k, v in _times.items() if k != "pool.run"}
             with open(probe, encoding="utf-8") as f:
                 inside = [json.loads(line) for line in f]
@@ -176,6 +179,9 @@ def main() -> None:
             for k, v in steps.items():
                 print(f"  {k:>20}: {v * 1e3:7.1f} ms")
             print(f"  {'rest':>20}: {(med(outside) - sum(steps.values())) * 1e3:7.1f} ms")
+            if keys:
+                print(f"  convert.cache_key: {len(keys) / len(posts):.0f} call(s) a POST, "
+                      f"{med(keys) * 1e3:.2f} ms each (within the steps above or the rest)")
             trips = [(e, r) for e, r in zip(_epochs["pool.run"], inside, strict=True)
                      if "entered" in r]
             print(f"  pool round trip: transport (pool.run less the worker's call) "

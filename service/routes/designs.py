@@ -118,8 +118,13 @@ async def create_design(
     if prefers_async(prefer):
         return await accept_design(body, canonical, digest, runtime)
     history = body.solver.history
-    key = runtime.cache_key(body, canonical)  # once: the lookup, coalescing and store use it
-    stored = await run_in_threadpool(runtime.find_answer, body, canonical, key)
+
+    def lookup() -> tuple[str, StoredDesign | None]:
+        # the key once (the lookup, the coalescing and the store use it), off the event loop
+        key = runtime.cache_key(body, canonical)
+        return key, runtime.find_answer(body, canonical, key)
+
+    key, stored = await run_in_threadpool(lookup)
     if stored is not None:
         return _stored_response(stored, status=200, cache="hit", include_history=history)
     outcome = await runtime.design(body, canonical, digest, key)
