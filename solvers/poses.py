@@ -1154,6 +1154,11 @@ BOUNDED = "the field-change-bounded uniform design realised"
 # other bounds, measured: 2 mT 1.96 mm, 3 mT 0.70, 4 mT 0.25, 5 mT 0.82, 8 mT 0.44 mm, none
 # admissible (each touching a wall by 0.1-1.8 mm at a step or more).
 RESTART_FIELD_CHANGE_SHARE = 0.5
+# [-] the restart starts only with at least this share of solver.time_limit_s left: it is a
+# second uniform design, its fits and insertions (scenario E: 7 + 4.5 s of CPU) before the
+# refinement (3.3 s); begun with less, it was cut and took the refinement's time with it, so
+# E at the default 20 s came back 11.5 mm unrefined instead of the first start's 4.93 mm
+RESTART_MIN_LEFT_SHARE = 0.5
 
 
 def reverses(fields: FloatArray) -> bool:
@@ -1173,8 +1178,9 @@ def bounded_uniform_design(problem, options, deadline: float | None = None):
     source and pose limits dropped) with ``|B_{k+1} - B_k| <= RESTART_FIELD_CHANGE_SHARE
     max_field`` (the SCP's field-change bound, DesignProblem.max_field_change) and returning
     (mu (n, dim) [A m^2], fields (n, dim) [T]), or None once ``deadline``
-    (time.perf_counter) has passed. None (no restart) where the problem bounds the field
-    change as tightly already, or has one segment (nothing to change between)."""
+    (time.perf_counter) is less than RESTART_MIN_LEFT_SHARE of the time limit away. None
+    (no restart) where the problem bounds the field change as tightly already, or has one
+    segment (nothing to change between)."""
     from dataclasses import replace as _replace
 
     delta = RESTART_FIELD_CHANGE_SHARE * float(problem.max_field)
@@ -1187,7 +1193,7 @@ def bounded_uniform_design(problem, options, deadline: float | None = None):
         from .design import design
 
         left = options.time_limit_s if deadline is None else deadline - time.perf_counter()
-        if left <= 0.0:
+        if left <= 0.0 or left < RESTART_MIN_LEFT_SHARE * options.time_limit_s:
             return None
         res = design(_replace(problem, source=None, max_pose_change=None,
                               max_field_change=delta), _replace(options, time_limit_s=left))

@@ -11,6 +11,7 @@ the returned poses.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -260,6 +261,10 @@ def test_the_bounded_restart_keeps_every_field_change_within_its_bound(problem):
     d1, one = desired_from_angles(np.radians([4.0]), one, Environment())
     assert poses.bounded_uniform_design(replace(problem, tentacle=one, desired=d1), opts) is None
     assert poses.bounded_uniform_design(problem, opts, deadline=0.0)() is None  # past it
+    # not begun with less than its share of the limit left (here 1 % of 600 s): cut, it
+    # would take the refinement's time from the first start's best candidate
+    soon = time.perf_counter() + 6.0
+    assert poses.bounded_uniform_design(problem, opts, deadline=soon)() is None
 
 
 def test_the_restart_runs_only_when_nothing_is_admissible_and_keeps_every_limit(problem):
