@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from scipy.optimize import least_squares
+from exact_designs import exact_torque_designs  # tests/unit/: scipy's exact designs
 
 from solvers import (
     DesignOptions,
@@ -18,7 +18,6 @@ from solvers import (
     Tentacle,
     design,
     desired_from_angles,
-    paper_residual,
 )
 from solvers.curvature import EIGENVALUE_FLOOR, curvature_rows, step_hessian
 from solvers.forward import simulate
@@ -241,26 +240,11 @@ def _plant(seed: int, n: int = 3) -> tuple[Context, np.ndarray]:
     stable: the exact reached-shape design of its path. (context, scaled design)"""
     env = Environment()
     t0 = Tentacle(n_segments=n)
-    C, Bmax = t0.moment_magnitude, 0.02
-    rng = np.random.default_rng(seed)
-    for _ in range(100):
-        q = rng.uniform(-0.2, 0.2, n * t0.links_per_segment)
-        desired, t = desired_from_angles(q, t0, env)
-
-        def unpack(z):
-            a = np.concatenate([[0.0], z[: n - 1]])
-            return C * np.stack([np.sin(a), -np.cos(a)], 1), z[n - 1 :].reshape(n, 2) * 0.01
-
-        def res(z, d=desired, t=t):
-            mu, B = unpack(z)
-            return paper_residual(t, env, d, mu, B) / t.reference_stiffness
-
-        z0 = np.concatenate([rng.uniform(-np.pi, np.pi, n - 1), rng.normal(size=2 * n) * 0.8])
-        sol = least_squares(res, z0, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15,
-                            max_nfev=300)
-        mu, B = unpack(sol.x)
-        if np.linalg.norm(res(sol.x)) > 1e-11 or np.linalg.norm(B, axis=1).max() > 0.9 * Bmax:
-            continue
+    Bmax = 0.02
+    for t, desired, mu, B in exact_torque_designs(
+        seed, t0, env, n_angles=n * t0.links_per_segment, spread=0.2, max_field=0.9 * Bmax,
+        tries=100,
+    ):
         ctx = Context(tentacle=t, environment=env, desired=desired, obstacles=(),
                       max_field=Bmax, stability_rank=2)
         x = ctx.pack(mu, B)

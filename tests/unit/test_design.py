@@ -8,7 +8,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from scipy.optimize import least_squares, minimize
+from exact_designs import exact_torque_designs  # tests/unit/: scipy's exact designs
+from scipy.optimize import minimize
 
 from solvers import (
     DesignOptions,
@@ -22,7 +23,6 @@ from solvers import (
     Tentacle,
     Wall,
     design,
-    desired_from_angles,
     desired_from_points,
     list_scenarios,
     load_scenario,
@@ -41,33 +41,11 @@ def _plant(seed: int):
     solves the 10 torque equations for the magnetisation angles and fields. Plants whose
     desired shapes are not stable with a margin, or need more than 18 mT, are redrawn.
     """
-    rng = np.random.default_rng(seed)
     env = Environment()
-    t0 = Tentacle(n_segments=4)
-    C = t0.moment_magnitude
     n = 4
-    for _ in range(200):
-        q = rng.uniform(-0.25, 0.25, n)
-        desired, t = desired_from_angles(q, t0, env)
-
-        def unpack(z):
-            a = np.concatenate([[0.0], z[: n - 1]])
-            return C * np.stack([np.sin(a), -np.cos(a)], 1), z[n - 1 :].reshape(n, 2) * 0.01
-
-        def res(z, d=desired, t=t):
-            mu, B = unpack(z)
-            return paper_residual(t, env, d, mu, B) / t.reference_stiffness
-
-        z0 = np.concatenate([rng.uniform(-np.pi, np.pi, n - 1), rng.normal(size=2 * n) * 0.8])
-        # a start that converges does so in under 200 evaluations (seeds 0-2: at most 165);
-        # one that does not used to spend scipy's default 1100 (12 s of seed 1's set-up) to
-        # end where it would have ended at 300, rejected on its residual (0.1-0.2) either way:
-        # the plants found are the same
-        sol = least_squares(res, z0, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15,
-                            max_nfev=300)
-        mu, B = unpack(sol.x)
-        if np.linalg.norm(res(sol.x)) > 1e-11 or np.linalg.norm(B, axis=1).max() > 0.018:
-            continue
+    for t, desired, mu, B in exact_torque_designs(
+        seed, Tentacle(n_segments=n), env, n_angles=n, spread=0.25, max_field=0.018, tries=200
+    ):
         lam = [
             np.linalg.eigvalsh(StepModel(t, env, k).hessian(desired.at_step(k, 1), mu, B[k - 1]))[0]
             for k in range(1, n + 1)
