@@ -1128,11 +1128,9 @@ def design_coils_scp(
         need = CONTINUATION_TIME_SHARE * scp_time * stage_iterations / max(
             outcome.iterations, 1
         )
-        if deadline is not None and time.perf_counter() + need > deadline:
-            # not started where it would not finish: a cut continuation would turn a
-            # converged design into a time-limited one for nothing it could keep
-            pass
-        else:
+        # not started where it would not finish: a cut continuation would turn a converged
+        # design into a time-limited one for nothing it could keep
+        if deadline is None or time.perf_counter() + need <= deadline:
             cont = limit_continuation(
                 prob, best, continuation, fixed_magnetization, deadline,
                 continuation_iterations, continuation_final_iterations,

@@ -722,18 +722,10 @@ def _report(
     tolerances: Tolerances,
     time_limit_s: float,
 ) -> RobustnessReport:
-    return robustness_report(
-        problem.tentacle,
-        problem.environment,
-        magnetization,
-        fields,
-        tolerances,
-        obstacles=tuple(problem.obstacles),
-        desired=problem.desired,
-        max_field=problem.max_field,
-        min_clearance=problem.min_clearance,
-        time_limit_s=time_limit_s,
-    )
+    """The report of a design of ``problem`` (``robustness_report`` with its fields)."""
+    report, _ = _sampled(problem, magnetization, fields, tolerances, time_limit_s)
+    assert report is not None  # no give_up: always a report
+    return report
 
 
 def _sampled(

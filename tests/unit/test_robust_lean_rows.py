@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from planar_paths import gentle_curve  # tests/unit/
 
 from solvers import Environment, Tentacle
 from solvers.design import tip_driven_design
@@ -26,23 +27,15 @@ from solvers.robustness import Tolerances
 MAX_FIELD = 0.02  # [T]
 
 
-def _path(n: int) -> np.ndarray:
-    """A gently curving planar path of n segments of 14 mm from the origin along (0, -1)."""
-    s = np.linspace(0.0, 0.014 * n, 50 * n + 1)
-    theta = 0.6 * np.sin(math.pi * s / s[-1]) * s / s[-1]
-    d = np.stack([np.sin(theta), -np.cos(theta)], 1)
-    steps = 0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None]
-    return np.concatenate([[[0.0, 0.0]], np.cumsum(steps, 0)])
-
-
 def _crowded_set(scenarios: int = 8):
     """n = 4, two links per segment, circles grazing the desired path on both sides (80
     link-circle pairs, more than a member's 32 rows), so that some sampled
     tentacles touch several circles and others none."""
     n = 4
     env = Environment()
-    desired, t = desired_from_points(_path(n), Tentacle(n_segments=n, links_per_segment=2),
-                                     env, n_segments=n)
+    desired, t = desired_from_points(gentle_curve(n),
+                                     Tentacle(n_segments=n, links_per_segment=2), env,
+                                     n_segments=n)
     free = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
     mu, B = tip_driven_design(free)
     final = desired.points

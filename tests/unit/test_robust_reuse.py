@@ -13,6 +13,7 @@ from dataclasses import is_dataclass, replace
 
 import numpy as np
 import pytest
+from planar_paths import gentle_curve  # tests/unit/
 
 import solvers.robust_design as rd
 import solvers.robustness as rb
@@ -28,20 +29,11 @@ TOL = Tolerances(remanence_rel=0.1, young_modulus_rel=0.2,
                  magnetization_angle=math.radians(5.0), samples=24, seed=3)
 
 
-def _path(n: int) -> np.ndarray:
-    """A gently curving planar path of n segments of 14 mm from the origin along (0, -1)."""
-    s = np.linspace(0.0, 0.014 * n, 50 * n + 1)
-    theta = 0.6 * np.sin(math.pi * s / s[-1]) * s / s[-1]
-    d = np.stack([np.sin(theta), -np.cos(theta)], 1)
-    steps = 0.5 * (d[1:] + d[:-1]) * np.diff(s)[:, None]
-    return np.concatenate([[[0.0, 0.0]], np.cumsum(steps, 0)])
-
-
 def _walled(n: int = 3, gap: float = 0.4e-3):
     """A design whose tip passes ``gap`` from a wall beside its last reached shape: some
     sampled tentacles touch it."""
     env = Environment()
-    desired, t = desired_from_points(_path(n), Tentacle(n_segments=n), env, n_segments=n)
+    desired, t = desired_from_points(gentle_curve(n), Tentacle(n_segments=n), env, n_segments=n)
     free = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
     mu, B = tip_driven_design(free)
     tip = desired.points[-1]
@@ -132,7 +124,7 @@ def test_a_screen_gives_up_only_when_its_full_screen_loses_to_the_incumbent() ->
 def test_selection_pick_is_the_same_with_and_without_the_savings(monkeypatch) -> None:
     n = 3
     env = Environment()
-    desired, t = desired_from_points(_path(n), Tentacle(n_segments=n), env, n_segments=n)
+    desired, t = desired_from_points(gentle_curve(n), Tentacle(n_segments=n), env, n_segments=n)
     problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=MAX_FIELD)
     found = design(problem, DesignOptions(starts=6))
     # judge it against the worst admissible start, so that every other is in the pool
