@@ -1077,6 +1077,14 @@ def design_coils_scp(
         )
 
     label, best = min(starts, key=lambda s: rank(s[1]))
+
+    def take(point: Judged, point_label: str) -> None:
+        # a later stage's point replaces the best only where it ranks better
+        nonlocal best, label
+        if rank(point) < rank(best):
+            best, label = point, point_label
+            tried.append((label, best.rms, best.admissible))
+
     outcome = None
     scp_time = 0.0
     if late():
@@ -1087,10 +1095,7 @@ def design_coils_scp(
         scp_time = time.perf_counter() - t_scp
         if outcome.status == "time_limit":
             cut.append(f"the reached-shape SCP: {outcome.iterations} iterations")
-        if rank(outcome.best) < rank(best):
-            best = outcome.best
-            label = f"{label}, reached-shape SCP"
-            tried.append((label, best.rms, best.admissible))
+        take(outcome.best, f"{label}, reached-shape SCP")
     # a start whose currents were fitted at the desired link centres can exceed the field
     # limit at the centres it reaches (the 8-segment S of coil_designs.py --paths: 10.2 mT at
     # steps 5 and 8, and the SCP from either start ended on a snap): where nothing admissible
@@ -1114,10 +1119,7 @@ def design_coils_scp(
             again = polish(r_best)
             if again.status == "time_limit":
                 cut.append(f"the SCP from a scaled start: {again.iterations} iterations")
-            if rank(again.best) < rank(best):
-                best = again.best
-                label = f"{r_label}, reached-shape SCP"
-                tried.append((label, best.rms, best.admissible))
+            take(again.best, f"{r_label}, reached-shape SCP")
     if (
         continuation
         and outcome is not None
@@ -1139,10 +1141,8 @@ def design_coils_scp(
                 cut.append(f"the continuation in the limits: {cont.stages} stages")
             # only an admissible result replaces the SCP's: a stage's start scaled into the
             # limits on its old shapes, never improved, could keep a field over the limit
-            if cont.best is not None and cont.best.admissible and rank(cont.best) < rank(best):
-                best = cont.best
-                label = f"{label}, continuation in the limits"
-                tried.append((label, best.rms, best.admissible))
+            if cont.best is not None and cont.best.admissible:
+                take(cont.best, f"{label}, continuation in the limits")
     ins = best.insertion
     shapes = ins.shapes  # type: ignore[attr-defined]
     rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))
