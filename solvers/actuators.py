@@ -14,6 +14,11 @@ workspace centred ``WORKSPACE_CENTER_M`` below the insertion point.
   calibrations of iron-core systems take it in their linear range.
 * ``"eight_coil_dipoles"``: the same coils as calibrated coils, one point dipole per ampere
   each (``N pi a^2`` A m^2 per A at the coil centre), the form published calibrations give.
+* ``"eight_coil_large"`` (and ``"eight_coil_large_dipoles"``): the same layout at clinical
+  scale for tentacles of up to ~0.2 m, every length of ``"eight_coil"`` doubled about the
+  insertion point (the workspace centre 0.1 m below it, radius 0.12 m, coils of 0.1 m at
+  0.3 m), the wire's cross-section four times and the peak current 2.25 times the small
+  system's, the power limit twice (``LARGE_*`` constants).
 * ``"dual_magnet"``: two axially magnetised N52 cylinders held by robot arms either side of
   the workspace (the two-magnet arrangement of Pittiglio et al. 2022), each with its
   workspace box and a minimum distance to the tentacle.
@@ -37,6 +42,14 @@ __all__ = [
     "COIL_RADIUS_M",
     "COIL_RESISTANCE_OHM",
     "COIL_TURNS",
+    "LARGE_COIL_DISTANCE_M",
+    "LARGE_COIL_RADIUS_M",
+    "LARGE_COIL_RESISTANCE_OHM",
+    "LARGE_COIL_TURNS",
+    "LARGE_MAX_CURRENT_A",
+    "LARGE_MAX_POWER_W",
+    "LARGE_WORKSPACE_CENTER_M",
+    "LARGE_WORKSPACE_RADIUS_M",
     "MAX_CURRENT_A",
     "MAX_POWER_W",
     "WORKSPACE_CENTER_M",
@@ -55,6 +68,29 @@ COIL_TURNS = 1000
 COIL_RESISTANCE_OHM = 3.6
 MAX_CURRENT_A = 20.0
 MAX_POWER_W = 6000.0  # [W] all coils together (a 20 A coil dissipates 1.44 kW)
+
+# eight_coil_large: eight_coil with every length doubled about the insertion point, so a
+# tentacle of up to 0.2 m hanging along -y spans what a 0.1 m one spans in eight_coil: its
+# straight tip 0.1 m from the centre (20 mm inside the sphere), the insertion point as far
+# above it, and the coils as far outside it relative to its size (2.5 radii)
+LARGE_WORKSPACE_CENTER_M = (0.0, -0.1, 0.0)  # [m] 100 mm below the insertion point
+LARGE_WORKSPACE_RADIUS_M = 0.12  # [m]
+LARGE_COIL_RADIUS_M = 0.1  # [m] mean winding radius
+LARGE_COIL_DISTANCE_M = 0.3  # [m] workspace centre to the coil's centre
+LARGE_COIL_TURNS = 1000
+# copper, 6 mm^2 wire (a standard size, 4x eight_coil's cross-section as the lengths double):
+# 1000 turns of 0.628 m, rho_Cu 1.72e-8 ohm m -> 1.80 ohm; a winding of 6000 mm^2 of copper,
+# ~100 x 100 mm at a 0.6 fill, 34 kg of copper per coil
+LARGE_COIL_RESISTANCE_OHM = 1.8
+# the field per ampere-turn halves with the doubled size, so 40 A would give eight_coil's
+# centre field at 20 A; 45 A (7.5 A/mm^2 in a water-cooled winding; eight_coil runs at
+# 13 A/mm^2) lets the least-power currents of 20 mT in any direction at the centre (42.8 A
+# at most) within the box, which eight_coil's 20 A does not (21.4 A)
+LARGE_MAX_CURRENT_A = 45.0
+# [W] all coils together, twice eight_coil's as P = J^2 rho V with the current density
+# halved and the copper volume 8x (a 45 A coil dissipates 3.6 kW; 20 mT at the centre
+# takes 6.1-9.1 kW with the least-power currents, by direction)
+LARGE_MAX_POWER_W = 12000.0
 
 MAGNET_DIAMETER_M = 0.04
 MAGNET_HEIGHT_M = 0.04
@@ -78,33 +114,35 @@ def eight_coil_axes() -> FloatArray:
     return np.array(out)
 
 
-def _eight_coil_loops() -> list[LoopCoil]:
-    c0 = np.asarray(WORKSPACE_CENTER_M)
+def _eight_coil_loops(large: bool = False) -> list[LoopCoil]:
+    """The eight coils of ``eight_coil`` (``large``: of ``eight_coil_large``)."""
+    c0 = np.asarray(LARGE_WORKSPACE_CENTER_M if large else WORKSPACE_CENTER_M)
+    distance = LARGE_COIL_DISTANCE_M if large else COIL_DISTANCE_M
     coils = []
     for u in eight_coil_axes():
-        centre = c0 + COIL_DISTANCE_M * u
+        centre = c0 + distance * u
         coils.append(
             LoopCoil(
                 center_m=tuple(float(v) for v in centre),  # type: ignore[arg-type]
                 # a positive current makes a field pointing into the workspace
                 normal=tuple(float(v) for v in -u),  # type: ignore[arg-type]
-                radius_m=COIL_RADIUS_M,
-                turns=COIL_TURNS,
-                resistance_ohm=COIL_RESISTANCE_OHM,
+                radius_m=LARGE_COIL_RADIUS_M if large else COIL_RADIUS_M,
+                turns=LARGE_COIL_TURNS if large else COIL_TURNS,
+                resistance_ohm=LARGE_COIL_RESISTANCE_OHM if large else COIL_RESISTANCE_OHM,
             )
         )
     return coils
 
 
-def _eight_coil_dipoles() -> list[DipoleCoil]:
-    moment = COIL_TURNS * math.pi * COIL_RADIUS_M**2  # [A m^2 per A]
+def _eight_coil_dipoles(large: bool = False) -> list[DipoleCoil]:
     out = []
-    for loop in _eight_coil_loops():
+    for loop in _eight_coil_loops(large):
+        moment = loop.turns * math.pi * loop.radius_m**2  # [A m^2 per A]
         n = np.asarray(loop.normal)
         out.append(
             DipoleCoil(
                 dipoles=((loop.center_m, tuple(float(v) for v in moment * n)),),  # type: ignore[arg-type]
-                resistance_ohm=COIL_RESISTANCE_OHM,
+                resistance_ohm=loop.resistance_ohm,
             )
         )
     return out
@@ -144,6 +182,27 @@ def builtin() -> dict[str, tuple[str, Source]]:
         "eight_coil_dipoles": (
             "the eight_coil system as a calibration: one point dipole per ampere per coil",
             Coils(_eight_coil_dipoles(), max_current_a=MAX_CURRENT_A, max_power_w=MAX_POWER_W),
+        ),
+        "eight_coil_large": (
+            f"eight_coil at clinical scale, for tentacles of up to 0.2 m: eight air-core coils "
+            f"({LARGE_COIL_TURNS} turns, radius {LARGE_COIL_RADIUS_M * 1e3:.0f} mm, "
+            f"{LARGE_COIL_RESISTANCE_OHM} ohm) {LARGE_COIL_DISTANCE_M * 1e3:.0f} mm from the "
+            f"centre of a {LARGE_WORKSPACE_RADIUS_M * 1e3:.0f} mm spherical workspace centred "
+            f"{-LARGE_WORKSPACE_CENTER_M[1] * 1e3:.0f} mm below the insertion point, the same "
+            f"layout; |I| <= {LARGE_MAX_CURRENT_A:.0f} A, {LARGE_MAX_POWER_W:.0f} W in all",
+            Coils(
+                _eight_coil_loops(large=True),
+                max_current_a=LARGE_MAX_CURRENT_A,
+                max_power_w=LARGE_MAX_POWER_W,
+            ),
+        ),
+        "eight_coil_large_dipoles": (
+            "the eight_coil_large system as a calibration: one point dipole per ampere per coil",
+            Coils(
+                _eight_coil_dipoles(large=True),
+                max_current_a=LARGE_MAX_CURRENT_A,
+                max_power_w=LARGE_MAX_POWER_W,
+            ),
         ),
         "dual_magnet": (
             f"two arm-held N52 cylinders ({MAGNET_DIAMETER_M * 1e3:.0f} x "
