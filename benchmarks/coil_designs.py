@@ -2,7 +2,7 @@
 on paths that change direction mid-length.
 
     python benchmarks/coil_designs.py [--scenarios ABCDE] [--request FILE ...] [--paths]
-                                      [--actuator eight_coil] [--seeds 0,5]
+                                      [--actuator eight_coil[,eight_coil_large]] [--seeds 0,5]
                                       [--uniform-starts 16] [--variants before,coils]
                                       [--service]
 
@@ -11,6 +11,9 @@ other lengths and amplitudes, a reversing curl, a Z; n = 4-8; each drawn from a 
 ``--uniform-starts N`` also designs each path in a uniform field with N starts (the
 request's seed) and keeps the better of that and the request's own starts as "the best
 homogeneous-field design" the coil design starts from and is compared with.
+``--actuator`` names the built-in coil systems (solvers/actuators.py), comma-separated: each
+variant runs with each, against the same uniform design (rows labelled ``variant/actuator``
+when there is more than one: ``8c`` eight_coil, ``8cL`` eight_coil_large, ``d`` the dipoles).
 ``--variants`` names the coil designs to run in the same process (``VARIANTS``: "coils" the
 service's, "before" without this stop's continuation in the limits and scaled starts, the
 others shorter continuations). The last lines say per path whether issue 19's halving
@@ -65,6 +68,7 @@ from solvers import actuators, command_scp
 from solvers.command_scp import design_coils_scp
 from solvers.design import design
 from solvers.scenarios import load_scenario
+from solvers.sources import Coils
 
 SETTINGS = Settings()
 CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
@@ -90,7 +94,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenarios", default="ABCDE")
     ap.add_argument("--request", nargs="*", default=[], help="design request JSON files")
-    ap.add_argument("--actuator", default="eight_coil")
+    ap.add_argument("--actuator", default="eight_coil",
+                    help="built-in coil systems, comma-separated: " + ", ".join(
+                        n for n, (_, s) in actuators.builtin().items()
+                        if isinstance(s, Coils)))
     ap.add_argument("--seeds", default="", help="uniform designs at these seeds, best kept")
     ap.add_argument("--service", action="store_true", help="also the design as the service runs it")
     ap.add_argument("--paths", action="store_true", help="add the direction-change paths")
@@ -108,8 +115,14 @@ def main() -> None:
             name = f"{kind[:2]}{n}"
             print(f"{name}: {label} (seed {seed})")
             bodies.append((name, body))
-    src = actuators.builtin()[args.actuator][1]
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    names = [a.strip() for a in args.actuator.split(",") if a.strip()]
+    sources = {n: actuators.builtin()[n][1] for n in names}
+    # (label, variant, actuator): the label as before where one actuator is run
+    runs_of = [
+        (v if len(names) == 1 else f"{v}/{_short(a)}", v, a)
+        for v in (v.strip() for v in args.variants.split(",") if v.strip())
+        for a in names
+    ]
     print(
         f"{'sc':<4} {'design':<10} {'rms mm':>8} {'adm':>5} {'time s':>7} {'cpu s':>6} "
         f"{'/unif':>6} {'max|B| mT':>9} {'max|I| A':>8} {'P W':>7} {'field err':>9} "
@@ -147,19 +160,21 @@ def main() -> None:
             "uniform_rms": rms_u,
         }
         row = {"path": name, "uniform": rms_u, "uniform_adm": _admissible(uni), "how": how}
-        for v in variants:
+        for label, v, a in runs_of:
             c0 = time.process_time()
             res = design_coils_scp(
-                problem.tentacle, problem.environment, problem.desired, src, **kw, **VARIANTS[v]
+                problem.tentacle, problem.environment, problem.desired, sources[a], **kw,
+                **VARIANTS[v],
             )
-            row[v] = _row(name, v, res, src, problem, rms_u, time.process_time() - c0)
-        for v in variants if args.service else ():
+            row[label] = _row(name, label, res, sources[a], problem, rms_u,
+                              time.process_time() - c0)
+        for label, v, a in runs_of if args.service else ():
             # the whole design as the service runs it, with the variant's coil design
             t0, c0 = time.perf_counter(), time.process_time()
             with _coil_design(VARIANTS[v]):
-                out = design(replace(problem, source=src), options)
+                out = design(replace(problem, source=sources[a]), options)
             print(
-                f"{name:<4} {'service ' + v:<10} {out.metrics.shape_rms * 1e3:>8.3f} "
+                f"{name:<4} {'service ' + label:<10} {out.metrics.shape_rms * 1e3:>8.3f} "
                 f"{_admissible(out)!s:>5} {time.perf_counter() - t0:>7.1f} "
                 f"{time.process_time() - c0:>6.1f} {out.metrics.shape_rms / rms_u:>6.2f}  "
                 f"status {out.status.value} (time limit {options.time_limit_s:g} s)",
@@ -171,13 +186,19 @@ def main() -> None:
     for row in summary:
         applies = row["uniform"] > 0.5e-3
         parts = [f"{row['path']:<4} uniform {row['uniform'] * 1e3:.3f} mm ({row['how']})"]
-        for v in variants:
+        for v, _, _ in runs_of:
             rms, adm, within = row[v]
             ratio = rms / row["uniform"]
             met = adm and within and ratio <= 0.5
             verdict = ("met" if met else "not met") if applies else "n/a"
             parts.append(f"{v} {rms * 1e3:.3f} mm x{ratio:.2f} {verdict}")
         print("; ".join(parts) + ("" if applies else "  (target does not apply)"))
+
+
+def _short(actuator: str) -> str:
+    """A row label's short name of a built-in coil system (``eight_coil_large`` -> 8cL)."""
+    return (actuator.replace("eight_coil", "8c").replace("_large", "L")
+            .replace("_dipoles", "d"))
 
 
 @contextlib.contextmanager
