@@ -87,9 +87,9 @@ LARGE_COIL_RESISTANCE_OHM = 1.8
 # 13 A/mm^2) lets the least-power currents of 20 mT in any direction at the centre (42.8 A
 # at most) within the box, which eight_coil's 20 A does not (21.4 A)
 LARGE_MAX_CURRENT_A = 45.0
-# [W] all coils together, twice eight_coil's as P = J^2 rho V with the current density
-# halved and the copper volume 8x (a 45 A coil dissipates 3.6 kW; 20 mT at the centre
-# takes 6.1-9.1 kW with the least-power currents, by direction)
+# [W] all coils together, twice eight_coil's: the same centre field takes twice the
+# ampere-turns, and P = (N I)^2 rho l / (N A) with l 2x and A 4x then doubles (a 45 A coil
+# dissipates 3.6 kW; 20 mT at the centre takes 6.1-9.1 kW with the least-power currents)
 LARGE_MAX_POWER_W = 12000.0
 
 MAGNET_DIAMETER_M = 0.04
