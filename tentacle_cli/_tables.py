@@ -305,10 +305,12 @@ def scenarios_table(scenarios: Sequence[ScenarioSummary]) -> str:
 
 def actuators_table(actuators: Sequence[ActuatorSummary]) -> str:
     """Name, kind, size (coils or magnets) and description of each built-in actuator."""
-    lines = [f"{'name':<22}{'kind':<19}{'parts':>6}  description"]
+    # the name column holds the longest name (eight_coil_large_dipoles is 24 characters)
+    w = max([22] + [len(a.name) + 2 for a in actuators])
+    lines = [f"{'name':<{w}}{'kind':<19}{'parts':>6}  description"]
     for a in actuators:
         source = a.source
         parts = (len(source.coils) if source.kind == "coils"
                  else len(source.magnets) if source.kind == "permanent_magnets" else 0)
-        lines.append(f"{a.name:<22}{source.kind:<19}{parts:>6}  {a.description}")
+        lines.append(f"{a.name:<{w}}{source.kind:<19}{parts:>6}  {a.description}")
     return "\n".join(lines)

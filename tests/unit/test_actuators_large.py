@@ -170,3 +170,16 @@ def test_the_dipole_calibration_puts_n_pi_a2_per_ampere_at_each_coil_centre():
         position, moment = coil.dipoles[0]
         np.testing.assert_allclose(position, CENTRE + DISTANCE * u, atol=1e-15)
         np.testing.assert_allclose(moment, -TURNS * math.pi * RADIUS**2 * u, atol=1e-12)
+
+
+def test_the_cli_table_keeps_the_longest_name_apart_from_its_kind():
+    """`tentacle actuators` prints one row per built-in; eight_coil_large_dipoles (24
+    characters) once ran into its kind column."""
+    from service import convert
+    from tentacle_cli._tables import actuators_table
+
+    listed = convert.builtin_actuators()
+    rows = actuators_table(listed).splitlines()[1:]
+    for a, row in zip(listed, rows, strict=True):
+        name, kind, parts = row.split()[:3]
+        assert (name, kind, int(parts)) == (a.name, a.source.kind, 8 if "coil" in a.name else 2)
