@@ -212,6 +212,15 @@ def _summary(rows: list[dict[str, Any]], with_peer: bool) -> None:
                    f" of {len(rs)}")
             line += f" {pt:12.3f} / {pc:11.3f} | {ratio:18.2f} | {worse:18d} | {adm}"
         print(line)
+    if with_peer:
+        # the judge's RMS, ours minus the peer's [mm]: how many designs moved, and how far
+        d = [(r["our_judge"][0] - r["peer_judge"][0]) * 1e3 for r in rows]
+        print(f"\niterations ours / peer (all {len(rows)} cases): "
+              f"{sum(r['ours']['iterations'] for r in rows)} / "
+              f"{sum(r['peer']['iterations'] for r in rows)}; designs more than 0.01 mm "
+              f"worse / closer: {sum(x > 0.01 for x in d)} / {sum(x < -0.01 for x in d)}; "
+              f"largest change worse / closer: {max(0.0, *d):.3f} / "
+              f"{max(0.0, *(-x for x in d)):.3f} mm")
 
 
 if __name__ == "__main__":

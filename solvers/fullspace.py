@@ -42,14 +42,26 @@ from dataclasses import replace
 import numpy as np
 
 from .chain import Equilibrium, minimize
-from .forward import ForwardOptions, StepState
+from .forward import ForwardOptions, StepState, planar_sensitivity
 from .model import FloatArray
 from .residuals import Context, Evaluation, ReachedShapeResidual, spatial_follow
 
 # [m] the tracked and the inserted centres agree to this: the same equilibrium (the
 # forward solver's Newton converges far below it; another branch is millimetres away)
 SAME_BRANCH_TOLERANCE = 1e-6
-TRACK_PIECES = (1, 2, 4, 8)  # a trial's step is followed in this many pieces, in turn
+# A planar trial's step is first followed in one piece along the iterate's tangent; where
+# that corrector lands further than corrector_tol from its prediction, by a continuation in
+# the design whose tangent is re-computed at every equilibrium it passes and whose piece
+# halves on a miss and doubles on a hit (an Euler-Newton continuation). The fixed 1-2-4-8
+# pieces along the iterate's own tangent it replaces could not follow 69 of 759 trials of
+# the 24 one-start designs of benchmarks/engine.py (stop 20), 47 of them a run's first:
+# every one a corrector landing just beyond corrector_tol of a stale tangent's prediction
+# (never a failed or indefinite Newton), and 66 of the 69 the tangent-updated continuation
+# follows to the trial design, 56 of which the ratio test then accepts (stop 21,
+# docs/solver.md "Untrackable trials")
+TRACK_PIECES = (1,)
+TRACK_MIN_PIECE = 1.0 / 64  # [fraction of the step] the continuation gives up below it
+TRACK_MAX_PIECES = 32  # corrector solves per step of one trial, hits and misses together
 # On the 3-D chain a trial the tangent cannot follow in one piece is inserted instead of
 # rejected, as the nested method does: rejected, and followed in up to 8 pieces, the 3-D
 # runs took up to twice the iterations and ended on worse designs (0.296 -> 0.463 mm on a
@@ -99,8 +111,8 @@ class FullSpaceResidual(ReachedShapeResidual):
 
     def _track(self, x: FloatArray, near: Evaluation) -> Evaluation | None:
         """Every step's equilibrium followed from ``near`` to x: the tangent predicts, Newton
-        corrects; a step the corrector cannot follow in one piece is followed in 2, 4, 8
-        (a continuation in the design, a few links per step: cheap). None where a step
+        corrects; a planar step the corrector cannot follow in one piece is followed by the
+        adaptive continuation ``_continue`` (a few links per step: cheap). None where a step
         cannot be followed (the trial is then rejected)."""
         opts = self.ctx.forward
         dx = x - near.x
@@ -129,6 +141,23 @@ class FullSpaceResidual(ReachedShapeResidual):
     ) -> Equilibrium | None:
         if self.ctx.dim == 3:
             return spatial_follow(self.ctx, st, dth, x0, x0 + dx, k, pieces)
+        eq = self._follow_pieces(st, dth, x0, dx, k, pieces, opts)
+        if eq is None and pieces == self.pieces[-1]:
+            eq = self._continue(st, dth, x0, dx, k, opts)[0]
+        return eq
+
+    def _follow_pieces(
+        self,
+        st: StepState,
+        dth: FloatArray,
+        x0: FloatArray,
+        dx: FloatArray,
+        k: int,
+        pieces: int,
+        opts: ForwardOptions,
+    ) -> Equilibrium | None:
+        """Step k's equilibrium followed in ``pieces`` equal pieces, every one predicted by
+        the tangent at x0 (dth) and corrected by Newton."""
         theta = st.equilibrium.theta
         eq = None
         for j in range(1, pieces + 1):
@@ -145,6 +174,55 @@ class FullSpaceResidual(ReachedShapeResidual):
                 return None
             theta = eq.theta
         return eq
+
+    def _continue(
+        self,
+        st: StepState,
+        dth: FloatArray,
+        x0: FloatArray,
+        dx: FloatArray,
+        k: int,
+        opts: ForwardOptions,
+    ) -> tuple[Equilibrium | None, float]:
+        """Step k's equilibrium followed from x0 to x0 + dx by an adaptive Euler-Newton
+        continuation: each piece predicted by the tangent at the last equilibrium reached
+        (implicit function theorem), corrected by Newton, kept only where the corrector
+        converges to a stable equilibrium within corrector_tol [rad] of the prediction (the
+        insertion's own rule for staying on a branch); a miss halves the piece, a hit doubles
+        the next. Returns (the equilibrium at x0 + dx or None, the fraction of the step
+        followed). The criterion is per piece, so the equilibria passed form a continuous
+        branch from the iterate's: a fold (the branch ends) or a jump to another branch is a
+        miss at every piece length, down to TRACK_MIN_PIECE."""
+        chain = st.chain
+        theta, tangent, eq = st.equilibrium.theta, dth, None
+        done, piece, solves = 0.0, 0.5, 0
+        while solves < TRACK_MAX_PIECES:
+            piece = min(piece, 1.0 - done)
+            mu, B = self.ctx.unpack(x0 + (done + piece) * dx)
+            pred = theta + tangent @ (piece * dx)
+            if not np.all(np.isfinite(pred)):
+                break
+            trial = minimize(chain, pred, mu, B[k], opts.newton)
+            solves += 1
+            if (
+                trial.converged
+                and trial.positive_definite
+                and float(np.max(np.abs(trial.theta - pred))) <= opts.corrector_tol
+            ):
+                done, theta, eq = done + piece, trial.theta, trial
+                if done >= 1.0 - 1e-12:
+                    return eq, 1.0
+                dG_db, dG_dB, _, _ = chain.load_jacobians(theta, mu, B[k])
+                s = planar_sensitivity(chain, trial, dG_db, dG_dB)
+                if s is None:
+                    break
+                tangent = self.ctx.scaled_columns(k, s[0], s[1])
+                piece *= 2.0
+            else:
+                piece *= 0.5
+                if piece < TRACK_MIN_PIECE:
+                    break
+        return None, done
 
     def verify(self, ev: Evaluation) -> tuple[Evaluation, bool]:
         """The exact insertion of ev's design, and whether it reaches ev's equilibria."""

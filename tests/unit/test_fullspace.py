@@ -61,7 +61,7 @@ def test_a_step_too_long_for_the_tangent_is_followed_in_pieces() -> None:
     x = _design_point(3)
     ev = res.linearize(res.evaluate(x))
     step = np.random.default_rng(5).normal(size=12) * 0.15
-    one_piece = [res._follow(ev.states[k], ev.sensitivities[k], x, step, k, 1, ctx.forward)
+    one_piece = [res._follow_pieces(ev.states[k], ev.sensitivities[k], x, step, k, 1, ctx.forward)
                  for k in range(3)]
     tracked = res.evaluate(x + step, near=ev)
     assert all(eq is None for eq in one_piece), "the test needs steps one piece cannot follow"
