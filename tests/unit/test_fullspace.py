@@ -208,3 +208,101 @@ def test_the_full_space_phase_polishes_every_start_and_the_nested_two(seed: int)
     assert key(auto)[0] <= key(two)[0]
     if key(auto)[0] == key(two)[0]:
         assert key(auto)[1] <= key(two)[1] + 1e-12
+
+
+def _rotated_field_step(ctx: Context, x: np.ndarray, k: int, angle: float) -> np.ndarray:
+    """The design step that turns step k's field by ``angle`` [rad] and makes it 2.5 times
+    as strong (scaled units): a long step along which the equilibrium turns far."""
+    n = ctx.n
+    c, s = np.cos(angle), np.sin(angle)
+    x1 = x.copy()
+    sl = slice(2 * n + 2 * k, 2 * n + 2 * k + 2)
+    x1[sl] = 2.5 * np.array([[c, -s], [s, c]]) @ x[sl]
+    return x1 - x
+
+
+def _natural_continuation(ctx: Context, st, x: np.ndarray, dx: np.ndarray, k: int,
+                          pieces: int = 4000) -> tuple[np.ndarray, float, float]:
+    """An independent follower: step k's equilibrium from x to x + dx in many tiny pieces,
+    each a descent from the last equilibrium (no tangent). Returns the end equilibrium's
+    angles, the largest move of one piece [rad] and the fraction of the step it is at."""
+    from solvers.chain import minimize
+
+    theta, jump, where = st.equilibrium.theta, 0.0, 0.0
+    for j in range(1, pieces + 1):
+        mu, B = ctx.unpack(x + (j / pieces) * dx)
+        eq = minimize(st.chain, theta, mu, B[k], ctx.forward.newton)
+        move = float(np.max(np.abs(eq.theta - theta)))
+        if move > jump:
+            jump, where = move, j / pieces
+        theta = eq.theta
+    return theta, jump, where
+
+
+def test_an_untrackable_step_is_followed_by_the_tangent_updated_continuation() -> None:
+    """A step whose stale-tangent pieces (the iterate's tangent, 8 pieces) lose the
+    equilibrium: the Euler-Newton continuation reaches the equilibrium an independent
+    fine descent continuation reaches, to 1e-9 rad, stable, with zero joint torques."""
+    from solvers.chain import torque_scale
+
+    ctx = _ctx(2)
+    res = FullSpaceResidual(ctx)
+    x = _design_point(4)
+    ev = res.linearize(res.evaluate(x))
+    k = ctx.n - 1
+    st, dth = ev.states[k], ev.sensitivities[k]
+    dx = _rotated_field_step(ctx, x, k, 1.2)
+    assert res._follow_pieces(st, dth, x, dx, k, 8, ctx.forward) is None, \
+        "the test needs a step the stale tangent cannot follow"
+    eq, done = res._continue(st, dth, x, dx, k, ctx.forward)
+    assert eq is not None and done == 1.0
+    truth, jump, _ = _natural_continuation(ctx, st, x, dx, k)
+    assert jump < 0.01  # the branch is continuous along the step
+    assert float(np.max(np.abs(truth - st.equilibrium.theta))) > 0.5  # and it turns far
+    np.testing.assert_allclose(eq.theta, truth, atol=1e-9, rtol=0)
+    mu, B = ctx.unpack(x + dx)
+    alpha, beta = st.chain.loads(mu, B[k])
+    _, g, H = st.chain.evaluate(eq.theta, alpha, beta, None)
+    torques = np.cumsum(g[::-1])
+    assert float(np.max(np.abs(torques))) <= 1e-9 * torque_scale(st.chain, mu, B[k])
+    margin, _ = st.chain.stability(H)
+    assert margin > 0
+    # and the whole trial is tracked (the merit is finite) with this step's equilibrium
+    tracked = res.evaluate(x + dx, near=ev)
+    assert np.all(np.isfinite(tracked.r))
+    np.testing.assert_allclose(tracked.states[k].equilibrium.theta, truth, atol=1e-9, rtol=0)
+
+
+def test_the_continuation_stops_at_a_fold_and_never_takes_another_branch(monkeypatch) -> None:
+    """Unbudgeted (so that only the branch decides): where the branch folds (a fine descent
+    continuation snaps by radians at one point of the step) the continuation stops short of
+    that point and the trial is rejected; where a direct descent from the iterate's
+    equilibrium lands on another branch, the continuation still reaches the connected one."""
+    import solvers.fullspace as fs
+
+    monkeypatch.setattr(fs, "TRACK_MAX_PIECES", 100_000)
+    monkeypatch.setattr(fs, "TRACK_MIN_PIECE", 1e-4)
+    from solvers.chain import minimize
+
+    ctx = _ctx(2)
+    res = FullSpaceResidual(ctx)
+    x = _design_point(4)
+    ev = res.linearize(res.evaluate(x))
+    k = ctx.n - 1
+    st, dth = ev.states[k], ev.sensitivities[k]
+    dx = _rotated_field_step(ctx, x, k, 2.6)
+    _, jump, fold = _natural_continuation(ctx, st, x, dx, k)
+    assert jump > 1.0, "the test needs a step across a fold"
+    eq, done = res._continue(st, dth, x, dx, k, ctx.forward)
+    assert eq is None
+    assert fold - 0.01 <= done <= fold
+    assert not np.all(np.isfinite(res.evaluate(x + dx, near=ev).r))
+    dx = _rotated_field_step(ctx, x, k, 2.4)
+    truth, jump, _ = _natural_continuation(ctx, st, x, dx, k)
+    assert jump < 0.01
+    mu, B = ctx.unpack(x + dx)
+    direct = minimize(st.chain, st.equilibrium.theta, mu, B[k], ctx.forward.newton)
+    assert direct.converged and float(np.max(np.abs(direct.theta - truth))) > 1.0
+    eq, done = res._continue(st, dth, x, dx, k, ctx.forward)
+    assert eq is not None and done == 1.0
+    np.testing.assert_allclose(eq.theta, truth, atol=1e-9, rtol=0)
