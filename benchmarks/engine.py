@@ -15,7 +15,10 @@ and ``--passages`` passage and lumen cases of n = 6 (benchmarks/passages.py's ge
 ``--starts k`` makes every case a k-start design without the tip-driven comparison (as
 ``benchmarks/designs.py``'s one-start POSTs: ``solver.starts = k``, ``compare_baseline:
 false``); ``--exact-curvature MODE`` runs this checkout's planar full-space phase with the
-exact-curvature model (solvers/curvature.py; off by default). Times are the design call
+exact-curvature model (solvers/curvature.py; off by default), ``--track-continuation``
+with its untrackable trials followed by the Euler-Newton continuation (fullspace.py's
+TRACK_CONTINUATION; off by default); the summary adds the iterations of all cases and
+how many designs moved by more than 0.01 mm. Times are the design call
 only (the subproblems of each size are compiled by a warm-up design first), wall clock and
 CPU time of the process; the machine is shared (the wall
 clock of a loaded machine is several times the CPU time, and time limits act on the wall
@@ -123,6 +126,11 @@ def main() -> None:
                     help="this checkout's planar full-space phase with the exact curvature "
                          "model (solvers/curvature.py, off by default): each step's exact "
                          "Hessian clipped to PSD, or Gauss-Newton plus the PSD part of the rest")
+    ap.add_argument("--track-continuation", action="store_true",
+                    help="this checkout's planar full-space trials that one tangent step cannot "
+                         "follow followed by the Euler-Newton continuation (fullspace."
+                         "TRACK_CONTINUATION, off by default) instead of the iterate's tangent "
+                         "in 2, 4, 8 pieces")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -134,6 +142,10 @@ def main() -> None:
 
         solvers.fullspace.EXACT_CURVATURE = True
         solvers.curvature.MODE = args.exact_curvature
+    if args.track_continuation:
+        import solvers.fullspace
+
+        solvers.fullspace.TRACK_CONTINUATION = True
     todo = cases(args.sizes, args.per, args.passages)
     if args.time_limit is not None:
         for c in todo:

@@ -49,17 +49,21 @@ from .residuals import Context, Evaluation, ReachedShapeResidual, spatial_follow
 # [m] the tracked and the inserted centres agree to this: the same equilibrium (the
 # forward solver's Newton converges far below it; another branch is millimetres away)
 SAME_BRANCH_TOLERANCE = 1e-6
-# A planar trial's step is first followed in one piece along the iterate's tangent; where
-# that corrector lands further than corrector_tol from its prediction, by a continuation in
-# the design whose tangent is re-computed at every equilibrium it passes and whose piece
-# halves on a miss and doubles on a hit (an Euler-Newton continuation). The fixed 1-2-4-8
-# pieces along the iterate's own tangent it replaces could not follow 69 of 759 trials of
-# the 24 one-start designs of benchmarks/engine.py (stop 20), 47 of them a run's first:
-# every one a corrector landing just beyond corrector_tol of a stale tangent's prediction
-# (never a failed or indefinite Newton), and 66 of the 69 the tangent-updated continuation
-# follows to the trial design, 56 of which the ratio test then accepts (stop 21,
-# docs/solver.md "Untrackable trials")
-TRACK_PIECES = (1,)
+# A planar trial's step is followed in 1, 2, 4 and 8 pieces along the iterate's tangent;
+# with TRACK_CONTINUATION, in one piece and then by a continuation in the design whose
+# tangent is re-computed at every equilibrium it passes and whose piece halves on a miss and
+# doubles on a hit (an Euler-Newton continuation, ``_continue``). Of 759 reached-phase trials
+# of the 24 one-start designs of benchmarks/engine.py, 69 could not be followed in 8 pieces
+# (47 of them a run's first): every one a corrector landing just beyond corrector_tol of the
+# stale tangent's prediction (never a failed or indefinite Newton); the continuation follows
+# 66 of them to the trial design, and 56 of those the ratio test accepts. Measured (stop 21,
+# docs/solver.md "Untrackable trials"): 0.90x the iterations of one-start designs, CPU
+# 0.89-1.01x (within noise), 0.96x the iterations of default designs, but the one-start
+# designs moved both ways (on 48 paths 5 more than 0.01 mm worse, up to 0.24 mm, and 5
+# closer, up to 0.12 mm), so it is off
+TRACK_CONTINUATION = False
+TRACK_PIECES = (1,)  # with the continuation
+STALE_TRACK_PIECES = (1, 2, 4, 8)  # without it
 TRACK_MIN_PIECE = 1.0 / 64  # [fraction of the step] the continuation gives up below it
 TRACK_MAX_PIECES = 32  # corrector solves per step of one trial, hits and misses together
 # On the 3-D chain a trial the tangent cannot follow in one piece is inserted instead of
@@ -85,7 +89,9 @@ class FullSpaceResidual(ReachedShapeResidual):
         self.rejected = 0  # trial points that could not be tracked
         # such a trial is inserted instead of rejected (INSERT_UNTRACKED_3D on the 3-D chain)
         self.insert_untracked = ctx.dim == 3 and INSERT_UNTRACKED_3D
-        self.pieces = SPATIAL_TRACK_PIECES if ctx.dim == 3 else TRACK_PIECES
+        self.continuation = ctx.dim == 2 and TRACK_CONTINUATION
+        self.pieces = (SPATIAL_TRACK_PIECES if ctx.dim == 3
+                       else TRACK_PIECES if self.continuation else STALE_TRACK_PIECES)
         self.curvature = ctx.dim == 2 and EXACT_CURVATURE
         self._verified: tuple[bytes, Evaluation, bool] | None = None
 
@@ -142,7 +148,7 @@ class FullSpaceResidual(ReachedShapeResidual):
         if self.ctx.dim == 3:
             return spatial_follow(self.ctx, st, dth, x0, x0 + dx, k, pieces)
         eq = self._follow_pieces(st, dth, x0, dx, k, pieces, opts)
-        if eq is None and pieces == self.pieces[-1]:
+        if eq is None and self.continuation and pieces == self.pieces[-1]:
             eq = self._continue(st, dth, x0, dx, k, opts)[0]
         return eq
 

@@ -70,7 +70,13 @@ def test_a_step_too_long_for_the_tangent_is_followed_in_pieces() -> None:
     np.testing.assert_allclose(tracked.r, full.r, atol=1e-9)
 
 
-def test_a_trial_that_cannot_be_followed_is_rejected_not_inserted() -> None:
+@pytest.mark.parametrize("continuation", [False, True])
+def test_a_trial_that_cannot_be_followed_is_rejected_not_inserted(
+    monkeypatch, continuation: bool
+) -> None:
+    import solvers.fullspace as fs
+
+    monkeypatch.setattr(fs, "TRACK_CONTINUATION", continuation)
     ctx = _ctx(1)
     res = FullSpaceResidual(ctx)
     x = _design_point(4)
@@ -239,12 +245,16 @@ def _natural_continuation(ctx: Context, st, x: np.ndarray, dx: np.ndarray, k: in
     return theta, jump, where
 
 
-def test_an_untrackable_step_is_followed_by_the_tangent_updated_continuation() -> None:
+def test_an_untrackable_step_is_followed_by_the_tangent_updated_continuation(
+    monkeypatch,
+) -> None:
     """A step whose stale-tangent pieces (the iterate's tangent, 8 pieces) lose the
     equilibrium: the Euler-Newton continuation reaches the equilibrium an independent
     fine descent continuation reaches, to 1e-9 rad, stable, with zero joint torques."""
+    import solvers.fullspace as fs
     from solvers.chain import torque_scale
 
+    monkeypatch.setattr(fs, "TRACK_CONTINUATION", True)
     ctx = _ctx(2)
     res = FullSpaceResidual(ctx)
     x = _design_point(4)
@@ -280,6 +290,7 @@ def test_the_continuation_stops_at_a_fold_and_never_takes_another_branch(monkeyp
     equilibrium lands on another branch, the continuation still reaches the connected one."""
     import solvers.fullspace as fs
 
+    monkeypatch.setattr(fs, "TRACK_CONTINUATION", True)
     monkeypatch.setattr(fs, "TRACK_MAX_PIECES", 100_000)
     monkeypatch.setattr(fs, "TRACK_MIN_PIECE", 1e-4)
     from solvers.chain import minimize
@@ -296,7 +307,7 @@ def test_the_continuation_stops_at_a_fold_and_never_takes_another_branch(monkeyp
     eq, done = res._continue(st, dth, x, dx, k, ctx.forward)
     assert eq is None
     assert fold - 0.01 <= done <= fold
-    assert not np.all(np.isfinite(res.evaluate(x + dx, near=ev).r))
+    assert not np.all(np.isfinite(res.evaluate(x + dx, near=ev).r))  # the trial is rejected
     dx = _rotated_field_step(ctx, x, k, 2.4)
     truth, jump, _ = _natural_continuation(ctx, st, x, dx, k)
     assert jump < 0.01
