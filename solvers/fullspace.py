@@ -52,13 +52,13 @@ SAME_BRANCH_TOLERANCE = 1e-6
 # A planar trial's step is followed in 1, 2, 4 and 8 pieces along the iterate's tangent;
 # with TRACK_CONTINUATION, in one piece and then by a continuation in the design whose
 # tangent is re-computed at every equilibrium it passes and whose piece halves on a miss and
-# doubles on a hit (an Euler-Newton continuation, ``_continue``). Of 759 reached-phase trials
-# of the 24 one-start designs of benchmarks/engine.py, 69 could not be followed in 8 pieces
+# doubles on a hit (an Euler-Newton continuation, ``_continue``). Of the 669 trials tracked
+# in the 24 one-start designs of benchmarks/engine.py, 69 could not be followed in 8 pieces
 # (47 of them a run's first): every one a corrector landing just beyond corrector_tol of the
 # stale tangent's prediction (never a failed or indefinite Newton); the continuation follows
 # 66 of them to the trial design, and 56 of those the ratio test accepts. Measured (stop 21,
 # docs/solver.md "Untrackable trials"): 0.90x the iterations of one-start designs, CPU
-# 0.89-1.01x (within noise), 0.96x the iterations of default designs, but the one-start
+# 0.87-1.02x (within noise), 0.96x the iterations of default designs, but the one-start
 # designs moved both ways (on 48 paths 5 more than 0.01 mm worse, up to 0.24 mm, and 5
 # closer, up to 0.12 mm), so it is off
 TRACK_CONTINUATION = False
@@ -117,9 +117,10 @@ class FullSpaceResidual(ReachedShapeResidual):
 
     def _track(self, x: FloatArray, near: Evaluation) -> Evaluation | None:
         """Every step's equilibrium followed from ``near`` to x: the tangent predicts, Newton
-        corrects; a planar step the corrector cannot follow in one piece is followed by the
-        adaptive continuation ``_continue`` (a few links per step: cheap). None where a step
-        cannot be followed (the trial is then rejected)."""
+        corrects; a planar step the corrector cannot follow in one piece is followed in 2, 4,
+        8 pieces of that tangent, or with TRACK_CONTINUATION by the adaptive continuation
+        ``_continue`` (a few links per step: cheap). None where a step cannot be followed
+        (the trial is then rejected)."""
         opts = self.ctx.forward
         dx = x - near.x
         followed = []
