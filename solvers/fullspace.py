@@ -42,14 +42,30 @@ from dataclasses import replace
 import numpy as np
 
 from .chain import Equilibrium, minimize
-from .forward import ForwardOptions, StepState
+from .forward import ForwardOptions, StepState, planar_sensitivity
 from .model import FloatArray
 from .residuals import Context, Evaluation, ReachedShapeResidual, spatial_follow
 
 # [m] the tracked and the inserted centres agree to this: the same equilibrium (the
 # forward solver's Newton converges far below it; another branch is millimetres away)
 SAME_BRANCH_TOLERANCE = 1e-6
-TRACK_PIECES = (1, 2, 4, 8)  # a trial's step is followed in this many pieces, in turn
+# A planar trial's step is followed in 1, 2, 4 and 8 pieces along the iterate's tangent;
+# with TRACK_CONTINUATION, in one piece and then by a continuation in the design whose
+# tangent is re-computed at every equilibrium it passes and whose piece halves on a miss and
+# doubles on a hit (an Euler-Newton continuation, ``_continue``). Of the 669 trials tracked
+# in the 24 one-start designs of benchmarks/engine.py, 69 could not be followed in 8 pieces
+# (47 of them a run's first): every one a corrector landing just beyond corrector_tol of the
+# stale tangent's prediction (never a failed or indefinite Newton); the continuation follows
+# 66 of them to the trial design, and 56 of those the ratio test accepts. Measured (stop 21,
+# docs/solver.md "Untrackable trials"): 0.90x the iterations of one-start designs, CPU
+# 0.87-1.02x (within noise), 0.96x the iterations of default designs, but the one-start
+# designs moved both ways (on 48 paths 5 more than 0.01 mm worse, up to 0.24 mm, and 5
+# closer, up to 0.12 mm), so it is off
+TRACK_CONTINUATION = False
+TRACK_PIECES = (1,)  # with the continuation
+STALE_TRACK_PIECES = (1, 2, 4, 8)  # without it
+TRACK_MIN_PIECE = 1.0 / 64  # [fraction of the step] the continuation gives up below it
+TRACK_MAX_PIECES = 32  # corrector solves per step of one trial, hits and misses together
 # On the 3-D chain a trial the tangent cannot follow in one piece is inserted instead of
 # rejected, as the nested method does: rejected, and followed in up to 8 pieces, the 3-D
 # runs took up to twice the iterations and ended on worse designs (0.296 -> 0.463 mm on a
@@ -73,7 +89,9 @@ class FullSpaceResidual(ReachedShapeResidual):
         self.rejected = 0  # trial points that could not be tracked
         # such a trial is inserted instead of rejected (INSERT_UNTRACKED_3D on the 3-D chain)
         self.insert_untracked = ctx.dim == 3 and INSERT_UNTRACKED_3D
-        self.pieces = SPATIAL_TRACK_PIECES if ctx.dim == 3 else TRACK_PIECES
+        self.continuation = ctx.dim == 2 and TRACK_CONTINUATION
+        self.pieces = (SPATIAL_TRACK_PIECES if ctx.dim == 3
+                       else TRACK_PIECES if self.continuation else STALE_TRACK_PIECES)
         self.curvature = ctx.dim == 2 and EXACT_CURVATURE
         self._verified: tuple[bytes, Evaluation, bool] | None = None
 
@@ -99,9 +117,10 @@ class FullSpaceResidual(ReachedShapeResidual):
 
     def _track(self, x: FloatArray, near: Evaluation) -> Evaluation | None:
         """Every step's equilibrium followed from ``near`` to x: the tangent predicts, Newton
-        corrects; a step the corrector cannot follow in one piece is followed in 2, 4, 8
-        (a continuation in the design, a few links per step: cheap). None where a step
-        cannot be followed (the trial is then rejected)."""
+        corrects; a planar step the corrector cannot follow in one piece is followed in 2, 4,
+        8 pieces of that tangent, or with TRACK_CONTINUATION by the adaptive continuation
+        ``_continue`` (a few links per step: cheap). None where a step cannot be followed
+        (the trial is then rejected)."""
         opts = self.ctx.forward
         dx = x - near.x
         followed = []
@@ -129,6 +148,23 @@ class FullSpaceResidual(ReachedShapeResidual):
     ) -> Equilibrium | None:
         if self.ctx.dim == 3:
             return spatial_follow(self.ctx, st, dth, x0, x0 + dx, k, pieces)
+        eq = self._follow_pieces(st, dth, x0, dx, k, pieces, opts)
+        if eq is None and self.continuation and pieces == self.pieces[-1]:
+            eq = self._continue(st, dth, x0, dx, k, opts)[0]
+        return eq
+
+    def _follow_pieces(
+        self,
+        st: StepState,
+        dth: FloatArray,
+        x0: FloatArray,
+        dx: FloatArray,
+        k: int,
+        pieces: int,
+        opts: ForwardOptions,
+    ) -> Equilibrium | None:
+        """Step k's equilibrium followed in ``pieces`` equal pieces, every one predicted by
+        the tangent at x0 (dth) and corrected by Newton."""
         theta = st.equilibrium.theta
         eq = None
         for j in range(1, pieces + 1):
@@ -145,6 +181,55 @@ class FullSpaceResidual(ReachedShapeResidual):
                 return None
             theta = eq.theta
         return eq
+
+    def _continue(
+        self,
+        st: StepState,
+        dth: FloatArray,
+        x0: FloatArray,
+        dx: FloatArray,
+        k: int,
+        opts: ForwardOptions,
+    ) -> tuple[Equilibrium | None, float]:
+        """Step k's equilibrium followed from x0 to x0 + dx by an adaptive Euler-Newton
+        continuation: each piece predicted by the tangent at the last equilibrium reached
+        (implicit function theorem), corrected by Newton, kept only where the corrector
+        converges to a stable equilibrium within corrector_tol [rad] of the prediction (the
+        insertion's own rule for staying on a branch); a miss halves the piece, a hit doubles
+        the next. Returns (the equilibrium at x0 + dx or None, the fraction of the step
+        followed). The criterion is per piece, so the equilibria passed form a continuous
+        branch from the iterate's: a fold (the branch ends) or a jump to another branch is a
+        miss at every piece length, down to TRACK_MIN_PIECE."""
+        chain = st.chain
+        theta, tangent, eq = st.equilibrium.theta, dth, None
+        done, piece, solves = 0.0, 0.5, 0
+        while solves < TRACK_MAX_PIECES:
+            piece = min(piece, 1.0 - done)
+            mu, B = self.ctx.unpack(x0 + (done + piece) * dx)
+            pred = theta + tangent @ (piece * dx)
+            if not np.all(np.isfinite(pred)):
+                break
+            trial = minimize(chain, pred, mu, B[k], opts.newton)
+            solves += 1
+            if (
+                trial.converged
+                and trial.positive_definite
+                and float(np.max(np.abs(trial.theta - pred))) <= opts.corrector_tol
+            ):
+                done, theta, eq = done + piece, trial.theta, trial
+                if done >= 1.0 - 1e-12:
+                    return eq, 1.0
+                dG_db, dG_dB, _, _ = chain.load_jacobians(theta, mu, B[k])
+                s = planar_sensitivity(chain, trial, dG_db, dG_dB)
+                if s is None:
+                    break
+                tangent = self.ctx.scaled_columns(k, s[0], s[1])
+                piece *= 2.0
+            else:
+                piece *= 0.5
+                if piece < TRACK_MIN_PIECE:
+                    break
+        return None, done
 
     def verify(self, ev: Evaluation) -> tuple[Evaluation, bool]:
         """The exact insertion of ev's design, and whether it reaches ev's equilibria."""
