@@ -28,9 +28,11 @@
 
 Candidates are ranked by admissibility first (the number of steps that are unstable, snap
 through, come closer to an obstacle than ``min_clearance`` or did not converge), then by
-the full-shape RMS error (2-D). The trust radius carries from one phase to the next,
-except that each candidate's reached-shape phase starts from the radius its own torque
-phase ended with (so what a start becomes does not depend on the starts before it).
+the full-shape RMS error (2-D). The trust radius carries from one phase to the next
+(a start's torque phase begins at the radius the previous start's torque phase ended
+with), except that each candidate's reached-shape phase starts from the radius its own
+torque phase ended with (so its polish does not depend on the polishes before it). Start
+0's torque phase begins at the initial radius, so start 0 is the same for every seed.
 
 Gauge: rotating every mu_s and B(k) by one angle changes nothing, so mu_1 (the tip
 segment) is fixed along its distal axis; the other 3n - 2 unknowns are free.

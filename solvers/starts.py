@@ -16,9 +16,14 @@ lottery, and the reached-shape phase polishes whatever basin it is given. On the
 of issue 17 (tests/data/s_curve.json, 2 starts), 40 random starts end anywhere from 0.60 to
 2.6 mm, and seeds 0-9 answered 0.61-1.20 mm. The relaxation sees every basin at once (its
 optimum bounds every design's residual from below), and its read-off is a property of the
-path alone: the same for every seed. So an answer either follows the path (every seed's
-answers then agree within FOLLOW_TOLERANCE) or, where the relaxation's candidate ranks to
-be polished, is at least as good as that candidate, whatever the seed. With more starts
+path alone: the same for every seed. Its torque phase, though, starts from the trust
+radius the seed's last torque phase ended with (the radius carries from phase to phase,
+solvers/design.py), so the candidate it becomes can differ a little between seeds; a fresh
+radius for it was measured (stop 21, one-start designs of `benchmarks/engine.py`: 3 more
+than 0.01 mm worse, none closer) and not kept. So an answer either follows the path
+(every seed's answers then agree within FOLLOW_TOLERANCE) or, where the relaxation's
+candidate ranks to be polished, is at least as good as this seed's polish of the
+relaxation's start. With more starts
 than ``reached_shape_starts`` the seed's own starts can rank ahead of it, and the answer
 still depends on the seed (the S-curve with 4 starts: 0.61-0.85 mm).
 Its reached-shape run is stopped, like any candidate's, when it is dominated
