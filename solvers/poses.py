@@ -1126,12 +1126,20 @@ def _run(tentacle, environment, desired, source, mu, cmds, limits, obstacles, mi
 
 # ============================================================================ the design
 # [m] 3-D: when no candidate is admissible, the two closest that snap through are tried with
-# every magnet moved this far along z (in order, until one is admissible). A path in z = 0 with
-# magnets in z = 0 is mirror-symmetric, and its equilibrium can lose stability out of the
-# plane (a pitchfork) although the planar insertion of the same poses does not: scenario D
-# in 3-D snaps through at step 4's push with the magnets in the plane, not with them 5 mm
-# above it (the smallest Hessian eigenvalue at step 3 1.65e-6 -> 1.88e-6 N m/rad).
-OFF_PLANE_SHIFTS_M = (0.005, 0.02)
+# every magnet moved this far along z (in order, until one is admissible; the refinement then
+# moves every coordinate, z too). A path in z = 0 with magnets in z = 0 is mirror-symmetric,
+# and its equilibrium can lose stability out of the plane (a pitchfork) although the planar
+# insertion of the same poses does not. Scenario D in 3-D (the lifted planar design): at step
+# 3's ramp the in-plane equilibrium's lowest Hessian eigenvalue falls from 6e-7 to 2.5e-10 N m/
+# rad along an out-of-plane mode on segment 2's magnetic link, whose moment points against
+# the field there (m . B -4.6e-6 J): the torque term m . B (-5.0e-7 of the mode's Rayleigh
+# quotient) beats the elastic and gravity +4.3e-7; the field's gradient (+7e-8) and
+# curvature (+2.5e-9) terms are small. Moved off the plane, the magnets break the symmetry
+# and the tentacle follows the out-of-plane branch smoothly (no snap-through) instead.
+# The smallest shift that is admissible refines best (the ramp fit of the uniform design,
+# refined, measured: +10 mm 0.201, +12 0.295, +15 0.405, +20 0.645, -10 0.216, -20 0.604 mm;
+# +5 and +7 mm not admissible unrefined), hence 10 mm between 5 and 20.
+OFF_PLANE_SHIFTS_M = (0.005, 0.01, 0.02)
 
 
 def _shifted_z(source: PermanentMagnets, cmds: FloatArray, dz: float) -> FloatArray:
