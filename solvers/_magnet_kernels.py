@@ -275,3 +275,79 @@ def stencil_derivatives(  # pragma: no cover
             for q in range(27):
                 H[m, n, q // 9, (q // 3) % 3, q % 3] = T[sym3[q]]
     return B, G, H
+
+
+# ------------------------------------------------------------------- the whole evaluation
+@njit(cache=True, error_model="numpy")
+def cylinders_field(  # pragma: no cover
+    P: FloatArray,
+    positions: FloatArray,
+    frames: FloatArray,
+    radius: FloatArray,
+    half: FloatArray,
+    remanence: FloatArray,
+    gradient_rel: float,
+    curvature_rel: float,
+    offsets: FloatArray,
+    curvature: bool,
+    sym3: np.ndarray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """`PermanentMagnets`' whole evaluation for M axially magnetised cylinders at the points
+    P (N, 3) [m], in one compiled call: the surface distances (M, N) [m] (`_distances`), then
+    (if every distance is > 0; otherwise only the distances, the caller raising) per magnet
+    B (M, N, 3), G (M, N, 3, 3) and H (M, N, 3, 3, 3) (`solvers._fields.magnet_field`: the
+    stencil with steps ``gradient_rel`` and ``curvature_rel`` times the distance, `magnets_b`
+    at its points, `stencil_derivatives`). positions (M, 3), frames (M, 3, 3) (columns: the
+    magnet's axes), radius, half (height) [m] and remanence [T] (M,).
+
+    Why: in a 3-D pose design the field is evaluated at every Newton iteration of every
+    equilibrium, and the NumPy glue around the compiled pieces (two dozen small array
+    operations) cost more than their arithmetic. The same numbers to the bit: the matrix
+    products are np.dot here, which numba hands to BLAS as NumPy's matmul does (same
+    library, same shapes, so the same fused multiply-adds), every other operation is the
+    NumPy one in its order, and the cylinder field is evaluated over all magnets' stencil
+    points in one `cylinder_local_b` call as `magnets_b` does (magpylib's vectorised cel
+    iterates the whole batch to one count). `tests/unit/test_magnet_kernels.py` compares it
+    with the NumPy path with array_equal."""
+    M = positions.shape[0]
+    N = P.shape[0]
+    dist = np.empty((M, N))
+    for m in range(M):
+        local = np.dot(P - positions[m], frames[m])
+        for n in range(N):
+            a = np.hypot(local[n, 0], local[n, 1]) - radius[m]
+            b = np.abs(local[n, 2]) - half[m]
+            dist[m, n] = np.hypot(max(a, 0.0), max(b, 0.0)) + min(max(a, b), 0.0)
+    empty3 = np.empty((0, N, 3))
+    for m in range(M):
+        for n in range(N):
+            if not dist[m, n] > 0.0:
+                return dist, empty3, np.empty((0, N, 3, 3)), np.empty((0, N, 3, 3, 3))
+    hg = gradient_rel * dist
+    hc = curvature_rel * dist
+    n_off = offsets.shape[0] if curvature else 4
+    obs = stencil_points(P, hg, hc, offsets[:n_off], 4)  # (M, S N, 3)
+    K = obs.shape[1]
+    loc = np.empty((M * K, 3))
+    r0 = np.empty(M * K)
+    hh = np.empty(M * K)
+    rem = np.empty(M * K)
+    for m in range(M):
+        local = np.dot(obs[m] - positions[m], frames[m])
+        for k in range(K):
+            for j in range(3):
+                loc[m * K + k, j] = local[k, j]
+            r0[m * K + k] = radius[m]
+            hh[m * K + k] = half[m]
+            rem[m * K + k] = remanence[m]
+    Bl = cylinder_local_b(loc, r0, hh, rem)
+    S = 1 + n_off
+    F = np.empty((M, S, N, 3))
+    for m in range(M):
+        world = np.dot(Bl[m * K:(m + 1) * K], frames[m].T)
+        for s in range(S):
+            for n in range(N):
+                for j in range(3):
+                    F[m, s, n, j] = world[s * N + n, j]
+    B, G, H = stencil_derivatives(F, hg, hc, curvature, sym3)
+    return dist, B, G, H

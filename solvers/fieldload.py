@@ -511,10 +511,13 @@ def spatial_equilibrium(
     source: Source,
     command: FloatArray,
     opts: NewtonOptions,
+    *,
+    compiled: bool = True,
 ) -> SpatialEquilibrium:
     """The energy minimum reached by descent from R0 with the field of ``source`` at
     ``command``: the 3-D chain's modified Newton (spatial.equilibrium's NumPy iteration) with
-    a dense Hessian in the link-local coordinates. Never raises for a hard case."""
+    a dense Hessian in the link-local coordinates. Never raises for a hard case.
+    ``compiled``: spatial.descend's compiled steps (the same numbers); False its NumPy ones."""
     load = SpatialFieldLoad(chain, mu, source, command)
     R = np.array(R0, dtype=np.float64)
     first = _spatial_total(chain, R, mu, load)  # sets the largest |B| at the links
@@ -528,6 +531,7 @@ def spatial_equilibrium(
         max_step=opts.max_step,
         step_tol=opts.step_tol,
         start=first,
+        compiled=compiled,
     )
 
 

@@ -606,6 +606,10 @@ class PermanentMagnets:
         self._shapes = [m.shape for m in self.magnets]
         self._dims = [np.asarray(m.dimensions_m, dtype=np.float64) for m in self.magnets]
         self._remanences = np.array([m.remanence_t for m in self.magnets], dtype=np.float64)
+        # all cylinders: the whole evaluation in one compiled call, to the bit the NumPy one
+        # (solvers._magnet_kernels.cylinders_field); (radius, half height) [m] per magnet
+        self._cylinders = None if any(s != "cylinder" for s in self._shapes) else (
+            np.array([d[0] / 2 for d in self._dims]), np.array([d[1] / 2 for d in self._dims]))
         self._recent: dict[tuple[bytes, bytes], tuple] = {}
         self._checked: dict[bytes, tuple[FloatArray, FloatArray]] = {}  # command: poses, frames
 
@@ -673,10 +677,22 @@ class PermanentMagnets:
         self, poses: FloatArray, points: FloatArray, curvature: bool
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         frames = self._frames(poses)
-        d = self._distances(poses, frames, points)
+        if self._cylinders is not None:
+            from ._magnet_kernels import cylinders_field
+
+            d, B, G, H = cylinders_field(
+                np.ascontiguousarray(points), np.ascontiguousarray(poses[:, :3]),
+                np.ascontiguousarray(frames), *self._cylinders, self._remanences,
+                _fields.GRADIENT_STEP_REL, _fields.CURVATURE_STEP_REL,
+                _fields._STENCIL_OFFSETS, curvature, _fields._SYM3,
+            )
+        else:
+            d = self._distances(poses, frames, points)
         if np.any(d <= 0):
             k, n = np.argwhere(d <= 0)[0]
             raise ProblemError(f"point {n} lies on or inside magnet {k}", ("points", int(n)))
+        if self._cylinders is not None:
+            return B, G, (H if curvature else None)
         return _fields.magnet_field(
             self._shapes, self._dims, self._remanences, poses[:, :3], frames, d, points,
             curvature=curvature,

@@ -802,6 +802,7 @@ def equilibrium(
         tol=tol,
         max_newton=max_newton,
         max_step=max_step,
+        compiled=False,
     )
 
 
@@ -815,6 +816,7 @@ def descend(
     max_step: float,
     step_tol: float | None = None,
     start: tuple[float, FloatArray, Any] | None = None,
+    compiled: bool = True,
 ) -> SpatialEquilibrium:
     """The modified Newton iteration of ``equilibrium`` in NumPy, from the orientations R,
     for any energy: ``evaluate(R)`` gives (U [J], g (N, 3) [N m], H) in the link-local
@@ -822,13 +824,31 @@ def descend(
     (the chain's BlockTridiagonal, or a dense one where a position-dependent field couples
     every link: solvers/fieldload.py). Converged when the joint torques are below ``tol``
     [N m] on a positive definite Hessian, or (with ``step_tol`` [rad]) when a positive
-    definite step is that short. ``start``: evaluate(R), when the caller has it already."""
+    definite step is that short. ``start``: evaluate(R), when the caller has it already.
+    ``compiled``: the retraction and the torque norm by solvers/_descend_kernels.py (the
+    same numbers to the bit, one call each instead of a dozen NumPy ones); False: NumPy's."""
+    if compiled:
+        from ._descend_kernels import retract as _retract
+        from ._descend_kernels import torque_max
+
+        def retract(R: FloatArray, p: FloatArray) -> FloatArray:
+            return _retract(R, np.ascontiguousarray(p, dtype=np.float64))
+
+        def torque_norm(R: FloatArray, g: FloatArray) -> float:
+            return float(torque_max(R, np.ascontiguousarray(g, dtype=np.float64)))
+    else:
+        retract = chain.retract
+
+        def torque_norm(R: FloatArray, g: FloatArray) -> float:
+            return float(np.abs(chain.joint_torques(R, g)).max())
+
+    R = np.ascontiguousarray(R, dtype=np.float64)
     scale = float(np.mean(chain.stiffness))
     U, g, H = evaluate(R) if start is None else start
     converged = pd = saddle = False
     it = 0
     for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
-        gn = float(np.abs(chain.joint_torques(R, g)).max())
+        gn = torque_norm(R, g)
         if not (math.isfinite(gn) and math.isfinite(U)):
             break
         p = H.solve(-g)
@@ -855,16 +875,16 @@ def descend(
         if pd and pn < 1e-4:
             # in Newton's quadratic region energy differences drown in round-off: take the
             # full step when it lowers the torques
-            R_try = chain.retract(R, p)
+            R_try = retract(R, p)
             U_try, g_try, H_try = evaluate(R_try)
-            if float(np.abs(chain.joint_torques(R_try, g_try)).max()) < gn:
+            if torque_norm(R_try, g_try) < gn:
                 R, U, g, H = R_try, U_try, g_try, H_try
                 continue
         slope = float(np.sum(g * p))
         t = 1.0
         accepted = False
         for _ls in range(40):
-            R_try = chain.retract(R, t * p)
+            R_try = retract(R, t * p)
             U_try, g_try, H_try = evaluate(R_try)
             if U_try <= U + 1e-4 * t * min(slope, 0.0) or (
                 gn <= 1e3 * tol and U_try <= U + 1e-13 * (abs(U) + scale)
@@ -879,7 +899,7 @@ def descend(
             pd = H.solve(-g) is not None
             converged = pd
             break
-    gn = float(np.abs(chain.joint_torques(R, g)).max())
+    gn = torque_norm(R, g)
     if not converged:
         pd = H.solve(-g) is not None
         converged = pd and gn <= 1e3 * tol

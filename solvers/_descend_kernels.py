@@ -1,0 +1,110 @@
+"""Compiled steps of `solvers.spatial.descend` (numba, cached on disk), to the bit the NumPy
+ones.
+
+Why: in a 3-D design with magnets every equilibrium is found by `descend` (a dense Hessian:
+the field couples every link), and per Newton iteration its retraction ``R exp([p]x)``
+(re-built from the joint rotations) and its torque norm were a dozen small NumPy calls
+each, more than their arithmetic. Here they are one compiled call each.
+
+Why "to the bit": every elementwise operation is the NumPy one in its order (IEEE +, -, *,
+/, sqrt correctly rounded; numba emits no fused multiply-add without fastmath), sin, cos
+and arctan2 are the C library's in both, and every matrix product is ``np.dot``, which
+numba hands to BLAS as NumPy's matmul does (the same library and shapes, so the same fused
+multiply-adds inside it). `tests/unit/test_descend_kernels.py` checks array_equal against
+`SpatialChain.retract` and `SpatialChain.joint_torques`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._spatial_kernels import quaternions
+
+__all__ = ["retract", "torque_max"]
+
+
+@njit(cache=True)
+def _exp_stack(phi):  # pragma: no cover - compiled
+    """spatial.so3_exp (N, 3, 3) of phi (N, 3): Rodrigues, series below 1e-4 rad."""
+    N = phi.shape[0]
+    out = np.empty((N, 3, 3))
+    P = np.zeros((3, 3))
+    for j in range(N):
+        x, y, z = phi[j, 0], phi[j, 1], phi[j, 2]
+        th2 = x * x + y * y + z * z
+        th = np.sqrt(th2)
+        if th < 1e-4:
+            a = 1.0 - th2 / 6.0
+            b = 0.5 - th2 / 24.0
+        else:
+            a = np.sin(th) / th
+            b = (1.0 - np.cos(th)) / (th * th)
+        P[0, 1], P[0, 2] = -z, y
+        P[1, 0], P[1, 2] = z, -x
+        P[2, 0], P[2, 1] = -y, x
+        PP = np.dot(P, P)
+        for r in range(3):
+            for c in range(3):
+                eye = 1.0 if r == c else 0.0
+                out[j, r, c] = (eye + a * P[r, c]) + b * PP[r, c]
+    return out
+
+
+@njit(cache=True)
+def _log_stack(Q):  # pragma: no cover - compiled
+    """spatial.so3_log (N, 3) of Q (N, 3, 3), through the compiled quaternions."""
+    N = Q.shape[0]
+    q = np.empty((N, 4))
+    quaternions(Q, q)
+    out = np.empty((N, 3))
+    for j in range(N):
+        v0, v1, v2 = q[j, 1], q[j, 2], q[j, 3]
+        s = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        th = 2.0 * np.arctan2(s, q[j, 0])
+        scale = 2.0 / max(q[j, 0], 1e-300) if s < 1e-12 else th / s
+        out[j, 0] = scale * v0
+        out[j, 1] = scale * v1
+        out[j, 2] = scale * v2
+    return out
+
+
+@njit(cache=True)
+def retract(R, p):  # pragma: no cover - compiled
+    """SpatialChain.retract: R_j exp([p_j]x) (N, 3, 3), re-built from its joint rotations
+    (R_j = R_{j-1} exp([phi_j]x)) so that it stays in SO(3)."""
+    N = R.shape[0]
+    E = _exp_stack(p)
+    Rn = np.empty((N, 3, 3))
+    for j in range(N):
+        Rn[j] = np.dot(R[j], E[j])
+    Q = np.empty((N, 3, 3))
+    if N:
+        Q[0] = Rn[0]
+    for j in range(1, N):
+        Q[j] = np.dot(Rn[j - 1].T, Rn[j])
+    Ej = _exp_stack(_log_stack(Q))
+    out = np.empty((N, 3, 3))
+    acc = np.eye(3)
+    for j in range(N):
+        acc = np.dot(acc, Ej[j])
+        out[j] = acc
+    return out
+
+
+@njit(cache=True)
+def torque_max(R, g):  # pragma: no cover - compiled
+    """max |tau| of SpatialChain.joint_torques(R, g): tau_i = g_i + Q_{i+1} tau_{i+1},
+    Q_{i+1} = R_i^T R_{i+1}."""
+    N = R.shape[0]
+    tau = g.copy()
+    for i in range(N - 2, -1, -1):
+        Q = np.dot(R[i].T, R[i + 1])
+        t = np.dot(Q, tau[i + 1].copy())
+        for a in range(3):
+            tau[i, a] += t[a]
+    best = 0.0
+    for i in range(N):
+        for a in range(3):
+            best = max(best, abs(tau[i, a]))
+    return best
