@@ -21,7 +21,7 @@ from numba import njit
 
 from ._spatial_kernels import quaternions
 
-__all__ = ["retract", "torque_max"]
+__all__ = ["add_block_tridiagonal", "retract", "torque_max"]
 
 
 @njit(cache=True)
@@ -108,3 +108,20 @@ def torque_max(R, g):  # pragma: no cover - compiled
         for a in range(3):
             best = max(best, abs(tau[i, a]))
     return best
+
+
+@njit(cache=True)
+def add_block_tridiagonal(H, diag, off):  # pragma: no cover - compiled
+    """H (3N, 3N) += the block-tridiagonal matrix (diag (N, 3, 3), off (N-1, 3, 3), off[j]
+    the block (j, j+1)), in place: each entry the sum BlockTridiagonal.full() + H gives."""
+    N = diag.shape[0]
+    for j in range(N):
+        for a in range(3):
+            for b in range(3):
+                H[3 * j + a, 3 * j + b] += diag[j, a, b]
+    for j in range(N - 1):
+        for a in range(3):
+            for b in range(3):
+                H[3 * j + a, 3 * j + 3 + b] += off[j, a, b]
+                H[3 * j + 3 + b, 3 * j + a] += off[j, a, b]
+    return H

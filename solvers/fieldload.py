@@ -37,6 +37,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _fieldload_kernels as _k
+from ._descend_kernels import add_block_tridiagonal
 from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
 from .chains import PlanarFamily, SpatialFamily
 from .errors import ProblemError
@@ -74,6 +75,7 @@ __all__ = [
 
 
 _DUMMY_H = np.zeros((1, 3, 3, 3))  # the kernels' H argument when no curvature is asked
+_POTRF, _POTRS = sla.get_lapack_funcs(("potrf", "potrs"), (np.zeros((1, 1)),))
 
 
 def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
@@ -216,14 +218,21 @@ class DenseHessian:
         return self.matrix
 
     def solve(self, rhs: FloatArray) -> FloatArray | None:
-        """H^-1 rhs (rhs (N, 3) or (3N, k)) by Cholesky, or None if not positive definite."""
+        """H^-1 rhs (rhs (N, 3) or (3N, k)) by Cholesky, or None if not positive definite.
+        LAPACK's potrf and potrs called as scipy's cho_factor and cho_solve call them (upper
+        factor, the same numbers), without their wrappers' checks: once or twice per Newton
+        iteration of every 3-D equilibrium in a position-dependent field."""
         shape = rhs.shape
-        r = rhs.reshape(len(self.matrix), -1)
-        try:
-            c = sla.cho_factor(self.matrix, check_finite=False)
-        except (np.linalg.LinAlgError, sla.LinAlgError, ValueError):
+        n = len(self.matrix)
+        r = rhs.reshape(n, -1)
+        if n == 0:
+            return np.zeros(shape)
+        c, info = _POTRF(self.matrix, lower=0, overwrite_a=0, clean=0)
+        if info != 0:  # > 0: not positive definite
             return None
-        x = sla.cho_solve(c, r, check_finite=False)
+        x, info = _POTRS(c, r, lower=0, overwrite_b=0)
+        if info != 0:
+            return None
         if not np.all(np.isfinite(x)):
             return None
         return x.reshape(shape)
@@ -256,7 +265,14 @@ class SpatialFieldLoad:
         self.pos = np.flatnonzero(np.any(b != 0.0, axis=1))
         self.body = b[self.pos]
         self.W = _lever_weights(chain.h, self.pos)
-        self.last_scale_t = 0.0  # [T] the largest |B| at the magnetic links, last evaluate
+        self._last_field_t: FloatArray | None = None  # B at the magnetic links, last evaluate
+
+    @property
+    def last_scale_t(self) -> float:
+        """[T] the largest |B| at the magnetic links at the last evaluate (0 before): made
+        when asked (once per equilibrium), not at every Newton iteration."""
+        f = self._last_field_t
+        return 0.0 if f is None else float(np.max(np.linalg.norm(f, axis=1)))
 
     def with_command(self, command: FloatArray) -> SpatialFieldLoad:
         out = object.__new__(SpatialFieldLoad)
@@ -277,9 +293,12 @@ class SpatialFieldLoad:
         if not len(self.pos):
             return 0.0, np.zeros((N, 3)), (np.zeros((3 * N, 3 * N)) if hessian else None)
         R = np.ascontiguousarray(R, dtype=np.float64)
-        _, centre = self._moments_centres(R)
+        # the centres alone (the kernel makes the moments): _moments_centres' expression
+        d, p = self.chain.kinematics(R)
+        pos = self.pos
+        centre = p[pos] + 0.5 * self.chain.h[pos, None] * d[pos]
         fa = self.source.at(self.command, centre, curvature=hessian)
-        self.last_scale_t = float(np.max(np.linalg.norm(fa.field_t, axis=1)))
+        self._last_field_t = fa.field_t
         Hf = fa.curvature_t_per_m2 if hessian else None
         # one compiled pass (solvers/_fieldload_kernels.py), as in the plane
         U, g, Hk = _k.spatial_load(
@@ -501,7 +520,8 @@ def _spatial_total(
     U0, g0, H0 = chain.evaluate(R, mu, np.zeros(3))
     U1, g1, H1 = load.evaluate(R)
     assert H1 is not None
-    return U0 + U1, g0 + g1, DenseHessian(H0.full() + H1)
+    # H0.full() + H1, entry for entry, added into the kernel's fresh H1
+    return U0 + U1, g0 + g1, DenseHessian(add_block_tridiagonal(H1, H0.diag, H0.off))
 
 
 def spatial_equilibrium(

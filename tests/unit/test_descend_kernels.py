@@ -133,3 +133,29 @@ def test_the_compiled_descent_finds_the_numpy_descents_minimum(seed):
     load = SpatialFieldLoad(ch, mu, MAGNETS, cmd)
     H_model = ch.evaluate(fast.R, mu, np.zeros(3))[2].full() + load.evaluate(fast.R)[2]
     np.testing.assert_allclose(H_model, H, atol=1e-4 * scale)
+
+
+def test_the_dense_hessian_solve_and_sum_are_scipys_and_numpys_bit_for_bit():
+    import scipy.linalg as sla
+
+    from solvers._descend_kernels import add_block_tridiagonal
+    from solvers.fieldload import DenseHessian
+    from solvers.spatial import BlockTridiagonal
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 5, 9):
+        A = rng.standard_normal((3 * n, 3 * n))
+        spd = A @ A.T + 1e-3 * np.eye(3 * n)
+        rhs = rng.standard_normal((n, 3))
+        x = DenseHessian(spd).solve(rhs)
+        ref = sla.cho_solve(sla.cho_factor(spd, check_finite=False), rhs.reshape(-1, 1),
+                            check_finite=False).reshape(n, 3)
+        np.testing.assert_array_equal(x, ref)
+        # indefinite: None (the descent then shifts it), as cho_factor's LinAlgError gave
+        assert DenseHessian(spd - 2 * np.abs(np.linalg.eigvalsh(spd)).max() * np.eye(3 * n)
+                            ).solve(rhs) is None
+        diag = rng.standard_normal((n, 3, 3))
+        off = rng.standard_normal((max(n - 1, 0), 3, 3))
+        H1 = rng.standard_normal((3 * n, 3 * n))
+        ref = BlockTridiagonal(diag, off).full() + H1
+        np.testing.assert_array_equal(add_block_tridiagonal(H1.copy(), diag, off), ref)
