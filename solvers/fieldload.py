@@ -278,6 +278,7 @@ class SpatialFieldLoad:
         out = object.__new__(SpatialFieldLoad)
         out.__dict__.update(self.__dict__)
         out.command = np.asarray(command, dtype=np.float64)
+        out._last_field_t = None
         return out
 
     def _moments_centres(self, R: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -533,12 +534,16 @@ def spatial_equilibrium(
     opts: NewtonOptions,
     *,
     compiled: bool = True,
+    load: SpatialFieldLoad | None = None,
 ) -> SpatialEquilibrium:
     """The energy minimum reached by descent from R0 with the field of ``source`` at
     ``command``: the 3-D chain's modified Newton (spatial.equilibrium's NumPy iteration) with
     a dense Hessian in the link-local coordinates. Never raises for a hard case.
-    ``compiled``: spatial.descend's compiled steps (the same numbers); False its NumPy ones."""
-    load = SpatialFieldLoad(chain, mu, source, command)
+    ``compiled``: spatial.descend's compiled steps (the same numbers); False its NumPy ones.
+    ``load``: this chain's SpatialFieldLoad for ``mu`` and ``source`` at ``command``, when the
+    caller keeps one (its set-up is the same for every command of a push or a ramp)."""
+    if load is None:
+        load = SpatialFieldLoad(chain, mu, source, command)
     R = np.array(R0, dtype=np.float64)
     first = _spatial_total(chain, R, mu, load)  # sets the largest |B| at the links
     B_scale = np.array([load.last_scale_t, 0.0, 0.0])
@@ -631,11 +636,25 @@ class SourcedSpatialFamily(SpatialFamily):
     ) -> None:
         super().__init__(tentacle, environment, mu, newton, compiled=False)
         self.path = path
+        self._kept: tuple[SpatialChain, SpatialFieldLoad] | None = None
+
+    def _load(self, chain: SpatialChain, command: FloatArray) -> SpatialFieldLoad:
+        """The field load on ``chain`` at ``command``: the last chain's set-up (moments,
+        lever weights) re-used with the new command, as the continuation solves the same
+        chain (a push's step, a ramp) at many commands."""
+        kept = self._kept
+        if kept is not None and kept[0] is chain:
+            return kept[1].with_command(command)
+        load = SpatialFieldLoad(chain, self.mu, self.path.source, command)
+        self._kept = (chain, load)
+        return load
 
     def solve(self, chain: SpatialChain, state: FloatArray, B: FloatArray) -> SpatialEquilibrium:
         t = float(np.asarray(B).reshape(-1)[0])
+        command = self.path.at(t)
         eq = spatial_equilibrium(
-            chain, state, self.mu, self.path.source, self.path.at(t), self.newton
+            chain, state, self.mu, self.path.source, command, self.newton,
+            load=self._load(chain, command),
         )
         return _tagged(_SpatialAt, eq, t)  # type: ignore[return-value]
 
@@ -650,10 +669,7 @@ class SourcedSpatialFamily(SpatialFamily):
         chain, dt = rate
         lo, hi = self.path.rate(float(eq.path_t))  # type: ignore[attr-defined]
         h = 1e-5
-        g = [
-            SpatialFieldLoad(chain, self.mu, self.path.source, c).evaluate(eq.R, hessian=False)[1]
-            for c in (lo, hi)
-        ]
+        g = [self._load(chain, c).evaluate(eq.R, hessian=False)[1] for c in (lo, hi)]
         return eq.hessian.solve(-(g[1] - g[0]) / (2 * h) * dt)
 
     def stability(self, chain: SpatialChain, eq: SpatialEquilibrium) -> tuple[float, float]:
