@@ -15,7 +15,8 @@ field reverses between steps: E); no time limit on the pose design
 (``--uniform-time-limit``: the uniform design's, default the request's; on a loaded machine
 the request's 20 s can cut it far from its converged design). Each
 row: full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D shape_rms), admissible,
-wall time [s]; for the magnets the ratio of RMS to the uniform
+wall time [s] (for the magnets also the pose design's CPU time, ``cpu s``, what to compare
+on a shared machine); for the magnets the ratio of RMS to the uniform
 design's, the candidate chosen, the largest |B| at any link, and, from outside the design:
 
 * ``field err``: the largest relative error of the claimed ``field_at_links`` against
@@ -172,7 +173,7 @@ def main() -> None:
     print(
         f"{'sc':<3} {'design':<8} {'rms mm':>7} {'adm':>5} {'time s':>7} {'/unif':>6} "
         f"{'max|B| mT':>9} {'field err':>9} {'dipole err':>10} {'resim mm':>8} {'viol':>4} "
-        f"{'gap mm':>6}  selected",
+        f"{'gap mm':>6} {'cpu s':>6}  selected",
         flush=True,
     )
     for name, body in bodies:
@@ -212,6 +213,7 @@ def main() -> None:
             lifted = (pres, t_p, rms_l, ok_l)
             if not args.no_lift:
                 extra = ((poses.LIFTED_POSES, mu3, pres.commands),)
+        c0 = time.process_time()
         res = poses.design_poses(
             problem.tentacle,
             problem.environment,
@@ -227,6 +229,7 @@ def main() -> None:
             # as a second start where nothing from the first is admissible
             restart=None if args.three_d else poses.bounded_uniform_design(problem, options),
         )
+        cpu_m = time.process_time() - c0
         worst = worst_dip = bmax = 0.0
         gap = np.inf
         for s in res.shapes:
@@ -259,7 +262,7 @@ def main() -> None:
         print(
             f"{name:<3} {'magnets':<8} {rms_m * 1e3:>7.3f} {res.assessment.admissible!s:>5} "
             f"{res.solve_time_s:>7.1f} {rms_m / rms_u:>6.2f} {bmax * 1e3:>9.2f} {worst:>9.1e} "
-            f"{worst_dip:>10.1e} {resim * 1e3:>8.1e} {viol:>4} {gap * 1e3:>6.1f}  "
+            f"{worst_dip:>10.1e} {resim * 1e3:>8.1e} {viol:>4} {gap * 1e3:>6.1f} {cpu_m:>6.1f}  "
             f"{res.selected}",
             flush=True,
         )
