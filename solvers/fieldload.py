@@ -363,10 +363,13 @@ def compile_kernels(*, spatial: bool = True) -> None:
     if not spatial:
         return
     sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
-    load = SpatialFieldLoad(sch, np.column_stack([mu, np.zeros(1)]), Uniform(), field)
+    mu3 = np.column_stack([mu, np.zeros(1)])
+    load = SpatialFieldLoad(sch, mu3, Uniform(), field)
     R = np.tile(np.eye(3), (sch.n_links, 1, 1))
     for hessian in (True, False):
         load.evaluate(R, hessian=hessian)
+    # the 3-D descent's compiled steps (solvers/_descend_kernels.py), in the magnets' field
+    spatial_equilibrium(sch, R, mu3, magnets, home, NewtonOptions())
 
 
 # ============================================================================ commands

@@ -106,13 +106,37 @@ def test_the_warm_up_compiles_what_a_magnet_insertion_then_calls():
     from solvers.model import Environment, Tentacle
 
     compile_kernels(spatial=False)
-    # the entry points solvers._fields calls (the cel and the cylinder's field are compiled
-    # inside them)
-    kernels = [mk.stencil_points, mk.cylinder_local_b, mk.stencil_derivatives]
+    # the entry points called from Python: the cylinders' whole evaluation (the stencil, the
+    # cel and the differences compiled inside it) and the cylinder field of B alone
+    # (PermanentMagnets.field_only through solvers._fields.magnets_b)
+    kernels = [mk.cylinders_field, mk.cylinder_local_b]
     before = [list(k.signatures) for k in kernels]
     assert all(before)
     t = Tentacle(n_segments=2)
     home = home_commands()["dual_magnet"]
     mu = np.tile([0.0, t.moment_magnitude], (2, 1))
     insert(t, Environment(), mu, np.stack([home, home]), source=builtin()["dual_magnet"][1])
+    assert [list(k.signatures) for k in kernels] == before
+
+
+def test_the_warm_up_compiles_what_a_3d_magnet_insertion_then_calls():
+    # the same in 3-D: after compile_kernels() a 3-D insertion in the magnets' field adds no
+    # signature to the cylinders' evaluation nor to the 3-D descent's compiled steps
+    from solvers import _descend_kernels as dk
+    from solvers import _magnet_kernels as mk
+    from solvers.actuators import builtin, home_commands
+    from solvers.fieldload import compile_kernels
+    from solvers.forward import insert
+    from solvers.model import Tentacle
+    from solvers.spatial import SpatialEnvironment
+
+    compile_kernels()
+    kernels = [mk.cylinders_field, dk.retract, dk.torque_max, dk.add_block_tridiagonal]
+    before = [list(k.signatures) for k in kernels]
+    assert all(before)
+    t = Tentacle(n_segments=2)
+    home = home_commands()["dual_magnet"]
+    mu = np.tile([0.0, t.moment_magnitude, 0.0], (2, 1))
+    insert(t, SpatialEnvironment(), mu, np.stack([home, home]),
+           source=builtin()["dual_magnet"][1])
     assert [list(k.signatures) for k in kernels] == before
