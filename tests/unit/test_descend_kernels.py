@@ -159,3 +159,27 @@ def test_the_dense_hessian_solve_and_sum_are_scipys_and_numpys_bit_for_bit():
         H1 = rng.standard_normal((3 * n, 3 * n))
         ref = BlockTridiagonal(diag, off).full() + H1
         np.testing.assert_array_equal(add_block_tridiagonal(H1.copy(), diag, off), ref)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_compiled_descent_is_the_numpy_one_with_coils_too(seed):
+    """Any position-dependent source takes the dense descent: with the eight-coil built-in
+    at random currents (a field of a few mT with gradients), the compiled and the NumPy
+    descent give the same equilibrium to the bit (so to 1e-10 rad), converged and stable."""
+    coils = builtin()["eight_coil"][1]
+    rng = np.random.default_rng(10 + seed)
+    ch = _chain(int(rng.integers(2, 5)), float(rng.uniform(0.5, 1.0)))
+    n = int(ch.segment.max()) + 1
+    mu = rng.standard_normal((n, 3))
+    mu *= 0.01 / np.linalg.norm(mu, axis=1, keepdims=True)
+    currents = rng.uniform(-10.0, 10.0, coils.n_coils)
+    R0 = _frames(rng, ch.n_links, 0.05)
+    opts = DEFAULT_OPTIONS.newton
+    fast = spatial_equilibrium(ch, R0, mu, coils, currents, opts)
+    ref = spatial_equilibrium(ch, R0, mu, coils, currents, opts, compiled=False)
+    assert fast.converged and fast.positive_definite
+    np.testing.assert_allclose(fast.phi, ref.phi, rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(fast.phi, ref.phi)
+    assert fast.iterations == ref.iterations and fast.energy == ref.energy
+    B = coils.at(currents, ch.centres(fast.R), curvature=False).field_t
+    assert 1e-4 < np.linalg.norm(B, axis=1).max() < 0.1  # [T]: a real field, not a trivial one
