@@ -19,9 +19,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ._fieldload_kernels import spatial_load
+from ._magnet_kernels import cylinders_field
 from ._spatial_kernels import quaternions
 
-__all__ = ["add_block_tridiagonal", "retract", "torque_max"]
+__all__ = ["add_block_tridiagonal", "magnets_link_load", "retract", "torque_max"]
 
 
 @njit(cache=True)
@@ -125,3 +127,35 @@ def add_block_tridiagonal(H, diag, off):  # pragma: no cover - compiled
                 H[3 * j + a, 3 * j + 3 + b] += off[j, a, b]
                 H[3 * j + 3 + b, 3 * j + a] += off[j, a, b]
     return H
+
+
+@njit(cache=True)
+def magnets_link_load(  # pragma: no cover - compiled
+    centre, positions, frames, radius, half, remanence, gradient_rel, curvature_rel, offsets,
+    hessian, sym3, R, pos, body, W, e, dummy_h,
+):
+    """One evaluation of `fieldload.SpatialFieldLoad` in the field of axially magnetised
+    cylinders, in one compiled call: `PermanentMagnets.at` at the magnetic links' centres
+    (``_magnet_kernels.cylinders_field``, then the sum over the magnets in NumPy's order)
+    and the load's energy, gradient and Hessian (``_fieldload_kernels.spatial_load``).
+    Returns (ok, U, g, H (N, 3, N, 3) or (0, 3, 0, 3), B (M, 3) at the centres); ok False
+    (a centre on or inside a magnet, or not finite) and nothing else meaningful: the caller
+    asks the source itself, which raises saying where."""
+    _dist, Bm, Gm, Hm = cylinders_field(centre, positions, frames, radius, half, remanence,
+                                        gradient_rel, curvature_rel, offsets, hessian, sym3)
+    N = R.shape[0]
+    if Bm.shape[0] == 0:
+        return False, 0.0, np.zeros((N, 3)), np.zeros((0, 3, 0, 3)), np.zeros((0, 3))
+    B = Bm[0].copy()
+    G = Gm[0].copy()
+    for m in range(1, Bm.shape[0]):
+        B += Bm[m]
+        G += Gm[m]
+    if hessian:
+        H = Hm[0].copy()
+        for m in range(1, Hm.shape[0]):
+            H += Hm[m]
+    else:
+        H = dummy_h
+    U, g, Hk = spatial_load(R, pos, body, W, e, B, G, H, hessian)
+    return True, U, g, Hk, B

@@ -37,7 +37,9 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _fieldload_kernels as _k
+from . import _fields
 from ._descend_kernels import add_block_tridiagonal
+from ._descend_kernels import magnets_link_load as _magnets_link_load
 from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
 from .chains import PlanarFamily, SpatialFamily
 from .errors import ProblemError
@@ -266,6 +268,7 @@ class SpatialFieldLoad:
         self.body = b[self.pos]
         self.W = _lever_weights(chain.h, self.pos)
         self._last_field_t: FloatArray | None = None  # B at the magnetic links, last evaluate
+        self._e_ins = np.ascontiguousarray(chain.e_ins, dtype=np.float64)
 
     @property
     def last_scale_t(self) -> float:
@@ -298,7 +301,21 @@ class SpatialFieldLoad:
         d, p = self.chain.kinematics(R)
         pos = self.pos
         centre = p[pos] + 0.5 * self.chain.h[pos, None] * d[pos]
-        fa = self.source.at(self.command, centre, curvature=hessian)
+        src = self.source
+        if isinstance(src, PermanentMagnets) and src._cylinders is not None:
+            # the magnets' field and this load in one compiled call, the same numbers as
+            # source.at and the kernel below (solvers/_descend_kernels.py)
+            poses = src._poses(self.command)
+            ok, U, g, Hk, B = _magnets_link_load(
+                centre, np.ascontiguousarray(poses[:, :3]), src._frames(poses),
+                *src._cylinders, src._remanences, _fields.GRADIENT_STEP_REL,
+                _fields.CURVATURE_STEP_REL, _fields._STENCIL_OFFSETS, hessian, _fields._SYM3,
+                R, pos, self.body, self.W, self._e_ins, _DUMMY_H,
+            )
+            if ok:
+                self._last_field_t = B
+                return U, g, (Hk.reshape(3 * N, 3 * N) if hessian else None)
+        fa = src.at(self.command, centre, curvature=hessian)
         self._last_field_t = fa.field_t
         Hf = fa.curvature_t_per_m2 if hessian else None
         # one compiled pass (solvers/_fieldload_kernels.py), as in the plane

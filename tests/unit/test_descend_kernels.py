@@ -183,3 +183,41 @@ def test_the_compiled_descent_is_the_numpy_one_with_coils_too(seed):
     assert fast.iterations == ref.iterations and fast.energy == ref.energy
     B = coils.at(currents, ch.centres(fast.R), curvature=False).field_t
     assert 1e-4 < np.linalg.norm(B, axis=1).max() < 0.1  # [T]: a real field, not a trivial one
+
+
+def test_the_fused_magnet_load_is_the_sources_field_and_the_kernel_bit_for_bit():
+    """SpatialFieldLoad.evaluate in the cylinders' field takes one compiled call; with the
+    same magnets made to take the NumPy path (solvers._fields.magnet_field, then the load
+    kernel) every number is the same, with and without the Hessian; a centre inside a
+    magnet raises the source's ProblemError."""
+    import copy
+
+    from solvers.errors import ProblemError
+    from solvers.sources import PermanentMagnets
+
+    reference = copy.copy(MAGNETS)
+    reference.__dict__.update(PermanentMagnets(MAGNETS.magnets).__dict__)
+    reference._cylinders = None  # the NumPy evaluation of the same magnets
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        ch = _chain(int(rng.integers(1, 5)), float(rng.uniform(0.3, 1.0)))
+        n = int(ch.segment.max()) + 1
+        mu = 0.01 * rng.standard_normal((n, 3))
+        cmd = _random_poses(rng)
+        R = _frames(rng, ch.n_links, 0.1)
+        for hessian in (True, False):
+            a = SpatialFieldLoad(ch, mu, MAGNETS, cmd).evaluate(R, hessian=hessian)
+            b = SpatialFieldLoad(ch, mu, reference, cmd).evaluate(R, hessian=hessian)
+            assert a[0] == b[0]
+            np.testing.assert_array_equal(a[1], b[1])
+            if hessian:
+                np.testing.assert_array_equal(a[2], b[2])
+            else:
+                assert a[2] is None and b[2] is None
+    ch = _chain(2)
+    mu = np.tile([0.0, 0.01, 0.0], (2, 1))
+    R = np.tile(np.eye(3), (ch.n_links, 1, 1))
+    centre = ch.centres(R)[-1]
+    inside = np.array([[*centre, 1.0, 0.0, 0.0, 0.0], [0.1, -0.05, 0.0, 1.0, 0.0, 0.0, 0.0]])
+    with pytest.raises(ProblemError, match="inside magnet 0"):
+        SpatialFieldLoad(ch, mu, MAGNETS, inside).evaluate(R)

@@ -131,7 +131,8 @@ def test_the_warm_up_compiles_what_a_3d_magnet_insertion_then_calls():
     from solvers.spatial import SpatialEnvironment
 
     compile_kernels()
-    kernels = [mk.cylinders_field, dk.retract, dk.torque_max, dk.add_block_tridiagonal]
+    kernels = [mk.cylinders_field, dk.retract, dk.torque_max, dk.add_block_tridiagonal,
+               dk.magnets_link_load]
     before = [list(k.signatures) for k in kernels]
     assert all(before)
     t = Tentacle(n_segments=2)
