@@ -108,7 +108,10 @@ def torque_max(R, g):  # pragma: no cover - compiled
     best = 0.0
     for i in range(N):
         for a in range(3):
-            best = max(best, abs(tau[i, a]))
+            v = abs(tau[i, a])
+            if v != v:  # NaN, as NumPy's max gives it (the descent then stops)
+                return v
+            best = max(best, v)
     return best
 
 

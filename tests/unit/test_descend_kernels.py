@@ -51,6 +51,8 @@ def test_the_compiled_retraction_and_torque_norm_are_the_numpy_ones_bit_for_bit(
             np.testing.assert_array_equal(dk.retract(R, p), ch.retract(R, p))
             g = rng.standard_normal((ch.n_links, 3)) * 1e-6
             assert dk.torque_max(R, g) == float(np.abs(ch.joint_torques(R, g)).max())
+            g[-1, 1] = np.nan  # a NaN torque is reported as NumPy's max reports it
+            assert np.isnan(dk.torque_max(R, g))
 
 
 def _random_poses(rng) -> np.ndarray:
