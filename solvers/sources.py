@@ -692,6 +692,9 @@ class PermanentMagnets:
             k, n = np.argwhere(d <= 0)[0]
             raise ProblemError(f"point {n} lies on or inside magnet {k}", ("points", int(n)))
         if self._cylinders is not None:
+            if len(B) == 0:  # the kernel stops at a distance that is not > 0 (not finite)
+                raise ProblemError("the magnets' distances to the points are not finite",
+                                   ("points",))
             return B, G, (H if curvature else None)
         return _fields.magnet_field(
             self._shapes, self._dims, self._remanences, poses[:, :3], frames, d, points,
