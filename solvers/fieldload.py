@@ -37,6 +37,9 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _fieldload_kernels as _k
+from . import _fields
+from ._descend_kernels import add_block_tridiagonal
+from ._descend_kernels import magnets_link_load as _magnets_link_load
 from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
 from .chains import PlanarFamily, SpatialFamily
 from .errors import ProblemError
@@ -74,6 +77,7 @@ __all__ = [
 
 
 _DUMMY_H = np.zeros((1, 3, 3, 3))  # the kernels' H argument when no curvature is asked
+_POTRF, _POTRS = sla.get_lapack_funcs(("potrf", "potrs"), (np.zeros((1, 1)),))
 
 
 def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
@@ -216,14 +220,21 @@ class DenseHessian:
         return self.matrix
 
     def solve(self, rhs: FloatArray) -> FloatArray | None:
-        """H^-1 rhs (rhs (N, 3) or (3N, k)) by Cholesky, or None if not positive definite."""
+        """H^-1 rhs (rhs (N, 3) or (3N, k)) by Cholesky, or None if not positive definite.
+        LAPACK's potrf and potrs called as scipy's cho_factor and cho_solve call them (upper
+        factor, the same numbers), without their wrappers' checks: once or twice per Newton
+        iteration of every 3-D equilibrium in a position-dependent field."""
         shape = rhs.shape
-        r = rhs.reshape(len(self.matrix), -1)
-        try:
-            c = sla.cho_factor(self.matrix, check_finite=False)
-        except (np.linalg.LinAlgError, sla.LinAlgError, ValueError):
+        n = len(self.matrix)
+        r = rhs.reshape(n, -1)
+        if n == 0:
+            return np.zeros(shape)
+        c, info = _POTRF(self.matrix, lower=0, overwrite_a=0, clean=0)
+        if info != 0:  # > 0: not positive definite
             return None
-        x = sla.cho_solve(c, r, check_finite=False)
+        x, info = _POTRS(c, r, lower=0, overwrite_b=0)
+        if info != 0:
+            return None
         if not np.all(np.isfinite(x)):
             return None
         return x.reshape(shape)
@@ -256,12 +267,21 @@ class SpatialFieldLoad:
         self.pos = np.flatnonzero(np.any(b != 0.0, axis=1))
         self.body = b[self.pos]
         self.W = _lever_weights(chain.h, self.pos)
-        self.last_scale_t = 0.0  # [T] the largest |B| at the magnetic links, last evaluate
+        self._last_field_t: FloatArray | None = None  # B at the magnetic links, last evaluate
+        self._e_ins = np.ascontiguousarray(chain.e_ins, dtype=np.float64)
+
+    @property
+    def last_scale_t(self) -> float:
+        """[T] the largest |B| at the magnetic links at the last evaluate (0 before): made
+        when asked (once per equilibrium), not at every Newton iteration."""
+        f = self._last_field_t
+        return 0.0 if f is None else float(np.max(np.linalg.norm(f, axis=1)))
 
     def with_command(self, command: FloatArray) -> SpatialFieldLoad:
         out = object.__new__(SpatialFieldLoad)
         out.__dict__.update(self.__dict__)
         out.command = np.asarray(command, dtype=np.float64)
+        out._last_field_t = None
         return out
 
     def _moments_centres(self, R: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -277,9 +297,26 @@ class SpatialFieldLoad:
         if not len(self.pos):
             return 0.0, np.zeros((N, 3)), (np.zeros((3 * N, 3 * N)) if hessian else None)
         R = np.ascontiguousarray(R, dtype=np.float64)
-        _, centre = self._moments_centres(R)
-        fa = self.source.at(self.command, centre, curvature=hessian)
-        self.last_scale_t = float(np.max(np.linalg.norm(fa.field_t, axis=1)))
+        # the centres alone (the kernel makes the moments): _moments_centres' expression
+        d, p = self.chain.kinematics(R)
+        pos = self.pos
+        centre = p[pos] + 0.5 * self.chain.h[pos, None] * d[pos]
+        src = self.source
+        if isinstance(src, PermanentMagnets) and src._cylinders is not None:
+            # the magnets' field and this load in one compiled call, the same numbers as
+            # source.at and the kernel below (solvers/_descend_kernels.py)
+            poses = src._poses(self.command)
+            ok, U, g, Hk, B = _magnets_link_load(
+                centre, np.ascontiguousarray(poses[:, :3]), src._frames(poses),
+                *src._cylinders, src._remanences, _fields.GRADIENT_STEP_REL,
+                _fields.CURVATURE_STEP_REL, _fields._STENCIL_OFFSETS, hessian, _fields._SYM3,
+                R, pos, self.body, self.W, self._e_ins, _DUMMY_H,
+            )
+            if ok:
+                self._last_field_t = B
+                return U, g, (Hk.reshape(3 * N, 3 * N) if hessian else None)
+        fa = src.at(self.command, centre, curvature=hessian)
+        self._last_field_t = fa.field_t
         Hf = fa.curvature_t_per_m2 if hessian else None
         # one compiled pass (solvers/_fieldload_kernels.py), as in the plane
         U, g, Hk = _k.spatial_load(
@@ -343,10 +380,13 @@ def compile_kernels(*, spatial: bool = True) -> None:
     if not spatial:
         return
     sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
-    load = SpatialFieldLoad(sch, np.column_stack([mu, np.zeros(1)]), Uniform(), field)
+    mu3 = np.column_stack([mu, np.zeros(1)])
+    load = SpatialFieldLoad(sch, mu3, Uniform(), field)
     R = np.tile(np.eye(3), (sch.n_links, 1, 1))
     for hessian in (True, False):
         load.evaluate(R, hessian=hessian)
+    # the 3-D descent's compiled steps (solvers/_descend_kernels.py), in the magnets' field
+    spatial_equilibrium(sch, R, mu3, magnets, home, NewtonOptions())
 
 
 # ============================================================================ commands
@@ -501,7 +541,8 @@ def _spatial_total(
     U0, g0, H0 = chain.evaluate(R, mu, np.zeros(3))
     U1, g1, H1 = load.evaluate(R)
     assert H1 is not None
-    return U0 + U1, g0 + g1, DenseHessian(H0.full() + H1)
+    # H0.full() + H1, entry for entry, added into the kernel's fresh H1
+    return U0 + U1, g0 + g1, DenseHessian(add_block_tridiagonal(H1, H0.diag, H0.off))
 
 
 def spatial_equilibrium(
@@ -511,11 +552,18 @@ def spatial_equilibrium(
     source: Source,
     command: FloatArray,
     opts: NewtonOptions,
+    *,
+    compiled: bool = True,
+    load: SpatialFieldLoad | None = None,
 ) -> SpatialEquilibrium:
     """The energy minimum reached by descent from R0 with the field of ``source`` at
     ``command``: the 3-D chain's modified Newton (spatial.equilibrium's NumPy iteration) with
-    a dense Hessian in the link-local coordinates. Never raises for a hard case."""
-    load = SpatialFieldLoad(chain, mu, source, command)
+    a dense Hessian in the link-local coordinates. Never raises for a hard case.
+    ``compiled``: spatial.descend's compiled steps (the same numbers); False its NumPy ones.
+    ``load``: this chain's SpatialFieldLoad for ``mu`` and ``source`` at ``command``, when the
+    caller keeps one (its set-up is the same for every command of a push or a ramp)."""
+    if load is None:
+        load = SpatialFieldLoad(chain, mu, source, command)
     R = np.array(R0, dtype=np.float64)
     first = _spatial_total(chain, R, mu, load)  # sets the largest |B| at the links
     B_scale = np.array([load.last_scale_t, 0.0, 0.0])
@@ -528,6 +576,7 @@ def spatial_equilibrium(
         max_step=opts.max_step,
         step_tol=opts.step_tol,
         start=first,
+        compiled=compiled,
     )
 
 
@@ -607,11 +656,25 @@ class SourcedSpatialFamily(SpatialFamily):
     ) -> None:
         super().__init__(tentacle, environment, mu, newton, compiled=False)
         self.path = path
+        self._kept: tuple[SpatialChain, SpatialFieldLoad] | None = None
+
+    def _load(self, chain: SpatialChain, command: FloatArray) -> SpatialFieldLoad:
+        """The field load on ``chain`` at ``command``: the last chain's set-up (moments,
+        lever weights) re-used with the new command, as the continuation solves the same
+        chain (a push's step, a ramp) at many commands."""
+        kept = self._kept
+        if kept is not None and kept[0] is chain:
+            return kept[1].with_command(command)
+        load = SpatialFieldLoad(chain, self.mu, self.path.source, command)
+        self._kept = (chain, load)
+        return load
 
     def solve(self, chain: SpatialChain, state: FloatArray, B: FloatArray) -> SpatialEquilibrium:
         t = float(np.asarray(B).reshape(-1)[0])
+        command = self.path.at(t)
         eq = spatial_equilibrium(
-            chain, state, self.mu, self.path.source, self.path.at(t), self.newton
+            chain, state, self.mu, self.path.source, command, self.newton,
+            load=self._load(chain, command),
         )
         return _tagged(_SpatialAt, eq, t)  # type: ignore[return-value]
 
@@ -626,10 +689,7 @@ class SourcedSpatialFamily(SpatialFamily):
         chain, dt = rate
         lo, hi = self.path.rate(float(eq.path_t))  # type: ignore[attr-defined]
         h = 1e-5
-        g = [
-            SpatialFieldLoad(chain, self.mu, self.path.source, c).evaluate(eq.R, hessian=False)[1]
-            for c in (lo, hi)
-        ]
+        g = [self._load(chain, c).evaluate(eq.R, hessian=False)[1] for c in (lo, hi)]
         return eq.hessian.solve(-(g[1] - g[0]) / (2 * h) * dt)
 
     def stability(self, chain: SpatialChain, eq: SpatialEquilibrium) -> tuple[float, float]:
