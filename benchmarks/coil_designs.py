@@ -75,6 +75,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "coils": {},  # the service's coil design (command_scp's defaults)
     # stop 19's: no continuation in the limits, no start scaled into the field limit
     "before": {"continuation": (), "scaled_starts": False},
+    # stop 20's: the continuation and the scaled starts, no hops (stop 21)
+    "nohops": {"hops": 0},
     "cont10": {"continuation_iterations": 10},  # shorter continuation stages
     "cont8": {"continuation_iterations": 8},
     "cont3": {"continuation": (1.5, 1.2, 1.0), "continuation_iterations": 8},

@@ -231,7 +231,10 @@ def main() -> None:
     ap.add_argument("--random", type=int, default=0)
     ap.add_argument("--max-candidates", type=int, default=4)
     ap.add_argument("--sigma", type=float, default=0.3)
+    ap.add_argument("--seed-base", type=int, default=None, help="hops' and chains' first seed")
     args = ap.parse_args()
+    hop0 = 200 if args.seed_base is None else args.seed_base
+    chain0 = 300 if args.seed_base is None else args.seed_base
     wanted = [s.strip() for s in args.starts.split(",") if s.strip()]
     print(f"{'path':<4} {'start':<44} {'start':>7} {'scp':>7} {'final':>7} {'adm':>5} "
           f"{'limits':>6} {'cpu s':>6}   (RMS mm)")
@@ -279,9 +282,9 @@ def main() -> None:
                 if what == "chain":  # monotonic basin hopping: hop from the best so far
                     for i in range(args.random):
                         c0 = time.process_time()
-                        d = np.random.default_rng(300 + i).normal(0.0, args.sigma, n)
+                        d = np.random.default_rng(chain0 + i).normal(0.0, args.sigma, n)
                         res = case.pipeline(case.hop_starts(command_scp._rotate(pt.mu, d), pt))
-                        row(case, f"chain hop {300 + i} from {pt.rms * 1e3:.3f}", res,
+                        row(case, f"chain hop {chain0 + i} from {pt.rms * 1e3:.3f}", res,
                             time.process_time() - c0)
                         if res[2].admissible and res[2].rms < pt.rms:
                             pt = res[2]
@@ -293,8 +296,8 @@ def main() -> None:
                         variants.append((f"flip segment {s_ + 1}", mu))
                 else:
                     for i in range(args.random):
-                        d = np.random.default_rng(200 + i).normal(0.0, args.sigma, n)
-                        variants.append((f"hop {200 + i} (sigma {args.sigma:g})",
+                        d = np.random.default_rng(hop0 + i).normal(0.0, args.sigma, n)
+                        variants.append((f"hop {hop0 + i} (sigma {args.sigma:g})",
                                          command_scp._rotate(pt.mu, d)))
                 for label, mu in variants:
                     c0 = time.process_time()

@@ -974,6 +974,22 @@ CONTINUATION_WHEN_ABOVE = 0.5  # [-] of the uniform design's full-shape RMS
 # S-curve and the 6-segment S of --paths, 1.2 on the 8-segment S, whose continuation a share
 # of 1 started and the deadline cut: its converged design came back time_limit)
 CONTINUATION_TIME_SHARE = 1.3
+# the hops (`design_coils_scp`): where the continuation has not halved the uniform error,
+# the moments' angles of the best design turned by a seeded normal draw (HOP_SIGMA [rad],
+# the draw of hop i from np.random.default_rng(HOP_SEED + i)) and the pipeline run again
+# from there (its currents kept, and the torque-phase currents at the turned moments; the
+# SCP; the continuation), each hop from the best design so far. On the S-curve every start
+# that does not inherit the uniform design's magnetisation ended worse (axial 1.31 mm, the
+# relaxation's 0.334, the uniform design's other candidates 0.76-1.09, random 0.42-0.70,
+# a magnetisation re-fitted to the coil design's currents 0.54-0.86, one moment reversed
+# 0.39-1.01: benchmarks/coil_starts.py); hops of 0.1 rad from the 0.320 mm design gave
+# 0.309-0.323 each, 0.304 and then 0.297 in a chain (seeds 300-303), 0.2-0.3 rad 0.319-0.332
+HOPS = 6
+HOP_SIGMA = 0.1  # [rad]
+HOP_SEED = 300
+# a hop starts only when the time left holds this many times the SCP's and the
+# continuation's own time (a hop runs both again)
+HOP_TIME_SHARE = CONTINUATION_TIME_SHARE
 REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
 # shapes hold to about 0.02 on the S-curve, a larger first step is rejected
 
@@ -997,6 +1013,7 @@ def design_coils_scp(
     scaled_starts: bool = True,
     continuation_iterations: int = CONTINUATION_ITERATIONS,
     continuation_final_iterations: int = CONTINUATION_FINAL_ITERATIONS,
+    hops: int = HOPS,
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
@@ -1010,7 +1027,11 @@ def design_coils_scp(
     continuation in the limits from it (`limit_continuation` over the factors
     ``continuation``; () for none; ``continuation_iterations`` per relaxed stage,
     ``continuation_final_iterations`` in the last), kept when it is
-    admissible and ranks better.
+    admissible and ranks better. Then, where that has still not halved ``uniform_rms``
+    and the magnetisation is free, up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
+    pipeline from the best design's moments turned by a seeded draw), each kept where it is
+    admissible and ranks better, until one halves it; a hop starts only when the time left
+    holds HOP_TIME_SHARE times the SCP's and the continuation's time.
     ``deadline`` (a time.perf_counter() instant): the first start is always judged; no
     other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
     insertion of its commands; the best point judged, never one that ranks below a start's
@@ -1085,6 +1106,52 @@ def design_coils_scp(
             best, label = point, point_label
             tried.append((label, best.rms, best.admissible))
 
+    def halved() -> bool:
+        return uniform_rms is not None and best.rms <= CONTINUATION_WHEN_ABOVE * uniform_rms
+
+    def hop_from(count: int, need: float) -> None:
+        # hops from the best design so far, each the whole pipeline from its moments turned
+        # by a seeded draw: the local designs of one basin end where the SCP stops paying
+        # (module constants: the S-curve's), and a turned start lands in a nearby one
+        base, cuts = label, len(cut)
+        for i in range(count):
+            if halved() or (deadline is not None and time.perf_counter() + need > deadline):
+                return
+            shape = (len(best.mu), best.mu.shape[1] - 1)
+            turned = _rotate(best.mu, np.random.default_rng(HOP_SEED + i).normal(
+                0.0, HOP_SIGMA, shape))
+            try:
+                judged = [judge(prob, turned, best.commands, 0.0, deadline)]
+                cmd = torque_phase_currents(model, turned, max_field_t=max_field_t,
+                                            smoothing=smoothing[0] if smoothing else 10.0)
+                judged.append(judge(prob, turned, cmd, 0.0, deadline))
+            except ProblemError:  # no torque-phase currents: the kept currents remain
+                pass
+            except OutOfTime:
+                cut.append(f"hop {i + 1} not finished")
+                return
+            start = min(judged, key=rank)
+            hop = polish(start)
+            point = hop.best if rank(hop.best) < rank(start) else start
+            if hop.status == "time_limit":
+                cut.append(f"hop {i + 1}: {hop.iterations} iterations")
+            elif uniform_rms is None or point.rms > CONTINUATION_WHEN_ABOVE * uniform_rms:
+                cont = limit_continuation(
+                    prob, point, continuation, fixed_magnetization, deadline,
+                    continuation_iterations, continuation_final_iterations,
+                )
+                if cont.status == "time_limit":
+                    cut.append(f"hop {i + 1}'s continuation: {cont.stages} stages")
+                if cont.best is not None and cont.best.admissible and rank(cont.best) < rank(
+                    point
+                ):
+                    point = cont.best
+            # only an admissible hop replaces the best (a start turned from it need not be)
+            if point.admissible:
+                take(point, f"{base}, hop {i + 1}")
+            if len(cut) > cuts:
+                return
+
     outcome = None
     scp_time = 0.0
     if late():
@@ -1133,16 +1200,23 @@ def design_coils_scp(
         # not started where it would not finish: a cut continuation would turn a converged
         # design into a time-limited one for nothing it could keep
         if deadline is None or time.perf_counter() + need <= deadline:
+            t_cont = time.perf_counter()
             cont = limit_continuation(
                 prob, best, continuation, fixed_magnetization, deadline,
                 continuation_iterations, continuation_final_iterations,
             )
+            cont_time = time.perf_counter() - t_cont
             if cont.status == "time_limit":
                 cut.append(f"the continuation in the limits: {cont.stages} stages")
             # only an admissible result replaces the SCP's: a stage's start scaled into the
             # limits on its old shapes, never improved, could keep a field over the limit
             if cont.best is not None and cont.best.admissible:
                 take(cont.best, f"{label}, continuation in the limits")
+            elif cont.status == "time_limit":
+                hops = 0  # the time is out
+            if not fixed_magnetization and cont.status == "done":
+                hop_need = HOP_TIME_SHARE * (scp_time + cont_time)
+                hop_from(hops, hop_need)
     ins = best.insertion
     shapes = ins.shapes  # type: ignore[attr-defined]
     rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))

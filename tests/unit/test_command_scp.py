@@ -290,9 +290,10 @@ def test_the_coil_design_never_ranks_below_its_starts_exact_insertions(case, mon
     )
     res = cs.design_coils_scp(
         t, Environment(), desired, COILS, max_field_t=MAX_FIELD,
-        uniform_design=(uni.magnetization, uni.fields), max_iterations=3,
+        uniform_design=(uni.magnetization, uni.fields), max_iterations=3, hops=0,
     )
     # without the uniform design's error given, the continuation always runs after the SCP
+    # (and the hops after it: left out here, tested below)
     assert len(ran) == 1 and ran[0].best is not None
     assert res.metrics.shape_rms <= ran[0].best.rms or not ran[0].best.admissible
     # the starts, inserted here: the returned design is at least as good as the best
@@ -477,7 +478,7 @@ def test_the_continuation_is_not_started_where_the_time_left_would_not_hold_it(
     real = cs.limit_continuation
     monkeypatch.setattr(cs, "limit_continuation", lambda *a, **k: ran.append(1) or real(*a, **k))
     kw = {"max_field_t": MAX_FIELD, "uniform_design": (uni.magnetization, uni.fields),
-          "max_iterations": 3, "continuation_iterations": 2}
+          "max_iterations": 3, "continuation_iterations": 2, "hops": 0}
     far = time.perf_counter() + 1e4
     # a stage predicted to take 1e6 times the SCP's time does not fit in 1e4 s
     monkeypatch.setattr(cs, "CONTINUATION_TIME_SHARE", 1e6)
@@ -517,3 +518,81 @@ def test_the_judged_commands_keep_the_power_and_current_limits_exactly(case):
     again = insert(t, Environment(), mu, judged.commands, source=COILS)
     for a, b in zip(again.shapes, judged.insertion.shapes, strict=True):
         np.testing.assert_array_equal(a.centres, b.centres)
+
+
+def _hop_case(case):
+    t, desired, _, _ = case
+    from solvers.design import design
+    from solvers.problem import DesignOptions, DesignProblem
+
+    uni = design(
+        DesignProblem(tentacle=t, environment=Environment(), desired=desired, max_field=MAX_FIELD),
+        DesignOptions(starts=1, seed=0),
+    )
+    return t, desired, {
+        "max_field_t": MAX_FIELD, "uniform_design": (uni.magnetization, uni.fields),
+        "max_iterations": 3, "continuation_iterations": 2, "continuation_final_iterations": 2,
+    }
+
+
+def test_the_hops_never_return_worse_than_any_design_they_reached(case, monkeypatch):
+    """Every SCP run at the request's own limits (the first, each stage-1 continuation's
+    last stage, each hop's) ends on a point judged by its exact insertion: re-simulated
+    here, the design returned is admissible, keeps every limit by hand and reaches no
+    further off than the best admissible of them."""
+    t, desired, kw = _hop_case(case)
+    ends = []
+    real = cs.reached_scp
+
+    def recorded(*args, **kwargs):
+        out = real(*args, **kwargs)
+        if args[3] is COILS and kwargs["max_field_t"] == MAX_FIELD:  # the request's limits
+            ends.append(out.best)
+        return out
+
+    monkeypatch.setattr(cs, "reached_scp", recorded)
+    hops = 2
+    # without the uniform design's error given, the continuation and every hop run
+    res = cs.design_coils_scp(t, Environment(), desired, COILS, hops=hops, **kw)
+    # the first SCP, the continuation's last stage, and per hop its SCP and continuation's
+    assert len(ends) == 2 + 2 * hops
+    again = insert(t, Environment(), res.magnetization, res.commands, source=COILS).shapes
+    got = compute_metrics(again, desired, t, 0.0).shape_rms
+    assert res.assessment.admissible
+    assert got == pytest.approx(res.metrics.shape_rms, rel=1e-9)
+    for end in ends:
+        shapes = insert(t, Environment(), end.mu, end.commands, source=COILS).shapes
+        rms = compute_metrics(shapes, desired, t, 0.0).shape_rms
+        assert rms == pytest.approx(end.rms, rel=1e-9)
+        if end.admissible:
+            assert got <= rms * (1 + 1e-12)
+    _assert_within_by_hand(again, res.commands, MAX_FIELD)
+    R = np.array([c.resistance_ohm for c in COILS.coils])
+    for current in res.commands:
+        assert float(R @ current**2) <= COILS.max_power_w
+        assert np.abs(current).max() <= COILS.max_current_a
+    np.testing.assert_allclose(
+        np.linalg.norm(res.magnetization, axis=1), t.moment_magnitude, rtol=1e-12
+    )
+
+
+def test_a_hop_is_not_started_where_the_time_left_would_not_hold_it(case, monkeypatch):
+    t, desired, kw = _hop_case(case)
+    far = time.perf_counter() + 1e4
+    hopped = []
+    real = cs.torque_phase_currents
+
+    def counted(*args, **kwargs):  # called once per start, and once per hop
+        hopped.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(cs, "torque_phase_currents", counted)
+    monkeypatch.setattr(cs, "HOP_TIME_SHARE", 1e9)  # a hop predicted to take 1e9 x its time
+    cut = cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, **kw)
+    assert len(hopped) == len(cs.START_SMOOTHING) and not cut.timed_out
+    plain = cs.design_coils_scp(t, Environment(), desired, COILS, hops=0, **kw)
+    np.testing.assert_array_equal(cut.commands, plain.commands)
+    hopped.clear()
+    monkeypatch.setattr(cs, "HOP_TIME_SHARE", 0.0)
+    cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, hops=2, **kw)
+    assert len(hopped) == len(cs.START_SMOOTHING) + 2
