@@ -987,6 +987,11 @@ CONTINUATION_TIME_SHARE = 1.3
 HOPS = 6
 HOP_SIGMA = 0.1  # [rad]
 HOP_SEED = 300
+# the hops run only where the uniform design misses by more than this full-shape RMS [m]
+# (issue 19's target applies there): a hop costs a whole coil design (on B 4.5 -> 8.7 s of
+# CPU for 0.037 -> 0.032 mm, on the Z of --paths 5 -> 38 s for 0.188 -> 0.159), worth it
+# where the coils have yet to halve an error of that size, not on paths followed to 0.1 mm
+HOP_WHEN_UNIFORM_ABOVE = 0.5e-3
 # a hop starts only when the time left holds this many times the SCP's and the
 # continuation's own time (a hop runs both again)
 HOP_TIME_SHARE = CONTINUATION_TIME_SHARE
@@ -1027,8 +1032,9 @@ def design_coils_scp(
     continuation in the limits from it (`limit_continuation` over the factors
     ``continuation``; () for none; ``continuation_iterations`` per relaxed stage,
     ``continuation_final_iterations`` in the last), kept when it is
-    admissible and ranks better. Then, where that has still not halved ``uniform_rms``
-    and the magnetisation is free, up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
+    admissible and ranks better. Then, where that has still not halved ``uniform_rms``,
+    ``uniform_rms`` exceeds HOP_WHEN_UNIFORM_ABOVE and the magnetisation is free, up to
+    ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
     pipeline from the best design's moments turned by a seeded draw), each kept where it is
     admissible and ranks better, until one halves it; a hop starts only when the time left
     holds HOP_TIME_SHARE times the SCP's and the continuation's time.
@@ -1214,7 +1220,11 @@ def design_coils_scp(
                 take(cont.best, f"{label}, continuation in the limits")
             elif cont.status == "time_limit":
                 hops = 0  # the time is out
-            if not fixed_magnetization and cont.status == "done":
+            if (
+                not fixed_magnetization
+                and cont.status == "done"
+                and (uniform_rms is None or uniform_rms > HOP_WHEN_UNIFORM_ABOVE)
+            ):
                 hop_need = HOP_TIME_SHARE * (scp_time + cont_time)
                 hop_from(hops, hop_need)
     ins = best.insertion

@@ -596,3 +596,22 @@ def test_a_hop_is_not_started_where_the_time_left_would_not_hold_it(case, monkey
     monkeypatch.setattr(cs, "HOP_TIME_SHARE", 0.0)
     cs.design_coils_scp(t, Environment(), desired, COILS, deadline=far, hops=2, **kw)
     assert len(hopped) == len(cs.START_SMOOTHING) + 2
+
+
+def test_no_hop_where_the_uniform_design_misses_by_less_than_the_targets_size(case, monkeypatch):
+    """Issue 19's target applies where the uniform design misses by more than 0.5 mm: a
+    uniform error below that (here 1e-12 m, which the coils have not halved, so the
+    continuation runs) starts no hop, and the design is the one without hops."""
+    t, desired, kw = _hop_case(case)
+    calls = []
+    real = cs.torque_phase_currents
+    monkeypatch.setattr(
+        cs, "torque_phase_currents", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    ran = []
+    cont = cs.limit_continuation
+    monkeypatch.setattr(cs, "limit_continuation", lambda *a, **k: ran.append(1) or cont(*a, **k))
+    small = cs.design_coils_scp(t, Environment(), desired, COILS, uniform_rms=1e-12, hops=2, **kw)
+    assert ran == [1] and len(calls) == len(cs.START_SMOOTHING)
+    plain = cs.design_coils_scp(t, Environment(), desired, COILS, uniform_rms=1e-12, hops=0, **kw)
+    np.testing.assert_array_equal(small.commands, plain.commands)
