@@ -39,10 +39,11 @@ Starts (``--starts``, comma-separated):
 Prints per start: the start's RMS, the SCP's, the final (after the continuation where it
 ran), admissible, and this process's CPU time [s]; every final design's commands checked
 to keep the current box and power limit. Paths: ``--paths S,s6,s8`` (the S-curve request
-tests/data/s_curve.json and benchmarks/_direction_paths.py's).
+tests/data/s_curve.json and benchmarks/_direction_paths.py's); the uniform design is the
+request's own, or with ``--uniform-starts N`` the better of it and one with N starts.
 
     python benchmarks/coil_starts.py [--paths S,s6,s8] [--starts today,axial,...]
-                                     [--random 3]
+                                     [--random 3] [--uniform-starts 16]
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ def rank(j) -> tuple[bool, float]:
 class Case:
     """One path: its problem, the uniform design, the coil system and the judging problem."""
 
-    def __init__(self, name: str) -> None:
+    def __init__(self, name: str, uniform_starts: int | None = None) -> None:
         if name == "S":
             body = json.loads(S_CURVE.read_text())
         else:
@@ -108,6 +109,12 @@ class Case:
         self.source = actuators.builtin()["eight_coil"][1]
         p = self.problem
         self.uniform = design(p, self.options)
+        if uniform_starts:  # the better of the request's own starts and these
+            more = design(p, replace(self.options, starts=uniform_starts))
+            if (not more.assessment.admissible, more.metrics.shape_rms) < (
+                not self.uniform.assessment.admissible, self.uniform.metrics.shape_rms
+            ):
+                self.uniform = more
         self.uniform_rms = float(self.uniform.metrics.shape_rms)
         self.prob = _Problem(
             p.tentacle, p.environment, p.desired, self.source, max_field_t=p.max_field,
@@ -231,6 +238,8 @@ def main() -> None:
     ap.add_argument("--random", type=int, default=0)
     ap.add_argument("--max-candidates", type=int, default=4)
     ap.add_argument("--sigma", type=float, default=0.3)
+    ap.add_argument("--uniform-starts", type=int, default=None,
+                    help="also a uniform design with this many starts, the better one kept")
     ap.add_argument("--seed-base", type=int, default=None, help="hops' and chains' first seed")
     args = ap.parse_args()
     hop0 = 200 if args.seed_base is None else args.seed_base
@@ -240,7 +249,7 @@ def main() -> None:
           f"{'limits':>6} {'cpu s':>6}   (RMS mm)")
     for name in args.paths.split(","):
         c0 = time.process_time()
-        case = Case(name)
+        case = Case(name, args.uniform_starts)
         u = case.uniform
         print(f"{name:<4} uniform design {case.uniform_rms * 1e3:.3f} mm "
               f"(CPU {time.process_time() - c0:.1f} s, {len(u.candidates)} candidates)", flush=True)
