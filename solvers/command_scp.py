@@ -59,7 +59,6 @@ __all__ = [
     "design_coils_scp",
     "judge",
     "limit_continuation",
-    "other_designs_of",
     "reached_scp",
     "torque_phase_currents",
 ]
@@ -993,11 +992,6 @@ HOP_SEED = 300
 # CPU for 0.037 -> 0.032 mm, on the Z of --paths 5 -> 38 s for 0.188 -> 0.159), worth it
 # where the coils have yet to halve an error of that size, not on paths followed to 0.1 mm
 HOP_WHEN_UNIFORM_ABOVE = 0.5e-3
-# before the hops, under the same rules, the pipeline from the first of the uniform design's
-# other candidates (``other_designs``, best first): on the 8-segment S of --paths its second
-# candidate (start 2) reaches 0.527 mm where its best's reaches 0.908 (the 16-start design:
-# 1.076) and the hops from that 0.546; on the S-curve its two others 0.76 and 1.09
-OTHER_STARTS = 3
 # a hop starts only when the time left holds this many times the SCP's and the
 # continuation's own time (a hop runs both again)
 HOP_TIME_SHARE = CONTINUATION_TIME_SHARE
@@ -1025,7 +1019,6 @@ def design_coils_scp(
     continuation_iterations: int = CONTINUATION_ITERATIONS,
     continuation_final_iterations: int = CONTINUATION_FINAL_ITERATIONS,
     hops: int = HOPS,
-    other_designs: tuple = (),
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
@@ -1040,10 +1033,8 @@ def design_coils_scp(
     ``continuation``; () for none; ``continuation_iterations`` per relaxed stage,
     ``continuation_final_iterations`` in the last), kept when it is
     admissible and ranks better. Then, where that has still not halved ``uniform_rms``,
-    ``uniform_rms`` exceeds HOP_WHEN_UNIFORM_ABOVE and the magnetisation is free: the
-    same pipeline from each of the first OTHER_STARTS of ``other_designs`` ((mu, fields) of
-    the uniform design's other candidates, best first; its fields realised and its
-    torque-phase currents), then up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
+    ``uniform_rms`` exceeds HOP_WHEN_UNIFORM_ABOVE and the magnetisation is free, up to
+    ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
     pipeline from the best design's moments turned by a seeded draw), each kept where it is
     admissible and ranks better, until one halves it; a hop starts only when the time left
     holds HOP_TIME_SHARE times the SCP's and the continuation's time.
@@ -1124,79 +1115,47 @@ def design_coils_scp(
     def halved() -> bool:
         return uniform_rms is not None and best.rms <= CONTINUATION_WHEN_ABOVE * uniform_rms
 
-    def rerun(mu: FloatArray, commands: tuple, what: str) -> bool:
-        # the pipeline again from ``mu`` with each of ``commands`` (thunks: a ProblemError
-        # drops that one), kept where admissible and better; False when the time cut it
-        cuts = len(cut)
-        try:
-            judged = []
-            for make in commands:
-                try:
-                    judged.append(judge(prob, mu, make(), 0.0, deadline))
-                except ProblemError:  # no such currents: the others remain
-                    continue
-        except OutOfTime:
-            cut.append(f"{what} not finished")
-            return False
-        if not judged:
-            return True
-        start = min(judged, key=rank)
-        again = polish(start)
-        point = again.best if rank(again.best) < rank(start) else start
-        if again.status == "time_limit":
-            cut.append(f"{what}: {again.iterations} iterations")
-        elif uniform_rms is None or point.rms > CONTINUATION_WHEN_ABOVE * uniform_rms:
-            cont = limit_continuation(
-                prob, point, continuation, fixed_magnetization, deadline,
-                continuation_iterations, continuation_final_iterations,
-            )
-            if cont.status == "time_limit":
-                cut.append(f"{what}'s continuation: {cont.stages} stages")
-            if cont.best is not None and cont.best.admissible and rank(cont.best) < rank(point):
-                point = cont.best
-        # only an admissible point replaces the best (a start turned from it need not be)
-        if point.admissible:
-            take(point, what)
-        return len(cut) == cuts
-
-    def torque_phase(mu: FloatArray):
-        sm = smoothing[0] if smoothing else 10.0
-        return lambda: torque_phase_currents(model, mu, max_field_t=max_field_t, smoothing=sm)
-
-    def given(commands: FloatArray):
-        return lambda: commands
-
-    def fitted(fields: FloatArray):
-        return lambda: fit_fields(model, np.asarray(fields), max_field_t=max_field_t)
-
-    def no_time(need: float) -> bool:
-        return deadline is not None and time.perf_counter() + need > deadline
-
-    def from_others(need: float) -> bool:
-        # the uniform design's other candidates: other basins of the magnetisation, which
-        # on the 8-segment S of --paths reach where the best uniform design's does not
-        for j, (mu_o, fields_o) in enumerate(other_designs[:OTHER_STARTS]):
-            if halved() or no_time(need):
-                return True
-            mu_o = np.asarray(mu_o, dtype=np.float64)
-            what = f"the uniform design's candidate {j + 2}, reached-shape SCP"
-            if not rerun(mu_o, (fitted(fields_o), torque_phase(mu_o)), what):
-                return False
-        return True
-
     def hop_from(count: int, need: float) -> None:
         # hops from the best design so far, each the whole pipeline from its moments turned
         # by a seeded draw: the local designs of one basin end where the SCP stops paying
         # (module constants: the S-curve's), and a turned start lands in a nearby one
-        base = label
+        base, cuts = label, len(cut)
         for i in range(count):
-            if halved() or no_time(need):
+            if halved() or (deadline is not None and time.perf_counter() + need > deadline):
                 return
             shape = (len(best.mu), best.mu.shape[1] - 1)
             turned = _rotate(best.mu, np.random.default_rng(HOP_SEED + i).normal(
                 0.0, HOP_SIGMA, shape))
-            if not rerun(turned, (given(best.commands), torque_phase(turned)),
-                         f"{base}, hop {i + 1}"):
+            try:
+                judged = [judge(prob, turned, best.commands, 0.0, deadline)]
+                cmd = torque_phase_currents(model, turned, max_field_t=max_field_t,
+                                            smoothing=smoothing[0] if smoothing else 10.0)
+                judged.append(judge(prob, turned, cmd, 0.0, deadline))
+            except ProblemError:  # no torque-phase currents: the kept currents remain
+                pass
+            except OutOfTime:
+                cut.append(f"hop {i + 1} not finished")
+                return
+            start = min(judged, key=rank)
+            hop = polish(start)
+            point = hop.best if rank(hop.best) < rank(start) else start
+            if hop.status == "time_limit":
+                cut.append(f"hop {i + 1}: {hop.iterations} iterations")
+            elif uniform_rms is None or point.rms > CONTINUATION_WHEN_ABOVE * uniform_rms:
+                cont = limit_continuation(
+                    prob, point, continuation, fixed_magnetization, deadline,
+                    continuation_iterations, continuation_final_iterations,
+                )
+                if cont.status == "time_limit":
+                    cut.append(f"hop {i + 1}'s continuation: {cont.stages} stages")
+                if cont.best is not None and cont.best.admissible and rank(cont.best) < rank(
+                    point
+                ):
+                    point = cont.best
+            # only an admissible hop replaces the best (a start turned from it need not be)
+            if point.admissible:
+                take(point, f"{base}, hop {i + 1}")
+            if len(cut) > cuts:
                 return
 
     outcome = None
@@ -1267,8 +1226,7 @@ def design_coils_scp(
                 and (uniform_rms is None or uniform_rms > HOP_WHEN_UNIFORM_ABOVE)
             ):
                 hop_need = HOP_TIME_SHARE * (scp_time + cont_time)
-                if from_others(hop_need):
-                    hop_from(hops, hop_need)
+                hop_from(hops, hop_need)
     ins = best.insertion
     shapes = ins.shapes  # type: ignore[attr-defined]
     rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))
@@ -1286,15 +1244,6 @@ def design_coils_scp(
         timed_out=bool(cut),
         cut="; ".join(cut),
     )
-
-
-def other_designs_of(result) -> tuple[tuple[FloatArray, FloatArray], ...]:
-    """The (magnetisation, fields) of a uniform DesignResult's candidates other than the
-    one it selected, best first by their own rank (bad steps, then score): the
-    ``other_designs`` of `design_coils_scp`."""
-    others = [c for c in getattr(result, "candidates", ()) if c.label != result.selected]
-    others.sort(key=lambda c: (c.bad_steps, c.score))
-    return tuple((c.magnetization, c.fields) for c in others)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -536,10 +536,10 @@ def _hop_case(case):
 
 
 def test_the_hops_never_return_worse_than_any_design_they_reached(case, monkeypatch):
-    """Every SCP run at the request's own limits (the first, each continuation's last
-    stage, the other start's, each hop's) ends on a point judged by its exact insertion:
-    re-simulated here, the design returned is admissible, keeps every limit by hand and
-    reaches no further off than the best admissible of them."""
+    """Every SCP run at the request's own limits (the first, each stage-1 continuation's
+    last stage, each hop's) ends on a point judged by its exact insertion: re-simulated
+    here, the design returned is admissible, keeps every limit by hand and reaches no
+    further off than the best admissible of them."""
     t, desired, kw = _hop_case(case)
     ends = []
     real = cs.reached_scp
@@ -552,18 +552,10 @@ def test_the_hops_never_return_worse_than_any_design_they_reached(case, monkeypa
 
     monkeypatch.setattr(cs, "reached_scp", recorded)
     hops = 2
-    # another basin, as a uniform design's other candidate: moments turned by 90 degrees,
-    # with the uniform design's fields
-    mu_u, fields_u = kw["uniform_design"]
-    other = (cs._rotate(mu_u, np.full(len(mu_u), np.pi / 2)), fields_u)
-    # without the uniform design's error given, the continuation, the other start and every
-    # hop run
-    res = cs.design_coils_scp(
-        t, Environment(), desired, COILS, hops=hops, other_designs=(other,), **kw
-    )
-    # the first SCP and the continuation's last stage, then the same for the other start
-    # and for each hop
-    assert len(ends) == 2 + 2 + 2 * hops
+    # without the uniform design's error given, the continuation and every hop run
+    res = cs.design_coils_scp(t, Environment(), desired, COILS, hops=hops, **kw)
+    # the first SCP, the continuation's last stage, and per hop its SCP and continuation's
+    assert len(ends) == 2 + 2 * hops
     again = insert(t, Environment(), res.magnetization, res.commands, source=COILS).shapes
     got = compute_metrics(again, desired, t, 0.0).shape_rms
     assert res.assessment.admissible
@@ -609,8 +601,7 @@ def test_a_hop_is_not_started_where_the_time_left_would_not_hold_it(case, monkey
 def test_no_hop_where_the_uniform_design_misses_by_less_than_the_targets_size(case, monkeypatch):
     """Issue 19's target applies where the uniform design misses by more than 0.5 mm: a
     uniform error below that (here 1e-12 m, which the coils have not halved, so the
-    continuation runs) starts no hop and no other start, and the design is the one without
-    them."""
+    continuation runs) starts no hop, and the design is the one without hops."""
     t, desired, kw = _hop_case(case)
     calls = []
     real = cs.torque_phase_currents
@@ -620,12 +611,7 @@ def test_no_hop_where_the_uniform_design_misses_by_less_than_the_targets_size(ca
     ran = []
     cont = cs.limit_continuation
     monkeypatch.setattr(cs, "limit_continuation", lambda *a, **k: ran.append(1) or cont(*a, **k))
-    mu_u, fields_u = kw["uniform_design"]
-    other = (cs._rotate(mu_u, np.full(len(mu_u), np.pi / 2)), fields_u)
-    small = cs.design_coils_scp(
-        t, Environment(), desired, COILS, uniform_rms=1e-12, hops=2, other_designs=(other,),
-        **kw,
-    )
+    small = cs.design_coils_scp(t, Environment(), desired, COILS, uniform_rms=1e-12, hops=2, **kw)
     assert ran == [1] and len(calls) == len(cs.START_SMOOTHING)
     plain = cs.design_coils_scp(t, Environment(), desired, COILS, uniform_rms=1e-12, hops=0, **kw)
     np.testing.assert_array_equal(small.commands, plain.commands)
