@@ -983,7 +983,9 @@ CONTINUATION_TIME_SHARE = 1.3
 # relaxation's 0.334, the uniform design's other candidates 0.76-1.09, random 0.42-0.70,
 # a magnetisation re-fitted to the coil design's currents 0.54-0.86, one moment reversed
 # 0.39-1.01: benchmarks/coil_starts.py); hops of 0.1 rad from the 0.320 mm design gave
-# 0.309-0.323 each, 0.304 and then 0.297 in a chain (seeds 300-303), 0.2-0.3 rad 0.319-0.332
+# 0.309-0.323 each, in a chain 0.304 at the third and 0.297 at the fourth (seeds 300-303;
+# seeds 400-405: 0.313, then 0.292 at the fifth), 0.2-0.3 rad 0.319-0.332 each. The seed
+# was chosen after seeing the chain work on the S-curve: another path may need more hops
 HOPS = 6
 HOP_SIGMA = 0.1  # [rad]
 HOP_SEED = 300
@@ -1033,8 +1035,8 @@ def design_coils_scp(
     ``continuation``; () for none; ``continuation_iterations`` per relaxed stage,
     ``continuation_final_iterations`` in the last), kept when it is
     admissible and ranks better. Then, where that has still not halved ``uniform_rms``,
-    ``uniform_rms`` exceeds HOP_WHEN_UNIFORM_ABOVE and the magnetisation is free, up to
-    ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
+    ``uniform_rms`` exceeds HOP_WHEN_UNIFORM_ABOVE, the magnetisation is free and the
+    continuation ran to its end, up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
     pipeline from the best design's moments turned by a seeded draw), each kept where it is
     admissible and ranks better, until one halves it; a hop starts only when the time left
     holds HOP_TIME_SHARE times the SCP's and the continuation's time.
@@ -1218,8 +1220,6 @@ def design_coils_scp(
             # limits on its old shapes, never improved, could keep a field over the limit
             if cont.best is not None and cont.best.admissible:
                 take(cont.best, f"{label}, continuation in the limits")
-            elif cont.status == "time_limit":
-                hops = 0  # the time is out
             if (
                 not fixed_magnetization
                 and cont.status == "done"
