@@ -51,6 +51,7 @@ The machine is shared: compare times within one run, not across runs.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from dataclasses import replace
@@ -123,14 +124,28 @@ def lifted_rms(problem, src, mu2, cmds) -> tuple[float, bool]:
     return rms, ok
 
 
-def through_design(bodies: list[tuple[str, dict[str, Any]]]) -> None:
+def design_hash(res) -> str:
+    """12 hex digits of a SHA-256 over the design's magnetisation, commands and every reached
+    shape's points: equal hashes, bit-identical designs (to compare runs of one path)."""
+    h = hashlib.sha256()
+    for a in (res.magnetization, res.commands, *(s.points for s in res.shapes)):
+        h.update(np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes())
+    return h.hexdigest()[:12]
+
+
+def through_design(bodies: list[tuple[str, dict[str, Any]]],
+                   seeds: list[int] | None = None) -> None:
     """Each request with the built-in dual magnets through solvers.design.design (the
-    service's path) at its own time limit: one row per request."""
-    print(f"{'sc':<3} {'rms mm':>7} {'adm':>5} {'wall s':>7} {'cpu s':>6} {'limit s':>7} "
-          f"{'status':<11} selected", flush=True)
-    for name, body in bodies:
+    service's path) at its own time limit: one row per request (per ``solver.seed`` of
+    ``seeds``, None: the request's own), with a hash of the design (`design_hash`)."""
+    print(f"{'sc':<3} {'seed':>4} {'rms mm':>7} {'adm':>5} {'wall s':>7} {'cpu s':>6} "
+          f"{'limit s':>7} {'status':<11} {'hash':<12} selected", flush=True)
+    runs = [(name, body, seed) for name, body in bodies for seed in (seeds or [None])]
+    for name, body, seed in runs:
         body = {**body, "actuation": {**body.get("actuation", {}),
                                       "source": {"kind": "builtin", "name": "dual_magnet"}}}
+        if seed is not None:
+            body["solver"] = {**body.get("solver", {}), "seed": seed}
         request = DesignRequest.model_validate(body)
         problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
         options, _, _ = convert.to_options(request.solver, CAPS)
@@ -138,9 +153,9 @@ def through_design(bodies: list[tuple[str, dict[str, Any]]]) -> None:
         res = design(problem, options)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         adm = bool(res.assessment.admissible) if res.assessment is not None else False
-        print(f"{name:<3} {res.metrics.shape_rms * 1e3:>7.3f} {adm!s:>5} {wall:>7.1f} "
-              f"{cpu:>6.1f} {options.time_limit_s:>7.0f} {res.status.value:<11} "
-              f"{res.selected}", flush=True)
+        print(f"{name:<3} {options.seed:>4} {res.metrics.shape_rms * 1e3:>7.3f} {adm!s:>5} "
+              f"{wall:>7.1f} {cpu:>6.1f} {options.time_limit_s:>7.0f} "
+              f"{res.status.value:<11} {design_hash(res):<12} {res.selected}", flush=True)
 
 
 def main() -> None:
@@ -155,6 +170,8 @@ def main() -> None:
                     help="3-D: the 3-D fit alone (no lifted planar candidate)")
     ap.add_argument("--through-design", action="store_true",
                     help="each request through solvers.design.design at its time limit")
+    ap.add_argument("--seeds", nargs="*", type=int, default=None,
+                    help="--through-design: one row per solver.seed (default the request's)")
     args = ap.parse_args()
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
@@ -168,7 +185,7 @@ def main() -> None:
     bodies += [(f"H{n}", helix_body(n)) for n in args.helix]
     src = actuators.builtin()["dual_magnet"][1]
     if args.through_design:
-        through_design(bodies)
+        through_design(bodies, args.seeds)
         return
     print(
         f"{'sc':<3} {'design':<8} {'rms mm':>7} {'adm':>5} {'time s':>7} {'/unif':>6} "

@@ -475,7 +475,7 @@ def uniform_first(inner, options, progress=None):
 
 def source_design_result(
     problem, options, result, made, *, t0: float, actuator: str, how: str, what: str,
-    progress=None,
+    progress=None, start=None,
 ):
     """The DesignResult of a design over a source's commands, shared by the coil design
     and the magnet-pose design (solvers/poses.py).
@@ -487,18 +487,24 @@ def source_design_result(
     is the uniform design's, except time_limit (its message saying what was cut) when the
     uniform design or the command design was cut by its time limit or the whole took longer
     than ``options.time_limit_s``: the answer then depends on the machine's load, so it is
-    not final (as solvers.design says of a uniform design)."""
+    not final (as solvers.design says of a uniform design). ``start``: (words, DesignResult)
+    of another uniform design the chosen candidate was made from (the magnets' bounded
+    restart), which the note then names instead of ``result``."""
     from dataclasses import replace as _replace
 
     from .problem import design_warnings
     from .result import DesignStatus, status_message
 
+    began = "the uniform design" if start is None else start[0]
+    rms_began = result.metrics.shape_rms if start is None else start[1].metrics.shape_rms
     note = (
-        f"Designed for {actuator}: started from the uniform design "
-        f"({1e3 * result.metrics.shape_rms:.3f} mm full-shape RMS), {how}"
+        f"Designed for {actuator}: started from {began} "
+        f"({1e3 * rms_began:.3f} mm full-shape RMS), {how}"
         f"{made.selected} ({1e3 * made.metrics.shape_rms:.3f} mm); fields are the field at "
         "the tip link's centre, every link's field in field_at_links; the baseline and the "
-        "candidates are the uniform-field design's."
+        + ("candidates are the uniform-field design's." if start is None else
+           f"candidates are those of the uniform design without that bound "
+           f"({1e3 * result.metrics.shape_rms:.3f} mm).")
     )
     warnings = design_warnings(problem, made.shapes, stability_margin=options.stability_margin)
     solve_time = time.perf_counter() - t0

@@ -70,6 +70,7 @@ from .spatial import SpatialEnvironment
 
 __all__ = [
     "BOUNDED",
+    "BOUNDED_MAGNETISATION",
     "LINK_SAMPLES",
     "RESTART_FIELD_CHANGE_SHARE",
     "PoseLimits",
@@ -1154,6 +1155,7 @@ def _shifted_z(source: PermanentMagnets, cmds: FloatArray, dz: float) -> FloatAr
 
 
 BOUNDED = "the field-change-bounded uniform design realised"
+BOUNDED_MAGNETISATION = "magnetisation for the poses of the field-change-bounded uniform design"
 # [-] the restart's bound on the uniform design's field change between steps, as a share of
 # the field limit. Scenario E (12 mT): its uniform design reverses the field twice (9.6 mT
 # from step 3 to 4), and two magnets cannot ramp through zero as a uniform field does;
@@ -1167,6 +1169,14 @@ RESTART_FIELD_CHANGE_SHARE = 0.5
 # refinement (3.3 s); begun with less, it was cut and took the refinement's time with it, so
 # E at the default 20 s came back 11.5 mm unrefined instead of the first start's 4.93 mm
 RESTART_MIN_LEFT_SHARE = 0.5
+
+
+def _enough_left(deadline: float | None, time_limit_s: float | None) -> bool:
+    """Whether RESTART_MIN_LEFT_SHARE of ``time_limit_s`` [s] is left before ``deadline``
+    (time.perf_counter); True without either."""
+    if deadline is None or time_limit_s is None:
+        return True
+    return deadline - time.perf_counter() >= RESTART_MIN_LEFT_SHARE * time_limit_s
 
 
 def reverses(fields: FloatArray) -> bool:
@@ -1205,8 +1215,11 @@ def bounded_uniform_design(problem, options, deadline: float | None = None):
             return None
         res = design(_replace(problem, source=None, max_pose_change=None,
                               max_field_change=delta), _replace(options, time_limit_s=left))
+        make.made = res
         return res.magnetization, res.fields
 
+    make.made = None  # the bounded uniform design (a DesignResult) once made: for the note
+    make.field_change_t = delta
     return make
 
 
@@ -1228,22 +1241,24 @@ def _from_bounded(bounded, consider, tried, source, tentacle, environment, desir
         return ins
 
     # (a ProblemError of a fit: no placement keeps the limits for these fields, so no
-    # candidate from it)
+    # candidate from it). The ramp fit first, the plain one only where its insertion snaps
+    # (or runs into a magnet): the reversing uniform field's ramps are why the restart runs.
+    # (E: the plain fit's insertion runs into a magnet; skipped, it leaves the refinement
+    # its 2.2 s at the default 20 s.)
     try:
-        plain = judge(BOUNDED, mu_b, fit_poses(source, tentacle, desired, fields_b, limits,
-                                               deadline=deadline))
+        ramp = judge(f"{BOUNDED}, fitted along the ramps", mu_b,
+                     fit_poses(source, tentacle, desired, fields_b, limits, deadline=deadline,
+                               ramps=True))
     except ProblemError:
-        plain = None
-    if (plain is None or any(sh.snap_through for sh in plain.shapes)) and not _late(deadline):
+        ramp = None
+    if (ramp is None or any(sh.snap_through for sh in ramp.shapes)) and not _late(deadline):
         with contextlib.suppress(ProblemError):
-            judge(f"{BOUNDED}, fitted along the ramps", mu_b,
-                  fit_poses(source, tentacle, desired, fields_b, limits, deadline=deadline,
-                            ramps=True))
+            judge(BOUNDED, mu_b, fit_poses(source, tentacle, desired, fields_b, limits,
+                                           deadline=deadline))
     if own and not fixed_magnetization and not _late(deadline):
         _, label, cmds = min(own, key=lambda c: c[0])
         mu_m = moment_design(tentacle, environment, desired, source, cmds)
-        consider(f"magnetisation for the poses of the field-change-bounded uniform design"
-                 f"{label.removeprefix(BOUNDED)}", mu_m, cmds)
+        consider(f"{BOUNDED_MAGNETISATION}{label.removeprefix(BOUNDED)}", mu_m, cmds)
 
 
 def design_poses(
@@ -1262,6 +1277,7 @@ def design_poses(
     deadline: float | None = None,
     extra: tuple[tuple[str, FloatArray, FloatArray], ...] = (),
     restart=None,
+    time_limit_s: float | None = None,
 ):
     """The magnet poses per step and the magnetisation, judged by the reached shapes.
 
@@ -1325,7 +1341,32 @@ def design_poses(
     # off (3-D A, B, C: the fit alone 11.2, 0.053, 0.111 mm against the lifted 0.160, 0.050,
     # 0.071 mm), each costing a 3-D insertion (seconds) the refinement needs
     given = best is not None and not best[0][0]
-    if best is not None and _late(deadline):
+    # where the uniform field reverses between steps, the restart's candidates go first: they
+    # are the ones two magnets can realise (E), and made after this start's fits they left
+    # the refinement no time at the default 20 s (E 4.93 mm, not admissible)
+    first = restart is not None and not given and reverses(fields) and not _late(deadline)
+    if first:
+        bounded = restart()
+        if bounded is not None and not _late(deadline):
+            _from_bounded(bounded, consider, tried, source, tentacle, environment, desired,
+                          limits, deadline, fixed_magnetization)
+    # this start (the fits of ``uniform_design``'s fields, the magnetisation): after the
+    # restart only where nothing is admissible yet and the restart's share of the limit is
+    # left, since the refinement of the best candidate needs the rest
+    run = not first or (
+        (best is None or best[0][0]) and _enough_left(deadline, time_limit_s)
+    )
+    mine: list[tuple[tuple[bool, float], str, FloatArray]] = []  # this start's, after a restart
+
+    def consider_mine(label, mu, cmds):
+        ins = consider(label, mu, cmds)
+        if ins is not None:
+            mine.append(((not tried[-1][2], tried[-1][1]), label, cmds))
+        return ins
+
+    if not run:
+        jumped = False
+    elif best is not None and _late(deadline):
         # a candidate made elsewhere and no time left: the fit's insertion (seconds in 3-D)
         # would only run past the limit
         cut.append("the field fit not run")
@@ -1336,7 +1377,7 @@ def design_poses(
         cmds_fit = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline)
         if _late(deadline):
             cut.append("the field fit reached the time limit (later steps shortened)")
-        plain = consider("the uniform design realised", mu_u, cmds_fit)
+        plain = consider_mine("the uniform design realised", mu_u, cmds_fit)
         jumped = plain is None or any(sh.snap_through for sh in plain.shapes)
     if not _late(deadline) and tentacle.n_segments > 1 and jumped:
         # the same fit with the ramps' fields, when the plain fit's insertion snaps (or runs
@@ -1345,19 +1386,18 @@ def design_poses(
         # realised, 0.214 against 0.160 mm refined), so it is only tried then.
         cmds_ramp = fit_poses(source, tentacle, desired, fields, limits, deadline=deadline,
                               ramps=True)
-        consider("the uniform design realised, fitted along the ramps", mu_u, cmds_ramp)
-    if not fixed_magnetization and not _late(deadline) and best is not None and not given:
-        _, label, _, cmds_best, _ = best
+        consider_mine("the uniform design realised, fitted along the ramps", mu_u, cmds_ramp)
+    # the magnetisation for the poses of the best candidate so far (after a restart: of this
+    # start's best, the restart's own having had theirs)
+    pick = (min(mine, key=lambda c: c[0])[1:] if mine else None) if first else (
+        best[1:4:2] if best is not None else None)
+    if (run and not fixed_magnetization and not _late(deadline) and pick is not None
+            and not given):
+        label, cmds_best = pick
         mu_m = moment_design(tentacle, environment, desired, source, cmds_best)
         prefix = "the uniform design realised"
         tail = label.removeprefix(prefix) if label.startswith(prefix) else f" of {label}"
         consider(f"magnetisation for the poses{tail}", mu_m, cmds_best)
-    if (restart is not None and (best is None or best[0][0]) and reverses(fields)
-            and not _late(deadline)):
-        bounded = restart()
-        if bounded is not None and not _late(deadline):
-            _from_bounded(bounded, consider, tried, source, tentacle, environment, desired,
-                          limits, deadline, fixed_magnetization)
     if dim3 and best is not None and best[0][0]:
         # the two closest candidates that snap through, shifted off the plane
         for _, label, mu_b, cmds_b in sorted(snapped, key=lambda c: c[0])[:2]:
@@ -1518,6 +1558,8 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
                                     refine=refine, uniform=planar_uniform)
         if lifted is not None:
             extra = ((LIFTED_POSES, *lifted),)
+    restart = None if isinstance(problem.environment, SpatialEnvironment) else (
+        bounded_uniform_design(problem, options, deadline))
     pose = design_poses(
         problem.tentacle,
         problem.environment,
@@ -1532,11 +1574,17 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
         refine=refine,
         deadline=deadline,
         extra=extra,
-        restart=None if isinstance(problem.environment, SpatialEnvironment)
-        else bounded_uniform_design(problem, options, deadline),
+        restart=restart,
+        time_limit_s=options.time_limit_s,
     )
+    start = None
+    if restart is not None and restart.made is not None and pose.selected.startswith(
+            (BOUNDED, BOUNDED_MAGNETISATION)):
+        # the field reverses between steps unbounded, which two magnets cannot ramp
+        start = (f"the uniform design bounded to |B_k+1 - B_k| <= "
+                 f"{1e3 * restart.field_change_t:.3g} mT", restart.made)
     return source_design_result(
-        problem, options, result, pose, t0=t0, actuator="the permanent magnets",
+        problem, options, result, pose, t0=t0, actuator="the permanent magnets", start=start,
         how=("its fields fitted by magnet poses in 3-D, "
              if isinstance(problem.environment, SpatialEnvironment)
              else "its fields fitted by magnet poses in the plane z = 0, "),
