@@ -301,7 +301,9 @@ def test_the_restart_runs_only_when_nothing_is_admissible_and_keeps_every_limit(
     res = poses.design_poses(*args, **kw, obstacles=aside, min_clearance=0.1, restart=restart)
     assert calls == [1]
     labels = [c[0] for c in res.candidates]
-    assert poses.BOUNDED in labels
+    # the restart's ramp fit (its plain fit only where that one snaps: tests/unit/
+    # test_poses_restart.py has the order)
+    assert any(lab.startswith(poses.BOUNDED) for lab in labels)
     assert not res.assessment.admissible
     # whichever candidate won: its poses keep every limit, its fields are magpylib's
     limits = poses.PoseLimits(max_field_t=MAX_FIELD, radius_m=problem.tentacle.radius)
