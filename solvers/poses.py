@@ -1344,18 +1344,18 @@ def design_poses(
     # where the uniform field reverses between steps, the restart's candidates go first: they
     # are the ones two magnets can realise (E), and made after this start's fits they left
     # the refinement no time at the default 20 s (E 4.93 mm, not admissible)
-    first = restart is not None and not given and reverses(fields) and not _late(deadline)
-    if first:
+    first = False  # whether the restart's candidates were made
+    if restart is not None and not given and reverses(fields) and not _late(deadline):
         bounded = restart()
         if bounded is not None and not _late(deadline):
+            first = True
             _from_bounded(bounded, consider, tried, source, tentacle, environment, desired,
                           limits, deadline, fixed_magnetization)
     # this start (the fits of ``uniform_design``'s fields, the magnetisation): after the
-    # restart only where nothing is admissible yet and the restart's share of the limit is
-    # left, since the refinement of the best candidate needs the rest
-    run = not first or (
-        (best is None or best[0][0]) and _enough_left(deadline, time_limit_s)
-    )
+    # restart's candidates only where none is admissible and the restart's share of the
+    # limit is left (the refinement of the best candidate needs the rest), or where the
+    # restart gave no candidate at all
+    run = not first or best is None or (best[0][0] and _enough_left(deadline, time_limit_s))
     mine: list[tuple[tuple[bool, float], str, FloatArray]] = []  # this start's, after a restart
 
     def consider_mine(label, mu, cmds):

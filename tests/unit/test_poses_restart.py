@@ -141,6 +141,16 @@ def test_a_reversing_design_runs_the_restart_before_its_own_fits(problem, unifor
     assert all(c[1] == theirs for c in calls if c[0] == "fit")
     assert all(lab.startswith((poses.BOUNDED, poses.BOUNDED_MAGNETISATION))
                for lab, _, _ in soon.candidates)
+    # a restart that makes no design (too little time left for it): this start as without
+    # a restart, the same calls
+    calls.clear()
+    alone = _run(problem, reversing, obstacles=ASIDE, min_clearance=0.1)
+    before = list(calls)
+    calls.clear()
+    none = _run(problem, reversing, restart=lambda: None, obstacles=ASIDE, min_clearance=0.1,
+                deadline=time.perf_counter() + 300.0, time_limit_s=1e4)
+    assert calls == before and len(before) >= 2
+    np.testing.assert_array_equal(none.commands, alone.commands)
     # an admissible restart candidate: this start's fits are not run at all
     calls.clear()
     ok = _run(problem, reversing, restart=restart, time_limit_s=600.0)
