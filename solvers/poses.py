@@ -31,11 +31,14 @@ Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per st
 2. **Magnetisation** at the better fit's poses: the torque residual at the desired shapes
    is linear in mu (the field and its gradient at the fixed link centres are fixed), so one
    convex least squares with ``|mu_s| <= C`` gives a second candidate (scaled to ``C``).
-2b. **Restart** (planar requests, `bounded_uniform_design`): when no candidate so far is
-   admissible and the uniform design's field reverses between steps (`reverses`), the
-   uniform design is made again with the field-change bound ``|B_{k+1} - B_k| <= 0.5
-   max_field``, and 1-2 from it (labelled `BOUNDED`) add candidates: two magnets cannot
-   ramp a field through zero as the uniform insertion does (scenario E).
+0. **Restart first** (planar requests, `bounded_uniform_design`): where the uniform
+   design's field reverses between steps (`reverses`), the uniform design is made again
+   with the field-change bound ``|B_{k+1} - B_k| <= 0.5 max_field`` and 1-2 run from it
+   first (the ramp fit first, the plain one where it snaps; labelled `BOUNDED`): two
+   magnets cannot ramp a field through zero as the uniform insertion does (scenario E).
+   Steps 1-2 from the given uniform design follow only where none of the restart's
+   candidates is admissible and RESTART_MIN_LEFT_SHARE of the time limit is left (or the
+   restart made none). Where the field does not reverse, the restart is never made.
 3. **Refinement on the reached shapes** (`refine_poses`): Gauss-Newton over the poses at
    fixed mu. At step k's reached equilibrium the implicit function theorem gives
    ``dtheta/d delta = -H^-1 dg/d delta``; ``dg/d delta`` is the field load's gradient with
@@ -1165,9 +1168,11 @@ BOUNDED_MAGNETISATION = "magnetisation for the poses of the field-change-bounded
 # admissible (each touching a wall by 0.1-1.8 mm at a step or more).
 RESTART_FIELD_CHANGE_SHARE = 0.5
 # [-] the restart starts only with at least this share of solver.time_limit_s left: it is a
-# second uniform design, its fits and insertions (scenario E: 7 + 4.5 s of CPU) before the
-# refinement (3.3 s); begun with less, it was cut and took the refinement's time with it, so
-# E at the default 20 s came back 11.5 mm unrefined instead of the first start's 4.93 mm
+# second uniform design, its fits and insertions (scenario E: 6 + 3.8 s of CPU) before the
+# refinement (3.8 s); begun with less, it was cut and took the refinement's time with it, so
+# E at the default 20 s came back 11.5 mm unrefined instead of the first start's 4.93 mm.
+# After the restart's candidates, the first start's own fits (E: 5-6 s) need the same share
+# left, or the refinement would be cut.
 RESTART_MIN_LEFT_SHARE = 0.5
 
 
@@ -1226,7 +1231,7 @@ def bounded_uniform_design(problem, options, deadline: float | None = None):
 def _from_bounded(bounded, consider, tried, source, tentacle, environment, desired, limits,
                   deadline, fixed_magnetization) -> None:
     """The candidates of `design_poses`'s restart, from the bounded uniform design
-    ``bounded`` (mu, fields): its plain fit, the ramp fit where the plain one snaps (or runs
+    ``bounded`` (mu, fields): its ramp fit, the plain fit where the ramp one snaps (or runs
     into a magnet), and the magnetisation for the better of the two's poses, each judged by
     ``consider`` (which records it in ``tried``)."""
     mu_b = np.asarray(bounded[0], dtype=np.float64)
@@ -1291,10 +1296,13 @@ def design_poses(
     pose design of a 3-D problem in z = 0, lifted: `lifted_pose_design`), judged first and
     ranked like the others; the magnetisation and the refinement start from the best one.
     ``restart``: a callable returning another uniform design (mu, fields) or None
-    (`bounded_uniform_design`), called only when no candidate from ``uniform_design`` is
-    admissible and its fields reverse between steps (`reverses`); its fit, ramp fit and
-    magnetisation become candidates too (labelled `BOUNDED`), before the refinement of the
-    best of all.
+    (`bounded_uniform_design`), called first (before any fit of ``uniform_design``) where
+    its fields reverse between steps (`reverses`), never elsewhere; its ramp fit, plain fit
+    (where the ramp fit snaps) and magnetisation become candidates (labelled `BOUNDED`,
+    `BOUNDED_MAGNETISATION`), and ``uniform_design``'s own fits follow only where none is
+    admissible and RESTART_MIN_LEFT_SHARE of ``time_limit_s`` [s] is left before
+    ``deadline`` (always without either), or where the restart gave none; then the
+    refinement of the best of all.
     """
     from .assessment import assess
     from .commands import CoilDesign
@@ -1525,7 +1533,9 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
     Returns a DesignResult carrying the pose design's magnetization, ``commands`` (n, M, 7)
     the poses per step, ``fields`` (the field at the tip link's centre per step), shapes
     (with ``field_at_links``), metrics, assessment, ``selected`` and warnings (one saying
-    how it was designed); history, candidates and the baseline are the uniform design's.
+    how it was designed, naming the field-change-bounded uniform design and its RMS where the
+    chosen candidate came from the restart); history, candidates and the baseline are the
+    (unbounded) uniform design's.
     The status is the uniform design's, or time_limit when either part was cut. A 3-D
     problem lying in z = 0 also gets the planar pose design lifted (`lifted_pose_design`,
     until LIFT_SHARE of the limit, started from the planar uniform design the 3-D uniform
