@@ -41,7 +41,9 @@ The 3-D pose design gets the lifted planar design as a candidate (as ``design()`
 ``solver.time_limit_s``, default 20 s) goes through ``solvers.design.design`` as the service
 sends it instead (the uniform design, the lifted planar pose design, the pose design, all
 inside that limit); a row per request: RMS, admissible, wall and CPU time [s], status and
-the candidate chosen. ``--helix N``: also an out-of-plane path of N segments
+the candidate chosen, and a hash of the design (magnetisation, poses, shapes: equal hashes,
+bit-identical designs); ``--seeds S ...``: one row per ``solver.seed``, ``--time-limit S``:
+that ``solver.time_limit_s``. ``--helix N``: also an out-of-plane path of N segments
 (benchmarks/_paths3d.helix_path, 8 deg per segment, torsion ratio 0.5) in 3-D. ``field err``
 and ``gap`` are then 3-D (all three field components at the 3-D link centres).
 
@@ -134,7 +136,7 @@ def design_hash(res) -> str:
 
 
 def through_design(bodies: list[tuple[str, dict[str, Any]]],
-                   seeds: list[int] | None = None) -> None:
+                   seeds: list[int] | None = None, time_limit_s: float | None = None) -> None:
     """Each request with the built-in dual magnets through solvers.design.design (the
     service's path) at its own time limit: one row per request (per ``solver.seed`` of
     ``seeds``, None: the request's own), with a hash of the design (`design_hash`)."""
@@ -146,6 +148,8 @@ def through_design(bodies: list[tuple[str, dict[str, Any]]],
                                       "source": {"kind": "builtin", "name": "dual_magnet"}}}
         if seed is not None:
             body["solver"] = {**body.get("solver", {}), "seed": seed}
+        if time_limit_s is not None:
+            body["solver"] = {**body.get("solver", {}), "time_limit_s": time_limit_s}
         request = DesignRequest.model_validate(body)
         problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
         options, _, _ = convert.to_options(request.solver, CAPS)
@@ -172,6 +176,8 @@ def main() -> None:
                     help="each request through solvers.design.design at its time limit")
     ap.add_argument("--seeds", nargs="*", type=int, default=None,
                     help="--through-design: one row per solver.seed (default the request's)")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help="--through-design: solver.time_limit_s (default the request's)")
     args = ap.parse_args()
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
@@ -185,7 +191,7 @@ def main() -> None:
     bodies += [(f"H{n}", helix_body(n)) for n in args.helix]
     src = actuators.builtin()["dual_magnet"][1]
     if args.through_design:
-        through_design(bodies, args.seeds)
+        through_design(bodies, args.seeds, args.time_limit)
         return
     print(
         f"{'sc':<3} {'design':<8} {'rms mm':>7} {'adm':>5} {'time s':>7} {'/unif':>6} "
