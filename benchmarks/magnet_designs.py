@@ -10,8 +10,8 @@ field (solvers.design.design with the request's solver options) and `poses.desig
 with the built-in ``dual_magnet`` actuator started from it, on the same path, obstacles,
 field limit (|B| at every link centre) and (optionally) ``max_pose_change``, and (planar, as
 ``design()`` gives it) the restart from a field-change-bounded uniform design
-(`poses.bounded_uniform_design`, made only where nothing is admissible and the uniform
-field reverses between steps: E); no time limit on the pose design
+(`poses.bounded_uniform_design`, made first where the uniform field reverses between
+steps: E); no time limit on the pose design
 (``--uniform-time-limit``: the uniform design's, default the request's; on a loaded machine
 the request's 20 s can cut it far from its converged design). Each
 row: full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D shape_rms), admissible,

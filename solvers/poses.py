@@ -36,9 +36,8 @@ Pipeline (`design_poses`), started from the uniform-field design (mu, B_k per st
    with the field-change bound ``|B_{k+1} - B_k| <= 0.5 max_field`` and 1-2 run from it
    first (the ramp fit first, the plain one where it snaps; labelled `BOUNDED`): two
    magnets cannot ramp a field through zero as the uniform insertion does (scenario E).
-   Steps 1-2 from the given uniform design follow only where none of the restart's
-   candidates is admissible and RESTART_MIN_LEFT_SHARE of the time limit is left (or the
-   restart made none). Where the field does not reverse, the restart is never made.
+   They replace steps 1-2 from the given uniform design, which run only where the restart
+   gave no candidate. Where the field does not reverse, the restart is never made.
 3. **Refinement on the reached shapes** (`refine_poses`): Gauss-Newton over the poses at
    fixed mu. At step k's reached equilibrium the implicit function theorem gives
    ``dtheta/d delta = -H^-1 dg/d delta``; ``dg/d delta`` is the field load's gradient with
@@ -1171,17 +1170,7 @@ RESTART_FIELD_CHANGE_SHARE = 0.5
 # second uniform design, its fits and insertions (scenario E: 6 + 3.8 s of CPU) before the
 # refinement (3.8 s); begun with less, it was cut and took the refinement's time with it, so
 # E at the default 20 s came back 11.5 mm unrefined instead of the first start's 4.93 mm.
-# After the restart's candidates, the first start's own fits (E: 5-6 s) need the same share
-# left, or the refinement would be cut.
 RESTART_MIN_LEFT_SHARE = 0.5
-
-
-def _enough_left(deadline: float | None, time_limit_s: float | None) -> bool:
-    """Whether RESTART_MIN_LEFT_SHARE of ``time_limit_s`` [s] is left before ``deadline``
-    (time.perf_counter); True without either."""
-    if deadline is None or time_limit_s is None:
-        return True
-    return deadline - time.perf_counter() >= RESTART_MIN_LEFT_SHARE * time_limit_s
 
 
 def reverses(fields: FloatArray) -> bool:
@@ -1282,7 +1271,6 @@ def design_poses(
     deadline: float | None = None,
     extra: tuple[tuple[str, FloatArray, FloatArray], ...] = (),
     restart=None,
-    time_limit_s: float | None = None,
 ):
     """The magnet poses per step and the magnetisation, judged by the reached shapes.
 
@@ -1299,10 +1287,9 @@ def design_poses(
     (`bounded_uniform_design`), called first (before any fit of ``uniform_design``) where
     its fields reverse between steps (`reverses`), never elsewhere; its ramp fit, plain fit
     (where the ramp fit snaps) and magnetisation become candidates (labelled `BOUNDED`,
-    `BOUNDED_MAGNETISATION`), and ``uniform_design``'s own fits follow only where none is
-    admissible and RESTART_MIN_LEFT_SHARE of ``time_limit_s`` [s] is left before
-    ``deadline`` (always without either), or where the restart gave none; then the
-    refinement of the best of all.
+    `BOUNDED_MAGNETISATION`), in place of ``uniform_design``'s own fits, which run only
+    where the restart gave no candidate (it made no design: too little time left); then
+    the refinement of the best of all.
     """
     from .assessment import assess
     from .commands import CoilDesign
@@ -1359,11 +1346,11 @@ def design_poses(
             first = True
             _from_bounded(bounded, consider, tried, source, tentacle, environment, desired,
                           limits, deadline, fixed_magnetization)
-    # this start (the fits of ``uniform_design``'s fields, the magnetisation): after the
-    # restart's candidates only where none is admissible and the restart's share of the
-    # limit is left (the refinement of the best candidate needs the rest), or where the
-    # restart gave no candidate at all
-    run = not first or best is None or (best[0][0] and _enough_left(deadline, time_limit_s))
+    # this start (the fits of ``uniform_design``'s fields, the magnetisation): not after the
+    # restart's candidates, unless it gave none. Its reversing fields are what two magnets
+    # cannot follow; on E (seeds 0 and 1, 120 s) its candidates changed no design and took
+    # 5-9 s of CPU, and run where time was left they made the result depend on the limit
+    run = not first or best is None
     mine: list[tuple[tuple[bool, float], str, FloatArray]] = []  # this start's, after a restart
 
     def consider_mine(label, mu, cmds):
@@ -1585,7 +1572,6 @@ def design_with_magnets(problem, options=None, *, refine: int = 6, progress=None
         deadline=deadline,
         extra=extra,
         restart=restart,
-        time_limit_s=options.time_limit_s,
     )
     start = None
     if restart is not None and restart.made is not None and pose.selected.startswith(

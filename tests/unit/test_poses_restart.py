@@ -1,8 +1,9 @@
 """The order of the magnet-pose design's restart (solvers/poses.py, issue 19 scenario E).
 
 Where the uniform design's field reverses between steps (a turn of more than 90 degrees,
-measured here from the fields), the field-change-bounded restart runs before this start's
-fits; where it does not, the pipeline makes exactly the calls it makes without a restart.
+measured here from the fields), the field-change-bounded restart runs in place of this
+start's fits (which run only where the restart makes no design); where it does not, the
+pipeline makes exactly the calls it makes without a restart.
 The calls are recorded by wrapping `poses.fit_poses` and the restart callable; the fields
 each fit was asked for identify which uniform design it realises. The design's note is
 checked to name the uniform design the chosen candidate came from, with that design's own
@@ -99,7 +100,7 @@ def test_a_non_reversing_design_makes_the_same_calls_as_without_a_restart(
         plain = _run(problem, ud, **kw)
         before = list(calls)
         calls.clear()
-        again = _run(problem, ud, restart=restart, time_limit_s=600.0, **kw)
+        again = _run(problem, ud, restart=restart, **kw)
         assert asked == []
         assert calls == before and len(before) >= 1
         assert [c[0] for c in again.candidates] == [c[0] for c in plain.candidates]
@@ -107,7 +108,8 @@ def test_a_non_reversing_design_makes_the_same_calls_as_without_a_restart(
         np.testing.assert_array_equal(again.magnetization, plain.magnetization)
 
 
-def test_a_reversing_design_runs_the_restart_before_its_own_fits(problem, uniform, monkeypatch):
+def test_a_reversing_design_runs_the_restart_in_place_of_its_own_fits(
+        problem, uniform, monkeypatch):
     calls = _recorded(monkeypatch)
     bounded = (uniform.magnetization, uniform.fields)  # the restart's design: no reversal
 
@@ -116,47 +118,36 @@ def test_a_reversing_design_runs_the_restart_before_its_own_fits(problem, unifor
         return bounded
 
     reversing = (uniform.magnetization, REVERSING)
-    mine = tuple(REVERSING.ravel())
     theirs = tuple(np.asarray(bounded[1]).ravel())
-    # nothing admissible (the circle's clearance): the restart first, its ramp fit first,
-    # then this start's fits, since the whole limit is left (no deadline)
-    res = _run(problem, reversing, restart=restart, obstacles=ASIDE, min_clearance=0.1,
-               time_limit_s=600.0)
+    # nothing admissible (the circle's clearance), no time limit: the restart first, its
+    # ramp fit first, and no fit of the reversing fields at all
+    res = _run(problem, reversing, restart=restart, obstacles=ASIDE, min_clearance=0.1)
+    assert not res.assessment.admissible
     assert calls[0] == ("restart",)
     assert calls[1] == ("fit", theirs, True)
-    assert all(c[1] == theirs for c in calls[1:] if c[0] == "fit" and c[1] != mine)
-    first_mine = next(i for i, c in enumerate(calls) if c[0] == "fit" and c[1] == mine)
-    assert all(c[1] == theirs for c in calls[1:first_mine])
+    assert all(c[1] == theirs for c in calls[1:]) and len(calls) >= 2
     labels = [c[0] for c in res.candidates]
     assert labels[0] == f"{poses.BOUNDED}, fitted along the ramps"
-    assert "the uniform design realised" in labels
-    # this start's magnetisation is for its own best poses, not the restart's again
+    assert all(lab.startswith((poses.BOUNDED, poses.BOUNDED_MAGNETISATION)) for lab in labels)
     assert sum(lab.startswith(poses.BOUNDED_MAGNETISATION) for lab in labels) == 1
-    assert sum(lab.startswith("magnetisation for the poses") for lab in labels) == 2
-    # with less than the restart's share of the limit left after it, this start is skipped
+    # admissible: the same order, the restart's candidate chosen
     calls.clear()
-    soon = _run(problem, reversing, restart=restart, obstacles=ASIDE, min_clearance=0.1,
-                deadline=time.perf_counter() + 300.0, time_limit_s=1e4)
-    assert calls[0] == ("restart",)
-    assert all(c[1] == theirs for c in calls if c[0] == "fit")
-    assert all(lab.startswith((poses.BOUNDED, poses.BOUNDED_MAGNETISATION))
-               for lab, _, _ in soon.candidates)
+    ok = _run(problem, reversing, restart=restart)
+    assert ok.assessment.admissible
+    assert calls[0] == ("restart",) and all(c[1] == theirs for c in calls[1:])
+    assert ok.selected.startswith((poses.BOUNDED, poses.BOUNDED_MAGNETISATION))
     # a restart that makes no design (too little time left for it): this start as without
-    # a restart, the same calls
+    # a restart, the same calls and design
     calls.clear()
     alone = _run(problem, reversing, obstacles=ASIDE, min_clearance=0.1)
     before = list(calls)
     calls.clear()
     none = _run(problem, reversing, restart=lambda: None, obstacles=ASIDE, min_clearance=0.1,
-                deadline=time.perf_counter() + 300.0, time_limit_s=1e4)
+                deadline=time.perf_counter() + 300.0)
     assert calls == before and len(before) >= 2
+    assert all(c[1] == tuple(REVERSING.ravel()) for c in before)
     np.testing.assert_array_equal(none.commands, alone.commands)
-    # an admissible restart candidate: this start's fits are not run at all
-    calls.clear()
-    ok = _run(problem, reversing, restart=restart, time_limit_s=600.0)
-    assert ok.assessment.admissible
-    assert calls[0] == ("restart",) and all(c[1] == theirs for c in calls if c[0] == "fit")
-    assert ok.selected.startswith((poses.BOUNDED, poses.BOUNDED_MAGNETISATION))
+    assert [c[0] for c in none.candidates] == [c[0] for c in alone.candidates]
 
 
 def _note(res) -> str:
