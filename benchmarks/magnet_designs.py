@@ -10,8 +10,8 @@ field (solvers.design.design with the request's solver options) and `poses.desig
 with the built-in ``dual_magnet`` actuator started from it, on the same path, obstacles,
 field limit (|B| at every link centre) and (optionally) ``max_pose_change``, and (planar, as
 ``design()`` gives it) the restart from a field-change-bounded uniform design
-(`poses.bounded_uniform_design`, made only where nothing is admissible and the uniform
-field reverses between steps: E); no time limit on the pose design
+(`poses.bounded_uniform_design`, made first where the uniform field reverses between
+steps: E); no time limit on the pose design
 (``--uniform-time-limit``: the uniform design's, default the request's; on a loaded machine
 the request's 20 s can cut it far from its converged design). Each
 row: full-shape RMS of the reached shapes [mm] (DESIGN §4's 2-D shape_rms), admissible,
@@ -41,7 +41,9 @@ The 3-D pose design gets the lifted planar design as a candidate (as ``design()`
 ``solver.time_limit_s``, default 20 s) goes through ``solvers.design.design`` as the service
 sends it instead (the uniform design, the lifted planar pose design, the pose design, all
 inside that limit); a row per request: RMS, admissible, wall and CPU time [s], status and
-the candidate chosen. ``--helix N``: also an out-of-plane path of N segments
+the candidate chosen, and a hash of the design (magnetisation, poses, shapes: equal hashes,
+bit-identical designs); ``--seeds S ...``: one row per ``solver.seed``, ``--time-limit S``:
+that ``solver.time_limit_s``. ``--helix N``: also an out-of-plane path of N segments
 (benchmarks/_paths3d.helix_path, 8 deg per segment, torsion ratio 0.5) in 3-D. ``field err``
 and ``gap`` are then 3-D (all three field components at the 3-D link centres).
 
@@ -51,6 +53,7 @@ The machine is shared: compare times within one run, not across runs.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from dataclasses import replace
@@ -123,14 +126,30 @@ def lifted_rms(problem, src, mu2, cmds) -> tuple[float, bool]:
     return rms, ok
 
 
-def through_design(bodies: list[tuple[str, dict[str, Any]]]) -> None:
+def design_hash(res) -> str:
+    """12 hex digits of a SHA-256 over the design's magnetisation, commands and every reached
+    shape's points: equal hashes, bit-identical designs (to compare runs of one path)."""
+    h = hashlib.sha256()
+    for a in (res.magnetization, res.commands, *(s.points for s in res.shapes)):
+        h.update(np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes())
+    return h.hexdigest()[:12]
+
+
+def through_design(bodies: list[tuple[str, dict[str, Any]]],
+                   seeds: list[int] | None = None, time_limit_s: float | None = None) -> None:
     """Each request with the built-in dual magnets through solvers.design.design (the
-    service's path) at its own time limit: one row per request."""
-    print(f"{'sc':<3} {'rms mm':>7} {'adm':>5} {'wall s':>7} {'cpu s':>6} {'limit s':>7} "
-          f"{'status':<11} selected", flush=True)
-    for name, body in bodies:
+    service's path) at its own time limit: one row per request (per ``solver.seed`` of
+    ``seeds``, None: the request's own), with a hash of the design (`design_hash`)."""
+    print(f"{'sc':<3} {'seed':>4} {'rms mm':>7} {'adm':>5} {'wall s':>7} {'cpu s':>6} "
+          f"{'limit s':>7} {'status':<11} {'hash':<12} selected", flush=True)
+    runs = [(name, body, seed) for name, body in bodies for seed in (seeds or [None])]
+    for name, body, seed in runs:
         body = {**body, "actuation": {**body.get("actuation", {}),
                                       "source": {"kind": "builtin", "name": "dual_magnet"}}}
+        if seed is not None:
+            body["solver"] = {**body.get("solver", {}), "seed": seed}
+        if time_limit_s is not None:
+            body["solver"] = {**body.get("solver", {}), "time_limit_s": time_limit_s}
         request = DesignRequest.model_validate(body)
         problem = convert.to_problem(request, max_segments=SETTINGS.max_segments)
         options, _, _ = convert.to_options(request.solver, CAPS)
@@ -138,9 +157,9 @@ def through_design(bodies: list[tuple[str, dict[str, Any]]]) -> None:
         res = design(problem, options)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         adm = bool(res.assessment.admissible) if res.assessment is not None else False
-        print(f"{name:<3} {res.metrics.shape_rms * 1e3:>7.3f} {adm!s:>5} {wall:>7.1f} "
-              f"{cpu:>6.1f} {options.time_limit_s:>7.0f} {res.status.value:<11} "
-              f"{res.selected}", flush=True)
+        print(f"{name:<3} {options.seed:>4} {res.metrics.shape_rms * 1e3:>7.3f} {adm!s:>5} "
+              f"{wall:>7.1f} {cpu:>6.1f} {options.time_limit_s:>7.0f} "
+              f"{res.status.value:<11} {design_hash(res):<12} {res.selected}", flush=True)
 
 
 def main() -> None:
@@ -155,6 +174,10 @@ def main() -> None:
                     help="3-D: the 3-D fit alone (no lifted planar candidate)")
     ap.add_argument("--through-design", action="store_true",
                     help="each request through solvers.design.design at its time limit")
+    ap.add_argument("--seeds", nargs="*", type=int, default=None,
+                    help="--through-design: one row per solver.seed (default the request's)")
+    ap.add_argument("--time-limit", type=float, default=None,
+                    help="--through-design: solver.time_limit_s (default the request's)")
     args = ap.parse_args()
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
@@ -168,7 +191,7 @@ def main() -> None:
     bodies += [(f"H{n}", helix_body(n)) for n in args.helix]
     src = actuators.builtin()["dual_magnet"][1]
     if args.through_design:
-        through_design(bodies)
+        through_design(bodies, args.seeds, args.time_limit)
         return
     print(
         f"{'sc':<3} {'design':<8} {'rms mm':>7} {'adm':>5} {'time s':>7} {'/unif':>6} "
