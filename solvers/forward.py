@@ -845,6 +845,10 @@ def compile_kernels(*, spatial: bool = True) -> None:
     environment = Environment()
     mu = np.array([[0.0, -tentacle.moment_magnitude]])
     simulate(tentacle, environment, mu, np.array([[1e-3, 0.0]]))
+    # the walls' segment-pair distances (solvers/_path_kernels.py), as a wall asks them
+    from .path import segment_distances
+
+    segment_distances(np.zeros((1, 2)), np.ones((1, 2)), np.zeros((2, 2)), np.ones((2, 2)))
     if spatial:
         simulate(
             tentacle,

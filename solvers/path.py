@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from . import geometry
+from ._path_kernels import segment_pairs as _compiled_pairs
 from .errors import ProblemError
 from .geometry import Lumen, Sphere, SurfaceMesh, Tube
 from .model import MAX_SEGMENTS, Environment, FloatArray, Tentacle, cross2, kinematics
@@ -584,8 +585,18 @@ def _point_segment_distance(P: FloatArray, a: FloatArray, b: FloatArray) -> Floa
 def _segment_pairs(
     a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """For all pairs of segments a_i b_i and c_j d_j: (least end-point-to-segment distance,
-    whether they cross), both (N, M)."""
+    """For all pairs of segments a_i b_i (N, 2) and c_j d_j (M, 2): (least end-point-to-segment
+    distance [m], whether they cross), both (N, M). Compiled (solvers/_path_kernels.py), to
+    the bit `_segment_pairs_numpy`."""
+    f8 = np.float64
+    return _compiled_pairs(np.ascontiguousarray(a, dtype=f8), np.ascontiguousarray(b, dtype=f8),
+                         np.ascontiguousarray(c, dtype=f8), np.ascontiguousarray(d, dtype=f8))
+
+
+def _segment_pairs_numpy(
+    a: FloatArray, b: FloatArray, c: FloatArray, d: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """`_segment_pairs` in NumPy: the reference of the compiled one."""
     A, Bp = a[:, None, :], b[:, None, :]
     Cw, D = c[None, :, :], d[None, :, :]
     dist = np.minimum(
