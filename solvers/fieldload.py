@@ -46,7 +46,7 @@ from .errors import ProblemError
 from .model import Environment, FloatArray, Tentacle
 from .path import ObstacleLike, clearance
 from .result import Shape
-from .sources import FieldAtLinks, PermanentMagnets, Source, Uniform
+from .sources import Coils, FieldAtLinks, PermanentMagnets, Source, Uniform
 from .spatial import (
     SpatialChain,
     SpatialEnvironment,
@@ -89,6 +89,23 @@ def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
     return W
 
 
+def _load_geometry(chain: Chain, mu: FloatArray) -> tuple[np.ndarray, FloatArray, FloatArray]:
+    """(pos, body moments (M, 2) [A m^2], lever weights W (M, N) [m]) of the magnetic links
+    of ``chain`` at moments ``mu``, shared (never written). Kept on the chain for its last
+    ``mu``, as the chain keeps its dipole term: every equilibrium solve of an insertion
+    builds a load with the same chain and moments, and rebuilding them cost a tenth of a
+    solve."""
+    key = mu.tobytes()
+    kept = getattr(chain, "_field_load_geometry", None)
+    if kept is not None and kept[0] == key:
+        return kept[1]
+    b = chain.body_moments(mu)
+    pos = np.flatnonzero(np.any(b != 0.0, axis=1))
+    value = (pos, b[pos], _lever_weights(chain.h, pos))
+    chain._field_load_geometry = (key, value)  # type: ignore[attr-defined]
+    return value
+
+
 # ============================================================================ planar
 class PlanarFieldLoad:
     """The field load of ``source`` at ``command`` on the planar chain with moments ``mu``.
@@ -110,10 +127,7 @@ class PlanarFieldLoad:
     ) -> None:
         self.chain, self.source = chain, source
         self.command = np.asarray(command, dtype=np.float64)
-        b = chain.body_moments(np.asarray(mu, dtype=np.float64))
-        self.pos = np.flatnonzero(np.any(b != 0.0, axis=1))
-        self.body = b[self.pos]
-        self.W = _lever_weights(chain.h, self.pos)
+        self.pos, self.body, self.W = _load_geometry(chain, np.asarray(mu, dtype=np.float64))
         self.extra = extra
 
     def with_command(self, command: FloatArray) -> PlanarFieldLoad:
@@ -130,6 +144,13 @@ class PlanarFieldLoad:
         m = np.stack([c_ * b[:, 0] - s_ * b[:, 1], s_ * b[:, 0] + c_ * b[:, 1]], -1)
         centre = p[pos] + 0.5 * self.chain.h[pos, None] * d[pos]
         return m, centre
+
+    def _planar_at(self, centre: FloatArray, curvature: bool) -> FieldAtLinks:
+        """The source at the magnetic links' centres (M, 3) [m] for `_k.planar_load`: coils
+        compute only the in-plane derivatives it reads (`sources.Coils.per_ampere`)."""
+        if isinstance(self.source, Coils):
+            return self.source.at(self.command, centre, curvature=curvature, planar=True)
+        return self.source.at(self.command, centre, curvature=curvature)
 
     def sample(self, centres: FloatArray, *, curvature: bool) -> FieldAtLinks:
         """The source at planar points (M, 2) [m], embedded in z = 0."""
@@ -155,7 +176,7 @@ class PlanarFieldLoad:
                 self.pos,
                 self.body,
             )
-            fa = self.source.at(self.command, centre, curvature=hessian)
+            fa = self._planar_at(centre, hessian)
             Hf = fa.curvature_t_per_m2 if hessian else None
             U, g, Hk = _k.planar_load(
                 m,
@@ -198,13 +219,21 @@ class PlanarFieldLoad:
         bz = float(np.max(np.abs(fa.field_t[:, 2])))
         return bz, fm.out_of_plane(m)[1]
 
-    def field_scale(self, theta: FloatArray) -> float:
-        """The largest |B| [T] at the magnetic links (for the solver's torque scale)."""
+    def field_scale(self, theta: FloatArray, *, curvature: bool = False) -> float:
+        """The largest |B| [T] at the magnetic links (for the solver's torque scale).
+        ``curvature``: sample as `evaluate` does, the curvature too (the field is the same),
+        so a source that keeps its last point sets (`sources.Coils`) serves the first Newton
+        evaluation at ``theta`` from this one."""
         if not len(self.pos):
             return 0.0
         d, p = self.chain.kinematics(theta)
         _, centre = self._moments_centres(theta, d, p)
-        return float(np.max(np.linalg.norm(self.sample(centre, curvature=False).field_t, axis=1)))
+        if curvature:
+            pts = np.column_stack([centre, np.zeros(len(centre))])
+            field = self._planar_at(pts, True).field_t
+        else:
+            field = self.sample(centre, curvature=False).field_t
+        return float(np.max(np.linalg.norm(field, axis=1)))
 
 
 # ============================================================================ 3-D
@@ -523,7 +552,13 @@ def planar_equilibrium(
     load. The torque scale of the convergence test takes the largest |B| at the links."""
     load = planar_load(chain, mu, source, command)
     alpha, beta = chain.loads(mu, np.zeros(2))
-    B_scale = np.array([load.field_scale(np.asarray(theta0, dtype=np.float64)), 0.0])
+    # with the curvature where the coils keep it: minimize's first evaluation at theta0
+    # then reuses their per-ampere fields instead of computing them again
+    B_scale = np.array([
+        load.field_scale(np.asarray(theta0, dtype=np.float64),
+                         curvature=isinstance(source, Coils)),
+        0.0,
+    ])
     return minimize(
         _sourced_chain(chain, load),
         theta0,

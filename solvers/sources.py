@@ -33,7 +33,7 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _fields
+from . import _coil_kernels, _fields
 from .errors import ProblemError
 
 FloatArray = NDArray[np.float64]
@@ -196,7 +196,7 @@ def _points(points: FloatArray) -> FloatArray:
         p = p[None]
     if p.ndim != 2 or p.shape[1] != 3:
         raise ProblemError(f"points must have shape (N, 3) [m], got {p.shape}", ("points",))
-    if not np.all(np.isfinite(p)):
+    if not np.isfinite(p).all():
         raise ProblemError("points must be finite", ("points",))
     return p
 
@@ -206,7 +206,7 @@ def _vector(x: object, n: int, what: str, location: tuple[str | int, ...]) -> Fl
         a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError):
         raise ProblemError(f"{what} must be {n} finite numbers, got {x!r:.80}", location) from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
+    if a.shape != (n,) or not np.isfinite(a).all():
         raise ProblemError(f"{what} must be {n} finite numbers, got shape {a.shape}", location)
     return a
 
@@ -289,6 +289,7 @@ class _LoopData:
 
 
 _PER_AMPERE_CACHE = 8  # point sets whose per-ampere fields a Coils keeps
+_NO_CURVATURE = np.zeros((0, 3, 3, 3, 1))  # the compiled pass's curvature slot when unused
 
 
 class Coils:
@@ -386,10 +387,15 @@ class Coils:
             np.array([lp.radius for lp in loops], dtype=np.float64),
             np.array([lp.turns for lp in loops], dtype=np.float64),
         )
+        # the per-ampere pass's fixed inputs, laid out once (each Newton evaluation of a
+        # chain in the coils' field calls it: rebuilding them per call was a fifth of it)
+        self._loop_columns = np.asarray(self._loop_ids, dtype=np.int64)
+        self._dipole_ids = [c for c in range(self.n_coils) if self._loops[c] is None]
+        self._loop_arrays = tuple(np.ascontiguousarray(a) for a in self._loop_arrays)
         # the last few point sets' per-ampere fields: a Newton line search, the torque scale
         # and the step's Hessian evaluate the same link centres again (read-only arrays;
         # replaced whole, so concurrent designs sharing a built-in coil set only miss)
-        self._cache: tuple[tuple[bytes, bool, tuple], ...] = ()
+        self._cache: tuple[tuple[bytes, bool, bool, tuple], ...] = ()
 
     @property
     def n_coils(self) -> int:
@@ -400,28 +406,34 @@ class Coils:
         return self.n_coils
 
     def per_ampere(
-        self, points: FloatArray, *, curvature: bool = True
+        self, points: FloatArray, *, curvature: bool = True, planar: bool = False
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         """Each coil's field per ampere and its derivatives.
 
         Returns A (N, 3, C) [T/A], dA/dx (N, 3, 3, C) [T/(A m)] and d2A/dx2 (N, 3, 3, 3, C)
         [T/(A m^2)] (None unless ``curvature``); column c is coil c carrying 1 A. The arrays
         are read-only: the last few point sets' values are kept and served again.
+        ``planar``: only the in-plane derivatives (dA_i/dx_j, d2A_i/dx_j dx_k for i, j, k in
+        {x, y}; A whole) are computed, the same numbers to the bit, the others NaN (what a
+        planar chain reads, DESIGN §9: `solvers._coil_kernels`).
         """
-        p = _points(points)
+        p = np.ascontiguousarray(_points(points))
         key = p.tobytes()
-        for k, has_curvature, value in self._cache:
-            if k == key and (has_curvature or not curvature):
+        for k, has_curvature, partial, value in self._cache:
+            # a whole entry serves a planar request, never the other way round
+            if k == key and (has_curvature or not curvature) and (planar or not partial):
                 return value if curvature else (value[0], value[1], None)
-        value = self._per_ampere(p, curvature)
+        value = self._per_ampere(p, curvature, planar)
         for a in value:
             if a is not None:
                 a.flags.writeable = False
-        self._cache = ((key, curvature, value), *self._cache[: _PER_AMPERE_CACHE - 1])
+        self._cache = (
+            (key, curvature, planar, value), *self._cache[: _PER_AMPERE_CACHE - 1]
+        )
         return value
 
     def _per_ampere(
-        self, p: FloatArray, curvature: bool
+        self, p: FloatArray, curvature: bool, planar: bool = False
     ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         N, C = len(p), self.n_coils
         A = np.empty((N, 3, C))
@@ -430,9 +442,9 @@ class Coils:
         loop_ids = self._loop_ids
         if loop_ids:
             centers, frames, radii, turns = self._loop_arrays
-            counts = _fields.loops_nodes(centers, frames, radii, p)
-            bad = np.flatnonzero(counts > _fields.MAX_NODES)
-            if len(bad):
+            counts = _fields._loops_nodes(centers, frames, radii, p)
+            if counts.max() > _fields.MAX_NODES:
+                bad = np.flatnonzero(counts > _fields.MAX_NODES)
                 c = loop_ids[int(bad[0])]
                 raise ProblemError(
                     f"a point lies on the wire of coil {c} or within "
@@ -442,12 +454,16 @@ class Coils:
             # B from the same converged quadrature as G and H (magpylib's elliptic integrals,
             # the independent check of tests/unit/test_sources.py and the benchmarks, agree to
             # round-off): one compiled pass instead of a second field library per call
-            _fields.loops_per_ampere(
-                centers, frames, radii, turns, counts, p, A, GA, HA, np.asarray(loop_ids)
+            # the compiled pass itself (`_fields.loops_per_ampere` checks its inputs' layout;
+            # these are laid out at construction and by _points)
+            kernel = _coil_kernels.planar_loops_per_ampere if planar else (
+                _fields._loops_per_ampere
             )
-        for c in range(C):
-            if self._loops[c] is not None:
-                continue
+            kernel(
+                centers, frames, radii, turns, counts, p, HA is not None, self._loop_columns,
+                A, GA, _NO_CURVATURE if HA is None else HA,
+            )
+        for c in self._dipole_ids:
             pos, mom = self._dipoles[c]  # type: ignore[misc]
             if np.min(np.linalg.norm(p[:, None] - pos[None], axis=-1)) == 0.0:
                 raise ProblemError(f"a point coincides with a dipole of coil {c}", ("points",))
@@ -462,10 +478,13 @@ class Coils:
         return _vector(command, self.n_coils, "the coil currents [A]", ("command",))
 
     def at(
-        self, command: FloatArray, points: FloatArray, *, curvature: bool = True
+        self, command: FloatArray, points: FloatArray, *, curvature: bool = True,
+        planar: bool = False,
     ) -> FieldAtLinks:
+        """The field at ``points`` (N, 3) [m] for the currents ``command`` [A]; ``planar``:
+        the gradient's and curvature's out-of-plane entries NaN (`per_ampere`)."""
         current = self._currents(command)
-        A, GA, HA = self.per_ampere(points, curvature=curvature)
+        A, GA, HA = self.per_ampere(points, curvature=curvature, planar=planar)
         return FieldAtLinks(
             field_t=A @ current,
             gradient_t_per_m=GA @ current,
