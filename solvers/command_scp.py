@@ -163,27 +163,43 @@ class _Problem:
 
 
 def judge(
-    prob: _Problem, mu: FloatArray, commands: FloatArray, w_c: float, deadline: float | None
+    prob: _Problem,
+    mu: FloatArray,
+    commands: FloatArray,
+    w_c: float,
+    deadline: float | None,
+    reuse: Judged | None = None,
 ) -> Judged:
     """The exact insertion of (mu, commands) in the source's field and its assessment.
-    Raises errors.OutOfTime when ``deadline`` cuts the insertion."""
+    Raises errors.OutOfTime when ``deadline`` cuts the insertion. ``reuse``: a point judged
+    in the same coils' field (any limits: the insertion never reads them), same tentacle,
+    environment and obstacles; where its moments and commands are these to the bit, its
+    insertion is taken instead of inserting again (an insertion is deterministic) and only
+    the assessment is made anew, with ``prob``'s limits."""
     from .assessment import assess
     from .forward import insert
     from .metrics import compute_metrics
 
     # every judged point can be the one returned (a start the SCP never leaves included)
     commands = _clip_limits(prob.source, commands)
-    ins = insert(
-        prob.tentacle,
-        prob.environment,
-        mu,
-        commands,
-        prob.obstacles,
-        min_clearance=prob.min_clearance,
-        source=prob.source,
-        deadline=deadline,
-    )
-    prob.insertions += 1
+    if (
+        reuse is not None
+        and np.array_equal(np.asarray(mu, dtype=np.float64), reuse.mu)
+        and np.array_equal(commands, reuse.commands)
+    ):
+        ins = reuse.insertion
+    else:
+        ins = insert(
+            prob.tentacle,
+            prob.environment,
+            mu,
+            commands,
+            prob.obstacles,
+            min_clearance=prob.min_clearance,
+            source=prob.source,
+            deadline=deadline,
+        )
+        prob.insertions += 1
     metrics = compute_metrics(ins.shapes, prob.desired, prob.tentacle, 0.0)
     a = assess(
         ins.shapes,
@@ -1310,7 +1326,9 @@ def scaled_start(
         cmds = scaled_into_limits(prob, shapes, commands, source, max_field_t)
         if out is not pt and np.array_equal(cmds, commands):
             break
-        out = judge(prob, mu, cmds, 0.0, deadline)
+        # pt's own insertion where nothing was scaled (a continuation stage whose start
+        # keeps its limits: the S-curve's first), judged anew against prob's limits
+        out = judge(prob, mu, cmds, 0.0, deadline, reuse=pt if out is pt else None)
         shapes, commands = out.insertion.shapes, cmds  # type: ignore[attr-defined]
     return out
 
