@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from solvers import _fieldload_kernels as _k
 from solvers import actuators
 from solvers.chain import Chain
-from solvers.fieldload import PlanarFieldLoad
+from solvers.fieldload import PlanarFieldLoad, strongest_link_fields
 from solvers.model import Environment, Tentacle
 from solvers.sources import Coils, LoopCoil
 
@@ -160,3 +160,33 @@ def test_load_geometry_kept_on_the_chain_follows_the_moments():
         np.testing.assert_array_equal(a, b)
     back = PlanarFieldLoad(chain, mu, coils, cmd)
     np.testing.assert_array_equal(back.body, first.body)
+
+
+def test_judge_reuses_an_insertion_only_for_the_same_point_and_assesses_it_anew():
+    from solvers import command_scp as cs
+    from solvers.commands import CurrentTorqueModel, design_currents
+    from solvers.path import desired_from_angles
+
+    coils = _coils()
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([5.0, -8.0]), t, Environment())
+    mu = np.array([[0.0, -1.0], [1.0, 0.0]]) * t.moment_magnitude
+    model = CurrentTorqueModel(t, Environment(), desired, coils)
+    cmds = design_currents(model, mu, max_field_t=0.01, stability_margin=0.3)
+
+    def prob(src, field):
+        return cs._Problem(t, Environment(), desired, src, max_field_t=field, obstacles=(),
+                           min_clearance=0.0)
+
+    relaxed = cs.relaxed_source(coils, 1.5)
+    first = cs.judge(prob(relaxed, 0.015), mu, cmds, 0.0, None)
+    strongest = float(np.linalg.norm(strongest_link_fields(first.insertion.shapes), axis=1).max())
+    strict = prob(coils, 0.5 * strongest)  # a limit the point breaks
+    fresh = cs.judge(strict, mu, cmds, 0.0, None)
+    reused = cs.judge(strict, mu, cmds, 0.0, None, reuse=first)
+    assert reused.insertion is first.insertion and strict.insertions == 1
+    assert reused.assessment == fresh.assessment  # the strict limit's, not the relaxed one's
+    assert not fresh.assessment.within_field_limit and first.assessment.within_field_limit
+    assert reused.merit == fresh.merit and reused.metrics == fresh.metrics
+    other = cs.judge(strict, mu, 0.9 * cmds, 0.0, None, reuse=first)
+    assert other.insertion is not first.insertion and strict.insertions == 2
