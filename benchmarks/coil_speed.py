@@ -103,6 +103,11 @@ def run_one(case: str, hops: str) -> dict:
 
     compile_kernels(spatial=False)
     problem, kw, src = _setup(case)
+    # the coils' compiled passes loaded from numba's cache before the clock, in either code
+    # base (the reference's compile_kernels does not load them)
+    warm = type(src)(src.coils)
+    for curvature in (True, False):
+        warm.per_ampere(np.array([[0.0, -0.01, curvature * 1e-3]]), curvature=curvature)
     if hops != "default":
         kw["hops"] = int(hops)
     c0 = time.process_time()

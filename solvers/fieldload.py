@@ -406,6 +406,13 @@ def compile_kernels(*, spatial: bool = True) -> None:
     for curvature in (True, False):
         magnets.at(home, np.array([[0.0, -0.01, 0.0]]), curvature=curvature)
     magnets.field_only(home, np.array([[0.0, -0.01, 0.0]]))
+    # the coils' per-ampere passes (solvers/_fields.py, solvers/_coil_kernels.py), whole
+    # and in-plane, with and without the curvature
+    coils = builtin()["eight_coil"][1]
+    for curvature in (True, False):
+        for planar in (True, False):
+            Coils(coils.coils).at(np.ones(coils.n_coils), np.array([[0.0, -0.01, 0.0]]),
+                                  curvature=curvature, planar=planar)
     if not spatial:
         return
     sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
