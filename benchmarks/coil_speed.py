@@ -10,10 +10,11 @@ start from the very same design. ``--ref DIR``: a checkout of the reference code
 ``git archive <commit> | tar -x -C DIR``); each case then runs in a child process per code
 base, interleaved (ref, new, ref, new ... with ``--repeat``), and the table prints the
 median CPU [s] of each, their ratio, and whether the digests (SHA-256 of mu, the commands and
-every reached shape's link centres and angles, bit for bit) are equal. ``--profile CASE``
-runs cProfile over one design in this process and prints the top functions by cumulative
-and by own time. Cases: A-E (the built-in scenarios), S (tests/data/s_curve.json) and the
-direction-change paths s6, s8, cu5, z6 (benchmarks/_direction_paths.py). ``--hops``: the
+every reached shape's points, joint angles, link fields and stability, bit for bit) are
+equal. ``--profile CASE[:HOPS]`` runs cProfile over one design in this process (HOPS as in
+``--hops``, default 0) and prints the top functions by cumulative and by own time.
+Cases: A-E (the built-in scenarios), S (tests/data/s_curve.json) and the direction-change
+paths s6, s8, cu5, z6 (benchmarks/_direction_paths.py). ``--hops``: the
 coil design with ``hops=0`` and/or with its default hops.
 """
 
