@@ -253,7 +253,21 @@ def _loops_per_ampere(
     centers, frames, radii, weights, counts, points, curvature, columns, A, GA, HA
 ):  # pragma: no cover - compiled
     """The Biot-Savart sums of `loop_field_quadrature` per loop with its own nodes, accumulated
-    locally and stored once per point; H's symmetric pair (j, k) computed once.
+    locally and stored once per point; H's symmetric pair (j, k) computed once (every entry:
+    `loops_per_ampere_in` with dim 3)."""
+    loops_per_ampere_in(centers, frames, radii, weights, counts, points, curvature, columns,
+                        A, GA, HA, 3)
+
+
+@njit(cache=True)
+def loops_per_ampere_in(
+    centers, frames, radii, weights, counts, points, curvature, columns, A, GA, HA, dim
+):  # pragma: no cover - compiled
+    """`_loops_per_ampere` with the gradient G[i, j] and curvature H[i, j, k] computed for
+    i, j, k < ``dim`` only (2: the in-plane entries a planar chain reads,
+    solvers/_coil_kernels.py; the others set to NaN, so a reader of them fails loudly); B is
+    always whole. Each computed entry is the same expression accumulated over the same nodes
+    in the same order whatever ``dim``, so the entries agree to the bit.
 
     Per node, with ``r = p - l``, ``u = dl x r`` and ``D = [dl]_x``:
     ``B_i += u_i / r^3``; ``G_ij += D_ij / r^3 - 3 u_i r_j / r^5``;
@@ -268,6 +282,7 @@ def _loops_per_ampere(
     D = np.empty((3, 3))
     nodes = np.empty((counts.max(), 3))
     dls = np.empty((counts.max(), 3))
+    nan = np.nan
     for c in range(centers.shape[0]):
         Q = counts[c]
         col = columns[c]
@@ -299,15 +314,16 @@ def _loops_per_ampere(
                 i5 = i3 * inv * inv
                 for i in range(3):
                     b[i] += u[i] * i3
-                    for j in range(3):
+                for i in range(dim):
+                    for j in range(dim):
                         g[i, j] += D[i, j] * i3 - 3.0 * u[i] * r[j] * i5
                 if curvature:
                     i7 = i5 * inv * inv
-                    for i in range(3):
+                    for i in range(dim):
                         ui5 = 3.0 * u[i] * i5
                         ui7 = 15.0 * u[i] * i7
-                        for j in range(3):
-                            for k in range(j, 3):
+                        for j in range(dim):
+                            for k in range(j, dim):
                                 v = -3.0 * (D[i, j] * r[k] + D[i, k] * r[j]) * i5
                                 v += ui7 * r[j] * r[k]
                                 if j == k:
@@ -316,12 +332,17 @@ def _loops_per_ampere(
             for i in range(3):
                 A[n, i, col] = b[i]
                 for j in range(3):
-                    GA[n, i, j, col] = g[i, j]
+                    GA[n, i, j, col] = g[i, j] if i < dim and j < dim else nan
                 if curvature:
-                    for j in range(3):
-                        for k in range(j, 3):
-                            HA[n, i, j, k, col] = h[i, j, k]
-                            HA[n, i, k, j, col] = h[i, j, k]
+                    if dim < 3:
+                        for j in range(3):
+                            for k in range(3):
+                                HA[n, i, j, k, col] = nan
+                    if i < dim:
+                        for j in range(dim):
+                            for k in range(j, dim):
+                                HA[n, i, j, k, col] = h[i, j, k]
+                                HA[n, i, k, j, col] = h[i, j, k]
 
 
 def loops_field_magpylib(
