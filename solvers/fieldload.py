@@ -331,13 +331,12 @@ class SpatialFieldLoad:
         pos = self.pos
         centre = p[pos] + 0.5 * self.chain.h[pos, None] * d[pos]
         src = self.source
-        if isinstance(src, PermanentMagnets) and src._cylinders is not None:
+        layout = src.cylinder_layout(self.command) if isinstance(src, PermanentMagnets) else None
+        if layout is not None:
             # the magnets' field and this load in one compiled call, the same numbers as
             # source.at and the kernel below (solvers/_descend_kernels.py)
-            poses = src._poses(self.command)
             ok, U, g, Hk, B = _magnets_link_load(
-                centre, np.ascontiguousarray(poses[:, :3]), src._frames(poses),
-                *src._cylinders, src._remanences, _fields.GRADIENT_STEP_REL,
+                centre, *layout, _fields.GRADIENT_STEP_REL,
                 _fields.CURVATURE_STEP_REL, _fields._STENCIL_OFFSETS, hessian, _fields._SYM3,
                 R, pos, self.body, self.W, self._e_ins, _DUMMY_H,
             )

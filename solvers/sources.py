@@ -659,6 +659,20 @@ class PermanentMagnets:
         _trim(self._checked)
         return poses.copy()
 
+    def cylinder_layout(
+        self, command: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """For all-cylinder magnets at the poses ``command``: (centres (M, 3) [m], frames
+        (M, 3, 3), radii (M,) [m], half heights (M,) [m], remanences (M,) [T]), the arguments
+        of the compiled cylinder field (solvers/_magnet_kernels.py) that a load evaluating
+        the field with its own compiled pass hands on; None when any magnet is not a
+        cylinder (the NumPy field `at` then serves)."""
+        if self._cylinders is None:
+            return None
+        poses = self._poses(command)
+        return (np.ascontiguousarray(poses[:, :3]), self._frames(poses), *self._cylinders,
+                self._remanences)
+
     def _frames(self, poses: FloatArray) -> FloatArray:
         """The magnets' rotation matrices (M, 3, 3) of checked poses (kept, as `_poses`)."""
         hit = self._checked.get(poses.tobytes())
