@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import functools
 import json
 import time
 from collections.abc import Iterator
@@ -79,8 +78,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "coils": {},  # the service's coil design (command_scp's defaults)
     # stop 19's: no continuation in the limits, no start scaled into the field limit
     "before": {"continuation": (), "scaled_starts": False},
-    # stop 20's: the continuation and the scaled starts, no hops (stop 21)
-    "nohops": {"hops": 0},
+    # stop 20's: the continuation and the scaled starts, no hops (stop 21), no other
+    # candidates nor SCP ends scaled into the field limit (stop 22)
+    "nohops": {"hops": 0, "other_designs": (), "rescue_ends": False},
+    # stop 21's: the hops, without stop 22's other candidates and rescued SCP ends
+    "stop21": {"other_designs": (), "rescue_ends": False},
     "cont10": {"continuation_iterations": 10},  # shorter continuation stages
     "cont8": {"continuation_iterations": 8},
     "cont3": {"continuation": (1.5, 1.2, 1.0), "continuation_iterations": 8},
@@ -160,13 +162,14 @@ def main() -> None:
             "min_clearance": problem.min_clearance,
             "uniform_design": (uni.magnetization, uni.fields),
             "uniform_rms": rms_u,
+            "other_designs": command_scp.other_designs_of(uni),
         }
         row = {"path": name, "uniform": rms_u, "uniform_adm": _admissible(uni), "how": how}
         for label, v, a in runs_of:
             c0 = time.process_time()
             res = design_coils_scp(
-                problem.tentacle, problem.environment, problem.desired, sources[a], **kw,
-                **VARIANTS[v],
+                problem.tentacle, problem.environment, problem.desired, sources[a],
+                **{**kw, **VARIANTS[v]},
             )
             row[label] = _row(name, label, res, sources[a], problem, rms_u,
                               time.process_time() - c0)
@@ -208,7 +211,11 @@ def _coil_design(kwargs: dict[str, Any]) -> Iterator[None]:
     """design() with `command_scp.design_coils_scp` given ``kwargs`` (solvers/commands.py
     imports it from the module at each call)."""
     saved = command_scp.design_coils_scp
-    command_scp.design_coils_scp = functools.partial(saved, **kwargs)
+
+    def variant(*args: Any, **given: Any) -> Any:  # the variant's keywords over design()'s
+        return saved(*args, **{**given, **kwargs})
+
+    command_scp.design_coils_scp = variant
     try:
         yield
     finally:

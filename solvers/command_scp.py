@@ -59,6 +59,7 @@ __all__ = [
     "design_coils_scp",
     "judge",
     "limit_continuation",
+    "other_designs_of",
     "reached_scp",
     "torque_phase_currents",
 ]
@@ -1010,6 +1011,17 @@ HOP_SEED = 300
 # CPU for 0.037 -> 0.032 mm, on the Z of --paths 5 -> 38 s for 0.188 -> 0.159), worth it
 # where the coils have yet to halve an error of that size, not on paths followed to 0.1 mm
 HOP_WHEN_UNIFORM_ABOVE = 0.5e-3
+# before the hops, under the same rules and only where the best design still misses the
+# halving by more than OTHER_WHEN_MISSED_BY times (far from it: another basin is wanted, not
+# the hops' nearby designs), the pipeline from the first OTHER_STARTS of the uniform
+# design's other candidates (``other_designs``, best first). Chosen after seeing s8 and the
+# S-curve: s8's 16-start uniform design (1.063 mm) has its coil design at 1.986 after the
+# continuation (3.7x the halving) and its third other candidate (start 2) reaches 0.527;
+# the S-curve's is at 0.320 (1.05x the halving: the hops take it to 0.304) and its others
+# end at 0.76 and 1.09, so there they would only cost time; 1.25 lies between (with the
+# 4-start uniform design of design() at its defaults s8's is at 0.908, 1.51x)
+OTHER_STARTS = 3
+OTHER_WHEN_MISSED_BY = 1.25
 # a hop starts only when the time left holds this many times the SCP's and the
 # continuation's own time (a hop runs both again)
 HOP_TIME_SHARE = CONTINUATION_TIME_SHARE
@@ -1037,6 +1049,8 @@ def design_coils_scp(
     continuation_iterations: int = CONTINUATION_ITERATIONS,
     continuation_final_iterations: int = CONTINUATION_FINAL_ITERATIONS,
     hops: int = HOPS,
+    other_designs: tuple = (),
+    rescue_ends: bool = True,
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
@@ -1052,10 +1066,16 @@ def design_coils_scp(
     ``continuation_final_iterations`` in the last), kept when it is
     admissible and ranks better. Then, where that has still not halved ``uniform_rms``,
     ``uniform_rms`` exceeds HOP_WHEN_UNIFORM_ABOVE, the magnetisation is free and the
-    continuation ran to its end, up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
-    pipeline from the best design's moments turned by a seeded draw), each kept where it is
-    admissible and ranks better, until one halves it; a hop starts only when the time left
-    holds HOP_TIME_SHARE times the SCP's and the continuation's time.
+    continuation ran to its end: where the best design misses the halving by more than
+    OTHER_WHEN_MISSED_BY times, the same pipeline from each of the first OTHER_STARTS of
+    ``other_designs`` ((mu, fields) of the uniform design's other candidates, best first:
+    `other_designs_of`); then up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
+    pipeline from the best design's moments turned by a seeded draw); each kept where it is
+    admissible and ranks better, until one halves it; each starts only when the time left
+    holds HOP_TIME_SHARE times the SCP's and the continuation's time. With
+    ``rescue_ends`` and where ``uniform_rms`` exceeds HOP_WHEN_UNIFORM_ABOVE (or is None),
+    an SCP end (the first, an other candidate's, a hop's) that is not admissible and over
+    the field limit where it reaches is scaled into it and the SCP run again from there.
     ``deadline`` (a time.perf_counter() instant): the first start is always judged; no
     other work starts after it. Returns a `commands.CoilDesign` (its shapes: the exact
     insertion of its commands; the best point judged, never one that ranks below a start's
@@ -1133,47 +1153,126 @@ def design_coils_scp(
     def halved() -> bool:
         return uniform_rms is not None and best.rms <= CONTINUATION_WHEN_ABOVE * uniform_rms
 
-    def hop_from(count: int, need: float) -> None:
-        # hops from the best design so far, each the whole pipeline from its moments turned
-        # by a seeded draw: the local designs of one basin end where the SCP stops paying
-        # (module constants: the S-curve's), and a turned start lands in a nearby one
-        base, cuts = label, len(cut)
-        for i in range(count):
-            if halved() or (deadline is not None and time.perf_counter() + need > deadline):
-                return
-            shape = (len(best.mu), best.mu.shape[1] - 1)
-            turned = _rotate(best.mu, np.random.default_rng(HOP_SEED + i).normal(
-                0.0, HOP_SIGMA, shape))
-            try:
-                judged = [judge(prob, turned, best.commands, 0.0, deadline)]
-                cmd = torque_phase_currents(model, turned, max_field_t=max_field_t,
-                                            smoothing=smoothing[0] if smoothing else 10.0)
-                judged.append(judge(prob, turned, cmd, 0.0, deadline))
-            except ProblemError:  # no torque-phase currents: the kept currents remain
-                pass
-            except OutOfTime:
-                cut.append(f"hop {i + 1} not finished")
-                return
-            start = min(judged, key=rank)
-            hop = polish(start)
-            point = hop.best if rank(hop.best) < rank(start) else start
-            if hop.status == "time_limit":
-                cut.append(f"hop {i + 1}: {hop.iterations} iterations")
-            elif uniform_rms is None or point.rms > CONTINUATION_WHEN_ABOVE * uniform_rms:
+    def applies() -> bool:
+        # issue 19's target applies where the uniform design misses by more than 0.5 mm:
+        # only there do the rules below run (elsewhere the designs are stop 21's to the bit)
+        return uniform_rms is None or uniform_rms > HOP_WHEN_UNIFORM_ABOVE
+
+    def rescued(end: Judged, what: str) -> Judged:
+        # an SCP end over the field limit where it reaches, scaled into it (`scaled_start`)
+        # and the SCP again from there; the best of the three. Why: the SCP from a start
+        # over the limit can end near the path still over it (s8's candidate start 2: 0.527
+        # mm at up to 10.x mT, not admissible; scaled 0.528, then the SCP 0.527, admissible),
+        # and only an admissible point is ever kept
+        if (
+            end.admissible
+            or end.assessment is None
+            or end.assessment.within_field_limit  # type: ignore[attr-defined]
+            or not rescue_ends
+            or not applies()
+            or late()
+        ):
+            return end
+        try:
+            scaled = scaled_start(prob, end, prob.source, max_field_t, deadline)
+        except OutOfTime:
+            cut.append(f"{what}: its end scaled into the field limit not tried")
+            return end
+        again = polish(scaled)
+        if again.status == "time_limit":
+            cut.append(f"{what}, scaled into the field limit: {again.iterations} iterations")
+        return min((end, scaled, again.best), key=rank)
+
+    def rerun(mu: FloatArray, commands: tuple, what: str) -> bool:
+        # the pipeline again from ``mu`` with each of ``commands`` (thunks: a ProblemError
+        # drops that one), each judged; the SCP from the best, its end rescued into the
+        # field limit, the continuation where that has not halved the uniform error; kept
+        # where admissible and better. False when the time cut it
+        cuts = len(cut)
+        judged = []
+        try:
+            for make in commands:
+                try:
+                    cmd = make()
+                except ProblemError:  # no such currents: the others remain
+                    continue
+                judged.append(judge(prob, mu, cmd, 0.0, deadline))
+        except OutOfTime:
+            cut.append(f"{what} not finished")
+            return False
+        if not judged:
+            return True
+        start = min(judged, key=rank)
+        again = polish(start)
+        point = again.best if rank(again.best) < rank(start) else start
+        if again.status == "time_limit":
+            cut.append(f"{what}: {again.iterations} iterations")
+        else:
+            point = rescued(point, what)
+            if len(cut) == cuts and (
+                uniform_rms is None or point.rms > CONTINUATION_WHEN_ABOVE * uniform_rms
+            ):
                 cont = limit_continuation(
                     prob, point, continuation, fixed_magnetization, deadline,
                     continuation_iterations, continuation_final_iterations,
                 )
                 if cont.status == "time_limit":
-                    cut.append(f"hop {i + 1}'s continuation: {cont.stages} stages")
+                    cut.append(f"{what}'s continuation: {cont.stages} stages")
                 if cont.best is not None and cont.best.admissible and rank(cont.best) < rank(
                     point
                 ):
                     point = cont.best
-            # only an admissible hop replaces the best (a start turned from it need not be)
-            if point.admissible:
-                take(point, f"{base}, hop {i + 1}")
-            if len(cut) > cuts:
+        # only an admissible point replaces the best (a start turned from it need not be)
+        if point.admissible:
+            take(point, what)
+        return len(cut) == cuts
+
+    def torque_phase(mu: FloatArray):
+        sm = smoothing[0] if smoothing else 10.0
+        return lambda: torque_phase_currents(model, mu, max_field_t=max_field_t, smoothing=sm)
+
+    def given(commands: FloatArray):
+        return lambda: commands
+
+    def fitted(fields: FloatArray):
+        return lambda: fit_fields(model, np.asarray(fields), max_field_t=max_field_t)
+
+    def no_time(need: float) -> bool:
+        return deadline is not None and time.perf_counter() + need > deadline
+
+    def far_off() -> bool:
+        # the best design misses the halving by more than OTHER_WHEN_MISSED_BY: another
+        # basin is wanted, not the hops' nearby designs
+        return uniform_rms is None or best.rms > (
+            OTHER_WHEN_MISSED_BY * CONTINUATION_WHEN_ABOVE * uniform_rms
+        )
+
+    def from_others(need: float) -> bool:
+        # the uniform design's other candidates (best first): other basins of the
+        # magnetisation, each the whole pipeline from its moments (its fields realised by
+        # the coils, and its torque-phase currents)
+        for j, (mu_o, fields_o) in enumerate(other_designs[:OTHER_STARTS]):
+            if halved() or no_time(need):
+                return True
+            mu_o = np.asarray(mu_o, dtype=np.float64)
+            if not rerun(mu_o, (fitted(fields_o), torque_phase(mu_o)),
+                         f"the uniform design's candidate {j + 2}, reached-shape SCP"):
+                return False
+        return True
+
+    def hop_from(count: int, need: float) -> None:
+        # hops from the best design so far, each the whole pipeline from its moments turned
+        # by a seeded draw: the local designs of one basin end where the SCP stops paying
+        # (module constants: the S-curve's), and a turned start lands in a nearby one
+        base = label
+        for i in range(count):
+            if halved() or no_time(need):
+                return
+            shape = (len(best.mu), best.mu.shape[1] - 1)
+            turned = _rotate(best.mu, np.random.default_rng(HOP_SEED + i).normal(
+                0.0, HOP_SIGMA, shape))
+            if not rerun(turned, (given(best.commands), torque_phase(turned)),
+                         f"{base}, hop {i + 1}"):
                 return
 
     outcome = None
@@ -1186,7 +1285,13 @@ def design_coils_scp(
         scp_time = time.perf_counter() - t_scp
         if outcome.status == "time_limit":
             cut.append(f"the reached-shape SCP: {outcome.iterations} iterations")
-        take(outcome.best, f"{label}, reached-shape SCP")
+        start_label = label
+        take(outcome.best, f"{start_label}, reached-shape SCP")
+        if outcome.status != "time_limit" and not best.admissible:
+            take(
+                rescued(outcome.best, "the reached-shape SCP"),
+                f"{start_label}, reached-shape SCP, scaled into the field limit, again",
+            )
     # a start whose currents were fitted at the desired link centres can exceed the field
     # limit at the centres it reaches (the 8-segment S of coil_designs.py --paths: 10.2 mT at
     # steps 5 and 8, and the SCP from either start ended on a snap): where nothing admissible
@@ -1242,7 +1347,8 @@ def design_coils_scp(
                 and (uniform_rms is None or uniform_rms > HOP_WHEN_UNIFORM_ABOVE)
             ):
                 hop_need = HOP_TIME_SHARE * (scp_time + cont_time)
-                hop_from(hops, hop_need)
+                if not far_off() or from_others(hop_need):
+                    hop_from(hops, hop_need)
     ins = best.insertion
     shapes = ins.shapes  # type: ignore[attr-defined]
     rn = float(np.linalg.norm(model.residual(best.mu, best.commands)))
@@ -1271,6 +1377,15 @@ class Continuation:
     best: Judged | None
     stages: int
     status: str
+
+
+def other_designs_of(result) -> tuple[tuple[FloatArray, FloatArray], ...]:
+    """The (magnetisation, fields) of a uniform DesignResult's candidates other than the
+    one it selected, best first by their own rank (bad steps, then score): the
+    ``other_designs`` of `design_coils_scp`."""
+    others = [c for c in getattr(result, "candidates", ()) if c.label != result.selected]
+    others.sort(key=lambda c: (c.bad_steps, c.score))
+    return tuple((c.magnetization, c.fields) for c in others)
 
 
 def relaxed_source(source: Coils, factor: float) -> Coils:

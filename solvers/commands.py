@@ -419,7 +419,7 @@ def design_with_source(
     what is not designed yet (magnet poses, refine_on_rod with a source)."""
     from dataclasses import replace as _replace
 
-    from .command_scp import design_coils_scp
+    from .command_scp import design_coils_scp, other_designs_of
     from .design import design
     from .problem import DesignOptions
 
@@ -448,6 +448,7 @@ def design_with_source(
         fixed_magnetization=p.magnetization_mode != "optimize",
         deadline=deadline,
         uniform_rms=float(result.metrics.shape_rms),
+        other_designs=other_designs_of(result),
         **({} if refine is None else {"max_iterations": refine}),
     )
     out = source_design_result(
