@@ -93,3 +93,8 @@ def path_request(kind: str, n: int, seed: int) -> tuple[dict, str]:
 
 # the set benchmarks/coil_designs.py --paths runs: (kind, n, seed), n = 4-8
 PATHS: tuple[tuple[str, int, int], ...] = (("s", 6, 1), ("s", 8, 2), ("curl", 5, 3), ("z", 6, 4))
+
+# paths the coil design's stop-22 rules (the uniform design's other candidates, SCP ends
+# rescued into the field limit) were not chosen on, to check them (coil_designs.py
+# --check-paths): a 7-segment S and another 8-segment S, drawn from seeds not used before
+CHECK_PATHS: tuple[tuple[str, int, int], ...] = (("s", 7, 5), ("s", 8, 6))

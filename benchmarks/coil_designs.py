@@ -7,7 +7,9 @@ on paths that change direction mid-length.
                                       [--service]
 
 ``--paths`` adds the direction-change set of benchmarks/_direction_paths.py (S-curves of
-other lengths and amplitudes, a reversing curl, a Z; n = 4-8; each drawn from a seed).
+other lengths and amplitudes, a reversing curl, a Z; n = 4-8; each drawn from a seed);
+``--check-paths`` its CHECK_PATHS (named ``s7/5``: kind, n, seed), which stop 22's coil
+rules were not chosen on; ``--only s8,s7/5`` keeps those of them.
 ``--uniform-starts N`` also designs each path in a uniform field with N starts (the
 request's seed) and keeps the better of that and the request's own starts as "the best
 homogeneous-field design" the coil design starts from and is compared with.
@@ -15,11 +17,13 @@ homogeneous-field design" the coil design starts from and is compared with.
 variant runs with each, against the same uniform design (rows labelled ``variant/actuator``
 when there is more than one: ``8c`` eight_coil, ``8cL`` eight_coil_large, ``d`` the dipoles).
 ``--variants`` names the coil designs to run in the same process (``VARIANTS``: "coils" the
-service's, "before" without this stop's continuation in the limits and scaled starts, the
-others shorter continuations). The last lines say per path whether issue 19's halving
-target applies (the best uniform design misses by more than 0.5 mm) and whether each
-variant meets it (admissible, every limit kept by magpylib's field, at most half the error);
-a row ending LIMIT EXCEEDED is a design over a limit by that check.
+service's, "before" without stop 20's continuation in the limits and scaled starts,
+"nohops" stop 20's, "stop21" with the hops but without stop 22's other candidates and SCP
+ends rescued into the field limit, the others shorter continuations; the coil designs get
+the uniform design's other candidates, as design() gives them). The last lines say per
+path whether issue 19's halving target applies (the best uniform design misses by more
+than 0.5 mm) and whether each variant meets it (admissible, every limit kept by magpylib's
+field, at most half the error); a row ending LIMIT EXCEEDED is a design over a limit by that check.
 
 Per scenario (the request as the service converts it): the project's design in a uniform
 field (solvers.design.design, the SCP with its defaults; with ``--seeds`` one design per
@@ -57,7 +61,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _direction_paths import PATHS, path_request  # benchmarks/, the script's folder
+from _direction_paths import CHECK_PATHS, PATHS, path_request  # benchmarks/, the script's folder
 from actuators import magpylib_field
 
 from api_schemas import DesignRequest
@@ -105,6 +109,9 @@ def main() -> None:
     ap.add_argument("--seeds", default="", help="uniform designs at these seeds, best kept")
     ap.add_argument("--service", action="store_true", help="also the design as the service runs it")
     ap.add_argument("--paths", action="store_true", help="add the direction-change paths")
+    ap.add_argument("--check-paths", action="store_true",
+                    help="add the paths stop 22's rules were not chosen on (CHECK_PATHS)")
+    ap.add_argument("--only", default="", help="of those paths, only these names (s8,s7,...)")
     ap.add_argument("--variants", default="coils",
                     help="coil designs to compare, comma-separated: " + ", ".join(VARIANTS))
     ap.add_argument("--uniform-starts", type=int, default=0,
@@ -113,10 +120,12 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
-    if args.paths:
-        for kind, n, seed in PATHS:
-            body, label = path_request(kind, n, seed)
-            name = f"{kind[:2]}{n}"
+    drawn = (PATHS if args.paths else ()) + (CHECK_PATHS if args.check_paths else ())
+    only = {o.strip() for o in args.only.split(",") if o.strip()}
+    for kind, n, seed in drawn:
+        body, label = path_request(kind, n, seed)
+        name = f"{kind[:2]}{n}" + ("" if (kind, n, seed) in PATHS else f"/{seed}")
+        if not only or name in only:
             print(f"{name}: {label} (seed {seed})")
             bodies.append((name, body))
     names = [a.strip() for a in args.actuator.split(",") if a.strip()]
