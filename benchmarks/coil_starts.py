@@ -8,6 +8,13 @@ design's own pipeline from that start: the start's commands judged by their exac
 the reached-shape SCP over (mu, I) (`reached_scp`, the service's iterations and first
 radius), then, where that has not halved the uniform design's error, the continuation in
 the limits (`limit_continuation`, the service's stages), kept when admissible and better.
+Where the SCP's end is not admissible, this script scales it into the limits and runs the
+SCP again from it (whether or not it was over the field limit: within it the scaling changes
+nothing and the second SCP starts with fresh trust radii). The solver did not until stop 22
+(it scaled the starts, not the SCP's end), which is why this script's 0.527 mm on s8 (the
+16-start uniform design's third other candidate, start 2: its SCP ends at 0.527 over the
+field limit, scaled 0.528, then 0.527 admissible) was not reproduced there; the solver now
+rescues an end over the field limit the same way (`design_coils_scp`, ``rescue_ends``).
 A start is a magnetisation and its commands, both judged; with a magnetisation alone the
 commands are the better (admissible first, then RMS) of
 

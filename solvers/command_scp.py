@@ -1161,9 +1161,10 @@ def design_coils_scp(
     def rescued(end: Judged, what: str) -> Judged:
         # an SCP end over the field limit where it reaches, scaled into it (`scaled_start`)
         # and the SCP again from there; the best of the three. Why: the SCP from a start
-        # over the limit can end near the path still over it (s8's candidate start 2: 0.527
-        # mm at up to 10.x mT, not admissible; scaled 0.528, then the SCP 0.527, admissible),
-        # and only an admissible point is ever kept
+        # over the limit can end near the path still over it by a hair (s8's 16-start
+        # uniform design's candidate start 2: 0.5274 mm with 10.006 mT in the plane at a 10
+        # mT limit; scaled 0.5276 mm, then the SCP 0.5265, admissible), and only an
+        # admissible point is ever kept (coil_starts.py rescued it so; the solver had not)
         if (
             end.admissible
             or end.assessment is None
@@ -1208,7 +1209,9 @@ def design_coils_scp(
         if again.status == "time_limit":
             cut.append(f"{what}: {again.iterations} iterations")
         else:
-            point = rescued(point, what)
+            saved = rescued(point, what)
+            if saved is not point:
+                point, what = saved, f"{what}, scaled into the field limit, SCP again"
             if len(cut) == cuts and (
                 uniform_rms is None or point.rms > CONTINUATION_WHEN_ABOVE * uniform_rms
             ):
@@ -1290,7 +1293,7 @@ def design_coils_scp(
         if outcome.status != "time_limit" and not best.admissible:
             take(
                 rescued(outcome.best, "the reached-shape SCP"),
-                f"{start_label}, reached-shape SCP, scaled into the field limit, again",
+                f"{start_label}, reached-shape SCP, scaled into the field limit, SCP again",
             )
     # a start whose currents were fitted at the desired link centres can exceed the field
     # limit at the centres it reaches (the 8-segment S of coil_designs.py --paths: 10.2 mT at

@@ -157,7 +157,7 @@ def test_an_scp_end_over_the_field_limit_is_rescued_into_it(case, monkeypatch):
     _over_the_limit(monkeypatch, t, desired)
     on = cs.design_coils_scp(t, Environment(), desired, COILS, **kw)
     assert on.assessment.admissible, on.selected
-    assert "scaled into the field limit, again" in on.selected
+    assert "reached-shape SCP, scaled into the field limit, SCP again" in on.selected
     shapes, worst, kept = _within_by_hand(t, on.magnetization, on.commands, MAX_FIELD)
     assert worst <= 1.0 + 1e-9 and kept
     got = compute_metrics(shapes, desired, t, 0.0).shape_rms
