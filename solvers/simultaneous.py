@@ -99,6 +99,8 @@ class SimultaneousOptions:
     progress_window: int = 3
     regulariser: float = 1e-8
     joint_limit: float = math.pi / 2  # [rad] |q| bound (the rival's 90 degrees)
+    # a trial short of an expanding ratio gets one Newton step in theta (its design fixed)
+    second_order: bool = True
 
 
 @dataclass(slots=True)
@@ -143,6 +145,7 @@ class SimultaneousOutcome:
     accepted: int
     rho: float
     solve_time: float  # [s] CPU spent in Clarabel
+    corrections: int = 0  # second-order corrections tried
     history: list[tuple[float, float, float, bool]] = field(default_factory=list)
     # filled by ``verify``: the polished equilibria and whether the insertion reaches them
     polished: list[FloatArray] | None = None
@@ -379,6 +382,17 @@ class SimultaneousProblem:
             best = max(best, float(np.max(np.abs(lam))))
         return best
 
+    def correction(self, pt: Point) -> list[FloatArray]:
+        """theta - Gth^-1 g per step at pt's design: one Newton step towards each step's
+        equilibrium (a tridiagonal solve; where Gth is not positive definite, none)."""
+        mu, B = self.ctx.unpack(pt.x)
+        out = []
+        for k in range(self.n):
+            chain, _, _, grad, H = self._step_values(k, pt.theta[k], mu, B)
+            step = H.solve(-grad)
+            out.append(pt.theta[k] if step is None else pt.theta[k] + step)
+        return out
+
     def start(self, mu0: FloatArray | None = None) -> tuple[FloatArray, list[FloatArray]]:
         """The rival's start: axial moments (or mu0 (n, 2)), their least-squares fields at
         the desired shapes, and the desired shapes as the angles."""
@@ -409,6 +423,7 @@ class SimultaneousProblem:
         solve_time = 0.0
         history: list[tuple[float, float, float, bool]] = []
         recent: list[Point] = []
+        corrections = 0
         it = 0
         while it < o.max_iterations:
             if time.perf_counter() > deadline:
@@ -449,6 +464,16 @@ class SimultaneousProblem:
             trial = self.evaluate(x_new, theta_new)
             phi_new = trial.merit(rho, w_s, o.margin)
             ratio = (phi - phi_new) / predicted
+            if o.second_order and ratio < o.expand_ratio:
+                # the step moves along the linearised equilibrium manifold and leaves it by
+                # its curvature (second order), which the L1 penalty charges in full (the
+                # Maratos effect): one Newton step in theta at the trial design removes it
+                better = self.evaluate(x_new, self.correction(trial))
+                phi_better = better.merit(rho, w_s, o.margin)
+                corrections += 1
+                if phi_better < phi_new:
+                    trial, phi_new = better, phi_better
+                    ratio = (phi - phi_new) / predicted
             ok = bool(ratio > o.accept_ratio and math.isfinite(phi_new))
             if ratio < o.shrink_ratio or not math.isfinite(ratio):
                 radius = 0.25 * min(radius, max(step, 1e-12))
@@ -475,6 +500,7 @@ class SimultaneousProblem:
         mu, B = self.ctx.unpack(pt.x)
         return SimultaneousOutcome(point=pt, mu=mu, B=B, status=status, iterations=it,
                                    accepted=accepted, rho=rho, solve_time=solve_time,
+                                   corrections=corrections,
                                    history=history)
 
     def verify(self, out: SimultaneousOutcome) -> SimultaneousOutcome:

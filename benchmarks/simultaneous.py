@@ -1,0 +1,146 @@
+"""The simultaneous reached-shape SCP against the full-space IPOPT and today's one start (a script).
+
+    python benchmarks/simultaneous.py [--sizes 4 6 8] [--problems 8] [--seed 0]
+
+On benchmarks/designs.py's paths (the same generator and seeds, the request's default
+chain), in one process and interleaved case by case:
+
+* (a) ``solvers.simultaneous``: the simultaneous (infeasible-start) SCP from the rival's
+  start (axial magnets, least-squares fields, the desired shapes), then the Newton polish
+  and the forward insertion that checks the branch;
+* (b) ``FullSpaceIpopt`` (benchmarks/_fullspace_ipopt.py, banded margin) from the same start,
+  its NLP built beforehand; the time is its solver call;
+* (c) today's one-start design (``solvers.design.design`` with the options a worker gets for
+  ``solver.starts = 1, compare_baseline: false``, as designs.py's one-start POST), in-process.
+
+Per case: CPU time (process time of the call), iterations (SCP iterations; IPOPT's), the
+judged error (designs.judge: the forward insertion of the returned (mu, B), full-shape RMS),
+admissible (stable, snap-free, within the field limit), and whether (a)'s insertion reached
+the equilibria it found. Medians and ratios per size; the load average is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+from _fullspace_ipopt import FullSpaceIpopt  # benchmarks/, the script's folder
+from _paths import smooth_path
+from designs import judge
+
+from api_schemas import DesignRequest
+from service import convert
+from solvers.design import design
+from solvers.model import axial_magnetization
+from solvers.simultaneous import SimultaneousOptions, SimultaneousProblem
+
+
+def today(body: dict) -> tuple[float, np.ndarray, np.ndarray, int]:
+    """(c): one-start design as a worker runs it: (CPU [s], mu, B, SCP iterations)."""
+    one = {**body, "solver": {**body["solver"], "starts": 1}, "compare_baseline": False}
+    request = DesignRequest.model_validate(one)
+    caps = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
+    problem = convert.to_problem(request, max_segments=64)
+    options, _, _ = convert.to_options(request.solver, caps)
+    c0 = time.process_time()
+    res = design(problem, options)
+    return time.process_time() - c0, np.asarray(res.magnetization), np.asarray(res.fields), \
+        int(res.iterations)
+
+
+def simultaneous(problem, opts: SimultaneousOptions):
+    """(a): (CPU [s] of solve + verify, outcome)."""
+    c0 = time.process_time()
+    sim = SimultaneousProblem(problem, opts)
+    x0, th0 = sim.start()
+    out = sim.verify(sim.solve(x0, th0))
+    return time.process_time() - c0, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8])
+    ap.add_argument("--problems", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-today", action="store_true", help="leave (c) out (quick runs)")
+    args = ap.parse_args()
+    import casadi as ca
+
+    opts = SimultaneousOptions()
+    print(f"load average at start: {os.getloadavg()}")
+    rows = []
+    for n in args.sizes:
+        rng = np.random.default_rng(args.seed + 1000 * n)
+        paths = [smooth_path(rng, n) for _ in range(args.problems + 1)]
+        warm = {"path": {"points_m": paths[-1]}, "tentacle": {"n_segments": n},
+                "solver": {"seed": 99}}
+        wp = convert.to_problem(DesignRequest.model_validate(warm), max_segments=64)
+        simultaneous(wp, opts)  # compiled kernels, imports
+        if not args.skip_today:
+            today(warm)  # this size's compiled subproblems
+        for i, path in enumerate(paths[:-1]):
+            body = {"path": {"points_m": path}, "tentacle": {"n_segments": n},
+                    "solver": {"seed": args.seed}}
+            problem = convert.to_problem(DesignRequest.model_validate(body), max_segments=64)
+            t_a, out = simultaneous(problem, opts)
+            j_a = judge(problem, out.mu, out.B)
+            fs = FullSpaceIpopt(problem, ca, "banded")
+            mu0 = axial_magnetization(problem.tentacle, problem.environment)
+            c0 = time.process_time()
+            _, mu_b, B_b, status_b = fs.solve(mu0)
+            t_b = time.process_time() - c0
+            j_b = judge(problem, mu_b, B_b)
+            row = {"n": n, "i": i, "a": (t_a, out.iterations, j_a, out.reached, out.status,
+                                         out.branch_gap, out.solve_time),
+                   "b": (t_b, fs.iterations, j_b, status_b)}
+            if not args.skip_today:
+                t_c, mu_c, B_c, it_c = today(body)
+                row["c"] = (t_c, it_c, judge(problem, mu_c, B_c))
+            rows.append(row)
+            a, b = row["a"], row["b"]
+            text = (f"n = {n} path {i}: (a) {a[0] * 1e3:6.0f} ms {a[1]:3d} it "
+                    f"{a[2].rms * 1e3:7.4f} mm bad {a[2].bad} reached {a[3]} ({a[4]}, "
+                    f"Clarabel {a[6] * 1e3:.0f} ms) | (b) {b[0] * 1e3:6.0f} ms {b[1]:3d} it "
+                    f"{b[2].rms * 1e3:7.4f} mm bad {b[2].bad}")
+            if "c" in row:
+                c = row["c"]
+                text += f" | (c) {c[0] * 1e3:6.0f} ms {c[1]:3d} it {c[2].rms * 1e3:7.4f} mm " \
+                        f"bad {c[2].bad}"
+            print(text, flush=True)
+    med = statistics.median
+    print()
+    print(f"load average at end: {os.getloadavg()}")
+    print(f"{'n':>3} {'(a) CPU':>9} {'(b) CPU':>9} {'(c) CPU':>9} {'a/b':>6} {'a/c':>6} "
+          f"{'it a/b/c':>13} {'RMS a':>8} {'RMS b':>8} {'RMS c':>8} {'adm a/b/c':>10} "
+          f"{'reached':>8} {'a<=c+0.01':>10} {'a<=b+0.01':>10}")
+    for n in args.sizes:
+        rs = [r for r in rows if r["n"] == n]
+        k = len(rs)
+        ta = med(r["a"][0] for r in rs)
+        tb = med(r["b"][0] for r in rs)
+        has_c = all("c" in r for r in rs)
+        tc = med(r["c"][0] for r in rs) if has_c else math_nan()
+        its = (f"{med(r['a'][1] for r in rs):.0f}/{med(r['b'][1] for r in rs):.0f}/"
+               + (f"{med(r['c'][1] for r in rs):.0f}" if has_c else "-"))
+        rms_c = med(r["c"][2].rms for r in rs) * 1e3 if has_c else math_nan()
+        adm = (f"{sum(r['a'][2].key[0] == 0 for r in rs)}/{sum(r['b'][2].key[0] == 0 for r in rs)}"
+               f"/{sum(r['c'][2].key[0] == 0 for r in rs) if has_c else '-'}")
+        vs_c = sum(r["a"][2].rms <= r["c"][2].rms + 1e-5 for r in rs) if has_c else "-"
+        vs_b = sum(r["a"][2].rms <= r["b"][2].rms + 1e-5 for r in rs)
+        print(f"{n:>3} {ta * 1e3:>7.1f}ms {tb * 1e3:>7.1f}ms {tc * 1e3:>7.1f}ms {ta / tb:>6.2f} "
+              f"{ta / tc:>6.2f} {its:>13} {med(r['a'][2].rms for r in rs) * 1e3:>6.4f} "
+              f"{med(r['b'][2].rms for r in rs) * 1e3:>6.4f} {rms_c:>6.4f} {adm:>10} "
+              f"{sum(bool(r['a'][3]) for r in rs):>5}/{k} {vs_c!s:>7}/{k} {vs_b:>7}/{k}")
+
+
+def math_nan() -> float:
+    return float("nan")
+
+
+if __name__ == "__main__":
+    main()
