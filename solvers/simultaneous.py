@@ -101,6 +101,16 @@ class SimultaneousOptions:
     joint_limit: float = math.pi / 2  # [rad] |q| bound (the rival's 90 degrees)
     # a trial short of an expanding ratio gets one Newton step in theta (its design fixed)
     second_order: bool = True
+    # the subproblem's Hessian carries the Lagrangian's curvature (lambda^T d2g, the
+    # multipliers estimated by least squares), clipped to PSD with the Gauss-Newton part
+    lagrangian: bool = True
+    # "least_squares": Gth^-T (-2 J^T r) at the iterate; "dual": the last subproblem's
+    multipliers: str = "least_squares"
+    # the convex model: each step's block clipped ("step", sparse) or the whole ("global")
+    clip: str = "step"
+    # runs again from the inserted equilibria where the insertion lands on another branch
+    restarts: int = 2
+    clarabel_tol: float | None = None  # Clarabel's gap and feasibility tolerances (None: 1e-8)
 
 
 @dataclass(slots=True)
@@ -133,6 +143,11 @@ class Linearization:
     Gx: list[FloatArray]
     M0: list[FloatArray]
     A: list[FloatArray]
+    # the Lagrangian's curvature: per step the multiplier estimate (N,) and, summed over
+    # the steps, the Hessian of lambda^T g over (dx, dtheta) (tangential, the circles' own
+    # curvature included); None when the options leave it out (Gauss-Newton alone)
+    lam: list[FloatArray] | None = None
+    W_steps: list[FloatArray] | None = None  # step k's part on (dx, dtheta_k) (_step_index)
 
 
 @dataclass(slots=True)
@@ -151,6 +166,9 @@ class SimultaneousOutcome:
     polished: list[FloatArray] | None = None
     reached: bool | None = None
     branch_gap: float = math.nan  # [rad] max |theta_insertion - theta_polished|
+    inserted: list[FloatArray] | None = None  # the insertion's equilibria (theta per step)
+    inserted_error: float = math.nan  # [-] ||r||^2 of the inserted shapes
+    runs: int = 1  # SCP runs (restarts from the insertion after a branch mismatch)
 
 
 class SimultaneousProblem:
@@ -203,10 +221,16 @@ class SimultaneousProblem:
         return Point(x=x, theta=[t.copy() for t in theta], r=np.concatenate(rs), g=gs,
                      margins=np.array(margins))
 
-    def linearize(self, pt: Point) -> Linearization:
+    def linearize(self, pt: Point, lam: list[FloatArray] | None = None) -> Linearization:
+        """The model's data at pt; ``lam``: the equilibrium rows' multipliers to take the
+        curvature with (None: their least-squares estimate at pt)."""
         ctx = self.ctx
         mu, B = ctx.unpack(pt.x)
         Js, Gths, Gxs, hs, dhs = [], [], [], [], []
+        lams: list[FloatArray] = []
+        Wks: list[FloatArray] = []
+        curvature = self.opts.lagrangian
+        Pm = self._tangent_projector(mu / ctx.C) if curvature else None
         for k in range(self.n):
             chain, alpha, beta, _, H = self._step_values(k, pt.theta[k], mu, B)
             N = chain.n_links
@@ -223,19 +247,104 @@ class SimultaneousProblem:
             dG_dmu[rows, chain.segment] = chain.fraction[:, None] * dG_db
             dh_dmu = np.zeros((N, self.n, 2))
             dh_dmu[rows, chain.segment] = chain.fraction[:, None] * dh_db
-            Gx = ctx.scaled_columns(k, dG_dmu, dG_dB) / chain.k_ref
+            Gx = ctx.scaled_columns(k, dG_dmu, dG_dB) / chain.k_ref  # raw (the curvature's)
             Gxs.append(tangential(Gx, mu / ctx.C, self.free_mu))
             G = alpha * np.sin(th) - beta * np.cos(th)
             dh_x = tangential(ctx.scaled_columns(k, dh_dmu, dh_dB), mu / ctx.C, self.free_mu)
-            hs.append(alpha * np.cos(th) + beta * np.sin(th))
+            h = alpha * np.cos(th) + beta * np.sin(th)
+            hs.append(h)
             dhs.append(np.hstack([dh_x, -np.diag(G)]))
+            if curvature:
+                a = 2 * int(self.offsets[k])
+                lk = _multipliers(Gths[-1], -2.0 * Js[-1].T @ pt.r[a : a + 2 * N]) \
+                    if lam is None else lam[k]
+                lams.append(lk)
+                Wks.append(self._step_curvature(k, chain, th, G, lk, dh_db, dh_dB, Gx,
+                                                mu / ctx.C, Pm))
         modes = soft_modes([c.stiffness for c in self.chains], hs, self.opts.rank)
         M0s, As = [], []
         for k in range(self.n):
             M0, A = lmi_data(modes[k], dhs[k])
             M0s.append(M0)
             As.append(A)
-        return Linearization(J=Js, Gth=Gths, Gx=Gxs, M0=M0s, A=As)
+        return Linearization(J=Js, Gth=Gths, Gx=Gxs, M0=M0s, A=As,
+                             lam=lams if curvature else None,
+                             W_steps=Wks if curvature else None)
+
+    def curvature(self, lin: Linearization) -> FloatArray:
+        """The Hessian of sum_k lambda_k^T g_k over (dx, dtheta) (4n + Nt square), summed
+        from the steps' blocks."""
+        assert lin.W_steps is not None
+        W = np.zeros((self.p + self.Nt,) * 2)
+        for k, Wk in enumerate(lin.W_steps):
+            idx = self._step_index(k)
+            W[np.ix_(idx, idx)] += Wk
+        return W
+
+    def _step_index(self, k: int) -> FloatArray:
+        """The columns of (dx, dtheta) step k's rows touch: dx, then its own dtheta_k."""
+        return np.concatenate([np.arange(self.p),
+                               self.p + np.arange(self.offsets[k], self.offsets[k + 1])])
+
+    def _step_curvature(
+        self, k: int, chain: Chain, th: FloatArray, G: FloatArray, lam: FloatArray,
+        dh_db: FloatArray, dh_dB: FloatArray, Gx: FloatArray, u: FloatArray, Pm: FloatArray,
+    ) -> FloatArray:
+        """The Hessian of lambda^T g_k over (x, theta_k) ((4n + N) square, scaled columns,
+        the moments' rows and columns on their circles' tangents).
+
+        g_kj = (spring terms, linear) + G_j / k_ref with G_j = alpha_j sin - beta_j cos,
+        alpha = b.B + ..., beta = b x B + ...: dG/dtheta = h_j, d2G/dtheta2 = -G_j,
+        d2G/dtheta d(b, B) = the load curvature's Jacobian (dh_db, dh_dB),
+        d2G/db dB = sin I - cos [[0, 1], [-1, 0]], d2G/db2 = d2G/dB2 = 0. Plus, for each
+        free moment, the circle's curvature: a move t along the tangent projected back onto
+        the circle moves mu_s by -t^2/2 u_s, which changes lambda^T g by
+        -t^2/2 lambda^T (dg/dmu_s . u_s) (Gx: the raw scaled columns)."""
+        ctx = self.ctx
+        p, n = self.p, self.n
+        C, Bm = ctx.C, ctx.max_field
+        N = chain.n_links
+        om = lam / chain.k_ref
+        W = np.zeros((p + N, p + N))
+        th_idx = p + np.arange(N)
+        W[th_idx, th_idx] = -om * G
+        bk = p // 2 + 2 * k
+        # theta_j with its segment's moment and with B_k
+        ofm = (om * chain.fraction * C)[:, None]
+        cross_mu = np.zeros((N, n, 2))
+        cross_mu[np.arange(N), chain.segment] = ofm * dh_db
+        W[p:, : 2 * n] = cross_mu.reshape(N, 2 * n)
+        W[p:, bk : bk + 2] = (om * Bm)[:, None] * dh_dB
+        W[: p, p:] = W[p:, : p].T
+        # each moment with B_k: sum_j om_j f_j C Bm (sin I - cos rot) over its links
+        c_, s_ = np.cos(th), np.sin(th)
+        wgt = om * chain.fraction * C * Bm
+        S = np.bincount(chain.segment, weights=wgt * s_, minlength=n)
+        Cc = np.bincount(chain.segment, weights=wgt * c_, minlength=n)
+        for s in np.flatnonzero((S != 0.0) | (Cc != 0.0)):
+            M = np.array([[S[s], -Cc[s]], [Cc[s], S[s]]])  # sin I - cos [[0, 1], [-1, 0]]
+            W[2 * s : 2 * s + 2, bk : bk + 2] += M
+            W[bk : bk + 2, 2 * s : 2 * s + 2] += M.T
+        for s in np.flatnonzero(self.free_mu > 0):
+            slope = float(lam @ (Gx[:, 2 * s : 2 * s + 2] @ u[s]))
+            tau = np.array([-u[s, 1], u[s, 0]])
+            W[2 * s : 2 * s + 2, 2 * s : 2 * s + 2] -= slope * np.outer(tau, tau)
+        # the tangent projection acts on the moment rows and columns only
+        W[:p] = Pm @ W[:p]
+        W[:, :p] = W[:, :p] @ Pm
+        return W
+
+    def _tangent_projector(self, u: FloatArray) -> FloatArray:
+        """(4n, 4n): every free moment's block tau tau^T, fixed ones 0, fields identity."""
+        Pm = np.eye(self.p)
+        for s in range(self.n):
+            blk = slice(2 * s, 2 * s + 2)
+            if self.free_mu[s] > 0:
+                tau = np.array([-u[s, 1], u[s, 0]])
+                Pm[blk, blk] = np.outer(tau, tau)
+            else:
+                Pm[blk, blk] = 0.0
+        return Pm
 
     # ------------------------------------------------------------------ subproblem
     def _layout(self) -> tuple[int, int, int, int, int]:
@@ -263,12 +372,39 @@ class SimultaneousProblem:
         w_t = CIRCLE_WEIGHT * scale
         # objective (divided by scale): ||r + J dth||^2 + w_d ||d||^2 + linear slack terms
         Jbig = sp.block_diag(lin.J, format="csr")
-        JtJ = (Jbig.T @ Jbig).tocoo()
-        diag = np.arange(nd)
-        P = sp.coo_matrix(
-            (np.concatenate([JtJ.data, np.full(nd, w_d)]) * (2.0 / scale),
-             (np.concatenate([JtJ.row + p, diag]), np.concatenate([JtJ.col + p, diag]))),
-            shape=(nv, nv)).tocsc()
+        if lin.W_steps is not None and o.clip == "step":
+            # per step, 2 J_k'J_k + W_k on (dx, dtheta_k) clipped to PSD: the sum is PSD
+            # and keeps the arrowhead (steps couple only through dx)
+            rr, cc, vv = [np.arange(nd)], [np.arange(nd)], [np.full(nd, 2.0 * w_d)]
+            for k, Wk in enumerate(lin.W_steps):
+                Hk = Wk.copy()
+                Hk[p:, p:] += 2.0 * lin.J[k].T @ lin.J[k]
+                ev, V = np.linalg.eigh(0.5 * (Hk + Hk.T))
+                Hk = (V * np.maximum(ev, 0.0)) @ V.T
+                idx = self._step_index(k)
+                ii, jj = np.meshgrid(idx, idx, indexing="ij")
+                rr.append(ii.ravel())
+                cc.append(jj.ravel())
+                vv.append(Hk.ravel())
+            P = sp.coo_matrix((np.concatenate(vv) / scale,
+                               (np.concatenate(rr), np.concatenate(cc))),
+                              shape=(nv, nv)).tocsc()
+        elif lin.W_steps is not None:
+            # 1/2 d'Hd with H = 2 J'J + W (+ 2 w_d I), the sum clipped to PSD
+            Hd = self.curvature(lin)
+            Hd[p:, p:] += 2.0 * (Jbig.T @ Jbig).toarray()
+            ev, V = np.linalg.eigh(0.5 * (Hd + Hd.T))
+            Hd = (V * np.maximum(ev, 0.0)) @ V.T + 2.0 * w_d * np.eye(nd)
+            Hd[np.abs(Hd) < 1e-14 * max(float(np.abs(Hd).max()), 1e-300)] = 0.0
+            Hs = sp.coo_matrix(Hd / scale)
+            P = sp.coo_matrix((Hs.data, (Hs.row, Hs.col)), shape=(nv, nv)).tocsc()
+        else:
+            JtJ = (Jbig.T @ Jbig).tocoo()
+            diag = np.arange(nd)
+            P = sp.coo_matrix(
+                (np.concatenate([JtJ.data, np.full(nd, w_d)]) * (2.0 / scale),
+                 (np.concatenate([JtJ.row + p, diag]), np.concatenate([JtJ.col + p, diag]))),
+                shape=(nv, nv)).tocsc()
         q = np.zeros(nv)
         q[i_th:i_e] = 2.0 * (Jbig.T @ pt.r)
         q[i_e:i_t] = rho
@@ -278,6 +414,7 @@ class SimultaneousProblem:
         groups = {"eq": _Rows(), "le": _Rows(), "soc": _Rows()}
         eq, le, soc = groups["eq"], groups["le"], groups["soc"]
         soc_sizes: list[int] = []
+        elastic: list[int] = []  # the first row of each step's elastic pair
         for s in np.flatnonzero(self.free_mu <= 0):  # the gauge (fixed moments)
             eq.add([(2 * s, np.eye(2))], np.zeros(2))
         # trust region on (dx, dtheta)
@@ -295,6 +432,7 @@ class SimultaneousProblem:
             le.add([(i_th + a, -D)], o.joint_limit + qk)
             # elastic equilibrium: +-(g + Gth dth + Gx dx) - e <= 0
             eye = -np.eye(N)
+            elastic.append(le.m)
             le.add([(0, lin.Gx[k]), (i_th + a, lin.Gth[k]), (i_e + a, eye)], -pt.g[k])
             le.add([(0, -lin.Gx[k]), (i_th + a, -lin.Gth[k]), (i_e + a, eye)], pt.g[k])
             # stability: M0 + A d + (sigma - margin) I PSD over (dx, dtheta_k)
@@ -352,6 +490,9 @@ class SimultaneousProblem:
         bvec = np.concatenate(rhs_)
         settings = clarabel.DefaultSettings()
         settings.verbose = False
+        if o.clarabel_tol is not None:
+            settings.tol_gap_abs = settings.tol_gap_rel = o.clarabel_tol
+            settings.tol_feas = settings.tol_ktratio = o.clarabel_tol
         c0 = time.process_time()
         try:
             sol = clarabel.DefaultSolver(sp.triu(P, format="csc"), q, Amat, bvec, cones,
@@ -367,6 +508,9 @@ class SimultaneousProblem:
         model = 0.5 * float(v @ (P @ v)) + float(q @ v)  # scaled, minus the constant
         # the full model is (model + ||r||^2 / scale) * scale; at d = 0 it is phi0
         predicted = phi0 - scale * model - float(pt.r @ pt.r)
+        z = np.asarray(sol.z)
+        self.duals = [scale * (z[eq.m + e0 : eq.m + e0 + N] - z[eq.m + e0 + N : eq.m + e0 + 2 * N])
+                      for e0, N in zip(elastic, self.sizes, strict=True)]
         return v[:nd], predicted, spent
 
     # ------------------------------------------------------------------ the loop
@@ -388,7 +532,7 @@ class SimultaneousProblem:
         mu, B = self.ctx.unpack(pt.x)
         out = []
         for k in range(self.n):
-            chain, _, _, grad, H = self._step_values(k, pt.theta[k], mu, B)
+            _, _, _, grad, H = self._step_values(k, pt.theta[k], mu, B)
             step = H.solve(-grad)
             out.append(pt.theta[k] if step is None else pt.theta[k] + step)
         return out
@@ -483,7 +627,7 @@ class SimultaneousProblem:
             if ok:
                 accepted += 1
                 pt = trial
-                lin = self.linearize(pt)
+                lin = self.linearize(pt, self.duals if o.multipliers == "dual" else None)
                 rho = max(rho, o.rho_factor * self.multiplier_bound(pt, lin))
                 recent = [*recent[-o.progress_window :], pt]
                 if (len(recent) > o.progress_window and pt.g_max <= 1e-7
@@ -515,9 +659,39 @@ class SimultaneousProblem:
         gap = max(float(np.max(np.abs(st.equilibrium.theta - th)))
                   for st, th in zip(ins.states, polished, strict=True))
         out.polished = polished
+        out.inserted = [st.equilibrium.theta for st in ins.states]
+        out.inserted_error = float(np.sum(self.evaluate(out.point.x, out.inserted).r ** 2))
         out.branch_gap = gap
         out.reached = gap <= BRANCH_TOL
         return out
+
+    def run(
+        self, x0: FloatArray, theta0: list[FloatArray], *, deadline: float = math.inf
+    ) -> SimultaneousOutcome:
+        """solve + verify; where the insertion lands on another branch, the SCP starts again
+        from the inserted equilibria (a feasible start at the same design), at most
+        ``opts.restarts`` times. Returns the run whose inserted shapes are closest (a run
+        whose insertion reaches its equilibria first), its counts summed over the runs."""
+        out = self.verify(self.solve(x0, theta0, deadline=deadline))
+        best, total, accepted, solve_time, runs = out, out.iterations, out.accepted, \
+            out.solve_time, 1
+        while not out.reached and runs <= self.opts.restarts and time.perf_counter() < deadline:
+            assert out.inserted is not None
+            out = self.verify(self.solve(out.point.x, out.inserted, deadline=deadline))
+            runs += 1
+            total += out.iterations
+            accepted += out.accepted
+            solve_time += out.solve_time
+            if (not out.reached, out.inserted_error) < (not best.reached, best.inserted_error):
+                best = out
+        best.iterations, best.accepted, best.solve_time, best.runs = total, accepted, \
+            solve_time, runs
+        return best
+
+
+def _multipliers(Gth: FloatArray, rhs: FloatArray) -> FloatArray:
+    """lambda with Gth^T lambda = rhs (least squares where Gth is singular)."""
+    return np.linalg.lstsq(Gth.T, rhs, rcond=None)[0]
 
 
 def simultaneous_design(
@@ -531,7 +705,7 @@ def simultaneous_design(
     shapes), verified by the forward insertion."""
     sim = SimultaneousProblem(problem, opts)
     x0, th0 = sim.start(mu0)
-    return sim.verify(sim.solve(x0, th0, deadline=deadline))
+    return sim.run(x0, th0, deadline=deadline)
 
 
 __all__ = [
