@@ -58,7 +58,7 @@ def simultaneous(problem, opts: SimultaneousOptions):
     c0 = time.process_time()
     sim = SimultaneousProblem(problem, opts)
     x0, th0 = sim.start()
-    out = sim.verify(sim.solve(x0, th0))
+    out = sim.run(x0, th0)
     return time.process_time() - c0, out
 
 

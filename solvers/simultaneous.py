@@ -67,6 +67,9 @@ from .subproblem import tangential
 
 # the insertion reaches the iterate's equilibria when every angle agrees to this [rad]
 BRANCH_TOL = 1e-6
+# the subproblem's objective is divided by max(merit, this): near an exact design a merit of
+# 1e-17 would scale its Hessian to 1e17 and Clarabel fails on every radius
+SCALE_FLOOR = 1e-10
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -84,7 +87,7 @@ class SimultaneousOptions:
     initial_radius: float = 0.3
     min_radius: float = 1e-9
     max_radius: float = 2.0
-    theta_scale: float = 1.0
+    theta_scale: float = 0.3
     accept_ratio: float = 0.05
     shrink_ratio: float = 0.25
     expand_ratio: float = 0.75
@@ -95,6 +98,7 @@ class SimultaneousOptions:
     rho_factor: float = 2.0
     tol_feasibility: float = 1e-9
     tol_decrease: float = 1e-6
+    tol_merit: float = 1e-20  # an exact design: stop when ||r||^2 is this small (feasible)
     tol_progress: float = 0.02
     progress_window: int = 3
     regulariser: float = 1e-8
@@ -105,7 +109,7 @@ class SimultaneousOptions:
     # multipliers estimated by least squares), clipped to PSD with the Gauss-Newton part
     lagrangian: bool = True
     # "least_squares": Gth^-T (-2 J^T r) at the iterate; "dual": the last subproblem's
-    multipliers: str = "least_squares"
+    multipliers: str = "dual"
     # the convex model: each step's block clipped ("step", sparse) or the whole ("global")
     clip: str = "step"
     # runs again from the inserted equilibria where the insertion lands on another branch
@@ -367,7 +371,7 @@ class SimultaneousProblem:
         nd = p + Nt
         margin = o.margin
         phi0 = pt.merit(rho, w_s, margin)
-        scale = max(phi0, 1e-12)
+        scale = max(phi0, SCALE_FLOOR)
         w_d = min(o.regulariser, 1e2 * scale)
         w_t = CIRCLE_WEIGHT * scale
         # objective (divided by scale): ||r + J dth||^2 + w_d ||d||^2 + linear slack terms
@@ -572,6 +576,10 @@ class SimultaneousProblem:
         while it < o.max_iterations:
             if time.perf_counter() > deadline:
                 status = "time_limit"
+                break
+            if (float(pt.r @ pt.r) <= o.tol_merit and pt.g_max <= o.tol_feasibility
+                    and pt.margins.min() >= o.margin):
+                status = "converged"  # an exact design: nothing left to gain
                 break
             it += 1
             phi = pt.merit(rho, 0.0, o.margin)  # w_s set below

@@ -8,9 +8,16 @@ import numpy as np
 import pytest
 from exact_designs import exact_torque_designs  # tests/unit/: scipy's exact designs
 
-from solvers import DesignProblem, Environment, StepModel, Tentacle, desired_from_points
+from solvers import (
+    DesignProblem,
+    Environment,
+    StepModel,
+    Tentacle,
+    desired_from_points,
+    simulate,
+)
 from solvers.scp import project
-from solvers.simultaneous import SimultaneousOptions, SimultaneousProblem, simultaneous_design
+from solvers.simultaneous import SimultaneousOptions, SimultaneousProblem
 
 
 def _smooth_problem(n: int, seed: int) -> DesignProblem:
@@ -138,3 +145,76 @@ def test_stability_rows_match_the_softest_eigenvalues(sim4) -> None:
         fd = (lowest(*_along(sim, x, th, dx, dth, eps), k)
               - lowest(*_along(sim, x, th, dx, dth, -eps), k)) / (2 * eps)
         np.testing.assert_allclose([slope[0], slope[3]], fd, rtol=1e-5, atol=1e-7)
+
+
+def _stable_plant(seed: int):
+    """An exact design (scipy, independent of the engine) whose desired shapes are stable
+    with a margin (as test_design's plants): (tentacle, env, desired, mu, B)."""
+    env = Environment()
+    n = 4
+    for t, desired, mu, B in exact_torque_designs(
+        seed, Tentacle(n_segments=n), env, n_angles=n, spread=0.25, max_field=0.018, tries=200
+    ):
+        lam = [np.linalg.eigvalsh(StepModel(t, env, k).hessian(desired.at_step(k, 1), mu,
+                                                               B[k - 1]))[0]
+               for k in range(1, n + 1)]
+        if min(lam) > 0.2 * t.reference_stiffness:
+            return t, env, desired, mu, B
+    raise AssertionError("no stable plant found")  # pragma: no cover
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_exact_designs_are_reached_exactly(seed: int) -> None:
+    """From the plant's moments turned by 0.15 rad each (the tip's held: the gauge), with
+    their least-squares fields and the desired shapes, the SCP reaches the exact design:
+    zero shape error, equilibria to round-off, and the forward insertion lands on them."""
+    t, env, desired, mu, _ = _stable_plant(seed)
+    problem = DesignProblem(tentacle=t, environment=env, desired=desired, max_field=0.02)
+    sim = SimultaneousProblem(problem)
+    rng = np.random.default_rng(seed)
+    turn = np.concatenate([[0.0], rng.choice([-0.15, 0.15], t.n_segments - 1)])
+    c, s = np.cos(turn), np.sin(turn)
+    mu0 = np.stack([c * mu[:, 0] - s * mu[:, 1], s * mu[:, 0] + c * mu[:, 1]], 1)
+    x0, th0 = sim.start(mu0)
+    assert sim.evaluate(x0, th0).g_max > 1e-3  # an infeasible start
+    out = sim.run(x0, th0)
+    assert out.status == "converged"
+    assert float(out.point.r @ out.point.r) < 1e-14
+    assert out.point.g_max < 1e-9
+    assert out.reached
+    assert out.inserted_error < 1e-14
+    shapes = simulate(t, env, out.mu, out.B)
+    err = max(float(np.max(np.linalg.norm(sh.points - desired.points[: len(sh.points)], axis=1)))
+              for sh in shapes)
+    assert err < 1e-8  # [m] every step's reached shape is the desired one
+    np.testing.assert_allclose(np.linalg.norm(out.mu, axis=1), t.moment_magnitude, rtol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_infeasible_start_converges_to_stable_equilibria(seed: int) -> None:
+    """From the rival's start (axial moments, least-squares fields, the desired shapes: far
+    from equilibrium) the run ends on an equilibrium of every step: after the Newton polish
+    the insertion reaches, joint torques within 1e-9 of the reference stiffness, every
+    margin held (to the elastic slack), the field bound; and the shape error is below the
+    start's own insertion (the tip-driven catheter)."""
+    problem = _smooth_problem(4, seed)
+    opts = SimultaneousOptions()
+    sim = SimultaneousProblem(problem, opts)
+    x0, th0 = sim.start()
+    start = sim.evaluate(x0, th0)
+    assert start.g_max > 1e-3
+    out = sim.run(x0, th0)
+    assert out.status == "converged"
+    assert out.point.g_max < 1e-7  # the iterate (its polish and insertion: below)
+    assert out.point.margins.min() >= opts.margin - 1e-6
+    assert np.linalg.norm(out.B, axis=1).max() <= problem.max_field * (1 + 1e-9)
+    assert out.reached
+    # the insertion's own equilibria at the design found: zero joint torques, stable
+    for chain, th in zip(sim.chains, out.inserted, strict=True):
+        alpha, beta = chain.loads(out.mu, out.B[sim.chains.index(chain)])
+        _, grad, H = chain.evaluate(th, alpha, beta)
+        assert np.abs(grad).max() < 1e-9 * chain.k_ref
+        assert chain.stability(H)[0] >= opts.margin - 1e-6
+    tip = sim.ctx.insert(x0)
+    tip_err = float(np.sum(sim.evaluate(x0, [st.equilibrium.theta for st in tip.states]).r ** 2))
+    assert out.inserted_error < tip_err
