@@ -13,10 +13,13 @@ chain), in one process and interleaved case by case:
 * (c) today's one-start design (``solvers.design.design`` with the options a worker gets for
   ``solver.starts = 1, compare_baseline: false``, as designs.py's one-start POST), in-process.
 
-Per case: CPU time (process time of the call), iterations (SCP iterations; IPOPT's), the
-judged error (designs.judge: the forward insertion of the returned (mu, B), full-shape RMS),
-admissible (stable, snap-free, within the field limit), and whether (a)'s insertion reached
-the equilibria it found. Medians and ratios per size; the load average is printed.
+Per case: CPU time (process time of the call), iterations (SCP iterations, summed over
+(a)'s restarts from the insertion after a branch mismatch; IPOPT's), the judged error
+(designs.judge: the forward insertion of the returned (mu, B), full-shape RMS), admissible
+(stable, snap-free, within the field limit), and whether (a)'s insertion reached the
+equilibria it found. Medians and ratios per size (the medians of each column apart), how
+many of (a)'s designs are within 0.01 mm of (c)'s and (b)'s or better, how many needed a
+restart, and Clarabel's share of (a)'s CPU time; the load average is printed.
 """
 
 from __future__ import annotations
@@ -96,7 +99,7 @@ def main() -> None:
             t_b = time.process_time() - c0
             j_b = judge(problem, mu_b, B_b)
             row = {"n": n, "i": i, "a": (t_a, out.iterations, j_a, out.reached, out.status,
-                                         out.branch_gap, out.solve_time),
+                                         out.branch_gap, out.solve_time, out.runs),
                    "b": (t_b, fs.iterations, j_b, status_b)}
             if not args.skip_today:
                 t_c, mu_c, B_c, it_c = today(body)
@@ -105,7 +108,8 @@ def main() -> None:
             a, b = row["a"], row["b"]
             text = (f"n = {n} path {i}: (a) {a[0] * 1e3:6.0f} ms {a[1]:3d} it "
                     f"{a[2].rms * 1e3:7.4f} mm bad {a[2].bad} reached {a[3]} ({a[4]}, "
-                    f"Clarabel {a[6] * 1e3:.0f} ms) | (b) {b[0] * 1e3:6.0f} ms {b[1]:3d} it "
+                    f"{a[7]} run(s), Clarabel {a[6] * 1e3:.0f} ms) | "
+                    f"(b) {b[0] * 1e3:6.0f} ms {b[1]:3d} it "
                     f"{b[2].rms * 1e3:7.4f} mm bad {b[2].bad}")
             if "c" in row:
                 c = row["c"]
@@ -117,7 +121,7 @@ def main() -> None:
     print(f"load average at end: {os.getloadavg()}")
     print(f"{'n':>3} {'(a) CPU':>9} {'(b) CPU':>9} {'(c) CPU':>9} {'a/b':>6} {'a/c':>6} "
           f"{'it a/b/c':>13} {'RMS a':>8} {'RMS b':>8} {'RMS c':>8} {'adm a/b/c':>10} "
-          f"{'reached':>8} {'a<=c+0.01':>10} {'a<=b+0.01':>10}")
+          f"{'reached':>8} {'a<=c+0.01':>10} {'a<=b+0.01':>10} {'restarted':>9} {'Clarabel':>9}")
     for n in args.sizes:
         rs = [r for r in rows if r["n"] == n]
         k = len(rs)
@@ -135,7 +139,9 @@ def main() -> None:
         print(f"{n:>3} {ta * 1e3:>7.1f}ms {tb * 1e3:>7.1f}ms {tc * 1e3:>7.1f}ms {ta / tb:>6.2f} "
               f"{ta / tc:>6.2f} {its:>13} {med(r['a'][2].rms for r in rs) * 1e3:>6.4f} "
               f"{med(r['b'][2].rms for r in rs) * 1e3:>6.4f} {rms_c:>6.4f} {adm:>10} "
-              f"{sum(bool(r['a'][3]) for r in rs):>5}/{k} {vs_c!s:>7}/{k} {vs_b:>7}/{k}")
+              f"{sum(bool(r['a'][3]) for r in rs):>5}/{k} {vs_c!s:>7}/{k} {vs_b:>7}/{k}"
+              f" {sum(r['a'][7] > 1 for r in rs):>6}/{k}"
+              f" {sum(r['a'][6] for r in rs) / sum(r['a'][0] for r in rs):>8.0%}")
 
 
 def math_nan() -> float:

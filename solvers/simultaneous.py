@@ -431,9 +431,13 @@ class SimultaneousProblem:
             N = self.sizes[k]
             a = int(self.offsets[k])
             qk = np.diff(pt.theta[k], prepend=0.0)
-            D = np.eye(N) - np.eye(N, k=-1)
-            le.add([(i_th + a, D)], o.joint_limit - qk)  # |q + D dth| <= qmax
-            le.add([(i_th + a, -D)], o.joint_limit + qk)
+            # |q + D dth| <= qmax, only where the trust region lets a joint reach it (|D dth|
+            # <= 2 radius theta_scale): the other rows cannot bind
+            near = np.flatnonzero(np.abs(qk) + 2.0 * radius * o.theta_scale > o.joint_limit)
+            if len(near):
+                D = (np.eye(N) - np.eye(N, k=-1))[near]
+                le.add([(i_th + a, D)], o.joint_limit - qk[near])
+                le.add([(i_th + a, -D)], o.joint_limit + qk[near])
             # elastic equilibrium: +-(g + Gth dth + Gx dx) - e <= 0
             eye = -np.eye(N)
             elastic.append(le.m)
