@@ -10,6 +10,8 @@ chain), in one process and interleaved case by case:
   and the forward insertion that checks the branch;
 * (b) ``FullSpaceIpopt`` (benchmarks/_fullspace_ipopt.py, banded margin) from the same start,
   its NLP built beforehand; the time is its solver call;
+* (a') with ``--after-torque``: today's torque phase of start 0 (as the one-start design
+  runs it), then the simultaneous SCP from its design and inserted equilibria;
 * (c) today's one-start design (``solvers.design.design`` with the options a worker gets for
   ``solver.starts = 1, compare_baseline: false``, as designs.py's one-start POST), in-process.
 
@@ -65,12 +67,45 @@ def simultaneous(problem, opts: SimultaneousOptions):
     return time.process_time() - c0, out
 
 
+def after_torque(body: dict, opts: SimultaneousOptions):
+    """(a'): today's torque phase of start 0 exactly as the one-start design runs it (the
+    coarse chain first where the design cascades, then moved to the problem's chain and
+    inserted), then the simultaneous SCP from that design and its inserted equilibria (a
+    feasible start). (CPU [s] of both, outcome, the torque phase's share [s])."""
+    from solvers.design import _Design
+    from solvers.problem import at_resolution
+
+    one = {**body, "solver": {**body["solver"], "starts": 1}, "compare_baseline": False}
+    request = DesignRequest.model_validate(one)
+    caps = convert.SolverCaps(max_starts=64, max_iterations=10_000, max_time_limit_s=3600.0)
+    problem = convert.to_problem(request, max_segments=64)
+    options, _, _ = convert.to_options(request.solver, caps)
+    c0 = time.process_time()
+    options = options.resolved(problem.tentacle.n_links)
+    L = problem.tentacle.links_per_segment
+    t0 = time.perf_counter()
+    coarse_problem = at_resolution(problem, 1) if (options.cascade and L > 1) else problem
+    coarse = _Design(coarse_problem, options, t0)
+    job = coarse if coarse_problem is problem else _Design(problem, options, t0)
+    free = np.ones(problem.tentacle.n_segments)
+    free[0] = 0.0
+    mu0 = axial_magnetization(problem.tentacle, problem.environment)
+    run = job.move(coarse.torque_phase("start 1", 1, mu0, free))
+    t_torque = time.process_time() - c0
+    sim = SimultaneousProblem(problem, opts)
+    states = run.evaluation.states or ()
+    out = sim.run(run.x, [st.equilibrium.theta for st in states])
+    return time.process_time() - c0, out, t_torque
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 6, 8])
     ap.add_argument("--problems", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-today", action="store_true", help="leave (c) out (quick runs)")
+    ap.add_argument("--after-torque", action="store_true",
+                    help="also (a'): the simultaneous SCP from today's torque phase")
     args = ap.parse_args()
     import casadi as ca
 
@@ -92,6 +127,10 @@ def main() -> None:
             problem = convert.to_problem(DesignRequest.model_validate(body), max_segments=64)
             t_a, out = simultaneous(problem, opts)
             j_a = judge(problem, out.mu, out.B)
+            if args.after_torque:
+                t_t, out_t, t_tq = after_torque(body, opts)
+                row_t = (t_t, out_t.iterations, judge(problem, out_t.mu, out_t.B),
+                         out_t.reached, t_tq)
             fs = FullSpaceIpopt(problem, ca, "banded")
             mu0 = axial_magnetization(problem.tentacle, problem.environment)
             c0 = time.process_time()
@@ -104,6 +143,8 @@ def main() -> None:
             if not args.skip_today:
                 t_c, mu_c, B_c, it_c = today(body)
                 row["c"] = (t_c, it_c, judge(problem, mu_c, B_c))
+            if args.after_torque:
+                row["t"] = row_t
             rows.append(row)
             a, b = row["a"], row["b"]
             text = (f"n = {n} path {i}: (a) {a[0] * 1e3:6.0f} ms {a[1]:3d} it "
@@ -115,6 +156,10 @@ def main() -> None:
                 c = row["c"]
                 text += f" | (c) {c[0] * 1e3:6.0f} ms {c[1]:3d} it {c[2].rms * 1e3:7.4f} mm " \
                         f"bad {c[2].bad}"
+            if "t" in row:
+                t = row["t"]
+                text += (f" | (a') {t[0] * 1e3:6.0f} ms (torque {t[4] * 1e3:.0f}) {t[1]:3d} it "
+                         f"{t[2].rms * 1e3:7.4f} mm bad {t[2].bad} reached {t[3]}")
             print(text, flush=True)
     med = statistics.median
     print()
@@ -142,6 +187,14 @@ def main() -> None:
               f"{sum(bool(r['a'][3]) for r in rs):>5}/{k} {vs_c!s:>7}/{k} {vs_b:>7}/{k}"
               f" {sum(r['a'][7] > 1 for r in rs):>6}/{k}"
               f" {sum(r['a'][6] for r in rs) / sum(r['a'][0] for r in rs):>8.0%}")
+        if all("t" in r for r in rs) and has_c:
+            tt = med(r["t"][0] for r in rs)
+            rms_t = med(r["t"][2].rms for r in rs) * 1e3
+            print(f"    (a') torque phase + simultaneous: {tt * 1e3:.1f} ms CPU "
+                  f"({tt / tc:.2f}x c), {med(r['t'][1] for r in rs):.0f} it, RMS {rms_t:.4f}"
+                  f" mm, adm {sum(r['t'][2].key[0] == 0 for r in rs)}/{k}, reached "
+                  f"{sum(bool(r['t'][3]) for r in rs)}/{k}, within 0.01 mm of c "
+                  f"{sum(r['t'][2].rms <= r['c'][2].rms + 1e-5 for r in rs)}/{k}")
 
 
 def math_nan() -> float:
