@@ -415,7 +415,8 @@ class SimultaneousProblem:
         q[i_t:i_s] = w_t
         q[i_s:nv] = w_s
         q /= scale
-        groups = {"eq": _Rows(), "le": _Rows(), "soc": _Rows()}
+        groups = {"eq": _Rows(nv, 2 * n), "le": _Rows(nv, 2 * nd + 4 * Nt + 4 * n),
+                  "soc": _Rows(nv, 9 * n)}
         eq, le, soc = groups["eq"], groups["le"], groups["soc"]
         soc_sizes: list[int] = []
         elastic: list[int] = []  # the first row of each step's elastic pair
@@ -484,18 +485,8 @@ class SimultaneousProblem:
         parts.append(le)
         cones += [clarabel.SecondOrderConeT(m) for m in soc_sizes]
         parts.append(soc)
-        rows_, cols_, vals_, rhs_ = [], [], [], []
-        base = 0
-        for g in parts:
-            rr, cc, vv, bb = g.arrays()
-            rows_.append(rr + base)
-            cols_.append(cc)
-            vals_.append(vv)
-            rhs_.append(bb)
-            base += g.m
-        Amat = sp.csc_matrix((np.concatenate(vals_), (np.concatenate(rows_),
-                                                       np.concatenate(cols_))), shape=(base, nv))
-        bvec = np.concatenate(rhs_)
+        Amat = sp.csc_matrix(np.vstack([g.rows() for g in parts]))
+        bvec = np.concatenate([g.rhs() for g in parts])
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         if o.clarabel_tol is not None:
@@ -732,36 +723,30 @@ __all__ = [
 
 
 class _Rows:
-    """Constraint rows as sparse triplets: dense blocks placed at column offsets."""
+    """Constraint rows written into a dense buffer (the programs are small: a few hundred
+    rows over a few hundred columns), dense blocks placed at column offsets; ``matrix``
+    keeps the nonzeros."""
 
-    def __init__(self) -> None:
+    def __init__(self, nv: int, capacity: int) -> None:
         self.m = 0
-        self.r: list[FloatArray] = []
-        self.c: list[FloatArray] = []
-        self.v: list[FloatArray] = []
+        self.A = np.zeros((capacity, nv))
         self.b: list[FloatArray] = []
 
     def add(self, blocks: list[tuple[int, FloatArray]], rhs: FloatArray) -> None:
         m = len(rhs)
         for c0, blk in blocks:
-            ii, jj = np.nonzero(blk)
-            self.r.append(ii + self.m)
-            self.c.append(jj + c0)
-            self.v.append(blk[ii, jj])
+            self.A[self.m : self.m + m, c0 : c0 + blk.shape[1]] = blk
         self.b.append(np.asarray(rhs, dtype=np.float64))
         self.m += m
 
     def identity(self, c0: int, size: int, rhs: FloatArray, sign: float) -> None:
         idx = np.arange(size)
-        self.r.append(idx + self.m)
-        self.c.append(idx + c0)
-        self.v.append(np.full(size, sign))
+        self.A[self.m + idx, c0 + idx] = sign
         self.b.append(np.asarray(rhs, dtype=np.float64))
         self.m += size
 
-    def arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        if not self.r:
-            return (np.zeros(0, int), np.zeros(0, int), np.zeros(0), np.concatenate(self.b)
-                    if self.b else np.zeros(0))
-        return (np.concatenate(self.r), np.concatenate(self.c), np.concatenate(self.v),
-                np.concatenate(self.b))
+    def rows(self) -> FloatArray:
+        return self.A[: self.m]
+
+    def rhs(self) -> FloatArray:
+        return np.concatenate(self.b) if self.b else np.zeros(0)
