@@ -38,13 +38,21 @@ torque ``G_j``): analytic. The merit is the exact penalty
 evaluated at the trial with its moments projected onto the circles; ratio test and radius
 rules as ``scp.run_scp``. ``rho`` never falls and is kept above twice the least-squares
 multiplier estimate of the equilibrium rows (``Gth^-1 2 J^T r``), so the penalty is exact.
+Two additions the measurements asked for (docs/solver.md, "A simultaneous reached-shape
+phase"): a trial short of an expanding ratio gets one Newton step in theta at its design
+(a second-order correction: the L1 merit otherwise charges the step's second-order exit
+from the equilibrium manifold in full, the Maratos effect), and the model's Hessian carries
+the Lagrangian's curvature ``lambda^T d2g`` (the circles' own included), each step's block
+with its Gauss-Newton part clipped to PSD.
 
 At the end each step's equilibrium is polished by Newton from the iterate's angles (at most
 a few steps; the iterate is an equilibrium to the elastic tolerance) and the forward
-insertion of the design says whether it reaches those equilibria (the branch).
+insertion of the design says whether it reaches those equilibria (the branch); ``run``
+starts again from the inserted equilibria where it does not.
 
-Planar chains without the dipole interaction only. The subproblem is posed for Clarabel
-directly (its structure, a sparse KKT system per iteration, is assembled as sparse rows).
+Planar chains without the dipole interaction only; obstacles and the field-change bound
+are not modelled (the prototype measures the method on free paths). The subproblem is
+posed for Clarabel directly as sparse rows.
 """
 
 from __future__ import annotations
@@ -63,6 +71,7 @@ from .model import FloatArray, axial_magnetization
 from .problem import DesignProblem
 from .residuals import Context, lmi_data, soft_modes
 from .scp import CIRCLE_WEIGHT, project
+from .spatial import SpatialEnvironment
 from .subproblem import tangential
 
 # the insertion reaches the iterate's equilibria when every angle agrees to this [rad]
@@ -105,10 +114,12 @@ class SimultaneousOptions:
     joint_limit: float = math.pi / 2  # [rad] |q| bound (the rival's 90 degrees)
     # a trial short of an expanding ratio gets one Newton step in theta (its design fixed)
     second_order: bool = True
-    # the subproblem's Hessian carries the Lagrangian's curvature (lambda^T d2g, the
-    # multipliers estimated by least squares), clipped to PSD with the Gauss-Newton part
+    # the subproblem's Hessian carries the Lagrangian's curvature (lambda^T d2g), clipped
+    # to PSD with the Gauss-Newton part
     lagrangian: bool = True
-    # "least_squares": Gth^-T (-2 J^T r) at the iterate; "dual": the last subproblem's
+    # its multipliers: "dual", the duals of the elastic rows of the subproblem whose step
+    # was accepted (at the first iterate: the least-squares estimate), or "least_squares",
+    # Gth^-T (-2 J^T r) at every iterate
     multipliers: str = "dual"
     # the convex model: each step's block clipped ("step", sparse) or the whole ("global")
     clip: str = "step"
@@ -179,7 +190,7 @@ class SimultaneousProblem:
     """The full-space problem of one planar DesignProblem (built once, solved from starts)."""
 
     def __init__(self, problem: DesignProblem, opts: SimultaneousOptions | None = None) -> None:
-        if problem.environment.__class__.__name__ == "SpatialEnvironment":
+        if isinstance(problem.environment, SpatialEnvironment):
             raise ProblemError("the simultaneous reached-shape SCP is planar only",
                                ("environment",))
         self.problem = problem
@@ -206,6 +217,8 @@ class SimultaneousProblem:
             self.desired.append(0.5 * (pts[:-1] + pts[1:]))
         self.free_mu = np.ones(self.n)
         self.free_mu[0] = 0.0  # the gauge: the tip segment's moment along its axis
+        # the equilibrium rows' multipliers of the last subproblem solved (per step)
+        self.duals: list[FloatArray] | None = None
 
     # ------------------------------------------------------------------ evaluation
     def _step_values(self, k: int, theta: FloatArray, mu: FloatArray, B: FloatArray):
