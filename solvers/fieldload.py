@@ -38,9 +38,10 @@ import scipy.linalg as sla
 
 from . import _fieldload_kernels as _k
 from . import _fields
+from . import _sourced_kernels as _sk
 from ._descend_kernels import add_block_tridiagonal
 from ._descend_kernels import magnets_link_load as _magnets_link_load
-from .chain import Chain, Equilibrium, NewtonOptions, minimize, suffix_sum
+from .chain import Chain, Equilibrium, NewtonOptions, Tridiagonal, minimize, suffix_sum
 from .chains import PlanarFamily, SpatialFamily
 from .errors import ProblemError
 from .model import Environment, FloatArray, Tentacle
@@ -412,6 +413,8 @@ def compile_kernels(*, spatial: bool = True) -> None:
         for planar in (True, False):
             Coils(coils.coils).at(np.ones(coils.n_coils), np.array([[0.0, -0.01, 0.0]]),
                                   curvature=curvature, planar=planar)
+    # the compiled planar equilibrium in a coil set's field (solvers/_sourced_kernels.py)
+    planar_equilibrium(chain, theta, mu, coils, np.ones(coils.n_coils), NewtonOptions())
     if not spatial:
         return
     sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
@@ -552,12 +555,23 @@ def planar_equilibrium(
     source: Source,
     command: FloatArray,
     opts: NewtonOptions,
+    *,
+    compiled: bool = True,
 ) -> Equilibrium:
     """chain.minimize (its dense NumPy path) with the field of ``source`` at ``command``
     sampled at every magnetic link: gravity and springs from the chain, the field from the
-    load. The torque scale of the convergence test takes the largest |B| at the links."""
-    load = planar_load(chain, mu, source, command)
+    load. The torque scale of the convergence test takes the largest |B| at the links.
+
+    ``compiled``: for a coil set on a chain without its own dipole interaction, the same
+    iteration in one compiled call with the field evaluated inside it
+    (solvers/_sourced_kernels.py; equal to round-off, not to the bit); False, or any other
+    source, the NumPy iteration (the reference, tests/unit/test_sourced_kernels.py)."""
     alpha, beta = chain.loads(mu, np.zeros(2))
+    if compiled and isinstance(source, Coils) and not chain.dipole_interaction:
+        eq = _coils_equilibrium(chain, theta0, mu, source, command, opts, alpha, beta)
+        if eq is not None:
+            return eq
+    load = planar_load(chain, mu, source, command)
     # with the curvature where the coils keep it: minimize's first evaluation at theta0
     # then reuses their per-ampere fields instead of computing them again
     B_scale = np.array([
@@ -573,6 +587,46 @@ def planar_equilibrium(
         opts,
         loads=(alpha, beta),
         compiled=False,
+    )
+
+
+def _coils_equilibrium(
+    chain: Chain,
+    theta0: FloatArray,
+    mu: FloatArray,
+    source: Coils,
+    command: FloatArray,
+    opts: NewtonOptions,
+    alpha: FloatArray,
+    beta: FloatArray,
+) -> Equilibrium | None:
+    """planar_equilibrium's compiled path (`_sourced_kernels.coils_newton`); None where the
+    field cannot be evaluated at some centre (on a wire, at a dipole): the NumPy path then
+    runs and the source raises saying where."""
+    mu = np.asarray(mu, dtype=np.float64)
+    pos, body, W = _load_geometry(chain, mu)
+    currents = np.ascontiguousarray(source._currents(command))
+    mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
+    theta, hd, Hd, out = _sk.coils_newton(
+        np.ascontiguousarray(theta0, dtype=np.float64),
+        chain.stiffness, alpha, beta, chain._bend_diag, chain._bend_off, chain.h,
+        np.ascontiguousarray(chain.e_ins, dtype=np.float64), pos, body, W,
+        *source.kernel_layout(), currents,
+        opts.gradient_tol, chain.k_ref + chain._grav_scale,
+        float(chain.fraction @ mu_norm[chain.segment]), float(np.mean(chain.stiffness)),
+        opts.max_newton, opts.max_step, opts.step_tol,
+    )
+    if out[_sk.OUT_OK] < 0.5:
+        return None
+    return Equilibrium(
+        theta=theta,
+        gradient_norm=float(out[_sk.OUT_GN]),
+        converged=bool(out[_sk.OUT_CONV] > 0.5),
+        positive_definite=bool(out[_sk.OUT_PD] > 0.5),
+        iterations=int(out[_sk.OUT_IT]),
+        energy=float(out[_sk.OUT_U]),
+        hessian=Tridiagonal(hd, chain._bend_off, Hd),
+        escaped_saddle=bool(out[_sk.OUT_SADDLE] > 0.5),
     )
 
 

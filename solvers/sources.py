@@ -474,6 +474,26 @@ class Coils:
                 HA[..., c] = Hd
         return A, GA, HA
 
+    def kernel_layout(self) -> tuple[FloatArray, ...]:
+        """The coil set as the compiled planar equilibrium reads it
+        (solvers/_sourced_kernels.py): the loops' centres (L, 3) [m], frames (L, 3, 3), radii
+        (L,) [m], turns (L,) and command columns (L,), then every calibrated coil's dipoles
+        stacked: positions (D, 3) [m], moments per ampere (D, 3) [A m^2/A] and command
+        columns (D,). Laid out once per coil set, shared: callers only read them."""
+        kept = getattr(self, "_kernel_layout", None)
+        if kept is None:
+            ids = self._dipole_ids
+            rows = [self._dipoles[c] for c in ids]
+            pos = np.concatenate([r[0] for r in rows]) if rows else np.zeros((0, 3))  # type: ignore[index]
+            mom = np.concatenate([r[1] for r in rows]) if rows else np.zeros((0, 3))  # type: ignore[index]
+            col = np.concatenate(
+                [np.full(len(r[0]), c, dtype=np.int64) for c, r in zip(ids, rows, strict=True)]  # type: ignore[index]
+            ) if rows else np.zeros(0, dtype=np.int64)
+            kept = (*self._loop_arrays, self._loop_columns,
+                    *(np.ascontiguousarray(a) for a in (pos, mom, col)))
+            self._kernel_layout = kept
+        return kept
+
     def _currents(self, command: FloatArray) -> FloatArray:
         return _vector(command, self.n_coils, "the coil currents [A]", ("command",))
 
