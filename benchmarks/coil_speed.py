@@ -9,9 +9,11 @@ made once and kept in TENTACLE_CACHE_DIR (a pickle keyed by the case), so old an
 start from the very same design. ``--ref DIR``: a checkout of the reference code (e.g.
 ``git archive <commit> | tar -x -C DIR``); each case then runs in a child process per code
 base, interleaved (ref, new, ref, new ... with ``--repeat``), and the table prints the
-median CPU [s] of each, their ratio, and whether the digests (SHA-256 of mu, the commands and
+median CPU [s] of each, their ratio, whether the digests (SHA-256 of mu, the commands and
 every reached shape's points, joint angles, link fields and stability, bit for bit) are
-equal. ``--profile CASE[:HOPS]`` runs cProfile over one design in this process (HOPS as in
+equal, and (moved mm) the largest distance between any run's reached joint positions and
+the reference's first run's [mm] (inf: the shapes differ in number, another design).
+``--profile CASE[:HOPS]`` runs cProfile over one design in this process (HOPS as in
 ``--hops``, default 0) and prints the top functions by cumulative and by own time.
 Cases: A-E (the built-in scenarios), S (tests/data/s_curve.json) and the direction-change
 paths s6, s8, cu5, z6 (benchmarks/_direction_paths.py). ``--hops``: the
@@ -115,7 +117,18 @@ def run_one(case: str, hops: str) -> dict:
     res = design_coils_scp(problem.tentacle, problem.environment, problem.desired, src, **kw)
     cpu = time.process_time() - c0
     return {"cpu": cpu, "rms": res.metrics.shape_rms * 1e3, "digest": digest(res),
-            "selected": res.selected, "adm": bool(res.assessment.admissible)}
+            "selected": res.selected, "adm": bool(res.assessment.admissible),
+            "points": [np.asarray(s.points, dtype=np.float64).tolist() for s in res.shapes]}
+
+
+def moved_mm(a: dict, b: dict) -> float:
+    """The largest distance [mm] between the two designs' reached joint positions (inf where
+    the shapes differ in number or size: another design)."""
+    pa, pb = a["points"], b["points"]
+    if len(pa) != len(pb) or any(np.shape(x) != np.shape(y) for x, y in zip(pa, pb, strict=True)):
+        return float("inf")
+    return max((float(np.max(np.abs(np.subtract(x, y)))) for x, y in zip(pa, pb, strict=True)),
+               default=0.0) * 1e3
 
 
 def _child(code: Path, case: str, hops: str) -> dict:
@@ -152,7 +165,7 @@ def main() -> None:
         prof.enable()
         r = run_one(case, hops or "0")
         prof.disable()
-        print(r)
+        print({k: v for k, v in r.items() if k != "points"})
         st = pstats.Stats(prof)
         st.sort_stats("cumulative").print_stats(45)
         st.sort_stats("tottime").print_stats(30)
@@ -164,7 +177,7 @@ def main() -> None:
     bases = [("new", ROOT)] + ([("ref", Path(args.ref))] if args.ref else [])
     print(f"{'case':<5} {'hops':<8} " + " ".join(
         f"{n + ' cpu':>8} {n + ' mm':>8} {n + ' digest':>17}" for n, _ in bases)
-        + f" {'new/ref':>7} {'same':>5}", flush=True)
+        + f" {'new/ref':>7} {'same':>5} {'moved mm':>9}", flush=True)
     for c in cases:
         for h in hopss:
             got: dict[str, list[dict]] = {n: [] for n, _ in bases}
@@ -181,7 +194,8 @@ def main() -> None:
                          / statistics.median(r["cpu"] for r in got["ref"]))
                 same = all(r["digest"] == got["ref"][0]["digest"]
                            for n in got for r in got[n])
-                line += f" {ratio:>7.2f} {same!s:>5}"
+                moved = max(moved_mm(r, got["ref"][0]) for n in got for r in got[n])
+                line += f" {ratio:>7.2f} {same!s:>5} {moved:>9.2e}"
             print(line, flush=True)
 
 

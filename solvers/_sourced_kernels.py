@@ -1,4 +1,5 @@
-"""The planar equilibrium in a coil set's field as one compiled call (numba, cached on disk).
+"""The planar equilibrium in a coil set's or magnets' field as one compiled call (numba,
+cached on disk).
 
 Why: a coil design's insertions solve thousands of small equilibria (4-16 links) in a
 position-dependent field, and the NumPy iteration of `solvers.chain.minimize` on a sourced
@@ -8,8 +9,10 @@ pass and its contraction with the currents), of which the field's arithmetic is 
 part. Here the whole iteration runs in one kernel, the coils' field evaluated inside it:
 the loops' per-ampere Biot-Savart quadrature of `solvers._fields.loops_per_ampere_in` (the
 in-plane entries, as `solvers._coil_kernels` computes them), the calibrated coils' point
-dipoles in closed form (`solvers._fields.dipole_field`'s formulas), times the currents; then
-the load of `solvers._fieldload_kernels.planar_load`.
+dipoles in closed form (`solvers._fields.dipole_field`'s formulas), times the currents; or
+the axially magnetised cylinders' field of `solvers._magnet_kernels.cylinders_field` (the
+permanent magnets' own compiled evaluation; cuboids keep the NumPy path); then the load of
+`solvers._fieldload_kernels.planar_load`.
 
 The iteration is `chain.minimize`'s (modified Newton, Armijo backtracking, the same
 shift past the lowest eigenvalue, the same saddle escape, the same convergence rules; the
@@ -18,7 +21,8 @@ start, as `fieldload.planar_equilibrium` sets it). It is not the same to the bit
 Cholesky and its triangular solves here are plain loops where the NumPy path calls LAPACK's
 potrf/potrs (blocked, vectorised sums), the energy's dot products are sequential sums where
 NumPy calls BLAS, and the currents' contraction is a sequential sum where NumPy's matmul
-calls gemv. Every such difference is a rounding of the last bits; the equilibria agree to
+calls gemv (the magnets' field is `cylinders_field`'s own, the same numbers as the source's).
+Every such difference is a rounding of the last bits; the equilibria agree to
 round-off (tests/unit/test_sourced_kernels.py). SI units; conventions of solvers/chain.py
 (theta (N,) absolute angles, position-indexed) and solvers/fieldload.py.
 """
@@ -32,8 +36,11 @@ from numba import njit
 
 from ._fieldload_kernels import planar_load, planar_moments_centres
 from ._fields import K_DIPOLE, MAX_NODES, _loops_nodes, loops_per_ampere_in
+from ._magnet_kernels import cylinders_field
 
-__all__ = ["coils_field", "coils_newton", "evaluate"]
+__all__ = ["COILS", "CYLINDERS", "coils_field", "evaluate", "magnets_field", "sourced_newton"]
+
+COILS, CYLINDERS = 0, 1  # the source a kernel evaluates (``kind``)
 
 # the packed outcome of coils_newton (numba returns one type): energy, joint-torque norm,
 # converged, positive definite, iterations, left a saddle, the field could be evaluated at
@@ -119,15 +126,44 @@ def coils_field(
 
 
 @njit(cache=True)
+def magnets_field(
+    points, positions, mframes, radius, half, remanence, gradient_rel, curvature_rel, offsets,
+    sym3,
+):  # pragma: no cover - compiled
+    """Axially magnetised cylinders' field at ``points`` (M, 3) [m]: (ok, B (M, 3) [T],
+    G (M, 3, 3) [T/m], H (M, 3, 3, 3) [T/m^2]), `sources.PermanentMagnets.at` with the
+    curvature (``_magnet_kernels.cylinders_field``, then the sum over the magnets in NumPy's
+    order, as `_descend_kernels.magnets_link_load` does). ok False where a point is on or
+    inside a magnet or a distance is not finite (the source then raises saying where)."""
+    _dist, Bm, Gm, Hm = cylinders_field(points, positions, mframes, radius, half, remanence,
+                                        gradient_rel, curvature_rel, offsets, True, sym3)
+    M = points.shape[0]
+    if Bm.shape[0] == 0:
+        return False, np.zeros((M, 3)), np.zeros((M, 3, 3)), np.zeros((M, 3, 3, 3))
+    B = Bm[0].copy()
+    G = Gm[0].copy()
+    H = Hm[0].copy()
+    for q in range(1, Bm.shape[0]):
+        B += Bm[q]
+        G += Gm[q]
+        H += Hm[q]
+    return True, B, G, H
+
+
+@njit(cache=True)
 def evaluate(
-    theta, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W,
-    centers, frames, radii, turns, loop_cols, dip_pos, dip_mom, dip_col, currents, g, Hd,
+    theta, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W, kind,
+    centers, frames, radii, turns, loop_cols, dip_pos, dip_mom, dip_col, currents,
+    positions, mframes, radius, half, remanence, gradient_rel, curvature_rel, offsets, sym3,
+    g, Hd,
 ):  # pragma: no cover - compiled
     """`chain.Chain.evaluate` of a sourced chain (`fieldload._SourcedChain`): fills g (N,)
     [N m] with dU/dtheta and Hd (N, N) [N m/rad] with the dense Hessian in theta; returns
     (ok, U [J], the largest |B| at the magnetic links [T]). ``alpha, beta`` the gravity
-    loads (`Chain.loads(mu, 0)`), ``e`` the insertion direction; the rest as
-    `coils_field` and `_fieldload_kernels.planar_load`."""
+    loads (`Chain.loads(mu, 0)`), ``e`` the insertion direction; ``kind`` the source:
+    COILS (``centers`` ... ``currents`` as `coils_field`) or CYLINDERS (``positions`` ...
+    ``sym3`` as `magnets_field`), the other's arguments unread; the rest as
+    `_fieldload_kernels.planar_load`."""
     N = theta.shape[0]
     U = 0.0
     prev = 0.0
@@ -156,8 +192,12 @@ def evaluate(
     if pos.shape[0] == 0:
         return True, U, 0.0
     m, centre = planar_moments_centres(theta, d, p, h, pos, body)
-    ok, B, G, H = coils_field(centre, centers, frames, radii, turns, loop_cols, dip_pos,
-                              dip_mom, dip_col, currents)
+    if kind == COILS:
+        ok, B, G, H = coils_field(centre, centers, frames, radii, turns, loop_cols, dip_pos,
+                                  dip_mom, dip_col, currents)
+    else:
+        ok, B, G, H = magnets_field(centre, positions, mframes, radius, half, remanence,
+                                    gradient_rel, curvature_rel, offsets, sym3)
     if not ok:
         return False, U, 0.0
     Ul, gl, Hl = planar_load(m, d, pos, W, B, G, H, True)
@@ -220,12 +260,14 @@ def _torque_norm(g):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def coils_newton(
-    theta0, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W,
+def sourced_newton(
+    theta0, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W, kind,
     centers, frames, radii, turns, loop_cols, dip_pos, dip_mom, dip_col, currents,
+    positions, mframes, radius, half, remanence, gradient_rel, curvature_rel, offsets, sym3,
     gradient_tol, torque_base, mag_per_t, scale, max_newton, max_step, step_tol,
 ):  # pragma: no cover - compiled
-    """`chain.minimize`'s NumPy iteration on a chain in the coils' field (module docstring).
+    """`chain.minimize`'s NumPy iteration on a chain in a source's field (module docstring;
+    the source's arguments as `evaluate`).
 
     The convergence tolerance is ``gradient_tol * (torque_base + mag_per_t * |B|max)``,
     |B|max the largest field at the magnetic links at theta0 (`chain.torque_scale` with
@@ -246,8 +288,9 @@ def coils_newton(
     y = np.empty(N)
     out = np.zeros(8)
     ok, U, b_scale = evaluate(theta, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W,
-                              centers, frames, radii, turns, loop_cols, dip_pos, dip_mom,
-                              dip_col, currents, g, Hd)
+                              kind, centers, frames, radii, turns, loop_cols, dip_pos,
+                              dip_mom, dip_col, currents, positions, mframes, radius, half,
+                              remanence, gradient_rel, curvature_rel, offsets, sym3, g, Hd)
     out[OUT_BSCALE] = b_scale
     if not ok:
         return theta, np.zeros(N), Hd, out
@@ -303,8 +346,10 @@ def coils_newton(
             for j in range(N):
                 th_try[j] = theta[j] + p[j]
             ok, U_try, _b = evaluate(th_try, k, alpha, beta, bend_diag, bend_off, h, e, pos,
-                                     body, W, centers, frames, radii, turns, loop_cols,
-                                     dip_pos, dip_mom, dip_col, currents, g_try, H_try)
+                                     body, W, kind, centers, frames, radii, turns,
+                                     loop_cols, dip_pos, dip_mom, dip_col, currents,
+                                     positions, mframes, radius, half, remanence,
+                                     gradient_rel, curvature_rel, offsets, sym3, g_try, H_try)
             if not ok:
                 return theta, np.zeros(N), Hd, out
             if _torque_norm(g_try) < gn:
@@ -324,9 +369,11 @@ def coils_newton(
                 for j in range(N):
                     th_try[j] = theta[j] + step * p[j]
                 ok, U_try, _b = evaluate(th_try, k, alpha, beta, bend_diag, bend_off, h, e,
-                                         pos, body, W, centers, frames, radii, turns,
+                                         pos, body, W, kind, centers, frames, radii, turns,
                                          loop_cols, dip_pos, dip_mom, dip_col, currents,
-                                         g_try, H_try)
+                                         positions, mframes, radius, half, remanence,
+                                         gradient_rel, curvature_rel, offsets, sym3, g_try,
+                                         H_try)
                 if not ok:
                     return theta, np.zeros(N), Hd, out
             # Armijo, or (near the floor of double precision) no increase beyond round-off

@@ -413,8 +413,10 @@ def compile_kernels(*, spatial: bool = True) -> None:
         for planar in (True, False):
             Coils(coils.coils).at(np.ones(coils.n_coils), np.array([[0.0, -0.01, 0.0]]),
                                   curvature=curvature, planar=planar)
-    # the compiled planar equilibrium in a coil set's field (solvers/_sourced_kernels.py)
+    # the compiled planar equilibrium in a coil set's and in magnets' field
+    # (solvers/_sourced_kernels.py)
     planar_equilibrium(chain, theta, mu, coils, np.ones(coils.n_coils), NewtonOptions())
+    planar_equilibrium(chain, theta, mu, magnets, home, NewtonOptions())
     if not spatial:
         return
     sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
@@ -562,13 +564,14 @@ def planar_equilibrium(
     sampled at every magnetic link: gravity and springs from the chain, the field from the
     load. The torque scale of the convergence test takes the largest |B| at the links.
 
-    ``compiled``: for a coil set on a chain without its own dipole interaction, the same
-    iteration in one compiled call with the field evaluated inside it
-    (solvers/_sourced_kernels.py; equal to round-off, not to the bit); False, or any other
-    source, the NumPy iteration (the reference, tests/unit/test_sourced_kernels.py)."""
+    ``compiled``: for a coil set or axially magnetised cylinders on a chain without its own
+    dipole interaction, the same iteration in one compiled call with the field evaluated
+    inside it (solvers/_sourced_kernels.py; equal to round-off, not to the bit); False, or
+    any other source (cuboid magnets, a uniform source), the NumPy iteration (the
+    reference, tests/unit/test_sourced_kernels.py)."""
     alpha, beta = chain.loads(mu, np.zeros(2))
-    if compiled and isinstance(source, Coils) and not chain.dipole_interaction:
-        eq = _coils_equilibrium(chain, theta0, mu, source, command, opts, alpha, beta)
+    if compiled:
+        eq = _compiled_equilibrium(chain, theta0, mu, source, command, opts, alpha, beta)
         if eq is not None:
             return eq
     load = planar_load(chain, mu, source, command)
@@ -590,28 +593,50 @@ def planar_equilibrium(
     )
 
 
-def _coils_equilibrium(
+_NO_COILS = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0),
+             np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros((0, 3)),
+             np.zeros(0, dtype=np.int64), np.zeros(0))
+_NO_MAGNETS = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0), np.zeros(0),
+               _fields.GRADIENT_STEP_REL, _fields.CURVATURE_STEP_REL, _fields._STENCIL_OFFSETS,
+               _fields._SYM3)
+
+
+def _compiled_equilibrium(
     chain: Chain,
     theta0: FloatArray,
     mu: FloatArray,
-    source: Coils,
+    source: Source,
     command: FloatArray,
     opts: NewtonOptions,
     alpha: FloatArray,
     beta: FloatArray,
 ) -> Equilibrium | None:
-    """planar_equilibrium's compiled path (`_sourced_kernels.coils_newton`); None where the
-    field cannot be evaluated at some centre (on a wire, at a dipole): the NumPy path then
-    runs and the source raises saying where."""
+    """planar_equilibrium's compiled path (`_sourced_kernels.sourced_newton`) for a coil set
+    or all-cylinder magnets; None for another source, or where the field cannot be evaluated
+    at some centre (on a wire, at a dipole, inside a magnet): the NumPy path then runs and
+    the source raises saying where."""
+    if chain.dipole_interaction:
+        return None
+    if isinstance(source, Coils):
+        kind = _sk.COILS
+        coils = (*source.kernel_layout(), np.ascontiguousarray(source._currents(command)))
+        magnets: tuple = _NO_MAGNETS
+    elif isinstance(source, PermanentMagnets):
+        layout = source.cylinder_layout(command)
+        if layout is None:
+            return None
+        kind, coils = _sk.CYLINDERS, _NO_COILS
+        magnets = (*layout, *_NO_MAGNETS[5:])
+    else:
+        return None
     mu = np.asarray(mu, dtype=np.float64)
     pos, body, W = _load_geometry(chain, mu)
-    currents = np.ascontiguousarray(source._currents(command))
     mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
-    theta, hd, Hd, out = _sk.coils_newton(
+    theta, hd, Hd, out = _sk.sourced_newton(
         np.ascontiguousarray(theta0, dtype=np.float64),
         chain.stiffness, alpha, beta, chain._bend_diag, chain._bend_off, chain.h,
-        np.ascontiguousarray(chain.e_ins, dtype=np.float64), pos, body, W,
-        *source.kernel_layout(), currents,
+        np.ascontiguousarray(chain.e_ins, dtype=np.float64), pos, body, W, kind,
+        *coils, *magnets,
         opts.gradient_tol, chain.k_ref + chain._grav_scale,
         float(chain.fraction @ mu_norm[chain.segment]), float(np.mean(chain.stiffness)),
         opts.max_newton, opts.max_step, opts.step_tol,

@@ -19,9 +19,9 @@ from scipy.spatial.transform import Rotation
 from solvers import _fields
 from solvers import _sourced_kernels as sk
 from solvers.actuators import builtin
-from solvers.chain import Chain, NewtonOptions
+from solvers.chain import Chain, NewtonOptions, torque_scale
 from solvers.errors import ProblemError
-from solvers.fieldload import _load_geometry, planar_equilibrium
+from solvers.fieldload import _NO_MAGNETS, _load_geometry, planar_equilibrium, planar_load
 from solvers.model import Environment, StiffnessRule, Tentacle
 from solvers.sources import Coils, DipoleCoil, LoopCoil
 
@@ -198,7 +198,8 @@ def _evaluate(chain: Chain, theta, mu, coils: Coils, current):
     ok, U, _ = sk.evaluate(
         np.asarray(theta, dtype=np.float64), chain.stiffness, alpha, beta, chain._bend_diag,
         chain._bend_off, chain.h, np.asarray(chain.e_ins, dtype=np.float64), pos, body, W,
-        *coils.kernel_layout(), np.asarray(current, dtype=np.float64), g, H,
+        sk.COILS, *coils.kernel_layout(), np.asarray(current, dtype=np.float64),
+        *_NO_MAGNETS, g, H,
     )
     assert ok
     return U, g, H
@@ -291,3 +292,73 @@ def test_kernel_field_matches_the_sources_planar_field(name: str):
                                atol=1e-12 * np.abs(ref.gradient_t_per_m).max())
     np.testing.assert_allclose(H[:, :2, :2, :2], ref.curvature_t_per_m2[:, :2, :2, :2],
                                rtol=0, atol=1e-12 * np.abs(ref.curvature_t_per_m2).max())
+
+
+# ------------------------------------------------------------------ permanent magnets
+def test_compiled_equals_the_numpy_iteration_in_magnets_field():
+    """Two arm-held cylinders (the built-in dual magnet, moved about its home poses): the
+    same flags and the same equilibria to the solvers' own accuracy. Not the same iteration
+    counts: the magnets' gradient and curvature are finite differences of their field
+    (docs/sources.md: ~1e-8 and ~2e-6 relative), so near convergence the gradient is not
+    exactly the energy's and the last steps' acceptance turns on round-off, in either
+    path. Both stop within the joint-torque tolerance, which fixes theta only to ~1e-10."""
+    from solvers.actuators import home_commands
+
+    magnets, home = builtin()["dual_magnet"][1], home_commands()["dual_magnet"]
+    rng = np.random.default_rng(21)
+    for trial in range(8):
+        t = TENTACLES[trial % len(TENTACLES)]
+        chain = Chain.at_step(t, Environment(gravity=(1.0, -9.81)),
+                              int(rng.integers(1, t.n_segments + 1)))
+        mu = _moments(rng, t)
+        cmd = home.copy()
+        cmd[:, :3] += rng.normal(size=(len(cmd), 3)) * 0.01
+        theta0 = rng.normal(size=chain.n_links) * 0.3
+        fast = planar_equilibrium(chain, theta0, mu, magnets, cmd, NewtonOptions())
+        slow = planar_equilibrium(chain, theta0, mu, magnets, cmd, NewtonOptions(),
+                                  compiled=False)
+        assert fast.converged == slow.converged
+        assert fast.positive_definite == slow.positive_definite
+        assert fast.escaped_saddle == slow.escaped_saddle
+        np.testing.assert_allclose(fast.theta, slow.theta, rtol=0, atol=2e-9)
+        Hs = slow.hessian.full()
+        # at nearby points the Hessians differ by the curvature times the distance
+        np.testing.assert_allclose(fast.hessian.full(), Hs, rtol=0, atol=1e-6 * np.abs(Hs).max())
+        # the kernel's point is an equilibrium by the NumPy load's own torques, to the
+        # solver's acceptance (1e3 times the tolerance, as minimize's last test)
+        load = planar_load(chain, mu, magnets, cmd)
+        tol = NewtonOptions().gradient_tol * torque_scale(
+            chain, mu, np.array([load.field_scale(theta0), 0.0]))
+        _, g, _ = chain.evaluate(fast.theta, *chain.loads(mu, np.zeros(2)), load)
+        assert fast.converged and np.max(np.abs(np.cumsum(g[::-1]))) <= 1e3 * tol
+
+
+def test_magnets_kernel_field_matches_the_source():
+    from solvers.actuators import home_commands
+
+    magnets, home = builtin()["dual_magnet"][1], home_commands()["dual_magnet"]
+    rng = np.random.default_rng(4)
+    pts = np.column_stack([rng.uniform(-0.03, 0.03, 5), rng.uniform(-0.06, 0.0, 5),
+                           np.zeros(5)])
+    ok, B, G, H = sk.magnets_field(pts, *magnets.cylinder_layout(home),
+                                   _fields.GRADIENT_STEP_REL, _fields.CURVATURE_STEP_REL,
+                                   _fields._STENCIL_OFFSETS, _fields._SYM3)
+    assert ok
+    ref = magnets.at(home, pts, curvature=True)
+    np.testing.assert_array_equal(B, ref.field_t)
+    np.testing.assert_array_equal(G, ref.gradient_t_per_m)
+    np.testing.assert_array_equal(H, ref.curvature_t_per_m2)
+
+
+def test_a_centre_inside_a_magnet_raises_as_the_source_does():
+    from solvers.sources import Magnet, PermanentMagnets, magnet_poses
+
+    t = Tentacle(n_segments=1)
+    chain = Chain.at_step(t, Environment(), 1)
+    c = chain.centres(np.zeros(1))[0]
+    magnets = PermanentMagnets([Magnet(shape="cylinder", dimensions_m=(0.02, 0.02),
+                                       remanence_t=1.3)])
+    mu = np.array([[0.0, -t.moment_magnitude]])
+    with pytest.raises(ProblemError, match="inside magnet"):
+        planar_equilibrium(chain, np.zeros(1), mu, magnets,
+                           magnet_poses([[c[0], c[1], 0.0]], [[1.0, 0, 0, 0]]), NewtonOptions())
