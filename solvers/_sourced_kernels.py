@@ -51,7 +51,8 @@ OUT_U, OUT_GN, OUT_CONV, OUT_PD, OUT_IT, OUT_SADDLE, OUT_OK, OUT_BSCALE = range(
 
 @njit(cache=True)
 def coils_field(
-    points, centers, frames, radii, turns, loop_cols, dip_pos, dip_mom, dip_col, currents
+    points, centers, frames, radii, turns, loop_cols, dip_pos, dip_mom, dip_col, currents,
+    curvature,
 ):  # pragma: no cover - compiled
     """The coils' field at ``points`` (M, 3) [m] for the currents (C,) [A], planar reads:
     (ok, B (M, 3) [T] whole, G (M, 3, 3) [T/m] and H (M, 3, 3, 3) [T/m^2] with their
@@ -61,7 +62,7 @@ def coils_field(
     point dipoles (D, 3) at ``dip_pos`` with moments per ampere ``dip_mom``, dipole d in coil
     ``dip_col[d]``. ok False (nothing else meaningful) where a point needs more quadrature
     nodes than `_fields.MAX_NODES` (on a wire) or coincides with a dipole: the conditions
-    under which `sources.Coils.per_ampere` raises."""
+    under which `sources.Coils.per_ampere` raises. Without ``curvature`` H is zero."""
     M = points.shape[0]
     C = currents.shape[0]
     A = np.zeros((M, 3, C))
@@ -74,8 +75,8 @@ def coils_field(
         counts = _loops_nodes(centers, frames, radii, points)
         if counts.max() > MAX_NODES:
             return False, B, G, H
-        loops_per_ampere_in(centers, frames, radii, turns, counts, points, True, loop_cols,
-                            A, GA, HA, 2)
+        loops_per_ampere_in(centers, frames, radii, turns, counts, points, curvature,
+                            loop_cols, A, GA, HA, 2)
     r = np.empty(3)
     for n in range(M):
         for d in range(dip_pos.shape[0]):
@@ -101,6 +102,8 @@ def coils_field(
                     if i == j:
                         v += 3.0 * s * i5
                     GA[n, i, j, c] += K_DIPOLE * v
+                    if not curvature:
+                        continue
                     for k in range(2):
                         w = 105.0 * s * i9 * r[i] * r[j] * r[k] - 15.0 * i7 * (
                             m[i] * r[j] * r[k] + m[j] * r[i] * r[k] + m[k] * r[i] * r[j]
@@ -128,24 +131,28 @@ def coils_field(
 @njit(cache=True)
 def magnets_field(
     points, positions, mframes, radius, half, remanence, gradient_rel, curvature_rel, offsets,
-    sym3,
+    sym3, curvature,
 ):  # pragma: no cover - compiled
     """Axially magnetised cylinders' field at ``points`` (M, 3) [m]: (ok, B (M, 3) [T],
     G (M, 3, 3) [T/m], H (M, 3, 3, 3) [T/m^2]), `sources.PermanentMagnets.at` with the
     curvature (``_magnet_kernels.cylinders_field``, then the sum over the magnets in NumPy's
     order, as `_descend_kernels.magnets_link_load` does). ok False where a point is on or
-    inside a magnet or a distance is not finite (the source then raises saying where)."""
+    inside a magnet or a distance is not finite (the source then raises saying where).
+    Without ``curvature`` H is zero."""
     _dist, Bm, Gm, Hm = cylinders_field(points, positions, mframes, radius, half, remanence,
-                                        gradient_rel, curvature_rel, offsets, True, sym3)
+                                        gradient_rel, curvature_rel, offsets, curvature, sym3)
     M = points.shape[0]
     if Bm.shape[0] == 0:
         return False, np.zeros((M, 3)), np.zeros((M, 3, 3)), np.zeros((M, 3, 3, 3))
     B = Bm[0].copy()
     G = Gm[0].copy()
-    H = Hm[0].copy()
     for q in range(1, Bm.shape[0]):
         B += Bm[q]
         G += Gm[q]
+    if not curvature:
+        return True, B, G, np.zeros((M, 3, 3, 3))
+    H = Hm[0].copy()
+    for q in range(1, Hm.shape[0]):
         H += Hm[q]
     return True, B, G, H
 
@@ -155,7 +162,7 @@ def evaluate(
     theta, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W, kind,
     centers, frames, radii, turns, loop_cols, dip_pos, dip_mom, dip_col, currents,
     positions, mframes, radius, half, remanence, gradient_rel, curvature_rel, offsets, sym3,
-    g, Hd,
+    hessian, g, Hd,
 ):  # pragma: no cover - compiled
     """`chain.Chain.evaluate` of a sourced chain (`fieldload._SourcedChain`): fills g (N,)
     [N m] with dU/dtheta and Hd (N, N) [N m/rad] with the dense Hessian in theta; returns
@@ -163,7 +170,8 @@ def evaluate(
     loads (`Chain.loads(mu, 0)`), ``e`` the insertion direction; ``kind`` the source:
     COILS (``centers`` ... ``currents`` as `coils_field`) or CYLINDERS (``positions`` ...
     ``sym3`` as `magnets_field`), the other's arguments unread; the rest as
-    `_fieldload_kernels.planar_load`."""
+    `_fieldload_kernels.planar_load`. Without ``hessian`` Hd holds the chain's own
+    (tridiagonal) Hessian only and the field's curvature is not computed."""
     N = theta.shape[0]
     U = 0.0
     prev = 0.0
@@ -194,18 +202,19 @@ def evaluate(
     m, centre = planar_moments_centres(theta, d, p, h, pos, body)
     if kind == COILS:
         ok, B, G, H = coils_field(centre, centers, frames, radii, turns, loop_cols, dip_pos,
-                                  dip_mom, dip_col, currents)
+                                  dip_mom, dip_col, currents, hessian)
     else:
         ok, B, G, H = magnets_field(centre, positions, mframes, radius, half, remanence,
-                                    gradient_rel, curvature_rel, offsets, sym3)
+                                    gradient_rel, curvature_rel, offsets, sym3, hessian)
     if not ok:
         return False, U, 0.0
-    Ul, gl, Hl = planar_load(m, d, pos, W, B, G, H, True)
+    Ul, gl, Hl = planar_load(m, d, pos, W, B, G, H, hessian)
     U += Ul
     for j in range(N):
         g[j] += gl[j]
-        for i in range(N):
-            Hd[j, i] += Hl[j, i]
+        if hessian:
+            for i in range(N):
+                Hd[j, i] += Hl[j, i]
     b_max = 0.0
     for j in range(B.shape[0]):
         b = math.sqrt(B[j, 0] * B[j, 0] + B[j, 1] * B[j, 1] + B[j, 2] * B[j, 2])
@@ -290,7 +299,8 @@ def sourced_newton(
     ok, U, b_scale = evaluate(theta, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W,
                               kind, centers, frames, radii, turns, loop_cols, dip_pos,
                               dip_mom, dip_col, currents, positions, mframes, radius, half,
-                              remanence, gradient_rel, curvature_rel, offsets, sym3, g, Hd)
+                              remanence, gradient_rel, curvature_rel, offsets, sym3, True, g,
+                              Hd)
     out[OUT_BSCALE] = b_scale
     if not ok:
         return theta, np.zeros(N), Hd, out
@@ -349,7 +359,8 @@ def sourced_newton(
                                      body, W, kind, centers, frames, radii, turns,
                                      loop_cols, dip_pos, dip_mom, dip_col, currents,
                                      positions, mframes, radius, half, remanence,
-                                     gradient_rel, curvature_rel, offsets, sym3, g_try, H_try)
+                                     gradient_rel, curvature_rel, offsets, sym3, True, g_try,
+                                     H_try)
             if not ok:
                 return theta, np.zeros(N), Hd, out
             if _torque_norm(g_try) < gn:
@@ -372,8 +383,8 @@ def sourced_newton(
                                          pos, body, W, kind, centers, frames, radii, turns,
                                          loop_cols, dip_pos, dip_mom, dip_col, currents,
                                          positions, mframes, radius, half, remanence,
-                                         gradient_rel, curvature_rel, offsets, sym3, g_try,
-                                         H_try)
+                                         gradient_rel, curvature_rel, offsets, sym3, True,
+                                         g_try, H_try)
                 if not ok:
                     return theta, np.zeros(N), Hd, out
             # Armijo, or (near the floor of double precision) no increase beyond round-off

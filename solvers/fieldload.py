@@ -569,12 +569,12 @@ def planar_equilibrium(
     inside it (solvers/_sourced_kernels.py; equal to round-off, not to the bit); False, or
     any other source (cuboid magnets, a uniform source), the NumPy iteration (the
     reference, tests/unit/test_sourced_kernels.py)."""
-    alpha, beta = chain.loads(mu, np.zeros(2))
     if compiled:
-        eq = _compiled_equilibrium(chain, theta0, mu, source, command, opts, alpha, beta)
+        eq = _compiled_equilibrium(chain, theta0, mu, source, command, opts)
         if eq is not None:
             return eq
     load = planar_load(chain, mu, source, command)
+    alpha, beta = chain.loads(mu, np.zeros(2))
     # with the curvature where the coils keep it: minimize's first evaluation at theta0
     # then reuses their per-ampere fields instead of computing them again
     B_scale = np.array([
@@ -601,6 +601,60 @@ _NO_MAGNETS = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0), np.zeros(0), 
                _fields._SYM3)
 
 
+def _kernel_source(source: Source, command: FloatArray) -> tuple | None:
+    """(kind, the coils' arguments, the magnets' arguments) of `_sk.evaluate` for ``source``
+    at ``command``; None for a source the kernels do not evaluate (cuboid magnets, a
+    uniform source)."""
+    if isinstance(source, Coils):
+        currents = np.ascontiguousarray(source._currents(command))
+        return (_sk.COILS, *source.kernel_layout(), currents, *_NO_MAGNETS)
+    if isinstance(source, PermanentMagnets):
+        layout = source.cylinder_layout(command)
+        if layout is not None:
+            return (_sk.CYLINDERS, *_NO_COILS, *layout, *_NO_MAGNETS[5:])
+    return None
+
+
+def _kernel_chain(chain: Chain, mu: FloatArray) -> tuple:
+    """The compiled equilibrium's inputs that depend on the chain and the moments only:
+    (pos, body, W, alpha, beta (the gravity loads), e_ins, k_ref + the gravity scale,
+    sum_j f_j |mu_s(j)| [A m^2], the mean joint stiffness). Kept on the chain for its last
+    ``mu`` (`_load_geometry`'s rule): an insertion solves the same chain and moments at
+    hundreds of commands, and building them per solve cost a tenth of the compiled solve."""
+    key = mu.tobytes()
+    kept = getattr(chain, "_field_kernel_inputs", None)
+    if kept is not None and kept[0] == key:
+        return kept[1]
+    pos, body, W = _load_geometry(chain, mu)
+    alpha, beta = chain.loads(mu, np.zeros(2))
+    mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
+    value = (pos, body, W, alpha, beta, np.ascontiguousarray(chain.e_ins, dtype=np.float64),
+             chain.k_ref + chain._grav_scale, float(chain.fraction @ mu_norm[chain.segment]),
+             float(np.mean(chain.stiffness)))
+    chain._field_kernel_inputs = (key, value)  # type: ignore[attr-defined]
+    return value
+
+
+def _compiled_load_gradient(
+    chain: Chain, theta: FloatArray, mu: FloatArray, source: Source, command: FloatArray
+) -> FloatArray | None:
+    """dE/dtheta (N,) [N m] of the field load alone at ``theta`` (`PlanarFieldLoad.evaluate`'s
+    gradient) by the compiled evaluation (the chain's springs and gravity set to zero); None
+    where the kernels do not serve (as `_compiled_equilibrium`)."""
+    args = None if chain.dipole_interaction else _kernel_source(source, command)
+    if args is None:
+        return None
+    pos, body, W, _, _, e, _, _, _ = _kernel_chain(chain, np.asarray(mu, dtype=np.float64))
+    N = chain.n_links
+    zero = np.zeros(N)
+    g, H = np.empty(N), np.empty((N, N))
+    ok, _, _ = _sk.evaluate(
+        np.ascontiguousarray(theta, dtype=np.float64), zero, zero, zero, zero, zero[1:],
+        chain.h, e, pos, body, W, *args, False, g, H,
+    )
+    return g if ok else None
+
+
 def _compiled_equilibrium(
     chain: Chain,
     theta0: FloatArray,
@@ -608,37 +662,20 @@ def _compiled_equilibrium(
     source: Source,
     command: FloatArray,
     opts: NewtonOptions,
-    alpha: FloatArray,
-    beta: FloatArray,
 ) -> Equilibrium | None:
     """planar_equilibrium's compiled path (`_sourced_kernels.sourced_newton`) for a coil set
     or all-cylinder magnets; None for another source, or where the field cannot be evaluated
     at some centre (on a wire, at a dipole, inside a magnet): the NumPy path then runs and
     the source raises saying where."""
-    if chain.dipole_interaction:
+    args = None if chain.dipole_interaction else _kernel_source(source, command)
+    if args is None:
         return None
-    if isinstance(source, Coils):
-        kind = _sk.COILS
-        coils = (*source.kernel_layout(), np.ascontiguousarray(source._currents(command)))
-        magnets: tuple = _NO_MAGNETS
-    elif isinstance(source, PermanentMagnets):
-        layout = source.cylinder_layout(command)
-        if layout is None:
-            return None
-        kind, coils = _sk.CYLINDERS, _NO_COILS
-        magnets = (*layout, *_NO_MAGNETS[5:])
-    else:
-        return None
-    mu = np.asarray(mu, dtype=np.float64)
-    pos, body, W = _load_geometry(chain, mu)
-    mu_norm = np.sqrt(mu[:, 0] ** 2 + mu[:, 1] ** 2)
+    pos, body, W, alpha, beta, e, torque_base, mag_per_t, scale = _kernel_chain(
+        chain, np.asarray(mu, dtype=np.float64))
     theta, hd, Hd, out = _sk.sourced_newton(
         np.ascontiguousarray(theta0, dtype=np.float64),
-        chain.stiffness, alpha, beta, chain._bend_diag, chain._bend_off, chain.h,
-        np.ascontiguousarray(chain.e_ins, dtype=np.float64), pos, body, W, kind,
-        *coils, *magnets,
-        opts.gradient_tol, chain.k_ref + chain._grav_scale,
-        float(chain.fraction @ mu_norm[chain.segment]), float(np.mean(chain.stiffness)),
+        chain.stiffness, alpha, beta, chain._bend_diag, chain._bend_off, chain.h, e, pos,
+        body, W, *args, opts.gradient_tol, torque_base, mag_per_t, scale,
         opts.max_newton, opts.max_step, opts.step_tol,
     )
     if out[_sk.OUT_OK] < 0.5:
@@ -752,13 +789,20 @@ class SourcedPlanarFamily(PlanarFamily):
         t = float(eq.path_t)  # type: ignore[attr-defined]
         lo, hi = self.path.rate(t)
         h = 1e-5
-        d, p = chain.kinematics(eq.theta)
-        g = [
-            PlanarFieldLoad(chain, self.mu, self.path.source, c).evaluate(
-                eq.theta, d, p, hessian=False
-            )[1]
-            for c in (lo, hi)
-        ]
+        src = self.path.source
+        # the compiled load where it serves (the same gradient to round-off), as the solves;
+        # a coil set's load is linear in the currents: one evaluation at their difference
+        if isinstance(src, Coils):
+            dg = _compiled_load_gradient(chain, eq.theta, self.mu, src, hi - lo)
+            if dg is not None:
+                return eq.hessian.solve(-dg / (2 * h) * dt)
+        g = [_compiled_load_gradient(chain, eq.theta, self.mu, src, c) for c in (lo, hi)]
+        if g[0] is None or g[1] is None:
+            d, p = chain.kinematics(eq.theta)
+            g = [
+                PlanarFieldLoad(chain, self.mu, src, c).evaluate(eq.theta, d, p, hessian=False)[1]
+                for c in (lo, hi)
+            ]
         return eq.hessian.solve(-(g[1] - g[0]) / (2 * h) * dt)
 
 

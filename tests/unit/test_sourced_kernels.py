@@ -199,7 +199,7 @@ def _evaluate(chain: Chain, theta, mu, coils: Coils, current):
         np.asarray(theta, dtype=np.float64), chain.stiffness, alpha, beta, chain._bend_diag,
         chain._bend_off, chain.h, np.asarray(chain.e_ins, dtype=np.float64), pos, body, W,
         sk.COILS, *coils.kernel_layout(), np.asarray(current, dtype=np.float64),
-        *_NO_MAGNETS, g, H,
+        *_NO_MAGNETS, True, g, H,
     )
     assert ok
     return U, g, H
@@ -283,7 +283,7 @@ def test_kernel_field_matches_the_sources_planar_field(name: str):
     pts = np.column_stack([rng.uniform(-0.03, 0.03, 7), rng.uniform(-0.06, 0.0, 7),
                            np.zeros(7)])
     current = _currents(rng, coils, 3.0)
-    ok, B, G, H = sk.coils_field(pts, *coils.kernel_layout(), current)
+    ok, B, G, H = sk.coils_field(pts, *coils.kernel_layout(), current, True)
     assert ok
     ref = coils.at(current, pts, curvature=True)
     tol = 1e-13 * np.abs(ref.field_t).max()
@@ -342,7 +342,7 @@ def test_magnets_kernel_field_matches_the_source():
                            np.zeros(5)])
     ok, B, G, H = sk.magnets_field(pts, *magnets.cylinder_layout(home),
                                    _fields.GRADIENT_STEP_REL, _fields.CURVATURE_STEP_REL,
-                                   _fields._STENCIL_OFFSETS, _fields._SYM3)
+                                   _fields._STENCIL_OFFSETS, _fields._SYM3, True)
     assert ok
     ref = magnets.at(home, pts, curvature=True)
     np.testing.assert_array_equal(B, ref.field_t)
@@ -362,3 +362,31 @@ def test_a_centre_inside_a_magnet_raises_as_the_source_does():
     with pytest.raises(ProblemError, match="inside magnet"):
         planar_equilibrium(chain, np.zeros(1), mu, magnets,
                            magnet_poses([[c[0], c[1], 0.0]], [[1.0, 0, 0, 0]]), NewtonOptions())
+
+
+@pytest.mark.parametrize("which", ["mixed", "dual_magnet"])
+def test_compiled_load_gradient_equals_the_numpy_load(which: str):
+    """The ramp predictor's load gradient (`_compiled_load_gradient`) is the NumPy load's."""
+    from solvers.actuators import home_commands
+    from solvers.fieldload import PlanarFieldLoad, _compiled_load_gradient
+
+    if which == "dual_magnet":
+        source, command = builtin()["dual_magnet"][1], home_commands()["dual_magnet"]
+    else:
+        source, command = MIXED, np.array([3.0, -2.0, 40.0, -25.0])
+    rng = np.random.default_rng(5)
+    t = Tentacle(n_segments=3, links_per_segment=2)
+    chain = Chain.at_step(t, Environment(), 3)
+    mu = _moments(rng, t)
+    theta = 0.3 * rng.normal(size=chain.n_links)
+    d, p = chain.kinematics(theta)
+    ref = PlanarFieldLoad(chain, mu, source, command).evaluate(theta, d, p, hessian=False)[1]
+    got = _compiled_load_gradient(chain, theta, mu, source, command)
+    assert got is not None
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    if which == "mixed":
+        # linear in the currents (the ramp predictor's shortcut): at twice and at none
+        twice = _compiled_load_gradient(chain, theta, mu, source, 2 * command)
+        none = _compiled_load_gradient(chain, theta, mu, source, 0 * command)
+        np.testing.assert_allclose(twice, 2 * ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+        np.testing.assert_array_equal(none, np.zeros_like(ref))
