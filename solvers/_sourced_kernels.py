@@ -296,10 +296,14 @@ def sourced_newton(
     L = np.empty((N, N))
     y = np.empty(N)
     out = np.zeros(8)
+    # the Hessian at every evaluation, as a runtime bool: the literal True would make
+    # evaluate and the field passes under it a second compiled specialisation besides the
+    # ramp predictor's (hessian=False) one, doubling their compile time
+    full = N >= 0
     ok, U, b_scale = evaluate(theta, k, alpha, beta, bend_diag, bend_off, h, e, pos, body, W,
                               kind, centers, frames, radii, turns, loop_cols, dip_pos,
                               dip_mom, dip_col, currents, positions, mframes, radius, half,
-                              remanence, gradient_rel, curvature_rel, offsets, sym3, True, g,
+                              remanence, gradient_rel, curvature_rel, offsets, sym3, full, g,
                               Hd)
     out[OUT_BSCALE] = b_scale
     if not ok:
@@ -359,7 +363,7 @@ def sourced_newton(
                                      body, W, kind, centers, frames, radii, turns,
                                      loop_cols, dip_pos, dip_mom, dip_col, currents,
                                      positions, mframes, radius, half, remanence,
-                                     gradient_rel, curvature_rel, offsets, sym3, True, g_try,
+                                     gradient_rel, curvature_rel, offsets, sym3, full, g_try,
                                      H_try)
             if not ok:
                 return theta, np.zeros(N), Hd, out
@@ -383,7 +387,7 @@ def sourced_newton(
                                          pos, body, W, kind, centers, frames, radii, turns,
                                          loop_cols, dip_pos, dip_mom, dip_col, currents,
                                          positions, mframes, radius, half, remanence,
-                                         gradient_rel, curvature_rel, offsets, sym3, True,
+                                         gradient_rel, curvature_rel, offsets, sym3, full,
                                          g_try, H_try)
                 if not ok:
                     return theta, np.zeros(N), Hd, out

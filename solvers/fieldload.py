@@ -417,6 +417,9 @@ def compile_kernels(*, spatial: bool = True) -> None:
     # (solvers/_sourced_kernels.py)
     planar_equilibrium(chain, theta, mu, coils, np.ones(coils.n_coils), NewtonOptions())
     planar_equilibrium(chain, theta, mu, magnets, home, NewtonOptions())
+    # and the ramp predictor's load gradient (the same kernel without the Hessian)
+    _compiled_load_gradient(chain, theta, mu, coils, np.ones(coils.n_coils))
+    _compiled_load_gradient(chain, theta, mu, magnets, home)
     if not spatial:
         return
     sch = SpatialChain(tentacle, SpatialEnvironment(), tentacle.segment_length)
