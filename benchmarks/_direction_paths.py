@@ -98,3 +98,8 @@ PATHS: tuple[tuple[str, int, int], ...] = (("s", 6, 1), ("s", 8, 2), ("curl", 5,
 # rescued into the field limit) were not chosen on, to check them (coil_designs.py
 # --check-paths): a 7-segment S and another 8-segment S, drawn from seeds not used before
 CHECK_PATHS: tuple[tuple[str, int, int], ...] = (("s", 7, 5), ("s", 8, 6))
+
+# paths drawn for stop 22's check of the halving target (coil_designs.py --fresh-paths), from
+# seeds not used before, fixed before any design of them was run: a 5- and a 6-segment S (70
+# and 84 mm, inside eight_coil's 60 mm workspace sphere) and a 6-segment reversing curl
+FRESH_PATHS: tuple[tuple[str, int, int], ...] = (("s", 5, 7), ("s", 6, 8), ("curl", 6, 9))

@@ -54,6 +54,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -61,7 +62,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _direction_paths import CHECK_PATHS, PATHS, path_request  # benchmarks/, the script's folder
+
+# benchmarks/, the script's folder
+from _direction_paths import CHECK_PATHS, FRESH_PATHS, PATHS, path_request
 from actuators import magpylib_field
 
 from api_schemas import DesignRequest
@@ -111,6 +114,8 @@ def main() -> None:
     ap.add_argument("--paths", action="store_true", help="add the direction-change paths")
     ap.add_argument("--check-paths", action="store_true",
                     help="add the paths stop 22's rules were not chosen on (CHECK_PATHS)")
+    ap.add_argument("--fresh-paths", action="store_true",
+                    help="add FRESH_PATHS (drawn for stop 22's check of the target, not tuned on)")
     ap.add_argument("--only", default="", help="of those paths, only these names (s8,s7,...)")
     ap.add_argument("--variants", default="coils",
                     help="coil designs to compare, comma-separated: " + ", ".join(VARIANTS))
@@ -121,15 +126,16 @@ def main() -> None:
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
     drawn = (PATHS if args.paths else ()) + (CHECK_PATHS if args.check_paths else ())
+    drawn += FRESH_PATHS if args.fresh_paths else ()
     only = {o.strip() for o in args.only.split(",") if o.strip()}
     for kind, n, seed in drawn:
         body, label = path_request(kind, n, seed)
         name = f"{kind[:2]}{n}" + ("" if (kind, n, seed) in PATHS else f"/{seed}")
         if not only or name in only:
-            print(f"{name}: {label} (seed {seed})")
+            print(f"{name}: {label} (seed {seed}); {_reach(body)}")
             bodies.append((name, body))
     names = [a.strip() for a in args.actuator.split(",") if a.strip()]
-    sources = {n: actuators.builtin()[n][1] for n in names}
+    sources = {n: _actuator(n) for n in names}
     # (label, variant, actuator): the label as before where one actuator is run
     runs_of = [
         (v if len(names) == 1 else f"{v}/{_short(a)}", v, a)
@@ -166,7 +172,7 @@ def main() -> None:
         rms_u = uni.metrics.shape_rms
         how = f"best of {len(runs)} (seed {best_o.seed}, {best_o.starts} starts)"
         kw = {
-            "max_field_t": problem.max_field,
+            "max_field_t": problem.max_field,  # each actuator's @f scales it (_field_scale)
             "obstacles": tuple(problem.obstacles),
             "min_clearance": problem.min_clearance,
             "uniform_design": (uni.magnetization, uni.fields),
@@ -178,10 +184,10 @@ def main() -> None:
             c0 = time.process_time()
             res = design_coils_scp(
                 problem.tentacle, problem.environment, problem.desired, sources[a],
-                **{**kw, **VARIANTS[v]},
+                **{**kw, "max_field_t": problem.max_field * _field_scale(a), **VARIANTS[v]},
             )
             row[label] = _row(name, label, res, sources[a], problem, rms_u,
-                              time.process_time() - c0)
+                              time.process_time() - c0, _field_scale(a))
         for label, v, a in runs_of if args.service else ():
             # the whole design as the service runs it, with the variant's coil design
             t0, c0 = time.perf_counter(), time.process_time()
@@ -200,11 +206,13 @@ def main() -> None:
     for row in summary:
         applies = row["uniform"] > 0.5e-3
         parts = [f"{row['path']:<4} uniform {row['uniform'] * 1e3:.3f} mm ({row['how']})"]
-        for v, _, _ in runs_of:
+        for v, _, a in runs_of:
             rms, adm, within = row[v]
             ratio = rms / row["uniform"]
             met = adm and within and ratio <= 0.5
             verdict = ("met" if met else "not met") if applies else "n/a"
+            if _field_scale(a) != 1.0:  # not at the same maximum field: no verdict
+                verdict = f"field limit x{_field_scale(a):g}, diagnosis only"
             parts.append(f"{v} {rms * 1e3:.3f} mm x{ratio:.2f} {verdict}")
         print("; ".join(parts) + ("" if applies else "  (target does not apply)"))
 
@@ -213,6 +221,42 @@ def _short(actuator: str) -> str:
     """A row label's short name of a built-in coil system (``eight_coil_large`` -> 8cL)."""
     return (actuator.replace("eight_coil", "8c").replace("_large", "L")
             .replace("_dipoles", "d"))
+
+
+def _spec(actuator: str) -> tuple[str, float, float]:
+    """``name[*k][@f]`` -> (built-in name, k, f): a diagnosis of what limits a design, the
+    current box scaled by k and the power limit by k^2 (so k times every current fits), and
+    the coil design's field limit by f (the uniform design keeps the request's)."""
+    m = re.fullmatch(r"([a-z_0-9]+)(?:\*([0-9.]+))?(?:@([0-9.]+))?", actuator)
+    if m is None or m[1] not in actuators.builtin():
+        raise SystemExit(f"--actuator {actuator!r}: a built-in coil system, then *k, @f")
+    return m[1], float(m[2] or 1.0), float(m[3] or 1.0)
+
+
+def _actuator(actuator: str) -> Coils:
+    """The coil system of an --actuator spec (`_spec`), its current and power limits scaled."""
+    name, k, _ = _spec(actuator)
+    src = actuators.builtin()[name][1]
+    if not isinstance(src, Coils):
+        raise SystemExit(f"--actuator {name!r} is not a coil system")
+    if k == 1.0:
+        return src
+    return Coils(src.coils, max_current_a=src.max_current_a * k,
+                 max_power_w=src.max_power_w * k * k)
+
+
+def _field_scale(actuator: str) -> float:
+    return _spec(actuator)[2]
+
+
+def _reach(body: dict[str, Any]) -> str:
+    """Where a path lies in eight_coil's workspace: its farthest point from the centre [mm]
+    against the sphere's radius."""
+    p = np.asarray(body["path"]["points_m"])
+    c = np.asarray(actuators.WORKSPACE_CENTER_M[:2])
+    far = float(np.linalg.norm(p - c, axis=1).max())
+    return (f"farthest point {far * 1e3:.0f} mm from eight_coil's centre "
+            f"(sphere {actuators.WORKSPACE_RADIUS_M * 1e3:.0f} mm)")
 
 
 @contextlib.contextmanager
@@ -235,7 +279,7 @@ def _admissible(result) -> bool:
     return bool(result.assessment.admissible) if result.assessment is not None else False
 
 
-def _row(name, label, res, src, problem, rms_u, cpu) -> tuple[float, bool, bool]:
+def _row(name, label, res, src, problem, rms_u, cpu, field_scale=1.0) -> tuple[float, bool, bool]:
     """Print a coil design's row; return (RMS [m], admissible, every limit kept): the field
     limit at every link centre (magpylib's 3-D field here), the current box, the power."""
     worst = bmax = 0.0
@@ -251,7 +295,7 @@ def _row(name, label, res, src, problem, rms_u, cpu) -> tuple[float, bool, bool]
     power = max(src.power_w(c) for c in res.commands)
     imax = float(np.abs(res.commands).max())
     within = (
-        bmax <= problem.max_field * (1 + 1e-6)
+        bmax <= problem.max_field * field_scale * (1 + 1e-6)
         and (src.max_current_a is None or imax <= src.max_current_a * (1 + 1e-9))
         and (src.max_power_w is None or power <= src.max_power_w * (1 + 1e-6))
     )

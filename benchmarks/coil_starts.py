@@ -46,7 +46,8 @@ Starts (``--starts``, comma-separated):
 Prints per start: the start's RMS, the SCP's, the final (after the continuation where it
 ran), admissible, and this process's CPU time [s]; every final design's commands checked
 to keep the current box and power limit. Paths: ``--paths S,s6,s8`` (the S-curve request
-tests/data/s_curve.json and benchmarks/_direction_paths.py's); the uniform design is the
+tests/data/s_curve.json and benchmarks/_direction_paths.py's; ``s7/5`` etc. its CHECK_PATHS and
+FRESH_PATHS); the uniform design is the
 request's own, or with ``--uniform-starts N`` the better of it and one with N starts.
 
     python benchmarks/coil_starts.py [--paths S,s6,s8] [--starts today,axial,...]
@@ -62,7 +63,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from _direction_paths import path_request  # benchmarks/, the script's folder
+from _direction_paths import (  # benchmarks/, the script's folder
+    CHECK_PATHS,
+    FRESH_PATHS,
+    path_request,
+)
 from scipy.optimize import least_squares
 
 from api_schemas import DesignRequest
@@ -95,6 +100,8 @@ S_CURVE = HERE.parent / "tests" / "data" / "s_curve.json"
 SETTINGS = Settings()
 CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
 PATH_ARGS = {"s6": ("s", 6, 1), "s8": ("s", 8, 2), "cu5": ("curl", 5, 3), "z6": ("z", 6, 4)}
+# coil_designs.py's names of the check and fresh paths: kind[:2], n, /seed
+PATH_ARGS |= {f"{k[:2]}{n}/{sd}": (k, n, sd) for k, n, sd in CHECK_PATHS + FRESH_PATHS}
 
 
 def rank(j) -> tuple[bool, float]:
