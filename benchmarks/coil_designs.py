@@ -16,6 +16,10 @@ homogeneous-field design" the coil design starts from and is compared with.
 ``--actuator`` names the built-in coil systems (solvers/actuators.py), comma-separated: each
 variant runs with each, against the same uniform design (rows labelled ``variant/actuator``
 when there is more than one: ``8c`` eight_coil, ``8cL`` eight_coil_large, ``d`` the dipoles).
+``--max-field-scale F`` multiplies every request's field limit (both designs: whether the
+field limit binds the problem itself); ``--actuator eight_coil*k@f`` scales the coil system's
+current box by k and power limit by k^2, and the coil design's field limit alone by f (what
+limits the coil design: its rows then carry no verdict when f != 1).
 ``--variants`` names the coil designs to run in the same process (``VARIANTS``: "coils" the
 service's, "before" without stop 20's continuation in the limits and scaled starts,
 "nohops" stop 20's, "stop21" with the hops but without stop 22's other candidates and SCP
@@ -68,13 +72,16 @@ from _direction_paths import CHECK_PATHS, FRESH_PATHS, PATHS, path_request
 from actuators import magpylib_field
 
 from api_schemas import DesignRequest
+from api_schemas.requests import ActuationSpec
 from service import convert
 from service.settings import Settings
 from solvers import actuators, command_scp
 from solvers.command_scp import design_coils_scp
 from solvers.design import design
+from solvers.metrics import desired_shape_points
 from solvers.scenarios import load_scenario
 from solvers.sources import Coils
+from solvers.starts import relaxation_magnetization
 
 SETTINGS = Settings()
 CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
@@ -90,6 +97,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "nohops": {"hops": 0, "other_designs": (), "rescue_ends": False},
     # stop 21's: the hops, without stop 22's other candidates and rescued SCP ends
     "stop21": {"other_designs": (), "rescue_ends": False},
+    # a prototype (stop 22, not the solver's): the relaxation's magnetisation (solvers/
+    # starts.py) with its fixed-magnetisation uniform fields as one more "other candidate",
+    # after the uniform design's own (`_with_relaxation`)
+    "relax": {},
+    "hops12": {"hops": 12},  # twice the hops (seeds HOP_SEED + 6..11 after the default's)
     "cont10": {"continuation_iterations": 10},  # shorter continuation stages
     "cont8": {"continuation_iterations": 8},
     "cont3": {"continuation": (1.5, 1.2, 1.0), "continuation_iterations": 8},
@@ -117,6 +129,10 @@ def main() -> None:
     ap.add_argument("--fresh-paths", action="store_true",
                     help="add FRESH_PATHS (drawn for stop 22's check of the target, not tuned on)")
     ap.add_argument("--only", default="", help="of those paths, only these names (s8,s7,...)")
+    ap.add_argument("--per-step", action="store_true",
+                    help="per design, each step's centre RMS and the |B| range along it")
+    ap.add_argument("--max-field-scale", type=float, default=1.0,
+                    help="every request's field limit times this (uniform and coil designs)")
     ap.add_argument("--variants", default="coils",
                     help="coil designs to compare, comma-separated: " + ", ".join(VARIANTS))
     ap.add_argument("--uniform-starts", type=int, default=0,
@@ -149,6 +165,11 @@ def main() -> None:
     )
     summary = []
     for name, body in bodies:
+        if args.max_field_scale != 1.0:  # a diagnosis: does the field limit bind both designs?
+            act = body.setdefault("actuation", {})
+            # the request's default where it names none (api_schemas ActuationSpec)
+            default = ActuationSpec.model_fields["max_field_t"].default
+            act["max_field_t"] = act.get("max_field_t", default) * args.max_field_scale
         req = DesignRequest.model_validate(body)
         problem = convert.to_problem(req, max_segments=SETTINGS.max_segments)
         options, _, _ = convert.to_options(req.solver, CAPS)
@@ -169,6 +190,10 @@ def main() -> None:
                 flush=True,
             )
         best_o, uni = min(runs, key=lambda r: (not _admissible(r[1]), r[1].metrics.shape_rms))
+        if args.per_step:
+            _per_step(name, "uniform", uni.shapes, problem,
+                      [np.repeat(f[None], len(s.centres), 0) for f, s in
+                       zip(uni.fields, uni.shapes, strict=True)])
         rms_u = uni.metrics.shape_rms
         how = f"best of {len(runs)} (seed {best_o.seed}, {best_o.starts} starts)"
         kw = {
@@ -182,12 +207,18 @@ def main() -> None:
         row = {"path": name, "uniform": rms_u, "uniform_adm": _admissible(uni), "how": how}
         for label, v, a in runs_of:
             c0 = time.process_time()
-            res = design_coils_scp(
-                problem.tentacle, problem.environment, problem.desired, sources[a],
-                **{**kw, "max_field_t": problem.max_field * _field_scale(a), **VARIANTS[v]},
-            )
+            extra = _with_relaxation(problem, options, kw) if v == "relax" else _same(kw)
+            with extra as kw_v:
+                res = design_coils_scp(
+                    problem.tentacle, problem.environment, problem.desired, sources[a],
+                    **{**kw_v, "max_field_t": problem.max_field * _field_scale(a),
+                       **VARIANTS[v]},
+                )
             row[label] = _row(name, label, res, sources[a], problem, rms_u,
                               time.process_time() - c0, _field_scale(a))
+            if args.per_step:
+                _per_step(name, label, res.shapes, problem,
+                          [s.field_at_links for s in res.shapes])
         for label, v, a in runs_of if args.service else ():
             # the whole design as the service runs it, with the variant's coil design
             t0, c0 = time.perf_counter(), time.process_time()
@@ -273,6 +304,46 @@ def _coil_design(kwargs: dict[str, Any]) -> Iterator[None]:
         yield
     finally:
         command_scp.design_coils_scp = saved
+
+
+def _per_step(name, label, shapes, problem, fields) -> None:
+    """Print per insertion step the RMS [mm] of the reached link centres against the desired
+    ones, and the smallest and largest |B| [mT] over the links (the field's in-plane part):
+    where the error sits, and how much of the field limit a step's gradients leave unused."""
+    cells = []
+    for s, b in zip(shapes, fields, strict=True):
+        d = desired_shape_points(problem.desired, problem.tentacle, s.step)
+        err = np.sqrt(np.mean(np.sum((s.centres - 0.5 * (d[:-1] + d[1:])) ** 2, axis=1)))
+        mag = np.linalg.norm(np.asarray(b), axis=1) * 1e3
+        cells.append(f"{err * 1e3:.2f} ({mag.min():.1f}-{mag.max():.1f})")
+    print(f"{name:<4} {label:<10} per step: mm (|B| mT) " + ", ".join(cells), flush=True)
+
+
+@contextlib.contextmanager
+def _same(kw: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    yield kw
+
+
+@contextlib.contextmanager
+def _with_relaxation(problem, options, kw: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    """``kw`` with the relaxation's magnetisation (`starts.relaxation_magnetization`) and
+    the uniform design's fields at it (``magnetization_mode`` "fixed") appended to the
+    first OTHER_STARTS of ``other_designs``, and OTHER_STARTS one larger while it runs (the
+    solver reads it at each call): the relaxation's start runs only where the uniform
+    design's own candidates did not halve the error. Its cost is in the variant's CPU."""
+    mu = relaxation_magnetization(problem)
+    if mu is None:
+        yield kw
+        return
+    fixed = replace(problem, magnetization_mode="fixed", fixed_magnetization=mu)
+    fields = design(fixed, options).fields
+    n = command_scp.OTHER_STARTS
+    others = (*tuple(kw["other_designs"][:n]), (mu, fields))
+    command_scp.OTHER_STARTS = n + 1
+    try:
+        yield {**kw, "other_designs": others}
+    finally:
+        command_scp.OTHER_STARTS = n
 
 
 def _admissible(result) -> bool:
