@@ -102,6 +102,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # after the uniform design's own (`_with_relaxation`)
     "relax": {},
     "hops12": {"hops": 12},  # twice the hops (seeds HOP_SEED + 6..11 after the default's)
+    # a prototype (stop 22): 12 hops of 0.3 rad instead of 6 of HOP_SIGMA (`_wide_hops`)
+    "wide": {"hops": 12},
     "cont10": {"continuation_iterations": 10},  # shorter continuation stages
     "cont8": {"continuation_iterations": 8},
     "cont3": {"continuation": (1.5, 1.2, 1.0), "continuation_iterations": 8},
@@ -207,7 +209,8 @@ def main() -> None:
         row = {"path": name, "uniform": rms_u, "uniform_adm": _admissible(uni), "how": how}
         for label, v, a in runs_of:
             c0 = time.process_time()
-            extra = _with_relaxation(problem, options, kw) if v == "relax" else _same(kw)
+            extra = (_with_relaxation(problem, options, kw) if v == "relax"
+                     else _wide_hops(kw) if v == "wide" else _same(kw))
             with extra as kw_v:
                 res = design_coils_scp(
                     problem.tentacle, problem.environment, problem.desired, sources[a],
@@ -322,6 +325,18 @@ def _per_step(name, label, shapes, problem, fields) -> None:
 @contextlib.contextmanager
 def _same(kw: dict[str, Any]) -> Iterator[dict[str, Any]]:
     yield kw
+
+
+@contextlib.contextmanager
+def _wide_hops(kw: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    """``kw`` with command_scp.HOP_SIGMA 0.3 rad while it runs (the solver reads it at each
+    call): coil_starts.py's chains of 0.3 rad turns found basins the 0.1 rad hops do not."""
+    saved = command_scp.HOP_SIGMA
+    command_scp.HOP_SIGMA = 0.3
+    try:
+        yield kw
+    finally:
+        command_scp.HOP_SIGMA = saved
 
 
 @contextlib.contextmanager
