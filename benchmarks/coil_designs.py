@@ -9,7 +9,9 @@ on paths that change direction mid-length.
 ``--paths`` adds the direction-change set of benchmarks/_direction_paths.py (S-curves of
 other lengths and amplitudes, a reversing curl, a Z; n = 4-8; each drawn from a seed);
 ``--check-paths`` its CHECK_PATHS (named ``s7/5``: kind, n, seed), which stop 22's coil
-rules were not chosen on; ``--only s8,s7/5`` keeps those of them.
+rules were not chosen on; ``--fresh-paths`` its FRESH_PATHS (drawn for the check of the
+halving target, stop 22); ``--only s8,s7/5`` keeps those of them. ``--per-step`` prints per
+design each step's centre RMS and the |B| range over its links.
 ``--uniform-starts N`` also designs each path in a uniform field with N starts (the
 request's seed) and keeps the better of that and the request's own starts as "the best
 homogeneous-field design" the coil design starts from and is compared with.
@@ -23,7 +25,9 @@ limits the coil design: its rows then carry no verdict when f != 1).
 ``--variants`` names the coil designs to run in the same process (``VARIANTS``: "coils" the
 service's, "before" without stop 20's continuation in the limits and scaled starts,
 "nohops" stop 20's, "stop21" with the hops but without stop 22's other candidates and SCP
-ends rescued into the field limit, the others shorter continuations; the coil designs get
+ends rescued into the field limit, "hops12" twice the hops, the prototypes "relax" (the
+relaxation's magnetisation as one more other candidate) and "wide" (12 hops of 0.3 rad),
+the others shorter continuations; the coil designs get
 the uniform design's other candidates, as design() gives them). The last lines say per
 path whether issue 19's halving target applies (the best uniform design misses by more
 than 0.5 mm) and whether each variant meets it (admissible, every limit kept by magpylib's
