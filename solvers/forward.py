@@ -833,14 +833,16 @@ def planar_sensitivity(
     return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
-def compile_kernels(*, spatial: bool = True) -> None:
+def compile_kernels(*, spatial: bool = True, fields: bool = True) -> None:
     """Compile the equilibrium kernels (numba: the planar Newton, push-out and field ramp,
     and with ``spatial`` the 3-D Newton, Hessian solve and stability pencils) with tiny
     insertions, so that a worker's first request does not pay for it (several seconds on a
     fresh install, over a minute for the 3-D kernels on a loaded machine; later processes
     load the compiled code from numba's on-disk cache). The service's fork server compiles
     the planar kernels only: it blocks the service's start, and the workers compile the 3-D
-    ones while they warm up."""
+    ones while they warm up. ``fields``: also the coil and magnet field loads'
+    (fieldload.compile_kernels; about a minute of CPU on a cold cache), which a design in a
+    uniform field never calls."""
     tentacle = Tentacle(n_segments=1)
     environment = Environment()
     mu = np.array([[0.0, -tentacle.moment_magnitude]])
@@ -856,9 +858,10 @@ def compile_kernels(*, spatial: bool = True) -> None:
             np.array([[0.0, -tentacle.moment_magnitude, 0.0]]),
             np.array([[1e-3, 0.0, 5e-4]]),
         )
-    from . import fieldload  # (lazy, as in insert) the coil and magnet field loads
+    if fields:
+        from . import fieldload  # (lazy, as in insert) the coil and magnet field loads
 
-    fieldload.compile_kernels(spatial=spatial)
+        fieldload.compile_kernels(spatial=spatial)
 
 
 __all__ = [
