@@ -144,6 +144,12 @@ def main() -> None:
     ap.add_argument("--uniform-starts", type=int, default=0,
                     help="also a uniform design with this many starts, the better one kept")
     args = ap.parse_args()
+    # the kernels compiled before any design's clock starts: on a cold numba cache they
+    # compiled inside the first designs and cut their 20 s limits (a uniform design of
+    # 17 mm instead of 0.8-1.0 in one run), so the table depended on the cache's warmth
+    from solvers.forward import compile_kernels
+
+    compile_kernels(spatial=False)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]

@@ -256,6 +256,12 @@ def main() -> None:
                     help="also a uniform design with this many starts, the better one kept")
     ap.add_argument("--seed-base", type=int, default=None, help="hops' and chains' first seed")
     args = ap.parse_args()
+    # the kernels compiled before any design's clock starts: on a cold numba cache they
+    # compiled inside the first designs and cut their 20 s limits (a uniform design of
+    # 17 mm instead of 0.8-1.0 in one run), so the table depended on the cache's warmth
+    from solvers.forward import compile_kernels
+
+    compile_kernels(spatial=False)
     hop0 = 200 if args.seed_base is None else args.seed_base
     chain0 = 300 if args.seed_base is None else args.seed_base
     wanted = [s.strip() for s in args.starts.split(",") if s.strip()]

@@ -179,6 +179,12 @@ def main() -> None:
     ap.add_argument("--time-limit", type=float, default=None,
                     help="--through-design: solver.time_limit_s (default the request's)")
     args = ap.parse_args()
+    # the kernels compiled before any design's clock starts: on a cold numba cache they
+    # compiled inside the first designs and cut their 20 s limits (a uniform design of
+    # 17 mm instead of 0.8-1.0 in one run), so the table depended on the cache's warmth
+    from solvers.forward import compile_kernels
+
+    compile_kernels(spatial=args.three_d or bool(args.helix))
     bodies = [(name, scenario_body(name)) for name in args.scenarios]
     bodies += [(Path(f).stem[:3], json.loads(Path(f).read_text())) for f in args.request]
     planar_bodies = dict(bodies)
