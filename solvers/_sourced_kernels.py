@@ -36,6 +36,7 @@ from numba import njit
 
 from ._fieldload_kernels import planar_load, planar_moments_centres
 from ._fields import K_DIPOLE, MAX_NODES, _loops_nodes, loops_per_ampere_in
+from ._kernels import energy_gradient
 from ._magnet_kernels import cylinders_field
 
 __all__ = ["COILS", "CYLINDERS", "coils_field", "evaluate", "magnets_field", "sourced_newton"]
@@ -173,20 +174,13 @@ def evaluate(
     `_fieldload_kernels.planar_load`. Without ``hessian`` Hd holds the chain's own
     (tridiagonal) Hessian only and the field's curvature is not computed."""
     N = theta.shape[0]
-    U = 0.0
-    prev = 0.0
+    # the chain's own energy and gradient: the uniform-field kernel's, the same arithmetic
+    U = energy_gradient(theta, k, alpha, beta, g)
     d = np.empty((N, 2))
     p = np.zeros((N + 1, 2))
     for j in range(N):
-        q = theta[j] - prev
-        kq = k[j] * q
         c = math.cos(theta[j])
         s = math.sin(theta[j])
-        U += 0.5 * kq * q - (alpha[j] * c + beta[j] * s)
-        g[j] = alpha[j] * s - beta[j] * c + kq
-        if j > 0:
-            g[j - 1] -= kq
-        prev = theta[j]
         for i in range(N):
             Hd[j, i] = 0.0
         Hd[j, j] = alpha[j] * c + beta[j] * s + bend_diag[j]
