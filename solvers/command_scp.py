@@ -45,7 +45,7 @@ import numpy as np
 
 from ._conic import ConicProgram
 from .chain import Chain
-from .commands import _limit_constraints, planar_load_tensor
+from .commands import _least_squares_currents, _limit_constraints, planar_load_tensor
 from .errors import OutOfTime, ProblemError
 from .fieldload import _lever_weights, strongest_link_fields
 from .model import Environment, FloatArray, Tentacle, perp
@@ -948,22 +948,21 @@ def torque_phase_currents(
     scale = getattr(src, "max_current_a", None) or 10.0
     out = np.zeros((n, C))
     previous = np.zeros(C)
+    eye = np.eye(C)
     for k in range(1, n + 1):
-        x = cp.Variable(C)
         J = model.current_jacobian(k, mu) / model.k_ref  # type: ignore[attr-defined]
-        r = model.c[k - 1] / model.k_ref + J @ x  # type: ignore[attr-defined]
         A = model.A_links[k - 1]  # type: ignore[attr-defined]
-        cons = _limit_constraints(src, x)
-        cons += [cp.norm(A[j] @ x, 2) <= max_field_t for j in range(len(A))]
-        objective = (
-            cp.sum_squares(r)
-            + regularization * cp.sum_squares(x / scale)
-            + smoothing * cp.sum_squares((x - previous) / scale) * float(np.sum(J**2) + 1e-30)
-        )
-        cp.Problem(cp.Minimize(objective), cons).solve(solver=cp.CLARABEL)
-        if x.value is None:
+        # ||c_k / k_ref + J x||^2 + regularization ||x / scale||^2 + smoothing w ||(x -
+        # previous) / scale||^2, the terms as cvxpy forms them (its program, bit for bit)
+        terms = [
+            (1.0, J, -(model.c[k - 1] / model.k_ref)),  # type: ignore[attr-defined]
+            (regularization, eye / scale, np.zeros(C)),
+            (smoothing * float(np.sum(J**2) + 1e-30), eye / scale, previous * (1.0 / scale)),
+        ]
+        x = _least_squares_currents(src, C, terms, [(A[j], max_field_t) for j in range(len(A))])
+        if x is None:
             raise ProblemError(f"no currents found for step {k}", ("commands",))
-        out[k - 1] = x.value
+        out[k - 1] = x
         previous = out[k - 1]
     return out
 

@@ -280,6 +280,94 @@ def _limit_constraints(source: Coils | Uniform, x: cp.Variable) -> list[cp.Const
     return out
 
 
+def _least_squares_currents(
+    source: Coils | Uniform,
+    C: int,
+    terms: list[tuple[float, FloatArray, FloatArray]],
+    cones: list[tuple[FloatArray, float]],
+) -> FloatArray | None:
+    """The minimiser x (C,) of ``sum_i w_i ||D_i x - d_i||^2`` (terms (w_i, D_i (m_i, C),
+    d_i (m_i,))) under the source's limits (`_limit_constraints`) and ``||G_j x|| <= t_j``
+    (cones (G_j (3, C), t_j)), posed to Clarabel directly; None where Clarabel finds none.
+
+    The very program cvxpy hands Clarabel for that problem written as `fit_fields` and
+    `command_scp.torque_phase_currents` wrote it (variables: one residual vector per term,
+    then x, then one epigraph variable per norm; rows: the residuals' definitions, the
+    boxes' lower then upper rows, the epigraph bounds, the cones), entry for entry and bit
+    for bit, so Clarabel's iterates and the designs are those of the cvxpy form; what is
+    saved is cvxpy's canonicalisation, rebuilt per step since the rows change (the reason of
+    `_conic`). tests/unit/test_commands_direct.py compares the two programs' data."""
+    import clarabel
+    import scipy.sparse as sp
+
+    limits = source.limits(np.zeros(source.tangent_size))
+    norms = [(lim.A, lim.b, float(lim.bound)) for lim in limits if isinstance(lim, ConeLimit)]
+    norms += [(np.asarray(G, dtype=np.float64), np.zeros(len(G)), float(t)) for G, t in cones]
+    m = [len(d) for _, _, d in terms]
+    n_aux = sum(m)
+    x0 = n_aux
+    t0 = x0 + C
+    nv = t0 + len(norms)
+    eq_A = np.zeros((n_aux, nv))
+    eq_b = np.zeros(n_aux)
+    P = np.zeros(nv)
+    r = 0
+    for (w, D, d), mi in zip(terms, m, strict=True):
+        eq_A[r : r + mi, r : r + mi] = -np.eye(mi)
+        eq_A[r : r + mi, x0:t0] = D
+        eq_b[r : r + mi] = d
+        P[r : r + mi] = 2.0 * w
+        r += mi
+    # the inequality rows in cvxpy's order: each limit's own (a box: its lower then its
+    # upper rows; a norm: its epigraph bound t <= bound), then the cones' bounds
+    leq_A, leq_b = [], []
+    j = 0
+    for lim in limits:
+        if isinstance(lim, BoxLimit):
+            for side, bound in ((-1.0, -np.asarray(lim.lower, dtype=np.float64)),
+                                (1.0, np.asarray(lim.upper, dtype=np.float64))):
+                rows = np.zeros((len(lim.indices), nv))
+                rows[np.arange(len(lim.indices)), x0 + np.asarray(lim.indices)] = side
+                leq_A.append(rows)
+                leq_b.append(np.broadcast_to(bound, (len(lim.indices),)))
+        elif isinstance(lim, ConeLimit):
+            leq_A.append(np.eye(1, nv, t0 + j))
+            leq_b.append(np.array([float(lim.bound)]))
+            j += 1
+    for i in range(j, len(norms)):
+        leq_A.append(np.eye(1, nv, t0 + i))
+        leq_b.append(np.array([norms[i][2]]))
+    soc_A, soc_b, soc_k = [], [], []
+    for j, (G, g, _) in enumerate(norms):
+        rows = np.zeros((1 + len(G), nv))
+        rows[0, t0 + j] = -1.0
+        rows[1:, x0:t0] = -G
+        soc_A.append(rows)
+        soc_b.append(np.concatenate([[0.0], g]))
+        soc_k.append(1 + len(G))
+    A = sp.csc_matrix(np.vstack([eq_A, *leq_A, *soc_A]))
+    b = np.concatenate([eq_b, *leq_b, *soc_b])
+    n_leq = sum(len(v) for v in leq_b)
+    cone_list = [clarabel.ZeroConeT(n_aux), clarabel.NonnegativeConeT(n_leq)]
+    cone_list += [clarabel.SecondOrderConeT(k) for k in soc_k]
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    if _CAPTURE is not None:
+        _CAPTURE.append((sp.triu(sp.diags(P)).tocsc(), A, b, soc_k, n_aux, n_leq))
+    try:
+        sol = clarabel.DefaultSolver(sp.triu(sp.diags(P)).tocsc(), np.zeros(nv), A, b, cone_list,
+                                     settings).solve()
+    except Exception:  # a breakdown of the solver: no currents
+        return None
+    # cvxpy's statuses with a solution (OPTIMAL, OPTIMAL_INACCURATE, USER_LIMIT)
+    if str(sol.status) not in ("Solved", "AlmostSolved", "MaxIterations", "MaxTime"):
+        return None
+    return np.array(sol.x[x0:t0], dtype=np.float64)
+
+
+_CAPTURE: list | None = None  # tests: the Clarabel data of each direct solve, when a list
+
+
 def _psd(M: cp.Expression) -> cp.Expression:
     return 0.5 * (M + M.T)
 
@@ -353,16 +441,18 @@ def fit_fields(model: CurrentTorqueModel, fields: FloatArray, *, max_field_t: fl
     src, C, dim = model.source, model.n_commands, model.dim
     out = np.zeros((model.n, C))
     for k in range(1, model.n + 1):
-        x = cp.Variable(C)
         A = model.A_links[k - 1]
         target = np.asarray(fields[k - 1], dtype=np.float64)[:dim]
-        err = cp.hstack([A[j][:dim] @ x - target for j in range(len(A))])
-        cons = _limit_constraints(src, x)
-        cons += [cp.norm(A[j] @ x, 2) <= max_field_t for j in range(len(A))]
-        cp.Problem(cp.Minimize(cp.sum_squares(err / max_field_t)), cons).solve(solver=cp.CLARABEL)
-        if x.value is None:
+        # sum_j ||(A_j x - target) / max_field_t||^2, scaled as cvxpy scales it (by the
+        # reciprocal): `_least_squares_currents` poses cvxpy's very program
+        inv = 1.0 / max_field_t
+        D = np.vstack([A[j][:dim] for j in range(len(A))]) * inv
+        d = np.concatenate([target] * len(A)) * inv
+        cones = [(A[j], max_field_t) for j in range(len(A))]
+        x = _least_squares_currents(src, C, [(1.0, D, d)], cones)
+        if x is None:
             raise ProblemError(f"no currents fit step {k}'s field", ("commands",))
-        out[k - 1] = x.value
+        out[k - 1] = x
     return out
 
 
