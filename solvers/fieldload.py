@@ -609,8 +609,14 @@ def _kernel_source(source: Source, command: FloatArray) -> tuple | None:
     at ``command``; None for a source the kernels do not evaluate (cuboid magnets, a
     uniform source)."""
     if isinstance(source, Coils):
-        currents = np.ascontiguousarray(source._currents(command))
-        return (_sk.COILS, *source.kernel_layout(), currents, *_NO_MAGNETS)
+        c = command
+        # the solvers' own commands (float64, (n_coils,), contiguous, finite) as they are:
+        # what the source's check returns for them, without its cost (a tenth of a hop's
+        # Python time over some 30 000 solves); anything else is checked, and refused there
+        if not (type(c) is np.ndarray and c.dtype == np.float64 and c.shape == (source.n_coils,)
+                and c.flags.c_contiguous and math.isfinite(c.sum())):
+            c = np.ascontiguousarray(source._currents(command))
+        return (_sk.COILS, *source.kernel_layout(), c, *_NO_MAGNETS)
     if isinstance(source, PermanentMagnets):
         layout = source.cylinder_layout(command)
         if layout is not None:
