@@ -23,8 +23,17 @@ from solvers.actuators import builtin
 from solvers.commands import CurrentTorqueModel, fit_fields
 from solvers.model import Environment, Tentacle
 from solvers.path import desired_from_angles
+from solvers.sources import Coils
 
 COILS = builtin()["eight_coil"][1]
+# the limits change the program's rows: the box and the power cone, each alone, and none
+SOURCES = {
+    "box+power": COILS,
+    "box": Coils(COILS.coils, max_current_a=COILS.max_current_a),
+    "power": Coils(COILS.coils, max_power_w=COILS.max_power_w),
+    "none": Coils(COILS.coils),
+    "dipoles": builtin()["eight_coil_dipoles"][1],
+}
 
 
 def _cvxpy_limits(src, x):
@@ -49,7 +58,7 @@ def _fit_cvxpy(model, fields, max_field_t):
 def _torque_cvxpy(model, mu, max_field_t, smoothing, previous, k, regularization=1e-6):
     """torque_phase_currents' step k as it was written in cvxpy (the reference)."""
     src, C = model.source, model.n_commands
-    scale = src.max_current_a
+    scale = getattr(src, "max_current_a", None) or 10.0
     x = cp.Variable(C)
     J = model.current_jacobian(k, mu) / model.k_ref
     r = model.c[k - 1] / model.k_ref + J @ x
@@ -82,13 +91,14 @@ def _assert_same_program(captured, problem):
     assert (dims.zero, dims.nonneg, list(dims.soc)) == (n_zero, n_leq, soc)
 
 
-@pytest.fixture(scope="module", params=[2, 4])
+@pytest.fixture(scope="module", params=[(2, "box+power"), (4, "box+power"), (3, "box"),
+                                        (3, "power"), (3, "none"), (2, "dipoles")])
 def case(request):
-    n = request.param
+    n, name = request.param
     rng = np.random.default_rng(n)
     t = Tentacle(n_segments=n)
     desired, t = desired_from_angles(np.radians(rng.uniform(-25, 25, n)), t, Environment())
-    model = CurrentTorqueModel(t, Environment(), desired, COILS, stability=False)
+    model = CurrentTorqueModel(t, Environment(), desired, SOURCES[name], stability=False)
     ang = rng.uniform(-np.pi, np.pi, n)
     mu = np.column_stack([np.cos(ang), np.sin(ang)]) * t.moment_magnitude
     fields = rng.normal(size=(n, 2)) * 4e-3
@@ -128,7 +138,8 @@ def test_torque_phase_currents_is_cvxpys_program(case, monkeypatch, smoothing):
 
 def _assert_limits(model, k, current, max_field_t, tol=1e-6):
     src = model.source
-    assert np.all(np.abs(current) <= src.max_current_a * (1 + tol))
+    if src.max_current_a is not None:
+        assert np.all(np.abs(current) <= src.max_current_a * (1 + tol))
     for lim in src.limits(np.zeros(src.tangent_size)):
         assert lim.violation(current) <= tol * max(1.0, getattr(lim, "bound", 1.0))
     B = model.A_links[k] @ current  # (N, 3) [T], the coils' full field at the link centres
@@ -147,7 +158,8 @@ def test_fit_fields_minimises(case):
             return float(np.sum((A[:, :2] @ x - fields[k]) ** 2))
 
         def feasible(x, A=A):
-            return (all(lim.violation(x) <= 0 for lim in COILS.limits(np.zeros(COILS.tangent_size)))
+            src = model.source
+            return (all(lim.violation(x) <= 0 for lim in src.limits(np.zeros(src.tangent_size)))
                     and np.all(np.linalg.norm(A @ x, axis=1) <= 0.01))
 
         best = f(got[k])
