@@ -90,6 +90,9 @@ def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
     return W
 
 
+_LEVER_CACHE: dict[tuple[bytes, bytes], FloatArray] = {}  # `_load_geometry`'s W, shared
+
+
 def _load_geometry(chain: Chain, mu: FloatArray) -> tuple[np.ndarray, FloatArray, FloatArray]:
     """(pos, body moments (M, 2) [A m^2], lever weights W (M, N) [m]) of the magnetic links
     of ``chain`` at moments ``mu``, shared (never written). Kept on the chain for its last
@@ -102,7 +105,16 @@ def _load_geometry(chain: Chain, mu: FloatArray) -> tuple[np.ndarray, FloatArray
         return kept[1]
     b = chain.body_moments(mu)
     pos = np.flatnonzero(np.any(b != 0.0, axis=1))
-    value = (pos, b[pos], _lever_weights(chain.h, pos))
+    # W depends on the link lengths and the magnetic links only, which every chain of a
+    # step shares: kept across chains (a design builds thousands of them, and with rotated
+    # trial moments most geometries are new to their chain)
+    wkey = (chain.h.tobytes(), pos.tobytes())
+    W = _LEVER_CACHE.get(wkey)
+    if W is None:
+        if len(_LEVER_CACHE) >= 512:
+            _LEVER_CACHE.clear()
+        W = _LEVER_CACHE[wkey] = _lever_weights(chain.h, pos)
+    value = (pos, b[pos], W)
     chain._field_load_geometry = (key, value)  # type: ignore[attr-defined]
     return value
 
