@@ -90,6 +90,9 @@ def _lever_weights(h: FloatArray, pos: np.ndarray) -> FloatArray:
     return W
 
 
+_LEVER_CACHE: dict[tuple[bytes, bytes], FloatArray] = {}  # `_load_geometry`'s W, shared
+
+
 def _load_geometry(chain: Chain, mu: FloatArray) -> tuple[np.ndarray, FloatArray, FloatArray]:
     """(pos, body moments (M, 2) [A m^2], lever weights W (M, N) [m]) of the magnetic links
     of ``chain`` at moments ``mu``, shared (never written). Kept on the chain for its last
@@ -102,7 +105,16 @@ def _load_geometry(chain: Chain, mu: FloatArray) -> tuple[np.ndarray, FloatArray
         return kept[1]
     b = chain.body_moments(mu)
     pos = np.flatnonzero(np.any(b != 0.0, axis=1))
-    value = (pos, b[pos], _lever_weights(chain.h, pos))
+    # W depends on the link lengths and the magnetic links only, which every chain of a
+    # step shares: kept across chains (a design builds thousands of them, and with rotated
+    # trial moments most geometries are new to their chain)
+    wkey = (chain.h.tobytes(), pos.tobytes())
+    W = _LEVER_CACHE.get(wkey)
+    if W is None:
+        if len(_LEVER_CACHE) >= 512:
+            _LEVER_CACHE.clear()
+        W = _LEVER_CACHE[wkey] = _lever_weights(chain.h, pos)
+    value = (pos, b[pos], W)
     chain._field_load_geometry = (key, value)  # type: ignore[attr-defined]
     return value
 
@@ -609,8 +621,14 @@ def _kernel_source(source: Source, command: FloatArray) -> tuple | None:
     at ``command``; None for a source the kernels do not evaluate (cuboid magnets, a
     uniform source)."""
     if isinstance(source, Coils):
-        currents = np.ascontiguousarray(source._currents(command))
-        return (_sk.COILS, *source.kernel_layout(), currents, *_NO_MAGNETS)
+        c = command
+        # the solvers' own commands (float64, (n_coils,), contiguous, finite) as they are:
+        # what the source's check returns for them, without its cost (a tenth of a hop's
+        # Python time over some 30 000 solves); anything else is checked, and refused there
+        if not (type(c) is np.ndarray and c.dtype == np.float64 and c.shape == (source.n_coils,)
+                and c.flags.c_contiguous and math.isfinite(c.sum())):
+            c = np.ascontiguousarray(source._currents(command))
+        return (_sk.COILS, *source.kernel_layout(), c, *_NO_MAGNETS)
     if isinstance(source, PermanentMagnets):
         layout = source.cylinder_layout(command)
         if layout is not None:
