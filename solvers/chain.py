@@ -344,12 +344,15 @@ class Chain:
 
     def kinematics(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Unit directions d (N, 2) and joint positions p (N+1, 2) [m], p[0] = 0, p[N] the tip."""
-        c, s = np.cos(theta), np.sin(theta)
+        return self._kinematics(np.cos(theta), np.sin(theta))
+
+    def _kinematics(self, c: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``kinematics`` from cos theta and sin theta (N,)."""
         e = self.e_ins
-        d = np.empty((len(theta), 2))
+        d = np.empty((len(c), 2))
         d[:, 0] = c * e[0] - s * e[1]
         d[:, 1] = s * e[0] + c * e[1]
-        p = np.zeros((len(theta) + 1, 2))
+        p = np.zeros((len(c) + 1, 2))
         np.cumsum(self.h[:, None] * d, axis=0, out=p[1:])
         return d, p
 
@@ -474,17 +477,42 @@ class Chain:
         the mu derivatives are f_j times the b ones on the segment of link j.
         """
         c, s = np.cos(theta), np.sin(theta)
-        b = self.body_moments(mu)
+        return self._load_jacobians(c, s, self.body_moments(mu), B)
+
+    @staticmethod
+    def _load_jacobians(
+        c: FloatArray, s: FloatArray, b: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``load_jacobians`` from cos theta, sin theta (N,) and the body moments b (N, 2)."""
         # alpha = b . B, beta = b x B = b_x B_y - b_y B_x;
-        # G = alpha s - beta c, h = alpha c + beta s
-        dalpha_db = np.broadcast_to(B, (len(theta), 2))
-        dbeta_db = np.broadcast_to(np.array([B[1], -B[0]]), (len(theta), 2))
-        dG_db = dalpha_db * s[:, None] - dbeta_db * c[:, None]
-        dh_db = dalpha_db * c[:, None] + dbeta_db * s[:, None]
-        bperp = np.stack([-b[:, 1], b[:, 0]], -1)  # d beta / dB
-        dG_dB = b * s[:, None] - bperp * c[:, None]
-        dh_dB = b * c[:, None] + bperp * s[:, None]
+        # G = alpha s - beta c, h = alpha c + beta s. B and its rotation broadcast along the
+        # links (the same products as materialised rows, without the copies)
+        sc, cc = s[:, None], c[:, None]
+        dbeta_db = np.array([B[1], -B[0]])
+        dG_db = B * sc - dbeta_db * cc
+        dh_db = B * cc + dbeta_db * sc
+        bperp = np.empty_like(b)  # d beta / dB
+        bperp[:, 0] = -b[:, 1]
+        bperp[:, 1] = b[:, 0]
+        dG_dB = b * sc - bperp * cc
+        dh_dB = b * cc + bperp * sc
         return dG_db, dG_dB, dh_db, dh_dB
+
+    def linearization_terms(
+        self, theta: FloatArray, mu: FloatArray, B: FloatArray
+    ) -> tuple[FloatArray, ...]:
+        """What a planar reached-shape linearisation needs of one step, cos and sin of theta
+        taken once: (dG_db, dG_dB, dh_db, dh_dB) as ``load_jacobians``, the directions d
+        (N, 2) and joints p (N+1, 2) as ``kinematics``, and the load curvature h and torque
+        G (N,) [N m] (h_j = alpha_j cos + beta_j sin, G_j = alpha_j sin - beta_j cos, with
+        ``loads``); the same numbers as those methods, to the bit."""
+        c, s = np.cos(theta), np.sin(theta)
+        b = self.body_moments(mu)
+        jac = self._load_jacobians(c, s, b, B)
+        d, p = self._kinematics(c, s)
+        alpha = b @ B + self.lever * self._g_along
+        beta = cross2(b, B) + self.lever * self._g_across
+        return (*jac, d, p, alpha * c + beta * s, alpha * s - beta * c)
 
     def design_jacobians(
         self, theta: FloatArray, mu: FloatArray, B: FloatArray

@@ -715,29 +715,28 @@ class ReachedShapeResidual:
         for k, st in enumerate(states):
             chain, eq = st.chain, st.equilibrium
             N = chain.n_links
-            # one load Jacobian for the sensitivity and the curvature's total derivative
-            dG_db, dG_dB, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
+            # one load Jacobian for the sensitivity and the curvature's total derivative, and
+            # the shape and the loads' curvature, cos and sin of the angles taken once
+            dG_db, dG_dB, dh_db, dh_dB, d, pts, h, G = chain.linearization_terms(
+                eq.theta, mu, B[k])
             s = planar_sensitivity(chain, eq, dG_db, dG_dB) if st.margin > 0 else None
             # no implicit derivative at an unstable or singular point: the ratio test then
             # judges steps on the true insertion alone
             dth = np.zeros((N, ctx.p)) if s is None else ctx.scaled_columns(k, s[0], s[1])
             sens.append(dth)
-            d, pts = chain.kinematics(eq.theta)
             # c_j = sum_{i<j} h_i d_i + h_j/2 d_j:  dc_j/dtheta_i = h_i perp(d_i) (i < j),
             # half of it for i = j
-            col = chain.h[:, None] * np.stack([-d[:, 1], d[:, 0]], -1)  # (N, 2)
+            col = np.empty((N, 2))  # h_i perp(d_i)
+            col[:, 0] = chain.h * -d[:, 1]
+            col[:, 1] = chain.h * d[:, 0]
             Gk, gk = self._clearance_rows(pts, col, dth)
             G_all.append(Gk)
             g_all.append(gk)
-            dc = _centre_weights(N)[:, :, None] * col[None, :, :]  # (j, i, xy)
-            dc_dth = dc.transpose(0, 2, 1).reshape(2 * N, N)
+            # (j, xy, i), formed in that order: no transposed copy
+            dc_dth = (_centre_weights(N)[:, None, :] * col.T[None, :, :]).reshape(2 * N, N)
             Js.append(dc_dth @ dth / self.norm)
             # total derivative of the load curvature h_j(theta_j(x), x):
             # dh_j/dtheta_j = -(alpha_j sin theta_j - beta_j cos theta_j) = -G_j
-            alpha, beta = chain.loads(mu, B[k])
-            c_, s_ = np.cos(eq.theta), np.sin(eq.theta)
-            h = alpha * c_ + beta * s_
-            G = alpha * s_ - beta * c_
             dh_dmu = np.zeros((N, ctx.n, 2))
             dh_dmu[np.arange(N), chain.segment] = chain.fraction[:, None] * dh_db
             dh_x = ctx.scaled_columns(k, dh_dmu, dh_dB)
@@ -775,6 +774,8 @@ class ReachedShapeResidual:
         rows = ctx.clearance_rows
         G = np.zeros((rows, ctx.p))
         g = np.ones(rows)
+        if rows == 0:  # no obstacles: nothing to look for
+            return G, g
         dl = ctx.tentacle.segment_length
         want = rows if count is None else min(count, rows)
         for i, pair in enumerate(nearest_pairs(points, ctx.tentacle.radius, ctx.obstacles, want)):

@@ -1,0 +1,104 @@
+"""The fused planar linearisation terms (issue 16, stop 22): the same numbers, to the bit,
+as the expressions they replace (load_jacobians with materialised rows, kinematics, loads),
+and the load Jacobians against central differences of the load torque and curvature."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solvers.chain import Chain
+from solvers.model import Environment, Tentacle, cross2
+
+
+def _chain(n: int, step: int, direction: tuple[float, float]) -> Chain:
+    e = np.asarray(direction) / np.linalg.norm(direction)
+    env = Environment(gravity=(0.3, -9.81), insertion_direction=(float(e[0]), float(e[1])))
+    return Chain.at_step(Tentacle(n_segments=n), env, step)
+
+
+def _old_load_jacobians(chain: Chain, theta, mu, B):
+    """The expression load_jacobians used before stop 22 (broadcast rows, stacked perp)."""
+    c, s = np.cos(theta), np.sin(theta)
+    b = chain.body_moments(mu)
+    dalpha_db = np.broadcast_to(B, (len(theta), 2))
+    dbeta_db = np.broadcast_to(np.array([B[1], -B[0]]), (len(theta), 2))
+    dG_db = dalpha_db * s[:, None] - dbeta_db * c[:, None]
+    dh_db = dalpha_db * c[:, None] + dbeta_db * s[:, None]
+    bperp = np.stack([-b[:, 1], b[:, 0]], -1)
+    dG_dB = b * s[:, None] - bperp * c[:, None]
+    dh_dB = b * c[:, None] + bperp * s[:, None]
+    return dG_db, dG_dB, dh_db, dh_dB
+
+
+def _old_kinematics(chain: Chain, theta):
+    c, s = np.cos(theta), np.sin(theta)
+    e = chain.e_ins
+    d = np.empty((len(theta), 2))
+    d[:, 0] = c * e[0] - s * e[1]
+    d[:, 1] = s * e[0] + c * e[1]
+    p = np.zeros((len(theta) + 1, 2))
+    np.cumsum(chain.h[:, None] * d, axis=0, out=p[1:])
+    return d, p
+
+
+@pytest.mark.parametrize(("n", "step", "direction"),
+                         [(4, 1, (0.0, -1.0)), (8, 5, (0.6, -0.8)), (16, 16, (1.0, 0.3))])
+def test_linearization_terms_equal_the_separate_methods_to_the_bit(n, step, direction):
+    rng = np.random.default_rng(n + step)
+    chain = _chain(n, step, direction)
+    N = chain.n_links
+    for _ in range(5):
+        theta = rng.normal(scale=1.5, size=N)
+        mu = rng.normal(size=(n, 2)) * chain.tentacle.moment_magnitude
+        B = rng.normal(size=2) * 20e-3
+        terms = chain.linearization_terms(theta, mu, B)
+        old = _old_load_jacobians(chain, theta, mu, B)
+        new = chain.load_jacobians(theta, mu, B)
+        d, p = _old_kinematics(chain, theta)
+        alpha, beta = chain.loads(mu, B)
+        c_, s_ = np.cos(theta), np.sin(theta)
+        h = alpha * c_ + beta * s_
+        G = alpha * s_ - beta * c_
+        want = (*old, d, p, h, G)
+        assert len(terms) == len(want)
+        for got, ref in zip(terms, want, strict=True):
+            assert got.shape == ref.shape
+            assert got.tobytes() == ref.tobytes()
+        for got, ref in zip(new, old, strict=True):
+            assert got.tobytes() == ref.tobytes()
+        kd, kp = chain.kinematics(theta)
+        assert kd.tobytes() == d.tobytes() and kp.tobytes() == p.tobytes()
+        # the curvature is the load part of the Hessian's diagonal, as load_curvature says
+        np.testing.assert_allclose(h, chain.load_curvature(theta, alpha, beta), rtol=0, atol=0)
+
+
+def test_load_jacobians_match_central_differences():
+    """dG/db, dG/dB, dh/db, dh/dB of G = alpha sin - beta cos, h = alpha cos + beta sin with
+    alpha = b . B, beta = b x B: bilinear, so central differences are exact up to round-off."""
+    rng = np.random.default_rng(3)
+    chain = _chain(6, 6, (0.0, -1.0))
+    N = chain.n_links
+    theta = rng.normal(size=N)
+    b = rng.normal(size=(N, 2))
+    B = rng.normal(size=2)
+    c, s = np.cos(theta), np.sin(theta)
+
+    def G_h(b_, B_):
+        alpha = np.sum(b_ * B_, axis=-1)
+        beta = cross2(b_, np.broadcast_to(B_, b_.shape))
+        return alpha * s - beta * c, alpha * c + beta * s
+
+    dG_db, dG_dB, dh_db, dh_dB = Chain._load_jacobians(c, s, b, B)
+    eps = 1e-6
+    for a in range(2):
+        e = np.zeros(2)
+        e[a] = eps
+        Gp, hp = G_h(b + e, B)
+        Gm, hm = G_h(b - e, B)
+        np.testing.assert_allclose(dG_db[:, a], (Gp - Gm) / (2 * eps), atol=1e-8)
+        np.testing.assert_allclose(dh_db[:, a], (hp - hm) / (2 * eps), atol=1e-8)
+        Gp, hp = G_h(b, B + e)
+        Gm, hm = G_h(b, B - e)
+        np.testing.assert_allclose(dG_dB[:, a], (Gp - Gm) / (2 * eps), atol=1e-8)
+        np.testing.assert_allclose(dh_dB[:, a], (hp - hm) / (2 * eps), atol=1e-8)
