@@ -596,6 +596,7 @@ class Subproblem:
             self.a_blocks.append((off, mid, end, ncol, p2 + dim * k))
             off = end
         self.Aflat = cp.Parameter(off, name="A")
+        self._soc_gather: tuple[FloatArray, ...] | None = None  # _soc_values's indices
         # long chains: each 2x2 block as its cone's rows (SOC_ROWS_MIN_SEGMENTS)
         self.soc_rows = (not is_qp and n >= SOC_ROWS_MIN_SEGMENTS and dim == 2
                          and all(r == 2 for r in self.ranks[1:]) and self.ranks[0] <= 2)
@@ -740,30 +741,79 @@ class Subproblem:
 
     def _soc_values(self, data: SubproblemData) -> dict[str, FloatArray]:
         """The cone rows of ``_soc_rows`` from vec(M0) and the LMI Jacobians (a 1x1 block:
-        its one entry in the sum row, the others unused)."""
-        dim = self.dim
-        parts: dict[str, list[FloatArray]] = {"Sdiff": [], "Soff": [], "Ssum": []}
+        its one entry in the sum row, the others unused).
+
+        All steps at once: the stored columns of every step's rows are gathered from the
+        stacked Jacobians by indices fixed per subproblem (``_soc_gather``), and the rows'
+        differences and sums taken in one operation each: the same entries and the same
+        sums as step by step (tests/unit/test_soc_values_fast.py), at a fraction of the
+        per-step calls (a 16-step subproblem made about 200 of them per solve)."""
+        g = self._soc_gather
+        if g is None:
+            g = self._soc_gather = self._soc_gather_indices()
+        i0, i3, i1, i2, two, offs, outside, row_start = g
+        stacked = np.vstack(data.A)
+        self._check_lmi_columns(stacked, outside, row_start)
+        flat = stacked.ravel()
+        total = len(i0)
+        Sdiff = np.zeros(total)
+        Soff = np.zeros(total)
+        Ssum = flat[i0]
+        first, last = flat[i0[two]], flat[i3]
+        Sdiff[two] = first - last
+        Soff[two] = flat[i1] + flat[i2]
+        Ssum[two] = first + last
+        m0 = np.concatenate([M.ravel() for M in data.M0])
         S0 = np.zeros((len(self.ranks), 3))
-        packed = self._pack_lmi_jacobians(data.A)
-        for k, (a0, a1, a2, ncol, _) in enumerate(self.a_blocks):
-            r = self.ranks[k]
-            rows = np.hstack([packed[a0:a1].reshape(r * r, ncol),
-                              packed[a1:a2].reshape(r * r, dim)])
-            m0 = data.M0[k].ravel()
-            if r == 1:
-                S0[k] = (0.0, 0.0, m0[0])
-                zero = np.zeros(ncol + dim)
-                parts["Sdiff"].append(zero)
-                parts["Soff"].append(zero)
-                parts["Ssum"].append(rows[0])
-                continue
-            S0[k] = (m0[0] - m0[3], m0[1] + m0[2], m0[0] + m0[3])
-            parts["Sdiff"].append(rows[0] - rows[3])
-            parts["Soff"].append(rows[1] + rows[2])
-            parts["Ssum"].append(rows[0] + rows[3])
-        out = {name: np.concatenate(v) for name, v in parts.items()}
-        out["S0"] = S0
-        return out
+        e0 = m0[offs[:-1]]
+        S0[:, 2] = e0
+        r2 = np.array([r == 2 for r in self.ranks])
+        b2 = offs[:-1][r2]
+        S0[r2, 0] = e0[r2] - m0[b2 + 3]
+        S0[r2, 1] = m0[b2 + 1] + m0[b2 + 2]
+        S0[r2, 2] = e0[r2] + m0[b2 + 3]
+        return {"Sdiff": Sdiff, "Soff": Soff, "Ssum": Ssum, "S0": S0}
+
+    def _soc_gather_indices(self) -> tuple[FloatArray, ...]:
+        """For ``_soc_values``: the flat positions in the stacked (sum r_k^2, p) Jacobians of
+        every cone row's entries (row 0 of each step on its own columns, and rows 3, 1, 2
+        of the 2x2 steps), the mask of the cone rows' entries of 2x2 steps, vec(M0)'s step
+        offsets, the mask of the entries outside each step's columns and the steps' first
+        rows."""
+        dim, p = self.dim, self.p
+        if any(r not in (1, 2) for r in self.ranks):  # pragma: no cover - _soc_rows's own rule
+            raise SubproblemSolveError("cone rows are built for 1x1 and 2x2 blocks only")
+        i0, i1, i2, i3, two = [], [], [], [], []
+        row_start = np.concatenate([[0], np.cumsum([r * r for r in self.ranks])]).astype(int)
+        outside = np.ones((int(row_start[-1]), p), dtype=bool)
+        for k, (_, _, _, ncol, cb) in enumerate(self.a_blocks):
+            cols = np.concatenate([np.arange(ncol), np.arange(cb, cb + dim)])
+            base = int(row_start[k]) * p + cols
+            i0.append(base)
+            is_two = self.ranks[k] == 2
+            two.append(np.full(len(cols), is_two))
+            if is_two:
+                i1.append(base + p)
+                i2.append(base + 2 * p)
+                i3.append(base + 3 * p)
+            outside[row_start[k] : row_start[k + 1], cols] = False
+        cat = lambda v: np.concatenate(v) if v else np.zeros(0, dtype=int)  # noqa: E731
+        return (cat(i0), cat(i3), cat(i1), cat(i2), np.concatenate(two),
+                row_start.copy(), outside, row_start[:-1].copy())
+
+    def _check_lmi_columns(
+        self, stacked: FloatArray, outside: FloatArray, row_start: FloatArray
+    ) -> None:
+        """``_pack_lmi_jacobians``'s guard on the stacked Jacobians: no step's stability may
+        depend on segments not yet inserted or on another step's field (a bug, not data).
+        The per-step sums are taken row first here: the same test up to round-off in a
+        threshold that real data misses by orders of magnitude (the entries are exact
+        zeros)."""
+        mag = np.abs(stacked)
+        rest = np.add.reduceat(np.where(outside, mag, 0.0).sum(axis=1), row_start)
+        whole = np.add.reduceat(mag.sum(axis=1), row_start)
+        if np.any(rest > 1e-12 * (1.0 + whole)):
+            raise SubproblemSolveError("stability Jacobian outside its step's columns")
 
     # ------------------------------------------------------------------ compilation
     def _compile(self) -> None:
