@@ -399,8 +399,10 @@ class TorqueResidual:
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
         self.spatial: _SpatialTorques | None = None
-        # the soft modes of the last evaluated x (its bytes, the modes)
-        self._modes: tuple[bytes, list[tuple[FloatArray, FloatArray]]] | None = None
+        # the soft modes of the last evaluated x (its bytes, the modes, the curvatures h and
+        # dh/dmu they came from and dr/dB: ``linearize`` at that x reuses them)
+        self._modes: tuple[bytes, list[tuple[FloatArray, FloatArray]],
+                           tuple[FloatArray, FloatArray], FloatArray] | None = None
         if ctx.dim == 3:
             self.spatial = _SpatialTorques(ctx)
             self.bounds = self.spatial.bounds
@@ -446,12 +448,13 @@ class TorqueResidual:
         Br = B[self.step]
         dr_dB = self.Mt @ mu.ravel()  # (m, 2): the residual is affine in each row's field
         r = (self.c + np.einsum("ib,ib->i", dr_dB, Br)) / ctx.k_ref
-        h, _ = self._curvatures(mu, B)
+        curvatures = self._curvatures(mu, B)
+        h = curvatures[0]
         hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
         # the LMI's modes, not the margin's alone: the same eigendecomposition, which
         # ``linearize`` at an accepted x then reuses instead of repeating it
         modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
-        self._modes = (x.tobytes(), modes)
+        self._modes = (x.tobytes(), modes, curvatures, dr_dB)
         return Evaluation(
             x=x, r=r, margins=np.array([m[0][0] for m in modes]), bounds=self.bounds
         )
@@ -490,20 +493,24 @@ class TorqueResidual:
         n, m = ctx.n, len(self.c)
         Br = B[self.step]
         dr_dmu = (self.M @ Br[:, :, None])[:, :, 0]  # (m, 2n)
-        dr_dB = self.Mt @ mu.ravel()
+        cached = self._modes
+        if cached is not None and cached[0] == ev.x.tobytes():
+            dr_dB = cached[3]  # evaluated at this very x, as the modes below
+        else:
+            cached = None
+            dr_dB = self.Mt @ mu.ravel()
         J = np.zeros((m, 4 * n))
         J[:, : 2 * n] = dr_dmu.reshape(m, 2 * n) * (ctx.C / ctx.k_ref)
         cols = 2 * n + 2 * self.step
         rows = np.arange(m)
         J[rows, cols] = dr_dB[:, 0] * (ctx.max_field / ctx.k_ref)
         J[rows, cols + 1] = dr_dB[:, 1] * (ctx.max_field / ctx.k_ref)
-        h, dh_dmu = self._curvatures(mu, B)
         dh_dB = self.Nct @ mu.ravel()
         M0s, As = [], []
-        cached = self._modes
-        if cached is not None and cached[0] == ev.x.tobytes():
-            modes = cached[1]  # evaluated at this very x
+        if cached is not None:
+            modes, (h, dh_dmu) = cached[1], cached[2]
         else:
+            h, dh_dmu = self._curvatures(mu, B)
             hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
             modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
         for k, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:], strict=True)):

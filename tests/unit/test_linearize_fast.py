@@ -102,3 +102,43 @@ def test_load_jacobians_match_central_differences():
         Gm, hm = G_h(b, B - e)
         np.testing.assert_allclose(dG_dB[:, a], (Gp - Gm) / (2 * eps), atol=1e-8)
         np.testing.assert_allclose(dh_dB[:, a], (hp - hm) / (2 * eps), atol=1e-8)
+
+
+def test_torque_linearize_reuses_its_evaluation_to_the_bit():
+    """TorqueResidual.linearize at the x just evaluated takes the soft modes, curvatures and
+    dr/dB of that evaluation: the same J, M0 and A as a linearisation computing them anew,
+    and a linearisation at another x computes them anew (no stale reuse)."""
+    from solvers import desired_from_angles
+    from solvers.residuals import Context, TorqueResidual
+
+    n = 5
+    t = Tentacle(n_segments=n, links_per_segment=1)
+    env = Environment(gravity=(1.0, -9.81))
+    d, t = desired_from_angles(np.radians([6.0, -4.0, 9.0, 3.0, -7.0]), t, env)
+    ctx = Context(tentacle=t, environment=env, desired=d, obstacles=(), max_field=0.02,
+                  stability_rank=2)
+    res = TorqueResidual(ctx)
+    rng = np.random.default_rng(4)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    x = np.concatenate([np.stack([np.cos(ang), np.sin(ang)], 1).ravel(),
+                        rng.uniform(-0.5, 0.5, 2 * n)])
+    y = x + rng.normal(scale=0.05, size=x.shape)
+
+    def same(a, b):
+        assert a.J.tobytes() == b.J.tobytes()
+        for u, v in zip(a.M0 + a.A, b.M0 + b.A, strict=True):
+            assert u.tobytes() == v.tobytes()
+
+    ev = res.evaluate(x)
+    assert res._modes is not None and res._modes[0] == x.tobytes()
+    warm = res.linearize(ev)
+    res._modes = None  # nothing to reuse: everything computed at x
+    cold = res.linearize(ev)
+    same(warm, cold)
+    res.evaluate(y)  # the cache now holds y: a linearisation at x must not use it
+    same(res.linearize(ev), cold)
+    # and the linearisation is the derivative of the evaluation (central differences)
+    e = np.zeros_like(x)
+    e[3] = 1e-6
+    fd = (res.evaluate(x + e).r - res.evaluate(x - e).r) / 2e-6
+    np.testing.assert_allclose(cold.J[:, 3], fd, rtol=1e-6, atol=1e-9)
