@@ -218,17 +218,19 @@ def soft_modes(
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
     for P in sorted(set(padded)):
         members = [i for i, p in enumerate(padded) if p == P]
+        # every member's scaled Hessian (s_max(a,b) + k_a [a = b]) r_a r_b at once, by
+        # gathers fixed per bucket: the entries (and so the eigenpairs) of the step-by-step
+        # construction, in a handful of calls
+        pos, src, diag, ra, rc, pad = _bucket_gather(tuple(sizes[i] for i in members), P)
+        s_all = np.concatenate([suffix_sum(h[i]) for i in members])
+        k_all = np.concatenate([stiffness[i] for i in members])
+        r_all = 1.0 / np.sqrt(k_all)
+        vals = s_all[src]
+        vals[diag] += k_all[src[diag]]
         batch = np.zeros((len(members), P, P))
-        for b, i in enumerate(members):
-            k, hk, N = stiffness[i], h[i], sizes[i]
-            s = suffix_sum(hk)
-            idx, later = _outer_max(N)
-            Hq = s[later]
-            Hq[idx, idx] += k
-            r = 1.0 / np.sqrt(k)
-            batch[b, :N, :N] = Hq * r[:, None] * r[None, :]
-            pad = np.arange(N, P)
-            batch[b, pad, pad] = _PAD
+        flat = batch.reshape(-1)
+        flat[pos] = vals * r_all[ra] * r_all[rc]
+        flat[pad] = _PAD
         w, U = np.linalg.eigh(batch)
         for b, i in enumerate(members):
             N = sizes[i]
@@ -798,6 +800,32 @@ class ReachedShapeResidual:
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+@lru_cache(maxsize=256)
+def _bucket_gather(sizes: tuple[int, ...], P: int) -> tuple[FloatArray, ...]:
+    """For ``soft_modes``' batch of chains of ``sizes`` links padded to P: the flat batch
+    positions of every chain's (N, N) block, row-major; for each the index of its suffix sum
+    s_max(a,b) in the members' concatenated sums (on the diagonal also that of k_a in the
+    concatenated stiffnesses); the diagonal mask; the indices of r_a and r_b; and the
+    padding's diagonal positions (read-only, shared)."""
+    pos, src, diag, ra, rc, pad = [], [], [], [], [], []
+    off = 0
+    for b, N in enumerate(sizes):
+        idx, later = _outer_max(N)
+        base = b * P * P
+        pos.append((base + idx[:, None] * P + idx[None, :]).ravel())
+        src.append((off + later).ravel())
+        diag.append(np.eye(N, dtype=bool).ravel())
+        ra.append(np.repeat(off + idx, N))
+        rc.append(np.tile(off + idx, N))
+        extra = np.arange(N, P)
+        pad.append(base + extra * P + extra)
+        off += N
+    out = tuple(np.concatenate(v) for v in (pos, src, diag, ra, rc, pad))
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 @lru_cache(maxsize=128)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg as sla
 
 from solvers.chain import Chain
 from solvers.model import Environment, Tentacle, cross2
@@ -142,3 +143,53 @@ def test_torque_linearize_reuses_its_evaluation_to_the_bit():
     e[3] = 1e-6
     fd = (res.evaluate(x + e).r - res.evaluate(x - e).r) / 2e-6
     np.testing.assert_allclose(cold.J[:, 3], fd, rtol=1e-6, atol=1e-9)
+
+
+def _old_soft_modes(stiffness, h, rank):
+    """The dense bucketed construction of soft_modes before stop 22, step by step."""
+    from solvers.model import suffix_sum
+    from solvers.residuals import _EIG_BUCKET, _PAD, _outer_max
+
+    sizes = [len(k) for k in stiffness]
+    padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
+    out = [None] * len(sizes)
+    for P in sorted(set(padded)):
+        members = [i for i, p in enumerate(padded) if p == P]
+        batch = np.zeros((len(members), P, P))
+        for b, i in enumerate(members):
+            k, hk, N = stiffness[i], h[i], sizes[i]
+            s = suffix_sum(hk)
+            idx, later = _outer_max(N)
+            Hq = s[later]
+            Hq[idx, idx] += k
+            r = 1.0 / np.sqrt(k)
+            batch[b, :N, :N] = Hq * r[:, None] * r[None, :]
+            pad = np.arange(N, P)
+            batch[b, pad, pad] = _PAD
+        w, U = np.linalg.eigh(batch)
+        for b, i in enumerate(members):
+            N = sizes[i]
+            r = min(rank, N)
+            out[i] = (w[b, :r].copy(), U[b, :N, :r] / np.sqrt(stiffness[i])[:, None])
+    return out
+
+
+@pytest.mark.parametrize("sizes", [list(range(1, 17)), [2, 4, 6, 8, 10, 12], [3], [16, 16, 5]])
+def test_dense_soft_modes_equal_the_step_by_step_construction_to_the_bit(sizes):
+    from solvers.residuals import soft_modes
+
+    rng = np.random.default_rng(len(sizes))
+    K = [rng.uniform(0.5, 2.0, N) * 1e-2 for N in sizes]
+    H = [rng.normal(size=N) * 3e-3 for N in sizes]
+    got, want = soft_modes(K, H, 2), _old_soft_modes(K, H, 2)
+    for (gw, gV), (ww, wV), k, hk in zip(got, want, K, H, strict=True):
+        assert gw.tobytes() == ww.tobytes() and gV.tobytes() == wV.tobytes()
+        # and they are the softest generalised modes of (K + T^T diag(h) T, K): V^T K V = I
+        N = len(k)
+        # T[l, a] = 1 for l >= a: (T^T diag(h) T)_ab = sum_{l >= max(a, b)} h_l
+        T = np.tril(np.ones((N, N)))
+        Hq = np.diag(k) + T.T @ np.diag(hk) @ T
+        np.testing.assert_allclose(gV.T @ np.diag(k) @ gV, np.eye(len(gw)), atol=1e-9)
+        np.testing.assert_allclose(gV.T @ Hq @ gV, np.diag(gw), atol=1e-9)
+        lowest = sla.eigh(Hq, np.diag(k), eigvals_only=True)[: len(gw)]
+        np.testing.assert_allclose(gw, lowest, rtol=1e-9, atol=1e-12)
