@@ -218,17 +218,19 @@ def soft_modes(
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
     for P in sorted(set(padded)):
         members = [i for i, p in enumerate(padded) if p == P]
+        # every member's scaled Hessian (s_max(a,b) + k_a [a = b]) r_a r_b at once, by
+        # gathers fixed per bucket: the entries (and so the eigenpairs) of the step-by-step
+        # construction, in a handful of calls
+        pos, src, diag, ra, rc, pad = _bucket_gather(tuple(sizes[i] for i in members), P)
+        s_all = np.concatenate([suffix_sum(h[i]) for i in members])
+        k_all = np.concatenate([stiffness[i] for i in members])
+        r_all = 1.0 / np.sqrt(k_all)
+        vals = s_all[src]
+        vals[diag] += k_all[src[diag]]
         batch = np.zeros((len(members), P, P))
-        for b, i in enumerate(members):
-            k, hk, N = stiffness[i], h[i], sizes[i]
-            s = suffix_sum(hk)
-            idx, later = _outer_max(N)
-            Hq = s[later]
-            Hq[idx, idx] += k
-            r = 1.0 / np.sqrt(k)
-            batch[b, :N, :N] = Hq * r[:, None] * r[None, :]
-            pad = np.arange(N, P)
-            batch[b, pad, pad] = _PAD
+        flat = batch.reshape(-1)
+        flat[pos] = vals * r_all[ra] * r_all[rc]
+        flat[pad] = _PAD
         w, U = np.linalg.eigh(batch)
         for b, i in enumerate(members):
             N = sizes[i]
@@ -399,8 +401,10 @@ class TorqueResidual:
     def __init__(self, ctx: Context) -> None:
         self.ctx = ctx
         self.spatial: _SpatialTorques | None = None
-        # the soft modes of the last evaluated x (its bytes, the modes)
-        self._modes: tuple[bytes, list[tuple[FloatArray, FloatArray]]] | None = None
+        # the soft modes of the last evaluated x (its bytes, the modes, the curvatures h and
+        # dh/dmu they came from and dr/dB: ``linearize`` at that x reuses them)
+        self._modes: tuple[bytes, list[tuple[FloatArray, FloatArray]],
+                           tuple[FloatArray, FloatArray], FloatArray] | None = None
         if ctx.dim == 3:
             self.spatial = _SpatialTorques(ctx)
             self.bounds = self.spatial.bounds
@@ -446,12 +450,13 @@ class TorqueResidual:
         Br = B[self.step]
         dr_dB = self.Mt @ mu.ravel()  # (m, 2): the residual is affine in each row's field
         r = (self.c + np.einsum("ib,ib->i", dr_dB, Br)) / ctx.k_ref
-        h, _ = self._curvatures(mu, B)
+        curvatures = self._curvatures(mu, B)
+        h = curvatures[0]
         hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
         # the LMI's modes, not the margin's alone: the same eigendecomposition, which
         # ``linearize`` at an accepted x then reuses instead of repeating it
         modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
-        self._modes = (x.tobytes(), modes)
+        self._modes = (x.tobytes(), modes, curvatures, dr_dB)
         return Evaluation(
             x=x, r=r, margins=np.array([m[0][0] for m in modes]), bounds=self.bounds
         )
@@ -490,20 +495,24 @@ class TorqueResidual:
         n, m = ctx.n, len(self.c)
         Br = B[self.step]
         dr_dmu = (self.M @ Br[:, :, None])[:, :, 0]  # (m, 2n)
-        dr_dB = self.Mt @ mu.ravel()
+        cached = self._modes
+        if cached is not None and cached[0] == ev.x.tobytes():
+            dr_dB = cached[3]  # evaluated at this very x, as the modes below
+        else:
+            cached = None
+            dr_dB = self.Mt @ mu.ravel()
         J = np.zeros((m, 4 * n))
         J[:, : 2 * n] = dr_dmu.reshape(m, 2 * n) * (ctx.C / ctx.k_ref)
         cols = 2 * n + 2 * self.step
         rows = np.arange(m)
         J[rows, cols] = dr_dB[:, 0] * (ctx.max_field / ctx.k_ref)
         J[rows, cols + 1] = dr_dB[:, 1] * (ctx.max_field / ctx.k_ref)
-        h, dh_dmu = self._curvatures(mu, B)
         dh_dB = self.Nct @ mu.ravel()
         M0s, As = [], []
-        cached = self._modes
-        if cached is not None and cached[0] == ev.x.tobytes():
-            modes = cached[1]  # evaluated at this very x
+        if cached is not None:
+            modes, (h, dh_dmu) = cached[1], cached[2]
         else:
+            h, dh_dmu = self._curvatures(mu, B)
             hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
             modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
         for k, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:], strict=True)):
@@ -715,29 +724,28 @@ class ReachedShapeResidual:
         for k, st in enumerate(states):
             chain, eq = st.chain, st.equilibrium
             N = chain.n_links
-            # one load Jacobian for the sensitivity and the curvature's total derivative
-            dG_db, dG_dB, dh_db, dh_dB = chain.load_jacobians(eq.theta, mu, B[k])
+            # one load Jacobian for the sensitivity and the curvature's total derivative, and
+            # the shape and the loads' curvature, cos and sin of the angles taken once
+            dG_db, dG_dB, dh_db, dh_dB, d, pts, h, G = chain.linearization_terms(
+                eq.theta, mu, B[k])
             s = planar_sensitivity(chain, eq, dG_db, dG_dB) if st.margin > 0 else None
             # no implicit derivative at an unstable or singular point: the ratio test then
             # judges steps on the true insertion alone
             dth = np.zeros((N, ctx.p)) if s is None else ctx.scaled_columns(k, s[0], s[1])
             sens.append(dth)
-            d, pts = chain.kinematics(eq.theta)
             # c_j = sum_{i<j} h_i d_i + h_j/2 d_j:  dc_j/dtheta_i = h_i perp(d_i) (i < j),
             # half of it for i = j
-            col = chain.h[:, None] * np.stack([-d[:, 1], d[:, 0]], -1)  # (N, 2)
+            col = np.empty((N, 2))  # h_i perp(d_i)
+            col[:, 0] = chain.h * -d[:, 1]
+            col[:, 1] = chain.h * d[:, 0]
             Gk, gk = self._clearance_rows(pts, col, dth)
             G_all.append(Gk)
             g_all.append(gk)
-            dc = _centre_weights(N)[:, :, None] * col[None, :, :]  # (j, i, xy)
-            dc_dth = dc.transpose(0, 2, 1).reshape(2 * N, N)
+            # (j, xy, i), formed in that order: no transposed copy
+            dc_dth = (_centre_weights(N)[:, None, :] * col.T[None, :, :]).reshape(2 * N, N)
             Js.append(dc_dth @ dth / self.norm)
             # total derivative of the load curvature h_j(theta_j(x), x):
             # dh_j/dtheta_j = -(alpha_j sin theta_j - beta_j cos theta_j) = -G_j
-            alpha, beta = chain.loads(mu, B[k])
-            c_, s_ = np.cos(eq.theta), np.sin(eq.theta)
-            h = alpha * c_ + beta * s_
-            G = alpha * s_ - beta * c_
             dh_dmu = np.zeros((N, ctx.n, 2))
             dh_dmu[np.arange(N), chain.segment] = chain.fraction[:, None] * dh_db
             dh_x = ctx.scaled_columns(k, dh_dmu, dh_dB)
@@ -775,6 +783,8 @@ class ReachedShapeResidual:
         rows = ctx.clearance_rows
         G = np.zeros((rows, ctx.p))
         g = np.ones(rows)
+        if rows == 0:  # no obstacles: nothing to look for
+            return G, g
         dl = ctx.tentacle.segment_length
         want = rows if count is None else min(count, rows)
         for i, pair in enumerate(nearest_pairs(points, ctx.tentacle.radius, ctx.obstacles, want)):
@@ -790,6 +800,32 @@ class ReachedShapeResidual:
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+@lru_cache(maxsize=256)
+def _bucket_gather(sizes: tuple[int, ...], P: int) -> tuple[FloatArray, ...]:
+    """For ``soft_modes``' batch of chains of ``sizes`` links padded to P: the flat batch
+    positions of every chain's (N, N) block, row-major; for each the index of its suffix sum
+    s_max(a,b) in the members' concatenated sums (on the diagonal also that of k_a in the
+    concatenated stiffnesses); the diagonal mask; the indices of r_a and r_b; and the
+    padding's diagonal positions (read-only, shared)."""
+    pos, src, diag, ra, rc, pad = [], [], [], [], [], []
+    off = 0
+    for b, N in enumerate(sizes):
+        idx, later = _outer_max(N)
+        base = b * P * P
+        pos.append((base + idx[:, None] * P + idx[None, :]).ravel())
+        src.append((off + later).ravel())
+        diag.append(np.eye(N, dtype=bool).ravel())
+        ra.append(np.repeat(off + idx, N))
+        rc.append(np.tile(off + idx, N))
+        extra = np.arange(N, P)
+        pad.append(base + extra * P + extra)
+        off += N
+    out = tuple(np.concatenate(v) for v in (pos, src, diag, ra, rc, pad))
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 @lru_cache(maxsize=128)
