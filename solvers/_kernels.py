@@ -88,13 +88,16 @@ def lowest_mode(d, e):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def joint_torque_norm(g):  # pragma: no cover - compiled
-    """||T^T g||_inf: the largest joint torque of a theta-gradient."""
+    """||T^T g||_inf: the largest joint torque of a theta-gradient; NaN if any torque is NaN
+    (as NumPy's max gives it), so a NaN gradient never passes a torque test."""
     acc = 0.0
     best = 0.0
     for j in range(g.shape[0] - 1, -1, -1):
         acc += g[j]
-        if abs(acc) > best:
-            best = abs(acc)
+        a = abs(acc)
+        if a != a:
+            return a
+        best = max(best, a)
     return best
 
 

@@ -36,7 +36,7 @@ from numba import njit
 
 from ._fieldload_kernels import planar_load, planar_moments_centres
 from ._fields import K_DIPOLE, MAX_NODES, _loops_nodes, loops_per_ampere_in
-from ._kernels import energy_gradient
+from ._kernels import energy_gradient, joint_torque_norm
 from ._magnet_kernels import cylinders_field
 
 __all__ = ["COILS", "CYLINDERS", "coils_field", "evaluate", "magnets_field", "sourced_newton"]
@@ -248,19 +248,6 @@ def _cholesky_solve(H, rhs, shift, L, y, x):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
-def _torque_norm(g):  # pragma: no cover - compiled
-    """max |T^T g| (the joint torques' largest), NaN if any is NaN (NumPy's max)."""
-    acc = 0.0
-    best = 0.0
-    for j in range(g.shape[0] - 1, -1, -1):
-        acc += g[j]
-        a = abs(acc)
-        if a != a:
-            return a
-        best = max(best, a)
-    return best
-
 
 @njit(cache=True)
 def sourced_newton(
@@ -308,7 +295,7 @@ def sourced_newton(
     saddle = False
     it = 0
     for it in range(1, max_newton + 1):  # noqa: B007  (it is reported)
-        gn = _torque_norm(g)
+        gn = joint_torque_norm(g)
         if not (math.isfinite(gn) and math.isfinite(U)):
             break
         for j in range(N):
@@ -361,7 +348,7 @@ def sourced_newton(
                                      H_try)
             if not ok:
                 return theta, np.zeros(N), Hd, out
-            if _torque_norm(g_try) < gn:
+            if joint_torque_norm(g_try) < gn:
                 theta[:] = th_try
                 g[:] = g_try
                 Hd[:, :] = H_try
@@ -404,7 +391,7 @@ def sourced_newton(
             pd = _cholesky_solve(Hd, mg, 0.0, L, y, p)
             converged = pd
             break
-    gn = _torque_norm(g)
+    gn = joint_torque_norm(g)
     if not converged:
         for j in range(N):
             mg[j] = -g[j]

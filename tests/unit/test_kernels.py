@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg as sla
 
 from solvers import Environment, StiffnessRule, Tentacle
-from solvers._kernels import pencil_min, solve_tridiagonal
+from solvers._kernels import joint_torque_norm, pencil_min, solve_tridiagonal
 from solvers.chain import Chain, minimize
 from solvers.forward import ramp_field
 from solvers.model import axial_magnetization
@@ -249,3 +249,15 @@ def test_compiled_shape_summary_is_the_chains_kinematics_and_torques() -> None:
                          ch._g_across, float(B[0]), float(B[1]), ch.h, *map(float, ch.e_ins))
     np.testing.assert_allclose(p, ch.kinematics(theta)[1], rtol=0, atol=1e-15)
     assert r == pytest.approx(float(np.linalg.norm(ch.torques(theta, mu, B))), rel=1e-12)
+
+
+def test_joint_torque_norm_is_the_largest_joint_torque_and_never_hides_a_nan() -> None:
+    """The joint torques of a theta-gradient are its suffix sums (joint j carries every link
+    distal of it); the norm is their largest magnitude, and a NaN anywhere is a NaN norm (as
+    NumPy's max), so a NaN gradient can pass no torque test in either Newton kernel."""
+    rng = np.random.default_rng(3)
+    g = rng.normal(size=9)
+    torques = np.cumsum(g[::-1])[::-1]
+    assert joint_torque_norm(g) == pytest.approx(np.max(np.abs(torques)), rel=1e-15)
+    g[0] = np.nan  # the base joint's only: every other torque is finite
+    assert np.isnan(joint_torque_norm(g))
