@@ -55,7 +55,7 @@ import numpy as np
 
 from .assessment import assess
 from .errors import ProblemError
-from .forward import insert
+from .forward import insert, prepare_kernels
 from .fullspace import BranchWatch, FullSpaceResidual
 from .metrics import compute_metrics, paper_residual, validity_warnings
 from .model import Environment, FloatArray, StiffnessRule, Tentacle, axial_magnetization
@@ -80,6 +80,7 @@ from .result import (
     status_message,
 )
 from .scp import SCPOptions, SCPOutcome, SCPStatus, clearance_weight, merit, run_scp
+from .sources import Uniform
 
 EXACT_TOLERANCE = 1e-6  # [m] reached-shape RMS at which the design reaches the desired shapes
 # A near miss (less error than every admissible candidate, at most this many faulty steps)
@@ -610,7 +611,11 @@ def design(
     in [0, 1] (1 once, when the result is ready); it must be cheap and must not raise.
     Returns a DesignResult for every outcome of a well-posed problem (status says how it
     ended); raises ProblemError for an invalid one.
+    The numba kernels it calls are compiled (or loaded from their disk cache) before its
+    time limit's clock starts (forward.prepare_kernels).
     """
+    prepare_kernels(spatial=problem.dim == 3,
+                    fields=problem.source is not None and not isinstance(problem.source, Uniform))
     if problem.source is not None:  # --- field-source hook: coil currents (solvers/commands.py)
         from .commands import design_for_source
 

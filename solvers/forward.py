@@ -833,6 +833,22 @@ def planar_sensitivity(
     return sol[:, : 2 * n].reshape(N, n, 2), sol[:, 2 * n :]
 
 
+# which of compile_kernels' groups this process has compiled or loaded: (spatial, fields)
+_PREPARED: set[tuple[bool, bool]] = set()
+
+
+def prepare_kernels(*, spatial: bool, fields: bool) -> None:
+    """compile_kernels once per process for what a design needs: a no-op when the same or a
+    wider group was prepared before. solvers.design.design calls it before its clock starts,
+    so that a library user's first design on a fresh install (tens of seconds of compilation,
+    about a minute more for the field loads) does not spend its time limit on numba and come
+    back cut short (measured by the CLI: a coil design started from a 0.310 mm uniform
+    design where a warm one starts from 0.070)."""
+    if any((s or not spatial) and (f or not fields) for s, f in _PREPARED):
+        return
+    compile_kernels(spatial=spatial, fields=fields)
+
+
 def compile_kernels(*, spatial: bool = True, fields: bool = True) -> None:
     """Compile the equilibrium kernels (numba: the planar Newton, push-out and field ramp,
     and with ``spatial`` the 3-D Newton, Hessian solve and stability pencils) with tiny
@@ -862,6 +878,7 @@ def compile_kernels(*, spatial: bool = True, fields: bool = True) -> None:
         from . import fieldload  # (lazy, as in insert) the coil and magnet field loads
 
         fieldload.compile_kernels(spatial=spatial)
+    _PREPARED.add((spatial, fields))
 
 
 __all__ = [
@@ -875,6 +892,7 @@ __all__ = [
     "insert",
     "make_shape",
     "planar_sensitivity",
+    "prepare_kernels",
     "ramp_field",
     "simulate",
     "spatial_chain_at",

@@ -34,7 +34,6 @@ from solvers.design import design, simulate_design
 from solvers.errors import ProblemError
 from solvers.result import Metrics
 from solvers.robustness import design_robustness, robust_design, robustness_report
-from solvers.sources import Uniform
 
 from ._errors import CommandError
 
@@ -61,20 +60,6 @@ def _refused(exc: ProblemException | ProblemError) -> CommandError:
                                                detail=exc.detail, errors=exc.errors)))
 
 
-def _compile_kernels(problem: Any) -> None:
-    """Compile (or load from numba's disk cache: well under a second) the equilibrium kernels
-    a design of ``problem`` calls, before its clock starts. Compiled inside the design on a
-    fresh install (tens of seconds of CPU; about a minute more for the coil and magnet
-    loads), they ate its solver.time_limit_s, and a first design came back from a uniform
-    design cut short (measured: a coil design started from 0.310 mm where a warm one starts
-    from 0.070). A service worker compiles them when it warms up, before any request."""
-    from solvers.forward import compile_kernels
-
-    source = getattr(problem, "source", None)
-    compile_kernels(spatial=problem.dim == 3,
-                    fields=source is not None and not isinstance(source, Uniform))
-
-
 class Local:
     """Run designs and simulations in this process (no service needed)."""
 
@@ -87,7 +72,6 @@ class Local:
             options, effective, warnings = convert.to_options(request.solver, _NO_CAPS)
             warnings = [*problem.desired.notes, *warnings]
             tolerances = convert.to_tolerances(request.robustness)
-            _compile_kernels(problem)
             report = None
             if tolerances is not None and tolerances.optimize:
                 result, report = robust_design(problem, options, tolerances)
