@@ -56,6 +56,7 @@ from .sources import BoxLimit, Coils, ConeLimit
 __all__ = [
     "Continuation",
     "ReachedOutcome",
+    "current_scale",
     "design_coils_scp",
     "judge",
     "limit_continuation",
@@ -149,6 +150,9 @@ class _Problem:
         self.want = [
             0.5 * (pts[: k * self.L] + pts[1 : k * self.L + 1]) for k in range(1, self.n + 1)
         ]
+        # the currents' unit of the trust region and the linearisation (`current_scale`): set
+        # by the coils' field at the desired shape and the field limit, never by the box
+        self.I_scale = current_scale(st_field(self, self.want[-1]), max_field_t)
         self.insertions = 0
 
     def violation(self, shapes) -> float:
@@ -161,6 +165,28 @@ class _Problem:
             c = obstacle_clearances(s.points, self.tentacle.radius, self.obstacles)
             total += float(np.sum(np.maximum(0.0, self.min_clearance + CLEARANCE_BUFFER - c)))
         return total / self.dl
+
+
+def current_scale(A: FloatArray, max_field_t: float) -> float:
+    """[A] the coil SCP's unit of current: the current with which the coil that is strongest
+    at the tentacle makes the field limit ``max_field_t`` [T] at one of the link centres,
+    ``max_field_t / max_{j,c} |A_jc|``; A (N, 3, C) [T/A] the per-ampere field at the
+    desired shape's link centres (linear in the currents, so this is exact).
+
+    Why not the current box (`Coils.max_current_a`, which it was until stop 23): the trust
+    region is a box in scaled currents, so a box written wider, even where it never binds,
+    widened every trust radius and moved the SCP's path and the design (dirpaths: s7/5 at
+    1.5x the box 0.477 mm against 0.706), and a coil set without a box had a scale of 10 A
+    whatever its turns. This one depends only on what the currents do: turns times k give
+    a scale over k, and the same design with every current over k. One scale for every
+    coil, not one per coil: the trust region stays a cube in amperes, as before, and its
+    radii keep the meaning they were measured with (a coil far from the tentacle would get
+    a far larger radius per coil, turning the box into another shape nobody measured).
+    Raises ProblemError where the coils make no field at the desired shape."""
+    strongest = float(np.max(np.linalg.norm(np.asarray(A, dtype=np.float64), axis=1)))
+    if not (math.isfinite(strongest) and strongest > 0.0):
+        raise ProblemError("the coils make no field at the desired shape", ("source",))
+    return max_field_t / strongest
 
 
 def judge(
@@ -246,7 +272,7 @@ def _linearize(prob: _Problem, pt: Judged, free: np.ndarray):
     out = []
     mu = pt.mu
     tang = perp(mu)  # d mu_s / d alpha_s
-    I_scale = prob.source.max_current_a or 10.0
+    I_scale = prob.I_scale
     for k, st in enumerate(pt.states):
         chain: Chain = st.chain
         eq = st.equilibrium
@@ -299,7 +325,7 @@ def _linearize_spatial(prob: _Problem, pt: Judged, free: np.ndarray):
     out = []
     mu = pt.mu
     T = _tangents(mu)  # (n, 3, 2)
-    I_scale = prob.source.max_current_a or 10.0
+    I_scale = prob.I_scale
     C = prob.C
     for k, st in enumerate(pt.states):
         chain, eq = st.chain, st.equilibrium
@@ -363,7 +389,7 @@ def _margin_gradient(
     coil in turn, m = C)."""
     from .fieldload import planar_load
 
-    I_scale = prob.source.max_current_a or 10.0
+    I_scale = prob.I_scale
     idx = np.flatnonzero(free)
     cols = I_scale * np.eye(prob.C) if current_columns is None else current_columns
 
@@ -426,7 +452,7 @@ def _ramp_row(
     sample(np.clip(s0 - h * np.linspace(0.125, 0.5, 4), 0.0, 1.0), eq0.theta)
     margin, s, eq = worst
     I_mid = I_prev + s * (I_k - I_prev)
-    I_scale = prob.source.max_current_a or 10.0
+    I_scale = prob.I_scale
     _, M, _ = planar_load_tensor(chain, eq.theta, prob.source, prob.n)
     mu = pt.mu
     dg_dI = np.einsum("isac,sa->ic", M, mu) * I_scale
@@ -454,7 +480,7 @@ def _subproblem(prob: _Problem, pt: Judged, lin, free: np.ndarray, radii: FloatA
     with parameters would be rebuilt as often, and its canonicalisation cost more than the
     solve (`_subproblem_cvxpy`, the same problem through cvxpy, is the tests' reference)."""
     nf, C, n = int(free.sum()) * (prob.dim - 1), prob.C, prob.n
-    I_scale = prob.source.max_current_a or 10.0
+    I_scale = prob.I_scale
     n_xi = sum(len(item[3]) for item in lin if item[1] is not None and item[3] is not None)
     # the residuals r_k = e_k + J_k z_k are variables of their own (as cvxpy poses a sum of
     # squares): P is then diagonal, where J'J made it dense and ill-conditioned near an optimum
@@ -553,7 +579,7 @@ def _subproblem_cvxpy(
     """`_subproblem` posed through cvxpy: the reference its direct form is tested against
     (tests/unit/test_command_scp.py)."""
     nf, C, n = int(free.sum()) * (prob.dim - 1), prob.C, prob.n
-    I_scale = prob.source.max_current_a or 10.0
+    I_scale = prob.I_scale
     da = cp.Variable(nf) if nf else None
     dI = cp.Variable((n, C))
     terms, cons, slack = [], [], []
@@ -725,7 +751,7 @@ def reached_scp(
             break
         trial_cmds = _clip_limits(source, cur.commands + dI)
         mu_trial = _rotate(cur.mu, da)
-        sizes = _step_sizes(da, dI, source)
+        sizes = _step_sizes(da, dI, prob.I_scale)
         screened = _screen(prob, cur, lin, free, mu_trial, trial_cmds, da, w_c)
         refused = screened is not None and (
             (cur.merit - screened[0].merit) / predicted <= opts.accept_ratio
@@ -828,11 +854,11 @@ def _verify(
     return fallback
 
 
-def _step_sizes(da: FloatArray, dI: FloatArray, source: Coils) -> FloatArray:
-    """The step's scaled inf-norms, as the trust radii: (angles, step 1's currents, ...)."""
+def _step_sizes(da: FloatArray, dI: FloatArray, I_scale: float) -> FloatArray:
+    """The step's scaled inf-norms, as the trust radii: (angles, step 1's currents, ...),
+    the currents in units of ``I_scale`` [A] (`current_scale`)."""
     return np.concatenate(
-        [[float(np.max(np.abs(da), initial=0.0))],
-         np.max(np.abs(dI), axis=1) / (source.max_current_a or 10.0)]
+        [[float(np.max(np.abs(da), initial=0.0))], np.max(np.abs(dI), axis=1) / I_scale]
     )
 
 
@@ -858,7 +884,7 @@ def _screen(
 
     if prob.dim == 3:
         return None  # 3-D: every trial is judged by its insertion
-    I_scale = prob.source.max_current_a or 10.0
+    I_scale = prob.I_scale
     opts = DEFAULT_OPTIONS
     e2, v = 0.0, 0.0
     dev = np.zeros(len(lin))
@@ -942,10 +968,13 @@ def torque_phase_currents(
     mu (`commands.CurrentTorqueModel` rows, no stability term: the reached-shape phase
     judges stability on the insertion), within the source's limits and ``|A(c_j) I_k| <=
     max_field_t`` at every desired link centre, ``smoothing`` [-] weighing the change from
-    the previous step's currents (scaled by the current limit). Returns (n, C)."""
+    the previous step's currents against the torque residual: its weight is ``smoothing``
+    times the residual's curvature (the trace of J^T J) in the unit of `current_scale`, so
+    it reads no box and coils wound with k times the turns get every current over k.
+    Returns (n, C)."""
     src = model.source  # type: ignore[attr-defined]
     C, n = model.n_commands, model.n  # type: ignore[attr-defined]
-    scale = getattr(src, "max_current_a", None) or 10.0
+    scale = current_scale(model.A_links[-1], max_field_t)  # the SCP's unit (not the box)
     out = np.zeros((n, C))
     previous = np.zeros(C)
     eye = np.eye(C)
@@ -953,11 +982,14 @@ def torque_phase_currents(
         J = model.current_jacobian(k, mu) / model.k_ref  # type: ignore[attr-defined]
         A = model.A_links[k - 1]  # type: ignore[attr-defined]
         # ||c_k / k_ref + J x||^2 + regularization ||x / scale||^2 + smoothing w ||(x -
-        # previous) / scale||^2, the terms as cvxpy forms them (its program, bit for bit)
+        # previous) / scale||^2, w = ||J scale||_F^2 (until stop 23 ||J||_F^2 [1/A^2], which
+        # made the weight grow as the turns squared), the terms as cvxpy forms them (its
+        # program, bit for bit)
         terms = [
             (1.0, J, -(model.c[k - 1] / model.k_ref)),  # type: ignore[attr-defined]
             (regularization, eye / scale, np.zeros(C)),
-            (smoothing * float(np.sum(J**2) + 1e-30), eye / scale, previous * (1.0 / scale)),
+            (smoothing * float(np.sum((J * scale) ** 2) + 1e-30), eye / scale,
+             previous * (1.0 / scale)),
         ]
         x = _least_squares_currents(src, C, terms, [(A[j], max_field_t) for j in range(len(A))])
         if x is None:
@@ -969,8 +1001,10 @@ def torque_phase_currents(
 
 # the torque-phase starts' step-to-step smoothing [-]: without a stability term the
 # unsmoothed currents jump and the ramps snap through (S-curve: 3.1 mm at 0 against 0.71 mm
-# at 10, the realised uniform design 1.35 mm)
-START_SMOOTHING: tuple[float, ...] = (10.0,)
+# at 10, the realised uniform design 1.35 mm). Stop 23 made its weight dimensionless
+# (`torque_phase_currents`: times the scale squared); 10 / (20 A)^2 = 0.025 keeps, at any
+# scale, the weight in amperes that 10 had with eight_coil's 20 A box as the scale
+START_SMOOTHING: tuple[float, ...] = (0.025,)
 REACHED_ITERATIONS = 15
 # the continuation in the limits (`limit_continuation`): the factors the field, current and
 # power limits are relaxed by, stage after stage, ending at the request's own (S-curve, from
@@ -1230,7 +1264,7 @@ def design_coils_scp(
         return len(cut) == cuts
 
     def torque_phase(mu: FloatArray):
-        sm = smoothing[0] if smoothing else 10.0
+        sm = smoothing[0] if smoothing else START_SMOOTHING[0]
         return lambda: torque_phase_currents(model, mu, max_field_t=max_field_t, smoothing=sm)
 
     def given(commands: FloatArray):

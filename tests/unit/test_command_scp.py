@@ -52,7 +52,7 @@ def test_the_reached_sensitivities_are_the_insertions_finite_differences(case):
     free = np.ones(t.n_segments, dtype=bool)
     pt = cs.judge(prob, mu, start, 0.0, None)
     lin = cs._linearize(prob, pt, free)
-    I_scale = COILS.max_current_a
+    I_scale = prob.I_scale  # the SCP's unit of current (cs.current_scale)
     eps = 1e-5
     n_free = int(free.sum())
     for k, (e, J, *_rest) in enumerate(lin):
@@ -97,7 +97,7 @@ def test_the_margin_gradient_is_the_insertions_finite_difference(case):
             if i < t.n_segments:
                 a[i] = sgn * eps
             else:
-                cmds[k, i - t.n_segments] += sgn * eps * COILS.max_current_a
+                cmds[k, i - t.n_segments] += sgn * eps * prob.I_scale
             ins = insert(t, Environment(), cs._rotate(mu, a), cmds, source=COILS)
             vals.append(ins.states[k].margin)
         fd = (vals[0] - vals[1]) / (2 * eps)
@@ -352,7 +352,7 @@ def test_the_3d_reached_sensitivities_are_the_insertions_finite_differences(case
                 if i < n_ang:
                     a.flat[i] = sgn * eps
                 else:
-                    cmds[k, i - n_ang] += sgn * eps * COILS.max_current_a
+                    cmds[k, i - n_ang] += sgn * eps * prob.I_scale
                 s = insert(t, env, cs._rotate(mu, a), cmds, source=COILS).shapes[k]
                 cols.append(s.centres.ravel() / prob.norm)
             fd[:, i] = (cols[0] - cols[1]) / (2 * eps)
@@ -443,7 +443,7 @@ def test_the_direct_subproblem_equals_its_cvxpy_form(case, case3d, dim):
         assert direct[2] == pytest.approx(ref[2], rel=1e-6)
         assert direct[2] > 0
         da, dI, _ = direct
-        scale = COILS.max_current_a
+        scale = prob.I_scale
         assert np.abs(da).max() <= radii[0] * (1 + 1e-7)
         assert (np.abs(dI).max(axis=1) / scale <= radii[1:] * (1 + 1e-7)).all()
         zero = model = 0.0

@@ -58,7 +58,7 @@ def _fit_cvxpy(model, fields, max_field_t):
 def _torque_cvxpy(model, mu, max_field_t, smoothing, previous, k, regularization=1e-6):
     """torque_phase_currents' step k as it was written in cvxpy (the reference)."""
     src, C = model.source, model.n_commands
-    scale = getattr(src, "max_current_a", None) or 10.0
+    scale = cs.current_scale(model.A_links[-1], max_field_t)  # the SCP's unit (stop 23)
     x = cp.Variable(C)
     J = model.current_jacobian(k, mu) / model.k_ref
     r = model.c[k - 1] / model.k_ref + J @ x
@@ -67,7 +67,8 @@ def _torque_cvxpy(model, mu, max_field_t, smoothing, previous, k, regularization
     objective = (
         cp.sum_squares(r)
         + regularization * cp.sum_squares(x / scale)
-        + smoothing * cp.sum_squares((x - previous) / scale) * float(np.sum(J**2) + 1e-30)
+        + smoothing * cp.sum_squares((x - previous) / scale)
+        * float(np.sum((J * scale) ** 2) + 1e-30)
     )
     return cp.Problem(cp.Minimize(objective), cons), x
 
