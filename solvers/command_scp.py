@@ -17,7 +17,10 @@ Hessian with the field's curvature. One SCP iteration solves the convex problem
                ||A(c_kj) (I_k + dI_k)|| <= max_field_t  (every link centre of the reached shape)
                g_k + G_k z_k + xi_k >= 0, xi >= 0       (the nearest obstacles, linearised)
 
-(e_k: reached minus desired link centres; J_k through d theta_k), and the trial point is
+(e_k: reached minus desired link centres; J_k through d theta_k; I_scale [A] the current
+with which the coil strongest at the desired shape makes the field limit at one of its link
+centres, `current_scale`: it reads no current box, so a limit that does not bind cannot
+move the trust region), and the trial point is
 judged by the exact insertion in the source's field (`forward.insert(source=)`) and its
 assessment (`assessment.assess` with the field limit at every link centre and the
 clearance): accepted when the ratio of actual to predicted decrease of the merit passes
@@ -1058,8 +1061,11 @@ OTHER_WHEN_MISSED_BY = 1.25
 # a hop starts only when the time left holds this many times the SCP's and the
 # continuation's own time (a hop runs both again)
 HOP_TIME_SHARE = CONTINUATION_TIME_SHARE
-REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_max): the linearised reached
-# shapes hold to about 0.02 on the S-curve, a larger first step is rejected
+REACHED_RADIUS = 0.05  # [-] the first trust radius (rad; I / I_scale, `current_scale`): the
+# linearised reached shapes hold to about 0.02 on the S-curve, a larger first step is
+# rejected. Measured (stop 21) when I_scale was the 20 A box; kept at stop 23 in the new
+# unit (eight_coil's I_scale: 14.3-14.5 A at 10 mT on the S-curve and the paths, 0.72 of
+# the box; 28.7-28.9 A at A-D's 20 mT: docs/sources.md "The currents' scale (stop 23)")
 
 
 def design_coils_scp(
