@@ -21,7 +21,8 @@ commands are the better (admissible first, then RMS) of
 * the fields of the uniform design at that magnetisation (solvers.design.design with
   ``magnetization_mode`` "fixed": its torque and reached-shape phases), fitted by the coils
   (`commands.fit_fields`), and
-* the torque-phase currents at that magnetisation (`torque_phase_currents`, smoothing 10).
+* the torque-phase currents at that magnetisation (`torque_phase_currents`, the solver's
+  START_SMOOTHING: 10 before stop 23, 0.025 in its dimensionless weight since, the same).
 
 Starts (``--starts``, comma-separated):
 
@@ -81,6 +82,7 @@ from solvers.command_scp import (
     CONTINUATION_WHEN_ABOVE,
     REACHED_ITERATIONS,
     REACHED_RADIUS,
+    START_SMOOTHING,
     _Problem,
     judge,
     limit_continuation,
@@ -149,7 +151,9 @@ class Case:
         cmd = fit_fields(self.model, np.asarray(fields), max_field_t=p.max_field)
         out.append(("fields fitted", judge(self.prob, mu, cmd, 0.0, None)))
         try:
-            cmd = torque_phase_currents(self.model, mu, max_field_t=p.max_field, smoothing=10.0)
+            cmd = torque_phase_currents(
+                self.model, mu, max_field_t=p.max_field, smoothing=START_SMOOTHING[0]
+            )
             out.append(("torque phase", judge(self.prob, mu, cmd, 0.0, None)))
         except ProblemError:
             pass
@@ -160,7 +164,7 @@ class Case:
         out = [("kept currents", judge(self.prob, mu, pt.commands, 0.0, None))]
         try:
             cmd = torque_phase_currents(
-                self.model, mu, max_field_t=self.problem.max_field, smoothing=10.0
+                self.model, mu, max_field_t=self.problem.max_field, smoothing=START_SMOOTHING[0]
             )
             out.append(("torque phase", judge(self.prob, mu, cmd, 0.0, None)))
         except ProblemError:
