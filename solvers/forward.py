@@ -851,6 +851,9 @@ def compile_kernels(*, spatial: bool = True, fields: bool = True) -> None:
     from .path import segment_distances
 
     segment_distances(np.zeros((1, 2)), np.ones((1, 2)), np.zeros((2, 2)), np.ones((2, 2)))
+    # the planar reached-shape iteration's linearisation and trial tracking
+    # (solvers/_linearize_kernels.py), through the residual that calls them
+    _compile_planar_iteration()
     if spatial:
         simulate(
             tentacle,
@@ -862,6 +865,24 @@ def compile_kernels(*, spatial: bool = True, fields: bool = True) -> None:
         from . import fieldload  # (lazy, as in insert) the coil and magnet field loads
 
         fieldload.compile_kernels(spatial=spatial)
+
+
+def _compile_planar_iteration() -> None:
+    """One linearisation and one tracked trial of a two-segment reached-shape model: the
+    argument types of the design path, so its kernels are compiled (or loaded) here."""
+    from .fullspace import FullSpaceResidual  # (lazy: both import this module)
+    from .path import desired_from_angles
+    from .residuals import Context
+
+    tentacle = Tentacle(n_segments=2)
+    environment = Environment()
+    desired, tentacle = desired_from_angles(np.radians([3.0, -2.0]), tentacle, environment)
+    ctx = Context(tentacle=tentacle, environment=environment, desired=desired, obstacles=(),
+                  max_field=0.02, stability_rank=2)
+    residual = FullSpaceResidual(ctx)
+    x = np.array([0.0, -1.0, 0.0, -1.0, 0.1, 0.0, 0.1, 0.0])
+    ev = residual.linearize(residual.evaluate(x))
+    residual.evaluate(x + 1e-4, near=ev)
 
 
 __all__ = [

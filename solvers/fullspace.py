@@ -125,6 +125,10 @@ class FullSpaceResidual(ReachedShapeResidual):
         dx = x - near.x
         followed = []
         self.predictions += 1
+        if not self.continuation and self._compiled_states(near):
+            # every step at once in the compiled kernel, the same pieces; the last piece's
+            # design is x0 + (pieces / pieces) dx as in _follow_pieces
+            return self._follow_compiled(x, near, self.pieces, near.x + dx)
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             eq = None
             for pieces in self.pieces:

@@ -44,7 +44,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _kernels
-from .chain import Chain, Equilibrium, minimize
+from . import _linearize_kernels as _lk
+from .chain import Chain, Equilibrium, Tridiagonal, minimize
 from .curvature import planar_step_curvature
 from .forward import (
     DEFAULT_OPTIONS,
@@ -553,6 +554,12 @@ class ReachedShapeResidual:
         self.predictions = 0
         # linearize also computes each step's exact curvature (planar, no dipole term)
         self.curvature = False
+        # the planar steps' chains packed for the compiled iteration (_linearize_kernels);
+        # None on the 3-D chain and with a dipole term (the NumPy code then runs)
+        packed = _lk.PackedChains(ctx.chains) if ctx.dim == 2 else None
+        self._packed = packed if packed is not None and not packed.dipole else None
+        # False runs the NumPy reference of the compiled paths (tests)
+        self.compiled = True
 
     def _residual(self, centres: list[FloatArray]) -> FloatArray:
         return (np.concatenate([c.ravel() for c in centres]) - self.desired_flat) / self.norm
@@ -610,6 +617,8 @@ class ReachedShapeResidual:
                     return None
                 followed.append((st, eq))
             return self._tracked_evaluation(x, followed)
+        if self._compiled_states(near):
+            return self._follow_compiled(x, near, (1,), x)
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             pred = st.equilibrium.theta + dth @ dx
             if not np.all(np.isfinite(pred)):
@@ -623,6 +632,87 @@ class ReachedShapeResidual:
                 return None
             followed.append((st, eq))
         return self._tracked_evaluation(x, followed)
+
+    def _compiled_states(self, ev: Evaluation) -> bool:
+        """Whether ev's planar states can take the compiled kernels: packed chains (no
+        dipole term), the steps' full chains and tridiagonal Hessians."""
+        pk = self._packed
+        if pk is None or not self.compiled or ev.states is None:
+            return False
+        for k, st in enumerate(ev.states):
+            eq = st.equilibrium
+            if (eq.hessian.dense is not None
+                    or len(eq.theta) != pk.off[k + 1] - pk.off[k]):  # type: ignore[union-attr]
+                return False
+        return True
+
+    def _follow_compiled(
+        self, x: FloatArray, near: Evaluation, pieces: tuple[int, ...], x_last: FloatArray
+    ) -> Evaluation | None:
+        """The planar trial x followed from ``near`` by the compiled kernel
+        (``_linearize_kernels.follow``): every step in 1 piece, the steps it cannot follow
+        in the next count of ``pieces``, and so on; the last piece's design is ``x_last``
+        (the NumPy paths' own expression of x). None where a step cannot be followed; else
+        the unconfirmed evaluation ``_tracked_evaluation`` makes of the same equilibria."""
+        ctx, pk = self.ctx, self._packed
+        assert pk is not None and near.states is not None and near.sensitivities is not None
+        opts = ctx.forward
+        nw = opts.newton
+        n, M = ctx.n, pk.M
+        states = near.states
+        theta = np.concatenate([st.equilibrium.theta for st in states])
+        S = np.concatenate(near.sensitivities)
+        dx = x - near.x
+        theta_out = np.empty(M)
+        hd_out = np.empty(M)
+        stats = np.zeros((n, _lk.STATS))
+        centres = np.empty((M, 2))
+        pts = np.empty((M + n, 2))
+        active = np.ones(n, dtype=np.bool_)
+        count = np.empty(n, dtype=np.int64)
+        for P in pieces:
+            count[:] = P
+            _lk.follow(theta, S @ (dx / P), count, active, pk.off, near.x, dx, x_last, n,
+                       ctx.C, ctx.max_field, pk.fraction, pk.segment, pk.lever, pk.g_along,
+                       pk.g_across, pk.k_ref, pk.grav_scale, pk.stiffness, pk.bend_diag,
+                       pk.bend_off, pk.h, pk.ex, pk.ey, nw.gradient_tol, nw.max_newton,
+                       nw.max_step, nw.step_tol, opts.corrector_tol, theta_out, hd_out,
+                       stats, centres, pts)
+            active = stats[:, _lk.ST_OK] < 0.5
+            if not active.any():
+                break
+        if active.any():
+            return None
+        B = ctx.unpack(x)[1]
+        off = pk.off
+        out_states: list[StepState] = []
+        points = []
+        for k, st in enumerate(states):
+            a, b = off[k], off[k + 1]
+            sk = stats[k]
+            eq = Equilibrium(
+                theta=theta_out[a:b],
+                gradient_norm=float(sk[_lk.ST_GN]),
+                converged=bool(sk[_lk.ST_CONV] > 0.5),
+                positive_definite=bool(sk[_lk.ST_PD] > 0.5),
+                iterations=int(sk[_lk.ST_IT]),
+                energy=float(sk[_lk.ST_U]),
+                hessian=Tridiagonal(hd_out[a:b], st.chain._bend_off),  # type: ignore[union-attr]
+                escaped_saddle=bool(sk[_lk.ST_SADDLE] > 0.5),
+            )
+            # lambda_min left to be computed if ever read (StepState.min_eigenvalue)
+            out_states.append(StepState(st.chain, eq, B[k].copy(), False,
+                                        float(sk[_lk.ST_MARGIN])))
+            points.append(pts[a + k : b + k + 1])
+        return Evaluation(
+            x=x,
+            r=(centres.ravel() - self.desired_flat) / self.norm,
+            margins=stats[:, _lk.ST_MARGIN].copy(),
+            bounds=self.bounds,
+            clearance_violation=self._violation(points),
+            confirmed=False,
+            states=tuple(out_states),
+        )
 
     def _tracked_evaluation(
         self, x: FloatArray, followed: list[tuple[StepState, Equilibrium]]
@@ -713,6 +803,8 @@ class ReachedShapeResidual:
         if ctx.dim == 3:
             return self._linearize_spatial(ev)
         mu, B = ctx.unpack(ev.x)
+        if not (self.curvature or ev.states is None) and self._compiled_states(ev):
+            return self._linearize_compiled(ev, mu, B)
         Js, M0s, As, sens, dh_all, h_all = [], [], [], [], [], []
         G_all: list[FloatArray] = []
         g_all: list[FloatArray] = []
@@ -766,6 +858,43 @@ class ReachedShapeResidual:
         return replace(
             ev, J=np.vstack(Js), M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all,
             curvature=curv,
+        )
+
+    def _linearize_compiled(self, ev: Evaluation, mu: FloatArray, B: FloatArray) -> Evaluation:
+        """``linearize``'s planar branch (without the exact curvature) by the compiled kernel
+        ``_linearize_kernels.linearize``: the same quantities, every step in one call."""
+        ctx, pk = self.ctx, self._packed
+        assert pk is not None and ev.states is not None
+        states = ev.states
+        n, M, p = ctx.n, pk.M, ctx.p
+        theta = np.concatenate([st.equilibrium.theta for st in states])
+        hd = np.concatenate([st.equilibrium.hessian.diag for st in states])  # type: ignore[union-attr]
+        stable = np.array([st.margin > 0 for st in states], dtype=np.bool_)
+        dth = np.zeros((M, p))
+        J = np.zeros((2 * M, p))
+        dh = np.zeros((M, p))
+        h = np.empty(M)
+        pts = np.empty((M + n, 2))
+        col = np.empty((M, 2))
+        _lk.linearize(theta, hd, pk.bend_off, pk.off, stable, pk.fraction, pk.segment, pk.h,
+                      pk.lever, pk.g_along, pk.g_across, pk.ex, pk.ey, mu, B, ctx.C,
+                      ctx.max_field, self.norm, dth, J, dh, h, pts, col)
+        off = pk.off
+        sens, hs, G_all, g_all, M0s, As = [], [], [], [], [], []
+        for k in range(n):
+            a, b = off[k], off[k + 1]
+            sens.append(dth[a:b])
+            hs.append(h[a:b])
+            Gk, gk = self._clearance_rows(pts[a + k : b + k + 1], col[a:b], dth[a:b])
+            G_all.append(Gk)
+            g_all.append(gk)
+        modes = soft_modes([st.chain.stiffness for st in states], hs, ctx.stability_rank)
+        for k in range(n):
+            M0, A = lmi_data(modes[k], dh[off[k] : off[k + 1]])
+            M0s.append(M0)
+            As.append(A)
+        return replace(
+            ev, J=J, M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all, curvature=None
         )
 
     def _clearance_rows(

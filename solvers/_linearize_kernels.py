@@ -1,0 +1,294 @@
+"""Compiled kernels of the planar reached-shape iteration (issue 16, stop 23).
+
+A planar reached-shape SCP iteration linearises every step's reached equilibrium and, for
+each trial, follows every step's equilibrium to the trial design (tangent + Newton). The
+arithmetic is tiny (a few links per step, 4n design columns), so interpreted NumPy spends
+most of it in call overhead. These kernels do the documented NumPy expressions of
+``residuals.ReachedShapeResidual.linearize`` (planar branch) and of
+``fullspace.FullSpaceResidual._follow_pieces`` / ``_tracked_evaluation`` for all steps in
+one call each, on the steps' chains packed end to end (``PackedChains``).
+
+Conventions are chain.py's and residuals.py's: theta absolute angles, position-indexed per
+step; the scaled design x = (mu / C, B / B_max) with the moments first, (x, y) in turn; the
+packed arrays hold step k's N_k links at rows ``off[k]:off[k+1]`` (the bending matrix's
+off-diagonal of step k at ``off[k]:off[k+1]-1``). Sums the NumPy code hands to BLAS (the
+loads' b . B, the centre Jacobian's product) run here in plain loop order: the numbers agree
+to round-off, not to the bit (tests/unit/test_linearize_kernels.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._kernels import newton, pencil_min, solve_tridiagonal
+
+# columns of ``follow``'s per-step statistics
+(ST_OK, ST_U, ST_GN, ST_CONV, ST_PD, ST_IT, ST_SADDLE, ST_MARGIN) = range(8)
+STATS = 8
+
+
+@njit(cache=True)
+def linearize(
+    theta, hd, bend_off, off, stable, fraction, segment, h, lever, g_along, g_across,
+    ex, ey, mu, B, C, max_field, norm, dth, J, dh, hcurv, pts, col,
+):  # pragma: no cover - compiled
+    """Every step's planar reached-shape linearisation at its equilibrium theta.
+
+    Inputs (packed, M = sum N_k rows): theta, hd (the Hessian's diagonal), bend_off, off
+    (n+1,), stable (n,) (whether step k has an implicit derivative: margin > 0), the chains'
+    fraction, segment, h [m], lever [kg m]; g_along, g_across [m/s^2] the gravity along and
+    across e_ins = (ex, ey); mu (n, 2) [A m^2], B (n, 2) [T]; C [A m^2], max_field [T] (the
+    scaling of x); norm [m] the residual's length scale. Fills (zeroed by the caller):
+    dth (M, 4n) dtheta/dx [rad]; J (2M, 4n) the centres' Jacobian / norm; dh (M, 4n) the total
+    derivative of the load curvature [N m]; hcurv (M,) the load curvature [N m]; pts
+    (M + n, 2) [m] every step's joints; col (M, 2) [m] h_i perp(d_i). Returns (n,) whether
+    each step's Hessian solve succeeded (False leaves its dth and J rows zero).
+    """
+    n = mu.shape[0]
+    p = 4 * n
+    out_ok = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        a = off[k]
+        N = off[k + 1] - a
+        Bx = B[k, 0]
+        By = B[k, 1]
+        Gv = np.empty(N)
+        present = np.zeros(n, dtype=np.bool_)  # the segments outside: their mu columns
+        rhs = np.empty((N, 2 * n + 2))
+        rhs[:, :] = 0.0
+        px = 0.0
+        py = 0.0
+        pr = a + k  # this step's joints in pts
+        pts[pr, 0] = 0.0
+        pts[pr, 1] = 0.0
+        for j in range(N):
+            i = a + j
+            t = theta[i]
+            c = math.cos(t)
+            s = math.sin(t)
+            sg = segment[i]
+            present[sg] = True
+            f = fraction[i]
+            b0 = f * mu[sg, 0]
+            b1 = f * mu[sg, 1]
+            dG_db0 = Bx * s - By * c
+            dG_db1 = By * s + Bx * c
+            dh_db0 = Bx * c + By * s
+            dh_db1 = By * c - Bx * s
+            dG_dB0 = b0 * s + b1 * c
+            dG_dB1 = b1 * s - b0 * c
+            dh_dB0 = b0 * c - b1 * s
+            dh_dB1 = b1 * c + b0 * s
+            alpha = (b0 * Bx + b1 * By) + lever[i] * g_along
+            beta = (b0 * By - b1 * Bx) + lever[i] * g_across
+            hcurv[i] = alpha * c + beta * s
+            Gv[j] = alpha * s - beta * c
+            d0 = c * ex - s * ey
+            d1 = s * ex + c * ey
+            px = px + h[i] * d0
+            py = py + h[i] * d1
+            pts[pr + j + 1, 0] = px
+            pts[pr + j + 1, 1] = py
+            col[i, 0] = h[i] * -d1
+            col[i, 1] = h[i] * d0
+            rhs[j, 2 * sg] = -(f * dG_db0)
+            rhs[j, 2 * sg + 1] = -(f * dG_db1)
+            rhs[j, 2 * n] = -dG_dB0
+            rhs[j, 2 * n + 1] = -dG_dB1
+            # the curvature's partial derivatives, scaled columns (dh_x)
+            dh[i, 2 * sg] = (f * dh_db0) * C
+            dh[i, 2 * sg + 1] = (f * dh_db1) * C
+            dh[i, 2 * n + 2 * k] = dh_dB0 * max_field
+            dh[i, 2 * n + 2 * k + 1] = dh_dB1 * max_field
+        ok = False
+        if stable[k]:
+            sol = np.empty((N, 2 * n + 2))
+            col_in = np.empty(N)
+            col_out = np.empty(N)
+            wd = np.empty(N)
+            wl = np.empty(max(N - 1, 1))
+            ok = True
+            dsub = hd[a:a + N]
+            esub = bend_off[a:a + N - 1]
+            for q in range(2 * n + 2):
+                if q < 2 * n and not present[q // 2]:
+                    # a segment not yet outside: no column (a zero right-hand side)
+                    for j in range(N):
+                        sol[j, q] = 0.0
+                    continue
+                for j in range(N):
+                    col_in[j] = rhs[j, q]
+                if not solve_tridiagonal(dsub, esub, col_in, col_out, wd, wl):
+                    ok = False
+                    break
+                for j in range(N):
+                    sol[j, q] = col_out[j]
+            if ok:
+                for j in range(N):
+                    i = a + j
+                    for q in range(2 * n):
+                        dth[i, q] = sol[j, q] * C
+                    dth[i, 2 * n + 2 * k] = sol[j, 2 * n] * max_field
+                    dth[i, 2 * n + 2 * k + 1] = sol[j, 2 * n + 1] * max_field
+        out_ok[k] = ok
+        # dh = dh_x - G dth (dth is zero without a sensitivity)
+        for j in range(N):
+            i = a + j
+            for q in range(p):
+                dh[i, q] = dh[i, q] - Gv[j] * dth[i, q]
+        if ok:
+            # c_j = sum_{i<j} h_i d_i + h_j/2 d_j: the centres' rows (j, xy) are prefix sums
+            acc = np.zeros((2, p))
+            for j in range(N):
+                i = a + j
+                for xy in range(2):
+                    cx = col[i, xy]
+                    r = 2 * i + xy
+                    for q in range(p):
+                        v = cx * dth[i, q]
+                        J[r, q] = (acc[xy, q] + 0.5 * v) / norm
+                        acc[xy, q] += v
+    return out_ok
+
+
+@njit(cache=True)
+def follow(
+    theta, steps, pieces, active, off, x0, dx, x_last, n, C, max_field, fraction, segment,
+    lever, g_along, g_across, k_ref, grav_scale, stiffness, bend_diag, bend_off, h, ex, ey,
+    gradient_tol, max_newton, max_step, step_tol, corrector_tol, theta_out, hd_out, stats,
+    centres, pts,
+):  # pragma: no cover - compiled
+    """Every active step's equilibrium followed from theta to the design x0 + dx in
+    ``pieces[k]`` equal pieces, each predicted by the same tangent step ``steps`` (packed
+    dtheta/dx . dx / pieces [rad]) and corrected by the Newton kernel; a piece whose
+    corrector does not converge to a positive definite Hessian within ``corrector_tol``
+    [rad] of its prediction ends the step (stats[k, ST_OK] = 0). Piece j's design is
+    x0 + (j / pieces) dx, the last one ``x_last``. Fills, for every followed step,
+    theta_out and hd_out (the Hessian's diagonal) at its rows, stats[k] (ok, U [J], the
+    torque norm [N m], converged, positive definite, iterations, left a saddle, the
+    stability margin [-]), the link centres (M, 2) [m] and the joints pts (M + n, 2) [m].
+    Step k's chain: rows off[k]:off[k+1] of the packed fraction, segment, lever [kg m],
+    stiffness [N m/rad], bending matrix (bend_diag, bend_off), h [m]; grav_scale[k] [N m]."""
+    x = np.empty(x0.shape[0])
+    mun = np.empty(n)
+    for k in range(n):
+        if not active[k]:
+            continue
+        a = off[k]
+        N = off[k + 1] - a
+        P = pieces[k]
+        th = theta[a:a + N].copy()
+        pred = np.empty(N)
+        alpha = np.empty(N)
+        beta = np.empty(N)
+        kk = stiffness[a:a + N]
+        bd = bend_diag[a:a + N]
+        bo = bend_off[a:a + N - 1]
+        ok = True
+        hd = np.empty(N)
+        out = np.zeros(6)
+        for j in range(1, P + 1):
+            if j == P:
+                for q in range(x.shape[0]):
+                    x[q] = x_last[q]
+            else:
+                frac = j / P
+                for q in range(x.shape[0]):
+                    x[q] = x0[q] + frac * dx[q]
+            finite = True
+            for i in range(N):
+                pred[i] = th[i] + steps[a + i]
+                if not math.isfinite(pred[i]):
+                    finite = False
+            if not finite:
+                ok = False
+                break
+            Bx = max_field * x[2 * n + 2 * k]
+            By = max_field * x[2 * n + 2 * k + 1]
+            for s_ in range(n):
+                m0 = C * x[2 * s_]
+                m1 = C * x[2 * s_ + 1]
+                mun[s_] = math.sqrt(m0 ** 2 + m1 ** 2)
+            mag = 0.0
+            for i in range(N):
+                r = a + i
+                sg = segment[r]
+                b0 = fraction[r] * (C * x[2 * sg])
+                b1 = fraction[r] * (C * x[2 * sg + 1])
+                alpha[i] = (b0 * Bx + b1 * By) + lever[r] * g_along
+                beta[i] = (b0 * By - b1 * Bx) + lever[r] * g_across
+                mag += fraction[r] * mun[sg]
+            mag = mag * math.hypot(Bx, By)
+            tol = gradient_tol * (k_ref + grav_scale[k] + mag)
+            th_new, hd, out = newton(pred, kk, bd, bo, alpha, beta, tol, max_newton,
+                                     max_step, step_tol)
+            moved = 0.0
+            for i in range(N):
+                moved = max(moved, abs(th_new[i] - pred[i]))
+            if not (out[2] > 0.5 and out[3] > 0.5 and moved <= corrector_tol):
+                ok = False
+                break
+            th = th_new
+        if not ok:
+            stats[k, ST_OK] = 0.0
+            continue
+        stats[k, ST_OK] = 1.0
+        for q in range(6):
+            stats[k, ST_U + q] = out[q]
+        stats[k, ST_MARGIN] = pencil_min(hd, bo, bd, bo)
+        px = 0.0
+        py = 0.0
+        pr = a + k
+        pts[pr, 0] = 0.0
+        pts[pr, 1] = 0.0
+        for i in range(N):
+            r = a + i
+            theta_out[r] = th[i]
+            hd_out[r] = hd[i]
+            c = math.cos(th[i])
+            s = math.sin(th[i])
+            d0 = c * ex - s * ey
+            d1 = s * ex + c * ey
+            half = 0.5 * h[r]
+            centres[r, 0] = px + half * d0
+            centres[r, 1] = py + half * d1
+            px = px + h[r] * d0
+            py = py + h[r] * d1
+            pts[pr + i + 1, 0] = px
+            pts[pr + i + 1, 1] = py
+
+
+class PackedChains:
+    """The planar steps' chains packed end to end for the kernels above (read-only)."""
+
+    def __init__(self, chains: list) -> None:  # list[chain.Chain]
+        sizes = [c.n_links for c in chains]
+        self.n = len(chains)
+        self.off = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self.M = int(self.off[-1])
+
+        def cat(get) -> np.ndarray:
+            return np.ascontiguousarray(np.concatenate([get(c) for c in chains]),
+                                        dtype=np.float64)
+
+        self.fraction = cat(lambda c: c.fraction)
+        self.segment = np.ascontiguousarray(
+            np.concatenate([c.segment for c in chains]), dtype=np.int64)
+        self.h = cat(lambda c: c.h)
+        self.lever = cat(lambda c: c.lever)
+        self.stiffness = cat(lambda c: c.stiffness)
+        self.bend_diag = cat(lambda c: c._bend_diag)
+        # step k's N_k - 1 off-diagonal entries at off[k]:off[k+1]-1 (the last row unused)
+        self.bend_off = cat(lambda c: np.append(c._bend_off, 0.0))
+        self.grav_scale = np.array([c._grav_scale for c in chains], dtype=np.float64)
+        c0 = chains[0]
+        self.g_along, self.g_across = float(c0._g_along), float(c0._g_across)
+        self.ex, self.ey = float(c0.e_ins[0]), float(c0.e_ins[1])
+        self.k_ref = float(c0.k_ref)
+        self.dipole = any(c.dipole_interaction for c in chains)
+
+
+__all__ = ["STATS", "PackedChains", "follow", "linearize"]

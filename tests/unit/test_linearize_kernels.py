@@ -1,0 +1,216 @@
+"""The compiled planar reached-shape iteration (issue 16, stop 23; solvers/_linearize_kernels):
+the linearisation and the tracked trials against the NumPy code they replace (kept as the
+reference: ``residual.compiled = False``) on random chains, fields and magnetisations, to
+round-off; and the kernel's derivatives against central differences of re-solved
+equilibria (an independent truth: Newton at perturbed designs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solvers import Environment, Tentacle, desired_from_angles
+from solvers.chain import minimize
+from solvers.fullspace import FullSpaceResidual
+from solvers.residuals import Context, ReachedShapeResidual
+
+RTOL = 1e-12
+
+
+def _ctx(n: int, links: int, seed: int, obstacles: tuple = ()) -> Context:
+    rng = np.random.default_rng(seed)
+    t = Tentacle(n_segments=n, links_per_segment=links)
+    g = rng.normal(size=2)
+    g = 9.81 * g / np.linalg.norm(g)
+    e = rng.normal(size=2)
+    e /= np.linalg.norm(e)
+    env = Environment(gravity=(float(g[0]), float(g[1])),
+                      insertion_direction=(float(e[0]), float(e[1])))
+    q = rng.normal(scale=0.08, size=n * links)
+    d, t = desired_from_angles(q, t, env)
+    return Context(tentacle=t, environment=env, desired=d, obstacles=obstacles,
+                   max_field=0.02, stability_rank=3)
+
+
+def _x(rng: np.random.Generator, n: int, field: float = 0.3) -> np.ndarray:
+    ang = rng.uniform(-np.pi, np.pi, n)
+    mag = rng.uniform(0.5, 1.0, n)
+    mu = (mag[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)).ravel()
+    return np.concatenate([mu, rng.normal(size=2 * n) * field])
+
+
+def _close(got, want, what: str) -> None:
+    got, want = np.asarray(got), np.asarray(want)
+    assert got.shape == want.shape, what
+    if not want.size:
+        return
+    scale = max(float(np.max(np.abs(want))), 1e-300)
+    err = float(np.max(np.abs(got - want)))
+    assert err <= RTOL * scale, f"{what}: {err:.3g} against {scale:.3g}"
+
+
+CASES = [(4, 1, 0), (6, 1, 1), (8, 1, 2), (3, 2, 3), (5, 2, 4)]
+
+
+@pytest.mark.parametrize(("n", "links", "seed"), CASES)
+def test_compiled_linearisation_equals_the_numpy_one(n, links, seed):
+    rng = np.random.default_rng(100 + seed)
+    ctx = _ctx(n, links, seed)
+    fast, ref = ReachedShapeResidual(ctx), ReachedShapeResidual(ctx)
+    ref.compiled = False
+    checked = 0
+    for _ in range(4):
+        ev = fast.evaluate(_x(rng, n))
+        a, b = fast.linearize(ev), ref.linearize(ev)
+        checked += sum(st.margin > 0 for st in ev.states)
+        _close(a.J, b.J, "J")
+        for k in range(n):
+            _close(a.sensitivities[k], b.sensitivities[k], f"dtheta/dx step {k}")
+            _close(a.M0[k], b.M0[k], f"M0 step {k}")
+            _close(a.A[k], b.A[k], f"A step {k}")
+            _close(a.G[k], b.G[k], f"G step {k}")
+            _close(a.g[k], b.g[k], f"g step {k}")
+    assert checked > 0  # some steps had an implicit derivative to compare
+
+
+def test_compiled_linearisation_with_obstacles_equals_the_numpy_one():
+    """The clearance rows read the kernel's joints and h_i perp(d_i)."""
+    from solvers.path import Circle
+
+    n = 4
+    ctx0 = _ctx(n, 1, 7)
+    tip = ctx0.desired.points[-1]
+    obstacles = (Circle(center=(float(tip[0]) + 0.004, float(tip[1])), radius=0.002),)
+    ctx = _ctx(n, 1, 7, obstacles)
+    assert ctx.clearance_rows > 0
+    fast, ref = ReachedShapeResidual(ctx), ReachedShapeResidual(ctx)
+    ref.compiled = False
+    rng = np.random.default_rng(8)
+    for _ in range(3):
+        ev = fast.evaluate(_x(rng, n, 0.1))
+        a, b = fast.linearize(ev), ref.linearize(ev)
+        for k in range(n):
+            _close(a.G[k], b.G[k], f"G step {k}")
+            _close(a.g[k], b.g[k], f"g step {k}")
+        assert any(np.any(G != 0) for G in a.G)
+
+
+@pytest.mark.parametrize(("n", "links", "seed"), CASES)
+@pytest.mark.parametrize("model", [ReachedShapeResidual, FullSpaceResidual])
+def test_compiled_trials_equal_the_numpy_ones(n, links, seed, model):
+    """Tracked trial points (tangent + Newton per step; in pieces for the full-space model):
+    the same equilibria, residuals and margins as the NumPy loop, and the same verdicts."""
+    rng = np.random.default_rng(200 + seed)
+    ctx = _ctx(n, links, seed)
+    fast, ref = model(ctx), model(ctx)
+    ref.compiled = False
+    tracked = 0
+    for _ in range(3):
+        ev = fast.linearize(fast.evaluate(_x(rng, n)))
+        for scale in (1e-3, 1e-2, 0.1, 0.4):
+            x = ev.x + rng.normal(size=ctx.p) * scale
+            a, b = fast.evaluate(x, near=ev), ref.evaluate(x, near=ev)
+            assert a.confirmed == b.confirmed
+            finite = np.all(np.isfinite(b.r))
+            assert bool(np.all(np.isfinite(a.r))) == bool(finite)
+            if not finite:
+                continue
+            if not a.confirmed:
+                tracked += 1
+            _close(a.r, b.r, "r")
+            _close(a.margins, b.margins, "margins")
+            for sa, sb in zip(a.states, b.states, strict=True):
+                _close(sa.equilibrium.theta, sb.equilibrium.theta, "theta")
+                _close(sa.equilibrium.hessian.diag, sb.equilibrium.hessian.diag, "Hessian")
+                assert sa.equilibrium.converged == sb.equilibrium.converged
+                _close(sa.min_eigenvalue, sb.min_eigenvalue, "lambda_min")
+    assert tracked > 0
+
+
+def _equilibria(ctx: Context, x: np.ndarray, theta0: list[np.ndarray]) -> list[np.ndarray]:
+    mu, B = ctx.unpack(x)
+    out = []
+    for k, chain in enumerate(ctx.chains):
+        eq = minimize(chain, theta0[k], mu, B[k], ctx.forward.newton, compiled=False)
+        assert eq.converged and eq.positive_definite
+        out.append(eq.theta)
+    return out
+
+
+@pytest.mark.parametrize(("n", "links", "seed"), [(4, 1, 0), (3, 2, 3)])
+def test_compiled_derivatives_match_central_differences(n, links, seed):
+    """dtheta/dx, the centres' Jacobian and the load curvature's total derivative (through
+    A = (W (x) W)^T dh/dx at fixed modes) of the kernel against central differences of
+    equilibria re-solved by the NumPy Newton at x +- eps e_i."""
+    rng = np.random.default_rng(300 + seed)
+    ctx = _ctx(n, links, seed)
+    res = ReachedShapeResidual(ctx)
+    ev = res.linearize(res.evaluate(_x(rng, n, 0.15)))
+    assert all(st.margin > 0 for st in ev.states)
+    theta0 = [st.equilibrium.theta for st in ev.states]
+    eps = 1e-6
+    for i in range(ctx.p):
+        e = np.zeros(ctx.p)
+        e[i] = eps
+        tp = _equilibria(ctx, ev.x + e, theta0)
+        tm = _equilibria(ctx, ev.x - e, theta0)
+        cp = np.concatenate([ch.centres(t).ravel() for ch, t in zip(ctx.chains, tp, strict=True)])
+        cm = np.concatenate([ch.centres(t).ravel() for ch, t in zip(ctx.chains, tm, strict=True)])
+        np.testing.assert_allclose(ev.J[:, i], (cp - cm) / (2 * eps) / res.norm,
+                                   rtol=1e-5, atol=1e-6 * np.abs(ev.J).max())
+        mup, Bp = ctx.unpack(ev.x + e)
+        mum, Bm = ctx.unpack(ev.x - e)
+        for k, chain in enumerate(ctx.chains):
+            fd = (tp[k] - tm[k]) / (2 * eps)
+            np.testing.assert_allclose(ev.sensitivities[k][:, i], fd, rtol=1e-5,
+                                       atol=1e-6 * np.abs(ev.sensitivities[k]).max())
+            # the load curvature at the re-solved equilibria, through the soft modes
+            hp = chain.load_curvature(tp[k], *chain.loads(mup, Bp[k]))
+            hm = chain.load_curvature(tm[k], *chain.loads(mum, Bm[k]))
+            W = _modes_theta(res, ev, k)
+            r = W.shape[1]
+            # the rows (a, a) of A: free of the modes' arbitrary signs
+            diag = np.arange(r) * (r + 1)
+            np.testing.assert_allclose(ev.A[k][diag, i], (W**2).T @ (hp - hm) / (2 * eps),
+                                       rtol=1e-5, atol=1e-6 * np.abs(ev.A[k]).max())
+
+
+def _modes_theta(res: ReachedShapeResidual, ev, k: int) -> np.ndarray:
+    """W = T V of step k's soft modes at ev (the generalised eigenvectors of (H_q, K))."""
+    import scipy.linalg as sla
+
+    chain = ev.states[k].chain
+    eq = ev.states[k].equilibrium
+    from solvers.chain import congruence_T
+
+    Hq = congruence_T(eq.hessian.full())
+    r = min(res.ctx.stability_rank, chain.n_links)
+    w, V = sla.eigh(Hq, np.diag(chain.stiffness), subset_by_index=[0, r - 1])
+    np.testing.assert_allclose(np.diag(ev.M0[k]), w, rtol=1e-9)
+    return np.cumsum(V, axis=0)
+
+
+def test_compiled_trials_in_pieces_equal_the_numpy_ones():
+    """Trials one tangent step cannot follow, followed in 2, 4, 8 pieces: the pieces'
+    designs x0 + (j / pieces) dx and the re-used tangent as in ``_follow_pieces``."""
+    pieced = 0
+    for seed in range(6):
+        rng = np.random.default_rng(400 + seed)
+        ctx = _ctx(4, 1, seed)
+        fast, ref = FullSpaceResidual(ctx), FullSpaceResidual(ctx)
+        ref.compiled = False
+        ev = fast.linearize(fast.evaluate(_x(rng, 4)))
+        for scale in (0.05, 0.1, 0.2):
+            dx = rng.normal(size=ctx.p) * scale
+            one = [ref._follow_pieces(ev.states[k], ev.sensitivities[k], ev.x, dx, k, 1,
+                                      ctx.forward) for k in range(ctx.n)]
+            a, b = fast.evaluate(ev.x + dx, near=ev), ref.evaluate(ev.x + dx, near=ev)
+            assert bool(np.all(np.isfinite(a.r))) == bool(np.all(np.isfinite(b.r)))
+            if not np.all(np.isfinite(b.r)):
+                continue
+            pieced += any(eq is None for eq in one)
+            _close(a.r, b.r, "r")
+            _close(a.margins, b.margins, "margins")
+            for sa, sb in zip(a.states, b.states, strict=True):
+                _close(sa.equilibrium.theta, sb.equilibrium.theta, "theta")
+    assert pieced > 0, "the test needs trials one piece cannot follow"
