@@ -33,19 +33,20 @@ STATS = 8
 @njit(cache=True)
 def linearize(
     theta, hd, bend_off, off, stable, fraction, segment, h, lever, g_along, g_across,
-    ex, ey, mu, B, C, max_field, norm, dth, J, dh, hcurv, pts, col,
+    ex, ey, mu, B, bB, C, max_field, dth, dh, hcurv, pts, col,
 ):  # pragma: no cover - compiled
     """Every step's planar reached-shape linearisation at its equilibrium theta.
 
     Inputs (packed, M = sum N_k rows): theta, hd (the Hessian's diagonal), bend_off, off
     (n+1,), stable (n,) (whether step k has an implicit derivative: margin > 0), the chains'
     fraction, segment, h [m], lever [kg m]; g_along, g_across [m/s^2] the gravity along and
-    across e_ins = (ex, ey); mu (n, 2) [A m^2], B (n, 2) [T]; C [A m^2], max_field [T] (the
-    scaling of x); norm [m] the residual's length scale. Fills (zeroed by the caller):
-    dth (M, 4n) dtheta/dx [rad]; J (2M, 4n) the centres' Jacobian / norm; dh (M, 4n) the total
-    derivative of the load curvature [N m]; hcurv (M,) the load curvature [N m]; pts
-    (M + n, 2) [m] every step's joints; col (M, 2) [m] h_i perp(d_i). Returns (n,) whether
-    each step's Hessian solve succeeded (False leaves its dth and J rows zero).
+    across e_ins = (ex, ey); mu (n, 2) [A m^2], B (n, 2) [T]; bB (M,) [N m] every link's
+    b_j . B_k (``PackedChains.moment_field``); C [A m^2], max_field [T] (the scaling of x).
+    Fills (zeroed by the caller): dth (M, 4n) dtheta/dx [rad]; dh (M, 4n) the total derivative
+    of the load curvature [N m]; hcurv (M,) the load curvature [N m]; pts (M + n, 2) [m]
+    every step's joints; col (M, 2) [m] h_i perp(d_i) (the centres' Jacobian is the caller's
+    product of col and dth). Returns (n,) whether each step's Hessian solve succeeded
+    (False leaves its dth rows zero).
     """
     n = mu.shape[0]
     p = 4 * n
@@ -82,7 +83,7 @@ def linearize(
             dG_dB1 = b1 * s - b0 * c
             dh_dB0 = b0 * c - b1 * s
             dh_dB1 = b1 * c + b0 * s
-            alpha = (b0 * Bx + b1 * By) + lever[i] * g_along
+            alpha = bB[i] + lever[i] * g_along
             beta = (b0 * By - b1 * Bx) + lever[i] * g_across
             hcurv[i] = alpha * c + beta * s
             Gv[j] = alpha * s - beta * c
@@ -139,101 +140,69 @@ def linearize(
             i = a + j
             for q in range(p):
                 dh[i, q] = dh[i, q] - Gv[j] * dth[i, q]
-        if ok:
-            # c_j = sum_{i<j} h_i d_i + h_j/2 d_j: the centres' rows (j, xy) are prefix sums
-            acc = np.zeros((2, p))
-            for j in range(N):
-                i = a + j
-                for xy in range(2):
-                    cx = col[i, xy]
-                    r = 2 * i + xy
-                    for q in range(p):
-                        v = cx * dth[i, q]
-                        J[r, q] = (acc[xy, q] + 0.5 * v) / norm
-                        acc[xy, q] += v
     return out_ok
 
 
 @njit(cache=True)
 def follow(
-    theta, steps, pieces, active, off, x0, dx, x_last, n, C, max_field, fraction, segment,
-    lever, g_along, g_across, k_ref, grav_scale, stiffness, bend_diag, bend_off, h, ex, ey,
-    gradient_tol, max_newton, max_step, step_tol, corrector_tol, theta_out, hd_out, stats,
-    centres, pts,
+    theta, steps, active, off, x, bB, n, C, max_field, fraction, segment, lever, g_along,
+    g_across, k_ref, grav_scale, stiffness, bend_diag, bend_off, h, ex, ey, gradient_tol,
+    max_newton, max_step, step_tol, corrector_tol, theta_out, hd_out, stats, centres, pts,
 ):  # pragma: no cover - compiled
-    """Every active step's equilibrium followed from theta to the design x0 + dx in
-    ``pieces[k]`` equal pieces, each predicted by the same tangent step ``steps`` (packed
-    dtheta/dx . dx / pieces [rad]) and corrected by the Newton kernel; a piece whose
-    corrector does not converge to a positive definite Hessian within ``corrector_tol``
-    [rad] of its prediction ends the step (stats[k, ST_OK] = 0). Piece j's design is
-    x0 + (j / pieces) dx, the last one ``x_last``. Fills, for every followed step,
-    theta_out and hd_out (the Hessian's diagonal) at its rows, stats[k] (ok, U [J], the
+    """One piece of every active step's equilibrium followed to the design x: predicted
+    theta + steps (packed dtheta/dx . dx / pieces [rad]), corrected by the Newton kernel
+    (chain.minimize's loads and tolerance; bB (M,) [N m] every link's b_j . B_k at x,
+    ``PackedChains.moment_field``). A corrector that does not converge to a positive
+    definite Hessian within ``corrector_tol`` [rad] of its prediction fails the step
+    (stats[k, ST_OK] = 0); else theta_out and hd_out (the Hessian's diagonal) get its rows
+    (theta may be theta_out itself: a step reads its rows first), stats[k] (ok, U [J], the
     torque norm [N m], converged, positive definite, iterations, left a saddle, the
-    stability margin [-]), the link centres (M, 2) [m] and the joints pts (M + n, 2) [m].
+    stability margin [-]) and the link centres (M, 2) [m] and joints pts (M + n, 2) [m].
     Step k's chain: rows off[k]:off[k+1] of the packed fraction, segment, lever [kg m],
     stiffness [N m/rad], bending matrix (bend_diag, bend_off), h [m]; grav_scale[k] [N m]."""
-    x = np.empty(x0.shape[0])
     mun = np.empty(n)
+    for s_ in range(n):
+        m0 = C * x[2 * s_]
+        m1 = C * x[2 * s_ + 1]
+        mun[s_] = math.sqrt(m0 ** 2 + m1 ** 2)
     for k in range(n):
         if not active[k]:
             continue
         a = off[k]
         N = off[k + 1] - a
-        P = pieces[k]
-        th = theta[a:a + N].copy()
         pred = np.empty(N)
         alpha = np.empty(N)
         beta = np.empty(N)
         kk = stiffness[a:a + N]
         bd = bend_diag[a:a + N]
         bo = bend_off[a:a + N - 1]
-        ok = True
-        hd = np.empty(N)
-        out = np.zeros(6)
-        for j in range(1, P + 1):
-            if j == P:
-                for q in range(x.shape[0]):
-                    x[q] = x_last[q]
-            else:
-                frac = j / P
-                for q in range(x.shape[0]):
-                    x[q] = x0[q] + frac * dx[q]
-            finite = True
-            for i in range(N):
-                pred[i] = th[i] + steps[a + i]
-                if not math.isfinite(pred[i]):
-                    finite = False
-            if not finite:
-                ok = False
-                break
-            Bx = max_field * x[2 * n + 2 * k]
-            By = max_field * x[2 * n + 2 * k + 1]
-            for s_ in range(n):
-                m0 = C * x[2 * s_]
-                m1 = C * x[2 * s_ + 1]
-                mun[s_] = math.sqrt(m0 ** 2 + m1 ** 2)
-            mag = 0.0
-            for i in range(N):
-                r = a + i
-                sg = segment[r]
-                b0 = fraction[r] * (C * x[2 * sg])
-                b1 = fraction[r] * (C * x[2 * sg + 1])
-                alpha[i] = (b0 * Bx + b1 * By) + lever[r] * g_along
-                beta[i] = (b0 * By - b1 * Bx) + lever[r] * g_across
-                mag += fraction[r] * mun[sg]
-            mag = mag * math.hypot(Bx, By)
-            tol = gradient_tol * (k_ref + grav_scale[k] + mag)
-            th_new, hd, out = newton(pred, kk, bd, bo, alpha, beta, tol, max_newton,
-                                     max_step, step_tol)
-            moved = 0.0
-            for i in range(N):
-                moved = max(moved, abs(th_new[i] - pred[i]))
-            if not (out[2] > 0.5 and out[3] > 0.5 and moved <= corrector_tol):
-                ok = False
-                break
-            th = th_new
-        if not ok:
-            stats[k, ST_OK] = 0.0
+        stats[k, ST_OK] = 0.0
+        finite = True
+        for i in range(N):
+            pred[i] = theta[a + i] + steps[a + i]
+            if not math.isfinite(pred[i]):
+                finite = False
+        if not finite:
+            continue
+        Bx = max_field * x[2 * n + 2 * k]
+        By = max_field * x[2 * n + 2 * k + 1]
+        mag = 0.0
+        for i in range(N):
+            r = a + i
+            sg = segment[r]
+            b0 = fraction[r] * (C * x[2 * sg])
+            b1 = fraction[r] * (C * x[2 * sg + 1])
+            alpha[i] = bB[r] + lever[r] * g_along
+            beta[i] = (b0 * By - b1 * Bx) + lever[r] * g_across
+            mag += fraction[r] * mun[sg]
+        mag = mag * math.hypot(Bx, By)
+        tol = gradient_tol * (k_ref + grav_scale[k] + mag)
+        th, hd, out = newton(pred, kk, bd, bo, alpha, beta, tol, max_newton, max_step,
+                             step_tol)
+        moved = 0.0
+        for i in range(N):
+            moved = max(moved, abs(th[i] - pred[i]))
+        if not (out[2] > 0.5 and out[3] > 0.5 and moved <= corrector_tol):
             continue
         stats[k, ST_OK] = 1.0
         for q in range(6):
@@ -289,6 +258,22 @@ class PackedChains:
         self.ex, self.ey = float(c0.e_ins[0]), float(c0.e_ins[1])
         self.k_ref = float(c0.k_ref)
         self.dipole = any(c.dipole_interaction for c in chains)
+
+    def moment_field(
+        self, mu: np.ndarray, B: np.ndarray, active: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(M,) [N m] b_j . B_k of every link of every step (of the ``active`` steps, zero
+        elsewhere): the loads' bilinear term, by the product ``Chain.loads`` takes (a BLAS
+        matrix-vector product per step, whose rounding a compiled loop does not repeat;
+        so the kernels' loads are chain.py's to the bit)."""
+        b = self.fraction[:, None] * mu[self.segment]
+        off = self.off
+        if active is None:
+            return np.concatenate([b[off[k]:off[k + 1]] @ B[k] for k in range(self.n)])
+        out = np.zeros(self.M)
+        for k in np.flatnonzero(active):
+            out[off[k]:off[k + 1]] = b[off[k]:off[k + 1]] @ B[k]
+        return out
 
 
 __all__ = ["STATS", "PackedChains", "follow", "linearize"]

@@ -661,7 +661,6 @@ class ReachedShapeResidual:
         n, M = ctx.n, pk.M
         states = near.states
         theta = np.concatenate([st.equilibrium.theta for st in states])
-        S = np.concatenate(near.sensitivities)
         dx = x - near.x
         theta_out = np.empty(M)
         hd_out = np.empty(M)
@@ -669,16 +668,29 @@ class ReachedShapeResidual:
         centres = np.empty((M, 2))
         pts = np.empty((M + n, 2))
         active = np.ones(n, dtype=np.bool_)
-        count = np.empty(n, dtype=np.int64)
         for P in pieces:
-            count[:] = P
-            _lk.follow(theta, S @ (dx / P), count, active, pk.off, near.x, dx, x_last, n,
-                       ctx.C, ctx.max_field, pk.fraction, pk.segment, pk.lever, pk.g_along,
-                       pk.g_across, pk.k_ref, pk.grav_scale, pk.stiffness, pk.bend_diag,
-                       pk.bend_off, pk.h, pk.ex, pk.ey, nw.gradient_tol, nw.max_newton,
-                       nw.max_step, nw.step_tol, opts.corrector_tol, theta_out, hd_out,
-                       stats, centres, pts)
-            active = stats[:, _lk.ST_OK] < 0.5
+            # per step, as the NumPy paths form it (one stacked product rounds differently)
+            piece = dx / P
+            step = np.concatenate([dth @ piece for dth in near.sensitivities])
+            run = active.copy()
+            start = theta
+            for j in range(1, P + 1):
+                # the piece's design as _follow_pieces forms it
+                xj = x_last if j == P else near.x + (j / P) * dx
+                mu, B = ctx.unpack(xj)
+                bB = pk.moment_field(mu, B, None if run.all() else run)
+                _lk.follow(start, step, run, pk.off, xj, bB, n, ctx.C, ctx.max_field,
+                           pk.fraction, pk.segment, pk.lever, pk.g_along, pk.g_across,
+                           pk.k_ref, pk.grav_scale, pk.stiffness, pk.bend_diag, pk.bend_off,
+                           pk.h, pk.ex, pk.ey, nw.gradient_tol, nw.max_newton, nw.max_step,
+                           nw.step_tol, opts.corrector_tol, theta_out, hd_out, stats,
+                           centres, pts)
+                run &= stats[:, _lk.ST_OK] > 0.5
+                if not run.any():
+                    break
+                start = theta_out
+            # a step is done where all its pieces were followed
+            active &= ~run
             if not active.any():
                 break
         if active.any():
@@ -871,23 +883,27 @@ class ReachedShapeResidual:
         hd = np.concatenate([st.equilibrium.hessian.diag for st in states])  # type: ignore[union-attr]
         stable = np.array([st.margin > 0 for st in states], dtype=np.bool_)
         dth = np.zeros((M, p))
-        J = np.zeros((2 * M, p))
         dh = np.zeros((M, p))
         h = np.empty(M)
         pts = np.empty((M + n, 2))
         col = np.empty((M, 2))
         _lk.linearize(theta, hd, pk.bend_off, pk.off, stable, pk.fraction, pk.segment, pk.h,
-                      pk.lever, pk.g_along, pk.g_across, pk.ex, pk.ey, mu, B, ctx.C,
-                      ctx.max_field, self.norm, dth, J, dh, h, pts, col)
+                      pk.lever, pk.g_along, pk.g_across, pk.ex, pk.ey, mu, B,
+                      pk.moment_field(mu, B), ctx.C, ctx.max_field, dth, dh, h, pts, col)
         off = pk.off
-        sens, hs, G_all, g_all, M0s, As = [], [], [], [], [], []
+        sens, hs, Js, G_all, g_all, M0s, As = [], [], [], [], [], [], []
         for k in range(n):
             a, b = off[k], off[k + 1]
             sens.append(dth[a:b])
             hs.append(h[a:b])
+            # the centres' Jacobian by linearize's own product (see _linearize_kernels)
+            dc_dth = (_centre_weights(b - a)[:, None, :]
+                      * col[a:b].T[None, :, :]).reshape(2 * (b - a), b - a)
+            Js.append(dc_dth @ dth[a:b] / self.norm)
             Gk, gk = self._clearance_rows(pts[a + k : b + k + 1], col[a:b], dth[a:b])
             G_all.append(Gk)
             g_all.append(gk)
+        J = np.vstack(Js)
         modes = soft_modes([st.chain.stiffness for st in states], hs, ctx.stability_rank)
         for k in range(n):
             M0, A = lmi_data(modes[k], dh[off[k] : off[k + 1]])
