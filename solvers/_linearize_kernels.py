@@ -230,6 +230,38 @@ def follow(
             pts[pr + i + 1, 1] = py
 
 
+@njit(cache=True)
+def tangential(M, mu, free_mu, out):  # pragma: no cover - compiled
+    """``subproblem.tangential``'s planar branch into ``out`` (M's shape): every free
+    moment's column pair (2s, 2s+1) of M projected on the circle's tangent at mu_s, the
+    fixed ones' copied, the field columns copied. The products and the two-term sums of
+    the NumPy expression, in its order (the same numbers to the bit)."""
+    rows, cols = M.shape
+    n = mu.shape[0]
+    T = np.empty((n, 2))
+    for s in range(n):
+        nrm = math.sqrt(mu[s, 0] * mu[s, 0] + mu[s, 1] * mu[s, 1])
+        nrm = max(nrm, 1e-12)
+        u0 = mu[s, 0] / nrm
+        u1 = mu[s, 1] / nrm
+        f = 1.0 if free_mu[s] > 0 else 0.0
+        T[s, 0] = -u1 * f
+        T[s, 1] = u0 * f
+    for i in range(rows):
+        for s in range(n):
+            a = M[i, 2 * s]
+            b = M[i, 2 * s + 1]
+            if free_mu[s] <= 0:
+                out[i, 2 * s] = a
+                out[i, 2 * s + 1] = b
+            else:
+                along = a * T[s, 0] + b * T[s, 1]
+                out[i, 2 * s] = along * T[s, 0]
+                out[i, 2 * s + 1] = along * T[s, 1]
+        for c in range(2 * n, cols):
+            out[i, c] = M[i, c]
+
+
 class PackedChains:
     """The planar steps' chains packed end to end for the kernels above (read-only)."""
 
@@ -276,4 +308,4 @@ class PackedChains:
         return out
 
 
-__all__ = ["STATS", "PackedChains", "follow", "linearize"]
+__all__ = ["STATS", "PackedChains", "follow", "linearize", "tangential"]

@@ -868,8 +868,9 @@ def compile_kernels(*, spatial: bool = True, fields: bool = True) -> None:
 
 
 def _compile_planar_iteration() -> None:
-    """One linearisation and one tracked trial of a two-segment reached-shape model: the
-    argument types of the design path, so its kernels are compiled (or loaded) here."""
+    """One linearisation and one tracked trial of a two-segment reached-shape model, and
+    one tangential projection: the argument types of the design path, so its kernels
+    (solvers/_linearize_kernels.py) are compiled (or loaded) here."""
     from .fullspace import FullSpaceResidual  # (lazy: both import this module)
     from .path import desired_from_angles
     from .residuals import Context
@@ -883,6 +884,9 @@ def _compile_planar_iteration() -> None:
     x = np.array([0.0, -1.0, 0.0, -1.0, 0.1, 0.0, 0.1, 0.0])
     ev = residual.linearize(residual.evaluate(x))
     residual.evaluate(x + 1e-4, near=ev)
+    from .subproblem import tangential
+
+    tangential(np.ones((2, 8)), np.ones((2, 2)), np.ones(2))
 
 
 __all__ = [

@@ -75,6 +75,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from . import _linearize_kernels as _lk
 from .errors import SubproblemSolveError
 from .model import FloatArray
 
@@ -323,7 +324,9 @@ class SubproblemSolution:
     fallback: bool = False
 
 
-def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray:
+def tangential(
+    M: FloatArray, mu: FloatArray, free_mu: FloatArray, *, compiled: bool = True
+) -> FloatArray:
     """M with every free moment's columns projected on the circle's tangent there (in 3-D,
     the sphere's tangent plane, I - u u^T).
 
@@ -332,6 +335,9 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
     restricted to the tangent (u_perp u_perp^T), radial moves are worth nothing to the
     residual and stability models, so the relaxation's chord costs only the small pull back
     to the circle, and the model is exact to first order along the circle.
+
+    The planar case runs a compiled kernel (``_linearize_kernels.tangential``, the same
+    numbers); ``compiled=False`` the NumPy expression below (its reference).
     """
     n, dim = mu.shape
     if dim == 3:
@@ -343,6 +349,11 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
         fixed = free_mu <= 0
         proj[:, fixed, :] = trip[:, fixed, :]
         out[:, : 3 * n] = proj.reshape(M.shape[0], 3 * n)
+        return out
+    if compiled and M.dtype == np.float64 and M.ndim == 2 and M.shape[1] >= 2 * n:
+        out = np.empty_like(M, order="C")
+        _lk.tangential(np.ascontiguousarray(M), np.ascontiguousarray(mu, dtype=np.float64),
+                       np.ascontiguousarray(free_mu, dtype=np.float64), out)
         return out
     U = mu / np.maximum(np.linalg.norm(mu, axis=1, keepdims=True), 1e-12)
     T = np.stack([-U[:, 1], U[:, 0]], axis=1) * (free_mu > 0)[:, None]  # (n, 2) tangents
@@ -597,6 +608,7 @@ class Subproblem:
             off = end
         self.Aflat = cp.Parameter(off, name="A")
         self._soc_gather: tuple[FloatArray, ...] | None = None  # _soc_values's indices
+        self._lmi_gather: tuple[FloatArray, ...] | None = None  # _pack_lmi_jacobians's
         # long chains: each 2x2 block as its cone's rows (SOC_ROWS_MIN_SEGMENTS)
         self.soc_rows = (not is_qp and n >= SOC_ROWS_MIN_SEGMENTS and dim == 2
                          and all(r == 2 for r in self.ranks[1:]) and self.ranks[0] <= 2)
@@ -897,7 +909,41 @@ class Subproblem:
         return np.concatenate(parts), np.concatenate(g)
 
     def _pack_lmi_jacobians(self, A: list[FloatArray]) -> FloatArray:
-        """The stored columns of each step's (r^2, 4n) LMI Jacobian, flattened."""
+        """The stored columns of each step's (r^2, 4n) LMI Jacobian, flattened: every step's
+        rows on its moment columns, then on its field's, gathered from the stacked
+        Jacobians by indices fixed per subproblem (the entries ``_pack_lmi_jacobians_steps``
+        copies step by step, in its order; its guard as ``_check_lmi_columns``)."""
+        g = self._lmi_gather
+        if g is None:
+            g = self._lmi_gather = self._lmi_gather_indices()
+        gather, outside, row_start = g
+        if len(A) != len(self.ranks) or any(
+                a.shape != (r * r, self.p) for a, r in zip(A, self.ranks, strict=True)):
+            return self._pack_lmi_jacobians_steps(A)  # not this subproblem's ranks: its error
+        stacked = np.vstack(A)
+        self._check_lmi_columns(stacked, outside, row_start)
+        return stacked.ravel()[gather]
+
+    def _lmi_gather_indices(self) -> tuple[FloatArray, ...]:
+        """For ``_pack_lmi_jacobians``: the flat positions in the stacked (sum r_k^2, p)
+        Jacobians of the stored entries, the mask of the entries outside each step's
+        columns and the steps' first rows."""
+        p, dim = self.p, self.dim
+        row_start = np.concatenate([[0], np.cumsum([r * r for r in self.ranks])]).astype(int)
+        outside = np.ones((int(row_start[-1]), p), dtype=bool)
+        parts = []
+        for k, (_, _, _, ncol, cb) in enumerate(self.a_blocks):
+            rows = np.arange(row_start[k], row_start[k + 1])[:, None] * p
+            parts += [(rows + np.arange(ncol)).ravel(), (rows + np.arange(cb, cb + dim)).ravel()]
+            outside[row_start[k] : row_start[k + 1], :ncol] = False
+            outside[row_start[k] : row_start[k + 1], cb : cb + dim] = False
+        gather = np.concatenate(parts).astype(np.int64)
+        for a in (gather, outside):
+            a.flags.writeable = False
+        return gather, outside, row_start[:-1].copy()
+
+    def _pack_lmi_jacobians_steps(self, A: list[FloatArray]) -> FloatArray:
+        """``_pack_lmi_jacobians`` step by step (its reference, tests)."""
         parts = []
         for Ak, (_, _, _, ncol, cb) in zip(A, self.a_blocks, strict=True):
             rest = np.abs(Ak[:, ncol:cb]).sum() + np.abs(Ak[:, cb + self.dim :]).sum()

@@ -214,3 +214,53 @@ def test_compiled_trials_in_pieces_equal_the_numpy_ones():
             for sa, sb in zip(a.states, b.states, strict=True):
                 _close(sa.equilibrium.theta, sb.equilibrium.theta, "theta")
     assert pieced > 0, "the test needs trials one piece cannot follow"
+
+
+def test_compiled_tangential_projection_equals_the_numpy_one():
+    """subproblem.tangential's kernel: the free moments' columns on the circle's tangent,
+    the fixed ones and the fields untouched; and a projected row is orthogonal to mu_s."""
+    from solvers.subproblem import tangential
+
+    rng = np.random.default_rng(9)
+    for n in (1, 4, 8):
+        M = rng.normal(size=(37, 4 * n))
+        mu = rng.normal(size=(n, 2))
+        mu[0] = 0.0  # the guarded norm
+        free = (rng.random(n) > 0.3).astype(float)
+        got = tangential(M, mu, free)
+        want = tangential(M, mu, free, compiled=False)
+        np.testing.assert_allclose(got, want, rtol=RTOL, atol=0)
+        for s in range(n):
+            block = got[:, 2 * s : 2 * s + 2]
+            if free[s] > 0:
+                np.testing.assert_allclose(block @ mu[s], 0.0, atol=1e-12 * np.abs(M).max())
+            else:
+                np.testing.assert_array_equal(block, M[:, 2 * s : 2 * s + 2])
+        np.testing.assert_array_equal(got[:, 2 * n :], M[:, 2 * n :])
+
+
+def test_gathered_lmi_jacobians_equal_the_step_by_step_packing():
+    """Subproblem._pack_lmi_jacobians by fixed gathers: the same entries in the same order
+    as the step-by-step copy, and the same error for a Jacobian outside its columns."""
+    from solvers.errors import SubproblemSolveError
+    from solvers.subproblem import Backend, SubproblemKey, get_subproblem
+
+    n = 4
+    ranks = (1, 2, 2, 2)
+    sub = get_subproblem(SubproblemKey(n_segments=n, ranks=ranks, backend=Backend.CLARABEL,
+                                       has_field_change=False))
+    rng = np.random.default_rng(10)
+    A = []
+    for k, r in enumerate(ranks):
+        Ak = np.zeros((r * r, 4 * n))
+        _, _, _, ncol, cb = sub.a_blocks[k]
+        Ak[:, :ncol] = rng.normal(size=(r * r, ncol))
+        Ak[:, cb : cb + 2] = rng.normal(size=(r * r, 2))
+        A.append(Ak)
+    np.testing.assert_array_equal(sub._pack_lmi_jacobians(A), sub._pack_lmi_jacobians_steps(A))
+    bad = [a.copy() for a in A]
+    bad[1][0, sub.a_blocks[1][3]] = 1.0  # step 2 depending on segment 3's moment
+    with pytest.raises(SubproblemSolveError):
+        sub._pack_lmi_jacobians_steps(bad)
+    with pytest.raises(SubproblemSolveError):
+        sub._pack_lmi_jacobians(bad)
