@@ -262,6 +262,34 @@ def tangential(M, mu, free_mu, out):  # pragma: no cover - compiled
             out[i, c] = M[i, c]
 
 
+@njit(cache=True)
+def soft_mode_batch(h, k, off, members, P, pad, batch):  # pragma: no cover - compiled
+    """``residuals.soft_modes``' batch of one bucket into ``batch`` (len(members), P, P),
+    zeroed by the caller: member b = step i's scaled Hessian K^-1/2 (K + T^T diag(h) T)
+    K^-1/2, entries (s_max(a,b) + k_a [a = b]) r_a r_b (s the suffix sums of h, r = k^-1/2),
+    padded with ``pad`` on the diagonal. h, k packed at rows off[i]:off[i+1]; the same
+    sums and products as the NumPy gathers, in their order."""
+    for b in range(members.shape[0]):
+        i = members[b]
+        a = off[i]
+        N = off[i + 1] - a
+        s = np.empty(N)
+        r = np.empty(N)
+        acc = 0.0
+        for j in range(N - 1, -1, -1):
+            acc = h[a + j] if j == N - 1 else acc + h[a + j]
+            s[j] = acc
+            r[j] = 1.0 / math.sqrt(k[a + j])
+        for x in range(N):
+            for y in range(N):
+                v = s[max(x, y)]
+                if x == y:
+                    v = v + k[a + x]
+                batch[b, x, y] = (v * r[x]) * r[y]
+        for j in range(N, P):
+            batch[b, j, j] = pad
+
+
 class PackedChains:
     """The planar steps' chains packed end to end for the kernels above (read-only)."""
 
@@ -308,4 +336,4 @@ class PackedChains:
         return out
 
 
-__all__ = ["STATS", "PackedChains", "follow", "linearize", "tangential"]
+__all__ = ["STATS", "PackedChains", "follow", "linearize", "soft_mode_batch", "tangential"]

@@ -202,7 +202,7 @@ class Evaluation:
 
 
 def soft_modes(
-    stiffness: list[FloatArray], h: list[FloatArray], rank: int
+    stiffness: list[FloatArray], h: list[FloatArray], rank: int, *, compiled: bool = True
 ) -> list[tuple[FloatArray, FloatArray]]:
     """Per step, the ``rank`` softest generalised modes of (K + T^T diag(h) T, K).
 
@@ -210,15 +210,32 @@ def soft_modes(
     K^-1/2 H_q K^-1/2 are padded with far-away modes to a few sizes (multiples of
     ``_EIG_BUCKET``) and each size handed to one batched symmetric eigensolver: one batch
     padded to the largest step would cost the longest chain's size cubed for every step
-    (at 64 links, 2.5 times the bucketed cost).
+    (at 64 links, 2.5 times the bucketed cost). The batches are built by a compiled kernel
+    (``_linearize_kernels.soft_mode_batch``: the same entries); ``compiled=False`` by the
+    NumPy gathers below (its reference).
     """
     sizes = [len(k) for k in stiffness]
     if max(sizes) >= TRIDIAGONAL_MODES_MIN_LINKS:
         return tridiagonal_soft_modes(stiffness, h, rank)
     padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
+    if compiled:
+        off = np.zeros(len(sizes) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=off[1:])
+        h_all = np.concatenate(h).astype(np.float64, copy=False)
+        k_all = np.concatenate(stiffness).astype(np.float64, copy=False)
     for P in sorted(set(padded)):
         members = [i for i, p in enumerate(padded) if p == P]
+        if compiled:
+            batch = np.zeros((len(members), P, P))
+            _lk.soft_mode_batch(h_all, k_all, off, np.array(members, dtype=np.int64), P,
+                                _PAD, batch)
+            w, U = np.linalg.eigh(batch)
+            for b, i in enumerate(members):
+                N = sizes[i]
+                r = min(rank, N)
+                out[i] = (w[b, :r].copy(), U[b, :N, :r] / np.sqrt(stiffness[i])[:, None])
+            continue
         # every member's scaled Hessian (s_max(a,b) + k_a [a = b]) r_a r_b at once, by
         # gathers fixed per bucket: the entries (and so the eigenpairs) of the step-by-step
         # construction, in a handful of calls

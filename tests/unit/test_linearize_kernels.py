@@ -264,3 +264,32 @@ def test_gathered_lmi_jacobians_equal_the_step_by_step_packing():
         sub._pack_lmi_jacobians_steps(bad)
     with pytest.raises(SubproblemSolveError):
         sub._pack_lmi_jacobians(bad)
+
+
+@pytest.mark.parametrize(("n", "links"), [(4, 1), (8, 1), (16, 1), (6, 2)])
+def test_compiled_soft_mode_batches_equal_the_numpy_ones(n, links):
+    """residuals.soft_modes with its batches built by the kernel: the NumPy gathers' modes,
+    and the softest generalised eigenpairs of (K + T^T diag(h) T, K) (scipy, unbatched)."""
+    import scipy.linalg as sla
+
+    from solvers.chain import Chain
+    from solvers.residuals import TRIDIAGONAL_MODES_MIN_LINKS, soft_modes
+
+    rng = np.random.default_rng(11 + n)
+    t = Tentacle(n_segments=n, links_per_segment=links)
+    chains = [Chain.at_step(t, Environment(), k) for k in range(1, n + 1)]
+    if chains[-1].n_links >= TRIDIAGONAL_MODES_MIN_LINKS:
+        pytest.skip("the tridiagonal pencil path, not the batches")
+    K = [c.stiffness for c in chains]
+    h = [rng.normal(size=c.n_links) * 0.3 * float(c.stiffness.mean()) for c in chains]
+    got = soft_modes(K, h, 3)
+    want = soft_modes(K, h, 3, compiled=False)
+    for (wg, Vg), (ww, Vw), k, hk in zip(got, want, K, h, strict=True):
+        _close(wg, ww, "lambda")
+        _close(Vg, Vw, "V")
+        N = len(k)
+        T = np.tril(np.ones((N, N)))
+        Hq = np.diag(k) + T.T @ np.diag(hk) @ T
+        ref = sla.eigh(Hq, np.diag(k), eigvals_only=True)[: len(wg)]
+        np.testing.assert_allclose(wg, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+        np.testing.assert_allclose(Vg.T @ np.diag(k) @ Vg, np.eye(len(wg)), atol=1e-9)
