@@ -220,22 +220,20 @@ def soft_modes(
     padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
     if compiled:
-        off = np.zeros(len(sizes) + 1, dtype=np.int64)
-        np.cumsum(sizes, out=off[1:])
+        off, buckets = _mode_buckets(tuple(sizes))
         h_all = np.concatenate(h).astype(np.float64, copy=False)
         k_all = np.concatenate(stiffness).astype(np.float64, copy=False)
-    for P in sorted(set(padded)):
-        members = [i for i, p in enumerate(padded) if p == P]
-        if compiled:
+        for P, members in buckets:
             batch = np.zeros((len(members), P, P))
-            _lk.soft_mode_batch(h_all, k_all, off, np.array(members, dtype=np.int64), P,
-                                _PAD, batch)
+            _lk.soft_mode_batch(h_all, k_all, off, members, P, _PAD, batch)
             w, U = np.linalg.eigh(batch)
-            for b, i in enumerate(members):
+            for b, i in enumerate(members.tolist()):
                 N = sizes[i]
                 r = min(rank, N)
                 out[i] = (w[b, :r].copy(), U[b, :N, :r] / np.sqrt(stiffness[i])[:, None])
-            continue
+        return out  # type: ignore[return-value]
+    for P in sorted(set(padded)):
+        members = [i for i, p in enumerate(padded) if p == P]
         # every member's scaled Hessian (s_max(a,b) + k_a [a = b]) r_a r_b at once, by
         # gathers fixed per bucket: the entries (and so the eigenpairs) of the step-by-step
         # construction, in a handful of calls
@@ -962,6 +960,23 @@ class ReachedShapeResidual:
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+@lru_cache(maxsize=256)
+def _mode_buckets(sizes: tuple[int, ...]) -> tuple[FloatArray, list[tuple[int, FloatArray]]]:
+    """For the compiled ``soft_modes``: the steps' offsets in the packed arrays and, per
+    padded size P (ascending), the steps padded to it (read-only, shared)."""
+    off = np.zeros(len(sizes) + 1, dtype=np.int64)
+    off[1:] = np.cumsum(np.array(sizes, dtype=np.int64))
+    top = max(sizes)
+    padded = [min(top, _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
+    buckets = []
+    for P in sorted(set(padded)):
+        members = np.array([i for i, p in enumerate(padded) if p == P], dtype=np.int64)
+        members.flags.writeable = False
+        buckets.append((P, members))
+    off.flags.writeable = False
+    return off, buckets
 
 
 @lru_cache(maxsize=256)
