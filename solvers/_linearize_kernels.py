@@ -290,6 +290,39 @@ def soft_mode_batch(h, k, off, members, P, pad, batch):  # pragma: no cover - co
             batch[b, j, j] = pad
 
 
+@njit(cache=True)
+def mode_outer(V, outer):  # pragma: no cover - compiled
+    """``residuals.lmi_data``'s (W (x) W) rows: W = T V (running sums of V's rows, the
+    soft modes in theta) and outer[j, a r + b] = W[j, a] W[j, b]; V (N, r), outer (N, r r)."""
+    N, r = V.shape
+    W = np.empty(r)
+    for a in range(r):
+        W[a] = 0.0
+    for j in range(N):
+        for a in range(r):
+            W[a] = V[j, a] if j == 0 else W[a] + V[j, a]
+        for a in range(r):
+            for b in range(r):
+                outer[j, a * r + b] = W[a] * W[b]
+
+
+@njit(cache=True)
+def centre_weights(col, off, dc):  # pragma: no cover - compiled
+    """Every step's dc_j/dtheta_i (2N, N) row-major into the flat dc at 2 sum_{l<k} N_l^2:
+    rows (j, xy), h_i perp(d_i)_xy for i < j, half of it for i = j, zero beyond (the
+    products linearize's NumPy code forms: weights 1, 1/2, 0 times col)."""
+    pos = 0
+    for k in range(off.shape[0] - 1):
+        a = off[k]
+        N = off[k + 1] - a
+        for j in range(N):
+            for xy in range(2):
+                for i in range(N):
+                    w = 1.0 if i < j else (0.5 if i == j else 0.0)
+                    dc[pos] = w * col[a + i, xy]
+                    pos += 1
+
+
 class PackedChains:
     """The planar steps' chains packed end to end for the kernels above (read-only)."""
 
@@ -318,6 +351,7 @@ class PackedChains:
         self.ex, self.ey = float(c0.e_ins[0]), float(c0.e_ins[1])
         self.k_ref = float(c0.k_ref)
         self.dipole = any(c.dipole_interaction for c in chains)
+        self.dc_size = int(sum(2 * N * N for N in sizes))  # centre_weights' buffer
 
     def moment_field(
         self, mu: np.ndarray, B: np.ndarray, active: np.ndarray | None = None
@@ -336,4 +370,7 @@ class PackedChains:
         return out
 
 
-__all__ = ["STATS", "PackedChains", "follow", "linearize", "soft_mode_batch", "tangential"]
+__all__ = [
+    "STATS", "PackedChains", "centre_weights", "follow", "linearize", "mode_outer",
+    "soft_mode_batch", "tangential",
+]

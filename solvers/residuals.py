@@ -285,10 +285,17 @@ def tridiagonal_soft_modes(
 
 
 def lmi_data(
-    modes: tuple[FloatArray, FloatArray], dh_dx: FloatArray
+    modes: tuple[FloatArray, FloatArray], dh_dx: FloatArray, *, compiled: bool = True
 ) -> tuple[FloatArray, FloatArray]:
-    """(M0 = diag(lambda), A = (W (x) W)^T dh/dx) of one step; dh_dx (N, 4n) scaled."""
+    """(M0 = diag(lambda), A = (W (x) W)^T dh/dx) of one step; dh_dx (N, 4n) scaled.
+    The rows W (x) W by a compiled kernel (``_linearize_kernels.mode_outer``, the same
+    numbers; ``compiled=False`` the NumPy expression), the product by BLAS."""
     w, V = modes
+    if compiled and V.dtype == np.float64 and V.ndim == 2:
+        r = V.shape[1]
+        outer = np.empty((V.shape[0], r * r))
+        _lk.mode_outer(np.ascontiguousarray(V), outer)
+        return np.diag(w), outer.T @ dh_dx
     W = np.cumsum(V, axis=0)  # T V: the theta-space image of the soft modes
     N, r = W.shape
     outer = (W[:, :, None] * W[:, None, :]).reshape(N, r * r)
@@ -906,19 +913,28 @@ class ReachedShapeResidual:
                       pk.lever, pk.g_along, pk.g_across, pk.ex, pk.ey, mu, B,
                       pk.moment_field(mu, B), ctx.C, ctx.max_field, dth, dh, h, pts, col)
         off = pk.off
-        sens, hs, Js, G_all, g_all, M0s, As = [], [], [], [], [], [], []
+        dc = np.empty(pk.dc_size)
+        _lk.centre_weights(col, off, dc)
+        J = np.empty((2 * M, p))
+        sens, hs, G_all, g_all, M0s, As = [], [], [], [], [], []
+        pos = 0
         for k in range(n):
             a, b = off[k], off[k + 1]
+            N = b - a
             sens.append(dth[a:b])
             hs.append(h[a:b])
-            # the centres' Jacobian by linearize's own product (see _linearize_kernels)
-            dc_dth = (_centre_weights(b - a)[:, None, :]
-                      * col[a:b].T[None, :, :]).reshape(2 * (b - a), b - a)
-            Js.append(dc_dth @ dth[a:b] / self.norm)
-            Gk, gk = self._clearance_rows(pts[a + k : b + k + 1], col[a:b], dth[a:b])
+            # the centres' Jacobian by linearize's own product, per step (see
+            # _linearize_kernels): dc_dth (2N, N) @ dtheta/dx, divided by norm below
+            np.matmul(dc[pos : pos + 2 * N * N].reshape(2 * N, N), dth[a:b],
+                      out=J[2 * a : 2 * b])
+            pos += 2 * N * N
+            if ctx.clearance_rows:
+                Gk, gk = self._clearance_rows(pts[a + k : b + k + 1], col[a:b], dth[a:b])
+            else:
+                Gk, gk = np.zeros((0, p)), np.ones(0)
             G_all.append(Gk)
             g_all.append(gk)
-        J = np.vstack(Js)
+        J /= self.norm
         modes = soft_modes([st.chain.stiffness for st in states], hs, ctx.stability_rank)
         for k in range(n):
             M0, A = lmi_data(modes[k], dh[off[k] : off[k + 1]])

@@ -293,3 +293,22 @@ def test_compiled_soft_mode_batches_equal_the_numpy_ones(n, links):
         ref = sla.eigh(Hq, np.diag(k), eigvals_only=True)[: len(wg)]
         np.testing.assert_allclose(wg, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
         np.testing.assert_allclose(Vg.T @ np.diag(k) @ Vg, np.eye(len(wg)), atol=1e-9)
+
+
+def test_compiled_lmi_rows_equal_the_numpy_ones():
+    """lmi_data's (W (x) W) rows by the kernel: the NumPy expression's A, and A's rows are
+    the bilinear forms W_a^T diag(dh/dx_i) W_b (an independent contraction)."""
+    from solvers.residuals import lmi_data
+
+    rng = np.random.default_rng(12)
+    for N, r in ((1, 1), (3, 2), (7, 3)):
+        w = rng.normal(size=r)
+        V = rng.normal(size=(N, r))
+        dh = rng.normal(size=(N, 10))
+        M0, A = lmi_data((w, V), dh)
+        M0r, Ar = lmi_data((w, V), dh, compiled=False)
+        np.testing.assert_array_equal(M0, M0r)
+        _close(A, Ar, "A")
+        W = np.cumsum(V, axis=0)
+        want = np.einsum("ja,jb,ji->abi", W, W, dh).reshape(r * r, 10)
+        np.testing.assert_allclose(A, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
