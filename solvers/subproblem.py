@@ -373,6 +373,16 @@ def stability_violation(M0: list[FloatArray], margin: float) -> FloatArray:
     return np.array([max(0.0, margin - float(M.diagonal().min())) for M in M0])
 
 
+def _stability_violation_flat(
+    m0: FloatArray, diag: FloatArray, starts: FloatArray, margin: float
+) -> FloatArray:
+    """``stability_violation`` from the stacked vec(M0_k) ``m0``: ``diag`` the positions of
+    every block's diagonal in it, ``starts`` each block's first diagonal entry in those. The
+    same minima and the same max(0, .) (NaN and -0 give 0, as Python's max does)."""
+    v = margin - np.minimum.reduceat(m0[diag], starts)
+    return np.where(v > 0.0, v, 0.0)
+
+
 class ParameterMap:
     """cvxpy's compiled affine map from parameter values to Clarabel's (P, q, A, b).
 
@@ -609,6 +619,9 @@ class Subproblem:
         self.Aflat = cp.Parameter(off, name="A")
         self._soc_gather: tuple[FloatArray, ...] | None = None  # _soc_values's indices
         self._lmi_gather: tuple[FloatArray, ...] | None = None  # _pack_lmi_jacobians's
+        # _violation's gathers, and the violation of the data being solved (``solve``)
+        self._m0_diag: tuple[FloatArray, FloatArray] | None = None
+        self._solve_violation: tuple[SubproblemData, FloatArray] | None = None
         # long chains: each 2x2 block as its cone's rows (SOC_ROWS_MIN_SEGMENTS)
         self.soc_rows = (not is_qp and n >= SOC_ROWS_MIN_SEGMENTS and dim == 2
                          and all(r == 2 for r in self.ranks[1:]) and self.ranks[0] <= 2)
@@ -821,6 +834,8 @@ class Subproblem:
         The per-step sums are taken row first here: the same test up to round-off in a
         threshold that real data misses by orders of magnitude (the entries are exact
         zeros)."""
+        if not np.any(stacked[outside]):
+            return  # exact zeros outside (real data): the sums below cannot exceed the bound
         mag = np.abs(stacked)
         rest = np.add.reduceat(np.where(outside, mag, 0.0).sum(axis=1), row_start)
         whole = np.add.reduceat(mag.sum(axis=1), row_start)
@@ -867,6 +882,10 @@ class Subproblem:
         # circle rows see its direction only, so they hold trivially and cost nothing
         mu_rows = np.where(data.free_mu[:, None] > 0, data.mu, U)
         m = data.model
+        m0 = np.concatenate([M.ravel() for M in data.M0])
+        violation = self._violation(data, m0)
+        # solve's zero_value of this same data reads it (cleared when the solve ends)
+        self._solve_violation = (data, violation)
         values = {
             "tB": m.tB * rs,
             "RB": m.RB * rs,
@@ -876,7 +895,7 @@ class Subproblem:
             "state": np.vstack([mu_rows, U, data.B]),
             "c": np.sum(U * mu_rows, axis=1),
             "free": np.asarray(data.free_mu, dtype=np.float64),
-            "sigma_max": stability_violation(data.M0, data.margin) + 1e-12,
+            "sigma_max": violation + 1e-12,
             "knobs": np.array(
                 [
                     data.radius,
@@ -892,11 +911,29 @@ class Subproblem:
         if self.soc_rows:
             values.update(self._soc_values(data))
         else:
-            values["M0"] = np.concatenate([M.ravel() for M in data.M0])
+            values["M0"] = m0
             values["A"] = self._pack_lmi_jacobians(data.A)
         if self.key.clearance_rows:
             values["G"], values["g"] = self._pack_clearance(data)
         return values
+
+    def _violation(self, data: SubproblemData, m0: FloatArray | None = None) -> FloatArray:
+        """``stability_violation(data.M0, data.margin)``, by fixed gathers where the blocks
+        have this subproblem's ranks."""
+        M0 = data.M0
+        if len(M0) != len(self.ranks) or any(
+                M.shape != (r, r) for M, r in zip(M0, self.ranks, strict=True)):
+            out = stability_violation(M0, data.margin)
+        else:
+            if m0 is None:
+                m0 = np.concatenate([M.ravel() for M in M0])
+            if self._m0_diag is None:
+                diag = np.concatenate([o + np.arange(r) * (r + 1)
+                                       for o, r in zip(self.offs[:-1], self.ranks, strict=True)])
+                starts = np.concatenate([[0], np.cumsum(self.ranks)[:-1]])
+                self._m0_diag = (diag.astype(np.int64), starts.astype(np.int64))
+            out = _stability_violation_flat(m0, *self._m0_diag, data.margin)
+        return out
 
     def _pack_clearance(self, data: SubproblemData) -> tuple[FloatArray, FloatArray]:
         """Each step's clearance rows on its own columns (like the LMI), and their values."""
@@ -959,6 +996,12 @@ class Subproblem:
         self, data: SubproblemData, accuracy: Accuracy = Accuracy.FINE
     ) -> SubproblemSolution:
         """Assign the data and re-solve. Raises SubproblemSolveError if the solver crashes."""
+        try:
+            return self._solve(data, accuracy)
+        finally:
+            self._solve_violation = None
+
+    def _solve(self, data: SubproblemData, accuracy: Accuracy) -> SubproblemSolution:
         values = self.values(data)
         if self.key.backend is Backend.CLARABEL:
             status, d, t, sig = self._solve_clarabel(values, accuracy)
@@ -1110,7 +1153,8 @@ class Subproblem:
         """The subproblem objective at d = 0 (with the best t, sigma for it)."""
         norms = np.where(data.free_mu > 0, np.linalg.norm(data.mu, axis=1), 1.0)
         t0 = np.maximum(0.0, 1.0 - norms)
-        sig0 = stability_violation(data.M0, data.margin)
+        kept = self._solve_violation
+        sig0 = kept[1] if kept is not None and kept[0] is data else self._violation(data)
         xi0 = (
             sum(float(np.sum(np.maximum(0.0, -gk))) for gk in data.g)
             if (self.key.clearance_rows and data.g is not None)

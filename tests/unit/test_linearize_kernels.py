@@ -312,3 +312,33 @@ def test_compiled_lmi_rows_equal_the_numpy_ones():
         W = np.cumsum(V, axis=0)
         want = np.einsum("ja,jb,ji->abi", W, W, dh).reshape(r * r, 10)
         np.testing.assert_allclose(A, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+
+
+def test_gathered_stability_violation_equals_the_step_by_step_one():
+    """Subproblem._violation by fixed gathers: stability_violation's max(0, margin -
+    lambda_min) per step, NaN and a violation of exactly zero included."""
+    from solvers.subproblem import Backend, SubproblemKey, get_subproblem, stability_violation
+
+    ranks = (1, 2, 2, 2)
+    sub = get_subproblem(SubproblemKey(n_segments=4, ranks=ranks, backend=Backend.CLARABEL,
+                                       has_field_change=False))
+    rng = np.random.default_rng(13)
+
+    class Data:  # the two fields _violation reads
+        def __init__(self, M0, margin):
+            self.M0, self.margin = M0, margin
+
+    for trial in range(20):
+        w = [rng.normal(size=r) * 0.2 + 0.1 for r in ranks]
+        if trial == 1:
+            w[2][1] = np.nan
+        if trial == 2:
+            w[3][0] = 0.1  # margin - lambda = 0 exactly
+        M0 = [np.diag(x) for x in w]
+        d = Data(M0, 0.1)
+        want = stability_violation(M0, 0.1)
+        got = sub._violation(d)
+        assert got.tobytes() == want.tobytes()
+    # blocks of other sizes than the subproblem's ranks: the step-by-step answer
+    M0 = [np.diag(rng.normal(size=2)) for _ in range(4)]
+    assert sub._violation(Data(M0, 0.1)).tobytes() == stability_violation(M0, 0.1).tobytes()
