@@ -884,9 +884,10 @@ def _compile_planar_iteration() -> None:
     x = np.array([0.0, -1.0, 0.0, -1.0, 0.1, 0.0, 0.1, 0.0])
     ev = residual.linearize(residual.evaluate(x))
     residual.evaluate(x + 1e-4, near=ev)
-    from .subproblem import tangential
+    from . import _linearize_kernels  # subproblem.tangential's kernel, without cvxpy
 
-    tangential(np.ones((2, 8)), np.ones((2, 2)), np.ones(2))
+    _linearize_kernels.tangential(np.ones((2, 8)), np.ones((2, 2)), np.ones(2),
+                                  np.empty((2, 8)))
 
 
 __all__ = [
