@@ -717,33 +717,34 @@ class ReachedShapeResidual:
                 break
         if active.any():
             return None
-        B = ctx.unpack(x)[1]
-        off = pk.off
+        # one copy of the fields, each state's its own row of it (as B[k].copy() was)
+        fields = ctx.unpack(x)[1].copy()
+        off = pk.off.tolist()
+        rows = stats.tolist()
         out_states: list[StepState] = []
-        points = []
         for k, st in enumerate(states):
             a, b = off[k], off[k + 1]
-            sk = stats[k]
+            sk = rows[k]
             eq = Equilibrium(
                 theta=theta_out[a:b],
-                gradient_norm=float(sk[_lk.ST_GN]),
-                converged=bool(sk[_lk.ST_CONV] > 0.5),
-                positive_definite=bool(sk[_lk.ST_PD] > 0.5),
+                gradient_norm=sk[_lk.ST_GN],
+                converged=sk[_lk.ST_CONV] > 0.5,
+                positive_definite=sk[_lk.ST_PD] > 0.5,
                 iterations=int(sk[_lk.ST_IT]),
-                energy=float(sk[_lk.ST_U]),
+                energy=sk[_lk.ST_U],
                 hessian=Tridiagonal(hd_out[a:b], st.chain._bend_off),  # type: ignore[union-attr]
-                escaped_saddle=bool(sk[_lk.ST_SADDLE] > 0.5),
+                escaped_saddle=sk[_lk.ST_SADDLE] > 0.5,
             )
             # lambda_min left to be computed if ever read (StepState.min_eigenvalue)
-            out_states.append(StepState(st.chain, eq, B[k].copy(), False,
-                                        float(sk[_lk.ST_MARGIN])))
-            points.append(pts[a + k : b + k + 1])
+            out_states.append(StepState(st.chain, eq, fields[k], False, sk[_lk.ST_MARGIN]))
+        violation = self._violation(
+            [pts[off[k] + k : off[k + 1] + k + 1] for k in range(n)]) if ctx.obstacles else 0.0
         return Evaluation(
             x=x,
             r=(centres.ravel() - self.desired_flat) / self.norm,
             margins=stats[:, _lk.ST_MARGIN].copy(),
             bounds=self.bounds,
-            clearance_violation=self._violation(points),
+            clearance_violation=violation,
             confirmed=False,
             states=tuple(out_states),
         )

@@ -17,7 +17,8 @@ from solvers.residuals import Context, ReachedShapeResidual
 RTOL = 1e-12
 
 
-def _ctx(n: int, links: int, seed: int, obstacles: tuple = ()) -> Context:
+def _ctx(n: int, links: int, seed: int, obstacles: tuple = (),
+         min_clearance: float = 0.0) -> Context:
     rng = np.random.default_rng(seed)
     t = Tentacle(n_segments=n, links_per_segment=links)
     g = rng.normal(size=2)
@@ -29,7 +30,7 @@ def _ctx(n: int, links: int, seed: int, obstacles: tuple = ()) -> Context:
     q = rng.normal(scale=0.08, size=n * links)
     d, t = desired_from_angles(q, t, env)
     return Context(tentacle=t, environment=env, desired=d, obstacles=obstacles,
-                   max_field=0.02, stability_rank=3)
+                   max_field=0.02, stability_rank=3, min_clearance=min_clearance)
 
 
 def _x(rng: np.random.Generator, n: int, field: float = 0.3) -> np.ndarray:
@@ -74,25 +75,34 @@ def test_compiled_linearisation_equals_the_numpy_one(n, links, seed):
 
 
 def test_compiled_linearisation_with_obstacles_equals_the_numpy_one():
-    """The clearance rows read the kernel's joints and h_i perp(d_i)."""
+    """The clearance rows read the kernel's joints and h_i perp(d_i), and a tracked trial's
+    clearance violation its joints."""
     from solvers.path import Circle
 
     n = 4
-    ctx0 = _ctx(n, 1, 7)
-    tip = ctx0.desired.points[-1]
-    obstacles = (Circle(center=(float(tip[0]) + 0.004, float(tip[1])), radius=0.002),)
-    ctx = _ctx(n, 1, 7, obstacles)
-    assert ctx.clearance_rows > 0
-    fast, ref = ReachedShapeResidual(ctx), ReachedShapeResidual(ctx)
-    ref.compiled = False
     rng = np.random.default_rng(8)
-    for _ in range(3):
-        ev = fast.evaluate(_x(rng, n, 0.1))
+    xs = [_x(rng, n, 0.1) for _ in range(3)]
+    violated = 0
+    for x0 in xs:
+        # an obstacle beside the reached tip of x0, closer than the required clearance
+        tip = ReachedShapeResidual(_ctx(n, 1, 7)).evaluate(x0).insertion.shapes[-1].points[-1]
+        obstacles = (Circle(center=(float(tip[0]) + 0.004, float(tip[1])), radius=0.002),)
+        ctx = _ctx(n, 1, 7, obstacles, min_clearance=0.003)
+        assert ctx.clearance_rows > 0
+        fast, ref = ReachedShapeResidual(ctx), ReachedShapeResidual(ctx)
+        ref.compiled = False
+        ev = fast.evaluate(x0)
         a, b = fast.linearize(ev), ref.linearize(ev)
         for k in range(n):
             _close(a.G[k], b.G[k], f"G step {k}")
             _close(a.g[k], b.g[k], f"g step {k}")
         assert any(np.any(G != 0) for G in a.G)
+        x = a.x + rng.normal(size=ctx.p) * 1e-4
+        ta, tb = fast.evaluate(x, near=a), ref.evaluate(x, near=b)
+        assert ta.confirmed == tb.confirmed
+        _close(ta.clearance_violation, tb.clearance_violation, "clearance violation")
+        violated += (tb.clearance_violation > 0) and not tb.confirmed
+    assert violated > 0, "the test needs tracked trials that touch the obstacle"
 
 
 @pytest.mark.parametrize(("n", "links", "seed"), CASES)
