@@ -538,9 +538,13 @@ class TorqueResidual:
             h, dh_dmu = self._curvatures(mu, B)
             hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
             modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
+        # every row's scaled_columns at once (its step's field columns): the same products
+        dh_all = np.zeros((m, 4 * n))
+        dh_all[:, : 2 * n] = dh_dmu.reshape(m, 2 * n) * ctx.C
+        dh_all[rows, cols] = dh_dB[:, 0] * ctx.max_field
+        dh_all[rows, cols + 1] = dh_dB[:, 1] * ctx.max_field
         for k, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:], strict=True)):
-            dh = ctx.scaled_columns(k, dh_dmu[a:b], dh_dB[a:b])
-            M0, A = lmi_data(modes[k], dh)
+            M0, A = lmi_data(modes[k], dh_all[a:b])
             M0s.append(M0)
             As.append(A)
         # the desired shapes do not move: their clearance is no constraint of this phase

@@ -352,3 +352,24 @@ def test_gathered_stability_violation_equals_the_step_by_step_one():
     # blocks of other sizes than the subproblem's ranks: the step-by-step answer
     M0 = [np.diag(rng.normal(size=2)) for _ in range(4)]
     assert sub._violation(Data(M0, 0.1)).tobytes() == stability_violation(M0, 0.1).tobytes()
+
+
+@pytest.mark.parametrize(("n", "links", "seed"), [(4, 1, 0), (6, 2, 1)])
+def test_torque_lmi_jacobians_equal_the_step_by_step_ones(n, links, seed):
+    """TorqueResidual.linearize scales every row's curvature derivative at once: the same
+    A, to the bit, as scaled_columns step by step (elementwise products either way)."""
+    from solvers.residuals import TorqueResidual, lmi_data
+
+    ctx = _ctx(n, links, seed)
+    tq = TorqueResidual(ctx)
+    rng = np.random.default_rng(seed)
+    for _ in range(3):
+        x = _x(rng, n)
+        lin = tq.linearize(tq.evaluate(x))
+        mu, B = ctx.unpack(x)
+        _, dh_dmu = tq._curvatures(mu, B)
+        dh_dB = tq.Nct @ mu.ravel()
+        modes = tq._modes[1]
+        for k, (a, b) in enumerate(zip(tq.bounds[:-1], tq.bounds[1:], strict=True)):
+            dh = ctx.scaled_columns(k, dh_dmu[a:b], dh_dB[a:b])
+            assert lmi_data(modes[k], dh)[1].tobytes() == lin.A[k].tobytes()
