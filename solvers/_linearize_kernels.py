@@ -4,16 +4,26 @@ A planar reached-shape SCP iteration linearises every step's reached equilibrium
 each trial, follows every step's equilibrium to the trial design (tangent + Newton). The
 arithmetic is tiny (a few links per step, 4n design columns), so interpreted NumPy spends
 most of it in call overhead. These kernels do the documented NumPy expressions of
-``residuals.ReachedShapeResidual.linearize`` (planar branch) and of
-``fullspace.FullSpaceResidual._follow_pieces`` / ``_tracked_evaluation`` for all steps in
-one call each, on the steps' chains packed end to end (``PackedChains``).
+``residuals.ReachedShapeResidual.linearize`` (planar branch: one call for all steps) and
+of ``fullspace.FullSpaceResidual._follow_pieces`` / ``_tracked_evaluation`` (one call per
+piece for all steps), on the steps' chains packed end to end (``PackedChains``); and the
+small per-iterate pieces around them: the soft modes' batches (``residuals.soft_modes``),
+``lmi_data``'s mode rows, the centres' Jacobian weights and the planar
+``subproblem.tangential``.
 
 Conventions are chain.py's and residuals.py's: theta absolute angles, position-indexed per
 step; the scaled design x = (mu / C, B / B_max) with the moments first, (x, y) in turn; the
 packed arrays hold step k's N_k links at rows ``off[k]:off[k+1]`` (the bending matrix's
-off-diagonal of step k at ``off[k]:off[k+1]-1``). Sums the NumPy code hands to BLAS (the
-loads' b . B, the centre Jacobian's product) run here in plain loop order: the numbers agree
-to round-off, not to the bit (tests/unit/test_linearize_kernels.py).
+off-diagonal of step k at ``off[k]:off[k+1]-1``). The sums the NumPy code hands to BLAS
+stay with BLAS, called per step as that code calls it (the loads' b . B:
+``PackedChains.moment_field``; the tangent step, the centres' Jacobian and ``lmi_data``'s
+products: the callers), because a compiled loop sums in another order and the SCP's crawl
+along a flat valley turned such last-bit differences into up to 5e-6 mm of design. The one
+sum taken here in loop order is the Newton tolerance's weighted sum of the moments' norms
+(a BLAS dot in ``chain.torque_scale``): it decides only whether a torque is below the
+tolerance, never an iterate. So the numbers are the NumPy code's to the bit on this machine
+(the tests, tests/unit/test_linearize_kernels.py, ask 1e-12: libm's and BLAS's rounding may
+differ elsewhere).
 """
 
 from __future__ import annotations
