@@ -44,7 +44,8 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import _kernels
-from .chain import Chain, Equilibrium, minimize
+from . import _linearize_kernels as _lk
+from .chain import Chain, Equilibrium, Tridiagonal, minimize
 from .curvature import planar_step_curvature
 from .forward import (
     DEFAULT_OPTIONS,
@@ -201,7 +202,7 @@ class Evaluation:
 
 
 def soft_modes(
-    stiffness: list[FloatArray], h: list[FloatArray], rank: int
+    stiffness: list[FloatArray], h: list[FloatArray], rank: int, *, compiled: bool = True
 ) -> list[tuple[FloatArray, FloatArray]]:
     """Per step, the ``rank`` softest generalised modes of (K + T^T diag(h) T, K).
 
@@ -209,13 +210,28 @@ def soft_modes(
     K^-1/2 H_q K^-1/2 are padded with far-away modes to a few sizes (multiples of
     ``_EIG_BUCKET``) and each size handed to one batched symmetric eigensolver: one batch
     padded to the largest step would cost the longest chain's size cubed for every step
-    (at 64 links, 2.5 times the bucketed cost).
+    (at 64 links, 2.5 times the bucketed cost). The batches are built by a compiled kernel
+    (``_linearize_kernels.soft_mode_batch``: the same entries); ``compiled=False`` by the
+    NumPy gathers below (its reference).
     """
     sizes = [len(k) for k in stiffness]
     if max(sizes) >= TRIDIAGONAL_MODES_MIN_LINKS:
         return tridiagonal_soft_modes(stiffness, h, rank)
     padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
+    if compiled:
+        off, buckets = _mode_buckets(tuple(sizes))
+        h_all = np.concatenate(h).astype(np.float64, copy=False)
+        k_all = np.concatenate(stiffness).astype(np.float64, copy=False)
+        for P, members in buckets:
+            batch = np.zeros((len(members), P, P))
+            _lk.soft_mode_batch(h_all, k_all, off, members, P, _PAD, batch)
+            w, U = np.linalg.eigh(batch)
+            for b, i in enumerate(members.tolist()):
+                N = sizes[i]
+                r = min(rank, N)
+                out[i] = (w[b, :r].copy(), U[b, :N, :r] / np.sqrt(stiffness[i])[:, None])
+        return out  # type: ignore[return-value]
     for P in sorted(set(padded)):
         members = [i for i, p in enumerate(padded) if p == P]
         # every member's scaled Hessian (s_max(a,b) + k_a [a = b]) r_a r_b at once, by
@@ -269,10 +285,17 @@ def tridiagonal_soft_modes(
 
 
 def lmi_data(
-    modes: tuple[FloatArray, FloatArray], dh_dx: FloatArray
+    modes: tuple[FloatArray, FloatArray], dh_dx: FloatArray, *, compiled: bool = True
 ) -> tuple[FloatArray, FloatArray]:
-    """(M0 = diag(lambda), A = (W (x) W)^T dh/dx) of one step; dh_dx (N, 4n) scaled."""
+    """(M0 = diag(lambda), A = (W (x) W)^T dh/dx) of one step; dh_dx (N, 4n) scaled.
+    The rows W (x) W by a compiled kernel (``_linearize_kernels.mode_outer``, the same
+    numbers; ``compiled=False`` the NumPy expression), the product by BLAS."""
     w, V = modes
+    if compiled and V.dtype == np.float64 and V.ndim == 2:
+        r = V.shape[1]
+        outer = np.empty((V.shape[0], r * r))
+        _lk.mode_outer(np.ascontiguousarray(V), outer)
+        return np.diag(w), outer.T @ dh_dx
     W = np.cumsum(V, axis=0)  # T V: the theta-space image of the soft modes
     N, r = W.shape
     outer = (W[:, :, None] * W[:, None, :]).reshape(N, r * r)
@@ -515,9 +538,13 @@ class TorqueResidual:
             h, dh_dmu = self._curvatures(mu, B)
             hs = [h[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True)]
             modes = soft_modes(self.stiffness, hs, ctx.stability_rank)
+        # every row's scaled_columns at once (its step's field columns): the same products
+        dh_all = np.zeros((m, 4 * n))
+        dh_all[:, : 2 * n] = dh_dmu.reshape(m, 2 * n) * ctx.C
+        dh_all[rows, cols] = dh_dB[:, 0] * ctx.max_field
+        dh_all[rows, cols + 1] = dh_dB[:, 1] * ctx.max_field
         for k, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:], strict=True)):
-            dh = ctx.scaled_columns(k, dh_dmu[a:b], dh_dB[a:b])
-            M0, A = lmi_data(modes[k], dh)
+            M0, A = lmi_data(modes[k], dh_all[a:b])
             M0s.append(M0)
             As.append(A)
         # the desired shapes do not move: their clearance is no constraint of this phase
@@ -553,6 +580,12 @@ class ReachedShapeResidual:
         self.predictions = 0
         # linearize also computes each step's exact curvature (planar, no dipole term)
         self.curvature = False
+        # the planar steps' chains packed for the compiled iteration (_linearize_kernels);
+        # None on the 3-D chain and with a dipole term (the NumPy code then runs)
+        packed = _lk.PackedChains(ctx.chains) if ctx.dim == 2 else None
+        self._packed = packed if packed is not None and not packed.dipole else None
+        # False runs the NumPy reference of the compiled paths (tests)
+        self.compiled = True
 
     def _residual(self, centres: list[FloatArray]) -> FloatArray:
         return (np.concatenate([c.ravel() for c in centres]) - self.desired_flat) / self.norm
@@ -610,6 +643,8 @@ class ReachedShapeResidual:
                     return None
                 followed.append((st, eq))
             return self._tracked_evaluation(x, followed)
+        if self._compiled_states(near):
+            return self._follow_compiled(x, near, (1,), x)
         for k, (st, dth) in enumerate(zip(near.states, near.sensitivities, strict=True)):
             pred = st.equilibrium.theta + dth @ dx
             if not np.all(np.isfinite(pred)):
@@ -623,6 +658,100 @@ class ReachedShapeResidual:
                 return None
             followed.append((st, eq))
         return self._tracked_evaluation(x, followed)
+
+    def _compiled_states(self, ev: Evaluation) -> bool:
+        """Whether ev's planar states can take the compiled kernels: packed chains (no
+        dipole term), the steps' full chains and tridiagonal Hessians."""
+        pk = self._packed
+        if pk is None or not self.compiled or ev.states is None:
+            return False
+        for k, st in enumerate(ev.states):
+            eq = st.equilibrium
+            if (eq.hessian.dense is not None
+                    or len(eq.theta) != pk.off[k + 1] - pk.off[k]):  # type: ignore[union-attr]
+                return False
+        return True
+
+    def _follow_compiled(
+        self, x: FloatArray, near: Evaluation, pieces: tuple[int, ...], x_last: FloatArray
+    ) -> Evaluation | None:
+        """The planar trial x followed from ``near`` by the compiled kernel
+        (``_linearize_kernels.follow``): every step in 1 piece, the steps it cannot follow
+        in the next count of ``pieces``, and so on; the last piece's design is ``x_last``
+        (the NumPy paths' own expression of x). None where a step cannot be followed; else
+        the unconfirmed evaluation ``_tracked_evaluation`` makes of the same equilibria."""
+        ctx, pk = self.ctx, self._packed
+        assert pk is not None and near.states is not None and near.sensitivities is not None
+        opts = ctx.forward
+        nw = opts.newton
+        n, M = ctx.n, pk.M
+        states = near.states
+        theta = np.concatenate([st.equilibrium.theta for st in states])
+        dx = x - near.x
+        theta_out = np.empty(M)
+        hd_out = np.empty(M)
+        stats = np.zeros((n, _lk.STATS))
+        centres = np.empty((M, 2))
+        pts = np.empty((M + n, 2))
+        active = np.ones(n, dtype=np.bool_)
+        for P in pieces:
+            # per step, as the NumPy paths form it (one stacked product rounds differently)
+            piece = dx / P
+            step = np.concatenate([dth @ piece for dth in near.sensitivities])
+            run = active.copy()
+            start = theta
+            for j in range(1, P + 1):
+                # the piece's design as _follow_pieces forms it
+                xj = x_last if j == P else near.x + (j / P) * dx
+                mu, B = ctx.unpack(xj)
+                bB = pk.moment_field(mu, B, None if run.all() else run)
+                _lk.follow(start, step, run, pk.off, xj, bB, n, ctx.C, ctx.max_field,
+                           pk.fraction, pk.segment, pk.lever, pk.g_along, pk.g_across,
+                           pk.k_ref, pk.grav_scale, pk.stiffness, pk.bend_diag, pk.bend_off,
+                           pk.h, pk.ex, pk.ey, nw.gradient_tol, nw.max_newton, nw.max_step,
+                           nw.step_tol, opts.corrector_tol, theta_out, hd_out, stats,
+                           centres, pts)
+                run &= stats[:, _lk.ST_OK] > 0.5
+                if not run.any():
+                    break
+                start = theta_out
+            # a step is done where all its pieces were followed
+            active &= ~run
+            if not active.any():
+                break
+        if active.any():
+            return None
+        # one copy of the fields, each state's its own row of it (as B[k].copy() was)
+        fields = ctx.unpack(x)[1].copy()
+        off = pk.off.tolist()
+        rows = stats.tolist()
+        out_states: list[StepState] = []
+        for k, st in enumerate(states):
+            a, b = off[k], off[k + 1]
+            sk = rows[k]
+            eq = Equilibrium(
+                theta=theta_out[a:b],
+                gradient_norm=sk[_lk.ST_GN],
+                converged=sk[_lk.ST_CONV] > 0.5,
+                positive_definite=sk[_lk.ST_PD] > 0.5,
+                iterations=int(sk[_lk.ST_IT]),
+                energy=sk[_lk.ST_U],
+                hessian=Tridiagonal(hd_out[a:b], st.chain._bend_off),  # type: ignore[union-attr]
+                escaped_saddle=sk[_lk.ST_SADDLE] > 0.5,
+            )
+            # lambda_min left to be computed if ever read (StepState.min_eigenvalue)
+            out_states.append(StepState(st.chain, eq, fields[k], False, sk[_lk.ST_MARGIN]))
+        violation = self._violation(
+            [pts[off[k] + k : off[k + 1] + k + 1] for k in range(n)]) if ctx.obstacles else 0.0
+        return Evaluation(
+            x=x,
+            r=(centres.ravel() - self.desired_flat) / self.norm,
+            margins=stats[:, _lk.ST_MARGIN].copy(),
+            bounds=self.bounds,
+            clearance_violation=violation,
+            confirmed=False,
+            states=tuple(out_states),
+        )
 
     def _tracked_evaluation(
         self, x: FloatArray, followed: list[tuple[StepState, Equilibrium]]
@@ -713,6 +842,8 @@ class ReachedShapeResidual:
         if ctx.dim == 3:
             return self._linearize_spatial(ev)
         mu, B = ctx.unpack(ev.x)
+        if not (self.curvature or ev.states is None) and self._compiled_states(ev):
+            return self._linearize_compiled(ev, mu, B)
         Js, M0s, As, sens, dh_all, h_all = [], [], [], [], [], []
         G_all: list[FloatArray] = []
         g_all: list[FloatArray] = []
@@ -768,6 +899,56 @@ class ReachedShapeResidual:
             curvature=curv,
         )
 
+    def _linearize_compiled(self, ev: Evaluation, mu: FloatArray, B: FloatArray) -> Evaluation:
+        """``linearize``'s planar branch (without the exact curvature) by the compiled kernel
+        ``_linearize_kernels.linearize``: the same quantities, every step in one call."""
+        ctx, pk = self.ctx, self._packed
+        assert pk is not None and ev.states is not None
+        states = ev.states
+        n, M, p = ctx.n, pk.M, ctx.p
+        theta = np.concatenate([st.equilibrium.theta for st in states])
+        hd = np.concatenate([st.equilibrium.hessian.diag for st in states])  # type: ignore[union-attr]
+        stable = np.array([st.margin > 0 for st in states], dtype=np.bool_)
+        dth = np.zeros((M, p))
+        dh = np.zeros((M, p))
+        h = np.empty(M)
+        pts = np.empty((M + n, 2))
+        col = np.empty((M, 2))
+        _lk.linearize(theta, hd, pk.bend_off, pk.off, stable, pk.fraction, pk.segment, pk.h,
+                      pk.lever, pk.g_along, pk.g_across, pk.ex, pk.ey, mu, B,
+                      pk.moment_field(mu, B), ctx.C, ctx.max_field, dth, dh, h, pts, col)
+        off = pk.off
+        dc = np.empty(pk.dc_size)
+        _lk.centre_weights(col, off, dc)
+        J = np.empty((2 * M, p))
+        sens, hs, G_all, g_all, M0s, As = [], [], [], [], [], []
+        pos = 0
+        for k in range(n):
+            a, b = off[k], off[k + 1]
+            N = b - a
+            sens.append(dth[a:b])
+            hs.append(h[a:b])
+            # the centres' Jacobian by linearize's own product, per step (see
+            # _linearize_kernels): dc_dth (2N, N) @ dtheta/dx, divided by norm below
+            np.matmul(dc[pos : pos + 2 * N * N].reshape(2 * N, N), dth[a:b],
+                      out=J[2 * a : 2 * b])
+            pos += 2 * N * N
+            if ctx.clearance_rows:
+                Gk, gk = self._clearance_rows(pts[a + k : b + k + 1], col[a:b], dth[a:b])
+            else:
+                Gk, gk = np.zeros((0, p)), np.ones(0)
+            G_all.append(Gk)
+            g_all.append(gk)
+        J /= self.norm
+        modes = soft_modes([st.chain.stiffness for st in states], hs, ctx.stability_rank)
+        for k in range(n):
+            M0, A = lmi_data(modes[k], dh[off[k] : off[k + 1]])
+            M0s.append(M0)
+            As.append(A)
+        return replace(
+            ev, J=J, M0=M0s, A=As, sensitivities=sens, G=G_all, g=g_all, curvature=None
+        )
+
     def _clearance_rows(
         self, points: FloatArray, col: FloatArray, dth: FloatArray, count: int | None = None
     ) -> tuple[FloatArray, FloatArray]:
@@ -800,6 +981,23 @@ class ReachedShapeResidual:
             G[i] = pair.normal @ dP_dth @ dth / dl
             g[i] = (pair.clearance - ctx.min_clearance - CLEARANCE_BUFFER) / dl
         return G, g
+
+
+@lru_cache(maxsize=256)
+def _mode_buckets(sizes: tuple[int, ...]) -> tuple[FloatArray, list[tuple[int, FloatArray]]]:
+    """For the compiled ``soft_modes``: the steps' offsets in the packed arrays and, per
+    padded size P (ascending), the steps padded to it (read-only, shared)."""
+    off = np.zeros(len(sizes) + 1, dtype=np.int64)
+    off[1:] = np.cumsum(np.array(sizes, dtype=np.int64))
+    top = max(sizes)
+    padded = [min(top, _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
+    buckets = []
+    for P in sorted(set(padded)):
+        members = np.array([i for i, p in enumerate(padded) if p == P], dtype=np.int64)
+        members.flags.writeable = False
+        buckets.append((P, members))
+    off.flags.writeable = False
+    return off, buckets
 
 
 @lru_cache(maxsize=256)

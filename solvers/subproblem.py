@@ -75,6 +75,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from . import _linearize_kernels as _lk
 from .errors import SubproblemSolveError
 from .model import FloatArray
 
@@ -323,7 +324,9 @@ class SubproblemSolution:
     fallback: bool = False
 
 
-def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray:
+def tangential(
+    M: FloatArray, mu: FloatArray, free_mu: FloatArray, *, compiled: bool = True
+) -> FloatArray:
     """M with every free moment's columns projected on the circle's tangent there (in 3-D,
     the sphere's tangent plane, I - u u^T).
 
@@ -332,6 +335,9 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
     restricted to the tangent (u_perp u_perp^T), radial moves are worth nothing to the
     residual and stability models, so the relaxation's chord costs only the small pull back
     to the circle, and the model is exact to first order along the circle.
+
+    The planar case runs a compiled kernel (``_linearize_kernels.tangential``, the same
+    numbers); ``compiled=False`` the NumPy expression below (its reference).
     """
     n, dim = mu.shape
     if dim == 3:
@@ -343,6 +349,11 @@ def tangential(M: FloatArray, mu: FloatArray, free_mu: FloatArray) -> FloatArray
         fixed = free_mu <= 0
         proj[:, fixed, :] = trip[:, fixed, :]
         out[:, : 3 * n] = proj.reshape(M.shape[0], 3 * n)
+        return out
+    if compiled and M.dtype == np.float64 and M.ndim == 2 and M.shape[1] >= 2 * n:
+        out = np.empty_like(M, order="C")
+        _lk.tangential(np.ascontiguousarray(M), np.ascontiguousarray(mu, dtype=np.float64),
+                       np.ascontiguousarray(free_mu, dtype=np.float64), out)
         return out
     U = mu / np.maximum(np.linalg.norm(mu, axis=1, keepdims=True), 1e-12)
     T = np.stack([-U[:, 1], U[:, 0]], axis=1) * (free_mu > 0)[:, None]  # (n, 2) tangents
@@ -360,6 +371,16 @@ def stability_violation(M0: list[FloatArray], margin: float) -> FloatArray:
     """max(0, margin - lambda_min(M0_k)) per step: the least sigma_k that d = 0 needs
     (M0_k is diagonal: the soft modes' eigenvalues)."""
     return np.array([max(0.0, margin - float(M.diagonal().min())) for M in M0])
+
+
+def _stability_violation_flat(
+    m0: FloatArray, diag: FloatArray, starts: FloatArray, margin: float
+) -> FloatArray:
+    """``stability_violation`` from the stacked vec(M0_k) ``m0``: ``diag`` the positions of
+    every block's diagonal in it, ``starts`` each block's first diagonal entry in those. The
+    same minima and the same max(0, .) (NaN and -0 give 0, as Python's max does)."""
+    v = margin - np.minimum.reduceat(m0[diag], starts)
+    return np.where(v > 0.0, v, 0.0)
 
 
 class ParameterMap:
@@ -597,6 +618,10 @@ class Subproblem:
             off = end
         self.Aflat = cp.Parameter(off, name="A")
         self._soc_gather: tuple[FloatArray, ...] | None = None  # _soc_values's indices
+        self._lmi_gather: tuple[FloatArray, ...] | None = None  # _pack_lmi_jacobians's
+        # _violation's gathers, and the violation of the data being solved (``solve``)
+        self._m0_diag: tuple[FloatArray, FloatArray] | None = None
+        self._solve_violation: tuple[SubproblemData, FloatArray] | None = None
         # long chains: each 2x2 block as its cone's rows (SOC_ROWS_MIN_SEGMENTS)
         self.soc_rows = (not is_qp and n >= SOC_ROWS_MIN_SEGMENTS and dim == 2
                          and all(r == 2 for r in self.ranks[1:]) and self.ranks[0] <= 2)
@@ -809,6 +834,8 @@ class Subproblem:
         The per-step sums are taken row first here: the same test up to round-off in a
         threshold that real data misses by orders of magnitude (the entries are exact
         zeros)."""
+        if not np.any(stacked[outside]):
+            return  # exact zeros outside (real data): the sums below cannot exceed the bound
         mag = np.abs(stacked)
         rest = np.add.reduceat(np.where(outside, mag, 0.0).sum(axis=1), row_start)
         whole = np.add.reduceat(mag.sum(axis=1), row_start)
@@ -855,6 +882,10 @@ class Subproblem:
         # circle rows see its direction only, so they hold trivially and cost nothing
         mu_rows = np.where(data.free_mu[:, None] > 0, data.mu, U)
         m = data.model
+        m0 = np.concatenate([M.ravel() for M in data.M0])
+        violation = self._violation(data, m0)
+        # solve's zero_value of this same data reads it (cleared when the solve ends)
+        self._solve_violation = (data, violation)
         values = {
             "tB": m.tB * rs,
             "RB": m.RB * rs,
@@ -864,7 +895,7 @@ class Subproblem:
             "state": np.vstack([mu_rows, U, data.B]),
             "c": np.sum(U * mu_rows, axis=1),
             "free": np.asarray(data.free_mu, dtype=np.float64),
-            "sigma_max": stability_violation(data.M0, data.margin) + 1e-12,
+            "sigma_max": violation + 1e-12,
             "knobs": np.array(
                 [
                     data.radius,
@@ -880,11 +911,29 @@ class Subproblem:
         if self.soc_rows:
             values.update(self._soc_values(data))
         else:
-            values["M0"] = np.concatenate([M.ravel() for M in data.M0])
+            values["M0"] = m0
             values["A"] = self._pack_lmi_jacobians(data.A)
         if self.key.clearance_rows:
             values["G"], values["g"] = self._pack_clearance(data)
         return values
+
+    def _violation(self, data: SubproblemData, m0: FloatArray | None = None) -> FloatArray:
+        """``stability_violation(data.M0, data.margin)``, by fixed gathers where the blocks
+        have this subproblem's ranks."""
+        M0 = data.M0
+        if len(M0) != len(self.ranks) or any(
+                M.shape != (r, r) for M, r in zip(M0, self.ranks, strict=True)):
+            out = stability_violation(M0, data.margin)
+        else:
+            if m0 is None:
+                m0 = np.concatenate([M.ravel() for M in M0])
+            if self._m0_diag is None:
+                diag = np.concatenate([o + np.arange(r) * (r + 1)
+                                       for o, r in zip(self.offs[:-1], self.ranks, strict=True)])
+                starts = np.concatenate([[0], np.cumsum(self.ranks)[:-1]])
+                self._m0_diag = (diag.astype(np.int64), starts.astype(np.int64))
+            out = _stability_violation_flat(m0, *self._m0_diag, data.margin)
+        return out
 
     def _pack_clearance(self, data: SubproblemData) -> tuple[FloatArray, FloatArray]:
         """Each step's clearance rows on its own columns (like the LMI), and their values."""
@@ -897,7 +946,41 @@ class Subproblem:
         return np.concatenate(parts), np.concatenate(g)
 
     def _pack_lmi_jacobians(self, A: list[FloatArray]) -> FloatArray:
-        """The stored columns of each step's (r^2, 4n) LMI Jacobian, flattened."""
+        """The stored columns of each step's (r^2, 4n) LMI Jacobian, flattened: every step's
+        rows on its moment columns, then on its field's, gathered from the stacked
+        Jacobians by indices fixed per subproblem (the entries ``_pack_lmi_jacobians_steps``
+        copies step by step, in its order; its guard as ``_check_lmi_columns``)."""
+        g = self._lmi_gather
+        if g is None:
+            g = self._lmi_gather = self._lmi_gather_indices()
+        gather, outside, row_start = g
+        if len(A) != len(self.ranks) or any(
+                a.shape != (r * r, self.p) for a, r in zip(A, self.ranks, strict=True)):
+            return self._pack_lmi_jacobians_steps(A)  # not this subproblem's ranks: its error
+        stacked = np.vstack(A)
+        self._check_lmi_columns(stacked, outside, row_start)
+        return stacked.ravel()[gather]
+
+    def _lmi_gather_indices(self) -> tuple[FloatArray, ...]:
+        """For ``_pack_lmi_jacobians``: the flat positions in the stacked (sum r_k^2, p)
+        Jacobians of the stored entries, the mask of the entries outside each step's
+        columns and the steps' first rows."""
+        p, dim = self.p, self.dim
+        row_start = np.concatenate([[0], np.cumsum([r * r for r in self.ranks])]).astype(int)
+        outside = np.ones((int(row_start[-1]), p), dtype=bool)
+        parts = []
+        for k, (_, _, _, ncol, cb) in enumerate(self.a_blocks):
+            rows = np.arange(row_start[k], row_start[k + 1])[:, None] * p
+            parts += [(rows + np.arange(ncol)).ravel(), (rows + np.arange(cb, cb + dim)).ravel()]
+            outside[row_start[k] : row_start[k + 1], :ncol] = False
+            outside[row_start[k] : row_start[k + 1], cb : cb + dim] = False
+        gather = np.concatenate(parts).astype(np.int64)
+        for a in (gather, outside):
+            a.flags.writeable = False
+        return gather, outside, row_start[:-1].copy()
+
+    def _pack_lmi_jacobians_steps(self, A: list[FloatArray]) -> FloatArray:
+        """``_pack_lmi_jacobians`` step by step (its reference, tests)."""
         parts = []
         for Ak, (_, _, _, ncol, cb) in zip(A, self.a_blocks, strict=True):
             rest = np.abs(Ak[:, ncol:cb]).sum() + np.abs(Ak[:, cb + self.dim :]).sum()
@@ -913,6 +996,12 @@ class Subproblem:
         self, data: SubproblemData, accuracy: Accuracy = Accuracy.FINE
     ) -> SubproblemSolution:
         """Assign the data and re-solve. Raises SubproblemSolveError if the solver crashes."""
+        try:
+            return self._solve(data, accuracy)
+        finally:
+            self._solve_violation = None
+
+    def _solve(self, data: SubproblemData, accuracy: Accuracy) -> SubproblemSolution:
         values = self.values(data)
         if self.key.backend is Backend.CLARABEL:
             status, d, t, sig = self._solve_clarabel(values, accuracy)
@@ -1064,7 +1153,8 @@ class Subproblem:
         """The subproblem objective at d = 0 (with the best t, sigma for it)."""
         norms = np.where(data.free_mu > 0, np.linalg.norm(data.mu, axis=1), 1.0)
         t0 = np.maximum(0.0, 1.0 - norms)
-        sig0 = stability_violation(data.M0, data.margin)
+        kept = self._solve_violation
+        sig0 = kept[1] if kept is not None and kept[0] is data else self._violation(data)
         xi0 = (
             sum(float(np.sum(np.maximum(0.0, -gk))) for gk in data.g)
             if (self.key.clearance_rows and data.g is not None)
