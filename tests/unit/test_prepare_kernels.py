@@ -2,8 +2,8 @@
 
 On a fresh install the kernels take tens of seconds to compile; inside the clock they ate a
 library user's first design's time limit. The compilation is replaced here by a stand-in
-that records what was asked and takes longer than the time limit: a design that counted it
-would come back ``time_limit``.
+that records what was asked, compiles, and then waits longer than the time limit: a design
+that counted it would come back ``time_limit``.
 """
 
 from __future__ import annotations
@@ -30,11 +30,14 @@ STAND_IN_S = 1.5  # [s] longer than the design's time limit below
 @pytest.fixture
 def slow_compile(monkeypatch: pytest.MonkeyPatch) -> list[tuple[bool, bool]]:
     asked: list[tuple[bool, bool]] = []
+    real = forward.compile_kernels
 
     def stand_in(*, spatial: bool = True, fields: bool = True) -> None:
         asked.append((spatial, fields))
+        # the real compilation too (loading the kernels from numba's cache takes about a
+        # second itself), then a delay longer than the time limit: only the delay is known
+        real(spatial=spatial, fields=fields)
         time.sleep(STAND_IN_S)
-        forward._PREPARED.add((spatial, fields))
 
     monkeypatch.setattr(forward, "_PREPARED", set())  # a fresh process
     monkeypatch.setattr(forward, "compile_kernels", stand_in)
@@ -62,7 +65,15 @@ def test_later_designs_do_not_compile_again(slow_compile: list) -> None:
     assert slow_compile == [(False, False)]
 
 
-def test_a_wider_group_covers_a_narrower_one(slow_compile: list) -> None:
+def test_a_wider_group_covers_a_narrower_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    slow_compile: list[tuple[bool, bool]] = []  # what was asked (nothing is compiled here)
+
+    def stand_in(*, spatial: bool = True, fields: bool = True) -> None:
+        slow_compile.append((spatial, fields))
+        forward._PREPARED.add((spatial, fields))
+
+    monkeypatch.setattr(forward, "_PREPARED", set())
+    monkeypatch.setattr(forward, "compile_kernels", stand_in)
     forward.prepare_kernels(spatial=True, fields=True)
     forward.prepare_kernels(spatial=False, fields=False)
     forward.prepare_kernels(spatial=True, fields=False)
