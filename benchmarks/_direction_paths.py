@@ -103,3 +103,10 @@ CHECK_PATHS: tuple[tuple[str, int, int], ...] = (("s", 7, 5), ("s", 8, 6))
 # seeds not used before, fixed before any design of them was run: a 5- and a 6-segment S (70
 # and 84 mm, inside eight_coil's 60 mm workspace sphere) and a 6-segment reversing curl
 FRESH_PATHS: tuple[tuple[str, int, int], ...] = (("s", 5, 7), ("s", 6, 8), ("curl", 6, 9))
+
+# paths drawn for stop 23's check of the halving target after the currents' scale
+# (coil_designs.py --fresh-paths-23), from seeds not used before, fixed before any design of
+# them was run: a 6-, 7- and 8-segment S and a 6-segment reversing curl, every point inside
+# eight_coil's 60 mm workspace sphere (50, 50, 58 and 50 mm from its centre at most)
+FRESH_PATHS_23: tuple[tuple[str, int, int], ...] = (
+    ("s", 6, 10), ("s", 7, 11), ("s", 8, 12), ("curl", 6, 13))
