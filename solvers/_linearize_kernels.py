@@ -380,7 +380,22 @@ class PackedChains:
         return out
 
 
+@njit(cache=True)
+def csr_rows(indptr, indices, data, x, rows, sign, out):  # pragma: no cover - compiled
+    """out[i] = sign * (row ``rows[i]`` of the CSR matrix (indptr, indices, data)) . x, for
+    the rows a caller gathers (the subproblem's parameter map, ``ParameterMap.apply``).
+    Each row summed from 0.0 in stored order, one product at a time: the loop of scipy's
+    ``csr_matvec`` (which ``matrix @ x`` runs), so the entries are its to the bit; negation
+    is exact."""
+    for i in range(rows.size):
+        r = rows[i]
+        total = 0.0
+        for jj in range(indptr[r], indptr[r + 1]):
+            total += data[jj] * x[indices[jj]]
+        out[i] = sign * total
+
+
 __all__ = [
-    "STATS", "PackedChains", "centre_weights", "follow", "linearize", "mode_outer",
-    "soft_mode_batch", "tangential",
+    "STATS", "PackedChains", "centre_weights", "csr_rows", "follow", "linearize",
+    "mode_outer", "soft_mode_batch", "tangential",
 ]

@@ -905,6 +905,9 @@ def _compile_planar_iteration() -> None:
 
     _linearize_kernels.tangential(np.ones((2, 8)), np.ones((2, 2)), np.ones(2),
                                   np.empty((2, 8)))
+    # the subproblem parameter map's gathered rows (subproblem.ParameterMap.apply)
+    one, idx = np.ones(1), np.zeros(1, dtype=np.int64)
+    _linearize_kernels.csr_rows(np.array([0, 1]), idx, one, one, idx, 1.0, np.empty(1))
 
 
 __all__ = [

@@ -153,6 +153,30 @@ def _triu(dim: int) -> tuple[np.ndarray, np.ndarray]:
     return iu
 
 
+@lru_cache(maxsize=64)
+def _below_diagonal(rows: int, cols: int) -> np.ndarray:
+    """The mask of the entries below the diagonal of a (rows, cols) block (read-only,
+    cached per size: ``np.triu`` builds it anew on every call)."""
+    mask = np.tri(rows, cols, k=-1, dtype=bool)
+    mask.flags.writeable = False
+    return mask
+
+
+def _triangle(a: FloatArray) -> FloatArray:
+    """``np.triu(a)`` over the last two axes, with the mask cached per size (the same
+    selection, so the same numbers to the bit)."""
+    return np.where(_below_diagonal(*a.shape[-2:]), 0.0, a)
+
+
+def _householder(a: FloatArray) -> FloatArray:
+    """LAPACK's geqrf of ``a`` (stacked over leading axes) as ``np.linalg.qr`` computes it:
+    R in the upper triangle, the reflectors below it. ``np.linalg.qr(a, mode="r")`` is
+    ``np.triu`` of its first min(m, n) rows; the callers take the triangle only where they
+    read entries below the diagonal (a mask per size instead of one per call)."""
+    h, _tau = np.linalg.qr(a, mode="raw")
+    return np.swapaxes(h, -1, -2)
+
+
 @lru_cache(maxsize=4)
 def polyhedron_normals(dim: int) -> tuple[FloatArray, float]:
     """Outward unit normals F (m, dim) of the polygon (2-D) or polyhedron (3-D) that stands
@@ -244,16 +268,20 @@ def block_qr(
     # the triangular factor of [J_B | J_mu | r] alone: its first dim rows are the pivots
     # [R_B | S | tB], the rest an orthogonal image of the rows beyond them (all the second
     # stage needs); no Q is formed (at n = 32 forming it was most of the factorisation)
-    R = np.linalg.qr(blocks, mode="r")  # (n, min(m, dim + 1 + dim n), dim + 1 + dim n)
+    # the triangular factor's rows read below are on or above its diagonal, but for the
+    # tail's, taken as a triangle (_householder)
+    R = _householder(blocks)  # (n, m_max, dim + 1 + dim n)
+    R = R[:, : min(R.shape[1], R.shape[2])]
     iu = _triu(dim)
     RB = np.stack([R[:, a, b] for a, b in zip(*iu, strict=True)], axis=1)
     # a step with fewer rows than dim has fewer pivots: its remaining rows are zero
     S = R[:, :dim, dim : dim + p2].reshape(p2, p2)
     tB = R[:, :dim, dim + p2].reshape(p2)
-    tail = R[:, dim:, dim:]  # rows beyond the pivots: they see the moments only
+    tail = _triangle(R[:, dim:, dim:])  # rows beyond the pivots: they see the moments only
     rest = np.vstack([tail.reshape(-1, p2 + 1), np.zeros((p2, p2 + 1))])
-    R2 = np.linalg.qr(rest, mode="r")
-    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=R2[:p2, :p2].copy())
+    R2 = _householder(rest)
+    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(),
+                             Rm=_triangle(R2[:p2, :p2]))
 
 
 def _block_qr_trimmed(
@@ -398,6 +426,7 @@ class ParameterMap:
     _ARRAYS = ("A_gather", "A_indices", "A_indptr", "b_rows", "b_gather",
                "P_gather", "P_indices", "P_indptr")
     _SPARSE = ("RA", "RP", "Q")
+    _rows: tuple | None = None  # _apply_compiled's layout, built on first use
 
     @classmethod
     def compile(cls, problem: cp.Problem, solver: str = cp.CLARABEL) -> ParameterMap:
@@ -507,8 +536,16 @@ class ParameterMap:
         pv[self.const_col] = 1.0
         return pv
 
-    def apply(self, pv: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """(P data (upper triangle, CSC order), q, A data (CSC order), b) for Clarabel."""
+    def apply(
+        self, pv: FloatArray, *, compiled: bool = True
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(P data (upper triangle, CSC order), q, A data (CSC order), b) for Clarabel.
+        Compiled: only the gathered rows of the three products, each summed as scipy's
+        ``csr_matvec`` sums it (``_linearize_kernels.csr_rows``: the same numbers to the bit,
+        without scipy's per-product checks and the rows nothing reads); ``compiled=False``:
+        the sparse products (its reference)."""
+        if compiled:
+            return self._apply_compiled(pv)
         flat_A = self.RA @ pv
         A_data = -flat_A[self.A_gather]  # cvxpy's A x + b in K  ->  Clarabel's A x + s = b
         b = np.zeros(self.m)
@@ -516,6 +553,39 @@ class ParameterMap:
         P_data = (self.RP @ pv)[self.P_gather]
         q = (self.Q @ pv)[: self.n_var]
         return P_data, q, A_data, b
+
+    def _apply_compiled(
+        self, pv: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        rows = self._rows
+        if rows is None:
+            rows = self._rows = self._row_layout()
+        (RA, A_rows, b_rows_A), (RP, P_rows), (Q, q_rows) = rows
+        x = np.ascontiguousarray(pv, dtype=np.float64)
+        A_data = np.empty(A_rows.size)
+        _lk.csr_rows(*RA, x, A_rows, -1.0, A_data)
+        b_vals = np.empty(b_rows_A.size)
+        _lk.csr_rows(*RA, x, b_rows_A, 1.0, b_vals)
+        b = np.zeros(self.m)
+        b[self.b_rows] = b_vals
+        P_data = np.empty(P_rows.size)
+        _lk.csr_rows(*RP, x, P_rows, 1.0, P_data)
+        q = np.empty(q_rows.size)
+        _lk.csr_rows(*Q, x, q_rows, 1.0, q)
+        return P_data, q, A_data, b
+
+    def _row_layout(self) -> tuple[tuple, ...]:
+        """For ``_apply_compiled``: each product's CSR arrays (int64 indices, float64 data)
+        and the rows read from it."""
+        def csr(mat: sp.csr_array) -> tuple[FloatArray, FloatArray, FloatArray]:
+            mat = sp.csr_array(mat)
+            return (mat.indptr.astype(np.int64), mat.indices.astype(np.int64),
+                    np.ascontiguousarray(mat.data, dtype=np.float64))
+
+        idx = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+        return ((csr(self.RA), idx(self.A_gather), idx(self.b_gather)),
+                (csr(self.RP), idx(self.P_gather)),
+                (csr(self.Q), np.arange(self.n_var, dtype=np.int64)))
 
     def matrices(
         self, pv: FloatArray
