@@ -395,7 +395,74 @@ def csr_rows(indptr, indices, data, x, rows, sign, out):  # pragma: no cover - c
         out[i] = sign * total
 
 
+@njit(cache=True)
+def planar_parameters(
+    pv, cols, rs, tB, RB, S, tm, Rm, mu, B, free, m0, stacked, gather, outside,
+):  # pragma: no cover - compiled
+    """The planar subproblem's parameter vector (``subproblem.Subproblem.values`` then
+    ``ParameterMap.vector``, without the dictionary): writes into pv (zeroed, its other
+    entries the caller's) at ``cols`` = the first entries of (tB, RB, S, tm, Rm, state, c,
+    free, M0, A), each parameter column-major as cvxpy stores it. rs the objective's
+    1 / sqrt(scale); tB, tm (p2,), RB (n, 3), S (p2, p2), Rm (p2, p2) upper triangular (its
+    triangle row by row); mu, B (n, 2) scaled; free (n,); m0 the stacked vec(M0_k); stacked
+    the stacked LMI Jacobians, flat, with ``gather`` the stored entries and ``outside`` the
+    positions that must be zero. The same products and quotients as the NumPy expressions
+    (U = mu / max(|mu|, 1e-12), c = U . mu_rows as u_x m_x + u_y m_y), so the same numbers.
+    Returns whether an entry at ``outside`` is nonzero (the caller's guard then judges)."""
+    n = mu.shape[0]
+    p2 = tB.size
+    c0 = cols[0]
+    for i in range(p2):
+        pv[c0 + i] = tB[i] * rs
+    c0 = cols[1]
+    for j in range(RB.shape[1]):
+        for i in range(n):
+            pv[c0 + j * n + i] = RB[i, j] * rs
+    c0 = cols[2]
+    for j in range(p2):
+        for i in range(p2):
+            pv[c0 + j * p2 + i] = S[i, j] * rs
+    c0 = cols[3]
+    for i in range(p2):
+        pv[c0 + i] = tm[i] * rs
+    c0 = cols[4]
+    t = 0
+    for i in range(p2):
+        for j in range(i, p2):
+            pv[c0 + t] = Rm[i, j] * rs
+            t += 1
+    cs, cc, cf = cols[5], cols[6], cols[7]
+    for s in range(n):
+        nrm = math.sqrt(mu[s, 0] * mu[s, 0] + mu[s, 1] * mu[s, 1])
+        if not (nrm >= 1e-12 or nrm != nrm):  # np.maximum(nrm, 1e-12): NaN stays NaN
+            nrm = 1e-12
+        ux, uy = mu[s, 0] / nrm, mu[s, 1] / nrm
+        if free[s] > 0:
+            mx, my = mu[s, 0], mu[s, 1]
+        else:
+            mx, my = ux, uy
+        # state (3n, 2) column-major: rows mu_rows, U, B
+        pv[cs + s] = mx
+        pv[cs + n + s] = ux
+        pv[cs + 2 * n + s] = B[s, 0]
+        pv[cs + 3 * n + s] = my
+        pv[cs + 4 * n + s] = uy
+        pv[cs + 5 * n + s] = B[s, 1]
+        pv[cc + s] = ux * mx + uy * my
+        pv[cf + s] = free[s]
+    c0 = cols[8]
+    for i in range(m0.size):
+        pv[c0 + i] = m0[i]
+    c0 = cols[9]
+    for i in range(gather.size):
+        pv[c0 + i] = stacked[gather[i]]
+    for i in range(outside.size):  # noqa: SIM110 - compiled: a plain loop
+        if stacked[outside[i]] != 0.0:
+            return True
+    return False
+
+
 __all__ = [
     "STATS", "PackedChains", "centre_weights", "csr_rows", "follow", "linearize",
-    "mode_outer", "soft_mode_batch", "tangential",
+    "mode_outer", "planar_parameters", "soft_mode_batch", "tangential",
 ]

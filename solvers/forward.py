@@ -908,6 +908,13 @@ def _compile_planar_iteration() -> None:
     # the subproblem parameter map's gathered rows (subproblem.ParameterMap.apply)
     one, idx = np.ones(1), np.zeros(1, dtype=np.int64)
     _linearize_kernels.csr_rows(np.array([0, 1]), idx, one, one, idx, 1.0, np.empty(1))
+    # and its parameter vector (subproblem.Subproblem.parameters)
+    v, m = np.zeros(2), np.zeros((1, 2))
+    gather = np.zeros(1, dtype=np.int64)
+    gather.flags.writeable = False  # as the subproblem keeps its gathers
+    _linearize_kernels.planar_parameters(np.zeros(64), np.zeros(10, dtype=np.int64), 1.0, v,
+                                         np.zeros((1, 3)), np.zeros((2, 2)), v,
+                                         np.zeros((2, 2)), m, m, one, one, one, gather, idx)
 
 
 __all__ = [

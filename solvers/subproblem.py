@@ -692,6 +692,9 @@ class Subproblem:
         # _violation's gathers, and the violation of the data being solved (``solve``)
         self._m0_diag: tuple[FloatArray, FloatArray] | None = None
         self._solve_violation: tuple[SubproblemData, FloatArray] | None = None
+        # parameters()'s columns and the LMI mask's positions (built on first use)
+        self._planar_cols: FloatArray | None = None
+        self._outside_flat: FloatArray | None = None
         # long chains: each 2x2 block as its cone's rows (SOC_ROWS_MIN_SEGMENTS)
         self.soc_rows = (not is_qp and n >= SOC_ROWS_MIN_SEGMENTS and dim == 2
                          and all(r == 2 for r in self.ranks[1:]) and self.ranks[0] <= 2)
@@ -987,6 +990,68 @@ class Subproblem:
             values["G"], values["g"] = self._pack_clearance(data)
         return values
 
+    _PLANAR_ORDER = ("tB", "RB", "S", "tm", "Rm", "state", "c", "free", "M0", "A")
+
+    def parameters(self, data: SubproblemData) -> FloatArray:
+        """``ParameterMap.vector`` of ``values(data)``, the vector the solvers get. The planar
+        LMI form (neither long chains' cone rows nor 3-D) is filled by one compiled call
+        (``_linearize_kernels.planar_parameters``: the same entries, without the dictionary
+        and a dozen small arrays); the others go through ``values``."""
+        pmap = self._map
+        assert pmap is not None
+        A = data.A
+        if self.dim != 2 or self.soc_rows or len(A) != len(self.ranks) or any(
+                a.shape != (r * r, self.p) for a, r in zip(A, self.ranks, strict=True)):
+            # (Jacobians not of this subproblem's ranks: values() raises their error)
+            return pmap.vector({self._names[k]: v for k, v in self.values(data).items()})
+        cols = self._planar_cols
+        if cols is None:
+            cols = self._planar_cols = np.array(
+                [pmap.columns[self._names[k]][0] for k in self._PLANAR_ORDER], dtype=np.int64)
+        g = self._lmi_gather
+        if g is None:
+            g = self._lmi_gather = self._lmi_gather_indices()
+        sc = max(data.scale, 1e-30)
+        m = data.model
+        m0 = np.concatenate([M.ravel() for M in data.M0])
+        violation = self._violation(data, m0)
+        self._solve_violation = (data, violation)  # as values() keeps it
+        stacked = np.vstack(A)
+        pv = np.zeros(pmap.n_param + 1)
+        c = np.ascontiguousarray  # (no copies of contiguous arrays: one compiled signature)
+        outside_nonzero = _lk.planar_parameters(
+            pv, cols, 1.0 / math.sqrt(sc), c(m.tB), c(m.RB), c(m.S), c(m.tm), c(m.Rm),
+            c(data.mu, dtype=np.float64), c(data.B, dtype=np.float64),
+            c(data.free_mu, dtype=np.float64), c(m0, dtype=np.float64), stacked.ravel(),
+            g[0], self._outside_positions(g[1]))
+        if outside_nonzero:
+            self._check_lmi_columns(stacked, g[1], g[2])
+        col, size = pmap.columns[self._names["sigma_max"]]
+        pv[col : col + size] = violation + 1e-12
+        col, size = pmap.columns[self._names["knobs"]]
+        pv[col : col + size] = (
+            data.radius,
+            data.field_change,
+            max(data.margin, 0.0),
+            data.w_circle / sc,
+            data.w_stability / sc,
+            self.regulariser_weight(sc) / sc,
+            data.w_clearance / sc,
+        )
+        if self.key.clearance_rows:
+            for name, value in zip(("G", "g"), self._pack_clearance(data), strict=True):
+                col, size = pmap.columns[self._names[name]]
+                pv[col : col + size] = value
+        pv[pmap.const_col] = 1.0
+        return pv
+
+    def _outside_positions(self, outside: FloatArray) -> FloatArray:
+        """The flat positions of ``_lmi_gather_indices``'s mask (cached)."""
+        pos = self._outside_flat
+        if pos is None:
+            pos = self._outside_flat = np.flatnonzero(outside).astype(np.int64)
+        return pos
+
     def _violation(self, data: SubproblemData, m0: FloatArray | None = None) -> FloatArray:
         """``stability_violation(data.M0, data.margin)``, by fixed gathers where the blocks
         have this subproblem's ranks."""
@@ -1072,11 +1137,11 @@ class Subproblem:
             self._solve_violation = None
 
     def _solve(self, data: SubproblemData, accuracy: Accuracy) -> SubproblemSolution:
-        values = self.values(data)
+        pv = self.parameters(data)
         if self.key.backend is Backend.CLARABEL:
-            status, d, t, sig = self._solve_clarabel(values, accuracy)
+            status, d, t, sig = self._solve_clarabel(pv, accuracy)
         else:
-            status, d, t, sig = self._solve_osqp(values, accuracy)
+            status, d, t, sig = self._solve_osqp(pv, accuracy)
         fallback = self.key.backend is Backend.OSQP and self.last_fallback
         if d is None:
             return SubproblemSolution(
@@ -1092,12 +1157,11 @@ class Subproblem:
         )
 
     def _solve_clarabel(
-        self, values: dict[str, FloatArray], accuracy: Accuracy
+        self, pv: FloatArray, accuracy: Accuracy
     ) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
         pmap = self._map
         if pmap is None:  # pragma: no cover - compiled in __init__
             raise SubproblemSolveError("subproblem not compiled")
-        pv = pmap.vector({self._names[k]: v for k, v in values.items()})
         try:
             solver = self._solvers.get(accuracy)
             if solver is None:
@@ -1119,7 +1183,7 @@ class Subproblem:
         return (status, *self._split(np.asarray(sol.x, dtype=np.float64)))
 
     def _solve_osqp(
-        self, values: dict[str, FloatArray], accuracy: Accuracy
+        self, pv: FloatArray, accuracy: Accuracy
     ) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
         """The QP form through OSQP's own API on cvxpy's compiled map, as for Clarabel.
 
@@ -1130,7 +1194,6 @@ class Subproblem:
         pmap = self._map
         if pmap is None:  # pragma: no cover - compiled in __init__
             raise SubproblemSolveError("subproblem not compiled")
-        pv = pmap.vector({self._names[k]: v for k, v in values.items()})
         P, q, A, b = pmap.matrices(pv)
         # cvxpy's rows: equalities (A x = b) first, then inequalities (A x <= b)
         lower = np.full(pmap.m, -np.inf)

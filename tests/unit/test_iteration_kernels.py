@@ -4,11 +4,14 @@ expression it replaces, to the bit (the designs must not move)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 import solvers.subproblem as sub_module
 from solvers import Environment, Tentacle, desired_from_angles
+from solvers.errors import SubproblemSolveError
 from solvers.path import Obstacle
 from solvers.residuals import Context, TorqueResidual
 from solvers.scp import SCPOptions, run_scp
@@ -114,3 +117,26 @@ def test_gathered_map_rows_are_the_sparse_products_to_the_bit(obstacles) -> None
             got, want = pmap.apply(v), pmap.apply(v, compiled=False)
             for a, b in zip(got, want, strict=True):
                 assert _bits(a, b)
+
+
+@pytest.mark.parametrize("obstacles", [(), (Obstacle(center=(0.004, 0.02), radius=0.002),)])
+def test_compiled_parameter_vector_is_the_values_dictionarys_to_the_bit(obstacles) -> None:
+    posed = _posed(obstacles)
+    for sub, data in posed:
+        want = sub._map.vector({sub._names[k]: v for k, v in sub.values(data).items()})
+        assert _bits(sub.parameters(data), want)
+    # fixed moments (the gauge) and a design off its circles go the same way
+    sub, data = posed[-1]
+    free = np.ones(len(data.free_mu))
+    free[0] = 0.0
+    data = replace(data, free_mu=free, mu=data.mu * 0.7)
+    want = sub._map.vector({sub._names[k]: v for k, v in sub.values(data).items()})
+    assert _bits(sub.parameters(data), want)
+
+
+def test_compiled_parameter_vector_keeps_the_lmi_column_guard() -> None:
+    sub, data = _posed()[0]
+    A = [a.copy() for a in data.A]
+    A[0][:, -1] = 1.0  # step 1's stability made to depend on the last step's field
+    with pytest.raises(SubproblemSolveError, match="outside its step's columns"):
+        sub.parameters(replace(data, A=A))
