@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 
@@ -46,9 +47,16 @@ def paper_residual(
             parts.append(chain.torques(R, mu, np.asarray(fields[step - 1], float)).ravel())
         return np.concatenate(parts)
     for step in range(1, tentacle.n_segments + 1):
-        sm = StepModel(tentacle, environment, step)
+        sm = _step_model(tentacle, environment, step)
         parts.append(sm.gradient(desired.at_step(step, L), magnetization, fields[step - 1]))
     return np.concatenate(parts)
+
+
+@lru_cache(maxsize=1024)
+def _step_model(tentacle: Tentacle, environment: Environment, step: int) -> StepModel:
+    """The planar step model, built once per (tentacle, environment, step): a design judges
+    its candidates and its certificate's on the same steps (chains.chain_at's rule)."""
+    return StepModel(tentacle, environment, step)
 
 
 def compute_metrics_from_centres(

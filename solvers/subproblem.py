@@ -226,6 +226,11 @@ class LeastSquaresModel:
         n, dim = len(self.RB), self.dim
         dmu, dB = d[: dim * n], d[dim * n :].reshape(n, dim)
         yB = self.tB + self.S @ dmu
+        if dim == 2:  # the loop below, written out (the same sums in the same order)
+            RB = self.RB
+            yB[0::2] += RB[:, 0] * dB[:, 0] + RB[:, 1] * dB[:, 1]
+            yB[1::2] += RB[:, 2] * dB[:, 1]
+            return yB, self.tm + self.Rm @ dmu
         iu = _triu(dim)
         for a in range(dim):
             terms = [self.RB[:, c] * dB[:, b] for c, (a_, b) in enumerate(zip(*iu, strict=True))

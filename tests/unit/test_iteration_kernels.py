@@ -140,3 +140,23 @@ def test_compiled_parameter_vector_keeps_the_lmi_column_guard() -> None:
     A[0][:, -1] = 1.0  # step 1's stability made to depend on the last step's field
     with pytest.raises(SubproblemSolveError, match="outside its step's columns"):
         sub.parameters(replace(data, A=A))
+
+
+def test_planar_model_residual_is_the_general_loops_to_the_bit() -> None:
+    for _, data in _posed():
+        m = data.model
+        rng = np.random.default_rng(4)
+        for d in (rng.normal(size=2 * m.tB.size), np.zeros(2 * m.tB.size)):
+            yB, ym = m.residual(d)
+            n, dim = len(m.RB), 2
+            dmu, dB = d[: dim * n], d[dim * n :].reshape(n, dim)
+            want = m.tB + m.S @ dmu
+            iu = np.triu_indices(dim)
+            for a in range(dim):
+                terms = [m.RB[:, c] * dB[:, b] for c, (a_, b) in enumerate(zip(*iu, strict=True))
+                         if a_ == a]
+                total = terms[0]
+                for t in terms[1:]:
+                    total = total + t
+                want[a::dim] += total
+            assert _bits(yB, want) and _bits(ym, m.tm + m.Rm @ dmu)
