@@ -462,7 +462,28 @@ def planar_parameters(
     return False
 
 
+@njit(cache=True)
+def project_planar(y, n, free, has_free, field_bound):  # pragma: no cover - compiled
+    """``scp.project`` in the plane, in place on y (the copy): every free moment with
+    |mu_s| > 1e-9 divided by its norm, every field with |B_k| > field_bound scaled by
+    field_bound / |B_k| (the same norms, quotients and products as the NumPy code)."""
+    for s in range(n):
+        a, b = y[2 * s], y[2 * s + 1]
+        nrm = math.sqrt(a * a + b * b)
+        if nrm > 1e-9 and (not has_free or free[s] > 0):
+            y[2 * s] = a / nrm
+            y[2 * s + 1] = b / nrm
+    o = 2 * n
+    for k in range(n):
+        a, b = y[o + 2 * k], y[o + 2 * k + 1]
+        bn = math.sqrt(a * a + b * b)
+        if bn > field_bound:
+            f = field_bound / bn
+            y[o + 2 * k] = a * f
+            y[o + 2 * k + 1] = b * f
+
+
 __all__ = [
     "STATS", "PackedChains", "centre_weights", "csr_rows", "follow", "linearize",
-    "mode_outer", "planar_parameters", "soft_mode_batch", "tangential",
+    "mode_outer", "planar_parameters", "project_planar", "soft_mode_batch", "tangential",
 ]

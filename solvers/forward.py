@@ -908,7 +908,8 @@ def _compile_planar_iteration() -> None:
     # the subproblem parameter map's gathered rows (subproblem.ParameterMap.apply)
     one, idx = np.ones(1), np.zeros(1, dtype=np.int64)
     _linearize_kernels.csr_rows(np.array([0, 1]), idx, one, one, idx, 1.0, np.empty(1))
-    # and its parameter vector (subproblem.Subproblem.parameters)
+    # the SCP's projection (scp.project) and the parameter vector (Subproblem.parameters)
+    _linearize_kernels.project_planar(np.ones(4), 1, one, True, 1.0)
     v, m = np.zeros(2), np.zeros((1, 2))
     gather = np.zeros(1, dtype=np.int64)
     gather.flags.writeable = False  # as the subproblem keeps its gathers

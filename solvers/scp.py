@@ -54,6 +54,7 @@ from typing import Protocol
 
 import numpy as np
 
+from . import _linearize_kernels as _lk
 from .curvature import curvature_rows
 from .errors import SubproblemSolveError
 from .model import FloatArray
@@ -172,17 +173,26 @@ class SCPOutcome:
 
 
 def project(
-    x: FloatArray, n: int, free_mu: FloatArray | None = None, field_bound: float = 1.0
+    x: FloatArray, n: int, free_mu: FloatArray | None = None, field_bound: float = 1.0,
+    *, compiled: bool = True,
 ) -> FloatArray:
     """Exact projection: |mu_s| = 1 (scaled) for every free segment, |B_k| <= field_bound.
 
     x has 2 dim n entries (dim 2 or 3, from its length). Fixed moments (free_mu = 0, e.g. a
     user's fixed magnetisation) keep their magnitude. ``field_bound`` is 1 (|B| <= B_max)
     for Clarabel; the OSQP subproblem bounds B by an inscribed polygon (polyhedron), so its
-    iterates stay in that polytope's inscribed ball.
+    iterates stay in that polytope's inscribed ball. In the plane by a compiled kernel
+    (``_linearize_kernels.project_planar``: the same numbers); ``compiled=False`` the NumPy
+    code below (its reference).
     """
-    y = x.copy()
+    y = np.array(x, dtype=np.float64)  # a copy
     dim = len(y) // (2 * n)
+    if compiled and dim == 2 and y.ndim == 1:
+        has_free = free_mu is not None
+        free = (np.ascontiguousarray(free_mu, dtype=np.float64) if has_free
+                else np.ones(0))
+        _lk.project_planar(y, n, free, has_free, float(field_bound))
+        return y
     mu = y[: dim * n].reshape(n, dim)
     nrm = np.linalg.norm(mu, axis=1)
     ok = nrm > 1e-9
@@ -357,7 +367,22 @@ def run_scp(
     else:
         ev = residual.linearize(residual.confirm(residual.evaluate(proj(x0))))
     w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
-    phi = merit(ev, margin, opts.stability_weight, w_c)
+    memo: dict[tuple[int, float, float], tuple[Evaluation, float]] = {}
+
+    def phi_of(e: Evaluation, weight: float, wc: float) -> float:
+        """``merit(e, margin, weight, wc)``, once per evaluation and weights: the loop asks
+        it again of the same point after every rejected trial and in the progress test."""
+        key = (id(e), weight, wc)
+        hit = memo.get(key)
+        if hit is not None and hit[0] is e:
+            return hit[1]
+        if len(memo) > 32:  # the points of the last few iterations are all it asks about
+            memo.clear()
+        value = merit(e, margin, weight, wc)
+        memo[key] = (e, value)
+        return value
+
+    phi = phi_of(ev, opts.stability_weight, w_c)
     radius = min(opts.max_radius, radius if radius is not None else opts.initial_radius)
     accuracy = Accuracy.ROUGH
     status, reason = SCPStatus.MAX_ITERATIONS, "the iteration limit was reached"
@@ -382,7 +407,7 @@ def run_scp(
         it += 1
         w = effective_weight(opts, phi)
         w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
-        phi_w = merit(ev, margin, w, w_c)
+        phi_w = phi_of(ev, w, w_c)
         mu_now = ev.x[: dim * n].reshape(n, dim)
         if factored is None or factored[0] is not ev:
             # the model's factorisation and the LMI's tangential Jacobians depend on the
@@ -456,12 +481,12 @@ def run_scp(
             accuracy = Accuracy.FINE
         x_new = proj(ev.x + _hold_fixed(sol.d, free_mu))
         ev_new = residual.evaluate(x_new, near=ev)
-        phi_new = merit(ev_new, margin, w, w_c)
+        phi_new = phi_of(ev_new, w, w_c)
         ratio = (phi_w - phi_new) / predicted
         if ratio > opts.accept_ratio and not ev_new.confirmed:
             # the prediction passed: only the full model (continuation, snap-through) decides
             ev_new = residual.confirm(ev_new)
-            phi_new = merit(ev_new, margin, w, w_c)
+            phi_new = phi_of(ev_new, w, w_c)
             ratio = (phi_w - phi_new) / predicted
         accepted = bool(ratio > opts.accept_ratio and math.isfinite(phi_new))
         step_inf = float(np.max(np.abs(x_new - ev.x)))
@@ -477,11 +502,11 @@ def run_scp(
         if accepted:
             ev = residual.linearize(ev_new)
             w_c = clearance_weight(float(ev.r @ ev.r)) if opts.clearance else 0.0
-            phi = merit(ev, margin, opts.stability_weight, w_c)
+            phi = phi_of(ev, opts.stability_weight, w_c)
             inaccurate_point = sol.status == "optimal_inaccurate"
             accepted_evs = [*accepted_evs[-window:], ev]
         if accepted and len(accepted_evs) > window and _no_progress(
-            accepted_evs[0], ev, opts, w_c
+            accepted_evs[0], ev, opts, w_c, phi_of
         ):
             status = SCPStatus.CONVERGED
             reason = (
@@ -526,12 +551,18 @@ def run_scp(
     )
 
 
-def _no_progress(old: Evaluation, new: Evaluation, opts: SCPOptions, w_c: float) -> bool:
+def _no_progress(
+    old: Evaluation, new: Evaluation, opts: SCPOptions, w_c: float,
+    phi_of: Callable[[Evaluation, float, float], float] | None = None,
+) -> bool:
     """The merit fell by less than ``tol_progress`` of itself from ``old`` to ``new``, both
     measured with the newest point's clearance weight: the weight follows ||r||, and merits
     carrying different weights can seem to stall (or to progress) when the other cannot."""
     margin, w = opts.stability_margin, opts.stability_weight
-    return merit(new, margin, w, w_c) >= (1.0 - opts.tol_progress) * merit(old, margin, w, w_c)
+    if phi_of is None:  # (else run_scp's memo of merit at this margin)
+        def phi_of(e: Evaluation, weight: float, wc: float) -> float:
+            return merit(e, margin, weight, wc)
+    return phi_of(new, w, w_c) >= (1.0 - opts.tol_progress) * phi_of(old, w, w_c)
 
 
 def endgame(

@@ -160,3 +160,21 @@ def test_planar_model_residual_is_the_general_loops_to_the_bit() -> None:
                     total = total + t
                 want[a::dim] += total
             assert _bits(yB, want) and _bits(ym, m.tm + m.Rm @ dmu)
+
+
+def test_compiled_projection_is_the_numpy_one_to_the_bit() -> None:
+    from solvers.scp import project
+
+    rng = np.random.default_rng(6)
+    for n in (1, 2, 4, 7):
+        for _ in range(50):
+            x = rng.normal(size=4 * n) * rng.choice([1e-12, 0.3, 1.0, 3.0], size=4 * n)
+            x[rng.random(4 * n) < 0.1] = 0.0
+            free = (rng.random(n) < 0.7).astype(float)
+            for fm, bound in ((free, 1.0), (None, 1.0), (free, 0.98)):
+                got = project(x, n, fm, bound)
+                assert _bits(got, project(x, n, fm, bound, compiled=False))
+                assert got is not x
+    # the moments on their circles, the fields in their disks (an independent check)
+    y = project(np.array([3.0, 4.0, 0.0, 0.0, 0.6, 0.8, 0.3, 0.4]), 2)
+    np.testing.assert_allclose(y, [0.6, 0.8, 0.0, 0.0, 0.6, 0.8, 0.3, 0.4], rtol=0, atol=1e-15)
