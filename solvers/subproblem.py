@@ -278,12 +278,14 @@ def block_qr(
     R = _householder(blocks)  # (n, m_max, dim + 1 + dim n)
     R = R[:, : min(R.shape[1], R.shape[2])]
     iu = _triu(dim)
-    RB = np.stack([R[:, a, b] for a, b in zip(*iu, strict=True)], axis=1)
+    RB = R[:, iu[0], iu[1]]  # (n, dim (dim + 1) / 2): every step's triangle, row by row
     # a step with fewer rows than dim has fewer pivots: its remaining rows are zero
     S = R[:, :dim, dim : dim + p2].reshape(p2, p2)
     tB = R[:, :dim, dim + p2].reshape(p2)
     tail = _triangle(R[:, dim:, dim:])  # rows beyond the pivots: they see the moments only
-    rest = np.vstack([tail.reshape(-1, p2 + 1), np.zeros((p2, p2 + 1))])
+    rows = tail.shape[0] * tail.shape[1]
+    rest = np.zeros((rows + p2, p2 + 1))
+    rest[:rows] = tail.reshape(rows, p2 + 1)
     R2 = _householder(rest)
     return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(),
                              Rm=_triangle(R2[:p2, :p2]))
