@@ -217,7 +217,6 @@ def soft_modes(
     sizes = [len(k) for k in stiffness]
     if max(sizes) >= TRIDIAGONAL_MODES_MIN_LINKS:
         return tridiagonal_soft_modes(stiffness, h, rank)
-    padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
     out: list[tuple[FloatArray, FloatArray] | None] = [None] * len(sizes)
     if compiled:
         off, buckets = _mode_buckets(tuple(sizes))
@@ -232,6 +231,7 @@ def soft_modes(
                 r = min(rank, N)
                 out[i] = (w[b, :r].copy(), U[b, :N, :r] / np.sqrt(stiffness[i])[:, None])
         return out  # type: ignore[return-value]
+    padded = [min(max(sizes), _EIG_BUCKET * -(-N // _EIG_BUCKET)) for N in sizes]
     for P in sorted(set(padded)):
         members = [i for i, p in enumerate(padded) if p == P]
         # every member's scaled Hessian (s_max(a,b) + k_a [a = b]) r_a r_b at once, by
