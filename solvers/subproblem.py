@@ -153,6 +153,30 @@ def _triu(dim: int) -> tuple[np.ndarray, np.ndarray]:
     return iu
 
 
+@lru_cache(maxsize=64)
+def _below_diagonal(rows: int, cols: int) -> np.ndarray:
+    """The mask of the entries below the diagonal of a (rows, cols) block (read-only,
+    cached per size: ``np.triu`` builds it anew on every call)."""
+    mask = np.tri(rows, cols, k=-1, dtype=bool)
+    mask.flags.writeable = False
+    return mask
+
+
+def _triangle(a: FloatArray) -> FloatArray:
+    """``np.triu(a)`` over the last two axes, with the mask cached per size (the same
+    selection, so the same numbers to the bit)."""
+    return np.where(_below_diagonal(*a.shape[-2:]), 0.0, a)
+
+
+def _householder(a: FloatArray) -> FloatArray:
+    """LAPACK's geqrf of ``a`` (stacked over leading axes) as ``np.linalg.qr`` computes it:
+    R in the upper triangle, the reflectors below it. ``np.linalg.qr(a, mode="r")`` is
+    ``np.triu`` of its first min(m, n) rows; the callers take the triangle only where they
+    read entries below the diagonal (a mask per size instead of one per call)."""
+    h, _tau = np.linalg.qr(a, mode="raw")
+    return np.swapaxes(h, -1, -2)
+
+
 @lru_cache(maxsize=4)
 def polyhedron_normals(dim: int) -> tuple[FloatArray, float]:
     """Outward unit normals F (m, dim) of the polygon (2-D) or polyhedron (3-D) that stands
@@ -202,6 +226,11 @@ class LeastSquaresModel:
         n, dim = len(self.RB), self.dim
         dmu, dB = d[: dim * n], d[dim * n :].reshape(n, dim)
         yB = self.tB + self.S @ dmu
+        if dim == 2:  # the loop below, written out (the same sums in the same order)
+            RB = self.RB
+            yB[0::2] += RB[:, 0] * dB[:, 0] + RB[:, 1] * dB[:, 1]
+            yB[1::2] += RB[:, 2] * dB[:, 1]
+            return yB, self.tm + self.Rm @ dmu
         iu = _triu(dim)
         for a in range(dim):
             terms = [self.RB[:, c] * dB[:, b] for c, (a_, b) in enumerate(zip(*iu, strict=True))
@@ -244,16 +273,22 @@ def block_qr(
     # the triangular factor of [J_B | J_mu | r] alone: its first dim rows are the pivots
     # [R_B | S | tB], the rest an orthogonal image of the rows beyond them (all the second
     # stage needs); no Q is formed (at n = 32 forming it was most of the factorisation)
-    R = np.linalg.qr(blocks, mode="r")  # (n, min(m, dim + 1 + dim n), dim + 1 + dim n)
+    # the triangular factor's rows read below are on or above its diagonal, but for the
+    # tail's, taken as a triangle (_householder)
+    R = _householder(blocks)  # (n, m_max, dim + 1 + dim n)
+    R = R[:, : min(R.shape[1], R.shape[2])]
     iu = _triu(dim)
-    RB = np.stack([R[:, a, b] for a, b in zip(*iu, strict=True)], axis=1)
+    RB = R[:, iu[0], iu[1]]  # (n, dim (dim + 1) / 2): every step's triangle, row by row
     # a step with fewer rows than dim has fewer pivots: its remaining rows are zero
     S = R[:, :dim, dim : dim + p2].reshape(p2, p2)
     tB = R[:, :dim, dim + p2].reshape(p2)
-    tail = R[:, dim:, dim:]  # rows beyond the pivots: they see the moments only
-    rest = np.vstack([tail.reshape(-1, p2 + 1), np.zeros((p2, p2 + 1))])
-    R2 = np.linalg.qr(rest, mode="r")
-    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=R2[:p2, :p2].copy())
+    tail = _triangle(R[:, dim:, dim:])  # rows beyond the pivots: they see the moments only
+    rows = tail.shape[0] * tail.shape[1]
+    rest = np.zeros((rows + p2, p2 + 1))
+    rest[:rows] = tail.reshape(rows, p2 + 1)
+    R2 = _householder(rest)
+    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(),
+                             Rm=_triangle(R2[:p2, :p2]))
 
 
 def _block_qr_trimmed(
@@ -398,6 +433,7 @@ class ParameterMap:
     _ARRAYS = ("A_gather", "A_indices", "A_indptr", "b_rows", "b_gather",
                "P_gather", "P_indices", "P_indptr")
     _SPARSE = ("RA", "RP", "Q")
+    _rows: tuple | None = None  # _apply_compiled's layout, built on first use
 
     @classmethod
     def compile(cls, problem: cp.Problem, solver: str = cp.CLARABEL) -> ParameterMap:
@@ -507,8 +543,16 @@ class ParameterMap:
         pv[self.const_col] = 1.0
         return pv
 
-    def apply(self, pv: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """(P data (upper triangle, CSC order), q, A data (CSC order), b) for Clarabel."""
+    def apply(
+        self, pv: FloatArray, *, compiled: bool = True
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(P data (upper triangle, CSC order), q, A data (CSC order), b) for Clarabel.
+        Compiled: only the gathered rows of the three products, each summed as scipy's
+        ``csr_matvec`` sums it (``_linearize_kernels.csr_rows``: the same numbers to the bit,
+        without scipy's per-product checks and the rows nothing reads); ``compiled=False``:
+        the sparse products (its reference)."""
+        if compiled:
+            return self._apply_compiled(pv)
         flat_A = self.RA @ pv
         A_data = -flat_A[self.A_gather]  # cvxpy's A x + b in K  ->  Clarabel's A x + s = b
         b = np.zeros(self.m)
@@ -516,6 +560,39 @@ class ParameterMap:
         P_data = (self.RP @ pv)[self.P_gather]
         q = (self.Q @ pv)[: self.n_var]
         return P_data, q, A_data, b
+
+    def _apply_compiled(
+        self, pv: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        rows = self._rows
+        if rows is None:
+            rows = self._rows = self._row_layout()
+        (RA, A_rows, b_rows_A), (RP, P_rows), (Q, q_rows) = rows
+        x = np.ascontiguousarray(pv, dtype=np.float64)
+        A_data = np.empty(A_rows.size)
+        _lk.csr_rows(*RA, x, A_rows, -1.0, A_data)
+        b_vals = np.empty(b_rows_A.size)
+        _lk.csr_rows(*RA, x, b_rows_A, 1.0, b_vals)
+        b = np.zeros(self.m)
+        b[self.b_rows] = b_vals
+        P_data = np.empty(P_rows.size)
+        _lk.csr_rows(*RP, x, P_rows, 1.0, P_data)
+        q = np.empty(q_rows.size)
+        _lk.csr_rows(*Q, x, q_rows, 1.0, q)
+        return P_data, q, A_data, b
+
+    def _row_layout(self) -> tuple[tuple, ...]:
+        """For ``_apply_compiled``: each product's CSR arrays (int64 indices, float64 data)
+        and the rows read from it."""
+        def csr(mat: sp.csr_array) -> tuple[FloatArray, FloatArray, FloatArray]:
+            mat = sp.csr_array(mat)
+            return (mat.indptr.astype(np.int64), mat.indices.astype(np.int64),
+                    np.ascontiguousarray(mat.data, dtype=np.float64))
+
+        idx = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+        return ((csr(self.RA), idx(self.A_gather), idx(self.b_gather)),
+                (csr(self.RP), idx(self.P_gather)),
+                (csr(self.Q), np.arange(self.n_var, dtype=np.int64)))
 
     def matrices(
         self, pv: FloatArray
@@ -622,6 +699,9 @@ class Subproblem:
         # _violation's gathers, and the violation of the data being solved (``solve``)
         self._m0_diag: tuple[FloatArray, FloatArray] | None = None
         self._solve_violation: tuple[SubproblemData, FloatArray] | None = None
+        # parameters()'s columns and the LMI mask's positions (built on first use)
+        self._planar_cols: FloatArray | None = None
+        self._outside_flat: FloatArray | None = None
         # long chains: each 2x2 block as its cone's rows (SOC_ROWS_MIN_SEGMENTS)
         self.soc_rows = (not is_qp and n >= SOC_ROWS_MIN_SEGMENTS and dim == 2
                          and all(r == 2 for r in self.ranks[1:]) and self.ranks[0] <= 2)
@@ -917,6 +997,68 @@ class Subproblem:
             values["G"], values["g"] = self._pack_clearance(data)
         return values
 
+    _PLANAR_ORDER = ("tB", "RB", "S", "tm", "Rm", "state", "c", "free", "M0", "A")
+
+    def parameters(self, data: SubproblemData) -> FloatArray:
+        """``ParameterMap.vector`` of ``values(data)``, the vector the solvers get. The planar
+        LMI form (neither long chains' cone rows nor 3-D) is filled by one compiled call
+        (``_linearize_kernels.planar_parameters``: the same entries, without the dictionary
+        and a dozen small arrays); the others go through ``values``."""
+        pmap = self._map
+        assert pmap is not None
+        A = data.A
+        if self.dim != 2 or self.soc_rows or len(A) != len(self.ranks) or any(
+                a.shape != (r * r, self.p) for a, r in zip(A, self.ranks, strict=True)):
+            # (Jacobians not of this subproblem's ranks: values() raises their error)
+            return pmap.vector({self._names[k]: v for k, v in self.values(data).items()})
+        cols = self._planar_cols
+        if cols is None:
+            cols = self._planar_cols = np.array(
+                [pmap.columns[self._names[k]][0] for k in self._PLANAR_ORDER], dtype=np.int64)
+        g = self._lmi_gather
+        if g is None:
+            g = self._lmi_gather = self._lmi_gather_indices()
+        sc = max(data.scale, 1e-30)
+        m = data.model
+        m0 = np.concatenate([M.ravel() for M in data.M0])
+        violation = self._violation(data, m0)
+        self._solve_violation = (data, violation)  # as values() keeps it
+        stacked = np.vstack(A)
+        pv = np.zeros(pmap.n_param + 1)
+        c = np.ascontiguousarray  # (no copies of contiguous arrays: one compiled signature)
+        outside_nonzero = _lk.planar_parameters(
+            pv, cols, 1.0 / math.sqrt(sc), c(m.tB), c(m.RB), c(m.S), c(m.tm), c(m.Rm),
+            c(data.mu, dtype=np.float64), c(data.B, dtype=np.float64),
+            c(data.free_mu, dtype=np.float64), c(m0, dtype=np.float64), stacked.ravel(),
+            g[0], self._outside_positions(g[1]))
+        if outside_nonzero:
+            self._check_lmi_columns(stacked, g[1], g[2])
+        col, size = pmap.columns[self._names["sigma_max"]]
+        pv[col : col + size] = violation + 1e-12
+        col, size = pmap.columns[self._names["knobs"]]
+        pv[col : col + size] = (
+            data.radius,
+            data.field_change,
+            max(data.margin, 0.0),
+            data.w_circle / sc,
+            data.w_stability / sc,
+            self.regulariser_weight(sc) / sc,
+            data.w_clearance / sc,
+        )
+        if self.key.clearance_rows:
+            for name, value in zip(("G", "g"), self._pack_clearance(data), strict=True):
+                col, size = pmap.columns[self._names[name]]
+                pv[col : col + size] = value
+        pv[pmap.const_col] = 1.0
+        return pv
+
+    def _outside_positions(self, outside: FloatArray) -> FloatArray:
+        """The flat positions of ``_lmi_gather_indices``'s mask (cached)."""
+        pos = self._outside_flat
+        if pos is None:
+            pos = self._outside_flat = np.flatnonzero(outside).astype(np.int64)
+        return pos
+
     def _violation(self, data: SubproblemData, m0: FloatArray | None = None) -> FloatArray:
         """``stability_violation(data.M0, data.margin)``, by fixed gathers where the blocks
         have this subproblem's ranks."""
@@ -1002,11 +1144,11 @@ class Subproblem:
             self._solve_violation = None
 
     def _solve(self, data: SubproblemData, accuracy: Accuracy) -> SubproblemSolution:
-        values = self.values(data)
+        pv = self.parameters(data)
         if self.key.backend is Backend.CLARABEL:
-            status, d, t, sig = self._solve_clarabel(values, accuracy)
+            status, d, t, sig = self._solve_clarabel(pv, accuracy)
         else:
-            status, d, t, sig = self._solve_osqp(values, accuracy)
+            status, d, t, sig = self._solve_osqp(pv, accuracy)
         fallback = self.key.backend is Backend.OSQP and self.last_fallback
         if d is None:
             return SubproblemSolution(
@@ -1022,12 +1164,11 @@ class Subproblem:
         )
 
     def _solve_clarabel(
-        self, values: dict[str, FloatArray], accuracy: Accuracy
+        self, pv: FloatArray, accuracy: Accuracy
     ) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
         pmap = self._map
         if pmap is None:  # pragma: no cover - compiled in __init__
             raise SubproblemSolveError("subproblem not compiled")
-        pv = pmap.vector({self._names[k]: v for k, v in values.items()})
         try:
             solver = self._solvers.get(accuracy)
             if solver is None:
@@ -1049,7 +1190,7 @@ class Subproblem:
         return (status, *self._split(np.asarray(sol.x, dtype=np.float64)))
 
     def _solve_osqp(
-        self, values: dict[str, FloatArray], accuracy: Accuracy
+        self, pv: FloatArray, accuracy: Accuracy
     ) -> tuple[str, FloatArray | None, FloatArray, FloatArray]:
         """The QP form through OSQP's own API on cvxpy's compiled map, as for Clarabel.
 
@@ -1060,7 +1201,6 @@ class Subproblem:
         pmap = self._map
         if pmap is None:  # pragma: no cover - compiled in __init__
             raise SubproblemSolveError("subproblem not compiled")
-        pv = pmap.vector({self._names[k]: v for k, v in values.items()})
         P, q, A, b = pmap.matrices(pv)
         # cvxpy's rows: equalities (A x = b) first, then inequalities (A x <= b)
         lower = np.full(pmap.m, -np.inf)
