@@ -110,3 +110,12 @@ FRESH_PATHS: tuple[tuple[str, int, int], ...] = (("s", 5, 7), ("s", 6, 8), ("cur
 # eight_coil's 60 mm workspace sphere (50, 50, 58 and 50 mm from its centre at most)
 FRESH_PATHS_23: tuple[tuple[str, int, int], ...] = (
     ("s", 6, 10), ("s", 7, 11), ("s", 8, 12), ("curl", 6, 13))
+
+# paths drawn for stop 23's check of the relaxation's start as the coil design's 4th other
+# basin (coil_designs.py --fresh-paths-23b), from seeds not used before, fixed and committed
+# before any design of them was run (only their geometry was looked at): a 7-, 8- and
+# 6-segment S, every point inside eight_coil's 60 mm workspace sphere (50, 59 and 50 mm from
+# its centre at most). The 8-segment S took the first seed from 15 up whose path lies inside
+# the sphere: seed 15 reaches 60.4 mm, seed 17 61.9 mm, seed 18 59.4 mm (16 is the 6-segment
+# S's: an S's drawn numbers do not depend on n)
+FRESH_PATHS_23B: tuple[tuple[str, int, int], ...] = (("s", 7, 14), ("s", 8, 18), ("s", 6, 16))

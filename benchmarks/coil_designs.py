@@ -11,8 +11,10 @@ other lengths and amplitudes, a reversing curl, a Z; n = 4-8; each drawn from a 
 ``--check-paths`` its CHECK_PATHS (named ``s7/5``: kind, n, seed), which stop 22's coil
 rules were not chosen on; ``--fresh-paths`` its FRESH_PATHS (drawn for the check of the
 halving target, stop 22); ``--fresh-paths-23`` its FRESH_PATHS_23 (drawn for the same check
-after stop 23's currents' scale); ``--only s8,s7/5`` keeps those of them. ``--per-step`` prints per
-design each step's centre RMS and the |B| range over its links.
+after stop 23's currents' scale); ``--fresh-paths-23b`` its FRESH_PATHS_23B (drawn for the
+check of the relaxation's start as a 4th other basin, stop 23); ``--only s8,s7/5`` keeps
+those of them. ``--per-step`` prints per design each step's centre RMS and the |B| range
+over its links.
 ``--uniform-starts N`` also designs each path in a uniform field with N starts (the
 request's seed) and keeps the better of that and the request's own starts as "the best
 homogeneous-field design" the coil design starts from and is compared with.
@@ -73,7 +75,14 @@ from typing import Any
 import numpy as np
 
 # benchmarks/, the script's folder
-from _direction_paths import CHECK_PATHS, FRESH_PATHS, FRESH_PATHS_23, PATHS, path_request
+from _direction_paths import (
+    CHECK_PATHS,
+    FRESH_PATHS,
+    FRESH_PATHS_23,
+    FRESH_PATHS_23B,
+    PATHS,
+    path_request,
+)
 from actuators import magpylib_field
 
 from api_schemas import DesignRequest
@@ -137,6 +146,8 @@ def main() -> None:
                     help="add FRESH_PATHS (drawn for stop 22's check of the target, not tuned on)")
     ap.add_argument("--fresh-paths-23", action="store_true",
                     help="add FRESH_PATHS_23 (drawn for stop 23's check after the currents' scale)")
+    ap.add_argument("--fresh-paths-23b", action="store_true",
+                    help="add FRESH_PATHS_23B (drawn for the check of the relaxation's start)")
     ap.add_argument("--only", default="", help="of those paths, only these names (s8,s7,...)")
     ap.add_argument("--per-step", action="store_true",
                     help="per design, each step's centre RMS and the |B| range along it")
@@ -159,6 +170,7 @@ def main() -> None:
     drawn = (PATHS if args.paths else ()) + (CHECK_PATHS if args.check_paths else ())
     drawn += FRESH_PATHS if args.fresh_paths else ()
     drawn += FRESH_PATHS_23 if args.fresh_paths_23 else ()
+    drawn += FRESH_PATHS_23B if args.fresh_paths_23b else ()
     only = {o.strip() for o in args.only.split(",") if o.strip()}
     for kind, n, seed in drawn:
         body, label = path_request(kind, n, seed)
