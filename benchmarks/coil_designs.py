@@ -28,10 +28,11 @@ limits the coil design: its rows then carry no verdict when f != 1).
 ``--variants`` names the coil designs to run in the same process (``VARIANTS``: "coils" the
 service's, "before" without stop 20's continuation in the limits and scaled starts,
 "nohops" stop 20's, "stop21" with the hops but without stop 22's other candidates and SCP
-ends rescued into the field limit, "hops12" twice the hops, the prototypes "relax" (the
-relaxation's magnetisation as one more other candidate) and "wide" (12 hops of 0.3 rad),
-the others shorter continuations; the coil designs get
-the uniform design's other candidates, as design() gives them). The last lines say per
+ends rescued into the field limit, "norelax" the service's without stop 23's relaxation's
+start after the other candidates (stop 22's prototype "relax" is now the rule, "coils"),
+"hops12" twice the hops, the prototype "wide" (12 hops of 0.3 rad), the others shorter
+continuations; the coil designs get the uniform design's other candidates and the
+relaxation's start, as design() gives them). The last lines say per
 path whether issue 19's halving target applies (the best uniform design misses by more
 than 0.5 mm) and whether each variant meets it (admissible, every limit kept by magpylib's
 field, at most half the error); a row ending LIMIT EXCEEDED is a design over a limit by that check.
@@ -95,7 +96,6 @@ from solvers.design import design
 from solvers.metrics import desired_shape_points
 from solvers.scenarios import load_scenario
 from solvers.sources import Coils
-from solvers.starts import relaxation_magnetization
 
 SETTINGS = Settings()
 CAPS = convert.SolverCaps(SETTINGS.max_starts, SETTINGS.max_iterations, SETTINGS.max_time_limit_s)
@@ -108,13 +108,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "before": {"continuation": (), "scaled_starts": False},
     # stop 20's: the continuation and the scaled starts, no hops (stop 21), no other
     # candidates nor SCP ends scaled into the field limit (stop 22)
-    "nohops": {"hops": 0, "other_designs": (), "rescue_ends": False},
+    "nohops": {"hops": 0, "other_designs": (), "rescue_ends": False, "relaxation_start": None},
     # stop 21's: the hops, without stop 22's other candidates and rescued SCP ends
-    "stop21": {"other_designs": (), "rescue_ends": False},
-    # a prototype (stop 22, not the solver's): the relaxation's magnetisation (solvers/
-    # starts.py) with its fixed-magnetisation uniform fields as one more "other candidate",
-    # after the uniform design's own (`_with_relaxation`)
-    "relax": {},
+    "stop21": {"other_designs": (), "rescue_ends": False, "relaxation_start": None},
+    # the service's without the relaxation's start after the other candidates (stop 23's
+    # rule; stop 22's prototype "relax" is now the service's "coils")
+    "norelax": {"relaxation_start": None},
     "hops12": {"hops": 12},  # twice the hops (seeds HOP_SEED + 6..11 after the default's)
     # a prototype (stop 22): 12 hops of 0.3 rad instead of 6 of HOP_SIGMA (`_wide_hops`)
     "wide": {"hops": 12},
@@ -231,12 +230,13 @@ def main() -> None:
             "uniform_design": (uni.magnetization, uni.fields),
             "uniform_rms": rms_u,
             "other_designs": command_scp.other_designs_of(uni),
+            # as design() gives it: computed only where the coil design reaches it
+            "relaxation_start": command_scp.relaxation_start_of(problem, options),
         }
         row = {"path": name, "uniform": rms_u, "uniform_adm": _admissible(uni), "how": how}
         for label, v, a in runs_of:
             c0 = time.process_time()
-            extra = (_with_relaxation(problem, options, kw) if v == "relax"
-                     else _wide_hops(kw) if v == "wide" else _same(kw))
+            extra = _wide_hops(kw) if v == "wide" else _same(kw)
             with extra as kw_v:
                 res = design_coils_scp(
                     problem.tentacle, problem.environment, problem.desired, sources[a],
@@ -363,28 +363,6 @@ def _wide_hops(kw: dict[str, Any]) -> Iterator[dict[str, Any]]:
         yield kw
     finally:
         command_scp.HOP_SIGMA = saved
-
-
-@contextlib.contextmanager
-def _with_relaxation(problem, options, kw: dict[str, Any]) -> Iterator[dict[str, Any]]:
-    """``kw`` with the relaxation's magnetisation (`starts.relaxation_magnetization`) and
-    the uniform design's fields at it (``magnetization_mode`` "fixed") appended to the
-    first OTHER_STARTS of ``other_designs``, and OTHER_STARTS one larger while it runs (the
-    solver reads it at each call): the relaxation's start runs only where the uniform
-    design's own candidates did not halve the error. Its cost is in the variant's CPU."""
-    mu = relaxation_magnetization(problem)
-    if mu is None:
-        yield kw
-        return
-    fixed = replace(problem, magnetization_mode="fixed", fixed_magnetization=mu)
-    fields = design(fixed, options).fields
-    n = command_scp.OTHER_STARTS
-    others = (*tuple(kw["other_designs"][:n]), (mu, fields))
-    command_scp.OTHER_STARTS = n + 1
-    try:
-        yield {**kw, "other_designs": others}
-    finally:
-        command_scp.OTHER_STARTS = n
 
 
 def _admissible(result) -> bool:

@@ -41,6 +41,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cvxpy as cp
@@ -65,6 +66,7 @@ __all__ = [
     "limit_continuation",
     "other_designs_of",
     "reached_scp",
+    "relaxation_start_of",
     "torque_phase_currents",
 ]
 
@@ -1058,6 +1060,24 @@ HOP_WHEN_UNIFORM_ABOVE = 0.5e-3
 # 4-start uniform design of design() at its defaults s8's is at 0.908, 1.51x)
 OTHER_STARTS = 3
 OTHER_WHEN_MISSED_BY = 1.25
+# after those, under the same rules (far off at the start, each run only until one halves,
+# the same time rule): the pipeline once more from the relaxation's magnetisation
+# (`starts.relaxation_magnetization` of the planar problem without its source, a basin the
+# seed's starts need not reach) with the uniform design's fields at that magnetisation (a
+# "fixed" uniform design) and its torque-phase currents, computed only when reached
+# (``relaxation_start``, `relaxation_start_of`: the relaxation costs like n^6). Chosen after
+# seeing these very paths, so not checked by them: on s8/6 (stop 22) it reached 0.490 mm
+# where the uniform design's other candidates ended at 0.71-1.26, and on all nine paths of
+# stop 23 where the target applies (docs/sources.md "Fresh paths after the currents'
+# scale") it met s7/5 (0.383, x0.48, where the rules before end at 0.578), improved s8/6
+# 0.430 -> 0.371 and s8/12 1.248 -> 1.132, and changed nothing else; the check on paths
+# drawn after it: docs/sources.md "The relaxation's start as a 4th basin (stop 23)"
+RELAXATION_LABEL = "the relaxation's magnetisation"
+# no relaxation's start above this many segments: the relaxation is a semidefinite program
+# of side 1 + 4n that cannot be cut by the deadline once started (0.15-0.18 s at n = 8,
+# solvers/starts.py; about 1.5x per added segment there, so a few seconds at 12). A bound on
+# its cost, not a choice made on any path (the paths measured have at most 8 segments)
+RELAXATION_MAX_SEGMENTS = 12
 # a hop starts only when the time left holds this many times the SCP's and the
 # continuation's own time (a hop runs both again)
 HOP_TIME_SHARE = CONTINUATION_TIME_SHARE
@@ -1090,6 +1110,8 @@ def design_coils_scp(
     hops: int = HOPS,
     other_designs: tuple = (),
     rescue_ends: bool = True,
+    relaxation_start: Callable[[float | None], tuple[FloatArray, FloatArray] | None]
+    | None = None,
 ):
     """The coil design: starts, each judged by its exact insertion, then the reached-shape
     SCP over (mu, I) (`reached_scp`) from the best of them (admissible first, then the
@@ -1108,7 +1130,11 @@ def design_coils_scp(
     continuation ran to its end: where the best design misses the halving by more than
     OTHER_WHEN_MISSED_BY times, the same pipeline from each of the first OTHER_STARTS of
     ``other_designs`` ((mu, fields) of the uniform design's other candidates, best first:
-    `other_designs_of`); then up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
+    `other_designs_of`), and, where none of them halved it, once more from
+    ``relaxation_start(deadline)`` ((mu, fields) of the relaxation's magnetisation, computed
+    only when reached: `relaxation_start_of`; None from it or no ``relaxation_start``: not
+    run), its end listed in ``candidates`` as RELAXATION_LABEL's whether kept or not; then
+    up to ``hops`` hops (HOP_SIGMA, HOP_SEED: each the
     pipeline from the best design's moments turned by a seeded draw); each kept where it is
     admissible and ranks better, until one halves it; each starts only when the time left
     holds HOP_TIME_SHARE times the SCP's and the continuation's time. With
@@ -1223,11 +1249,12 @@ def design_coils_scp(
             cut.append(f"{what}, scaled into the field limit: {again.iterations} iterations")
         return min((end, scaled, again.best), key=rank)
 
-    def rerun(mu: FloatArray, commands: tuple, what: str) -> bool:
+    def rerun(mu: FloatArray, commands: tuple, what: str, record: bool = False) -> bool:
         # the pipeline again from ``mu`` with each of ``commands`` (thunks: a ProblemError
         # drops that one), each judged; the SCP from the best, its end rescued into the
         # field limit, the continuation where that has not halved the uniform error; kept
-        # where admissible and better. False when the time cut it
+        # where admissible and better (with ``record``, listed in ``tried`` even when not
+        # kept). False when the time cut it
         cuts = len(cut)
         judged = []
         try:
@@ -1265,8 +1292,11 @@ def design_coils_scp(
                 ):
                     point = cont.best
         # only an admissible point replaces the best (a start turned from it need not be)
+        kept = len(tried)
         if point.admissible:
             take(point, what)
+        if record and len(tried) == kept:
+            tried.append((what, point.rms, point.admissible))
         return len(cut) == cuts
 
     def torque_phase(mu: FloatArray):
@@ -1300,7 +1330,19 @@ def design_coils_scp(
             if not rerun(mu_o, (fitted(fields_o), torque_phase(mu_o)),
                          f"the uniform design's candidate {j + 2}, reached-shape SCP"):
                 return False
-        return True
+        return from_relaxation(need)
+
+    def from_relaxation(need: float) -> bool:
+        # the relaxation's magnetisation (RELAXATION_LABEL's comment), made only here: on
+        # every path already halved, or not far off, it is never computed
+        if relaxation_start is None or halved() or no_time(need):
+            return True
+        made = relaxation_start(deadline)
+        if made is None:  # no relaxation (3-D, too many segments, its solver failed)
+            return True
+        mu_r = np.asarray(made[0], dtype=np.float64)
+        return rerun(mu_r, (fitted(made[1]), torque_phase(mu_r)),
+                     f"{RELAXATION_LABEL}, reached-shape SCP", record=True)
 
     def hop_from(count: int, need: float) -> None:
         # hops from the best design so far, each the whole pipeline from its moments turned
@@ -1419,6 +1461,43 @@ class Continuation:
     best: Judged | None
     stages: int
     status: str
+
+
+def relaxation_start_of(problem, options):
+    """The ``relaxation_start`` of `design_coils_scp` for ``problem`` (a DesignProblem; its
+    source is dropped) designed with ``options`` (a DesignOptions): a function of the
+    deadline (a time.perf_counter() instant, or None) returning (mu (n, 2) [A m^2] body
+    frame, fields (n, 2) [T] per step), the relaxation's magnetisation
+    (`starts.relaxation_magnetization`) and the uniform design's fields with that
+    magnetisation fixed (``magnetization_mode`` "fixed", within ``options.time_limit_s``
+    and the time left), or None: a 3-D problem (the relaxation is planar), more than
+    RELAXATION_MAX_SEGMENTS segments, no relaxation, or no time left. Nothing is computed
+    before it is called."""
+    from dataclasses import replace
+
+    def make(deadline: float | None) -> tuple[FloatArray, FloatArray] | None:
+        from . import starts
+        from .design import design
+
+        if (
+            not isinstance(problem.environment, Environment)
+            or problem.tentacle.n_segments > RELAXATION_MAX_SEGMENTS
+        ):
+            return None
+        inner = replace(problem, source=None, max_pose_change=None)
+        mu = starts.relaxation_magnetization(inner)
+        if mu is None:
+            return None
+        opts = options
+        if deadline is not None:
+            left = deadline - time.perf_counter()
+            if left <= 0.0:
+                return None
+            opts = replace(options, time_limit_s=min(options.time_limit_s, left))
+        fixed = replace(inner, magnetization_mode="fixed", fixed_magnetization=mu)
+        return mu, np.asarray(design(fixed, opts).fields)
+
+    return make
 
 
 def other_designs_of(result) -> tuple[tuple[FloatArray, FloatArray], ...]:

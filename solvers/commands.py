@@ -509,7 +509,7 @@ def design_with_source(
     what is not designed yet (magnet poses, refine_on_rod with a source)."""
     from dataclasses import replace as _replace
 
-    from .command_scp import design_coils_scp, other_designs_of
+    from .command_scp import design_coils_scp, other_designs_of, relaxation_start_of
     from .design import design
     from .problem import DesignOptions
 
@@ -539,6 +539,8 @@ def design_with_source(
         deadline=deadline,
         uniform_rms=float(result.metrics.shape_rms),
         other_designs=other_designs_of(result),
+        # a function: the relaxation (O(n^6)) runs only where the coil design reaches it
+        relaxation_start=relaxation_start_of(inner, options),
         **({} if refine is None else {"max_iterations": refine}),
     )
     out = source_design_result(
