@@ -1075,8 +1075,8 @@ OTHER_WHEN_MISSED_BY = 1.25
 RELAXATION_LABEL = "the relaxation's magnetisation"
 # no relaxation's start above this many segments: the relaxation is a semidefinite program
 # of side 1 + 4n that cannot be cut by the deadline once started (0.15-0.18 s at n = 8,
-# solvers/starts.py; about 1.5x per added segment there, so a few seconds at 12). A bound on
-# its cost, not a choice made on any path (the paths measured have at most 8 segments)
+# solvers/starts.py; by its n^6 growth about 2 s at 12, not measured). A bound on its cost,
+# not a choice made on any path (the paths measured have at most 8 segments)
 RELAXATION_MAX_SEGMENTS = 12
 # a hop starts only when the time left holds this many times the SCP's and the
 # continuation's own time (a hop runs both again)
