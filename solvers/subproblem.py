@@ -952,6 +952,19 @@ class Subproblem:
             self._cones = _clarabel_cones(pmap.cones)
 
     # ------------------------------------------------------------------ data
+    def _knobs(self, data: SubproblemData, sc: float) -> tuple[float, ...]:
+        """The ``knobs`` parameter's entries, in its order (trust radius, field-change bound,
+        stability margin, then the weights over the objective's scale ``sc``)."""
+        return (
+            data.radius,
+            data.field_change,
+            max(data.margin, 0.0),
+            data.w_circle / sc,
+            data.w_stability / sc,
+            self.regulariser_weight(sc) / sc,
+            data.w_clearance / sc,
+        )
+
     def values(self, data: SubproblemData) -> dict[str, FloatArray]:
         """The parameter values of one iteration (scaled, see the module docstring)."""
         sc = max(data.scale, 1e-30)
@@ -976,17 +989,7 @@ class Subproblem:
             "c": np.sum(U * mu_rows, axis=1),
             "free": np.asarray(data.free_mu, dtype=np.float64),
             "sigma_max": violation + 1e-12,
-            "knobs": np.array(
-                [
-                    data.radius,
-                    data.field_change,
-                    max(data.margin, 0.0),
-                    data.w_circle / sc,
-                    data.w_stability / sc,
-                    self.regulariser_weight(sc) / sc,
-                    data.w_clearance / sc,
-                ]
-            ),
+            "knobs": np.array(self._knobs(data, sc)),
         }
         if self.soc_rows:
             values.update(self._soc_values(data))
@@ -1036,15 +1039,7 @@ class Subproblem:
         col, size = pmap.columns[self._names["sigma_max"]]
         pv[col : col + size] = violation + 1e-12
         col, size = pmap.columns[self._names["knobs"]]
-        pv[col : col + size] = (
-            data.radius,
-            data.field_change,
-            max(data.margin, 0.0),
-            data.w_circle / sc,
-            data.w_stability / sc,
-            self.regulariser_weight(sc) / sc,
-            data.w_clearance / sc,
-        )
+        pv[col : col + size] = self._knobs(data, sc)
         if self.key.clearance_rows:
             for name, value in zip(("G", "g"), self._pack_clearance(data), strict=True):
                 col, size = pmap.columns[self._names[name]]
