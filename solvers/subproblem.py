@@ -89,6 +89,8 @@ POLYGON_SIDES = 16
 # 46 MiB at n = 24, about 16 GiB by extrapolation at n = 64, where it refused designs).
 # Below it the form the small designs were tuned and tested on is kept (same numbers).
 SOC_ROWS_MIN_SEGMENTS = 9
+_EMPTY_F = np.zeros(0)  # planar_parameters's M0 and A where the cone rows replace them
+_EMPTY_I = np.zeros(0, dtype=np.int64)
 # From this many segments ``block_qr`` factorises each step on its own rows and columns
 # (``_block_qr_trimmed``): measured (CPU, 2 links per segment) 1.0 -> 2.3 ms at n = 16
 # (slower: one LAPACK call per step), 13.6 -> 11.0 ms at n = 32, 90 -> 57 ms at n = 64
@@ -1010,32 +1012,42 @@ class Subproblem:
         pmap = self._map
         assert pmap is not None
         A = data.A
-        if self.dim != 2 or self.soc_rows or len(A) != len(self.ranks) or any(
+        if self.dim != 2 or len(A) != len(self.ranks) or any(
                 a.shape != (r * r, self.p) for a, r in zip(A, self.ranks, strict=True)):
             # (Jacobians not of this subproblem's ranks: values() raises their error)
             return pmap.vector({self._names[k]: v for k, v in self.values(data).items()})
         cols = self._planar_cols
         if cols is None:
+            # long chains' cone rows have no M0 and A: their columns are never written
+            order = self._PLANAR_ORDER[:-2] if self.soc_rows else self._PLANAR_ORDER
             cols = self._planar_cols = np.array(
-                [pmap.columns[self._names[k]][0] for k in self._PLANAR_ORDER], dtype=np.int64)
-        g = self._lmi_gather
-        if g is None:
-            g = self._lmi_gather = self._lmi_gather_indices()
+                [pmap.columns[self._names[k]][0] for k in order] + [0] * (10 - len(order)),
+                dtype=np.int64)
         sc = max(data.scale, 1e-30)
         m = data.model
         m0 = np.concatenate([M.ravel() for M in data.M0])
         violation = self._violation(data, m0)
         self._solve_violation = (data, violation)  # as values() keeps it
-        stacked = np.vstack(A)
         pv = np.zeros(pmap.n_param + 1)
         c = np.ascontiguousarray  # (no copies of contiguous arrays: one compiled signature)
-        outside_nonzero = _lk.planar_parameters(
-            pv, cols, 1.0 / math.sqrt(sc), c(m.tB), c(m.RB), c(m.S), c(m.tm), c(m.Rm),
-            c(data.mu, dtype=np.float64), c(data.B, dtype=np.float64),
-            c(data.free_mu, dtype=np.float64), c(m0, dtype=np.float64), stacked.ravel(),
-            g[0], self._outside_positions(g[1]))
-        if outside_nonzero:
-            self._check_lmi_columns(stacked, g[1], g[2])
+        common = (pv, cols, 1.0 / math.sqrt(sc), c(m.tB), c(m.RB), c(m.S), c(m.tm), c(m.Rm),
+                  c(data.mu, dtype=np.float64), c(data.B, dtype=np.float64),
+                  c(data.free_mu, dtype=np.float64))
+        if self.soc_rows:
+            # the kernel writes the rest (zero-sized M0 and A); the cone rows as values()
+            # gives them (the same arrays), each written column-major as the map's vector
+            _lk.planar_parameters(*common, _EMPTY_F, _EMPTY_F, _EMPTY_I, _EMPTY_I)
+            for name, value in self._soc_values(data).items():
+                col, size = pmap.columns[self._names[name]]
+                pv[col : col + size] = value.ravel(order="F")
+        else:
+            g = self._lmi_gather
+            if g is None:
+                g = self._lmi_gather = self._lmi_gather_indices()
+            stacked = np.vstack(A)
+            if _lk.planar_parameters(*common, c(m0, dtype=np.float64), stacked.ravel(),
+                                     g[0], self._outside_positions(g[1])):
+                self._check_lmi_columns(stacked, g[1], g[2])  # an entry outside is nonzero
         col, size = pmap.columns[self._names["sigma_max"]]
         pv[col : col + size] = violation + 1e-12
         col, size = pmap.columns[self._names["knobs"]]
