@@ -84,29 +84,27 @@ def _affine_map(
     problem: DesignProblem, torque: TorqueResidual | None = None
 ) -> tuple[FloatArray, sp.csr_matrix, int]:
     """(c [-], A, p): lambda / k_ref = c + A vec(X) (vec column-major, X of side p).
-    ``torque``: the problem's TorqueResidual (on ``_context(problem)``) if the caller has it."""
+    ``torque``: the problem's TorqueResidual (on ``_context(problem)`` or a design's context
+    of the same problem: the tensors do not depend on obstacles or ranks) if the caller has
+    it. Built once per residual (kept as its ``relaxation_affine``): within a design the
+    relaxation's start and the certificate pose the same map (do not modify it)."""
+    if torque is not None and torque.relaxation_affine is not None:
+        return torque.relaxation_affine
     torque = torque if torque is not None else TorqueResidual(_context(problem))
     ctx = torque.ctx
     n = ctx.n
     p = 1 + 4 * n
     m = len(torque.c)
     gain = ctx.C * ctx.max_field / ctx.k_ref
-    rows, cols, vals = [], [], []
-    r_idx = 1 + np.arange(2 * n)  # u entries of z
-    for i in range(m):
-        k = int(torque.step[i])
-        Mi = torque.M[i]  # (2n, 2): [(s, a), b]
-        nz_r, nz_b = np.nonzero(Mi)
-        if not nz_r.size:
-            continue
-        v_idx = 1 + 2 * n + 2 * k + nz_b
-        rows.append(np.full(nz_r.size, i))
-        cols.append(r_idx[nz_r] + v_idx * p)
-        vals.append(gain * Mi[nz_r, nz_b])
+    # every row's nonzeros (i, (s, a), b), rows in order and each row's in C order: the
+    # entries a loop over the rows appends, in its order (the same matrix to the bit)
+    nz_i, nz_r, nz_b = np.nonzero(torque.M)
+    v_idx = 1 + 2 * n + 2 * torque.step[nz_i].astype(np.int64) + nz_b
     A = sp.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, p * p)
+        (gain * torque.M[nz_i, nz_r, nz_b], (nz_i, (1 + nz_r) + v_idx * p)), shape=(m, p * p)
     )
-    return torque.c / ctx.k_ref, A, p
+    torque.relaxation_affine = (torque.c / ctx.k_ref, A, p)
+    return torque.relaxation_affine
 
 
 def torque_scale(problem: DesignProblem, torque: TorqueResidual | None = None) -> float:

@@ -428,6 +428,9 @@ class TorqueResidual:
         # dh/dmu they came from and dr/dB: ``linearize`` at that x reuses them)
         self._modes: tuple[bytes, list[tuple[FloatArray, FloatArray]],
                            tuple[FloatArray, FloatArray], FloatArray] | None = None
+        # certificate._affine_map of these tensors (c, A, p), built on its first use: the
+        # relaxation's start and the certificate of one design share it
+        self.relaxation_affine: tuple[FloatArray, object, int] | None = None
         if ctx.dim == 3:
             self.spatial = _SpatialTorques(ctx)
             self.bounds = self.spatial.bounds

@@ -56,6 +56,7 @@ from .problem import DesignProblem
 
 if TYPE_CHECKING:
     from .design import _Design, _Run
+    from .residuals import TorqueResidual
 
 # The start's relaxation costs (solve_start_relaxation, one process, CPU): 15 ms at n = 4,
 # 37 ms at 6, 0.15-0.18 s at 8, growing like n^6 (docs/solver.md "A lower bound"), against
@@ -98,7 +99,7 @@ def relaxation_candidate(
         or not isinstance(coarse.problem.environment, Environment)  # the relaxation is planar
     ):
         return None
-    mu0 = relaxation_magnetization(coarse.problem)
+    mu0 = relaxation_magnetization(coarse.problem, coarse.torque)
     if mu0 is None or job.out_of_time():
         return None
     run = job.move(coarse.torque_phase(
@@ -113,21 +114,26 @@ def relaxation_candidate(
     return job.polished(run, job.polish)
 
 
-def relaxation_magnetization(problem: DesignProblem) -> FloatArray | None:
+def relaxation_magnetization(
+    problem: DesignProblem, torque: TorqueResidual | None = None
+) -> FloatArray | None:
     """The magnetisation (n, 2) [A m^2] body frame read off the Shor relaxation of the
     paper's objective on ``problem`` (certificate.py: leading eigenvector, moments on their
     circles, mu_1 along the distal axis), or None when the relaxation's solver fails or its
-    solution is not finite. Deterministic: a function of the problem alone."""
+    solution is not finite. Deterministic: a function of the problem alone. ``torque``: the
+    problem's planar TorqueResidual if the caller has one (as ``solve_start_relaxation``)."""
     from .certificate import extract_design
 
-    solved = solve_start_relaxation(problem)
+    solved = solve_start_relaxation(problem, torque)
     if solved is None:
         return None
     mu, _ = extract_design(problem, solved[0])
     return mu
 
 
-def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] | None:
+def solve_start_relaxation(
+    problem: DesignProblem, torque: TorqueResidual | None = None
+) -> tuple[FloatArray, float] | None:
     """certificate.py's relaxation (the same lifted map, constraints and gauge), posed to
     Clarabel directly and to START_TOLERANCE: (X (1 + 4n, 1 + 4n) scaled units, its
     objective [-]), or None if Clarabel ends without a finite solution.
@@ -137,12 +143,17 @@ def solve_start_relaxation(problem: DesignProblem) -> tuple[FloatArray, float] |
     gauge stays a constraint here rather than eliminated as the certificate does: the
     relaxation's optimal X is not unique (measured: the two forms' X 1e-3 to 4e-2 apart at
     the same optimum), so the other form would read off another start.
+
+    ``torque``: the problem's planar TorqueResidual if the caller has one (a design's: its
+    relaxation map, ``certificate._affine_map``, is then built once for this start and the
+    design's certificate).
     """
-    from .certificate import solve_lifted
+    from .certificate import _affine_map, solve_lifted
     from .errors import SubproblemSolveError
 
     try:
-        X, value, _status = solve_lifted(problem, tolerance=START_TOLERANCE)
+        X, value, _status = solve_lifted(problem, tolerance=START_TOLERANCE,
+                                         affine=_affine_map(problem, torque))
     except SubproblemSolveError:  # a crash of the solver only loses this start
         return None
     if not (np.all(np.isfinite(X)) and math.isfinite(value)):
