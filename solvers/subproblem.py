@@ -315,7 +315,8 @@ def _block_qr_trimmed(
         block[: b - a, :dim] = J[a:b, p2 + dim * k : p2 + dim * k + dim]
         block[: b - a, dim : dim + c] = Jmu[:, :c]
         block[: b - a, dim + c] = r[a:b]
-        R = np.linalg.qr(block, mode="r")
+        # np.linalg.qr(block, mode="r") without its per-call mask (the same R to the bit)
+        R = _triangle(_householder(block)[: min(block.shape)])
         RB[k] = R[iu]
         S[dim * k : dim * k + dim, :c] = R[:dim, dim : dim + c]
         tB[dim * k : dim * k + dim] = R[:dim, dim + c]
@@ -325,8 +326,8 @@ def _block_qr_trimmed(
             tail[:, p2] = R[dim:, dim + c]
             tails.append(tail)
     rest = np.vstack([*tails, np.zeros((p2, p2 + 1))])
-    R2 = np.linalg.qr(rest, mode="r")
-    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=R2[:p2, :p2].copy())
+    R2 = _householder(rest)  # (only R2's first p2 rows are read: its triangle below)
+    return LeastSquaresModel(tB=tB, RB=RB, S=S, tm=R2[:p2, p2].copy(), Rm=_triangle(R2[:p2, :p2]))
 
 
 @dataclass(slots=True)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from test_iteration_kernels import _bits  # tests/unit/
 
+import solvers.subproblem as sub_module
 from solvers import Environment, Tentacle, desired_from_angles
 from solvers.errors import SubproblemSolveError
 from solvers.path import Obstacle
@@ -82,3 +83,50 @@ def test_long_chain_parameter_vector_keeps_the_lmi_column_guard(posed_long) -> N
     A[0][:, -1] = 1.0  # step 1's stability made to depend on the last step's field
     with pytest.raises(SubproblemSolveError, match="outside its step's columns"):
         sub.parameters(replace(data, A=A))
+
+
+def _reference_trimmed_qr(J, r, bounds, n, dim=2):
+    """_block_qr_trimmed as written before (np.linalg.qr(mode="r") per step and once more)."""
+    p2 = dim * n
+    iu = np.triu_indices(dim)
+    RB, S, tB, tails = np.zeros((n, len(iu[0]))), np.zeros((p2, p2)), np.zeros(p2), []
+    for k in range(n):
+        a, b = int(bounds[k]), int(bounds[k + 1])
+        Jmu = J[a:b, :p2]
+        used = np.flatnonzero(np.any(Jmu != 0.0, axis=0))
+        c = int(used[-1]) + 1 if len(used) else 0
+        block = np.zeros((max(b - a, dim), dim + c + 1))
+        block[: b - a, :dim] = J[a:b, p2 + dim * k : p2 + dim * k + dim]
+        block[: b - a, dim : dim + c] = Jmu[:, :c]
+        block[: b - a, dim + c] = r[a:b]
+        R = np.linalg.qr(block, mode="r")
+        RB[k] = R[iu]
+        S[dim * k : dim * k + dim, :c] = R[:dim, dim : dim + c]
+        tB[dim * k : dim * k + dim] = R[:dim, dim + c]
+        if R.shape[0] > dim:
+            tail = np.zeros((R.shape[0] - dim, p2 + 1))
+            tail[:, :c] = R[dim:, dim : dim + c]
+            tail[:, p2] = R[dim:, dim + c]
+            tails.append(tail)
+    R2 = np.linalg.qr(np.vstack([*tails, np.zeros((p2, p2 + 1))]), mode="r")
+    return tB, RB, S, R2[:p2, p2], R2[:p2, :p2]
+
+
+@pytest.mark.parametrize("rows", [[2, 4, 6, 8, 10], [1, 1, 9, 30], [0, 4, 1], [3, 3]])
+def test_trimmed_block_qr_is_the_per_step_numpy_qr_to_the_bit(rows) -> None:
+    """The long chains' QR (n >= TRIMMED_QR_MIN_SEGMENTS; here on small n, the same code):
+    step k's rows see the moments of the k + 1 segments outside and its own field only."""
+    n = len(rows)
+    rng = np.random.default_rng(3 + sum(rows))
+    bounds = np.concatenate([[0], np.cumsum(rows)])
+    J = np.zeros((bounds[-1], 4 * n))
+    for k in range(n):
+        a, b = bounds[k], bounds[k + 1]
+        J[a:b, : 2 * (k + 1)] = rng.normal(size=(b - a, 2 * (k + 1)))
+        J[a:b, 2 * n + 2 * k : 2 * n + 2 * k + 2] = rng.normal(size=(b - a, 2))
+    r = rng.normal(size=bounds[-1])
+    model = sub_module._block_qr_trimmed(J, r, bounds, n, 2)
+    ref = _reference_trimmed_qr(J, r, bounds, n)
+    for got, want in zip((model.tB, model.RB, model.S, model.tm, model.Rm), ref, strict=True):
+        assert _bits(got, want)
+    assert np.all(np.tril(model.Rm, -1) == 0.0)
