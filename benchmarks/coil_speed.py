@@ -147,6 +147,8 @@ def main() -> None:
     ap.add_argument("--ref", default="")
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--profile", default="")
+    ap.add_argument("--callees", nargs="*", default=[],
+                    help="with --profile: also print these functions' callees")
     ap.add_argument("--child", nargs=2, default=None)
     args = ap.parse_args()
     if args.child:
@@ -169,6 +171,8 @@ def main() -> None:
         st = pstats.Stats(prof)
         st.sort_stats("cumulative").print_stats(45)
         st.sort_stats("tottime").print_stats(30)
+        for name in args.callees:
+            st.sort_stats("cumulative").print_callees(name)
         return
     cases = [c for c in args.cases.split(",") if c]
     hopss = [h for h in args.hops.split(",") if h]

@@ -442,14 +442,23 @@ class Chain:
         """
         if H.dense is not None:
             Hq = congruence_T(H.full())
-            r = 1.0 / np.sqrt(self.stiffness)
-            margin = float(np.linalg.eigvalsh(Hq * r[:, None] * r[None, :])[0])
-            return margin, float(np.linalg.eigvalsh(Hq)[0])
+            return self._dense_margin(Hq), float(np.linalg.eigvalsh(Hq)[0])
         # both are pencils of tridiagonal matrices in theta (w = T v): (H, D^T K D) for the
         # margin and (H, D^T D) for lambda_min, D^T D = tridiag(-1, [2, ..., 2, 1], -1)
-        margin = _kernels.pencil_min(H.diag, H.off, self._bend_diag, self._bend_off)
         lam = _kernels.pencil_min(H.diag, H.off, self._dtd_diag, self._dtd_off)
-        return float(margin), float(lam)
+        return self.margin(H), float(lam)
+
+    def margin(self, H: Tridiagonal) -> float:
+        """``stability(H)[0]`` alone, by the same calls: callers that read only the margin
+        (the coil design's margin gradients, thousands per design) skip lambda_min's
+        eigenproblem."""
+        if H.dense is not None:
+            return self._dense_margin(congruence_T(H.full()))
+        return float(_kernels.pencil_min(H.diag, H.off, self._bend_diag, self._bend_off))
+
+    def _dense_margin(self, Hq: FloatArray) -> float:
+        r = 1.0 / np.sqrt(self.stiffness)
+        return float(np.linalg.eigvalsh(Hq * r[:, None] * r[None, :])[0])
 
     def soft_modes(self, H: Tridiagonal, rank: int) -> tuple[FloatArray, FloatArray]:
         """The ``rank`` softest generalised modes of (H_q, K): values (r,) [-] and vectors
