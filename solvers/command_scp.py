@@ -401,7 +401,7 @@ def _margin_gradient(
     def margin_at(th: FloatArray, m: FloatArray, cur: FloatArray) -> float:
         load = planar_load(chain, m, prob.source, cur)
         H = chain.evaluate(th, *chain.loads(m, np.zeros(2)), load)[2]
-        return chain.stability(H)[0]
+        return chain.margin(H)
 
     out = np.zeros(dth.shape[1])
     for i in range(dth.shape[1]):
@@ -442,7 +442,7 @@ def _ramp_row(
             if not (eq.converged and eq.positive_definite):
                 return
             th = eq.theta
-            margin = chain.stability(eq.hessian)[0]
+            margin = chain.margin(eq.hessian)
             if worst is None or margin < worst[0]:
                 worst = (margin, float(s), eq)
 
@@ -683,6 +683,33 @@ def _clip_limits(source: Coils, commands: FloatArray) -> FloatArray:
     return out
 
 
+def _linearized_key(prob: _Problem, pt: Judged) -> bytes | None:
+    """Everything of ``pt`` that `_linearize` reads, to the bit (within one problem: the
+    source, the wanted path and the scales are the problem's): the moments, the commands
+    and per step the chain's link lengths and stiffnesses, the equilibrium's angles, its
+    Hessian and the margin. Two points with one key have the same linearisation. None in
+    3-D (not kept)."""
+    if prob.dim == 3:
+        return None
+    parts = [
+        np.asarray(pt.mu, dtype=np.float64).tobytes(),
+        np.asarray(pt.commands, dtype=np.float64).tobytes(),
+    ]
+    for st in pt.states:
+        eq = st.equilibrium
+        H = eq.hessian
+        parts += [
+            st.chain.h.tobytes(),
+            st.chain.stiffness.tobytes(),
+            np.asarray(eq.theta, dtype=np.float64).tobytes(),
+            H.diag.tobytes(),
+            H.off.tobytes(),
+            b"-" if H.dense is None else H.dense.tobytes(),
+            np.float64(st.margin).tobytes(),
+        ]
+    return b"|".join(len(x).to_bytes(8, "little") + x for x in parts)
+
+
 def reached_scp(
     tentacle: Tentacle,
     environment: Environment,
@@ -731,6 +758,10 @@ def reached_scp(
     R = np.full(n + 1, opts.initial_radius)
     status, it = "max_iterations", 0
     lin = None
+    # linearisations by what they read (`_linearized_key`): a provisional point the
+    # insertion verifies to the same equilibria, and a verified point returned to after a
+    # refused provisional one, are linearised once
+    linearized: dict[bytes, list] = {}
     accepted_merits = [cur.merit]
     while it < max_iterations:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -744,7 +775,12 @@ def reached_scp(
             break
         it += 1
         if lin is None:
-            lin = _linearize(prob, cur, free)
+            key = _linearized_key(prob, cur)
+            lin = linearized.get(key) if key is not None else None
+            if lin is None:
+                lin = _linearize(prob, cur, free)
+                if key is not None:
+                    linearized[key] = lin
         step = _subproblem(prob, cur, lin, free, R, w_c)
         if step is None:
             R *= 0.25
@@ -909,7 +945,7 @@ def _screen(
         d, p = st.chain.kinematics(eq.theta)
         centres = p[:-1] + 0.5 * st.chain.h[:, None] * d
         e2 += float(np.sum((centres - prob.want[k]) ** 2))
-        margin = st.chain.stability(eq.hessian)[0]
+        margin = st.chain.margin(eq.hessian)
         followed.append(_Followed(st.chain, eq, margin))
         B = np.einsum("jac,c->ja", st_field(prob, centres), commands[k])
         ok = ok and margin > tol and float(np.linalg.norm(B, axis=1).max()) <= (

@@ -1,0 +1,81 @@
+"""The reached-shape SCP's reuse of a linearisation (solvers/command_scp.py,
+`_linearized_key`): two points with one key have the same linearisation to the bit, a key
+tells apart commands one ulp apart, and a run that reuses linearisations is the run that
+linearises every time (the code it replaces), to the bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from solvers import command_scp as cs
+from solvers.actuators import builtin
+from solvers.commands import CurrentTorqueModel, design_currents
+from solvers.model import Environment, Tentacle
+from solvers.path import desired_from_angles
+
+COILS = builtin()["eight_coil"][1]
+MAX_FIELD = 0.01  # [T]
+
+
+@pytest.fixture(scope="module")
+def case():
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([5.0, -8.0]), t, Environment())
+    model = CurrentTorqueModel(t, Environment(), desired, COILS)
+    mu = np.array([[0.0, -1.0], [1.0, 0.0]]) * t.moment_magnitude
+    start = design_currents(model, mu, max_field_t=MAX_FIELD, stability_margin=0.3)
+    prob = cs._Problem(
+        t, Environment(), desired, COILS, max_field_t=MAX_FIELD, obstacles=(), min_clearance=0.0
+    )
+    return t, desired, mu, start, prob
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
+    if a is None or b is None:
+        return a is b
+    return np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_one_key_one_linearisation_and_an_ulp_tells_keys_apart(case):
+    t, _, mu, start, prob = case
+    free = np.ones(t.n_segments, dtype=bool)
+    p1 = cs.judge(prob, mu, start, 0.0, None)
+    p2 = cs.judge(prob, mu.copy(), start.copy(), 0.0, None)  # an insertion of its own
+    assert p1.states[0].equilibrium is not p2.states[0].equilibrium
+    assert cs._linearized_key(prob, p1) == cs._linearized_key(prob, p2)
+    assert _equal(cs._linearize(prob, p1, free), cs._linearize(prob, p2, free))
+    nudged = start.copy()
+    nudged[0, 0] = np.nextafter(nudged[0, 0], np.inf)
+    p3 = cs.judge(prob, mu, nudged, 0.0, None)
+    assert cs._linearized_key(prob, p3) != cs._linearized_key(prob, p1)
+
+
+def test_a_run_with_reuse_is_the_run_without_to_the_bit(case, monkeypatch):
+    t, desired, mu, start, _ = case
+
+    def run():
+        calls = []
+        real = cs._linearize
+
+        def counted(prob, pt, free):
+            calls.append(1)
+            return real(prob, pt, free)
+
+        monkeypatch.setattr(cs, "_linearize", counted)
+        out = cs.reached_scp(t, Environment(), desired, COILS, mu, start, max_field_t=MAX_FIELD)
+        monkeypatch.undo()
+        return out, len(calls)
+
+    reused, n_reused = run()
+    monkeypatch.setattr(cs, "_linearized_key", lambda prob, pt: None)
+    fresh, n_fresh = run()
+    assert n_reused <= n_fresh
+    assert np.array_equal(reused.best.mu, fresh.best.mu)
+    assert np.array_equal(reused.best.commands, fresh.best.commands)
+    assert reused.history == fresh.history
+    assert (reused.iterations, reused.status) == (fresh.iterations, fresh.status)
+    for a, b in zip(reused.best.insertion.shapes, fresh.best.insertion.shapes, strict=True):
+        assert np.array_equal(a.points, b.points)
