@@ -398,22 +398,29 @@ def _margin_gradient(
     idx = np.flatnonzero(free)
     cols = I_scale * np.eye(prob.C) if current_columns is None else current_columns
 
-    def margin_at(th: FloatArray, m: FloatArray, cur: FloatArray) -> float:
+    def margin_at(th: FloatArray, m: FloatArray, gravity, cur: FloatArray) -> float:
         load = planar_load(chain, m, prob.source, cur)
-        H = chain.evaluate(th, *chain.loads(m, np.zeros(2)), load)[2]
+        H = chain.evaluate(th, *gravity, load)[2]
         return chain.margin(H)
 
+    # the current columns' moments (mu turned by zero angles) and their gravity loads, the
+    # same for every such column: computed once
+    m0 = _rotate(mu, np.zeros(len(mu)))
+    gravity0 = chain.loads(m0, np.zeros(2))
     out = np.zeros(dth.shape[1])
     for i in range(dth.shape[1]):
         vals = []
         for sgn in (1.0, -1.0):
-            a = np.zeros(len(mu))
             cur = np.array(current, dtype=np.float64)
             if i < len(idx):
+                a = np.zeros(len(mu))
                 a[idx[i]] = sgn * eps  # planar: one angle per free moment
+                m = _rotate(mu, a)
+                gravity = chain.loads(m, np.zeros(2))
             else:
                 cur = cur + sgn * eps * cols[i - len(idx)]
-            vals.append(margin_at(theta + sgn * eps * dth[:, i], _rotate(mu, a), cur))
+                m, gravity = m0, gravity0
+            vals.append(margin_at(theta + sgn * eps * dth[:, i], m, gravity, cur))
         out[i] = (vals[0] - vals[1]) / (2 * eps)
     return out
 
