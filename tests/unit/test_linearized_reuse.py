@@ -1,18 +1,27 @@
 """The reached-shape SCP's reuse of a linearisation (solvers/command_scp.py,
 `_linearized_key`): two points with one key have the same linearisation to the bit, a key
 tells apart commands one ulp apart, and a run that reuses linearisations is the run that
-linearises every time (the code it replaces), to the bit."""
+linearises every time (the code it replaces), to the bit: on a small case (no reuse
+there) and on the S-curve's coil design, where the SCP returns to points it linearised."""
 
 from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from api_schemas import DesignRequest
+from service import convert
 from solvers import command_scp as cs
 from solvers.actuators import builtin
 from solvers.commands import CurrentTorqueModel, design_currents
+from solvers.design import design
 from solvers.model import Environment, Tentacle
 from solvers.path import desired_from_angles
+from tentacle_cli._local import _NO_CAPS
 
 COILS = builtin()["eight_coil"][1]
 MAX_FIELD = 0.01  # [T]
@@ -79,3 +88,40 @@ def test_a_run_with_reuse_is_the_run_without_to_the_bit(case, monkeypatch):
     assert (reused.iterations, reused.status) == (fresh.iterations, fresh.status)
     for a, b in zip(reused.best.insertion.shapes, fresh.best.insertion.shapes, strict=True):
         assert np.array_equal(a.points, b.points)
+
+
+def test_the_s_curves_coil_design_with_reuse_is_the_design_without(monkeypatch):
+    body = json.loads((Path(__file__).parents[1] / "data" / "s_curve.json").read_text())
+    request = DesignRequest.model_validate(body)
+    problem = convert.to_problem(request, max_segments=64)
+    options, _, _ = convert.to_options(request.solver, _NO_CAPS)
+    u = design(problem, dataclasses.replace(options, time_limit_s=600.0))
+    kw = {
+        "max_field_t": problem.max_field,
+        "obstacles": tuple(problem.obstacles),
+        "min_clearance": problem.min_clearance,
+        "uniform_design": (u.magnetization, u.fields),
+        "uniform_rms": u.metrics.shape_rms,
+        "hops": 0,
+    }
+
+    def run():
+        calls = []
+        real = cs._linearize
+        monkeypatch.setattr(cs, "_linearize", lambda p, pt, f: (calls.append(1), real(p, pt, f))[1])
+        out = cs.design_coils_scp(
+            problem.tentacle, problem.environment, problem.desired, COILS, **kw
+        )
+        monkeypatch.undo()
+        return out, len(calls)
+
+    reused, n_reused = run()
+    monkeypatch.setattr(cs, "_linearized_key", lambda prob, pt: None)
+    fresh, n_fresh = run()
+    assert n_reused < n_fresh  # the reuse is exercised here
+    assert np.array_equal(reused.magnetization, fresh.magnetization)
+    assert np.array_equal(reused.commands, fresh.commands)
+    assert len(reused.shapes) == len(fresh.shapes)
+    for a, b in zip(reused.shapes, fresh.shapes, strict=True):
+        assert np.array_equal(a.points, b.points)
+        assert a.stability_margin == b.stability_margin
