@@ -1537,7 +1537,10 @@ def relaxation_start_of(problem, options):
             if left <= 0.0:
                 return None
             opts = replace(options, time_limit_s=min(options.time_limit_s, left))
-        fixed = replace(inner, magnetization_mode="fixed", fixed_magnetization=mu)
+        # only the fields are read: no tip-driven comparison (a request's default), whose
+        # torque and reached-shape phases a fixed design would run and then never return
+        fixed = replace(inner, magnetization_mode="fixed", fixed_magnetization=mu,
+                        compare_baseline=False)
         return mu, np.asarray(design(fixed, opts).fields)
 
     return make

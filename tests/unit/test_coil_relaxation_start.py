@@ -165,3 +165,48 @@ def test_no_relaxation_in_3d(case):
     _, _, problem, _ = case
     spatial = type("P", (), {"environment": SpatialEnvironment(), "tentacle": problem.tentacle})
     assert cs.relaxation_start_of(spatial, OPTIONS)(None) is None
+
+
+def test_the_relaxations_fields_come_from_a_fixed_design_without_the_tip_driven_comparison(
+    case, monkeypatch
+):
+    """The start's fields are a fixed-magnetisation uniform design's at the relaxation's
+    moments; only they are read, so the design runs without the request's (default)
+    tip-driven comparison, whose phases it would run and never return."""
+    import importlib
+    from dataclasses import replace
+
+    design_module = importlib.import_module("solvers.design")  # (solvers.design: the function)
+
+    _, _, problem, _ = case
+    assert problem.compare_baseline  # the request's default
+    asked = []
+    real = design_module.design
+
+    def spy(p, options=None, **kw):
+        asked.append(p)
+        return real(p, options, **kw)
+
+    monkeypatch.setattr(design_module, "design", spy)
+    mu, fields = cs.relaxation_start_of(problem, OPTIONS)(None)
+    assert len(asked) == 1
+    fixed = asked[0]
+    assert fixed.magnetization_mode == "fixed" and not fixed.compare_baseline
+    np.testing.assert_array_equal(fixed.fixed_magnetization, mu)
+    alone = real(replace(problem, magnetization_mode="fixed", fixed_magnetization=mu,
+                         compare_baseline=False), OPTIONS)
+    np.testing.assert_array_equal(fields, alone.fields)
+    np.testing.assert_array_equal(alone.magnetization, mu)  # the moments kept as given
+
+
+def test_coils_that_make_no_field_at_the_tentacle_are_a_problem_error():
+    from solvers.errors import ProblemError
+
+    with pytest.raises(ProblemError, match="no field at the desired shape"):
+        cs.current_scale(np.zeros((4, 3, 8)), MAX_FIELD)
+    with pytest.raises(ProblemError):
+        cs.current_scale(np.full((4, 3, 8), np.nan), MAX_FIELD)
+    # and a field: the limit over the strongest per-ampere field at any link centre
+    A = np.zeros((2, 3, 2))
+    A[1, :, 0] = (3e-4, 4e-4, 0.0)  # 5e-4 T/A
+    assert cs.current_scale(A, MAX_FIELD) == pytest.approx(MAX_FIELD / 5e-4)
