@@ -77,11 +77,18 @@ def test_block_qr_is_the_numpy_factorisation_to_the_bit(rows) -> None:
     assert np.all(np.tril(model.Rm, -1) == 0.0)  # the model's R_mu is triangular
 
 
-def _posed(obstacles: tuple = (), n: int = 3) -> list[tuple[Subproblem, object]]:
-    """The subproblems a short real SCP run poses (a bent chain, random start)."""
+def _posed(
+    obstacles: tuple = (), n: int = 3, angles_deg: np.ndarray | None = None,
+    iterations: int = 4,
+) -> list[tuple[Subproblem, object]]:
+    """The subproblems a short real SCP run of ``iterations`` poses (a chain bent by
+    ``angles_deg``, 2n desired link angles [deg], by default a fixed bend of n <= 3
+    segments; a random start)."""
     t = Tentacle(n_segments=n, links_per_segment=2)
     env = Environment(gravity=(1.0, -9.81))
-    d, t = desired_from_angles(np.radians([6.0, -4.0, 9.0, 3.0, -5.0, 2.0][: 2 * n]), t, env)
+    if angles_deg is None:
+        angles_deg = np.array([6.0, -4.0, 9.0, 3.0, -5.0, 2.0][: 2 * n])
+    d, t = desired_from_angles(np.radians(angles_deg), t, env)
     ctx = Context(tentacle=t, environment=env, desired=d, obstacles=obstacles,
                   max_field=0.02, stability_rank=2)
     seen: list[tuple[Subproblem, object]] = []
@@ -98,7 +105,7 @@ def _posed(obstacles: tuple = (), n: int = 3) -> list[tuple[Subproblem, object]]
     mp = pytest.MonkeyPatch()
     mp.setattr(Subproblem, "solve", spy)
     try:
-        run_scp(TorqueResidual(ctx), x0, np.ones(n), SCPOptions(max_iterations=4),
+        run_scp(TorqueResidual(ctx), x0, np.ones(n), SCPOptions(max_iterations=iterations),
                 deadline=np.inf, max_field_change=0.3)
     finally:
         mp.undo()

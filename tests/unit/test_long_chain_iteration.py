@@ -9,46 +9,20 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from test_iteration_kernels import _bits  # tests/unit/
+from test_iteration_kernels import _posed as _posed_short
 
 import solvers.subproblem as sub_module
-from solvers import Environment, Tentacle, desired_from_angles
 from solvers.errors import SubproblemSolveError
 from solvers.path import Obstacle
-from solvers.residuals import Context, TorqueResidual
-from solvers.scp import SCPOptions, run_scp
-from solvers.subproblem import SOC_ROWS_MIN_SEGMENTS, Accuracy, Subproblem
+from solvers.subproblem import SOC_ROWS_MIN_SEGMENTS, Subproblem
 
 N = SOC_ROWS_MIN_SEGMENTS
 
 
 def _posed(obstacles: tuple = (), n: int = N) -> list[tuple[Subproblem, object]]:
-    """The subproblems a short real SCP run poses (a gently bent long chain, random start)."""
-    t = Tentacle(n_segments=n, links_per_segment=2)
-    env = Environment(gravity=(1.0, -9.81))
-    angles = np.radians(3.0 * np.sin(np.arange(2 * n) * 0.9) + 1.0)
-    d, t = desired_from_angles(angles, t, env)
-    ctx = Context(tentacle=t, environment=env, desired=d, obstacles=obstacles,
-                  max_field=0.02, stability_rank=2)
-    seen: list[tuple[Subproblem, object]] = []
-    real = Subproblem.solve
-
-    def spy(self, data, accuracy=Accuracy.FINE):
-        seen.append((self, data))
-        return real(self, data, accuracy)
-
-    rng = np.random.default_rng(8)
-    ang = rng.uniform(-np.pi, np.pi, n)
-    x0 = np.concatenate([np.stack([np.cos(ang), np.sin(ang)], 1).ravel(),
-                         rng.normal(size=2 * n) * 0.3])
-    mp = pytest.MonkeyPatch()
-    mp.setattr(Subproblem, "solve", spy)
-    try:
-        run_scp(TorqueResidual(ctx), x0, np.ones(n), SCPOptions(max_iterations=3),
-                deadline=np.inf, max_field_change=0.3)
-    finally:
-        mp.undo()
-    assert seen, "the SCP run posed no subproblem"
-    return seen
+    """The subproblems a short real SCP run poses on a gently bent long chain."""
+    return _posed_short(obstacles, n, 3.0 * np.sin(np.arange(2 * n) * 0.9) + 1.0,
+                        iterations=3)
 
 
 @pytest.fixture(scope="module")
