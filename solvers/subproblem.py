@@ -1182,7 +1182,7 @@ class Subproblem:
             if solver is None:
                 P, q, A, b = pmap.matrices(pv)
                 solver = clarabel.DefaultSolver(
-                    P, q, A, b, self._cones, _clarabel_settings(_TOLERANCE[accuracy])
+                    P, q, A, b, self._cones, _clarabel_settings(accuracy)
                 )
                 self._solvers[accuracy] = solver
             else:
@@ -1254,7 +1254,7 @@ class Subproblem:
         cones.append(clarabel.NonnegativeConeT(A.shape[0] - self._n_eq))
         try:
             sol = clarabel.DefaultSolver(
-                P, q, A, b, cones, _clarabel_settings(_TOLERANCE[accuracy])).solve()
+                P, q, A, b, cones, _clarabel_settings(accuracy)).solve()
         except Exception as exc:  # a breakdown here leaves OSQP's own answer to be judged
             _log.info("Clarabel fallback of an OSQP subproblem failed: %s", exc)
             return None
@@ -1341,7 +1341,9 @@ _CLARABEL_STATUS = {
 }
 
 
-def _clarabel_settings(tolerance: float) -> clarabel.DefaultSettings:
+def _clarabel_settings(accuracy: Accuracy) -> clarabel.DefaultSettings:
+    """Clarabel's settings for a subproblem solved to ``accuracy`` (``_TOLERANCE``)."""
+    tolerance = _TOLERANCE[accuracy]
     st = clarabel.DefaultSettings()
     st.verbose = False
     st.max_iter = 200
@@ -1358,6 +1360,23 @@ def _clarabel_settings(tolerance: float) -> clarabel.DefaultSettings:
     st.tol_gap_abs = tolerance
     st.tol_gap_rel = tolerance
     st.tol_feas = tolerance
+    # Iterative refinement off for rough solves. Clarabel factorises its KKT matrix with a
+    # static regulariser (1e-8 on the diagonal) and, by default, refines each of the ~3
+    # solves an interior-point iteration makes until the residual of the unregularised
+    # system is below 1e-13 relative: never true after the first solve (the regulariser
+    # alone leaves ~1e-8), so every solve pays at least two KKT mat-vecs and one more
+    # triangular solve, and about half pay a second round. On these small KKT systems
+    # (174 rows at n = 4) the factorisation is cheap, so that is ~40 % of a solve
+    # (measured on captured subproblems, n = 4-16: 0.39 against 0.69 ms at n = 4, 2.6
+    # against 4.7 ms at n = 16), not an ill-conditioned system: raising the 4.5e-8 of the
+    # w_d block to 1e-5, or dropping the all-zero equality rows, does not change it. The
+    # interior point needs as many iterations without it (the regularised direction is
+    # still a descent direction, and its stopping test uses the true residuals), and the
+    # objective stays within the rough tolerance. Fine solves keep it: without it their
+    # objective moved by up to 1e-5 relative on n = 4-8, three orders above their 1e-8
+    # tolerance; they decide stationarity and the final design (docs/solver.md).
+    if accuracy is Accuracy.ROUGH:
+        st.iterative_refinement_enable = False
     return st
 
 
