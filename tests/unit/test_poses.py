@@ -267,9 +267,17 @@ def test_the_bounded_restart_keeps_every_field_change_within_its_bound(problem):
     assert poses.bounded_uniform_design(problem, opts, deadline=soon)() is None
 
 
-def test_the_restart_runs_only_when_nothing_is_admissible_and_keeps_every_limit(problem):
+def test_the_restart_runs_only_when_nothing_is_admissible_and_keeps_every_limit():
     from solvers.path import Obstacle
 
+    # a path bent one way: on the module's (4, -6) degree path the coil design from the
+    # uniform design is either of two (admissible 8.5 mm off the path, or snapping 1.9 mm
+    # off) as its input moves by 0.3 mrad and 1 uT, so which exact uniform design the SCP
+    # returns decided the admissible case; here it is admissible for every such input
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([4.0, 6.0]), t, Environment())
+    problem = DesignProblem(tentacle=t, environment=Environment(), desired=desired,
+                            max_field=MAX_FIELD, source=MAGNETS)
     opts = DesignOptions(starts=1, seed=0, max_iterations=20, time_limit_s=600)
     uni = design(replace(problem, source=None), opts)
     calls: list[int] = []

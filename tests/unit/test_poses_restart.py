@@ -51,6 +51,19 @@ def uniform(problem):
     return design(replace(problem, source=None), OPTS)
 
 
+@pytest.fixture(scope="module")
+def bent_one_way() -> tuple[DesignProblem, object]:
+    """A path whose coil design from its uniform design is admissible whatever exact uniform
+    design the SCP returns (measured: 5 of 5 inputs perturbed by 0.3 mrad and 1 uT, as
+    against 1-4 of 5 on ``problem``'s path, where either of two coil designs comes out, one
+    admissible 8.5 mm off the path, the other snapping 1.9 mm off)."""
+    t = Tentacle(n_segments=2)
+    desired, t = desired_from_angles(np.radians([4.0, 6.0]), t, Environment())
+    p = DesignProblem(tentacle=t, environment=Environment(), desired=desired,
+                      max_field=MAX_FIELD, source=MAGNETS)
+    return p, design(replace(p, source=None), OPTS)
+
+
 def _recorded(monkeypatch):
     """Wrap poses.fit_poses: the list of (fields (n, 2) as a tuple, ramps) of every call."""
     calls: list = []
@@ -109,7 +122,8 @@ def test_a_non_reversing_design_makes_the_same_calls_as_without_a_restart(
 
 
 def test_a_reversing_design_runs_the_restart_in_place_of_its_own_fits(
-        problem, uniform, monkeypatch):
+        bent_one_way, monkeypatch):
+    problem, uniform = bent_one_way  # its admissible case must not hang on a knife edge
     calls = _recorded(monkeypatch)
     bounded = (uniform.magnetization, uniform.fields)  # the restart's design: no reversal
 
