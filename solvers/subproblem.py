@@ -1360,21 +1360,19 @@ def _clarabel_settings(accuracy: Accuracy) -> clarabel.DefaultSettings:
     st.tol_gap_abs = tolerance
     st.tol_gap_rel = tolerance
     st.tol_feas = tolerance
-    # Iterative refinement off for rough solves. Clarabel factorises its KKT matrix with a
-    # static regulariser (1e-8 on the diagonal) and, by default, refines each of the ~3
-    # solves an interior-point iteration makes until the residual of the unregularised
-    # system is below 1e-13 relative: never true after the first solve (the regulariser
-    # alone leaves ~1e-8), so every solve pays at least two KKT mat-vecs and one more
-    # triangular solve, and about half pay a second round. On these small KKT systems
-    # (174 rows at n = 4) the factorisation is cheap, so that is ~40 % of a solve
-    # (measured on captured subproblems, n = 4-16: 0.39 against 0.69 ms at n = 4, 2.6
-    # against 4.7 ms at n = 16), not an ill-conditioned system: raising the 4.5e-8 of the
-    # w_d block to 1e-5, or dropping the all-zero equality rows, does not change it. The
-    # interior point needs as many iterations without it (the regularised direction is
-    # still a descent direction, and its stopping test uses the true residuals), and the
-    # objective stays within the rough tolerance. Fine solves keep it: without it their
-    # objective moved by up to 1e-5 relative on n = 4-8, three orders above their 1e-8
-    # tolerance; they decide stationarity and the final design (docs/solver.md).
+    # Iterative refinement off for rough solves (docs/solver.md, "Clarabel's refinement").
+    # Clarabel factorises its KKT matrix with a static regulariser (1e-8 on the diagonal)
+    # and by default refines each of the 3 solves of an interior-point iteration until the
+    # unregularised system's residual is below 1e-13 relative: the regulariser alone leaves
+    # more, so every solve pays two more KKT mat-vecs and a triangular solve, and about
+    # half of them a second round. With a factorisation this cheap (a KKT system of 174
+    # rows at n = 4) that is 40-45 % of a solve, not a sign of ill-conditioning: raising
+    # the w_d block of P (4.5e-8) to 1e-5, or dropping the all-zero equality rows, leaves
+    # it as it is. Without it the interior point takes as many iterations (its stopping
+    # test uses the true residuals), and a rough objective above the optimum (the side
+    # that could end a run early, ROUGH_CERTIFICATE_SAFETY) errs by at most 1.3e-5
+    # relative either way. Fine solves keep it: without it their objective moved by up to
+    # 1e-5 relative, three orders above their tolerance, and they decide stationarity.
     if accuracy is Accuracy.ROUGH:
         st.iterative_refinement_enable = False
     return st
