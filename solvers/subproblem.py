@@ -1182,7 +1182,7 @@ class Subproblem:
             if solver is None:
                 P, q, A, b = pmap.matrices(pv)
                 solver = clarabel.DefaultSolver(
-                    P, q, A, b, self._cones, _clarabel_settings(_TOLERANCE[accuracy])
+                    P, q, A, b, self._cones, _clarabel_settings(accuracy)
                 )
                 self._solvers[accuracy] = solver
             else:
@@ -1254,7 +1254,7 @@ class Subproblem:
         cones.append(clarabel.NonnegativeConeT(A.shape[0] - self._n_eq))
         try:
             sol = clarabel.DefaultSolver(
-                P, q, A, b, cones, _clarabel_settings(_TOLERANCE[accuracy])).solve()
+                P, q, A, b, cones, _clarabel_settings(accuracy)).solve()
         except Exception as exc:  # a breakdown here leaves OSQP's own answer to be judged
             _log.info("Clarabel fallback of an OSQP subproblem failed: %s", exc)
             return None
@@ -1341,7 +1341,9 @@ _CLARABEL_STATUS = {
 }
 
 
-def _clarabel_settings(tolerance: float) -> clarabel.DefaultSettings:
+def _clarabel_settings(accuracy: Accuracy) -> clarabel.DefaultSettings:
+    """Clarabel's settings for a subproblem solved to ``accuracy`` (``_TOLERANCE``)."""
+    tolerance = _TOLERANCE[accuracy]
     st = clarabel.DefaultSettings()
     st.verbose = False
     st.max_iter = 200
@@ -1358,6 +1360,21 @@ def _clarabel_settings(tolerance: float) -> clarabel.DefaultSettings:
     st.tol_gap_abs = tolerance
     st.tol_gap_rel = tolerance
     st.tol_feas = tolerance
+    # Iterative refinement off for rough solves (docs/solver.md, "Clarabel's refinement").
+    # Clarabel factorises its KKT matrix with a static regulariser (1e-8 on the diagonal)
+    # and by default refines each of the 3 solves of an interior-point iteration until the
+    # unregularised system's residual is below 1e-13 relative: the regulariser alone leaves
+    # more, so every solve pays two more KKT mat-vecs and a triangular solve, and about
+    # half of them a second round. With a factorisation this cheap (a KKT system of 174
+    # rows at n = 4) that is 40-45 % of a solve, not a sign of ill-conditioning: raising
+    # the w_d block of P (4.5e-8) to 1e-5, or dropping the all-zero equality rows, leaves
+    # it as it is. Without it the interior point takes as many iterations (its stopping
+    # test uses the true residuals), and a rough objective above the optimum (the side
+    # that could end a run early, ROUGH_CERTIFICATE_SAFETY) errs by at most 1.3e-5
+    # relative either way. Fine solves keep it: without it their objective moved by up to
+    # 1e-5 relative, three orders above their tolerance, and they decide stationarity.
+    if accuracy is Accuracy.ROUGH:
+        st.iterative_refinement_enable = False
     return st
 
 
