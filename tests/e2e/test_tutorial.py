@@ -10,7 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-TUTORIAL = Path(__file__).parents[2] / "docs" / "tutorial.md"
+ROOT = Path(__file__).parents[2]
+TUTORIAL = ROOT / "docs" / "tutorial.md"
 DOCUMENTED_URL = "http://127.0.0.1:8000"
 
 
@@ -27,6 +28,12 @@ def test_every_command_of_the_tutorial_works_and_prints_what_it_quotes(
         b.replace(DOCUMENTED_URL, live_server) for b in _blocks("bash") if b not in setup])
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     env.pop("TENTACLE_URL", None)
+    # the commands import this checkout, the code the service fixture runs: after a
+    # non-editable install (CI's `pip install .`) the installed copy is the same code with
+    # numba's cache of its own, still cold here, and the 3-D design compiled every 3-D kernel
+    # a second time (about 70 s of CPU). The installed copy is tested by tests/e2e/test_cli.py
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(ROOT), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
     run = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True,
                          text=True, timeout=600, check=False)
     assert run.returncode == 0, run.stdout + run.stderr
