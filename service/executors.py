@@ -53,6 +53,9 @@ PROGRESS_TOPIC = "tentacle-progress"
 """Topic of the Dask events by which a task reports its start (worker, pid) and progress."""
 
 _POLL_S = 0.25  # [s] how often a waiting call checks for an overrun or a cancellation
+# [s] how often a call not yet started asks the scheduler how many worker threads it has (a
+# round trip, off the event loop)
+_WORKER_CHECK_S = 2.0
 _MIN_PROGRESS_STEP = 0.01  # [-]
 
 
@@ -187,17 +190,24 @@ class DaskExecutor:
     address : the scheduler, e.g. ``tcp://10.0.0.5:8786``.
     max_queue : calls that may wait beyond one per worker thread.
     connect_timeout_s : how long to wait for the scheduler at start [s].
+    no_workers_timeout_s : how long a call that has not started waits while the cluster has
+        no worker at all [s] before it gives up (``WorkerLost``: a 503 on the API). Dask
+        would queue it for ever: a nanny that cannot start its worker again (seen under
+        heavy load after a restart) leaves a cluster that takes tasks and runs none.
 
     A synchronous ``distributed.Client`` runs its own event loop in a thread; this class
     bridges its futures and events to the caller's asyncio loop.
     """
 
-    def __init__(self, address: str, *, max_queue: int, connect_timeout_s: float = 30.0) -> None:
+    def __init__(self, address: str, *, max_queue: int, connect_timeout_s: float = 30.0,
+                 no_workers_timeout_s: float = 30.0) -> None:
         self.address = address
         self.max_queue = max_queue
         self.connect_timeout_s = connect_timeout_s
+        self.no_workers_timeout_s = no_workers_timeout_s
         self._client: Any = None
-        self._threads = 1
+        self._threads = 1  # admission's count: at least one, so a call can wait for a worker
+        self._live = 0  # worker threads the scheduler had when last asked
         self._in_flight = 0
         self._calls: dict[str, _Call] = {}
         self._lock = threading.Lock()
@@ -220,7 +230,8 @@ class DaskExecutor:
     def refresh(self) -> None:
         """Count the cluster's worker threads again (blocking: call off the event loop)."""
         if self._client is not None:
-            self._threads = max(1, sum(self._client.nthreads().values()))
+            self._live = sum(self._client.nthreads().values())
+            self._threads = max(1, self._live)
 
     def shutdown(self, *, kill: bool = False) -> None:
         """Leave the cluster: cancel this service's tasks (with ``kill``, restart the workers
@@ -240,7 +251,8 @@ class DaskExecutor:
     # ----------------------------------------------------------------- state
     @property
     def workers(self) -> int:
-        return self._threads
+        """Worker threads of the cluster when last counted (``refresh``); 0 when it had none."""
+        return self._live
 
     @property
     def capacity(self) -> int:
@@ -339,6 +351,8 @@ class DaskExecutor:
     ) -> Any:
         loop = asyncio.get_running_loop()
         started_at: float | None = None
+        checked_at = loop.time()
+        no_workers_since: float | None = None
         while True:
             # asyncio.wait never cancels what it waits for: a caller that goes away leaves
             # the task to finish on the cluster
@@ -350,6 +364,19 @@ class DaskExecutor:
                 raise Cancelled
             if started_at is None and call.started.is_set():
                 started_at = loop.time()
+            if started_at is None and loop.time() - checked_at >= _WORKER_CHECK_S:
+                checked_at = loop.time()
+                with contextlib.suppress(Exception):  # a scheduler that does not answer
+                    await asyncio.to_thread(self.refresh)  # is the overrun's business
+                if self._live > 0:
+                    no_workers_since = None
+                elif no_workers_since is None:
+                    no_workers_since = checked_at
+                elif checked_at - no_workers_since >= self.no_workers_timeout_s:
+                    await asyncio.to_thread(client.cancel, future, force=True)
+                    raise WorkerLost(
+                        f"the Dask cluster has had no workers for "
+                        f"{checked_at - no_workers_since:.0f} s; the solve was not started")
             if (timeout_s is not None and started_at is not None
                     and loop.time() - started_at > timeout_s):
                 log.warning("a solve overran its limit (%.1f s) on %s; restarting that worker",

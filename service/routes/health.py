@@ -25,16 +25,25 @@ async def healthz() -> Health:
 
 @router.get("/readyz", response_model=Readiness, responses=problem_responses(503))
 async def readyz(runtime: RuntimeDep) -> Readiness:
-    """Readiness: 200 when the store answers, the pool takes work and a worker has warmed up
+    """Readiness: 200 when the store answers, the pool takes work (a Dask cluster: it has a
+    worker, counted now) and a worker has warmed up
     (numerical kernels compiled, the subproblems of TENTACLE_WARM_SEGMENTS built), so that a
     design of those sizes pays no compilation; else 503."""
     store_ok = await run_in_threadpool(runtime.store.ping)
     pool = runtime.pool
+    refresh = getattr(pool, "refresh", None)  # a Dask cluster: its workers come and go
+    counted = True
+    if refresh is not None and pool.is_usable:
+        try:
+            await run_in_threadpool(refresh)
+        except Exception:  # the scheduler did not answer: the count is not known
+            counted = False
     # an executor that does not report warming (a Dask cluster) is taken as warm; a worker
     # still warming up takes no work, so one warm worker is enough for the next design
     warm: int | None = getattr(pool, "warm_workers", None)
     is_warm = warm is None or warm > 0
-    ready = store_ok and pool.is_usable and is_warm
+    has_workers = counted and pool.workers > 0
+    ready = store_ok and pool.is_usable and is_warm and has_workers
     state = Readiness(
         status="ready" if ready else "not_ready",
         store="ok" if store_ok else "unavailable",
@@ -50,6 +59,10 @@ async def readyz(runtime: RuntimeDep) -> Readiness:
             reasons.append("the store does not answer")
         if not pool.is_usable:
             reasons.append("the worker pool is not running")
+        elif not counted:
+            reasons.append("the Dask scheduler did not answer")
+        elif not has_workers:
+            reasons.append("the Dask cluster has no workers")
         if not is_warm:
             reasons.append(f"the workers are warming up (0 of {pool.workers} ready: "
                            "compiling kernels and subproblems)")

@@ -22,7 +22,7 @@ from api_schemas import DesignResponse, Job, Readiness  # noqa: E402
 from service import Settings, create_app  # noqa: E402
 from service._dask_plugin import PLUGIN_NAME  # noqa: E402
 from service.executors import PROGRESS_TOPIC, DaskExecutor, _exit_if_running  # noqa: E402
-from service.pool import Cancelled, SolveOverrun  # noqa: E402
+from service.pool import Cancelled, SolveOverrun, WorkerLost  # noqa: E402
 
 PATH = [[0.0, 0.0], [0.001, -0.014], [0.003, -0.028], [0.004, -0.042], [0.004, -0.056]]
 
@@ -182,5 +182,48 @@ async def test_stopping_one_task_leaves_the_task_on_the_other_worker_alone() -> 
                 assert time.monotonic() < deadline, "the victim's worker was not ended"
                 await asyncio.sleep(0.2)
             assert pid in worker_pids(observer)
+        finally:
+            executor.shutdown()
+
+
+async def test_a_cluster_without_workers_refuses_a_call_instead_of_queueing_it_for_ever(
+    tmp_path: Path,
+) -> None:
+    # its own cluster: it loses its only worker here
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=":0") as lone, \
+            distributed.Client(lone.scheduler_address, set_as_default=False) as observer:
+        executor = DaskExecutor(lone.scheduler_address, max_queue=1, no_workers_timeout_s=1.0)
+        executor.start()
+        try:
+            assert executor.workers == 1
+            lone.scale(0)
+            deadline = time.monotonic() + 60.0
+            while observer.nthreads():
+                assert time.monotonic() < deadline, "the worker did not go"
+                await asyncio.sleep(0.2)
+            t0 = time.monotonic()
+            with pytest.raises(WorkerLost, match="no workers"):
+                await executor.run(math.sqrt, 4.0, timeout_s=600.0)
+            # the first count after 2 s, the limit 1 s later: not the 600 s of the solve
+            assert time.monotonic() - t0 < 20.0
+            assert executor.workers == 0
+            deadline = time.monotonic() + 10.0
+            while executor.in_flight:  # the cancelled future settles on the client's thread
+                assert time.monotonic() < deadline, "the refused call still holds its slot"
+                await asyncio.sleep(0.1)
+            # readiness says so instead of counting the worker the cluster had at start
+            settings = Settings(db_path=tmp_path / "d.sqlite3",
+                                dask_address=lone.scheduler_address)
+            with TestClient(create_app(settings)) as api:
+                r = api.get("/readyz")
+                assert r.status_code == 503
+                assert "no workers" in r.json()["detail"]
+            lone.scale(1)  # a worker back: calls run again
+            deadline = time.monotonic() + 60.0
+            while not observer.nthreads():
+                assert time.monotonic() < deadline, "no worker came back"
+                await asyncio.sleep(0.2)
+            assert await executor.run(math.sqrt, 9.0) == 3.0
         finally:
             executor.shutdown()
