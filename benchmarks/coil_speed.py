@@ -6,7 +6,9 @@ old code against new in the same run (issue 19, stop 21's "cheaper coil design")
 
 Each case's uniform design (solvers.design.design of the request, the service's defaults) is
 made once and kept in TENTACLE_CACHE_DIR (a pickle keyed by the case), so old and new code
-start from the very same design. ``--ref DIR``: a checkout of the reference code (e.g.
+start from the very same design; the coil design gets what the service gives it (the
+uniform design's other candidates and the relaxation's start, where the code base has them).
+``--ref DIR``: a checkout of the reference code (e.g.
 ``git archive <commit> | tar -x -C DIR``); each case then runs in a child process per code
 base, interleaved (ref, new, ref, new ... with ``--repeat``), and the table prints the
 median CPU [s] of each, their ratio, whether the digests (SHA-256 of mu, the commands and
@@ -23,6 +25,7 @@ coil design with ``hops=0`` and/or with its default hops.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -70,14 +73,22 @@ def _setup(case: str):
     req = DesignRequest.model_validate(_body(case))
     problem = convert.to_problem(req, max_segments=settings.max_segments)
     options, _, _ = convert.to_options(req.solver, caps)
-    cache = Path(os.environ.get("TENTACLE_CACHE_DIR", "/tmp")) / f"coil_speed_uniform_{case}.pkl"
+    from solvers import command_scp
+
+    # v2: the uniform design's other candidates kept too (stop 24)
+    cache = (Path(os.environ.get("TENTACLE_CACHE_DIR", "/tmp"))
+             / f"coil_speed_uniform_v2_{case}.pkl")
     if cache.exists():
-        mu, fields, rms = pickle.loads(cache.read_bytes())
+        mu, fields, rms, others = pickle.loads(cache.read_bytes())
     else:
         u = design(problem, options)
         mu, fields, rms = u.magnetization, u.fields, u.metrics.shape_rms
+        # the other candidates as the service hands them over (a reference tree without
+        # the rule gets none)
+        others = (command_scp.other_designs_of(u)
+                  if hasattr(command_scp, "other_designs_of") else ())
         cache.parent.mkdir(parents=True, exist_ok=True)
-        cache.write_bytes(pickle.dumps((mu, fields, rms)))
+        cache.write_bytes(pickle.dumps((mu, fields, rms, others)))
     kw = {
         "max_field_t": problem.max_field,
         "obstacles": tuple(problem.obstacles),
@@ -85,6 +96,14 @@ def _setup(case: str):
         "uniform_design": (mu, fields),
         "uniform_rms": rms,
     }
+    # what solvers.commands.design_for_source gives the coil design besides, where this code
+    # base has it: the uniform design's other candidates and the relaxation's start (without
+    # them the table timed less than the service runs)
+    if others:
+        kw["other_designs"] = others
+    if hasattr(command_scp, "relaxation_start_of"):
+        kw["relaxation_start"] = command_scp.relaxation_start_of(
+            dataclasses.replace(problem, source=None, max_pose_change=None), options)
     return problem, kw, actuators.builtin()["eight_coil"][1]
 
 
