@@ -1,7 +1,7 @@
 """``/healthz`` (the process is alive) and ``/readyz`` (store and worker pool usable).
 
-Both answer on the event loop without touching the worker pool, so they answer while every
-worker is busy.
+Both answer without waiting for the worker pool, so they answer while every worker is busy
+(a Dask cluster's workers are counted by asking its scheduler, off the event loop).
 """
 
 from __future__ import annotations

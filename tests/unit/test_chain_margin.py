@@ -8,26 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sla
+from test_commands import COILS  # tests/unit/: six loops around the tentacle
 
 from solvers.chain import Chain, congruence_T
 from solvers.fieldload import planar_load
 from solvers.model import Environment, Tentacle
-from solvers.sources import Coils, LoopCoil
-
-COILS = Coils(
-    [
-        LoopCoil(
-            center_m=(0.12 * np.cos(a), -0.04 + 0.1 * np.sin(a), 0.05 * (-1) ** i),
-            normal=(-np.cos(a), -np.sin(a), 0.3 * (-1) ** (i + 1)),
-            radius_m=0.04,
-            turns=500,
-            resistance_ohm=2.0,
-        )
-        for i, a in enumerate(np.linspace(0, 2 * np.pi, 6, endpoint=False))
-    ],
-    max_current_a=15.0,
-    max_power_w=1500.0,
-)
 
 
 def _hessians():

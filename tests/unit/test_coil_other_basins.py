@@ -49,6 +49,17 @@ def _magpylib_field(currents: np.ndarray, points2: np.ndarray) -> np.ndarray:
     return B
 
 
+def _assert_kept_and_no_worse(t, desired, got, base):
+    """``got`` admissible, within every limit by a fresh insertion and magpylib's field, its
+    claimed RMS that insertion's, and no further from the path than ``base``."""
+    assert got.assessment.admissible
+    shapes, worst, kept = _within_by_hand(t, got.magnetization, got.commands, MAX_FIELD)
+    assert worst <= 1.0 + 1e-9 and kept
+    rms = compute_metrics(shapes, desired, t, 0.0).shape_rms
+    assert rms == pytest.approx(got.metrics.shape_rms, rel=1e-9)
+    assert rms <= base.metrics.shape_rms * (1 + 1e-12)
+
+
 def _within_by_hand(t, mu, commands, max_field):
     """A fresh insertion of (mu, commands); every step's field at its link centres by
     magpylib, its current box and power limit: (largest |B| / limit, all limits kept)."""
@@ -223,12 +234,7 @@ def test_the_other_candidates_run_only_far_from_the_halving(case, monkeypatch, m
     far = missed_by > cs.OTHER_WHEN_MISSED_BY
     assert len(seen) == (2 if far else 1)
     if far:
-        assert got.assessment.admissible
-        shapes, worst, kept = _within_by_hand(t, got.magnetization, got.commands, MAX_FIELD)
-        assert worst <= 1.0 + 1e-9 and kept
-        rms = compute_metrics(shapes, desired, t, 0.0).shape_rms
-        assert rms == pytest.approx(got.metrics.shape_rms, rel=1e-9)
-        assert rms <= base.metrics.shape_rms * (1 + 1e-12)
+        _assert_kept_and_no_worse(t, desired, got, base)
     else:
         np.testing.assert_array_equal(got.commands, base.commands)
         np.testing.assert_array_equal(got.magnetization, base.magnetization)

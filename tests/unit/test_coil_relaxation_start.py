@@ -17,11 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_coil_other_basins import COILS, MAX_FIELD, _other, _within_by_hand
+from test_coil_other_basins import COILS, MAX_FIELD, _assert_kept_and_no_worse, _other
 
 from solvers import command_scp as cs
 from solvers import starts
-from solvers.metrics import compute_metrics
 from solvers.model import Environment, Tentacle
 from solvers.path import desired_from_angles
 from solvers.problem import DesignOptions, DesignProblem
@@ -88,12 +87,7 @@ def test_the_relaxations_start_is_tried_where_the_others_do_not_halve(case, monk
     labels = [c[0] for c in got.candidates]
     assert any(lab.startswith(cs.RELAXATION_LABEL) for lab in labels), labels
     assert not any(lab.startswith(cs.RELAXATION_LABEL) for lab in (c[0] for c in base.candidates))
-    assert got.assessment.admissible
-    shapes, worst, kept = _within_by_hand(t, got.magnetization, got.commands, MAX_FIELD)
-    assert worst <= 1.0 + 1e-9 and kept
-    rms = compute_metrics(shapes, desired, t, 0.0).shape_rms
-    assert rms == pytest.approx(got.metrics.shape_rms, rel=1e-9)
-    assert rms <= base.metrics.shape_rms * (1 + 1e-12)
+    _assert_kept_and_no_worse(t, desired, got, base)
 
 
 @pytest.mark.parametrize("missed_by", [0.9, 1.1])

@@ -30,14 +30,20 @@ COILS = builtin()["eight_coil"][1]
 MAX_FIELD = 0.01  # [T]
 
 
-@pytest.fixture(scope="module")
-def case():
+def two_segment_case():
+    """(tentacle, desired, mu, currents) of a two-segment path and its torque-phase currents:
+    the small case of these tests and of tests/unit/test_linearized_reuse.py."""
     t = Tentacle(n_segments=2)
     desired, t = desired_from_angles(np.radians([5.0, -8.0]), t, Environment())
     model = CurrentTorqueModel(t, Environment(), desired, COILS)
     mu = np.array([[0.0, -1.0], [1.0, 0.0]]) * t.moment_magnitude
     start = design_currents(model, mu, max_field_t=MAX_FIELD, stability_margin=0.3)
     return t, desired, mu, start
+
+
+@pytest.fixture(scope="module")
+def case():
+    return two_segment_case()
 
 
 def _problem(t, desired):

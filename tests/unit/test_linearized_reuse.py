@@ -12,32 +12,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_command_scp import COILS, MAX_FIELD, _problem, two_segment_case  # tests/unit/
 
 from api_schemas import DesignRequest
 from service import convert
 from solvers import command_scp as cs
-from solvers.actuators import builtin
-from solvers.commands import CurrentTorqueModel, design_currents
 from solvers.design import design
-from solvers.model import Environment, Tentacle
-from solvers.path import desired_from_angles
+from solvers.model import Environment
 from tentacle_cli._local import _NO_CAPS
-
-COILS = builtin()["eight_coil"][1]
-MAX_FIELD = 0.01  # [T]
 
 
 @pytest.fixture(scope="module")
 def case():
-    t = Tentacle(n_segments=2)
-    desired, t = desired_from_angles(np.radians([5.0, -8.0]), t, Environment())
-    model = CurrentTorqueModel(t, Environment(), desired, COILS)
-    mu = np.array([[0.0, -1.0], [1.0, 0.0]]) * t.moment_magnitude
-    start = design_currents(model, mu, max_field_t=MAX_FIELD, stability_margin=0.3)
-    prob = cs._Problem(
-        t, Environment(), desired, COILS, max_field_t=MAX_FIELD, obstacles=(), min_clearance=0.0
-    )
-    return t, desired, mu, start, prob
+    t, desired, mu, start = two_segment_case()
+    return t, desired, mu, start, _problem(t, desired)
 
 
 def _equal(a, b) -> bool:
